@@ -1,0 +1,1 @@
+"""deploy role of the pac loop."""

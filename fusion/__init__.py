@@ -1,0 +1,1 @@
+"""fusion role of the pac loop."""

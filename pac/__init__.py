@@ -1,0 +1,1 @@
+"""pac: partitioned adaptive control of AUV heading (Lainiotis partitioning)."""

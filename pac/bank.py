@@ -1,0 +1,80 @@
+"""The offline part of partitioned adaptive control (paper §V).
+
+Per hypothesis θ_i: the discrete model (Φ_i, G_i), the Kalman gain, innovation variance and
+covariance sequences, and the LQ gain sequence. None depends on a measurement, so they are
+computed once and shared by every Monte Carlo run, every worker and the fusion service.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pac import kalman, lqg, model
+from pac.scenario import Scenario
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FilterBank:
+    """Offline quantities of F filters over S ticks. Models may vary in time (the "desired"
+    filter knows J(t)); ``Phi[f, k]`` is the model over [k, k+1)."""
+
+    Phi: Array  # (F, S, 3, 3)
+    G: Array  # (F, S, 3)
+    kalman_gain: Array  # (F, S, 3)
+    S: Array  # (F, S) innovation variance (eq. 9)
+    P: Array  # (F, S, 3, 3) posterior covariance P(k|k)
+    lq_gain: Array  # (F, S, 3): u(k) = −L(k)(x̂(k|k) − x_ref(k))
+
+    @property
+    def loglik_offset(self) -> Array:
+        """−½ ln(2π S): the measurement-independent part of ℓ (eq. 7)."""
+        out: Array = -0.5 * np.log(2.0 * np.pi * self.S)
+        return out
+
+
+def noise_covariance(sc: Scenario) -> Array:
+    return model.process_noise(sc.Q)
+
+
+def lq_gains(sc: Scenario, Phi: Array, G: Array) -> Array:
+    """LQ gains for models ``Phi (F, S, 3, 3)``, ``G (F, S, 3)`` with the scenario's weights."""
+    n = model.STATE_DIM
+    Wx = sc.state_weight * np.eye(n)
+    if sc.horizon == "steady":
+        # The gain of the model at tick 0, held: for open-ended deployments.
+        L = lqg.steady_state_gain(Phi[:, 0], G[:, 0], Wx, sc.control_weight)
+        return np.repeat(L[:, None, :], Phi.shape[1], axis=1)
+    return lqg.finite_horizon_gains(Phi, G, Wx, sc.control_weight, sc.terminal_weight * np.eye(n))
+
+
+def build(sc: Scenario, J: Array, C: Array) -> FilterBank:
+    """Offline bank for filters whose parameters are ``J (F, S)``, ``C (F, S)`` per tick."""
+    J = np.asarray(J, dtype=float)
+    C = np.asarray(C, dtype=float)
+    # Discretize each distinct (J, C) once; most filters are time-invariant.
+    pairs, inverse = np.unique(np.stack([J.ravel(), C.ravel()], axis=1), axis=0,
+                               return_inverse=True)
+    Phi_u, G_u = model.discrete_model(pairs[:, 0], pairs[:, 1], sc.T, sc.gain, sc.dt)
+    inverse = inverse.reshape(J.shape)
+    Phi, G = Phi_u[inverse], G_u[inverse]
+    gain, S, P = kalman.covariance_sequence(
+        Phi, noise_covariance(sc), model.MEASUREMENT_MATRIX, sc.R, np.array(sc.P0)
+    )
+    return FilterBank(Phi=Phi, G=G, kalman_gain=gain, S=S, P=P, lq_gain=lq_gains(sc, Phi, G))
+
+
+def hypothesis_parameters(sc: Scenario) -> tuple[Array, Array]:
+    """(J, C) of every hypothesis, held over all ticks: shapes (H, S)."""
+    J = np.array([[h.J] for h in sc.hypotheses]).repeat(sc.steps, axis=1)
+    C = np.array([[h.C] for h in sc.hypotheses]).repeat(sc.steps, axis=1)
+    return J, C
+
+
+def hypothesis_bank(sc: Scenario) -> FilterBank:
+    """The bank of the scenario's hypotheses (what the workers run)."""
+    return build(sc, *hypothesis_parameters(sc))

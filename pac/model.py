@@ -1,0 +1,88 @@
+"""AUV heading model of paper §II, eq. (1)–(2), and its exact discretization.
+
+G(s) = K1·K2 / ((T s + 1)(J s + C) s) with states x = [heading ψ, rate, angular acceleration]:
+
+    ẋ = A x + B u + Γ w,   A = [[0, 1, 0], [0, 0, 1], [0, -M, -N]],   B = [0, 0, K]ᵀ
+    K = K1K2 / (T J),  M = C / (T J),  N = (T C + J) / (T J)
+    z(k) = H x(k) + v(k),  H = [1, 0, 0]
+
+The discrete model (paper eq. 3) is x(k+1) = Φ x(k) + G u(k) + w(k), with (Φ, G) the exact
+zero-order-hold discretization of (A, B) and w(k) scalar white noise of variance Q entering the
+acceleration channel, so that Q_d = Q·ΓΓᵀ (docs/model-assumptions.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import expm
+
+STATE_DIM = 3
+#: Measurement matrix H of eq. (2): only the heading is measured.
+MEASUREMENT_MATRIX = np.array([1.0, 0.0, 0.0])
+#: Channel through which the scalar plant noise enters the state (the angular acceleration).
+NOISE_INPUT = np.array([0.0, 0.0, 1.0])
+
+Array = NDArray[np.float64]
+
+
+def continuous_matrices(
+    J: ArrayLike, C: ArrayLike, T: float, gain: float
+) -> tuple[Array, Array]:
+    """Continuous-time (A, B) of eq. (2), vectorized over any shape of J and C.
+
+    Parameters
+    ----------
+    J, C
+        Moment of inertia and linearized damping; broadcast together to shape ``(...)``.
+    T
+        Propeller time constant [s].
+    gain
+        K1·K2, the product of the actuator gains.
+
+    Returns
+    -------
+    A : (..., 3, 3)
+    B : (..., 3)
+    """
+    J, C = np.broadcast_arrays(np.asarray(J, dtype=float), np.asarray(C, dtype=float))
+    K = gain / (T * J)
+    M = C / (T * J)
+    N = (T * C + J) / (T * J)
+    A = np.zeros((*J.shape, 3, 3))
+    A[..., 0, 1] = 1.0
+    A[..., 1, 2] = 1.0
+    A[..., 2, 1] = -M
+    A[..., 2, 2] = -N
+    B = np.zeros((*J.shape, 3))
+    B[..., 2] = K
+    return A, B
+
+
+def discretize_zoh(A: ArrayLike, B: ArrayLike, dt: float) -> tuple[Array, Array]:
+    """Exact zero-order-hold discretization, batched over leading axes.
+
+    Uses the block-matrix exponential expm([[A, B], [0, 0]]·dt) = [[Φ, G], [0, 1]].
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    n = A.shape[-1]
+    lead = A.shape[:-2]
+    block = np.zeros((*lead, n + 1, n + 1))
+    block[..., :n, :n] = A * dt
+    block[..., :n, n] = B * dt
+    flat = block.reshape(-1, n + 1, n + 1)
+    E = np.stack([expm(m) for m in flat]).reshape(block.shape)
+    return E[..., :n, :n], E[..., :n, n]
+
+
+def discrete_model(
+    J: ArrayLike, C: ArrayLike, T: float, gain: float, dt: float
+) -> tuple[Array, Array]:
+    """(Φ, G) of eq. (3) for each (J, C): shapes ``(..., 3, 3)`` and ``(..., 3)``."""
+    return discretize_zoh(*continuous_matrices(J, C, T, gain), dt)
+
+
+def process_noise(Q: float) -> Array:
+    """Q_d = Q·ΓΓᵀ: scalar noise of variance Q on the acceleration channel, per tick."""
+    return Q * np.outer(NOISE_INPUT, NOISE_INPUT)

@@ -1,0 +1,131 @@
+"""Lainiotis partitioning: posterior over hypotheses (eq. 6) and the fused control (eq. 5).
+
+All in the log domain, batched over leading axes, hypotheses on the last axis. ``alive`` masks
+select the hypotheses A(k) that reported for a tick; the others carry no probability (−inf) and
+are left out of the normalization, so the fusion renormalizes over whoever is alive.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+#: Default probability floor ε of DESIGN §4 (0 disables it).
+DEFAULT_FLOOR = 1e-3
+
+
+def uniform_log_prior(n: int, batch: tuple[int, ...] = ()) -> Array:
+    """log p_i(−1) = −ln n for every hypothesis."""
+    return np.full((*batch, n), -np.log(n))
+
+
+def normalize_log(logw: Array, alive: BoolArray | None = None) -> Array:
+    """log w_i − logsumexp_{j∈A} log w_j; entries outside ``alive`` become −inf.
+
+    A batch row with no alive hypothesis (or all −inf) comes back all −inf.
+    """
+    logw = np.asarray(logw, dtype=float)
+    if alive is not None:
+        logw = np.where(alive, logw, -np.inf)
+    peak = np.max(logw, axis=-1, keepdims=True)
+    if np.all(np.isfinite(peak)):  # fast path: every row has a live hypothesis
+        fast: Array = logw - (peak + np.log(np.sum(np.exp(logw - peak), axis=-1, keepdims=True)))
+        return fast
+    peak = np.where(np.isfinite(peak), peak, 0.0)
+    with np.errstate(divide="ignore"):
+        lse = peak + np.log(np.sum(np.exp(logw - peak), axis=-1, keepdims=True))
+    out: Array = logw - lse
+    return np.where(np.isfinite(lse), out, -np.inf)
+
+
+def apply_floor(logp: Array, floor: float, alive: BoolArray | None = None) -> Array:
+    """p = max(p, ε) over the alive hypotheses (all when ``alive`` is None), then p / Σp
+    (DESIGN §4), for a normalized ``logp``.
+
+    The floor keeps every alive hypothesis recoverable after the posterior has collapsed,
+    which lets the bank follow a change of J (Simulation II); even a hypothesis at probability
+    exactly 0 comes back to ε. Done in the linear domain, which is safe here: every value is
+    raised to at least ε. ``floor = 0`` returns ``logp``.
+    """
+    if floor <= 0.0:
+        return logp
+    p = np.maximum(np.exp(logp), floor)
+    if alive is not None:
+        p = np.where(alive, p, 0.0)
+    with np.errstate(divide="ignore"):
+        out: Array = np.log(p / np.sum(p, axis=-1, keepdims=True))
+    return out
+
+
+def markov_prior(logp: Array, switch_probability: float) -> Array:
+    """Prediction through a symmetric Markov switching chain.
+
+    p⁻_i = (1 − s) p_i + s/(n − 1) Σ_{j≠i} p_j, computed in the log domain. ``s = 0``
+    returns ``logp`` unchanged.
+    """
+    n = logp.shape[-1]
+    if switch_probability <= 0.0 or n < 2:
+        return logp
+    s = switch_probability
+    stay, move = np.log1p(-s), np.log(s / (n - 1))
+    logT = np.full((n, n), move)
+    np.fill_diagonal(logT, stay)
+    # logsumexp_j (log p_j + log T_ji)
+    a = logp[..., :, None] + logT
+    peak = np.max(a, axis=-2, keepdims=True)
+    peak = np.where(np.isfinite(peak), peak, 0.0)
+    with np.errstate(divide="ignore"):
+        out: Array = (peak + np.log(np.sum(np.exp(a - peak), axis=-2, keepdims=True)))[..., 0, :]
+    return out
+
+
+def posterior_update(
+    logp_prev: Array,
+    loglik: Array,
+    *,
+    floor: float = DEFAULT_FLOOR,
+    switch_probability: float = 0.0,
+    alive: BoolArray | None = None,
+) -> Array:
+    """One step of eq. (6) in the log domain:
+
+    log p_i(k) = log p_i(k−1) + ℓ_i − logsumexp_{j∈A(k)} (log p_j(k−1) + ℓ_j),
+
+    optionally preceded by a Markov switching prior and followed by the floor. Hypotheses
+    outside ``alive`` get −inf.
+    """
+    prior = markov_prior(logp_prev, switch_probability)
+    logp = normalize_log(prior + loglik, alive)
+    return apply_floor(logp, floor, alive)
+
+
+def enter_at_floor(logp: Array, index: int, floor: float) -> Array:
+    """A hypothesis (re)joining the bank enters with probability ε (or 1/n when ε = 0) and the
+    others are renormalized around it."""
+    n = logp.shape[-1]
+    p_new = floor if floor > 0.0 else 1.0 / n
+    others = np.isfinite(logp)
+    others[..., index] = False
+    rest = normalize_log(logp, others) + np.log1p(-p_new)
+    out = np.where(others, rest, -np.inf)
+    out[..., index] = np.where(np.any(others, axis=-1), np.log(p_new), 0.0)
+    return out
+
+
+def fuse_control(p: Array, u: Array) -> Array:
+    """û = Σ_i p_i u_i (eq. 5)."""
+    return np.sum(p * u, axis=-1)
+
+
+def fuse_estimate(p: Array, x: Array, P: Array) -> tuple[Array, Array]:
+    """x̂ = Σ p_i x̂_i and P = Σ p_i (P_i + (x̂_i − x̂)(x̂_i − x̂)ᵀ).
+
+    ``p (..., H)``, ``x (..., H, n)``, ``P (..., H, n, n)``; dead hypotheses carry p = 0.
+    """
+    xf = np.einsum("...h,...hi->...i", p, x)
+    d = x - xf[..., None, :]
+    Pf = np.einsum("...h,...hij->...ij", p, P + d[..., :, None] * d[..., None, :])
+    return xf, Pf

@@ -1,0 +1,1 @@
+"""plant role of the pac loop."""

@@ -1,0 +1,1 @@
+"""workers role of the pac loop."""
