@@ -78,3 +78,38 @@ def hypothesis_parameters(sc: Scenario) -> tuple[Array, Array]:
 def hypothesis_bank(sc: Scenario) -> FilterBank:
     """The bank of the scenario's hypotheses (what the workers run)."""
     return build(sc, *hypothesis_parameters(sc))
+
+
+#: Layout of the engine's per-tick affine map: inputs [x̂(k−1) (3), u(k−1), z(k), 1] and
+#: outputs [x̂(k|k) (3), ν(k), u_i(k)].
+STEP_INPUTS, STEP_OUTPUTS = 6, 5
+
+
+def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array) -> Array:
+    """One tick of every filter as an affine map, ``M (S, F, 6, 5)`` on row vectors.
+
+    With the gains fixed offline, a tick — predict with u(k−1) (skipped at k = 0, where
+    x̂⁻ = x̂0), innovation ν = z − H x̂⁻ (eq. 8), update, control u_i = −L_i(x̂ − x_ref) — is
+    affine in (x̂(k−1), u(k−1), z(k)). The map is obtained by evaluating those same kalman and
+    lqg functions on the unit inputs, so the engine runs the paper's equations as one small
+    matrix product per tick and filter.
+    """
+    F, S = fb.Phi.shape[:2]
+    basis = np.eye(STEP_INPUTS)  # rows: the unit inputs; the last is the constant 1
+    xb, ub, zb, cb = basis[:, :3], basis[:, 3], basis[:, 4], basis[:, 5]
+    Hm = model.MEASUREMENT_MATRIX
+    # Filter-major, time-major stacks of 6 input rows: (S, F, 6, ·)
+    Phi = np.moveaxis(fb.Phi, 1, 0)
+    G = np.moveaxis(fb.G, 1, 0)[:, :, None, :]
+    gain = np.moveaxis(fb.kalman_gain, 1, 0)[:, :, None, :]
+    L = np.moveaxis(fb.lq_gain, 1, 0)
+    x_pred = np.empty((S, F, STEP_INPUTS, 3))
+    # Φ[k−1] predicts into tick k; the constant input carries x̂0 at k = 0.
+    x_pred[1:] = kalman.predict_mean(xb, Phi[:-1], G[:-1], ub)
+    x_pred[0] = cb[:, None] * x0_hat
+    nu = kalman.innovation(zb, x_pred, Hm)
+    x_upd = kalman.update_mean(x_pred, gain, nu)
+    u = lqg.control(x_upd, L, cb[:, None] * x_ref[:, None, None, :])
+    M = np.empty((S, F, STEP_INPUTS, STEP_OUTPUTS))
+    M[..., :3], M[..., 3], M[..., 4] = x_upd, nu, u
+    return M

@@ -98,8 +98,17 @@ def posterior_update(
     outside ``alive`` get −inf.
     """
     prior = markov_prior(logp_prev, switch_probability)
-    logp = normalize_log(prior + loglik, alive)
-    return apply_floor(logp, floor, alive)
+    a = prior + loglik
+    if alive is None and floor > 0.0:
+        # Fast path of the engine, same result: subtracting the row maximum makes the most
+        # likely hypothesis exp(0) = 1, and any that underflow to 0 are raised to ε anyway.
+        a -= a.max(axis=-1, keepdims=True)
+        p = np.exp(a, out=a)
+        p /= p.sum(axis=-1, keepdims=True)
+        np.maximum(p, floor, out=p)
+        p /= p.sum(axis=-1, keepdims=True)
+        return np.log(p, out=p)
+    return apply_floor(normalize_log(a, alive), floor, alive)
 
 
 def enter_at_floor(logp: Array, index: int, floor: float) -> Array:
@@ -117,7 +126,8 @@ def enter_at_floor(logp: Array, index: int, floor: float) -> Array:
 
 def fuse_control(p: Array, u: Array) -> Array:
     """û = Σ_i p_i u_i (eq. 5)."""
-    return np.sum(p * u, axis=-1)
+    out: Array = (p * u).sum(axis=-1)
+    return out
 
 
 def fuse_estimate(p: Array, x: Array, P: Array) -> tuple[Array, Array]:

@@ -16,6 +16,7 @@ controllers can be compared.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -74,6 +75,29 @@ def reference_parameters(sc: Scenario) -> tuple[Array, Array]:
     return J, C
 
 
+@functools.lru_cache(maxsize=8)
+def reference_bank(sc: Scenario) -> bank_mod.FilterBank:
+    """Offline sequences of the H hypotheses plus the desired and nominal filters, computed
+    once per scenario and shared by every call (paper §V). Treat the arrays as read-only."""
+    return bank_mod.build(sc, *reference_parameters(sc))
+
+
+@functools.lru_cache(maxsize=8)
+def step_maps(sc: Scenario) -> Array:
+    """Every reference-bank filter's tick as one affine map on [x̂(k−1), u(k−1), z(k), 1]
+    (see :func:`pac.bank.affine_step_maps`), cached per scenario."""
+    return bank_mod.affine_step_maps(
+        reference_bank(sc), command_reference(sc), np.asarray(sc.x0_hat, dtype=float)
+    )
+
+
+def command_reference(sc: Scenario) -> Array:
+    """x_ref(k) = [ψ_cmd(k), 0, 0] for every tick: (S, 3)."""
+    x_ref = np.zeros((sc.steps, 3))
+    x_ref[:, 0] = sc.psi_cmd()
+    return x_ref
+
+
 @dataclass
 class Simulation:
     """Arrays of DESIGN §6 (``runs.npz``) and the summary (``summary.json``)."""
@@ -102,29 +126,23 @@ def simulate(
     B = n_ctrl * mc
     Hm, R = model.MEASUREMENT_MATRIX, sc.R
 
-    J_f, C_f = reference_parameters(sc)
-    fb = bank_mod.build(sc, J_f, C_f)  # F = H + 2 filters: bank, desired, nominal
+    fb = reference_bank(sc)  # F = H + 2 filters: bank, desired, nominal
     i_des, i_nom = H, H + 1
     Phi_true, G_true = fb.Phi[i_des], fb.G[i_des]
     noise = draw_noise(sc, seed, mc)
     x0 = np.tile(noise.x0, (n_ctrl, 1))
     w = np.tile(noise.w, (n_ctrl, 1, 1))
     v = np.tile(noise.v, (n_ctrl, 1))
-    psi_cmd = sc.psi_cmd()
-    x_ref = np.zeros((S, 3))
-    x_ref[:, 0] = psi_cmd
+    x_ref = command_reference(sc)
+    psi_cmd = x_ref[:, 0].copy()
 
-    # Filter-major, time-major views of the offline sequences: one contiguous slice per tick.
-    Phi_k = np.ascontiguousarray(np.moveaxis(fb.Phi, 1, 0))  # (S, F, 3, 3)
-    G_k = np.ascontiguousarray(np.moveaxis(fb.G, 1, 0))[:, :, None, :]  # (S, F, 1, 3)
-    Kg_k = np.ascontiguousarray(np.moveaxis(fb.kalman_gain, 1, 0))[:, :, None, :]
-    S_k = np.ascontiguousarray(fb.S.T)[:, :H, None]  # (S, H, 1)
-    L_k = np.ascontiguousarray(np.moveaxis(fb.lq_gain, 1, 0))  # (S, F, 3)
+    M = step_maps(sc)
+    S_k = np.ascontiguousarray(fb.S.T)[:, :H, None]  # (S, H, 1) innovation variances
 
     x = x0.copy()  # true state (B, 3)
-    xf = np.broadcast_to(np.asarray(sc.x0_hat), (H + 2, B, 3)).copy()  # filters (F, B, 3)
+    r = np.zeros((H + 2, B, bank_mod.STEP_INPUTS))  # filter inputs, filter-major (F, B, 6)
+    r[..., 5] = 1.0
     logp = partition.uniform_log_prior(H, (B,))
-    u = np.zeros(B)
     x_all = np.empty((B, S + 1, 3))
     u_all = np.empty((B, S))
     z_out = np.empty((mc, S))
@@ -136,11 +154,10 @@ def simulate(
     for k in range(S):
         x_all[:, k] = x
         z = x @ Hm + v[:, k]
-        xp = kalman.predict_mean(xf, Phi_k[k - 1], G_k[k - 1], u) if k > 0 else xf
-        nu = kalman.innovation(z, xp, Hm)  # (F, B)
-        xf = kalman.update_mean(xp, Kg_k[k], nu)
-        ll = kalman.innovation_loglik(nu[:H], S_k[k])  # (H, B)
-        uf = lqg.control(xf, L_k[k], x_ref[k])  # (F, B)
+        r[..., 4] = z
+        out = r @ M[k]  # (F, B, 5): x̂(k|k), ν(k), u_i(k) of every filter
+        xf, nu, uf = out[..., :3], out[..., 3], out[..., 4]
+        ll = kalman.innovation_loglik(nu[:H], S_k[k])  # (H, B), eq. (7)
         logp = partition.posterior_update(
             logp, ll.T, floor=sc.floor, switch_probability=sc.switch_probability
         )
@@ -150,6 +167,8 @@ def simulate(
             u[mc : 2 * mc] = uf[i_des, mc : 2 * mc]
             u[2 * mc :] = uf[i_nom, 2 * mc :]
         u_all[:, k] = u
+        r[..., :3] = xf
+        r[..., 3] = u
         z_out[:, k] = z[:mc]
         u_des_out[:, k] = uf[i_des, :mc]
         post_out[:, k] = p[:mc]

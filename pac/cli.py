@@ -1,0 +1,59 @@
+"""``pac``: the command line. Each subcommand lives in its own module, which provides
+``add_arguments(parser)`` and ``run(args) -> int``; this file only routes."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+#: (name, module, one-line help). Modules are imported only when their command is used,
+#: or to build its parser.
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("simulate", "pac.commands.simulate", "in-process Monte Carlo engine (the reference)"),
+    ("figures", "pac.commands.figures", "draw the paper's figures 2-11 from a run directory"),
+)
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pac",
+        description=(
+            "Partitioned adaptive control (Lainiotis) of AUV heading: a bank of Kalman filters, "
+            "one per hypothesis of the moment of inertia J, weighted by Bayes' rule on their "
+            "innovations. Run `pac COMMAND --help` for each command."
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module, help_text in COMMANDS:
+        mod = importlib.import_module(module)
+        p = sub.add_parser(
+            name, help=help_text, description=(mod.__doc__ or help_text).strip(),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        mod.add_arguments(p)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from pac.scenario import ScenarioError
+
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = importlib.import_module(args._module).run(args)
+    except (ScenarioError, CliError, FileNotFoundError) as exc:
+        print(f"pac {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
