@@ -1,0 +1,94 @@
+"""The fusion service's logic, free of any transport: Lainiotis fusion over the live bank.
+
+For tick k with A(k) the hypotheses that are alive and reported (DESIGN §4):
+
+    log p_i(k) = log p_i(k−1) + ℓ_i − logsumexp_{j∈A(k)} (log p_j(k−1) + ℓ_j)   (eq. 6)
+    then the floor; u(k) = Σ p_i u_i(k) (eq. 5); x̂, P blended over A(k).
+
+A hypothesis missing from A(k) carries no probability at k; when it reports again it re-enters
+at the floor ε. With no report at all the control is the safe fallback ``u = 0`` (no rudder
+command: the heading dynamics are damped, the vehicle holds still rather than acting on a
+stale estimate), flagged ``fallback``; the posterior is kept for when workers return.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pac import partition, wire
+from pac.scenario import Scenario
+
+Array = NDArray[np.float64]
+
+#: The control published when no hypothesis reported for a tick.
+FALLBACK_CONTROL = 0.0
+
+
+@dataclass(frozen=True)
+class FusedTick:
+    control: wire.FusionControl
+    state: wire.FusionState | None
+
+
+class FusionCore:
+    """Posterior over the scenario's hypotheses, fused one tick at a time."""
+
+    def __init__(self, sc: Scenario, fid: str, run: str) -> None:
+        self.ids = sc.hypothesis_ids
+        self.index = {wid: i for i, wid in enumerate(self.ids)}
+        self.fid, self.run = fid, run
+        self.floor, self.switch = sc.floor, sc.switch_probability
+        self.logp = partition.uniform_log_prior(len(self.ids))
+        self.last_k: int | None = None
+        self.state: wire.FusionState | None = None
+        self.fallbacks = 0
+
+    def fuse(self, k: int, reports: Mapping[str, wire.WorkerReport], *, rejected: int = 0
+             ) -> FusedTick:
+        """Fuse the reports of tick k (wid → report; unknown wids are ignored)."""
+        H = len(self.ids)
+        alive = np.zeros(H, dtype=bool)
+        ll, u, x, P = np.zeros(H), np.zeros(H), np.zeros((H, 3)), np.zeros((H, 3, 3))
+        for wid, rep in reports.items():
+            i = self.index.get(wid)
+            if i is None or rep.k != k:
+                continue
+            alive[i] = True
+            ll[i], u[i], x[i], P[i] = rep.loglik, rep.u, rep.x, rep.P
+        live_ids = tuple(self.ids[i] for i in np.flatnonzero(alive))
+        missing = tuple(self.ids[i] for i in np.flatnonzero(~alive))
+        self.last_k = k
+        if not alive.any():
+            self.fallbacks += 1
+            control = wire.FusionControl(
+                run=self.run, k=k, fid=self.fid, u=FALLBACK_CONTROL, posterior={},
+                x=self.state.x if self.state else (0.0, 0.0, 0.0), alive=(), missing=missing,
+                fallback=True, rejected=rejected,
+            )
+            return FusedTick(control, None)
+        prev = self.logp
+        for i in np.flatnonzero(alive & ~np.isfinite(prev)):
+            prev = partition.enter_at_floor(prev, int(i), self.floor)  # a (re)joining worker
+        self.logp = partition.posterior_update(
+            prev, ll, floor=self.floor, switch_probability=self.switch, alive=alive
+        )
+        p = np.exp(self.logp)
+        u_fused = float(partition.fuse_control(p, u))
+        xf, Pf = partition.fuse_estimate(p, x, P)
+        posterior = {self.ids[i]: float(p[i]) for i in np.flatnonzero(alive)}
+        x_t = (float(xf[0]), float(xf[1]), float(xf[2]))
+        control = wire.FusionControl(
+            run=self.run, k=k, fid=self.fid, u=u_fused, posterior=posterior, x=x_t,
+            alive=live_ids, missing=missing, fallback=False, rejected=rejected,
+        )
+        Psym = 0.5 * (Pf + Pf.T)
+        self.state = wire.FusionState(
+            run=self.run, k=k, fid=self.fid, x=x_t,
+            P=tuple(tuple(float(v) for v in row) for row in Psym),  # type: ignore[arg-type]
+            posterior=posterior,
+        )
+        return FusedTick(control, self.state)

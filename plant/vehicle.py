@@ -1,0 +1,66 @@
+"""The simulated vehicle: the true heading dynamics of the scenario, tick by tick.
+
+It draws exactly the noise of run ``run_index`` of ``pac simulate`` with the same seed
+(``pac.simulate.draw_noise``), so a fault-free lockstep run reproduces the in-process engine.
+Past the scenario's end (a launched plant keeps going) it continues with the last segment's
+model, fresh noise from a generator derived from the same seed, and the last command.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pac import kalman, model
+from pac.scenario import Scenario
+from pac.simulate import draw_noise
+
+Array = NDArray[np.float64]
+
+
+class Vehicle:
+    """x(k+1) = Φ_true(k) x(k) + G_true(k) u(k) + w(k);  z(k) = H x(k) + v(k)."""
+
+    def __init__(self, sc: Scenario, seed: int, run_index: int = 0) -> None:
+        self.scenario = sc
+        noise = draw_noise(sc, seed, range(run_index, run_index + 1))
+        self.x = noise.x0[0].copy()
+        self._w, self._v = noise.w[0], noise.v[0]
+        self._extra = np.random.default_rng([seed, run_index, 1])
+        J, C = sc.true_parameters()
+        self.J_true = J
+        pairs = sorted(set(zip(J.tolist(), C.tolist(), strict=True)))
+        models = {p: model.discrete_model(p[0], p[1], sc.T, sc.gain, sc.dt) for p in pairs}
+        self._model = [models[(j, c)] for j, c in zip(J.tolist(), C.tolist(), strict=True)]
+        self._psi_cmd = sc.psi_cmd()
+        self.k = 0
+        self.u_prev = 0.0
+        self.psi_override: float | None = None
+
+    def J(self, k: int) -> float:
+        return float(self.J_true[min(k, len(self.J_true) - 1)])
+
+    def psi_cmd(self, k: int) -> float:
+        if self.psi_override is not None:
+            return self.psi_override
+        return float(self._psi_cmd[min(k, len(self._psi_cmd) - 1)])
+
+    def _noise(self, k: int) -> tuple[Array, float]:
+        if k < len(self._v):
+            return self._w[k], float(self._v[k])
+        sc = self.scenario
+        w = np.sqrt(sc.Q) * self._extra.standard_normal() * model.NOISE_INPUT
+        return w, float(np.sqrt(sc.R) * self._extra.standard_normal())
+
+    def measure(self) -> float:
+        """z(k) of the current tick. Call once per tick, before :meth:`apply`."""
+        w, v = self._noise(self.k)
+        self._pending_w = w
+        return float(self.x @ model.MEASUREMENT_MATRIX + v)
+
+    def apply(self, u: float) -> None:
+        """Apply u(k) over [k, k+1) and advance to tick k+1."""
+        Phi, G = self._model[min(self.k, len(self._model) - 1)]
+        self.x = kalman.predict_mean(self.x, Phi, G, u) + self._pending_w
+        self.u_prev = float(u)
+        self.k += 1
