@@ -13,6 +13,9 @@ from collections.abc import Sequence
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("simulate", "pac.commands.simulate", "in-process Monte Carlo engine (the reference)"),
     ("figures", "pac.commands.figures", "draw the paper's figures 2-11 from a run directory"),
+    ("plant", "pac.commands.plant", "the vehicle simulator and clock of the distributed loop"),
+    ("worker", "pac.commands.worker", "one hypothesis filter (Kalman + LQ) as its own process"),
+    ("fusion", "pac.commands.fusion", "posterior over the live workers, adaptive control"),
 )
 
 

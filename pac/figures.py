@@ -314,6 +314,7 @@ def _control_error(ax: Axes, d: _Data, main: bool) -> Series:
 def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
     post, t = d.arrays["posterior"], d.t
     mean_post = post.mean(axis=0)  # (S, H)
+    ax.set_ylim(-0.03, 1.05)
     alive = d.arrays.get("alive")
     extra: list[Any] = []
     if alive is not None and np.shape(alive) == mean_post.shape:
@@ -326,21 +327,20 @@ def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
         lines.append(line)
     _mark_segments(ax, d, annotate=main)
     for seg in d.segments:
-        t09, i = seg.get("time_to_0.9_s"), seg.get("true_index")
-        if t09 is None or i is None:
+        t09, k = seg.get("time_to_0.9_s"), seg.get("true_index")
+        if t09 is None or k is None:
             continue
         ti = float(seg["t_start"]) + float(t09)
         ax.plot([ti], [0.9], marker="o", markersize=6 if main else 4.5,
-                markerfacecolor="white", markeredgecolor=d.hyp_colors[int(i)],
+                markerfacecolor="white", markeredgecolor=d.hyp_colors[int(k)],
                 markeredgewidth=1.6, zorder=5)
         if main:
-            name = seg.get("true_id") or f"hypothesis {i}"
+            name = seg.get("true_id") or f"hypothesis {k}"
             ax.annotate(f"{name} ≥ 0.9 after {float(t09):.3g} s", xy=(ti, 0.9),
                         xytext=(10, -26), textcoords="offset points", fontsize=8, ha="left",
                         arrowprops={"arrowstyle": "-", "color": "0.35", "linewidth": 0.8},
                         bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "0.7",
                               "alpha": 0.9})
-    ax.set_ylim(-0.03, 1.05)
     if main:
         ax.set_ylabel("mean posterior probability" if d.mc > 1 else "posterior probability")
         ax.legend(handles=lines + extra, loc="center right", fontsize=8, framealpha=0.9,
@@ -350,24 +350,29 @@ def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
 
 
 def _shade_not_alive(ax: Axes, d: _Data, alive: NDArray[np.bool_]) -> list[Any]:
-    """Grey spans where some hypothesis was not alive; a bar per hypothesis, in its colour,
-    along the bottom edge shows which one."""
+    """Grey spans where some hypothesis was not alive, and below the zero line one bar per
+    hypothesis, in its colour, over the ticks at which it was not alive."""
+    any_dead: NDArray[np.bool_] = np.logical_not(np.all(alive, axis=1))
+    if not any_dead.any():
+        return []
     t = d.t
     dt = float(t[1] - t[0]) if t.size > 1 else 1.0
-    trans = ax.get_xaxis_transform()
-    any_dead = ~alive.all(axis=1)
     for k0, k1 in _runs(any_dead):
         ax.axvspan(float(t[k0]), float(t[k1 - 1]) + dt, color="0.5", alpha=0.18,
                    linewidth=0, zorder=0)
-    height = 0.02
-    for i in range(alive.shape[1]):
-        spans = [(float(t[k0]), (k1 - k0) * dt) for k0, k1 in _runs(~alive[:, i])]
+    H = alive.shape[1]
+    for i in range(H):
+        spans = [(float(t[k0]), (k1 - k0) * dt) for k0, k1 in _runs(np.logical_not(alive[:, i]))]
         if spans:
-            ax.broken_barh(spans, (0.005 + i * height, height * 0.8), transform=trans,
+            ax.broken_barh(spans, (_BAR0 - _BAR * (i + 1), 0.75 * _BAR),
                            facecolors=d.hyp_colors[i], zorder=4)
-    if not any_dead.any():
-        return []
-    return [Patch(facecolor="0.5", alpha=0.35, label="not alive (bar colour: which)")]
+    ax.axhline(_BAR0, color="0.6", linewidth=0.6)
+    ax.set_ylim(_BAR0 - _BAR * H - 0.01, 1.05)
+    ax.set_yticks(np.linspace(0.0, 1.0, 6))
+    return [Patch(facecolor="0.5", alpha=0.35, label="not alive (bars below 0: which)")]
+
+
+_BAR0, _BAR = -0.04, 0.035  # the strip of not-alive bars under the posterior
 
 
 def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -404,12 +409,14 @@ def _orientation_mse(ax: Axes, d: _Data, main: bool) -> Series:
     avg = float(np.mean(mse))
     ax.axhline(avg, color=C_MEAN, linestyle="--", linewidth=1.0,
                label=f"time average {avg:.3g} deg²")
+    top = float(np.max(mse)) if mse.size else 1.0
     R = d.arrays.get("R")
     if R is not None and np.size(R) == 1:
         ax.axhline(float(R), color=C_CMD, linestyle=":", linewidth=1.2,
                    label=f"R = {float(R):g} deg² (raw measurement)")
+        top = max(top, float(R))
     _mark_segments(ax, d)
-    ax.set_ylim(bottom=0.0)
+    ax.set_ylim(0.0, 1.15 * top if top > 0 else 1.0)
     if main:
         ax.set_ylabel("MSE (deg²)")
         ax.legend(loc="upper right", fontsize=8, framealpha=0.9)

@@ -603,6 +603,10 @@ class FusionControl:
         _set(self, "x", _vec3(f"{n}.x", self.x))
         _set(self, "alive", _ids(f"{n}.alive", self.alive))
         _set(self, "missing", _ids(f"{n}.missing", self.missing))
+        both = sorted(set(self.alive) & set(self.missing))
+        if both:
+            raise _fail(f"{n}.missing", "expected ids disjoint from alive", both,
+                        RejectReason.RANGE)
         _set(self, "fallback", _bool(f"{n}.fallback", self.fallback))
         _set(self, "rejected", _int(f"{n}.rejected", self.rejected, 0, 2**63 - 1))
         _check_version(n, self.v)

@@ -195,6 +195,7 @@ def test_step_batched_over_runs_sharing_a_model():
 
 @pytest.mark.xfail(
     strict=True,
+    raises=(AssertionError, ValueError),
     reason=(
         "core bug pac/kalman.py step(): with a filter axis (x (F, m, n), P (F, n, n), the layout "
         "the module docstring describes) the gain (F, n) and S (F,) are not given the m axis, so "

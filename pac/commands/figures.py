@@ -10,6 +10,10 @@ which J changes is Simulation II and gets figures 7-11 (choose with --which):
   fig05 / fig10  orientation: actual vs. adaptive estimate (run 0) and the heading command
   fig06 / fig11  orientation mean square error, eq. (10), over the Monte Carlo runs
 
+Control and model-selection figures carry zooms on the start of each stretch of constant J
+(the identification transient); a later change of J is a dotted line. A distributed run's
+`alive` mask is shaded on the model-selection figure.
+
 examples:
   pac simulate sim2 --mc 100 --out out/sim2 && pac figures out/sim2
   pac figures out/sim1 --out out/sim1/png
@@ -33,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dir", metavar="DIR",
                    help="run directory holding runs.npz and summary.json")
     p.add_argument("--out", metavar="DIR2", default=None,
-                   help="where to write the PNG files (default: DIR itself)")
+                   help="where to write the PNG files, created if needed (default: DIR itself)")
     p.add_argument("--which", choices=WHICH, default="auto",
                    help="numbering: sim1 = figs 2-6, sim2 = figs 7-11, all = both, "
                         "auto = by the number of truth segments (default)")

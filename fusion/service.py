@@ -1,0 +1,200 @@
+"""The fusion service: the posterior over whichever workers are alive, and the control.
+
+It collects the workers' reports for tick k until every worker whose liveliness token is
+present has reported, or until its deadline (measured from the first sign of tick k: the
+measurement or a report), then fuses (``fusion.core``) and publishes the control on
+``pac/<vehicle>/fusion/<fid>/control``. A killed worker's token vanishes, so fusion stops
+waiting for it at once; a stopped or cut-off one is excluded by the deadline. It serves its
+latest fused state on the ``fusion/<fid>/state`` queryable for workers' hand-offs. Several
+replicas can run side by side (hot standby): they compute the same posterior from the same
+reports, and the plant applies the first valid control per tick.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from pac import wire
+from pac.bus import Bus, BusConfig, EventQueue, ZenohBus
+from pac.scenario import Scenario
+from fusion.core import FusionCore
+
+log = logging.getLogger("pac.fusion")
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    scenario: Scenario
+    fid: str
+    run: str
+    vehicle: str = wire.DEFAULT_VEHICLE
+    bus: BusConfig = BusConfig()
+    deadline: float = 0.5  # wait for the live workers' reports of a tick at most this long [s]
+    startup_wait: float = 5.0  # before announcing itself, wait this long to see every worker
+
+
+@dataclass
+class FusionStats:
+    ticks: int = 0
+    fallbacks: int = 0
+    late: int = 0
+    deadline_hits: int = 0
+    excluded: dict[str, int] = field(default_factory=dict)
+
+
+class Fusion:
+    """Event handling and tick bookkeeping around :class:`FusionCore`, on any :class:`Bus`."""
+
+    def __init__(self, cfg: FusionConfig, bus: Bus) -> None:
+        self.cfg, self.bus = cfg, bus
+        self.core = FusionCore(cfg.scenario, cfg.fid, cfg.run)
+        self.rejects = wire.RejectCounter()
+        self.stats = FusionStats()
+        self.alive: set[str] = set()
+        self.pending: dict[int, dict[str, wire.WorkerReport]] = {}
+        self.open_k: int | None = None
+        self.deadline = 0.0
+        self.last_k = -1
+        self._state_payload: bytes | None = None
+        self._lock = threading.Lock()
+        self._rejected_since = 0
+        self.control_key = wire.fusion_control_key(cfg.vehicle, cfg.fid)
+        self.known = set(cfg.scenario.hypothesis_ids)
+
+    # -- events (all on the service thread) ------------------------------------------------
+    def on_liveliness(self, key: str, up: bool) -> None:
+        try:
+            role, wid = wire.parse_alive_key(key)
+        except wire.WireError:
+            return
+        if role != wire.ROLE_WORKER or wid not in self.known:
+            return
+        (self.alive.add if up else self.alive.discard)(wid)
+
+    def on_measurement(self, payload: bytes, now: float) -> None:
+        m = wire.try_decode(wire.decode_measurement, payload, self.rejects, run=self.cfg.run)
+        if m is not None:
+            self._open(m.k, now)
+
+    def on_report(self, key: str, payload: bytes, now: float) -> None:
+        rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects, run=self.cfg.run)
+        if rep is None:
+            return
+        try:
+            key_wid = wire.wid_from_report_key(key)
+        except wire.WireError:
+            key_wid = None
+        if key_wid != rep.wid or rep.wid not in self.known:
+            self.rejects.record(wire.WireError(
+                f"WorkerReport.wid: {rep.wid!r} on key {key!r}", reason=wire.RejectReason.RANGE))
+            return
+        if rep.k <= self.last_k:
+            self.stats.late += 1
+            return
+        if rep.k > self.last_k + 1000:  # far-future tick: not a tick of this loop
+            self.rejects.record(wire.WireError(
+                f"WorkerReport.k: {rep.k} far ahead of tick {self.last_k}",
+                reason=wire.RejectReason.RANGE))
+            return
+        self.pending.setdefault(rep.k, {})[rep.wid] = rep  # a duplicate replaces, never adds
+        self._open(rep.k, now)
+
+    def _open(self, k: int, now: float) -> None:
+        if k <= self.last_k:
+            return
+        if self.open_k is None:
+            self.open_k, self.deadline = k, now + self.cfg.deadline
+        elif k > self.open_k:
+            # Tick open_k is over (the loop moved on): fuse what it has, then open k.
+            self.fuse(self.open_k)
+            self.open_k, self.deadline = k, now + self.cfg.deadline
+
+    # -- ticks -----------------------------------------------------------------------------
+    def poll(self, now: float) -> wire.FusionControl | None:
+        """Fuse the open tick if every live worker has reported or its deadline passed."""
+        if self.open_k is None:
+            return None
+        got = self.pending.get(self.open_k, {})
+        complete = bool(got) and self.alive <= set(got)
+        if complete or now >= self.deadline:
+            if not complete:
+                self.stats.deadline_hits += 1
+            return self.fuse(self.open_k)
+        return None
+
+    def fuse(self, k: int) -> wire.FusionControl:
+        reports = self.pending.pop(k, {})
+        for stale in [j for j in self.pending if j <= k]:
+            del self.pending[stale]
+        rejected_now = self.rejects.total
+        fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since)
+        self._rejected_since = rejected_now
+        self.last_k, self.open_k = k, None
+        self.stats.ticks += 1
+        if fused.control.fallback:
+            self.stats.fallbacks += 1
+        for wid in fused.control.missing:
+            self.stats.excluded[wid] = self.stats.excluded.get(wid, 0) + 1
+        self.bus.publish(self.control_key, fused.control.encode())
+        if fused.state is not None:
+            with self._lock:
+                self._state_payload = fused.state.encode()
+        if self.pending:  # reports of a later tick already here: that tick is open
+            nxt = min(self.pending)
+            self.open_k, self.deadline = nxt, time.monotonic() + self.cfg.deadline
+        return fused.control
+
+    def state_reply(self, selector: str) -> bytes | None:
+        """Queryable handler (a zenoh thread): the latest fused state, or no reply."""
+        with self._lock:
+            return self._state_payload
+
+    def timeout(self, now: float) -> float:
+        return 0.1 if self.open_k is None else max(0.0, min(0.1, self.deadline - now))
+
+
+Event = tuple[str, str, bytes | bool]
+
+
+def main(cfg: FusionConfig, stop: threading.Event,
+         bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
+    """Run until ``stop`` is set. Returns the exit code."""
+    v = cfg.vehicle
+    with bus_factory(cfg.bus) as bus:
+        fusion = Fusion(cfg, bus)
+        events: EventQueue[Event] = EventQueue(maxsize=65536)
+        # Callbacks only enqueue (they run on zenoh threads and must not block).
+        bus.subscribe(wire.measurement_key(v), lambda k, p: events.put(("m", k, p)))
+        bus.subscribe(wire.worker_reports_expr(v), lambda k, p: events.put(("r", k, p)))
+        bus.watch_liveliness(wire.alive_expr(v, wire.ROLE_WORKER),
+                             lambda k, up: events.put(("l", k, up)), history=True)
+        bus.declare_queryable(wire.fusion_state_key(v, cfg.fid), fusion.state_reply)
+        # Announce only once every worker of the bank is seen (or after startup_wait), so that
+        # a plant waiting for this token starts on a fusion that knows the whole bank.
+        announce_by = time.monotonic() + cfg.startup_wait
+        announced = False
+        log.info("fusion %s up, run %s, deadline %.3f s", cfg.fid, cfg.run, cfg.deadline)
+        while not stop.is_set():
+            now = time.monotonic()
+            if not announced and (fusion.alive >= fusion.known or now >= announce_by):
+                bus.declare_token(wire.alive_key(v, wire.ROLE_FUSION, cfg.fid))
+                announced = True
+            ev = events.get(timeout=fusion.timeout(now) if announced else 0.05)
+            now = time.monotonic()
+            if ev is not None:
+                kind, key, data = ev
+                if kind == "l":
+                    fusion.on_liveliness(key, bool(data))
+                elif kind == "m":
+                    fusion.on_measurement(data, now)  # type: ignore[arg-type]
+                else:
+                    fusion.on_report(key, data, now)  # type: ignore[arg-type]
+            fusion.poll(now)
+        log.info("fusion %s stopping: %d ticks, %d deadline hits, %d fallbacks, %d rejected, "
+                 "%d late", cfg.fid, fusion.stats.ticks, fusion.stats.deadline_hits,
+                 fusion.stats.fallbacks, fusion.rejects.total, fusion.stats.late)
+    return 0

@@ -1,0 +1,41 @@
+"""Run a fusion replica: the posterior over the live workers and the adaptive control.
+
+It publishes u(k) = sum_i p_i u_i(k) on pac/<vehicle>/fusion/<FID>/control and serves its fused
+state on pac/<vehicle>/fusion/<FID>/state. Run two or more for a hot standby.
+
+example:
+  pac fusion --id a sim2 --run r1 --deadline 0.05 --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from pac import scenario, service
+from pac.commands.simulate import positive_float
+from fusion.service import FusionConfig, main
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--id", required=True, dest="fid", metavar="FID", help="replica id, e.g. a")
+    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
+    p.add_argument("--run", required=True, help="run id shared by every process of the loop")
+    p.add_argument("--deadline", type=positive_float, default=0.5, metavar="SECONDS",
+                   help="wait for the live workers' reports of a tick at most this long "
+                        "(default %(default)s)")
+    p.add_argument("--startup-wait", type=positive_float, default=5.0, metavar="SECONDS",
+                   help="wait this long to see every worker before announcing (default 5)")
+    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
+                   help="override the scenario's length (must match the plant's)")
+    service.add_bus_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    service.setup_logging(args.log_level, f"fusion-{args.fid}")
+    sc = scenario.load(args.scenario)
+    if args.duration is not None:
+        sc = sc.with_duration(args.duration)
+    cfg = FusionConfig(scenario=sc, fid=args.fid, run=args.run, vehicle=args.vehicle,
+                       bus=service.bus_config(args), deadline=args.deadline,
+                       startup_wait=args.startup_wait)
+    return main(cfg, service.stop_on_signals())

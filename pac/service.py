@@ -1,0 +1,60 @@
+"""What every long-running ``pac`` process shares: bus options on the command line, logging,
+and a stop event set by SIGINT/SIGTERM (DESIGN §7: typed ``main(config)``, clean shutdown,
+sessions always closed)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from types import FrameType
+
+from pac import wire
+from pac.bus import BusConfig
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("network")
+    g.add_argument("--vehicle", default=wire.DEFAULT_VEHICLE,
+                   help="key prefix pac/<vehicle> (default %(default)s)")
+    g.add_argument("--listen", action="append", default=[], metavar="EP",
+                   help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:0 (repeatable)")
+    g.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help=f"zenoh endpoint to connect to, e.g. {DEFAULT_ENDPOINT} (repeatable)")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="a zenoh json5 config applied first (TLS, access control, ...)")
+    g.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
+
+
+def bus_config(args: argparse.Namespace) -> BusConfig:
+    """Peer on explicit endpoints, multicast scouting off. With neither --listen nor --connect
+    the process connects to the default endpoint."""
+    listen = tuple(args.listen)
+    connect = tuple(args.connect) or (() if listen else (DEFAULT_ENDPOINT,))
+    if not listen and connect:
+        listen = (connect[0].rsplit(":", 1)[0] + ":0",)  # reachable by gossip
+    return BusConfig(listen=listen, connect=connect, base_file=args.zenoh_config)
+
+
+def setup_logging(level: str, name: str) -> logging.Logger:
+    logging.basicConfig(
+        level=getattr(logging, str(level).upper(), logging.INFO), stream=sys.stderr,
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+    )
+    return logging.getLogger(name)
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the process then shuts down cleanly)."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop

@@ -1,0 +1,263 @@
+"""The plant service: the vehicle and the clock of the loop.
+
+Each tick it publishes the measurement z(k) with the control it applied over [k−1, k), and
+the truth (telemetry), then waits for u(k): the first valid control for tick k from any
+fusion replica is applied, later ones are ignored. If none arrives by its deadline it holds
+the last control and counts a missed tick. ``lockstep`` publishes z(k+1) as soon as u(k) is
+in (as fast as the loop goes, deterministic); otherwise ticks are paced in real time,
+``speed`` times faster than dt. Operator heading commands on ``cmd/heading`` override the
+scenario's schedule from the next tick.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pac import wire
+from pac.bus import Bus, BusConfig, ZenohBus
+from pac.scenario import Scenario
+from plant.vehicle import Vehicle
+
+log = logging.getLogger("pac.plant")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    scenario: Scenario
+    run: str
+    seed: int = 0
+    vehicle: str = wire.DEFAULT_VEHICLE
+    bus: BusConfig = BusConfig()
+    lockstep: bool = False
+    speed: float = 1.0
+    deadline: float | None = None  # wait for u(k) at most this long [s]; see control_deadline
+    forever: bool = False  # keep going past the scenario's end until stopped
+    record: Path | None = None  # write the applied trajectory here (npz + json stats)
+    wait_workers: int = 0  # before tick 0, wait for this many worker tokens ...
+    wait_fusion: int = 0  # ... and this many fusion tokens
+    wait_timeout: float = 30.0
+
+    @property
+    def period(self) -> float:
+        return self.scenario.dt / self.speed
+
+    @property
+    def control_deadline(self) -> float:
+        """Lockstep: 2 s by default (faults are absorbed by fusion's shorter deadline); real
+        time: 90 % of the tick period."""
+        if self.deadline is not None:
+            return self.deadline
+        return 2.0 if self.lockstep else 0.9 * self.period
+
+
+class Recorder:
+    """The applied trajectory, tick by tick, as the arrays of ``runs.npz`` (M = 1)."""
+
+    def __init__(self, sc: Scenario) -> None:
+        self.ids = sc.hypothesis_ids
+        self.rows: list[dict[str, Any]] = []
+
+    def add(self, k: int, t: float, z: float, psi: float, x: np.ndarray, J: float,
+            control: wire.FusionControl | None, u: float, latency: float | None) -> None:
+        self.rows.append({"k": k, "t": t, "z": z, "psi": psi, "x": x.copy(), "J": J,
+                          "control": control, "u": u, "latency": latency})
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        S, H = len(self.rows), len(self.ids)
+        post = np.zeros((S, H))
+        alive = np.zeros((S, H), dtype=bool)
+        x_hat = np.zeros((S, 3))
+        fid = np.full(S, "", dtype=object)
+        for k, r in enumerate(self.rows):
+            c: wire.FusionControl | None = r["control"]
+            if c is None:
+                continue
+            for wid, p in c.posterior.items():
+                post[k, self.ids.index(wid)] = p
+            for wid in c.alive:
+                alive[k, self.ids.index(wid)] = True
+            x_hat[k] = c.x
+            fid[k] = c.fid
+        return {
+            "t": np.array([r["t"] for r in self.rows]),
+            "z": np.array([r["z"] for r in self.rows]),
+            "u": np.array([r["u"] for r in self.rows]),
+            "x_true": np.array([r["x"] for r in self.rows]).reshape(S, 3),
+            "x_hat": x_hat,
+            "posterior": post,
+            "alive": alive,
+            "psi_cmd": np.array([r["psi"] for r in self.rows]),
+            "J_true": np.array([r["J"] for r in self.rows]),
+            "missed": np.array([r["control"] is None for r in self.rows]),
+            "fallback": np.array([bool(r["control"] and r["control"].fallback)
+                                  for r in self.rows]),
+            "latency_s": np.array([np.nan if r["latency"] is None else r["latency"]
+                                   for r in self.rows]),
+            "applied_fid": fid.astype(str),
+        }
+
+
+@dataclass
+class PlantStats:
+    ticks: int = 0
+    missed: int = 0
+    duplicates: int = 0
+    fallbacks: int = 0
+    waited_s: float = 0.0
+
+
+class Plant:
+    """One tick at a time, on any :class:`Bus`."""
+
+    def __init__(self, cfg: PlantConfig, bus: Bus) -> None:
+        self.cfg, self.bus = cfg, bus
+        self.vehicle = Vehicle(cfg.scenario, cfg.seed)
+        self.rejects = wire.RejectCounter()
+        self.stats = PlantStats()
+        self.recorder = Recorder(cfg.scenario)
+        v = cfg.vehicle
+        self.keys = (wire.measurement_key(v), wire.truth_key(v))
+
+    def publish_tick(self) -> tuple[int, float, float]:
+        sc, veh = self.cfg.scenario, self.vehicle
+        k = veh.k
+        t = k * sc.dt
+        z = veh.measure()
+        psi = veh.psi_cmd(k)
+        self.bus.publish(self.keys[0], wire.Measurement(
+            run=self.cfg.run, k=k, t=t, z=z, u_applied=veh.u_prev, psi_cmd=psi).encode())
+        x = veh.x
+        self.bus.publish(self.keys[1], wire.Truth(
+            run=self.cfg.run, k=k, t=t, x=(float(x[0]), float(x[1]), float(x[2])),
+            J=veh.J(k)).encode())
+        return k, z, psi
+
+    def accept(self, payload: bytes, k: int) -> wire.FusionControl | None:
+        c = wire.try_decode(wire.decode_fusion_control, payload, self.rejects, run=self.cfg.run)
+        if c is None:
+            return None
+        if c.k != k:
+            self.stats.duplicates += 1  # a standby replica's control of a past tick
+            return None
+        return c
+
+    def finish_tick(self, k: int, z: float, psi: float, control: wire.FusionControl | None,
+                    latency: float | None) -> None:
+        veh = self.vehicle
+        if control is None:
+            self.stats.missed += 1
+            u = veh.u_prev  # hold the last control
+        else:
+            u = control.u
+            self.stats.fallbacks += int(control.fallback)
+        self.recorder.add(k, k * self.cfg.scenario.dt, z, psi, veh.x, veh.J(k), control, u,
+                          latency)
+        veh.apply(u)
+        self.stats.ticks += 1
+
+    def apply_heading_commands(self, payloads: list[bytes]) -> None:
+        for p in payloads:
+            cmd = wire.try_decode(wire.decode_heading_command, p, self.rejects)
+            if cmd is not None and (cmd.run is None or cmd.run == self.cfg.run):
+                self.vehicle.psi_override = cmd.psi_cmd
+                log.info("heading command %.2f deg from tick %d", cmd.psi_cmd, self.vehicle.k)
+
+    def summary(self) -> dict[str, Any]:
+        lat = np.array([r["latency"] for r in self.recorder.rows if r["latency"] is not None])
+        pct = {f"p{q}": float(np.percentile(lat, q)) for q in (50, 90, 99)} if lat.size else {}
+        return {
+            "ticks": self.stats.ticks, "missed_ticks": self.stats.missed,
+            "duplicate_controls": self.stats.duplicates, "fallback_ticks": self.stats.fallbacks,
+            "rejected": self.rejects.snapshot(), "latency_s": pct,
+            "latency_max_s": float(lat.max()) if lat.size else None,
+            "waited_for_peers_s": self.stats.waited_s,
+        }
+
+
+def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event) -> bool:
+    """Before tick 0, wait until the expected workers and fusion replicas are up."""
+    if cfg.wait_workers <= 0 and cfg.wait_fusion <= 0:
+        return True
+    seen: dict[str, set[str]] = {wire.ROLE_WORKER: set(), wire.ROLE_FUSION: set()}
+    ready = threading.Event()
+    lock = threading.Lock()
+
+    def on_token(key: str, up: bool) -> None:  # zenoh thread: bookkeeping only
+        try:
+            role, ident = wire.parse_alive_key(key)
+        except wire.WireError:
+            return
+        with lock:
+            if role in seen:
+                (seen[role].add if up else seen[role].discard)(ident)
+            if (len(seen[wire.ROLE_WORKER]) >= cfg.wait_workers
+                    and len(seen[wire.ROLE_FUSION]) >= cfg.wait_fusion):
+                ready.set()
+
+    handle = bus.watch_liveliness(wire.alive_expr(cfg.vehicle), on_token, history=True)
+    end = time.monotonic() + cfg.wait_timeout
+    try:
+        while not stop.is_set() and not ready.wait(0.05) and time.monotonic() < end:
+            pass
+    finally:
+        handle.close()
+    if not ready.is_set():
+        log.warning("starting without every peer: saw %s", seen)
+    return ready.is_set()
+
+
+def main(cfg: PlantConfig, stop: threading.Event,
+         bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
+    """Run the scenario (and, with ``forever``, keep going) until done or ``stop``."""
+    sc = cfg.scenario
+    with bus_factory(cfg.bus) as bus:
+        plant = Plant(cfg, bus)
+        controls = bus.subscribe_queue(wire.fusion_controls_expr(cfg.vehicle), maxsize=4096)
+        commands = bus.subscribe_queue(wire.heading_cmd_key(cfg.vehicle))
+        bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_PLANT, "plant"))
+        t_wait = time.monotonic()
+        wait_for_peers(bus, cfg, stop)
+        plant.stats.waited_s = time.monotonic() - t_wait
+        log.info("plant up: run %s, %s, %d ticks%s", cfg.run,
+                 "lockstep" if cfg.lockstep else f"real time x{cfg.speed:g}", sc.steps,
+                 " then forever" if cfg.forever else "")
+        t0 = time.monotonic()
+        while not stop.is_set() and (cfg.forever or plant.vehicle.k < sc.steps):
+            k = plant.vehicle.k
+            if not cfg.lockstep and stop.wait(max(0.0, t0 + k * cfg.period - time.monotonic())):
+                break
+            plant.apply_heading_commands([s.payload for s in commands.drain()])
+            published = time.monotonic()
+            k, z, psi = plant.publish_tick()
+            control = None
+            for sample in controls.until(published + cfg.control_deadline):
+                control = plant.accept(sample.payload, k)
+                if control is not None:
+                    break
+            latency = time.monotonic() - published if control is not None else None
+            plant.finish_tick(k, z, psi, control, latency)
+            if control is None:
+                log.warning("tick %d: no control by the deadline, holding u = %.4g", k,
+                            plant.vehicle.u_prev)
+        stats = plant.summary()
+        log.info("plant done: %s", stats)
+        if cfg.record is not None:
+            write_record(cfg.record, plant.recorder.arrays(), stats)
+    return 0
+
+
+def write_record(path: Path, arrays: dict[str, np.ndarray], stats: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+    path.with_suffix(".json").write_text(json.dumps(stats, indent=2) + "\n")

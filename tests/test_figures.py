@@ -1,0 +1,160 @@
+"""The paper's figures: numbering rule, valid PNG files, the `pac figures` command."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from matplotlib import image
+
+from pac import output, scenario
+from pac.cli import main
+from pac.figures import figure_names, write_figures
+from pac.simulate import Simulation, simulate
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+SIM1_FILES = ["fig02_control.png", "fig03_control_error.png", "fig04_model_selection.png",
+              "fig05_orientation.png", "fig06_orientation_mse.png"]
+SIM2_FILES = ["fig07_model_selection.png", "fig08_control.png", "fig09_control_error.png",
+              "fig10_orientation.png", "fig11_orientation_mse.png"]
+
+
+@pytest.fixture(scope="module")
+def sim2() -> Simulation:
+    """A short Simulation II: the change of J at 30 s is inside the 40 s."""
+    return simulate(scenario.load("sim2").with_duration(40), mc=4, seed=1, compare=False)
+
+
+@pytest.fixture(scope="module")
+def sim1() -> Simulation:
+    return simulate(scenario.load("sim1").with_duration(15), mc=3, seed=2, compare=False)
+
+
+@pytest.fixture(scope="module")
+def sim2_dir(sim2: Simulation, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim2")
+    output.write(out, sim2.arrays, sim2.summary)
+    return out
+
+
+def assert_png(path: Path) -> None:
+    assert path.is_file(), path
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC, path
+    assert len(data) > 10_000, path  # a drawn figure, not an empty canvas
+    img = image.imread(path)
+    height, width = img.shape[:2]
+    assert (width, height) == (960, 540), path  # 8 x 4.5 in at 120 dpi
+    assert img.ndim == 3 and float(np.ptp(img[..., :3])) > 0.5, path  # has contrast
+
+
+def test_sim2_auto_writes_figures_7_to_11(sim2: Simulation, tmp_path: Path) -> None:
+    assert len(sim2.summary["segments"]) == 2
+    paths = write_figures(sim2.arrays, sim2.summary, tmp_path)
+    assert [p.name for p in paths] == SIM2_FILES
+    assert all(p.parent == tmp_path for p in paths)
+    for p in paths:
+        assert_png(p)
+    assert sorted(f.name for f in tmp_path.iterdir()) == sorted(SIM2_FILES)
+
+
+def test_sim1_auto_writes_figures_2_to_6(sim1: Simulation, tmp_path: Path) -> None:
+    assert len(sim1.summary["segments"]) == 1
+    paths = write_figures(sim1.arrays, sim1.summary, tmp_path / "new" / "dir")
+    assert [p.name for p in paths] == SIM1_FILES
+    for p in paths:
+        assert_png(p)
+
+
+def test_all_writes_both_numberings_from_the_same_data(sim2: Simulation, tmp_path: Path) -> None:
+    paths = write_figures(sim2.arrays, sim2.summary, tmp_path, which="all")
+    assert [p.name for p in paths] == sorted(SIM1_FILES + SIM2_FILES)
+    for p in paths:
+        assert_png(p)
+
+
+def test_numbering_rule() -> None:
+    assert figure_names("sim1", 2) == SIM1_FILES
+    assert figure_names("sim2", 1) == SIM2_FILES
+    assert figure_names("all", 1) == sorted(SIM1_FILES + SIM2_FILES)
+    assert figure_names("auto", 1) == SIM1_FILES
+    assert figure_names("auto", 2) == SIM2_FILES
+    assert figure_names("auto", 3) == SIM2_FILES
+    with pytest.raises(ValueError, match="which"):
+        figure_names("sim3", 1)
+
+
+def test_without_summary_segments_come_from_J_true(sim2: Simulation, tmp_path: Path) -> None:
+    paths = write_figures(sim2.arrays, {}, tmp_path)
+    assert [p.name for p in paths] == SIM2_FILES
+
+
+def test_distributed_run_with_alive_mask(sim2: Simulation, tmp_path: Path) -> None:
+    one_run = ("z", "u", "u_desired", "x_true", "x_hat", "posterior")
+    arrays: dict[str, Any] = {k: (v[:1] if k in one_run else v) for k, v in sim2.arrays.items()}
+    S, H = arrays["posterior"].shape[1:]
+    alive = np.ones((S, H), dtype=bool)
+    alive[50:80, 1] = False
+    alive[320:330, 0] = False
+    arrays["alive"] = alive
+    summary = dict(sim2.summary, mc=1, engine="distributed")
+    paths = write_figures(arrays, summary, tmp_path)
+    assert [p.name for p in paths] == SIM2_FILES
+    for p in paths:
+        assert_png(p)
+
+
+def test_missing_arrays_are_a_clear_error(sim2: Simulation, tmp_path: Path) -> None:
+    arrays = {k: v for k, v in sim2.arrays.items() if k != "posterior"}
+    with pytest.raises(ValueError, match="posterior"):
+        write_figures(arrays, sim2.summary, tmp_path)
+
+
+def test_cli_writes_into_the_run_directory(
+    sim2_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["figures", str(sim2_dir)]) == 0
+    printed = capsys.readouterr().out.split()
+    assert printed == [str(sim2_dir / name) for name in SIM2_FILES]
+    for name in SIM2_FILES:
+        assert_png(sim2_dir / name)
+
+
+def test_cli_out_and_which(
+    sim2_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "png"
+    assert main(["figures", str(sim2_dir), "--out", str(out), "--which", "sim1"]) == 0
+    assert sorted(f.name for f in out.iterdir()) == SIM1_FILES
+    assert len(capsys.readouterr().out.split()) == 5
+
+
+def test_cli_directory_without_runs_is_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["figures", str(tmp_path)]) == 2
+    assert "runs.npz" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_cli_help_describes_the_command(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["figures", "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert "fig07" in text and "--which" in text and "examples" in text
+
+
+@pytest.mark.slow
+def test_100_runs_draw_in_well_under_3_s(tmp_path: Path) -> None:
+    sim = simulate(scenario.load("sim2"), mc=100, seed=0, compare=False)
+    write_figures(sim.arrays, sim.summary, tmp_path / "warm")  # fonts, caches
+    started = time.perf_counter()
+    paths = write_figures(sim.arrays, sim.summary, tmp_path)
+    elapsed = time.perf_counter() - started
+    assert len(paths) == 5
+    assert elapsed < 3.0, f"{elapsed:.2f} s"
