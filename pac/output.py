@@ -23,7 +23,8 @@ def write(out_dir: str | Path, arrays: dict[str, NDArray[Any]], summary: dict[st
     missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
     if missing:
         raise ValueError(f"arrays missing from the output contract: {missing}")
-    np.savez_compressed(out / "runs.npz", **{k: np.asarray(v) for k, v in arrays.items()})
+    payload: dict[str, Any] = {k: np.asarray(v) for k, v in arrays.items()}
+    np.savez_compressed(out / "runs.npz", **payload)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return out
 

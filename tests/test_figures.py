@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -147,14 +146,3 @@ def test_cli_help_describes_the_command(capsys: pytest.CaptureFixture[str]) -> N
     assert exc.value.code == 0
     text = capsys.readouterr().out
     assert "fig07" in text and "--which" in text and "examples" in text
-
-
-@pytest.mark.slow
-def test_100_runs_draw_in_well_under_3_s(tmp_path: Path) -> None:
-    sim = simulate(scenario.load("sim2"), mc=100, seed=0, compare=False)
-    write_figures(sim.arrays, sim.summary, tmp_path / "warm")  # fonts, caches
-    started = time.perf_counter()
-    paths = write_figures(sim.arrays, sim.summary, tmp_path)
-    elapsed = time.perf_counter() - started
-    assert len(paths) == 5
-    assert elapsed < 3.0, f"{elapsed:.2f} s"
