@@ -67,7 +67,7 @@ class Config:
     scale_repeats: int
 
 
-FULL = Config(60.0, 100, 15, 10, 3, (100, 1000), (4, 16, 64), 3)
+FULL = Config(60.0, 100, 30, 10, 5, (100, 1000), (4, 16, 64), 5)
 QUICK = Config(5.0, 10, 3, 2, 1, (10, 40), (4, 8), 2)
 
 
@@ -75,12 +75,24 @@ QUICK = Config(5.0, 10, 3, 2, 1, (10, 40), (4, 8), 2)
 
 
 def best_of(fn: Callable[[], Any], n: int) -> tuple[float, list[float]]:
+    """Best (minimum) wall time of n calls, and all of them."""
     times = []
     for _ in range(n):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
     return min(times), times
+
+
+def best_cpu(fn: Callable[[], Any], n: int) -> float:
+    """Best process CPU time (all threads) of n calls: less sensitive to other processes
+    competing for the cores than wall time."""
+    best = math.inf
+    for _ in range(n):
+        t0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t0)
+    return best
 
 
 def maxrss_bytes() -> int:
@@ -270,13 +282,14 @@ def run_one(runs: int, hyps: int, duration: float, repeats: int) -> dict[str, An
     sim_mod.simulate(sc, mc=runs, seed=0, compare=False)
     cold = time.perf_counter() - t0
     warm, _ = best_of(lambda: sim_mod.simulate(sc, mc=runs, seed=0, compare=False), repeats)
+    cpu = best_cpu(lambda: sim_mod.simulate(sc, mc=runs, seed=0, compare=False), repeats)
     rss_peak = maxrss_bytes()
     tracemalloc.start()
     sim_mod.simulate(sc, mc=runs, seed=0, compare=False)
     _, tm_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     return {
-        "runs": runs, "hyps": hyps, "ticks": sc.steps, "cold_s": cold, "warm_s": warm,
+        "runs": runs, "hyps": hyps, "ticks": sc.steps, "cold_s": cold, "warm_s": warm, "cpu_s": cpu,
         "rss_base": rss_base, "rss_peak": rss_peak, "tracemalloc_peak": tm_peak,
     }
 
@@ -368,7 +381,7 @@ def matmul_kernel_time(sc: Scenario, mc: int, repeats: int) -> float:
 
 
 def fmt_ms(s: float) -> str:
-    return f"{s * 1e3:.1f} ms" if s < 10 else f"{s:.1f} s"
+    return f"{s * 1e3:.1f} ms" if s < 1 else f"{s:.2f} s"
 
 
 def fmt_mib(b: float) -> str:
@@ -387,16 +400,30 @@ def table(headers: list[str], rows: list[list[str]]) -> str:
     return "\n".join([line, sep, *body])
 
 
-def fit_linear(points: list[dict[str, Any]]) -> tuple[float, float]:
-    """Least squares time ≈ a + b·runs·hyps on the warm times."""
-    x = np.array([p["runs"] * p["hyps"] for p in points], dtype=float)
+def fit_cost(points: list[dict[str, Any]]) -> tuple[float, float, float]:
+    """Least squares on the warm times, in relative error (each row weighted by 1/time, so
+    the small configurations count as much as the large ones):
+
+        time ≈ a + c·runs + b·runs·hyps
+
+    a: per-tick call overhead × ticks; c: per-run work (noise drawing, plant, outputs);
+    b: per run·hypothesis work (filter step, likelihood, posterior, fusion)."""
+    R = np.array([p["runs"] for p in points], dtype=float)
+    RH = np.array([p["runs"] * p["hyps"] for p in points], dtype=float)
     y = np.array([p["warm_s"] for p in points])
-    A = np.stack([np.ones_like(x), x], axis=1)
-    (a, b), *_ = np.linalg.lstsq(A, y, rcond=None)
-    return float(a), float(b)
+    A = np.stack([np.ones_like(R), R, RH], axis=1) / y[:, None]
+    (a, c, b), *_ = np.linalg.lstsq(A, np.ones_like(y), rcond=None)
+    return float(a), float(c), float(b)
 
 
-def plot(points: list[dict[str, Any]], fit: tuple[float, float], ticks: int, path: Path) -> None:
+def fit_eval(fit: tuple[float, float, float], runs: float, hyps: float) -> float:
+    a, c, b = fit
+    return a + c * runs + b * runs * hyps
+
+
+def plot(
+    points: list[dict[str, Any]], fit: tuple[float, float, float], ticks: int, path: Path
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -404,21 +431,22 @@ def plot(points: list[dict[str, Any]], fit: tuple[float, float], ticks: int, pat
 
     fig = Figure(figsize=(6.4, 4.4), layout="constrained")
     ax = fig.subplots()
-    x = np.array([p["runs"] * p["hyps"] for p in points], dtype=float)
-    for runs, marker in zip(sorted({p["runs"] for p in points}), "os^v", strict=False):
+    a, c, b = fit
+    for j, runs in enumerate(sorted({p["runs"] for p in points})):
         sel = [p for p in points if p["runs"] == runs]
-        xs = [p["runs"] * p["hyps"] for p in sel]
+        xs = np.array([p["runs"] * p["hyps"] for p in sel], dtype=float)
+        marker = "os^v"[j % 4]
         ax.plot(xs, [p["warm_s"] for p in sel], marker, color="C0", ls="-",
                 label=f"{runs} runs, warm (best of N)")
         ax.plot(xs, [p["cold_s"] for p in sel], marker, color="C1", ls=":", mfc="none",
                 label=f"{runs} runs, cold (builds offline bank)")
+        hh = np.geomspace(min(p["hyps"] for p in sel) * 0.8, max(p["hyps"] for p in sel) * 1.25)
+        ax.plot(runs * hh, fit_eval(fit, runs, hh), color="0.5", lw=1,
+                label=(f"fit {a * 1e3:.0f} ms + {c * 1e6:.0f} µs·runs + "
+                       f"{b * 1e9 / ticks:.1f} ns·runs·hyps·ticks") if j == 0 else None)
         for p in sel:
             ax.annotate(f"H={p['hyps']}", (p["runs"] * p["hyps"], p["warm_s"]),
                         textcoords="offset points", xytext=(4, -10), fontsize=7)
-    xx = np.geomspace(x.min() * 0.8, x.max() * 1.25, 50)
-    a, b = fit
-    ax.plot(xx, a + b * xx, color="0.5", lw=1,
-            label=f"fit {a * 1e3:.0f} ms + {b * 1e9 / ticks:.1f} ns·runs·hyps·ticks")
     ax.axhline(TARGET_BIG_S, color="C3", lw=0.8, ls="--", label="target 3 s (1000 × 64)")
     ax.set_xscale("log")
     ax.set_yscale("log")
@@ -426,7 +454,7 @@ def plot(points: list[dict[str, Any]], fit: tuple[float, float], ticks: int, pat
     ax.set_ylabel("wall time [s]")
     ax.set_title(f"pac.simulate.simulate, sim1, {ticks} ticks, compare=False")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="lower right")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
 
@@ -448,6 +476,12 @@ def update_docs(path: Path, section: str) -> None:
 
 
 QUICK_MODE = False
+
+
+def cold_note(ok_warm: bool, cold: float, target: float) -> str:
+    if QUICK_MODE or not ok_warm:
+        return ""
+    return " (cold too)" if cold <= target else " (warm; the cold first call is above)"
 
 
 def verdict(ok: bool) -> str:
@@ -503,20 +537,26 @@ def main(argv: list[str] | None = None) -> int:
         lambda: sim_mod.simulate(sc, mc=mc, seed=0, compare=False), cfg.engine_repeats)
     cmp_s, cmp_all = best_of(
         lambda: sim_mod.simulate(sc, mc=mc, seed=0, compare=True), cfg.engine_repeats)
+    warm_cpu = best_cpu(
+        lambda: sim_mod.simulate(sc, mc=mc, seed=0, compare=False), cfg.engine_repeats)
+    cmp_cpu = best_cpu(
+        lambda: sim_mod.simulate(sc, mc=mc, seed=0, compare=True), cfg.engine_repeats)
+    noise_s, _ = best_of(lambda: sim_mod.draw_noise(sc, 0, mc), cfg.engine_repeats)
     eng_cmp = sim_mod.simulate(sc, mc=mc, seed=0, compare=True)
     assert np.array_equal(eng_cmp["u"], eng["u"]), "compare=True changed the adaptive loop"
     med_s = float(np.median(warm_all))
     print(f"\n1. sim1, {S} ticks, {H} hypotheses, {mc} runs")
+    n = cfg.engine_repeats
     t1 = table(
-        ["case", "wall time"],
+        ["case", "wall, best", "wall, median", "CPU, best"],
         [
-            ["offline bank + step maps (first call only)", fmt_ms(offline_s)],
-            ["cold first call, compare=False (incl. offline bank)", fmt_ms(cold_s)],
-            [f"warm compare=False, best of {cfg.engine_repeats}", fmt_ms(warm_s)],
-            [f"warm compare=False, median of {cfg.engine_repeats}", fmt_ms(med_s)],
-            [f"warm compare=True (3 loops), best of {cfg.engine_repeats}", fmt_ms(cmp_s)],
-            [f"warm compare=True, median of {cfg.engine_repeats}",
-             fmt_ms(float(np.median(cmp_all)))],
+            ["offline bank + step maps (once per scenario)", fmt_ms(offline_s), "", ""],
+            ["cold first call, compare=False (incl. offline bank)", fmt_ms(cold_s), "", ""],
+            [f"warm, compare=False (PAC loop alone), {n} calls", fmt_ms(warm_s),
+             fmt_ms(med_s), fmt_ms(warm_cpu)],
+            [f"warm, compare=True (3 closed loops), {n} calls", fmt_ms(cmp_s),
+             fmt_ms(float(np.median(cmp_all))), fmt_ms(cmp_cpu)],
+            [f"of which draw_noise({mc} runs), in both", fmt_ms(noise_s), "", ""],
         ],
     )
     print(t1)
@@ -528,20 +568,28 @@ def main(argv: list[str] | None = None) -> int:
     dev = check_baseline(eng, base, b_runs)
     print(f"\n2. baseline reproduces the engine on runs 0..{b_runs.stop - 1} "
           f"(u, u_desired, posterior, x_hat, x_true; rtol 1e-9): max |Δu|/max|u| = {dev:.1e}")
-    base_s, _ = best_of(lambda: baseline(sc, mdl, 0, b_runs), cfg.baseline_repeats)
-    base_per_run = base_s / len(b_runs)
-    base_mc = base_per_run * mc
+    base_s, base_all = best_of(lambda: baseline(sc, mdl, 0, b_runs), cfg.baseline_repeats)
+    nb = len(b_runs)
+    base_med = float(np.median(base_all))
+    base_mc = base_s / nb * mc
     speedup = base_mc / warm_s
+    speedup_med = (base_med / nb * mc) / med_s
     speedup_cold = base_mc / cold_s
+    base_step_us = base_s / nb / (S * (H + 2)) * 1e6
     t2 = table(
-        ["implementation", f"{len(b_runs)} runs", "per run", f"{mc} runs", "speedup"],
+        ["implementation", f"timed on {nb} runs", "per run", f"{mc} runs", "speedup"],
         [
-            [f"baseline: {H + 2} filter objects, one run at a time (best of "
-             f"{cfg.baseline_repeats})", fmt_ms(base_s), fmt_ms(base_per_run),
+            [f"baseline: {H + 2} filter objects, one run at a time, best of "
+             f"{cfg.baseline_repeats}", fmt_ms(base_s), fmt_ms(base_s / nb),
              fmt_ms(base_mc) + " (scaled)", "1×"],
-            ["engine, warm", "", fmt_ms(warm_s / mc), fmt_ms(warm_s), f"{speedup:.0f}×"],
+            [f"baseline, median of {cfg.baseline_repeats}", fmt_ms(base_med),
+             fmt_ms(base_med / nb), fmt_ms(base_med / nb * mc) + " (scaled)", "1×"],
+            [f"engine, warm, best of {cfg.engine_repeats}", "", fmt_ms(warm_s / mc),
+             fmt_ms(warm_s), f"{speedup:.0f}× (best / best)"],
+            [f"engine, warm, median of {cfg.engine_repeats}", "", fmt_ms(med_s / mc),
+             fmt_ms(med_s), f"{speedup_med:.0f}× (median / median)"],
             ["engine, cold (incl. offline bank)", "", fmt_ms(cold_s / mc), fmt_ms(cold_s),
-             f"{speedup_cold:.0f}×"],
+             f"{speedup_cold:.0f}× (vs best baseline)"],
         ],
     )
     print(t2)
@@ -555,27 +603,30 @@ def main(argv: list[str] | None = None) -> int:
             points.append(p)
             print(f"   runs={runs:5d} hyps={hyps:3d}: warm {fmt_ms(p['warm_s'])}, "
                   f"cold {fmt_ms(p['cold_s'])}, peak RSS {fmt_mib(p['rss_peak'])}", flush=True)
-    a, b = fit_linear(points)
+    fit = fit_cost(points)
+    a, c, b = fit
     rows3 = []
     for p in points:
         ns = p["warm_s"] / (p["runs"] * p["hyps"] * p["ticks"]) * 1e9
         rows3.append([
-            str(p["runs"]), str(p["hyps"]), fmt_ms(p["warm_s"]), fmt_ms(p["cold_s"]),
-            f"{ns:.1f}", fmt_ms(a + b * p["runs"] * p["hyps"]),
+            str(p["runs"]), str(p["hyps"]), fmt_ms(p["warm_s"]), fmt_ms(p["cpu_s"]),
+            fmt_ms(p["cold_s"]), f"{ns:.0f}", fmt_ms(fit_eval(fit, p["runs"], p["hyps"])),
             fmt_mib(p["rss_peak"]), fmt_mib(p["rss_peak"] - p["rss_base"]),
             fmt_mib(p["tracemalloc_peak"]),
         ])
     t3 = table(
-        ["runs", "hyps", f"warm (best of {cfg.scale_repeats})", "cold", "ns/(run·hyp·tick)",
+        ["runs", "hyps", "warm wall", "warm CPU", "cold wall", "ns/(run·hyp·tick)",
          "fit", "peak RSS", "RSS − baseline", "tracemalloc peak"],
         rows3,
     )
     print(t3)
     rss_base = points[0]["rss_base"]
-    fit_line = (f"time ≈ a + b·runs·hyps with a = {a * 1e3:.1f} ms, b = {b * 1e9:.0f} ns "
-                f"per run·hypothesis ({b * 1e9 / S:.2f} ns per run·hypothesis·tick); "
-                f"interpreter baseline RSS (python + numpy + scipy + pac) {fmt_mib(rss_base)}")
+    fit_line = (f"time ≈ a + c·runs + b·runs·hyps with a = {a * 1e3:.1f} ms "
+                f"({a / S * 1e6:.0f} µs per tick), c = {c * 1e6:.0f} µs per run "
+                f"({c / S * 1e9:.0f} ns per run·tick), b = {b * 1e6:.1f} µs per run·hypothesis "
+                f"({b / S * 1e9:.1f} ns per run·hypothesis·tick)")
     print(fit_line)
+    print(f"interpreter baseline RSS (python + numpy + scipy + pac): {fmt_mib(rss_base)}")
 
     # ---------------------------------------------------------------- profile
     prof_total, prof_rows = profile_sim1(sc, mc)
@@ -596,10 +647,11 @@ def main(argv: list[str] | None = None) -> int:
     ok_speed = speedup >= TARGET_SPEEDUP
     targets = [
         ["sim1, 100 runs, compare=False ≤ 50 ms", f"{fmt_ms(warm_s)} warm, "
-         f"{fmt_ms(cold_s)} cold", verdict(ok_sim1) + ("" if cold_s <= TARGET_SIM1_S else
-                                                     " (warm; cold is above)")],
-        ["speedup over the per-object baseline ≥ 100×", f"{speedup:.0f}× warm, "
-         f"{speedup_cold:.0f}× cold", verdict(ok_speed)],
+         f"{fmt_ms(cold_s)} cold", verdict(ok_sim1) + cold_note(ok_sim1, cold_s, TARGET_SIM1_S)],
+        ["speedup over the per-object baseline ≥ 100×", f"{speedup:.0f}× best, "
+         f"{speedup_med:.0f}× median, {speedup_cold:.0f}× cold engine",
+         verdict(ok_speed) + ("" if QUICK_MODE or speedup_med >= TARGET_SPEEDUP else
+                              " (best; median below)")],
     ]
     if big is not None:
         ok_t = big["warm_s"] <= TARGET_BIG_S
@@ -607,8 +659,7 @@ def main(argv: list[str] | None = None) -> int:
         targets += [
             ["1000 runs × 64 hyps × 600 ticks ≤ 3 s",
              f"{fmt_ms(big['warm_s'])} warm, {fmt_ms(big['cold_s'])} cold",
-             verdict(ok_t) + ("" if big["cold_s"] <= TARGET_BIG_S else
-                              " (warm; cold is above)")],
+             verdict(ok_t) + cold_note(ok_t, big["cold_s"], TARGET_BIG_S)],
             ["1000 runs × 64 hyps × 600 ticks ≤ 2 GB",
              f"{fmt_mib(big['rss_peak'])} peak RSS", verdict(ok_m)],
         ]
@@ -623,7 +674,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---------------------------------------------------------------- figure + docs
     fig_path = out_dir / "figures" / "engine_scaling.png"
-    plot(points, (a, b), S, fig_path)
+    plot(points, fit, S, fig_path)
     top3 = ", ".join(f"`{r['func']}` {100 * r['tottime'] / prof_total:.0f} %"
                      for r in prof_rows[:3])
     mode = " (--quick: tiny sizes, not the reference numbers)" if args.quick else ""
@@ -638,8 +689,9 @@ filterpy-style baseline, all in one process, and its scaling in fresh subprocess
 
 {machine_lines}
 - load average (1 min) at start / end of the run: {load_start[0]:.2f} / {load_end[0]:.2f}
-  (a shared 2-core machine: other work running at the same time shows up as noise, which is
-  why the tables report the best of N repeats)
+  (the benchmark itself accounts for ≈ 1; this is a shared 2-core machine where other work
+  runs at the same time and shows up as noise, which is why the tables report the best of N
+  repeats and the CPU time next to the wall time)
 
 ### How to reproduce
 
@@ -657,8 +709,11 @@ sim1 ({S} ticks, {H} hypotheses J0·{{1, 2, 3, 4}}), seed 0. "Cold" is the first
 process: it builds the offline bank (Kalman covariance/gain and LQ gain sequences of the
 {H} hypotheses plus the known-J and nominal filters, and the per-tick affine maps), which is
 then cached per scenario (paper §V). "Warm" calls reuse it. Every call includes drawing the
-noise and computing the outputs and summary. `compare=True` closes three loops on the same
-noise (adaptive, known-J "desired", nominal), i.e. a batch three times as large.
+noise (`pac.simulate.draw_noise`, a per-run generator seeded with [seed, run]) and computing
+the outputs and summary. `compare=True` closes three loops on the same noise (adaptive, known-J
+"desired", nominal), i.e. a batch three times as large. "CPU" is the best process CPU time
+(all threads) of the same number of calls, which other processes competing for the two cores
+disturb less than wall time.
 
 {t1}
 
@@ -682,14 +737,20 @@ runs 0..{b_runs.stop - 1} are asserted equal to the engine's 100-run output
 
 {t2}
 
-Speedup for {mc} runs: **{speedup:.0f}×** (warm engine), {speedup_cold:.0f}× (cold engine,
-offline bank included; the baseline's offline models and gains are excluded from its time).
+Speedup for {mc} runs: **{speedup:.0f}×** (best warm engine call against the best baseline
+repeat), {speedup_med:.0f}× median against median, {speedup_cold:.0f}× for the cold engine
+(offline bank included; the baseline's offline models and gains are excluded from its time).
+The engine's best CPU time equals its wall time (table 1): it runs on one core, so the ratio is
+not a parallelism effect. It is a few numpy calls per tick for all runs and filters at once
+against a dozen small numpy calls per filter, tick and run (≈ {base_step_us:.0f} µs per filter
+step in the baseline, posterior and plant included).
 
 ### 3. Scaling with runs × hypotheses
 
 Hypotheses J0·linspace(1, 4, H), true J = J0, {S} ticks, `compare=False`. Each configuration
 runs in a fresh subprocess (`bench_engine.py --one RUNS HYPS`): one cold call, then the best of
-{cfg.scale_repeats} warm calls. Memory: "peak RSS" is `getrusage(RUSAGE_SELF).ru_maxrss` of
+{cfg.scale_repeats} warm calls (wall; "warm CPU" is the best process CPU time of another
+{cfg.scale_repeats}). Memory: "peak RSS" is `getrusage(RUSAGE_SELF).ru_maxrss` of
 that subprocess at the end of the timed calls; "RSS − baseline" subtracts ru_maxrss read right
 after the imports (python + numpy + scipy + pac: {fmt_mib(rss_base)}); "tracemalloc peak" is
 the peak of traced allocations (numpy reports its buffers to tracemalloc) over one more warm
@@ -698,11 +759,15 @@ doubles: {fmt_mib(1000 * S * 64 * 8)} at 1000 × 64).
 
 {t3}
 
-Cost grows linearly in runs × hypotheses: least squares on the warm times gives
+Cost grows linearly in runs and in runs × hypotheses. Least squares on the warm wall times, in
+relative error, of the model time ≈ a + c·runs + b·runs·hyps ("fit" column) gives
 {fit_line}. Per tick the engine does one batched (H + 2) × runs × 6 by 6 × 5 product plus
-O(runs·H) element-wise work for the likelihoods, the posterior and the fusion; the constant a
-is the per-tick Python/numpy call overhead (≈ 20 numpy calls × {S} ticks), which dominates the
-small configurations. The "cold" column adds the offline bank of H + 2 filters (the
+O(runs·H) element-wise work for the likelihoods, the posterior and the fusion (b); O(runs) work
+for the plant, the measurement, the stored outputs, and the per-run Python loop of
+`draw_noise` (c); the constant a is the fixed per-call overhead of the ≈ 40 numpy operations
+of every tick, which dominates the small configurations. The "ns/(run·hyp·tick)" column is the
+plain ratio warm time / (runs·hyps·ticks): it falls with size as the fixed and per-run costs
+are amortized. The "cold" column adds the offline bank of H + 2 filters (the
 covariance recursion and backward Riccati are vectorized over filters, so it grows slowly with
 H) and first-touch page faults of the output arrays.
 
@@ -717,10 +782,14 @@ timed alone, the {S} batched step products take {fmt_ms(kernel_s)}.
 
 {t4}
 
-In short: {top3}. At 100 runs × 4 hypotheses the arrays are small (6 × 100 × 6), so the
-engine is bound by the per-call overhead of numpy (≈ {1e6 * warm_s / S:.0f} µs per tick for all
-runs), not by arithmetic; the per-element cost only takes over at thousands of run·hypotheses
-(section 3).
+Largest entries: {top3}. `ufunc.reduce` is the max/sum reductions of the posterior update,
+the fusion and the cost; `predict_mean` is the plant step; `draw_noise` is the per-run
+generator loop ({fmt_ms(noise_s)} for {mc} runs outside the profiler). The batched filter step
+itself — the arithmetic the engine exists for — is {fmt_ms(kernel_s)} of the
+{fmt_ms(warm_s)} warm call ({100 * kernel_s / warm_s:.0f} %). At 100 runs × 4 hypotheses the
+arrays are small ((4 + 2) × 100 × 6), so the engine is bound by the fixed per-call overhead of
+its ≈ 40 numpy operations per tick (≈ {1e6 * warm_s / S:.0f} µs per tick for all runs), not by
+arithmetic; the per-element cost only takes over at thousands of run·hypotheses (section 3).
 
 ### Targets
 

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("simulate", "pac.commands.simulate", "in-process Monte Carlo engine (the reference)"),
     ("figures", "pac.commands.figures", "draw the paper's figures 2-11 from a run directory"),
+    ("run", "pac.commands.run", "the whole loop as separate processes on loopback, supervised"),
     ("plant", "pac.commands.plant", "the vehicle simulator and clock of the distributed loop"),
     ("worker", "pac.commands.worker", "one hypothesis filter (Kalman + LQ) as its own process"),
     ("fusion", "pac.commands.fusion", "posterior over the live workers, adaptive control"),
@@ -50,7 +51,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         code: int = importlib.import_module(args._module).run(args)
-    except (ScenarioError, CliError, FileNotFoundError) as exc:
+    except (ScenarioError, CliError, FileNotFoundError, ValueError) as exc:
         print(f"pac {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -86,8 +86,12 @@ def step(
     S = innovation_variance(P_pred, Hm, R)
     gain = kalman_gain(P_pred, Hm, S)
     nu = innovation(z, x_pred, Hm)
+    if x_pred.ndim == P_pred.ndim:  # a stack x (..., m, n) of states sharing each P (..., n, n)
+        S, gain_x = S[..., None], gain[..., None, :]
+    else:
+        gain_x = gain
     return (
-        update_mean(x_pred, gain, nu),
+        update_mean(x_pred, gain_x, nu),
         update_covariance(P_pred, gain, Hm, R),
         innovation_loglik(nu, S),
     )

@@ -39,3 +39,9 @@ def read(out_dir: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     summary_path = out / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     return arrays, summary
+
+
+def read_json(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    out: dict[str, Any] = json.loads(p.read_text()) if p.is_file() else {}
+    return out

@@ -35,9 +35,9 @@ def normalize_log(logw: Array, alive: BoolArray | None = None) -> Array:
         fast: Array = logw - (peak + np.log(np.sum(np.exp(logw - peak), axis=-1, keepdims=True)))
         return fast
     peak = np.where(np.isfinite(peak), peak, 0.0)
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         lse = peak + np.log(np.sum(np.exp(logw - peak), axis=-1, keepdims=True))
-    out: Array = logw - lse
+        out: Array = logw - lse
     return np.where(np.isfinite(lse), out, -np.inf)
 
 
@@ -55,8 +55,9 @@ def apply_floor(logp: Array, floor: float, alive: BoolArray | None = None) -> Ar
     p = np.maximum(np.exp(logp), floor)
     if alive is not None:
         p = np.where(alive, p, 0.0)
-    with np.errstate(divide="ignore"):
-        out: Array = np.log(p / np.sum(p, axis=-1, keepdims=True))
+    total = np.sum(p, axis=-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out: Array = np.where(total > 0, np.log(p / total), -np.inf)  # all dead: all −inf
     return out
 
 

@@ -220,3 +220,23 @@ def lq_cost(sc: Scenario, x: Array, u: Array, x_ref: Array) -> Array:
     )
     out: Array = running + sc.terminal_weight * np.sum(e[:, -1] ** 2, axis=1)
     return out
+
+
+def desired_control(sc: Scenario, z: Array, u: Array) -> Array:
+    """The desired control (the LQG of a filter that knows J(t)) on given measurements and
+    applied controls, ``z, u (M, S)`` → ``(M, S)``: what the engine computes inline, for a
+    trajectory recorded elsewhere (a distributed run). Same offline map, same arithmetic."""
+    H = len(sc.hypotheses)
+    M_des = step_maps(sc)[:, H]  # (S, 6, 5): the desired filter's affine tick
+    z = np.atleast_2d(z)
+    u = np.atleast_2d(u)
+    r = np.zeros((z.shape[0], bank_mod.STEP_INPUTS))
+    r[:, 5] = 1.0
+    out = np.empty_like(z)
+    for k in range(z.shape[1]):
+        r[:, 4] = z[:, k]
+        o = r @ M_des[k]
+        out[:, k] = o[:, 4]
+        r[:, :3] = o[:, :3]
+        r[:, 3] = u[:, k]
+    return out

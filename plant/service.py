@@ -251,7 +251,9 @@ def main(cfg: PlantConfig, stop: threading.Event,
         stats = plant.summary()
         log.info("plant done: %s", stats)
         if cfg.record is not None:
-            write_record(cfg.record, plant.recorder.arrays(), stats)
+            arrays = plant.recorder.arrays()
+            arrays["x_final"] = plant.vehicle.x.copy()  # x(S), for the terminal cost
+            write_record(cfg.record, arrays, stats)
     return 0
 
 

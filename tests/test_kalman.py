@@ -193,15 +193,6 @@ def test_step_batched_over_runs_sharing_a_model():
         np.testing.assert_allclose(llb[i], ll1, rtol=1e-14)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=(AssertionError, ValueError),
-    reason=(
-        "core bug pac/kalman.py step(): with a filter axis (x (F, m, n), P (F, n, n), the layout "
-        "the module docstring describes) the gain (F, n) and S (F,) are not given the m axis, so "
-        "update_mean and innovation_loglik broadcast to (F, F, n) / (F, F)"
-    ),
-)
 def test_step_batched_over_filters_equals_per_item():
     """Filter-major layout of the module docstring: x (F, m, n), Φ (F, n, n), G (F, 1, n),
     P (F, n, n), z and u (F, m). Each (f, i) must equal the unbatched step."""

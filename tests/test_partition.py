@@ -17,8 +17,8 @@ from hypothesis.extra import numpy as hnp
 
 from pac import partition as pt
 
-settings.register_profile("pac", max_examples=60, deadline=None)
-settings.load_profile("pac")
+#: Local settings (not a global profile, which would change other modules' hypothesis tests).
+FAST = settings(max_examples=60, deadline=None)
 
 n_hyp = st.integers(min_value=2, max_value=8)
 moderate = st.floats(min_value=-30.0, max_value=30.0, allow_nan=False)
@@ -54,6 +54,7 @@ def assert_recovered(p: float, n: int, floor: float, evidence: float) -> None:
 # ---------------------------------------------------------------- normalization and Bayes
 
 
+@FAST
 @given(hnp.arrays(float, st.tuples(st.integers(1, 4), n_hyp),
                   elements=st.floats(-1e6, 1e3, allow_nan=False)))
 def test_normalize_log_sums_to_one(logw):
@@ -67,6 +68,7 @@ def test_normalize_log_sums_to_one(logw):
     np.testing.assert_allclose(out - out[..., :1], logw - logw[..., :1], rtol=1e-12, atol=1e-9)
 
 
+@FAST
 @given(prior_and_loglik(), st.floats(-1e3, 1e3, allow_nan=False), floors)
 def test_invariant_to_constant_added_to_logliks(pl, c, floor):
     """Eq. (6) depends on likelihood ratios only: ℓ_i + c gives the same posterior."""
@@ -76,6 +78,7 @@ def test_invariant_to_constant_added_to_logliks(pl, c, floor):
     np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
 
 
+@FAST
 @given(prior_and_loglik())
 def test_floor_zero_is_exact_bayes(pl):
     """floor = 0: p_i ∝ p_i(k−1)·L_i, computed here in linear space (values are moderate)."""
@@ -85,6 +88,7 @@ def test_floor_zero_is_exact_bayes(pl):
     np.testing.assert_allclose(got, w / w.sum(axis=-1, keepdims=True), rtol=1e-10, atol=1e-300)
 
 
+@FAST
 @given(prior_and_loglik(), floors)
 def test_floor_semantics(pl, floor):
     """After the floor: the formula p = max(p, ε)/Σ max(p, ε) applied to the exact Bayes
@@ -101,6 +105,7 @@ def test_floor_semantics(pl, floor):
     np.testing.assert_allclose(got.sum(axis=-1), 1.0, rtol=1e-12)
 
 
+@FAST
 @given(n_hyp, floors, st.sampled_from([0.0, -1e6]))
 def test_no_underflow_at_huge_negative_logliks(n, floor, shift):
     """ℓ_0 = shift − 1e6 against ℓ_i = shift for the others (shift = −1e6 puts every ℓ at −1e6
@@ -136,6 +141,7 @@ def test_without_floor_a_beaten_hypothesis_needs_as_much_evidence_back():
     assert np.isfinite(logp[0])
 
 
+@FAST
 @given(n_hyp, floors)
 def test_zero_probability_hypothesis_comes_back_under_floor(n, floor):
     """A hypothesis at probability exactly 0 (log −inf) is raised to the floor."""
@@ -151,6 +157,7 @@ def test_zero_probability_hypothesis_comes_back_under_floor(n, floor):
     assert_recovered(np.exp(out[1]), n, floor, evidence=5.0)
 
 
+@FAST
 @given(prior_and_loglik(), floors)
 def test_posterior_rows_sum_to_one(pl, floor):
     logp, ll = pl
@@ -176,6 +183,7 @@ def with_alive(draw):
     return logp, ll, alive
 
 
+@FAST
 @given(with_alive(), st.sampled_from([0.0, 1e-3, 1e-2]))
 def test_alive_mask_renormalizes_over_live_hypotheses(data, floor):
     """Dead hypotheses get −inf (p = 0); the live ones are exactly Bayes + floor over the live
@@ -198,15 +206,6 @@ def test_alive_mask_renormalizes_over_live_hypotheses(data, floor):
         np.testing.assert_allclose(p[b, a], w, rtol=1e-10, atol=1e-300)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RuntimeWarning,
-    reason=(
-        "core bug pac/partition.py normalize_log(): `out = logw - lse` sits outside the "
-        "np.errstate block, so an all-dead row computes -inf - -inf and emits "
-        "RuntimeWarning('invalid value'), an error under the project's filterwarnings=error"
-    ),
-)
 def test_normalize_log_row_without_alive_hypothesis_is_all_neg_inf():
     """Documented in normalize_log: a row with no alive hypothesis comes back all −inf; the
     other rows are unaffected."""
@@ -217,15 +216,6 @@ def test_normalize_log_row_without_alive_hypothesis_is_all_neg_inf():
     assert np.all(np.isneginf(out[1]))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=(RuntimeWarning, AssertionError),
-    reason=(
-        "core bug pac/partition.py apply_floor(): with floor > 0 and a row with no alive "
-        "hypothesis, p / Σp is 0/0 -> NaN (and a RuntimeWarning) instead of the all -inf that "
-        "normalize_log documents for such a row"
-    ),
-)
 def test_posterior_update_row_without_alive_hypothesis_with_floor():
     logp = pt.uniform_log_prior(3, (2,))
     alive = np.array([[True, False, True], [False, False, False]])
@@ -237,6 +227,7 @@ def test_posterior_update_row_without_alive_hypothesis_with_floor():
 # ---------------------------------------------------------------- Markov prior
 
 
+@FAST
 @given(n_hyp, st.one_of(st.just(0.0), st.floats(1e-12, 0.9)))
 def test_markov_prior_rows_of_the_chain(n, s):
     """A point mass on j moves to row j of T: T_jj = 1 − s, T_ji = s/(n − 1)."""
@@ -250,6 +241,7 @@ def test_markov_prior_rows_of_the_chain(n, s):
         np.testing.assert_allclose(out, row, rtol=1e-12, atol=1e-300)
 
 
+@FAST
 @given(log_probs(batch=(3,)), st.one_of(st.just(0.0), st.floats(1e-12, 0.9)))
 def test_markov_prior_equals_matrix_product(logp, s):
     n = logp.shape[-1]
@@ -260,6 +252,7 @@ def test_markov_prior_equals_matrix_product(logp, s):
     np.testing.assert_allclose(out.sum(axis=-1), 1.0, rtol=1e-12)
 
 
+@FAST
 @given(log_probs(batch=(2,)))
 def test_markov_prior_zero_switching_is_identity(logp):
     np.testing.assert_array_equal(pt.markov_prior(logp, 0.0), logp)
@@ -279,6 +272,7 @@ def test_posterior_update_applies_markov_prior_before_bayes():
 # ---------------------------------------------------------------- enter at floor
 
 
+@FAST
 @given(log_probs(), st.sampled_from([0.0, 1e-3, 1e-2]), st.data())
 def test_enter_at_floor(logp, floor, data):
     """The (re)joining hypothesis gets ε (1/n when ε = 0); the others keep their ratios and
@@ -321,6 +315,7 @@ def bank_state(draw):
     return p, x, P, u
 
 
+@FAST
 @given(bank_state())
 def test_fuse_control_equals_loop(state):
     p, _, _, u = state
@@ -330,6 +325,7 @@ def test_fuse_control_equals_loop(state):
         assert got[b] == pytest.approx(ref, rel=1e-12, abs=1e-10)
 
 
+@FAST
 @given(bank_state())
 def test_fuse_estimate_equals_loop(state):
     """x̂ = Σ p_i x̂_i; P = Σ p_i (P_i + (x̂_i − x̂)(x̂_i − x̂)ᵀ), each filter's P_i paired with

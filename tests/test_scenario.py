@@ -80,7 +80,7 @@ def test_with_duration(sim2):
 
 
 def test_user_file_loads_with_defaults(write_scenario):
-    path = write_scenario({"hypotheses": {"J": [1000.0, 2000.0]}})
+    path = write_scenario({"hypotheses": {"J_factors": DELETE, "J": [1000.0, 2000.0]}})
     sc = scenario.load(path)
     assert sc.hypothesis_ids == ["j1", "j2"]
     assert sc.source == str(path)
@@ -199,7 +199,7 @@ CASES = [
      ["'truth[2].t_start'", "10.0", "increase"]),
     ("negative truth t_start", {"truth": [{"t_start": -1.0, "J": 2560.0}]},
      ["'truth[0].t_start'", "-1.0", ">= 0"]),
-    ("section not a table", {"plant": DELETE, "noise": DELETE, "name": "x"},
+    ("missing section", {"plant": DELETE, "noise": DELETE, "name": "x"},
      ["missing field 'plant.T'"]),
 ]
 

@@ -1,0 +1,446 @@
+"""Launch manifests: which pac processes run on which machine, and how they find each other
+(DESIGN §7 "Across machines"). ``pac launch MANIFEST --host NAME`` runs one host's share.
+
+Format (TOML; every key not listed here is refused)::
+
+    [scenario]
+    name = "sim2"          # built-in name, or a TOML path (relative to the manifest's folder)
+    run = "netns"          # run id shared by every process (required: the same on every host)
+    seed = 0               # plant noise seed (default 0)
+    vehicle = "auv0"       # key prefix pac/<vehicle> (default auv0)
+    mode = "realtime"      # "realtime" (default): the plant runs the scenario at `speed` x real
+                           #   time, then keeps the vehicle on its last heading command until
+                           #   stopped (plant --forever); "lockstep": as fast as the loop goes,
+                           #   and the plant exits 0 (not restarted) at the end of the scenario
+    speed = 1.0            # realtime only (default 1)
+    deadline = 0.05        # fusion's per-tick deadline in seconds (default: the service's)
+    duration = 90.0        # override the scenario's length (default: the scenario's)
+
+    [hosts.plant]
+    address = "10.231.0.1"             # how the other hosts reach this one
+    listen = "tcp/10.231.0.1:7447"     # the host's endpoint (default tcp/<address>:7447)
+    plant = true                       # roles: plant, fusion ids, worker (hypothesis) ids, router
+    fusion = ["a"]
+    workers = []
+    router = false
+
+    [security]                         # optional: TLS material (the secure profile, later work;
+    dir = "certs"                      #   parsed and carried, relative to the manifest's folder)
+
+Validation, up front, names the offending entry: unknown keys; exactly one plant; at least one
+fusion replica, none placed twice; every hypothesis of the scenario placed exactly once and
+nothing else placed; endpoints ``tcp|tls|udp/HOST:PORT`` with 1 <= PORT <= 65535 and HOST the
+host's address (or a wildcard); no two hosts on the same endpoint; no empty host.
+
+Mesh and endpoints
+------------------
+Several processes on one host cannot all listen on the host's port, and zenoh's peer mode
+(the bus's ``peer_to_peer`` routing) forwards nothing between peers: every pair of processes
+needs its own link, which gossip scouting establishes once a process knows any member of the
+mesh. So, for each host:
+
+* its *anchor* — the ``pac router`` if ``router = true``, else the first of plant, fusion
+  replicas, workers — listens on the host endpoint and connects to every other host's endpoint;
+* every other process on it listens on an ephemeral port of the same address
+  (``tcp/<address>:0``: zenoh advertises the bound port, so gossip can hand it out) and connects
+  to every host's endpoint, its own host's included.
+
+Every process thus has explicit, forever-retried links to each host's anchor (the seed of the
+mesh, and what brings a partitioned host back once the network heals) and gossip adds the
+direct process-to-process links. Anchors are chosen to be the processes least likely to be
+killed by fault injection (router, plant, fusion before workers); when an anchor dies, the links
+already made by gossip stay up and the supervisor restarts it on the same endpoint. The router
+option gives a host an anchor with no part in the loop. An outside observer (``pac monitor``, a
+test) connects to any host endpoint.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import re
+import sys
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+from deploy.supervisor import ProcessSpec
+from pac import scenario as scenario_mod
+
+PROTOCOLS: Final = ("tcp", "tls", "udp")
+MODES: Final = ("realtime", "lockstep")
+DEFAULT_PORT: Final = 7447
+
+#: How a launched process runs ``pac``: this interpreter, no console script needed on PATH.
+PAC_COMMAND: Final = (sys.executable, "-m", "pac.cli")
+
+_TOP_KEYS: Final = frozenset({"scenario", "hosts", "security"})
+_SCENARIO_KEYS: Final = frozenset({"name", "run", "seed", "vehicle", "mode", "speed",
+                                   "deadline", "duration"})
+_HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router"})
+_SECURITY_KEYS: Final = frozenset({"dir"})
+
+_ID_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
+_RUN_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]*")
+_HOSTNAME_RE: Final = re.compile(
+    r"(?=.{1,253}\Z)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+    r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+_ENDPOINT_RE: Final = re.compile(r"(?P<proto>[a-z0-9]+)/(?P<host>\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+)"
+                                 r":(?P<port>[0-9]+)")
+_WILDCARDS: Final = frozenset({"0.0.0.0", "::"})
+
+
+class ManifestError(ValueError):
+    """A launch manifest is malformed; the message names the offending entry."""
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A zenoh endpoint ``protocol/host:port`` (IPv6 hosts without brackets here)."""
+
+    protocol: str
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"{self.protocol}/{host}:{self.port}"
+
+    def with_host(self, host: str) -> Endpoint:
+        return Endpoint(self.protocol, host, self.port)
+
+    def ephemeral(self) -> Endpoint:
+        """The same protocol and address on port 0 (the OS picks a free port)."""
+        return Endpoint(self.protocol, self.host, 0)
+
+    @classmethod
+    def parse(cls, text: object, where: str) -> Endpoint:
+        """Parse ``tcp/HOST:PORT`` (also ``tls``, ``udp``); ManifestError naming ``where``."""
+        if not isinstance(text, str):
+            raise ManifestError(f"{where} = {text!r}: expected a string like "
+                                f"'tcp/10.231.0.1:7447'")
+        m = _ENDPOINT_RE.fullmatch(text)
+        if m is None:
+            raise ManifestError(f"{where} = {text!r}: expected PROTOCOL/HOST:PORT, "
+                                f"e.g. 'tcp/10.231.0.1:7447'")
+        proto, host, port = m["proto"], m["host"], int(m["port"])
+        if proto not in PROTOCOLS:
+            raise ManifestError(f"{where} = {text!r}: protocol {proto!r} is not one of "
+                                f"{', '.join(PROTOCOLS)}")
+        if not 1 <= port <= 65535:
+            raise ManifestError(f"{where} = {text!r}: port {port} is not in 1-65535")
+        host = host[1:-1] if host.startswith("[") else host
+        _check_address(host, where, text)
+        return cls(proto, host, port)
+
+
+@dataclass(frozen=True)
+class ScenarioSection:
+    """The ``[scenario]`` table: what the loop runs, shared by every host."""
+
+    name: str                       # built-in scenario name, or an absolute TOML path
+    run: str
+    seed: int = 0
+    vehicle: str = "auv0"
+    mode: str = "realtime"
+    speed: float = 1.0
+    deadline: float | None = None
+    duration: float | None = None
+
+
+@dataclass(frozen=True)
+class HostSpec:
+    """One ``[hosts.<name>]`` table: a machine, its endpoint and its roles."""
+
+    name: str
+    address: str
+    listen: Endpoint
+    plant: bool = False
+    fusion: tuple[str, ...] = ()
+    workers: tuple[str, ...] = ()
+    router: bool = False
+
+    @property
+    def endpoint(self) -> Endpoint:
+        """Where the other hosts connect: the listen protocol and port at ``address``."""
+        return self.listen.with_host(self.address)
+
+    @property
+    def process_names(self) -> list[str]:
+        """Its processes in start order; the first is the host's anchor."""
+        return ((["router"] if self.router else []) + (["plant"] if self.plant else [])
+                + [f"fusion-{f}" for f in self.fusion] + [f"worker-{w}" for w in self.workers])
+
+
+@dataclass(frozen=True)
+class SecuritySection:
+    """The optional ``[security]`` table (TLS material for the secure profile)."""
+
+    dir: Path
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A validated launch manifest. Build it with :func:`load` or :func:`from_dict`."""
+
+    scenario: ScenarioSection
+    hosts: tuple[HostSpec, ...]
+    hypothesis_ids: tuple[str, ...]
+    security: SecuritySection | None = None
+    source: str = ""
+
+    def host(self, name: str) -> HostSpec:
+        """The host called ``name``; ManifestError naming the known hosts otherwise."""
+        for h in self.hosts:
+            if h.name == name:
+                return h
+        raise ManifestError(f"unknown host {name!r}: {self.source or 'the manifest'} has "
+                            f"{', '.join(h.name for h in self.hosts)}")
+
+    @property
+    def host_names(self) -> list[str]:
+        return [h.name for h in self.hosts]
+
+    @property
+    def fusion_ids(self) -> list[str]:
+        return [f for h in self.hosts for f in h.fusion]
+
+    def processes_for(self, host: str, *,
+                      pac: Sequence[str] = PAC_COMMAND) -> list[ProcessSpec]:
+        """The supervised processes of ``host``: ``pac router|plant|fusion|worker ...`` command
+        lines (``pac`` is how to run the CLI), anchor first (see the module docstring)."""
+        h = self.host(host)
+        sc = self.scenario
+        others = [str(o.endpoint) for o in self.hosts if o.name != h.name]
+        scen = [sc.name] + (["--duration", repr(sc.duration)] if sc.duration is not None else [])
+        loop = ["--run", sc.run, "--vehicle", sc.vehicle]
+        roles: list[tuple[str, list[str]]] = []
+        if h.router:
+            roles.append(("router", ["router"]))
+        if h.plant:
+            plant = ["plant", *scen, *loop, "--seed", str(sc.seed)]
+            if sc.mode == "lockstep":
+                plant += ["--lockstep"]
+            else:
+                plant += ["--speed", repr(sc.speed), "--forever"]
+            plant += ["--wait-workers", str(len(self.hypothesis_ids)),
+                      "--wait-fusion", str(len(self.fusion_ids))]
+            roles.append(("plant", plant))
+        for fid in h.fusion:
+            deadline = ["--deadline", repr(sc.deadline)] if sc.deadline is not None else []
+            roles.append((f"fusion-{fid}", ["fusion", "--id", fid, *scen, *loop, *deadline]))
+        for wid in h.workers:
+            roles.append((f"worker-{wid}", ["worker", "--id", wid, *scen, *loop]))
+        specs = []
+        for i, (name, args) in enumerate(roles):
+            if i == 0:
+                net = ["--listen", str(h.listen)] + [x for ep in others for x in ("--connect", ep)]
+            else:
+                net = ["--listen", str(h.listen.ephemeral())]
+                net += [x for ep in [str(h.endpoint), *others] for x in ("--connect", ep)]
+            specs.append(ProcessSpec(name, (*pac, *args, *net), restart=True,
+                                     env={"PYTHONUNBUFFERED": "1"}))
+        return specs
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def load(path: str | Path) -> Manifest:
+    """Read and validate a manifest file; scenario and security paths are taken relative to
+    the manifest's folder. ManifestError (prefixed with the file name) on any problem."""
+    p = Path(path)
+    if not p.is_file():
+        raise ManifestError(f"manifest file {str(path)!r} does not exist")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ManifestError(f"{p}: not valid TOML: {exc}") from None
+    try:
+        return from_dict(data, base_dir=p.parent, source=str(p))
+    except ManifestError as exc:
+        raise ManifestError(f"{p}: {exc}") from None
+
+
+def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
+              source: str = "") -> Manifest:
+    """Validate a parsed manifest (see the module docstring for the format)."""
+    base = Path(base_dir)
+    _check_keys(data, _TOP_KEYS, "", "top-level")
+    if "scenario" not in data:
+        raise ManifestError("missing table [scenario]")
+    section = _scenario_section(data["scenario"], base)
+    try:
+        sc = scenario_mod.load(section.name)
+    except scenario_mod.ScenarioError as exc:
+        raise ManifestError(f"scenario.name = {section.name!r}: {exc}") from None
+    if section.duration is not None:
+        sc = sc.with_duration(section.duration)
+    hyp_ids = tuple(sc.hypothesis_ids)
+
+    hosts_table = data.get("hosts")
+    if not isinstance(hosts_table, dict) or not hosts_table:
+        raise ManifestError("missing or empty table [hosts]: give at least one [hosts.<name>]")
+    hosts = tuple(_host(name, table) for name, table in hosts_table.items())
+
+    seen_ep: dict[tuple[str, str, int], str] = {}
+    for h in hosts:
+        key = (h.endpoint.protocol, h.endpoint.host, h.endpoint.port)
+        if key in seen_ep:
+            raise ManifestError(f"hosts.{h.name}.listen: endpoint {h.endpoint} is already "
+                                f"hosts.{seen_ep[key]}'s")
+        seen_ep[key] = h.name
+
+    plants = [h.name for h in hosts if h.plant]
+    if not plants:
+        raise ManifestError("no plant: set plant = true on exactly one [hosts.<name>]")
+    if len(plants) > 1:
+        raise ManifestError(f"two plants: hosts.{plants[0]}.plant and hosts.{plants[1]}.plant "
+                            f"are both true; exactly one host runs the plant")
+
+    fusion_at: dict[str, str] = {}
+    for h in hosts:
+        for fid in h.fusion:
+            if fid in fusion_at:
+                raise ManifestError(f"hosts.{h.name}.fusion: fusion id {fid!r} is placed "
+                                    f"twice (also in hosts.{fusion_at[fid]}.fusion)")
+            fusion_at[fid] = h.name
+    if not fusion_at:
+        raise ManifestError("no fusion replica: give fusion = [\"a\"] on some host")
+
+    worker_at: dict[str, str] = {}
+    for h in hosts:
+        for wid in h.workers:
+            if wid not in hyp_ids:
+                raise ManifestError(f"hosts.{h.name}.workers: {wid!r} is not a hypothesis of "
+                                    f"scenario {sc.name} ({', '.join(hyp_ids)})")
+            if wid in worker_at:
+                raise ManifestError(f"hosts.{h.name}.workers: hypothesis {wid!r} is placed "
+                                    f"twice (also in hosts.{worker_at[wid]}.workers)")
+            worker_at[wid] = h.name
+    missing = [w for w in hyp_ids if w not in worker_at]
+    if missing:
+        raise ManifestError(f"hypothesis {missing[0]!r} of scenario {sc.name} is placed on no "
+                            f"host (unplaced: {', '.join(missing)}); add it to some "
+                            f"hosts.<name>.workers")
+
+    security = None
+    if "security" in data:
+        table = _check_keys(data["security"], _SECURITY_KEYS, "security.", "[security]")
+        d = _string(table.get("dir"), "security.dir")
+        security = SecuritySection(dir=(base / d).resolve())
+    return Manifest(scenario=section, hosts=hosts, hypothesis_ids=hyp_ids, security=security,
+                    source=source)
+
+
+def _scenario_section(table: Any, base: Path) -> ScenarioSection:
+    t = _check_keys(table, _SCENARIO_KEYS, "scenario.", "[scenario]")
+    name = _string(t.get("name"), "scenario.name")
+    if name.endswith(".toml") or "/" in name or "\\" in name:
+        name = str((base / name).resolve())  # a path: relative to the manifest's folder
+    run = _string(t.get("run"), "scenario.run")
+    if not _RUN_RE.fullmatch(run):
+        raise ManifestError(f"scenario.run = {run!r}: use letters, digits and _ . : -")
+    seed = t.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ManifestError(f"scenario.seed = {seed!r}: expected an integer >= 0")
+    vehicle = _string(t.get("vehicle", "auv0"), "scenario.vehicle")
+    if not _ID_RE.fullmatch(vehicle):
+        raise ManifestError(f"scenario.vehicle = {vehicle!r}: use letters, digits, _ and -")
+    mode = t.get("mode", "realtime")
+    if mode not in MODES:
+        raise ManifestError(f"scenario.mode = {mode!r}: expected one of {', '.join(MODES)}")
+    if mode == "lockstep" and "speed" in t:
+        raise ManifestError(f"scenario.speed = {t['speed']!r}: only for mode = \"realtime\"")
+    speed = _positive(t.get("speed", 1.0), "scenario.speed")
+    deadline = _positive(t["deadline"], "scenario.deadline") if "deadline" in t else None
+    duration = _positive(t["duration"], "scenario.duration") if "duration" in t else None
+    return ScenarioSection(name=name, run=run, seed=seed, vehicle=vehicle, mode=mode,
+                           speed=speed, deadline=deadline, duration=duration)
+
+
+def _host(name: str, table: Any) -> HostSpec:
+    where = f"hosts.{name}"
+    if not _ID_RE.fullmatch(name):
+        raise ManifestError(f"[{where}]: host name {name!r}: use letters, digits, _ and -")
+    t = _check_keys(table, _HOST_KEYS, f"{where}.", f"[{where}]")
+    address = _string(t.get("address"), f"{where}.address")
+    _check_address(address, f"{where}.address", address)
+    listen = Endpoint.parse(t.get("listen", f"tcp/{_bracket(address)}:{DEFAULT_PORT}"),
+                            f"{where}.listen")
+    if listen.host != address and listen.host not in _WILDCARDS:
+        raise ManifestError(f"{where}.listen = {str(listen)!r}: its host must be the host's "
+                            f"address {address!r} (or 0.0.0.0 / [::])")
+    plant = _bool(t.get("plant", False), f"{where}.plant")
+    router = _bool(t.get("router", False), f"{where}.router")
+    fusion = _ids(t.get("fusion", []), f"{where}.fusion")
+    workers = _ids(t.get("workers", []), f"{where}.workers")
+    if not (plant or router or fusion or workers):
+        raise ManifestError(f"[{where}] runs no process: give it plant, fusion, workers or "
+                            f"router")
+    return HostSpec(name=name, address=address, listen=listen, plant=plant, fusion=fusion,
+                    workers=workers, router=router)
+
+
+# --------------------------------------------------------------------------- field checks
+
+
+def _check_keys(d: Any, allowed: frozenset[str], prefix: str, where: str) -> dict[str, Any]:
+    if not isinstance(d, dict):
+        raise ManifestError(f"{where}: expected a table, got {d!r}")
+    unknown = sorted(set(d) - allowed)
+    if unknown:
+        raise ManifestError(f"unknown key '{prefix}{unknown[0]}' in {where} "
+                            f"(allowed: {', '.join(sorted(allowed))})")
+    return d
+
+
+def _string(v: Any, where: str) -> str:
+    if v is None:
+        raise ManifestError(f"missing field '{where}'")
+    if not isinstance(v, str) or not v:
+        raise ManifestError(f"{where} = {v!r}: expected a non-empty string")
+    return v
+
+
+def _bool(v: Any, where: str) -> bool:
+    if not isinstance(v, bool):
+        raise ManifestError(f"{where} = {v!r}: expected true or false")
+    return v
+
+
+def _positive(v: Any, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+        raise ManifestError(f"{where} = {v!r}: expected a finite number > 0")
+    return float(v)
+
+
+def _ids(v: Any, where: str) -> tuple[str, ...]:
+    if not isinstance(v, list):
+        raise ManifestError(f"{where} = {v!r}: expected a list of ids like [\"a\"]")
+    for x in v:
+        if not isinstance(x, str) or not _ID_RE.fullmatch(x):
+            raise ManifestError(f"{where}: id {x!r}: use letters, digits, _ and -")
+    dupes = [x for i, x in enumerate(v) if x in v[:i]]
+    if dupes:
+        raise ManifestError(f"{where}: {dupes[0]!r} is placed twice")
+    return tuple(v)
+
+
+def _check_address(host: str, where: str, text: str) -> None:
+    try:
+        ipaddress.ip_address(host)
+        return
+    except ValueError:
+        pass
+    if re.fullmatch(r"[0-9.]+", host) or not _HOSTNAME_RE.fullmatch(host):
+        raise ManifestError(f"{where} = {text!r}: {host!r} is not an IP address or host name")
+
+
+def _bracket(address: str) -> str:
+    return f"[{address}]" if ":" in address else address

@@ -1,0 +1,100 @@
+"""Run the whole loop as separate OS processes on this machine: a plant, one worker per
+hypothesis and the fusion replicas, over a Zenoh peer mesh on loopback, supervised (a killed
+worker is restarted). Writes DIR/summary.json and DIR/runs.npz (DESIGN §6, engine
+"distributed", with the alive mask and loop statistics) and the processes' logs in DIR/logs.
+
+In --lockstep mode with no fault it reproduces `pac simulate --mc 1` with the same seed.
+Faults are real signals to real pids: --fault TARGET:ACTION@SECONDS with TARGET a process
+name (worker-j1, fusion-a, ...) and ACTION kill | kill-for-good | stop | cont | term.
+
+examples:
+  pac run sim1 --lockstep --seed 3 --out out/run1
+  pac run sim2 --speed 5 --fault worker-j4:kill@45 --out out/run2 --figures
+  pac monitor --connect tcp/127.0.0.1:7447      # watch it from another terminal
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pac import scenario, service
+from pac.commands.simulate import positive_float, positive_int, print_summary
+from pac.run import Fault, RunConfig, run as run_loop
+
+
+def fault(text: str) -> Fault:
+    try:
+        return Fault.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> None:
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
+                   help="override the scenario's length")
+    p.add_argument("--endpoint", default=service.DEFAULT_ENDPOINT, metavar="EP",
+                   help="endpoint the run's mesh listens on (default %(default)s)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true",
+                      help="as fast as the loop goes, deterministic")
+    mode.add_argument("--speed", type=positive_float, default=default_speed,
+                      help="real time, X times faster than dt (default %(default)s)")
+    p.add_argument("--fusion", type=positive_int, default=2, metavar="N",
+                   help="fusion replicas (hot standby; default %(default)s)")
+    p.add_argument("--fusion-deadline", type=positive_float, metavar="SECONDS",
+                   help="fusion waits for reports this long (default 0.1 s lockstep, "
+                        "half a tick real time)")
+    p.add_argument("--plant-deadline", type=positive_float, metavar="SECONDS",
+                   help="plant waits for u(k) this long (default 1 s lockstep, 0.9 tick)")
+    p.add_argument("--fault", type=fault, action="append", default=[],
+                   metavar="TARGET:ACTION@S", help="inject a real fault (repeatable)")
+    p.add_argument("--figures", action="store_true", help="also write figures 2-11 as PNG")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
+    p.add_argument("--out", metavar="DIR", help="output directory (default out/run-<scenario>)")
+    add_run_arguments(p, default_speed=1.0)
+
+
+def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
+    sc = scenario.load(args.scenario)
+    if args.duration is not None:
+        sc = sc.with_duration(args.duration)
+    return RunConfig(
+        scenario=sc, out=Path(out), seed=args.seed, endpoint=args.endpoint,
+        lockstep=args.lockstep, speed=args.speed, fusion=args.fusion,
+        fusion_deadline=args.fusion_deadline, plant_deadline=args.plant_deadline,
+        faults=tuple(args.fault),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    service.setup_logging("INFO", "run")
+    out = args.out or f"out/run-{scenario.load(args.scenario).name}"
+    cfg = config_from_args(args, out)
+    stop = service.stop_on_signals()
+    sim = run_loop(cfg, stop=stop)
+    print_summary(sim.summary, out)
+    print_loop(sim.summary)
+    if args.figures:
+        from pac.figures import write_figures
+
+        for path in write_figures(sim.arrays, sim.summary, out):
+            print(f"  figure {path}")
+    return 0
+
+
+def print_loop(summary: dict[str, object]) -> None:
+    loop = summary.get("loop")
+    if not isinstance(loop, dict):
+        return
+    lat = loop.get("latency_s") or {}
+    print(f"  loop: {loop['ticks']} ticks, {loop['missed_ticks']} missed, "
+          f"{loop['fallback_ticks']} fallback, latency p50/p99 "
+          f"{1e3 * lat.get('p50', float('nan')):.2f}/{1e3 * lat.get('p99', float('nan')):.2f} ms")
+    restarted = {k: v for k, v in loop.get("restarts", {}).items() if v}
+    if restarted:
+        print(f"  restarts: {restarted}")

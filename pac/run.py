@@ -1,0 +1,273 @@
+"""``pac run``: the whole loop as separate OS processes on one machine, supervised.
+
+The run's own zenoh session listens on the endpoint (the mesh's hub, where outside observers
+attach too); the plant, one worker per hypothesis and the fusion replicas connect to it as
+peers and find each other by gossip. A supervisor restarts any process that dies; scheduled
+faults (``Fault``) send real signals to real pids. When the plant has run the scenario, every
+process is stopped and the plant's record becomes the §6 outputs with ``engine:
+"distributed"`` (plus the ``alive`` mask and loop statistics).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.supervisor import ProcessSpec, Supervisor
+from pac import output, wire
+from pac.bus import BusConfig, ZenohBus
+from pac.scenario import Scenario
+from pac.simulate import Simulation, desired_control, lq_cost, reference_bank, command_reference
+from pac.summary import summarize
+
+log = logging.getLogger("pac.run")
+
+_ACTIONS = {"kill": signal.SIGKILL, "kill-for-good": signal.SIGKILL, "stop": signal.SIGSTOP,
+            "cont": signal.SIGCONT, "term": signal.SIGTERM}
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A real signal sent to one process of the run at scenario time ``at_s``.
+
+    ``kill`` is SIGKILL (the supervisor restarts the process), ``kill-for-good`` SIGKILL with
+    no restart, ``stop``/``cont`` SIGSTOP/SIGCONT, ``term`` SIGTERM. Written on the command
+    line as ``TARGET:ACTION@SECONDS``, e.g. ``worker-j1:kill@40``."""
+
+    target: str
+    action: str
+    at_s: float
+
+    def __post_init__(self) -> None:
+        if self.action not in _ACTIONS:
+            raise ValueError(f"fault action {self.action!r}: one of {sorted(_ACTIONS)}")
+
+    @classmethod
+    def parse(cls, text: str) -> Fault:
+        try:
+            target, rest = text.split(":", 1)
+            action, at = rest.split("@", 1)
+            return cls(target, action, float(at))
+        except ValueError as exc:
+            raise ValueError(f"fault {text!r}: expected TARGET:ACTION@SECONDS, e.g. "
+                             f"worker-j1:kill@40 ({exc})") from None
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    scenario: Scenario
+    out: Path
+    seed: int = 0
+    endpoint: str = "tcp/127.0.0.1:7447"
+    lockstep: bool = False
+    speed: float = 1.0
+    fusion: int = 2
+    fusion_deadline: float | None = None  # default: 0.1 s lockstep, half a period real time
+    plant_deadline: float | None = None  # default: 1 s lockstep, 0.9 period real time
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+    vehicle: str = wire.DEFAULT_VEHICLE
+    faults: tuple[Fault, ...] = ()
+    startup_timeout: float = 60.0
+    secure: Path | None = None
+
+    @property
+    def period(self) -> float:
+        return self.scenario.dt / self.speed
+
+    @property
+    def fusion_deadline_s(self) -> float:
+        if self.fusion_deadline is not None:
+            return self.fusion_deadline
+        return 0.1 if self.lockstep else 0.5 * self.period
+
+    @property
+    def plant_deadline_s(self) -> float:
+        if self.plant_deadline is not None:
+            return self.plant_deadline
+        return 1.0 if self.lockstep else 0.9 * self.period
+
+    @property
+    def fusion_ids(self) -> list[str]:
+        return [chr(ord("a") + i) for i in range(self.fusion)]
+
+
+def scenario_argv(sc: Scenario) -> list[str]:
+    """How a child process loads the same scenario."""
+    spec = sc.source[len("builtin:"):] if sc.source.startswith("builtin:") else sc.source
+    if not spec:
+        raise ValueError(f"scenario {sc.name!r} has no file: write it to TOML to run it")
+    return [spec, "--duration", repr(sc.duration)]
+
+
+def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
+    """The run's processes, each ``pac <role> --id ...`` so that ``ps`` tells them apart."""
+    pac = [sys.executable, "-m", "pac.cli"]
+    common = ["--run", cfg.run_id, "--vehicle", cfg.vehicle, "--connect", cfg.endpoint]
+    scen = scenario_argv(cfg.scenario)
+    plant = [*pac, "plant", *scen, *common, "--seed", str(cfg.seed),
+             "--deadline", repr(cfg.plant_deadline_s), "--record", str(record),
+             "--wait-workers", str(len(cfg.scenario.hypotheses)),
+             "--wait-fusion", str(cfg.fusion), "--wait-timeout", repr(cfg.startup_timeout)]
+    plant += ["--lockstep"] if cfg.lockstep else ["--speed", repr(cfg.speed)]
+    specs = [ProcessSpec("plant", tuple(plant), restart=False)]
+    for wid in cfg.scenario.hypothesis_ids:
+        specs.append(ProcessSpec(f"worker-{wid}",
+                                 (*pac, "worker", "--id", wid, *scen, *common)))
+    for fid in cfg.fusion_ids:
+        specs.append(ProcessSpec(f"fusion-{fid}", (*pac, "fusion", "--id", fid, *scen, *common,
+                                                   "--deadline", repr(cfg.fusion_deadline_s))))
+    return specs
+
+
+class DistributedRun:
+    """Start, supervise, inject faults, collect. Use as a context manager::
+
+        with DistributedRun(cfg) as run:
+            run.wait()
+        sim = run.result()
+    """
+
+    def __init__(self, cfg: RunConfig, on_tick: Callable[[int], None] | None = None) -> None:
+        self.cfg = cfg
+        self.on_tick = on_tick
+        self.out = Path(cfg.out)
+        self.record = self.out / "plant_record.npz"
+        self.log_dir = self.out / "logs"
+        self.supervisor: Supervisor | None = None
+        self.bus: ZenohBus | None = None
+        self.tick = -1
+        self._tick_event = threading.Event()
+        self.faults_done: list[dict[str, Any]] = []
+        self.started = time.perf_counter()
+        self.plant_exit: int | None = None
+
+    def __enter__(self) -> DistributedRun:
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.record.exists():
+            self.record.unlink()
+        self.bus = ZenohBus(BusConfig(listen=(self.cfg.endpoint,)))
+        try:
+            self.bus.subscribe(wire.measurement_key(self.cfg.vehicle), self._on_measurement)
+            self.supervisor = Supervisor(process_specs(self.cfg, self.record),
+                                         log_dir=self.log_dir)
+            self.supervisor.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.supervisor is not None:
+            self.supervisor.stop()
+        if self.bus is not None:
+            self.bus.close()
+
+    def _on_measurement(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
+        m = wire.try_decode(wire.decode_measurement, payload, None, run=self.cfg.run_id)
+        if m is not None and m.k > self.tick:
+            self.tick = m.k
+            self._tick_event.set()
+
+    def wait(self, timeout: float | None = None, stop: threading.Event | None = None) -> int:
+        """Until the plant finished (its exit code), applying faults on the way."""
+        assert self.supervisor is not None
+        sup = self.supervisor
+        end = None if timeout is None else time.monotonic() + timeout
+        pending = sorted(self.cfg.faults, key=lambda f: f.at_s)
+        last_seen = -1
+        while True:
+            code = sup.wait_for("plant", timeout=0.05)
+            if code is not None:
+                self.plant_exit = code
+                return code
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt
+            if end is not None and time.monotonic() > end:
+                raise TimeoutError(f"the plant did not finish within {timeout} s")
+            tick = self.tick
+            if tick != last_seen:
+                last_seen = tick
+                if self.on_tick is not None:
+                    self.on_tick(tick)
+            while pending and tick >= 0 and tick * self.cfg.scenario.dt >= pending[0].at_s:
+                self.apply_fault(pending.pop(0), tick)
+
+    def apply_fault(self, fault: Fault, tick: int) -> None:
+        assert self.supervisor is not None
+        pid = self.supervisor.pid(fault.target)
+        if fault.action == "kill-for-good":
+            self.supervisor.set_restart(fault.target, False)
+        self.supervisor.signal(fault.target, _ACTIONS[fault.action])
+        log.info("fault: %s %s (pid %s) at tick %d", fault.action, fault.target, pid, tick)
+        self.faults_done.append({"target": fault.target, "action": fault.action,
+                                 "at_s": fault.at_s, "tick": tick, "pid": pid})
+
+    def result(self) -> Simulation:
+        """The §6 arrays and summary of the finished run; also written to ``out``."""
+        sc = self.cfg.scenario
+        if not self.record.is_file():
+            raise RuntimeError(f"the plant wrote no record ({self.record}); see {self.log_dir}")
+        with np.load(self.record) as rec:
+            r = {k: rec[k] for k in rec.files}
+        stats = output.read_json(self.record.with_suffix(".json"))
+        S = len(r["t"])
+        if S != sc.steps:
+            sc = sc.with_duration(S * sc.dt)
+        fb = reference_bank(sc)
+        H = len(sc.hypotheses)
+        u_des = desired_control(sc, r["z"][None], r["u"][None])
+        arrays: dict[str, np.ndarray] = {
+            "t": r["t"], "z": r["z"][None], "u": r["u"][None], "u_desired": u_des,
+            "x_true": r["x_true"][None], "x_hat": r["x_hat"][None],
+            "posterior": r["posterior"][None], "J_true": r["J_true"], "psi_cmd": r["psi_cmd"],
+            "Phi": fb.Phi[:H, 0], "G": fb.G[:H, 0],
+            "Qd": np.array(sc.Q * np.diag([0.0, 0.0, 1.0])), "R": np.array(sc.R),
+            "Hm": np.array([1.0, 0.0, 0.0]), "x0_hat": np.asarray(sc.x0_hat, dtype=float),
+            "P0": np.array(sc.P0), "floor": np.array(sc.floor), "gains": fb.lq_gain[:H],
+            "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
+            "latency_s": r["latency_s"],
+        }
+        x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
+        cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
+        assert self.supervisor is not None
+        loop = {
+            **stats,
+            "restarts": {spec: self.supervisor.restarts(spec)
+                         for spec in self.supervisor.names()},
+            "faults": self.faults_done,
+            "mode": "lockstep" if self.cfg.lockstep else f"realtime x{self.cfg.speed:g}",
+            "fusion_replicas": self.cfg.fusion,
+            "fusion_deadline_s": self.cfg.fusion_deadline_s,
+            "plant_deadline_s": self.cfg.plant_deadline_s,
+            "run_id": self.cfg.run_id,
+        }
+        summary = summarize(sc, arrays, engine="distributed", mc=1, seed=self.cfg.seed,
+                            wall_s=time.perf_counter() - self.started,
+                            costs={"adaptive": cost}, extra={"loop": loop})
+        output.write(self.out, arrays, summary)
+        return Simulation(arrays, summary)
+
+
+def run(cfg: RunConfig, *, timeout: float | None = None,
+        on_tick: Callable[[int], None] | None = None,
+        stop: threading.Event | None = None) -> Simulation:
+    """Run the loop to the end and return its outputs."""
+    with DistributedRun(cfg, on_tick=on_tick) as dr:
+        code = dr.wait(timeout=timeout, stop=stop)
+        if code != 0:
+            raise RuntimeError(f"the plant exited with code {code}; see {dr.log_dir}")
+    return dr.result()
+
