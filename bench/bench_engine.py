@@ -65,10 +65,11 @@ class Config:
     scale_runs: tuple[int, ...]
     scale_hyps: tuple[int, ...]
     scale_repeats: int
+    scale_passes: int  # passes over the grid, each configuration in a fresh subprocess
 
 
-FULL = Config(60.0, 100, 30, 10, 5, (100, 1000), (4, 16, 64), 5)
-QUICK = Config(5.0, 10, 3, 2, 1, (10, 40), (4, 8), 2)
+FULL = Config(60.0, 100, 30, 10, 5, (100, 1000), (4, 16, 64), 5, 2)
+QUICK = Config(5.0, 10, 3, 2, 1, (10, 40), (4, 8), 2, 1)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -596,13 +597,25 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---------------------------------------------------------------- 3. scaling
     print(f"\n3. scaling, each configuration in a fresh subprocess ({S} ticks, compare=False)")
-    points = []
-    for runs in cfg.scale_runs:
-        for hyps in cfg.scale_hyps:
+    grid = [(runs, hyps) for runs in cfg.scale_runs for hyps in cfg.scale_hyps]
+    passes: dict[tuple[int, int], list[dict[str, Any]]] = {g: [] for g in grid}
+    for i in range(cfg.scale_passes):
+        for runs, hyps in grid:
             p = run_subprocess(runs, hyps, cfg)
-            points.append(p)
-            print(f"   runs={runs:5d} hyps={hyps:3d}: warm {fmt_ms(p['warm_s'])}, "
+            passes[runs, hyps].append(p)
+            print(f"   pass {i + 1}: runs={runs:5d} hyps={hyps:3d}: warm {fmt_ms(p['warm_s'])}, "
                   f"cold {fmt_ms(p['cold_s'])}, peak RSS {fmt_mib(p['rss_peak'])}", flush=True)
+    # times: the best over the passes; memory: the largest
+    points = []
+    for g in grid:
+        ps = passes[g]
+        best = dict(ps[0])
+        for key in ("cold_s", "warm_s", "cpu_s"):
+            best[key] = min(p[key] for p in ps)
+        for key in ("rss_peak", "tracemalloc_peak"):
+            best[key] = max(p[key] for p in ps)
+        best["rss_base"] = min(p["rss_base"] for p in ps)
+        points.append(best)
     fit = fit_cost(points)
     a, c, b = fit
     rows3 = []
@@ -621,11 +634,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(t3)
     rss_base = points[0]["rss_base"]
-    fit_line = (f"time ≈ a + c·runs + b·runs·hyps with a = {a * 1e3:.1f} ms "
+    fit_params = (f"a = {a * 1e3:.1f} ms "
                 f"({a / S * 1e6:.0f} µs per tick), c = {c * 1e6:.0f} µs per run "
                 f"({c / S * 1e9:.0f} ns per run·tick), b = {b * 1e6:.1f} µs per run·hypothesis "
                 f"({b / S * 1e9:.1f} ns per run·hypothesis·tick)")
-    print(fit_line)
+    print(f"time ≈ a + c·runs + b·runs·hyps with {fit_params}")
     print(f"interpreter baseline RSS (python + numpy + scipy + pac): {fmt_mib(rss_base)}")
 
     # ---------------------------------------------------------------- profile
@@ -713,7 +726,8 @@ noise (`pac.simulate.draw_noise`, a per-run generator seeded with [seed, run]) a
 the outputs and summary. `compare=True` closes three loops on the same noise (adaptive, known-J
 "desired", nominal), i.e. a batch three times as large. "CPU" is the best process CPU time
 (all threads) of the same number of calls, which other processes competing for the two cores
-disturb less than wall time.
+disturb less than wall time (it can exceed the wall time where OpenBLAS wakes its second
+thread).
 
 {t1}
 
@@ -740,28 +754,31 @@ runs 0..{b_runs.stop - 1} are asserted equal to the engine's 100-run output
 Speedup for {mc} runs: **{speedup:.0f}×** (best warm engine call against the best baseline
 repeat), {speedup_med:.0f}× median against median, {speedup_cold:.0f}× for the cold engine
 (offline bank included; the baseline's offline models and gains are excluded from its time).
-The engine's best CPU time equals its wall time (table 1): it runs on one core, so the ratio is
-not a parallelism effect. It is a few numpy calls per tick for all runs and filters at once
-against a dozen small numpy calls per filter, tick and run (≈ {base_step_us:.0f} µs per filter
-step in the baseline, posterior and plant included).
+At this size the engine's best CPU time equals its wall time (table 1): it runs on one core,
+so the ratio is not a parallelism effect. It is a few numpy calls per tick for all runs and
+filters at once against a dozen small numpy calls per filter, tick and run (≈
+{base_step_us:.0f} µs per filter step in the baseline, posterior and plant included).
 
 ### 3. Scaling with runs × hypotheses
 
 Hypotheses J0·linspace(1, 4, H), true J = J0, {S} ticks, `compare=False`. Each configuration
 runs in a fresh subprocess (`bench_engine.py --one RUNS HYPS`): one cold call, then the best of
 {cfg.scale_repeats} warm calls (wall; "warm CPU" is the best process CPU time of another
-{cfg.scale_repeats}). Memory: "peak RSS" is `getrusage(RUSAGE_SELF).ru_maxrss` of
-that subprocess at the end of the timed calls; "RSS − baseline" subtracts ru_maxrss read right
-after the imports (python + numpy + scipy + pac: {fmt_mib(rss_base)}); "tracemalloc peak" is
-the peak of traced allocations (numpy reports its buffers to tracemalloc) over one more warm
-call, i.e. the engine's own arrays (the dominant one is the stored posterior, runs × ticks × H
-doubles: {fmt_mib(1000 * S * 64 * 8)} at 1000 × 64).
+{cfg.scale_repeats}); the grid is run {cfg.scale_passes} times, interleaved, and each time
+column is the best over the passes (memory: the largest). Memory: "peak RSS" is
+`getrusage(RUSAGE_SELF).ru_maxrss` of that subprocess at the end of the timed calls;
+"RSS − baseline" subtracts ru_maxrss read right after the imports (python + numpy + scipy +
+pac: {fmt_mib(rss_base)}); "tracemalloc peak" is the peak of traced allocations (numpy reports
+its buffers to tracemalloc) over one more warm call, i.e. the engine's own arrays. The largest
+is the stored posterior, runs × ticks × H doubles: {fmt_mib(1000 * S * 64 * 8)} at 1000 × 64.
 
 {t3}
 
 Cost grows linearly in runs and in runs × hypotheses. Least squares on the warm wall times, in
 relative error, of the model time ≈ a + c·runs + b·runs·hyps ("fit" column) gives
-{fit_line}. Per tick the engine does one batched (H + 2) × runs × 6 by 6 × 5 product plus
+{fit_params}.
+
+Per tick the engine does one batched (H + 2) × runs × 6 by 6 × 5 product plus
 O(runs·H) element-wise work for the likelihoods, the posterior and the fusion (b); O(runs) work
 for the plant, the measurement, the stored outputs, and the per-run Python loop of
 `draw_noise` (c); the constant a is the fixed per-call overhead of the ≈ 40 numpy operations

@@ -60,11 +60,12 @@ import ipaddress
 import math
 import re
 import sys
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
+
+import tomllib
 
 from deploy.supervisor import ProcessSpec
 from pac import scenario as scenario_mod
@@ -271,7 +272,7 @@ def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
               source: str = "") -> Manifest:
     """Validate a parsed manifest (see the module docstring for the format)."""
     base = Path(base_dir)
-    _check_keys(data, _TOP_KEYS, "", "top-level")
+    _check_keys(data, _TOP_KEYS, "", "the top level")
     if "scenario" not in data:
         raise ManifestError("missing table [scenario]")
     section = _scenario_section(data["scenario"], base)

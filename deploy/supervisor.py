@@ -534,5 +534,5 @@ def run_supervised(specs: Iterable[ProcessSpec], stop_event: threading.Event | N
             log.error("stopped; failed: %s", ", ".join(failed))
         return 1 if failed else 0
     finally:
-        for sig, old in previous.items():
-            _signal.signal(sig, old)
+        for signum, old in previous.items():
+            _signal.signal(signum, old)

@@ -8,7 +8,8 @@ For tick k with A(k) the hypotheses that are alive and reported (DESIGN §4):
 A hypothesis missing from A(k) carries no probability at k; when it reports again it re-enters
 at the floor ε. With no report at all the control is the safe fallback ``u = 0`` (no rudder
 command: the heading dynamics are damped, the vehicle holds still rather than acting on a
-stale estimate), flagged ``fallback``; the posterior is kept for when workers return.
+stale estimate), flagged ``fallback``; the posterior is kept for when workers return, and the
+last fused estimate is held as the tick's state for their hand-off.
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ class FusionCore:
         self.last_k: int | None = None
         self.state: wire.FusionState | None = None
         self.fallbacks = 0
+        self.prior_x = (float(sc.x0_hat[0]), float(sc.x0_hat[1]), float(sc.x0_hat[2]))
+        self.prior_P: wire.Mat3 = tuple(  # type: ignore[assignment]
+            tuple(float(v) for v in row) for row in sc.P0)
 
     def fuse(self, k: int, reports: Mapping[str, wire.WorkerReport], *, rejected: int = 0
              ) -> FusedTick:
@@ -64,15 +68,20 @@ class FusionCore:
         self.last_k = k
         if not alive.any():
             self.fallbacks += 1
+            # Hold the last fused estimate (the prior before any) as the tick's state, so that
+            # workers coming back after a total outage can hand off from it.
+            x_held = self.state.x if self.state else self.prior_x
+            P_held = self.state.P if self.state else self.prior_P
             control = wire.FusionControl(
                 run=self.run, k=k, fid=self.fid, u=FALLBACK_CONTROL, posterior={},
-                x=self.state.x if self.state else (0.0, 0.0, 0.0), alive=(), missing=missing,
-                fallback=True, rejected=rejected,
+                x=x_held, alive=(), missing=missing, fallback=True, rejected=rejected,
             )
-            return FusedTick(control, None)
+            self.state = wire.FusionState(run=self.run, k=k, fid=self.fid, x=x_held, P=P_held,
+                                          posterior={})
+            return FusedTick(control, self.state)
         prev = self.logp
-        for i in np.flatnonzero(alive & ~np.isfinite(prev)):
-            prev = partition.enter_at_floor(prev, int(i), self.floor)  # a (re)joining worker
+        for joining in np.flatnonzero(alive & ~np.isfinite(prev)).tolist():
+            prev = partition.enter_at_floor(prev, joining, self.floor)  # a (re)joining worker
         self.logp = partition.posterior_update(
             prev, ll, floor=self.floor, switch_probability=self.switch, alive=alive
         )

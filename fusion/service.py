@@ -18,10 +18,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from fusion.core import FusionCore
 from pac import wire
 from pac.bus import Bus, BusConfig, EventQueue, ZenohBus
 from pac.scenario import Scenario
-from fusion.core import FusionCore
 
 log = logging.getLogger("pac.fusion")
 
@@ -32,7 +32,7 @@ class FusionConfig:
     fid: str
     run: str
     vehicle: str = wire.DEFAULT_VEHICLE
-    bus: BusConfig = BusConfig()
+    bus: BusConfig = field(default_factory=BusConfig)
     deadline: float = 0.5  # wait for the live workers' reports of a tick at most this long [s]
     startup_wait: float = 5.0  # before announcing itself, wait this long to see every worker
 
@@ -47,7 +47,15 @@ class FusionStats:
 
 
 class Fusion:
-    """Event handling and tick bookkeeping around :class:`FusionCore`, on any :class:`Bus`."""
+    """Event handling and tick bookkeeping around :class:`FusionCore`, on any :class:`Bus`.
+
+    Ticks are fused in order, each when every live worker has reported or at its own deadline
+    (counted from the first sign of that tick), never early because a later tick began: two
+    replicas then fuse the same reports and keep identical posteriors. Only the plant's
+    measurements make a tick real; a report ahead of them waits (bounded) and never opens one.
+    """
+
+    MAX_PENDING_TICKS = 256
 
     def __init__(self, cfg: FusionConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
@@ -56,9 +64,9 @@ class Fusion:
         self.stats = FusionStats()
         self.alive: set[str] = set()
         self.pending: dict[int, dict[str, wire.WorkerReport]] = {}
-        self.open_k: int | None = None
-        self.deadline = 0.0
+        self.seen_at: dict[int, float] = {}  # tick -> first sign of it (monotonic)
         self.last_k = -1
+        self.measured_k: int | None = None  # newest tick the plant announced
         self._state_payload: bytes | None = None
         self._lock = threading.Lock()
         self._rejected_since = 0
@@ -77,8 +85,15 @@ class Fusion:
 
     def on_measurement(self, payload: bytes, now: float) -> None:
         m = wire.try_decode(wire.decode_measurement, payload, self.rejects, run=self.cfg.run)
-        if m is not None:
-            self._open(m.k, now)
+        if m is None:
+            return
+        if self.measured_k is not None and m.k > self.measured_k + wire.MAX_TICK_JUMP:
+            self._reject(f"Measurement.k: {m.k} far ahead of tick {self.measured_k}")
+            return
+        self.measured_k = m.k if self.measured_k is None else max(self.measured_k, m.k)
+        for k in [m.k, *self.pending]:
+            if self.last_k < k <= self.measured_k + 1:
+                self.seen_at.setdefault(k, now)
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
         rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects, run=self.cfg.run)
@@ -89,51 +104,50 @@ class Fusion:
         except wire.WireError:
             key_wid = None
         if key_wid != rep.wid or rep.wid not in self.known:
-            self.rejects.record(wire.WireError(
-                f"WorkerReport.wid: {rep.wid!r} on key {key!r}", reason=wire.RejectReason.RANGE))
+            self._reject(f"WorkerReport.wid: {rep.wid!r} on key {key!r}")
             return
         if rep.k <= self.last_k:
             self.stats.late += 1
             return
-        if rep.k > self.last_k + 1000:  # far-future tick: not a tick of this loop
-            self.rejects.record(wire.WireError(
-                f"WorkerReport.k: {rep.k} far ahead of tick {self.last_k}",
-                reason=wire.RejectReason.RANGE))
+        ref = self.measured_k if self.measured_k is not None else self.last_k
+        if ref >= 0 and rep.k > ref + wire.MAX_TICK_JUMP:
+            self._reject(f"WorkerReport.k: {rep.k} far ahead of tick {ref}")
             return
         self.pending.setdefault(rep.k, {})[rep.wid] = rep  # a duplicate replaces, never adds
-        self._open(rep.k, now)
+        if len(self.pending) > self.MAX_PENDING_TICKS:
+            dropped = max(self.pending)
+            del self.pending[dropped]
+            self._reject(f"WorkerReport.k: {dropped} beyond {self.MAX_PENDING_TICKS} ticks")
+        if self.measured_k is not None and rep.k <= self.measured_k + 1:
+            self.seen_at.setdefault(rep.k, now)  # a report may overtake its measurement
 
-    def _open(self, k: int, now: float) -> None:
-        if k <= self.last_k:
-            return
-        if self.open_k is None:
-            self.open_k, self.deadline = k, now + self.cfg.deadline
-        elif k > self.open_k:
-            # Tick open_k is over (the loop moved on): fuse what it has, then open k.
-            self.fuse(self.open_k)
-            self.open_k, self.deadline = k, now + self.cfg.deadline
+    def _reject(self, what: str) -> None:
+        self.rejects.record(wire.WireError(what, reason=wire.RejectReason.RANGE))
 
     # -- ticks -----------------------------------------------------------------------------
     def poll(self, now: float) -> wire.FusionControl | None:
-        """Fuse the open tick if every live worker has reported or its deadline passed."""
-        if self.open_k is None:
+        """Fuse the oldest open tick if every live worker has reported or its deadline passed."""
+        if not self.seen_at:
             return None
-        got = self.pending.get(self.open_k, {})
+        k = min(self.seen_at)
+        got = self.pending.get(k, {})
         complete = bool(got) and self.alive <= set(got)
-        if complete or now >= self.deadline:
+        if complete or now >= self.seen_at[k] + self.cfg.deadline:
             if not complete:
                 self.stats.deadline_hits += 1
-            return self.fuse(self.open_k)
+            return self.fuse(k)
         return None
 
     def fuse(self, k: int) -> wire.FusionControl:
         reports = self.pending.pop(k, {})
-        for stale in [j for j in self.pending if j <= k]:
-            del self.pending[stale]
+        for old in [j for j in self.pending if j <= k]:
+            del self.pending[old]
+        for old in [j for j in self.seen_at if j <= k]:
+            del self.seen_at[old]
         rejected_now = self.rejects.total
         fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since)
         self._rejected_since = rejected_now
-        self.last_k, self.open_k = k, None
+        self.last_k = k
         self.stats.ticks += 1
         if fused.control.fallback:
             self.stats.fallbacks += 1
@@ -143,9 +157,6 @@ class Fusion:
         if fused.state is not None:
             with self._lock:
                 self._state_payload = fused.state.encode()
-        if self.pending:  # reports of a later tick already here: that tick is open
-            nxt = min(self.pending)
-            self.open_k, self.deadline = nxt, time.monotonic() + self.cfg.deadline
         return fused.control
 
     def state_reply(self, selector: str) -> bytes | None:
@@ -154,7 +165,9 @@ class Fusion:
             return self._state_payload
 
     def timeout(self, now: float) -> float:
-        return 0.1 if self.open_k is None else max(0.0, min(0.1, self.deadline - now))
+        if not self.seen_at:
+            return 0.1
+        return max(0.0, min(0.1, self.seen_at[min(self.seen_at)] + self.cfg.deadline - now))
 
 
 Event = tuple[str, str, bytes | bool]
@@ -193,7 +206,8 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_measurement(data, now)  # type: ignore[arg-type]
                 else:
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
-            fusion.poll(now)
+            while fusion.poll(now) is not None:  # catch up on every tick that is due
+                pass
         log.info("fusion %s stopping: %d ticks, %d deadline hits, %d fallbacks, %d rejected, "
                  "%d late", cfg.fid, fusion.stats.ticks, fusion.stats.deadline_hits,
                  fusion.stats.fallbacks, fusion.rejects.total, fusion.stats.late)

@@ -35,7 +35,8 @@ def finite_horizon_gains(
         SG = Sk @ G_k[..., :, None]  # (..., n, 1)
         denom = control_weight + (G_k[..., None, :] @ SG)[..., 0, 0]
         L_k = (np.swapaxes(SG, -1, -2) @ Phi_k)[..., 0, :] / denom[..., None]
-        Sk = state_weight + np.swapaxes(Phi_k, -1, -2) @ Sk @ (Phi_k - G_k[..., :, None] * L_k[..., None, :])
+        closed = Phi_k - G_k[..., :, None] * L_k[..., None, :]
+        Sk = state_weight + np.swapaxes(Phi_k, -1, -2) @ Sk @ closed
         Sk = 0.5 * (Sk + np.swapaxes(Sk, -1, -2))
         L[..., k, :] = L_k
     return L

@@ -591,7 +591,10 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         "J_true": J_true, "psi_cmd": psi, "alive": alive, "missed": missed,
         "fallback": fallback, "applied_fid": fid.astype(str),
     }
-    dt = float(np.median(np.diff(t))) if S > 1 else (sc.dt if sc is not None else nan)
+    if sc is not None:
+        dt = sc.dt
+    else:
+        dt = round(float(np.median(np.diff(t))), 12) if S > 1 else nan
     notes: list[str] = []
     u_desired_known = False
     if sc is not None:
@@ -610,9 +613,15 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     }
     err = x_true[:, 0] - x_hat[:, 0]
     summary["mse_orientation_mean"] = _finite_or_none(np.nanmean(err**2))
-    summary["control_rms_error"] = (
-        _finite_or_none(np.sqrt(np.nanmean((u - arrays["u_desired"][0]) ** 2)))
-        if u_desired_known else None)
+    summary["control_rms_error"] = None
+    if sc is not None and u_desired_known:
+        # the same summary as `pac run` writes, from the same arrays
+        from pac.summary import summarize
+
+        sc_s = sc if S == sc.steps else sc.with_duration(S * sc.dt)
+        summary.update(summarize(sc_s, arrays, engine="distributed", mc=1, seed=0,
+                                 wall_s=summary["recorded_s"]))
+        summary["seed"] = None  # not carried by the protocol
     return arrays, summary
 
 

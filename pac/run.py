@@ -27,7 +27,7 @@ from deploy.supervisor import ProcessSpec, Supervisor
 from pac import output, wire
 from pac.bus import BusConfig, ZenohBus
 from pac.scenario import Scenario
-from pac.simulate import Simulation, desired_control, lq_cost, reference_bank, command_reference
+from pac.simulate import Simulation, command_reference, desired_control, lq_cost, reference_bank
 from pac.summary import summarize
 
 log = logging.getLogger("pac.run")
@@ -181,6 +181,15 @@ class DistributedRun:
             self.tick = m.k
             self._tick_event.set()
 
+    def wait_tick(self, k: int, timeout: float) -> bool:
+        """Wait until the loop has published tick ``k`` (bounded)."""
+        end = time.monotonic() + timeout
+        while self.tick < k:
+            self._tick_event.clear()
+            if self.tick >= k or not self._tick_event.wait(max(0.0, end - time.monotonic())):
+                return self.tick >= k
+        return True
+
     def wait(self, timeout: float | None = None, stop: threading.Event | None = None) -> int:
         """Until the plant finished (its exit code), applying faults on the way."""
         assert self.supervisor is not None
@@ -210,10 +219,12 @@ class DistributedRun:
         pid = self.supervisor.pid(fault.target)
         if fault.action == "kill-for-good":
             self.supervisor.set_restart(fault.target, False)
+        sent = time.monotonic()
         self.supervisor.signal(fault.target, _ACTIONS[fault.action])
         log.info("fault: %s %s (pid %s) at tick %d", fault.action, fault.target, pid, tick)
         self.faults_done.append({"target": fault.target, "action": fault.action,
-                                 "at_s": fault.at_s, "tick": tick, "pid": pid})
+                                 "at_s": fault.at_s, "tick": tick, "pid": pid,
+                                 "sent_monotonic": sent})
 
     def result(self) -> Simulation:
         """The §6 arrays and summary of the finished run; also written to ``out``."""
@@ -238,7 +249,8 @@ class DistributedRun:
             "Hm": np.array([1.0, 0.0, 0.0]), "x0_hat": np.asarray(sc.x0_hat, dtype=float),
             "P0": np.array(sc.P0), "floor": np.array(sc.floor), "gains": fb.lq_gain[:H],
             "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
-            "latency_s": r["latency_s"],
+            "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
+            "fusion_rejected": r["fusion_rejected"],
         }
         x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
         cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))

@@ -8,13 +8,13 @@ Bad input raises :class:`ScenarioError` naming the field and the value.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
@@ -72,11 +72,11 @@ class Scenario:
     @property
     def steps(self) -> int:
         """Number of ticks S = duration / dt."""
-        return int(round(self.duration / self.dt))
+        return round(self.duration / self.dt)
 
     @property
     def t(self) -> Array:
-        return np.arange(self.steps) * self.dt
+        return np.arange(self.steps, dtype=np.float64) * np.float64(self.dt)
 
     @property
     def hypothesis_ids(self) -> list[str]:
@@ -90,7 +90,7 @@ class Scenario:
         return replace(self, duration=float(duration), truth=truth, command=command)
 
     def tick_of(self, t: float) -> int:
-        return int(math.ceil(t / self.dt - 1e-9))
+        return math.ceil(t / self.dt - 1e-9)
 
     def psi_cmd(self) -> Array:
         """Heading command ψ_cmd(k) for every tick (piecewise constant)."""
@@ -329,7 +329,7 @@ def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
         steps_raw = cmd["steps"]
         if not isinstance(steps_raw, list) or not steps_raw:
             raise ScenarioError(f"field 'command.steps' = {steps_raw!r}: must list [t, heading]")
-        command = []
+        command: list[tuple[float, float]] = []
         for i, st in enumerate(steps_raw):
             if not isinstance(st, list) or len(st) != 2:
                 raise ScenarioError(f"field 'command.steps[{i}]' = {st!r}: must be [t, heading]")
@@ -347,7 +347,7 @@ def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
     else:
         amp = _num("command.amplitude", cmd.get("amplitude", 10.0))
         every = _positive("command.switch_every", cmd.get("switch_every", 10.0))
-        n = int(math.ceil(duration / every - 1e-9))
+        n = math.ceil(duration / every - 1e-9)
         command = [(i * every, amp if i % 2 == 0 else -amp) for i in range(n)]
 
     return Scenario(

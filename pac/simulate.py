@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pac import bank as bank_mod
-from pac import kalman, lqg, model, partition
+from pac import kalman, model, partition
 from pac.scenario import Scenario
 
 Array = NDArray[np.float64]

@@ -16,7 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,7 @@ class PlantConfig:
     run: str
     seed: int = 0
     vehicle: str = wire.DEFAULT_VEHICLE
-    bus: BusConfig = BusConfig()
+    bus: BusConfig = field(default_factory=BusConfig)
     lockstep: bool = False
     speed: float = 1.0
     deadline: float | None = None  # wait for u(k) at most this long [s]; see control_deadline
@@ -67,9 +67,11 @@ class Recorder:
         self.rows: list[dict[str, Any]] = []
 
     def add(self, k: int, t: float, z: float, psi: float, x: np.ndarray, J: float,
-            control: wire.FusionControl | None, u: float, latency: float | None) -> None:
+            control: wire.FusionControl | None, u: float, latency: float | None,
+            published: float) -> None:
         self.rows.append({"k": k, "t": t, "z": z, "psi": psi, "x": x.copy(), "J": J,
-                          "control": control, "u": u, "latency": latency})
+                          "control": control, "u": u, "latency": latency,
+                          "published": published})
 
     def arrays(self) -> dict[str, np.ndarray]:
         S, H = len(self.rows), len(self.ids)
@@ -103,6 +105,11 @@ class Recorder:
             "latency_s": np.array([np.nan if r["latency"] is None else r["latency"]
                                    for r in self.rows]),
             "applied_fid": fid.astype(str),
+            # time.monotonic() when z(k) was published (system-wide clock: comparable with
+            # the moment a test or the launcher sent a signal)
+            "published_monotonic": np.array([r["published"] for r in self.rows]),
+            "fusion_rejected": np.array([r["control"].rejected if r["control"] else 0
+                                         for r in self.rows]),
         }
 
 
@@ -151,7 +158,7 @@ class Plant:
         return c
 
     def finish_tick(self, k: int, z: float, psi: float, control: wire.FusionControl | None,
-                    latency: float | None) -> None:
+                    latency: float | None, published: float) -> None:
         veh = self.vehicle
         if control is None:
             self.stats.missed += 1
@@ -160,7 +167,7 @@ class Plant:
             u = control.u
             self.stats.fallbacks += int(control.fallback)
         self.recorder.add(k, k * self.cfg.scenario.dt, z, psi, veh.x, veh.J(k), control, u,
-                          latency)
+                          latency, published)
         veh.apply(u)
         self.stats.ticks += 1
 
@@ -244,7 +251,7 @@ def main(cfg: PlantConfig, stop: threading.Event,
                 if control is not None:
                     break
             latency = time.monotonic() - published if control is not None else None
-            plant.finish_tick(k, z, psi, control, latency)
+            plant.finish_tick(k, z, psi, control, latency, published)
             if control is None:
                 log.warning("tick %d: no control by the deadline, holding u = %.4g", k,
                             plant.vehicle.u_prev)
@@ -260,6 +267,7 @@ def main(cfg: PlantConfig, stop: threading.Event,
 def write_record(path: Path, arrays: dict[str, np.ndarray], stats: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
+    payload: dict[str, Any] = dict(arrays)
+    np.savez(tmp, **payload)
     tmp.replace(path)
     path.with_suffix(".json").write_text(json.dumps(stats, indent=2) + "\n")

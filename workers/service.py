@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,7 +30,7 @@ class WorkerConfig:
     wid: str
     run: str
     vehicle: str = wire.DEFAULT_VEHICLE
-    bus: BusConfig = BusConfig()
+    bus: BusConfig = field(default_factory=BusConfig)
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
 
 
@@ -62,6 +62,7 @@ class Worker:
         if self.filter.k is not None and m.k <= self.filter.k:
             self.stats.skipped += 1  # stale or duplicate
             return None
+
         if not self.filter.can_step(m.k):
             self.resync(m.k)
         if not self.filter.can_step(m.k):
@@ -77,27 +78,33 @@ class Worker:
         self.stats.reports += 1
         return report
 
+    def plausible(self, m: wire.Measurement) -> bool:
+        """False (and counted) for a far-future tick: not a tick of this loop."""
+        if self.filter.k is not None and m.k > self.filter.k + wire.MAX_TICK_JUMP:
+            self.rejects.record(wire.WireError(
+                f"Measurement.k: {m.k} far ahead of tick {self.filter.k}",
+                reason=wire.RejectReason.RANGE))
+            return False
+        return True
+
     def resync(self, k: int) -> None:
         """Hand-off: adopt the newest fused state x̂(j|j), P(j|j) of any fusion replica.
 
         With j = k − 1 the filter can filter tick k at once; with j ≥ k it continues from
-        tick j + 1. With no fused state at all (every worker started at once, past tick 0)
-        it starts from the measurement-free prior at k − 1."""
+        tick j + 1; an older state is no use (the next tick will ask again). A fresh filter
+        starts from the prior only at tick 0: a tick number alone never moves it (a forged or
+        far-future measurement cannot drag it away from the loop)."""
         replies = self.bus.get(wire.fusion_states_expr(self.cfg.vehicle),
                                timeout=self.cfg.handoff_timeout)
         states = [s for s in (wire.try_decode(wire.decode_fusion_state, p, self.rejects,
                                               run=self.cfg.run) for p in replies) if s]
-        if states:
-            st = max(states, key=lambda s: s.k)
-            if st.k >= k - 1:
-                self.filter.hand_off(st.k, np.array(st.x), np.array(st.P))
-                self.stats.handoffs += 1
-                log.info("%s: hand-off from fusion %s at tick %d", self.cfg.wid, st.fid, st.k)
-                return
-        if self.filter.k is None and not states:
-            sc = self.cfg.scenario
-            self.filter.hand_off(k - 1, np.asarray(sc.x0_hat), np.array(sc.P0))
-            log.info("%s: no fused state; cold start at tick %d", self.cfg.wid, k)
+        if not states:
+            return
+        st = max(states, key=lambda s: s.k)
+        if k - 1 <= st.k <= k + wire.MAX_TICK_JUMP:
+            self.filter.hand_off(st.k, np.array(st.x), np.array(st.P))
+            self.stats.handoffs += 1
+            log.info("%s: hand-off from fusion %s at tick %d", self.cfg.wid, st.fid, st.k)
 
 
 def _vec(a: np.ndarray) -> tuple[float, float, float]:
@@ -121,9 +128,10 @@ def main(cfg: WorkerConfig, stop: threading.Event,
                 batch = [first, *measurements.drain()]
                 decoded = [wire.try_decode(wire.decode_measurement, s.payload, worker.rejects,
                                            run=cfg.run) for s in batch]
-                valid = [m for m in decoded if m is not None]
-                if valid:
-                    worker.on_measurement(max(valid, key=lambda m: m.k))
+                valid = [m for m in decoded if m is not None and worker.plausible(m)]
+                steppable = [m for m in valid if worker.filter.can_step(m.k)]
+                if steppable or valid:
+                    worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
         log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", cfg.wid,
                  worker.stats.reports, worker.stats.handoffs, worker.rejects.total)
     return 0

@@ -1,5 +1,6 @@
 """Draw the paper's figures 2-11 as PNG from a run directory written by `pac simulate`
-(or `pac run`): DIR holds runs.npz and summary.json (DESIGN §6).
+(or `pac run`): DIR holds runs.npz and summary.json (DESIGN §6), or is an MCAP file made by
+`pac record`.
 
 A run with one stretch of constant true J is Simulation I and gets figures 2-6; a run in
 which J changes is Simulation II and gets figures 7-11 (choose with --which):
@@ -44,8 +45,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_source(source: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
-    """The arrays and summary behind the figures. Today a run directory; this is the one
-    place to accept other sources (e.g. a recording file) later."""
+    """The arrays and summary behind the figures: a run directory, or an MCAP recording made
+    by ``pac record`` (rebuilt with :func:`pac.recording.recording_to_arrays`)."""
+    from pac import recording
+
+    if Path(source).is_file() and recording.is_recording(source):
+        return recording.recording_to_arrays(source)
     return output.read(source)
 
 
@@ -53,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     from pac.figures import write_figures  # matplotlib only when drawing
 
     arrays, summary = load_source(args.dir)
-    out_dir = args.out if args.out is not None else args.dir
+    out_dir = args.out if args.out is not None else (
+        Path(args.dir).with_suffix("") if Path(args.dir).is_file() else args.dir)
     for path in write_figures(arrays, summary, out_dir, which=args.which):
         print(path)
     return 0

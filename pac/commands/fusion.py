@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import argparse
 
+from fusion.service import FusionConfig, main
 from pac import scenario, service
 from pac.commands.simulate import positive_float
-from fusion.service import FusionConfig, main
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -20,7 +20,8 @@ from pathlib import Path
 
 from pac import scenario, service
 from pac.commands.simulate import positive_float, positive_int, print_summary
-from pac.run import Fault, RunConfig, run as run_loop
+from pac.run import Fault, RunConfig
+from pac.run import run as run_loop
 
 
 def fault(text: str) -> Fault:

@@ -1,0 +1,222 @@
+"""The distributed loop for real: separate OS processes (plant, one worker per hypothesis,
+fusion replicas) over Zenoh on a loopback port of their own, real signals by pid.
+
+References: the in-process engine (``pac.simulate``) for the same seed is the reference
+trajectory (DESIGN §1: lockstep without faults reproduces it to 1e-9); fault semantics are
+DESIGN §7's.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from pac import scenario, wire
+from pac.bus import BusConfig, ZenohBus, free_tcp_port
+from pac.run import DistributedRun, Fault, RunConfig, run
+from pac.simulate import simulate
+
+pytestmark = pytest.mark.slow
+
+TIMEOUT = 120.0  # bound on one whole run [s]
+
+
+def config(tmp_path: Path, name: str, duration: float, *, paced: bool = False,
+           **kw: object) -> RunConfig:
+    """Lockstep, or ``paced``: real time at 4x (25 ms ticks) so that a restarted process (about
+    2 s to start) rejoins within the run, with a 1 s plant deadline so that the pacing, not a
+    busy CI machine, decides the timing."""
+    sc = scenario.load(name).with_duration(duration)
+    mode: dict[str, object] = (
+        {"lockstep": False, "speed": 4.0, "plant_deadline": 1.0, "fusion_deadline": 0.1}
+        if paced else {"lockstep": True})
+    return RunConfig(scenario=sc, out=tmp_path / "run",  # type: ignore[arg-type]
+                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", **{**mode, **kw})
+
+
+def reference(cfg: RunConfig) -> dict[str, np.ndarray]:
+    return simulate(cfg.scenario, mc=1, seed=cfg.seed, compare=False).arrays
+
+
+def kill_tick(sim_arrays: dict[str, np.ndarray], fault: dict[str, float]) -> int:
+    """The tick in flight when the signal was sent: the last one published before it."""
+    k = np.searchsorted(sim_arrays["published_monotonic"], fault["sent_monotonic"]) - 1
+    return max(0, int(k))
+
+
+def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
+    """Fault-free lockstep == pac simulate --mc 1 with the same seed, to 1e-9 (DESIGN §1);
+    sim2 over 40 s includes the change of J at 30 s."""
+    cfg = config(tmp_path, "sim2", 40.0, seed=5)
+    sim = run(cfg, timeout=TIMEOUT)
+    ref = reference(cfg)
+    for key in ("z", "u", "u_desired", "x_true", "x_hat", "posterior"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+    assert sim.summary["engine"] == "distributed"
+    assert sim["alive"].all()
+    loop = sim.summary["loop"]
+    assert loop["ticks"] == cfg.scenario.steps and loop["missed_ticks"] == 0
+    assert sim.summary["segments"] and all(
+        s["time_to_0.9_s"] is not None for s in sim.summary["segments"])
+    assert (tmp_path / "run" / "runs.npz").is_file()
+
+
+@pytest.mark.parametrize("wid", ["j1", "j3"], ids=["true-model", "wrong-model"])
+def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid: str) -> None:
+    """SIGKILL mid-run: no control tick missed, the worker leaves the posterior within 2 ticks,
+    every posterior sums to 1, the supervisor restarts it and it rejoins."""
+    cfg = config(tmp_path, "sim1", 30.0, paced=True,
+                 faults=(Fault(f"worker-{wid}", "kill", 3.0),))
+    sim = run(cfg, timeout=TIMEOUT)
+    i = cfg.scenario.hypothesis_ids.index(wid)
+    alive = sim["alive"][:, i]
+    loop = sim.summary["loop"]
+    assert loop["missed_ticks"] == 0 and not sim["missed"].any()
+    k = kill_tick(sim.arrays, loop["faults"][0])
+    gone = np.flatnonzero(~alive)
+    assert gone.size, "the killed worker never left the posterior"
+    assert k <= gone[0] <= k + 2, (k, gone[0])
+    np.testing.assert_allclose(sim["posterior"][0].sum(axis=1), 1.0, atol=1e-9)
+    assert (sim["posterior"][0][~sim["alive"]] == 0).all()
+    assert loop["restarts"][f"worker-{wid}"] >= 1
+    back = np.flatnonzero(alive[gone[0]:])
+    assert back.size and alive[gone[0] + back[0]:].all(), "it did not rejoin for good"
+    if wid == "j1":  # the truth re-enters at the floor and wins the posterior back
+        assert sim["posterior"][0, -1, i] > 0.9
+
+
+def test_true_model_killed_for_good_moves_to_the_nearest_hypothesis(tmp_path: Path) -> None:
+    """With J0's worker gone for good the posterior settles on 2·J0 (the nearest model, paper
+    §III) and the heading stays under control. Bound measured: the heading rms error against
+    the command is within 10 % of the fault-free in-process run (measured ≈ 1.0x)."""
+    cfg = config(tmp_path, "sim1", 40.0, seed=2,
+                 faults=(Fault("worker-j1", "kill-for-good", 5.0),))
+    sim = run(cfg, timeout=TIMEOUT)
+    ids = cfg.scenario.hypothesis_ids
+    k = kill_tick(sim.arrays, sim.summary["loop"]["faults"][0])
+    post = sim["posterior"][0]
+    assert not sim["alive"][k + 2:, ids.index("j1")].any()
+    settled = slice(k + 100, None)  # 10 s after the kill
+    assert post[settled, ids.index("j2")].mean() > 0.9
+    assert sim.summary["loop"]["missed_ticks"] == 0
+    ref = reference(cfg)
+    err = np.sqrt(np.mean((sim["x_true"][0, k:, 0] - sim["psi_cmd"][k:]) ** 2))
+    err_ref = np.sqrt(np.mean((ref["x_true"][0, k:, 0] - ref["psi_cmd"][k:]) ** 2))
+    assert err < 1.1 * err_ref, (err, err_ref)
+    assert np.abs(sim["x_true"][0, :, 0]).max() < 15.0  # ±10° commands, no divergence
+
+
+def test_sigstop_excluded_by_the_deadline_then_resynchronizes(tmp_path: Path) -> None:
+    """SIGSTOP: the token stays, so fusion's deadline excludes the worker each tick while
+    control keeps flowing; SIGCONT: it hands off from the fused state and rejoins."""
+    faults = (Fault("worker-j3", "stop", 2.0), Fault("worker-j3", "cont", 4.0))
+    cfg = config(tmp_path, "sim1", 15.0, paced=True, fusion_deadline=0.05, faults=faults)
+    sim = run(cfg, timeout=TIMEOUT)
+    loop = sim.summary["loop"]
+    alive = sim["alive"][:, cfg.scenario.hypothesis_ids.index("j3")]
+    k_stop = kill_tick(sim.arrays, loop["faults"][0])
+    k_cont = kill_tick(sim.arrays, loop["faults"][1])
+    assert loop["missed_ticks"] == 0 and loop["ticks"] == cfg.scenario.steps
+    assert not alive[k_stop + 2:k_cont].any()
+    assert alive[k_stop + 2:].any() and alive[-1], "it did not rejoin after SIGCONT"
+    assert loop["restarts"]["worker-j3"] == 0  # stopped, not dead
+    np.testing.assert_allclose(sim["posterior"][0].sum(axis=1), 1.0, atol=1e-9)
+
+
+def test_every_worker_gone_fallback_flagged_plant_keeps_going(tmp_path: Path) -> None:
+    faults = tuple(Fault(f"worker-j{i}", "kill-for-good", 2.0) for i in range(1, 5))
+    cfg = config(tmp_path, "sim1", 6.0, fusion_deadline=0.02, faults=faults)
+    sim = run(cfg, timeout=TIMEOUT)
+    loop = sim.summary["loop"]
+    k = kill_tick(sim.arrays, loop["faults"][-1])
+    assert loop["ticks"] == cfg.scenario.steps and loop["missed_ticks"] == 0
+    assert sim["fallback"][k + 3:].all() and not sim["fallback"][:k].any()
+    assert (sim["u"][0, k + 3:] == 0.0).all()  # the documented safe fallback
+    assert loop["fallback_ticks"] >= cfg.scenario.steps - k - 3
+
+
+def garbage(run_id: str, vehicle: str, rng: np.random.Generator) -> list[tuple[str, bytes]]:
+    """Malformed, wrong-type, non-finite, stale, far-future, duplicate and wrong-run payloads
+    on every key the loop subscribes to. (A well-formed control for the current tick with the
+    right run id is not garbage but a forgery: the secure profile's access control is what
+    refuses it.)"""
+    keys = [wire.measurement_key(vehicle), wire.truth_key(vehicle),
+            wire.heading_cmd_key(vehicle), wire.worker_report_key(vehicle, "j1"),
+            wire.worker_report_key(vehicle, "j9"), wire.fusion_control_key(vehicle, "a"),
+            wire.fusion_control_key(vehicle, "zz")]
+    good_meas = {"v": 1, "run": run_id, "k": 0, "t": 0.0, "z": 0.0, "u_applied": 0.0,
+                 "psi_cmd": 0.0}
+    report = {"v": 1, "run": run_id, "k": 0, "wid": "j1", "theta": {"J": 2560.0},
+              "loglik": 0.0, "u": 0.0, "x": [0.0, 0.0, 0.0],
+              "P": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]}
+    control = {"v": 1, "run": run_id, "k": 0, "fid": "a", "u": 1e6, "posterior": {"j1": 1.0},
+               "x": [0.0, 0.0, 0.0], "alive": ["j1"], "missing": [], "fallback": False,
+               "rejected": 0}
+    bodies = [
+        rng.bytes(int(rng.integers(0, 200))),
+        msgpack.packb([1, 2, 3]),
+        msgpack.packb({**good_meas, "z": float("nan")}),
+        msgpack.packb({**good_meas, "z": "north"}),
+        msgpack.packb({**good_meas, "run": "other-run"}),
+        msgpack.packb({**good_meas, "v": 99}),
+        msgpack.packb({**good_meas, "k": 10**8}),  # far-future tick, right run id
+        msgpack.packb({**good_meas, "k": True}),
+        msgpack.packb({**report, "loglik": float("inf")}),
+        msgpack.packb({**report, "k": 10**8}),
+        msgpack.packb({**report, "run": "other-run"}),
+        msgpack.packb({**control, "k": 10**8}),  # never the current tick
+        msgpack.packb({**control, "u": float("nan")}),
+        msgpack.packb({**control, "run": "other-run"}),
+        msgpack.packb({**control, "k": 0, "run": run_id[::-1]}),  # another run's tick 0
+    ]
+    out = [(key, body) for key in keys for body in bodies]
+    # A valid heading command is an operator's legitimate input, not garbage: keep only the
+    # ones the plant must refuse on that key.
+    cmd = wire.heading_cmd_key(vehicle)
+    return [(k, b) for k, b in out if k != cmd or wire.try_decode(
+        wire.decode_heading_command, b, None, run=run_id) is None]
+
+
+def test_garbage_on_every_key_is_rejected_and_the_loop_is_unaffected(tmp_path: Path) -> None:
+    """While a lockstep run goes, a foreign peer sprays bad payloads on every subscribed key:
+    the run still reproduces the in-process engine to 1e-9, and rejections are counted."""
+    cfg = config(tmp_path, "sim1", 20.0, seed=4)
+    rng = np.random.default_rng(0)
+    sent = 0
+    stop = threading.Event()
+    with DistributedRun(cfg) as dr:
+        bus = ZenohBus(BusConfig(connect=(cfg.endpoint,)))
+        try:
+            def spray() -> None:
+                nonlocal sent
+                while not stop.is_set() and sent < 20_000:
+                    for key, body in garbage(cfg.run_id, cfg.vehicle, rng):
+                        bus.publish(key, body)
+                        sent += 1
+                    stop.wait(0.01)
+
+            # During the run: once every process holds the loop's state (a process that has
+            # seen nothing yet trusts the first well-formed tick; see docs/protocol.md).
+            assert dr.wait_tick(5, timeout=TIMEOUT)
+            sprayer = threading.Thread(target=spray, daemon=True)
+            sprayer.start()
+            try:
+                assert dr.wait(timeout=TIMEOUT) == 0
+            finally:
+                stop.set()
+                sprayer.join(10)
+        finally:
+            bus.close()
+    sim = dr.result()
+    ref = reference(cfg)
+    for key in ("z", "u", "x_true", "posterior"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+    assert sent > 500
+    loop = sim.summary["loop"]
+    assert int(sim["fusion_rejected"].sum()) > 0
+    assert sum(loop["rejected"].values()) > 0  # the plant's own rejections
+    assert loop["missed_ticks"] == 0

@@ -1,0 +1,411 @@
+"""deploy.manifest (launch manifests) and ``pac launch``.
+
+The reference layout is DESIGN §7 "Across machines": host plant 10.231.0.1 (plant, fusion a),
+west 10.231.0.2 (workers j1 j2, fusion b), east 10.231.0.3 (workers j3 j4), port 7447 each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import queue
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import IO, Any
+
+import pytest
+from conftest import DELETE, merged
+
+from deploy import manifest
+from deploy.manifest import Endpoint, Manifest, ManifestError
+from pac.bus import free_tcp_port
+from pac.cli import CliError
+from pac.commands import launch
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "deploy" / "examples"
+
+#: The netns.toml layout as a mapping, for one-field mutations.
+BASE: dict[str, Any] = {
+    "scenario": {"name": "sim2", "run": "t1"},
+    "hosts": {
+        "plant": {"address": "10.231.0.1", "listen": "tcp/10.231.0.1:7447", "plant": True,
+                  "fusion": ["a"]},
+        "west": {"address": "10.231.0.2", "listen": "tcp/10.231.0.2:7447",
+                 "workers": ["j1", "j2"], "fusion": ["b"]},
+        "east": {"address": "10.231.0.3", "listen": "tcp/10.231.0.3:7447",
+                 "workers": ["j3", "j4"]},
+    },
+}
+
+
+def build(overrides: dict[str, Any] | None = None) -> Manifest:
+    return manifest.from_dict(merged(BASE, overrides or {}), base_dir=REPO)
+
+
+def flag_values(argv: tuple[str, ...], flag: str) -> list[str]:
+    return [argv[i + 1] for i, a in enumerate(argv) if a == flag]
+
+
+# --------------------------------------------------------------------------- examples
+
+
+def test_netns_example_is_the_reference_layout() -> None:
+    m = manifest.load(EXAMPLES / "netns.toml")
+    assert m.host_names == ["plant", "west", "east"]
+    assert [h.address for h in m.hosts] == ["10.231.0.1", "10.231.0.2", "10.231.0.3"]
+    assert [str(h.endpoint) for h in m.hosts] == [
+        "tcp/10.231.0.1:7447", "tcp/10.231.0.2:7447", "tcp/10.231.0.3:7447"]
+    assert m.scenario.name == "sim2" and m.scenario.mode == "realtime"
+    assert m.hypothesis_ids == ("j1", "j2", "j3", "j4")
+    names = {h: [s.name for s in m.processes_for(h)] for h in m.host_names}
+    assert names == {"plant": ["plant", "fusion-a"],
+                     "west": ["fusion-b", "worker-j1", "worker-j2"],  # first half of the bank
+                     "east": ["worker-j3", "worker-j4"]}
+    assert m.security is None
+
+
+def test_local_example_is_three_hosts_on_loopback() -> None:
+    m = manifest.load(EXAMPLES / "local.toml")
+    assert [str(h.endpoint) for h in m.hosts] == [
+        "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"]
+    roles = [[s.name for s in m.processes_for(h)] for h in m.host_names]
+    assert roles == [["plant", "fusion-a"], ["fusion-b", "worker-j1", "worker-j2"],
+                     ["worker-j3", "worker-j4"]]
+
+
+# --------------------------------------------------------------------------- command lines
+
+
+def test_plant_host_command_lines() -> None:
+    m = manifest.load(EXAMPLES / "netns.toml")
+    plant, fusion = m.processes_for("plant", pac=("pac",))
+    assert plant.argv == (
+        "pac", "plant", "sim2", "--run", "netns", "--vehicle", "auv0", "--seed", "0",
+        "--speed", "1.0", "--forever", "--wait-workers", "4", "--wait-fusion", "2",
+        "--listen", "tcp/10.231.0.1:7447",
+        "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
+    assert fusion.argv == (
+        "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
+        "--listen", "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
+        "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
+    assert plant.restart and fusion.restart
+    assert plant.env == {"PYTHONUNBUFFERED": "1"}
+
+
+def test_worker_command_lines_and_default_interpreter() -> None:
+    m = manifest.load(EXAMPLES / "netns.toml")
+    j3, j4 = m.processes_for("east")
+    assert j3.argv[:3] == (sys.executable, "-m", "pac.cli")  # no console script needed
+    assert j3.argv[3:] == (
+        "worker", "--id", "j3", "sim2", "--run", "netns", "--vehicle", "auv0",
+        "--listen", "tcp/10.231.0.3:7447",
+        "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447")
+    assert flag_values(j4.argv, "--listen") == ["tcp/10.231.0.3:0"]
+    assert flag_values(j4.argv, "--connect") == [
+        "tcp/10.231.0.3:7447", "tcp/10.231.0.1:7447", "tcp/10.231.0.2:7447"]
+
+
+@pytest.mark.parametrize("example", ["netns.toml", "local.toml"])
+def test_mesh_every_connect_reaches_exactly_one_fixed_listener(example: str) -> None:
+    m = manifest.load(EXAMPLES / example)
+    specs = [s for h in m.host_names for s in m.processes_for(h)]
+    listens = [ep for s in specs for ep in flag_values(s.argv, "--listen")]
+    assert all(len(flag_values(s.argv, "--listen")) == 1 for s in specs)
+    fixed = [ep for ep in listens if not ep.endswith(":0")]
+    assert sorted(fixed) == sorted(str(h.endpoint) for h in m.hosts)  # one anchor per host
+    for s in specs:
+        (own,) = flag_values(s.argv, "--listen")
+        connects = flag_values(s.argv, "--connect")
+        assert own not in connects
+        assert set(connects) | ({own} - {e for e in listens if e.endswith(":0")}) == set(fixed)
+    # every hypothesis runs exactly once, every fusion id once
+    names = [s.name for s in specs]
+    assert sorted(n for n in names if n.startswith("worker-")) == [
+        f"worker-j{i}" for i in range(1, 5)]
+    assert names.count("plant") == 1
+
+
+def test_router_is_the_anchor_of_its_host() -> None:
+    m = build({"hosts": {"east": {"router": True}}})
+    router, j3, _ = m.processes_for("east", pac=("pac",))
+    assert router.argv == ("pac", "router", "--listen", "tcp/10.231.0.3:7447",
+                           "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447")
+    assert flag_values(j3.argv, "--listen") == ["tcp/10.231.0.3:0"]
+
+
+def test_options_reach_the_command_lines() -> None:
+    m = build({"scenario": {"seed": 7, "vehicle": "auv3", "speed": 4, "deadline": 0.05,
+                            "duration": 30}})
+    plant, fusion = m.processes_for("plant", pac=("pac",))
+    assert flag_values(plant.argv, "--seed") == ["7"]
+    assert flag_values(plant.argv, "--speed") == ["4.0"]
+    assert flag_values(plant.argv, "--duration") == ["30.0"]
+    assert flag_values(fusion.argv, "--deadline") == ["0.05"]
+    assert flag_values(fusion.argv, "--duration") == ["30.0"]
+    assert all(flag_values(s.argv, "--vehicle") == ["auv3"]
+               for h in m.host_names for s in m.processes_for(h))
+    (lock,) = [s for s in build({"scenario": {"mode": "lockstep"}}).processes_for("plant")
+               if s.name == "plant"]
+    assert "--lockstep" in lock.argv and "--forever" not in lock.argv
+    assert "--speed" not in lock.argv
+
+
+def test_scenario_and_security_paths_are_relative_to_the_manifest(
+        tmp_path: Path, write_scenario: Any) -> None:
+    write_scenario(name="mine.toml")
+    text = (EXAMPLES / "local.toml").read_text().replace('name = "sim2"', 'name = "mine.toml"')
+    (tmp_path / "m.toml").write_text(text + '\n[security]\ndir = "certs"\n')
+    m = manifest.load(tmp_path / "m.toml")
+    assert m.scenario.name == str(tmp_path / "mine.toml")
+    assert m.security is not None and m.security.dir == tmp_path / "certs"
+    (plant, _) = m.processes_for("plant")
+    assert plant.argv[4] == str(tmp_path / "mine.toml")
+
+
+def test_default_listen_endpoint_and_ipv6() -> None:
+    m = build({"hosts": {"east": {"listen": DELETE}}})
+    assert str(m.host("east").listen) == "tcp/10.231.0.3:7447"
+    m6 = build({"hosts": {"east": {"address": "fd00::3", "listen": "tcp/[fd00::3]:7447"}}})
+    assert str(m6.host("east").endpoint) == "tcp/[fd00::3]:7447"
+    assert Endpoint.parse("udp/10.0.0.1:7000", "x") == Endpoint("udp", "10.0.0.1", 7000)
+
+
+def test_wildcard_listen_is_reached_at_the_address() -> None:
+    m = build({"hosts": {"west": {"listen": "tcp/0.0.0.0:7447"}}})
+    (plant, _) = m.processes_for("plant")
+    assert "tcp/10.231.0.2:7447" in flag_values(plant.argv, "--connect")
+    fusion_b, j1, _ = m.processes_for("west")
+    assert flag_values(fusion_b.argv, "--listen") == ["tcp/0.0.0.0:7447"]
+    assert flag_values(j1.argv, "--listen") == ["tcp/0.0.0.0:0"]
+
+
+# --------------------------------------------------------------------------- validation
+
+BAD: list[tuple[str, dict[str, Any], str]] = [
+    ("unknown top-level key", {"extra": {}}, r"unknown key 'extra'"),
+    ("unknown scenario key", {"scenario": {"colour": 1}}, r"'scenario\.colour'"),
+    ("unknown host key", {"hosts": {"west": {"gpu": True}}}, r"'hosts\.west\.gpu'"),
+    ("unknown security key", {"security": {"dir": "c", "mode": "x"}}, r"'security\.mode'"),
+    ("no scenario", {"scenario": DELETE}, r"\[scenario\]"),
+    ("no hosts", {"hosts": DELETE}, r"\[hosts\]"),
+    ("no plant", {"hosts": {"plant": {"plant": False}}}, r"no plant"),
+    ("two plants", {"hosts": {"west": {"plant": True}}},
+     r"hosts\.plant\.plant and hosts\.west\.plant"),
+    ("fusion twice", {"hosts": {"west": {"fusion": ["a"]}}},
+     r"hosts\.west\.fusion: fusion id 'a' is placed twice \(also in hosts\.plant\.fusion\)"),
+    ("fusion twice on a host", {"hosts": {"plant": {"fusion": ["a", "a"]}}},
+     r"hosts\.plant\.fusion: 'a' is placed twice"),
+    ("no fusion", {"hosts": {"plant": {"fusion": []}, "west": {"fusion": []}}},
+     r"no fusion replica"),
+    ("hypothesis twice", {"hosts": {"east": {"workers": ["j2", "j3", "j4"]}}},
+     r"hosts\.east\.workers: hypothesis 'j2' is placed twice \(also in hosts\.west\.workers\)"),
+    ("hypothesis nowhere", {"hosts": {"east": {"workers": ["j3"]}}},
+     r"hypothesis 'j4' of scenario sim2 is placed on no host"),
+    ("unknown hypothesis", {"hosts": {"east": {"workers": ["j3", "j4", "j9"]}}},
+     r"hosts\.east\.workers: 'j9' is not a hypothesis of scenario sim2"),
+    ("bad protocol", {"hosts": {"west": {"listen": "quic/10.231.0.2:7447"}}},
+     r"hosts\.west\.listen = 'quic/10\.231\.0\.2:7447': protocol 'quic'"),
+    ("port too large", {"hosts": {"west": {"listen": "tcp/10.231.0.2:70000"}}},
+     r"hosts\.west\.listen .*port 70000 is not in 1-65535"),
+    ("port zero", {"hosts": {"west": {"listen": "tcp/10.231.0.2:0"}}},
+     r"hosts\.west\.listen .*port 0 is not in 1-65535"),
+    ("no protocol", {"hosts": {"west": {"listen": "10.231.0.2:7447"}}},
+     r"hosts\.west\.listen = '10\.231\.0\.2:7447': expected PROTOCOL/HOST:PORT"),
+    ("no port", {"hosts": {"west": {"listen": "tcp/10.231.0.2"}}}, r"hosts\.west\.listen"),
+    ("listen elsewhere", {"hosts": {"west": {"listen": "tcp/10.9.9.9:7447"}}},
+     r"hosts\.west\.listen = 'tcp/10\.9\.9\.9:7447': its host must be the host's address"),
+    ("same endpoint", {"hosts": {"east": {"address": "10.231.0.2",
+                                          "listen": "tcp/10.231.0.2:7447"}}},
+     r"hosts\.east\.listen: endpoint tcp/10\.231\.0\.2:7447 is already hosts\.west's"),
+    ("no address", {"hosts": {"east": {"address": DELETE}}}, r"'hosts\.east\.address'"),
+    ("bad address", {"hosts": {"east": {"address": "10.231.0.999"}}},
+     r"hosts\.east\.address = '10\.231\.0\.999'"),
+    ("empty host", {"hosts": {"north": {"address": "10.231.0.4"}}},
+     r"\[hosts\.north\] runs no process"),
+    ("bad host name", {"hosts": {"no/rth": {"address": "10.231.0.4", "router": True}}},
+     r"host name 'no/rth'"),
+    ("plant not bool", {"hosts": {"plant": {"plant": "yes"}}}, r"hosts\.plant\.plant = 'yes'"),
+    ("workers not a list", {"hosts": {"west": {"workers": "j1"}}},
+     r"hosts\.west\.workers = 'j1'"),
+    ("bad fusion id", {"hosts": {"plant": {"fusion": ["a/b"]}}},
+     r"hosts\.plant\.fusion: id 'a/b'"),
+    ("missing run", {"scenario": {"run": DELETE}}, r"'scenario\.run'"),
+    ("bad run", {"scenario": {"run": "a b"}}, r"scenario\.run = 'a b'"),
+    ("unknown scenario", {"scenario": {"name": "sim9"}}, r"scenario\.name = 'sim9'"),
+    ("missing scenario file", {"scenario": {"name": "nope.toml"}}, r"scenario\.name = .*nope"),
+    ("negative seed", {"scenario": {"seed": -1}}, r"scenario\.seed = -1"),
+    ("bool seed", {"scenario": {"seed": True}}, r"scenario\.seed = True"),
+    ("bad mode", {"scenario": {"mode": "fast"}}, r"scenario\.mode = 'fast'"),
+    ("zero speed", {"scenario": {"speed": 0}}, r"scenario\.speed = 0"),
+    ("speed in lockstep", {"scenario": {"mode": "lockstep", "speed": 2.0}},
+     r"scenario\.speed = 2\.0: only for mode"),
+    ("bad deadline", {"scenario": {"deadline": "soon"}}, r"scenario\.deadline = 'soon'"),
+    ("bad vehicle", {"scenario": {"vehicle": "auv/0"}}, r"scenario\.vehicle = 'auv/0'"),
+]
+
+
+@pytest.mark.parametrize(("overrides", "match"), [b[1:] for b in BAD], ids=[b[0] for b in BAD])
+def test_validation_names_the_offending_entry(overrides: dict[str, Any], match: str) -> None:
+    with pytest.raises(ManifestError, match=match):
+        build(overrides)
+
+
+def test_unknown_host_is_refused() -> None:
+    m = build()
+    with pytest.raises(ManifestError, match=r"unknown host 'north': .*plant, west, east"):
+        m.processes_for("north")
+
+
+def test_load_errors_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(ManifestError, match=r"manifest file .*missing\.toml.* does not exist"):
+        manifest.load(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scenario\n")
+    with pytest.raises(ManifestError, match=r"bad\.toml: not valid TOML"):
+        manifest.load(bad)
+    two = tmp_path / "two.toml"
+    two.write_text((EXAMPLES / "netns.toml").read_text().replace(
+        'workers = ["j3", "j4"]', 'workers = ["j3", "j4"]\nplant = true'))
+    with pytest.raises(ManifestError, match=re.escape(f"{two}: two plants")):
+        manifest.load(two)
+
+
+# --------------------------------------------------------------------------- pac launch
+
+
+def launch_args(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="pac launch")
+    launch.add_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_launch_dry_run_prints_the_command_lines(capsys: pytest.CaptureFixture[str]) -> None:
+    netns = EXAMPLES / "netns.toml"
+    assert launch.run(launch_args(str(netns), "--host", "west", "--dry-run")) == 0
+    lines = capsys.readouterr().out.splitlines()
+    expected = manifest.load(netns).processes_for("west")
+    assert lines == [shlex.join(s.argv) for s in expected]
+    argvs = [shlex.split(line) for line in lines]
+    assert [a[3:6] for a in argvs] == [["fusion", "--id", "b"], ["worker", "--id", "j1"],
+                                       ["worker", "--id", "j2"]]
+
+
+def test_launch_refuses_an_unknown_host_or_a_bad_manifest(tmp_path: Path) -> None:
+    with pytest.raises(CliError, match="unknown host 'north'"):
+        launch.run(launch_args(str(EXAMPLES / "netns.toml"), "--host", "north", "--dry-run"))
+    with pytest.raises(CliError, match="does not exist"):
+        launch.run(launch_args(str(tmp_path / "none.toml"), "--host", "plant"))
+
+
+def test_pac_cli_runs_as_a_module() -> None:
+    # launched command lines are `python -m pac.cli ...`
+    proc = subprocess.run([sys.executable, "-m", "pac.cli", "--help"], capture_output=True,
+                          text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 0 and "usage: pac" in proc.stdout
+
+
+LAUNCH = """
+import argparse, sys
+from pac.commands import launch
+p = argparse.ArgumentParser()
+launch.add_arguments(p)
+sys.exit(launch.run(p.parse_args(sys.argv[1:])))
+"""
+
+EVENT_RE = re.compile(r"INFO (?P<name>[\w-]+) \(pid (?P<pid>\d+)\) (?P<kind>started|restarted)")
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def _until(cond: Any, timeout: float) -> bool:
+    end, idle = time.monotonic() + timeout, threading.Event()
+    while not cond():
+        if time.monotonic() >= end:
+            return False
+        idle.wait(0.02)
+    return True
+
+
+@pytest.mark.slow
+def test_launch_supervises_a_real_host_and_stops_cleanly(tmp_path: Path) -> None:
+    """One host running the whole loop (real services, real zenoh on loopback): a SIGKILLed
+    worker comes back, SIGTERM stops everything, exit 0, no process left."""
+    port = free_tcp_port()
+    (tmp_path / "solo.toml").write_text(f"""
+[scenario]
+name = "sim1"
+run = "solo"
+speed = 20.0
+[hosts.solo]
+address = "127.0.0.1"
+listen = "tcp/127.0.0.1:{port}"
+plant = true
+fusion = ["a"]
+workers = ["j1", "j2", "j3", "j4"]
+""")
+    logs = tmp_path / "logs"
+    proc = subprocess.Popen([sys.executable, "-c", LAUNCH, str(tmp_path / "solo.toml"),
+                             "--host", "solo", "--log-dir", str(logs)],
+                            cwd=REPO, stderr=subprocess.PIPE, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+
+    def read(stream: IO[str]) -> None:
+        for line in stream:
+            lines.put(line)
+
+    assert proc.stderr is not None
+    reader = threading.Thread(target=read, args=(proc.stderr,), daemon=True)
+    reader.start()
+    pids: dict[str, list[int]] = {}
+
+    def expect(name: str, kind: str, timeout: float = 20.0) -> int:
+        end = time.monotonic() + timeout
+        while True:
+            try:
+                line = lines.get(timeout=max(0.0, end - time.monotonic()))
+            except queue.Empty:
+                raise AssertionError(f"no '{name} ... {kind}' from pac launch") from None
+            m = EVENT_RE.search(line)
+            if m:
+                pids.setdefault(m["name"], []).append(int(m["pid"]))
+                if (m["name"], m["kind"]) == (name, kind):
+                    return int(m["pid"])
+
+    def log_has(name: str, text: str) -> bool:
+        path = logs / f"{name}.log"
+        return path.exists() and text in path.read_text()
+
+    try:
+        for name in ("plant", "fusion-a", "worker-j1", "worker-j2", "worker-j3", "worker-j4"):
+            expect(name, "started")
+        assert _until(lambda: log_has("worker-j2", "up, run solo"), 20.0)
+        os.kill(pids["worker-j2"][0], signal.SIGKILL)  # fault: by pid
+        new = expect("worker-j2", "restarted")
+        assert new != pids["worker-j2"][0]
+        assert _until(lambda: log_has("worker-j2", "restart 1:"), 5.0)
+        assert _until(lambda: (logs / "worker-j2.log").read_text().count("up, run solo") == 2,
+                      20.0)  # the new worker joined the mesh
+        os.kill(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        reader.join(timeout=10)  # EOF once pac launch is gone
+        assert proc.stderr is not None
+        proc.stderr.close()
+    every = [pid for ps in pids.values() for pid in ps]
+    assert len(every) == 7 and all(_gone(pid) for pid in every)
