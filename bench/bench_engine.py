@@ -455,7 +455,7 @@ def plot(
     ax.set_ylabel("wall time [s]")
     ax.set_title(f"pac.simulate.simulate, sim1, {ticks} ticks, compare=False")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
 
