@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/pac simulate sim2 --mc 100 --figures --out out/demo
+	$(BIN)/pac demo --out out/demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

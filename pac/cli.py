@@ -13,6 +13,8 @@ from collections.abc import Sequence
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("simulate", "pac.commands.simulate", "in-process Monte Carlo engine (the reference)"),
     ("figures", "pac.commands.figures", "draw the paper's figures 2-11 from a run directory"),
+    ("demo", "pac.commands.demo",
+     "the main job: Simulation II as a distributed loop, a worker killed part-way"),
     ("run", "pac.commands.run", "the whole loop as separate processes on loopback, supervised"),
     ("monitor", "pac.commands.monitor",
      "live view of a running loop (tick, heading, posterior, who is alive)"),
