@@ -51,6 +51,18 @@ class FusionCore:
         self.prior_P: wire.Mat3 = tuple(  # type: ignore[assignment]
             tuple(float(v) for v in row) for row in sc.P0)
 
+    def adopt(self, state: wire.FusionState) -> None:
+        """Continue from another replica's fused state (its posterior, estimate, tick)."""
+        logp = np.full(len(self.ids), -np.inf)
+        for wid, p in state.posterior.items():
+            if wid in self.index and p > 0.0:
+                logp[self.index[wid]] = np.log(p)
+        if np.isfinite(logp).any():
+            self.logp = logp
+        self.last_k = state.k
+        self.state = wire.FusionState(run=self.run, k=state.k, fid=self.fid, x=state.x,
+                                      P=state.P, posterior=state.posterior)
+
     def fuse(self, k: int, reports: Mapping[str, wire.WorkerReport], *, rejected: int = 0
              ) -> FusedTick:
         """Fuse the reports of tick k (wid → report; unknown wids are ignored)."""

@@ -159,6 +159,23 @@ class Fusion:
                 self._state_payload = fused.state.encode()
         return fused.control
 
+    def adopt_peer_state(self, payloads: list[bytes]) -> bool:
+        """A (re)starting replica takes the newest fused state of its peers, so that hot
+        standbys keep one posterior. Returns True if it adopted one."""
+        states = [s for s in (wire.try_decode(wire.decode_fusion_state, p, self.rejects,
+                                              run=self.cfg.run) for p in payloads)
+                  if s is not None and s.fid != self.cfg.fid]
+        if not states or self.last_k >= 0:
+            return False
+        st = max(states, key=lambda s: s.k)
+        self.core.adopt(st)
+        self.last_k = st.k
+        for old in [j for j in self.seen_at if j <= st.k]:
+            del self.seen_at[old]
+        log.info("fusion %s: adopted the posterior of replica %s at tick %d", self.cfg.fid,
+                 st.fid, st.k)
+        return True
+
     def state_reply(self, selector: str) -> bytes | None:
         """Queryable handler (a zenoh thread): the latest fused state, or no reply."""
         with self._lock:
@@ -194,6 +211,7 @@ def main(cfg: FusionConfig, stop: threading.Event,
         while not stop.is_set():
             now = time.monotonic()
             if not announced and (fusion.alive >= fusion.known or now >= announce_by):
+                fusion.adopt_peer_state(bus.get(wire.fusion_states_expr(v), timeout=0.25))
                 bus.declare_token(wire.alive_key(v, wire.ROLE_FUSION, cfg.fid))
                 announced = True
             ev = events.get(timeout=fusion.timeout(now) if announced else 0.05)

@@ -1,10 +1,11 @@
 """``pac run``: the whole loop as separate OS processes on one machine, supervised.
 
 The run's own zenoh session listens on the endpoint (the mesh's hub, where outside observers
-attach too); the plant, one worker per hypothesis and the fusion replicas connect to it as
-peers and find each other by gossip. A supervisor restarts any process that dies; scheduled
-faults (``Fault``) send real signals to real pids. When the plant has run the scenario, every
-process is stopped and the plant's record becomes the §6 outputs with ``engine:
+attach too) — or, with ``router``, a ``pac router`` process does; the plant, one worker per
+hypothesis and the fusion replicas connect to it as peers and find each other by gossip, so
+the mesh survives the loss of the hub or router. A supervisor restarts any process that
+dies; scheduled faults (``Fault``) send real signals to real pids. When the plant has run the
+scenario, every process is stopped and the plant's record becomes the §6 outputs with ``engine:
 "distributed"`` (plus the ``alive`` mask and loop statistics).
 """
 
@@ -25,7 +26,7 @@ import numpy as np
 
 from deploy.supervisor import ProcessSpec, Supervisor
 from pac import output, wire
-from pac.bus import BusConfig, ZenohBus
+from pac.bus import ZenohBus, peer_config
 from pac.scenario import Scenario
 from pac.simulate import Simulation, command_reference, desired_control, lq_cost, reference_bank
 from pac.summary import summarize
@@ -78,6 +79,7 @@ class RunConfig:
     vehicle: str = wire.DEFAULT_VEHICLE
     faults: tuple[Fault, ...] = ()
     startup_timeout: float = 60.0
+    router: bool = False  # a `pac router` process listens on the endpoint instead of the hub
     secure: Path | None = None
 
     @property
@@ -120,6 +122,8 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
              "--wait-fusion", str(cfg.fusion), "--wait-timeout", repr(cfg.startup_timeout)]
     plant += ["--lockstep"] if cfg.lockstep else ["--speed", repr(cfg.speed)]
     specs = [ProcessSpec("plant", tuple(plant), restart=False)]
+    if cfg.router:
+        specs.insert(0, ProcessSpec("router", (*pac, "router", "--listen", cfg.endpoint)))
     for wid in cfg.scenario.hypothesis_ids:
         specs.append(ProcessSpec(f"worker-{wid}",
                                  (*pac, "worker", "--id", wid, *scen, *common)))
@@ -155,7 +159,7 @@ class DistributedRun:
         self.out.mkdir(parents=True, exist_ok=True)
         if self.record.exists():
             self.record.unlink()
-        self.bus = ZenohBus(BusConfig(listen=(self.cfg.endpoint,)))
+        self.bus = ZenohBus(peer_config(self.cfg.endpoint, listen=not self.cfg.router))
         try:
             self.bus.subscribe(wire.measurement_key(self.cfg.vehicle), self._on_measurement)
             self.supervisor = Supervisor(process_specs(self.cfg, self.record),
@@ -250,7 +254,7 @@ class DistributedRun:
             "P0": np.array(sc.P0), "floor": np.array(sc.floor), "gains": fb.lq_gain[:H],
             "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
             "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
-            "fusion_rejected": r["fusion_rejected"],
+            "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
         }
         x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
         cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
