@@ -24,8 +24,10 @@ Format (TOML; every key not listed here is refused)::
     workers = []
     router = false
 
-    [security]                         # optional: TLS material (the secure profile, later work;
-    dir = "certs"                      #   parsed and carried, relative to the manifest's folder)
+    [security]                         # optional: the security profile (pac/security.py):
+    dir = "certs"                      #   `pac certs` output, relative to the manifest's folder;
+                                       #   every process gets --secure DIR (and refuses
+                                       #   to start unless every endpoint is tls/HOST:PORT)
 
 Validation, up front, names the offending entry: unknown keys; exactly one plant; at least one
 fusion replica, none placed twice; every hypothesis of the scenario placed exactly once and
@@ -237,6 +239,10 @@ class Manifest:
             roles.append((f"fusion-{fid}", ["fusion", "--id", fid, *scen, *loop, *deadline]))
         for wid in h.workers:
             roles.append((f"worker-{wid}", ["worker", "--id", wid, *scen, *loop]))
+        if self.security is not None:  # each process presents its role's certificate
+            secure = ["--secure", str(self.security.dir)]
+            roles = [(n, [*a, *(["--vehicle", sc.vehicle] if n == "router" else []), *secure])
+                     for n, a in roles]
         specs = []
         for i, (name, args) in enumerate(roles):
             if i == 0:

@@ -21,6 +21,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("record", "pac.commands.record", "record every sample of a running loop to an MCAP file"),
     ("launch", "pac.commands.launch",
      "start and supervise one host's processes from a launch manifest"),
+    ("certs", "pac.commands.certs",
+     "make the security profile's CA and certificates (mutual TLS, access control)"),
     ("router", "pac.commands.router", "a zenoh router, where a deployment wants one"),
     ("plant", "pac.commands.plant", "the vehicle simulator and clock of the distributed loop"),
     ("worker", "pac.commands.worker", "one hypothesis filter (Kalman + LQ) as its own process"),

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from deploy.supervisor import ProcessSpec, Supervisor
-from pac import output, wire
-from pac.bus import ZenohBus, peer_config
+from pac import output, security, wire
+from pac.bus import BusConfig, ZenohBus, peer_config
 from pac.scenario import Scenario
 from pac.simulate import Simulation, command_reference, desired_control, lq_cost, reference_bank
 from pac.summary import summarize
@@ -115,6 +115,8 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     """The run's processes, each ``pac <role> --id ...`` so that ``ps`` tells them apart."""
     pac = [sys.executable, "-m", "pac.cli"]
     common = ["--run", cfg.run_id, "--vehicle", cfg.vehicle, "--connect", cfg.endpoint]
+    secure = [] if cfg.secure is None else ["--secure", str(Path(cfg.secure).resolve())]
+    common += secure  # security profile: each child presents its role's identity
     scen = scenario_argv(cfg.scenario)
     plant = [*pac, "plant", *scen, *common, "--seed", str(cfg.seed),
              "--deadline", repr(cfg.plant_deadline_s), "--record", str(record),
@@ -123,7 +125,8 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     plant += ["--lockstep"] if cfg.lockstep else ["--speed", repr(cfg.speed)]
     specs = [ProcessSpec("plant", tuple(plant), restart=False)]
     if cfg.router:
-        specs.insert(0, ProcessSpec("router", (*pac, "router", "--listen", cfg.endpoint)))
+        acl = ["--vehicle", cfg.vehicle, *secure] if secure else []
+        specs.insert(0, ProcessSpec("router", (*pac, "router", "--listen", cfg.endpoint, *acl)))
     for wid in cfg.scenario.hypothesis_ids:
         specs.append(ProcessSpec(f"worker-{wid}",
                                  (*pac, "worker", "--id", wid, *scen, *common)))
@@ -131,6 +134,17 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
         specs.append(ProcessSpec(f"fusion-{fid}", (*pac, "fusion", "--id", fid, *scen, *common,
                                                    "--deadline", repr(cfg.fusion_deadline_s))))
     return specs
+
+
+def hub_config(cfg: RunConfig) -> BusConfig:
+    """The run's own session (the hub, or a peer of the router); it only subscribes, so in the
+    security profile it is an ``observer``."""
+    bus = peer_config(cfg.endpoint, listen=not cfg.router)
+    if cfg.secure is None:
+        return bus
+    security.require(cfg.secure, security.mesh_identities(
+        cfg.scenario.hypothesis_ids, cfg.fusion_ids, router=cfg.router))  # fail up front
+    return security.secure(bus, cfg.secure, security.OBSERVER, cfg.vehicle)
 
 
 class DistributedRun:
@@ -159,7 +173,7 @@ class DistributedRun:
         self.out.mkdir(parents=True, exist_ok=True)
         if self.record.exists():
             self.record.unlink()
-        self.bus = ZenohBus(peer_config(self.cfg.endpoint, listen=not self.cfg.router))
+        self.bus = ZenohBus(hub_config(self.cfg))
         try:
             self.bus.subscribe(wire.measurement_key(self.cfg.vehicle), self._on_measurement)
             self.supervisor = Supervisor(process_specs(self.cfg, self.record),

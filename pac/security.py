@@ -28,7 +28,8 @@ a neighbour with identity I, on ``pac/<vehicle>/``:
 ``operator``        put ``cmd/heading``
 ``router``          everything (it forwards others' messages, checked by its own ingress)
 every identity      declare subscribers on ``**``, liveliness subscribers on ``alive/**``;
-                    query ``fusion/*/state``; liveliness queries on ``alive/**``
+(every certificate  query ``fusion/*/state``; liveliness queries on ``alive/**``
+in the directory)
 ==================  =====================================================================
 
 Egress, to any identity: every message on ``pac/<vehicle>/**`` (what a neighbour may *send*
@@ -93,8 +94,9 @@ def fusion_identity(fid: str) -> str:
 
 
 def identity_for(role: str, ident: str | None = None) -> str:
-    """The identity a process of ``role`` runs as: ``plant``; ``worker-<id>``; ``fusion-<id>``;
-    ``router``; ``observer`` for the monitor, the recorder and a run's hub."""
+    """The identity a process of ``role`` (a role of :mod:`pac.wire` or a ``pac`` command name)
+    runs as: ``plant``; ``worker-<id>``; ``fusion-<id>``; ``router``; ``observer`` for the
+    monitor, the recorder and a run's hub."""
     if role == wire.ROLE_PLANT:
         return PLANT
     if role in (wire.ROLE_WORKER, wire.ROLE_FUSION):
@@ -103,7 +105,7 @@ def identity_for(role: str, ident: str | None = None) -> str:
         return worker_identity(ident) if role == wire.ROLE_WORKER else fusion_identity(ident)
     if role == ROUTER:
         return ROUTER
-    if role in (wire.ROLE_MONITOR, wire.ROLE_RECORDER, OBSERVER, "run"):
+    if role in (wire.ROLE_MONITOR, wire.ROLE_RECORDER, OBSERVER, "record", "run"):
         return OBSERVER
     raise SecurityError(f"identity for role {role!r}: unknown role")
 
@@ -132,6 +134,18 @@ def certificate_files(certs_dir: Path | str, identity: str) -> tuple[Path, Path]
     """``(DIR/<identity>.pem, DIR/<identity>.key)``."""
     d = Path(certs_dir)
     return d / f"{_checked(identity)}.pem", d / f"{identity}.key"
+
+
+def require(certs_dir: Path | str, identities: Iterable[str]) -> None:
+    """Raise :class:`SecurityError` naming what is missing unless ``certs_dir`` holds the CA
+    certificate and a certificate and key for every identity."""
+    d = Path(certs_dir)
+    missing = [] if (d / CA_CERT).is_file() else [CA_CERT]
+    for ident in identities:
+        missing += [p.name for p in certificate_files(d, ident) if not p.is_file()]
+    if missing:
+        raise SecurityError(f"--secure {str(d)!r}: missing {', '.join(missing)} (make them "
+                            f"with `pac certs --out {d}`)")
 
 
 def identities_in(certs_dir: Path | str) -> list[str]:
@@ -260,7 +274,8 @@ def issue(out: Path | str, identities: Sequence[str], *, hosts: Sequence[str] = 
             .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, ident)]))
             .issuer_name(ca_cert.subject).public_key(key.public_key())
             .serial_number(x509.random_serial_number())
-            .not_valid_before(not_before).not_valid_after(min(not_after, ca_cert.not_valid_after_utc))
+            .not_valid_before(not_before)
+            .not_valid_after(min(not_after, ca_cert.not_valid_after_utc))
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .add_extension(x509.KeyUsage(
                 digital_signature=True, content_commitment=False, key_encipherment=False,
@@ -360,17 +375,9 @@ def access_control(identities: Iterable[str], vehicle: str = wire.DEFAULT_VEHICL
 # bus configuration
 
 
-def tls_overrides(certs_dir: Path | str, identity: str) -> list[tuple[str, str]]:
-    """The ``transport/link/...`` insertions: tls only, this identity's certificate on both
-    sides of every link, the CA for both, client certificates required (mTLS)."""
-    d = Path(certs_dir).resolve()
+def _tls_pairs(d: Path, identity: str) -> list[tuple[str, str]]:
     ca = d / CA_CERT
     cert, key = certificate_files(d, identity)
-    for path, what in ((ca, "the CA certificate"), (cert, f"{identity}'s certificate"),
-                       (key, f"{identity}'s private key")):
-        if not path.is_file():
-            raise SecurityError(f"--secure {str(certs_dir)!r}: no {path.name} ({what}); make it "
-                                f"with `pac certs`")
     tls = "transport/link/tls"
     return [
         ("transport/link/protocols", json.dumps(["tls"])),
@@ -382,6 +389,19 @@ def tls_overrides(certs_dir: Path | str, identity: str) -> list[tuple[str, str]]
         (f"{tls}/enable_mtls", "true"),
         (f"{tls}/verify_name_on_connect", "true"),
     ]
+
+
+def tls_overrides(certs_dir: Path | str, identity: str) -> list[tuple[str, str]]:
+    """The ``transport/link/...`` insertions: tls only, this identity's certificate on both
+    sides of every link, the CA for both, client certificates required (mTLS)."""
+    d = Path(certs_dir).resolve()
+    cert, key = certificate_files(d, identity)
+    for path, what in ((d / CA_CERT, "the CA certificate"), (cert, f"{identity}'s certificate"),
+                       (key, f"{identity}'s private key")):
+        if not path.is_file():
+            raise SecurityError(f"--secure {str(certs_dir)!r}: no {path.name} ({what}); make it "
+                                f"with `pac certs`")
+    return _tls_pairs(d, identity)
 
 
 def overrides(certs_dir: Path | str, identity: str, vehicle: str = wire.DEFAULT_VEHICLE,
@@ -398,8 +418,8 @@ def overrides(certs_dir: Path | str, identity: str, vehicle: str = wire.DEFAULT_
 
 
 def plaintext_endpoints(cfg: BusConfig) -> list[str]:
-    """The listen and connect endpoints of ``cfg`` that are not ``tls/...``."""
-    return [ep for ep in (*cfg.listen, *cfg.connect) if not ep.startswith(_TLS)]
+    """The connect and listen endpoints of ``cfg`` that are not ``tls/...``."""
+    return [ep for ep in (*cfg.connect, *cfg.listen) if not ep.startswith(_TLS)]
 
 
 def secure(cfg: BusConfig, certs_dir: Path | str, identity: str,
@@ -411,3 +431,23 @@ def secure(cfg: BusConfig, certs_dir: Path | str, identity: str,
         raise SecurityError(f"secure profile: endpoint {bad[0]!r} is not tls/HOST:PORT "
                             f"(every listen and connect endpoint must be tls)")
     return replace(cfg, overrides=(*cfg.overrides, *overrides(certs_dir, identity, vehicle)))
+
+
+def zenoh_document(certs_dir: str, identity: str, identities: Iterable[str], *,
+                   connect: Sequence[str], listen: Sequence[str] = (),
+                   vehicle: str = wire.DEFAULT_VEHICLE) -> dict[str, Any]:
+    """A whole zenoh json5 configuration (as a dict) of the profile for a process that is not
+    ``pac`` (``zenohd``, a zenoh example program), with ``certs_dir`` written as given (e.g.
+    relative): what ``deploy/secure/*.json5`` hold. Checks nothing on disk."""
+    doc: dict[str, Any] = {"mode": "peer", "connect": {"endpoints": list(connect)},
+                           "listen": {"endpoints": list(listen)},
+                           "scouting": {"multicast": {"enabled": False}}}
+    pairs = [*_tls_pairs(Path(certs_dir), identity),
+             ("access_control", json.dumps(access_control(identities, vehicle)))]
+    for path, value in pairs:
+        node = doc
+        *parents, leaf = path.split("/")
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = json.loads(value)
+    return doc

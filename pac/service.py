@@ -9,12 +9,14 @@ import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 from types import FrameType
 
-from pac import wire
+from pac import security, wire
 from pac.bus import BusConfig
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+SECURE_DEFAULT_ENDPOINT = "tls/127.0.0.1:7447"  # the default endpoint with --secure
 
 
 def add_bus_arguments(p: argparse.ArgumentParser) -> None:
@@ -28,16 +30,42 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--zenoh-config", metavar="FILE", default=None,
                    help="a zenoh json5 config applied first (TLS, access control, ...)")
     g.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
+    # security profile (pac/security.py)
+    g.add_argument("--secure", metavar="DIR", type=Path, default=None,
+                   help="mutual TLS + access control with the certificates of DIR (`pac "
+                        "certs`); every endpoint must then be tls/HOST:PORT")
+    g.add_argument("--identity", metavar="NAME", default=None,
+                   help="with --secure: the certificate to present (default: from the role, "
+                        "e.g. plant, worker-j1, fusion-a, observer)")
 
 
 def bus_config(args: argparse.Namespace) -> BusConfig:
     """Peer on explicit endpoints, multicast scouting off. With neither --listen nor --connect
-    the process connects to the default endpoint."""
+    the process connects to the default endpoint (tls/... with --secure)."""
+    secure = getattr(args, "secure", None) is not None
+    default = SECURE_DEFAULT_ENDPOINT if secure else DEFAULT_ENDPOINT
     listen = tuple(args.listen)
-    connect = tuple(args.connect) or (() if listen else (DEFAULT_ENDPOINT,))
+    connect = tuple(args.connect) or (() if listen else (default,))
     if not listen and connect:
         listen = (connect[0].rsplit(":", 1)[0] + ":0",)  # reachable by gossip
-    return BusConfig(listen=listen, connect=connect, base_file=args.zenoh_config)
+    return apply_security(args, BusConfig(listen=listen, connect=connect,
+                                          base_file=args.zenoh_config))
+
+
+def identity(args: argparse.Namespace) -> str:
+    """--identity, else the role's: plant, worker-<--id>, fusion-<--id>, router, observer."""
+    if getattr(args, "identity", None):
+        return str(args.identity)
+    command = getattr(args, "command", None)
+    ident = getattr(args, "wid", None) or getattr(args, "fid", None)
+    return security.identity_for(command or security.OBSERVER, ident)
+
+
+def apply_security(args: argparse.Namespace, cfg: BusConfig) -> BusConfig:
+    """``cfg`` in the security profile if --secure was given (else unchanged)."""
+    if getattr(args, "secure", None) is None:
+        return cfg
+    return security.secure(cfg, args.secure, identity(args), args.vehicle)
 
 
 def setup_logging(level: str, name: str) -> logging.Logger:

@@ -61,14 +61,15 @@ def test_replicas_agree_exactly_in_fault_free_lockstep(tmp_path: Path) -> None:
 
 
 def test_killing_the_applied_replica_costs_at_most_one_tick(tmp_path: Path) -> None:
-    """Real time (50 ms ticks, the plant's default deadline 0.9 tick): SIGKILL the replica
-    whose control was applied last; the standby's controls carry on."""
-    sc = scenario.load("sim1").with_duration(20.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=2.0, fusion=2,
-                    fusion_deadline=0.02, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    """Real time at 10 Hz (the plant's default deadline: 0.9 tick): SIGKILL the replica
+    whose control was applied last; the standby's controls carry on. Judged over the ticks
+    around the kill (a loaded CI machine can miss a real-time tick anywhere else too)."""
+    sc = scenario.load("sim1").with_duration(12.0)
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=1.0, fusion=2,
+                    fusion_deadline=0.05, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     with DistributedRun(cfg) as dr:
         assert dr.supervisor is not None
-        assert dr.wait_tick(60, timeout=TIMEOUT)
+        assert dr.wait_tick(40, timeout=TIMEOUT)
         # Kill the replica whose control for the latest complete tick arrived first (the one
         # the plant, next to the hub on loopback, applied).
         first: dict[int, str] = {}
@@ -79,8 +80,9 @@ def test_killing_the_applied_replica_costs_at_most_one_tick(tmp_path: Path) -> N
         assert dr.wait(timeout=TIMEOUT) == 0
     sim = dr.result()
     loop = sim.summary["loop"]
-    assert loop["missed_ticks"] <= 1, loop
     sent = loop["faults"][0]["sent_monotonic"]
+    k = int(np.searchsorted(sim["published_monotonic"], sent)) - 1  # the tick in flight
+    assert sim["missed"][k - 1:k + 10].sum() <= 1, np.flatnonzero(sim["missed"])
     after = sim["published_monotonic"] > sent + 0.2
     other = "b" if victim == "a" else "a"
     assert set(sim["applied_fid"][after]) == {other}

@@ -21,8 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     log = service.setup_logging(args.log_level, "router")
     listen = tuple(args.listen) or (service.DEFAULT_ENDPOINT,)
-    cfg = BusConfig(mode="router", listen=listen, connect=tuple(args.connect),
-                    base_file=args.zenoh_config)
+    cfg = service.apply_security(args, BusConfig(
+        mode="router", listen=listen, connect=tuple(args.connect), base_file=args.zenoh_config))
     stop = service.stop_on_signals()
     with ZenohBus(cfg):
         log.info("router up on %s", ", ".join(listen))

@@ -11,6 +11,7 @@ examples:
   pac run sim1 --lockstep --seed 3 --out out/run1
   pac run sim2 --speed 5 --fault worker-j4:kill@45 --out out/run2 --figures
   pac monitor --connect tcp/127.0.0.1:7447      # watch it from another terminal
+  pac certs --out certs && pac run sim1 --lockstep --secure certs --endpoint tls/127.0.0.1:7447
 """
 
 from __future__ import annotations
@@ -52,6 +53,10 @@ def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> No
     p.add_argument("--fault", type=fault, action="append", default=[],
                    metavar="TARGET:ACTION@S", help="inject a real fault (repeatable)")
     p.add_argument("--figures", action="store_true", help="also write figures 2-11 as PNG")
+    p.add_argument("--secure", type=Path, metavar="DIR", default=None,
+                   help="security profile: mutual TLS and access control with the "
+                        "certificates of DIR (`pac certs --out DIR`); the endpoint must be "
+                        f"tls/HOST:PORT (default with --secure {service.SECURE_DEFAULT_ENDPOINT})")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,11 +69,14 @@ def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
     sc = scenario.load(args.scenario)
     if args.duration is not None:
         sc = sc.with_duration(args.duration)
+    endpoint = args.endpoint
+    if args.secure is not None and endpoint == service.DEFAULT_ENDPOINT:
+        endpoint = service.SECURE_DEFAULT_ENDPOINT  # --endpoint not given: its tls twin
     return RunConfig(
-        scenario=sc, out=Path(out), seed=args.seed, endpoint=args.endpoint,
+        scenario=sc, out=Path(out), seed=args.seed, endpoint=endpoint,
         lockstep=args.lockstep, speed=args.speed, fusion=args.fusion,
         fusion_deadline=args.fusion_deadline, plant_deadline=args.plant_deadline,
-        faults=tuple(args.fault),
+        faults=tuple(args.fault), secure=args.secure,
     )
 
 
