@@ -5,16 +5,19 @@ For tick k with A(k) the hypotheses that are alive and reported (DESIGN §4):
     log p_i(k) = log p_i(k−1) + ℓ_i − logsumexp_{j∈A(k)} (log p_j(k−1) + ℓ_j)   (eq. 6)
     then the floor; u(k) = Σ p_i u_i(k) (eq. 5); x̂, P blended over A(k).
 
-A hypothesis missing from A(k) carries no probability at k; when it reports again it re-enters
-at the floor ε. With no report at all the control is the safe fallback ``u = 0`` (no rudder
-command: the heading dynamics are damped, the vehicle holds still rather than acting on a
-stale estimate), flagged ``fallback``; the posterior is kept for when workers return, and the
-last fused estimate is held as the tick's state for their hand-off.
+A hypothesis missing from A(k) carries no probability in the control of tick k. If its
+liveliness token is still up (a late report, a hung worker) it keeps its probability for when
+it reports again; if its token is gone (killed, cut off past the lease) it leaves the bank and
+re-enters at the floor ε when it is back. With no report at all the control is the safe
+fallback ``u = 0`` (no rudder command: the heading dynamics are damped, the vehicle holds
+still rather than acting on a stale estimate), flagged ``fallback``; the posterior is kept for
+when workers return, and the last fused estimate is held as the tick's state for their
+hand-off.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,9 +66,13 @@ class FusionCore:
         self.state = wire.FusionState(run=self.run, k=state.k, fid=self.fid, x=state.x,
                                       P=state.P, posterior=state.posterior)
 
-    def fuse(self, k: int, reports: Mapping[str, wire.WorkerReport], *, rejected: int = 0
-             ) -> FusedTick:
-        """Fuse the reports of tick k (wid → report; unknown wids are ignored)."""
+    def fuse(self, k: int, reports: Mapping[str, wire.WorkerReport], *, rejected: int = 0,
+             present: Collection[str] = ()) -> FusedTick:
+        """Fuse the reports of tick k (wid → report; unknown wids are ignored).
+
+        ``present``: the workers whose liveliness token is up. One of them without a report
+        for k (late: excluded by the deadline) keeps its probability for when it is back; a
+        worker without a token is gone, and re-enters at the floor."""
         H = len(self.ids)
         alive = np.zeros(H, dtype=bool)
         ll, u, x, P = np.zeros(H), np.zeros(H), np.zeros((H, 3)), np.zeros((H, 3, 3))
@@ -94,13 +101,18 @@ class FusionCore:
         prev = self.logp
         for joining in np.flatnonzero(alive & ~np.isfinite(prev)).tolist():
             prev = partition.enter_at_floor(prev, joining, self.floor)  # a (re)joining worker
+        held = np.array([wid in present for wid in self.ids]) & ~alive & np.isfinite(prev)
         self.logp = partition.posterior_update(
-            prev, ll, floor=self.floor, switch_probability=self.switch, alive=alive
+            prev, ll, floor=self.floor, switch_probability=self.switch, alive=alive, held=held
         )
-        p = np.exp(self.logp)
+        # The control and the published posterior are over the hypotheses that reported.
+        p = np.exp(partition.normalize_log(self.logp, alive))
         u_fused = float(partition.fuse_control(p, u))
         xf, Pf = partition.fuse_estimate(p, x, P)
         posterior = {self.ids[i]: float(p[i]) for i in np.flatnonzero(alive)}
+        tracked = np.exp(self.logp)
+        state_posterior = {self.ids[i]: float(tracked[i])
+                           for i in np.flatnonzero(np.isfinite(self.logp))}
         x_t = (float(xf[0]), float(xf[1]), float(xf[2]))
         control = wire.FusionControl(
             run=self.run, k=k, fid=self.fid, u=u_fused, posterior=posterior, x=x_t,
@@ -110,6 +122,6 @@ class FusionCore:
         self.state = wire.FusionState(
             run=self.run, k=k, fid=self.fid, x=x_t,
             P=tuple(tuple(float(v) for v in row) for row in Psym),  # type: ignore[arg-type]
-            posterior=posterior,
+            posterior=state_posterior,
         )
         return FusedTick(control, self.state)

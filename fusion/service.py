@@ -145,7 +145,8 @@ class Fusion:
         for old in [j for j in self.seen_at if j <= k]:
             del self.seen_at[old]
         rejected_now = self.rejects.total
-        fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since)
+        fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since,
+                               present=self.alive)
         self._rejected_since = rejected_now
         self.last_k = k
         self.stats.ticks += 1
@@ -216,8 +217,9 @@ def main(cfg: FusionConfig, stop: threading.Event,
                 announced = True
             ev = events.get(timeout=fusion.timeout(now) if announced else 0.05)
             now = time.monotonic()
-            if ev is not None:
-                kind, key, data = ev
+            # Everything already queued counts before deciding a tick (after a stall, the
+            # reports that did arrive are taken, not dropped for a fallback).
+            for kind, key, data in ([ev, *events.drain()] if ev is not None else []):
                 if kind == "l":
                     fusion.on_liveliness(key, bool(data))
                 elif kind == "m":

@@ -30,8 +30,10 @@ import collections
 import json
 import logging
 import math
+import os
 import re
 import socket
+import struct
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -576,6 +578,69 @@ def loopback_config(port: int, *, listen: bool = True, connect: Sequence[int] = 
     return peer_config(f"tcp/127.0.0.1:{port}", listen=listen, connect=extra, **fields)
 
 
+_LINGER_OFF: Final = struct.pack("ii", 0, 0)
+_linger_guard_lock = threading.Lock()
+_linger_guard_started = False
+
+
+def clear_tcp_linger() -> int:
+    """Turn SO_LINGER off on every TCP socket of this process; returns how many it changed.
+
+    zenoh's TCP links are made with ``SO_LINGER`` 10 s (a compile-time constant of
+    zenoh-link-tcp, not configurable from zenoh-python 1.10). When the lease of a silently
+    dead peer expires, zenoh drops its link on a runtime worker thread and that ``close()``
+    blocks until the unsent data is acknowledged or 10 s pass; with every RX worker blocked
+    so, the process receives nothing from anyone for ~10 s (a partition of one host stalled
+    the whole loop: tests/test_netns.py; upstream eclipse-zenoh/zenoh#1101, #2718). With
+    linger off, close() returns at once and the kernel finishes the close in the background.
+    Linux only (/proc/self/fd); elsewhere it does nothing.
+    """
+    changed = 0
+    try:
+        fds = os.listdir("/proc/self/fd")
+    except OSError:
+        return 0
+    for name in fds:
+        try:
+            if not os.readlink(f"/proc/self/fd/{name}").startswith("socket:"):
+                continue
+            sock = socket.socket(fileno=os.dup(int(name)))
+        except (OSError, ValueError):
+            continue  # closed meanwhile, or not a socket after all
+        try:
+            if sock.type == socket.SOCK_STREAM and sock.family in (socket.AF_INET,
+                                                                    socket.AF_INET6):
+                on, _ = struct.unpack("ii", sock.getsockopt(socket.SOL_SOCKET,
+                                                            socket.SO_LINGER, 8))
+                if on:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, _LINGER_OFF)
+                    changed += 1
+        except OSError:
+            pass
+        finally:
+            sock.close()  # the dup only; zenoh's own descriptor stays open
+    return changed
+
+
+def start_linger_guard(period: float = 0.2) -> None:
+    """Once per process: a daemon thread running :func:`clear_tcp_linger` every ``period``
+    seconds, so that links zenoh opens later (reconnects, gossip) are covered too (a link
+    lives at least a lease before it can expire)."""
+    global _linger_guard_started
+    with _linger_guard_lock:
+        if _linger_guard_started or not os.path.isdir("/proc/self/fd"):
+            return
+        _linger_guard_started = True
+
+    def run() -> None:
+        pause = threading.Event()  # never set: the thread's period
+        while True:
+            clear_tcp_linger()
+            pause.wait(period)
+
+    threading.Thread(target=run, name="pac-linger-guard", daemon=True).start()
+
+
 class ZenohBus(Bus):
     """:class:`Bus` over one zenoh session, opened in the constructor, closed by
     :meth:`close` (always close it: an unclosed session can hang the process at exit).
@@ -592,6 +657,7 @@ class ZenohBus(Bus):
             raise BusError(f"cannot open zenoh session ({exc}) with {self.config!r}") from None
         self._registry = _Registry()
         self._close_lock = threading.Lock()
+        start_linger_guard()  # see clear_tcp_linger: a dead peer must not stall the session
 
     @property
     def session(self) -> zenoh.Session:

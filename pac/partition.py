@@ -90,13 +90,16 @@ def posterior_update(
     floor: float = DEFAULT_FLOOR,
     switch_probability: float = 0.0,
     alive: BoolArray | None = None,
+    held: BoolArray | None = None,
 ) -> Array:
     """One step of eq. (6) in the log domain:
 
     log p_i(k) = log p_i(k−1) + ℓ_i − logsumexp_{j∈A(k)} (log p_j(k−1) + ℓ_j),
 
     optionally preceded by a Markov switching prior and followed by the floor. Hypotheses
-    outside ``alive`` get −inf.
+    outside ``alive`` get −inf — except those in ``held``: still in the bank but without a
+    report this tick (a late one), they keep p_i(k−1) and the alive ones share the rest,
+    1 − Σ_held p_j(k−1), by eq. (6). The floor applies to alive and held hypotheses.
     """
     prior = markov_prior(logp_prev, switch_probability)
     a = prior + loglik
@@ -109,7 +112,15 @@ def posterior_update(
         np.maximum(p, floor, out=p)
         p /= p.sum(axis=-1, keepdims=True)
         return np.log(p, out=p)
-    return apply_floor(normalize_log(a, alive), floor, alive)
+    if held is None or alive is None or not np.any(held & ~alive):
+        return apply_floor(normalize_log(a, alive), floor, alive)
+    held = held & ~alive
+    with np.errstate(divide="ignore"):
+        mass_alive = np.logaddexp.reduce(np.where(alive, prior, -np.inf), axis=-1,
+                                         keepdims=True)
+    tracked = alive | held
+    out = np.where(alive, normalize_log(a, alive) + mass_alive, np.where(held, prior, -np.inf))
+    return apply_floor(normalize_log(out, tracked), floor, tracked)
 
 
 def enter_at_floor(logp: Array, index: int, floor: float) -> Array:
