@@ -184,7 +184,9 @@ def garbage(run_id: str, vehicle: str, rng: np.random.Generator) -> list[tuple[s
 def test_garbage_on_every_key_is_rejected_and_the_loop_is_unaffected(tmp_path: Path) -> None:
     """While a lockstep run goes, a foreign peer sprays bad payloads on every subscribed key:
     the run still reproduces the in-process engine to 1e-9, and rejections are counted."""
-    cfg = config(tmp_path, "sim1", 20.0, seed=4)
+    # Generous deadlines: the spray costs every process CPU time, and this test is about what
+    # gets in, not about timing (a late report would be excluded, and the run would differ).
+    cfg = config(tmp_path, "sim1", 20.0, seed=4, fusion_deadline=2.0, plant_deadline=5.0)
     rng = np.random.default_rng(0)
     sent = 0
     stop = threading.Event()
