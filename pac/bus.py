@@ -27,6 +27,7 @@ order, so whoever sees the token can rely on the subscriber.
 from __future__ import annotations
 
 import collections
+import itertools
 import json
 import logging
 import math
@@ -583,8 +584,10 @@ _linger_guard_lock = threading.Lock()
 _linger_guard_started = False
 
 
-def clear_tcp_linger() -> int:
+def clear_tcp_linger(seen: set[str] | None = None) -> int:
     """Turn SO_LINGER off on every TCP socket of this process; returns how many it changed.
+    Sockets whose ``socket:[inode]`` is in ``seen`` are skipped, and every socket looked at is
+    added to it (a periodic scan then touches only new links).
 
     zenoh's TCP links are made with ``SO_LINGER`` 10 s (a compile-time constant of
     zenoh-link-tcp, not configurable from zenoh-python 1.10). When the lease of a silently
@@ -602,8 +605,11 @@ def clear_tcp_linger() -> int:
         return 0
     for name in fds:
         try:
-            if not os.readlink(f"/proc/self/fd/{name}").startswith("socket:"):
+            target = os.readlink(f"/proc/self/fd/{name}")
+            if not target.startswith("socket:") or (seen is not None and target in seen):
                 continue
+            if seen is not None:
+                seen.add(target)
             sock = socket.socket(fileno=os.dup(int(name)))
         except (OSError, ValueError):
             continue  # closed meanwhile, or not a socket after all
@@ -622,10 +628,25 @@ def clear_tcp_linger() -> int:
     return changed
 
 
-def start_linger_guard(period: float = 0.2) -> None:
-    """Once per process: a daemon thread running :func:`clear_tcp_linger` every ``period``
-    seconds, so that links zenoh opens later (reconnects, gossip) are covered too (a link
-    lives at least a lease before it can expire)."""
+def _fd_targets() -> set[str]:
+    """What each open descriptor of this process points to (``socket:[inode]``, paths)."""
+    out: set[str] = set()
+    try:
+        names = os.listdir("/proc/self/fd")
+    except OSError:
+        return out
+    for name in names:
+        try:
+            out.add(os.readlink(f"/proc/self/fd/{name}"))
+        except OSError:
+            continue  # closed meanwhile
+    return out
+
+
+def start_linger_guard(period: float = 1.0) -> None:
+    """Once per process: a daemon thread running :func:`clear_tcp_linger` on new sockets every
+    ``period`` seconds, so that links zenoh opens later (reconnects, gossip) are covered too (a
+    link lives at least a lease, 2 s, before it can expire)."""
     global _linger_guard_started
     with _linger_guard_lock:
         if _linger_guard_started or not os.path.isdir("/proc/self/fd"):
@@ -634,8 +655,12 @@ def start_linger_guard(period: float = 0.2) -> None:
 
     def run() -> None:
         pause = threading.Event()  # never set: the thread's period
-        while True:
-            clear_tcp_linger()
+        seen: set[str] = set()
+        for scan in itertools.count():
+            if scan % 10 == 0:
+                seen.clear()  # a full pass now and then: zenoh may set linger after we looked
+            seen &= _fd_targets()  # forget closed sockets (an inode can be reused)
+            clear_tcp_linger(seen)
             pause.wait(period)
 
     threading.Thread(target=run, name="pac-linger-guard", daemon=True).start()
