@@ -19,6 +19,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("monitor", "pac.commands.monitor",
      "live view of a running loop (tick, heading, posterior, who is alive)"),
     ("record", "pac.commands.record", "record every sample of a running loop to an MCAP file"),
+    ("chaos", "pac.commands.chaos",
+     "random worker kills, stops and emulated partitions on a paced run; JSON report"),
     ("launch", "pac.commands.launch",
      "start and supervise one host's processes from a launch manifest"),
     ("certs", "pac.commands.certs",

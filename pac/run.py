@@ -195,7 +195,7 @@ class DistributedRun:
 
     def _on_measurement(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
         m = wire.try_decode(wire.decode_measurement, payload, None, run=self.cfg.run_id)
-        if m is not None and m.k > self.tick:
+        if m is not None and self.tick < m.k <= max(self.tick, 0) + wire.MAX_TICK_JUMP:
             self.tick = m.k
             self._tick_event.set()
 

@@ -215,6 +215,12 @@ class LoopView:
 
     def on_measurement(self, m: wire.Measurement, now: float | None = None) -> None:
         """z(k): the newest tick, and the control applied over [k−1, k)."""
+        if (self.tick is not None and m.run == self.run
+                and m.k > self.tick + wire.MAX_TICK_JUMP):
+            self._reject("measurement", wire.WireError(
+                f"Measurement.k: {m.k} far ahead of tick {self.tick}",
+                reason=wire.RejectReason.RANGE))
+            return
         if self._fixed_run is None and m.run != self.run:
             if self.run is not None:
                 self._reset_run()

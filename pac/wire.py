@@ -767,7 +767,10 @@ def _unpack(name: str, payload: Any) -> dict[str, Any]:
         raise _fail(name, f"invalid msgpack ({exc})", bytes(payload[:24]),
                     RejectReason.MSGPACK) from None
     if not isinstance(obj, dict):
-        raise _fail(name, "expected a msgpack map at top level", obj, RejectReason.NOT_MAP)
+        # not repr(obj): the unpacker allows arrays nested 1024 deep, past repr's recursion
+        # limit (RecursionError, not WireError, would reach the service)
+        raise _fail(name, "expected a msgpack map at top level", type(obj).__name__,
+                    RejectReason.NOT_MAP)
     _check_plain(name, obj)
     if "v" not in obj:
         raise WireError(f"{name}.v: required field missing", field=f"{name}.v",

@@ -1,0 +1,79 @@
+"""A one-minute chaos run (``deploy.chaos``, ``pac chaos``): random workers SIGKILLed, hung
+(SIGSTOP/SIGCONT) and cut off (SIGSTOP past the link lease, an emulated partition) at seeded
+random times on a real-time loop (sim2 at 4x: 240 s of scenario, 2400 ticks).
+
+Reference: the fault-free in-process engine for the same seed (``pac.simulate.simulate``,
+``mc=1``); fault semantics are DESIGN §7's. Bounds were set from measured runs (seed 3 four
+times, seed 4 once, on the 2-core CI machine at load average 2-24: 0 missed ticks, heading rms
+ratio 1.005-1.021, rejoin after a kill 0.9-1.4 s and 8.9 s at load 24, after a SIGCONT
+<= 0.14 s, <= 4 worker-ticks excluded outside a fault) with a wide margin, since the loop
+runs in real time on a shared machine. docs/benchmarks.md "Chaos soak" has a 10-minute run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy import chaos
+from pac.bus import free_tcp_port
+
+pytestmark = pytest.mark.slow
+
+SEED = 3
+MISSED_TICKS_MAX = 5  # of 2400 (measured 0): a tick is missed only if no control in 1 s
+RMS_RATIO_MAX = 1.15  # chaos / fault-free heading rms error (measured 1.005-1.021)
+REJOIN_S_MAX = {"kill": 20.0, "stop": 5.0, "partition": 5.0}  # measured: kill 0.9-8.9 s
+#   (a restart imports numpy and zenoh: slow on a loaded machine), SIGCONT <= 0.14 s
+EXCLUDED_WITHIN_TICKS = 3  # a faulted worker leaves the posterior within 3 ticks (measured 1)
+SPURIOUS_FRACTION_MAX = 0.02  # worker-ticks excluded outside every fault (measured <= 4)
+
+
+def test_one_minute_of_chaos(tmp_path: Path) -> None:
+    cfg = chaos.ChaosConfig(scenario="sim2", minutes=1.0, seed=SEED, out=tmp_path / "chaos",
+                            endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    plan = chaos.plan_faults(cfg, ["j1", "j2", "j3", "j4"])
+    assert {f.kind for f in plan} == set(chaos.KINDS)  # the seeded schedule has every kind
+    result = chaos.run(cfg)
+    r = result.report
+    print("\n" + "\n".join(chaos.describe(r)))
+    assert json.loads((cfg.out / chaos.REPORT_NAME).read_text()) == json.loads(json.dumps(r))
+
+    # no crash, every process ended (cleanly, by the supervisor's SIGTERM)
+    procs = r["processes"]
+    assert procs["all_ended"], procs
+    assert all(code == 0 for code in procs["returncodes"].values()), procs["returncodes"]
+    assert procs["tracebacks_in_logs"] == 0
+    assert not r["unexpected_restarts"], r["unexpected_restarts"]  # restarts == kills
+
+    # the loop ran every tick, with at most a few missed
+    assert r["ticks"] == r["ticks_expected"] == cfg.duration_s / 0.1
+    assert r["missed_ticks"] <= MISSED_TICKS_MAX
+    assert r["fallback_ticks"] == 0  # at most 2 of 4 workers faulted at once
+
+    # every fault applied as planned, each worker left and came back
+    applied = r["faults"]["applied"]
+    assert all(applied[k] >= 1 for k in chaos.KINDS), applied
+    assert sum(applied.values()) + r["faults"]["skipped"] == len(plan)
+    for o in r["faults"]["list"]:
+        assert o["excluded_from"] is not None, o
+        assert o["excluded_from"] - o["tick"] <= EXCLUDED_WITHIN_TICKS, o
+        assert o["rejoin_latency_s"] is not None and 0 <= o["rejoin_latency_s"] <= \
+            REJOIN_S_MAX[o["kind"]], o
+    assert r["rejoins"]["count"] >= len(r["faults"]["list"])
+    assert r["exclusions"]["outside_faults"] <= SPURIOUS_FRACTION_MAX * r["ticks"] * 4
+
+    # the posterior stays a distribution; killed workers are out of it while gone
+    post = result.sim["posterior"][0]
+    np.testing.assert_allclose(post.sum(axis=1), 1.0, atol=1e-9)
+    alive = np.asarray(result.sim["alive"], dtype=bool)
+    assert (post[~alive] == 0).all()
+    assert r["posterior"]["max_row_sum_error"] <= 1e-9
+
+    # control quality against the fault-free engine on the same noise
+    h = r["heading_rms_deg"]
+    assert h["ratio"] <= RMS_RATIO_MAX, h
+    assert np.abs(result.sim["x_true"][0, :, 0]).max() < 15.0  # ±10° commands, no divergence
