@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from docsection import replace_section  # bench/ is on sys.path when run as a script
 
 import pac.summary  # noqa: F401  (imported by simulate() on first call; keep it out of "cold")
 from pac import bank as bank_mod
@@ -461,19 +462,7 @@ def plot(
 
 
 def update_docs(path: Path, section: str) -> None:
-    """Replace (or append) the "## In-process engine" section, keeping every other section."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == SECTION), None)
-    if start is None:
-        new = text.rstrip("\n") + "\n\n" + section.rstrip("\n") + "\n"
-    else:
-        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")),
-                   len(lines))
-        tail = "".join(lines[end:])
-        new = "".join(lines[:start]) + section.rstrip("\n") + "\n" + ("\n" + tail if tail else "")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(new)
+    replace_section(path, SECTION, section)
 
 
 QUICK_MODE = False

@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from docsection import replace_section  # bench/ is on sys.path when run as a script
 
 import pac.bus
 import pac.run as pac_run
@@ -733,19 +734,7 @@ def figure(path: Path, loops: list[LoopResult], rt: LoopResult | None,
 
 
 def update_docs(path: Path, section: str) -> None:
-    """Replace (or append) the "## Distributed loop" section, keeping every other section."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == SECTION), None)
-    if start is None:
-        new = text.rstrip("\n") + "\n\n" + section.rstrip("\n") + "\n"
-    else:
-        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")),
-                   len(lines))
-        tail = "".join(lines[end:])
-        new = "".join(lines[:start]) + section.rstrip("\n") + "\n" + ("\n" + tail if tail else "")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(new)
+    replace_section(path, SECTION, section)
 
 
 # --------------------------------------------------------------------------- main
