@@ -116,3 +116,15 @@ def test_simulate_in_process_seed_is_reproducible(tmp_path, capsys):
     with np.load(a / "runs.npz") as da, np.load(b / "runs.npz") as db:
         np.testing.assert_array_equal(da["u"], db["u"])
     assert json.loads((a / "summary.json").read_text())["seed"] == 9
+
+
+@pytest.mark.parametrize("command", [name for name, _, _ in cli.COMMANDS])
+def test_every_subcommand_help_explains_itself(command: str, capsys: pytest.CaptureFixture[str]
+                                               ) -> None:
+    """`pac COMMAND --help` exits 0 and shows the command's own description and options."""
+    with pytest.raises(SystemExit) as exc:
+        cli.main([command, "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert f"pac {command}" in out and "--help" in out
+    assert len(out.splitlines()) > 5
