@@ -99,3 +99,24 @@ def test_service_fuses_ticks_in_order_and_waits_for_live_workers(
     fusion.on_report(wire.worker_report_key("auv0", "j2"), report("j1", 2, 0.0).encode(), 0.6)
     fusion.on_report(wire.worker_report_key("auv0", "j1"), b"\\x00garbage", 0.6)
     assert fusion.rejects.total == 2
+
+
+def test_a_silent_worker_is_no_longer_waited_for(sc: scenario.Scenario) -> None:
+    """After STRAGGLER_TICKS ticks without its report, a worker whose token is still up (hung)
+    no longer holds each tick until the deadline; its next report makes it awaited again."""
+    net = MemoryNetwork()
+    fusion = Fusion(FusionConfig(scenario=sc, fid="a", run=RUN, deadline=0.5), net.bus())
+    for w in sc.hypothesis_ids:
+        fusion.on_liveliness(wire.alive_key("auv0", "worker", w), True)
+    live = sc.hypothesis_ids[:3]  # j4 hangs
+    t = 0.0
+    for k in range(Fusion.STRAGGLER_TICKS + 2):
+        m = wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0, psi_cmd=0.0)
+        fusion.on_measurement(m.encode(), now=t)
+        for w in live:
+            fusion.on_report(wire.worker_report_key("auv0", w), report(w, k, 0.0).encode(), t)
+        waited = fusion.poll(t + 0.01) is None
+        assert waited == (k < Fusion.STRAGGLER_TICKS), k
+        if waited:
+            assert fusion.poll(t + 0.6) is not None  # its deadline
+        t += 1.0
