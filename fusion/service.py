@@ -110,6 +110,7 @@ class Fusion:
         if key_wid != rep.wid or rep.wid not in self.known:
             self._reject(f"WorkerReport.wid: {rep.wid!r} on key {key!r}")
             return
+        self.silent[rep.wid] = 0  # it reports (if late): wait for it again
         if rep.k <= self.last_k:
             self.stats.late += 1
             return

@@ -120,3 +120,20 @@ def test_a_silent_worker_is_no_longer_waited_for(sc: scenario.Scenario) -> None:
         if waited:
             assert fusion.poll(t + 0.6) is not None  # its deadline
         t += 1.0
+
+
+def test_a_straggler_that_reports_again_is_awaited_again(sc: scenario.Scenario) -> None:
+    """Even a late report (for a tick already fused) makes the worker awaited again."""
+    net = MemoryNetwork()
+    fusion = Fusion(FusionConfig(scenario=sc, fid="a", run=RUN, deadline=0.5), net.bus())
+    for w in sc.hypothesis_ids:
+        fusion.on_liveliness(wire.alive_key("auv0", "worker", w), True)
+    fusion.silent["j4"] = Fusion.STRAGGLER_TICKS
+    fusion.last_k = 4
+    fusion.on_report(wire.worker_report_key("auv0", "j4"), report("j4", 4, 0.0).encode(), 0.0)
+    assert fusion.silent["j4"] == 0 and fusion.stats.late == 1
+    m = wire.Measurement(run=RUN, k=5, t=0.5, z=0.0, u_applied=0.0, psi_cmd=0.0)
+    fusion.on_measurement(m.encode(), now=1.0)
+    for w in sc.hypothesis_ids[:3]:
+        fusion.on_report(wire.worker_report_key("auv0", w), report(w, 5, 0.0).encode(), 1.0)
+    assert fusion.poll(1.01) is None  # j4 awaited again
