@@ -27,7 +27,6 @@ order, so whoever sees the token can rely on the subscriber.
 from __future__ import annotations
 
 import collections
-import itertools
 import json
 import logging
 import math
@@ -38,7 +37,7 @@ import struct
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Final, Generic, TypeVar
@@ -584,10 +583,11 @@ _linger_guard_lock = threading.Lock()
 _linger_guard_started = False
 
 
-def clear_tcp_linger(seen: set[str] | None = None) -> int:
+def clear_tcp_linger(skip: Collection[str] = frozenset(),
+                     examined: set[str] | None = None) -> int:
     """Turn SO_LINGER off on every TCP socket of this process; returns how many it changed.
-    Sockets whose ``socket:[inode]`` is in ``seen`` are skipped, and every socket looked at is
-    added to it (a periodic scan then touches only new links).
+    Sockets whose ``socket:[inode]`` is in ``skip`` are passed over; the TCP sockets looked at
+    (linger now off) are added to ``examined``.
 
     zenoh's TCP links are made with ``SO_LINGER`` 10 s (a compile-time constant of
     zenoh-link-tcp, not configurable from zenoh-python 1.10). When the lease of a silently
@@ -606,10 +606,8 @@ def clear_tcp_linger(seen: set[str] | None = None) -> int:
     for name in fds:
         try:
             target = os.readlink(f"/proc/self/fd/{name}")
-            if not target.startswith("socket:") or (seen is not None and target in seen):
+            if not target.startswith("socket:") or target in skip:
                 continue
-            if seen is not None:
-                seen.add(target)
             sock = socket.socket(fileno=os.dup(int(name)))
         except (OSError, ValueError):
             continue  # closed meanwhile, or not a socket after all
@@ -621,6 +619,8 @@ def clear_tcp_linger(seen: set[str] | None = None) -> int:
                 if on:
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, _LINGER_OFF)
                     changed += 1
+                if examined is not None:
+                    examined.add(target)
         except OSError:
             pass
         finally:
@@ -643,10 +643,12 @@ def _fd_targets() -> set[str]:
     return out
 
 
-def start_linger_guard(period: float = 1.0) -> None:
-    """Once per process: a daemon thread running :func:`clear_tcp_linger` on new sockets every
-    ``period`` seconds, so that links zenoh opens later (reconnects, gossip) are covered too (a
-    link lives at least a lease, 2 s, before it can expire)."""
+def start_linger_guard(period: float = 0.5) -> None:
+    """Once per process: a daemon thread running :func:`clear_tcp_linger` every ``period``
+    seconds, so that links zenoh opens later (reconnects, gossip) are covered too (a link lives
+    at least a lease, 2 s, before it can expire). A socket found with linger off in two scans
+    in a row is settled and no longer looked at (zenoh sets linger right after it opens a link,
+    so one sighting could come before it)."""
     global _linger_guard_started
     with _linger_guard_lock:
         if _linger_guard_started or not os.path.isdir("/proc/self/fd"):
@@ -655,12 +657,14 @@ def start_linger_guard(period: float = 1.0) -> None:
 
     def run() -> None:
         pause = threading.Event()  # never set: the thread's period
-        seen: set[str] = set()
-        for scan in itertools.count():
-            if scan % 10 == 0:
-                seen.clear()  # a full pass now and then: zenoh may set linger after we looked
-            seen &= _fd_targets()  # forget closed sockets (an inode can be reused)
-            clear_tcp_linger(seen)
+        settled: set[str] = set()
+        previous: set[str] = set()
+        while True:
+            settled &= _fd_targets()  # forget closed sockets
+            examined: set[str] = set()
+            clear_tcp_linger(settled, examined)
+            settled |= examined & previous
+            previous = examined
             pause.wait(period)
 
     threading.Thread(target=run, name="pac-linger-guard", daemon=True).start()
