@@ -51,14 +51,11 @@ class Fusion:
 
     Ticks are fused in order, each when every live worker has reported or at its own deadline
     (counted from the first sign of that tick), never early because a later tick began: two
-    replicas then fuse the same reports and keep identical posteriors. A worker silent for
-    ``STRAGGLER_TICKS`` ticks in a row is no longer waited for until it reports again. Only the
-    plant's measurements make a tick real; a report ahead of them waits (bounded) and never
-    opens one.
+    replicas then fuse the same reports and keep identical posteriors. Only the plant's
+    measurements make a tick real; a report ahead of them waits (bounded) and never opens one.
     """
 
     MAX_PENDING_TICKS = 256
-    STRAGGLER_TICKS = 3
 
     def __init__(self, cfg: FusionConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
@@ -68,7 +65,6 @@ class Fusion:
         self.alive: set[str] = set()
         self.pending: dict[int, dict[str, wire.WorkerReport]] = {}
         self.seen_at: dict[int, float] = {}  # tick -> first sign of it (monotonic)
-        self.silent: dict[str, int] = {}  # wid -> consecutive ticks fused without its report
         self.last_k = -1
         self.measured_k: int | None = None  # newest tick the plant announced
         self._state_payload: bytes | None = None
@@ -110,7 +106,6 @@ class Fusion:
         if key_wid != rep.wid or rep.wid not in self.known:
             self._reject(f"WorkerReport.wid: {rep.wid!r} on key {key!r}")
             return
-        self.silent[rep.wid] = 0  # it reports (if late): wait for it again
         if rep.k <= self.last_k:
             self.stats.late += 1
             return
@@ -136,10 +131,7 @@ class Fusion:
             return None
         k = min(self.seen_at)
         got = self.pending.get(k, {})
-        # A worker that missed its last STRAGGLER_TICKS deadlines (hung, cut off) is not waited
-        # for until it reports again: the loop then runs at full pace without it.
-        awaited = {w for w in self.alive if self.silent.get(w, 0) < self.STRAGGLER_TICKS}
-        complete = bool(got) and awaited <= set(got)
+        complete = bool(got) and self.alive <= set(got)
         if complete or now >= self.seen_at[k] + self.cfg.deadline:
             if not complete:
                 self.stats.deadline_hits += 1
@@ -162,9 +154,6 @@ class Fusion:
             self.stats.fallbacks += 1
         for wid in fused.control.missing:
             self.stats.excluded[wid] = self.stats.excluded.get(wid, 0) + 1
-            self.silent[wid] = self.silent.get(wid, 0) + 1
-        for wid in fused.control.alive:
-            self.silent[wid] = 0
         self.bus.publish(self.control_key, fused.control.encode())
         if fused.state is not None:
             with self._lock:

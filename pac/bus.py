@@ -628,27 +628,11 @@ def clear_tcp_linger(skip: Collection[str] = frozenset(),
     return changed
 
 
-def _fd_targets() -> set[str]:
-    """What each open descriptor of this process points to (``socket:[inode]``, paths)."""
-    out: set[str] = set()
-    try:
-        names = os.listdir("/proc/self/fd")
-    except OSError:
-        return out
-    for name in names:
-        try:
-            out.add(os.readlink(f"/proc/self/fd/{name}"))
-        except OSError:
-            continue  # closed meanwhile
-    return out
-
-
 def start_linger_guard(period: float = 0.5) -> None:
-    """Once per process: a daemon thread running :func:`clear_tcp_linger` every ``period``
-    seconds, so that links zenoh opens later (reconnects, gossip) are covered too (a link lives
-    at least a lease, 2 s, before it can expire). A socket found with linger off in two scans
-    in a row is settled and no longer looked at (zenoh sets linger right after it opens a link,
-    so one sighting could come before it)."""
+    """Once per process: a daemon thread running :func:`clear_tcp_linger` over every socket
+    each ``period`` seconds, so that links zenoh opens later (reconnects, gossip) are covered
+    too (a link lives at least a lease, 2 s, before it can expire). A pass costs about 10 µs a
+    socket."""
     global _linger_guard_started
     with _linger_guard_lock:
         if _linger_guard_started or not os.path.isdir("/proc/self/fd"):
@@ -657,14 +641,8 @@ def start_linger_guard(period: float = 0.5) -> None:
 
     def run() -> None:
         pause = threading.Event()  # never set: the thread's period
-        settled: set[str] = set()
-        previous: set[str] = set()
         while True:
-            settled &= _fd_targets()  # forget closed sockets
-            examined: set[str] = set()
-            clear_tcp_linger(settled, examined)
-            settled |= examined & previous
-            previous = examined
+            clear_tcp_linger()
             pause.wait(period)
 
     threading.Thread(target=run, name="pac-linger-guard", daemon=True).start()
