@@ -141,8 +141,14 @@ def builtin_names() -> list[str]:
     return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
 
 
-def load(spec: str | Path) -> Scenario:
-    """Load a built-in scenario by name (``sim1``) or a TOML file by path."""
+def load(spec: str | Path, duration: float | None = None) -> Scenario:
+    """Load a built-in scenario by name (``sim1``) or a TOML file by path, optionally over
+    another ``duration`` (see :meth:`Scenario.with_duration`)."""
+    sc = _load(spec)
+    return sc if duration is None else sc.with_duration(duration)
+
+
+def _load(spec: str | Path) -> Scenario:
     path = Path(spec)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():

@@ -32,9 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     service.setup_logging(args.log_level, f"fusion-{args.fid}")
-    sc = scenario.load(args.scenario)
-    if args.duration is not None:
-        sc = sc.with_duration(args.duration)
+    sc = scenario.load(args.scenario, args.duration)
     cfg = FusionConfig(scenario=sc, fid=args.fid, run=args.run, vehicle=args.vehicle,
                        bus=service.bus_config(args), deadline=args.deadline,
                        startup_wait=args.startup_wait)

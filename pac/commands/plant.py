@@ -45,9 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     service.setup_logging(args.log_level, "plant")
-    sc = scenario.load(args.scenario)
-    if args.duration is not None:
-        sc = sc.with_duration(args.duration)
+    sc = scenario.load(args.scenario, args.duration)
     cfg = PlantConfig(
         scenario=sc, run=args.run, seed=args.seed, vehicle=args.vehicle,
         bus=service.bus_config(args), lockstep=args.lockstep, speed=args.speed,

@@ -66,9 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
-    sc = scenario.load(args.scenario)
-    if args.duration is not None:
-        sc = sc.with_duration(args.duration)
+    sc = scenario.load(args.scenario, args.duration)
     endpoint = args.endpoint
     if args.secure is not None and endpoint == service.DEFAULT_ENDPOINT:
         endpoint = service.SECURE_DEFAULT_ENDPOINT  # --endpoint not given: its tls twin

@@ -46,9 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    sc = scenario.load(args.scenario)
-    if args.duration is not None:
-        sc = sc.with_duration(args.duration)
+    sc = scenario.load(args.scenario, args.duration)
     out_dir = args.out or f"out/{sc.name}"
     with progress_bar(f"{sc.name}: {args.mc} runs") as bar:
         sim = simulate(sc, mc=args.mc, seed=args.seed, compare=not args.no_compare, progress=bar)

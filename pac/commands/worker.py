@@ -28,9 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     service.setup_logging(args.log_level, f"worker-{args.wid}")
-    sc = scenario.load(args.scenario)
-    if args.duration is not None:
-        sc = sc.with_duration(args.duration)
+    sc = scenario.load(args.scenario, args.duration)
     if args.wid not in sc.hypothesis_ids:
         from pac.cli import CliError
 
