@@ -418,6 +418,24 @@ class _Registry:
             if handle in self._handles:
                 self._handles.remove(handle)
 
+    def check_open(self) -> None:
+        if self.closed:
+            raise BusClosedError("bus is closed")
+
+    def declare(self, what: str, undeclare: Callable[[], None]) -> Handle:
+        """A handle for a declared entity: closing it undeclares it and forgets it; on a bus
+        closed meanwhile the entity is undeclared at once."""
+        def close() -> None:
+            self.discard(handle)
+            undeclare()
+
+        handle = Handle(close, what)
+        try:
+            return self.add(handle)
+        except BusClosedError:
+            undeclare()
+            raise
+
     def close_all(self) -> bool:
         """Mark closed and close every handle; False if it was already closed."""
         with self._lock:
@@ -676,23 +694,16 @@ class ZenohBus(Bus):
         return self._registry.closed
 
     def _check_open(self) -> None:
-        if self._registry.closed:
-            raise BusClosedError("bus is closed")
+        self._registry.check_open()
 
     def _declare(self, what: str, entity: Any) -> Handle:
         def undeclare() -> None:
-            self._registry.discard(handle)
             try:
                 entity.undeclare()
             except zenoh.ZError as exc:  # already undeclared, e.g. by session close
                 log.debug("undeclare %s: %s", what, exc)
 
-        handle = Handle(undeclare, what)
-        try:
-            return self._registry.add(handle)
-        except BusClosedError:
-            undeclare()
-            raise
+        return self._registry.declare(what, undeclare)
 
     def publish(self, key: str, payload: bytes) -> None:
         self._check_open()
@@ -930,20 +941,10 @@ class MemoryBus(Bus):
         return self._registry.closed
 
     def _check_open(self) -> None:
-        if self._registry.closed:
-            raise BusClosedError("bus is closed")
+        self._registry.check_open()
 
     def _declare(self, what: str, undeclare: Callable[[], None]) -> Handle:
-        def close() -> None:
-            self._registry.discard(handle)
-            undeclare()
-
-        handle = Handle(close, what)
-        try:
-            return self._registry.add(handle)
-        except BusClosedError:
-            undeclare()
-            raise
+        return self._registry.declare(what, undeclare)
 
     def publish(self, key: str, payload: bytes) -> None:
         self._check_open()
