@@ -221,7 +221,8 @@ class Manifest:
         sc = self.scenario
         others = [str(o.endpoint) for o in self.hosts if o.name != h.name]
         scen = [sc.name] + (["--duration", repr(sc.duration)] if sc.duration is not None else [])
-        loop = ["--run", sc.run, "--vehicle", sc.vehicle]
+        loop = ["--run", sc.run, "--vehicle", sc.vehicle,
+                "--fusion-ids", ",".join(self.fusion_ids)]
         roles: list[tuple[str, list[str]]] = []
         if h.router:
             roles.append(("router", ["router"]))
@@ -236,6 +237,8 @@ class Manifest:
             roles.append(("plant", plant))
         for fid in h.fusion:
             deadline = ["--deadline", repr(sc.deadline)] if sc.deadline is not None else []
+            if sc.mode != "lockstep":
+                deadline.append("--realtime")
             roles.append((f"fusion-{fid}", ["fusion", "--id", fid, *scen, *loop, *deadline]))
         for wid in h.workers:
             roles.append((f"worker-{wid}", ["worker", "--id", wid, *scen, *loop]))

@@ -66,13 +66,22 @@ class FusionCore:
         self.state = wire.FusionState(run=self.run, k=state.k, fid=self.fid, x=state.x,
                                       P=state.P, posterior=state.posterior)
 
+    def leave(self, wid: str) -> None:
+        """Take a worker out of the bank (quarantined): it re-enters at the floor."""
+        i = self.index.get(wid)
+        if i is not None:
+            self.logp = self.logp.copy()
+            self.logp[i] = -np.inf
+
     def fuse(self, k: int, reports: Mapping[str, wire.WorkerReport], *, rejected: int = 0,
-             present: Collection[str] = ()) -> FusedTick:
+             present: Collection[str] = (), implausible: Mapping[str, int] | None = None,
+             quarantined: Collection[str] = ()) -> FusedTick:
         """Fuse the reports of tick k (wid → report; unknown wids are ignored).
 
         ``present``: the workers whose liveliness token is up. One of them without a report
         for k (late: excluded by the deadline) keeps its probability for when it is back; a
-        worker without a token is gone, and re-enters at the floor."""
+        worker without a token is gone, and re-enters at the floor. ``implausible`` (reports
+        rejected per worker so far) and ``quarantined`` go into the control as they are."""
         H = len(self.ids)
         alive = np.zeros(H, dtype=bool)
         ll, u, x, P = np.zeros(H), np.zeros(H), np.zeros((H, 3)), np.zeros((H, 3, 3))
@@ -94,6 +103,7 @@ class FusionCore:
             control = wire.FusionControl(
                 run=self.run, k=k, fid=self.fid, u=FALLBACK_CONTROL, posterior={},
                 x=x_held, alive=(), missing=missing, fallback=True, rejected=rejected,
+                implausible=implausible or {}, quarantined=tuple(quarantined),
             )
             self.state = wire.FusionState(run=self.run, k=k, fid=self.fid, x=x_held, P=P_held,
                                           posterior={})
@@ -117,6 +127,7 @@ class FusionCore:
         control = wire.FusionControl(
             run=self.run, k=k, fid=self.fid, u=u_fused, posterior=posterior, x=x_t,
             alive=live_ids, missing=missing, fallback=False, rejected=rejected,
+            implausible=implausible or {}, quarantined=tuple(quarantined),
         )
         Psym = 0.5 * (Pf + Pf.T)
         self.state = wire.FusionState(

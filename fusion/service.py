@@ -8,6 +8,16 @@ waiting for it at once; a stopped or cut-off one is excluded by the deadline. It
 latest fused state on the ``fusion/<fid>/state`` queryable for workers' hand-offs. Several
 replicas can run side by side (hot standby): they compute the same posterior from the same
 reports, and the plant applies the first valid control per tick.
+
+What it accepts (docs/protocol.md): fields within the scenario's ranges (``wire.Bounds``);
+ticks by the plant's clock (``pac.ticks``: a jump ahead counts once the next measurement
+confirms it; reports beyond the next tick are not kept); reports that the offline bank finds
+plausible (``fusion.plausibility``: a forged implausible report beside the real one costs the
+real worker nothing). A worker with no plausible report for ``QUARANTINE_AFTER`` ticks in a
+row is quarantined — out of the bank, not waited for — until it reports plausibly again, and
+then re-enters at the floor. A worker whose token is up but that has sent nothing for
+``SILENT_AFTER`` ticks (a duplicate token left behind by another session, a worker that cannot
+reach this replica) is no longer waited for until it reports again, even late.
 """
 
 from __future__ import annotations
@@ -19,9 +29,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from fusion.core import FusionCore
+from fusion.plausibility import ReportCheck
 from pac import wire
-from pac.bus import Bus, BusConfig, EventQueue, ZenohBus
+from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus
 from pac.scenario import Scenario
+from pac.service import RateLimitedLog
+from pac.ticks import MAX_GAP, TickClock
 
 log = logging.getLogger("pac.fusion")
 
@@ -35,6 +48,9 @@ class FusionConfig:
     bus: BusConfig = field(default_factory=BusConfig)
     deadline: float = 0.5  # wait for the live workers' reports of a tick at most this long [s]
     startup_wait: float = 5.0  # before announcing itself, wait this long to see every worker
+    fusion_ids: tuple[str, ...] | None = None  # the run's replicas (adopt only from these)
+    realtime: bool = False  # close an open tick at once when a newer measurement is in
+    state_queries_per_s: float = 50.0  # replies of the state queryable, at most
 
 
 @dataclass
@@ -43,35 +59,59 @@ class FusionStats:
     fallbacks: int = 0
     late: int = 0
     deadline_hits: int = 0
+    closed_early: int = 0  # real time: closed at once because a newer measurement was in
     excluded: dict[str, int] = field(default_factory=dict)
+    implausible: dict[str, int] = field(default_factory=dict)
 
 
 class Fusion:
     """Event handling and tick bookkeeping around :class:`FusionCore`, on any :class:`Bus`.
 
-    Ticks are fused in order, each when every live worker has reported or at its own deadline
-    (counted from the first sign of that tick), never early because a later tick began: two
-    replicas then fuse the same reports and keep identical posteriors. Only the plant's
-    measurements make a tick real; a report ahead of them waits (bounded) and never opens one.
+    Ticks are fused in order, each when every awaited worker has reported or at its own
+    deadline (counted from the first sign of that tick), never early because a later tick
+    began — except in real time, where a tick still open when a newer measurement is in is
+    closed at once with what it has (fusion never falls behind). In lockstep two replicas thus
+    fuse the same reports and keep identical posteriors. Only the plant's measurements make a
+    tick real; a report for the next tick may overtake its measurement, none further ahead is
+    kept.
     """
 
-    MAX_PENDING_TICKS = 256
+    MAX_CANDIDATES = 4  # reports kept per worker and tick (the real one beside forgeries)
+    QUARANTINE_AFTER = 3  # ticks in a row with only implausible reports
+    SILENT_AFTER = 3  # ticks in a row without any report while the token is up
 
     def __init__(self, cfg: FusionConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
-        self.core = FusionCore(cfg.scenario, cfg.fid, cfg.run)
+        sc = cfg.scenario
+        self.core = FusionCore(sc, cfg.fid, cfg.run)
+        self.check = ReportCheck(sc)
+        self.bounds = wire.Bounds.for_scenario(sc)
+        self.clock = TickClock()
         self.rejects = wire.RejectCounter()
         self.stats = FusionStats()
         self.alive: set[str] = set()
-        self.pending: dict[int, dict[str, wire.WorkerReport]] = {}
+        self.token_up_at: dict[str, int] = {}  # wid -> tick its token (re)appeared
+        self.reported_k: dict[str, int] = {}  # wid -> newest tick it reported (even late)
+        self.streak: dict[str, int] = {}  # wid -> ticks in a row with only implausible reports
+        self.quarantined: set[str] = set()
+        self.pending: dict[int, dict[str, list[wire.WorkerReport]]] = {}
         self.seen_at: dict[int, float] = {}  # tick -> first sign of it (monotonic)
+        self.psi_cmd: dict[int, float] = {}  # tick -> ψ_cmd(k) of the plant's measurement
         self.last_k = -1
-        self.measured_k: int | None = None  # newest tick the plant announced
+        self.adopt_pending = False  # a fresh replica joined a running loop: adopt a peer
+        self.adopt_tried = False
         self._state_payload: bytes | None = None
         self._lock = threading.Lock()
         self._rejected_since = 0
+        self._query_budget, self._query_t = cfg.state_queries_per_s, time.monotonic()
         self.control_key = wire.fusion_control_key(cfg.vehicle, cfg.fid)
-        self.known = set(cfg.scenario.hypothesis_ids)
+        self.known = set(sc.hypothesis_ids)
+        self.ratelog = RateLimitedLog(log)
+
+    @property
+    def measured_k(self) -> int | None:
+        """The newest tick of the plant's clock."""
+        return self.clock.k
 
     # -- events (all on the service thread) ------------------------------------------------
     def on_liveliness(self, key: str, up: bool) -> None:
@@ -80,23 +120,39 @@ class Fusion:
         except wire.WireError:
             return
         if role != wire.ROLE_WORKER or wid not in self.known:
-            return
-        (self.alive.add if up else self.alive.discard)(wid)
+            return  # ids outside the bank are nobody this replica waits for
+        if up:
+            self.alive.add(wid)
+            self.token_up_at[wid] = max(self.last_k, 0)
+        else:
+            self.alive.discard(wid)
 
     def on_measurement(self, payload: bytes, now: float) -> None:
-        m = wire.try_decode(wire.decode_measurement, payload, self.rejects, run=self.cfg.run)
+        m = wire.try_decode(wire.decode_measurement, payload, self.rejects, run=self.cfg.run,
+                            bounds=self.bounds)
         if m is None:
             return
-        if self.measured_k is not None and m.k > self.measured_k + wire.MAX_TICK_JUMP:
-            self._reject(f"Measurement.k: {m.k} far ahead of tick {self.measured_k}")
+        before = self.clock.unconfirmed
+        if not self.clock.observe(m.k):
+            if self.clock.unconfirmed > before:
+                self._reject(f"Measurement.k: {m.k} does not continue from tick "
+                             f"{self.clock.k}", wire.RejectReason.TICK)
             return
-        self.measured_k = m.k if self.measured_k is None else max(self.measured_k, m.k)
-        for k in [m.k, *self.pending]:
-            if self.last_k < k <= self.measured_k + 1:
-                self.seen_at.setdefault(k, now)
+        k = m.k
+        self.psi_cmd[k] = m.psi_cmd
+        for old in [j for j in self.psi_cmd if j < k - MAX_GAP]:
+            del self.psi_cmd[old]
+        for old in [j for j in self.pending if j > k + 1]:  # a confirmed jump back
+            del self.pending[old]
+        if self.last_k < 0 and k > 0 and not self.adopt_tried:
+            self.adopt_pending = self.adopt_tried = True
+        for j in [k, *self.pending]:
+            if self.last_k < j <= k + 1:
+                self.seen_at.setdefault(j, now)
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
-        rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects, run=self.cfg.run)
+        rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects, run=self.cfg.run,
+                              bounds=self.bounds)
         if rep is None:
             return
         try:
@@ -106,47 +162,99 @@ class Fusion:
         if key_wid != rep.wid or rep.wid not in self.known:
             self._reject(f"WorkerReport.wid: {rep.wid!r} on key {key!r}")
             return
+        ref = -1 if self.clock.k is None else self.clock.k
+        if rep.k > ref + 1:
+            self._reject(f"WorkerReport.k: {rep.k} beyond the next tick {ref + 1}",
+                         wire.RejectReason.TICK)
+            return
+        if rep.k >= ref - MAX_GAP:
+            self.reported_k[rep.wid] = max(rep.k, self.reported_k.get(rep.wid, -1))
         if rep.k <= self.last_k:
             self.stats.late += 1
             return
-        ref = self.measured_k if self.measured_k is not None else self.last_k
-        if ref >= 0 and rep.k > ref + wire.MAX_TICK_JUMP:
-            self._reject(f"WorkerReport.k: {rep.k} far ahead of tick {ref}")
+        candidates = self.pending.setdefault(rep.k, {}).setdefault(rep.wid, [])
+        if len(candidates) >= self.MAX_CANDIDATES:
+            self._reject(f"WorkerReport: more than {self.MAX_CANDIDATES} reports of "
+                         f"{rep.wid!r} for tick {rep.k}")
             return
-        self.pending.setdefault(rep.k, {})[rep.wid] = rep  # a duplicate replaces, never adds
-        if len(self.pending) > self.MAX_PENDING_TICKS:
-            dropped = max(self.pending)
-            del self.pending[dropped]
-            self._reject(f"WorkerReport.k: {dropped} beyond {self.MAX_PENDING_TICKS} ticks")
-        if self.measured_k is not None and rep.k <= self.measured_k + 1:
-            self.seen_at.setdefault(rep.k, now)  # a report may overtake its measurement
+        candidates.append(rep)
+        self.seen_at.setdefault(rep.k, now)  # a report may overtake its measurement
 
-    def _reject(self, what: str) -> None:
-        self.rejects.record(wire.WireError(what, reason=wire.RejectReason.RANGE))
+    def _reject(self, what: str, reason: wire.RejectReason = wire.RejectReason.RANGE) -> None:
+        self.rejects.record(wire.WireError(what, reason=reason))
 
     # -- ticks -----------------------------------------------------------------------------
+    def awaited(self, k: int) -> set[str]:
+        """The workers tick k waits for: token up, not quarantined, and heard from lately
+        (or their token appeared lately)."""
+        recent = k - 1 - self.SILENT_AFTER
+        return {w for w in self.alive - self.quarantined
+                if self.reported_k.get(w, -1) > recent or self.token_up_at.get(w, -1) > recent}
+
     def poll(self, now: float) -> wire.FusionControl | None:
-        """Fuse the oldest open tick if every live worker has reported or its deadline passed."""
+        """Fuse the oldest open tick if every awaited worker has reported, its deadline has
+        passed, or (real time) a newer measurement is in."""
         if not self.seen_at:
             return None
         k = min(self.seen_at)
         got = self.pending.get(k, {})
-        complete = bool(got) and self.alive <= set(got)
-        if complete or now >= self.seen_at[k] + self.cfg.deadline:
+        complete = bool(got) and self.awaited(k) <= set(got)
+        newer = self.cfg.realtime and self.clock.k is not None and self.clock.k > k
+        if complete or newer or now >= self.seen_at[k] + self.cfg.deadline:
             if not complete:
-                self.stats.deadline_hits += 1
+                if newer:
+                    self.stats.closed_early += 1
+                else:
+                    self.stats.deadline_hits += 1
             return self.fuse(k)
         return None
 
+    def _plausible(self, k: int, candidates: dict[str, list[wire.WorkerReport]]
+                   ) -> dict[str, wire.WorkerReport]:
+        """The first plausible report of each worker; implausible ones counted, quarantine
+        kept up to date."""
+        known = [j for j in self.psi_cmd if j <= k]
+        psi = self.psi_cmd[max(known)] if known else float(
+            self.cfg.scenario.psi_cmd()[min(k, self.cfg.scenario.steps - 1)])
+        out: dict[str, wire.WorkerReport] = {}
+        for wid, reps in candidates.items():
+            for rep in reps:
+                why = self.check.problem(rep, psi)
+                if why is None:
+                    out[wid] = rep
+                    break
+                self.stats.implausible[wid] = self.stats.implausible.get(wid, 0) + 1
+                self._reject(f"WorkerReport of {wid} for tick {k}: {why}",
+                             wire.RejectReason.IMPLAUSIBLE)
+                self.ratelog.warning(f"implausible-{wid}", "fusion %s: implausible report of "
+                                     "%s for tick %d: %s", self.cfg.fid, wid, k, why)
+            if wid in out:
+                self.streak[wid] = 0
+                if wid in self.quarantined:
+                    self.quarantined.discard(wid)
+                    log.info("fusion %s: %s reports plausibly again, re-enters at the floor",
+                             self.cfg.fid, wid)
+            else:
+                self.streak[wid] = self.streak.get(wid, 0) + 1
+                if self.streak[wid] >= self.QUARANTINE_AFTER and wid not in self.quarantined:
+                    self.quarantined.add(wid)
+                    self.core.leave(wid)
+                    log.warning("fusion %s: %s quarantined after %d ticks of implausible "
+                                "reports", self.cfg.fid, wid, self.streak[wid])
+        return out
+
     def fuse(self, k: int) -> wire.FusionControl:
-        reports = self.pending.pop(k, {})
+        candidates = self.pending.pop(k, {})
         for old in [j for j in self.pending if j <= k]:
             del self.pending[old]
         for old in [j for j in self.seen_at if j <= k]:
             del self.seen_at[old]
+        reports = self._plausible(k, candidates)
         rejected_now = self.rejects.total
         fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since,
-                               present=self.alive)
+                               present=self.alive - self.quarantined,
+                               implausible=self.stats.implausible,
+                               quarantined=sorted(self.quarantined))
         self._rejected_since = rejected_now
         self.last_k = k
         self.stats.ticks += 1
@@ -160,27 +268,64 @@ class Fusion:
                 self._state_payload = fused.state.encode()
         return fused.control
 
-    def adopt_peer_state(self, payloads: list[bytes]) -> bool:
-        """A (re)starting replica takes the newest fused state of its peers, so that hot
-        standbys keep one posterior. Returns True if it adopted one."""
-        states = [s for s in (wire.try_decode(wire.decode_fusion_state, p, self.rejects,
-                                              run=self.cfg.run) for p in payloads)
-                  if s is not None and s.fid != self.cfg.fid]
-        if not states or self.last_k >= 0:
+    def adopt_peer_state(self, replies: list[BusSample]) -> bool:
+        """A replica that (re)starts in a running loop takes the newest fused state of one of
+        the run's other replicas, for a tick the plant's clock has reached (never ahead), so
+        that hot standbys keep one posterior. Returns True if it adopted one."""
+        self.adopt_pending = False
+        if self.last_k >= 0 or self.clock.k is None:
+            return False
+        states = []
+        for reply in replies:
+            try:
+                fid = wire.fid_from_state_key(reply.key)
+            except wire.WireError as exc:
+                self.rejects.record(exc)
+                continue
+            st = wire.try_decode(wire.decode_fusion_state, reply.payload, self.rejects,
+                                 run=self.cfg.run, fid=fid, bounds=self.bounds)
+            if st is None or fid == self.cfg.fid:
+                continue
+            if self.cfg.fusion_ids is not None and fid not in self.cfg.fusion_ids:
+                self._reject(f"FusionState.fid: {fid!r} is not a replica of this run",
+                             wire.RejectReason.ADMISSION)
+            elif not self.clock.k - MAX_GAP <= st.k <= self.clock.k:
+                self._reject(f"FusionState.k: {st.k} is not a tick the plant's clock "
+                             f"({self.clock.k}) has reached lately", wire.RejectReason.TICK)
+            else:
+                states.append(st)
+        if not states:
             return False
         st = max(states, key=lambda s: s.k)
         self.core.adopt(st)
         self.last_k = st.k
         for old in [j for j in self.seen_at if j <= st.k]:
             del self.seen_at[old]
+        for old in [j for j in self.pending if j <= st.k]:
+            del self.pending[old]
         log.info("fusion %s: adopted the posterior of replica %s at tick %d", self.cfg.fid,
                  st.fid, st.k)
         return True
 
     def state_reply(self, selector: str) -> bytes | None:
-        """Queryable handler (a zenoh thread): the latest fused state, or no reply."""
+        """Queryable handler (a zenoh thread): the latest fused state, or no reply. O(1), and
+        at most ``state_queries_per_s`` replies a second (a token bucket; a flood of queries
+        gets no reply, counted as ``rate``)."""
         with self._lock:
-            return self._state_payload
+            now = time.monotonic()
+            rate = self.cfg.state_queries_per_s
+            self._query_budget = min(rate, self._query_budget + (now - self._query_t) * rate)
+            self._query_t = now
+            if self._query_budget < 1.0:
+                limited = True
+            else:
+                self._query_budget -= 1.0
+                limited = False
+            payload = self._state_payload
+        if limited:
+            self._reject("state query over the rate limit", wire.RejectReason.RATE)
+            return None
+        return payload
 
     def timeout(self, now: float) -> float:
         if not self.seen_at:
@@ -212,7 +357,6 @@ def main(cfg: FusionConfig, stop: threading.Event,
         while not stop.is_set():
             now = time.monotonic()
             if not announced and (fusion.alive >= fusion.known or now >= announce_by):
-                fusion.adopt_peer_state(bus.get(wire.fusion_states_expr(v), timeout=0.25))
                 bus.declare_token(wire.alive_key(v, wire.ROLE_FUSION, cfg.fid))
                 announced = True
             ev = events.get(timeout=fusion.timeout(now) if announced else 0.05)
@@ -226,9 +370,12 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_measurement(data, now)  # type: ignore[arg-type]
                 else:
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
+            if fusion.adopt_pending:  # joined a running loop: take a peer's posterior first
+                fusion.adopt_peer_state(bus.get(wire.fusion_states_expr(v), timeout=0.25))
             while fusion.poll(now) is not None:  # catch up on every tick that is due
                 pass
-        log.info("fusion %s stopping: %d ticks, %d deadline hits, %d fallbacks, %d rejected, "
-                 "%d late", cfg.fid, fusion.stats.ticks, fusion.stats.deadline_hits,
-                 fusion.stats.fallbacks, fusion.rejects.total, fusion.stats.late)
+        log.info("fusion %s stopping: %d ticks, %d deadline hits, %d closed early, %d "
+                 "fallbacks, %d late, rejected %s, implausible %s", cfg.fid, fusion.stats.ticks,
+                 fusion.stats.deadline_hits, fusion.stats.closed_early, fusion.stats.fallbacks,
+                 fusion.stats.late, fusion.rejects.snapshot(), fusion.stats.implausible)
     return 0

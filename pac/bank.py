@@ -113,3 +113,38 @@ def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array) -> Array:
     M = np.empty((S, F, STEP_INPUTS, STEP_OUTPUTS))
     M[..., :3], M[..., 3], M[..., 4] = x_upd, nu, u
     return M
+
+
+@dataclass(frozen=True)
+class HypothesisSequences:
+    """The offline quantities of one hypothesis at any tick, past the scenario's end too.
+
+    Beyond the horizon an open-ended deployment keeps going: the covariance recursion has
+    converged (its last value holds) and the control uses the steady-state DARE gain.
+    """
+
+    P: Array  # (S, 3, 3) P_i(k|k)
+    S: Array  # (S,) innovation variance S_i(k) (eq. 9)
+    lq_gain: Array  # (S, 3) L_i(k), finite horizon (eq. 4)
+    lq_gain_steady: Array  # (3,) the DARE gain
+
+    def covariance(self, k: int) -> Array:
+        """P_i(k|k)."""
+        return self.P[min(k, len(self.P) - 1)]
+
+    def innovation_variance(self, k: int) -> float:
+        """S_i(k) = H P_i(k|k−1) Hᵀ + R."""
+        return float(self.S[min(k, len(self.S) - 1)])
+
+    def gain(self, k: int) -> Array:
+        """L_i(k): u_i(k) = −L_i(k)(x̂_i(k|k) − x_ref(k))."""
+        return self.lq_gain[k] if k < len(self.lq_gain) else self.lq_gain_steady
+
+
+def hypothesis_sequences(sc: Scenario) -> list[HypothesisSequences]:
+    """:class:`HypothesisSequences` of every hypothesis of the scenario, in bank order."""
+    fb = hypothesis_bank(sc)
+    steady = lqg.steady_state_gain(fb.Phi[:, 0], fb.G[:, 0], sc.state_weight * np.eye(3),
+                                   sc.control_weight)
+    return [HypothesisSequences(P=fb.P[i], S=fb.S[i], lq_gain=fb.lq_gain[i],
+                                lq_gain_steady=steady[i]) for i in range(len(sc.hypotheses))]

@@ -354,8 +354,8 @@ class Bus(ABC):
         a None result sends no reply. The handler must be quick (it reads a snapshot)."""
 
     @abstractmethod
-    def get(self, selector: str, timeout: float = 1.0) -> list[bytes]:
-        """Query every matching queryable; the payloads of the replies within ``timeout``."""
+    def get(self, selector: str, timeout: float = 1.0) -> list[BusSample]:
+        """Query every matching queryable; the replies (key, payload) within ``timeout``."""
 
     @abstractmethod
     def wait_for_subscribers(self, key_expr: str, timeout: float) -> bool:
@@ -779,7 +779,7 @@ class ZenohBus(Bus):
             raise self._error(f"declare queryable {key!r}", exc) from None
         return self._declare(f"queryable {key}", qbl)
 
-    def get(self, selector: str, timeout: float = 1.0) -> list[bytes]:
+    def get(self, selector: str, timeout: float = 1.0) -> list[BusSample]:
         self._check_open()
         try:
             replies = self._session.get(selector, target=zenoh.QueryTarget.ALL,
@@ -788,7 +788,7 @@ class ZenohBus(Bus):
             out = []
             for reply in replies:
                 if reply.ok is not None:
-                    out.append(reply.ok.payload.to_bytes())
+                    out.append(BusSample(str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
                 else:
                     log.debug("get %s: error reply %s", selector, reply.err)
         except zenoh.ZError as exc:
@@ -995,7 +995,7 @@ class MemoryBus(Bus):
         return self._declare(f"queryable {key}", self.network._add(self.network._queryables,
                                                                   entry))
 
-    def get(self, selector: str, timeout: float = 1.0) -> list[bytes]:
+    def get(self, selector: str, timeout: float = 1.0) -> list[BusSample]:
         self._check_open()
         key_expr = selector.split("?", 1)[0]
         validate_key_expr(key_expr)
@@ -1007,7 +1007,7 @@ class MemoryBus(Bus):
                 log.exception("queryable %s: handler raised", q.key_expr)
                 continue
             if payload is not None:
-                out.append(bytes(payload))
+                out.append(BusSample(q.key_expr, bytes(payload)))
         return out
 
     def wait_for_subscribers(self, key_expr: str, timeout: float) -> bool:

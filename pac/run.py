@@ -30,6 +30,7 @@ from pac.bus import BusConfig, ZenohBus, peer_config
 from pac.scenario import Scenario
 from pac.simulate import Simulation, command_reference, desired_control, lq_cost, reference_bank
 from pac.summary import summarize
+from pac.ticks import TickClock
 
 log = logging.getLogger("pac.run")
 
@@ -114,7 +115,8 @@ def scenario_argv(sc: Scenario) -> list[str]:
 def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     """The run's processes, each ``pac <role> --id ...`` so that ``ps`` tells them apart."""
     pac = [sys.executable, "-m", "pac.cli"]
-    common = ["--run", cfg.run_id, "--vehicle", cfg.vehicle, "--connect", cfg.endpoint]
+    common = ["--run", cfg.run_id, "--vehicle", cfg.vehicle, "--connect", cfg.endpoint,
+              "--fusion-ids", ",".join(cfg.fusion_ids)]
     secure = [] if cfg.secure is None else ["--secure", str(Path(cfg.secure).resolve())]
     common += secure  # security profile: each child presents its role's identity
     scen = scenario_argv(cfg.scenario)
@@ -132,7 +134,8 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
                                  (*pac, "worker", "--id", wid, *scen, *common)))
     for fid in cfg.fusion_ids:
         specs.append(ProcessSpec(f"fusion-{fid}", (*pac, "fusion", "--id", fid, *scen, *common,
-                                                   "--deadline", repr(cfg.fusion_deadline_s))))
+                                                   "--deadline", repr(cfg.fusion_deadline_s),
+                                                   *([] if cfg.lockstep else ["--realtime"]))))
     return specs
 
 
@@ -164,6 +167,7 @@ class DistributedRun:
         self.supervisor: Supervisor | None = None
         self.bus: ZenohBus | None = None
         self.tick = -1
+        self._clock = TickClock()
         self._tick_event = threading.Event()
         self.faults_done: list[dict[str, Any]] = []
         self.started = time.perf_counter()
@@ -195,7 +199,7 @@ class DistributedRun:
 
     def _on_measurement(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
         m = wire.try_decode(wire.decode_measurement, payload, None, run=self.cfg.run_id)
-        if m is not None and self.tick < m.k <= max(self.tick, 0) + wire.MAX_TICK_JUMP:
+        if m is not None and self._clock.observe(m.k):  # the plant's clock, confirmed
             self.tick = m.k
             self._tick_event.set()
 

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from types import FrameType
 
@@ -29,6 +31,10 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"zenoh endpoint to connect to, e.g. {DEFAULT_ENDPOINT} (repeatable)")
     g.add_argument("--zenoh-config", metavar="FILE", default=None,
                    help="a zenoh json5 config applied first (TLS, access control, ...)")
+    g.add_argument("--fusion-ids", type=id_list, default=None, metavar="FID,...",
+                   help="the run's fusion replicas, e.g. a,b: the plant applies controls only "
+                        "from these, workers and replicas hand off only from these (default: "
+                        "any replica)")
     g.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
     # security profile (pac/security.py)
     g.add_argument("--secure", metavar="DIR", type=Path, default=None,
@@ -37,6 +43,19 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--identity", metavar="NAME", default=None,
                    help="with --secure: the certificate to present (default: from the role, "
                         "e.g. plant, worker-j1, fusion-a, observer)")
+
+
+def id_list(text: str) -> tuple[str, ...]:
+    """``a,b`` -> ``("a", "b")``: distinct protocol ids (an argparse type)."""
+    ids = tuple(t.strip() for t in text.split(",") if t.strip())
+    try:
+        for i in ids:
+            wire.vehicle_prefix(i)  # the id syntax of a key chunk
+    except wire.WireError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if not ids or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"expected distinct comma-separated ids, got {text!r}")
+    return ids
 
 
 def bus_config(args: argparse.Namespace) -> BusConfig:
@@ -86,3 +105,27 @@ def stop_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+class RateLimitedLog:
+    """Log lines of one kind at most once per ``interval`` seconds, saying how many were left
+    out in between: a flood of bad data must not become a flood of log."""
+
+    def __init__(self, logger: logging.Logger, interval: float = 5.0) -> None:
+        self.logger, self.interval = logger, interval
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def log(self, level: int, kind: str, msg: str, *args: object) -> None:
+        now = time.monotonic()
+        if now - self._last.get(kind, -math.inf) < self.interval:
+            self._held[kind] = self._held.get(kind, 0) + 1
+            return
+        held = self._held.pop(kind, 0)
+        self._last[kind] = now
+        if held:
+            msg += f" (and {held} more like it in the last {self.interval:g} s)"
+        self.logger.log(level, msg, *args)
+
+    def warning(self, kind: str, msg: str, *args: object) -> None:
+        self.log(logging.WARNING, kind, msg, *args)

@@ -26,9 +26,12 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from types import MappingProxyType
-from typing import Any, Final, TypeVar
+from typing import TYPE_CHECKING, Any, Final, TypeVar
 
 import msgpack
+
+if TYPE_CHECKING:
+    from pac.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +86,11 @@ class RejectReason(str, Enum):
     RUN = "run"  # run id differs from the expected one
     MISMATCH = "mismatch"  # wid/fid/k in the payload differs from the key or the expected tick
     KEY = "key"  # a key expression that does not parse
+    IMPLAUSIBLE = "implausible"  # a worker report the offline bank contradicts (fusion)
+    TICK = "tick"  # an unconfirmed jump ahead of the loop's tick, or a report past the next
+    ADMISSION = "admission"  # a control from a replica that is not one of the run's
+    RATE = "rate"  # over a rate limit (heading commands, state queries)
+    OUTPUT = "output"  # the service's own output would be invalid: dropped, not sent
 
 
 class WireError(ValueError):
@@ -384,6 +392,84 @@ def _mat3(path: str, value: Any) -> Mat3:
     return rows
 
 
+@dataclass(frozen=True)
+class Bounds:
+    """Ranges of the physical fields a service accepts (docs/protocol.md, "Ranges").
+
+    Finiteness alone lets ``1e308`` through, and one such value overflows the arithmetic of
+    whoever receives it. Every bound is far outside what a working loop produces and small
+    enough that no sum or square a service forms from accepted values can overflow.
+
+    Attributes
+    ----------
+    heading : |ψ_cmd| ≤ heading [deg]: the scenario's command limit (default 180°).
+    state : |x_j| (heading, rate, acceleration) and |z| ≤ state: 100 × the command limit.
+    control : |u| ≤ control [V]: the scenario's actuator limit ``u_max``, else 1e6.
+    covariance : |P_ij| ≤ covariance: (2 · state)², the spread of two estimates in range.
+    loglik_max : ℓ ≤ −½·ln(2πR): the innovation variance S = H P⁻ Hᵀ + R is at least R.
+    loglik_min : ℓ ≥ loglik_min: below any innovation in range (ν ≤ 2 · state, S ≥ R).
+    """
+
+    heading: float = 180.0
+    state: float = 18_000.0
+    control: float = 1e6
+    covariance: float = 4 * 18_000.0**2
+    loglik_max: float = math.inf
+    loglik_min: float = -1e15
+
+    @classmethod
+    def for_scenario(cls, sc: Scenario) -> Bounds:
+        """The bounds of a scenario's loop."""
+        heading = float(getattr(sc, "command_limit", 180.0))
+        state = 100.0 * heading
+        u_max = getattr(sc, "u_max", None)
+        return cls(heading=heading, state=state,
+                   control=1e6 if u_max is None else float(u_max),
+                   covariance=(2.0 * state) ** 2,
+                   loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R))
+
+
+def _within(path: str, value: float, bound: float, what: str) -> None:
+    if not abs(value) <= bound:
+        raise _fail(path, f"expected |{what}| <= {bound:g}", value, RejectReason.RANGE)
+
+
+def _within_all(path: str, values: Iterable[float], bound: float, what: str) -> None:
+    for i, value in enumerate(values):
+        _within(f"{path}[{i}]", value, bound, what)
+
+
+def check_bounds(msg: Message, b: Bounds) -> None:
+    """Raise :class:`WireError` (reason ``range``) if a field of ``msg`` is outside ``b``."""
+    n = type(msg).__name__
+    if isinstance(msg, Measurement):
+        if msg.t < 0.0:
+            raise _fail(f"{n}.t", "expected t >= 0", msg.t, RejectReason.RANGE)
+        _within(f"{n}.z", msg.z, b.state, "z")
+        _within(f"{n}.u_applied", msg.u_applied, b.control, "u")
+        _within(f"{n}.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
+    elif isinstance(msg, Truth):
+        _within_all(f"{n}.x", msg.x, b.state, "x")
+    elif isinstance(msg, WorkerReport):
+        if not b.loglik_min <= msg.loglik <= b.loglik_max:
+            raise _fail(f"{n}.loglik", f"expected loglik in [{b.loglik_min:g}, "
+                        f"{b.loglik_max:.6g}] (the Gaussian bound -ln(2 pi R)/2)", msg.loglik,
+                        RejectReason.RANGE)
+        _within(f"{n}.u", msg.u, b.control, "u")
+        _within_all(f"{n}.x", msg.x, b.state, "x")
+        for i, row in enumerate(msg.P):
+            _within_all(f"{n}.P[{i}]", row, b.covariance, "P")
+    elif isinstance(msg, FusionControl):
+        _within(f"{n}.u", msg.u, b.control, "u")
+        _within_all(f"{n}.x", msg.x, b.state, "x")
+    elif isinstance(msg, FusionState):
+        _within_all(f"{n}.x", msg.x, b.state, "x")
+        for i, row in enumerate(msg.P):
+            _within_all(f"{n}.P[{i}]", row, b.covariance, "P")
+    elif isinstance(msg, HeadingCommand):
+        _within(f"{n}.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
+
+
 def _map(path: str, value: Any) -> Mapping[Any, Any]:
     if not isinstance(value, Mapping):
         raise _fail(path, "expected map", value, RejectReason.TYPE)
@@ -420,6 +506,16 @@ def _posterior(path: str, value: Any) -> Mapping[str, float]:
         raise _fail(path, f"expected probabilities summing to 1 (±{PROBABILITY_SUM_TOL:g})",
                     math.fsum(out.values()), RejectReason.RANGE)
     return MappingProxyType(out)
+
+
+def _counts(path: str, value: Any) -> Mapping[str, int]:
+    m = _map(path, value)
+    if len(m) > MAX_ENTRIES:
+        raise _fail(path, f"expected at most {MAX_ENTRIES} entries", f"{len(m)} entries",
+                    RejectReason.RANGE)
+    return MappingProxyType({_check_id(f"{path} key", wid): _int(f"{path}[{wid!r}]", c, 0,
+                                                                  2**63 - 1)
+                             for wid, c in m.items()})
 
 
 def _ids(path: str, value: Any) -> tuple[str, ...]:
@@ -582,6 +678,8 @@ class FusionControl:
     missing : wids known to the replica that did not contribute to tick k.
     fallback : True when no worker contributed and ``u`` is the documented safe fallback.
     rejected : number of report payloads rejected since the previous control.
+    implausible : reports rejected as implausible so far, per worker (omitted when none).
+    quarantined : workers out of the bank for lying (omitted when none).
     """
 
     run: str
@@ -594,6 +692,8 @@ class FusionControl:
     missing: tuple[str, ...]
     fallback: bool
     rejected: int = 0
+    implausible: Mapping[str, int] = field(default_factory=dict, hash=False)
+    quarantined: tuple[str, ...] = ()
     v: int = PROTOCOL_VERSION
 
     def __post_init__(self) -> None:
@@ -612,14 +712,21 @@ class FusionControl:
                         RejectReason.RANGE)
         _set(self, "fallback", _bool(f"{n}.fallback", self.fallback))
         _set(self, "rejected", _int(f"{n}.rejected", self.rejected, 0, 2**63 - 1))
+        _set(self, "implausible", _counts(f"{n}.implausible", self.implausible))
+        _set(self, "quarantined", _ids(f"{n}.quarantined", self.quarantined))
         _check_version(n, self.v)
 
     def encode(self) -> bytes:
-        """msgpack bytes of this message."""
-        return _encode({"v": self.v, "run": self.run, "k": self.k, "fid": self.fid,
-                        "u": self.u, "posterior": dict(self.posterior), "x": list(self.x),
-                        "alive": list(self.alive), "missing": list(self.missing),
-                        "fallback": self.fallback, "rejected": self.rejected})
+        """msgpack bytes of this message (``implausible``, ``quarantined`` only if any)."""
+        out = {"v": self.v, "run": self.run, "k": self.k, "fid": self.fid,
+               "u": self.u, "posterior": dict(self.posterior), "x": list(self.x),
+               "alive": list(self.alive), "missing": list(self.missing),
+               "fallback": self.fallback, "rejected": self.rejected}
+        if self.implausible:
+            out["implausible"] = dict(self.implausible)
+        if self.quarantined:
+            out["quarantined"] = list(self.quarantined)
+        return _encode(out)
 
 
 @dataclass(frozen=True)
@@ -795,16 +902,18 @@ def _expect(name: str, msg: Any, attr: str, expected: Any, reason: RejectReason)
         raise _fail(f"{name}.{attr}", f"expected {expected!r}", getattr(msg, attr), reason)
 
 
-def _finish(msg: M, run: str | None, k: int | None) -> M:
+def _finish(msg: M, run: str | None, k: int | None, bounds: Bounds | None) -> M:
     name = type(msg).__name__
     if run is not None and msg.run is not None:
         _expect(name, msg, "run", run, RejectReason.RUN)
     _expect(name, msg, "k", k, RejectReason.MISMATCH)
+    if bounds is not None:
+        check_bounds(msg, bounds)
     return msg
 
 
-def decode_measurement(payload: bytes, *, run: str | None = None,
-                       k: int | None = None) -> Measurement:
+def decode_measurement(payload: bytes, *, run: str | None = None, k: int | None = None,
+                       bounds: Bounds | None = None) -> Measurement:
     """Decode and validate a :class:`Measurement`.
 
     Parameters
@@ -815,6 +924,9 @@ def decode_measurement(payload: bytes, *, run: str | None = None,
         If given, the message's run id must equal it (reason ``run``).
     k
         If given, the message's tick must equal it (reason ``mismatch``).
+    bounds
+        If given, every physical field must lie within it (reason ``range``); services pass
+        their scenario's :meth:`Bounds.for_scenario`.
 
     Raises
     ------
@@ -826,20 +938,21 @@ def decode_measurement(payload: bytes, *, run: str | None = None,
     msg = Measurement(run=_get(n, m, "run"), k=_get(n, m, "k"), t=_get(n, m, "t"),
                       z=_get(n, m, "z"), u_applied=_get(n, m, "u_applied"),
                       psi_cmd=_get(n, m, "psi_cmd"), v=m["v"])
-    return _finish(msg, run, k)
+    return _finish(msg, run, k, bounds)
 
 
-def decode_truth(payload: bytes, *, run: str | None = None, k: int | None = None) -> Truth:
+def decode_truth(payload: bytes, *, run: str | None = None, k: int | None = None,
+                 bounds: Bounds | None = None) -> Truth:
     """Decode and validate a :class:`Truth`; see :func:`decode_measurement`."""
     n = "Truth"
     m = _unpack(n, payload)
     msg = Truth(run=_get(n, m, "run"), k=_get(n, m, "k"), t=_get(n, m, "t"),
                 x=_get(n, m, "x"), J=_get(n, m, "J"), v=m["v"])
-    return _finish(msg, run, k)
+    return _finish(msg, run, k, bounds)
 
 
 def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | None = None,
-                         wid: str | None = None) -> WorkerReport:
+                         wid: str | None = None, bounds: Bounds | None = None) -> WorkerReport:
     """Decode and validate a :class:`WorkerReport`.
 
     ``wid``, if given (the wid of the key it arrived on), must equal the payload's wid
@@ -851,11 +964,12 @@ def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | Non
                        theta=_get(n, m, "theta"), loglik=_get(n, m, "loglik"),
                        u=_get(n, m, "u"), x=_get(n, m, "x"), P=_get(n, m, "P"), v=m["v"])
     _expect(n, msg, "wid", wid, RejectReason.MISMATCH)
-    return _finish(msg, run, k)
+    return _finish(msg, run, k, bounds)
 
 
 def decode_fusion_control(payload: bytes, *, run: str | None = None, k: int | None = None,
-                          fid: str | None = None) -> FusionControl:
+                          fid: str | None = None,
+                          bounds: Bounds | None = None) -> FusionControl:
     """Decode and validate a :class:`FusionControl`; ``fid`` as ``wid`` in
     :func:`decode_worker_report`."""
     n = "FusionControl"
@@ -864,13 +978,14 @@ def decode_fusion_control(payload: bytes, *, run: str | None = None, k: int | No
                         u=_get(n, m, "u"), posterior=_get(n, m, "posterior"),
                         x=_get(n, m, "x"), alive=_get(n, m, "alive"),
                         missing=_get(n, m, "missing"), fallback=_get(n, m, "fallback"),
-                        rejected=_get(n, m, "rejected"), v=m["v"])
+                        rejected=_get(n, m, "rejected"), implausible=m.get("implausible", {}),
+                        quarantined=m.get("quarantined", ()), v=m["v"])
     _expect(n, msg, "fid", fid, RejectReason.MISMATCH)
-    return _finish(msg, run, k)
+    return _finish(msg, run, k, bounds)
 
 
 def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None = None,
-                        fid: str | None = None) -> FusionState:
+                        fid: str | None = None, bounds: Bounds | None = None) -> FusionState:
     """Decode and validate a :class:`FusionState`; see :func:`decode_fusion_control`."""
     n = "FusionState"
     m = _unpack(n, payload)
@@ -878,10 +993,11 @@ def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None
                       x=_get(n, m, "x"), P=_get(n, m, "P"),
                       posterior=_get(n, m, "posterior"), v=m["v"])
     _expect(n, msg, "fid", fid, RejectReason.MISMATCH)
-    return _finish(msg, run, k)
+    return _finish(msg, run, k, bounds)
 
 
-def decode_heading_command(payload: bytes, *, run: str | None = None) -> HeadingCommand:
+def decode_heading_command(payload: bytes, *, run: str | None = None,
+                           bounds: Bounds | None = None) -> HeadingCommand:
     """Decode and validate a :class:`HeadingCommand`.
 
     A command without a ``run`` field is accepted whatever ``run`` is; one with a ``run``
@@ -891,7 +1007,7 @@ def decode_heading_command(payload: bytes, *, run: str | None = None) -> Heading
     m = _unpack(n, payload)
     msg = HeadingCommand(psi_cmd=_get(n, m, "psi_cmd"), run=_opt(m, "run"), t=_opt(m, "t"),
                          k=_opt(m, "k"), v=m["v"])
-    return _finish(msg, run, None)
+    return _finish(msg, run, None, bounds)
 
 
 DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({

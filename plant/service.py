@@ -6,7 +6,13 @@ fusion replica is applied, later ones are ignored. If none arrives by its deadli
 the last control and counts a missed tick. ``lockstep`` publishes z(k+1) as soon as u(k) is
 in (as fast as the loop goes, deterministic); otherwise ticks are paced in real time,
 ``speed`` times faster than dt. Operator heading commands on ``cmd/heading`` override the
-scenario's schedule from the next tick.
+scenario's schedule from the next tick, or from their tick ``k``.
+
+What it admits (docs/protocol.md): a control only if its key's ``<fid>`` equals its ``fid``
+and that fid is one of the run's replicas (``fusion_ids``), with every field within the
+scenario's ranges (``wire.Bounds``); two different controls for one tick from one replica are
+a ``conflict``, counted. Heading commands within the scenario's command limit, at most
+``commands_per_s`` a second.
 """
 
 from __future__ import annotations
@@ -23,8 +29,9 @@ from typing import Any
 import numpy as np
 
 from pac import wire
-from pac.bus import Bus, BusConfig, ZenohBus
+from pac.bus import Bus, BusConfig, BusSample, ZenohBus
 from pac.scenario import Scenario
+from pac.service import RateLimitedLog
 from plant.vehicle import Vehicle
 
 log = logging.getLogger("pac.plant")
@@ -42,9 +49,11 @@ class PlantConfig:
     deadline: float | None = None  # wait for u(k) at most this long [s]; see control_deadline
     forever: bool = False  # keep going past the scenario's end until stopped
     record: Path | None = None  # write the applied trajectory here (npz + json stats)
-    wait_workers: int = 0  # before tick 0, wait for this many worker tokens ...
-    wait_fusion: int = 0  # ... and this many fusion tokens
+    wait_workers: int = 0  # before tick 0, wait for this many of the bank's worker ids ...
+    wait_fusion: int = 0  # ... and this many of the run's replica ids
     wait_timeout: float = 30.0
+    fusion_ids: tuple[str, ...] | None = None  # the run's replicas: controls only from these
+    commands_per_s: float = 10.0  # heading commands accepted a second, at most
 
     @property
     def period(self) -> float:
@@ -119,6 +128,8 @@ class PlantStats:
     missed: int = 0
     duplicates: int = 0
     fallbacks: int = 0
+    conflicts: int = 0
+    commands: int = 0
     waited_s: float = 0.0
 
 
@@ -131,8 +142,13 @@ class Plant:
         self.rejects = wire.RejectCounter()
         self.stats = PlantStats()
         self.recorder = Recorder(cfg.scenario)
+        self.bounds = wire.Bounds.for_scenario(cfg.scenario)
         v = cfg.vehicle
         self.keys = (wire.measurement_key(v), wire.truth_key(v))
+        self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
+        self.scheduled: dict[int, float] = {}  # tick -> an operator's heading command
+        self._command_budget, self._command_t = cfg.commands_per_s, time.monotonic()
+        self.ratelog = RateLimitedLog(log)
 
     def publish_tick(self) -> tuple[int, float, float]:
         sc, veh = self.cfg.scenario, self.vehicle
@@ -148,9 +164,31 @@ class Plant:
             J=veh.J(k)).encode())
         return k, z, psi
 
-    def accept(self, payload: bytes, k: int) -> wire.FusionControl | None:
-        c = wire.try_decode(wire.decode_fusion_control, payload, self.rejects, run=self.cfg.run)
+    def accept(self, sample: BusSample, k: int) -> wire.FusionControl | None:
+        """The control of ``sample`` if it is for tick k and admitted, else None."""
+        try:
+            fid = wire.fid_from_control_key(sample.key)
+        except wire.WireError as exc:
+            self.rejects.record(exc)
+            return None
+        c = wire.try_decode(wire.decode_fusion_control, sample.payload, self.rejects,
+                            run=self.cfg.run, fid=fid, bounds=self.bounds)
         if c is None:
+            return None
+        if self.cfg.fusion_ids is not None and fid not in self.cfg.fusion_ids:
+            self.rejects.record(wire.WireError(f"FusionControl.fid: {fid!r} is not a replica "
+                                               f"of this run", reason=wire.RejectReason.ADMISSION))
+            return None
+        if c.k > k:
+            self.rejects.record(wire.WireError(f"FusionControl.k: {c.k} ahead of tick {k}",
+                                               reason=wire.RejectReason.TICK))
+            return None
+        content = (c.u, c.x, tuple(c.posterior.items()), c.alive, c.fallback)
+        first = self.seen.setdefault((c.k, fid), content)
+        if first != content:
+            self.stats.conflicts += 1
+            self.ratelog.warning("conflict", "tick %d: two different controls from replica %s "
+                                 "(u = %.6g and %.6g)", c.k, fid, first[0], c.u)
             return None
         if c.k != k:
             self.stats.duplicates += 1  # a standby replica's control of a past tick
@@ -170,13 +208,52 @@ class Plant:
                           latency, published)
         veh.apply(u)
         self.stats.ticks += 1
+        for old in [key for key in self.seen if key[0] < k - 64]:
+            del self.seen[old]
+
+    MAX_SCHEDULED = 64
 
     def apply_heading_commands(self, payloads: list[bytes]) -> None:
+        """Take the operator's commands of this run (or of none): each from its tick ``k``,
+        or from the current tick if it has none or it is past; then apply what is due."""
+        veh = self.vehicle
         for p in payloads:
-            cmd = wire.try_decode(wire.decode_heading_command, p, self.rejects)
-            if cmd is not None and (cmd.run is None or cmd.run == self.cfg.run):
-                self.vehicle.psi_override = cmd.psi_cmd
-                log.info("heading command %.2f deg from tick %d", cmd.psi_cmd, self.vehicle.k)
+            cmd = wire.try_decode(wire.decode_heading_command, p, self.rejects, run=self.cfg.run,
+                                  bounds=self.bounds)
+            if cmd is None:
+                continue
+            if not self._command_allowed():
+                self.rejects.record(wire.WireError(
+                    f"HeadingCommand: more than {self.cfg.commands_per_s:g} a second",
+                    reason=wire.RejectReason.RATE))
+                continue
+            k = veh.k if cmd.k is None else max(cmd.k, veh.k)
+            if k not in self.scheduled and len(self.scheduled) >= self.MAX_SCHEDULED:
+                self.rejects.record(wire.WireError(
+                    f"HeadingCommand.k: more than {self.MAX_SCHEDULED} commands scheduled",
+                    reason=wire.RejectReason.RANGE))
+                continue
+            self.scheduled[k] = cmd.psi_cmd
+            self.stats.commands += 1
+        due = [j for j in self.scheduled if j <= veh.k]
+        if due:
+            psi = self.scheduled[max(due)]
+            for j in due:
+                del self.scheduled[j]
+            if psi != veh.psi_override:
+                self.ratelog.log(logging.INFO, "command", "heading command %.2f deg from tick "
+                                 "%d", psi, veh.k)
+            veh.psi_override = psi
+
+    def _command_allowed(self) -> bool:
+        """A token bucket of ``commands_per_s`` (bursts of as many)."""
+        now, rate = time.monotonic(), self.cfg.commands_per_s
+        self._command_budget = min(rate, self._command_budget + (now - self._command_t) * rate)
+        self._command_t = now
+        if self._command_budget < 1.0:
+            return False
+        self._command_budget -= 1.0
+        return True
 
     def summary(self) -> dict[str, Any]:
         lat = np.array([r["latency"] for r in self.recorder.rows if r["latency"] is not None])
@@ -184,6 +261,7 @@ class Plant:
         return {
             "ticks": self.stats.ticks, "missed_ticks": self.stats.missed,
             "duplicate_controls": self.stats.duplicates, "fallback_ticks": self.stats.fallbacks,
+            "conflicts": self.stats.conflicts, "heading_commands": self.stats.commands,
             "rejected": self.rejects.snapshot(), "latency_s": pct,
             "latency_max_s": float(lat.max()) if lat.size else None,
             "waited_for_peers_s": self.stats.waited_s,
@@ -195,6 +273,8 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event) -> bool:
     if cfg.wait_workers <= 0 and cfg.wait_fusion <= 0:
         return True
     seen: dict[str, set[str]] = {wire.ROLE_WORKER: set(), wire.ROLE_FUSION: set()}
+    members = {wire.ROLE_WORKER: set(cfg.scenario.hypothesis_ids),
+               wire.ROLE_FUSION: None if cfg.fusion_ids is None else set(cfg.fusion_ids)}
     ready = threading.Event()
     lock = threading.Lock()
 
@@ -203,6 +283,9 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event) -> bool:
             role, ident = wire.parse_alive_key(key)
         except wire.WireError:
             return
+        ids = members.get(role, set())
+        if ids is not None and ident not in ids:
+            return  # gates count the run's ids, not tokens
         with lock:
             if role in seen:
                 (seen[role].add if up else seen[role].discard)(ident)
@@ -247,7 +330,7 @@ def main(cfg: PlantConfig, stop: threading.Event,
             k, z, psi = plant.publish_tick()
             control = None
             for sample in controls.until(published + cfg.control_deadline):
-                control = plant.accept(sample.payload, k)
+                control = plant.accept(sample, k)
                 if control is not None:
                     break
             latency = time.monotonic() - published if control is not None else None

@@ -121,3 +121,24 @@ def sim1() -> scenario.Scenario:
 @pytest.fixture(scope="session")
 def sim2() -> scenario.Scenario:
     return scenario.load("sim2")
+
+
+def plausible_report(sc: scenario.Scenario, wid: str, k: int, *, below: float = 0.0,
+                     x: tuple[float, float, float] = (0.0, 0.0, 0.0), psi_cmd: float = 0.0,
+                     run: str = "r1") -> Any:
+    """A WorkerReport of tick k that fusion's plausibility rules accept: P = P_i(k|k) and u =
+    −L_i(k)(x − x_ref) from the offline bank (``pac.bank``), loglik ``below`` nats under the
+    Gaussian bound −½·ln(2π S_i(k))."""
+    import numpy as np
+
+    from pac import bank, lqg, wire
+
+    i = sc.hypothesis_ids.index(wid)
+    seq = bank.hypothesis_sequences(sc)[i]
+    P = seq.covariance(k)
+    u = float(lqg.control(np.asarray(x, dtype=float), seq.gain(k), np.array([psi_cmd, 0, 0])))
+    h = sc.hypotheses[i]
+    return wire.WorkerReport(
+        run=run, k=k, wid=wid, theta={"J": h.J, "C": h.C},
+        loglik=-0.5 * math.log(2 * math.pi * seq.innovation_variance(k)) - below, u=u, x=x,
+        P=tuple(tuple(float(v) for v in row) for row in 0.5 * (P + P.T)))

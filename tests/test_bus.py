@@ -247,7 +247,8 @@ def test_memory_queryable_and_get(mem: tuple[MemoryBus, MemoryBus],
     b.declare_queryable(wire.fusion_state_key("auv0", "b"), lambda s: None)
     b.declare_queryable(wire.fusion_state_key("auv0", "c"), raises)
     with caplog.at_level(logging.ERROR, logger="pac.bus"):
-        assert b.get(wire.fusion_states_expr() + "?since=3") == [b"state-a"]
+        assert b.get(wire.fusion_states_expr() + "?since=3") == [
+            BusSample(wire.fusion_state_key("auv0", "a"), b"state-a")]
     assert selectors == ["pac/auv0/fusion/*/state?since=3"]
     assert "handler broke" in caplog.text
     assert b.get("pac/auv0/nothing/here") == []
@@ -448,7 +449,8 @@ def test_zenoh_queryable_and_get(listener: ZenohBus, connector: ZenohBus) -> Non
     assert connector.wait_for_queryables(wire.fusion_state_key("auv0", "a"), WAIT)
     assert listener.wait_for_queryables(wire.fusion_state_key("auv0", "b"), WAIT)
     replies = connector.get(wire.fusion_states_expr() + "?from=j2", timeout=WAIT)
-    assert [wire.decode_fusion_state(r, run="r") for r in replies] == [state]
+    assert [wire.decode_fusion_state(r.payload, run="r") for r in replies] == [state]
+    assert [r.key for r in replies] == [wire.fusion_state_key("auv0", "a")]
     assert selectors == ["pac/auv0/fusion/*/state?from=j2"]
     t0 = time.monotonic()
     assert connector.get("pac/auv0/nobody/home", timeout=WAIT) == []

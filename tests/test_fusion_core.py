@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import plausible_report
 
 from fusion.core import FALLBACK_CONTROL, FusionCore
 from fusion.service import Fusion, FusionConfig
@@ -87,16 +88,19 @@ def test_service_fuses_ticks_in_order_and_waits_for_live_workers(
     fusion.on_measurement(meas[0].encode(), now=0.0)
     fusion.on_measurement(meas[1].encode(), now=0.01)  # tick 1 begins before 0 is complete
     for w in sc.hypothesis_ids[:3]:
-        fusion.on_report(wire.worker_report_key("auv0", w), report(w, 0, 0.0).encode(), 0.02)
+        fusion.on_report(wire.worker_report_key("auv0", w),
+                         plausible_report(sc, w, 0).encode(), 0.02)
     assert fusion.poll(0.03) is None  # j4 alive but not in yet: wait (do not close early)
-    fusion.on_report(wire.worker_report_key("auv0", "j4"), report("j4", 0, 0.0).encode(), 0.04)
+    fusion.on_report(wire.worker_report_key("auv0", "j4"),
+                     plausible_report(sc, "j4", 0).encode(), 0.04)
     assert fusion.poll(0.05) is not None and controls[-1].k == 0
     assert len(controls[-1].alive) == 4
     assert fusion.poll(0.2) is None  # tick 1: no report yet, deadline at 0.51
     c = fusion.poll(0.52)
     assert c is not None and c.k == 1 and c.fallback
     # garbage and a report on another worker's key are rejected and counted
-    fusion.on_report(wire.worker_report_key("auv0", "j2"), report("j1", 2, 0.0).encode(), 0.6)
+    fusion.on_report(wire.worker_report_key("auv0", "j2"),
+                     plausible_report(sc, "j1", 1).encode(), 0.6)
     fusion.on_report(wire.worker_report_key("auv0", "j1"), b"\\x00garbage", 0.6)
     assert fusion.rejects.total == 2
 

@@ -5,6 +5,13 @@ report (ℓ_i, u_i, x̂_i, P_i) on ``pac/<vehicle>/worker/<wid>/report``; a live
 ``pac/<vehicle>/alive/worker/<wid>`` says it is up. After a gap in ticks — a restart, a stop
 (SIGSTOP), a partition — it takes the fused state from the fusion services' ``state``
 queryable and resynchronizes; the fusion then lets it back in at the probability floor.
+
+It follows the plant's clock (``pac.ticks``): a jump ahead counts only once the next
+measurement confirms it, and it hands off only from a state of one of the run's fusion
+replicas, for the tick before the newest measurement it has seen (or that tick itself), never
+ahead. Inputs outside the scenario's ranges (``wire.Bounds``) are rejected; should its own
+report ever fall outside them, it is dropped (counted, logged at a bounded rate) and the filter
+hands off afresh.
 """
 
 from __future__ import annotations
@@ -16,9 +23,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pac import wire
-from pac.bus import Bus, BusConfig, ZenohBus
+from pac import bank, wire
+from pac.bus import Bus, BusConfig, BusSample, ZenohBus
 from pac.scenario import Scenario
+from pac.service import RateLimitedLog
+from pac.ticks import TickClock
 from workers.hypothesis import HypothesisFilter
 
 log = logging.getLogger("pac.worker")
@@ -32,6 +41,7 @@ class WorkerConfig:
     vehicle: str = wire.DEFAULT_VEHICLE
     bus: BusConfig = field(default_factory=BusConfig)
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
+    fusion_ids: tuple[str, ...] | None = None  # hand off only from these replicas (None: any)
 
 
 @dataclass
@@ -45,17 +55,20 @@ class Worker:
     """The service around a :class:`HypothesisFilter`, on any :class:`Bus`."""
 
     def __init__(self, cfg: WorkerConfig, bus: Bus) -> None:
-        by_id = {h.id: h for h in cfg.scenario.hypotheses}
-        if cfg.wid not in by_id:
+        sc = cfg.scenario
+        ids = sc.hypothesis_ids
+        if cfg.wid not in ids:
             raise ValueError(
-                f"--id {cfg.wid!r}: not a hypothesis of scenario {cfg.scenario.name!r} "
-                f"(ids: {sorted(by_id)})"
-            )
+                f"--id {cfg.wid!r}: not a hypothesis of scenario {sc.name!r} (ids: {ids})")
+        i = ids.index(cfg.wid)
         self.cfg, self.bus = cfg, bus
-        self.filter = HypothesisFilter(cfg.scenario, by_id[cfg.wid])
+        self.filter = HypothesisFilter(sc, sc.hypotheses[i], bank.hypothesis_sequences(sc)[i])
+        self.bounds = wire.Bounds.for_scenario(sc)
+        self.clock = TickClock()
         self.rejects = wire.RejectCounter()
         self.stats = WorkerStats()
         self.report_key = wire.worker_report_key(cfg.vehicle, cfg.wid)
+        self.ratelog = RateLimitedLog(log)
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
         """Filter one measurement (resynchronizing first if needed) and publish the report."""
@@ -69,42 +82,71 @@ class Worker:
             self.stats.skipped += 1
             return None
         out = self.filter.step(m.k, m.z, m.u_applied, m.psi_cmd)
-        report = wire.WorkerReport(
-            run=self.cfg.run, k=m.k, wid=self.cfg.wid, theta=self.filter.theta,
-            loglik=out.loglik, u=out.u, x=_vec(out.x),
-            P=tuple(_vec(r) for r in 0.5 * (out.P + out.P.T)),  # type: ignore[arg-type]
-        )
+        try:
+            report = wire.WorkerReport(
+                run=self.cfg.run, k=m.k, wid=self.cfg.wid, theta=self.filter.theta,
+                loglik=out.loglik, u=out.u, x=_vec(out.x),
+                P=tuple(_vec(r) for r in 0.5 * (out.P + out.P.T)),  # type: ignore[arg-type]
+            )
+            wire.check_bounds(report, self.bounds)
+        except wire.WireError as exc:  # never publish (or die of) an invalid report
+            self.rejects.record(wire.WireError(str(exc), reason=wire.RejectReason.OUTPUT))
+            self.ratelog.warning("output", "%s: report of tick %d dropped (%s); the filter "
+                                 "hands off afresh", self.cfg.wid, m.k, exc)
+            self.filter.k = None
+            return None
         self.bus.publish(self.report_key, report.encode())
         self.stats.reports += 1
         return report
 
-    def plausible(self, m: wire.Measurement) -> bool:
-        """False (and counted) for a far-future tick: not a tick of this loop."""
-        if self.filter.k is not None and m.k > self.filter.k + wire.MAX_TICK_JUMP:
-            self.rejects.record(wire.WireError(
-                f"Measurement.k: {m.k} far ahead of tick {self.filter.k}",
-                reason=wire.RejectReason.RANGE))
-            return False
-        return True
+    def accept(self, payloads: list[bytes]) -> list[wire.Measurement]:
+        """The measurements of a batch the plant's clock moves to, in order of arrival."""
+        out = []
+        for payload in payloads:
+            m = wire.try_decode(wire.decode_measurement, payload, self.rejects, run=self.cfg.run,
+                                bounds=self.bounds)
+            if m is None:
+                continue
+            before = self.clock.unconfirmed
+            if self.clock.observe(m.k):
+                out.append(m)
+            elif self.clock.unconfirmed > before:
+                self.rejects.record(wire.WireError(
+                    f"Measurement.k: {m.k} does not continue from tick {self.clock.k}",
+                    reason=wire.RejectReason.TICK))
+        return out
 
     def resync(self, k: int) -> None:
-        """Hand-off: adopt the newest fused state x̂(j|j), P(j|j) of any fusion replica.
+        """Hand-off: adopt the fused estimate x̂(j|j) of one of the run's fusion replicas.
 
-        With j = k − 1 the filter can filter tick k at once; with j ≥ k it continues from
-        tick j + 1; an older state is no use (the next tick will ask again). A fresh filter
-        starts from the prior only at tick 0: a tick number alone never moves it (a forged or
-        far-future measurement cannot drag it away from the loop)."""
+        With j = k − 1 the filter can filter tick k at once; with j = k it continues from
+        tick k + 1. Anything older is no use and anything newer is ahead of the plant's clock
+        (the next tick will ask again). A fresh filter starts from the prior only at tick 0: a
+        tick number alone never moves it."""
         replies = self.bus.get(wire.fusion_states_expr(self.cfg.vehicle),
                                timeout=self.cfg.handoff_timeout)
-        states = [s for s in (wire.try_decode(wire.decode_fusion_state, p, self.rejects,
-                                              run=self.cfg.run) for p in replies) if s]
+        states = [s for s in (self._state(r) for r in replies)
+                  if s is not None and k - 1 <= s.k <= k]
         if not states:
             return
         st = max(states, key=lambda s: s.k)
-        if k - 1 <= st.k <= k + wire.MAX_TICK_JUMP:
-            self.filter.hand_off(st.k, np.array(st.x), np.array(st.P))
-            self.stats.handoffs += 1
-            log.info("%s: hand-off from fusion %s at tick %d", self.cfg.wid, st.fid, st.k)
+        self.filter.hand_off(st.k, np.array(st.x))
+        self.stats.handoffs += 1
+        log.info("%s: hand-off from fusion %s at tick %d", self.cfg.wid, st.fid, st.k)
+
+    def _state(self, reply: BusSample) -> wire.FusionState | None:
+        try:
+            fid = wire.fid_from_state_key(reply.key)
+        except wire.WireError as exc:
+            self.rejects.record(exc)
+            return None
+        st = wire.try_decode(wire.decode_fusion_state, reply.payload, self.rejects,
+                             run=self.cfg.run, fid=fid, bounds=self.bounds)
+        if st is not None and self.cfg.fusion_ids is not None and fid not in self.cfg.fusion_ids:
+            self.rejects.record(wire.WireError(f"FusionState.fid: {fid!r} is not a replica of "
+                                               f"this run", reason=wire.RejectReason.ADMISSION))
+            return None
+        return st
 
 
 def _vec(a: np.ndarray) -> tuple[float, float, float]:
@@ -125,10 +167,7 @@ def main(cfg: WorkerConfig, stop: threading.Event,
                 if first is None:
                     continue
                 # After a stall only the newest measurement matters; the gap is handed off.
-                batch = [first, *measurements.drain()]
-                decoded = [wire.try_decode(wire.decode_measurement, s.payload, worker.rejects,
-                                           run=cfg.run) for s in batch]
-                valid = [m for m in decoded if m is not None and worker.plausible(m)]
+                valid = worker.accept([s.payload for s in (first, *measurements.drain())])
                 steppable = [m for m in valid if worker.filter.can_step(m.k)]
                 if steppable or valid:
                     worker.on_measurement(max(steppable or valid, key=lambda m: m.k))

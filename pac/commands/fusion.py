@@ -25,6 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default %(default)s)")
     p.add_argument("--startup-wait", type=positive_float, default=5.0, metavar="SECONDS",
                    help="wait this long to see every worker before announcing (default 5)")
+    p.add_argument("--realtime", action="store_true",
+                   help="the plant runs in real time: a tick still open when a newer "
+                        "measurement is in is closed at once (never fall behind)")
     p.add_argument("--duration", type=positive_float, metavar="SECONDS",
                    help="override the scenario's length (must match the plant's)")
     service.add_bus_arguments(p)
@@ -35,5 +38,6 @@ def run(args: argparse.Namespace) -> int:
     sc = scenario.load(args.scenario, args.duration)
     cfg = FusionConfig(scenario=sc, fid=args.fid, run=args.run, vehicle=args.vehicle,
                        bus=service.bus_config(args), deadline=args.deadline,
-                       startup_wait=args.startup_wait)
+                       startup_wait=args.startup_wait, fusion_ids=args.fusion_ids,
+                       realtime=args.realtime)
     return main(cfg, service.stop_on_signals())

@@ -36,9 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="write the applied trajectory (npz) and loop statistics (json)")
     p.add_argument("--wait-workers", type=int, default=0, metavar="N",
-                   help="before tick 0 wait for N worker liveliness tokens")
+                   help="before tick 0 wait for N of the bank's worker ids to be up")
     p.add_argument("--wait-fusion", type=int, default=0, metavar="N",
-                   help="before tick 0 wait for N fusion liveliness tokens")
+                   help="before tick 0 wait for N fusion replicas to be up (of --fusion-ids "
+                        "if given)")
     p.add_argument("--wait-timeout", type=positive_float, default=30.0, metavar="SECONDS")
     service.add_bus_arguments(p)
 
@@ -51,6 +52,6 @@ def run(args: argparse.Namespace) -> int:
         bus=service.bus_config(args), lockstep=args.lockstep, speed=args.speed,
         deadline=args.deadline, forever=args.forever, record=args.record,
         wait_workers=args.wait_workers, wait_fusion=args.wait_fusion,
-        wait_timeout=args.wait_timeout,
+        wait_timeout=args.wait_timeout, fusion_ids=args.fusion_ids,
     )
     return main(cfg, service.stop_on_signals())

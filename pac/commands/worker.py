@@ -35,5 +35,5 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--id {args.wid!r}: not a hypothesis of {sc.name} "
                        f"(ids: {', '.join(sc.hypothesis_ids)})")
     cfg = WorkerConfig(scenario=sc, wid=args.wid, run=args.run, vehicle=args.vehicle,
-                       bus=service.bus_config(args))
+                       bus=service.bus_config(args), fusion_ids=args.fusion_ids)
     return main(cfg, service.stop_on_signals())

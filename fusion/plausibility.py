@@ -1,0 +1,61 @@
+"""What fusion knows of a worker's report without seeing its measurement (paper §V).
+
+The covariance P_i(k|k), the innovation variance S_i(k) and the LQ gain L_i(k) of hypothesis i
+depend on no measurement: they are computed offline, once (``pac.bank``), and a worker's filter
+follows them exactly — from the prior at tick 0, and after a hand-off too, since a hand-off
+takes only the fused estimate and keeps the hypothesis's own covariance
+(``workers.hypothesis``). So a report of tick k is *plausible* only if
+
+* its P equals P_i(k|k) (within rounding),
+* its log-likelihood respects the Gaussian bound ℓ_i = −½(ln 2πS_i + ν²/S_i) ≤ −½ ln 2πS_i(k)
+  (eq. 7), and
+* its control is the separation control of its own estimate, u_i = −L_i(k)(x̂_i − x_ref(k)),
+  with x_ref(k) = [ψ_cmd(k), 0, 0] from the plant's measurement of tick k.
+
+Only the estimate x̂_i itself (and with it ν) cannot be checked without the measurement: a
+forger with the right tick and a valid key can still lie within these rules (docs/deploy.md).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Final
+
+import numpy as np
+
+from pac import bank, lqg, wire
+from pac.scenario import Scenario
+
+#: Relative tolerance on P (rounding of the worker's own recursion, symmetrized on the wire).
+P_RTOL: Final = 1e-9
+#: Tolerance on u_i, relative to max(1, |u_i|).
+U_RTOL: Final = 1e-9
+#: Slack on the log-likelihood bound [nats] (rounding of ln S).
+LOGLIK_ATOL: Final = 1e-9
+
+
+class ReportCheck:
+    """The plausibility rules of one scenario's bank."""
+
+    def __init__(self, sc: Scenario) -> None:
+        self.ids = sc.hypothesis_ids
+        self.offline = dict(zip(self.ids, bank.hypothesis_sequences(sc), strict=True))
+
+    def problem(self, rep: wire.WorkerReport, psi_cmd: float) -> str | None:
+        """None if ``rep`` is plausible for its tick, else what is wrong with it."""
+        seq = self.offline.get(rep.wid)
+        if seq is None:
+            return f"{rep.wid!r} is not a hypothesis of the bank"
+        k = rep.k
+        P = np.asarray(rep.P)
+        P_ref = seq.covariance(k)
+        err = float(np.max(np.abs(P - P_ref)))
+        if not err <= P_RTOL * float(np.max(np.abs(P_ref))):
+            return f"P differs from P_i({k}|{k}) by {err:.3g}"
+        bound = -0.5 * math.log(2.0 * math.pi * seq.innovation_variance(k))
+        if not rep.loglik <= bound + LOGLIK_ATOL:
+            return f"loglik {rep.loglik:.6g} above the bound {bound:.6g} of S_i({k})"
+        u = float(lqg.control(np.asarray(rep.x), seq.gain(k), np.array([psi_cmd, 0.0, 0.0])))
+        if not abs(rep.u - u) <= U_RTOL * max(1.0, abs(u)):
+            return f"u {rep.u:.6g} is not -L_i({k})(x - x_ref) = {u:.6g}"
+        return None
