@@ -11,7 +11,8 @@ reports, and the plant applies the first valid control per tick.
 
 What it accepts (docs/protocol.md): fields within the scenario's ranges (``wire.Bounds``);
 ticks by the plant's clock (``pac.ticks``: a jump ahead counts once the next measurement
-confirms it; reports beyond the next tick are not kept); reports that the offline bank finds
+confirms it; reports more than ``REPORT_LOOKAHEAD`` ticks ahead of it are not kept, and only
+the next tick's open a tick); reports that the offline bank finds
 plausible (``fusion.plausibility``: a forged implausible report beside the real one costs the
 real worker nothing). A worker with no plausible report for ``QUARANTINE_AFTER`` ticks in a
 row is quarantined — out of the bank, not waited for — until it reports plausibly again, and
@@ -72,11 +73,15 @@ class Fusion:
     began — except in real time, where a tick still open when a newer measurement is in is
     closed at once with what it has (fusion never falls behind). In lockstep two replicas thus
     fuse the same reports and keep identical posteriors. Only the plant's measurements make a
-    tick real; a report for the next tick may overtake its measurement, none further ahead is
-    kept.
+    tick real; a report for the next tick may overtake its measurement and open it, and none
+    more than a few ticks ahead is kept.
     """
 
     MAX_CANDIDATES = 4  # reports kept per worker and tick (the real one beside forgeries)
+    #: Reports further ahead of the plant's clock are not kept. Not 1: in lockstep a worker's
+    #: report of tick k+1 can reach a replica before the plant's measurement of tick k does
+    #: (seen: 2 ticks, on another link), and both replicas must fuse the same reports.
+    REPORT_LOOKAHEAD = 8
     QUARANTINE_AFTER = 3  # ticks in a row with only implausible reports
     SILENT_AFTER = 3  # ticks in a row without any report while the token is up
 
@@ -163,9 +168,9 @@ class Fusion:
             self._reject(f"WorkerReport.wid: {rep.wid!r} on key {key!r}")
             return
         ref = -1 if self.clock.k is None else self.clock.k
-        if rep.k > ref + 1:
-            self._reject(f"WorkerReport.k: {rep.k} beyond the next tick {ref + 1}",
-                         wire.RejectReason.TICK)
+        if rep.k > ref + self.REPORT_LOOKAHEAD:
+            self._reject(f"WorkerReport.k: {rep.k} more than {self.REPORT_LOOKAHEAD} ticks "
+                         f"ahead of the plant's tick {ref}", wire.RejectReason.TICK)
             return
         if rep.k >= ref - MAX_GAP:
             self.reported_k[rep.wid] = max(rep.k, self.reported_k.get(rep.wid, -1))
@@ -178,10 +183,12 @@ class Fusion:
                          f"{rep.wid!r} for tick {rep.k}")
             return
         candidates.append(rep)
-        self.seen_at.setdefault(rep.k, now)  # a report may overtake its measurement
+        if rep.k <= ref + 1:
+            self.seen_at.setdefault(rep.k, now)  # a report may overtake its measurement
 
     def _reject(self, what: str, reason: wire.RejectReason = wire.RejectReason.RANGE) -> None:
         self.rejects.record(wire.WireError(what, reason=reason))
+        log.debug("rejected (%s): %s", reason.value, what)
 
     # -- ticks -----------------------------------------------------------------------------
     def awaited(self, k: int) -> set[str]:
@@ -378,4 +385,6 @@ def main(cfg: FusionConfig, stop: threading.Event,
                  "fallbacks, %d late, rejected %s, implausible %s", cfg.fid, fusion.stats.ticks,
                  fusion.stats.deadline_hits, fusion.stats.closed_early, fusion.stats.fallbacks,
                  fusion.stats.late, fusion.rejects.snapshot(), fusion.stats.implausible)
+        if fusion.rejects.last is not None:
+            log.info("fusion %s: last rejection: %s", cfg.fid, fusion.rejects.last)
     return 0
