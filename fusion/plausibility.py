@@ -41,8 +41,10 @@ class ReportCheck:
         self.ids = sc.hypothesis_ids
         self.offline = dict(zip(self.ids, bank.hypothesis_sequences(sc), strict=True))
 
-    def problem(self, rep: wire.WorkerReport, psi_cmd: float) -> str | None:
-        """None if ``rep`` is plausible for its tick, else what is wrong with it."""
+    def problem(self, rep: wire.WorkerReport, psi_cmd: float | None) -> str | None:
+        """None if ``rep`` is plausible for its tick, else what is wrong with it. ``psi_cmd``
+        is ψ_cmd(k) of the plant's measurement of the tick; without it (the measurement has
+        not reached this replica) u cannot be checked."""
         seq = self.offline.get(rep.wid)
         if seq is None:
             return f"{rep.wid!r} is not a hypothesis of the bank"
@@ -55,6 +57,8 @@ class ReportCheck:
         bound = -0.5 * math.log(2.0 * math.pi * seq.innovation_variance(k))
         if not rep.loglik <= bound + LOGLIK_ATOL:
             return f"loglik {rep.loglik:.6g} above the bound {bound:.6g} of S_i({k})"
+        if psi_cmd is None:
+            return None
         u = float(lqg.control(np.asarray(rep.x), seq.gain(k), np.array([psi_cmd, 0.0, 0.0])))
         if not abs(rep.u - u) <= U_RTOL * max(1.0, abs(u)):
             return f"u {rep.u:.6g} is not -L_i({k})(x - x_ref) = {u:.6g}"

@@ -142,17 +142,22 @@ class Fusion:
             if self.clock.unconfirmed > before:
                 self._reject(f"Measurement.k: {m.k} does not continue from tick "
                              f"{self.clock.k}", wire.RejectReason.TICK)
-            return
+                return
+            if m.k in self.psi_cmd or m.k <= self.last_k:
+                return  # a duplicate, or a tick already fused
+            # else a recent tick overtaken by the next one (another route): still its ψ_cmd
         k = m.k
         self.psi_cmd[k] = m.psi_cmd
         for old in [j for j in self.psi_cmd if j < k - MAX_GAP]:
             del self.psi_cmd[old]
-        for old in [j for j in self.pending if j > k + 1]:  # a confirmed jump back
-            del self.pending[old]
-        if self.last_k < 0 and k > 0 and not self.adopt_tried:
+        now_k = self.clock.k
+        assert now_k is not None
+        for old in [j for j in self.pending if j > now_k + self.REPORT_LOOKAHEAD]:
+            del self.pending[old]  # a confirmed jump back
+        if self.last_k < 0 and now_k > 0 and not self.adopt_tried:
             self.adopt_pending = self.adopt_tried = True
         for j in [k, *self.pending]:
-            if self.last_k < j <= k + 1:
+            if self.last_k < j <= now_k + 1:
                 self.seen_at.setdefault(j, now)
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
@@ -220,9 +225,7 @@ class Fusion:
                    ) -> dict[str, wire.WorkerReport]:
         """The first plausible report of each worker; implausible ones counted, quarantine
         kept up to date."""
-        known = [j for j in self.psi_cmd if j <= k]
-        psi = self.psi_cmd[max(known)] if known else float(
-            self.cfg.scenario.psi_cmd()[min(k, self.cfg.scenario.steps - 1)])
+        psi = self.psi_cmd.get(k)  # None: the measurement of tick k is not in, u unchecked
         out: dict[str, wire.WorkerReport] = {}
         for wid, reps in candidates.items():
             for rep in reps:
