@@ -8,7 +8,8 @@ G(s) = K1·K2 / ((T s + 1)(J s + C) s) with states x = [heading ψ, rate, angula
 
 The discrete model (paper eq. 3) is x(k+1) = Φ x(k) + G u(k) + w(k), with (Φ, G) the exact
 zero-order-hold discretization of (A, B) and w(k) scalar white noise of variance Q entering the
-acceleration channel, so that Q_d = Q·ΓΓᵀ (docs/model-assumptions.md).
+acceleration channel, so that Q_d = Q·ΓΓᵀ (docs/model-assumptions.md). An optional actuator
+limit saturates the control the vehicle applies (:func:`saturate`).
 """
 
 from __future__ import annotations
@@ -81,6 +82,32 @@ def discrete_model(
 ) -> tuple[Array, Array]:
     """(Φ, G) of eq. (3) for each (J, C): shapes ``(..., 3, 3)`` and ``(..., 3)``."""
     return discretize_zoh(*continuous_matrices(J, C, T, gain), dt)
+
+
+def saturate(u: ArrayLike, u_max: float | None) -> Array:
+    """The control the actuator applies: clip(u, −u_max, u_max), elementwise.
+
+    The paper's model (eq. 3) has no actuator limit; a scenario may set one
+    (``[plant] u_max``). Both the engine and the simulated vehicle call this function, so the
+    applied u(k) entering x(k+1) = Φ x(k) + G u(k) + w(k), the filters' prediction and the
+    eq. (4) cost is the saturated one.
+
+    Parameters
+    ----------
+    u
+        Commanded control(s) [V], any shape.
+    u_max
+        Actuator limit [V], > 0; ``None`` for none (the paper's case).
+
+    Returns
+    -------
+    The applied control(s), same shape as ``u``; ``u`` itself as an array when ``u_max`` is
+    None (no arithmetic, so an unlimited run is bit-identical to one without this call).
+    """
+    if u_max is None:
+        return np.asarray(u, dtype=float)
+    out: Array = np.clip(np.asarray(u, dtype=float), -u_max, u_max)
+    return out
 
 
 def process_noise(Q: float) -> Array:

@@ -497,8 +497,9 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     * ``t, z, psi_cmd`` from measurement k; ``x_true, J_true`` from the truth of tick k;
     * ``u[0, k]``, applied over [k, k+1): ``u_applied`` of measurement k+1, else (last tick)
       the first control for k, else the held u(k−1);
-    * the applied control of tick k is the first control for k whose ``u`` equals that
-      (the first control for k when measurement k+1 is absent); ``posterior``, ``x_hat``,
+    * the applied control of tick k is the first control for k whose ``u``, saturated by the
+      scenario's ``u_max`` as the plant does, equals that (the first control for k when
+      measurement k+1 is absent); ``posterior``, ``x_hat``,
       ``alive`` (S, H), ``fallback`` and ``applied_fid`` come from it. A tick without one
       is ``missed`` and gets zeros, as in the plant's own record;
     * hypothesis order: the scenario's, else by θ's J (then id), else by id;
@@ -546,6 +547,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     missed, fallback = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
     fid = np.full(S, "", dtype=object)
     meas = r.measurements
+    u_max = sc.u_max if sc is not None else None
     for i in range(S):
         k = k0 + i
         m = meas.get(k)
@@ -558,11 +560,12 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         cands = r.controls.get(k, [])
         if nxt is not None:
             u[i] = nxt.u_applied
-            chosen = next((c for c in cands if c.u == nxt.u_applied), None)
+            chosen = next(
+                (c for c in cands if model.saturate(c.u, u_max) == nxt.u_applied), None)
         else:
             chosen = cands[0] if cands else None
             if chosen is not None:
-                u[i] = chosen.u
+                u[i] = model.saturate(chosen.u, u_max)
             elif m is not None:
                 u[i] = m.u_applied  # the plant holds u(k-1)
         if chosen is None:

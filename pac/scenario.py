@@ -44,7 +44,13 @@ class Segment:
 
 @dataclass(frozen=True)
 class Scenario:
-    """Every parameter of a run. Times in seconds, heading in degrees."""
+    """Every parameter of a run. Times in seconds, heading in degrees, control in volts.
+
+    ``u_max`` is the actuator limit [V]: the vehicle applies clip(u, −u_max, u_max)
+    (:func:`pac.model.saturate`); None, the default and the paper's case, for none.
+    ``command_limit`` [deg] bounds every heading command, scheduled or from an operator:
+    |ψ_cmd| ≤ command_limit.
+    """
 
     name: str
     dt: float
@@ -66,6 +72,8 @@ class Scenario:
     state_weight: float = 1.0
     control_weight: float = 1.0
     horizon: str = "finite"
+    u_max: float | None = None
+    command_limit: float = 180.0
     description: str = ""
     source: str = field(default="", compare=False)
 
@@ -126,13 +134,13 @@ class Scenario:
 _TOP = {"name", "description", "dt", "duration", "plant", "noise", "initial", "cost",
         "hypotheses", "posterior", "truth", "command"}
 _SECTIONS = {
-    "plant": {"T", "C", "gain", "J_nominal"},
+    "plant": {"T", "C", "gain", "J_nominal", "u_max"},
     "noise": {"Q", "R"},
     "initial": {"x0_hat", "P0"},
     "cost": {"terminal", "state", "control", "horizon"},
     "hypotheses": {"J", "C", "ids", "J_factors"},
     "posterior": {"floor", "switch_probability"},
-    "command": {"amplitude", "switch_every", "steps"},
+    "command": {"amplitude", "switch_every", "steps", "limit"},
 }
 
 
@@ -232,6 +240,7 @@ def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
     C = _positive("plant.C", _get(plant, "plant.", "C"))
     gain = _positive("plant.gain", _get(plant, "plant.", "gain"))
     J_nominal = _positive("plant.J_nominal", _get(plant, "plant.", "J_nominal"))
+    u_max = _positive("plant.u_max", plant["u_max"]) if "u_max" in plant else None
 
     noise = sec["noise"]
     Q = _nonneg("noise.Q", _get(noise, "noise.", "Q"))
@@ -329,6 +338,7 @@ def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
             )
 
     cmd = sec["command"]
+    limit = _positive("command.limit", cmd.get("limit", 180.0))
     if "steps" in cmd:
         if "amplitude" in cmd or "switch_every" in cmd:
             raise ScenarioError("field 'command.steps' excludes 'amplitude'/'switch_every'")
@@ -347,11 +357,21 @@ def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
                 )
             if command and t0 <= command[-1][0]:
                 raise ScenarioError(f"field 'command.steps[{i}]' = {st!r}: times must increase")
-            command.append((t0, _num(f"command.steps[{i}][1]", st[1])))
+            psi = _num(f"command.steps[{i}][1]", st[1])
+            if abs(psi) > limit:
+                raise ScenarioError(
+                    f"field 'command.steps[{i}]' = {st!r}: heading outside ±{limit} "
+                    "(command.limit)"
+                )
+            command.append((t0, psi))
         if command[0][0] != 0.0:
             command.insert(0, (0.0, 0.0))
     else:
         amp = _num("command.amplitude", cmd.get("amplitude", 10.0))
+        if abs(amp) > limit:
+            raise ScenarioError(
+                f"field 'command.amplitude' = {amp!r}: outside ±{limit} (command.limit)"
+            )
         every = _positive("command.switch_every", cmd.get("switch_every", 10.0))
         n = math.ceil(duration / every - 1e-9)
         command = [(i * every, amp if i % 2 == 0 else -amp) for i in range(n)]
@@ -363,5 +383,6 @@ def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
         hypotheses=hypotheses, truth=tuple(truth), command=tuple(command),
         floor=floor, switch_probability=switch, terminal_weight=terminal,
         state_weight=state_w, control_weight=control_w, horizon=horizon,
+        u_max=u_max, command_limit=limit,
         description=str(data.get("description", "")), source=source,
     )

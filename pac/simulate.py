@@ -6,6 +6,8 @@ experiment is a handful of array operations (paper §III, DESIGN §4 for the tim
 * plant: z(k) = H x(k) + v(k); x(k+1) = Φ_true(k) x(k) + G_true(k) u(k) + w(k)
 * bank: Kalman step of each hypothesis with u(k−1) and z(k), innovation log-likelihood ℓ_i(k)
 * fusion: log-domain Bayes (eq. 6) with the floor; u(k) = Σ p_i u_i(k) (eq. 5)
+* actuator: with the scenario's ``u_max`` the plant, the filters' next prediction and the
+  eq. (4) cost all see the applied u(k) = clip(u, −u_max, u_max) (:func:`pac.model.saturate`)
 
 Besides the H hypotheses the bank carries two reference filters on the same measurements: the
 "desired" one knows the true J(t) (the paper's desired control), the "nominal" one is designed
@@ -166,11 +168,12 @@ def simulate(
         if compare:
             u[mc : 2 * mc] = uf[i_des, mc : 2 * mc]
             u[2 * mc :] = uf[i_nom, 2 * mc :]
+        u = model.saturate(u, sc.u_max)  # the applied control of every closed loop
         u_all[:, k] = u
         r[..., :3] = xf
         r[..., 3] = u
         z_out[:, k] = z[:mc]
-        u_des_out[:, k] = uf[i_des, :mc]
+        u_des_out[:, k] = model.saturate(uf[i_des, :mc], sc.u_max)
         post_out[:, k] = p[:mc]
         x_hat_out[:, k] = np.einsum("bh,hbi->bi", p[:mc], xf[:H, :mc])
         x = kalman.predict_mean(x, Phi_true[k], G_true[k], u) + w[:, k]
@@ -213,7 +216,9 @@ def simulate(
 def lq_cost(sc: Scenario, x: Array, u: Array, x_ref: Array) -> Array:
     """Realized eq. (4) cost of each run: Σ_k (eᵀ W_x e + w_u u²) + e(S)ᵀ W_f e(S), e = x − x_ref.
 
-    ``x (M, S + 1, 3)`` includes the terminal state; x_ref(S) = x_ref(S − 1)."""
+    ``x (M, S + 1, 3)`` includes the terminal state; x_ref(S) = x_ref(S − 1). ``u (M, S)`` is
+    the applied control, i.e. already saturated by the scenario's ``u_max``
+    (:func:`pac.model.saturate`; the engine's ``u`` and the plant's record both are)."""
     e = x - np.vstack([x_ref, x_ref[-1:]])
     running = sc.state_weight * np.sum(e[:, :-1] ** 2, axis=(1, 2)) + sc.control_weight * np.sum(
         u**2, axis=1
@@ -225,7 +230,9 @@ def lq_cost(sc: Scenario, x: Array, u: Array, x_ref: Array) -> Array:
 def desired_control(sc: Scenario, z: Array, u: Array) -> Array:
     """The desired control (the LQG of a filter that knows J(t)) on given measurements and
     applied controls, ``z, u (M, S)`` → ``(M, S)``: what the engine computes inline, for a
-    trajectory recorded elsewhere (a distributed run). Same offline map, same arithmetic."""
+    trajectory recorded elsewhere (a distributed run). Same offline map, same arithmetic,
+    and, like the engine's, saturated by the scenario's ``u_max``: what the desired
+    controller would apply."""
     H = len(sc.hypotheses)
     M_des = step_maps(sc)[:, H]  # (S, 6, 5): the desired filter's affine tick
     z = np.atleast_2d(z)
@@ -236,7 +243,7 @@ def desired_control(sc: Scenario, z: Array, u: Array) -> Array:
     for k in range(z.shape[1]):
         r[:, 4] = z[:, k]
         o = r @ M_des[k]
-        out[:, k] = o[:, 4]
+        out[:, k] = model.saturate(o[:, 4], sc.u_max)
         r[:, :3] = o[:, :3]
         r[:, 3] = u[:, k]
     return out

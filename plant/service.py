@@ -164,7 +164,7 @@ class Plant:
             self.stats.missed += 1
             u = veh.u_prev  # hold the last control
         else:
-            u = control.u
+            u = veh.actuator(control.u)  # recorded as applied: saturated by u_max
             self.stats.fallbacks += int(control.fallback)
         self.recorder.add(k, k * self.cfg.scenario.dt, z, psi, veh.x, veh.J(k), control, u,
                           latency, published)

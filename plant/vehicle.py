@@ -4,6 +4,8 @@ It draws exactly the noise of run ``run_index`` of ``pac simulate`` with the sam
 (``pac.simulate.draw_noise``), so a fault-free lockstep run reproduces the in-process engine.
 Past the scenario's end (a launched plant keeps going) it continues with the last segment's
 model, fresh noise from a generator derived from the same seed, and the last command.
+With the scenario's actuator limit ``u_max`` it applies clip(u, −u_max, u_max)
+(:func:`pac.model.saturate`, as the engine does) and reports that as ``u_prev``.
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ Array = NDArray[np.float64]
 
 
 class Vehicle:
-    """x(k+1) = Φ_true(k) x(k) + G_true(k) u(k) + w(k);  z(k) = H x(k) + v(k)."""
+    """x(k+1) = Φ_true(k) x(k) + G_true(k) u(k) + w(k);  z(k) = H x(k) + v(k).
+
+    u(k) is the applied control, :meth:`actuator` of the commanded one."""
 
     def __init__(self, sc: Scenario, seed: int, run_index: int = 0) -> None:
         self.scenario = sc
@@ -58,9 +62,15 @@ class Vehicle:
         self._pending_w = w
         return float(self.x @ model.MEASUREMENT_MATRIX + v)
 
+    def actuator(self, u: float) -> float:
+        """The control the actuator applies for a commanded ``u``: saturated by ``u_max``."""
+        return float(model.saturate(u, self.scenario.u_max))
+
     def apply(self, u: float) -> None:
-        """Apply u(k) over [k, k+1) and advance to tick k+1."""
+        """Apply the commanded u(k), saturated (:meth:`actuator`), over [k, k+1) and advance
+        to tick k+1; ``u_prev`` becomes the applied value."""
         Phi, G = self._model[min(self.k, len(self._model) - 1)]
+        u = self.actuator(u)
         self.x = kalman.predict_mean(self.x, Phi, G, u) + self._pending_w
-        self.u_prev = float(u)
+        self.u_prev = u
         self.k += 1
