@@ -7,6 +7,8 @@ References:
     scipy.linalg.expm of the block matrix, a textbook Kalman filter per filter with its own
     P recursion (standard form (I − KH)P⁻), a textbook backward Riccati, Bayes in log space
     with the floor, and the "desired" filter that knows J(t), all fed by simulate.draw_noise.
+    With the scenario's actuator limit u_max it applies min(max(u, −u_max), u_max) to the
+    control of the loop (plant, filters' next prediction and cost) and to u_desired.
 (c) the paper's §IV claims as quantified in DESIGN §5 (Simulation I: mean posterior of J0
     ≥ 0.9 within 10 s over 100 runs; Simulation II: of 4·J0 within 15 s after the change) and
     the paper's "the adaptive signal exactly follows the desired trajectory" (Fig. 2, 8).
@@ -17,13 +19,14 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from pac import output
-from pac.simulate import draw_noise, simulate
+from pac import model, output
+from pac.simulate import command_reference, draw_noise, lq_cost, simulate
 
 # ---------------------------------------------------------------- the reference loop
 
@@ -56,7 +59,11 @@ def reference_run(sc, x0, w, v, controller="adaptive"):
     """One run of DESIGN §4 with ``controller`` in the loop ("adaptive", "desired", "nominal").
 
     Returns per-tick lists: z, u (applied), u_desired (desired filter's control), x_hat (fused),
-    posterior, x_true, and the realized eq. (4) cost."""
+    posterior, x_true, the terminal state x_final = x(S) and the realized eq. (4) cost."""
+
+    def clip(u):
+        return u if sc.u_max is None else min(max(u, -sc.u_max), sc.u_max)
+
     steps, dt = sc.steps, sc.dt
     H = len(sc.hypotheses)
     # truth and command, per tick, from the scenario's segments (ticks counted in integers)
@@ -121,10 +128,10 @@ def reference_run(sc, x0, w, v, controller="adaptive"):
             logp = [math.log(pi / total) for pi in p]
         p = [math.exp(lp) for lp in logp]
         u_adaptive = sum(p[i] * u_f[i] for i in range(H))
-        u = {"adaptive": u_adaptive, "desired": u_f[H], "nominal": u_f[H + 1]}[controller]
+        u = clip({"adaptive": u_adaptive, "desired": u_f[H], "nominal": u_f[H + 1]}[controller])
         out["z"].append(z)
         out["u"].append(u)
-        out["u_desired"].append(u_f[H])
+        out["u_desired"].append(clip(u_f[H]))
         out["x_hat"].append(sum(p[i] * x_f[i] for i in range(H)))
         out["posterior"].append(p)
         out["x_true"].append(x.copy())
@@ -135,6 +142,7 @@ def reference_run(sc, x0, w, v, controller="adaptive"):
         u_prev = u
     e = x - np.array([psi[-1], 0.0, 0.0])
     out["cost"] = cost + sc.terminal_weight * float(e @ e)
+    out["x_final"] = x
     return out
 
 
@@ -193,6 +201,65 @@ def test_compare_loops_do_not_change_the_adaptive_runs(short_sim2):
     for key in ("u", "u_desired", "x_hat", "posterior", "x_true", "z"):
         np.testing.assert_array_equal(a[key], b[key])
     assert "cost" not in b.summary or "desired" not in b.summary["cost"]
+
+
+# ---------------------------------------------------------------- actuator limit
+
+U_MAX = 2.0  # [V]; sim1's unlimited control reaches ≈ 14 V on a 10° step
+
+
+@pytest.fixture(scope="module")
+def saturated_and_reference(sim1):
+    sc, mc, seed = replace(sim1.with_duration(30.0), u_max=U_MAX), 3, 11
+    sim = simulate(sc, mc=mc, seed=seed, compare=True)
+    noise = draw_noise(sc, seed, mc)
+    refs = {
+        ctrl: [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m], ctrl) for m in range(mc)]
+        for ctrl in ("adaptive", "desired", "nominal")
+    }
+    return sc, sim, refs
+
+
+@pytest.mark.parametrize("key", ["z", "u", "u_desired", "x_hat", "posterior", "x_true"])
+def test_saturated_engine_equals_reference_loop(saturated_and_reference, key):
+    """u_max = 2 V on sim1 (30 s, 3 runs): the engine equals the reference loop that clips the
+    applied control, to 1e-12."""
+    _, sim, refs = saturated_and_reference
+    ref = np.array([r[key] for r in refs["adaptive"]])
+    np.testing.assert_allclose(sim[key], ref, rtol=1e-12, atol=1e-12)
+
+
+def test_saturated_control_stays_within_the_limit(saturated_and_reference):
+    """|u| ≤ u_max in every applied control (adaptive and, from the reference loops, desired
+    and nominal), and the limit is active: about 11 % of the adaptive ticks sit on it
+    (measured 0.107 over these 3 runs, 0.111 over 20; asserted > 5 %)."""
+    _, sim, refs = saturated_and_reference
+    assert np.abs(sim["u"]).max() <= U_MAX
+    assert np.abs(sim["u_desired"]).max() <= U_MAX
+    for ctrl in ("desired", "nominal"):
+        assert max(abs(u) for r in refs[ctrl] for u in r["u"]) <= U_MAX
+    assert np.mean(np.abs(sim["u"]) == U_MAX) > 0.05
+
+
+def test_saturated_costs_equal_reference_loop_and_use_the_clipped_u(saturated_and_reference):
+    """Eq. (4) cost of the three saturated loops equals the reference loops' (rel 1e-11), and
+    it is the cost of the clipped u: lq_cost on the engine's applied trajectory gives it."""
+    sc, sim, refs = saturated_and_reference
+    for ctrl in ("adaptive", "desired", "nominal"):
+        ref_mean = np.mean([r["cost"] for r in refs[ctrl]])
+        assert sim.summary["cost"][ctrl]["mean"] == pytest.approx(ref_mean, rel=1e-11)
+    x = np.array([np.vstack([r["x_true"], r["x_final"]]) for r in refs["adaptive"]])
+    u = np.array([r["u"] for r in refs["adaptive"]])
+    cost = lq_cost(sc, x, u, command_reference(sc))
+    np.testing.assert_allclose(cost, [r["cost"] for r in refs["adaptive"]], rtol=1e-12)
+    assert sim.summary["cost"]["adaptive"]["mean"] == pytest.approx(cost.mean(), rel=1e-12)
+
+
+def test_saturate_is_a_clip_and_a_no_op_without_limit():
+    u = np.array([-3.0, -2.0, -0.5, 0.0, 1.9, 2.0, 7.0])
+    np.testing.assert_array_equal(model.saturate(u, 2.0), [-2.0, -2.0, -0.5, 0.0, 1.9, 2.0, 2.0])
+    assert model.saturate(u, None) is u
+    assert float(model.saturate(-9.0, 2.5)) == -2.5
 
 
 # ---------------------------------------------------------------- noise

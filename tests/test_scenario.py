@@ -108,6 +108,25 @@ def test_command_steps_schedule(write_scenario):
     np.testing.assert_array_equal(psi[125:], -5.0)
 
 
+def test_limits_default_to_none_and_180(sim1, sim2, write_scenario):
+    """The paper has no actuator limit; headings are bounded by ±180° unless a file says so."""
+    for sc in (sim1, sim2, scenario.load(write_scenario())):
+        assert (sc.u_max, sc.command_limit) == (None, 180.0)
+
+
+def test_actuator_and_command_limits_load(write_scenario):
+    sc = scenario.load(write_scenario({
+        "plant": {"u_max": 20.0},
+        "command": {"amplitude": DELETE, "switch_every": DELETE, "limit": 30.0,
+                    "steps": [[0.0, 30.0], [5.0, -30.0]]}}))
+    assert (sc.u_max, sc.command_limit) == (20.0, 30.0)
+    assert sc.with_duration(10.0).u_max == 20.0
+    np.testing.assert_array_equal(sc.psi_cmd()[[0, 49, 50, -1]], [30.0, 30.0, -30.0, -30.0])
+    # the default limit admits ±180° exactly
+    edge = scenario.load(write_scenario({"command": {"amplitude": -180.0}}))
+    assert edge.command[0] == (0.0, -180.0)
+
+
 # ---------------------------------------------------------------- validation errors
 
 
@@ -201,6 +220,27 @@ CASES = [
      ["'truth[0].t_start'", "-1.0", ">= 0"]),
     ("missing section", {"plant": DELETE, "noise": DELETE, "name": "x"},
      ["missing field 'plant.T'"]),
+    ("zero u_max", {"plant": {"u_max": 0.0}}, ["'plant.u_max'", "0.0", "> 0"]),
+    ("negative u_max", {"plant": {"u_max": -2.0}}, ["'plant.u_max'", "-2.0", "> 0"]),
+    ("infinite u_max", {"plant": {"u_max": float("inf")}},
+     ["'plant.u_max'", "inf", "finite number"]),
+    ("nan u_max", {"plant": {"u_max": float("nan")}}, ["'plant.u_max'", "nan", "finite number"]),
+    ("string u_max", {"plant": {"u_max": "20 V"}}, ["'plant.u_max'", "'20 V'", "finite number"]),
+    ("zero command limit", {"command": {"limit": 0.0}}, ["'command.limit'", "0.0", "> 0"]),
+    ("infinite command limit", {"command": {"limit": float("inf")}},
+     ["'command.limit'", "inf", "finite number"]),
+    ("amplitude over 180", {"command": {"amplitude": 180.5}},
+     ["'command.amplitude'", "180.5", "±180.0", "command.limit"]),
+    ("amplitude over own limit", {"command": {"amplitude": 10.0, "limit": 5.0}},
+     ["'command.amplitude'", "10.0", "±5.0", "command.limit"]),
+    ("step over 180",
+     {"command": {"amplitude": DELETE, "switch_every": DELETE,
+                  "steps": [[0.0, 10.0], [5.0, -200.0]]}},
+     ["'command.steps[1]'", "[5.0, -200.0]", "±180.0", "command.limit"]),
+    ("step over own limit",
+     {"command": {"amplitude": DELETE, "switch_every": DELETE, "limit": 15.0,
+                  "steps": [[0.0, 15.0], [5.0, 15.5]]}},
+     ["'command.steps[1]'", "[5.0, 15.5]", "±15.0", "command.limit"]),
 ]
 
 
