@@ -65,6 +65,24 @@ def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
     assert (tmp_path / "run" / "runs.npz").is_file()
 
 
+def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,
+                                                           write_scenario) -> None:
+    """[plant] u_max = 2 V: the plant saturates what it applies and records it (the fused u on
+    the wire stays unsaturated), the workers filter with that u_applied, and lockstep equals
+    pac simulate --mc 1 with the same limit to 1e-9, cost included."""
+    sc = scenario.load(write_scenario({"plant": {"u_max": 2.0}, "duration": 8.0}))
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=5,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    sim = run(cfg, timeout=TIMEOUT)
+    ref = simulate(sc, mc=1, seed=cfg.seed, compare=False)
+    for key in ("z", "u", "u_desired", "x_true", "x_hat", "posterior"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+    assert np.abs(sim["u"]).max() <= 2.0 and np.mean(np.abs(sim["u"]) == 2.0) > 0.05
+    assert sim.summary["loop"]["missed_ticks"] == 0
+    assert sim.summary["cost"]["adaptive"]["mean"] == pytest.approx(
+        ref.summary["cost"]["adaptive"]["mean"], rel=1e-9)
+
+
 @pytest.mark.parametrize("wid", ["j1", "j3"], ids=["true-model", "wrong-model"])
 def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid: str) -> None:
     """SIGKILL mid-run: no control tick missed, the worker leaves the posterior within 2 ticks,
