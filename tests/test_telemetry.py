@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -39,7 +40,7 @@ from conftest import PAC_SCRIPT
 from mcap.reader import make_reader
 from rich.console import Console
 
-from pac import cli, recording, wire
+from pac import cli, recording, scenario, wire
 from pac.bus import MemoryNetwork, ZenohBus, free_tcp_port, loopback_config
 from pac.commands import monitor
 from pac.telemetry import LoopView, Observer
@@ -511,6 +512,30 @@ def test_recording_to_arrays_rebuilds_the_applied_trajectory(tmp_path: Path) -> 
     assert summary["rejected"] == {"fusion_control": {"msgpack": 1}, "key": {"key": 1}}
     assert len(summary["segments"]) == 1 and summary["segments"][0]["J_true"] == 2560.0
     assert summary["segments"][0]["true_id"] == "j1"
+
+
+def test_recording_to_arrays_with_an_actuator_limit(tmp_path: Path) -> None:
+    """With the scenario's u_max the plant reports u_applied = clip(u); the control it applied
+    is the one whose saturated u equals that (reference: the loop written here, u_max = 2 V).
+    Without the limit those ticks would not match any control."""
+    S, u_max = 6, 2.0
+    u_cmd = [3.0, -1.5, -4.0, 2.0, 0.5, 7.0]  # fused, unsaturated, as fusion publishes it
+    samples: list[tuple[str, bytes]] = []
+    applied = 0.0
+    for k in range(S):
+        samples += [(MEAS, measurement(k, applied)), (TRUTH, truth(k)),
+                    (CTRL_A, control(k, u_cmd[k]))]
+        applied = min(max(u_cmd[k], -u_max), u_max)
+    path = tmp_path / "r.mcap"
+    write_synthetic(path, samples)
+    sc = replace(scenario.load("sim1").with_duration(0.1 * S), u_max=u_max)
+    arrays, summary = recording.recording_to_arrays(path, sc)
+    np.testing.assert_array_equal(arrays["u"][0], [2.0, -1.5, -2.0, 2.0, 0.5, 2.0])
+    assert not arrays["missed"].any() and summary["missed_ticks"] == 0
+    np.testing.assert_allclose(arrays["posterior"][0, 2], [posterior_at(2)[w] for w in WIDS],
+                               rtol=0, atol=1e-12)
+    unlimited, _ = recording.recording_to_arrays(path, replace(sc, u_max=None))
+    assert unlimited["missed"].tolist() == [True, False, True, False, False, False]
 
 
 def test_recording_to_arrays_needs_a_measurement(tmp_path: Path) -> None:
