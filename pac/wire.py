@@ -420,11 +420,10 @@ class Bounds:
     @classmethod
     def for_scenario(cls, sc: Scenario) -> Bounds:
         """The bounds of a scenario's loop."""
-        heading = float(getattr(sc, "command_limit", 180.0))
+        heading = sc.command_limit
         state = 100.0 * heading
-        u_max = getattr(sc, "u_max", None)
         return cls(heading=heading, state=state,
-                   control=1e6 if u_max is None else float(u_max),
+                   control=1e6 if sc.u_max is None else sc.u_max,
                    covariance=(2.0 * state) ** 2,
                    loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R))
 

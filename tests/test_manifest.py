@@ -87,13 +87,14 @@ def test_plant_host_command_lines() -> None:
     m = manifest.load(EXAMPLES / "netns.toml")
     plant, fusion = m.processes_for("plant", pac=("pac",))
     assert plant.argv == (
-        "pac", "plant", "sim2", "--run", "netns", "--vehicle", "auv0", "--seed", "0",
+        "pac", "plant", "sim2", "--run", "netns", "--vehicle", "auv0", "--fusion-ids", "a,b",
+        "--seed", "0",
         "--speed", "1.0", "--forever", "--wait-workers", "4", "--wait-fusion", "2",
         "--listen", "tcp/10.231.0.1:7447",
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert fusion.argv == (
         "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--listen", "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
+        "--fusion-ids", "a,b", "--realtime", "--listen", "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert plant.restart and fusion.restart
     assert plant.env == {"PYTHONUNBUFFERED": "1"}
@@ -105,7 +106,7 @@ def test_worker_command_lines_and_default_interpreter() -> None:
     assert j3.argv[:3] == (sys.executable, "-m", "pac.cli")  # no console script needed
     assert j3.argv[3:] == (
         "worker", "--id", "j3", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--listen", "tcp/10.231.0.3:7447",
+        "--fusion-ids", "a,b", "--listen", "tcp/10.231.0.3:7447",
         "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447")
     assert flag_values(j4.argv, "--listen") == ["tcp/10.231.0.3:0"]
     assert flag_values(j4.argv, "--connect") == [
