@@ -110,7 +110,9 @@ class Fusion:
         self._rejected_since = 0
         self._query_budget, self._query_t = cfg.state_queries_per_s, time.monotonic()
         self.control_key = wire.fusion_control_key(cfg.vehicle, cfg.fid)
+        self.ready_key = wire.ready_key(cfg.vehicle, wire.ROLE_FUSION, cfg.fid)
         self.known = set(sc.hypothesis_ids)
+        self.heard: set[str] = set()  # workers whose readiness answers reached this replica
         self.ratelog = RateLimitedLog(log)
 
     @property
@@ -159,6 +161,26 @@ class Fusion:
         for j in [k, *self.pending]:
             if self.last_k < j <= now_k + 1:
                 self.seen_at.setdefault(j, now)
+
+    def on_worker_ready(self, key: str, payload: bytes) -> None:
+        """A worker's answer to the plant's probe: its reports can reach this replica."""
+        try:
+            parsed = wire.parse_key(key)
+        except wire.WireError as exc:
+            self.rejects.record(exc)
+            return
+        ready = wire.try_decode(wire.decode_ready, payload, self.rejects, run=self.cfg.run,
+                                role=parsed.role, id=parsed.id)
+        if ready is not None and ready.role == wire.ROLE_WORKER and ready.id in self.known:
+            self.heard.add(ready.id)
+
+    def on_probe(self, payload: bytes) -> None:
+        """Answer the plant's probe with the workers heard so far."""
+        probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.run)
+        if probe is not None:
+            self.bus.publish(self.ready_key, wire.Ready(
+                run=self.cfg.run, n=probe.n, role=wire.ROLE_FUSION, id=self.cfg.fid,
+                heard=tuple(sorted(self.heard))).encode())
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
         rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects, run=self.cfg.run,
@@ -356,6 +378,9 @@ def main(cfg: FusionConfig, stop: threading.Event,
         # Callbacks only enqueue (they run on zenoh threads and must not block).
         bus.subscribe(wire.measurement_key(v), lambda k, p: events.put(("m", k, p)))
         bus.subscribe(wire.worker_reports_expr(v), lambda k, p: events.put(("r", k, p)))
+        # after the inputs: answers that reach this replica prove their routes too
+        bus.subscribe(wire.ready_expr(v, wire.ROLE_WORKER), lambda k, p: events.put(("w", k, p)))
+        bus.subscribe(wire.probe_key(v), lambda k, p: events.put(("p", k, p)))
         bus.watch_liveliness(wire.alive_expr(v, wire.ROLE_WORKER),
                              lambda k, up: events.put(("l", k, up)), history=True)
         bus.declare_queryable(wire.fusion_state_key(v, cfg.fid), fusion.state_reply)
@@ -378,6 +403,10 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_liveliness(key, bool(data))
                 elif kind == "m":
                     fusion.on_measurement(data, now)  # type: ignore[arg-type]
+                elif kind == "w":
+                    fusion.on_worker_ready(key, data)  # type: ignore[arg-type]
+                elif kind == "p":
+                    fusion.on_probe(data)  # type: ignore[arg-type]
                 else:
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
             if fusion.adopt_pending:  # joined a running loop: take a peer's posterior first

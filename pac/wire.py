@@ -162,6 +162,23 @@ def heading_cmd_key(vehicle: str = DEFAULT_VEHICLE) -> str:
     return f"{vehicle_prefix(vehicle)}/cmd/heading"
 
 
+def probe_key(vehicle: str = DEFAULT_VEHICLE) -> str:
+    """``pac/<vehicle>/plant/probe`` (plant -> all before tick 0, :class:`Probe`)."""
+    return f"{vehicle_prefix(vehicle)}/plant/probe"
+
+
+def ready_key(vehicle: str, role: str, id: str) -> str:
+    """``pac/<vehicle>/ready/<role>/<id>`` (a worker's or replica's answer, :class:`Ready`)."""
+    return f"{vehicle_prefix(vehicle)}/ready/{_check_id('role', role)}/{_check_id('id', id)}"
+
+
+def ready_expr(vehicle: str = DEFAULT_VEHICLE, role: str | None = None) -> str:
+    """``pac/<vehicle>/ready/**``, or ``pac/<vehicle>/ready/<role>/*`` for one role."""
+    if role is None:
+        return f"{vehicle_prefix(vehicle)}/ready/**"
+    return f"{vehicle_prefix(vehicle)}/ready/{_check_id('role', role)}/*"
+
+
 def worker_report_key(vehicle: str, wid: str) -> str:
     """``pac/<vehicle>/worker/<wid>/report`` (worker -> fusion, :class:`WorkerReport`)."""
     return f"{vehicle_prefix(vehicle)}/worker/{_check_id('wid', wid)}/report"
@@ -214,6 +231,8 @@ class KeyKind(str, Enum):
     FUSION_CONTROL = "fusion_control"
     FUSION_STATE = "fusion_state"
     ALIVE = "alive"
+    PROBE = "probe"
+    READY = "ready"
 
 
 @dataclass(frozen=True)
@@ -250,6 +269,8 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(vehicle, KeyKind.MEASUREMENT)
         if rest == ["plant", "truth"]:
             return ParsedKey(vehicle, KeyKind.TRUTH)
+        if rest == ["plant", "probe"]:
+            return ParsedKey(vehicle, KeyKind.PROBE)
         if rest == ["cmd", "heading"]:
             return ParsedKey(vehicle, KeyKind.HEADING_CMD)
         if len(rest) == 3 and rest[0] == "worker" and rest[2] == "report":
@@ -257,8 +278,9 @@ def parse_key(key: str) -> ParsedKey:
         if len(rest) == 3 and rest[0] == "fusion" and rest[2] in ("control", "state"):
             kind = KeyKind.FUSION_CONTROL if rest[2] == "control" else KeyKind.FUSION_STATE
             return ParsedKey(vehicle, kind, id=_check_id("fid", rest[1]))
-        if len(rest) == 3 and rest[0] == "alive":
-            return ParsedKey(vehicle, KeyKind.ALIVE, id=_check_id("id", rest[2]),
+        if len(rest) == 3 and rest[0] in ("alive", "ready"):
+            kind = KeyKind.ALIVE if rest[0] == "alive" else KeyKind.READY
+            return ParsedKey(vehicle, kind, id=_check_id("id", rest[2]),
                              role=_check_id("role", rest[1]))
     except (ValueError, WireError):
         pass
@@ -807,8 +829,76 @@ class HeadingCommand:
         return _encode(out)
 
 
-Message = Measurement | Truth | WorkerReport | FusionControl | FusionState | HeadingCommand
-M = TypeVar("M", Measurement, Truth, WorkerReport, FusionControl, FusionState, HeadingCommand)
+@dataclass(frozen=True)
+class Probe:
+    """``plant/probe``: before tick 0 the plant asks who can hear it (a readiness round trip).
+
+    Attributes
+    ----------
+    run : run id.
+    n : the probe's number, counting from 0.
+    """
+
+    run: str
+    n: int
+    v: int = PROTOCOL_VERSION
+
+    def __post_init__(self) -> None:
+        _set(self, "run", _run("Probe.run", self.run))
+        _set(self, "n", _int("Probe.n", self.n, 0, MAX_TICK))
+        _check_version("Probe", self.v)
+
+    def encode(self) -> bytes:
+        """msgpack bytes of this message."""
+        return _encode({"v": self.v, "run": self.run, "n": self.n})
+
+
+@dataclass(frozen=True)
+class Ready:
+    """``ready/<role>/<id>``: the answer of a worker or fusion replica to a :class:`Probe`.
+
+    A worker answers on the path its reports take, a replica lists the workers whose answers
+    reached it. The plant starts tick 0 once every worker of the bank has answered and every
+    replica of the run has heard every worker: then every measurement, report and control
+    has a route (each service subscribes to its inputs before it listens for the round trip).
+
+    Attributes
+    ----------
+    run : run id.
+    n : the number of the probe answered.
+    role : ``worker`` or ``fusion``; equals the ``<role>`` of the key.
+    id : the wid or fid; equals the ``<id>`` of the key.
+    heard : (fusion) the wids whose answers reached this replica; empty for a worker.
+    """
+
+    run: str
+    n: int
+    role: str
+    id: str
+    heard: tuple[str, ...] = ()
+    v: int = PROTOCOL_VERSION
+
+    def __post_init__(self) -> None:
+        n = "Ready"
+        _set(self, "run", _run(f"{n}.run", self.run))
+        _set(self, "n", _int(f"{n}.n", self.n, 0, MAX_TICK))
+        if self.role not in (ROLE_WORKER, ROLE_FUSION):
+            raise _fail(f"{n}.role", "expected 'worker' or 'fusion'", self.role,
+                        RejectReason.RANGE)
+        _set(self, "id", _check_id(f"{n}.id", self.id))
+        _set(self, "heard", _ids(f"{n}.heard", self.heard))
+        _check_version(n, self.v)
+
+    def encode(self) -> bytes:
+        """msgpack bytes of this message."""
+        return _encode({"v": self.v, "run": self.run, "n": self.n, "role": self.role,
+                        "id": self.id, "heard": list(self.heard)})
+
+
+Message = (Measurement | Truth | WorkerReport | FusionControl | FusionState | HeadingCommand
+           | Probe | Ready)
+M = TypeVar("M", Measurement, Truth, WorkerReport, FusionControl, FusionState, HeadingCommand,
+            Probe, Ready)
 
 
 def _check_version(name: str, v: Any) -> None:
@@ -1009,6 +1099,26 @@ def decode_heading_command(payload: bytes, *, run: str | None = None,
     return _finish(msg, run, None, bounds)
 
 
+def decode_probe(payload: bytes, *, run: str | None = None) -> Probe:
+    """Decode and validate a :class:`Probe`."""
+    m = _unpack("Probe", payload)
+    return _finish(Probe(run=_get("Probe", m, "run"), n=_get("Probe", m, "n"), v=m["v"]),
+                   run, None, None)
+
+
+def decode_ready(payload: bytes, *, run: str | None = None, role: str | None = None,
+                 id: str | None = None) -> Ready:
+    """Decode and validate a :class:`Ready`; ``role`` and ``id``, if given (those of the key),
+    must equal the payload's (reason ``mismatch``)."""
+    n = "Ready"
+    m = _unpack(n, payload)
+    msg = Ready(run=_get(n, m, "run"), n=_get(n, m, "n"), role=_get(n, m, "role"),
+                id=_get(n, m, "id"), heard=_get(n, m, "heard"), v=m["v"])
+    _expect(n, msg, "role", role, RejectReason.MISMATCH)
+    _expect(n, msg, "id", id, RejectReason.MISMATCH)
+    return _finish(msg, run, None, None)
+
+
 DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
     KeyKind.MEASUREMENT: decode_measurement,
     KeyKind.TRUTH: decode_truth,
@@ -1016,6 +1126,8 @@ DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
     KeyKind.WORKER_REPORT: decode_worker_report,
     KeyKind.FUSION_CONTROL: decode_fusion_control,
     KeyKind.FUSION_STATE: decode_fusion_state,
+    KeyKind.PROBE: decode_probe,
+    KeyKind.READY: decode_ready,
 })
 """The decoder for the payload on each kind of key (alive keys carry no payload)."""
 
@@ -1033,6 +1145,8 @@ def decode_any(key: str, payload: bytes, *, run: str | None = None) -> Message:
         return decoder(payload, run=run, wid=parsed.id)
     if parsed.kind in (KeyKind.FUSION_CONTROL, KeyKind.FUSION_STATE):
         return decoder(payload, run=run, fid=parsed.id)
+    if parsed.kind is KeyKind.READY:
+        return decoder(payload, run=run, role=parsed.role, id=parsed.id)
     return decoder(payload, run=run)
 
 

@@ -268,41 +268,51 @@ class Plant:
         }
 
 
-def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event) -> bool:
-    """Before tick 0, wait until the expected workers and fusion replicas are up."""
+def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
+                   rejects: wire.RejectCounter | None = None) -> bool:
+    """Before tick 0, a readiness round trip: probe (``wire.Probe``) every 0.1 s until
+    ``wait_workers`` of the bank's workers have answered and ``wait_fusion`` of the run's
+    replicas each report having heard every one of them (``wire.Ready``). Each service
+    subscribes to its inputs before it listens for the round trip, so then every measurement,
+    report and control has its route, and both replicas fuse the whole bank from tick 0.
+    Answers count the run's ids, not tokens or messages: ids outside the bank (or outside
+    ``fusion_ids``) count for nothing. False (and a warning) at ``wait_timeout``."""
     if cfg.wait_workers <= 0 and cfg.wait_fusion <= 0:
         return True
-    seen: dict[str, set[str]] = {wire.ROLE_WORKER: set(), wire.ROLE_FUSION: set()}
-    members = {wire.ROLE_WORKER: set(cfg.scenario.hypothesis_ids),
-               wire.ROLE_FUSION: None if cfg.fusion_ids is None else set(cfg.fusion_ids)}
-    ready = threading.Event()
-    lock = threading.Lock()
-
-    def on_token(key: str, up: bool) -> None:  # zenoh thread: bookkeeping only
-        try:
-            role, ident = wire.parse_alive_key(key)
-        except wire.WireError:
-            return
-        ids = members.get(role, set())
-        if ids is not None and ident not in ids:
-            return  # gates count the run's ids, not tokens
-        with lock:
-            if role in seen:
-                (seen[role].add if up else seen[role].discard)(ident)
-            if (len(seen[wire.ROLE_WORKER]) >= cfg.wait_workers
-                    and len(seen[wire.ROLE_FUSION]) >= cfg.wait_fusion):
-                ready.set()
-
-    handle = bus.watch_liveliness(wire.alive_expr(cfg.vehicle), on_token, history=True)
+    v, bank = cfg.vehicle, set(cfg.scenario.hypothesis_ids)
+    need = min(cfg.wait_workers, len(bank))
+    workers: set[str] = set()
+    heard: dict[str, set[str]] = {}
     end = time.monotonic() + cfg.wait_timeout
-    try:
-        while not stop.is_set() and not ready.wait(0.05) and time.monotonic() < end:
-            pass
-    finally:
-        handle.close()
-    if not ready.is_set():
-        log.warning("starting without every peer: saw %s", seen)
-    return ready.is_set()
+    n = 0
+    with bus.subscribe_queue(wire.ready_expr(v), maxsize=4096) as answers:
+        while not stop.is_set() and time.monotonic() < end:
+            bus.publish(wire.probe_key(v), wire.Probe(run=cfg.run, n=n).encode())
+            n += 1
+            for sample in answers.until(min(time.monotonic() + 0.1, end)):
+                try:
+                    parsed = wire.parse_key(sample.key)
+                except wire.WireError as exc:
+                    if rejects is not None:
+                        rejects.record(exc)
+                    continue
+                r = wire.try_decode(wire.decode_ready, sample.payload, rejects, run=cfg.run,
+                                    role=parsed.role, id=parsed.id)
+                if r is None:
+                    continue
+                if r.role == wire.ROLE_WORKER and r.id in bank:
+                    workers.add(r.id)
+                elif r.role == wire.ROLE_FUSION and (cfg.fusion_ids is None
+                                                     or r.id in cfg.fusion_ids):
+                    heard[r.id] = set(r.heard) & bank
+            full = [f for f, h in heard.items() if len(h) >= need and h >= workers]
+            if len(workers) >= need and len(full) >= cfg.wait_fusion:
+                log.info("ready after %d probes: workers %s, replicas %s", n, sorted(workers),
+                         sorted(full))
+                return True
+    log.warning("starting without every peer: workers answered %s, replicas heard %s",
+                sorted(workers), {f: sorted(h) for f, h in heard.items()})
+    return False
 
 
 def main(cfg: PlantConfig, stop: threading.Event,
@@ -315,7 +325,7 @@ def main(cfg: PlantConfig, stop: threading.Event,
         commands = bus.subscribe_queue(wire.heading_cmd_key(cfg.vehicle))
         bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_PLANT, "plant"))
         t_wait = time.monotonic()
-        wait_for_peers(bus, cfg, stop)
+        wait_for_peers(bus, cfg, stop, plant.rejects)
         plant.stats.waited_s = time.monotonic() - t_wait
         log.info("plant up: run %s, %s, %d ticks%s", cfg.run,
                  "lockstep" if cfg.lockstep else f"real time x{cfg.speed:g}", sc.steps,

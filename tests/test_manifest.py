@@ -94,8 +94,9 @@ def test_plant_host_command_lines() -> None:
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert fusion.argv == (
         "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--fusion-ids", "a,b", "--realtime", "--listen", "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
-        "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
+        "--fusion-ids", "a,b", "--realtime", "--listen", "tcp/10.231.0.1:0",
+        "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447",
+        "--connect", "tcp/10.231.0.3:7447")
     assert plant.restart and fusion.restart
     assert plant.env == {"PYTHONUNBUFFERED": "1"}
 

@@ -68,6 +68,7 @@ class Worker:
         self.rejects = wire.RejectCounter()
         self.stats = WorkerStats()
         self.report_key = wire.worker_report_key(cfg.vehicle, cfg.wid)
+        self.ready_key = wire.ready_key(cfg.vehicle, wire.ROLE_WORKER, cfg.wid)
         self.ratelog = RateLimitedLog(log)
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
@@ -98,6 +99,13 @@ class Worker:
         self.bus.publish(self.report_key, report.encode())
         self.stats.reports += 1
         return report
+
+    def on_probe(self, payload: bytes) -> None:
+        """Answer the plant's readiness probe on this worker's ready key."""
+        probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.run)
+        if probe is not None:
+            self.bus.publish(self.ready_key, wire.Ready(
+                run=self.cfg.run, n=probe.n, role=wire.ROLE_WORKER, id=self.cfg.wid).encode())
 
     def accept(self, payloads: list[bytes]) -> list[wire.Measurement]:
         """The measurements of a batch the plant's clock moves to, in order of arrival."""
@@ -159,10 +167,14 @@ def main(cfg: WorkerConfig, stop: threading.Event,
     with bus_factory(cfg.bus) as bus:
         worker = Worker(cfg, bus)
         with bus.subscribe_queue(wire.measurement_key(cfg.vehicle)) as measurements:
+            # after the measurements: a probe that reaches this worker proves their route
+            probes = bus.subscribe_queue(wire.probe_key(cfg.vehicle), maxsize=64)
             bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_WORKER, cfg.wid))
             log.info("worker %s (J=%g, C=%g) up, run %s", cfg.wid, worker.filter.hypothesis.J,
                      worker.filter.hypothesis.C, cfg.run)
             while not stop.is_set():
+                for probe in probes.drain():
+                    worker.on_probe(probe.payload)
                 first = measurements.get(timeout=0.1)
                 if first is None:
                     continue

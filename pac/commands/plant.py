@@ -36,10 +36,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="write the applied trajectory (npz) and loop statistics (json)")
     p.add_argument("--wait-workers", type=int, default=0, metavar="N",
-                   help="before tick 0 wait for N of the bank's worker ids to be up")
+                   help="before tick 0 wait until N of the bank's workers answer a readiness "
+                        "probe")
     p.add_argument("--wait-fusion", type=int, default=0, metavar="N",
-                   help="before tick 0 wait for N fusion replicas to be up (of --fusion-ids "
-                        "if given)")
+                   help="... and N fusion replicas (of --fusion-ids if given) have heard "
+                        "every one of them")
     p.add_argument("--wait-timeout", type=positive_float, default=30.0, metavar="SECONDS")
     service.add_bus_arguments(p)
 
