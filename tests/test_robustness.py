@@ -1,0 +1,408 @@
+"""Bad data, service by service, on the in-memory bus: ranges (``wire.Bounds``), the plant's
+clock (``pac.ticks``), fusion's plausibility rules and quarantine (``fusion.plausibility``),
+control admission and conflicts at the plant, heading-command limits, gates by id, hand-offs
+only from the run's replicas. The real-process attacks are in ``test_attacks.py``.
+
+References: the Gaussian bound ℓ ≤ −½·ln(2πS) with S ≥ R (eq. 7, 9 of the paper); the offline
+covariance and gain sequences of ``pac.bank`` (paper §V), which a worker's own filter
+(``workers.hypothesis``) must follow exactly — checked here over a whole scenario.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from conftest import plausible_report
+from fusion.plausibility import ReportCheck
+from fusion.service import Fusion, FusionConfig
+from pac import scenario, wire
+from pac.bus import BusSample, MemoryNetwork
+from pac.scenario import Scenario
+from pac.ticks import MAX_GAP, TickClock
+from plant.service import Plant, PlantConfig, wait_for_peers
+from workers.hypothesis import HypothesisFilter
+from workers.service import Worker, WorkerConfig
+
+RUN = "r1"
+V = wire.DEFAULT_VEHICLE
+
+
+@pytest.fixture(scope="module")
+def sc() -> Scenario:
+    return scenario.load("sim1", 20.0)
+
+
+def measurement(k: int, psi: float = 0.0, z: float = 0.0) -> bytes:
+    return wire.Measurement(run=RUN, k=k, t=0.1 * k, z=z, u_applied=0.0, psi_cmd=psi).encode()
+
+
+def raw(**fields: object) -> bytes:
+    import msgpack
+    out: bytes = msgpack.packb({"v": 1, **fields})
+    return out
+
+
+# ------------------------------------------------------------------------------ ranges
+
+
+def test_bounds_of_a_scenario_from_its_limits_and_R(sc: Scenario) -> None:
+    b = wire.Bounds.for_scenario(sc)
+    assert b.heading == 180.0 and b.state == 18_000.0 and b.control == 1e6
+    # closed form: S >= R, so l <= -ln(2 pi R)/2 (R = 0.1: 0.2285)
+    assert math.isclose(b.loglik_max, -0.5 * math.log(2 * math.pi * 0.1), rel_tol=1e-15)
+    assert math.isclose(b.loglik_max, 0.22854, abs_tol=1e-5)
+    limited = wire.Bounds.for_scenario(scenario.from_dict(
+        {**_base(sc), "plant": {**_base(sc)["plant"], "u_max": 5.0},
+         "command": {"amplitude": 10.0, "switch_every": 10.0, "limit": 30.0}}))
+    assert limited.control == 5.0 and limited.heading == 30.0 and limited.state == 3000.0
+
+
+def _base(sc: Scenario) -> dict[str, object]:
+    return {"name": "b", "dt": 0.1, "duration": 20.0,
+            "plant": {"T": 0.3, "C": 150.0, "gain": 7680.0, "J_nominal": 2560.0},
+            "noise": {"Q": 0.25, "R": 0.1}, "hypotheses": {"J_factors": [1.0, 2.0]},
+            "truth": [{"t_start": 0.0, "J": 2560.0}],
+            "command": {"amplitude": 10.0, "switch_every": 10.0}}
+
+
+@pytest.mark.parametrize(("decoder", "payload", "field"), [
+    (wire.decode_heading_command, raw(psi_cmd=1e308), "HeadingCommand.psi_cmd"),
+    (wire.decode_heading_command, raw(psi_cmd=1e6), "HeadingCommand.psi_cmd"),
+    (wire.decode_heading_command, raw(psi_cmd=-180.5), "HeadingCommand.psi_cmd"),
+    (wire.decode_measurement, raw(run=RUN, k=3, t=0.3, z=1e300, u_applied=0.0, psi_cmd=0.0),
+     "Measurement.z"),
+    (wire.decode_measurement, raw(run=RUN, k=3, t=0.3, z=0.0, u_applied=2e6, psi_cmd=0.0),
+     "Measurement.u_applied"),
+    (wire.decode_measurement, raw(run=RUN, k=3, t=-1.0, z=0.0, u_applied=0.0, psi_cmd=0.0),
+     "Measurement.t"),
+    (wire.decode_worker_report, raw(run=RUN, k=3, wid="j1", theta={"J": 1.0}, loglik=50.0,
+                                    u=0.0, x=[0.0, 0.0, 0.0], P=np.eye(3).tolist()),
+     "WorkerReport.loglik"),
+    (wire.decode_worker_report, raw(run=RUN, k=3, wid="j1", theta={"J": 1.0}, loglik=-1.0,
+                                    u=1e308, x=[1e308] * 3, P=(1e308 * np.eye(3)).tolist()),
+     "WorkerReport.u"),
+    (wire.decode_fusion_control, raw(run=RUN, k=3, fid="a", u=0.0, posterior={"j1": 1.0},
+                                     x=[0.0, 1e9, 0.0], alive=["j1"], missing=[],
+                                     fallback=False, rejected=0), "FusionControl.x[1]"),
+    (wire.decode_fusion_state, raw(run=RUN, k=3, fid="a", x=[0.0] * 3,
+                                   P=(1e300 * np.eye(3)).tolist(), posterior={}),
+     "FusionState.P[0][0]"),
+])
+def test_out_of_range_fields_are_refused_by_name(sc: Scenario, decoder: object, payload: bytes,
+                                                 field: str) -> None:
+    b = wire.Bounds.for_scenario(sc)
+    with pytest.raises(wire.WireError) as err:
+        decoder(payload, bounds=b)  # type: ignore[operator]
+    assert err.value.reason is wire.RejectReason.RANGE and err.value.field == field
+    assert field in str(err.value)
+    decoder(payload)  # type: ignore[operator]  # finite: only the bounds refuse it
+
+
+# ---------------------------------------------------------------------------- the clock
+
+
+def test_tick_clock_ignores_an_isolated_jump_and_adopts_a_confirmed_one() -> None:
+    c = TickClock()
+    assert [c.observe(k) for k in range(5)] == [True] * 5
+    assert not c.observe(4) and not c.observe(2)  # duplicate, late copy: no candidate
+    assert c.unconfirmed == 0
+    assert not c.observe(4 + 999_999) and c.k == 4 and c.unconfirmed == 1  # isolated
+    assert c.observe(5) and c.k == 5  # the real clock goes on
+    assert not c.observe(5 + MAX_GAP + 1) and c.observe(5 + MAX_GAP + 2)  # confirmed jump
+    assert c.k == 5 + MAX_GAP + 2
+    assert not c.observe(3) and c.observe(4) and c.k == 4  # a confirmed jump back
+    fresh = TickClock()  # a process joining a running loop
+    assert not fresh.observe(1234) and fresh.observe(1235) and fresh.k == 1235
+    assert TickClock().observe(0)
+
+
+# ------------------------------------------------------------------------ plausibility
+
+
+def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenario) -> None:
+    """The worker's own filter (workers.hypothesis) on the engine's noise follows the offline
+    bank: every report plausible over the whole scenario, a hand-off included; lies are not."""
+    from pac.bank import hypothesis_sequences
+    from pac.simulate import draw_noise
+
+    check = ReportCheck(sc)
+    i = 1
+    seqs = hypothesis_sequences(sc)
+    f = HypothesisFilter(sc, sc.hypotheses[i], seqs[i])
+    noise = draw_noise(sc, 3, 1)
+    psi = sc.psi_cmd()
+    for k in range(sc.steps):
+        if k == 120:
+            f.hand_off(k - 1, np.array([3.0, 0.5, -0.1]))  # a fused estimate from elsewhere
+        out = f.step(k, float(noise.v[0, k]) + 2.0, 0.5, float(psi[k]))
+        P = 0.5 * (out.P + out.P.T)
+        rep = wire.WorkerReport(run=RUN, k=k, wid="j2", theta={"J": 1.0}, loglik=out.loglik,
+                                u=out.u, x=tuple(out.x), P=tuple(map(tuple, P)))
+        assert check.problem(rep, float(psi[k])) is None, k
+    k = sc.steps - 1
+    liar = {"loglik": check_bound(sc, i, k) + 1e-6, "u": rep.u + 1e-3,
+            "P": tuple(map(tuple, 1.01 * np.asarray(rep.P)))}
+    for name, value in liar.items():
+        lie = wire.WorkerReport(**{**rep.__dict__, name: value})
+        assert check.problem(lie, float(psi[k])) is not None, name
+    assert check.problem(rep, None) is None  # u unchecked without the tick's measurement
+    assert check.problem(wire.WorkerReport(**{**rep.__dict__, "u": 0.0}), None) is None
+
+
+def check_bound(sc: Scenario, i: int, k: int) -> float:
+    from pac.bank import hypothesis_sequences
+    return -0.5 * math.log(2 * math.pi * hypothesis_sequences(sc)[i].innovation_variance(k))
+
+
+def make_fusion(sc: Scenario, **cfg: object) -> tuple[Fusion, list[wire.FusionControl]]:
+    net = MemoryNetwork()
+    controls: list[wire.FusionControl] = []
+    net.bus().subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
+        wire.decode_fusion_control(p)))
+    fusion = Fusion(FusionConfig(scenario=sc, fid="a", run=RUN, deadline=0.5, **cfg),  # type: ignore[arg-type]
+                    net.bus())
+    for w in sc.hypothesis_ids:
+        fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
+    return fusion, controls
+
+
+def send(fusion: Fusion, rep: wire.WorkerReport, now: float, key_wid: str | None = None) -> None:
+    fusion.on_report(wire.worker_report_key(V, key_wid or rep.wid), rep.encode(), now)
+
+
+def run_ticks(sc: Scenario, fusion: Fusion, ticks: range, forge: object = None,
+              below: dict[str, float] | None = None) -> None:
+    """Measurements and the four real (plausible) reports of each tick; ``forge(k)`` returns
+    forged reports sent before the real ones."""
+    for k in ticks:
+        t = float(k)
+        fusion.on_measurement(measurement(k), t)
+        for rep in (forge(k) if callable(forge) else []):  # type: ignore[operator]
+            send(fusion, rep, t)
+        for w in sc.hypothesis_ids:
+            send(fusion, plausible_report(sc, w, k, below=(below or {}).get(w, 0.5 * k % 3)),
+                 t + 0.01)
+        assert fusion.poll(t + 0.02) is not None
+
+
+def test_forged_implausible_reports_beside_the_real_ones_cost_nothing(sc: Scenario) -> None:
+    ref, ref_controls = make_fusion(sc)
+    run_ticks(sc, ref, range(20))
+    fusion, controls = make_fusion(sc)
+
+    def forge(k: int) -> list[wire.WorkerReport]:
+        real = plausible_report(sc, "j1", k)
+        return [wire.WorkerReport(**{**real.__dict__, "loglik": real.loglik + 50.0}),
+                wire.WorkerReport(**{**real.__dict__, "u": 30.0}),
+                wire.WorkerReport(**{**real.__dict__, "P": ((9.0, 0, 0), (0, 9.0, 0),
+                                                            (0, 0, 9.0))})]
+
+    run_ticks(sc, fusion, range(20), forge)
+    assert [c.u for c in controls] == [c.u for c in ref_controls]
+    assert [dict(c.posterior) for c in controls] == [dict(c.posterior) for c in ref_controls]
+    assert fusion.rejects.count(wire.RejectReason.IMPLAUSIBLE) == 60
+    assert fusion.stats.implausible == {"j1": 60} and not fusion.quarantined
+    assert controls[-1].implausible == {"j1": 60}  # shown to the monitor
+
+
+def test_a_persistent_liar_is_quarantined_and_reenters_at_the_floor(sc: Scenario) -> None:
+    fusion, controls = make_fusion(sc)
+    run_ticks(sc, fusion, range(5))
+    liar_ticks = range(5, 5 + Fusion.QUARANTINE_AFTER + 2)
+    for k in liar_ticks:  # j1 lies alone (its real reports stopped): loglik above the bound
+        fusion.on_measurement(measurement(k), float(k))
+        real = plausible_report(sc, "j1", k)
+        send(fusion, wire.WorkerReport(**{**real.__dict__, "loglik": real.loglik + 1.0}), k)
+        for w in sc.hypothesis_ids[1:]:
+            send(fusion, plausible_report(sc, w, k), k + 0.01)
+        assert fusion.poll(k + 0.02) is not None, k  # not waiting for the liar
+    assert fusion.quarantined == {"j1"}
+    assert controls[-1].quarantined == ("j1",) and "j1" not in controls[-1].posterior
+    run_ticks(sc, fusion, range(liar_ticks.stop, liar_ticks.stop + 1),
+              below={"j1": 0.0, "j2": 0.0, "j3": 0.0, "j4": 0.0})
+    assert not fusion.quarantined
+    # equal likelihoods: it re-entered at the floor and stays there (floor re-entry, eq. 6)
+    assert math.isclose(controls[-1].posterior["j1"], sc.floor, rel_tol=1e-9)
+
+
+def test_far_future_reports_and_measurements_open_and_freeze_nothing(sc: Scenario) -> None:
+    fusion, controls = make_fusion(sc)
+    run_ticks(sc, fusion, range(3))
+    fusion.on_measurement(measurement(2 + 999_999), 3.0)  # one forged copy, far ahead
+    for k in (3 + Fusion.REPORT_LOOKAHEAD + 1, 400, 10**6):
+        send(fusion, plausible_report(sc, "j1", k), 3.0)
+    assert fusion.rejects.count(wire.RejectReason.TICK) == 4
+    assert not fusion.pending and fusion.measured_k == 2
+    run_ticks(sc, fusion, range(3, 10))  # the loop goes on, every tick complete
+    assert [c.k for c in controls] == list(range(10))
+    assert all(len(c.alive) == 4 for c in controls)
+
+
+def test_a_duplicate_token_of_a_dead_worker_costs_only_a_few_deadline_waits(
+        sc: Scenario) -> None:
+    fusion, controls = make_fusion(sc)
+    run_ticks(sc, fusion, range(3))
+    waits = 0
+    for k in range(3, 15):  # j1 died; another session's token for j1 stays up
+        t = 10.0 * k
+        fusion.on_measurement(measurement(k), t)
+        for w in sc.hypothesis_ids[1:]:
+            send(fusion, plausible_report(sc, w, k), t + 0.01)
+        if fusion.poll(t + 0.02) is None:
+            waits += 1
+            assert fusion.poll(t + 0.6) is not None  # its deadline
+    assert waits == Fusion.SILENT_AFTER
+    assert "j1" in fusion.alive and fusion.awaited(15) == {"j2", "j3", "j4"}
+    send(fusion, plausible_report(sc, "j1", 14), 150.0)  # late, but it is back: awaited again
+    assert "j1" in fusion.awaited(15)
+
+
+def test_in_real_time_an_open_tick_is_closed_when_a_newer_measurement_is_in(
+        sc: Scenario) -> None:
+    fusion, controls = make_fusion(sc, realtime=True)
+    fusion.on_measurement(measurement(0), 0.0)
+    for w in sc.hypothesis_ids[:2]:
+        send(fusion, plausible_report(sc, w, 0), 0.01)
+    assert fusion.poll(0.02) is None  # waiting for j3, j4
+    fusion.on_measurement(measurement(1), 0.03)  # a burst: tick 1 is in
+    c = fusion.poll(0.03)
+    assert c is not None and c.k == 0 and set(c.alive) == {"j1", "j2"}
+    assert fusion.stats.closed_early == 1
+    lock, _ = make_fusion(sc)  # lockstep: the same events wait (replicas must agree)
+    lock.on_measurement(measurement(0), 0.0)
+    lock.on_measurement(measurement(1), 0.03)
+    assert lock.poll(0.03) is None
+
+
+def test_state_queries_are_rate_limited_and_adoption_only_from_replicas(sc: Scenario) -> None:
+    fusion, _ = make_fusion(sc, fusion_ids=("a", "b"), state_queries_per_s=20.0)
+    run_ticks(sc, fusion, range(2))
+    replies = [fusion.state_reply("q") for _ in range(100)]
+    assert sum(r is not None for r in replies) == 20  # the burst of one second
+    assert fusion.rejects.count(wire.RejectReason.RATE) == 80
+    fresh, _ = make_fusion(sc, fusion_ids=("a", "b"))
+    for k in range(60, 62):
+        fresh.on_measurement(measurement(k), 0.0)  # a fresh replica confirms tick 61
+    assert fresh.adopt_pending and fresh.measured_k == 61
+    state = wire.FusionState(run=RUN, k=60, fid="b", x=(1.0, 0.0, 0.0),
+                             P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)),
+                             posterior={"j1": 0.7, "j2": 0.1, "j3": 0.1, "j4": 0.1})
+    future = wire.FusionState(**{**state.__dict__, "k": 10_060, "fid": "b"})
+    evil = wire.FusionState(**{**state.__dict__, "fid": "zz"})
+    key = wire.fusion_state_key
+    assert not fresh.adopt_peer_state([BusSample(key(V, "b"), future.encode()),
+                                       BusSample(key(V, "zz"), evil.encode()),
+                                       BusSample(key(V, "a"), state.encode())])  # fid b on a
+    assert fresh.last_k < 0
+    fresh.adopt_tried = False
+    assert fresh.adopt_peer_state([BusSample(key(V, "b"), state.encode())])
+    assert fresh.last_k == 60 and math.isclose(np.exp(fresh.core.logp[0]), 0.7)
+
+
+# ----------------------------------------------------------------------------- the plant
+
+
+def make_plant(sc: Scenario, **cfg: object) -> Plant:
+    return Plant(PlantConfig(scenario=sc, run=RUN, fusion_ids=("a", "b"), **cfg),  # type: ignore[arg-type]
+                 MemoryNetwork().bus())
+
+
+def control_sample(k: int, fid: str, u: float, key_fid: str | None = None) -> BusSample:
+    c = wire.FusionControl(run=RUN, k=k, fid=fid, u=u, posterior={"j1": 1.0},
+                           x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False)
+    return BusSample(wire.fusion_control_key(V, key_fid or fid), c.encode())
+
+
+def test_the_plant_admits_controls_of_the_run_replicas_and_counts_conflicts(
+        sc: Scenario) -> None:
+    plant = make_plant(sc)
+    assert plant.accept(control_sample(0, "b", 50.0, key_fid="a"), 0) is None  # fid != key
+    assert plant.accept(control_sample(0, "evil", 50.0), 0) is None  # not a replica
+    assert plant.accept(control_sample(5, "a", 50.0), 0) is None  # ahead of the tick
+    assert plant.rejects.count(wire.RejectReason.MISMATCH) == 1
+    assert plant.rejects.count(wire.RejectReason.ADMISSION) == 1
+    assert plant.rejects.count(wire.RejectReason.TICK) == 1
+    c = plant.accept(control_sample(0, "a", 1.5), 0)
+    assert c is not None and c.u == 1.5
+    assert plant.accept(control_sample(0, "b", 1.5), 1) is None  # the standby's copy
+    assert plant.stats.duplicates == 1 and plant.stats.conflicts == 0
+    assert plant.accept(control_sample(0, "a", 50.0), 1) is None  # a second, different one
+    assert plant.stats.conflicts == 1 and plant.summary()["conflicts"] == 1
+
+
+def test_heading_commands_limited_rate_limited_and_scheduled_by_tick(sc: Scenario) -> None:
+    plant = make_plant(sc, commands_per_s=5.0)
+    veh = plant.vehicle
+    plant.apply_heading_commands([raw(psi_cmd=1e308), raw(psi_cmd=1e6), raw(psi_cmd=-200.0)])
+    assert veh.psi_override is None
+    assert plant.rejects.count(wire.RejectReason.RANGE) == 3
+    plant.apply_heading_commands([wire.HeadingCommand(psi_cmd=20.0, k=3).encode()])
+    assert veh.psi_override is None  # from tick 3 on
+    for _ in range(3):
+        veh.measure()
+        veh.apply(0.0)
+    plant.apply_heading_commands([])
+    assert veh.k == 3 and veh.psi_cmd(3) == 20.0
+    plant.apply_heading_commands([wire.HeadingCommand(psi_cmd=float(i)).encode()
+                                  for i in range(100)])
+    assert plant.stats.commands == 5  # a burst of commands_per_s, then refused
+    assert plant.rejects.count(wire.RejectReason.RATE) == 96
+    assert veh.psi_cmd(3) == 3.0  # the last accepted
+
+
+def test_the_start_gate_counts_answers_of_the_run_ids_only(sc: Scenario) -> None:
+    """The readiness round trip: answers from ids outside the bank or the replica set, and a
+    replica that has not heard every worker, do not open the gate."""
+    net = MemoryNetwork()
+    plant_bus, other = net.bus(), net.bus()
+    cfg = PlantConfig(scenario=sc, run=RUN, fusion_ids=("a",), wait_workers=4, wait_fusion=1,
+                      wait_timeout=0.6)
+
+    def answer(heard: tuple[str, ...], workers: list[str], fids: list[str]) -> None:
+        def on_probe(key: str, payload: bytes) -> None:
+            n = wire.decode_probe(payload).n
+            for w in workers:
+                other.publish(wire.ready_key(V, "worker", w),
+                              wire.Ready(run=RUN, n=n, role="worker", id=w).encode())
+            for f in fids:
+                other.publish(wire.ready_key(V, "fusion", f), wire.Ready(
+                    run=RUN, n=n, role="fusion", id=f, heard=heard).encode())
+        other.subscribe(wire.probe_key(V), on_probe)
+
+    answer(("j1", "j2", "j3", "j9"), ["j1", "j2", "j3", "j9", "j10"], ["x", "a"])
+    assert not wait_for_peers(plant_bus, cfg, threading.Event())  # j4 missing, a heard 3
+    other.close()
+    other = net.bus()
+    answer(("j1", "j2", "j3", "j4"), ["j1", "j2", "j3", "j4"], ["a"])
+    assert wait_for_peers(plant_bus, cfg, threading.Event())
+
+
+# ---------------------------------------------------------------------------- the worker
+
+
+def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) -> None:
+    net = MemoryNetwork()
+    peer = net.bus()
+    worker = Worker(WorkerConfig(scenario=sc, wid="j2", run=RUN, fusion_ids=("a", "b")),
+                    net.bus())
+    P = ((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0))
+
+    def state(k: int, fid: str) -> bytes:
+        return wire.FusionState(run=RUN, k=k, fid=fid, x=(5.0, 0, 0), P=P,
+                                posterior={}).encode()
+
+    peer.declare_queryable(wire.fusion_state_key(V, "zz"), lambda s: state(99, "zz"))
+    peer.declare_queryable(wire.fusion_state_key(V, "b"), lambda s: state(10_099, "b"))
+    [m] = worker.accept([measurement(100), measurement(101)])  # a fresh worker confirms
+    assert m.k == 101
+    assert worker.on_measurement(m) is None and worker.filter.k is None  # no usable state
+    assert worker.rejects.count(wire.RejectReason.ADMISSION) == 1  # zz
+    peer.declare_queryable(wire.fusion_state_key(V, "a"), lambda s: state(100, "a"))
+    rep = worker.on_measurement(wire.decode_measurement(measurement(101)))
+    assert rep is not None and rep.k == 101 and worker.stats.handoffs == 1
+    assert worker.accept([measurement(101 + 999_999)]) == []  # isolated: ignored, counted
+    assert worker.rejects.count(wire.RejectReason.TICK) == 1 and worker.clock.k == 101
