@@ -13,6 +13,10 @@ orientation           5      10     run 0: true heading, fused estimate, command
 orientation MSE       6      11     eq. (10): mean over runs of (x1 − x̂1)²
 ====================  =====  =====  ==================================================
 
+Ticks without a control (a distributed run's missed ticks: NaN estimate and posterior) are
+gaps in every estimate and error curve, never zeros; their means leave them out, and a legend
+entry says how many ticks were left out.
+
 Headless: figures are :class:`matplotlib.figure.Figure` objects on an Agg canvas, never
 pyplot, so nothing global is touched and no display is needed.
 """
@@ -31,6 +35,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from numpy.typing import NDArray
+
+from pac.summary import control_ticks
 
 Which = Literal["auto", "sim1", "sim2", "all"]
 
@@ -74,6 +80,18 @@ class _Data:
     hyp_labels: list[str]
     hyp_colors: list[Any]
     meta: str
+    kept: NDArray[np.bool_]  # (S,) the ticks that had a control (see pac.summary)
+
+    @property
+    def gaps(self) -> str | None:
+        """What the legends say of the ticks without a control, if there are any."""
+        n = int(self.kept.size - self.kept.sum())
+        return f"gaps: {n} tick{'s' if n != 1 else ''} without control left out" if n else None
+
+    def gaps_label(self, ax: Axes) -> None:
+        """A legend entry for :attr:`gaps` (nothing when no tick was left out)."""
+        if self.gaps:
+            ax.plot([], [], " ", label=self.gaps)
 
 
 def write_figures(
@@ -147,7 +165,8 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
     if summary.get("seed") is not None:
         parts.append(f"seed {summary['seed']}")
     return _Data(arrays=arrays, t=t, mc=mc, segments=_segments(arrays, summary, t),
-                 hyp_labels=labels, hyp_colors=colors, meta=" · ".join(parts))
+                 hyp_labels=labels, hyp_colors=colors, meta=" · ".join(parts),
+                 kept=control_ticks(arrays))
 
 
 def _segments(
@@ -230,6 +249,9 @@ def _fit_y(ax: Axes, t: NDArray[np.float64], series: list[NDArray[Any]], a: floa
     if not series or not m.any():
         return
     window = np.concatenate([np.asarray(s)[m] for s in series])
+    window = window[np.isfinite(window)]  # gaps
+    if not window.size:
+        return
     lo, hi = float(np.min(window)), float(np.max(window))
     pad = 0.08 * (hi - lo) if hi > lo else 0.5
     ax.set_ylim(lo - pad, hi + pad)
@@ -284,7 +306,7 @@ def _control(ax: Axes, d: _Data, main: bool) -> Series:
 
 
 def _control_error(ax: Axes, d: _Data, main: bool) -> Series:
-    e = d.arrays["u"] - d.arrays["u_desired"]
+    e = np.where(d.kept, d.arrays["u"] - d.arrays["u_desired"], np.nan)  # gaps: no control
     t = d.t
     if d.mc > 1:
         rms = np.sqrt(np.mean(e**2, axis=0))
@@ -293,27 +315,32 @@ def _control_error(ax: Axes, d: _Data, main: bool) -> Series:
                         label=f"± rms over {d.mc} runs")
         ax.plot(t, e[0], color=C_CMD, linewidth=0.7, alpha=0.9, label="run 0")
         ax.plot(t, mean, color=C_ADAPT, linewidth=1.3, label="mean over runs")
-        total = float(np.sqrt(np.mean(e**2)))
+        total = _rms(e[:, d.kept])
         series: Series = [rms, -rms, mean, e[0]]
     else:
         mag = np.abs(e[0])
         ax.fill_between(t, -mag, mag, color=C_MEAN, alpha=0.22, linewidth=0,
                         label="± |error|")
         ax.plot(t, e[0], color=C_ADAPT, linewidth=1.1, label="run 0")
-        total = float(np.sqrt(np.mean(e[0] ** 2)))
+        total = _rms(e[0, d.kept])
         series = [mag, -mag]
     ax.axhline(0.0, color=C_TRUE, linewidth=0.8)
     _mark_segments(ax, d)
     if main:
         ax.set_ylabel("u − u_desired (V)")
         ax.plot([], [], " ", label=f"(overall rms {total:.3g} V)")
+        d.gaps_label(ax)
         _bottom_legend(ax, ncols=4)
     return series
 
 
+def _rms(a: NDArray[Any]) -> float:
+    return float(np.sqrt(np.mean(a**2))) if a.size else math.nan
+
+
 def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
     post, t = d.arrays["posterior"], d.t
-    mean_post = post.mean(axis=0)  # (S, H)
+    mean_post = post.mean(axis=0)  # (S, H); NaN (a gap) at the ticks without control
     ax.set_ylim(-0.03, 1.05)
     alive = d.arrays.get("alive")
     extra: list[Any] = []
@@ -343,6 +370,8 @@ def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
                               "alpha": 0.9})
     if main:
         ax.set_ylabel("mean posterior probability" if d.mc > 1 else "posterior probability")
+        if d.gaps:
+            extra.append(Patch(facecolor="none", edgecolor="none", label=d.gaps))
         ax.legend(handles=lines + extra, loc="center right", fontsize=8, framealpha=0.9,
                   title="hypotheses" + (f", mean of {d.mc} runs" if d.mc > 1 else ""),
                   title_fontsize=8)
@@ -396,6 +425,7 @@ def _orientation(ax: Axes, d: _Data, main: bool) -> Series:
     ax.set_ylim(lo - pad, hi + 2.2 * pad)  # room for the legend above the curves
     if main:
         ax.set_ylabel("heading (deg)")
+        d.gaps_label(ax)
         ax.legend(loc="upper center", fontsize=8, framealpha=0.9, ncols=3)
     return [x, xh, cmd]
 
@@ -403,13 +433,15 @@ def _orientation(ax: Axes, d: _Data, main: bool) -> Series:
 def _orientation_mse(ax: Axes, d: _Data, main: bool) -> Series:
     t = d.t
     err2 = (d.arrays["x_true"][..., 0] - d.arrays["x_hat"][..., 0]) ** 2
-    mse = err2.mean(axis=0)
+    mse = err2.mean(axis=0)  # NaN (a gap) at the ticks without control
     ax.plot(t, mse, color=C_ADAPT, linewidth=1.2,
             label=f"mean over {d.mc} run{'s' if d.mc != 1 else ''} of (x1 − x̂1)², eq. (10)")
-    avg = float(np.mean(mse))
-    ax.axhline(avg, color=C_MEAN, linestyle="--", linewidth=1.0,
-               label=f"time average {avg:.3g} deg²")
-    top = float(np.max(mse)) if mse.size else 1.0
+    kept = mse[d.kept]
+    if kept.size:
+        avg = float(np.mean(kept))
+        ax.axhline(avg, color=C_MEAN, linestyle="--", linewidth=1.0,
+                   label=f"time average {avg:.3g} deg²")
+    top = float(np.max(kept)) if kept.size else 1.0
     R = d.arrays.get("R")
     if R is not None and np.size(R) == 1:
         ax.axhline(float(R), color=C_CMD, linestyle=":", linewidth=1.2,
@@ -419,6 +451,7 @@ def _orientation_mse(ax: Axes, d: _Data, main: bool) -> Series:
     ax.set_ylim(0.0, 1.15 * top if top > 0 else 1.0)
     if main:
         ax.set_ylabel("MSE (deg²)")
+        d.gaps_label(ax)
         ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     return [mse]
 

@@ -74,15 +74,19 @@ class Recorder:
                           "published": published})
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """A tick without a control (``missed``) holds NaN in ``x_hat`` and ``posterior`` (no
+        estimate existed: a gap, not a zero), ``alive`` False and in ``u`` the control the
+        plant held."""
         S, H = len(self.rows), len(self.ids)
-        post = np.zeros((S, H))
+        post = np.full((S, H), np.nan)
         alive = np.zeros((S, H), dtype=bool)
-        x_hat = np.zeros((S, 3))
+        x_hat = np.full((S, 3), np.nan)
         fid = np.full(S, "", dtype=object)
         for k, r in enumerate(self.rows):
             c: wire.FusionControl | None = r["control"]
             if c is None:
                 continue
+            post[k] = 0.0  # hypotheses the control does not name (a fallback names none)
             for wid, p in c.posterior.items():
                 post[k, self.ids.index(wid)] = p
             for wid in c.alive:

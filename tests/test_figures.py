@@ -146,3 +146,61 @@ def test_cli_help_describes_the_command(capsys: pytest.CaptureFixture[str]) -> N
     assert exc.value.code == 0
     text = capsys.readouterr().out
     assert "fig07" in text and "--which" in text and "examples" in text
+
+
+def test_ticks_without_control_are_gaps_not_zeros(sim2: Simulation, tmp_path: Path) -> None:
+    """A distributed run's missed ticks hold NaN estimates (plant.service.Recorder): every
+    estimate and error curve has a gap there (NaN in the line's data, which matplotlib does not
+    draw), the means leave them out, and the legends say how many ticks were left out.
+    Reference: the same means computed here over the kept ticks."""
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+    from pac import figures
+
+    one_run = ("z", "u", "u_desired", "x_true", "x_hat", "posterior")
+    arrays: dict[str, Any] = {k: (np.array(v[:1], dtype=float) if k in one_run else v)
+                              for k, v in sim2.arrays.items()}
+    gap = np.arange(100, 120)  # 2 s without control
+    arrays["x_hat"][0, gap] = np.nan
+    arrays["posterior"][0, gap] = np.nan
+    kept = np.ones(arrays["t"].shape, dtype=bool)
+    kept[gap] = False
+    summary = dict(sim2.summary, mc=1, engine="distributed")
+    d = figures._prepare(arrays, summary)
+
+    def draw(kind: str) -> Axes:
+        ax = Figure().add_subplot()
+        figures.DRAWERS[kind](ax, d, True)
+        return ax
+
+    def line(ax: Axes, label: str) -> np.ndarray:
+        (ln,) = [ln for ln in ax.get_lines() if ln.get_label().startswith(label)]
+        return np.asarray(ln.get_ydata(), dtype=float)
+
+    def labels(ax: Axes) -> list[str]:
+        return [str(ln.get_label()) for ln in ax.get_lines()]
+
+    note = "gaps: 20 ticks without control left out"
+    x_hat = line(draw("orientation"), "adaptive estimate")
+    assert np.isnan(x_hat[gap]).all() and np.isfinite(x_hat[kept]).all()
+    ax = draw("orientation_mse")
+    mse = line(ax, "mean over")
+    assert np.isnan(mse[gap]).all()
+    err2 = (arrays["x_true"][0, :, 0] - arrays["x_hat"][0, :, 0]) ** 2
+    avg = float(np.mean(err2[kept]))
+    assert f"time average {avg:.3g} deg²" in labels(ax) and note in labels(ax)
+    ax = draw("model_selection")
+    for i, h in enumerate(summary["hypotheses"]):
+        p = line(ax, f"J = {float(h['J']):g}")
+        assert np.isnan(p[gap]).all() and np.isfinite(p[kept]).all()
+    legend = ax.get_legend()
+    assert legend is not None and note in [t.get_text() for t in legend.get_texts()]
+    ax = draw("control_error")
+    e = line(ax, "run 0")
+    assert np.isnan(e[gap]).all()
+    e_ref = (arrays["u"] - arrays["u_desired"])[0, kept]
+    assert f"(overall rms {float(np.sqrt(np.mean(e_ref**2))):.3g} V)" in labels(ax)
+    paths = write_figures(arrays, summary, tmp_path)  # and whole figures draw (no warning)
+    for path in paths:
+        assert_png(path)
