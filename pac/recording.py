@@ -500,7 +500,9 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     * the applied control of tick k is the first control for k whose ``u`` equals that
       (the first control for k when measurement k+1 is absent); ``posterior``, ``x_hat``,
       ``alive`` (S, H), ``fallback`` and ``applied_fid`` come from it. A tick without one
-      is ``missed`` and gets zeros, as in the plant's own record;
+      is ``missed`` and, as in the plant's own record, a gap: NaN ``x_hat`` and
+      ``posterior``, ``alive`` False (``summary["ticks_without_control"]`` counts them, with
+      the ticks missing from the recording);
     * hypothesis order: the scenario's, else by θ's J (then id), else by id;
     * ``u_desired``: :func:`pac.simulate.desired_control` when the scenario is known (the
       argument, else the recording's ``scenario.toml``) and the recording starts at tick 0
@@ -541,8 +543,8 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     nan = math.nan
     t = np.full(S, nan)
     z, u, psi, J_true = np.full(S, nan), np.full(S, nan), np.full(S, nan), np.full(S, nan)
-    x_true, x_hat = np.full((S, 3), nan), np.zeros((S, 3))
-    post, alive = np.zeros((S, H)), np.zeros((S, H), dtype=bool)
+    x_true, x_hat = np.full((S, 3), nan), np.full((S, 3), nan)
+    post, alive = np.full((S, H), nan), np.zeros((S, H), dtype=bool)
     missed, fallback = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
     fid = np.full(S, "", dtype=object)
     meas = r.measurements
@@ -572,6 +574,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         if unknown:
             raise RecordingError(f"{path}: control of tick {k} names hypotheses {unknown} "
                                  f"not in {ids}")
+        post[i] = 0.0  # hypotheses the control does not name
         for wid, p in chosen.posterior.items():
             post[i, col[wid]] = p
         for wid in chosen.alive:
@@ -611,8 +614,10 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         "recorded_s": max(0.0, t_last - t_first), "u_desired_known": u_desired_known,
         "notes": notes,
     }
-    err = x_true[:, 0] - x_hat[:, 0]
-    summary["mse_orientation_mean"] = _finite_or_none(np.nanmean(err**2))
+    summary["ticks_without_control"] = int(np.isnan(x_hat[:, 0]).sum())
+    err2 = (x_true[:, 0] - x_hat[:, 0]) ** 2
+    known = np.isfinite(err2)  # a control and the truth
+    summary["mse_orientation_mean"] = float(np.mean(err2[known])) if known.any() else None
     summary["control_rms_error"] = None
     if sc is not None and u_desired_known:
         # the same summary as `pac run` writes, from the same arrays
@@ -623,11 +628,6 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
                                  wall_s=summary["recorded_s"]))
         summary["seed"] = None  # not carried by the protocol
     return arrays, summary
-
-
-def _finite_or_none(x: Any) -> float | None:
-    v = float(x)
-    return v if math.isfinite(v) else None
 
 
 def _add_model(arrays: dict[str, Array], sc: scenario_mod.Scenario, k0: int,

@@ -497,8 +497,9 @@ def test_recording_to_arrays_rebuilds_the_applied_trajectory(tmp_path: Path) -> 
     np.testing.assert_array_equal(arrays["x_true"][0, :, 0], 0.5 * np.arange(S) + 0.01)
     assert arrays["posterior"].shape == (1, S, 4)
     for k in range(S):
-        if k in (2, 5):  # as the plant records a missed tick: zeros
-            assert not arrays["posterior"][0, k].any() and arrays["missed"][k]
+        if k in (2, 5):  # as the plant records a missed tick: a gap (NaN), not zeros
+            assert np.isnan(arrays["posterior"][0, k]).all() and arrays["missed"][k]
+            assert np.isnan(arrays["x_hat"][0, k]).all() and not arrays["alive"][k].any()
             continue
         np.testing.assert_allclose(arrays["posterior"][0, k],
                                    [posterior_at(k)[w] for w in WIDS], rtol=0, atol=1e-12)
@@ -508,9 +509,25 @@ def test_recording_to_arrays_rebuilds_the_applied_trajectory(tmp_path: Path) -> 
     assert summary["hypotheses"] == [{"id": w, "J": THETA[w], "C": 150.0} for w in WIDS]
     assert summary["mc"] == 1 and summary["steps"] == S and summary["run"] == RUN
     assert summary["missed_ticks"] == 2 and summary["missing_ticks"] == []
+    # eq. (10) over the 6 ticks with a control: x1 − x̂1 = 0.01 on each (truth() above)
+    assert summary["ticks_without_control"] == 2
+    assert summary["mse_orientation_mean"] == pytest.approx(1e-4, rel=1e-9)
     assert summary["rejected"] == {"fusion_control": {"msgpack": 1}, "key": {"key": 1}}
     assert len(summary["segments"]) == 1 and summary["segments"][0]["J_true"] == 2560.0
     assert summary["segments"][0]["true_id"] == "j1"
+
+
+def test_figures_from_a_recording_draw_missed_ticks_as_gaps(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`pac figures loop.mcap` with ticks without control: the figures are drawn, and their
+    legends count the gaps (the gap itself: tests/test_figures.py)."""
+    from pac.cli import main
+
+    path = tmp_path / "r.mcap"
+    write_synthetic(path, list(loop_samples(30, skip_control=frozenset({5, 6, 7}))))
+    assert main(["figures", str(path), "--out", str(tmp_path / "png")]) == 0
+    printed = capsys.readouterr().out.split()
+    assert len(printed) == 5 and all(Path(p).stat().st_size > 10_000 for p in printed)
 
 
 def test_recording_to_arrays_needs_a_measurement(tmp_path: Path) -> None:
