@@ -1,9 +1,8 @@
 """Chaos runs: random faults on random workers of a real-time distributed loop, and a report.
 
-A chaos run is a ``pac run`` paced in real time (``speed`` times faster than dt, with a plant
-deadline of a whole second so that the plant's clock, not a busy machine, drives the loop; as
-``tests/test_distributed.py`` runs its paced tests) whose scenario lasts ``minutes`` of wall
-time. Meanwhile a seeded schedule sends real signals, by pid, to random workers at random
+A chaos run is a ``pac run`` paced in real time (``speed`` times faster than dt; fusion's and
+the plant's deadlines below the tick period, as ``pac run`` requires) whose scenario lasts
+``minutes`` of wall time. Meanwhile a seeded schedule sends real signals, by pid, to random workers at random
 times (DESIGN §7, "faults and what each gets"):
 
 ``kill``
@@ -103,10 +102,10 @@ class ChaosConfig:
     out: Path = Path("out/chaos")
     rate_per_min: float = 10.0
     kinds: tuple[str, ...] = KINDS
-    speed: float = 4.0
+    speed: float = 1.0
     fusion: int = 2
-    fusion_deadline: float = 0.1
-    plant_deadline: float = 1.0
+    fusion_deadline: float = 0.05
+    plant_deadline: float = 0.09
     endpoint: str = "tcp/127.0.0.1:7447"
     stop_hold: tuple[float, float] = (0.2, 1.5)
     partition_hold: tuple[float, float] = (3.0, 8.0)
@@ -164,7 +163,7 @@ class ChaosConfig:
                 str(self.seed), "--out", str(self.out), "--rate", f"{self.rate_per_min:g}"]
         if self.kinds != KINDS:
             argv += ["--kinds", ",".join(self.kinds)]
-        if self.speed != 4.0:
+        if self.speed != ChaosConfig.speed:
             argv += ["--speed", f"{self.speed:g}"]
         return shlex.join(argv)
 
@@ -473,7 +472,8 @@ def build_report(cfg: ChaosConfig, sc: Scenario, sim: Simulation, ref: Simulatio
     restarts = {k: int(v) for k, v in loop["restarts"].items()}
     post = np.asarray(sim["posterior"])[0]
     fallback = np.asarray(sim["fallback"], dtype=bool)
-    row_err = np.abs(post.sum(axis=1) - 1.0)[~fallback]
+    missed = np.asarray(sim["missed"], dtype=bool)  # no posterior: NaN (a gap)
+    row_err = np.abs(post.sum(axis=1) - 1.0)[~fallback & ~missed]
     x, x_ref = np.asarray(sim["x_true"])[0], np.asarray(ref["x_true"])[0]
     psi = np.asarray(sim["psi_cmd"])
     rms, rms_ref = heading_rms(x, psi), heading_rms(x_ref, np.asarray(ref["psi_cmd"]))

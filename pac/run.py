@@ -37,13 +37,19 @@ _ACTIONS = {"kill": signal.SIGKILL, "kill-for-good": signal.SIGKILL, "stop": sig
             "cont": signal.SIGCONT, "term": signal.SIGTERM}
 
 
+class RunConfigError(ValueError):
+    """A run refused before any process starts; the message names the field and its value."""
+
+
 @dataclass(frozen=True)
 class Fault:
     """A real signal sent to one process of the run at scenario time ``at_s``.
 
     ``kill`` is SIGKILL (the supervisor restarts the process), ``kill-for-good`` SIGKILL with
     no restart, ``stop``/``cont`` SIGSTOP/SIGCONT, ``term`` SIGTERM. Written on the command
-    line as ``TARGET:ACTION@SECONDS``, e.g. ``worker-j1:kill@40``."""
+    line as ``TARGET:ACTION@SECONDS``, e.g. ``worker-j1:kill@40``. :class:`RunConfig` refuses
+    a target that is not one of the run's processes (:func:`process_names`) and a time
+    outside the run."""
 
     target: str
     action: str
@@ -66,6 +72,12 @@ class Fault:
 
 @dataclass(frozen=True)
 class RunConfig:
+    """A ``pac run``. Checked up front (:class:`RunConfigError`): every fault's target is a
+    process of the run and its time a tick of the run; in real time both deadlines are below
+    the tick period dt / speed (a fusion that takes a period or more per tick falls behind
+    the plant for good after a burst; a plant that waits that long no longer keeps its clock).
+    Lockstep has no period and no such check."""
+
     scenario: Scenario
     out: Path
     seed: int = 0
@@ -81,6 +93,26 @@ class RunConfig:
     startup_timeout: float = 60.0
     router: bool = False  # a `pac router` process listens on the endpoint instead of the hub
     secure: Path | None = None
+
+    def __post_init__(self) -> None:
+        if not self.lockstep:
+            for name, value in (("fusion_deadline", self.fusion_deadline_s),
+                                ("plant_deadline", self.plant_deadline_s)):
+                if value >= self.period:
+                    raise RunConfigError(
+                        f"{name} = {value:g} s: in real time it must be below the tick period "
+                        f"dt / speed = {self.scenario.dt:g} / {self.speed:g} = "
+                        f"{self.period:g} s")
+        names = process_names(self)
+        last = (self.scenario.steps - 1) * self.scenario.dt
+        for f in self.faults:
+            text = f"{f.target}:{f.action}@{f.at_s:g}"
+            if f.target not in names:
+                raise RunConfigError(f"fault {text}: this run has no process {f.target!r} "
+                                     f"(targets: {', '.join(names)})")
+            if not 0.0 <= f.at_s <= last:
+                raise RunConfigError(f"fault {text}: {f.at_s:g} s is outside the run (its "
+                                     f"ticks are at 0 to {last:g} s)")
 
     @property
     def period(self) -> float:
@@ -109,6 +141,14 @@ def scenario_argv(sc: Scenario) -> list[str]:
     if not spec:
         raise ValueError(f"scenario {sc.name!r} has no file: write it to TOML to run it")
     return [spec, "--duration", repr(sc.duration)]
+
+
+def process_names(cfg: RunConfig) -> list[str]:
+    """The names of the run's processes, as :func:`process_specs` names them (fault targets):
+    ``router`` (when used), ``plant``, ``worker-<wid>``, ``fusion-<fid>``."""
+    return ((["router"] if cfg.router else []) + ["plant"]
+            + [f"worker-{wid}" for wid in cfg.scenario.hypothesis_ids]
+            + [f"fusion-{fid}" for fid in cfg.fusion_ids])
 
 
 def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:

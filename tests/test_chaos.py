@@ -1,12 +1,14 @@
 """A one-minute chaos run (``deploy.chaos``, ``pac chaos``): random workers SIGKILLed, hung
 (SIGSTOP/SIGCONT) and cut off (SIGSTOP past the link lease, an emulated partition) at seeded
-random times on a real-time loop (sim2 at 4x: 240 s of scenario, 2400 ticks).
+random times on a real-time loop (sim2 at 1x: 60 s of scenario, 600 ticks; fusion deadline
+50 ms and plant deadline 90 ms, below the 100 ms tick as ``pac run`` requires).
 
 Reference: the fault-free in-process engine for the same seed (``pac.simulate.simulate``,
 ``mc=1``); fault semantics are DESIGN §7's. Bounds were set from measured runs (seed 3 four
 times, seed 4 once, on the 2-core CI machine at load average 2-24: 0 missed ticks, heading rms
 ratio 1.005-1.021, rejoin after a kill 0.9-1.4 s and 8.9 s at load 24, after a SIGCONT
-<= 0.14 s, <= 4 worker-ticks excluded outside a fault) with a wide margin, since the loop
+<= 0.14 s, <= 4 worker-ticks excluded outside a fault; measured with the former defaults, 4x
+with a 1 s plant deadline, which ``pac run`` now refuses) with a wide margin, since the loop
 runs in real time on a shared machine. docs/benchmarks.md "Chaos soak" has a 10-minute run.
 """
 
@@ -24,7 +26,7 @@ from pac.bus import free_tcp_port
 pytestmark = pytest.mark.slow
 
 SEED = 3
-MISSED_TICKS_MAX = 5  # of 2400 (measured 0): a tick is missed only if no control in 1 s
+MISSED_TICKS_MAX = 5  # of 600: a tick is missed only if no control within the 90 ms deadline
 RMS_RATIO_MAX = 1.15  # chaos / fault-free heading rms error (measured 1.005-1.021)
 REJOIN_S_MAX = {"kill": 20.0, "stop": 5.0, "partition": 5.0}  # measured: kill 0.9-8.9 s
 #   (a restart imports numpy and zenoh: slow on a loaded machine), SIGCONT <= 0.14 s
@@ -67,9 +69,10 @@ def test_one_minute_of_chaos(tmp_path: Path) -> None:
     assert r["exclusions"]["outside_faults"] <= SPURIOUS_FRACTION_MAX * r["ticks"] * 4
 
     # the posterior stays a distribution; killed workers are out of it while gone
-    post = result.sim["posterior"][0]
+    had = ~np.asarray(result.sim["missed"], dtype=bool)  # a missed tick has no posterior: NaN
+    post = result.sim["posterior"][0][had]
     np.testing.assert_allclose(post.sum(axis=1), 1.0, atol=1e-9)
-    alive = np.asarray(result.sim["alive"], dtype=bool)
+    alive = np.asarray(result.sim["alive"], dtype=bool)[had]
     assert (post[~alive] == 0).all()
     assert r["posterior"]["max_row_sum_error"] <= 1e-9
 
