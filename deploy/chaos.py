@@ -2,8 +2,8 @@
 
 A chaos run is a ``pac run`` paced in real time (``speed`` times faster than dt; fusion's and
 the plant's deadlines below the tick period, as ``pac run`` requires) whose scenario lasts
-``minutes`` of wall time. Meanwhile a seeded schedule sends real signals, by pid, to random workers at random
-times (DESIGN §7, "faults and what each gets"):
+``minutes`` of wall time. Meanwhile a seeded schedule sends real signals, by pid, to random
+workers at random times (DESIGN §7, "faults and what each gets"):
 
 ``kill``
     SIGKILL. Its liveliness token vanishes, fusion renormalizes over the others at once; the

@@ -13,7 +13,9 @@ Format (TOML; every key not listed here is refused)::
                            #   stopped (plant --forever); "lockstep": as fast as the loop goes,
                            #   and the plant exits 0 (not restarted) at the end of the scenario
     speed = 1.0            # realtime only (default 1)
-    deadline = 0.05        # fusion's per-tick deadline in seconds (default: the service's)
+    deadline = 0.05        # fusion's per-tick deadline in seconds; realtime: below the tick
+                           #   period dt / speed (default half of it), lockstep: default the
+                           #   service's
     duration = 90.0        # override the scenario's length (default: the scenario's)
 
     [hosts.plant]
@@ -32,7 +34,8 @@ Format (TOML; every key not listed here is refused)::
 Validation, up front, names the offending entry: unknown keys; exactly one plant; at least one
 fusion replica, none placed twice; every hypothesis of the scenario placed exactly once and
 nothing else placed; endpoints ``tcp|tls|udp/HOST:PORT`` with 1 <= PORT <= 65535 and HOST the
-host's address (or a wildcard); no two hosts on the same endpoint; no empty host.
+host's address (or a wildcard); no two hosts on the same endpoint; no empty host; in realtime
+mode a ``deadline`` below the tick period dt / speed.
 
 Mesh and endpoints
 ------------------
@@ -63,7 +66,7 @@ import math
 import re
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Final
 
@@ -152,7 +155,7 @@ class ScenarioSection:
     vehicle: str = "auv0"
     mode: str = "realtime"
     speed: float = 1.0
-    deadline: float | None = None
+    deadline: float | None = None   # fusion's; realtime: set (half a tick by default)
     duration: float | None = None
 
 
@@ -289,6 +292,15 @@ def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
     if section.duration is not None:
         sc = sc.with_duration(section.duration)
     hyp_ids = tuple(sc.hypothesis_ids)
+    if section.mode == "realtime":
+        period = sc.dt / section.speed
+        if section.deadline is None:
+            section = replace(section, deadline=0.5 * period)  # as `pac run`
+        elif section.deadline >= period:
+            raise ManifestError(
+                f"scenario.deadline = {section.deadline!r}: in realtime mode fusion's deadline "
+                f"must be below the tick period dt / speed = {sc.dt:g} / {section.speed:g} = "
+                f"{period:g} s")
 
     hosts_table = data.get("hosts")
     if not isinstance(hosts_table, dict) or not hosts_table:

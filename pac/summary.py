@@ -21,7 +21,7 @@ def first_tick(mask: NDArray[np.bool_]) -> int | None:
 def control_ticks(arrays: dict[str, Array]) -> NDArray[np.bool_]:
     """(S,) True at the ticks that had a control in every run: a tick a distributed run
     missed holds NaN in ``x_hat`` (and the posterior); the in-process engine misses none."""
-    kept: NDArray[np.bool_] = ~np.isnan(arrays["x_hat"][..., 0]).any(axis=0)
+    kept: NDArray[np.bool_] = np.logical_not(np.isnan(arrays["x_hat"][..., 0]).any(axis=0))
     return kept
 
 

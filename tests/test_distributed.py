@@ -27,13 +27,13 @@ TIMEOUT = 120.0  # bound on one whole run [s]
 
 def config(tmp_path: Path, name: str, duration: float, *, paced: bool = False,
            **kw: object) -> RunConfig:
-    """Lockstep, or ``paced``: real time at 4x (25 ms ticks) so that a restarted process (about
-    2 s to start) rejoins within the run, with a 1 s plant deadline so that the pacing, not a
-    busy CI machine, decides the timing."""
+    """Lockstep, or ``paced``: real time at 2x (50 ms ticks) so that a restarted process (about
+    2 s to start) rejoins within the run; fusion's deadline 20 ms and the plant's 45 ms (its
+    default, 0.9 tick), below the tick as real time requires."""
     sc = scenario.load(name).with_duration(duration)
     mode: dict[str, object] = (
-        {"lockstep": False, "speed": 4.0, "plant_deadline": 1.0, "fusion_deadline": 0.1}
-        if paced else {"lockstep": True})
+        {"lockstep": False, "speed": 2.0, "fusion_deadline": 0.02} if paced
+        else {"lockstep": True})
     return RunConfig(scenario=sc, out=tmp_path / "run",  # type: ignore[arg-type]
                      endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", **{**mode, **kw})
 
@@ -114,7 +114,7 @@ def test_sigstop_excluded_by_the_deadline_then_resynchronizes(tmp_path: Path) ->
     """SIGSTOP: the token stays, so fusion's deadline excludes the worker each tick while
     control keeps flowing; SIGCONT: it hands off from the fused state and rejoins."""
     faults = (Fault("worker-j3", "stop", 2.0), Fault("worker-j3", "cont", 4.0))
-    cfg = config(tmp_path, "sim1", 15.0, paced=True, fusion_deadline=0.05, faults=faults)
+    cfg = config(tmp_path, "sim1", 15.0, paced=True, faults=faults)
     sim = run(cfg, timeout=TIMEOUT)
     loop = sim.summary["loop"]
     alive = sim["alive"][:, cfg.scenario.hypothesis_ids.index("j3")]

@@ -191,7 +191,7 @@ def test_ticks_without_control_are_gaps_not_zeros(sim2: Simulation, tmp_path: Pa
     avg = float(np.mean(err2[kept]))
     assert f"time average {avg:.3g} deg²" in labels(ax) and note in labels(ax)
     ax = draw("model_selection")
-    for i, h in enumerate(summary["hypotheses"]):
+    for h in summary["hypotheses"]:
         p = line(ax, f"J = {float(h['J']):g}")
         assert np.isnan(p[gap]).all() and np.isfinite(p[kept]).all()
     legend = ax.get_legend()

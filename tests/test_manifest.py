@@ -141,13 +141,13 @@ def test_router_is_the_anchor_of_its_host() -> None:
 
 
 def test_options_reach_the_command_lines() -> None:
-    m = build({"scenario": {"seed": 7, "vehicle": "auv3", "speed": 4, "deadline": 0.05,
+    m = build({"scenario": {"seed": 7, "vehicle": "auv3", "speed": 4, "deadline": 0.01,
                             "duration": 30}})
     plant, fusion = m.processes_for("plant", pac=("pac",))
     assert flag_values(plant.argv, "--seed") == ["7"]
     assert flag_values(plant.argv, "--speed") == ["4.0"]
     assert flag_values(plant.argv, "--duration") == ["30.0"]
-    assert flag_values(fusion.argv, "--deadline") == ["0.05"]
+    assert flag_values(fusion.argv, "--deadline") == ["0.01"]
     assert flag_values(fusion.argv, "--duration") == ["30.0"]
     assert all(flag_values(s.argv, "--vehicle") == ["auv3"]
                for h in m.host_names for s in m.processes_for(h))

@@ -86,15 +86,16 @@ def test_killing_the_applied_replica_costs_at_most_one_tick(tmp_path: Path) -> N
     after = sim["published_monotonic"] > sent + 0.2
     other = "b" if victim == "a" else "a"
     assert set(sim["applied_fid"][after]) == {other}
-    np.testing.assert_allclose(sim["posterior"][0].sum(axis=1), 1.0, atol=1e-9)
+    had = ~sim["missed"]  # a missed tick has no posterior (NaN)
+    np.testing.assert_allclose(sim["posterior"][0, had].sum(axis=1), 1.0, atol=1e-9)
 
 
 def test_losing_the_router_does_not_stop_the_loop(tmp_path: Path) -> None:
     """A `pac router` holds the endpoint; every process also listens on a port of its own and
     meets the others by gossip. SIGKILL the router for good: the loop goes on."""
     sc = scenario.load("sim1").with_duration(20.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=4.0, plant_deadline=1.0,
-                    fusion_deadline=0.1, router=True,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=1.0, fusion_deadline=0.05,
+                    router=True,
                     faults=(Fault("router", "kill-for-good", 5.0),),
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     with DistributedRun(cfg) as dr:

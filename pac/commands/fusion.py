@@ -3,6 +3,11 @@
 It publishes u(k) = sum_i p_i u_i(k) on pac/<vehicle>/fusion/<FID>/control and serves its fused
 state on pac/<vehicle>/fusion/<FID>/state. Run two or more for a hot standby.
 
+In real time --deadline must be below the plant's tick period dt / speed, or fusion falls
+behind the plant for good after a burst of late reports. This process does not know the
+plant's speed, so it cannot check that; `pac run` and launch manifests (`pac launch`), which
+know both, refuse such a deadline.
+
 example:
   pac fusion --id a sim2 --run r1 --deadline 0.05 --connect tcp/127.0.0.1:7447
 """
@@ -22,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="run id shared by every process of the loop")
     p.add_argument("--deadline", type=positive_float, default=0.5, metavar="SECONDS",
                    help="wait for the live workers' reports of a tick at most this long "
-                        "(default %(default)s)")
+                        "(default %(default)s; in real time keep it below dt / speed)")
     p.add_argument("--startup-wait", type=positive_float, default=5.0, metavar="SECONDS",
                    help="wait this long to see every worker before announcing (default 5)")
     p.add_argument("--duration", type=positive_float, metavar="SECONDS",
