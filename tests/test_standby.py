@@ -106,3 +106,66 @@ def test_losing_the_router_does_not_stop_the_loop(tmp_path: Path) -> None:
     assert loop["ticks"] == sc.steps
     assert loop["missed_ticks"] == 0
     assert sim["alive"][-20:].all()  # every worker still in the posterior at the end
+
+
+def test_both_replicas_stopped_the_missed_ticks_are_gaps(tmp_path: Path) -> None:
+    """SIGSTOP both fusion replicas for 2 s of wall time (80 ticks of the plant's clock at 4x),
+    then SIGCONT: the plant holds its control over the missed ticks, and its record shows
+    gaps there, not zeros — NaN x_hat and posterior, alive False, u held, missed True (in
+    runs.npz as written). The estimate-based metrics leave those ticks out and say so, so the
+    eq. (10) MSE stays comparable with the in-process engine on the same seed (reference:
+    ``simulate(sc, mc=1, seed)``; with zeros instead of gaps the robustness issue measured
+    35.7 against 0.027)."""
+    import os
+    import signal
+
+    from pac.simulate import simulate
+
+    sc = scenario.load("sim1").with_duration(30.0)
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=6, speed=4.0, fusion=2,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    with DistributedRun(cfg) as dr:
+        assert dr.supervisor is not None
+        assert dr.wait_tick(40, timeout=TIMEOUT)
+        pids = [dr.supervisor.pid(f"fusion-{fid}") for fid in cfg.fusion_ids]
+        assert all(pids), pids
+        stopped: list[int] = []
+        try:
+            for pid in pids:
+                assert pid is not None
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
+            k_stop = dr.tick
+            assert dr.wait_tick(k_stop + 80, timeout=TIMEOUT)  # 2 s of wall time at 40 ticks/s
+        finally:
+            for pid in stopped:
+                os.kill(pid, signal.SIGCONT)
+        assert dr.wait(timeout=TIMEOUT) == 0
+    sim = dr.result()
+    with np.load(tmp_path / "run" / "runs.npz") as f:
+        saved = {k: f[k] for k in ("x_hat", "posterior", "alive", "u", "missed")}
+    missed = saved["missed"]
+    assert missed[k_stop + 5:k_stop + 75].all(), np.flatnonzero(missed)  # the stop
+    assert np.isnan(saved["x_hat"][0, missed]).all()
+    assert np.isnan(saved["posterior"][0, missed]).all()
+    assert not saved["alive"][missed].any()
+    held = np.flatnonzero(missed)
+    np.testing.assert_array_equal(saved["u"][0, held], saved["u"][0, held - 1])  # held u
+    assert np.isfinite(saved["x_hat"][0, ~missed]).all()
+    np.testing.assert_allclose(saved["posterior"][0, ~missed].sum(axis=1), 1.0, atol=1e-9)
+
+    s = sim.summary
+    n_missed = int(missed.sum())
+    assert s["loop"]["missed_ticks"] == n_missed
+    assert s["ticks_without_control"] == n_missed
+    assert s["skipped_ticks"]["mse_orientation_mean"] == n_missed
+    assert s["skipped_ticks"]["control_rms_error"] == n_missed
+    assert sum(seg["skipped_ticks"] for seg in s["segments"]) == n_missed
+    ref = simulate(sc, mc=1, seed=cfg.seed, compare=False).summary
+    ratio = s["mse_orientation_mean"] / ref["mse_orientation_mean"]
+    as_zeros = np.mean((sim["x_true"][0, :, 0] - np.nan_to_num(sim["x_hat"][0, :, 0])) ** 2)
+    print(f"\nmissed {n_missed} ticks; eq. (10) MSE {s['mse_orientation_mean']:.4g} vs "
+          f"{ref['mse_orientation_mean']:.4g} in process (x{ratio:.3g}; {as_zeros:.4g} if the "
+          f"gaps were zeros); control rms {s['control_rms_error']:.4g} vs "
+          f"{ref['control_rms_error']:.4g}")
+    assert ratio < 3.0, ratio
