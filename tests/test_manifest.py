@@ -93,7 +93,7 @@ def test_plant_host_command_lines() -> None:
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert fusion.argv == (
         "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--listen", "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
+        "--deadline", "0.05", "--listen", "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert plant.restart and fusion.restart
     assert plant.env == {"PYTHONUNBUFFERED": "1"}
@@ -155,6 +155,21 @@ def test_options_reach_the_command_lines() -> None:
                if s.name == "plant"]
     assert "--lockstep" in lock.argv and "--forever" not in lock.argv
     assert "--speed" not in lock.argv
+
+
+def test_fusion_deadline_defaults_to_half_a_tick_in_realtime_none_in_lockstep() -> None:
+    """Real time: fusion's deadline must be below the tick period dt / speed (sim2: dt = 0.1 s),
+    and without one the manifest gives half of it, as `pac run` does; lockstep has no period,
+    so no check and the service's default."""
+    def fusion_deadline(**scenario: Any) -> list[str]:
+        (fusion,) = [s for s in build({"scenario": scenario}).processes_for("plant")
+                     if s.name == "fusion-a"]
+        return flag_values(fusion.argv, "--deadline")
+
+    assert fusion_deadline() == ["0.05"]
+    assert fusion_deadline(speed=4) == ["0.0125"]
+    assert fusion_deadline(mode="lockstep") == []
+    assert fusion_deadline(mode="lockstep", deadline=2.0) == ["2.0"]
 
 
 def test_scenario_and_security_paths_are_relative_to_the_manifest(
@@ -247,6 +262,11 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
     ("speed in lockstep", {"scenario": {"mode": "lockstep", "speed": 2.0}},
      r"scenario\.speed = 2\.0: only for mode"),
     ("bad deadline", {"scenario": {"deadline": "soon"}}, r"scenario\.deadline = 'soon'"),
+    ("deadline at the tick", {"scenario": {"speed": 4, "deadline": 0.025}},
+     r"scenario\.deadline = 0\.025: in realtime mode fusion's deadline must be below the tick "
+     r"period dt / speed = 0\.1 / 4 = 0\.025 s"),
+    ("deadline above the tick", {"scenario": {"deadline": 0.5}},
+     r"scenario\.deadline = 0\.5: .* = 0\.1 s"),
     ("bad vehicle", {"scenario": {"vehicle": "auv/0"}}, r"scenario\.vehicle = 'auv/0'"),
 ]
 

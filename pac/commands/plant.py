@@ -49,9 +49,8 @@ def run(args: argparse.Namespace) -> int:
     sc = scenario.load(args.scenario, args.duration)
     period = sc.dt / args.speed
     if not args.lockstep and args.deadline is not None and args.deadline >= period:
-        from pac.cli import CliError
-
-        raise CliError(f"--deadline {args.deadline:g}: in real time it must be below the tick "
+        # ValueError, not pac.cli.CliError: under `python -m pac.cli` that class is __main__'s
+        raise ValueError(f"--deadline {args.deadline:g}: in real time it must be below the tick "
                        f"period dt / speed = {sc.dt:g} / {args.speed:g} = {period:g} s")
     cfg = PlantConfig(
         scenario=sc, run=args.run, seed=args.seed, vehicle=args.vehicle,

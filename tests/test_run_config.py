@@ -1,0 +1,131 @@
+"""``pac run``'s configuration is checked before any process starts (pac.run.RunConfig): fault
+targets, actions and times, and real-time deadlines below the tick period; the command line
+refuses a bad one with exit code 2 and a message naming it, without a traceback.
+
+Reference: the names of ``pac.run.process_specs`` (the valid fault targets) and the tick
+period dt / speed of the scenario (sim1: dt = 0.1 s)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pac import scenario
+from pac.bus import free_tcp_port
+from pac.run import Fault, RunConfig, RunConfigError, process_names, process_specs
+
+SC = scenario.load("sim1").with_duration(10.0)  # ticks at 0 ... 9.9 s
+
+
+def cfg(**kw: object) -> RunConfig:
+    return RunConfig(scenario=SC, out=Path("unused"), **kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("router", [False, True])
+def test_fault_targets_are_the_process_names(router: bool) -> None:
+    c = cfg(router=router)
+    assert process_names(c) == [s.name for s in process_specs(c, Path("r.npz"))]
+    assert set(process_names(c)) == {"plant", "worker-j1", "worker-j2", "worker-j3",
+                                     "worker-j4", "fusion-a", "fusion-b"} | (
+        {"router"} if router else set())
+
+
+@pytest.mark.parametrize(("fault", "match"), [
+    (Fault("worker-j9", "kill", 5.0),
+     r"worker-j9:kill@5: this run has no process 'worker-j9' \(targets: plant, worker-j1, "
+     r"worker-j2, worker-j3, worker-j4, fusion-a, fusion-b\)"),
+    (Fault("router", "kill", 5.0), r"no process 'router'"),
+    (Fault("worker-j1", "kill", 500.0), r"worker-j1:kill@500: 500 s is outside the run"),
+    (Fault("worker-j1", "kill", 9.95), r"outside the run \(its ticks are at 0 to 9.9 s\)"),
+    (Fault("worker-j1", "stop", -1.0), r"worker-j1:stop@-1: -1 s is outside the run"),
+    (Fault("worker-j1", "stop", float("nan")), r"nan s is outside the run"),
+], ids=["unknown-worker", "no-router", "after-the-end", "between-last-tick-and-end",
+        "negative", "nan"])
+def test_bad_faults_are_refused(fault: Fault, match: str) -> None:
+    with pytest.raises(RunConfigError, match=match):
+        cfg(faults=(fault,))
+
+
+def test_faults_inside_the_run_are_accepted() -> None:
+    faults = (Fault("worker-j1", "kill", 0.0), Fault("fusion-b", "stop", 9.9),
+              Fault("router", "kill-for-good", 3.0))
+    assert cfg(faults=faults, router=True).faults == faults
+
+
+def test_unknown_action_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"fault action 'explode': one of"):
+        Fault("worker-j1", "explode", 5.0)
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"speed": 4.0, "fusion_deadline": 0.1},
+     r"fusion_deadline = 0.1 s: in real time it must be below the tick period "
+     r"dt / speed = 0.1 / 4 = 0.025 s"),
+    ({"speed": 4.0, "fusion_deadline": 0.025}, r"fusion_deadline = 0.025 s"),
+    ({"speed": 1.0, "plant_deadline": 0.1}, r"plant_deadline = 0.1 s: .* = 0.1 s"),
+    ({"speed": 4.0, "plant_deadline": 1.0}, r"plant_deadline = 1 s"),
+])
+def test_real_time_deadlines_at_or_above_the_period_are_refused(
+        kw: dict[str, float], match: str) -> None:
+    with pytest.raises(RunConfigError, match=match):
+        cfg(**kw)
+
+
+def test_deadlines_below_the_period_and_lockstep_are_accepted() -> None:
+    c = cfg(speed=4.0)  # defaults: half a tick and 0.9 tick
+    assert (c.fusion_deadline_s, c.plant_deadline_s) == pytest.approx((0.0125, 0.0225))
+    assert cfg(speed=1.0, fusion_deadline=0.099, plant_deadline=0.099).period == 0.1
+    lock = cfg(lockstep=True, fusion_deadline=2.0, plant_deadline=5.0)  # no period
+    assert lock.plant_deadline_s == 5.0
+
+
+def pac(*argv: str, cwd: Path) -> tuple[subprocess.CompletedProcess[str], float]:
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "pac.cli", *argv], cwd=cwd, capture_output=True,
+                       text=True, timeout=120)
+    return p, time.monotonic() - t0
+
+
+@pytest.mark.parametrize(("command", "fault", "named"), [
+    ("run", "worker-j9:kill@5", "worker-j9"),
+    ("run", "worker-j1:kill@500", "500 s is outside the run"),
+    ("run", "worker-j1:kill@-1", "-1 s is outside the run"),
+    ("run", "worker-j1:explode@5", "fault action 'explode'"),
+    ("demo", "fusion-z:stop@2", "fusion-z"),
+])
+def test_the_cli_refuses_a_bad_fault_before_starting_anything(
+        tmp_path: Path, command: str, fault: str, named: str) -> None:
+    """Exit 2 within the time it takes to import pac (no process started: the run's
+    directory, where the supervisor writes every process's log, is never made)."""
+    out = tmp_path / "run"
+    p, took = pac(command, "sim1", "--duration", "10", "--fault", fault, "--out", str(out),
+                  "--endpoint", f"tcp/127.0.0.1:{free_tcp_port()}", cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert named in p.stderr and "Traceback" not in p.stderr, p.stderr
+    if "worker-j9" in fault:
+        assert "targets: plant, worker-j1, worker-j2, worker-j3, worker-j4" in p.stderr
+    assert not out.exists()
+    assert took < 60.0, took  # measured 3-8 s on the loaded 2-core machine: the imports
+
+
+@pytest.mark.parametrize(("argv", "named"), [
+    (("run", "sim1", "--speed", "4", "--fusion-deadline", "0.1"),
+     "fusion_deadline = 0.1 s: in real time it must be below the tick period"),
+    (("run", "sim1", "--speed", "4", "--plant-deadline", "1"), "plant_deadline = 1 s"),
+    (("plant", "sim1", "--run", "r1", "--speed", "4", "--deadline", "0.025"),
+     "--deadline 0.025: in real time it must be below the tick period dt / speed = "
+     "0.1 / 4 = 0.025 s"),
+])
+def test_the_cli_refuses_a_real_time_deadline_at_or_above_the_period(
+        tmp_path: Path, argv: tuple[str, ...], named: str) -> None:
+    out = tmp_path / "run"
+    p, _ = pac(*argv, *(("--out", str(out)) if argv[0] == "run" else ()),
+               "--connect" if argv[0] == "plant" else "--endpoint",
+               f"tcp/127.0.0.1:{free_tcp_port()}", cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert named in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not out.exists()
