@@ -5,7 +5,9 @@ worker is restarted). Writes DIR/summary.json and DIR/runs.npz (DESIGN §6, engi
 
 In --lockstep mode with no fault it reproduces `pac simulate --mc 1` with the same seed.
 Faults are real signals to real pids: --fault TARGET:ACTION@SECONDS with TARGET a process
-name (worker-j1, fusion-a, ...) and ACTION kill | kill-for-good | stop | cont | term.
+name (plant, worker-j1, fusion-a, router with a router) and ACTION kill | kill-for-good | stop |
+cont | term. A bad fault, or a real-time deadline at or above the tick period dt / speed, is
+refused before any process starts (exit code 2).
 
 examples:
   pac run sim1 --lockstep --seed 3 --out out/run1
@@ -47,9 +49,10 @@ def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> No
                    help="fusion replicas (hot standby; default %(default)s)")
     p.add_argument("--fusion-deadline", type=positive_float, metavar="SECONDS",
                    help="fusion waits for reports this long (default 0.1 s lockstep, "
-                        "half a tick real time)")
+                        "half a tick real time; real time: below the tick)")
     p.add_argument("--plant-deadline", type=positive_float, metavar="SECONDS",
-                   help="plant waits for u(k) this long (default 1 s lockstep, 0.9 tick)")
+                   help="plant waits for u(k) this long (default 1 s lockstep, 0.9 tick; "
+                        "real time: below the tick)")
     p.add_argument("--fault", type=fault, action="append", default=[],
                    metavar="TARGET:ACTION@S", help="inject a real fault (repeatable)")
     p.add_argument("--figures", action="store_true", help="also write figures 2-11 as PNG")
