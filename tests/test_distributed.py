@@ -83,7 +83,7 @@ def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid
     loop = sim.summary["loop"]
     assert loop["missed_ticks"] == sim["missed"].sum() <= PACED_MISSED_MAX * cfg.scenario.steps
     k = kill_tick(sim.arrays, loop["faults"][0])
-    gone = np.flatnonzero(~alive)
+    gone = k + np.flatnonzero(~alive[k:])  # from the kill on (a late report before it, too)
     assert gone.size, "the killed worker never left the posterior"
     assert k <= gone[0] <= k + 2, (k, gone[0])
     had = ~sim["missed"]  # a missed tick has no posterior (NaN)
