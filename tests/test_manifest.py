@@ -94,9 +94,9 @@ def test_plant_host_command_lines() -> None:
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert fusion.argv == (
         "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--fusion-ids", "a,b", "--realtime", "--listen", "tcp/10.231.0.1:0",
-        "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447",
-        "--connect", "tcp/10.231.0.3:7447")
+        "--fusion-ids", "a,b", "--deadline", "0.05", "--realtime", "--listen",
+        "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
+        "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert plant.restart and fusion.restart
     assert plant.env == {"PYTHONUNBUFFERED": "1"}
 
@@ -143,13 +143,13 @@ def test_router_is_the_anchor_of_its_host() -> None:
 
 
 def test_options_reach_the_command_lines() -> None:
-    m = build({"scenario": {"seed": 7, "vehicle": "auv3", "speed": 4, "deadline": 0.05,
+    m = build({"scenario": {"seed": 7, "vehicle": "auv3", "speed": 4, "deadline": 0.01,
                             "duration": 30}})
     plant, fusion = m.processes_for("plant", pac=("pac",))
     assert flag_values(plant.argv, "--seed") == ["7"]
     assert flag_values(plant.argv, "--speed") == ["4.0"]
     assert flag_values(plant.argv, "--duration") == ["30.0"]
-    assert flag_values(fusion.argv, "--deadline") == ["0.05"]
+    assert flag_values(fusion.argv, "--deadline") == ["0.01"]
     assert flag_values(fusion.argv, "--duration") == ["30.0"]
     assert all(flag_values(s.argv, "--vehicle") == ["auv3"]
                for h in m.host_names for s in m.processes_for(h))
@@ -157,6 +157,21 @@ def test_options_reach_the_command_lines() -> None:
                if s.name == "plant"]
     assert "--lockstep" in lock.argv and "--forever" not in lock.argv
     assert "--speed" not in lock.argv
+
+
+def test_fusion_deadline_defaults_to_half_a_tick_in_realtime_none_in_lockstep() -> None:
+    """Real time: fusion's deadline must be below the tick period dt / speed (sim2: dt = 0.1 s),
+    and without one the manifest gives half of it, as `pac run` does; lockstep has no period,
+    so no check and the service's default."""
+    def fusion_deadline(**scenario: Any) -> list[str]:
+        (fusion,) = [s for s in build({"scenario": scenario}).processes_for("plant")
+                     if s.name == "fusion-a"]
+        return flag_values(fusion.argv, "--deadline")
+
+    assert fusion_deadline() == ["0.05"]
+    assert fusion_deadline(speed=4) == ["0.0125"]
+    assert fusion_deadline(mode="lockstep") == []
+    assert fusion_deadline(mode="lockstep", deadline=2.0) == ["2.0"]
 
 
 def test_scenario_and_security_paths_are_relative_to_the_manifest(
@@ -249,6 +264,11 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
     ("speed in lockstep", {"scenario": {"mode": "lockstep", "speed": 2.0}},
      r"scenario\.speed = 2\.0: only for mode"),
     ("bad deadline", {"scenario": {"deadline": "soon"}}, r"scenario\.deadline = 'soon'"),
+    ("deadline at the tick", {"scenario": {"speed": 4, "deadline": 0.025}},
+     r"scenario\.deadline = 0\.025: in realtime mode fusion's deadline must be below the tick "
+     r"period dt / speed = 0\.1 / 4 = 0\.025 s"),
+    ("deadline above the tick", {"scenario": {"deadline": 0.5}},
+     r"scenario\.deadline = 0\.5: .* = 0\.1 s"),
     ("bad vehicle", {"scenario": {"vehicle": "auv/0"}}, r"scenario\.vehicle = 'auv/0'"),
 ]
 

@@ -15,8 +15,8 @@ import threading
 
 import numpy as np
 import pytest
-
 from conftest import plausible_report
+
 from fusion.plausibility import ReportCheck
 from fusion.service import Fusion, FusionConfig
 from pac import scenario, wire
