@@ -1,7 +1,9 @@
 """Chaos runs: random faults on random workers of a real-time distributed loop, and a report.
 
-A chaos run is a ``pac run`` paced in real time (``speed`` times faster than dt; fusion's and
-the plant's deadlines below the tick period, as ``pac run`` requires) whose scenario lasts
+A chaos run is a ``pac run`` paced in real time (``speed`` times faster than dt, fusion's
+deadline below the tick period as ``pac run`` requires, and a plant deadline of a whole second
+so that the plant's clock, not a busy machine, drives the loop; as ``tests/test_distributed.py``
+runs its paced tests) whose scenario lasts
 ``minutes`` of wall time. Meanwhile a seeded schedule sends real signals, by pid, to random
 workers at random times (DESIGN §7, "faults and what each gets"):
 
@@ -102,10 +104,10 @@ class ChaosConfig:
     out: Path = Path("out/chaos")
     rate_per_min: float = 10.0
     kinds: tuple[str, ...] = KINDS
-    speed: float = 1.0
+    speed: float = 2.0
     fusion: int = 2
-    fusion_deadline: float = 0.05
-    plant_deadline: float = 0.09
+    fusion_deadline: float = 0.04
+    plant_deadline: float = 1.0
     endpoint: str = "tcp/127.0.0.1:7447"
     stop_hold: tuple[float, float] = (0.2, 1.5)
     partition_hold: tuple[float, float] = (3.0, 8.0)

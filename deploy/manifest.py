@@ -241,7 +241,7 @@ class Manifest:
         for fid in h.fusion:
             deadline = ["--deadline", repr(sc.deadline)] if sc.deadline is not None else []
             if sc.mode != "lockstep":
-                deadline.append("--realtime")
+                deadline += ["--speed", repr(sc.speed)]
             roles.append((f"fusion-{fid}", ["fusion", "--id", fid, *scen, *loop, *deadline]))
         for wid in h.workers:
             roles.append((f"worker-{wid}", ["worker", "--id", wid, *scen, *loop]))

@@ -72,4 +72,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m pac.cli` (how the supervisor starts processes) runs this file as __main__:
+    # use the pac.cli module's main, whose CliError is the one the commands raise.
+    from pac.cli import main as pac_main
+
+    sys.exit(pac_main())

@@ -74,10 +74,9 @@ class Fault:
 @dataclass(frozen=True)
 class RunConfig:
     """A ``pac run``. Checked up front (:class:`RunConfigError`): every fault's target is a
-    process of the run and its time a tick of the run; in real time both deadlines are below
-    the tick period dt / speed (a fusion that takes a period or more per tick falls behind
-    the plant for good after a burst; a plant that waits that long no longer keeps its clock).
-    Lockstep has no period and no such check."""
+    process of the run and its time a tick of the run; in real time fusion's deadline is below
+    the tick period dt / speed (a fusion that may take a period or more per tick falls behind
+    the plant after a burst). Lockstep has no period and no such check."""
 
     scenario: Scenario
     out: Path
@@ -96,14 +95,11 @@ class RunConfig:
     secure: Path | None = None
 
     def __post_init__(self) -> None:
-        if not self.lockstep:
-            for name, value in (("fusion_deadline", self.fusion_deadline_s),
-                                ("plant_deadline", self.plant_deadline_s)):
-                if value >= self.period:
-                    raise RunConfigError(
-                        f"{name} = {value:g} s: in real time it must be below the tick period "
-                        f"dt / speed = {self.scenario.dt:g} / {self.speed:g} = "
-                        f"{self.period:g} s")
+        if not self.lockstep and self.fusion_deadline_s >= self.period:
+            raise RunConfigError(
+                f"fusion_deadline = {self.fusion_deadline_s:g} s: in real time it must be below "
+                f"the tick period dt / speed = {self.scenario.dt:g} / {self.speed:g} = "
+                f"{self.period:g} s")
         names = process_names(self)
         last = (self.scenario.steps - 1) * self.scenario.dt
         for f in self.faults:
@@ -175,7 +171,8 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     for fid in cfg.fusion_ids:
         specs.append(ProcessSpec(f"fusion-{fid}", (*pac, "fusion", "--id", fid, *scen, *common,
                                                    "--deadline", repr(cfg.fusion_deadline_s),
-                                                   *([] if cfg.lockstep else ["--realtime"]))))
+                                                   *([] if cfg.lockstep else
+                                                     ["--speed", repr(cfg.speed)]))))
     return specs
 
 

@@ -1,14 +1,14 @@
 """A one-minute chaos run (``deploy.chaos``, ``pac chaos``): random workers SIGKILLed, hung
 (SIGSTOP/SIGCONT) and cut off (SIGSTOP past the link lease, an emulated partition) at seeded
-random times on a real-time loop (sim2 at 1x: 60 s of scenario, 600 ticks; fusion deadline
-50 ms and plant deadline 90 ms, below the 100 ms tick as ``pac run`` requires).
+random times on a real-time loop (sim2 at 2x: 120 s of scenario, 1200 ticks; fusion deadline
+40 ms, below the 50 ms tick as ``pac run`` requires; plant deadline 1 s).
 
 Reference: the fault-free in-process engine for the same seed (``pac.simulate.simulate``,
 ``mc=1``); fault semantics are DESIGN §7's. Bounds were set from measured runs (seed 3 four
 times, seed 4 once, on the 2-core CI machine at load average 2-24: 0 missed ticks, heading rms
 ratio 1.005-1.021, rejoin after a kill 0.9-1.4 s and 8.9 s at load 24, after a SIGCONT
-<= 0.14 s, <= 4 worker-ticks excluded outside a fault; measured with the former defaults, 4x
-with a 1 s plant deadline, which ``pac run`` now refuses) with a wide margin, since the loop
+<= 0.14 s, <= 4 worker-ticks excluded outside a fault; measured at 4x with a 100 ms fusion
+deadline, which ``pac run`` now refuses) with a wide margin, since the loop
 runs in real time on a shared machine. docs/benchmarks.md "Chaos soak" has a 10-minute run.
 """
 
@@ -26,7 +26,7 @@ from pac.bus import free_tcp_port
 pytestmark = pytest.mark.slow
 
 SEED = 3
-MISSED_TICKS_MAX = 5  # of 600: a tick is missed only if no control within the 90 ms deadline
+MISSED_TICKS_MAX = 5  # of 1200: a tick is missed only if no control in 1 s
 RMS_RATIO_MAX = 1.15  # chaos / fault-free heading rms error (measured 1.005-1.021)
 REJOIN_S_MAX = {"kill": 20.0, "stop": 5.0, "partition": 5.0}  # measured: kill 0.9-8.9 s
 #   (a restart imports numpy and zenoh: slow on a loaded machine), SIGCONT <= 0.14 s

@@ -23,23 +23,18 @@ from pac.simulate import simulate
 pytestmark = pytest.mark.slow
 
 TIMEOUT = 120.0  # bound on one whole run [s]
-#: Real-time deadlines are below the tick (pac.run.RunConfig), so on a shared 2-core machine
-#: a paced run can miss a tick, or exclude a live worker's late report, anywhere (measured at
-#: load average 10: 12 of 150 ticks missed while a worker was stopped, one late exclusion after
-#: a rejoin; 0 on an idle machine). Paced tests bound them instead of asserting none.
-PACED_MISSED_MAX = 0.1  # fraction of the ticks
 
 
 def config(tmp_path: Path, name: str, duration: float, *, paced: bool = False,
            **kw: object) -> RunConfig:
-    """Lockstep, or ``paced``: real time at 1x (100 ms ticks), fusion's deadline 50 ms and the
-    plant's 90 ms (its default, 0.9 tick), below the tick as real time requires, and with room
-    for a busy 2-core machine (at 2x, a 45 ms plant deadline missed a few ticks while a
-    restarted worker imported numpy and zenoh)."""
+    """Lockstep, or ``paced``: real time at 2x (50 ms ticks) so that a restarted process (about
+    2 s to start) rejoins within the run, fusion's deadline 40 ms (below the tick, as real time
+    requires), and a 1 s plant deadline so that the pacing, not a busy CI machine, decides the
+    timing (the plant then catches up; fusion closes a tick once a newer one is in)."""
     sc = scenario.load(name).with_duration(duration)
     mode: dict[str, object] = (
-        {"lockstep": False, "speed": 1.0, "fusion_deadline": 0.05} if paced
-        else {"lockstep": True})
+        {"lockstep": False, "speed": 2.0, "plant_deadline": 1.0, "fusion_deadline": 0.04}
+        if paced else {"lockstep": True})
     return RunConfig(scenario=sc, out=tmp_path / "run",  # type: ignore[arg-type]
                      endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", **{**mode, **kw})
 
@@ -93,25 +88,22 @@ def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,
 def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid: str) -> None:
     """SIGKILL mid-run: no control tick missed, the worker leaves the posterior within 2 ticks,
     every posterior sums to 1, the supervisor restarts it and it rejoins."""
-    cfg = config(tmp_path, "sim1", 20.0, paced=True,
+    cfg = config(tmp_path, "sim1", 30.0, paced=True,
                  faults=(Fault(f"worker-{wid}", "kill", 3.0),))
     sim = run(cfg, timeout=TIMEOUT)
     i = cfg.scenario.hypothesis_ids.index(wid)
     alive = sim["alive"][:, i]
     loop = sim.summary["loop"]
-    assert loop["missed_ticks"] == sim["missed"].sum() <= PACED_MISSED_MAX * cfg.scenario.steps
+    assert loop["missed_ticks"] == 0 and not sim["missed"].any()
     k = kill_tick(sim.arrays, loop["faults"][0])
-    gone = k + np.flatnonzero(~alive[k:])  # from the kill on (a late report before it, too)
+    gone = np.flatnonzero(~alive)
     assert gone.size, "the killed worker never left the posterior"
     assert k <= gone[0] <= k + 2, (k, gone[0])
-    had = ~sim["missed"]  # a missed tick has no posterior (NaN)
-    np.testing.assert_allclose(sim["posterior"][0, had].sum(axis=1), 1.0, atol=1e-9)
-    assert (sim["posterior"][0][had][~sim["alive"][had]] == 0).all()
+    np.testing.assert_allclose(sim["posterior"][0].sum(axis=1), 1.0, atol=1e-9)
+    assert (sim["posterior"][0][~sim["alive"]] == 0).all()
     assert loop["restarts"][f"worker-{wid}"] >= 1
     back = np.flatnonzero(alive[gone[0]:])
-    assert back.size, "it never rejoined"
-    after = alive[gone[0] + back[0]:][had[gone[0] + back[0]:]]
-    assert after.mean() >= 1 - PACED_MISSED_MAX, "it did not rejoin for good"
+    assert back.size and alive[gone[0] + back[0]:].all(), "it did not rejoin for good"
     if wid == "j1":  # the truth re-enters at the floor and wins the posterior back
         assert sim["posterior"][0, -1, i] > 0.9
 
@@ -141,19 +133,17 @@ def test_sigstop_excluded_by_the_deadline_then_resynchronizes(tmp_path: Path) ->
     """SIGSTOP: the token stays, so fusion's deadline excludes the worker each tick while
     control keeps flowing; SIGCONT: it hands off from the fused state and rejoins."""
     faults = (Fault("worker-j3", "stop", 2.0), Fault("worker-j3", "cont", 4.0))
-    cfg = config(tmp_path, "sim1", 15.0, paced=True, faults=faults)
+    cfg = config(tmp_path, "sim1", 15.0, paced=True, fusion_deadline=0.03, faults=faults)
     sim = run(cfg, timeout=TIMEOUT)
     loop = sim.summary["loop"]
     alive = sim["alive"][:, cfg.scenario.hypothesis_ids.index("j3")]
     k_stop = kill_tick(sim.arrays, loop["faults"][0])
     k_cont = kill_tick(sim.arrays, loop["faults"][1])
-    assert loop["ticks"] == cfg.scenario.steps
-    assert loop["missed_ticks"] <= PACED_MISSED_MAX * cfg.scenario.steps
+    assert loop["missed_ticks"] == 0 and loop["ticks"] == cfg.scenario.steps
     assert not alive[k_stop + 2:k_cont].any()
     assert alive[k_stop + 2:].any() and alive[-1], "it did not rejoin after SIGCONT"
     assert loop["restarts"]["worker-j3"] == 0  # stopped, not dead
-    had = ~sim["missed"]  # a missed tick has no posterior (NaN)
-    np.testing.assert_allclose(sim["posterior"][0, had].sum(axis=1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(sim["posterior"][0].sum(axis=1), 1.0, atol=1e-9)
 
 
 def test_every_worker_gone_fallback_flagged_plant_keeps_going(tmp_path: Path) -> None:

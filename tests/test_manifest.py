@@ -94,7 +94,7 @@ def test_plant_host_command_lines() -> None:
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert fusion.argv == (
         "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--fusion-ids", "a,b", "--deadline", "0.05", "--realtime", "--listen",
+        "--fusion-ids", "a,b", "--deadline", "0.05", "--speed", "1.0", "--listen",
         "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert plant.restart and fusion.restart

@@ -52,9 +52,9 @@ def raw(**fields: object) -> bytes:
 def test_bounds_of_a_scenario_from_its_limits_and_R(sc: Scenario) -> None:
     b = wire.Bounds.for_scenario(sc)
     assert b.heading == 180.0 and b.state == 18_000.0 and b.control == 1e6
-    # closed form: S >= R, so l <= -ln(2 pi R)/2 (R = 0.1: 0.2285)
+    # closed form: S >= R, so l <= -ln(2 pi R)/2 (R = 0.1: 0.23235)
     assert math.isclose(b.loglik_max, -0.5 * math.log(2 * math.pi * 0.1), rel_tol=1e-15)
-    assert math.isclose(b.loglik_max, 0.22854, abs_tol=1e-5)
+    assert math.isclose(b.loglik_max, 0.23235, abs_tol=1e-5)
     limited = wire.Bounds.for_scenario(scenario.from_dict(
         {**_base(sc), "plant": {**_base(sc)["plant"], "u_max": 5.0},
          "command": {"amplitude": 10.0, "switch_every": 10.0, "limit": 30.0}}))
@@ -204,19 +204,21 @@ def test_forged_implausible_reports_beside_the_real_ones_cost_nothing(sc: Scenar
     run_ticks(sc, fusion, range(20), forge)
     assert [c.u for c in controls] == [c.u for c in ref_controls]
     assert [dict(c.posterior) for c in controls] == [dict(c.posterior) for c in ref_controls]
-    assert fusion.rejects.count(wire.RejectReason.IMPLAUSIBLE) == 60
-    assert fusion.stats.implausible == {"j1": 60} and not fusion.quarantined
-    assert controls[-1].implausible == {"j1": 60}  # shown to the monitor
+    # loglik + 50 is over the scenario's bound -ln(2 pi R)/2 already: refused at decoding
+    assert fusion.rejects.count(wire.RejectReason.RANGE) == 20
+    assert fusion.rejects.count(wire.RejectReason.IMPLAUSIBLE) == 40
+    assert fusion.stats.implausible == {"j1": 40} and not fusion.quarantined
+    assert controls[-1].implausible == {"j1": 40}  # shown to the monitor
 
 
 def test_a_persistent_liar_is_quarantined_and_reenters_at_the_floor(sc: Scenario) -> None:
     fusion, controls = make_fusion(sc)
     run_ticks(sc, fusion, range(5))
     liar_ticks = range(5, 5 + Fusion.QUARANTINE_AFTER + 2)
-    for k in liar_ticks:  # j1 lies alone (its real reports stopped): loglik above the bound
+    for k in liar_ticks:  # j1 lies alone (its real reports stopped): not its own LQ control
         fusion.on_measurement(measurement(k), float(k))
         real = plausible_report(sc, "j1", k)
-        send(fusion, wire.WorkerReport(**{**real.__dict__, "loglik": real.loglik + 1.0}), k)
+        send(fusion, wire.WorkerReport(**{**real.__dict__, "u": real.u + 5.0}), k)
         for w in sc.hypothesis_ids[1:]:
             send(fusion, plausible_report(sc, w, k), k + 0.01)
         assert fusion.poll(k + 0.02) is not None, k  # not waiting for the liar
@@ -225,8 +227,9 @@ def test_a_persistent_liar_is_quarantined_and_reenters_at_the_floor(sc: Scenario
     run_ticks(sc, fusion, range(liar_ticks.stop, liar_ticks.stop + 1),
               below={"j1": 0.0, "j2": 0.0, "j3": 0.0, "j4": 0.0})
     assert not fusion.quarantined
-    # equal likelihoods: it re-entered at the floor and stays there (floor re-entry, eq. 6)
-    assert math.isclose(controls[-1].posterior["j1"], sc.floor, rel_tol=1e-9)
+    # it re-entered at the floor (eq. 6 then moves it by the small differences of the four
+    # bounds -ln(2 pi S_i)/2 at that tick: 0.2 % here)
+    assert math.isclose(controls[-1].posterior["j1"], sc.floor, rel_tol=1e-2)
 
 
 def test_far_future_reports_and_measurements_open_and_freeze_nothing(sc: Scenario) -> None:
@@ -405,4 +408,5 @@ def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) ->
     rep = worker.on_measurement(wire.decode_measurement(measurement(101)))
     assert rep is not None and rep.k == 101 and worker.stats.handoffs == 1
     assert worker.accept([measurement(101 + 999_999)]) == []  # isolated: ignored, counted
-    assert worker.rejects.count(wire.RejectReason.TICK) == 1 and worker.clock.k == 101
+    # the first (a fresh worker: unconfirmed) and the far one
+    assert worker.rejects.count(wire.RejectReason.TICK) == 2 and worker.clock.k == 101

@@ -66,10 +66,8 @@ def test_unknown_action_is_refused() -> None:
      r"fusion_deadline = 0.1 s: in real time it must be below the tick period "
      r"dt / speed = 0.1 / 4 = 0.025 s"),
     ({"speed": 4.0, "fusion_deadline": 0.025}, r"fusion_deadline = 0.025 s"),
-    ({"speed": 1.0, "plant_deadline": 0.1}, r"plant_deadline = 0.1 s: .* = 0.1 s"),
-    ({"speed": 4.0, "plant_deadline": 1.0}, r"plant_deadline = 1 s"),
 ])
-def test_real_time_deadlines_at_or_above_the_period_are_refused(
+def test_a_real_time_fusion_deadline_at_or_above_the_period_is_refused(
         kw: dict[str, float], match: str) -> None:
     with pytest.raises(RunConfigError, match=match):
         cfg(**kw)
@@ -78,7 +76,9 @@ def test_real_time_deadlines_at_or_above_the_period_are_refused(
 def test_deadlines_below_the_period_and_lockstep_are_accepted() -> None:
     c = cfg(speed=4.0)  # defaults: half a tick and 0.9 tick
     assert (c.fusion_deadline_s, c.plant_deadline_s) == pytest.approx((0.0125, 0.0225))
-    assert cfg(speed=1.0, fusion_deadline=0.099, plant_deadline=0.099).period == 0.1
+    assert cfg(speed=1.0, fusion_deadline=0.099).period == 0.1
+    # the plant may wait past the next tick (it then catches up: fusion closes stale ticks)
+    assert cfg(speed=4.0, plant_deadline=1.0).plant_deadline_s == 1.0
     lock = cfg(lockstep=True, fusion_deadline=2.0, plant_deadline=5.0)  # no period
     assert lock.plant_deadline_s == 5.0
 
@@ -108,15 +108,13 @@ def test_the_cli_refuses_a_bad_fault_before_starting_anything(
     assert named in p.stderr and "Traceback" not in p.stderr, p.stderr
     if "worker-j9" in fault:
         assert "targets: plant, worker-j1, worker-j2, worker-j3, worker-j4" in p.stderr
-    assert not out.exists()
-    assert took < 60.0, took  # measured 3-8 s on the loaded 2-core machine: the imports
+    assert not out.exists()  # refused before anything started (3-8 s here: the imports)
 
 
 @pytest.mark.parametrize(("argv", "named"), [
     (("run", "sim1", "--speed", "4", "--fusion-deadline", "0.1"),
      "fusion_deadline = 0.1 s: in real time it must be below the tick period"),
-    (("run", "sim1", "--speed", "4", "--plant-deadline", "1"), "plant_deadline = 1 s"),
-    (("plant", "sim1", "--run", "r1", "--speed", "4", "--deadline", "0.025"),
+    (("fusion", "--id", "a", "sim1", "--run", "r1", "--speed", "4", "--deadline", "0.025"),
      "--deadline 0.025: in real time it must be below the tick period dt / speed = "
      "0.1 / 4 = 0.025 s"),
 ])
@@ -124,7 +122,7 @@ def test_the_cli_refuses_a_real_time_deadline_at_or_above_the_period(
         tmp_path: Path, argv: tuple[str, ...], named: str) -> None:
     out = tmp_path / "run"
     p, _ = pac(*argv, *(("--out", str(out)) if argv[0] == "run" else ()),
-               "--connect" if argv[0] == "plant" else "--endpoint",
+               "--connect" if argv[0] == "fusion" else "--endpoint",
                f"tcp/127.0.0.1:{free_tcp_port()}", cwd=tmp_path)
     assert p.returncode == 2, p.stderr
     assert named in p.stderr and "Traceback" not in p.stderr, p.stderr

@@ -94,8 +94,8 @@ def test_losing_the_router_does_not_stop_the_loop(tmp_path: Path) -> None:
     """A `pac router` holds the endpoint; every process also listens on a port of its own and
     meets the others by gossip. SIGKILL the router for good: the loop goes on."""
     sc = scenario.load("sim1").with_duration(20.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=1.0, fusion_deadline=0.05,
-                    router=True,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=2.0, plant_deadline=1.0,
+                    fusion_deadline=0.04, router=True,
                     faults=(Fault("router", "kill-for-good", 5.0),),
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     with DistributedRun(cfg) as dr:

@@ -27,12 +27,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="run id shared by every process of the loop")
     p.add_argument("--deadline", type=positive_float, default=0.5, metavar="SECONDS",
                    help="wait for the live workers' reports of a tick at most this long "
-                        "(default %(default)s; in real time keep it below dt / speed)")
+                        "(default %(default)s; with --speed it must be below dt / speed)")
     p.add_argument("--startup-wait", type=positive_float, default=5.0, metavar="SECONDS",
                    help="wait this long to see every worker before announcing (default 5)")
-    p.add_argument("--realtime", action="store_true",
-                   help="the plant runs in real time: a tick still open when a newer "
-                        "measurement is in is closed at once (never fall behind)")
+    p.add_argument("--speed", type=positive_float, default=None, metavar="X",
+                   help="the plant runs in real time, X times faster than dt: a tick still "
+                        "open when a newer measurement is in is closed at once (fusion never "
+                        "falls behind). Default: lockstep (ticks wait for their reports)")
     p.add_argument("--duration", type=positive_float, metavar="SECONDS",
                    help="override the scenario's length (must match the plant's)")
     service.add_bus_arguments(p)
@@ -41,8 +42,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     service.setup_logging(args.log_level, f"fusion-{args.fid}")
     sc = scenario.load(args.scenario, args.duration)
+    if args.speed is not None and args.deadline >= sc.dt / args.speed:
+        from pac.cli import CliError
+        raise CliError(f"--deadline {args.deadline:g}: in real time it must be below the tick "
+                       f"period dt / speed = {sc.dt:g} / {args.speed:g} = "
+                       f"{sc.dt / args.speed:g} s")
     cfg = FusionConfig(scenario=sc, fid=args.fid, run=args.run, vehicle=args.vehicle,
                        bus=service.bus_config(args), deadline=args.deadline,
                        startup_wait=args.startup_wait, fusion_ids=args.fusion_ids,
-                       realtime=args.realtime)
+                       realtime=args.speed is not None)
     return main(cfg, service.stop_on_signals())

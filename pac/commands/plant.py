@@ -29,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                       help="real time, X times faster than dt (default 1)")
     p.add_argument("--deadline", type=positive_float, default=None, metavar="SECONDS",
                    help="wait for u(k) at most this long (default: 2 s lockstep, 0.9 dt / speed "
-                        "real time; in real time it must be below the tick period dt / speed)")
+                        "real time)")
     p.add_argument("--duration", type=positive_float, metavar="SECONDS",
                    help="override the scenario's length")
     p.add_argument("--forever", action="store_true",
@@ -49,11 +49,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     service.setup_logging(args.log_level, "plant")
     sc = scenario.load(args.scenario, args.duration)
-    period = sc.dt / args.speed
-    if not args.lockstep and args.deadline is not None and args.deadline >= period:
-        # ValueError, not pac.cli.CliError: under `python -m pac.cli` that class is __main__'s
-        raise ValueError(f"--deadline {args.deadline:g}: in real time it must be below the tick "
-                       f"period dt / speed = {sc.dt:g} / {args.speed:g} = {period:g} s")
     cfg = PlantConfig(
         scenario=sc, run=args.run, seed=args.seed, vehicle=args.vehicle,
         bus=service.bus_config(args), lockstep=args.lockstep, speed=args.speed,
