@@ -247,7 +247,7 @@ def test_far_future_reports_and_measurements_open_and_freeze_nothing(sc: Scenari
 
 def test_a_duplicate_token_of_a_dead_worker_costs_only_a_few_deadline_waits(
         sc: Scenario) -> None:
-    fusion, controls = make_fusion(sc)
+    fusion, _ = make_fusion(sc)
     run_ticks(sc, fusion, range(3))
     waits = 0
     for k in range(3, 15):  # j1 died; another session's token for j1 stays up
@@ -266,7 +266,7 @@ def test_a_duplicate_token_of_a_dead_worker_costs_only_a_few_deadline_waits(
 
 def test_in_real_time_an_open_tick_is_closed_when_a_newer_measurement_is_in(
         sc: Scenario) -> None:
-    fusion, controls = make_fusion(sc, realtime=True)
+    fusion, _ = make_fusion(sc, realtime=True)
     fusion.on_measurement(measurement(0), 0.0)
     for w in sc.hypothesis_ids[:2]:
         send(fusion, plausible_report(sc, w, 0), 0.01)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -83,11 +82,9 @@ def test_deadlines_below_the_period_and_lockstep_are_accepted() -> None:
     assert lock.plant_deadline_s == 5.0
 
 
-def pac(*argv: str, cwd: Path) -> tuple[subprocess.CompletedProcess[str], float]:
-    t0 = time.monotonic()
-    p = subprocess.run([sys.executable, "-m", "pac.cli", *argv], cwd=cwd, capture_output=True,
-                       text=True, timeout=120)
-    return p, time.monotonic() - t0
+def pac(*argv: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "pac.cli", *argv], cwd=cwd,
+                          capture_output=True, text=True, timeout=120)
 
 
 @pytest.mark.parametrize(("command", "fault", "named"), [
@@ -102,7 +99,7 @@ def test_the_cli_refuses_a_bad_fault_before_starting_anything(
     """Exit 2 within the time it takes to import pac (no process started: the run's
     directory, where the supervisor writes every process's log, is never made)."""
     out = tmp_path / "run"
-    p, took = pac(command, "sim1", "--duration", "10", "--fault", fault, "--out", str(out),
+    p = pac(command, "sim1", "--duration", "10", "--fault", fault, "--out", str(out),
                   "--endpoint", f"tcp/127.0.0.1:{free_tcp_port()}", cwd=tmp_path)
     assert p.returncode == 2, p.stderr
     assert named in p.stderr and "Traceback" not in p.stderr, p.stderr
@@ -121,7 +118,7 @@ def test_the_cli_refuses_a_bad_fault_before_starting_anything(
 def test_the_cli_refuses_a_real_time_deadline_at_or_above_the_period(
         tmp_path: Path, argv: tuple[str, ...], named: str) -> None:
     out = tmp_path / "run"
-    p, _ = pac(*argv, *(("--out", str(out)) if argv[0] == "run" else ()),
+    p = pac(*argv, *(("--out", str(out)) if argv[0] == "run" else ()),
                "--connect" if argv[0] == "fusion" else "--endpoint",
                f"tcp/127.0.0.1:{free_tcp_port()}", cwd=tmp_path)
     assert p.returncode == 2, p.stderr
