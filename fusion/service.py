@@ -227,7 +227,8 @@ class Fusion:
 
     def poll(self, now: float) -> wire.FusionControl | None:
         """Fuse the oldest open tick if every awaited worker has reported, its deadline has
-        passed, or (real time) a newer measurement is in."""
+        passed, or (real time) a newer measurement is in. None if no tick was due (or its
+        control had to be dropped: see :meth:`fuse`)."""
         if not self.seen_at:
             return None
         k = min(self.seen_at)
@@ -275,7 +276,7 @@ class Fusion:
                                 "reports", self.cfg.fid, wid, self.streak[wid])
         return out
 
-    def fuse(self, k: int) -> wire.FusionControl:
+    def fuse(self, k: int) -> wire.FusionControl | None:
         candidates = self.pending.pop(k, {})
         for old in [j for j in self.pending if j <= k]:
             del self.pending[old]
@@ -283,12 +284,19 @@ class Fusion:
             del self.seen_at[old]
         reports = self._plausible(k, candidates)
         rejected_now = self.rejects.total
-        fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since,
-                               present=self.alive - self.quarantined,
-                               implausible=self.stats.implausible,
-                               quarantined=sorted(self.quarantined))
-        self._rejected_since = rejected_now
         self.last_k = k
+        try:
+            fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since,
+                                   present=self.alive - self.quarantined,
+                                   implausible=self.stats.implausible,
+                                   quarantined=sorted(self.quarantined))
+            wire.check_bounds(fused.control, self.bounds)
+        except wire.WireError as exc:  # never publish (or die of) an invalid control
+            self._reject(f"control of tick {k}: {exc}", wire.RejectReason.OUTPUT)
+            self.ratelog.warning("output", "fusion %s: control of tick %d dropped (%s)",
+                                 self.cfg.fid, k, exc)
+            return None
+        self._rejected_since = rejected_now
         self.stats.ticks += 1
         if fused.control.fallback:
             self.stats.fallbacks += 1
@@ -411,7 +419,7 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
             if fusion.adopt_pending:  # joined a running loop: take a peer's posterior first
                 fusion.adopt_peer_state(bus.get(wire.fusion_states_expr(v), timeout=0.25))
-            while fusion.poll(now) is not None:  # catch up on every tick that is due
+            while fusion.seen_at and fusion.poll(now) is not None:  # every tick that is due
                 pass
         log.info("fusion %s stopping: %d ticks, %d deadline hits, %d closed early, %d "
                  "fallbacks, %d late, rejected %s, implausible %s", cfg.fid, fusion.stats.ticks,

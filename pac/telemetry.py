@@ -37,6 +37,7 @@ from typing import Any, Final
 
 from pac import wire
 from pac.bus import Bus, BusSample, EventQueue, Handle, LivelinessEvent
+from pac.ticks import TickClock
 
 #: Ticks of history kept for the sparklines.
 HISTORY_TICKS: Final = 240
@@ -158,6 +159,7 @@ class LoopView:
         self._u_applied: dict[int, float] = {}  # k -> u_applied of measurement k (= u(k-1))
         self._control_u: dict[int, set[float]] = {}  # k -> the u of every control for k seen
         self._pending: set[int] = set()  # measured ticks not judged yet
+        self._clock_ticks = TickClock()
 
     # -- input ------------------------------------------------------------------------------
     def on_sample(self, key: str, payload: bytes, now: float | None = None) -> None:
@@ -215,16 +217,17 @@ class LoopView:
 
     def on_measurement(self, m: wire.Measurement, now: float | None = None) -> None:
         """z(k): the newest tick, and the control applied over [k−1, k)."""
-        if (self.tick is not None and m.run == self.run
-                and m.k > self.tick + wire.MAX_TICK_JUMP):
-            self._reject("measurement", wire.WireError(
-                f"Measurement.k: {m.k} far ahead of tick {self.tick}",
-                reason=wire.RejectReason.RANGE))
-            return
         if self._fixed_run is None and m.run != self.run:
             if self.run is not None:
                 self._reset_run()
             self.run = m.run
+        before = self._clock_ticks.unconfirmed
+        self._clock_ticks.observe(m.k)
+        if self._clock_ticks.unconfirmed > before:  # not (yet) the plant's clock (pac.ticks)
+            self._reject("measurement", wire.WireError(
+                f"Measurement.k: {m.k} does not continue from tick {self._clock_ticks.k}",
+                reason=wire.RejectReason.TICK))
+            return
         now = self._clock() if now is None else now
         self._times.append(now)
         while self._times and self._times[0] < now - RATE_WINDOW_S:

@@ -45,9 +45,6 @@ MAX_PAYLOAD_BYTES: Final = 64 * 1024
 """Largest payload accepted (and produced)."""
 MAX_TICK: Final = 10**9
 """Largest tick index accepted (about 3 years at dt = 0.1 s)."""
-MAX_TICK_JUMP: Final = 1_000_000
-"""A service that has seen tick k rejects a message for a tick beyond k + MAX_TICK_JUMP (a
-far-future tick is not a tick of this loop; about 28 h at dt = 0.1 s)."""
 MAX_ENTRIES: Final = 256
 """Largest number of entries in a map or id list (hypotheses per bank)."""
 MAX_THETA: Final = 16

@@ -86,8 +86,9 @@ N_CLAIMS = 200
 N_DEEP = 150
 N_KEYS = 1500
 N_DECODE_ANY = 800
+N_SERVICES = 400
 EXAMPLES_PLANNED = (N_BYTES + N_MSGPACK + N_ROUND_TRIP + N_MUTATION + N_CONSTRUCT + N_HUGE
-                    + N_CLAIMS + N_DEEP + N_KEYS + N_DECODE_ANY)
+                    + N_CLAIMS + N_DEEP + N_KEYS + N_DECODE_ANY + N_SERVICES)
 assert EXAMPLES_PLANNED >= 10_000
 
 #: Local settings, not a global profile (that would change other modules' hypothesis tests).
@@ -234,7 +235,7 @@ valid_messages = st.one_of(*VALID.values())
 #: msgpack scalars: every type it can carry, the edge values of ints, non-finite floats
 ints64 = st.integers(-(2**63), 2**64 - 1) | st.sampled_from(
     [0, 1, -1, 2**31, 2**32, 2**63 - 1, 2**63, 2**64 - 1, -(2**63), wire.MAX_TICK,
-     wire.MAX_TICK + 1, wire.MAX_TICK_JUMP])
+     wire.MAX_TICK + 1, 1_000_000])
 scalars = (st.none() | st.booleans() | ints64 | st.floats() | st.text(max_size=16)
            | st.binary(max_size=16)
            | st.builds(msgpack.ExtType, st.integers(0, 127), st.binary(max_size=8)))
@@ -692,6 +693,125 @@ def test_decode_any(key: str, data: st.DataObject) -> None:
     check_valid(name, out, run=run, **({ident: parsed.id} if ident else {}))
 
 
+# ------------------------------------------------------------------- the services themselves
+
+#: Finite values at and beyond every range of docs/protocol.md §4.5 (sim1: heading limit 180°,
+#: state 18 000, control 1e6, loglik bound 0.2324), and the largest finite floats.
+EXTREMES = st.sampled_from([1e308, -1e308, 1e300, 1.7976931348623157e308, 5e-324, 0.0, -0.0,
+                            180.0, 180.0001, -180.0001, 18_000.0, 18_000.5, 1e6, 1e6 + 1,
+                            -1e6 - 1, 0.2323, 0.2324, 50.0, -1e15, -1e16, 1.3e9, 1.3e9 * 1.01])
+
+
+class Loop:
+    """One plant, worker j1 and fusion replica a of a sim1 loop on the in-memory bus, driven
+    directly (the services' own event handlers), shared by the examples."""
+
+    def __init__(self) -> None:
+        from fusion.service import Fusion, FusionConfig
+        from pac import scenario
+        from pac.bus import MemoryNetwork
+        from plant.service import Plant, PlantConfig
+        from workers.service import Worker, WorkerConfig
+
+        self.sc = scenario.load("sim1", 5.0)
+        net = MemoryNetwork()
+        self.published: list[tuple[str, bytes]] = []
+        net.bus().subscribe("pac/**", lambda k, p: self.published.append((k, p)))
+        self.fusion = Fusion(FusionConfig(scenario=self.sc, fid="a", run="r", deadline=0.1,
+                                          fusion_ids=("a", "b"), realtime=True), net.bus())
+        self.plant = Plant(PlantConfig(scenario=self.sc, run="r", fusion_ids=("a", "b")),
+                           net.bus())
+        self.worker = Worker(WorkerConfig(scenario=self.sc, wid="j1", run="r",
+                                          fusion_ids=("a", "b")), net.bus())
+        self.bounds = wire.Bounds.for_scenario(self.sc)
+        self.k = 0
+        self.counted: collections.Counter[str] = collections.Counter()
+        self.fusion.on_liveliness(wire.alive_key("auv0", "worker", "j1"), True)
+
+
+LOOP: list[Loop] = []
+
+
+@st.composite
+def service_messages(draw: st.DrawFn, k: int) -> tuple[str, str, bytes]:
+    """(kind, key, payload): a message of the loop's kinds near its tick k, with finite
+    extremes in its physical fields."""
+    num = EXTREMES | reals
+    tick = draw(st.sampled_from([k, k + 1, k + 2, k + 9, k + 999_999, max(0, k - 60), 10**9]))
+    kind = draw(st.sampled_from(["measurement", "report", "control", "command"]))
+    P = draw(st.sampled_from([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [[1e308, 0, 0],
+                              [0, 1e308, 0], [0, 0, 1e308]]]))
+    fields: dict[str, Any]
+    if kind == "measurement":
+        fields = {"run": "r", "k": tick, "t": 0.1 * tick, "z": draw(num),
+                  "u_applied": draw(num), "psi_cmd": draw(num)}
+        key = wire.measurement_key()
+    elif kind == "report":
+        fields = {"run": "r", "k": tick, "wid": "j1", "theta": {"J": 2560.0},
+                  "loglik": draw(num), "u": draw(num), "x": [draw(num), 0.0, draw(num)],
+                  "P": P}
+        key = wire.worker_report_key("auv0", draw(st.sampled_from(["j1", "j2"])))
+    elif kind == "control":
+        fid = draw(st.sampled_from(["a", "b", "evil"]))
+        fields = {"run": "r", "k": tick, "fid": fid, "u": draw(num), "posterior": {"j1": 1.0},
+                  "x": [draw(num), 0.0, 0.0], "alive": ["j1"], "missing": [],
+                  "fallback": False, "rejected": 0}
+        key = wire.fusion_control_key("auv0", draw(st.sampled_from([fid, "a"])))
+    else:
+        fields = {"psi_cmd": draw(num), "run": "r", "k": tick}
+        key = wire.heading_cmd_key()
+    return kind, key, msgpack.packb({"v": 1, **fields})
+
+
+@fuzz(N_SERVICES)
+@given(st.data())
+def test_services_never_die_of_range_violations_or_finite_extremes(data: st.DataObject) -> None:
+    """The services' own handlers, fed finite extremes and out-of-range values on every field
+    they read, beside the real loop's messages: none raises, and everything a service
+    publishes (the worker's reports, fusion's controls) is within the ranges."""
+    from conftest import plausible_report
+
+    if not LOOP:
+        LOOP.append(Loop())
+    loop = LOOP[0]
+    EXAMPLES["services"] += 1
+    k = loop.k
+    real = wire.Measurement(run="r", k=k, t=0.1 * k, z=0.5, u_applied=0.0, psi_cmd=0.0)
+    batch = [("measurement", wire.measurement_key(), real.encode()),
+             ("report", wire.worker_report_key("auv0", "j1"),
+              plausible_report(loop.sc, "j1", k, run="r").encode())]
+    batch += [data.draw(service_messages(k)) for _ in range(data.draw(st.integers(1, 6)))]
+    order = data.draw(st.permutations(batch))
+    now = time.monotonic()
+    for kind, key, payload in order:
+        if kind == "measurement":
+            loop.fusion.on_measurement(payload, now)
+            for m in loop.worker.accept([payload]):
+                loop.worker.on_measurement(m)
+        elif kind == "report":
+            loop.fusion.on_report(key, payload, now)
+        elif kind == "control":
+            from pac.bus import BusSample
+            loop.plant.accept(BusSample(key, payload), k)
+        else:
+            loop.plant.apply_heading_commands([payload])
+    while loop.fusion.poll(now + 1.0) is not None:
+        pass
+    for key, payload in loop.published:
+        parsed = wire.parse_key(key)
+        if parsed.kind in (wire.KeyKind.WORKER_REPORT, wire.KeyKind.FUSION_CONTROL):
+            wire.decode_any(key, payload, run="r")  # valid, and ...
+            msg = wire.DECODERS[parsed.kind](payload, bounds=loop.bounds)  # ... within range
+            assert msg is not None
+    loop.published.clear()
+    counts: collections.Counter[str] = collections.Counter()
+    for counter in (loop.fusion.rejects, loop.plant.rejects, loop.worker.rejects):
+        counts.update(counter.snapshot())
+    OUTCOMES.update(counts - loop.counted)  # what this example added
+    loop.counted = counts
+    loop.k = min(k + 1, loop.sc.steps + 500)
+
+
 # ----------------------------------------------------------------------------- the budget
 
 
@@ -700,7 +820,7 @@ def test_zz_case_count_and_coverage() -> None:
     the fuzzers reached every rejection reason and accepted payloads too."""
     ran = set(EXAMPLES)
     every = {"random_bytes", "arbitrary_msgpack", "round_trip", "mutation", "construct", "huge",
-             "claims", "deep", "keys", "decode_any"}
+             "claims", "deep", "keys", "decode_any", "services"}
     if ran != every:
         pytest.skip(f"only part of the module ran ({sorted(ran)}): no budget to check")
     total = sum(EXAMPLES.values())
@@ -708,6 +828,8 @@ def test_zz_case_count_and_coverage() -> None:
           f"slowest decode {PEAK['seconds'] * 1e3:.1f} ms, largest allocation "
           f"{PEAK['bytes'] / 2**20:.2f} MiB")
     assert total >= 10_000, EXAMPLES
-    missing = {r.value for r in RejectReason} - set(OUTCOMES)
+    # rate (the plant's command bucket, fusion's state queries) and output (a service's own
+    # output out of range) need more than a few messages: tests/test_robustness.py has them
+    missing = {r.value for r in RejectReason} - set(OUTCOMES) - {"rate", "output"}
     assert not missing, f"no case was rejected for {missing}"
     assert OUTCOMES["accepted"] > 1000 and OUTCOMES["key_ok"] > 100, OUTCOMES

@@ -410,3 +410,19 @@ def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) ->
     assert worker.accept([measurement(101 + 999_999)]) == []  # isolated: ignored, counted
     # the first (a fresh worker: unconfirmed) and the far one
     assert worker.rejects.count(wire.RejectReason.TICK) == 2 and worker.clock.k == 101
+
+
+def test_a_worker_whose_report_would_be_out_of_range_drops_it_and_hands_off(
+        sc: Scenario) -> None:
+    """u_applied = 1e6 V (the default range's edge) drives the acceleration estimate to about
+    K·dt·u = 10 · 0.1 · 1e6 = 1e6 deg/s², past the state bound 18 000: the report is dropped
+    (``output``), nothing is published, and the filter will hand off afresh."""
+    net = MemoryNetwork()
+    published: list[bytes] = []
+    net.bus().subscribe(wire.worker_reports_expr(), lambda k, p: published.append(p))
+    worker = Worker(WorkerConfig(scenario=sc, wid="j1", run=RUN), net.bus())
+    m0, m1 = worker.accept([measurement(0), wire.Measurement(
+        run=RUN, k=1, t=0.1, z=0.0, u_applied=1e6, psi_cmd=0.0).encode()])
+    assert worker.on_measurement(m0) is not None
+    assert worker.on_measurement(m1) is None and worker.filter.k is None
+    assert worker.rejects.count(wire.RejectReason.OUTPUT) == 1 and len(published) == 1
