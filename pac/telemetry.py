@@ -80,7 +80,8 @@ class ReplicaView:
     """The latest control of one fusion replica ``fid``.
 
     ``rejected_total`` adds up the replicas' own ``rejected`` counts (report payloads it
-    rejected); ``controls`` counts the controls seen from it.
+    rejected); ``controls`` counts the controls seen from it; ``implausible`` (per worker) and
+    ``quarantined`` are those of its latest control.
     """
 
     fid: str
@@ -93,6 +94,8 @@ class ReplicaView:
     fallbacks: int = 0
     rejected_total: int = 0
     controls: int = 0
+    implausible: dict[str, int] = field(default_factory=dict)
+    quarantined: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -158,6 +161,8 @@ class LoopView:
         self._times: collections.deque[float] = collections.deque()
         self._u_applied: dict[int, float] = {}  # k -> u_applied of measurement k (= u(k-1))
         self._control_u: dict[int, set[float]] = {}  # k -> the u of every control for k seen
+        self._control_of: dict[tuple[int, str], float] = {}  # (k, fid) -> its first u
+        self.conflicts = 0
         self._pending: set[int] = set()  # measured ticks not judged yet
         self._clock_ticks = TickClock()
 
@@ -272,6 +277,10 @@ class LoopView:
         if rep.k is None or c.k >= rep.k:
             rep.k, rep.u, rep.posterior = c.k, c.u, dict(c.posterior)
             rep.alive, rep.missing, rep.fallback = c.alive, c.missing, c.fallback
+            rep.implausible, rep.quarantined = dict(c.implausible), c.quarantined
+        seen = self._control_of.setdefault((c.k, c.fid), c.u)
+        if seen != c.u:
+            self.conflicts += 1  # two different controls for one tick from one replica
         first = c.k not in self._control_u
         self._control_u.setdefault(c.k, set()).add(c.u)
         if first and (self.posterior_tick is None or c.k > self.posterior_tick):
@@ -326,10 +335,12 @@ class LoopView:
     def _prune(self) -> None:
         if self.tick is None:
             return
-        floor = self.tick - _KEEP_TICKS
+        floor, ceiling = self.tick - _KEEP_TICKS, self.tick + _KEEP_TICKS
         for table in (self._u_applied, self._control_u):
-            for k in [k for k in table if k < floor]:
+            for k in [k for k in table if not floor <= k <= ceiling]:
                 del table[k]
+        for key in [key for key in self._control_of if not floor <= key[0] <= ceiling]:
+            del self._control_of[key]
         self._pending = {k for k in self._pending if k >= floor}
 
     # -- output -----------------------------------------------------------------------------

@@ -388,6 +388,28 @@ def test_render_and_plain_line_show_the_loop() -> None:
     assert "rejected=1" in line
 
 
+def test_the_monitor_shows_lies_quarantine_and_conflicts() -> None:
+    """Fusion's per-worker implausible counts and quarantined workers (docs/protocol.md §8.1)
+    and two different controls for one tick from one replica (a conflict)."""
+    view = LoopView(V)
+    feed(view, loop_samples(3))
+    liar = wire.FusionControl(run=RUN, k=3, fid="a", u=0.5, posterior={"j2": 1.0},
+                              x=(0.0, 0.0, 0.0), alive=("j2",), missing=("j1", "j3", "j4"),
+                              fallback=False, implausible={"j1": 7}, quarantined=("j1",))
+    view.on_sample(MEAS, measurement(3, u_of(2)), now=101.0)
+    view.on_sample(CTRL_A, liar.encode(), now=101.0)
+    assert view.replicas["a"].quarantined == ("j1",) and view.conflicts == 0
+    view.on_sample(CTRL_A, wire.FusionControl(**{**liar.__dict__, "u": 9.0}).encode(),
+                   now=101.0)  # same tick, same replica, another u
+    assert view.conflicts == 1
+    console = Console(width=160, record=True, color_system=None, file=io.StringIO())
+    console.print(monitor.render(view, now=101.0))
+    text = console.export_text()
+    assert "j1:7" in text and "conflicts 1" in text and "quarantined" in text
+    line = monitor.format_line(view, now=101.0)
+    assert "implausible=j1:7" in line and "quarantined=j1" in line and "conflicts=1" in line
+
+
 def test_monitor_main_on_the_memory_bus_prints_a_final_line() -> None:
     """A publisher thread waits for the monitor's subscriber, publishes a loop and stops the
     monitor, whose last line (after draining its queue) shows the last tick."""

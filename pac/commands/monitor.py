@@ -1,6 +1,7 @@
 """Watch a running loop live: tick and time, heading vs. command, the applied control, the
 posterior of every hypothesis (with its J), which workers and fusion replicas are alive or
-missing, missed ticks, rejected payloads and the tick rate (DESIGN §7).
+missing, missed ticks, rejected payloads, implausible reports and quarantined workers per
+replica, conflicting controls, and the tick rate.
 
 It joins the loop's mesh as a peer (default: connect to tcp/127.0.0.1:7447), only
 subscribes, and holds the liveliness token pac/<vehicle>/alive/monitor/monitor-<pid>. On a
@@ -190,14 +191,15 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
                     _num(p, "{:.4f}"), str(h.report_k) if h.report_k is not None else "—")
 
     fus = Table(title="fusion replicas", title_justify="left", box=None, padding=(0, 1))
-    for name in ("id", "token", "tick", "u", "fused", "missing", "fallback", "rejected"):
+    for name in ("id", "token", "tick", "u", "fused", "missing", "fallback", "rejected",
+                 "implausible", "quarantined"):
         fus.add_column(name, no_wrap=True)
     fids = sorted(set(view.replicas) | set(view.alive_ids(wire.ROLE_FUSION)))
     for fid in fids:
         rep = view.replicas.get(fid)
         if rep is None:
             fus.add_row(fid, _dot(view.is_alive(wire.ROLE_FUSION, fid)), "—", "—", "—", "—",
-                        "—", "—")
+                        "—", "—", "—", "—")
             continue
         fus.add_row(fid, _dot(view.is_alive(wire.ROLE_FUSION, fid)), str(rep.k),
                     _num(rep.u, "{:+.5f}"), ",".join(rep.alive) or "—",
@@ -205,12 +207,18 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
                          style="red" if rep.missing else ""),
                     Text("YES" if rep.fallback else "no",
                          style="bold red" if rep.fallback else ""),
-                    str(rep.rejected_total))
+                    str(rep.rejected_total),
+                    Text(" ".join(f"{w}:{n}" for w, n in sorted(rep.implausible.items()))
+                         or "—", style="red" if rep.implausible else ""),
+                    Text(",".join(rep.quarantined) or "—",
+                         style="bold red" if rep.quarantined else ""))
 
     foot = Text()
     foot.append("missed ticks ")
     foot.append(f"{view.missed_ticks}", style="bold red" if view.missed_ticks else "bold")
     foot.append(f"/{view.judged_ticks}")
+    if view.conflicts:
+        foot.append(f"   conflicts {view.conflicts}", style="bold red")
     foot.append("   rejected payloads ")
     foot.append(f"{view.rejected_total}", style="bold red" if view.rejected_total else "bold")
     by_kind = view.rejected_by_kind()
@@ -251,6 +259,14 @@ def format_line(view: LoopView, now: float | None = None) -> str:
     ]
     if fallback:
         parts.append(f"fallback={fallback}")
+    lies = {w: n for r in view.replicas.values() for w, n in r.implausible.items()}
+    if lies:
+        parts.append("implausible=" + ",".join(f"{w}:{n}" for w, n in sorted(lies.items())))
+    quarantined = sorted({w for r in view.replicas.values() for w in r.quarantined})
+    if quarantined:
+        parts.append("quarantined=" + ",".join(quarantined))
+    if view.conflicts:
+        parts.append(f"conflicts={view.conflicts}")
     if view.dropped:
         parts.append(f"dropped={view.dropped}")
     return " ".join(parts)
