@@ -436,6 +436,7 @@ Micro = dict[str, tuple[str, str, float]]  # id -> (who, step, seconds per call)
 
 def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
     """Seconds per step of a tick, in this process, nothing on the wire."""
+    from pac.bank import hypothesis_sequences
     from workers.hypothesis import HypothesisFilter
 
     rows: Micro = {}
@@ -450,7 +451,7 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
         n_calls))
     rows["meas_decode"] = ("worker, fusion, hub", "decode + validate Measurement", best_us(
         lambda: wire.decode_measurement(mp, run=run), n_calls))
-    flt = HypothesisFilter(sc, sc.hypotheses[0])
+    flt = HypothesisFilter(sc, sc.hypotheses[0], hypothesis_sequences(sc)[0])
     out = flt.step(0, 0.0, 0.0, 10.0)
 
     def step() -> None:  # past the finite horizon the steady-state gain: the same cost

@@ -23,7 +23,7 @@ from typing import Final
 
 import numpy as np
 
-from pac import bank, lqg, wire
+from pac import bank, wire
 from pac.scenario import Scenario
 
 #: Relative tolerance on P (rounding of the worker's own recursion, symmetrized on the wire).
@@ -34,12 +34,25 @@ U_RTOL: Final = 1e-9
 LOGLIK_ATOL: Final = 1e-9
 
 
+class _Sequences:
+    """One hypothesis's offline quantities as plain floats, per tick (a check is a handful of
+    scalar operations: cheaper than numpy's per-call overhead on 3 × 3 arrays)."""
+
+    def __init__(self, seq: bank.HypothesisSequences) -> None:
+        self.P = [tuple(float(v) for v in row) for P in seq.P for row in P]  # 3 rows a tick
+        self.scale = [float(np.max(np.abs(P))) for P in seq.P]
+        self.bound = [-0.5 * math.log(2.0 * math.pi * float(S)) for S in seq.S]
+        self.L = [tuple(float(v) for v in L) for L in seq.lq_gain]
+        self.L_steady = tuple(float(v) for v in seq.lq_gain_steady)
+
+
 class ReportCheck:
     """The plausibility rules of one scenario's bank."""
 
     def __init__(self, sc: Scenario) -> None:
         self.ids = sc.hypothesis_ids
-        self.offline = dict(zip(self.ids, bank.hypothesis_sequences(sc), strict=True))
+        self.offline = {wid: _Sequences(seq) for wid, seq in
+                        zip(self.ids, bank.hypothesis_sequences(sc), strict=True)}
 
     def problem(self, rep: wire.WorkerReport, psi_cmd: float | None) -> str | None:
         """None if ``rep`` is plausible for its tick, else what is wrong with it. ``psi_cmd``
@@ -49,17 +62,19 @@ class ReportCheck:
         if seq is None:
             return f"{rep.wid!r} is not a hypothesis of the bank"
         k = rep.k
-        P = np.asarray(rep.P)
-        P_ref = seq.covariance(k)
-        err = float(np.max(np.abs(P - P_ref)))
-        if not err <= P_RTOL * float(np.max(np.abs(P_ref))):
+        j = min(k, len(seq.bound) - 1)  # past the horizon the recursion has converged
+        ref = seq.P[3 * j:3 * j + 3]
+        err = max(abs(a - b) for row, row_ref in zip(rep.P, ref, strict=True)
+                  for a, b in zip(row, row_ref, strict=True))
+        if not err <= P_RTOL * seq.scale[j]:
             return f"P differs from P_i({k}|{k}) by {err:.3g}"
-        bound = -0.5 * math.log(2.0 * math.pi * seq.innovation_variance(k))
-        if not rep.loglik <= bound + LOGLIK_ATOL:
-            return f"loglik {rep.loglik:.6g} above the bound {bound:.6g} of S_i({k})"
+        if not rep.loglik <= seq.bound[j] + LOGLIK_ATOL:
+            return f"loglik {rep.loglik:.6g} above the bound {seq.bound[j]:.6g} of S_i({k})"
         if psi_cmd is None:
             return None
-        u = float(lqg.control(np.asarray(rep.x), seq.gain(k), np.array([psi_cmd, 0.0, 0.0])))
+        L = seq.L[k] if k < len(seq.L) else seq.L_steady
+        x = rep.x
+        u = -((x[0] - psi_cmd) * L[0] + x[1] * L[1] + x[2] * L[2])  # u_i = −L_i(k)(x̂ − x_ref)
         if not abs(rep.u - u) <= U_RTOL * max(1.0, abs(u)):
             return f"u {rep.u:.6g} is not -L_i({k})(x - x_ref) = {u:.6g}"
         return None

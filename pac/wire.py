@@ -452,40 +452,42 @@ def _within(path: str, value: float, bound: float, what: str) -> None:
         raise _fail(path, f"expected |{what}| <= {bound:g}", value, RejectReason.RANGE)
 
 
-def _within_all(path: str, values: Iterable[float], bound: float, what: str) -> None:
-    for i, value in enumerate(values):
-        _within(f"{path}[{i}]", value, bound, what)
+def _within_vec(path: str, values: tuple[float, ...], bound: float, what: str) -> None:
+    if not max(abs(values[0]), abs(values[1]), abs(values[2])) <= bound:  # fast path
+        for i, value in enumerate(values):
+            _within(f"{path}[{i}]", value, bound, what)
 
 
 def check_bounds(msg: Message, b: Bounds) -> None:
     """Raise :class:`WireError` (reason ``range``) if a field of ``msg`` is outside ``b``."""
-    n = type(msg).__name__
-    if isinstance(msg, Measurement):
-        if msg.t < 0.0:
-            raise _fail(f"{n}.t", "expected t >= 0", msg.t, RejectReason.RANGE)
-        _within(f"{n}.z", msg.z, b.state, "z")
-        _within(f"{n}.u_applied", msg.u_applied, b.control, "u")
-        _within(f"{n}.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
-    elif isinstance(msg, Truth):
-        _within_all(f"{n}.x", msg.x, b.state, "x")
-    elif isinstance(msg, WorkerReport):
+    if isinstance(msg, WorkerReport):
+        n = "WorkerReport"
         if not b.loglik_min <= msg.loglik <= b.loglik_max:
             raise _fail(f"{n}.loglik", f"expected loglik in [{b.loglik_min:g}, "
                         f"{b.loglik_max:.6g}] (the Gaussian bound -ln(2 pi R)/2)", msg.loglik,
                         RejectReason.RANGE)
         _within(f"{n}.u", msg.u, b.control, "u")
-        _within_all(f"{n}.x", msg.x, b.state, "x")
-        for i, row in enumerate(msg.P):
-            _within_all(f"{n}.P[{i}]", row, b.covariance, "P")
-    elif isinstance(msg, FusionControl):
-        _within(f"{n}.u", msg.u, b.control, "u")
-        _within_all(f"{n}.x", msg.x, b.state, "x")
-    elif isinstance(msg, FusionState):
-        _within_all(f"{n}.x", msg.x, b.state, "x")
-        for i, row in enumerate(msg.P):
-            _within_all(f"{n}.P[{i}]", row, b.covariance, "P")
-    elif isinstance(msg, HeadingCommand):
+        _within_vec(f"{n}.x", msg.x, b.state, "x")
+        for i in range(3):
+            _within_vec(f"{n}.P[{i}]", msg.P[i], b.covariance, "P")
+    elif isinstance(msg, Measurement):
+        n = "Measurement"
+        if msg.t < 0.0:
+            raise _fail(f"{n}.t", "expected t >= 0", msg.t, RejectReason.RANGE)
+        _within(f"{n}.z", msg.z, b.state, "z")
+        _within(f"{n}.u_applied", msg.u_applied, b.control, "u")
         _within(f"{n}.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
+    elif isinstance(msg, FusionControl):
+        _within("FusionControl.u", msg.u, b.control, "u")
+        _within_vec("FusionControl.x", msg.x, b.state, "x")
+    elif isinstance(msg, Truth):
+        _within_vec("Truth.x", msg.x, b.state, "x")
+    elif isinstance(msg, FusionState):
+        _within_vec("FusionState.x", msg.x, b.state, "x")
+        for i in range(3):
+            _within_vec(f"FusionState.P[{i}]", msg.P[i], b.covariance, "P")
+    elif isinstance(msg, HeadingCommand):
+        _within("HeadingCommand.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
 
 
 def _map(path: str, value: Any) -> Mapping[Any, Any]:
