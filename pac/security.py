@@ -20,9 +20,11 @@ same rules and refuses what an unauthorized neighbour sends it. Default: deny. I
 a neighbour with identity I, on ``pac/<vehicle>/``:
 
 ==================  =====================================================================
-``plant``           put ``plant/**``; token ``alive/plant/plant``
-``worker-<wid>``    put ``worker/<wid>/report``; token ``alive/worker/<wid>``
-``fusion-<fid>``    put ``fusion/<fid>/control``; declare the queryable and reply on
+``plant``           put ``plant/**`` (measurement, truth, probe); token ``alive/plant/plant``
+``worker-<wid>``    put ``worker/<wid>/report``, ``ready/worker/<wid>``; token
+                    ``alive/worker/<wid>``
+``fusion-<fid>``    put ``fusion/<fid>/control``, ``ready/fusion/<fid>``; declare the
+                    queryable and reply on
                     ``fusion/<fid>/state``; token ``alive/fusion/<fid>``
 ``observer``        tokens ``alive/monitor/*`` and ``alive/recorder/*``; no put, no reply
 ``operator``        put ``cmd/heading``
@@ -342,13 +344,15 @@ def access_control(identities: Iterable[str], vehicle: str = wire.DEFAULT_VEHICL
         elif ident.startswith(WORKER_PREFIX):
             wid = ident[len(WORKER_PREFIX):]
             own = [_rule(f"{ident}-report", ["put"], ["ingress"],
-                         [wire.worker_report_key(vehicle, wid)]),
+                         [wire.worker_report_key(vehicle, wid),
+                          wire.ready_key(vehicle, wire.ROLE_WORKER, wid)]),
                    _rule(f"{ident}-token", ["liveliness_token"], ["ingress"],
                          [wire.alive_key(vehicle, wire.ROLE_WORKER, wid)])]
         elif ident.startswith(FUSION_PREFIX):
             fid = ident[len(FUSION_PREFIX):]
             own = [_rule(f"{ident}-control", ["put"], ["ingress"],
-                         [wire.fusion_control_key(vehicle, fid)]),
+                         [wire.fusion_control_key(vehicle, fid),
+                          wire.ready_key(vehicle, wire.ROLE_FUSION, fid)]),
                    _rule(f"{ident}-state", ["declare_queryable", "reply"], ["ingress"],
                          [wire.fusion_state_key(vehicle, fid)]),
                    _rule(f"{ident}-token", ["liveliness_token"], ["ingress"],

@@ -216,8 +216,9 @@ def test_acl_grants_each_identity_exactly_its_table_row() -> None:
     acl = security.access_control(security.mesh_identities(["j1", "j2"], ["a"]), V)
     p = f"pac/{V}"
     assert granted(acl, "plant", "put") == {f"{p}/plant/**"}
-    assert granted(acl, "worker-j1", "put") == {f"{p}/worker/j1/report"}
-    assert granted(acl, "fusion-a", "put") == {f"{p}/fusion/a/control"}
+    assert granted(acl, "worker-j1", "put") == {f"{p}/worker/j1/report",
+                                                f"{p}/ready/worker/j1"}
+    assert granted(acl, "fusion-a", "put") == {f"{p}/fusion/a/control", f"{p}/ready/fusion/a"}
     assert granted(acl, "fusion-a", "declare_queryable") == {f"{p}/fusion/a/state"}
     assert granted(acl, "fusion-a", "reply") == {f"{p}/fusion/a/state"}
     for who in ("observer", "plant", "worker-j1"):
