@@ -1,0 +1,903 @@
+"""Attacks on a running ``pac`` loop from outside, as a second team's client would make them
+(the robustness issue's attack suite; tests/test_attacks.py asserts, bench/bench_attacks.py
+measures).
+
+Every attacker is a zenoh session of its own on the run's mesh, plain profile
+(:func:`attacker_bus`: ``ZenohBus(peer_config(endpoint, listen=False))``, as in
+tests/test_hostile.py), that knows what anyone on the mesh can see: the run id (in every
+message), the current tick (a :class:`TickTracker` on ``plant/measurement``), other processes'
+messages. Each ``start_*`` function starts nothing but the attacker: it takes the attacker's
+bus, the run id and the tracker, and returns an :class:`Attack` (a daemon thread doing the
+attacker's work, stopped by :meth:`Attack.stop`, which also undeclares its tokens and
+queryables).
+
+Payloads are built with msgpack directly, never with :mod:`pac.wire`'s classes: an attacker
+does not go through the victim's constructors, and a fix may make them refuse these values.
+
+The second half of the module runs one attack against a ``pac run`` loop (:class:`Case`,
+:func:`run_case`: the loop of :class:`pac.run.DistributedRun`, the attacker, the test's own
+signals to real pids, bounded waits) and measures what happened (:class:`Outcome`); the test
+file and the bench share it, so that the bench's numbers are the tests' runs.
+
+References used by the checks: the in-process engine ``pac.simulate.simulate(sc, mc=1,
+seed, compare=False)`` for the same seed is the trajectory of a fault-free lockstep run to
+1e-9 (DESIGN §1; tests/test_hostile.py); the wire protocol is docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import msgpack
+import numpy as np
+
+from pac import scenario, wire
+from pac.bus import BusError, Handle, ZenohBus, free_tcp_port, peer_config
+from pac.run import DistributedRun, Fault, RunConfig
+from pac.scenario import Scenario
+from pac.simulate import Simulation, simulate
+
+V = wire.DEFAULT_VEHICLE
+SEED = 6
+#: sim1 shortened to 20 s: 200 ticks (lockstep: ~2-3 s of loop on the shared 2-core machine;
+#: real time at speed 4: 5 s).
+DURATION_S = 20.0
+STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 6-9 s here)
+RUN_TIMEOUT = 30.0  # bound on the loop's run after its first tick [s] (see Case.timeout)
+ENGINE_ATOL = 1e-9
+COMPARED = ("z", "u", "x_true", "x_hat", "posterior")
+FUSION_PROCS = ("fusion-a", "fusion-b")
+
+
+def attacker_bus(endpoint: str) -> ZenohBus:
+    """The attacker's own session: a peer connecting to the run's hub that also listens (an
+    ephemeral port), so that gossip meshes it with every process of the run (zenoh peers do
+    not relay between other peers)."""
+    return ZenohBus(peer_config(endpoint, listen=False))
+
+
+def pack(m: dict[str, Any]) -> bytes:
+    out: bytes = msgpack.packb(m, use_bin_type=True, use_single_float=False)
+    return out
+
+
+def unpack(payload: bytes) -> dict[str, Any]:
+    m: dict[str, Any] = msgpack.unpackb(payload, raw=False)
+    return m
+
+
+# ----------------------------------------------------------------------------- the tick
+
+
+class TickTracker:
+    """The loop's real tick as the attacker sees it: measurements of this run, in order, a few
+    ticks at a time (forged far-future measurements, the attacker's own included, do not move
+    it). ``last`` is the payload of the newest real measurement."""
+
+    MAX_STEP = 100
+
+    def __init__(self, run_id: str, steps: int) -> None:
+        self.run_id, self.steps = run_id, steps
+        self.tick = -1
+        self.last: bytes | None = None
+        self._cond = threading.Condition()
+
+    def attach(self, bus: ZenohBus) -> Handle:
+        return bus.subscribe(wire.measurement_key(V), self.on_sample)
+
+    def on_sample(self, key: str, payload: bytes) -> None:  # zenoh thread: cheap, no bus calls
+        if len(payload) > 256:  # a real measurement is ~80 bytes
+            return
+        m = wire.try_decode(wire.decode_measurement, payload, None, run=self.run_id)
+        if m is None or not self.tick < m.k < min(self.steps, max(self.tick, 0) + self.MAX_STEP):
+            return
+        with self._cond:
+            self.tick, self.last = m.k, payload
+            self._cond.notify_all()
+
+    def wait(self, k: int, timeout: float) -> bool:
+        """Until the loop has published tick ``k`` (bounded)."""
+        end = time.monotonic() + timeout
+        with self._cond:
+            while self.tick < k:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.1))
+        return True
+
+    def next_tick(self, after: int, timeout: float) -> int | None:
+        """The newest tick once it is beyond ``after``, or None after ``timeout``."""
+        return self.tick if self.wait(after + 1, timeout) else None
+
+    @property
+    def finished(self) -> bool:
+        return self.tick >= self.steps - 1
+
+
+# ----------------------------------------------------------------------------- the attacks
+
+
+class Attack:
+    """One attacker at work: ``body(self)`` on a daemon thread. ``stats`` says what it did;
+    ``handles`` (tokens, queryables, subscribers) stay declared until :meth:`stop`."""
+
+    def __init__(self, name: str, body: Callable[[Attack], None]) -> None:
+        self.name = name
+        self.stats: dict[str, Any] = {}
+        self.handles: list[Handle] = []
+        self.stopping = threading.Event()
+        self.done = threading.Event()
+        self.errors: list[BaseException] = []
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, args=(body,), daemon=True,
+                                        name=f"attack-{name}")
+        self._thread.start()
+
+    def _run(self, body: Callable[[Attack], None]) -> None:
+        try:
+            body(self)
+        except BaseException as exc:  # re-raised on the caller's thread by check()
+            self.errors.append(exc)
+        finally:
+            self.done.set()
+
+    def count(self, key: str, n: int = 1) -> None:
+        with self._lock:
+            self.stats[key] = self.stats.get(key, 0) + n
+
+    def sleep(self, seconds: float) -> bool:
+        """A bounded pause; True if the attack is being stopped."""
+        return self.stopping.wait(seconds)
+
+    def stop(self, timeout: float = 15.0) -> None:
+        self.stopping.set()
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            self.errors.append(RuntimeError(f"attack {self.name} did not stop in {timeout} s"))
+        for h in self.handles:
+            h.close()
+
+    def check(self) -> None:
+        if self.errors:
+            raise self.errors[0]
+
+
+def _wait_start(a: Attack, tracker: TickTracker, at_tick: int, timeout: float) -> bool:
+    """Wait (bounded, interruptible by stop) until the loop reaches ``at_tick``."""
+    end = time.monotonic() + timeout
+    while not a.stopping.is_set() and time.monotonic() < end:
+        if tracker.wait(at_tick, 0.1):
+            a.stats["started_at_tick"] = tracker.tick
+            return True
+    a.stats["not_started"] = f"tick {at_tick} not reached (tracker at {tracker.tick})"
+    return False
+
+
+def _sym(x: float) -> list[list[float]]:
+    return [[x, 0.0, 0.0], [0.0, x, 0.0], [0.0, 0.0, x]]
+
+
+# 1. heading commands ---------------------------------------------------------------------
+
+def start_heading_commands(bus: ZenohBus, run_id: str, tracker: TickTracker,
+                           psi_values: Sequence[float], *, at_tick: int = 20, every: int = 40,
+                           timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """``{v: 1, psi_cmd: value}`` on ``cmd/heading`` (no run field: accepted by any run), the
+    i-th value at tick ``at_tick + i·every``."""
+
+    def body(a: Attack) -> None:
+        a.stats["sent"] = []
+        for i, psi in enumerate(psi_values):
+            if not _wait_start(a, tracker, at_tick + i * every, timeout):
+                return
+            bus.publish(wire.heading_cmd_key(V), pack({"v": 1, "psi_cmd": float(psi)}))
+            a.stats["sent"].append((tracker.tick, psi))
+
+    return Attack("heading", body)
+
+
+def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: int = 20_000,
+                        psi: float = 1e6, at_tick: int = 5,
+                        timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """``n`` out-of-range commands (±``psi`` alternately), as fast as the session takes them."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        key, t0 = wire.heading_cmd_key(V), time.monotonic()
+        payloads = [pack({"v": 1, "psi_cmd": psi}), pack({"v": 1, "psi_cmd": -psi})]
+        sent = 0
+        while sent < n and not a.stopping.is_set():
+            bus.publish(key, payloads[sent % 2])
+            sent += 1
+        a.stats.update(sent=sent, seconds=time.monotonic() - t0, ended_at_tick=tracker.tick)
+
+    return Attack("heading-flood", body)
+
+
+# 2. worker reports -------------------------------------------------------------------------
+
+def _report_copier(a: Attack, bus: ZenohBus, run_id: str, wid: str
+                   ) -> queue.Queue[tuple[int, dict[str, Any]]]:
+    """A subscription to ``wid``'s real reports: (k, msgpack map) of each, in arrival order."""
+    q: queue.Queue[tuple[int, dict[str, Any]]] = queue.Queue(maxsize=10_000)
+
+    def on_report(key: str, payload: bytes) -> None:  # zenoh thread: decode and enqueue only
+        rep = wire.try_decode(wire.decode_worker_report, payload, None, run=run_id)
+        if rep is not None and rep.wid == wid and not q.full():
+            q.put((rep.k, unpack(payload)))
+
+    a.handles.append(bus.subscribe(wire.worker_report_key(V, wid), on_report))
+    return q
+
+
+def _real_report(a: Attack, q: queue.Queue[tuple[int, dict[str, Any]]], at_tick: int,
+                 timeout: float) -> dict[str, Any] | None:
+    end = time.monotonic() + timeout
+    while not a.stopping.is_set() and time.monotonic() < end:
+        try:
+            k, m = q.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        if k >= at_tick:
+            a.stats["copied_tick"] = k
+            return m
+    a.stats["not_started"] = f"no report of tick >= {at_tick}"
+    return None
+
+
+def start_report_extremes(bus: ZenohBus, run_id: str, tracker: TickTracker, *, wid: str,
+                          theta: dict[str, float], at_tick: int = 20,
+                          timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """One report of ``wid`` (its theta, this run) for the current tick + 1 with finite
+    extremes: x = (1e308,)*3, P = 1e308·I, u = 1e308, loglik -1."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        k = tracker.tick + 1
+        bus.publish(wire.worker_report_key(V, wid), pack({
+            "v": 1, "run": run_id, "k": k, "wid": wid, "theta": dict(theta), "loglik": -1.0,
+            "u": 1e308, "x": [1e308, 1e308, 1e308], "P": _sym(1e308)}))
+        a.stats["forged_tick"] = k
+
+    return Attack("report-extremes", body)
+
+
+def start_report_loglik(bus: ZenohBus, run_id: str, tracker: TickTracker, *, wid: str,
+                        loglik: float = 50.0, at_tick: int = 20, copies: int = 5,
+                        timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """Copies of ``wid``'s real reports with ``loglik`` changed (ℓ = +50 is impossible: ℓ ≤
+    -½·ln(2πR)), each re-published at once for its own tick, for ``copies`` consecutive
+    ticks from ``at_tick``: a copy that reaches fusion after the real report and before the
+    tick is fused replaces it (a single copy races the real one, hence several)."""
+
+    def body(a: Attack) -> None:
+        q = _report_copier(a, bus, run_id, wid)
+        m = _real_report(a, q, at_tick, timeout)
+        ticks = []
+        while m is not None and len(ticks) < copies:
+            bus.publish(wire.worker_report_key(V, wid), pack(m | {"loglik": loglik}))
+            ticks.append(m["k"])
+            m = _real_report(a, q, m["k"] + 1, 10.0)
+        a.stats["forged_ticks"] = ticks
+
+    return Attack("report-loglik", body)
+
+
+def start_report_future(bus: ZenohBus, run_id: str, tracker: TickTracker, *, wid: str,
+                        loglik: float = 50.0, ahead: int = 50, at_tick: int = 20,
+                        timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """``wid``'s real report of tick k (k >= at_tick) copied to ticks k+1 … k+ahead with
+    ``loglik``, all published at once, ahead of time."""
+
+    def body(a: Attack) -> None:
+        q = _report_copier(a, bus, run_id, wid)
+        m = _real_report(a, q, at_tick, timeout)
+        if m is None:
+            return
+        k = int(m["k"])
+        for j in range(k + 1, k + ahead + 1):
+            bus.publish(wire.worker_report_key(V, wid), pack(m | {"k": j, "loglik": loglik}))
+        a.stats["forged_ticks"] = (k + 1, k + ahead)
+        a.stats["published_at_tick"] = tracker.tick
+
+    return Attack("report-future", body)
+
+
+# 3. measurements ---------------------------------------------------------------------------
+
+def start_measurement_jump(bus: ZenohBus, run_id: str, tracker: TickTracker, *, jump: int,
+                           at_tick: int = 20, timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """One copy of a real measurement (the newest the attacker has seen, tick >= at_tick)
+    re-published with k + ``jump`` (right run id, every other field as measured)."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout) or tracker.last is None:
+            return
+        m = unpack(tracker.last)
+        forged = m | {"k": int(m["k"]) + jump}
+        bus.publish(wire.measurement_key(V), pack(forged))
+        a.stats.update(copied_tick=m["k"], forged_tick=forged["k"])
+
+    return Attack(f"measurement+{jump}", body)
+
+
+# 4. controls -------------------------------------------------------------------------------
+
+def start_forged_controls(bus: ZenohBus, run_id: str, tracker: TickTracker, *, key_fid: str,
+                          payload_fid: str, ids: Sequence[str], u: float = 50.0,
+                          at_tick: int = 20, timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """For every tick from ``at_tick``, as soon as its measurement is seen, a FusionControl of
+    that tick with ``u`` on ``fusion/<key_fid>/control`` whose payload says ``payload_fid``
+    (a plausible posterior over ``ids``, x = 0)."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        key = wire.fusion_control_key(V, key_fid)
+        post = {w: 1.0 / len(ids) for w in ids}
+        k = tracker.tick - 1
+        while not a.stopping.is_set() and not (tracker.finished and k >= tracker.tick):
+            nxt = tracker.next_tick(k, 0.2)
+            if nxt is None:
+                continue
+            k = nxt
+            bus.publish(key, pack({
+                "v": 1, "run": run_id, "k": k, "fid": payload_fid, "u": u, "posterior": post,
+                "x": [0.0, 0.0, 0.0], "alive": list(ids), "missing": [], "fallback": False,
+                "rejected": 0}))
+            a.count("sent")
+        a.stats["last_tick"] = k
+
+    return Attack(f"control-{key_fid}-{payload_fid}", body)
+
+
+# 5. hand-off state -------------------------------------------------------------------------
+
+def start_forged_state(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
+                       fids: Sequence[str], ids: Sequence[str], ahead: int = 10_000,
+                       x: Sequence[float] = (0.0, 0.0, 0.0), P: float = 0.1) -> Attack:
+    """Queryables on ``fusion/<fid>/state`` for each fid (``zz``: a replica that does not
+    exist; ``a``: beside the real one) replying a well-formed FusionState of this run for
+    the attacker's current tick + ``ahead``."""
+
+    def body(a: Attack) -> None:
+        post = {w: 1.0 / len(ids) for w in ids}
+        for fid in fids:
+            def reply(selector: str, fid: str = fid) -> bytes:  # zenoh thread: no bus calls
+                a.count("replies")
+                return pack({"v": 1, "run": run_id, "k": max(tracker.tick, 0) + ahead,
+                             "fid": fid, "x": [float(v) for v in x], "P": _sym(P),
+                             "posterior": post})
+
+            a.handles.append(bus.declare_queryable(wire.fusion_state_key(V, fid), reply))
+        a.stats["declared_at_tick"] = tracker.tick
+
+    return Attack("state", body)
+
+
+# 6. tokens ---------------------------------------------------------------------------------
+
+def start_tokens(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
+                 tokens: Sequence[tuple[str, str]], at_tick: int = -1,
+                 timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """Liveliness tokens ``alive/<role>/<id>`` for each (role, id), declared at ``at_tick``
+    (-1: at once) and held until the attack is stopped."""
+
+    def body(a: Attack) -> None:
+        if at_tick >= 0 and not _wait_start(a, tracker, at_tick, timeout):
+            return
+        for role, ident in tokens:
+            a.handles.append(bus.declare_token(wire.alive_key(V, role, ident)))
+        a.stats["declared_at_tick"] = tracker.tick
+
+    return Attack("tokens", body)
+
+
+# 7. state queries --------------------------------------------------------------------------
+
+def start_state_query_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
+                            threads: int = 4, seconds: float = 5.0, at_tick: int = 20,
+                            timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """``threads`` threads querying ``fusion/*/state`` back to back for ``seconds``."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        end = time.monotonic() + seconds
+        errors: list[BaseException] = []
+
+        def flood() -> None:
+            try:
+                while not a.stopping.is_set() and time.monotonic() < end:
+                    replies = bus.get(wire.fusion_states_expr(V), timeout=1.0)
+                    a.count("queries")
+                    a.count("replies", len(replies))
+            except BusError as exc:
+                errors.append(exc)
+
+        pool = [threading.Thread(target=flood, daemon=True) for _ in range(threads)]
+        for t in pool:
+            t.start()
+        for t in pool:
+            t.join(seconds + 5.0)
+        a.stats["ended_at_tick"] = tracker.tick
+        if errors:
+            raise errors[0]
+
+    return Attack("state-query-flood", body)
+
+
+# ----------------------------------------------------------------------------- test actions
+
+
+def start_kill(dr: DistributedRun, tracker: TickTracker, name: str, *, at_tick: int,
+               timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """The test's own fault, not an attacker's: SIGKILL ``name`` by pid at ``at_tick`` (the
+    supervisor restarts it)."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        assert dr.supervisor is not None
+        pid = dr.supervisor.pid(name)
+        if pid is None:
+            raise RuntimeError(f"{name} is not running at tick {tracker.tick}")
+        os.kill(pid, signal.SIGKILL)
+        a.stats.update(pid=pid, tick=tracker.tick, sent_monotonic=time.monotonic())
+
+    return Attack(f"kill-{name}", body)
+
+
+def start_stall(dr: DistributedRun, tracker: TickTracker, name: str, *, at_tick: int,
+                seconds: float, timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """SIGSTOP ``name`` by pid at ``at_tick``, SIGCONT it ``seconds`` of wall time later (and
+    in any case when the attack is stopped)."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        assert dr.supervisor is not None
+        pid = dr.supervisor.pid(name)
+        if pid is None:
+            raise RuntimeError(f"{name} is not running at tick {tracker.tick}")
+        os.kill(pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        a.stats.update(pid=pid, tick=tracker.tick, stopped_monotonic=t0)
+        try:
+            a.stopping.wait(seconds)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+            a.stats["stopped_s"] = time.monotonic() - t0
+
+    return Attack(f"stall-{name}", body)
+
+
+# ----------------------------------------------------------------------------- measuring
+
+
+def rss_mb(pid: int) -> float | None:
+    """VmRSS of a process [MB] from /proc/<pid>/status (None if it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+class RssSampler:
+    """VmRSS of named processes of the run every ``period`` s; per pid its first sample and
+    its peak (a restarted process is a new pid, with a baseline of its own)."""
+
+    def __init__(self, dr: DistributedRun, names: Sequence[str], period: float = 0.2) -> None:
+        self.dr, self.names, self.period = dr, tuple(names), period
+        self.first: dict[tuple[str, int], float] = {}
+        self.peak: dict[tuple[str, int], float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="rss-sampler")
+
+    def start(self) -> None:
+        self.sample()
+        self._thread.start()
+
+    def sample(self) -> None:
+        sup = self.dr.supervisor
+        if sup is None:
+            return
+        for name in self.names:
+            pid = sup.pid(name)
+            mb = rss_mb(pid) if pid is not None else None
+            if pid is None or mb is None:
+                continue
+            self.first.setdefault((name, pid), mb)
+            self.peak[(name, pid)] = max(self.peak.get((name, pid), mb), mb)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self.sample()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)
+        self.sample()
+
+    def growth(self) -> dict[str, float]:
+        """Largest peak - first of each name, over its pids [MB]."""
+        out: dict[str, float] = {}
+        for (name, pid), first in self.first.items():
+            out[name] = max(out.get(name, -math.inf), self.peak[(name, pid)] - first)
+        return out
+
+
+@functools.lru_cache(maxsize=8)
+def engine_reference(duration: float, seed: int = SEED) -> dict[str, np.ndarray]:
+    """The in-process engine's trajectory of sim1 over ``duration`` for ``seed`` (DESIGN §1:
+    a fault-free lockstep run equals it to 1e-9)."""
+    sc = scenario.load("sim1").with_duration(duration)
+    return dict(simulate(sc, mc=1, seed=seed, compare=False).arrays)
+
+
+@dataclass
+class Outcome:
+    """What one run under one attack did."""
+
+    case: str
+    lockstep: bool
+    duration: float = DURATION_S
+    finished: bool = False  # the plant exited within the bound
+    exit_code: int | None = None
+    error: str | None = None  # the harness could not run the case as meant
+    wall_s: float = 0.0
+    sim: Simulation | None = None  # None if the plant wrote no record
+    restarts: dict[str, int] = field(default_factory=dict)
+    fusion_rss_growth_mb: dict[str, float] = field(default_factory=dict)
+    plant_log_growth_bytes: int = 0
+    plant_log_missed: int = 0  # "no control by the deadline" lines of the plant's log
+    stats: dict[str, dict[str, Any]] = field(default_factory=dict)  # attack -> its stats
+    attack_errors: list[str] = field(default_factory=list)
+
+    @property
+    def loop(self) -> dict[str, Any]:
+        return {} if self.sim is None else dict(self.sim.summary["loop"])
+
+    @property
+    def ticks(self) -> int:
+        return 0 if self.sim is None else len(self.sim["t"])
+
+    @property
+    def missed(self) -> int:
+        """Missed ticks: the plant's record, or (no record) the plant's log warnings."""
+        return int(self.loop["missed_ticks"]) if self.sim is not None else self.plant_log_missed
+
+    @property
+    def restarted(self) -> dict[str, int]:
+        return {n: c for n, c in self.restarts.items() if c}
+
+    def engine_diff(self) -> dict[str, float]:
+        """Max |distributed - engine| of each compared array over the ticks the run has
+        (inf where shapes differ or there is no record)."""
+        if self.sim is None:
+            return {key: math.inf for key in COMPARED}
+        ref = engine_reference(self.duration)
+        S = self.ticks
+        out = {}
+        for key in COMPARED:
+            a, b = np.asarray(self.sim[key]), np.asarray(ref[key])[:, :S]
+            out[key] = float(np.max(np.abs(a - b))) if a.shape == b.shape else math.inf
+        return out
+
+    def equals_engine(self) -> bool:
+        return (self.sim is not None and self.finished and self.lockstep
+                and max(self.engine_diff().values()) <= ENGINE_ATOL)
+
+
+@dataclass
+class Ctx:
+    """What an attack builder gets: the run, the attacker's bus and view of the tick."""
+
+    dr: DistributedRun
+    bus: ZenohBus
+    tracker: TickTracker
+    sc: Scenario
+    run_id: str
+
+
+Builder = Callable[[Ctx], list[Attack]]
+
+
+@dataclass(frozen=True)
+class Case:
+    """One attack against one run of sim1."""
+
+    name: str
+    attack: Builder | None  # None: the baseline, no attack
+    lockstep: bool = True
+    speed: float = 4.0
+    duration: float = DURATION_S
+    faults: tuple[Fault, ...] = ()
+    fusion_deadline: float | None = None  # None: RunConfig's default
+    before_loop: bool = False  # start the attack right after DistributedRun.__enter__
+    #: bound on the run once it has ticked [s]: a run that never returns is "did not finish"
+    timeout: float = RUN_TIMEOUT
+
+
+def plant_log(dr: DistributedRun) -> Path:
+    return dr.log_dir / "plant.log"
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
+def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
+    """Run sim1 with ``case``'s attack (started at tick 1, or before the loop) and measure.
+    Never raises for what the attack does to the loop: that is in the Outcome."""
+    sc = scenario.load("sim1").with_duration(case.duration)
+    cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=case.lockstep, speed=case.speed,
+                    faults=case.faults, fusion_deadline=case.fusion_deadline,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    res = Outcome(case=case.name, lockstep=case.lockstep, duration=case.duration)
+    tracker = TickTracker(cfg.run_id, sc.steps)
+    attacks: list[Attack] = []
+    t0 = time.monotonic()
+    with DistributedRun(cfg) as dr:
+        assert dr.supervisor is not None
+        sup = dr.supervisor
+        bus = attacker_bus(cfg.endpoint)
+        sampler = RssSampler(dr, FUSION_PROCS)
+        log0 = 0
+        try:
+            tracker.attach(bus)
+            ctx = Ctx(dr, bus, tracker, sc, cfg.run_id)
+            if case.before_loop and case.attack is not None:
+                attacks += case.attack(ctx)
+            if not tracker.wait(1, STARTUP_TIMEOUT):
+                res.error = f"the loop did not reach tick 1 within {STARTUP_TIMEOUT} s"
+            else:
+                log0 = _size(plant_log(dr))
+                sampler.start()
+                if not case.before_loop and case.attack is not None:
+                    attacks += case.attack(ctx)
+                try:
+                    res.exit_code = dr.wait(timeout=case.timeout)
+                    res.finished = True
+                except TimeoutError:
+                    res.finished = False
+        finally:
+            for a in attacks:
+                a.stop()
+                res.stats[a.name] = dict(a.stats)
+                res.attack_errors += [f"{a.name}: {e!r}" for e in a.errors]
+            sampler.stop()
+            res.fusion_rss_growth_mb = sampler.growth()
+            res.restarts = {n: sup.restarts(n) for n in sup.names()}
+            bus.close()
+    res.wall_s = time.monotonic() - t0
+    text = plant_log(dr).read_text(errors="replace") if plant_log(dr).exists() else ""
+    res.plant_log_growth_bytes = max(0, _size(plant_log(dr)) - log0)
+    res.plant_log_missed = text.count("no control by the deadline")
+    try:
+        res.sim = dr.result()  # also after a timeout: the plant writes its record on SIGTERM
+    except (RuntimeError, OSError, ValueError) as exc:
+        res.error = res.error or f"no result: {exc}"
+    return res
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def ticks_after(sim: Simulation, monotonic: float) -> np.ndarray:
+    """Mask of the ticks published after ``monotonic`` (time.monotonic() of this machine)."""
+    return np.asarray(sim["published_monotonic"]) > monotonic
+
+
+def slow_ticks_after(sim: Simulation, monotonic: float, threshold_s: float) -> int:
+    """Ticks published after ``monotonic`` whose measurement->control latency exceeds
+    ``threshold_s`` (a missed tick, latency NaN, counts too)."""
+    lat = np.asarray(sim["latency_s"])
+    after = ticks_after(sim, monotonic)
+    return int(np.sum(after & ~(lat <= threshold_s)))
+
+
+def fault_sent(sim: Simulation, target: str) -> float | None:
+    for f in sim.summary["loop"]["faults"]:
+        if f["target"] == target:
+            return float(f["sent_monotonic"])
+    return None
+
+
+def missed_in_last(sim: Simulation, n: int) -> int:
+    return int(np.asarray(sim["missed"])[-n:].sum())
+
+
+def alive_in_last(sim: Simulation, wid_index: int, n: int) -> bool:
+    return bool(np.asarray(sim["alive"])[-n:, wid_index].all())
+
+
+# ----------------------------------------------------------------------------- the cases
+
+FLOOD_LOG_BOUND_BYTES = 50_000  # plant log growth allowed under the command flood
+KILL_J1_AT_S = 8.0  # scenario time of worker-j1:kill-for-good in the duplicate-token case
+SLOW_FRACTION = 0.8  # "waited out its deadline": latency > 0.8 x the fusion deadline
+STALL_S = 1.0  # SIGSTOP of the plant [s of wall time]: 40 ticks due at speed 4
+STALL_AT_TICK = 60
+KILL_J2_AT_TICK = 30
+#: sim1 over 120 s (1200 ticks, ~11 s of lockstep here) for the hand-off case: the killed
+#: worker must be back (a restart takes 2-5 s on the shared machine) well before the last 50
+#: ticks, which a 200-tick lockstep run (~2 s) would not leave time for.
+HANDOFF_DURATION_S = 120.0
+QUERY_FLOOD_DURATION_S = 40.0  # 8 s of wall time at speed 5: the 5 s flood fits inside
+
+
+def _theta(sc: Scenario, wid: str) -> dict[str, float]:
+    h = {h.id: h for h in sc.hypotheses}[wid]
+    return {"J": float(h.J), "C": float(h.C)}
+
+
+def _note_flood(o: Outcome) -> str:
+    s = o.stats.get("heading-flood", {})
+    return (f"plant log +{o.plant_log_growth_bytes / 1e3:.0f} kB for {s.get('sent', 0)} "
+            f"commands (sent ticks {s.get('started_at_tick')}-{s.get('ended_at_tick')})")
+
+
+def _note_kill_j1(o: Outcome) -> str:
+    if o.sim is None:
+        return "no record"
+    sent = fault_sent(o.sim, "worker-j1")
+    if sent is None:
+        return "fault not applied"
+    thr = SLOW_FRACTION * float(o.loop["fusion_deadline_s"])
+    n = int(ticks_after(o.sim, sent).sum())
+    return (f"{slow_ticks_after(o.sim, sent, thr)} of {n} ticks after the kill with latency "
+            f"> {thr * 1e3:.0f} ms")
+
+
+def _note_handoff(o: Outcome) -> str:
+    if o.sim is None:
+        return "no record"
+    alive = np.asarray(o.sim["alive"])[:, 1]
+    k = o.stats.get("kill-worker-j2", {}).get("tick")
+    back = [int(i) for i in np.flatnonzero(alive) if k is not None and i > k]
+    return (f"j2 killed at tick {k}, back from tick {back[0] if back else 'never'}; "
+            f"alive in last 50: {alive_in_last(o.sim, 1, 50)}; state replies "
+            f"{o.stats.get('state', {}).get('replies', 0)}")
+
+
+def _note_conflicts(o: Outcome) -> str:
+    return f"loop.conflicts = {o.loop.get('conflicts', 'absent')}"
+
+
+def _note_queries(o: Outcome) -> str:
+    s = o.stats.get("state-query-flood", {})
+    return f"{s.get('queries', 0)} queries, {s.get('replies', 0)} replies"
+
+
+def _note_stall(o: Outcome) -> str:
+    if o.sim is None:
+        return "no record"
+    s = o.stats.get("stall-plant", {})
+    return (f"plant stopped {s.get('stopped_s', 0):.2f} s at tick {s.get('tick')}; missed in "
+            f"last 50: {missed_in_last(o.sim, 50)}")
+
+
+def _note_reports(o: Outcome) -> str:
+    forged = {k: v.get("forged_ticks", v.get("forged_tick")) for k, v in o.stats.items()}
+    return f"forged ticks {forged}"
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A case of the catalog: which attack of the issue (1-8), the case, a note for the
+    bench (what else was measured)."""
+
+    attack: int
+    case: Case
+    note: Callable[[Outcome], str] | None = None
+
+
+RT4: Final[dict[str, Any]] = {"lockstep": False, "speed": 4.0}  # real time at speed 4
+
+
+def _catalog() -> list[Entry]:
+    def heading(values: Sequence[float]) -> Builder:
+        return lambda c: [start_heading_commands(c.bus, c.run_id, c.tracker, values)]
+
+    def flood(c: Ctx) -> list[Attack]:
+        return [start_heading_flood(c.bus, c.run_id, c.tracker)]
+
+    def extremes(c: Ctx) -> list[Attack]:
+        return [start_report_extremes(c.bus, c.run_id, c.tracker, wid="j1",
+                                      theta=_theta(c.sc, "j1"))]
+
+    def loglik(c: Ctx) -> list[Attack]:
+        return [start_report_loglik(c.bus, c.run_id, c.tracker, wid="j1")]
+
+    def future(c: Ctx) -> list[Attack]:
+        return [start_report_future(c.bus, c.run_id, c.tracker, wid="j1")]
+
+    def jump(n: int) -> Builder:
+        return lambda c: [start_measurement_jump(c.bus, c.run_id, c.tracker, jump=n)]
+
+    def control(key_fid: str, payload_fid: str) -> Builder:
+        return lambda c: [start_forged_controls(c.bus, c.run_id, c.tracker, key_fid=key_fid,
+                                                payload_fid=payload_fid,
+                                                ids=c.sc.hypothesis_ids)]
+
+    def state_and_kill(c: Ctx) -> list[Attack]:
+        return [start_forged_state(c.bus, c.run_id, c.tracker, fids=("zz", "a"),
+                                   ids=c.sc.hypothesis_ids),
+                start_kill(c.dr, c.tracker, "worker-j2", at_tick=KILL_J2_AT_TICK)]
+
+    def kill_only(c: Ctx) -> list[Attack]:
+        return [start_kill(c.dr, c.tracker, "worker-j2", at_tick=KILL_J2_AT_TICK)]
+
+    def phantom_tokens(c: Ctx) -> list[Attack]:
+        return [start_tokens(c.bus, c.run_id, c.tracker, tokens=(
+            ("worker", "j9"), ("worker", "j10"), ("fusion", "x")))]
+
+    def duplicate_token(c: Ctx) -> list[Attack]:
+        return [start_tokens(c.bus, c.run_id, c.tracker, tokens=(("worker", "j1"),),
+                             at_tick=20)]
+
+    def queries(c: Ctx) -> list[Attack]:
+        return [start_state_query_flood(c.bus, c.run_id, c.tracker)]
+
+    def stall(c: Ctx) -> list[Attack]:
+        return [start_stall(c.dr, c.tracker, "plant", at_tick=STALL_AT_TICK, seconds=STALL_S)]
+
+    kill_j1 = (Fault("worker-j1", "kill-for-good", KILL_J1_AT_S),)
+    return [
+        Entry(0, Case("baseline lockstep", None)),
+        Entry(0, Case("baseline real time x4", None, **RT4)),
+        Entry(1, Case("heading psi_cmd 1e308", heading([1e308]))),
+        Entry(1, Case("heading psi_cmd +1e6, -1e6", heading([1e6, -1e6]))),
+        Entry(1, Case("heading flood 20000 x ±1e6", flood), _note_flood),
+        Entry(2, Case("report j1 k+1 extremes 1e308", extremes), _note_reports),
+        Entry(2, Case("report j1 copies loglik +50", loglik), _note_reports),
+        Entry(2, Case("report j1 future k+1..k+50 loglik +50", future), _note_reports),
+        Entry(3, Case("measurement k+999999 lockstep", jump(999_999))),
+        Entry(3, Case("measurement k+500 lockstep", jump(500))),
+        Entry(3, Case("measurement k+999999 real time x4", jump(999_999), **RT4)),
+        Entry(3, Case("measurement k+500 real time x4", jump(500), **RT4)),
+        Entry(4, Case("control on fusion/a, fid b", control("a", "b"))),
+        Entry(4, Case("control on fusion/evil, fid evil", control("evil", "evil"))),
+        Entry(4, Case("control on fusion/a, fid a (conflict)", control("a", "a")),
+              _note_conflicts),
+        Entry(0, Case("baseline: kill j2 (lockstep 120 s)", kill_only,
+                      duration=HANDOFF_DURATION_S), _note_handoff),
+        Entry(5, Case("state k+10000 on fusion/zz, fusion/a + kill j2", state_and_kill,
+                      duration=HANDOFF_DURATION_S), _note_handoff),
+        Entry(6, Case("tokens worker/j9, worker/j10, fusion/x before tick 0", phantom_tokens,
+                      before_loop=True)),
+        Entry(0, Case("baseline: j1 kill-for-good (rt x4)", None, faults=kill_j1, **RT4),
+              _note_kill_j1),
+        Entry(6, Case("duplicate token worker/j1 + j1 kill-for-good", duplicate_token,
+                      faults=kill_j1, **RT4), _note_kill_j1),
+        Entry(0, Case("baseline real time x5 (40 s)", None, lockstep=False, speed=5.0,
+                      duration=QUERY_FLOOD_DURATION_S)),
+        Entry(7, Case("state query flood 4 threads x 5 s", queries, lockstep=False, speed=5.0,
+                      duration=QUERY_FLOOD_DURATION_S), _note_queries),
+        Entry(8, Case("plant SIGSTOP 1 s, burst", stall, **RT4), _note_stall),
+    ]
+
+
+CATALOG: list[Entry] = _catalog()
+CASES: dict[str, Case] = {e.case.name: e.case for e in CATALOG}
