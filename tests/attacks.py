@@ -55,6 +55,13 @@ DURATION_S = 20.0
 STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 6-9 s here)
 RUN_TIMEOUT = 30.0  # bound on the loop's run after its first tick [s] (see Case.timeout)
 ENGINE_ATOL = 1e-9
+#: Lockstep deadlines, fusion's and the plant's (tests/test_hostile.py's): lockstep's default
+#: fusion deadline (0.1 s) excludes a live worker whenever the shared 2-core machine holds it
+#: off the CPU that long (measured here: 2 deadline hits in a 200-tick run at load 12, a
+#: trajectory off the engine's with no attack at all). A complete tick is fused as soon as
+#: every live worker has reported, so a longer deadline costs a healthy loop nothing.
+LOCKSTEP_FUSION_DEADLINE_S = 1.0
+LOCKSTEP_PLANT_DEADLINE_S = 2.0
 COMPARED = ("z", "u", "x_true", "x_hat", "posterior")
 FUSION_PROCS = ("fusion-a", "fusion-b")
 
@@ -257,41 +264,69 @@ def _real_report(a: Attack, q: queue.Queue[tuple[int, dict[str, Any]]], at_tick:
     return None
 
 
+RESEND_PERIOD_S = 0.0005
+RESEND_MAX_S = 3.0
+
+
+def _resend_until_fused(a: Attack, bus: ZenohBus, tracker: TickTracker, key: str,
+                        payload: bytes, k: int) -> int:
+    """Publish ``payload`` (a forged report of tick ``k``) every RESEND_PERIOD_S until the
+    loop has moved past tick k (the plant's measurement k + 1 is seen: k was fused and
+    applied), at most RESEND_MAX_S. Fusion keeps the last report of a worker for a tick, so a
+    forgery sent once before the real report is replaced by it and one sent once after it
+    mostly comes too late (measured: no effect on today's code either way); re-sent, it is
+    the report fusion holds when the tick completes. Returns how many were sent."""
+    end, sent = time.monotonic() + RESEND_MAX_S, 0
+    while tracker.tick <= k and time.monotonic() < end and not a.stopping.is_set():
+        bus.publish(key, payload)
+        sent += 1
+        a.stopping.wait(RESEND_PERIOD_S)
+    return sent
+
+
 def start_report_extremes(bus: ZenohBus, run_id: str, tracker: TickTracker, *, wid: str,
                           theta: dict[str, float], at_tick: int = 20,
                           timeout: float = STARTUP_TIMEOUT) -> Attack:
     """One report of ``wid`` (its theta, this run) for the current tick + 1 with finite
-    extremes: x = (1e308,)*3, P = 1e308·I, u = 1e308, loglik -1."""
+    extremes: x = (1e308,)*3, P = 1e308·I, u = 1e308, loglik -1; re-sent until that tick
+    is fused (:func:`_resend_until_fused`)."""
 
     def body(a: Attack) -> None:
         if not _wait_start(a, tracker, at_tick, timeout):
             return
         k = tracker.tick + 1
-        bus.publish(wire.worker_report_key(V, wid), pack({
-            "v": 1, "run": run_id, "k": k, "wid": wid, "theta": dict(theta), "loglik": -1.0,
-            "u": 1e308, "x": [1e308, 1e308, 1e308], "P": _sym(1e308)}))
+        payload = pack({"v": 1, "run": run_id, "k": k, "wid": wid, "theta": dict(theta),
+                        "loglik": -1.0, "u": 1e308, "x": [1e308, 1e308, 1e308],
+                        "P": _sym(1e308)})
         a.stats["forged_tick"] = k
+        a.stats["sent"] = _resend_until_fused(a, bus, tracker,
+                                              wire.worker_report_key(V, wid), payload, k)
 
     return Attack("report-extremes", body)
 
 
 def start_report_loglik(bus: ZenohBus, run_id: str, tracker: TickTracker, *, wid: str,
-                        loglik: float = 50.0, at_tick: int = 20, copies: int = 5,
+                        loglik: float = 50.0, at_tick: int = 20, ticks: int = 3,
                         timeout: float = STARTUP_TIMEOUT) -> Attack:
-    """Copies of ``wid``'s real reports with ``loglik`` changed (ℓ = +50 is impossible: ℓ ≤
-    -½·ln(2πR)), each re-published at once for its own tick, for ``copies`` consecutive
-    ticks from ``at_tick``: a copy that reaches fusion after the real report and before the
-    tick is fused replaces it (a single copy races the real one, hence several)."""
+    """``wid``'s newest real report (copied from the mesh) with ``loglik`` (ℓ = +50 is
+    impossible: ℓ ≤ -½·ln(2πR)), its other fields as measured (plausible), as the report of
+    the current tick + 2 (ahead: the attacker's copy may come a tick late under load),
+    re-sent until that tick is fused (:func:`_resend_until_fused`); then the same for the
+    next ticks, ``ticks`` in all (one lands unless the real report of its tick is the last
+    fusion waits for: about one tick in four)."""
 
     def body(a: Attack) -> None:
         q = _report_copier(a, bus, run_id, wid)
         m = _real_report(a, q, at_tick, timeout)
-        ticks = []
-        while m is not None and len(ticks) < copies:
-            bus.publish(wire.worker_report_key(V, wid), pack(m | {"loglik": loglik}))
-            ticks.append(m["k"])
-            m = _real_report(a, q, m["k"] + 1, 10.0)
-        a.stats["forged_ticks"] = ticks
+        a.stats["forged_ticks"], a.stats["sent"] = [], 0
+        while m is not None and len(a.stats["forged_ticks"]) < ticks:
+            while not q.empty():  # the newest copy
+                m = q.get_nowait()[1]
+            k = tracker.tick + 2
+            payload = pack(m | {"k": k, "loglik": loglik})
+            a.stats["forged_ticks"].append(k)
+            a.stats["sent"] += _resend_until_fused(a, bus, tracker,
+                                                   wire.worker_report_key(V, wid), payload, k)
 
     return Attack("report-loglik", body)
 
@@ -500,13 +535,15 @@ def rss_mb(pid: int) -> float | None:
 
 
 class RssSampler:
-    """VmRSS of named processes of the run every ``period`` s; per pid its first sample and
-    its peak (a restarted process is a new pid, with a baseline of its own)."""
+    """VmRSS of named processes of the run every ``period`` s: each name's first sample (its
+    baseline, before the attack) and its peak over every pid it has had (a restarted
+    process is measured against the baseline of the process it replaces)."""
 
     def __init__(self, dr: DistributedRun, names: Sequence[str], period: float = 0.2) -> None:
         self.dr, self.names, self.period = dr, tuple(names), period
-        self.first: dict[tuple[str, int], float] = {}
-        self.peak: dict[tuple[str, int], float] = {}
+        self.first: dict[str, float] = {}
+        self.peak: dict[str, float] = {}
+        self.pids: dict[str, set[int]] = {n: set() for n in names}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name="rss-sampler")
 
@@ -523,8 +560,9 @@ class RssSampler:
             mb = rss_mb(pid) if pid is not None else None
             if pid is None or mb is None:
                 continue
-            self.first.setdefault((name, pid), mb)
-            self.peak[(name, pid)] = max(self.peak.get((name, pid), mb), mb)
+            self.pids[name].add(pid)
+            self.first.setdefault(name, mb)
+            self.peak[name] = max(self.peak.get(name, mb), mb)
 
     def _run(self) -> None:
         while not self._stop.wait(self.period):
@@ -534,14 +572,10 @@ class RssSampler:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(5.0)
-        self.sample()
 
     def growth(self) -> dict[str, float]:
-        """Largest peak - first of each name, over its pids [MB]."""
-        out: dict[str, float] = {}
-        for (name, pid), first in self.first.items():
-            out[name] = max(out.get(name, -math.inf), self.peak[(name, pid)] - first)
-        return out
+        """Peak - baseline of each name [MB]."""
+        return {name: self.peak[name] - first for name, first in self.first.items()}
 
 
 @functools.lru_cache(maxsize=8)
@@ -630,7 +664,10 @@ class Case:
     speed: float = 4.0
     duration: float = DURATION_S
     faults: tuple[Fault, ...] = ()
-    fusion_deadline: float | None = None  # None: RunConfig's default
+    #: None: LOCKSTEP_*_DEADLINE_S in lockstep, RunConfig's defaults in real time (fusion
+    #: half a period, plant 0.9 period)
+    fusion_deadline: float | None = None
+    plant_deadline: float | None = None
     before_loop: bool = False  # start the attack right after DistributedRun.__enter__
     #: bound on the run once it has ticked [s]: a run that never returns is "did not finish"
     timeout: float = RUN_TIMEOUT
@@ -651,9 +688,13 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
     """Run sim1 with ``case``'s attack (started at tick 1, or before the loop) and measure.
     Never raises for what the attack does to the loop: that is in the Outcome."""
     sc = scenario.load("sim1").with_duration(case.duration)
+    fusion_deadline, plant_deadline = case.fusion_deadline, case.plant_deadline
+    if case.lockstep:
+        fusion_deadline = fusion_deadline or LOCKSTEP_FUSION_DEADLINE_S
+        plant_deadline = plant_deadline or LOCKSTEP_PLANT_DEADLINE_S
     cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=case.lockstep, speed=case.speed,
-                    faults=case.faults, fusion_deadline=case.fusion_deadline,
-                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+                    faults=case.faults, fusion_deadline=fusion_deadline,
+                    plant_deadline=plant_deadline, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     res = Outcome(case=case.name, lockstep=case.lockstep, duration=case.duration)
     tracker = TickTracker(cfg.run_id, sc.steps)
     attacks: list[Attack] = []
@@ -871,7 +912,7 @@ def _catalog() -> list[Entry]:
         Entry(1, Case("heading psi_cmd +1e6, -1e6", heading([1e6, -1e6]))),
         Entry(1, Case("heading flood 20000 x ±1e6", flood), _note_flood),
         Entry(2, Case("report j1 k+1 extremes 1e308", extremes), _note_reports),
-        Entry(2, Case("report j1 copies loglik +50", loglik), _note_reports),
+        Entry(2, Case("report j1 copy, loglik +50", loglik), _note_reports),
         Entry(2, Case("report j1 future k+1..k+50 loglik +50", future), _note_reports),
         Entry(3, Case("measurement k+999999 lockstep", jump(999_999))),
         Entry(3, Case("measurement k+500 lockstep", jump(500))),
