@@ -478,12 +478,23 @@ def start_state_query_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
 # ----------------------------------------------------------------------------- test actions
 
 
-def start_kill(dr: DistributedRun, tracker: TickTracker, name: str, *, at_tick: int,
-               timeout: float = STARTUP_TIMEOUT) -> Attack:
-    """The test's own fault, not an attacker's: SIGKILL ``name`` by pid at ``at_tick`` (the
-    supervisor restarts it)."""
+def start_kill(dr: DistributedRun, bus: ZenohBus, tracker: TickTracker, name: str, *,
+               at_tick: int, timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """The test's own fault, not an attacker's: SIGKILL the worker ``name`` (``worker-<wid>``)
+    by pid at ``at_tick`` (the supervisor restarts it). Stats: the pid, the tick, and the
+    tick at which the restarted worker's token appeared (``back_at_tick``; absent if it did
+    not within the run)."""
+    wid = name.removeprefix("worker-")
 
     def body(a: Attack) -> None:
+        killed = threading.Event()
+
+        def on_token(key: str, up: bool) -> None:  # zenoh thread: bookkeeping only
+            if up and killed.is_set() and "back_at_tick" not in a.stats:
+                a.stats["back_at_tick"] = tracker.tick
+
+        a.handles.append(bus.watch_liveliness(wire.alive_key(V, wire.ROLE_WORKER, wid),
+                                              on_token, history=False))
         if not _wait_start(a, tracker, at_tick, timeout):
             return
         assert dr.supervisor is not None
@@ -491,6 +502,7 @@ def start_kill(dr: DistributedRun, tracker: TickTracker, name: str, *, at_tick: 
         if pid is None:
             raise RuntimeError(f"{name} is not running at tick {tracker.tick}")
         os.kill(pid, signal.SIGKILL)
+        killed.set()
         a.stats.update(pid=pid, tick=tracker.tick, sent_monotonic=time.monotonic())
 
     return Attack(f"kill-{name}", body)
@@ -781,10 +793,12 @@ SLOW_FRACTION = 0.8  # "waited out its deadline": latency > 0.8 x the fusion dea
 STALL_S = 1.0  # SIGSTOP of the plant [s of wall time]: 40 ticks due at speed 4
 STALL_AT_TICK = 60
 KILL_J2_AT_TICK = 30
-#: sim1 over 120 s (1200 ticks, ~11 s of lockstep here) for the hand-off case: the killed
-#: worker must be back (a restart takes 2-5 s on the shared machine) well before the last 50
-#: ticks, which a 200-tick lockstep run (~2 s) would not leave time for.
-HANDOFF_DURATION_S = 120.0
+#: sim1 over 200 s (2000 ticks, 20-30 s of lockstep on the shared 2-core machine) for the
+#: hand-off case: the killed worker must be back well before the last 50 ticks, and its
+#: restart competes for the CPU with the lockstep loop and the machine's other load (measured
+#: 15-19 s at load 9-12, during which a 1200-tick run ended); a 200-tick run lasts ~2 s.
+HANDOFF_DURATION_S = 200.0
+HANDOFF_TIMEOUT_S = 60.0  # bound on that run once it ticks [s]
 QUERY_FLOOD_DURATION_S = 40.0  # 8 s of wall time at speed 5: the 5 s flood fits inside
 
 
@@ -815,9 +829,11 @@ def _note_handoff(o: Outcome) -> str:
     if o.sim is None:
         return "no record"
     alive = np.asarray(o.sim["alive"])[:, 1]
-    k = o.stats.get("kill-worker-j2", {}).get("tick")
+    kill = o.stats.get("kill-worker-j2", {})
+    k = kill.get("tick")
     back = [int(i) for i in np.flatnonzero(alive) if k is not None and i > k]
-    return (f"j2 killed at tick {k}, back from tick {back[0] if back else 'never'}; "
+    return (f"j2 killed at tick {k}, token back at tick {kill.get('back_at_tick', 'never')}, "
+            f"in the posterior from tick {back[0] if back else 'never'}; "
             f"alive in last 50: {alive_in_last(o.sim, 1, 50)}; state replies "
             f"{o.stats.get('state', {}).get('replies', 0)}")
 
@@ -885,10 +901,10 @@ def _catalog() -> list[Entry]:
     def state_and_kill(c: Ctx) -> list[Attack]:
         return [start_forged_state(c.bus, c.run_id, c.tracker, fids=("zz", "a"),
                                    ids=c.sc.hypothesis_ids),
-                start_kill(c.dr, c.tracker, "worker-j2", at_tick=KILL_J2_AT_TICK)]
+                start_kill(c.dr, c.bus, c.tracker, "worker-j2", at_tick=KILL_J2_AT_TICK)]
 
     def kill_only(c: Ctx) -> list[Attack]:
-        return [start_kill(c.dr, c.tracker, "worker-j2", at_tick=KILL_J2_AT_TICK)]
+        return [start_kill(c.dr, c.bus, c.tracker, "worker-j2", at_tick=KILL_J2_AT_TICK)]
 
     def phantom_tokens(c: Ctx) -> list[Attack]:
         return [start_tokens(c.bus, c.run_id, c.tracker, tokens=(
@@ -922,10 +938,10 @@ def _catalog() -> list[Entry]:
         Entry(4, Case("control on fusion/evil, fid evil", control("evil", "evil"))),
         Entry(4, Case("control on fusion/a, fid a (conflict)", control("a", "a")),
               _note_conflicts),
-        Entry(0, Case("baseline: kill j2 (lockstep 120 s)", kill_only,
-                      duration=HANDOFF_DURATION_S), _note_handoff),
+        Entry(0, Case("baseline: kill j2 (lockstep 200 s)", kill_only,
+                      duration=HANDOFF_DURATION_S, timeout=HANDOFF_TIMEOUT_S), _note_handoff),
         Entry(5, Case("state k+10000 on fusion/zz, fusion/a + kill j2", state_and_kill,
-                      duration=HANDOFF_DURATION_S), _note_handoff),
+                      duration=HANDOFF_DURATION_S, timeout=HANDOFF_TIMEOUT_S), _note_handoff),
         Entry(6, Case("tokens worker/j9, worker/j10, fusion/x before tick 0", phantom_tokens,
                       before_loop=True)),
         Entry(0, Case("baseline: j1 kill-for-good (rt x4)", None, faults=kill_j1, **RT4),

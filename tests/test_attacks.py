@@ -1,0 +1,243 @@
+"""The robustness issue's attacks on a real ``pac run`` loop, from outside (tests/attacks.py).
+
+Each test runs sim1 (20 s, 200 ticks, unless the attack needs longer) as separate OS
+processes (``pac.run.DistributedRun``: plant, workers j1-j4, fusion replicas a and b) and one
+attacker: a zenoh session of its own on the run's mesh, plain profile, that knows what anyone
+on the mesh can see (the run id, the tick, other processes' messages). What every test asserts:
+
+* the run finishes (the plant exits 0 within a bound: an attack that stalls the loop is a
+  failure, not a hang of the suite) and no process was restarted (but the one the test kills);
+* where the attacker's message must be refused: the lockstep trajectory (z, u, x_true, x_hat,
+  posterior) equals the in-process engine ``pac.simulate.simulate(sc, mc=1, seed,
+  compare=False)`` for the same seed to 1e-9 (DESIGN §1: a fault-free lockstep run
+  reproduces it; tests/test_hostile.py) and no tick is missed;
+* in real time, the loop's own figures: missed ticks, latency, memory.
+
+Lockstep runs use tests/test_hostile.py's deadlines (fusion 1 s, plant 2 s: see
+attacks.LOCKSTEP_FUSION_DEADLINE_S), real-time runs ``pac run``'s defaults (fusion half a
+period, plant 0.9 period). The bench (bench/bench_attacks.py) runs the same cases, with
+baselines without attacker, and docs/security.md has its table before and after the fix.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import attacks  # tests/attacks.py
+import numpy as np
+import pytest
+from attacks import Outcome
+
+pytestmark = pytest.mark.slow
+
+
+def run(name: str, tmp_path: Path) -> Outcome:
+    out = attacks.run_case(attacks.CASES[name], tmp_path / "run")
+    loop = out.loop
+    print(f"\n{name}: finished {out.finished} (exit {out.exit_code}) in {out.wall_s:.1f} s, "
+          f"{out.ticks} ticks, missed {out.missed}, restarts {out.restarted or 'none'}, "
+          f"fusion RSS growth { {k: round(v, 1) for k, v in out.fusion_rss_growth_mb.items()} }"
+          f" MB, plant log +{out.plant_log_growth_bytes} B, attacker {out.stats}, loop "
+          f"latency {loop.get('latency_s')}, rejected {loop.get('rejected')}")
+    return out
+
+
+def describe(o: Outcome) -> str:
+    return (f"{o.case}: finished={o.finished} exit={o.exit_code} error={o.error} "
+            f"ticks={o.ticks} missed={o.missed} restarts={o.restarted} attacker={o.stats}")
+
+
+def assert_finished(o: Outcome, *, restarted: dict[str, int] | None = None) -> None:
+    """The attacker did what it meant to, the plant exited 0 within the case's bound, and no
+    process was restarted but those in ``restarted`` (name -> count)."""
+    assert not o.attack_errors, o.attack_errors
+    assert not any("not_started" in s for s in o.stats.values()), describe(o)
+    assert o.finished, (f"the run did not finish within {attacks.CASES[o.case].timeout} s "
+                        f"of its first tick: {describe(o)}")
+    assert o.exit_code == 0, describe(o)
+    assert o.sim is not None, describe(o)
+    assert o.restarted == (restarted or {}), describe(o)
+
+
+def assert_refused(o: Outcome) -> None:
+    """The attack had no effect on the lockstep trajectory: the engine's, to 1e-9."""
+    assert o.sim is not None and o.lockstep
+    loop = o.loop
+    assert loop["ticks"] == o.sim["t"].size == round(attacks.CASES[o.case].duration / 0.1)
+    ref = attacks.engine_reference(attacks.CASES[o.case].duration)
+    for key in attacks.COMPARED:
+        np.testing.assert_allclose(o.sim[key], ref[key], rtol=0, atol=attacks.ENGINE_ATOL,
+                                   err_msg=f"{key} ({describe(o)})")
+    assert loop["missed_ticks"] == 0 and not o.sim["missed"].any(), describe(o)
+
+
+# 1. heading commands -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["heading psi_cmd 1e308", "heading psi_cmd +1e6, -1e6"])
+def test_1_out_of_range_heading_command_is_refused(case: str, tmp_path: Path) -> None:
+    """``{v: 1, psi_cmd: ...}`` on cmd/heading beyond ±180° (the default limit of commands):
+    refused, the schedule's command stays in force."""
+    o = run(case, tmp_path)
+    assert_finished(o)
+    assert_refused(o)
+
+
+def test_1_heading_command_flood_keeps_the_plant_log_small(tmp_path: Path) -> None:
+    """20 000 out-of-range commands, as fast as the attacker's session takes them: refused,
+    and the plant's log (logs/plant.log of the run) grows by less than 50 kB (today every
+    accepted command writes an INFO line of ~80 bytes: 1.6 MB)."""
+    o = run("heading flood 20000 x ±1e6", tmp_path)
+    flood = o.stats["heading-flood"]
+    assert flood["sent"] == 20_000, flood
+    assert_finished(o)
+    assert o.plant_log_growth_bytes < attacks.FLOOD_LOG_BOUND_BYTES, o.plant_log_growth_bytes
+    assert_refused(o)
+
+
+# 2. worker reports -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["report j1 k+1 extremes 1e308", "report j1 copy, loglik +50",
+                                  "report j1 future k+1..k+50 loglik +50"])
+def test_2_forged_worker_report_is_refused(case: str, tmp_path: Path) -> None:
+    """Reports of j1 with this run's id that j1 did not send: finite extremes (x = 1e308,
+    P = 1e308·I, u = 1e308) for the next tick; a real report's copy with ℓ = +50 (impossible:
+    ℓ ≤ -½·ln(2πR)); copies for j1's future ticks k+1 … k+50 with ℓ = +50, ahead of time."""
+    o = run(case, tmp_path)
+    assert_finished(o)
+    assert_refused(o)
+
+
+# 3. measurements ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["measurement k+999999 lockstep", "measurement k+500 lockstep"])
+def test_3_far_ahead_measurement_is_refused_in_lockstep(case: str, tmp_path: Path) -> None:
+    """A real measurement re-published once with k + 999 999 (within MAX_TICK_JUMP) or
+    k + 500: not a tick of this loop (today fusion fuses the forged tick at its deadline and
+    counts every real report late afterwards: the loop stalls)."""
+    o = run(case, tmp_path)
+    assert_finished(o)
+    assert_refused(o)
+
+
+@pytest.mark.parametrize("case", ["measurement k+999999 real time x4",
+                                  "measurement k+500 real time x4"])
+def test_3_far_ahead_measurement_costs_at_most_two_ticks_in_real_time(case: str,
+                                                                      tmp_path: Path) -> None:
+    """The same in real time at speed 4 (``pac run``'s default deadlines): at most 2 missed
+    ticks (a loaded machine can miss one anywhere)."""
+    o = run(case, tmp_path)
+    assert_finished(o)
+    assert o.missed <= 2, describe(o)
+
+
+# 4. controls -------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["control on fusion/a, fid b",
+                                  "control on fusion/evil, fid evil"])
+def test_4_forged_control_is_refused(case: str, tmp_path: Path) -> None:
+    """For every tick from 20, as soon as its measurement is seen, a FusionControl of that tick
+    with u = 50: on fusion/a/control saying fid "b" (key and payload disagree), or on
+    fusion/evil/control from a replica the run does not have. The plant must not apply it."""
+    o = run(case, tmp_path)
+    assert_finished(o)
+    assert_refused(o)
+
+
+def test_4_conflicting_control_of_one_replica_is_counted(tmp_path: Path) -> None:
+    """A forged control on fusion/a/control with fid "a" for the right tick: indistinguishable
+    from a's own on the plain profile (docs/protocol.md §8.1; the secure profile's access
+    control refuses it), so the trajectory is not asserted; but two different controls of one
+    replica for one tick must be counted: ``summary["loop"]["conflicts"] > 0``."""
+    o = run("control on fusion/a, fid a (conflict)", tmp_path)
+    assert_finished(o)
+    assert o.loop.get("conflicts", 0) > 0, (
+        f"no conflicts counted (loop keys {sorted(o.loop)}): {describe(o)}")
+
+
+# 5. hand-off state -------------------------------------------------------------------------
+
+def test_5_forged_handoff_state_does_not_send_a_restarted_worker_away(tmp_path: Path) -> None:
+    """Queryables on fusion/zz/state (a replica the run does not have) and fusion/a/state
+    (beside the real one) reply a well-formed FusionState of this run for the tick 10 000
+    ahead; the test SIGKILLs worker j2 at tick 30 (lockstep, sim1 over 200 s: its restart
+    takes seconds, see attacks.HANDOFF_DURATION_S); the supervisor restarts it, it hands off
+    and must be back in the bank: in ``alive`` for the last 50 ticks (today it adopts the
+    forged tick and never reports again; fusion then waits out its deadline for it on every
+    tick: the run does not finish)."""
+    o = run("state k+10000 on fusion/zz, fusion/a + kill j2", tmp_path)
+    kill = o.stats["kill-worker-j2"]
+    assert kill.get("pid"), kill
+    assert o.stats["state"].get("declared_at_tick", 10**9) < kill["tick"], o.stats
+    assert_finished(o, restarted={"worker-j2": 1})
+    assert o.sim is not None
+    back = kill.get("back_at_tick")
+    assert back is not None and back < o.ticks - 100, (
+        f"inconclusive: the restarted j2 was not up 100 ticks before the end (token back at "
+        f"tick {back}); the machine is slower than attacks.HANDOFF_DURATION_S allows for")
+    alive_j2 = o.sim["alive"][:, 1]
+    assert alive_j2[-50:].all(), (
+        f"j2 (token back at tick {back}) not in the posterior in the last 50 ticks; in it at "
+        f"{int(alive_j2[kill['tick']:].sum())} ticks after the kill: {describe(o)}")
+
+
+# 6. tokens ---------------------------------------------------------------------------------
+
+def test_6_phantom_tokens_before_the_loop_starts_change_nothing(tmp_path: Path) -> None:
+    """Tokens alive/worker/j9, alive/worker/j10, alive/fusion/x, declared as soon as the run's
+    processes are launched (before the plant's tick 0): the plant must still wait for the
+    real bank, every worker is in the posterior from tick 0, the trajectory is the engine's."""
+    o = run("tokens worker/j9, worker/j10, fusion/x before tick 0", tmp_path)
+    assert_finished(o)
+    assert o.sim is not None
+    assert o.sim["alive"].all(), np.argwhere(~o.sim["alive"])[:10].tolist()
+    assert_refused(o)
+
+
+def test_6_duplicate_token_does_not_keep_a_dead_worker_awaited(tmp_path: Path) -> None:
+    """A duplicate token alive/worker/j1 from tick 20, then worker-j1:kill-for-good at 8 s, in
+    real time at speed 4 (fusion's default deadline, half a period): once j1's own token is
+    gone fusion must stop waiting for it, so at most 3 ticks after the kill have a latency
+    above 0.8 x the fusion deadline (today fusion waits out its deadline on every tick), and
+    no tick is missed."""
+    o = run("duplicate token worker/j1 + j1 kill-for-good", tmp_path)
+    assert_finished(o)
+    assert o.sim is not None
+    sent = attacks.fault_sent(o.sim, "worker-j1")
+    assert sent is not None, o.loop["faults"]
+    assert o.stats["tokens"]["declared_at_tick"] < attacks.KILL_J1_AT_S / 0.1
+    threshold = attacks.SLOW_FRACTION * float(o.loop["fusion_deadline_s"])
+    slow = attacks.slow_ticks_after(o.sim, sent, threshold)
+    after = int(attacks.ticks_after(o.sim, sent).sum())
+    print(f"{slow} of {after} ticks after the kill with latency > {threshold * 1e3:.1f} ms")
+    assert o.missed == 0, describe(o)
+    assert slow <= 3, f"{slow} of {after} ticks after the kill waited out fusion's deadline"
+
+
+# 7. state queries --------------------------------------------------------------------------
+
+def test_7_state_query_flood_leaves_the_loop_and_fusion_memory_alone(tmp_path: Path) -> None:
+    """4 threads querying fusion/*/state back to back for 5 s, in real time at speed 5 (sim1
+    over 40 s: 8 s of wall time): at most 2 missed ticks, and neither fusion process grows by
+    10 MB or more (VmRSS from /proc, sampled every 0.2 s from tick 1)."""
+    o = run("state query flood 4 threads x 5 s", tmp_path)
+    flood = o.stats["state-query-flood"]
+    assert flood.get("queries", 0) > 100, flood
+    assert flood["ended_at_tick"] < round(attacks.QUERY_FLOOD_DURATION_S / 0.1) - 1, flood
+    assert_finished(o)
+    assert o.missed <= 2, describe(o)
+    assert max(o.fusion_rss_growth_mb.values()) < 10.0, o.fusion_rss_growth_mb
+
+
+# 8. plant burst ----------------------------------------------------------------------------
+
+def test_8_loop_recovers_after_a_plant_burst(tmp_path: Path) -> None:
+    """SIGSTOP the plant for 1 s of wall time at tick 60 in real time at speed 4 (40 ticks
+    come due; 1 s stays well inside the 2 s link lease, so no link is dropped), SIGCONT: the
+    plant catches up in a burst. The loop must recover: no missed tick among the last 50."""
+    o = run("plant SIGSTOP 1 s, burst", tmp_path)
+    stall = o.stats["stall-plant"]
+    period = attacks.DURATION_S / 200 / attacks.CASES[o.case].speed
+    assert stall["stopped_s"] / period >= 20, stall  # at least 20 ticks came due
+    assert_finished(o)
+    assert o.sim is not None
+    assert attacks.missed_in_last(o.sim, 50) == 0, np.flatnonzero(o.sim["missed"]).tolist()
