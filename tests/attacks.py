@@ -285,22 +285,27 @@ def _resend_until_fused(a: Attack, bus: ZenohBus, tracker: TickTracker, key: str
 
 
 def start_report_extremes(bus: ZenohBus, run_id: str, tracker: TickTracker, *, wid: str,
-                          theta: dict[str, float], at_tick: int = 20,
+                          theta: dict[str, float], at_tick: int = 20, ticks: int = 3,
                           timeout: float = STARTUP_TIMEOUT) -> Attack:
-    """One report of ``wid`` (its theta, this run) for the current tick + 1 with finite
-    extremes: x = (1e308,)*3, P = 1e308·I, u = 1e308, loglik -1; re-sent until that tick
-    is fused (:func:`_resend_until_fused`)."""
+    """A report of ``wid`` (its theta, this run) for a tick ahead (the current tick + 2: the
+    attacker may start a tick late under load) with finite extremes: x = (1e308,)*3, P =
+    1e308·I, u = 1e308, loglik -1; re-sent until that tick is fused
+    (:func:`_resend_until_fused`); then the same for the next ticks, ``ticks`` in all (sent
+    for one tick only, it missed in 1 run of 3 here: the real report was the last fusion
+    waited for)."""
 
     def body(a: Attack) -> None:
         if not _wait_start(a, tracker, at_tick, timeout):
             return
-        k = tracker.tick + 1
-        payload = pack({"v": 1, "run": run_id, "k": k, "wid": wid, "theta": dict(theta),
-                        "loglik": -1.0, "u": 1e308, "x": [1e308, 1e308, 1e308],
-                        "P": _sym(1e308)})
-        a.stats["forged_tick"] = k
-        a.stats["sent"] = _resend_until_fused(a, bus, tracker,
-                                              wire.worker_report_key(V, wid), payload, k)
+        a.stats["forged_ticks"], a.stats["sent"] = [], 0
+        while len(a.stats["forged_ticks"]) < ticks and not a.stopping.is_set():
+            k = tracker.tick + 2
+            payload = pack({"v": 1, "run": run_id, "k": k, "wid": wid, "theta": dict(theta),
+                            "loglik": -1.0, "u": 1e308, "x": [1e308, 1e308, 1e308],
+                            "P": _sym(1e308)})
+            a.stats["forged_ticks"].append(k)
+            a.stats["sent"] += _resend_until_fused(a, bus, tracker,
+                                                   wire.worker_report_key(V, wid), payload, k)
 
     return Attack("report-extremes", body)
 
@@ -927,7 +932,7 @@ def _catalog() -> list[Entry]:
         Entry(1, Case("heading psi_cmd 1e308", heading([1e308]))),
         Entry(1, Case("heading psi_cmd +1e6, -1e6", heading([1e6, -1e6]))),
         Entry(1, Case("heading flood 20000 x ±1e6", flood), _note_flood),
-        Entry(2, Case("report j1 k+1 extremes 1e308", extremes), _note_reports),
+        Entry(2, Case("report j1 extremes 1e308", extremes), _note_reports),
         Entry(2, Case("report j1 copy, loglik +50", loglik), _note_reports),
         Entry(2, Case("report j1 future k+1..k+50 loglik +50", future), _note_reports),
         Entry(3, Case("measurement k+999999 lockstep", jump(999_999))),

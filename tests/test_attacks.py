@@ -96,12 +96,14 @@ def test_1_heading_command_flood_keeps_the_plant_log_small(tmp_path: Path) -> No
 
 # 2. worker reports -------------------------------------------------------------------------
 
-@pytest.mark.parametrize("case", ["report j1 k+1 extremes 1e308", "report j1 copy, loglik +50",
+@pytest.mark.parametrize("case", ["report j1 extremes 1e308", "report j1 copy, loglik +50",
                                   "report j1 future k+1..k+50 loglik +50"])
 def test_2_forged_worker_report_is_refused(case: str, tmp_path: Path) -> None:
     """Reports of j1 with this run's id that j1 did not send: finite extremes (x = 1e308,
-    P = 1e308·I, u = 1e308) for the next tick; a real report's copy with ℓ = +50 (impossible:
-    ℓ ≤ -½·ln(2πR)); copies for j1's future ticks k+1 … k+50 with ℓ = +50, ahead of time."""
+    P = 1e308·I, u = 1e308) for a tick ahead; a real report's copy with ℓ = +50 (impossible:
+    ℓ ≤ -½·ln(2πR)) for a tick ahead; the first two re-sent until their tick is fused, so
+    that fusion holds the forgery when it fuses (tests/attacks.py, _resend_until_fused);
+    copies for j1's future ticks k+1 … k+50 with ℓ = +50, published once, ahead of time."""
     o = run(case, tmp_path)
     assert_finished(o)
     assert_refused(o)
