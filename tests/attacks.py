@@ -52,7 +52,7 @@ SEED = 6
 #: sim1 shortened to 20 s: 200 ticks (lockstep: ~2-3 s of loop on the shared 2-core machine;
 #: real time at speed 4: 5 s).
 DURATION_S = 20.0
-STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 6-9 s here)
+STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 6-15 s here)
 RUN_TIMEOUT = 30.0  # bound on the loop's run after its first tick [s] (see Case.timeout)
 ENGINE_ATOL = 1e-9
 #: Lockstep deadlines, fusion's and the plant's (tests/test_hostile.py's): lockstep's default
@@ -678,7 +678,7 @@ class Case:
     name: str
     attack: Builder | None  # None: the baseline, no attack
     lockstep: bool = True
-    speed: float = 4.0
+    speed: float = 1.0  # real time only (RunConfig's default; lockstep ignores it)
     duration: float = DURATION_S
     faults: tuple[Fault, ...] = ()
     #: None: LOCKSTEP_*_DEADLINE_S in lockstep, RunConfig's defaults in real time (fusion

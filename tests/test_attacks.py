@@ -85,7 +85,8 @@ def test_1_out_of_range_heading_command_is_refused(case: str, tmp_path: Path) ->
 def test_1_heading_command_flood_keeps_the_plant_log_small(tmp_path: Path) -> None:
     """20 000 out-of-range commands, as fast as the attacker's session takes them: refused,
     and the plant's log (logs/plant.log of the run) grows by less than 50 kB (today every
-    accepted command writes an INFO line of ~80 bytes: 1.6 MB)."""
+    command the plant drains writes an INFO line of 78 bytes: +270-410 kB measured, the rest
+    of the 20 000 dropped on the way)."""
     o = run("heading flood 20000 x ±1e6", tmp_path)
     flood = o.stats["heading-flood"]
     assert flood["sent"] == 20_000, flood
@@ -191,7 +192,8 @@ def test_6_phantom_tokens_before_the_loop_starts_change_nothing(tmp_path: Path) 
     o = run("tokens worker/j9, worker/j10, fusion/x before tick 0", tmp_path)
     assert_finished(o)
     assert o.sim is not None
-    assert o.sim["alive"].all(), np.argwhere(~o.sim["alive"])[:10].tolist()
+    alive = np.asarray(o.sim["alive"], dtype=bool)
+    assert alive.all(), f"(tick, worker) not alive: {np.argwhere(~alive)[:10].tolist()}"
     assert_refused(o)
 
 
@@ -238,7 +240,7 @@ def test_8_loop_recovers_after_a_plant_burst(tmp_path: Path) -> None:
     plant catches up in a burst. The loop must recover: no missed tick among the last 50."""
     o = run("plant SIGSTOP 1 s, burst", tmp_path)
     stall = o.stats["stall-plant"]
-    period = attacks.DURATION_S / 200 / attacks.CASES[o.case].speed
+    period = 0.1 / attacks.CASES[o.case].speed  # sim1: dt = 0.1 s
     assert stall["stopped_s"] / period >= 20, stall  # at least 20 ticks came due
     assert_finished(o)
     assert o.sim is not None
