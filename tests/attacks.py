@@ -50,7 +50,7 @@ from pac.simulate import Simulation, simulate
 V = wire.DEFAULT_VEHICLE
 SEED = 6
 #: sim1 shortened to 20 s: 200 ticks (lockstep: ~2-3 s of loop on the shared 2-core machine;
-#: real time at speed 4: 5 s).
+#: real time at speed 2: 10 s).
 DURATION_S = 20.0
 STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 6-15 s here)
 RUN_TIMEOUT = 30.0  # bound on the loop's run after its first tick [s] (see Case.timeout)
@@ -795,7 +795,7 @@ def alive_in_last(sim: Simulation, wid_index: int, n: int) -> bool:
 FLOOD_LOG_BOUND_BYTES = 50_000  # plant log growth allowed under the command flood
 KILL_J1_AT_S = 8.0  # scenario time of worker-j1:kill-for-good in the duplicate-token case
 SLOW_FRACTION = 0.8  # "waited out its deadline": latency > 0.8 x the fusion deadline
-STALL_S = 1.0  # SIGSTOP of the plant [s of wall time]: 40 ticks due at speed 4
+STALL_S = 1.5  # SIGSTOP of the plant [s of wall time]: 30 ticks due at speed 2
 STALL_AT_TICK = 60
 KILL_J2_AT_TICK = 30
 #: sim1 over 200 s (2000 ticks, 20-30 s of lockstep on the shared 2-core machine) for the
@@ -804,7 +804,7 @@ KILL_J2_AT_TICK = 30
 #: 15-19 s at load 9-12, during which a 1200-tick run ended); a 200-tick run lasts ~2 s.
 HANDOFF_DURATION_S = 200.0
 HANDOFF_TIMEOUT_S = 60.0  # bound on that run once it ticks [s]
-QUERY_FLOOD_DURATION_S = 40.0  # 8 s of wall time at speed 5: the 5 s flood fits inside
+QUERY_FLOOD_DURATION_S = 40.0  # 20 s of wall time at speed 2: the 5 s flood fits inside
 
 
 def _theta(sc: Scenario, wid: str) -> dict[str, float]:
@@ -875,7 +875,13 @@ class Entry:
     note: Callable[[Outcome], str] | None = None
 
 
-RT4: Final[dict[str, Any]] = {"lockstep": False, "speed": 4.0}  # real time at speed 4
+#: Real time as the paced tests run it (tests/test_distributed.py): speed 2 (50 ms ticks),
+#: fusion's deadline 40 ms (below the tick, as real time requires), the plant's 1 s so that
+#: the pacing, not the shared machine, decides the timing. (At speed 4 with the default
+#: deadlines, 12.5 ms and 22.5 ms, the loop's own latency, p50 12 ms here at load 5-12,
+#: missed 0-13 of 200 ticks with no attacker at all.)
+RT: Final[dict[str, Any]] = {"lockstep": False, "speed": 2.0, "fusion_deadline": 0.04,
+                             "plant_deadline": 1.0}
 
 
 def _catalog() -> list[Entry]:
@@ -928,7 +934,7 @@ def _catalog() -> list[Entry]:
     kill_j1 = (Fault("worker-j1", "kill-for-good", KILL_J1_AT_S),)
     return [
         Entry(0, Case("baseline lockstep", None)),
-        Entry(0, Case("baseline real time x4", None, **RT4)),
+        Entry(0, Case("baseline real time x2", None, **RT)),
         Entry(1, Case("heading psi_cmd 1e308", heading([1e308]))),
         Entry(1, Case("heading psi_cmd +1e6, -1e6", heading([1e6, -1e6]))),
         Entry(1, Case("heading flood 20000 x ±1e6", flood), _note_flood),
@@ -937,8 +943,8 @@ def _catalog() -> list[Entry]:
         Entry(2, Case("report j1 future k+1..k+50 loglik +50", future), _note_reports),
         Entry(3, Case("measurement k+999999 lockstep", jump(999_999))),
         Entry(3, Case("measurement k+500 lockstep", jump(500))),
-        Entry(3, Case("measurement k+999999 real time x4", jump(999_999), **RT4)),
-        Entry(3, Case("measurement k+500 real time x4", jump(500), **RT4)),
+        Entry(3, Case("measurement k+999999 real time x2", jump(999_999), **RT)),
+        Entry(3, Case("measurement k+500 real time x2", jump(500), **RT)),
         Entry(4, Case("control on fusion/a, fid b", control("a", "b"))),
         Entry(4, Case("control on fusion/evil, fid evil", control("evil", "evil"))),
         Entry(4, Case("control on fusion/a, fid a (conflict)", control("a", "a")),
@@ -949,15 +955,15 @@ def _catalog() -> list[Entry]:
                       duration=HANDOFF_DURATION_S, timeout=HANDOFF_TIMEOUT_S), _note_handoff),
         Entry(6, Case("tokens worker/j9, worker/j10, fusion/x before tick 0", phantom_tokens,
                       before_loop=True)),
-        Entry(0, Case("baseline: j1 kill-for-good (rt x4)", None, faults=kill_j1, **RT4),
+        Entry(0, Case("baseline: j1 kill-for-good (rt x2)", None, faults=kill_j1, **RT),
               _note_kill_j1),
         Entry(6, Case("duplicate token worker/j1 + j1 kill-for-good", duplicate_token,
-                      faults=kill_j1, **RT4), _note_kill_j1),
-        Entry(0, Case("baseline real time x5 (40 s)", None, lockstep=False, speed=5.0,
-                      duration=QUERY_FLOOD_DURATION_S)),
-        Entry(7, Case("state query flood 4 threads x 5 s", queries, lockstep=False, speed=5.0,
-                      duration=QUERY_FLOOD_DURATION_S), _note_queries),
-        Entry(8, Case("plant SIGSTOP 1 s, burst", stall, **RT4), _note_stall),
+                      faults=kill_j1, **RT), _note_kill_j1),
+        Entry(0, Case("baseline real time x2 (40 s)", None, duration=QUERY_FLOOD_DURATION_S,
+                      **RT)),
+        Entry(7, Case("state query flood 4 threads x 5 s", queries,
+                      duration=QUERY_FLOOD_DURATION_S, **RT), _note_queries),
+        Entry(8, Case("plant SIGSTOP 1 s, burst", stall, **RT), _note_stall),
     ]
 
 

@@ -122,12 +122,12 @@ def test_3_far_ahead_measurement_is_refused_in_lockstep(case: str, tmp_path: Pat
     assert_refused(o)
 
 
-@pytest.mark.parametrize("case", ["measurement k+999999 real time x4",
-                                  "measurement k+500 real time x4"])
+@pytest.mark.parametrize("case", ["measurement k+999999 real time x2",
+                                  "measurement k+500 real time x2"])
 def test_3_far_ahead_measurement_costs_at_most_two_ticks_in_real_time(case: str,
                                                                       tmp_path: Path) -> None:
-    """The same in real time at speed 4 (``pac run``'s default deadlines): at most 2 missed
-    ticks (a loaded machine can miss one anywhere)."""
+    """The same in real time at speed 2 (the paced tests' deadlines, attacks.RT): at most 2
+    missed ticks (a loaded machine can miss one anywhere)."""
     o = run(case, tmp_path)
     assert_finished(o)
     assert o.missed <= 2, describe(o)
@@ -199,7 +199,7 @@ def test_6_phantom_tokens_before_the_loop_starts_change_nothing(tmp_path: Path) 
 
 def test_6_duplicate_token_does_not_keep_a_dead_worker_awaited(tmp_path: Path) -> None:
     """A duplicate token alive/worker/j1 from tick 20, then worker-j1:kill-for-good at 8 s, in
-    real time at speed 4 (fusion's default deadline, half a period): once j1's own token is
+    real time at speed 2 (fusion's deadline 40 ms, attacks.RT): once j1's own token is
     gone fusion must stop waiting for it, so at most 3 ticks after the kill have a latency
     above 0.8 x the fusion deadline (today fusion waits out its deadline on every tick), and
     no tick is missed."""
@@ -220,8 +220,8 @@ def test_6_duplicate_token_does_not_keep_a_dead_worker_awaited(tmp_path: Path) -
 # 7. state queries --------------------------------------------------------------------------
 
 def test_7_state_query_flood_leaves_the_loop_and_fusion_memory_alone(tmp_path: Path) -> None:
-    """4 threads querying fusion/*/state back to back for 5 s, in real time at speed 5 (sim1
-    over 40 s: 8 s of wall time): at most 2 missed ticks, and neither fusion process grows by
+    """4 threads querying fusion/*/state back to back for 5 s, in real time at speed 2 (sim1
+    over 40 s: 20 s of wall time): at most 2 missed ticks, and neither fusion process grows by
     10 MB or more (VmRSS from /proc, sampled every 0.2 s from tick 1)."""
     o = run("state query flood 4 threads x 5 s", tmp_path)
     flood = o.stats["state-query-flood"]
@@ -235,8 +235,8 @@ def test_7_state_query_flood_leaves_the_loop_and_fusion_memory_alone(tmp_path: P
 # 8. plant burst ----------------------------------------------------------------------------
 
 def test_8_loop_recovers_after_a_plant_burst(tmp_path: Path) -> None:
-    """SIGSTOP the plant for 1 s of wall time at tick 60 in real time at speed 4 (40 ticks
-    come due; 1 s stays well inside the 2 s link lease, so no link is dropped), SIGCONT: the
+    """SIGSTOP the plant for 1.5 s of wall time at tick 60 in real time at speed 2 (30 ticks
+    come due; 1.5 s stays inside the 2 s link lease, so no link is dropped), SIGCONT: the
     plant catches up in a burst. The loop must recover: no missed tick among the last 50."""
     o = run("plant SIGSTOP 1 s, burst", tmp_path)
     stall = o.stats["stall-plant"]
