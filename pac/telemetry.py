@@ -164,7 +164,7 @@ class LoopView:
         self._control_of: dict[tuple[int, str], float] = {}  # (k, fid) -> its first u
         self.conflicts = 0
         self._pending: set[int] = set()  # measured ticks not judged yet
-        self._clock_ticks = TickClock()
+        self._clock_ticks = TickClock(trust_first=True)
 
     # -- input ------------------------------------------------------------------------------
     def on_sample(self, key: str, payload: bytes, now: float | None = None) -> None:

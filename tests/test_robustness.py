@@ -112,12 +112,15 @@ def test_tick_clock_ignores_an_isolated_jump_and_adopts_a_confirmed_one() -> Non
     assert c.unconfirmed == 0
     assert not c.observe(4 + 999_999) and c.k == 4 and c.unconfirmed == 1  # isolated
     assert c.observe(5) and c.k == 5  # the real clock goes on
-    assert not c.observe(5 + MAX_GAP + 1) and c.observe(5 + MAX_GAP + 2)  # confirmed jump
-    assert c.k == 5 + MAX_GAP + 2
-    assert not c.observe(3) and c.observe(4) and c.k == 4  # a confirmed jump back
+    assert not c.observe(7) and c.observe(8) and c.k == 8  # one lost: a confirmed jump
+    assert not c.observe(100) and c.observe(101) and c.k == 101  # a confirmed jump
+    assert not c.observe(110) and not c.observe(112) and c.unconfirmed == 5  # no continuation
+    assert not c.observe(101 - MAX_GAP - 2) and c.observe(101 - MAX_GAP - 1)  # a jump back
+    assert c.k == 101 - MAX_GAP - 1
     fresh = TickClock()  # a process joining a running loop
     assert not fresh.observe(1234) and fresh.observe(1235) and fresh.k == 1235
-    assert TickClock().observe(0)
+    assert TickClock().observe(0) and not TickClock().observe(3)
+    assert TickClock(trust_first=True).observe(1234)  # an observer attaching mid-run
 
 
 # ------------------------------------------------------------------------ plausibility
