@@ -83,7 +83,7 @@ class Fusion:
     #: (seen: 2 ticks, on another link), and both replicas must fuse the same reports.
     REPORT_LOOKAHEAD = 8
     QUARANTINE_AFTER = 3  # ticks in a row with only implausible reports
-    SILENT_AFTER = 3  # ticks in a row without any report while the token is up
+    SILENT_AFTER = 2  # ticks in a row without any report while the token is up
 
     def __init__(self, cfg: FusionConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
