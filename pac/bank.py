@@ -119,12 +119,13 @@ def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array) -> Array:
 class HypothesisSequences:
     """The offline quantities of one hypothesis at any tick, past the scenario's end too.
 
-    Beyond the horizon an open-ended deployment keeps going: the covariance recursion has
-    converged (its last value holds) and the control uses the steady-state DARE gain.
+    Beyond the horizon an open-ended deployment keeps going: the covariance recursion runs on
+    until it has converged to rounding (its last value then holds; a filter that keeps
+    recursing stays on it) and the control uses the steady-state DARE gain.
     """
 
-    P: Array  # (S, 3, 3) P_i(k|k)
-    S: Array  # (S,) innovation variance S_i(k) (eq. 9)
+    P: Array  # (T, 3, 3) P_i(k|k), T >= S ticks: the scenario's and on to convergence
+    S: Array  # (T,) innovation variance S_i(k) (eq. 9)
     lq_gain: Array  # (S, 3) L_i(k), finite horizon (eq. 4)
     lq_gain_steady: Array  # (3,) the DARE gain
 
@@ -141,10 +142,38 @@ class HypothesisSequences:
         return self.lq_gain[k] if k < len(self.lq_gain) else self.lq_gain_steady
 
 
+#: The covariance recursion has converged when one tick changes P by at most this, relative.
+CONVERGED_RTOL = 1e-15
+MAX_EXTRA_TICKS = 100_000
+
+
+def converged_tail(P_last: Array, Phi: Array, Qd: Array, R: float) -> tuple[Array, Array]:
+    """The covariance recursion of a time-invariant model continued from ``P_last`` until one
+    tick changes it by at most :data:`CONVERGED_RTOL` (about 100 ticks for sim1's bank):
+    ``(P (n, 3, 3), S (n,))`` of the ticks after ``P_last``."""
+    Ps, Ss = [], []
+    P = P_last
+    for _ in range(MAX_EXTRA_TICKS):
+        _, S, P_next = kalman.covariance_update(kalman.predict_covariance(P, Phi, Qd),
+                                                model.MEASUREMENT_MATRIX, R)
+        Ps.append(P_next)
+        Ss.append(float(S))
+        done = np.max(np.abs(P_next - P)) <= CONVERGED_RTOL * np.max(np.abs(P_next))
+        P = P_next
+        if done:
+            break
+    return np.array(Ps).reshape(-1, 3, 3), np.array(Ss)
+
+
 def hypothesis_sequences(sc: Scenario) -> list[HypothesisSequences]:
     """:class:`HypothesisSequences` of every hypothesis of the scenario, in bank order."""
     fb = hypothesis_bank(sc)
     steady = lqg.steady_state_gain(fb.Phi[:, 0], fb.G[:, 0], sc.state_weight * np.eye(3),
                                    sc.control_weight)
-    return [HypothesisSequences(P=fb.P[i], S=fb.S[i], lq_gain=fb.lq_gain[i],
-                                lq_gain_steady=steady[i]) for i in range(len(sc.hypotheses))]
+    out = []
+    for i in range(len(sc.hypotheses)):
+        P_tail, S_tail = converged_tail(fb.P[i, -1], fb.Phi[i, -1], noise_covariance(sc), sc.R)
+        out.append(HypothesisSequences(P=np.concatenate([fb.P[i], P_tail]),
+                                       S=np.concatenate([fb.S[i], S_tail]),
+                                       lq_gain=fb.lq_gain[i], lq_gain_steady=steady[i]))
+    return out

@@ -83,18 +83,13 @@ def step(
     else:
         x_pred = predict_mean(x, Phi, G, u_prev)
         P_pred = predict_covariance(P, Phi, Qd)
-    S = innovation_variance(P_pred, Hm, R)
-    gain = kalman_gain(P_pred, Hm, S)
+    gain, S, P_new = covariance_update(P_pred, Hm, R)
     nu = innovation(z, x_pred, Hm)
     if x_pred.ndim == P_pred.ndim:  # a stack x (..., m, n) of states sharing each P (..., n, n)
         S, gain_x = S[..., None], gain[..., None, :]
     else:
         gain_x = gain
-    return (
-        update_mean(x_pred, gain_x, nu),
-        update_covariance(P_pred, gain, Hm, R),
-        innovation_loglik(nu, S),
-    )
+    return update_mean(x_pred, gain_x, nu), P_new, innovation_loglik(nu, S)
 
 
 def covariance_sequence(
@@ -118,8 +113,14 @@ def covariance_sequence(
     P = np.broadcast_to(P0, (*lead, n, n)).copy()
     for k in range(steps):
         P_pred = predict_covariance(P, Phi[..., k - 1, :, :], Qd) if k > 0 else P
-        S = innovation_variance(P_pred, Hm, R)
-        gain = kalman_gain(P_pred, Hm, S)
-        P = update_covariance(P_pred, gain, Hm, R)
+        gain, S, P = covariance_update(P_pred, Hm, R)
         gains[..., k, :], S_seq[..., k], P_seq[..., k, :, :] = gain, S, P
     return gains, S_seq, P_seq
+
+
+def covariance_update(P_pred: Array, Hm: Array, R: float) -> tuple[Array, Array, Array]:
+    """The measurement update of the covariance alone (eq. 9 and the Joseph form): returns
+    ``(K, S, P(k|k))`` for ``P_pred = P(k|k−1)``."""
+    S = innovation_variance(P_pred, Hm, R)
+    gain = kalman_gain(P_pred, Hm, S)
+    return gain, S, update_covariance(P_pred, gain, Hm, R)

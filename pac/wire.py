@@ -423,7 +423,8 @@ class Bounds:
     ----------
     heading : |ψ_cmd| ≤ heading [deg]: the scenario's command limit (default 180°).
     state : |x_j| (heading, rate, acceleration) and |z| ≤ state: 100 × the command limit.
-    control : |u| ≤ control [V]: the scenario's actuator limit ``u_max``, else 1e6.
+    control : |u| ≤ control [V] of the controls asked for (u_i, the fused u: unsaturated, 1e6).
+    applied : |u_applied| ≤ applied [V]: the scenario's actuator limit ``u_max``, else 1e6.
     covariance : |P_ij| ≤ covariance: (2 · state)², the spread of two estimates in range.
     loglik_max : ℓ ≤ −½·ln(2πR): the innovation variance S = H P⁻ Hᵀ + R is at least R.
     loglik_min : ℓ ≥ loglik_min: below any innovation in range (ν ≤ 2 · state, S ≥ R).
@@ -432,6 +433,7 @@ class Bounds:
     heading: float = 180.0
     state: float = 18_000.0
     control: float = 1e6
+    applied: float = 1e6
     covariance: float = 4 * 18_000.0**2
     loglik_max: float = math.inf
     loglik_min: float = -1e15
@@ -442,7 +444,7 @@ class Bounds:
         heading = sc.command_limit
         state = 100.0 * heading
         return cls(heading=heading, state=state,
-                   control=1e6 if sc.u_max is None else sc.u_max,
+                   applied=1e6 if sc.u_max is None else sc.u_max,
                    covariance=(2.0 * state) ** 2,
                    loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R))
 
@@ -475,7 +477,7 @@ def check_bounds(msg: Message, b: Bounds) -> None:
         if msg.t < 0.0:
             raise _fail(f"{n}.t", "expected t >= 0", msg.t, RejectReason.RANGE)
         _within(f"{n}.z", msg.z, b.state, "z")
-        _within(f"{n}.u_applied", msg.u_applied, b.control, "u")
+        _within(f"{n}.u_applied", msg.u_applied, b.applied, "u_applied")
         _within(f"{n}.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
     elif isinstance(msg, FusionControl):
         _within("FusionControl.u", msg.u, b.control, "u")

@@ -51,14 +51,15 @@ def raw(**fields: object) -> bytes:
 
 def test_bounds_of_a_scenario_from_its_limits_and_R(sc: Scenario) -> None:
     b = wire.Bounds.for_scenario(sc)
-    assert b.heading == 180.0 and b.state == 18_000.0 and b.control == 1e6
+    assert b.heading == 180.0 and b.state == 18_000.0 and b.control == b.applied == 1e6
     # closed form: S >= R, so l <= -ln(2 pi R)/2 (R = 0.1: 0.23235)
     assert math.isclose(b.loglik_max, -0.5 * math.log(2 * math.pi * 0.1), rel_tol=1e-15)
     assert math.isclose(b.loglik_max, 0.23235, abs_tol=1e-5)
     limited = wire.Bounds.for_scenario(scenario.from_dict(
         {**_base(sc), "plant": {**_base(sc)["plant"], "u_max": 5.0},
          "command": {"amplitude": 10.0, "switch_every": 10.0, "limit": 30.0}}))
-    assert limited.control == 5.0 and limited.heading == 30.0 and limited.state == 3000.0
+    assert limited.applied == 5.0 and limited.control == 1e6  # u_i, u are not saturated
+    assert limited.heading == 30.0 and limited.state == 3000.0
 
 
 def _base(sc: Scenario) -> dict[str, object]:
@@ -121,6 +122,25 @@ def test_tick_clock_ignores_an_isolated_jump_and_adopts_a_confirmed_one() -> Non
     assert not fresh.observe(1234) and fresh.observe(1235) and fresh.k == 1235
     assert TickClock().observe(0) and not TickClock().observe(3)
     assert TickClock(trust_first=True).observe(1234)  # an observer attaching mid-run
+
+
+def test_offline_covariances_run_on_past_the_horizon_until_converged() -> None:
+    """A 2 s scenario (20 ticks) with a plant that keeps going: a worker's own recursion past
+    the horizon stays on the offline sequence (reference: the worker's filter, the same
+    kalman functions) — fusion must not find its reports implausible there."""
+    from pac.bank import hypothesis_sequences
+
+    short = scenario.load("sim1", 2.0)
+    seq = hypothesis_sequences(short)[0]
+    assert len(seq.P) > short.steps + 50  # ~100 more ticks to converge to rounding
+    f = HypothesisFilter(short, short.hypotheses[0], seq)
+    check = ReportCheck(short)
+    for k in range(400):
+        out = f.step(k, 0.0, 0.0, 0.0)
+        P = 0.5 * (out.P + out.P.T)
+        rep = wire.WorkerReport(run=RUN, k=k, wid="j1", theta={"J": 1.0}, loglik=out.loglik,
+                                u=out.u, x=tuple(out.x), P=tuple(map(tuple, P)))
+        assert check.problem(rep, 0.0) is None, k
 
 
 # ------------------------------------------------------------------------ plausibility
