@@ -5,7 +5,7 @@ deadline below the tick period as ``pac run`` requires, and a plant deadline of 
 so that the plant's clock, not a busy machine, drives the loop; as ``tests/test_distributed.py``
 runs its paced tests) whose scenario lasts
 ``minutes`` of wall time. Meanwhile a seeded schedule sends real signals, by pid, to random
-workers at random times (DESIGN §7, "faults and what each gets"):
+workers at random times (docs/deploy.md, "What each failure looks like"):
 
 ``kill``
     SIGKILL. Its liveliness token vanishes, fusion renormalizes over the others at once; the

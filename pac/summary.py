@@ -32,9 +32,10 @@ def _over(a: Array, kept: NDArray[np.bool_]) -> Array:
 
 
 def segment_report(sc: Scenario, arrays: dict[str, Array]) -> list[dict[str, Any]]:
-    """One entry per stretch of constant true parameters (DESIGN §6). Identification times
-    are over the ticks that had a control: a tick without one (NaN posterior) never counts
-    as reaching a threshold, and ``skipped_ticks`` says how many of the segment's it left out."""
+    """One entry per stretch of constant true parameters (README, "Ticks without a control").
+    Identification times are over the ticks that had a control: a tick without one (NaN
+    posterior) never counts as reaching a threshold, and ``skipped_ticks`` says how many of
+    the segment's it left out."""
     kept = control_ticks(arrays)
     mean_post = arrays["posterior"].mean(axis=0)  # (S, H); NaN at the ticks without control
     err = arrays["u"] - arrays["u_desired"]

@@ -21,7 +21,7 @@ file and the bench share it, so that the bench's numbers are the tests' runs.
 
 References used by the checks: the in-process engine ``pac.simulate.simulate(sc, mc=1,
 seed, compare=False)`` for the same seed is the trajectory of a fault-free lockstep run to
-1e-9 (DESIGN §1; tests/test_hostile.py); the wire protocol is docs/protocol.md.
+1e-9 (README, "The distributed loop"; tests/test_hostile.py); the wire protocol is docs/protocol.md.
 """
 
 from __future__ import annotations
@@ -597,8 +597,8 @@ class RssSampler:
 
 @functools.lru_cache(maxsize=8)
 def engine_reference(duration: float, seed: int = SEED) -> dict[str, np.ndarray]:
-    """The in-process engine's trajectory of sim1 over ``duration`` for ``seed`` (DESIGN §1:
-    a fault-free lockstep run equals it to 1e-9)."""
+    """The in-process engine's trajectory of sim1 over ``duration`` for ``seed`` (README, "The
+    distributed loop": a fault-free lockstep run equals it to 1e-9)."""
     sc = scenario.load("sim1").with_duration(duration)
     return dict(simulate(sc, mc=1, seed=seed, compare=False).arrays)
 

@@ -9,8 +9,8 @@ on the mesh can see (the run id, the tick, other processes' messages). What ever
   failure, not a hang of the suite) and no process was restarted (but the one the test kills);
 * where the attacker's message must be refused: the lockstep trajectory (z, u, x_true, x_hat,
   posterior) equals the in-process engine ``pac.simulate.simulate(sc, mc=1, seed,
-  compare=False)`` for the same seed to 1e-9 (DESIGN §1: a fault-free lockstep run
-  reproduces it; tests/test_hostile.py) and no tick is missed;
+  compare=False)`` for the same seed to 1e-9 (README, "The distributed loop": a fault-free
+  lockstep run reproduces it; tests/test_hostile.py) and no tick is missed;
 * in real time, the loop's own figures: missed ticks, latency, memory.
 
 Lockstep runs use tests/test_hostile.py's deadlines (fusion 1 s, plant 2 s: see
