@@ -45,8 +45,8 @@ def best_us(fn: Callable[[], Any], n: int, repeats: int = 5) -> float:
     return best * 1e6
 
 
-def measure(n: int) -> list[tuple[str, float, float | None]]:
-    """(what, µs per call, ratio to its baseline or None)."""
+def measure(n: int) -> list[tuple[str, float, float]]:
+    """(what, µs per call, ratio to the plain decode of that message)."""
     sc = scenario.load("sim1")
     b = wire.Bounds.for_scenario(sc)
     run = "bench0000000"
@@ -71,43 +71,45 @@ def measure(n: int) -> list[tuple[str, float, float | None]]:
     plant = Plant(PlantConfig(scenario=sc, run=run, fusion_ids=("a", "b")), MemoryNetwork().bus())
     sample = BusSample(wire.fusion_control_key(wire.DEFAULT_VEHICLE, "a"), cp)
 
+    dec = wire.decode_worker_report(rp, run=run)
+    meas = wire.decode_measurement(mp, run=run)
+    ctrl = wire.decode_fusion_control(cp, run=run, fid="a")
+    # The decodes vary by ±10 % between repeats on a shared machine, more than a range check
+    # costs: the checks are also timed alone, and the totals add them to the plain decode.
     base_rep = best_us(lambda: wire.decode_worker_report(rp, run=run), n)
+    ranges_rep = best_us(lambda: wire.check_bounds(dec, b), n)
+    plausible = best_us(lambda: check.problem(rep, psi), n)
     base_meas = best_us(lambda: wire.decode_measurement(mp, run=run), n)
+    ranges_meas = best_us(lambda: wire.check_bounds(meas, b), n)
     base_ctrl = best_us(lambda: wire.decode_fusion_control(cp, run=run, fid="a"), n)
-    rows: list[tuple[str, float, float | None]] = [
-        ("decode WorkerReport (baseline: types, finiteness)", base_rep, None),
-        ("decode WorkerReport with the scenario's ranges", best_us(
-            lambda: wire.decode_worker_report(rp, run=run, bounds=b), n), None),
-        ("fusion: plausibility of one report (P, loglik bound, u)", best_us(
-            lambda: check.problem(rep, psi), n), None),
-        ("decode Measurement (baseline)", base_meas, None),
-        ("decode Measurement with ranges", best_us(
-            lambda: wire.decode_measurement(mp, run=run, bounds=b), n), None),
-        ("decode FusionControl (baseline)", base_ctrl, None),
-        ("plant: admit a control (key, ranges, replica set, conflict memory)", best_us(
-            lambda: plant.accept(sample, 5), n), None),
+    ranges_ctrl = best_us(lambda: wire.check_bounds(ctrl, b), n)
+    admit = best_us(lambda: plant.accept(sample, 5), n)
+    return [
+        ("decode WorkerReport (baseline: types, finiteness)", base_rep, 1.0),
+        ("+ its ranges (`wire.check_bounds`)", ranges_rep, ranges_rep / base_rep),
+        ("+ fusion's plausibility check (P, loglik bound, u)", plausible, plausible / base_rep),
+        ("fusion, per report: the checks added", ranges_rep + plausible,
+         (ranges_rep + plausible) / base_rep),
+        ("decode Measurement (baseline)", base_meas, 1.0),
+        ("+ its ranges", ranges_meas, ranges_meas / base_meas),
+        ("decode FusionControl (baseline)", base_ctrl, 1.0),
+        ("+ its ranges", ranges_ctrl, ranges_ctrl / base_ctrl),
+        ("plant: admit a control (decode, key, ranges, replica set, conflict memory)", admit,
+         admit / base_ctrl),
     ]
-    out_rows: list[tuple[str, float, float | None]] = []
-    for what, t, _ in rows:
-        base = (base_rep if "WorkerReport" in what or "plausibility" in what else
-                base_meas if "Measurement" in what else base_ctrl)
-        out_rows.append((what, t, t / base))
-    total = rows[1][1] + rows[2][1]
-    out_rows.append(("fusion, per report: decode with ranges + plausibility", total,
-                     total / base_rep))
-    return out_rows
 
 
-def render(rows: list[tuple[str, float, float | None]], n: int) -> str:
+def render(rows: list[tuple[str, float, float]], n: int) -> str:
     lines = [HEADING, "",
              "`bench/bench_checks.py`: what the robustness checks (docs/protocol.md §4.5, §8.1)",
              "cost per message, in one process, nothing on the wire. Best of 5 × "
              f"{n} calls; the ratio is against the plain decode of the same message measured in "
-             "the same run.", "",
+             "the same run. The checks are timed alone as well: a decode varies by about 10 % "
+             "between repeats on this shared machine, more than a range check costs.", "",
              f"Machine: {platform.machine()}, Python {platform.python_version()}, numpy "
              f"{np.__version__}.", "",
              "| step | µs per call | × plain decode |", "|---|---:|---:|"]
-    lines += [f"| {w} | {t:.2f} | {r:.2f} |" for w, t, r in rows]
+    lines += [f"| {w} | {t:.2f} | {r:.3f} |" for w, t, r in rows]
     return "\n".join(lines) + "\n"
 
 
