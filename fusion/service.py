@@ -317,19 +317,12 @@ class Fusion:
             return False
         states = []
         for reply in replies:
-            try:
-                fid = wire.fid_from_state_key(reply.key)
-            except wire.WireError as exc:
-                self.rejects.record(exc)
+            st = wire.try_decode_replica(wire.decode_fusion_state, reply.key, reply.payload,
+                                         self.rejects, run=self.cfg.run, bounds=self.bounds,
+                                         replicas=self.cfg.fusion_ids)
+            if st is None or st.fid == self.cfg.fid:
                 continue
-            st = wire.try_decode(wire.decode_fusion_state, reply.payload, self.rejects,
-                                 run=self.cfg.run, fid=fid, bounds=self.bounds)
-            if st is None or fid == self.cfg.fid:
-                continue
-            if self.cfg.fusion_ids is not None and fid not in self.cfg.fusion_ids:
-                self._reject(f"FusionState.fid: {fid!r} is not a replica of this run",
-                             wire.RejectReason.ADMISSION)
-            elif not self.clock.k - MAX_GAP <= st.k <= self.clock.k:
+            if not self.clock.k - MAX_GAP <= st.k <= self.clock.k:
                 self._reject(f"FusionState.k: {st.k} is not a tick the plant's clock "
                              f"({self.clock.k}) has reached lately", wire.RejectReason.TICK)
             else:

@@ -22,7 +22,7 @@ import math
 import numbers
 import re
 import threading
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from types import MappingProxyType
@@ -1212,6 +1212,28 @@ def try_decode(decoder: Callable[..., M], payload: bytes, counter: RejectCounter
             counter.record(exc)
         log.debug("rejected payload (%s): %s", exc.reason.value, exc)
         return None
+
+
+def try_decode_replica(decoder: Callable[..., M], key: str, payload: bytes,
+                       counter: RejectCounter | None, /, *, run: str | None,
+                       bounds: Bounds | None, replicas: Collection[str] | None) -> M | None:
+    """A fusion replica's control or state as received on ``key``, or None (counted): the
+    key's ``<fid>`` must equal the message's ``fid`` (``mismatch``) and be one of the run's
+    ``replicas`` (``admission``; None admits any)."""
+    kind = KeyKind.FUSION_CONTROL if decoder is decode_fusion_control else KeyKind.FUSION_STATE
+    try:
+        fid = _parse_as(key, kind).id
+    except WireError as exc:
+        if counter is not None:
+            counter.record(exc)
+        return None
+    msg = try_decode(decoder, payload, counter, run=run, fid=fid, bounds=bounds)
+    if msg is not None and replicas is not None and fid not in replicas:
+        if counter is not None:
+            counter.record(WireError(f"{type(msg).__name__}.fid: {fid!r} is not a replica of "
+                                     f"this run", reason=RejectReason.ADMISSION))
+        return None
+    return msg
 
 
 def decode_many(decoder: Callable[..., M], payloads: Iterable[bytes],

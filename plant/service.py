@@ -170,29 +170,21 @@ class Plant:
 
     def accept(self, sample: BusSample, k: int) -> wire.FusionControl | None:
         """The control of ``sample`` if it is for tick k and admitted, else None."""
-        try:
-            fid = wire.fid_from_control_key(sample.key)
-        except wire.WireError as exc:
-            self.rejects.record(exc)
-            return None
-        c = wire.try_decode(wire.decode_fusion_control, sample.payload, self.rejects,
-                            run=self.cfg.run, fid=fid, bounds=self.bounds)
+        c = wire.try_decode_replica(wire.decode_fusion_control, sample.key, sample.payload,
+                                    self.rejects, run=self.cfg.run, bounds=self.bounds,
+                                    replicas=self.cfg.fusion_ids)
         if c is None:
-            return None
-        if self.cfg.fusion_ids is not None and fid not in self.cfg.fusion_ids:
-            self.rejects.record(wire.WireError(f"FusionControl.fid: {fid!r} is not a replica "
-                                               f"of this run", reason=wire.RejectReason.ADMISSION))
             return None
         if c.k > k:
             self.rejects.record(wire.WireError(f"FusionControl.k: {c.k} ahead of tick {k}",
                                                reason=wire.RejectReason.TICK))
             return None
         content = (c.u, c.x, tuple(c.posterior.items()), c.alive, c.fallback)
-        first = self.seen.setdefault((c.k, fid), content)
+        first = self.seen.setdefault((c.k, c.fid), content)
         if first != content:
             self.stats.conflicts += 1
             self.ratelog.warning("conflict", "tick %d: two different controls from replica %s "
-                                 "(u = %.6g and %.6g)", c.k, fid, first[0], c.u)
+                                 "(u = %.6g and %.6g)", c.k, c.fid, first[0], c.u)
             return None
         if c.k != k:
             self.stats.duplicates += 1  # a standby replica's control of a past tick

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pac import bank, wire
-from pac.bus import Bus, BusConfig, BusSample, ZenohBus
+from pac.bus import Bus, BusConfig, ZenohBus
 from pac.scenario import Scenario
 from pac.service import RateLimitedLog
 from pac.ticks import TickClock
@@ -133,7 +133,9 @@ class Worker:
         tick number alone never moves it."""
         replies = self.bus.get(wire.fusion_states_expr(self.cfg.vehicle),
                                timeout=self.cfg.handoff_timeout)
-        states = [s for s in (self._state(r) for r in replies)
+        states = [s for s in (wire.try_decode_replica(
+            wire.decode_fusion_state, r.key, r.payload, self.rejects, run=self.cfg.run,
+            bounds=self.bounds, replicas=self.cfg.fusion_ids) for r in replies)
                   if s is not None and k - 1 <= s.k <= k]
         if not states:
             return
@@ -141,21 +143,6 @@ class Worker:
         self.filter.hand_off(st.k, np.array(st.x))
         self.stats.handoffs += 1
         log.info("%s: hand-off from fusion %s at tick %d", self.cfg.wid, st.fid, st.k)
-
-    def _state(self, reply: BusSample) -> wire.FusionState | None:
-        try:
-            fid = wire.fid_from_state_key(reply.key)
-        except wire.WireError as exc:
-            self.rejects.record(exc)
-            return None
-        st = wire.try_decode(wire.decode_fusion_state, reply.payload, self.rejects,
-                             run=self.cfg.run, fid=fid, bounds=self.bounds)
-        if st is not None and self.cfg.fusion_ids is not None and fid not in self.cfg.fusion_ids:
-            self.rejects.record(wire.WireError(f"FusionState.fid: {fid!r} is not a replica of "
-                                               f"this run", reason=wire.RejectReason.ADMISSION))
-            return None
-        return st
-
 
 def _vec(a: np.ndarray) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
