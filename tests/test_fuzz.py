@@ -738,7 +738,16 @@ def service_messages(draw: st.DrawFn, k: int) -> tuple[str, str, bytes]:
     extremes in its physical fields."""
     num = EXTREMES | reals
     tick = draw(st.sampled_from([k, k + 1, k + 2, k + 9, k + 999_999, max(0, k - 60), 10**9]))
-    kind = draw(st.sampled_from(["measurement", "report", "control", "command"]))
+    kind = draw(st.sampled_from(["measurement", "report", "lie", "control", "command"]))
+    if kind == "lie":  # in range, but not what hypothesis j1's filter can report (§8.1)
+        from conftest import plausible_report
+
+        real = plausible_report(LOOP[0].sc, "j1", tick, run="r")
+        field, value = draw(st.sampled_from([
+            ("u", real.u + 1.0), ("loglik", real.loglik + 0.5),
+            ("P", tuple(tuple(1.01 * v for v in row) for row in real.P))]))
+        return "report", wire.worker_report_key("auv0", "j1"), wire.WorkerReport(
+            **{**real.__dict__, field: value}).encode()
     P = draw(st.sampled_from([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [[1e308, 0, 0],
                               [0, 1e308, 0], [0, 0, 1e308]]]))
     fields: dict[str, Any]
