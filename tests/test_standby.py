@@ -152,7 +152,11 @@ def test_both_replicas_stopped_the_missed_ticks_are_gaps(tmp_path: Path) -> None
     held = np.flatnonzero(missed)
     np.testing.assert_array_equal(saved["u"][0, held], saved["u"][0, held - 1])  # held u
     assert np.isfinite(saved["x_hat"][0, ~missed]).all()
-    np.testing.assert_allclose(saved["posterior"][0, ~missed].sum(axis=1), 1.0, atol=1e-9)
+    # a tick with a control sums to 1, but a fallback (no report made it: its posterior is
+    # empty, 0; e.g. the tick fusion closes at once on SIGCONT because a newer one is in)
+    fused = ~missed & ~sim["fallback"]
+    np.testing.assert_allclose(saved["posterior"][0, fused].sum(axis=1), 1.0, atol=1e-9)
+    assert (saved["posterior"][0, ~missed & sim["fallback"]] == 0).all()
 
     s = sim.summary
     n_missed = int(missed.sum())
