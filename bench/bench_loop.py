@@ -6,9 +6,10 @@
 1. Zenoh's own round trip on loopback, in this run: the bench process publishes a small msgpack
    payload (an encoded ``wire.Measurement``), an echo process (its own session) sends it back;
    RTT percentiles over 2000 round trips. Three receive paths: zenoh's FIFO channel read by the
-   main thread ("zenoh"), ``pac.bus`` ``subscribe_queue`` (zenoh callback thread ->
-   ``EventQueue`` -> main thread: what every service uses), and a non-indirect callback
-   (``zenoh.handlers.Callback(indirect=False)``) into the same queue.
+   main thread ("zenoh"), ``pac.bus`` ``subscribe_queue`` (a non-indirect zenoh callback ->
+   ``EventQueue`` on a ``queue.SimpleQueue`` -> main thread: what every service uses), and the
+   path before it ("before": zenoh's indirect callback thread -> a ``threading.Condition``
+   queue -> main thread).
 2. The loop in lockstep for 4, 8, 16, 32 workers (1 fusion replica; 2 for 4 workers): tick
    rate from the plant record's ``published_monotonic`` (startup excluded), the plant's
    measurement->control latency, missed ticks, and the CPU each process spent per tick
@@ -28,6 +29,7 @@ echo process here), every zenoh session is closed, and every port comes from
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import cProfile
 import dataclasses
@@ -56,7 +58,7 @@ import pac.bus
 import pac.run as pac_run
 from deploy.supervisor import ProcessSpec
 from pac import wire
-from pac.bus import BusSample, EventQueue, ZenohBus, free_tcp_port, loopback_config
+from pac.bus import EventQueue, ZenohBus, free_tcp_port, loopback_config
 from pac.run import DistributedRun, RunConfig
 from pac.scenario import Scenario
 from pac.scenario import load as load_scenario
@@ -151,6 +153,30 @@ def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
 # --------------------------------------------------------------------------- 1. round trip
 
 
+class _ConditionQueue:
+    """The baseline: how ``pac.bus.EventQueue`` handed samples over before (a deque under a
+    ``threading.Condition``), kept here only to be measured against."""
+
+    def __init__(self) -> None:
+        self._items: collections.deque[bytes] = collections.deque()
+        self._cond = threading.Condition()
+
+    def put(self, item: bytes) -> None:
+        with self._cond:
+            self._items.append(item)
+            self._cond.notify()
+
+    def get(self, timeout: float) -> bytes | None:
+        end = time.monotonic() + timeout
+        with self._cond:
+            while not self._items:
+                remaining = end - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            return self._items.popleft()
+
+
 def _subscribe(bus: ZenohBus, key: str, mode: str) -> tuple[Callable[[float], bytes | None],
                                                            Callable[[], None]]:
     """A receive function ``get(timeout) -> payload | None`` and a close function."""
@@ -159,11 +185,11 @@ def _subscribe(bus: ZenohBus, key: str, mode: str) -> tuple[Callable[[float], by
     if mode == "bus":
         q = bus.subscribe_queue(key, maxsize=4096)
         return (lambda t: (s.payload if (s := q.get(t)) is not None else None)), q.close
-    if mode == "direct":
-        dq: EventQueue[BusSample] = EventQueue(4096)
+    if mode == "before":  # the receive path before: zenoh's indirect thread, a Condition queue
+        cq = _ConditionQueue()
         sub = bus.session.declare_subscriber(key, zenoh.handlers.Callback(
-            lambda s: dq.put(BusSample(str(s.key_expr), s.payload.to_bytes())), indirect=False))
-        return (lambda t: (s.payload if (s := dq.get(t)) is not None else None)), sub.undeclare
+            lambda s: cq.put(s.payload.to_bytes())))
+        return cq.get, sub.undeclare
     fifo = bus.session.declare_subscriber(key)  # zenoh's default FIFO channel
 
     def get(timeout: float) -> bytes | None:
@@ -767,12 +793,12 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---------------------------------------------------------------- 1. round trip
     waited = wait_quiet(cfg.quiet_wait)
-    rtts = [round_trip(mode, cfg.round_trips) for mode in ("zenoh", "bus", "direct")]
+    rtts = [round_trip(mode, cfg.round_trips) for mode in ("zenoh", "before", "bus")]
     by_mode = {r["mode"]: r for r in rtts}
     rtt = by_mode["zenoh"]["p50"]
     names = {"zenoh": "zenoh FIFO channel, recv() on the main thread",
-             "bus": "pac.bus subscribe_queue (callback thread → EventQueue → main)",
-             "direct": "Callback(indirect=False) → EventQueue → main"}
+             "before": "before: zenoh callback thread → Condition queue → main",
+             "bus": "pac.bus subscribe_queue (zenoh thread → SimpleQueue → main)"}
     t1 = table(["receive path (both sides)", "p50", "p90", "p99", "min",
                 "CPU / round trip, pinger + echo"],
                [[names[r["mode"]], us(r["p50"]), us(r["p90"]), us(r["p99"]), us(r["min"]),

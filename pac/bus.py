@@ -31,6 +31,7 @@ import json
 import logging
 import math
 import os
+import queue
 import re
 import socket
 import struct
@@ -55,6 +56,7 @@ QueryHandler = Callable[[str], bytes | None]
 """``handler(selector) -> payload``; None means "no reply"."""
 
 DEFAULT_QUEUE_SIZE: Final = 1024
+_CLOSED: Final = object()  # the sentinel a closed EventQueue holds last
 
 
 class BusError(RuntimeError):
@@ -195,8 +197,6 @@ class Handle:
         return f"<Handle {self._what}{' closed' if self.closed else ''}>"
 
 
-_CLOSED: Final = object()
-
 
 class EventQueue(Generic[T]):
     """A bounded, thread-safe queue fed by a bus callback; the consumer reads with timeouts.
@@ -204,14 +204,16 @@ class EventQueue(Generic[T]):
     When full, the oldest item is dropped (counted in :attr:`dropped`) so that a slow
     consumer never blocks a zenoh thread. Iterating blocks until the queue is closed;
     :meth:`until` stops at a deadline; :meth:`get` waits at most ``timeout`` seconds.
+    Built on :class:`queue.SimpleQueue` (C): a hand-off between two threads costs half what a
+    ``threading.Condition`` costs (docs/benchmarks.md, "Receive path"); closing enqueues a
+    sentinel behind the queued items, so they can still be read.
     """
 
     def __init__(self, maxsize: int = DEFAULT_QUEUE_SIZE) -> None:
         if maxsize < 1:
             raise ValueError(f"maxsize: expected >= 1, got {maxsize!r}")
-        self._items: collections.deque[T] = collections.deque()
+        self._items: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._maxsize = maxsize
-        self._cond = threading.Condition()
         self._closed = False
         self._handle: Handle | None = None
         self.dropped = 0
@@ -221,44 +223,48 @@ class EventQueue(Generic[T]):
         handle.add_close_hook(self._mark_closed)  # closing the bus closes the queue too
 
     def _mark_closed(self) -> None:
-        with self._cond:
+        if not self._closed:
             self._closed = True
-            self._cond.notify_all()
+            self._items.put(_CLOSED)
 
     def put(self, item: T) -> None:
         """Enqueue (from a callback). Ignored once closed."""
-        with self._cond:
-            if self._closed:
-                return
-            if len(self._items) >= self._maxsize:
-                self._items.popleft()
+        if self._closed:
+            return
+        if self._items.qsize() >= self._maxsize:
+            try:
+                self._items.get_nowait()
                 self.dropped += 1
-            self._items.append(item)
-            self._cond.notify()
+            except queue.Empty:  # the consumer took it meanwhile
+                pass
+        self._items.put(item)
+
+    def _next(self, block: bool, timeout: float | None) -> T | None:
+        try:
+            item = self._items.get(block, timeout)
+        except queue.Empty:
+            return None
+        if item is _CLOSED:
+            self._items.put(_CLOSED)  # every later read (and other waiters) see it too
+            return None
+        return item
 
     def get(self, timeout: float | None = None) -> T | None:
         """Next item, waiting at most ``timeout`` s (forever if None); None on timeout/closed."""
-        end = None if timeout is None else time.monotonic() + max(0.0, timeout)
-        with self._cond:
-            while not self._items:
-                if self._closed:
-                    return None
-                remaining = None if end is None else end - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
-            return self._items.popleft()
+        if timeout is not None and timeout <= 0:
+            return self._next(False, None)
+        return self._next(True, timeout)
 
     def get_nowait(self) -> T | None:
         """Next item if one is queued, else None."""
-        return self.get(timeout=0.0)
+        return self._next(False, None)
 
     def drain(self) -> list[T]:
         """Everything queued now, without waiting."""
-        with self._cond:
-            items = list(self._items)
-            self._items.clear()
-            return items
+        items: list[T] = []
+        while (item := self._next(False, None)) is not None:
+            items.append(item)
+        return items
 
     def until(self, deadline: float) -> Iterator[T]:
         """Yield items until ``time.monotonic()`` reaches ``deadline`` (or the queue closes)."""
@@ -276,8 +282,7 @@ class EventQueue(Generic[T]):
             yield item
 
     def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
+        return max(0, self._items.qsize() - self._closed)
 
     @property
     def closed(self) -> bool:
@@ -721,7 +726,10 @@ class ZenohBus(Bus):
                 guarded(str(sample.key_expr), sample.payload.to_bytes())
 
         try:
-            sub = self._session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample))
+            # indirect=False: on_sample runs on zenoh's own receiving thread (it only queues),
+            # saving the extra Python thread zenoh would hand every sample to
+            sub = self._session.declare_subscriber(
+                key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
         except zenoh.ZError as exc:
             raise self._error(f"subscribe to {key_expr!r}", exc) from None
         return self._declare(f"subscriber {key_expr}", sub)

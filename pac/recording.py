@@ -413,6 +413,8 @@ def _collect(path: str | Path) -> tuple[dict[str, _Run], list[str], dict[str, di
         except wire.WireError as exc:
             rejected.setdefault("key", wire.RejectCounter()).record(exc)
             continue
+        if kind == wire.KeyKind.PROGRESS.value:  # copies of measurements, for `pac run`
+            continue
         try:
             msg = wire.decode_any(key, payload)
         except wire.WireError as exc:

@@ -30,7 +30,7 @@ from pac.bus import BusConfig, ZenohBus, peer_config
 from pac.scenario import Scenario
 from pac.simulate import Simulation, command_reference, desired_control, lq_cost, reference_bank
 from pac.summary import summarize
-from pac.ticks import TickClock
+from pac.ticks import ProgressClock
 
 log = logging.getLogger("pac.run")
 
@@ -204,7 +204,7 @@ class DistributedRun:
         self.supervisor: Supervisor | None = None
         self.bus: ZenohBus | None = None
         self.tick = -1
-        self._clock = TickClock()
+        self._clock = ProgressClock()
         self._tick_event = threading.Event()
         self.faults_done: list[dict[str, Any]] = []
         self.started = time.perf_counter()
@@ -216,7 +216,8 @@ class DistributedRun:
             self.record.unlink()
         self.bus = ZenohBus(hub_config(self.cfg))
         try:
-            self.bus.subscribe(wire.measurement_key(self.cfg.vehicle), self._on_measurement)
+            # the plant's progress key, not every measurement: the hub stays off the hot path
+            self.bus.subscribe(wire.progress_key(self.cfg.vehicle), self._on_progress)
             self.supervisor = Supervisor(process_specs(self.cfg, self.record),
                                          log_dir=self.log_dir)
             self.supervisor.start()
@@ -234,9 +235,9 @@ class DistributedRun:
         if self.bus is not None:
             self.bus.close()
 
-    def _on_measurement(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
+    def _on_progress(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
         m = wire.try_decode(wire.decode_measurement, payload, None, run=self.cfg.run_id)
-        if m is not None and self._clock.observe(m.k):  # the plant's clock, confirmed
+        if m is not None and self._clock.observe(m.k, time.monotonic()):
             self.tick = m.k
             self._tick_event.set()
 
@@ -257,7 +258,13 @@ class DistributedRun:
         pending = sorted(self.cfg.faults, key=lambda f: f.at_s)
         last_seen = -1
         while True:
-            code = sup.wait_for("plant", timeout=0.05)
+            if pending:  # wake on the next progress sample, to signal at the fault's tick
+                self._tick_event.clear()
+                code = sup.wait_for("plant", timeout=0.0)
+                if code is None and self.tick == last_seen:
+                    self._tick_event.wait(0.05)
+            else:
+                code = sup.wait_for("plant", timeout=0.05)
             if code is not None:
                 self.plant_exit = code
                 return code

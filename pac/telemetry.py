@@ -173,12 +173,16 @@ class LoopView:
         if not key.startswith(self._prefix):
             self.ignored += 1
             return
-        self.samples += 1
         try:
             kind = wire.parse_key(key).kind.value
         except wire.WireError as exc:
+            self.samples += 1
             self._reject(KEY_REJECTS, exc)
             return
+        if kind == wire.KeyKind.PROGRESS.value:  # copies of measurements, for `pac run`
+            self.ignored += 1
+            return
+        self.samples += 1
         try:
             msg = wire.decode_any(key, payload, run=self._fixed_run)
         except wire.WireError as exc:

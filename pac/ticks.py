@@ -48,3 +48,36 @@ class TickClock:
         self.candidate = k
         self.unconfirmed += 1
         return False
+
+
+#: The fastest the plant's clock can be believed to run [ticks per second of wall time]; a
+#: lockstep loop on one machine runs at a few hundred.
+MAX_TICK_RATE: Final = 10_000.0
+
+
+class ProgressClock:
+    """The loop's tick as the plant's rate-limited progress samples tell it (``pac run``).
+
+    The samples skip ticks, so a jump is normal; it is believed only as far as the plant could
+    have gone since the last one at :data:`MAX_TICK_RATE` (the first one: tick ``< max_gap``),
+    so a forged far-future sample moves nothing and a run of forged small ones at most as
+    fast as the real loop could. Pure logic: the caller passes ``time.monotonic()``.
+    """
+
+    def __init__(self, max_rate: float = MAX_TICK_RATE, max_gap: int = MAX_GAP) -> None:
+        self.max_rate, self.max_gap = max_rate, max_gap
+        self.k: int | None = None
+        self.at = 0.0  # when k was taken [monotonic s]
+        self.refused = 0  # samples too far ahead to believe
+
+    def observe(self, k: int, now: float) -> bool:
+        """True if tick ``k`` is now the loop's current tick."""
+        if self.k is None:
+            ok = 0 <= k < self.max_gap
+        else:
+            ok = self.k < k <= self.k + 1 + (now - self.at) * self.max_rate
+        if ok:
+            self.k, self.at = k, now
+        elif self.k is None or k > self.k:
+            self.refused += 1
+        return ok

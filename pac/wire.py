@@ -49,6 +49,9 @@ MAX_ENTRIES: Final = 256
 """Largest number of entries in a map or id list (hypotheses per bank)."""
 MAX_THETA: Final = 16
 """Largest number of parameters in a hypothesis θ."""
+PROGRESS_PERIOD_S: Final = 0.01
+"""The plant's progress key carries one measurement per this much wall time (every tick of a
+real-time loop at up to 100 Hz)."""
 MAX_DEPTH: Final = 8
 """Deepest nesting of maps/arrays accepted anywhere in a payload."""
 
@@ -154,6 +157,12 @@ def truth_key(vehicle: str = DEFAULT_VEHICLE) -> str:
     return f"{vehicle_prefix(vehicle)}/plant/truth"
 
 
+def progress_key(vehicle: str = DEFAULT_VEHICLE) -> str:
+    """``pac/<vehicle>/plant/progress`` (plant -> ``pac run``: a copy of the measurement, at
+    most every :data:`PROGRESS_PERIOD_S` of wall time)."""
+    return f"{vehicle_prefix(vehicle)}/plant/progress"
+
+
 def heading_cmd_key(vehicle: str = DEFAULT_VEHICLE) -> str:
     """``pac/<vehicle>/cmd/heading`` (operator -> plant, :class:`HeadingCommand`)."""
     return f"{vehicle_prefix(vehicle)}/cmd/heading"
@@ -222,6 +231,7 @@ class KeyKind(str, Enum):
     """What a concrete key addresses."""
 
     MEASUREMENT = "measurement"
+    PROGRESS = "progress"
     TRUTH = "truth"
     HEADING_CMD = "heading_cmd"
     WORKER_REPORT = "worker_report"
@@ -264,6 +274,8 @@ def parse_key(key: str) -> ParsedKey:
         rest = parts[2:]
         if rest == ["plant", "measurement"]:
             return ParsedKey(vehicle, KeyKind.MEASUREMENT)
+        if rest == ["plant", "progress"]:
+            return ParsedKey(vehicle, KeyKind.PROGRESS)
         if rest == ["plant", "truth"]:
             return ParsedKey(vehicle, KeyKind.TRUTH)
         if rest == ["plant", "probe"]:
@@ -1122,6 +1134,7 @@ def decode_ready(payload: bytes, *, run: str | None = None, role: str | None = N
 
 DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
     KeyKind.MEASUREMENT: decode_measurement,
+    KeyKind.PROGRESS: decode_measurement,
     KeyKind.TRUTH: decode_truth,
     KeyKind.HEADING_CMD: decode_heading_command,
     KeyKind.WORKER_REPORT: decode_worker_report,

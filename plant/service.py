@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -148,7 +149,8 @@ class Plant:
         self.recorder = Recorder(cfg.scenario)
         self.bounds = wire.Bounds.for_scenario(cfg.scenario)
         v = cfg.vehicle
-        self.keys = (wire.measurement_key(v), wire.truth_key(v))
+        self.keys = (wire.measurement_key(v), wire.truth_key(v), wire.progress_key(v))
+        self.progress_at = -math.inf  # when the progress key was last published [monotonic s]
         self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
         self.scheduled: dict[int, float] = {}  # tick -> an operator's heading command
         self._command_budget, self._command_t = cfg.commands_per_s, time.monotonic()
@@ -160,12 +162,17 @@ class Plant:
         t = k * sc.dt
         z = veh.measure()
         psi = veh.psi_cmd(k)
-        self.bus.publish(self.keys[0], wire.Measurement(
-            run=self.cfg.run, k=k, t=t, z=z, u_applied=veh.u_prev, psi_cmd=psi).encode())
+        measurement = wire.Measurement(
+            run=self.cfg.run, k=k, t=t, z=z, u_applied=veh.u_prev, psi_cmd=psi).encode()
+        self.bus.publish(self.keys[0], measurement)
         x = veh.x
         self.bus.publish(self.keys[1], wire.Truth(
             run=self.cfg.run, k=k, t=t, x=(float(x[0]), float(x[1]), float(x[2])),
             J=veh.J(k)).encode())
+        now = time.monotonic()
+        if now - self.progress_at >= wire.PROGRESS_PERIOD_S:  # `pac run` follows this key
+            self.bus.publish(self.keys[2], measurement)
+            self.progress_at = now
         return k, z, psi
 
     def accept(self, sample: BusSample, k: int) -> wire.FusionControl | None:

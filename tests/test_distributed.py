@@ -163,7 +163,7 @@ def garbage(run_id: str, vehicle: str, rng: np.random.Generator) -> list[tuple[s
     on every key the loop subscribes to. (A well-formed control for the current tick with the
     right run id is not garbage but a forgery: the secure profile's access control is what
     refuses it.)"""
-    keys = [wire.measurement_key(vehicle), wire.truth_key(vehicle),
+    keys = [wire.measurement_key(vehicle), wire.progress_key(vehicle), wire.truth_key(vehicle),
             wire.heading_cmd_key(vehicle), wire.worker_report_key(vehicle, "j1"),
             wire.worker_report_key(vehicle, "j9"), wire.fusion_control_key(vehicle, "a"),
             wire.fusion_control_key(vehicle, "zz")]

@@ -22,7 +22,7 @@ from fusion.service import Fusion, FusionConfig
 from pac import scenario, wire
 from pac.bus import BusSample, MemoryNetwork
 from pac.scenario import Scenario
-from pac.ticks import MAX_GAP, TickClock
+from pac.ticks import MAX_GAP, ProgressClock, TickClock
 from plant.service import Plant, PlantConfig, wait_for_peers
 from workers.hypothesis import HypothesisFilter
 from workers.service import Worker, WorkerConfig
@@ -122,6 +122,18 @@ def test_tick_clock_ignores_an_isolated_jump_and_adopts_a_confirmed_one() -> Non
     assert not fresh.observe(1234) and fresh.observe(1235) and fresh.k == 1235
     assert TickClock().observe(0) and not TickClock().observe(3)
     assert TickClock(trust_first=True).observe(1234)  # an observer attaching mid-run
+
+
+def test_progress_clock_believes_a_jump_only_as_far_as_the_loop_could_go() -> None:
+    c = ProgressClock(max_rate=1000.0)
+    assert not c.observe(10**6, now=0.0) and c.k is None  # a first sample must be near 0
+    assert c.observe(3, now=0.0) and c.k == 3
+    assert not c.observe(3, now=0.1) and not c.observe(1, now=0.1)  # stale: nothing moves
+    assert not c.observe(40, now=0.01)  # in 10 ms at 1000/s: 3 + 1 + 10 at most
+    assert c.observe(14, now=0.01) and c.k == 14
+    assert not c.observe(14 + 999_999, now=1.0) and c.k == 14  # far future: refused
+    assert c.observe(1000, now=1.0) and c.k == 1000  # 990 ticks in 0.99 s: believable
+    assert c.refused == 3
 
 
 def test_offline_covariances_run_on_past_the_horizon_until_converged() -> None:
@@ -358,6 +370,30 @@ def test_the_plant_admits_controls_of_the_run_replicas_and_counts_conflicts(
     assert plant.stats.duplicates == 1 and plant.stats.conflicts == 0
     assert plant.accept(control_sample(0, "a", 50.0), 1) is None  # a second, different one
     assert plant.stats.conflicts == 1 and plant.summary()["conflicts"] == 1
+
+
+def test_the_plant_publishes_progress_at_a_bounded_rate(
+        sc: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``pac run`` follows the progress key instead of every measurement: a copy of the
+    measurement, at most every PROGRESS_PERIOD_S of wall time (here a tick every 4 ms)."""
+    import plant.service as plant_service
+
+    now = [0.0]
+    monkeypatch.setattr(plant_service.time, "monotonic", lambda: now[0])
+    plant = make_plant(sc)
+    watch = plant.bus.subscribe_queue(wire.vehicle_prefix(V) + "/plant/*")
+    for k in range(30):
+        now[0] = 0.004 * k
+        plant.publish_tick()
+        plant.vehicle.apply(0.0)
+    got: dict[str, list[bytes]] = {}
+    for sample in watch.drain():
+        got.setdefault(sample.key, []).append(sample.payload)
+    measurements, progress = got[wire.measurement_key(V)], got[wire.progress_key(V)]
+    assert len(measurements) == 30
+    # 0, 12, 24, ... ms: every third tick (the period is 10 ms)
+    assert progress == measurements[::3]
+    assert wire.parse_key(wire.progress_key(V)).kind is wire.KeyKind.PROGRESS
 
 
 def test_heading_commands_limited_rate_limited_and_scheduled_by_tick(sc: Scenario) -> None:
