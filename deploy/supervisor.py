@@ -56,6 +56,7 @@ log = logging.getLogger("deploy.supervisor")
 ORPHAN_GUARD: Final = Path(__file__).with_name("orphan_guard.py")
 
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.@+-]*")
+_IDENT_RE: Final = re.compile(r"[!-~]+")
 
 #: States a child can be in; the last three are final.
 NEW, RUNNING, BACKOFF, FINISHED, GAVE_UP, STOPPED = (
@@ -73,12 +74,20 @@ class ProcessSpec:
     argv : the program and its arguments (``argv[0]`` is looked up on PATH).
     restart : restart it when it dies (a signal or a non-zero exit); exit 0 is never restarted.
     env : extra environment variables, added to the supervisor's own environment.
+    group, ident : when this process dies, a running spare of ``group`` takes its place at
+        once, told ``ident`` on its stdin, instead of a fresh start after the back-off.
+    spare : this process is ``group``'s spare: started with a pipe on stdin, it waits (imports
+        done, session open) for the ``ident`` of the process it is to become. A new spare is
+        started as soon as one takes over.
     """
 
     name: str
     argv: tuple[str, ...]
     restart: bool = True
     env: Mapping[str, str] | None = field(default=None, hash=False)
+    group: str | None = None
+    ident: str | None = None
+    spare: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME_RE.fullmatch(self.name):
@@ -97,6 +106,12 @@ class ProcessSpec:
                 raise ValueError(f"ProcessSpec.env of {self.name!r}: expected str -> str, "
                                  f"got {self.env!r}")
             object.__setattr__(self, "env", env)
+        if self.spare and self.group is None:
+            raise ValueError(f"ProcessSpec of {self.name!r}: a spare needs a group")
+        if self.group is not None and not self.spare and not (
+                isinstance(self.ident, str) and _IDENT_RE.fullmatch(self.ident)):
+            raise ValueError(f"ProcessSpec.ident of {self.name!r}: a member of group "
+                             f"{self.group!r} needs an ident ([!-~]+), got {self.ident!r}")
 
 
 @dataclass(frozen=True)
@@ -138,6 +153,12 @@ class SupervisorEvent:
 
 
 EventCallback = Callable[[SupervisorEvent], None]
+
+
+def _close_stdin(c: _Child) -> None:
+    """Close the pipe to a spare's stdin once it has exited (no descriptor left behind)."""
+    if c.popen is not None and c.popen.stdin is not None and not c.popen.stdin.closed:
+        c.popen.stdin.close()
 
 
 def _signal_name(sig: int) -> str:
@@ -310,7 +331,7 @@ class Supervisor:
     def finished(self) -> bool:
         """True when no process is running or waiting to be restarted."""
         with self._lock:
-            return all(c.state in _FINAL for c in self._children.values())
+            return all(c.state in _FINAL for c in self._children.values() if not c.spec.spare)
 
     def __enter__(self) -> Supervisor:
         self.start()
@@ -370,6 +391,7 @@ class Supervisor:
         return events
 
     def _exited(self, c: _Child, rc: int, now: float) -> list[SupervisorEvent]:
+        _close_stdin(c)
         c.returncode = rc
         pid = c.pid
         sig = -rc if rc < 0 else None
@@ -382,23 +404,61 @@ class Supervisor:
             c.state = GAVE_UP
             return [SupervisorEvent("exited", c.spec.name, pid, rc, sig, c.restarts),
                     SupervisorEvent("gave_up", c.spec.name, None, rc, sig, c.restarts)]
+        spare = self._spare_for(c)
+        if spare is not None:
+            exited = SupervisorEvent("exited", c.spec.name, pid, rc, sig, c.restarts, 0.0)
+            taken = self._take_over(c, spare, now)
+            if taken:
+                return [exited, *taken]
         delay = min(self.backoff_initial * 2.0 ** c.failures, self.backoff_max)
         c.failures += 1
         c.due = now + delay
         c.state = BACKOFF
         return [SupervisorEvent("exited", c.spec.name, pid, rc, sig, c.restarts, delay)]
 
+    def _spare_for(self, c: _Child) -> _Child | None:
+        if c.spec.group is None or c.spec.spare:
+            return None
+        for s in self._children.values():
+            if s.spec.spare and s.spec.group == c.spec.group and self._alive(s):
+                return s
+        return None
+
+    def _take_over(self, c: _Child, spare: _Child, now: float) -> list[SupervisorEvent]:
+        """The spare becomes ``c`` (told its ident); a new spare is started."""
+        assert spare.popen is not None and spare.popen.stdin is not None
+        try:
+            spare.popen.stdin.write(f"{c.spec.ident}\n".encode())
+            spare.popen.stdin.close()
+        except OSError as exc:  # it died just now: a plain restart instead
+            log.warning("%s: spare %s (pid %d) unusable: %s", c.spec.name, spare.spec.name,
+                        spare.popen.pid, exc)
+            return []
+        c.popen, spare.popen = spare.popen, None
+        c.restarts += 1
+        c.failures += 1
+        c.started_at = now
+        c.state = RUNNING
+        if self.log_dir is not None:
+            with open(self.log_dir / f"{c.spec.name}.log", "ab") as out:
+                out.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} restart {c.restarts}: "
+                          f"spare pid {c.pid} took over (its output: "
+                          f"{spare.spec.name}.log)\n".encode())
+        taken = SupervisorEvent("restarted", c.spec.name, c.pid, restarts=c.restarts)
+        return [taken, *self._spawn(spare, restart=False)]
+
     def _spawn(self, c: _Child, *, restart: bool) -> list[SupervisorEvent]:
         spec = c.spec
         argv = [sys.executable, "-S", str(ORPHAN_GUARD), "--ppid", str(os.getpid()), "--",
                 *spec.argv]
         env = None if spec.env is None else {**os.environ, **spec.env}
+        stdin = subprocess.PIPE if spec.spare else subprocess.DEVNULL  # a spare's ident
         if restart:
             c.restarts += 1
         c.started_at = time.monotonic()
         try:
             if self.log_dir is None:
-                c.popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=env,
+                c.popen = subprocess.Popen(argv, stdin=stdin, env=env,
                                            start_new_session=True)
             else:
                 with open(self.log_dir / f"{spec.name}.log", "ab") as out:
@@ -406,7 +466,7 @@ class Supervisor:
                     what = f"restart {c.restarts}" if restart else "start"
                     out.write(f"--- {stamp} {what}: {' '.join(spec.argv)}\n".encode())
                     out.flush()
-                    c.popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out,
+                    c.popen = subprocess.Popen(argv, stdin=stdin, stdout=out,
                                                stderr=subprocess.STDOUT, env=env,
                                                start_new_session=True)
         except OSError as exc:
@@ -467,6 +527,7 @@ class Supervisor:
     @staticmethod
     def _final_exit(c: _Child, by_stop: bool = True) -> list[SupervisorEvent]:
         assert c.popen is not None
+        _close_stdin(c)
         rc = c.popen.returncode
         c.returncode = rc
         c.state = STOPPED

@@ -93,8 +93,11 @@ class RunConfig:
     startup_timeout: float = 60.0
     router: bool = False  # a `pac router` process listens on the endpoint instead of the hub
     secure: Path | None = None
+    spares: int = 1  # spare workers kept ready to take a dead worker's id (none with secure)
 
     def __post_init__(self) -> None:
+        if isinstance(self.spares, bool) or not isinstance(self.spares, int) or self.spares < 0:
+            raise RunConfigError(f"spares = {self.spares!r}: expected an int >= 0")
         if not self.lockstep and self.fusion_deadline_s >= self.period:
             raise RunConfigError(
                 f"fusion_deadline = {self.fusion_deadline_s:g} s: in real time it must be below "
@@ -148,6 +151,12 @@ def process_names(cfg: RunConfig) -> list[str]:
             + [f"fusion-{fid}" for fid in cfg.fusion_ids])
 
 
+def spare_names(cfg: RunConfig) -> list[str]:
+    """The spare workers' process names: ``spare-1``, ...; none in the security profile (a
+    worker's identity is its certificate, which a spare cannot take on later)."""
+    return [] if cfg.secure is not None else [f"spare-{i + 1}" for i in range(cfg.spares)]
+
+
 def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     """The run's processes, each ``pac <role> --id ...`` so that ``ps`` tells them apart."""
     pac = [sys.executable, "-m", "pac.cli"]
@@ -166,8 +175,11 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
         acl = ["--vehicle", cfg.vehicle, *secure] if secure else []
         specs.insert(0, ProcessSpec("router", (*pac, "router", "--listen", cfg.endpoint, *acl)))
     for wid in cfg.scenario.hypothesis_ids:
-        specs.append(ProcessSpec(f"worker-{wid}",
-                                 (*pac, "worker", "--id", wid, *scen, *common)))
+        specs.append(ProcessSpec(f"worker-{wid}", (*pac, "worker", "--id", wid, *scen, *common),
+                                 group="worker", ident=wid))
+    for name in spare_names(cfg):
+        specs.append(ProcessSpec(name, (*pac, "worker", "--spare", *scen, *common),
+                                 group="worker", spare=True))
     for fid in cfg.fusion_ids:
         specs.append(ProcessSpec(f"fusion-{fid}", (*pac, "fusion", "--id", fid, *scen, *common,
                                                    "--deadline", repr(cfg.fusion_deadline_s),

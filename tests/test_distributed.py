@@ -84,11 +84,15 @@ def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,
         ref.summary["cost"]["adaptive"]["mean"], rel=1e-9)
 
 
-@pytest.mark.parametrize("wid", ["j1", "j3"], ids=["true-model", "wrong-model"])
-def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid: str) -> None:
+@pytest.mark.parametrize(("wid", "spares"), [("j1", 1), ("j3", 0)],
+                         ids=["true-model-spare", "wrong-model-fresh-start"])
+def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid: str,
+                                                            spares: int) -> None:
     """SIGKILL mid-run: no control tick missed, the worker leaves the posterior within 2 ticks,
-    every posterior sums to 1, the supervisor restarts it and it rejoins."""
-    cfg = config(tmp_path, "sim1", 30.0, paced=True,
+    every posterior sums to 1, and it rejoins: taken over by the spare (back within 20 ticks,
+    1 s of wall time; its reports plausible from the first, so no fusion counts one
+    implausible), or restarted afresh by the supervisor."""
+    cfg = config(tmp_path, "sim1", 30.0, paced=True, spares=spares,
                  faults=(Fault(f"worker-{wid}", "kill", 3.0),))
     sim = run(cfg, timeout=TIMEOUT)
     i = cfg.scenario.hypothesis_ids.index(wid)
@@ -104,6 +108,11 @@ def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid
     assert loop["restarts"][f"worker-{wid}"] >= 1
     back = np.flatnonzero(alive[gone[0]:])
     assert back.size and alive[gone[0] + back[0]:].all(), "it did not rejoin for good"
+    if spares:
+        assert back[0] <= 20, f"the spare took {back[0]} ticks to be back"
+        for fid in cfg.fusion_ids:
+            log_text = (cfg.out / "logs" / f"fusion-{fid}.log").read_text()
+            assert "implausible {}" in log_text, log_text[-2000:]
     if wid == "j1":  # the truth re-enters at the floor and wins the posterior back
         assert sim["posterior"][0, -1, i] > 0.9
 

@@ -201,6 +201,61 @@ def test_sigkilled_child_is_restarted_with_a_new_pid(tmp_path: Path, events: Eve
         assert wait_until(lambda: pids_in(tmp_path / "a.pid") == [first, second])
 
 
+#: A spare: reports its pid in argv[1], reads one line (an ident) on stdin, writes
+#: "<pid> <ident>" to argv[1] + ".ident", then waits like SLEEPER (exits 0 on SIGTERM).
+SPARE = """
+import os, signal, sys, time
+path = sys.argv[1]
+signal.signal(signal.SIGTERM, lambda sig, frame: sys.exit(0))
+with open(path, "a") as f:
+    f.write(f"{os.getpid()}\\n")
+ident = sys.stdin.readline().strip()
+with open(path + ".ident", "a") as f:
+    f.write(f"{os.getpid()} {ident}\\n")
+time.sleep(60)
+"""
+
+
+def test_a_spare_takes_a_killed_members_place_at_once_and_is_replaced(
+        tmp_path: Path, events: Events) -> None:
+    """The killed member's ident goes to the running spare's stdin, which becomes the member
+    (its pid) with no back-off; a new spare starts. Without a running spare: a plain restart.
+    finished() does not wait for spares."""
+    specs = [sleeper("w1", tmp_path, group="w", ident="j1"),
+             sleeper("w2", tmp_path, group="w", ident="j2"),
+             sleeper("spare", tmp_path, script=SPARE, group="w", spare=True)]
+    idents = tmp_path / "spare.pid.ident"
+    with Supervisor(specs, backoff_initial=2.0, on_event=events) as sup:
+        spare_pid = sup.pid("spare")
+        assert spare_pid is not None
+        assert wait_until(lambda: spare_pid in pids_in(tmp_path / "spare.pid"))
+        first = sup.pid("w1")
+        assert first is not None and sup.signal("w1", signal.SIGKILL) == first
+        assert events.wait("restarted", "w1", timeout=5.0)
+        assert sup.pid("w1") == spare_pid and sup.restarts("w1") == 1  # no 2 s back-off
+        (exited,) = events.of("exited", "w1")
+        assert exited.delay == 0.0 and gone(first)
+        assert wait_until(lambda: idents.exists() and idents.read_text().split() == [
+            str(spare_pid), "j1"])
+        assert events.wait("started", "spare", count=2, timeout=5.0)  # a new spare
+        new_spare = sup.pid("spare")
+        assert new_spare is not None and new_spare != spare_pid
+        assert wait_until(lambda: new_spare in pids_in(tmp_path / "spare.pid"))
+        sup.signal("spare", signal.SIGKILL)  # no running spare now: w2 restarts after back-off
+        assert wait_until(lambda: sup.state("spare") == "backoff")
+        sup.signal("w2", signal.SIGKILL)
+        assert wait_until(lambda: sup.state("w2") == "backoff")
+    with pytest.raises(ValueError, match="a spare needs a group"):
+        ProcessSpec("s", ("true",), spare=True)
+    with pytest.raises(ValueError, match=r"ProcessSpec\.ident of 'm'"):
+        ProcessSpec("m", ("true",), group="w")
+    sup = Supervisor([exiting("done", 0), sleeper("spare", tmp_path, script=SPARE, group="w",
+                                                   spare=True)])
+    with sup:
+        assert sup.wait_for("done", timeout=10.0) == 0
+        assert sup.finished()  # the spare alone keeps nothing going
+
+
 def test_backoff_doubles_up_to_the_maximum_then_gives_up(events: Events) -> None:
     sup = Supervisor([exiting("crash", 3)], backoff_initial=0.05, backoff_max=0.2,
                      max_restarts=4, stable_after=60.0, on_event=events)

@@ -16,6 +16,7 @@ hands off afresh.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pac import bank, wire
-from pac.bus import Bus, BusConfig, ZenohBus
+from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus
 from pac.scenario import Scenario
 from pac.service import RateLimitedLog
 from pac.ticks import TickClock
@@ -54,7 +55,8 @@ class WorkerStats:
 class Worker:
     """The service around a :class:`HypothesisFilter`, on any :class:`Bus`."""
 
-    def __init__(self, cfg: WorkerConfig, bus: Bus) -> None:
+    def __init__(self, cfg: WorkerConfig, bus: Bus,
+                 sequences: list[bank.HypothesisSequences] | None = None) -> None:
         sc = cfg.scenario
         ids = sc.hypothesis_ids
         if cfg.wid not in ids:
@@ -62,7 +64,8 @@ class Worker:
                 f"--id {cfg.wid!r}: not a hypothesis of scenario {sc.name!r} (ids: {ids})")
         i = ids.index(cfg.wid)
         self.cfg, self.bus = cfg, bus
-        self.filter = HypothesisFilter(sc, sc.hypotheses[i], bank.hypothesis_sequences(sc)[i])
+        seqs = bank.hypothesis_sequences(sc) if sequences is None else sequences
+        self.filter = HypothesisFilter(sc, sc.hypotheses[i], seqs[i])
         self.bounds = wire.Bounds.for_scenario(sc)
         self.clock = TickClock()
         self.rejects = wire.RejectCounter()
@@ -151,25 +154,64 @@ def _vec(a: np.ndarray) -> tuple[float, float, float]:
 def main(cfg: WorkerConfig, stop: threading.Event,
          bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
     """Run until ``stop`` is set. Returns the exit code."""
-    with bus_factory(cfg.bus) as bus:
-        worker = Worker(cfg, bus)
-        with bus.subscribe_queue(wire.measurement_key(cfg.vehicle)) as measurements:
-            # after the measurements: a probe that reaches this worker proves their route
-            probes = bus.subscribe_queue(wire.probe_key(cfg.vehicle), maxsize=64)
-            bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_WORKER, cfg.wid))
-            log.info("worker %s (J=%g, C=%g) up, run %s", cfg.wid, worker.filter.hypothesis.J,
-                     worker.filter.hypothesis.C, cfg.run)
-            while not stop.is_set():
-                for probe in probes.drain():
-                    worker.on_probe(probe.payload)
-                first = measurements.get(timeout=0.1)
-                if first is None:
-                    continue
-                # After a stall only the newest measurement matters; the gap is handed off.
-                valid = worker.accept([s.payload for s in (first, *measurements.drain())])
-                steppable = [m for m in valid if worker.filter.can_step(m.k)]
-                if steppable or valid:
-                    worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
-        log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", cfg.wid,
-                 worker.stats.reports, worker.stats.handoffs, worker.rejects.total)
+    with bus_factory(cfg.bus) as bus, \
+            bus.subscribe_queue(wire.measurement_key(cfg.vehicle)) as measurements:
+        return serve(Worker(cfg, bus), measurements, stop)
+
+
+def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], str | None],
+               bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
+    """A spare worker: imports done, offline sequences of every hypothesis computed, session
+    open on the mesh — then it waits for ``read_wid()`` (the supervisor's line on stdin; None:
+    none will come) and becomes that worker at once. ``cfg.wid`` is ignored. It keeps only the
+    newest few measurements while it waits (no wake-up per tick), so that its tick clock is
+    confirmed by the time it starts (docs/deploy.md, "Spares")."""
+    sequences = bank.hypothesis_sequences(cfg.scenario)
+    ids = cfg.scenario.hypothesis_ids
+    wid: list[str | None] = []
+    got = threading.Event()
+
+    def wait_for_wid() -> None:
+        wid.append(read_wid())
+        got.set()
+
+    with bus_factory(cfg.bus) as bus, \
+            bus.subscribe_queue(wire.measurement_key(cfg.vehicle), maxsize=4) as measurements:
+        threading.Thread(target=wait_for_wid, name="spare-stdin", daemon=True).start()
+        log.info("spare worker up (ids: %s), run %s", ", ".join(ids), cfg.run)
+        while not (got.wait(0.1) or stop.is_set()):
+            pass
+        if stop.is_set() or not wid or wid[0] is None:
+            log.info("spare worker stopping unused")
+            return 0
+        if wid[0] not in ids:
+            log.error("spare told to become %r: not a hypothesis of %s (ids: %s)", wid[0],
+                      cfg.scenario.name, ", ".join(ids))
+            return 2
+        log.info("spare worker takes over as %s", wid[0])
+        worker = Worker(dataclasses.replace(cfg, wid=wid[0]), bus, sequences)
+        return serve(worker, measurements, stop)
+
+
+def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
+    """The worker's loop on its open bus, until ``stop`` is set (declares the token first)."""
+    cfg, bus = worker.cfg, worker.bus
+    # after the measurements: a probe that reaches this worker proves their route
+    with bus.subscribe_queue(wire.probe_key(cfg.vehicle), maxsize=64) as probes:
+        bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_WORKER, cfg.wid))
+        log.info("worker %s (J=%g, C=%g) up, run %s", cfg.wid, worker.filter.hypothesis.J,
+                 worker.filter.hypothesis.C, cfg.run)
+        while not stop.is_set():
+            for probe in probes.drain():
+                worker.on_probe(probe.payload)
+            first = measurements.get(timeout=0.1)
+            if first is None:
+                continue
+            # After a stall only the newest measurement matters; the gap is handed off.
+            valid = worker.accept([s.payload for s in (first, *measurements.drain())])
+            steppable = [m for m in valid if worker.filter.can_step(m.k)]
+            if steppable or valid:
+                worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
+    log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", cfg.wid,
+             worker.stats.reports, worker.stats.handoffs, worker.rejects.total)
     return 0

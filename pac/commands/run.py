@@ -53,6 +53,10 @@ def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> No
     p.add_argument("--plant-deadline", type=positive_float, metavar="SECONDS",
                    help="plant waits for u(k) this long (default 1 s lockstep, 0.9 tick; "
                         "real time: below the tick)")
+    p.add_argument("--spares", type=int, default=1, metavar="N",
+                   help="spare worker processes kept ready (imports done, session open); a "
+                        "killed worker's id goes to one at once and a new spare starts "
+                        "(default %(default)s; 0: restart the worker afresh; none with --secure)")
     p.add_argument("--fault", type=fault, action="append", default=[],
                    metavar="TARGET:ACTION@S", help="inject a real fault (repeatable)")
     p.add_argument("--figures", action="store_true", help="also write figures 2-11 as PNG")
@@ -77,7 +81,7 @@ def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
         scenario=sc, out=Path(out), seed=args.seed, endpoint=endpoint,
         lockstep=args.lockstep, speed=args.speed, fusion=args.fusion,
         fusion_deadline=args.fusion_deadline, plant_deadline=args.plant_deadline,
-        faults=tuple(args.fault), secure=args.secure,
+        faults=tuple(args.fault), secure=args.secure, spares=args.spares,
     )
 
 
