@@ -155,10 +155,28 @@ class SupervisorEvent:
 EventCallback = Callable[[SupervisorEvent], None]
 
 
-def _close_stdin(c: _Child) -> None:
-    """Close the pipe to a spare's stdin once it has exited (no descriptor left behind)."""
+#: The environment variable that tells a spare which descriptor to write one byte to when it
+#: is ready to take over (imports done, session open).
+READY_FD_ENV: Final = "PAC_SPARE_READY_FD"
+
+
+def _close_pipes(c: _Child) -> None:
+    """Close a spare's pipes once it has exited or taken over (no descriptor left behind)."""
     if c.popen is not None and c.popen.stdin is not None and not c.popen.stdin.closed:
         c.popen.stdin.close()
+    if c.ready_fd is not None:
+        os.close(c.ready_fd)
+        c.ready_fd, c.ready = None, False
+
+
+def _is_ready(c: _Child) -> bool:
+    """Whether a spare has written to its readiness pipe (checked without blocking)."""
+    if not c.ready and c.ready_fd is not None:
+        try:
+            c.ready = bool(os.read(c.ready_fd, 64))
+        except BlockingIOError:
+            pass
+    return c.ready
 
 
 def _signal_name(sig: int) -> str:
@@ -181,6 +199,8 @@ class _Child:
         self.due = 0.0           # monotonic time of the pending restart (BACKOFF)
         self.returncode: int | None = None
         self.restart = spec.restart  # may be changed by Supervisor.set_restart
+        self.ready_fd: int | None = None  # a spare's readiness pipe (read end, non-blocking)
+        self.ready = False  # a spare has said it is ready on that pipe
 
     @property
     def pid(self) -> int | None:
@@ -391,7 +411,7 @@ class Supervisor:
         return events
 
     def _exited(self, c: _Child, rc: int, now: float) -> list[SupervisorEvent]:
-        _close_stdin(c)
+        _close_pipes(c)
         c.returncode = rc
         pid = c.pid
         sig = -rc if rc < 0 else None
@@ -420,9 +440,9 @@ class Supervisor:
         if c.spec.group is None or c.spec.spare:
             return None
         for s in self._children.values():
-            if s.spec.spare and s.spec.group == c.spec.group and self._alive(s):
+            if s.spec.spare and s.spec.group == c.spec.group and self._alive(s) and _is_ready(s):
                 return s
-        return None
+        return None  # none, or still starting: a plain restart
 
     def _take_over(self, c: _Child, spare: _Child, now: float) -> list[SupervisorEvent]:
         """The spare becomes ``c`` (told its ident); a new spare is started."""
@@ -434,6 +454,7 @@ class Supervisor:
             log.warning("%s: spare %s (pid %d) unusable: %s", c.spec.name, spare.spec.name,
                         spare.popen.pid, exc)
             return []
+        _close_pipes(spare)
         c.popen, spare.popen = spare.popen, None
         c.restarts += 1
         c.failures += 1
@@ -453,12 +474,18 @@ class Supervisor:
                 *spec.argv]
         env = None if spec.env is None else {**os.environ, **spec.env}
         stdin = subprocess.PIPE if spec.spare else subprocess.DEVNULL  # a spare's ident
+        pass_fds: tuple[int, ...] = ()
+        if spec.spare:
+            c.ready_fd, ready_w = os.pipe()
+            os.set_blocking(c.ready_fd, False)
+            pass_fds = (ready_w,)
+            env = {**(env if env is not None else os.environ), READY_FD_ENV: str(ready_w)}
         if restart:
             c.restarts += 1
         c.started_at = time.monotonic()
         try:
             if self.log_dir is None:
-                c.popen = subprocess.Popen(argv, stdin=stdin, env=env,
+                c.popen = subprocess.Popen(argv, stdin=stdin, env=env, pass_fds=pass_fds,
                                            start_new_session=True)
             else:
                 with open(self.log_dir / f"{spec.name}.log", "ab") as out:
@@ -468,12 +495,16 @@ class Supervisor:
                     out.flush()
                     c.popen = subprocess.Popen(argv, stdin=stdin, stdout=out,
                                                stderr=subprocess.STDOUT, env=env,
-                                               start_new_session=True)
+                                               pass_fds=pass_fds, start_new_session=True)
         except OSError as exc:
             log.error("%s: cannot start %s: %s", spec.name, spec.argv[0], exc)
             c.popen = None
+            for fd in pass_fds:
+                os.close(fd)
             c.state = RUNNING  # so that _exited's bookkeeping applies
             return self._exited(c, 127, c.started_at)
+        for fd in pass_fds:
+            os.close(fd)  # the spare's end
         c.state = RUNNING
         kind = "restarted" if restart else "started"
         return [SupervisorEvent(kind, spec.name, c.popen.pid, restarts=c.restarts)]
@@ -527,7 +558,7 @@ class Supervisor:
     @staticmethod
     def _final_exit(c: _Child, by_stop: bool = True) -> list[SupervisorEvent]:
         assert c.popen is not None
-        _close_stdin(c)
+        _close_pipes(c)
         rc = c.popen.returncode
         c.returncode = rc
         c.state = STOPPED

@@ -209,6 +209,7 @@ path = sys.argv[1]
 signal.signal(signal.SIGTERM, lambda sig, frame: sys.exit(0))
 with open(path, "a") as f:
     f.write(f"{os.getpid()}\\n")
+os.write(int(os.environ["PAC_SPARE_READY_FD"]), b"1")
 ident = sys.stdin.readline().strip()
 with open(path + ".ident", "a") as f:
     f.write(f"{os.getpid()} {ident}\\n")
@@ -249,11 +250,17 @@ def test_a_spare_takes_a_killed_members_place_at_once_and_is_replaced(
         ProcessSpec("s", ("true",), spare=True)
     with pytest.raises(ValueError, match=r"ProcessSpec\.ident of 'm'"):
         ProcessSpec("m", ("true",), group="w")
-    sup = Supervisor([exiting("done", 0), sleeper("spare", tmp_path, script=SPARE, group="w",
-                                                   spare=True)])
+    # a spare still starting (it never says it is ready) is not used; it keeps nothing going
+    sup = Supervisor([sleeper("m", tmp_path, group="w", ident="j1"), exiting("done", 0),
+                      sleeper("starting", tmp_path, group="w", spare=True)],
+                     backoff_initial=2.0)
     with sup:
+        assert wait_until(lambda: bool(pids_in(tmp_path / "starting.pid")))
+        sup.signal("m", signal.SIGKILL)
+        assert wait_until(lambda: sup.state("m") == "backoff")
+        sup.set_restart("m", False)
         assert sup.wait_for("done", timeout=10.0) == 0
-        assert sup.finished()  # the spare alone keeps nothing going
+        assert sup.finished()
 
 
 def test_backoff_doubles_up_to_the_maximum_then_gives_up(events: Events) -> None:

@@ -160,10 +160,12 @@ def main(cfg: WorkerConfig, stop: threading.Event,
 
 
 def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], str | None],
+               on_ready: Callable[[], None] = lambda: None,
                bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
     """A spare worker: imports done, offline sequences of every hypothesis computed, session
-    open on the mesh — then it waits for ``read_wid()`` (the supervisor's line on stdin; None:
-    none will come) and becomes that worker at once. ``cfg.wid`` is ignored. It keeps only the
+    open on the mesh — then it calls ``on_ready()`` (tells the supervisor), waits for
+    ``read_wid()`` (the supervisor's line on stdin; None: none will come) and becomes that
+    worker at once. ``cfg.wid`` is ignored. It keeps only the
     newest few measurements while it waits (no wake-up per tick), so that its tick clock is
     confirmed by the time it starts (docs/deploy.md, "Spares")."""
     sequences = bank.hypothesis_sequences(cfg.scenario)
@@ -179,6 +181,7 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
             bus.subscribe_queue(wire.measurement_key(cfg.vehicle), maxsize=4) as measurements:
         threading.Thread(target=wait_for_wid, name="spare-stdin", daemon=True).start()
         log.info("spare worker up (ids: %s), run %s", ", ".join(ids), cfg.run)
+        on_ready()
         while not (got.wait(0.1) or stop.is_set()):
             pass
         if stop.is_set() or not wid or wid[0] is None:

@@ -17,8 +17,10 @@ examples:
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
+from deploy.supervisor import READY_FD_ENV
 from pac import scenario, service
 from pac.commands.simulate import positive_float
 from workers.service import WorkerConfig, main, spare_main
@@ -50,13 +52,21 @@ def run(args: argparse.Namespace) -> int:
         cfg = WorkerConfig(scenario=sc, wid=sc.hypothesis_ids[0], run=args.run,
                            vehicle=args.vehicle, bus=service.bus_config(args),
                            fusion_ids=args.fusion_ids)
-        return spare_main(cfg, service.stop_on_signals(), read_wid)
+        return spare_main(cfg, service.stop_on_signals(), read_wid, tell_ready)
     if args.wid not in sc.hypothesis_ids:
         raise CliError(f"--id {args.wid!r}: not a hypothesis of {sc.name} "
                        f"(ids: {', '.join(sc.hypothesis_ids)})")
     cfg = WorkerConfig(scenario=sc, wid=args.wid, run=args.run, vehicle=args.vehicle,
                        bus=service.bus_config(args), fusion_ids=args.fusion_ids)
     return main(cfg, service.stop_on_signals())
+
+
+def tell_ready() -> None:
+    """Write one byte to the supervisor's readiness pipe, if it gave one."""
+    fd = os.environ.pop(READY_FD_ENV, None)
+    if fd is not None:
+        os.write(int(fd), b"1")
+        os.close(int(fd))
 
 
 def read_wid() -> str | None:
