@@ -25,6 +25,8 @@ Format (TOML; every key not listed here is refused)::
     fusion = ["a"]
     workers = []
     router = false
+    spares = 1                         # spare workers kept ready (default: 1 on a host with
+                                       #   workers; none, and refused, with [security])
 
     [security]                         # optional: the security profile (pac/security.py):
     dir = "certs"                      #   `pac certs` output, relative to the manifest's folder;
@@ -85,7 +87,8 @@ PAC_COMMAND: Final = (sys.executable, "-m", "pac.cli")
 _TOP_KEYS: Final = frozenset({"scenario", "hosts", "security"})
 _SCENARIO_KEYS: Final = frozenset({"name", "run", "seed", "vehicle", "mode", "speed",
                                    "deadline", "duration"})
-_HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router"})
+_HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router",
+                               "spares"})
 _SECURITY_KEYS: Final = frozenset({"dir"})
 
 _ID_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
@@ -170,6 +173,7 @@ class HostSpec:
     fusion: tuple[str, ...] = ()
     workers: tuple[str, ...] = ()
     router: bool = False
+    spares: int | None = None  # None: the default (1 with workers, 0 in the security profile)
 
     @property
     def endpoint(self) -> Endpoint:
@@ -180,7 +184,8 @@ class HostSpec:
     def process_names(self) -> list[str]:
         """Its processes in start order; the first is the host's anchor."""
         return ((["router"] if self.router else []) + (["plant"] if self.plant else [])
-                + [f"fusion-{f}" for f in self.fusion] + [f"worker-{w}" for w in self.workers])
+                + [f"fusion-{f}" for f in self.fusion] + [f"worker-{w}" for w in self.workers]
+                + [f"spare-{i + 1}" for i in range(self.spares or 0)])
 
 
 @dataclass(frozen=True)
@@ -245,6 +250,8 @@ class Manifest:
             roles.append((f"fusion-{fid}", ["fusion", "--id", fid, *scen, *loop, *deadline]))
         for wid in h.workers:
             roles.append((f"worker-{wid}", ["worker", "--id", wid, *scen, *loop]))
+        for i in range(h.spares or 0):  # never the anchor: a host with spares has workers
+            roles.append((f"spare-{i + 1}", ["worker", "--spare", *scen, *loop]))
         if self.security is not None:  # each process presents its role's certificate
             secure = ["--secure", str(self.security.dir)]
             roles = [(n, [*a, *(["--vehicle", sc.vehicle] if n == "router" else []), *secure])
@@ -256,8 +263,12 @@ class Manifest:
             else:
                 net = ["--listen", str(h.listen.ephemeral())]
                 net += [x for ep in [str(h.endpoint), *others] for x in ("--connect", ep)]
+            spare = name.startswith("spare-")
+            group = "worker" if spare or name.startswith("worker-") else None
             specs.append(ProcessSpec(name, (*pac, *args, *net), restart=True,
-                                     env={"PYTHONUNBUFFERED": "1"}))
+                                     env={"PYTHONUNBUFFERED": "1"}, group=group, spare=spare,
+                                     ident=name.removeprefix("worker-") if group and not spare
+                                     else None))
         return specs
 
 
@@ -356,6 +367,15 @@ def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
         table = _check_keys(data["security"], _SECURITY_KEYS, "security.", "[security]")
         d = _string(table.get("dir"), "security.dir")
         security = SecuritySection(dir=(base / d).resolve())
+    for h in hosts:
+        if security is not None and h.spares:
+            raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: no spares with "
+                                f"[security] (a worker's identity is its certificate, which a "
+                                f"spare cannot take on later)")
+        if h.spares and not h.workers:
+            raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: the host runs no worker")
+    hosts = tuple(replace(h, spares=(1 if h.workers and security is None else 0)
+                          if h.spares is None else h.spares) for h in hosts)
     return Manifest(scenario=section, hosts=hosts, hypothesis_ids=hyp_ids, security=security,
                     source=source)
 
@@ -405,8 +425,12 @@ def _host(name: str, table: Any) -> HostSpec:
     if not (plant or router or fusion or workers):
         raise ManifestError(f"[{where}] runs no process: give it plant, fusion, workers or "
                             f"router")
+    spares = t.get("spares")
+    if spares is not None and (isinstance(spares, bool) or not isinstance(spares, int)
+                               or not 0 <= spares <= 8):
+        raise ManifestError(f"{where}.spares = {spares!r}: expected an integer 0 to 8")
     return HostSpec(name=name, address=address, listen=listen, plant=plant, fusion=fusion,
-                    workers=workers, router=router)
+                    workers=workers, router=router, spares=spares)
 
 
 # --------------------------------------------------------------------------- field checks

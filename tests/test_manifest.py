@@ -66,9 +66,15 @@ def test_netns_example_is_the_reference_layout() -> None:
     assert m.hypothesis_ids == ("j1", "j2", "j3", "j4")
     names = {h: [s.name for s in m.processes_for(h)] for h in m.host_names}
     assert names == {"plant": ["plant", "fusion-a"],
-                     "west": ["fusion-b", "worker-j1", "worker-j2"],  # first half of the bank
-                     "east": ["worker-j3", "worker-j4"]}
+                     # first half of the bank, and a spare worker on each host with workers
+                     "west": ["fusion-b", "worker-j1", "worker-j2", "spare-1"],
+                     "east": ["worker-j3", "worker-j4", "spare-1"]}
     assert m.security is None
+    east = {s.name: s for s in m.processes_for("east")}
+    assert (east["worker-j3"].group, east["worker-j3"].ident) == ("worker", "j3")
+    spare = east["spare-1"]
+    assert spare.spare and spare.group == "worker" and "--spare" in spare.argv
+    assert "--id" not in spare.argv and "--listen" in spare.argv  # never the host's anchor
 
 
 def test_local_example_is_three_hosts_on_loopback() -> None:
@@ -76,8 +82,8 @@ def test_local_example_is_three_hosts_on_loopback() -> None:
     assert [str(h.endpoint) for h in m.hosts] == [
         "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"]
     roles = [[s.name for s in m.processes_for(h)] for h in m.host_names]
-    assert roles == [["plant", "fusion-a"], ["fusion-b", "worker-j1", "worker-j2"],
-                     ["worker-j3", "worker-j4"]]
+    assert roles == [["plant", "fusion-a"], ["fusion-b", "worker-j1", "worker-j2", "spare-1"],
+                     ["worker-j3", "worker-j4", "spare-1"]]
 
 
 # --------------------------------------------------------------------------- command lines
@@ -103,7 +109,7 @@ def test_plant_host_command_lines() -> None:
 
 def test_worker_command_lines_and_default_interpreter() -> None:
     m = manifest.load(EXAMPLES / "netns.toml")
-    j3, j4 = m.processes_for("east")
+    j3, j4, spare = m.processes_for("east")
     assert j3.argv[:3] == (sys.executable, "-m", "pac.cli")  # no console script needed
     assert j3.argv[3:] == (
         "worker", "--id", "j3", "sim2", "--run", "netns", "--vehicle", "auv0",
@@ -112,6 +118,8 @@ def test_worker_command_lines_and_default_interpreter() -> None:
     assert flag_values(j4.argv, "--listen") == ["tcp/10.231.0.3:0"]
     assert flag_values(j4.argv, "--connect") == [
         "tcp/10.231.0.3:7447", "tcp/10.231.0.1:7447", "tcp/10.231.0.2:7447"]
+    assert spare.argv[3:9] == ("worker", "--spare", "sim2", "--run", "netns", "--vehicle")
+    assert flag_values(spare.argv, "--connect") == flag_values(j4.argv, "--connect")
 
 
 @pytest.mark.parametrize("example", ["netns.toml", "local.toml"])
@@ -136,7 +144,7 @@ def test_mesh_every_connect_reaches_exactly_one_fixed_listener(example: str) -> 
 
 def test_router_is_the_anchor_of_its_host() -> None:
     m = build({"hosts": {"east": {"router": True}}})
-    router, j3, _ = m.processes_for("east", pac=("pac",))
+    router, j3, *_ = m.processes_for("east", pac=("pac",))
     assert router.argv == ("pac", "router", "--listen", "tcp/10.231.0.3:7447",
                            "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447")
     assert flag_values(j3.argv, "--listen") == ["tcp/10.231.0.3:0"]
@@ -198,7 +206,7 @@ def test_wildcard_listen_is_reached_at_the_address() -> None:
     m = build({"hosts": {"west": {"listen": "tcp/0.0.0.0:7447"}}})
     (plant, _) = m.processes_for("plant")
     assert "tcp/10.231.0.2:7447" in flag_values(plant.argv, "--connect")
-    fusion_b, j1, _ = m.processes_for("west")
+    fusion_b, j1, *_ = m.processes_for("west")
     assert flag_values(fusion_b.argv, "--listen") == ["tcp/0.0.0.0:7447"]
     assert flag_values(j1.argv, "--listen") == ["tcp/0.0.0.0:0"]
 
@@ -316,7 +324,7 @@ def test_launch_dry_run_prints_the_command_lines(capsys: pytest.CaptureFixture[s
     assert lines == [shlex.join(s.argv) for s in expected]
     argvs = [shlex.split(line) for line in lines]
     assert [a[3:6] for a in argvs] == [["fusion", "--id", "b"], ["worker", "--id", "j1"],
-                                       ["worker", "--id", "j2"]]
+                                       ["worker", "--id", "j2"], ["worker", "--spare", "sim2"]]
 
 
 def test_launch_refuses_an_unknown_host_or_a_bad_manifest(tmp_path: Path) -> None:
@@ -364,7 +372,8 @@ def _until(cond: Any, timeout: float) -> bool:
 @pytest.mark.slow
 def test_launch_supervises_a_real_host_and_stops_cleanly(tmp_path: Path) -> None:
     """One host running the whole loop (real services, real zenoh on loopback): a SIGKILLed
-    worker comes back, SIGTERM stops everything, exit 0, no process left."""
+    worker is taken over by the host's spare, which becomes it (its pid) while a new spare
+    starts; SIGTERM stops everything, exit 0, no process left."""
     port = free_tcp_port()
     (tmp_path / "solo.toml").write_text(f"""
 [scenario]
@@ -411,15 +420,17 @@ workers = ["j1", "j2", "j3", "j4"]
         return path.exists() and text in path.read_text()
 
     try:
-        for name in ("plant", "fusion-a", "worker-j1", "worker-j2", "worker-j3", "worker-j4"):
+        for name in ("plant", "fusion-a", "worker-j1", "worker-j2", "worker-j3", "worker-j4",
+                     "spare-1"):
             expect(name, "started")
         assert _until(lambda: log_has("worker-j2", "up, run solo"), 20.0)
+        assert _until(lambda: log_has("spare-1", "spare worker up"), 20.0)
         os.kill(pids["worker-j2"][0], signal.SIGKILL)  # fault: by pid
         new = expect("worker-j2", "restarted")
-        assert new != pids["worker-j2"][0]
-        assert _until(lambda: log_has("worker-j2", "restart 1:"), 5.0)
-        assert _until(lambda: (logs / "worker-j2.log").read_text().count("up, run solo") == 2,
-                      20.0)  # the new worker joined the mesh
+        assert new == pids["spare-1"][0]  # the spare became worker j2
+        assert _until(lambda: log_has("worker-j2", "spare pid"), 5.0)
+        assert _until(lambda: log_has("spare-1", "worker j2 (J="), 20.0)  # it took over
+        expect("spare-1", "started")  # and a new spare is up
         os.kill(proc.pid, signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
     finally:
@@ -430,4 +441,4 @@ workers = ["j1", "j2", "j3", "j4"]
         assert proc.stderr is not None
         proc.stderr.close()
     every = [pid for ps in pids.values() for pid in ps]
-    assert len(every) == 7 and all(_gone(pid) for pid in every)
+    assert len(every) == 9 and all(_gone(pid) for pid in every)
