@@ -134,6 +134,19 @@ def test_event_queue_wakes_on_put_and_close_from_another_thread() -> None:
         producer.join(WAIT)
 
 
+def test_event_queue_close_wakes_every_waiter() -> None:
+    q: EventQueue[int] = EventQueue()
+    got: list[int | None] = []
+    waiters = [threading.Thread(target=lambda: got.append(q.get(timeout=WAIT)))
+               for _ in range(3)]
+    for w in waiters:
+        w.start()
+    q.close()
+    for w in waiters:
+        w.join(WAIT)
+    assert got == [None, None, None] and len(q) == 0 and q.drain() == []
+
+
 def test_event_queue_until_stops_at_deadline() -> None:
     q: EventQueue[int] = EventQueue()
     q.put(1)
