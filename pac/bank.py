@@ -68,16 +68,19 @@ def build(sc: Scenario, J: Array, C: Array) -> FilterBank:
     return FilterBank(Phi=Phi, G=G, kalman_gain=gain, S=S, P=P, lq_gain=lq_gains(sc, Phi, G))
 
 
-def hypothesis_parameters(sc: Scenario) -> tuple[Array, Array]:
-    """(J, C) of every hypothesis, held over all ticks: shapes (H, S)."""
-    J = np.array([[h.J] for h in sc.hypotheses]).repeat(sc.steps, axis=1)
-    C = np.array([[h.C] for h in sc.hypotheses]).repeat(sc.steps, axis=1)
+def hypothesis_parameters(sc: Scenario, only: int | None = None) -> tuple[Array, Array]:
+    """(J, C) of every hypothesis (or of hypothesis ``only``), held over all ticks: shapes
+    (H, S) (or (1, S))."""
+    hyps = sc.hypotheses if only is None else sc.hypotheses[only:only + 1]
+    J = np.array([[h.J] for h in hyps]).repeat(sc.steps, axis=1)
+    C = np.array([[h.C] for h in hyps]).repeat(sc.steps, axis=1)
     return J, C
 
 
-def hypothesis_bank(sc: Scenario) -> FilterBank:
-    """The bank of the scenario's hypotheses (what the workers run)."""
-    return build(sc, *hypothesis_parameters(sc))
+def hypothesis_bank(sc: Scenario, only: int | None = None) -> FilterBank:
+    """The bank of the scenario's hypotheses (what the workers run), or of hypothesis
+    ``only`` alone (the same rows: every filter's recursion is its own)."""
+    return build(sc, *hypothesis_parameters(sc, only))
 
 
 #: Layout of the engine's per-tick affine map: inputs [x̂(k−1) (3), u(k−1), z(k), 1] and
@@ -165,13 +168,15 @@ def converged_tail(P_last: Array, Phi: Array, Qd: Array, R: float) -> tuple[Arra
     return np.array(Ps).reshape(-1, 3, 3), np.array(Ss)
 
 
-def hypothesis_sequences(sc: Scenario) -> list[HypothesisSequences]:
-    """:class:`HypothesisSequences` of every hypothesis of the scenario, in bank order."""
-    fb = hypothesis_bank(sc)
+def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[HypothesisSequences]:
+    """:class:`HypothesisSequences` of every hypothesis of the scenario, in bank order, or
+    ``[that of hypothesis only]`` (a worker needs its own: a 64-bank costs each worker
+    about 3 s of CPU at start-up, its own row 1/64 of it)."""
+    fb = hypothesis_bank(sc, only)
     steady = lqg.steady_state_gain(fb.Phi[:, 0], fb.G[:, 0], sc.state_weight * np.eye(3),
                                    sc.control_weight)
     out = []
-    for i in range(len(sc.hypotheses)):
+    for i in range(fb.Phi.shape[0]):
         P_tail, S_tail = converged_tail(fb.P[i, -1], fb.Phi[i, -1], noise_covariance(sc), sc.R)
         out.append(HypothesisSequences(P=np.concatenate([fb.P[i], P_tail]),
                                        S=np.concatenate([fb.S[i], S_tail]),

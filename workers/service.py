@@ -62,7 +62,8 @@ class Worker:
                 f"--id {cfg.wid!r}: not a hypothesis of scenario {sc.name!r} (ids: {ids})")
         i = ids.index(cfg.wid)
         self.cfg, self.bus = cfg, bus
-        self.filter = HypothesisFilter(sc, sc.hypotheses[i], bank.hypothesis_sequences(sc)[i])
+        self.filter = HypothesisFilter(sc, sc.hypotheses[i],
+                                       bank.hypothesis_sequences(sc, only=i)[0])
         self.bounds = wire.Bounds.for_scenario(sc)
         self.clock = TickClock()
         self.rejects = wire.RejectCounter()
