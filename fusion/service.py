@@ -225,6 +225,14 @@ class Fusion:
         return {w for w in self.alive - self.quarantined
                 if self.reported_k.get(w, -1) > recent or self.token_up_at.get(w, -1) > recent}
 
+    def first_round(self, k: int) -> bool:
+        """Lockstep's tick 0: one full round of reports, every worker of the bank (bar the
+        quarantined) awaited for up to ``startup_wait``, so that none is silent at the start."""
+        return k == 0 and not self.cfg.realtime
+
+    def deadline(self, k: int) -> float:
+        return self.cfg.startup_wait if self.first_round(k) else self.cfg.deadline
+
     def poll(self, now: float) -> wire.FusionControl | None:
         """Fuse the oldest open tick if every awaited worker has reported, its deadline has
         passed, or (real time) a newer measurement is in. None if no tick was due (or its
@@ -233,9 +241,10 @@ class Fusion:
             return None
         k = min(self.seen_at)
         got = self.pending.get(k, {})
-        complete = bool(got) and self.awaited(k) <= set(got)
+        awaited = self.known - self.quarantined if self.first_round(k) else self.awaited(k)
+        complete = bool(got) and awaited <= set(got)
         newer = self.cfg.realtime and self.clock.k is not None and self.clock.k > k
-        if complete or newer or now >= self.seen_at[k] + self.cfg.deadline:
+        if complete or newer or now >= self.seen_at[k] + self.deadline(k):
             if not complete:
                 if newer:
                     self.stats.closed_early += 1
@@ -363,7 +372,8 @@ class Fusion:
     def timeout(self, now: float) -> float:
         if not self.seen_at:
             return 0.1
-        return max(0.0, min(0.1, self.seen_at[min(self.seen_at)] + self.cfg.deadline - now))
+        k = min(self.seen_at)
+        return max(0.0, min(0.1, self.seen_at[k] + self.deadline(k) - now))
 
 
 Event = tuple[str, str, bytes | bool]

@@ -207,6 +207,13 @@ class Plant:
         for old in [key for key in self.seen if key[0] < k - 64]:
             del self.seen[old]
 
+    def deadline(self, k: int) -> float:
+        """How long to wait for u(k): in lockstep tick 0 is fusion's full first round of
+        reports (every worker awaited), so it may take up to ``wait_timeout``."""
+        if k == 0 and self.cfg.lockstep:
+            return max(self.cfg.control_deadline, self.cfg.wait_timeout)
+        return self.cfg.control_deadline
+
     MAX_SCHEDULED = 64
 
     def apply_heading_commands(self, payloads: list[bytes]) -> None:
@@ -335,7 +342,7 @@ def main(cfg: PlantConfig, stop: threading.Event,
             published = time.monotonic()
             k, z, psi = plant.publish_tick()
             control = None
-            for sample in controls.until(published + cfg.control_deadline):
+            for sample in controls.until(published + plant.deadline(k)):
                 control = plant.accept(sample, k)
                 if control is not None:
                     break
