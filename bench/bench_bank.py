@@ -1,0 +1,112 @@
+"""Banks of 32 and 64 workers: does every worker's report reach fusion, and how fast is the loop?
+
+    .venv/bin/python bench/bench_bank.py                 # 10 starts at 32 and 64, then a rate run
+    .venv/bin/python bench/bench_bank.py --starts 3 --sizes 64 --rate-ticks 0
+
+1. Starts: ``--starts`` short lockstep runs (``--ticks`` ticks, two fusion replicas) per bank
+   size, each a fresh ``pac.run.DistributedRun`` on a fresh port. A worker is *silent* in a run
+   when it is in no fused tick's ``alive`` set; *late* when it is missing from tick 0's.
+2. Rate: one lockstep run of ``--rate-ticks`` ticks with 64 workers; ticks/s from the plant
+   record's ``published_monotonic`` (startup excluded).
+
+Every process is ended by pid (the run's supervisor); every port comes from ``free_tcp_port``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pac.bus import free_tcp_port
+from pac.run import RunConfig, run
+from pac.scenario import Scenario
+from pac.scenario import load as load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
+    """sim1 with an n = J × C grid (8 × 8 for 64, 8 × 4 for 32: J0·linspace(1, 4, 8), C0 times
+    linspace(1, 2, n / 8)), written to TOML."""
+    text = (ROOT / "pac" / "scenarios" / "sim1.toml").read_text()
+    js = ", ".join(repr(float(f)) for f in np.linspace(1.0, 4.0, 8))
+    cs = ", ".join(repr(150.0 * float(f)) for f in np.linspace(1.0, 2.0, n // 8))
+    lines = []
+    for line in text.splitlines():
+        if line.startswith("J_factors ="):
+            line = f"J_factors = [{js}]\nC = [{cs}]"
+        elif line.startswith("ids ="):
+            continue  # the grid's default ids j<J>c<C>
+        elif line.startswith("name ="):
+            line = f'name = "bank-{n}"'
+        lines.append(line)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"bank_{n}.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return load_scenario(path).with_duration(ticks * 0.1)
+
+
+@dataclass(frozen=True)
+class Start:
+    workers: int
+    silent: list[str]  # in no fused tick
+    late: list[str]  # not in tick 0
+    startup_s: float
+    rate: float
+    missed: int
+
+
+def start(n: int, ticks: int, workdir: Path, tag: str) -> Start:
+    sc = grid_scenario(n, ticks, workdir)
+    cfg = RunConfig(scenario=sc, out=workdir / f"run_{n}_{tag}", lockstep=True,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0)
+    t0 = time.monotonic()
+    sim = run(cfg, timeout=600.0 + ticks / 10.0)
+    alive = np.asarray(sim["alive"]).reshape(-1, n)
+    pm = sim["published_monotonic"]
+    ids = sc.hypothesis_ids
+    return Start(workers=n, silent=[ids[i] for i in np.flatnonzero(~alive.any(axis=0))],
+                 late=[ids[i] for i in np.flatnonzero(~alive[0])], startup_s=float(pm[0] - t0),
+                 rate=float((len(pm) - 1) / (pm[-1] - pm[0])) if len(pm) > 1 else float("nan"),
+                 missed=int(sim.summary["loop"]["missed_ticks"]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--starts", type=int, default=10)
+    ap.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=[32, 64])
+    ap.add_argument("--ticks", type=int, default=5, help="ticks of each start")
+    ap.add_argument("--rate-ticks", type=int, default=600, help="0: no rate run")
+    ap.add_argument("--keep", type=Path, help="keep the runs (logs) in this directory")
+    args = ap.parse_args()
+    print(f"nproc {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}", flush=True)
+    with tempfile.TemporaryDirectory(prefix="bench_bank_") as tmp:
+        work = args.keep or Path(tmp)
+        for n in args.sizes:
+            runs = []
+            for i in range(args.starts):
+                s = start(n, args.ticks, work, str(i))
+                runs.append(s)
+                print(f"  {n} workers, start {i + 1}: {len(s.silent)} silent {s.silent}, "
+                      f"{len(s.late)} missing at tick 0, startup {s.startup_s:.1f} s, "
+                      f"missed {s.missed}", flush=True)
+            bad = sum(1 for s in runs if s.silent)
+            print(f"{n} workers: {bad} of {len(runs)} starts with silent workers, "
+                  f"{sum(len(s.silent) for s in runs)} silent in all; "
+                  f"{sum(1 for s in runs if s.late)} starts with workers missing at tick 0; "
+                  f"startup median {np.median([s.startup_s for s in runs]):.1f} s", flush=True)
+        if args.rate_ticks:
+            s = start(64, args.rate_ticks, work, "rate")
+            print(f"64 workers lockstep, {args.rate_ticks} ticks: {s.rate:.1f} ticks/s, "
+                  f"{len(s.silent)} silent, missed {s.missed}, load average "
+                  f"{os.getloadavg()[0]:.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
