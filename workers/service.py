@@ -64,8 +64,9 @@ class Worker:
                 f"--id {cfg.wid!r}: not a hypothesis of scenario {sc.name!r} (ids: {ids})")
         i = ids.index(cfg.wid)
         self.cfg, self.bus = cfg, bus
-        seqs = bank.hypothesis_sequences(sc) if sequences is None else sequences
-        self.filter = HypothesisFilter(sc, sc.hypotheses[i], seqs[i])
+        seq = (bank.hypothesis_sequences(sc, only=i)[0] if sequences is None  # its own only
+               else sequences[i])
+        self.filter = HypothesisFilter(sc, sc.hypotheses[i], seq)
         self.bounds = wire.Bounds.for_scenario(sc)
         self.clock = TickClock()
         self.rejects = wire.RejectCounter()
