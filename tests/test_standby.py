@@ -150,7 +150,9 @@ def test_both_replicas_stopped_the_missed_ticks_are_gaps(tmp_path: Path) -> None
     assert np.isnan(saved["posterior"][0, missed]).all()
     assert not saved["alive"][missed].any()
     held = np.flatnonzero(missed)
-    np.testing.assert_array_equal(saved["u"][0, held], saved["u"][0, held - 1])  # held u
+    # the held u is the previous tick's (0 before the first: a busy machine can miss tick 0)
+    previous = np.concatenate([[0.0], saved["u"][0]])[held]
+    np.testing.assert_array_equal(saved["u"][0, held], previous)
     assert np.isfinite(saved["x_hat"][0, ~missed]).all()
     # a tick with a control sums to 1, but a fallback (no report made it: its posterior is
     # empty, 0; e.g. the tick fusion closes at once on SIGCONT because a newer one is in)
