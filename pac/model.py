@@ -84,7 +84,7 @@ def discrete_model(
     return discretize_zoh(*continuous_matrices(J, C, T, gain), dt)
 
 
-def saturate(u: ArrayLike, u_max: float | None) -> Array:
+def saturate(u: ArrayLike, u_max: float | None, *, out: Array | None = None) -> Array:
     """The control the actuator applies: clip(u, −u_max, u_max), elementwise.
 
     The paper's model (eq. 3) has no actuator limit; a scenario may set one
@@ -98,16 +98,22 @@ def saturate(u: ArrayLike, u_max: float | None) -> Array:
         Commanded control(s) [V], any shape.
     u_max
         Actuator limit [V], > 0; ``None`` for none (the paper's case).
+    out
+        Where to write the result (may be ``u`` itself).
 
     Returns
     -------
-    The applied control(s), same shape as ``u``; ``u`` itself as an array when ``u_max`` is
-    None (no arithmetic, so an unlimited run is bit-identical to one without this call).
+    The applied control(s), same shape as ``u``; ``u`` itself as an array (or copied into
+    ``out``) when ``u_max`` is None (no arithmetic, so an unlimited run is bit-identical to
+    one without this call).
     """
     if u_max is None:
-        return np.asarray(u, dtype=float)
-    out: Array = np.clip(np.asarray(u, dtype=float), -u_max, u_max)
-    return out
+        if out is None:
+            return np.asarray(u, dtype=float)
+        out[...] = u
+        return out
+    applied: Array = np.clip(np.asarray(u, dtype=float), -u_max, u_max, out=out)
+    return applied
 
 
 def process_noise(Q: float) -> Array:

@@ -123,6 +123,30 @@ def posterior_update(
     return apply_floor(normalize_log(out, tracked), floor, tracked)
 
 
+def floored_update(p_prev: Array, quad: Array, norm: Array, floor: float, out: Array) -> Array:
+    """Eq. (6) followed by the floor ε > 0, in the linear domain, hypotheses on axis 0 (the
+    engine's bank-major layout ``(n, runs)``), for the likelihoods of eq. (7) given as
+    e^ℓ_i = g_i e^(−q_i): ``norm`` g_i = (2π S_i)^(−½), ``quad`` q_i = ν_i² / (2 S_i):
+
+        a_i = p_i(k−1) g_i e^(q_min − q_i),   p_i(k) = max(a_i, ε Σ_j a_j) / Σ_j max(a_j, ε Σ a)
+
+    i.e. max(p_i, ε) renormalized, as :func:`posterior_update` with ``floor = ε`` (to rounding).
+    Every exponent is ≤ 0 and the best-fitting hypothesis keeps a_i = p_i g_i > 0, since the
+    floor holds every p_i(k−1) ≥ ε / (1 + nε): nothing overflows and the sum never vanishes.
+    ``quad`` is the work buffer (overwritten); returns ``out``.
+    """
+    a = np.subtract(np.minimum.reduce(quad, axis=0), quad, out=quad)
+    np.exp(a, out=a)
+    a *= p_prev
+    a *= norm
+    total = np.add.reduce(a, axis=0)
+    total *= floor
+    np.maximum(a, total, out=a)
+    np.add.reduce(a, axis=0, out=total)
+    posterior: Array = np.divide(a, total, out=out)
+    return posterior
+
+
 def enter_at_floor(logp: Array, index: int, floor: float) -> Array:
     """A hypothesis (re)joining the bank enters with probability ε (or 1/n when ε = 0) and the
     others are renormalized around it."""
@@ -136,10 +160,10 @@ def enter_at_floor(logp: Array, index: int, floor: float) -> Array:
     return out
 
 
-def fuse_control(p: Array, u: Array) -> Array:
-    """û = Σ_i p_i u_i (eq. 5)."""
-    out: Array = (p * u).sum(axis=-1)
-    return out
+def fuse_control(p: Array, u: Array, *, axis: int = -1, out: Array | None = None) -> Array:
+    """û = Σ_i p_i u_i (eq. 5), hypotheses on ``axis``; the fused estimate Σ_i p_i x̂_i too."""
+    fused: Array = np.add.reduce(np.multiply(p, u), axis=axis, out=out)
+    return fused
 
 
 def fuse_estimate(p: Array, x: Array, P: Array) -> tuple[Array, Array]:

@@ -51,13 +51,11 @@ def draw_noise(sc: Scenario, seed: int, runs: int | range) -> Noise:
     replays run 0 of ``pac simulate`` exactly."""
     runs = range(runs) if isinstance(runs, int) else runs
     S = sc.steps
-    P0_sqrt = _psd_sqrt(np.array(sc.P0))
-    x0, w, v = np.empty((len(runs), 3)), np.empty((len(runs), S, 3)), np.empty((len(runs), S))
-    for i, m in enumerate(runs):
-        rng = np.random.default_rng([seed, m])
-        x0[i] = np.asarray(sc.x0_hat) + P0_sqrt @ rng.standard_normal(3)
-        w[i] = np.sqrt(sc.Q) * rng.standard_normal(S)[:, None] * model.NOISE_INPUT
-        v[i] = np.sqrt(sc.R) * rng.standard_normal(S)
+    # Per run, one draw of 3 + 2S standard normals: the same stream as drawing x0, w, v in turn
+    n = np.stack([np.random.default_rng([seed, m]).standard_normal(3 + 2 * S) for m in runs])
+    x0 = np.asarray(sc.x0_hat) + n[:, :3] @ _psd_sqrt(np.array(sc.P0)).T
+    w = np.sqrt(sc.Q) * n[:, 3 : 3 + S, None] * model.NOISE_INPUT
+    v = np.sqrt(sc.R) * n[:, 3 + S :]
     return Noise(x0, w, v)
 
 
@@ -100,6 +98,34 @@ def command_reference(sc: Scenario) -> Array:
     return x_ref
 
 
+@dataclass(frozen=True)
+class TickArrays:
+    """Everything a tick of the engine needs that depends on no measurement, indexed by tick
+    and computed once per scenario (paper §V): the loop itself only does the arithmetic that
+    involves z(k)."""
+
+    step: Array  # (S, F, 5, 6) every filter's affine tick (step_maps), on column vectors
+    plant: Array  # (S, 3, 4) the true model: x(k+1) = plant[k] @ [x(k); u(k)] + w(k) (eq. 3)
+    half_precision: Array  # (S, H, 1) 1 / (2 S_i(k)): q_i = ν_i² / (2 S_i) (eq. 7)
+    norm: Array  # (S, H, 1) g_i = (2π S_i(k))^(−½): e^ℓ_i = g_i e^(−q_i) (eq. 7)
+    log_norm: Array  # (S, H, 1) ln g_i
+
+
+@functools.lru_cache(maxsize=8)
+def tick_arrays(sc: Scenario) -> TickArrays:
+    """:class:`TickArrays` of the scenario, cached. Treat the arrays as read-only."""
+    fb = reference_bank(sc)
+    H = len(sc.hypotheses)
+    basis = np.eye(4)  # unit inputs [x (3), u]
+    Phi_true, G_true = fb.Phi[H], fb.G[H]  # the desired filter's model is the true one
+    plant = kalman.predict_mean(basis[:, :3], Phi_true, G_true[:, None, :], basis[:, 3])
+    S_k = np.ascontiguousarray(fb.S[:H].T)[..., None]
+    log_norm = np.ascontiguousarray(fb.loglik_offset[:H].T)[..., None]
+    return TickArrays(step=np.ascontiguousarray(np.swapaxes(step_maps(sc), -1, -2)),
+                      plant=np.ascontiguousarray(np.swapaxes(plant, -1, -2)),
+                      half_precision=0.5 / S_k, norm=np.exp(log_norm), log_norm=log_norm)
+
+
 @dataclass
 class Simulation:
     """Arrays of DESIGN §6 (``runs.npz``) and the summary (``summary.json``)."""
@@ -126,77 +152,84 @@ def simulate(
     S, H = sc.steps, len(sc.hypotheses)
     n_ctrl = len(CONTROLLERS) if compare else 1
     B = n_ctrl * mc
-    Hm, R = model.MEASUREMENT_MATRIX, sc.R
-
-    fb = reference_bank(sc)  # F = H + 2 filters: bank, desired, nominal
-    i_des, i_nom = H, H + 1
-    Phi_true, G_true = fb.Phi[i_des], fb.G[i_des]
-    noise = draw_noise(sc, seed, mc)
-    x0 = np.tile(noise.x0, (n_ctrl, 1))
-    w = np.tile(noise.w, (n_ctrl, 1, 1))
-    v = np.tile(noise.v, (n_ctrl, 1))
+    F, i_des, i_nom = H + 2, H, H + 1  # filters: bank, desired (true J(t)), nominal (J0)
+    fb, ta = reference_bank(sc), tick_arrays(sc)
     x_ref = command_reference(sc)
-    psi_cmd = x_ref[:, 0].copy()
+    noise = draw_noise(sc, seed, mc)
 
-    M = step_maps(sc)
-    S_k = np.ascontiguousarray(fb.S.T)[:, :H, None]  # (S, H, 1) innovation variances
+    # Tick-major histories, which are also the loop's state, runs on the last axis so that
+    # every quantity of a tick is a contiguous row: xu[k] = [x(k); u(k)] of every closed loop
+    # (runs: adaptive, then desired and nominal on the same noise), post[k + 1] = p(k) of the
+    # adaptive runs, (H, mc).
+    xu = np.empty((S + 1, 4, B))
+    w, v = np.empty((S, 3, B)), np.empty((S, B))
+    for i in range(n_ctrl):
+        runs = slice(i * mc, (i + 1) * mc)
+        xu[0, :3, runs] = noise.x0.T
+        w[..., runs] = noise.w.transpose(1, 2, 0)
+        v[:, runs] = noise.v.T
+    post = np.empty((S + 1, H, mc))
+    post[0] = 1.0 / H
+    x_hat = np.empty((S, 3, mc))
+    u_des = np.empty((S, mc))
+    fast = sc.floor > 0.0 and sc.switch_probability <= 0.0  # else the log-domain eq. (6)
+    logp = partition.uniform_log_prior(H, (mc,))
 
-    x = x0.copy()  # true state (B, 3)
-    r = np.zeros((H + 2, B, bank_mod.STEP_INPUTS))  # filter inputs, filter-major (F, B, 6)
-    r[..., 5] = 1.0
-    logp = partition.uniform_log_prior(H, (B,))
-    x_all = np.empty((B, S + 1, 3))
-    u_all = np.empty((B, S))
-    z_out = np.empty((mc, S))
-    u_des_out = np.empty((mc, S))
-    x_hat_out = np.empty((mc, S, 3))
-    post_out = np.empty((mc, S, H))
+    # Filter-major work buffers and fixed views of them
+    r = np.zeros((F, bank_mod.STEP_INPUTS, B))  # [x̂(k−1); u(k−1); z(k); 1]
+    r[:, 5] = 1.0
+    r_x, r_u, r_z = r[:, :3], r[:, 3], r[:, 4]
+    o = np.empty((F, bank_mod.STEP_OUTPUTS, B))  # [x̂(k|k); ν(k); u_i(k)]
+    xf, nu, uf = o[:H, :3, :mc], o[:H, 3, :mc], o[:, 4]
+    u_bank = uf[:H, :mc]
+    q, x_next = np.empty((H, mc)), np.empty((3, B))
     report_every = max(1, S // 100)
 
     for k in range(S):
-        x_all[:, k] = x
-        z = x @ Hm + v[:, k]
-        r[..., 4] = z
-        out = r @ M[k]  # (F, B, 5): x̂(k|k), ν(k), u_i(k) of every filter
-        xf, nu, uf = out[..., :3], out[..., 3], out[..., 4]
-        ll = kalman.innovation_loglik(nu[:H], S_k[k])  # (H, B), eq. (7)
-        logp = partition.posterior_update(
-            logp, ll.T, floor=sc.floor, switch_probability=sc.switch_probability
-        )
-        p = np.exp(logp)  # (B, H)
-        u = partition.fuse_control(p, uf[:H].T)
+        u = xu[k, 3]
+        np.add(xu[k, 0], v[k], out=r_z)  # z(k) = H x(k) + v(k) (eq. 2), to every filter
+        np.matmul(ta.step[k], r, out=o)
+        np.square(nu, out=q)
+        q *= ta.half_precision[k]  # q_i = ν_i² / (2 S_i) (eq. 7)
+        p = post[k + 1]
+        if fast:
+            partition.floored_update(post[k], q, ta.norm[k], sc.floor, out=p)
+        else:
+            logp = partition.posterior_update(logp, (ta.log_norm[k] - q).T, floor=sc.floor,
+                                              switch_probability=sc.switch_probability)
+            np.exp(logp.T, out=p)
+        partition.fuse_control(p[:, None], xf, axis=0, out=x_hat[k])  # x̂ = Σ p_i x̂_i
+        partition.fuse_control(p, u_bank, axis=0, out=u[:mc])  # eq. (5)
         if compare:
             u[mc : 2 * mc] = uf[i_des, mc : 2 * mc]
             u[2 * mc :] = uf[i_nom, 2 * mc :]
-        u = model.saturate(u, sc.u_max)  # the applied control of every closed loop
-        u_all[:, k] = u
-        r[..., :3] = xf
-        r[..., 3] = u
-        z_out[:, k] = z[:mc]
-        u_des_out[:, k] = model.saturate(uf[i_des, :mc], sc.u_max)
-        post_out[:, k] = p[:mc]
-        x_hat_out[:, k] = np.einsum("bh,hbi->bi", p[:mc], xf[:H, :mc])
-        x = kalman.predict_mean(x, Phi_true[k], G_true[k], u) + w[:, k]
+        if sc.u_max is not None:  # the applied control of every closed loop
+            model.saturate(u, sc.u_max, out=u)
+        u_des[k] = uf[i_des, :mc]
+        r_x[...] = o[:, :3]
+        r_u[...] = u
+        np.add(np.matmul(ta.plant[k], xu[k], out=x_next), w[k], out=xu[k + 1, :3])
         if progress is not None and (k % report_every == 0 or k == S - 1):
             progress(k + 1, S)
-    x_all[:, S] = x
 
+    x_all = xu[:, :3].transpose(2, 0, 1)  # (B, S + 1, 3)
+    u_all = xu[:S, 3].T  # (B, S)
     h_model = fb.Phi[:H, 0], fb.G[:H, 0]
     arrays: dict[str, Array] = {
         "t": sc.t,
-        "z": z_out,
-        "u": u_all[:mc],
-        "u_desired": u_des_out,
-        "x_true": x_all[:mc, :S],
-        "x_hat": x_hat_out,
-        "posterior": post_out,
+        "z": np.ascontiguousarray((xu[:S, 0, :mc] + v[:, :mc]).T),
+        "u": np.ascontiguousarray(u_all[:mc]),
+        "u_desired": model.saturate(np.ascontiguousarray(u_des.T), sc.u_max),
+        "x_true": np.ascontiguousarray(x_all[:mc, :S]),
+        "x_hat": np.ascontiguousarray(x_hat.transpose(2, 0, 1)),
+        "posterior": np.ascontiguousarray(post[1:].transpose(2, 0, 1)),
         "J_true": sc.true_parameters()[0],
-        "psi_cmd": psi_cmd,
+        "psi_cmd": x_ref[:, 0].copy(),
         "Phi": h_model[0],
         "G": h_model[1],
         "Qd": bank_mod.noise_covariance(sc),
-        "R": np.array(R),
-        "Hm": Hm.copy(),
+        "R": np.array(sc.R),
+        "Hm": model.MEASUREMENT_MATRIX.copy(),
         "x0_hat": np.asarray(sc.x0_hat, dtype=float),
         "P0": np.array(sc.P0),
         "floor": np.array(sc.floor),
