@@ -8,7 +8,8 @@ subprocess so that its peak memory is its own):
 
 1. Simulation I (sim1, 600 ticks, 100 runs): cold first call (offline bank not cached yet) and
    best-of-N warm wall time, with ``compare=False`` (the PAC loop alone) and ``compare=True``
-   (three closed loops: adaptive, known-J, nominal).
+   (three closed loops: adaptive, known-J, nominal); sim1 and sim2 against the previous engine
+   (``bench/engine_before.py``), interleaved call by call, after checking they agree.
 2. A baseline written here in the style of filterpy: one ``KalmanFilter`` object per hypothesis
    (plus the known-J and nominal reference filters the engine also runs), each computing its
    covariance online every step, a plain-python log-domain posterior with the floor, stepped one
@@ -38,8 +39,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import engine_before  # bench/ is on sys.path when run as a script
 import numpy as np
-from docsection import replace_section  # bench/ is on sys.path when run as a script
+from docsection import replace_section
 
 import pac.summary  # noqa: F401  (imported by simulate() on first call; keep it out of "cold")
 from pac import bank as bank_mod
@@ -50,7 +52,7 @@ from pac.scenario import load as load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SECTION = "## In-process engine"
-TARGET_SIM1_S = 0.050
+TARGET_SIM1_S = 0.030
 TARGET_SPEEDUP = 100.0
 TARGET_BIG_S = 3.0
 TARGET_BIG_BYTES = 2 * 1024**3
@@ -118,6 +120,24 @@ def hypothesis_grid(sc: Scenario, n: int) -> Scenario:
 def clear_engine_cache() -> None:
     sim_mod.reference_bank.cache_clear()
     sim_mod.step_maps.cache_clear()
+    sim_mod.tick_arrays.cache_clear()
+
+
+def against_previous(sc: Scenario, mc: int, compare: bool, n: int) -> dict[str, float]:
+    """Best-of-n wall time of the engine and of the previous one (bench/engine_before.py),
+    alternating call by call so that both see the same machine load; and the largest
+    absolute difference of their output arrays."""
+    new = sim_mod.simulate(sc, mc=mc, seed=0, compare=compare)
+    old = engine_before.simulate(sc, mc=mc, seed=0, compare=compare)
+    diff = max(float(np.max(np.abs(new[k] - old[k]))) for k in new.arrays)
+    t_new, t_old = math.inf, math.inf
+    for _ in range(n):
+        t0 = time.perf_counter()
+        sim_mod.simulate(sc, mc=mc, seed=0, compare=compare)
+        t1 = time.perf_counter()
+        engine_before.simulate(sc, mc=mc, seed=0, compare=compare)
+        t_new, t_old = min(t_new, t1 - t0), min(t_old, time.perf_counter() - t1)
+    return {"new": t_new, "old": t_old, "diff": diff}
 
 
 # --------------------------------------------------------------------------- baseline
@@ -367,14 +387,15 @@ def profile_sim1(sc: Scenario, mc: int, top: int = 10) -> tuple[float, list[dict
 
 
 def matmul_kernel_time(sc: Scenario, mc: int, repeats: int) -> float:
-    """The engine's central kernel alone: ``r @ M[k]`` for every tick, shapes as in simulate."""
-    M = sim_mod.step_maps(sc)
+    """The engine's central kernel alone: ``M[k] @ r`` for every tick, shapes as in simulate."""
+    M = sim_mod.tick_arrays(sc).step
     F = M.shape[1]
-    r = np.ones((F, mc, M.shape[2]))
+    r = np.ones((F, M.shape[3], mc))
+    o = np.empty((F, M.shape[2], mc))
 
     def kernel() -> None:
         for k in range(M.shape[0]):
-            r @ M[k]
+            np.matmul(M[k], r, out=o)
 
     return best_of(kernel, repeats)[0]
 
@@ -516,8 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     mc = cfg.mc
     clear_engine_cache()
     t0 = time.perf_counter()
-    sim_mod.reference_bank(sc)
-    sim_mod.step_maps(sc)
+    sim_mod.tick_arrays(sc)
     offline_s = time.perf_counter() - t0
     clear_engine_cache()
     t0 = time.perf_counter()
@@ -550,6 +570,16 @@ def main(argv: list[str] | None = None) -> int:
         ],
     )
     print(t1)
+    sc2 = load_scenario("sim2")
+    sc2 = sc2 if math.isclose(sc2.duration, cfg.duration) else sc2.with_duration(cfg.duration)
+    prev = {(name, c): against_previous(s_, mc, c, cfg.engine_repeats)
+            for name, s_ in (("sim1", sc), ("sim2", sc2)) for c in (False, True)}
+    t1b = table(
+        ["case", "previous engine", "this engine", "speedup", "max abs difference"],
+        [[f"{name}, {mc} runs, compare={c}", fmt_ms(d["old"]), fmt_ms(d["new"]),
+          f"{d['old'] / d['new']:.2f}×", f"{d['diff']:.1e}"] for (name, c), d in prev.items()],
+    )
+    print(t1b)
 
     # ---------------------------------------------------------------- 2. baseline
     mdl = baseline_models(sc)
@@ -641,14 +671,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nprofile of one warm sim1 call ({mc} runs, compare=False), total "
           f"{fmt_ms(prof_total)} under cProfile:")
     print(t4)
-    print(f"the batched step r @ M[k] alone, {S} ticks: {fmt_ms(kernel_s)}")
+    print(f"the batched step M[k] @ r alone, {S} ticks: {fmt_ms(kernel_s)}")
 
     # ---------------------------------------------------------------- targets
     big = next((p for p in points if p["runs"] == 1000 and p["hyps"] == 64), None)
     ok_sim1 = warm_s <= TARGET_SIM1_S
     ok_speed = speedup >= TARGET_SPEEDUP
     targets = [
-        ["sim1, 100 runs, compare=False ≤ 50 ms", f"{fmt_ms(warm_s)} warm, "
+        ["sim1, 100 runs, compare=False ≤ 30 ms", f"{fmt_ms(warm_s)} warm, "
          f"{fmt_ms(cold_s)} cold", verdict(ok_sim1) + cold_note(ok_sim1, cold_s, TARGET_SIM1_S)],
         ["speedup over the per-object baseline ≥ 100×", f"{speedup:.0f}× best, "
          f"{speedup_med:.0f}× median, {speedup_cold:.0f}× cold engine",
@@ -720,6 +750,23 @@ thread).
 
 {t1}
 
+Against the previous engine (`bench/engine_before.py`: the same affine filter step, then the
+likelihood, the log-domain posterior, the fusion and the plant through the general `pac`
+functions, ≈ 40 numpy calls and a dozen temporary arrays per tick), best of
+{cfg.engine_repeats} calls each, the two engines alternating call by call so that both see the
+same load; "max abs difference" is over every output array (u, x_true, x_hat, posterior, …):
+
+{t1b}
+
+What changed: everything that depends on no measurement is an array indexed by tick
+(`pac.simulate.TickArrays`: the affine filter steps, the true model as one 3 × 4 matrix, 1/(2S)
+and (2πS)^(−½) of eq. (7)); the posterior with the floor is computed in the linear domain in
+place (`pac.partition.floored_update`: eq. (6), the floor, no log/exp round trip); runs are on
+the last axis, so every quantity of a tick is a contiguous row; the histories the engine
+returns are its state (no per-tick copies into outputs), written with `out=`; the three closed
+loops are rows of one batch, and the likelihood, posterior and fused estimate are computed for
+the adaptive rows only. ≈ 20 numpy calls per tick, none allocating more than a row.
+
 ### 2. Against a bank of per-hypothesis filter objects
 
 The baseline (in `bench/bench_engine.py`) is what one would write with filterpy: a
@@ -767,10 +814,10 @@ Cost grows linearly in runs and in runs × hypotheses. Least squares on the warm
 relative error, of the model time ≈ a + c·runs + b·runs·hyps ("fit" column) gives
 {fit_params}.
 
-Per tick the engine does one batched (H + 2) × runs × 6 by 6 × 5 product plus
+Per tick the engine does one batched (H + 2) × 5 × 6 by 6 × runs product plus
 O(runs·H) element-wise work for the likelihoods, the posterior and the fusion (b); O(runs) work
 for the plant, the measurement, the stored outputs, and the per-run Python loop of
-`draw_noise` (c); the constant a is the fixed per-call overhead of the ≈ 40 numpy operations
+`draw_noise` (c); the constant a is the fixed per-call overhead of the ≈ 20 numpy operations
 of every tick, which dominates the small configurations. The "ns/(run·hyp·tick)" column is the
 plain ratio warm time / (runs·hyps·ticks): it falls with size as the fixed and per-run costs
 are amortized. The "cold" column adds the offline bank of H + 2 filters (the
@@ -782,20 +829,24 @@ H) and first-touch page faults of the output arrays.
 ### Where the time goes
 
 cProfile of one warm sim1 call ({mc} runs, compare=False): {fmt_ms(prof_total)} under the
-profiler, top entries by own time. The matrix product `r @ M[k]` and the element-wise array
-arithmetic are operators, not function calls, so cProfile books them to `simulate` itself;
-timed alone, the {S} batched step products take {fmt_ms(kernel_s)}.
+profiler, top entries by own time. The ufuncs called with `out=` and the matrix products are
+C functions cProfile does not list separately, so it books them to their Python caller
+(`simulate`, `floored_update`, `fuse_control`); timed alone, the {S} batched step products
+`M[k] @ r` take {fmt_ms(kernel_s)}.
 
 {t4}
 
-Largest entries: {top3}. `ufunc.reduce` is the max/sum reductions of the posterior update,
-the fusion and the cost; `predict_mean` is the plant step; `draw_noise` is the per-run
-generator loop ({fmt_ms(noise_s)} for {mc} runs outside the profiler). The batched filter step
+Largest entries: {top3}. `simulate` is the loop with its matrix products and element-wise
+ufuncs; `ufunc.reduce` is the min/sum reductions of the posterior and the sums of the fusion
+(eq. 5) and of the fused estimate; `draw_noise` is the per-run generator loop
+({fmt_ms(noise_s)} for {mc} runs outside the profiler), `ascontiguousarray` the copies of the
+tick-major histories into the run-major output arrays, once per call. The batched filter step
 itself — the arithmetic the engine exists for — is {fmt_ms(kernel_s)} of the
 {fmt_ms(warm_s)} warm call ({100 * kernel_s / warm_s:.0f} %). At 100 runs × 4 hypotheses the
-arrays are small ((4 + 2) × 100 × 6), so the engine is bound by the fixed per-call overhead of
-its ≈ 40 numpy operations per tick (≈ {1e6 * warm_s / S:.0f} µs per tick for all runs), not by
-arithmetic; the per-element cost only takes over at thousands of run·hypotheses (section 3).
+arrays are small ((4 + 2) × 6 × 100), so the engine is still bound by the fixed per-call
+overhead of its ≈ 20 numpy operations per tick (≈ {1e6 * warm_s / S:.0f} µs per tick for all
+runs, noise and outputs included), not by arithmetic; the per-element cost only takes over at
+thousands of run·hypotheses (section 3).
 
 ### Targets
 

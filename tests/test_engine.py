@@ -260,6 +260,11 @@ def test_saturate_is_a_clip_and_a_no_op_without_limit():
     np.testing.assert_array_equal(model.saturate(u, 2.0), [-2.0, -2.0, -0.5, 0.0, 1.9, 2.0, 2.0])
     assert model.saturate(u, None) is u
     assert float(model.saturate(-9.0, 2.5)) == -2.5
+    out = np.empty_like(u)
+    assert model.saturate(u, 2.0, out=out) is out
+    np.testing.assert_array_equal(out, model.saturate(u, 2.0))
+    assert model.saturate(u, None, out=out) is out
+    np.testing.assert_array_equal(out, u)
 
 
 # ---------------------------------------------------------------- noise

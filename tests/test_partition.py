@@ -297,6 +297,29 @@ def test_enter_at_floor_keeps_dead_hypotheses_dead():
     np.testing.assert_allclose(out, [0.6 * 0.999, 0.0, 0.4 * 0.999, 1e-3], rtol=1e-12)
 
 
+@FAST
+@given(n_hyp, st.integers(1, 4), floors, st.integers(0, 2**32 - 1),
+       st.sampled_from([1.0, 1e3, 1e6]))
+def test_floored_update_equals_posterior_update(n, b, floor, seed, scale):
+    """The engine's linear-domain eq. (6) + floor, bank-major (n, b), on likelihoods given as
+    g_i e^(−q_i), equals the log-domain posterior_update on ℓ = ln g − q over several ticks —
+    q up to 1e6 too (every e^(−q) underflows), where only the floor keeps the sum positive."""
+    rng = np.random.default_rng(seed)
+    logp = pt.uniform_log_prior(n, (b,))
+    p = np.exp(logp).T.copy()
+    for _ in range(5):
+        S = rng.uniform(0.1, 5.0, (n, 1))
+        q = scale * rng.uniform(0.0, 1.0, (n, b))
+        norm = (2 * np.pi * S) ** -0.5
+        logp = pt.posterior_update(logp, (np.log(norm) - q).T, floor=floor)
+        out = np.empty_like(p)
+        got = pt.floored_update(p, q.copy(), norm, floor, out=out)
+        assert got is out
+        np.testing.assert_allclose(out, np.exp(logp).T, rtol=1e-12, atol=1e-300)
+        p = out
+    assert np.all(p >= floor / (1 + n * floor) * (1 - 1e-12))
+
+
 # ---------------------------------------------------------------- fusion (eq. 5)
 
 
@@ -323,6 +346,20 @@ def test_fuse_control_equals_loop(state):
     for b in range(p.shape[0]):
         ref = sum(p[b, i] * u[b, i] for i in range(p.shape[1]))
         assert got[b] == pytest.approx(ref, rel=1e-12, abs=1e-10)
+
+
+@FAST
+@given(bank_state())
+def test_fuse_control_on_axis_0_into_out(state):
+    """The engine's bank-major call: hypotheses on axis 0, written into a given array."""
+    p, x, _, u = state
+    out = np.empty(p.shape[0])
+    assert pt.fuse_control(p.T, u.T, axis=0, out=out) is out
+    np.testing.assert_array_equal(out, pt.fuse_control(p, u))
+    xf = np.empty((3, p.shape[0]))
+    pt.fuse_control(p.T[:, None], x.transpose(1, 2, 0), axis=0, out=xf)
+    np.testing.assert_allclose(xf.T, pt.fuse_estimate(p, x, np.zeros((*x.shape, 3)))[0],
+                               rtol=1e-12, atol=1e-12)
 
 
 @FAST
