@@ -754,7 +754,9 @@ Against the previous engine (`bench/engine_before.py`: the same affine filter st
 likelihood, the log-domain posterior, the fusion and the plant through the general `pac`
 functions, ≈ 40 numpy calls and a dozen temporary arrays per tick), best of
 {cfg.engine_repeats} calls each, the two engines alternating call by call so that both see the
-same load; "max abs difference" is over every output array (u, x_true, x_hat, posterior, …):
+same load; "max abs difference" is over every output array (u, x_true, x_hat, posterior, …).
+Absolute times depend on the host and on what else runs on it (this is a shared machine); the
+ratio, measured call by call in the same process, is the number to compare across runs:
 
 {t1b}
 
