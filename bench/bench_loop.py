@@ -5,11 +5,12 @@
 
 1. Zenoh's own round trip on loopback, in this run: the bench process publishes a small msgpack
    payload (an encoded ``wire.Measurement``), an echo process (its own session) sends it back;
-   RTT percentiles over 2000 round trips. Three receive paths: zenoh's FIFO channel read by the
-   main thread ("zenoh"), ``pac.bus`` ``subscribe_queue`` (a non-indirect zenoh callback ->
-   ``EventQueue`` on a ``queue.SimpleQueue`` -> main thread: what every service uses), and the
-   path before it ("before": zenoh's indirect callback thread -> a ``threading.Condition``
-   queue -> main thread).
+   RTT percentiles over 2000 round trips. Four receive paths: zenoh's FIFO channel read by the
+   main thread ("zenoh"; no timed receive, so no service can use it), ``pac.bus``
+   ``subscribe_queue`` (zenoh-python's callback thread -> ``EventQueue`` on a
+   ``queue.SimpleQueue`` -> main thread: what every service uses), the path before it
+   ("before": the same thread -> a ``threading.Condition`` queue), and a non-indirect callback
+   on zenoh's network thread into the same ``EventQueue`` ("direct").
 2. The loop in lockstep for 4, 8, 16, 32 workers (1 fusion replica; 2 for 4 workers): tick
    rate from the plant record's ``published_monotonic`` (startup excluded), the plant's
    measurement->control latency, missed ticks, and the CPU each process spent per tick
@@ -190,6 +191,11 @@ def _subscribe(bus: ZenohBus, key: str, mode: str) -> tuple[Callable[[float], by
         sub = bus.session.declare_subscriber(key, zenoh.handlers.Callback(
             lambda s: cq.put(s.payload.to_bytes())))
         return cq.get, sub.undeclare
+    if mode == "direct":  # the callback on zenoh's network thread, into pac.bus's queue
+        dq: EventQueue[bytes] = EventQueue(4096)
+        sub = bus.session.declare_subscriber(key, zenoh.handlers.Callback(
+            lambda s: dq.put(s.payload.to_bytes()), indirect=False))
+        return dq.get, sub.undeclare
     fifo = bus.session.declare_subscriber(key)  # zenoh's default FIFO channel
 
     def get(timeout: float) -> bytes | None:
@@ -793,12 +799,13 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---------------------------------------------------------------- 1. round trip
     waited = wait_quiet(cfg.quiet_wait)
-    rtts = [round_trip(mode, cfg.round_trips) for mode in ("zenoh", "before", "bus")]
+    rtts = [round_trip(mode, cfg.round_trips) for mode in ("zenoh", "before", "direct", "bus")]
     by_mode = {r["mode"]: r for r in rtts}
     rtt = by_mode["zenoh"]["p50"]
     names = {"zenoh": "zenoh FIFO channel, recv() on the main thread",
              "before": "before: zenoh callback thread → Condition queue → main",
-             "bus": "pac.bus subscribe_queue (zenoh thread → SimpleQueue → main)"}
+             "direct": "Callback(indirect=False) → pac.bus EventQueue → main",
+             "bus": "pac.bus subscribe_queue (callback thread → SimpleQueue → main)"}
     t1 = table(["receive path (both sides)", "p50", "p90", "p99", "min",
                 "CPU / round trip, pinger + echo"],
                [[names[r["mode"]], us(r["p50"]), us(r["p90"]), us(r["p99"]), us(r["min"]),

@@ -205,8 +205,8 @@ class EventQueue(Generic[T]):
     consumer never blocks a zenoh thread. Iterating blocks until the queue is closed;
     :meth:`until` stops at a deadline; :meth:`get` waits at most ``timeout`` seconds.
     Built on :class:`queue.SimpleQueue` (C): a hand-off between two threads costs half what a
-    ``threading.Condition`` costs (docs/benchmarks.md, "Receive path"); closing enqueues a
-    sentinel behind the queued items, so they can still be read.
+    ``threading.Condition`` costs (docs/benchmarks.md, "Distributed loop", table 1). Closing
+    enqueues a sentinel behind the queued items, so they can still be read.
     """
 
     def __init__(self, maxsize: int = DEFAULT_QUEUE_SIZE) -> None:
@@ -733,10 +733,10 @@ class ZenohBus(Bus):
                 guarded(str(sample.key_expr), sample.payload.to_bytes())
 
         try:
-            # indirect=False: on_sample runs on zenoh's own receiving thread (it only queues),
-            # saving the extra Python thread zenoh would hand every sample to
-            sub = self._session.declare_subscriber(
-                key_expr, zenoh.handlers.Callback(on_sample, indirect=False))
+            # zenoh-python's own callback thread (indirect), then an EventQueue: measured
+            # faster than a callback on zenoh's network thread (indirect=False), which must
+            # take the GIL from a foreign thread per sample (docs/benchmarks.md, table 1)
+            sub = self._session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample))
         except zenoh.ZError as exc:
             raise self._error(f"subscribe to {key_expr!r}", exc) from None
         return self._declare(f"subscriber {key_expr}", sub)
