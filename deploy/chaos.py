@@ -410,6 +410,11 @@ def distribution(values: Sequence[float]) -> dict[str, float | int | None]:
             "p90": float(np.percentile(a, 90)), "max": float(a.max()), "mean": float(a.mean())}
 
 
+#: A faulted worker that is still in the posterior this many ticks after the fault was never
+#: excluded (a spare reported in its name in time); a later exclusion is another event's.
+EXCLUSION_WINDOW_TICKS: Final = 10
+
+
 def fault_outcome(fault: AppliedFault, alive: NDArray[np.bool_],
                   published: NDArray[np.float64],
                   received: NDArray[np.float64]) -> dict[str, Any]:
@@ -426,8 +431,8 @@ def fault_outcome(fault: AppliedFault, alive: NDArray[np.bool_],
     out: dict[str, Any] = {"kind": fault.kind, "target": fault.target, "tick": k0,
                            "hold_s": fault.hold_s, "excluded_from": None, "rejoined_at": None,
                            "excluded_ticks": 0, "rejoin_latency_s": None}
-    gone = np.flatnonzero(~alive[k0:])
-    if not gone.size:
+    gone = np.flatnonzero(~alive[k0:k0 + EXCLUSION_WINDOW_TICKS])
+    if not gone.size:  # a spare took the killed worker's id before fusion left it out
         return out
     k_ex = k0 + int(gone[0])
     back = np.flatnonzero(alive[k_ex:])

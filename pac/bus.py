@@ -475,8 +475,9 @@ class BusConfig:
     multicast_scouting : UDP multicast discovery (``scouting/multicast/enabled``), off.
     gossip_scouting : peers learn each other's locators from their neighbours and connect
         directly (``scouting/gossip/enabled``); needed for a peer mesh over one hub endpoint.
-        Of two peers only the one with the greater zid dials (``autoconnect_strategy``
-        ``greater-zid``), so that they never open two links to each other at once.
+        Of two listening peers only the one with the greater zid dials (``autoconnect_strategy``
+        ``greater-zid``), so that they never open two links to each other at once; a session
+        that listens nowhere (an observer) dials every peer it learns of.
     lease_ms : link lease (``transport/link/tx/lease``); a silent link is closed after it and
         the peer's liveliness tokens vanish. zenoh's default is 10000.
     keep_alive : keep-alive messages per lease (``transport/link/tx/keep_alive``).
@@ -545,9 +546,11 @@ class BusConfig:
             ("scouting/gossip/enabled", json.dumps(self.gossip_scouting)),
             # only the peer with the greater zid dials one it learns of by gossip: when both
             # dialled at once, under load each side could keep a different link of the two
-            # and drop what arrived on the other (a worker alive but silent for good)
+            # and drop what arrived on the other (a worker alive but silent for good). A
+            # session that listens nowhere cannot be dialled, so it always dials itself.
             ("scouting/gossip/autoconnect_strategy",
-             json.dumps({"to_peer": "greater-zid", "to_router": "always"})),
+             json.dumps({"to_peer": "greater-zid" if self.listen else "always",
+                         "to_router": "always"})),
             ("connect/retry", json.dumps({"period_init_ms": self.retry_init_ms,
                                           "period_max_ms": self.retry_max_ms,
                                           "period_increase_factor": self.retry_factor})),

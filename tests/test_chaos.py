@@ -61,11 +61,13 @@ def test_one_minute_of_chaos(tmp_path: Path) -> None:
     assert all(applied[k] >= 1 for k in chaos.KINDS), applied
     assert sum(applied.values()) + r["faults"]["skipped"] == len(plan)
     for o in r["faults"]["list"]:
-        assert o["excluded_from"] is not None, o
+        if o["excluded_from"] is None:  # the spare reported in the killed worker's name in time
+            assert o["kind"] == "kill", o
+            continue
         assert o["excluded_from"] - o["tick"] <= EXCLUDED_WITHIN_TICKS, o
         assert o["rejoin_latency_s"] is not None and 0 <= o["rejoin_latency_s"] <= \
             REJOIN_S_MAX[o["kind"]], o
-    assert r["rejoins"]["count"] >= len(r["faults"]["list"])
+    assert r["rejoins"]["count"] + r["rejoins"]["never_excluded"] >= len(r["faults"]["list"])
     assert r["exclusions"]["outside_faults"] <= SPURIOUS_FRACTION_MAX * r["ticks"] * 4
 
     # the posterior stays a distribution; killed workers are out of it while gone
