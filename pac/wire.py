@@ -4,9 +4,11 @@ Key expressions live under ``pac/<vehicle>``; payloads are msgpack maps with str
 ``v`` field is :data:`PROTOCOL_VERSION`. One frozen dataclass per message; constructing one
 validates every field (so a sender can never publish garbage) and ``encode()`` returns bytes.
 Each ``decode_<message>(payload, *, run=None, ...)`` validates strictly and raises
-:class:`WireError` naming the bad field and (truncated) value. :func:`try_decode` is the
-never-raising form that services use on untrusted input, counting rejections in a
-:class:`RejectCounter`.
+:class:`WireError` naming the bad field and (truncated) value. Types and ranges are checked
+by msgspec (in C) against one wire struct per message; the rules a type cannot say (P
+symmetric, a posterior summing to 1, distinct ids, no duplicate keys, ...) after it.
+:func:`try_decode` is the never-raising form that services use on untrusted input, counting
+rejections in a :class:`RejectCounter`.
 
 Timing convention (DESIGN §4): at tick k the plant measures z(k) and reports
 ``u_applied = u(k-1)``, the control it applied over [k-1, k); control u(k) is applied over
@@ -19,16 +21,19 @@ from __future__ import annotations
 
 import logging
 import math
-import numbers
 import re
+import sys
 import threading
+import typing
 from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any, Final, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Final, Literal, TypeVar
 
 import msgpack
+import msgspec
+from msgspec import Meta, Struct
 
 if TYPE_CHECKING:
     from pac.scenario import Scenario
@@ -63,9 +68,10 @@ ROLE_FUSION: Final = "fusion"
 ROLE_MONITOR: Final = "monitor"
 ROLE_RECORDER: Final = "recorder"
 
-_ID_RE: Final = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
-_RUN_RE: Final = re.compile(r"[!-~]{1,128}")
-_PARAM_RE: Final = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,31}")
+_ID: Final = r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}"
+_RUN: Final = r"[!-~]{1,128}"
+_PARAM: Final = r"[A-Za-z_][A-Za-z0-9_]{0,31}"
+_ID_RE: Final = re.compile(_ID)
 _REPR_MAX: Final = 60
 
 
@@ -320,95 +326,25 @@ def parse_alive_key(key: str) -> tuple[str, str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# field validators: each returns the normalized value or raises WireError naming the path
+# wire types: the constraints msgspec checks in C while it decodes (docs/protocol.md §4)
 
+_FLOAT_MAX: Final = sys.float_info.max
 
-def _plain(value: Any) -> Any:
-    """numpy scalars/arrays -> Python objects; everything else unchanged."""
-    tolist = getattr(value, "tolist", None)
-    return tolist() if callable(tolist) and not isinstance(value, (list, tuple)) else value
-
-
-def _float(path: str, value: Any) -> float:
-    value = _plain(value)
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise _fail(path, "expected float", value, RejectReason.TYPE)
-    try:
-        out = float(value)
-    except OverflowError:
-        raise _fail(path, "expected finite float", value, RejectReason.NONFINITE) from None
-    if not math.isfinite(out):
-        raise _fail(path, "expected finite float", value, RejectReason.NONFINITE)
-    return out
-
-
-def _int(path: str, value: Any, lo: int, hi: int) -> int:
-    value = _plain(value)
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise _fail(path, "expected int", value, RejectReason.TYPE)
-    out = int(value)
-    if not lo <= out <= hi:
-        raise _fail(path, f"expected int in [{lo}, {hi}]", value, RejectReason.RANGE)
-    return out
-
-
-def _tick(path: str, value: Any) -> int:
-    return _int(path, value, 0, MAX_TICK)
-
-
-def _bool(path: str, value: Any) -> bool:
-    value = _plain(value)
-    if not isinstance(value, bool):
-        raise _fail(path, "expected bool", value, RejectReason.TYPE)
-    return value
-
-
-def _run(path: str, value: Any) -> str:
-    if not isinstance(value, str):
-        raise _fail(path, "expected str run id", value, RejectReason.TYPE)
-    if not _RUN_RE.fullmatch(value):
-        raise _fail(path, "expected 1-128 printable non-space ASCII chars", value,
-                    RejectReason.RANGE)
-    return value
-
-
-def _seq(path: str, value: Any) -> list[Any] | tuple[Any, ...]:
-    value = _plain(value)
-    if not isinstance(value, (list, tuple)):
-        raise _fail(path, "expected array", value, RejectReason.TYPE)
-    return value
-
-
-def _vec3(path: str, value: Any) -> tuple[float, float, float]:
-    seq = _seq(path, value)
-    if len(seq) != 3:
-        raise _fail(path, "expected array of 3 floats", value, RejectReason.RANGE)
-    return (_float(f"{path}[0]", seq[0]), _float(f"{path}[1]", seq[1]),
-            _float(f"{path}[2]", seq[2]))
-
-
+Finite = Annotated[float, Meta(ge=-_FLOAT_MAX, le=_FLOAT_MAX)]  # NaN fails both bounds
+Tick = Annotated[int, Meta(ge=0, le=MAX_TICK)]
+Count = Annotated[int, Meta(ge=0, le=2**63 - 1)]
+Id = Annotated[str, Meta(pattern=rf"^{_ID}\Z")]
+RunId = Annotated[str, Meta(pattern=rf"^{_RUN}\Z")]
+ParamName = Annotated[str, Meta(pattern=rf"^{_PARAM}\Z")]
+Probability = Annotated[float, Meta(ge=0.0, le=1.0)]
+Version = Literal[1]
+Vec3 = tuple[Finite, Finite, Finite]
 Mat3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
-
-
-def _mat3(path: str, value: Any) -> Mat3:
-    """A 3x3 covariance: nested rows, finite, symmetric within tolerance, diagonal >= 0."""
-    seq = _seq(path, value)
-    if len(seq) != 3:
-        raise _fail(path, "expected 3x3 nested array (3 rows of 3 floats)", value,
-                    RejectReason.RANGE)
-    rows = (_vec3(f"{path}[0]", seq[0]), _vec3(f"{path}[1]", seq[1]),
-            _vec3(f"{path}[2]", seq[2]))
-    scale = max(abs(e) for row in rows for e in row)
-    tol = 1e-12 + SYMMETRY_RTOL * scale
-    for i in range(3):
-        if rows[i][i] < -tol:
-            raise _fail(f"{path}[{i}][{i}]", "expected variance >= 0", rows[i][i],
-                        RejectReason.RANGE)
-        for j in range(i + 1, 3):
-            if abs(rows[i][j] - rows[j][i]) > tol:
-                raise _fail(f"{path}[{i}][{j}]", f"expected symmetric (P[{j}][{i}] = "
-                            f"{rows[j][i]!r})", rows[i][j], RejectReason.RANGE)
-    return rows
+WireMat3 = tuple[Vec3, Vec3, Vec3]
+Ids = Annotated[tuple[Id, ...], Meta(max_length=MAX_ENTRIES)]
+Theta = Annotated[dict[ParamName, Finite], Meta(min_length=1, max_length=MAX_THETA)]
+Posterior = Annotated[dict[Id, Probability], Meta(max_length=MAX_ENTRIES)]
+Counts = Annotated[dict[Id, Count], Meta(max_length=MAX_ENTRIES)]
 
 
 @dataclass(frozen=True)
@@ -492,83 +428,144 @@ def check_bounds(msg: Message, b: Bounds) -> None:
         _within("HeadingCommand.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
 
 
-def _map(path: str, value: Any) -> Mapping[Any, Any]:
-    if not isinstance(value, Mapping):
-        raise _fail(path, "expected map", value, RejectReason.TYPE)
-    return value
+# ---------------------------------------------------------------------------------------------
+# the rules a type cannot say, checked on the decoded (or converted) wire struct
 
 
-def _theta(path: str, value: Any) -> Mapping[str, float]:
-    m = _map(path, value)
-    if not 1 <= len(m) <= MAX_THETA:
-        raise _fail(path, f"expected 1..{MAX_THETA} parameters", value, RejectReason.RANGE)
-    out: dict[str, float] = {}
-    for name, p in m.items():
-        if not isinstance(name, str) or not _PARAM_RE.fullmatch(name):
-            raise _fail(f"{path} key", "expected parameter name [A-Za-z_][A-Za-z0-9_]{0,31}",
-                        name, RejectReason.RANGE)
-        out[name] = _float(f"{path}[{name!r}]", p)
-    return MappingProxyType(out)
-
-
-def _posterior(path: str, value: Any) -> Mapping[str, float]:
-    m = _map(path, value)
-    if len(m) > MAX_ENTRIES:
-        raise _fail(path, f"expected at most {MAX_ENTRIES} entries", f"{len(m)} entries",
-                    RejectReason.RANGE)
-    out: dict[str, float] = {}
-    for wid, p in m.items():
-        _check_id(f"{path} key", wid)
-        prob = _float(f"{path}[{wid!r}]", p)
-        if not 0.0 <= prob <= 1.0:
-            raise _fail(f"{path}[{wid!r}]", "expected probability in [0, 1]", prob,
+def _check_mat3(path: str, P: Any) -> None:
+    """Symmetric within tolerance, diagonal >= -tolerance (the entries are finite)."""
+    (a, b, c), (d, e, f), (g, h, i) = P
+    if b == d and c == g and f == h and a >= 0.0 and e >= 0.0 and i >= 0.0:
+        return  # exactly symmetric, as every sender that symmetrizes P sends it
+    tol = 1e-12 + SYMMETRY_RTOL * max(abs(v) for row in P for v in row)
+    for r in range(3):
+        if P[r][r] < -tol:
+            raise _fail(f"{path}[{r}][{r}]", "expected variance >= 0", P[r][r],
                         RejectReason.RANGE)
-        out[wid] = prob
-    if out and abs(math.fsum(out.values()) - 1.0) > PROBABILITY_SUM_TOL:
+        for s in range(r + 1, 3):
+            if abs(P[r][s] - P[s][r]) > tol:
+                raise _fail(f"{path}[{r}][{s}]", f"expected symmetric (P[{s}][{r}] = "
+                            f"{P[s][r]!r})", P[r][s], RejectReason.RANGE)
+
+
+def _check_posterior(path: str, posterior: Mapping[str, float]) -> None:
+    if posterior and abs(math.fsum(posterior.values()) - 1.0) > PROBABILITY_SUM_TOL:
         raise _fail(path, f"expected probabilities summing to 1 (±{PROBABILITY_SUM_TOL:g})",
-                    math.fsum(out.values()), RejectReason.RANGE)
-    return MappingProxyType(out)
+                    math.fsum(posterior.values()), RejectReason.RANGE)
 
 
-def _counts(path: str, value: Any) -> Mapping[str, int]:
-    m = _map(path, value)
-    if len(m) > MAX_ENTRIES:
-        raise _fail(path, f"expected at most {MAX_ENTRIES} entries", f"{len(m)} entries",
-                    RejectReason.RANGE)
-    return MappingProxyType({_check_id(f"{path} key", wid): _int(f"{path}[{wid!r}]", c, 0,
-                                                                  2**63 - 1)
-                             for wid, c in m.items()})
-
-
-def _ids(path: str, value: Any) -> tuple[str, ...]:
-    seq = _seq(path, value)
-    if len(seq) > MAX_ENTRIES:
-        raise _fail(path, f"expected at most {MAX_ENTRIES} ids", f"{len(seq)} ids",
-                    RejectReason.RANGE)
-    out = tuple(_check_id(f"{path}[{i}]", e) for i, e in enumerate(seq))
-    if len(set(out)) != len(out):
-        raise _fail(path, "expected distinct ids", value, RejectReason.RANGE)
-    return out
-
-
-def _set(obj: object, name: str, value: Any) -> None:
-    object.__setattr__(obj, name, value)
+def _check_distinct(path: str, ids: tuple[str, ...]) -> None:
+    if len(set(ids)) != len(ids):
+        raise _fail(path, "expected distinct ids", ids, RejectReason.RANGE)
 
 
 # ---------------------------------------------------------------------------------------------
-# messages
+# messages: a frozen dataclass each (the API), and its wire struct (field order = key order on
+# the wire, types and ranges checked by msgspec, optional fields omitted when absent)
 
 
-def _encode(fields: dict[str, Any]) -> bytes:
-    out: bytes = msgpack.packb(fields, use_bin_type=True, use_single_float=False)
-    if len(out) > MAX_PAYLOAD_BYTES:
-        raise WireError(f"encoded message is {len(out)} bytes > {MAX_PAYLOAD_BYTES}",
-                        reason=RejectReason.SIZE)
-    return out
+class _MeasurementWire(Struct, gc=False):
+    v: Version
+    run: RunId
+    k: Tick
+    t: Finite
+    z: Finite
+    u_applied: Finite
+    psi_cmd: Finite
+
+
+class _TruthWire(Struct, gc=False):
+    v: Version
+    run: RunId
+    k: Tick
+    t: Finite
+    x: Vec3
+    J: Annotated[float, Meta(gt=0.0, le=_FLOAT_MAX)]
+
+
+class _WorkerReportWire(Struct, gc=False):
+    v: Version
+    run: RunId
+    k: Tick
+    wid: Id
+    theta: Theta
+    loglik: Finite
+    u: Finite
+    x: Vec3
+    P: WireMat3
+
+
+class _FusionControlWire(Struct, omit_defaults=True, gc=False):
+    v: Version
+    run: RunId
+    k: Tick
+    fid: Id
+    u: Finite
+    posterior: Posterior
+    x: Vec3
+    alive: Ids
+    missing: Ids
+    fallback: bool
+    rejected: Count
+    implausible: Counts = {}
+    quarantined: Ids = ()
+
+
+class _FusionStateWire(Struct, gc=False):
+    v: Version
+    run: RunId
+    k: Tick
+    fid: Id
+    x: Vec3
+    P: WireMat3
+    posterior: Posterior
+
+
+class _HeadingCommandWire(Struct, omit_defaults=True, gc=False):
+    v: Version
+    psi_cmd: Finite
+    run: RunId | None = None
+    t: Finite | None = None
+    k: Tick | None = None
+
+
+class _ProbeWire(Struct, gc=False):
+    v: Version
+    run: RunId
+    n: Tick
+
+
+class _ReadyWire(Struct, gc=False):
+    v: Version
+    run: RunId
+    n: Tick
+    role: Literal["worker", "fusion"]
+    id: Id
+    heard: Ids
+
+
+class _Message:
+    """Base of the messages: construction validates (``__post_init__``) and keeps the wire
+    struct that :meth:`encode` writes."""
+
+    __slots__ = ("__dict__", "_wire")
+    _wire: Struct
+    _codec: ClassVar[_Codec]
+
+    def __post_init__(self) -> None:
+        self._codec.construct(self)
+
+    def encode(self) -> bytes:
+        """msgpack bytes of this message."""
+        out = _encode(self._wire)
+        if len(out) > MAX_PAYLOAD_BYTES:
+            raise WireError(f"encoded message is {len(out)} bytes > {MAX_PAYLOAD_BYTES}",
+                            reason=RejectReason.SIZE)
+        return out
 
 
 @dataclass(frozen=True)
-class Measurement:
+class Measurement(_Message):
     """``plant/measurement``: the heading measurement z(k) and the control applied before it.
 
     Attributes
@@ -589,24 +586,9 @@ class Measurement:
     psi_cmd: float
     v: int = PROTOCOL_VERSION
 
-    def __post_init__(self) -> None:
-        n = "Measurement"
-        _set(self, "run", _run(f"{n}.run", self.run))
-        _set(self, "k", _tick(f"{n}.k", self.k))
-        _set(self, "t", _float(f"{n}.t", self.t))
-        _set(self, "z", _float(f"{n}.z", self.z))
-        _set(self, "u_applied", _float(f"{n}.u_applied", self.u_applied))
-        _set(self, "psi_cmd", _float(f"{n}.psi_cmd", self.psi_cmd))
-        _check_version(n, self.v)
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message."""
-        return _encode({"v": self.v, "run": self.run, "k": self.k, "t": self.t, "z": self.z,
-                        "u_applied": self.u_applied, "psi_cmd": self.psi_cmd})
-
 
 @dataclass(frozen=True)
-class Truth:
+class Truth(_Message):
     """``plant/truth``: telemetry of the simulated vehicle's true state (never used by control).
 
     Attributes
@@ -623,26 +605,9 @@ class Truth:
     J: float
     v: int = PROTOCOL_VERSION
 
-    def __post_init__(self) -> None:
-        n = "Truth"
-        _set(self, "run", _run(f"{n}.run", self.run))
-        _set(self, "k", _tick(f"{n}.k", self.k))
-        _set(self, "t", _float(f"{n}.t", self.t))
-        _set(self, "x", _vec3(f"{n}.x", self.x))
-        J = _float(f"{n}.J", self.J)
-        if J <= 0.0:
-            raise _fail(f"{n}.J", "expected J > 0", J, RejectReason.RANGE)
-        _set(self, "J", J)
-        _check_version(n, self.v)
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message."""
-        return _encode({"v": self.v, "run": self.run, "k": self.k, "t": self.t,
-                        "x": list(self.x), "J": self.J})
-
 
 @dataclass(frozen=True)
-class WorkerReport:
+class WorkerReport(_Message):
     """``worker/<wid>/report``: one hypothesis filter's result for tick k.
 
     Attributes
@@ -666,27 +631,9 @@ class WorkerReport:
     P: Mat3
     v: int = PROTOCOL_VERSION
 
-    def __post_init__(self) -> None:
-        n = "WorkerReport"
-        _set(self, "run", _run(f"{n}.run", self.run))
-        _set(self, "k", _tick(f"{n}.k", self.k))
-        _set(self, "wid", _check_id(f"{n}.wid", self.wid))
-        _set(self, "theta", _theta(f"{n}.theta", self.theta))
-        _set(self, "loglik", _float(f"{n}.loglik", self.loglik))
-        _set(self, "u", _float(f"{n}.u", self.u))
-        _set(self, "x", _vec3(f"{n}.x", self.x))
-        _set(self, "P", _mat3(f"{n}.P", self.P))
-        _check_version(n, self.v)
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message."""
-        return _encode({"v": self.v, "run": self.run, "k": self.k, "wid": self.wid,
-                        "theta": dict(self.theta), "loglik": self.loglik, "u": self.u,
-                        "x": list(self.x), "P": [list(r) for r in self.P]})
-
 
 @dataclass(frozen=True)
-class FusionControl:
+class FusionControl(_Message):
     """``fusion/<fid>/control``: the adaptive control u(k) for tick k.
 
     Attributes
@@ -718,41 +665,9 @@ class FusionControl:
     quarantined: tuple[str, ...] = ()
     v: int = PROTOCOL_VERSION
 
-    def __post_init__(self) -> None:
-        n = "FusionControl"
-        _set(self, "run", _run(f"{n}.run", self.run))
-        _set(self, "k", _tick(f"{n}.k", self.k))
-        _set(self, "fid", _check_id(f"{n}.fid", self.fid))
-        _set(self, "u", _float(f"{n}.u", self.u))
-        _set(self, "posterior", _posterior(f"{n}.posterior", self.posterior))
-        _set(self, "x", _vec3(f"{n}.x", self.x))
-        _set(self, "alive", _ids(f"{n}.alive", self.alive))
-        _set(self, "missing", _ids(f"{n}.missing", self.missing))
-        both = sorted(set(self.alive) & set(self.missing))
-        if both:
-            raise _fail(f"{n}.missing", "expected ids disjoint from alive", both,
-                        RejectReason.RANGE)
-        _set(self, "fallback", _bool(f"{n}.fallback", self.fallback))
-        _set(self, "rejected", _int(f"{n}.rejected", self.rejected, 0, 2**63 - 1))
-        _set(self, "implausible", _counts(f"{n}.implausible", self.implausible))
-        _set(self, "quarantined", _ids(f"{n}.quarantined", self.quarantined))
-        _check_version(n, self.v)
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message (``implausible``, ``quarantined`` only if any)."""
-        out = {"v": self.v, "run": self.run, "k": self.k, "fid": self.fid,
-               "u": self.u, "posterior": dict(self.posterior), "x": list(self.x),
-               "alive": list(self.alive), "missing": list(self.missing),
-               "fallback": self.fallback, "rejected": self.rejected}
-        if self.implausible:
-            out["implausible"] = dict(self.implausible)
-        if self.quarantined:
-            out["quarantined"] = list(self.quarantined)
-        return _encode(out)
-
 
 @dataclass(frozen=True)
-class FusionState:
+class FusionState(_Message):
     """Reply of the ``fusion/<fid>/state`` queryable: the latest fused state, for a hand-off.
 
     Attributes
@@ -773,25 +688,9 @@ class FusionState:
     posterior: Mapping[str, float] = field(hash=False)
     v: int = PROTOCOL_VERSION
 
-    def __post_init__(self) -> None:
-        n = "FusionState"
-        _set(self, "run", _run(f"{n}.run", self.run))
-        _set(self, "k", _tick(f"{n}.k", self.k))
-        _set(self, "fid", _check_id(f"{n}.fid", self.fid))
-        _set(self, "x", _vec3(f"{n}.x", self.x))
-        _set(self, "P", _mat3(f"{n}.P", self.P))
-        _set(self, "posterior", _posterior(f"{n}.posterior", self.posterior))
-        _check_version(n, self.v)
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message."""
-        return _encode({"v": self.v, "run": self.run, "k": self.k, "fid": self.fid,
-                        "x": list(self.x), "P": [list(r) for r in self.P],
-                        "posterior": dict(self.posterior)})
-
 
 @dataclass(frozen=True)
-class HeadingCommand:
+class HeadingCommand(_Message):
     """``cmd/heading``: an operator's heading command.
 
     Attributes
@@ -809,29 +708,9 @@ class HeadingCommand:
     k: int | None = None
     v: int = PROTOCOL_VERSION
 
-    def __post_init__(self) -> None:
-        n = "HeadingCommand"
-        _set(self, "psi_cmd", _float(f"{n}.psi_cmd", self.psi_cmd))
-        if self.run is not None:
-            _set(self, "run", _run(f"{n}.run", self.run))
-        if self.t is not None:
-            _set(self, "t", _float(f"{n}.t", self.t))
-        if self.k is not None:
-            _set(self, "k", _tick(f"{n}.k", self.k))
-        _check_version(n, self.v)
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message (absent optional fields are omitted)."""
-        out: dict[str, Any] = {"v": self.v, "psi_cmd": self.psi_cmd}
-        for name in ("run", "t", "k"):
-            value = getattr(self, name)
-            if value is not None:
-                out[name] = value
-        return _encode(out)
-
 
 @dataclass(frozen=True)
-class Probe:
+class Probe(_Message):
     """``plant/probe``: before tick 0 the plant asks who can hear it (a readiness round trip).
 
     Attributes
@@ -844,18 +723,9 @@ class Probe:
     n: int
     v: int = PROTOCOL_VERSION
 
-    def __post_init__(self) -> None:
-        _set(self, "run", _run("Probe.run", self.run))
-        _set(self, "n", _int("Probe.n", self.n, 0, MAX_TICK))
-        _check_version("Probe", self.v)
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message."""
-        return _encode({"v": self.v, "run": self.run, "n": self.n})
-
 
 @dataclass(frozen=True)
-class Ready:
+class Ready(_Message):
     """``ready/<role>/<id>``: the answer of a worker or fusion replica to a :class:`Probe`.
 
     A worker answers on the path its reports take, a replica lists the workers whose answers
@@ -879,22 +749,6 @@ class Ready:
     heard: tuple[str, ...] = ()
     v: int = PROTOCOL_VERSION
 
-    def __post_init__(self) -> None:
-        n = "Ready"
-        _set(self, "run", _run(f"{n}.run", self.run))
-        _set(self, "n", _int(f"{n}.n", self.n, 0, MAX_TICK))
-        if self.role not in (ROLE_WORKER, ROLE_FUSION):
-            raise _fail(f"{n}.role", "expected 'worker' or 'fusion'", self.role,
-                        RejectReason.RANGE)
-        _set(self, "id", _check_id(f"{n}.id", self.id))
-        _set(self, "heard", _ids(f"{n}.heard", self.heard))
-        _check_version(n, self.v)
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message."""
-        return _encode({"v": self.v, "run": self.run, "n": self.n, "role": self.role,
-                        "id": self.id, "heard": list(self.heard)})
-
 
 Message = (Measurement | Truth | WorkerReport | FusionControl | FusionState | HeadingCommand
            | Probe | Ready)
@@ -908,6 +762,197 @@ def _check_version(name: str, v: Any) -> None:
     if v != PROTOCOL_VERSION:
         raise _fail(f"{name}.v", f"unsupported protocol version (this side speaks "
                     f"{PROTOCOL_VERSION})", v, RejectReason.VERSION)
+
+
+# ---------------------------------------------------------------------------------------------
+# the codec
+
+_encode: Final = msgspec.msgpack.Encoder().encode
+_convert: Final = msgspec.convert
+_asdict: Final = msgspec.structs.asdict
+_new: Final = object.__new__
+_setattr: Final = object.__setattr__
+_ERROR_RE: Final = re.compile(r"(?P<what>.*?)(?: - at `(?P<key>key` in `)?\$(?P<path>[^`]*)`)?",
+                              re.S)
+_STEP_RE: Final = re.compile(r"\.(\w+)|\[(\d+|\.\.\.)\]")
+_SETS: Final = (set, frozenset)
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars/arrays -> Python objects, also inside lists, tuples and mappings."""
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    tolist = getattr(value, "tolist", None)
+    return tolist() if callable(tolist) else value
+
+
+class _Codec:
+    """Construction, decoding and error reporting of one message class."""
+
+    def __init__(self, cls: type[_Message], wire: type[Struct], *,
+                 check: Callable[[Any], None] | None = None, maps: tuple[str, ...] = (),
+                 arrays: tuple[str, ...] = ()) -> None:
+        self.cls = cls
+        self.name = cls.__name__
+        self.wire = wire
+        self.decoder: msgspec.msgpack.Decoder[Any] = msgspec.msgpack.Decoder(wire)
+        self.fields: tuple[str, ...] = wire.__struct_fields__
+        self.required = tuple(f.name for f in msgspec.structs.fields(wire) if f.required)
+        self.hints = typing.get_type_hints(wire, include_extras=True)
+        self.check = check
+        self.maps = maps  # fields held as read-only mappings
+        self.arrays = arrays  # array fields (and P's rows): a set is refused, not ordered
+        cls._codec = self
+
+    def construct(self, msg: _Message) -> None:
+        """Validate and normalize a message built in code (``__post_init__``)."""
+        values = msg.__dict__
+        try:
+            s = _convert(values, self.wire)
+        except msgspec.ValidationError:
+            values = {k: _plain(v) for k, v in values.items()}
+            try:
+                s = _convert(values, self.wire)
+            except msgspec.ValidationError as exc:
+                raise self._reject(exc, values) from None
+        for f in self.arrays:
+            a = values[f]
+            if isinstance(a, _SETS) or (f == "P" and any(isinstance(r, _SETS) for r in a)):
+                raise _fail(f"{self.name}.{f}", "expected array, not a set", a,
+                            RejectReason.TYPE)
+        if self.check is not None:
+            self.check(s)
+        d = _asdict(s)
+        for f in self.maps:
+            d[f] = MappingProxyType(d[f])
+        msg.__dict__.update(d)
+        _setattr(msg, "_wire", s)
+
+    def decode(self, payload: Any) -> Any:
+        """The message of ``payload``, or WireError.
+
+        Fast path: msgspec decodes into the wire struct, checking every type and range in C,
+        and the payload is accepted as it is only if it is exactly the bytes ``encode()``
+        writes: then it has no duplicate key, no unknown field, no missing one. Any other
+        payload (a foreign encoder's field order, float32, an int for a float, extra fields,
+        or a rejection) takes the strict general path, which also names the first violation.
+        """
+        if type(payload) is bytes and len(payload) <= MAX_PAYLOAD_BYTES:
+            try:
+                s = self.decoder.decode(payload)
+            except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+                pass
+            else:
+                if _encode(s) == payload:
+                    return self._message(s)
+        return self._message(self._general(payload))
+
+    def _general(self, payload: Any) -> Struct:
+        m = _unpack(self.name, payload)
+        for f in self.required:
+            if f not in m:
+                raise WireError(f"{self.name}.{f}: required field missing",
+                                field=f"{self.name}.{f}", reason=RejectReason.MISSING)
+        known = {f: m[f] for f in self.fields if f in m}
+        try:
+            s: Struct = _convert(known, self.wire)
+        except msgspec.ValidationError as exc:
+            raise self._reject(exc, known) from None
+        return s
+
+    def _message(self, s: Struct) -> Any:
+        if self.check is not None:
+            self.check(s)
+        msg = _new(self.cls)
+        d = _asdict(s)
+        for f in self.maps:
+            d[f] = MappingProxyType(d[f])
+        _setattr(msg, "__dict__", d)
+        _setattr(msg, "_wire", s)
+        return msg
+
+    def _reject(self, exc: msgspec.ValidationError, values: Mapping[str, Any]) -> WireError:
+        """msgspec's error as a WireError: reason, the field's path and its value."""
+        m = _ERROR_RE.fullmatch(str(exc))
+        assert m is not None
+        what, where = m["what"], self.name
+        value: Any = values
+        hint: Any = None
+        try:
+            for attr, index in _STEP_RE.findall(m["path"] or ""):
+                if attr:
+                    where, value, hint = f"{where}.{attr}", value[attr], self.hints[attr]
+                elif index != "...":
+                    where, value = f"{where}[{index}]", value[int(index)]
+                else:  # msgspec does not say which entry of a map: find it
+                    key, value = self._bad_entry(hint, value)
+                    where = f"{where}[{key!r}]"
+            if m["key"]:
+                where, value = f"{where} key", self._bad_entry(hint, value)[0]
+        except (LookupError, TypeError, ValueError):
+            pass  # (a set, or an entry not found) report the container
+        if isinstance(value, float) and not math.isfinite(value):
+            return _fail(where, "expected finite float", value, RejectReason.NONFINITE)
+        if what.startswith("Invalid enum value"):
+            if where.endswith(".v"):
+                return _fail(where, f"unsupported protocol version (this side speaks "
+                             f"{PROTOCOL_VERSION})", value, RejectReason.VERSION)
+            what = f"expected one of {typing.get_args(hint)}"
+            reason = RejectReason.RANGE
+        elif ", got `" in what:  # "Expected `float`, got `str`"
+            what, reason = what[: what.index(", got `")], RejectReason.TYPE
+        else:  # a range, a length, a pattern
+            reason = RejectReason.RANGE
+        return _fail(where, (what[:1].lower() + what[1:]).replace("`", ""), value, reason)
+
+    @staticmethod
+    def _bad_entry(hint: Any, mapping: Mapping[Any, Any]) -> tuple[Any, Any]:
+        for key, value in mapping.items():
+            try:
+                _convert({key: value}, hint)
+            except msgspec.ValidationError:
+                return key, value
+        raise LookupError
+
+
+def _check_report(s: Any) -> None:
+    _check_mat3("WorkerReport.P", s.P)
+
+
+def _check_control(s: Any) -> None:
+    n = "FusionControl"
+    _check_posterior(f"{n}.posterior", s.posterior)
+    _check_distinct(f"{n}.alive", s.alive)
+    _check_distinct(f"{n}.missing", s.missing)
+    both = sorted(set(s.alive) & set(s.missing))
+    if both:
+        raise _fail(f"{n}.missing", "expected ids disjoint from alive", both, RejectReason.RANGE)
+    _check_distinct(f"{n}.quarantined", s.quarantined)
+
+
+def _check_state(s: Any) -> None:
+    _check_mat3("FusionState.P", s.P)
+    _check_posterior("FusionState.posterior", s.posterior)
+
+
+def _check_ready(s: Any) -> None:
+    _check_distinct("Ready.heard", s.heard)
+
+
+_MEASUREMENT: Final = _Codec(Measurement, _MeasurementWire)
+_TRUTH: Final = _Codec(Truth, _TruthWire, arrays=("x",))
+_WORKER_REPORT: Final = _Codec(WorkerReport, _WorkerReportWire, check=_check_report,
+                               maps=("theta",), arrays=("x", "P"))
+_FUSION_CONTROL: Final = _Codec(FusionControl, _FusionControlWire, check=_check_control,
+                                maps=("posterior", "implausible"),
+                                arrays=("x", "alive", "missing", "quarantined"))
+_FUSION_STATE: Final = _Codec(FusionState, _FusionStateWire, check=_check_state,
+                              maps=("posterior",), arrays=("x", "P"))
+_HEADING_COMMAND: Final = _Codec(HeadingCommand, _HeadingCommandWire)
+_PROBE: Final = _Codec(Probe, _ProbeWire)
+_READY: Final = _Codec(Ready, _ReadyWire, check=_check_ready, arrays=("heard",))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -945,7 +990,7 @@ def _check_plain(name: str, root: dict[str, Any]) -> None:
 
 
 def _unpack(name: str, payload: Any) -> dict[str, Any]:
-    """Bytes -> validated top-level map with a supported version."""
+    """Bytes -> top-level map of plain values with a supported version (the general path)."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise _fail(name, "expected bytes payload", type(payload).__name__, RejectReason.SIZE)
     if len(payload) > MAX_PAYLOAD_BYTES:
@@ -976,27 +1021,16 @@ def _unpack(name: str, payload: Any) -> dict[str, Any]:
     return obj
 
 
-def _get(name: str, m: Mapping[str, Any], key: str) -> Any:
-    if key not in m:
-        raise WireError(f"{name}.{key}: required field missing", field=f"{name}.{key}",
-                        reason=RejectReason.MISSING)
-    return m[key]
-
-
-def _opt(m: Mapping[str, Any], key: str) -> Any:
-    return m.get(key)
-
-
 def _expect(name: str, msg: Any, attr: str, expected: Any, reason: RejectReason) -> None:
     if expected is not None and getattr(msg, attr) != expected:
         raise _fail(f"{name}.{attr}", f"expected {expected!r}", getattr(msg, attr), reason)
 
 
 def _finish(msg: M, run: str | None, k: int | None, bounds: Bounds | None) -> M:
-    name = type(msg).__name__
-    if run is not None and msg.run is not None:
-        _expect(name, msg, "run", run, RejectReason.RUN)
-    _expect(name, msg, "k", k, RejectReason.MISMATCH)
+    if run is not None and msg.run is not None and msg.run != run:
+        _expect(type(msg).__name__, msg, "run", run, RejectReason.RUN)
+    if k is not None:
+        _expect(type(msg).__name__, msg, "k", k, RejectReason.MISMATCH)
     if bounds is not None:
         check_bounds(msg, bounds)
     return msg
@@ -1023,21 +1057,14 @@ def decode_measurement(payload: bytes, *, run: str | None = None, k: int | None 
     WireError
         Naming the first bad field and its value.
     """
-    n = "Measurement"
-    m = _unpack(n, payload)
-    msg = Measurement(run=_get(n, m, "run"), k=_get(n, m, "k"), t=_get(n, m, "t"),
-                      z=_get(n, m, "z"), u_applied=_get(n, m, "u_applied"),
-                      psi_cmd=_get(n, m, "psi_cmd"), v=m["v"])
+    msg: Measurement = _MEASUREMENT.decode(payload)
     return _finish(msg, run, k, bounds)
 
 
 def decode_truth(payload: bytes, *, run: str | None = None, k: int | None = None,
                  bounds: Bounds | None = None) -> Truth:
     """Decode and validate a :class:`Truth`; see :func:`decode_measurement`."""
-    n = "Truth"
-    m = _unpack(n, payload)
-    msg = Truth(run=_get(n, m, "run"), k=_get(n, m, "k"), t=_get(n, m, "t"),
-                x=_get(n, m, "x"), J=_get(n, m, "J"), v=m["v"])
+    msg: Truth = _TRUTH.decode(payload)
     return _finish(msg, run, k, bounds)
 
 
@@ -1048,12 +1075,8 @@ def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | Non
     ``wid``, if given (the wid of the key it arrived on), must equal the payload's wid
     (reason ``mismatch``); otherwise see :func:`decode_measurement`.
     """
-    n = "WorkerReport"
-    m = _unpack(n, payload)
-    msg = WorkerReport(run=_get(n, m, "run"), k=_get(n, m, "k"), wid=_get(n, m, "wid"),
-                       theta=_get(n, m, "theta"), loglik=_get(n, m, "loglik"),
-                       u=_get(n, m, "u"), x=_get(n, m, "x"), P=_get(n, m, "P"), v=m["v"])
-    _expect(n, msg, "wid", wid, RejectReason.MISMATCH)
+    msg: WorkerReport = _WORKER_REPORT.decode(payload)
+    _expect("WorkerReport", msg, "wid", wid, RejectReason.MISMATCH)
     return _finish(msg, run, k, bounds)
 
 
@@ -1062,27 +1085,16 @@ def decode_fusion_control(payload: bytes, *, run: str | None = None, k: int | No
                           bounds: Bounds | None = None) -> FusionControl:
     """Decode and validate a :class:`FusionControl`; ``fid`` as ``wid`` in
     :func:`decode_worker_report`."""
-    n = "FusionControl"
-    m = _unpack(n, payload)
-    msg = FusionControl(run=_get(n, m, "run"), k=_get(n, m, "k"), fid=_get(n, m, "fid"),
-                        u=_get(n, m, "u"), posterior=_get(n, m, "posterior"),
-                        x=_get(n, m, "x"), alive=_get(n, m, "alive"),
-                        missing=_get(n, m, "missing"), fallback=_get(n, m, "fallback"),
-                        rejected=_get(n, m, "rejected"), implausible=m.get("implausible", {}),
-                        quarantined=m.get("quarantined", ()), v=m["v"])
-    _expect(n, msg, "fid", fid, RejectReason.MISMATCH)
+    msg: FusionControl = _FUSION_CONTROL.decode(payload)
+    _expect("FusionControl", msg, "fid", fid, RejectReason.MISMATCH)
     return _finish(msg, run, k, bounds)
 
 
 def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None = None,
                         fid: str | None = None, bounds: Bounds | None = None) -> FusionState:
     """Decode and validate a :class:`FusionState`; see :func:`decode_fusion_control`."""
-    n = "FusionState"
-    m = _unpack(n, payload)
-    msg = FusionState(run=_get(n, m, "run"), k=_get(n, m, "k"), fid=_get(n, m, "fid"),
-                      x=_get(n, m, "x"), P=_get(n, m, "P"),
-                      posterior=_get(n, m, "posterior"), v=m["v"])
-    _expect(n, msg, "fid", fid, RejectReason.MISMATCH)
+    msg: FusionState = _FUSION_STATE.decode(payload)
+    _expect("FusionState", msg, "fid", fid, RejectReason.MISMATCH)
     return _finish(msg, run, k, bounds)
 
 
@@ -1093,30 +1105,23 @@ def decode_heading_command(payload: bytes, *, run: str | None = None,
     A command without a ``run`` field is accepted whatever ``run`` is; one with a ``run``
     field must match it.
     """
-    n = "HeadingCommand"
-    m = _unpack(n, payload)
-    msg = HeadingCommand(psi_cmd=_get(n, m, "psi_cmd"), run=_opt(m, "run"), t=_opt(m, "t"),
-                         k=_opt(m, "k"), v=m["v"])
+    msg: HeadingCommand = _HEADING_COMMAND.decode(payload)
     return _finish(msg, run, None, bounds)
 
 
 def decode_probe(payload: bytes, *, run: str | None = None) -> Probe:
     """Decode and validate a :class:`Probe`."""
-    m = _unpack("Probe", payload)
-    return _finish(Probe(run=_get("Probe", m, "run"), n=_get("Probe", m, "n"), v=m["v"]),
-                   run, None, None)
+    msg: Probe = _PROBE.decode(payload)
+    return _finish(msg, run, None, None)
 
 
 def decode_ready(payload: bytes, *, run: str | None = None, role: str | None = None,
                  id: str | None = None) -> Ready:
     """Decode and validate a :class:`Ready`; ``role`` and ``id``, if given (those of the key),
     must equal the payload's (reason ``mismatch``)."""
-    n = "Ready"
-    m = _unpack(n, payload)
-    msg = Ready(run=_get(n, m, "run"), n=_get(n, m, "n"), role=_get(n, m, "role"),
-                id=_get(n, m, "id"), heard=_get(n, m, "heard"), v=m["v"])
-    _expect(n, msg, "role", role, RejectReason.MISMATCH)
-    _expect(n, msg, "id", id, RejectReason.MISMATCH)
+    msg: Ready = _READY.decode(payload)
+    _expect("Ready", msg, "role", role, RejectReason.MISMATCH)
+    _expect("Ready", msg, "id", id, RejectReason.MISMATCH)
     return _finish(msg, run, None, None)
 
 
