@@ -19,6 +19,7 @@ This module is pure: no zenoh, no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import re
@@ -71,7 +72,6 @@ ROLE_RECORDER: Final = "recorder"
 _ID: Final = r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}"
 _RUN: Final = r"[!-~]{1,128}"
 _PARAM: Final = r"[A-Za-z_][A-Za-z0-9_]{0,31}"
-_ID_RE: Final = re.compile(_ID)
 _REPR_MAX: Final = 60
 
 
@@ -130,13 +130,51 @@ def _fail(path: str, what: str, value: Any, reason: RejectReason) -> WireError:
 # key expressions
 
 
+class _Syntax:
+    """Strings of one syntax, checked by a regex once and then remembered (ids repeat: one
+    run id, a bank's wids, its replicas' fids)."""
+
+    def __init__(self, pattern: str, what: str) -> None:
+        self.regex = re.compile(pattern)
+        self.what = what
+        self.known: set[str] = set()
+
+    def ok(self, values: Collection[str]) -> bool:
+        """Whether every one of ``values`` (str) matches."""
+        if self.known.issuperset(values):
+            return True
+        if not all(self.regex.fullmatch(v) for v in values):
+            return False
+        if len(self.known) > 4096:  # strings an attacker made up: forget them
+            self.known.clear()
+        self.known.update(values)
+        return True
+
+    def check(self, path: str, value: str) -> None:
+        if not self.ok((value,)):
+            raise _fail(path, self.what, value, RejectReason.RANGE)
+
+    def check_all(self, path: str, values: tuple[str, ...]) -> None:
+        if not self.ok(values):
+            i = next(i for i, v in enumerate(values) if not self.regex.fullmatch(v))
+            raise _fail(f"{path}[{i}]", self.what, values[i], RejectReason.RANGE)
+
+    def check_keys(self, path: str, mapping: Mapping[str, Any]) -> None:
+        if not self.ok(mapping.keys()):
+            key = next(k for k in mapping if not self.regex.fullmatch(k))
+            raise _fail(f"{path} key", self.what, key, RejectReason.RANGE)
+
+
+_IDS: Final = _Syntax(_ID, f"expected id matching {_ID}")
+_RUNS: Final = _Syntax(_RUN, "expected 1-128 printable non-space ASCII chars")
+_PARAMS: Final = _Syntax(_PARAM, f"expected parameter name {_PARAM}")
+
+
 def _check_id(path: str, value: Any) -> str:
     """An id usable as one key chunk: 1-64 chars of [A-Za-z0-9_.-], not starting with . or -."""
     if not isinstance(value, str):
         raise _fail(path, "expected str id", value, RejectReason.TYPE)
-    if not _ID_RE.fullmatch(value):
-        raise _fail(path, "expected id matching [A-Za-z0-9_][A-Za-z0-9_.-]{0,63}", value,
-                    RejectReason.RANGE)
+    _IDS.check(path, value)
     return value
 
 
@@ -333,9 +371,10 @@ _FLOAT_MAX: Final = sys.float_info.max
 Finite = Annotated[float, Meta(ge=-_FLOAT_MAX, le=_FLOAT_MAX)]  # NaN fails both bounds
 Tick = Annotated[int, Meta(ge=0, le=MAX_TICK)]
 Count = Annotated[int, Meta(ge=0, le=2**63 - 1)]
-Id = Annotated[str, Meta(pattern=rf"^{_ID}\Z")]
-RunId = Annotated[str, Meta(pattern=rf"^{_RUN}\Z")]
-ParamName = Annotated[str, Meta(pattern=rf"^{_PARAM}\Z")]
+# the syntax of ids is checked after decoding (_Syntax: a set lookup, not a regex per string)
+Id = Annotated[str, Meta(min_length=1, max_length=64)]
+RunId = Annotated[str, Meta(min_length=1, max_length=128)]
+ParamName = Annotated[str, Meta(min_length=1, max_length=32)]
 Probability = Annotated[float, Meta(ge=0.0, le=1.0)]
 Version = Literal[1]
 Vec3 = tuple[Finite, Finite, Finite]
@@ -545,15 +584,12 @@ class _ReadyWire(Struct, gc=False):
 
 
 class _Message:
-    """Base of the messages: construction validates (``__post_init__``) and keeps the wire
-    struct that :meth:`encode` writes."""
+    """Base of the messages: construction validates (:func:`_validating_init`) and keeps the
+    wire struct that :meth:`encode` writes."""
 
     __slots__ = ("__dict__", "_wire")
     _wire: Struct
     _codec: ClassVar[_Codec]
-
-    def __post_init__(self) -> None:
-        self._codec.construct(self)
 
     def encode(self) -> bytes:
         """msgpack bytes of this message."""
@@ -564,6 +600,36 @@ class _Message:
         return out
 
 
+_Cls = TypeVar("_Cls", bound=type[_Message])
+
+
+def _validating_init(cls: _Cls) -> _Cls:
+    """Give a message dataclass an ``__init__`` of the same signature that hands its arguments
+    to the class's codec as one dict: validated, normalized and set at once (a frozen
+    dataclass's own ``__init__`` sets the fields one by one, before any validation)."""
+    ns: dict[str, Any] = {"MISSING": dataclasses.MISSING}
+    params, lines = [], []
+    fields = dataclasses.fields(typing.cast(Any, cls))
+    for f in fields:
+        if f.default is not dataclasses.MISSING:
+            ns[f"_d_{f.name}"] = f.default
+            params.append(f"{f.name}=_d_{f.name}")
+        elif f.default_factory is not dataclasses.MISSING:
+            ns[f"_f_{f.name}"] = f.default_factory
+            params.append(f"{f.name}=MISSING")
+            lines.append(f"    if {f.name} is MISSING: {f.name} = _f_{f.name}()\n")
+        else:
+            params.append(f.name)
+    names = [f.name for f in fields]
+    exec(f"def __init__(self, {', '.join(params)}):\n" + "".join(lines)
+         + f"    self._codec.construct(self, {{{', '.join(f'{n!r}: {n}' for n in names)}}})\n",
+         ns)
+    ns["__init__"].__qualname__ = f"{cls.__qualname__}.__init__"
+    cls.__init__ = ns["__init__"]  # type: ignore[method-assign]
+    return cls
+
+
+@_validating_init
 @dataclass(frozen=True)
 class Measurement(_Message):
     """``plant/measurement``: the heading measurement z(k) and the control applied before it.
@@ -587,6 +653,7 @@ class Measurement(_Message):
     v: int = PROTOCOL_VERSION
 
 
+@_validating_init
 @dataclass(frozen=True)
 class Truth(_Message):
     """``plant/truth``: telemetry of the simulated vehicle's true state (never used by control).
@@ -606,6 +673,7 @@ class Truth(_Message):
     v: int = PROTOCOL_VERSION
 
 
+@_validating_init
 @dataclass(frozen=True)
 class WorkerReport(_Message):
     """``worker/<wid>/report``: one hypothesis filter's result for tick k.
@@ -632,6 +700,7 @@ class WorkerReport(_Message):
     v: int = PROTOCOL_VERSION
 
 
+@_validating_init
 @dataclass(frozen=True)
 class FusionControl(_Message):
     """``fusion/<fid>/control``: the adaptive control u(k) for tick k.
@@ -666,6 +735,7 @@ class FusionControl(_Message):
     v: int = PROTOCOL_VERSION
 
 
+@_validating_init
 @dataclass(frozen=True)
 class FusionState(_Message):
     """Reply of the ``fusion/<fid>/state`` queryable: the latest fused state, for a hand-off.
@@ -689,6 +759,7 @@ class FusionState(_Message):
     v: int = PROTOCOL_VERSION
 
 
+@_validating_init
 @dataclass(frozen=True)
 class HeadingCommand(_Message):
     """``cmd/heading``: an operator's heading command.
@@ -709,6 +780,7 @@ class HeadingCommand(_Message):
     v: int = PROTOCOL_VERSION
 
 
+@_validating_init
 @dataclass(frozen=True)
 class Probe(_Message):
     """``plant/probe``: before tick 0 the plant asks who can hear it (a readiness round trip).
@@ -724,6 +796,7 @@ class Probe(_Message):
     v: int = PROTOCOL_VERSION
 
 
+@_validating_init
 @dataclass(frozen=True)
 class Ready(_Message):
     """``ready/<role>/<id>``: the answer of a worker or fusion replica to a :class:`Probe`.
@@ -792,7 +865,7 @@ class _Codec:
     """Construction, decoding and error reporting of one message class."""
 
     def __init__(self, cls: type[_Message], wire: type[Struct], *,
-                 check: Callable[[Any], None] | None = None, maps: tuple[str, ...] = (),
+                 check: Callable[[Any], None], maps: tuple[str, ...] = (),
                  arrays: tuple[str, ...] = ()) -> None:
         self.cls = cls
         self.name = cls.__name__
@@ -806,9 +879,8 @@ class _Codec:
         self.arrays = arrays  # array fields (and P's rows): a set is refused, not ordered
         cls._codec = self
 
-    def construct(self, msg: _Message) -> None:
-        """Validate and normalize a message built in code (``__post_init__``)."""
-        values = msg.__dict__
+    def construct(self, msg: _Message, values: dict[str, Any]) -> None:
+        """Validate and normalize the fields of a message built in code, then set them."""
         try:
             s = _convert(values, self.wire)
         except msgspec.ValidationError:
@@ -819,15 +891,15 @@ class _Codec:
                 raise self._reject(exc, values) from None
         for f in self.arrays:
             a = values[f]
-            if isinstance(a, _SETS) or (f == "P" and any(isinstance(r, _SETS) for r in a)):
+            if isinstance(a, _SETS) or (f == "P" and (  # P: 3 rows, convert checked it
+                    isinstance(a[0], _SETS) or isinstance(a[1], _SETS) or isinstance(a[2], _SETS))):
                 raise _fail(f"{self.name}.{f}", "expected array, not a set", a,
                             RejectReason.TYPE)
-        if self.check is not None:
-            self.check(s)
+        self.check(s)
         d = _asdict(s)
         for f in self.maps:
             d[f] = MappingProxyType(d[f])
-        msg.__dict__.update(d)
+        _setattr(msg, "__dict__", d)
         _setattr(msg, "_wire", s)
 
     def decode(self, payload: Any) -> Any:
@@ -863,8 +935,7 @@ class _Codec:
         return s
 
     def _message(self, s: Struct) -> Any:
-        if self.check is not None:
-            self.check(s)
+        self.check(s)
         msg = _new(self.cls)
         d = _asdict(s)
         for f in self.maps:
@@ -917,32 +988,83 @@ class _Codec:
         raise LookupError
 
 
+# Each check first tests its strings against the known ones (set lookups); only a string
+# not seen yet goes through its regex, on the path that names the first bad one.
+
+_RUN_OK: Final = _RUNS.known
+_ID_OK: Final = _IDS.known
+
+
+def _check_measurement(s: Any) -> None:
+    if s.run not in _RUN_OK:
+        _RUNS.check("Measurement.run", s.run)
+
+
+def _check_truth(s: Any) -> None:
+    if s.run not in _RUN_OK:
+        _RUNS.check("Truth.run", s.run)
+
+
 def _check_report(s: Any) -> None:
-    _check_mat3("WorkerReport.P", s.P)
+    n = "WorkerReport"
+    if not (s.run in _RUN_OK and s.wid in _ID_OK and _PARAMS.known.issuperset(s.theta)):
+        _RUNS.check(f"{n}.run", s.run)
+        _IDS.check(f"{n}.wid", s.wid)
+        _PARAMS.check_keys(f"{n}.theta", s.theta)
+    _check_mat3(f"{n}.P", s.P)
 
 
 def _check_control(s: Any) -> None:
     n = "FusionControl"
+    if not (s.run in _RUN_OK and s.fid in _ID_OK and _ID_OK.issuperset(s.posterior)
+            and _ID_OK.issuperset(s.alive) and _ID_OK.issuperset(s.missing)
+            and _ID_OK.issuperset(s.implausible) and _ID_OK.issuperset(s.quarantined)):
+        _RUNS.check(f"{n}.run", s.run)
+        _IDS.check(f"{n}.fid", s.fid)
+        _IDS.check_keys(f"{n}.posterior", s.posterior)
+        _IDS.check_all(f"{n}.alive", s.alive)
+        _IDS.check_all(f"{n}.missing", s.missing)
+        _IDS.check_keys(f"{n}.implausible", s.implausible)
+        _IDS.check_all(f"{n}.quarantined", s.quarantined)
     _check_posterior(f"{n}.posterior", s.posterior)
     _check_distinct(f"{n}.alive", s.alive)
     _check_distinct(f"{n}.missing", s.missing)
-    both = sorted(set(s.alive) & set(s.missing))
-    if both:
-        raise _fail(f"{n}.missing", "expected ids disjoint from alive", both, RejectReason.RANGE)
+    if not set(s.alive).isdisjoint(s.missing):
+        raise _fail(f"{n}.missing", "expected ids disjoint from alive",
+                    sorted(set(s.alive) & set(s.missing)), RejectReason.RANGE)
     _check_distinct(f"{n}.quarantined", s.quarantined)
 
 
 def _check_state(s: Any) -> None:
-    _check_mat3("FusionState.P", s.P)
-    _check_posterior("FusionState.posterior", s.posterior)
+    n = "FusionState"
+    if not (s.run in _RUN_OK and s.fid in _ID_OK and _ID_OK.issuperset(s.posterior)):
+        _RUNS.check(f"{n}.run", s.run)
+        _IDS.check(f"{n}.fid", s.fid)
+        _IDS.check_keys(f"{n}.posterior", s.posterior)
+    _check_mat3(f"{n}.P", s.P)
+    _check_posterior(f"{n}.posterior", s.posterior)
+
+
+def _check_heading(s: Any) -> None:
+    if s.run is not None and s.run not in _RUN_OK:
+        _RUNS.check("HeadingCommand.run", s.run)
+
+
+def _check_probe(s: Any) -> None:
+    if s.run not in _RUN_OK:
+        _RUNS.check("Probe.run", s.run)
 
 
 def _check_ready(s: Any) -> None:
+    if not (s.run in _RUN_OK and s.id in _ID_OK and _ID_OK.issuperset(s.heard)):
+        _RUNS.check("Ready.run", s.run)
+        _IDS.check("Ready.id", s.id)
+        _IDS.check_all("Ready.heard", s.heard)
     _check_distinct("Ready.heard", s.heard)
 
 
-_MEASUREMENT: Final = _Codec(Measurement, _MeasurementWire)
-_TRUTH: Final = _Codec(Truth, _TruthWire, arrays=("x",))
+_MEASUREMENT: Final = _Codec(Measurement, _MeasurementWire, check=_check_measurement)
+_TRUTH: Final = _Codec(Truth, _TruthWire, check=_check_truth, arrays=("x",))
 _WORKER_REPORT: Final = _Codec(WorkerReport, _WorkerReportWire, check=_check_report,
                                maps=("theta",), arrays=("x", "P"))
 _FUSION_CONTROL: Final = _Codec(FusionControl, _FusionControlWire, check=_check_control,
@@ -950,8 +1072,8 @@ _FUSION_CONTROL: Final = _Codec(FusionControl, _FusionControlWire, check=_check_
                                 arrays=("x", "alive", "missing", "quarantined"))
 _FUSION_STATE: Final = _Codec(FusionState, _FusionStateWire, check=_check_state,
                               maps=("posterior",), arrays=("x", "P"))
-_HEADING_COMMAND: Final = _Codec(HeadingCommand, _HeadingCommandWire)
-_PROBE: Final = _Codec(Probe, _ProbeWire)
+_HEADING_COMMAND: Final = _Codec(HeadingCommand, _HeadingCommandWire, check=_check_heading)
+_PROBE: Final = _Codec(Probe, _ProbeWire, check=_check_probe)
 _READY: Final = _Codec(Ready, _ReadyWire, check=_check_ready, arrays=("heard",))
 
 
