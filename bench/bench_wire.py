@@ -58,12 +58,13 @@ BOUNDED = ("Measurement", "WorkerReport", "FusionControl", "FusionState", "Headi
 
 
 def best_us(fn: Callable[[], Any], n: int, repeats: int = 5) -> float:
+    """Best CPU time per call of this process (a shared machine's other load left out)."""
     best = math.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(n):
             fn()
-        best = min(best, (time.perf_counter() - t0) / n)
+        best = min(best, (time.process_time() - t0) / n)
     return best * 1e6
 
 
@@ -109,8 +110,8 @@ def render(rows: list[tuple[str, str, float, float, float]], n: int) -> str:
              "that writes the fields in the documented order as float64); any other payload "
              "(another field order, float32, extra fields) and every rejection takes the "
              "general path, which costs about what the previous codec did. Best of 5 × "
-             f"{n} calls, on a shared 2-core machine: the numbers move by ±20 % between "
-             "runs, the ratios less.", "",
+             f"{n} calls in CPU time of the process, on a shared 2-core machine under other "
+             "load: the numbers move by ±20 % between runs, the ratios less.", "",
              f"Machine: {platform.machine()}, Python {platform.python_version()}, msgspec "
              f"{msgspec.__version__}, msgpack {'.'.join(map(str, msgpack.version))}, numpy "
              f"{np.__version__}.", "",
@@ -126,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer calls; print only")
     args = ap.parse_args(argv)
-    n = 500 if args.quick else 5000
+    n = 300 if args.quick else 3000
     text = render(measure(n), n)
     print(text)
     if not args.quick:

@@ -435,8 +435,28 @@ def _within_vec(path: str, values: tuple[float, ...], bound: float, what: str) -
             _within(f"{path}[{i}]", value, bound, what)
 
 
+def _max_abs(v: tuple[float, float, float]) -> float:
+    return max(abs(v[0]), abs(v[1]), abs(v[2]))
+
+
 def check_bounds(msg: Message, b: Bounds) -> None:
     """Raise :class:`WireError` (reason ``range``) if a field of ``msg`` is outside ``b``."""
+    if isinstance(msg, WorkerReport):  # the services' hot paths first, in one expression
+        P = msg.P
+        ok = (b.loglik_min <= msg.loglik <= b.loglik_max and abs(msg.u) <= b.control
+              and _max_abs(msg.x) <= b.state
+              and max(_max_abs(P[0]), _max_abs(P[1]), _max_abs(P[2])) <= b.covariance)
+    elif isinstance(msg, Measurement):
+        ok = (msg.t >= 0.0 and abs(msg.z) <= b.state and abs(msg.u_applied) <= b.applied
+              and abs(msg.psi_cmd) <= b.heading)
+    else:
+        ok = False
+    if not ok:
+        _check_bounds(msg, b)
+
+
+def _check_bounds(msg: Message, b: Bounds) -> None:
+    """:func:`check_bounds` field by field, naming the first field out of bounds."""
     if isinstance(msg, WorkerReport):
         n = "WorkerReport"
         if not b.loglik_min <= msg.loglik <= b.loglik_max:

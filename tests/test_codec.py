@@ -339,3 +339,27 @@ def test_messages_keep_the_dataclass_api() -> None:
         c.posterior["j1"] = 0.0  # type: ignore[index]
     with pytest.raises(dataclasses.FrozenInstanceError):
         c.u = 2.0  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(("name", "change", "where"), [
+    ("WorkerReport", {"loglik": 1.0}, "WorkerReport.loglik"),
+    ("WorkerReport", {"loglik": -1e16}, "WorkerReport.loglik"),
+    ("WorkerReport", {"u": -2e6}, "WorkerReport.u"),
+    ("WorkerReport", {"x": [1.0, 0.0, 1e5]}, "WorkerReport.x[2]"),
+    ("WorkerReport", {"P": [[0.1, 0.0, 0.0], [0.0, 2e9, 0.0], [0.0, 0.0, 0.3]]},
+     "WorkerReport.P[1][1]"),
+    ("Measurement", {"t": -0.1}, "Measurement.t"),
+    ("Measurement", {"z": 1e5}, "Measurement.z"),
+    ("Measurement", {"u_applied": 2e6}, "Measurement.u_applied"),
+    ("Measurement", {"psi_cmd": -181.0}, "Measurement.psi_cmd"),
+])
+def test_bounds_name_the_field_out_of_range(name: str, change: dict[str, Any],
+                                            where: str) -> None:
+    b = wire.Bounds(loglik_max=0.5)
+    m = report_map() if name == "WorkerReport" else {
+        "v": 1, "run": "r1", "k": 7, "t": 0.7, "z": 1.0, "u_applied": 0.0, "psi_cmd": 10.0}
+    decode = wire.decode_worker_report if name == "WorkerReport" else wire.decode_measurement
+    assert decode(packb(m), bounds=b) is not None
+    with pytest.raises(WireError) as info:
+        decode(packb(m | change), bounds=b)
+    assert info.value.reason is R.RANGE and str(info.value).startswith(where), str(info.value)
