@@ -84,6 +84,14 @@ def message_rows(name: str, kw: dict[str, Any], n: int, b: wire.Bounds, ob: old.
         rows.append((name, "… with the scenario's bounds",
                      best_us(lambda: old_dec(payload, run=RUN, bounds=ob), n),
                      best_us(lambda: new_dec(payload, run=RUN, bounds=b), n), math.nan))
+    if name == "WorkerReport":  # the general path: a foreign key order, a rejection
+        other = msgpack.packb(dict(reversed(plain.items())))
+        bad = msgpack.packb(plain | {"x": [0.0, math.nan, 0.0]})
+        rows.append((name, "decode, keys in another order", best_us(lambda: old_dec(other), n),
+                     best_us(lambda: new_dec(other), n),
+                     best_us(lambda: msgpack.unpackb(other), n)))
+        rows.append((name, "reject (NaN in x)", best_us(lambda: old.try_decode(old_dec, bad), n),
+                     best_us(lambda: wire.try_decode(new_dec, bad), n), math.nan))
     rows.append((name, "build + encode", best_us(lambda: old_cls(**kw).encode(), n),
                  best_us(lambda: new_cls(**kw).encode(), n),
                  best_us(lambda: msgpack.packb(plain), n)))
@@ -102,12 +110,14 @@ def render(rows: list[tuple[str, str, float, float, float]], n: int) -> str:
              "`bench/bench_wire.py`: the codec of `pac.wire` per message, in one process, "
              "nothing on the wire. *Before* is the previous pure-Python codec "
              "(`bench/wire_baseline.py`: msgpack, then a validator per field), *now* is "
-             "msgspec's typed decoding into one wire struct per message (types, ranges, id "
-             "patterns in C) plus the few rules a type cannot say; both give the same bytes "
-             "and the same rejections. *msgpack* is a plain `unpackb` / `packb` of the same "
-             "message, no validation, for scale. Decoding takes msgspec's path when the "
-             "payload is exactly what `encode()` writes (every pac sender, and any client "
-             "that writes the fields in the documented order as float64); any other payload "
+             "msgspec's typed decoding into one wire struct per message (types, ranges and "
+             "lengths checked in C), then the rules a type cannot say (P symmetric, a posterior "
+             "summing to 1, distinct ids; id syntax by a set of the ids seen before, a regex "
+             "only for a new one); both give the same bytes and the same rejections. "
+             "*msgpack* is a plain `unpackb` / `packb` of the same message, no validation, for "
+             "scale. Decoding takes msgspec's path when the payload is exactly what `encode()` "
+             "writes (every pac sender, and any client that writes the documented key order "
+             "with float64 floats); any other payload "
              "(another field order, float32, extra fields) and every rejection takes the "
              "general path, which costs about what the previous codec did. Best of 5 × "
              f"{n} calls in CPU time of the process, on a shared 2-core machine under other "
