@@ -435,20 +435,21 @@ def _within_vec(path: str, values: tuple[float, ...], bound: float, what: str) -
             _within(f"{path}[{i}]", value, bound, what)
 
 
-def _max_abs(v: tuple[float, float, float]) -> float:
-    return max(abs(v[0]), abs(v[1]), abs(v[2]))
-
-
 def check_bounds(msg: Message, b: Bounds) -> None:
     """Raise :class:`WireError` (reason ``range``) if a field of ``msg`` is outside ``b``."""
-    if isinstance(msg, WorkerReport):  # the services' hot paths first, in one expression
-        P = msg.P
-        ok = (b.loglik_min <= msg.loglik <= b.loglik_max and abs(msg.u) <= b.control
-              and _max_abs(msg.x) <= b.state
-              and max(_max_abs(P[0]), _max_abs(P[1]), _max_abs(P[2])) <= b.covariance)
+    if isinstance(msg, WorkerReport):  # the services' hot paths: comparisons only, no calls
+        (p0, p1, p2), (p3, p4, p5), (p6, p7, p8) = msg.P
+        x0, x1, x2 = msg.x
+        s, c = b.state, b.covariance
+        ok = (b.loglik_min <= msg.loglik <= b.loglik_max and -b.control <= msg.u <= b.control
+              and -s <= x0 <= s and -s <= x1 <= s and -s <= x2 <= s
+              and -c <= p0 <= c and -c <= p1 <= c and -c <= p2 <= c and -c <= p3 <= c
+              and -c <= p4 <= c and -c <= p5 <= c and -c <= p6 <= c and -c <= p7 <= c
+              and -c <= p8 <= c)
     elif isinstance(msg, Measurement):
-        ok = (msg.t >= 0.0 and abs(msg.z) <= b.state and abs(msg.u_applied) <= b.applied
-              and abs(msg.psi_cmd) <= b.heading)
+        ok = (msg.t >= 0.0 and -b.state <= msg.z <= b.state
+              and -b.applied <= msg.u_applied <= b.applied
+              and -b.heading <= msg.psi_cmd <= b.heading)
     else:
         ok = False
     if not ok:
