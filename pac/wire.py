@@ -985,7 +985,7 @@ class _Codec:
                 where, value = f"{where} key", self._bad_entry(hint, value)[0]
         except (LookupError, TypeError, ValueError):
             pass  # (a set, or an entry not found) report the container
-        if isinstance(value, float) and not math.isfinite(value):
+        if isinstance(value, float) and not math.isfinite(value) and ", got `" not in what:
             return _fail(where, "expected finite float", value, RejectReason.NONFINITE)
         if what.startswith("Invalid enum value"):
             if where.endswith(".v"):

@@ -206,6 +206,8 @@ REPORT_CASES: list[tuple[Any, RejectReason, str, str | None]] = [
      R.NONFINITE, "WorkerReport.P[1][1]", "-inf"),
     (report_map() | {"theta": {"J": 1.0, "C": math.nan}}, R.NONFINITE,
      "WorkerReport.theta['C']", "nan"),
+    (report_map() | {"k": math.nan}, R.TYPE, "WorkerReport.k", "nan"),  # not a float field
+    (report_map() | {"wid": math.inf}, R.TYPE, "WorkerReport.wid", "inf"),
     (report_map() | {"k": wire.MAX_TICK + 1}, R.RANGE, "WorkerReport.k", str(wire.MAX_TICK + 1)),
     (report_map() | {"k": -1}, R.RANGE, "WorkerReport.k", "-1"),
     (report_map() | {"wid": "a/b"}, R.RANGE, "WorkerReport.wid", "'a/b'"),
