@@ -100,21 +100,25 @@ def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid
     loop = sim.summary["loop"]
     assert loop["missed_ticks"] == 0 and not sim["missed"].any()
     k = kill_tick(sim.arrays, loop["faults"][0])
-    gone = k + np.flatnonzero(~alive[k:])  # (a busy machine may miss a deadline before)
-    assert gone.size, "the killed worker never left the posterior"
-    assert k <= gone[0] <= k + 2, (k, gone[0])
+    left = k + np.flatnonzero(~alive[k:k + 3])  # it leaves the posterior within 2 ticks...
+    if left.size:
+        back = np.flatnonzero(alive[left[0]:])
+        assert back.size, "it never rejoined"
+        k_back = int(left[0] + back[0])
+        if spares:
+            assert back[0] <= 20, f"the spare took {back[0]} ticks to be back"
+    else:  # ...unless the spare reported in its name before fusion's deadline
+        assert spares, "the killed worker never left the posterior"
+        k_back = k
     np.testing.assert_allclose(sim["posterior"][0].sum(axis=1), 1.0, atol=1e-9)
     assert (sim["posterior"][0][~sim["alive"]] == 0).all()
     assert loop["restarts"][f"worker-{wid}"] >= 1
-    back = np.flatnonzero(alive[gone[0]:])
-    assert back.size, "it never rejoined"
     # for good: out of the posterior no more than the others (a loaded machine makes any
     # worker miss fusion's deadline now and then)
-    after = sim["alive"][gone[0] + back[0]:]
+    after = sim["alive"][k_back:]
     others = max(int((~after[:, j]).sum()) for j in range(after.shape[1]) if j != i)
     assert int((~after[:, i]).sum()) <= others + 2, "it did not rejoin for good"
     if spares:
-        assert back[0] <= 20, f"the spare took {back[0]} ticks to be back"
         for fid in cfg.fusion_ids:
             log_text = (cfg.out / "logs" / f"fusion-{fid}.log").read_text()
             assert "implausible {}" in log_text, log_text[-2000:]
