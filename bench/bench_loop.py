@@ -481,7 +481,7 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
     rows["truth_build"] = ("plant", "build + encode Truth", best_us(
         lambda: wire.Truth(run=run, k=12, t=1.2, x=(0.1, 0.2, 0.3), J=2560.0).encode(),
         n_calls))
-    rows["meas_decode"] = ("worker, fusion, hub", "decode + validate Measurement", best_us(
+    rows["meas_decode"] = ("worker, fusion", "decode + validate Measurement", best_us(
         lambda: wire.decode_measurement(mp, run=run), n_calls))
     flt = HypothesisFilter(sc, sc.hypotheses[0], hypothesis_sequences(sc)[0])
     out = flt.step(0, 0.0, 0.0, 10.0)
@@ -1009,7 +1009,12 @@ The bench process publishes a {len(wire.Measurement(run="bench0000000", k=12345,
 z=1.25, u_applied=-0.5, psi_cmd=10.0).encode())}-byte msgpack payload, an echo process (its
 own session, connected as a peer, like the loop's processes) sends it back; {cfg.round_trips}
 round trips after 200 of warm-up. "zenoh" is Zenoh's own path (FIFO channel, `recv()` on the
-main thread); "pac.bus" is what every service of the loop uses. CPU is per round trip, all
+main thread: it has no timed receive, so a service that waits on several subscriptions with
+deadlines cannot use it); "pac.bus" is what every service of the loop uses (zenoh-python's
+callback thread hands each sample to an `EventQueue` on `queue.SimpleQueue`); "before" is the
+same path with the `threading.Condition` queue it replaced; "direct" runs the callback on
+zenoh's own network thread (`indirect=False`) into the same `EventQueue` — slower, because
+that thread must take the GIL as a foreign thread for every sample. CPU is per round trip, all
 threads of each process.
 
 {t1}
@@ -1143,9 +1148,10 @@ decodes, `FusionCore.fuse` and encode to {us(own_fusion)}, the plant's messages 
 TCP send, waking zenoh's tx/rx threads) and its receiver zenoh's rx thread, the callback
 thread and the main thread woken through the `EventQueue`: one pac.bus round trip (two
 messages) costs each side {us(bus_rt)} of CPU ({us(z_rt)} with zenoh's FIFO channel read by
-the main thread, table 1). A 4-worker lockstep tick is 2N + 3 = 11 such messages (z(k) to the
-N workers, the fusion and the `pac run` hub; N reports; one control), plus the truth sample,
-and the wire validation of every payload at both ends. The two largest items of each profile
+the main thread, table 1). A 4-worker lockstep tick is 2N + 2 = 10 such messages (z(k) to the
+N workers and the fusion; N reports; one control), plus the truth sample, the plant's
+rate-limited progress copy for the `pac run` hub (at most one per 10 ms), and the wire
+validation of every payload at both ends (msgspec, table 3a). The two largest items of each profile
 (3b, µs per tick under the profiler): {largest}. The latency adds what CPU does not show: each
 of the three sequential hops (z → workers → fusion → plant) waits for a thread of another
 process to be scheduled, and the N + 2 processes share two cores.
@@ -1180,15 +1186,12 @@ next process to be woken and scheduled (other load during that case: {r4.other_l
 cores). In real time the {rt.workers}-worker tick is {rt.workers} worker steps plus
 {rt.workers} report decodes in the fusion on two cores, again mostly messaging and
 validation, hence p99 {ms(rt.lat['p99'])}. Zenoh is not what to tune: its round trip
-is a small part of a tick. What would move the numbers (proposals, not applied here — the
-code is in `pac/wire.py`, `pac/bus.py` and `pac/run.py`): a fast path in the wire validators
-(exact-type checks `type(v) is float` before the `numbers.Real` ABC check and `tolist`
-probe, and building the error path strings of `_check_plain` only when a check fails: about
-2× on decode and on building a report in a one-off prototype); one thread hand-off less per
-received sample (zenoh's FIFO channel read by the service thread, or a non-indirect callback);
-the `pac run` hub not subscribing to every measurement (one link fewer for each z(k); it
-only needs the tick number, for faults and progress); fewer processes per core
-(several workers per process) for large banks."""
+is a small part of a tick. Done already: the wire codec in C (msgspec, 8–15× on decode), the
+hand-off from the callback thread on `queue.SimpleQueue`, the hub off the hot path (it
+follows the plant's progress key). What would move the numbers next: fewer processes per
+core (several hypotheses per worker process) so that a tick is fewer wake-ups; fusion's
+plausibility check (now about as costly as a report's decode) in C or vectorized over the
+bank; a fusion that fuses while reports arrive instead of after the last."""
 
 
 if __name__ == "__main__":
