@@ -27,7 +27,9 @@ def cfg(**kw: object) -> RunConfig:
 @pytest.mark.parametrize("router", [False, True])
 def test_fault_targets_are_the_process_names(router: bool) -> None:
     c = cfg(router=router)
-    assert process_names(c) == [s.name for s in process_specs(c, Path("r.npz"))]
+    specs = process_specs(c, Path("r.npz"))
+    assert process_names(c) == [s.name for s in specs if not s.spare]  # spares: no target
+    assert [s.name for s in specs if s.spare] == ["spare-1"]
     assert set(process_names(c)) == {"plant", "worker-j1", "worker-j2", "worker-j3",
                                      "worker-j4", "fusion-a", "fusion-b"} | (
         {"router"} if router else set())
