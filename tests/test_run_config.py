@@ -126,3 +126,14 @@ def test_the_cli_refuses_a_real_time_deadline_at_or_above_the_period(
     assert p.returncode == 2, p.stderr
     assert named in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("spares", [-1, True, 1.5])
+def test_bad_spare_counts_are_refused(spares: object) -> None:
+    with pytest.raises(RunConfigError, match=r"spares = "):
+        cfg(spares=spares)
+
+
+def test_no_spares_in_the_security_profile() -> None:
+    c = cfg(secure=Path("certs"))
+    assert not [s for s in process_specs(c, Path("r.npz")) if s.spare]
