@@ -36,13 +36,13 @@ def lockstep(tmp_path: Path, n: int, ticks: int, tag: str, seed: int = 0) -> Run
 
 
 def test_every_worker_of_32_is_fused_from_tick_0(tmp_path: Path) -> None:
-    """Two short starts of a 32-worker bank: every worker is in every tick's alive set."""
+    """A short start of a 32-worker bank: every worker is in every tick's alive set (before
+    the fix 3 of 4 starts had silent workers; ``bench/bench_bank.py`` does 10 starts)."""
     n = 32
-    for i in range(2):
-        cfg = lockstep(tmp_path, n, 3, str(i))
-        sim = run(cfg, timeout=TIMEOUT)
-        alive = np.asarray(sim["alive"]).reshape(-1, n)
-        silent = [w for w, a in zip(cfg.scenario.hypothesis_ids, alive.T, strict=True)
-                  if not a.all()]
-        assert not silent, f"start {i}: not fused every tick: {silent}"
-        assert sim.summary["loop"]["missed_ticks"] == 0
+    cfg = lockstep(tmp_path, n, 3, "0")
+    sim = run(cfg, timeout=TIMEOUT)
+    alive = np.asarray(sim["alive"]).reshape(-1, n)
+    silent = [w for w, a in zip(cfg.scenario.hypothesis_ids, alive.T, strict=True)
+              if not a.all()]
+    assert not silent, f"not fused every tick: {silent}"
+    assert sim.summary["loop"]["missed_ticks"] == 0
