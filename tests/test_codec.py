@@ -17,32 +17,13 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from wire_strategies import covariances, finite, ids, posteriors, runs, ticks, vec3
 
 from pac import wire
 from pac.wire import RejectReason, WireError
 
 CODEC = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-ids = st.from_regex(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,15}", fullmatch=True)
-runs = st.from_regex(r"[!-~]{1,24}", fullmatch=True)
-finite = st.floats(allow_nan=False, allow_infinity=False)
-ticks = st.integers(0, wire.MAX_TICK)
-vec3 = st.tuples(finite, finite, finite)
 counts = st.integers(0, 2**63 - 1)
-
-
-@st.composite
-def covariances(draw: st.DrawFn) -> tuple[tuple[float, ...], ...]:
-    d = [abs(draw(finite)) for _ in range(3)]
-    a, b, c = draw(finite), draw(finite), draw(finite)
-    return ((d[0], a, b), (a, d[1], c), (b, c, d[2]))
-
-
-@st.composite
-def posteriors(draw: st.DrawFn) -> dict[str, float]:
-    keys = draw(st.lists(ids, unique=True, max_size=8))
-    weights = [draw(st.floats(0.01, 1.0)) for _ in keys]
-    total = math.fsum(weights)
-    return {k: w / total for k, w in zip(keys, weights, strict=True)}
 
 
 @st.composite
