@@ -597,7 +597,8 @@ _BUCKETS: tuple[tuple[str, str], ...] = (
     ("bench_loop.py", "zenoh put (and the bench's timing of it)"),  # profile_main's wrapper
 )
 _INHERIT = ("<", "{")  # builtins (pstats names them <built-in ...>, <method ...>), <frozen abc>
-_IDLE = ("<method 'acquire' of '_thread.lock' objects>",)
+_IDLE = ("<method 'acquire' of '_thread.lock' objects>",  # waits: not cost
+         "<method 'get' of '_queue.SimpleQueue' objects>")
 
 
 def _label(func: tuple[str, int, str]) -> str:

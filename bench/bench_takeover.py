@@ -39,6 +39,7 @@ from docsection import replace_section
 ROOT = Path(__file__).resolve().parents[1]
 SECTION = "## Spare take-over"
 TARGET_P50_S, TARGET_P99_S = 0.3, 0.6
+OUT_WINDOW_S = 1.0  # a victim not out of the fused control within this of its kill never was
 
 
 def measure(spares: int, kills: int, every: float, first: float, work: Path) -> dict[str, Any]:
@@ -69,7 +70,10 @@ def measure(spares: int, kills: int, every: float, first: float, work: Path) -> 
     for f in dr.faults_done:
         wid = f["target"].removeprefix("worker-")
         after = [s for s in seen if s[0] > f["sent_monotonic"]]
-        out = next((s for s in after if wid not in s[2]), None)
+        # out within OUT_WINDOW_S of the kill, or never: the spare reported in time (a later
+        # exclusion is another kill's)
+        out = next((s for s in after if wid not in s[2]
+                    and s[0] - f["sent_monotonic"] <= OUT_WINDOW_S), None)
         back = None if out is None else next(
             (s for s in after if s[0] > out[0] and wid in s[2]), None)
         rows.append({"wid": wid, "sent": f["sent_monotonic"],
@@ -114,7 +118,9 @@ def render(results: list[dict[str, Any]], every: float, load: tuple[float, float
 `bench/bench_takeover.py`: sim1 in real time at 10 Hz (`pac run`, speed 1, two fusion
 replicas), a worker SIGKILLed every {every:g} s (j1 … j4 in turn); an observer on the mesh records
 every fusion control. Take-over = first control with the victim back in its alive set − first
-control without it (wall clock); kill → back counts from the signal. Load average (1 min) at
+control without it (wall clock); kill → back counts from the signal. "Never out": the
+victim was in every control of the {OUT_WINDOW_S:g} s after its kill (the spare's first report
+came before fusion's deadline), left out of the percentiles. Load average (1 min) at
 start / end: {load[0]:.2f} / {load[1]:.2f} (2 cores).
 
 {header}
