@@ -27,11 +27,15 @@ from bench_bank import grid_scenario
 pytestmark = pytest.mark.slow
 
 TIMEOUT = 900.0  # bound on one whole run on a shared 2-core machine [s]
+#: The plant's readiness wait. A start normally passes it in about 30 s; one start in the suite
+#: had a replica that never heard one worker (docs/benchmarks.md, "Banks of 32 and 64 workers"),
+#: and the loop then starts at this bound — still with every worker in the applied controls.
+STARTUP_S = 90.0
 
 
 def lockstep(tmp_path: Path, n: int, ticks: int, tag: str, seed: int = 0) -> RunConfig:
     return RunConfig(scenario=grid_scenario(n, ticks, tmp_path), out=tmp_path / f"run_{tag}",
-                     lockstep=True, seed=seed, startup_timeout=300.0,
+                     lockstep=True, seed=seed, startup_timeout=STARTUP_S,
                      endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
 
 
