@@ -27,9 +27,10 @@ from bench_bank import grid_scenario
 pytestmark = pytest.mark.slow
 
 TIMEOUT = 900.0  # bound on one whole run on a shared 2-core machine [s]
-#: The plant's readiness wait. A start normally passes it in about 30 s; one start in the suite
-#: had a replica that never heard one worker (docs/benchmarks.md, "Banks of 32 and 64 workers"),
-#: and the loop then starts at this bound — still with every worker in the applied controls.
+#: The plant's readiness wait. Starts often have one replica that never hears one or two
+#: workers (docs/benchmarks.md, "Banks of 32 and 64 workers", not solved yet); the loop then
+#: starts at this bound — still with every worker in the applied controls, which is what this
+#: test holds the fix of the crossed links to.
 STARTUP_S = 90.0
 
 
