@@ -978,7 +978,8 @@ def render_section(info: dict[str, str], load_start: tuple[float, ...],
          "ticks missed", verdict(ok_rt)]])
     return f"""{SECTION}
 
-Measured by `bench/bench_loop.py`{mode}: the whole loop of `pac run` (DESIGN §7) — the plant
+Measured by `bench/bench_loop.py`{mode}: the whole loop of `pac run` (architecture.md §7) — the
+plant
 (the clock), one worker process per hypothesis and the fusion replica(s), each its own OS
 process, over a Zenoh peer mesh on loopback — in lockstep (the plant publishes z(k+1) as soon
 as it has u(k)) and in real time, next to Zenoh's own round trip measured in the same run.

@@ -83,7 +83,8 @@ class ChaosConfig:
         ``amplitude``/``switch_every``; the last truth segment lasts to the end).
     minutes : wall-clock length of the loop (startup and the report come on top).
     seed : noise seed of the plant (run 0 of ``pac simulate``) and of the fault schedule.
-    out : output directory: ``report.json``, the scenario used, ``run/`` (DESIGN §6 outputs and
+    out : output directory: ``report.json``, the scenario used, ``run/`` (docs/architecture.md §6
+    outputs and
         the processes' logs).
     rate_per_min : mean faults per wall-clock minute (a Poisson schedule).
     kinds : fault kinds to draw from, cycled in seeded random order so each one occurs.

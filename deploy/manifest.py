@@ -1,5 +1,6 @@
 """Launch manifests: which pac processes run on which machine, and how they find each other
-(DESIGN §7 "Across machines"). ``pac launch MANIFEST --host NAME`` runs one host's share.
+(docs/architecture.md §7 "Across machines"). ``pac launch MANIFEST --host NAME`` runs one host's
+share.
 
 Format (TOML; every key not listed here is refused)::
 

@@ -1,7 +1,8 @@
 """Supervise a host's pac processes: start them, restart the ones that die (exponential back-off),
 stop them all cleanly — and never leave one behind.
 
-The contract (DESIGN §7: "restart on death with back-off, clean stop on SIGINT/SIGTERM"):
+The contract (docs/architecture.md §7: "restart on death with back-off, clean stop on
+SIGINT/SIGTERM"):
 
 * A child that ends by a signal or a non-zero exit is restarted after ``backoff_initial``,
   doubling at each consecutive failure up to ``backoff_max``. A child that stays up

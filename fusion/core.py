@@ -1,6 +1,6 @@
 """The fusion service's logic, free of any transport: Lainiotis fusion over the live bank.
 
-For tick k with A(k) the hypotheses that are alive and reported (DESIGN §4):
+For tick k with A(k) the hypotheses that are alive and reported (docs/architecture.md §4):
 
     log p_i(k) = log p_i(k−1) + ℓ_i − logsumexp_{j∈A(k)} (log p_j(k−1) + ℓ_j)   (eq. 6)
     then the floor; u(k) = Σ p_i u_i(k) (eq. 5); x̂, P blended over A(k).

@@ -4,7 +4,7 @@
 watchers, one queryable and its ``get``. :class:`ZenohBus` implements it on a zenoh-python
 session opened from a frozen :class:`BusConfig`; :class:`MemoryBus` implements the same
 semantics in process (several buses share one :class:`MemoryNetwork`), so service logic is
-testable without the network (DESIGN §7, STYLE "Distilled" 4).
+testable without the network (docs/architecture.md §2).
 
 Threading contract (both implementations)
 -----------------------------------------

@@ -1,4 +1,4 @@
-"""The paper's figures 2-11 as PNG, drawn from the arrays and summary of DESIGN §6.
+"""The paper's figures 2-11 as PNG, drawn from the arrays and summary of docs/architecture.md §6.
 
 Simulation I (one stretch of constant true J) is drawn as figures 2-6, Simulation II (J
 changes) as figures 7-11; the same five plots, numbered and ordered as in the paper:

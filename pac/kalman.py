@@ -76,7 +76,8 @@ def step(
     *,
     first: bool = False,
 ) -> tuple[Array, Array, Array]:
-    """One tick of the timing convention of DESIGN §4: predict with u(k−1) (skipped at k = 0),
+    """One tick of the timing convention of docs/architecture.md §4: predict with u(k−1) (skipped
+    at k = 0),
     update with z(k).  Returns ``(x̂(k|k), P(k|k), ℓ(k))``."""
     if first:
         x_pred, P_pred = x, P

@@ -1,4 +1,5 @@
-"""The output contract of DESIGN §6: ``summary.json`` and ``runs.npz`` in a directory."""
+"""The output contract of docs/architecture.md §6: ``summary.json`` and ``runs.npz`` in a
+directory."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-#: Arrays every ``runs.npz`` holds (DESIGN §6); a distributed run adds ``alive``.
+#: Arrays every ``runs.npz`` holds (docs/architecture.md §6); a distributed run adds ``alive``.
 REQUIRED_ARRAYS = (
     "t", "z", "u", "u_desired", "x_true", "x_hat", "posterior", "J_true", "psi_cmd",
     "Phi", "G", "Qd", "R", "Hm", "x0_hat", "P0", "floor", "gains",

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-#: Default probability floor ε of DESIGN §4 (0 disables it).
+#: Default probability floor ε of docs/architecture.md §4 (0 disables it).
 DEFAULT_FLOOR = 1e-3
 
 
@@ -43,7 +43,7 @@ def normalize_log(logw: Array, alive: BoolArray | None = None) -> Array:
 
 def apply_floor(logp: Array, floor: float, alive: BoolArray | None = None) -> Array:
     """p = max(p, ε) over the alive hypotheses (all when ``alive`` is None), then p / Σp
-    (DESIGN §4), for a normalized ``logp``.
+    (docs/architecture.md §4), for a normalized ``logp``.
 
     The floor keeps every alive hypothesis recoverable after the posterior has collapsed,
     which lets the bank follow a change of J (Simulation II); even a hypothesis at probability

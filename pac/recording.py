@@ -1,4 +1,5 @@
-"""Recordings of the loop: every sample on ``pac/<vehicle>/**`` in an MCAP file (DESIGN §7).
+"""Recordings of the loop: every sample on ``pac/<vehicle>/**`` in an MCAP file
+(docs/architecture.md §7).
 
 File layout (MCAP, the robotics ecosystem's recording format; https://mcap.dev/spec):
 
@@ -14,7 +15,8 @@ File layout (MCAP, the robotics ecosystem's recording format; https://mcap.dev/s
 * a metadata record ``pac.recording`` (vehicle, key expression, start time, counts).
 
 :func:`read_recording` yields ``(t_recv, key, payload)`` in the order received;
-:func:`recording_to_arrays` rebuilds the ``runs.npz`` arrays of DESIGN §6 (M = 1) from the
+:func:`recording_to_arrays` rebuilds the ``runs.npz`` arrays of docs/architecture.md §6 (M = 1)
+from the
 measurements, the truth and the controls, so ``pac figures`` can draw from a recording.
 """
 
@@ -492,7 +494,8 @@ def _segments(t: Array, J_true: Array, posterior: Array, hyps: list[dict[str, An
 def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str | Path | None
                         = None, *, run: str | None = None
                         ) -> tuple[dict[str, Array], dict[str, Any]]:
-    """The ``runs.npz`` arrays of DESIGN §6 (M = 1) and a summary, rebuilt from a recording.
+    """The ``runs.npz`` arrays of docs/architecture.md §6 (M = 1) and a summary, rebuilt from a
+    recording.
 
     Per tick k of the run (from its first to its last recorded measurement):
 

@@ -1,4 +1,5 @@
-"""The security profile (DESIGN §7): mutual TLS on every link and Zenoh access control by
+"""The security profile (docs/architecture.md §7): mutual TLS on every link and Zenoh access
+control by
 certificate common name.
 
 Identities

@@ -1,5 +1,6 @@
 """What every long-running ``pac`` process shares: bus options on the command line, logging,
-and a stop event set by SIGINT/SIGTERM (DESIGN §7: typed ``main(config)``, clean shutdown,
+and a stop event set by SIGINT/SIGTERM (docs/architecture.md §7: typed ``main(config)``, clean
+shutdown,
 sessions always closed)."""
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """The in-process engine: partitioned adaptive control vectorized over Monte Carlo runs.
 
 Every Monte Carlo run is a row of a batch and every filter a column, so one tick of the whole
-experiment is a handful of array operations (paper §III, DESIGN §4 for the timing convention):
+experiment is a handful of array operations (paper §III, docs/architecture.md §4 for the timing
+convention):
 
 * plant: z(k) = H x(k) + v(k); x(k+1) = Φ_true(k) x(k) + G_true(k) u(k) + w(k)
 * bank: Kalman step of each hypothesis with u(k−1) and z(k), innovation log-likelihood ℓ_i(k)
@@ -128,7 +129,7 @@ def tick_arrays(sc: Scenario) -> TickArrays:
 
 @dataclass
 class Simulation:
-    """Arrays of DESIGN §6 (``runs.npz``) and the summary (``summary.json``)."""
+    """Arrays of docs/architecture.md §6 (``runs.npz``) and the summary (``summary.json``)."""
 
     arrays: dict[str, Array]
     summary: dict[str, Any] = field(default_factory=dict)

@@ -1,4 +1,5 @@
-"""``summary.json`` of DESIGN §6: identification times per segment, errors and costs."""
+"""``summary.json`` of docs/architecture.md §6: identification times per segment, errors and
+costs."""
 
 from __future__ import annotations
 

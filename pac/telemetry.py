@@ -1,4 +1,5 @@
-"""Telemetry of a running loop: what an outside observer sees (DESIGN §7, ``pac monitor``).
+"""Telemetry of a running loop: what an outside observer sees (docs/architecture.md §7, ``pac
+monitor``).
 
 :class:`LoopView` is the state of the loop as told by the messages on the wire: the latest
 tick, time, measurement, true heading and command, the applied control, every fusion

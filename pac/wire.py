@@ -1,4 +1,5 @@
-"""Wire protocol of the distributed deployment (DESIGN §7, specified in ``docs/protocol.md``).
+"""Wire protocol of the distributed deployment (docs/architecture.md §7, specified in
+``docs/protocol.md``).
 
 Key expressions live under ``pac/<vehicle>``; payloads are msgpack maps with string keys whose
 ``v`` field is :data:`PROTOCOL_VERSION`. One frozen dataclass per message; constructing one
@@ -10,7 +11,7 @@ symmetric, a posterior summing to 1, distinct ids, no duplicate keys, ...) after
 :func:`try_decode` is the never-raising form that services use on untrusted input, counting
 rejections in a :class:`RejectCounter`.
 
-Timing convention (DESIGN §4): at tick k the plant measures z(k) and reports
+Timing convention (docs/architecture.md §4): at tick k the plant measures z(k) and reports
 ``u_applied = u(k-1)``, the control it applied over [k-1, k); control u(k) is applied over
 [k, k+1).
 

@@ -24,7 +24,7 @@ DELETE = object()
 #: The ``pac`` console script of the virtualenv running the tests.
 PAC_SCRIPT = Path(sys.executable).with_name("pac")
 
-#: A valid user scenario: the paper's sim1 parameters (DESIGN §3) over 20 s.
+#: A valid user scenario: the paper's sim1 parameters (docs/architecture.md §3) over 20 s.
 BASE_SCENARIO: dict[str, Any] = {
     "name": "user",
     "description": "test scenario",

@@ -4,7 +4,8 @@ random times on a real-time loop (sim2 at 2x: 120 s of scenario, 1200 ticks; fus
 40 ms, below the 50 ms tick as ``pac run`` requires; plant deadline 1 s).
 
 Reference: the fault-free in-process engine for the same seed (``pac.simulate.simulate``,
-``mc=1``); fault semantics are DESIGN §7's. Bounds were set from measured runs (seed 3 four
+``mc=1``); fault semantics are docs/architecture.md §7's. Bounds were set from measured runs (seed
+3 four
 times, seed 4 once, on the 2-core CI machine at load average 2-24: 0 missed ticks, heading rms
 ratio 1.005-1.021, rejoin after a kill 0.9-1.4 s and 8.9 s at load 24, after a SIGCONT
 <= 0.14 s, <= 4 worker-ticks excluded outside a fault; measured at 4x with a 100 ms fusion

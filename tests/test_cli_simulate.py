@@ -1,5 +1,5 @@
 """`pac` command line: help, user errors (exit 2, one line naming the field), and
-`pac simulate` writing the output contract of DESIGN §6.
+`pac simulate` writing the output contract of docs/architecture.md §6.
 
 The console script is run as a real subprocess (the venv's ``pac``) where the exit code and
 stderr of the process are the contract; pac.cli.main is called in-process elsewhere.

@@ -2,8 +2,9 @@
 fusion replicas) over Zenoh on a loopback port of their own, real signals by pid.
 
 References: the in-process engine (``pac.simulate``) for the same seed is the reference
-trajectory (DESIGN §1: lockstep without faults reproduces it to 1e-9); fault semantics are
-DESIGN §7's.
+trajectory (docs/architecture.md §1: lockstep without faults reproduces it to 1e-9); fault
+semantics are
+docs/architecture.md §7's.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def kill_tick(sim_arrays: dict[str, np.ndarray], fault: dict[str, float]) -> int
 
 
 def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
-    """Fault-free lockstep == pac simulate --mc 1 with the same seed, to 1e-9 (DESIGN §1);
+    """Fault-free lockstep == pac simulate --mc 1 with the same seed, to 1e-9
+    (docs/architecture.md §1);
     sim2 over 40 s includes the change of J at 30 s."""
     cfg = config(tmp_path, "sim2", 40.0, seed=5)
     sim = run(cfg, timeout=TIMEOUT)

@@ -1,18 +1,20 @@
 """The in-process engine (pac.simulate) against a plain reference loop, its noise, the paper's
-claims, and the output contract of DESIGN §6.
+claims, and the output contract of docs/architecture.md §6.
 
 References:
 (a) ``reference_run`` below: one Monte Carlo run, one hypothesis at a time, in plain Python and
-    small numpy matrices, written from DESIGN §3–§4 and the paper §II–§III alone — ZOH by
+    small numpy matrices, written from docs/architecture.md §3–§4 and the paper §II–§III alone —
+    ZOH by
     scipy.linalg.expm of the block matrix, a textbook Kalman filter per filter with its own
     P recursion (standard form (I − KH)P⁻), a textbook backward Riccati, Bayes in log space
     with the floor, and the "desired" filter that knows J(t), all fed by simulate.draw_noise.
     With the scenario's actuator limit u_max it applies min(max(u, −u_max), u_max) to the
     control of the loop (plant, filters' next prediction and cost) and to u_desired.
-(c) the paper's §IV claims as quantified in DESIGN §5 (Simulation I: mean posterior of J0
+(c) the paper's §IV claims as quantified in docs/architecture.md §5 (Simulation I: mean posterior
+of J0
     ≥ 0.9 within 10 s over 100 runs; Simulation II: of 4·J0 within 15 s after the change) and
     the paper's "the adaptive signal exactly follows the desired trajectory" (Fig. 2, 8).
-(d) the key/shape table of DESIGN §6.
+(d) the key/shape table of docs/architecture.md §6.
 """
 
 from __future__ import annotations
@@ -56,7 +58,8 @@ def ref_riccati(models, Wx, wu, Wf):
 
 
 def reference_run(sc, x0, w, v, controller="adaptive"):
-    """One run of DESIGN §4 with ``controller`` in the loop ("adaptive", "desired", "nominal").
+    """One run of docs/architecture.md §4 with ``controller`` in the loop ("adaptive", "desired",
+    "nominal").
 
     Returns per-tick lists: z, u (applied), u_desired (desired filter's control), x_hat (fused),
     posterior, x_true, the terminal state x_final = x(S) and the realized eq. (4) cost."""
@@ -299,7 +302,8 @@ def test_simulate_run_independent_of_run_count(sim1):
 
 def test_noise_statistics(sim1):
     """w enters the acceleration channel only with variance Q, v has variance R, and
-    x(0) ~ N(x̂0, P0) (DESIGN §3). 4000 runs × 50 ticks: sample variances within 5 %."""
+    x(0) ~ N(x̂0, P0) (docs/architecture.md §3). 4000 runs × 50 ticks: sample variances within 5
+    %."""
     sc = sim1.with_duration(5.0)
     noise = draw_noise(sc, 0, 4000)
     np.testing.assert_array_equal(noise.w[..., :2], 0.0)
@@ -347,7 +351,8 @@ def sim2_100():
 
 @pytest.mark.slow
 def test_simulation_1_identifies_J0_within_10_s(sim1_100):
-    """Paper Simulation I (DESIGN §5): the mean posterior of J0 over 100 runs reaches 0.9
+    """Paper Simulation I (docs/architecture.md §5): the mean posterior of J0 over 100 runs reaches
+    0.9
     within 10 s, and stays identified."""
     sc, sim = sim1_100
     seg = sim.summary["segments"][0]
@@ -367,7 +372,8 @@ def test_simulation_1_identifies_J0_within_10_s(sim1_100):
 
 @pytest.mark.slow
 def test_simulation_2_follows_change_within_15_s(sim2_100):
-    """Paper Simulation II (DESIGN §5): after J → 4·J0 at 30 s the mean posterior of 4·J0
+    """Paper Simulation II (docs/architecture.md §5): after J → 4·J0 at 30 s the mean posterior of
+    4·J0
     reaches 0.9 within 15 s."""
     sc, sim = sim2_100
     seg0, seg1 = sim.summary["segments"]

@@ -1,5 +1,6 @@
 """Fusion logic without a network: FusionCore's maths (eq. 5–6 over the live bank) and the
-Fusion service's tick bookkeeping on the in-memory bus. References: DESIGN §4 (fusion over
+Fusion service's tick bookkeeping on the in-memory bus. References: docs/architecture.md §4 (fusion
+over
 A(k), floor re-entry, safe fallback) and §7 (ticks fused in order, deadline, hot standby)."""
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Property-based fuzzing of every decoder and key parser of ``pac.wire``.
 
 The property (docs/protocol.md §8: "a receiver validates every payload completely and drops it
-on the first violation ... it never crashes on input"; DESIGN §7 "worker reports garbage"):
+on the first violation ... it never crashes on input"; docs/architecture.md §7 "worker reports
+garbage"):
 for any input a decoder either
 
 * returns a message of its type that meets the caller's expectations (``run``, ``k``, ``wid``,

@@ -9,11 +9,13 @@ keys (a put on ``pac/auv0/**`` reaches every subscriber) and on keys under ``pac
 zenoh allows but the protocol does not parse (``worker/../report``, ``worker/j1/report/x``,
 ``worker/a b/report``, ...).
 
-What must hold (DESIGN §7, "worker reports garbage: rejected, counted, never crashes fusion;
+What must hold (docs/architecture.md §7, "worker reports garbage: rejected, counted, never crashes
+fusion;
 same for every subscriber"):
 
 * the loop is unaffected: the trajectory equals the in-process engine for the same seed
-  (``pac.simulate.simulate(sc, mc=1, seed, compare=False)``, DESIGN §1) to 1e-9, no missed
+  (``pac.simulate.simulate(sc, mc=1, seed, compare=False)``, docs/architecture.md §1) to 1e-9, no
+  missed
   tick, no process restarted;
 * the rejections are counted where an operator sees them: ``fusion_rejected`` in the plant's
   record, the plant's own ``rejected``, and the ``rejected`` counters of a
@@ -61,7 +63,8 @@ HEAVY_EVERY_S = 1.0
 #: nothing. It is longer here because what this test asserts is that no payload is accepted,
 #: and on the shared 2-core machine a spray of this rate (and one HEAVY payload) can hold a
 #: worker or fusion off the CPU for more than 0.1 s: the deadline would then exclude a live
-#: worker -- a timing effect, not an accepted payload, and DESIGN §7's "hung worker" case.
+#: worker -- a timing effect, not an accepted payload, and docs/architecture.md §7's "hung worker"
+#: case.
 FUSION_DEADLINE_S = 1.0
 #: Measured: +20-25 MB within the first second of the spray (malloc arenas of the zenoh
 #: threads and buffers for the first 64 KiB payloads), flat afterwards (sampled each second,

@@ -74,7 +74,8 @@ def test_step_equals_textbook_over_thousands_of_steps():
 
 
 def test_first_tick_skips_prediction():
-    """At k = 0 the prior is (x̂0, P0) itself (DESIGN §4): the model and u are not used."""
+    """At k = 0 the prior is (x̂0, P0) itself (docs/architecture.md §4): the model and u are not
+    used."""
     rng = np.random.default_rng(2)
     Phi, G, Qd, Hm, R = random_stable_system(rng)
     x0, P0 = np.array([1.0, -2.0, 0.5]), np.diag([2.0, 1.0, 0.5])

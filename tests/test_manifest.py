@@ -1,6 +1,7 @@
 """deploy.manifest (launch manifests) and ``pac launch``.
 
-The reference layout is DESIGN §7 "Across machines": host plant 10.231.0.1 (plant, fusion a),
+The reference layout is docs/architecture.md §7 "Across machines": host plant 10.231.0.1 (plant,
+fusion a),
 west 10.231.0.2 (workers j1 j2, fusion b), east 10.231.0.3 (workers j3 j4), port 7447 each.
 """
 

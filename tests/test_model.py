@@ -113,7 +113,8 @@ def test_batching_over_shapes():
 
 
 def test_process_noise_enters_acceleration_channel():
-    """Q_d = Q·e3 e3ᵀ (DESIGN §3: the scalar noise enters the angular-acceleration channel)."""
+    """Q_d = Q·e3 e3ᵀ (docs/architecture.md §3: the scalar noise enters the angular-acceleration
+    channel)."""
     Qd = model.process_noise(0.25)
     expected = np.zeros((3, 3))
     expected[2, 2] = 0.25

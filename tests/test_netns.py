@@ -1,4 +1,5 @@
-"""The distributed loop across three hosts — network namespaces on one machine (DESIGN §7
+"""The distributed loop across three hosts — network namespaces on one machine
+(docs/architecture.md §7
 "Faults": network partition; "Across machines": deploy/examples/netns.toml).
 
 One deployment for the module: namespaces plant (10.231.0.1: plant, fusion a), west
@@ -12,7 +13,8 @@ namespace (tests/netns.py ``observe``: an MCAP recording rebuilt with
 pac.recording.recording_to_arrays at the end, and a live event stream for bounded waits) and
 also reads the plant's own log (its missed-tick warnings).
 
-References: DESIGN §7 (a cut-off host rejoins within about 2 s with lease 2 s and reconnect
+References: docs/architecture.md §7 (a cut-off host rejoins within about 2 s with lease 2 s and
+reconnect
 back-off 100 ms..1 s, pac.bus.BusConfig; a stopped or cut-off worker is excluded by fusion's
 deadline; no control tick is missed). The measured numbers are printed (``-s``), written to
 ``<pytest basetemp>/netns_results.json`` (and to ``$PAC_NETNS_RESULTS`` if set) and recorded
@@ -51,7 +53,7 @@ pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "deploy" / "examples" / "netns.toml"
-#: The reference layout's contract (DESIGN §7 "Across machines").
+#: The reference layout's contract (docs/architecture.md §7 "Across machines").
 LAYOUT = {"plant": ("10.231.0.1", True, ("a",), ()),
           "west": ("10.231.0.2", False, ("b",), ("j1", "j2")),
           "east": ("10.231.0.3", False, (), ("j3", "j4"))}
@@ -435,7 +437,7 @@ def _partition(dep: Deployment, w: Watch, key: str, cut: Callable[[], str],
     tail = {wid: sum(wid in applied[k]["alive"] for k in range(k_end - 20, k_end)
                      if k in applied) for wid in WORKERS}
     assert _mostly(tail, WORKERS, 20, REJOINED_INCLUSION), ("did not stay in", tail)
-    # DESIGN §7: within about 2 s (lease 2 s, retry <= 1 s); bound with CI margin
+    # docs/architecture.md §7: within about 2 s (lease 2 s, retry <= 1 s); bound with CI margin
     assert res["rejoin_latency_s"] < 6.0, res
     return res
 

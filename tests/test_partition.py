@@ -1,7 +1,7 @@
 """Posterior (eq. 6, log domain, floor, alive masks, Markov prior) and fusion (eq. 5).
 
 References: Bayes' rule computed directly in linear space on moderate values; the floor formula
-p = max(p, ε)/Σ max(p, ε) of DESIGN §4; the symmetric switching chain T_ii = 1 − s,
+p = max(p, ε)/Σ max(p, ε) of docs/architecture.md §4; the symmetric switching chain T_ii = 1 − s,
 T_ij = s/(n − 1); explicit per-filter loops for the fused estimate and covariance.
 """
 
@@ -130,7 +130,8 @@ def test_no_underflow_at_huge_negative_logliks(n, floor, shift):
 
 
 def test_without_floor_a_beaten_hypothesis_needs_as_much_evidence_back():
-    """Contrast (why the floor exists, DESIGN §4): with ε = 0 the −1e6 nats must be repaid."""
+    """Contrast (why the floor exists, docs/architecture.md §4): with ε = 0 the −1e6 nats must be
+    repaid."""
     logp = pt.uniform_log_prior(4)
     logp = pt.posterior_update(logp, np.array([-1e6, 0.0, 0.0, 0.0]), floor=0.0)
     # log(1/4) − 1e6 − log(3/4): Bayes by hand

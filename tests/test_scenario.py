@@ -1,4 +1,5 @@
-"""Scenario files (DESIGN §5): the built-ins, user TOML files, and every validation error.
+"""Scenario files (docs/architecture.md §5): the built-ins, user TOML files, and every validation
+error.
 
 References: the paper's §IV description of Simulations I and II and the documented choices in
 pac/scenarios/*.toml (±10° commands every 10 s, J0 = 2560).

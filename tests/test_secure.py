@@ -1,9 +1,11 @@
-"""The security profile (DESIGN §7 "Security profile", pac/security.py) for real: certificates
+"""The security profile (docs/architecture.md §7 "Security profile", pac/security.py) for real:
+certificates
 from ``pac certs``, zenoh sessions and ``pac`` processes on a free loopback port, mutual TLS on
 every link, access control by certificate common name.
 
 References: the in-process engine (``pac.simulate``) for the same seed is the reference
-trajectory (DESIGN §1: a fault-free lockstep run reproduces it to 1e-9), here with every link
+trajectory (docs/architecture.md §1: a fault-free lockstep run reproduces it to 1e-9), here with
+every link
 encrypted and authenticated and forgeries on the wire; what each identity may do is the table
 in pac/security.py's docstring; the TLS alert codes are RFC 8446 §6.
 """
@@ -388,7 +390,8 @@ def test_pac_run_secure_lockstep_reproduces_the_in_process_engine(
         pki: Pki, tmp_path: Path) -> None:
     """`pac run sim1 --lockstep --secure DIR --endpoint tls/...` as a real command (its
     supervisor starts plant, 4 workers and 2 fusion replicas, each with its own certificate):
-    the trajectory equals pac simulate --mc 1 with the same seed to 1e-9 (DESIGN §1)."""
+    the trajectory equals pac simulate --mc 1 with the same seed to 1e-9
+    (docs/architecture.md §1)."""
     out = tmp_path / "run"
     endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
     argv = [sys.executable, "-m", "pac.cli", "run", "sim1", "--lockstep", "--seed", "7",

@@ -1,7 +1,9 @@
-"""Fusion hot standby and the mesh without a single point of failure (DESIGN §7), with real
+"""Fusion hot standby and the mesh without a single point of failure (docs/architecture.md §7),
+with real
 processes, real signals and real zenoh on a loopback port of their own.
 
-Reference: DESIGN §7 fault semantics — replicas compute the same posterior from the same
+Reference: docs/architecture.md §7 fault semantics — replicas compute the same posterior from the
+same
 reports; the plant applies the first valid control per tick; losing the replica whose controls
 are applied costs at most one tick; losing a router does not stop the loop.
 """

@@ -1,4 +1,5 @@
-"""Telemetry: the LoopView state, the Observer, `pac monitor` and `pac record` (DESIGN §7).
+"""Telemetry: the LoopView state, the Observer, `pac monitor` and `pac record`
+(docs/architecture.md §7).
 
 Unit tests feed a :class:`LoopView` synthetic messages (built with :mod:`pac.wire`, so they are
 what the services publish), including garbage that must be counted as rejected, and run the

@@ -1,6 +1,7 @@
 """One hypothesis filter of the bank: the worker's logic, free of any transport.
 
-Per tick (DESIGN §4): predict with the control the plant applied, u(k−1), update with z(k),
+Per tick (docs/architecture.md §4): predict with the control the plant applied, u(k−1), update with
+z(k),
 innovation log-likelihood ℓ_i(k) (eqs. 7–9) and the separation control u_i(k) = −L_i(k)(x̂ −
 x_ref(k)). The filter carries its own covariance online (it equals the offline sequence of
 ``pac.bank`` while it runs undisturbed). A hand-off takes the fused estimate x̂(j|j) of the

@@ -1,4 +1,5 @@
-"""Make the certificates of the security profile (DESIGN §7, deploy/secure/README.md): a CA of
+"""Make the certificates of the security profile (docs/architecture.md §7,
+deploy/secure/README.md): a CA of
 the deployment's own and one certificate per identity — plant, fusion-<FID>, worker-<WID>,
 observer (monitor, recorder, the hub of `pac run`), optionally router and operator.
 

@@ -7,7 +7,7 @@ from --seed, for --minutes of wall time (the scenario lasts minutes x 60 x speed
 Writes DIR/report.json: ticks, missed ticks, exclusions (ticks x workers), rejoins and their
 latency from the alive mask, restarts, posterior sanity, and the rms heading error against
 the command compared with the fault-free in-process engine for the same seed. DIR/run holds
-the run's DESIGN §6 outputs and the processes' logs.
+the run's docs/architecture.md §6 outputs and the processes' logs.
 
 examples:
   pac chaos sim2 --minutes 1 --seed 3 --out out/chaos1

@@ -1,5 +1,6 @@
 """Draw the paper's figures 2-11 as PNG from a run directory written by `pac simulate`
-(or `pac run`): DIR holds runs.npz and summary.json (DESIGN §6), or is an MCAP file made by
+(or `pac run`): DIR holds runs.npz and summary.json (docs/architecture.md §6), or is an MCAP file
+made by
 `pac record`.
 
 A run with one stretch of constant true J is Simulation I and gets figures 2-6; a run in

@@ -1,5 +1,5 @@
 """Start and supervise one machine's share of a distributed deployment, from a launch manifest
-(DESIGN §7 "Across machines").
+(docs/architecture.md §7 "Across machines").
 
 MANIFEST (TOML, see deploy/manifest.py) names the hosts, their zenoh endpoints and which
 roles run where; run `pac launch MANIFEST --host NAME` on each machine. Each process is a

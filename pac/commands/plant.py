@@ -1,7 +1,7 @@
 """Run the plant service: the (simulated) vehicle and the clock of the distributed loop.
 
 It publishes pac/<vehicle>/plant/measurement and .../truth each tick and applies the first
-valid control per tick from pac/<vehicle>/fusion/*/control (DESIGN §7).
+valid control per tick from pac/<vehicle>/fusion/*/control (docs/architecture.md §7).
 
 examples:
   pac plant sim2 --run r1 --lockstep --wait-workers 4 --wait-fusion 1 --connect tcp/127.0.0.1:7447

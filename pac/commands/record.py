@@ -1,5 +1,5 @@
 """Record every sample of a running loop to an MCAP file, until Ctrl-C (SIGINT), SIGTERM or
---duration (DESIGN §7).
+--duration (docs/architecture.md §7).
 
 Every publication on pac/<vehicle>/** is written as received (key, payload, receive time),
 one MCAP channel per key (msgpack, schema-less); liveliness tokens appearing and vanishing on

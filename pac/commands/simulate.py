@@ -1,7 +1,7 @@
 """Run the in-process engine: M Monte Carlo runs vectorized, the reference for the paper's
 Simulations I and II and for the distributed loop.
 
-Writes DIR/summary.json and DIR/runs.npz (DESIGN §6) and, with --figures, the paper's
+Writes DIR/summary.json and DIR/runs.npz (docs/architecture.md §6) and, with --figures, the paper's
 figures 2-11 as PNG. SCENARIO is a built-in name (sim1, sim2) or a TOML file.
 
 examples:
