@@ -13,8 +13,8 @@ attack | trajectory equal to the engine (lockstep: y/n, max |Δu|) | missed tick
 restarts (``summary["loop"]["restarts"]``) | peak RSS growth of the fusion processes [MB] |
 run finished (y, n: exit code, or timeout) | wall s | notes (what else the case measures).
 
-The engine is ``pac.simulate.simulate(sc, mc=1, seed, compare=False)`` for the same seed.
-Every process is started by ``pac.run.DistributedRun`` and ended by its supervisor (by pid);
+The engine is ``pac.engine.simulate.simulate(sc, mc=1, seed, compare=False)`` for the same seed.
+Every process is started by ``pac.deploy.run.DistributedRun`` and ended by its supervisor (by pid);
 the attacker's zenoh session is closed in any case. ``--json FILE`` also writes the details.
 """
 

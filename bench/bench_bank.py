@@ -4,7 +4,8 @@
     .venv/bin/python bench/bench_bank.py --starts 3 --sizes 64 --rate-ticks 0
 
 1. Starts: ``--starts`` short lockstep runs (``--ticks`` ticks, two fusion replicas) per bank
-   size, each a fresh ``pac.run.DistributedRun`` on a fresh port. A worker is *silent* in a run
+   size, each a fresh ``pac.deploy.run.DistributedRun`` on a fresh port. A worker is *silent* in a
+   run
    when it is in no fused tick's ``alive`` set; *late* when it is missing from tick 0's.
 2. Rate: one lockstep run of ``--rate-ticks`` ticks with 64 workers; ticks/s from the plant
    record's ``published_monotonic`` (startup excluded).
@@ -24,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from pac.bus import free_tcp_port
-from pac.run import RunConfig, run
-from pac.scenario import Scenario
-from pac.scenario import load as load_scenario
+from pac.core.scenario import Scenario
+from pac.core.scenario import load as load_scenario
+from pac.deploy.run import RunConfig, run
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -4,9 +4,9 @@
                                                     #   docs/benchmarks.md
     .venv/bin/python bench/bench_checks.py --quick  # fewer calls, prints only
 
-For a sim1 WorkerReport of a real filter (``workers.hypothesis``) and a Measurement and a
+For a sim1 WorkerReport of a real filter (``pac.workers.hypothesis``) and a Measurement and a
 FusionControl: decoding without the scenario's ranges (the baseline, what the services did
-before), with them (``wire.Bounds``), fusion's plausibility check (``fusion.plausibility``:
+before), with them (``wire.Bounds``), fusion's plausibility check (``pac.fusion.plausibility``:
 P against the offline P_i(k|k), the log-likelihood bound, u against −L_i(k)(x̂ − x_ref)), and
 the plant's admission of a control. Best of 5 repeats of N calls; ratios against the baseline
 measured in the same run.
@@ -25,12 +25,13 @@ from typing import Any
 import numpy as np
 from docsection import replace_section  # bench/ is on sys.path when run as a script
 
-from fusion.plausibility import ReportCheck
-from pac import scenario, wire
-from pac.bank import hypothesis_sequences
+from pac import wire
 from pac.bus import BusSample, MemoryNetwork
-from plant.service import Plant, PlantConfig
-from workers.hypothesis import HypothesisFilter
+from pac.core import scenario
+from pac.core.bank import hypothesis_sequences
+from pac.fusion.plausibility import ReportCheck
+from pac.plant.service import Plant, PlantConfig
+from pac.workers.hypothesis import HypothesisFilter
 
 HEADING = "## Robustness checks"
 

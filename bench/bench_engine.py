@@ -1,4 +1,4 @@
-"""Benchmark of the in-process engine (``pac.simulate.simulate``).
+"""Benchmark of the in-process engine (``pac.engine.simulate.simulate``).
 
     .venv/bin/python bench/bench_engine.py          # full run (~1 min), writes the docs
     .venv/bin/python bench/bench_engine.py --quick  # smoke test (seconds), writes to a tmp dir
@@ -43,12 +43,12 @@ import engine_before  # bench/ is on sys.path when run as a script
 import numpy as np
 from docsection import replace_section
 
-import pac.summary  # noqa: F401  (imported by simulate() on first call; keep it out of "cold")
-from pac import bank as bank_mod
-from pac import model
-from pac import simulate as sim_mod
-from pac.scenario import Hypothesis, Scenario
-from pac.scenario import load as load_scenario
+import pac.engine.summary  # noqa: F401  (imported by simulate() on first call; keep it out of "cold")
+from pac.core import bank as bank_mod
+from pac.core import model
+from pac.core.scenario import Hypothesis, Scenario
+from pac.core.scenario import load as load_scenario
+from pac.engine import simulate as sim_mod
 
 ROOT = Path(__file__).resolve().parents[1]
 SECTION = "## In-process engine"
@@ -199,7 +199,7 @@ def baseline_models(sc: Scenario) -> BaselineModels:
     Js = [np.full(S, h.J) for h in sc.hypotheses] + [J_true, np.full(S, sc.J_nominal)]
     Cs = [np.full(S, h.C) for h in sc.hypotheses] + [C_true, np.full(S, sc.C)]
     Phi, G = model.discrete_model(np.array(Js), np.array(Cs), sc.T, sc.gain, sc.dt)
-    L = bank_mod.lq_gains(sc, Phi, G)  # offline LQ gains (pac.lqg), as the brief allows
+    L = bank_mod.lq_gains(sc, Phi, G)  # offline LQ gains (pac.core.lqg), as the brief allows
     tv = [bool(np.ptp(J) > 0 or np.ptp(C) > 0) for J, C in zip(Js, Cs, strict=True)]
     return BaselineModels(
         Phi=list(Phi), G=[g[..., None] for g in G], L=list(L), time_varying=tv
@@ -475,7 +475,7 @@ def plot(
     ax.set_yscale("log")
     ax.set_xlabel("runs × hypotheses")
     ax.set_ylabel("wall time [s]")
-    ax.set_title(f"pac.simulate.simulate, sim1, {ticks} ticks, compare=False")
+    ax.set_title(f"pac.engine.simulate.simulate, sim1, {ticks} ticks, compare=False")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -713,7 +713,7 @@ def main(argv: list[str] | None = None) -> int:
     machine_lines = "\n".join(f"- {k}: {v}" for k, v in info.items())
     section = f"""{SECTION}
 
-Measured by `bench/bench_engine.py`{mode}: `pac.simulate.simulate` (the vectorized engine:
+Measured by `bench/bench_engine.py`{mode}: `pac.engine.simulate.simulate` (the vectorized engine:
 runs × filters in one batch, one affine step per tick built from the offline bank) against a
 filterpy-style baseline, all in one process, and its scaling in fresh subprocesses.
 
@@ -741,7 +741,7 @@ sim1 ({S} ticks, {H} hypotheses J0·{{1, 2, 3, 4}}), seed 0. "Cold" is the first
 process: it builds the offline bank (Kalman covariance/gain and LQ gain sequences of the
 {H} hypotheses plus the known-J and nominal filters, and the per-tick affine maps), which is
 then cached per scenario (paper §V). "Warm" calls reuse it. Every call includes drawing the
-noise (`pac.simulate.draw_noise`, a per-run generator seeded with [seed, run]) and computing
+noise (`pac.engine.simulate.draw_noise`, a per-run generator seeded with [seed, run]) and computing
 the outputs and summary. `compare=True` closes three loops on the same noise (adaptive, known-J
 "desired", nominal), i.e. a batch three times as large. "CPU" is the best process CPU time
 (all threads) of the same number of calls, which other processes competing for the two cores
@@ -761,9 +761,10 @@ ratio, measured call by call in the same process, is the number to compare acros
 {t1b}
 
 What changed: everything that depends on no measurement is an array indexed by tick
-(`pac.simulate.TickArrays`: the affine filter steps, the true model as one 3 × 4 matrix, 1/(2S)
+(`pac.engine.simulate.TickArrays`: the affine filter steps, the true model as one 3 × 4 matrix,
+1/(2S)
 and (2πS)^(−½) of eq. (7)); the posterior with the floor is computed in the linear domain in
-place (`pac.partition.floored_update`: eq. (6), the floor, no log/exp round trip); runs are on
+place (`pac.core.partition.floored_update`: eq. (6), the floor, no log/exp round trip); runs are on
 the last axis, so every quantity of a tick is a contiguous row; the histories the engine
 returns are its state (no per-tick copies into outputs), written with `out=`; the three closed
 loops are rows of one batch, and the likelihood, posterior and fused estimate are computed for
@@ -776,8 +777,9 @@ The baseline (in `bench/bench_engine.py`) is what one would write with filterpy:
 computing the covariance online every step (`P = FPFᵀ + Q`; `S = HPHᵀ + R`, `K = PHᵀS⁻¹`,
 Joseph update, log-likelihood from y and S), the same {H} hypotheses plus the known-J and
 nominal reference filters the engine also runs, offline LQ gain sequences
-(`pac.lqg.finite_horizon_gains` via `pac.bank.lq_gains`), a plain-python log-domain posterior
-update with the floor 1e-3, the same plant and the same noise (`pac.simulate.draw_noise`),
+(`pac.core.lqg.finite_horizon_gains` via `pac.core.bank.lq_gains`), a plain-python log-domain
+posterior
+update with the floor 1e-3, the same plant and the same noise (`pac.engine.simulate.draw_noise`),
 looping `for run: for tick: for filter`. It is leaner than filterpy itself (no prior/posterior
 copies, no scipy logpdf), so the speedup is if anything understated.
 

@@ -1,4 +1,5 @@
-"""Benchmark of the distributed loop (``pac.run``: plant, workers and fusion as OS processes).
+"""Benchmark of the distributed loop (``pac.deploy.run``: plant, workers and fusion as OS
+processes).
 
     .venv/bin/python bench/bench_loop.py          # full run (~4 min), writes the docs
     .venv/bin/python bench/bench_loop.py --quick  # smoke test (~1 min), writes to a tmp dir
@@ -22,7 +23,7 @@
 4. ``docs/figures/loop_scaling.png`` and the section "## Distributed loop" of
    ``docs/benchmarks.md`` (other sections of that file are left untouched).
 
-Every process started here is ended by pid (the supervisor of ``pac.run`` for the loop, the
+Every process started here is ended by pid (the supervisor of ``pac.deploy.run`` for the loop, the
 echo process here), every zenoh session is closed, and every port comes from
 ``pac.bus.free_tcp_port``.
 """
@@ -56,13 +57,13 @@ import numpy as np
 from docsection import replace_section  # bench/ is on sys.path when run as a script
 
 import pac.bus
-import pac.run as pac_run
-from deploy.supervisor import ProcessSpec
+import pac.deploy.run as pac_run
 from pac import wire
 from pac.bus import EventQueue, ZenohBus, free_tcp_port, loopback_config
-from pac.run import DistributedRun, RunConfig
-from pac.scenario import Scenario
-from pac.scenario import load as load_scenario
+from pac.core.scenario import Scenario
+from pac.core.scenario import load as load_scenario
+from pac.deploy.run import DistributedRun, RunConfig
+from pac.deploy.supervisor import ProcessSpec
 
 ROOT = Path(__file__).resolve().parents[1]
 SECTION = "## Distributed loop"
@@ -468,8 +469,8 @@ Micro = dict[str, tuple[str, str, float]]  # id -> (who, step, seconds per call)
 
 def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
     """Seconds per step of a tick, in this process, nothing on the wire."""
-    from pac.bank import hypothesis_sequences
-    from workers.hypothesis import HypothesisFilter
+    from pac.core.bank import hypothesis_sequences
+    from pac.workers.hypothesis import HypothesisFilter
 
     rows: Micro = {}
     sc = grid_scenario(4, 600, workdir)
@@ -550,7 +551,7 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
 
 
 def _micro_fusion(sc: Scenario, rep: wire.WorkerReport, n: int, n_calls: int) -> Micro:
-    from fusion.core import FusionCore
+    from pac.fusion.core import FusionCore
 
     ids = [f"h{i}" for i in range(n)]
     scn = dataclasses.replace(sc, hypotheses=tuple(
@@ -579,15 +580,15 @@ def _micro_fusion(sc: Scenario, rep: wire.WorkerReport, n: int, n_calls: int) ->
 
 _BUCKETS: tuple[tuple[str, str], ...] = (
     ("<method 'put' of 'builtins.Session' objects>", "zenoh put (and the bench's timing of it)"),
-    ("pac/wire.py", "wire: decode / validate / encode"),
+    ("pac/wire/", "wire: decode / validate / encode"),
     ("msgpack", "wire: decode / validate / encode"),
-    ("pac/kalman.py", "numerics (Kalman, LQ, fusion)"),
-    ("pac/lqg.py", "numerics (Kalman, LQ, fusion)"),
-    ("pac/partition.py", "numerics (Kalman, LQ, fusion)"),
+    ("pac/core/kalman.py", "numerics (Kalman, LQ, fusion)"),
+    ("pac/core/lqg.py", "numerics (Kalman, LQ, fusion)"),
+    ("pac/core/partition.py", "numerics (Kalman, LQ, fusion)"),
     ("fusion/core.py", "numerics (Kalman, LQ, fusion)"),
     ("workers/hypothesis.py", "numerics (Kalman, LQ, fusion)"),
     ("numpy", "numerics (Kalman, LQ, fusion)"),
-    ("pac/bus.py", "queue hand-off (EventQueue, waits, wakeups)"),
+    ("pac/bus/", "queue hand-off (EventQueue, waits, wakeups)"),
     ("threading.py", "queue hand-off (EventQueue, waits, wakeups)"),
     ("_thread.lock", "queue hand-off (EventQueue, waits, wakeups)"),
     ("plant/service.py", "service logic"),
@@ -666,7 +667,7 @@ def profile_main(out: str, argv: list[str]) -> int:
     SIGUSR2 (the measurement window, not the startup); the stats are written at exit, with
     the wall and CPU (``time.thread_time``) time of each ``ZenohBus.publish`` in that window
     in ``<out>.puts.json``."""
-    from pac import cli
+    from pac.cli import main as cli
 
     prof = cProfile.Profile()
     active = [False]
@@ -846,7 +847,7 @@ def main(argv: list[str] | None = None) -> int:
         if r.never_fused:
             print(f"  !! {r.workers} workers ({r.mode}): {len(r.never_fused)} workers alive but "
                   f"never fused: {', '.join(r.never_fused)}")
-    print("\n2. the loop (pac.run: every role its own process)\n" + t2)
+    print("\n2. the loop (pac.deploy.run: every role its own process)\n" + t2)
 
     def cpu_cell(r: LoopResult, role: str) -> str:
         c = r.cpu_per_tick.get(role)
@@ -1000,7 +1001,7 @@ as it has u(k)) and in real time, next to Zenoh's own round trip measured in the
 The full run took {elapsed:.0f} s, of which {waited:.0f} s waiting for a quiet machine: before
 each case the bench waits (at most {cfg.quiet_wait:.0f} s) for a second in which the machine is
 less than half a core busy. Scenarios are sim1 with the bank J0·linspace(1, 4, N)
-(ids `h0`…; written to temporary TOML files), seed 0, one `pac.run.DistributedRun` per case
+(ids `h0`…; written to temporary TOML files), seed 0, one `pac.deploy.run.DistributedRun` per case
 on a fresh port (`pac.bus.free_tcp_port`). The tick rate is (S − 1) / (last − first
 `published_monotonic`) of the plant's record, so process startup is excluded; the latency is
 the plant's, from publishing z(k) to receiving the first valid u(k).

@@ -13,7 +13,7 @@ with one spare (``--spares 1``, the default of ``pac run``) and with none (a fre
 the supervisor's back-off) — the baseline. A full run rewrites the section "## Spare take-over"
 of ``docs/benchmarks.md``.
 
-Every process is started by ``pac.run.DistributedRun`` and ended by its supervisor (by pid);
+Every process is started by ``pac.deploy.run.DistributedRun`` and ended by its supervisor (by pid);
 the observer's session is closed; the port comes from ``pac.bus.free_tcp_port``.
 """
 
@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from pac import scenario, wire
+from pac import wire
 from pac.bus import BusConfig, ZenohBus, free_tcp_port
-from pac.run import DistributedRun, Fault, RunConfig
+from pac.core import scenario
+from pac.deploy.run import DistributedRun, Fault, RunConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from docsection import replace_section

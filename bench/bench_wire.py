@@ -28,7 +28,8 @@ import numpy as np
 import wire_baseline as old  # bench/ is on sys.path when run as a script
 from docsection import replace_section
 
-from pac import scenario, wire
+from pac import wire
+from pac.core import scenario
 
 HEADING = "## Wire codec"
 RUN = "bench0000000"

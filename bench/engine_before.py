@@ -1,8 +1,8 @@
 """The in-process engine as it was before the per-tick precomputation (issue 8, item 6), kept
 here only as the baseline ``bench_engine.py`` times the engine against in the same process.
 
-A copy of ``pac.simulate.simulate`` (minus its progress callback) and
-``pac.simulate.draw_noise`` of that version (commit b6b757e): one ``r @ M[k]`` per tick, then
+A copy of ``pac.engine.simulate.simulate`` (minus its progress callback) and
+``pac.engine.simulate.draw_noise`` of that version (commit b6b757e): one ``r @ M[k]`` per tick, then
 the likelihood, the log-domain posterior, the fusion and the plant through the general ``pac``
 functions, ≈ 40 numpy calls per tick.
 """
@@ -13,10 +13,10 @@ import time
 
 import numpy as np
 
-from pac import bank as bank_mod
-from pac import kalman, model, partition
-from pac.scenario import Scenario
-from pac.simulate import (
+from pac.core import bank as bank_mod
+from pac.core import kalman, model, partition
+from pac.core.scenario import Scenario
+from pac.engine.simulate import (
     CONTROLLERS,
     Array,
     Noise,
@@ -124,7 +124,7 @@ def simulate(sc: Scenario, mc: int = 100, seed: int = 0, *, compare: bool = True
         name: lq_cost(sc, x_all[i * mc : (i + 1) * mc], u_all[i * mc : (i + 1) * mc], x_ref)
         for i, name in enumerate(CONTROLLERS[:n_ctrl])
     }
-    from pac.summary import summarize
+    from pac.engine.summary import summarize
 
     wall = time.perf_counter() - started
     return Simulation(arrays, summarize(sc, arrays, engine="inprocess", mc=mc, seed=seed,

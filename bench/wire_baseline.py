@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, Final, TypeVar
 import msgpack
 
 if TYPE_CHECKING:
-    from pac.scenario import Scenario
+    from pac.core.scenario import Scenario
 
 log = logging.getLogger(__name__)
 

@@ -31,7 +31,7 @@ and how many fall outside every fault), rejoins (count, and latency from the end
 -- the kill, or the SIGCONT -- to the plant's receipt of the first control with the worker in
 the posterior again, from the plant's ``alive`` mask and control latency), restarts,
 posterior sanity, and the rms heading error against the command compared with the
-fault-free in-process engine on the same seed (``pac.simulate.simulate``, ``mc=1``).
+fault-free in-process engine on the same seed (``pac.engine.simulate.simulate``, ``mc=1``).
 """
 
 from __future__ import annotations
@@ -52,14 +52,14 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from pac import scenario as scenario_mod
 from pac import wire
 from pac.bus import BusConfig
-from pac.run import DistributedRun, Fault, RunConfig
-from pac.scenario import Scenario
-from pac.simulate import Simulation, simulate
+from pac.core import scenario as scenario_mod
+from pac.core.scenario import Scenario
+from pac.deploy.run import DistributedRun, Fault, RunConfig
+from pac.engine.simulate import Simulation, simulate
 
-log = logging.getLogger("deploy.chaos")
+log = logging.getLogger("pac.deploy.chaos")
 
 KINDS: Final = ("kill", "stop", "partition")
 #: The link lease of every session (BusConfig.lease_ms): a stop shorter than it is a hang, a
@@ -223,7 +223,7 @@ def chaos_scenario(spec: str, duration: float, out: Path) -> Scenario:
     command then holds)."""
     base = scenario_mod.load(spec)
     if base.source.startswith("builtin:"):
-        text = resources.files("pac.scenarios").joinpath(f"{spec}.toml").read_text()
+        text = resources.files("pac.core.scenarios").joinpath(f"{spec}.toml").read_text()
     else:
         text = Path(base.source).read_text()
     new, n = re.subn(r"(?m)^duration\s*=\s*[0-9.eE+-]+", f"duration = {float(duration)!r}",

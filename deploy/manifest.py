@@ -29,7 +29,7 @@ Format (TOML; every key not listed here is refused)::
     spares = 1                         # spare workers kept ready (default: 1 on a host with
                                        #   workers; none, and refused, with [security])
 
-    [security]                         # optional: the security profile (pac/security.py):
+    [security]                         # optional: the security profile (pac/bus/security.py):
     dir = "certs"                      #   `pac certs` output, relative to the manifest's folder;
                                        #   every process gets --secure DIR (and refuses
                                        #   to start unless every endpoint is tls/HOST:PORT)
@@ -75,8 +75,8 @@ from typing import Any, Final
 
 import tomllib
 
-from deploy.supervisor import ProcessSpec
-from pac import scenario as scenario_mod
+from pac.core import scenario as scenario_mod
+from pac.deploy.supervisor import ProcessSpec
 
 PROTOCOLS: Final = ("tcp", "tls", "udp")
 MODES: Final = ("realtime", "lockstep")

@@ -1,7 +1,7 @@
 """Exec wrapper that ties a child's life to its supervisor's: the child dies when the
 supervisor dies, even when the supervisor is killed with SIGKILL and cannot clean up.
 
-    python -m deploy.orphan_guard [--ppid PID] -- PROGRAM [ARG]...
+    python -m pac.deploy.orphan_guard [--ppid PID] -- PROGRAM [ARG]...
 
 sets ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (Linux) and then replaces itself with PROGRAM by
 ``os.execvp`` — same pid, so the supervisor's pid for the child is PROGRAM's pid. The death
@@ -11,7 +11,7 @@ This is the thread-safe alternative to ``subprocess.Popen(preexec_fn=...)``, whi
 when the parent has threads. Two caveats of the kernel's mechanism:
 
 * the signal fires when the *thread* that forked the child exits, not the process: spawn from a
-  thread that lives as long as the supervisor (:mod:`deploy.supervisor` spawns from its monitor
+  thread that lives as long as the supervisor (:mod:`pac.deploy.supervisor` spawns from its monitor
   thread, which ends only after every child is reaped);
 * the parent may die between ``fork`` and ``prctl``. With ``--ppid PID`` (the supervisor's pid)
   the guard checks ``getppid()`` after ``prctl`` and, if it has already been re-parented, kills
@@ -32,7 +32,7 @@ from collections.abc import Sequence
 #: <linux/prctl.h>
 PR_SET_PDEATHSIG = 1
 
-USAGE = "usage: python -m deploy.orphan_guard [--ppid PID] -- PROGRAM [ARG]..."
+USAGE = "usage: python -m pac.deploy.orphan_guard [--ppid PID] -- PROGRAM [ARG]..."
 
 
 class GuardUsageError(ValueError):

@@ -13,7 +13,7 @@ SIGINT/SIGTERM"):
   that cannot start at all is abandoned after a bounded number of tries.
 * A child that exits 0 has finished and is not restarted; nor is a child whose spec says
   ``restart=False``.
-* Children are started through :mod:`deploy.orphan_guard` (``PR_SET_PDEATHSIG = SIGKILL``):
+* Children are started through :mod:`pac.deploy.orphan_guard` (``PR_SET_PDEATHSIG = SIGKILL``):
   if the supervisor dies, even by SIGKILL, its children die too. The kernel sends that signal
   when the *thread* that forked the child ends, so every child is forked by the supervisor's
   monitor thread, which lives until every child has been reaped.
@@ -24,7 +24,7 @@ SIGINT/SIGTERM"):
   holds the lock under which children are reaped, so it cannot have been reused.
 
 Events (started, exited with code or signal, restarted, gave up) go to ``on_event`` (called on
-the monitor thread; keep it short) and to the ``deploy.supervisor`` logger. A child's stdout and
+the monitor thread; keep it short) and to the ``pac.deploy.supervisor`` logger. A child's stdout and
 stderr go to ``<log_dir>/<name>.log`` (appended, one header line per start) when ``log_dir`` is
 given, else they are inherited.
 
@@ -51,7 +51,7 @@ from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, Final
 
-log = logging.getLogger("deploy.supervisor")
+log = logging.getLogger("pac.deploy.supervisor")
 
 #: The exec wrapper every child is started through.
 ORPHAN_GUARD: Final = Path(__file__).with_name("orphan_guard.py")

@@ -23,8 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from pac import partition, wire
-from pac.scenario import Scenario
+from pac import wire
+from pac.core import partition
+from pac.core.scenario import Scenario
 
 Array = NDArray[np.float64]
 

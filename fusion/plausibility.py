@@ -1,10 +1,10 @@
 """What fusion knows of a worker's report without seeing its measurement (paper §V).
 
 The covariance P_i(k|k), the innovation variance S_i(k) and the LQ gain L_i(k) of hypothesis i
-depend on no measurement: they are computed offline, once (``pac.bank``), and a worker's filter
+depend on no measurement: they are computed offline, once (``pac.core.bank``), and a worker's filter
 follows them exactly — from the prior at tick 0, and after a hand-off too, since a hand-off
 takes only the fused estimate and keeps the hypothesis's own covariance
-(``workers.hypothesis``). So a report of tick k is *plausible* only if
+(``pac.workers.hypothesis``). So a report of tick k is *plausible* only if
 
 * its P equals P_i(k|k) (within rounding),
 * its log-likelihood respects the Gaussian bound ℓ_i = −½(ln 2πS_i + ν²/S_i) ≤ −½ ln 2πS_i(k)
@@ -23,8 +23,9 @@ from typing import Final
 
 import numpy as np
 
-from pac import bank, wire
-from pac.scenario import Scenario
+from pac import wire
+from pac.core import bank
+from pac.core.scenario import Scenario
 
 #: Relative tolerance on P (rounding of the worker's own recursion, symmetrized on the wire).
 P_RTOL: Final = 1e-9

@@ -2,7 +2,7 @@
 
 It collects the workers' reports for tick k until every worker whose liveliness token is
 present has reported, or until its deadline (measured from the first sign of tick k: the
-measurement or a report), then fuses (``fusion.core``) and publishes the control on
+measurement or a report), then fuses (``pac.fusion.core``) and publishes the control on
 ``pac/<vehicle>/fusion/<fid>/control``. A killed worker's token vanishes, so fusion stops
 waiting for it at once; a stopped or cut-off one is excluded by the deadline. It serves its
 latest fused state on the ``fusion/<fid>/state`` queryable for workers' hand-offs. Several
@@ -10,10 +10,10 @@ replicas can run side by side (hot standby): they compute the same posterior fro
 reports, and the plant applies the first valid control per tick.
 
 What it accepts (docs/protocol.md): fields within the scenario's ranges (``wire.Bounds``);
-ticks by the plant's clock (``pac.ticks``: a jump ahead counts once the next measurement
+ticks by the plant's clock (``pac.wire.ticks``: a jump ahead counts once the next measurement
 confirms it; reports more than ``REPORT_LOOKAHEAD`` ticks ahead of it are not kept, and only
 the next tick's open a tick); reports that the offline bank finds
-plausible (``fusion.plausibility``: a forged implausible report beside the real one costs the
+plausible (``pac.fusion.plausibility``: a forged implausible report beside the real one costs the
 real worker nothing). A worker with no plausible report for ``QUARANTINE_AFTER`` ticks in a
 row is quarantined — out of the bank, not waited for — until it reports plausibly again, and
 then re-enters at the floor. A worker whose token is up but that has sent nothing for
@@ -29,13 +29,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from fusion.core import FusionCore
-from fusion.plausibility import ReportCheck
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus
-from pac.scenario import Scenario
-from pac.service import RateLimitedLog
-from pac.ticks import MAX_GAP, TickClock
+from pac.core.scenario import Scenario
+from pac.fusion.core import FusionCore
+from pac.fusion.plausibility import ReportCheck
+from pac.runtime import RateLimitedLog
+from pac.wire.ticks import MAX_GAP, TickClock
 
 log = logging.getLogger("pac.fusion")
 

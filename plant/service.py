@@ -31,9 +31,9 @@ import numpy as np
 
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, ZenohBus
-from pac.scenario import Scenario
-from pac.service import RateLimitedLog
-from plant.vehicle import Vehicle
+from pac.core.scenario import Scenario
+from pac.plant.vehicle import Vehicle
+from pac.runtime import RateLimitedLog
 
 log = logging.getLogger("pac.plant")
 

@@ -1,11 +1,11 @@
 """The simulated vehicle: the true heading dynamics of the scenario, tick by tick.
 
 It draws exactly the noise of run ``run_index`` of ``pac simulate`` with the same seed
-(``pac.simulate.draw_noise``), so a fault-free lockstep run reproduces the in-process engine.
+(``pac.engine.simulate.draw_noise``), so a fault-free lockstep run reproduces the in-process engine.
 Past the scenario's end (a launched plant keeps going) it continues with the last segment's
 model, fresh noise from a generator derived from the same seed, and the last command.
 With the scenario's actuator limit ``u_max`` it applies clip(u, −u_max, u_max)
-(:func:`pac.model.saturate`, as the engine does) and reports that as ``u_prev``.
+(:func:`pac.core.model.saturate`, as the engine does) and reports that as ``u_prev``.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from pac import kalman, model
-from pac.scenario import Scenario
-from pac.simulate import draw_noise
+from pac.core import kalman, model
+from pac.core.scenario import Scenario
+from pac.engine.simulate import draw_noise
 
 Array = NDArray[np.float64]
 

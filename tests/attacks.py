@@ -15,11 +15,11 @@ Payloads are built with msgpack directly, never with :mod:`pac.wire`'s classes: 
 does not go through the victim's constructors, and a fix may make them refuse these values.
 
 The second half of the module runs one attack against a ``pac run`` loop (:class:`Case`,
-:func:`run_case`: the loop of :class:`pac.run.DistributedRun`, the attacker, the test's own
+:func:`run_case`: the loop of :class:`pac.deploy.run.DistributedRun`, the attacker, the test's own
 signals to real pids, bounded waits) and measures what happened (:class:`Outcome`); the test
 file and the bench share it, so that the bench's numbers are the tests' runs.
 
-References used by the checks: the in-process engine ``pac.simulate.simulate(sc, mc=1,
+References used by the checks: the in-process engine ``pac.engine.simulate.simulate(sc, mc=1,
 seed, compare=False)`` for the same seed is the trajectory of a fault-free lockstep run to
 1e-9 (README, "The distributed loop"; tests/test_hostile.py); the wire protocol is docs/protocol.md.
 """
@@ -41,11 +41,12 @@ from typing import Any, Final
 import msgpack
 import numpy as np
 
-from pac import scenario, wire
+from pac import wire
 from pac.bus import BusError, Handle, ZenohBus, free_tcp_port, peer_config
-from pac.run import DistributedRun, Fault, RunConfig
-from pac.scenario import Scenario
-from pac.simulate import Simulation, simulate
+from pac.core import scenario
+from pac.core.scenario import Scenario
+from pac.deploy.run import DistributedRun, Fault, RunConfig
+from pac.engine.simulate import Simulation, simulate
 
 V = wire.DEFAULT_VEHICLE
 SEED = 6

@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from pac import scenario
+from pac.core import scenario
 
 #: Marker value for ``write_scenario`` overrides: drop the key from the base scenario.
 DELETE = object()
@@ -127,11 +127,12 @@ def plausible_report(sc: scenario.Scenario, wid: str, k: int, *, below: float = 
                      x: tuple[float, float, float] = (0.0, 0.0, 0.0), psi_cmd: float = 0.0,
                      run: str = "r1") -> Any:
     """A WorkerReport of tick k that fusion's plausibility rules accept: P = P_i(k|k) and u =
-    −L_i(k)(x − x_ref) from the offline bank (``pac.bank``), loglik ``below`` nats under the
+    −L_i(k)(x − x_ref) from the offline bank (``pac.core.bank``), loglik ``below`` nats under the
     Gaussian bound −½·ln(2π S_i(k))."""
     import numpy as np
 
-    from pac import bank, lqg, wire
+    from pac import wire
+    from pac.core import bank, lqg
 
     i = sc.hypothesis_ids.index(wid)
     seq = bank.hypothesis_sequences(sc)[i]

@@ -25,7 +25,7 @@ Faults on one host's link, all applied in the namespaces only:
 
 The same file is also the program of two helper processes, run inside a namespace with
 ``ip netns exec``: ``observe`` (a passive observer of the loop: an MCAP recording through
-:class:`pac.recording.RecordingWriter` and a live JSON-lines event stream for the tests'
+:class:`pac.observe.recording.RecordingWriter` and a live JSON-lines event stream for the tests'
 bounded waits) and ``relay`` (the emulator). Only the standard library is imported at module
 level, so that the relay starts fast.
 """
@@ -545,7 +545,7 @@ class Events:
 
     def applied(self) -> dict[int, dict[str, Any]]:
         """Per tick, the control the plant applied: the first one for k whose u equals
-        ``u_applied`` of measurement k+1 (the rule of pac.recording.recording_to_arrays)."""
+        ``u_applied`` of measurement k+1 (the rule of pac.observe.recording.recording_to_arrays)."""
         out: dict[int, dict[str, Any]] = {}
         for c in self.controls:
             nxt = self.m.get(c["k"] + 1)
@@ -559,10 +559,10 @@ class Events:
 
 def observe_main(args: argparse.Namespace) -> int:
     """A passive observer: every sample and token event of ``pac/<vehicle>/**`` to an MCAP
-    file (pac.recording's format) and a JSON-lines summary, until SIGTERM/SIGINT."""
+    file (pac.observe.recording's format) and a JSON-lines summary, until SIGTERM/SIGINT."""
     from pac import wire
     from pac.bus import BusConfig, EventQueue, ZenohBus
-    from pac.recording import RecordingWriter
+    from pac.observe.recording import RecordingWriter
 
     stop = _stop_on_signals()
     queue: EventQueue[tuple[float, int, str, bytes | bool]] = EventQueue(maxsize=1 << 20)

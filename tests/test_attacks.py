@@ -1,14 +1,14 @@
 """The robustness issue's attacks on a real ``pac run`` loop, from outside (tests/attacks.py).
 
 Each test runs sim1 (20 s, 200 ticks, unless the attack needs longer) as separate OS
-processes (``pac.run.DistributedRun``: plant, workers j1-j4, fusion replicas a and b) and one
+processes (``pac.deploy.run.DistributedRun``: plant, workers j1-j4, fusion replicas a and b) and one
 attacker: a zenoh session of its own on the run's mesh, plain profile, that knows what anyone
 on the mesh can see (the run id, the tick, other processes' messages). What every test asserts:
 
 * the run finishes (the plant exits 0 within a bound: an attack that stalls the loop is a
   failure, not a hang of the suite) and no process was restarted (but the one the test kills);
 * where the attacker's message must be refused: the lockstep trajectory (z, u, x_true, x_hat,
-  posterior) equals the in-process engine ``pac.simulate.simulate(sc, mc=1, seed,
+  posterior) equals the in-process engine ``pac.engine.simulate.simulate(sc, mc=1, seed,
   compare=False)`` for the same seed to 1e-9 (README, "The distributed loop": a fault-free
   lockstep run reproduces it; tests/test_hostile.py) and no tick is missed;
 * in real time, the loop's own figures: missed ticks, latency, memory.

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from pac.bus import free_tcp_port
-from pac.run import RunConfig, run
+from pac.deploy.run import RunConfig, run
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from bench_bank import grid_scenario

@@ -1,9 +1,9 @@
-"""A one-minute chaos run (``deploy.chaos``, ``pac chaos``): random workers SIGKILLed, hung
+"""A one-minute chaos run (``pac.deploy.chaos``, ``pac chaos``): random workers SIGKILLed, hung
 (SIGSTOP/SIGCONT) and cut off (SIGSTOP past the link lease, an emulated partition) at seeded
 random times on a real-time loop (sim2 at 2x: 120 s of scenario, 1200 ticks; fusion deadline
 40 ms, below the 50 ms tick as ``pac run`` requires; plant deadline 1 s).
 
-Reference: the fault-free in-process engine for the same seed (``pac.simulate.simulate``,
+Reference: the fault-free in-process engine for the same seed (``pac.engine.simulate.simulate``,
 ``mc=1``); fault semantics are docs/architecture.md §7's. Bounds were set from measured runs (seed
 3 four
 times, seed 4 once, on the 2-core CI machine at load average 2-24: 0 missed ticks, heading rms
@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy import chaos
 from pac.bus import free_tcp_port
+from pac.deploy import chaos
 
 pytestmark = pytest.mark.slow
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import PAC_SCRIPT
 
-from pac import cli
+from pac.cli import main as cli
 
 TIMEOUT_S = 120
 

@@ -1,7 +1,7 @@
 """The distributed loop for real: separate OS processes (plant, one worker per hypothesis,
 fusion replicas) over Zenoh on a loopback port of their own, real signals by pid.
 
-References: the in-process engine (``pac.simulate``) for the same seed is the reference
+References: the in-process engine (``pac.engine.simulate``) for the same seed is the reference
 trajectory (docs/architecture.md §1: lockstep without faults reproduces it to 1e-9); fault
 semantics are
 docs/architecture.md §7's.
@@ -16,10 +16,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from pac import scenario, wire
+from pac import wire
 from pac.bus import BusConfig, ZenohBus, free_tcp_port
-from pac.run import DistributedRun, Fault, RunConfig, run
-from pac.simulate import simulate
+from pac.core import scenario
+from pac.deploy.run import DistributedRun, Fault, RunConfig, run
+from pac.engine.simulate import simulate
 
 pytestmark = pytest.mark.slow
 

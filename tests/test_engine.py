@@ -1,5 +1,5 @@
-"""The in-process engine (pac.simulate) against a plain reference loop, its noise, the paper's
-claims, and the output contract of docs/architecture.md §6.
+"""The in-process engine (pac.engine.simulate) against a plain reference loop, its noise, the
+paper's claims, and the output contract of docs/architecture.md §6.
 
 References:
 (a) ``reference_run`` below: one Monte Carlo run, one hypothesis at a time, in plain Python and
@@ -27,8 +27,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from pac import model, output
-from pac.simulate import command_reference, draw_noise, lq_cost, simulate
+from pac.core import model
+from pac.engine import output
+from pac.engine.simulate import command_reference, draw_noise, lq_cost, simulate
 
 # ---------------------------------------------------------------- the reference loop
 
@@ -151,7 +152,7 @@ def reference_run(sc, x0, w, v, controller="adaptive"):
 
 @pytest.fixture(scope="module")
 def short_sim2():
-    from pac import scenario
+    from pac.core import scenario
 
     return scenario.load("sim2").with_duration(40.0)  # the change at 30 s is included
 
@@ -335,7 +336,7 @@ def identified_control_ratio(sim, k0: int, k1: int, i_true: int) -> tuple[float,
 
 @pytest.fixture(scope="module")
 def sim1_100():
-    from pac import scenario
+    from pac.core import scenario
 
     sc = scenario.load("sim1")
     return sc, simulate(sc, mc=100, seed=0)
@@ -343,7 +344,7 @@ def sim1_100():
 
 @pytest.fixture(scope="module")
 def sim2_100():
-    from pac import scenario
+    from pac.core import scenario
 
     sc = scenario.load("sim2")
     return sc, simulate(sc, mc=100, seed=0)

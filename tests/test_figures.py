@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from matplotlib import image
 
-from pac import output, scenario
-from pac.cli import main
-from pac.figures import figure_names, write_figures
-from pac.simulate import Simulation, simulate
+from pac.cli.main import main
+from pac.core import scenario
+from pac.engine import output
+from pac.engine.figures import figure_names, write_figures
+from pac.engine.simulate import Simulation, simulate
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -149,14 +150,14 @@ def test_cli_help_describes_the_command(capsys: pytest.CaptureFixture[str]) -> N
 
 
 def test_ticks_without_control_are_gaps_not_zeros(sim2: Simulation, tmp_path: Path) -> None:
-    """A distributed run's missed ticks hold NaN estimates (plant.service.Recorder): every
+    """A distributed run's missed ticks hold NaN estimates (pac.plant.service.Recorder): every
     estimate and error curve has a gap there (NaN in the line's data, which matplotlib does not
     draw), the means leave them out, and the legends say how many ticks were left out.
     Reference: the same means computed here over the kept ticks."""
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from pac import figures
+    from pac.engine import figures
 
     one_run = ("z", "u", "u_desired", "x_true", "x_hat", "posterior")
     arrays: dict[str, Any] = {k: (np.array(v[:1], dtype=float) if k in one_run else v)

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 from conftest import plausible_report
 
-from fusion.core import FALLBACK_CONTROL, FusionCore
-from fusion.service import Fusion, FusionConfig
-from pac import partition, scenario, wire
+from pac import wire
 from pac.bus import MemoryNetwork
+from pac.core import partition, scenario
+from pac.fusion.core import FALLBACK_CONTROL, FusionCore
+from pac.fusion.service import Fusion, FusionConfig
 
 RUN = "r1"
 

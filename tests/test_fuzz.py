@@ -708,11 +708,11 @@ class Loop:
     directly (the services' own event handlers), shared by the examples."""
 
     def __init__(self) -> None:
-        from fusion.service import Fusion, FusionConfig
-        from pac import scenario
         from pac.bus import MemoryNetwork
-        from plant.service import Plant, PlantConfig
-        from workers.service import Worker, WorkerConfig
+        from pac.core import scenario
+        from pac.fusion.service import Fusion, FusionConfig
+        from pac.plant.service import Plant, PlantConfig
+        from pac.workers.service import Worker, WorkerConfig
 
         self.sc = scenario.load("sim1", 5.0)
         net = MemoryNetwork()

@@ -14,12 +14,12 @@ fusion;
 same for every subscriber"):
 
 * the loop is unaffected: the trajectory equals the in-process engine for the same seed
-  (``pac.simulate.simulate(sc, mc=1, seed, compare=False)``, docs/architecture.md §1) to 1e-9, no
-  missed
+  (``pac.engine.simulate.simulate(sc, mc=1, seed, compare=False)``, docs/architecture.md §1)
+  to 1e-9, no missed
   tick, no process restarted;
 * the rejections are counted where an operator sees them: ``fusion_rejected`` in the plant's
   record, the plant's own ``rejected``, and the ``rejected`` counters of a
-  :class:`pac.telemetry.LoopView` observing the run;
+  :class:`pac.observe.telemetry.LoopView` observing the run;
 * memory stays bounded: VmRSS of every fusion and worker process, sampled each second of the
   spray and after it, never grows by :data:`RSS_GROWTH_BOUND_MB` or more.
 
@@ -41,11 +41,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from pac import scenario, wire
+from pac import wire
 from pac.bus import BusError, ZenohBus, free_tcp_port, peer_config
-from pac.run import DistributedRun, RunConfig
-from pac.simulate import simulate
-from pac.telemetry import Observer
+from pac.core import scenario
+from pac.deploy.run import DistributedRun, RunConfig
+from pac.engine.simulate import simulate
+from pac.observe.telemetry import Observer
 
 pytestmark = pytest.mark.slow
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from pac import kalman, model
+from pac.core import kalman, model
 
 N_STATE = 3
 

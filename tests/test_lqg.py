@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
-from pac import lqg, model
+from pac.core import lqg, model
 
 J0, T, C0, GAIN, DT = 2560.0, 0.3, 150.0, 7680.0, 0.1
 W_X, W_U, W_F = np.eye(3), 1.0, 50.0 * np.eye(3)  # paper §IV: A = I, B = 1, C = 50·I

@@ -1,4 +1,4 @@
-"""deploy.manifest (launch manifests) and ``pac launch``.
+"""pac.deploy.manifest (launch manifests) and ``pac launch``.
 
 The reference layout is docs/architecture.md §7 "Across machines": host plant 10.231.0.1 (plant,
 fusion a),
@@ -23,11 +23,11 @@ from typing import IO, Any
 import pytest
 from conftest import DELETE, merged
 
-from deploy import manifest
-from deploy.manifest import Endpoint, Manifest, ManifestError
 from pac.bus import free_tcp_port
-from pac.cli import CliError
-from pac.commands import launch
+from pac.cli import launch
+from pac.cli.args import CliError
+from pac.deploy import manifest
+from pac.deploy.manifest import Endpoint, Manifest, ManifestError
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "deploy" / "examples"
@@ -344,7 +344,7 @@ def test_pac_cli_runs_as_a_module() -> None:
 
 LAUNCH = """
 import argparse, sys
-from pac.commands import launch
+from pac.cli import launch
 p = argparse.ArgumentParser()
 launch.add_arguments(p)
 sys.exit(launch.run(p.parse_args(sys.argv[1:])))

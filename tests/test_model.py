@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from pac import model
+from pac.core import model
 
 # Paper §II / §IV values; K1·K2 = 7680 is the documented choice giving K = 10 at J0.
 J0, T, C0, GAIN, DT = 2560.0, 0.3, 150.0, 7680.0, 0.1

@@ -10,7 +10,7 @@ time at speed 1 (dt = 0.1 s: 10 ticks/s; the plant waits 0.9 dt = 90 ms for u(k)
 deadline of 30 ms, below the 40 ms delay of the delay test so that a delayed report is late
 by construction, not by chance. Each test runs its own passive observer in the plant's
 namespace (tests/netns.py ``observe``: an MCAP recording rebuilt with
-pac.recording.recording_to_arrays at the end, and a live event stream for bounded waits) and
+pac.observe.recording.recording_to_arrays at the end, and a live event stream for bounded waits) and
 also reads the plant's own log (its missed-tick warnings).
 
 References: docs/architecture.md §7 (a cut-off host rejoins within about 2 s with lease 2 s and
@@ -45,9 +45,9 @@ import netns  # tests/netns.py
 import numpy as np
 import pytest
 
-from deploy import manifest as manifest_mod
-from pac import scenario as scenario_mod
-from pac.recording import recording_to_arrays
+from pac.core import scenario as scenario_mod
+from pac.deploy import manifest as manifest_mod
+from pac.observe.recording import recording_to_arrays
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
@@ -159,7 +159,7 @@ class Watch:
         return self.popen.returncode
 
     def arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Stop, then the runs.npz arrays of the recording (pac.recording)."""
+        """Stop, then the runs.npz arrays of the recording (pac.observe.recording)."""
         assert self.stop() == 0, f"observer exit status {self.popen.returncode}"
         return recording_to_arrays(self.mcap, self.dep.scenario, run=self.dep.run_id)
 
@@ -319,7 +319,8 @@ def _window(w: Watch, k0: int, k1: int) -> dict[str, Any]:
 
 def _recorded(arrays: dict[str, np.ndarray], summary: dict[str, Any], k0: int, k1: int
               ) -> dict[str, Any]:
-    """The same window from pac.recording.recording_to_arrays (the plant's record's arrays)."""
+    """The same window from pac.observe.recording.recording_to_arrays (the plant's record's
+    arrays)."""
     first = summary["first_tick"]
     sl = slice(k0 - first, k1 - first)
     fused = ~arrays["missed"][sl] & ~arrays["fallback"][sl]  # a fallback has no posterior

@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from pac import partition as pt
+from pac.core import partition as pt
 
 #: Local settings (not a global profile, which would change other modules' hypothesis tests).
 FAST = settings(max_examples=60, deadline=None)

@@ -1,11 +1,12 @@
 """Bad data, service by service, on the in-memory bus: ranges (``wire.Bounds``), the plant's
-clock (``pac.ticks``), fusion's plausibility rules and quarantine (``fusion.plausibility``),
+clock (``pac.wire.ticks``), fusion's plausibility rules and quarantine
+(``pac.fusion.plausibility``),
 control admission and conflicts at the plant, heading-command limits, gates by id, hand-offs
 only from the run's replicas. The real-process attacks are in ``test_attacks.py``.
 
 References: the Gaussian bound ℓ ≤ −½·ln(2πS) with S ≥ R (eq. 7, 9 of the paper); the offline
-covariance and gain sequences of ``pac.bank`` (paper §V), which a worker's own filter
-(``workers.hypothesis``) must follow exactly — checked here over a whole scenario.
+covariance and gain sequences of ``pac.core.bank`` (paper §V), which a worker's own filter
+(``pac.workers.hypothesis``) must follow exactly — checked here over a whole scenario.
 """
 
 from __future__ import annotations
@@ -17,15 +18,16 @@ import numpy as np
 import pytest
 from conftest import plausible_report
 
-from fusion.plausibility import ReportCheck
-from fusion.service import Fusion, FusionConfig
-from pac import scenario, wire
+from pac import wire
 from pac.bus import BusSample, MemoryNetwork
-from pac.scenario import Scenario
-from pac.ticks import MAX_GAP, ProgressClock, TickClock
-from plant.service import Plant, PlantConfig, wait_for_peers
-from workers.hypothesis import HypothesisFilter
-from workers.service import Worker, WorkerConfig
+from pac.core import scenario
+from pac.core.scenario import Scenario
+from pac.fusion.plausibility import ReportCheck
+from pac.fusion.service import Fusion, FusionConfig
+from pac.plant.service import Plant, PlantConfig, wait_for_peers
+from pac.wire.ticks import MAX_GAP, ProgressClock, TickClock
+from pac.workers.hypothesis import HypothesisFilter
+from pac.workers.service import Worker, WorkerConfig
 
 RUN = "r1"
 V = wire.DEFAULT_VEHICLE
@@ -140,7 +142,7 @@ def test_offline_covariances_run_on_past_the_horizon_until_converged() -> None:
     """A 2 s scenario (20 ticks) with a plant that keeps going: a worker's own recursion past
     the horizon stays on the offline sequence (reference: the worker's filter, the same
     kalman functions) — fusion must not find its reports implausible there."""
-    from pac.bank import hypothesis_sequences
+    from pac.core.bank import hypothesis_sequences
 
     short = scenario.load("sim1", 2.0)
     seq = hypothesis_sequences(short)[0]
@@ -159,10 +161,10 @@ def test_offline_covariances_run_on_past_the_horizon_until_converged() -> None:
 
 
 def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenario) -> None:
-    """The worker's own filter (workers.hypothesis) on the engine's noise follows the offline
+    """The worker's own filter (pac.workers.hypothesis) on the engine's noise follows the offline
     bank: every report plausible over the whole scenario, a hand-off included; lies are not."""
-    from pac.bank import hypothesis_sequences
-    from pac.simulate import draw_noise
+    from pac.core.bank import hypothesis_sequences
+    from pac.engine.simulate import draw_noise
 
     check = ReportCheck(sc)
     i = 1
@@ -189,7 +191,7 @@ def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenari
 
 
 def check_bound(sc: Scenario, i: int, k: int) -> float:
-    from pac.bank import hypothesis_sequences
+    from pac.core.bank import hypothesis_sequences
     return -0.5 * math.log(2 * math.pi * hypothesis_sequences(sc)[i].innovation_variance(k))
 
 
@@ -376,7 +378,7 @@ def test_the_plant_publishes_progress_at_a_bounded_rate(
         sc: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
     """``pac run`` follows the progress key instead of every measurement: a copy of the
     measurement, at most every PROGRESS_PERIOD_S of wall time (here a tick every 4 ms)."""
-    import plant.service as plant_service
+    import pac.plant.service as plant_service
 
     now = [0.0]
     monkeypatch.setattr(plant_service.time, "monotonic", lambda: now[0])

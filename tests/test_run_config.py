@@ -1,8 +1,9 @@
-"""``pac run``'s configuration is checked before any process starts (pac.run.RunConfig): fault
+"""``pac run``'s configuration is checked before any process starts
+(pac.deploy.run.RunConfig): fault
 targets, actions and times, and real-time deadlines below the tick period; the command line
 refuses a bad one with exit code 2 and a message naming it, without a traceback.
 
-Reference: the names of ``pac.run.process_specs`` (the valid fault targets) and the tick
+Reference: the names of ``pac.deploy.run.process_specs`` (the valid fault targets) and the tick
 period dt / speed of the scenario (sim1: dt = 0.1 s)."""
 
 from __future__ import annotations
@@ -13,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from pac import scenario
 from pac.bus import free_tcp_port
-from pac.run import Fault, RunConfig, RunConfigError, process_names, process_specs
+from pac.core import scenario
+from pac.deploy.run import Fault, RunConfig, RunConfigError, process_names, process_specs
 
 SC = scenario.load("sim1").with_duration(10.0)  # ticks at 0 ... 9.9 s
 

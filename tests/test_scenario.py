@@ -2,7 +2,7 @@
 error.
 
 References: the paper's §IV description of Simulations I and II and the documented choices in
-pac/scenarios/*.toml (±10° commands every 10 s, J0 = 2560).
+pac/core/scenarios/*.toml (±10° commands every 10 s, J0 = 2560).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from conftest import DELETE
 
-from pac import scenario
-from pac.scenario import ScenarioError
+from pac.core import scenario
+from pac.core.scenario import ScenarioError
 
 J0 = 2560.0
 

@@ -1,13 +1,13 @@
-"""The security profile (docs/architecture.md §7 "Security profile", pac/security.py) for real:
+"""The security profile (docs/architecture.md §7 "Security profile", pac/bus/security.py) for real:
 certificates
 from ``pac certs``, zenoh sessions and ``pac`` processes on a free loopback port, mutual TLS on
 every link, access control by certificate common name.
 
-References: the in-process engine (``pac.simulate``) for the same seed is the reference
+References: the in-process engine (``pac.engine.simulate``) for the same seed is the reference
 trajectory (docs/architecture.md §1: a fault-free lockstep run reproduces it to 1e-9), here with
 every link
 encrypted and authenticated and forgeries on the wire; what each identity may do is the table
-in pac/security.py's docstring; the TLS alert codes are RFC 8446 §6.
+in pac/bus/security.py's docstring; the TLS alert codes are RFC 8446 §6.
 """
 
 from __future__ import annotations
@@ -30,13 +30,22 @@ import numpy as np
 import pytest
 import zenoh
 
-from deploy import manifest
-from pac import scenario, security, service, wire
-from pac.bus import BusConfig, BusError, LivelinessEvent, ZenohBus, free_tcp_port, peer_config
-from pac.cli import build_parser
-from pac.commands import certs as certs_command
-from pac.run import DistributedRun, RunConfig, hub_config, process_specs
-from pac.simulate import simulate
+from pac import runtime, wire
+from pac.bus import (
+    BusConfig,
+    BusError,
+    LivelinessEvent,
+    ZenohBus,
+    free_tcp_port,
+    peer_config,
+    security,
+)
+from pac.cli import certs as certs_command
+from pac.cli.main import build_parser
+from pac.core import scenario
+from pac.deploy import manifest
+from pac.deploy.run import DistributedRun, RunConfig, hub_config, process_specs
+from pac.engine.simulate import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 SECURE_EXAMPLES = REPO / "deploy" / "secure"
@@ -257,7 +266,7 @@ def child_bus_configs(argvs: list[tuple[str, ...]]) -> list[BusConfig]:
     out = []
     for argv in argvs:
         args = parser.parse_args(list(argv[argv.index("pac.cli") + 1:]))
-        out.append(service.bus_config(args))
+        out.append(runtime.bus_config(args))
     return out
 
 

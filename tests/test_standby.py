@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pac import scenario, wire
+from pac import wire
 from pac.bus import free_tcp_port
-from pac.run import DistributedRun, Fault, RunConfig
+from pac.core import scenario
+from pac.deploy.run import DistributedRun, Fault, RunConfig
 
 pytestmark = pytest.mark.slow
 TIMEOUT = 120.0
@@ -121,7 +122,7 @@ def test_both_replicas_stopped_the_missed_ticks_are_gaps(tmp_path: Path) -> None
     import os
     import signal
 
-    from pac.simulate import simulate
+    from pac.engine.simulate import simulate
 
     sc = scenario.load("sim1").with_duration(30.0)
     cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=6, speed=4.0, fusion=2,

@@ -9,10 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pac import scenario, wire
-from pac.simulate import simulate
-from pac.summary import summarize
-from plant.service import Recorder
+from pac import wire
+from pac.core import scenario
+from pac.engine.simulate import simulate
+from pac.engine.summary import summarize
+from pac.plant.service import Recorder
 
 SC = scenario.load("sim1")
 

@@ -1,4 +1,4 @@
-"""deploy.supervisor and deploy.orphan_guard with real processes and real signals.
+"""pac.deploy.supervisor and pac.deploy.orphan_guard with real processes and real signals.
 
 Children are small Python scripts; every wait is bounded (events with timeouts, or a bounded
 poll of an observable condition), and every process a test starts is ended by its pid — by the
@@ -22,8 +22,8 @@ from typing import IO
 
 import pytest
 
-from deploy import orphan_guard
-from deploy.supervisor import ORPHAN_GUARD, ProcessSpec, Supervisor, SupervisorEvent
+from pac.deploy import orphan_guard
+from pac.deploy.supervisor import ORPHAN_GUARD, ProcessSpec, Supervisor, SupervisorEvent
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -428,7 +428,7 @@ def test_orphan_guard_usage_and_missing_program(capsys: pytest.CaptureFixture[st
 
 SUPERVISOR_SCRIPT = """
 import sys, threading
-from deploy.supervisor import ProcessSpec, Supervisor
+from pac.deploy.supervisor import ProcessSpec, Supervisor
 child = (sys.executable, "-c", "import time; time.sleep(60)")
 sup = Supervisor([ProcessSpec("a", child), ProcessSpec("b", child)])
 sup.start()
@@ -460,7 +460,7 @@ def test_sigkilled_supervisor_leaves_no_child_behind(subreaper: None) -> None:
 
 RUN_SUPERVISED_SCRIPT = """
 import sys
-from deploy.supervisor import ProcessSpec, run_supervised
+from pac.deploy.supervisor import ProcessSpec, run_supervised
 script, tmp = sys.argv[1], sys.argv[2]
 specs = [ProcessSpec(n, (sys.executable, "-c", script, f"{tmp}/{n}.pid")) for n in ("a", "b")]
 def show(ev):

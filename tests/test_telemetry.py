@@ -41,10 +41,12 @@ from conftest import PAC_SCRIPT
 from mcap.reader import make_reader
 from rich.console import Console
 
-from pac import cli, recording, scenario, wire
+from pac import cli, wire
 from pac.bus import MemoryNetwork, ZenohBus, free_tcp_port, loopback_config
-from pac.commands import monitor
-from pac.telemetry import LoopView, Observer
+from pac.cli import monitor
+from pac.core import scenario
+from pac.observe import recording
+from pac.observe.telemetry import LoopView, Observer
 
 V = wire.DEFAULT_VEHICLE
 RUN = "r1"
@@ -569,7 +571,7 @@ def test_figures_from_a_recording_draw_missed_ticks_as_gaps(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`pac figures loop.mcap` with ticks without control: the figures are drawn, and their
     legends count the gaps (the gap itself: tests/test_figures.py)."""
-    from pac.cli import main
+    from pac.cli.main import main
 
     path = tmp_path / "r.mcap"
     write_synthetic(path, list(loop_samples(30, skip_control=frozenset({5, 6, 7}))))
@@ -619,7 +621,7 @@ def pac_command(name: str) -> list[str]:
     """``pac NAME`` once the CLI routes it, else the command module run directly."""
     if any(c[0] == name for c in cli.COMMANDS):
         return [str(PAC_SCRIPT), name]
-    return [sys.executable, "-c", RUNNER, f"pac.commands.{name}"]
+    return [sys.executable, "-c", RUNNER, f"pac.cli.{name}"]
 
 
 class Procs:

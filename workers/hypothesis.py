@@ -4,7 +4,7 @@ Per tick (docs/architecture.md §4): predict with the control the plant applied,
 z(k),
 innovation log-likelihood ℓ_i(k) (eqs. 7–9) and the separation control u_i(k) = −L_i(k)(x̂ −
 x_ref(k)). The filter carries its own covariance online (it equals the offline sequence of
-``pac.bank`` while it runs undisturbed). A hand-off takes the fused estimate x̂(j|j) of the
+``pac.core.bank`` while it runs undisturbed). A hand-off takes the fused estimate x̂(j|j) of the
 fusion service and the hypothesis's own offline covariance P_i(j|j), which depends on no
 measurement (paper §V): the restarted filter is the one that would have been running all
 along, but for its estimate — and fusion can check every report's P exactly.
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from pac import bank, kalman, lqg, model
-from pac.scenario import Hypothesis, Scenario
+from pac.core import bank, kalman, lqg, model
+from pac.core.scenario import Hypothesis, Scenario
 
 Array = NDArray[np.float64]
 

@@ -6,7 +6,7 @@ report (ℓ_i, u_i, x̂_i, P_i) on ``pac/<vehicle>/worker/<wid>/report``; a live
 (SIGSTOP), a partition — it takes the fused state from the fusion services' ``state``
 queryable and resynchronizes; the fusion then lets it back in at the probability floor.
 
-It follows the plant's clock (``pac.ticks``): a jump ahead counts only once the next
+It follows the plant's clock (``pac.wire.ticks``): a jump ahead counts only once the next
 measurement confirms it, and it hands off only from a state of one of the run's fusion
 replicas, for the tick before the newest measurement it has seen (or that tick itself), never
 ahead. Inputs outside the scenario's ranges (``wire.Bounds``) are rejected; should its own
@@ -24,12 +24,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pac import bank, wire
+from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus
-from pac.scenario import Scenario
-from pac.service import RateLimitedLog
-from pac.ticks import TickClock
-from workers.hypothesis import HypothesisFilter
+from pac.core import bank
+from pac.core.scenario import Scenario
+from pac.runtime import RateLimitedLog
+from pac.wire.ticks import TickClock
+from pac.workers.hypothesis import HypothesisFilter
 
 log = logging.getLogger("pac.worker")
 

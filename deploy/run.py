@@ -1,0 +1,370 @@
+"""``pac run``: the whole loop as separate OS processes on one machine, supervised.
+
+The run's own zenoh session listens on the endpoint (the mesh's hub, where outside observers
+attach too) — or, with ``router``, a ``pac router`` process does; the plant, one worker per
+hypothesis and the fusion replicas connect to it as peers and find each other by gossip, so
+the mesh survives the loss of the hub or router. A supervisor restarts any process that
+dies; scheduled faults (``Fault``) send real signals to real pids. When the plant has run the
+scenario, every process is stopped and the plant's record becomes the §6 outputs with ``engine:
+"distributed"`` (plus the ``alive`` mask and loop statistics).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pac import wire
+from pac.bus import BusConfig, ZenohBus, peer_config, security
+from pac.core.scenario import Scenario
+from pac.deploy.supervisor import ProcessSpec, Supervisor
+from pac.engine import output
+from pac.engine.simulate import (
+    Simulation,
+    command_reference,
+    desired_control,
+    lq_cost,
+    reference_bank,
+)
+from pac.engine.summary import summarize
+from pac.wire.ticks import ProgressClock
+
+log = logging.getLogger("pac.deploy.run")
+
+_ACTIONS = {"kill": signal.SIGKILL, "kill-for-good": signal.SIGKILL, "stop": signal.SIGSTOP,
+            "cont": signal.SIGCONT, "term": signal.SIGTERM}
+
+
+class RunConfigError(ValueError):
+    """A run refused before any process starts; the message names the field and its value."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A real signal sent to one process of the run at scenario time ``at_s``.
+
+    ``kill`` is SIGKILL (the supervisor restarts the process), ``kill-for-good`` SIGKILL with
+    no restart, ``stop``/``cont`` SIGSTOP/SIGCONT, ``term`` SIGTERM. Written on the command
+    line as ``TARGET:ACTION@SECONDS``, e.g. ``worker-j1:kill@40``. :class:`RunConfig` refuses
+    a target that is not one of the run's processes (:func:`process_names`) and a time
+    outside the run."""
+
+    target: str
+    action: str
+    at_s: float
+
+    def __post_init__(self) -> None:
+        if self.action not in _ACTIONS:
+            raise ValueError(f"fault action {self.action!r}: one of {sorted(_ACTIONS)}")
+
+    @classmethod
+    def parse(cls, text: str) -> Fault:
+        try:
+            target, rest = text.split(":", 1)
+            action, at = rest.split("@", 1)
+            return cls(target, action, float(at))
+        except ValueError as exc:
+            raise ValueError(f"fault {text!r}: expected TARGET:ACTION@SECONDS, e.g. "
+                             f"worker-j1:kill@40 ({exc})") from None
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A ``pac run``. Checked up front (:class:`RunConfigError`): every fault's target is a
+    process of the run and its time a tick of the run; in real time fusion's deadline is below
+    the tick period dt / speed (a fusion that may take a period or more per tick falls behind
+    the plant after a burst). Lockstep has no period and no such check."""
+
+    scenario: Scenario
+    out: Path
+    seed: int = 0
+    endpoint: str = "tcp/127.0.0.1:7447"
+    lockstep: bool = False
+    speed: float = 1.0
+    fusion: int = 2
+    fusion_deadline: float | None = None  # default: 0.1 s lockstep, half a period real time
+    plant_deadline: float | None = None  # default: 1 s lockstep, 0.9 period real time
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+    vehicle: str = wire.DEFAULT_VEHICLE
+    faults: tuple[Fault, ...] = ()
+    startup_timeout: float = 60.0
+    router: bool = False  # a `pac router` process listens on the endpoint instead of the hub
+    secure: Path | None = None
+    spares: int = 1  # spare workers kept ready to take a dead worker's id (none with secure)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.spares, bool) or not isinstance(self.spares, int) or self.spares < 0:
+            raise RunConfigError(f"spares = {self.spares!r}: expected an int >= 0")
+        if not self.lockstep and self.fusion_deadline_s >= self.period:
+            raise RunConfigError(
+                f"fusion_deadline = {self.fusion_deadline_s:g} s: in real time it must be below "
+                f"the tick period dt / speed = {self.scenario.dt:g} / {self.speed:g} = "
+                f"{self.period:g} s")
+        names = process_names(self)
+        last = (self.scenario.steps - 1) * self.scenario.dt
+        for f in self.faults:
+            text = f"{f.target}:{f.action}@{f.at_s:g}"
+            if f.target not in names:
+                raise RunConfigError(f"fault {text}: this run has no process {f.target!r} "
+                                     f"(targets: {', '.join(names)})")
+            if not 0.0 <= f.at_s <= last:
+                raise RunConfigError(f"fault {text}: {f.at_s:g} s is outside the run (its "
+                                     f"ticks are at 0 to {last:g} s)")
+
+    @property
+    def period(self) -> float:
+        return self.scenario.dt / self.speed
+
+    @property
+    def fusion_deadline_s(self) -> float:
+        if self.fusion_deadline is not None:
+            return self.fusion_deadline
+        return 0.1 if self.lockstep else 0.5 * self.period
+
+    @property
+    def plant_deadline_s(self) -> float:
+        if self.plant_deadline is not None:
+            return self.plant_deadline
+        return 1.0 if self.lockstep else 0.9 * self.period
+
+    @property
+    def fusion_ids(self) -> list[str]:
+        return [chr(ord("a") + i) for i in range(self.fusion)]
+
+
+def scenario_argv(sc: Scenario) -> list[str]:
+    """How a child process loads the same scenario."""
+    spec = sc.source[len("builtin:"):] if sc.source.startswith("builtin:") else sc.source
+    if not spec:
+        raise ValueError(f"scenario {sc.name!r} has no file: write it to TOML to run it")
+    return [spec, "--duration", repr(sc.duration)]
+
+
+def process_names(cfg: RunConfig) -> list[str]:
+    """The names of the run's processes, as :func:`process_specs` names them (fault targets):
+    ``router`` (when used), ``plant``, ``worker-<wid>``, ``fusion-<fid>``."""
+    return ((["router"] if cfg.router else []) + ["plant"]
+            + [f"worker-{wid}" for wid in cfg.scenario.hypothesis_ids]
+            + [f"fusion-{fid}" for fid in cfg.fusion_ids])
+
+
+def spare_names(cfg: RunConfig) -> list[str]:
+    """The spare workers' process names: ``spare-1``, ...; none in the security profile (a
+    worker's identity is its certificate, which a spare cannot take on later)."""
+    return [] if cfg.secure is not None else [f"spare-{i + 1}" for i in range(cfg.spares)]
+
+
+def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
+    """The run's processes, each ``pac <role> --id ...`` so that ``ps`` tells them apart."""
+    pac = [sys.executable, "-m", "pac.cli"]
+    common = ["--run", cfg.run_id, "--vehicle", cfg.vehicle, "--connect", cfg.endpoint,
+              "--fusion-ids", ",".join(cfg.fusion_ids)]
+    secure = [] if cfg.secure is None else ["--secure", str(Path(cfg.secure).resolve())]
+    common += secure  # security profile: each child presents its role's identity
+    scen = scenario_argv(cfg.scenario)
+    plant = [*pac, "plant", *scen, *common, "--seed", str(cfg.seed),
+             "--deadline", repr(cfg.plant_deadline_s), "--record", str(record),
+             "--wait-workers", str(len(cfg.scenario.hypotheses)),
+             "--wait-fusion", str(cfg.fusion), "--wait-timeout", repr(cfg.startup_timeout)]
+    plant += ["--lockstep"] if cfg.lockstep else ["--speed", repr(cfg.speed)]
+    specs = [ProcessSpec("plant", tuple(plant), restart=False)]
+    if cfg.router:
+        acl = ["--vehicle", cfg.vehicle, *secure] if secure else []
+        specs.insert(0, ProcessSpec("router", (*pac, "router", "--listen", cfg.endpoint, *acl)))
+    for wid in cfg.scenario.hypothesis_ids:
+        specs.append(ProcessSpec(f"worker-{wid}", (*pac, "worker", "--id", wid, *scen, *common),
+                                 group="worker", ident=wid))
+    for name in spare_names(cfg):
+        specs.append(ProcessSpec(name, (*pac, "worker", "--spare", *scen, *common),
+                                 group="worker", spare=True))
+    for fid in cfg.fusion_ids:
+        specs.append(ProcessSpec(f"fusion-{fid}", (*pac, "fusion", "--id", fid, *scen, *common,
+                                                   "--deadline", repr(cfg.fusion_deadline_s),
+                                                   *([] if cfg.lockstep else
+                                                     ["--speed", repr(cfg.speed)]))))
+    return specs
+
+
+def hub_config(cfg: RunConfig) -> BusConfig:
+    """The run's own session (the hub, or a peer of the router); it only subscribes, so in the
+    security profile it is an ``observer``."""
+    bus = peer_config(cfg.endpoint, listen=not cfg.router)
+    if cfg.secure is None:
+        return bus
+    security.require(cfg.secure, security.mesh_identities(
+        cfg.scenario.hypothesis_ids, cfg.fusion_ids, router=cfg.router))  # fail up front
+    return security.secure(bus, cfg.secure, security.OBSERVER, cfg.vehicle)
+
+
+class DistributedRun:
+    """Start, supervise, inject faults, collect. Use as a context manager::
+
+        with DistributedRun(cfg) as run:
+            run.wait()
+        sim = run.result()
+    """
+
+    def __init__(self, cfg: RunConfig, on_tick: Callable[[int], None] | None = None) -> None:
+        self.cfg = cfg
+        self.on_tick = on_tick
+        self.out = Path(cfg.out)
+        self.record = self.out / "plant_record.npz"
+        self.log_dir = self.out / "logs"
+        self.supervisor: Supervisor | None = None
+        self.bus: ZenohBus | None = None
+        self.tick = -1
+        self._clock = ProgressClock()
+        self._tick_event = threading.Event()
+        self.faults_done: list[dict[str, Any]] = []
+        self.started = time.perf_counter()
+        self.plant_exit: int | None = None
+
+    def __enter__(self) -> DistributedRun:
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.record.exists():
+            self.record.unlink()
+        self.bus = ZenohBus(hub_config(self.cfg))
+        try:
+            # the plant's progress key, not every measurement: the hub stays off the hot path
+            self.bus.subscribe(wire.progress_key(self.cfg.vehicle), self._on_progress)
+            self.supervisor = Supervisor(process_specs(self.cfg, self.record),
+                                         log_dir=self.log_dir)
+            self.supervisor.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.supervisor is not None:
+            self.supervisor.stop()
+        if self.bus is not None:
+            self.bus.close()
+
+    def _on_progress(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
+        m = wire.try_decode(wire.decode_measurement, payload, None, run=self.cfg.run_id)
+        if m is not None and self._clock.observe(m.k, time.monotonic()):
+            self.tick = m.k
+            self._tick_event.set()
+
+    def wait_tick(self, k: int, timeout: float) -> bool:
+        """Wait until the loop has published tick ``k`` (bounded)."""
+        end = time.monotonic() + timeout
+        while self.tick < k:
+            self._tick_event.clear()
+            if self.tick >= k or not self._tick_event.wait(max(0.0, end - time.monotonic())):
+                return self.tick >= k
+        return True
+
+    def wait(self, timeout: float | None = None, stop: threading.Event | None = None) -> int:
+        """Until the plant finished (its exit code), applying faults on the way."""
+        assert self.supervisor is not None
+        sup = self.supervisor
+        end = None if timeout is None else time.monotonic() + timeout
+        pending = sorted(self.cfg.faults, key=lambda f: f.at_s)
+        last_seen = -1
+        while True:
+            if pending:  # wake on the next progress sample, to signal at the fault's tick
+                self._tick_event.clear()
+                code = sup.wait_for("plant", timeout=0.0)
+                if code is None and self.tick == last_seen:
+                    self._tick_event.wait(0.05)
+            else:
+                code = sup.wait_for("plant", timeout=0.05)
+            if code is not None:
+                self.plant_exit = code
+                return code
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt
+            if end is not None and time.monotonic() > end:
+                raise TimeoutError(f"the plant did not finish within {timeout} s")
+            tick = self.tick
+            if tick != last_seen:
+                last_seen = tick
+                if self.on_tick is not None:
+                    self.on_tick(tick)
+            while pending and tick >= 0 and tick * self.cfg.scenario.dt >= pending[0].at_s:
+                self.apply_fault(pending.pop(0), tick)
+
+    def apply_fault(self, fault: Fault, tick: int) -> None:
+        assert self.supervisor is not None
+        pid = self.supervisor.pid(fault.target)
+        if fault.action == "kill-for-good":
+            self.supervisor.set_restart(fault.target, False)
+        sent = time.monotonic()
+        self.supervisor.signal(fault.target, _ACTIONS[fault.action])
+        log.info("fault: %s %s (pid %s) at tick %d", fault.action, fault.target, pid, tick)
+        self.faults_done.append({"target": fault.target, "action": fault.action,
+                                 "at_s": fault.at_s, "tick": tick, "pid": pid,
+                                 "sent_monotonic": sent})
+
+    def result(self) -> Simulation:
+        """The §6 arrays and summary of the finished run; also written to ``out``."""
+        sc = self.cfg.scenario
+        if not self.record.is_file():
+            raise RuntimeError(f"the plant wrote no record ({self.record}); see {self.log_dir}")
+        with np.load(self.record) as rec:
+            r = {k: rec[k] for k in rec.files}
+        stats = output.read_json(self.record.with_suffix(".json"))
+        S = len(r["t"])
+        if S != sc.steps:
+            sc = sc.with_duration(S * sc.dt)
+        fb = reference_bank(sc)
+        H = len(sc.hypotheses)
+        u_des = desired_control(sc, r["z"][None], r["u"][None])
+        arrays: dict[str, np.ndarray] = {
+            "t": r["t"], "z": r["z"][None], "u": r["u"][None], "u_desired": u_des,
+            "x_true": r["x_true"][None], "x_hat": r["x_hat"][None],
+            "posterior": r["posterior"][None], "J_true": r["J_true"], "psi_cmd": r["psi_cmd"],
+            "Phi": fb.Phi[:H, 0], "G": fb.G[:H, 0],
+            "Qd": np.array(sc.Q * np.diag([0.0, 0.0, 1.0])), "R": np.array(sc.R),
+            "Hm": np.array([1.0, 0.0, 0.0]), "x0_hat": np.asarray(sc.x0_hat, dtype=float),
+            "P0": np.array(sc.P0), "floor": np.array(sc.floor), "gains": fb.lq_gain[:H],
+            "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
+            "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
+            "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
+        }
+        x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
+        cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
+        assert self.supervisor is not None
+        loop = {
+            **stats,
+            "restarts": {spec: self.supervisor.restarts(spec)
+                         for spec in self.supervisor.names()},
+            "faults": self.faults_done,
+            "mode": "lockstep" if self.cfg.lockstep else f"realtime x{self.cfg.speed:g}",
+            "fusion_replicas": self.cfg.fusion,
+            "fusion_deadline_s": self.cfg.fusion_deadline_s,
+            "plant_deadline_s": self.cfg.plant_deadline_s,
+            "run_id": self.cfg.run_id,
+        }
+        summary = summarize(sc, arrays, engine="distributed", mc=1, seed=self.cfg.seed,
+                            wall_s=time.perf_counter() - self.started,
+                            costs={"adaptive": cost}, extra={"loop": loop})
+        output.write(self.out, arrays, summary)
+        return Simulation(arrays, summary)
+
+
+def run(cfg: RunConfig, *, timeout: float | None = None,
+        on_tick: Callable[[int], None] | None = None,
+        stop: threading.Event | None = None) -> Simulation:
+    """Run the loop to the end and return its outputs."""
+    with DistributedRun(cfg, on_tick=on_tick) as dr:
+        code = dr.wait(timeout=timeout, stop=stop)
+        if code != 0:
+            raise RuntimeError(f"the plant exited with code {code}; see {dr.log_dir}")
+    return dr.result()
+

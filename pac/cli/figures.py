@@ -1,0 +1,66 @@
+"""Draw the paper's figures 2-11 as PNG from a run directory written by `pac simulate`
+(or `pac run`): DIR holds runs.npz and summary.json (docs/architecture.md §6), or is an MCAP file
+made by
+`pac record`.
+
+A run with one stretch of constant true J is Simulation I and gets figures 2-6; a run in
+which J changes is Simulation II and gets figures 7-11 (choose with --which):
+
+  fig02 / fig08  desired vs. adaptive control signal (run 0, and the mean over runs)
+  fig03 / fig09  error between desired and adaptive control (mean and rms over runs)
+  fig04 / fig07  model selection: mean posterior of each hypothesis of J vs. time
+  fig05 / fig10  orientation: actual vs. adaptive estimate (run 0) and the heading command
+  fig06 / fig11  orientation mean square error, eq. (10), over the Monte Carlo runs
+
+Control and model-selection figures carry zooms on the start of each stretch of constant J
+(the identification transient); a later change of J is a dotted line. A distributed run's
+`alive` mask is shaded on the model-selection figure.
+
+examples:
+  pac simulate sim2 --mc 100 --out out/sim2 && pac figures out/sim2
+  pac figures out/sim1 --out out/sim1/png
+  pac figures out/sim2 --which all
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from numpy.typing import NDArray
+
+from pac.engine import output
+
+WHICH = ("auto", "sim1", "sim2", "all")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", metavar="DIR",
+                   help="run directory holding runs.npz and summary.json")
+    p.add_argument("--out", metavar="DIR2", default=None,
+                   help="where to write the PNG files, created if needed (default: DIR itself)")
+    p.add_argument("--which", choices=WHICH, default="auto",
+                   help="numbering: sim1 = figs 2-6, sim2 = figs 7-11, all = both, "
+                        "auto = by the number of truth segments (default)")
+
+
+def load_source(source: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """The arrays and summary behind the figures: a run directory, or an MCAP recording made
+    by ``pac record`` (rebuilt with :func:`pac.observe.recording.recording_to_arrays`)."""
+    from pac.observe import recording
+
+    if Path(source).is_file() and recording.is_recording(source):
+        return recording.recording_to_arrays(source)
+    return output.read(source)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pac.engine.figures import write_figures  # matplotlib only when drawing
+
+    arrays, summary = load_source(args.dir)
+    out_dir = args.out if args.out is not None else (
+        Path(args.dir).with_suffix("") if Path(args.dir).is_file() else args.dir)
+    for path in write_figures(arrays, summary, out_dir, which=args.which):
+        print(path)
+    return 0

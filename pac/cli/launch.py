@@ -1,0 +1,65 @@
+"""Start and supervise one machine's share of a distributed deployment, from a launch manifest
+(docs/architecture.md §7 "Across machines").
+
+MANIFEST (TOML, see deploy/manifest.py) names the hosts, their zenoh endpoints and which
+roles run where; run `pac launch MANIFEST --host NAME` on each machine. Each process is a
+`pac plant|worker|fusion|router ...` command (so `ps` tells them apart), restarted with
+exponential back-off when it dies; SIGINT (Ctrl-C), SIGTERM or SIGHUP stops them all
+(SIGTERM, then SIGKILL after --stop-timeout) and exits 0. If this command is killed
+outright, its processes die with it. A launched plant runs its scenario in real time and
+then keeps the vehicle on its last heading command until stopped.
+
+examples:
+  pac launch deploy/examples/local.toml --host plant --dry-run
+  pac launch deploy/examples/netns.toml --host west --log-dir logs/west
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from pathlib import Path
+
+from pac.cli.args import positive_float
+from pac.deploy import manifest
+from pac.deploy.supervisor import run_supervised
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("manifest", metavar="MANIFEST", type=Path, help="launch manifest (TOML)")
+    p.add_argument("--host", required=True, metavar="NAME",
+                   help="which of the manifest's hosts this machine is")
+    p.add_argument("--log-dir", type=Path, metavar="DIR", default=None,
+                   help="write each process's output to DIR/<process>.log "
+                        "(default: this terminal)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the command lines, one per process, and exit")
+    p.add_argument("--stop-timeout", type=positive_float, default=5.0, metavar="SECONDS",
+                   help="on stop, SIGKILL what is still up after SIGTERM and this long "
+                        "(default 5)")
+    p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        m = manifest.load(args.manifest)
+        specs = m.processes_for(args.host)
+    except manifest.ManifestError as exc:
+        from pac.cli.args import CliError
+
+        raise CliError(str(exc)) from None
+    if args.dry_run:
+        for spec in specs:
+            print(shlex.join(spec.argv))
+        return 0
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
+        format=f"%(asctime)s launch[{args.host}] %(levelname)s %(message)s",
+    )
+    log = logging.getLogger("pac.launch")
+    log.info("%s: host %s runs %s", m.source, args.host, ", ".join(s.name for s in specs))
+    code = run_supervised(specs, stop_timeout=args.stop_timeout, log_dir=args.log_dir)
+    log.info("stopped (exit %d)", code)
+    return code

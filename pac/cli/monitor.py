@@ -1,0 +1,354 @@
+"""Watch a running loop live: tick and time, heading vs. command, the applied control, the
+posterior of every hypothesis (with its J), which workers and fusion replicas are alive or
+missing, missed ticks, rejected payloads, implausible reports and quarantined workers per
+replica, conflicting controls, and the tick rate.
+
+It joins the loop's mesh as a peer (default: connect to tcp/127.0.0.1:7447), only
+subscribes, and holds the liveliness token pac/<vehicle>/alive/monitor/monitor-<pid>. On a
+terminal it draws a live view; when stdout is not a terminal (or with --plain) it prints one
+plain line per second instead. Ctrl-C (SIGINT) or SIGTERM ends it cleanly.
+
+examples:
+  pac monitor
+  pac monitor --connect tcp/10.231.0.1:7447 --vehicle auv0
+  pac monitor --plain --duration 10 > loop.log
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import IO
+
+from rich.console import Console, Group, JustifyMethod, RenderableType
+from rich.live import Live
+from rich.panel import Panel
+from rich.table import Table
+from rich.text import Text
+
+from pac import runtime, wire
+from pac.bus import Bus, BusConfig, ZenohBus
+from pac.cli.args import positive_float
+from pac.observe.telemetry import LoopView, Observer
+
+log = logging.getLogger("pac.monitor")
+
+SPARK_CHARS = "▁▂▃▄▅▆▇█"
+BAR_WIDTH = 30
+SPARK_WIDTH = 60
+_EIGHTHS = " ▏▎▍▌▋▊▉"
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """``pac monitor``: which loop, how to show it, for how long.
+
+    Attributes
+    ----------
+    vehicle : watches ``pac/<vehicle>/**``.
+    bus : how to join the mesh.
+    run : only this run (None: follow the run of the latest measurement).
+    duration : exit after this many seconds (None: until stopped).
+    plain : one plain line per second instead of the live view.
+    refresh_hz : redraws per second of the live view.
+    """
+
+    vehicle: str = wire.DEFAULT_VEHICLE
+    bus: BusConfig = field(default_factory=BusConfig)
+    run: str | None = None
+    duration: float | None = None
+    plain: bool = False
+    refresh_hz: float = 4.0
+
+
+# ---------------------------------------------------------------------------------------------
+# drawing
+
+
+def sparkline(values: Sequence[float], lo: float | None = None, hi: float | None = None,
+              width: int = SPARK_WIDTH) -> str:
+    """The last ``width`` values as block characters scaled to [lo, hi] (default: their
+    range); NaN is a blank."""
+    vals = list(values)[-width:]
+    finite = [v for v in vals if math.isfinite(v)]
+    if not finite:
+        return " " * len(vals)
+    lo = min(finite) if lo is None else lo
+    hi = max(finite) if hi is None else hi
+    span = hi - lo
+    out = []
+    for v in vals:
+        if not math.isfinite(v):
+            out.append(" ")
+        elif span <= 0:
+            out.append(SPARK_CHARS[len(SPARK_CHARS) // 2])
+        else:
+            i = int((min(max(v, lo), hi) - lo) / span * (len(SPARK_CHARS) - 1) + 0.5)
+            out.append(SPARK_CHARS[i])
+    return "".join(out)
+
+
+def bar(fraction: float, width: int = BAR_WIDTH) -> str:
+    """A horizontal bar of ``fraction`` (clipped to [0, 1]) of ``width`` cells, in eighths."""
+    f = min(max(fraction, 0.0), 1.0) if math.isfinite(fraction) else 0.0
+    eighths = round(f * width * 8)
+    full, part = divmod(eighths, 8)
+    text = "█" * full + (_EIGHTHS[part] if part else "")
+    return text.ljust(width)
+
+
+def _scale(heading: float | None, cmd: float | None, width: int = 41) -> Text:
+    """A symmetric scale with 0 in the middle, the command (▼) and the heading (●)."""
+    vals = [abs(v) for v in (heading, cmd) if v is not None and math.isfinite(v)]
+    half = max([*vals, 1.0]) * 1.25
+    cells = ["─"] * width
+    cells[width // 2] = "┼"
+
+    def pos(v: float) -> int:
+        return round((v + half) / (2 * half) * (width - 1))
+
+    out = Text()
+    marks: dict[int, tuple[str, str]] = {}
+    if cmd is not None and math.isfinite(cmd):
+        marks[pos(cmd)] = ("▼", "bold yellow")
+    if heading is not None and math.isfinite(heading):
+        marks[pos(heading)] = ("●", "bold cyan")
+    out.append(f"{-half:+7.1f}° ", style="dim")
+    for i, c in enumerate(cells):
+        ch, style = marks.get(i, (c, "dim"))
+        out.append(ch, style=style)
+    out.append(f" {half:+.1f}°", style="dim")
+    return out
+
+
+def _num(v: float | None, fmt: str = "{:+.3f}", none: str = "—") -> str:
+    return none if v is None or not math.isfinite(v) else fmt.format(v)
+
+
+def _dot(up: bool) -> Text:
+    return Text("● up", style="green") if up else Text("○ gone", style="red")
+
+
+def render(view: LoopView, now: float | None = None, *, title: str | None = None
+           ) -> RenderableType:
+    """The live view of ``view`` as one rich renderable (a panel): what ``pac monitor`` draws,
+    reusable by any command holding its own :class:`~pac.observe.telemetry.Observer`."""
+    head = Text()
+    head.append(f"vehicle {view.vehicle}", style="bold")
+    head.append(f"  run {view.run or '—'}")
+    head.append(f"  tick {view.tick if view.tick is not None else '—'}", style="bold")
+    head.append(f"  t {_num(view.t, '{:.2f} s')}")
+    head.append(f"  {view.ticks_per_s(now):.1f} ticks/s")
+    head.append("  plant ")
+    head.append_text(_dot(view.is_alive(wire.ROLE_PLANT, "plant")))
+
+    rows = list(view.history)
+    headings = [r.heading if math.isfinite(r.heading) else r.z for r in rows]
+    cmds = [r.psi_cmd for r in rows]
+    finite = [v for v in (*headings, *cmds) if math.isfinite(v)]
+    lo, hi = (min(finite), max(finite)) if finite else (None, None)
+    err = (view.heading - view.psi_cmd if view.heading is not None
+           and view.psi_cmd is not None else None)
+    loop = Table.grid(padding=(0, 2))
+    loop.add_column(style="bold", no_wrap=True)
+    loop.add_column(no_wrap=True)
+    loop.add_row("heading", Text.assemble(
+        (f"{_num(view.heading, '{:+8.2f}°')}", "bold cyan"), "  command ",
+        (f"{_num(view.psi_cmd, '{:+.2f}°')}", "bold yellow"),
+        f"  error {_num(err, '{:+.2f}°')}  z {_num(view.z, '{:+.2f}°')}",
+        f"  true J {_num(view.J_true, '{:g}')}"))
+    loop.add_row("", _scale(view.heading, view.psi_cmd))
+    loop.add_row("history", Text(sparkline(headings, lo, hi), style="cyan"))
+    loop.add_row("command", Text(sparkline(cmds, lo, hi), style="yellow"))
+    loop.add_row("control u", Text.assemble(
+        (_num(view.u, "{:+.5f}"), "bold"),
+        f"  (tick {view.u_tick if view.u_tick is not None else '—'})"))
+    loop.add_row("", Text(sparkline([r.u for r in rows]), style="magenta"))
+
+    hyp = Table(title="hypotheses", title_justify="left", expand=False, box=None,
+                padding=(0, 1))
+    columns: tuple[tuple[str, JustifyMethod], ...] = (
+        ("id", "left"), ("J", "right"), ("C", "right"), ("worker", "left"),
+        ("posterior", "left"), ("p", "right"), ("report", "right"))
+    for name, justify in columns:
+        hyp.add_column(name, justify=justify, no_wrap=True)
+    order = view.hypothesis_order()
+    known = [h.posterior for h in order if h.posterior is not None]
+    best = max(known) if known else None
+    for h in order:
+        p = h.posterior
+        style = "bold green" if p is not None and p == best else "blue"
+        hyp.add_row(h.wid, _num(h.J, "{:g}"), _num(h.theta.get("C"), "{:g}"),
+                    _dot(view.is_alive(wire.ROLE_WORKER, h.wid)),
+                    Text(bar(p if p is not None else 0.0), style=style),
+                    _num(p, "{:.4f}"), str(h.report_k) if h.report_k is not None else "—")
+
+    fus = Table(title="fusion replicas", title_justify="left", box=None, padding=(0, 1))
+    for name in ("id", "token", "tick", "u", "fused", "missing", "fallback", "rejected",
+                 "implausible", "quarantined"):
+        fus.add_column(name, no_wrap=True)
+    fids = sorted(set(view.replicas) | set(view.alive_ids(wire.ROLE_FUSION)))
+    for fid in fids:
+        rep = view.replicas.get(fid)
+        if rep is None:
+            fus.add_row(fid, _dot(view.is_alive(wire.ROLE_FUSION, fid)), "—", "—", "—", "—",
+                        "—", "—", "—", "—")
+            continue
+        fus.add_row(fid, _dot(view.is_alive(wire.ROLE_FUSION, fid)), str(rep.k),
+                    _num(rep.u, "{:+.5f}"), ",".join(rep.alive) or "—",
+                    Text(",".join(rep.missing) or "—",
+                         style="red" if rep.missing else ""),
+                    Text("YES" if rep.fallback else "no",
+                         style="bold red" if rep.fallback else ""),
+                    str(rep.rejected_total),
+                    Text(" ".join(f"{w}:{n}" for w, n in sorted(rep.implausible.items()))
+                         or "—", style="red" if rep.implausible else ""),
+                    Text(",".join(rep.quarantined) or "—",
+                         style="bold red" if rep.quarantined else ""))
+
+    foot = Text()
+    foot.append("missed ticks ")
+    foot.append(f"{view.missed_ticks}", style="bold red" if view.missed_ticks else "bold")
+    foot.append(f"/{view.judged_ticks}")
+    if view.conflicts:
+        foot.append(f"   conflicts {view.conflicts}", style="bold red")
+    foot.append("   rejected payloads ")
+    foot.append(f"{view.rejected_total}", style="bold red" if view.rejected_total else "bold")
+    by_kind = view.rejected_by_kind()
+    if by_kind:
+        foot.append(" (" + ", ".join(f"{k} {n}" for k, n in by_kind.items()) + ")")
+    workers = view.alive_ids(wire.ROLE_WORKER)
+    foot.append(f"   workers {len(workers)}/{len(view.hypotheses)}")
+    observers = {r: len(view.alive_ids(r)) for r in (wire.ROLE_MONITOR, wire.ROLE_RECORDER)}
+    foot.append("   observers " + ", ".join(f"{r} {n}" for r, n in observers.items()))
+    if view.dropped:
+        foot.append(f"   dropped {view.dropped}", style="red")
+    if view.operator_psi_cmd is not None:
+        foot.append(f"   operator command {view.operator_psi_cmd:+.2f}°")
+
+    body = Group(head, Text(), loop, Text(), hyp, Text(), fus, Text(), foot)
+    return Panel(body, title=title or "pac monitor", title_align="left", border_style="blue")
+
+
+def format_line(view: LoopView, now: float | None = None) -> str:
+    """One plain log line of the view (``pac monitor --plain``)."""
+    post = " ".join(f"{h.wid}:{_num(h.posterior, '{:.3f}')}" for h in view.hypothesis_order())
+    workers = view.alive_ids(wire.ROLE_WORKER)
+    fusion = ",".join(view.alive_ids(wire.ROLE_FUSION)) or "-"
+    fallback = ",".join(fid for fid, r in sorted(view.replicas.items()) if r.fallback)
+    parts = [
+        f"k={view.tick if view.tick is not None else '-'}",
+        f"t={_num(view.t, '{:.2f}', '-')}",
+        f"heading={_num(view.heading, '{:.3f}', '-')}",
+        f"cmd={_num(view.psi_cmd, '{:.3f}', '-')}",
+        f"u={_num(view.u, '{:.6g}', '-')}",
+        f"posterior=[{post}]",
+        f"workers={len(workers)}/{len(view.hypotheses)}",
+        f"fusion={fusion}",
+        f"plant={'up' if view.is_alive(wire.ROLE_PLANT, 'plant') else 'gone'}",
+        f"missed={view.missed_ticks}",
+        f"rejected={view.rejected_total}",
+        f"rate={view.ticks_per_s(now):.1f}/s",
+    ]
+    if fallback:
+        parts.append(f"fallback={fallback}")
+    lies = {w: n for r in view.replicas.values() for w, n in r.implausible.items()}
+    if lies:
+        parts.append("implausible=" + ",".join(f"{w}:{n}" for w, n in sorted(lies.items())))
+    quarantined = sorted({w for r in view.replicas.values() for w in r.quarantined})
+    if quarantined:
+        parts.append("quarantined=" + ",".join(quarantined))
+    if view.conflicts:
+        parts.append(f"conflicts={view.conflicts}")
+    if view.dropped:
+        parts.append(f"dropped={view.dropped}")
+    return " ".join(parts)
+
+
+# ---------------------------------------------------------------------------------------------
+# running
+
+
+def watch(observer: Observer, stop: threading.Event, *, until: float | None = None,
+          plain: bool = False, console: Console | None = None, out: IO[str] | None = None,
+          refresh_hz: float = 4.0, line_every_s: float = 1.0) -> None:
+    """Show ``observer``'s view until ``stop`` is set or ``time.monotonic()`` reaches
+    ``until``: a rich live view on ``console``, or with ``plain`` one :func:`format_line`
+    per ``line_every_s`` on ``out``; either way a last frame or line at the end shows
+    everything received. The observer must be started; it is pumped on this thread."""
+    view = observer.view
+
+    def done() -> bool:
+        return stop.is_set() or (until is not None and time.monotonic() >= until)
+
+    def wait_until(t: float) -> None:
+        while not done() and time.monotonic() < t:
+            left = t - time.monotonic()
+            if until is not None:
+                left = min(left, until - time.monotonic())
+            observer.pump(max(0.0, min(0.1, left)))
+
+    if plain:
+        stream = out if out is not None else sys.stdout
+        next_line = time.monotonic() + line_every_s
+        while not done():
+            wait_until(next_line)
+            if done():
+                break
+            print(format_line(view), file=stream, flush=True)
+            next_line += line_every_s
+        observer.pump(0.0)
+        print(format_line(view), file=stream, flush=True)
+        return
+    period = 1.0 / refresh_hz
+    with Live(render(view), console=console, auto_refresh=False, transient=False) as live:
+        while not done():
+            wait_until(time.monotonic() + period)
+            live.update(render(view), refresh=True)
+        observer.pump(0.0)  # the last frame shows everything received
+        live.update(render(view), refresh=True)
+
+
+def main(cfg: MonitorConfig, stop: threading.Event, *,
+         bus_factory: Callable[[BusConfig], Bus] = ZenohBus, console: Console | None = None,
+         out: IO[str] | None = None) -> int:
+    """Attach to the loop and show it until ``stop`` or ``cfg.duration``; the session is
+    always closed."""
+    until = None if cfg.duration is None else time.monotonic() + cfg.duration
+    with bus_factory(cfg.bus) as bus, Observer(bus, cfg.vehicle, run=cfg.run) as obs:
+        # announced after the subscriptions (declarations travel in order)
+        bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR,
+                                         f"monitor-{os.getpid()}"))
+        log.info("monitor attached: %s on %s", wire.vehicle_expr(cfg.vehicle),
+                 ", ".join(cfg.bus.connect or cfg.bus.listen))
+        watch(obs, stop, until=until, plain=cfg.plain, console=console, out=out,
+              refresh_hz=cfg.refresh_hz)
+    log.info("monitor detached")
+    return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", default=None,
+                   help="only this run id (default: follow the latest measurement's run)")
+    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
+                   help="exit after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--plain", action="store_true",
+                   help="one plain line per second (the default when stdout is not a terminal)")
+    p.add_argument("--refresh", type=positive_float, default=4.0, metavar="HZ",
+                   help="redraws per second of the live view (default %(default)s)")
+    runtime.add_bus_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    runtime.setup_logging(args.log_level, "monitor")
+    cfg = MonitorConfig(vehicle=args.vehicle, bus=runtime.bus_config(args), run=args.run,
+                        duration=args.duration, plain=args.plain or not sys.stdout.isatty(),
+                        refresh_hz=args.refresh)
+    return main(cfg, runtime.stop_on_signals())

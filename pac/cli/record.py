@@ -1,0 +1,48 @@
+"""Record every sample of a running loop to an MCAP file, until Ctrl-C (SIGINT), SIGTERM or
+--duration (docs/architecture.md §7).
+
+Every publication on pac/<vehicle>/** is written as received (key, payload, receive time),
+one MCAP channel per key (msgpack, schema-less); liveliness tokens appearing and vanishing on
+pac/<vehicle>/alive/** go to channels of their own. It joins the mesh as a peer (default:
+connect to tcp/127.0.0.1:7447), only subscribes, and holds the liveliness token
+pac/<vehicle>/alive/recorder/recorder-<pid>. With --scenario the loop's scenario is attached
+to the file so that `pac figures` can compute the desired control from the recording alone.
+The file format is described in pac/observe/recording.py.
+
+examples:
+  pac record --out run.mcap
+  pac record --out run.mcap --scenario sim2 --connect tcp/10.231.0.1:7447
+  pac record --out run.mcap --duration 30 && pac figures run.mcap
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pac import runtime
+from pac.cli.args import positive_float
+from pac.observe import recording
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, metavar="FILE",
+                   help="the MCAP file to write (its directory is created)")
+    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
+                   help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--scenario", default=None, metavar="SCENARIO",
+                   help="the loop's scenario (built-in name or TOML path), attached to the file")
+    p.add_argument("--no-liveliness", dest="liveliness", action="store_false",
+                   help="do not record the liveliness tokens")
+    runtime.add_bus_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    runtime.setup_logging(args.log_level, "record")
+    cfg = recording.RecordConfig(out=args.out, vehicle=args.vehicle,
+                                 bus=runtime.bus_config(args), duration=args.duration,
+                                 liveliness=args.liveliness, scenario=args.scenario)
+    stats = recording.main(cfg, runtime.stop_on_signals())
+    print(f"{cfg.out}: {stats.samples} samples on {stats.keys} keys, "
+          f"{stats.liveliness_events} liveliness events, {stats.dropped} dropped")
+    return 0

@@ -1,0 +1,116 @@
+"""Run the whole loop as separate OS processes on this machine: a plant, one worker per
+hypothesis and the fusion replicas, over a Zenoh peer mesh on loopback, supervised (a killed
+worker is restarted). Writes DIR/summary.json and DIR/runs.npz (docs/architecture.md §6, engine
+"distributed", with the alive mask and loop statistics) and the processes' logs in DIR/logs.
+
+In --lockstep mode with no fault it reproduces `pac simulate --mc 1` with the same seed.
+Faults are real signals to real pids: --fault TARGET:ACTION@SECONDS with TARGET a process
+name (plant, worker-j1, fusion-a, router with a router) and ACTION kill | kill-for-good | stop |
+cont | term. A bad fault, or a real-time deadline at or above the tick period dt / speed, is
+refused before any process starts (exit code 2).
+
+examples:
+  pac run sim1 --lockstep --seed 3 --out out/run1
+  pac run sim2 --speed 5 --fault worker-j4:kill@45 --out out/run2 --figures
+  pac monitor --connect tcp/127.0.0.1:7447      # watch it from another terminal
+  pac certs --out certs && pac run sim1 --lockstep --secure certs --endpoint tls/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pac import runtime
+from pac.cli.args import positive_float, positive_int
+from pac.cli.simulate import print_summary
+from pac.core import scenario
+from pac.deploy.run import Fault, RunConfig
+from pac.deploy.run import run as run_loop
+
+
+def fault(text: str) -> Fault:
+    try:
+        return Fault.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> None:
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
+                   help="override the scenario's length")
+    p.add_argument("--endpoint", default=runtime.DEFAULT_ENDPOINT, metavar="EP",
+                   help="endpoint the run's mesh listens on (default %(default)s)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true",
+                      help="as fast as the loop goes, deterministic")
+    mode.add_argument("--speed", type=positive_float, default=default_speed,
+                      help="real time, X times faster than dt (default %(default)s)")
+    p.add_argument("--fusion", type=positive_int, default=2, metavar="N",
+                   help="fusion replicas (hot standby; default %(default)s)")
+    p.add_argument("--fusion-deadline", type=positive_float, metavar="SECONDS",
+                   help="fusion waits for reports this long (default 0.1 s lockstep, "
+                        "half a tick real time; real time: below the tick)")
+    p.add_argument("--plant-deadline", type=positive_float, metavar="SECONDS",
+                   help="plant waits for u(k) this long (default 1 s lockstep, 0.9 tick; "
+                        "real time: below the tick)")
+    p.add_argument("--spares", type=int, default=1, metavar="N",
+                   help="spare worker processes kept ready (imports done, session open); a "
+                        "killed worker's id goes to one at once and a new spare starts "
+                        "(default %(default)s; 0: restart the worker afresh; none with --secure)")
+    p.add_argument("--fault", type=fault, action="append", default=[],
+                   metavar="TARGET:ACTION@S", help="inject a real fault (repeatable)")
+    p.add_argument("--figures", action="store_true", help="also write figures 2-11 as PNG")
+    p.add_argument("--secure", type=Path, metavar="DIR", default=None,
+                   help="security profile: mutual TLS and access control with the "
+                        "certificates of DIR (`pac certs --out DIR`); the endpoint must be "
+                        f"tls/HOST:PORT (default with --secure {runtime.SECURE_DEFAULT_ENDPOINT})")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
+    p.add_argument("--out", metavar="DIR", help="output directory (default out/run-<scenario>)")
+    add_run_arguments(p, default_speed=1.0)
+
+
+def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
+    sc = scenario.load(args.scenario, args.duration)
+    endpoint = args.endpoint
+    if args.secure is not None and endpoint == runtime.DEFAULT_ENDPOINT:
+        endpoint = runtime.SECURE_DEFAULT_ENDPOINT  # --endpoint not given: its tls twin
+    return RunConfig(
+        scenario=sc, out=Path(out), seed=args.seed, endpoint=endpoint,
+        lockstep=args.lockstep, speed=args.speed, fusion=args.fusion,
+        fusion_deadline=args.fusion_deadline, plant_deadline=args.plant_deadline,
+        faults=tuple(args.fault), secure=args.secure, spares=args.spares,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    runtime.setup_logging("INFO", "run")
+    out = args.out or f"out/run-{scenario.load(args.scenario).name}"
+    cfg = config_from_args(args, out)
+    stop = runtime.stop_on_signals()
+    sim = run_loop(cfg, stop=stop)
+    print_summary(sim.summary, out)
+    print_loop(sim.summary)
+    if args.figures:
+        from pac.engine.figures import write_figures
+
+        for path in write_figures(sim.arrays, sim.summary, out):
+            print(f"  figure {path}")
+    return 0
+
+
+def print_loop(summary: dict[str, object]) -> None:
+    loop = summary.get("loop")
+    if not isinstance(loop, dict):
+        return
+    lat = loop.get("latency_s") or {}
+    print(f"  loop: {loop['ticks']} ticks, {loop['missed_ticks']} missed, "
+          f"{loop['fallback_ticks']} fallback, latency p50/p99 "
+          f"{1e3 * lat.get('p50', float('nan')):.2f}/{1e3 * lat.get('p99', float('nan')):.2f} ms")
+    restarted = {k: v for k, v in loop.get("restarts", {}).items() if v}
+    if restarted:
+        print(f"  restarts: {restarted}")

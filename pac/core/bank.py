@@ -1,0 +1,184 @@
+"""The offline part of partitioned adaptive control (paper §V).
+
+Per hypothesis θ_i: the discrete model (Φ_i, G_i), the Kalman gain, innovation variance and
+covariance sequences, and the LQ gain sequence. None depends on a measurement, so they are
+computed once and shared by every Monte Carlo run, every worker and the fusion service.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pac.core import kalman, lqg, model
+from pac.core.scenario import Scenario
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FilterBank:
+    """Offline quantities of F filters over S ticks. Models may vary in time (the "desired"
+    filter knows J(t)); ``Phi[f, k]`` is the model over [k, k+1)."""
+
+    Phi: Array  # (F, S, 3, 3)
+    G: Array  # (F, S, 3)
+    kalman_gain: Array  # (F, S, 3)
+    S: Array  # (F, S) innovation variance (eq. 9)
+    P: Array  # (F, S, 3, 3) posterior covariance P(k|k)
+    lq_gain: Array  # (F, S, 3): u(k) = −L(k)(x̂(k|k) − x_ref(k))
+
+    @property
+    def loglik_offset(self) -> Array:
+        """−½ ln(2π S): the measurement-independent part of ℓ (eq. 7)."""
+        out: Array = -0.5 * np.log(2.0 * np.pi * self.S)
+        return out
+
+
+def noise_covariance(sc: Scenario) -> Array:
+    return model.process_noise(sc.Q)
+
+
+def lq_gains(sc: Scenario, Phi: Array, G: Array) -> Array:
+    """LQ gains for models ``Phi (F, S, 3, 3)``, ``G (F, S, 3)`` with the scenario's weights."""
+    n = model.STATE_DIM
+    Wx = sc.state_weight * np.eye(n)
+    if sc.horizon == "steady":
+        # The gain of the model at tick 0, held: for open-ended deployments.
+        L = lqg.steady_state_gain(Phi[:, 0], G[:, 0], Wx, sc.control_weight)
+        return np.repeat(L[:, None, :], Phi.shape[1], axis=1)
+    return lqg.finite_horizon_gains(Phi, G, Wx, sc.control_weight, sc.terminal_weight * np.eye(n))
+
+
+def build(sc: Scenario, J: Array, C: Array) -> FilterBank:
+    """Offline bank for filters whose parameters are ``J (F, S)``, ``C (F, S)`` per tick."""
+    J = np.asarray(J, dtype=float)
+    C = np.asarray(C, dtype=float)
+    # Discretize each distinct (J, C) once; most filters are time-invariant.
+    pairs, inverse = np.unique(np.stack([J.ravel(), C.ravel()], axis=1), axis=0,
+                               return_inverse=True)
+    Phi_u, G_u = model.discrete_model(pairs[:, 0], pairs[:, 1], sc.T, sc.gain, sc.dt)
+    inverse = inverse.reshape(J.shape)
+    Phi, G = Phi_u[inverse], G_u[inverse]
+    gain, S, P = kalman.covariance_sequence(
+        Phi, noise_covariance(sc), model.MEASUREMENT_MATRIX, sc.R, np.array(sc.P0)
+    )
+    return FilterBank(Phi=Phi, G=G, kalman_gain=gain, S=S, P=P, lq_gain=lq_gains(sc, Phi, G))
+
+
+def hypothesis_parameters(sc: Scenario, only: int | None = None) -> tuple[Array, Array]:
+    """(J, C) of every hypothesis (or of hypothesis ``only``), held over all ticks: shapes
+    (H, S) (or (1, S))."""
+    hyps = sc.hypotheses if only is None else sc.hypotheses[only:only + 1]
+    J = np.array([[h.J] for h in hyps]).repeat(sc.steps, axis=1)
+    C = np.array([[h.C] for h in hyps]).repeat(sc.steps, axis=1)
+    return J, C
+
+
+def hypothesis_bank(sc: Scenario, only: int | None = None) -> FilterBank:
+    """The bank of the scenario's hypotheses (what the workers run), or of hypothesis
+    ``only`` alone (the same rows: every filter's recursion is its own)."""
+    return build(sc, *hypothesis_parameters(sc, only))
+
+
+#: Layout of the engine's per-tick affine map: inputs [x̂(k−1) (3), u(k−1), z(k), 1] and
+#: outputs [x̂(k|k) (3), ν(k), u_i(k)].
+STEP_INPUTS, STEP_OUTPUTS = 6, 5
+
+
+def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array) -> Array:
+    """One tick of every filter as an affine map, ``M (S, F, 6, 5)`` on row vectors.
+
+    With the gains fixed offline, a tick — predict with u(k−1) (skipped at k = 0, where
+    x̂⁻ = x̂0), innovation ν = z − H x̂⁻ (eq. 8), update, control u_i = −L_i(x̂ − x_ref) — is
+    affine in (x̂(k−1), u(k−1), z(k)). The map is obtained by evaluating those same kalman and
+    lqg functions on the unit inputs, so the engine runs the paper's equations as one small
+    matrix product per tick and filter.
+    """
+    F, S = fb.Phi.shape[:2]
+    basis = np.eye(STEP_INPUTS)  # rows: the unit inputs; the last is the constant 1
+    xb, ub, zb, cb = basis[:, :3], basis[:, 3], basis[:, 4], basis[:, 5]
+    Hm = model.MEASUREMENT_MATRIX
+    # Filter-major, time-major stacks of 6 input rows: (S, F, 6, ·)
+    Phi = np.moveaxis(fb.Phi, 1, 0)
+    G = np.moveaxis(fb.G, 1, 0)[:, :, None, :]
+    gain = np.moveaxis(fb.kalman_gain, 1, 0)[:, :, None, :]
+    L = np.moveaxis(fb.lq_gain, 1, 0)
+    x_pred = np.empty((S, F, STEP_INPUTS, 3))
+    # Φ[k−1] predicts into tick k; the constant input carries x̂0 at k = 0.
+    x_pred[1:] = kalman.predict_mean(xb, Phi[:-1], G[:-1], ub)
+    x_pred[0] = cb[:, None] * x0_hat
+    nu = kalman.innovation(zb, x_pred, Hm)
+    x_upd = kalman.update_mean(x_pred, gain, nu)
+    u = lqg.control(x_upd, L, cb[:, None] * x_ref[:, None, None, :])
+    M = np.empty((S, F, STEP_INPUTS, STEP_OUTPUTS))
+    M[..., :3], M[..., 3], M[..., 4] = x_upd, nu, u
+    return M
+
+
+@dataclass(frozen=True)
+class HypothesisSequences:
+    """The offline quantities of one hypothesis at any tick, past the scenario's end too.
+
+    Beyond the horizon an open-ended deployment keeps going: the covariance recursion runs on
+    until it has converged to rounding (its last value then holds; a filter that keeps
+    recursing stays on it) and the control uses the steady-state DARE gain.
+    """
+
+    P: Array  # (T, 3, 3) P_i(k|k), T >= S ticks: the scenario's and on to convergence
+    S: Array  # (T,) innovation variance S_i(k) (eq. 9)
+    lq_gain: Array  # (S, 3) L_i(k), finite horizon (eq. 4)
+    lq_gain_steady: Array  # (3,) the DARE gain
+
+    def covariance(self, k: int) -> Array:
+        """P_i(k|k)."""
+        return self.P[min(k, len(self.P) - 1)]
+
+    def innovation_variance(self, k: int) -> float:
+        """S_i(k) = H P_i(k|k−1) Hᵀ + R."""
+        return float(self.S[min(k, len(self.S) - 1)])
+
+    def gain(self, k: int) -> Array:
+        """L_i(k): u_i(k) = −L_i(k)(x̂_i(k|k) − x_ref(k))."""
+        return self.lq_gain[k] if k < len(self.lq_gain) else self.lq_gain_steady
+
+
+#: The covariance recursion has converged when one tick changes P by at most this, relative.
+CONVERGED_RTOL = 1e-15
+MAX_EXTRA_TICKS = 100_000
+
+
+def converged_tail(P_last: Array, Phi: Array, Qd: Array, R: float) -> tuple[Array, Array]:
+    """The covariance recursion of a time-invariant model continued from ``P_last`` until one
+    tick changes it by at most :data:`CONVERGED_RTOL` (about 100 ticks for sim1's bank):
+    ``(P (n, 3, 3), S (n,))`` of the ticks after ``P_last``."""
+    Ps, Ss = [], []
+    P = P_last
+    for _ in range(MAX_EXTRA_TICKS):
+        _, S, P_next = kalman.covariance_update(kalman.predict_covariance(P, Phi, Qd),
+                                                model.MEASUREMENT_MATRIX, R)
+        Ps.append(P_next)
+        Ss.append(float(S))
+        done = np.max(np.abs(P_next - P)) <= CONVERGED_RTOL * np.max(np.abs(P_next))
+        P = P_next
+        if done:
+            break
+    return np.array(Ps).reshape(-1, 3, 3), np.array(Ss)
+
+
+def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[HypothesisSequences]:
+    """:class:`HypothesisSequences` of every hypothesis of the scenario, in bank order, or
+    ``[that of hypothesis only]`` (a worker needs its own: a 64-bank costs each worker
+    about 3 s of CPU at start-up, its own row 1/64 of it)."""
+    fb = hypothesis_bank(sc, only)
+    steady = lqg.steady_state_gain(fb.Phi[:, 0], fb.G[:, 0], sc.state_weight * np.eye(3),
+                                   sc.control_weight)
+    out = []
+    for i in range(fb.Phi.shape[0]):
+        P_tail, S_tail = converged_tail(fb.P[i, -1], fb.Phi[i, -1], noise_covariance(sc), sc.R)
+        out.append(HypothesisSequences(P=np.concatenate([fb.P[i], P_tail]),
+                                       S=np.concatenate([fb.S[i], S_tail]),
+                                       lq_gain=fb.lq_gain[i], lq_gain_steady=steady[i]))
+    return out

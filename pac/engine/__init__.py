@@ -1,0 +1,1 @@
+"""The in-process vectorized engine: Monte Carlo runs, summaries, the output files, figures."""

@@ -1,0 +1,283 @@
+"""The in-process engine: partitioned adaptive control vectorized over Monte Carlo runs.
+
+Every Monte Carlo run is a row of a batch and every filter a column, so one tick of the whole
+experiment is a handful of array operations (paper §III, docs/architecture.md §4 for the timing
+convention):
+
+* plant: z(k) = H x(k) + v(k); x(k+1) = Φ_true(k) x(k) + G_true(k) u(k) + w(k)
+* bank: Kalman step of each hypothesis with u(k−1) and z(k), innovation log-likelihood ℓ_i(k)
+* fusion: log-domain Bayes (eq. 6) with the floor; u(k) = Σ p_i u_i(k) (eq. 5)
+* actuator: with the scenario's ``u_max`` the plant, the filters' next prediction and the
+  eq. (4) cost all see the applied u(k) = clip(u, −u_max, u_max) (:func:`pac.core.model.saturate`)
+
+Besides the H hypotheses the bank carries two reference filters on the same measurements: the
+"desired" one knows the true J(t) (the paper's desired control), the "nominal" one is designed
+for J0 alone. With ``compare=True`` two more copies of every run, on the same noise, close the
+loop with the desired and with the nominal control, so the eq. (4) cost of the three
+controllers can be compared.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pac.core import bank as bank_mod
+from pac.core import kalman, model, partition
+from pac.core.scenario import Scenario
+
+Array = NDArray[np.float64]
+CONTROLLERS = ("adaptive", "desired", "nominal")
+ProgressFn = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Random draws of M runs: initial state, plant noise and measurement noise."""
+
+    x0: Array  # (M, 3)
+    w: Array  # (M, S, 3) enters x(k+1)
+    v: Array  # (M, S) enters z(k)
+
+
+def draw_noise(sc: Scenario, seed: int, runs: int | range) -> Noise:
+    """Noise of the given runs. Run m of seed s always draws the same numbers (its generator is
+    seeded with ``[s, m]``), whatever the number of runs: the distributed plant with run 0
+    replays run 0 of ``pac simulate`` exactly."""
+    runs = range(runs) if isinstance(runs, int) else runs
+    S = sc.steps
+    # Per run, one draw of 3 + 2S standard normals: the same stream as drawing x0, w, v in turn
+    n = np.stack([np.random.default_rng([seed, m]).standard_normal(3 + 2 * S) for m in runs])
+    x0 = np.asarray(sc.x0_hat) + n[:, :3] @ _psd_sqrt(np.array(sc.P0)).T
+    w = np.sqrt(sc.Q) * n[:, 3 : 3 + S, None] * model.NOISE_INPUT
+    v = np.sqrt(sc.R) * n[:, 3 + S :]
+    return Noise(x0, w, v)
+
+
+def _psd_sqrt(P: Array) -> Array:
+    vals, vecs = np.linalg.eigh(0.5 * (P + P.T))
+    out: Array = vecs @ np.diag(np.sqrt(np.clip(vals, 0.0, None))) @ vecs.T
+    return out
+
+
+def reference_parameters(sc: Scenario) -> tuple[Array, Array]:
+    """(J, C) per tick of the bank plus the desired (true J(t)) and nominal (J0) filters:
+    shapes (H + 2, S)."""
+    J_h, C_h = bank_mod.hypothesis_parameters(sc)
+    J_true, C_true = sc.true_parameters()
+    J = np.vstack([J_h, J_true, np.full(sc.steps, sc.J_nominal)])
+    C = np.vstack([C_h, C_true, np.full(sc.steps, sc.C)])
+    return J, C
+
+
+@functools.lru_cache(maxsize=8)
+def reference_bank(sc: Scenario) -> bank_mod.FilterBank:
+    """Offline sequences of the H hypotheses plus the desired and nominal filters, computed
+    once per scenario and shared by every call (paper §V). Treat the arrays as read-only."""
+    return bank_mod.build(sc, *reference_parameters(sc))
+
+
+@functools.lru_cache(maxsize=8)
+def step_maps(sc: Scenario) -> Array:
+    """Every reference-bank filter's tick as one affine map on [x̂(k−1), u(k−1), z(k), 1]
+    (see :func:`pac.core.bank.affine_step_maps`), cached per scenario."""
+    return bank_mod.affine_step_maps(
+        reference_bank(sc), command_reference(sc), np.asarray(sc.x0_hat, dtype=float)
+    )
+
+
+def command_reference(sc: Scenario) -> Array:
+    """x_ref(k) = [ψ_cmd(k), 0, 0] for every tick: (S, 3)."""
+    x_ref = np.zeros((sc.steps, 3))
+    x_ref[:, 0] = sc.psi_cmd()
+    return x_ref
+
+
+@dataclass(frozen=True)
+class TickArrays:
+    """Everything a tick of the engine needs that depends on no measurement, indexed by tick
+    and computed once per scenario (paper §V): the loop itself only does the arithmetic that
+    involves z(k)."""
+
+    step: Array  # (S, F, 5, 6) every filter's affine tick (step_maps), on column vectors
+    plant: Array  # (S, 3, 4) the true model: x(k+1) = plant[k] @ [x(k); u(k)] + w(k) (eq. 3)
+    half_precision: Array  # (S, H, 1) 1 / (2 S_i(k)): q_i = ν_i² / (2 S_i) (eq. 7)
+    norm: Array  # (S, H, 1) g_i = (2π S_i(k))^(−½): e^ℓ_i = g_i e^(−q_i) (eq. 7)
+    log_norm: Array  # (S, H, 1) ln g_i
+
+
+@functools.lru_cache(maxsize=8)
+def tick_arrays(sc: Scenario) -> TickArrays:
+    """:class:`TickArrays` of the scenario, cached. Treat the arrays as read-only."""
+    fb = reference_bank(sc)
+    H = len(sc.hypotheses)
+    basis = np.eye(4)  # unit inputs [x (3), u]
+    Phi_true, G_true = fb.Phi[H], fb.G[H]  # the desired filter's model is the true one
+    plant = kalman.predict_mean(basis[:, :3], Phi_true, G_true[:, None, :], basis[:, 3])
+    S_k = np.ascontiguousarray(fb.S[:H].T)[..., None]
+    log_norm = np.ascontiguousarray(fb.loglik_offset[:H].T)[..., None]
+    return TickArrays(step=np.ascontiguousarray(np.swapaxes(step_maps(sc), -1, -2)),
+                      plant=np.ascontiguousarray(np.swapaxes(plant, -1, -2)),
+                      half_precision=0.5 / S_k, norm=np.exp(log_norm), log_norm=log_norm)
+
+
+@dataclass
+class Simulation:
+    """Arrays of docs/architecture.md §6 (``runs.npz``) and the summary (``summary.json``)."""
+
+    arrays: dict[str, Array]
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    def __getitem__(self, key: str) -> Array:
+        return self.arrays[key]
+
+
+def simulate(
+    sc: Scenario,
+    mc: int = 100,
+    seed: int = 0,
+    *,
+    compare: bool = True,
+    progress: ProgressFn | None = None,
+) -> Simulation:
+    """Run ``mc`` Monte Carlo runs of the scenario; returns the arrays and summary of §6."""
+    if mc < 1:
+        raise ValueError(f"mc = {mc!r}: need at least one run")
+    started = time.perf_counter()
+    S, H = sc.steps, len(sc.hypotheses)
+    n_ctrl = len(CONTROLLERS) if compare else 1
+    B = n_ctrl * mc
+    F, i_des, i_nom = H + 2, H, H + 1  # filters: bank, desired (true J(t)), nominal (J0)
+    fb, ta = reference_bank(sc), tick_arrays(sc)
+    x_ref = command_reference(sc)
+    noise = draw_noise(sc, seed, mc)
+
+    # Tick-major histories, which are also the loop's state, runs on the last axis so that
+    # every quantity of a tick is a contiguous row: xu[k] = [x(k); u(k)] of every closed loop
+    # (runs: adaptive, then desired and nominal on the same noise), post[k + 1] = p(k) of the
+    # adaptive runs, (H, mc).
+    xu = np.empty((S + 1, 4, B))
+    w, v = np.empty((S, 3, B)), np.empty((S, B))
+    for i in range(n_ctrl):
+        runs = slice(i * mc, (i + 1) * mc)
+        xu[0, :3, runs] = noise.x0.T
+        w[..., runs] = noise.w.transpose(1, 2, 0)
+        v[:, runs] = noise.v.T
+    post = np.empty((S + 1, H, mc))
+    post[0] = 1.0 / H
+    x_hat = np.empty((S, 3, mc))
+    u_des = np.empty((S, mc))
+    fast = sc.floor > 0.0 and sc.switch_probability <= 0.0  # else the log-domain eq. (6)
+    logp = partition.uniform_log_prior(H, (mc,))
+
+    # Filter-major work buffers and fixed views of them
+    r = np.zeros((F, bank_mod.STEP_INPUTS, B))  # [x̂(k−1); u(k−1); z(k); 1]
+    r[:, 5] = 1.0
+    r_x, r_u, r_z = r[:, :3], r[:, 3], r[:, 4]
+    o = np.empty((F, bank_mod.STEP_OUTPUTS, B))  # [x̂(k|k); ν(k); u_i(k)]
+    xf, nu, uf = o[:H, :3, :mc], o[:H, 3, :mc], o[:, 4]
+    u_bank = uf[:H, :mc]
+    q, x_next = np.empty((H, mc)), np.empty((3, B))
+    report_every = max(1, S // 100)
+
+    for k in range(S):
+        u = xu[k, 3]
+        np.add(xu[k, 0], v[k], out=r_z)  # z(k) = H x(k) + v(k) (eq. 2), to every filter
+        np.matmul(ta.step[k], r, out=o)
+        np.square(nu, out=q)
+        q *= ta.half_precision[k]  # q_i = ν_i² / (2 S_i) (eq. 7)
+        p = post[k + 1]
+        if fast:
+            partition.floored_update(post[k], q, ta.norm[k], sc.floor, out=p)
+        else:
+            logp = partition.posterior_update(logp, (ta.log_norm[k] - q).T, floor=sc.floor,
+                                              switch_probability=sc.switch_probability)
+            np.exp(logp.T, out=p)
+        partition.fuse_control(p[:, None], xf, axis=0, out=x_hat[k])  # x̂ = Σ p_i x̂_i
+        partition.fuse_control(p, u_bank, axis=0, out=u[:mc])  # eq. (5)
+        if compare:
+            u[mc : 2 * mc] = uf[i_des, mc : 2 * mc]
+            u[2 * mc :] = uf[i_nom, 2 * mc :]
+        if sc.u_max is not None:  # the applied control of every closed loop
+            model.saturate(u, sc.u_max, out=u)
+        u_des[k] = uf[i_des, :mc]
+        r_x[...] = o[:, :3]
+        r_u[...] = u
+        np.add(np.matmul(ta.plant[k], xu[k], out=x_next), w[k], out=xu[k + 1, :3])
+        if progress is not None and (k % report_every == 0 or k == S - 1):
+            progress(k + 1, S)
+
+    x_all = xu[:, :3].transpose(2, 0, 1)  # (B, S + 1, 3)
+    u_all = xu[:S, 3].T  # (B, S)
+    h_model = fb.Phi[:H, 0], fb.G[:H, 0]
+    arrays: dict[str, Array] = {
+        "t": sc.t,
+        "z": np.ascontiguousarray((xu[:S, 0, :mc] + v[:, :mc]).T),
+        "u": np.ascontiguousarray(u_all[:mc]),
+        "u_desired": model.saturate(np.ascontiguousarray(u_des.T), sc.u_max),
+        "x_true": np.ascontiguousarray(x_all[:mc, :S]),
+        "x_hat": np.ascontiguousarray(x_hat.transpose(2, 0, 1)),
+        "posterior": np.ascontiguousarray(post[1:].transpose(2, 0, 1)),
+        "J_true": sc.true_parameters()[0],
+        "psi_cmd": x_ref[:, 0].copy(),
+        "Phi": h_model[0],
+        "G": h_model[1],
+        "Qd": bank_mod.noise_covariance(sc),
+        "R": np.array(sc.R),
+        "Hm": model.MEASUREMENT_MATRIX.copy(),
+        "x0_hat": np.asarray(sc.x0_hat, dtype=float),
+        "P0": np.array(sc.P0),
+        "floor": np.array(sc.floor),
+        "gains": fb.lq_gain[:H],
+    }
+    costs = {
+        name: lq_cost(sc, x_all[i * mc : (i + 1) * mc], u_all[i * mc : (i + 1) * mc], x_ref)
+        for i, name in enumerate(CONTROLLERS[:n_ctrl])
+    }
+    from pac.engine.summary import summarize  # local: summary imports this module's types
+
+    wall = time.perf_counter() - started
+    return Simulation(arrays, summarize(sc, arrays, engine="inprocess", mc=mc, seed=seed,
+                                         wall_s=wall, costs=costs))
+
+
+def lq_cost(sc: Scenario, x: Array, u: Array, x_ref: Array) -> Array:
+    """Realized eq. (4) cost of each run: Σ_k (eᵀ W_x e + w_u u²) + e(S)ᵀ W_f e(S), e = x − x_ref.
+
+    ``x (M, S + 1, 3)`` includes the terminal state; x_ref(S) = x_ref(S − 1). ``u (M, S)`` is
+    the applied control, i.e. already saturated by the scenario's ``u_max``
+    (:func:`pac.core.model.saturate`; the engine's ``u`` and the plant's record both are)."""
+    e = x - np.vstack([x_ref, x_ref[-1:]])
+    running = sc.state_weight * np.sum(e[:, :-1] ** 2, axis=(1, 2)) + sc.control_weight * np.sum(
+        u**2, axis=1
+    )
+    out: Array = running + sc.terminal_weight * np.sum(e[:, -1] ** 2, axis=1)
+    return out
+
+
+def desired_control(sc: Scenario, z: Array, u: Array) -> Array:
+    """The desired control (the LQG of a filter that knows J(t)) on given measurements and
+    applied controls, ``z, u (M, S)`` → ``(M, S)``: what the engine computes inline, for a
+    trajectory recorded elsewhere (a distributed run). Same offline map, same arithmetic,
+    and, like the engine's, saturated by the scenario's ``u_max``: what the desired
+    controller would apply."""
+    H = len(sc.hypotheses)
+    M_des = step_maps(sc)[:, H]  # (S, 6, 5): the desired filter's affine tick
+    z = np.atleast_2d(z)
+    u = np.atleast_2d(u)
+    r = np.zeros((z.shape[0], bank_mod.STEP_INPUTS))
+    r[:, 5] = 1.0
+    out = np.empty_like(z)
+    for k in range(z.shape[1]):
+        r[:, 4] = z[:, k]
+        o = r @ M_des[k]
+        out[:, k] = model.saturate(o[:, 4], sc.u_max)
+        r[:, :3] = o[:, :3]
+        r[:, 3] = u[:, k]
+    return out

@@ -1,0 +1,1 @@
+"""Observing a running loop: live telemetry and MCAP recordings."""

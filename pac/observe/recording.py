@@ -1,0 +1,674 @@
+"""Recordings of the loop: every sample on ``pac/<vehicle>/**`` in an MCAP file
+(docs/architecture.md §7).
+
+File layout (MCAP, the robotics ecosystem's recording format; https://mcap.dev/spec):
+
+* one channel per concrete key expression, its topic the key, schema-less (schema id 0),
+  message encoding ``msgpack``, channel metadata ``{"kind": "sample"}``; each message is the
+  payload exactly as received (garbage included: a recording is evidence), ``log_time`` and
+  ``publish_time`` the receive time in ns since the Unix epoch, ``sequence`` the message's
+  index on its channel;
+* liveliness tokens appearing and vanishing on ``pac/<vehicle>/alive/**``: one channel per
+  token key with metadata ``{"kind": "liveliness"}`` and msgpack ``{"alive": bool}`` messages;
+* an optional attachment ``scenario.toml`` (``pac record --scenario``), so that the desired
+  control can be recomputed from the recording alone;
+* a metadata record ``pac.recording`` (vehicle, key expression, start time, counts).
+
+:func:`read_recording` yields ``(t_recv, key, payload)`` in the order received;
+:func:`recording_to_arrays` rebuilds the ``runs.npz`` arrays of docs/architecture.md §6 (M = 1)
+from the
+measurements, the truth and the controls, so ``pac figures`` can draw from a recording.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Final
+
+import msgpack
+import numpy as np
+import tomllib
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from numpy.typing import NDArray
+
+from pac import wire
+from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus
+from pac.core import bank, model
+from pac.core import scenario as scenario_mod
+
+log = logging.getLogger("pac.record")
+
+MCAP_MAGIC: Final = b"\x89MCAP0\r\n"
+MESSAGE_ENCODING: Final = "msgpack"
+KIND_SAMPLE: Final = "sample"
+KIND_LIVELINESS: Final = "liveliness"
+METADATA_NAME: Final = "pac.recording"
+SCENARIO_ATTACHMENT: Final = "scenario.toml"
+FORMAT_VERSION: Final = "1"
+CHUNK_SIZE: Final = 256 * 1024  # bytes; bounds what a SIGKILL can lose
+
+Array = NDArray[Any]
+
+
+class RecordingError(ValueError):
+    """A recording is unreadable or lacks what was asked of it; names the file."""
+
+
+def is_recording(path: str | Path) -> bool:
+    """True if ``path`` is a file starting with the MCAP magic bytes."""
+    p = Path(path)
+    if not p.is_file():
+        return False
+    with p.open("rb") as f:
+        return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+
+
+# ---------------------------------------------------------------------------------------------
+# writing
+
+
+class RecordingWriter:
+    """An MCAP file of ``(receive time, key, payload)`` samples, one channel per key.
+
+    Not thread-safe: write from one thread. :meth:`close` finishes the file (summary, index,
+    footer); until then a reader sees a truncated file.
+    """
+
+    def __init__(self, out: str | Path | IO[bytes], *, vehicle: str = wire.DEFAULT_VEHICLE,
+                 key_expr: str | None = None) -> None:
+        self._own: IO[bytes] | None = None
+        stream: IO[bytes]
+        if isinstance(out, (str, Path)):
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            self._own = stream = open(out, "wb")  # closed in close()
+        else:
+            stream = out
+        self._writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="pac")
+        self._channels: dict[tuple[str, str], int] = {}
+        self._sequence: dict[int, int] = {}
+        self.started_ns = time.time_ns()
+        self.vehicle = vehicle
+        self.key_expr = key_expr or wire.vehicle_expr(vehicle)
+        self.counts: dict[str, int] = {}  # key -> samples written
+        self.liveliness_events = 0
+        self.closed = False
+
+    def _channel(self, key: str, kind: str) -> int:
+        cid = self._channels.get((key, kind))
+        if cid is None:
+            cid = self._writer.register_channel(
+                topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0,
+                metadata={"kind": kind})
+            self._channels[key, kind] = cid
+        return cid
+
+    def _add(self, cid: int, t_ns: int, data: bytes) -> None:
+        seq = self._sequence.get(cid, 0)
+        self._sequence[cid] = seq + 1
+        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns,
+                                 sequence=seq)
+
+    def add_sample(self, t_ns: int, key: str, payload: bytes) -> None:
+        """One publication received at ``t_ns`` (ns since the Unix epoch)."""
+        self._add(self._channel(key, KIND_SAMPLE), t_ns, bytes(payload))
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def add_liveliness(self, t_ns: int, key: str, alive: bool) -> None:
+        """A liveliness token appeared (``alive``) or vanished at ``t_ns``."""
+        data: bytes = msgpack.packb({"alive": bool(alive)})
+        self._add(self._channel(key, KIND_LIVELINESS), t_ns, data)
+        self.liveliness_events += 1
+
+    def add_scenario(self, text: str) -> None:
+        """Attach the loop's scenario TOML (``scenario.toml``)."""
+        now = time.time_ns()
+        self._writer.add_attachment(create_time=now, log_time=now, name=SCENARIO_ATTACHMENT,
+                                    media_type="application/toml", data=text.encode())
+
+    @property
+    def samples(self) -> int:
+        """Samples written so far."""
+        return sum(self.counts.values())
+
+    def close(self, extra: dict[str, str] | None = None) -> None:
+        """Write the metadata record and finish the file. Idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            meta = {"format": FORMAT_VERSION, "vehicle": self.vehicle,
+                    "key_expr": self.key_expr, "started_unix_ns": str(self.started_ns),
+                    "finished_unix_ns": str(time.time_ns()), "samples": str(self.samples),
+                    "keys": str(len(self.counts)),
+                    "liveliness_events": str(self.liveliness_events), **(extra or {})}
+            self._writer.add_metadata(METADATA_NAME, meta)
+            self._writer.finish()
+        finally:
+            if self._own is not None:
+                self._own.close()
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+_Item = tuple[int, str, bytes | bool]  # (receive time ns, key, payload | alive)
+
+
+class Recorder:
+    """Records a bus into a :class:`RecordingWriter`: the callbacks only enqueue (stamped
+    with the receive time); :meth:`pump` writes on the caller's thread.
+
+    Parameters
+    ----------
+    bus
+        Any :class:`~pac.bus.Bus`; not closed by the recorder.
+    writer
+        Where to write; closed by :meth:`close`.
+    liveliness
+        Also record the tokens of ``pac/<vehicle>/alive/**``.
+    maxsize
+        Bound of the queue; when full the oldest sample is dropped (counted in
+        :attr:`dropped`), so a stalled disk never blocks a zenoh thread.
+    """
+
+    def __init__(self, bus: Bus, writer: RecordingWriter, *, liveliness: bool = True,
+                 maxsize: int = 1 << 20) -> None:
+        self.bus, self.writer = bus, writer
+        self.liveliness = liveliness
+        self._queue: EventQueue[_Item] = EventQueue(maxsize)
+        self._handles: list[Handle] = []
+
+    def start(self) -> Recorder:
+        """Declare the subscriber (and the liveliness watcher). Idempotent."""
+        if not self._handles:
+            q, clock = self._queue, time.time_ns
+            self._handles.append(self.bus.subscribe(
+                self.writer.key_expr, lambda k, p: q.put((clock(), k, p))))
+            if self.liveliness:
+                self._handles.append(self.bus.watch_liveliness(
+                    wire.alive_expr(self.writer.vehicle), lambda k, a: q.put((clock(), k, a)),
+                    history=True))
+        return self
+
+    @property
+    def dropped(self) -> int:
+        """Samples lost because the queue was full."""
+        return self._queue.dropped
+
+    def pump(self, timeout: float = 0.0) -> int:
+        """Wait at most ``timeout`` seconds for a sample, then write every queued one.
+        Returns the number written."""
+        first = self._queue.get(timeout=timeout)
+        if first is None:
+            return 0
+        items = [first, *self._queue.drain()]
+        for t_ns, key, data in items:
+            if isinstance(data, bool):
+                self.writer.add_liveliness(t_ns, key, data)
+            else:
+                self.writer.add_sample(t_ns, key, data)
+        return len(items)
+
+    def close(self) -> None:
+        """Undeclare, write what is still queued, finish the file. Idempotent."""
+        handles, self._handles = self._handles, []
+        for h in reversed(handles):
+            h.close()
+        if not self.writer.closed:
+            while self.pump(0.0):
+                pass
+            self.writer.close({"dropped": str(self.dropped)})
+        self._queue.close()
+
+    def __enter__(self) -> Recorder:
+        return self.start()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """``pac record``: where to write, what to record, for how long.
+
+    Attributes
+    ----------
+    out : the MCAP file (its directory is created).
+    vehicle : records ``pac/<vehicle>/**``.
+    bus : how to join the mesh.
+    duration : stop after this many seconds (None: until stopped).
+    liveliness : also record the liveliness tokens.
+    scenario : name or TOML path of the loop's scenario, attached to the file (optional).
+    """
+
+    out: Path
+    vehicle: str = wire.DEFAULT_VEHICLE
+    bus: BusConfig = field(default_factory=BusConfig)
+    duration: float | None = None
+    liveliness: bool = True
+    scenario: str | None = None
+
+
+@dataclass
+class RecordStats:
+    """What a recording session wrote."""
+
+    samples: int = 0
+    keys: int = 0
+    liveliness_events: int = 0
+    dropped: int = 0
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+def scenario_text(spec: str | Path) -> str:
+    """The TOML text of a scenario given as for :func:`pac.core.scenario.load` (validated)."""
+    scenario_mod.load(spec)  # raises ScenarioError naming the problem
+    path = Path(spec)
+    if path.suffix == ".toml" or path.exists():
+        return path.read_text()
+    return resources.files("pac.core.scenarios").joinpath(f"{spec}.toml").read_text()
+
+
+def main(cfg: RecordConfig, stop: threading.Event, *,
+         bus_factory: Callable[[BusConfig], Bus] = ZenohBus,
+         ready: threading.Event | None = None) -> RecordStats:
+    """Record until ``stop`` is set or ``cfg.duration`` has passed; the file is always
+    finished and the session closed. ``ready`` is set once the subscriber is declared."""
+    text = scenario_text(cfg.scenario) if cfg.scenario is not None else None
+    end = None if cfg.duration is None else time.monotonic() + cfg.duration
+    writer = RecordingWriter(cfg.out, vehicle=cfg.vehicle)
+    dropped = 0
+    try:
+        if text is not None:
+            writer.add_scenario(text)
+        with bus_factory(cfg.bus) as bus, Recorder(bus, writer,
+                                                   liveliness=cfg.liveliness) as rec:
+            # announced after the subscriber (declarations travel in order)
+            bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_RECORDER,
+                                             f"recorder-{os.getpid()}"))
+            log.info("recording %s to %s", writer.key_expr, cfg.out)
+            if ready is not None:
+                ready.set()
+            while not stop.is_set() and (end is None or time.monotonic() < end):
+                left = 0.1 if end is None else max(0.0, min(0.1, end - time.monotonic()))
+                rec.pump(left)
+            dropped = rec.dropped
+    finally:
+        writer.close()  # no-op when the recorder closed it
+    stats = RecordStats(samples=writer.samples, keys=len(writer.counts),
+                        liveliness_events=writer.liveliness_events, dropped=dropped,
+                        counts=dict(writer.counts))
+    log.info("recorded %d samples on %d keys (%d liveliness events, %d dropped) to %s",
+             stats.samples, stats.keys, stats.liveliness_events, stats.dropped, cfg.out)
+    return stats
+
+
+# ---------------------------------------------------------------------------------------------
+# reading
+
+
+_READ_ERRORS: Final = (McapError, ValueError, EOFError, KeyError, OSError)
+
+
+def _open_reader(path: str | Path) -> tuple[IO[bytes], Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such recording")
+    if not is_recording(p):
+        raise RecordingError(f"{p}: not an MCAP file (bad magic)")
+    f = p.open("rb")
+    return f, make_reader(f)
+
+
+def read_recording(path: str | Path, *, liveliness: bool = False
+                   ) -> Iterator[tuple[float, str, bytes]]:
+    """``(t_recv [s since the Unix epoch], key, payload)`` of every recorded sample, in the
+    order received. With ``liveliness``, token events are included as msgpack
+    ``{"alive": bool}`` payloads on their ``.../alive/<role>/<id>`` keys.
+
+    Raises
+    ------
+    RecordingError
+        If the file is not MCAP or is corrupt (a truncated file is read up to the damage).
+    """
+    f, reader = _open_reader(path)
+    with f:
+        try:
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                kind = channel.metadata.get("kind", KIND_SAMPLE)
+                if kind == KIND_SAMPLE or (liveliness and kind == KIND_LIVELINESS):
+                    yield message.log_time / 1e9, channel.topic, bytes(message.data)
+        except _READ_ERRORS as exc:
+            raise RecordingError(f"{path}: unreadable recording ({exc})") from exc
+
+
+def recording_metadata(path: str | Path) -> dict[str, str]:
+    """The ``pac.recording`` metadata record (empty for a file without one)."""
+    f, reader = _open_reader(path)
+    with f:
+        try:
+            for m in reader.iter_metadata():
+                if m.name == METADATA_NAME:
+                    return dict(m.metadata)
+        except _READ_ERRORS:
+            pass
+    return {}
+
+
+def recording_scenario(path: str | Path) -> scenario_mod.Scenario | None:
+    """The scenario attached by ``pac record --scenario``, or None."""
+    f, reader = _open_reader(path)
+    with f:
+        try:
+            attachments = list(reader.iter_attachments())
+        except _READ_ERRORS:
+            return None
+    for a in attachments:
+        if a.name == SCENARIO_ATTACHMENT:
+            source = f"{path}:{SCENARIO_ATTACHMENT}"
+            try:
+                return scenario_mod.from_dict(tomllib.loads(bytes(a.data).decode()), source)
+            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+                raise RecordingError(f"{source}: not valid TOML ({exc})") from None
+    return None
+
+
+@dataclass
+class _Run:
+    """The messages of one run, by tick."""
+
+    measurements: dict[int, wire.Measurement] = field(default_factory=dict)
+    truth: dict[int, wire.Truth] = field(default_factory=dict)
+    controls: dict[int, list[wire.FusionControl]] = field(default_factory=dict)
+    theta: dict[str, dict[str, float]] = field(default_factory=dict)
+    duplicates: int = 0
+
+
+def _collect(path: str | Path) -> tuple[dict[str, _Run], list[str], dict[str, dict[str, int]],
+                                         int, tuple[float, float]]:
+    runs: dict[str, _Run] = {}
+    order: list[str] = []  # runs by their first measurement
+    rejected: dict[str, wire.RejectCounter] = {}
+    n, t_first, t_last = 0, math.inf, -math.inf
+    for t_recv, key, payload in read_recording(path):
+        n += 1
+        t_first, t_last = min(t_first, t_recv), max(t_last, t_recv)
+        try:
+            kind = wire.parse_key(key).kind.value
+        except wire.WireError as exc:
+            rejected.setdefault("key", wire.RejectCounter()).record(exc)
+            continue
+        if kind == wire.KeyKind.PROGRESS.value:  # copies of measurements, for `pac run`
+            continue
+        try:
+            msg = wire.decode_any(key, payload)
+        except wire.WireError as exc:
+            rejected.setdefault(kind, wire.RejectCounter()).record(exc)
+            continue
+        run_id = getattr(msg, "run", None)
+        if run_id is None:
+            continue  # an operator command without a run: in psi_cmd of the measurements
+        r = runs.setdefault(run_id, _Run())
+        if isinstance(msg, wire.Measurement):
+            if msg.k in r.measurements:
+                r.duplicates += 1
+            else:
+                r.measurements[msg.k] = msg
+            if run_id not in order:
+                order.append(run_id)
+        elif isinstance(msg, wire.Truth):
+            r.truth.setdefault(msg.k, msg)
+        elif isinstance(msg, wire.FusionControl):
+            r.controls.setdefault(msg.k, []).append(msg)
+        elif isinstance(msg, wire.WorkerReport):
+            r.theta.setdefault(msg.wid, dict(msg.theta))
+    counts = {kind: c.snapshot() for kind, c in sorted(rejected.items())}
+    return runs, order, counts, n, (t_first, t_last)
+
+
+def _hypotheses(r: _Run, sc: scenario_mod.Scenario | None) -> list[dict[str, Any]]:
+    if sc is not None:
+        return [{"id": h.id, "J": h.J, "C": h.C} for h in sc.hypotheses]
+    wids = set(r.theta)
+    for cs in r.controls.values():
+        for c in cs:
+            wids.update(c.posterior, c.alive, c.missing)
+    hyps = [{"id": w, "J": r.theta.get(w, {}).get("J"), "C": r.theta.get(w, {}).get("C")}
+            for w in wids]
+    if all(h["J"] is not None for h in hyps):
+        return sorted(hyps, key=lambda h: (h["J"], h["id"]))
+    return sorted(hyps, key=lambda h: h["id"])
+
+
+def _segments(t: Array, J_true: Array, posterior: Array, hyps: list[dict[str, Any]]
+              ) -> list[dict[str, Any]]:
+    """Stretches of constant true J (from the truth) with the identification times of §6."""
+    from pac.engine.summary import first_tick
+
+    finite = np.isfinite(J_true)
+    if not finite.any():
+        return [{"t_start": float(t[0]), "J_true": None, "true_index": None}]
+    J = np.where(finite, J_true, np.nan)
+    starts = [int(np.flatnonzero(finite)[0])]
+    for k in range(starts[0] + 1, len(J)):
+        if finite[k] and J[k] != J[starts[-1]]:
+            starts.append(k)
+    bounds = [*starts, len(J)]
+    Js = [h["J"] for h in hyps]
+    out = []
+    for k0, k1 in itertools.pairwise(bounds):
+        seg: dict[str, Any] = {"t_start": float(t[k0]), "J_true": float(J[k0]),
+                               "true_index": None, "true_id": None,
+                               "time_to_largest_s": None, "time_to_0.9_s": None}
+        if Js and all(j is not None and j > 0 for j in Js):
+            i = int(np.argmin([abs(math.log(j / J[k0])) for j in Js]))
+            p = posterior[0, k0:k1]
+            p_true = p[:, i]
+            others = np.delete(p, i, axis=1)
+            largest = p_true > (others.max(axis=1) if others.shape[1] else -np.inf)
+            k_l, k_9 = first_tick(largest), first_tick(p_true >= 0.9)
+            seg.update({"true_index": i, "true_id": hyps[i]["id"],
+                        "time_to_largest_s": None if k_l is None else float(t[k0 + k_l] - t[k0]),
+                        "time_to_0.9_s": None if k_9 is None else float(t[k0 + k_9] - t[k0])})
+        out.append(seg)
+    return out
+
+
+def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str | Path | None
+                        = None, *, run: str | None = None
+                        ) -> tuple[dict[str, Array], dict[str, Any]]:
+    """The ``runs.npz`` arrays of docs/architecture.md §6 (M = 1) and a summary, rebuilt from a
+    recording.
+
+    Per tick k of the run (from its first to its last recorded measurement):
+
+    * ``t, z, psi_cmd`` from measurement k; ``x_true, J_true`` from the truth of tick k;
+    * ``u[0, k]``, applied over [k, k+1): ``u_applied`` of measurement k+1, else (last tick)
+      the first control for k, else the held u(k−1);
+    * the applied control of tick k is the first control for k whose ``u``, saturated by the
+      scenario's ``u_max`` as the plant does, equals that (the first control for k when
+      measurement k+1 is absent); ``posterior``, ``x_hat``,
+      ``alive`` (S, H), ``fallback`` and ``applied_fid`` come from it. A tick without one
+      is ``missed`` and, as in the plant's own record, a gap: NaN ``x_hat`` and
+      ``posterior``, ``alive`` False (``summary["ticks_without_control"]`` counts them, with
+      the ticks missing from the recording);
+    * hypothesis order: the scenario's, else by θ's J (then id), else by id;
+    * ``u_desired``: :func:`pac.engine.simulate.desired_control` when the scenario is known (the
+      argument, else the recording's ``scenario.toml``) and the recording starts at tick 0
+      with no gap; zeros otherwise (``summary["u_desired_known"]`` says which).
+
+    Ticks missing from the recording get NaN (``summary["missing_ticks"]``).
+
+    Parameters
+    ----------
+    path
+        The MCAP file.
+    scenario
+        A :class:`~pac.core.scenario.Scenario`, or a name/path for :func:`pac.core.scenario.load`.
+    run
+        The run to rebuild; default the first run with a measurement.
+
+    Raises
+    ------
+    RecordingError
+        No measurement (of ``run``), or a recording that does not fit the scenario.
+    """
+    if isinstance(scenario, (str, Path)):
+        sc: scenario_mod.Scenario | None = scenario_mod.load(scenario)
+    else:
+        sc = scenario if scenario is not None else recording_scenario(path)
+    runs, order, rejected, n_samples, (t_first, t_last) = _collect(path)
+    if not order:
+        raise RecordingError(f"{path}: no valid measurement recorded")
+    run_id = order[0] if run is None else run
+    if run_id not in runs or not runs[run_id].measurements:
+        raise RecordingError(f"{path}: no measurement of run {run_id!r} (runs: {order})")
+    r = runs[run_id]
+    hyps = _hypotheses(r, sc)
+    ids = [h["id"] for h in hyps]
+    col = {wid: i for i, wid in enumerate(ids)}
+    k0, k1 = min(r.measurements), max(r.measurements)
+    S, H = k1 - k0 + 1, len(ids)
+    nan = math.nan
+    t = np.full(S, nan)
+    z, u, psi, J_true = np.full(S, nan), np.full(S, nan), np.full(S, nan), np.full(S, nan)
+    x_true, x_hat = np.full((S, 3), nan), np.full((S, 3), nan)
+    post, alive = np.full((S, H), nan), np.zeros((S, H), dtype=bool)
+    missed, fallback = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
+    fid = np.full(S, "", dtype=object)
+    meas = r.measurements
+    u_max = sc.u_max if sc is not None else None
+    for i in range(S):
+        k = k0 + i
+        m = meas.get(k)
+        if m is not None:
+            t[i], z[i], psi[i] = m.t, m.z, m.psi_cmd
+        tr = r.truth.get(k)
+        if tr is not None:
+            x_true[i], J_true[i] = tr.x, tr.J
+        nxt = meas.get(k + 1)
+        cands = r.controls.get(k, [])
+        if nxt is not None:
+            u[i] = nxt.u_applied
+            chosen = next(
+                (c for c in cands if model.saturate(c.u, u_max) == nxt.u_applied), None)
+        else:
+            chosen = cands[0] if cands else None
+            if chosen is not None:
+                u[i] = model.saturate(chosen.u, u_max)
+            elif m is not None:
+                u[i] = m.u_applied  # the plant holds u(k-1)
+        if chosen is None:
+            missed[i] = True
+            continue
+        unknown = sorted(set(chosen.posterior) - set(col))
+        if unknown:
+            raise RecordingError(f"{path}: control of tick {k} names hypotheses {unknown} "
+                                 f"not in {ids}")
+        post[i] = 0.0  # hypotheses the control does not name
+        for wid, p in chosen.posterior.items():
+            post[i, col[wid]] = p
+        for wid in chosen.alive:
+            if wid in col:
+                alive[i, col[wid]] = True
+        x_hat[i] = chosen.x
+        fallback[i] = chosen.fallback
+        fid[i] = chosen.fid
+    missing_ticks = [k0 + i for i in range(S) if (k0 + i) not in meas]
+    if missing_ticks:
+        known = np.flatnonzero(np.isfinite(t))
+        t = np.interp(np.arange(S), known, t[known])
+
+    arrays: dict[str, Array] = {
+        "t": t, "z": z[None], "u": u[None], "u_desired": np.zeros((1, S)),
+        "x_true": x_true[None], "x_hat": x_hat[None], "posterior": post[None],
+        "J_true": J_true, "psi_cmd": psi, "alive": alive, "missed": missed,
+        "fallback": fallback, "applied_fid": fid.astype(str),
+    }
+    if sc is not None:
+        dt = sc.dt
+    else:
+        dt = round(float(np.median(np.diff(t))), 12) if S > 1 else nan
+    notes: list[str] = []
+    u_desired_known = False
+    if sc is not None:
+        u_desired_known = _add_model(arrays, sc, k0, missing_ticks, notes)
+    summary: dict[str, Any] = {
+        "scenario": sc.name if sc is not None else "unknown",
+        "engine": "distributed", "source": "recording", "recording": str(path),
+        "run": run_id, "runs": order, "mc": 1, "steps": S, "dt": dt, "seed": None,
+        "first_tick": k0, "hypotheses": hyps,
+        "segments": _segments(t, J_true, arrays["posterior"], hyps),
+        "missing_ticks": missing_ticks, "missed_ticks": int(missed.sum()),
+        "fallback_ticks": int(fallback.sum()), "duplicate_measurements": r.duplicates,
+        "rejected": rejected, "samples": n_samples,
+        "recorded_s": max(0.0, t_last - t_first), "u_desired_known": u_desired_known,
+        "notes": notes,
+    }
+    summary["ticks_without_control"] = int(np.isnan(x_hat[:, 0]).sum())
+    err2 = (x_true[:, 0] - x_hat[:, 0]) ** 2
+    known = np.isfinite(err2)  # a control and the truth
+    summary["mse_orientation_mean"] = float(np.mean(err2[known])) if known.any() else None
+    summary["control_rms_error"] = None
+    if sc is not None and u_desired_known:
+        # the same summary as `pac run` writes, from the same arrays
+        from pac.engine.summary import summarize
+
+        sc_s = sc if S == sc.steps else sc.with_duration(S * sc.dt)
+        summary.update(summarize(sc_s, arrays, engine="distributed", mc=1, seed=0,
+                                 wall_s=summary["recorded_s"]))
+        summary["seed"] = None  # not carried by the protocol
+    return arrays, summary
+
+
+def _add_model(arrays: dict[str, Array], sc: scenario_mod.Scenario, k0: int,
+               missing_ticks: list[int], notes: list[str]) -> bool:
+    """Add u_desired and the model arrays of §6 when the recording fits the scenario."""
+    from pac.engine import simulate
+
+    S = arrays["t"].shape[0]
+    if k0 != 0 or missing_ticks:
+        notes.append("u_desired unknown: the recording does not start at tick 0 or has gaps")
+        return False
+    t_sc = np.arange(S) * sc.dt
+    if not np.allclose(arrays["t"], t_sc, rtol=0.0, atol=1e-9 * sc.dt * max(S, 1)):
+        raise RecordingError(f"the recording's tick times are not k·dt of scenario "
+                             f"{sc.name!r} (dt = {sc.dt})")
+    sc_s = sc if S == sc.steps else sc.with_duration(S * sc.dt)
+    J_sc = sc_s.true_parameters()[0]
+    if not np.allclose(arrays["J_true"], J_sc, rtol=1e-12, equal_nan=False):
+        notes.append(f"u_desired unknown: the truth's J differs from scenario {sc.name!r}")
+        return False
+    if not np.array_equal(arrays["psi_cmd"], sc_s.psi_cmd()):
+        notes.append("u_desired unknown: the heading command differs from the scenario's "
+                     "schedule (operator commands)")
+        return False
+    arrays["u_desired"] = simulate.desired_control(sc_s, arrays["z"], arrays["u"])
+    fb = simulate.reference_bank(sc_s)
+    H = len(sc_s.hypotheses)
+    arrays.update({
+        "Phi": fb.Phi[:H, 0], "G": fb.G[:H, 0],
+        "Qd": bank.noise_covariance(sc_s), "R": np.array(sc_s.R),
+        "Hm": model.MEASUREMENT_MATRIX.copy(),
+        "x0_hat": np.asarray(sc_s.x0_hat, dtype=float), "P0": np.array(sc_s.P0),
+        "floor": np.array(sc_s.floor), "gains": fb.lq_gain[:H],
+    })
+    return True

@@ -1,0 +1,476 @@
+"""Telemetry of a running loop: what an outside observer sees (docs/architecture.md §7, ``pac
+monitor``).
+
+:class:`LoopView` is the state of the loop as told by the messages on the wire: the latest
+tick, time, measurement, true heading and command, the applied control, every fusion
+replica's latest control, the posterior per hypothesis, who holds a liveliness token, missed
+ticks, rejected payloads and the tick rate. It is pure (no zenoh, no I/O, no threads): feed it
+``(key, payload)`` samples with :meth:`LoopView.on_sample` and liveliness events with
+:meth:`LoopView.on_liveliness`, from one thread.
+
+:class:`Observer` wires a :class:`LoopView` to a :class:`~pac.bus.Bus`: it subscribes to
+``pac/<vehicle>/**`` and watches ``pac/<vehicle>/alive/**``; the bus callbacks only enqueue
+(the bus threading contract) and :meth:`Observer.pump`, on the caller's thread, applies the
+queued events to the view::
+
+    with ZenohBus(config) as bus, Observer(bus, "auv0") as obs:
+        while not stop.is_set():
+            obs.pump(timeout=0.25)
+            print(obs.view.tick, obs.view.heading)
+
+Missed ticks. The plant applies at most one control per tick and reports it in the next
+measurement (``u_applied`` of z(k+1) is u(k)); when no control of tick k reaches it by its
+deadline it holds u(k−1). A tick k is counted as missed when no control for k whose ``u``
+equals the ``u_applied`` of measurement k+1 was observed by the time measurement k+2 arrives
+(one tick of grace for samples of different publishers that arrive out of order). Only ticks
+whose own measurement was observed are judged, so attaching mid-run counts nothing spurious.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any, Final
+
+from pac import wire
+from pac.bus import Bus, BusSample, EventQueue, Handle, LivelinessEvent
+from pac.wire.ticks import TickClock
+
+#: Ticks of history kept for the sparklines.
+HISTORY_TICKS: Final = 240
+#: Sliding window of the tick-rate estimate [s].
+RATE_WINDOW_S: Final = 2.0
+#: Key of :attr:`LoopView.rejected` for samples whose key is not a protocol key.
+KEY_REJECTS: Final = "key"
+_KEEP_TICKS: Final = 64  # per-tick bookkeeping kept behind the newest tick
+
+
+@dataclass
+class HypothesisView:
+    """What is known of one hypothesis (worker) ``wid``.
+
+    Attributes
+    ----------
+    wid : worker id.
+    theta : its θ from its latest report (``{"J": ..., "C": ...}``), empty until one arrives.
+    posterior : p_i of the latest control (None until a control names it).
+    report_k : tick of its latest report, or None.
+    loglik : ℓ_i of its latest report.
+    u : its control u_i of its latest report.
+    """
+
+    wid: str
+    theta: dict[str, float] = field(default_factory=dict)
+    posterior: float | None = None
+    report_k: int | None = None
+    loglik: float | None = None
+    u: float | None = None
+
+    @property
+    def J(self) -> float | None:
+        """The hypothesis's moment of inertia, if a report carried it."""
+        return self.theta.get("J")
+
+
+@dataclass
+class ReplicaView:
+    """The latest control of one fusion replica ``fid``.
+
+    ``rejected_total`` adds up the replicas' own ``rejected`` counts (report payloads it
+    rejected); ``controls`` counts the controls seen from it; ``implausible`` (per worker) and
+    ``quarantined`` are those of its latest control.
+    """
+
+    fid: str
+    k: int | None = None
+    u: float | None = None
+    posterior: dict[str, float] = field(default_factory=dict)
+    alive: tuple[str, ...] = ()
+    missing: tuple[str, ...] = ()
+    fallback: bool = False
+    fallbacks: int = 0
+    rejected_total: int = 0
+    controls: int = 0
+    implausible: dict[str, int] = field(default_factory=dict)
+    quarantined: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class TickRow:
+    """One tick of history: measured and true heading, command and applied control."""
+
+    k: int
+    t: float
+    z: float
+    heading: float  # NaN until the truth of tick k arrives
+    psi_cmd: float
+    u: float  # NaN until known: u(k), applied over [k, k+1)
+
+
+class LoopView:
+    """The loop as seen from the messages (see the module docstring). Not thread-safe: feed
+    and read it from one thread.
+
+    Parameters
+    ----------
+    vehicle
+        Only keys of ``pac/<vehicle>`` are taken; others are ignored (not rejected).
+    run
+        If given, payloads of another run are rejected (reason ``run``). If None, the view
+        follows the run of the latest measurement: when it changes, the per-run state resets
+        and messages of other runs are ignored (counted in :attr:`ignored`).
+    clock
+        Monotonic clock for the tick rate; ``now`` arguments override it.
+    """
+
+    def __init__(self, vehicle: str = wire.DEFAULT_VEHICLE, *, run: str | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.vehicle = vehicle
+        self._prefix = wire.vehicle_prefix(vehicle) + "/"
+        self._fixed_run = run
+        self._clock = clock
+        self.rejected: dict[str, wire.RejectCounter] = {}
+        self.alive: dict[str, set[str]] = {}
+        self.samples = 0
+        self.ignored = 0
+        self.dropped = 0  # events the feeding queue dropped (set by Observer)
+        self.run: str | None = run
+        self._reset_run()
+
+    # -- state ------------------------------------------------------------------------------
+    def _reset_run(self) -> None:
+        self.tick: int | None = None
+        self.t: float | None = None
+        self.z: float | None = None
+        self.heading: float | None = None
+        self.heading_tick: int | None = None
+        self.J_true: float | None = None
+        self.psi_cmd: float | None = None
+        self.operator_psi_cmd: float | None = None
+        self.u: float | None = None
+        self.u_tick: int | None = None
+        self.missed_ticks = 0
+        self.judged_ticks = 0
+        self.hypotheses: dict[str, HypothesisView] = {}
+        self.replicas: dict[str, ReplicaView] = {}
+        self.posterior_tick: int | None = None
+        self.history: collections.deque[TickRow] = collections.deque(maxlen=HISTORY_TICKS)
+        self._times: collections.deque[float] = collections.deque()
+        self._u_applied: dict[int, float] = {}  # k -> u_applied of measurement k (= u(k-1))
+        self._control_u: dict[int, set[float]] = {}  # k -> the u of every control for k seen
+        self._control_of: dict[tuple[int, str], float] = {}  # (k, fid) -> its first u
+        self.conflicts = 0
+        self._pending: set[int] = set()  # measured ticks not judged yet
+        self._clock_ticks = TickClock(trust_first=True)
+
+    # -- input ------------------------------------------------------------------------------
+    def on_sample(self, key: str, payload: bytes, now: float | None = None) -> None:
+        """One publication as received. Never raises for a bad key or payload: it is counted
+        in :attr:`rejected` by kind of key."""
+        if not key.startswith(self._prefix):
+            self.ignored += 1
+            return
+        try:
+            kind = wire.parse_key(key).kind.value
+        except wire.WireError as exc:
+            self.samples += 1
+            self._reject(KEY_REJECTS, exc)
+            return
+        if kind == wire.KeyKind.PROGRESS.value:  # copies of measurements, for `pac run`
+            self.ignored += 1
+            return
+        self.samples += 1
+        try:
+            msg = wire.decode_any(key, payload, run=self._fixed_run)
+        except wire.WireError as exc:
+            self._reject(kind, exc)
+            return
+        now = self._clock() if now is None else now
+        if isinstance(msg, wire.Measurement):
+            self.on_measurement(msg, now)
+        elif isinstance(msg, wire.Truth):
+            self.on_truth(msg)
+        elif isinstance(msg, wire.WorkerReport):
+            self.on_report(msg)
+        elif isinstance(msg, wire.FusionControl):
+            self.on_control(msg)
+        elif isinstance(msg, wire.HeadingCommand):
+            self.on_heading_command(msg)
+        # FusionState travels as query replies, not samples: nothing to show
+
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        """A token ``pac/<vehicle>/alive/<role>/<id>`` appeared or vanished."""
+        try:
+            parsed = wire.parse_key(key)
+        except wire.WireError:
+            return
+        if parsed.kind is not wire.KeyKind.ALIVE or parsed.vehicle != self.vehicle:
+            return
+        assert parsed.role is not None and parsed.id is not None
+        ids = self.alive.setdefault(parsed.role, set())
+        (ids.add if alive else ids.discard)(parsed.id)
+        if parsed.role == wire.ROLE_WORKER and alive:
+            self._hypothesis(parsed.id)
+
+    def _reject(self, kind: str, exc: wire.WireError) -> None:
+        self.rejected.setdefault(kind, wire.RejectCounter()).record(exc)
+
+    def _same_run(self, run: str | None) -> bool:
+        if self._fixed_run is not None or run is None or self.run is None or run == self.run:
+            return True
+        self.ignored += 1
+        return False
+
+    def on_measurement(self, m: wire.Measurement, now: float | None = None) -> None:
+        """z(k): the newest tick, and the control applied over [k−1, k)."""
+        if self._fixed_run is None and m.run != self.run:
+            if self.run is not None:
+                self._reset_run()
+            self.run = m.run
+        before = self._clock_ticks.unconfirmed
+        self._clock_ticks.observe(m.k)
+        if self._clock_ticks.unconfirmed > before:  # not (yet) the plant's clock (pac.wire.ticks)
+            self._reject("measurement", wire.WireError(
+                f"Measurement.k: {m.k} does not continue from tick {self._clock_ticks.k}",
+                reason=wire.RejectReason.TICK))
+            return
+        now = self._clock() if now is None else now
+        self._times.append(now)
+        while self._times and self._times[0] < now - RATE_WINDOW_S:
+            self._times.popleft()
+        if self.tick is None or m.k > self.tick:
+            self.tick, self.t, self.z, self.psi_cmd = m.k, m.t, m.z, m.psi_cmd
+            self.history.append(TickRow(m.k, m.t, m.z, math.nan, m.psi_cmd, math.nan))
+        if m.k >= 1 and (self.u_tick is None or m.k - 1 >= self.u_tick):
+            self.u, self.u_tick = m.u_applied, m.k - 1
+            self._set_history_u(m.k - 1, m.u_applied)
+        self._u_applied[m.k] = m.u_applied
+        self._pending.add(m.k)
+        self._judge(m.k)
+        self._prune()
+
+    def on_truth(self, x: wire.Truth) -> None:
+        """The true state: heading x1 and J of tick k."""
+        if not self._same_run(x.run):
+            return
+        if self.heading_tick is None or x.k >= self.heading_tick:
+            self.heading, self.heading_tick, self.J_true = x.x[0], x.k, x.J
+        if self.history and self.history[-1].k == x.k:
+            row = self.history[-1]
+            self.history[-1] = TickRow(row.k, row.t, row.z, x.x[0], row.psi_cmd, row.u)
+
+    def on_report(self, r: wire.WorkerReport) -> None:
+        """A worker's report: its θ (J) and latest tick."""
+        if not self._same_run(r.run):
+            return
+        h = self._hypothesis(r.wid)
+        if h.report_k is None or r.k >= h.report_k:
+            h.theta, h.report_k, h.loglik, h.u = dict(r.theta), r.k, r.loglik, r.u
+
+    def on_control(self, c: wire.FusionControl) -> None:
+        """A fusion replica's control for tick k."""
+        if not self._same_run(c.run):
+            return
+        rep = self.replicas.setdefault(c.fid, ReplicaView(c.fid))
+        rep.controls += 1
+        rep.rejected_total += c.rejected
+        rep.fallbacks += int(c.fallback)
+        if rep.k is None or c.k >= rep.k:
+            rep.k, rep.u, rep.posterior = c.k, c.u, dict(c.posterior)
+            rep.alive, rep.missing, rep.fallback = c.alive, c.missing, c.fallback
+            rep.implausible, rep.quarantined = dict(c.implausible), c.quarantined
+        seen = self._control_of.setdefault((c.k, c.fid), c.u)
+        if seen != c.u:
+            self.conflicts += 1  # two different controls for one tick from one replica
+        first = c.k not in self._control_u
+        self._control_u.setdefault(c.k, set()).add(c.u)
+        if first and (self.posterior_tick is None or c.k > self.posterior_tick):
+            # the first control per tick gives the posterior shown (replicas agree)
+            self.posterior_tick = c.k
+            for wid in (*c.posterior, *c.alive, *c.missing):
+                self._hypothesis(wid)
+            for wid, h in self.hypotheses.items():
+                h.posterior = c.posterior.get(wid)
+        if first and (self.u_tick is None or c.k > self.u_tick):
+            self.u, self.u_tick = c.u, c.k  # provisional until measurement k+1 tells
+            self._set_history_u(c.k, c.u)
+        self._judge(c.k + 1)
+
+    def on_heading_command(self, cmd: wire.HeadingCommand) -> None:
+        """An operator's heading command (the plant applies it from the next tick)."""
+        if cmd.run is None or self._same_run(cmd.run):
+            self.operator_psi_cmd = cmd.psi_cmd
+
+    def _hypothesis(self, wid: str) -> HypothesisView:
+        h = self.hypotheses.get(wid)
+        if h is None:
+            h = self.hypotheses[wid] = HypothesisView(wid)
+        return h
+
+    def _set_history_u(self, k: int, u: float) -> None:
+        for i in range(len(self.history) - 1, -1, -1):
+            row = self.history[i]
+            if row.k == k:
+                self.history[i] = TickRow(row.k, row.t, row.z, row.heading, row.psi_cmd, u)
+                return
+            if row.k < k:
+                return
+
+    # -- missed ticks -----------------------------------------------------------------------
+    def _judge(self, k_next: int) -> None:
+        """Judge every pending tick j < k_next whose next measurement (j+1) is known: applied
+        if a control for j with u = u_applied(j+1) was seen; missed once measurement j+2 (or
+        any later one) has arrived without it."""
+        newest = self.tick if self.tick is not None else -1
+        for j in sorted(self._pending):
+            if j >= k_next or j + 1 not in self._u_applied:
+                continue
+            if self._u_applied[j + 1] in self._control_u.get(j, ()):
+                self._pending.discard(j)
+                self.judged_ticks += 1
+            elif newest >= j + 2:
+                self._pending.discard(j)
+                self.judged_ticks += 1
+                self.missed_ticks += 1
+
+    def _prune(self) -> None:
+        if self.tick is None:
+            return
+        floor, ceiling = self.tick - _KEEP_TICKS, self.tick + _KEEP_TICKS
+        for table in (self._u_applied, self._control_u):
+            for k in [k for k in table if not floor <= k <= ceiling]:
+                del table[k]
+        for key in [key for key in self._control_of if not floor <= key[0] <= ceiling]:
+            del self._control_of[key]
+        self._pending = {k for k in self._pending if k >= floor}
+
+    # -- output -----------------------------------------------------------------------------
+    def ticks_per_s(self, now: float | None = None) -> float:
+        """Measurements per second over the last :data:`RATE_WINDOW_S` seconds."""
+        now = self._clock() if now is None else now
+        times = [t for t in self._times if t >= now - RATE_WINDOW_S]
+        if len(times) < 2 or times[-1] <= times[0]:
+            return 0.0
+        return (len(times) - 1) / (times[-1] - times[0])
+
+    @property
+    def rejected_total(self) -> int:
+        """Every rejected payload so far, all kinds of key."""
+        return sum(c.total for c in self.rejected.values())
+
+    def rejected_by_kind(self) -> dict[str, int]:
+        """``{kind of key: count}`` of the non-zero rejection counts."""
+        return {kind: c.total for kind, c in sorted(self.rejected.items()) if c.total}
+
+    def is_alive(self, role: str, ident: str) -> bool:
+        """True while ``pac/<vehicle>/alive/<role>/<ident>`` is present."""
+        return ident in self.alive.get(role, ())
+
+    def alive_ids(self, role: str) -> list[str]:
+        """Ids of the role's live tokens, sorted."""
+        return sorted(self.alive.get(role, ()))
+
+    def hypothesis_order(self) -> list[HypothesisView]:
+        """Hypotheses sorted by J (those without a known J last), then by id."""
+        return sorted(self.hypotheses.values(),
+                      key=lambda h: (h.J is None, h.J if h.J is not None else 0.0, h.wid))
+
+    def snapshot(self, now: float | None = None) -> dict[str, Any]:
+        """Plain data of the view (JSON-serializable), e.g. for a log line or a test."""
+        return {
+            "vehicle": self.vehicle, "run": self.run, "tick": self.tick, "t": self.t,
+            "z": self.z, "heading": self.heading, "psi_cmd": self.psi_cmd, "u": self.u,
+            "u_tick": self.u_tick, "J_true": self.J_true,
+            "posterior": {h.wid: h.posterior for h in self.hypothesis_order()},
+            "J": {h.wid: h.J for h in self.hypothesis_order()},
+            "alive": {role: sorted(ids) for role, ids in sorted(self.alive.items())},
+            "fusion": {fid: {"k": r.k, "u": r.u, "fallback": r.fallback,
+                             "missing": list(r.missing), "alive": list(r.alive)}
+                       for fid, r in sorted(self.replicas.items())},
+            "missed_ticks": self.missed_ticks, "judged_ticks": self.judged_ticks,
+            "rejected": self.rejected_by_kind(), "samples": self.samples,
+            "ticks_per_s": self.ticks_per_s(now), "dropped": self.dropped,
+        }
+
+
+Event = tuple[float, BusSample | LivelinessEvent]
+"""``(monotonic receive time, sample or liveliness event)``, as queued by :class:`Observer`."""
+
+
+class Observer:
+    """Feeds a :class:`LoopView` from a bus: subscriptions on ``pac/<vehicle>/**`` and
+    ``pac/<vehicle>/alive/**`` whose callbacks only enqueue; :meth:`pump` applies the queue
+    to :attr:`view` on the caller's thread.
+
+    Parameters
+    ----------
+    bus
+        Any :class:`~pac.bus.Bus`; the observer does not close it.
+    vehicle, run
+        As in :class:`LoopView`.
+    view
+        A view to feed (default: a new one).
+    maxsize
+        Bound of the event queue; when full the oldest event is dropped (counted in
+        ``view.dropped``).
+    """
+
+    def __init__(self, bus: Bus, vehicle: str = wire.DEFAULT_VEHICLE, *,
+                 run: str | None = None, view: LoopView | None = None,
+                 maxsize: int = 65536) -> None:
+        self.bus = bus
+        self.vehicle = vehicle
+        self.view = view if view is not None else LoopView(vehicle, run=run)
+        self._queue: EventQueue[Event] = EventQueue(maxsize)
+        self._handles: list[Handle] = []
+
+    def start(self) -> Observer:
+        """Declare the subscriber and the liveliness watcher (history: tokens present now are
+        reported at once). Idempotent."""
+        if not self._handles:
+            q, clock = self._queue, time.monotonic
+            self._handles.append(self.bus.subscribe(
+                wire.vehicle_expr(self.vehicle),
+                lambda k, p: q.put((clock(), BusSample(k, p)))))
+            self._handles.append(self.bus.watch_liveliness(
+                wire.alive_expr(self.vehicle),
+                lambda k, a: q.put((clock(), LivelinessEvent(k, a))), history=True))
+        return self
+
+    def pump(self, timeout: float = 0.0) -> int:
+        """Wait at most ``timeout`` seconds for an event, then apply every queued event to
+        the view. Returns the number applied."""
+        first = self._queue.get(timeout=timeout)
+        if first is None:
+            self.view.dropped = self._queue.dropped
+            return 0
+        events = [first, *self._queue.drain()]
+        self.apply(events)
+        self.view.dropped = self._queue.dropped
+        return len(events)
+
+    def apply(self, events: Iterable[Event]) -> None:
+        """Apply ``(receive time, event)`` pairs to the view (what :meth:`pump` does)."""
+        for received, ev in events:
+            if isinstance(ev, LivelinessEvent):
+                self.view.on_liveliness(ev.key, ev.alive)
+            else:
+                self.view.on_sample(ev.key, ev.payload, received)
+
+    def close(self) -> None:
+        """Undeclare the subscriptions (the bus stays open). Idempotent."""
+        handles, self._handles = self._handles, []
+        for h in reversed(handles):
+            h.close()
+        self._queue.close()
+
+    def __enter__(self) -> Observer:
+        return self.start()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
