@@ -9,6 +9,7 @@ are read from the source with :mod:`ast` (every ``import``, at module level or i
 from __future__ import annotations
 
 import ast
+import os
 from pathlib import Path
 
 import pytest
@@ -49,7 +50,8 @@ def _layer_of(module: str) -> int | None:
 def _modules() -> dict[str, Path]:
     """Every module of the installed package, by dotted name (the role links followed)."""
     out: dict[str, Path] = {}
-    for path in sorted(PAC.rglob("*.py")):
+    files = [Path(d, f) for d, _, names in os.walk(PAC, followlinks=True) for f in names]
+    for path in sorted(f for f in files if f.suffix == ".py"):
         rel = path.relative_to(PAC).with_suffix("")
         parts = ("pac", *rel.parts)
         if parts[-1] == "__init__":
