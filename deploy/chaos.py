@@ -57,6 +57,7 @@ from pac.bus import BusConfig
 from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
+from pac.engine.outputs import heading_rms
 from pac.engine.simulate import Simulation, simulate
 
 log = logging.getLogger("pac.deploy.chaos")
@@ -447,11 +448,6 @@ def fault_outcome(fault: AppliedFault, alive: NDArray[np.bool_],
     return out
 
 
-def heading_rms(x_true: NDArray[np.float64], psi_cmd: NDArray[np.float64]) -> float:
-    """rms of heading minus command over the run [deg]."""
-    return float(np.sqrt(np.mean((x_true[..., 0] - psi_cmd) ** 2)))
-
-
 def build_report(cfg: ChaosConfig, sc: Scenario, sim: Simulation, ref: Simulation,
                  applied: list[AppliedFault], skipped: list[dict[str, Any]],
                  plan: list[PlannedFault], processes: dict[str, Any], *,
@@ -526,8 +522,7 @@ def build_report(cfg: ChaosConfig, sc: Scenario, sim: Simulation, ref: Simulatio
         "posterior": {"max_row_sum_error": float(row_err.max()) if row_err.size else 0.0,
                       "fallback_rows": int(fallback.sum())},
         "heading_rms_deg": {"chaos": rms, "reference": rms_ref, "ratio": rms / rms_ref,
-                            "deviation_from_reference":
-                                float(np.sqrt(np.mean((x[:, 0] - x_ref[:, 0]) ** 2)))},
+                            "deviation_from_reference": heading_rms(x, x_ref[:, 0])},
         "processes": processes,
         "outputs": str(cfg.out / "run"),
     }

@@ -28,7 +28,7 @@ from pac import wire
 from pac.bus import BusConfig, ZenohBus, peer_config, security
 from pac.core.scenario import Scenario
 from pac.deploy.supervisor import ProcessSpec, Supervisor
-from pac.engine import output
+from pac.engine import outputs
 from pac.engine.simulate import (
     Simulation,
     command_reference,
@@ -318,21 +318,16 @@ class DistributedRun:
             raise RuntimeError(f"the plant wrote no record ({self.record}); see {self.log_dir}")
         with np.load(self.record) as rec:
             r = {k: rec[k] for k in rec.files}
-        stats = output.read_json(self.record.with_suffix(".json"))
+        stats = outputs.read_json(self.record.with_suffix(".json"))
         S = len(r["t"])
         if S != sc.steps:
             sc = sc.with_duration(S * sc.dt)
-        fb = reference_bank(sc)
-        H = len(sc.hypotheses)
         u_des = desired_control(sc, r["z"][None], r["u"][None])
         arrays: dict[str, np.ndarray] = {
             "t": r["t"], "z": r["z"][None], "u": r["u"][None], "u_desired": u_des,
             "x_true": r["x_true"][None], "x_hat": r["x_hat"][None],
             "posterior": r["posterior"][None], "J_true": r["J_true"], "psi_cmd": r["psi_cmd"],
-            "Phi": fb.Phi[:H, 0], "G": fb.G[:H, 0],
-            "Qd": np.array(sc.Q * np.diag([0.0, 0.0, 1.0])), "R": np.array(sc.R),
-            "Hm": np.array([1.0, 0.0, 0.0]), "x0_hat": np.asarray(sc.x0_hat, dtype=float),
-            "P0": np.array(sc.P0), "floor": np.array(sc.floor), "gains": fb.lq_gain[:H],
+            **outputs.model_arrays(sc, reference_bank(sc)),
             "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
             "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
             "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
@@ -354,7 +349,7 @@ class DistributedRun:
         summary = summarize(sc, arrays, engine="distributed", mc=1, seed=self.cfg.seed,
                             wall_s=time.perf_counter() - self.started,
                             costs={"adaptive": cost}, extra={"loop": loop})
-        output.write(self.out, arrays, summary)
+        outputs.write(self.out, arrays, summary)
         return Simulation(arrays, summary)
 
 

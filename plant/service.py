@@ -32,6 +32,7 @@ import numpy as np
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, ZenohBus
 from pac.core.scenario import Scenario
+from pac.engine.outputs import control_arrays
 from pac.plant.vehicle import Vehicle
 from pac.runtime import RateLimitedLog
 
@@ -87,22 +88,11 @@ class Recorder:
         """A tick without a control (``missed``) holds NaN in ``x_hat`` and ``posterior`` (no
         estimate existed: a gap, not a zero), ``alive`` False and in ``u`` the control the
         plant held."""
-        S, H = len(self.rows), len(self.ids)
-        post = np.full((S, H), np.nan)
-        alive = np.zeros((S, H), dtype=bool)
-        x_hat = np.full((S, 3), np.nan)
-        fid = np.full(S, "", dtype=object)
-        for k, r in enumerate(self.rows):
-            c: wire.FusionControl | None = r["control"]
-            if c is None:
-                continue
-            post[k] = 0.0  # hypotheses the control does not name (a fallback names none)
-            for wid, p in c.posterior.items():
-                post[k, self.ids.index(wid)] = p
-            for wid in c.alive:
-                alive[k, self.ids.index(wid)] = True
-            x_hat[k] = c.x
-            fid[k] = c.fid
+        S = len(self.rows)
+        controls: list[wire.FusionControl | None] = [r["control"] for r in self.rows]
+        post, alive, x_hat = control_arrays(
+            self.ids, [None if c is None else (c.posterior, c.alive, c.x) for c in controls])
+        fid = np.array(["" if c is None else c.fid for c in controls], dtype=object)
         return {
             "t": np.array([r["t"] for r in self.rows]),
             "z": np.array([r["z"] for r in self.rows]),

@@ -28,7 +28,7 @@ import pytest
 from scipy.linalg import expm
 
 from pac.core import model
-from pac.engine import output
+from pac.engine import outputs
 from pac.engine.simulate import command_reference, draw_noise, lq_cost, simulate
 
 # ---------------------------------------------------------------- the reference loop
@@ -469,7 +469,7 @@ def test_adaptive_cost_recomputed_from_arrays(sim2_100):
 def written_run(tmp_path_factory, short_sim2):
     out = tmp_path_factory.mktemp("run")
     sim = simulate(short_sim2, mc=3, seed=5)
-    output.write(out, sim.arrays, sim.summary)
+    outputs.write(out, sim.arrays, sim.summary)
     return short_sim2, out
 
 
@@ -528,8 +528,8 @@ def test_runs_npz_contract(written_run):
         Phi, G = ref_zoh(2560.0 * factor, 150.0, sc.T, sc.gain, sc.dt)
         np.testing.assert_allclose(arrays["Phi"][h], Phi, rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(arrays["G"][h], G, rtol=1e-12, atol=1e-15)
-    # round trip through output.read
-    back, summary = output.read(out)
+    # round trip through outputs.read
+    back, summary = outputs.read(out)
     assert set(back) == set(arrays) and summary["engine"] == "inprocess"
 
 
@@ -537,7 +537,7 @@ def test_summary_statistics_recomputed_from_npz(written_run):
     """mse_orientation_mean is eq. (10) on the heading averaged over ticks; control_rms_error is
     rms(u − u_desired) over runs and ticks."""
     _, out = written_run
-    arrays, summary = output.read(out)
+    arrays, summary = outputs.read(out)
     mse_k = np.mean((arrays["x_true"][..., 0] - arrays["x_hat"][..., 0]) ** 2, axis=0)
     assert summary["mse_orientation_mean"] == pytest.approx(mse_k.mean(), rel=1e-12)
     rms = np.sqrt(np.mean((arrays["u"] - arrays["u_desired"]) ** 2))
@@ -549,7 +549,7 @@ def test_runs_npz_is_self_describing(written_run):
     runs.npz alone: run each hypothesis' filter (Phi, G, Qd, R, Hm, x0_hat, P0) on z and the
     applied u, Bayes with the floor, and u = Σ p_i · (−gains_i (x̂_i − x_ref))."""
     _, out = written_run
-    a, _ = output.read(out)
+    a, _ = outputs.read(out)
     M, S = a["z"].shape
     H = a["Phi"].shape[0]
     Hm, R, floor = a["Hm"], float(a["R"]), float(a["floor"])

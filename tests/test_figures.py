@@ -11,7 +11,7 @@ from matplotlib import image
 
 from pac.cli.main import main
 from pac.core import scenario
-from pac.engine import output
+from pac.engine import outputs
 from pac.engine.figures import figure_names, write_figures
 from pac.engine.simulate import Simulation, simulate
 
@@ -37,7 +37,7 @@ def sim1() -> Simulation:
 @pytest.fixture(scope="module")
 def sim2_dir(sim2: Simulation, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("sim2")
-    output.write(out, sim2.arrays, sim2.summary)
+    outputs.write(out, sim2.arrays, sim2.summary)
     return out
 
 

@@ -15,8 +15,15 @@ from conftest import DELETE
 
 from pac.core import scenario
 from pac.core.scenario import ScenarioError
+from pac.engine.outputs import true_hypothesis
 
 J0 = 2560.0
+
+
+def true_index(sc: scenario.Scenario, seg: scenario.Segment) -> int | None:
+    """The hypothesis the summary reports as the truth of ``seg``."""
+    return true_hypothesis(seg.J, seg.C, [h.J for h in sc.hypotheses],
+                           [h.C for h in sc.hypotheses])
 
 
 # ---------------------------------------------------------------- built-ins
@@ -41,7 +48,7 @@ def test_sim1(sim1):
     np.testing.assert_array_equal(J, J0)
     np.testing.assert_array_equal(C, 150.0)
     assert sim1.nominal_index == 0
-    assert sim1.true_index(sim1.truth[0]) == 0
+    assert true_index(sim1, sim1.truth[0]) == 0
 
 
 def test_sim2(sim2):
@@ -52,7 +59,7 @@ def test_sim2(sim2):
     np.testing.assert_array_equal(J[:300], J0)
     np.testing.assert_array_equal(J[300:], 4 * J0)
     assert [s.t_start for s in sim2.truth] == [0.0, 30.0]
-    assert [sim2.true_index(s) for s in sim2.truth] == [0, 3]
+    assert [true_index(sim2, s) for s in sim2.truth] == [0, 3]
     np.testing.assert_array_equal(sim2.t, np.arange(900) * 0.1)
 
 
@@ -96,8 +103,8 @@ def test_two_d_grid_over_J_and_C(write_scenario):
     assert {(h.J, h.C) for h in sc.hypotheses} == {(j, c) for j in Js for c in Cs}
     assert len(set(sc.hypothesis_ids)) == 6
     # The truth (J0, C = 150) is one of them and true_index finds it.
-    i = sc.true_index(sc.truth[0])
-    assert (sc.hypotheses[i].J, sc.hypotheses[i].C) == (2560.0, 150.0)
+    i = true_index(sc, sc.truth[0])
+    assert i is not None and (sc.hypotheses[i].J, sc.hypotheses[i].C) == (2560.0, 150.0)
 
 
 def test_command_steps_schedule(write_scenario):

@@ -87,7 +87,7 @@ def test_summary_leaves_out_the_ticks_without_control(
     assert s["heading_rms_error"] == ref["heading_rms_error"]  # truth: every tick
     assert [g["skipped_ticks"] for g in s["segments"]] == [20, 8]
     # identification: a NaN tick never reaches the threshold; the first kept tick that does
-    p_true = a["posterior"][0, k_change:, sc.true_index(sc.truth[1])]
+    p_true = a["posterior"][0, k_change:, 3]  # j4 = 4·J0, the truth from 30 s (sim2.toml)
     first = int(np.flatnonzero(kept[k_change:] & (np.nan_to_num(p_true) >= 0.9))[0])
     assert first == k09 + 5 - k_change
     assert s["segments"][1]["time_to_0.9_s"] == pytest.approx(first * sc.dt, abs=1e-9)

@@ -30,7 +30,7 @@ from typing import Any
 
 from numpy.typing import NDArray
 
-from pac.engine import output
+from pac.engine import outputs
 
 WHICH = ("auto", "sim1", "sim2", "all")
 
@@ -52,7 +52,7 @@ def load_source(source: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, 
 
     if Path(source).is_file() and recording.is_recording(source):
         return recording.recording_to_arrays(source)
-    return output.read(source)
+    return outputs.read(source)
 
 
 def run(args: argparse.Namespace) -> int:

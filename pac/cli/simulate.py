@@ -15,7 +15,7 @@ import argparse
 
 from pac.cli.args import positive_float, positive_int
 from pac.core import scenario
-from pac.engine import output
+from pac.engine import outputs
 from pac.engine.progress import progress_bar
 from pac.engine.simulate import simulate
 
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir = args.out or f"out/{sc.name}"
     with progress_bar(f"{sc.name}: {args.mc} runs") as bar:
         sim = simulate(sc, mc=args.mc, seed=args.seed, compare=not args.no_compare, progress=bar)
-    output.write(out_dir, sim.arrays, sim.summary)
+    outputs.write(out_dir, sim.arrays, sim.summary)
     print_summary(sim.summary, out_dir)
     if args.figures:
         from pac.engine.figures import write_figures

@@ -115,12 +115,6 @@ class Scenario:
             J[k0:], C[k0:] = seg.J, seg.C
         return J, C
 
-    def true_index(self, seg: Segment) -> int:
-        """Index of the hypothesis equal to the segment's truth, else the nearest in relative
-        distance over (J, C) (the estimator converges to the closest model, paper §III)."""
-        d = [abs(math.log(h.J / seg.J)) + abs(math.log(h.C / seg.C)) for h in self.hypotheses]
-        return int(np.argmin(d))
-
     @property
     def nominal_index(self) -> int | None:
         for i, h in enumerate(self.hypotheses):

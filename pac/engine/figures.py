@@ -36,7 +36,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from numpy.typing import NDArray
 
-from pac.engine.summary import control_ticks
+from pac.engine import outputs
 
 Which = Literal["auto", "sim1", "sim2", "all"]
 
@@ -80,7 +80,7 @@ class _Data:
     hyp_labels: list[str]
     hyp_colors: list[Any]
     meta: str
-    kept: NDArray[np.bool_]  # (S,) the ticks that had a control (see pac.engine.summary)
+    kept: NDArray[np.bool_]  # (S,) the ticks that had a control (outputs.control_ticks)
 
     @property
     def gaps(self) -> str | None:
@@ -166,7 +166,7 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
         parts.append(f"seed {summary['seed']}")
     return _Data(arrays=arrays, t=t, mc=mc, segments=_segments(arrays, summary, t),
                  hyp_labels=labels, hyp_colors=colors, meta=" · ".join(parts),
-                 kept=control_ticks(arrays))
+                 kept=outputs.control_ticks(arrays["x_hat"]))
 
 
 def _segments(
@@ -179,9 +179,7 @@ def _segments(
     J = arrays.get("J_true")
     if J is None or np.size(J) == 0:
         return [{"t_start": float(t[0]) if t.size else 0.0}]
-    J = np.asarray(J, dtype=float)
-    starts = np.r_[0, np.flatnonzero(np.diff(J) != 0) + 1]
-    return [{"t_start": float(t[k]), "J_true": float(J[k])} for k in starts]
+    return [outputs.segment_entry(seg, t, []) for seg in outputs.segments(J)]
 
 
 # --------------------------------------------------------------------------- drawing
@@ -315,27 +313,24 @@ def _control_error(ax: Axes, d: _Data, main: bool) -> Series:
                         label=f"± rms over {d.mc} runs")
         ax.plot(t, e[0], color=C_CMD, linewidth=0.7, alpha=0.9, label="run 0")
         ax.plot(t, mean, color=C_ADAPT, linewidth=1.3, label="mean over runs")
-        total = _rms(e[:, d.kept])
+        total = outputs.rms(e[:, d.kept])
         series: Series = [rms, -rms, mean, e[0]]
     else:
         mag = np.abs(e[0])
         ax.fill_between(t, -mag, mag, color=C_MEAN, alpha=0.22, linewidth=0,
                         label="± |error|")
         ax.plot(t, e[0], color=C_ADAPT, linewidth=1.1, label="run 0")
-        total = _rms(e[0, d.kept])
+        total = outputs.rms(e[0, d.kept])
         series = [mag, -mag]
     ax.axhline(0.0, color=C_TRUE, linewidth=0.8)
     _mark_segments(ax, d)
     if main:
         ax.set_ylabel("u − u_desired (V)")
-        ax.plot([], [], " ", label=f"(overall rms {total:.3g} V)")
+        overall = math.nan if total is None else total
+        ax.plot([], [], " ", label=f"(overall rms {overall:.3g} V)")
         d.gaps_label(ax)
         _bottom_legend(ax, ncols=4)
     return series
-
-
-def _rms(a: NDArray[Any]) -> float:
-    return float(np.sqrt(np.mean(a**2))) if a.size else math.nan
 
 
 def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:

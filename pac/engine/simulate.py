@@ -31,6 +31,8 @@ from numpy.typing import NDArray
 from pac.core import bank as bank_mod
 from pac.core import kalman, model, partition
 from pac.core.scenario import Scenario
+from pac.engine import outputs
+from pac.engine.summary import summarize
 
 Array = NDArray[np.float64]
 CONTROLLERS = ("adaptive", "desired", "nominal")
@@ -215,7 +217,6 @@ def simulate(
 
     x_all = xu[:, :3].transpose(2, 0, 1)  # (B, S + 1, 3)
     u_all = xu[:S, 3].T  # (B, S)
-    h_model = fb.Phi[:H, 0], fb.G[:H, 0]
     arrays: dict[str, Array] = {
         "t": sc.t,
         "z": np.ascontiguousarray((xu[:S, 0, :mc] + v[:, :mc]).T),
@@ -226,22 +227,12 @@ def simulate(
         "posterior": np.ascontiguousarray(post[1:].transpose(2, 0, 1)),
         "J_true": sc.true_parameters()[0],
         "psi_cmd": x_ref[:, 0].copy(),
-        "Phi": h_model[0],
-        "G": h_model[1],
-        "Qd": bank_mod.noise_covariance(sc),
-        "R": np.array(sc.R),
-        "Hm": model.MEASUREMENT_MATRIX.copy(),
-        "x0_hat": np.asarray(sc.x0_hat, dtype=float),
-        "P0": np.array(sc.P0),
-        "floor": np.array(sc.floor),
-        "gains": fb.lq_gain[:H],
+        **outputs.model_arrays(sc, fb),
     }
     costs = {
         name: lq_cost(sc, x_all[i * mc : (i + 1) * mc], u_all[i * mc : (i + 1) * mc], x_ref)
         for i, name in enumerate(CONTROLLERS[:n_ctrl])
     }
-    from pac.engine.summary import summarize  # local: summary imports this module's types
-
     wall = time.perf_counter() - started
     return Simulation(arrays, summarize(sc, arrays, engine="inprocess", mc=mc, seed=seed,
                                          wall_s=wall, costs=costs))

@@ -22,7 +22,6 @@ measurements, the truth and the controls, so ``pac figures`` can draw from a rec
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import os
@@ -45,8 +44,9 @@ from numpy.typing import NDArray
 
 from pac import wire
 from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus
-from pac.core import bank, model
+from pac.core import model
 from pac.core import scenario as scenario_mod
+from pac.engine import outputs
 
 log = logging.getLogger("pac.record")
 
@@ -458,38 +458,25 @@ def _hypotheses(r: _Run, sc: scenario_mod.Scenario | None) -> list[dict[str, Any
     return sorted(hyps, key=lambda h: h["id"])
 
 
-def _segments(t: Array, J_true: Array, posterior: Array, hyps: list[dict[str, Any]]
-              ) -> list[dict[str, Any]]:
-    """Stretches of constant true J (from the truth) with the identification times of §6."""
-    from pac.engine.summary import first_tick
+def _segments(t: Array, J_true: Array, C_true: Array, posterior: Array,
+              hyps: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The ``segments`` of §6 (:func:`pac.engine.outputs.segments`) over the recorded ticks."""
+    unknown = math.nan
+    hyp_J = [unknown if h["J"] is None else h["J"] for h in hyps]
+    hyp_C = [unknown if h["C"] is None else h["C"] for h in hyps]
+    ids = [h["id"] for h in hyps]
+    return [outputs.segment_entry(seg, t, ids)
+            for seg in outputs.segments(J_true, C_true, posterior[0], hyp_J, hyp_C)]
 
-    finite = np.isfinite(J_true)
-    if not finite.any():
-        return [{"t_start": float(t[0]), "J_true": None, "true_index": None}]
-    J = np.where(finite, J_true, np.nan)
-    starts = [int(np.flatnonzero(finite)[0])]
-    for k in range(starts[0] + 1, len(J)):
-        if finite[k] and J[k] != J[starts[-1]]:
-            starts.append(k)
-    bounds = [*starts, len(J)]
-    Js = [h["J"] for h in hyps]
-    out = []
-    for k0, k1 in itertools.pairwise(bounds):
-        seg: dict[str, Any] = {"t_start": float(t[k0]), "J_true": float(J[k0]),
-                               "true_index": None, "true_id": None,
-                               "time_to_largest_s": None, "time_to_0.9_s": None}
-        if Js and all(j is not None and j > 0 for j in Js):
-            i = int(np.argmin([abs(math.log(j / J[k0])) for j in Js]))
-            p = posterior[0, k0:k1]
-            p_true = p[:, i]
-            others = np.delete(p, i, axis=1)
-            largest = p_true > (others.max(axis=1) if others.shape[1] else -np.inf)
-            k_l, k_9 = first_tick(largest), first_tick(p_true >= 0.9)
-            seg.update({"true_index": i, "true_id": hyps[i]["id"],
-                        "time_to_largest_s": None if k_l is None else float(t[k0 + k_l] - t[k0]),
-                        "time_to_0.9_s": None if k_9 is None else float(t[k0 + k_9] - t[k0])})
-        out.append(seg)
-    return out
+
+def _true_C(sc: scenario_mod.Scenario | None, k0: int, J_true: Array) -> Array:
+    """C(k) of the recorded ticks k0, k0 + 1, ...: the scenario's where its J is the recorded
+    truth's (a ``Truth`` carries J alone), else NaN (not known)."""
+    S = J_true.shape[0]
+    if sc is None:
+        return np.full(S, math.nan)
+    J_sc, C_sc = sc.with_duration((k0 + S) * sc.dt).true_parameters()
+    return np.where(J_sc[k0:] == J_true, C_sc[k0:], math.nan)
 
 
 def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str | Path | None
@@ -544,16 +531,13 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     r = runs[run_id]
     hyps = _hypotheses(r, sc)
     ids = [h["id"] for h in hyps]
-    col = {wid: i for i, wid in enumerate(ids)}
     k0, k1 = min(r.measurements), max(r.measurements)
-    S, H = k1 - k0 + 1, len(ids)
+    S = k1 - k0 + 1
     nan = math.nan
     t = np.full(S, nan)
     z, u, psi, J_true = np.full(S, nan), np.full(S, nan), np.full(S, nan), np.full(S, nan)
-    x_true, x_hat = np.full((S, 3), nan), np.full((S, 3), nan)
-    post, alive = np.full((S, H), nan), np.zeros((S, H), dtype=bool)
-    missed, fallback = np.zeros(S, dtype=bool), np.zeros(S, dtype=bool)
-    fid = np.full(S, "", dtype=object)
+    x_true = np.full((S, 3), nan)
+    applied: list[wire.FusionControl | None] = []
     meas = r.measurements
     u_max = sc.u_max if sc is not None else None
     for i in range(S):
@@ -576,22 +560,16 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
                 u[i] = model.saturate(chosen.u, u_max)
             elif m is not None:
                 u[i] = m.u_applied  # the plant holds u(k-1)
-        if chosen is None:
-            missed[i] = True
-            continue
-        unknown = sorted(set(chosen.posterior) - set(col))
-        if unknown:
-            raise RecordingError(f"{path}: control of tick {k} names hypotheses {unknown} "
-                                 f"not in {ids}")
-        post[i] = 0.0  # hypotheses the control does not name
-        for wid, p in chosen.posterior.items():
-            post[i, col[wid]] = p
-        for wid in chosen.alive:
-            if wid in col:
-                alive[i, col[wid]] = True
-        x_hat[i] = chosen.x
-        fallback[i] = chosen.fallback
-        fid[i] = chosen.fid
+        applied.append(chosen)
+    try:
+        post, alive, x_hat = outputs.control_arrays(
+            ids, [None if c is None else (c.posterior, c.alive, c.x) for c in applied],
+            first_tick=k0)
+    except ValueError as exc:
+        raise RecordingError(f"{path}: {exc}") from None
+    missed = np.array([c is None for c in applied], dtype=bool)
+    fallback = np.array([c is not None and c.fallback for c in applied], dtype=bool)
+    fid = np.array(["" if c is None else c.fid for c in applied], dtype=object)
     missing_ticks = [k0 + i for i in range(S) if (k0 + i) not in meas]
     if missing_ticks:
         known = np.flatnonzero(np.isfinite(t))
@@ -616,14 +594,14 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         "engine": "distributed", "source": "recording", "recording": str(path),
         "run": run_id, "runs": order, "mc": 1, "steps": S, "dt": dt, "seed": None,
         "first_tick": k0, "hypotheses": hyps,
-        "segments": _segments(t, J_true, arrays["posterior"], hyps),
+        "segments": _segments(t, J_true, _true_C(sc, k0, J_true), arrays["posterior"], hyps),
         "missing_ticks": missing_ticks, "missed_ticks": int(missed.sum()),
         "fallback_ticks": int(fallback.sum()), "duplicate_measurements": r.duplicates,
         "rejected": rejected, "samples": n_samples,
         "recorded_s": max(0.0, t_last - t_first), "u_desired_known": u_desired_known,
         "notes": notes,
     }
-    summary["ticks_without_control"] = int(np.isnan(x_hat[:, 0]).sum())
+    summary["ticks_without_control"] = int((~outputs.control_ticks(x_hat[None])).sum())
     err2 = (x_true[:, 0] - x_hat[:, 0]) ** 2
     known = np.isfinite(err2)  # a control and the truth
     summary["mse_orientation_mean"] = float(np.mean(err2[known])) if known.any() else None
@@ -662,13 +640,5 @@ def _add_model(arrays: dict[str, Array], sc: scenario_mod.Scenario, k0: int,
                      "schedule (operator commands)")
         return False
     arrays["u_desired"] = simulate.desired_control(sc_s, arrays["z"], arrays["u"])
-    fb = simulate.reference_bank(sc_s)
-    H = len(sc_s.hypotheses)
-    arrays.update({
-        "Phi": fb.Phi[:H, 0], "G": fb.G[:H, 0],
-        "Qd": bank.noise_covariance(sc_s), "R": np.array(sc_s.R),
-        "Hm": model.MEASUREMENT_MATRIX.copy(),
-        "x0_hat": np.asarray(sc_s.x0_hat, dtype=float), "P0": np.array(sc_s.P0),
-        "floor": np.array(sc_s.floor), "gains": fb.lq_gain[:H],
-    })
+    arrays.update(outputs.model_arrays(sc_s, simulate.reference_bank(sc_s)))
     return True

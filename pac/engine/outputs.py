@@ -1,0 +1,243 @@
+"""The outputs of docs/architecture.md §6: the directory contract (``summary.json`` and
+``runs.npz``) and every derived output, each computed once, as pure functions of plain arrays.
+
+Whoever produces the §6 outputs uses these: the engine (:mod:`pac.engine.simulate`), the
+summary (:mod:`pac.engine.summary`), the figures, ``pac run`` (the plant's record made into
+``runs.npz``), the plant's own record and the arrays rebuilt from a recording. A function that
+would need wire messages takes their fields as plain data instead (this layer is below
+:mod:`pac.wire`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pac.core import model
+from pac.core.bank import FilterBank, noise_covariance
+from pac.core.scenario import Scenario
+
+Array = NDArray[np.float64]
+
+# --------------------------------------------------------------------------- the directory
+
+#: Arrays every ``runs.npz`` holds (docs/architecture.md §6); a distributed run adds ``alive``.
+REQUIRED_ARRAYS = (
+    "t", "z", "u", "u_desired", "x_true", "x_hat", "posterior", "J_true", "psi_cmd",
+    "Phi", "G", "Qd", "R", "Hm", "x0_hat", "P0", "floor", "gains",
+)
+
+
+def write(out_dir: str | Path, arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> Path:
+    """Write ``summary.json`` and ``runs.npz`` into ``out_dir`` (created if needed)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
+    if missing:
+        raise ValueError(f"arrays missing from the output contract: {missing}")
+    payload: dict[str, Any] = {k: np.asarray(v) for k, v in arrays.items()}
+    np.savez_compressed(out / "runs.npz", **payload)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return out
+
+
+def read(out_dir: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """Read back what :func:`write` wrote."""
+    out = Path(out_dir)
+    if not (out / "runs.npz").is_file():
+        raise FileNotFoundError(f"{out}: no runs.npz (write one with `pac simulate --out {out}`)")
+    with np.load(out / "runs.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    summary_path = out / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    return arrays, summary
+
+
+def read_json(path: str | Path) -> dict[str, Any]:
+    """The JSON object in ``path``; empty if there is no such file."""
+    p = Path(path)
+    out: dict[str, Any] = json.loads(p.read_text()) if p.is_file() else {}
+    return out
+
+
+# --------------------------------------------------------------------------- runs.npz blocks
+
+
+def model_arrays(sc: Scenario, fb: FilterBank) -> dict[str, Array]:
+    """The model block of ``runs.npz``, with which anyone can re-verify the posterior from z
+    and u: each hypothesis's Φ_i, G_i (eq. 3; the first tick's: a hypothesis's model does not
+    change), Qd, R, Hm, x0_hat, P0, the floor and the LQ gains L_i(k) (H, S, 3). ``fb`` is
+    the scenario's reference bank (:func:`pac.engine.simulate.reference_bank`), whose first H
+    filters are the hypotheses."""
+    H = len(sc.hypotheses)
+    return {
+        "Phi": fb.Phi[:H, 0], "G": fb.G[:H, 0], "Qd": noise_covariance(sc),
+        "R": np.array(sc.R), "Hm": model.MEASUREMENT_MATRIX.copy(),
+        "x0_hat": np.asarray(sc.x0_hat, dtype=float), "P0": np.array(sc.P0),
+        "floor": np.array(sc.floor), "gains": fb.lq_gain[:H],
+    }
+
+
+#: What the arrays keep of the fused control applied at a tick: its posterior (wid -> p),
+#: the wids alive in it and its fused estimate x̂(k|k).
+AppliedControl = tuple[Mapping[str, float], Collection[str], Sequence[float]]
+
+
+def control_arrays(ids: Sequence[str], controls: Sequence[AppliedControl | None], *,
+                   first_tick: int = 0) -> tuple[Array, NDArray[np.bool_], Array]:
+    """``posterior (S, H)``, ``alive (S, H)`` and ``x_hat (S, 3)`` rebuilt from the control
+    applied at each tick, the columns in the order of ``ids``. A tick without a control
+    (None) is a gap: NaN posterior and estimate, nobody alive; a hypothesis the control does
+    not name has posterior 0 (a fallback names none). Alive wids outside ``ids`` are not
+    hypotheses of the bank and are left out.
+
+    Raises ValueError if a control's posterior names a wid outside ``ids`` (its tick is
+    ``first_tick`` + its index)."""
+    S, H = len(controls), len(ids)
+    col = {wid: i for i, wid in enumerate(ids)}
+    post = np.full((S, H), np.nan)
+    alive = np.zeros((S, H), dtype=bool)
+    x_hat = np.full((S, 3), np.nan)
+    for k, c in enumerate(controls):
+        if c is None:
+            continue
+        p, live, x = c
+        unknown = sorted(set(p) - set(col))
+        if unknown:
+            raise ValueError(f"the control of tick {first_tick + k} names hypotheses "
+                             f"{unknown} not in {list(ids)}")
+        post[k] = 0.0
+        for wid, p_i in p.items():
+            post[k, col[wid]] = p_i
+        for wid in live:
+            if wid in col:
+                alive[k, col[wid]] = True
+        x_hat[k] = x
+    return post, alive, x_hat
+
+
+# --------------------------------------------------------------------------- ticks
+
+
+def first_tick(mask: NDArray[np.bool_]) -> int | None:
+    """Index of the first True of ``mask``; None if there is none."""
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None
+
+
+def control_ticks(x_hat: Array) -> NDArray[np.bool_]:
+    """(S,) True at the ticks that had a control in every run of ``x_hat (M, S, 3)``: a tick a
+    distributed run missed holds NaN in ``x_hat`` (and the posterior); the in-process engine
+    misses none."""
+    kept: NDArray[np.bool_] = np.logical_not(np.isnan(x_hat[..., 0]).any(axis=0))
+    return kept
+
+
+# --------------------------------------------------------------------------- segments
+
+
+def true_hypothesis(J: float | None, C: float | None, hyp_J: Sequence[float],
+                    hyp_C: Sequence[float]) -> int | None:
+    """Index of the hypothesis (``hyp_J[i]``, ``hyp_C[i]``) that is the truth (J, C): the
+    equal one, else the nearest in relative distance |ln(J_i/J)| + |ln(C_i/C)| (the estimator
+    converges to the closest model, paper §III).
+
+    With C not known (None or NaN; a recording's truth carries J alone) or a hypothesis's C
+    not known, the nearest in J, but only if no other hypothesis has that J: in a J × C grid
+    the truth's J alone does not tell the hypotheses apart (None). None also without
+    hypotheses, or when the truth's J or a hypothesis's J is not known (NaN)."""
+    if J is None or not J > 0 or not hyp_J or not all(j > 0 for j in hyp_J):
+        return None
+    d_J = [abs(math.log(j / J)) for j in hyp_J]
+    if C is not None and C > 0 and len(hyp_C) == len(hyp_J) and all(c > 0 for c in hyp_C):
+        return int(np.argmin([d + abs(math.log(c / C)) for d, c in zip(d_J, hyp_C,
+                                                                      strict=True)]))
+    i = int(np.argmin(d_J))
+    return i if sum(j == hyp_J[i] for j in hyp_J) == 1 else None
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Ticks [k0, k1) of constant true parameters, the hypothesis that is the truth there and
+    how many ticks from k0 it took to identify it."""
+
+    k0: int
+    k1: int
+    J: float | None  # None: no tick has a truth
+    C: float | None  # None: not known
+    true_index: int | None  # see true_hypothesis
+    to_largest: int | None  # first tick (from k0) at which its posterior is the largest
+    to_09: int | None  # first tick (from k0) at which its posterior is >= 0.9
+
+
+def segments(J_true: Array, C_true: Array | None = None, posterior: Array | None = None,
+             hyp_J: Sequence[float] = (), hyp_C: Sequence[float] = ()) -> list[Segment]:
+    """The stretches of constant truth (J_true(k), C_true(k)) of ``(S,)`` arrays, each with its
+    true hypothesis (:func:`true_hypothesis`) and, given ``posterior (S, H)`` (the mean over
+    runs), its identification ticks. A NaN posterior (a tick without a control) never
+    reaches a threshold.
+
+    A tick without a truth (NaN J: missing from a recording) continues the stretch before it;
+    ticks before the first truth belong to no stretch; with no truth at all, one stretch over
+    every tick with J None. ``C_true`` None or NaN: C not known."""
+    J = np.asarray(J_true, dtype=float)
+    S = J.size
+    C = np.full(S, np.nan) if C_true is None else np.asarray(C_true, dtype=float)
+    known = np.flatnonzero(np.isfinite(J))
+    if not S:
+        return []
+    if not known.size:
+        return [Segment(0, S, None, None, None, None, None)]
+    Jk, Ck = J[known], C[known]
+    same_C = (Ck[1:] == Ck[:-1]) | (np.isnan(Ck[1:]) & np.isnan(Ck[:-1]))
+    starts = known[np.r_[True, (Jk[1:] != Jk[:-1]) | ~same_C]].tolist()
+    out = []
+    for k0, k1 in zip(starts, [*starts[1:], S], strict=True):
+        J0, C0 = float(J[k0]), float(C[k0])
+        C_seg = C0 if math.isfinite(C0) else None
+        i = true_hypothesis(J0, C_seg, hyp_J, hyp_C)
+        k_large = k_09 = None
+        if i is not None and posterior is not None:
+            p = posterior[k0:k1]
+            p_true = p[:, i]
+            others = np.delete(p, i, axis=1)
+            k_large = first_tick(p_true > (others.max(axis=1) if others.shape[1] else -np.inf))
+            k_09 = first_tick(p_true >= 0.9)
+        out.append(Segment(k0, k1, J0, C_seg, i, k_large, k_09))
+    return out
+
+
+def segment_entry(seg: Segment, t: Array, ids: Sequence[str]) -> dict[str, Any]:
+    """The ``segments`` entry of ``summary.json`` (docs/architecture.md §6): start time, truth,
+    true hypothesis and the times from the start until it is identified, at the tick times
+    ``t (S,)`` (seconds rounded to 1e-10, so that k·dt reads as written)."""
+    t0 = float(t[seg.k0])
+
+    def since(k: int | None) -> float | None:
+        return None if k is None else round(float(t[seg.k0 + k]) - t0, 10)
+
+    i = seg.true_index
+    return {"t_start": round(t0, 10), "J_true": seg.J, "C_true": seg.C, "true_index": i,
+            "true_id": None if i is None else ids[i],
+            "time_to_largest_s": since(seg.to_largest), "time_to_0.9_s": since(seg.to_09)}
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def rms(a: NDArray[Any]) -> float | None:
+    """Root mean square of every element; None if there is none."""
+    return float(np.sqrt(np.mean(a**2))) if a.size else None
+
+
+def heading_rms(x_true: Array, psi_cmd: Array) -> float:
+    """rms over runs and ticks of the true heading minus the command [deg]: ``x_true (..., S,
+    3)``, ``psi_cmd (S,)`` (or any other heading to compare with, tick by tick)."""
+    return float(np.sqrt(np.mean((x_true[..., 0] - psi_cmd) ** 2)))
