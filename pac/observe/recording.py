@@ -498,6 +498,8 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
       ``posterior``, ``alive`` False (``summary["ticks_without_control"]`` counts them, with
       the ticks missing from the recording);
     * hypothesis order: the scenario's, else by θ's J (then id), else by id;
+    * ``summary["segments"]``: :func:`pac.engine.outputs.segments` of the truth's J and, where
+      the scenario's J is the truth's, the scenario's C (a ``Truth`` carries J alone);
     * ``u_desired``: :func:`pac.engine.simulate.desired_control` when the scenario is known (the
       argument, else the recording's ``scenario.toml``) and the recording starts at tick 0
       with no gap; zeros otherwise (``summary["u_desired_known"]`` says which).
