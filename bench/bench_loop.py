@@ -60,6 +60,7 @@ import pac.bus
 import pac.deploy.run as pac_run
 from pac import wire
 from pac.bus import EventQueue, ZenohBus, free_tcp_port, loopback_config
+from pac.bus.linger import GUARD_PERIOD_S, clear_tcp_linger
 from pac.core.scenario import Scenario
 from pac.core.scenario import load as load_scenario
 from pac.deploy.run import DistributedRun, RunConfig
@@ -527,22 +528,22 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
         a.put(1)
         b.get(1.0)
 
-    guard = getattr(pac.bus, "clear_tcp_linger", None)
-    if guard is not None:  # pac.bus's linger guard: one pass every 0.2 s in every process
-        pairs = []
-        with socket.socket() as ls:
-            ls.bind(("127.0.0.1", 0))
-            ls.listen(64)
-            try:
-                for _ in range(34):  # the links of one process of the 32-worker mesh
-                    c = socket.create_connection(ls.getsockname())
-                    pairs += [c, ls.accept()[0]]
-                rows["linger_guard"] = (
-                    "every process, 5 × per s", "pac.bus.clear_tcp_linger() (the linger guard's "
-                    "pass) with 68 TCP sockets open", best_us(guard, max(1, n_calls // 40)))
-            finally:
-                for sk in pairs:
-                    sk.close()
+    # the linger guard (pac.bus.linger): one pass every GUARD_PERIOD_S in every process
+    pairs = []
+    with socket.socket() as ls:
+        ls.bind(("127.0.0.1", 0))
+        ls.listen(64)
+        try:
+            for _ in range(34):  # the links of one process of the 32-worker mesh
+                c = socket.create_connection(ls.getsockname())
+                pairs += [c, ls.accept()[0]]
+            rows["linger_guard"] = (
+                f"every process, {1 / GUARD_PERIOD_S:g} × per s",
+                "pac.bus.linger.clear_tcp_linger() (the linger guard's pass) with 68 TCP "
+                "sockets open", best_us(clear_tcp_linger, max(1, n_calls // 40)))
+        finally:
+            for sk in pairs:
+                sk.close()
     rows["handoff"] = ("every receiver", "EventQueue hand-off between two Python threads (one "
                        "way: half a round trip)", best_us(hand_off, n_calls) / 2)
     stop.set()
@@ -1037,8 +1038,8 @@ others run at the same time slows the loop down.
 
 CPU per tick of each process (`/proc/<pid>/task/*/stat`, between 20 % and 80 % of the run):
 total (main thread / zenoh's runtime threads rx, tx, net, acc / the other Python threads:
-zenoh's callback thread and, where `pac.bus` has one, its TCP-linger guard thread). "One
-worker" and "one fusion replica" are means over the processes of that role.
+zenoh's callback thread and, with `BusConfig.linger_guard` on, the TCP-linger guard thread).
+"One worker" and "one fusion replica" are means over the processes of that role.
 
 {t3}
 
@@ -1136,10 +1137,11 @@ def analysis(rtts: list[dict[str, Any]], loops: list[LoopResult], rt: LoopResult
     guard = ""
     if "linger_guard" in t:
         g = t["linger_guard"]
-        guard = (f" Not per tick but per second: `pac.bus`'s TCP-linger guard scans every "
-                 f"descriptor of its process 5 times a second; a pass costs {us(g)} with the "
-                 f"68 sockets of a process of the 32-worker mesh, i.e. about "
-                 f"{100 * 35 * 5 * g / 2:.0f} % of the two cores for the 35 processes of that "
+        per_s = 1 / GUARD_PERIOD_S
+        guard = (f" Not per tick but per second: the TCP-linger guard (`pac.bus.linger`) scans "
+                 f"every descriptor of its process {per_s:g} times a second; a pass costs "
+                 f"{us(g)} with the 68 sockets of a process of the 32-worker mesh, i.e. about "
+                 f"{100 * 35 * per_s * g / 2:.0f} % of the two cores for the 35 processes of that "
                  "loop (in the third column of the CPU table, and holding the GIL meanwhile).")
     return f"""How the cost is made up (4 workers, lockstep, table 2). Per tick a worker spends
 {us(w)} of CPU, the fusion {us(fu)}, the plant {us(pl)}; the whole loop {us(total_cpu(r4))},

@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from pac import wire
-from pac.bus import BusConfig
+from pac.bus.config import BusConfig
 
 CA_CERT: Final = "ca.pem"
 CA_KEY: Final = "ca.key"

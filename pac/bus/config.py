@@ -1,0 +1,185 @@
+"""How a :class:`~pac.bus.ZenohBus` opens its session: :class:`BusConfig` (frozen, validated,
+written into a ``zenoh.Config``) and the helpers that build one for a peer mesh on one endpoint
+(docs/protocol.md lists the zenoh keys it writes)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import socket
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import zenoh
+
+
+class BusConfigError(ValueError):
+    """A :class:`BusConfig` field is invalid; the message names the field and the value."""
+
+
+_MODES: Final = ("peer", "client", "router")
+_ENDPOINT_RE: Final = re.compile(r"[a-z][a-z0-9-]*/\S+")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How to open a zenoh session. Defaults: a peer on explicit endpoints, multicast
+    scouting off, tuned to notice a dead link and to reconnect within about 2 s.
+
+    Attributes
+    ----------
+    mode : ``"peer"`` (default), ``"client"`` or ``"router"``.
+    listen : endpoints to listen on, e.g. ``("tcp/127.0.0.1:7447",)``; set explicitly (an
+        empty tuple listens nowhere; zenoh's own default would listen on every interface).
+    connect : endpoints to connect to; retried in the background until they answer.
+    multicast_scouting : UDP multicast discovery (``scouting/multicast/enabled``), off.
+    gossip_scouting : peers learn each other's locators from their neighbours and connect
+        directly (``scouting/gossip/enabled``); needed for a peer mesh over one hub endpoint.
+        Of two listening peers only the one with the greater zid dials (``autoconnect_strategy``
+        ``greater-zid``), so that they never open two links to each other at once; a session
+        that listens nowhere (an observer) dials every peer it learns of.
+    lease_ms : link lease (``transport/link/tx/lease``); a silent link is closed after it and
+        the peer's liveliness tokens vanish. zenoh's default is 10000.
+    keep_alive : keep-alive messages per lease (``transport/link/tx/keep_alive``).
+    retry_init_ms, retry_max_ms, retry_factor : back-off between connection attempts
+        (``connect/retry``); zenoh's default is 1000/4000/2.
+    open_timeout_ms : bound on one link handshake (``transport/unicast/open_timeout`` and
+        ``accept_timeout``), so an attempt into a partition gives up quickly; default 10000.
+    base_file : a zenoh json5 config file loaded first (the fields above are applied on top).
+    overrides : ``(path, json5 value)`` pairs inserted last, e.g. TLS or access control:
+        ``(("transport/link/tls/root_ca_certificate", '"ca.pem"'),)``.
+    linger_guard : on (default), the session's :class:`~pac.bus.ZenohBus` starts the process's
+        linger guard (pac/bus/linger.py): a daemon thread that turns ``SO_LINGER`` off on every
+        TCP socket of the process twice a second. zenoh 1.10 gives each TCP link a 10 s linger
+        that it does not let one configure; dropping the link of a silently dead peer then
+        blocks zenoh's receive threads for up to 10 s, and the whole process hears nothing (a
+        partitioned host stalled the loop: docs/multihost.md). The guard is process-wide: once
+        any bus started it, it covers every session of the process; off only means this bus
+        does not start it. Not a zenoh config key: :meth:`insertions` does not carry it.
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    gossip_scouting: bool = True
+    lease_ms: int = 2000
+    keep_alive: int = 4
+    retry_init_ms: int = 100
+    retry_max_ms: int = 1000
+    retry_factor: float = 2.0
+    open_timeout_ms: int = 2000
+    base_file: str | None = None
+    overrides: tuple[tuple[str, str], ...] = field(default=())
+    linger_guard: bool = True
+
+    def __post_init__(self) -> None:
+        if self.mode not in _MODES:
+            raise BusConfigError(f"BusConfig.mode: expected one of {_MODES}, got {self.mode!r}")
+        for name in ("listen", "connect"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not isinstance(value, (tuple, list)):
+                raise BusConfigError(f"BusConfig.{name}: expected a tuple of endpoints, "
+                                     f"got {value!r}")
+            for ep in value:
+                if not isinstance(ep, str) or not _ENDPOINT_RE.fullmatch(ep):
+                    raise BusConfigError(f"BusConfig.{name}: expected 'proto/address' "
+                                         f"endpoints, got {ep!r}")
+            object.__setattr__(self, name, tuple(value))
+        for name in ("lease_ms", "keep_alive", "retry_init_ms", "retry_max_ms",
+                     "open_timeout_ms"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise BusConfigError(f"BusConfig.{name}: expected int > 0, got {value!r}")
+        if self.retry_max_ms < self.retry_init_ms:
+            raise BusConfigError(f"BusConfig.retry_max_ms: expected >= retry_init_ms "
+                                 f"({self.retry_init_ms}), got {self.retry_max_ms!r}")
+        if not (isinstance(self.retry_factor, (int, float)) and math.isfinite(self.retry_factor)
+                and self.retry_factor >= 1.0):
+            raise BusConfigError(f"BusConfig.retry_factor: expected finite >= 1, "
+                                 f"got {self.retry_factor!r}")
+        for pair in self.overrides:
+            if not (isinstance(pair, tuple) and len(pair) == 2
+                    and all(isinstance(s, str) and s for s in pair)):
+                raise BusConfigError(f"BusConfig.overrides: expected (path, json5) pairs, "
+                                     f"got {pair!r}")
+        object.__setattr__(self, "overrides", tuple(self.overrides))
+        if not isinstance(self.linger_guard, bool):
+            raise BusConfigError(f"BusConfig.linger_guard: expected bool, "
+                                 f"got {self.linger_guard!r}")
+
+    def insertions(self) -> list[tuple[str, str]]:
+        """The ``(path, json5)`` pairs :meth:`to_zenoh` inserts, in order."""
+        out = [
+            ("mode", json.dumps(self.mode)),
+            ("listen/endpoints", json.dumps(list(self.listen))),
+            ("connect/endpoints", json.dumps(list(self.connect))),
+            ("scouting/multicast/enabled", json.dumps(self.multicast_scouting)),
+            ("scouting/gossip/enabled", json.dumps(self.gossip_scouting)),
+            # only the peer with the greater zid dials one it learns of by gossip: when both
+            # dialled at once, under load each side could keep a different link of the two
+            # and drop what arrived on the other (a worker alive but silent for good). A
+            # session that listens nowhere cannot be dialled, so it always dials itself.
+            ("scouting/gossip/autoconnect_strategy",
+             json.dumps({"to_peer": "greater-zid" if self.listen else "always",
+                         "to_router": "always"})),
+            ("connect/retry", json.dumps({"period_init_ms": self.retry_init_ms,
+                                          "period_max_ms": self.retry_max_ms,
+                                          "period_increase_factor": self.retry_factor})),
+            ("transport/link/tx/lease", str(self.lease_ms)),
+            ("transport/link/tx/keep_alive", str(self.keep_alive)),
+            ("transport/unicast/open_timeout", str(self.open_timeout_ms)),
+            ("transport/unicast/accept_timeout", str(self.open_timeout_ms)),
+        ]
+        if self.mode != "client":
+            # retry configured peers forever in the background; open() does not fail when a
+            # peer is not up yet (a client must reach its router at open: zenoh's default)
+            out += [("connect/timeout_ms", "-1"), ("connect/exit_on_failure", "false")]
+        return out + list(self.overrides)
+
+    def to_zenoh(self) -> zenoh.Config:
+        """The zenoh.Config; raises :class:`BusConfigError` naming a rejected path."""
+        try:
+            cfg = (zenoh.Config.from_file(self.base_file) if self.base_file
+                   else zenoh.Config())
+        except zenoh.ZError as exc:
+            raise BusConfigError(f"BusConfig.base_file: {exc}; got {self.base_file!r}") from None
+        for path, value in self.insertions():
+            try:
+                cfg.insert_json5(path, value)
+            except zenoh.ZError as exc:
+                raise BusConfigError(f"zenoh config {path}: {exc}; got {value!r}") from None
+        return cfg
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (for tests; another process may take it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def peer_config(endpoint: str, *, listen: bool, **fields: Any) -> BusConfig:
+    """A peer that listens on ``endpoint`` (the mesh's hub), or connects to it.
+
+    A connecting peer also listens on an ephemeral port of the same host and protocol so that
+    other peers, told about it by gossip, can connect to it directly.
+    """
+    if not _ENDPOINT_RE.fullmatch(endpoint) or ":" not in endpoint:
+        raise BusConfigError(f"endpoint: expected 'proto/host:port', got {endpoint!r}")
+    if listen:
+        return BusConfig(listen=(endpoint,), **fields)
+    ephemeral = endpoint.rsplit(":", 1)[0] + ":0"
+    connect = (endpoint, *fields.pop("connect", ()))
+    return BusConfig(listen=(ephemeral,), connect=connect, **fields)
+
+
+def loopback_config(port: int, *, listen: bool = True, connect: Sequence[int] = (),
+                    **fields: Any) -> BusConfig:
+    """A peer on 127.0.0.1: listening on ``port`` (and connecting to ``connect`` ports), or,
+    with ``listen=False``, connecting to ``port`` (and ``connect``)."""
+    extra = tuple(f"tcp/127.0.0.1:{p}" for p in connect)
+    return peer_config(f"tcp/127.0.0.1:{port}", listen=listen, connect=extra, **fields)
