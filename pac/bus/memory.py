@@ -113,7 +113,7 @@ class MemoryNetwork:
 
 
 class MemoryBus(Bus):
-    """:class:`Bus` in memory, with the same semantics as :class:`ZenohBus`.
+    """:class:`Bus` in memory, with the same semantics as :class:`~pac.bus.ZenohBus`.
 
     Parameters
     ----------
