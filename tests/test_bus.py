@@ -228,6 +228,17 @@ def test_tokens_vanish_when_their_bus_closes(pair: tuple[Bus, Bus]) -> None:
     assert b.alive_keys(wire.alive_expr(), timeout=WAIT) == []
 
 
+@pytest.mark.parametrize("what", ["token", "queryable"])
+def test_wildcard_tokens_and_queryables_are_refused(pair: tuple[Bus, Bus], what: str) -> None:
+    """Reference: a liveliness token or a queryable is one key (docs/protocol.md §2); both buses
+    refuse a wildcard one alike, naming it (zenoh itself would take a wildcard token)."""
+    a, _ = pair
+    expr = wire.alive_expr("auv0", "worker")
+    declare = a.declare_token if what == "token" else (lambda k: a.declare_queryable(k, bytes))
+    with pytest.raises(KeyExprError, match=r"expected a concrete key.*alive/worker/\*\*?"):
+        declare(expr)
+
+
 def test_queryable_and_get(pair: tuple[Bus, Bus], caplog: pytest.LogCaptureFixture) -> None:
     a, b = pair
     selectors: list[str] = []

@@ -41,3 +41,10 @@ def validate_key_expr(expr: str) -> str:
 def is_concrete(expr: str) -> bool:
     """True if the (valid) ``expr`` has no wildcard (``*``, ``**`` or ``$*``): one key only."""
     return "*" not in validate_key_expr(expr)
+
+
+def require_concrete(key: str, what: str) -> str:
+    """``key`` if it is one concrete key, else :class:`KeyExprError` naming ``what`` and it."""
+    if not is_concrete(key):
+        raise KeyExprError(f"{what}: expected a concrete key, got {key!r}")
+    return key

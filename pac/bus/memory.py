@@ -23,13 +23,12 @@ from pac.bus.base import (
     BusSample,
     Handle,
     HandleRegistry,
-    KeyExprError,
     LivelinessCallback,
     QueryHandler,
     SampleCallback,
     guarded_callback,
 )
-from pac.bus.keyexpr import is_concrete, parse_key_expr
+from pac.bus.keyexpr import parse_key_expr, require_concrete
 
 log = logging.getLogger(__name__)
 
@@ -153,8 +152,7 @@ class MemoryBus(Bus):
 
     def declare_token(self, key: str) -> Handle:
         self._check_open()
-        if not is_concrete(key):
-            raise KeyExprError(f"token key: expected a concrete key, got {key!r}")
+        require_concrete(key, "token key")
         self.network._token(key, +1)
         return self._declare(f"token {key}", lambda: self.network._token(key, -1))
 
@@ -176,8 +174,7 @@ class MemoryBus(Bus):
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> Handle:
         self._check_open()
-        if not is_concrete(key):
-            raise KeyExprError(f"queryable key: expected a concrete key, got {key!r}")
+        require_concrete(key, "queryable key")
         entry = _Entry(self, key, handler)
         return self._declare(f"queryable {key}", self.network._add(self.network._queryables,
                                                                   entry))
@@ -202,8 +199,7 @@ class MemoryBus(Bus):
 
     def wait_for_queryables(self, key: str, timeout: float) -> bool:
         self._check_open()
-        if not is_concrete(key):
-            raise KeyExprError(f"wait_for_queryables: expected a concrete key, got {key!r}")
+        require_concrete(key, "wait_for_queryables")
         return self.network._wait(self.network._queryables, parse_key_expr(key), timeout)
 
     def close(self) -> None:

@@ -29,7 +29,7 @@ from pac.bus.base import (
     guarded_callback,
 )
 from pac.bus.config import BusConfig
-from pac.bus.keyexpr import is_concrete, validate_key_expr
+from pac.bus.keyexpr import require_concrete, validate_key_expr
 from pac.bus.linger import start_linger_guard
 
 log = logging.getLogger(__name__)
@@ -128,6 +128,7 @@ class ZenohBus(Bus):
 
     def declare_token(self, key: str) -> Handle:
         self._check_open()
+        require_concrete(key, "token key")  # zenoh would take a wildcard token; MemoryBus not
         with _ZenohErrors(self, "declare token", key):
             token = self._session.liveliness().declare_token(key)
         return self._declare(f"token {key}", token)
@@ -154,8 +155,7 @@ class ZenohBus(Bus):
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> Handle:
         self._check_open()
-        if not is_concrete(key):
-            raise KeyExprError(f"queryable key: expected a concrete key, got {key!r}")
+        require_concrete(key, "queryable key")
 
         def on_query(query: zenoh.Query) -> None:
             try:
@@ -207,8 +207,7 @@ class ZenohBus(Bus):
 
     def wait_for_queryables(self, key: str, timeout: float) -> bool:
         self._check_open()
-        if not is_concrete(key):
-            raise KeyExprError(f"wait_for_queryables: expected a concrete key, got {key!r}")
+        require_concrete(key, "wait_for_queryables")
         with _ZenohErrors(self, "wait for queryables of", key):
             querier = self._session.declare_querier(key, target=zenoh.QueryTarget.ALL)
             return self._wait_matching(querier, timeout)
