@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
     """sim1 with an n = J × C grid (8 × 8 for 64, 8 × 4 for 32: J0·linspace(1, 4, 8), C0 times
     linspace(1, 2, n / 8)), written to TOML."""
-    text = (ROOT / "pac" / "scenarios" / "sim1.toml").read_text()
+    text = (ROOT / "pac" / "core" / "scenarios" / "sim1.toml").read_text()
     js = ", ".join(repr(float(f)) for f in np.linspace(1.0, 4.0, 8))
     cs = ", ".join(repr(150.0 * float(f)) for f in np.linspace(1.0, 2.0, n // 8))
     lines = []

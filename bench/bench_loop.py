@@ -140,7 +140,7 @@ def cpu_self() -> float:
 
 def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
     """sim1 with the bank J0·linspace(1, 4, n), ids h0..h{n-1}, written to TOML."""
-    text = (ROOT / "pac" / "scenarios" / "sim1.toml").read_text()
+    text = (ROOT / "pac" / "core" / "scenarios" / "sim1.toml").read_text()
     factors = ", ".join(repr(float(f)) for f in np.linspace(1.0, 4.0, n))
     ids = ", ".join(f'"h{i}"' for i in range(n))
     text, n1 = re.subn(r"(?m)^J_factors = .*$", f"J_factors = [{factors}]", text)

@@ -41,9 +41,10 @@ from conftest import PAC_SCRIPT
 from mcap.reader import make_reader
 from rich.console import Console
 
-from pac import cli, wire
+from pac import wire
 from pac.bus import MemoryNetwork, ZenohBus, free_tcp_port, loopback_config
 from pac.cli import monitor
+from pac.cli.main import COMMANDS
 from pac.core import scenario
 from pac.observe import recording
 from pac.observe.telemetry import LoopView, Observer
@@ -619,7 +620,7 @@ sys.exit(mod.run(p.parse_args(sys.argv[2:])))"""
 
 def pac_command(name: str) -> list[str]:
     """``pac NAME`` once the CLI routes it, else the command module run directly."""
-    if any(c[0] == name for c in cli.COMMANDS):
+    if any(c[0] == name for c in COMMANDS):
         return [str(PAC_SCRIPT), name]
     return [sys.executable, "-c", RUNNER, f"pac.cli.{name}"]
 
