@@ -1,29 +1,26 @@
 """Cost of the robustness checks per message, in this process (docs/protocol.md §4.5, §8.1).
 
-    .venv/bin/python bench/bench_checks.py          # writes "## Robustness checks" of
-                                                    #   docs/benchmarks.md
-    .venv/bin/python bench/bench_checks.py --quick  # fewer calls, prints only
+    .venv/bin/python bench/bench_checks.py                  # writes "## Robustness checks" of
+                                                            #   docs/benchmarks.md
+    .venv/bin/python bench/bench_checks.py --quick          # fewer calls, prints only
+    .venv/bin/python bench/bench_checks.py --out-dir DIR    # writes DIR/benchmarks.md instead
 
 For a sim1 WorkerReport of a real filter (``pac.workers.hypothesis``) and a Measurement and a
 FusionControl: decoding without the scenario's ranges (the baseline, what the services did
 before), with them (``wire.Bounds``), fusion's plausibility check (``pac.fusion.plausibility``:
 P against the offline P_i(k|k), the log-likelihood bound, u against −L_i(k)(x̂ − x_ref)), and
 the plant's admission of a control. Best of 5 repeats of N calls; ratios against the baseline
-measured in the same run.
+measured in the same run. The section's text is ``bench/templates/checks.md``.
 """
 
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
-import time
-from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-from docsection import replace_section  # bench/ is on sys.path when run as a script
+import report  # bench/ is on sys.path when run as a script
 
 from pac import wire
 from pac.bus import BusSample, MemoryNetwork
@@ -33,21 +30,16 @@ from pac.fusion.plausibility import ReportCheck
 from pac.plant.service import Plant, PlantConfig
 from pac.workers.hypothesis import HypothesisFilter
 
-HEADING = "## Robustness checks"
+
+@dataclass(frozen=True)
+class Step:
+    what: str
+    seconds: float  # per call
+    baseline: float  # seconds per call of the plain decode of the same message
 
 
-def best_us(fn: Callable[[], Any], n: int, repeats: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best * 1e6
-
-
-def measure(n: int) -> list[tuple[str, float, float]]:
-    """(what, µs per call, ratio to the plain decode of that message)."""
+def measure(n: int) -> list[Step]:
+    """Each step's cost, and the plain decode it is compared with."""
     sc = scenario.load("sim1")
     b = wire.Bounds.for_scenario(sc)
     run = "bench0000000"
@@ -77,54 +69,51 @@ def measure(n: int) -> list[tuple[str, float, float]]:
     ctrl = wire.decode_fusion_control(cp, run=run, fid="a")
     # The decodes vary by ±10 % between repeats on a shared machine, more than a range check
     # costs: the checks are also timed alone, and the totals add them to the plain decode.
-    base_rep = best_us(lambda: wire.decode_worker_report(rp, run=run), n)
-    ranges_rep = best_us(lambda: wire.check_bounds(dec, b), n)
-    plausible = best_us(lambda: check.problem(rep, psi), n)
-    base_meas = best_us(lambda: wire.decode_measurement(mp, run=run), n)
-    ranges_meas = best_us(lambda: wire.check_bounds(meas, b), n)
-    base_ctrl = best_us(lambda: wire.decode_fusion_control(cp, run=run, fid="a"), n)
-    ranges_ctrl = best_us(lambda: wire.check_bounds(ctrl, b), n)
-    admit = best_us(lambda: plant.accept(sample, 5), n)
+    base_rep = report.per_call(lambda: wire.decode_worker_report(rp, run=run), n)
+    ranges_rep = report.per_call(lambda: wire.check_bounds(dec, b), n)
+    plausible = report.per_call(lambda: check.problem(rep, psi), n)
+    base_meas = report.per_call(lambda: wire.decode_measurement(mp, run=run), n)
+    ranges_meas = report.per_call(lambda: wire.check_bounds(meas, b), n)
+    base_ctrl = report.per_call(lambda: wire.decode_fusion_control(cp, run=run, fid="a"), n)
+    ranges_ctrl = report.per_call(lambda: wire.check_bounds(ctrl, b), n)
+    admit = report.per_call(lambda: plant.accept(sample, 5), n)
     return [
-        ("decode WorkerReport (baseline: types, finiteness)", base_rep, 1.0),
-        ("+ its ranges (`wire.check_bounds`)", ranges_rep, ranges_rep / base_rep),
-        ("+ fusion's plausibility check (P, loglik bound, u)", plausible, plausible / base_rep),
-        ("fusion, per report: the checks added", ranges_rep + plausible,
-         (ranges_rep + plausible) / base_rep),
-        ("decode Measurement (baseline)", base_meas, 1.0),
-        ("+ its ranges", ranges_meas, ranges_meas / base_meas),
-        ("decode FusionControl (baseline)", base_ctrl, 1.0),
-        ("+ its ranges", ranges_ctrl, ranges_ctrl / base_ctrl),
-        ("plant: admit a control (decode, key, ranges, replica set, conflict memory)", admit,
-         admit / base_ctrl),
+        Step("decode WorkerReport (baseline: types, finiteness)", base_rep, base_rep),
+        Step("+ its ranges (`wire.check_bounds`)", ranges_rep, base_rep),
+        Step("+ fusion's plausibility check (P, loglik bound, u)", plausible, base_rep),
+        Step("fusion, per report: the checks added", ranges_rep + plausible, base_rep),
+        Step("decode Measurement (baseline)", base_meas, base_meas),
+        Step("+ its ranges", ranges_meas, base_meas),
+        Step("decode FusionControl (baseline)", base_ctrl, base_ctrl),
+        Step("+ its ranges", ranges_ctrl, base_ctrl),
+        Step("plant: admit a control (decode, key, ranges, replica set, conflict memory)",
+             admit, base_ctrl),
     ]
 
 
-def render(rows: list[tuple[str, float, float]], n: int) -> str:
-    lines = [HEADING, "",
-             "`bench/bench_checks.py`: what the robustness checks (docs/protocol.md §4.5, §8.1)",
-             "cost per message, in one process, nothing on the wire. Best of 5 × "
-             f"{n} calls; the ratio is against the plain decode of the same message measured in "
-             "the same run. The checks are timed alone as well: a decode varies by about 10 % "
-             "between repeats on this shared machine, more than a range check costs.", "",
-             f"Machine: {platform.machine()}, Python {platform.python_version()}, numpy "
-             f"{np.__version__}.", "",
-             "| step | µs per call | × plain decode |", "|---|---:|---:|"]
-    lines += [f"| {w} | {t:.2f} | {r:.3f} |" for w, t, r in rows]
-    return "\n".join(lines) + "\n"
+def render(steps: list[Step], n: int, info: dict[str, str]) -> str:
+    """The section "## Robustness checks"."""
+    rows = [[s.what, f"{s.seconds * 1e6:.2f}", f"{report.ratio(s.seconds, s.baseline):.3f}"]
+            for s in steps]
+    return report.render_template(
+        "checks.md", calls=n, machine=report.machine_line(info, ["numpy"]),
+        table=report.table(["step", "µs per call", "× plain decode"], rows, align="lrr"))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer calls; print only")
+    ap.add_argument("--out-dir", type=Path, default=None,
+                    help="write the section into DIR/benchmarks.md (default: docs/ for a full "
+                         "run; nothing with --quick)")
     args = ap.parse_args(argv)
     n = 500 if args.quick else 5000
-    rows = measure(n)
-    text = render(rows, n)
+    text = render(measure(n), n, report.machine_info())
     print(text)
-    if not args.quick:
-        replace_section(Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md",
-                        HEADING, text)
+    out_dir = args.out_dir or (None if args.quick else report.DOCS)
+    if out_dir is not None:
+        report.write_section(out_dir / "benchmarks.md", text)
+        print(f"wrote {out_dir / 'benchmarks.md'}")
     return 0
 
 
