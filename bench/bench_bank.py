@@ -2,40 +2,42 @@
 
     .venv/bin/python bench/bench_bank.py                 # 10 starts at 32 and 64, then a rate run
     .venv/bin/python bench/bench_bank.py --starts 3 --sizes 64 --rate-ticks 0
+    .venv/bin/python bench/bench_bank.py --starts 1 --sizes 32 --rate-ticks 0  # the shortest
 
 1. Starts: ``--starts`` short lockstep runs (``--ticks`` ticks, two fusion replicas) per bank
-   size, each a fresh ``pac.deploy.run.DistributedRun`` on a fresh port. A worker is *silent* in a
-   run
-   when it is in no fused tick's ``alive`` set; *late* when it is missing from tick 0's.
+   size, each a fresh ``pac.deploy.run.DistributedRun`` on a fresh port. A worker is *silent*
+   in a run when it is in no fused tick's ``alive`` set; *late* when it is missing from tick
+   0's.
 2. Rate: one lockstep run of ``--rate-ticks`` ticks with 64 workers; ticks/s from the plant
    record's ``published_monotonic`` (startup excluded).
 
 Every process is ended by pid (the run's supervisor); every port comes from ``free_tcp_port``.
+It prints its results only: the section "## Banks of 32 and 64 workers" of docs/benchmarks.md
+is written by hand from them.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 import time
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
+import report  # bench/ is on sys.path when run as a script
 
 from pac.bus import free_tcp_port
 from pac.core.scenario import Scenario
 from pac.core.scenario import load as load_scenario
 from pac.deploy.run import RunConfig, run
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
     """sim1 with an n = J × C grid (8 × 8 for 64, 8 × 4 for 32: J0·linspace(1, 4, 8), C0 times
     linspace(1, 2, n / 8)), written to TOML."""
-    text = (ROOT / "pac" / "scenarios" / "sim1.toml").read_text()
+    text = resources.files("pac.core.scenarios").joinpath("sim1.toml").read_text()
     js = ", ".join(repr(float(f)) for f in np.linspace(1.0, 4.0, 8))
     cs = ", ".join(repr(150.0 * float(f)) for f in np.linspace(1.0, 2.0, n // 8))
     lines = []
@@ -78,36 +80,47 @@ def start(n: int, ticks: int, workdir: Path, tag: str) -> Start:
                  missed=int(sim.summary["loop"]["missed_ticks"]))
 
 
-def main() -> None:
+def start_line(s: Start, i: int) -> str:
+    return (f"  {s.workers} workers, start {i + 1}: {len(s.silent)} silent {s.silent}, "
+            f"{len(s.late)} missing at tick 0, startup {s.startup_s:.1f} s, missed {s.missed}")
+
+
+def size_summary(n: int, starts: list[Start]) -> str:
+    bad = sum(1 for s in starts if s.silent)
+    return (f"{n} workers: {bad} of {len(starts)} starts with silent workers, "
+            f"{sum(len(s.silent) for s in starts)} silent in all; "
+            f"{sum(1 for s in starts if s.late)} starts with workers missing at tick 0; "
+            f"startup median {np.median([s.startup_s for s in starts]):.1f} s")
+
+
+def rate_line(s: Start, ticks: int, load: float) -> str:
+    return (f"{s.workers} workers lockstep, {ticks} ticks: {s.rate:.1f} ticks/s, "
+            f"{len(s.silent)} silent, missed {s.missed}, load average {load:.2f}")
+
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--starts", type=int, default=10)
     ap.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=[32, 64])
     ap.add_argument("--ticks", type=int, default=5, help="ticks of each start")
     ap.add_argument("--rate-ticks", type=int, default=600, help="0: no rate run")
     ap.add_argument("--keep", type=Path, help="keep the runs (logs) in this directory")
-    args = ap.parse_args()
-    print(f"nproc {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}", flush=True)
+    args = ap.parse_args(argv)
+    print(f"nproc {report.machine_info()['nproc']}, load average {report.load1():.2f}",
+          flush=True)
     with tempfile.TemporaryDirectory(prefix="bench_bank_") as tmp:
         work = args.keep or Path(tmp)
         for n in args.sizes:
-            runs = []
+            starts = []
             for i in range(args.starts):
-                s = start(n, args.ticks, work, str(i))
-                runs.append(s)
-                print(f"  {n} workers, start {i + 1}: {len(s.silent)} silent {s.silent}, "
-                      f"{len(s.late)} missing at tick 0, startup {s.startup_s:.1f} s, "
-                      f"missed {s.missed}", flush=True)
-            bad = sum(1 for s in runs if s.silent)
-            print(f"{n} workers: {bad} of {len(runs)} starts with silent workers, "
-                  f"{sum(len(s.silent) for s in runs)} silent in all; "
-                  f"{sum(1 for s in runs if s.late)} starts with workers missing at tick 0; "
-                  f"startup median {np.median([s.startup_s for s in runs]):.1f} s", flush=True)
+                starts.append(start(n, args.ticks, work, str(i)))
+                print(start_line(starts[-1], i), flush=True)
+            print(size_summary(n, starts), flush=True)
         if args.rate_ticks:
             s = start(64, args.rate_ticks, work, "rate")
-            print(f"64 workers lockstep, {args.rate_ticks} ticks: {s.rate:.1f} ticks/s, "
-                  f"{len(s.silent)} silent, missed {s.missed}, load average "
-                  f"{os.getloadavg()[0]:.2f}", flush=True)
+            print(rate_line(s, args.rate_ticks, report.load1()), flush=True)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
