@@ -52,7 +52,7 @@ def measure(n: int) -> list[Step]:
     P = 0.5 * (out.P + out.P.T)
     rep = wire.WorkerReport(run=run, k=119, wid="j2", theta=f.theta, loglik=out.loglik,
                             u=out.u, x=(float(out.x[0]), float(out.x[1]), float(out.x[2])),
-                            P=tuple(tuple(float(v) for v in r) for r in P))  # type: ignore[arg-type]
+                            P=tuple(tuple(float(v) for v in r) for r in P))
     rp = rep.encode()
     check = ReportCheck(sc)
     assert check.problem(rep, psi) is None

@@ -1,8 +1,9 @@
 """Benchmark of the distributed loop (``pac.deploy.run``: plant, workers and fusion as OS
 processes).
 
-    .venv/bin/python bench/bench_loop.py          # full run (~4 min), writes the docs
-    .venv/bin/python bench/bench_loop.py --quick  # smoke test (~1 min), writes to a tmp dir
+    .venv/bin/python bench/bench_loop.py                 # full run (~4 min), writes the docs
+    .venv/bin/python bench/bench_loop.py --quick         # smoke test (~1 min), to a tmp dir
+    .venv/bin/python bench/bench_loop.py --out-dir DIR   # DIR/benchmarks.md, DIR/figures/
 
 1. Zenoh's own round trip on loopback, in this run: the bench process publishes a small msgpack
    payload (an encoded ``wire.Measurement``), an echo process (its own session) sends it back;
@@ -20,13 +21,15 @@ processes).
 3. Where the time goes: microbenchmarks of each step of a tick (decode/validate, Kalman step,
    fusion, encode, queue hand-off), and a lockstep run where the plant, the fusion and one
    worker run under cProfile in their own processes (a wrapper around ``pac.cli``).
-4. ``docs/figures/loop_scaling.png`` and the section "## Distributed loop" of
-   ``docs/benchmarks.md`` (other sections of that file are left untouched).
+4. ``figures/loop_scaling.png`` and the section "## Distributed loop" of ``benchmarks.md``
+   in docs/ (other sections of that file are left untouched); the section's text is
+   ``bench/templates/loop.md`` (and ``loop_why.md`` while a target is not met).
 
 Every process started here is ended by pid (the supervisor of ``pac.deploy.run`` for the loop, the
 echo process here), every zenoh session is closed, and every port comes from
 ``pac.bus.free_tcp_port``.
 """
+
 
 from __future__ import annotations
 
@@ -38,7 +41,6 @@ import dataclasses
 import json
 import math
 import os
-import platform
 import pstats
 import re
 import resource
@@ -50,11 +52,13 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from docsection import replace_section  # bench/ is on sys.path when run as a script
+import report  # bench/ is on sys.path when run as a script
+from report import ms, us
 
 import pac.bus
 import pac.deploy.run as pac_run
@@ -65,13 +69,12 @@ from pac.core.scenario import load as load_scenario
 from pac.deploy.run import DistributedRun, RunConfig
 from pac.deploy.supervisor import ProcessSpec
 
-ROOT = Path(__file__).resolve().parents[1]
-SECTION = "## Distributed loop"
 TARGET_RATE = 1000.0  # ticks/s, 4 workers, lockstep
 TARGET_RTT_RATIO = 5.0  # tick period <= 5 zenoh round trips
 TARGET_P99_S = 0.005  # real time, 10 Hz, 16 workers
 PING_KEY, PONG_KEY, ECHO_TOKEN = "bench/loop/ping", "bench/loop/pong", "bench/loop/alive/echo"
 PROFILED = ("plant", "fusion-a", "worker-h0")
+MACHINE = ("nproc", "cpu", "python", "eclipse-zenoh", "msgpack", "numpy", "platform")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,44 +97,6 @@ QUICK = Config(quiet_wait=0.0, round_trips=300, lockstep=((4, 1, 150), (4, 2, 15
 # --------------------------------------------------------------------------- helpers
 
 
-def machine_info() -> dict[str, str]:
-    cpu = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    import importlib.metadata
-
-    import msgpack
-
-    return {"nproc": str(os.cpu_count()), "cpu": cpu, "python": platform.python_version(),
-            "eclipse-zenoh": importlib.metadata.version("eclipse-zenoh"),
-            "msgpack": ".".join(map(str, msgpack.version)), "numpy": np.__version__,
-            "platform": platform.platform()}
-
-
-def table(header: list[str], rows: list[list[str]]) -> str:
-    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
-    def line(r: list[str]) -> str:
-        return "| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)) + " |"
-
-    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
-    return "\n".join([line(header), sep, *(line(r) for r in rows)])
-
-
-def us(seconds: float | None) -> str:
-    return "" if seconds is None or not math.isfinite(seconds) else f"{seconds * 1e6:.0f} µs"
-
-
-def ms(seconds: float | None) -> str:
-    return "" if seconds is None or not math.isfinite(seconds) else f"{seconds * 1e3:.2f} ms"
-
-
-def pct(a: np.ndarray, q: float) -> float:
-    return float(np.percentile(a, q)) if a.size else float("nan")
-
-
 def cpu_self() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -139,7 +104,7 @@ def cpu_self() -> float:
 
 def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
     """sim1 with the bank J0·linspace(1, 4, n), ids h0..h{n-1}, written to TOML."""
-    text = (ROOT / "pac" / "scenarios" / "sim1.toml").read_text()
+    text = resources.files("pac.core.scenarios").joinpath("sim1.toml").read_text()
     factors = ", ".join(repr(float(f)) for f in np.linspace(1.0, 4.0, n))
     ids = ", ".join(f'"h{i}"' for i in range(n))
     text, n1 = re.subn(r"(?m)^J_factors = .*$", f"J_factors = [{factors}]", text)
@@ -150,6 +115,13 @@ def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
     path = directory / f"bench_{n}.toml"
     path.write_text(text)
     return load_scenario(path).with_duration(ticks * 0.1)
+
+
+
+def probe_payload() -> bytes:
+    """What the round trip sends: an encoded ``wire.Measurement``."""
+    return wire.Measurement(run="bench0000000", k=12345, t=1234.5, z=1.25, u_applied=-0.5,
+                            psi_cmd=10.0).encode()
 
 
 # --------------------------------------------------------------------------- 1. round trip
@@ -230,7 +202,21 @@ def echo_main(mode: str, port: int) -> int:
     return 0
 
 
-def round_trip(mode: str, n: int, warmup: int = 200) -> dict[str, Any]:
+@dataclasses.dataclass(frozen=True)
+class RoundTrip:
+    """Round trips through one receive path (both sides), seconds."""
+
+    mode: str
+    n: int
+    p50: float
+    p90: float
+    p99: float
+    min: float
+    cpu_ping: float  # CPU of the pinger per round trip, all threads
+    cpu_echo: float
+
+
+def round_trip(mode: str, n: int, warmup: int = 200) -> RoundTrip:
     port = free_tcp_port()
     bus = ZenohBus(loopback_config(port, listen=True))
     proc: subprocess.Popen[str] | None = None
@@ -244,8 +230,7 @@ def round_trip(mode: str, n: int, warmup: int = 200) -> dict[str, Any]:
             if time.monotonic() > end or proc.poll() is not None:
                 raise RuntimeError(f"echo process ({mode}) did not come up")
         bus.wait_for_subscribers(PING_KEY, 10.0)
-        payload = wire.Measurement(run="bench0000000", k=12345, t=1234.5, z=1.25,
-                                   u_applied=-0.5, psi_cmd=10.0).encode()
+        payload = probe_payload()
         progress = [0]
 
         def watchdog() -> None:  # a lost sample would block a FIFO recv() for good
@@ -276,9 +261,9 @@ def round_trip(mode: str, n: int, warmup: int = 200) -> dict[str, Any]:
         out, _ = proc.communicate(timeout=15)
         echo = json.loads(out.strip().splitlines()[-1])
         close()
-        r = rtt[warmup:]
-        return {"mode": mode, "n": n, "p50": pct(r, 50), "p90": pct(r, 90), "p99": pct(r, 99),
-                "min": float(r.min()), "cpu_ping": cpu, "cpu_echo": echo["echo_cpu_per_rt_s"]}
+        s = report.spread(rtt[warmup:])
+        return RoundTrip(mode=mode, n=n, p50=s["p50"], p90=s["p90"], p99=s["p99"], min=s["min"],
+                         cpu_ping=cpu, cpu_echo=echo["echo_cpu_per_rt_s"])
     finally:
         stalled.set()
         if proc is not None and proc.poll() is None:
@@ -433,8 +418,7 @@ def run_loop(n: int, fusion: int, ticks: int, workdir: Path, *, lockstep: bool =
     return LoopResult(
         workers=n, fusion=fusion, mode="lockstep" if lockstep else f"real time x{speed:g}",
         ticks=int(loop["ticks"]), missed=int(loop["missed_ticks"]), rate=float(rate),
-        lat={"p50": pct(lat, 50), "p90": pct(lat, 90), "p99": pct(lat, 99),
-             "max": float(lat.max()) if lat.size else float("nan")},
+        lat={k: v for k, v in report.spread(lat).items() if k != "min"},
         wall_s=wall, startup_s=float(pm[0] - t0) if len(pm) else float("nan"),
         cpu_per_tick=per, window_ticks=dk,
         other_load=max(0.0, (clock[1][1] - clock[0][1] - loop_cpu)
@@ -449,22 +433,20 @@ def total_cpu(r: LoopResult) -> float:
     return sum(sum(v.values()) * mult.get(k, 1) for k, v in r.cpu_per_tick.items())
 
 
+
 # --------------------------------------------------------------------------- 3. profile
 
 
-def best_us(fn: Callable[[], Any], n: int, repeats: int = 5) -> float:
-    """Best (over repeats) mean seconds per call."""
-    fn()
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
+@dataclasses.dataclass(frozen=True)
+class Step:
+    """One step of a tick measured alone."""
+
+    who: str
+    step: str
+    seconds: float  # per call
 
 
-Micro = dict[str, tuple[str, str, float]]  # id -> (who, step, seconds per call)
+Micro = dict[str, Step]  # by id: "step", "report_decode", "fuse_4", ...
 
 
 def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
@@ -473,40 +455,41 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
     from pac.workers.hypothesis import HypothesisFilter
 
     rows: Micro = {}
+
+    def timed(fn: Callable[[], Any], n: int = n_calls) -> float:
+        return report.per_call(fn, n)
+
     sc = grid_scenario(4, 600, workdir)
     run = "bench0000000"
     mp = wire.Measurement(run=run, k=12, t=1.2, z=1.25, u_applied=-0.5, psi_cmd=10.0).encode()
-    rows["meas_build"] = ("plant", "build + encode Measurement (validated)", best_us(
+    rows["meas_build"] = Step("plant", "build + encode Measurement (validated)", timed(
         lambda: wire.Measurement(run=run, k=12, t=1.2, z=1.25, u_applied=-0.5,
-                                 psi_cmd=10.0).encode(), n_calls))
-    rows["truth_build"] = ("plant", "build + encode Truth", best_us(
-        lambda: wire.Truth(run=run, k=12, t=1.2, x=(0.1, 0.2, 0.3), J=2560.0).encode(),
-        n_calls))
-    rows["meas_decode"] = ("worker, fusion", "decode + validate Measurement", best_us(
-        lambda: wire.decode_measurement(mp, run=run), n_calls))
+                                 psi_cmd=10.0).encode()))
+    rows["truth_build"] = Step("plant", "build + encode Truth", timed(
+        lambda: wire.Truth(run=run, k=12, t=1.2, x=(0.1, 0.2, 0.3), J=2560.0).encode()))
+    rows["meas_decode"] = Step("worker, fusion", "decode + validate Measurement",
+                               timed(lambda: wire.decode_measurement(mp, run=run)))
     flt = HypothesisFilter(sc, sc.hypotheses[0], hypothesis_sequences(sc)[0])
     out = flt.step(0, 0.0, 0.0, 10.0)
 
     def step() -> None:  # past the finite horizon the steady-state gain: the same cost
         nonlocal out
-        out = flt.step(flt.k + 1, 0.3, 0.1, 10.0)  # type: ignore[operator]
+        out = flt.step(flt.k + 1, 0.3, 0.1, 10.0)
 
-    rows["step"] = ("worker", "Kalman step + LQ control (HypothesisFilter.step)",
-                    best_us(step, n_calls))
+    rows["step"] = Step("worker", "Kalman step + LQ control (HypothesisFilter.step)", timed(step))
 
     def build_report() -> wire.WorkerReport:
         return wire.WorkerReport(
             run=run, k=12, wid="h0", theta=flt.theta, loglik=out.loglik, u=out.u,
             x=(float(out.x[0]), float(out.x[1]), float(out.x[2])),
-            P=tuple(tuple(float(v) for v in r) for r in 0.5 * (out.P + out.P.T)))  # type: ignore[arg-type]
+            P=tuple(tuple(float(v) for v in r) for r in 0.5 * (out.P + out.P.T)))
 
     rep = build_report()
     rp = rep.encode()
-    rows["report_build"] = ("worker", "build WorkerReport (validated)",
-                            best_us(build_report, n_calls))
-    rows["report_encode"] = ("worker", "encode WorkerReport", best_us(rep.encode, n_calls))
-    rows["report_decode"] = ("fusion", "decode + validate one WorkerReport", best_us(
-        lambda: wire.decode_worker_report(rp, run=run), n_calls))
+    rows["report_build"] = Step("worker", "build WorkerReport (validated)", timed(build_report))
+    rows["report_encode"] = Step("worker", "encode WorkerReport", timed(rep.encode))
+    rows["report_decode"] = Step("fusion", "decode + validate one WorkerReport",
+                                 timed(lambda: wire.decode_worker_report(rp, run=run)))
     for n in sizes:
         rows.update(_micro_fusion(sc, rep, n, n_calls))
     # the hand-off every received sample goes through: callback thread -> EventQueue -> main
@@ -537,14 +520,14 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
                 for _ in range(34):  # the links of one process of the 32-worker mesh
                     c = socket.create_connection(ls.getsockname())
                     pairs += [c, ls.accept()[0]]
-                rows["linger_guard"] = (
+                rows["linger_guard"] = Step(
                     "every process, 5 × per s", "pac.bus.clear_tcp_linger() (the linger guard's "
-                    "pass) with 68 TCP sockets open", best_us(guard, max(1, n_calls // 40)))
+                    "pass) with 68 TCP sockets open", timed(guard, max(1, n_calls // 40)))
             finally:
                 for sk in pairs:
                     sk.close()
-    rows["handoff"] = ("every receiver", "EventQueue hand-off between two Python threads (one "
-                       "way: half a round trip)", best_us(hand_off, n_calls) / 2)
+    rows["handoff"] = Step("every receiver", "EventQueue hand-off between two Python threads "
+                           "(one way: half a round trip)", timed(hand_off) / 2)
     stop.set()
     th.join()
     return rows
@@ -562,19 +545,19 @@ def _micro_fusion(sc: Scenario, rep: wire.WorkerReport, n: int, n_calls: int) ->
              for k in range(3 * calls + 2)]
     it = iter(batch)
     fused = core.fuse(*next(it))
-    t_fuse = best_us(lambda: core.fuse(*next(it)), calls, repeats=3)
+    t_fuse = report.per_call(lambda: core.fuse(*next(it)), calls, repeats=3)
     assert fused.state is not None
     state = fused.state
     cp = fused.control.encode()
     return {
-        f"fuse_{n}": ("fusion", f"FusionCore.fuse, {n} reports (incl. building the validated "
-                      "control and state)", t_fuse),
-        f"fusion_encode_{n}": ("fusion", f"encode FusionControl + FusionState, {n} workers",
-                               best_us(lambda: (fused.control.encode(), state.encode()),
-                                       n_calls)),
-        f"control_decode_{n}": ("plant", f"decode + validate FusionControl, {n} workers",
-                                best_us(lambda: wire.decode_fusion_control(cp, run=rep.run),
-                                        n_calls)),
+        f"fuse_{n}": Step("fusion", f"FusionCore.fuse, {n} reports (incl. building the "
+                          "validated control and state)", t_fuse),
+        f"fusion_encode_{n}": Step(
+            "fusion", f"encode FusionControl + FusionState, {n} workers",
+            report.per_call(lambda: (fused.control.encode(), state.encode()), n_calls)),
+        f"control_decode_{n}": Step(
+            "plant", f"decode + validate FusionControl, {n} workers",
+            report.per_call(lambda: wire.decode_fusion_control(cp, run=rep.run), n_calls)),
     }
 
 
@@ -686,7 +669,7 @@ def profile_main(out: str, argv: list[str]) -> int:
         active[0] = on
         (prof.enable if on else prof.disable)()
 
-    pac.bus.ZenohBus.publish = publish  # type: ignore[method-assign]
+    pac.bus.ZenohBus.publish = publish
     signal.signal(signal.SIGUSR1, lambda s, f: toggle(True))
     signal.signal(signal.SIGUSR2, lambda s, f: toggle(False))
     try:
@@ -698,6 +681,35 @@ def profile_main(out: str, argv: list[str]) -> int:
             {k: {"n": len(v), "wall_p50": float(np.median([w for w, _ in v])),
                  "cpu_p50": float(np.median([c for _, c in v]))} for k, v in puts.items()}))
     return code
+
+
+
+@dataclasses.dataclass(frozen=True)
+class RoleProfile:
+    """One profiled process of the profiled run, µs figures per tick of its window (seconds)."""
+
+    name: str
+    buckets: dict[str, float]  # bucket -> seconds per tick, largest first
+    busy: float
+    blocked: float
+    top: list[tuple[str, float]]  # (function, own seconds per tick)
+    puts: dict[str, dict[str, float]]  # put of -> {n, wall_p50, cpu_p50}
+
+
+def read_profiles(prof_dir: Path, ticks: int) -> dict[str, RoleProfile]:
+    """The profiles profile_main wrote for the PROFILED processes."""
+    out = {}
+    for name in PROFILED:
+        path = prof_dir / f"{name}.prof"
+        if not path.is_file():
+            print(f"  no profile for {name} ({path})")
+            continue
+        per, busy, blocked, top = bucket_profile(path, ticks)
+        pj = Path(f"{path}.puts.json")
+        puts = json.loads(pj.read_text()) if pj.is_file() else {}
+        out[name] = RoleProfile(name=name, buckets=per, busy=busy, blocked=blocked, top=top,
+                                puts=puts)
+    return out
 
 
 # --------------------------------------------------------------------------- 4. outputs
@@ -768,8 +780,271 @@ def figure(path: Path, loops: list[LoopResult], rt: LoopResult | None,
     fig.savefig(path, dpi=120)
 
 
-def update_docs(path: Path, section: str) -> None:
-    replace_section(path, SECTION, section)
+
+# --------------------------------------------------------------------------- 4. text
+
+
+@dataclasses.dataclass(frozen=True)
+class Results:
+    """Everything one run measured."""
+
+    cfg: Config
+    quick: bool
+    info: dict[str, str]
+    load_start: float
+    load_end: float
+    elapsed_s: float
+    waited_s: float  # waiting for a quiet machine
+    rtts: list[RoundTrip]
+    loops: list[LoopResult]  # lockstep
+    rt: LoopResult  # real time
+    micro: Micro
+    prof_run: LoopResult
+    profiles: dict[str, RoleProfile]
+
+    @property
+    def rtt(self) -> float:
+        """The zenoh p50 every ratio uses."""
+        return next(r for r in self.rtts if r.mode == "zenoh").p50
+
+    @property
+    def r4(self) -> LoopResult:
+        return next(r for r in self.loops if r.workers == 4 and r.fusion == 1)
+
+    def targets(self) -> tuple[bool, bool, bool]:
+        """(4 workers ≥ TARGET_RATE, tick ≤ TARGET_RTT_RATIO round trips, real-time p99)."""
+        return (self.r4.rate >= TARGET_RATE,
+                (1.0 / self.r4.rate) / self.rtt <= TARGET_RTT_RATIO,
+                self.rt.lat["p99"] <= TARGET_P99_S and self.rt.workers == 16)
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    """The loop's tables: padded, every column left."""
+    return report.table(header, rows, padded=True)
+
+
+RECEIVE_PATHS = {"zenoh": "zenoh FIFO channel, recv() on the main thread",
+                 "before": "before: zenoh callback thread → Condition queue → main",
+                 "direct": "Callback(indirect=False) → pac.bus EventQueue → main",
+                 "bus": "pac.bus subscribe_queue (callback thread → SimpleQueue → main)"}
+
+
+def table_rtt(rtts: list[RoundTrip]) -> str:
+    return table(["receive path (both sides)", "p50", "p90", "p99", "min",
+                  "CPU / round trip, pinger + echo"],
+                 [[RECEIVE_PATHS[r.mode], us(r.p50), us(r.p90), us(r.p99), us(r.min),
+                   f"{us(r.cpu_ping)} + {us(r.cpu_echo)}"] for r in rtts])
+
+
+def loop_line(r: LoopResult) -> str:
+    """The progress line of one case."""
+    if r.mode == "lockstep":
+        return (f"  lockstep {r.workers:2d} workers, {r.fusion} fusion: {r.rate:7.1f} ticks/s, "
+                f"p50 {ms(r.lat['p50'])}, p99 {ms(r.lat['p99'])}, missed {r.missed}, "
+                f"wall {r.wall_s:.1f} s")
+    return (f"  real time {r.workers} workers: p50 {ms(r.lat['p50'])}, p99 {ms(r.lat['p99'])}, "
+            f"max {ms(r.lat['max'])}, missed {r.missed}/{r.ticks}")
+
+
+def table_loops(loops: list[LoopResult], rtt: float) -> str:
+    def row(r: LoopResult) -> list[str]:
+        lockstep = r.mode == "lockstep"
+        period = 1.0 / r.rate if lockstep else math.nan
+        return [str(r.workers), str(r.fusion), r.mode, str(r.ticks),
+                f"{r.rate:.1f}", ms(period) if lockstep else "100 ms (paced)",
+                f"{period / rtt:.1f}" if lockstep else "",
+                ms(r.lat["p50"]), ms(r.lat["p90"]), ms(r.lat["p99"]), ms(r.lat["max"]),
+                str(r.missed), str(r.short_ticks), f"{r.startup_s:.1f} s",
+                f"{r.other_load:.2f}"]
+
+    return table(["workers", "fusion", "mode", "ticks", "ticks/s", "tick period",
+                  "period / zenoh RTT", "latency p50", "p90", "p99", "max", "missed",
+                  "short", "startup", "other load"], [row(r) for r in loops])
+
+
+def table_cpu(loops: list[LoopResult]) -> str:
+    def cell(r: LoopResult, role: str) -> str:
+        c = r.cpu_per_tick.get(role)
+        if not c:
+            return ""
+        return f"{us(sum(c.values()))} ({us(c['main'])} / {us(c['zenoh'])} / {us(c['pythreads'])})"
+
+    return table(["workers", "fusion", "plant", "one worker", "one fusion replica",
+                  "hub (pac run)", "all processes", "2 cores × period"],
+                 [[str(r.workers), str(r.fusion), cell(r, "plant"), cell(r, "worker"),
+                   cell(r, "fusion"), cell(r, "hub"), us(total_cpu(r)), us(2.0 / r.rate)]
+                  for r in loops])
+
+
+def table_steps(micro: Micro) -> str:
+    return table(["who", "step", "µs per call"], [[s.who, s.step, us(s.seconds)]
+                                                  for s in micro.values()])
+
+
+def table_profile(profiles: dict[str, RoleProfile], base: LoopResult) -> str:
+    """Table 3b: the buckets of each profiled process, next to its unprofiled main-thread CPU
+    (``base``: the 4-worker lockstep case)."""
+    buckets: list[str] = []
+    for p in profiles.values():
+        buckets += [b for b in p.buckets if b not in buckets]
+
+    def share(name: str, b: str) -> str:
+        p = profiles.get(name)
+        if p is None or p.busy <= 0:
+            return ""
+        v = p.buckets.get(b, 0.0)
+        return f"{us(v)} ({100 * v / p.busy:.0f} %)"
+
+    def total(name: str, blocked: bool) -> str:
+        p = profiles.get(name)
+        return us(0 if p is None else p.blocked if blocked else p.busy)
+
+    rows = [[b, *[share(n, b) for n in PROFILED]] for b in buckets]
+    rows.append(["**busy, total**", *[total(n, False) for n in PROFILED]])
+    rows.append(["blocked in waits (not cost)", *[total(n, True) for n in PROFILED]])
+    rows.append(["main-thread CPU without profiler (/proc, table 2)",
+                 us(base.cpu_per_tick.get("plant", {}).get("main")),
+                 us(base.cpu_per_tick.get("fusion", {}).get("main")),
+                 us(base.cpu_per_tick.get("worker", {}).get("main"))])
+    return table(["main thread, µs per tick", *PROFILED], rows)
+
+
+def top_functions(profiles: dict[str, RoleProfile]) -> str:
+    return "\n".join(f"- {p.name}: " + "; ".join(
+        f"`{re.sub(r'^.*/', '', label)}` {us(t)}" for label, t in p.top[:5])
+        for p in profiles.values())
+
+
+def table_puts(profiles: dict[str, RoleProfile]) -> str:
+    return table(["process", "put of", "puts", "wall, median",
+                  "CPU of the calling thread, median"],
+                 [[p.name, kind, str(v["n"]), us(v["wall_p50"]), us(v["cpu_p50"])]
+                  for p in profiles.values() for kind, v in p.puts.items()])
+
+
+def table_targets(r: Results) -> str:
+    ok_rate, ok_ratio, ok_rt = r.targets()
+    r4, rt = r.r4, r.rt
+    return table(["target", "measured", "verdict"], [
+        [f"≥ {TARGET_RATE:.0f} ticks/s, 4 workers, lockstep", f"{r4.rate:.0f} ticks/s",
+         report.verdict(ok_rate, r.quick)],
+        [f"tick ≤ {TARGET_RTT_RATIO:.0f} × zenoh round trip",
+         f"{(1.0 / r4.rate) / r.rtt:.1f} × ({ms(1 / r4.rate)} / {us(r.rtt)})",
+         report.verdict(ok_ratio, r.quick)],
+        ["p99 ≤ 5 ms, real time 10 Hz, 16 workers",
+         f"p99 {ms(rt.lat['p99'])} with {rt.workers} workers, {rt.missed} of {rt.ticks} "
+         "ticks missed", report.verdict(ok_rt, r.quick)]])
+
+
+def anomaly(r: Results) -> str:
+    """The cases with ticks fused after the fusion's deadline, if any."""
+    cases = []
+    silent = False
+    for c in [*r.loops, r.rt]:
+        if not c.short_ticks:
+            continue
+        wait = c.short_ticks * (0.1 if c.mode == "lockstep" else 0.05)
+        run_s = c.ticks / c.rate if c.mode == "lockstep" else c.ticks * 0.1
+        text = (f"{c.workers} workers ({c.mode}): {c.short_ticks} of {c.ticks} ticks fused "
+                f"without every worker, about {wait:.1f} s of deadline waits in a "
+                f"{run_s:.1f} s run")
+        if c.never_fused:
+            silent = True
+            text += (f"; {len(c.never_fused)} workers ({', '.join(c.never_fused)}) contributed "
+                     "to no tick at all although their liveliness tokens were present")
+        cases.append(text)
+    if not cases:
+        return ""
+    return (
+        "\n\nTicks that waited for the fusion's deadline (100 ms in lockstep, half a period in "
+        "real time) for a worker whose token was present: " + "; ".join(cases) + ". "
+        + ("A worker that is up but whose samples never arrive (here: some got no "
+           "measurement after a while, the reports of others never reached the fusion) is "
+           "waited for on every tick — the fusion cannot tell it from a slow one — so the "
+           "deadline, not the CPU, then sets that case's tick rate."
+           if silent else
+           "These are late reports (a worker not scheduled in time on the two loaded cores), "
+           "not lost workers."))
+
+
+def growth(loops: list[LoopResult]) -> str:
+    """What one more worker costs, from the smallest and the largest 1-replica case."""
+    one = sorted((r for r in loops if r.fusion == 1), key=lambda r: r.workers)
+    if len(one) < 2:
+        return ""
+    a, b = one[0], one[-1]
+    slope = (total_cpu(b) - total_cpu(a)) / (b.workers - a.workers)
+    fslope = (sum(b.cpu_per_tick["fusion"].values())
+              - sum(a.cpu_per_tick["fusion"].values())) / (b.workers - a.workers)
+    return (f" Each added worker costs the loop about {us(slope)} of CPU per tick (its own "
+            f"process, one more link for z(k), one more report), of which about "
+            f"{us(fslope)} fall on the fusion's tick, which is sequential.")
+
+
+def linger_guard(micro: Micro) -> str:
+    if "linger_guard" not in micro:
+        return ""
+    g = micro["linger_guard"].seconds
+    return (f" Not per tick but per second: `pac.bus`'s TCP-linger guard scans every "
+            f"descriptor of its process 5 times a second; a pass costs {us(g)} with the "
+            f"68 sockets of a process of the 32-worker mesh, i.e. about "
+            f"{100 * 35 * 5 * g / 2:.0f} % of the two cores for the 35 processes of that "
+            "loop (in the third column of the CPU table, and holding the GIL meanwhile).")
+
+
+def why(r: Results) -> str:
+    """Why a target is not met (bench/templates/loop_why.md)."""
+    if all(r.targets()):
+        return "Every target is met on this machine."
+    r4, rt = r.r4, r.rt
+    cpu_ms = total_cpu(r4) * 1e3
+    bound = ("more than two cores give in 1 ms, so 1000 ticks/s is out of reach even on an "
+             "idle machine with perfect overlap" if cpu_ms > 2.0 else
+             "less than two cores give in 1 ms, but it goes through three hops in sequence")
+    return report.render_template(
+        "loop_why.md", transport=us(1.5 * r.rtt), budget=us(5 * r.rtt), cpu_ms=f"{cpu_ms:.1f}",
+        bound=bound, period=ms(1 / r4.rate), util=f"{100 * total_cpu(r4) * r4.rate / 2.0:.0f}",
+        other_load=f"{r4.other_load:.2f}", rt_workers=rt.workers,
+        rt_p99=ms(rt.lat["p99"])).rstrip("\n")
+
+
+def render_section(r: Results) -> str:
+    """The section "## Distributed loop" (bench/templates/loop.md)."""
+    t = {k: s.seconds for k, s in r.micro.items()}
+    by_mode = {x.mode: x for x in r.rtts}
+    r4 = r.r4
+    one = sorted((x for x in r.loops if x.fusion == 1), key=lambda x: x.workers)
+    return report.render_template(
+        "loop.md",
+        mode=" (--quick sizes: not the numbers to quote)" if r.quick else "",
+        machine=report.machine_list(r.info, MACHINE),
+        load_start=f"{r.load_start:.2f}", load_end=f"{r.load_end:.2f}",
+        elapsed=f"{r.elapsed_s:.0f}", waited=f"{r.waited_s:.0f}",
+        quiet_wait=f"{r.cfg.quiet_wait:.0f}", payload=len(probe_payload()),
+        round_trips=r.cfg.round_trips, table_rtt=table_rtt(r.rtts), rtt=us(r.rtt),
+        table_loops=table_loops([*r.loops, r.rt], r.rtt), table_cpu=table_cpu(r.loops),
+        table_steps=table_steps(r.micro), profile_ticks=r.prof_run.ticks,
+        profile_rate=f"{r.prof_run.rate:.0f}",
+        table_profile=table_profile(r.profiles, r.loops[0]),
+        top_functions=top_functions(r.profiles), table_puts=table_puts(r.profiles),
+        worker_cpu=us(sum(r4.cpu_per_tick.get("worker", {}).values())),
+        fusion_cpu=us(sum(r4.cpu_per_tick.get("fusion", {}).values())),
+        plant_cpu=us(sum(r4.cpu_per_tick.get("plant", {}).values())),
+        loop_cpu=us(total_cpu(r4)), util=f"{100 * total_cpu(r4) * r4.rate / 2.0:.0f}",
+        two_cores=us(2 / r4.rate),
+        own_worker=us(t["meas_decode"] + t["step"] + t["report_build"] + t["report_encode"]),
+        own_fusion=us(t["meas_decode"] + 4 * t["report_decode"] + t["fuse_4"]
+                      + t["fusion_encode_4"]),
+        own_plant=us(t["meas_build"] + t["truth_build"] + t["control_decode_4"]),
+        bus_rt=us((by_mode["bus"].cpu_ping + by_mode["bus"].cpu_echo) / 2),
+        zenoh_rt=us((by_mode["zenoh"].cpu_ping + by_mode["zenoh"].cpu_echo) / 2),
+        largest="; ".join(f"{p.name}: " + ", ".join(f"{b} {us(v)}"
+                                                    for b, v in list(p.buckets.items())[:2])
+                          for p in r.profiles.values()),
+        cpu_lines=", ".join(f"N = {x.workers}: {total_cpu(x) * 1e3:.1f} ms" for x in one),
+        grow=growth(r.loops), tail_workers=one[-1].workers, tail_rate=f"{one[-1].rate:.0f}",
+        guard=linger_guard(r.micro), rt_workers=r.rt.workers, rt_p50=ms(r.rt.lat["p50"]),
+        anomaly=anomaly(r), table_targets=table_targets(r), why=why(r))
 
 
 # --------------------------------------------------------------------------- main
@@ -789,412 +1064,72 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cfg = QUICK if args.quick else FULL
     out_dir: Path = args.out_dir or (
-        Path(tempfile.mkdtemp(prefix="bench_loop_")) if args.quick else ROOT / "docs")
+        Path(tempfile.mkdtemp(prefix="bench_loop_")) if args.quick else report.DOCS)
     started = time.perf_counter()
-    load_start = os.getloadavg()
-    info = machine_info()
-    print("machine: " + ", ".join(f"{k}={v}" for k, v in info.items()))
-    print(f"load average at start: {load_start[0]:.2f} (1 min)")
+    load_start = report.load1()
+    info = report.machine_info()
+    print("machine: " + ", ".join(f"{k}={info[k]}" for k in MACHINE))
+    print(f"load average at start: {load_start:.2f} (1 min)")
     work = Path(tempfile.mkdtemp(prefix="bench_loop_work_"))
-    verdict = (lambda ok: "n/a (--quick sizes)" if args.quick  # noqa: E731
-               else ("**met**" if ok else "**NOT met**"))
 
-    # ---------------------------------------------------------------- 1. round trip
     waited = wait_quiet(cfg.quiet_wait)
     rtts = [round_trip(mode, cfg.round_trips) for mode in ("zenoh", "before", "direct", "bus")]
-    by_mode = {r["mode"]: r for r in rtts}
-    rtt = by_mode["zenoh"]["p50"]
-    names = {"zenoh": "zenoh FIFO channel, recv() on the main thread",
-             "before": "before: zenoh callback thread → Condition queue → main",
-             "direct": "Callback(indirect=False) → pac.bus EventQueue → main",
-             "bus": "pac.bus subscribe_queue (callback thread → SimpleQueue → main)"}
-    t1 = table(["receive path (both sides)", "p50", "p90", "p99", "min",
-                "CPU / round trip, pinger + echo"],
-               [[names[r["mode"]], us(r["p50"]), us(r["p90"]), us(r["p99"]), us(r["min"]),
-                 f"{us(r['cpu_ping'])} + {us(r['cpu_echo'])}"] for r in rtts])
+    rtt = next(r for r in rtts if r.mode == "zenoh").p50
     print(f"\n1. zenoh round trip on loopback, {cfg.round_trips} round trips, "
-          f"{len(wire.Measurement(run='bench0000000', k=12345, t=1234.5, z=1.25, u_applied=-0.5, psi_cmd=10.0).encode())}"  # noqa: E501
-          "-byte msgpack payload\n" + t1)
+          f"{len(probe_payload())}-byte msgpack payload\n" + table_rtt(rtts))
 
-    # ---------------------------------------------------------------- 2. the loop
     loops: list[LoopResult] = []
     for n, f, ticks in cfg.lockstep:
         waited += wait_quiet(cfg.quiet_wait)
-        r = run_loop(n, f, ticks, work)
-        loops.append(r)
-        print(f"  lockstep {n:2d} workers, {f} fusion: {r.rate:7.1f} ticks/s, p50 "
-              f"{ms(r.lat['p50'])}, p99 {ms(r.lat['p99'])}, missed {r.missed}, "
-              f"wall {r.wall_s:.1f} s", flush=True)
+        loops.append(run_loop(n, f, ticks, work))
+        print(loop_line(loops[-1]), flush=True)
     n_rt, secs = cfg.realtime
     waited += wait_quiet(cfg.quiet_wait)
     rt = run_loop(n_rt, 1, round(secs * 10), work, lockstep=False, speed=1.0)
-    print(f"  real time {n_rt} workers: p50 {ms(rt.lat['p50'])}, p99 {ms(rt.lat['p99'])}, "
-          f"max {ms(rt.lat['max'])}, missed {rt.missed}/{rt.ticks}", flush=True)
-
-    def row(r: LoopResult) -> list[str]:
-        period = 1.0 / r.rate if r.mode == "lockstep" else float("nan")
-        return [str(r.workers), str(r.fusion), r.mode, str(r.ticks),
-                f"{r.rate:.1f}", ms(period) if r.mode == "lockstep" else "100 ms (paced)",
-                f"{period / rtt:.1f}" if r.mode == "lockstep" else "",
-                ms(r.lat["p50"]), ms(r.lat["p90"]), ms(r.lat["p99"]), ms(r.lat["max"]),
-                str(r.missed), str(r.short_ticks), f"{r.startup_s:.1f} s",
-                f"{r.other_load:.2f}"]
-
-    t2 = table(["workers", "fusion", "mode", "ticks", "ticks/s", "tick period",
-                "period / zenoh RTT", "latency p50", "p90", "p99", "max", "missed",
-                "short", "startup", "other load"], [row(r) for r in [*loops, rt]])
+    print(loop_line(rt), flush=True)
     for r in [*loops, rt]:
         if r.never_fused:
             print(f"  !! {r.workers} workers ({r.mode}): {len(r.never_fused)} workers alive but "
                   f"never fused: {', '.join(r.never_fused)}")
-    print("\n2. the loop (pac.deploy.run: every role its own process)\n" + t2)
-
-    def cpu_cell(r: LoopResult, role: str) -> str:
-        c = r.cpu_per_tick.get(role)
-        if not c:
-            return ""
-        return f"{us(sum(c.values()))} ({us(c['main'])} / {us(c['zenoh'])} / {us(c['pythreads'])})"
-
-    t3 = table(["workers", "fusion", "plant", "one worker", "one fusion replica",
-                "hub (pac run)", "all processes", "2 cores × period"],
-               [[str(r.workers), str(r.fusion), cpu_cell(r, "plant"), cpu_cell(r, "worker"),
-                 cpu_cell(r, "fusion"), cpu_cell(r, "hub"), us(total_cpu(r)),
-                 us(2.0 / r.rate)] for r in loops])
+    print("\n2. the loop (pac.deploy.run: every role its own process)\n"
+          + table_loops([*loops, rt], rtt))
     print("\nCPU per lockstep tick, total (main thread / zenoh runtime threads / other Python "
-          "threads)\n" + t3)
+          "threads)\n" + table_cpu(loops))
 
-    # ---------------------------------------------------------------- 3. where the time goes
     sizes = tuple(sorted({n for n, _, _ in cfg.lockstep}))
     micro = microbench(cfg.micro_n, sizes, work)
-    t4 = table(["who", "step", "µs per call"], [[w, st, us(t)] for w, st, t in micro.values()])
-    print("\n3a. steps of a tick, in one process (best of 5)\n" + t4)
+    print("\n3a. steps of a tick, in one process (best of 5)\n" + table_steps(micro))
     prof_dir = work / "profiles"
     prof_dir.mkdir()
     waited += wait_quiet(cfg.quiet_wait)
     with profiled_roles(prof_dir):
         prof_run = run_loop(4, 1, cfg.profile_ticks, work / "profiled", profile=True)
-    prof_rows: list[list[str]] = []
-    prof_tops: dict[str, list[tuple[str, float]]] = {}
-    prof_busy: dict[str, tuple[float, float]] = {}
-    buckets_all: list[str] = []
-    per_role: dict[str, dict[str, float]] = {}
-    for name in PROFILED:
-        path = prof_dir / f"{name}.prof"
-        if not path.is_file():
-            print(f"  no profile for {name} ({path})")
-            continue
-        per, busy, blocked, top = bucket_profile(path, prof_run.window_ticks)
-        per_role[name] = per
-        prof_busy[name] = (busy, blocked)
-        prof_tops[name] = top
-        for b in per:
-            if b not in buckets_all:
-                buckets_all.append(b)
-    def share(n: str, b: str) -> str:
-        v, busy = per_role.get(n, {}).get(b, 0.0), prof_busy.get(n, (0.0, 0.0))[0]
-        return f"{us(v)} ({100 * v / busy:.0f} %)" if busy > 0 else ""
-
-    for b in buckets_all:
-        prof_rows.append([b, *[share(n, b) for n in PROFILED]])
-    prof_rows.append(["**busy, total**", *[us(prof_busy.get(n, (0, 0))[0]) for n in PROFILED]])
-    prof_rows.append(["blocked in waits (not cost)",
-                      *[us(prof_busy.get(n, (0, 0))[1]) for n in PROFILED]])
-    base = loops[0]
-    prof_rows.append(["main-thread CPU without profiler (/proc, table 2)",
-                      us(base.cpu_per_tick.get("plant", {}).get("main")),
-                      us(base.cpu_per_tick.get("fusion", {}).get("main")),
-                      us(base.cpu_per_tick.get("worker", {}).get("main"))])
-    t5 = table(["main thread, µs per tick", *PROFILED], prof_rows)
+    profiles = read_profiles(prof_dir, prof_run.window_ticks)
     print(f"\n3b. cProfile (wall clock, main thread) of the plant, the fusion and one worker, "
           f"lockstep, 4 workers, {prof_run.ticks} ticks ({prof_run.rate:.0f} ticks/s under "
-          f"the profiler)\n" + t5)
-    put_rows = []
-    for name in PROFILED:
-        pj = prof_dir / f"{name}.prof.puts.json"
-        if pj.is_file():
-            for kind, v in json.loads(pj.read_text()).items():
-                put_rows.append([name, kind, str(v["n"]), us(v["wall_p50"]), us(v["cpu_p50"])])
-    t6 = table(["process", "put of", "puts", "wall, median", "CPU of the calling thread, "
-                "median"], put_rows)
-    print("\nzenoh put, in the same profiled run\n" + t6)
-    tops_txt = []
-    for name, top in prof_tops.items():
-        tops_txt.append(f"- {name}: " + "; ".join(
-            f"`{re.sub(r'^.*/(work/main/)?', '', lbl)}` {us(t)}" for lbl, t in top[:5]))
-    print("\n".join(tops_txt))
+          f"the profiler)\n" + table_profile(profiles, loops[0]))
+    print("\nzenoh put, in the same profiled run\n" + table_puts(profiles))
+    print(top_functions(profiles))
 
-    # ---------------------------------------------------------------- verdicts
-    r4 = next(r for r in loops if r.workers == 4 and r.fusion == 1)
-    ratio4 = (1.0 / r4.rate) / rtt
-    ok_rate = r4.rate >= TARGET_RATE
-    ok_ratio = ratio4 <= TARGET_RTT_RATIO
-    ok_rt = rt.lat["p99"] <= TARGET_P99_S and rt.workers == 16
-    elapsed = time.perf_counter() - started
-    load_end = os.getloadavg()
-    print(f"\ntargets: 4 workers lockstep {r4.rate:.0f} ticks/s (>= {TARGET_RATE:.0f}): "
-          f"{verdict(ok_rate)}; tick = {ratio4:.1f} zenoh RTT (<= 5): {verdict(ok_ratio)}; "
-          f"real time {rt.workers} workers p99 {ms(rt.lat['p99'])} (<= 5 ms): {verdict(ok_rt)}, "
-          f"{rt.missed} missed")
+    results = Results(cfg=cfg, quick=args.quick, info=info, load_start=load_start,
+                      load_end=report.load1(), elapsed_s=time.perf_counter() - started,
+                      waited_s=waited, rtts=rtts, loops=loops, rt=rt, micro=micro,
+                      prof_run=prof_run, profiles=profiles)
+    print("\ntargets:\n" + table_targets(results))
 
-    # ---------------------------------------------------------------- 4. figure + docs
     fig_path = out_dir / "figures" / "loop_scaling.png"
     figure(fig_path, loops, rt, rtt)
-    results = {"rtt": rtts, "loops": [dataclasses.asdict(r) for r in [*loops, rt]],
-               "micro": {k: v[2] for k, v in micro.items()}, "profile": per_role,
-               "elapsed_s": elapsed}
-    (work / "results.json").write_text(json.dumps(results, indent=1, default=str))
-    section = render_section(info, load_start, load_end, elapsed, waited, cfg, args.quick,
-                             t1, t2, t3,
-                             t4, t5, t6, tops_txt, rtts, loops, rt, prof_run, micro, per_role,
-                             verdict,
-                             (ok_rate, ok_ratio, ok_rt, r4, ratio4))
-    update_docs(out_dir / "benchmarks.md", section)
-    print(f"\nwrote {fig_path} and the '{SECTION}' section of {out_dir / 'benchmarks.md'} "
-          f"({elapsed:.0f} s; raw results in {work / 'results.json'})")
+    raw = {"rtt": [dataclasses.asdict(r) for r in rtts],
+           "loops": [dataclasses.asdict(r) for r in [*loops, rt]],
+           "micro": {k: s.seconds for k, s in micro.items()},
+           "profile": {name: p.buckets for name, p in profiles.items()},
+           "elapsed_s": results.elapsed_s}
+    (work / "results.json").write_text(json.dumps(raw, indent=1, default=str))
+    report.write_section(out_dir / "benchmarks.md", render_section(results))
+    print(f"\nwrote {fig_path} and the '## Distributed loop' section of "
+          f"{out_dir / 'benchmarks.md'} ({results.elapsed_s:.0f} s; raw results in "
+          f"{work / 'results.json'})")
     return 0
-
-
-def render_section(info: dict[str, str], load_start: tuple[float, ...],
-                   load_end: tuple[float, ...], elapsed: float, waited: float, cfg: Config,
-                   quick: bool,
-                   t1: str, t2: str, t3: str, t4: str, t5: str, t6: str, tops: list[str],
-                   rtts: list[dict[str, Any]], loops: list[LoopResult], rt: LoopResult,
-                   prof_run: LoopResult, micro: Micro, prof: dict[str, dict[str, float]],
-                   verdict: Callable[[bool], str], v: tuple[Any, ...]) -> str:
-    ok_rate, ok_ratio, ok_rt, r4, ratio4 = v
-    by_mode = {r["mode"]: r for r in rtts}
-    rtt = by_mode["zenoh"]["p50"]
-    mode = " (--quick sizes: not the numbers to quote)" if quick else ""
-    machine = "\n".join(f"- {k}: {val}" for k, val in info.items())
-    one = sorted((r for r in loops if r.fusion == 1), key=lambda r: r.workers)
-    cpu_lines = ", ".join(f"N = {r.workers}: {total_cpu(r) * 1e3:.1f} ms" for r in one)
-    tail = one[-1]
-    targets_table = table(["target", "measured", "verdict"], [
-        [f"≥ {TARGET_RATE:.0f} ticks/s, 4 workers, lockstep", f"{r4.rate:.0f} ticks/s",
-         verdict(ok_rate)],
-        [f"tick ≤ {TARGET_RTT_RATIO:.0f} × zenoh round trip",
-         f"{ratio4:.1f} × ({ms(1 / r4.rate)} / {us(rtt)})", verdict(ok_ratio)],
-        ["p99 ≤ 5 ms, real time 10 Hz, 16 workers",
-         f"p99 {ms(rt.lat['p99'])} with {rt.workers} workers, {rt.missed} of {rt.ticks} "
-         "ticks missed", verdict(ok_rt)]])
-    return f"""{SECTION}
-
-Measured by `bench/bench_loop.py`{mode}: the whole loop of `pac run` (architecture.md §7) — the
-plant
-(the clock), one worker process per hypothesis and the fusion replica(s), each its own OS
-process, over a Zenoh peer mesh on loopback — in lockstep (the plant publishes z(k+1) as soon
-as it has u(k)) and in real time, next to Zenoh's own round trip measured in the same run.
-
-### Machine
-
-{machine}
-- load average (1 min) at start / end: {load_start[0]:.2f} / {load_end[0]:.2f} (a shared
-  2-core machine: other work runs at the same time, see "other load" in table 2)
-
-### How to reproduce
-
-```
-.venv/bin/python bench/bench_loop.py            # full run, rewrites this section and the figure
-.venv/bin/python bench/bench_loop.py --quick    # smoke test, writes to a temporary directory
-```
-
-The full run took {elapsed:.0f} s, of which {waited:.0f} s waiting for a quiet machine: before
-each case the bench waits (at most {cfg.quiet_wait:.0f} s) for a second in which the machine is
-less than half a core busy. Scenarios are sim1 with the bank J0·linspace(1, 4, N)
-(ids `h0`…; written to temporary TOML files), seed 0, one `pac.deploy.run.DistributedRun` per case
-on a fresh port (`pac.bus.free_tcp_port`). The tick rate is (S − 1) / (last − first
-`published_monotonic`) of the plant's record, so process startup is excluded; the latency is
-the plant's, from publishing z(k) to receiving the first valid u(k).
-
-### 1. Zenoh round trip (loopback, same run)
-
-The bench process publishes a {len(wire.Measurement(run="bench0000000", k=12345, t=1234.5,
-z=1.25, u_applied=-0.5, psi_cmd=10.0).encode())}-byte msgpack payload, an echo process (its
-own session, connected as a peer, like the loop's processes) sends it back; {cfg.round_trips}
-round trips after 200 of warm-up. "zenoh" is Zenoh's own path (FIFO channel, `recv()` on the
-main thread: it has no timed receive, so a service that waits on several subscriptions with
-deadlines cannot use it); "pac.bus" is what every service of the loop uses (zenoh-python's
-callback thread hands each sample to an `EventQueue` on `queue.SimpleQueue`); "before" is the
-same path with the `threading.Condition` queue it replaced; "direct" runs the callback on
-zenoh's own network thread (`indirect=False`) into the same `EventQueue` — slower, because
-that thread must take the GIL as a foreign thread for every sample. CPU is per round trip, all
-threads of each process.
-
-{t1}
-
-The ratios below use the "zenoh" p50, {us(rtt)}.
-
-### 2. Lockstep and real time
-
-"period / zenoh RTT" divides the lockstep tick period by the zenoh p50 above. "Short" counts
-the ticks the fusion fused without every worker (it waited for its deadline, 100 ms in
-lockstep, for a worker whose liveliness token was present). "Other load" is
-the CPU (in cores) that processes outside the loop used during the measurement window
-(`/proc/stat` busy time minus the loop's own processes): this machine is shared, and what
-others run at the same time slows the loop down.
-
-{t2}
-
-CPU per tick of each process (`/proc/<pid>/task/*/stat`, between 20 % and 80 % of the run):
-total (main thread / zenoh's runtime threads rx, tx, net, acc / the other Python threads:
-zenoh's callback thread and, where `pac.bus` has one, its TCP-linger guard thread). "One
-worker" and "one fusion replica" are means over the processes of that role.
-
-{t3}
-
-![tick rate, latency and CPU per tick vs workers](figures/loop_scaling.png)
-
-### 3. Where the time goes
-
-Steps of a tick measured alone, in one process (nothing on the wire; best of 5):
-
-{t4}
-
-The plant, the fusion and worker `h0` of a 4-worker lockstep run under cProfile (wall clock,
-main thread only; run through `bench_loop.py --_profile`, a wrapper around `pac.cli`).
-Builtins are charged to their caller's bucket; blocking waits are listed apart. These are
-mean wall times: the profiler inflates call-heavy pure-Python code (the wire validators), and
-a thread preempted by another process (two cores, N + 2 processes of the loop plus whatever
-else runs) is charged to the function it was in; read the buckets as shares and compare the
-totals with the unprofiled CPU of table 2.
-{prof_run.ticks} ticks at {prof_run.rate:.0f} ticks/s under the profiler.
-
-{t5}
-
-Top functions by own time, µs per tick:
-{chr(10).join(tops)}
-
-Each `ZenohBus.publish` (one `Session.put`) timed in the same run, wall clock and CPU time of
-the calling thread: a put is a loopback TCP send per link that has a matching subscriber
-(z(k) goes to N + 2 processes), and waking a receiver on two busy cores can preempt the
-sender, hence wall > CPU.
-
-{t6}
-
-{analysis(rtts, loops, rt, micro, cpu_lines, tail, r4, prof)}
-
-### Targets
-
-{targets_table}
-
-{why(ok_rate, ok_ratio, ok_rt, r4, rt, rtt)}
-"""
-
-
-def analysis(rtts: list[dict[str, Any]], loops: list[LoopResult], rt: LoopResult,
-             micro: Micro, cpu_lines: str, tail: LoopResult, r4: LoopResult,
-             prof: dict[str, dict[str, float]]) -> str:
-    by_mode = {r["mode"]: r for r in rtts}
-    t = {k: v[2] for k, v in micro.items()}
-    own_worker = t["meas_decode"] + t["step"] + t["report_build"] + t["report_encode"]
-    w = sum(r4.cpu_per_tick.get("worker", {}).values())
-    fu = sum(r4.cpu_per_tick.get("fusion", {}).values())
-    pl = sum(r4.cpu_per_tick.get("plant", {}).values())
-    own_fusion = t["meas_decode"] + 4 * t["report_decode"] + t["fuse_4"] + t["fusion_encode_4"]
-    own_plant = t["meas_build"] + t["truth_build"] + t["control_decode_4"]
-    util = total_cpu(r4) * r4.rate / 2.0
-    bus_rt = (by_mode["bus"]["cpu_ping"] + by_mode["bus"]["cpu_echo"]) / 2
-    z_rt = (by_mode["zenoh"]["cpu_ping"] + by_mode["zenoh"]["cpu_echo"]) / 2
-    anomalies = []
-    silent = False
-    for r in [*loops, rt]:
-        if not r.short_ticks:
-            continue
-        wait = r.short_ticks * (0.1 if r.mode == "lockstep" else 0.05)
-        run_s = r.ticks / r.rate if r.mode == "lockstep" else r.ticks * 0.1
-        text = (f"{r.workers} workers ({r.mode}): {r.short_ticks} of {r.ticks} ticks fused "
-                f"without every worker, about {wait:.1f} s of deadline waits in a "
-                f"{run_s:.1f} s run")
-        if r.never_fused:
-            silent = True
-            text += (f"; {len(r.never_fused)} workers ({', '.join(r.never_fused)}) contributed "
-                     "to no tick at all although their liveliness tokens were present")
-        anomalies.append(text)
-    anomaly = "" if not anomalies else (
-        "\n\nTicks that waited for the fusion's deadline (100 ms in lockstep, half a period in "
-        "real time) for a worker whose token was present: " + "; ".join(anomalies) + ". "
-        + ("A worker that is up but whose samples never arrive (here: some got no "
-           "measurement after a while, the reports of others never reached the fusion) is "
-           "waited for on every tick — the fusion cannot tell it from a slow one — so the "
-           "deadline, not the CPU, then sets that case's tick rate."
-           if silent else
-           "These are late reports (a worker not scheduled in time on the two loaded cores), "
-           "not lost workers."))
-    largest = "; ".join(
-        f"{name}: " + ", ".join(f"{b} {us(v)}" for b, v in list(per.items())[:2])
-        for name, per in prof.items())
-    grow = ""
-    one = sorted((r for r in loops if r.fusion == 1), key=lambda r: r.workers)
-    if len(one) >= 2:
-        a, b = one[0], one[-1]
-        slope = (total_cpu(b) - total_cpu(a)) / (b.workers - a.workers)
-        fslope = (sum(b.cpu_per_tick["fusion"].values())
-                  - sum(a.cpu_per_tick["fusion"].values())) / (b.workers - a.workers)
-        grow = (f" Each added worker costs the loop about {us(slope)} of CPU per tick (its own "
-                f"process, one more link for z(k), one more report), of which about "
-                f"{us(fslope)} fall on the fusion's tick, which is sequential.")
-    guard = ""
-    if "linger_guard" in t:
-        g = t["linger_guard"]
-        guard = (f" Not per tick but per second: `pac.bus`'s TCP-linger guard scans every "
-                 f"descriptor of its process 5 times a second; a pass costs {us(g)} with the "
-                 f"68 sockets of a process of the 32-worker mesh, i.e. about "
-                 f"{100 * 35 * 5 * g / 2:.0f} % of the two cores for the 35 processes of that "
-                 "loop (in the third column of the CPU table, and holding the GIL meanwhile).")
-    return f"""How the cost is made up (4 workers, lockstep, table 2). Per tick a worker spends
-{us(w)} of CPU, the fusion {us(fu)}, the plant {us(pl)}; the whole loop {us(total_cpu(r4))},
-i.e. {100 * util:.0f} % of what two cores offer in one tick period ({us(2 / r4.rate)}). The
-steps of table 3a — their own work — account for only part of it: a worker's decode, Kalman
-step + LQ control and report build + encode add up to {us(own_worker)}, the fusion's five
-decodes, `FusionCore.fuse` and encode to {us(own_fusion)}, the plant's messages to
-{us(own_plant)}. The rest is messaging: every message costs its sender a zenoh put (a loopback
-TCP send, waking zenoh's tx/rx threads) and its receiver zenoh's rx thread, the callback
-thread and the main thread woken through the `EventQueue`: one pac.bus round trip (two
-messages) costs each side {us(bus_rt)} of CPU ({us(z_rt)} with zenoh's FIFO channel read by
-the main thread, table 1). A 4-worker lockstep tick is 2N + 2 = 10 such messages (z(k) to the
-N workers and the fusion; N reports; one control), plus the truth sample, the plant's
-rate-limited progress copy for the `pac run` hub (at most one per 10 ms), and the wire
-validation of every payload at both ends (msgspec, table 3a). The two largest items of each profile
-(3b, µs per tick under the profiler): {largest}. The latency adds what CPU does not show: each
-of the three sequential hops (z → workers → fusion → plant) waits for a thread of another
-process to be scheduled, and the N + 2 processes share two cores.
-
-How it grows with N: the fusion handles N reports per tick one after the other on its main
-thread (a wake-up and a decode + validate each, then `FusionCore.fuse` over N and a
-`FusionControl` with N posterior entries that the plant validates again); the plant's one put
-of z(k) goes out on N + 2 links; and the N worker steps of a tick run at most two at a time.
-CPU per tick grows roughly linearly — {cpu_lines}.{grow} With {tail.workers} workers the loop
-runs at {tail.rate:.0f} ticks/s.{guard} In real time ({rt.workers} workers at 10 Hz) a tick is the
-same burst of work, started from idle processes (threads asleep, caches cold): its latency p50
-{ms(rt.lat['p50'])} is no shorter than the lockstep tick of the same bank.{anomaly}"""
-
-
-def why(ok_rate: bool, ok_ratio: bool, ok_rt: bool, r4: LoopResult, rt: LoopResult,
-        rtt: float) -> str:
-    if ok_rate and ok_ratio and ok_rt:
-        return "Every target is met on this machine."
-    util = total_cpu(r4) * r4.rate / 2.0
-    cpu_ms = total_cpu(r4) * 1e3
-    bound = ("more than two cores give in 1 ms, so 1000 ticks/s is out of reach even on an "
-             "idle machine with perfect overlap" if cpu_ms > 2.0 else
-             "less than two cores give in 1 ms, but it goes through three hops in sequence")
-    return f"""Why not. A lockstep tick is three messages in sequence (z → workers → fusion →
-plant): 1.5 round trips, {us(1.5 * rtt)} of transport at the zenoh p50 — that alone is within
-the 5-round-trip budget ({us(5 * rtt)}). What is not is the CPU around every message: the
-4-worker tick needs {cpu_ms:.1f} ms of CPU in all, {bound}. The measured period,
-{ms(1 / r4.rate)}, is longer still: the loop kept the two cores only {100 * util:.0f} % busy
-with its own work, because a tick is mostly sequential (the plant, then the workers two at a
-time, then the fusion alone, then the plant again) and each hop waits for the threads of the
-next process to be woken and scheduled (other load during that case: {r4.other_load:.2f}
-cores). In real time the {rt.workers}-worker tick is {rt.workers} worker steps plus
-{rt.workers} report decodes in the fusion on two cores, again mostly messaging and
-validation, hence p99 {ms(rt.lat['p99'])}. Zenoh is not what to tune: its round trip
-is a small part of a tick. Done already: the wire codec in C (msgspec, 8–15× on decode), the
-hand-off from the callback thread on `queue.SimpleQueue`, the hub off the hot path (it
-follows the plant's progress key). What would move the numbers next: fewer processes per
-core (several hypotheses per worker process) so that a tick is fewer wake-ups; fusion's
-plausibility check (now about as costly as a report's decode) in C or vectorized over the
-bank; a fusion that fuses while reports arrive instead of after the last."""
 
 
 if __name__ == "__main__":

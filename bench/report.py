@@ -51,7 +51,7 @@ def blas() -> str:
     installed."""
     text = "unknown"
     try:
-        cfg = np.show_config(mode="dicts")  # type: ignore[func-returns-value]
+        cfg = np.show_config(mode="dicts")
         b = cfg["Build Dependencies"]["blas"]
         text = f"{b.get('name')} {b.get('version')}"
         if b.get("openblas configuration"):
@@ -59,7 +59,7 @@ def blas() -> str:
     except Exception:  # older numpy: no mode="dicts"
         pass
     try:
-        import threadpoolctl  # type: ignore[import-not-found]
+        import threadpoolctl
 
         text += "; threadpoolctl: " + ", ".join(
             f"{p.get('internal_api')} {p.get('version')} {p.get('num_threads')} threads"
