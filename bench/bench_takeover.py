@@ -55,7 +55,7 @@ class Takeover:
     spares: int
     kills: list[Kill]
     missed: int
-    restarts: int
+    restarts: dict[str, int]  # by process
 
     @property
     def takeover(self) -> np.ndarray:
@@ -116,7 +116,7 @@ def measure(spares: int, kills: int, every: float, first: float, work: Path) -> 
                         ticks_out=None if gone is None or back is None else back[1] - gone[1]))
     loop = sim.summary["loop"]
     return Takeover(spares=spares, kills=out, missed=int(loop["missed_ticks"]),
-                    restarts=int(loop["restarts"]))
+                    restarts={k: int(v) for k, v in loop["restarts"].items()})
 
 
 def stats(a: np.ndarray) -> str:
