@@ -345,8 +345,6 @@ def check_baseline(eng: sim_mod.Simulation, base: dict[str, np.ndarray], runs: r
     return worst
 
 
-
-
 @dataclasses.dataclass(frozen=True)
 class Baseline:
     """The per-object baseline, timed on ``runs`` runs."""

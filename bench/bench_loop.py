@@ -30,7 +30,6 @@ echo process here), every zenoh session is closed, and every port comes from
 ``pac.bus.free_tcp_port``.
 """
 
-
 from __future__ import annotations
 
 import argparse
@@ -115,7 +114,6 @@ def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
     path = directory / f"bench_{n}.toml"
     path.write_text(text)
     return load_scenario(path).with_duration(ticks * 0.1)
-
 
 
 def probe_payload() -> bytes:
@@ -433,7 +431,6 @@ def total_cpu(r: LoopResult) -> float:
     return sum(sum(v.values()) * mult.get(k, 1) for k, v in r.cpu_per_tick.items())
 
 
-
 # --------------------------------------------------------------------------- 3. profile
 
 
@@ -592,7 +589,7 @@ def _label(func: tuple[str, int, str]) -> str:
 
 def bucket_profile(path: Path, ticks: int) -> tuple[dict[str, float], float, float,
                                                      list[tuple[str, float]]]:
-    """(µs per tick by bucket, busy µs per tick, blocked µs per tick, top functions).
+    """(seconds per tick by bucket, busy and blocked seconds per tick, top functions).
 
     Wall-clock cProfile of the main thread; blocking waits (lock acquire) count as "blocked",
     not as cost. Builtins are charged to their caller's bucket."""
@@ -683,10 +680,9 @@ def profile_main(out: str, argv: list[str]) -> int:
     return code
 
 
-
 @dataclasses.dataclass(frozen=True)
 class RoleProfile:
-    """One profiled process of the profiled run, µs figures per tick of its window (seconds)."""
+    """One process of the profiled run: its main thread's seconds per tick of the window."""
 
     name: str
     buckets: dict[str, float]  # bucket -> seconds per tick, largest first
@@ -778,7 +774,6 @@ def figure(path: Path, loops: list[LoopResult], rt: LoopResult | None,
     ax3.grid(True, axis="y", alpha=0.3)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-
 
 
 # --------------------------------------------------------------------------- 4. text

@@ -57,7 +57,6 @@ DECODER = {"Measurement": "decode_measurement", "Truth": "decode_truth",
 BOUNDED = ("Measurement", "WorkerReport", "FusionControl", "FusionState", "HeadingCommand")
 
 
-
 @dataclass(frozen=True)
 class Row:
     message: str
