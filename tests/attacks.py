@@ -1,10 +1,10 @@
 """Attacks on a running ``pac`` loop from outside, as a second team's client would make them
-(the robustness issue's attack suite; tests/test_attacks.py asserts, bench/bench_attacks.py
+(the robustness issue's attack suite; tests/system/test_attacks.py asserts, bench/bench_attacks.py
 measures).
 
 Every attacker is a zenoh session of its own on the run's mesh, plain profile
 (:func:`attacker_bus`: ``ZenohBus(peer_config(endpoint, listen=False))``, as in
-tests/test_hostile.py), that knows what anyone on the mesh can see: the run id (in every
+tests/system/test_hostile.py), that knows what anyone on the mesh can see: the run id (in every
 message), the current tick (a :class:`TickTracker` on ``plant/measurement``), other processes'
 messages. Each ``start_*`` function starts nothing but the attacker: it takes the attacker's
 bus, the run id and the tracker, and returns an :class:`Attack` (a daemon thread doing the
@@ -21,7 +21,7 @@ file and the bench share it, so that the bench's numbers are the tests' runs.
 
 References used by the checks: the in-process engine ``pac.engine.simulate.simulate(sc, mc=1,
 seed, compare=False)`` for the same seed is the trajectory of a fault-free lockstep run to
-1e-9 (README, "The distributed loop"; tests/test_hostile.py); the wire protocol is docs/protocol.md.
+1e-9 (README, "The distributed loop"; tests/system/test_hostile.py); the wire protocol is docs/protocol.md.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ DURATION_S = 20.0
 STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 6-15 s here)
 RUN_TIMEOUT = 30.0  # bound on the loop's run after its first tick [s] (see Case.timeout)
 ENGINE_ATOL = 1e-9
-#: Lockstep deadlines, fusion's and the plant's (tests/test_hostile.py's): lockstep's default
+#: Lockstep deadlines, fusion's and the plant's (tests/system/test_hostile.py's): lockstep's default
 #: fusion deadline (0.1 s) excludes a live worker whenever the shared 2-core machine holds it
 #: off the CPU that long (measured here: 2 deadline hits in a 200-tick run at load 12, a
 #: trajectory off the engine's with no attack at all). A complete tick is fused as soon as
@@ -876,7 +876,7 @@ class Entry:
     note: Callable[[Outcome], str] | None = None
 
 
-#: Real time as the paced tests run it (tests/test_distributed.py): speed 2 (50 ms ticks),
+#: Real time as the paced tests run it (tests/system/test_distributed.py): speed 2 (50 ms ticks),
 #: fusion's deadline 40 ms (below the tick, as real time requires), the plant's 1 s so that
 #: the pacing, not the shared machine, decides the timing. (At speed 4 with the default
 #: deadlines, 12.5 ms and 22.5 ms, the loop's own latency, p50 12 ms here at load 5-12,

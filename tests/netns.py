@@ -1,5 +1,5 @@
 """Several hosts on one machine: Linux network namespaces joined by a bridge
-(docs/architecture.md §7, docs/deploy.md §1), for the multi-host tests (tests/test_netns.py).
+(docs/architecture.md §7, docs/deploy.md §1), for the multi-host tests (tests/system/test_netns.py).
 
 :class:`Testbed` makes one namespace per host plus one holding a Linux bridge, so that nothing
 touches the machine's own network::

@@ -7,7 +7,7 @@ expires, zenoh drops its link on a runtime worker thread, and that ``close()`` b
 unsent data is acknowledged (never, by a dead peer) or the 10 s pass, even on a non-blocking
 socket. With every receive worker blocked so, the process hears nothing from anyone for about
 10 s: cutting one host off stalled the whole loop (docs/multihost.md, "Before the fix";
-tests/test_netns.py). Upstream: https://github.com/eclipse-zenoh/zenoh/issues/1101 ("Drop of
+tests/system/test_netns.py). Upstream: https://github.com/eclipse-zenoh/zenoh/issues/1101 ("Drop of
 ``LinkUnicastTcp`` can stall Runtime") and https://github.com/eclipse-zenoh/zenoh/issues/2718
 (a ~10 s stall of all forwarding at the lease expiry of a silently dead peer).
 
@@ -24,7 +24,7 @@ https://github.com/eclipse-zenoh/zenoh/pull/2547 ("Add 'so_linger' configuration
 linger configurable; https://github.com/eclipse-zenoh/zenoh/issues/2350 asks zenoh to stop
 setting it at all. Once the pinned zenoh has either, set linger off (or unset) through
 :class:`~pac.bus.BusConfig` (an ``overrides`` pair or the endpoints), drop the
-``linger_guard`` field and this module, and check that tests/test_netns.py's partition cases
+``linger_guard`` field and this module, and check that tests/system/test_netns.py's partition cases
 still miss no tick.
 """
 

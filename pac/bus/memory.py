@@ -2,7 +2,7 @@
 
 Several buses share one :class:`MemoryNetwork`. Key expressions are zenoh's own
 (pac/bus/keyexpr.py: parsed and matched by ``zenoh.KeyExpr``), so a MemoryBus accepts, refuses
-and delivers what a :class:`~pac.bus.ZenohBus` would; tests/test_bus.py runs one contract suite
+and delivers what a :class:`~pac.bus.ZenohBus` would; tests/contract/test_bus.py runs one contract suite
 against both.
 """
 

@@ -10,10 +10,10 @@ on the mesh can see (the run id, the tick, other processes' messages). What ever
 * where the attacker's message must be refused: the lockstep trajectory (z, u, x_true, x_hat,
   posterior) equals the in-process engine ``pac.engine.simulate.simulate(sc, mc=1, seed,
   compare=False)`` for the same seed to 1e-9 (README, "The distributed loop": a fault-free
-  lockstep run reproduces it; tests/test_hostile.py) and no tick is missed;
+  lockstep run reproduces it; tests/system/test_hostile.py) and no tick is missed;
 * in real time, the loop's own figures: missed ticks, latency, memory.
 
-Lockstep runs use tests/test_hostile.py's deadlines (fusion 1 s, plant 2 s: see
+Lockstep runs use tests/system/test_hostile.py's deadlines (fusion 1 s, plant 2 s: see
 attacks.LOCKSTEP_FUSION_DEADLINE_S), real-time runs ``pac run``'s defaults (fusion half a
 period, plant 0.9 period). The bench (bench/bench_attacks.py) runs the same cases, with
 baselines without attacker, and docs/security.md has its table before and after the fix.

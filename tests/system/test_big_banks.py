@@ -21,7 +21,7 @@ import pytest
 from pac.bus import free_tcp_port
 from pac.deploy.run import RunConfig, run
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 from bench_bank import grid_scenario
 
 pytestmark = pytest.mark.slow

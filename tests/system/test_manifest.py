@@ -29,7 +29,7 @@ from pac.cli.args import CliError
 from pac.deploy import manifest
 from pac.deploy.manifest import Endpoint, Manifest, ManifestError
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 EXAMPLES = REPO / "deploy" / "examples"
 
 #: The netns.toml layout as a mapping, for one-field mutations.

@@ -571,7 +571,7 @@ def test_recording_to_arrays_with_an_actuator_limit(tmp_path: Path) -> None:
 def test_figures_from_a_recording_draw_missed_ticks_as_gaps(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`pac figures loop.mcap` with ticks without control: the figures are drawn, and their
-    legends count the gaps (the gap itself: tests/test_figures.py)."""
+    legends count the gaps (the gap itself: tests/unit/test_figures.py)."""
     from pac.cli.main import main
 
     path = tmp_path / "r.mcap"

@@ -839,7 +839,7 @@ def test_zz_case_count_and_coverage() -> None:
           f"{PEAK['bytes'] / 2**20:.2f} MiB")
     assert total >= 10_000, EXAMPLES
     # rate (the plant's command bucket, fusion's state queries) and output (a service's own
-    # output out of range) need more than a few messages: tests/test_robustness.py has them
+    # output out of range) need more than a few messages: tests/unit/test_robustness.py has them
     missing = {r.value for r in RejectReason} - set(OUTCOMES) - {"rate", "output"}
     assert not missing, f"no case was rejected for {missing}"
     assert OUTCOMES["accepted"] > 1000 and OUTCOMES["key_ok"] > 100, OUTCOMES

@@ -47,7 +47,7 @@ from pac.deploy import manifest
 from pac.deploy.run import DistributedRun, RunConfig, hub_config, process_specs
 from pac.engine.simulate import simulate
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SECURE_EXAMPLES = REPO / "deploy" / "secure"
 TIMEOUT = 120.0  # bound on one whole run [s]
 LINK_WAIT = 10.0  # bound on a legitimate session seeing the mesh [s]

@@ -51,7 +51,7 @@ from pac.observe.recording import recording_to_arrays
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "deploy" / "examples" / "netns.toml"
 #: The reference layout's contract (docs/architecture.md §7 "Across machines").
 LAYOUT = {"plant": ("10.231.0.1", True, ("a",), ()),

@@ -25,7 +25,7 @@ import pytest
 from pac.deploy import orphan_guard
 from pac.deploy.supervisor import ORPHAN_GUARD, ProcessSpec, Supervisor, SupervisorEvent
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 #: Child: installs SIGTERM/SIGINT handlers that leave a marker file and exit 0, then appends its
 #: pid to argv[1] (so the test knows the handlers are in place) and waits (at most 60 s).

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAC = ROOT / "pac"
 
 #: Bottom to top. A module may import its own layer and the layers below.
