@@ -1,0 +1,130 @@
+"""Ranges (docs/protocol.md §4.5): :class:`Bounds`, the limits of the physical fields a
+service accepts, derived from its scenario, and :func:`check_bounds`, which refuses a message
+with a field outside them (reason ``range``).
+
+Finite is not enough: one ``1e308`` overflows whoever multiplies it. Observers check types only
+and pass no bounds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from pac.wire.messages import (
+    FusionControl,
+    FusionState,
+    HeadingCommand,
+    Measurement,
+    Message,
+    Truth,
+    WorkerReport,
+)
+from pac.wire.rejects import RejectReason, _fail
+
+if TYPE_CHECKING:
+    from pac.core.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Ranges of the physical fields a service accepts (docs/protocol.md, "Ranges").
+
+    Finiteness alone lets ``1e308`` through, and one such value overflows the arithmetic of
+    whoever receives it. Every bound is far outside what a working loop produces and small
+    enough that no sum or square a service forms from accepted values can overflow.
+
+    Attributes
+    ----------
+    heading : |ψ_cmd| ≤ heading [deg]: the scenario's command limit (default 180°).
+    state : |x_j| (heading, rate, acceleration) and |z| ≤ state: 100 × the command limit.
+    control : |u| ≤ control [V] of the controls asked for (u_i, the fused u: unsaturated, 1e6).
+    applied : |u_applied| ≤ applied [V]: the scenario's actuator limit ``u_max``, else 1e6.
+    covariance : |P_ij| ≤ covariance: (2 · state)², the spread of two estimates in range.
+    loglik_max : ℓ ≤ −½·ln(2πR): the innovation variance S = H P⁻ Hᵀ + R is at least R.
+    loglik_min : ℓ ≥ loglik_min: below any innovation in range (ν ≤ 2 · state, S ≥ R).
+    """
+
+    heading: float = 180.0
+    state: float = 18_000.0
+    control: float = 1e6
+    applied: float = 1e6
+    covariance: float = 4 * 18_000.0**2
+    loglik_max: float = math.inf
+    loglik_min: float = -1e15
+
+    @classmethod
+    def for_scenario(cls, sc: Scenario) -> Bounds:
+        """The bounds of a scenario's loop."""
+        heading = sc.command_limit
+        state = 100.0 * heading
+        return cls(heading=heading, state=state,
+                   applied=1e6 if sc.u_max is None else sc.u_max,
+                   covariance=(2.0 * state) ** 2,
+                   loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R))
+
+
+def _within(path: str, value: float, bound: float, what: str) -> None:
+    if not abs(value) <= bound:
+        raise _fail(path, f"expected |{what}| <= {bound:g}", value, RejectReason.RANGE)
+
+
+def _within_vec(path: str, values: tuple[float, ...], bound: float, what: str) -> None:
+    if not max(abs(values[0]), abs(values[1]), abs(values[2])) <= bound:  # fast path
+        for i, value in enumerate(values):
+            _within(f"{path}[{i}]", value, bound, what)
+
+
+def check_bounds(msg: Message, b: Bounds) -> None:
+    """Raise :class:`WireError` (reason ``range``) if a field of ``msg`` is outside ``b``."""
+    if isinstance(msg, WorkerReport):  # the services' hot paths: comparisons only, no calls
+        (p0, p1, p2), (p3, p4, p5), (p6, p7, p8) = msg.P
+        x0, x1, x2 = msg.x
+        s, c = b.state, b.covariance
+        ok = (b.loglik_min <= msg.loglik <= b.loglik_max and -b.control <= msg.u <= b.control
+              and -s <= x0 <= s and -s <= x1 <= s and -s <= x2 <= s
+              and -c <= p0 <= c and -c <= p1 <= c and -c <= p2 <= c and -c <= p3 <= c
+              and -c <= p4 <= c and -c <= p5 <= c and -c <= p6 <= c and -c <= p7 <= c
+              and -c <= p8 <= c)
+    elif isinstance(msg, Measurement):
+        ok = (msg.t >= 0.0 and -b.state <= msg.z <= b.state
+              and -b.applied <= msg.u_applied <= b.applied
+              and -b.heading <= msg.psi_cmd <= b.heading)
+    else:
+        ok = False
+    if not ok:
+        _check_bounds(msg, b)
+
+
+def _check_bounds(msg: Message, b: Bounds) -> None:
+    """:func:`check_bounds` field by field, naming the first field out of bounds."""
+    if isinstance(msg, WorkerReport):
+        n = "WorkerReport"
+        if not b.loglik_min <= msg.loglik <= b.loglik_max:
+            raise _fail(f"{n}.loglik", f"expected loglik in [{b.loglik_min:g}, "
+                        f"{b.loglik_max:.6g}] (the Gaussian bound -ln(2 pi R)/2)", msg.loglik,
+                        RejectReason.RANGE)
+        _within(f"{n}.u", msg.u, b.control, "u")
+        _within_vec(f"{n}.x", msg.x, b.state, "x")
+        for i in range(3):
+            _within_vec(f"{n}.P[{i}]", msg.P[i], b.covariance, "P")
+    elif isinstance(msg, Measurement):
+        n = "Measurement"
+        if msg.t < 0.0:
+            raise _fail(f"{n}.t", "expected t >= 0", msg.t, RejectReason.RANGE)
+        _within(f"{n}.z", msg.z, b.state, "z")
+        _within(f"{n}.u_applied", msg.u_applied, b.applied, "u_applied")
+        _within(f"{n}.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
+    elif isinstance(msg, FusionControl):
+        _within("FusionControl.u", msg.u, b.control, "u")
+        _within_vec("FusionControl.x", msg.x, b.state, "x")
+    elif isinstance(msg, Truth):
+        _within_vec("Truth.x", msg.x, b.state, "x")
+    elif isinstance(msg, FusionState):
+        _within_vec("FusionState.x", msg.x, b.state, "x")
+        for i in range(3):
+            _within_vec(f"FusionState.P[{i}]", msg.P[i], b.covariance, "P")
+    elif isinstance(msg, HeadingCommand):
+        _within("HeadingCommand.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
+

@@ -1,0 +1,225 @@
+"""Decoding on the receiving side (docs/protocol.md §8): ``decode_<message>(payload, *, run=None,
+...)`` for each message, which validates strictly and checks the receiver's expectations (its
+run, the tick, the ids of the key the payload arrived on, its :class:`~pac.wire.bounds.Bounds`)
+and raises :class:`~pac.wire.rejects.WireError` naming the bad field and (truncated) value;
+:func:`decode_any` by the kind of key (docs/protocol.md §2); and :func:`try_decode`, the
+never-raising form that services use on untrusted input, counting rejections in a
+:class:`~pac.wire.rejects.RejectCounter`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Collection, Iterable, Mapping
+from types import MappingProxyType
+from typing import Any, Final
+
+from pac.wire.bounds import Bounds, check_bounds
+from pac.wire.keys import KeyKind, _parse_as, parse_key
+from pac.wire.messages import (
+    _FUSION_CONTROL,
+    _FUSION_STATE,
+    _HEADING_COMMAND,
+    _MEASUREMENT,
+    _PROBE,
+    _READY,
+    _TRUTH,
+    _WORKER_REPORT,
+    FusionControl,
+    FusionState,
+    HeadingCommand,
+    M,
+    Measurement,
+    Message,
+    Probe,
+    Ready,
+    Truth,
+    WorkerReport,
+)
+from pac.wire.rejects import RejectCounter, RejectReason, WireError, _fail
+
+log = logging.getLogger("pac.wire")
+
+
+def _expect(name: str, msg: Any, attr: str, expected: Any, reason: RejectReason) -> None:
+    if expected is not None and getattr(msg, attr) != expected:
+        raise _fail(f"{name}.{attr}", f"expected {expected!r}", getattr(msg, attr), reason)
+
+
+def _finish(msg: M, run: str | None, k: int | None, bounds: Bounds | None) -> M:
+    if run is not None and msg.run is not None and msg.run != run:
+        _expect(type(msg).__name__, msg, "run", run, RejectReason.RUN)
+    if k is not None:
+        _expect(type(msg).__name__, msg, "k", k, RejectReason.MISMATCH)
+    if bounds is not None:
+        check_bounds(msg, bounds)
+    return msg
+
+
+def decode_measurement(payload: bytes, *, run: str | None = None, k: int | None = None,
+                       bounds: Bounds | None = None) -> Measurement:
+    """Decode and validate a :class:`Measurement`.
+
+    Parameters
+    ----------
+    payload
+        The received bytes.
+    run
+        If given, the message's run id must equal it (reason ``run``).
+    k
+        If given, the message's tick must equal it (reason ``mismatch``).
+    bounds
+        If given, every physical field must lie within it (reason ``range``); services pass
+        their scenario's :meth:`Bounds.for_scenario`.
+
+    Raises
+    ------
+    WireError
+        Naming the first bad field and its value.
+    """
+    msg: Measurement = _MEASUREMENT.decode(payload)
+    return _finish(msg, run, k, bounds)
+
+
+def decode_truth(payload: bytes, *, run: str | None = None, k: int | None = None,
+                 bounds: Bounds | None = None) -> Truth:
+    """Decode and validate a :class:`Truth`; see :func:`decode_measurement`."""
+    msg: Truth = _TRUTH.decode(payload)
+    return _finish(msg, run, k, bounds)
+
+
+def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | None = None,
+                         wid: str | None = None, bounds: Bounds | None = None) -> WorkerReport:
+    """Decode and validate a :class:`WorkerReport`.
+
+    ``wid``, if given (the wid of the key it arrived on), must equal the payload's wid
+    (reason ``mismatch``); otherwise see :func:`decode_measurement`.
+    """
+    msg: WorkerReport = _WORKER_REPORT.decode(payload)
+    _expect("WorkerReport", msg, "wid", wid, RejectReason.MISMATCH)
+    return _finish(msg, run, k, bounds)
+
+
+def decode_fusion_control(payload: bytes, *, run: str | None = None, k: int | None = None,
+                          fid: str | None = None,
+                          bounds: Bounds | None = None) -> FusionControl:
+    """Decode and validate a :class:`FusionControl`; ``fid`` as ``wid`` in
+    :func:`decode_worker_report`."""
+    msg: FusionControl = _FUSION_CONTROL.decode(payload)
+    _expect("FusionControl", msg, "fid", fid, RejectReason.MISMATCH)
+    return _finish(msg, run, k, bounds)
+
+
+def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None = None,
+                        fid: str | None = None, bounds: Bounds | None = None) -> FusionState:
+    """Decode and validate a :class:`FusionState`; see :func:`decode_fusion_control`."""
+    msg: FusionState = _FUSION_STATE.decode(payload)
+    _expect("FusionState", msg, "fid", fid, RejectReason.MISMATCH)
+    return _finish(msg, run, k, bounds)
+
+
+def decode_heading_command(payload: bytes, *, run: str | None = None,
+                           bounds: Bounds | None = None) -> HeadingCommand:
+    """Decode and validate a :class:`HeadingCommand`.
+
+    A command without a ``run`` field is accepted whatever ``run`` is; one with a ``run``
+    field must match it.
+    """
+    msg: HeadingCommand = _HEADING_COMMAND.decode(payload)
+    return _finish(msg, run, None, bounds)
+
+
+def decode_probe(payload: bytes, *, run: str | None = None) -> Probe:
+    """Decode and validate a :class:`Probe`."""
+    msg: Probe = _PROBE.decode(payload)
+    return _finish(msg, run, None, None)
+
+
+def decode_ready(payload: bytes, *, run: str | None = None, role: str | None = None,
+                 id: str | None = None) -> Ready:
+    """Decode and validate a :class:`Ready`; ``role`` and ``id``, if given (those of the key),
+    must equal the payload's (reason ``mismatch``)."""
+    msg: Ready = _READY.decode(payload)
+    _expect("Ready", msg, "role", role, RejectReason.MISMATCH)
+    _expect("Ready", msg, "id", id, RejectReason.MISMATCH)
+    return _finish(msg, run, None, None)
+
+
+DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
+    KeyKind.MEASUREMENT: decode_measurement,
+    KeyKind.PROGRESS: decode_measurement,
+    KeyKind.TRUTH: decode_truth,
+    KeyKind.HEADING_CMD: decode_heading_command,
+    KeyKind.WORKER_REPORT: decode_worker_report,
+    KeyKind.FUSION_CONTROL: decode_fusion_control,
+    KeyKind.FUSION_STATE: decode_fusion_state,
+    KeyKind.PROBE: decode_probe,
+    KeyKind.READY: decode_ready,
+})
+"""The decoder for the payload on each kind of key (alive keys carry no payload)."""
+
+
+def decode_any(key: str, payload: bytes, *, run: str | None = None) -> Message:
+    """Decode a payload by the kind of key it arrived on (monitor, recorder).
+
+    The wid/fid of the key is checked against the payload's.
+    """
+    parsed = parse_key(key)
+    decoder = DECODERS.get(parsed.kind)
+    if decoder is None:
+        raise _fail("key", "key carries no message payload", key, RejectReason.KEY)
+    if parsed.kind is KeyKind.WORKER_REPORT:
+        return decoder(payload, run=run, wid=parsed.id)
+    if parsed.kind in (KeyKind.FUSION_CONTROL, KeyKind.FUSION_STATE):
+        return decoder(payload, run=run, fid=parsed.id)
+    if parsed.kind is KeyKind.READY:
+        return decoder(payload, run=run, role=parsed.role, id=parsed.id)
+    return decoder(payload, run=run)
+
+
+def try_decode(decoder: Callable[..., M], payload: bytes, counter: RejectCounter | None = None,
+               /, **kwargs: Any) -> M | None:
+    """``decoder(payload, **kwargs)``, or None (counted, logged at debug) if it is rejected.
+
+    Never raises for a bad payload; a programming error (wrong keyword) still raises TypeError.
+    """
+    try:
+        return decoder(payload, **kwargs)
+    except WireError as exc:
+        if counter is not None:
+            counter.record(exc)
+        log.debug("rejected payload (%s): %s", exc.reason.value, exc)
+        return None
+
+
+def try_decode_replica(decoder: Callable[..., M], key: str, payload: bytes,
+                       counter: RejectCounter | None, /, *, run: str | None,
+                       bounds: Bounds | None, replicas: Collection[str] | None) -> M | None:
+    """A fusion replica's control or state as received on ``key``, or None (counted): the
+    key's ``<fid>`` must equal the message's ``fid`` (``mismatch``) and be one of the run's
+    ``replicas`` (``admission``; None admits any)."""
+    kind = KeyKind.FUSION_CONTROL if decoder is decode_fusion_control else KeyKind.FUSION_STATE
+    try:
+        fid = _parse_as(key, kind).id
+    except WireError as exc:
+        if counter is not None:
+            counter.record(exc)
+        return None
+    msg = try_decode(decoder, payload, counter, run=run, fid=fid, bounds=bounds)
+    if msg is not None and replicas is not None and fid not in replicas:
+        if counter is not None:
+            counter.record(WireError(f"{type(msg).__name__}.fid: {fid!r} is not a replica of "
+                                     f"this run", reason=RejectReason.ADMISSION))
+        return None
+    return msg
+
+
+def decode_many(decoder: Callable[..., M], payloads: Iterable[bytes],
+                  counter: RejectCounter | None = None, /, **kwargs: Any) -> list[M]:
+    """The accepted messages among ``payloads`` (rejections counted), in order."""
+    out: list[M] = []
+    for payload in payloads:
+        msg = try_decode(decoder, payload, counter, **kwargs)
+        if msg is not None:
+            out.append(msg)
+    return out
