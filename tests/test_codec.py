@@ -1,4 +1,5 @@
-"""The msgspec codec of pac.wire against msgpack, the independent codec (docs/protocol.md §4, §8).
+"""The msgspec codec of pac.wire (pac/wire/codec.py) against msgpack, the independent codec
+(docs/protocol.md §4, §8).
 
 Both directions for every message type: pac's bytes are ``msgpack.packb`` of the documented
 map (key order, float64, ints as ints, absent optional fields omitted), and pac decodes what
