@@ -6,8 +6,8 @@
     .venv/bin/python bench/bench_attacks.py --only "baseline lockstep"  # the shortest: one case
 
 The attacks, the runs and the measurements are tests/attacks.py's (the same code as
-tests/system/test_attacks.py); the ``baseline`` rows are the same runs without an attacker, on the same
-machine, so that an effect of the machine's load is not taken for one of an attack. One
+tests/system/test_attacks.py); the ``baseline`` rows are the same runs without an attacker, on
+the same machine, so that an effect of the machine's load is not taken for one of an attack. One
 markdown table row per case, printed as it finishes:
 
 attack | trajectory equal to the engine (lockstep: y/n, max |Δu|) | missed ticks | process

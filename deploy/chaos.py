@@ -2,8 +2,8 @@
 
 A chaos run is a ``pac run`` paced in real time (``speed`` times faster than dt, fusion's
 deadline below the tick period as ``pac run`` requires, and a plant deadline of a whole second
-so that the plant's clock, not a busy machine, drives the loop; as ``tests/system/test_distributed.py``
-runs its paced tests) whose scenario lasts
+so that the plant's clock, not a busy machine, drives the loop; as
+``tests/system/test_distributed.py`` runs its paced tests) whose scenario lasts
 ``minutes`` of wall time. Meanwhile a seeded schedule sends real signals, by pid, to random
 workers at random times (docs/deploy.md, "What each failure looks like"):
 

@@ -21,7 +21,8 @@ file and the bench share it, so that the bench's numbers are the tests' runs.
 
 References used by the checks: the in-process engine ``pac.engine.simulate.simulate(sc, mc=1,
 seed, compare=False)`` for the same seed is the trajectory of a fault-free lockstep run to
-1e-9 (README, "The distributed loop"; tests/system/test_hostile.py); the wire protocol is docs/protocol.md.
+1e-9 (README, "The distributed loop"; tests/system/test_hostile.py); the wire protocol is
+docs/protocol.md.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 Several buses share one :class:`MemoryNetwork`. Key expressions are zenoh's own
 (pac/bus/keyexpr.py: parsed and matched by ``zenoh.KeyExpr``), so a MemoryBus accepts, refuses
-and delivers what a :class:`~pac.bus.ZenohBus` would; tests/contract/test_bus.py runs one contract suite
-against both.
+and delivers what a :class:`~pac.bus.ZenohBus` would; tests/contract/test_bus.py runs one
+contract suite against both.
 """
 
 from __future__ import annotations
