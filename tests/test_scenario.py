@@ -8,6 +8,7 @@ pac/core/scenarios/*.toml (±10° commands every 10 s, J0 = 2560).
 from __future__ import annotations
 
 import re
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -183,7 +184,11 @@ CASES = [
     ("ids count", {"hypotheses": {"ids": ["a", "b"]}},
      ["'hypotheses.ids'", "['a', 'b']", "4"]),
     ("ids not names", {"hypotheses": {"ids": ["a", "b c", "d", "e"]}},
-     ["'hypotheses.ids'", "'b c'"]),
+     ["'hypotheses.ids[1]'", "'b c'", "must be an id"]),
+    ("id too long", {"hypotheses": {"ids": ["a", "b", "c", "d" * 33]}},
+     ["'hypotheses.ids[3]'", "'ddd", "1-32"]),
+    ("id starting with -", {"hypotheses": {"ids": ["a", "-b", "c", "d"]}},
+     ["'hypotheses.ids[1]'", "'-b'", "starting with a letter or digit"]),
     ("J and J_factors", {"hypotheses": {"J": [1.0]}}, ["'hypotheses.J'", "'hypotheses.J_factors'"]),
     ("floor too large", {"posterior": {"floor": 0.3}}, ["'posterior.floor'", "0.3", "1/4"]),
     ("switch probability", {"posterior": {"switch_probability": 1.0}},
@@ -286,3 +291,26 @@ def test_missing_file_and_unknown_name(tmp_path):
         scenario.load(missing)
     with raises_naming("unknown scenario 'sim9'", "sim1", "sim2"):
         scenario.load("sim9")
+
+
+# ---------------------------------------------------------------- duration overrides
+
+
+def test_a_longer_duration_keeps_a_square_wave_switching(sim2, write_scenario, tmp_path):
+    """with_duration is the file with another ``duration``: a square-wave command keeps
+    switching to the new end (reference: sim2.toml with its duration line changed); explicit
+    steps hold the last one and the last truth segment lasts."""
+    longer = sim2.with_duration(125.0)
+    k = np.arange(longer.steps)
+    np.testing.assert_array_equal(longer.psi_cmd(), np.where((k // 100) % 2 == 0, 10.0, -10.0))
+    J, _ = longer.true_parameters()
+    np.testing.assert_array_equal(J[300:], 4 * J0)
+    text = (resources.files("pac.core.scenarios") / "sim2.toml").read_text()
+    edited = tmp_path / "sim2.toml"
+    edited.write_text(text.replace("duration = 90.0", "duration = 125.0", 1))
+    assert longer == scenario.load(edited)
+    steps = scenario.load(write_scenario({"command": {
+        "amplitude": DELETE, "switch_every": DELETE, "steps": [[0.0, 5.0], [12.0, -5.0]]}}))
+    held = steps.with_duration(60.0)
+    assert held.command == steps.command and held.psi_cmd()[-1] == -5.0
+    assert steps.square_wave is None and sim2.square_wave == (10.0, 10.0)

@@ -17,6 +17,8 @@ import numpy as np
 import tomllib
 from numpy.typing import NDArray
 
+from pac.core import checks
+
 Array = NDArray[np.float64]
 
 
@@ -49,7 +51,9 @@ class Scenario:
     ``u_max`` is the actuator limit [V]: the vehicle applies clip(u, −u_max, u_max)
     (:func:`pac.core.model.saturate`); None, the default and the paper's case, for none.
     ``command_limit`` [deg] bounds every heading command, scheduled or from an operator:
-    |ψ_cmd| ≤ command_limit.
+    |ψ_cmd| ≤ command_limit. ``square_wave`` is (amplitude, switch_every) when the file gives
+    the command as a square wave (None for explicit ``steps``): over a longer duration it
+    keeps switching.
     """
 
     name: str
@@ -74,6 +78,7 @@ class Scenario:
     horizon: str = "finite"
     u_max: float | None = None
     command_limit: float = 180.0
+    square_wave: tuple[float, float] | None = None
     description: str = ""
     source: str = field(default="", compare=False)
 
@@ -91,11 +96,18 @@ class Scenario:
         return [h.id for h in self.hypotheses]
 
     def with_duration(self, duration: float) -> Scenario:
-        """The same scenario over another length; segments and commands past the end drop out."""
-        _positive("duration", duration)
+        """The same scenario over another length, the one way every duration override is
+        applied (``load(spec, duration)``, ``--duration``, chaos runs): truth segments and
+        command steps past the end drop out; over a longer run the last truth segment lasts,
+        a square-wave command keeps switching to the end and explicit steps hold the last."""
+        with checks.reported_as(ScenarioError):
+            duration = checks.positive(duration, "duration")
         truth = tuple(s for s in self.truth if s.t_start < duration) or self.truth[:1]
-        command = tuple(c for c in self.command if c[0] < duration) or self.command[:1]
-        return replace(self, duration=float(duration), truth=truth, command=command)
+        if self.square_wave is not None:
+            command = square_wave(*self.square_wave, duration)
+        else:
+            command = tuple(c for c in self.command if c[0] < duration) or self.command[:1]
+        return replace(self, duration=duration, truth=truth, command=command)
 
     def tick_of(self, t: float) -> int:
         return math.ceil(t / self.dt - 1e-9)
@@ -179,210 +191,168 @@ def _load(spec: str | Path) -> Scenario:
         raise ScenarioError(f"{source}: {exc}") from None
 
 
-def _get(d: dict[str, Any], section: str, key: str, default: Any = ...) -> Any:
-    if key in d:
-        return d[key]
-    if default is ...:
-        raise ScenarioError(f"missing field '{section}{key}'")
-    return default
-
-
-def _num(name: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ScenarioError(f"field '{name}' = {v!r}: must be a finite number")
-    return float(v)
-
-
-def _positive(name: str, v: Any) -> float:
-    x = _num(name, v)
-    if x <= 0:
-        raise ScenarioError(f"field '{name}' = {v!r}: must be > 0")
-    return x
-
-
-def _nonneg(name: str, v: Any) -> float:
-    x = _num(name, v)
-    if x < 0:
-        raise ScenarioError(f"field '{name}' = {v!r}: must be >= 0")
-    return x
-
-
-def _check_keys(d: Any, allowed: set[str], where: str) -> dict[str, Any]:
-    if not isinstance(d, dict):
-        raise ScenarioError(f"field '{where}' = {d!r}: must be a table")
-    unknown = sorted(set(d) - allowed)
-    if unknown:
-        raise ScenarioError(
-            f"unknown key '{where + '.' if where else ''}{unknown[0]}' (allowed: {sorted(allowed)})"
-        )
-    return d
-
-
-def _num_list(name: str, v: Any) -> list[float]:
+def _numbers(v: Any, path: str) -> list[float]:
     if not isinstance(v, list) or not v:
-        raise ScenarioError(f"field '{name}' = {v!r}: must be a non-empty list of numbers")
-    return [_num(f"{name}[{i}]", x) for i, x in enumerate(v)]
+        raise checks.invalid(path, v, "must be a non-empty list of numbers")
+    return [checks.number(x, f"{path}[{i}]") for i, x in enumerate(v)]
+
+
+def _nonneg(v: Any, path: str) -> float:
+    return checks.number(v, path, ge=0.0)
+
+
+def square_wave(amplitude: float, every: float, duration: float
+                ) -> tuple[tuple[float, float], ...]:
+    """±amplitude switching every ``every`` seconds from +amplitude at t = 0, over
+    ``duration``: the (t, heading) steps."""
+    n = math.ceil(duration / every - 1e-9)
+    return tuple((i * every, amplitude if i % 2 == 0 else -amplitude) for i in range(n))
 
 
 def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
     """Build and validate a :class:`Scenario` from the parsed TOML mapping."""
-    _check_keys(data, _TOP, "")
-    sec = {s: _check_keys(data.get(s, {}), keys, s) for s, keys in _SECTIONS.items()}
+    with checks.reported_as(ScenarioError):
+        return _from_dict(data, source)
 
-    name = str(_get(data, "", "name", Path(source).stem or "scenario"))
-    dt = _positive("dt", _get(data, "", "dt"))
-    duration = _positive("duration", _get(data, "", "duration"))
+
+def _from_dict(data: dict[str, Any], source: str) -> Scenario:
+    invalid, positive, required = checks.invalid, checks.positive, checks.required
+    checks.table(data, "", _TOP)
+    sec = {s: checks.table(data.get(s, {}), s, keys) for s, keys in _SECTIONS.items()}
+
+    name = str(data.get("name", Path(source).stem or "scenario"))
+    dt = positive(required(data, "dt", ""), "dt")
+    duration = positive(required(data, "duration", ""), "duration")
     if duration < dt:
-        raise ScenarioError(f"field 'duration' = {duration!r}: shorter than dt = {dt!r}")
+        raise invalid("duration", duration, f"shorter than dt = {dt!r}")
 
     plant = sec["plant"]
-    T = _positive("plant.T", _get(plant, "plant.", "T"))
-    C = _positive("plant.C", _get(plant, "plant.", "C"))
-    gain = _positive("plant.gain", _get(plant, "plant.", "gain"))
-    J_nominal = _positive("plant.J_nominal", _get(plant, "plant.", "J_nominal"))
-    u_max = _positive("plant.u_max", plant["u_max"]) if "u_max" in plant else None
+    T = positive(required(plant, "T", "plant"), "plant.T")
+    C = positive(required(plant, "C", "plant"), "plant.C")
+    gain = positive(required(plant, "gain", "plant"), "plant.gain")
+    J_nominal = positive(required(plant, "J_nominal", "plant"), "plant.J_nominal")
+    u_max = positive(plant["u_max"], "plant.u_max") if "u_max" in plant else None
 
     noise = sec["noise"]
-    Q = _nonneg("noise.Q", _get(noise, "noise.", "Q"))
-    R = _positive("noise.R", _get(noise, "noise.", "R"))
+    Q = _nonneg(required(noise, "Q", "noise"), "noise.Q")
+    R = positive(required(noise, "R", "noise"), "noise.R")
 
     init = sec["initial"]
-    x0 = _num_list("initial.x0_hat", _get(init, "initial.", "x0_hat", [0.0, 0.0, 0.0]))
+    x0 = _numbers(init.get("x0_hat", [0.0, 0.0, 0.0]), "initial.x0_hat")
     if len(x0) != 3:
-        raise ScenarioError(f"field 'initial.x0_hat' = {x0!r}: must have 3 entries")
-    P0_raw = _get(init, "initial.", "P0", [[1.0, 0, 0], [0, 0.1, 0], [0, 0, 0.1]])
+        raise invalid("initial.x0_hat", x0, "must have 3 entries")
+    P0_raw = init.get("P0", [[1.0, 0, 0], [0, 0.1, 0], [0, 0, 0.1]])
     if not isinstance(P0_raw, list) or len(P0_raw) != 3:
-        raise ScenarioError(f"field 'initial.P0' = {P0_raw!r}: must be a 3x3 matrix")
-    P0 = np.array([_num_list(f"initial.P0[{i}]", r) for i, r in enumerate(P0_raw)])
+        raise invalid("initial.P0", P0_raw, "must be a 3x3 matrix")
+    P0 = np.array([_numbers(r, f"initial.P0[{i}]") for i, r in enumerate(P0_raw)])
     if P0.shape != (3, 3):
-        raise ScenarioError(f"field 'initial.P0' = {P0_raw!r}: must be a 3x3 matrix")
+        raise invalid("initial.P0", P0_raw, "must be a 3x3 matrix")
     if not np.allclose(P0, P0.T) or np.min(np.linalg.eigvalsh(0.5 * (P0 + P0.T))) < -1e-12:
-        raise ScenarioError(
-            f"field 'initial.P0' = {P0_raw!r}: covariance must be symmetric positive semi-definite"
-        )
+        raise invalid("initial.P0", P0_raw, "covariance must be symmetric positive semi-definite")
 
     cost = sec["cost"]
-    terminal = _nonneg("cost.terminal", cost.get("terminal", 50.0))
-    state_w = _nonneg("cost.state", cost.get("state", 1.0))
-    control_w = _positive("cost.control", cost.get("control", 1.0))
-    horizon = cost.get("horizon", "finite")
-    if horizon not in ("finite", "steady"):
-        raise ScenarioError(f"field 'cost.horizon' = {horizon!r}: must be 'finite' or 'steady'")
+    terminal = _nonneg(cost.get("terminal", 50.0), "cost.terminal")
+    state_w = _nonneg(cost.get("state", 1.0), "cost.state")
+    control_w = positive(cost.get("control", 1.0), "cost.control")
+    horizon = checks.choice(cost.get("horizon", "finite"), "cost.horizon", ("finite", "steady"))
 
     hyp = sec["hypotheses"]
     if "J" in hyp and "J_factors" in hyp:
         raise ScenarioError("fields 'hypotheses.J' and 'hypotheses.J_factors' exclude each other")
     if "J" in hyp:
-        Js = _num_list("hypotheses.J", hyp["J"])
+        Js = _numbers(hyp["J"], "hypotheses.J")
     elif "J_factors" in hyp:
-        Js = [J_nominal * f for f in _num_list("hypotheses.J_factors", hyp["J_factors"])]
+        Js = [J_nominal * f for f in _numbers(hyp["J_factors"], "hypotheses.J_factors")]
     else:
         raise ScenarioError("missing field 'hypotheses.J'")
-    Cs = _num_list("hypotheses.C", hyp.get("C", [C]))
+    Cs = _numbers(hyp.get("C", [C]), "hypotheses.C")
     for i, v in enumerate(Js):
-        _positive(f"hypotheses.J[{i}]", v)
+        positive(v, f"hypotheses.J[{i}]")
     for i, v in enumerate(Cs):
-        _positive(f"hypotheses.C[{i}]", v)
+        positive(v, f"hypotheses.C[{i}]")
     grid = [(j, c) for c in Cs for j in Js]
     if len(set(grid)) != len(grid):
         dup = next(g for g in grid if grid.count(g) > 1)
-        raise ScenarioError(f"field 'hypotheses' has a duplicate hypothesis J={dup[0]}, C={dup[1]}")
+        raise ScenarioError(f"'hypotheses': duplicate hypothesis J={dup[0]}, C={dup[1]}")
     default_ids = (
         [f"j{i + 1}" for i in range(len(grid))]
         if len(Cs) == 1
         else [f"j{i % len(Js) + 1}c{i // len(Js) + 1}" for i in range(len(grid))]
     )
     ids = hyp.get("ids", default_ids)
-    if not isinstance(ids, list) or len(ids) != len(grid) or not all(
-        isinstance(s, str) and s.replace("_", "").replace("-", "").isalnum() for s in ids
-    ):
-        raise ScenarioError(
-            f"field 'hypotheses.ids' = {ids!r}: must list {len(grid)} alphanumeric names"
-        )
+    if not isinstance(ids, list) or len(ids) != len(grid):
+        raise invalid("hypotheses.ids", ids, f"must list {len(grid)} ids")
+    for i, wid in enumerate(ids):
+        checks.identifier(wid, f"hypotheses.ids[{i}]")
     if len(set(ids)) != len(ids):
-        raise ScenarioError(f"field 'hypotheses.ids' = {ids!r}: duplicate id")
+        raise invalid("hypotheses.ids", ids, "duplicate id")
     hypotheses = tuple(Hypothesis(i, j, c) for i, (j, c) in zip(ids, grid, strict=True))
 
     post = sec["posterior"]
-    floor = _nonneg("posterior.floor", post.get("floor", 1e-3))
+    floor = _nonneg(post.get("floor", 1e-3), "posterior.floor")
     if floor * len(hypotheses) >= 1:
-        raise ScenarioError(
-            f"field 'posterior.floor' = {floor!r}: must be < 1/{len(hypotheses)} (hypotheses)"
-        )
-    switch = _nonneg("posterior.switch_probability", post.get("switch_probability", 0.0))
-    if switch >= 1:
-        raise ScenarioError(f"field 'posterior.switch_probability' = {switch!r}: must be < 1")
+        raise invalid("posterior.floor", floor, f"must be < 1/{len(hypotheses)} (hypotheses)")
+    switch = checks.number(post.get("switch_probability", 0.0), "posterior.switch_probability",
+                           ge=0.0, lt=1.0)
 
-    truth_raw = _get(data, "", "truth")
+    truth_raw = required(data, "truth", "")
     if not isinstance(truth_raw, list) or not truth_raw:
-        raise ScenarioError(f"field 'truth' = {truth_raw!r}: must be a list of [[truth]] tables")
+        raise invalid("truth", truth_raw, "must be a list of [[truth]] tables")
     truth = []
     for i, seg in enumerate(truth_raw):
-        _check_keys(seg, {"t_start", "J", "C"}, f"truth[{i}]")
-        t0 = _nonneg(f"truth[{i}].t_start", _get(seg, f"truth[{i}].", "t_start"))
+        where = f"truth[{i}]"
+        checks.table(seg, where, {"t_start", "J", "C"})
+        t0 = _nonneg(required(seg, "t_start", where), f"{where}.t_start")
         if t0 >= duration:
-            raise ScenarioError(
-                f"field 'truth[{i}].t_start' = {t0!r}: outside the run (duration {duration})"
-            )
-        truth.append(Segment(
-            t0,
-            _positive(f"truth[{i}].J", _get(seg, f"truth[{i}].", "J")),
-            _positive(f"truth[{i}].C", seg.get("C", C)),
-        ))
+            raise invalid(f"{where}.t_start", t0, f"outside the run (duration {duration})")
+        truth.append(Segment(t0, positive(required(seg, "J", where), f"{where}.J"),
+                             positive(seg.get("C", C), f"{where}.C")))
     if truth[0].t_start != 0.0:
-        raise ScenarioError(f"field 'truth[0].t_start' = {truth[0].t_start!r}: must be 0")
+        raise invalid("truth[0].t_start", truth[0].t_start, "must be 0")
     for i in range(1, len(truth)):
         if truth[i].t_start <= truth[i - 1].t_start:
-            raise ScenarioError(
-                f"field 'truth[{i}].t_start' = {truth[i].t_start!r}: must increase"
-            )
+            raise invalid(f"truth[{i}].t_start", truth[i].t_start, "must increase")
 
     cmd = sec["command"]
-    limit = _positive("command.limit", cmd.get("limit", 180.0))
+    limit = positive(cmd.get("limit", 180.0), "command.limit")
+    wave: tuple[float, float] | None = None
     if "steps" in cmd:
         if "amplitude" in cmd or "switch_every" in cmd:
             raise ScenarioError("field 'command.steps' excludes 'amplitude'/'switch_every'")
         steps_raw = cmd["steps"]
         if not isinstance(steps_raw, list) or not steps_raw:
-            raise ScenarioError(f"field 'command.steps' = {steps_raw!r}: must list [t, heading]")
-        command: list[tuple[float, float]] = []
+            raise invalid("command.steps", steps_raw, "must list [t, heading]")
+        steps: list[tuple[float, float]] = []
         for i, st in enumerate(steps_raw):
+            where = f"command.steps[{i}]"
             if not isinstance(st, list) or len(st) != 2:
-                raise ScenarioError(f"field 'command.steps[{i}]' = {st!r}: must be [t, heading]")
-            t0 = _nonneg(f"command.steps[{i}][0]", st[0])
+                raise invalid(where, st, "must be [t, heading]")
+            t0 = _nonneg(st[0], f"{where}[0]")
             if t0 >= duration:
-                raise ScenarioError(
-                    f"field 'command.steps[{i}]' = {st!r}: time outside the run "
-                    f"(duration {duration})"
-                )
-            if command and t0 <= command[-1][0]:
-                raise ScenarioError(f"field 'command.steps[{i}]' = {st!r}: times must increase")
-            psi = _num(f"command.steps[{i}][1]", st[1])
+                raise invalid(where, st, f"time outside the run (duration {duration})")
+            if steps and t0 <= steps[-1][0]:
+                raise invalid(where, st, "times must increase")
+            psi = checks.number(st[1], f"{where}[1]")
             if abs(psi) > limit:
-                raise ScenarioError(
-                    f"field 'command.steps[{i}]' = {st!r}: heading outside ±{limit} "
-                    "(command.limit)"
-                )
-            command.append((t0, psi))
-        if command[0][0] != 0.0:
-            command.insert(0, (0.0, 0.0))
+                raise invalid(where, st, f"heading outside ±{limit} (command.limit)")
+            steps.append((t0, psi))
+        if steps[0][0] != 0.0:
+            steps.insert(0, (0.0, 0.0))
+        command = tuple(steps)
     else:
-        amp = _num("command.amplitude", cmd.get("amplitude", 10.0))
+        amp = checks.number(cmd.get("amplitude", 10.0), "command.amplitude")
         if abs(amp) > limit:
-            raise ScenarioError(
-                f"field 'command.amplitude' = {amp!r}: outside ±{limit} (command.limit)"
-            )
-        every = _positive("command.switch_every", cmd.get("switch_every", 10.0))
-        n = math.ceil(duration / every - 1e-9)
-        command = [(i * every, amp if i % 2 == 0 else -amp) for i in range(n)]
+            raise invalid("command.amplitude", amp, f"outside ±{limit} (command.limit)")
+        wave = (amp, positive(cmd.get("switch_every", 10.0), "command.switch_every"))
+        command = square_wave(*wave, duration)
 
     return Scenario(
         name=name, dt=dt, duration=duration, T=T, C=C, gain=gain, J_nominal=J_nominal,
         Q=Q, R=R, x0_hat=(x0[0], x0[1], x0[2]),
         P0=tuple(tuple(float(v) for v in row) for row in P0),
-        hypotheses=hypotheses, truth=tuple(truth), command=tuple(command),
+        hypotheses=hypotheses, truth=tuple(truth), command=command,
         floor=floor, switch_probability=switch, terminal_weight=terminal,
         state_weight=state_w, control_weight=control_w, horizon=horizon,
-        u_max=u_max, command_limit=limit,
+        u_max=u_max, command_limit=limit, square_wave=wave,
         description=str(data.get("description", "")), source=source,
     )
