@@ -31,6 +31,7 @@ from pac.core import scenario
 from pac.core.bank import hypothesis_sequences
 from pac.fusion.plausibility import ReportCheck
 from pac.plant.service import Plant, PlantConfig
+from pac.runtime import LoopRef
 from pac.workers.hypothesis import HypothesisFilter
 
 HEADING = "## Robustness checks"
@@ -69,7 +70,7 @@ def measure(n: int) -> list[tuple[str, float, float]]:
                            x=(0.1, 0.0, 0.0), alive=("j1", "j2"), missing=("j3", "j4"),
                            fallback=False)
     cp = c.encode()
-    plant = Plant(PlantConfig(scenario=sc, run=run, fusion_ids=("a", "b")), MemoryNetwork().bus())
+    plant = Plant(PlantConfig(LoopRef(sc, run, fusion_ids=("a", "b"))), MemoryNetwork().bus())
     sample = BusSample(wire.fusion_control_key(wire.DEFAULT_VEHICLE, "a"), cp)
 
     dec = wire.decode_worker_report(rp, run=run)

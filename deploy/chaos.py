@@ -39,13 +39,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import shlex
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, Final
 
@@ -54,6 +52,7 @@ from numpy.typing import NDArray
 
 from pac import wire
 from pac.bus import BusConfig
+from pac.core import checks
 from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
@@ -78,13 +77,12 @@ class ChaosConfig:
 
     Attributes
     ----------
-    scenario : built-in name or TOML path; its duration becomes ``minutes · 60 · speed`` s
-        (commands keep switching over the whole run when the file gives them as
-        ``amplitude``/``switch_every``; the last truth segment lasts to the end).
+    scenario : built-in name or TOML path, over ``minutes · 60 · speed`` s
+        (:meth:`~pac.core.scenario.Scenario.with_duration`: a square-wave command keeps
+        switching over the whole run, the last truth segment lasts to the end).
     minutes : wall-clock length of the loop (startup and the report come on top).
     seed : noise seed of the plant (run 0 of ``pac simulate``) and of the fault schedule.
-    out : output directory: ``report.json``, the scenario used, ``run/`` (docs/architecture.md §6
-    outputs and
+    out : output directory: ``report.json`` and ``run/`` (docs/architecture.md §6 outputs and
         the processes' logs).
     rate_per_min : mean faults per wall-clock minute (a Poisson schedule).
     kinds : fault kinds to draw from, cycled in seeded random order so each one occurs.
@@ -121,35 +119,34 @@ class ChaosConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
         object.__setattr__(self, "kinds", tuple(self.kinds))
+        with checks.reported_as(ChaosConfigError):
+            self._check()
+
+    def _check(self) -> None:
         for name in ("minutes", "rate_per_min", "speed", "fusion_deadline", "plant_deadline",
                      "settle_s", "startup_timeout"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ChaosConfigError(f"ChaosConfig.{name}: expected > 0, got {value!r}")
+            checks.positive(getattr(self, name), f"ChaosConfig.{name}")
         for name in ("warmup_s", "cooldown_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ChaosConfigError(f"ChaosConfig.{name}: expected >= 0, got {value!r}")
-        if not self.kinds or any(k not in KINDS for k in self.kinds):
-            raise ChaosConfigError(f"ChaosConfig.kinds: expected some of {KINDS}, "
-                                   f"got {self.kinds!r}")
+            checks.number(getattr(self, name), f"ChaosConfig.{name}", ge=0.0)
+        if not self.kinds:
+            raise checks.invalid("ChaosConfig.kinds", self.kinds, f"must be some of {KINDS}")
+        for i, kind in enumerate(self.kinds):
+            checks.choice(kind, f"ChaosConfig.kinds[{i}]", KINDS)
         for name in ("stop_hold", "partition_hold"):
             lo, hi = getattr(self, name)
-            if not 0 < lo <= hi:
-                raise ChaosConfigError(f"ChaosConfig.{name}: expected 0 < min <= max, "
-                                       f"got {(lo, hi)!r}")
+            checks.positive(lo, f"ChaosConfig.{name}[0]")
+            checks.number(hi, f"ChaosConfig.{name}[1]", ge=lo)
         if self.stop_hold[0] <= self.fusion_deadline:
-            raise ChaosConfigError(f"ChaosConfig.stop_hold: a stop must outlast the fusion "
-                                   f"deadline ({self.fusion_deadline} s), got {self.stop_hold}")
+            raise checks.invalid("ChaosConfig.stop_hold", self.stop_hold, f"a stop must outlast "
+                                 f"the fusion deadline ({self.fusion_deadline} s)")
         if self.partition_hold[0] <= LEASE_S:
-            raise ChaosConfigError(f"ChaosConfig.partition_hold: a partition must outlast the "
-                                   f"link lease ({LEASE_S} s), got {self.partition_hold}")
-        if self.max_concurrent < 1 or self.fusion < 1:
-            raise ChaosConfigError("ChaosConfig.max_concurrent and .fusion: expected >= 1, "
-                                   f"got {self.max_concurrent!r}, {self.fusion!r}")
+            raise checks.invalid("ChaosConfig.partition_hold", self.partition_hold,
+                                 f"a partition must outlast the link lease ({LEASE_S} s)")
+        for name in ("max_concurrent", "fusion"):
+            checks.integer(getattr(self, name), f"ChaosConfig.{name}", ge=1)
         if self.plant_deadline <= self.fusion_deadline:
-            raise ChaosConfigError(f"ChaosConfig.plant_deadline: expected > fusion_deadline "
-                                   f"({self.fusion_deadline}), got {self.plant_deadline!r}")
+            raise checks.invalid("ChaosConfig.plant_deadline", self.plant_deadline,
+                                 f"must be > fusion_deadline ({self.fusion_deadline})")
 
     @property
     def wall_s(self) -> float:
@@ -212,33 +209,6 @@ def plan_faults(cfg: ChaosConfig, workers: Sequence[str]) -> list[PlannedFault]:
         busy_until[target] = t + hold + cfg.settle_s
         out.append(PlannedFault(at_s=round(t * cfg.speed, 3), target=target, kind=kind,
                                 hold_s=round(hold, 3)))
-
-
-def chaos_scenario(spec: str, duration: float, out: Path) -> Scenario:
-    """``spec`` lasting ``duration`` s, written to ``out`` so that every process loads it.
-
-    The file's ``duration`` line is rewritten, so that a command given as
-    ``amplitude``/``switch_every`` keeps switching to the end; without such a line, the
-    scenario is shortened or lengthened with :meth:`Scenario.with_duration` (the last
-    command then holds)."""
-    base = scenario_mod.load(spec)
-    if base.source.startswith("builtin:"):
-        text = resources.files("pac.core.scenarios").joinpath(f"{spec}.toml").read_text()
-    else:
-        text = Path(base.source).read_text()
-    new, n = re.subn(r"(?m)^duration\s*=\s*[0-9.eE+-]+", f"duration = {float(duration)!r}",
-                     text, count=1)
-    if n != 1:
-        log.warning("%s: no top-level duration line; the last command holds past %g s",
-                    spec, base.duration)
-        return base.with_duration(duration)
-    out.mkdir(parents=True, exist_ok=True)
-    path = (out / f"{base.name}-chaos.toml").resolve()  # children may run elsewhere
-    path.write_text(f"# {spec} over {duration:g} s for a chaos run (deploy/chaos.py)\n" + new)
-    sc = scenario_mod.load(path)
-    if sc.steps != round(duration / sc.dt):
-        raise RuntimeError(f"{path}: expected {duration} s, loaded {sc.duration} s")
-    return sc
 
 
 @dataclass
@@ -355,7 +325,7 @@ def run(cfg: ChaosConfig, *, stop: threading.Event | None = None,
     report. Raises TimeoutError if the loop does not finish in twice its wall time (plus the
     startup bound), KeyboardInterrupt if ``stop`` is set."""
     t_start = time.monotonic()
-    sc = chaos_scenario(cfg.scenario, cfg.duration_s, cfg.out)
+    sc = scenario_mod.load(cfg.scenario, cfg.duration_s)
     run_cfg = RunConfig(scenario=sc, out=cfg.out / "run", seed=cfg.seed, endpoint=cfg.endpoint,
                         lockstep=False, speed=cfg.speed, fusion=cfg.fusion,
                         fusion_deadline=cfg.fusion_deadline, plant_deadline=cfg.plant_deadline,

@@ -15,8 +15,8 @@ Format (TOML; every key not listed here is refused)::
                            #   and the plant exits 0 (not restarted) at the end of the scenario
     speed = 1.0            # realtime only (default 1)
     deadline = 0.05        # fusion's per-tick deadline in seconds; realtime: below the tick
-                           #   period dt / speed (default half of it), lockstep: default the
-                           #   service's
+                           #   period dt / speed (default: the fusion service's, half of it;
+                           #   in lockstep the service's too)
     duration = 90.0        # override the scenario's length (default: the scenario's)
 
     [hosts.plant]
@@ -35,7 +35,8 @@ Format (TOML; every key not listed here is refused)::
                                        #   to start unless every endpoint is tls/HOST:PORT)
 
 Validation, up front, names the offending entry: unknown keys; exactly one plant; at least one
-fusion replica, none placed twice; every hypothesis of the scenario placed exactly once and
+fusion replica, none placed twice; host, fusion, worker and vehicle ids by the one id rule
+(:func:`pac.core.checks.identifier`); every hypothesis of the scenario placed exactly once and
 nothing else placed; endpoints ``tcp|tls|udp/HOST:PORT`` with 1 <= PORT <= 65535 and HOST the
 host's address (or a wildcard); no two hosts on the same endpoint; no empty host; in realtime
 mode a ``deadline`` below the tick period dt / speed.
@@ -65,7 +66,6 @@ test) connects to any host endpoint.
 from __future__ import annotations
 
 import ipaddress
-import math
 import re
 import sys
 from collections.abc import Mapping, Sequence
@@ -75,8 +75,19 @@ from typing import Any, Final
 
 import tomllib
 
+from pac import runtime, wire
+from pac.bus import BusConfig
+from pac.core import checks
 from pac.core import scenario as scenario_mod
+from pac.core.scenario import Scenario
 from pac.deploy.supervisor import ProcessSpec
+from pac.fusion import command as fusion_command
+from pac.fusion.service import FusionConfig
+from pac.plant import command as plant_command
+from pac.plant.service import PlantConfig
+from pac.runtime import LoopRef, RouterConfig
+from pac.workers import command as worker_command
+from pac.workers.service import WorkerConfig
 
 PROTOCOLS: Final = ("tcp", "tls", "udp")
 MODES: Final = ("realtime", "lockstep")
@@ -92,8 +103,8 @@ _HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers"
                                "spares"})
 _SECURITY_KEYS: Final = frozenset({"dir"})
 
-_ID_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
-_RUN_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]*")
+_RUN_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,127}")
+_RUN_RULE: Final = "must be 1-128 letters, digits, _ . : or -, starting with a letter or digit"
 _HOSTNAME_RE: Final = re.compile(
     r"(?=.{1,253}\Z)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
     r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
@@ -131,21 +142,18 @@ class Endpoint:
     @classmethod
     def parse(cls, text: object, where: str) -> Endpoint:
         """Parse ``tcp/HOST:PORT`` (also ``tls``, ``udp``); ManifestError naming ``where``."""
-        if not isinstance(text, str):
-            raise ManifestError(f"{where} = {text!r}: expected a string like "
-                                f"'tcp/10.231.0.1:7447'")
-        m = _ENDPOINT_RE.fullmatch(text)
-        if m is None:
-            raise ManifestError(f"{where} = {text!r}: expected PROTOCOL/HOST:PORT, "
-                                f"e.g. 'tcp/10.231.0.1:7447'")
-        proto, host, port = m["proto"], m["host"], int(m["port"])
-        if proto not in PROTOCOLS:
-            raise ManifestError(f"{where} = {text!r}: protocol {proto!r} is not one of "
-                                f"{', '.join(PROTOCOLS)}")
-        if not 1 <= port <= 65535:
-            raise ManifestError(f"{where} = {text!r}: port {port} is not in 1-65535")
-        host = host[1:-1] if host.startswith("[") else host
-        _check_address(host, where, text)
+        with checks.reported_as(ManifestError):
+            if not isinstance(text, str) or (m := _ENDPOINT_RE.fullmatch(text)) is None:
+                raise checks.invalid(where, text,
+                                     "must be PROTOCOL/HOST:PORT, e.g. 'tcp/10.231.0.1:7447'")
+            proto, host, port = m["proto"], m["host"], int(m["port"])
+            if proto not in PROTOCOLS:
+                raise checks.invalid(where, text, f"protocol {proto!r} is not one of "
+                                     f"{', '.join(PROTOCOLS)}")
+            if not 1 <= port <= 65535:
+                raise checks.invalid(where, text, f"port {port} is not in 1-65535")
+            host = host[1:-1] if host.startswith("[") else host
+            _check_address(host, where, text)
         return cls(proto, host, port)
 
 
@@ -154,12 +162,12 @@ class ScenarioSection:
     """The ``[scenario]`` table: what the loop runs, shared by every host."""
 
     name: str                       # built-in scenario name, or an absolute TOML path
-    run: str
+    run_id: str                     # the TOML key `run`
     seed: int = 0
-    vehicle: str = "auv0"
+    vehicle: str = wire.DEFAULT_VEHICLE
     mode: str = "realtime"
     speed: float = 1.0
-    deadline: float | None = None   # fusion's; realtime: set (half a tick by default)
+    deadline: float | None = None   # fusion's (None: the fusion service's default)
     duration: float | None = None
 
 
@@ -202,7 +210,7 @@ class Manifest:
 
     scenario: ScenarioSection
     hosts: tuple[HostSpec, ...]
-    hypothesis_ids: tuple[str, ...]
+    loop_scenario: Scenario  # the scenario as every process loads it (with its duration)
     security: SecuritySection | None = None
     source: str = ""
 
@@ -219,6 +227,10 @@ class Manifest:
         return [h.name for h in self.hosts]
 
     @property
+    def hypothesis_ids(self) -> tuple[str, ...]:
+        return tuple(self.loop_scenario.hypothesis_ids)
+
+    @property
     def fusion_ids(self) -> list[str]:
         return [f for h in self.hosts for f in h.fusion]
 
@@ -227,50 +239,41 @@ class Manifest:
         """The supervised processes of ``host``: ``pac router|plant|fusion|worker ...`` command
         lines (``pac`` is how to run the CLI), anchor first (see the module docstring)."""
         h = self.host(host)
-        sc = self.scenario
-        others = [str(o.endpoint) for o in self.hosts if o.name != h.name]
-        scen = [sc.name] + (["--duration", repr(sc.duration)] if sc.duration is not None else [])
-        loop = ["--run", sc.run, "--vehicle", sc.vehicle,
-                "--fusion-ids", ",".join(self.fusion_ids)]
-        roles: list[tuple[str, list[str]]] = []
-        if h.router:
-            roles.append(("router", ["router"]))
-        if h.plant:
-            plant = ["plant", *scen, *loop, "--seed", str(sc.seed)]
-            if sc.mode == "lockstep":
-                plant += ["--lockstep"]
-            else:
-                plant += ["--speed", repr(sc.speed), "--forever"]
-            plant += ["--wait-workers", str(len(self.hypothesis_ids)),
-                      "--wait-fusion", str(len(self.fusion_ids))]
-            roles.append(("plant", plant))
-        for fid in h.fusion:
-            deadline = ["--deadline", repr(sc.deadline)] if sc.deadline is not None else []
-            if sc.mode != "lockstep":
-                deadline += ["--speed", repr(sc.speed)]
-            roles.append((f"fusion-{fid}", ["fusion", "--id", fid, *scen, *loop, *deadline]))
-        for wid in h.workers:
-            roles.append((f"worker-{wid}", ["worker", "--id", wid, *scen, *loop]))
-        for i in range(h.spares or 0):  # never the anchor: a host with spares has workers
-            roles.append((f"spare-{i + 1}", ["worker", "--spare", *scen, *loop]))
-        if self.security is not None:  # each process presents its role's certificate
-            secure = ["--secure", str(self.security.dir)]
-            roles = [(n, [*a, *(["--vehicle", sc.vehicle] if n == "router" else []), *secure])
-                     for n, a in roles]
+        others = tuple(str(o.endpoint) for o in self.hosts if o.name != h.name)
         specs = []
-        for i, (name, args) in enumerate(roles):
+        for i, name in enumerate(h.process_names):
             if i == 0:
-                net = ["--listen", str(h.listen)] + [x for ep in others for x in ("--connect", ep)]
+                bus = BusConfig(listen=(str(h.listen),), connect=others)
             else:
-                net = ["--listen", str(h.listen.ephemeral())]
-                net += [x for ep in [str(h.endpoint), *others] for x in ("--connect", ep)]
+                bus = BusConfig(listen=(str(h.listen.ephemeral()),),
+                                connect=(str(h.endpoint), *others))
             spare = name.startswith("spare-")
             group = "worker" if spare or name.startswith("worker-") else None
-            specs.append(ProcessSpec(name, (*pac, *args, *net), restart=True,
+            specs.append(ProcessSpec(name, (*pac, *self._argv(name, bus)), restart=True,
                                      env={"PYTHONUNBUFFERED": "1"}, group=group, spare=spare,
                                      ident=name.removeprefix("worker-") if group and not spare
                                      else None))
         return specs
+
+    def _argv(self, name: str, bus: BusConfig) -> list[str]:
+        """The command line of the process ``name`` on the session ``bus``."""
+        sc = self.scenario
+        secure = None if self.security is None else self.security.dir
+        pace = None if sc.mode == "lockstep" else sc.speed
+        if name == "router":
+            return runtime.router_argv(RouterConfig(bus=replace(bus, mode="router"),
+                                                    vehicle=sc.vehicle, secure=secure))
+        loop = LoopRef(scenario=self.loop_scenario, run_id=sc.run_id, vehicle=sc.vehicle,
+                       bus=bus, fusion_ids=tuple(self.fusion_ids), secure=secure)
+        if name == "plant":
+            return plant_command.argv(PlantConfig(
+                loop=loop, seed=sc.seed, speed=pace, forever=pace is not None,
+                wait_workers=len(self.hypothesis_ids), wait_fusion=len(self.fusion_ids)))
+        if name.startswith("fusion-"):
+            return fusion_command.argv(FusionConfig(
+                loop=loop, fid=name.removeprefix("fusion-"), deadline=sc.deadline, speed=pace))
+        wid = None if name.startswith("spare-") else name.removeprefix("worker-")
+        return worker_command.argv(WorkerConfig(loop=loop, wid=wid))
 
 
 # --------------------------------------------------------------------------- loading
@@ -295,27 +298,29 @@ def load(path: str | Path) -> Manifest:
 def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
               source: str = "") -> Manifest:
     """Validate a parsed manifest (see the module docstring for the format)."""
-    base = Path(base_dir)
-    _check_keys(data, _TOP_KEYS, "", "the top level")
+    with checks.reported_as(ManifestError):
+        return _from_dict(data, Path(base_dir), source)
+
+
+def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
+    checks.table(data, "", _TOP_KEYS)
     if "scenario" not in data:
         raise ManifestError("missing table [scenario]")
     section = _scenario_section(data["scenario"], base)
     try:
         sc = scenario_mod.load(section.name)
     except scenario_mod.ScenarioError as exc:
-        raise ManifestError(f"scenario.name = {section.name!r}: {exc}") from None
+        raise ManifestError(str(checks.invalid("scenario.name", section.name, str(exc)))) \
+            from None
     if section.duration is not None:
         sc = sc.with_duration(section.duration)
-    hyp_ids = tuple(sc.hypothesis_ids)
-    if section.mode == "realtime":
-        period = sc.dt / section.speed
-        if section.deadline is None:
-            section = replace(section, deadline=0.5 * period)  # as `pac run`
-        elif section.deadline >= period:
-            raise ManifestError(
-                f"scenario.deadline = {section.deadline!r}: in realtime mode fusion's deadline "
-                f"must be below the tick period dt / speed = {sc.dt:g} / {section.speed:g} = "
-                f"{period:g} s")
+    hyp_ids = sc.hypothesis_ids
+    period = sc.dt / section.speed
+    if section.mode == "realtime" and section.deadline is not None \
+            and section.deadline >= period:
+        raise checks.invalid("scenario.deadline", section.deadline, f"in realtime mode fusion's "
+                             f"deadline must be below the tick period dt / speed = {sc.dt:g} / "
+                             f"{section.speed:g} = {period:g} s")
 
     hosts_table = data.get("hosts")
     if not isinstance(hosts_table, dict) or not hosts_table:
@@ -365,8 +370,8 @@ def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
 
     security = None
     if "security" in data:
-        table = _check_keys(data["security"], _SECURITY_KEYS, "security.", "[security]")
-        d = _string(table.get("dir"), "security.dir")
+        table = checks.table(data["security"], "security", _SECURITY_KEYS)
+        d = checks.string(checks.required(table, "dir", "security"), "security.dir")
         security = SecuritySection(dir=(base / d).resolve())
     for h in hosts:
         if security is not None and h.spares:
@@ -377,105 +382,63 @@ def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
             raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: the host runs no worker")
     hosts = tuple(replace(h, spares=(1 if h.workers and security is None else 0)
                           if h.spares is None else h.spares) for h in hosts)
-    return Manifest(scenario=section, hosts=hosts, hypothesis_ids=hyp_ids, security=security,
+    return Manifest(scenario=section, hosts=hosts, loop_scenario=sc, security=security,
                     source=source)
 
 
 def _scenario_section(table: Any, base: Path) -> ScenarioSection:
-    t = _check_keys(table, _SCENARIO_KEYS, "scenario.", "[scenario]")
-    name = _string(t.get("name"), "scenario.name")
+    t = checks.table(table, "scenario", _SCENARIO_KEYS)
+    name = checks.string(checks.required(t, "name", "scenario"), "scenario.name")
     if name.endswith(".toml") or "/" in name or "\\" in name:
         name = str((base / name).resolve())  # a path: relative to the manifest's folder
-    run = _string(t.get("run"), "scenario.run")
-    if not _RUN_RE.fullmatch(run):
-        raise ManifestError(f"scenario.run = {run!r}: use letters, digits and _ . : -")
-    seed = t.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ManifestError(f"scenario.seed = {seed!r}: expected an integer >= 0")
-    vehicle = _string(t.get("vehicle", "auv0"), "scenario.vehicle")
-    if not _ID_RE.fullmatch(vehicle):
-        raise ManifestError(f"scenario.vehicle = {vehicle!r}: use letters, digits, _ and -")
-    mode = t.get("mode", "realtime")
-    if mode not in MODES:
-        raise ManifestError(f"scenario.mode = {mode!r}: expected one of {', '.join(MODES)}")
+    run_id = checks.matches(checks.required(t, "run", "scenario"), "scenario.run", _RUN_RE,
+                            _RUN_RULE)
+    mode = checks.choice(t.get("mode", "realtime"), "scenario.mode", MODES)
     if mode == "lockstep" and "speed" in t:
-        raise ManifestError(f"scenario.speed = {t['speed']!r}: only for mode = \"realtime\"")
-    speed = _positive(t.get("speed", 1.0), "scenario.speed")
-    deadline = _positive(t["deadline"], "scenario.deadline") if "deadline" in t else None
-    duration = _positive(t["duration"], "scenario.duration") if "duration" in t else None
-    return ScenarioSection(name=name, run=run, seed=seed, vehicle=vehicle, mode=mode,
-                           speed=speed, deadline=deadline, duration=duration)
+        raise checks.invalid("scenario.speed", t["speed"], 'only for mode = "realtime"')
+    return ScenarioSection(
+        name=name, run_id=run_id, seed=checks.integer(t.get("seed", 0), "scenario.seed", ge=0),
+        vehicle=checks.identifier(t.get("vehicle", wire.DEFAULT_VEHICLE), "scenario.vehicle"),
+        mode=mode, speed=checks.positive(t.get("speed", 1.0), "scenario.speed"),
+        deadline=checks.positive(t["deadline"], "scenario.deadline") if "deadline" in t else None,
+        duration=checks.positive(t["duration"], "scenario.duration") if "duration" in t else None)
 
 
 def _host(name: str, table: Any) -> HostSpec:
     where = f"hosts.{name}"
-    if not _ID_RE.fullmatch(name):
-        raise ManifestError(f"[{where}]: host name {name!r}: use letters, digits, _ and -")
-    t = _check_keys(table, _HOST_KEYS, f"{where}.", f"[{where}]")
-    address = _string(t.get("address"), f"{where}.address")
+    if not checks.is_identifier(name):
+        raise ManifestError(f"[{where}]: host name {name!r}: {checks.ID_RULE}")
+    t = checks.table(table, where, _HOST_KEYS)
+    address = checks.string(checks.required(t, "address", where), f"{where}.address")
     _check_address(address, f"{where}.address", address)
     listen = Endpoint.parse(t.get("listen", f"tcp/{_bracket(address)}:{DEFAULT_PORT}"),
                             f"{where}.listen")
     if listen.host != address and listen.host not in _WILDCARDS:
-        raise ManifestError(f"{where}.listen = {str(listen)!r}: its host must be the host's "
-                            f"address {address!r} (or 0.0.0.0 / [::])")
-    plant = _bool(t.get("plant", False), f"{where}.plant")
-    router = _bool(t.get("router", False), f"{where}.router")
+        raise checks.invalid(f"{where}.listen", str(listen), f"its host must be the host's "
+                             f"address {address!r} (or 0.0.0.0 / [::])")
+    plant = checks.boolean(t.get("plant", False), f"{where}.plant")
+    router = checks.boolean(t.get("router", False), f"{where}.router")
     fusion = _ids(t.get("fusion", []), f"{where}.fusion")
     workers = _ids(t.get("workers", []), f"{where}.workers")
     if not (plant or router or fusion or workers):
         raise ManifestError(f"[{where}] runs no process: give it plant, fusion, workers or "
                             f"router")
     spares = t.get("spares")
-    if spares is not None and (isinstance(spares, bool) or not isinstance(spares, int)
-                               or not 0 <= spares <= 8):
-        raise ManifestError(f"{where}.spares = {spares!r}: expected an integer 0 to 8")
+    if spares is not None:
+        spares = checks.integer(spares, f"{where}.spares", ge=0, le=8)
     return HostSpec(name=name, address=address, listen=listen, plant=plant, fusion=fusion,
                     workers=workers, router=router, spares=spares)
 
 
-# --------------------------------------------------------------------------- field checks
-
-
-def _check_keys(d: Any, allowed: frozenset[str], prefix: str, where: str) -> dict[str, Any]:
-    if not isinstance(d, dict):
-        raise ManifestError(f"{where}: expected a table, got {d!r}")
-    unknown = sorted(set(d) - allowed)
-    if unknown:
-        raise ManifestError(f"unknown key '{prefix}{unknown[0]}' in {where} "
-                            f"(allowed: {', '.join(sorted(allowed))})")
-    return d
-
-
-def _string(v: Any, where: str) -> str:
-    if v is None:
-        raise ManifestError(f"missing field '{where}'")
-    if not isinstance(v, str) or not v:
-        raise ManifestError(f"{where} = {v!r}: expected a non-empty string")
-    return v
-
-
-def _bool(v: Any, where: str) -> bool:
-    if not isinstance(v, bool):
-        raise ManifestError(f"{where} = {v!r}: expected true or false")
-    return v
-
-
-def _positive(v: Any, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
-        raise ManifestError(f"{where} = {v!r}: expected a finite number > 0")
-    return float(v)
-
-
-def _ids(v: Any, where: str) -> tuple[str, ...]:
+def _ids(v: Any, path: str) -> tuple[str, ...]:
+    """A list of distinct ids (the one id rule, :func:`pac.core.checks.identifier`)."""
     if not isinstance(v, list):
-        raise ManifestError(f"{where} = {v!r}: expected a list of ids like [\"a\"]")
-    for x in v:
-        if not isinstance(x, str) or not _ID_RE.fullmatch(x):
-            raise ManifestError(f"{where}: id {x!r}: use letters, digits, _ and -")
+        raise checks.invalid(path, v, 'must be a list of ids like ["a"]')
+    for i, x in enumerate(v):
+        checks.identifier(x, f"{path}[{i}]")
     dupes = [x for i, x in enumerate(v) if x in v[:i]]
     if dupes:
-        raise ManifestError(f"{where}: {dupes[0]!r} is placed twice")
+        raise ManifestError(f"{path}: {dupes[0]!r} is placed twice")
     return tuple(v)
 
 
@@ -486,7 +449,7 @@ def _check_address(host: str, where: str, text: str) -> None:
     except ValueError:
         pass
     if re.fullmatch(r"[0-9.]+", host) or not _HOSTNAME_RE.fullmatch(host):
-        raise ManifestError(f"{where} = {text!r}: {host!r} is not an IP address or host name")
+        raise checks.invalid(where, text, f"{host!r} is not an IP address or host name")
 
 
 def _bracket(address: str) -> str:

@@ -20,11 +20,11 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
-from pac import wire
+from pac import runtime, wire
 from pac.bus import BusConfig, ZenohBus, peer_config, security
 from pac.core.scenario import Scenario
 from pac.deploy.supervisor import ProcessSpec, Supervisor
@@ -37,7 +37,14 @@ from pac.engine.simulate import (
     reference_bank,
 )
 from pac.engine.summary import summarize
+from pac.fusion import command as fusion_command
+from pac.fusion.service import FusionConfig
+from pac.plant import command as plant_command
+from pac.plant.service import PlantConfig
+from pac.runtime import LoopRef, RouterConfig
 from pac.wire.ticks import ProgressClock
+from pac.workers import command as worker_command
+from pac.workers.service import WorkerConfig
 
 log = logging.getLogger("pac.deploy.run")
 
@@ -83,17 +90,26 @@ class RunConfig:
     """A ``pac run``. Checked up front (:class:`RunConfigError`): every fault's target is a
     process of the run and its time a tick of the run; in real time fusion's deadline is below
     the tick period dt / speed (a fusion that may take a period or more per tick falls behind
-    the plant after a burst). Lockstep has no period and no such check."""
+    the plant after a burst). Lockstep has no period and no such check.
+
+    Deadlines not given: in lockstep the run's own, :attr:`LOCKSTEP_FUSION_DEADLINE` and
+    :attr:`LOCKSTEP_PLANT_DEADLINE` (shorter than the services', so that a killed or stopped
+    process stalls the loop less); in real time the services' (half a tick and 0.9 tick:
+    :func:`pac.fusion.service.default_deadline`, :func:`pac.plant.service.default_deadline`).
+    """
+
+    LOCKSTEP_FUSION_DEADLINE: ClassVar[float] = 0.1
+    LOCKSTEP_PLANT_DEADLINE: ClassVar[float] = 1.0
 
     scenario: Scenario
     out: Path
     seed: int = 0
-    endpoint: str = "tcp/127.0.0.1:7447"
+    endpoint: str = runtime.DEFAULT_ENDPOINT
     lockstep: bool = False
     speed: float = 1.0
     fusion: int = 2
-    fusion_deadline: float | None = None  # default: 0.1 s lockstep, half a period real time
-    plant_deadline: float | None = None  # default: 1 s lockstep, 0.9 period real time
+    fusion_deadline: float | None = None
+    plant_deadline: float | None = None
     run_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
     vehicle: str = wire.DEFAULT_VEHICLE
     faults: tuple[Fault, ...] = ()
@@ -126,28 +142,43 @@ class RunConfig:
         return self.scenario.dt / self.speed
 
     @property
+    def pace(self) -> float | None:
+        """The services' speed: None in lockstep."""
+        return None if self.lockstep else self.speed
+
+    @property
     def fusion_deadline_s(self) -> float:
-        if self.fusion_deadline is not None:
-            return self.fusion_deadline
-        return 0.1 if self.lockstep else 0.5 * self.period
+        return self.fusion_config("a").tick_deadline
 
     @property
     def plant_deadline_s(self) -> float:
-        if self.plant_deadline is not None:
-            return self.plant_deadline
-        return 1.0 if self.lockstep else 0.9 * self.period
+        return self.plant_config(None).control_deadline
 
     @property
     def fusion_ids(self) -> list[str]:
         return [chr(ord("a") + i) for i in range(self.fusion)]
 
+    def loop(self) -> LoopRef:
+        """What every child shares; each connects to the endpoint (and listens on an ephemeral
+        port of its host, for gossip)."""
+        secure = None if self.secure is None else Path(self.secure).resolve()
+        return LoopRef(scenario=self.scenario, run_id=self.run_id, vehicle=self.vehicle,
+                       bus=peer_config(self.endpoint, listen=False),
+                       fusion_ids=tuple(self.fusion_ids), secure=secure)
 
-def scenario_argv(sc: Scenario) -> list[str]:
-    """How a child process loads the same scenario."""
-    spec = sc.source[len("builtin:"):] if sc.source.startswith("builtin:") else sc.source
-    if not spec:
-        raise ValueError(f"scenario {sc.name!r} has no file: write it to TOML to run it")
-    return [spec, "--duration", repr(sc.duration)]
+    def plant_config(self, record: Path | None) -> PlantConfig:
+        deadline = self.plant_deadline
+        if deadline is None and self.lockstep:
+            deadline = self.LOCKSTEP_PLANT_DEADLINE
+        return PlantConfig(loop=self.loop(), seed=self.seed, speed=self.pace, deadline=deadline,
+                           record=record, wait_workers=len(self.scenario.hypotheses),
+                           wait_fusion=self.fusion, wait_timeout=self.startup_timeout)
+
+    def fusion_config(self, fid: str) -> FusionConfig:
+        deadline = self.fusion_deadline
+        if deadline is None and self.lockstep:
+            deadline = self.LOCKSTEP_FUSION_DEADLINE
+        return FusionConfig(loop=self.loop(), fid=fid, deadline=deadline, speed=self.pace)
 
 
 def process_names(cfg: RunConfig) -> list[str]:
@@ -166,32 +197,24 @@ def spare_names(cfg: RunConfig) -> list[str]:
 
 def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     """The run's processes, each ``pac <role> --id ...`` so that ``ps`` tells them apart."""
-    pac = [sys.executable, "-m", "pac.cli"]
-    common = ["--run", cfg.run_id, "--vehicle", cfg.vehicle, "--connect", cfg.endpoint,
-              "--fusion-ids", ",".join(cfg.fusion_ids)]
-    secure = [] if cfg.secure is None else ["--secure", str(Path(cfg.secure).resolve())]
-    common += secure  # security profile: each child presents its role's identity
-    scen = scenario_argv(cfg.scenario)
-    plant = [*pac, "plant", *scen, *common, "--seed", str(cfg.seed),
-             "--deadline", repr(cfg.plant_deadline_s), "--record", str(record),
-             "--wait-workers", str(len(cfg.scenario.hypotheses)),
-             "--wait-fusion", str(cfg.fusion), "--wait-timeout", repr(cfg.startup_timeout)]
-    plant += ["--lockstep"] if cfg.lockstep else ["--speed", repr(cfg.speed)]
-    specs = [ProcessSpec("plant", tuple(plant), restart=False)]
+    pac = (sys.executable, "-m", "pac.cli")
+    loop = cfg.loop()
+    specs = [ProcessSpec("plant", (*pac, *plant_command.argv(cfg.plant_config(record))),
+                         restart=False)]
     if cfg.router:
-        acl = ["--vehicle", cfg.vehicle, *secure] if secure else []
-        specs.insert(0, ProcessSpec("router", (*pac, "router", "--listen", cfg.endpoint, *acl)))
+        router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,)),
+                              vehicle=cfg.vehicle, secure=loop.secure)
+        specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
     for wid in cfg.scenario.hypothesis_ids:
-        specs.append(ProcessSpec(f"worker-{wid}", (*pac, "worker", "--id", wid, *scen, *common),
+        specs.append(ProcessSpec(f"worker-{wid}",
+                                 (*pac, *worker_command.argv(WorkerConfig(loop, wid))),
                                  group="worker", ident=wid))
     for name in spare_names(cfg):
-        specs.append(ProcessSpec(name, (*pac, "worker", "--spare", *scen, *common),
+        specs.append(ProcessSpec(name, (*pac, *worker_command.argv(WorkerConfig(loop, None))),
                                  group="worker", spare=True))
     for fid in cfg.fusion_ids:
-        specs.append(ProcessSpec(f"fusion-{fid}", (*pac, "fusion", "--id", fid, *scen, *common,
-                                                   "--deadline", repr(cfg.fusion_deadline_s),
-                                                   *([] if cfg.lockstep else
-                                                     ["--speed", repr(cfg.speed)]))))
+        specs.append(ProcessSpec(f"fusion-{fid}",
+                                 (*pac, *fusion_command.argv(cfg.fusion_config(fid)))))
     return specs
 
 

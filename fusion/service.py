@@ -28,30 +28,51 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Final
 
 from pac import wire
-from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus
-from pac.core.scenario import Scenario
+from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.fusion.core import FusionCore
 from pac.fusion.plausibility import ReportCheck
-from pac.runtime import RateLimitedLog
+from pac.runtime import LoopRef, RateLimitedLog
 from pac.wire.ticks import MAX_GAP, TickClock
 
 log = logging.getLogger("pac.fusion")
 
 
+#: Fusion's wait for a tick's reports in lockstep when none is given [s].
+LOCKSTEP_DEADLINE: Final = 0.5
+
+
+def default_deadline(period: float | None) -> float:
+    """Fusion's deadline unless told: :data:`LOCKSTEP_DEADLINE` in lockstep (``period``
+    None), half the tick period in real time (below it, as real time requires:
+    docs/deploy.md §5)."""
+    return LOCKSTEP_DEADLINE if period is None else 0.5 * period
+
+
 @dataclass(frozen=True)
 class FusionConfig:
-    scenario: Scenario
+    loop: LoopRef
     fid: str
-    run: str
-    vehicle: str = wire.DEFAULT_VEHICLE
-    bus: BusConfig = field(default_factory=BusConfig)
-    deadline: float = 0.5  # wait for the live workers' reports of a tick at most this long [s]
+    deadline: float | None = None  # wait for the live workers' reports of a tick at most this
+    #   long [s]; None: default_deadline
     startup_wait: float = 5.0  # before announcing itself, wait this long to see every worker
-    fusion_ids: tuple[str, ...] | None = None  # the run's replicas (adopt only from these)
-    realtime: bool = False  # close an open tick at once when a newer measurement is in
+    speed: float | None = None  # the plant's pace: real time x speed (None: lockstep)
     state_queries_per_s: float = 50.0  # replies of the state queryable, at most
+
+    @property
+    def realtime(self) -> bool:
+        """Close an open tick at once when a newer measurement is in."""
+        return self.speed is not None
+
+    @property
+    def tick_deadline(self) -> float:
+        period = None if self.speed is None else self.loop.scenario.dt / self.speed
+        return self.deadline if self.deadline is not None else default_deadline(period)
+
+    def session(self) -> BusConfig:
+        return self.loop.session(security.fusion_identity(self.fid))
 
 
 @dataclass
@@ -87,8 +108,8 @@ class Fusion:
 
     def __init__(self, cfg: FusionConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
-        sc = cfg.scenario
-        self.core = FusionCore(sc, cfg.fid, cfg.run)
+        sc = cfg.loop.scenario
+        self.core = FusionCore(sc, cfg.fid, cfg.loop.run_id)
         self.check = ReportCheck(sc)
         self.bounds = wire.Bounds.for_scenario(sc)
         self.clock = TickClock()
@@ -109,8 +130,8 @@ class Fusion:
         self._lock = threading.Lock()
         self._rejected_since = 0
         self._query_budget, self._query_t = cfg.state_queries_per_s, time.monotonic()
-        self.control_key = wire.fusion_control_key(cfg.vehicle, cfg.fid)
-        self.ready_key = wire.ready_key(cfg.vehicle, wire.ROLE_FUSION, cfg.fid)
+        self.control_key = wire.fusion_control_key(cfg.loop.vehicle, cfg.fid)
+        self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_FUSION, cfg.fid)
         self.known = set(sc.hypothesis_ids)
         self.heard: set[str] = set()  # workers whose readiness answers reached this replica
         self.ratelog = RateLimitedLog(log)
@@ -135,8 +156,8 @@ class Fusion:
             self.alive.discard(wid)
 
     def on_measurement(self, payload: bytes, now: float) -> None:
-        m = wire.try_decode(wire.decode_measurement, payload, self.rejects, run=self.cfg.run,
-                            bounds=self.bounds)
+        m = wire.try_decode(wire.decode_measurement, payload, self.rejects,
+                            run=self.cfg.loop.run_id, bounds=self.bounds)
         if m is None:
             return
         before = self.clock.unconfirmed
@@ -169,22 +190,22 @@ class Fusion:
         except wire.WireError as exc:
             self.rejects.record(exc)
             return
-        ready = wire.try_decode(wire.decode_ready, payload, self.rejects, run=self.cfg.run,
+        ready = wire.try_decode(wire.decode_ready, payload, self.rejects, run=self.cfg.loop.run_id,
                                 role=parsed.role, id=parsed.id)
         if ready is not None and ready.role == wire.ROLE_WORKER and ready.id in self.known:
             self.heard.add(ready.id)
 
     def on_probe(self, payload: bytes) -> None:
         """Answer the plant's probe with the workers heard so far."""
-        probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.run)
+        probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
         if probe is not None:
             self.bus.publish(self.ready_key, wire.Ready(
-                run=self.cfg.run, n=probe.n, role=wire.ROLE_FUSION, id=self.cfg.fid,
+                run=self.cfg.loop.run_id, n=probe.n, role=wire.ROLE_FUSION, id=self.cfg.fid,
                 heard=tuple(sorted(self.heard))).encode())
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
-        rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects, run=self.cfg.run,
-                              bounds=self.bounds)
+        rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects,
+                              run=self.cfg.loop.run_id, bounds=self.bounds)
         if rep is None:
             return
         try:
@@ -231,7 +252,7 @@ class Fusion:
         return k == 0 and not self.cfg.realtime
 
     def deadline(self, k: int) -> float:
-        return self.cfg.startup_wait if self.first_round(k) else self.cfg.deadline
+        return self.cfg.startup_wait if self.first_round(k) else self.cfg.tick_deadline
 
     def poll(self, now: float) -> wire.FusionControl | None:
         """Fuse the oldest open tick if every awaited worker has reported, its deadline has
@@ -327,8 +348,8 @@ class Fusion:
         states = []
         for reply in replies:
             st = wire.try_decode_replica(wire.decode_fusion_state, reply.key, reply.payload,
-                                         self.rejects, run=self.cfg.run, bounds=self.bounds,
-                                         replicas=self.cfg.fusion_ids)
+                                         self.rejects, run=self.cfg.loop.run_id, bounds=self.bounds,
+                                         replicas=self.cfg.loop.fusion_ids)
             if st is None or st.fid == self.cfg.fid:
                 continue
             if not self.clock.k - MAX_GAP <= st.k <= self.clock.k:
@@ -382,8 +403,8 @@ Event = tuple[str, str, bytes | bool]
 def main(cfg: FusionConfig, stop: threading.Event,
          bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
     """Run until ``stop`` is set. Returns the exit code."""
-    v = cfg.vehicle
-    with bus_factory(cfg.bus) as bus:
+    v = cfg.loop.vehicle
+    with bus_factory(cfg.session()) as bus:
         fusion = Fusion(cfg, bus)
         events: EventQueue[Event] = EventQueue(maxsize=65536)
         # Callbacks only enqueue (they run on zenoh threads and must not block).
@@ -399,7 +420,8 @@ def main(cfg: FusionConfig, stop: threading.Event,
         # a plant waiting for this token starts on a fusion that knows the whole bank.
         announce_by = time.monotonic() + cfg.startup_wait
         announced = False
-        log.info("fusion %s up, run %s, deadline %.3f s", cfg.fid, cfg.run, cfg.deadline)
+        log.info("fusion %s up, run %s, deadline %.3f s", cfg.fid, cfg.loop.run_id,
+                 cfg.tick_deadline)
         while not stop.is_set():
             now = time.monotonic()
             if not announced and (fusion.alive >= fusion.known or now >= announce_by):

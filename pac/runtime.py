@@ -1,7 +1,9 @@
-"""What every long-running ``pac`` process shares: bus options on the command line, logging,
-and a stop event set by SIGINT/SIGTERM (docs/architecture.md §7: typed ``main(config)``, clean
-shutdown,
-sessions always closed)."""
+"""What every long-running ``pac`` process shares: which loop it serves (:class:`LoopRef`)
+and its command line — built and parsed here and in each role's ``command`` module
+(``pac.plant.command``, ``pac.workers.command``, ``pac.fusion.command``), so that ``pac run``,
+launch manifests and the ``pac`` commands agree — logging, and a stop event set by
+SIGINT/SIGTERM (docs/architecture.md §7: typed ``main(config)``, clean shutdown, sessions
+always closed)."""
 
 from __future__ import annotations
 
@@ -12,14 +14,103 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
 
 from pac import wire
 from pac.bus import BusConfig, security
+from pac.core import scenario as scenario_mod
+from pac.core.scenario import Scenario
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 SECURE_DEFAULT_ENDPOINT = "tls/127.0.0.1:7447"  # the default endpoint with --secure
+
+
+@dataclass(frozen=True)
+class LoopRef:
+    """Which loop a process serves and how it reaches it.
+
+    Attributes
+    ----------
+    scenario : what every process of the loop loads (the same file and duration).
+    run_id : carried by every message of the run; a message of another run is rejected.
+    vehicle : the key prefix ``pac/<vehicle>``.
+    bus : this process's own session: its endpoints (``listen``, ``connect``) and zenoh file.
+    fusion_ids : the run's fusion replicas (controls, states and hand-offs only from these;
+        None: any replica).
+    secure : the security profile's certificates (``pac certs``): the session is opened in the
+        profile (:meth:`session`), presenting ``identity`` or, by default, the role's.
+    """
+
+    scenario: Scenario
+    run_id: str
+    vehicle: str = wire.DEFAULT_VEHICLE
+    bus: BusConfig = field(default_factory=BusConfig)
+    fusion_ids: tuple[str, ...] | None = None
+    secure: Path | None = None
+    identity: str | None = None
+
+    def session(self, role_identity: str) -> BusConfig:
+        """The session to open: ``bus``, in the security profile if ``secure``."""
+        if self.secure is None:
+            return self.bus
+        return security.secure(self.bus, self.secure, self.identity or role_identity,
+                               self.vehicle)
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    """A ``pac router``: zenoh's router mode on ``bus``; with ``secure`` in the security
+    profile, whose access control names the ``vehicle``'s keys."""
+
+    bus: BusConfig = field(
+        default_factory=lambda: BusConfig(mode="router", listen=(DEFAULT_ENDPOINT,)))
+    vehicle: str = wire.DEFAULT_VEHICLE
+    secure: Path | None = None
+    identity: str | None = None
+
+    def session(self) -> BusConfig:
+        if self.secure is None:
+            return self.bus
+        return security.secure(self.bus, self.secure, self.identity or security.ROUTER,
+                               self.vehicle)
+
+
+# ---------------------------------------------------------------------------------------------
+# argument types
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def id_list(text: str) -> tuple[str, ...]:
+    """``a,b`` -> ``("a", "b")``: distinct protocol ids (an argparse type)."""
+    ids = tuple(t.strip() for t in text.split(",") if t.strip())
+    try:
+        for i in ids:
+            wire.vehicle_prefix(i)  # the id syntax of a key chunk
+    except wire.WireError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if not ids or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"expected distinct comma-separated ids, got {text!r}")
+    return ids
+
+
+# ---------------------------------------------------------------------------------------------
+# the network options: every process's and observer's
 
 
 def add_bus_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,46 +137,125 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
                         "e.g. plant, worker-j1, fusion-a, observer)")
 
 
-def id_list(text: str) -> tuple[str, ...]:
-    """``a,b`` -> ``("a", "b")``: distinct protocol ids (an argparse type)."""
-    ids = tuple(t.strip() for t in text.split(",") if t.strip())
-    try:
-        for i in ids:
-            wire.vehicle_prefix(i)  # the id syntax of a key chunk
-    except wire.WireError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    if not ids or len(set(ids)) != len(ids):
-        raise argparse.ArgumentTypeError(f"expected distinct comma-separated ids, got {text!r}")
-    return ids
+def _endpoints(listen: Sequence[str], connect: Sequence[str], secure: bool
+               ) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """With neither listen nor connect endpoints a process connects to the default endpoint
+    (tls/... with --secure); one that only connects also listens on an ephemeral port of its
+    first connect endpoint's host (reachable by gossip)."""
+    default = SECURE_DEFAULT_ENDPOINT if secure else DEFAULT_ENDPOINT
+    listen, connect = tuple(listen), tuple(connect) or (() if listen else (default,))
+    if not listen and connect:
+        listen = (connect[0].rsplit(":", 1)[0] + ":0",)
+    return listen, connect
+
+
+def network_config(args: argparse.Namespace) -> BusConfig:
+    """A peer on the endpoints of the command line, multicast scouting off (the security
+    profile is not applied: see :meth:`LoopRef.session`, :func:`bus_config`)."""
+    listen, connect = _endpoints(args.listen, args.connect, args.secure is not None)
+    return BusConfig(listen=listen, connect=connect, base_file=args.zenoh_config)
 
 
 def bus_config(args: argparse.Namespace) -> BusConfig:
-    """Peer on explicit endpoints, multicast scouting off. With neither --listen nor --connect
-    the process connects to the default endpoint (tls/... with --secure)."""
-    secure = getattr(args, "secure", None) is not None
-    default = SECURE_DEFAULT_ENDPOINT if secure else DEFAULT_ENDPOINT
-    listen = tuple(args.listen)
-    connect = tuple(args.connect) or (() if listen else (default,))
-    if not listen and connect:
-        listen = (connect[0].rsplit(":", 1)[0] + ":0",)  # reachable by gossip
-    return apply_security(args, BusConfig(listen=listen, connect=connect,
-                                          base_file=args.zenoh_config))
-
-
-def identity(args: argparse.Namespace) -> str:
-    """--identity, else the role's: plant, worker-<--id>, fusion-<--id>, router, observer."""
-    if getattr(args, "identity", None):
-        return str(args.identity)
-    command = getattr(args, "command", None)
-    ident = getattr(args, "wid", None) or getattr(args, "fid", None)
-    return security.identity_for(command or security.OBSERVER, ident)
-
-
-def apply_security(args: argparse.Namespace, cfg: BusConfig) -> BusConfig:
-    """``cfg`` in the security profile if --secure was given (else unchanged)."""
-    if getattr(args, "secure", None) is None:
+    """An observer's session (``pac monitor``, ``pac record``): :func:`network_config`, in the
+    security profile as ``observer`` (or --identity) with --secure."""
+    cfg = network_config(args)
+    if args.secure is None:
         return cfg
-    return security.secure(cfg, args.secure, identity(args), args.vehicle)
+    return security.secure(cfg, args.secure, args.identity or security.OBSERVER, args.vehicle)
+
+
+def bus_argv(bus: BusConfig, secure: Path | None = None, identity: str | None = None
+             ) -> list[str]:
+    """The network and security options that :func:`network_config` (and
+    :meth:`LoopRef.session`) turn back into ``bus``. ValueError for a session the command line
+    cannot give: a field other than the endpoints and the zenoh file, or endpoints that
+    :func:`network_config` would fill in."""
+    if replace(bus, listen=(), connect=(), base_file=None) != BusConfig() or \
+            _endpoints(bus.listen, bus.connect, secure is not None) != (bus.listen, bus.connect):
+        raise ValueError(f"{bus}: a process's command line gives only its endpoints (listen, "
+                         f"and connect unless it listens) and a zenoh file")
+    return _network_argv(bus, secure, identity)
+
+
+def _network_argv(bus: BusConfig, secure: Path | None, identity: str | None) -> list[str]:
+    out = [] if secure is None else ["--secure", str(secure)]
+    out += [] if identity is None else ["--identity", identity]
+    out += [] if bus.base_file is None else ["--zenoh-config", bus.base_file]
+    out += [x for ep in bus.listen for x in ("--listen", ep)]
+    return out + [x for ep in bus.connect for x in ("--connect", ep)]
+
+
+# ---------------------------------------------------------------------------------------------
+# the loop's options: plant, workers, fusion replicas
+
+
+def add_loop_arguments(p: argparse.ArgumentParser) -> None:
+    """SCENARIO, --run, --duration and the network options (:func:`loop_ref` reads them)."""
+    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
+    p.add_argument("--run", required=True, dest="run_id",
+                   help="run id shared by every process of the loop")
+    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
+                   help="override the scenario's length (every process of the loop the same)")
+    add_bus_arguments(p)
+
+
+def loop_ref(args: argparse.Namespace) -> LoopRef:
+    return LoopRef(scenario=scenario_mod.load(args.scenario, args.duration),
+                   run_id=args.run_id, vehicle=args.vehicle, bus=network_config(args),
+                   fusion_ids=args.fusion_ids, secure=args.secure, identity=args.identity)
+
+
+def loop_argv(loop: LoopRef, options: Sequence[str] = ()) -> list[str]:
+    """``SCENARIO [--duration S] --run ID --vehicle V [--fusion-ids F] OPTIONS`` and the
+    network options: what :func:`add_loop_arguments` parses back into ``loop``."""
+    out = [*scenario_argv(loop.scenario), "--run", loop.run_id, "--vehicle", loop.vehicle]
+    if loop.fusion_ids is not None:
+        out += ["--fusion-ids", ",".join(loop.fusion_ids)]
+    return [*out, *options, *bus_argv(loop.bus, loop.secure, loop.identity)]
+
+
+def scenario_argv(sc: Scenario) -> list[str]:
+    """How a child process loads the same scenario: its file (or built-in name) and, if it
+    differs from the file's, the duration. ValueError for a scenario changed since it was
+    loaded (a child would load the file)."""
+    spec = sc.source.removeprefix("builtin:")
+    if not spec:
+        raise ValueError(f"scenario {sc.name!r} has no file: write it to TOML to run it")
+    base = scenario_mod.load(spec)
+    if base.with_duration(sc.duration) != sc:
+        raise ValueError(f"scenario {sc.name!r} differs from its file {spec!r} over "
+                         f"{sc.duration:g} s: write it to TOML to run it")
+    return [spec] if base.duration == sc.duration else [spec, "--duration", repr(sc.duration)]
+
+
+# ---------------------------------------------------------------------------------------------
+# the router
+
+
+def router_config(args: argparse.Namespace) -> RouterConfig:
+    """``pac router``'s options (:func:`add_bus_arguments`): listens on the default endpoint
+    unless given --listen."""
+    bus = BusConfig(mode="router", listen=tuple(args.listen) or (DEFAULT_ENDPOINT,),
+                    connect=tuple(args.connect), base_file=args.zenoh_config)
+    return RouterConfig(bus=bus, vehicle=args.vehicle, secure=args.secure,
+                        identity=args.identity)
+
+
+def router_argv(cfg: RouterConfig) -> list[str]:
+    """``router [--vehicle V] ...``: what :func:`router_config` parses back into ``cfg`` (the
+    vehicle matters to the security profile only, and is given with it)."""
+    if replace(cfg.bus, listen=(), connect=(), base_file=None) != BusConfig(mode="router") \
+            or not cfg.bus.listen:
+        raise ValueError(f"{cfg.bus}: a router's command line gives only its endpoints (listen "
+                         f"at least one) and a zenoh file")
+    given = cfg.secure is not None or cfg.vehicle != wire.DEFAULT_VEHICLE
+    return ["router", *(["--vehicle", cfg.vehicle] if given else []),
+            *_network_argv(cfg.bus, cfg.secure, cfg.identity)]
+
+
+# ---------------------------------------------------------------------------------------------
+# logging and signals
 
 
 def setup_logging(level: str, name: str) -> logging.Logger:

@@ -23,50 +23,64 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
 from pac import wire
-from pac.bus import Bus, BusConfig, BusSample, ZenohBus
+from pac.bus import Bus, BusConfig, BusSample, ZenohBus, security
 from pac.core.scenario import Scenario
 from pac.plant.vehicle import Vehicle
-from pac.runtime import RateLimitedLog
+from pac.runtime import LoopRef, RateLimitedLog
 
 log = logging.getLogger("pac.plant")
 
 
+#: The plant's wait for u(k) when none is given [s]: in lockstep (faults are absorbed by
+#: fusion's shorter deadline) ...
+LOCKSTEP_DEADLINE: Final = 2.0
+#: ... and in real time, as a fraction of the tick period.
+REALTIME_DEADLINE_TICKS: Final = 0.9
+
+
+def default_deadline(period: float | None) -> float:
+    """How long the plant waits for u(k) unless told: :data:`LOCKSTEP_DEADLINE` in lockstep
+    (``period`` None), :data:`REALTIME_DEADLINE_TICKS` of the tick period in real time."""
+    return LOCKSTEP_DEADLINE if period is None else REALTIME_DEADLINE_TICKS * period
+
+
 @dataclass(frozen=True)
 class PlantConfig:
-    scenario: Scenario
-    run: str
+    loop: LoopRef
     seed: int = 0
-    vehicle: str = wire.DEFAULT_VEHICLE
-    bus: BusConfig = field(default_factory=BusConfig)
-    lockstep: bool = False
-    speed: float = 1.0
+    speed: float | None = 1.0  # real time, this many times faster than dt; None: lockstep
     deadline: float | None = None  # wait for u(k) at most this long [s]; see control_deadline
     forever: bool = False  # keep going past the scenario's end until stopped
     record: Path | None = None  # write the applied trajectory here (npz + json stats)
     wait_workers: int = 0  # before tick 0, wait for this many of the bank's worker ids ...
     wait_fusion: int = 0  # ... and this many of the run's replica ids
     wait_timeout: float = 30.0
-    fusion_ids: tuple[str, ...] | None = None  # the run's replicas: controls only from these
     commands_per_s: float = 10.0  # heading commands accepted a second, at most
 
     @property
-    def period(self) -> float:
-        return self.scenario.dt / self.speed
+    def lockstep(self) -> bool:
+        """Publish z(k+1) as soon as u(k) is in, instead of pacing ticks in real time."""
+        return self.speed is None
+
+    @property
+    def period(self) -> float | None:
+        """The tick period dt / speed [s]; None in lockstep."""
+        return None if self.speed is None else self.loop.scenario.dt / self.speed
 
     @property
     def control_deadline(self) -> float:
-        """Lockstep: 2 s by default (faults are absorbed by fusion's shorter deadline); real
-        time: 90 % of the tick period."""
-        if self.deadline is not None:
-            return self.deadline
-        return 2.0 if self.lockstep else 0.9 * self.period
+        """``deadline``, else :func:`default_deadline`."""
+        return self.deadline if self.deadline is not None else default_deadline(self.period)
+
+    def session(self) -> BusConfig:
+        return self.loop.session(security.PLANT)
 
 
 class Recorder:
@@ -143,12 +157,12 @@ class Plant:
 
     def __init__(self, cfg: PlantConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
-        self.vehicle = Vehicle(cfg.scenario, cfg.seed)
+        self.vehicle = Vehicle(cfg.loop.scenario, cfg.seed)
         self.rejects = wire.RejectCounter()
         self.stats = PlantStats()
-        self.recorder = Recorder(cfg.scenario)
-        self.bounds = wire.Bounds.for_scenario(cfg.scenario)
-        v = cfg.vehicle
+        self.recorder = Recorder(cfg.loop.scenario)
+        self.bounds = wire.Bounds.for_scenario(cfg.loop.scenario)
+        v = cfg.loop.vehicle
         self.keys = (wire.measurement_key(v), wire.truth_key(v), wire.progress_key(v))
         self.progress_at = -math.inf  # when the progress key was last published [monotonic s]
         self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
@@ -157,17 +171,17 @@ class Plant:
         self.ratelog = RateLimitedLog(log)
 
     def publish_tick(self) -> tuple[int, float, float]:
-        sc, veh = self.cfg.scenario, self.vehicle
+        sc, veh = self.cfg.loop.scenario, self.vehicle
         k = veh.k
         t = k * sc.dt
         z = veh.measure()
         psi = veh.psi_cmd(k)
         measurement = wire.Measurement(
-            run=self.cfg.run, k=k, t=t, z=z, u_applied=veh.u_prev, psi_cmd=psi).encode()
+            run=self.cfg.loop.run_id, k=k, t=t, z=z, u_applied=veh.u_prev, psi_cmd=psi).encode()
         self.bus.publish(self.keys[0], measurement)
         x = veh.x
         self.bus.publish(self.keys[1], wire.Truth(
-            run=self.cfg.run, k=k, t=t, x=(float(x[0]), float(x[1]), float(x[2])),
+            run=self.cfg.loop.run_id, k=k, t=t, x=(float(x[0]), float(x[1]), float(x[2])),
             J=veh.J(k)).encode())
         now = time.monotonic()
         if now - self.progress_at >= wire.PROGRESS_PERIOD_S:  # `pac run` follows this key
@@ -178,8 +192,8 @@ class Plant:
     def accept(self, sample: BusSample, k: int) -> wire.FusionControl | None:
         """The control of ``sample`` if it is for tick k and admitted, else None."""
         c = wire.try_decode_replica(wire.decode_fusion_control, sample.key, sample.payload,
-                                    self.rejects, run=self.cfg.run, bounds=self.bounds,
-                                    replicas=self.cfg.fusion_ids)
+                                    self.rejects, run=self.cfg.loop.run_id, bounds=self.bounds,
+                                    replicas=self.cfg.loop.fusion_ids)
         if c is None:
             return None
         if c.k > k:
@@ -207,7 +221,7 @@ class Plant:
         else:
             u = veh.actuator(control.u)  # recorded as applied: saturated by u_max
             self.stats.fallbacks += int(control.fallback)
-        self.recorder.add(k, k * self.cfg.scenario.dt, z, psi, veh.x, veh.J(k), control, u,
+        self.recorder.add(k, k * self.cfg.loop.scenario.dt, z, psi, veh.x, veh.J(k), control, u,
                           latency, published)
         veh.apply(u)
         self.stats.ticks += 1
@@ -228,8 +242,8 @@ class Plant:
         or from the current tick if it has none or it is past; then apply what is due."""
         veh = self.vehicle
         for p in payloads:
-            cmd = wire.try_decode(wire.decode_heading_command, p, self.rejects, run=self.cfg.run,
-                                  bounds=self.bounds)
+            cmd = wire.try_decode(wire.decode_heading_command, p, self.rejects,
+                                  run=self.cfg.loop.run_id, bounds=self.bounds)
             if cmd is None:
                 continue
             if not self._command_allowed():
@@ -289,7 +303,7 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
     ``fusion_ids``) count for nothing. False (and a warning) at ``wait_timeout``."""
     if cfg.wait_workers <= 0 and cfg.wait_fusion <= 0:
         return True
-    v, bank = cfg.vehicle, set(cfg.scenario.hypothesis_ids)
+    v, bank = cfg.loop.vehicle, set(cfg.loop.scenario.hypothesis_ids)
     need = min(cfg.wait_workers, len(bank))
     workers: set[str] = set()
     heard: dict[str, set[str]] = {}
@@ -297,7 +311,7 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
     n = 0
     with bus.subscribe_queue(wire.ready_expr(v), maxsize=4096) as answers:
         while not stop.is_set() and time.monotonic() < end:
-            bus.publish(wire.probe_key(v), wire.Probe(run=cfg.run, n=n).encode())
+            bus.publish(wire.probe_key(v), wire.Probe(run=cfg.loop.run_id, n=n).encode())
             n += 1
             for sample in answers.until(min(time.monotonic() + 0.1, end)):
                 try:
@@ -306,14 +320,14 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
                     if rejects is not None:
                         rejects.record(exc)
                     continue
-                r = wire.try_decode(wire.decode_ready, sample.payload, rejects, run=cfg.run,
+                r = wire.try_decode(wire.decode_ready, sample.payload, rejects, run=cfg.loop.run_id,
                                     role=parsed.role, id=parsed.id)
                 if r is None:
                     continue
                 if r.role == wire.ROLE_WORKER and r.id in bank:
                     workers.add(r.id)
-                elif r.role == wire.ROLE_FUSION and (cfg.fusion_ids is None
-                                                     or r.id in cfg.fusion_ids):
+                elif r.role == wire.ROLE_FUSION and (cfg.loop.fusion_ids is None
+                                                     or r.id in cfg.loop.fusion_ids):
                     heard[r.id] = set(r.heard) & bank
             full = [f for f, h in heard.items() if len(h) >= need and h >= workers]
             if len(workers) >= need and len(full) >= cfg.wait_fusion:
@@ -328,22 +342,22 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
 def main(cfg: PlantConfig, stop: threading.Event,
          bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
     """Run the scenario (and, with ``forever``, keep going) until done or ``stop``."""
-    sc = cfg.scenario
-    with bus_factory(cfg.bus) as bus:
+    sc = cfg.loop.scenario
+    with bus_factory(cfg.session()) as bus:
         plant = Plant(cfg, bus)
-        controls = bus.subscribe_queue(wire.fusion_controls_expr(cfg.vehicle), maxsize=4096)
-        commands = bus.subscribe_queue(wire.heading_cmd_key(cfg.vehicle))
-        bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_PLANT, "plant"))
+        controls = bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle), maxsize=4096)
+        commands = bus.subscribe_queue(wire.heading_cmd_key(cfg.loop.vehicle))
+        bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_PLANT, "plant"))
         t_wait = time.monotonic()
         wait_for_peers(bus, cfg, stop, plant.rejects)
         plant.stats.waited_s = time.monotonic() - t_wait
-        log.info("plant up: run %s, %s, %d ticks%s", cfg.run,
+        log.info("plant up: run %s, %s, %d ticks%s", cfg.loop.run_id,
                  "lockstep" if cfg.lockstep else f"real time x{cfg.speed:g}", sc.steps,
                  " then forever" if cfg.forever else "")
-        t0 = time.monotonic()
+        t0, period = time.monotonic(), cfg.period
         while not stop.is_set() and (cfg.forever or plant.vehicle.k < sc.steps):
             k = plant.vehicle.k
-            if not cfg.lockstep and stop.wait(max(0.0, t0 + k * cfg.period - time.monotonic())):
+            if period is not None and stop.wait(max(0.0, t0 + k * period - time.monotonic())):
                 break
             plant.apply_heading_commands([s.payload for s in commands.drain()])
             published = time.monotonic()

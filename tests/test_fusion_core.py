@@ -16,6 +16,7 @@ from pac.bus import MemoryNetwork
 from pac.core import partition, scenario
 from pac.fusion.core import FALLBACK_CONTROL, FusionCore
 from pac.fusion.service import Fusion, FusionConfig
+from pac.runtime import LoopRef
 
 RUN = "r1"
 
@@ -82,7 +83,7 @@ def test_service_fuses_ticks_in_order_and_waits_for_live_workers(
     controls: list[wire.FusionControl] = []
     bus.subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
         wire.decode_fusion_control(p)))
-    fusion = Fusion(FusionConfig(scenario=sc, fid="a", run=RUN, deadline=0.5), net.bus())
+    fusion = Fusion(FusionConfig(LoopRef(sc, RUN), fid="a", deadline=0.5), net.bus())
     for w in sc.hypothesis_ids:
         fusion.on_liveliness(wire.alive_key("auv0", "worker", w), True)
     meas = [wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0, psi_cmd=0.0)

@@ -712,18 +712,17 @@ class Loop:
         from pac.core import scenario
         from pac.fusion.service import Fusion, FusionConfig
         from pac.plant.service import Plant, PlantConfig
+        from pac.runtime import LoopRef
         from pac.workers.service import Worker, WorkerConfig
 
         self.sc = scenario.load("sim1", 5.0)
         net = MemoryNetwork()
         self.published: list[tuple[str, bytes]] = []
         net.bus().subscribe("pac/**", lambda k, p: self.published.append((k, p)))
-        self.fusion = Fusion(FusionConfig(scenario=self.sc, fid="a", run="r", deadline=0.1,
-                                          fusion_ids=("a", "b"), realtime=True), net.bus())
-        self.plant = Plant(PlantConfig(scenario=self.sc, run="r", fusion_ids=("a", "b")),
-                           net.bus())
-        self.worker = Worker(WorkerConfig(scenario=self.sc, wid="j1", run="r",
-                                          fusion_ids=("a", "b")), net.bus())
+        loop = LoopRef(self.sc, "r", fusion_ids=("a", "b"))
+        self.fusion = Fusion(FusionConfig(loop, fid="a", deadline=0.1, speed=1.0), net.bus())
+        self.plant = Plant(PlantConfig(loop), net.bus())
+        self.worker = Worker(WorkerConfig(loop, "j1"), net.bus())
         self.bounds = wire.Bounds.for_scenario(self.sc)
         self.k = 0
         self.counted: collections.Counter[str] = collections.Counter()

@@ -28,6 +28,8 @@ from pac.cli import launch
 from pac.cli.args import CliError
 from pac.deploy import manifest
 from pac.deploy.manifest import Endpoint, Manifest, ManifestError
+from pac.fusion import command as fusion_command
+from pac.fusion import service as fusion_service
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "deploy" / "examples"
@@ -101,7 +103,7 @@ def test_plant_host_command_lines() -> None:
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert fusion.argv == (
         "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--fusion-ids", "a,b", "--deadline", "0.05", "--speed", "1.0", "--listen",
+        "--fusion-ids", "a,b", "--speed", "1.0", "--listen",
         "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
         "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
     assert plant.restart and fusion.restart
@@ -168,19 +170,23 @@ def test_options_reach_the_command_lines() -> None:
     assert "--speed" not in lock.argv
 
 
-def test_fusion_deadline_defaults_to_half_a_tick_in_realtime_none_in_lockstep() -> None:
-    """Real time: fusion's deadline must be below the tick period dt / speed (sim2: dt = 0.1 s),
-    and without one the manifest gives half of it, as `pac run` does; lockstep has no period,
-    so no check and the service's default."""
-    def fusion_deadline(**scenario: Any) -> list[str]:
+def test_fusion_deadline_defaults_to_the_services_half_a_tick_in_realtime() -> None:
+    """Real time: fusion's deadline must be below the tick period dt / speed (sim2: dt = 0.1 s);
+    without one the replica takes the fusion service's default, half of it (as under `pac
+    run`); lockstep has no period, so no check and the service's lockstep default. Read as the
+    launched replica reads its command line (pac.fusion.command)."""
+    def fusion_deadline(**scenario: Any) -> float:
         (fusion,) = [s for s in build({"scenario": scenario}).processes_for("plant")
                      if s.name == "fusion-a"]
-        return flag_values(fusion.argv, "--deadline")
+        p = argparse.ArgumentParser()
+        fusion_command.add_arguments(p)
+        return fusion_command.config(p.parse_args(fusion.argv[4:])).tick_deadline
 
-    assert fusion_deadline() == ["0.05"]
-    assert fusion_deadline(speed=4) == ["0.0125"]
-    assert fusion_deadline(mode="lockstep") == []
-    assert fusion_deadline(mode="lockstep", deadline=2.0) == ["2.0"]
+    assert fusion_deadline() == 0.05
+    assert fusion_deadline(speed=4) == 0.0125
+    assert fusion_deadline(mode="lockstep") == fusion_service.LOCKSTEP_DEADLINE
+    assert fusion_deadline(mode="lockstep", deadline=2.0) == 2.0
+    assert fusion_deadline(deadline=0.03) == 0.03
 
 
 def test_scenario_and_security_paths_are_relative_to_the_manifest(
@@ -237,48 +243,52 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
     ("unknown hypothesis", {"hosts": {"east": {"workers": ["j3", "j4", "j9"]}}},
      r"hosts\.east\.workers: 'j9' is not a hypothesis of scenario sim2"),
     ("bad protocol", {"hosts": {"west": {"listen": "quic/10.231.0.2:7447"}}},
-     r"hosts\.west\.listen = 'quic/10\.231\.0\.2:7447': protocol 'quic'"),
+     r"'hosts\.west\.listen' = 'quic/10\.231\.0\.2:7447': protocol 'quic'"),
     ("port too large", {"hosts": {"west": {"listen": "tcp/10.231.0.2:70000"}}},
-     r"hosts\.west\.listen .*port 70000 is not in 1-65535"),
+     r"'hosts\.west\.listen' .*port 70000 is not in 1-65535"),
     ("port zero", {"hosts": {"west": {"listen": "tcp/10.231.0.2:0"}}},
-     r"hosts\.west\.listen .*port 0 is not in 1-65535"),
+     r"'hosts\.west\.listen' .*port 0 is not in 1-65535"),
     ("no protocol", {"hosts": {"west": {"listen": "10.231.0.2:7447"}}},
-     r"hosts\.west\.listen = '10\.231\.0\.2:7447': expected PROTOCOL/HOST:PORT"),
+     r"'hosts\.west\.listen' = '10\.231\.0\.2:7447': must be PROTOCOL/HOST:PORT"),
     ("no port", {"hosts": {"west": {"listen": "tcp/10.231.0.2"}}}, r"hosts\.west\.listen"),
     ("listen elsewhere", {"hosts": {"west": {"listen": "tcp/10.9.9.9:7447"}}},
-     r"hosts\.west\.listen = 'tcp/10\.9\.9\.9:7447': its host must be the host's address"),
+     r"'hosts\.west\.listen' = 'tcp/10\.9\.9\.9:7447': its host must be the host's address"),
     ("same endpoint", {"hosts": {"east": {"address": "10.231.0.2",
                                           "listen": "tcp/10.231.0.2:7447"}}},
      r"hosts\.east\.listen: endpoint tcp/10\.231\.0\.2:7447 is already hosts\.west's"),
     ("no address", {"hosts": {"east": {"address": DELETE}}}, r"'hosts\.east\.address'"),
     ("bad address", {"hosts": {"east": {"address": "10.231.0.999"}}},
-     r"hosts\.east\.address = '10\.231\.0\.999'"),
+     r"'hosts\.east\.address' = '10\.231\.0\.999'"),
     ("empty host", {"hosts": {"north": {"address": "10.231.0.4"}}},
      r"\[hosts\.north\] runs no process"),
     ("bad host name", {"hosts": {"no/rth": {"address": "10.231.0.4", "router": True}}},
      r"host name 'no/rth'"),
-    ("plant not bool", {"hosts": {"plant": {"plant": "yes"}}}, r"hosts\.plant\.plant = 'yes'"),
+    ("plant not bool", {"hosts": {"plant": {"plant": "yes"}}}, r"'hosts\.plant\.plant' = 'yes'"),
     ("workers not a list", {"hosts": {"west": {"workers": "j1"}}},
-     r"hosts\.west\.workers = 'j1'"),
+     r"'hosts\.west\.workers' = 'j1'"),
     ("bad fusion id", {"hosts": {"plant": {"fusion": ["a/b"]}}},
-     r"hosts\.plant\.fusion: id 'a/b'"),
+     r"'hosts\.plant\.fusion\[0\]' = 'a/b': must be an id"),
     ("missing run", {"scenario": {"run": DELETE}}, r"'scenario\.run'"),
-    ("bad run", {"scenario": {"run": "a b"}}, r"scenario\.run = 'a b'"),
-    ("unknown scenario", {"scenario": {"name": "sim9"}}, r"scenario\.name = 'sim9'"),
-    ("missing scenario file", {"scenario": {"name": "nope.toml"}}, r"scenario\.name = .*nope"),
-    ("negative seed", {"scenario": {"seed": -1}}, r"scenario\.seed = -1"),
-    ("bool seed", {"scenario": {"seed": True}}, r"scenario\.seed = True"),
-    ("bad mode", {"scenario": {"mode": "fast"}}, r"scenario\.mode = 'fast'"),
-    ("zero speed", {"scenario": {"speed": 0}}, r"scenario\.speed = 0"),
+    ("bad run", {"scenario": {"run": "a b"}}, r"'scenario\.run' = 'a b'"),
+    ("unknown scenario", {"scenario": {"name": "sim9"}}, r"'scenario\.name' = 'sim9'"),
+    ("missing scenario file", {"scenario": {"name": "nope.toml"}}, r"'scenario\.name' = .*nope"),
+    ("negative seed", {"scenario": {"seed": -1}}, r"'scenario\.seed' = -1"),
+    ("bool seed", {"scenario": {"seed": True}}, r"'scenario\.seed' = True"),
+    ("bad mode", {"scenario": {"mode": "fast"}}, r"'scenario\.mode' = 'fast'"),
+    ("zero speed", {"scenario": {"speed": 0}}, r"'scenario\.speed' = 0"),
     ("speed in lockstep", {"scenario": {"mode": "lockstep", "speed": 2.0}},
-     r"scenario\.speed = 2\.0: only for mode"),
-    ("bad deadline", {"scenario": {"deadline": "soon"}}, r"scenario\.deadline = 'soon'"),
+     r"'scenario\.speed' = 2\.0: only for mode"),
+    ("bad deadline", {"scenario": {"deadline": "soon"}}, r"'scenario\.deadline' = 'soon'"),
     ("deadline at the tick", {"scenario": {"speed": 4, "deadline": 0.025}},
-     r"scenario\.deadline = 0\.025: in realtime mode fusion's deadline must be below the tick "
+     r"'scenario\.deadline' = 0\.025: in realtime mode fusion's deadline must be below the tick "
      r"period dt / speed = 0\.1 / 4 = 0\.025 s"),
     ("deadline above the tick", {"scenario": {"deadline": 0.5}},
-     r"scenario\.deadline = 0\.5: .* = 0\.1 s"),
-    ("bad vehicle", {"scenario": {"vehicle": "auv/0"}}, r"scenario\.vehicle = 'auv/0'"),
+     r"'scenario\.deadline' = 0\.5: .* = 0\.1 s"),
+    ("bad vehicle", {"scenario": {"vehicle": "auv/0"}}, r"'scenario\.vehicle' = 'auv/0'"),
+    ("vehicle starting with -", {"scenario": {"vehicle": "-auv"}},
+     r"'scenario\.vehicle' = '-auv': must be an id: .*starting with a letter or digit"),
+    ("fusion id too long", {"hosts": {"plant": {"fusion": ["a" * 33]}}},
+     r"'hosts\.plant\.fusion\[0\]' = 'a{33}': must be an id: 1-32"),
 ]
 
 

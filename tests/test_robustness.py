@@ -25,6 +25,7 @@ from pac.core.scenario import Scenario
 from pac.fusion.plausibility import ReportCheck
 from pac.fusion.service import Fusion, FusionConfig
 from pac.plant.service import Plant, PlantConfig, wait_for_peers
+from pac.runtime import LoopRef
 from pac.wire.ticks import MAX_GAP, ProgressClock, TickClock
 from pac.workers.hypothesis import HypothesisFilter
 from pac.workers.service import Worker, WorkerConfig
@@ -200,7 +201,8 @@ def make_fusion(sc: Scenario, **cfg: object) -> tuple[Fusion, list[wire.FusionCo
     controls: list[wire.FusionControl] = []
     net.bus().subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
         wire.decode_fusion_control(p)))
-    fusion = Fusion(FusionConfig(scenario=sc, fid="a", run=RUN, deadline=0.5, **cfg),  # type: ignore[arg-type]
+    loop = LoopRef(sc, RUN, fusion_ids=cfg.pop("fusion_ids", None))  # type: ignore[arg-type]
+    fusion = Fusion(FusionConfig(loop, fid="a", deadline=0.5, **cfg),  # type: ignore[arg-type]
                     net.bus())
     for w in sc.hypothesis_ids:
         fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
@@ -303,7 +305,7 @@ def test_a_duplicate_token_of_a_dead_worker_costs_only_a_few_deadline_waits(
 
 def test_in_real_time_an_open_tick_is_closed_when_a_newer_measurement_is_in(
         sc: Scenario) -> None:
-    fusion, _ = make_fusion(sc, realtime=True)
+    fusion, _ = make_fusion(sc, speed=1.0)  # real time
     fusion.on_measurement(measurement(0), 0.0)
     for w in sc.hypothesis_ids[:2]:
         send(fusion, plausible_report(sc, w, 0), 0.01)
@@ -347,7 +349,7 @@ def test_state_queries_are_rate_limited_and_adoption_only_from_replicas(sc: Scen
 
 
 def make_plant(sc: Scenario, **cfg: object) -> Plant:
-    return Plant(PlantConfig(scenario=sc, run=RUN, fusion_ids=("a", "b"), **cfg),  # type: ignore[arg-type]
+    return Plant(PlantConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), **cfg),  # type: ignore[arg-type]
                  MemoryNetwork().bus())
 
 
@@ -423,7 +425,7 @@ def test_the_start_gate_counts_answers_of_the_run_ids_only(sc: Scenario) -> None
     replica that has not heard every worker, do not open the gate."""
     net = MemoryNetwork()
     plant_bus, other = net.bus(), net.bus()
-    cfg = PlantConfig(scenario=sc, run=RUN, fusion_ids=("a",), wait_workers=4, wait_fusion=1,
+    cfg = PlantConfig(LoopRef(sc, RUN, fusion_ids=("a",)), wait_workers=4, wait_fusion=1,
                       wait_timeout=0.6)
 
     def answer(heard: tuple[str, ...], workers: list[str], fids: list[str]) -> None:
@@ -451,8 +453,7 @@ def test_the_start_gate_counts_answers_of_the_run_ids_only(sc: Scenario) -> None
 def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) -> None:
     net = MemoryNetwork()
     peer = net.bus()
-    worker = Worker(WorkerConfig(scenario=sc, wid="j2", run=RUN, fusion_ids=("a", "b")),
-                    net.bus())
+    worker = Worker(WorkerConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), "j2"), net.bus())
     P = ((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0))
 
     def state(k: int, fid: str) -> bytes:
@@ -481,7 +482,7 @@ def test_a_worker_whose_report_would_be_out_of_range_drops_it_and_hands_off(
     net = MemoryNetwork()
     published: list[bytes] = []
     net.bus().subscribe(wire.worker_reports_expr(), lambda k, p: published.append(p))
-    worker = Worker(WorkerConfig(scenario=sc, wid="j1", run=RUN), net.bus())
+    worker = Worker(WorkerConfig(LoopRef(sc, RUN), "j1"), net.bus())
     m0, m1 = worker.accept([measurement(0), wire.Measurement(
         run=RUN, k=1, t=0.1, z=0.0, u_applied=1e6, psi_cmd=0.0).encode()])
     assert worker.on_measurement(m0) is not None

@@ -46,6 +46,9 @@ from pac.core import scenario
 from pac.deploy import manifest
 from pac.deploy.run import DistributedRun, RunConfig, hub_config, process_specs
 from pac.engine.simulate import simulate
+from pac.fusion import command as fusion_command
+from pac.plant import command as plant_command
+from pac.workers import command as worker_command
 
 REPO = Path(__file__).resolve().parents[1]
 SECURE_EXAMPLES = REPO / "deploy" / "secure"
@@ -261,12 +264,15 @@ def test_observer_json5_example_is_what_the_generator_writes() -> None:
 
 
 def child_bus_configs(argvs: list[tuple[str, ...]]) -> list[BusConfig]:
-    """The BusConfig each child command line really builds (parsed by pac's own parser)."""
+    """The session each child command line really opens (parsed by pac's own parser, read by
+    its role's command module)."""
     parser = build_parser()
+    read = {"plant": plant_command.config, "worker": worker_command.config,
+            "fusion": fusion_command.config, "router": runtime.router_config}
     out = []
     for argv in argvs:
         args = parser.parse_args(list(argv[argv.index("pac.cli") + 1:]))
-        out.append(runtime.bus_config(args))
+        out.append(read[args.command](args).session())
     return out
 
 

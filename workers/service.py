@@ -20,15 +20,14 @@ import dataclasses
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from pac import wire
-from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus
+from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import bank
-from pac.core.scenario import Scenario
-from pac.runtime import RateLimitedLog
+from pac.runtime import LoopRef, RateLimitedLog
 from pac.wire.ticks import TickClock
 from pac.workers.hypothesis import HypothesisFilter
 
@@ -37,13 +36,20 @@ log = logging.getLogger("pac.worker")
 
 @dataclass(frozen=True)
 class WorkerConfig:
-    scenario: Scenario
-    wid: str
-    run: str
-    vehicle: str = wire.DEFAULT_VEHICLE
-    bus: BusConfig = field(default_factory=BusConfig)
+    loop: LoopRef
+    wid: str | None  # the hypothesis; None: a spare (spare_main), never in the security profile
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
-    fusion_ids: tuple[str, ...] | None = None  # hand off only from these replicas (None: any)
+
+    def __post_init__(self) -> None:
+        if self.wid is None and self.loop.secure is not None:
+            raise ValueError("a spare worker with --secure: a worker's identity is its "
+                             "certificate, which a spare cannot take on later; run one process "
+                             "per id")
+
+    def session(self) -> BusConfig:
+        if self.wid is None:
+            return self.loop.bus
+        return self.loop.session(security.worker_identity(self.wid))
 
 
 @dataclass
@@ -58,11 +64,12 @@ class Worker:
 
     def __init__(self, cfg: WorkerConfig, bus: Bus,
                  sequences: list[bank.HypothesisSequences] | None = None) -> None:
-        sc = cfg.scenario
+        sc = cfg.loop.scenario
         ids = sc.hypothesis_ids
-        if cfg.wid not in ids:
+        if cfg.wid is None or cfg.wid not in ids:
             raise ValueError(
                 f"--id {cfg.wid!r}: not a hypothesis of scenario {sc.name!r} (ids: {ids})")
+        self.wid = cfg.wid
         i = ids.index(cfg.wid)
         self.cfg, self.bus = cfg, bus
         seq = (bank.hypothesis_sequences(sc, only=i)[0] if sequences is None  # its own only
@@ -72,8 +79,8 @@ class Worker:
         self.clock = TickClock()
         self.rejects = wire.RejectCounter()
         self.stats = WorkerStats()
-        self.report_key = wire.worker_report_key(cfg.vehicle, cfg.wid)
-        self.ready_key = wire.ready_key(cfg.vehicle, wire.ROLE_WORKER, cfg.wid)
+        self.report_key = wire.worker_report_key(cfg.loop.vehicle, self.wid)
+        self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, self.wid)
         self.ratelog = RateLimitedLog(log)
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
@@ -90,7 +97,7 @@ class Worker:
         out = self.filter.step(m.k, m.z, m.u_applied, m.psi_cmd)
         try:
             report = wire.WorkerReport(
-                run=self.cfg.run, k=m.k, wid=self.cfg.wid, theta=self.filter.theta,
+                run=self.cfg.loop.run_id, k=m.k, wid=self.wid, theta=self.filter.theta,
                 loglik=out.loglik, u=out.u, x=_vec(out.x),
                 P=tuple(_vec(r) for r in 0.5 * (out.P + out.P.T)),  # type: ignore[arg-type]
             )
@@ -98,7 +105,7 @@ class Worker:
         except wire.WireError as exc:  # never publish (or die of) an invalid report
             self.rejects.record(wire.WireError(str(exc), reason=wire.RejectReason.OUTPUT))
             self.ratelog.warning("output", "%s: report of tick %d dropped (%s); the filter "
-                                 "hands off afresh", self.cfg.wid, m.k, exc)
+                                 "hands off afresh", self.wid, m.k, exc)
             self.filter.k = None
             return None
         self.bus.publish(self.report_key, report.encode())
@@ -107,17 +114,18 @@ class Worker:
 
     def on_probe(self, payload: bytes) -> None:
         """Answer the plant's readiness probe on this worker's ready key."""
-        probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.run)
+        probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
         if probe is not None:
             self.bus.publish(self.ready_key, wire.Ready(
-                run=self.cfg.run, n=probe.n, role=wire.ROLE_WORKER, id=self.cfg.wid).encode())
+                run=self.cfg.loop.run_id, n=probe.n, role=wire.ROLE_WORKER,
+                id=self.wid).encode())
 
     def accept(self, payloads: list[bytes]) -> list[wire.Measurement]:
         """The measurements of a batch the plant's clock moves to, in order of arrival."""
         out = []
         for payload in payloads:
-            m = wire.try_decode(wire.decode_measurement, payload, self.rejects, run=self.cfg.run,
-                                bounds=self.bounds)
+            m = wire.try_decode(wire.decode_measurement, payload, self.rejects,
+                                run=self.cfg.loop.run_id, bounds=self.bounds)
             if m is None:
                 continue
             before = self.clock.unconfirmed
@@ -136,18 +144,18 @@ class Worker:
         tick k + 1. Anything older is no use and anything newer is ahead of the plant's clock
         (the next tick will ask again). A fresh filter starts from the prior only at tick 0: a
         tick number alone never moves it."""
-        replies = self.bus.get(wire.fusion_states_expr(self.cfg.vehicle),
+        replies = self.bus.get(wire.fusion_states_expr(self.cfg.loop.vehicle),
                                timeout=self.cfg.handoff_timeout)
         states = [s for s in (wire.try_decode_replica(
-            wire.decode_fusion_state, r.key, r.payload, self.rejects, run=self.cfg.run,
-            bounds=self.bounds, replicas=self.cfg.fusion_ids) for r in replies)
+            wire.decode_fusion_state, r.key, r.payload, self.rejects, run=self.cfg.loop.run_id,
+            bounds=self.bounds, replicas=self.cfg.loop.fusion_ids) for r in replies)
                   if s is not None and k - 1 <= s.k <= k]
         if not states:
             return
         st = max(states, key=lambda s: s.k)
         self.filter.hand_off(st.k, np.array(st.x))
         self.stats.handoffs += 1
-        log.info("%s: hand-off from fusion %s at tick %d", self.cfg.wid, st.fid, st.k)
+        log.info("%s: hand-off from fusion %s at tick %d", self.wid, st.fid, st.k)
 
 def _vec(a: np.ndarray) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
@@ -156,8 +164,8 @@ def _vec(a: np.ndarray) -> tuple[float, float, float]:
 def main(cfg: WorkerConfig, stop: threading.Event,
          bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
     """Run until ``stop`` is set. Returns the exit code."""
-    with bus_factory(cfg.bus) as bus, \
-            bus.subscribe_queue(wire.measurement_key(cfg.vehicle)) as measurements:
+    with bus_factory(cfg.session()) as bus, \
+            bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
         return serve(Worker(cfg, bus), measurements, stop)
 
 
@@ -167,11 +175,11 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
     """A spare worker: imports done, offline sequences of every hypothesis computed, session
     open on the mesh — then it calls ``on_ready()`` (tells the supervisor), waits for
     ``read_wid()`` (the supervisor's line on stdin; None: none will come) and becomes that
-    worker at once. ``cfg.wid`` is ignored. It keeps only the
+    worker at once (``cfg.wid`` is None). It keeps only the
     newest few measurements while it waits (no wake-up per tick), so that its tick clock is
     confirmed by the time it starts (docs/deploy.md, "Spares")."""
-    sequences = bank.hypothesis_sequences(cfg.scenario)
-    ids = cfg.scenario.hypothesis_ids
+    sequences = bank.hypothesis_sequences(cfg.loop.scenario)
+    ids = cfg.loop.scenario.hypothesis_ids
     wid: list[str | None] = []
     got = threading.Event()
 
@@ -179,10 +187,10 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
         wid.append(read_wid())
         got.set()
 
-    with bus_factory(cfg.bus) as bus, \
-            bus.subscribe_queue(wire.measurement_key(cfg.vehicle), maxsize=4) as measurements:
+    with bus_factory(cfg.session()) as bus, \
+            bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle), maxsize=4) as measurements:
         threading.Thread(target=wait_for_wid, name="spare-stdin", daemon=True).start()
-        log.info("spare worker up (ids: %s), run %s", ", ".join(ids), cfg.run)
+        log.info("spare worker up (ids: %s), run %s", ", ".join(ids), cfg.loop.run_id)
         on_ready()
         while not (got.wait(0.1) or stop.is_set()):
             pass
@@ -191,7 +199,7 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
             return 0
         if wid[0] not in ids:
             log.error("spare told to become %r: not a hypothesis of %s (ids: %s)", wid[0],
-                      cfg.scenario.name, ", ".join(ids))
+                      cfg.loop.scenario.name, ", ".join(ids))
             return 2
         log.info("spare worker takes over as %s", wid[0])
         worker = Worker(dataclasses.replace(cfg, wid=wid[0]), bus, sequences)
@@ -202,10 +210,10 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
     """The worker's loop on its open bus, until ``stop`` is set (declares the token first)."""
     cfg, bus = worker.cfg, worker.bus
     # after the measurements: a probe that reaches this worker proves their route
-    with bus.subscribe_queue(wire.probe_key(cfg.vehicle), maxsize=64) as probes:
-        bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_WORKER, cfg.wid))
-        log.info("worker %s (J=%g, C=%g) up, run %s", cfg.wid, worker.filter.hypothesis.J,
-                 worker.filter.hypothesis.C, cfg.run)
+    with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes:
+        bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, worker.wid))
+        log.info("worker %s (J=%g, C=%g) up, run %s", worker.wid, worker.filter.hypothesis.J,
+                 worker.filter.hypothesis.C, cfg.loop.run_id)
         while not stop.is_set():
             for probe in probes.drain():
                 worker.on_probe(probe.payload)
@@ -217,6 +225,6 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
             steppable = [m for m in valid if worker.filter.can_step(m.k)]
             if steppable or valid:
                 worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
-    log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", cfg.wid,
+    log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", worker.wid,
              worker.stats.reports, worker.stats.handoffs, worker.rejects.total)
     return 0

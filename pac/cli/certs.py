@@ -22,8 +22,8 @@ import argparse
 from pathlib import Path
 
 from pac.bus import security
-from pac.cli.args import positive_int
 from pac.core import scenario
+from pac.runtime import positive_int
 
 
 def _ids(text: str) -> list[str]:

@@ -21,10 +21,10 @@ import argparse
 from pathlib import Path
 
 from pac import runtime
-from pac.cli.args import positive_float, positive_int
 from pac.core import scenario
 from pac.deploy.chaos import KINDS, ChaosConfig, describe
 from pac.deploy.chaos import run as run_chaos
+from pac.runtime import positive_float, positive_int
 
 
 def kinds(text: str) -> tuple[str, ...]:

@@ -17,39 +17,14 @@ from __future__ import annotations
 import argparse
 
 from pac import runtime
-from pac.cli.args import positive_float
-from pac.core import scenario
-from pac.fusion.service import FusionConfig, main
+from pac.fusion import command
+from pac.fusion.service import main
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--id", required=True, dest="fid", metavar="FID", help="replica id, e.g. a")
-    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
-    p.add_argument("--run", required=True, help="run id shared by every process of the loop")
-    p.add_argument("--deadline", type=positive_float, default=0.5, metavar="SECONDS",
-                   help="wait for the live workers' reports of a tick at most this long "
-                        "(default %(default)s; with --speed it must be below dt / speed)")
-    p.add_argument("--startup-wait", type=positive_float, default=5.0, metavar="SECONDS",
-                   help="wait this long to see every worker before announcing (default 5)")
-    p.add_argument("--speed", type=positive_float, default=None, metavar="X",
-                   help="the plant runs in real time, X times faster than dt: a tick still "
-                        "open when a newer measurement is in is closed at once (fusion never "
-                        "falls behind). Default: lockstep (ticks wait for their reports)")
-    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
-                   help="override the scenario's length (must match the plant's)")
-    runtime.add_bus_arguments(p)
+    command.add_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, f"fusion-{args.fid}")
-    sc = scenario.load(args.scenario, args.duration)
-    if args.speed is not None and args.deadline >= sc.dt / args.speed:
-        from pac.cli.args import CliError
-        raise CliError(f"--deadline {args.deadline:g}: in real time it must be below the tick "
-                       f"period dt / speed = {sc.dt:g} / {args.speed:g} = "
-                       f"{sc.dt / args.speed:g} s")
-    cfg = FusionConfig(scenario=sc, fid=args.fid, run=args.run, vehicle=args.vehicle,
-                       bus=runtime.bus_config(args), deadline=args.deadline,
-                       startup_wait=args.startup_wait, fusion_ids=args.fusion_ids,
-                       realtime=args.speed is not None)
-    return main(cfg, runtime.stop_on_signals())
+    return main(command.config(args), runtime.stop_on_signals())

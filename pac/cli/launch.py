@@ -22,9 +22,9 @@ import shlex
 import sys
 from pathlib import Path
 
-from pac.cli.args import positive_float
 from pac.deploy import manifest
 from pac.deploy.supervisor import run_supervised
+from pac.runtime import positive_float
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -35,8 +35,8 @@ from rich.text import Text
 
 from pac import runtime, wire
 from pac.bus import Bus, BusConfig, ZenohBus
-from pac.cli.args import positive_float
 from pac.observe.telemetry import LoopView, Observer
+from pac.runtime import positive_float
 
 log = logging.getLogger("pac.monitor")
 

@@ -21,8 +21,8 @@ import argparse
 from pathlib import Path
 
 from pac import runtime
-from pac.cli.args import positive_float
 from pac.observe import recording
+from pac.runtime import positive_float
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

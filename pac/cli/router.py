@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 
 from pac import runtime
-from pac.bus import BusConfig, ZenohBus
+from pac.bus import ZenohBus
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -20,12 +20,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     log = runtime.setup_logging(args.log_level, "router")
-    listen = tuple(args.listen) or (runtime.DEFAULT_ENDPOINT,)
-    cfg = runtime.apply_security(args, BusConfig(
-        mode="router", listen=listen, connect=tuple(args.connect), base_file=args.zenoh_config))
+    cfg = runtime.router_config(args)
     stop = runtime.stop_on_signals()
-    with ZenohBus(cfg):
-        log.info("router up on %s", ", ".join(listen))
+    with ZenohBus(cfg.session()):
+        log.info("router up on %s", ", ".join(cfg.bus.listen))
         while not stop.wait(0.5):
             pass
     log.info("router stopped")

@@ -22,11 +22,11 @@ import argparse
 from pathlib import Path
 
 from pac import runtime
-from pac.cli.args import positive_float, positive_int
 from pac.cli.simulate import print_summary
 from pac.core import scenario
 from pac.deploy.run import Fault, RunConfig
 from pac.deploy.run import run as run_loop
+from pac.runtime import positive_float, positive_int
 
 
 def fault(text: str) -> Fault:

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import argparse
 
-from pac.cli.args import positive_float, positive_int
 from pac.core import scenario
 from pac.engine import output
 from pac.engine.progress import progress_bar
 from pac.engine.simulate import simulate
+from pac.runtime import positive_float, positive_int
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

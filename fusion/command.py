@@ -1,0 +1,51 @@
+"""A fusion replica's command line: :func:`argv` of a :class:`FusionConfig`, and
+:func:`add_arguments` and :func:`config` reading it back. ``pac run`` and launch manifests build
+replicas' commands here, ``pac fusion`` parses them."""
+
+from __future__ import annotations
+
+import argparse
+
+from pac import runtime
+from pac.fusion.service import LOCKSTEP_DEADLINE, FusionConfig
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--id", required=True, dest="fid", metavar="FID", help="replica id, e.g. a")
+    p.add_argument("--deadline", type=runtime.positive_float, default=None, metavar="SECONDS",
+                   help=f"wait for the live workers' reports of a tick at most this long "
+                        f"(default: {LOCKSTEP_DEADLINE:g} s lockstep, half of dt / speed with "
+                        f"--speed; with --speed it must be below dt / speed)")
+    p.add_argument("--startup-wait", type=runtime.positive_float,
+                   default=FusionConfig.startup_wait, metavar="SECONDS",
+                   help="wait this long to see every worker before announcing (default "
+                        "%(default)g)")
+    p.add_argument("--speed", type=runtime.positive_float, default=None, metavar="X",
+                   help="the plant runs in real time, X times faster than dt: a tick still "
+                        "open when a newer measurement is in is closed at once (fusion never "
+                        "falls behind). Default: lockstep (ticks wait for their reports)")
+    runtime.add_loop_arguments(p)
+
+
+def config(args: argparse.Namespace) -> FusionConfig:
+    """ValueError for a real-time deadline at or above the tick period dt / speed."""
+    loop = runtime.loop_ref(args)
+    dt = loop.scenario.dt
+    if args.speed is not None and args.deadline is not None and args.deadline >= dt / args.speed:
+        raise ValueError(f"--deadline {args.deadline:g}: in real time it must be below the tick "
+                         f"period dt / speed = {dt:g} / {args.speed:g} = {dt / args.speed:g} s")
+    return FusionConfig(loop=loop, fid=args.fid, deadline=args.deadline,
+                        startup_wait=args.startup_wait, speed=args.speed)
+
+
+def argv(cfg: FusionConfig) -> list[str]:
+    """``fusion --id FID SCENARIO ...``: what :func:`config` reads back as ``cfg``."""
+    if cfg.state_queries_per_s != FusionConfig.state_queries_per_s:
+        raise ValueError(f"FusionConfig.state_queries_per_s = {cfg.state_queries_per_s!r}: a "
+                         f"replica's command line has no option for it (default "
+                         f"{FusionConfig.state_queries_per_s:g})")
+    opts = [] if cfg.deadline is None else ["--deadline", repr(cfg.deadline)]
+    if cfg.startup_wait != FusionConfig.startup_wait:
+        opts += ["--startup-wait", repr(cfg.startup_wait)]
+    opts += [] if cfg.speed is None else ["--speed", repr(cfg.speed)]
+    return ["fusion", "--id", cfg.fid, *runtime.loop_argv(cfg.loop, opts)]

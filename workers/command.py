@@ -1,0 +1,41 @@
+"""A worker's command line: :func:`argv` of a :class:`WorkerConfig` (``--id WID``, or
+``--spare``), and :func:`add_arguments` and :func:`config` reading it back. ``pac run`` and
+launch manifests build workers' commands here, ``pac worker`` parses them."""
+
+from __future__ import annotations
+
+import argparse
+
+from pac import runtime
+from pac.workers.service import WorkerConfig
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--id", dest="wid", metavar="WID",
+                     help="hypothesis id from the scenario (sim1/sim2: j1 j2 j3 j4)")
+    who.add_argument("--spare", action="store_true",
+                     help="start without an id and become the worker whose id arrives on "
+                          "stdin (one line)")
+    runtime.add_loop_arguments(p)
+
+
+def config(args: argparse.Namespace) -> WorkerConfig:
+    """ValueError for an id outside the scenario's bank, or a spare with --secure."""
+    loop = runtime.loop_ref(args)
+    ids = loop.scenario.hypothesis_ids
+    if not args.spare and args.wid not in ids:
+        raise ValueError(f"--id {args.wid!r}: not a hypothesis of {loop.scenario.name} "
+                         f"(ids: {', '.join(ids)})")
+    return WorkerConfig(loop=loop, wid=None if args.spare else args.wid)
+
+
+def argv(cfg: WorkerConfig) -> list[str]:
+    """``worker --id WID SCENARIO ...`` (``--spare`` for a spare): what :func:`config` reads
+    back as ``cfg``."""
+    if cfg.handoff_timeout != WorkerConfig.handoff_timeout:
+        raise ValueError(f"WorkerConfig.handoff_timeout = {cfg.handoff_timeout!r}: a worker's "
+                         f"command line has no option for it (default "
+                         f"{WorkerConfig.handoff_timeout:g})")
+    who = ["--spare"] if cfg.wid is None else ["--id", cfg.wid]
+    return ["worker", *who, *runtime.loop_argv(cfg.loop)]
