@@ -26,6 +26,7 @@ from pac.cli.simulate import print_summary
 from pac.core import scenario
 from pac.deploy.run import Fault, RunConfig
 from pac.deploy.run import run as run_loop
+from pac.plant.service import REALTIME_DEADLINE_TICKS
 from pac.runtime import positive_float, positive_int
 
 
@@ -50,11 +51,13 @@ def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> No
     p.add_argument("--fusion", type=positive_int, default=2, metavar="N",
                    help="fusion replicas (hot standby; default %(default)s)")
     p.add_argument("--fusion-deadline", type=positive_float, metavar="SECONDS",
-                   help="fusion waits for reports this long (default 0.1 s lockstep, "
-                        "half a tick real time; real time: below the tick)")
+                   help=f"fusion waits for reports this long (default "
+                        f"{RunConfig.LOCKSTEP_FUSION_DEADLINE:g} s lockstep, the service's half "
+                        f"a tick real time; real time: below the tick)")
     p.add_argument("--plant-deadline", type=positive_float, metavar="SECONDS",
-                   help="plant waits for u(k) this long (default 1 s lockstep, 0.9 tick; "
-                        "real time: below the tick)")
+                   help=f"plant waits for u(k) this long (default "
+                        f"{RunConfig.LOCKSTEP_PLANT_DEADLINE:g} s lockstep, the service's "
+                        f"{REALTIME_DEADLINE_TICKS:g} tick real time)")
     p.add_argument("--spares", type=int, default=1, metavar="N",
                    help="spare worker processes kept ready (imports done, session open); a "
                         "killed worker's id goes to one at once and a new spare starts "

@@ -1,0 +1,252 @@
+"""Each role's command line, built from its config and read back by the ``pac`` command: config
+-> argv (``pac.plant.command``, ``pac.workers.command``, ``pac.fusion.command``,
+``pac.runtime.router_argv``) -> ``pac``'s own parser -> the same config, over lockstep and real
+time, spares, the security profile, explicit and default deadlines, shortened and lengthened
+scenarios; and what ``pac run`` and launch manifests launch is what they configured.
+
+Reference: the config itself (a round trip must give it back field for field), and the
+deadlines each path applied before the command lines had one builder: ``pac run`` lockstep
+0.1 s (fusion) and 1 s (plant), the services' 0.5 s and 2 s, half a tick and 0.9 tick in real
+time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pac import runtime
+from pac.bus import BusConfig
+from pac.cli.main import build_parser
+from pac.core import checks, scenario
+from pac.deploy import manifest
+from pac.deploy.run import RunConfig, process_specs
+from pac.fusion import command as fusion_command
+from pac.fusion import service as fusion_service
+from pac.fusion.service import FusionConfig
+from pac.plant import command as plant_command
+from pac.plant import service as plant_service
+from pac.plant.service import PlantConfig
+from pac.runtime import LoopRef, RouterConfig
+from pac.workers import command as worker_command
+from pac.workers.service import WorkerConfig
+
+REPO = Path(__file__).resolve().parents[1]
+PARSER = build_parser()
+READ = {"plant": plant_command.config, "worker": worker_command.config,
+        "fusion": fusion_command.config, "router": runtime.router_config}
+
+#: The file's own length, shorter (truth and commands cut), longer (the square wave goes on).
+SCENARIOS = [scenario.load("sim1"), scenario.load("sim2"), scenario.load("sim2", 25.0),
+             scenario.load("sim1", 12.3), scenario.load("sim2", 150.0),
+             scenario.load(REPO / "pac/core/scenarios/sim1.toml", 20.0)]
+
+
+def read_back(argv: list[str] | tuple[str, ...]) -> Any:
+    """The config ``pac`` builds from a command line (after ``python -m pac.cli``)."""
+    args = PARSER.parse_args(list(argv))
+    return READ[args.command](args)
+
+
+def rt(**kw: Any) -> Any:
+    return settings(max_examples=25, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow], **kw)
+
+
+ids = st.from_regex(checks.ID_PATTERN, fullmatch=True)
+ports = st.integers(1, 65535)
+seconds = st.floats(0.001, 1e4, allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def loops(draw: st.DrawFn, *, secure: bool | None = None) -> LoopRef:
+    """A loop as a command line can give it: endpoints listened on (and connected to), the
+    security profile's directory or none."""
+    use_secure = draw(st.booleans()) if secure is None else secure
+    proto = "tls" if use_secure else draw(st.sampled_from(["tcp", "udp"]))
+    host = draw(st.sampled_from(["127.0.0.1", "10.231.0.2", "[::1]", "east.example"]))
+    listen = tuple(f"{proto}/{host}:{p}" for p in draw(st.lists(ports, min_size=1, max_size=2)))
+    connect = tuple(f"{proto}/{host}:{p}" for p in draw(st.lists(ports, max_size=3)))
+    fusion_ids = draw(st.none() | st.lists(ids, min_size=1, max_size=3, unique=True).map(tuple))
+    return LoopRef(
+        scenario=draw(st.sampled_from(SCENARIOS)),
+        run_id=draw(st.from_regex(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,20}", fullmatch=True)),
+        vehicle=draw(ids),
+        bus=BusConfig(listen=listen, connect=connect,
+                      base_file=draw(st.none() | st.just("zenoh/base.json5"))),
+        fusion_ids=fusion_ids,
+        secure=Path("/etc/pac/certs") if use_secure else None,
+        identity=draw(st.none() | ids) if use_secure else None)
+
+
+# --------------------------------------------------------------------------- round trips
+
+
+@rt()
+@given(loop=loops(), seed=st.integers(0, 2**31), speed=st.none() | seconds,
+       deadline=st.none() | seconds, forever=st.booleans(),
+       record=st.none() | st.just(Path("out/run/plant_record.npz")),
+       wait_workers=st.integers(0, 64), wait_fusion=st.integers(0, 4),
+       wait_timeout=seconds)
+def test_plant_config_round_trips(loop: LoopRef, seed: int, speed: float | None,
+                                  deadline: float | None, forever: bool, record: Path | None,
+                                  wait_workers: int, wait_fusion: int,
+                                  wait_timeout: float) -> None:
+    cfg = PlantConfig(loop=loop, seed=seed, speed=speed, deadline=deadline, forever=forever,
+                      record=record, wait_workers=wait_workers, wait_fusion=wait_fusion,
+                      wait_timeout=wait_timeout)
+    argv = plant_command.argv(cfg)
+    assert read_back(argv) == cfg, argv
+    assert ("--lockstep" in argv) == cfg.lockstep
+
+
+@rt()
+@given(data=st.data(), spare=st.booleans())
+def test_worker_config_round_trips(data: st.DataObject, spare: bool) -> None:
+    loop = data.draw(loops(secure=False if spare else None))
+    wid = None if spare else data.draw(st.sampled_from(loop.scenario.hypothesis_ids))
+    cfg = WorkerConfig(loop=loop, wid=wid)
+    argv = worker_command.argv(cfg)
+    assert read_back(argv) == cfg, argv
+    assert ("--spare" in argv) == spare and ("--id" in argv) != spare
+
+
+@rt()
+@given(loop=loops(), fid=ids, speed=st.none() | st.floats(0.01, 100.0),
+       below=st.none() | st.floats(0.01, 0.99), startup_wait=seconds)
+def test_fusion_config_round_trips(loop: LoopRef, fid: str, speed: float | None,
+                                   below: float | None, startup_wait: float) -> None:
+    """``below``: the deadline as a fraction of the tick period (real time refuses one at or
+    above it), or none."""
+    period = loop.scenario.dt / (speed or 1.0)
+    deadline = None if below is None else below * period
+    cfg = FusionConfig(loop=loop, fid=fid, deadline=deadline, startup_wait=startup_wait,
+                       speed=speed)
+    argv = fusion_command.argv(cfg)
+    assert read_back(argv) == cfg, argv
+
+
+@rt()
+@given(listen=st.lists(ports, min_size=1, max_size=2), connect=st.lists(ports, max_size=2),
+       vehicle=ids, secure=st.booleans(), identity=st.none() | ids)
+def test_router_config_round_trips(listen: list[int], connect: list[int], vehicle: str,
+                                   secure: bool, identity: str | None) -> None:
+    proto = "tls" if secure else "tcp"
+    cfg = RouterConfig(
+        bus=BusConfig(mode="router", listen=tuple(f"{proto}/10.0.0.1:{p}" for p in listen),
+                      connect=tuple(f"{proto}/10.0.0.2:{p}" for p in connect)),
+        vehicle=vehicle, secure=Path("certs") if secure else None,
+        identity=identity if secure else None)
+    assert read_back(runtime.router_argv(cfg)) == cfg
+
+
+# --------------------------------------------------------------------------- what cannot be said
+
+
+def test_what_a_command_line_cannot_carry_is_refused() -> None:
+    loop = LoopRef(SCENARIOS[0], "r1", bus=BusConfig(listen=("tcp/127.0.0.1:0",)))
+    with pytest.raises(ValueError, match=r"commands_per_s = 5\.0: .*no option"):
+        plant_command.argv(PlantConfig(loop, commands_per_s=5.0))
+    with pytest.raises(ValueError, match=r"handoff_timeout"):
+        worker_command.argv(WorkerConfig(loop, "j1", handoff_timeout=1.0))
+    with pytest.raises(ValueError, match=r"state_queries_per_s"):
+        fusion_command.argv(FusionConfig(loop, "a", state_queries_per_s=1.0))
+    with pytest.raises(ValueError, match=r"only its endpoints"):  # a lease has no option
+        worker_command.argv(WorkerConfig(replace(loop, bus=replace(loop.bus, lease_ms=500)),
+                                         "j1"))
+    with pytest.raises(ValueError, match=r"only its endpoints"):  # it would listen ephemeral
+        worker_command.argv(WorkerConfig(replace(loop, bus=BusConfig(
+            connect=("tcp/127.0.0.1:7447",))), "j1"))
+    with pytest.raises(ValueError, match=r"'sim1' differs from its file 'sim1'"):
+        worker_command.argv(WorkerConfig(replace(loop, scenario=replace(SCENARIOS[0],
+                                                                        u_max=2.0)), "j1"))
+    with pytest.raises(ValueError, match=r"spare worker with --secure"):
+        WorkerConfig(replace(loop, secure=Path("certs")), None)
+
+
+def test_the_worker_command_refuses_an_id_outside_the_bank() -> None:
+    with pytest.raises(ValueError, match=r"--id 'j9': not a hypothesis of sim1 \(ids: j1, "):
+        read_back(["worker", "--id", "j9", "sim1", "--run", "r1"])
+
+
+# --------------------------------------------------------------------------- pac run, manifests
+
+
+@pytest.mark.parametrize(("kw", "deadlines"), [
+    ({"lockstep": True}, ((1.0, 0.1), (1.0, 0.1))),
+    ({"speed": 4.0}, ((None, None), (0.9 * 0.025, 0.5 * 0.025))),
+    ({"speed": 2.0, "plant_deadline": 1.0, "fusion_deadline": 0.04}, ((1.0, 0.04), (1.0, 0.04))),
+    ({"lockstep": True, "router": True, "spares": 2}, ((1.0, 0.1), (1.0, 0.1))),
+    ({"lockstep": True, "secure": Path("certs")}, ((1.0, 0.1), (1.0, 0.1))),
+], ids=["lockstep", "real-time", "paced", "router-spares", "secure"])
+def test_pac_run_launches_what_it_configured(
+        kw: dict[str, Any], deadlines: tuple[tuple[float | None, float | None], ...]) -> None:
+    """Every child of a run reads back as the run's own role config; deadlines left to the
+    services are not written (``given``) but apply (``applied``): pac run's own in lockstep,
+    the services' half and 0.9 tick in real time."""
+    (given_, applied) = deadlines
+    cfg = RunConfig(scenario=SCENARIOS[2], out=Path("unused"), endpoint="tcp/127.0.0.1:7450",
+                    **kw)
+    specs = {s.name: read_back(s.argv[3:]) for s in process_specs(cfg, Path("rec.npz"))}
+    plant = specs["plant"]
+    assert plant == cfg.plant_config(Path("rec.npz"))
+    assert (plant.deadline, specs["fusion-a"].deadline) == given_
+    assert (plant.control_deadline, specs["fusion-b"].tick_deadline) == pytest.approx(applied)
+    assert (cfg.plant_deadline_s, cfg.fusion_deadline_s) == pytest.approx(applied)
+    for fid in cfg.fusion_ids:
+        assert specs[f"fusion-{fid}"] == cfg.fusion_config(fid)
+    for wid in cfg.scenario.hypothesis_ids:
+        assert specs[f"worker-{wid}"] == WorkerConfig(cfg.loop(), wid)
+    spares = [v for k, v in specs.items() if k.startswith("spare-")]
+    assert spares == ([] if "secure" in kw else [WorkerConfig(cfg.loop(), None)] * cfg.spares)
+    if cfg.router:
+        assert specs["router"].bus.listen == (cfg.endpoint,)
+    assert plant.loop.scenario == SCENARIOS[2] and plant.loop.scenario.duration == 25.0
+
+
+def test_the_services_defaults_are_defined_once() -> None:
+    """The values each path applied before: `pac plant`/`pac fusion` and manifests (the
+    services'), `pac run` (its own in lockstep)."""
+    assert (plant_service.default_deadline(None), fusion_service.default_deadline(None)) == \
+        (2.0, 0.5)
+    assert (plant_service.default_deadline(0.1), fusion_service.default_deadline(0.1)) == \
+        pytest.approx((0.09, 0.05))
+    assert (RunConfig.LOCKSTEP_PLANT_DEADLINE, RunConfig.LOCKSTEP_FUSION_DEADLINE) == (1.0, 0.1)
+    args = PARSER.parse_args(["fusion", "--id", "a", "sim1", "--run", "r", "--speed", "4"])
+    assert fusion_command.config(args).tick_deadline == pytest.approx(0.0125)
+
+
+@pytest.mark.parametrize("example", ["netns.toml", "local.toml"])
+def test_a_manifest_launches_what_it_says(example: str) -> None:
+    m = manifest.load(REPO / "deploy" / "examples" / example)
+    sc = m.scenario
+    for host in m.host_names:
+        for spec in m.processes_for(host):
+            cfg = read_back(spec.argv[3:])
+            if isinstance(cfg, RouterConfig):
+                continue
+            loop = cfg.loop
+            assert (loop.run_id, loop.vehicle, loop.fusion_ids) == (
+                sc.run_id, sc.vehicle, tuple(m.fusion_ids))
+            assert loop.scenario == m.loop_scenario
+            if isinstance(cfg, PlantConfig):
+                assert (cfg.seed, cfg.speed, cfg.forever, cfg.control_deadline) == (
+                    sc.seed, sc.speed, True, pytest.approx(0.9 * 0.1 / sc.speed))
+            elif isinstance(cfg, FusionConfig):
+                assert cfg.tick_deadline == pytest.approx(sc.deadline or 0.5 * 0.1 / sc.speed)
+
+
+def test_a_router_with_no_listen_endpoint_listens_on_the_default() -> None:
+    assert read_back(["router"]) == RouterConfig(
+        bus=BusConfig(mode="router", listen=(runtime.DEFAULT_ENDPOINT,)))
+
+
+def test_the_duration_is_given_only_when_it_is_not_the_files() -> None:
+    sc = scenario.load("sim2")
+    assert runtime.scenario_argv(sc) == ["sim2"]
+    assert runtime.scenario_argv(sc.with_duration(30.0)) == ["sim2", "--duration", "30.0"]
