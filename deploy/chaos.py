@@ -50,7 +50,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from pac import wire
+from pac import runtime, wire
 from pac.bus import BusConfig
 from pac.core import checks
 from pac.core import scenario as scenario_mod
@@ -107,7 +107,7 @@ class ChaosConfig:
     fusion: int = 2
     fusion_deadline: float = 0.04
     plant_deadline: float = 1.0
-    endpoint: str = "tcp/127.0.0.1:7447"
+    endpoint: str = runtime.DEFAULT_ENDPOINT
     stop_hold: tuple[float, float] = (0.2, 1.5)
     partition_hold: tuple[float, float] = (3.0, 8.0)
     max_concurrent: int = 2

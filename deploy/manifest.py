@@ -310,8 +310,7 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
     try:
         sc = scenario_mod.load(section.name)
     except scenario_mod.ScenarioError as exc:
-        raise ManifestError(str(checks.invalid("scenario.name", section.name, str(exc)))) \
-            from None
+        raise checks.invalid("scenario.name", section.name, str(exc)) from None
     if section.duration is not None:
         sc = sc.with_duration(section.duration)
     hyp_ids = sc.hypothesis_ids

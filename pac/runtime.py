@@ -1,9 +1,9 @@
-"""What every long-running ``pac`` process shares: which loop it serves (:class:`LoopRef`)
-and its command line — built and parsed here and in each role's ``command`` module
-(``pac.plant.command``, ``pac.workers.command``, ``pac.fusion.command``), so that ``pac run``,
-launch manifests and the ``pac`` commands agree — logging, and a stop event set by
-SIGINT/SIGTERM (docs/architecture.md §7: typed ``main(config)``, clean shutdown, sessions
-always closed)."""
+"""What every long-running ``pac`` process shares: the loop it serves (:class:`LoopRef`; a
+router's :class:`RouterConfig`), the command-line options common to them, built and read here
+(each role's own in ``pac.plant.command``, ``pac.workers.command``, ``pac.fusion.command``) so
+that ``pac run``, launch manifests and the ``pac`` commands give a process the same config,
+logging, and a stop event set by SIGINT/SIGTERM (docs/architecture.md §7: typed
+``main(config)``, clean shutdown, sessions always closed)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from types import FrameType
 
 from pac import wire
 from pac.bus import BusConfig, security
+from pac.core import checks
 from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 
@@ -97,12 +98,13 @@ def positive_float(text: str) -> float:
 
 
 def id_list(text: str) -> tuple[str, ...]:
-    """``a,b`` -> ``("a", "b")``: distinct protocol ids (an argparse type)."""
+    """``a,b`` -> ``("a", "b")``: distinct ids (:func:`pac.core.checks.identifier`; an
+    argparse type)."""
     ids = tuple(t.strip() for t in text.split(",") if t.strip())
     try:
-        for i in ids:
-            wire.vehicle_prefix(i)  # the id syntax of a key chunk
-    except wire.WireError as exc:
+        for i, ident in enumerate(ids):
+            checks.identifier(ident, f"[{i}]")
+    except checks.FieldError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     if not ids or len(set(ids)) != len(ids):
         raise argparse.ArgumentTypeError(f"expected distinct comma-separated ids, got {text!r}")
