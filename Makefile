@@ -22,9 +22,10 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest -q
 
-# Unit and contract tests without the slow ones: under a minute, for the edit-test loop.
+# Unit and contract tests without the slow ones, on both cores (pytest-xdist): under a
+# minute, for the edit-test loop. `make test` runs them all, one at a time.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow" tests/unit tests/contract
+	$(BIN)/python -m pytest -q -n 2 -m "not slow" tests/unit tests/contract
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_engine.py

@@ -7,8 +7,9 @@ import math
 from hypothesis import strategies as st
 
 from pac import wire
+from pac.core import checks
 
-ids = st.from_regex(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,15}", fullmatch=True)
+ids = st.from_regex(checks.ID_PATTERN, fullmatch=True)
 runs = st.from_regex(r"[!-~]{1,24}", fullmatch=True)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 ticks = st.integers(0, wire.MAX_TICK)

@@ -5,7 +5,6 @@ written into a ``zenoh.Config``) and the helpers that build one for a peer mesh 
 from __future__ import annotations
 
 import json
-import math
 import re
 import socket
 from collections.abc import Sequence
@@ -13,6 +12,8 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 import zenoh
+
+from pac.core import checks
 
 
 class BusConfigError(ValueError):
@@ -76,39 +77,29 @@ class BusConfig:
     linger_guard: bool = True
 
     def __post_init__(self) -> None:
-        if self.mode not in _MODES:
-            raise BusConfigError(f"BusConfig.mode: expected one of {_MODES}, got {self.mode!r}")
-        for name in ("listen", "connect"):
-            value = getattr(self, name)
-            if isinstance(value, str) or not isinstance(value, (tuple, list)):
-                raise BusConfigError(f"BusConfig.{name}: expected a tuple of endpoints, "
-                                     f"got {value!r}")
-            for ep in value:
-                if not isinstance(ep, str) or not _ENDPOINT_RE.fullmatch(ep):
-                    raise BusConfigError(f"BusConfig.{name}: expected 'proto/address' "
-                                         f"endpoints, got {ep!r}")
-            object.__setattr__(self, name, tuple(value))
-        for name in ("lease_ms", "keep_alive", "retry_init_ms", "retry_max_ms",
-                     "open_timeout_ms"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise BusConfigError(f"BusConfig.{name}: expected int > 0, got {value!r}")
-        if self.retry_max_ms < self.retry_init_ms:
-            raise BusConfigError(f"BusConfig.retry_max_ms: expected >= retry_init_ms "
-                                 f"({self.retry_init_ms}), got {self.retry_max_ms!r}")
-        if not (isinstance(self.retry_factor, (int, float)) and math.isfinite(self.retry_factor)
-                and self.retry_factor >= 1.0):
-            raise BusConfigError(f"BusConfig.retry_factor: expected finite >= 1, "
-                                 f"got {self.retry_factor!r}")
-        for pair in self.overrides:
-            if not (isinstance(pair, tuple) and len(pair) == 2
-                    and all(isinstance(s, str) and s for s in pair)):
-                raise BusConfigError(f"BusConfig.overrides: expected (path, json5) pairs, "
-                                     f"got {pair!r}")
-        object.__setattr__(self, "overrides", tuple(self.overrides))
-        if not isinstance(self.linger_guard, bool):
-            raise BusConfigError(f"BusConfig.linger_guard: expected bool, "
-                                 f"got {self.linger_guard!r}")
+        with checks.reported_as(BusConfigError):
+            checks.choice(self.mode, "BusConfig.mode", _MODES)
+            for name in ("listen", "connect"):
+                value = getattr(self, name)
+                if isinstance(value, str) or not isinstance(value, (tuple, list)):
+                    raise checks.invalid(f"BusConfig.{name}", value,
+                                         "must be a tuple of endpoints")
+                for i, ep in enumerate(value):
+                    checks.matches(ep, f"BusConfig.{name}[{i}]", _ENDPOINT_RE,
+                                   "must be a 'proto/address' endpoint")
+                object.__setattr__(self, name, tuple(value))
+            for name in ("lease_ms", "keep_alive", "retry_init_ms", "retry_max_ms",
+                         "open_timeout_ms"):
+                checks.integer(getattr(self, name), f"BusConfig.{name}", ge=1)
+            checks.integer(self.retry_max_ms, "BusConfig.retry_max_ms", ge=self.retry_init_ms)
+            checks.number(self.retry_factor, "BusConfig.retry_factor", ge=1.0)
+            for i, pair in enumerate(self.overrides):
+                if not (isinstance(pair, tuple) and len(pair) == 2
+                        and all(isinstance(s, str) and s for s in pair)):
+                    raise checks.invalid(f"BusConfig.overrides[{i}]", pair,
+                                         "must be a (path, json5) pair of non-empty strings")
+            object.__setattr__(self, "overrides", tuple(self.overrides))
+            checks.boolean(self.linger_guard, "BusConfig.linger_guard")
 
     def insertions(self) -> list[tuple[str, str]]:
         """The ``(path, json5)`` pairs :meth:`to_zenoh` inserts, in order."""

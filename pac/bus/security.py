@@ -56,6 +56,7 @@ from typing import Any, Final
 
 from pac import wire
 from pac.bus.config import BusConfig
+from pac.core import checks
 
 CA_CERT: Final = "ca.pem"
 CA_KEY: Final = "ca.key"
@@ -87,13 +88,15 @@ class SecurityError(ValueError):
 
 
 def worker_identity(wid: str) -> str:
-    """``worker-<wid>``."""
-    return _checked(WORKER_PREFIX + wid)
+    """``worker-<wid>``, ``wid`` by the one id rule (:data:`pac.core.checks.ID_PATTERN`)."""
+    with checks.reported_as(SecurityError):
+        return _checked(WORKER_PREFIX + checks.identifier(wid, "wid"))
 
 
 def fusion_identity(fid: str) -> str:
-    """``fusion-<fid>``."""
-    return _checked(FUSION_PREFIX + fid)
+    """``fusion-<fid>``, ``fid`` by the one id rule (:data:`pac.core.checks.ID_PATTERN`)."""
+    with checks.reported_as(SecurityError):
+        return _checked(FUSION_PREFIX + checks.identifier(fid, "fid"))
 
 
 def identity_for(role: str, ident: str | None = None) -> str:

@@ -11,9 +11,9 @@ import re
 from collections.abc import Collection, Mapping
 from typing import Any, Final
 
+from pac.core import checks
 from pac.wire.rejects import RejectReason, _fail
 
-_ID: Final = r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}"
 _RUN: Final = r"[!-~]{1,128}"
 _PARAM: Final = r"[A-Za-z_][A-Za-z0-9_]{0,31}"
 
@@ -53,13 +53,14 @@ class _Syntax:
             raise _fail(f"{path} key", self.what, key, RejectReason.RANGE)
 
 
-_IDS: Final = _Syntax(_ID, f"expected id matching {_ID}")
+_IDS: Final = _Syntax(checks.ID_PATTERN, f"expected id matching {checks.ID_PATTERN}")
 _RUNS: Final = _Syntax(_RUN, "expected 1-128 printable non-space ASCII chars")
 _PARAMS: Final = _Syntax(_PARAM, f"expected parameter name {_PARAM}")
 
 
 def _check_id(path: str, value: Any) -> str:
-    """An id usable as one key chunk: 1-64 chars of [A-Za-z0-9_.-], not starting with . or -."""
+    """An id by the one rule of :data:`pac.core.checks.ID_PATTERN` (a key chunk, a process
+    name, a certificate identity's suffix)."""
     if not isinstance(value, str):
         raise _fail(path, "expected str id", value, RejectReason.TYPE)
     _IDS.check(path, value)

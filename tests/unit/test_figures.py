@@ -52,6 +52,7 @@ def assert_png(path: Path) -> None:
     assert img.ndim == 3 and float(np.ptp(img[..., :3])) > 0.5, path  # has contrast
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_sim2_auto_writes_figures_7_to_11(sim2: Simulation, tmp_path: Path) -> None:
     assert len(sim2.summary["segments"]) == 2
     paths = write_figures(sim2.arrays, sim2.summary, tmp_path)
@@ -70,6 +71,7 @@ def test_sim1_auto_writes_figures_2_to_6(sim1: Simulation, tmp_path: Path) -> No
         assert_png(p)
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_all_writes_both_numberings_from_the_same_data(sim2: Simulation, tmp_path: Path) -> None:
     paths = write_figures(sim2.arrays, sim2.summary, tmp_path, which="all")
     assert [p.name for p in paths] == sorted(SIM1_FILES + SIM2_FILES)
@@ -88,11 +90,13 @@ def test_numbering_rule() -> None:
         figure_names("sim3", 1)
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_without_summary_segments_come_from_J_true(sim2: Simulation, tmp_path: Path) -> None:
     paths = write_figures(sim2.arrays, {}, tmp_path)
     assert [p.name for p in paths] == SIM2_FILES
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_distributed_run_with_alive_mask(sim2: Simulation, tmp_path: Path) -> None:
     one_run = ("z", "u", "u_desired", "x_true", "x_hat", "posterior")
     arrays: dict[str, Any] = {k: (v[:1] if k in one_run else v) for k, v in sim2.arrays.items()}
@@ -114,6 +118,7 @@ def test_missing_arrays_are_a_clear_error(sim2: Simulation, tmp_path: Path) -> N
         write_figures(arrays, sim2.summary, tmp_path)
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_cli_writes_into_the_run_directory(
     sim2_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -124,6 +129,7 @@ def test_cli_writes_into_the_run_directory(
         assert_png(sim2_dir / name)
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_cli_out_and_which(
     sim2_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -149,6 +155,7 @@ def test_cli_help_describes_the_command(capsys: pytest.CaptureFixture[str]) -> N
     assert "fig07" in text and "--which" in text and "examples" in text
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_ticks_without_control_are_gaps_not_zeros(sim2: Simulation, tmp_path: Path) -> None:
     """A distributed run's missed ticks hold NaN estimates (pac.plant.service.Recorder): every
     estimate and error curve has a gap there (NaN in the line's data, which matplotlib does not

@@ -45,6 +45,9 @@ from hypothesis import strategies as st
 from pac import wire
 from pac.wire import MAX_PAYLOAD_BYTES, RejectReason, WireError
 
+#: 10 000 generated cases (~2 min): in `make test`, not in `make test-fast`.
+pytestmark = pytest.mark.slow
+
 #: Bound on one decode [s]. The worst case measured on the 2-core CI machine is ≈ 0.1 s (a
 #: 64 KiB payload of 60 000 empty arrays, every one visited by the type/depth check); a hang
 #: or a super-linear path would blow it by orders of magnitude.
@@ -169,8 +172,8 @@ def traced(fn: Callable[[], Any]) -> int:
 
 # ------------------------------------------------------------------------------ strategies
 
-ID_FIRST = string.ascii_letters + string.digits + "_"
-ID_CHARS = ID_FIRST + ".-"
+ID_FIRST = string.ascii_letters + string.digits  # the one id rule: pac.core.checks.ID_PATTERN
+ID_CHARS = ID_FIRST + "_-"
 ids = st.builds(lambda a, b: a + b, st.sampled_from(ID_FIRST),
                 st.text(ID_CHARS, max_size=12)) | st.sampled_from(["j1", "j2", "a", "b"])
 runs = st.text(string.ascii_letters + string.digits + "-_.!~", min_size=1, max_size=16)

@@ -45,6 +45,7 @@ def textbook_step(x, P, z, u_prev, Phi, G, Qd, Hm, R, first):
     return x_new, P_new, ll
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_step_equals_textbook_over_thousands_of_steps():
     """kalman.step (Joseph form) vs the textbook filter on a random stable system for 3000
     ticks, both fed the same simulated measurements and controls."""

@@ -228,6 +228,7 @@ def run_ticks(sc: Scenario, fusion: Fusion, ticks: range, forge: object = None,
         assert fusion.poll(t + 0.02) is not None
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_forged_implausible_reports_beside_the_real_ones_cost_nothing(sc: Scenario) -> None:
     ref, ref_controls = make_fusion(sc)
     run_ticks(sc, ref, range(20))
@@ -250,6 +251,7 @@ def test_forged_implausible_reports_beside_the_real_ones_cost_nothing(sc: Scenar
     assert controls[-1].implausible == {"j1": 40}  # shown to the monitor
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_a_persistent_liar_is_quarantined_and_reenters_at_the_floor(sc: Scenario) -> None:
     fusion, controls = make_fusion(sc)
     run_ticks(sc, fusion, range(5))
@@ -271,6 +273,7 @@ def test_a_persistent_liar_is_quarantined_and_reenters_at_the_floor(sc: Scenario
     assert math.isclose(controls[-1].posterior["j1"], sc.floor, rel_tol=1e-2)
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_far_future_reports_and_measurements_open_and_freeze_nothing(sc: Scenario) -> None:
     fusion, controls = make_fusion(sc)
     run_ticks(sc, fusion, range(3))
@@ -284,6 +287,7 @@ def test_far_future_reports_and_measurements_open_and_freeze_nothing(sc: Scenari
     assert all(len(c.alive) == 4 for c in controls)
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_a_duplicate_token_of_a_dead_worker_costs_only_a_few_deadline_waits(
         sc: Scenario) -> None:
     fusion, _ = make_fusion(sc)

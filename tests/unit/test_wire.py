@@ -274,7 +274,8 @@ def test_bad_run_id_syntax(run: str) -> None:
     assert err.reason is RejectReason.RANGE and "Measurement.run" in str(err)
 
 
-@pytest.mark.parametrize("wid", ["", "a/b", "*", "**", "$x", "-lead", ".dot", "x" * 65, "a b"])
+@pytest.mark.parametrize(
+    "wid", ["", "a/b", "*", "**", "$x", "-lead", ".dot", "_lead", "a.b", "x" * 33, "a b"])
 def test_bad_worker_id(wid: str) -> None:
     err = reject("WorkerReport", as_map("WorkerReport") | {"wid": wid})
     assert err.reason is RejectReason.RANGE and "WorkerReport.wid" in str(err)
@@ -393,14 +394,15 @@ def test_oversize_payload(name: str) -> None:
 
 
 def test_largest_legal_message_fits_the_size_cap() -> None:
-    # worst case: 256 hypotheses with 64-char ids in posterior, alive and missing
-    wids = [f"{i:03d}" + "w" * 61 for i in range(2 * wire.MAX_ENTRIES)]
-    msg = wire.FusionControl(run="r" * 128, k=wire.MAX_TICK, fid="f" * 64, u=1.0,
+    # worst case: 256 hypotheses with 32-char ids (the longest, pac.core.checks.ID_PATTERN)
+    # in posterior, alive and missing
+    wids = [f"{i:03d}" + "w" * 29 for i in range(2 * wire.MAX_ENTRIES)]
+    msg = wire.FusionControl(run="r" * 128, k=wire.MAX_TICK, fid="f" * 32, u=1.0,
                              posterior={w: 1.0 / 256 for w in wids[:256]}, x=(0.0, 0.0, 0.0),
                              alive=wids[:256], missing=wids[256:], fallback=False,
                              rejected=2**63 - 1)
     payload = msg.encode()
-    assert 40_000 < len(payload) < wire.MAX_PAYLOAD_BYTES
+    assert 20_000 < len(payload) < wire.MAX_PAYLOAD_BYTES
     assert wire.decode_fusion_control(payload) == msg
 
 

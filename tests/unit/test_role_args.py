@@ -36,7 +36,7 @@ from pac.runtime import LoopRef, RouterConfig
 from pac.workers import command as worker_command
 from pac.workers.service import WorkerConfig
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PARSER = build_parser()
 READ = {"plant": plant_command.config, "worker": worker_command.config,
         "fusion": fusion_command.config, "router": runtime.router_config}
