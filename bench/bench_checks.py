@@ -110,11 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     n = 500 if args.quick else 5000
     text = render(measure(n), n, report.machine_info())
-    print(text)
-    out_dir = args.out_dir or (None if args.quick else report.DOCS)
-    if out_dir is not None:
-        report.write_section(out_dir / "benchmarks.md", text)
-        print(f"wrote {out_dir / 'benchmarks.md'}")
+    report.publish(text, args.out_dir or (None if args.quick else report.DOCS))
     return 0
 
 

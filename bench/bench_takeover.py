@@ -167,11 +167,8 @@ def main(argv: list[str] | None = None) -> int:
               f"kill -> back {stats(r.kill_to_back)}, never out {r.never_out}, "
               f"never back {r.never_back}, missed {r.missed}", flush=True)
     section = render(results, args.every, (load0, report.load1()), report.machine_info())
-    print("\n" + section)
-    out_dir = args.out_dir or (report.DOCS if args.kills >= 20 else None)
-    if out_dir is not None:
-        report.write_section(out_dir / "benchmarks.md", section)
-        print(f"wrote {out_dir / 'benchmarks.md'}")
+    print()
+    report.publish(section, args.out_dir or (report.DOCS if args.kills >= 20 else None))
     return 0
 
 

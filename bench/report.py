@@ -249,3 +249,11 @@ def write_section(path: Path, section: str) -> None:
         new = "".join(lines[:b[0]]) + section.rstrip("\n") + "\n" + ("\n" + tail if tail else "")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(new)
+
+
+def publish(section: str, out_dir: Path | None) -> None:
+    """Print ``section``; with ``out_dir``, also write it into ``out_dir/benchmarks.md``."""
+    print(section)
+    if out_dir is not None:
+        write_section(out_dir / "benchmarks.md", section)
+        print(f"wrote {out_dir / 'benchmarks.md'}")

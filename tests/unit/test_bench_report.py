@@ -226,3 +226,14 @@ def test_template_has_the_headings_of_its_section_in_the_docs(name: str) -> None
     section = report.read_section(report.DOCS / "benchmarks.md", heading)
     assert section is not None, f"docs/benchmarks.md has no {heading!r}"
     assert _outline(template) == _outline(section)
+
+
+def test_publish_prints_and_writes_only_with_a_directory(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    section = "## Wire codec\n\n| a |\n|---|\n| 1 |\n"
+    report.publish(section, None)
+    assert section in capsys.readouterr().out
+    assert list(tmp_path.iterdir()) == []
+    report.publish(section, tmp_path)
+    assert (tmp_path / "benchmarks.md").read_text() == "# Benchmarks\n\n" + section
+    assert "wrote" in capsys.readouterr().out
