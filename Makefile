@@ -19,13 +19,17 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
+# The unit and contract tests on both cores, a file per worker (the fuzzer counts its cases
+# per module), then the system tests (real processes on real
+# timing: one at a time).
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit tests/contract
+	$(BIN)/python -m pytest -q tests/system
 
 # Unit and contract tests without the slow ones, on both cores (pytest-xdist): under a
-# minute, for the edit-test loop. `make test` runs them all, one at a time.
+# minute, for the edit-test loop. `make test` runs them all.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 -m "not slow" tests/unit tests/contract
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not slow" tests/unit tests/contract
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_engine.py
