@@ -14,6 +14,8 @@ from pac.cli.args import CliError
 #: or to build its parser.
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("simulate", "pac.cli.simulate", "in-process Monte Carlo engine (the reference)"),
+    ("scenario", "pac.cli.scenario",
+     "show a scenario as a commented TOML file, or check one without running it"),
     ("figures", "pac.cli.figures", "draw the paper's figures 2-11 from a run directory"),
     ("demo", "pac.cli.demo",
      "the main job: Simulation II as a distributed loop, a worker killed part-way"),
