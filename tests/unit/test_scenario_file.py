@@ -12,7 +12,6 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
-import tomllib
 from dataclasses import replace
 from importlib import resources
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import tomllib
 from conftest import DELETE
 
 from pac.cli.scenario import check_line, fields_markdown
@@ -156,8 +156,7 @@ def test_show_comments_every_field_with_its_unit_and_meaning(sim1):
 
 
 def test_show_refuses_hypotheses_that_are_not_a_grid(sim1):
-    odd = replace(sim1, hypotheses=sim1.hypotheses[:1] + (
-        scenario.Hypothesis("x", 5120.0, 99.0),))
+    odd = replace(sim1, hypotheses=(sim1.hypotheses[0], scenario.Hypothesis("x", 5120.0, 99.0)))
     with pytest.raises(ValueError, match="not a J × C grid"):
         scenario.to_toml(odd)
 
@@ -182,7 +181,8 @@ def test_pac_scenario_check_a_good_file(tmp_path: Path):
     assert proc.stdout == (f"{path}: ok: scenario 'small', 4 hypotheses, 1 truth segment, "
                            "60 s, 600 ticks\n")
     proc = pac("scenario", "check", "sim2")
-    assert proc.stdout == "sim2: ok: scenario 'sim2', 4 hypotheses, 2 truth segments, 90 s, 900 ticks\n"
+    assert proc.stdout == ("sim2: ok: scenario 'sim2', 4 hypotheses, 2 truth segments, 90 s, "
+                           "900 ticks\n")
 
 
 @pytest.mark.parametrize(("text", "parts"), [
