@@ -116,12 +116,12 @@ def summary_table(s: dict[str, object]) -> Table:
         def fmt(v: object) -> str:
             return "never" if v is None else f"{v:.1f} s"
 
-        t.add_row(f"J = {seg['J_true']:g} from {seg['t_start']:g} s",
+        t.add_row(f"J = {seg['J_true']:g} from {seg['t_start_s']:g} s",
                   f"{seg['true_id']} largest after {fmt(seg['time_to_largest_s'])}, "
-                  f">= 0.9 after {fmt(seg['time_to_0.9_s'])}")
+                  f">= 0.9 after {fmt(seg['time_to_p90_s'])}")
     cost = s.get("cost")
     if isinstance(cost, dict) and "adaptive" in cost:
         t.add_row("eq. (4) cost", f"{cost['adaptive']['mean']:.4g}")
-    t.add_row("rms(u - u_desired)", f"{s['control_rms_error']:.4g}")
+    t.add_row("rms(u - u_desired)", f"{s['control_rms_error_vs_known_J_V']:.4g}")
     return t
 

@@ -56,11 +56,12 @@ def print_summary(summary: dict[str, object], out_dir: str) -> None:
         def fmt(v: object) -> str:
             return "never" if v is None else f"{v:.1f} s"
 
-        print(f"  from t = {seg['t_start']:g} s, true J = {seg['J_true']:g} ({seg['true_id']}): "
+        print(f"  from t = {seg['t_start_s']:g} s, true J = {seg['J_true']:g} ({seg['true_id']}): "
               f"largest after {fmt(seg['time_to_largest_s'])}, "
-              f">= 0.9 after {fmt(seg['time_to_0.9_s'])}")
-    print(f"  orientation MSE (eq. 10, mean over ticks): {s['mse_orientation_mean']:.4g}")
-    print(f"  rms(u - u_desired): {s['control_rms_error']:.4g}")
+              f">= 0.9 after {fmt(seg['time_to_p90_s'])}")
+    print(f"  heading estimate MSE (eq. 10, mean over ticks): "
+          f"{s['heading_estimate_mse_deg2']:.4g} deg²")
+    print(f"  rms(u - u of the known_J controller): {s['control_rms_error_vs_known_J_V']:.4g} V")
     cost = s.get("cost")
     if isinstance(cost, dict):
         parts = [f"{k} {v['mean']:.4g}" for k, v in cost.items() if isinstance(v, dict)]

@@ -178,7 +178,7 @@ def _segments(
         return [dict(s) for s in segs]
     J = arrays.get("J_true")
     if J is None or np.size(J) == 0:
-        return [{"t_start": float(t[0]) if t.size else 0.0}]
+        return [{"t_start_s": float(t[0]) if t.size else 0.0}]
     return [outputs.segment_entry(seg, t, []) for seg in outputs.segments(J)]
 
 
@@ -230,8 +230,8 @@ def _zoom_windows(d: _Data, most: int = 3) -> list[tuple[float, float]]:
     t0, t1 = float(d.t[0]), float(d.t[-1])
     out = []
     for seg in d.segments[:most]:
-        ts = float(seg["t_start"])
-        t09 = seg.get("time_to_0.9_s")
+        ts = float(seg["t_start_s"])
+        t09 = seg.get("time_to_p90_s")
         width = 5.0 if t09 is None else min(max(math.ceil(float(t09) + 2.0), 3.0), 8.0)
         a = max(t0, ts - (0.5 if ts > t0 else 0.0))
         b = min(t1, ts + width)
@@ -259,7 +259,7 @@ def _mark_segments(ax: Axes, d: _Data, annotate: bool = False) -> None:
     """A dotted vertical line at the start of every later segment (optionally its new J)."""
     trans = ax.get_xaxis_transform()
     for seg in d.segments[1:]:
-        ts = float(seg["t_start"])
+        ts = float(seg["t_start_s"])
         ax.axvline(ts, color=C_SEG, linestyle=":", linewidth=1.3, zorder=1)
         if annotate and seg.get("J_true") is not None:
             label = f"J → {float(seg['J_true']):g}"
@@ -349,10 +349,10 @@ def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
         lines.append(line)
     _mark_segments(ax, d, annotate=main)
     for seg in d.segments:
-        t09, k = seg.get("time_to_0.9_s"), seg.get("true_index")
+        t09, k = seg.get("time_to_p90_s"), seg.get("true_index")
         if t09 is None or k is None:
             continue
-        ti = float(seg["t_start"]) + float(t09)
+        ti = float(seg["t_start_s"]) + float(t09)
         ax.plot([ti], [0.9], marker="o", markersize=6 if main else 4.5,
                 markerfacecolor="white", markeredgecolor=d.hyp_colors[int(k)],
                 markeredgewidth=1.6, zorder=5)

@@ -174,7 +174,7 @@ class Segment:
     C: float | None  # None: not known
     true_index: int | None  # see true_hypothesis
     to_largest: int | None  # first tick (from k0) at which its posterior is the largest
-    to_09: int | None  # first tick (from k0) at which its posterior is >= 0.9
+    to_p90: int | None  # first tick (from k0) at which its posterior is >= 0.9
 
 
 def segments(J_true: Array, C_true: Array | None = None, posterior: Array | None = None,
@@ -203,19 +203,19 @@ def segments(J_true: Array, C_true: Array | None = None, posterior: Array | None
         J0, C0 = float(J[k0]), float(C[k0])
         C_seg = C0 if math.isfinite(C0) else None
         i = true_hypothesis(J0, C_seg, hyp_J, hyp_C)
-        k_large = k_09 = None
+        k_large = k_p90 = None
         if i is not None and posterior is not None:
             p = posterior[k0:k1]
             p_true = p[:, i]
             others = np.delete(p, i, axis=1)
             k_large = first_tick(p_true > (others.max(axis=1) if others.shape[1] else -np.inf))
-            k_09 = first_tick(p_true >= 0.9)
-        out.append(Segment(k0, k1, J0, C_seg, i, k_large, k_09))
+            k_p90 = first_tick(p_true >= 0.9)
+        out.append(Segment(k0, k1, J0, C_seg, i, k_large, k_p90))
     return out
 
 
 def segment_entry(seg: Segment, t: Array, ids: Sequence[str]) -> dict[str, Any]:
-    """The ``segments`` entry of ``summary.json`` (docs/architecture.md §6): start time, truth,
+    """The ``segments`` entry of ``summary.json`` (docs/outputs.md): start time, truth,
     true hypothesis and the times from the start until it is identified, at the tick times
     ``t (S,)`` (seconds rounded to 1e-10, so that k·dt reads as written)."""
     t0 = float(t[seg.k0])
@@ -224,9 +224,9 @@ def segment_entry(seg: Segment, t: Array, ids: Sequence[str]) -> dict[str, Any]:
         return None if k is None else round(float(t[seg.k0 + k]) - t0, 10)
 
     i = seg.true_index
-    return {"t_start": round(t0, 10), "J_true": seg.J, "C_true": seg.C, "true_index": i,
+    return {"t_start_s": round(t0, 10), "J_true": seg.J, "C_true": seg.C, "true_index": i,
             "true_id": None if i is None else ids[i],
-            "time_to_largest_s": since(seg.to_largest), "time_to_0.9_s": since(seg.to_09)}
+            "time_to_largest_s": since(seg.to_largest), "time_to_p90_s": since(seg.to_p90)}
 
 
 # --------------------------------------------------------------------------- errors

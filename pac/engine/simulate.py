@@ -10,11 +10,11 @@ convention):
 * actuator: with the scenario's ``u_max`` the plant, the filters' next prediction and the
   eq. (4) cost all see the applied u(k) = clip(u, −u_max, u_max) (:func:`pac.core.model.saturate`)
 
-Besides the H hypotheses the bank carries two reference filters on the same measurements: the
-"desired" one knows the true J(t) (the paper's desired control), the "nominal" one is designed
-for J0 alone. With ``compare=True`` two more copies of every run, on the same noise, close the
-loop with the desired and with the nominal control, so the eq. (4) cost of the three
-controllers can be compared.
+Besides the H hypotheses the bank carries two reference filters on the same measurements:
+``known_J`` knows the true J(t) (the paper's desired control, ``u_desired``), ``nominal_J0`` is
+designed for J0 alone. With ``compare=True`` two more copies of every run, on the same noise,
+close the loop with the known_J and with the nominal_J0 control, so the eq. (4) cost of the
+three controllers can be compared.
 """
 
 from __future__ import annotations
@@ -35,7 +35,8 @@ from pac.engine import outputs
 from pac.engine.summary import summarize
 
 Array = NDArray[np.float64]
-CONTROLLERS = ("adaptive", "desired", "nominal")
+#: The closed loops whose eq. (4) costs ``summary.json`` compares (docs/outputs.md).
+CONTROLLERS = ("adaptive", "known_J", "nominal_J0")
 ProgressFn = Callable[[int, int], None]
 
 
@@ -69,7 +70,7 @@ def _psd_sqrt(P: Array) -> Array:
 
 
 def reference_parameters(sc: Scenario) -> tuple[Array, Array]:
-    """(J, C) per tick of the bank plus the desired (true J(t)) and nominal (J0) filters:
+    """(J, C) per tick of the bank plus the known_J (true J(t)) and nominal_J0 filters:
     shapes (H + 2, S)."""
     J_h, C_h = bank_mod.hypothesis_parameters(sc)
     J_true, C_true = sc.true_parameters()

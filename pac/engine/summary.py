@@ -1,5 +1,6 @@
-"""``summary.json`` of docs/architecture.md §6: identification times per segment, errors and
-costs."""
+"""``summary.json`` (docs/outputs.md, field by field; docs/summary.schema.json): identification
+times per segment, errors and costs. Every key of a quantity with a unit ends in it (``_s``,
+``_deg``, ``_deg2``, ``_V``); J and C are in lb·ft² and lb·ft²/s."""
 
 from __future__ import annotations
 
@@ -35,13 +36,14 @@ def segment_report(sc: Scenario, arrays: dict[str, Array]) -> list[dict[str, Any
                                 [h.C for h in hyps]):
         k0, k1, i = seg.k0, seg.k1, seg.true_index
         assert i is not None  # a scenario knows the truth and every hypothesis
-        settled = slice(k0 + seg.to_09, k1) if seg.to_09 is not None else slice(k1, k1)
+        settled = slice(k0 + seg.to_p90, k1) if seg.to_p90 is not None else slice(k1, k1)
         seg_kept = kept[k0:k1]
         end = np.flatnonzero(seg_kept)
         out.append({
             **outputs.segment_entry(seg, sc.t, sc.hypothesis_ids),
             "mean_posterior_true_end": float(mean_post[k0 + end[-1], i]) if end.size else None,
-            "control_rms_error_identified": outputs.rms(_over(err[:, settled], kept[settled])),
+            "control_rms_error_vs_known_J_after_p90_V":
+                outputs.rms(_over(err[:, settled], kept[settled])),
             "skipped_ticks": int(seg_kept.size - seg_kept.sum()),
         })
     return out
@@ -68,33 +70,30 @@ def summarize(
         "engine": engine,
         "mc": mc,
         "steps": sc.steps,
-        "dt": sc.dt,
+        "dt_s": sc.dt,
         "seed": seed,
         "wall_s": wall_s,
         "hypotheses": [{"id": h.id, "J": h.J, "C": h.C} for h in sc.hypotheses],
         "segments": segment_report(sc, arrays),
         "ticks_without_control": skipped,
-        "mse_orientation_mean": float(np.mean(mse_k)) if mse_k.size else None,
-        "control_rms_error": outputs.rms(u_err),
-        "heading_rms_error": outputs.heading_rms(x, arrays["psi_cmd"]),
+        "heading_estimate_mse_deg2": float(np.mean(mse_k)) if mse_k.size else None,
+        "control_rms_error_vs_known_J_V": outputs.rms(u_err),
+        "heading_rms_error_vs_command_deg": outputs.heading_rms(x, arrays["psi_cmd"]),
         # the estimate-based metrics leave out the ticks without a control; the heading error
         # and the eq. (4) cost are of the true trajectory under the applied u: every tick
-        "skipped_ticks": {"mse_orientation_mean": skipped, "control_rms_error": skipped,
-                          "heading_rms_error": 0, "cost": 0},
-        "floor": sc.floor,
+        "skipped_ticks": {"heading_estimate_mse_deg2": skipped,
+                          "control_rms_error_vs_known_J_V": skipped,
+                          "heading_rms_error_vs_command_deg": 0, "cost": 0},
+        "posterior_floor": sc.floor,
     }
     if costs:
         out["cost"] = {
             name: {"mean": float(np.mean(c)), "std": float(np.std(c))} for name, c in costs.items()
         }
-        if "adaptive" in costs and "desired" in costs:
-            out["cost"]["adaptive_over_desired"] = float(
-                np.mean(costs["adaptive"]) / np.mean(costs["desired"])
-            )
-        if "nominal" in costs and "desired" in costs:
-            out["cost"]["nominal_over_desired"] = float(
-                np.mean(costs["nominal"]) / np.mean(costs["desired"])
-            )
+        for name in ("adaptive", "nominal_J0"):
+            if name in costs and "known_J" in costs:
+                out["cost"][f"{name}_over_known_J"] = float(
+                    np.mean(costs[name]) / np.mean(costs["known_J"]))
     if extra:
         out.update(extra)
     return _clean(out)

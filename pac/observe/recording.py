@@ -594,7 +594,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     summary: dict[str, Any] = {
         "scenario": sc.name if sc is not None else "unknown",
         "engine": "distributed", "source": "recording", "recording": str(path),
-        "run": run_id, "runs": order, "mc": 1, "steps": S, "dt": dt, "seed": None,
+        "run": run_id, "runs": order, "mc": 1, "steps": S, "dt_s": dt, "seed": None,
         "first_tick": k0, "hypotheses": hyps,
         "segments": _segments(t, J_true, _true_C(sc, k0, J_true), arrays["posterior"], hyps),
         "missing_ticks": missing_ticks, "missed_ticks": int(missed.sum()),
@@ -606,8 +606,8 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     summary["ticks_without_control"] = int((~outputs.control_ticks(x_hat[None])).sum())
     err2 = (x_true[:, 0] - x_hat[:, 0]) ** 2
     known = np.isfinite(err2)  # a control and the truth
-    summary["mse_orientation_mean"] = float(np.mean(err2[known])) if known.any() else None
-    summary["control_rms_error"] = None
+    summary["heading_estimate_mse_deg2"] = float(np.mean(err2[known])) if known.any() else None
+    summary["control_rms_error_vs_known_J_V"] = None
     if sc is not None and u_desired_known:
         # the same summary as `pac run` writes, from the same arrays
         from pac.engine.summary import summarize

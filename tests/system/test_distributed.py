@@ -65,7 +65,7 @@ def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
     loop = sim.summary["loop"]
     assert loop["ticks"] == cfg.scenario.steps and loop["missed_ticks"] == 0
     assert sim.summary["segments"] and all(
-        s["time_to_0.9_s"] is not None for s in sim.summary["segments"])
+        s["time_to_p90_s"] is not None for s in sim.summary["segments"])
     assert (tmp_path / "run" / "runs.npz").is_file()
 
 

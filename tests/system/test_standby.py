@@ -167,14 +167,14 @@ def test_both_replicas_stopped_the_missed_ticks_are_gaps(tmp_path: Path) -> None
     n_missed = int(missed.sum())
     assert s["loop"]["missed_ticks"] == n_missed
     assert s["ticks_without_control"] == n_missed
-    assert s["skipped_ticks"]["mse_orientation_mean"] == n_missed
-    assert s["skipped_ticks"]["control_rms_error"] == n_missed
+    assert s["skipped_ticks"]["heading_estimate_mse_deg2"] == n_missed
+    assert s["skipped_ticks"]["control_rms_error_vs_known_J_V"] == n_missed
     assert sum(seg["skipped_ticks"] for seg in s["segments"]) == n_missed
     ref = simulate(sc, mc=1, seed=cfg.seed, compare=False).summary
-    ratio = s["mse_orientation_mean"] / ref["mse_orientation_mean"]
+    ratio = s["heading_estimate_mse_deg2"] / ref["heading_estimate_mse_deg2"]
     as_zeros = np.mean((sim["x_true"][0, :, 0] - np.nan_to_num(sim["x_hat"][0, :, 0])) ** 2)
-    print(f"\nmissed {n_missed} ticks; eq. (10) MSE {s['mse_orientation_mean']:.4g} vs "
-          f"{ref['mse_orientation_mean']:.4g} in process (x{ratio:.3g}; {as_zeros:.4g} if the "
-          f"gaps were zeros); control rms {s['control_rms_error']:.4g} vs "
-          f"{ref['control_rms_error']:.4g}")
+    print(f"\nmissed {n_missed} ticks; eq. (10) MSE {s['heading_estimate_mse_deg2']:.4g} vs "
+          f"{ref['heading_estimate_mse_deg2']:.4g} in process (x{ratio:.3g}; {as_zeros:.4g} if the "
+          f"gaps were zeros); control rms {s['control_rms_error_vs_known_J_V']:.4g} vs "
+          f"{ref['control_rms_error_vs_known_J_V']:.4g}")
     assert ratio < 3.0, ratio

@@ -538,7 +538,7 @@ def test_recording_to_arrays_rebuilds_the_applied_trajectory(tmp_path: Path) -> 
     assert summary["missed_ticks"] == 2 and summary["missing_ticks"] == []
     # eq. (10) over the 6 ticks with a control: x1 − x̂1 = 0.01 on each (truth() above)
     assert summary["ticks_without_control"] == 2
-    assert summary["mse_orientation_mean"] == pytest.approx(1e-4, rel=1e-9)
+    assert summary["heading_estimate_mse_deg2"] == pytest.approx(1e-4, rel=1e-9)
     assert summary["rejected"] == {"fusion_control": {"msgpack": 1}, "key": {"key": 1}}
     assert len(summary["segments"]) == 1 and summary["segments"][0]["J_true"] == 2560.0
     assert summary["segments"][0]["true_id"] == "j1"

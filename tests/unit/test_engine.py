@@ -7,7 +7,7 @@ References:
     ZOH by
     scipy.linalg.expm of the block matrix, a textbook Kalman filter per filter with its own
     P recursion (standard form (I − KH)P⁻), a textbook backward Riccati, Bayes in log space
-    with the floor, and the "desired" filter that knows J(t), all fed by simulate.draw_noise.
+    with the floor, and the known_J filter that knows J(t), all fed by simulate.draw_noise.
     With the scenario's actuator limit u_max it applies min(max(u, −u_max), u_max) to the
     control of the loop (plant, filters' next prediction and cost) and to u_desired.
 (c) the paper's §IV claims as quantified in docs/architecture.md §5 (Simulation I: mean posterior
@@ -59,8 +59,8 @@ def ref_riccati(models, Wx, wu, Wf):
 
 
 def reference_run(sc, x0, w, v, controller="adaptive"):
-    """One run of docs/architecture.md §4 with ``controller`` in the loop ("adaptive", "desired",
-    "nominal").
+    """One run of docs/architecture.md §4 with ``controller`` in the loop ("adaptive", "known_J",
+    "nominal_J0").
 
     Returns per-tick lists: z, u (applied), u_desired (desired filter's control), x_hat (fused),
     posterior, x_true, the terminal state x_final = x(S) and the realized eq. (4) cost."""
@@ -87,7 +87,7 @@ def reference_run(sc, x0, w, v, controller="adaptive"):
             cache[(J, C)] = ref_zoh(J, C, sc.T, sc.gain, dt)
         return cache[(J, C)]
 
-    # filters: the H hypotheses, then "desired" (knows J(t)), then "nominal" (J0)
+    # filters: the H hypotheses, then known_J (knows J(t)), then nominal_J0 (J0)
     models = [[model_of(h.J, h.C)] * steps for h in sc.hypotheses]
     models.append([model_of(J_true[k], C_true[k]) for k in range(steps)])
     models.append([model_of(sc.J_nominal, sc.C)] * steps)
@@ -132,7 +132,7 @@ def reference_run(sc, x0, w, v, controller="adaptive"):
             logp = [math.log(pi / total) for pi in p]
         p = [math.exp(lp) for lp in logp]
         u_adaptive = sum(p[i] * u_f[i] for i in range(H))
-        u = clip({"adaptive": u_adaptive, "desired": u_f[H], "nominal": u_f[H + 1]}[controller])
+        u = clip({"adaptive": u_adaptive, "known_J": u_f[H], "nominal_J0": u_f[H + 1]}[controller])
         out["z"].append(z)
         out["u"].append(u)
         out["u_desired"].append(clip(u_f[H]))
@@ -164,7 +164,7 @@ def engine_and_reference(short_sim2):
     noise = draw_noise(sc, seed, mc)
     refs = {
         ctrl: [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m], ctrl) for m in range(mc)]
-        for ctrl in ("adaptive", "desired", "nominal")
+        for ctrl in ("adaptive", "known_J", "nominal_J0")
     }
     return sc, sim, refs
 
@@ -191,10 +191,10 @@ def test_engine_reference_is_not_trivial(engine_and_reference):
 
 
 def test_engine_costs_equal_reference_loop(engine_and_reference):
-    """Eq. (4) cost of the three closed loops (adaptive, desired, nominal) on the same noise:
+    """Eq. (4) cost of the three closed loops (adaptive, known_J, nominal_J0) on the same noise:
     the summary's mean cost equals the reference loops' mean."""
     _, sim, refs = engine_and_reference
-    for ctrl in ("adaptive", "desired", "nominal"):
+    for ctrl in ("adaptive", "known_J", "nominal_J0"):
         ref_mean = np.mean([r["cost"] for r in refs[ctrl]])
         assert sim.summary["cost"][ctrl]["mean"] == pytest.approx(ref_mean, rel=1e-11)
 
@@ -204,7 +204,7 @@ def test_compare_loops_do_not_change_the_adaptive_runs(short_sim2):
     b = simulate(short_sim2, mc=2, seed=3, compare=False)
     for key in ("u", "u_desired", "x_hat", "posterior", "x_true", "z"):
         np.testing.assert_array_equal(a[key], b[key])
-    assert "cost" not in b.summary or "desired" not in b.summary["cost"]
+    assert "cost" not in b.summary or "known_J" not in b.summary["cost"]
 
 
 # ---------------------------------------------------------------- actuator limit
@@ -219,7 +219,7 @@ def saturated_and_reference(sim1):
     noise = draw_noise(sc, seed, mc)
     refs = {
         ctrl: [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m], ctrl) for m in range(mc)]
-        for ctrl in ("adaptive", "desired", "nominal")
+        for ctrl in ("adaptive", "known_J", "nominal_J0")
     }
     return sc, sim, refs
 
@@ -234,13 +234,13 @@ def test_saturated_engine_equals_reference_loop(saturated_and_reference, key):
 
 
 def test_saturated_control_stays_within_the_limit(saturated_and_reference):
-    """|u| ≤ u_max in every applied control (adaptive and, from the reference loops, desired
-    and nominal), and the limit is active: about 11 % of the adaptive ticks sit on it
+    """|u| ≤ u_max in every applied control (adaptive and, from the reference loops, known_J
+    and nominal_J0), and the limit is active: about 11 % of the adaptive ticks sit on it
     (measured 0.107 over these 3 runs, 0.111 over 20; asserted > 5 %)."""
     _, sim, refs = saturated_and_reference
     assert np.abs(sim["u"]).max() <= U_MAX
     assert np.abs(sim["u_desired"]).max() <= U_MAX
-    for ctrl in ("desired", "nominal"):
+    for ctrl in ("known_J", "nominal_J0"):
         assert max(abs(u) for r in refs[ctrl] for u in r["u"]) <= U_MAX
     assert np.mean(np.abs(sim["u"]) == U_MAX) > 0.05
 
@@ -249,7 +249,7 @@ def test_saturated_costs_equal_reference_loop_and_use_the_clipped_u(saturated_an
     """Eq. (4) cost of the three saturated loops equals the reference loops' (rel 1e-11), and
     it is the cost of the clipped u: lq_cost on the engine's applied trajectory gives it."""
     sc, sim, refs = saturated_and_reference
-    for ctrl in ("adaptive", "desired", "nominal"):
+    for ctrl in ("adaptive", "known_J", "nominal_J0"):
         ref_mean = np.mean([r["cost"] for r in refs[ctrl]])
         assert sim.summary["cost"][ctrl]["mean"] == pytest.approx(ref_mean, rel=1e-11)
     x = np.array([np.vstack([r["x_true"], r["x_final"]]) for r in refs["adaptive"]])
@@ -364,7 +364,7 @@ def test_simulation_1_identifies_J0_within_10_s(sim1_100):
     t_large = first_time(mean_p > others, sc.dt)
     print(f"\nsim1: time to largest {t_large} s, to 0.9 {t09} s; "
           f"min mean posterior after: {mean_p[round(t09 / sc.dt):].min():.4f}")
-    assert seg["time_to_0.9_s"] == pytest.approx(t09, abs=1e-9)
+    assert seg["time_to_p90_s"] == pytest.approx(t09, abs=1e-9)
     assert seg["time_to_largest_s"] == pytest.approx(t_large, abs=1e-9)
     assert t09 <= 10.0
     assert t_large <= t09
@@ -378,7 +378,7 @@ def test_simulation_2_follows_change_within_15_s(sim2_100):
     reaches 0.9 within 15 s."""
     sc, sim = sim2_100
     seg0, seg1 = sim.summary["segments"]
-    assert (seg1["t_start"], seg1["J_true"], seg1["true_index"]) == (30.0, 4 * 2560.0, 3)
+    assert (seg1["t_start_s"], seg1["J_true"], seg1["true_index"]) == (30.0, 4 * 2560.0, 3)
     k0 = 300
     mean_post = sim["posterior"].mean(axis=0)
     t09 = first_time(mean_post[k0:, 3] >= 0.9, sc.dt)
@@ -387,9 +387,9 @@ def test_simulation_2_follows_change_within_15_s(sim2_100):
     print(f"\nsim2: before the change J0 to 0.9 after {t09_before} s; after the change 4J0 "
           f"largest after {t_large} s, to 0.9 after {t09} s; mean posterior of 4J0 at the "
           f"end {mean_post[-1, 3]:.4f}")
-    assert seg1["time_to_0.9_s"] == pytest.approx(t09, abs=1e-9)
+    assert seg1["time_to_p90_s"] == pytest.approx(t09, abs=1e-9)
     assert seg1["time_to_largest_s"] == pytest.approx(t_large, abs=1e-9)
-    assert seg0["time_to_0.9_s"] == pytest.approx(t09_before, abs=1e-9)
+    assert seg0["time_to_p90_s"] == pytest.approx(t09_before, abs=1e-9)
     assert t09 <= 15.0
     assert mean_post[k0 + round(15.0 / sc.dt):, 3].min() >= 0.9
     # Right before the change J0 is held, so the bank really had to switch.
@@ -413,37 +413,39 @@ def test_adaptive_control_converges_to_desired(which, sim1_100, sim2_100):
     for j, seg in enumerate(sim.summary["segments"]):
         k0, k1 = bounds[j], bounds[j + 1]
         ratio, err = identified_control_ratio(sim, k0, k1, seg["true_index"])
-        k09 = k0 + round(seg["time_to_0.9_s"] / sc.dt)
+        k09 = k0 + round(seg["time_to_p90_s"] / sc.dt)
         u, ud = sim["u"][:, k0:k09], sim["u_desired"][:, k0:k09]
         ratio_before = float(np.sqrt(np.mean((u - ud) ** 2)) / np.sqrt(np.mean(ud**2)))
-        print(f"\n{which} segment from {seg['t_start']} s: identified stretch "
+        print(f"\n{which} segment from {seg['t_start_s']} s: identified stretch "
               f"rms(u - u_desired) = {err:.4f}, relative to rms(u_desired): {ratio:.4f}; "
               f"before identification: {ratio_before:.4f}")
-        assert seg["control_rms_error_identified"] == pytest.approx(err, rel=1e-9)
+        assert seg["control_rms_error_vs_known_J_after_p90_V"] == pytest.approx(err, rel=1e-9)
         assert ratio < 0.15
         assert ratio_before > 3 * ratio
         errors.append(err)
     whole = np.sqrt(np.mean((sim["u"] - sim["u_desired"]) ** 2))
-    assert sim.summary["control_rms_error"] == pytest.approx(whole, rel=1e-12)
+    assert sim.summary["control_rms_error_vs_known_J_V"] == pytest.approx(whole, rel=1e-12)
     assert whole > max(errors)
 
 
 @pytest.mark.slow
-def test_costs_adaptive_near_desired_nominal_much_worse(sim1_100, sim2_100):
-    """Eq. (4) cost over 100 runs. Measured (seed 0): adaptive/desired ≈ 1.006 (sim1) and
-    1.014 (sim2); nominal/desired = 1 in sim1 (the nominal design is the truth there) and
-    ≈ 2.27 in sim2. Asserted: adaptive within 5 % of desired; nominal ≥ 1.5× desired in sim2."""
+def test_costs_adaptive_near_known_J_nominal_J0_much_worse(sim1_100, sim2_100):
+    """Eq. (4) cost over 100 runs. Measured (seed 0): adaptive/known_J ≈ 1.006 (sim1) and
+    1.014 (sim2); nominal_J0/known_J = 1 in sim1 (the nominal design is the truth there) and
+    ≈ 2.27 in sim2. Asserted: adaptive within 5 % of known_J; nominal_J0 ≥ 1.5× known_J in
+    sim2."""
     c1 = sim1_100[1].summary["cost"]
     c2 = sim2_100[1].summary["cost"]
-    print(f"\ncost ratios: sim1 adaptive/desired {c1['adaptive_over_desired']:.4f}, "
-          f"nominal/desired {c1['nominal_over_desired']:.4f}; sim2 adaptive/desired "
-          f"{c2['adaptive_over_desired']:.4f}, nominal/desired {c2['nominal_over_desired']:.4f}")
+    print(f"\ncost ratios: sim1 adaptive/known_J {c1['adaptive_over_known_J']:.4f}, "
+          f"nominal_J0/known_J {c1['nominal_J0_over_known_J']:.4f}; sim2 adaptive/known_J "
+          f"{c2['adaptive_over_known_J']:.4f}, "
+          f"nominal_J0/known_J {c2['nominal_J0_over_known_J']:.4f}")
     for c in (c1, c2):
-        assert c["adaptive_over_desired"] == pytest.approx(
-            c["adaptive"]["mean"] / c["desired"]["mean"], rel=1e-12)
-        assert 1.0 <= c["adaptive_over_desired"] < 1.05
-    assert c1["nominal_over_desired"] == pytest.approx(1.0, abs=1e-12)
-    assert c2["nominal_over_desired"] > 1.5
+        assert c["adaptive_over_known_J"] == pytest.approx(
+            c["adaptive"]["mean"] / c["known_J"]["mean"], rel=1e-12)
+        assert 1.0 <= c["adaptive_over_known_J"] < 1.05
+    assert c1["nominal_J0_over_known_J"] == pytest.approx(1.0, abs=1e-12)
+    assert c2["nominal_J0_over_known_J"] > 1.5
 
 
 @pytest.mark.slow
@@ -480,11 +482,11 @@ def test_summary_json_contract(written_run):
         raise AssertionError(f"summary.json holds a non-JSON constant {name}")
 
     summary = json.loads((out / "summary.json").read_text(), parse_constant=no_nan)
-    for key in ("scenario", "engine", "mc", "steps", "dt", "seed", "wall_s", "hypotheses",
-                "segments", "mse_orientation_mean", "control_rms_error"):
+    for key in ("scenario", "engine", "mc", "steps", "dt_s", "seed", "wall_s", "hypotheses",
+                "segments", "heading_estimate_mse_deg2", "control_rms_error_vs_known_J_V"):
         assert key in summary, key
     assert summary["scenario"] == "sim2" and summary["engine"] == "inprocess"
-    assert (summary["mc"], summary["steps"], summary["dt"], summary["seed"]) == (3, 400, 0.1, 5)
+    assert (summary["mc"], summary["steps"], summary["dt_s"], summary["seed"]) == (3, 400, 0.1, 5)
     assert isinstance(summary["wall_s"], float) and summary["wall_s"] >= 0
     assert [h["id"] for h in summary["hypotheses"]] == ["j1", "j2", "j3", "j4"]
     assert all(isinstance(h["J"], float) for h in summary["hypotheses"])
@@ -492,13 +494,13 @@ def test_summary_json_contract(written_run):
     assert len(summary["segments"]) == 2
     for seg, (t0, J, i) in zip(summary["segments"], [(0.0, 2560.0, 0), (30.0, 10240.0, 3)],
                                strict=True):
-        assert (seg["t_start"], seg["J_true"], seg["true_index"]) == (t0, J, i)
+        assert (seg["t_start_s"], seg["J_true"], seg["true_index"]) == (t0, J, i)
         assert isinstance(seg["true_index"], int)
-        for key in ("time_to_largest_s", "time_to_0.9_s"):
+        for key in ("time_to_largest_s", "time_to_p90_s"):
             assert key in seg
             assert seg[key] is None or isinstance(seg[key], float)
-    assert isinstance(summary["mse_orientation_mean"], float)
-    assert isinstance(summary["control_rms_error"], float)
+    assert isinstance(summary["heading_estimate_mse_deg2"], float)
+    assert isinstance(summary["control_rms_error_vs_known_J_V"], float)
 
 
 def test_runs_npz_contract(written_run):
@@ -534,14 +536,14 @@ def test_runs_npz_contract(written_run):
 
 
 def test_summary_statistics_recomputed_from_npz(written_run):
-    """mse_orientation_mean is eq. (10) on the heading averaged over ticks; control_rms_error is
-    rms(u − u_desired) over runs and ticks."""
+    """heading_estimate_mse_deg2 is eq. (10) on the heading averaged over ticks;
+    control_rms_error_vs_known_J_V is rms(u − u_desired) over runs and ticks."""
     _, out = written_run
     arrays, summary = outputs.read(out)
     mse_k = np.mean((arrays["x_true"][..., 0] - arrays["x_hat"][..., 0]) ** 2, axis=0)
-    assert summary["mse_orientation_mean"] == pytest.approx(mse_k.mean(), rel=1e-12)
+    assert summary["heading_estimate_mse_deg2"] == pytest.approx(mse_k.mean(), rel=1e-12)
     rms = np.sqrt(np.mean((arrays["u"] - arrays["u_desired"]) ** 2))
-    assert summary["control_rms_error"] == pytest.approx(rms, rel=1e-12)
+    assert summary["control_rms_error_vs_known_J_V"] == pytest.approx(rms, rel=1e-12)
 
 
 def test_runs_npz_is_self_describing(written_run):

@@ -172,11 +172,11 @@ def test_segments_by_hand() -> None:
     # tick 0 has no truth; tick 3 (NaN J) continues; C changes at 5, J at 6
     assert [(s.k0, s.k1, s.J, s.C, s.true_index) for s in segs] == [
         (1, 5, 1.0, 5.0, 0), (5, 6, 1.0, 6.0, 1), (6, 8, 2.0, 6.0, 2)]
-    assert [(s.to_largest, s.to_09) for s in segs] == [(1, 2), (0, None), (1, 1)]
+    assert [(s.to_largest, s.to_p90) for s in segs] == [(1, 2), (0, None), (1, 1)]
     t = 0.1 * k
     assert outputs.segment_entry(segs[0], t, ["a", "b", "c"]) == {
-        "t_start": 0.1, "J_true": 1.0, "C_true": 5.0, "true_index": 0, "true_id": "a",
-        "time_to_largest_s": 0.1, "time_to_0.9_s": 0.2}
+        "t_start_s": 0.1, "J_true": 1.0, "C_true": 5.0, "true_index": 0, "true_id": "a",
+        "time_to_largest_s": 0.1, "time_to_p90_s": 0.2}
     # C not known: J = 1 is the J of two hypotheses, J = 2 of one
     by_J = outputs.segments(J, None, post, hyp_J, hyp_C)
     assert [(s.k0, s.k1, s.C, s.true_index) for s in by_J] == [(1, 6, None, None),
@@ -196,7 +196,7 @@ def test_segments_of_sim2_are_its_truth() -> None:
                             [h.C for h in hyps])
     assert [(s.k0, s.k1, s.true_index) for s in segs] == [(0, 300, 0), (300, 900, 3)]
     entries = [outputs.segment_entry(s, sc.t, sc.hypothesis_ids) for s in segs]
-    assert [(e["t_start"], e["J_true"], e["C_true"], e["true_id"]) for e in entries] == [
+    assert [(e["t_start_s"], e["J_true"], e["C_true"], e["true_id"]) for e in entries] == [
         (0.0, 2560.0, 150.0, "j1"), (30.0, 10240.0, 150.0, "j4")]
 
 
@@ -275,9 +275,9 @@ def test_recording_of_a_grid_names_the_scenarios_true_hypotheses(tmp_path: Path)
     assert [(s["J_true"], s["C_true"], s["true_id"]) for s in segs] == [
         (2560.0, 150.0, "j1c2"), (2560.0, 100.0, "j1c1")]
     assert [GRID.hypothesis_ids[s["true_index"]] for s in segs] == list(TRUE_IDS)
-    assert [s["t_start"] for s in segs] == [0.1, 1.5]  # the recording starts at tick 1
+    assert [s["t_start_s"] for s in segs] == [0.1, 1.5]  # the recording starts at tick 1
     # identified 3 ticks into each stretch (posterior() above), tick 1 being the first
-    assert [(s["time_to_largest_s"], s["time_to_0.9_s"]) for s in segs] == [(0.2, 0.2),
+    assert [(s["time_to_largest_s"], s["time_to_p90_s"]) for s in segs] == [(0.2, 0.2),
                                                                            (0.3, 0.3)]
 
 
@@ -299,7 +299,7 @@ def test_a_grid_recording_from_tick_0_has_the_scenario_summary(tmp_path: Path) -
     grid_recording(path, first=0)
     _, summary = recording.recording_to_arrays(path, GRID)
     assert summary["u_desired_known"]
-    assert [(s["t_start"], s["C_true"], s["true_id"]) for s in summary["segments"]] == [
+    assert [(s["t_start_s"], s["C_true"], s["true_id"]) for s in summary["segments"]] == [
         (0.0, 150.0, "j1c2"), (1.5, 100.0, "j1c1")]
-    assert [(s["time_to_largest_s"], s["time_to_0.9_s"]) for s in summary["segments"]] == [
+    assert [(s["time_to_largest_s"], s["time_to_p90_s"]) for s in summary["segments"]] == [
         (0.3, 0.3), (0.3, 0.3)]

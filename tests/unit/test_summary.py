@@ -69,7 +69,7 @@ def test_summary_leaves_out_the_ticks_without_control(
     sc = scenario.load("sim2").with_duration(40.0)
     k_change = sc.tick_of(30.0)
     ref = summarize(sc, sim2_one_run, engine="inprocess", mc=1, seed=3, wall_s=0.0)
-    k09 = k_change + round(ref["segments"][1]["time_to_0.9_s"] / sc.dt)
+    k09 = k_change + round(ref["segments"][1]["time_to_p90_s"] / sc.dt)
     # 2 s without control early on, and the ticks around the second segment's crossing of 0.9
     gap = np.r_[np.arange(50, 70), np.arange(k09 - 3, k09 + 5)]
     a = with_gaps(sim2_one_run, gap)
@@ -78,20 +78,24 @@ def test_summary_leaves_out_the_ticks_without_control(
     kept[gap] = False
 
     assert s["ticks_without_control"] == gap.size == 28
-    assert s["skipped_ticks"] == {"mse_orientation_mean": 28, "control_rms_error": 28,
-                                  "heading_rms_error": 0, "cost": 0}
+    assert s["skipped_ticks"] == {"heading_estimate_mse_deg2": 28,
+                                  "control_rms_error_vs_known_J_V": 28,
+                                  "heading_rms_error_vs_command_deg": 0, "cost": 0}
     x, xh = a["x_true"][0, :, 0], a["x_hat"][0, :, 0]
-    assert s["mse_orientation_mean"] == pytest.approx(np.mean((x - xh)[kept] ** 2), rel=1e-12)
+    assert s["heading_estimate_mse_deg2"] == pytest.approx(np.mean((x - xh)[kept] ** 2),
+                                                           rel=1e-12)
     e = (a["u"] - a["u_desired"])[0]
-    assert s["control_rms_error"] == pytest.approx(np.sqrt(np.mean(e[kept] ** 2)), rel=1e-12)
-    assert s["heading_rms_error"] == ref["heading_rms_error"]  # truth: every tick
+    assert s["control_rms_error_vs_known_J_V"] == pytest.approx(np.sqrt(np.mean(e[kept] ** 2)),
+                                                                rel=1e-12)
+    heading = "heading_rms_error_vs_command_deg"
+    assert s[heading] == ref[heading]  # of the truth: every tick
     assert [g["skipped_ticks"] for g in s["segments"]] == [20, 8]
     # identification: a NaN tick never reaches the threshold; the first kept tick that does
     p_true = a["posterior"][0, k_change:, 3]  # j4 = 4·J0, the truth from 30 s (sim2.toml)
     first = int(np.flatnonzero(kept[k_change:] & (np.nan_to_num(p_true) >= 0.9))[0])
     assert first == k09 + 5 - k_change
-    assert s["segments"][1]["time_to_0.9_s"] == pytest.approx(first * sc.dt, abs=1e-9)
-    for key in ("time_to_largest_s", "time_to_0.9_s", "mean_posterior_true_end"):
+    assert s["segments"][1]["time_to_p90_s"] == pytest.approx(first * sc.dt, abs=1e-9)
+    for key in ("time_to_largest_s", "time_to_p90_s", "mean_posterior_true_end"):
         assert s["segments"][0][key] == ref["segments"][0][key], key  # identified before 5 s
     assert ref["ticks_without_control"] == 0 and ref["skipped_ticks"]["cost"] == 0
 
@@ -101,6 +105,6 @@ def test_summary_of_a_run_without_any_control(sim2_one_run: dict[str, np.ndarray
     a = with_gaps(sim2_one_run, np.arange(sc.steps))
     s = summarize(sc, a, engine="distributed", mc=1, seed=3, wall_s=0.0)
     assert s["ticks_without_control"] == sc.steps
-    assert s["mse_orientation_mean"] is None and s["control_rms_error"] is None
-    assert all(g["time_to_largest_s"] is None and g["time_to_0.9_s"] is None
+    assert s["heading_estimate_mse_deg2"] is None and s["control_rms_error_vs_known_J_V"] is None
+    assert all(g["time_to_largest_s"] is None and g["time_to_p90_s"] is None
                and g["mean_posterior_true_end"] is None for g in s["segments"])
