@@ -1,4 +1,5 @@
-"""Shared helpers: a minimal TOML writer for user scenarios and the built-in scenarios.
+"""Shared helpers: a minimal TOML writer for user scenarios, the built-in scenarios and the
+check of a summary against its schema (docs/summary.schema.json).
 
 ``write_scenario(overrides)`` writes a small valid scenario (the paper's sim1 parameters over
 20 s) with ``overrides`` deep-merged into it; a value of ``DELETE`` removes that key. The
@@ -8,6 +9,7 @@ scenario tests use it to produce one malformed file per validation rule.
 from __future__ import annotations
 
 import copy
+import json
 import math
 import sys
 from collections.abc import Callable
@@ -23,6 +25,22 @@ DELETE = object()
 
 #: The ``pac`` console script of the virtualenv running the tests.
 PAC_SCRIPT = Path(sys.executable).with_name("pac")
+
+#: The JSON Schema of summary.json (docs/outputs.md).
+SUMMARY_SCHEMA = Path(__file__).resolve().parents[1] / "docs" / "summary.schema.json"
+
+
+def assert_valid_summary(summary: dict[str, Any]) -> None:
+    """``summary`` (as written to summary.json) satisfies docs/summary.schema.json; the
+    assertion lists every violation with its path."""
+    import jsonschema
+
+    schema = json.loads(SUMMARY_SCHEMA.read_text())
+    as_written = json.loads(json.dumps(summary))
+    errors = sorted(jsonschema.Draft202012Validator(schema).iter_errors(as_written),
+                    key=lambda e: list(map(str, e.absolute_path)))
+    assert not errors, "summary.json breaks its schema:\n" + "\n".join(
+        f"  {'/'.join(map(str, e.absolute_path)) or '(top)'}: {e.message}" for e in errors)
 
 #: A valid user scenario: the paper's sim1 parameters (docs/architecture.md §3) over 20 s.
 BASE_SCENARIO: dict[str, Any] = {

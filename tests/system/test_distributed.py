@@ -9,17 +9,20 @@ docs/architecture.md §7's.
 
 from __future__ import annotations
 
+import json
 import threading
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
+from conftest import assert_valid_summary
 
 from pac import wire
 from pac.bus import BusConfig, ZenohBus, free_tcp_port
 from pac.core import scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig, run
+from pac.engine import outputs
 from pac.engine.simulate import simulate
 
 pytestmark = pytest.mark.slow
@@ -67,6 +70,9 @@ def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
     assert sim.summary["segments"] and all(
         s["time_to_p90_s"] is not None for s in sim.summary["segments"])
     assert (tmp_path / "run" / "runs.npz").is_file()
+    _, written = outputs.read(tmp_path / "run")
+    assert written == json.loads(json.dumps(sim.summary))
+    assert_valid_summary(written)  # docs/summary.schema.json
 
 
 def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,

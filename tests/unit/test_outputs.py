@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import BASE_SCENARIO, DELETE, merged
+from conftest import BASE_SCENARIO, DELETE, assert_valid_summary, merged
 from scipy.linalg import expm
 
 from pac import wire
@@ -271,6 +271,7 @@ def test_recording_of_a_grid_names_the_scenarios_true_hypotheses(tmp_path: Path)
     grid_recording(path, first=1)
     _, summary = recording.recording_to_arrays(path, GRID)
     assert not summary["u_desired_known"] and summary["first_tick"] == 1
+    assert_valid_summary(summary)
     segs = summary["segments"]
     assert [(s["J_true"], s["C_true"], s["true_id"]) for s in segs] == [
         (2560.0, 150.0, "j1c2"), (2560.0, 100.0, "j1c1")]
@@ -287,6 +288,7 @@ def test_recording_of_a_grid_without_the_scenario(tmp_path: Path) -> None:
     path = tmp_path / "grid.mcap"
     grid_recording(path, first=0)
     _, summary = recording.recording_to_arrays(path)
+    assert_valid_summary(summary)
     assert sorted(h["id"] for h in summary["hypotheses"]) == sorted(GRID.hypothesis_ids)
     assert [(s["J_true"], s["C_true"], s["true_id"]) for s in summary["segments"]] == [
         (2560.0, None, None)]
@@ -299,6 +301,7 @@ def test_a_grid_recording_from_tick_0_has_the_scenario_summary(tmp_path: Path) -
     grid_recording(path, first=0)
     _, summary = recording.recording_to_arrays(path, GRID)
     assert summary["u_desired_known"]
+    assert_valid_summary(summary)
     assert [(s["t_start_s"], s["C_true"], s["true_id"]) for s in summary["segments"]] == [
         (0.0, 150.0, "j1c2"), (1.5, 100.0, "j1c1")]
     assert [(s["time_to_largest_s"], s["time_to_p90_s"]) for s in summary["segments"]] == [
