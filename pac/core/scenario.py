@@ -186,7 +186,6 @@ class Field:
         return "required" if self.default is REQUIRED else toml_value(self.default)
 
 
-_SQUARE = "the square wave of amplitude and switch_every"
 _LIST = "a non-empty list of numbers "
 
 #: Every field of a scenario file, in the order of a file; the defaults are the paper's
@@ -259,7 +258,7 @@ FIELDS: Final = (
           "with amplitude or switch_every",
           "heading command: explicit steps, each heading held from its t (heading 0 before "
           "the first); the last holds over a longer duration",
-          _SQUARE),
+          "the square wave of amplitude and switch_every"),
     Field("command.limit", "deg", 180.0, "> 0",
           "every heading command, scheduled or an operator's, within ±limit"),
 )

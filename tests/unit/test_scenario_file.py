@@ -141,6 +141,7 @@ def grid_with_steps(write_scenario) -> scenario.Scenario:
 
 
 def test_show_loads_back_to_the_same_scenario(sim1, sim2, write_scenario):
+    assert set(scenario.file_values(sim1)) == set(FIELD)  # show writes every field
     for sc in (sim1, sim2, sim2.with_duration(47.0), grid_with_steps(write_scenario)):
         text = scenario.to_toml(sc)
         assert scenario.from_toml(text, "shown") == sc, sc.name
