@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mode.add_argument("--lockstep", action="store_true",
                       help="publish z(k+1) as soon as u(k) is in (deterministic)")
     mode.add_argument("--speed", type=runtime.positive_float, default=1.0,
-                      help="real time, X times faster than dt (default 1)")
+                      help="real time, X times faster than dt (default %(default)s)")
     p.add_argument("--deadline", type=runtime.positive_float, default=None, metavar="SECONDS",
                    help=f"wait for u(k) at most this long (default: {LOCKSTEP_DEADLINE:g} s "
                         f"lockstep, {REALTIME_DEADLINE_TICKS:g} dt / speed real time)")
@@ -33,7 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="... and N fusion replicas (of --fusion-ids if given) have heard "
                         "every one of them")
     p.add_argument("--wait-timeout", type=runtime.positive_float,
-                   default=PlantConfig.wait_timeout, metavar="SECONDS")
+                   default=PlantConfig.wait_timeout, metavar="SECONDS",
+                   help="... for at most this long, then start without the missing ones "
+                        "(default %(default)s)")
     runtime.add_loop_arguments(p)
 
 

@@ -69,9 +69,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="SECONDS", help="plant waits for u(k) this long (default "
                                            "%(default)s)")
     p.add_argument("--stop-hold", type=hold, default=d.stop_hold, metavar="MIN:MAX",
-                   help="seconds a hung worker stays stopped (default 0.2:1.5)")
+                   help="seconds a hung worker stays stopped (default "
+                        f"{d.stop_hold[0]:g}:{d.stop_hold[1]:g})")
     p.add_argument("--partition-hold", type=hold, default=d.partition_hold, metavar="MIN:MAX",
-                   help="seconds an emulated partition lasts (default 3:8)")
+                   help="seconds an emulated partition lasts (default "
+                        f"{d.partition_hold[0]:g}:{d.partition_hold[1]:g})")
     p.add_argument("--max-concurrent", type=positive_int, default=d.max_concurrent,
                    metavar="N", help="workers faulted at once, at most (default %(default)s)")
     p.add_argument("--endpoint", default=runtime.DEFAULT_ENDPOINT, metavar="EP",

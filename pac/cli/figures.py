@@ -1,7 +1,6 @@
-"""Draw the paper's figures 2-11 as PNG from a run directory written by `pac simulate`
-(or `pac run`): DIR holds runs.npz and summary.json (docs/architecture.md §6), or is an MCAP file
-made by
-`pac record`.
+"""Draw the paper's figures 2-11 as PNG from SOURCE: a run directory written by `pac simulate`,
+`pac run` or `pac demo` (it holds runs.npz and summary.json, docs/architecture.md §6), or an
+MCAP recording made by `pac record`.
 
 A run with one stretch of constant true J is Simulation I and gets figures 2-6; a run in
 which J changes is Simulation II and gets figures 7-11 (choose with --which):
@@ -36,10 +35,12 @@ WHICH = ("auto", "sim1", "sim2", "all")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dir", metavar="DIR",
-                   help="run directory holding runs.npz and summary.json")
-    p.add_argument("--out", metavar="DIR2", default=None,
-                   help="where to write the PNG files, created if needed (default: DIR itself)")
+    p.add_argument("source", metavar="SOURCE",
+                   help="a run directory (runs.npz and summary.json) or an MCAP recording "
+                        "(`pac record`)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="where to write the PNG files, created if needed (default: the run "
+                        "directory itself, or the recording's path without .mcap)")
     p.add_argument("--which", choices=WHICH, default="auto",
                    help="numbering: sim1 = figs 2-6, sim2 = figs 7-11, all = both, "
                         "auto = by the number of truth segments (default)")
@@ -58,9 +59,9 @@ def load_source(source: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, 
 def run(args: argparse.Namespace) -> int:
     from pac.engine.figures import write_figures  # matplotlib only when drawing
 
-    arrays, summary = load_source(args.dir)
+    arrays, summary = load_source(args.source)
     out_dir = args.out if args.out is not None else (
-        Path(args.dir).with_suffix("") if Path(args.dir).is_file() else args.dir)
+        Path(args.source).with_suffix("") if Path(args.source).is_file() else args.source)
     for path in write_figures(arrays, summary, out_dir, which=args.which):
         print(path)
     return 0

@@ -38,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="print the command lines, one per process, and exit")
     p.add_argument("--stop-timeout", type=positive_float, default=5.0, metavar="SECONDS",
                    help="on stop, SIGKILL what is still up after SIGTERM and this long "
-                        "(default 5)")
+                        "(default %(default)s)")
     p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
 
 

@@ -49,10 +49,9 @@ def test_main_help_in_process(capsys):
     assert "SCENARIO" in capsys.readouterr().out
 
 
-def test_no_command_is_a_usage_error(capsys):
-    with pytest.raises(SystemExit) as exc:
-        cli.main([])
-    assert exc.value.code == 2
+def test_no_command_prints_the_help(capsys):
+    assert cli.main([]) == 0
+    assert capsys.readouterr().out.startswith("usage: pac ")
 
 
 def test_bad_scenario_file_exit_2_one_line_naming_field(write_scenario, tmp_path):
