@@ -260,9 +260,18 @@ def router_argv(cfg: RouterConfig) -> list[str]:
 # logging and signals
 
 
+class _StderrNow(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time of the record: a rich progress bar or
+    live view redirects it, and the lines then appear above the bar instead of through it."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
+
+
 def setup_logging(level: str, name: str) -> logging.Logger:
     logging.basicConfig(
-        level=getattr(logging, str(level).upper(), logging.INFO), stream=sys.stderr,
+        level=getattr(logging, str(level).upper(), logging.INFO), handlers=[_StderrNow()],
         format=f"%(asctime)s {name} %(levelname)s %(message)s",
     )
     return logging.getLogger(name)

@@ -22,10 +22,11 @@ import argparse
 from pathlib import Path
 
 from pac import runtime
-from pac.cli.simulate import print_summary
+from pac.cli.summary import print_summary
 from pac.core import scenario
 from pac.deploy.run import Fault, RunConfig
 from pac.deploy.run import run as run_loop
+from pac.engine.progress import progress_bar
 from pac.plant.service import REALTIME_DEADLINE_TICKS
 from pac.runtime import positive_float, positive_int
 
@@ -38,7 +39,7 @@ def fault(text: str) -> Fault:
 
 
 def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> None:
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default %(default)s)")
     p.add_argument("--duration", type=positive_float, metavar="SECONDS",
                    help="override the scenario's length")
     p.add_argument("--endpoint", default=runtime.DEFAULT_ENDPOINT, metavar="EP",
@@ -95,25 +96,14 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or f"out/run-{scenario.load(args.scenario).name}"
     cfg = config_from_args(args, out)
     stop = runtime.stop_on_signals()
-    sim = run_loop(cfg, stop=stop)
+    steps = cfg.scenario.steps
+    with progress_bar(f"{cfg.scenario.name}: distributed run", total=steps) as bar:
+        on_tick = None if bar is None else (lambda k: bar(k + 1, steps))
+        sim = run_loop(cfg, stop=stop, on_tick=on_tick)
     print_summary(sim.summary, out)
-    print_loop(sim.summary)
     if args.figures:
         from pac.engine.figures import write_figures
 
         for path in write_figures(sim.arrays, sim.summary, out):
             print(f"  figure {path}")
     return 0
-
-
-def print_loop(summary: dict[str, object]) -> None:
-    loop = summary.get("loop")
-    if not isinstance(loop, dict):
-        return
-    lat = loop.get("latency_s") or {}
-    print(f"  loop: {loop['ticks']} ticks, {loop['missed_ticks']} missed, "
-          f"{loop['fallback_ticks']} fallback, latency p50/p99 "
-          f"{1e3 * lat.get('p50', float('nan')):.2f}/{1e3 * lat.get('p99', float('nan')):.2f} ms")
-    restarted = {k: v for k, v in loop.get("restarts", {}).items() if v}
-    if restarted:
-        print(f"  restarts: {restarted}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 
+from pac.cli.summary import plural, print_summary
 from pac.core import scenario
 from pac.engine import outputs
 from pac.engine.progress import progress_bar
@@ -22,8 +23,9 @@ from pac.runtime import positive_float, positive_int
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
-    p.add_argument("--mc", type=positive_int, default=100, help="Monte Carlo runs (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--mc", type=positive_int, default=100,
+                   help="Monte Carlo runs (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default %(default)s)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="output directory (default out/<scenario>)")
     p.add_argument("--duration", type=positive_float, metavar="SECONDS",
@@ -36,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     sc = scenario.load(args.scenario, args.duration)
     out_dir = args.out or f"out/{sc.name}"
-    with progress_bar(f"{sc.name}: {args.mc} runs") as bar:
+    with progress_bar(f"{sc.name}: {plural(args.mc, 'run')}") as bar:
         sim = simulate(sc, mc=args.mc, seed=args.seed, compare=not args.no_compare, progress=bar)
     outputs.write(out_dir, sim.arrays, sim.summary)
     print_summary(sim.summary, out_dir)
@@ -47,21 +49,3 @@ def run(args: argparse.Namespace) -> int:
             print(f"  figure {path}")
     return 0
 
-
-def print_summary(summary: dict[str, object], out_dir: str) -> None:
-    s = summary
-    print(f"{s['scenario']}: {s['engine']} engine, {s['mc']} runs x {s['steps']} ticks "
-          f"in {float(s['wall_s']):.3f} s (seed {s['seed']}) -> {out_dir}")  # type: ignore[arg-type]
-    for seg in s["segments"]:  # type: ignore[attr-defined]
-        def fmt(v: object) -> str:
-            return "never" if v is None else f"{v:.1f} s"
-
-        print(f"  from t = {seg['t_start']:g} s, true J = {seg['J_true']:g} ({seg['true_id']}): "
-              f"largest after {fmt(seg['time_to_largest_s'])}, "
-              f">= 0.9 after {fmt(seg['time_to_0.9_s'])}")
-    print(f"  orientation MSE (eq. 10, mean over ticks): {s['mse_orientation_mean']:.4g}")
-    print(f"  rms(u - u_desired): {s['control_rms_error']:.4g}")
-    cost = s.get("cost")
-    if isinstance(cost, dict):
-        parts = [f"{k} {v['mean']:.4g}" for k, v in cost.items() if isinstance(v, dict)]
-        print("  eq. (4) cost, mean over runs: " + ", ".join(parts))

@@ -1,0 +1,87 @@
+"""The end-of-run summary that ``pac simulate``, ``pac run`` and ``pac demo`` print: one
+format for the in-process engine and the distributed loop (``summary.json``,
+docs/architecture.md §6), the loop's own rows only where the run has them."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+
+def plural(n: int, word: str) -> str:
+    """``1 run``, ``2 runs``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def seconds(v: float | None) -> str:
+    """A time of ``summary.json`` in seconds (None: never)."""
+    return "never" if v is None else f"{v:.1f} s"
+
+
+def identification(seg: Mapping[str, Any]) -> str:
+    """When the true hypothesis of a segment became the largest and reached 0.9."""
+    largest, to_09 = seg.get("time_to_largest_s"), seg.get("time_to_0.9_s")
+    first = "never the largest" if largest is None else f"largest after {seconds(largest)}"
+    second = "never reached 0.9" if to_09 is None else f"≥ 0.9 after {seconds(to_09)}"
+    return f"{first}, {second}"
+
+
+def headline(s: Mapping[str, Any], out_dir: str) -> str:
+    """What ran, how long it took and where its outputs are."""
+    return (f"{s['scenario']}: {s['engine']} engine, {plural(int(s['mc']), 'run')} × "
+            f"{plural(int(s['steps']), 'tick')} in {float(s['wall_s']):.3f} s "
+            f"(seed {s['seed']}) -> {out_dir}")
+
+
+def _number(v: object, fmt: str = "{:.4g}") -> str:
+    return "—" if not isinstance(v, int | float) else fmt.format(v)
+
+
+def summary_table(s: Mapping[str, Any]) -> Table:
+    """The summary as a two-column table: identification per segment, errors, costs and, for
+    a distributed run, the loop (missed ticks, latency, faults, restarts)."""
+    t = Table(show_header=False, box=None, padding=(0, 1))
+    t.add_column(style="bold", no_wrap=True)
+    t.add_column()
+    grid_over_c = len({h.get("C") for h in s.get("hypotheses", [])}) > 1
+    for seg in s.get("segments", []):
+        c = f", C = {seg['C_true']:g}" if grid_over_c else ""
+        t.add_row(f"from {seg['t_start']:g} s: J = {seg['J_true']:g}{c} ({seg['true_id']})",
+                  identification(seg))
+    t.add_row("orientation MSE (eq. 10)", _number(s.get("mse_orientation_mean")))
+    t.add_row("rms(u − u_desired)", _number(s.get("control_rms_error")))
+    cost = s.get("cost")
+    if isinstance(cost, Mapping) and cost:
+        parts = [f"{k} {v['mean']:.4g}" for k, v in cost.items() if isinstance(v, Mapping)]
+        ratio = cost.get("adaptive_over_desired")
+        if isinstance(ratio, float):
+            parts.append(f"adaptive/desired {ratio:.4f}")
+        t.add_row("eq. (4) cost, mean over runs", ", ".join(parts))
+    skipped = s.get("ticks_without_control")
+    if skipped:
+        t.add_row("ticks without a control", str(skipped))
+    loop = s.get("loop")
+    if isinstance(loop, Mapping):
+        t.add_row("loop", f"{plural(int(loop['ticks']), 'tick')} ({loop['mode']})")
+        t.add_row("missed control ticks", str(loop["missed_ticks"]))
+        t.add_row("fallback ticks", str(loop["fallback_ticks"]))
+        lat = loop.get("latency_s") or {}
+        if lat:
+            t.add_row("latency z(k) → u(k)", " / ".join(
+                f"{q} {1e3 * v:.2f} ms" for q, v in lat.items() if isinstance(v, float)))
+        for f in loop.get("faults", []):
+            t.add_row("fault", f"{f['action']} {f['target']} (pid {f['pid']}) at tick "
+                               f"{f['tick']}")
+        restarts = {k: v for k, v in (loop.get("restarts") or {}).items() if v}
+        t.add_row("restarts", ", ".join(f"{k} ×{v}" for k, v in restarts.items()) or "none")
+    return t
+
+
+def print_summary(s: Mapping[str, Any], out_dir: str, console: Console | None = None) -> None:
+    """The headline (on one line, whatever the width) and :func:`summary_table`."""
+    console = console if console is not None else Console()
+    console.print(headline(s, out_dir), soft_wrap=True, highlight=False, markup=False)
+    console.print(summary_table(s))
