@@ -1,7 +1,10 @@
 """Watch a running loop live: tick and time, heading vs. command, the applied control, the
 posterior of every hypothesis (with its J), which workers and fusion replicas are alive or
-missing, missed ticks, rejected payloads, implausible reports and quarantined workers per
-replica, conflicting controls, and the tick rate.
+missing (and for how long one has been gone), restarts per process, missed ticks, rejected
+payloads, implausible reports and quarantined workers per replica, conflicting controls, and
+the tick rate. Before the first measurement it says it is waiting for a loop at the endpoint;
+once the plant and every other process of the loop have gone after the last tick, that the run
+finished.
 
 It joins the loop's mesh as a peer (default: connect to tcp/127.0.0.1:7447), only
 subscribes, and holds the liveliness token pac/<vehicle>/alive/monitor/monitor-<pid>. On a
@@ -35,7 +38,7 @@ from rich.text import Text
 
 from pac import runtime, wire
 from pac.bus import Bus, BusConfig, ZenohBus
-from pac.observe.telemetry import LoopView, Observer
+from pac.observe.telemetry import FINISHED, WAITING, LoopView, Observer
 from pac.runtime import positive_float
 
 log = logging.getLogger("pac.monitor")
@@ -132,14 +135,42 @@ def _num(v: float | None, fmt: str = "{:+.3f}", none: str = "—") -> str:
     return none if v is None or not math.isfinite(v) else fmt.format(v)
 
 
-def _dot(up: bool) -> Text:
-    return Text("● up", style="green") if up else Text("○ gone", style="red")
+def token_state(view: LoopView, role: str, ident: str, now: float | None = None) -> str:
+    """``up``, ``gone 4.2 s`` (since its token vanished), ``gone`` (never seen) or, once the
+    run finished, ``ended``."""
+    if view.is_alive(role, ident):
+        return "up"
+    if view.state() == FINISHED:
+        return "ended"
+    gone = view.gone_for(role, ident, now)
+    return "gone" if gone is None else f"gone {gone:.1f} s"
 
 
-def render(view: LoopView, now: float | None = None, *, title: str | None = None
-           ) -> RenderableType:
+def _dot(view: LoopView, role: str, ident: str, now: float | None = None) -> Text:
+    state = token_state(view, role, ident, now)
+    if state == "up":
+        return Text("● up", style="green")
+    return Text(f"○ {state}", style="dim" if state == "ended" else "red")
+
+
+def _restarts(view: LoopView, role: str, ident: str) -> Text:
+    n = view.restarts_of(role, ident)
+    return Text(str(n), style="bold yellow" if n else "")
+
+
+def waiting_text(where: str | None) -> str:
+    """What the monitor says until the first measurement arrives."""
+    return f"waiting for a loop at {where or 'the mesh'} … (no measurement yet)"
+
+
+def render(view: LoopView, now: float | None = None, *, title: str | None = None,
+           where: str | None = None) -> RenderableType:
     """The live view of ``view`` as one rich renderable (a panel): what ``pac monitor`` draws,
-    reusable by any command holding its own :class:`~pac.observe.telemetry.Observer`."""
+    reusable by any command holding its own :class:`~pac.observe.telemetry.Observer`;
+    ``where`` names the endpoint it is attached to (for the waiting message)."""
+    if view.state() == WAITING:
+        return Panel(Text(waiting_text(where), style="bold yellow"),
+                     title=title or "pac monitor", title_align="left", border_style="blue")
     head = Text()
     head.append(f"vehicle {view.vehicle}", style="bold")
     head.append(f"  run {view.run or '—'}")
@@ -147,7 +178,11 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     head.append(f"  t {_num(view.t, '{:.2f} s')}")
     head.append(f"  {view.ticks_per_s(now):.1f} ticks/s")
     head.append("  plant ")
-    head.append_text(_dot(view.is_alive(wire.ROLE_PLANT, "plant")))
+    head.append_text(_dot(view, wire.ROLE_PLANT, "plant", now))
+    if view.restarts_of(wire.ROLE_PLANT, "plant"):
+        head.append(f" (restarts {view.restarts_of(wire.ROLE_PLANT, 'plant')})", style="yellow")
+    if view.state() == FINISHED:
+        head.append("  run finished", style="bold yellow")
 
     rows = list(view.history)
     headings = [r.heading if math.isfinite(r.heading) else r.z for r in rows]
@@ -176,7 +211,7 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
                 padding=(0, 1))
     columns: tuple[tuple[str, JustifyMethod], ...] = (
         ("id", "left"), ("J", "right"), ("C", "right"), ("worker", "left"),
-        ("posterior", "left"), ("p", "right"), ("report", "right"))
+        ("restarts", "right"), ("posterior", "left"), ("p", "right"), ("report", "right"))
     for name, justify in columns:
         hyp.add_column(name, justify=justify, no_wrap=True)
     order = view.hypothesis_order()
@@ -186,22 +221,24 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
         p = h.posterior
         style = "bold green" if p is not None and p == best else "blue"
         hyp.add_row(h.wid, _num(h.J, "{:g}"), _num(h.theta.get("C"), "{:g}"),
-                    _dot(view.is_alive(wire.ROLE_WORKER, h.wid)),
+                    _dot(view, wire.ROLE_WORKER, h.wid, now),
+                    _restarts(view, wire.ROLE_WORKER, h.wid),
                     Text(bar(p if p is not None else 0.0), style=style),
                     _num(p, "{:.4f}"), str(h.report_k) if h.report_k is not None else "—")
 
     fus = Table(title="fusion replicas", title_justify="left", box=None, padding=(0, 1))
-    for name in ("id", "token", "tick", "u", "fused", "missing", "fallback", "rejected",
-                 "implausible", "quarantined"):
+    for name in ("id", "token", "restarts", "tick", "u", "fused", "missing", "fallback",
+                 "rejected", "implausible", "quarantined"):
         fus.add_column(name, no_wrap=True)
     fids = sorted(set(view.replicas) | set(view.alive_ids(wire.ROLE_FUSION)))
     for fid in fids:
         rep = view.replicas.get(fid)
+        token = _dot(view, wire.ROLE_FUSION, fid, now)
+        restarts = _restarts(view, wire.ROLE_FUSION, fid)
         if rep is None:
-            fus.add_row(fid, _dot(view.is_alive(wire.ROLE_FUSION, fid)), "—", "—", "—", "—",
-                        "—", "—", "—", "—")
+            fus.add_row(fid, token, restarts, "—", "—", "—", "—", "—", "—", "—", "—")
             continue
-        fus.add_row(fid, _dot(view.is_alive(wire.ROLE_FUSION, fid)), str(rep.k),
+        fus.add_row(fid, token, restarts, str(rep.k),
                     _num(rep.u, "{:+.5f}"), ",".join(rep.alive) or "—",
                     Text(",".join(rep.missing) or "—",
                          style="red" if rep.missing else ""),
@@ -237,8 +274,10 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     return Panel(body, title=title or "pac monitor", title_align="left", border_style="blue")
 
 
-def format_line(view: LoopView, now: float | None = None) -> str:
+def format_line(view: LoopView, now: float | None = None, *, where: str | None = None) -> str:
     """One plain log line of the view (``pac monitor --plain``)."""
+    if view.state() == WAITING:
+        return waiting_text(where)
     post = " ".join(f"{h.wid}:{_num(h.posterior, '{:.3f}')}" for h in view.hypothesis_order())
     workers = view.alive_ids(wire.ROLE_WORKER)
     fusion = ",".join(view.alive_ids(wire.ROLE_FUSION)) or "-"
@@ -252,7 +291,7 @@ def format_line(view: LoopView, now: float | None = None) -> str:
         f"posterior=[{post}]",
         f"workers={len(workers)}/{len(view.hypotheses)}",
         f"fusion={fusion}",
-        f"plant={'up' if view.is_alive(wire.ROLE_PLANT, 'plant') else 'gone'}",
+        f"plant={token_state(view, wire.ROLE_PLANT, 'plant', now).replace(' ', '')}",
         f"missed={view.missed_ticks}",
         f"rejected={view.rejected_total}",
         f"rate={view.ticks_per_s(now):.1f}/s",
@@ -269,6 +308,15 @@ def format_line(view: LoopView, now: float | None = None) -> str:
         parts.append(f"conflicts={view.conflicts}")
     if view.dropped:
         parts.append(f"dropped={view.dropped}")
+    gone = {w: view.gone_for(wire.ROLE_WORKER, w, now) for w in sorted(view.hypotheses)}
+    if view.state() != FINISHED and any(s is not None for s in gone.values()):
+        parts.append("gone=" + ",".join(f"{w}:{s:.1f}s" for w, s in gone.items()
+                                        if s is not None))
+    if view.restarts:
+        parts.append("restarts=" + ",".join(
+            f"{role}-{ident}:{n}" for (role, ident), n in sorted(view.restarts.items())))
+    if view.state() == FINISHED:
+        parts.append("run finished")
     return " ".join(parts)
 
 
@@ -278,11 +326,12 @@ def format_line(view: LoopView, now: float | None = None) -> str:
 
 def watch(observer: Observer, stop: threading.Event, *, until: float | None = None,
           plain: bool = False, console: Console | None = None, out: IO[str] | None = None,
-          refresh_hz: float = 4.0, line_every_s: float = 1.0) -> None:
+          refresh_hz: float = 4.0, line_every_s: float = 1.0, where: str | None = None) -> None:
     """Show ``observer``'s view until ``stop`` is set or ``time.monotonic()`` reaches
     ``until``: a rich live view on ``console``, or with ``plain`` one :func:`format_line`
     per ``line_every_s`` on ``out``; either way a last frame or line at the end shows
-    everything received. The observer must be started; it is pumped on this thread."""
+    everything received. ``where`` names the endpoint (for the waiting message). The
+    observer must be started; it is pumped on this thread."""
     view = observer.view
 
     def done() -> bool:
@@ -302,18 +351,19 @@ def watch(observer: Observer, stop: threading.Event, *, until: float | None = No
             wait_until(next_line)
             if done():
                 break
-            print(format_line(view), file=stream, flush=True)
+            print(format_line(view, where=where), file=stream, flush=True)
             next_line += line_every_s
         observer.pump(0.0)
-        print(format_line(view), file=stream, flush=True)
+        print(format_line(view, where=where), file=stream, flush=True)
         return
     period = 1.0 / refresh_hz
-    with Live(render(view), console=console, auto_refresh=False, transient=False) as live:
+    with Live(render(view, where=where), console=console, auto_refresh=False,
+              transient=False) as live:
         while not done():
             wait_until(time.monotonic() + period)
-            live.update(render(view), refresh=True)
+            live.update(render(view, where=where), refresh=True)
         observer.pump(0.0)  # the last frame shows everything received
-        live.update(render(view), refresh=True)
+        live.update(render(view, where=where), refresh=True)
 
 
 def main(cfg: MonitorConfig, stop: threading.Event, *,
@@ -326,10 +376,10 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
         # announced after the subscriptions (declarations travel in order)
         bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR,
                                          f"monitor-{os.getpid()}"))
-        log.info("monitor attached: %s on %s", wire.vehicle_expr(cfg.vehicle),
-                 ", ".join(cfg.bus.connect or cfg.bus.listen))
+        where = ", ".join(cfg.bus.connect or cfg.bus.listen)
+        log.info("monitor attached: %s on %s", wire.vehicle_expr(cfg.vehicle), where)
         watch(obs, stop, until=until, plain=cfg.plain, console=console, out=out,
-              refresh_hz=cfg.refresh_hz)
+              refresh_hz=cfg.refresh_hz, where=where)
     log.info("monitor detached")
     return 0
 

@@ -24,6 +24,17 @@ deadline it holds u(k−1). A tick k is counted as missed when no control for k 
 equals the ``u_applied`` of measurement k+1 was observed by the time measurement k+2 arrives
 (one tick of grace for samples of different publishers that arrive out of order). Only ticks
 whose own measurement was observed are judged, so attaching mid-run counts nothing spurious.
+With an actuator limit the plant applies clip(u, −u_max, u_max) (``[plant] u_max``): a control
+so clipped was applied, not missed. The view is told ``u_max`` when it knows the scenario;
+otherwise it learns the limit from the first clipped tick it sees — a ``u_applied`` that
+differs from the one before (so not a held control: a hold repeats it) and is smaller in
+magnitude than a control of that tick of the same sign.
+
+States (:meth:`LoopView.state`): ``waiting`` until the first measurement, ``running``, and
+``finished`` once, after ticks, the plant's token and every worker's and replica's have gone
+(the plant's record ended and the launcher stopped the rest). A loop process whose token
+vanished and came back (a restart, or a spare that took a dead worker's id) counts a restart
+(:attr:`LoopView.restarts`); :meth:`LoopView.gone_for` says how long a token has been gone.
 """
 
 from __future__ import annotations
@@ -38,6 +49,7 @@ from typing import Any, Final
 
 from pac import wire
 from pac.bus import Bus, BusSample, EventQueue, Handle, LivelinessEvent
+from pac.core import model
 from pac.wire.ticks import TickClock
 
 #: Ticks of history kept for the sparklines.
@@ -47,6 +59,11 @@ RATE_WINDOW_S: Final = 2.0
 #: Key of :attr:`LoopView.rejected` for samples whose key is not a protocol key.
 KEY_REJECTS: Final = "key"
 _KEEP_TICKS: Final = 64  # per-tick bookkeeping kept behind the newest tick
+#: The roles of the loop's own processes (observers' tokens say nothing about the loop).
+LOOP_ROLES: Final = (wire.ROLE_PLANT, wire.ROLE_WORKER, wire.ROLE_FUSION)
+WAITING: Final = "waiting"
+RUNNING: Final = "running"
+FINISHED: Final = "finished"
 
 
 @dataclass
@@ -124,15 +141,21 @@ class LoopView:
         follows the run of the latest measurement: when it changes, the per-run state resets
         and messages of other runs are ignored (counted in :attr:`ignored`).
     clock
-        Monotonic clock for the tick rate; ``now`` arguments override it.
+        Monotonic clock for the tick rate and the times tokens have been gone; ``now``
+        arguments override it.
+    u_max
+        The scenario's actuator limit [V], if known (None: learned, see the module docstring).
     """
 
     def __init__(self, vehicle: str = wire.DEFAULT_VEHICLE, *, run: str | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 u_max: float | None = None) -> None:
         self.vehicle = vehicle
         self._prefix = wire.vehicle_prefix(vehicle) + "/"
         self._fixed_run = run
         self._clock = clock
+        self.u_max = u_max
+        self._new_loop()
         self.rejected: dict[str, wire.RejectCounter] = {}
         self.alive: dict[str, set[str]] = {}
         self.samples = 0
@@ -142,6 +165,13 @@ class LoopView:
         self._reset_run()
 
     # -- state ------------------------------------------------------------------------------
+    def _new_loop(self) -> None:
+        """Forget the processes of a loop that finished: the next tokens are a new loop's."""
+        self.restarts: dict[tuple[str, str], int] = {}  # (role, id) -> times it came back
+        self._gone_at: dict[tuple[str, str], float] = {}  # (role, id) -> when it went
+        self._seen: set[tuple[str, str]] = set()  # loop tokens seen in this loop
+        self.finished_at: float | None = None
+
     def _reset_run(self) -> None:
         self.tick: int | None = None
         self.t: float | None = None
@@ -202,8 +232,8 @@ class LoopView:
             self.on_heading_command(msg)
         # FusionState travels as query replies, not samples: nothing to show
 
-    def on_liveliness(self, key: str, alive: bool) -> None:
-        """A token ``pac/<vehicle>/alive/<role>/<id>`` appeared or vanished."""
+    def on_liveliness(self, key: str, alive: bool, now: float | None = None) -> None:
+        """A token ``pac/<vehicle>/alive/<role>/<id>`` appeared or vanished (at ``now``)."""
         try:
             parsed = wire.parse_key(key)
         except wire.WireError:
@@ -211,10 +241,26 @@ class LoopView:
         if parsed.kind is not wire.KeyKind.ALIVE or parsed.vehicle != self.vehicle:
             return
         assert parsed.role is not None and parsed.id is not None
-        ids = self.alive.setdefault(parsed.role, set())
-        (ids.add if alive else ids.discard)(parsed.id)
-        if parsed.role == wire.ROLE_WORKER and alive:
-            self._hypothesis(parsed.id)
+        role, ident = parsed.role, parsed.id
+        ids = self.alive.setdefault(role, set())
+        if role in LOOP_ROLES:
+            token = (role, ident)
+            now = self._clock() if now is None else now
+            if alive and ident not in ids:
+                if self.finished_at is not None:
+                    self._new_loop()
+                if token in self._seen:
+                    self.restarts[token] = self.restarts.get(token, 0) + 1
+                self._seen.add(token)
+                self._gone_at.pop(token, None)
+            elif not alive and ident in ids:
+                self._gone_at[token] = now
+                ids.discard(ident)
+                if self.tick is not None and not any(self.alive.get(r) for r in LOOP_ROLES):
+                    self.finished_at = now  # the last one of a loop that ran
+        (ids.add if alive else ids.discard)(ident)
+        if role == wire.ROLE_WORKER and alive:
+            self._hypothesis(ident)
 
     def _reject(self, kind: str, exc: wire.WireError) -> None:
         self.rejected.setdefault(kind, wire.RejectCounter()).record(exc)
@@ -239,6 +285,8 @@ class LoopView:
                 reason=wire.RejectReason.TICK))
             return
         now = self._clock() if now is None else now
+        if self.finished_at is not None and (self.tick is None or m.k > self.tick):
+            self.finished_at = None  # the loop goes on after all
         self._times.append(now)
         while self._times and self._times[0] < now - RATE_WINDOW_S:
             self._times.popleft()
@@ -329,13 +377,29 @@ class LoopView:
         for j in sorted(self._pending):
             if j >= k_next or j + 1 not in self._u_applied:
                 continue
-            if self._u_applied[j + 1] in self._control_u.get(j, ()):
+            if self._applied(j):
                 self._pending.discard(j)
                 self.judged_ticks += 1
             elif newest >= j + 2:
                 self._pending.discard(j)
                 self.judged_ticks += 1
                 self.missed_ticks += 1
+
+    def _applied(self, j: int) -> bool:
+        """Whether a control seen for tick j is what the plant applied over [j, j+1): the
+        ``u_applied`` of measurement j+1, as the actuator clips it."""
+        applied = self._u_applied[j + 1]
+        controls = self._control_u.get(j, set())
+        if applied in controls:
+            return True
+        limit = self.u_max
+        if limit is None:
+            before = self._u_applied.get(j)
+            if before is not None and applied != before and any(
+                    abs(u) > abs(applied) and u * applied > 0 for u in controls):
+                self.u_max = limit = abs(applied)  # a clipped control, not a hold: learned
+        return limit is not None and any(
+            float(model.saturate(u, limit)) == applied for u in controls)
 
     def _prune(self) -> None:
         if self.tick is None:
@@ -366,6 +430,23 @@ class LoopView:
         """``{kind of key: count}`` of the non-zero rejection counts."""
         return {kind: c.total for kind, c in sorted(self.rejected.items()) if c.total}
 
+    def state(self) -> str:
+        """:data:`WAITING` (no measurement yet), :data:`RUNNING` or :data:`FINISHED`."""
+        if self.finished_at is not None:
+            return FINISHED
+        return WAITING if self.tick is None else RUNNING
+
+    def gone_for(self, role: str, ident: str, now: float | None = None) -> float | None:
+        """Seconds since the token of a loop process vanished (None: up, or never seen)."""
+        at = self._gone_at.get((role, ident))
+        if at is None:
+            return None
+        return max(0.0, (self._clock() if now is None else now) - at)
+
+    def restarts_of(self, role: str, ident: str) -> int:
+        """How many times the token of ``(role, ident)`` vanished and came back."""
+        return self.restarts.get((role, ident), 0)
+
     def is_alive(self, role: str, ident: str) -> bool:
         """True while ``pac/<vehicle>/alive/<role>/<ident>`` is present."""
         return ident in self.alive.get(role, ())
@@ -394,6 +475,9 @@ class LoopView:
             "missed_ticks": self.missed_ticks, "judged_ticks": self.judged_ticks,
             "rejected": self.rejected_by_kind(), "samples": self.samples,
             "ticks_per_s": self.ticks_per_s(now), "dropped": self.dropped,
+            "state": self.state(),
+            "restarts": {f"{role}-{ident}": n
+                         for (role, ident), n in sorted(self.restarts.items())},
         }
 
 
@@ -410,7 +494,7 @@ class Observer:
     ----------
     bus
         Any :class:`~pac.bus.Bus`; the observer does not close it.
-    vehicle, run
+    vehicle, run, u_max
         As in :class:`LoopView`.
     view
         A view to feed (default: a new one).
@@ -421,10 +505,10 @@ class Observer:
 
     def __init__(self, bus: Bus, vehicle: str = wire.DEFAULT_VEHICLE, *,
                  run: str | None = None, view: LoopView | None = None,
-                 maxsize: int = 65536) -> None:
+                 maxsize: int = 65536, u_max: float | None = None) -> None:
         self.bus = bus
         self.vehicle = vehicle
-        self.view = view if view is not None else LoopView(vehicle, run=run)
+        self.view = view if view is not None else LoopView(vehicle, run=run, u_max=u_max)
         self._queue: EventQueue[Event] = EventQueue(maxsize)
         self._handles: list[Handle] = []
 
@@ -457,7 +541,7 @@ class Observer:
         """Apply ``(receive time, event)`` pairs to the view (what :meth:`pump` does)."""
         for received, ev in events:
             if isinstance(ev, LivelinessEvent):
-                self.view.on_liveliness(ev.key, ev.alive)
+                self.view.on_liveliness(ev.key, ev.alive, received)
             else:
                 self.view.on_sample(ev.key, ev.payload, received)
 

@@ -462,6 +462,19 @@ def test_watch_live_view_on_a_terminal_console() -> None:
         assert "pac demo" in buf.getvalue()
 
 
+def test_pac_monitor_with_no_loop_says_it_is_waiting() -> None:
+    """A real `pac monitor` connecting to a free port, where nothing listens: every line says
+    it waits for a loop there, and it ends by itself after --duration."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = subprocess.run([*pac_command("monitor"), "--plain", "--duration", "1", "--connect",
+                           endpoint], capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines, proc.stderr
+    assert all(line == f"waiting for a loop at {endpoint} … (no measurement yet)"
+               for line in lines), lines
+
+
 # ---------------------------------------------------------------------------------------------
 # recording (files, in-memory bus)
 
@@ -818,7 +831,9 @@ def test_monitor_and_record_on_a_real_time_loop(tmp_path: Path, procs: Procs) ->
         obs.pump(0.0)
         assert obs.view.is_alive("plant", "plant")
 
-    # monitor: one line per second and a last one, the tick advancing
+    # monitor: one line per second and a last one, the tick advancing (after a line saying it
+    # waits, if its first second passed before the first measurement reached it)
+    lines = [s for s in lines if not s.startswith("waiting for a loop at ")]
     ticks = [int(m.group(1)) for m in (re.match(r"k=(\d+) ", s) for s in lines) if m]
     assert len(ticks) == len(lines) >= 2, lines
     assert ticks[-1] > ticks[0] >= 5, lines

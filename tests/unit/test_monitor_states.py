@@ -1,0 +1,201 @@
+"""`pac monitor`'s states on a fake clock: waiting for a loop, running, run finished; restarts
+per process and how long a token has been gone; an actuator-clipped control is applied, not
+missed (docs/architecture.md §7, pac.observe.telemetry).
+
+Messages are built with :mod:`pac.wire` (what the services publish); time is the ``now`` of
+each event, so nothing sleeps. The Observer test runs on the in-memory bus.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Iterator
+
+import pytest
+from rich.console import Console
+
+from pac import wire
+from pac.bus import MemoryNetwork
+from pac.cli import monitor
+from pac.observe.telemetry import FINISHED, RUNNING, WAITING, LoopView, Observer
+
+V = wire.DEFAULT_VEHICLE
+RUN = "r1"
+WIDS = ("j1", "j2", "j3", "j4")
+EP = "tcp/127.0.0.1:7447"
+MEAS = wire.measurement_key(V)
+CTRL = wire.fusion_control_key(V, "a")
+PLANT, J4, FUSION_A = ("plant", "plant"), ("worker", "j4"), ("fusion", "a")
+
+
+def token(role: str, ident: str) -> str:
+    return wire.alive_key(V, role, ident)
+
+
+def measurement(k: int, u_applied: float) -> bytes:
+    return wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=u_applied,
+                            psi_cmd=10.0).encode()
+
+
+def control(k: int, u: float) -> bytes:
+    post = {w: 0.25 for w in WIDS}
+    return wire.FusionControl(run=RUN, k=k, fid="a", u=u, posterior=post, x=(0.0, 0.0, 0.0),
+                              alive=WIDS, missing=(), fallback=False).encode()
+
+
+def loop(S: int, u: list[float], u_max: float | None = None,
+         skip: frozenset[int] = frozenset()) -> Iterator[tuple[str, bytes]]:
+    """S ticks whose control for tick k is ``u[k]``; the plant applies it clipped to
+    ±u_max (held for a tick in ``skip``, which gets no control)."""
+    applied = 0.0
+    for k in range(S):
+        yield MEAS, measurement(k, applied)
+        if k not in skip:
+            yield CTRL, control(k, u[k])
+            applied = u[k] if u_max is None else max(-u_max, min(u_max, u[k]))
+
+
+def feed(view: LoopView, samples: Iterator[tuple[str, bytes]], t0: float = 0.0) -> None:
+    for i, (key, payload) in enumerate(samples):
+        view.on_sample(key, payload, now=t0 + 0.01 * i)
+
+
+def up(view: LoopView, now: float = 0.0) -> None:
+    for role, ident in (PLANT, FUSION_A, *(("worker", w) for w in WIDS)):
+        view.on_liveliness(token(role, ident), True, now)
+
+
+def text_of(view: LoopView, now: float) -> str:
+    console = Console(width=160, record=True, color_system=None, file=io.StringIO())
+    console.print(monitor.render(view, now=now, where=EP))
+    return console.export_text()
+
+
+def test_waiting_until_the_first_measurement() -> None:
+    view = LoopView(V)
+    assert view.state() == WAITING
+    assert monitor.format_line(view, now=1.0, where=EP) == (
+        f"waiting for a loop at {EP} … (no measurement yet)")
+    assert f"waiting for a loop at {EP}" in text_of(view, 1.0)
+    up(view)  # tokens alone are no loop running yet
+    assert view.state() == WAITING
+    feed(view, loop(2, [0.1, 0.2]), t0=1.0)
+    assert view.state() == RUNNING
+    assert monitor.format_line(view, now=2.0).startswith("k=1 ")
+
+
+def test_run_finished_when_every_loop_token_goes_after_the_ticks() -> None:
+    view = LoopView(V)
+    up(view)
+    feed(view, loop(5, [0.1] * 5))
+    view.on_liveliness(token(*PLANT), False, 10.0)  # the plant's record ended first
+    assert view.state() == RUNNING
+    assert monitor.token_state(view, *PLANT, now=12.5) == "gone 2.5 s"
+    assert "plant=gone2.5s" in monitor.format_line(view, now=12.5)
+    view.on_liveliness(token("monitor", "monitor-1"), False, 10.5)  # an observer: no matter
+    for ident in WIDS:
+        view.on_liveliness(token("worker", ident), False, 11.0)
+    assert view.state() == RUNNING  # fusion a is still up
+    view.on_liveliness(token(*FUSION_A), False, 11.0)
+    assert view.state() == FINISHED and view.finished_at == 11.0
+    text = text_of(view, 13.0)
+    assert "run finished" in text and "○ ended" in text and "gone" not in text
+    line = monitor.format_line(view, now=13.0)
+    assert line.startswith("k=4 ") and line.endswith("run finished")
+    assert "plant=ended" in line and "gone=" not in line
+    # the tokens of a new loop start it afresh: no restart counted
+    up(view, 20.0)
+    assert view.state() == RUNNING and view.restarts == {}
+
+
+def test_tokens_gone_without_a_tick_are_no_finished_run() -> None:
+    view = LoopView(V)
+    up(view)
+    for role, ident in (PLANT, FUSION_A, *(("worker", w) for w in WIDS)):
+        view.on_liveliness(token(role, ident), False, 1.0)
+    assert view.state() == WAITING
+
+
+def test_a_measurement_after_finished_means_the_loop_goes_on() -> None:
+    view = LoopView(V)
+    up(view)
+    feed(view, loop(3, [0.1] * 3))
+    for role, ident in (PLANT, FUSION_A, *(("worker", w) for w in WIDS)):
+        view.on_liveliness(token(role, ident), False, 5.0)
+    assert view.state() == FINISHED
+    view.on_sample(MEAS, measurement(3, 0.1), now=6.0)
+    assert view.state() == RUNNING
+
+
+def test_restarts_per_process_and_how_long_it_has_been_gone() -> None:
+    """A worker whose token vanished and came back (a spare took its id) counts a restart."""
+    view = LoopView(V)
+    up(view)
+    feed(view, loop(3, [0.1] * 3))
+    view.on_liveliness(token(*J4), False, 10.0)
+    assert view.gone_for(*J4, now=14.2) == pytest.approx(4.2)
+    assert "○ gone 4.2 s" in text_of(view, 14.2)
+    assert "gone=j4:4.2s" in monitor.format_line(view, now=14.2)
+    view.on_liveliness(token(*J4), True, 14.3)
+    assert view.restarts_of(*J4) == 1 and view.gone_for(*J4) is None
+    view.on_liveliness(token(*J4), True, 14.4)  # the same token reported twice: no restart
+    view.on_liveliness(token(*J4), False, 20.0)
+    view.on_liveliness(token(*J4), True, 20.1)
+    view.on_liveliness(token(*FUSION_A), False, 21.0)
+    view.on_liveliness(token(*FUSION_A), True, 21.5)
+    assert view.restarts_of(*J4) == 2 and view.restarts_of(*FUSION_A) == 1
+    assert view.restarts_of(*PLANT) == 0
+    line = monitor.format_line(view, now=22.0)
+    assert "restarts=fusion-a:1,worker-j4:2" in line and "gone=" not in line
+    assert view.snapshot(now=22.0)["restarts"] == {"fusion-a": 1, "worker-j4": 2}
+
+
+U_BIG = [0.1, 0.2, 0.5, 0.6, -0.7, 0.2, 0.8, 0.9, 0.95, 0.1, 0.1]
+
+
+def test_a_control_clipped_by_a_known_u_max_is_applied_not_missed() -> None:
+    view = LoopView(V, u_max=0.3)
+    feed(view, loop(len(U_BIG), U_BIG, u_max=0.3))
+    assert view.judged_ticks == len(U_BIG) - 1
+    assert view.missed_ticks == 0
+
+
+def test_a_clipped_control_is_applied_when_the_limit_is_learned() -> None:
+    """`pac monitor` does not know the scenario: the first clipped tick (its u_applied
+    changed, so it was no hold) tells the limit."""
+    view = LoopView(V)
+    feed(view, loop(len(U_BIG), U_BIG, u_max=0.3))
+    assert view.u_max == 0.3
+    assert view.missed_ticks == 0 and view.judged_ticks == len(U_BIG) - 1
+
+
+def test_a_held_tick_while_clipping_is_still_missed() -> None:
+    """Tick 7 gets no control: the plant holds the clipped u(6); nothing seen was applied."""
+    for u_max in (0.3, None):
+        view = LoopView(V, u_max=u_max)
+        feed(view, loop(len(U_BIG), U_BIG, u_max=0.3, skip=frozenset({7})))
+        assert view.missed_ticks == 1, u_max
+
+
+def test_without_a_limit_a_smaller_applied_value_is_a_miss() -> None:
+    """No clipping in the loop: a control the plant did not apply (it held a smaller u of the
+    same sign) stays a missed tick; nothing is learned from a hold."""
+    view = LoopView(V)
+    feed(view, [(MEAS, measurement(0, 0.0)), (CTRL, control(0, 0.2)),
+                (MEAS, measurement(1, 0.2)), (CTRL, control(1, 0.5)),
+                (MEAS, measurement(2, 0.2)), (MEAS, measurement(3, 0.2))])
+    assert view.missed_ticks == 1 and view.u_max is None
+
+
+def test_the_observer_times_liveliness_events_as_received() -> None:
+    net = MemoryNetwork()
+    with net.bus() as plant_bus, net.bus() as obs_bus, Observer(obs_bus, V) as obs:
+        handle = plant_bus.declare_token(token(*J4))
+        assert obs.pump(timeout=5.0) == 1
+        handle.close()
+        assert obs.pump(timeout=5.0) == 1
+        gone = obs.view.gone_for(*J4)
+        assert gone is not None and 0.0 <= gone < 5.0
+        plant_bus.declare_token(token(*J4))
+        assert obs.pump(timeout=5.0) == 1
+        assert obs.view.restarts_of(*J4) == 1
