@@ -22,7 +22,8 @@ from pac.core import scenario
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True,
+                           help="show, check or fields (each has its own --help)")
     for name, help_text in (("show", "print the scenario as a commented TOML file"),
                             ("check", "validate a scenario file without running it")):
         sub.add_parser(name, help=help_text).add_argument(
