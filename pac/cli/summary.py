@@ -51,8 +51,8 @@ def summary_table(s: Mapping[str, Any]) -> Table:
         c = f", C = {seg['C_true']:g}" if grid_over_c else ""
         t.add_row(f"from {seg['t_start_s']:g} s: J = {seg['J_true']:g}{c} ({seg['true_id']})",
                   identification(seg))
-    t.add_row("heading MSE (eq. 10) [deg²]", _number(s.get("heading_estimate_mse_deg2")))
-    t.add_row("rms(u − u_known_J) [V]",
+    t.add_row("heading MSE (eq. 10), deg²", _number(s.get("heading_estimate_mse_deg2")))
+    t.add_row("rms(u − u_known_J), V",
               _number(s.get("control_rms_error_vs_known_J_V")))
     cost = s.get("cost")
     if isinstance(cost, Mapping) and cost:

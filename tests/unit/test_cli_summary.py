@@ -75,7 +75,7 @@ def test_one_run_is_singular_and_never_reads_never_reached() -> None:
 
 def test_the_engine_summary_has_no_loop_rows() -> None:
     body = text(summary.summary_table(summary_json(mc=100)))
-    assert "heading MSE (eq. 10) [deg²]" in body and "0.0311" in body
+    assert "heading MSE (eq. 10), deg²" in body and "0.0311" in body
     assert "adaptive 7.931e+04" in body
     assert "missed control ticks" not in body and "restarts" not in body
 
