@@ -57,7 +57,8 @@ from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
 from pac.engine.outputs import heading_rms
-from pac.engine.simulate import Simulation, simulate
+from pac.engine.result import Simulation
+from pac.engine.simulate import simulate
 
 log = logging.getLogger("pac.deploy.chaos")
 

@@ -29,8 +29,8 @@ from pac.bus import BusConfig, ZenohBus, peer_config, security
 from pac.core.scenario import Scenario
 from pac.deploy.supervisor import ProcessSpec, Supervisor
 from pac.engine import outputs
+from pac.engine.result import Simulation
 from pac.engine.simulate import (
-    Simulation,
     command_reference,
     desired_control,
     lq_cost,

@@ -47,7 +47,8 @@ from pac.bus import BusError, Handle, ZenohBus, free_tcp_port, peer_config
 from pac.core import scenario
 from pac.core.scenario import Scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
-from pac.engine.simulate import Simulation, simulate
+from pac.engine.result import Simulation
+from pac.engine.simulate import simulate
 
 V = wire.DEFAULT_VEHICLE
 SEED = 6

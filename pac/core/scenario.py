@@ -22,6 +22,11 @@ from pac.core import checks
 Array = NDArray[np.float64]
 
 
+#: Units of a scenario's quantities (docs/model-assumptions.md, "units"): J0 = 2560 is the
+#: paper's, in lb·ft² (§II); C has J's unit per second, as in the factor J s + C of eq. (1).
+UNITS = {"t": "s", "heading": "deg", "u": "V", "J": "lb·ft²", "C": "lb·ft²/s"}
+
+
 class ScenarioError(ValueError):
     """A scenario file is malformed; the message names the field and the offending value."""
 
@@ -46,7 +51,8 @@ class Segment:
 
 @dataclass(frozen=True)
 class Scenario:
-    """Every parameter of a run. Times in seconds, heading in degrees, control in volts.
+    """Every parameter of a run. Times in seconds, heading in degrees, control in volts, J in
+    lb·ft², C in lb·ft²/s (:data:`UNITS`).
 
     ``u_max`` is the actuator limit [V]: the vehicle applies clip(u, −u_max, u_max)
     (:func:`pac.core.model.saturate`); None, the default and the paper's case, for none.

@@ -1,4 +1,6 @@
-"""The paper's figures 2-11 as PNG, drawn from the arrays and summary of docs/architecture.md §6.
+"""The paper's figures 2-11, drawn from the arrays and summary of docs/architecture.md §6: as
+:class:`~matplotlib.figure.Figure` objects (one function per plot, which a notebook shows
+inline: ``pac.figures.model_selection(sim)``) or as PNG files (:func:`write_figures`).
 
 Simulation I (one stretch of constant true J) is drawn as figures 2-6, Simulation II (J
 changes) as figures 7-11; the same five plots, numbered and ordered as in the paper:
@@ -16,6 +18,10 @@ orientation MSE       6      11     eq. (10): mean over runs of (x1 − x̂1)²
 Ticks without a control (a distributed run's missed ticks: NaN estimate and posterior) are
 gaps in every estimate and error curve, never zeros; their means leave them out, and a legend
 entry says how many ticks were left out.
+
+Hypotheses are labelled by every parameter that varies across the bank, with its unit
+(``J = 2560 lb·ft²``; ``J = 2560 lb·ft², C = 150 lb·ft²/s`` in a J × C grid); a bank of more
+than :data:`LEGEND_INSIDE_MAX` gets its legend below the plot, outside the data.
 
 Headless: figures are :class:`matplotlib.figure.Figure` objects on an Agg canvas, never
 pyplot, so nothing global is touched and no display is needed.
@@ -36,7 +42,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from numpy.typing import NDArray
 
+from pac.core.scenario import UNITS
 from pac.engine import outputs
+from pac.engine.result import Simulation
 
 Which = Literal["auto", "sim1", "sim2", "all"]
 
@@ -49,7 +57,7 @@ CAPTIONS = {
     "control_error": "AUV: Error between Desired and Adaptive Control Signals",
     "model_selection": "Adaptive Filter: Model Selection",
     "orientation": "AUV Orientation: Actual vs. Adaptive Estimate",
-    "orientation_mse": "AUV Orientation: Mean Square Error, {mc} MCR",
+    "orientation_mse": "AUV Orientation: Mean Square Error over {mc} Monte Carlo Runs",
 }
 
 #: (figure number, plot) in the paper's order for each simulation.
@@ -68,6 +76,17 @@ C_MEAN = "#1f77b4"
 C_CMD = "#7f7f7f"
 C_SEG = "#404040"
 
+#: Most hypotheses whose legend sits inside the model-selection plot; more go below it.
+LEGEND_INSIDE_MAX = 4
+
+# Zoom on the start of a segment: from ZOOM_BEFORE s before it until the true hypothesis's mean
+# posterior first reaches 0.9, plus max(ZOOM_MARGIN s, ZOOM_MARGIN_FRACTION of that time);
+# ZOOM_UNIDENTIFIED s from the start when it never does.
+ZOOM_BEFORE = 0.5
+ZOOM_MARGIN = 1.0
+ZOOM_MARGIN_FRACTION = 0.25
+ZOOM_UNIDENTIFIED = 5.0
+
 
 @dataclass(frozen=True)
 class _Data:
@@ -79,6 +98,8 @@ class _Data:
     segments: list[dict[str, Any]]
     hyp_labels: list[str]
     hyp_colors: list[Any]
+    shown: tuple[bool, bool]  # whether labels show J, C (those that vary across the bank)
+    grid_columns: int  # values of J in a J × C grid of 2 or more values of C, else 0
     meta: str
     kept: NDArray[np.bool_]  # (S,) the ticks that had a control (outputs.control_ticks)
 
@@ -106,17 +127,59 @@ def write_figures(
     numberings from the same data, ``"auto"`` → sim1 if the run has a single stretch of
     constant true J, else sim2. Returns the paths written, in figure-number order.
     """
-    d = _prepare(arrays, summary)
-    sets = _numberings(which, len(d.segments))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = sorted((n, kind) for s in sets for n, kind in NUMBERING[s])
     paths = []
-    for number, kind in jobs:
-        path = out / f"fig{number:02d}_{kind}.png"
-        _draw(number, kind, d, path)
+    for name, fig in _paper_figures(_prepare(arrays, summary), which):
+        path = out / name
+        fig.savefig(path, format="png")
         paths.append(path)
     return paths
+
+
+def paper_figures(sim: Simulation, which: Which | str = "auto") -> dict[str, Figure]:
+    """The figures :func:`write_figures` writes, by file name, in figure-number order."""
+    return dict(_paper_figures(_prepare(sim.arrays, sim.summary), which))
+
+
+def _paper_figures(d: _Data, which: str) -> list[tuple[str, Figure]]:
+    sets = _numberings(which, len(d.segments))
+    jobs = sorted((n, kind) for s in sets for n, kind in NUMBERING[s])
+    return [(f"fig{n:02d}_{kind}.png", _figure(n, kind, d)) for n, kind in jobs]
+
+
+def control(sim: Simulation, number: int | None = None) -> Figure:
+    """Fig. 2 / 8: desired vs. adaptive control, run 0 and the spread over runs. ``number``:
+    the figure number in the title (default: the run's own numbering, sim1 or sim2)."""
+    return _one("control", sim, number)
+
+
+def control_error(sim: Simulation, number: int | None = None) -> Figure:
+    """Fig. 3 / 9: u − u_desired, mean and root-mean-square band over runs."""
+    return _one("control_error", sim, number)
+
+
+def model_selection(sim: Simulation, number: int | None = None) -> Figure:
+    """Fig. 4 / 7: the mean posterior of every hypothesis vs. time."""
+    return _one("model_selection", sim, number)
+
+
+def orientation(sim: Simulation, number: int | None = None) -> Figure:
+    """Fig. 5 / 10: true heading, fused estimate and command, run 0."""
+    return _one("orientation", sim, number)
+
+
+def orientation_mse(sim: Simulation, number: int | None = None) -> Figure:
+    """Fig. 6 / 11: the eq. (10) mean square error of the heading estimate over runs."""
+    return _one("orientation_mse", sim, number)
+
+
+def _one(kind: str, sim: Simulation, number: int | None) -> Figure:
+    d = _prepare(sim.arrays, sim.summary)
+    if number is None:
+        (numbering,) = _numberings("auto", len(d.segments))
+        number = next(n for n, k in NUMBERING[numbering] if k == kind)
+    return _figure(number, kind, d)
 
 
 def figure_names(which: Which | str, n_segments: int) -> list[str]:
@@ -147,11 +210,17 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
     mc = int(np.asarray(arrays["u"]).shape[0])
     H = int(np.asarray(arrays["posterior"]).shape[-1])
 
-    hyps = summary.get("hypotheses") or []
-    if len(hyps) == H:
-        labels = [f"J = {float(h['J']):g}  ({h.get('id', i)})" for i, h in enumerate(hyps)]
+    bank = outputs.bank_parameters(summary, H)
+    grid_columns = 0
+    if bank is not None:
+        _, J, C = bank
+        shown = _varying(J, C)
+        labels = [_parameters(j, c, shown) for j, c in zip(J, C, strict=True)]
+        n_J, n_C = np.unique(J).size, np.unique(C).size
+        if n_C > 1 and n_J * n_C == H:
+            grid_columns = n_J
     else:
-        labels = [f"hypothesis {i}" for i in range(H)]
+        shown, labels = (True, False), [f"hypothesis {i}" for i in range(H)]
     if H <= 10:
         colors: list[Any] = [f"C{i}" for i in range(H)]
     else:
@@ -165,8 +234,27 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
     if summary.get("seed") is not None:
         parts.append(f"seed {summary['seed']}")
     return _Data(arrays=arrays, t=t, mc=mc, segments=_segments(arrays, summary, t),
-                 hyp_labels=labels, hyp_colors=colors, meta=" · ".join(parts),
+                 hyp_labels=labels, hyp_colors=colors, shown=shown,
+                 grid_columns=grid_columns, meta=" · ".join(parts),
                  kept=outputs.control_ticks(arrays["x_hat"]))
+
+
+def _varying(J: NDArray[np.float64], C: NDArray[np.float64]) -> tuple[bool, bool]:
+    """Whether the labels show J and C: each one that takes several values across the bank
+    (J alone when neither does)."""
+    def varies(a: NDArray[np.float64]) -> bool:
+        return bool(np.unique(a[np.isfinite(a)]).size > 1)
+
+    return varies(J) or not varies(C), varies(C)
+
+
+def _parameters(J: float | None, C: float | None, shown: tuple[bool, bool],
+                sign: str = "=") -> str:
+    """"J = 2560 lb·ft², C = 150 lb·ft²/s": the parameters ``shown``, with their units."""
+    parts = [f"{name} {sign} {float(v):g} {UNITS[name]}"
+             for name, v, show in (("J", J, shown[0]), ("C", C, shown[1]))
+             if show and v is not None and math.isfinite(float(v))]
+    return ", ".join(parts)
 
 
 def _segments(
@@ -185,7 +273,7 @@ def _segments(
 # --------------------------------------------------------------------------- drawing
 
 
-def _draw(number: int, kind: str, d: _Data, path: Path) -> None:
+def _figure(number: int, kind: str, d: _Data) -> Figure:
     fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     windows = _zoom_windows(d) if kind in ZOOMED else []
@@ -212,7 +300,7 @@ def _draw(number: int, kind: str, d: _Data, path: Path) -> None:
         ax.axvspan(a, b, color="#f2c14e", alpha=0.12, linewidth=0, zorder=0)
     if zooms:
         zooms[-1].set_xlabel("time (s)", fontsize=8)
-    fig.savefig(path, format="png")
+    return fig
 
 
 def _style(ax: Axes, d: _Data) -> None:
@@ -224,7 +312,9 @@ def _style(ax: Axes, d: _Data) -> None:
 
 def _zoom_windows(d: _Data, most: int = 3) -> list[tuple[float, float]]:
     """A window on the start of each segment (the identification transient), at most
-    ``most`` of them: from just before the start to a little after identification."""
+    ``most`` of them: from :data:`ZOOM_BEFORE` before the start until the segment's
+    ``time_to_0.9_s`` plus a margin (:data:`ZOOM_MARGIN`, :data:`ZOOM_MARGIN_FRACTION`), or
+    :data:`ZOOM_UNIDENTIFIED` after the start if the true hypothesis never reached 0.9."""
     if d.t.size < 2:
         return []
     t0, t1 = float(d.t[0]), float(d.t[-1])
@@ -232,8 +322,9 @@ def _zoom_windows(d: _Data, most: int = 3) -> list[tuple[float, float]]:
     for seg in d.segments[:most]:
         ts = float(seg["t_start"])
         t09 = seg.get("time_to_0.9_s")
-        width = 5.0 if t09 is None else min(max(math.ceil(float(t09) + 2.0), 3.0), 8.0)
-        a = max(t0, ts - (0.5 if ts > t0 else 0.0))
+        width = (ZOOM_UNIDENTIFIED if t09 is None
+                 else float(t09) + max(ZOOM_MARGIN, ZOOM_MARGIN_FRACTION * float(t09)))
+        a = max(t0, ts - (ZOOM_BEFORE if ts > t0 else 0.0))
         b = min(t1, ts + width)
         if b > a:
             out.append((a, b))
@@ -256,15 +347,13 @@ def _fit_y(ax: Axes, t: NDArray[np.float64], series: list[NDArray[Any]], a: floa
 
 
 def _mark_segments(ax: Axes, d: _Data, annotate: bool = False) -> None:
-    """A dotted vertical line at the start of every later segment (optionally its new J)."""
+    """A dotted vertical line at the start of every later segment (optionally its new truth)."""
     trans = ax.get_xaxis_transform()
     for seg in d.segments[1:]:
         ts = float(seg["t_start"])
         ax.axvline(ts, color=C_SEG, linestyle=":", linewidth=1.3, zorder=1)
-        if annotate and seg.get("J_true") is not None:
-            label = f"J → {float(seg['J_true']):g}"
-            if seg.get("true_id"):
-                label += f" ({seg['true_id']})"
+        label = _parameters(seg.get("J_true"), seg.get("C_true"), d.shown, sign="→")
+        if annotate and label:
             ax.annotate(label, xy=(ts, 1.0), xycoords=trans, xytext=(4, -4),
                         textcoords="offset points", ha="left", va="top", fontsize=8.5,
                         color=C_SEG, bbox={"boxstyle": "round,pad=0.2", "fc": "white",
@@ -274,12 +363,15 @@ def _mark_segments(ax: Axes, d: _Data, annotate: bool = False) -> None:
 Series = list[NDArray[Any]]
 
 
-def _bottom_legend(ax: Axes, ncols: int, **kw: Any) -> None:
-    """The legend below the plot, outside the data, so it never hides a curve."""
+def _bottom_legend(ax: Axes, ncols: int, handles: Sequence[Any] | None = None,
+                   **kw: Any) -> None:
+    """The legend below the plot, outside the data, so it never hides a curve: of ``handles``
+    (default: the axes' labelled artists)."""
     fig = ax.get_figure()
-    handles, labels = ax.get_legend_handles_labels()
+    if handles is None:
+        handles = ax.get_legend_handles_labels()[0]
     if fig is not None and handles:
-        fig.legend(handles, labels, loc="outside lower center", ncols=ncols, fontsize=8,
+        fig.legend(handles=list(handles), loc="outside lower center", ncols=ncols, fontsize=8,
                    frameon=False, **kw)
 
 
@@ -310,7 +402,7 @@ def _control_error(ax: Axes, d: _Data, main: bool) -> Series:
         rms = np.sqrt(np.mean(e**2, axis=0))
         mean = e.mean(axis=0)
         ax.fill_between(t, -rms, rms, color=C_MEAN, alpha=0.22, linewidth=0,
-                        label=f"± rms over {d.mc} runs")
+                        label=f"± root mean square over {d.mc} runs")
         ax.plot(t, e[0], color=C_CMD, linewidth=0.7, alpha=0.9, label="run 0")
         ax.plot(t, mean, color=C_ADAPT, linewidth=1.3, label="mean over runs")
         total = outputs.rms(e[:, d.kept])
@@ -327,7 +419,7 @@ def _control_error(ax: Axes, d: _Data, main: bool) -> Series:
     if main:
         ax.set_ylabel("u − u_desired (V)")
         overall = math.nan if total is None else total
-        ax.plot([], [], " ", label=f"(overall rms {overall:.3g} V)")
+        ax.plot([], [], " ", label=f"(overall root mean square {overall:.3g} V)")
         d.gaps_label(ax)
         _bottom_legend(ax, ncols=4)
     return series
@@ -357,9 +449,11 @@ def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
                 markerfacecolor="white", markeredgecolor=d.hyp_colors[int(k)],
                 markeredgewidth=1.6, zorder=5)
         if main:
-            name = seg.get("true_id") or f"hypothesis {k}"
-            ax.annotate(f"{name} ≥ 0.9 after {float(t09):.3g} s", xy=(ti, 0.9),
-                        xytext=(10, -26), textcoords="offset points", fontsize=8, ha="left",
+            right = d.t.size > 0 and ti > float(d.t[0]) + 0.6 * float(d.t[-1] - d.t[0])
+            ax.annotate(f"true hypothesis ≥ 0.9 after {float(t09):.3g} s\n"
+                        f"({d.hyp_labels[int(k)]})", xy=(ti, 0.9),
+                        xytext=(-10 if right else 10, -26), textcoords="offset points",
+                        fontsize=8, ha="right" if right else "left",
                         arrowprops={"arrowstyle": "-", "color": "0.35", "linewidth": 0.8},
                         bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "0.7",
                               "alpha": 0.9})
@@ -367,10 +461,32 @@ def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
         ax.set_ylabel("mean posterior probability" if d.mc > 1 else "posterior probability")
         if d.gaps:
             extra.append(Patch(facecolor="none", edgecolor="none", label=d.gaps))
-        ax.legend(handles=lines + extra, loc="center right", fontsize=8, framealpha=0.9,
-                  title="hypotheses" + (f", mean of {d.mc} runs" if d.mc > 1 else ""),
-                  title_fontsize=8)
+        title = "hypotheses" + (f", mean of {d.mc} runs" if d.mc > 1 else "")
+        if len(lines) <= LEGEND_INSIDE_MAX:
+            ax.legend(handles=lines + extra, loc="center right", fontsize=8, framealpha=0.9,
+                      title=title, title_fontsize=8)
+        else:  # a large bank: below the plot, outside the data
+            ncols = _legend_columns(d)
+            _bottom_legend(ax, ncols, _row_major(lines + extra, ncols), title=title,
+                           title_fontsize=8)
     return []  # zooms keep the full probability range
+
+
+def _legend_columns(d: _Data) -> int:
+    """Columns of a large bank's legend: as many as its longest label fits across the figure
+    (8 pt text), and one per value of J in a J × C grid when they fit (a row per C)."""
+    longest = max(len(label) for label in d.hyp_labels)
+    fit = max(1, min(len(d.hyp_labels), int(72 * FIGSIZE[0] * 0.95 // (4.4 * longest + 30))))
+    return d.grid_columns if 0 < d.grid_columns <= fit else fit
+
+
+def _row_major(handles: list[Any], ncols: int) -> list[Any]:
+    """``handles`` reordered so that a legend, which fills its columns one after the other,
+    reads them row by row."""
+    n = len(handles)
+    nrows = -(-n // ncols)
+    return [handles[r * ncols + c] for c in range(ncols) for r in range(nrows)
+            if r * ncols + c < n]
 
 
 def _shade_not_alive(ax: Axes, d: _Data, alive: NDArray[np.bool_]) -> list[Any]:
@@ -445,7 +561,7 @@ def _orientation_mse(ax: Axes, d: _Data, main: bool) -> Series:
     _mark_segments(ax, d)
     ax.set_ylim(0.0, 1.15 * top if top > 0 else 1.0)
     if main:
-        ax.set_ylabel("MSE (deg²)")
+        ax.set_ylabel("mean square error (deg²)")
         d.gaps_label(ax)
         ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     return [mse]
@@ -462,4 +578,7 @@ DRAWERS: dict[str, Callable[[Axes, _Data, bool], Series]] = {
 #: Plots that get a column of zooms on the start of each segment.
 ZOOMED = frozenset({"control", "control_error", "model_selection"})
 
-__all__: Sequence[str] = ("CAPTIONS", "NUMBERING", "figure_names", "write_figures")
+__all__: Sequence[str] = (
+    "CAPTIONS", "NUMBERING", "control", "control_error", "figure_names", "model_selection",
+    "orientation", "orientation_mse", "paper_figures", "write_figures",
+)

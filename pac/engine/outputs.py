@@ -67,6 +67,18 @@ def read_json(path: str | Path) -> dict[str, Any]:
     return out
 
 
+def bank_parameters(summary: Mapping[str, Any], H: int) -> tuple[list[str], Array, Array] | None:
+    """ids, J (H,) and C (H,) of the bank's hypotheses as ``summary.json`` lists them; None if
+    it does not list ``H`` of them (a summary written without the scenario)."""
+    hyps = summary.get("hypotheses") or []
+    if len(hyps) != H:
+        return None
+    ids = [str(h.get("id", i)) for i, h in enumerate(hyps)]
+    J = np.array([np.nan if h.get("J") is None else float(h["J"]) for h in hyps])
+    C = np.array([np.nan if h.get("C") is None else float(h["C"]) for h in hyps])
+    return ids, J, C
+
+
 # --------------------------------------------------------------------------- runs.npz blocks
 
 

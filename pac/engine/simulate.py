@@ -22,16 +22,17 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from pac.core import bank as bank_mod
-from pac.core import kalman, model, partition
+from pac.core import kalman, model, partition, scenario
 from pac.core.scenario import Scenario
 from pac.engine import outputs
+from pac.engine.result import Simulation
 from pac.engine.summary import summarize
 
 Array = NDArray[np.float64]
@@ -129,28 +130,24 @@ def tick_arrays(sc: Scenario) -> TickArrays:
                       half_precision=0.5 / S_k, norm=np.exp(log_norm), log_norm=log_norm)
 
 
-@dataclass
-class Simulation:
-    """Arrays of docs/architecture.md §6 (``runs.npz``) and the summary (``summary.json``)."""
-
-    arrays: dict[str, Array]
-    summary: dict[str, Any] = field(default_factory=dict)
-
-    def __getitem__(self, key: str) -> Array:
-        return self.arrays[key]
-
-
 def simulate(
-    sc: Scenario,
+    sc: Scenario | str | Path,
     mc: int = 100,
     seed: int = 0,
+    duration: float | None = None,
     *,
     compare: bool = True,
     progress: ProgressFn | None = None,
 ) -> Simulation:
-    """Run ``mc`` Monte Carlo runs of the scenario; returns the arrays and summary of §6."""
+    """Run ``mc`` Monte Carlo runs of the scenario (a :class:`Scenario`, a built-in name such
+    as ``"sim1"`` or a TOML path), over another ``duration`` [s] if given
+    (:meth:`Scenario.with_duration`); returns the arrays and summary of §6."""
     if mc < 1:
         raise ValueError(f"mc = {mc!r}: need at least one run")
+    if not isinstance(sc, Scenario):
+        sc = scenario.load(sc, duration)
+    elif duration is not None:
+        sc = sc.with_duration(duration)
     started = time.perf_counter()
     S, H = sc.steps, len(sc.hypotheses)
     n_ctrl = len(CONTROLLERS) if compare else 1

@@ -13,7 +13,8 @@ from pac.cli.main import main
 from pac.core import scenario
 from pac.engine import outputs
 from pac.engine.figures import figure_names, write_figures
-from pac.engine.simulate import Simulation, simulate
+from pac.engine.result import Simulation
+from pac.engine.simulate import simulate
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
