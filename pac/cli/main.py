@@ -15,6 +15,7 @@ from pac.cli.args import CliError
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("simulate", "pac.cli.simulate", "in-process Monte Carlo engine (the reference)"),
     ("figures", "pac.cli.figures", "draw the paper's figures 2-11 from a run directory"),
+    ("export", "pac.cli.export", "a run directory's data as CSV or parquet tables"),
     ("demo", "pac.cli.demo",
      "the main job: Simulation II as a distributed loop, a worker killed part-way"),
     ("run", "pac.cli.run", "the whole loop as separate processes on loopback, supervised"),

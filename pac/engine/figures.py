@@ -24,11 +24,13 @@ Hypotheses are labelled by every parameter that varies across the bank, with its
 than :data:`LEGEND_INSIDE_MAX` gets its legend below the plot, outside the data.
 
 Headless: figures are :class:`matplotlib.figure.Figure` objects on an Agg canvas, never
-pyplot, so nothing global is touched and no display is needed.
+pyplot, so nothing global is touched and no display is needed; IPython and Jupyter show them
+as PNG by themselves (:class:`PaperFigure`), without pyplot or ``%matplotlib inline``.
 """
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -86,6 +88,16 @@ ZOOM_BEFORE = 0.5
 ZOOM_MARGIN = 1.0
 ZOOM_MARGIN_FRACTION = 0.25
 ZOOM_UNIDENTIFIED = 5.0
+
+
+class PaperFigure(Figure):
+    """A matplotlib Figure that IPython and Jupyter display as PNG (``_repr_png_``): a Figure
+    made without pyplot has no display of its own."""
+
+    def _repr_png_(self) -> bytes:
+        buf = io.BytesIO()
+        self.savefig(buf, format="png")
+        return buf.getvalue()
 
 
 @dataclass(frozen=True)
@@ -274,7 +286,7 @@ def _segments(
 
 
 def _figure(number: int, kind: str, d: _Data) -> Figure:
-    fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+    fig = PaperFigure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     windows = _zoom_windows(d) if kind in ZOOMED else []
     if windows:
@@ -579,6 +591,6 @@ DRAWERS: dict[str, Callable[[Axes, _Data, bool], Series]] = {
 ZOOMED = frozenset({"control", "control_error", "model_selection"})
 
 __all__: Sequence[str] = (
-    "CAPTIONS", "NUMBERING", "control", "control_error", "figure_names", "model_selection",
-    "orientation", "orientation_mse", "paper_figures", "write_figures",
+    "CAPTIONS", "NUMBERING", "PaperFigure", "control", "control_error", "figure_names",
+    "model_selection", "orientation", "orientation_mse", "paper_figures", "write_figures",
 )

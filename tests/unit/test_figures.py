@@ -1,17 +1,23 @@
-"""The paper's figures: numbering rule, valid PNG files, the `pac figures` command."""
+"""The paper's figures: numbering rule, valid PNG files, the `pac figures` command, the Figure
+objects of the Python API (``pac.figures``), hypothesis labels with units and zoom windows that
+follow identification."""
 
 from __future__ import annotations
 
+import dataclasses
+import io
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import BASE_SCENARIO, merged
 from matplotlib import image
+from matplotlib.figure import Figure
 
 from pac.cli.main import main
 from pac.core import scenario
-from pac.engine import outputs
+from pac.engine import figures, outputs
 from pac.engine.figures import figure_names, write_figures
 from pac.engine.result import Simulation
 from pac.engine.simulate import simulate
@@ -209,7 +215,107 @@ def test_ticks_without_control_are_gaps_not_zeros(sim2: Simulation, tmp_path: Pa
     e = line(ax, "run 0")
     assert np.isnan(e[gap]).all()
     e_ref = (arrays["u"] - arrays["u_desired"])[0, kept]
-    assert f"(overall rms {float(np.sqrt(np.mean(e_ref**2))):.3g} V)" in labels(ax)
+    assert f"(overall root mean square {float(np.sqrt(np.mean(e_ref**2))):.3g} V)" in labels(ax)
     paths = write_figures(arrays, summary, tmp_path)  # and whole figures draw (no warning)
     for path in paths:
         assert_png(path)
+
+
+# --------------------------------------------------------------------------- the Python API
+
+
+#: A J × C grid of 3 × 2 hypotheses (ids j<i>c<j>) around the truth J0, C = 150, over 10 s.
+GRID = scenario.from_dict(merged(BASE_SCENARIO, {
+    "duration": 10.0, "hypotheses": {"J_factors": [1.0, 2.0, 4.0], "C": [100.0, 150.0]}}))
+
+
+@pytest.fixture(scope="module")
+def grid() -> Simulation:
+    return simulate(GRID, mc=2, seed=0, compare=False)
+
+
+def legend_texts(fig: Figure) -> list[str]:
+    legends = [*fig.legends, *(leg for ax in fig.axes if (leg := ax.get_legend()) is not None)]
+    return [t.get_text() for leg in legends for t in leg.get_texts()]
+
+
+def test_grid_labels_carry_J_and_C_with_units_outside_the_data(grid: Simulation) -> None:
+    """Reference: the scenario's hypotheses and the units of docs/model-assumptions.md."""
+    fig = figures.model_selection(grid)
+    assert isinstance(fig, Figure)
+    expected = [f"J = {h.J:g} lb·ft², C = {h.C:g} lb·ft²/s" for h in GRID.hypotheses]
+    assert expected[0] == "J = 2560 lb·ft², C = 100 lb·ft²/s" and len(expected) == 6
+    main_ax = fig.axes[0]
+    assert main_ax.get_legend() is None  # 6 hypotheses: not inside the data area
+    (legend,) = fig.legends
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert sorted(texts) == sorted(expected)
+    assert not any("(j" in t for t in legend_texts(fig))  # no ids repeated in the labels
+    fig.canvas.draw()
+    assert legend.get_window_extent().y1 <= main_ax.get_window_extent().y0  # below the plot
+    # one column per J, a row per C: read row by row, as drawn, the legend is the grid
+    boxes = [(-t.get_window_extent().y0, t.get_window_extent().x0, t.get_text())
+             for t in legend.get_texts()]
+    rows: dict[float, list[tuple[float, str]]] = {}
+    for y, x, text in boxes:
+        rows.setdefault(round(y), []).append((x, text))
+    assert [[text for _, text in sorted(r)] for _, r in sorted(rows.items())] == [
+        expected[:3], expected[3:]]
+
+
+def test_sim1_labels_show_J_alone_and_the_legend_stays_inside(sim1: Simulation) -> None:
+    fig = figures.model_selection(sim1)
+    legend = fig.axes[0].get_legend()
+    assert legend is not None and not fig.legends
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert texts == ["J = 2560 lb·ft²", "J = 5120 lb·ft²", "J = 7680 lb·ft²",
+                     "J = 10240 lb·ft²"]
+
+
+def test_every_figure_function_returns_a_figure(sim1: Simulation) -> None:
+    made = {kind: getattr(figures, kind)(sim1) for kind in figures.DRAWERS}
+    for kind, fig in made.items():
+        assert isinstance(fig, figures.PaperFigure), kind
+        number = dict((k, n) for n, k in figures.NUMBERING["sim1"])[kind]
+        assert fig.get_suptitle().startswith(f"Fig. {number}."), kind
+    assert figures.control(sim1, number=8).get_suptitle().startswith("Fig. 8.")
+    png = made["orientation"]._repr_png_()  # what IPython displays inline
+    assert png[:8] == PNG_MAGIC and image.imread(io.BytesIO(png)).shape[:2] == (540, 960)
+    title = made["orientation_mse"].get_suptitle()
+    assert "MCR" not in title and "over 3 Monte Carlo Runs" in title
+    assert made["orientation_mse"].axes[0].get_ylabel() == "mean square error (deg²)"
+
+
+def test_paper_figures_are_the_files_write_figures_writes(sim1: Simulation) -> None:
+    made = figures.paper_figures(sim1)
+    assert list(made) == SIM1_FILES
+    assert list(figures.paper_figures(sim1, which="all")) == sorted(SIM1_FILES + SIM2_FILES)
+
+
+def zoom_limits(fig: Figure) -> list[tuple[float, float]]:
+    return [tuple(float(x) for x in ax.get_xlim()) for ax in fig.axes[1:]]
+
+
+def test_zoom_follows_identification_after_the_change() -> None:
+    """sim2 with an actuator limit of 2 V identifies 4·J0 more than 5.5 s after the change
+    (docs/model-assumptions.md: 12.9 s over 100 runs): the zoom reaches past it, to
+    time_to_0.9_s plus its margin, instead of the fixed 5.5 s."""
+    sc = dataclasses.replace(scenario.load("sim2", 60.0), u_max=2.0)
+    sim = simulate(sc, mc=4, seed=1, compare=False)
+    first, change = sim.summary["segments"]
+    t09 = change["time_to_0.9_s"]
+    assert t09 is not None and t09 > 5.5  # the precondition of this test
+    expected_end = 30.0 + t09 + max(figures.ZOOM_MARGIN, figures.ZOOM_MARGIN_FRACTION * t09)
+    for kind in figures.ZOOMED:
+        windows = zoom_limits(getattr(figures, kind)(sim))
+        assert len(windows) == 2, kind
+        (a0, b0), (a1, b1) = windows
+        assert a0 == 0.0 and b0 == pytest.approx(first["time_to_0.9_s"] + 1.0)
+        assert a1 == 29.5 and b1 == pytest.approx(expected_end), kind
+        assert b1 > 30.0 + 5.5 and b1 >= 30.0 + t09
+
+
+def test_zoom_falls_back_to_five_seconds_when_never_identified(sim2: Simulation) -> None:
+    segments = [dict(seg, **{"time_to_0.9_s": None}) for seg in sim2.summary["segments"]]
+    fig = figures.control(Simulation(sim2.arrays, dict(sim2.summary, segments=segments)))
+    assert zoom_limits(fig) == [(0.0, 5.0), (29.5, 35.0)]
