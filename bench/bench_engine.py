@@ -49,6 +49,7 @@ from pac.core import model
 from pac.core.scenario import Hypothesis, Scenario
 from pac.core.scenario import load as load_scenario
 from pac.engine import simulate as sim_mod
+from pac.engine.result import Simulation
 
 TARGET_SIM1_S = 0.030
 TARGET_SPEEDUP = 100.0
@@ -137,7 +138,7 @@ class Sim1:
         return float(np.median(self.warm))
 
 
-def measure_sim1(sc: Scenario, mc: int, n: int) -> tuple[Sim1, sim_mod.Simulation]:
+def measure_sim1(sc: Scenario, mc: int, n: int) -> tuple[Sim1, Simulation]:
     """Table 1, and the cold call's output (the baseline's reference)."""
     clear_engine_cache()
     t0 = time.perf_counter()
@@ -327,7 +328,7 @@ def baseline(sc: Scenario, mdl: BaselineModels, seed: int, runs: range) -> dict[
     return out
 
 
-def check_baseline(eng: sim_mod.Simulation, base: dict[str, np.ndarray], runs: range) -> float:
+def check_baseline(eng: Simulation, base: dict[str, np.ndarray], runs: range) -> float:
     """Assert the baseline reproduces the engine; returns the largest relative deviation of u."""
     worst = 0.0
     for key, ref_all in (
@@ -364,7 +365,7 @@ class Baseline:
         return float(np.median(self.times))
 
 
-def measure_baseline(sc: Scenario, eng: sim_mod.Simulation, runs: int, repeats: int) -> Baseline:
+def measure_baseline(sc: Scenario, eng: Simulation, runs: int, repeats: int) -> Baseline:
     """Checks the baseline against the engine's output on runs 0..runs-1, then times it."""
     mdl = baseline_models(sc)
     b_runs = range(runs)

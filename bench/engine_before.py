@@ -16,11 +16,11 @@ import numpy as np
 from pac.core import bank as bank_mod
 from pac.core import kalman, model, partition
 from pac.core.scenario import Scenario
+from pac.engine.result import Simulation
 from pac.engine.simulate import (
     CONTROLLERS,
     Array,
     Noise,
-    Simulation,
     _psd_sqrt,
     command_reference,
     lq_cost,

@@ -13,8 +13,9 @@ which J changes is Simulation II and gets figures 7-11 (choose with --which):
   fig06 / fig11  orientation mean square error, eq. (10), over the Monte Carlo runs
 
 Control and model-selection figures carry zooms on the start of each stretch of constant J
-(the identification transient); a later change of J is a dotted line. A distributed run's
-`alive` mask is shaded on the model-selection figure.
+(the identification transient: until the true hypothesis's mean posterior reaches 0.9, plus
+a margin); a later change of J is a dotted line. A distributed run's `alive` mask is shaded
+on the model-selection figure.
 
 examples:
   pac simulate sim2 --mc 100 --out out/sim2 && pac figures out/sim2
