@@ -16,6 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 
+import pac
 from pac import wire
 from pac.bus import BusConfig, ZenohBus, free_tcp_port
 from pac.core import scenario
@@ -67,6 +68,12 @@ def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
     assert sim.summary["segments"] and all(
         s["time_to_0.9_s"] is not None for s in sim.summary["segments"])
     assert (tmp_path / "run" / "runs.npz").is_file()
+    back = pac.load(tmp_path / "run")  # the directory `pac run --out` writes, read in Python
+    assert sorted(back.arrays) == sorted(sim.arrays) and back.summary == sim.summary
+    for key in sim.arrays:
+        np.testing.assert_array_equal(back[key], sim[key], err_msg=key)
+    assert back.to_dataframe()["alive"].all()
+    assert {"missed", "fallback", "latency_s"} <= set(back.ticks_dataframe().columns)
 
 
 def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,
