@@ -149,44 +149,44 @@ def write_figures(
     return paths
 
 
-def paper_figures(sim: Simulation, which: Which | str = "auto") -> dict[str, Figure]:
+def paper_figures(sim: Simulation, which: Which | str = "auto") -> dict[str, PaperFigure]:
     """The figures :func:`write_figures` writes, by file name, in figure-number order."""
     return dict(_paper_figures(_prepare(sim.arrays, sim.summary), which))
 
 
-def _paper_figures(d: _Data, which: str) -> list[tuple[str, Figure]]:
+def _paper_figures(d: _Data, which: str) -> list[tuple[str, PaperFigure]]:
     sets = _numberings(which, len(d.segments))
     jobs = sorted((n, kind) for s in sets for n, kind in NUMBERING[s])
     return [(f"fig{n:02d}_{kind}.png", _figure(n, kind, d)) for n, kind in jobs]
 
 
-def control(sim: Simulation, number: int | None = None) -> Figure:
+def control(sim: Simulation, number: int | None = None) -> PaperFigure:
     """Fig. 2 / 8: desired vs. adaptive control, run 0 and the spread over runs. ``number``:
     the figure number in the title (default: the run's own numbering, sim1 or sim2)."""
     return _one("control", sim, number)
 
 
-def control_error(sim: Simulation, number: int | None = None) -> Figure:
+def control_error(sim: Simulation, number: int | None = None) -> PaperFigure:
     """Fig. 3 / 9: u − u_desired, mean and root-mean-square band over runs."""
     return _one("control_error", sim, number)
 
 
-def model_selection(sim: Simulation, number: int | None = None) -> Figure:
+def model_selection(sim: Simulation, number: int | None = None) -> PaperFigure:
     """Fig. 4 / 7: the mean posterior of every hypothesis vs. time."""
     return _one("model_selection", sim, number)
 
 
-def orientation(sim: Simulation, number: int | None = None) -> Figure:
+def orientation(sim: Simulation, number: int | None = None) -> PaperFigure:
     """Fig. 5 / 10: true heading, fused estimate and command, run 0."""
     return _one("orientation", sim, number)
 
 
-def orientation_mse(sim: Simulation, number: int | None = None) -> Figure:
+def orientation_mse(sim: Simulation, number: int | None = None) -> PaperFigure:
     """Fig. 6 / 11: the eq. (10) mean square error of the heading estimate over runs."""
     return _one("orientation_mse", sim, number)
 
 
-def _one(kind: str, sim: Simulation, number: int | None) -> Figure:
+def _one(kind: str, sim: Simulation, number: int | None) -> PaperFigure:
     d = _prepare(sim.arrays, sim.summary)
     if number is None:
         (numbering,) = _numberings("auto", len(d.segments))
@@ -285,7 +285,7 @@ def _segments(
 # --------------------------------------------------------------------------- drawing
 
 
-def _figure(number: int, kind: str, d: _Data) -> Figure:
+def _figure(number: int, kind: str, d: _Data) -> PaperFigure:
     fig = PaperFigure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     windows = _zoom_windows(d) if kind in ZOOMED else []
@@ -485,9 +485,10 @@ def _model_selection(ax: Axes, d: _Data, main: bool) -> Series:
 
 
 def _legend_columns(d: _Data) -> int:
-    """Columns of a large bank's legend: as many as its longest label fits across the figure
-    (8 pt text), and one per value of J in a J × C grid when they fit (a row per C)."""
+    """Columns of a large bank's legend: as many as its longest label fits across the figure,
+    and one per value of J in a J × C grid when they fit (a row per C)."""
     longest = max(len(label) for label in d.hyp_labels)
+    # 8 pt text: about 4.4 pt a character, plus 30 pt of line sample and padding per entry
     fit = max(1, min(len(d.hyp_labels), int(72 * FIGSIZE[0] * 0.95 // (4.4 * longest + 30))))
     return d.grid_columns if 0 < d.grid_columns <= fit else fit
 
