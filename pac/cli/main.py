@@ -25,6 +25,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("simulate", USER, "in-process Monte Carlo engine (the reference)"),
     ("scenario", USER, "show a scenario as a commented TOML file, or check one without running it"),
     ("figures", USER, "draw the paper's figures 2-11 from a run directory or an MCAP recording"),
+    ("export", USER, "a run directory's data as CSV or parquet tables"),
     ("demo", USER, "Simulation II as a distributed loop, the true model's worker killed"),
     ("run", USER, "the whole loop as separate processes on loopback, supervised"),
     ("monitor", USER, "live view of a running loop (tick, heading, posterior, who is alive)"),

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from conftest import assert_valid_summary
 
+import pac
 from pac import wire
 from pac.bus import BusConfig, ZenohBus, free_tcp_port
 from pac.core import scenario
@@ -73,6 +74,12 @@ def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
     _, written = outputs.read(tmp_path / "run")
     assert written == json.loads(json.dumps(sim.summary))
     assert_valid_summary(written)  # docs/summary.schema.json
+    back = pac.load(tmp_path / "run")  # the directory `pac run --out` writes, read in Python
+    assert sorted(back.arrays) == sorted(sim.arrays) and back.summary == sim.summary
+    for key in sim.arrays:
+        np.testing.assert_array_equal(back[key], sim[key], err_msg=key)
+    assert back.to_dataframe()["alive"].all()
+    assert {"missed", "fallback", "latency_s"} <= set(back.ticks_dataframe().columns)
 
 
 def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,
