@@ -308,6 +308,10 @@ def test_floored_update_equals_posterior_update(n, b, floor, seed, scale):
     rng = np.random.default_rng(seed)
     logp = pt.uniform_log_prior(n, (b,))
     p = np.exp(logp).T.copy()
+    # Both domains subtract exponents of size ~scale: each carries a rounding error of a few
+    # ulp of scale, i.e. a relative error of that size in e^(−q), compounding over the ticks
+    # (seen: 5e-11 at scale 1e6; 1e-12 alone is below float64's resolution of q there).
+    rtol = 1e-12 + 5 * 8 * np.finfo(float).eps * scale
     for _ in range(5):
         S = rng.uniform(0.1, 5.0, (n, 1))
         q = scale * rng.uniform(0.0, 1.0, (n, b))
@@ -316,7 +320,7 @@ def test_floored_update_equals_posterior_update(n, b, floor, seed, scale):
         out = np.empty_like(p)
         got = pt.floored_update(p, q.copy(), norm, floor, out=out)
         assert got is out
-        np.testing.assert_allclose(out, np.exp(logp).T, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(out, np.exp(logp).T, rtol=rtol, atol=1e-300)
         p = out
     assert np.all(p >= floor / (1 + n * floor) * (1 - 1e-12))
 
