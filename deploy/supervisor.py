@@ -126,6 +126,7 @@ class SupervisorEvent:
     restarts : how many times the process had been restarted when this happened.
     delay : for ``"exited"`` when a restart follows: seconds until it.
     by_stop : for ``"exited"``: it ended because :meth:`Supervisor.stop` stopped it.
+    by_spare : for ``"exited"``: a ready spare takes its place at once (no restart delay).
     """
 
     kind: str
@@ -136,6 +137,7 @@ class SupervisorEvent:
     restarts: int = 0
     delay: float | None = None
     by_stop: bool = False
+    by_spare: bool = False
 
     def describe(self) -> str:
         who = f"{self.name} (pid {self.pid})" if self.pid is not None else self.name
@@ -144,7 +146,8 @@ class SupervisorEvent:
                 how = f"killed by {_signal_name(self.signal)}"
             else:
                 how = f"exited with code {self.returncode}"
-            then = f"; restarting in {self.delay:.2f} s" if self.delay is not None else ""
+            then = ("; a ready spare takes its place" if self.by_spare
+                    else f"; restarting in {self.delay:.2f} s" if self.delay is not None else "")
             return f"{who} {how}{then}"
         if self.kind == "restarted":
             return f"{who} restarted (restart {self.restarts})"
@@ -427,7 +430,8 @@ class Supervisor:
                     SupervisorEvent("gave_up", c.spec.name, None, rc, sig, c.restarts)]
         spare = self._spare_for(c)
         if spare is not None:
-            exited = SupervisorEvent("exited", c.spec.name, pid, rc, sig, c.restarts, 0.0)
+            exited = SupervisorEvent("exited", c.spec.name, pid, rc, sig, c.restarts, 0.0,
+                                     by_spare=True)
             taken = self._take_over(c, spare, now)
             if taken:
                 return [exited, *taken]

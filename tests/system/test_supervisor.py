@@ -492,3 +492,14 @@ def test_signalled_supervisor_stops_children_cleanly(tmp_path: Path, how: str) -
             assert not (tmp_path / f"{name}.pid.SIGINT").exists()
     finally:
         end(proc)
+
+
+def test_an_exit_a_spare_covers_says_so_not_a_restart_delay() -> None:
+    """Reference: the take-over path (a ready spare, no back-off): the log line must not claim
+    a restart in 0.00 s."""
+    killed = -signal.SIGKILL
+    spare = SupervisorEvent("exited", "worker-j4", 41, killed, signal.SIGKILL, 0, 0.0,
+                            by_spare=True)
+    backoff = SupervisorEvent("exited", "worker-j4", 41, killed, signal.SIGKILL, 0, 0.5)
+    assert spare.describe() == "worker-j4 (pid 41) killed by SIGKILL; a ready spare takes its place"
+    assert backoff.describe() == "worker-j4 (pid 41) killed by SIGKILL; restarting in 0.50 s"
