@@ -20,6 +20,7 @@ examples:
   pac simulate sim2 --mc 100 --out out/sim2 && pac figures out/sim2
   pac figures out/sim1 --out out/sim1/png
   pac figures out/sim2 --which all
+  pac figures loop.mcap --run r1                 # one run of a recording that holds several
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from typing import Any
 
 from numpy.typing import NDArray
 
+from pac.cli.args import CliError
 from pac.engine import outputs
 
 WHICH = ("auto", "sim1", "sim2", "all")
@@ -43,22 +45,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--which", choices=WHICH, default="auto",
                    help="numbering: sim1 = figs 2-6, sim2 = figs 7-11, all = both, "
                         "auto = by the number of truth segments (default)")
+    p.add_argument("--run", default=None, metavar="RUN_ID",
+                   help="the run to draw from an MCAP recording (needed when it holds several)")
 
 
-def load_source(source: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
-    """The arrays and summary behind the figures: a run directory, or an MCAP recording made
-    by ``pac record`` (rebuilt with :func:`pac.observe.recording.recording_to_arrays`)."""
+def load_source(source: str | Path, run: str | None = None
+                ) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """The arrays and summary behind the figures: a run directory, or run ``run`` of an MCAP
+    recording made by ``pac record`` (:func:`pac.observe.recording.recording_to_arrays`)."""
     from pac.observe import recording
 
     if Path(source).is_file() and recording.is_recording(source):
-        return recording.recording_to_arrays(source)
+        return recording.recording_to_arrays(source, run=run)
+    if run is not None:
+        raise CliError(f"--run {run}: {source} is a run directory, not an MCAP recording")
     return outputs.read(source)
 
 
 def run(args: argparse.Namespace) -> int:
     from pac.engine.figures import write_figures  # matplotlib only when drawing
 
-    arrays, summary = load_source(args.dir)
+    arrays, summary = load_source(args.dir, args.run)
     out_dir = args.out if args.out is not None else (
         Path(args.dir).with_suffix("") if Path(args.dir).is_file() else args.dir)
     for path in write_figures(arrays, summary, out_dir, which=args.which):

@@ -21,6 +21,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("monitor", "pac.cli.monitor",
      "live view of a running loop (tick, heading, posterior, who is alive)"),
     ("record", "pac.cli.record", "record every sample of a running loop to an MCAP file"),
+    ("foxglove", "pac.cli.foxglove", "serve a running loop live to Foxglove (WebSocket)"),
     ("chaos", "pac.cli.chaos",
      "random worker kills, stops and emulated partitions on a paced run; JSON report"),
     ("launch", "pac.cli.launch",

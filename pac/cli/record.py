@@ -1,9 +1,14 @@
 """Record every sample of a running loop to an MCAP file, until Ctrl-C (SIGINT), SIGTERM or
 --duration (docs/architecture.md §7).
 
-Every publication on pac/<vehicle>/** is written as received (key, payload, receive time),
-one MCAP channel per key (msgpack, schema-less); liveliness tokens appearing and vanishing on
-pac/<vehicle>/alive/** go to channels of their own. It joins the mesh as a peer (default:
+Every publication on pac/<vehicle>/** is written as received, on one MCAP channel per key:
+the message as JSON under its JSON Schema, a rejected payload on /pac/rejected with its bytes;
+liveliness tokens appearing and vanishing on pac/<vehicle>/alive/** go to channels of their
+own, and channels derived for plots (posterior per hypothesis, heading truth / estimate /
+command, u and each worker's u_i, missed ticks, latency, ...) are written next to them, so
+Foxglove opens the file and plots it (docs/foxglove.md). With --run only that run's messages
+are recorded; without it a run after the first is warned of, once per run id (`pac figures`
+then needs --run). It joins the mesh as a peer (default:
 connect to tcp/127.0.0.1:7447), only subscribes, and holds the liveliness token
 pac/<vehicle>/alive/recorder/recorder-<pid>. With --scenario the loop's scenario is attached
 to the file so that `pac figures` can compute the desired control from the recording alone.
@@ -13,6 +18,7 @@ examples:
   pac record --out run.mcap
   pac record --out run.mcap --scenario sim2 --connect tcp/10.231.0.1:7447
   pac record --out run.mcap --duration 30 && pac figures run.mcap
+  pac record --out run.mcap --run r1 --connect tcp/127.0.0.1:7447
 """
 
 from __future__ import annotations
@@ -34,6 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the loop's scenario (built-in name or TOML path), attached to the file")
     p.add_argument("--no-liveliness", dest="liveliness", action="store_false",
                    help="do not record the liveliness tokens")
+    p.add_argument("--run", default=None, metavar="RUN_ID",
+                   help="record only this run's messages (default: every run, warned of)")
     runtime.add_bus_arguments(p)
 
 
@@ -41,8 +49,10 @@ def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "record")
     cfg = recording.RecordConfig(out=args.out, vehicle=args.vehicle,
                                  bus=runtime.bus_config(args), duration=args.duration,
-                                 liveliness=args.liveliness, scenario=args.scenario)
+                                 liveliness=args.liveliness, scenario=args.scenario,
+                                 run=args.run)
     stats = recording.main(cfg, runtime.stop_on_signals())
-    print(f"{cfg.out}: {stats.samples} samples on {stats.keys} keys, "
-          f"{stats.liveliness_events} liveliness events, {stats.dropped} dropped")
+    print(f"{cfg.out}: {stats.samples} samples on {stats.keys} keys as {stats.messages} "
+          f"messages, {stats.liveliness_events} liveliness events, {stats.dropped} dropped; "
+          f"runs: {', '.join(stats.runs) or 'none'}")
     return 0

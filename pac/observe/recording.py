@@ -1,23 +1,29 @@
 """Recordings of the loop: every sample on ``pac/<vehicle>/**`` in an MCAP file
-(docs/architecture.md §7).
+(docs/architecture.md §7) that Foxglove opens and plots (docs/foxglove.md).
 
-File layout (MCAP, the robotics ecosystem's recording format; https://mcap.dev/spec):
+File layout (MCAP, the robotics ecosystem's recording format; https://mcap.dev/spec): the
+channels of :mod:`pac.observe.foxglove`, every one JSON (message encoding ``json``) under a
+JSON Schema (schema encoding ``jsonschema``), its kind in the channel metadata ``kind``:
 
-* one channel per concrete key expression, its topic the key, schema-less (schema id 0),
-  message encoding ``msgpack``, channel metadata ``{"kind": "sample"}``; each message is the
-  payload exactly as received (garbage included: a recording is evidence), ``log_time`` and
-  ``publish_time`` the receive time in ns since the Unix epoch, ``sequence`` the message's
-  index on its channel;
-* liveliness tokens appearing and vanishing on ``pac/<vehicle>/alive/**``: one channel per
-  token key with metadata ``{"kind": "liveliness"}`` and msgpack ``{"alive": bool}`` messages;
-* an optional attachment ``scenario.toml`` (``pac record --scenario``), so that the desired
-  control can be recomputed from the recording alone;
-* a metadata record ``pac.recording`` (vehicle, key expression, start time, counts).
+* ``sample``: one channel per protocol key, each message the received message's wire form as
+  JSON (schema ``pac.<Message>``);
+* ``rejected``: ``/pac/rejected``, each payload or key the protocol refused, with the reason
+  and the payload (base64): a recording is evidence;
+* ``liveliness``: one channel per token key of ``pac/<vehicle>/alive/**``, ``{"alive": bool}``;
+* ``derived``: the quantities to plot (posterior per hypothesis, heading truth / estimate /
+  command, u and each u_i, the fused and missing workers, missed ticks, latency, who is alive);
 
-:func:`read_recording` yields ``(t_recv, key, payload)`` in the order received;
-:func:`recording_to_arrays` rebuilds the ``runs.npz`` arrays of docs/architecture.md §6 (M = 1)
-from the
-measurements, the truth and the controls, so ``pac figures`` can draw from a recording.
+``log_time`` and ``publish_time`` are the receive time in ns since the Unix epoch (of the
+sample a derived message comes from), ``sequence`` the message's index on its channel; an
+optional attachment ``scenario.toml`` (``pac record --scenario``), so that the desired
+control can be recomputed from the recording alone; a metadata record ``pac.recording``
+(format, vehicle, key expression, start time, counts, the runs seen).
+
+With a run id (``pac record --run``) only that run's messages are written; without one every
+run is, and a run after the first is warned of. :func:`read_recording` yields the recorded
+entries in the order received; :func:`recording_to_arrays` rebuilds the ``runs.npz`` arrays of
+docs/architecture.md §6 (M = 1) of one run from the measurements, the truth and the controls,
+so ``pac figures`` can draw from a recording.
 """
 
 from __future__ import annotations
@@ -27,14 +33,14 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Final
+from typing import IO, Any, Final, NamedTuple, Protocol
 
-import msgpack
+import msgspec
 import numpy as np
 import tomllib
 from mcap.exceptions import McapError
@@ -47,16 +53,20 @@ from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus
 from pac.core import model
 from pac.core import scenario as scenario_mod
 from pac.engine import outputs
+from pac.observe import foxglove
+from pac.observe.foxglove import (
+    KIND_REJECTED,
+    KIND_SAMPLE,
+    LoopChannels,
+    Out,
+)
 
 log = logging.getLogger("pac.record")
 
 MCAP_MAGIC: Final = b"\x89MCAP0\r\n"
-MESSAGE_ENCODING: Final = "msgpack"
-KIND_SAMPLE: Final = "sample"
-KIND_LIVELINESS: Final = "liveliness"
 METADATA_NAME: Final = "pac.recording"
 SCENARIO_ATTACHMENT: Final = "scenario.toml"
-FORMAT_VERSION: Final = "1"
+FORMAT_VERSION: Final = "2"  # 1: msgpack payloads on schema-less channels
 CHUNK_SIZE: Final = 256 * 1024  # bytes; bounds what a SIGKILL can lose
 
 Array = NDArray[Any]
@@ -80,14 +90,27 @@ def is_recording(path: str | Path) -> bool:
 
 
 class RecordingWriter:
-    """An MCAP file of ``(receive time, key, payload)`` samples, one channel per key.
+    """An MCAP file of the loop's channels (module docstring), fed ``(receive time, key,
+    payload)`` samples and liveliness events.
 
     Not thread-safe: write from one thread. :meth:`close` finishes the file (summary, index,
     footer); until then a reader sees a truncated file.
+
+    Parameters
+    ----------
+    out
+        A path (its directory is created) or a binary stream.
+    vehicle, key_expr
+        What is recorded (default ``pac/<vehicle>/**``).
+    run
+        Only this run's messages (:class:`~pac.observe.foxglove.LoopChannels`).
+    u_max
+        The scenario's actuator limit, for the ``/pac/missed`` verdicts.
     """
 
     def __init__(self, out: str | Path | IO[bytes], *, vehicle: str = wire.DEFAULT_VEHICLE,
-                 key_expr: str | None = None) -> None:
+                 key_expr: str | None = None, run: str | None = None,
+                 u_max: float | None = None) -> None:
         self._own: IO[bytes] | None = None
         stream: IO[bytes]
         if isinstance(out, (str, Path)):
@@ -95,41 +118,62 @@ class RecordingWriter:
             self._own = stream = open(out, "wb")  # closed in close()
         else:
             stream = out
+        self.name = str(out) if isinstance(out, (str, Path)) else "recording"
         self._writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="pac")
-        self._channels: dict[tuple[str, str], int] = {}
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
         self.started_ns = time.time_ns()
         self.vehicle = vehicle
         self.key_expr = key_expr or wire.vehicle_expr(vehicle)
-        self.counts: dict[str, int] = {}  # key -> samples written
+        self.run = run
+        self.channels = LoopChannels(vehicle, run=run, u_max=u_max)
+        self.counts: dict[str, int] = {}  # key -> samples received
+        self.messages = 0  # MCAP messages written, every channel
         self.liveliness_events = 0
         self.closed = False
 
-    def _channel(self, key: str, kind: str) -> int:
-        cid = self._channels.get((key, kind))
+    def _channel(self, spec: foxglove.ChannelSpec) -> int:
+        cid = self._channels.get(spec.topic)
         if cid is None:
-            cid = self._writer.register_channel(
-                topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0,
-                metadata={"kind": kind})
-            self._channels[key, kind] = cid
+            sid = self._schemas.get(spec.schema_name)
+            if sid is None:
+                sid = self._schemas[spec.schema_name] = self._writer.register_schema(
+                    name=spec.schema_name, encoding=foxglove.SCHEMA_ENCODING,
+                    data=spec.schema_data)
+            cid = self._channels[spec.topic] = self._writer.register_channel(
+                topic=spec.topic, message_encoding=foxglove.MESSAGE_ENCODING, schema_id=sid,
+                metadata=spec.metadata)
         return cid
 
-    def _add(self, cid: int, t_ns: int, data: bytes) -> None:
-        seq = self._sequence.get(cid, 0)
-        self._sequence[cid] = seq + 1
-        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=t_ns,
-                                 sequence=seq)
+    def _write(self, outs: list[Out]) -> None:
+        for o in outs:
+            cid = self._channel(o.spec)
+            seq = self._sequence.get(cid, 0)
+            self._sequence[cid] = seq + 1
+            self._writer.add_message(channel_id=cid, log_time=o.t_ns, data=o.data,
+                                     publish_time=o.t_ns, sequence=seq)
+        self.messages += len(outs)
 
     def add_sample(self, t_ns: int, key: str, payload: bytes) -> None:
         """One publication received at ``t_ns`` (ns since the Unix epoch)."""
-        self._add(self._channel(key, KIND_SAMPLE), t_ns, bytes(payload))
         self.counts[key] = self.counts.get(key, 0) + 1
+        self._write(self.channels.on_sample(t_ns, key, bytes(payload)))
+        for run in self.channels.take_new_runs():
+            if self.run is not None:
+                if run != self.run:
+                    log.info("%s: leaving out run %r (recording run %r only)", self.name, run,
+                             self.run)
+            elif run != self.channels.runs[0]:
+                log.warning("%s: another run on the bus: %r after %s; this file now holds "
+                            "%d runs (pac record --run RUN_ID records one)", self.name, run,
+                            ", ".join(repr(r) for r in self.channels.runs[:-1]),
+                            len(self.channels.runs))
 
     def add_liveliness(self, t_ns: int, key: str, alive: bool) -> None:
         """A liveliness token appeared (``alive``) or vanished at ``t_ns``."""
-        data: bytes = msgpack.packb({"alive": bool(alive)})
-        self._add(self._channel(key, KIND_LIVELINESS), t_ns, data)
+        self._write(self.channels.on_liveliness(t_ns, key, alive))
         self.liveliness_events += 1
 
     def add_scenario(self, text: str) -> None:
@@ -140,8 +184,13 @@ class RecordingWriter:
 
     @property
     def samples(self) -> int:
-        """Samples written so far."""
+        """Samples received so far."""
         return sum(self.counts.values())
+
+    @property
+    def runs(self) -> list[str]:
+        """The run ids seen, in order (recorded or, with ``run``, left out)."""
+        return list(self.channels.runs)
 
     def close(self, extra: dict[str, str] | None = None) -> None:
         """Write the metadata record and finish the file. Idempotent."""
@@ -149,11 +198,14 @@ class RecordingWriter:
             return
         self.closed = True
         try:
+            ignored = self.channels.ignored
             meta = {"format": FORMAT_VERSION, "vehicle": self.vehicle,
                     "key_expr": self.key_expr, "started_unix_ns": str(self.started_ns),
                     "finished_unix_ns": str(time.time_ns()), "samples": str(self.samples),
-                    "keys": str(len(self.counts)),
-                    "liveliness_events": str(self.liveliness_events), **(extra or {})}
+                    "keys": str(len(self.counts)), "messages": str(self.messages),
+                    "liveliness_events": str(self.liveliness_events),
+                    "runs": ",".join(r for r in self.channels.runs if r not in ignored),
+                    "left_out_runs": ",".join(ignored), **(extra or {})}
             self._writer.add_metadata(METADATA_NAME, meta)
             self._writer.finish()
         finally:
@@ -168,12 +220,25 @@ class RecordingWriter:
         self.close()
 
 
+class SampleSink(Protocol):
+    """Where a :class:`Recorder` writes: a :class:`RecordingWriter`, or the live server of
+    ``pac foxglove``."""
+
+    vehicle: str
+    key_expr: str
+    closed: bool
+
+    def add_sample(self, t_ns: int, key: str, payload: bytes) -> None: ...
+    def add_liveliness(self, t_ns: int, key: str, alive: bool) -> None: ...
+    def close(self, extra: dict[str, str] | None = None) -> None: ...
+
+
 _Item = tuple[int, str, bytes | bool]  # (receive time ns, key, payload | alive)
 
 
 class Recorder:
-    """Records a bus into a :class:`RecordingWriter`: the callbacks only enqueue (stamped
-    with the receive time); :meth:`pump` writes on the caller's thread.
+    """Records a bus into a :class:`SampleSink`: the callbacks only enqueue (stamped with the
+    receive time); :meth:`pump` writes on the caller's thread.
 
     Parameters
     ----------
@@ -188,7 +253,7 @@ class Recorder:
         :attr:`dropped`), so a stalled disk never blocks a zenoh thread.
     """
 
-    def __init__(self, bus: Bus, writer: RecordingWriter, *, liveliness: bool = True,
+    def __init__(self, bus: Bus, writer: SampleSink, *, liveliness: bool = True,
                  maxsize: int = 1 << 20) -> None:
         self.bus, self.writer = bus, writer
         self.liveliness = liveliness
@@ -256,7 +321,9 @@ class RecordConfig:
     bus : how to join the mesh.
     duration : stop after this many seconds (None: until stopped).
     liveliness : also record the liveliness tokens.
-    scenario : name or TOML path of the loop's scenario, attached to the file (optional).
+    scenario : name or TOML path of the loop's scenario, attached to the file (optional); its
+        actuator limit judges the ``/pac/missed`` channel.
+    run : only this run's messages (None: every run, a run after the first warned of).
     """
 
     out: Path
@@ -265,6 +332,7 @@ class RecordConfig:
     duration: float | None = None
     liveliness: bool = True
     scenario: str | None = None
+    run: str | None = None
 
 
 @dataclass
@@ -275,6 +343,8 @@ class RecordStats:
     keys: int = 0
     liveliness_events: int = 0
     dropped: int = 0
+    messages: int = 0
+    runs: list[str] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
 
 
@@ -293,8 +363,9 @@ def main(cfg: RecordConfig, stop: threading.Event, *,
     """Record until ``stop`` is set or ``cfg.duration`` has passed; the file is always
     finished and the session closed. ``ready`` is set once the subscriber is declared."""
     text = scenario_text(cfg.scenario) if cfg.scenario is not None else None
+    u_max = scenario_mod.load(cfg.scenario).u_max if cfg.scenario is not None else None
     end = None if cfg.duration is None else time.monotonic() + cfg.duration
-    writer = RecordingWriter(cfg.out, vehicle=cfg.vehicle)
+    writer = RecordingWriter(cfg.out, vehicle=cfg.vehicle, run=cfg.run, u_max=u_max)
     dropped = 0
     try:
         if text is not None:
@@ -304,7 +375,8 @@ def main(cfg: RecordConfig, stop: threading.Event, *,
             # announced after the subscriber (declarations travel in order)
             bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_RECORDER,
                                              f"recorder-{os.getpid()}"))
-            log.info("recording %s to %s", writer.key_expr, cfg.out)
+            log.info("recording %s%s to %s", writer.key_expr,
+                     "" if cfg.run is None else f" (run {cfg.run})", cfg.out)
             if ready is not None:
                 ready.set()
             while not stop.is_set() and (end is None or time.monotonic() < end):
@@ -313,11 +385,13 @@ def main(cfg: RecordConfig, stop: threading.Event, *,
             dropped = rec.dropped
     finally:
         writer.close()  # no-op when the recorder closed it
+    kept = [r for r in writer.runs if r not in writer.channels.ignored]
     stats = RecordStats(samples=writer.samples, keys=len(writer.counts),
                         liveliness_events=writer.liveliness_events, dropped=dropped,
-                        counts=dict(writer.counts))
-    log.info("recorded %d samples on %d keys (%d liveliness events, %d dropped) to %s",
-             stats.samples, stats.keys, stats.liveliness_events, stats.dropped, cfg.out)
+                        messages=writer.messages, runs=kept, counts=dict(writer.counts))
+    log.info("recorded %d samples on %d keys as %d messages (%d liveliness events, %d dropped; "
+             "runs %s) to %s", stats.samples, stats.keys, stats.messages,
+             stats.liveliness_events, stats.dropped, ", ".join(kept) or "none", cfg.out)
     return stats
 
 
@@ -338,25 +412,47 @@ def _open_reader(path: str | Path) -> tuple[IO[bytes], Any]:
     return f, make_reader(f)
 
 
-def read_recording(path: str | Path, *, liveliness: bool = False
-                   ) -> Iterator[tuple[float, str, bytes]]:
-    """``(t_recv [s since the Unix epoch], key, payload)`` of every recorded sample, in the
-    order received. With ``liveliness``, token events are included as msgpack
-    ``{"alive": bool}`` payloads on their ``.../alive/<role>/<id>`` keys.
+class Entry(NamedTuple):
+    """One recorded message: receive time [s since the Unix epoch], topic, kind of channel
+    and the decoded JSON."""
+
+    t: float
+    topic: str
+    kind: str
+    data: dict[str, Any]
+
+
+_decode_json: Final = msgspec.json.Decoder(dict[str, Any]).decode
+
+
+def read_recording(path: str | Path, *, kinds: Collection[str] = (KIND_SAMPLE,)
+                   ) -> Iterator[Entry]:
+    """Every recorded message on a channel of one of ``kinds`` (default: the protocol
+    messages; :data:`~pac.observe.foxglove.KIND_REJECTED`, ``KIND_LIVELINESS`` and
+    ``KIND_DERIVED`` for the others), in the order received.
 
     Raises
     ------
     RecordingError
-        If the file is not MCAP or is corrupt (a truncated file is read up to the damage).
+        If the file is not MCAP, is corrupt (a truncated file is read up to the damage) or is
+        not of this format (a format-1 recording's channels are msgpack without a schema).
     """
     f, reader = _open_reader(path)
     with f:
         try:
             for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                if channel.message_encoding != foxglove.MESSAGE_ENCODING:
+                    raise RecordingError(
+                        f"{path}: channel {channel.topic!r} is {channel.message_encoding}, not "
+                        f"json: a recording of format 1, which this pac does not read (record "
+                        f"the loop again)")
                 kind = channel.metadata.get("kind", KIND_SAMPLE)
-                if kind == KIND_SAMPLE or (liveliness and kind == KIND_LIVELINESS):
-                    yield message.log_time / 1e9, channel.topic, bytes(message.data)
-        except _READ_ERRORS as exc:
+                if kind in kinds:
+                    yield Entry(message.log_time / 1e9, channel.topic, kind,
+                                _decode_json(message.data))
+        except (*_READ_ERRORS, msgspec.DecodeError) as exc:
+            if isinstance(exc, RecordingError):
+                raise
             raise RecordingError(f"{path}: unreadable recording ({exc})") from exc
 
 
@@ -406,22 +502,30 @@ def _collect(path: str | Path) -> tuple[dict[str, _Run], list[str], dict[str, di
                                          int, tuple[float, float]]:
     runs: dict[str, _Run] = {}
     order: list[str] = []  # runs by their first measurement
-    rejected: dict[str, wire.RejectCounter] = {}
+    rejected: dict[str, dict[str, int]] = {}  # kind of key -> reason -> count
+
+    def reject(kind: str, reason: str) -> None:
+        by_reason = rejected.setdefault(kind, {})
+        by_reason[reason] = by_reason.get(reason, 0) + 1
+
     n, t_first, t_last = 0, math.inf, -math.inf
-    for t_recv, key, payload in read_recording(path):
+    for entry in read_recording(path, kinds=(KIND_SAMPLE, KIND_REJECTED)):
         n += 1
-        t_first, t_last = min(t_first, t_recv), max(t_last, t_recv)
+        t_first, t_last = min(t_first, entry.t), max(t_last, entry.t)
+        if entry.kind == KIND_REJECTED:
+            reject(str(entry.data.get("kind")), str(entry.data.get("reason")))
+            continue
         try:
-            kind = wire.parse_key(key).kind.value
+            kind = wire.parse_key(entry.topic).kind.value
         except wire.WireError as exc:
-            rejected.setdefault("key", wire.RejectCounter()).record(exc)
+            reject("key", exc.reason.value)
             continue
         if kind == wire.KeyKind.PROGRESS.value:  # copies of measurements, for `pac run`
             continue
         try:
-            msg = wire.decode_any(key, payload)
+            msg = foxglove.from_json(entry.topic, entry.data)
         except wire.WireError as exc:
-            rejected.setdefault(kind, wire.RejectCounter()).record(exc)
+            reject(kind, exc.reason.value)
             continue
         run_id = getattr(msg, "run", None)
         if run_id is None:
@@ -440,7 +544,7 @@ def _collect(path: str | Path) -> tuple[dict[str, _Run], list[str], dict[str, di
             r.controls.setdefault(msg.k, []).append(msg)
         elif isinstance(msg, wire.WorkerReport):
             r.theta.setdefault(msg.wid, dict(msg.theta))
-    counts = {kind: c.snapshot() for kind, c in sorted(rejected.items())}
+    counts = {kind: c for kind, c in sorted(rejected.items())}
     return runs, order, counts, n, (t_first, t_last)
 
 
@@ -513,12 +617,14 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     scenario
         A :class:`~pac.core.scenario.Scenario`, or a name/path for :func:`pac.core.scenario.load`.
     run
-        The run to rebuild; default the first run with a measurement.
+        The run to rebuild; needed when the recording holds several (runs with a
+        measurement), else its one run.
 
     Raises
     ------
     RecordingError
-        No measurement (of ``run``), or a recording that does not fit the scenario.
+        No measurement (of ``run``), several runs and no ``run`` (naming them), or a
+        recording that does not fit the scenario.
     """
     if isinstance(scenario, (str, Path)):
         sc: scenario_mod.Scenario | None = scenario_mod.load(scenario)
@@ -527,6 +633,9 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     runs, order, rejected, n_samples, (t_first, t_last) = _collect(path)
     if not order:
         raise RecordingError(f"{path}: no valid measurement recorded")
+    if run is None and len(order) > 1:
+        raise RecordingError(f"{path}: {len(order)} runs recorded ({', '.join(order)}): "
+                             f"choose one (pac figures --run RUN_ID)")
     run_id = order[0] if run is None else run
     if run_id not in runs or not runs[run_id].measurements:
         raise RecordingError(f"{path}: no measurement of run {run_id!r} (runs: {order})")

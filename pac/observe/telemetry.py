@@ -21,9 +21,10 @@ queued events to the view::
 Missed ticks. The plant applies at most one control per tick and reports it in the next
 measurement (``u_applied`` of z(k+1) is u(k)); when no control of tick k reaches it by its
 deadline it holds u(k−1). A tick k is counted as missed when no control for k whose ``u``
-equals the ``u_applied`` of measurement k+1 was observed by the time measurement k+2 arrives
-(one tick of grace for samples of different publishers that arrive out of order). Only ticks
-whose own measurement was observed are judged, so attaching mid-run counts nothing spurious.
+(saturated by the actuator limit, if one is given) equals the ``u_applied`` of measurement k+1
+was observed by the time measurement k+2 arrives (one tick of grace for samples of different
+publishers that arrive out of order). Only ticks whose own measurement was observed are
+judged, so attaching mid-run counts nothing spurious.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from typing import Any, Final
 
 from pac import wire
 from pac.bus import Bus, BusSample, EventQueue, Handle, LivelinessEvent
+from pac.core import model
 from pac.wire.ticks import TickClock
 
 #: Ticks of history kept for the sparklines.
@@ -125,11 +127,17 @@ class LoopView:
         and messages of other runs are ignored (counted in :attr:`ignored`).
     clock
         Monotonic clock for the tick rate; ``now`` arguments override it.
+    u_max
+        The scenario's actuator limit, if any: a control for tick k was applied when its u,
+        saturated as the plant does (:func:`pac.core.model.saturate`), is the ``u_applied``
+        of measurement k+1.
     """
 
     def __init__(self, vehicle: str = wire.DEFAULT_VEHICLE, *, run: str | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 u_max: float | None = None) -> None:
         self.vehicle = vehicle
+        self.u_max = u_max
         self._prefix = wire.vehicle_prefix(vehicle) + "/"
         self._fixed_run = run
         self._clock = clock
@@ -155,6 +163,9 @@ class LoopView:
         self.u_tick: int | None = None
         self.missed_ticks = 0
         self.judged_ticks = 0
+        #: ``(k, missed)`` of each tick as it is judged, for a consumer to take (oldest first)
+        self.verdicts: collections.deque[tuple[int, bool]] = collections.deque(
+            maxlen=_KEEP_TICKS)
         self.hypotheses: dict[str, HypothesisView] = {}
         self.replicas: dict[str, ReplicaView] = {}
         self.posterior_tick: int | None = None
@@ -287,7 +298,8 @@ class LoopView:
         if seen != c.u:
             self.conflicts += 1  # two different controls for one tick from one replica
         first = c.k not in self._control_u
-        self._control_u.setdefault(c.k, set()).add(c.u)
+        applied = c.u if self.u_max is None else float(model.saturate(c.u, self.u_max))
+        self._control_u.setdefault(c.k, set()).add(applied)
         if first and (self.posterior_tick is None or c.k > self.posterior_tick):
             # the first control per tick gives the posterior shown (replicas agree)
             self.posterior_tick = c.k
@@ -332,10 +344,12 @@ class LoopView:
             if self._u_applied[j + 1] in self._control_u.get(j, ()):
                 self._pending.discard(j)
                 self.judged_ticks += 1
+                self.verdicts.append((j, False))
             elif newest >= j + 2:
                 self._pending.discard(j)
                 self.judged_ticks += 1
                 self.missed_ticks += 1
+                self.verdicts.append((j, True))
 
     def _prune(self) -> None:
         if self.tick is None:

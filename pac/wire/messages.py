@@ -64,6 +64,18 @@ class _Message:
                             reason=RejectReason.SIZE)
         return out
 
+    @property
+    def wire_form(self) -> Struct:
+        """The validated msgspec struct that :meth:`encode` writes (fields in wire order,
+        optional ones omitted when absent), e.g. for another encoding of the same fields."""
+        return self._wire
+
+    @classmethod
+    def wire_type(cls) -> type[Struct]:
+        """The msgspec struct type of this message's wire form: its types and ranges
+        (``msgspec.json.schema(cls.wire_type())`` is its JSON Schema)."""
+        return cls._codec.wire
+
 
 _Cls = TypeVar("_Cls", bound=type[_Message])
 

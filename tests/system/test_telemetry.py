@@ -19,6 +19,7 @@ ended by its pid in a ``finally``; every zenoh session is closed by a ``with`` b
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import math
@@ -46,7 +47,7 @@ from pac.bus import MemoryNetwork, ZenohBus, free_tcp_port, loopback_config
 from pac.cli import monitor
 from pac.cli.main import COMMANDS
 from pac.core import scenario
-from pac.observe import recording
+from pac.observe import foxglove, recording
 from pac.observe.telemetry import LoopView, Observer
 
 V = wire.DEFAULT_VEHICLE
@@ -477,25 +478,35 @@ def write_synthetic(path: Path, samples: list[tuple[str, bytes]]) -> list[tuple[
 
 
 def test_recording_round_trip_is_valid_mcap(tmp_path: Path) -> None:
+    """Every protocol message comes back as the JSON of the message received (its msgpack
+    re-encoding is the payload sent), garbage on /pac/rejected with its bytes, a token event
+    as {"alive": bool}; every channel is JSON under a JSON Schema."""
     samples = [*loop_samples(4), (wire.worker_report_key(V, "j1"), b"\xc1garbage")]
     path = tmp_path / "r.mcap"
     rows = write_synthetic(path, samples)
     assert recording.is_recording(path) and not recording.is_recording(tmp_path / "nope")
     got = list(recording.read_recording(path))
-    assert [(k, p) for _, k, p in got] == [(k, p) for _, k, p in rows]
-    assert [t for t, _, _ in got] == pytest.approx([t / 1e9 for t, _, _ in rows], abs=1e-9)
-    with_tokens = list(recording.read_recording(path, liveliness=True))
-    assert with_tokens[0][1] == wire.alive_key(V, "worker", "j1")
-    assert msgpack.unpackb(with_tokens[0][2]) == {"alive": True}
+    assert [(e.topic, foxglove.from_json(e.topic, e.data).encode()) for e in got] == \
+        [(k, p) for _, k, p in rows[:-1]]
+    assert [e.t for e in got] == pytest.approx([t / 1e9 for t, _, _ in rows[:-1]], abs=1e-9)
+    [bad] = recording.read_recording(path, kinds=(foxglove.KIND_REJECTED,))
+    assert bad.topic == foxglove.REJECTED_TOPIC and bad.t == pytest.approx(rows[-1][0] / 1e9)
+    assert (bad.data["key"], bad.data["kind"], bad.data["reason"]) == (
+        wire.worker_report_key(V, "j1"), "worker_report", "msgpack")
+    assert base64.b64decode(bad.data["payload"]) == b"\xc1garbage"
+    [token] = recording.read_recording(path, kinds=(foxglove.KIND_LIVELINESS,))
+    assert (token.topic, token.data) == (wire.alive_key(V, "worker", "j1"), {"alive": True})
     with path.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
-    assert summary.statistics.message_count == len(samples) + 1
     topics = {c.topic: c for c in summary.channels.values()}
-    assert set(topics) == {k for k, _ in samples} | {wire.alive_key(V, "worker", "j1")}
-    assert all(c.message_encoding == "msgpack" and c.schema_id == 0 for c in topics.values())
+    assert {k for k, _ in samples} | {wire.alive_key(V, "worker", "j1"), "/pac/posterior",
+                                      foxglove.REJECTED_TOPIC} <= set(topics)
+    assert all(c.message_encoding == "json" and c.schema_id != 0 for c in topics.values())
+    assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
     meta = recording.recording_metadata(path)
     assert meta["vehicle"] == V and meta["samples"] == str(len(samples))
+    assert meta["runs"] == RUN and int(meta["messages"]) == summary.statistics.message_count
 
 
 def test_not_a_recording_is_refused(tmp_path: Path) -> None:
@@ -602,9 +613,9 @@ def test_recorder_on_the_memory_bus(tmp_path: Path) -> None:
             assert rec.pump(timeout=1.0) == 3 * 7 + 2
         finally:
             rec.close()
-    assert [k for _, k, _ in recording.read_recording(path)] == [k for k, _ in loop_samples(3)]
-    alive = [msgpack.unpackb(p)["alive"] for _, k, p in
-             recording.read_recording(path, liveliness=True) if "/alive/" in k]
+    assert [e.topic for e in recording.read_recording(path)] == [k for k, _ in loop_samples(3)]
+    alive = [e.data["alive"] for e in
+             recording.read_recording(path, kinds=(foxglove.KIND_LIVELINESS,))]
     assert alive == [True, False]
 
 
@@ -725,9 +736,9 @@ def test_lockstep_loop_recording_matches_the_plants_record(tmp_path: Path,
     topics = {c.topic for c in summary.channels.values()}
     assert {MEAS, TRUTH, CTRL_A} | {wire.worker_report_key(V, w) for w in WIDS} <= topics
     ticks: dict[str, list[int]] = {MEAS: [], CTRL_A: []}
-    for _, key, payload in recording.read_recording(out):
-        if key in ticks:
-            ticks[key].append(msgpack.unpackb(payload)["k"])
+    for e in recording.read_recording(out):
+        if e.topic in ticks:
+            ticks[e.topic].append(e.data["k"])
     assert sorted(ticks[MEAS]) == list(range(S))
     assert sorted(set(ticks[CTRL_A])) == list(range(S))
 
@@ -829,8 +840,7 @@ def test_monitor_and_record_on_a_real_time_loop(tmp_path: Path, procs: Procs) ->
     with out.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
-    measured = [msgpack.unpackb(p)["k"] for _, k, p in recording.read_recording(out)
-                if k == MEAS]
+    measured = [e.data["k"] for e in recording.read_recording(out) if e.topic == MEAS]
     assert len(measured) >= 10
     assert measured == list(range(measured[0], measured[0] + len(measured)))
     assert recording.recording_metadata(out)["dropped"] == "0"

@@ -1,0 +1,517 @@
+"""The loop as Foxglove sees it (docs/foxglove.md): every channel JSON (message encoding
+``json``) under a JSON Schema (schema encoding ``jsonschema``), the same for a recording
+(:mod:`pac.observe.recording`) and for the live server (``pac foxglove``).
+
+:class:`LoopChannels` turns what an observer receives, ``(receive time, key, payload)`` samples
+and liveliness events, into :class:`Out` messages on these channels (``kind`` is the channel
+metadata's):
+
+* ``sample``: each protocol message on its own key (``pac/<vehicle>/plant/measurement``, ...),
+  its wire form as JSON under the schema ``pac.<Message>`` generated from the message's msgspec
+  wire struct (:func:`message_schema`); a 3x3 matrix (``P``) is flattened row-major;
+* ``liveliness``: a token appearing or vanishing, on the token's key: ``{"alive": bool}``;
+* ``rejected``: a payload or key the protocol refuses, on ``/pac/rejected``: the key, the
+  reason and error of docs/protocol.md §8 and the payload in base64 (a recording is evidence);
+* ``derived``: one topic per quantity to plot, in the units of the protocol:
+
+  ====================== ========================================================== =========
+  topic                  fields                                                     from
+  ====================== ========================================================== =========
+  /pac/posterior         one per hypothesis id: p_i(k)                              control
+  /pac/heading/truth     run, k, t, deg: the true heading x1(k)                     truth
+  /pac/heading/estimate  run, k, fid, deg: the fused estimate x̂1(k|k)               control
+  /pac/heading/command   run, k, t, deg: ψ_cmd(k)                                   measure.
+  /pac/heading/measured  run, k, t, deg: z(k)                                       measure.
+  /pac/u                 run, k, fid, V: the adaptive control u(k) = Σ p_i u_i(k)   control
+  /pac/u/applied         run, k, V: u(k) as the plant applied it (``u_applied`` of  measure.
+                         measurement k+1)
+  /pac/u_i/<wid>         run, k, V: the worker's u_i(k)                             report
+  /pac/fusion            run, k, fid, fallback, n_alive, n_missing, alive, missing, control
+                         rejected
+  /pac/missed            run, k, missed: no control for k was applied               measure.
+  /pac/latency           run, k, fid, ms: measurement k received to control k       control
+                         received
+  /pac/alive             plant, n_worker, n_fusion, worker, fusion, monitor,        tokens
+                         recorder: who holds a liveliness token
+  ====================== ========================================================== =========
+
+  The controls of a tick are its fusion replicas'; the derived channels take the first one
+  received (replicas agree). ``missed`` is :class:`~pac.observe.telemetry.LoopView`'s verdict
+  (one tick of grace). Without a fixed run the derived channels follow the run of the latest
+  measurement, as ``pac monitor`` does.
+
+Foxglove decodes a subset of JSON Schema (its ``parseJsonSchema``): an object with
+``properties``, every property of one ``type`` (boolean, string, number, integer, object with
+``properties``, or array of ``items`` of one of these but array), no ``$ref``, ``anyOf`` or
+``null``. :func:`foxglove_schema` rewrites msgspec's schemas into that subset: references
+inlined, optional fields (omitted when absent, never null) of their one type, an ``enum`` given
+its type, fixed-size tuples as ``items`` with their length, matrices flattened, maps as
+objects with no fixed properties; the validating keywords (ranges, lengths, required) stay.
+Timestamps are the receive time in ns since the Unix epoch (``log_time`` and
+``publish_time`` of a recording, the message time of the live server).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Final
+
+import msgspec
+
+from pac import wire
+from pac.observe.telemetry import KEY_REJECTS, LoopView
+
+MESSAGE_ENCODING: Final = "json"
+SCHEMA_ENCODING: Final = "jsonschema"
+JSON_SCHEMA_DIALECT: Final = "https://json-schema.org/draft/2020-12/schema"
+
+KIND_SAMPLE: Final = "sample"
+KIND_LIVELINESS: Final = "liveliness"
+KIND_REJECTED: Final = "rejected"
+KIND_DERIVED: Final = "derived"
+
+REJECTED_TOPIC: Final = "/pac/rejected"
+#: Bytes of a rejected payload kept (base64) in its ``/pac/rejected`` message.
+REJECTED_KEEP_BYTES: Final = wire.MAX_PAYLOAD_BYTES
+_KEEP_TICKS: Final = 64  # per-tick bookkeeping kept behind the newest tick
+
+_encode: Final = msgspec.json.Encoder().encode
+_to_builtins: Final = msgspec.to_builtins
+
+
+# ---------------------------------------------------------------------------------------------
+# schemas
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """One channel: its topic, schema (name and JSON Schema) and kind (channel metadata)."""
+
+    topic: str
+    schema_name: str
+    schema: Mapping[str, Any] = field(hash=False, compare=False)
+    kind: str
+
+    @cached_property
+    def schema_data(self) -> bytes:
+        """The JSON Schema as the bytes of the schema record (or of the advertisement)."""
+        return json.dumps(self.schema).encode()
+
+    @property
+    def metadata(self) -> dict[str, str]:
+        return {"kind": self.kind}
+
+
+@dataclass(frozen=True)
+class Out:
+    """A message for channel ``spec``: ``data`` (JSON bytes) received at ``t_ns``."""
+
+    spec: ChannelSpec
+    t_ns: int
+    data: bytes
+
+
+def _json_type(values: list[Any]) -> str:
+    if all(isinstance(v, bool) for v in values):
+        return "boolean"
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        return "integer"
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return "number"
+    if all(isinstance(v, str) for v in values):
+        return "string"
+    raise ValueError(f"enum of mixed types {values!r}")
+
+
+def _subset(node: Mapping[str, Any], defs: Mapping[str, Any]) -> dict[str, Any]:
+    """``node`` in Foxglove's JSON Schema subset (module docstring)."""
+    out = dict(node)
+    ref = out.pop("$ref", None)
+    if ref is not None:
+        out = {**defs[ref.rsplit("/", 1)[-1]], **out}
+    alternatives = out.pop("anyOf", None)
+    if alternatives is not None:
+        kept = [a for a in alternatives if a.get("type") != "null"]
+        if len(kept) != 1:
+            raise ValueError(f"no single type among {alternatives!r}")
+        out = {**_subset(kept[0], defs), **out}
+    if "enum" in out and "type" not in out:
+        out["type"] = _json_type(out["enum"])
+    out.pop("default", None)
+    out.pop("title", None)
+    kind = out.get("type")
+    if kind == "object":
+        out["properties"] = {k: _subset(v, defs) for k, v in out.get("properties", {}).items()}
+        if isinstance(out.get("additionalProperties"), Mapping):
+            out["additionalProperties"] = _subset(out["additionalProperties"], defs)
+    elif kind == "array":
+        prefix = out.pop("prefixItems", None)
+        if prefix is not None:
+            if any(p != prefix[0] for p in prefix):
+                raise ValueError(f"a tuple of mixed items {prefix!r}")
+            out["items"] = prefix[0]
+        out["items"] = items = _subset(out["items"], defs)
+        if items.get("type") == "array":  # a matrix: its rows one after the other
+            rows, cols = out["maxItems"], items["maxItems"]
+            if out.get("minItems") != rows or items.get("minItems") != cols:
+                raise ValueError("only a matrix of fixed size can be flattened")
+            out = {"type": "array", "items": items["items"], "minItems": rows * cols,
+                   "maxItems": rows * cols,
+                   "description": f"{rows}x{cols}, row-major"}
+    elif kind is None:
+        raise ValueError(f"no type in {node!r}")
+    return out
+
+
+def foxglove_schema(schema: Mapping[str, Any]) -> dict[str, Any]:
+    """A JSON Schema of an object (as ``msgspec.json.schema`` writes it, ``$defs`` and all)
+    in the subset Foxglove decodes (module docstring)."""
+    defs = schema.get("$defs", {})
+    root = {k: v for k, v in schema.items() if k != "$defs"}
+    out = _subset(root, defs)
+    if out.get("type") != "object":
+        raise ValueError("a channel's schema must be an object")
+    return out
+
+
+@dataclass(frozen=True)
+class _Form:
+    """The JSON form of one message class: its schema and its flattened matrices."""
+
+    cls: type[Any]
+    schema: Mapping[str, Any]
+    matrices: Mapping[str, int]  # field -> row length
+
+
+def _form(cls: type[Any]) -> _Form:
+    raw = msgspec.json.schema(cls.wire_type())
+    body = foxglove_schema(raw)
+    props = next(iter(raw["$defs"].values()))["properties"]
+    matrices = {name: len(p["prefixItems"][0]["prefixItems"]) for name, p in props.items()
+                if p.get("type") == "array" and "prefixItems" in p
+                and p["prefixItems"][0].get("type") == "array"}
+    doc = (cls.__doc__ or cls.__name__).strip().splitlines()[0].replace("``", "")
+    schema = {"$schema": JSON_SCHEMA_DIALECT, "title": f"pac.{cls.__name__}",
+              "description": doc, **body}
+    return _Form(cls, schema, matrices)
+
+
+_MESSAGE_CLASSES: Final = (wire.Measurement, wire.Truth, wire.WorkerReport, wire.FusionControl,
+                           wire.FusionState, wire.HeadingCommand, wire.Probe, wire.Ready)
+_FORMS: Final[dict[type[Any], _Form]] = {c: _form(c) for c in _MESSAGE_CLASSES}
+_CLASS_OF_KIND: Final[dict[wire.KeyKind, type[Any]]] = {
+    wire.KeyKind.MEASUREMENT: wire.Measurement, wire.KeyKind.PROGRESS: wire.Measurement,
+    wire.KeyKind.TRUTH: wire.Truth, wire.KeyKind.HEADING_CMD: wire.HeadingCommand,
+    wire.KeyKind.WORKER_REPORT: wire.WorkerReport,
+    wire.KeyKind.FUSION_CONTROL: wire.FusionControl,
+    wire.KeyKind.FUSION_STATE: wire.FusionState, wire.KeyKind.PROBE: wire.Probe,
+    wire.KeyKind.READY: wire.Ready,
+}
+
+
+def message_schema(cls: type[Any]) -> Mapping[str, Any]:
+    """The JSON Schema ``pac.<Message>`` of a protocol message class (:data:`_FORMS`)."""
+    return _FORMS[cls].schema
+
+
+def to_json(msg: wire.Message) -> bytes:
+    """A protocol message as JSON: its wire form, a matrix flattened row-major."""
+    form = _FORMS[type(msg)]
+    if not form.matrices:
+        return _encode(msg.wire_form)
+    d = _to_builtins(msg.wire_form)
+    for name in form.matrices:
+        d[name] = [v for row in d[name] for v in row]
+    return _encode(d)
+
+
+def from_json(key: str, data: Mapping[str, Any]) -> wire.Message:
+    """The protocol message of :func:`to_json`'s ``data`` recorded on ``key``, validated as
+    when it was received (WireError otherwise)."""
+    cls = _CLASS_OF_KIND.get(wire.parse_key(key).kind)
+    if cls is None:
+        raise wire.WireError(f"{key}: the key carries no message", reason=wire.RejectReason.KEY)
+    fields = dict(data)
+    for name, n in _FORMS[cls].matrices.items():
+        flat = fields.get(name)
+        if isinstance(flat, list):
+            fields[name] = [flat[i:i + n] for i in range(0, len(flat), n)]
+    try:
+        msg: wire.Message = cls(**fields)
+    except TypeError as exc:  # an unknown or missing field
+        raise wire.WireError(f"{cls.__name__}: {exc}", reason=wire.RejectReason.MISSING) from None
+    return msg
+
+
+def _object(title: str, description: str, properties: dict[str, dict[str, Any]], *,
+            required: list[str] | None = None, **extra: Any) -> dict[str, Any]:
+    return {"$schema": JSON_SCHEMA_DIALECT, "title": title, "description": description,
+            "type": "object", "properties": properties,
+            "required": list(properties) if required is None else required, **extra}
+
+
+_RUN: Final = {"type": "string", "minLength": 1}
+_TICK: Final = {"type": "integer", "minimum": 0}
+_ID: Final = {"type": "string", "minLength": 1}
+_NUMBER: Final = {"type": "number"}
+_BOOL: Final = {"type": "boolean"}
+_COUNT: Final = {"type": "integer", "minimum": 0}
+_IDS: Final = {"type": "array", "items": _ID}
+_PROBABILITY: Final = {"type": "number", "minimum": 0.0, "maximum": 1.0}
+
+
+def _derived(topic: str, title: str, description: str,
+             properties: dict[str, dict[str, Any]]) -> ChannelSpec:
+    return ChannelSpec(topic, title, _object(title, description, properties), KIND_DERIVED)
+
+
+def _heading(topic: str, title: str, what: str, source: str) -> ChannelSpec:
+    return _derived(topic, title, f"{what} [deg]",
+                    {"run": _RUN, "k": _TICK, source: _NUMBER if source == "t" else _ID,
+                     "deg": _NUMBER})
+
+
+HEADING_TRUTH: Final = _heading("/pac/heading/truth", "pac.HeadingTruth",
+                                "the true heading x1(k) (Truth)", "t")
+HEADING_ESTIMATE: Final = _heading("/pac/heading/estimate", "pac.HeadingEstimate",
+                                   "the fused estimate x̂1(k|k) of the first control of tick k",
+                                   "fid")
+HEADING_COMMAND: Final = _heading("/pac/heading/command", "pac.HeadingCommand",
+                                  "the heading command ψ_cmd(k) (Measurement)", "t")
+HEADING_MEASURED: Final = _heading("/pac/heading/measured", "pac.HeadingMeasured",
+                                   "the measured heading z(k) (Measurement)", "t")
+CONTROL: Final = _derived("/pac/u", "pac.Control",
+                          "the adaptive control u(k) of the first control of tick k [V]",
+                          {"run": _RUN, "k": _TICK, "fid": _ID, "V": _NUMBER})
+APPLIED: Final = _derived("/pac/u/applied", "pac.AppliedControl",
+                          "u(k) as the plant applied it over [k, k+1): u_applied of "
+                          "measurement k+1 [V]", {"run": _RUN, "k": _TICK, "V": _NUMBER})
+FUSION: Final = _derived("/pac/fusion", "pac.Fusion",
+                         "the first control of tick k: fallback, who was fused (A(k)) and who "
+                         "was missing", {"run": _RUN, "k": _TICK, "fid": _ID,
+                                         "fallback": _BOOL, "n_alive": _COUNT,
+                                         "n_missing": _COUNT, "alive": _IDS, "missing": _IDS,
+                                         "rejected": _COUNT})
+MISSED: Final = _derived("/pac/missed", "pac.Missed",
+                         "tick k had no applied control (the plant held u(k-1))",
+                         {"run": _RUN, "k": _TICK, "missed": _BOOL})
+LATENCY: Final = _derived("/pac/latency", "pac.Latency",
+                          "measurement k received to the first control of tick k received "
+                          "[ms]", {"run": _RUN, "k": _TICK, "fid": _ID, "ms": _NUMBER})
+ALIVE: Final = _derived("/pac/alive", "pac.Alive",
+                        "who holds a liveliness token (pac/<vehicle>/alive/<role>/<id>)",
+                        {"plant": _BOOL, "n_worker": _COUNT, "n_fusion": _COUNT,
+                         "worker": _IDS, "fusion": _IDS, "monitor": _IDS, "recorder": _IDS})
+REJECTED: Final = ChannelSpec(REJECTED_TOPIC, "pac.Rejected", _object(
+    "pac.Rejected", "a payload or key the protocol refuses (docs/protocol.md §8)",
+    {"key": {"type": "string"}, "kind": {"type": "string"}, "reason": {"type": "string"},
+     "error": {"type": "string"}, "size": _COUNT,
+     "payload": {"type": "string", "contentEncoding": "base64",
+                 "description": f"the payload (its first {REJECTED_KEEP_BYTES} bytes)"}}),
+    KIND_REJECTED)
+_LIVELINESS_SCHEMA: Final = _object("pac.Liveliness",
+                                    "a liveliness token appeared (true) or vanished (false)",
+                                    {"alive": _BOOL})
+_WORKER_CONTROL_SCHEMA: Final = _object("pac.WorkerControl",
+                                        "the worker's control u_i(k) (WorkerReport) [V]",
+                                        {"run": _RUN, "k": _TICK, "V": _NUMBER})
+
+
+def posterior_spec(ids: list[str]) -> ChannelSpec:
+    """``/pac/posterior``: a field per hypothesis id (those of ``ids`` named in the schema,
+    any other allowed), ``p_i(k)``; an id absent from a message was not fused."""
+    schema = _object("pac.Posterior", "the posterior p_i(k) after z(k) of the first control "
+                     "of tick k, one field per hypothesis fused",
+                     dict.fromkeys(ids, _PROBABILITY), required=[],
+                     additionalProperties=_PROBABILITY)
+    return ChannelSpec("/pac/posterior", "pac.Posterior", schema, KIND_DERIVED)
+
+
+def worker_control_spec(wid: str) -> ChannelSpec:
+    """``/pac/u_i/<wid>``: one worker's u_i(k)."""
+    return ChannelSpec(f"/pac/u_i/{wid}", "pac.WorkerControl", _WORKER_CONTROL_SCHEMA,
+                       KIND_DERIVED)
+
+
+# ---------------------------------------------------------------------------------------------
+# the channels of a loop
+
+
+@dataclass
+class _RunTicks:
+    """Per-tick bookkeeping of the run the derived channels follow."""
+
+    run: str | None
+    controlled: set[int] = field(default_factory=set)  # ticks whose first control was seen
+    measured_ns: dict[int, int] = field(default_factory=dict)  # k -> receive time of z(k)
+
+    def prune(self, k: int) -> None:
+        if len(self.measured_ns) > 2 * _KEEP_TICKS:
+            floor = k - _KEEP_TICKS
+            self.measured_ns = {j: t for j, t in self.measured_ns.items() if j >= floor}
+            self.controlled = {j for j in self.controlled if j >= floor}
+
+
+class LoopChannels:
+    """What an observer receives, as Foxglove messages (module docstring). Pure: no I/O, no
+    threads; feed it from one thread.
+
+    Parameters
+    ----------
+    vehicle
+        Only keys of ``pac/<vehicle>`` are taken; others are ignored.
+    run
+        If given, only this run's messages (and those without a run: heading commands,
+        liveliness, rejected payloads) come out; the others are counted in :attr:`ignored`.
+    u_max
+        The scenario's actuator limit, for the ``missed`` verdict (:class:`LoopView`).
+
+    Attributes
+    ----------
+    runs : the run ids of the messages seen, in the order first seen (whether kept or not).
+    ignored : messages left out by run id (with ``run``).
+    """
+
+    def __init__(self, vehicle: str = wire.DEFAULT_VEHICLE, *, run: str | None = None,
+                 u_max: float | None = None) -> None:
+        self.vehicle = vehicle
+        self.run = run
+        self.view = LoopView(vehicle, run=run, u_max=u_max)
+        self.runs: list[str] = []
+        self.ignored: dict[str, int] = {}
+        self._seen: set[str] = set()
+        self._runs_taken = 0
+        self._specs: dict[str, ChannelSpec] = {}
+        self._ticks = _RunTicks(run)
+        self._prefix = wire.vehicle_prefix(vehicle) + "/"
+
+    def take_new_runs(self) -> list[str]:
+        """The run ids first seen since the previous call."""
+        new = self.runs[self._runs_taken:]
+        self._runs_taken = len(self.runs)
+        return new
+
+    # -- input ------------------------------------------------------------------------------
+    def on_sample(self, t_ns: int, key: str, payload: bytes) -> list[Out]:
+        """One publication received at ``t_ns``: its message (or its rejection) and what it
+        derives."""
+        if not key.startswith(self._prefix):
+            return []
+        try:
+            kind = wire.parse_key(key).kind
+        except wire.WireError as exc:
+            return [self._rejected(t_ns, key, KEY_REJECTS, exc, payload)]
+        try:
+            msg = wire.decode_any(key, payload)
+        except wire.WireError as exc:
+            return [self._rejected(t_ns, key, kind.value, exc, payload)]
+        run = getattr(msg, "run", None)
+        if run is not None:
+            if run not in self._seen:
+                self._seen.add(run)
+                self.runs.append(run)
+            if self.run is not None and run != self.run:
+                self.ignored[run] = self.ignored.get(run, 0) + 1
+                return []
+        out = [Out(self._protocol_spec(key, type(msg)), t_ns, to_json(msg))]
+        if kind is not wire.KeyKind.PROGRESS:  # copies of measurements, for `pac run`
+            self._derive(t_ns, msg, out)
+        return out
+
+    def on_liveliness(self, t_ns: int, key: str, alive: bool) -> list[Out]:
+        """A liveliness token appeared (``alive``) or vanished at ``t_ns``."""
+        spec = self._specs.get(key)
+        if spec is None:
+            spec = self._specs[key] = ChannelSpec(key, "pac.Liveliness", _LIVELINESS_SCHEMA,
+                                                  KIND_LIVELINESS)
+        out = [Out(spec, t_ns, _encode({"alive": bool(alive)}))]
+        self.view.on_liveliness(key, alive)
+        roles = self.view.alive
+        out.append(Out(ALIVE, t_ns, _encode({
+            "plant": wire.ROLE_PLANT in roles.get(wire.ROLE_PLANT, ()),
+            "n_worker": len(roles.get(wire.ROLE_WORKER, ())),
+            "n_fusion": len(roles.get(wire.ROLE_FUSION, ())),
+            **{role: sorted(roles.get(role, ())) for role in (
+                wire.ROLE_WORKER, wire.ROLE_FUSION, wire.ROLE_MONITOR, wire.ROLE_RECORDER)}})))
+        return out
+
+    # -- output -----------------------------------------------------------------------------
+    def _protocol_spec(self, key: str, cls: type[Any]) -> ChannelSpec:
+        spec = self._specs.get(key)
+        if spec is None:
+            form = _FORMS[cls]
+            spec = self._specs[key] = ChannelSpec(key, form.schema["title"], form.schema,
+                                                  KIND_SAMPLE)
+        return spec
+
+    def _rejected(self, t_ns: int, key: str, kind: str, exc: wire.WireError,
+                  payload: bytes) -> Out:
+        data = bytes(payload[:REJECTED_KEEP_BYTES])
+        return Out(REJECTED, t_ns, _encode({
+            "key": key, "kind": kind, "reason": exc.reason.value, "error": str(exc),
+            "size": len(payload), "payload": base64.b64encode(data).decode()}))
+
+    def _derive(self, t_ns: int, msg: Any, out: list[Out]) -> None:
+        view = self.view
+        if isinstance(msg, wire.Measurement):
+            view.on_measurement(msg, t_ns / 1e9)
+            if view.run != self._ticks.run:
+                self._ticks = _RunTicks(view.run)
+            if msg.run != view.run:
+                return
+            self._ticks.measured_ns.setdefault(msg.k, t_ns)
+            self._ticks.prune(msg.k)
+            tick = {"run": msg.run, "k": msg.k, "t": msg.t}
+            out.append(Out(HEADING_COMMAND, t_ns, _encode({**tick, "deg": msg.psi_cmd})))
+            out.append(Out(HEADING_MEASURED, t_ns, _encode({**tick, "deg": msg.z})))
+            if msg.k >= 1:
+                out.append(Out(APPLIED, t_ns, _encode(
+                    {"run": msg.run, "k": msg.k - 1, "V": msg.u_applied})))
+        elif not self._followed(msg.run):
+            return
+        elif isinstance(msg, wire.Truth):
+            out.append(Out(HEADING_TRUTH, t_ns, _encode(
+                {"run": msg.run, "k": msg.k, "t": msg.t, "deg": msg.x[0]})))
+            return
+        elif isinstance(msg, wire.WorkerReport):
+            topic = f"/pac/u_i/{msg.wid}"
+            spec = self._specs.get(topic)
+            if spec is None:
+                spec = self._specs[topic] = worker_control_spec(msg.wid)
+            out.append(Out(spec, t_ns, _encode({"run": msg.run, "k": msg.k, "V": msg.u})))
+            return
+        elif isinstance(msg, wire.FusionControl):
+            view.on_control(msg)
+            if msg.k not in self._ticks.controlled:
+                self._ticks.controlled.add(msg.k)
+                self._first_control(t_ns, msg, out)
+        else:
+            return
+        while view.verdicts:
+            k, missed = view.verdicts.popleft()
+            out.append(Out(MISSED, t_ns, _encode({"run": view.run, "k": k, "missed": missed})))
+
+    def _followed(self, run: str) -> bool:
+        """A message of the run the derived channels follow (any, before a measurement)."""
+        return self.view.run is None or run == self.view.run
+
+    def _first_control(self, t_ns: int, c: wire.FusionControl, out: list[Out]) -> None:
+        spec = self._specs.get("/pac/posterior")
+        if spec is None:
+            ids = list(dict.fromkeys([*c.posterior, *c.alive, *c.missing]))
+            spec = self._specs["/pac/posterior"] = posterior_spec(ids)
+        tick = {"run": c.run, "k": c.k, "fid": c.fid}
+        out.append(Out(spec, t_ns, _encode(dict(c.posterior))))
+        out.append(Out(HEADING_ESTIMATE, t_ns, _encode({**tick, "deg": c.x[0]})))
+        out.append(Out(CONTROL, t_ns, _encode({**tick, "V": c.u})))
+        out.append(Out(FUSION, t_ns, _encode({
+            **tick, "fallback": c.fallback, "n_alive": len(c.alive),
+            "n_missing": len(c.missing), "alive": list(c.alive), "missing": list(c.missing),
+            "rejected": c.rejected})))
+        measured = self._ticks.measured_ns.get(c.k)
+        if measured is not None:
+            out.append(Out(LATENCY, t_ns, _encode({**tick, "ms": (t_ns - measured) / 1e6})))
