@@ -13,6 +13,7 @@ import base64
 import json
 import math
 from collections.abc import Iterator, Mapping
+from pathlib import Path
 from typing import Any
 
 import jsonschema
@@ -306,3 +307,26 @@ def test_following_the_latest_run() -> None:
     assert len(on(first, "/pac/posterior")) == 3 and len(on(straggler, "/pac/posterior")) == 1
     assert [d["run"] for d in on(second, "/pac/u")] == ["r2", "r2"]
     assert [o.spec.topic for o in old] == [CTRL_A]  # recorded, derives nothing
+
+
+def test_the_layout_plots_fields_of_the_channels() -> None:
+    """docs/foxglove-layout.json: each series is a field of a channel's schema (the posterior's
+    being the built-in scenarios' hypotheses), and the mosaic places every panel."""
+    from pac.core import scenario
+
+    layout = json.loads((Path(__file__).parents[2] / "docs" / "foxglove-layout.json")
+                        .read_text())
+    ids = [h.id for h in scenario.load("sim2").hypotheses]
+    assert ids == [h.id for h in scenario.load("sim1").hypotheses]
+    schemas = {s.topic: s.schema for s in [*ALL_SPECS[:-2], foxglove.posterior_spec(ids)]}
+    paths = {panel: [s["value"] for s in cfg["paths"]]
+             for panel, cfg in layout["configById"].items()}
+    assert paths == {
+        "Plot!posterior": [f"/pac/posterior.{i}" for i in ids],
+        "Plot!heading": ["/pac/heading/truth.deg", "/pac/heading/estimate.deg",
+                         "/pac/heading/command.deg"]}
+    for series in (p for ps in paths.values() for p in ps):
+        topic, name = series.split(".", 1)
+        assert name in schemas[topic]["properties"], series
+    mosaic = layout["layout"]
+    assert {mosaic["first"], mosaic["second"]} == set(layout["configById"])
