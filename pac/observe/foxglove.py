@@ -78,6 +78,7 @@ REJECTED_TOPIC: Final = "/pac/rejected"
 #: Bytes of a rejected payload kept (base64) in its ``/pac/rejected`` message.
 REJECTED_KEEP_BYTES: Final = wire.MAX_PAYLOAD_BYTES
 _KEEP_TICKS: Final = 64  # per-tick bookkeeping kept behind the newest tick
+_KEYS_KEPT: Final = 4096  # parsed keys remembered (a flood of new keys only clears them)
 
 _encode: Final = msgspec.json.Encoder().encode
 _to_builtins: Final = msgspec.to_builtins
@@ -388,6 +389,7 @@ class LoopChannels:
         self._specs: dict[str, ChannelSpec] = {}
         self._ticks = _RunTicks(run)
         self._prefix = wire.vehicle_prefix(vehicle) + "/"
+        self._keys: dict[str, wire.ParsedKey] = {}  # the keys seen, parsed
 
     def take_new_runs(self) -> list[str]:
         """The run ids first seen since the previous call."""
@@ -401,12 +403,18 @@ class LoopChannels:
         derives."""
         if not key.startswith(self._prefix):
             return []
+        parsed = self._keys.get(key)
+        if parsed is None:
+            try:
+                parsed = wire.parse_key(key)
+            except wire.WireError as exc:
+                return [self._rejected(t_ns, key, KEY_REJECTS, exc, payload)]
+            if len(self._keys) >= _KEYS_KEPT:
+                self._keys.clear()
+            self._keys[key] = parsed
+        kind = parsed.kind
         try:
-            kind = wire.parse_key(key).kind
-        except wire.WireError as exc:
-            return [self._rejected(t_ns, key, KEY_REJECTS, exc, payload)]
-        try:
-            msg = wire.decode_any(key, payload)
+            msg = wire.decode_any(key, payload, parsed=parsed)
         except wire.WireError as exc:
             return [self._rejected(t_ns, key, kind.value, exc, payload)]
         run = getattr(msg, "run", None)

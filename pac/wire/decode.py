@@ -15,7 +15,7 @@ from types import MappingProxyType
 from typing import Any, Final
 
 from pac.wire.bounds import Bounds, check_bounds
-from pac.wire.keys import KeyKind, _parse_as, parse_key
+from pac.wire.keys import KeyKind, ParsedKey, _parse_as, parse_key
 from pac.wire.messages import (
     _FUSION_CONTROL,
     _FUSION_STATE,
@@ -159,12 +159,15 @@ DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
 """The decoder for the payload on each kind of key (alive keys carry no payload)."""
 
 
-def decode_any(key: str, payload: bytes, *, run: str | None = None) -> Message:
-    """Decode a payload by the kind of key it arrived on (monitor, recorder).
+def decode_any(key: str, payload: bytes, *, run: str | None = None,
+               parsed: ParsedKey | None = None) -> Message:
+    """Decode a payload by the kind of key it arrived on (monitor, recorder); ``parsed`` is
+    that key's :func:`parse_key`, if the caller has it already.
 
     The wid/fid of the key is checked against the payload's.
     """
-    parsed = parse_key(key)
+    if parsed is None:
+        parsed = parse_key(key)
     decoder = DECODERS.get(parsed.kind)
     if decoder is None:
         raise _fail("key", "key carries no message payload", key, RejectReason.KEY)

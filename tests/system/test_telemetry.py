@@ -518,6 +518,22 @@ def test_not_a_recording_is_refused(tmp_path: Path) -> None:
         list(recording.read_recording(tmp_path / "missing.mcap"))
 
 
+def test_a_format_1_recording_is_refused_with_the_reason(tmp_path: Path) -> None:
+    """Format 1 (msgpack payloads on schema-less channels), written here as pac wrote it."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "old.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="pac")
+        cid = w.register_channel(topic=MEAS, message_encoding="msgpack", schema_id=0,
+                                 metadata={"kind": "sample"})
+        w.add_message(channel_id=cid, log_time=1, publish_time=1, data=measurement(0, 0.0))
+        w.finish()
+    with pytest.raises(recording.RecordingError, match="format 1"):
+        recording.recording_to_arrays(path)
+
+
 def test_recording_to_arrays_rebuilds_the_applied_trajectory(tmp_path: Path) -> None:
     S = 8
     samples = [*loop_samples(S, skip_control=frozenset({5}), late_control=frozenset({2})),

@@ -147,6 +147,12 @@ def test_cli_directory_without_runs_is_exit_2(
     assert not list(tmp_path.iterdir())
 
 
+def test_cli_run_is_for_a_recording(sim2_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--run picks a run of an MCAP recording; a run directory holds one run."""
+    assert main(["figures", str(sim2_dir), "--run", "r1"]) == 2
+    assert "not an MCAP recording" in capsys.readouterr().err
+
+
 def test_cli_help_describes_the_command(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["figures", "--help"])
