@@ -1,5 +1,5 @@
 """The subset of JSON Schema that Foxglove decodes, as a check: shared by
-tests/unit/test_foxglove.py and tests/system/test_foxglove.py.
+tests/unit/test_foxglove_channels.py and tests/system/test_foxglove.py.
 
 Reference: Foxglove's JSON Schema parser (foxglove/studio,
 packages/mcap-support/src/parseJsonSchema.ts) accepts an object of ``properties``, each of one
