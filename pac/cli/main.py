@@ -30,6 +30,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("run", USER, "the whole loop as separate processes on loopback, supervised"),
     ("monitor", USER, "live view of a running loop (tick, heading, posterior, who is alive)"),
     ("record", USER, "record every sample of a running loop to an MCAP file"),
+    ("foxglove", USER, "serve a running loop live to Foxglove (WebSocket)"),
     ("chaos", USER, "random kills, stops and partitions on a paced run; JSON report"),
     ("launch", USER, "start and supervise one host's processes from a launch manifest"),
     ("certs", USER, "make the security profile's CA and certificates (mutual TLS, ACL)"),

@@ -151,10 +151,10 @@ class LoopView:
                  clock: Callable[[], float] = time.monotonic,
                  u_max: float | None = None) -> None:
         self.vehicle = vehicle
+        self.u_max = u_max
         self._prefix = wire.vehicle_prefix(vehicle) + "/"
         self._fixed_run = run
         self._clock = clock
-        self.u_max = u_max
         self._new_loop()
         self.rejected: dict[str, wire.RejectCounter] = {}
         self.alive: dict[str, set[str]] = {}
@@ -185,6 +185,9 @@ class LoopView:
         self.u_tick: int | None = None
         self.missed_ticks = 0
         self.judged_ticks = 0
+        #: ``(k, missed)`` of each tick as it is judged, for a consumer to take (oldest first)
+        self.verdicts: collections.deque[tuple[int, bool]] = collections.deque(
+            maxlen=_KEEP_TICKS)
         self.hypotheses: dict[str, HypothesisView] = {}
         self.replicas: dict[str, ReplicaView] = {}
         self.posterior_tick: int | None = None
@@ -335,7 +338,7 @@ class LoopView:
         if seen != c.u:
             self.conflicts += 1  # two different controls for one tick from one replica
         first = c.k not in self._control_u
-        self._control_u.setdefault(c.k, set()).add(c.u)
+        self._control_u.setdefault(c.k, set()).add(c.u)  # judged as clipped by _applied
         if first and (self.posterior_tick is None or c.k > self.posterior_tick):
             # the first control per tick gives the posterior shown (replicas agree)
             self.posterior_tick = c.k
@@ -380,10 +383,12 @@ class LoopView:
             if self._applied(j):
                 self._pending.discard(j)
                 self.judged_ticks += 1
+                self.verdicts.append((j, False))
             elif newest >= j + 2:
                 self._pending.discard(j)
                 self.judged_ticks += 1
                 self.missed_ticks += 1
+                self.verdicts.append((j, True))
 
     def _applied(self, j: int) -> bool:
         """Whether a control seen for tick j is what the plant applied over [j, j+1): the
