@@ -236,13 +236,16 @@ def test_a_second_control_of_a_tick_derives_nothing() -> None:
 
 
 def test_a_saturated_control_is_applied_not_missed() -> None:
-    """With the actuator limit the plant applies clip(u) (reference: pac.core.model.saturate);
-    without it the verdict would call the tick missed."""
+    """With the actuator limit the plant applies clip(u) (reference: pac.core.model.saturate):
+    told the limit, or learning it from the clipped tick (a u_applied that is not a hold and is
+    smaller than that tick's control of the same sign), the verdict is "applied"."""
     samples = list(loop(4, u_cmd={1: 30.0}, u_max=20.0))
     limited = on(feed(LoopChannels(V, u_max=20.0), iter(samples)), "/pac/missed")
     assert [d["missed"] for d in limited] == [False, False, False]
-    unlimited = on(feed(LoopChannels(V), iter(samples)), "/pac/missed")
-    assert [d["missed"] for d in unlimited] == [False, True, False]
+    learning = LoopChannels(V)
+    unlimited = on(feed(learning, iter(samples)), "/pac/missed")
+    assert [d["missed"] for d in unlimited] == [False, False, False]
+    assert learning.view.u_max == 20.0
 
 
 def test_rejected_payloads_keep_their_bytes() -> None:
