@@ -20,15 +20,13 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import signal
 import struct
-import subprocess
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import jsonschema
 import numpy as np
@@ -36,6 +34,7 @@ import pytest
 from conftest import PAC_SCRIPT
 from foxglove_subset import foxglove_decodes
 from mcap.reader import make_reader
+from procs import Procs  # tests/procs.py
 from websockets.sync.client import connect
 
 from pac import wire
@@ -55,49 +54,6 @@ DERIVED = {"/pac/posterior", "/pac/heading/truth", "/pac/heading/estimate",
            *(f"/pac/u_i/{w}" for w in WIDS)}
 
 
-class Procs:
-    """Processes of one test, each ended by its pid (SIGTERM, then SIGKILL)."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self._files: list[IO[bytes]] = []
-
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
-        out = (self.log_dir / f"{name}.out").open("wb")
-        err = (self.log_dir / f"{name}.err").open("wb")
-        self._files += [out, err]
-        proc = subprocess.Popen(argv, stdout=out, stderr=err, cwd=self.log_dir)
-        self.procs[name] = proc
-        return proc
-
-    def text(self, name: str, stream: str = "err") -> str:
-        return (self.log_dir / f"{name}.{stream}").read_text(errors="replace")
-
-    def wait_for(self, name: str, pattern: str, timeout: float, stream: str = "err") -> str:
-        """The first match of ``pattern`` in the process's output (polled, bounded)."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            m = re.search(pattern, self.text(name, stream))
-            if m:
-                return m.group(0)
-            if self.procs[name].poll() is not None:
-                break
-            time.sleep(0.1)
-        raise AssertionError(f"{name}: no {pattern!r} in {self.text(name, stream)[-2000:]}")
-
-    def stop_all(self) -> None:
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=20)
-        for f in self._files:
-            f.close()
 
 
 def run_argv(endpoint: str, out: Path, duration: float) -> list[str]:

@@ -80,6 +80,10 @@ HEALTHY_INCLUSION = 0.9
 #: Right after a rejoin (fresh links, a hand-off) the 20-tick tail is judged more loosely:
 #: measured 16-20 of 20 in full-suite CI runs; "rejoined for good" means most of them.
 REJOINED_INCLUSION = 0.75
+#: Ticks the plant may miss through one cut and heal of east (the healthy side keeps
+#: controlling). Measured: 0 in most runs, 1 in 2 of the last 6 full-suite runs (loss_100 and
+#: link_down, a single tick each, on the 2-core CI machine; docs/multihost.md "Seen in CI").
+PARTITION_MISSED_MAX = 1
 RESULTS: dict[str, Any] = {}
 
 
@@ -429,9 +433,11 @@ def _partition(dep: Deployment, w: Watch, key: str, cut: Callable[[], str],
     assert 0 <= k_excl - k_cut <= 2, res
     assert all(not set(EAST) & set(applied[k]["alive"]) for k in out_ks if k in applied), \
         "j3/j4 counted in while cut off"
-    # the loop kept controlling with west's workers: every tick applied, at its rate
-    assert not win["missed"] and not win["missing_measurements"], win
-    assert plant_missed == 0 and rec["missed"] == 0, (plant_missed, rec)
+    # the loop kept controlling with west's workers: every tick (but at most
+    # PARTITION_MISSED_MAX) applied, at its rate
+    assert len(win["missed"]) <= PARTITION_MISSED_MAX and not win["missing_measurements"], win
+    assert plant_missed <= PARTITION_MISSED_MAX and rec["missed"] <= PARTITION_MISSED_MAX, \
+        (plant_missed, rec)
     assert rec["posterior_sums_to_1"]
     _assert_rate(win, "tick rate through cut and heal")
     # rejoined for good: in (nearly) every applied control of the last 20 ticks

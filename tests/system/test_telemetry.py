@@ -33,13 +33,14 @@ import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 import msgpack
 import numpy as np
 import pytest
 from conftest import PAC_SCRIPT
 from mcap.reader import make_reader
+from procs import Procs  # tests/procs.py
 from rich.console import Console
 
 from pac import wire
@@ -665,40 +666,6 @@ def pac_command(name: str) -> list[str]:
     return [sys.executable, "-c", RUNNER, f"pac.cli.{name}"]
 
 
-class Procs:
-    """Processes of one test, each ended by its pid (SIGTERM, then SIGKILL)."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self._files: list[IO[bytes]] = []
-
-    def start(self, name: str, argv: list[str], **kw: Any) -> subprocess.Popen[bytes]:
-        out = (self.log_dir / f"{name}.out").open("wb")
-        err = (self.log_dir / f"{name}.err").open("wb")
-        self._files += [out, err]
-        proc = subprocess.Popen(argv, stdout=kw.pop("stdout", out), stderr=err,
-                                cwd=self.log_dir, **kw)
-        self.procs[name] = proc
-        return proc
-
-    def stderr(self, name: str) -> str:
-        return (self.log_dir / f"{name}.err").read_text(errors="replace")
-
-    def stop_all(self) -> None:
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=15)
-            if proc.stdout is not None:
-                proc.stdout.close()
-        for f in self._files:
-            f.close()
 
 
 @pytest.fixture
