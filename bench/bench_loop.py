@@ -952,7 +952,7 @@ def anomaly(r: Results) -> str:
     if not cases:
         return ""
     return (
-        "\n\nTicks that waited for the fusion's deadline (100 ms in lockstep, half a period in "
+        "\n\nTicks that waited for the fusion's deadline (1 s in lockstep, half a period in "
         "real time) for a worker whose token was present: " + "; ".join(cases) + ". "
         + ("A worker that is up but whose samples never arrive (here: some got no "
            "measurement after a while, the reports of others never reached the fusion) is "

@@ -20,7 +20,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
@@ -92,14 +92,10 @@ class RunConfig:
     the tick period dt / speed (a fusion that may take a period or more per tick falls behind
     the plant after a burst). Lockstep has no period and no such check.
 
-    Deadlines not given: in lockstep the run's own, :attr:`LOCKSTEP_FUSION_DEADLINE` and
-    :attr:`LOCKSTEP_PLANT_DEADLINE` (shorter than the services', so that a killed or stopped
-    process stalls the loop less); in real time the services' (half a tick and 0.9 tick:
-    :func:`pac.fusion.service.default_deadline`, :func:`pac.plant.service.default_deadline`).
+    Deadlines not given: the services' (:func:`pac.fusion.service.default_deadline`,
+    :func:`pac.plant.service.default_deadline`): in lockstep 1 s and 2 s, in real time half a
+    tick and 0.9 tick.
     """
-
-    LOCKSTEP_FUSION_DEADLINE: ClassVar[float] = 0.1
-    LOCKSTEP_PLANT_DEADLINE: ClassVar[float] = 1.0
 
     scenario: Scenario
     out: Path
@@ -167,18 +163,14 @@ class RunConfig:
                        fusion_ids=tuple(self.fusion_ids), secure=secure)
 
     def plant_config(self, record: Path | None) -> PlantConfig:
-        deadline = self.plant_deadline
-        if deadline is None and self.lockstep:
-            deadline = self.LOCKSTEP_PLANT_DEADLINE
-        return PlantConfig(loop=self.loop(), seed=self.seed, speed=self.pace, deadline=deadline,
+        return PlantConfig(loop=self.loop(), seed=self.seed, speed=self.pace,
+                           deadline=self.plant_deadline,
                            record=record, wait_workers=len(self.scenario.hypotheses),
                            wait_fusion=self.fusion, wait_timeout=self.startup_timeout)
 
     def fusion_config(self, fid: str) -> FusionConfig:
-        deadline = self.fusion_deadline
-        if deadline is None and self.lockstep:
-            deadline = self.LOCKSTEP_FUSION_DEADLINE
-        return FusionConfig(loop=self.loop(), fid=fid, deadline=deadline, speed=self.pace)
+        return FusionConfig(loop=self.loop(), fid=fid, deadline=self.fusion_deadline,
+                            speed=self.pace)
 
 
 def process_names(cfg: RunConfig) -> list[str]:

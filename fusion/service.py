@@ -40,8 +40,11 @@ from pac.wire.ticks import MAX_GAP, TickClock
 log = logging.getLogger("pac.fusion")
 
 
-#: Fusion's wait for a tick's reports in lockstep when none is given [s].
-LOCKSTEP_DEADLINE: Final = 0.5
+#: Fusion's wait for a tick's reports in lockstep when none is given [s]. A live worker's report
+#: is waited for until then, so it must exceed any stall of a loaded machine (0.1 s did not on
+#: two busy cores: a late report excluded a live worker and the run left the engine's
+#: trajectory); a healthy loop never waits for it, a stopped worker costs it per tick.
+LOCKSTEP_DEADLINE: Final = 1.0
 
 
 def default_deadline(period: float | None) -> float:

@@ -58,13 +58,6 @@ DURATION_S = 20.0
 STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 6-15 s here)
 RUN_TIMEOUT = 30.0  # bound on the loop's run after its first tick [s] (see Case.timeout)
 ENGINE_ATOL = 1e-9
-#: Lockstep deadlines, fusion's and the plant's (tests/system/test_hostile.py's): lockstep's default
-#: fusion deadline (0.1 s) excludes a live worker whenever the shared 2-core machine holds it
-#: off the CPU that long (measured here: 2 deadline hits in a 200-tick run at load 12, a
-#: trajectory off the engine's with no attack at all). A complete tick is fused as soon as
-#: every live worker has reported, so a longer deadline costs a healthy loop nothing.
-LOCKSTEP_FUSION_DEADLINE_S = 1.0
-LOCKSTEP_PLANT_DEADLINE_S = 2.0
 COMPARED = ("z", "u", "x_true", "x_hat", "posterior")
 FUSION_PROCS = ("fusion-a", "fusion-b")
 
@@ -708,13 +701,9 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
     """Run sim1 with ``case``'s attack (started at tick 1, or before the loop) and measure.
     Never raises for what the attack does to the loop: that is in the Outcome."""
     sc = scenario.load("sim1").with_duration(case.duration)
-    fusion_deadline, plant_deadline = case.fusion_deadline, case.plant_deadline
-    if case.lockstep:
-        fusion_deadline = fusion_deadline or LOCKSTEP_FUSION_DEADLINE_S
-        plant_deadline = plant_deadline or LOCKSTEP_PLANT_DEADLINE_S
     cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=case.lockstep, speed=case.speed,
-                    faults=case.faults, fusion_deadline=fusion_deadline,
-                    plant_deadline=plant_deadline, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+                    faults=case.faults, fusion_deadline=case.fusion_deadline,
+                    plant_deadline=case.plant_deadline, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     res = Outcome(case=case.name, lockstep=case.lockstep, duration=case.duration)
     tracker = TickTracker(cfg.run_id, sc.steps)
     attacks: list[Attack] = []

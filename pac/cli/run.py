@@ -27,6 +27,8 @@ from pac.core import scenario
 from pac.deploy.run import Fault, RunConfig
 from pac.deploy.run import run as run_loop
 from pac.engine.progress import progress_bar
+from pac.fusion import service as fusion_service
+from pac.plant import service as plant_service
 from pac.plant.service import REALTIME_DEADLINE_TICKS
 from pac.runtime import positive_float, positive_int
 
@@ -53,11 +55,11 @@ def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> No
                    help="fusion replicas (hot standby; default %(default)s)")
     p.add_argument("--fusion-deadline", type=positive_float, metavar="SECONDS",
                    help=f"fusion waits for reports this long (default "
-                        f"{RunConfig.LOCKSTEP_FUSION_DEADLINE:g} s lockstep, the service's half "
+                        f"{fusion_service.LOCKSTEP_DEADLINE:g} s lockstep, the service's half "
                         f"a tick real time; real time: below the tick)")
     p.add_argument("--plant-deadline", type=positive_float, metavar="SECONDS",
                    help=f"plant waits for u(k) this long (default "
-                        f"{RunConfig.LOCKSTEP_PLANT_DEADLINE:g} s lockstep, the service's "
+                        f"{plant_service.LOCKSTEP_DEADLINE:g} s lockstep, the service's "
                         f"{REALTIME_DEADLINE_TICKS:g} tick real time)")
     p.add_argument("--spares", type=int, default=1, metavar="N",
                    help="spare worker processes kept ready (imports done, session open); a "

@@ -13,9 +13,8 @@ on the mesh can see (the run id, the tick, other processes' messages). What ever
   lockstep run reproduces it; tests/system/test_hostile.py) and no tick is missed;
 * in real time, the loop's own figures: missed ticks, latency, memory.
 
-Lockstep runs use tests/system/test_hostile.py's deadlines (fusion 1 s, plant 2 s: see
-attacks.LOCKSTEP_FUSION_DEADLINE_S), real-time runs ``pac run``'s defaults (fusion half a
-period, plant 0.9 period). The bench (bench/bench_attacks.py) runs the same cases, with
+Every run uses ``pac run``'s deadlines: in lockstep fusion 1 s and plant 2 s, in real time
+half a period and 0.9 period. The bench (bench/bench_attacks.py) runs the same cases, with
 baselines without attacker, and docs/security.md has its table before and after the fix.
 """
 

@@ -59,13 +59,13 @@ SPRAY_MAX_S = 10.0  # seconds, at most
 SMALL_PER_STEP = 6  # every 10 ms
 LARGE_PER_STEP = 0.5  # probability, every 10 ms: ~50 payloads of ~64 KiB per second
 HEAVY_EVERY_S = 1.0
-#: Fusion's deadline (the plant's is twice it). Lockstep's default is 0.1 s; a complete tick is
-#: fused as soon as every live worker has reported, so a longer deadline costs a healthy loop
-#: nothing. It is longer here because what this test asserts is that no payload is accepted,
-#: and on the shared 2-core machine a spray of this rate (and one HEAVY payload) can hold a
-#: worker or fusion off the CPU for more than 0.1 s: the deadline would then exclude a live
-#: worker -- a timing effect, not an accepted payload, and docs/architecture.md §7's "hung worker"
-#: case.
+#: Fusion's deadline (the plant's is twice it), the lockstep default, written out because what
+#: this test asserts depends on it: on the shared 2-core machine a spray of this rate (and one
+#: HEAVY payload) can hold a worker or fusion off the CPU for more than 0.1 s (the default
+#: until this was seen): a shorter deadline would then exclude a live worker -- a timing
+#: effect, not an accepted payload, and docs/architecture.md §7's "hung worker" case. A complete
+#: tick is fused as soon as every live worker has reported, so the deadline costs a healthy
+#: loop nothing.
 FUSION_DEADLINE_S = 1.0
 #: Measured: +20-25 MB within the first second of the spray (malloc arenas of the zenoh
 #: threads and buffers for the first 64 KiB payloads), flat afterwards (sampled each second,
@@ -206,7 +206,7 @@ def family_payload(fam: str, run_id: str, rng: random.Random) -> bytes:
 
 #: The costliest payload to reject we know of: 60 000 empty arrays in 60 KiB, every one visited
 #: by the decoders' type/depth check: 50-100 ms per decode on the 2-core CI machine, as long as
-#: the default lockstep fusion deadline (0.1 s) -- see FUSION_DEADLINE_S.
+#: the lockstep fusion deadline once was (0.1 s) -- see FUSION_DEADLINE_S.
 HEAVY = msgpack.packb({"v": 1, "x": [[[]] * 1000] * 60})
 
 

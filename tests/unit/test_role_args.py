@@ -178,17 +178,17 @@ def test_the_worker_command_refuses_an_id_outside_the_bank() -> None:
 
 
 @pytest.mark.parametrize(("kw", "deadlines"), [
-    ({"lockstep": True}, ((1.0, 0.1), (1.0, 0.1))),
+    ({"lockstep": True}, ((None, None), (2.0, 1.0))),
     ({"speed": 4.0}, ((None, None), (0.9 * 0.025, 0.5 * 0.025))),
     ({"speed": 2.0, "plant_deadline": 1.0, "fusion_deadline": 0.04}, ((1.0, 0.04), (1.0, 0.04))),
-    ({"lockstep": True, "router": True, "spares": 2}, ((1.0, 0.1), (1.0, 0.1))),
-    ({"lockstep": True, "secure": Path("certs")}, ((1.0, 0.1), (1.0, 0.1))),
+    ({"lockstep": True, "router": True, "spares": 2}, ((None, None), (2.0, 1.0))),
+    ({"lockstep": True, "secure": Path("certs")}, ((None, None), (2.0, 1.0))),
 ], ids=["lockstep", "real-time", "paced", "router-spares", "secure"])
 def test_pac_run_launches_what_it_configured(
         kw: dict[str, Any], deadlines: tuple[tuple[float | None, float | None], ...]) -> None:
     """Every child of a run reads back as the run's own role config; deadlines left to the
-    services are not written (``given``) but apply (``applied``): pac run's own in lockstep,
-    the services' half and 0.9 tick in real time."""
+    services are not written (``given``) but apply (``applied``): the services' 2 s and 1 s in
+    lockstep, half and 0.9 tick in real time."""
     (given_, applied) = deadlines
     cfg = RunConfig(scenario=SCENARIOS[2], out=Path("unused"), endpoint="tcp/127.0.0.1:7450",
                     **kw)
@@ -213,10 +213,11 @@ def test_the_services_defaults_are_defined_once() -> None:
     """The values each path applied before: `pac plant`/`pac fusion` and manifests (the
     services'), `pac run` (its own in lockstep)."""
     assert (plant_service.default_deadline(None), fusion_service.default_deadline(None)) == \
-        (2.0, 0.5)
+        (2.0, 1.0)
     assert (plant_service.default_deadline(0.1), fusion_service.default_deadline(0.1)) == \
         pytest.approx((0.09, 0.05))
-    assert (RunConfig.LOCKSTEP_PLANT_DEADLINE, RunConfig.LOCKSTEP_FUSION_DEADLINE) == (1.0, 0.1)
+    lockstep = RunConfig(scenario=SCENARIOS[0], out=Path("run"), lockstep=True)
+    assert (lockstep.plant_deadline_s, lockstep.fusion_deadline_s) == (2.0, 1.0)
     args = PARSER.parse_args(["fusion", "--id", "a", "sim1", "--run", "r", "--speed", "4"])
     assert fusion_command.config(args).tick_deadline == pytest.approx(0.0125)
 
