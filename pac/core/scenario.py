@@ -24,6 +24,7 @@ import tomllib
 from numpy.typing import NDArray
 
 from pac.core import checks
+from pac.core.moving import BankRule
 
 Array = NDArray[np.float64]
 
@@ -65,7 +66,8 @@ class Scenario:
     ``command_limit`` [deg] bounds every heading command, scheduled or from an operator:
     |ψ_cmd| ≤ command_limit. ``square_wave`` is (amplitude, switch_every) when the file gives
     the command as a square wave (None for explicit ``steps``): over a longer duration it
-    keeps switching.
+    keeps switching. ``bank`` is the ``[bank]`` table: whether and how the bank moves
+    (:mod:`pac.core.moving`; fixed by default, the paper's case).
     """
 
     name: str
@@ -91,6 +93,7 @@ class Scenario:
     u_max: float | None = None
     command_limit: float = 180.0
     square_wave: tuple[float, float] | None = None
+    bank: BankRule = field(default_factory=BankRule)
     description: str = ""
     source: str = field(default="", compare=False)
 
@@ -267,6 +270,31 @@ FIELDS: Final = (
           "the square wave of amplitude and switch_every"),
     Field("command.limit", "deg", 180.0, "> 0",
           "every heading command, scheduled or an operator's, within ±limit"),
+    Field("bank.moving", "", False, "true or false",
+          "a bank that moves: hypotheses added and retired as the posterior moves "
+          "(docs/moving-bank.md); false keeps the paper's fixed bank"),
+    Field("bank.threshold", "", 0.9, "> 0 and < 1",
+          "posterior of the leading hypothesis that starts its streak"),
+    Field("bank.dwell", "s", 2.0, ">= dt",
+          "how long the leader must hold the threshold before the rule decides"),
+    Field("bank.step_J", "", 1.5, "> 1",
+          "geometric step in J beyond an edge hypothesis: J·step_J or J/step_J"),
+    Field("bank.step_C", "", 1.5, "> 1",
+          "geometric step in C beyond an edge hypothesis (a grid with several C values)"),
+    Field("bank.J_min", "lb·ft²", None, "> 0 and <= every hypothesis J",
+          "no hypothesis below it",
+          "plant.J_nominal / 10, or the smallest hypothesis J if lower"),
+    Field("bank.J_max", "lb·ft²", None, ">= every hypothesis J", "no hypothesis above it",
+          "10 · plant.J_nominal, or the largest hypothesis J if higher"),
+    Field("bank.C_min", "lb·ft²/s", None, "> 0 and <= every hypothesis C",
+          "no hypothesis below it",
+          "plant.C / 10, or the smallest hypothesis C if lower"),
+    Field("bank.C_max", "lb·ft²/s", None, ">= every hypothesis C", "no hypothesis above it",
+          "10 · plant.C, or the largest hypothesis C if higher"),
+    Field("bank.refine", "", False, "true or false",
+          "an interior leader gets a hypothesis halfway to its more probable J neighbour"),
+    Field("bank.refine_min_step", "", 1.05, "> 1",
+          "refining stops once the leader and that neighbour are closer than this ratio"),
 )
 
 FIELD: Final = {f.path: f for f in FIELDS}
@@ -489,6 +517,8 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
         wave = (amp, every)
         command = square_wave(*wave, duration)
 
+    bank = _bank(sec["bank"], dt, J_nominal, C, hypotheses, floor)
+
     return Scenario(
         name=name, dt=dt, duration=duration, T=T, C=C, gain=gain, J_nominal=J_nominal,
         Q=Q, R=R, x0_hat=(x0[0], x0[1], x0[2]),
@@ -496,9 +526,46 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
         hypotheses=hypotheses, truth=tuple(truth), command=command,
         floor=floor, switch_probability=switch, terminal_weight=terminal,
         state_weight=state_w, control_weight=control_w, horizon=horizon,
-        u_max=u_max, command_limit=limit, square_wave=wave,
+        u_max=u_max, command_limit=limit, square_wave=wave, bank=bank,
         description=str(_get(data, "description")), source=source,
     )
+
+
+def _bank(t: dict[str, Any], dt: float, J_nominal: float, C: float,
+          hypotheses: tuple[Hypothesis, ...], floor: float) -> BankRule:
+    number, positive = checks.number, checks.positive
+    moving = checks.boolean(_get(t, "bank.moving"), "bank.moving")
+    threshold = number(_get(t, "bank.threshold"), "bank.threshold", gt=0.0, lt=1.0)
+    dwell = positive(_get(t, "bank.dwell"), "bank.dwell")
+    if dwell < dt:
+        raise checks.invalid("bank.dwell", dwell, f"shorter than dt = {dt!r}")
+    step_J = number(_get(t, "bank.step_J"), "bank.step_J", gt=1.0)
+    step_C = number(_get(t, "bank.step_C"), "bank.step_C", gt=1.0)
+    Js, Cs = [h.J for h in hypotheses], [h.C for h in hypotheses]
+    limits = {
+        "J_min": positive(t.get("J_min", min(J_nominal / 10, *Js)), "bank.J_min"),
+        "J_max": positive(t.get("J_max", max(10 * J_nominal, *Js)), "bank.J_max"),
+        "C_min": positive(t.get("C_min", min(C / 10, *Cs)), "bank.C_min"),
+        "C_max": positive(t.get("C_max", max(10 * C, *Cs)), "bank.C_max"),
+    }
+    for axis in ("J", "C"):
+        values = [getattr(h, axis) for h in hypotheses]
+        lo, hi = limits[f"{axis}_min"], limits[f"{axis}_max"]
+        if lo > min(values):
+            raise checks.invalid(f"bank.{axis}_min", lo, f"above a hypothesis {axis} = "
+                                 f"{min(values)!r}")
+        if hi < max(values):
+            raise checks.invalid(f"bank.{axis}_max", hi, f"below a hypothesis {axis} = "
+                                 f"{max(values)!r}")
+    refine = checks.boolean(_get(t, "bank.refine"), "bank.refine")
+    refine_min = number(_get(t, "bank.refine_min_step"), "bank.refine_min_step", gt=1.0)
+    if moving and len(hypotheses) < 2:
+        raise checks.invalid("bank.moving", moving, "needs a bank of at least 2 hypotheses")
+    if moving and threshold <= floor:
+        raise checks.invalid("bank.threshold", threshold,
+                             f"must be above posterior.floor = {floor!r}")
+    return BankRule(moving=moving, threshold=threshold, dwell=dwell, step_J=step_J,
+                    step_C=step_C, refine=refine, refine_min_step=refine_min, **limits)
 
 
 # --------------------------------------------------------------------------- writing
@@ -541,6 +608,11 @@ def file_values(sc: Scenario) -> dict[str, Any]:
         "command.switch_every": None if wave is None else wave[1],
         "command.steps": None if wave is not None else [list(c) for c in sc.command],
         "command.limit": sc.command_limit,
+        "bank.moving": sc.bank.moving, "bank.threshold": sc.bank.threshold,
+        "bank.dwell": sc.bank.dwell, "bank.step_J": sc.bank.step_J, "bank.step_C": sc.bank.step_C,
+        "bank.J_min": sc.bank.J_min, "bank.J_max": sc.bank.J_max, "bank.C_min": sc.bank.C_min,
+        "bank.C_max": sc.bank.C_max, "bank.refine": sc.bank.refine,
+        "bank.refine_min_step": sc.bank.refine_min_step,
     }
 
 
