@@ -193,7 +193,7 @@ def decide(state: BankState, k: int, p: Sequence[float], rule: BankRule, dt: flo
     slot order; a slot without probability 0). Returns the state for tick k + 1 and the move
     decided at k, if any."""
     pa = np.asarray(p, dtype=float)
-    leader, streak = update_streak(pa, np.int64(state.leader), np.int64(state.streak),
+    leader, streak = update_streak(pa, np.array(state.leader), np.array(state.streak),
                                    rule.threshold)
     lead, run = int(leader), int(streak)
     if not rule.moving or run < rule.dwell_ticks(dt):
