@@ -48,9 +48,10 @@ from pac.wire import MAX_PAYLOAD_BYTES, RejectReason, WireError
 #: 10 000 generated cases (~2 min): in `make test`, not in `make test-fast`.
 pytestmark = pytest.mark.slow
 
-#: Bound on one decode [s]. The worst case measured on the 2-core CI machine is ≈ 0.1 s (a
-#: 64 KiB payload of 60 000 empty arrays, every one visited by the type/depth check); a hang
-#: or a super-linear path would blow it by orders of magnitude.
+#: Bound on one decode [s of this thread's CPU time: a loaded machine's scheduling does not
+#: count, seen as 2.4 s of wall time for 3 bytes]. The worst case measured on the 2-core CI
+#: machine is ≈ 0.1 s (a 64 KiB payload of 60 000 empty arrays, every one visited by the
+#: type/depth check); a spinning or super-linear path would blow it by orders of magnitude.
 TIME_BOUND_S = 2.0
 #: Bound on the peak memory one decode allocates. Measured worst ≈ 4.3 MB (64 KiB of tiny
 #: maps: a Python dict per 3 payload bytes); the bound is what matters: it does not depend
@@ -117,17 +118,17 @@ def check(name: str, payload: Any, *, timed: bool = True, **kw: Any) -> wire.Mes
     """Decode with ``DECODERS[name]``: a valid message (checked) or WireError, in bounded time
     (not ``timed`` under tracemalloc, which slows a decode down several times)."""
     decoder = DECODERS[name]
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     try:
         msg = decoder(payload, **kw)
     except WireError as exc:
-        elapsed = time.perf_counter() - t0
+        elapsed = time.thread_time() - t0
         assert isinstance(exc.reason, RejectReason)
         assert str(exc)
         OUTCOMES[exc.reason.value] += 1
         msg = None
     else:
-        elapsed = time.perf_counter() - t0
+        elapsed = time.thread_time() - t0
         OUTCOMES["accepted"] += 1
         check_valid(name, msg, **kw)
     if timed:
@@ -630,14 +631,14 @@ KEY_PARSERS: dict[wire.KeyKind, Callable[[str], Any]] = {
 
 
 def parse_or_none(fn: Callable[[Any], Any], key: Any) -> Any:
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     try:
         out = fn(key)
     except WireError as exc:
         assert exc.reason is RejectReason.KEY, (key, exc)
         OUTCOMES["key"] += 1
         out = None
-    assert time.perf_counter() - t0 < TIME_BOUND_S
+    assert time.thread_time() - t0 < TIME_BOUND_S
     return out
 
 
@@ -680,13 +681,13 @@ def test_decode_any(key: str, data: st.DataObject) -> None:
     else:
         payload = data.draw(st.binary(max_size=200))
     run = data.draw(st.none() | st.just(getattr(msg, "run", None)))
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     try:
         out = wire.decode_any(key, payload, run=run)
     except WireError as exc:
         OUTCOMES[exc.reason.value] += 1
         out = None
-    assert time.perf_counter() - t0 < TIME_BOUND_S
+    assert time.thread_time() - t0 < TIME_BOUND_S
     parsed = parse_or_none(wire.parse_key, key)
     if out is None:
         return
