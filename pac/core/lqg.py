@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import solve_discrete_are
 
 Array = NDArray[np.float64]
 
@@ -50,18 +49,30 @@ def control(x_hat: Array, L: Array, x_ref: Array) -> Array:
     return out
 
 
+#: The Riccati iteration has converged when one step changes X by at most this, relative.
+DARE_RTOL = 1e-14
+DARE_MAX_STEPS = 100_000
+
+
 def steady_state_gain(
     Phi: Array, G: Array, state_weight: Array, control_weight: float
 ) -> Array:
-    """Infinite-horizon gain from the discrete algebraic Riccati equation, batched over leading
-    axes of ``Phi (..., n, n)``, ``G (..., n)``. For open-ended deployments."""
+    """Infinite-horizon gain, batched over leading axes of ``Phi (..., n, n)``, ``G (...,
+    n)``: the backward Riccati recursion above iterated from X = W_x until it is stationary,
+    i.e. the stabilizing solution X of the discrete algebraic Riccati equation (the tests
+    check it against scipy.linalg.solve_discrete_are), then L = (w_u + GᵀXG)⁻¹ GᵀXΦ. For
+    open-ended deployments."""
     Phi = np.asarray(Phi, dtype=float)
-    G = np.asarray(G, dtype=float)
-    lead = Phi.shape[:-2]
-    n = Phi.shape[-1]
-    out = np.empty((*lead, n))
-    for idx in np.ndindex(*lead):
-        A, B = Phi[idx], G[idx][:, None]
-        X = solve_discrete_are(A, B, state_weight, np.array([[control_weight]]))
-        out[idx] = np.linalg.solve(control_weight + B.T @ X @ B, B.T @ X @ A)[0]
+    G = np.asarray(G, dtype=float)[..., :, None]  # (..., n, 1)
+    Gt, Phit = np.swapaxes(G, -1, -2), np.swapaxes(Phi, -1, -2)
+    X = np.broadcast_to(state_weight, Phi.shape).copy()
+    for _ in range(DARE_MAX_STEPS):
+        L = (Gt @ X @ Phi) / (control_weight + Gt @ X @ G)
+        X_next = state_weight + Phit @ X @ (Phi - G @ L)
+        X_next = 0.5 * (X_next + np.swapaxes(X_next, -1, -2))
+        done = np.max(np.abs(X_next - X)) <= DARE_RTOL * np.max(np.abs(X_next))
+        X = X_next
+        if done:
+            break
+    out: Array = ((Gt @ X @ Phi) / (control_weight + Gt @ X @ G))[..., 0, :]
     return out

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg import expm
 
 STATE_DIM = 3
 #: Measurement matrix H of eq. (2): only the heading is measured.
@@ -60,6 +59,40 @@ def continuous_matrices(
     return A, B
 
 
+#: Coefficients of the degree-13 Padé approximant of eˣ and the 1-norm up to which it is
+#: accurate to double precision (Higham, "The scaling and squaring method for the matrix
+#: exponential revisited", SIAM J. Matrix Anal. Appl. 26(4), 2005, table 2.3 and eq. 2.3).
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0,
+           129060195264000.0, 10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0,
+           40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+_THETA13 = 5.371920351148152
+
+
+def expm(M: ArrayLike) -> Array:
+    """Matrix exponential e^M, batched over leading axes: scaling and squaring with the
+    degree-13 Padé approximant (Higham 2005), the method of ``scipy.linalg.expm``, which the
+    tests use as the reference. Written here because importing scipy.linalg costs every
+    process of the loop about 0.3 s of CPU at start-up."""
+    M = np.asarray(M, dtype=float)
+    n = M.shape[-1]
+    norm = np.abs(M).sum(axis=-2).max(axis=-1)  # the 1-norm of each matrix
+    squarings = np.ceil(np.log2(np.maximum(norm, 1e-300) / _THETA13)).clip(0).astype(int)
+    X = M / np.exp2(squarings)[..., None, None]
+    b, eye = _PADE13, np.eye(n)
+    X2 = X @ X
+    X4 = X2 @ X2
+    X6 = X4 @ X2
+    U = X @ (X6 @ (b[13] * X6 + b[11] * X4 + b[9] * X2)
+             + b[7] * X6 + b[5] * X4 + b[3] * X2 + b[1] * eye)
+    V = X6 @ (b[12] * X6 + b[10] * X4 + b[8] * X2) + b[6] * X6 + b[4] * X4 + b[2] * X2 \
+        + b[0] * eye
+    E: Array = np.linalg.solve(V - U, V + U)
+    for i in range(int(squarings.max(initial=0))):
+        more = squarings > i
+        E[more] = E[more] @ E[more]
+    return E
+
+
 def discretize_zoh(A: ArrayLike, B: ArrayLike, dt: float) -> tuple[Array, Array]:
     """Exact zero-order-hold discretization, batched over leading axes.
 
@@ -72,8 +105,7 @@ def discretize_zoh(A: ArrayLike, B: ArrayLike, dt: float) -> tuple[Array, Array]
     block = np.zeros((*lead, n + 1, n + 1))
     block[..., :n, :n] = A * dt
     block[..., :n, n] = B * dt
-    flat = block.reshape(-1, n + 1, n + 1)
-    E = np.stack([expm(m) for m in flat]).reshape(block.shape)
+    E = expm(block)
     return E[..., :n, :n], E[..., :n, n]
 
 

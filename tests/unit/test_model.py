@@ -120,3 +120,22 @@ def test_process_noise_enters_acceleration_channel():
     expected[2, 2] = 0.25
     np.testing.assert_array_equal(Qd, expected)
     np.testing.assert_array_equal(model.MEASUREMENT_MATRIX, [1.0, 0.0, 0.0])
+
+
+def test_expm_equals_scipys_batched_and_scaled():
+    """model.expm against scipy.linalg.expm (the independent reference): the model's block
+    matrices over a wide range of J and C, and random matrices whose norms need 0 to 8
+    squarings, batched in one call."""
+    from scipy.linalg import expm as scipy_expm
+
+    rng = np.random.default_rng(7)
+    A, B = model.continuous_matrices(np.geomspace(100.0, 1e5, 12), np.geomspace(1.0, 1e4, 12),
+                                     0.3, 7680.0)
+    blocks = np.zeros((12, 4, 4))
+    blocks[:, :3, :3], blocks[:, :3, 3] = 0.1 * A, 0.1 * B
+    scales = np.geomspace(0.01, 1000.0, 40)[:, None, None]
+    M = np.concatenate([blocks, rng.standard_normal((40, 4, 4)) * scales / 4])
+    got = model.expm(M)
+    for m, e in zip(M, got, strict=True):
+        ref = scipy_expm(m)
+        np.testing.assert_allclose(e, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
