@@ -31,3 +31,37 @@ def posteriors(draw: st.DrawFn) -> dict[str, float]:
     weights = [draw(st.floats(0.01, 1.0)) for _ in keys]
     total = math.fsum(weights)
     return {k: w / total for k, w in zip(keys, weights, strict=True)}
+
+
+positive = st.floats(min_value=1e-6, max_value=1e12)
+slots_of = st.tuples(ids, positive, positive)
+
+
+@st.composite
+def slot_lists(draw: st.DrawFn) -> tuple[tuple[str, float, float], ...]:
+    """1 to 8 slots [id, J, C] with distinct ids."""
+    wids = draw(st.lists(ids, unique=True, min_size=1, max_size=8))
+    return tuple((w, draw(positive), draw(positive)) for w in wids)
+
+
+@st.composite
+def bank_snapshots(draw: st.DrawFn) -> wire.BankSnapshot:
+    slots = draw(slot_lists())
+    return wire.BankSnapshot(slots=slots, leader=draw(st.integers(-1, len(slots) - 1)),
+                             streak=draw(st.integers(0, 10**6)),
+                             added=draw(st.integers(0, 10**6)))
+
+
+@st.composite
+def banks(draw: st.DrawFn) -> wire.Bank:
+    """A Bank message, with or without its last move."""
+    snap = draw(bank_snapshots())
+    k = draw(st.integers(1, wire.MAX_TICK))
+    move = None
+    if draw(st.booleans()):
+        move = wire.BankMove(k=draw(st.integers(0, k - 1)),
+                             kind=draw(st.sampled_from(["extend", "refine"])),
+                             index=draw(st.integers(0, len(snap.slots) - 1)),
+                             added=draw(slots_of), retired=draw(slots_of))
+    return wire.Bank(run=draw(runs), k=k, fid=draw(ids), slots=snap.slots, leader=snap.leader,
+                     streak=snap.streak, added=snap.added, move=move)

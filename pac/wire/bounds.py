@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from pac.wire.messages import (
+    Bank,
     FusionControl,
     FusionState,
     HeadingCommand,
@@ -44,6 +45,8 @@ class Bounds:
     covariance : |P_ij| ≤ covariance: (2 · state)², the spread of two estimates in range.
     loglik_max : ℓ ≤ −½·ln(2πR): the innovation variance S = H P⁻ Hᵀ + R is at least R.
     loglik_min : ℓ ≥ loglik_min: below any innovation in range (ν ≤ 2 · state, S ≥ R).
+    J_range, C_range : a moving bank's θ = (J, C) within the scenario's ``[bank]`` limits
+        ``J_min``..``J_max``, ``C_min``..``C_max`` (Bank, FusionState.bank).
     """
 
     heading: float = 180.0
@@ -53,6 +56,8 @@ class Bounds:
     covariance: float = 4 * 18_000.0**2
     loglik_max: float = math.inf
     loglik_min: float = -1e15
+    J_range: tuple[float, float] = (0.0, math.inf)
+    C_range: tuple[float, float] = (0.0, math.inf)
 
     @classmethod
     def for_scenario(cls, sc: Scenario) -> Bounds:
@@ -62,7 +67,9 @@ class Bounds:
         return cls(heading=heading, state=state,
                    applied=1e6 if sc.u_max is None else sc.u_max,
                    covariance=(2.0 * state) ** 2,
-                   loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R))
+                   loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R),
+                   J_range=(sc.bank.J_min, sc.bank.J_max),
+                   C_range=(sc.bank.C_min, sc.bank.C_max))
 
 
 def _within(path: str, value: float, bound: float, what: str) -> None:
@@ -127,4 +134,23 @@ def _check_bounds(msg: Message, b: Bounds) -> None:
             _within_vec(f"FusionState.P[{i}]", msg.P[i], b.covariance, "P")
     elif isinstance(msg, HeadingCommand):
         _within("HeadingCommand.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
+    if isinstance(msg, Bank):
+        _within_theta("Bank.slots", msg.slots, b)
+        if msg.move is not None:
+            _within_theta("Bank.move.added", (msg.move.added,), b, indexed=False)
+            _within_theta("Bank.move.retired", (msg.move.retired,), b, indexed=False)
+    elif isinstance(msg, FusionState) and msg.bank is not None:
+        _within_theta("FusionState.bank.slots", msg.bank.slots, b)
+
+
+def _within_theta(path: str, slots: tuple[tuple[str, float, float], ...], b: Bounds, *,
+                  indexed: bool = True) -> None:
+    """Each slot's J and C within the bank's limits (relative slack 1e-9: a step that lands
+    on a limit)."""
+    for i, (_, J, C) in enumerate(slots):
+        for j, (what, value, (lo, hi)) in enumerate((("J", J, b.J_range), ("C", C, b.C_range))):
+            if not lo * (1 - 1e-9) <= value <= hi * (1 + 1e-9):
+                where = f"{path}[{i}]" if indexed else path
+                raise _fail(f"{where}[{j + 1}]", f"expected {what} in [{lo:g}, {hi:g}] (the "
+                            f"scenario's bank limits)", value, RejectReason.RANGE)
 

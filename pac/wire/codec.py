@@ -62,6 +62,11 @@ Ids = Annotated[tuple[Id, ...], Meta(max_length=MAX_ENTRIES)]
 Theta = Annotated[dict[ParamName, Finite], Meta(min_length=1, max_length=MAX_THETA)]
 Posterior = Annotated[dict[Id, Probability], Meta(max_length=MAX_ENTRIES)]
 Counts = Annotated[dict[Id, Count], Meta(max_length=MAX_ENTRIES)]
+Positive = Annotated[float, Meta(gt=0.0, le=_FLOAT_MAX)]
+SlotWire = tuple[Id, Positive, Positive]  # a running hypothesis [id, J, C]
+Slots = Annotated[tuple[SlotWire, ...], Meta(min_length=1, max_length=MAX_ENTRIES)]
+SlotIndex = Annotated[int, Meta(ge=0, le=MAX_ENTRIES - 1)]
+Leader = Annotated[int, Meta(ge=-1, le=MAX_ENTRIES - 1)]  # -1: no leader
 
 
 # ---------------------------------------------------------------------------------------------
@@ -116,7 +121,28 @@ class _FusionControlWire(Struct, omit_defaults=True, gc=False):
     quarantined: Ids = ()
 
 
-class _FusionStateWire(Struct, gc=False):
+class BankMove(Struct, frozen=True, gc=False):
+    """A move of a moving bank (docs/protocol.md §6.9): decided at tick ``k``, the newcomer
+    ``added`` takes slot ``index`` from ``retired`` at k + 1; slots as ``[id, J, C]``."""
+
+    k: Tick
+    kind: Literal["extend", "refine"]
+    index: SlotIndex
+    added: SlotWire
+    retired: SlotWire
+
+
+class BankSnapshot(Struct, frozen=True, gc=False):
+    """A moving bank as a replica holds it (FusionState.bank): its slots ``[id, J, C]`` in slot
+    order and the rule's memory (leader slot, its streak, hypotheses added so far)."""
+
+    slots: Slots
+    leader: Leader
+    streak: Count
+    added: Count
+
+
+class _FusionStateWire(Struct, omit_defaults=True, gc=False):
     v: Version
     run: RunId
     k: Tick
@@ -124,6 +150,19 @@ class _FusionStateWire(Struct, gc=False):
     x: Vec3
     P: WireMat3
     posterior: Posterior
+    bank: BankSnapshot | None = None
+
+
+class _BankWire(Struct, omit_defaults=True, gc=False):
+    v: Version
+    run: RunId
+    k: Tick
+    fid: Id
+    slots: Slots
+    leader: Leader
+    streak: Count
+    added: Count
+    move: BankMove | None = None
 
 
 class _HeadingCommandWire(Struct, omit_defaults=True, gc=False):

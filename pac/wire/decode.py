@@ -17,6 +17,7 @@ from typing import Any, Final
 from pac.wire.bounds import Bounds, check_bounds
 from pac.wire.keys import KeyKind, ParsedKey, _parse_as, parse_key
 from pac.wire.messages import (
+    _BANK,
     _FUSION_CONTROL,
     _FUSION_STATE,
     _HEADING_COMMAND,
@@ -25,6 +26,7 @@ from pac.wire.messages import (
     _READY,
     _TRUTH,
     _WORKER_REPORT,
+    Bank,
     FusionControl,
     FusionState,
     HeadingCommand,
@@ -118,6 +120,14 @@ def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None
     return _finish(msg, run, k, bounds)
 
 
+def decode_bank(payload: bytes, *, run: str | None = None, k: int | None = None,
+                fid: str | None = None, bounds: Bounds | None = None) -> Bank:
+    """Decode and validate a :class:`Bank`; see :func:`decode_fusion_control`."""
+    msg: Bank = _BANK.decode(payload)
+    _expect("Bank", msg, "fid", fid, RejectReason.MISMATCH)
+    return _finish(msg, run, k, bounds)
+
+
 def decode_heading_command(payload: bytes, *, run: str | None = None,
                            bounds: Bounds | None = None) -> HeadingCommand:
     """Decode and validate a :class:`HeadingCommand`.
@@ -153,6 +163,7 @@ DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
     KeyKind.WORKER_REPORT: decode_worker_report,
     KeyKind.FUSION_CONTROL: decode_fusion_control,
     KeyKind.FUSION_STATE: decode_fusion_state,
+    KeyKind.FUSION_BANK: decode_bank,
     KeyKind.PROBE: decode_probe,
     KeyKind.READY: decode_ready,
 })
@@ -173,7 +184,7 @@ def decode_any(key: str, payload: bytes, *, run: str | None = None,
         raise _fail("key", "key carries no message payload", key, RejectReason.KEY)
     if parsed.kind is KeyKind.WORKER_REPORT:
         return decoder(payload, run=run, wid=parsed.id)
-    if parsed.kind in (KeyKind.FUSION_CONTROL, KeyKind.FUSION_STATE):
+    if parsed.kind in (KeyKind.FUSION_CONTROL, KeyKind.FUSION_STATE, KeyKind.FUSION_BANK):
         return decoder(payload, run=run, fid=parsed.id)
     if parsed.kind is KeyKind.READY:
         return decoder(payload, run=run, role=parsed.role, id=parsed.id)
@@ -198,10 +209,11 @@ def try_decode(decoder: Callable[..., M], payload: bytes, counter: RejectCounter
 def try_decode_replica(decoder: Callable[..., M], key: str, payload: bytes,
                        counter: RejectCounter | None, /, *, run: str | None,
                        bounds: Bounds | None, replicas: Collection[str] | None) -> M | None:
-    """A fusion replica's control or state as received on ``key``, or None (counted): the
+    """A fusion replica's control, state or bank as received on ``key``, or None (counted): the
     key's ``<fid>`` must equal the message's ``fid`` (``mismatch``) and be one of the run's
     ``replicas`` (``admission``; None admits any)."""
-    kind = KeyKind.FUSION_CONTROL if decoder is decode_fusion_control else KeyKind.FUSION_STATE
+    kind = (KeyKind.FUSION_CONTROL if decoder is decode_fusion_control
+            else KeyKind.FUSION_BANK if decoder is decode_bank else KeyKind.FUSION_STATE)
     try:
         fid = _parse_as(key, kind).id
     except WireError as exc:

@@ -107,6 +107,16 @@ def fusion_states_expr(vehicle: str = DEFAULT_VEHICLE) -> str:
     return f"{vehicle_prefix(vehicle)}/fusion/*/state"
 
 
+def fusion_bank_key(vehicle: str, fid: str) -> str:
+    """``pac/<vehicle>/fusion/<fid>/bank`` (fusion -> all, :class:`Bank`: a moving bank)."""
+    return f"{vehicle_prefix(vehicle)}/fusion/{_check_id('fid', fid)}/bank"
+
+
+def fusion_banks_expr(vehicle: str = DEFAULT_VEHICLE) -> str:
+    """``pac/<vehicle>/fusion/*/bank``: every fusion replica's bank."""
+    return f"{vehicle_prefix(vehicle)}/fusion/*/bank"
+
+
 def alive_key(vehicle: str, role: str, id: str) -> str:
     """``pac/<vehicle>/alive/<role>/<id>``: the liveliness token of one process."""
     return f"{vehicle_prefix(vehicle)}/alive/{_check_id('role', role)}/{_check_id('id', id)}"
@@ -129,6 +139,7 @@ class KeyKind(str, Enum):
     WORKER_REPORT = "worker_report"
     FUSION_CONTROL = "fusion_control"
     FUSION_STATE = "fusion_state"
+    FUSION_BANK = "fusion_bank"
     ALIVE = "alive"
     PROBE = "probe"
     READY = "ready"
@@ -146,6 +157,10 @@ class ParsedKey:
     kind: KeyKind
     id: str | None = None
     role: str | None = None
+
+
+_FUSION_KINDS: Final = {"control": KeyKind.FUSION_CONTROL, "state": KeyKind.FUSION_STATE,
+                        "bank": KeyKind.FUSION_BANK}
 
 
 def parse_key(key: str) -> ParsedKey:
@@ -176,9 +191,8 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(vehicle, KeyKind.HEADING_CMD)
         if len(rest) == 3 and rest[0] == "worker" and rest[2] == "report":
             return ParsedKey(vehicle, KeyKind.WORKER_REPORT, id=_check_id("wid", rest[1]))
-        if len(rest) == 3 and rest[0] == "fusion" and rest[2] in ("control", "state"):
-            kind = KeyKind.FUSION_CONTROL if rest[2] == "control" else KeyKind.FUSION_STATE
-            return ParsedKey(vehicle, kind, id=_check_id("fid", rest[1]))
+        if len(rest) == 3 and rest[0] == "fusion" and rest[2] in _FUSION_KINDS:
+            return ParsedKey(vehicle, _FUSION_KINDS[rest[2]], id=_check_id("fid", rest[1]))
         if len(rest) == 3 and rest[0] in ("alive", "ready"):
             kind = KeyKind.ALIVE if rest[0] == "alive" else KeyKind.READY
             return ParsedKey(vehicle, kind, id=_check_id("id", rest[2]),

@@ -23,9 +23,13 @@ from typing import Any, ClassVar, Final, TypeVar
 
 from msgspec import Struct
 
+from pac.core import moving
 from pac.wire.codec import (
     MAX_PAYLOAD_BYTES,
     PROTOCOL_VERSION,
+    BankMove,
+    BankSnapshot,
+    _BankWire,
     _Codec,
     _encode,
     _FusionControlWire,
@@ -45,7 +49,13 @@ PROBABILITY_SUM_TOL: Final = 1e-6
 SYMMETRY_RTOL: Final = 1e-6
 """P must satisfy |P_ij - P_ji| <= 1e-12 + SYMMETRY_RTOL * max|P|."""
 
+NEWCOMER_WAIT_S: Final = 10.0
+"""In lockstep a replica that decided a move at tick k holds u(k) until the newcomer's
+liveliness token is up, at most this long [s]; the plant waits as long for u(k) once it has
+the :class:`Bank` of that move (docs/protocol.md §6.9)."""
+
 Mat3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+SlotTuple = tuple[str, float, float]
 
 
 class _Message:
@@ -225,6 +235,8 @@ class FusionState(_Message):
     x : fused x̂(k|k).
     P : fused P(k|k) = Σ p_i (P_i + (x̂_i - x̂)(x̂_i - x̂)ᵀ), nested 3x3.
     posterior : p_i(k), wid -> p.
+    bank : (a moving bank only) the bank for tick k + 1 and the rule's memory, so that a
+        replica adopting this state continues the same bank (None: a fixed bank).
     """
 
     run: str
@@ -233,7 +245,62 @@ class FusionState(_Message):
     x: tuple[float, float, float]
     P: Mat3
     posterior: Mapping[str, float] = field(hash=False)
+    bank: BankSnapshot | None = None
     v: int = PROTOCOL_VERSION
+
+
+@_validating_init
+@dataclass(frozen=True)
+class Bank(_Message):
+    """``fusion/<fid>/bank``: a replica's moving bank, from tick ``k`` on (docs/protocol.md §6.9).
+
+    Attributes
+    ----------
+    run : run id.
+    k : the first tick this bank applies to.
+    fid : the publishing replica; equals the ``<fid>`` of the key.
+    slots : the running hypotheses ``(id, J, C)`` in slot order.
+    leader, streak, added : the rule's memory (:class:`pac.core.moving.BankState`).
+    move : the last move, decided at tick ``move.k`` = k − 1 (None: the bank at the start).
+    """
+
+    run: str
+    k: int
+    fid: str
+    slots: tuple[SlotTuple, ...]
+    leader: int
+    streak: int
+    added: int
+    move: BankMove | None = None
+    v: int = PROTOCOL_VERSION
+
+    @property
+    def state(self) -> moving.BankState:
+        """The bank as the rule's :class:`pac.core.moving.BankState`."""
+        return moving.BankState(tuple(moving.Slot(*s) for s in self.slots), self.leader,
+                                self.streak, self.added)
+
+
+def bank_snapshot(state: moving.BankState) -> BankSnapshot:
+    """The wire form of a :class:`pac.core.moving.BankState`."""
+    return BankSnapshot(slots=tuple(slot_tuple(s) for s in state.slots), leader=state.leader,
+                        streak=state.streak, added=state.added)
+
+
+def bank_state(snapshot: BankSnapshot) -> moving.BankState:
+    """The :class:`pac.core.moving.BankState` of a wire snapshot."""
+    return moving.BankState(tuple(moving.Slot(*s) for s in snapshot.slots), snapshot.leader,
+                            snapshot.streak, snapshot.added)
+
+
+def slot_tuple(slot: moving.Slot) -> SlotTuple:
+    return (slot.id, float(slot.J), float(slot.C))
+
+
+def bank_move(move: moving.Move) -> BankMove:
+    """The wire form of a :class:`pac.core.moving.Move`."""
+    return BankMove(k=move.k, kind=move.kind, index=move.index, added=slot_tuple(move.added),
+                    retired=slot_tuple(move.retired))
 
 
 @_validating_init
@@ -301,9 +368,9 @@ class Ready(_Message):
 
 
 Message = (Measurement | Truth | WorkerReport | FusionControl | FusionState | HeadingCommand
-           | Probe | Ready)
+           | Probe | Ready | Bank)
 M = TypeVar("M", Measurement, Truth, WorkerReport, FusionControl, FusionState, HeadingCommand,
-            Probe, Ready)
+            Probe, Ready, Bank)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -391,6 +458,38 @@ def _check_state(s: Any) -> None:
         _IDS.check_keys(f"{n}.posterior", s.posterior)
     _check_mat3(f"{n}.P", s.P)
     _check_posterior(f"{n}.posterior", s.posterior)
+    if s.bank is not None:
+        _check_slots(f"{n}.bank", s.bank.slots, s.bank.leader)
+
+
+def _check_slots(path: str, slots: tuple[Any, ...], leader: int) -> None:
+    """Slot ids of id syntax and distinct; the leader one of the slots (or -1)."""
+    ids = tuple(slot[0] for slot in slots)
+    if not _ID_OK.issuperset(ids):
+        for i, wid in enumerate(ids):
+            _IDS.check(f"{path}.slots[{i}][0]", wid)
+    _check_distinct(f"{path}.slots", ids)
+    if leader >= len(slots):
+        raise _fail(f"{path}.leader", f"expected a slot index < {len(slots)} or -1", leader,
+                    RejectReason.RANGE)
+
+
+def _check_bank(s: Any) -> None:
+    n = "Bank"
+    if not (s.run in _RUN_OK and s.fid in _ID_OK):
+        _RUNS.check(f"{n}.run", s.run)
+        _IDS.check(f"{n}.fid", s.fid)
+    _check_slots(n, s.slots, s.leader)
+    if s.move is not None:
+        mv = s.move
+        for what in ("added", "retired"):
+            _IDS.check(f"{n}.move.{what}[0]", getattr(mv, what)[0])
+        if mv.index >= len(s.slots):
+            raise _fail(f"{n}.move.index", f"expected a slot index < {len(s.slots)}",
+                        mv.index, RejectReason.RANGE)
+        if mv.k >= s.k:
+            raise _fail(f"{n}.move.k", f"expected a tick before k = {s.k}", mv.k,
+                        RejectReason.RANGE)
 
 
 def _check_heading(s: Any) -> None:
@@ -421,6 +520,7 @@ _FUSION_CONTROL: Final = _Codec(FusionControl, _FusionControlWire, check=_check_
                                 arrays=("x", "alive", "missing", "quarantined"))
 _FUSION_STATE: Final = _Codec(FusionState, _FusionStateWire, check=_check_state,
                               maps=("posterior",), arrays=("x", "P"))
+_BANK: Final = _Codec(Bank, _BankWire, check=_check_bank, arrays=("slots",))
 _HEADING_COMMAND: Final = _Codec(HeadingCommand, _HeadingCommandWire, check=_check_heading)
 _PROBE: Final = _Codec(Probe, _ProbeWire, check=_check_probe)
 _READY: Final = _Codec(Ready, _ReadyWire, check=_check_ready, arrays=("heard",))

@@ -39,6 +39,7 @@ from typing import Any
 
 import msgpack
 import pytest
+import wire_strategies
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -64,20 +65,21 @@ DECODERS: dict[str, Callable[..., wire.Message]] = {
     "FusionControl": wire.decode_fusion_control,
     "FusionState": wire.decode_fusion_state,
     "HeadingCommand": wire.decode_heading_command,
+    "Bank": wire.decode_bank,
 }
 CLASSES: dict[str, Any] = {
     "Measurement": wire.Measurement, "Truth": wire.Truth, "WorkerReport": wire.WorkerReport,
     "FusionControl": wire.FusionControl, "FusionState": wire.FusionState,
-    "HeadingCommand": wire.HeadingCommand,
+    "HeadingCommand": wire.HeadingCommand, "Bank": wire.Bank,
 }
 KIND_NAME = {wire.KeyKind.MEASUREMENT: "Measurement", wire.KeyKind.TRUTH: "Truth",
              wire.KeyKind.WORKER_REPORT: "WorkerReport",
              wire.KeyKind.FUSION_CONTROL: "FusionControl",
              wire.KeyKind.FUSION_STATE: "FusionState",
-             wire.KeyKind.HEADING_CMD: "HeadingCommand"}
+             wire.KeyKind.HEADING_CMD: "HeadingCommand", wire.KeyKind.FUSION_BANK: "Bank"}
 FIELDS = sorted({"v", "run", "k", "t", "z", "u_applied", "psi_cmd", "x", "J", "wid", "theta",
                  "loglik", "u", "P", "fid", "posterior", "alive", "missing", "fallback",
-                 "rejected"})
+                 "rejected", "slots", "leader", "streak", "added", "move", "bank"})
 
 # examples per test: the sum is the per-run budget asserted at the end
 N_BYTES = 4200
@@ -230,7 +232,9 @@ VALID: dict[str, st.SearchStrategy[Any]] = {
                               loglik=reals, u=reals, x=vec3, P=covariances()),
     "FusionControl": fusion_controls(),
     "FusionState": st.builds(wire.FusionState, run=runs, k=ticks, fid=ids, x=vec3,
-                             P=covariances(), posterior=posteriors()),
+                             P=covariances(), posterior=posteriors(),
+                             bank=_opt(wire_strategies.bank_snapshots())),
+    "Bank": wire_strategies.banks(),
     "HeadingCommand": st.builds(wire.HeadingCommand, psi_cmd=reals, run=_opt(runs),
                                 t=_opt(reals), k=_opt(ticks)),
 }
@@ -273,7 +277,7 @@ HUGE = [2**63 - 1, 2**63, 2**64 - 1, -(2**63), 10**18, wire.MAX_TICK + 1, 1e308,
 NONFINITE = [math.nan, math.inf, -math.inf]
 BAD_VERSIONS = [0, 2, -1, 99, 2**64 - 1, "1", 1.0, True, None, [1]]
 BAD_RUNS = ["", "a b", "x" * 129, "é", "\x00", 7, None, b"run"]
-CONTAINERS = ("x", "P", "theta", "posterior", "alive", "missing")
+CONTAINERS = ("x", "P", "theta", "posterior", "alive", "missing", "slots", "move", "bank")
 
 
 @st.composite
@@ -383,7 +387,7 @@ def test_valid_messages_round_trip(msg: Any, single: bool) -> None:
         kw["k"] = msg.k
     if name == "WorkerReport":
         kw["wid"] = msg.wid
-    if name in ("FusionControl", "FusionState"):
+    if name in ("FusionControl", "FusionState", "Bank"):
         kw["fid"] = msg.fid
     assert check(name, msg.encode(), **kw) == msg
     assert check(name, pack(as_map(msg) | {"extra": [1, {"x": None}]}), **kw) == msg  # ignored
@@ -409,7 +413,7 @@ def test_mutated_valid_messages(msg: Any, data: st.DataObject) -> None:
         kw["k"] = data.draw(st.sampled_from([msg.k, msg.k + 1]))
     if name == "WorkerReport" and data.draw(st.booleans()):
         kw["wid"] = data.draw(st.sampled_from([msg.wid, "j9"]))
-    if name in ("FusionControl", "FusionState") and data.draw(st.booleans()):
+    if name in ("FusionControl", "FusionState", "Bank") and data.draw(st.booleans()):
         kw["fid"] = data.draw(st.sampled_from([msg.fid, "zz"]))
     out = check(name, payload, **kw)
     if out is not None and set(ops) <= {"extra"} and kw["run"] in (None, msg.run) \
@@ -563,7 +567,7 @@ def test_deep_nesting_at_the_default_recursion_limit() -> None:
 # ------------------------------------------------------------------------------------ keys
 
 KEY_CHUNKS = ["pac", "auv0", "plant", "measurement", "truth", "cmd", "heading", "worker",
-              "fusion", "report", "control", "state", "alive", "j1", "a", "..", ".", "",
+              "fusion", "report", "control", "state", "bank", "alive", "j1", "a", "..", ".", "",
               "*", "**", "$*", "PAC", "auv0 ", "é", "\x00", "-j1", "x" * 65]
 
 
@@ -574,11 +578,12 @@ def valid_key(kind: str, vehicle: str, ident: str, role: str) -> str:
             "report": lambda: wire.worker_report_key(vehicle, ident),
             "control": lambda: wire.fusion_control_key(vehicle, ident),
             "state": lambda: wire.fusion_state_key(vehicle, ident),
+            "bank": lambda: wire.fusion_bank_key(vehicle, ident),
             "alive": lambda: wire.alive_key(vehicle, role, ident)}[kind]()
 
 
 valid_keys = st.builds(valid_key, st.sampled_from(["measurement", "truth", "heading", "report",
-                                                   "control", "state", "alive"]),
+                                                   "control", "state", "bank", "alive"]),
                        ids, ids, ids)
 
 
@@ -617,7 +622,8 @@ def rebuild(p: wire.ParsedKey) -> str:
              wire.KeyKind.HEADING_CMD: lambda: wire.heading_cmd_key(v),
              wire.KeyKind.WORKER_REPORT: lambda: wire.worker_report_key(v, str(p.id)),
              wire.KeyKind.FUSION_CONTROL: lambda: wire.fusion_control_key(v, str(p.id)),
-             wire.KeyKind.FUSION_STATE: lambda: wire.fusion_state_key(v, str(p.id))}
+             wire.KeyKind.FUSION_STATE: lambda: wire.fusion_state_key(v, str(p.id)),
+             wire.KeyKind.FUSION_BANK: lambda: wire.fusion_bank_key(v, str(p.id))}
     return build[p.kind]()
 
 
@@ -693,7 +699,8 @@ def test_decode_any(key: str, data: st.DataObject) -> None:
     OUTCOMES["accepted"] += 1
     assert parsed is not None and parsed.kind in KIND_NAME
     name = KIND_NAME[parsed.kind]
-    ident = {"WorkerReport": "wid", "FusionControl": "fid", "FusionState": "fid"}.get(name)
+    ident = {"WorkerReport": "wid", "FusionControl": "fid", "FusionState": "fid",
+             "Bank": "fid"}.get(name)
     check_valid(name, out, run=run, **({ident: parsed.id} if ident else {}))
 
 

@@ -11,7 +11,17 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from wire_strategies import covariances, finite, ids, posteriors, runs, ticks, vec3
+from wire_strategies import (
+    bank_snapshots,
+    banks,
+    covariances,
+    finite,
+    ids,
+    posteriors,
+    runs,
+    ticks,
+    vec3,
+)
 
 from pac import wire
 from pac.wire import RejectReason, WireError
@@ -45,6 +55,13 @@ def fusion_state() -> wire.FusionState:
                             P=np.diag([0.1, 0.2, 0.3]), posterior={"j1": 0.5, "j2": 0.5})
 
 
+def bank() -> wire.Bank:
+    return wire.Bank(run=RUN, k=7, fid="a", slots=(("m1", 3840.0, 150.0), ("j2", 5120.0, 150.0)),
+                     leader=1, streak=0, added=1, move=wire.BankMove(
+                         k=6, kind="extend", index=0, added=("m1", 3840.0, 150.0),
+                         retired=("j1", 2560.0, 150.0)))
+
+
 def heading_command() -> wire.HeadingCommand:
     return wire.HeadingCommand(psi_cmd=-10.0, run=RUN, t=3.0, k=30)
 
@@ -57,6 +74,7 @@ MESSAGES: dict[str, tuple[Callable[[], Any], Callable[..., Any]]] = {
     "FusionControl": (fusion_control, wire.decode_fusion_control),
     "FusionState": (fusion_state, wire.decode_fusion_state),
     "HeadingCommand": (heading_command, wire.decode_heading_command),
+    "Bank": (bank, wire.decode_bank),
 }
 REQUIRED = {
     "Measurement": ["v", "run", "k", "t", "z", "u_applied", "psi_cmd"],
@@ -66,6 +84,7 @@ REQUIRED = {
                       "fallback", "rejected"],
     "FusionState": ["v", "run", "k", "fid", "x", "P", "posterior"],
     "HeadingCommand": ["v", "psi_cmd"],
+    "Bank": ["v", "run", "k", "fid", "slots", "leader", "streak", "added"],
 }
 FLOATS = {
     "Measurement": ["t", "z", "u_applied", "psi_cmd"],
@@ -74,9 +93,11 @@ FLOATS = {
     "FusionControl": ["u"],
     "FusionState": [],
     "HeadingCommand": ["psi_cmd", "t"],
+    "Bank": [],
 }
 VECTORS = {name: ["x"] for name in ("Truth", "WorkerReport", "FusionControl", "FusionState")}
-INTS = {name: ["k"] for name in MESSAGES} | {"FusionControl": ["k", "rejected"]}
+INTS = {name: ["k"] for name in MESSAGES} | {"FusionControl": ["k", "rejected"],
+                                              "Bank": ["k", "leader", "streak", "added"]}
 CASES_REQUIRED = [(n, f) for n, fs in REQUIRED.items() for f in fs]
 CASES_FLOAT = [(n, f) for n, fs in FLOATS.items() for f in fs]
 CASES_VECTOR = [(n, f) for n, fs in VECTORS.items() for f in fs]
@@ -260,7 +281,8 @@ def test_wrong_expected_tick(name: str) -> None:
 
 @pytest.mark.parametrize(("name", "kw"), [("WorkerReport", {"wid": "j9"}),
                                           ("FusionControl", {"fid": "b"}),
-                                          ("FusionState", {"fid": "b"})])
+                                          ("FusionState", {"fid": "b"}),
+                                          ("Bank", {"fid": "b"})])
 def test_id_must_match_the_key(name: str, kw: dict[str, str]) -> None:
     err = reject(name, as_map(name), **kw)
     assert err.reason is RejectReason.MISMATCH
@@ -531,6 +553,9 @@ def test_parse_keys() -> None:
     assert wire.wid_from_report_key("pac/auv0/worker/j3/report") == "j3"
     assert wire.fid_from_control_key("pac/auv0/fusion/b/control") == "b"
     assert wire.fid_from_state_key("pac/auv0/fusion/b/state") == "b"
+    p = wire.parse_key(wire.fusion_bank_key("auv0", "b"))
+    assert (p.kind, p.id) == (wire.KeyKind.FUSION_BANK, "b")
+    assert wire.fusion_banks_expr() == "pac/auv0/fusion/*/bank"
     assert wire.parse_alive_key("pac/auv0/alive/fusion/a") == ("fusion", "a")
     p = wire.parse_key("pac/auv7/plant/measurement")
     assert (p.vehicle, p.kind, p.id) == ("auv7", wire.KeyKind.MEASUREMENT, None)
@@ -579,9 +604,10 @@ messages = st.one_of(
               fallback=st.booleans(),
               rejected=st.integers(0, 2**40)),
     st.builds(wire.FusionState, run=runs, k=ticks, fid=ids, x=vec3, P=covariances(),
-              posterior=posteriors()),
+              posterior=posteriors(), bank=st.none() | bank_snapshots()),
     st.builds(wire.HeadingCommand, psi_cmd=finite, run=st.none() | runs,
               t=st.none() | finite, k=st.none() | ticks),
+    banks(),
 )
 DECODER_OF = {cls: dec for cls, dec in ((type(f()), d) for f, d in MESSAGES.values())}
 
