@@ -13,6 +13,13 @@ fallback ``u = 0`` (no rudder command: the heading dynamics are damped, the vehi
 still rather than acting on a stale estimate), flagged ``fallback``; the posterior is kept for
 when workers return, and the last fused estimate is held as the tick's state for their
 hand-off.
+
+A moving bank (the scenario's ``[bank] moving``, :mod:`pac.core.moving`): the slots are a
+:class:`~pac.core.moving.BankState`. After fusing tick k the rule looks at the tracked
+posterior p(k) over the slots in slot order; on a move decided at k the newcomer takes the
+retired slot's index from k + 1, and its slot's log p is set to −inf at once, so that its first
+report enters it at the floor ε and the others share 1 − ε (``partition.enter_at_floor``: the
+path of any worker that (re)joins).
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pac import wire
-from pac.core import partition
+from pac.core import moving, partition
 from pac.core.scenario import Scenario
 
 Array = NDArray[np.float64]
@@ -33,18 +40,25 @@ Array = NDArray[np.float64]
 FALLBACK_CONTROL = 0.0
 
 
+#: A report's θ equals its slot's within this relative tolerance.
+THETA_RTOL = 1e-9
+
+
 @dataclass(frozen=True)
 class FusedTick:
     control: wire.FusionControl
     state: wire.FusionState | None
+    move: moving.Move | None = None  # decided at this tick: effective from the next
 
 
 class FusionCore:
-    """Posterior over the scenario's hypotheses, fused one tick at a time."""
+    """Posterior over the bank's hypotheses (the scenario's, or a moving bank's slots), fused
+    one tick at a time."""
 
     def __init__(self, sc: Scenario, fid: str, run: str) -> None:
-        self.ids = sc.hypothesis_ids
-        self.index = {wid: i for i, wid in enumerate(self.ids)}
+        self.rule, self.dt = sc.bank, sc.dt
+        self.bank = moving.BankState.initial(sc.hypotheses)
+        self._slots_changed()
         self.fid, self.run = fid, run
         self.floor, self.switch = sc.floor, sc.switch_probability
         self.logp = partition.uniform_log_prior(len(self.ids))
@@ -55,8 +69,43 @@ class FusionCore:
         self.prior_P: wire.Mat3 = tuple(  # type: ignore[assignment]
             tuple(float(v) for v in row) for row in sc.P0)
 
+    @property
+    def bank_moves(self) -> bool:
+        return self.rule.moving
+
+    def _slots_changed(self) -> None:
+        self.ids = self.bank.ids
+        self.index = {wid: i for i, wid in enumerate(self.ids)}
+
+    def slot(self, wid: str) -> moving.Slot | None:
+        i = self.index.get(wid)
+        return None if i is None else self.bank.slots[i]
+
+    def theta_matches(self, wid: str, theta: Mapping[str, float]) -> bool:
+        """Whether a report's θ is its slot's (J, C) (any θ of a fixed bank's id: the
+        plausibility check covers it)."""
+        slot = self.slot(wid)
+        if slot is None or not self.bank_moves:
+            return slot is not None
+        J, C = theta.get("J"), theta.get("C")
+        return (J is not None and C is not None and len(theta) == 2
+                and abs(J - slot.J) <= THETA_RTOL * slot.J
+                and abs(C - slot.C) <= THETA_RTOL * slot.C)
+
+    def bank_message(self, k: int, move: moving.Move | None = None) -> wire.Bank:
+        """The bank as published on ``fusion/<fid>/bank``, from tick ``k`` on."""
+        snap = wire.bank_snapshot(self.bank)
+        return wire.Bank(run=self.run, k=k, fid=self.fid, slots=snap.slots,
+                         leader=snap.leader, streak=snap.streak, added=snap.added,
+                         move=None if move is None else wire.bank_move(move))
+
     def adopt(self, state: wire.FusionState) -> None:
-        """Continue from another replica's fused state (its posterior, estimate, tick)."""
+        """Continue from another replica's fused state (its posterior, estimate, tick, and
+        a moving bank's slots and rule memory: a slot that is new in it enters at the
+        floor)."""
+        if self.bank_moves and state.bank is not None:
+            self.bank = wire.bank_state(state.bank)
+            self._slots_changed()
         logp = np.full(len(self.ids), -np.inf)
         for wid, p in state.posterior.items():
             if wid in self.index and p > 0.0:
@@ -65,7 +114,11 @@ class FusionCore:
             self.logp = logp
         self.last_k = state.k
         self.state = wire.FusionState(run=self.run, k=state.k, fid=self.fid, x=state.x,
-                                      P=state.P, posterior=state.posterior)
+                                      P=state.P, posterior=state.posterior,
+                                      bank=self._snapshot())
+
+    def _snapshot(self) -> wire.BankSnapshot | None:
+        return wire.bank_snapshot(self.bank) if self.bank_moves else None
 
     def leave(self, wid: str) -> None:
         """Take a worker out of the bank (quarantined): it re-enters at the floor."""
@@ -107,7 +160,7 @@ class FusionCore:
                 implausible=implausible or {}, quarantined=tuple(quarantined),
             )
             self.state = wire.FusionState(run=self.run, k=k, fid=self.fid, x=x_held, P=P_held,
-                                          posterior={})
+                                          posterior={}, bank=self._snapshot())
             return FusedTick(control, self.state)
         prev = self.logp
         for joining in np.flatnonzero(alive & ~np.isfinite(prev)).tolist():
@@ -130,10 +183,22 @@ class FusionCore:
             alive=live_ids, missing=missing, fallback=False, rejected=rejected,
             implausible=implausible or {}, quarantined=tuple(quarantined),
         )
+        move = self._decide(k, tracked) if self.bank_moves else None
         Psym = 0.5 * (Pf + Pf.T)
         self.state = wire.FusionState(
             run=self.run, k=k, fid=self.fid, x=x_t,
             P=tuple(tuple(float(v) for v in row) for row in Psym),  # type: ignore[arg-type]
-            posterior=state_posterior,
+            posterior=state_posterior, bank=self._snapshot(),
         )
-        return FusedTick(control, self.state)
+        return FusedTick(control, self.state, move)
+
+    def _decide(self, k: int, p: Array) -> moving.Move | None:
+        """The rule after p(k) (eq. 6 + floor, every slot in slot order; a slot without
+        probability 0): on a move the newcomer's slot leaves the posterior now and enters at
+        the floor with its first report (docs/protocol.md §6.9)."""
+        self.bank, move = moving.decide(self.bank, k, p.tolist(), self.rule, self.dt)
+        if move is not None:
+            self.logp = self.logp.copy()
+            self.logp[move.index] = -np.inf
+            self._slots_changed()
+        return move

@@ -18,6 +18,7 @@ forger with the right tick and a valid key can still lie within these rules (doc
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Final
 
@@ -25,7 +26,8 @@ import numpy as np
 
 from pac import wire
 from pac.core import bank
-from pac.core.scenario import Scenario
+from pac.core.moving import Slot
+from pac.core.scenario import Hypothesis, Scenario
 
 #: Relative tolerance on P (rounding of the worker's own recursion, symmetrized on the wire).
 P_RTOL: Final = 1e-9
@@ -51,9 +53,19 @@ class ReportCheck:
     """The plausibility rules of one scenario's bank."""
 
     def __init__(self, sc: Scenario) -> None:
-        self.ids = sc.hypothesis_ids
+        self.scenario = sc
         self.offline = {wid: _Sequences(seq) for wid, seq in
-                        zip(self.ids, bank.hypothesis_sequences(sc), strict=True)}
+                        zip(sc.hypothesis_ids, bank.hypothesis_sequences(sc), strict=True)}
+
+    def admit(self, slot: Slot) -> None:
+        """A moving bank's newcomer: its offline sequences, θ's own from tick 0 (the same
+        functions as the scenario's hypotheses: ``pac.core.bank``)."""
+        one = dataclasses.replace(self.scenario,
+                                  hypotheses=(Hypothesis(slot.id, slot.J, slot.C),))
+        self.offline[slot.id] = _Sequences(bank.hypothesis_sequences(one)[0])
+
+    def retire(self, wid: str) -> None:
+        self.offline.pop(wid, None)
 
     def problem(self, rep: wire.WorkerReport, psi_cmd: float | None) -> str | None:
         """None if ``rep`` is plausible for its tick, else what is wrong with it. ``psi_cmd``

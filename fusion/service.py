@@ -19,6 +19,12 @@ row is quarantined — out of the bank, not waited for — until it reports plau
 then re-enters at the floor. A worker whose token is up but that has sent nothing for
 ``SILENT_AFTER`` ticks (a duplicate token left behind by another session, a worker that cannot
 reach this replica) is no longer waited for until it reports again, even late.
+
+A moving bank (docs/protocol.md §6.9): the replica publishes its :class:`wire.Bank` on
+``fusion/<fid>/bank`` at the start and after every move; from the tick after a move it admits
+the newcomer's reports (of its slot's θ only) and drops the retired one's. In lockstep it holds
+the control of the move's tick until the newcomer's token is up (at most
+``wire.NEWCOMER_WAIT_S``), so that the newcomer hands off from the state of that tick.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from typing import Final
 
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
+from pac.core import moving
 from pac.fusion.core import FusionCore
 from pac.fusion.plausibility import ReportCheck
 from pac.runtime import LoopRef, RateLimitedLog
@@ -108,6 +115,7 @@ class Fusion:
     REPORT_LOOKAHEAD = 8
     QUARANTINE_AFTER = 3  # ticks in a row with only implausible reports
     SILENT_AFTER = 2  # ticks in a row without any report while the token is up
+    MAX_TOKENS = 4 * wire.MAX_ENTRIES  # worker tokens tracked (a moving bank: any id)
 
     def __init__(self, cfg: FusionConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
@@ -135,7 +143,12 @@ class Fusion:
         self._query_budget, self._query_t = cfg.state_queries_per_s, time.monotonic()
         self.control_key = wire.fusion_control_key(cfg.loop.vehicle, cfg.fid)
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_FUSION, cfg.fid)
-        self.known = set(sc.hypothesis_ids)
+        self.known = set(sc.hypothesis_ids)  # the bank's ids (a moving bank's slots)
+        self.retired: set[str] = set()  # a moving bank's retired ids: their reports dropped
+        self.bank_key = wire.fusion_bank_key(cfg.loop.vehicle, cfg.fid)
+        #: lockstep: the control of a move's tick, held until the newcomer's token is up:
+        #: (control, payload, newcomer id, give up at [monotonic s])
+        self.held: tuple[wire.FusionControl, bytes, str, float] | None = None
         self.heard: set[str] = set()  # workers whose readiness answers reached this replica
         self.ratelog = RateLimitedLog(log)
 
@@ -150,8 +163,12 @@ class Fusion:
             role, wid = wire.parse_alive_key(key)
         except wire.WireError:
             return
-        if role != wire.ROLE_WORKER or wid not in self.known:
+        if role != wire.ROLE_WORKER:
+            return
+        if wid not in self.known and not self.core.bank_moves:
             return  # ids outside the bank are nobody this replica waits for
+        if up and wid not in self.alive and len(self.alive) >= self.MAX_TOKENS:
+            return  # a flood of tokens of other ids (a moving bank's newcomer is one of few)
         if up:
             self.alive.add(wid)
             self.token_up_at[wid] = max(self.last_k, 0)
@@ -215,8 +232,14 @@ class Fusion:
             key_wid = wire.wid_from_report_key(key)
         except wire.WireError:
             key_wid = None
+        if key_wid == rep.wid and rep.wid in self.retired:
+            return  # a retired worker's last reports, until it is gone
         if key_wid != rep.wid or rep.wid not in self.known:
             self._reject(f"WorkerReport.wid: {rep.wid!r} on key {key!r}")
+            return
+        if not self.core.theta_matches(rep.wid, rep.theta):
+            self._reject(f"WorkerReport.theta: {dict(rep.theta)!r} is not the θ of slot "
+                         f"{rep.wid!r} of the bank", wire.RejectReason.MISMATCH)
             return
         ref = -1 if self.clock.k is None else self.clock.k
         if rep.k > ref + self.REPORT_LOOKAHEAD:
@@ -246,7 +269,7 @@ class Fusion:
         """The workers tick k waits for: token up, not quarantined, and heard from lately
         (or their token appeared lately)."""
         recent = k - 1 - self.SILENT_AFTER
-        return {w for w in self.alive - self.quarantined
+        return {w for w in (self.alive & self.known) - self.quarantined
                 if self.reported_k.get(w, -1) > recent or self.token_up_at.get(w, -1) > recent}
 
     def first_round(self, k: int) -> bool:
@@ -260,8 +283,8 @@ class Fusion:
     def poll(self, now: float) -> wire.FusionControl | None:
         """Fuse the oldest open tick if every awaited worker has reported, its deadline has
         passed, or (real time) a newer measurement is in. None if no tick was due (or its
-        control had to be dropped: see :meth:`fuse`)."""
-        if not self.seen_at:
+        control had to be dropped: see :meth:`fuse`), or while a control is held."""
+        if not self.seen_at or self.held is not None:
             return None
         k = min(self.seen_at)
         got = self.pending.get(k, {})
@@ -335,11 +358,57 @@ class Fusion:
             self.stats.fallbacks += 1
         for wid in fused.control.missing:
             self.stats.excluded[wid] = self.stats.excluded.get(wid, 0) + 1
-        self.bus.publish(self.control_key, fused.control.encode())
+        payload = fused.control.encode()
         if fused.state is not None:
             with self._lock:
                 self._state_payload = fused.state.encode()
+        if fused.move is not None:
+            self.moved(fused.move)
+            if not self.cfg.realtime:  # lockstep: the newcomer hands off from this tick
+                self.held = (fused.control, payload, fused.move.added.id,
+                             time.monotonic() + wire.NEWCOMER_WAIT_S)
+                self.release(time.monotonic())
+                return fused.control
+        self.bus.publish(self.control_key, payload)
         return fused.control
+
+    def moved(self, move: moving.Move) -> None:
+        """A move decided at tick ``move.k``: admit the newcomer (its offline sequences),
+        drop the retired, publish the bank of tick k + 1."""
+        added, retired = move.added, move.retired.id
+        self.check.admit(added)
+        self.check.retire(retired)
+        self.known = set(self.core.ids)
+        self.retired.add(retired)
+        for d in (self.streak, self.reported_k, self.stats.implausible):
+            d.pop(retired, None)
+        self.quarantined.discard(retired)
+        self.token_up_at[added.id] = max(self.last_k, 0)
+        log.info("fusion %s: bank moves at tick %d (%s): %s (J=%g, C=%g) takes slot %d from "
+                 "%s", self.cfg.fid, move.k, move.kind, added.id, added.J, added.C,
+                 move.index, retired)
+        self.publish_bank(move.k + 1, move)
+
+    def publish_bank(self, k: int, move: moving.Move | None = None) -> None:
+        """This replica's bank from tick ``k`` (a moving bank only)."""
+        if self.core.bank_moves:
+            self.bus.publish(self.bank_key, self.core.bank_message(k, move).encode())
+
+    def release(self, now: float) -> bool:
+        """Publish a held control once its newcomer's token is up, or at the bound (logged).
+        True when nothing is held any more."""
+        if self.held is None:
+            return True
+        control, payload, wid, until = self.held
+        if wid not in self.alive and now < until:
+            return False
+        if wid not in self.alive:
+            log.warning("fusion %s: newcomer %s not up %.0f s after the move of tick %d; "
+                        "going on without it", self.cfg.fid, wid, wire.NEWCOMER_WAIT_S,
+                        control.k)
+        self.held = None
+        self.bus.publish(self.control_key, payload)
+        return True
 
     def adopt_peer_state(self, replies: list[BusSample]) -> bool:
         """A replica that (re)starts in a running loop takes the newest fused state of one of
@@ -364,6 +433,14 @@ class Fusion:
             return False
         st = max(states, key=lambda s: s.k)
         self.core.adopt(st)
+        if self.core.bank_moves:
+            gone = self.known - set(self.core.ids)
+            for slot in self.core.bank.slots:
+                if slot.id not in self.known:
+                    self.check.admit(slot)
+            self.retired |= gone
+            self.known = set(self.core.ids)
+            self.publish_bank(st.k + 1)
         self.last_k = st.k
         for old in [j for j in self.seen_at if j <= st.k]:
             del self.seen_at[old]
@@ -394,6 +471,8 @@ class Fusion:
         return payload
 
     def timeout(self, now: float) -> float:
+        if self.held is not None:
+            return 0.02
         if not self.seen_at:
             return 0.1
         k = min(self.seen_at)
@@ -423,6 +502,7 @@ def main(cfg: FusionConfig, stop: threading.Event,
         # a plant waiting for this token starts on a fusion that knows the whole bank.
         announce_by = time.monotonic() + cfg.startup_wait
         announced = False
+        fusion.publish_bank(0)  # a moving bank: the scenario's, from tick 0
         log.info("fusion %s up, run %s, deadline %.3f s", cfg.fid, cfg.loop.run_id,
                  cfg.tick_deadline)
         while not stop.is_set():
@@ -445,6 +525,8 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_probe(data)  # type: ignore[arg-type]
                 else:
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
+            if not fusion.release(now):
+                continue  # lockstep: u(k) waits for a newcomer's token
             if fusion.adopt_pending:  # joined a running loop: take a peer's posterior first
                 fusion.adopt_peer_state(bus.get(wire.fusion_states_expr(v), timeout=0.25))
             while fusion.seen_at and fusion.poll(now) is not None:  # every tick that is due

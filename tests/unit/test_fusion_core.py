@@ -5,6 +5,8 @@ A(k), floor re-entry, safe fallback) and §7 (ticks fused in order, deadline, ho
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -13,7 +15,7 @@ from conftest import plausible_report
 
 from pac import wire
 from pac.bus import MemoryNetwork
-from pac.core import partition, scenario
+from pac.core import bank, moving, partition, scenario
 from pac.fusion.core import FALLBACK_CONTROL, FusionCore
 from pac.fusion.service import Fusion, FusionConfig
 from pac.runtime import LoopRef
@@ -107,3 +109,142 @@ def test_service_fuses_ticks_in_order_and_waits_for_live_workers(
     fusion.on_report(wire.worker_report_key("auv0", "j1"), b"\\x00garbage", 0.6)
     assert fusion.rejects.total == 2
 
+
+
+# ------------------------------------------------------------------------- a moving bank
+# Reference: the conventions of pac.core.moving (docs/protocol.md §6.9): the rule runs after
+# p(k) over every slot in slot order; a move decided at k takes effect at k + 1, the newcomer in
+# the retired slot's index, entering at the floor (partition.enter_at_floor) before Bayes.
+
+DWELL_TICKS = 10
+
+
+@pytest.fixture
+def moving_sc() -> scenario.Scenario:
+    sc = scenario.load("sim2")
+    return dataclasses.replace(sc, bank=dataclasses.replace(sc.bank, moving=True, dwell=1.0))
+
+
+@functools.cache
+def offline(sc: scenario.Scenario, J: float, C: float) -> bank.HypothesisSequences:
+    one = dataclasses.replace(sc, hypotheses=(scenario.Hypothesis("h", J, C),))
+    return bank.hypothesis_sequences(one)[0]
+
+
+def slot_report(sc: scenario.Scenario, slot: moving.Slot, k: int, below: float = 0.0
+                ) -> wire.WorkerReport:
+    """A plausible report of any θ at x = 0, ψ_cmd = 0 (as conftest.plausible_report, from the
+    offline sequences of that θ alone)."""
+    seq = offline(sc, slot.J, slot.C)
+    P = seq.covariance(k)
+    return wire.WorkerReport(
+        run=RUN, k=k, wid=slot.id, theta={"J": slot.J, "C": slot.C},
+        loglik=-0.5 * math.log(2 * math.pi * seq.innovation_variance(k)) - below, u=0.0,
+        x=(0.0, 0.0, 0.0), P=tuple(tuple(float(v) for v in row) for row in 0.5 * (P + P.T)))
+
+
+def favour_last(sc: scenario.Scenario, bank: moving.BankState, k: int
+                ) -> dict[str, wire.WorkerReport]:
+    """Reports of tick k in which the bank's last slot is by far the most likely."""
+    n = len(bank.slots)
+    return {s.id: slot_report(sc, s, k, below=0.0 if i == n - 1 else 5.0)
+            for i, s in enumerate(bank.slots)}
+
+
+def test_a_move_at_the_dwell_enters_the_newcomer_at_the_floor(
+        moving_sc: scenario.Scenario) -> None:
+    sc = moving_sc
+    core = FusionCore(sc, "a", RUN)
+    for k in range(DWELL_TICKS - 1):
+        assert core.fuse(k, favour_last(sc, core.bank, k)).move is None
+    k = DWELL_TICKS - 1  # j4 led above 0.9 from tick 0: its streak reaches the dwell here
+    logp_k = core.logp.copy()
+    reps = favour_last(sc, core.bank, k)
+    fused = core.fuse(k, reps)
+    ll = np.array([reps[w].loglik for w in sc.hypothesis_ids])
+    ref_bank, ref_move = moving.decide(
+        moving.BankState(moving.BankState.initial(sc.hypotheses).slots, 3, DWELL_TICKS - 1),
+        k, np.exp(partition.posterior_update(logp_k, ll, floor=sc.floor)).tolist(), sc.bank,
+        sc.dt)
+    move = fused.move
+    assert move is not None and move == ref_move and move.k == k
+    assert (move.index, move.retired.id, move.added) == (0, "j1",
+                                                         moving.Slot("m1", 10240.0 * 1.5, 150.0))
+    assert core.ids == ["m1", "j2", "j3", "j4"] and core.bank == ref_bank
+    assert np.isneginf(core.logp[0])
+    assert fused.state is not None and fused.state.bank == wire.bank_snapshot(core.bank)
+    assert "j1" in fused.state.posterior  # the state is p(k), before the move
+    # tick k + 1: the retired j1's report is ignored, m1 enters at ε, the others share 1 − ε
+    prev = partition.enter_at_floor(core.logp, 0, sc.floor)
+    reps = favour_last(sc, core.bank, k + 1)
+    reps["j1"] = slot_report(sc, moving.Slot("j1", 2560.0, 150.0), k + 1)
+    ll = np.array([reps[w].loglik for w in core.ids])
+    c = core.fuse(k + 1, reps).control
+    ref = np.exp(partition.posterior_update(prev, ll, floor=sc.floor))
+    np.testing.assert_allclose([c.posterior[w] for w in core.ids], ref, rtol=1e-12)
+    assert set(c.posterior) == {"m1", "j2", "j3", "j4"}
+    assert math.isclose(sum(c.posterior.values()), 1.0, rel_tol=1e-12)
+
+
+def test_adopt_continues_a_moved_bank(moving_sc: scenario.Scenario) -> None:
+    sc = moving_sc
+    a = FusionCore(sc, "a", RUN)
+    for k in range(DWELL_TICKS):
+        fused = a.fuse(k, favour_last(sc, a.bank, k))
+    assert fused.move is not None and fused.state is not None
+    b = FusionCore(sc, "b", RUN)
+    b.adopt(fused.state)
+    assert b.bank == a.bank and b.ids == a.ids
+    np.testing.assert_array_equal(b.logp, a.logp)
+    reps = favour_last(sc, a.bank, DWELL_TICKS)
+    ca, cb = a.fuse(DWELL_TICKS, reps).control, b.fuse(DWELL_TICKS, reps).control
+    assert dict(ca.posterior) == dict(cb.posterior) and ca.u == cb.u
+
+
+def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
+        moving_sc: scenario.Scenario) -> None:
+    sc = moving_sc
+    net = MemoryNetwork()
+    bus = net.bus()
+    controls: list[wire.FusionControl] = []
+    banks: list[wire.Bank] = []
+    bus.subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
+        wire.decode_fusion_control(p)))
+    bus.subscribe(wire.fusion_banks_expr(), lambda k, p: banks.append(
+        wire.decode_bank(p, bounds=wire.Bounds.for_scenario(sc))))
+    fusion = Fusion(FusionConfig(LoopRef(sc, RUN), fid="a", deadline=0.5), net.bus())
+    for w in sc.hypothesis_ids:
+        fusion.on_liveliness(wire.alive_key("auv0", "worker", w), True)
+
+    def tick(k: int, reports: dict[str, wire.WorkerReport], now: float) -> None:
+        fusion.on_measurement(wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0,
+                                               psi_cmd=0.0).encode(), now)
+        for w, rep in reports.items():
+            fusion.on_report(wire.worker_report_key("auv0", w), rep.encode(), now)
+
+    for k in range(DWELL_TICKS):
+        tick(k, favour_last(sc, fusion.core.bank, k), float(k))
+        fusion.poll(k + 0.01)
+    k = DWELL_TICKS - 1
+    assert [c.k for c in controls] == list(range(k))  # u(k) is held: m1 is not up yet
+    assert banks and banks[-1].k == k + 1 and banks[-1].move is not None
+    assert banks[-1].slots[0] == ("m1", 15360.0, 150.0) and banks[-1].added == 1
+    assert fusion.known == {"m1", "j2", "j3", "j4"}
+    assert not fusion.release(k + 0.02)
+    fusion.on_liveliness(wire.alive_key("auv0", "worker", "m1"), True)
+    assert fusion.release(k + 0.03) and controls[-1].k == k
+    # tick k + 1: m1 of the wrong θ is refused (mismatch), the retired j1 dropped silently
+    m1 = moving.Slot("m1", 15360.0, 150.0)
+    before = fusion.rejects.snapshot().get("mismatch", 0)
+    wrong = slot_report(sc, moving.Slot("m1", 10240.0, 150.0), k + 1)
+    reps = {w: slot_report(sc, s, k + 1) for w, s in
+            zip(fusion.core.ids, fusion.core.bank.slots, strict=True)}
+    tick(k + 1, {"m1": wrong, "j1": slot_report(sc, moving.Slot("j1", 2560.0, 150.0), k + 1)},
+         k + 1.0)
+    assert fusion.rejects.snapshot().get("mismatch", 0) == before + 1
+    assert fusion.poll(k + 1.01) is None  # m1 awaited: its token is up
+    tick(k + 1, reps, k + 1.02)
+    c = fusion.poll(k + 1.03)
+    assert c is not None and c.k == k + 1 and set(c.alive) == {"m1", "j2", "j3", "j4"}
+    assert math.isclose(c.posterior["m1"], sc.floor, rel_tol=0.5)  # entered at about ε
+    assert fusion.check.problem(reps["m1"], 0.0) is None and m1.id in fusion.check.offline
