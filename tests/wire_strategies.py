@@ -34,14 +34,14 @@ def posteriors(draw: st.DrawFn) -> dict[str, float]:
 
 
 positive = st.floats(min_value=1e-6, max_value=1e12)
-slots_of = st.tuples(ids, positive, positive)
+slots_of = st.builds(wire.BankSlot, id=ids, J=positive, C=positive)
 
 
 @st.composite
-def slot_lists(draw: st.DrawFn) -> tuple[tuple[str, float, float], ...]:
-    """1 to 8 slots [id, J, C] with distinct ids."""
+def slot_lists(draw: st.DrawFn) -> tuple[wire.BankSlot, ...]:
+    """1 to 8 slots with distinct ids."""
     wids = draw(st.lists(ids, unique=True, min_size=1, max_size=8))
-    return tuple((w, draw(positive), draw(positive)) for w in wids)
+    return tuple(wire.BankSlot(id=w, J=draw(positive), C=draw(positive)) for w in wids)
 
 
 @st.composite

@@ -1,13 +1,14 @@
-"""A worker's command line: :func:`argv` of a :class:`WorkerConfig` (``--id WID``, or
-``--spare``), and :func:`add_arguments` and :func:`config` reading it back. ``pac run`` and
-launch manifests build workers' commands here, ``pac worker`` parses them."""
+"""A worker's command line: :func:`argv` of a :class:`WorkerConfig` (``--id WID``, with
+``--theta J=…,C=…`` for a hypothesis outside the scenario's grid, or ``--spare``), and
+:func:`add_arguments` and :func:`config` reading it back. ``pac run`` and launch manifests
+build workers' commands here, ``pac worker`` parses them."""
 
 from __future__ import annotations
 
 import argparse
 
 from pac import runtime
-from pac.workers.service import WorkerConfig
+from pac.workers.service import WorkerConfig, parse_theta, theta_text
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -16,18 +17,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="hypothesis id from the scenario (sim1/sim2: j1 j2 j3 j4)")
     who.add_argument("--spare", action="store_true",
                      help="start without an id and become the worker whose id arrives on "
-                          "stdin (one line)")
+                          "stdin (one line: WID, or WID J=… C=…)")
+    p.add_argument("--theta", metavar="J=…,C=…", default=None,
+                   help="with --id: run this hypothesis θ = (J, C) under the id, one outside "
+                        "the scenario's grid (a moving bank's newcomer), e.g. J=7680,C=150")
     runtime.add_loop_arguments(p)
 
 
 def config(args: argparse.Namespace) -> WorkerConfig:
-    """ValueError for an id outside the scenario's bank, or a spare with --secure."""
+    """ValueError for an id outside the scenario's bank without --theta, a malformed θ, a
+    spare with --theta, or a spare with --secure."""
     loop = runtime.loop_ref(args)
     ids = loop.scenario.hypothesis_ids
-    if not args.spare and args.wid not in ids:
+    if args.spare and args.theta is not None:
+        raise ValueError("--theta with --spare: a spare's θ comes with its id on stdin")
+    theta = None if args.theta is None else parse_theta(args.theta)
+    if not args.spare and theta is None and args.wid not in ids:
         raise ValueError(f"--id {args.wid!r}: not a hypothesis of {loop.scenario.name} "
-                         f"(ids: {', '.join(ids)})")
-    return WorkerConfig(loop=loop, wid=None if args.spare else args.wid)
+                         f"(ids: {', '.join(ids)}); --theta J=…,C=… runs one outside its grid")
+    return WorkerConfig(loop=loop, wid=None if args.spare else args.wid, theta=theta)
 
 
 def argv(cfg: WorkerConfig) -> list[str]:
@@ -38,4 +46,6 @@ def argv(cfg: WorkerConfig) -> list[str]:
                          f"command line has no option for it (default "
                          f"{WorkerConfig.handoff_timeout:g})")
     who = ["--spare"] if cfg.wid is None else ["--id", cfg.wid]
+    if cfg.theta is not None:
+        who += ["--theta", theta_text(cfg.theta)]
     return ["worker", *who, *runtime.loop_argv(cfg.loop)]

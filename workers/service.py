@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
+import re
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +29,7 @@ import numpy as np
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import bank
+from pac.core.scenario import Hypothesis, Scenario
 from pac.runtime import LoopRef, RateLimitedLog
 from pac.wire.ticks import TickClock
 from pac.workers.hypothesis import HypothesisFilter
@@ -34,17 +37,74 @@ from pac.workers.hypothesis import HypothesisFilter
 log = logging.getLogger("pac.worker")
 
 
+Theta = tuple[float, float]  # (J, C)
+_THETA_RE = re.compile(r"\s*J\s*=\s*([^,\s]+)\s*[,\s]\s*C\s*=\s*([^,\s]+)\s*")
+
+
+def parse_theta(text: str) -> Theta:
+    """``J=7680,C=150`` (or ``J=7680 C=150``) as (J, C); ValueError unless both are finite
+    and > 0."""
+    m = _THETA_RE.fullmatch(text)
+    try:
+        if m is None:
+            raise ValueError
+        J, C = float(m[1]), float(m[2])
+    except ValueError:
+        raise ValueError(f"theta {text!r}: expected J=<lb·ft²>,C=<lb·ft²/s>, e.g. "
+                         f"J=7680,C=150") from None
+    if not (math.isfinite(J) and math.isfinite(C) and J > 0 and C > 0):
+        raise ValueError(f"theta {text!r}: J and C must be finite and > 0")
+    return J, C
+
+
+def theta_text(theta: Theta, sep: str = ",") -> str:
+    """``J=…,C=…`` that :func:`parse_theta` reads back exactly (``repr`` of the floats)."""
+    return f"J={theta[0]!r}{sep}C={theta[1]!r}"
+
+
+def spare_line(wid: str, theta: Theta | None = None) -> str:
+    """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0`` for a hypothesis
+    outside the scenario's grid (a moving bank's newcomer)."""
+    return wid if theta is None else f"{wid} {theta_text(theta, ' ')}"
+
+
+def parse_spare_line(line: str) -> tuple[str, Theta | None]:
+    """The id (and θ, if given) of a spare's stdin line; ValueError if malformed."""
+    wid, _, rest = line.strip().partition(" ")
+    return wid, (parse_theta(rest) if rest.strip() else None)
+
+
+def own_hypothesis(sc: Scenario, wid: str, theta: Theta | None) -> Hypothesis:
+    """The hypothesis a worker runs: ``theta`` under ``wid``, else the scenario's ``wid``;
+    ValueError for an id outside the scenario's bank without a θ."""
+    if theta is not None:
+        return Hypothesis(wid, theta[0], theta[1])
+    if wid not in sc.hypothesis_ids:
+        raise ValueError(f"--id {wid!r}: not a hypothesis of scenario {sc.name!r} (ids: "
+                         f"{sc.hypothesis_ids}); give --theta for one outside its grid")
+    return sc.hypotheses[sc.hypothesis_ids.index(wid)]
+
+
+def own_sequences(sc: Scenario, h: Hypothesis) -> bank.HypothesisSequences:
+    """A hypothesis's offline sequences from tick 0 (``pac.core.bank``: the same functions as
+    the scenario's bank, every filter's recursion its own)."""
+    return bank.hypothesis_sequences(dataclasses.replace(sc, hypotheses=(h,)))[0]
+
+
 @dataclass(frozen=True)
 class WorkerConfig:
     loop: LoopRef
     wid: str | None  # the hypothesis; None: a spare (spare_main), never in the security profile
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
+    theta: Theta | None = None  # (J, C) of a hypothesis outside the grid (a newcomer)
 
     def __post_init__(self) -> None:
         if self.wid is None and self.loop.secure is not None:
             raise ValueError("a spare worker with --secure: a worker's identity is its "
                              "certificate, which a spare cannot take on later; run one process "
                              "per id")
+        if self.wid is None and self.theta is not None:
+            raise ValueError("a spare worker with a theta: its θ comes with its id on stdin")
 
     def session(self) -> BusConfig:
         if self.wid is None:
@@ -65,16 +125,18 @@ class Worker:
     def __init__(self, cfg: WorkerConfig, bus: Bus,
                  sequences: list[bank.HypothesisSequences] | None = None) -> None:
         sc = cfg.loop.scenario
-        ids = sc.hypothesis_ids
-        if cfg.wid is None or cfg.wid not in ids:
-            raise ValueError(
-                f"--id {cfg.wid!r}: not a hypothesis of scenario {sc.name!r} (ids: {ids})")
+        if cfg.wid is None:
+            raise ValueError("a worker needs an id")
         self.wid = cfg.wid
-        i = ids.index(cfg.wid)
+        h = own_hypothesis(sc, cfg.wid, cfg.theta)
         self.cfg, self.bus = cfg, bus
-        seq = (bank.hypothesis_sequences(sc, only=i)[0] if sequences is None  # its own only
-               else sequences[i])
-        self.filter = HypothesisFilter(sc, sc.hypotheses[i], seq)
+        if cfg.theta is None:
+            i = sc.hypothesis_ids.index(cfg.wid)
+            seq = (bank.hypothesis_sequences(sc, only=i)[0] if sequences is None  # its own
+                   else sequences[i])
+        else:
+            seq = own_sequences(sc, h)
+        self.filter = HypothesisFilter(sc, h, seq)
         self.bounds = wire.Bounds.for_scenario(sc)
         self.clock = TickClock()
         self.rejects = wire.RejectCounter()
@@ -174,8 +236,9 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
                bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
     """A spare worker: imports done, offline sequences of every hypothesis computed, session
     open on the mesh — then it calls ``on_ready()`` (tells the supervisor), waits for
-    ``read_wid()`` (the supervisor's line on stdin; None: none will come) and becomes that
-    worker at once (``cfg.wid`` is None). It keeps only the
+    ``read_wid()`` (the supervisor's line on stdin, :func:`spare_line`: an id, and a θ for a
+    hypothesis outside the grid; None: none will come) and becomes that worker at once
+    (``cfg.wid`` is None). It keeps only the
     newest few measurements while it waits (no wake-up per tick), so that its tick clock is
     confirmed by the time it starts (docs/deploy.md, "Spares")."""
     sequences = bank.hypothesis_sequences(cfg.loop.scenario)
@@ -197,12 +260,14 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
         if stop.is_set() or not wid or wid[0] is None:
             log.info("spare worker stopping unused")
             return 0
-        if wid[0] not in ids:
-            log.error("spare told to become %r: not a hypothesis of %s (ids: %s)", wid[0],
-                      cfg.loop.scenario.name, ", ".join(ids))
+        try:
+            new_id, theta = parse_spare_line(wid[0])
+            own_hypothesis(cfg.loop.scenario, new_id, theta)
+        except ValueError as exc:
+            log.error("spare told to become %r: %s (ids: %s)", wid[0], exc, ", ".join(ids))
             return 2
         log.info("spare worker takes over as %s", wid[0])
-        worker = Worker(dataclasses.replace(cfg, wid=wid[0]), bus, sequences)
+        worker = Worker(dataclasses.replace(cfg, wid=new_id, theta=theta), bus, sequences)
         return serve(worker, measurements, stop)
 
 

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from pac.wire.codec import BankSlot
 from pac.wire.messages import (
     Bank,
     FusionControl,
@@ -143,14 +144,14 @@ def _check_bounds(msg: Message, b: Bounds) -> None:
         _within_theta("FusionState.bank.slots", msg.bank.slots, b)
 
 
-def _within_theta(path: str, slots: tuple[tuple[str, float, float], ...], b: Bounds, *,
+def _within_theta(path: str, slots: tuple[BankSlot, ...], b: Bounds, *,
                   indexed: bool = True) -> None:
     """Each slot's J and C within the bank's limits (relative slack 1e-9: a step that lands
     on a limit)."""
-    for i, (_, J, C) in enumerate(slots):
-        for j, (what, value, (lo, hi)) in enumerate((("J", J, b.J_range), ("C", C, b.C_range))):
+    for i, s in enumerate(slots):
+        for what, value, (lo, hi) in (("J", s.J, b.J_range), ("C", s.C, b.C_range)):
             if not lo * (1 - 1e-9) <= value <= hi * (1 + 1e-9):
                 where = f"{path}[{i}]" if indexed else path
-                raise _fail(f"{where}[{j + 1}]", f"expected {what} in [{lo:g}, {hi:g}] (the "
+                raise _fail(f"{where}.{what}", f"expected {what} in [{lo:g}, {hi:g}] (the "
                             f"scenario's bank limits)", value, RejectReason.RANGE)
 

@@ -63,8 +63,6 @@ Theta = Annotated[dict[ParamName, Finite], Meta(min_length=1, max_length=MAX_THE
 Posterior = Annotated[dict[Id, Probability], Meta(max_length=MAX_ENTRIES)]
 Counts = Annotated[dict[Id, Count], Meta(max_length=MAX_ENTRIES)]
 Positive = Annotated[float, Meta(gt=0.0, le=_FLOAT_MAX)]
-SlotWire = tuple[Id, Positive, Positive]  # a running hypothesis [id, J, C]
-Slots = Annotated[tuple[SlotWire, ...], Meta(min_length=1, max_length=MAX_ENTRIES)]
 SlotIndex = Annotated[int, Meta(ge=0, le=MAX_ENTRIES - 1)]
 Leader = Annotated[int, Meta(ge=-1, le=MAX_ENTRIES - 1)]  # -1: no leader
 
@@ -121,20 +119,31 @@ class _FusionControlWire(Struct, omit_defaults=True, gc=False):
     quarantined: Ids = ()
 
 
+class BankSlot(Struct, frozen=True, gc=False):
+    """A running hypothesis of a moving bank: its id and θ = (J, C) (docs/protocol.md §6.9)."""
+
+    id: Id
+    J: Positive
+    C: Positive
+
+
+Slots = Annotated[tuple[BankSlot, ...], Meta(min_length=1, max_length=MAX_ENTRIES)]
+
+
 class BankMove(Struct, frozen=True, gc=False):
     """A move of a moving bank (docs/protocol.md §6.9): decided at tick ``k``, the newcomer
-    ``added`` takes slot ``index`` from ``retired`` at k + 1; slots as ``[id, J, C]``."""
+    ``added`` takes slot ``index`` from ``retired`` at k + 1."""
 
     k: Tick
     kind: Literal["extend", "refine"]
     index: SlotIndex
-    added: SlotWire
-    retired: SlotWire
+    added: BankSlot
+    retired: BankSlot
 
 
 class BankSnapshot(Struct, frozen=True, gc=False):
-    """A moving bank as a replica holds it (FusionState.bank): its slots ``[id, J, C]`` in slot
-    order and the rule's memory (leader slot, its streak, hypotheses added so far)."""
+    """A moving bank as a replica holds it (FusionState.bank): its slots in slot order and
+    the rule's memory (leader slot, its streak, hypotheses added so far)."""
 
     slots: Slots
     leader: Leader
@@ -309,7 +318,8 @@ class _Codec:
         try:
             for attr, index in _STEP_RE.findall(m["path"] or ""):
                 if attr:
-                    where, value, hint = f"{where}.{attr}", value[attr], self.hints[attr]
+                    where, value = f"{where}.{attr}", value[attr]
+                    hint = self.hints.get(attr, hint)  # a nested struct's field: its parent's
                 elif index != "...":
                     where, value = f"{where}[{index}]", value[int(index)]
                 else:  # msgspec does not say which entry of a map: find it
@@ -327,6 +337,8 @@ class _Codec:
                              f"{PROTOCOL_VERSION})", value, RejectReason.VERSION)
             what = f"expected one of {typing.get_args(hint)}"
             reason = RejectReason.RANGE
+        elif what.startswith("Object missing required field"):  # in a nested map
+            reason = RejectReason.MISSING
         elif ", got `" in what:  # "Expected `float`, got `str`"
             what, reason = what[: what.index(", got `")], RejectReason.TYPE
         else:  # a range, a length, a pattern

@@ -28,6 +28,7 @@ from pac.wire.codec import (
     MAX_PAYLOAD_BYTES,
     PROTOCOL_VERSION,
     BankMove,
+    BankSlot,
     BankSnapshot,
     _BankWire,
     _Codec,
@@ -55,7 +56,6 @@ liveliness token is up, at most this long [s]; the plant waits as long for u(k) 
 the :class:`Bank` of that move (docs/protocol.md §6.9)."""
 
 Mat3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
-SlotTuple = tuple[str, float, float]
 
 
 class _Message:
@@ -259,7 +259,7 @@ class Bank(_Message):
     run : run id.
     k : the first tick this bank applies to.
     fid : the publishing replica; equals the ``<fid>`` of the key.
-    slots : the running hypotheses ``(id, J, C)`` in slot order.
+    slots : the running hypotheses (:class:`BankSlot`: id, J, C) in slot order.
     leader, streak, added : the rule's memory (:class:`pac.core.moving.BankState`).
     move : the last move, decided at tick ``move.k`` = k − 1 (None: the bank at the start).
     """
@@ -267,7 +267,7 @@ class Bank(_Message):
     run: str
     k: int
     fid: str
-    slots: tuple[SlotTuple, ...]
+    slots: tuple[BankSlot, ...]
     leader: int
     streak: int
     added: int
@@ -277,30 +277,31 @@ class Bank(_Message):
     @property
     def state(self) -> moving.BankState:
         """The bank as the rule's :class:`pac.core.moving.BankState`."""
-        return moving.BankState(tuple(moving.Slot(*s) for s in self.slots), self.leader,
-                                self.streak, self.added)
+        return moving.BankState(tuple(moving.Slot(s.id, s.J, s.C) for s in self.slots),
+                                self.leader, self.streak, self.added)
 
 
 def bank_snapshot(state: moving.BankState) -> BankSnapshot:
     """The wire form of a :class:`pac.core.moving.BankState`."""
-    return BankSnapshot(slots=tuple(slot_tuple(s) for s in state.slots), leader=state.leader,
+    return BankSnapshot(slots=tuple(bank_slot(s) for s in state.slots), leader=state.leader,
                         streak=state.streak, added=state.added)
 
 
 def bank_state(snapshot: BankSnapshot) -> moving.BankState:
     """The :class:`pac.core.moving.BankState` of a wire snapshot."""
-    return moving.BankState(tuple(moving.Slot(*s) for s in snapshot.slots), snapshot.leader,
-                            snapshot.streak, snapshot.added)
+    return moving.BankState(tuple(moving.Slot(s.id, s.J, s.C) for s in snapshot.slots),
+                            snapshot.leader, snapshot.streak, snapshot.added)
 
 
-def slot_tuple(slot: moving.Slot) -> SlotTuple:
-    return (slot.id, float(slot.J), float(slot.C))
+def bank_slot(slot: moving.Slot) -> BankSlot:
+    """The wire form of a :class:`pac.core.moving.Slot`."""
+    return BankSlot(id=slot.id, J=float(slot.J), C=float(slot.C))
 
 
 def bank_move(move: moving.Move) -> BankMove:
     """The wire form of a :class:`pac.core.moving.Move`."""
-    return BankMove(k=move.k, kind=move.kind, index=move.index, added=slot_tuple(move.added),
-                    retired=slot_tuple(move.retired))
+    return BankMove(k=move.k, kind=move.kind, index=move.index, added=bank_slot(move.added),
+                    retired=bank_slot(move.retired))
 
 
 @_validating_init
@@ -464,10 +465,10 @@ def _check_state(s: Any) -> None:
 
 def _check_slots(path: str, slots: tuple[Any, ...], leader: int) -> None:
     """Slot ids of id syntax and distinct; the leader one of the slots (or -1)."""
-    ids = tuple(slot[0] for slot in slots)
+    ids = tuple(slot.id for slot in slots)
     if not _ID_OK.issuperset(ids):
         for i, wid in enumerate(ids):
-            _IDS.check(f"{path}.slots[{i}][0]", wid)
+            _IDS.check(f"{path}.slots[{i}].id", wid)
     _check_distinct(f"{path}.slots", ids)
     if leader >= len(slots):
         raise _fail(f"{path}.leader", f"expected a slot index < {len(slots)} or -1", leader,
@@ -483,7 +484,7 @@ def _check_bank(s: Any) -> None:
     if s.move is not None:
         mv = s.move
         for what in ("added", "retired"):
-            _IDS.check(f"{n}.move.{what}[0]", getattr(mv, what)[0])
+            _IDS.check(f"{n}.move.{what}.id", getattr(mv, what).id)
         if mv.index >= len(s.slots):
             raise _fail(f"{n}.move.index", f"expected a slot index < {len(s.slots)}",
                         mv.index, RejectReason.RANGE)

@@ -228,7 +228,8 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     k = DWELL_TICKS - 1
     assert [c.k for c in controls] == list(range(k))  # u(k) is held: m1 is not up yet
     assert banks and banks[-1].k == k + 1 and banks[-1].move is not None
-    assert banks[-1].slots[0] == ("m1", 15360.0, 150.0) and banks[-1].added == 1
+    assert banks[-1].slots[0] == wire.BankSlot(id="m1", J=15360.0, C=150.0)
+    assert banks[-1].added == 1
     assert fusion.known == {"m1", "j2", "j3", "j4"}
     assert not fusion.release(k + 0.02)
     fusion.on_liveliness(wire.alive_key("auv0", "worker", "m1"), True)

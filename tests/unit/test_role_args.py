@@ -34,7 +34,7 @@ from pac.plant import service as plant_service
 from pac.plant.service import PlantConfig
 from pac.runtime import LoopRef, RouterConfig
 from pac.workers import command as worker_command
-from pac.workers.service import WorkerConfig
+from pac.workers.service import WorkerConfig, parse_spare_line, spare_line
 
 REPO = Path(__file__).resolve().parents[2]
 PARSER = build_parser()
@@ -114,6 +114,28 @@ def test_worker_config_round_trips(data: st.DataObject, spare: bool) -> None:
     argv = worker_command.argv(cfg)
     assert read_back(argv) == cfg, argv
     assert ("--spare" in argv) == spare and ("--id" in argv) != spare
+
+
+@rt()
+@given(data=st.data(), J=st.floats(1e-3, 1e9), C=st.floats(1e-3, 1e9))
+def test_worker_of_any_theta_round_trips(data: st.DataObject, J: float, C: float) -> None:
+    """``--id m1 --theta J=…,C=…``: a hypothesis outside the grid (a moving bank's newcomer),
+    its floats exactly; a spare's stdin line carries the same."""
+    loop = data.draw(loops())
+    wid = data.draw(ids)
+    cfg = WorkerConfig(loop=loop, wid=wid, theta=(J, C))
+    argv = worker_command.argv(cfg)
+    assert read_back(argv) == cfg, argv
+    assert parse_spare_line(spare_line(wid, (J, C))) == (wid, (J, C))
+    assert parse_spare_line(spare_line(wid)) == (wid, None)
+
+
+@pytest.mark.parametrize("bad", ["J=1", "J=0,C=1", "J=1,C=inf", "C=1,J=2", "J=a,C=1", ""])
+def test_a_malformed_theta_is_refused(bad: str) -> None:
+    with pytest.raises(ValueError, match="theta"):
+        read_back(["worker", "--id", "m1", "--theta", bad, "sim1", "--run", "r1"])
+    with pytest.raises(ValueError, match="--theta with --spare"):
+        read_back(["worker", "--spare", "--theta", "J=1,C=1", "sim1", "--run", "r1"])
 
 
 @rt()

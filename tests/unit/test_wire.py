@@ -56,10 +56,11 @@ def fusion_state() -> wire.FusionState:
 
 
 def bank() -> wire.Bank:
-    return wire.Bank(run=RUN, k=7, fid="a", slots=(("m1", 3840.0, 150.0), ("j2", 5120.0, 150.0)),
+    m1 = wire.BankSlot(id="m1", J=3840.0, C=150.0)
+    return wire.Bank(run=RUN, k=7, fid="a", slots=(m1, wire.BankSlot(id="j2", J=5120.0, C=150.0)),
                      leader=1, streak=0, added=1, move=wire.BankMove(
-                         k=6, kind="extend", index=0, added=("m1", 3840.0, 150.0),
-                         retired=("j1", 2560.0, 150.0)))
+                         k=6, kind="extend", index=0, added=m1,
+                         retired=wire.BankSlot(id="j1", J=2560.0, C=150.0)))
 
 
 def heading_command() -> wire.HeadingCommand:
