@@ -7,6 +7,12 @@ the mesh survives the loss of the hub or router. A supervisor restarts any proce
 dies; scheduled faults (``Fault``) send real signals to real pids. When the plant has run the
 scenario, every process is stopped and the plant's record becomes the §6 outputs with ``engine:
 "distributed"`` (plus the ``alive`` mask and loop statistics).
+
+A moving bank (docs/protocol.md §6.9): the run's session follows the replicas' ``Bank``
+messages; on a move it hands a ready spare the newcomer (its id and θ on the spare's stdin)
+— or starts ``pac worker --id m<n> --theta J=…,C=…`` when none is ready —, a new spare is
+started, and the retired slot's worker is retired (SIGTERM by its pid, SIGKILL after
+:data:`RETIRE_TIMEOUT`; never restarted).
 """
 
 from __future__ import annotations
@@ -44,9 +50,12 @@ from pac.plant.service import PlantConfig
 from pac.runtime import LoopRef, RouterConfig
 from pac.wire.ticks import ProgressClock
 from pac.workers import command as worker_command
-from pac.workers.service import WorkerConfig
+from pac.workers.service import WorkerConfig, spare_line
 
 log = logging.getLogger("pac.deploy.run")
+
+#: A retired worker gets this long after its SIGTERM before its SIGKILL [s].
+RETIRE_TIMEOUT = 5.0
 
 _ACTIONS = {"kill": signal.SIGKILL, "kill-for-good": signal.SIGKILL, "stop": signal.SIGSTOP,
             "cont": signal.SIGCONT, "term": signal.SIGTERM}
@@ -115,6 +124,11 @@ class RunConfig:
     spares: int = 1  # spare workers kept ready to take a dead worker's id (none with secure)
 
     def __post_init__(self) -> None:
+        if self.scenario.bank.moving and self.secure is not None:
+            raise RunConfigError(
+                f"scenario {self.scenario.name!r} has a moving bank ([bank] moving = true) and "
+                f"--secure is set: a worker's identity is its certificate, and the hypotheses "
+                f"a moving bank adds (m1, m2, ...) have none; run it on the plain profile")
         if isinstance(self.spares, bool) or not isinstance(self.spares, int) or self.spares < 0:
             raise RunConfigError(f"spares = {self.spares!r}: expected an int >= 0")
         if not self.lockstep and self.fusion_deadline_s >= self.period:
@@ -243,6 +257,9 @@ class DistributedRun:
         self.faults_done: list[dict[str, Any]] = []
         self.started = time.perf_counter()
         self.plant_exit: int | None = None
+        self._banks: list[bytes] = []  # Bank payloads from the zenoh thread (appended only)
+        self._bank_lock = threading.Lock()
+        self.moves: dict[str, dict[str, Any]] = {}  # newcomer id -> what pac run did
 
     def __enter__(self) -> DistributedRun:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -252,6 +269,8 @@ class DistributedRun:
         try:
             # the plant's progress key, not every measurement: the hub stays off the hot path
             self.bus.subscribe(wire.progress_key(self.cfg.vehicle), self._on_progress)
+            if self.cfg.scenario.bank.moving:
+                self.bus.subscribe(wire.fusion_banks_expr(self.cfg.vehicle), self._on_bank)
             self.supervisor = Supervisor(process_specs(self.cfg, self.record),
                                          log_dir=self.log_dir)
             self.supervisor.start()
@@ -274,6 +293,46 @@ class DistributedRun:
         if m is not None and self._clock.observe(m.k, time.monotonic()):
             self.tick = m.k
             self._tick_event.set()
+
+    def _on_bank(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
+        with self._bank_lock:
+            self._banks.append(bytes(payload))
+
+    def follow_bank(self) -> None:
+        """Act on the moves in the replicas' Bank messages received so far (once per
+        newcomer): start it, retire the retired."""
+        with self._bank_lock:
+            payloads, self._banks = self._banks, []
+        for payload in payloads:
+            b = wire.try_decode(wire.decode_bank, payload, None, run=self.cfg.run_id,
+                                bounds=wire.Bounds.for_scenario(self.cfg.scenario))
+            if b is None or b.fid not in self.cfg.fusion_ids or b.move is None:
+                continue
+            if b.move.added.id not in self.moves:
+                self.apply_move(b.move)
+
+    def apply_move(self, move: wire.BankMove) -> None:
+        assert self.supervisor is not None
+        added, retired = move.added, move.retired
+        theta = (added.J, added.C)
+        spec = ProcessSpec(
+            f"worker-{added.id}",
+            (sys.executable, "-m", "pac.cli", *worker_command.argv(
+                WorkerConfig(self.cfg.loop(), added.id, theta=theta))),
+            group="worker", ident=spare_line(added.id, theta))
+        t0 = time.monotonic()
+        pid = self.supervisor.add(spec)
+        name = f"worker-{retired.id}"
+        old = self.supervisor.retire(name, RETIRE_TIMEOUT) if name in self.supervisor.names() \
+            else None
+        log.info("bank move of tick %d: %s (J=%g, C=%g) started as pid %s in %.3f s; %s "
+                 "(pid %s) retired", move.k, added.id, added.J, added.C, pid,
+                 time.monotonic() - t0, retired.id, old)
+        self.moves[added.id] = {
+            "run": 0, "k": move.k, "t_s": move.k * self.cfg.scenario.dt, "kind": move.kind,
+            "index": move.index, "added": {"id": added.id, "J": added.J, "C": added.C},
+            "retired": {"id": retired.id, "J": retired.J, "C": retired.C},
+            "pid": pid, "retired_pid": old, "started_s": time.monotonic() - t0}
 
     def wait_tick(self, k: int, timeout: float) -> bool:
         """Wait until the loop has published tick ``k`` (bounded)."""
@@ -299,6 +358,7 @@ class DistributedRun:
                     self._tick_event.wait(0.05)
             else:
                 code = sup.wait_for("plant", timeout=0.05)
+            self.follow_bank()
             if code is not None:
                 self.plant_exit = code
                 return code
@@ -347,9 +407,14 @@ class DistributedRun:
             "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
             "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
         }
+        if "bank_J" in r:  # a moving bank: the θ of each slot per tick
+            arrays["bank_J"], arrays["bank_C"] = r["bank_J"][None], r["bank_C"][None]
         x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
         cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
         assert self.supervisor is not None
+        bank = ({} if not sc.bank.moving else  # the moves as the plant recorded them
+                {"bank": {"moves": [{k: v for k, v in m.items()}
+                                    for m in stats.pop("bank_moves", [])]}})
         loop = {
             **stats,
             "restarts": {spec: self.supervisor.restarts(spec)
@@ -363,7 +428,7 @@ class DistributedRun:
         }
         summary = summarize(sc, arrays, engine="distributed", mc=1, seed=self.cfg.seed,
                             wall_s=time.perf_counter() - self.started,
-                            costs={"adaptive": cost}, extra={"loop": loop})
+                            costs={"adaptive": cost}, extra={"loop": loop, **bank})
         outputs.write(self.out, arrays, summary)
         return Simulation(arrays, summary)
 

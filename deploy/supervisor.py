@@ -57,7 +57,7 @@ log = logging.getLogger("pac.deploy.supervisor")
 ORPHAN_GUARD: Final = Path(__file__).with_name("orphan_guard.py")
 
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.@+-]*")
-_IDENT_RE: Final = re.compile(r"[!-~]+")
+_IDENT_RE: Final = re.compile(r"[!-~]+( [!-~]+)*")  # a spare's stdin line
 
 #: States a child can be in; the last three are final.
 NEW, RUNNING, BACKOFF, FINISHED, GAVE_UP, STOPPED = (
@@ -112,7 +112,8 @@ class ProcessSpec:
         if self.group is not None and not self.spare and not (
                 isinstance(self.ident, str) and _IDENT_RE.fullmatch(self.ident)):
             raise ValueError(f"ProcessSpec.ident of {self.name!r}: a member of group "
-                             f"{self.group!r} needs an ident ([!-~]+), got {self.ident!r}")
+                             f"{self.group!r} needs an ident ([!-~]+, words separated by "
+                             f"single spaces), got {self.ident!r}")
 
 
 @dataclass(frozen=True)
@@ -205,6 +206,7 @@ class _Child:
         self.restart = spec.restart  # may be changed by Supervisor.set_restart
         self.ready_fd: int | None = None  # a spare's readiness pipe (read end, non-blocking)
         self.ready = False  # a spare has said it is ready on that pipe
+        self.kill_at: float | None = None  # retired: SIGKILL by pid if still up then
 
     @property
     def pid(self) -> int | None:
@@ -257,8 +259,42 @@ class Supervisor:
         self._stop_timeout = 5.0
         self._thread: threading.Thread | None = None
         self._stopped = False
+        self._added: list[ProcessSpec] = []  # started by the monitor thread at its next poll
 
     # ------------------------------------------------------------------ public API
+
+    def add(self, spec: ProcessSpec, timeout: float = 5.0) -> int | None:
+        """Start one more process while running (a moving bank's newcomer): a ready spare of
+        its group takes it on at once, told ``spec.ident``, and a new spare is started; else
+        a fresh process. Forked by the monitor thread like every child. Returns its pid once
+        started (None if not within ``timeout``)."""
+        with self._changed:
+            if spec.name in self._children:
+                raise ValueError(f"Supervisor: a process named {spec.name!r} exists")
+            if self._stopped or self._thread is None:
+                raise RuntimeError("Supervisor: add() needs a running supervisor")
+            self._added.append(spec)
+            self._changed.wait_for(lambda: spec.name in self._children
+                                   and self._children[spec.name].state != NEW, timeout)
+            c = self._children.get(spec.name)
+            return c.pid if c is not None and self._alive(c) else None
+
+    def retire(self, name: str, timeout: float = 5.0) -> int | None:
+        """Stop ``name`` for good (a moving bank's retired hypothesis): never restarted,
+        SIGTERM by its pid now and SIGKILL by its pid if it is still up after ``timeout``
+        seconds. Returns the pid signalled (None: it was not running)."""
+        with self._changed:
+            c = self._child(name)
+            c.restart = False
+            if c.state == BACKOFF:
+                c.state = FINISHED
+            pid = c.pid if self._alive(c) else None
+            if pid is not None:
+                os.kill(pid, _signal.SIGTERM)
+                os.kill(pid, _signal.SIGCONT)  # a stopped one too
+                c.kill_at = time.monotonic() + max(0.0, timeout)
+            self._changed.notify_all()
+            return pid
 
     def names(self) -> list[str]:
         """The processes' names, in start order."""
@@ -402,10 +438,17 @@ class Supervisor:
 
     def _check(self, now: float) -> list[SupervisorEvent]:
         events: list[SupervisorEvent] = []
-        for c in self._children.values():
+        while self._added:
+            events += self._start_added(self._added.pop(0), now)
+        for c in list(self._children.values()):
             if c.state == RUNNING and c.popen is not None:
                 rc = c.popen.poll()
                 if rc is None:
+                    if c.kill_at is not None and now >= c.kill_at:
+                        log.warning("%s (pid %d) retired but still up; sending SIGKILL",
+                                    c.spec.name, c.popen.pid)
+                        os.kill(c.popen.pid, _signal.SIGKILL)
+                        c.kill_at = None
                     if c.failures and now - c.started_at >= self.stable_after:
                         c.failures = 0
                 else:
@@ -440,6 +483,16 @@ class Supervisor:
         c.due = now + delay
         c.state = BACKOFF
         return [SupervisorEvent("exited", c.spec.name, pid, rc, sig, c.restarts, delay)]
+
+    def _start_added(self, spec: ProcessSpec, now: float) -> list[SupervisorEvent]:
+        c = self._children[spec.name] = _Child(spec)
+        spare = self._spare_for(c)
+        if spare is not None:
+            taken = self._take_over(c, spare, now)
+            if taken:
+                c.restarts = c.failures = 0  # a first start, by a spare
+                return [SupervisorEvent("started", spec.name, c.pid), *taken[1:]]
+        return self._spawn(c, restart=False)
 
     def _spare_for(self, c: _Child) -> _Child | None:
         if c.spec.group is None or c.spec.spare:

@@ -30,7 +30,7 @@ from typing import Any, Final
 import numpy as np
 
 from pac import wire
-from pac.bus import Bus, BusConfig, BusSample, ZenohBus, security
+from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
 from pac.plant.vehicle import Vehicle
@@ -85,11 +85,39 @@ class PlantConfig:
 
 
 class Recorder:
-    """The applied trajectory, tick by tick, as the arrays of ``runs.npz`` (M = 1)."""
+    """The applied trajectory, tick by tick, as the arrays of ``runs.npz`` (M = 1). A moving
+    bank's columns are its slots: ``posterior`` and ``alive`` per slot, and ``bank_J``,
+    ``bank_C`` (S, N) the θ of slot n at tick k, from the bank of the replica whose control
+    was applied (its :class:`wire.Bank` messages)."""
 
     def __init__(self, sc: Scenario) -> None:
         self.ids = sc.hypothesis_ids
+        self.moving = sc.bank.moving
+        self.initial = tuple(wire.BankSlot(id=h.id, J=h.J, C=h.C) for h in sc.hypotheses)
+        self.banks: dict[str, list[tuple[int, tuple[wire.BankSlot, ...]]]] = {}  # fid -> ...
+        self.moves: dict[str, dict[str, Any]] = {}  # newcomer id -> the move, as summarized
         self.rows: list[dict[str, Any]] = []
+
+    def add_bank(self, bank: wire.Bank, dt: float) -> None:
+        """A replica's bank from tick ``bank.k`` (kept in tick order per replica)."""
+        history = self.banks.setdefault(bank.fid, [(0, self.initial)])
+        if all(k != bank.k for k, _ in history):
+            history.append((bank.k, bank.slots))
+            history.sort(key=lambda e: e[0])
+        mv = bank.move
+        if mv is not None and mv.added.id not in self.moves:
+            self.moves[mv.added.id] = {
+                "run": 0, "k": mv.k, "t_s": mv.k * dt, "kind": mv.kind, "index": mv.index,
+                "added": {"id": mv.added.id, "J": mv.added.J, "C": mv.added.C},
+                "retired": {"id": mv.retired.id, "J": mv.retired.J, "C": mv.retired.C}}
+
+    def slots_at(self, k: int, fid: str | None) -> tuple[wire.BankSlot, ...]:
+        history = self.banks.get(fid or "") or next(iter(self.banks.values()), [(0, self.initial)])
+        out = self.initial
+        for start, slots in history:
+            if start <= k:
+                out = slots
+        return out
 
     def add(self, k: int, t: float, z: float, psi: float, x: np.ndarray, J: float,
             control: wire.FusionControl | None, u: float, latency: float | None,
@@ -104,8 +132,20 @@ class Recorder:
         plant held."""
         S = len(self.rows)
         controls: list[wire.FusionControl | None] = [r["control"] for r in self.rows]
-        post, alive, x_hat = control_arrays(
-            self.ids, [None if c is None else (c.posterior, c.alive, c.x) for c in controls])
+        applied = [None if c is None else (c.posterior, c.alive, c.x) for c in controls]
+        bank: dict[str, np.ndarray] = {}
+        if not self.moving:
+            post, alive, x_hat = control_arrays(self.ids, applied)
+        else:  # the columns are slots: each tick's from the bank in force
+            N = len(self.initial)
+            post, alive = np.full((S, N), np.nan), np.zeros((S, N), dtype=bool)
+            x_hat, bank_J, bank_C = np.full((S, 3), np.nan), np.empty((S, N)), np.empty((S, N))
+            for k, c in enumerate(controls):
+                slots = self.slots_at(k, None if c is None else c.fid)
+                bank_J[k], bank_C[k] = [s.J for s in slots], [s.C for s in slots]
+                p, a, x = control_arrays([s.id for s in slots], [applied[k]], first_tick=k)
+                post[k], alive[k], x_hat[k] = p[0], a[0], x[0]
+            bank = {"bank_J": bank_J, "bank_C": bank_C}
         fid = np.array(["" if c is None else c.fid for c in controls], dtype=object)
         return {
             "t": np.array([r["t"] for r in self.rows]),
@@ -128,6 +168,7 @@ class Recorder:
             "published_monotonic": np.array([r["published"] for r in self.rows]),
             "fusion_rejected": np.array([r["control"].rejected if r["control"] else 0
                                          for r in self.rows]),
+            **bank,
         }
 
 
@@ -156,6 +197,7 @@ class Plant:
         self.keys = (wire.measurement_key(v), wire.truth_key(v), wire.progress_key(v))
         self.progress_at = -math.inf  # when the progress key was last published [monotonic s]
         self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
+        self.moved_at: set[int] = set()  # ticks at which a replica decided a move
         self.scheduled: dict[int, float] = {}  # tick -> an operator's heading command
         self._command_budget, self._command_t = cfg.commands_per_s, time.monotonic()
         self.ratelog = RateLimitedLog(log)
@@ -201,6 +243,37 @@ class Plant:
             self.stats.duplicates += 1  # a standby replica's control of a past tick
             return None
         return c
+
+    def on_banks(self, samples: list[BusSample]) -> None:
+        """The run's replicas' banks (a moving bank): for the record and the hold."""
+        for sample in samples:
+            b = wire.try_decode_replica(wire.decode_bank, sample.key, sample.payload,
+                                        self.rejects, run=self.cfg.loop.run_id,
+                                        bounds=self.bounds, replicas=self.cfg.loop.fusion_ids)
+            if b is not None:
+                self.recorder.add_bank(b, self.cfg.loop.scenario.dt)
+                if b.move is not None:
+                    self.moved_at.add(b.move.k)
+
+    def wait_control(self, controls: EventQueue[BusSample], banks: EventQueue[BusSample] | None,
+                     k: int, published: float) -> wire.FusionControl | None:
+        """The first admitted control of tick k by the deadline — in lockstep extended by
+        ``wire.NEWCOMER_WAIT_S`` once a replica's Bank says it decided a move at k (it holds
+        u(k) until the newcomer is up: docs/protocol.md §6.9)."""
+        end = published + self.deadline(k)
+        extended = False
+        while True:
+            step = end if banks is None else min(end, time.monotonic() + 0.05)
+            for sample in controls.until(step):
+                control = self.accept(sample, k)
+                if control is not None:
+                    return control
+            if banks is not None:
+                self.on_banks(banks.drain())
+                if not extended and self.cfg.lockstep and k in self.moved_at:
+                    end, extended = end + wire.NEWCOMER_WAIT_S, True
+            if time.monotonic() >= end:
+                return None
 
     def finish_tick(self, k: int, z: float, psi: float, control: wire.FusionControl | None,
                     latency: float | None, published: float) -> None:
@@ -279,6 +352,8 @@ class Plant:
             "rejected": self.rejects.snapshot(), "latency_s": pct,
             "latency_max_s": float(lat.max()) if lat.size else None,
             "waited_for_peers_s": self.stats.waited_s,
+            **({"bank_moves": sorted(self.recorder.moves.values(), key=lambda m: m["k"])}
+               if self.recorder.moving else {}),
         }
 
 
@@ -336,6 +411,8 @@ def main(cfg: PlantConfig, stop: threading.Event,
     with bus_factory(cfg.session()) as bus:
         plant = Plant(cfg, bus)
         controls = bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle), maxsize=4096)
+        banks = (bus.subscribe_queue(wire.fusion_banks_expr(cfg.loop.vehicle), maxsize=4096)
+                 if sc.bank.moving else None)
         commands = bus.subscribe_queue(wire.heading_cmd_key(cfg.loop.vehicle))
         bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_PLANT, "plant"))
         t_wait = time.monotonic()
@@ -352,16 +429,14 @@ def main(cfg: PlantConfig, stop: threading.Event,
             plant.apply_heading_commands([s.payload for s in commands.drain()])
             published = time.monotonic()
             k, z, psi = plant.publish_tick()
-            control = None
-            for sample in controls.until(published + plant.deadline(k)):
-                control = plant.accept(sample, k)
-                if control is not None:
-                    break
+            control = plant.wait_control(controls, banks, k, published)
             latency = time.monotonic() - published if control is not None else None
             plant.finish_tick(k, z, psi, control, latency, published)
             if control is None:
                 log.warning("tick %d: no control by the deadline, holding u = %.4g", k,
                             plant.vehicle.u_prev)
+        if banks is not None:
+            plant.on_banks(banks.drain())
         stats = plant.summary()
         log.info("plant done: %s", stats)
         if cfg.record is not None:

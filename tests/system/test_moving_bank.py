@@ -1,0 +1,124 @@
+"""A bank that moves, for real: a lockstep ``pac run`` of a moving scenario in which the
+newcomers are started and the retired workers stopped as OS processes by pid.
+
+References: the moving-bank rule ``pac.core.moving`` (its decisions replayed on the recorded
+posterior) and the conventions of docs/protocol.md §6.9; the in-process engine
+(``pac.engine.simulate``) for the same seed is the reference trajectory (a lockstep run with a
+moving bank equals it to 1e-9, as a fixed bank's does: docs/architecture.md §1).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pac.bus import free_tcp_port
+from pac.core import moving, scenario
+from pac.deploy.run import DistributedRun, Fault, RunConfig
+from pac.engine.simulate import simulate
+
+pytestmark = pytest.mark.slow
+TIMEOUT = 90.0
+
+#: sim2's numbers, the truth at 6·J0 from 10 s: beyond the bank J0·{1, 2, 3, 4}, so the rule
+#: extends it past 4·J0 (step 1.5: 6·J0) once 4·J0 has led for the dwell.
+MOVING = """
+name = "moving"
+dt = 0.1
+duration = 30.0
+[plant]
+J_nominal = 2560.0
+[hypotheses]
+J_factors = [1.0, 2.0, 3.0, 4.0]
+ids = ["j1", "j2", "j3", "j4"]
+[[truth]]
+t_start = 0.0
+J = 2560.0
+[[truth]]
+t_start = 10.0
+J = 15360.0
+[bank]
+moving = true
+dwell = 1.0
+"""
+
+
+def config(tmp_path: Path, **kw: object) -> RunConfig:
+    path = tmp_path / "moving.toml"
+    path.write_text(MOVING)
+    sc = scenario.load(path)
+    return RunConfig(scenario=sc, out=tmp_path / "run",  # type: ignore[arg-type]
+                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", lockstep=True, seed=3, **kw)
+
+
+def replay(sc: scenario.Scenario, posterior: np.ndarray) -> list[moving.Move]:
+    """The rule's moves on the recorded posterior per slot (slot order), tick by tick."""
+    state, moves = moving.BankState.initial(sc.hypotheses), []
+    for k, p in enumerate(posterior):
+        state, mv = moving.decide(state, k, np.nan_to_num(p).tolist(), sc.bank, sc.dt)
+        if mv is not None:
+            moves.append(mv)
+    return moves
+
+
+def gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_lockstep_moving_bank_starts_and_retires_workers(tmp_path: Path) -> None:
+    cfg = config(tmp_path)
+    with DistributedRun(cfg) as dr:
+        assert dr.wait(timeout=TIMEOUT) == 0
+        sup = dr.supervisor
+        assert sup is not None
+        moves = dict(dr.moves)
+        assert moves, "the bank did not move"
+        for m in moves.values():  # newcomers are real processes, retired ones exited
+            assert m["pid"] is not None and sup.alive(f"worker-{m['added']['id']}")
+            assert m["retired_pid"] is None or gone(m["retired_pid"]) or \
+                sup.state(f"worker-{m['retired']['id']}") != "running"
+    sim = dr.result()
+    sc = cfg.scenario
+    loop = sim.summary["loop"]
+    assert loop["missed_ticks"] == 0 and sim["alive"].sum(axis=-1).min() >= 3
+    recorded = replay(sc, sim["posterior"][0])
+    assert [(m.k, m.index, m.added.id, m.added.J) for m in recorded] == [
+        (m["k"], m["index"], m["added"]["id"], m["added"]["J"]) for m in
+        sorted(moves.values(), key=lambda m: m["k"])]
+    assert [m["k"] for m in sim.summary["bank"]["moves"]] == [m.k for m in recorded]
+    first = recorded[0]
+    assert first.added.J == pytest.approx(4 * 2560.0 * 1.5) and first.k > sc.tick_of(10.0)
+    # the record: slot θ per tick changes at k + 1 of each move
+    J = sim["bank_J"][0]
+    assert J[first.k, first.index] == first.retired.J
+    assert J[first.k + 1, first.index] == first.added.J
+    # the newcomer entered at about the floor at k + 1
+    assert sim["posterior"][0, first.k + 1, first.index] < 10 * sc.floor
+    # the engine with the same conventions (being written alongside): the same trajectory
+    ref = simulate(sc, mc=1, seed=cfg.seed, compare=False).arrays
+    before = slice(0, first.k + 1)  # up to the first move the bank is the scenario's
+    for key in ("z", "u", "x_true", "x_hat", "posterior"):
+        np.testing.assert_allclose(sim[key][:, before], ref[key][:, before], rtol=0,
+                                   atol=1e-9, err_msg=key)
+    for key in ("z", "u", "x_true", "x_hat", "posterior", "bank_J", "bank_C"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+
+
+def test_a_worker_killed_while_the_bank_moves(tmp_path: Path) -> None:
+    """j2 SIGKILLed at 12 s, about the first move: the run finishes, the killed worker is
+    back, and a tick is missed at most as in the fault tests (lockstep: none)."""
+    cfg = config(tmp_path, faults=(Fault("worker-j2", "kill", 12.0),))
+    with DistributedRun(cfg) as dr:
+        assert dr.wait(timeout=TIMEOUT) == 0
+        assert dr.moves
+    sim = dr.result()
+    loop = sim.summary["loop"]
+    assert loop["ticks"] == cfg.scenario.steps and loop["missed_ticks"] == 0
+    assert loop["restarts"]["worker-j2"] >= 1
