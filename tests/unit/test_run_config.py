@@ -138,3 +138,14 @@ def test_bad_spare_counts_are_refused(spares: object) -> None:
 def test_no_spares_in_the_security_profile() -> None:
     c = cfg(secure=Path("certs"))
     assert not [s for s in process_specs(c, Path("r.npz")) if s.spare]
+
+
+def test_a_moving_bank_with_secure_is_refused_up_front() -> None:
+    """A worker's identity is its certificate; the ids a moving bank adds have none
+    (docs/protocol.md §6.9)."""
+    import dataclasses
+
+    moving = dataclasses.replace(SC, bank=dataclasses.replace(SC.bank, moving=True))
+    RunConfig(scenario=moving, out=Path("unused"))  # the plain profile: fine
+    with pytest.raises(RunConfigError, match=r"moving bank .* --secure .* certificate"):
+        RunConfig(scenario=moving, out=Path("unused"), secure=Path("certs"))
