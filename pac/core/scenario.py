@@ -564,6 +564,11 @@ def _bank(t: dict[str, Any], dt: float, J_nominal: float, C: float,
     if moving and threshold <= floor:
         raise checks.invalid("bank.threshold", threshold,
                              f"must be above posterior.floor = {floor!r}")
+    ceiling = 1.0 / (1.0 + (len(hypotheses) - 1) * floor)  # the floor holds the others at ε
+    if moving and threshold >= ceiling:
+        raise checks.invalid("bank.threshold", threshold,
+                             f"never reached: with posterior.floor = {floor!r} and "
+                             f"{len(hypotheses)} hypotheses no posterior exceeds {ceiling:.6g}")
     return BankRule(moving=moving, threshold=threshold, dwell=dwell, step_J=step_J,
                     step_C=step_C, refine=refine, refine_min_step=refine_min, **limits)
 
