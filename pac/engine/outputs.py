@@ -226,6 +226,48 @@ def segments(J_true: Array, C_true: Array | None = None, posterior: Array | None
     return out
 
 
+#: A moving bank's slot counts as the truth when its J is within this fraction of the true J:
+#: |J / J_true − 1| <= WITHIN (docs/moving-bank.md, "Claims").
+WITHIN = 0.15
+
+
+def within(bank_J: Array, J_true: Array, tolerance: float = WITHIN) -> NDArray[np.bool_]:
+    """``bank_J (M, S, N)`` (the θ of every slot at every tick): whether the slot's J is within
+    ``tolerance`` of the true J(k) ``J_true (S,)``."""
+    out: NDArray[np.bool_] = np.abs(bank_J / J_true[:, None] - 1.0) <= tolerance
+    return out
+
+
+def mass_within(posterior: Array, bank_J: Array, J_true: Array,
+                tolerance: float = WITHIN) -> Array:
+    """(M, S) the posterior mass on the slots within ``tolerance`` of the true J."""
+    out: Array = np.sum(np.where(within(bank_J, J_true, tolerance), posterior, 0.0), axis=-1)
+    return out
+
+
+def moving_identification(t: Array, posterior: Array, bank_J: Array, J_true: Array,
+                          tolerance: float = WITHIN) -> list[dict[str, Any]]:
+    """Per stretch of constant true J (:func:`segments`), how long a moving bank took from its
+    start: ``time_to_held_s`` until every run's bank holds a slot within ``tolerance`` of the
+    true J, ``time_to_p90_s`` until the mean over runs of the posterior mass on such slots
+    reaches 0.9 (None: never), and that mean mass at the stretch's last tick."""
+    held: NDArray[np.bool_] = np.all(np.any(within(bank_J, J_true, tolerance), axis=-1),
+                                      axis=0)  # (S,)
+    mass = mass_within(posterior, bank_J, J_true, tolerance).mean(axis=0)  # (S,)
+    out = []
+    for seg in segments(J_true):
+        t0 = float(t[seg.k0])
+
+        def since(k: int | None, k0: int = seg.k0, t0: float = t0) -> float | None:
+            return None if k is None else round(float(t[k0 + k]) - t0, 10)
+
+        out.append({"t_start_s": round(t0, 10), "J_true": seg.J,
+                    "time_to_held_s": since(first_tick(held[seg.k0:seg.k1])),
+                    "time_to_p90_s": since(first_tick(mass[seg.k0:seg.k1] >= 0.9)),
+                    "mean_mass_within_end": float(mass[seg.k1 - 1])})
+    return out
+
+
 def segment_entry(seg: Segment, t: Array, ids: Sequence[str]) -> dict[str, Any]:
     """The ``segments`` entry of ``summary.json`` (docs/outputs.md): start time, truth,
     true hypothesis and the times from the start until it is identified, at the tick times

@@ -149,7 +149,27 @@ def simulate(
         sc = scenario.load(sc, duration)
     elif duration is not None:
         sc = sc.with_duration(duration)
+    if sc.bank.moving:
+        from pac.engine import moving_bank  # it builds on this module's offline arrays
+
+        return moving_bank.simulate(sc, mc, seed, compare=compare, progress=progress)
     started = time.perf_counter()
+    arrays, loops = closed_loops(sc, mc, seed, compare=compare, progress=progress)
+    costs = {name: lq_cost(sc, *loop, command_reference(sc)) for name, loop in loops.items()}
+    wall = time.perf_counter() - started
+    return Simulation(arrays, summarize(sc, arrays, engine="inprocess", mc=mc, seed=seed,
+                                         wall_s=wall, costs=costs))
+
+
+#: The true trajectory x (M, S + 1, 3) and applied control u (M, S) of one closed loop.
+Loop = tuple[Array, Array]
+
+
+def closed_loops(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
+                 progress: ProgressFn | None = None) -> tuple[dict[str, Array], dict[str, Loop]]:
+    """The fixed bank's loop (the paper's): the arrays of §6 and, by controller
+    (:data:`CONTROLLERS`; the adaptive one alone without ``compare``), every closed loop's
+    true trajectory and applied control on the same noise."""
     S, H = sc.steps, len(sc.hypotheses)
     n_ctrl = len(CONTROLLERS) if compare else 1
     B = n_ctrl * mc
@@ -227,25 +247,21 @@ def simulate(
         "psi_cmd": x_ref[:, 0].copy(),
         **outputs.model_arrays(sc, fb),
     }
-    costs = {
-        name: lq_cost(sc, x_all[i * mc : (i + 1) * mc], u_all[i * mc : (i + 1) * mc], x_ref)
-        for i, name in enumerate(CONTROLLERS[:n_ctrl])
-    }
-    wall = time.perf_counter() - started
-    return Simulation(arrays, summarize(sc, arrays, engine="inprocess", mc=mc, seed=seed,
-                                         wall_s=wall, costs=costs))
+    loops = {name: (x_all[i * mc : (i + 1) * mc], u_all[i * mc : (i + 1) * mc])
+             for i, name in enumerate(CONTROLLERS[:n_ctrl])}
+    return arrays, loops
 
 
-def lq_cost(sc: Scenario, x: Array, u: Array, x_ref: Array) -> Array:
-    """Realized eq. (4) cost of each run: Σ_k (eᵀ W_x e + w_u u²) + e(S)ᵀ W_f e(S), e = x − x_ref.
+def lq_cost(sc: Scenario, x: Array, u: Array, x_ref: Array, start: int = 0) -> Array:
+    """Realized eq. (4) cost of each run: Σ_k (eᵀ W_x e + w_u u²) + e(S)ᵀ W_f e(S), e = x − x_ref,
+    the sum over the ticks k >= ``start`` (a window up to the end; 0: the whole run).
 
     ``x (M, S + 1, 3)`` includes the terminal state; x_ref(S) = x_ref(S − 1). ``u (M, S)`` is
     the applied control, i.e. already saturated by the scenario's ``u_max``
     (:func:`pac.core.model.saturate`; the engine's ``u`` and the plant's record both are)."""
     e = x - np.vstack([x_ref, x_ref[-1:]])
-    running = sc.state_weight * np.sum(e[:, :-1] ** 2, axis=(1, 2)) + sc.control_weight * np.sum(
-        u**2, axis=1
-    )
+    running = sc.state_weight * np.sum(e[:, start:-1] ** 2, axis=(1, 2)) + (
+        sc.control_weight * np.sum(u[:, start:] ** 2, axis=1))
     out: Array = running + sc.terminal_weight * np.sum(e[:, -1] ** 2, axis=1)
     return out
 

@@ -5,6 +5,7 @@ times per segment, errors and costs. Every key of a quantity with a unit ends in
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -31,17 +32,29 @@ def segment_report(sc: Scenario, arrays: dict[str, Array]) -> list[dict[str, Any
     mean_post = arrays["posterior"].mean(axis=0)  # (S, H); NaN at the ticks without control
     err = arrays["u"] - arrays["u_desired"]
     hyps = sc.hypotheses
+    moving: Array | None = None  # a moving bank's mean posterior mass on the truth
+    if "bank_J" in arrays:  # a moving bank: no column is one hypothesis throughout
+        moving = outputs.mass_within(arrays["posterior"], arrays["bank_J"],
+                                    arrays["J_true"]).mean(axis=0)
+        segs = [replace(seg, to_p90=outputs.first_tick(moving[seg.k0:seg.k1] >= 0.9))
+                for seg in outputs.segments(*sc.true_parameters())]
+    else:
+        segs = outputs.segments(*sc.true_parameters(), mean_post, [h.J for h in hyps],
+                                [h.C for h in hyps])
     out = []
-    for seg in outputs.segments(*sc.true_parameters(), mean_post, [h.J for h in hyps],
-                                [h.C for h in hyps]):
+    for seg in segs:
         k0, k1, i = seg.k0, seg.k1, seg.true_index
-        assert i is not None  # a scenario knows the truth and every hypothesis
+        if moving is None:
+            assert i is not None  # a scenario knows the truth and every hypothesis
+            truth = mean_post[:, i]
+        else:
+            truth = moving
         settled = slice(k0 + seg.to_p90, k1) if seg.to_p90 is not None else slice(k1, k1)
         seg_kept = kept[k0:k1]
         end = np.flatnonzero(seg_kept)
         out.append({
             **outputs.segment_entry(seg, sc.t, sc.hypothesis_ids),
-            "mean_posterior_true_end": float(mean_post[k0 + end[-1], i]) if end.size else None,
+            "mean_posterior_true_end": float(truth[k0 + end[-1]]) if end.size else None,
             "control_rms_error_vs_known_J_after_p90_V":
                 outputs.rms(_over(err[:, settled], kept[settled])),
             "skipped_ticks": int(seg_kept.size - seg_kept.sum()),
@@ -90,7 +103,7 @@ def summarize(
         out["cost"] = {
             name: {"mean": float(np.mean(c)), "std": float(np.std(c))} for name, c in costs.items()
         }
-        for name in ("adaptive", "nominal_J0"):
+        for name in ("adaptive", "nominal_J0", "fixed_bank"):
             if name in costs and "known_J" in costs:
                 out["cost"][f"{name}_over_known_J"] = float(
                     np.mean(costs[name]) / np.mean(costs["known_J"]))

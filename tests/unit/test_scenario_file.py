@@ -162,13 +162,31 @@ def test_show_refuses_hypotheses_that_are_not_a_grid(sim1):
         scenario.to_toml(odd)
 
 
-@pytest.mark.parametrize("name", ["sim1", "sim2"])
+@pytest.mark.parametrize("name", scenario.builtin_names())
 def test_pac_scenario_show_round_trips(name: str, tmp_path: Path):
     proc = pac("scenario", "show", name)
     assert proc.returncode == 0, proc.stderr
     path = tmp_path / f"{name}.toml"
     path.write_text(proc.stdout)
     assert scenario.load(path) == scenario.load(name)
+
+
+@pytest.mark.parametrize("name", scenario.builtin_names())
+def test_builtin_files_give_and_comment_every_field(name: str):
+    """Every built-in file (sim1, sim2 and the moving banks' sim3, sim4) gives every field
+    that has a default value, comments its [bank] settings and states its claims in its
+    header."""
+    text = (resources.files("pac.core.scenarios") / f"{name}.toml").read_text()
+    data = tomllib.loads(text)
+    for f in FIELDS:
+        if f.default not in (None, REQUIRED, ""):
+            assert raw(data, f.path) is not None, f"{name}.toml does not give {f.path}"
+    bank = text[text.index("[bank]"):].splitlines()
+    assert "#" in bank[0]  # the table's comment says whether the bank moves
+    for line in bank[2:]:  # after `moving`, every setting with its comment
+        if re.match(r"^[A-Za-z_]+ = ", line):
+            assert "#" in line, f"{name}.toml: no comment on {line!r}"
+    assert re.search(r"^# Claims? checked by the tests", text, re.M), name
 
 
 # ---------------------------------------------------------------- check

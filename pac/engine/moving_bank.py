@@ -1,0 +1,281 @@
+"""The in-process engine with a bank that moves (docs/moving-bank.md), vectorized over runs.
+
+Every Monte Carlo run has its own N slots (the scenario's bank size); slot n of run m runs the
+filter of a θ = (J, C) that the rule (:mod:`pac.core.moving`) may replace while the loop
+runs. The offline quantities of every θ ever used — its affine tick map
+(:func:`pac.core.bank.affine_step_maps` of :func:`pac.core.bank.build` for that θ alone),
+1/(2S) and the eq. (7) normalization — are computed once per θ into a :class:`ThetaLibrary`
+and shared by every run that uses it. A tick of the whole experiment:
+
+* plant and measurement as in :mod:`pac.engine.simulate`;
+* every slot's filter step gathered from the library: one matmul over (N, M);
+* eq. (7) likelihoods, eq. (6) with the floor (the fixed engine's partition functions),
+  x̂ = Σ p_i x̂_i and the fused control u (eq. 5);
+* the leaders' streaks of all runs at once (:func:`pac.core.moving.update_streak`) and
+  :func:`pac.core.moving.decide` for the runs whose streak reached the dwell only.
+
+A move decided at k takes effect at k + 1 (docs/moving-bank.md, "Conventions"): the newcomer
+takes the retired slot's index, its filter starts from the fused x̂(k|k) with its own offline
+sequences (P_θ(k|k) included: the library's map at k + 1 predicts from it), and before
+Bayes the posterior is :func:`pac.core.partition.enter_at_floor` at that index. The known-J
+filter (u_desired) runs beside on the same measurements, as in the fixed engine.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pac.core import bank as bank_mod
+from pac.core import model, moving, partition
+from pac.core.scenario import Scenario
+from pac.engine import outputs
+from pac.engine import simulate as fixed
+from pac.engine.result import Simulation
+from pac.engine.summary import summarize
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass
+class ThetaLibrary:
+    """The offline sequences of every θ a run has used, tick-major, indexed by θ number:
+    ``step[k, θ]`` the (5, 6) affine tick on column vectors, ``half_precision[k, θ]`` =
+    1 / (2 S_θ(k)), ``norm[k, θ]`` = (2π S_θ(k))^(−½), ``log_norm`` its log (eq. 7)."""
+
+    sc: Scenario
+    x_ref: Array
+    step: Array = field(init=False)
+    half_precision: Array = field(init=False)
+    norm: Array = field(init=False)
+    log_norm: Array = field(init=False)
+    J: list[float] = field(default_factory=list)
+    C: list[float] = field(default_factory=list)
+    index: dict[tuple[float, float], int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        S = self.sc.steps
+        self.step = np.empty((S, 0, bank_mod.STEP_OUTPUTS, bank_mod.STEP_INPUTS))
+        self.half_precision = self.norm = self.log_norm = np.empty((S, 0))
+
+    def __len__(self) -> int:
+        return len(self.J)
+
+    def ensure(self, thetas: list[tuple[float, float]]) -> list[int]:
+        """The library's numbers of ``thetas``, computing (once, together) those it lacks."""
+        new = list(dict.fromkeys(t for t in thetas if t not in self.index))
+        if new:
+            S = self.sc.steps
+            J = np.array([[j] for j, _ in new]).repeat(S, axis=1)
+            C = np.array([[c] for _, c in new]).repeat(S, axis=1)
+            fb = bank_mod.build(self.sc, J, C)
+            M = bank_mod.affine_step_maps(fb, self.x_ref,
+                                          np.asarray(self.sc.x0_hat, dtype=float))
+            self.add(new, np.swapaxes(M, -1, -2), 0.5 / fb.S.T, fb.loglik_offset.T)
+        return [self.index[t] for t in thetas]
+
+    def add(self, thetas: list[tuple[float, float]], step: Array, half_precision: Array,
+            log_norm: Array) -> list[int]:
+        """Add sequences computed elsewhere: ``step (S, F, 5, 6)``, the others ``(S, F)``."""
+        self.step = np.concatenate([self.step, step], axis=1)
+        self.half_precision = np.concatenate([self.half_precision, half_precision], axis=1)
+        self.log_norm = np.concatenate([self.log_norm, log_norm], axis=1)
+        self.norm = np.concatenate([self.norm, np.exp(log_norm)], axis=1)
+        for t in thetas:
+            self.index[t] = len(self.J)
+            self.J.append(t[0])
+            self.C.append(t[1])
+        return [self.index[t] for t in thetas]
+
+
+@dataclass(frozen=True)
+class MovingRun:
+    """The moving bank's loop: the arrays of §6 plus ``bank_J``, ``bank_C``, the moves and the
+    true trajectory x (M, S + 1, 3) and applied control u (M, S)."""
+
+    arrays: dict[str, Array]
+    moves: list[dict[str, Any]]
+    x: Array
+    u: Array
+
+
+def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None = None
+             ) -> MovingRun:
+    """Monte Carlo runs of the moving bank's closed loop (module docstring)."""
+    S, N, rule = sc.steps, len(sc.hypotheses), sc.bank
+    dwell = rule.dwell_ticks(sc.dt)
+    x_ref = fixed.command_reference(sc)
+    ta = fixed.tick_arrays(sc)
+    des = ta.step[:, N]  # (S, 5, 6): the known-J filter of the reference bank
+    noise = fixed.draw_noise(sc, seed, mc)
+    lib = ThetaLibrary(sc, x_ref)
+    # the initial bank's sequences are the fixed engine's (its reference bank's first N rows)
+    first = lib.add([(h.J, h.C) for h in sc.hypotheses], ta.step[:, :N],
+                    ta.half_precision[:, :, 0], ta.log_norm[:, :, 0])
+    theta = np.repeat(np.array(first, dtype=np.int64)[:, None], mc, axis=1)  # (N, M)
+    initial = moving.BankState.initial(sc.hypotheses).slots
+    bank = [(initial, 0)] * mc  # per run: its slots and how many it has added
+    leader = np.full(mc, -1, dtype=np.int64)
+    streak = np.zeros(mc, dtype=np.int64)
+
+    x = np.empty((S + 1, 3, mc))
+    x[0] = noise.x0.T
+    w, v = noise.w.transpose(1, 2, 0), noise.v.T  # (S, 3, M), (S, M)
+    u = np.zeros((S, mc))
+    post = np.empty((S + 1, N, mc))  # post[k + 1] = p(k), slot-major
+    post[0] = 1.0 / N
+    x_hat = np.empty((S, 3, mc))
+    u_des = np.empty((S, mc))
+    bank_theta = np.empty((S, N, mc), dtype=np.int64)
+    fast = sc.floor > 0.0 and sc.switch_probability <= 0.0  # else the log-domain eq. (6)
+    logp = partition.uniform_log_prior(N, (mc,))
+
+    r = np.zeros((N, mc, bank_mod.STEP_INPUTS))  # [x̂(k−1); u(k−1); z(k); 1] per slot
+    r[:, :, 5] = 1.0
+    r_des = np.zeros((bank_mod.STEP_INPUTS, mc))
+    r_des[5] = 1.0
+    q = np.empty((N, mc))
+    pending: list[tuple[int, int, int]] = []  # (run, slot, θ) of the moves decided at k − 1
+    moves: list[dict[str, Any]] = []
+    report_every = max(1, S // 100)
+
+    for k in range(S):
+        prior = post[k]
+        if pending:  # the moves of k − 1 take effect: hand-off and entry at the floor
+            prior = prior.copy()
+            for m, n, th in pending:
+                theta[n, m] = th
+                r[n, m, :3] = x_hat[k - 1, :, m]  # the fused x̂(k−1|k−1)
+                with np.errstate(divide="ignore"):
+                    entered = partition.enter_at_floor(np.log(prior[:, m]), n, sc.floor)
+                prior[:, m] = np.exp(entered)
+                if not fast:
+                    logp[m] = entered
+            pending = []
+        bank_theta[k] = theta
+        z = x[k, 0] + v[k]  # z(k) = H x(k) + v(k) (eq. 2)
+        r[:, :, 4] = z
+        r_des[4] = z
+        o = np.einsum("nmij,nmj->nmi", lib.step[k][theta], r)  # (N, M, 5): [x̂(k|k); ν; u_i]
+        o_des = des[k] @ r_des
+        np.square(o[..., 3], out=q)
+        q *= lib.half_precision[k][theta]  # q_i = ν_i² / (2 S_i) (eq. 7)
+        p = post[k + 1]
+        if fast:
+            partition.floored_update(prior, q, lib.norm[k][theta], sc.floor, out=p)
+        else:
+            logp = partition.posterior_update(logp, (lib.log_norm[k][theta] - q).T,
+                                              floor=sc.floor,
+                                              switch_probability=sc.switch_probability)
+            np.exp(logp.T, out=p)
+        partition.fuse_control(p[:, None], np.moveaxis(o[..., :3], -1, 1), axis=0,
+                               out=x_hat[k])  # x̂ = Σ p_i x̂_i
+        partition.fuse_control(p, o[..., 4], axis=0, out=u[k])  # eq. (5)
+        if sc.u_max is not None:
+            model.saturate(u[k], sc.u_max, out=u[k])
+        u_des[k] = o_des[4]
+        r[:, :, :3] = o[..., :3]
+        r[:, :, 3] = u[k]
+        r_des[:3] = o_des[:3]
+        r_des[3] = u[k]
+        x[k + 1] = ta.plant[k] @ np.vstack([x[k], u[k]]) + w[k]  # eq. (3)
+        if rule.moving:  # moving.decide, its streaks batched over the runs
+            leader, streak = moving.update_streak(p.T, leader, streak, rule.threshold)
+            for m in np.flatnonzero(streak >= dwell).tolist():
+                streak[m] = 0  # the streak restarts after every decision
+                slots, added = bank[m]
+                proposal = moving.propose(slots, int(leader[m]), p[:, m].tolist(), rule,
+                                          f"{moving.ADDED_ID_PREFIX}{added + 1}")
+                if proposal is None:
+                    continue
+                n, newcomer, kind = proposal
+                move = moving.Move(k=k, index=n, added=newcomer, retired=slots[n], kind=kind)
+                bank[m] = ((*slots[:n], newcomer, *slots[n + 1:]), added + 1)
+                (th,) = lib.ensure([(newcomer.J, newcomer.C)])
+                pending.append((m, n, th))
+                moves.append(_move_entry(m, move, sc))
+        if progress is not None and (k % report_every == 0 or k == S - 1):
+            progress(k + 1, S)
+
+    thetas = bank_theta.transpose(2, 0, 1)  # (M, S, N)
+    arrays: dict[str, Array] = {
+        "t": sc.t,
+        "z": np.ascontiguousarray((x[:S, 0] + v).T),
+        "u": np.ascontiguousarray(u.T),
+        "u_desired": model.saturate(np.ascontiguousarray(u_des.T), sc.u_max),
+        "x_true": np.ascontiguousarray(x[:S].transpose(2, 0, 1)),
+        "x_hat": np.ascontiguousarray(x_hat.transpose(2, 0, 1)),
+        "posterior": np.ascontiguousarray(post[1:].transpose(2, 0, 1)),
+        "bank_J": np.asarray(lib.J)[thetas],
+        "bank_C": np.asarray(lib.C)[thetas],
+        "J_true": sc.true_parameters()[0],
+        "psi_cmd": x_ref[:, 0].copy(),
+        **outputs.model_arrays(sc, fixed.reference_bank(sc)),
+    }
+    return MovingRun(arrays, moves, np.ascontiguousarray(x.transpose(2, 0, 1)),
+                     np.ascontiguousarray(u.T))
+
+
+def _move_entry(run: int, move: moving.Move, sc: Scenario) -> dict[str, Any]:
+    """A move as ``summary["bank"]["moves"]`` lists it (docs/moving-bank.md)."""
+    def slot(s: moving.Slot) -> dict[str, Any]:
+        return {"id": s.id, "J": s.J, "C": s.C}
+
+    return {"run": run, "k": move.k, "t_s": round(move.k * sc.dt, 10), "kind": move.kind,
+            "index": move.index, "added": slot(move.added), "retired": slot(move.retired)}
+
+
+def simulate(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
+             progress: fixed.ProgressFn | None = None) -> Simulation:
+    """:func:`pac.engine.simulate.simulate` of a scenario whose bank moves. With ``compare``
+    the known_J and nominal_J0 loops and the fixed bank's (the same scenario with
+    ``bank.moving`` false) run on the same noise (noise is drawn per run from [seed, m])."""
+    started = time.perf_counter()
+    run = run_loop(sc, mc, seed, progress)
+    x_ref = fixed.command_reference(sc)
+    loops: dict[str, fixed.Loop] = {"adaptive": (run.x, run.u)}
+    if compare:
+        fixed_sc = replace(sc, bank=replace(sc.bank, moving=False))
+        _, others = fixed.closed_loops(fixed_sc, mc, seed, compare=True)
+        loops |= {"known_J": others["known_J"], "nominal_J0": others["nominal_J0"],
+                  "fixed_bank": others["adaptive"]}
+    costs = {name: fixed.lq_cost(sc, *loop, x_ref) for name, loop in loops.items()}
+    ident = outputs.moving_identification(sc.t, run.arrays["posterior"], run.arrays["bank_J"],
+                                          run.arrays["J_true"])
+    bank: dict[str, Any] = {"moving": True, "tolerance": outputs.WITHIN,
+                            "moves_total": len(run.moves), "moves": run.moves,
+                            "identification": ident}
+    k_id = identified_tick(sc, ident)
+    if compare:
+        t_from = None if k_id is None else round(float(sc.t[k_id]), 10)
+        window: dict[str, Any] = {"t_from_s": t_from}
+        if k_id is not None:
+            windowed = {name: fixed.lq_cost(sc, *loop, x_ref, start=k_id)
+                        for name, loop in loops.items()}
+            window |= {name: {"mean": float(np.mean(c)), "std": float(np.std(c))}
+                       for name, c in windowed.items()}
+            for name in ("adaptive", "fixed_bank", "nominal_J0"):
+                window[f"{name}_over_known_J"] = float(
+                    np.mean(windowed[name]) / np.mean(windowed["known_J"]))
+        bank["cost_after_identification"] = window
+    wall = time.perf_counter() - started
+    return Simulation(run.arrays, summarize(sc, run.arrays, engine="inprocess", mc=mc,
+                                             seed=seed, wall_s=wall, costs=costs,
+                                             extra={"bank": bank}))
+
+
+def identified_tick(sc: Scenario, identification: list[dict[str, Any]]) -> int | None:
+    """The tick from which the last stretch of constant truth is identified (its
+    ``time_to_p90_s``: the mean posterior mass within :data:`pac.engine.outputs.WITHIN` of
+    the true J reaches 0.9); None if it never is. The windowed costs start there."""
+    last = identification[-1] if identification else None
+    if last is None or last["time_to_p90_s"] is None:
+        return None
+    return sc.tick_of(last["t_start_s"] + last["time_to_p90_s"])
+
+
