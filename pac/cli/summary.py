@@ -49,7 +49,8 @@ def summary_table(s: Mapping[str, Any]) -> Table:
     grid_over_c = len({h.get("C") for h in s.get("hypotheses", [])}) > 1
     for seg in s.get("segments", []):
         c = f", C = {seg['C_true']:g}" if grid_over_c else ""
-        t.add_row(f"from {seg['t_start_s']:g} s: J = {seg['J_true']:g}{c} ({seg['true_id']})",
+        who = seg["true_id"] if seg["true_id"] is not None else "slots near it"
+        t.add_row(f"from {seg['t_start_s']:g} s: J = {seg['J_true']:g}{c} ({who})",
                   identification(seg))
     t.add_row("heading MSE (eq. 10), deg²", _number(s.get("heading_estimate_mse_deg2")))
     t.add_row("rms(u − u_known_J), V",
@@ -61,6 +62,9 @@ def summary_table(s: Mapping[str, Any]) -> Table:
         if isinstance(ratio, float):
             parts.append(f"adaptive/known_J {ratio:.4f}")
         t.add_row("eq. (4) cost, mean over runs", ", ".join(parts))
+    bank = s.get("bank")
+    if isinstance(bank, Mapping):
+        _bank_rows(t, bank)
     skipped = s.get("ticks_without_control")
     if skipped:
         t.add_row("ticks without a control", str(skipped))
@@ -79,6 +83,29 @@ def summary_table(s: Mapping[str, Any]) -> Table:
         restarts = {k: v for k, v in (loop.get("restarts") or {}).items() if v}
         t.add_row("restarts", ", ".join(f"{k} ×{v}" for k, v in restarts.items()) or "none")
     return t
+
+
+#: Moves the summary prints of a moving bank (the first ones decided).
+MOVES_SHOWN = 6
+
+
+def _bank_rows(t: Table, bank: Mapping[str, Any]) -> None:
+    """A moving bank (docs/moving-bank.md): its first moves and the costs from identification
+    on, moving against the fixed bank."""
+    moves = bank.get("moves", [])
+    t.add_row("bank moves", f"{bank.get('moves_total', len(moves))} over all runs")
+    for m in moves[:MOVES_SHOWN]:
+        a, r = m["added"], m["retired"]
+        t.add_row(f"  run {m['run']}, {m['t_s']:g} s", f"{m['kind']}: slot {m['index']} "
+                  f"{r['id']} (J {r['J']:.4g}) → {a['id']} (J {a['J']:.4g})")
+    if len(moves) > MOVES_SHOWN:
+        t.add_row("", f"… {len(moves) - MOVES_SHOWN} more in summary.json")
+    window = bank.get("cost_after_identification")
+    if isinstance(window, Mapping) and window.get("t_from_s") is not None:
+        ratios = [f"{name} {window[f'{name}_over_known_J']:.4f}"
+                  for name in ("adaptive", "fixed_bank") if f"{name}_over_known_J" in window]
+        t.add_row(f"cost from {window['t_from_s']:g} s / known_J",
+                  "moving " + ", fixed bank ".join(r.split(" ", 1)[1] for r in ratios))
 
 
 def print_summary(s: Mapping[str, Any], out_dir: str, console: Console | None = None) -> None:

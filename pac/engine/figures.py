@@ -142,11 +142,55 @@ def write_figures(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name, fig in _paper_figures(_prepare(arrays, summary), which):
+    d = _prepare(arrays, summary)
+    for name, fig in _paper_figures(d, which) + _bank_figures(d):
         path = out / name
         fig.savefig(path, format="png")
         paths.append(path)
     return paths
+
+
+#: The file of a moving bank's figure (:func:`bank_over_time`), after the paper's.
+BANK_FIGURE = "bank_over_time.png"
+
+
+def _bank_figures(d: _Data) -> list[tuple[str, PaperFigure]]:
+    return [(BANK_FIGURE, _bank_over_time(d))] if "bank_J" in d.arrays else []
+
+
+def bank_over_time(sim: Simulation) -> PaperFigure:
+    """A moving bank (docs/moving-bank.md): run 0's slots, each one's J against t coloured by
+    its posterior, with the true J drawn over them."""
+    return _bank_over_time(_prepare(sim.arrays, sim.summary))
+
+
+def _bank_over_time(d: _Data) -> PaperFigure:
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    fig = PaperFigure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    fig.suptitle("Moving bank: hypotheses over time, run 0", fontsize=12, fontweight="bold")
+    ax.set_title(d.meta, loc="right", fontsize=8, color="0.4")
+    bank_J, post = d.arrays["bank_J"][0], d.arrays["posterior"][0]  # (S, N)
+    cmap, norm = colormaps["viridis"], Normalize(0.0, 1.0)
+    for n in range(bank_J.shape[1]):
+        ax.scatter(d.t, bank_J[:, n], c=post[:, n], cmap=cmap, norm=norm, s=6,
+                   linewidths=0, zorder=3)
+    J_true = d.arrays.get("J_true")
+    if J_true is not None and np.size(J_true) == d.t.size:
+        ax.plot(d.t, J_true, color=C_ADAPT, linewidth=1.4, label="true J", zorder=4)
+    ax.set_yscale("log")
+    _style(ax, d)
+    _mark_segments(ax, d)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(f"J of each slot ({UNITS['J']})")
+    fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax,
+                 label="posterior probability of the slot")
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    return fig
 
 
 def paper_figures(sim: Simulation, which: Which | str = "auto") -> dict[str, PaperFigure]:
@@ -233,6 +277,8 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
             grid_columns = n_J
     else:
         shown, labels = (True, False), [f"hypothesis {i}" for i in range(H)]
+    if "bank_J" in arrays:  # a moving bank: a column is a slot, whose θ changes
+        labels = [f"slot {i}" for i in range(H)]
     if H <= 10:
         colors: list[Any] = [f"C{i}" for i in range(H)]
     else:
@@ -592,6 +638,7 @@ DRAWERS: dict[str, Callable[[Axes, _Data, bool], Series]] = {
 ZOOMED = frozenset({"control", "control_error", "model_selection"})
 
 __all__: Sequence[str] = (
-    "CAPTIONS", "NUMBERING", "PaperFigure", "control", "control_error", "figure_names",
+    "BANK_FIGURE", "CAPTIONS", "NUMBERING", "PaperFigure", "bank_over_time", "control",
+    "control_error", "figure_names",
     "model_selection", "orientation", "orientation_mse", "paper_figures", "write_figures",
 )

@@ -325,3 +325,28 @@ def test_zoom_falls_back_to_five_seconds_when_never_identified(sim2: Simulation)
     segments = [dict(seg, **{"time_to_p90_s": None}) for seg in sim2.summary["segments"]]
     fig = figures.control(Simulation(sim2.arrays, dict(sim2.summary, segments=segments)))
     assert zoom_limits(fig) == [(0.0, 5.0), (29.5, 35.0)]
+
+
+def test_a_moving_bank_gets_its_bank_figure(tmp_path: Path) -> None:
+    """`pac figures` of a moving bank's run (sim4 over 15 s, 2 runs) writes the paper's
+    figures and bank_over_time.png: run 0's slots' J against t coloured by posterior, the
+    true J over them; a fixed bank's run does not get it."""
+    sim = simulate(scenario.load("sim4", duration=15.0), mc=2, seed=0, compare=False)
+    run_dir = sim.save(tmp_path / "run")
+    assert main(["figures", str(run_dir), "--out", str(tmp_path / "figs")]) == 0
+    written = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    assert figures.BANK_FIGURE in written
+    assert set(figure_names("auto", 1)) <= set(written)
+    fig = figures.bank_over_time(sim)
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "log"
+    assert len(ax.collections) == sim["bank_J"].shape[-1]  # a scatter per slot
+    offsets = np.concatenate([c.get_offsets()[:, 1] for c in ax.collections])
+    assert set(np.unique(offsets)) == set(np.unique(sim["bank_J"][0]))
+    colours = np.concatenate([c.get_array() for c in ax.collections])
+    np.testing.assert_array_equal(colours, sim["posterior"][0].T.ravel())
+    (true_line,) = ax.get_lines()[:1]
+    np.testing.assert_array_equal(true_line.get_ydata(), sim["J_true"])
+    fixed = simulate(scenario.load("sim1", duration=3.0), mc=1, seed=0, compare=False)
+    paths = write_figures(fixed.arrays, fixed.summary, tmp_path / "fixed")
+    assert figures.BANK_FIGURE not in [p.name for p in paths]
