@@ -318,8 +318,8 @@ class DistributedRun:
         spec = ProcessSpec(
             f"worker-{added.id}",
             (sys.executable, "-m", "pac.cli", *worker_command.argv(
-                WorkerConfig(self.cfg.loop(), added.id, theta=theta))),
-            group="worker", ident=spare_line(added.id, theta))
+                WorkerConfig(self.cfg.loop(), added.id, theta=theta, join_tick=move.k + 1))),
+            group="worker", ident=spare_line(added.id, theta, move.k + 1))
         t0 = time.monotonic()
         pid = self.supervisor.add(spec)
         name = f"worker-{retired.id}"

@@ -395,14 +395,18 @@ class Fusion:
             self.bus.publish(self.bank_key, self.core.bank_message(k, move).encode())
 
     def release(self, now: float) -> bool:
-        """Publish a held control once its newcomer's token is up, or at the bound (logged).
-        True when nothing is held any more."""
+        """Publish a held control once its newcomer is up and heard — its token is up and its
+        answer to the plant's probe reached this replica, so that z(k+1) reaches it and its
+        report reaches fusion (a token alone was seen to come before the routes: the cold
+        newcomer then missed z(k+1)) — or at the bound (logged). True when nothing is held
+        any more."""
         if self.held is None:
             return True
         control, payload, wid, until = self.held
-        if wid not in self.alive and now < until:
+        ready = wid in self.alive and wid in self.heard
+        if not ready and now < until:
             return False
-        if wid not in self.alive:
+        if not ready:
             log.warning("fusion %s: newcomer %s not up %.0f s after the move of tick %d; "
                         "going on without it", self.cfg.fid, wid, wire.NEWCOMER_WAIT_S,
                         control.k)

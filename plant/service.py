@@ -258,8 +258,9 @@ class Plant:
     def wait_control(self, controls: EventQueue[BusSample], banks: EventQueue[BusSample] | None,
                      k: int, published: float) -> wire.FusionControl | None:
         """The first admitted control of tick k by the deadline — in lockstep extended by
-        ``wire.NEWCOMER_WAIT_S`` once a replica's Bank says it decided a move at k (it holds
-        u(k) until the newcomer is up: docs/protocol.md §6.9)."""
+        ``wire.NEWCOMER_WAIT_S`` once a replica's Bank says it decided a move at k: it holds
+        u(k) until the newcomer is up and has answered this plant's probe (sent every 0.05 s
+        meanwhile), which proves the newcomer's routes (docs/protocol.md §6.9)."""
         end = published + self.deadline(k)
         extended = False
         while True:
@@ -272,6 +273,9 @@ class Plant:
                 self.on_banks(banks.drain())
                 if not extended and self.cfg.lockstep and k in self.moved_at:
                     end, extended = end + wire.NEWCOMER_WAIT_S, True
+                if extended:
+                    self.bus.publish(wire.probe_key(self.cfg.loop.vehicle), wire.Probe(
+                        run=self.cfg.loop.run_id, n=k).encode())
             if time.monotonic() >= end:
                 return None
 

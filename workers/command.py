@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 
 from pac import runtime
-from pac.workers.service import WorkerConfig, parse_theta, theta_text
+from pac.workers.service import WorkerConfig, parse_join_tick, parse_theta, theta_text
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,6 +21,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--theta", metavar="J=…,C=…", default=None,
                    help="with --id: run this hypothesis θ = (J, C) under the id, one outside "
                         "the scenario's grid (a moving bank's newcomer), e.g. J=7680,C=150")
+    p.add_argument("--join-tick", type=parse_join_tick, default=None, metavar="K",
+                   help="with --id: the tick this worker joins at (a moving bank's newcomer: "
+                        "the move's tick + 1); its tick clock starts there so that z(K) is "
+                        "filtered at once")
     runtime.add_loop_arguments(p)
 
 
@@ -31,11 +35,15 @@ def config(args: argparse.Namespace) -> WorkerConfig:
     ids = loop.scenario.hypothesis_ids
     if args.spare and args.theta is not None:
         raise ValueError("--theta with --spare: a spare's θ comes with its id on stdin")
+    if args.spare and args.join_tick is not None:
+        raise ValueError("--join-tick with --spare: a spare's join tick comes with its id on "
+                         "stdin")
     theta = None if args.theta is None else parse_theta(args.theta)
     if not args.spare and theta is None and args.wid not in ids:
         raise ValueError(f"--id {args.wid!r}: not a hypothesis of {loop.scenario.name} "
                          f"(ids: {', '.join(ids)}); --theta J=…,C=… runs one outside its grid")
-    return WorkerConfig(loop=loop, wid=None if args.spare else args.wid, theta=theta)
+    return WorkerConfig(loop=loop, wid=None if args.spare else args.wid, theta=theta,
+                        join_tick=args.join_tick)
 
 
 def argv(cfg: WorkerConfig) -> list[str]:
@@ -48,4 +56,6 @@ def argv(cfg: WorkerConfig) -> list[str]:
     who = ["--spare"] if cfg.wid is None else ["--id", cfg.wid]
     if cfg.theta is not None:
         who += ["--theta", theta_text(cfg.theta)]
+    if cfg.join_tick is not None:
+        who += ["--join-tick", str(cfg.join_tick)]
     return ["worker", *who, *runtime.loop_argv(cfg.loop)]

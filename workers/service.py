@@ -62,16 +62,32 @@ def theta_text(theta: Theta, sep: str = ",") -> str:
     return f"J={theta[0]!r}{sep}C={theta[1]!r}"
 
 
-def spare_line(wid: str, theta: Theta | None = None) -> str:
-    """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0`` for a hypothesis
-    outside the scenario's grid (a moving bank's newcomer)."""
-    return wid if theta is None else f"{wid} {theta_text(theta, ' ')}"
+def spare_line(wid: str, theta: Theta | None = None, join_tick: int | None = None) -> str:
+    """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0 k=122`` for a
+    hypothesis outside the scenario's grid (a moving bank's newcomer, joining at tick 122)."""
+    parts = [wid] + ([] if theta is None else [theta_text(theta, " ")])
+    return " ".join(parts + ([] if join_tick is None else [f"k={join_tick}"]))
 
 
-def parse_spare_line(line: str) -> tuple[str, Theta | None]:
-    """The id (and θ, if given) of a spare's stdin line; ValueError if malformed."""
-    wid, _, rest = line.strip().partition(" ")
-    return wid, (parse_theta(rest) if rest.strip() else None)
+def parse_spare_line(line: str) -> tuple[str, Theta | None, int | None]:
+    """The id, θ and join tick (each if given) of a spare's stdin line; ValueError if
+    malformed."""
+    wid, *rest = line.split()
+    join_tick = None
+    if rest and rest[-1].startswith("k="):
+        join_tick = parse_join_tick(rest.pop()[2:])
+    return wid, (parse_theta(" ".join(rest)) if rest else None), join_tick
+
+
+def parse_join_tick(text: str) -> int:
+    """A join tick: an integer >= 1 (a newcomer joins after the move of tick k >= 0)."""
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0
+    if k < 1:
+        raise ValueError(f"join tick {text!r}: expected an integer >= 1")
+    return k
 
 
 def own_hypothesis(sc: Scenario, wid: str, theta: Theta | None) -> Hypothesis:
@@ -97,6 +113,9 @@ class WorkerConfig:
     wid: str | None  # the hypothesis; None: a spare (spare_main), never in the security profile
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
     theta: Theta | None = None  # (J, C) of a hypothesis outside the grid (a newcomer)
+    #: a newcomer's first tick (the move's k + 1), told by its supervisor: its tick clock
+    #: starts there, so z(join_tick) is filtered at once (docs/protocol.md §6.9)
+    join_tick: int | None = None
 
     def __post_init__(self) -> None:
         if self.wid is None and self.loop.secure is not None:
@@ -139,6 +158,8 @@ class Worker:
         self.filter = HypothesisFilter(sc, h, seq)
         self.bounds = wire.Bounds.for_scenario(sc)
         self.clock = TickClock()
+        if cfg.join_tick is not None:
+            self.clock.start_before(cfg.join_tick)
         self.rejects = wire.RejectCounter()
         self.stats = WorkerStats()
         self.report_key = wire.worker_report_key(cfg.loop.vehicle, self.wid)
@@ -206,12 +227,20 @@ class Worker:
         tick k + 1. Anything older is no use and anything newer is ahead of the plant's clock
         (the next tick will ask again). A fresh filter starts from the prior only at tick 0: a
         tick number alone never moves it."""
-        replies = self.bus.get(wire.fusion_states_expr(self.cfg.loop.vehicle),
-                               timeout=self.cfg.handoff_timeout)
-        states = [s for s in (wire.try_decode_replica(
-            wire.decode_fusion_state, r.key, r.payload, self.rejects, run=self.cfg.loop.run_id,
-            bounds=self.bounds, replicas=self.cfg.loop.fusion_ids) for r in replies)
-                  if s is not None and k - 1 <= s.k <= k]
+        # a newcomer at its join tick asks again (a fresh session may not know the
+        # replicas' queryables yet): fusion awaits this first report
+        attempts = 3 if k == self.cfg.join_tick and self.filter.k is None else 1
+        states: list[wire.FusionState] = []
+        for _ in range(attempts):
+            replies = self.bus.get(wire.fusion_states_expr(self.cfg.loop.vehicle),
+                                   timeout=self.cfg.handoff_timeout)
+            states = [s for s in (wire.try_decode_replica(
+                wire.decode_fusion_state, r.key, r.payload, self.rejects,
+                run=self.cfg.loop.run_id, bounds=self.bounds,
+                replicas=self.cfg.loop.fusion_ids) for r in replies)
+                      if s is not None and k - 1 <= s.k <= k]
+            if states:
+                break
         if not states:
             return
         st = max(states, key=lambda s: s.k)
@@ -261,13 +290,14 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
             log.info("spare worker stopping unused")
             return 0
         try:
-            new_id, theta = parse_spare_line(wid[0])
+            new_id, theta, join_tick = parse_spare_line(wid[0])
             own_hypothesis(cfg.loop.scenario, new_id, theta)
         except ValueError as exc:
             log.error("spare told to become %r: %s (ids: %s)", wid[0], exc, ", ".join(ids))
             return 2
         log.info("spare worker takes over as %s", wid[0])
-        worker = Worker(dataclasses.replace(cfg, wid=new_id, theta=theta), bus, sequences)
+        worker = Worker(dataclasses.replace(cfg, wid=new_id, theta=theta, join_tick=join_tick),
+                        bus, sequences)
         return serve(worker, measurements, stop)
 
 

@@ -33,6 +33,11 @@ class TickClock:
         self.candidate: int | None = None
         self.unconfirmed = 0  # measurements ignored because nothing continued from them
 
+    def start_before(self, k: int) -> None:
+        """Take tick k − 1 as the clock, told by a trusted parent (the supervisor of a moving
+        bank's newcomer, which joins at tick k): tick k then continues from it."""
+        self.k, self.candidate = k - 1, None
+
     def observe(self, k: int) -> bool:
         """True if tick ``k`` is now the loop's current tick (it continues from the clock, or
         it confirms a candidate). A stale or duplicate tick returns False and changes nothing;

@@ -123,11 +123,12 @@ def test_worker_of_any_theta_round_trips(data: st.DataObject, J: float, C: float
     its floats exactly; a spare's stdin line carries the same."""
     loop = data.draw(loops())
     wid = data.draw(ids)
-    cfg = WorkerConfig(loop=loop, wid=wid, theta=(J, C))
+    join_tick = data.draw(st.none() | st.integers(1, 10**6))
+    cfg = WorkerConfig(loop=loop, wid=wid, theta=(J, C), join_tick=join_tick)
     argv = worker_command.argv(cfg)
     assert read_back(argv) == cfg, argv
-    assert parse_spare_line(spare_line(wid, (J, C))) == (wid, (J, C))
-    assert parse_spare_line(spare_line(wid)) == (wid, None)
+    assert parse_spare_line(spare_line(wid, (J, C), join_tick)) == (wid, (J, C), join_tick)
+    assert parse_spare_line(spare_line(wid)) == (wid, None, None)
 
 
 @pytest.mark.parametrize("bad", ["J=1", "J=0,C=1", "J=1,C=inf", "C=1,J=2", "J=a,C=1", ""])
