@@ -16,7 +16,8 @@ subprocess so that its peak memory is its own):
    covariance online every step, a plain-python log-domain posterior with the floor, stepped one
    run at a time. It is checked to reproduce the engine's trajectories before it is timed.
 3. Scaling over runs x hypotheses (grid J0·linspace(1, 4, H)): wall time and peak memory.
-4. The figure ``figures/engine_scaling.png`` and the section "## In-process engine" of
+4. The moving bank (sim3 × 100 against sim2 × 100, printed; ``--moving`` runs it alone).
+5. The figure ``figures/engine_scaling.png`` and the section "## In-process engine" of
    ``benchmarks.md`` in docs/ (other sections of that file are left untouched); the section's
    text is ``bench/templates/engine.md``.
 """
@@ -694,12 +695,34 @@ def plot(points: list[Point], fit: tuple[float, float, float], ticks: int, path:
 # --------------------------------------------------------------------------- main
 
 
+def moving_case(mc: int, repeats: int, duration: float | None = None) -> str:
+    """sim3 (a moving bank, docs/moving-bank.md) × ``mc`` runs against sim2 × ``mc`` (the
+    fixed bank), best of ``repeats`` warm calls each, measured in this process, compare=False:
+    the engine's time and ratio, with sim3's identification time and windowed costs (from a
+    compare=True call)."""
+    sc3, sc2 = load_scenario("sim3", duration), load_scenario("sim2", duration)
+    t3 = min(call_times(lambda: sim_mod.simulate(sc3, mc=mc, seed=0, compare=False), repeats))
+    t2 = min(call_times(lambda: sim_mod.simulate(sc2, mc=mc, seed=0, compare=False), repeats))
+    bank = sim_mod.simulate(sc3, mc=mc, seed=0).summary["bank"]
+    last, window = bank["identification"][-1], bank["cost_after_identification"]
+    text = (f"sim3 × {mc}: {fmt_ms(t3)} (sim2 × {mc}: {fmt_ms(t2)}, ratio {t3 / t2:.1f}); "
+            f"held after {last['time_to_held_s']} s, mass ≥ 0.9 after {last['time_to_p90_s']} s "
+            f"of the change; {bank['moves_total']} moves")
+    if window.get("t_from_s") is not None:
+        text += (f"; cost from {window['t_from_s']:g} s over known_J: moving "
+                 f"{window['adaptive_over_known_J']:.4f}, fixed bank "
+                 f"{window['fixed_bank_over_known_J']:.4f}")
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny smoke run (a few seconds)")
     ap.add_argument("--out-dir", type=Path, default=None,
                     help="where benchmarks.md and figures/ go (default: the repo's docs/ for a "
                          "full run, a temporary directory with --quick)")
+    ap.add_argument("--moving", action="store_true",
+                    help="the moving-bank case alone (sim3 × 100 against sim2 × 100), printed")
     ap.add_argument("--one", nargs=2, type=int, metavar=("RUNS", "HYPS"), help=argparse.SUPPRESS)
     ap.add_argument("--duration", type=float, default=60.0, help=argparse.SUPPRESS)
     ap.add_argument("--repeats", type=int, default=3, help=argparse.SUPPRESS)
@@ -708,6 +731,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.one:
         point = run_one(args.one[0], args.one[1], args.duration, args.repeats)
         print(json.dumps(dataclasses.asdict(point)))
+        return 0
+    if args.moving:
+        print(moving_case(10 if args.quick else 100, 1 if args.quick else 3,
+                          10.0 if args.quick else None))
         return 0
 
     cfg = QUICK if args.quick else FULL
@@ -729,6 +756,9 @@ def main(argv: list[str] | None = None) -> int:
     prev = [against_previous(name, s_, mc, c, cfg.engine_repeats)
             for name, s_ in (("sim1", sc), ("sim2", sc2)) for c in (False, True)]
     print(table_previous(prev, mc))
+
+    print("\nmoving bank: " + moving_case(mc, min(cfg.engine_repeats, 3),
+                                           cfg.duration if args.quick else None))
 
     base = measure_baseline(sc, eng, cfg.baseline_runs, cfg.baseline_repeats)
     print(f"\n2. baseline reproduces the engine on runs 0..{base.runs - 1} "
