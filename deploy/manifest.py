@@ -87,7 +87,7 @@ from pac.plant import command as plant_command
 from pac.plant.service import PlantConfig
 from pac.runtime import LoopRef, RouterConfig
 from pac.workers import command as worker_command
-from pac.workers.service import WorkerConfig
+from pac.workers.service import WorkerConfig, spare_line
 
 PROTOCOLS: Final = ("tcp", "tls", "udp")
 MODES: Final = ("realtime", "lockstep")
@@ -255,6 +255,23 @@ class Manifest:
                                      else None))
         return specs
 
+    def newcomer_spec(self, host: str, added: wire.BankSlot, join_tick: int, *,
+                      pac: Sequence[str] = PAC_COMMAND) -> ProcessSpec:
+        """A moving bank's newcomer on ``host`` (:mod:`pac.deploy.bank`): a worker of θ =
+        (added.J, added.C) under ``added.id`` joining at ``join_tick``, on the session of the
+        host's other non-anchor processes; a ready spare takes it on (its stdin line)."""
+        h = self.host(host)
+        others = tuple(str(o.endpoint) for o in self.hosts if o.name != h.name)
+        bus = BusConfig(listen=(str(h.listen.ephemeral()),), connect=(str(h.endpoint), *others))
+        theta = (added.J, added.C)
+        loop = LoopRef(scenario=self.loop_scenario, run_id=self.scenario.run_id,
+                       vehicle=self.scenario.vehicle, bus=bus, fusion_ids=tuple(self.fusion_ids))
+        argv = worker_command.argv(WorkerConfig(loop=loop, wid=added.id, theta=theta,
+                                                join_tick=join_tick))
+        return ProcessSpec(f"worker-{added.id}", (*pac, *argv), restart=True,
+                           env={"PYTHONUNBUFFERED": "1"}, group="worker",
+                           ident=spare_line(added.id, theta, join_tick))
+
     def _argv(self, name: str, bus: BusConfig) -> list[str]:
         """The command line of the process ``name`` on the session ``bus``."""
         sc = self.scenario
@@ -372,6 +389,10 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
         table = checks.table(data["security"], "security", _SECURITY_KEYS)
         d = checks.string(checks.required(table, "dir", "security"), "security.dir")
         security = SecuritySection(dir=(base / d).resolve())
+        if sc.bank.moving:
+            raise ManifestError(f"[security] with scenario {sc.name}, whose bank moves: a "
+                                f"worker's identity is its certificate, and a newcomer's id "
+                                f"(m1, m2, ...) has none; run a moving bank without [security]")
     for h in hosts:
         if security is not None and h.spares:
             raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: no spares with "

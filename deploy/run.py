@@ -9,10 +9,9 @@ scenario, every process is stopped and the plant's record becomes the §6 output
 "distributed"`` (plus the ``alive`` mask and loop statistics).
 
 A moving bank (docs/protocol.md §6.9): the run's session follows the replicas' ``Bank``
-messages; on a move it hands a ready spare the newcomer (its id and θ on the spare's stdin)
-— or starts ``pac worker --id m<n> --theta J=…,C=…`` when none is ready —, a new spare is
-started, and the retired slot's worker is retired (SIGTERM by its pid, SIGKILL after
-:data:`RETIRE_TIMEOUT`; never restarted).
+messages and :class:`pac.deploy.bank.BankFollower` acts on each move: the newcomer to a ready
+spare (else a fresh ``pac worker --theta``), a new spare started, the retired worker stopped
+for good.
 """
 
 from __future__ import annotations
@@ -33,6 +32,7 @@ import numpy as np
 from pac import runtime, wire
 from pac.bus import BusConfig, ZenohBus, peer_config, security
 from pac.core.scenario import Scenario
+from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec, Supervisor
 from pac.engine import outputs
 from pac.engine.result import Simulation
@@ -53,9 +53,6 @@ from pac.workers import command as worker_command
 from pac.workers.service import WorkerConfig, spare_line
 
 log = logging.getLogger("pac.deploy.run")
-
-#: A retired worker gets this long after its SIGTERM before its SIGKILL [s].
-RETIRE_TIMEOUT = 5.0
 
 _ACTIONS = {"kill": signal.SIGKILL, "kill-for-good": signal.SIGKILL, "stop": signal.SIGSTOP,
             "cont": signal.SIGCONT, "term": signal.SIGTERM}
@@ -257,9 +254,7 @@ class DistributedRun:
         self.faults_done: list[dict[str, Any]] = []
         self.started = time.perf_counter()
         self.plant_exit: int | None = None
-        self._banks: list[bytes] = []  # Bank payloads from the zenoh thread (appended only)
-        self._bank_lock = threading.Lock()
-        self.moves: dict[str, dict[str, Any]] = {}  # newcomer id -> what pac run did
+        self.bank: BankFollower | None = None  # a moving bank's: what pac run did per move
 
     def __enter__(self) -> DistributedRun:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -269,10 +264,13 @@ class DistributedRun:
         try:
             # the plant's progress key, not every measurement: the hub stays off the hot path
             self.bus.subscribe(wire.progress_key(self.cfg.vehicle), self._on_progress)
-            if self.cfg.scenario.bank.moving:
-                self.bus.subscribe(wire.fusion_banks_expr(self.cfg.vehicle), self._on_bank)
             self.supervisor = Supervisor(process_specs(self.cfg, self.record),
                                          log_dir=self.log_dir)
+            if self.cfg.scenario.bank.moving:
+                self.bank = BankFollower(self.cfg.scenario, self.cfg.run_id,
+                                         self.cfg.fusion_ids, self.supervisor,
+                                         self.newcomer_spec)
+                self.bus.subscribe(wire.fusion_banks_expr(self.cfg.vehicle), self.bank.on_bank)
             self.supervisor.start()
         except BaseException:
             self.close()
@@ -294,45 +292,14 @@ class DistributedRun:
             self.tick = m.k
             self._tick_event.set()
 
-    def _on_bank(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
-        with self._bank_lock:
-            self._banks.append(bytes(payload))
-
-    def follow_bank(self) -> None:
-        """Act on the moves in the replicas' Bank messages received so far (once per
-        newcomer): start it, retire the retired."""
-        with self._bank_lock:
-            payloads, self._banks = self._banks, []
-        for payload in payloads:
-            b = wire.try_decode(wire.decode_bank, payload, None, run=self.cfg.run_id,
-                                bounds=wire.Bounds.for_scenario(self.cfg.scenario))
-            if b is None or b.fid not in self.cfg.fusion_ids or b.move is None:
-                continue
-            if b.move.added.id not in self.moves:
-                self.apply_move(b.move)
-
-    def apply_move(self, move: wire.BankMove) -> None:
-        assert self.supervisor is not None
-        added, retired = move.added, move.retired
+    def newcomer_spec(self, added: wire.BankSlot, join_tick: int) -> ProcessSpec:
+        """A moving bank's newcomer on this run's mesh (:mod:`pac.deploy.bank`)."""
         theta = (added.J, added.C)
-        spec = ProcessSpec(
+        return ProcessSpec(
             f"worker-{added.id}",
             (sys.executable, "-m", "pac.cli", *worker_command.argv(
-                WorkerConfig(self.cfg.loop(), added.id, theta=theta, join_tick=move.k + 1))),
-            group="worker", ident=spare_line(added.id, theta, move.k + 1))
-        t0 = time.monotonic()
-        pid = self.supervisor.add(spec)
-        name = f"worker-{retired.id}"
-        old = self.supervisor.retire(name, RETIRE_TIMEOUT) if name in self.supervisor.names() \
-            else None
-        log.info("bank move of tick %d: %s (J=%g, C=%g) started as pid %s in %.3f s; %s "
-                 "(pid %s) retired", move.k, added.id, added.J, added.C, pid,
-                 time.monotonic() - t0, retired.id, old)
-        self.moves[added.id] = {
-            "run": 0, "k": move.k, "t_s": move.k * self.cfg.scenario.dt, "kind": move.kind,
-            "index": move.index, "added": {"id": added.id, "J": added.J, "C": added.C},
-            "retired": {"id": retired.id, "J": retired.J, "C": retired.C},
-            "pid": pid, "retired_pid": old, "started_s": time.monotonic() - t0}
+                WorkerConfig(self.cfg.loop(), added.id, theta=theta, join_tick=join_tick))),
+            group="worker", ident=spare_line(added.id, theta, join_tick))
 
     def wait_tick(self, k: int, timeout: float) -> bool:
         """Wait until the loop has published tick ``k`` (bounded)."""
@@ -358,7 +325,8 @@ class DistributedRun:
                     self._tick_event.wait(0.05)
             else:
                 code = sup.wait_for("plant", timeout=0.05)
-            self.follow_bank()
+            if self.bank is not None:
+                self.bank.follow()
             if code is not None:
                 self.plant_exit = code
                 return code

@@ -644,9 +644,12 @@ class Supervisor:
 
 def run_supervised(specs: Iterable[ProcessSpec], stop_event: threading.Event | None = None, *,
                    stop_timeout: float = 5.0, on_event: EventCallback | None = None,
+                   on_poll: Callable[[Supervisor], None] | None = None,
                    **supervisor_options: Any) -> int:
     """Supervise ``specs`` until ``stop_event`` is set (SIGINT, SIGTERM and SIGHUP set it when
-    called from the main thread) or every process is done; then stop them all.
+    called from the main thread) or every process is done; then stop them all. ``on_poll``,
+    if given, is called with the running supervisor every 0.1 s from the calling thread (a
+    moving bank's :class:`pac.deploy.bank.BankFollower` acts there).
 
     Returns 0 after a clean stop, 1 if a process was given up on or a ``restart=False``
     process failed. ``supervisor_options`` are :class:`Supervisor` keywords.
@@ -673,7 +676,9 @@ def run_supervised(specs: Iterable[ProcessSpec], stop_event: threading.Event | N
         holder.append(sup)
         sup.start()
         try:
-            while not stop.wait(0.5):
+            while not stop.wait(0.5 if on_poll is None else 0.1):
+                if on_poll is not None:
+                    on_poll(sup)
                 if sup.finished():
                     break
         finally:

@@ -22,8 +22,11 @@ import shlex
 import sys
 from pathlib import Path
 
+from pac import wire
+from pac.bus import BusConfig, ZenohBus
 from pac.deploy import manifest
-from pac.deploy.supervisor import run_supervised
+from pac.deploy.bank import BankFollower
+from pac.deploy.supervisor import ProcessSpec, Supervisor, run_supervised
 from pac.runtime import positive_float
 
 
@@ -60,6 +63,33 @@ def run(args: argparse.Namespace) -> int:
     )
     log = logging.getLogger("pac.launch")
     log.info("%s: host %s runs %s", m.source, args.host, ", ".join(s.name for s in specs))
-    code = run_supervised(specs, stop_timeout=args.stop_timeout, log_dir=args.log_dir)
+    if not m.loop_scenario.bank.moving:
+        code = run_supervised(specs, stop_timeout=args.stop_timeout, log_dir=args.log_dir)
+    else:
+        code = run_following_the_bank(m, args, specs)
     log.info("stopped (exit %d)", code)
     return code
+
+
+def run_following_the_bank(m: manifest.Manifest, args: argparse.Namespace,
+                           specs: list[ProcessSpec]) -> int:
+    """A moving bank: this launcher's own session (listening nowhere, on the host's
+    endpoint) follows the replicas' Bank keys, and the host that runs a move's retired worker
+    starts the newcomer (docs/protocol.md §6.9)."""
+    sc = m.scenario
+    bus = ZenohBus(BusConfig(connect=(str(m.host(args.host).endpoint),)))
+    holder: list[BankFollower] = []
+
+    def poll(sup: Supervisor) -> None:
+        if not holder:
+            holder.append(BankFollower(
+                m.loop_scenario, sc.run_id, m.fusion_ids, sup,
+                lambda added, k: m.newcomer_spec(args.host, added, k)))
+            bus.subscribe(wire.fusion_banks_expr(sc.vehicle), holder[0].on_bank)
+        holder[0].follow()
+
+    try:
+        return run_supervised(specs, stop_timeout=args.stop_timeout, log_dir=args.log_dir,
+                              on_poll=poll)
+    finally:
+        bus.close()

@@ -9,7 +9,11 @@ moving bank equals it to 1e-9, as a fixed bank's does: docs/architecture.md §1)
 
 from __future__ import annotations
 
+import ast
 import os
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -78,7 +82,8 @@ def test_lockstep_moving_bank_starts_and_retires_workers(tmp_path: Path) -> None
         assert dr.wait(timeout=TIMEOUT) == 0
         sup = dr.supervisor
         assert sup is not None
-        moves = dict(dr.moves)
+        assert dr.bank is not None
+        moves = dict(dr.bank.moves)
         assert moves, "the bank did not move"
         for m in moves.values():  # newcomers are real processes, retired ones exited
             assert m["pid"] is not None and sup.alive(f"worker-{m['added']['id']}")
@@ -117,8 +122,83 @@ def test_a_worker_killed_while_the_bank_moves(tmp_path: Path) -> None:
     cfg = config(tmp_path, faults=(Fault("worker-j2", "kill", 12.0),))
     with DistributedRun(cfg) as dr:
         assert dr.wait(timeout=TIMEOUT) == 0
-        assert dr.moves
+        assert dr.bank is not None and dr.bank.moves
     sim = dr.result()
     loop = sim.summary["loop"]
     assert loop["ticks"] == cfg.scenario.steps and loop["missed_ticks"] == 0
     assert loop["restarts"]["worker-j2"] >= 1
+
+
+LAUNCH = """
+import argparse, sys
+from pac.cli import launch
+p = argparse.ArgumentParser()
+launch.add_arguments(p)
+sys.exit(launch.run(p.parse_args(sys.argv[1:])))
+"""
+
+
+def test_launch_starts_each_newcomer_on_the_host_of_the_retired_worker(tmp_path: Path) -> None:
+    """Two `pac launch` hosts on loopback (west: plant, fusion a, j1, j2 and a spare; east:
+    fusion b, j3, j4, no spare) run the moving scenario in lockstep: each move's newcomer is
+    started by the launcher of the host whose worker it retires (the host the move frees a
+    slot on) — a spare on west, a fresh `pac worker --theta` on east —, the retired worker is
+    stopped, and the plant finishes its scenario without a missed tick."""
+    from procs import Procs
+
+    (tmp_path / "moving.toml").write_text(MOVING)
+    west, east = free_tcp_port(), free_tcp_port()
+    (tmp_path / "two.toml").write_text(f"""
+[scenario]
+name = "moving.toml"
+run = "two-hosts"
+mode = "lockstep"
+[hosts.west]
+address = "127.0.0.1"
+listen = "tcp/127.0.0.1:{west}"
+plant = true
+fusion = ["a"]
+workers = ["j1", "j2"]
+[hosts.east]
+address = "127.0.0.1"
+listen = "tcp/127.0.0.1:{east}"
+fusion = ["b"]
+workers = ["j3", "j4"]
+spares = 0
+""")
+    procs = Procs(tmp_path)
+    hosts = {"west": ("j1", "j2"), "east": ("j3", "j4")}
+    try:
+        for host in hosts:
+            (tmp_path / host).mkdir()
+            procs.start(host, [sys.executable, "-c", LAUNCH, str(tmp_path / "two.toml"),
+                               "--host", host, "--log-dir", str(tmp_path / host)])
+        plant_log = tmp_path / "west" / "plant.log"
+        end = time.monotonic() + TIMEOUT
+        while "plant done: " not in (plant_log.read_text() if plant_log.exists() else ""):
+            assert time.monotonic() < end, "the plant did not finish"
+            assert all(p.poll() is None for p in procs.procs.values()), "a launcher exited"
+            threading.Event().wait(0.2)
+        done = plant_log.read_text().split("plant done: ", 1)[1].splitlines()[0]
+    finally:
+        procs.stop_all()
+    stats = ast.literal_eval(done)
+    assert stats["ticks"] == 300 and stats["missed_ticks"] == 0, stats
+    moves = stats["bank_moves"]
+    assert moves, "the bank did not move"
+    owner = {wid: host for host, ids in hosts.items() for wid in ids}
+    for m in moves:
+        added, retired = m["added"]["id"], m["retired"]["id"]
+        host = owner[retired]
+        owner[added] = host  # a newcomer retired later is its host's too
+        launcher = procs.stderr(host)
+        assert f"bank move of tick {m['k']}: {added} " in launcher, (host, m)
+        other = "east" if host == "west" else "west"
+        assert f"bank move of tick {m['k']}: {added} " not in procs.stderr(other)
+        assert (tmp_path / host / f"worker-{added}.log").exists() or \
+            f"takes over as {added}" in "".join(
+                p.read_text() for p in (tmp_path / host).glob("spare-*.log"))
+        assert f"worker {retired} stopping" in "".join(
+            p.read_text() for p in (tmp_path / host).glob("*.log"))
+    # lockstep: the engine's moves for seed 0 — j4 (east), then m1 (east), then j1 (west)
+    assert {owner[m["retired"]["id"]] for m in moves} == {"west", "east"}
