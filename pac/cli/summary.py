@@ -22,10 +22,13 @@ def seconds(v: float | None) -> str:
 
 
 def identification(seg: Mapping[str, Any]) -> str:
-    """When the true hypothesis of a segment became the largest and reached 0.9."""
+    """When the true hypothesis of a segment became the largest and reached 0.9 — for a
+    moving bank (no fixed true hypothesis) when the mass of the slots near the true J did."""
     largest, to_09 = seg.get("time_to_largest_s"), seg.get("time_to_p90_s")
-    first = "never the largest" if largest is None else f"largest after {seconds(largest)}"
     second = "never reached 0.9" if to_09 is None else f"≥ 0.9 after {seconds(to_09)}"
+    if seg.get("true_id") is None:
+        return f"their mass {second}"
+    first = "never the largest" if largest is None else f"largest after {seconds(largest)}"
     return f"{first}, {second}"
 
 
@@ -49,7 +52,9 @@ def summary_table(s: Mapping[str, Any]) -> Table:
     grid_over_c = len({h.get("C") for h in s.get("hypotheses", [])}) > 1
     for seg in s.get("segments", []):
         c = f", C = {seg['C_true']:g}" if grid_over_c else ""
-        who = seg["true_id"] if seg["true_id"] is not None else "slots near it"
+        bank = s.get("bank") if isinstance(s.get("bank"), Mapping) else {}
+        near = f"slots within {float(bank.get('tolerance', 0.15)):.0%}"
+        who = seg["true_id"] if seg["true_id"] is not None else near
         t.add_row(f"from {seg['t_start_s']:g} s: J = {seg['J_true']:g}{c} ({who})",
                   identification(seg))
     t.add_row("heading MSE (eq. 10), deg²", _number(s.get("heading_estimate_mse_deg2")))
