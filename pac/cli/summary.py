@@ -52,8 +52,9 @@ def summary_table(s: Mapping[str, Any]) -> Table:
     grid_over_c = len({h.get("C") for h in s.get("hypotheses", [])}) > 1
     for seg in s.get("segments", []):
         c = f", C = {seg['C_true']:g}" if grid_over_c else ""
-        bank = s.get("bank") if isinstance(s.get("bank"), Mapping) else {}
-        near = f"slots within {float(bank.get('tolerance', 0.15)):.0%}"
+        bank_s = s.get("bank")
+        tol = bank_s.get("tolerance", 0.15) if isinstance(bank_s, Mapping) else 0.15
+        near = f"slots within {float(tol):.0%}"
         who = seg["true_id"] if seg["true_id"] is not None else near
         t.add_row(f"from {seg['t_start_s']:g} s: J = {seg['J_true']:g}{c} ({who})",
                   identification(seg))
