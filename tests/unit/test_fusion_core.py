@@ -233,7 +233,10 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     assert fusion.known == {"m1", "j2", "j3", "j4"}
     assert not fusion.release(k + 0.02)
     fusion.on_liveliness(wire.alive_key("auv0", "worker", "m1"), True)
-    assert fusion.release(k + 0.03) and controls[-1].k == k
+    assert not fusion.release(k + 0.03)  # its token alone: its routes are not proven yet
+    fusion.on_worker_ready(wire.ready_key("auv0", wire.ROLE_WORKER, "m1"), wire.Ready(
+        run=RUN, n=k, role=wire.ROLE_WORKER, id="m1").encode())  # it answered the probe
+    assert fusion.release(k + 0.04) and controls[-1].k == k
     # tick k + 1: m1 of the wrong θ is refused (mismatch), the retired j1 dropped silently
     m1 = moving.Slot("m1", 15360.0, 150.0)
     before = fusion.rejects.snapshot().get("mismatch", 0)
