@@ -2,9 +2,10 @@
 posterior of every hypothesis (with its J), which workers and fusion replicas are alive or
 missing (and for how long one has been gone), restarts per process, missed ticks, rejected
 payloads, implausible reports and quarantined workers per replica, conflicting controls, and
-the tick rate. Before the first measurement it says it is waiting for a loop at the endpoint;
-once the plant and every other process of the loop have gone after the last tick, that the run
-finished.
+the tick rate. When the bank moves (docs/protocol.md §6.9) it shows the bank's slots (id, J,
+C, posterior) in slot order, the retired hypotheses, and the last moves. Before the first
+measurement it says it is waiting for a loop at the endpoint; once the plant and every other
+process of the loop have gone after the last tick, that the run finished.
 
 It joins the loop's mesh as a peer (default: connect to tcp/127.0.0.1:7447), only
 subscribes, and holds the liveliness token pac/<vehicle>/alive/monitor/monitor-<pid>. On a
@@ -38,7 +39,7 @@ from rich.text import Text
 
 from pac import runtime, wire
 from pac.bus import Bus, BusConfig, ZenohBus
-from pac.observe.telemetry import FINISHED, WAITING, LoopView, Observer
+from pac.observe.telemetry import FINISHED, WAITING, LoopView, Observer, move_text
 from pac.runtime import positive_float
 
 log = logging.getLogger("pac.monitor")
@@ -46,6 +47,7 @@ log = logging.getLogger("pac.monitor")
 SPARK_CHARS = "▁▂▃▄▅▆▇█"
 BAR_WIDTH = 30
 SPARK_WIDTH = 60
+MOVES_SHOWN = 5  # the last moves of a moving bank in the live view
 _EIGHTHS = " ▏▎▍▌▋▊▉"
 
 
@@ -137,9 +139,13 @@ def _num(v: float | None, fmt: str = "{:+.3f}", none: str = "—") -> str:
 
 def token_state(view: LoopView, role: str, ident: str, now: float | None = None) -> str:
     """``up``, ``gone 4.2 s`` (since its token vanished), ``gone`` (never seen) or, once the
-    run finished, ``ended``."""
+    run finished, ``ended``; a worker a moving bank retired is ``retiring`` while its token
+    is up, then ``retired``."""
+    retired = role == wire.ROLE_WORKER and view.is_retired(ident)
     if view.is_alive(role, ident):
-        return "up"
+        return "retiring" if retired else "up"
+    if retired:
+        return "retired"
     if view.state() == FINISHED:
         return "ended"
     gone = view.gone_for(role, ident, now)
@@ -150,7 +156,9 @@ def _dot(view: LoopView, role: str, ident: str, now: float | None = None) -> Tex
     state = token_state(view, role, ident, now)
     if state == "up":
         return Text("● up", style="green")
-    return Text(f"○ {state}", style="dim" if state == "ended" else "red")
+    if state == "retiring":
+        return Text("● retiring", style="yellow")
+    return Text(f"○ {state}", style="dim" if state in ("ended", "retired") else "red")
 
 
 def _restarts(view: LoopView, role: str, ident: str) -> Text:
@@ -207,24 +215,34 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
         f"  (tick {view.u_tick if view.u_tick is not None else '—'})"))
     loop.add_row("", Text(sparkline([r.u for r in rows]), style="magenta"))
 
-    hyp = Table(title="hypotheses", title_justify="left", expand=False, box=None,
-                padding=(0, 1))
+    bank = view.bank
+    hyp_title = ("hypotheses" if bank is None else
+                 f"moving bank (tick {bank.k} on, {view.moves_total} moves)")
+    hyp = Table(title=hyp_title, title_justify="left", expand=False, box=None, padding=(0, 1))
     columns: tuple[tuple[str, JustifyMethod], ...] = (
+        *((("slot", "right"),) if bank is not None else ()),
         ("id", "left"), ("J", "right"), ("C", "right"), ("worker", "left"),
         ("restarts", "right"), ("posterior", "left"), ("p", "right"), ("report", "right"))
     for name, justify in columns:
         hyp.add_column(name, justify=justify, no_wrap=True)
     order = view.hypothesis_order()
+    slot = {} if bank is None else {s.id: i for i, s in enumerate(bank.slots)}
     known = [h.posterior for h in order if h.posterior is not None]
     best = max(known) if known else None
     for h in order:
         p = h.posterior
         style = "bold green" if p is not None and p == best else "blue"
-        hyp.add_row(h.wid, _num(h.J, "{:g}"), _num(h.theta.get("C"), "{:g}"),
+        index = slot.get(h.wid)
+        hyp.add_row(*(() if bank is None else ("—" if index is None else str(index),)),
+                    h.wid, _num(h.J, "{:g}"), _num(h.theta.get("C"), "{:g}"),
                     _dot(view, wire.ROLE_WORKER, h.wid, now),
                     _restarts(view, wire.ROLE_WORKER, h.wid),
                     Text(bar(p if p is not None else 0.0), style=style),
-                    _num(p, "{:.4f}"), str(h.report_k) if h.report_k is not None else "—")
+                    _num(p, "{:.4f}"), str(h.report_k) if h.report_k is not None else "—",
+                    style="dim" if h.retired_k is not None else None)
+    moves = Text()
+    for m in list(view.moves)[-MOVES_SHOWN:]:
+        moves.append(f"  {move_text(m)}\n", style="yellow")
 
     fus = Table(title="fusion replicas", title_justify="left", box=None, padding=(0, 1))
     for name in ("id", "token", "restarts", "tick", "u", "fused", "missing", "fallback",
@@ -261,8 +279,9 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     by_kind = view.rejected_by_kind()
     if by_kind:
         foot.append(" (" + ", ".join(f"{k} {n}" for k, n in by_kind.items()) + ")")
-    workers = view.alive_ids(wire.ROLE_WORKER)
-    foot.append(f"   workers {len(workers)}/{len(view.hypotheses)}")
+    in_bank = view.bank_ids()
+    workers = [w for w in view.alive_ids(wire.ROLE_WORKER) if w in in_bank]
+    foot.append(f"   workers {len(workers)}/{len(in_bank)}")
     observers = {r: len(view.alive_ids(r)) for r in (wire.ROLE_MONITOR, wire.ROLE_RECORDER)}
     foot.append("   observers " + ", ".join(f"{r} {n}" for r, n in observers.items()))
     if view.dropped:
@@ -270,7 +289,10 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     if view.operator_psi_cmd is not None:
         foot.append(f"   operator command {view.operator_psi_cmd:+.2f}°")
 
-    body = Group(head, Text(), loop, Text(), hyp, Text(), fus, Text(), foot)
+    parts: list[RenderableType] = [head, Text(), loop, Text(), hyp, Text()]
+    if view.moves:
+        parts += [Text("last moves", style="bold"), moves]
+    body = Group(*parts, fus, Text(), foot)
     return Panel(body, title=title or "pac monitor", title_align="left", border_style="blue")
 
 
@@ -278,8 +300,10 @@ def format_line(view: LoopView, now: float | None = None, *, where: str | None =
     """One plain log line of the view (``pac monitor --plain``)."""
     if view.state() == WAITING:
         return waiting_text(where)
-    post = " ".join(f"{h.wid}:{_num(h.posterior, '{:.3f}')}" for h in view.hypothesis_order())
-    workers = view.alive_ids(wire.ROLE_WORKER)
+    in_bank = view.bank_ids()
+    post = " ".join(f"{h.wid}:{_num(h.posterior, '{:.3f}')}" for h in view.hypothesis_order()
+                    if h.retired_k is None)
+    workers = [w for w in view.alive_ids(wire.ROLE_WORKER) if w in in_bank]
     fusion = ",".join(view.alive_ids(wire.ROLE_FUSION)) or "-"
     fallback = ",".join(fid for fid, r in sorted(view.replicas.items()) if r.fallback)
     parts = [
@@ -289,7 +313,7 @@ def format_line(view: LoopView, now: float | None = None, *, where: str | None =
         f"cmd={_num(view.psi_cmd, '{:.3f}', '-')}",
         f"u={_num(view.u, '{:.6g}', '-')}",
         f"posterior=[{post}]",
-        f"workers={len(workers)}/{len(view.hypotheses)}",
+        f"workers={len(workers)}/{len(in_bank)}",
         f"fusion={fusion}",
         f"plant={token_state(view, wire.ROLE_PLANT, 'plant', now).replace(' ', '')}",
         f"missed={view.missed_ticks}",
@@ -308,7 +332,16 @@ def format_line(view: LoopView, now: float | None = None, *, where: str | None =
         parts.append(f"conflicts={view.conflicts}")
     if view.dropped:
         parts.append(f"dropped={view.dropped}")
-    gone = {w: view.gone_for(wire.ROLE_WORKER, w, now) for w in sorted(view.hypotheses)}
+    if view.bank is not None:
+        parts.append("bank=[" + " ".join(f"{s.id}:J={s.J:g},C={s.C:g}"
+                                         for s in view.bank.slots) + "]")
+    retired = sorted(h.wid for h in view.hypotheses.values() if h.retired_k is not None)
+    if retired:
+        parts.append("retired=" + ",".join(retired))
+    if view.moves:
+        parts.append(f"moves={view.moves_total} last_move=[{move_text(view.moves[-1])}]")
+    gone = {w: view.gone_for(wire.ROLE_WORKER, w, now) for w in sorted(view.hypotheses)
+            if not view.is_retired(w)}
     if view.state() != FINISHED and any(s is not None for s in gone.values()):
         parts.append("gone=" + ",".join(f"{w}:{s:.1f}s" for w, s in gone.items()
                                         if s is not None))

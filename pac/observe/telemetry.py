@@ -35,6 +35,13 @@ States (:meth:`LoopView.state`): ``waiting`` until the first measurement, ``runn
 (the plant's record ended and the launcher stopped the rest). A loop process whose token
 vanished and came back (a restart, or a spare that took a dead worker's id) counts a restart
 (:attr:`LoopView.restarts`); :meth:`LoopView.gone_for` says how long a token has been gone.
+
+A moving bank (docs/protocol.md §6.9). The replicas' :class:`~pac.wire.Bank` messages tell the
+bank's slots (id, J, C) in slot order from a tick on, and each move: the newcomer (``m1``,
+...) is a hypothesis of the bank once a Bank names it, whatever the scenario's ids, and the
+worker of the slot it took is *retired* (:meth:`LoopView.is_retired`), not gone, once its
+token vanishes. :attr:`LoopView.bank` is the newest bank seen, :attr:`LoopView.moves` the
+last moves (one per newcomer: the replicas agree).
 """
 
 from __future__ import annotations
@@ -59,6 +66,8 @@ RATE_WINDOW_S: Final = 2.0
 #: Key of :attr:`LoopView.rejected` for samples whose key is not a protocol key.
 KEY_REJECTS: Final = "key"
 _KEEP_TICKS: Final = 64  # per-tick bookkeeping kept behind the newest tick
+#: Moves of a moving bank kept (the newest), and banks kept to tell the slots of a tick.
+MOVES_KEPT: Final = 32
 #: The roles of the loop's own processes (observers' tokens say nothing about the loop).
 LOOP_ROLES: Final = (wire.ROLE_PLANT, wire.ROLE_WORKER, wire.ROLE_FUSION)
 WAITING: Final = "waiting"
@@ -78,6 +87,7 @@ class HypothesisView:
     report_k : tick of its latest report, or None.
     loglik : ℓ_i of its latest report.
     u : its control u_i of its latest report.
+    retired_k : (a moving bank) the first tick it is out of the bank, None while it is in.
     """
 
     wid: str
@@ -86,6 +96,7 @@ class HypothesisView:
     report_k: int | None = None
     loglik: float | None = None
     u: float | None = None
+    retired_k: int | None = None
 
     @property
     def J(self) -> float | None:
@@ -199,6 +210,12 @@ class LoopView:
         self.conflicts = 0
         self._pending: set[int] = set()  # measured ticks not judged yet
         self._clock_ticks = TickClock(trust_first=True)
+        #: the newest Bank seen (a moving bank), None for a fixed bank
+        self.bank: wire.Bank | None = None
+        #: the last moves of a moving bank, oldest first, one per newcomer
+        self.moves: collections.deque[wire.BankMove] = collections.deque(maxlen=MOVES_KEPT)
+        self.moves_total = 0
+        self._banks: dict[int, tuple[wire.BankSlot, ...]] = {}  # first tick -> slots
 
     # -- input ------------------------------------------------------------------------------
     def on_sample(self, key: str, payload: bytes, now: float | None = None) -> None:
@@ -233,6 +250,8 @@ class LoopView:
             self.on_control(msg)
         elif isinstance(msg, wire.HeadingCommand):
             self.on_heading_command(msg)
+        elif isinstance(msg, wire.Bank):
+            self.on_bank(msg)
         # FusionState travels as query replies, not samples: nothing to show
 
     def on_liveliness(self, key: str, alive: bool, now: float | None = None) -> None:
@@ -356,6 +375,33 @@ class LoopView:
         if cmd.run is None or self._same_run(cmd.run):
             self.operator_psi_cmd = cmd.psi_cmd
 
+    def on_bank(self, b: wire.Bank) -> None:
+        """A replica's moving bank from tick ``b.k`` (docs/protocol.md §6.9): its slots are
+        the bank's hypotheses, the retired slot's worker of its move is out from ``b.k``."""
+        if not self._same_run(b.run):
+            return
+        if b.k not in self._banks:
+            self._banks[b.k] = b.slots
+            while len(self._banks) > MOVES_KEPT:
+                del self._banks[min(self._banks)]
+        if self.bank is None or b.k > self.bank.k:
+            self.bank = b
+        mv = b.move
+        if mv is not None and all(m.added.id != mv.added.id for m in self.moves):
+            self.moves.append(mv)
+            self.moves_total += 1
+            self._hypothesis(mv.retired.id).retired_k = mv.k + 1
+        for s in b.slots:
+            h = self._hypothesis(s.id)
+            if not h.theta:
+                h.theta = {"J": s.J, "C": s.C}
+
+    def slots_at(self, k: int) -> tuple[wire.BankSlot, ...] | None:
+        """The slots of a moving bank at tick ``k`` (of the banks seen), None if none
+        applies."""
+        starts = [start for start in self._banks if start <= k]
+        return self._banks[max(starts)] if starts else None
+
     def _hypothesis(self, wid: str) -> HypothesisView:
         h = self.hypotheses.get(wid)
         if h is None:
@@ -452,6 +498,18 @@ class LoopView:
         """How many times the token of ``(role, ident)`` vanished and came back."""
         return self.restarts.get((role, ident), 0)
 
+    def is_retired(self, wid: str) -> bool:
+        """True once a move of a moving bank retired hypothesis ``wid``."""
+        h = self.hypotheses.get(wid)
+        return h is not None and h.retired_k is not None
+
+    def bank_ids(self) -> list[str]:
+        """The hypotheses the loop runs: the newest bank's slots in slot order (a moving
+        bank), else every hypothesis seen that is not retired, by J."""
+        if self.bank is not None:
+            return [s.id for s in self.bank.slots]
+        return [h.wid for h in self.hypothesis_order() if h.retired_k is None]
+
     def is_alive(self, role: str, ident: str) -> bool:
         """True while ``pac/<vehicle>/alive/<role>/<ident>`` is present."""
         return ident in self.alive.get(role, ())
@@ -461,9 +519,14 @@ class LoopView:
         return sorted(self.alive.get(role, ()))
 
     def hypothesis_order(self) -> list[HypothesisView]:
-        """Hypotheses sorted by J (those without a known J last), then by id."""
-        return sorted(self.hypotheses.values(),
+        """Hypotheses sorted by J (those without a known J last), then by id; with a moving
+        bank its slots first in slot order, then the others (the retired ones) so sorted."""
+        by_J = sorted(self.hypotheses.values(),
                       key=lambda h: (h.J is None, h.J if h.J is not None else 0.0, h.wid))
+        if self.bank is None:
+            return by_J
+        ids = [s.id for s in self.bank.slots]
+        return [*(self._hypothesis(wid) for wid in ids), *(h for h in by_J if h.wid not in ids)]
 
     def snapshot(self, now: float | None = None) -> dict[str, Any]:
         """Plain data of the view (JSON-serializable), e.g. for a log line or a test."""
@@ -483,7 +546,29 @@ class LoopView:
             "state": self.state(),
             "restarts": {f"{role}-{ident}": n
                          for (role, ident), n in sorted(self.restarts.items())},
+            "bank": None if self.bank is None else {
+                "k": self.bank.k,
+                "slots": [{"id": s.id, "J": s.J, "C": s.C,
+                           "posterior": self._hypothesis(s.id).posterior}
+                          for s in self.bank.slots],
+                "retired": sorted(h.wid for h in self.hypotheses.values()
+                                  if h.retired_k is not None),
+                "moves_total": self.moves_total,
+                "moves": [move_entry(m) for m in self.moves]},
         }
+
+
+def move_entry(m: wire.BankMove) -> dict[str, Any]:
+    """A move as plain data: the summary's ``bank.moves`` entry without run and time."""
+    return {"k": m.k, "kind": m.kind, "index": m.index,
+            "added": {"id": m.added.id, "J": m.added.J, "C": m.added.C},
+            "retired": {"id": m.retired.id, "J": m.retired.J, "C": m.retired.C}}
+
+
+def move_text(m: wire.BankMove) -> str:
+    """``tick 122: m1 J=15360 C=150 replaces j1 (slot 0, extend)``: a move as a line."""
+    return (f"tick {m.k}: {m.added.id} J={m.added.J:g} C={m.added.C:g} replaces "
+            f"{m.retired.id} (slot {m.index}, {m.kind})")
 
 
 Event = tuple[float, BusSample | LivelinessEvent]

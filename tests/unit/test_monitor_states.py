@@ -199,3 +199,94 @@ def test_the_observer_times_liveliness_events_as_received() -> None:
         plant_bus.declare_token(token(*J4))
         assert obs.pump(timeout=5.0) == 1
         assert obs.view.restarts_of(*J4) == 1
+
+
+# -- a moving bank (docs/protocol.md §6.9) ---------------------------------------------------
+
+J0, C0 = 2560.0, 150.0
+SLOTS = tuple(wire.BankSlot(id=w, J=J0 * (i + 1), C=C0) for i, w in enumerate(WIDS))
+MOVE = wire.BankMove(k=2, kind="extend", index=0, added=wire.BankSlot(id="m1", J=15360.0, C=C0),
+                     retired=SLOTS[0])
+MOVED = (MOVE.added, *SLOTS[1:])
+
+
+def bank(k: int, slots: tuple[wire.BankSlot, ...], move: wire.BankMove | None = None,
+         fid: str = "a", run: str = RUN) -> tuple[str, bytes]:
+    return wire.fusion_bank_key(V, fid), wire.Bank(
+        run=run, k=k, fid=fid, slots=slots, leader=-1, streak=0, added=0 if move is None else 1,
+        move=move).encode()
+
+
+def control_of(k: int, u: float, ids: tuple[str, ...]) -> bytes:
+    post = dict.fromkeys(ids, 1.0 / len(ids))
+    return wire.FusionControl(run=RUN, k=k, fid="a", u=u, posterior=post, x=(0.0, 0.0, 0.0),
+                              alive=ids, missing=(), fallback=False).encode()
+
+
+def moving_loop(S: int = 6) -> Iterator[tuple[str, bytes]]:
+    """The scenario's bank from tick 0; at tick 2 the rule moves: m1 takes j1's slot 0 from
+    tick 3 on (both replicas publish the Bank)."""
+    yield bank(0, SLOTS)
+    applied = 0.0
+    for k in range(S):
+        yield MEAS, measurement(k, applied)
+        ids = tuple(s.id for s in (SLOTS if k <= MOVE.k else MOVED))
+        if k >= MOVE.k + 1:
+            yield wire.worker_report_key(V, "m1"), wire.WorkerReport(
+                run=RUN, k=k, wid="m1", theta={"J": 15360.0, "C": C0}, loglik=-1.0, u=0.1,
+                x=(0.0, 0.0, 0.0), P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0))).encode()
+        yield CTRL, control_of(k, 0.1, ids)
+        applied = 0.1
+        if k == MOVE.k:
+            yield bank(k + 1, MOVED, MOVE)
+            yield bank(k + 1, MOVED, MOVE, fid="b")
+
+
+def test_a_moving_bank_shows_its_slots_and_moves_and_a_retired_worker() -> None:
+    view = LoopView(V)
+    up(view)
+    feed(view, moving_loop())
+    view.on_liveliness(token("worker", "m1"), True, 1.0)
+    assert view.rejected_total == 0 and view.ignored == 0  # m1 is no stranger
+    assert view.bank_ids() == ["m1", "j2", "j3", "j4"] and view.slots_at(2) == SLOTS
+    assert view.slots_at(3) == MOVED and view.moves_total == 1  # b's copy is the same move
+    assert [h.wid for h in view.hypothesis_order()] == ["m1", "j2", "j3", "j4", "j1"]
+    assert view.hypotheses["m1"].theta == {"J": 15360.0, "C": C0}
+    assert monitor.token_state(view, "worker", "j1", now=2.0) == "retiring"
+    view.on_liveliness(token("worker", "j1"), False, 2.0)  # the launcher stopped it
+    assert monitor.token_state(view, "worker", "j1", now=3.0) == "retired"
+    line = monitor.format_line(view, now=3.0)
+    assert "gone=" not in line and "retired=j1" in line and "workers=4/4" in line
+    assert "posterior=[m1:0.250 j2:0.250 j3:0.250 j4:0.250]" in line
+    assert "bank=[m1:J=15360,C=150 j2:J=5120,C=150 j3:J=7680,C=150 j4:J=10240,C=150]" in line
+    assert "moves=1 last_move=[tick 2: m1 J=15360 C=150 replaces j1 (slot 0, extend)]" in line
+    text = text_of(view, 3.0)
+    assert "moving bank (tick 3 on, 1 moves)" in text and "○ retired" in text
+    assert "tick 2: m1 J=15360 C=150 replaces j1 (slot 0, extend)" in text
+    assert "gone" not in text and "workers 4/4" in text
+    snap = view.snapshot(now=3.0)["bank"]
+    assert snap["k"] == 3 and snap["retired"] == ["j1"] and snap["moves_total"] == 1
+    assert snap["slots"][0] == {"id": "m1", "J": 15360.0, "C": C0, "posterior": 0.25}
+    assert snap["moves"][0]["added"] == {"id": "m1", "J": 15360.0, "C": C0}
+    # a worker of the bank that vanishes is still gone, not retired
+    view.on_liveliness(token("worker", "j2"), False, 4.0)
+    assert "gone=j2:1.0s" in monitor.format_line(view, now=5.0)
+
+
+def test_a_fixed_bank_shows_no_bank() -> None:
+    view = LoopView(V)
+    up(view)
+    feed(view, loop(3, [0.1] * 3))
+    assert view.bank is None and view.snapshot()["bank"] is None
+    line = monitor.format_line(view, now=1.0)
+    assert "bank=" not in line and "moves=" not in line and "workers=4/4" in line
+    assert "hypotheses" in text_of(view, 1.0)
+
+
+def test_a_bank_of_another_run_is_not_this_runs() -> None:
+    view = LoopView(V, run=RUN)
+    feed(view, [bank(0, SLOTS, run="other")])
+    assert view.bank is None and view.rejected_by_kind() == {"fusion_bank": 1}
+    follow = LoopView(V)
+    feed(follow, [(MEAS, measurement(0, 0.0)), bank(3, MOVED, MOVE, run="other")])
+    assert follow.bank is None and follow.ignored == 1 and not follow.is_retired("j1")
