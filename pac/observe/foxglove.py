@@ -17,7 +17,12 @@ metadata's):
   ====================== ========================================================== =========
   topic                  fields                                                     from
   ====================== ========================================================== =========
-  /pac/posterior         one per hypothesis id: p_i(k)                              control
+  /pac/posterior         one per hypothesis id: p_i(k) (a moving bank's newcomer    control
+                         under its own id, from its first tick in the bank)
+  /pac/bank/slots        run, k, fid, id, J, C, p: a moving bank's slots at tick k  control
+                         in slot order (arrays) and their posterior p(k)            + bank
+  /pac/bank/move         run, k, kind, index, added, added_J, added_C, retired,     bank
+                         retired_J, retired_C: a move of a moving bank, once
   /pac/heading/truth     run, k, t, deg: the true heading x1(k)                     truth
   /pac/heading/estimate  run, k, fid, deg: the fused estimate x̂1(k|k)               control
   /pac/heading/command   run, k, t, deg: ψ_cmd(k)                                   measure.
@@ -36,9 +41,10 @@ metadata's):
   ====================== ========================================================== =========
 
   The controls of a tick are its fusion replicas'; the derived channels take the first one
-  received (replicas agree). ``missed`` is :class:`~pac.observe.telemetry.LoopView`'s verdict
-  (one tick of grace). Without a fixed run the derived channels follow the run of the latest
-  measurement, as ``pac monitor`` does.
+  received (replicas agree), and so the first Bank of a move (docs/protocol.md §6.9).
+  ``missed`` is :class:`~pac.observe.telemetry.LoopView`'s verdict (one tick of grace).
+  Without a fixed run the derived channels follow the run of the latest measurement, as
+  ``pac monitor`` does.
 
 Foxglove decodes a subset of JSON Schema (its ``parseJsonSchema``): an object with
 ``properties``, every property of one ``type`` (boolean, string, number, integer, object with
@@ -191,7 +197,7 @@ class _Form:
 def _form(cls: type[Any]) -> _Form:
     raw = msgspec.json.schema(cls.wire_type())
     body = foxglove_schema(raw)
-    props = next(iter(raw["$defs"].values()))["properties"]
+    props = raw["$defs"][raw["$ref"].rsplit("/", 1)[-1]]["properties"]  # the message's own
     matrices = {name: len(p["prefixItems"][0]["prefixItems"]) for name, p in props.items()
                 if p.get("type") == "array" and "prefixItems" in p
                 and p["prefixItems"][0].get("type") == "array"}
@@ -202,14 +208,16 @@ def _form(cls: type[Any]) -> _Form:
 
 
 _MESSAGE_CLASSES: Final = (wire.Measurement, wire.Truth, wire.WorkerReport, wire.FusionControl,
-                           wire.FusionState, wire.HeadingCommand, wire.Probe, wire.Ready)
+                           wire.FusionState, wire.Bank, wire.HeadingCommand, wire.Probe,
+                           wire.Ready)
 _FORMS: Final[dict[type[Any], _Form]] = {c: _form(c) for c in _MESSAGE_CLASSES}
 _CLASS_OF_KIND: Final[dict[wire.KeyKind, type[Any]]] = {
     wire.KeyKind.MEASUREMENT: wire.Measurement, wire.KeyKind.PROGRESS: wire.Measurement,
     wire.KeyKind.TRUTH: wire.Truth, wire.KeyKind.HEADING_CMD: wire.HeadingCommand,
     wire.KeyKind.WORKER_REPORT: wire.WorkerReport,
     wire.KeyKind.FUSION_CONTROL: wire.FusionControl,
-    wire.KeyKind.FUSION_STATE: wire.FusionState, wire.KeyKind.PROBE: wire.Probe,
+    wire.KeyKind.FUSION_STATE: wire.FusionState, wire.KeyKind.FUSION_BANK: wire.Bank,
+    wire.KeyKind.PROBE: wire.Probe,
     wire.KeyKind.READY: wire.Ready,
 }
 
@@ -263,6 +271,7 @@ _BOOL: Final = {"type": "boolean"}
 _COUNT: Final = {"type": "integer", "minimum": 0}
 _IDS: Final = {"type": "array", "items": _ID}
 _PROBABILITY: Final = {"type": "number", "minimum": 0.0, "maximum": 1.0}
+_POSITIVE: Final = {"type": "number", "exclusiveMinimum": 0.0}
 
 
 def _derived(topic: str, title: str, description: str,
@@ -303,6 +312,19 @@ MISSED: Final = _derived("/pac/missed", "pac.Missed",
 LATENCY: Final = _derived("/pac/latency", "pac.Latency",
                           "measurement k received to the first control of tick k received "
                           "[ms]", {"run": _RUN, "k": _TICK, "fid": _ID, "ms": _NUMBER})
+BANK_SLOTS: Final = _derived(
+    "/pac/bank/slots", "pac.BankSlots",
+    "a moving bank at tick k (the Bank in force): its slots in slot order, their θ = (J, C) "
+    "[lb·ft², lb·ft²/s] and posterior p(k) of the first control of tick k (0: not fused)",
+    {"run": _RUN, "k": _TICK, "fid": _ID, "id": {"type": "array", "items": _ID},
+     "J": {"type": "array", "items": _POSITIVE}, "C": {"type": "array", "items": _POSITIVE},
+     "p": {"type": "array", "items": _PROBABILITY}})
+BANK_MOVE: Final = _derived(
+    "/pac/bank/move", "pac.BankMoveDerived",
+    "a move of a moving bank decided at tick k: added (id, J, C) takes slot index from "
+    "retired at k + 1", {"run": _RUN, "k": _TICK, "kind": {"type": "string"}, "index": _COUNT,
+                         "added": _ID, "added_J": _POSITIVE, "added_C": _POSITIVE,
+                         "retired": _ID, "retired_J": _POSITIVE, "retired_C": _POSITIVE})
 ALIVE: Final = _derived("/pac/alive", "pac.Alive",
                         "who holds a liveliness token (pac/<vehicle>/alive/<role>/<id>)",
                         {"plant": _BOOL, "n_worker": _COUNT, "n_fusion": _COUNT,
@@ -324,7 +346,8 @@ _WORKER_CONTROL_SCHEMA: Final = _object("pac.WorkerControl",
 
 def posterior_spec(ids: list[str]) -> ChannelSpec:
     """``/pac/posterior``: a field per hypothesis id (those of ``ids`` named in the schema,
-    any other allowed), ``p_i(k)``; an id absent from a message was not fused."""
+    any other allowed: a moving bank's newcomers, whose ids appear mid-run), ``p_i(k)``; an
+    id absent from a message was not fused (or is not in the bank at k)."""
     schema = _object("pac.Posterior", "the posterior p_i(k) after z(k) of the first control "
                      "of tick k, one field per hypothesis fused",
                      dict.fromkeys(ids, _PROBABILITY), required=[],
@@ -497,6 +520,12 @@ class LoopChannels:
             if msg.k not in self._ticks.controlled:
                 self._ticks.controlled.add(msg.k)
                 self._first_control(t_ns, msg, out)
+        elif isinstance(msg, wire.Bank):
+            moves = view.moves_total
+            view.on_bank(msg)
+            if view.moves_total > moves and msg.move is not None:
+                out.append(Out(BANK_MOVE, t_ns, _encode(_move_fields(msg.run, msg.move))))
+            return
         else:
             return
         while view.verdicts:
@@ -520,6 +549,17 @@ class LoopChannels:
             **tick, "fallback": c.fallback, "n_alive": len(c.alive),
             "n_missing": len(c.missing), "alive": list(c.alive), "missing": list(c.missing),
             "rejected": c.rejected})))
+        slots = self.view.slots_at(c.k)
+        if slots is not None:  # a moving bank
+            out.append(Out(BANK_SLOTS, t_ns, _encode({
+                **tick, "id": [s.id for s in slots], "J": [s.J for s in slots],
+                "C": [s.C for s in slots], "p": [c.posterior.get(s.id, 0.0) for s in slots]})))
         measured = self._ticks.measured_ns.get(c.k)
         if measured is not None:
             out.append(Out(LATENCY, t_ns, _encode({**tick, "ms": (t_ns - measured) / 1e6})))
+
+
+def _move_fields(run: str, m: wire.BankMove) -> dict[str, Any]:
+    return {"run": run, "k": m.k, "kind": m.kind, "index": m.index, "added": m.added.id,
+            "added_J": m.added.J, "added_C": m.added.C, "retired": m.retired.id,
+            "retired_J": m.retired.J, "retired_C": m.retired.C}

@@ -10,8 +10,9 @@ JSON Schema (schema encoding ``jsonschema``), its kind in the channel metadata `
 * ``rejected``: ``/pac/rejected``, each payload or key the protocol refused, with the reason
   and the payload (base64): a recording is evidence;
 * ``liveliness``: one channel per token key of ``pac/<vehicle>/alive/**``, ``{"alive": bool}``;
-* ``derived``: the quantities to plot (posterior per hypothesis, heading truth / estimate /
-  command, u and each u_i, the fused and missing workers, missed ticks, latency, who is alive);
+* ``derived``: the quantities to plot (posterior per hypothesis, a moving bank's slots and
+  moves, heading truth / estimate / command, u and each u_i, the fused and missing workers,
+  missed ticks, latency, who is alive);
 
 ``log_time`` and ``publish_time`` are the receive time in ns since the Unix epoch (of the
 sample a derived message comes from), ``sequence`` the message's index on its channel; an
@@ -22,8 +23,8 @@ control can be recomputed from the recording alone; a metadata record ``pac.reco
 With a run id (``pac record --run``) only that run's messages are written; without one every
 run is, and a run after the first is warned of. :func:`read_recording` yields the recorded
 entries in the order received; :func:`recording_to_arrays` rebuilds the ``runs.npz`` arrays of
-docs/architecture.md §6 (M = 1) of one run from the measurements, the truth and the controls,
-so ``pac figures`` can draw from a recording.
+docs/architecture.md §6 (M = 1) of one run from the measurements, the truth and the controls
+(and a moving bank's Bank messages), so ``pac figures`` can draw from a recording.
 """
 
 from __future__ import annotations
@@ -496,6 +497,17 @@ class _Run:
     controls: dict[int, list[wire.FusionControl]] = field(default_factory=dict)
     theta: dict[str, dict[str, float]] = field(default_factory=dict)
     duplicates: int = 0
+    #: a moving bank: fid -> {first tick: slots} of its Bank messages
+    banks: dict[str, dict[int, tuple[wire.BankSlot, ...]]] = field(default_factory=dict)
+    moves: dict[str, wire.BankMove] = field(default_factory=dict)  # newcomer id -> its move
+
+    def slots_at(self, k: int, fid: str | None, initial: tuple[wire.BankSlot, ...]
+                 ) -> tuple[wire.BankSlot, ...]:
+        """The slots of tick k in the bank of replica ``fid`` (else of any replica), from
+        ``initial`` at tick 0 on; as the plant's record takes them (plant/service.py)."""
+        history = self.banks.get(fid or "") or next(iter(self.banks.values()), {})
+        starts = [start for start in history if start <= k]
+        return history[max(starts)] if starts else initial
 
 
 def _collect(path: str | Path) -> tuple[dict[str, _Run], list[str], dict[str, dict[str, int]],
@@ -544,13 +556,28 @@ def _collect(path: str | Path) -> tuple[dict[str, _Run], list[str], dict[str, di
             r.controls.setdefault(msg.k, []).append(msg)
         elif isinstance(msg, wire.WorkerReport):
             r.theta.setdefault(msg.wid, dict(msg.theta))
+        elif isinstance(msg, wire.Bank):
+            r.banks.setdefault(msg.fid, {}).setdefault(msg.k, msg.slots)
+            if msg.move is not None:
+                r.moves.setdefault(msg.move.added.id, msg.move)
     counts = {kind: c for kind, c in sorted(rejected.items())}
     return runs, order, counts, n, (t_first, t_last)
+
+
+def _initial_bank(r: _Run, sc: scenario_mod.Scenario | None) -> tuple[wire.BankSlot, ...]:
+    """A moving bank's slots at tick 0: the scenario's, else its earliest recorded Bank's."""
+    if sc is not None:
+        return tuple(wire.BankSlot(id=h.id, J=h.J, C=h.C) for h in sc.hypotheses)
+    first = min(((k, slots) for history in r.banks.values() for k, slots in history.items()),
+                key=lambda e: e[0])
+    return first[1]
 
 
 def _hypotheses(r: _Run, sc: scenario_mod.Scenario | None) -> list[dict[str, Any]]:
     if sc is not None:
         return [{"id": h.id, "J": h.J, "C": h.C} for h in sc.hypotheses]
+    if r.banks:
+        return [{"id": s.id, "J": s.J, "C": s.C} for s in _initial_bank(r, None)]
     wids = set(r.theta)
     for cs in r.controls.values():
         for c in cs:
@@ -564,13 +591,42 @@ def _hypotheses(r: _Run, sc: scenario_mod.Scenario | None) -> list[dict[str, Any
 
 def _segments(t: Array, J_true: Array, C_true: Array, posterior: Array,
               hyps: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The ``segments`` of §6 (:func:`pac.engine.outputs.segments`) over the recorded ticks."""
+    """The ``segments`` of §6 (:func:`pac.engine.outputs.segments`) over the recorded ticks;
+    a moving bank's (``hyps`` empty) with no true hypothesis: no column is one throughout."""
     unknown = math.nan
     hyp_J = [unknown if h["J"] is None else h["J"] for h in hyps]
     hyp_C = [unknown if h["C"] is None else h["C"] for h in hyps]
     ids = [h["id"] for h in hyps]
     return [outputs.segment_entry(seg, t, ids)
             for seg in outputs.segments(J_true, C_true, posterior[0], hyp_J, hyp_C)]
+
+
+def _slot_arrays(r: _Run, initial: tuple[wire.BankSlot, ...], k0: int,
+                 applied: list[wire.FusionControl | None]
+                 ) -> tuple[Array, Array, Array, dict[str, Array]]:
+    """A moving bank's ``posterior`` and ``alive`` (S, N) per slot, ``x_hat`` (S, 3) and
+    ``bank_J``, ``bank_C`` (1, S, N): each tick's columns the slots of the bank in force."""
+    S, N = len(applied), len(initial)
+    post, alive = np.full((S, N), math.nan), np.zeros((S, N), dtype=bool)
+    x_hat, bank_J, bank_C = np.full((S, 3), math.nan), np.empty((S, N)), np.empty((S, N))
+    for i, c in enumerate(applied):
+        slots = r.slots_at(k0 + i, None if c is None else c.fid, initial)
+        if len(slots) != N:
+            raise ValueError(f"the bank of tick {k0 + i} has {len(slots)} slots, not {N}")
+        bank_J[i], bank_C[i] = [s.J for s in slots], [s.C for s in slots]
+        p, a, x = outputs.control_arrays(
+            [s.id for s in slots], [None if c is None else (c.posterior, c.alive, c.x)],
+            first_tick=k0 + i)
+        post[i], alive[i], x_hat[i] = p[0], a[0], x[0]
+    return post, alive, x_hat, {"bank_J": bank_J[None], "bank_C": bank_C[None]}
+
+
+def _moves(r: _Run, dt: float) -> list[dict[str, Any]]:
+    """``summary["bank"]["moves"]`` of docs/outputs.md (run 0), in the order decided."""
+    return [{"run": 0, "k": m.k, "t_s": m.k * dt, "kind": m.kind, "index": m.index,
+             "added": {"id": m.added.id, "J": m.added.J, "C": m.added.C},
+             "retired": {"id": m.retired.id, "J": m.retired.J, "C": m.retired.C}}
+            for m in sorted(r.moves.values(), key=lambda m: m.k)]
 
 
 def _true_C(sc: scenario_mod.Scenario | None, k0: int, J_true: Array) -> Array:
@@ -602,6 +658,11 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
       ``posterior``, ``alive`` False (``summary["ticks_without_control"]`` counts them, with
       the ticks missing from the recording);
     * hypothesis order: the scenario's, else by θ's J (then id), else by id;
+    * a moving bank (a recorded Bank, or the scenario's ``[bank] moving``): the columns are
+      slots, as in the plant's record — ``posterior`` and ``alive`` per slot, ``bank_J`` and
+      ``bank_C`` (1, S, N) the θ of slot n at tick k, from the Bank in force of the replica
+      whose control was applied (the scenario's bank, else the first Bank, before any);
+      ``summary["bank"]["moves"]`` every recorded move (docs/outputs.md);
     * ``summary["segments"]``: :func:`pac.engine.outputs.segments` of the truth's J and, where
       the scenario's J is the truth's, the scenario's C (a ``Truth`` carries J alone);
     * ``u_desired``: :func:`pac.engine.simulate.desired_control` when the scenario is known (the
@@ -642,6 +703,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     r = runs[run_id]
     hyps = _hypotheses(r, sc)
     ids = [h["id"] for h in hyps]
+    moving = bool(r.banks) or (sc is not None and sc.bank.moving)
     k0, k1 = min(r.measurements), max(r.measurements)
     S = k1 - k0 + 1
     nan = math.nan
@@ -672,10 +734,13 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
             elif m is not None:
                 u[i] = m.u_applied  # the plant holds u(k-1)
         applied.append(chosen)
+    controls = [None if c is None else (c.posterior, c.alive, c.x) for c in applied]
+    bank: dict[str, Array] = {}
     try:
-        post, alive, x_hat = outputs.control_arrays(
-            ids, [None if c is None else (c.posterior, c.alive, c.x) for c in applied],
-            first_tick=k0)
+        if not moving:
+            post, alive, x_hat = outputs.control_arrays(ids, controls, first_tick=k0)
+        else:
+            post, alive, x_hat, bank = _slot_arrays(r, _initial_bank(r, sc), k0, applied)
     except ValueError as exc:
         raise RecordingError(f"{path}: {exc}") from None
     missed = np.array([c is None for c in applied], dtype=bool)
@@ -690,7 +755,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         "t": t, "z": z[None], "u": u[None], "u_desired": np.zeros((1, S)),
         "x_true": x_true[None], "x_hat": x_hat[None], "posterior": post[None],
         "J_true": J_true, "psi_cmd": psi, "alive": alive, "missed": missed,
-        "fallback": fallback, "applied_fid": fid.astype(str),
+        "fallback": fallback, "applied_fid": fid.astype(str), **bank,
     }
     if sc is not None:
         dt = sc.dt
@@ -705,12 +770,14 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         "engine": "distributed", "source": "recording", "recording": str(path),
         "run": run_id, "runs": order, "mc": 1, "steps": S, "dt_s": dt, "seed": None,
         "first_tick": k0, "hypotheses": hyps,
-        "segments": _segments(t, J_true, _true_C(sc, k0, J_true), arrays["posterior"], hyps),
+        "segments": _segments(t, J_true, _true_C(sc, k0, J_true), arrays["posterior"],
+                              [] if moving else hyps),
         "missing_ticks": missing_ticks, "missed_ticks": int(missed.sum()),
         "fallback_ticks": int(fallback.sum()), "duplicate_measurements": r.duplicates,
         "rejected": rejected, "samples": n_samples,
         "recorded_s": max(0.0, t_last - t_first), "u_desired_known": u_desired_known,
         "notes": notes,
+        **({"bank": {"moves": _moves(r, dt)}} if moving else {}),
     }
     summary["ticks_without_control"] = int((~outputs.control_ticks(x_hat[None])).sum())
     err2 = (x_true[:, 0] - x_hat[:, 0]) ** 2

@@ -13,6 +13,7 @@ import base64
 import json
 import math
 from collections.abc import Iterator, Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -47,12 +48,14 @@ def validate(out: Out) -> dict[str, Any]:
 ALL_SPECS = [foxglove.HEADING_TRUTH, foxglove.HEADING_ESTIMATE, foxglove.HEADING_COMMAND,
              foxglove.HEADING_MEASURED, foxglove.CONTROL, foxglove.APPLIED, foxglove.FUSION,
              foxglove.MISSED, foxglove.LATENCY, foxglove.ALIVE, foxglove.REJECTED,
+             foxglove.BANK_SLOTS, foxglove.BANK_MOVE,
              foxglove.posterior_spec(list(WIDS)), foxglove.worker_control_spec("j1")]
 
 
 @pytest.mark.parametrize("cls", [wire.Measurement, wire.Truth, wire.WorkerReport,
-                                 wire.FusionControl, wire.FusionState, wire.HeadingCommand,
-                                 wire.Probe, wire.Ready], ids=lambda c: c.__name__)
+                                 wire.FusionControl, wire.FusionState, wire.Bank,
+                                 wire.HeadingCommand, wire.Probe, wire.Ready],
+                         ids=lambda c: c.__name__)
 def test_every_message_schema_is_one_foxglove_decodes(cls: type[Any]) -> None:
     schema = foxglove.message_schema(cls)
     foxglove_decodes(schema)
@@ -78,6 +81,14 @@ def test_the_subset_refuses_what_it_cannot_say() -> None:
             "anyOf": [{"type": "string"}, {"type": "number"}]}}})
     with pytest.raises(ValueError, match="object"):
         foxglove.foxglove_schema({"type": "array", "items": {"type": "number"}})
+
+
+SLOTS = tuple(wire.BankSlot(id=w, J=2560.0 * (i + 1), C=150.0) for i, w in enumerate(WIDS))
+MOVE = wire.BankMove(k=2, kind="extend", index=0,
+                     added=wire.BankSlot(id="m1", J=15360.0, C=150.0), retired=SLOTS[0])
+MOVED = (MOVE.added, *SLOTS[1:])
+MOVED_BANK = wire.Bank(run=RUN, k=3, fid="a", slots=MOVED, leader=-1, streak=0, added=1,
+                       move=MOVE)
 
 
 def round_trip(msg: wire.Message, key: str) -> None:
@@ -122,6 +133,14 @@ def test_the_other_messages_round_trip() -> None:
     round_trip(wire.Truth(run=RUN, k=3, t=0.3, x=(1.0, 0.1, 0.0), J=2560.0), TRUTH)
     round_trip(wire.FusionState(run=RUN, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
                                 posterior={"j1": 1.0}), wire.fusion_state_key(V, "a"))
+    slots = tuple(wire.BankSlot(id=w, J=2560.0 * (i + 1), C=150.0) for i, w in enumerate(WIDS))
+    round_trip(wire.FusionState(run=RUN, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
+                                posterior={"j1": 1.0}, bank=wire.BankSnapshot(
+                                    slots=slots, leader=0, streak=4, added=0)),
+               wire.fusion_state_key(V, "a"))
+    round_trip(wire.Bank(run=RUN, k=0, fid="a", slots=slots, leader=-1, streak=0, added=0),
+               wire.fusion_bank_key(V, "a"))
+    round_trip(MOVED_BANK, wire.fusion_bank_key(V, "a"))
     round_trip(wire.Probe(run=RUN, n=2), wire.probe_key(V))
     round_trip(wire.Ready(run=RUN, n=2, role="fusion", id="a", heard=("j1", "j2")),
                wire.ready_key(V, "fusion", "a"))
@@ -310,6 +329,54 @@ def test_following_the_latest_run() -> None:
     assert len(on(first, "/pac/posterior")) == 3 and len(on(straggler, "/pac/posterior")) == 1
     assert [d["run"] for d in on(second, "/pac/u")] == ["r2", "r2"]
     assert [o.spec.topic for o in old] == [CTRL_A]  # recorded, derives nothing
+
+
+def moving_loop(S: int) -> Iterator[tuple[str, bytes]]:
+    """The loop above with a moving bank: the scenario's bank from tick 0, at tick 2 m1 takes
+    j1's slot 0 from tick 3 on (both replicas publish the move's Bank)."""
+    yield wire.fusion_bank_key(V, "a"), wire.Bank(run=RUN, k=0, fid="a", slots=SLOTS,
+                                                  leader=-1, streak=0, added=0).encode()
+    for key, payload in loop(S):
+        if key == CTRL_A:
+            c = wire.decode_fusion_control(payload)
+            if c.k > MOVE.k:  # the newcomer in j1's place
+                c = replace(c, posterior={("m1" if w == "j1" else w): p
+                                          for w, p in c.posterior.items()},
+                            alive=("m1", *WIDS[1:]))
+            yield key, c.encode()
+            if c.k == MOVE.k:
+                for fid in ("a", "b"):
+                    yield wire.fusion_bank_key(V, fid), replace(MOVED_BANK, fid=fid).encode()
+        else:
+            yield key, payload
+
+
+def test_the_channels_of_a_moving_bank() -> None:
+    """Reference: moving_loop above. The Bank on its key under pac.Bank; /pac/bank/slots the
+    slots in force at each tick with their posterior; /pac/bank/move the move once; the
+    newcomer's posterior on /pac/posterior from tick 3, valid under that channel's schema
+    (registered at tick 0, before m1 existed)."""
+    S = 6
+    ch = LoopChannels(V)
+    outs = feed(ch, moving_loop(S))
+    for o in outs:
+        validate(o)
+    banks = [o for o in outs if o.spec.topic == wire.fusion_bank_key(V, "a")]
+    assert [o.spec.schema_name for o in banks] == ["pac.Bank"] * 2
+    assert foxglove.from_json(banks[1].spec.topic, json.loads(banks[1].data)) == MOVED_BANK
+    slots = on(outs, "/pac/bank/slots")
+    assert [d["k"] for d in slots] == list(range(S))
+    for d in slots:
+        bank = SLOTS if d["k"] <= MOVE.k else MOVED
+        assert d["id"] == [s.id for s in bank] and d["J"] == [s.J for s in bank]
+        assert d["C"] == [150.0] * 4
+        assert d["p"] == pytest.approx(list(posterior_at(d["k"]).values()), abs=1e-15)
+    assert on(outs, "/pac/bank/move") == [{
+        "run": RUN, "k": 2, "kind": "extend", "index": 0, "added": "m1", "added_J": 15360.0,
+        "added_C": 150.0, "retired": "j1", "retired_J": 2560.0, "retired_C": 150.0}]
+    posterior = on(outs, "/pac/posterior")
+    assert [set(d) for d in posterior] == [set(WIDS)] * 3 + [{"m1", *WIDS[1:]}] * 3
+    assert ch.view.bank_ids() == ["m1", *WIDS[1:]] and ch.view.rejected_total == 0
 
 
 def test_the_layout_plots_fields_of_the_channels() -> None:
