@@ -622,6 +622,83 @@ def test_figures_from_a_recording_draw_missed_ticks_as_gaps(
     assert len(printed) == 5 and all(Path(p).stat().st_size > 10_000 for p in printed)
 
 
+SLOTS = tuple(wire.BankSlot(id=w, J=THETA[w], C=150.0) for w in WIDS)
+MOVE = wire.BankMove(k=2, kind="extend", index=0,
+                     added=wire.BankSlot(id="m1", J=15360.0, C=150.0), retired=SLOTS[0])
+MOVED = (MOVE.added, *SLOTS[1:])
+
+
+def moving_samples(S: int) -> Iterator[tuple[str, bytes]]:
+    """loop_samples with a moving bank (docs/protocol.md §6.9): replica a's Bank from tick 0;
+    at tick 2 m1 takes j1's slot 0 from tick 3 on (replicas a and b publish the move); from
+    tick 3 the controls name m1 where they named j1, and m1 reports."""
+    yield wire.fusion_bank_key(V, "a"), wire.Bank(run=RUN, k=0, fid="a", slots=SLOTS,
+                                                  leader=-1, streak=0, added=0).encode()
+    for key, payload in loop_samples(S):
+        if key == CTRL_A:
+            c = wire.decode_fusion_control(payload)
+            if c.k > MOVE.k:
+                c = replace(c, posterior={("m1" if w == "j1" else w): p
+                                          for w, p in c.posterior.items()},
+                            alive=("m1", *WIDS[1:]))
+            yield key, c.encode()
+            if c.k == MOVE.k:
+                for fid in ("a", "b"):
+                    yield wire.fusion_bank_key(V, fid), wire.Bank(
+                        run=RUN, k=MOVE.k + 1, fid=fid, slots=MOVED, leader=-1, streak=0,
+                        added=1, move=MOVE).encode()
+        elif key == wire.worker_report_key(V, "j1") and wire.decode_worker_report(
+                payload).k > MOVE.k:
+            r = wire.decode_worker_report(payload)
+            yield wire.worker_report_key(V, "m1"), replace(
+                r, wid="m1", theta={"J": 15360.0, "C": 150.0}).encode()
+        else:
+            yield key, payload
+
+
+def test_a_moving_banks_recording(tmp_path: Path) -> None:
+    """Reference: moving_samples above. An independent reader (the mcap package, jsonschema)
+    finds a JSON Schema on every channel, the Banks' included, and every message valid under
+    it; recording_to_arrays gives posterior and alive per slot and the slots' θ per tick
+    (bank_J, bank_C), as the plant's record does (plant/service.py Recorder), and the move."""
+    import jsonschema
+
+    S = 6
+    path = tmp_path / "moving.mcap"
+    write_synthetic(path, list(moving_samples(S)))
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        for schema, channel, message in reader.iter_messages():
+            assert schema is not None and schema.encoding == "jsonschema", channel.topic
+            jsonschema.Draft202012Validator(json.loads(schema.data)).validate(
+                json.loads(message.data))
+    topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert topics[wire.fusion_bank_key(V, "a")] == topics[wire.fusion_bank_key(V, "b")] == \
+        "pac.Bank"
+    assert topics["/pac/bank/slots"] == "pac.BankSlots"
+    assert topics["/pac/bank/move"] == "pac.BankMoveDerived"
+    assert wire.worker_report_key(V, "m1") in topics and "/pac/u_i/m1" in topics
+    arrays, info = recording.recording_to_arrays(path)
+    assert arrays["posterior"].shape == (1, S, 4) and arrays["bank_J"].shape == (1, S, 4)
+    np.testing.assert_allclose(arrays["posterior"][0], [
+        [posterior_at(k)[w] for w in WIDS] for k in range(S)], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(arrays["bank_J"][0], [
+        [s.J for s in (SLOTS if k <= MOVE.k else MOVED)] for k in range(S)])
+    np.testing.assert_array_equal(arrays["bank_C"][0], np.full((S, 4), 150.0))
+    assert arrays["alive"].all() and not arrays["missed"].any()
+    assert info["hypotheses"] == [{"id": w, "J": THETA[w], "C": 150.0} for w in WIDS]
+    assert info["bank"]["moves"] == [{
+        "run": 0, "k": 2, "t_s": pytest.approx(0.2), "kind": "extend", "index": 0,
+        "added": {"id": "m1", "J": 15360.0, "C": 150.0},
+        "retired": {"id": "j1", "J": 2560.0, "C": 150.0}}]
+    assert all(seg["true_id"] is None for seg in info["segments"])  # a slot is no hypothesis
+    fixed = tmp_path / "fixed.mcap"
+    write_synthetic(fixed, list(loop_samples(S)))
+    assert "bank_J" not in recording.recording_to_arrays(fixed)[0]
+
+
 def test_recording_to_arrays_needs_a_measurement(tmp_path: Path) -> None:
     path = tmp_path / "r.mcap"
     write_synthetic(path, [(CTRL_A, control(0, 0.1))])
