@@ -4,21 +4,28 @@ newcomers are started and the retired workers stopped as OS processes by pid.
 References: the moving-bank rule ``pac.core.moving`` (its decisions replayed on the recorded
 posterior) and the conventions of docs/protocol.md §6.9; the in-process engine
 (``pac.engine.simulate``) for the same seed is the reference trajectory (a lockstep run with a
-moving bank equals it to 1e-9, as a fixed bank's does: docs/architecture.md §1).
+moving bank equals it to 1e-9, as a fixed bank's does: docs/architecture.md §1); for what an
+observer records and shows, the plant's own record.
 """
 
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
-from pac.bus import free_tcp_port
+from pac import wire
+from pac.bus import ZenohBus, free_tcp_port, loopback_config
+from pac.cli import monitor
 from pac.core import moving, scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
 from pac.engine.simulate import simulate
+from pac.observe import recording
+from pac.observe.telemetry import Observer
 
 pytestmark = pytest.mark.slow
 TIMEOUT = 90.0
@@ -122,3 +129,60 @@ def test_a_worker_killed_while_the_bank_moves(tmp_path: Path) -> None:
     loop = sim.summary["loop"]
     assert loop["ticks"] == cfg.scenario.steps and loop["missed_ticks"] == 0
     assert loop["restarts"]["worker-j2"] >= 1
+
+
+def test_a_recording_and_a_monitor_of_the_moving_bank(tmp_path: Path) -> None:
+    """A recorder and a monitor's view in this process attached to the run's hub: the
+    recording holds the replicas' Banks under pac.Bank and rebuilds the plant's per-slot
+    record (posterior, alive, bank_J, bank_C, the moves); the view names the newcomers as
+    the bank's and the retired workers as retired, nothing rejected."""
+    cfg = config(tmp_path)
+    port = int(cfg.endpoint.rsplit(":", 1)[1])
+    out = tmp_path / "loop.mcap"
+    stop = threading.Event()
+    with DistributedRun(cfg) as dr, ZenohBus(loopback_config(port, listen=False)) as bus:
+        rec = recording.Recorder(bus, recording.RecordingWriter(out)).start()
+        obs = Observer(bus).start()
+
+        def pump() -> None:
+            while not stop.is_set():
+                rec.pump(0.05)
+                obs.pump(0.0)
+
+        pumping = threading.Thread(target=pump, name="observers")
+        pumping.start()
+        try:
+            assert dr.wait(timeout=TIMEOUT) == 0
+            assert dr.moves
+        finally:
+            stop.set()
+            pumping.join(timeout=30)
+        meas = wire.measurement_key(wire.DEFAULT_VEHICLE)
+        for _ in range(100):  # the last samples still on their way (bounded)
+            if rec.writer.counts.get(meas, 0) >= cfg.scenario.steps:
+                break
+            rec.pump(0.05)
+        obs.pump(0.0)
+        rec.close()
+        obs.close()
+    sim = dr.result()
+    view = obs.view
+    retired = sorted(m["retired"]["id"] for m in sim.summary["bank"]["moves"])
+    assert view.moves_total == len(sim.summary["bank"]["moves"]) and view.rejected_total == 0
+    assert sorted(h.wid for h in view.hypotheses.values() if h.retired_k is not None) == retired
+    assert all(monitor.token_state(view, "worker", w) == "retired" for w in retired)
+    assert view.bank is not None
+    assert [s.J for s in view.bank.slots] == sim["bank_J"][0, -1].tolist()  # the last bank
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    assert all(c.schema_id != 0 for c in summary.channels.values())
+    assert {summary.schemas[c.schema_id].name for c in summary.channels.values()
+            if c.topic.endswith("/bank")} == {"pac.Bank"}
+    arrays, summ = recording.recording_to_arrays(out, cfg.scenario)
+    k0 = summ["first_tick"]
+    for key in ("posterior", "bank_J", "bank_C"):
+        np.testing.assert_allclose(arrays[key][0], sim[key][0, k0:], rtol=0, atol=1e-12,
+                                   err_msg=key)
+    np.testing.assert_array_equal(arrays["alive"], sim["alive"][k0:])
+    assert summ["bank"]["moves"] == sim.summary["bank"]["moves"]
