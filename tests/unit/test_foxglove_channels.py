@@ -400,3 +400,34 @@ def test_the_layout_plots_fields_of_the_channels() -> None:
         assert name in schemas[topic]["properties"], series
     mosaic = layout["layout"]
     assert {mosaic["first"], mosaic["second"]} == set(layout["configById"])
+
+
+def test_the_live_server_logs_the_moving_banks_channels_under_their_schemas(
+        tmp_path: Path) -> None:
+    """`pac foxglove`'s sink (pac.cli.foxglove.LiveSink) on its own Foxglove context, which the
+    Foxglove SDK writes to MCAP as it would send to a client: an independent reader finds the
+    Bank's channel under pac.Bank, the bank's derived channels, and every message valid."""
+    import foxglove as sdk
+    from mcap.reader import make_reader
+
+    from pac.cli.foxglove import LiveSink
+
+    path = tmp_path / "live.mcap"
+    context = sdk.Context()
+    writer = sdk.open_mcap(path, context=context)
+    sink = LiveSink(context, LoopChannels(V))
+    for i, (key, payload) in enumerate(moving_loop(5)):
+        sink.add_sample(10**18 + i, key, payload)
+    sink.close()
+    writer.close()
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        seen: dict[str, str] = {}
+        for schema, channel, message in reader.iter_messages():
+            assert schema is not None and schema.encoding == "jsonschema", channel.topic
+            jsonschema.Draft202012Validator(json.loads(schema.data)).validate(
+                json.loads(message.data))
+            seen[channel.topic] = schema.name
+    assert seen[wire.fusion_bank_key(V, "a")] == seen[wire.fusion_bank_key(V, "b")] == "pac.Bank"
+    assert seen["/pac/bank/slots"] == "pac.BankSlots"
+    assert seen["/pac/bank/move"] == "pac.BankMoveDerived"
