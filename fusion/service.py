@@ -47,6 +47,9 @@ from pac.wire.ticks import MAX_GAP, TickClock
 log = logging.getLogger("pac.fusion")
 
 
+#: A moving bank's Bank is published on every move and repeated every this many ticks.
+BANK_REPEAT_TICKS: Final = 10
+
 #: Fusion's wait for a tick's reports in lockstep when none is given [s]. A live worker's report
 #: is waited for until then, so it must exceed any stall of a loaded machine (0.1 s did not on
 #: two busy cores: a late report excluded a live worker and the run left the engine's
@@ -149,6 +152,7 @@ class Fusion:
         #: lockstep: the control of a move's tick, held until the newcomer's token is up:
         #: (control, payload, newcomer id, give up at [monotonic s])
         self.held: tuple[wire.FusionControl, bytes, str, float] | None = None
+        self.bank_from: tuple[int, moving.Move | None] = (0, None)  # the last Bank published
         self.heard: set[str] = set()  # workers whose readiness answers reached this replica
         self.ratelog = RateLimitedLog(log)
 
@@ -362,6 +366,8 @@ class Fusion:
         if fused.state is not None:
             with self._lock:
                 self._state_payload = fused.state.encode()
+        if fused.move is None and self.core.bank_moves and k % BANK_REPEAT_TICKS == 0:
+            self.publish_bank(*self.bank_from)  # the bank in force, for late observers
         if fused.move is not None:
             self.moved(fused.move)
             if not self.cfg.realtime:  # lockstep: the newcomer hands off from this tick
@@ -390,8 +396,10 @@ class Fusion:
         self.publish_bank(move.k + 1, move)
 
     def publish_bank(self, k: int, move: moving.Move | None = None) -> None:
-        """This replica's bank from tick ``k`` (a moving bank only)."""
+        """This replica's bank from tick ``k`` (a moving bank only); kept to be repeated every
+        :data:`BANK_REPEAT_TICKS`, for an observer that attaches later."""
         if self.core.bank_moves:
+            self.bank_from = (k, move)
             self.bus.publish(self.bank_key, self.core.bank_message(k, move).encode())
 
     def release(self, now: float) -> bool:

@@ -232,7 +232,7 @@ def test_a_recording_and_a_monitor_of_the_moving_bank(tmp_path: Path) -> None:
         pumping.start()
         try:
             assert dr.wait(timeout=TIMEOUT) == 0
-            assert dr.moves
+            assert dr.bank is not None and dr.bank.moves
         finally:
             stop.set()
             pumping.join(timeout=30)
