@@ -3,6 +3,7 @@ log files, each ended by its pid: SIGTERM, then SIGKILL if it has not gone in ti
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import subprocess
@@ -61,3 +62,22 @@ class Procs:
                 proc.stdout.close()
         for f in self._files:
             f.close()
+
+
+#: ``pac launch`` run from source by a test (``python -c LAUNCH MANIFEST --host NAME ...``).
+LAUNCH = """
+import argparse, sys
+from pac.cli import launch
+p = argparse.ArgumentParser()
+launch.add_arguments(p)
+sys.exit(launch.run(p.parse_args(sys.argv[1:])))
+"""
+
+
+def gone(pid: int) -> bool:
+    """True once no process has ``pid`` (ended and reaped)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False

@@ -22,6 +22,7 @@ from typing import IO, Any
 
 import pytest
 from conftest import DELETE, merged
+from procs import LAUNCH, gone
 
 from pac.bus import free_tcp_port
 from pac.cli import launch
@@ -352,23 +353,8 @@ def test_pac_cli_runs_as_a_module() -> None:
     assert proc.returncode == 0 and "usage: pac" in proc.stdout
 
 
-LAUNCH = """
-import argparse, sys
-from pac.cli import launch
-p = argparse.ArgumentParser()
-launch.add_arguments(p)
-sys.exit(launch.run(p.parse_args(sys.argv[1:])))
-"""
 
 EVENT_RE = re.compile(r"INFO (?P<name>[\w-]+) \(pid (?P<pid>\d+)\) (?P<kind>started|restarted)")
-
-
-def _gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
 
 
 def _until(cond: Any, timeout: float) -> bool:
@@ -452,4 +438,4 @@ workers = ["j1", "j2", "j3", "j4"]
         assert proc.stderr is not None
         proc.stderr.close()
     every = [pid for ps in pids.values() for pid in ps]
-    assert len(every) == 9 and all(_gone(pid) for pid in every)
+    assert len(every) == 9 and all(gone(pid) for pid in every)

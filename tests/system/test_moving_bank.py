@@ -11,7 +11,6 @@ observer records and shows, the plant's own record.
 from __future__ import annotations
 
 import ast
-import os
 import sys
 import threading
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from procs import LAUNCH, Procs, gone
 
 from pac import wire
 from pac.bus import ZenohBus, free_tcp_port, loopback_config
@@ -72,14 +72,6 @@ def replay(sc: scenario.Scenario, posterior: np.ndarray) -> list[moving.Move]:
         if mv is not None:
             moves.append(mv)
     return moves
-
-
-def gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
 
 
 def test_lockstep_moving_bank_starts_and_retires_workers(tmp_path: Path) -> None:
@@ -135,13 +127,6 @@ def test_a_worker_killed_while_the_bank_moves(tmp_path: Path) -> None:
     assert loop["restarts"]["worker-j2"] >= 1
 
 
-LAUNCH = """
-import argparse, sys
-from pac.cli import launch
-p = argparse.ArgumentParser()
-launch.add_arguments(p)
-sys.exit(launch.run(p.parse_args(sys.argv[1:])))
-"""
 
 
 def test_launch_starts_each_newcomer_on_the_host_of_the_retired_worker(tmp_path: Path) -> None:
@@ -150,8 +135,6 @@ def test_launch_starts_each_newcomer_on_the_host_of_the_retired_worker(tmp_path:
     started by the launcher of the host whose worker it retires (the host the move frees a
     slot on) — a spare on west, a fresh `pac worker --theta` on east —, the retired worker is
     stopped, and the plant finishes its scenario without a missed tick."""
-    from procs import Procs
-
     (tmp_path / "moving.toml").write_text(MOVING)
     west, east = free_tcp_port(), free_tcp_port()
     (tmp_path / "two.toml").write_text(f"""

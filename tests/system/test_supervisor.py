@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import IO
 
 import pytest
+from procs import gone
 
 from pac.deploy import orphan_guard
 from pac.deploy.supervisor import ORPHAN_GUARD, ProcessSpec, Supervisor, SupervisorEvent
@@ -82,14 +83,6 @@ def pids_in(path: Path) -> list[int]:
 def reported(tmp_path: Path, name: str, pid: int | None) -> bool:
     """The child ``name`` (SLEEPER, STUBBORN) wrote exactly ``pid``: its handlers are set."""
     return pids_in(tmp_path / f"{name}.pid") == [pid]
-
-
-def gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
 
 
 class Events:
