@@ -36,6 +36,7 @@ from pac.wire.codec import (
     MAX_PAYLOAD_BYTES,
     MAX_THETA,
     MAX_TICK,
+    MAX_VALUES,
     PROTOCOL_VERSION,
 )
 from pac.wire.decode import (
@@ -120,6 +121,7 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "MAX_THETA",
     "MAX_TICK",
+    "MAX_VALUES",
     "NEWCOMER_WAIT_S",
     "PROGRESS_PERIOD_S",
     "PROTOCOL_VERSION",

@@ -39,6 +39,12 @@ MAX_THETA: Final = 16
 """Largest number of parameters in a hypothesis θ."""
 MAX_DEPTH: Final = 8
 """Deepest nesting of maps/arrays accepted anywhere in a payload."""
+MAX_VALUES: Final = 16 * MAX_ENTRIES
+"""Most values (map and array entries, at every depth) in a payload: more than three times
+the largest message (a FusionControl of 256 hypotheses, about 1300). Checked first on the
+general path, so a payload of 60 000 empty arrays is refused after 4096 of them, not after
+visiting them all (which cost 150 ms per payload and let a spray of them delay a worker's
+report past fusion's deadline)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -384,19 +390,32 @@ _ALLOWED = (str, int, float, bool, type(None), list, dict)
 
 
 def _check_plain(name: str, root: dict[str, Any]) -> None:
-    """Reject values msgpack can carry but this protocol never uses (bin, ext, timestamps)."""
-    stack: list[tuple[str, Any, int]] = [(f"{name}.{k}", v, 1) for k, v in root.items()]
+    """Reject values msgpack can carry but this protocol never uses (bin, ext, timestamps),
+    and payloads of more than :data:`MAX_VALUES` values. A value's path is formatted only
+    for the error."""
+    def path(node: tuple[Any, ...] | None) -> str:
+        parts = []
+        while node is not None:
+            node, key = node
+            parts.append(f"[{key!r}]" if node is not None else f".{key}")
+        return name + "".join(reversed(parts))
+
+    stack: list[tuple[tuple[Any, ...], Any, int]] = [((None, k), v, 1) for k, v in root.items()]
+    seen = len(stack)
     while stack:
-        path, value, depth = stack.pop()
+        where, value, depth = stack.pop()
         if not isinstance(value, _ALLOWED):
-            raise _fail(path, f"unsupported msgpack type {type(value).__name__}", value,
+            raise _fail(path(where), f"unsupported msgpack type {type(value).__name__}", value,
                         RejectReason.TYPE)
         if isinstance(value, (list, dict)):
             if depth >= MAX_DEPTH:
-                raise _fail(path, f"nesting deeper than {MAX_DEPTH}", "...",
+                raise _fail(path(where), f"nesting deeper than {MAX_DEPTH}", "...",
                             RejectReason.RANGE)
+            seen += len(value)
+            if seen > MAX_VALUES:
+                raise _fail(name, f"more than {MAX_VALUES} values", "...", RejectReason.SIZE)
             items = value.items() if isinstance(value, dict) else enumerate(value)
-            stack.extend((f"{path}[{k!r}]", v, depth + 1) for k, v in items)
+            stack.extend(((where, k), v, depth + 1) for k, v in items)
 
 
 def _unpack(name: str, payload: Any) -> dict[str, Any]:

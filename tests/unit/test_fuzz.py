@@ -51,8 +51,9 @@ pytestmark = pytest.mark.slow
 
 #: Bound on one decode [s of this thread's CPU time: a loaded machine's scheduling does not
 #: count, seen as 2.4 s of wall time for 3 bytes]. The worst case measured on the 2-core CI
-#: machine is ≈ 0.1 s (a 64 KiB payload of 60 000 empty arrays, every one visited by the
-#: type/depth check); a spinning or super-linear path would blow it by orders of magnitude.
+#: machine is ≈ 25 ms (a 64 KiB payload of 60 000 empty arrays: unpacked, then refused after
+#: MAX_VALUES of them; 150 ms when every one was visited); a spinning or super-linear path
+#: would blow it by orders of magnitude.
 TIME_BOUND_S = 2.0
 #: Bound on the peak memory one decode allocates. Measured worst ≈ 4.3 MB (64 KiB of tiny
 #: maps: a Python dict per 3 payload bytes); the bound is what matters: it does not depend

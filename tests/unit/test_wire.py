@@ -661,3 +661,21 @@ def test_property_random_structures_raise_only_wire_error(obj: Any) -> None:
             decoder(payload)
         except WireError:
             pass
+
+
+def test_more_than_max_values_is_refused_as_size_and_the_largest_control_is_not() -> None:
+    """docs/protocol.md §4.2: at most wire.MAX_VALUES values in all. The largest message a
+    loop makes — a FusionControl over 256 hypotheses, each id in posterior, alive (or
+    missing), implausible and quarantined — stays far below it; 60 000 empty arrays in
+    60 KiB (every array within the per-array limit) are refused as ``size``."""
+    ids = [f"h{i}" for i in range(wire.MAX_ENTRIES)]
+    big = wire.FusionControl(run="r", k=1, fid="a", u=0.0,
+                             posterior={w: 1 / len(ids) for w in ids}, x=(0.0, 0.0, 0.0),
+                             alive=tuple(ids), missing=(), fallback=False, rejected=0,
+                             implausible={w: 1 for w in ids}, quarantined=tuple(ids))
+    assert wire.decode_fusion_control(big.encode()) == big
+    heavy = msgpack.packb({"v": 1, "x": [[[]] * 1000] * 60})
+    assert len(heavy) < wire.MAX_PAYLOAD_BYTES
+    with pytest.raises(WireError, match=f"more than {wire.MAX_VALUES} values") as err:
+        wire.decode_measurement(heavy)
+    assert err.value.reason is RejectReason.SIZE
