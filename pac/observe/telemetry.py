@@ -22,7 +22,9 @@ Missed ticks. The plant applies at most one control per tick and reports it in t
 measurement (``u_applied`` of z(k+1) is u(k)); when no control of tick k reaches it by its
 deadline it holds u(k−1). A tick k is counted as missed when no control for k whose ``u``
 equals the ``u_applied`` of measurement k+1 was observed by the time measurement k+2 arrives
-(one tick of grace for samples of different publishers that arrive out of order). Only ticks
+(one tick of grace for samples of different publishers that arrive out of order; a control
+that proves the tick applied — its u is that u_applied — and arrives later still retracts the
+verdict: a lockstep tick lasts a few milliseconds, less than one link's delay). Only ticks
 whose own measurement was observed are judged, so attaching mid-run counts nothing spurious.
 With an actuator limit the plant applies clip(u, −u_max, u_max) (``[plant] u_max``): a control
 so clipped was applied, not missed. The view is told ``u_max`` when it knows the scenario;
@@ -209,6 +211,7 @@ class LoopView:
         self._control_of: dict[tuple[int, str], float] = {}  # (k, fid) -> its first u
         self.conflicts = 0
         self._pending: set[int] = set()  # measured ticks not judged yet
+        self._missed: set[int] = set()  # ticks judged missed (a late proof retracts them)
         self._clock_ticks = TickClock(trust_first=True)
         #: the newest Bank seen (a moving bank), None for a fixed bank
         self.bank: wire.Bank | None = None
@@ -358,6 +361,12 @@ class LoopView:
             self.conflicts += 1  # two different controls for one tick from one replica
         first = c.k not in self._control_u
         self._control_u.setdefault(c.k, set()).add(c.u)  # judged as clipped by _applied
+        if c.k in self._missed and c.k + 1 in self._u_applied and self._applied(c.k):
+            # the plant did apply it (u_applied of k+1 is its u): it only reached this
+            # observer late, after measurement k+2 — in lockstep a tick is a few ms
+            self._missed.discard(c.k)
+            self.missed_ticks -= 1
+            self.verdicts.append((c.k, False))
         if first and (self.posterior_tick is None or c.k > self.posterior_tick):
             # the first control per tick gives the posterior shown (replicas agree)
             self.posterior_tick = c.k
@@ -434,6 +443,7 @@ class LoopView:
                 self._pending.discard(j)
                 self.judged_ticks += 1
                 self.missed_ticks += 1
+                self._missed.add(j)
                 self.verdicts.append((j, True))
 
     def _applied(self, j: int) -> bool:
@@ -462,6 +472,7 @@ class LoopView:
         for key in [key for key in self._control_of if not floor <= key[0] <= ceiling]:
             del self._control_of[key]
         self._pending = {k for k in self._pending if k >= floor}
+        self._missed = {k for k in self._missed if k >= floor}
 
     # -- output -----------------------------------------------------------------------------
     def ticks_per_s(self, now: float | None = None) -> float:

@@ -191,6 +191,20 @@ def test_control_arriving_after_the_next_measurement_is_not_a_miss() -> None:
     assert view.judged_ticks == 2
 
 
+def test_a_control_proving_its_tick_applied_retracts_a_miss_verdict() -> None:
+    """Lockstep on a busy machine: control 0 reaches the observer after measurement 2 (a tick
+    is a few ms, less than one link's delay); measurement 1 reports its u, so the plant
+    applied it — the miss verdict is retracted, and the verdicts say so in order."""
+    view = LoopView(V)
+    feed(view, [(MEAS, measurement(0, 0.0)), (MEAS, measurement(1, u_of(0))),
+                (CTRL_A, control(1, u_of(1))), (MEAS, measurement(2, u_of(1)))])
+    assert view.missed_ticks == 1 and (0, True) in view.verdicts
+    feed(view, [(CTRL_A, control(0, u_of(0)))])
+    assert view.missed_ticks == 0 and list(view.verdicts)[-1] == (0, False)
+    feed(view, [(CTRL_A, control(0, u_of(0)))])  # a copy changes nothing
+    assert view.missed_ticks == 0 and view.judged_ticks == 2
+
+
 def test_late_control_that_the_plant_did_not_apply_is_a_miss() -> None:
     """Real time: control 1 came after the plant's deadline; the plant held u(0)."""
     view = LoopView(V)
