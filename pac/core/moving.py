@@ -198,12 +198,19 @@ def decide(state: BankState, k: int, p: Sequence[float], rule: BankRule, dt: flo
     lead, run = int(leader), int(streak)
     if not rule.moving or run < rule.dwell_ticks(dt):
         return BankState(state.slots, lead, run, state.added), None
-    proposal = propose(state.slots, lead, pa.tolist(), rule,
-                       f"{ADDED_ID_PREFIX}{state.added + 1}")
+    return at_dwell(state, lead, k, pa.tolist(), rule)
+
+
+def at_dwell(state: BankState, leader: int, k: int, p: Sequence[float], rule: BankRule
+             ) -> tuple[BankState, Move | None]:
+    """The decision once ``leader``'s streak reached the dwell (:func:`decide`; the engine
+    calls it for the runs there): the state for k + 1, its streak restarted, and the move
+    (:func:`propose`), if any."""
+    proposal = propose(state.slots, leader, p, rule, f"{ADDED_ID_PREFIX}{state.added + 1}")
     if proposal is None:
-        return BankState(state.slots, lead, 0, state.added), None
+        return BankState(state.slots, leader, 0, state.added), None
     index, added, kind = proposal
     slots = list(state.slots)
     move = Move(k=k, index=index, added=added, retired=slots[index], kind=kind)
     slots[index] = added
-    return BankState(tuple(slots), lead, 0, state.added + 1), move
+    return BankState(tuple(slots), leader, 0, state.added + 1), move

@@ -118,8 +118,7 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
     first = lib.add([(h.J, h.C) for h in sc.hypotheses], ta.step[:, :N],
                     ta.half_precision[:, :, 0], ta.log_norm[:, :, 0])
     theta = np.repeat(np.array(first, dtype=np.int64)[:, None], mc, axis=1)  # (N, M)
-    initial = moving.BankState.initial(sc.hypotheses).slots
-    bank = [(initial, 0)] * mc  # per run: its slots and how many it has added
+    bank = [moving.BankState.initial(sc.hypotheses)] * mc  # per run (its slots and added)
     leader = np.full(mc, -1, dtype=np.int64)
     streak = np.zeros(mc, dtype=np.int64)
 
@@ -188,16 +187,12 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
             leader, streak = moving.update_streak(p.T, leader, streak, rule.threshold)
             for m in np.flatnonzero(streak >= dwell).tolist():
                 streak[m] = 0  # the streak restarts after every decision
-                slots, added = bank[m]
-                proposal = moving.propose(slots, int(leader[m]), p[:, m].tolist(), rule,
-                                          f"{moving.ADDED_ID_PREFIX}{added + 1}")
-                if proposal is None:
+                bank[m], move = moving.at_dwell(bank[m], int(leader[m]), k, p[:, m].tolist(),
+                                                rule)
+                if move is None:
                     continue
-                n, newcomer, kind = proposal
-                move = moving.Move(k=k, index=n, added=newcomer, retired=slots[n], kind=kind)
-                bank[m] = ((*slots[:n], newcomer, *slots[n + 1:]), added + 1)
-                (th,) = lib.ensure([(newcomer.J, newcomer.C)])
-                pending.append((m, n, th))
+                (th,) = lib.ensure([(move.added.J, move.added.C)])
+                pending.append((m, move.index, th))
                 moves.append(_move_entry(m, move, sc))
         if progress is not None and (k % report_every == 0 or k == S - 1):
             progress(k + 1, S)
