@@ -1,33 +1,40 @@
-"""What fusion knows of a worker's report without seeing its measurement (paper §V).
+"""What fusion knows of a worker's report: the offline bank, and the worker's chain (paper §V).
 
 The covariance P_i(k|k), the innovation variance S_i(k) and the LQ gain L_i(k) of hypothesis i
-depend on no measurement: they are computed offline, once (``pac.core.bank``), and a worker's filter
-follows them exactly — from the prior at tick 0, and after a hand-off too, since a hand-off
-takes only the fused estimate and keeps the hypothesis's own covariance
-(``pac.workers.hypothesis``). So a report of tick k is *plausible* only if
+depend on no measurement: they are computed offline, once (``pac.core.bank``), and a worker's
+filter follows them exactly — from the prior at tick 0, and after a hand-off too, since a
+hand-off takes only the fused estimate and keeps the hypothesis's own covariance
+(``pac.workers.hypothesis``). Those *offline* rules need no measurement, so they are checked
+as a report arrives (:meth:`ReportCheck.problem`): its P equals P_i(k|k), its log-likelihood
+respects the Gaussian bound ℓ_i ≤ −½ ln 2πS_i(k) (eq. 7), and its control is the separation
+control of its own estimate, u_i = −L_i(k)(x̂_i − x_ref(k)).
 
-* its P equals P_i(k|k) (within rounding),
-* its log-likelihood respects the Gaussian bound ℓ_i = −½(ln 2πS_i + ν²/S_i) ≤ −½ ln 2πS_i(k)
-  (eq. 7), and
-* its control is the separation control of its own estimate, u_i = −L_i(k)(x̂_i − x_ref(k)),
-  with x_ref(k) = [ψ_cmd(k), 0, 0] from the plant's measurement of tick k.
-
-Only the estimate x̂_i itself (and with it ν) cannot be checked without the measurement: a
-forger with the right tick and a valid key can still lie within these rules (docs/deploy.md).
+The estimate is determined too (:class:`Chains`): from the worker's x̂_i(k−1|k−1), z(k), u(k−1)
+and the offline quantities, x̂_i(k|k), ℓ_i(k) and u_i(k) follow (``pac.core.chain``). Fusion keeps
+each worker's chain — the estimate of its last verified report, carried forward from the
+measurements over a tick whose report this replica did not get — and accepts a report only if
+it is the output of that chain, or, when the worker has no verified report of tick k−1 here
+(restarted, a spare, a moving bank's newcomer, back from a stall), of a chain that restarts
+from an origin a hand-off can take: the prior at tick 0, or a fused x̂(k−1|k−1) of one of the
+run's replicas. Anything else is ``implausible``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterable
 from typing import Final
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pac import wire
-from pac.core import bank
+from pac.core import bank, chain, model
 from pac.core.moving import Slot
 from pac.core.scenario import Hypothesis, Scenario
+
+Array = NDArray[np.float64]
 
 #: Relative tolerance on P (rounding of the worker's own recursion, symmetrized on the wire).
 P_RTOL: Final = 1e-9
@@ -35,42 +42,57 @@ P_RTOL: Final = 1e-9
 U_RTOL: Final = 1e-9
 #: Slack on the log-likelihood bound [nats] (rounding of ln S).
 LOGLIK_ATOL: Final = 1e-9
+#: Tolerance of the exact check, per entry of x̂_i(k|k), relative to the tick's scale
+#: max(1, |z(k)|, max |x̂_i(k−1|k−1)|): the worker's gain comes from its online covariance and
+#: fusion's from the offline one, equal to about 1e-15 relative; both filters then round each
+#: product on the scale of the largest value in play (observed differences: ≤ 1e-13).
+X_RTOL: Final = 1e-9
+#: ℓ_i(k) of the exact check, relative to max(1, |ℓ|) (ν²/S rounds like x̂).
+EXACT_LOGLIK_RTOL: Final = 1e-9
+#: Fused states kept as hand-off origins: the ticks before the newest fused one.
+ORIGIN_TICKS: Final = 4
 
 
 class _Sequences:
     """One hypothesis's offline quantities as plain floats, per tick (a check is a handful of
-    scalar operations: cheaper than numpy's per-call overhead on 3 × 3 arrays)."""
+    scalar operations: cheaper than numpy's per-call overhead on 3 × 3 arrays), and its model
+    for the exact check."""
 
-    def __init__(self, seq: bank.HypothesisSequences) -> None:
+    def __init__(self, sc: Scenario, h: Hypothesis, seq: bank.HypothesisSequences) -> None:
+        self.seq = seq
         self.P = [tuple(float(v) for v in row) for P in seq.P for row in P]  # 3 rows a tick
         self.scale = [float(np.max(np.abs(P))) for P in seq.P]
         self.bound = [-0.5 * math.log(2.0 * math.pi * float(S)) for S in seq.S]
         self.L = [tuple(float(v) for v in L) for L in seq.lq_gain]
         self.L_steady = tuple(float(v) for v in seq.lq_gain_steady)
+        self.Phi, self.G = model.discrete_model(h.J, h.C, sc.T, sc.gain, sc.dt)
 
 
 class ReportCheck:
-    """The plausibility rules of one scenario's bank."""
+    """The rules of one scenario's bank."""
 
     def __init__(self, sc: Scenario) -> None:
         self.scenario = sc
-        self.offline = {wid: _Sequences(seq) for wid, seq in
-                        zip(sc.hypothesis_ids, bank.hypothesis_sequences(sc), strict=True)}
+        self.Qd = bank.noise_covariance(sc)
+        self.x0 = np.asarray(sc.x0_hat, dtype=float)
+        self.P0 = np.asarray(sc.P0, dtype=float)
+        self.offline = {h.id: _Sequences(sc, h, seq) for h, seq in
+                        zip(sc.hypotheses, bank.hypothesis_sequences(sc), strict=True)}
 
     def admit(self, slot: Slot) -> None:
         """A moving bank's newcomer: its offline sequences, θ's own from tick 0 (the same
         functions as the scenario's hypotheses: ``pac.core.bank``)."""
-        one = dataclasses.replace(self.scenario,
-                                  hypotheses=(Hypothesis(slot.id, slot.J, slot.C),))
-        self.offline[slot.id] = _Sequences(bank.hypothesis_sequences(one)[0])
+        h = Hypothesis(slot.id, slot.J, slot.C)
+        one = dataclasses.replace(self.scenario, hypotheses=(h,))
+        self.offline[slot.id] = _Sequences(self.scenario, h, bank.hypothesis_sequences(one)[0])
 
     def retire(self, wid: str) -> None:
         self.offline.pop(wid, None)
 
     def problem(self, rep: wire.WorkerReport, psi_cmd: float | None) -> str | None:
-        """None if ``rep`` is plausible for its tick, else what is wrong with it. ``psi_cmd``
-        is ψ_cmd(k) of the plant's measurement of the tick; without it (the measurement has
-        not reached this replica) u cannot be checked."""
+        """None if ``rep`` passes the offline rules for its tick, else what is wrong with it.
+        ``psi_cmd`` is ψ_cmd(k) of the plant's measurement of the tick; without it (the
+        measurement has not reached this replica) u cannot be checked."""
         seq = self.offline.get(rep.wid)
         if seq is None:
             return f"{rep.wid!r} is not a hypothesis of the bank"
@@ -91,3 +113,136 @@ class ReportCheck:
         if not abs(rep.u - u) <= U_RTOL * max(1.0, abs(u)):
             return f"u {rep.u:.6g} is not -L_i({k})(x - x_ref) = {u:.6g}"
         return None
+
+    def expected(self, wid: str, m: wire.Measurement, origins: Array) -> chain.Expected:
+        """The reports of tick m.k from each row of ``origins`` (x̂_i(k−1|k−1); the prior at
+        k = 0)."""
+        seq = self.offline[wid]
+        k = m.k
+        P_prev = self.P0 if k == 0 else seq.seq.covariance(k - 1)
+        return chain.expected_reports(origins, P_prev, m.z, m.u_applied, m.psi_cmd, seq.Phi,
+                                      seq.G, self.Qd, self.scenario.R, seq.seq.gain(k),
+                                      first=k == 0)
+
+
+def exact_problem(rep: wire.WorkerReport, exp: chain.Expected, row: int, scale: float
+                  ) -> str | None:
+    """None if ``rep`` is row ``row`` of ``exp`` within the tolerances of the exact check
+    (x̂ per entry :data:`X_RTOL` · ``scale``, ℓ :data:`EXACT_LOGLIK_RTOL`, u :data:`U_RTOL`),
+    else the first field that differs, with both values and their difference."""
+    for n in range(3):
+        want = float(exp.x[row, n])
+        if not abs(rep.x[n] - want) <= X_RTOL * scale:
+            return (f"x[{n}] {rep.x[n]!r} is not the filter's {want!r} "
+                    f"(differs by {rep.x[n] - want:.3g}, tolerance {X_RTOL * scale:.3g})")
+    want = float(exp.loglik[row])
+    if not abs(rep.loglik - want) <= EXACT_LOGLIK_RTOL * max(1.0, abs(want)):
+        return f"loglik {rep.loglik!r} is not the filter's {want!r} (differs by " \
+               f"{rep.loglik - want:.3g})"
+    want = float(exp.u[row])
+    if not abs(rep.u - want) <= U_RTOL * max(1.0, abs(want)):
+        return f"u {rep.u!r} is not the filter's {want!r} (differs by {rep.u - want:.3g})"
+    return None
+
+
+class Chains:
+    """Every worker's x̂_i(k|k) as this replica knows it, and the reports it accepts.
+
+    ``x[wid] = (k, x̂)``: the estimate of the worker's filter after tick k — its last verified
+    report, or carried forward from the measurements. A worker the replica cannot know the
+    chain of (``unchained``: the replica adopted a running loop's state, or missed a tick's
+    measurement) is accepted once on the offline rules alone, and its chain starts there.
+    """
+
+    def __init__(self, check: ReportCheck, ids: Iterable[str]) -> None:
+        self.check = check
+        self.x: dict[str, tuple[int, Array]] = {w: (-1, check.x0) for w in ids}
+        self.verified_k: dict[str, int] = {}  # wid -> newest tick of a verified report
+        self.unchained: set[str] = set()
+        self.origins: dict[int, list[Array]] = {}  # tick -> fused x̂(k|k) of the replicas
+        self.newest_origin = -1
+
+    def add_origin(self, k: int, x: Iterable[float]) -> None:
+        """A fused x̂(k|k) of one of the run's replicas (this one's, or a peer's control)."""
+        if k < self.newest_origin - ORIGIN_TICKS:
+            return
+        vec = np.array(tuple(x), dtype=float)
+        got = self.origins.setdefault(k, [])
+        if not any(np.array_equal(vec, o) for o in got) and len(got) < wire.MAX_ENTRIES:
+            got.append(vec)
+        if k > self.newest_origin:
+            self.newest_origin = k
+            for old in [j for j in self.origins if j < k - ORIGIN_TICKS]:
+                del self.origins[old]
+
+    def forget_all(self, ids: Iterable[str]) -> None:
+        """A replica that adopted a peer's state mid-run knows none of the chains."""
+        self.x.clear()
+        self.unchained = set(ids)
+
+    def join(self, wid: str) -> None:
+        """A moving bank's newcomer: no chain, it starts from a fused state."""
+        self.x.pop(wid, None)
+        self.unchained.discard(wid)
+        self.verified_k.pop(wid, None)
+
+    def retire(self, wid: str) -> None:
+        self.join(wid)
+
+    def candidates(self, wid: str, k: int) -> tuple[Array, int] | None:
+        """The previous estimates a report of ``wid`` for tick k may come from (rows), and
+        how many of the first rows are its own chain (0 or 1); None if unchained."""
+        own = self.x.get(wid)
+        rows: list[Array] = []
+        if own is not None and own[0] == k - 1:
+            rows.append(own[1])
+        n_chain = len(rows)
+        if k > 0 and self.verified_k.get(wid) != k - 1:
+            rows.extend(self.origins.get(k - 1, ()))  # a hand-off from a fused state
+        if not rows:
+            return None if wid in self.unchained else (np.empty((0, 3)), 0)
+        return np.array(rows), n_chain
+
+    def verify(self, rep: wire.WorkerReport, m: wire.Measurement,
+               psi_problem: str | None) -> str | None:
+        """None if ``rep`` (tick m.k) is the output of the worker's chain or of an origin it
+        may restart from, else why not (the nearest candidate's difference)."""
+        if psi_problem is not None:
+            return psi_problem
+        got = self.candidates(rep.wid, m.k)
+        if got is None:
+            return None  # unchained: the offline rules alone (checked by the caller)
+        rows, _ = got
+        if len(rows) == 0:
+            return (f"no chain to check it against ({rep.wid!r} has no estimate of tick "
+                    f"{m.k - 1} here and no fused state of that tick is known)")
+        exp = self.check.expected(rep.wid, m, rows)
+        scale = max(1.0, abs(m.z), float(np.max(np.abs(rows))))
+        why = None
+        for row in range(len(rows)):
+            why = exact_problem(rep, exp, row, scale)
+            if why is None:
+                return None
+        return f"not the output of its filter ({len(rows)} candidate origins; nearest: {why})"
+
+    def advance(self, k: int, m: wire.Measurement, accepted: dict[str, wire.WorkerReport],
+                bank_ids: Iterable[str]) -> None:
+        """After tick k: the chain of each worker of the bank is its verified report's
+        estimate, else carried forward from z(k) (a report this replica did not get); a chain
+        older than k − 1 (a tick this replica never saw) is lost."""
+        for wid in bank_ids:
+            rep = accepted.get(wid)
+            if rep is not None:
+                self.x[wid] = (k, np.array(rep.x, dtype=float))
+                self.verified_k[wid] = k
+                self.unchained.discard(wid)
+                continue
+            own = self.x.get(wid)
+            if own is None:
+                continue
+            if own[0] != k - 1:
+                del self.x[wid]
+                self.unchained.add(wid)
+                continue
+            exp = self.check.expected(wid, m, own[1][None, :])
+            self.x[wid] = (k, exp.x[0])

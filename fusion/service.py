@@ -1,8 +1,8 @@
 """The fusion service: the posterior over whichever workers are alive, and the control.
 
 It collects the workers' reports for tick k until every worker whose liveliness token is
-present has reported, or until its deadline (measured from the first sign of tick k: the
-measurement or a report), then fuses (``pac.fusion.core``) and publishes the control on
+present has reported, or until its deadline (measured from the plant's measurement of tick k:
+only a measurement opens a tick), then fuses (``pac.fusion.core``) and publishes the control on
 ``pac/<vehicle>/fusion/<fid>/control``. A killed worker's token vanishes, so fusion stops
 waiting for it at once; a stopped or cut-off one is excluded by the deadline. It serves its
 latest fused state on the ``fusion/<fid>/state`` queryable for workers' hand-offs. Several
@@ -11,14 +11,16 @@ reports, and the plant applies the first valid control per tick.
 
 What it accepts (docs/protocol.md): fields within the scenario's ranges (``wire.Bounds``);
 ticks by the plant's clock (``pac.wire.ticks``: a jump ahead counts once the next measurement
-confirms it; reports more than ``REPORT_LOOKAHEAD`` ticks ahead of it are not kept, and only
-the next tick's open a tick); reports that the offline bank finds
-plausible (``pac.fusion.plausibility``: a forged implausible report beside the real one costs the
-real worker nothing). A worker with no plausible report for ``QUARANTINE_AFTER`` ticks in a
-row is quarantined — out of the bank, not waited for — until it reports plausibly again, and
-then re-enters at the floor. A worker whose token is up but that has sent nothing for
-``SILENT_AFTER`` ticks (a duplicate token left behind by another session, a worker that cannot
-reach this replica) is no longer waited for until it reports again, even late.
+confirms it; reports more than ``REPORT_LOOKAHEAD`` ticks ahead of it are not kept); reports
+that are the output of the worker's filter (``pac.fusion.plausibility``: the offline rules
+as a report arrives, then the exact check against the worker's chain as soon as z(k) and the
+chain of tick k − 1 are known — a forged report beside the real one costs the real worker
+nothing, and junk sent ahead of its measurement never evicts the real report). A worker
+with no plausible report for ``QUARANTINE_AFTER`` ticks in a row is quarantined — out of the
+bank, not waited for — until it reports plausibly again, and then re-enters at the floor. A
+worker whose token is up but that has sent nothing for ``SILENT_AFTER`` ticks (a duplicate
+token left behind by another session, a worker that cannot reach this replica) is no longer
+waited for until it reports again, even late.
 
 A moving bank (docs/protocol.md §6.9): the replica publishes its :class:`wire.Bank` on
 ``fusion/<fid>/bank`` at the start and after every move; from the tick after a move it admits
@@ -40,7 +42,7 @@ from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import moving
 from pac.fusion.core import FusionCore
-from pac.fusion.plausibility import ReportCheck
+from pac.fusion.plausibility import Chains, ReportCheck
 from pac.runtime import LoopRef, RateLimitedLog
 from pac.wire.ticks import MAX_GAP, TickClock
 
@@ -91,6 +93,7 @@ class FusionConfig:
 @dataclass
 class FusionStats:
     ticks: int = 0
+    evicted: int = 0  # unverified reports pushed out by newer ones of the same worker and tick
     fallbacks: int = 0
     late: int = 0
     deadline_hits: int = 0
@@ -103,15 +106,18 @@ class Fusion:
     """Event handling and tick bookkeeping around :class:`FusionCore`, on any :class:`Bus`.
 
     Ticks are fused in order, each when every awaited worker has reported or at its own
-    deadline (counted from the first sign of that tick), never early because a later tick
-    began — except in real time, where a tick still open when a newer measurement is in is
-    closed at once with what it has (fusion never falls behind). In lockstep two replicas thus
-    fuse the same reports and keep identical posteriors. Only the plant's measurements make a
-    tick real; a report for the next tick may overtake its measurement and open it, and none
-    more than a few ticks ahead is kept.
+    deadline (counted from the plant's measurement of that tick), never early because a later
+    tick began — except in real time, where a tick still open when a newer measurement is in
+    is closed at once with what it has (fusion never falls behind). In lockstep two replicas
+    thus fuse the same reports and keep identical posteriors. Only the plant's measurements
+    open a tick; a report that overtakes its measurement is kept (none more than a few ticks
+    ahead) and verified once the measurement is in.
     """
 
-    MAX_CANDIDATES = 4  # reports kept per worker and tick (the real one beside forgeries)
+    #: Unverified reports kept per worker and tick, the newest (a report that arrives before
+    #: its tick can be checked exactly: junk sent ahead of the measurement is pushed out by
+    #: the real report, which exists only after it).
+    MAX_CANDIDATES = 4
     #: Reports further ahead of the plant's clock are not kept. Not 1: in lockstep a worker's
     #: report of tick k+1 can reach a replica before the plant's measurement of tick k does
     #: (seen: 2 ticks, on another link), and both replicas must fuse the same reports.
@@ -125,6 +131,7 @@ class Fusion:
         sc = cfg.loop.scenario
         self.core = FusionCore(sc, cfg.fid, cfg.loop.run_id)
         self.check = ReportCheck(sc)
+        self.chains = Chains(self.check, sc.hypothesis_ids)
         self.bounds = wire.Bounds.for_scenario(sc)
         self.clock = TickClock()
         self.rejects = wire.RejectCounter()
@@ -134,9 +141,11 @@ class Fusion:
         self.reported_k: dict[str, int] = {}  # wid -> newest tick it reported (even late)
         self.streak: dict[str, int] = {}  # wid -> ticks in a row with only implausible reports
         self.quarantined: set[str] = set()
-        self.pending: dict[int, dict[str, list[wire.WorkerReport]]] = {}
-        self.seen_at: dict[int, float] = {}  # tick -> first sign of it (monotonic)
-        self.psi_cmd: dict[int, float] = {}  # tick -> ψ_cmd(k) of the plant's measurement
+        self.pending: dict[int, dict[str, list[wire.WorkerReport]]] = {}  # not yet checkable
+        self.verified: dict[int, dict[str, wire.WorkerReport]] = {}  # the worker's output
+        self.refused: dict[int, set[str]] = {}  # workers with an implausible report of the tick
+        self.seen_at: dict[int, float] = {}  # tick -> its measurement's arrival (monotonic)
+        self.meas: dict[int, wire.Measurement] = {}  # tick -> the plant's measurement
         self.last_k = -1
         self.adopt_pending = False  # a fresh replica joined a running loop: adopt a peer
         self.adopt_tried = False
@@ -190,22 +199,23 @@ class Fusion:
                 self._reject(f"Measurement.k: {m.k} does not continue from tick "
                              f"{self.clock.k}", wire.RejectReason.TICK)
                 return
-            if m.k in self.psi_cmd or m.k <= self.last_k:
+            if m.k in self.meas or m.k <= self.last_k:
                 return  # a duplicate, or a tick already fused
-            # else a recent tick overtaken by the next one (another route): still its ψ_cmd
+            # else a recent tick overtaken by the next one (another route): still its tick
         k = m.k
-        self.psi_cmd[k] = m.psi_cmd
-        for old in [j for j in self.psi_cmd if j < k - MAX_GAP]:
-            del self.psi_cmd[old]
+        self.meas[k] = m
+        for old in [j for j in self.meas if j < k - MAX_GAP]:
+            del self.meas[old]
         now_k = self.clock.k
         assert now_k is not None
-        for old in [j for j in self.pending if j > now_k + self.REPORT_LOOKAHEAD]:
-            del self.pending[old]  # a confirmed jump back
+        for d in (self.pending, self.verified, self.refused):
+            for old in [j for j in d if j > now_k + self.REPORT_LOOKAHEAD]:
+                del d[old]  # a confirmed jump back
         if self.last_k < 0 and now_k > 0 and not self.adopt_tried:
             self.adopt_pending = self.adopt_tried = True
-        for j in [k, *self.pending]:
-            if self.last_k < j <= now_k + 1:
-                self.seen_at.setdefault(j, now)
+        if k > self.last_k:
+            self.seen_at.setdefault(k, now)  # the deadline starts at the measurement
+            self._verify_pending(k)
 
     def on_worker_ready(self, key: str, payload: bytes) -> None:
         """A worker's answer to the plant's probe: its reports can reach this replica."""
@@ -255,14 +265,63 @@ class Fusion:
         if rep.k <= self.last_k:
             self.stats.late += 1
             return
+        if rep.wid in self.verified.get(rep.k, {}):
+            return  # its tick has the worker's output already (a copy, or a forgery after it)
+        m = self.meas.get(rep.k)
+        why = self.check.problem(rep, None if m is None else m.psi_cmd)
+        if why is not None:  # the offline rules: before it takes a slot
+            self._implausible(rep, why)
+            return
+        if self.checkable(rep.k):
+            self._admit(rep)
+            return
         candidates = self.pending.setdefault(rep.k, {}).setdefault(rep.wid, [])
         if len(candidates) >= self.MAX_CANDIDATES:
-            self._reject(f"WorkerReport: more than {self.MAX_CANDIDATES} reports of "
-                         f"{rep.wid!r} for tick {rep.k}")
-            return
+            candidates.pop(0)  # the oldest: the real report comes after its measurement
+            self.stats.evicted += 1
         candidates.append(rep)
-        if rep.k <= ref + 1:
-            self.seen_at.setdefault(rep.k, now)  # a report may overtake its measurement
+
+    def checkable(self, k: int) -> bool:
+        """Whether a report of tick k can be checked exactly now: its measurement is in and
+        every chain holds tick k − 1 (this replica fused it)."""
+        return k == self.last_k + 1 and k in self.meas
+
+    def _admit(self, rep: wire.WorkerReport) -> None:
+        """The exact check of a report of a checkable tick: kept if it is the worker's
+        output, else counted as implausible."""
+        m = self.meas[rep.k]
+        why = self.chains.verify(rep, m, self.check.problem(rep, m.psi_cmd))
+        if why is None:
+            self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
+        else:
+            self._implausible(rep, why)
+
+    def _verify_pending(self, k: int) -> None:
+        """Check the reports of tick k kept before it was checkable, oldest first."""
+        if not self.checkable(k):
+            return
+        for wid, reps in self.pending.pop(k, {}).items():
+            for rep in reps:
+                if wid not in self.verified.get(k, {}):
+                    self._admit(rep)
+
+    def _implausible(self, rep: wire.WorkerReport, why: str) -> None:
+        wid, k = rep.wid, rep.k
+        self.refused.setdefault(k, set()).add(wid)
+        self.stats.implausible[wid] = self.stats.implausible.get(wid, 0) + 1
+        self._reject(f"WorkerReport of {wid} for tick {k}: {why}", wire.RejectReason.IMPLAUSIBLE)
+        self.ratelog.warning(f"implausible-{wid}", "fusion %s: implausible report of %s for "
+                             "tick %d: %s", self.cfg.fid, wid, k, why)
+
+    def on_peer_control(self, key: str, payload: bytes) -> None:
+        """Another replica's control: its fused x̂(k|k) is an origin a restarted worker may
+        hand off from (``fusion/<fid>/state`` serves the same estimate)."""
+        c = wire.try_decode_replica(wire.decode_fusion_control, key, payload, None,
+                                    run=self.cfg.loop.run_id, bounds=self.bounds,
+                                    replicas=self.cfg.loop.fusion_ids)
+        if c is not None and c.fid != self.cfg.fid and self.measured_k is not None \
+                and self.measured_k - MAX_GAP <= c.k <= self.measured_k:
+            self.chains.add_origin(c.k, c.x)
 
     def _reject(self, what: str, reason: wire.RejectReason = wire.RejectReason.RANGE) -> None:
         self.rejects.record(wire.WireError(what, reason=reason))
@@ -291,7 +350,7 @@ class Fusion:
         if not self.seen_at or self.held is not None:
             return None
         k = min(self.seen_at)
-        got = self.pending.get(k, {})
+        got = self.verified.get(k, {})
         awaited = self.known - self.quarantined if self.first_round(k) else self.awaited(k)
         complete = bool(got) and awaited <= set(got)
         newer = self.cfg.realtime and self.clock.k is not None and self.clock.k > k
@@ -304,23 +363,11 @@ class Fusion:
             return self.fuse(k)
         return None
 
-    def _plausible(self, k: int, candidates: dict[str, list[wire.WorkerReport]]
-                   ) -> dict[str, wire.WorkerReport]:
-        """The first plausible report of each worker; implausible ones counted, quarantine
-        kept up to date."""
-        psi = self.psi_cmd.get(k)  # None: the measurement of tick k is not in, u unchecked
-        out: dict[str, wire.WorkerReport] = {}
-        for wid, reps in candidates.items():
-            for rep in reps:
-                why = self.check.problem(rep, psi)
-                if why is None:
-                    out[wid] = rep
-                    break
-                self.stats.implausible[wid] = self.stats.implausible.get(wid, 0) + 1
-                self._reject(f"WorkerReport of {wid} for tick {k}: {why}",
-                             wire.RejectReason.IMPLAUSIBLE)
-                self.ratelog.warning(f"implausible-{wid}", "fusion %s: implausible report of "
-                                     "%s for tick %d: %s", self.cfg.fid, wid, k, why)
+    def _plausible(self, k: int) -> dict[str, wire.WorkerReport]:
+        """The verified report of each worker for tick k; quarantine kept up to date."""
+        self._verify_pending(k)
+        out = self.verified.pop(k, {})
+        for wid in sorted(set(out) | self.refused.pop(k, set())):
             if wid in out:
                 self.streak[wid] = 0
                 if wid in self.quarantined:
@@ -336,15 +383,19 @@ class Fusion:
                                 "reports", self.cfg.fid, wid, self.streak[wid])
         return out
 
+    def _drop_ticks(self, upto: int) -> None:
+        for d in (self.pending, self.verified, self.refused, self.seen_at):
+            for old in [j for j in d if j <= upto]:
+                del d[old]
+
     def fuse(self, k: int) -> wire.FusionControl | None:
-        candidates = self.pending.pop(k, {})
-        for old in [j for j in self.pending if j <= k]:
-            del self.pending[old]
-        for old in [j for j in self.seen_at if j <= k]:
-            del self.seen_at[old]
-        reports = self._plausible(k, candidates)
+        reports = self._plausible(k)
+        self._drop_ticks(k)
         rejected_now = self.rejects.total
         self.last_k = k
+        m = self.meas.get(k)
+        if m is not None:
+            self.chains.advance(k, m, reports, self.known)
         try:
             fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since,
                                    present=self.alive - self.quarantined,
@@ -357,6 +408,9 @@ class Fusion:
                                  self.cfg.fid, k, exc)
             return None
         self._rejected_since = rejected_now
+        if fused.state is not None:
+            self.chains.add_origin(k, fused.state.x)
+        self._verify_pending(k + 1)
         self.stats.ticks += 1
         if fused.control.fallback:
             self.stats.fallbacks += 1
@@ -384,6 +438,8 @@ class Fusion:
         added, retired = move.added, move.retired.id
         self.check.admit(added)
         self.check.retire(retired)
+        self.chains.join(added.id)
+        self.chains.retire(retired)
         self.known = set(self.core.ids)
         self.retired.add(retired)
         for d in (self.streak, self.reported_k, self.stats.implausible):
@@ -454,10 +510,9 @@ class Fusion:
             self.known = set(self.core.ids)
             self.publish_bank(st.k + 1)
         self.last_k = st.k
-        for old in [j for j in self.seen_at if j <= st.k]:
-            del self.seen_at[old]
-        for old in [j for j in self.pending if j <= st.k]:
-            del self.pending[old]
+        self.chains.forget_all(self.known)  # the workers' chains start again here
+        self.chains.add_origin(st.k, st.x)
+        self._drop_ticks(st.k)
         log.info("fusion %s: adopted the posterior of replica %s at tick %d", self.cfg.fid,
                  st.fid, st.k)
         return True
@@ -504,6 +559,7 @@ def main(cfg: FusionConfig, stop: threading.Event,
         # Callbacks only enqueue (they run on zenoh threads and must not block).
         bus.subscribe(wire.measurement_key(v), lambda k, p: events.put(("m", k, p)))
         bus.subscribe(wire.worker_reports_expr(v), lambda k, p: events.put(("r", k, p)))
+        bus.subscribe(wire.fusion_controls_expr(v), lambda k, p: events.put(("c", k, p)))
         # after the inputs: answers that reach this replica prove their routes too
         bus.subscribe(wire.ready_expr(v, wire.ROLE_WORKER), lambda k, p: events.put(("w", k, p)))
         bus.subscribe(wire.probe_key(v), lambda k, p: events.put(("p", k, p)))
@@ -535,6 +591,8 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_worker_ready(key, data)  # type: ignore[arg-type]
                 elif kind == "p":
                     fusion.on_probe(data)  # type: ignore[arg-type]
+                elif kind == "c":
+                    fusion.on_peer_control(key, data)  # type: ignore[arg-type]
                 else:
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
             if not fusion.release(now):

@@ -161,3 +161,67 @@ def plausible_report(sc: scenario.Scenario, wid: str, k: int, *, below: float = 
         run=run, k=k, wid=wid, theta={"J": h.J, "C": h.C},
         loglik=-0.5 * math.log(2 * math.pi * seq.innovation_variance(k)) - below, u=u, x=x,
         P=tuple(tuple(float(v) for v in row) for row in 0.5 * (P + P.T)))
+
+
+class ExactWorkers:
+    """The plant's measurements of a noise-free vehicle of inertia ``J`` (the scenario's C)
+    under the controls ``u(k)``, and the reports the workers' own filters
+    (``pac.workers.hypothesis.HypothesisFilter``) make of them: what fusion's exact check
+    accepts. ``report(wid, k)`` steps that worker's filter through every measurement up to k
+    (a report not sent is a report lost); ``hand_off(wid, k, x)`` restarts it from a fused
+    x̂(k|k), as a restarted worker or a newcomer does."""
+
+    def __init__(self, sc: scenario.Scenario, J: float, u: Callable[[int], float] = lambda k: 0.0,
+                 run: str = "r1", psi_cmd: float = 0.0) -> None:
+        import numpy as np
+
+        from pac.core import model
+
+        self.sc, self.run, self.u, self.psi_cmd = sc, run, u, psi_cmd
+        self.Phi, self.G = model.discrete_model(J, sc.C, sc.T, sc.gain, sc.dt)
+        self.x = np.zeros(3)
+        self.ms: list[Any] = []
+        self.filters: dict[str, Any] = {}
+
+    def measurement(self, k: int) -> Any:
+        from pac import wire
+
+        while len(self.ms) <= k:
+            j = len(self.ms)
+            u_prev = self.u(j - 1) if j > 0 else 0.0
+            if j > 0:
+                self.x = self.Phi @ self.x + self.G * u_prev
+            self.ms.append(wire.Measurement(run=self.run, k=j, t=j * self.sc.dt,
+                                            z=float(self.x[0]), u_applied=u_prev,
+                                            psi_cmd=self.psi_cmd))
+        return self.ms[k]
+
+    def _filter(self, wid: str, theta: tuple[float, float] | None) -> Any:
+        from pac.workers.hypothesis import HypothesisFilter
+        from pac.workers.service import own_hypothesis, own_sequences
+
+        if wid not in self.filters:
+            h = own_hypothesis(self.sc, wid, theta)
+            self.filters[wid] = HypothesisFilter(self.sc, h, own_sequences(self.sc, h))
+        return self.filters[wid]
+
+    def hand_off(self, wid: str, k: int, x: Any, theta: tuple[float, float] | None = None
+                 ) -> None:
+        import numpy as np
+
+        self._filter(wid, theta).hand_off(k, np.asarray(x, dtype=float))
+
+    def report(self, wid: str, k: int, theta: tuple[float, float] | None = None) -> Any:
+        from pac import wire
+
+        f = self._filter(wid, theta)
+        out = None
+        start = 0 if f.k is None else f.k + 1
+        for j in range(start, k + 1):
+            m = self.measurement(j)
+            out = f.step(j, m.z, m.u_applied, m.psi_cmd)
+        assert out is not None and out.k == k, f"{wid} holds tick {f.k}, asked for {k}"
+        return wire.WorkerReport(
+            run=self.run, k=k, wid=wid, theta=f.theta, loglik=out.loglik, u=out.u,
+            x=tuple(float(v) for v in out.x),
+            P=tuple(tuple(float(v) for v in row) for row in 0.5 * (out.P + out.P.T)))

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import plausible_report
+from conftest import ExactWorkers, plausible_report
 
 from pac import wire
 from pac.bus import MemoryNetwork
@@ -201,6 +201,13 @@ def test_adopt_continues_a_moved_bank(moving_sc: scenario.Scenario) -> None:
     assert dict(ca.posterior) == dict(cb.posterior) and ca.u == cb.u
 
 
+def square_wave(k: int) -> float:
+    """±50 V every 3 ticks: excites the heading enough that the bank tells J apart within
+    tens of ticks (a noise-free vehicle of J = 4·J0 makes j4 lead; in sim2 with a 1 s dwell
+    the bank moves at tick 16)."""
+    return 50.0 if (k // 3) % 2 else -50.0
+
+
 def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
         moving_sc: scenario.Scenario) -> None:
     sc = moving_sc
@@ -215,19 +222,22 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     fusion = Fusion(FusionConfig(LoopRef(sc, RUN), fid="a", deadline=0.5), net.bus())
     for w in sc.hypothesis_ids:
         fusion.on_liveliness(wire.alive_key("auv0", "worker", w), True)
+    ex = ExactWorkers(sc, 4 * 2560.0, u=square_wave, run=RUN)
 
     def tick(k: int, reports: dict[str, wire.WorkerReport], now: float) -> None:
-        fusion.on_measurement(wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0,
-                                               psi_cmd=0.0).encode(), now)
+        fusion.on_measurement(ex.measurement(k).encode(), now)
         for w, rep in reports.items():
             fusion.on_report(wire.worker_report_key("auv0", w), rep.encode(), now)
 
-    for k in range(DWELL_TICKS):
-        tick(k, favour_last(sc, fusion.core.bank, k), float(k))
+    k = 0
+    while not banks or banks[-1].move is None:
+        assert k < 60, "the bank never moved"
+        tick(k, {w: ex.report(w, k) for w in fusion.core.ids}, float(k))
         fusion.poll(k + 0.01)
-    k = DWELL_TICKS - 1
+        k += 1
+    k -= 1  # the move's tick
     assert [c.k for c in controls] == list(range(k))  # u(k) is held: m1 is not up yet
-    assert banks and banks[-1].k == k + 1 and banks[-1].move is not None
+    assert banks[-1].k == k + 1 and banks[-1].move is not None
     assert banks[-1].slots[0] == wire.BankSlot(id="m1", J=15360.0, C=150.0)
     assert banks[-1].added == 1
     assert fusion.known == {"m1", "j2", "j3", "j4"}
@@ -237,18 +247,20 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     fusion.on_worker_ready(wire.ready_key("auv0", wire.ROLE_WORKER, "m1"), wire.Ready(
         run=RUN, n=k, role=wire.ROLE_WORKER, id="m1").encode())  # it answered the probe
     assert fusion.release(k + 0.04) and controls[-1].k == k
-    # tick k + 1: m1 of the wrong θ is refused (mismatch), the retired j1 dropped silently
-    m1 = moving.Slot("m1", 15360.0, 150.0)
+    # tick k + 1: m1 of the wrong θ is refused (mismatch), the retired j1 dropped silently;
+    # m1 hands off from the fused x̂(k|k), the origin its first report is checked from
+    m1 = (15360.0, 150.0)
+    ex.hand_off("m1", k, controls[-1].x, theta=m1)
+    ex.hand_off("wrong", k, controls[-1].x, theta=(10240.0, 150.0))
+    wrong = dataclasses.replace(ex.report("wrong", k + 1), wid="m1")
     before = fusion.rejects.snapshot().get("mismatch", 0)
-    wrong = slot_report(sc, moving.Slot("m1", 10240.0, 150.0), k + 1)
-    reps = {w: slot_report(sc, s, k + 1) for w, s in
-            zip(fusion.core.ids, fusion.core.bank.slots, strict=True)}
-    tick(k + 1, {"m1": wrong, "j1": slot_report(sc, moving.Slot("j1", 2560.0, 150.0), k + 1)},
-         k + 1.0)
+    tick(k + 1, {"m1": wrong, "j1": ex.report("j1", k + 1)}, k + 1.0)
     assert fusion.rejects.snapshot().get("mismatch", 0) == before + 1
     assert fusion.poll(k + 1.01) is None  # m1 awaited: its token is up
+    reps = {w: ex.report(w, k + 1, theta=m1 if w == "m1" else None) for w in fusion.core.ids}
     tick(k + 1, reps, k + 1.02)
     c = fusion.poll(k + 1.03)
     assert c is not None and c.k == k + 1 and set(c.alive) == {"m1", "j2", "j3", "j4"}
+    assert not fusion.stats.implausible  # m1's report is the output of its filter
     assert math.isclose(c.posterior["m1"], sc.floor, rel_tol=0.5)  # entered at about ε
-    assert fusion.check.problem(reps["m1"], 0.0) is None and m1.id in fusion.check.offline
+    assert "m1" in fusion.check.offline

@@ -223,7 +223,7 @@ def run_ticks(sc: Scenario, fusion: Fusion, ticks: range, forge: object = None,
         for rep in (forge(k) if callable(forge) else []):  # type: ignore[operator]
             send(fusion, rep, t)
         for w in sc.hypothesis_ids:
-            send(fusion, plausible_report(sc, w, k, below=(below or {}).get(w, 0.5 * k % 3)),
+            send(fusion, plausible_report(sc, w, k, below=(below or {}).get(w, 0.0)),
                  t + 0.01)
         assert fusion.poll(t + 0.02) is not None
 
@@ -256,13 +256,17 @@ def test_a_persistent_liar_is_quarantined_and_reenters_at_the_floor(sc: Scenario
     fusion, controls = make_fusion(sc)
     run_ticks(sc, fusion, range(5))
     liar_ticks = range(5, 5 + Fusion.QUARANTINE_AFTER + 2)
+    waits = 0
     for k in liar_ticks:  # j1 lies alone (its real reports stopped): not its own LQ control
         fusion.on_measurement(measurement(k), float(k))
         real = plausible_report(sc, "j1", k)
         send(fusion, wire.WorkerReport(**{**real.__dict__, "u": real.u + 5.0}), k)
         for w in sc.hypothesis_ids[1:]:
             send(fusion, plausible_report(sc, w, k), k + 0.01)
-        assert fusion.poll(k + 0.02) is not None, k  # not waiting for the liar
+        if fusion.poll(k + 0.02) is None:  # its real report may still come: waited for
+            waits += 1
+            assert fusion.poll(k + 0.6) is not None, k  # its deadline
+    assert waits == Fusion.QUARANTINE_AFTER  # then not waited for any more
     assert fusion.quarantined == {"j1"}
     assert controls[-1].quarantined == ("j1",) and "j1" not in controls[-1].posterior
     run_ticks(sc, fusion, range(liar_ticks.stop, liar_ticks.stop + 1),
