@@ -192,6 +192,8 @@ class Chains:
     def candidates(self, wid: str, k: int) -> tuple[Array, int] | None:
         """The previous estimates a report of ``wid`` for tick k may come from (rows), and
         how many of the first rows are its own chain (0 or 1); None if unchained."""
+        if wid in self.unchained:
+            return None
         own = self.x.get(wid)
         rows: list[Array] = []
         if own is not None and own[0] == k - 1:
@@ -199,9 +201,7 @@ class Chains:
         n_chain = len(rows)
         if k > 0 and self.verified_k.get(wid) != k - 1:
             rows.extend(self.origins.get(k - 1, ()))  # a hand-off from a fused state
-        if not rows:
-            return None if wid in self.unchained else (np.empty((0, 3)), 0)
-        return np.array(rows), n_chain
+        return (np.array(rows) if rows else np.empty((0, 3))), n_chain
 
     def verify(self, rep: wire.WorkerReport, m: wire.Measurement,
                psi_problem: str | None) -> str | None:

@@ -182,6 +182,7 @@ class ExactWorkers:
         self.x = np.zeros(3)
         self.ms: list[Any] = []
         self.filters: dict[str, Any] = {}
+        self.last: dict[str, Any] = {}  # wid -> its newest report
 
     def measurement(self, k: int) -> Any:
         from pac import wire
@@ -215,13 +216,16 @@ class ExactWorkers:
         from pac import wire
 
         f = self._filter(wid, theta)
+        if f.k == k and wid in self.last and self.last[wid].k == k:
+            return self.last[wid]
         out = None
         start = 0 if f.k is None else f.k + 1
         for j in range(start, k + 1):
             m = self.measurement(j)
             out = f.step(j, m.z, m.u_applied, m.psi_cmd)
         assert out is not None and out.k == k, f"{wid} holds tick {f.k}, asked for {k}"
-        return wire.WorkerReport(
+        self.last[wid] = wire.WorkerReport(
             run=self.run, k=k, wid=wid, theta=f.theta, loglik=out.loglik, u=out.u,
             x=tuple(float(v) for v in out.x),
             P=tuple(tuple(float(v) for v in row) for row in 0.5 * (out.P + out.P.T)))
+        return self.last[wid]

@@ -1,0 +1,219 @@
+"""Fusion's exact check of worker reports (``pac.fusion.plausibility.Chains``, ``pac.core.chain``)
+and which events open a tick, on the in-memory bus.
+
+Reference: a report of tick k is the output of the worker's own filter
+(``pac.workers.hypothesis.HypothesisFilter``, docs/architecture.md §4) from its x̂_i(k−1|k−1),
+or — a worker without a verified report of k − 1 — from the prior at tick 0 or a fused
+x̂(k−1|k−1) of one of the run's replicas (docs/protocol.md §8.1). The reports below are made by
+that filter (conftest.ExactWorkers) on a noise-free vehicle of J = J0 under a ±50 V square
+wave, so that the estimates move every tick.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import ExactWorkers
+
+from pac import wire
+from pac.bus import MemoryNetwork
+from pac.core import chain, scenario
+from pac.fusion.plausibility import Chains, ReportCheck
+from pac.fusion.service import Fusion, FusionConfig
+from pac.runtime import LoopRef
+
+RUN = "r1"
+V = "auv0"
+
+
+def square_wave(k: int) -> float:
+    return 50.0 if (k // 3) % 2 else -50.0
+
+
+@pytest.fixture(scope="module")
+def sc() -> scenario.Scenario:
+    return scenario.load("sim1")
+
+
+def make(sc: scenario.Scenario, fusion_ids: tuple[str, ...] | None = None
+         ) -> tuple[Fusion, list[wire.FusionControl], ExactWorkers]:
+    net = MemoryNetwork()
+    controls: list[wire.FusionControl] = []
+    net.bus().subscribe(wire.fusion_control_key(V, "a"), lambda k, p: controls.append(
+        wire.decode_fusion_control(p)))
+    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=fusion_ids), fid="a",
+                                 deadline=0.5), net.bus())
+    for w in sc.hypothesis_ids:
+        fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
+    return fusion, controls, ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
+
+
+def send(fusion: Fusion, rep: wire.WorkerReport, now: float) -> None:
+    fusion.on_report(wire.worker_report_key(V, rep.wid), rep.encode(), now)
+
+
+def tick(fusion: Fusion, ex: ExactWorkers, k: int, reports: list[wire.WorkerReport]
+         ) -> wire.FusionControl:
+    fusion.on_measurement(ex.measurement(k).encode(), float(k))
+    for rep in reports:
+        send(fusion, rep, k + 0.01)
+    c = fusion.poll(k + 0.02) or fusion.poll(k + 0.6)  # complete, else at its deadline
+    assert c is not None and c.k == k
+    return c
+
+
+def test_the_check_is_the_workers_own_filter(sc: scenario.Scenario) -> None:
+    """pac.core.chain from the worker's previous estimate gives its report of the next tick
+    (x̂ within X_RTOL of the scale, ℓ and u to rounding)."""
+    ex = ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
+    check = ReportCheck(sc)
+    prev = ex.report("j3", 0)
+    for k in range(1, 30):
+        rep = ex.report("j3", k)
+        exp = check.expected("j3", ex.measurement(k), np.array([prev.x]))
+        assert isinstance(exp, chain.Expected)
+        np.testing.assert_allclose(exp.x[0], rep.x, rtol=0, atol=1e-12 * max(1, abs(rep.x[0])))
+        assert abs(exp.loglik[0] - rep.loglik) <= 1e-12 and abs(exp.u[0] - rep.u) <= 1e-9
+        prev = rep
+
+
+def test_real_reports_pass_and_a_lost_report_is_carried_forward(sc: scenario.Scenario) -> None:
+    fusion, _, ex = make(sc)
+    for k in range(25):
+        lost = 5 <= k <= 7  # j2's reports of ticks 5-7 never reach this replica
+        c = tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids
+                                 if not (lost and w == "j2")])
+        assert set(c.alive) == set(sc.hypothesis_ids) - ({"j2"} if lost else set()), k
+    assert not fusion.stats.implausible and not fusion.quarantined
+    assert fusion.chains.x["j2"][0] == 24
+
+
+def test_a_drifting_forger_is_implausible_and_says_by_how_much(sc: scenario.Scenario) -> None:
+    """j2's own filter with a bias added to x̂, u consistent with it, exact P, ℓ of the real
+    report: every offline rule holds; the exact check refuses it and the real report is fused."""
+    fusion, _, ex = make(sc)
+    for k in range(3):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids])
+    k = 3
+    real = ex.report("j2", k)
+    L = fusion.check.offline["j2"].seq.gain(k)
+    x = (real.x[0] + 1e-3, real.x[1], real.x[2])
+    u = -float(L[0] * (x[0] - ex.psi_cmd) + L[1] * x[1] + L[2] * x[2])
+    forged = dataclasses.replace(real, x=x, u=u)
+    assert fusion.check.problem(forged, ex.psi_cmd) is None  # offline rules: plausible
+    fusion.on_measurement(ex.measurement(k).encode(), float(k))
+    send(fusion, forged, k + 0.001)
+    for w in sc.hypothesis_ids:
+        send(fusion, ex.report(w, k), k + 0.01)
+    c = fusion.poll(k + 0.02)
+    assert c is not None and set(c.alive) == set(sc.hypothesis_ids)
+    assert fusion.stats.implausible == {"j2": 1}
+    last = str(fusion.rejects.last)
+    assert "x[0]" in last and repr(x[0]) in last and "differs by 0.001" in last, last
+
+
+def test_junk_ahead_neither_opens_a_tick_nor_evicts_the_real_report(
+        sc: scenario.Scenario) -> None:
+    """Five offline-plausible junk reports of j1 for k + 1, sent as soon as tick k is fused:
+    no tick opens (no deadline runs before z(k+1)); the real report, sent after its
+    measurement, pushes the oldest out and is fused."""
+    fusion, controls, ex = make(sc)
+    for k in range(3):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids])
+    k = 3
+    real = ex.report("j1", k)
+    for n in range(Fusion.MAX_CANDIDATES + 1):
+        send(fusion, dataclasses.replace(real, x=(real.x[0], real.x[1] + n + 1, real.x[2]),
+                                         u=real.u - float(fusion.check.offline["j1"].seq.gain(
+                                             k)[1]) * (n + 1)), 10.0)
+    assert not fusion.seen_at and fusion.poll(100.0) is None  # no tick without z(k)
+    assert len(controls) == 3
+    fusion.on_measurement(ex.measurement(k).encode(), 100.0)
+    assert fusion.stats.implausible == {"j1": Fusion.MAX_CANDIDATES}  # checked once z(k) is in
+    assert fusion.stats.evicted == 1
+    for w in sc.hypothesis_ids:
+        send(fusion, ex.report(w, k), 100.01)
+    c = fusion.poll(100.02)  # complete: j1's real report is in
+    assert c is not None and c.k == k and set(c.alive) == set(sc.hypothesis_ids)
+
+
+def test_a_restart_starts_from_a_fused_state_and_nowhere_else(sc: scenario.Scenario) -> None:
+    """j3 is gone for ticks 5-8 and restarts at tick 9 from the fused x̂(8|8) this replica
+    published: accepted. A report of tick 9 from any other origin is refused, and so is a
+    restart claimed for j1, whose report of tick 8 was verified here."""
+    fusion, controls, ex = make(sc)
+    for k in range(9):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids
+                             if not (w == "j3" and k >= 5)])
+    fused_8 = controls[-1].x
+    k = 9
+    fusion.on_measurement(ex.measurement(k).encode(), float(k))
+    elsewhere = ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
+    for j in range(k):
+        elsewhere.measurement(j)
+    elsewhere.hand_off("j3", 8, np.array(fused_8) + np.array([0.5, 0.0, 0.0]))
+    send(fusion, elsewhere.report("j3", k), k + 0.001)  # an arbitrary chain restart
+    claim = ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
+    claim.hand_off("j1", 8, fused_8)
+    send(fusion, claim.report("j1", k), k + 0.001)  # a restart of a worker that did not stop
+    assert fusion.stats.implausible == {"j3": 1, "j1": 1}
+    ex.hand_off("j3", 8, fused_8)
+    for w in sc.hypothesis_ids:
+        send(fusion, ex.report(w, k), k + 0.01)
+    c = fusion.poll(k + 0.02)
+    assert c is not None and set(c.alive) == set(sc.hypothesis_ids)
+    assert fusion.stats.implausible == {"j3": 1, "j1": 1}
+
+
+def test_a_peer_replicas_fused_state_is_an_origin_an_outsiders_is_not(
+        sc: scenario.Scenario) -> None:
+    """In real time two replicas may fuse different reports: j4 restarting from replica b's
+    x̂(k−1|k−1) (learnt from b's control) is accepted at a; an origin on the control key of a
+    replica the run does not have is not."""
+    fusion, controls, ex = make(sc, fusion_ids=("a", "b"))
+    for k in range(6):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids if w != "j4" or k < 4])
+    own = controls[-1]
+    for fid, dx in (("b", 0.25), ("evil", 0.5)):
+        peer = dataclasses.replace(own, fid=fid, x=(own.x[0] + dx, own.x[1], own.x[2]))
+        fusion.on_peer_control(wire.fusion_control_key(V, fid), peer.encode())
+    k = 6
+    fusion.on_measurement(ex.measurement(k).encode(), float(k))
+    outsider = ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
+    for j in range(k):
+        outsider.measurement(j)
+    outsider.hand_off("j4", 5, (own.x[0] + 0.5, own.x[1], own.x[2]))
+    send(fusion, outsider.report("j4", k), k + 0.001)
+    assert fusion.stats.implausible == {"j4": 1}
+    ex.hand_off("j4", 5, (own.x[0] + 0.25, own.x[1], own.x[2]))
+    for w in sc.hypothesis_ids:
+        send(fusion, ex.report(w, k), k + 0.01)
+    c = fusion.poll(k + 0.02)
+    assert c is not None and "j4" in c.alive and fusion.stats.implausible == {"j4": 1}
+
+
+def test_a_newcomer_starts_from_a_fused_state_an_adopting_replica_from_its_first_report(
+        sc: scenario.Scenario) -> None:
+    """Chains alone: a moving bank's newcomer (no chain) is accepted only from an origin; a
+    replica that adopted a peer's state mid-run knows no chain and takes each worker's first
+    offline-plausible report as its start."""
+    ex = ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
+    check = ReportCheck(sc)
+    chains = Chains(check, sc.hypothesis_ids)
+    fused = (0.3, -0.1, 0.02)
+    chains.join("j2")  # as a newcomer: no chain
+    chains.add_origin(4, fused)
+    m = ex.measurement(5)
+    for j in range(5):
+        ex.measurement(j)
+    ex.hand_off("j2", 4, fused)
+    rep = ex.report("j2", 5)
+    assert chains.verify(rep, m, None) is None
+    elsewhere = dataclasses.replace(rep, x=(rep.x[0] + 1e-6, rep.x[1], rep.x[2]))
+    assert chains.verify(elsewhere, m, None) is not None
+    chains.forget_all(sc.hypothesis_ids)
+    assert chains.candidates("j1", 5) is None  # unchained: the offline rules alone
+    chains.advance(5, m, {"j1": ex.report("j1", 5)}, sc.hypothesis_ids)
+    assert "j1" not in chains.unchained and chains.x["j1"][0] == 5
