@@ -352,6 +352,118 @@ def start_report_future(bus: ZenohBus, run_id: str, tracker: TickTracker, *, wid
     return Attack("report-future", body)
 
 
+# 9. a babbling or lying worker -----------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=4)
+def _offline(sc: Scenario) -> dict[str, Any]:
+    """What anyone knows of the bank from the scenario alone: each hypothesis's offline
+    covariances, innovation variances and LQ gains (pac.core.bank, paper §V)."""
+    from pac.core import bank
+
+    return dict(zip(sc.hypothesis_ids, bank.hypothesis_sequences(sc), strict=True))
+
+
+def _offline_plausible(sc: Scenario, run_id: str, wid: str, k: int, x: Sequence[float],
+                       psi_cmd: float, loglik: float | None = None) -> dict[str, Any]:
+    """A report of ``wid`` for tick k that every measurement-free rule accepts: P = P_i(k|k),
+    ℓ at most the bound −½·ln 2πS_i(k) (at it unless ``loglik``), u = −L_i(k)(x − x_ref)."""
+    seq = _offline(sc)[wid]
+    P = seq.covariance(k)
+    bound = -0.5 * math.log(2.0 * math.pi * seq.innovation_variance(k))
+    L = seq.gain(k)
+    u = -float(L[0] * (x[0] - psi_cmd) + L[1] * x[1] + L[2] * x[2])
+    return {"v": 1, "run": run_id, "k": k, "wid": wid, "theta": _theta(sc, wid),
+            "loglik": bound if loglik is None else min(loglik, bound), "u": u,
+            "x": [float(v) for v in x],
+            "P": [[float(v) for v in row] for row in 0.5 * (P + P.T)]}
+
+
+def start_report_babble(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Scenario, *,
+                        wid: str, per_tick: int = 4, at_tick: int = 20,
+                        timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """As soon as z(k) is seen, ``per_tick`` reports of ``wid`` for tick k + 1, each
+    plausible by every rule that needs no measurement (``_offline_plausible``, ψ_cmd of z(k))
+    but not its filter's output (x = the last real x̂ of the mesh's measurement, z(k),
+    shifted by 1, 2, … degrees): ahead of the real report, they fill fusion's candidate
+    slots; one alone, ahead of z(k + 1), opened tick k + 1 at fusion. ``bus`` may be the
+    worker's own identity (the secure profile's babbling worker)."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        key = wire.worker_report_key(V, wid)
+        k = tracker.tick - 1
+        a.stats["sent"] = 0
+        while not a.stopping.is_set() and not tracker.finished:
+            nxt = tracker.next_tick(k, 0.2)
+            if nxt is None or tracker.last is None:
+                continue
+            k = nxt
+            m = unpack(tracker.last)
+            for n in range(per_tick):
+                bus.publish(key, pack(_offline_plausible(
+                    sc, run_id, wid, k + 1, (float(m["z"]) + n + 1.0, 0.0, 0.0),
+                    float(m["psi_cmd"]))))
+            a.count("sent", per_tick)
+        a.stats["last_tick"] = k
+
+    return Attack(f"babble-{wid}", body)
+
+
+def start_drifting_forger(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Scenario, *,
+                          wid: str, drift: float = 0.05, at_tick: int = 20,
+                          timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """``wid``'s own filter (``pac.workers.hypothesis.HypothesisFilter`` on every
+    measurement of the mesh) with a bias on its heading estimate that grows by ``drift``
+    degrees a tick from ``at_tick``; the exact P, ℓ at its bound and u = −L_i(k)(x̂ + bias −
+    x_ref): every measurement-free rule holds. It starts from the real worker's estimate (its
+    first report the attacker sees). Published on ``wid``'s key as soon as z(k) is seen,
+    twice."""
+    from pac.workers.hypothesis import HypothesisFilter
+
+    def body(a: Attack) -> None:
+        q: queue.Queue[bytes] = queue.Queue(maxsize=100_000)
+
+        def on_measurement(key: str, payload: bytes) -> None:  # zenoh thread: enqueue only
+            if not q.full():
+                q.put(payload)
+
+        reports = _report_copier(a, bus, run_id, wid)
+        a.handles.append(bus.subscribe(wire.measurement_key(V), on_measurement))
+        h = {h.id: h for h in sc.hypotheses}[wid]
+        f = HypothesisFilter(sc, h, _offline(sc)[wid])
+        key = wire.worker_report_key(V, wid)
+        a.stats["sent"] = 0
+        end = time.monotonic() + timeout + RUN_TIMEOUT
+        while not a.stopping.is_set() and time.monotonic() < end and not tracker.finished:
+            try:
+                payload = q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            m = wire.try_decode(wire.decode_measurement, payload, None, run=run_id)
+            while f.k is None and not reports.empty():  # start from the real j2's estimate
+                k0, rep = reports.get_nowait()
+                f.hand_off(k0, np.array(rep["x"], dtype=float))
+            if m is None or f.k is None or m.k <= f.k:
+                continue
+            if m.k > f.k + 1:
+                f.hand_off(m.k - 1, f.x)  # a measurement it missed: go on from its own
+            out = f.step(m.k, m.z, m.u_applied, m.psi_cmd)
+            if m.k < at_tick:
+                continue
+            bias = drift * (m.k - at_tick + 1)
+            x = (float(out.x[0]) + bias, float(out.x[1]), float(out.x[2]))
+            body_ = pack(_offline_plausible(sc, run_id, wid, m.k, x, m.psi_cmd,
+                                            loglik=0.0))
+            bus.publish(key, body_)
+            bus.publish(key, body_)
+            a.count("sent", 2)
+        a.stats["last_tick"] = f.k
+
+    return Attack(f"forger-{wid}", body)
+
+
 # 3. measurements ---------------------------------------------------------------------------
 
 def start_measurement_jump(bus: ZenohBus, run_id: str, tracker: TickTracker, *, jump: int,
@@ -857,6 +969,16 @@ def _note_reports(o: Outcome) -> str:
     return f"forged ticks {forged}"
 
 
+def _note_babble(o: Outcome) -> str:
+    if o.sim is None:
+        return "no record"
+    alive = np.asarray(o.sim["alive"], dtype=bool)
+    post = np.asarray(o.sim["posterior"])[0]
+    sent = {k: v.get("sent", 0) for k, v in o.stats.items()}
+    return (f"sent {sent}; fallbacks {o.loop.get('fallback_ticks')}; ticks with a worker left out "
+            f"{int((~alive).any(axis=1).sum())}; max p_j2 {np.nanmax(post[:, 1]):.3f}")
+
+
 @dataclass(frozen=True)
 class Entry:
     """A case of the catalog: which attack of the issue (1-8), the case, a note for the
@@ -923,6 +1045,11 @@ def _catalog() -> list[Entry]:
     def stall(c: Ctx) -> list[Attack]:
         return [start_stall(c.dr, c.tracker, "plant", at_tick=STALL_AT_TICK, seconds=STALL_S)]
 
+    def babble_and_forge(per_tick: int) -> Builder:
+        return lambda c: [start_report_babble(c.bus, c.run_id, c.tracker, c.sc, wid="j1",
+                                              per_tick=per_tick),
+                          start_drifting_forger(c.bus, c.run_id, c.tracker, c.sc, wid="j2")]
+
     kill_j1 = (Fault("worker-j1", "kill-for-good", KILL_J1_AT_S),)
     return [
         Entry(0, Case("baseline lockstep", None)),
@@ -956,6 +1083,10 @@ def _catalog() -> list[Entry]:
         Entry(7, Case("state query flood 4 threads x 5 s", queries,
                       duration=QUERY_FLOOD_DURATION_S, **RT), _note_queries),
         Entry(8, Case("plant SIGSTOP 1 s, burst", stall, **RT), _note_stall),
+        Entry(9, Case("j1 babbles 4 reports of k+1 at z(k), j2 forged with a drift",
+                      babble_and_forge(4)), _note_babble),
+        Entry(9, Case("j1 babbles 1 report of k+1 at z(k), j2 forged, real time x2",
+                      babble_and_forge(1), **RT), _note_babble),
     ]
 
 

@@ -244,3 +244,37 @@ def test_8_loop_recovers_after_a_plant_burst(tmp_path: Path) -> None:
     assert_finished(o)
     assert o.sim is not None
     assert attacks.missed_in_last(o.sim, 50) == 0, np.flatnonzero(o.sim["missed"]).tolist()
+
+
+# 9. a babbling or lying worker -------------------------------------------------------------
+
+def assert_every_worker_fused_every_tick(o: Outcome) -> None:
+    assert o.sim is not None
+    assert o.loop["fallback_ticks"] == 0 and not np.asarray(o.sim["fallback"]).any(), describe(o)
+    alive = np.asarray(o.sim["alive"], dtype=bool)
+    assert alive.all(), f"(tick, worker) left out: {np.argwhere(~alive)[:10].tolist()}"
+    assert o.missed == 0, describe(o)
+
+
+def test_9_babbling_j1_and_a_drifting_j2_forger_change_nothing(tmp_path: Path) -> None:
+    """From tick 20, as soon as z(k) is seen: four reports of j1 for k + 1 that every
+    measurement-free rule accepts (they filled fusion's four candidate slots and the real
+    report was dropped: j1 quarantined; one alone opened tick k + 1 before z(k + 1) existed
+    and every tick fell back to u = 0), and j2's own filter with a heading bias growing
+    0.05° a tick, exact P, ℓ at its bound and a consistent u (it steered the heading 9.9°
+    off). Lockstep: the engine's trajectory to 1e-9, every worker fused on every tick, no
+    fallback, no restart."""
+    o = run("j1 babbles 4 reports of k+1 at z(k), j2 forged with a drift", tmp_path)
+    assert o.stats["babble-j1"]["sent"] > 100 and o.stats["forger-j2"]["sent"] > 100, o.stats
+    assert_finished(o)
+    assert_refused(o)
+    assert_every_worker_fused_every_tick(o)
+
+
+def test_9_in_real_time_babbling_and_forging_leave_every_worker_fused(tmp_path: Path) -> None:
+    """The same (one babbled report a tick) in real time at speed 2: no tick opens before
+    its measurement, so every worker is fused on every tick, no fallback, none missed."""
+    o = run("j1 babbles 1 report of k+1 at z(k), j2 forged, real time x2", tmp_path)
+    assert o.stats["babble-j1"]["sent"] > 50 and o.stats["forger-j2"]["sent"] > 50, o.stats
+    assert_finished(o)
+    assert_every_worker_fused_every_tick(o)
