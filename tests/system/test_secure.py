@@ -552,3 +552,36 @@ def test_forged_controls_measurements_and_reports_never_reach_the_loop(
     assert sim.summary["loop"]["missed_ticks"] == 0
     for seen in (j2_reports, controls, measurements):
         assert seen.total > 50 and seen.forged == 0, vars(seen)
+
+
+@pytest.mark.slow
+def test_a_babbling_worker_with_its_own_certificate_changes_nothing(
+        pki: Pki, tmp_path: Path) -> None:
+    """A second session holding worker-j1's own certificate — which the access control lets
+    publish on j1's report key — babbles from tick 20, as soon as z(k) is seen, four reports
+    of j1 for k + 1 that every measurement-free rule accepts (tests/attacks.py,
+    start_report_babble: one a tick opened tick k + 1 at fusion before its measurement and
+    every tick fell back to u = 0). Only measurements open ticks and every report is checked
+    against j1's filter: the trajectory is the engine's to 1e-9, every worker fused on every
+    tick, no fallback, none missed."""
+    import attacks  # tests/attacks.py
+
+    sc = scenario.load("sim1").with_duration(12.0)
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=13, lockstep=True,
+                    endpoint=f"tls/127.0.0.1:{free_tcp_port()}", secure=pki.mesh)
+    with client(pki.mesh, "worker-j1", cfg.endpoint) as as_j1:
+        tracker = attacks.TickTracker(cfg.run_id, sc.steps)
+        tracker.attach(as_j1)
+        with DistributedRun(cfg) as dr:
+            babble = attacks.start_report_babble(as_j1, cfg.run_id, tracker, sc, wid="j1")
+            try:
+                assert dr.wait(timeout=TIMEOUT) == 0
+            finally:
+                babble.stop()
+    babble.check()
+    assert babble.stats.get("sent", 0) > 100, babble.stats
+    sim = dr.result()
+    ref = reference(cfg)
+    for key in ("z", "u", "x_true", "x_hat", "posterior"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+    assert sim["alive"].all() and not sim["missed"].any() and not sim["fallback"].any()
