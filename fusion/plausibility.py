@@ -23,18 +23,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Final
 
 import numpy as np
-from numpy.typing import NDArray
 
 from pac import wire
 from pac.core import bank, chain, model
 from pac.core.moving import Slot
 from pac.core.scenario import Hypothesis, Scenario
-
-Array = NDArray[np.float64]
 
 #: Relative tolerance on P (rounding of the worker's own recursion, symmetrized on the wire).
 P_RTOL: Final = 1e-9
@@ -65,7 +62,10 @@ class _Sequences:
         self.bound = [-0.5 * math.log(2.0 * math.pi * float(S)) for S in seq.S]
         self.L = [tuple(float(v) for v in L) for L in seq.lq_gain]
         self.L_steady = tuple(float(v) for v in seq.lq_gain_steady)
-        self.Phi, self.G = model.discrete_model(h.J, h.C, sc.T, sc.gain, sc.dt)
+        Phi, G = model.discrete_model(h.J, h.C, sc.T, sc.gain, sc.dt)
+        self.model = chain.offline_model(Phi, G, bank.noise_covariance(sc), sc.R,
+                                         np.asarray(sc.P0, dtype=float), seq.P, seq.S,
+                                         seq.lq_gain, seq.lq_gain_steady)
 
 
 class ReportCheck:
@@ -73,9 +73,7 @@ class ReportCheck:
 
     def __init__(self, sc: Scenario) -> None:
         self.scenario = sc
-        self.Qd = bank.noise_covariance(sc)
-        self.x0 = np.asarray(sc.x0_hat, dtype=float)
-        self.P0 = np.asarray(sc.P0, dtype=float)
+        self.x0: chain.Vec3 = (float(sc.x0_hat[0]), float(sc.x0_hat[1]), float(sc.x0_hat[2]))
         self.offline = {h.id: _Sequences(sc, h, seq) for h, seq in
                         zip(sc.hypotheses, bank.hypothesis_sequences(sc), strict=True)}
 
@@ -114,34 +112,29 @@ class ReportCheck:
             return f"u {rep.u:.6g} is not -L_i({k})(x - x_ref) = {u:.6g}"
         return None
 
-    def expected(self, wid: str, m: wire.Measurement, origins: Array) -> chain.Expected:
-        """The reports of tick m.k from each row of ``origins`` (x̂_i(k−1|k−1); the prior at
-        k = 0)."""
-        seq = self.offline[wid]
-        k = m.k
-        P_prev = self.P0 if k == 0 else seq.seq.covariance(k - 1)
-        return chain.expected_reports(origins, P_prev, m.z, m.u_applied, m.psi_cmd, seq.Phi,
-                                      seq.G, self.Qd, self.scenario.R, seq.seq.gain(k),
-                                      first=k == 0)
+    def expected(self, wid: str, m: wire.Measurement, x_prev: Sequence[float]
+                 ) -> tuple[chain.Vec3, float, float]:
+        """(x̂_i(k|k), ℓ_i(k), u_i(k)) of tick m.k from ``x_prev`` = x̂_i(k−1|k−1) (the prior
+        at k = 0)."""
+        return chain.expected_report(self.offline[wid].model, m.k, x_prev, m.z, m.u_applied,
+                                     m.psi_cmd)
 
 
-def exact_problem(rep: wire.WorkerReport, exp: chain.Expected, row: int, scale: float
+def exact_problem(rep: wire.WorkerReport, exp: tuple[chain.Vec3, float, float], scale: float
                   ) -> str | None:
-    """None if ``rep`` is row ``row`` of ``exp`` within the tolerances of the exact check
-    (x̂ per entry :data:`X_RTOL` · ``scale``, ℓ :data:`EXACT_LOGLIK_RTOL`, u :data:`U_RTOL`),
-    else the first field that differs, with both values and their difference."""
+    """None if ``rep`` is ``exp`` = (x̂, ℓ, u) within the tolerances of the exact check (x̂
+    per entry :data:`X_RTOL` · ``scale``, ℓ :data:`EXACT_LOGLIK_RTOL`, u :data:`U_RTOL`), else
+    the first field that differs, with both values and their difference."""
+    x, loglik, u = exp
     for n in range(3):
-        want = float(exp.x[row, n])
-        if not abs(rep.x[n] - want) <= X_RTOL * scale:
-            return (f"x[{n}] {rep.x[n]!r} is not the filter's {want!r} "
-                    f"(differs by {rep.x[n] - want:.3g}, tolerance {X_RTOL * scale:.3g})")
-    want = float(exp.loglik[row])
-    if not abs(rep.loglik - want) <= EXACT_LOGLIK_RTOL * max(1.0, abs(want)):
-        return f"loglik {rep.loglik!r} is not the filter's {want!r} (differs by " \
-               f"{rep.loglik - want:.3g})"
-    want = float(exp.u[row])
-    if not abs(rep.u - want) <= U_RTOL * max(1.0, abs(want)):
-        return f"u {rep.u!r} is not the filter's {want!r} (differs by {rep.u - want:.3g})"
+        if not abs(rep.x[n] - x[n]) <= X_RTOL * scale:
+            return (f"x[{n}] {rep.x[n]!r} is not the filter's {x[n]!r} "
+                    f"(differs by {rep.x[n] - x[n]:.3g}, tolerance {X_RTOL * scale:.3g})")
+    if not abs(rep.loglik - loglik) <= EXACT_LOGLIK_RTOL * max(1.0, abs(loglik)):
+        return (f"loglik {rep.loglik!r} is not the filter's {loglik!r} (differs by "
+                f"{rep.loglik - loglik:.3g})")
+    if not abs(rep.u - u) <= U_RTOL * max(1.0, abs(u)):
+        return f"u {rep.u!r} is not the filter's {u!r} (differs by {rep.u - u:.3g})"
     return None
 
 
@@ -156,19 +149,20 @@ class Chains:
 
     def __init__(self, check: ReportCheck, ids: Iterable[str]) -> None:
         self.check = check
-        self.x: dict[str, tuple[int, Array]] = {w: (-1, check.x0) for w in ids}
+        self.x: dict[str, tuple[int, chain.Vec3]] = {w: (-1, check.x0) for w in ids}
         self.verified_k: dict[str, int] = {}  # wid -> newest tick of a verified report
         self.unchained: set[str] = set()
-        self.origins: dict[int, list[Array]] = {}  # tick -> fused x̂(k|k) of the replicas
+        self.origins: dict[int, list[chain.Vec3]] = {}  # tick -> fused x̂(k|k) of replicas
         self.newest_origin = -1
 
     def add_origin(self, k: int, x: Iterable[float]) -> None:
         """A fused x̂(k|k) of one of the run's replicas (this one's, or a peer's control)."""
         if k < self.newest_origin - ORIGIN_TICKS:
             return
-        vec = np.array(tuple(x), dtype=float)
+        a, b, c = x
+        vec = (float(a), float(b), float(c))
         got = self.origins.setdefault(k, [])
-        if not any(np.array_equal(vec, o) for o in got) and len(got) < wire.MAX_ENTRIES:
+        if vec not in got and len(got) < wire.MAX_ENTRIES:
             got.append(vec)
         if k > self.newest_origin:
             self.newest_origin = k
@@ -189,19 +183,17 @@ class Chains:
     def retire(self, wid: str) -> None:
         self.join(wid)
 
-    def candidates(self, wid: str, k: int) -> tuple[Array, int] | None:
-        """The previous estimates a report of ``wid`` for tick k may come from (rows), and
-        how many of the first rows are its own chain (0 or 1); None if unchained."""
+    def candidates(self, wid: str, k: int) -> list[chain.Vec3] | None:
+        """The previous estimates a report of ``wid`` for tick k may come from: its chain
+        first, then (no verified report of k − 1 here) the fused states of k − 1; None if
+        unchained."""
         if wid in self.unchained:
             return None
         own = self.x.get(wid)
-        rows: list[Array] = []
-        if own is not None and own[0] == k - 1:
-            rows.append(own[1])
-        n_chain = len(rows)
+        rows = [own[1]] if own is not None and own[0] == k - 1 else []
         if k > 0 and self.verified_k.get(wid) != k - 1:
-            rows.extend(self.origins.get(k - 1, ()))  # a hand-off from a fused state
-        return (np.array(rows) if rows else np.empty((0, 3))), n_chain
+            rows += [o for o in self.origins.get(k - 1, ()) if o not in rows]  # a hand-off
+        return rows
 
     def verify(self, rep: wire.WorkerReport, m: wire.Measurement,
                psi_problem: str | None) -> str | None:
@@ -209,18 +201,16 @@ class Chains:
         may restart from, else why not (the nearest candidate's difference)."""
         if psi_problem is not None:
             return psi_problem
-        got = self.candidates(rep.wid, m.k)
-        if got is None:
+        rows = self.candidates(rep.wid, m.k)
+        if rows is None:
             return None  # unchained: the offline rules alone (checked by the caller)
-        rows, _ = got
-        if len(rows) == 0:
+        if not rows:
             return (f"no chain to check it against ({rep.wid!r} has no estimate of tick "
                     f"{m.k - 1} here and no fused state of that tick is known)")
-        exp = self.check.expected(rep.wid, m, rows)
-        scale = max(1.0, abs(m.z), float(np.max(np.abs(rows))))
         why = None
-        for row in range(len(rows)):
-            why = exact_problem(rep, exp, row, scale)
+        for row in rows:
+            scale = max(1.0, abs(m.z), abs(row[0]), abs(row[1]), abs(row[2]))
+            why = exact_problem(rep, self.check.expected(rep.wid, m, row), scale)
             if why is None:
                 return None
         return f"not the output of its filter ({len(rows)} candidate origins; nearest: {why})"
@@ -233,7 +223,7 @@ class Chains:
         for wid in bank_ids:
             rep = accepted.get(wid)
             if rep is not None:
-                self.x[wid] = (k, np.array(rep.x, dtype=float))
+                self.x[wid] = (k, rep.x)
                 self.verified_k[wid] = k
                 self.unchained.discard(wid)
                 continue
@@ -244,5 +234,4 @@ class Chains:
                 del self.x[wid]
                 self.unchained.add(wid)
                 continue
-            exp = self.check.expected(wid, m, own[1][None, :])
-            self.x[wid] = (k, exp.x[0])
+            self.x[wid] = (k, self.check.expected(wid, m, own[1])[0])

@@ -65,18 +65,21 @@ def tick(fusion: Fusion, ex: ExactWorkers, k: int, reports: list[wire.WorkerRepo
 
 
 def test_the_check_is_the_workers_own_filter(sc: scenario.Scenario) -> None:
-    """pac.core.chain from the worker's previous estimate gives its report of the next tick
-    (x̂ within X_RTOL of the scale, ℓ and u to rounding)."""
+    """pac.core.chain from the worker's previous estimate gives its report of the next tick to
+    rounding: x̂ within 1e-13 of the tick's scale (X_RTOL, 1e-9, leaves four orders of
+    magnitude), ℓ and u within 1e-12."""
     ex = ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
     check = ReportCheck(sc)
-    prev = ex.report("j3", 0)
-    for k in range(1, 30):
+    x_prev = check.x0
+    for k in range(30):
         rep = ex.report("j3", k)
-        exp = check.expected("j3", ex.measurement(k), np.array([prev.x]))
-        assert isinstance(exp, chain.Expected)
-        np.testing.assert_allclose(exp.x[0], rep.x, rtol=0, atol=1e-12 * max(1, abs(rep.x[0])))
-        assert abs(exp.loglik[0] - rep.loglik) <= 1e-12 and abs(exp.u[0] - rep.u) <= 1e-9
-        prev = rep
+        x, loglik, u = chain.expected_report(check.offline["j3"].model, k, x_prev,
+                                             ex.measurement(k).z, ex.measurement(k).u_applied,
+                                             ex.psi_cmd)
+        scale = max(1.0, abs(ex.measurement(k).z), *map(abs, x_prev))
+        np.testing.assert_allclose(x, rep.x, rtol=0, atol=1e-13 * scale)
+        assert abs(loglik - rep.loglik) <= 1e-12 and abs(u - rep.u) <= 1e-12 * max(1, abs(u))
+        x_prev = rep.x
 
 
 def test_real_reports_pass_and_a_lost_report_is_carried_forward(sc: scenario.Scenario) -> None:
