@@ -154,11 +154,17 @@ class Chains:
         self.unchained: set[str] = set()
         self.origins: dict[int, list[chain.Vec3]] = {}  # tick -> fused x̂(k|k) of replicas
         self.newest_origin = -1
+        #: wid -> its newest refused report that could have been a restart (no verified report
+        #: of the tick before): a peer's fused state of that tick may reach this replica after
+        #: the report that started from it
+        self.claims: dict[str, tuple[wire.WorkerReport, wire.Measurement]] = {}
 
-    def add_origin(self, k: int, x: Iterable[float]) -> None:
-        """A fused x̂(k|k) of one of the run's replicas (this one's, or a peer's control)."""
+    def add_origin(self, k: int, x: Iterable[float]) -> list[wire.WorkerReport]:
+        """A fused x̂(k|k) of one of the run's replicas (this one's, or a peer's control).
+        Returns the refused restarts of tick k + 1 that it proves, for a tick not fused yet;
+        one of a tick already fused restarts the worker's chain there."""
         if k < self.newest_origin - ORIGIN_TICKS:
-            return
+            return []
         a, b, c = x
         vec = (float(a), float(b), float(c))
         got = self.origins.setdefault(k, [])
@@ -168,6 +174,22 @@ class Chains:
             self.newest_origin = k
             for old in [j for j in self.origins if j < k - ORIGIN_TICKS]:
                 del self.origins[old]
+        proved = []
+        for wid, (rep, m) in list(self.claims.items()):
+            if rep.k != k + 1 or wid not in self.check.offline:
+                continue
+            scale = max(1.0, abs(m.z), abs(vec[0]), abs(vec[1]), abs(vec[2]))
+            if exact_problem(rep, self.check.expected(wid, m, vec), scale) is not None:
+                continue
+            del self.claims[wid]
+            own = self.x.get(wid)
+            if own is not None and own[0] >= rep.k:  # its tick is fused: restart the chain
+                self.x[wid] = (rep.k, rep.x)
+                self.verified_k[wid] = rep.k
+                self.unchained.discard(wid)
+            else:
+                proved.append(rep)
+        return proved
 
     def forget_all(self, ids: Iterable[str]) -> None:
         """A replica that adopted a peer's state mid-run knows none of the chains."""
@@ -177,6 +199,7 @@ class Chains:
     def join(self, wid: str) -> None:
         """A moving bank's newcomer: no chain, it starts from a fused state."""
         self.x.pop(wid, None)
+        self.claims.pop(wid, None)
         self.unchained.discard(wid)
         self.verified_k.pop(wid, None)
 
@@ -213,6 +236,8 @@ class Chains:
             why = exact_problem(rep, self.check.expected(rep.wid, m, row), scale)
             if why is None:
                 return None
+        if m.k > 0 and self.verified_k.get(rep.wid) != m.k - 1:
+            self.claims[rep.wid] = (rep, m)  # a restart from a state not known here yet
         return f"not the output of its filter ({len(rows)} candidate origins; nearest: {why})"
 
     def advance(self, k: int, m: wire.Measurement, accepted: dict[str, wire.WorkerReport],
@@ -220,6 +245,8 @@ class Chains:
         """After tick k: the chain of each worker of the bank is its verified report's
         estimate, else carried forward from z(k) (a report this replica did not get); a chain
         older than k − 1 (a tick this replica never saw) is lost."""
+        for wid in [w for w, (rep, _) in self.claims.items() if rep.k < k]:
+            del self.claims[wid]
         for wid in bank_ids:
             rep = accepted.get(wid)
             if rep is not None:

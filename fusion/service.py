@@ -321,7 +321,9 @@ class Fusion:
                                     replicas=self.cfg.loop.fusion_ids)
         if c is not None and c.fid != self.cfg.fid and self.measured_k is not None \
                 and self.measured_k - MAX_GAP <= c.k <= self.measured_k:
-            self.chains.add_origin(c.k, c.x)
+            for rep in self.chains.add_origin(c.k, c.x):  # restarts it proves
+                if rep.k > self.last_k:
+                    self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
 
     def _reject(self, what: str, reason: wire.RejectReason = wire.RejectReason.RANGE) -> None:
         self.rejects.record(wire.WireError(what, reason=reason))
@@ -409,7 +411,7 @@ class Fusion:
             return None
         self._rejected_since = rejected_now
         if fused.state is not None:
-            self.chains.add_origin(k, fused.state.x)
+            self.chains.add_origin(k, fused.state.x)  # its proofs: tick k is fused already
         self._verify_pending(k + 1)
         self.stats.ticks += 1
         if fused.control.fallback:
@@ -511,7 +513,7 @@ class Fusion:
             self.publish_bank(st.k + 1)
         self.last_k = st.k
         self.chains.forget_all(self.known)  # the workers' chains start again here
-        self.chains.add_origin(st.k, st.x)
+        self.chains.add_origin(st.k, st.x)  # no claims: nothing was checked yet
         self._drop_ticks(st.k)
         log.info("fusion %s: adopted the posterior of replica %s at tick %d", self.cfg.fid,
                  st.fid, st.k)

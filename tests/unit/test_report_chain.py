@@ -220,3 +220,34 @@ def test_a_newcomer_starts_from_a_fused_state_an_adopting_replica_from_its_first
     assert chains.candidates("j1", 5) is None  # unchained: the offline rules alone
     chains.advance(5, m, {"j1": ex.report("j1", 5)}, sc.hypothesis_ids)
     assert "j1" not in chains.unchained and chains.x["j1"][0] == 5
+
+
+def test_a_restart_from_a_peer_state_that_arrives_after_the_report(
+        sc: scenario.Scenario) -> None:
+    """Real time: j4 restarts from replica b's x̂(5|5) and its report of tick 6 reaches a
+    before b's control does. Refused at first; b's control then proves it — while tick 6 is
+    open it is fused, and once a tick is fused without it its chain restarts there, so the
+    next report is verified."""
+    for late_by_a_tick in (False, True):
+        fusion, controls, ex = make(sc, fusion_ids=("a", "b"))
+        for k in range(6):
+            tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids
+                                 if w != "j4" or k < 4])
+        own = controls[-1]
+        peer = dataclasses.replace(own, fid="b", x=(own.x[0] + 0.25, own.x[1], own.x[2]))
+        ex.hand_off("j4", 5, peer.x)
+        k = 6
+        fusion.on_measurement(ex.measurement(k).encode(), float(k))
+        for w in sc.hypothesis_ids:
+            send(fusion, ex.report(w, k), k + 0.01)
+        assert fusion.stats.implausible == {"j4": 1}
+        if late_by_a_tick:
+            c = fusion.poll(k + 0.6)  # its deadline: fused without j4
+            assert c is not None and "j4" not in c.alive
+        fusion.on_peer_control(wire.fusion_control_key(V, "b"), peer.encode())
+        if not late_by_a_tick:
+            c = fusion.poll(k + 0.02)  # complete now
+            assert c is not None and "j4" in c.alive
+        c = tick(fusion, ex, k + 1, [ex.report(w, k + 1) for w in sc.hypothesis_ids])
+        assert set(c.alive) == set(sc.hypothesis_ids), late_by_a_tick
+        assert fusion.stats.implausible == {"j4": 1}
