@@ -48,6 +48,9 @@ X_RTOL: Final = 1e-9
 EXACT_LOGLIK_RTOL: Final = 1e-9
 #: Fused states kept as hand-off origins: the ticks before the newest fused one.
 ORIGIN_TICKS: Final = 4
+#: Fused states kept per replica and tick (a replica's own, and forged ones under its id on
+#: the plain profile: each restart is checked against every one of them).
+ORIGINS_PER_REPLICA: Final = 4
 
 
 class _Sequences:
@@ -152,24 +155,28 @@ class Chains:
         self.x: dict[str, tuple[int, chain.Vec3]] = {w: (-1, check.x0) for w in ids}
         self.verified_k: dict[str, int] = {}  # wid -> newest tick of a verified report
         self.unchained: set[str] = set()
-        self.origins: dict[int, list[chain.Vec3]] = {}  # tick -> fused x̂(k|k) of replicas
+        self.origins: dict[int, dict[str, list[chain.Vec3]]] = {}  # tick -> fid -> x̂(k|k)
         self.newest_origin = -1
         #: wid -> its newest refused report that could have been a restart (no verified report
         #: of the tick before): a peer's fused state of that tick may reach this replica after
         #: the report that started from it
         self.claims: dict[str, tuple[wire.WorkerReport, wire.Measurement]] = {}
 
-    def add_origin(self, k: int, x: Iterable[float]) -> list[wire.WorkerReport]:
-        """A fused x̂(k|k) of one of the run's replicas (this one's, or a peer's control).
+    def add_origin(self, k: int, x: Iterable[float], fid: str = "") -> list[wire.WorkerReport]:
+        """A fused x̂(k|k) of replica ``fid`` of the run (this one's, or a peer's control).
         Returns the refused restarts of tick k + 1 that it proves, for a tick not fused yet;
         one of a tick already fused restarts the worker's chain there."""
         if k < self.newest_origin - ORIGIN_TICKS:
             return []
         a, b, c = x
         vec = (float(a), float(b), float(c))
-        got = self.origins.setdefault(k, [])
-        if vec not in got and len(got) < wire.MAX_ENTRIES:
-            got.append(vec)
+        by_fid = self.origins.setdefault(k, {})
+        if fid not in by_fid and len(by_fid) >= wire.MAX_ENTRIES:
+            return []
+        got = by_fid.setdefault(fid, [])
+        if vec in got or len(got) >= ORIGINS_PER_REPLICA:
+            return []
+        got.append(vec)
         if k > self.newest_origin:
             self.newest_origin = k
             for old in [j for j in self.origins if j < k - ORIGIN_TICKS]:
@@ -215,13 +222,15 @@ class Chains:
         own = self.x.get(wid)
         rows = [own[1]] if own is not None and own[0] == k - 1 else []
         if k > 0 and self.verified_k.get(wid) != k - 1:
-            rows += [o for o in self.origins.get(k - 1, ()) if o not in rows]  # a hand-off
+            for got in self.origins.get(k - 1, {}).values():  # a hand-off from a fused state
+                rows += [o for o in got if o not in rows]
         return rows
 
     def verify(self, rep: wire.WorkerReport, m: wire.Measurement,
                psi_problem: str | None) -> str | None:
         """None if ``rep`` (tick m.k) is the output of the worker's chain or of an origin it
-        may restart from, else why not (the nearest candidate's difference)."""
+        may restart from, else why not (the difference from the first candidate: its chain
+        if it has one at k − 1)."""
         if psi_problem is not None:
             return psi_problem
         rows = self.candidates(rep.wid, m.k)
@@ -230,15 +239,19 @@ class Chains:
         if not rows:
             return (f"no chain to check it against ({rep.wid!r} has no estimate of tick "
                     f"{m.k - 1} here and no fused state of that tick is known)")
-        why = None
+        own = self.x.get(rep.wid)
+        own_first = own is not None and own[0] == m.k - 1
+        first = None
         for row in rows:
             scale = max(1.0, abs(m.z), abs(row[0]), abs(row[1]), abs(row[2]))
             why = exact_problem(rep, self.check.expected(rep.wid, m, row), scale)
             if why is None:
                 return None
+            first = first or why
         if m.k > 0 and self.verified_k.get(rep.wid) != m.k - 1:
             self.claims[rep.wid] = (rep, m)  # a restart from a state not known here yet
-        return f"not the output of its filter ({len(rows)} candidate origins; nearest: {why})"
+        return (f"not the output of its filter ({len(rows)} candidate origins; from the "
+                f"first, {'its chain' if own_first else 'a fused state'}: {first})")
 
     def advance(self, k: int, m: wire.Measurement, accepted: dict[str, wire.WorkerReport],
                 bank_ids: Iterable[str]) -> None:

@@ -321,7 +321,7 @@ class Fusion:
                                     replicas=self.cfg.loop.fusion_ids)
         if c is not None and c.fid != self.cfg.fid and self.measured_k is not None \
                 and self.measured_k - MAX_GAP <= c.k <= self.measured_k:
-            for rep in self.chains.add_origin(c.k, c.x):  # restarts it proves
+            for rep in self.chains.add_origin(c.k, c.x, c.fid):  # restarts it proves
                 if rep.k > self.last_k:
                     self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
 
@@ -411,7 +411,8 @@ class Fusion:
             return None
         self._rejected_since = rejected_now
         if fused.state is not None:
-            self.chains.add_origin(k, fused.state.x)  # its proofs: tick k is fused already
+            self.chains.add_origin(k, fused.state.x, self.cfg.fid)  # tick k is fused: its
+            #   proofs restart chains (none: its own state was an origin for k + 1 before any)
         self._verify_pending(k + 1)
         self.stats.ticks += 1
         if fused.control.fallback:
@@ -513,7 +514,7 @@ class Fusion:
             self.publish_bank(st.k + 1)
         self.last_k = st.k
         self.chains.forget_all(self.known)  # the workers' chains start again here
-        self.chains.add_origin(st.k, st.x)  # no claims: nothing was checked yet
+        self.chains.add_origin(st.k, st.x, st.fid)  # no claims: nothing was checked yet
         self._drop_ticks(st.k)
         log.info("fusion %s: adopted the posterior of replica %s at tick %d", self.cfg.fid,
                  st.fid, st.k)
