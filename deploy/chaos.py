@@ -50,7 +50,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from pac import runtime, wire
+from pac import files, runtime, wire
 from pac.bus import BusConfig
 from pac.core import checks
 from pac.core import scenario as scenario_mod
@@ -500,8 +500,7 @@ def build_report(cfg: ChaosConfig, sc: Scenario, sim: Simulation, ref: Simulatio
 
 
 def write_report(path: Path, report: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=2) + "\n")
+    files.write_text(path, json.dumps(report, indent=2) + "\n")
 
 
 def describe(report: dict[str, Any]) -> list[str]:

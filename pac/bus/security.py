@@ -47,14 +47,13 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import json
-import os
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Final
 
-from pac import wire
+from pac import files, wire
 from pac.bus.config import BusConfig
 from pac.core import checks
 
@@ -200,10 +199,7 @@ def _san_names(hosts: Iterable[str]) -> list[Any]:
 
 
 def _write_private(path: Path, data: bytes) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.chmod(path, 0o600)
+    files.write_bytes(path, data, mode=0o600)
 
 
 def issue(out: Path | str, identities: Sequence[str], *, hosts: Sequence[str] = (),
@@ -269,7 +265,7 @@ def issue(out: Path | str, identities: Sequence[str], *, hosts: Sequence[str] = 
         )
         _write_private(ca_key_path, ca_key.private_bytes(
             pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
-        ca_cert_path.write_bytes(ca_cert.public_bytes(pem))
+        files.write_bytes(ca_cert_path, ca_cert.public_bytes(pem))
         new_ca = True
 
     written = []
@@ -298,7 +294,7 @@ def issue(out: Path | str, identities: Sequence[str], *, hosts: Sequence[str] = 
         cert_path, key_path = certificate_files(d, ident)
         _write_private(key_path, key.private_bytes(
             pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
-        cert_path.write_bytes(cert.public_bytes(pem))
+        files.write_bytes(cert_path, cert.public_bytes(pem))
         written.append(cert_path)
     return Issued(ca=ca_cert_path, certificates=tuple(written), new_ca=new_ca)
 

@@ -22,6 +22,7 @@ import argparse
 import importlib.util
 from pathlib import Path
 
+from pac import files
 from pac.cli.args import CliError
 
 FORMATS = ("csv", "parquet")
@@ -45,12 +46,13 @@ def run(args: argparse.Namespace) -> int:
 
     sim = load(args.dir)
     out = Path(args.out if args.out is not None else args.dir)
-    out.mkdir(parents=True, exist_ok=True)
+    files.check_writable(out)
     for name, frame in (("posterior", sim.to_dataframe()), ("ticks", sim.ticks_dataframe())):
         path = out / f"{name}.{args.format}"
-        if args.format == "csv":
-            frame.to_csv(path, index=False)
-        else:
-            frame.to_parquet(path, index=False)
+        with files.replacing(path) as tmp:
+            if args.format == "csv":
+                frame.to_csv(tmp, index=False)
+            else:
+                frame.to_parquet(tmp, index=False)
         print(f"{path}: {len(frame)} rows x {len(frame.columns)} columns")
     return 0

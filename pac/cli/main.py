@@ -90,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from pac.core.scenario import ScenarioError
+    from pac.files import OutputError
 
     args_list = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
@@ -99,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(args_list)
     try:
         code: int = importlib.import_module(args._module).run(args)
-    except (ScenarioError, CliError, FileNotFoundError, ValueError) as exc:
+    except (ScenarioError, CliError, FileNotFoundError, ValueError, OutputError) as exc:
         print(f"pac {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 
+from pac import files
 from pac.cli.summary import plural, print_summary
 from pac.core import scenario
 from pac.engine import outputs
@@ -38,6 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     sc = scenario.load(args.scenario, args.duration)
     out_dir = args.out or f"out/{sc.name}"
+    files.check_writable(out_dir)  # before the engine runs
     with progress_bar(f"{sc.name}: {plural(args.mc, 'run')}") as bar:
         sim = simulate(sc, mc=args.mc, seed=args.seed, compare=not args.no_compare, progress=bar)
     outputs.write(out_dir, sim.arrays, sim.summary)

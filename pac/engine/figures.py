@@ -44,6 +44,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from numpy.typing import NDArray
 
+from pac import files
 from pac.core.scenario import UNITS
 from pac.engine import outputs
 from pac.engine.result import Simulation
@@ -145,7 +146,8 @@ def write_figures(
     d = _prepare(arrays, summary)
     for name, fig in _paper_figures(d, which) + _bank_figures(d):
         path = out / name
-        fig.savefig(path, format="png")
+        with files.replacing(path) as tmp:
+            fig.savefig(tmp, format="png")
         paths.append(path)
     return paths
 

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pac import files
 from pac.core import model
 from pac.core.bank import FilterBank, noise_covariance
 from pac.core.scenario import Scenario
@@ -36,15 +37,18 @@ REQUIRED_ARRAYS = (
 
 
 def write(out_dir: str | Path, arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> Path:
-    """Write ``summary.json`` and ``runs.npz`` into ``out_dir`` (created if needed)."""
+    """Write ``summary.json`` and ``runs.npz`` into ``out_dir`` (created if needed), both or
+    neither (:func:`pac.files.replacing_all`): a failed rewrite keeps the old pair."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
     if missing:
         raise ValueError(f"arrays missing from the output contract: {missing}")
     payload: dict[str, Any] = {k: np.asarray(v) for k, v in arrays.items()}
-    np.savez_compressed(out / "runs.npz", **payload)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    text = json.dumps(summary, indent=2) + "\n"
+    with files.replacing_all([out / "runs.npz", out / "summary.json"]) as (npz, js):
+        with npz.open("wb") as f:
+            np.savez_compressed(f, **payload)
+        js.write_text(text)
     return out
 
 
