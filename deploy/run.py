@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from pac import runtime, wire
+from pac import files, runtime, wire
 from pac.bus import BusConfig, ZenohBus, peer_config, security
 from pac.core.scenario import Scenario
 from pac.deploy.bank import BankFollower
@@ -46,7 +46,7 @@ from pac.engine.summary import summarize
 from pac.fusion import command as fusion_command
 from pac.fusion.service import FusionConfig
 from pac.plant import command as plant_command
-from pac.plant.service import PlantConfig
+from pac.plant.service import EXIT_RECORD_FAILED, PlantConfig, read_record, stats_path
 from pac.runtime import LoopRef, RouterConfig
 from pac.wire.ticks import ProgressClock
 from pac.workers import command as worker_command
@@ -244,7 +244,7 @@ class DistributedRun:
         self.cfg = cfg
         self.on_tick = on_tick
         self.out = Path(cfg.out)
-        self.record = self.out / "plant_record.npz"
+        self.record = self.out / "plant_record.msgpack"
         self.log_dir = self.out / "logs"
         self.supervisor: Supervisor | None = None
         self.bus: ZenohBus | None = None
@@ -257,7 +257,7 @@ class DistributedRun:
         self.bank: BankFollower | None = None  # a moving bank's: what pac run did per move
 
     def __enter__(self) -> DistributedRun:
-        self.out.mkdir(parents=True, exist_ok=True)
+        files.check_writable(self.out)  # before any process starts
         if self.record.exists():
             self.record.unlink()
         self.bus = ZenohBus(hub_config(self.cfg))
@@ -359,9 +359,8 @@ class DistributedRun:
         sc = self.cfg.scenario
         if not self.record.is_file():
             raise RuntimeError(f"the plant wrote no record ({self.record}); see {self.log_dir}")
-        with np.load(self.record) as rec:
-            r = {k: rec[k] for k in rec.files}
-        stats = outputs.read_json(self.record.with_suffix(".json"))
+        r = read_record(self.record).arrays
+        stats = outputs.read_json(stats_path(self.record))
         S = len(r["t"])
         if S != sc.steps:
             sc = sc.with_duration(S * sc.dt)
@@ -407,7 +406,21 @@ def run(cfg: RunConfig, *, timeout: float | None = None,
     """Run the loop to the end and return its outputs."""
     with DistributedRun(cfg, on_tick=on_tick) as dr:
         code = dr.wait(timeout=timeout, stop=stop)
+        if code == EXIT_RECORD_FAILED:
+            raise files.OutputError(code, record_failed(dr.record, dr.log_dir))
         if code != 0:
             raise RuntimeError(f"the plant exited with code {code}; see {dr.log_dir}")
     return dr.result()
 
+
+
+def record_failed(record: Path, log_dir: Path) -> str:
+    """The one-line error of a run whose plant could not write its record (a full disk):
+    the path, and the ticks it kept."""
+    try:
+        kept = len(read_record(record).arrays["t"])
+    except (OSError, ValueError):
+        kept = 0
+    return (f"{record}: the plant could not write its record (a full disk or an I/O error; "
+            f"exit code {EXIT_RECORD_FAILED}): {kept} ticks kept, no summary written; see "
+            f"{log_dir / 'plant.log'}")

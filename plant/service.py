@@ -17,19 +17,22 @@ a ``conflict``, counted. Heading commands within the scenario's command limit, a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, BinaryIO, Final
 
+import msgpack
 import numpy as np
 
-from pac import wire
+from pac import files, wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
@@ -84,26 +87,81 @@ class PlantConfig:
         return self.loop.session(security.PLANT)
 
 
-class Recorder:
-    """The applied trajectory, tick by tick, as the arrays of ``runs.npz`` (M = 1). A moving
-    bank's columns are its slots: ``posterior`` and ``alive`` per slot, and ``bank_J``,
-    ``bank_C`` (S, N) the θ of slot n at tick k, from the bank of the replica whose control
-    was applied (its :class:`wire.Bank` messages)."""
+#: ``latency_s`` percentiles of the loop summary are over the last this many ticks (a
+#: ``--forever`` plant's memory stays bounded); a run of the scenario is shorter.
+LATENCY_WINDOW: Final = 65_536
+#: The first frame of a plant record (docs/outputs.md, "The plant's record").
+RECORD_FORMAT: Final = "pac.plant-record"
+RECORD_VERSION: Final = 1
+#: The plant's exit code when its record could not be written (sysexits' EX_IOERR).
+EXIT_RECORD_FAILED: Final = 74
 
-    def __init__(self, sc: Scenario) -> None:
-        self.ids = sc.hypothesis_ids
+
+class LatencyRing:
+    """The control latencies of the last ``size`` ticks, and the largest of all."""
+
+    def __init__(self, size: int = LATENCY_WINDOW) -> None:
+        self.values = np.empty(size)
+        self.n = 0  # latencies added, all told
+        self.max: float | None = None
+
+    def add(self, latency: float) -> None:
+        self.values[self.n % self.values.size] = latency
+        self.n += 1
+        self.max = latency if self.max is None else max(self.max, latency)
+
+    def window(self) -> np.ndarray:
+        return self.values[:min(self.n, self.values.size)]
+
+
+class Recorder:
+    """The applied trajectory, streamed tick by tick to ``path`` (msgpack frames, flushed
+    every tick) so that the plant's memory does not grow with the ticks and a full disk keeps
+    every tick written before it (docs/outputs.md, "The plant's record"). :func:`read_record`
+    reads it back as the arrays of ``runs.npz`` (M = 1). Without a path nothing is kept but
+    the latencies of the last :data:`LATENCY_WINDOW` ticks (for the summary).
+
+    A write that fails (``ENOSPC``) stops the recording at once: :attr:`error` names the
+    path and the tick, the loop goes on, the plant exits :data:`EXIT_RECORD_FAILED`."""
+
+    def __init__(self, sc: Scenario, path: Path | None = None) -> None:
         self.moving = sc.bank.moving
-        self.initial = tuple(wire.BankSlot(id=h.id, J=h.J, C=h.C) for h in sc.hypotheses)
-        self.banks: dict[str, list[tuple[int, tuple[wire.BankSlot, ...]]]] = {}  # fid -> ...
+        self.path = path
+        self.latencies = LatencyRing()
         self.moves: dict[str, dict[str, Any]] = {}  # newcomer id -> the move, as summarized
-        self.rows: list[dict[str, Any]] = []
+        self._bank_ticks: dict[str, set[int]] = {}  # fid -> ticks of the banks recorded
+        self.error: files.OutputError | None = None
+        self._file: BinaryIO | None = None
+        if path is not None:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                self._file = path.open("wb")
+            except OSError as exc:
+                raise files.output_error(path, exc) from None
+            self._frame({"format": RECORD_FORMAT, "version": RECORD_VERSION,
+                         "ids": list(sc.hypothesis_ids), "moving": self.moving,
+                         "initial": [[h.id, h.J, h.C] for h in sc.hypotheses]})
+
+    def _frame(self, obj: Any) -> None:
+        f = self._file
+        if f is None:
+            return
+        try:
+            f.write(msgpack.packb(obj, use_bin_type=True))
+            f.flush()  # every tick reaches the disk's page cache: ENOSPC shows at once
+        except OSError as exc:
+            self.error = files.output_error(self.path or "", exc, "record stopped")
+            log.error("%s", self.error)
+            self._file = None
+            with contextlib.suppress(OSError):
+                f.close()
 
     def add_bank(self, bank: wire.Bank, dt: float) -> None:
-        """A replica's bank from tick ``bank.k`` (kept in tick order per replica)."""
-        history = self.banks.setdefault(bank.fid, [(0, self.initial)])
-        if all(k != bank.k for k, _ in history):
-            history.append((bank.k, bank.slots))
-            history.sort(key=lambda e: e[0])
+        """A replica's bank from tick ``bank.k`` (recorded once per replica and tick)."""
+        seen = self._bank_ticks.setdefault(bank.fid, set())
+        if bank.k not in seen:
+            seen.add(bank.k)
+            self._frame({"bank": [bank.fid, bank.k, [[s.id, s.J, s.C] for s in bank.slots]]})
         mv = bank.move
         if mv is not None and mv.added.id not in self.moves:
             self.moves[mv.added.id] = {
@@ -111,65 +169,136 @@ class Recorder:
                 "added": {"id": mv.added.id, "J": mv.added.J, "C": mv.added.C},
                 "retired": {"id": mv.retired.id, "J": mv.retired.J, "C": mv.retired.C}}
 
-    def slots_at(self, k: int, fid: str | None) -> tuple[wire.BankSlot, ...]:
-        history = self.banks.get(fid or "") or next(iter(self.banks.values()), [(0, self.initial)])
-        out = self.initial
-        for start, slots in history:
-            if start <= k:
-                out = slots
-        return out
-
     def add(self, k: int, t: float, z: float, psi: float, x: np.ndarray, J: float,
             control: wire.FusionControl | None, u: float, latency: float | None,
             published: float) -> None:
-        self.rows.append({"k": k, "t": t, "z": z, "psi": psi, "x": x.copy(), "J": J,
-                          "control": control, "u": u, "latency": latency,
-                          "published": published})
+        if latency is not None:
+            self.latencies.add(latency)
+        if self._file is None:
+            return
+        c = None if control is None else [
+            control.fid, list(control.x), [[w, p] for w, p in control.posterior.items()],
+            list(control.alive), control.fallback, control.rejected]
+        self._frame([k, t, z, psi, float(x[0]), float(x[1]), float(x[2]), J, u, latency,
+                     published, c])
+
+    def close(self, x_final: np.ndarray | None = None) -> None:
+        """End the record (with x(S), for the terminal cost): a record without its end frame
+        was cut short."""
+        if x_final is not None:
+            self._frame({"end": {"x_final": [float(v) for v in x_final]}})
+        if self._file is not None:
+            try:
+                os.fsync(self._file.fileno())
+                self._file.close()
+            except OSError as exc:
+                self.error = files.output_error(self.path or "", exc, "record stopped")
+                log.error("%s", self.error)
+            self._file = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """A tick without a control (``missed``) holds NaN in ``x_hat`` and ``posterior`` (no
-        estimate existed: a gap, not a zero), ``alive`` False and in ``u`` the control the
-        plant held."""
-        S = len(self.rows)
-        controls: list[wire.FusionControl | None] = [r["control"] for r in self.rows]
-        applied = [None if c is None else (c.posterior, c.alive, c.x) for c in controls]
-        bank: dict[str, np.ndarray] = {}
-        if not self.moving:
-            post, alive, x_hat = control_arrays(self.ids, applied)
-        else:  # the columns are slots: each tick's from the bank in force
-            N = len(self.initial)
-            post, alive = np.full((S, N), np.nan), np.zeros((S, N), dtype=bool)
-            x_hat, bank_J, bank_C = np.full((S, 3), np.nan), np.empty((S, N)), np.empty((S, N))
-            for k, c in enumerate(controls):
-                slots = self.slots_at(k, None if c is None else c.fid)
-                bank_J[k], bank_C[k] = [s.J for s in slots], [s.C for s in slots]
-                p, a, x = control_arrays([s.id for s in slots], [applied[k]], first_tick=k)
-                post[k], alive[k], x_hat[k] = p[0], a[0], x[0]
-            bank = {"bank_J": bank_J, "bank_C": bank_C}
-        fid = np.array(["" if c is None else c.fid for c in controls], dtype=object)
-        return {
-            "t": np.array([r["t"] for r in self.rows]),
-            "z": np.array([r["z"] for r in self.rows]),
-            "u": np.array([r["u"] for r in self.rows]),
-            "x_true": np.array([r["x"] for r in self.rows]).reshape(S, 3),
-            "x_hat": x_hat,
-            "posterior": post,
-            "alive": alive,
-            "psi_cmd": np.array([r["psi"] for r in self.rows]),
-            "J_true": np.array([r["J"] for r in self.rows]),
-            "missed": np.array([r["control"] is None for r in self.rows]),
-            "fallback": np.array([bool(r["control"] and r["control"].fallback)
-                                  for r in self.rows]),
-            "latency_s": np.array([np.nan if r["latency"] is None else r["latency"]
-                                   for r in self.rows]),
-            "applied_fid": fid.astype(str),
-            # time.monotonic() when z(k) was published (system-wide clock: comparable with
-            # the moment a test or the launcher sent a signal)
-            "published_monotonic": np.array([r["published"] for r in self.rows]),
-            "fusion_rejected": np.array([r["control"].rejected if r["control"] else 0
-                                         for r in self.rows]),
-            **bank,
-        }
+        """What :func:`read_record` reads back of the ticks streamed so far."""
+        if self.path is None:
+            raise ValueError("Recorder.path: None (nothing was recorded)")
+        if self._file is not None:
+            self._file.flush()
+        return read_record(self.path).arrays
+
+
+@dataclass(frozen=True)
+class PlantRecord:
+    """A plant record read back: the arrays, and whether it was ended (``complete``)."""
+
+    arrays: dict[str, np.ndarray]
+    complete: bool
+
+
+def read_record(path: Path) -> PlantRecord:
+    """The arrays of ``runs.npz`` (M = 1) of a plant record, with ``x_final`` if it was ended.
+    A tick without a control (``missed``) holds NaN in ``x_hat`` and ``posterior`` (no
+    estimate existed: a gap, not a zero), ``alive`` False and in ``u`` the control the plant
+    held. A moving bank's columns are its slots: ``posterior`` and ``alive`` per slot, and
+    ``bank_J``, ``bank_C`` (S, N) the θ of slot n at tick k, from the bank of the replica
+    whose control was applied. A frame cut short by a full disk ends the read; everything
+    before it is kept."""
+    header: dict[str, Any] | None = None
+    rows: list[list[Any]] = []
+    banks: dict[str, list[tuple[int, list[list[Any]]]]] = {}
+    x_final: list[float] | None = None
+    try:
+        with path.open("rb") as f:
+            for frame in msgpack.Unpacker(f, raw=False, strict_map_key=False):
+                if isinstance(frame, list):
+                    rows.append(frame)
+                elif "bank" in frame:
+                    fid, k, slots = frame["bank"]
+                    banks.setdefault(fid, []).append((k, slots))
+                elif "end" in frame:
+                    x_final = frame["end"]["x_final"]
+                elif frame.get("format") == RECORD_FORMAT:
+                    header = frame
+    except OSError as exc:
+        raise files.output_error(path, exc, "cannot read the plant record") from None
+    except (ValueError, msgpack.UnpackException) as exc:
+        raise ValueError(f"{path}: not a plant record ({exc})") from None
+    if header is None:
+        raise ValueError(f"{path}: not a plant record (no {RECORD_FORMAT!r} header)")
+    arrays = record_arrays(header, rows, banks)
+    if x_final is not None:
+        arrays["x_final"] = np.array(x_final)
+    return PlantRecord(arrays, x_final is not None)
+
+
+def record_arrays(header: dict[str, Any], rows: list[list[Any]],
+                  banks: dict[str, list[tuple[int, list[list[Any]]]]]) -> dict[str, np.ndarray]:
+    """The arrays of :func:`read_record` from its frames."""
+    S = len(rows)
+    controls = [r[11] for r in rows]
+    applied = [None if c is None else (dict(c[2]), c[3], c[1]) for c in controls]
+    bank: dict[str, np.ndarray] = {}
+    if not header["moving"]:
+        post, alive, x_hat = control_arrays(header["ids"], applied)
+    else:  # the columns are slots: each tick's from the bank in force
+        initial = header["initial"]
+        history = {fid: sorted([(0, initial), *[e for e in h if e[0] != 0]],
+                               key=lambda e: e[0]) for fid, h in banks.items()}
+        N = len(initial)
+        post, alive = np.full((S, N), np.nan), np.zeros((S, N), dtype=bool)
+        x_hat, bank_J, bank_C = np.full((S, 3), np.nan), np.empty((S, N)), np.empty((S, N))
+        for k, c in enumerate(controls):
+            fid = "" if c is None else c[0]
+            entries = history.get(fid) or next(iter(history.values()), [(0, initial)])
+            slots = initial
+            for start, s in entries:
+                if start <= k:
+                    slots = s
+            bank_J[k], bank_C[k] = [s[1] for s in slots], [s[2] for s in slots]
+            p, a, x = control_arrays([s[0] for s in slots], [applied[k]], first_tick=k)
+            post[k], alive[k], x_hat[k] = p[0], a[0], x[0]
+        bank = {"bank_J": bank_J, "bank_C": bank_C}
+    col = list(zip(*rows, strict=True)) if rows else [()] * 12
+    fid = np.array(["" if c is None else c[0] for c in controls], dtype=object)
+    return {
+        "t": np.array(col[1], dtype=float),
+        "z": np.array(col[2], dtype=float),
+        "u": np.array(col[8], dtype=float),
+        "x_true": np.array(list(zip(col[4], col[5], col[6], strict=True)),
+                           dtype=float).reshape(S, 3),
+        "x_hat": x_hat,
+        "posterior": post,
+        "alive": alive,
+        "psi_cmd": np.array(col[3], dtype=float),
+        "J_true": np.array(col[7], dtype=float),
+        "missed": np.array([c is None for c in controls], dtype=bool),
+        "fallback": np.array([bool(c and c[4]) for c in controls], dtype=bool),
+        "latency_s": np.array([np.nan if v is None else v for v in col[9]], dtype=float),
+        "applied_fid": fid.astype(str),
+        # time.monotonic() when z(k) was published (system-wide clock: comparable with
+        # the moment a test or the launcher sent a signal)
+        "published_monotonic": np.array(col[10], dtype=float),
+        "fusion_rejected": np.array([c[5] if c else 0 for c in controls], dtype=np.int64),
+        **bank,
+    }
 
 
 @dataclass
@@ -191,7 +320,7 @@ class Plant:
         self.vehicle = Vehicle(cfg.loop.scenario, cfg.seed)
         self.rejects = wire.RejectCounter()
         self.stats = PlantStats()
-        self.recorder = Recorder(cfg.loop.scenario)
+        self.recorder = Recorder(cfg.loop.scenario, cfg.record)
         self.bounds = wire.Bounds.for_scenario(cfg.loop.scenario)
         v = cfg.loop.vehicle
         self.keys = (wire.measurement_key(v), wire.truth_key(v), wire.progress_key(v))
@@ -347,14 +476,15 @@ class Plant:
         return True
 
     def summary(self) -> dict[str, Any]:
-        lat = np.array([r["latency"] for r in self.recorder.rows if r["latency"] is not None])
+        ring = self.recorder.latencies
+        lat = ring.window()
         pct = {f"p{q}": float(np.percentile(lat, q)) for q in (50, 90, 99)} if lat.size else {}
         return {
             "ticks": self.stats.ticks, "missed_ticks": self.stats.missed,
             "duplicate_controls": self.stats.duplicates, "fallback_ticks": self.stats.fallbacks,
             "conflicts": self.stats.conflicts, "heading_commands": self.stats.commands,
             "rejected": self.rejects.snapshot(), "latency_s": pct,
-            "latency_max_s": float(lat.max()) if lat.size else None,
+            "latency_max_s": ring.max,
             "waited_for_peers_s": self.stats.waited_s,
             **({"bank_moves": sorted(self.recorder.moves.values(), key=lambda m: m["k"])}
                if self.recorder.moving else {}),
@@ -443,17 +573,18 @@ def main(cfg: PlantConfig, stop: threading.Event,
             plant.on_banks(banks.drain())
         stats = plant.summary()
         log.info("plant done: %s", stats)
+        plant.recorder.close(plant.vehicle.x)  # x(S), for the terminal cost
         if cfg.record is not None:
-            arrays = plant.recorder.arrays()
-            arrays["x_final"] = plant.vehicle.x.copy()  # x(S), for the terminal cost
-            write_record(cfg.record, arrays, stats)
+            try:
+                files.write_text(stats_path(cfg.record), json.dumps(stats, indent=2) + "\n")
+            except files.OutputError as exc:
+                log.error("%s", exc)
+                return EXIT_RECORD_FAILED
+        if plant.recorder.error is not None:
+            return EXIT_RECORD_FAILED
     return 0
 
 
-def write_record(path: Path, arrays: dict[str, np.ndarray], stats: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    payload: dict[str, Any] = dict(arrays)
-    np.savez(tmp, **payload)
-    tmp.replace(path)
-    path.with_suffix(".json").write_text(json.dumps(stats, indent=2) + "\n")
+def stats_path(record: Path) -> Path:
+    """Where the plant writes its loop statistics beside its record (``<record>.json``)."""
+    return record.with_suffix(".json")

@@ -6,6 +6,8 @@ held control); each metric recomputed here by hand over the ticks that had a con
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -26,8 +28,8 @@ def fusion_control(k: int, post: dict[str, float], *, fallback: bool = False
                               fallback=fallback)
 
 
-def test_recorder_a_missed_tick_is_nan_with_the_held_control() -> None:
-    rec = Recorder(SC)
+def test_recorder_a_missed_tick_is_nan_with_the_held_control(tmp_path: Path) -> None:
+    rec = Recorder(SC, tmp_path / "plant_record.msgpack")
     ids = SC.hypothesis_ids
     uniform = {w: 1.0 / len(ids) for w in ids}
     controls = [fusion_control(0, uniform), fusion_control(1, {"j1": 0.7, "j2": 0.3}), None,
@@ -36,6 +38,7 @@ def test_recorder_a_missed_tick_is_nan_with_the_held_control() -> None:
     for k, (c, u) in enumerate(zip(controls, u_applied, strict=True)):
         rec.add(k, 0.1 * k, 0.5 * k, 10.0, np.array([0.5 * k, 0.0, 0.0]), SC.J_nominal, c, u,
                 None if c is None else 0.01, 100.0 + k)
+    rec.close()
     a = rec.arrays()
     np.testing.assert_array_equal(a["missed"], [False, False, True, False])
     assert np.isnan(a["x_hat"][2]).all() and np.isnan(a["posterior"][2]).all()
