@@ -29,6 +29,7 @@ docs/architecture.md §6 (M = 1) of one run from the measurements, the truth and
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -49,7 +50,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
-from pac import wire
+from pac import files, wire
 from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus
 from pac.core import model
 from pac.core import scenario as scenario_mod
@@ -69,6 +70,9 @@ METADATA_NAME: Final = "pac.recording"
 SCENARIO_ATTACHMENT: Final = "scenario.toml"
 FORMAT_VERSION: Final = "2"  # 1: msgpack payloads on schema-less channels
 CHUNK_SIZE: Final = 256 * 1024  # bytes; bounds what a SIGKILL can lose
+#: ``pac record`` flushes the chunk in progress this often [s]: a full disk is reported within
+#: it, and a recording cut short keeps everything before it.
+FLUSH_PERIOD_S: Final = 1.0
 
 Array = NDArray[Any]
 
@@ -94,8 +98,12 @@ class RecordingWriter:
     """An MCAP file of the loop's channels (module docstring), fed ``(receive time, key,
     payload)`` samples and liveliness events.
 
-    Not thread-safe: write from one thread. :meth:`close` finishes the file (summary, index,
-    footer); until then a reader sees a truncated file.
+    Not thread-safe: write from one thread. A path is written as ``<path>.partial``
+    (:func:`pac.files.partial_path`) and renamed to ``path`` by :meth:`close` once finished
+    (summary, index, footer): a file under its final name is always complete. A write that
+    fails (a full disk) raises :class:`pac.files.OutputError` naming the file and closes it;
+    the ``.partial`` keeps every chunk written before (:meth:`flush`), readable up to the
+    damage.
 
     Parameters
     ----------
@@ -113,10 +121,15 @@ class RecordingWriter:
                  key_expr: str | None = None, run: str | None = None,
                  u_max: float | None = None) -> None:
         self._own: IO[bytes] | None = None
+        self.path: Path | None = None
         stream: IO[bytes]
         if isinstance(out, (str, Path)):
-            Path(out).parent.mkdir(parents=True, exist_ok=True)
-            self._own = stream = open(out, "wb")  # closed in close()
+            self.path = Path(out)
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._own = stream = open(files.partial_path(self.path), "wb")  # see close()
+            except OSError as exc:
+                raise files.output_error(self.path, exc) from None
         else:
             stream = out
         self.name = str(out) if isinstance(out, (str, Path)) else "recording"
@@ -133,6 +146,7 @@ class RecordingWriter:
         self.counts: dict[str, int] = {}  # key -> samples received
         self.messages = 0  # MCAP messages written, every channel
         self.liveliness_events = 0
+        self.flushed_messages = 0  # messages on disk as of the last flush
         self.closed = False
 
     def _channel(self, spec: foxglove.ChannelSpec) -> int:
@@ -149,13 +163,36 @@ class RecordingWriter:
         return cid
 
     def _write(self, outs: list[Out]) -> None:
-        for o in outs:
-            cid = self._channel(o.spec)
-            seq = self._sequence.get(cid, 0)
-            self._sequence[cid] = seq + 1
-            self._writer.add_message(channel_id=cid, log_time=o.t_ns, data=o.data,
-                                     publish_time=o.t_ns, sequence=seq)
+        try:
+            for o in outs:
+                cid = self._channel(o.spec)
+                seq = self._sequence.get(cid, 0)
+                self._sequence[cid] = seq + 1
+                self._writer.add_message(channel_id=cid, log_time=o.t_ns, data=o.data,
+                                         publish_time=o.t_ns, sequence=seq)
+        except OSError as exc:
+            raise self._failed(exc) from None
         self.messages += len(outs)
+
+    def flush(self) -> None:
+        """Write the chunk in progress and flush the file: what is recorded so far survives a
+        full disk or a crash."""
+        try:
+            self._writer.flush()
+        except OSError as exc:
+            raise self._failed(exc) from None
+        self.flushed_messages = self.messages
+
+    def _failed(self, exc: OSError) -> files.OutputError:
+        """Close the file as it is (no footer: nothing more can be written) and name it."""
+        self.closed = True
+        if self._own is not None:
+            with contextlib.suppress(OSError):
+                self._own.close()
+        where = self.path or self.name
+        kept = (f"; the {self.flushed_messages} messages flushed before it are kept in "
+                f"{files.partial_path(self.path)}" if self.path is not None else "")
+        return files.output_error(where, exc, f"recording stopped{kept}")
 
     def add_sample(self, t_ns: int, key: str, payload: bytes) -> None:
         """One publication received at ``t_ns`` (ns since the Unix epoch)."""
@@ -209,6 +246,14 @@ class RecordingWriter:
                     "left_out_runs": ",".join(ignored), **(extra or {})}
             self._writer.add_metadata(METADATA_NAME, meta)
             self._writer.finish()
+            if self._own is not None:
+                self._own.flush()
+                os.fsync(self._own.fileno())
+                self._own.close()
+                if self.path is not None:
+                    files.partial_path(self.path).replace(self.path)
+        except OSError as exc:
+            raise self._failed(exc) from None
         finally:
             if self._own is not None:
                 self._own.close()
@@ -380,9 +425,13 @@ def main(cfg: RecordConfig, stop: threading.Event, *,
                      "" if cfg.run is None else f" (run {cfg.run})", cfg.out)
             if ready is not None:
                 ready.set()
+            flush_at = time.monotonic() + FLUSH_PERIOD_S
             while not stop.is_set() and (end is None or time.monotonic() < end):
                 left = 0.1 if end is None else max(0.0, min(0.1, end - time.monotonic()))
                 rec.pump(left)
+                if time.monotonic() >= flush_at:
+                    writer.flush()
+                    flush_at = time.monotonic() + FLUSH_PERIOD_S
             dropped = rec.dropped
     finally:
         writer.close()  # no-op when the recorder closed it
