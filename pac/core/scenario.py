@@ -117,6 +117,7 @@ class Scenario:
         a square-wave command keeps switching to the end and explicit steps hold the last."""
         with checks.reported_as(ScenarioError):
             duration = checks.positive(duration, "duration")
+            check_ticks(duration, self.dt)
         truth = tuple(s for s in self.truth if s.t_start < duration) or self.truth[:1]
         if self.square_wave is not None:
             command = square_wave(*self.square_wave, duration)
@@ -204,7 +205,7 @@ FIELDS: Final = (
           "the file's name without .toml"),
     Field("description", "", "", "text", "one line on what the scenario is"),
     Field("dt", "s", 0.1, "> 0", "sampling interval: one tick (paper §IV)"),
-    Field("duration", "s", 60.0, ">= dt",
+    Field("duration", "s", 60.0, ">= dt; at most 1 000 000 ticks (duration / dt)",
           "length of the run: duration / dt ticks (sim1's: time to identify J and track)"),
     Field("plant.T", "s", 0.3, "> 0", "propeller time constant T (paper §II)"),
     Field("plant.C", "lb·ft²/s", 150.0, "> 0",
@@ -218,9 +219,9 @@ FIELDS: Final = (
     Field("plant.u_max", "V", None, "> 0",
           "actuator limit: the vehicle applies clip(u, -u_max, u_max)",
           "none: no limit (the paper's case)"),
-    Field("noise.Q", "(deg/s²)²", 0.25, ">= 0",
+    Field("noise.Q", "(deg/s²)²", 0.25, ">= 0 and <= 1e4",
           "variance of the plant noise w(k), on the angular-acceleration state (paper §IV)"),
-    Field("noise.R", "deg²", 0.1, "> 0",
+    Field("noise.R", "deg²", 0.1, ">= 1e-9 and <= 1e4",
           "variance of the heading measurement noise v(k) (paper §IV)"),
     Field("initial.x0_hat", "deg, deg/s, deg/s²", (0.0, 0.0, 0.0), "3 numbers",
           "mean of the initial state [heading, rate, acceleration]: x(0) ~ N(x0_hat, P0)"),
@@ -368,6 +369,26 @@ def _nonneg(v: Any, path: str) -> float:
     return checks.number(v, path, ge=0.0)
 
 
+#: At most this many ticks in a run (a day at dt = 0.1 s): every tick costs memory in the
+#: engine and the LQ gains (docs/scenarios.md, "Bounds").
+MAX_TICKS: Final = 1_000_000
+#: The noise variances' ranges: Q and R far beyond these overflow the filters' covariances
+#: and the eq. (4) cost (a heading noise of 100° or more measures nothing).
+Q_MAX: Final = 1e4
+R_MIN: Final = 1e-9
+R_MAX: Final = 1e4
+
+
+def check_ticks(duration: float, dt: float) -> int:
+    """The run's tick count duration / dt, or :class:`checks.FieldError` naming ``duration``
+    when it exceeds :data:`MAX_TICKS`."""
+    ticks = duration / dt
+    if not ticks <= MAX_TICKS:
+        raise checks.invalid("duration", duration, f"{duration:g} s / dt {dt:g} s = "
+                             f"{ticks:.3g} ticks: at most {MAX_TICKS} ticks")
+    return round(ticks)
+
+
 def square_wave(amplitude: float, every: float, duration: float
                 ) -> tuple[tuple[float, float], ...]:
     """±amplitude switching every ``every`` seconds from +amplitude at t = 0, over
@@ -393,6 +414,7 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
     duration = positive(_get(data, "duration"), "duration")
     if duration < dt:
         raise invalid("duration", duration, f"shorter than dt = {dt!r}")
+    check_ticks(duration, dt)
 
     plant = sec["plant"]
     T = positive(_get(plant, "plant.T"), "plant.T")
@@ -402,8 +424,8 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
     u_max = positive(plant["u_max"], "plant.u_max") if "u_max" in plant else None
 
     noise = sec["noise"]
-    Q = _nonneg(_get(noise, "noise.Q"), "noise.Q")
-    R = positive(_get(noise, "noise.R"), "noise.R")
+    Q = checks.number(_get(noise, "noise.Q"), "noise.Q", ge=0.0, le=Q_MAX)
+    R = checks.number(_get(noise, "noise.R"), "noise.R", ge=R_MIN, le=R_MAX)
 
     init = sec["initial"]
     x0 = _numbers(_get(init, "initial.x0_hat"), "initial.x0_hat")

@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -149,6 +150,7 @@ def simulate(
         sc = scenario.load(sc, duration)
     elif duration is not None:
         sc = sc.with_duration(duration)
+    check_memory(sc, mc)
     if sc.bank.moving:
         from pac.engine import moving_bank  # it builds on this module's offline arrays
 
@@ -159,6 +161,46 @@ def simulate(
     wall = time.perf_counter() - started
     return Simulation(arrays, summarize(sc, arrays, engine="inprocess", mc=mc, seed=seed,
                                          wall_s=wall, costs=costs))
+
+
+#: The engine's peak memory per Monte Carlo run, tick and (hypothesis + this) [bytes]: a
+#: tracemalloc peak of sim1 with the comparison was 400-540 B per run and tick with 2 or 4
+#: hypotheses and 670 B with 16 (bench/bench_files.py prints it).
+ENGINE_BYTES_PER_SLOT: Final = 20
+ENGINE_SLOTS_PER_TICK: Final = 18
+
+
+def memory_estimate(sc: Scenario, mc: int) -> int:
+    """The engine's peak memory for ``mc`` runs of ``sc`` [bytes]: ENGINE_BYTES_PER_SLOT ×
+    mc × ticks × (hypotheses + ENGINE_SLOTS_PER_TICK)."""
+    H = len(sc.hypotheses)
+    return ENGINE_BYTES_PER_SLOT * mc * sc.steps * (H + ENGINE_SLOTS_PER_TICK)
+
+
+def available_memory() -> int | None:
+    """The memory the machine can give a new allocation [bytes] (``MemAvailable`` of
+    /proc/meminfo); None where it cannot be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_memory(sc: Scenario, mc: int, available: int | None = None) -> None:
+    """Refuse, before any array is allocated, a run whose :func:`memory_estimate` exceeds
+    the memory ``available`` (default :func:`available_memory`): ValueError naming mc, the
+    ticks, the hypotheses and how much it would take."""
+    free = available_memory() if available is None else available
+    need = memory_estimate(sc, mc)
+    if free is not None and need > free:
+        raise ValueError(
+            f"mc = {mc}: {mc} runs x {sc.steps} ticks x {len(sc.hypotheses)} hypotheses "
+            f"would take about {need / 1e9:.3g} GB; {free / 1e9:.3g} GB is available (fewer "
+            f"runs with --mc, or a shorter --duration)")
 
 
 #: The true trajectory x (M, S + 1, 3) and applied control u (M, S) of one closed loop.

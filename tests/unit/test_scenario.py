@@ -171,7 +171,7 @@ CASES = [
      ["'truth[0].J'", "-2560.0", "> 0"]),
     ("non-positive plant T", {"plant": {"T": -0.3}}, ["'plant.T'", "-0.3", "> 0"]),
     ("negative Q", {"noise": {"Q": -1.0}}, ["'noise.Q'", "-1.0", ">= 0"]),
-    ("zero R", {"noise": {"R": 0.0}}, ["'noise.R'", "0.0", "> 0"]),
+    ("zero R", {"noise": {"R": 0.0}}, ["'noise.R'", "0.0", ">= 1e-09"]),
     ("P0 not PSD", {"initial": {"P0": [[1.0, 0.0, 0.0], [0.0, -0.1, 0.0], [0.0, 0.0, 1.0]]}},
      ["'initial.P0'", "-0.1", "positive semi-definite"]),
     ("P0 not symmetric",

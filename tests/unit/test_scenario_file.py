@@ -205,7 +205,8 @@ def test_pac_scenario_check_a_good_file(tmp_path: Path):
 
 
 @pytest.mark.parametrize(("text", "parts"), [
-    (MINIMAL + "[noise]\nR = 0.0\n", ["'noise.R' = 0.0", "must be a finite number > 0"]),
+    (MINIMAL + "[noise]\nR = 0.0\n",
+     ["'noise.R' = 0.0", "must be a finite number >= 1e-09 and <= 10000"]),
     (MINIMAL.replace("J_factors", "J_factor"), ["unknown key 'hypotheses.J_factor'"]),
     ("[[truth]]\nJ = 2560.0\n", ["missing field 'hypotheses.J'"]),
     ("[hypotheses]\nJ = [1.0]\n", ["missing field 'truth'"]),
