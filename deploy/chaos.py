@@ -271,8 +271,7 @@ class _Driver:
             self.conts.remove((due, fault))
             self._cont(fault)
         tick = self.dr.tick
-        dt = self.dr.cfg.scenario.dt
-        while self.pending and tick >= 0 and tick * dt >= self.pending[0].at_s:
+        while self.pending and tick >= 0 and self.dr.fault_clock() >= self.pending[0].at_s:
             self._apply(self.pending.pop(0), tick)
 
     def _apply(self, planned: PlannedFault, tick: int) -> None:

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from pac import files, runtime, wire
-from pac.bus import BusConfig, ZenohBus, peer_config, security
+from pac.bus import BusConfig, BusError, ZenohBus, peer_config, security
 from pac.core.scenario import Scenario
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec, Supervisor
@@ -221,6 +221,26 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     return specs
 
 
+def fault_time(tick: int, dt: float, stopped: tuple[int, float] | None, now: float,
+               rate: float) -> float:
+    """The scenario time [s] at which faults fall due: tick × dt while the plant ticks; while
+    it is stopped (``stopped``: the tick and monotonic time of its SIGSTOP) its clock is
+    still, so time goes on with the wall clock from the stop, ``rate`` scenario seconds a
+    wall second (the speed in real time, 1 in lockstep): a ``plant:cont`` after a
+    ``plant:stop`` is sent (docs/deploy.md §5)."""
+    if stopped is None:
+        return tick * dt
+    k0, t0 = stopped
+    return max(tick, k0) * dt + max(0.0, now - t0) * rate
+
+
+def endpoint_error(endpoint: str, exc: BusError) -> str:
+    """The one-line error of a run whose endpoint cannot be listened on."""
+    cause = ("address already in use (another run or router listens there; choose another "
+             "with --endpoint)" if "Address already in use" in str(exc) else str(exc))
+    return f"endpoint = {endpoint!r}: cannot listen: {cause}"
+
+
 def hub_config(cfg: RunConfig) -> BusConfig:
     """The run's own session (the hub, or a peer of the router); it only subscribes, so in the
     security profile it is an ``observer``."""
@@ -255,12 +275,16 @@ class DistributedRun:
         self.started = time.perf_counter()
         self.plant_exit: int | None = None
         self.bank: BankFollower | None = None  # a moving bank's: what pac run did per move
+        self.plant_stopped: tuple[int, float] | None = None  # (tick, monotonic) of a SIGSTOP
 
     def __enter__(self) -> DistributedRun:
         files.check_writable(self.out)  # before any process starts
         if self.record.exists():
             self.record.unlink()
-        self.bus = ZenohBus(hub_config(self.cfg))
+        try:
+            self.bus = ZenohBus(hub_config(self.cfg))
+        except BusError as exc:
+            raise RunConfigError(endpoint_error(self.cfg.endpoint, exc)) from None
         try:
             # the plant's progress key, not every measurement: the hub stays off the hot path
             self.bus.subscribe(wire.progress_key(self.cfg.vehicle), self._on_progress)
@@ -339,8 +363,15 @@ class DistributedRun:
                 last_seen = tick
                 if self.on_tick is not None:
                     self.on_tick(tick)
-            while pending and tick >= 0 and tick * self.cfg.scenario.dt >= pending[0].at_s:
+            while pending and tick >= 0 and self.fault_clock() >= pending[0].at_s:
                 self.apply_fault(pending.pop(0), tick)
+
+    def fault_clock(self) -> float:
+        """The scenario time faults are scheduled on (:func:`fault_time`): the plant's tick,
+        and the wall clock while the plant is stopped."""
+        rate = 1.0 if self.cfg.lockstep else self.cfg.speed
+        return fault_time(max(self.tick, 0), self.cfg.scenario.dt, self.plant_stopped,
+                          time.monotonic(), rate)
 
     def apply_fault(self, fault: Fault, tick: int) -> None:
         assert self.supervisor is not None
@@ -349,6 +380,8 @@ class DistributedRun:
             self.supervisor.set_restart(fault.target, False)
         sent = time.monotonic()
         self.supervisor.signal(fault.target, _ACTIONS[fault.action])
+        if fault.target == "plant":
+            self.plant_stopped = (tick, sent) if fault.action == "stop" else None
         log.info("fault: %s %s (pid %s) at tick %d", fault.action, fault.target, pid, tick)
         self.faults_done.append({"target": fault.target, "action": fault.action,
                                  "at_s": fault.at_s, "tick": tick, "pid": pid,
