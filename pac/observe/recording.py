@@ -47,6 +47,8 @@ import numpy as np
 import tomllib
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
@@ -481,6 +483,9 @@ def read_recording(path: str | Path, *, kinds: Collection[str] = (KIND_SAMPLE,)
     messages; :data:`~pac.observe.foxglove.KIND_REJECTED`, ``KIND_LIVELINESS`` and
     ``KIND_DERIVED`` for the others), in the order received.
 
+    An unfinished recording (``<file>.partial``: ``pac record`` stopped by a full disk or a
+    crash) has no footer; it is read record by record, up to the first damaged one.
+
     Raises
     ------
     RecordingError
@@ -488,9 +493,12 @@ def read_recording(path: str | Path, *, kinds: Collection[str] = (KIND_SAMPLE,)
         not of this format (a format-1 recording's channels are msgpack without a schema).
     """
     f, reader = _open_reader(path)
+    partial = Path(path).name.endswith(files.PARTIAL_SUFFIX)
     with f:
         try:
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            messages = (_unfinished_messages(f) if partial else
+                        ((c, m) for _s, c, m in reader.iter_messages(log_time_order=False)))
+            for channel, message in messages:
                 if channel.message_encoding != foxglove.MESSAGE_ENCODING:
                     raise RecordingError(
                         f"{path}: channel {channel.topic!r} is {channel.message_encoding}, not "
@@ -504,6 +512,19 @@ def read_recording(path: str | Path, *, kinds: Collection[str] = (KIND_SAMPLE,)
             if isinstance(exc, RecordingError):
                 raise
             raise RecordingError(f"{path}: unreadable recording ({exc})") from exc
+
+
+def _unfinished_messages(f: IO[bytes]) -> Iterator[tuple[Channel, Message]]:
+    """The messages of a recording without a footer, in the order written, up to the first
+    record that cannot be read (where the writing stopped)."""
+    channels: dict[int, Channel] = {}
+    f.seek(0)  # make_reader may have looked for the footer
+    with contextlib.suppress(*_READ_ERRORS):
+        for record in StreamReader(f, skip_magic=False).records:
+            if isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message) and record.channel_id in channels:
+                yield channels[record.channel_id], record
 
 
 def recording_metadata(path: str | Path) -> dict[str, str]:
