@@ -19,6 +19,7 @@ PAC = ROOT / "pac"
 
 #: Bottom to top. A module may import its own layer and the layers below.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("files", ("pac.files",)),
     ("core", ("pac.core",)),
     ("engine", ("pac.engine",)),
     ("protocol", ("pac.wire",)),
