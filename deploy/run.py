@@ -392,7 +392,12 @@ class DistributedRun:
         sc = self.cfg.scenario
         if not self.record.is_file():
             raise RuntimeError(f"the plant wrote no record ({self.record}); see {self.log_dir}")
-        r = read_record(self.record).arrays
+        record = read_record(self.record)
+        if not record.complete:
+            raise RuntimeError(f"{self.record}: the plant's record ends at tick "
+                               f"{len(record.arrays['t'])} without its end frame (the plant "
+                               f"did not finish); see {self.log_dir}")
+        r = record.arrays
         stats = outputs.read_json(stats_path(self.record))
         S = len(r["t"])
         if S != sc.steps:

@@ -25,7 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--forever", action="store_true",
                    help="after the scenario, keep the vehicle on its last command until stopped")
     p.add_argument("--record", type=Path, metavar="FILE",
-                   help="write the applied trajectory (npz) and loop statistics (json)")
+                   help="stream the applied trajectory to FILE, tick by tick (msgpack frames: "
+                        "docs/outputs.md), and the loop statistics to FILE's .json")
     p.add_argument("--wait-workers", type=int, default=0, metavar="N",
                    help="before tick 0 wait until N of the bank's workers answer a readiness "
                         "probe")

@@ -62,7 +62,7 @@ class PlantConfig:
     speed: float | None = 1.0  # real time, this many times faster than dt; None: lockstep
     deadline: float | None = None  # wait for u(k) at most this long [s]; see control_deadline
     forever: bool = False  # keep going past the scenario's end until stopped
-    record: Path | None = None  # write the applied trajectory here (npz + json stats)
+    record: Path | None = None  # stream the applied trajectory here (+ .json statistics)
     wait_workers: int = 0  # before tick 0, wait for this many of the bank's worker ids ...
     wait_fusion: int = 0  # ... and this many of the run's replica ids
     wait_timeout: float = 30.0
