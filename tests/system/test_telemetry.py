@@ -50,6 +50,7 @@ from pac.cli.main import COMMANDS
 from pac.core import scenario
 from pac.observe import foxglove, recording
 from pac.observe.telemetry import LoopView, Observer
+from pac.plant.service import read_record
 
 V = wire.DEFAULT_VEHICLE
 RUN = "r1"
@@ -793,7 +794,7 @@ def test_lockstep_loop_recording_matches_the_plants_record(tmp_path: Path,
             plant = procs.start("plant", [
                 str(PAC_SCRIPT), "plant", "sim1", "--run", RUN, "--lockstep",
                 "--duration", duration, "--wait-workers", "4", "--wait-fusion", "1",
-                "--connect", endpoint, "--record", str(tmp_path / "rec.npz")])
+                "--connect", endpoint, "--record", str(tmp_path / "rec.msgpack")])
             start_bank(procs, endpoint, duration)
             S = 50  # 5 s at dt = 0.1
             deadline = time.monotonic() + 120
@@ -811,8 +812,7 @@ def test_lockstep_loop_recording_matches_the_plants_record(tmp_path: Path,
             obs.close()
     assert rec.dropped == 0
 
-    with np.load(tmp_path / "rec.npz") as f:
-        ref = {k: f[k] for k in f.files}
+    ref = read_record(tmp_path / "rec.msgpack").arrays
     stats = json.loads((tmp_path / "rec.json").read_text())
     assert len(ref["z"]) == S
 
