@@ -90,7 +90,7 @@ def loops(draw: st.DrawFn, *, secure: bool | None = None) -> LoopRef:
 @rt()
 @given(loop=loops(), seed=st.integers(0, 2**31), speed=st.none() | seconds,
        deadline=st.none() | seconds, forever=st.booleans(),
-       record=st.none() | st.just(Path("out/run/plant_record.npz")),
+       record=st.none() | st.just(Path("out/run/plant_record.msgpack")),
        wait_workers=st.integers(0, 64), wait_fusion=st.integers(0, 4),
        wait_timeout=seconds)
 def test_plant_config_round_trips(loop: LoopRef, seed: int, speed: float | None,
