@@ -237,7 +237,7 @@ def fault_time(tick: int, dt: float, stopped: tuple[int, float] | None, now: flo
 def endpoint_error(endpoint: str, exc: BusError) -> str:
     """The one-line error of a run whose endpoint cannot be listened on."""
     cause = ("address already in use (another run or router listens there; choose another "
-             "with --endpoint)" if "Address already in use" in str(exc) else str(exc))
+             "with --endpoint)" if "address already in use" in str(exc) else str(exc))
     return f"endpoint = {endpoint!r}: cannot listen: {cause}"
 
 

@@ -79,6 +79,9 @@ class ZenohBus(Bus):
         try:
             self._session: zenoh.Session = zenoh.open(self.config.to_zenoh())
         except zenoh.ZError as exc:
+            if "Address already in use" in str(exc):  # one line, not zenoh's source paths
+                raise BusError(f"cannot listen on {', '.join(self.config.listen)}: address "
+                               f"already in use (another process listens there)") from None
             raise BusError(f"cannot open zenoh session ({exc}) with {self.config!r}") from None
         self._registry = HandleRegistry()
         self._close_lock = threading.Lock()

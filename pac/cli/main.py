@@ -89,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from pac.bus.base import BusError
     from pac.core.scenario import ScenarioError
     from pac.files import OutputError
 
@@ -100,7 +101,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(args_list)
     try:
         code: int = importlib.import_module(args._module).run(args)
-    except (ScenarioError, CliError, FileNotFoundError, ValueError, OutputError) as exc:
+    except (ScenarioError, CliError, FileNotFoundError, ValueError, OutputError,
+            BusError) as exc:  # a session that cannot open (a busy endpoint): one line
         print(f"pac {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -195,8 +195,8 @@ def test_an_out_that_is_a_file_is_refused_before_the_engine_runs(capsys, tmp_pat
 def test_a_busy_endpoint_is_one_line_naming_it() -> None:
     from pac.bus import BusError
 
-    exc = BusError("cannot open zenoh session (Can not create a new TCP listener bound to "
-                   "tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use (os error 98)")
+    exc = BusError("cannot listen on tcp/127.0.0.1:7447: address already in use (another "
+                   "process listens there)")
     assert endpoint_error("tcp/127.0.0.1:7447", exc) == (
         "endpoint = 'tcp/127.0.0.1:7447': cannot listen: address already in use (another "
         "run or router listens there; choose another with --endpoint)")
