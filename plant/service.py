@@ -90,7 +90,7 @@ class PlantConfig:
 #: ``latency_s`` percentiles of the loop summary are over the last this many ticks (a
 #: ``--forever`` plant's memory stays bounded); a run of the scenario is shorter.
 LATENCY_WINDOW: Final = 65_536
-#: The first frame of a plant record (docs/outputs.md, "The plant's record").
+#: The first frame of a plant record (docs/outputs.md, "Files never lie").
 RECORD_FORMAT: Final = "pac.plant-record"
 RECORD_VERSION: Final = 1
 #: The plant's exit code when its record could not be written (sysexits' EX_IOERR).
@@ -117,12 +117,12 @@ class LatencyRing:
 class Recorder:
     """The applied trajectory, streamed tick by tick to ``path`` (msgpack frames, flushed
     every tick) so that the plant's memory does not grow with the ticks and a full disk keeps
-    every tick written before it (docs/outputs.md, "The plant's record"). :func:`read_record`
+    every tick written before it (docs/outputs.md, "Files never lie"). :func:`read_record`
     reads it back as the arrays of ``runs.npz`` (M = 1). Without a path nothing is kept but
     the latencies of the last :data:`LATENCY_WINDOW` ticks (for the summary).
 
     A write that fails (``ENOSPC``) stops the recording at once: :attr:`error` names the
-    path and the tick, the loop goes on, the plant exits :data:`EXIT_RECORD_FAILED`."""
+    path and the cause, the loop goes on, the plant exits :data:`EXIT_RECORD_FAILED`."""
 
     def __init__(self, sc: Scenario, path: Path | None = None) -> None:
         self.moving = sc.bank.moving
