@@ -51,14 +51,15 @@ def measure(n: int) -> list[Step]:
     for k in range(1, 120):
         out = f.step(k, 0.3 + 0.01 * k, 0.5, psi)
     P = 0.5 * (out.P + out.P.T)
-    rep = wire.WorkerReport(run=run, k=119, wid="j2", theta=f.theta, loglik=out.loglik,
+    rep = wire.WorkerReport(run=run, epoch=1, k=119, wid="j2", theta=f.theta, loglik=out.loglik,
                             u=out.u, x=(float(out.x[0]), float(out.x[1]), float(out.x[2])),
                             P=tuple(tuple(float(v) for v in r) for r in P))
     rp = rep.encode()
     check = ReportCheck(sc)
     assert check.problem(rep, psi) is None
-    mp = wire.Measurement(run=run, k=12, t=1.2, z=1.25, u_applied=-0.5, psi_cmd=10.0).encode()
-    c = wire.FusionControl(run=run, k=5, fid="a", u=1.0, posterior={"j1": 0.7, "j2": 0.3},
+    mp = wire.Measurement(run=run, epoch=1,
+        k=12, t=1.2, z=1.25, u_applied=-0.5, psi_cmd=10.0).encode()
+    c = wire.FusionControl(run=run, epoch=1, k=5, fid="a", u=1.0, posterior={"j1": 0.7, "j2": 0.3},
                            x=(0.1, 0.0, 0.0), alive=("j1", "j2"), missing=("j3", "j4"),
                            fallback=False)
     cp = c.encode()

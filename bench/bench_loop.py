@@ -119,7 +119,7 @@ def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
 
 def probe_payload() -> bytes:
     """What the round trip sends: an encoded ``wire.Measurement``."""
-    return wire.Measurement(run="bench0000000", k=12345, t=1234.5, z=1.25, u_applied=-0.5,
+    return wire.Measurement(run="bench0000000", epoch=1, k=12345, t=1234.5, z=1.25, u_applied=-0.5,
                             psi_cmd=10.0).encode()
 
 
@@ -459,12 +459,13 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
 
     sc = grid_scenario(4, 600, workdir)
     run = "bench0000000"
-    mp = wire.Measurement(run=run, k=12, t=1.2, z=1.25, u_applied=-0.5, psi_cmd=10.0).encode()
+    mp = wire.Measurement(run=run, epoch=1,
+        k=12, t=1.2, z=1.25, u_applied=-0.5, psi_cmd=10.0).encode()
     rows["meas_build"] = Step("plant", "build + encode Measurement (validated)", timed(
-        lambda: wire.Measurement(run=run, k=12, t=1.2, z=1.25, u_applied=-0.5,
+        lambda: wire.Measurement(run=run, epoch=1, k=12, t=1.2, z=1.25, u_applied=-0.5,
                                  psi_cmd=10.0).encode()))
     rows["truth_build"] = Step("plant", "build + encode Truth", timed(
-        lambda: wire.Truth(run=run, k=12, t=1.2, x=(0.1, 0.2, 0.3), J=2560.0).encode()))
+        lambda: wire.Truth(run=run, epoch=1, k=12, t=1.2, x=(0.1, 0.2, 0.3), J=2560.0).encode()))
     rows["meas_decode"] = Step("worker, fusion", "decode + validate Measurement",
                                timed(lambda: wire.decode_measurement(mp, run=run)))
     flt = HypothesisFilter(sc, sc.hypotheses[0], hypothesis_sequences(sc)[0])
@@ -478,7 +479,7 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
 
     def build_report() -> wire.WorkerReport:
         return wire.WorkerReport(
-            run=run, k=12, wid="h0", theta=flt.theta, loglik=out.loglik, u=out.u,
+            run=run, epoch=1, k=12, wid="h0", theta=flt.theta, loglik=out.loglik, u=out.u,
             x=(float(out.x[0]), float(out.x[1]), float(out.x[2])),
             P=tuple(tuple(float(v) for v in r) for r in 0.5 * (out.P + out.P.T)))
 

@@ -55,11 +55,12 @@ class FusionCore:
     """Posterior over the bank's hypotheses (the scenario's, or a moving bank's slots), fused
     one tick at a time."""
 
-    def __init__(self, sc: Scenario, fid: str, run: str) -> None:
+    def __init__(self, sc: Scenario, fid: str, run: str, epoch: int = 1) -> None:
         self.rule, self.dt = sc.bank, sc.dt
         self.bank = moving.BankState.initial(sc.hypotheses)
         self._slots_changed()
         self.fid, self.run = fid, run
+        self.epoch = epoch  # of the ticks fused: the plant's, as the service's clock holds it
         self.floor, self.switch = sc.floor, sc.switch_probability
         self.logp = partition.uniform_log_prior(len(self.ids))
         self.last_k: int | None = None
@@ -95,7 +96,7 @@ class FusionCore:
     def bank_message(self, k: int, move: moving.Move | None = None) -> wire.Bank:
         """The bank as published on ``fusion/<fid>/bank``, from tick ``k`` on."""
         snap = wire.bank_snapshot(self.bank)
-        return wire.Bank(run=self.run, k=k, fid=self.fid, slots=snap.slots,
+        return wire.Bank(run=self.run, epoch=self.epoch, k=k, fid=self.fid, slots=snap.slots,
                          leader=snap.leader, streak=snap.streak, added=snap.added,
                          move=None if move is None else wire.bank_move(move))
 
@@ -113,8 +114,8 @@ class FusionCore:
         if np.isfinite(logp).any():
             self.logp = logp
         self.last_k = state.k
-        self.state = wire.FusionState(run=self.run, k=state.k, fid=self.fid, x=state.x,
-                                      P=state.P, posterior=state.posterior,
+        self.state = wire.FusionState(run=self.run, epoch=self.epoch, k=state.k, fid=self.fid,
+                                      x=state.x, P=state.P, posterior=state.posterior,
                                       bank=self._snapshot())
 
     def _snapshot(self) -> wire.BankSnapshot | None:
@@ -155,12 +156,12 @@ class FusionCore:
             x_held = self.state.x if self.state else self.prior_x
             P_held = self.state.P if self.state else self.prior_P
             control = wire.FusionControl(
-                run=self.run, k=k, fid=self.fid, u=FALLBACK_CONTROL, posterior={},
+                run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=FALLBACK_CONTROL, posterior={},
                 x=x_held, alive=(), missing=missing, fallback=True, rejected=rejected,
                 implausible=implausible or {}, quarantined=tuple(quarantined),
             )
-            self.state = wire.FusionState(run=self.run, k=k, fid=self.fid, x=x_held, P=P_held,
-                                          posterior={}, bank=self._snapshot())
+            self.state = wire.FusionState(run=self.run, epoch=self.epoch, k=k, fid=self.fid,
+                                          x=x_held, P=P_held, posterior={}, bank=self._snapshot())
             return FusedTick(control, self.state)
         prev = self.logp
         for joining in np.flatnonzero(alive & ~np.isfinite(prev)).tolist():
@@ -179,14 +180,14 @@ class FusionCore:
                            for i in np.flatnonzero(np.isfinite(self.logp))}
         x_t = (float(xf[0]), float(xf[1]), float(xf[2]))
         control = wire.FusionControl(
-            run=self.run, k=k, fid=self.fid, u=u_fused, posterior=posterior, x=x_t,
-            alive=live_ids, missing=missing, fallback=False, rejected=rejected,
+            run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=u_fused, posterior=posterior,
+            x=x_t, alive=live_ids, missing=missing, fallback=False, rejected=rejected,
             implausible=implausible or {}, quarantined=tuple(quarantined),
         )
         move = self._decide(k, tracked) if self.bank_moves else None
         Psym = 0.5 * (Pf + Pf.T)
         self.state = wire.FusionState(
-            run=self.run, k=k, fid=self.fid, x=x_t,
+            run=self.run, epoch=self.epoch, k=k, fid=self.fid, x=x_t,
             P=tuple(tuple(float(v) for v in row) for row in Psym),  # type: ignore[arg-type]
             posterior=state_posterior, bank=self._snapshot(),
         )

@@ -154,6 +154,7 @@ class Fusion:
         self.held: tuple[wire.FusionControl, bytes, str, float] | None = None
         self.bank_from: tuple[int, moving.Move | None] = (0, None)  # the last Bank published
         self.heard: set[str] = set()  # workers whose readiness answers reached this replica
+        self.probe_epoch: int | None = None  # the epoch of the plant's last probe
         self.ratelog = RateLimitedLog(log)
 
     @property
@@ -184,15 +185,18 @@ class Fusion:
                             run=self.cfg.loop.run_id, bounds=self.bounds)
         if m is None:
             return
-        before = self.clock.unconfirmed
-        if not self.clock.observe(m.k):
-            if self.clock.unconfirmed > before:
-                self._reject(f"Measurement.k: {m.k} does not continue from tick "
-                             f"{self.clock.k}", wire.RejectReason.TICK)
+        held = self.clock.epoch
+        if not self.clock.observe(m.k, m.epoch, now):
+            if self.clock.refusal is not None:
+                self._reject(f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from "
+                             f"epoch {self.clock.epoch}, tick {self.clock.k}", self.clock.refusal)
                 return
             if m.k in self.psi_cmd or m.k <= self.last_k:
                 return  # a duplicate, or a tick already fused
             # else a recent tick overtaken by the next one (another route): still its ψ_cmd
+        elif held is not None and m.epoch != held:
+            self.new_epoch()
+        self.core.epoch = m.epoch
         k = m.k
         self.psi_cmd[k] = m.psi_cmd
         for old in [j for j in self.psi_cmd if j < k - MAX_GAP]:
@@ -207,6 +211,28 @@ class Fusion:
             if self.last_k < j <= now_k + 1:
                 self.seen_at.setdefault(j, now)
 
+    def new_epoch(self) -> None:
+        """The plant started again (a new epoch, docs/protocol.md §4.3): a fresh vehicle, so
+        the previous epoch's ticks, reports, posterior and bank are dropped and this replica
+        fuses the new epoch as a fresh one (liveliness is kept)."""
+        sc = self.cfg.loop.scenario
+        log.info("fusion %s: the plant's epoch is now %s (from tick %s)", self.cfg.fid,
+                 self.clock.epoch, self.clock.k)
+        self.core = FusionCore(sc, self.cfg.fid, self.cfg.loop.run_id)
+        self.check = ReportCheck(sc)
+        self.known, self.retired = set(sc.hypothesis_ids), set()
+        self.pending.clear()
+        self.seen_at.clear()
+        self.psi_cmd.clear()
+        self.reported_k.clear()
+        self.streak.clear()
+        self.quarantined.clear()
+        self.token_up_at = dict.fromkeys(self.alive, 0)
+        self.last_k, self.held, self.bank_from = -1, None, (0, None)
+        self.adopt_pending = self.adopt_tried = False
+        with self._lock:
+            self._state_payload = None
+
     def on_worker_ready(self, key: str, payload: bytes) -> None:
         """A worker's answer to the plant's probe: its reports can reach this replica."""
         try:
@@ -215,7 +241,7 @@ class Fusion:
             self.rejects.record(exc)
             return
         ready = wire.try_decode(wire.decode_ready, payload, self.rejects, run=self.cfg.loop.run_id,
-                                role=parsed.role, id=parsed.id)
+                                role=parsed.role, id=parsed.id, epoch=self.probe_epoch)
         if ready is not None and ready.role == wire.ROLE_WORKER and ready.id in self.known:
             self.heard.add(ready.id)
 
@@ -223,14 +249,20 @@ class Fusion:
         """Answer the plant's probe with the workers heard so far."""
         probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
         if probe is not None:
+            self.probe_epoch = probe.epoch
             self.bus.publish(self.ready_key, wire.Ready(
-                run=self.cfg.loop.run_id, n=probe.n, role=wire.ROLE_FUSION, id=self.cfg.fid,
+                run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_FUSION,
+                id=self.cfg.fid,
                 heard=tuple(sorted(self.heard))).encode())
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
         rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects,
                               run=self.cfg.loop.run_id, bounds=self.bounds)
         if rep is None:
+            return
+        if self.clock.epoch is not None and rep.epoch != self.clock.epoch:
+            self._reject(f"WorkerReport.epoch: {rep.epoch} is not the plant's epoch "
+                         f"{self.clock.epoch}", wire.RejectReason.EPOCH)
             return
         try:
             key_wid = wire.wid_from_report_key(key)
@@ -338,6 +370,12 @@ class Fusion:
 
     def fuse(self, k: int) -> wire.FusionControl | None:
         candidates = self.pending.pop(k, {})
+        if self.clock.epoch is None:  # opened by reports before any measurement: theirs
+            epoch = next((r.epoch for reps in candidates.values() for r in reps),
+                         self.core.epoch)
+            candidates = {w: kept for w, reps in candidates.items()
+                          if (kept := [r for r in reps if r.epoch == epoch])}
+            self.core.epoch = epoch
         for old in [j for j in self.pending if j <= k]:
             del self.pending[old]
         for old in [j for j in self.seen_at if j <= k]:
@@ -433,7 +471,8 @@ class Fusion:
         for reply in replies:
             st = wire.try_decode_replica(wire.decode_fusion_state, reply.key, reply.payload,
                                          self.rejects, run=self.cfg.loop.run_id, bounds=self.bounds,
-                                         replicas=self.cfg.loop.fusion_ids)
+                                         replicas=self.cfg.loop.fusion_ids,
+                                         epoch=self.clock.epoch)
             if st is None or st.fid == self.cfg.fid:
                 continue
             if not self.clock.k - MAX_GAP <= st.k <= self.clock.k:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -189,6 +190,9 @@ class Plant:
     def __init__(self, cfg: PlantConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
         self.vehicle = Vehicle(cfg.loop.scenario, cfg.seed)
+        #: this start's epoch: every measurement carries it, and only answers of it count
+        #: (docs/protocol.md §4.3), so a previous start's messages are refused as ``epoch``
+        self.epoch = secrets.randbelow(wire.MAX_EPOCH) + 1
         self.rejects = wire.RejectCounter()
         self.stats = PlantStats()
         self.recorder = Recorder(cfg.loop.scenario)
@@ -209,11 +213,13 @@ class Plant:
         z = veh.measure()
         psi = veh.psi_cmd(k)
         measurement = wire.Measurement(
-            run=self.cfg.loop.run_id, k=k, t=t, z=z, u_applied=veh.u_prev, psi_cmd=psi).encode()
+            run=self.cfg.loop.run_id, epoch=self.epoch, k=k, t=t, z=z, u_applied=veh.u_prev,
+            psi_cmd=psi).encode()
         self.bus.publish(self.keys[0], measurement)
         x = veh.x
         self.bus.publish(self.keys[1], wire.Truth(
-            run=self.cfg.loop.run_id, k=k, t=t, x=(float(x[0]), float(x[1]), float(x[2])),
+            run=self.cfg.loop.run_id, epoch=self.epoch, k=k, t=t,
+            x=(float(x[0]), float(x[1]), float(x[2])),
             J=veh.J(k)).encode())
         now = time.monotonic()
         if now - self.progress_at >= wire.PROGRESS_PERIOD_S:  # `pac run` follows this key
@@ -225,7 +231,7 @@ class Plant:
         """The control of ``sample`` if it is for tick k and admitted, else None."""
         c = wire.try_decode_replica(wire.decode_fusion_control, sample.key, sample.payload,
                                     self.rejects, run=self.cfg.loop.run_id, bounds=self.bounds,
-                                    replicas=self.cfg.loop.fusion_ids)
+                                    replicas=self.cfg.loop.fusion_ids, epoch=self.epoch)
         if c is None:
             return None
         if c.k > k:
@@ -249,7 +255,8 @@ class Plant:
         for sample in samples:
             b = wire.try_decode_replica(wire.decode_bank, sample.key, sample.payload,
                                         self.rejects, run=self.cfg.loop.run_id,
-                                        bounds=self.bounds, replicas=self.cfg.loop.fusion_ids)
+                                        bounds=self.bounds, replicas=self.cfg.loop.fusion_ids,
+                                        epoch=self.epoch)
             if b is not None:
                 self.recorder.add_bank(b, self.cfg.loop.scenario.dt)
                 if b.move is not None:
@@ -275,7 +282,7 @@ class Plant:
                     end, extended = end + wire.NEWCOMER_WAIT_S, True
                 if extended:
                     self.bus.publish(wire.probe_key(self.cfg.loop.vehicle), wire.Probe(
-                        run=self.cfg.loop.run_id, n=k).encode())
+                        run=self.cfg.loop.run_id, epoch=self.epoch, n=k).encode())
             if time.monotonic() >= end:
                 return None
 
@@ -362,14 +369,15 @@ class Plant:
 
 
 def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
-                   rejects: wire.RejectCounter | None = None) -> bool:
+                   rejects: wire.RejectCounter | None = None, *, epoch: int) -> bool:
     """Before tick 0, a readiness round trip: probe (``wire.Probe``) every 0.1 s until
     ``wait_workers`` of the bank's workers have answered and ``wait_fusion`` of the run's
     replicas each report having heard every one of them (``wire.Ready``). Each service
     subscribes to its inputs before it listens for the round trip, so then every measurement,
     report and control has its route, and both replicas fuse the whole bank from tick 0.
     Answers count the run's ids, not tokens or messages: ids outside the bank (or outside
-    ``fusion_ids``) count for nothing. False (and a warning) at ``wait_timeout``."""
+    ``fusion_ids``) count for nothing, and so do answers to another ``epoch``'s probes. False
+    (and a warning) at ``wait_timeout``."""
     if cfg.wait_workers <= 0 and cfg.wait_fusion <= 0:
         return True
     v, bank = cfg.loop.vehicle, set(cfg.loop.scenario.hypothesis_ids)
@@ -380,7 +388,8 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
     n = 0
     with bus.subscribe_queue(wire.ready_expr(v), maxsize=4096) as answers:
         while not stop.is_set() and time.monotonic() < end:
-            bus.publish(wire.probe_key(v), wire.Probe(run=cfg.loop.run_id, n=n).encode())
+            bus.publish(wire.probe_key(v), wire.Probe(run=cfg.loop.run_id, epoch=epoch,
+                                                      n=n).encode())
             n += 1
             for sample in answers.until(min(time.monotonic() + 0.1, end)):
                 try:
@@ -390,7 +399,7 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
                         rejects.record(exc)
                     continue
                 r = wire.try_decode(wire.decode_ready, sample.payload, rejects, run=cfg.loop.run_id,
-                                    role=parsed.role, id=parsed.id)
+                                    role=parsed.role, id=parsed.id, epoch=epoch)
                 if r is None:
                     continue
                 if r.role == wire.ROLE_WORKER and r.id in bank:
@@ -420,7 +429,7 @@ def main(cfg: PlantConfig, stop: threading.Event,
         commands = bus.subscribe_queue(wire.heading_cmd_key(cfg.loop.vehicle))
         bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_PLANT, "plant"))
         t_wait = time.monotonic()
-        wait_for_peers(bus, cfg, stop, plant.rejects)
+        wait_for_peers(bus, cfg, stop, plant.rejects, epoch=plant.epoch)
         plant.stats.waited_s = time.monotonic() - t_wait
         log.info("plant up: run %s, %s, %d ticks%s", cfg.loop.run_id,
                  "lockstep" if cfg.lockstep else f"real time x{cfg.speed:g}", sc.steps,

@@ -85,7 +85,8 @@ def unpack(payload: bytes) -> dict[str, Any]:
 class TickTracker:
     """The loop's real tick as the attacker sees it: measurements of this run, in order, a few
     ticks at a time (forged far-future measurements, the attacker's own included, do not move
-    it). ``last`` is the payload of the newest real measurement."""
+    it). ``last`` is the payload of the newest real measurement, ``epoch`` the plant's epoch
+    (as on the mesh: every measurement carries it)."""
 
     MAX_STEP = 100
 
@@ -93,6 +94,7 @@ class TickTracker:
         self.run_id, self.steps = run_id, steps
         self.tick = -1
         self.last: bytes | None = None
+        self.epoch = 1
         self._cond = threading.Condition()
 
     def attach(self, bus: ZenohBus) -> Handle:
@@ -105,7 +107,7 @@ class TickTracker:
         if m is None or not self.tick < m.k < min(self.steps, max(self.tick, 0) + self.MAX_STEP):
             return
         with self._cond:
-            self.tick, self.last = m.k, payload
+            self.tick, self.last, self.epoch = m.k, payload, m.epoch
             self._cond.notify_all()
 
     def wait(self, k: int, timeout: float) -> bool:
@@ -204,7 +206,8 @@ def start_heading_commands(bus: ZenohBus, run_id: str, tracker: TickTracker,
         for i, psi in enumerate(psi_values):
             if not _wait_start(a, tracker, at_tick + i * every, timeout):
                 return
-            bus.publish(wire.heading_cmd_key(V), pack({"v": 1, "psi_cmd": float(psi)}))
+            bus.publish(wire.heading_cmd_key(V),
+                        pack({"v": wire.PROTOCOL_VERSION, "psi_cmd": float(psi)}))
             a.stats["sent"].append((tracker.tick, psi))
 
     return Attack("heading", body)
@@ -219,7 +222,8 @@ def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: 
         if not _wait_start(a, tracker, at_tick, timeout):
             return
         key, t0 = wire.heading_cmd_key(V), time.monotonic()
-        payloads = [pack({"v": 1, "psi_cmd": psi}), pack({"v": 1, "psi_cmd": -psi})]
+        payloads = [pack({"v": wire.PROTOCOL_VERSION, "psi_cmd": psi}),
+                    pack({"v": wire.PROTOCOL_VERSION, "psi_cmd": -psi})]
         sent = 0
         while sent < n and not a.stopping.is_set():
             bus.publish(key, payloads[sent % 2])
@@ -296,7 +300,8 @@ def start_report_extremes(bus: ZenohBus, run_id: str, tracker: TickTracker, *, w
         a.stats["forged_ticks"], a.stats["sent"] = [], 0
         while len(a.stats["forged_ticks"]) < ticks and not a.stopping.is_set():
             k = tracker.tick + 2
-            payload = pack({"v": 1, "run": run_id, "k": k, "wid": wid, "theta": dict(theta),
+            payload = pack({"v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": tracker.epoch,
+                            "k": k, "wid": wid, "theta": dict(theta),
                             "loglik": -1.0, "u": 1e308, "x": [1e308, 1e308, 1e308],
                             "P": _sym(1e308)})
             a.stats["forged_ticks"].append(k)
@@ -391,7 +396,8 @@ def start_forged_controls(bus: ZenohBus, run_id: str, tracker: TickTracker, *, k
                 continue
             k = nxt
             bus.publish(key, pack({
-                "v": 1, "run": run_id, "k": k, "fid": payload_fid, "u": u, "posterior": post,
+                "v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": tracker.epoch, "k": k,
+                "fid": payload_fid, "u": u, "posterior": post,
                 "x": [0.0, 0.0, 0.0], "alive": list(ids), "missing": [], "fallback": False,
                 "rejected": 0}))
             a.count("sent")
@@ -414,7 +420,8 @@ def start_forged_state(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
         for fid in fids:
             def reply(selector: str, fid: str = fid) -> bytes:  # zenoh thread: no bus calls
                 a.count("replies")
-                return pack({"v": 1, "run": run_id, "k": max(tracker.tick, 0) + ahead,
+                return pack({"v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": tracker.epoch,
+                             "k": max(tracker.tick, 0) + ahead,
                              "fid": fid, "x": [float(v) for v in x], "P": _sym(P),
                              "posterior": post})
 

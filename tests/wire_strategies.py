@@ -13,6 +13,7 @@ ids = st.from_regex(checks.ID_PATTERN, fullmatch=True)
 runs = st.from_regex(r"[!-~]{1,24}", fullmatch=True)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 ticks = st.integers(0, wire.MAX_TICK)
+epochs = st.integers(1, wire.MAX_EPOCH)
 vec3 = st.tuples(finite, finite, finite)
 
 
@@ -63,5 +64,6 @@ def banks(draw: st.DrawFn) -> wire.Bank:
                              kind=draw(st.sampled_from(["extend", "refine"])),
                              index=draw(st.integers(0, len(snap.slots) - 1)),
                              added=draw(slots_of), retired=draw(slots_of))
-    return wire.Bank(run=draw(runs), k=k, fid=draw(ids), slots=snap.slots, leader=snap.leader,
+    return wire.Bank(run=draw(runs), epoch=draw(epochs),
+        k=k, fid=draw(ids), slots=snap.slots, leader=snap.leader,
                      streak=snap.streak, added=snap.added, move=move)

@@ -21,6 +21,7 @@ import logging
 import math
 import re
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -180,7 +181,8 @@ class Worker:
         out = self.filter.step(m.k, m.z, m.u_applied, m.psi_cmd)
         try:
             report = wire.WorkerReport(
-                run=self.cfg.loop.run_id, k=m.k, wid=self.wid, theta=self.filter.theta,
+                run=self.cfg.loop.run_id, epoch=m.epoch, k=m.k, wid=self.wid,
+                theta=self.filter.theta,
                 loglik=out.loglik, u=out.u, x=_vec(out.x),
                 P=tuple(_vec(r) for r in 0.5 * (out.P + out.P.T)),  # type: ignore[arg-type]
             )
@@ -200,24 +202,29 @@ class Worker:
         probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
         if probe is not None:
             self.bus.publish(self.ready_key, wire.Ready(
-                run=self.cfg.loop.run_id, n=probe.n, role=wire.ROLE_WORKER,
+                run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_WORKER,
                 id=self.wid).encode())
 
     def accept(self, payloads: list[bytes]) -> list[wire.Measurement]:
-        """The measurements of a batch the plant's clock moves to, in order of arrival."""
-        out = []
+        """The measurements of a batch the plant's clock moves to, in order of arrival. A new
+        epoch (the plant started again: a fresh vehicle) drops the filter's state, which
+        belongs to the previous one."""
+        out: list[wire.Measurement] = []
         for payload in payloads:
             m = wire.try_decode(wire.decode_measurement, payload, self.rejects,
                                 run=self.cfg.loop.run_id, bounds=self.bounds)
             if m is None:
                 continue
-            before = self.clock.unconfirmed
-            if self.clock.observe(m.k):
+            held = self.clock.epoch
+            if self.clock.observe(m.k, m.epoch, time.monotonic()):
+                if held is not None and m.epoch != held:
+                    self.filter.k = None
+                    out.clear()
                 out.append(m)
-            elif self.clock.unconfirmed > before:
+            elif self.clock.refusal is not None:
                 self.rejects.record(wire.WireError(
-                    f"Measurement.k: {m.k} does not continue from tick {self.clock.k}",
-                    reason=wire.RejectReason.TICK))
+                    f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from epoch "
+                    f"{self.clock.epoch}, tick {self.clock.k}", reason=self.clock.refusal))
         return out
 
     def resync(self, k: int) -> None:
@@ -237,7 +244,7 @@ class Worker:
             states = [s for s in (wire.try_decode_replica(
                 wire.decode_fusion_state, r.key, r.payload, self.rejects,
                 run=self.cfg.loop.run_id, bounds=self.bounds,
-                replicas=self.cfg.loop.fusion_ids) for r in replies)
+                replicas=self.cfg.loop.fusion_ids, epoch=self.clock.epoch) for r in replies)
                       if s is not None and k - 1 <= s.k <= k]
             if states:
                 break

@@ -243,6 +243,13 @@ class LoopView:
             self._reject(kind, exc)
             return
         now = self._clock() if now is None else now
+        epoch = getattr(msg, "epoch", None)
+        if (not isinstance(msg, wire.Measurement) and epoch is not None
+                and self._clock_ticks.epoch not in (None, epoch)):
+            self._reject(kind, wire.WireError(f"{type(msg).__name__}.epoch: {epoch} is not the "
+                                              f"plant's epoch {self._clock_ticks.epoch}",
+                                              reason=wire.RejectReason.EPOCH))
+            return
         if isinstance(msg, wire.Measurement):
             self.on_measurement(msg, now)
         elif isinstance(msg, wire.Truth):
@@ -302,14 +309,18 @@ class LoopView:
             if self.run is not None:
                 self._reset_run()
             self.run = m.run
-        before = self._clock_ticks.unconfirmed
-        self._clock_ticks.observe(m.k)
-        if self._clock_ticks.unconfirmed > before:  # not (yet) the plant's clock (pac.wire.ticks)
-            self._reject("measurement", wire.WireError(
-                f"Measurement.k: {m.k} does not continue from tick {self._clock_ticks.k}",
-                reason=wire.RejectReason.TICK))
-            return
         now = self._clock() if now is None else now
+        held = self._clock_ticks.epoch
+        if self._clock_ticks.observe(m.k, m.epoch, now) and held not in (None, m.epoch):
+            self._reset_run()  # the plant started again: a new loop under the same run id
+            self.run = m.run
+            self._clock_ticks.observe(m.k, m.epoch, now)
+        if self._clock_ticks.refusal is not None:  # not (yet) the plant's clock (pac.wire.ticks)
+            self._reject("measurement", wire.WireError(
+                f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from epoch "
+                f"{self._clock_ticks.epoch}, tick {self._clock_ticks.k}",
+                reason=self._clock_ticks.refusal))
+            return
         if self.finished_at is not None and (self.tick is None or m.k > self.tick):
             self.finished_at = None  # the loop goes on after all
         self._times.append(now)

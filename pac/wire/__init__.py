@@ -33,6 +33,7 @@ from pac.wire.bounds import Bounds, check_bounds
 from pac.wire.codec import (
     MAX_DEPTH,
     MAX_ENTRIES,
+    MAX_EPOCH,
     MAX_PAYLOAD_BYTES,
     MAX_THETA,
     MAX_TICK,
@@ -118,6 +119,7 @@ __all__ = [
     "DEFAULT_VEHICLE",
     "MAX_DEPTH",
     "MAX_ENTRIES",
+    "MAX_EPOCH",
     "MAX_PAYLOAD_BYTES",
     "MAX_THETA",
     "MAX_TICK",

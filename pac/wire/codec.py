@@ -26,13 +26,15 @@ from msgspec import Meta, Struct
 
 from pac.wire.rejects import RejectReason, WireError, _fail
 
-PROTOCOL_VERSION: Final = 1
+PROTOCOL_VERSION: Final = 2
 """Version carried in every message's ``v`` field; a receiver rejects any other value."""
 
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
 """Largest payload accepted (and produced)."""
 MAX_TICK: Final = 10**9
 """Largest tick index accepted (about 3 years at dt = 0.1 s)."""
+MAX_EPOCH: Final = 2**53 - 1
+"""Largest epoch (docs/protocol.md §4.3): exact in a double, so JSON observers keep it."""
 MAX_ENTRIES: Final = 256
 """Largest number of entries in a map or id list (hypotheses per bank)."""
 MAX_THETA: Final = 16
@@ -61,7 +63,8 @@ Id = Annotated[str, Meta(min_length=1, max_length=64)]
 RunId = Annotated[str, Meta(min_length=1, max_length=128)]
 ParamName = Annotated[str, Meta(min_length=1, max_length=32)]
 Probability = Annotated[float, Meta(ge=0.0, le=1.0)]
-Version = Literal[1]
+Version = Literal[2]
+Epoch = Annotated[int, Meta(ge=1, le=MAX_EPOCH)]
 Vec3 = tuple[Finite, Finite, Finite]
 WireMat3 = tuple[Vec3, Vec3, Vec3]
 Ids = Annotated[tuple[Id, ...], Meta(max_length=MAX_ENTRIES)]
@@ -81,6 +84,7 @@ Leader = Annotated[int, Meta(ge=-1, le=MAX_ENTRIES - 1)]  # -1: no leader
 class _MeasurementWire(Struct, gc=False):
     v: Version
     run: RunId
+    epoch: Epoch
     k: Tick
     t: Finite
     z: Finite
@@ -91,6 +95,7 @@ class _MeasurementWire(Struct, gc=False):
 class _TruthWire(Struct, gc=False):
     v: Version
     run: RunId
+    epoch: Epoch
     k: Tick
     t: Finite
     x: Vec3
@@ -100,6 +105,7 @@ class _TruthWire(Struct, gc=False):
 class _WorkerReportWire(Struct, gc=False):
     v: Version
     run: RunId
+    epoch: Epoch
     k: Tick
     wid: Id
     theta: Theta
@@ -112,6 +118,7 @@ class _WorkerReportWire(Struct, gc=False):
 class _FusionControlWire(Struct, omit_defaults=True, gc=False):
     v: Version
     run: RunId
+    epoch: Epoch
     k: Tick
     fid: Id
     u: Finite
@@ -160,6 +167,7 @@ class BankSnapshot(Struct, frozen=True, gc=False):
 class _FusionStateWire(Struct, omit_defaults=True, gc=False):
     v: Version
     run: RunId
+    epoch: Epoch
     k: Tick
     fid: Id
     x: Vec3
@@ -171,6 +179,7 @@ class _FusionStateWire(Struct, omit_defaults=True, gc=False):
 class _BankWire(Struct, omit_defaults=True, gc=False):
     v: Version
     run: RunId
+    epoch: Epoch
     k: Tick
     fid: Id
     slots: Slots
@@ -191,12 +200,14 @@ class _HeadingCommandWire(Struct, omit_defaults=True, gc=False):
 class _ProbeWire(Struct, gc=False):
     v: Version
     run: RunId
+    epoch: Epoch
     n: Tick
 
 
 class _ReadyWire(Struct, gc=False):
     v: Version
     run: RunId
+    epoch: Epoch
     n: Tick
     role: Literal["worker", "fusion"]
     id: Id

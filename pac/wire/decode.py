@@ -48,9 +48,12 @@ def _expect(name: str, msg: Any, attr: str, expected: Any, reason: RejectReason)
         raise _fail(f"{name}.{attr}", f"expected {expected!r}", getattr(msg, attr), reason)
 
 
-def _finish(msg: M, run: str | None, k: int | None, bounds: Bounds | None) -> M:
+def _finish(msg: M, run: str | None, k: int | None, bounds: Bounds | None,
+            epoch: int | None = None) -> M:
     if run is not None and msg.run is not None and msg.run != run:
         _expect(type(msg).__name__, msg, "run", run, RejectReason.RUN)
+    if epoch is not None:
+        _expect(type(msg).__name__, msg, "epoch", epoch, RejectReason.EPOCH)
     if k is not None:
         _expect(type(msg).__name__, msg, "k", k, RejectReason.MISMATCH)
     if bounds is not None:
@@ -59,7 +62,8 @@ def _finish(msg: M, run: str | None, k: int | None, bounds: Bounds | None) -> M:
 
 
 def decode_measurement(payload: bytes, *, run: str | None = None, k: int | None = None,
-                       bounds: Bounds | None = None) -> Measurement:
+                       bounds: Bounds | None = None,
+        epoch: int | None = None) -> Measurement:
     """Decode and validate a :class:`Measurement`.
 
     Parameters
@@ -68,6 +72,9 @@ def decode_measurement(payload: bytes, *, run: str | None = None, k: int | None 
         The received bytes.
     run
         If given, the message's run id must equal it (reason ``run``).
+    epoch
+        If given, the message's epoch must equal it (reason ``epoch``): a service passes the
+        epoch of its clock (:mod:`pac.wire.ticks`) for whatever answers a measurement.
     k
         If given, the message's tick must equal it (reason ``mismatch``).
     bounds
@@ -80,18 +87,20 @@ def decode_measurement(payload: bytes, *, run: str | None = None, k: int | None 
         Naming the first bad field and its value.
     """
     msg: Measurement = _MEASUREMENT.decode(payload)
-    return _finish(msg, run, k, bounds)
+    return _finish(msg, run, k, bounds, epoch)
 
 
 def decode_truth(payload: bytes, *, run: str | None = None, k: int | None = None,
-                 bounds: Bounds | None = None) -> Truth:
+                 bounds: Bounds | None = None,
+        epoch: int | None = None) -> Truth:
     """Decode and validate a :class:`Truth`; see :func:`decode_measurement`."""
     msg: Truth = _TRUTH.decode(payload)
-    return _finish(msg, run, k, bounds)
+    return _finish(msg, run, k, bounds, epoch)
 
 
 def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | None = None,
-                         wid: str | None = None, bounds: Bounds | None = None) -> WorkerReport:
+                         wid: str | None = None, bounds: Bounds | None = None,
+        epoch: int | None = None) -> WorkerReport:
     """Decode and validate a :class:`WorkerReport`.
 
     ``wid``, if given (the wid of the key it arrived on), must equal the payload's wid
@@ -99,33 +108,36 @@ def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | Non
     """
     msg: WorkerReport = _WORKER_REPORT.decode(payload)
     _expect("WorkerReport", msg, "wid", wid, RejectReason.MISMATCH)
-    return _finish(msg, run, k, bounds)
+    return _finish(msg, run, k, bounds, epoch)
 
 
 def decode_fusion_control(payload: bytes, *, run: str | None = None, k: int | None = None,
                           fid: str | None = None,
-                          bounds: Bounds | None = None) -> FusionControl:
+                          bounds: Bounds | None = None,
+        epoch: int | None = None) -> FusionControl:
     """Decode and validate a :class:`FusionControl`; ``fid`` as ``wid`` in
     :func:`decode_worker_report`."""
     msg: FusionControl = _FUSION_CONTROL.decode(payload)
     _expect("FusionControl", msg, "fid", fid, RejectReason.MISMATCH)
-    return _finish(msg, run, k, bounds)
+    return _finish(msg, run, k, bounds, epoch)
 
 
 def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None = None,
-                        fid: str | None = None, bounds: Bounds | None = None) -> FusionState:
+                        fid: str | None = None, bounds: Bounds | None = None,
+        epoch: int | None = None) -> FusionState:
     """Decode and validate a :class:`FusionState`; see :func:`decode_fusion_control`."""
     msg: FusionState = _FUSION_STATE.decode(payload)
     _expect("FusionState", msg, "fid", fid, RejectReason.MISMATCH)
-    return _finish(msg, run, k, bounds)
+    return _finish(msg, run, k, bounds, epoch)
 
 
 def decode_bank(payload: bytes, *, run: str | None = None, k: int | None = None,
-                fid: str | None = None, bounds: Bounds | None = None) -> Bank:
+                fid: str | None = None, bounds: Bounds | None = None,
+        epoch: int | None = None) -> Bank:
     """Decode and validate a :class:`Bank`; see :func:`decode_fusion_control`."""
     msg: Bank = _BANK.decode(payload)
     _expect("Bank", msg, "fid", fid, RejectReason.MISMATCH)
-    return _finish(msg, run, k, bounds)
+    return _finish(msg, run, k, bounds, epoch)
 
 
 def decode_heading_command(payload: bytes, *, run: str | None = None,
@@ -139,20 +151,22 @@ def decode_heading_command(payload: bytes, *, run: str | None = None,
     return _finish(msg, run, None, bounds)
 
 
-def decode_probe(payload: bytes, *, run: str | None = None) -> Probe:
+def decode_probe(payload: bytes, *, run: str | None = None,
+        epoch: int | None = None) -> Probe:
     """Decode and validate a :class:`Probe`."""
     msg: Probe = _PROBE.decode(payload)
-    return _finish(msg, run, None, None)
+    return _finish(msg, run, None, None, epoch)
 
 
 def decode_ready(payload: bytes, *, run: str | None = None, role: str | None = None,
-                 id: str | None = None) -> Ready:
+                 id: str | None = None,
+        epoch: int | None = None) -> Ready:
     """Decode and validate a :class:`Ready`; ``role`` and ``id``, if given (those of the key),
     must equal the payload's (reason ``mismatch``)."""
     msg: Ready = _READY.decode(payload)
     _expect("Ready", msg, "role", role, RejectReason.MISMATCH)
     _expect("Ready", msg, "id", id, RejectReason.MISMATCH)
-    return _finish(msg, run, None, None)
+    return _finish(msg, run, None, None, epoch)
 
 
 DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
@@ -208,10 +222,11 @@ def try_decode(decoder: Callable[..., M], payload: bytes, counter: RejectCounter
 
 def try_decode_replica(decoder: Callable[..., M], key: str, payload: bytes,
                        counter: RejectCounter | None, /, *, run: str | None,
-                       bounds: Bounds | None, replicas: Collection[str] | None) -> M | None:
+                       bounds: Bounds | None, replicas: Collection[str] | None,
+                       epoch: int | None = None) -> M | None:
     """A fusion replica's control, state or bank as received on ``key``, or None (counted): the
     key's ``<fid>`` must equal the message's ``fid`` (``mismatch``) and be one of the run's
-    ``replicas`` (``admission``; None admits any)."""
+    ``replicas`` (``admission``; None admits any); its ``epoch``, if given, ``epoch``."""
     kind = (KeyKind.FUSION_CONTROL if decoder is decode_fusion_control
             else KeyKind.FUSION_BANK if decoder is decode_bank else KeyKind.FUSION_STATE)
     try:
@@ -220,7 +235,8 @@ def try_decode_replica(decoder: Callable[..., M], key: str, payload: bytes,
         if counter is not None:
             counter.record(exc)
         return None
-    msg = try_decode(decoder, payload, counter, run=run, fid=fid, bounds=bounds)
+    msg = try_decode(decoder, payload, counter, run=run, fid=fid, bounds=bounds,
+                     epoch=epoch)
     if msg is not None and replicas is not None and fid not in replicas:
         if counter is not None:
             counter.record(WireError(f"{type(msg).__name__}.fid: {fid!r} is not a replica of "

@@ -124,6 +124,8 @@ class Measurement(_Message):
     Attributes
     ----------
     run : run id.
+    epoch : the plant start's epoch, drawn at random when the plant starts (docs/protocol.md
+        §4.3); a message of another epoch belongs to another run of the loop.
     k : tick index, >= 0.
     t : time of the tick [s], k·dt in simulation.
     z : measured heading z(k) = x1(k) + v(k) [deg].
@@ -132,6 +134,7 @@ class Measurement(_Message):
     """
 
     run: str
+    epoch: int
     k: int
     t: float
     z: float
@@ -147,12 +150,13 @@ class Truth(_Message):
 
     Attributes
     ----------
-    run, k, t : as in :class:`Measurement`.
+    run, epoch, k, t : as in :class:`Measurement`.
     x : true state [heading deg, rate deg/s, angular acceleration deg/s²].
     J : true moment of inertia in force at tick k (> 0).
     """
 
     run: str
+    epoch: int
     k: int
     t: float
     x: tuple[float, float, float]
@@ -167,7 +171,7 @@ class WorkerReport(_Message):
 
     Attributes
     ----------
-    run, k : as in :class:`Measurement`.
+    run, epoch, k : as in :class:`Measurement`; ``epoch`` that of the measurement filtered.
     wid : the worker (hypothesis) id; equals the ``<wid>`` of the key.
     theta : the hypothesis θ_i, parameter name -> value (e.g. ``{"J": 2560.0, "C": 150.0}``).
     loglik : ℓ_i(k) = -½ (ln(2π S) + ν²/S), the log-likelihood of z(k) under θ_i.
@@ -177,6 +181,7 @@ class WorkerReport(_Message):
     """
 
     run: str
+    epoch: int
     k: int
     wid: str
     theta: Mapping[str, float] = field(hash=False)
@@ -194,7 +199,7 @@ class FusionControl(_Message):
 
     Attributes
     ----------
-    run, k : as in :class:`Measurement`.
+    run, epoch, k : as in :class:`Measurement`; ``epoch`` that of the reports fused.
     fid : the fusion replica id; equals the ``<fid>`` of the key.
     u : adaptive control u(k) = Σ p_i u_i(k), to be applied over [k, k+1).
     posterior : p_i(k) after z(k) over the hypotheses fused (wid -> p); sums to 1 if non-empty.
@@ -208,6 +213,7 @@ class FusionControl(_Message):
     """
 
     run: str
+    epoch: int
     k: int
     fid: str
     u: float
@@ -230,6 +236,7 @@ class FusionState(_Message):
     Attributes
     ----------
     run : run id.
+    epoch : the epoch of the tick fused.
     k : the tick of the latest fused state.
     fid : the replying replica.
     x : fused x̂(k|k).
@@ -240,6 +247,7 @@ class FusionState(_Message):
     """
 
     run: str
+    epoch: int
     k: int
     fid: str
     x: tuple[float, float, float]
@@ -257,6 +265,7 @@ class Bank(_Message):
     Attributes
     ----------
     run : run id.
+    epoch : the epoch of the tick the replica fused last.
     k : the first tick this bank applies to.
     fid : the publishing replica; equals the ``<fid>`` of the key.
     slots : the running hypotheses (:class:`BankSlot`: id, J, C) in slot order.
@@ -265,6 +274,7 @@ class Bank(_Message):
     """
 
     run: str
+    epoch: int
     k: int
     fid: str
     slots: tuple[BankSlot, ...]
@@ -333,10 +343,12 @@ class Probe(_Message):
     Attributes
     ----------
     run : run id.
+    epoch : the plant's epoch, as in :class:`Measurement`.
     n : the probe's number, counting from 0.
     """
 
     run: str
+    epoch: int
     n: int
     v: int = PROTOCOL_VERSION
 
@@ -354,6 +366,7 @@ class Ready(_Message):
     Attributes
     ----------
     run : run id.
+    epoch : the epoch of the probe answered.
     n : the number of the probe answered.
     role : ``worker`` or ``fusion``; equals the ``<role>`` of the key.
     id : the wid or fid; equals the ``<id>`` of the key.
@@ -361,6 +374,7 @@ class Ready(_Message):
     """
 
     run: str
+    epoch: int
     n: int
     role: str
     id: str

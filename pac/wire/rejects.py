@@ -26,6 +26,7 @@ class RejectReason(str, Enum):
     RANGE = "range"  # out of range, wrong length, bad id syntax, asymmetric P, ...
     VERSION = "version"  # v != PROTOCOL_VERSION
     RUN = "run"  # run id differs from the expected one
+    EPOCH = "epoch"  # another plant start's message (docs/protocol.md §4.3)
     MISMATCH = "mismatch"  # wid/fid/k in the payload differs from the key or the expected tick
     KEY = "key"  # a key expression that does not parse
     IMPLAUSIBLE = "implausible"  # a worker report the offline bank contradicts (fusion)

@@ -6,53 +6,96 @@ timeline that is adopted only when the next measurement continues from it (the c
 next tick): one isolated forged, replayed or far-future measurement moves nothing, and opens
 no tick, while a real jump of the plant's clock as a process sees it (lost measurements, a
 partition healed, a fresh process joining a running loop) costs one tick. Duplicates and late
-copies of recent ticks are ignored. Pure logic, no I/O.
+copies of recent ticks are ignored. Each start of the plant draws a random *epoch* that every
+measurement carries (and every message answering one): another epoch's measurements are
+refused while the held one lives, so a previous run's replayed messages move nothing even
+under the same run id. Pure logic, no I/O.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Final
+
+from pac.wire.rejects import RejectReason
 
 #: A measurement at most this many ticks behind the clock is a duplicate or a late copy
 #: (ignored); further behind it is a candidate like a jump ahead.
 MAX_GAP: Final = 50
 
 
-class TickClock:
-    """The loop's current tick as the plant's measurements tell it.
+#: How long the epoch a clock holds must have gone silent before a measurement of another
+#: epoch may take over [s]: longer than the plant's lockstep wait for a control (2 s), the
+#: longest gap between a live plant's measurements outside tick 0 and a moving bank's hold.
+EPOCH_SILENCE_S: Final = 3.0
 
-    ``k`` is None until the first tick is adopted. A fresh clock takes tick 0 at once (a loop
-    starts there); any other first tick needs a confirmation like a jump — unless
-    ``trust_first`` (an observer attaching to a running loop, which has nothing to protect).
+
+class TickClock:
+    """The loop's current epoch and tick as the plant's measurements tell it.
+
+    ``epoch`` and ``k`` are None until the first tick is adopted. A fresh clock takes tick 0
+    at once (a loop starts there); any other first tick needs a confirmation like a jump —
+    unless ``trust_first`` (an observer attaching to a running loop, which has nothing to
+    protect). A measurement of another epoch (another start of the plant) is refused while the
+    held epoch is live, i.e. continued within ``silence`` seconds; once it has gone silent
+    (the plant died and its supervisor started it again) another epoch is taken as by a fresh
+    clock: its tick 0 at once, any other tick once the next measurement of that epoch
+    continues from it.
+    :attr:`refusal` says why the last measurement was refused (None: taken, or a duplicate).
     """
 
-    def __init__(self, max_gap: int = MAX_GAP, *, trust_first: bool = False) -> None:
+    def __init__(self, max_gap: int = MAX_GAP, *, trust_first: bool = False,
+                 silence: float = EPOCH_SILENCE_S) -> None:
         self.max_gap = max_gap
         self.trust_first = trust_first
+        self.silence = silence
+        self.epoch: int | None = None
         self.k: int | None = None
-        self.candidate: int | None = None
+        self.heard_at = -math.inf  # when the held epoch last moved the clock [monotonic s]
+        self.candidate: tuple[int, int] | None = None  # (epoch, k)
         self.unconfirmed = 0  # measurements ignored because nothing continued from them
+        self.other_epoch = 0  # measurements of another epoch refused while the held one lives
+        self.refusal: RejectReason | None = None
 
-    def start_before(self, k: int) -> None:
+    def start_before(self, k: int, epoch: int | None = None) -> None:
         """Take tick k − 1 as the clock, told by a trusted parent (the supervisor of a moving
-        bank's newcomer, which joins at tick k): tick k then continues from it."""
-        self.k, self.candidate = k - 1, None
+        bank's newcomer, which joins at tick k): tick k then continues from it, of ``epoch``
+        (None: of the first epoch heard)."""
+        self.k, self.candidate, self.epoch = k - 1, None, epoch
 
-    def observe(self, k: int) -> bool:
-        """True if tick ``k`` is now the loop's current tick (it continues from the clock, or
-        it confirms a candidate). A stale or duplicate tick returns False and changes nothing;
-        an unconfirmed one becomes the candidate (and is counted in :attr:`unconfirmed`)."""
+    def observe(self, k: int, epoch: int, now: float) -> bool:
+        """True if tick ``k`` of ``epoch`` is now the loop's current tick (it continues from
+        the clock, or it confirms a candidate). A stale or duplicate tick returns False and
+        changes nothing; an unconfirmed one becomes the candidate (counted in
+        :attr:`unconfirmed`, :attr:`refusal` ``tick``); another epoch's tick while the held
+        epoch lives is refused (counted in :attr:`other_epoch`, :attr:`refusal` ``epoch``).
+        ``now`` is ``time.monotonic()``."""
+        self.refusal = None
+        if self.epoch is not None and epoch != self.epoch:
+            if now - self.heard_at < self.silence:
+                self.other_epoch += 1
+                self.refusal = RejectReason.EPOCH
+                return False
+            if k == 0 or self.candidate == (epoch, k - 1):
+                return self._take(k, epoch, now)  # a new start, or one confirmed
+            self.candidate = (epoch, k)
+            self.unconfirmed += 1
+            self.refusal = RejectReason.EPOCH
+            return False
         if k == (-1 if self.k is None else self.k) + 1 or (self.k is None and self.trust_first):
-            self.k, self.candidate = k, None
-            return True
+            return self._take(k, epoch, now)
         if self.k is not None and self.k - self.max_gap <= k <= self.k:
             return False  # a duplicate or a late copy of a recent tick
-        if self.candidate is not None and k == self.candidate + 1:
-            self.k, self.candidate = k, None  # confirmed: the plant's clock moved there
-            return True
-        self.candidate = k
+        if self.candidate == (epoch, k - 1):
+            return self._take(k, epoch, now)  # confirmed: the plant's clock moved there
+        self.candidate = (epoch, k)
         self.unconfirmed += 1
+        self.refusal = RejectReason.TICK
         return False
+
+    def _take(self, k: int, epoch: int, now: float) -> bool:
+        self.k, self.epoch, self.candidate, self.heard_at = k, epoch, None, now
+        return True
 
 
 #: The fastest the plant's clock can be believed to run [ticks per second of wall time]; a

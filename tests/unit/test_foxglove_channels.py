@@ -87,7 +87,7 @@ SLOTS = tuple(wire.BankSlot(id=w, J=2560.0 * (i + 1), C=150.0) for i, w in enume
 MOVE = wire.BankMove(k=2, kind="extend", index=0,
                      added=wire.BankSlot(id="m1", J=15360.0, C=150.0), retired=SLOTS[0])
 MOVED = (MOVE.added, *SLOTS[1:])
-MOVED_BANK = wire.Bank(run=RUN, k=3, fid="a", slots=MOVED, leader=-1, streak=0, added=1,
+MOVED_BANK = wire.Bank(run=RUN, epoch=1, k=3, fid="a", slots=MOVED, leader=-1, streak=0, added=1,
                        move=MOVE)
 
 
@@ -106,7 +106,7 @@ def round_trip(msg: wire.Message, key: str) -> None:
 def test_a_report_round_trips_with_P_flattened(run: str, k: int, wid: str, u: float,
                                                x: tuple[float, float, float],
                                                P: wire.Mat3, theta: dict[str, float]) -> None:
-    msg = wire.WorkerReport(run=run, k=k, wid=wid, theta=theta, loglik=u, u=u, x=x, P=P)
+    msg = wire.WorkerReport(run=run, epoch=1, k=k, wid=wid, theta=theta, loglik=u, u=u, x=x, P=P)
     data = json.loads(foxglove.to_json(msg))
     assert data["P"] == [v for row in P for v in row]
     round_trip(msg, wire.worker_report_key(V, wid))
@@ -118,7 +118,7 @@ def test_a_report_round_trips_with_P_flattened(run: str, k: int, wid: str, u: fl
 def test_a_control_round_trips(run: str, k: int, fid: str, u: float, post: dict[str, float],
                                x: tuple[float, float, float], quarantined: list[str],
                                rejected: int) -> None:
-    msg = wire.FusionControl(run=run, k=k, fid=fid, u=u, posterior=post, x=x,
+    msg = wire.FusionControl(run=run, epoch=1, k=k, fid=fid, u=u, posterior=post, x=x,
                              alive=tuple(post), missing=(), fallback=not post,
                              rejected=rejected, quarantined=tuple(quarantined),
                              implausible=dict.fromkeys(quarantined, 3))
@@ -129,25 +129,26 @@ def test_the_other_messages_round_trip() -> None:
     """Optional fields absent (omitted, never null) and present."""
     round_trip(wire.HeadingCommand(psi_cmd=-15.0), wire.heading_cmd_key(V))
     round_trip(wire.HeadingCommand(psi_cmd=5.0, run=RUN, t=1.5, k=15), wire.heading_cmd_key(V))
-    round_trip(wire.Measurement(run=RUN, k=3, t=0.3, z=1.0, u_applied=0.5, psi_cmd=10.0), MEAS)
-    round_trip(wire.Truth(run=RUN, k=3, t=0.3, x=(1.0, 0.1, 0.0), J=2560.0), TRUTH)
-    round_trip(wire.FusionState(run=RUN, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
+    round_trip(wire.Measurement(run=RUN, epoch=1,
+        k=3, t=0.3, z=1.0, u_applied=0.5, psi_cmd=10.0), MEAS)
+    round_trip(wire.Truth(run=RUN, epoch=1, k=3, t=0.3, x=(1.0, 0.1, 0.0), J=2560.0), TRUTH)
+    round_trip(wire.FusionState(run=RUN, epoch=1, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
                                 posterior={"j1": 1.0}), wire.fusion_state_key(V, "a"))
     slots = tuple(wire.BankSlot(id=w, J=2560.0 * (i + 1), C=150.0) for i, w in enumerate(WIDS))
-    round_trip(wire.FusionState(run=RUN, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
+    round_trip(wire.FusionState(run=RUN, epoch=1, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
                                 posterior={"j1": 1.0}, bank=wire.BankSnapshot(
                                     slots=slots, leader=0, streak=4, added=0)),
                wire.fusion_state_key(V, "a"))
-    round_trip(wire.Bank(run=RUN, k=0, fid="a", slots=slots, leader=-1, streak=0, added=0),
+    round_trip(wire.Bank(run=RUN, epoch=1, k=0, fid="a", slots=slots, leader=-1, streak=0, added=0),
                wire.fusion_bank_key(V, "a"))
     round_trip(MOVED_BANK, wire.fusion_bank_key(V, "a"))
-    round_trip(wire.Probe(run=RUN, n=2), wire.probe_key(V))
-    round_trip(wire.Ready(run=RUN, n=2, role="fusion", id="a", heard=("j1", "j2")),
+    round_trip(wire.Probe(run=RUN, epoch=1, n=2), wire.probe_key(V))
+    round_trip(wire.Ready(run=RUN, epoch=1, n=2, role="fusion", id="a", heard=("j1", "j2")),
                wire.ready_key(V, "fusion", "a"))
 
 
 def test_json_that_is_not_a_message_is_refused() -> None:
-    good = json.loads(foxglove.to_json(wire.Probe(run=RUN, n=2)))
+    good = json.loads(foxglove.to_json(wire.Probe(run=RUN, epoch=1, n=2)))
     with pytest.raises(wire.WireError) as bad_value:
         foxglove.from_json(wire.probe_key(V), {**good, "n": -1})
     assert bad_value.value.reason is wire.RejectReason.RANGE
@@ -178,18 +179,19 @@ def loop(S: int, *, run: str = RUN, skip_control: frozenset[int] = frozenset(),
     which the plant saturates by ``u_max``."""
     applied = 0.0
     for k in range(S):
-        yield MEAS, wire.Measurement(run=run, k=k, t=0.1 * k, z=0.5 * k, u_applied=applied,
+        yield MEAS, wire.Measurement(run=run, epoch=1, k=k, t=0.1 * k, z=0.5 * k, u_applied=applied,
                                      psi_cmd=10.0).encode()
-        yield TRUTH, wire.Truth(run=run, k=k, t=0.1 * k, x=(0.5 * k + 0.01, 0.1, 0.0),
+        yield TRUTH, wire.Truth(run=run, epoch=1, k=k, t=0.1 * k, x=(0.5 * k + 0.01, 0.1, 0.0),
                                 J=2560.0).encode()
         for w in WIDS:
             yield wire.worker_report_key(V, w), wire.WorkerReport(
-                run=run, k=k, wid=w, theta={"J": 2560.0, "C": 150.0}, loglik=-1.0,
+                run=run, epoch=1, k=k, wid=w, theta={"J": 2560.0, "C": 150.0}, loglik=-1.0,
                 u=0.1 * k, x=(0.0, 0.0, 0.0), P=EYE).encode()
         if k in skip_control:
             continue
         u = (u_cmd or {}).get(k, u_of(k))
-        yield CTRL_A, wire.FusionControl(run=run, k=k, fid="a", u=u, posterior=posterior_at(k),
+        yield CTRL_A, wire.FusionControl(run=run, epoch=1,
+            k=k, fid="a", u=u, posterior=posterior_at(k),
                                          x=(0.5 * k, 0.0, 0.0), alive=WIDS, missing=(),
                                          fallback=False).encode()
         applied = u if u_max is None else min(max(u, -u_max), u_max)
@@ -248,7 +250,7 @@ def test_a_second_control_of_a_tick_derives_nothing() -> None:
     ch = LoopChannels(V)
     samples = list(loop(2))
     outs = feed(ch, iter([*samples, (wire.fusion_control_key(V, "b"), wire.FusionControl(
-        run=RUN, k=1, fid="b", u=u_of(1), posterior=posterior_at(1), x=(0.5, 0.0, 0.0),
+        run=RUN, epoch=1, k=1, fid="b", u=u_of(1), posterior=posterior_at(1), x=(0.5, 0.0, 0.0),
         alive=WIDS, missing=(), fallback=False).encode())]))
     assert [o.spec.topic for o in outs[-1:]] == [wire.fusion_control_key(V, "b")]
     assert len(on(outs, "/pac/posterior")) == 2
@@ -319,11 +321,11 @@ def test_following_the_latest_run() -> None:
     first = feed(ch, loop(3, run="r1"))
     assert ch.take_new_runs() == ["r1"]
     straggler = ch.on_sample(1, CTRL_A, wire.FusionControl(
-        run="r1", k=9, fid="a", u=0.0, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0),
+        run="r1", epoch=1, k=9, fid="a", u=0.0, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0),
         alive=("j1",), missing=(), fallback=False).encode())
     second = feed(ch, loop(2, run="r2"), t0_ns=2 * 10**18)
     old = ch.on_sample(3, CTRL_A, wire.FusionControl(
-        run="r1", k=10, fid="a", u=0.0, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0),
+        run="r1", epoch=1, k=10, fid="a", u=0.0, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0),
         alive=("j1",), missing=(), fallback=False).encode())
     assert ch.take_new_runs() == ["r2"]
     assert len(on(first, "/pac/posterior")) == 3 and len(on(straggler, "/pac/posterior")) == 1
@@ -334,7 +336,7 @@ def test_following_the_latest_run() -> None:
 def moving_loop(S: int) -> Iterator[tuple[str, bytes]]:
     """The loop above with a moving bank: the scenario's bank from tick 0, at tick 2 m1 takes
     j1's slot 0 from tick 3 on (both replicas publish the move's Bank)."""
-    yield wire.fusion_bank_key(V, "a"), wire.Bank(run=RUN, k=0, fid="a", slots=SLOTS,
+    yield wire.fusion_bank_key(V, "a"), wire.Bank(run=RUN, epoch=1, k=0, fid="a", slots=SLOTS,
                                                   leader=-1, streak=0, added=0).encode()
     for key, payload in loop(S):
         if key == CTRL_A:

@@ -79,7 +79,8 @@ KIND_NAME = {wire.KeyKind.MEASUREMENT: "Measurement", wire.KeyKind.TRUTH: "Truth
              wire.KeyKind.FUSION_CONTROL: "FusionControl",
              wire.KeyKind.FUSION_STATE: "FusionState",
              wire.KeyKind.HEADING_CMD: "HeadingCommand", wire.KeyKind.FUSION_BANK: "Bank"}
-FIELDS = sorted({"v", "run", "k", "t", "z", "u_applied", "psi_cmd", "x", "J", "wid", "theta",
+FIELDS = sorted({"v", "run", "epoch", "k", "t", "z", "u_applied", "psi_cmd", "x", "J", "wid",
+                 "theta",
                  "loglik", "u", "P", "fid", "posterior", "alive", "missing", "fallback",
                  "rejected", "slots", "leader", "streak", "added", "move", "bank"})
 
@@ -213,7 +214,8 @@ def fusion_controls(draw: st.DrawFn) -> wire.FusionControl:
     wids = draw(st.lists(ids, unique=True, max_size=8))
     cut = draw(st.integers(0, len(wids)))
     post = draw(posteriors(wids[:cut]))
-    return wire.FusionControl(run=draw(runs), k=draw(ticks), fid=draw(ids), u=draw(reals),
+    return wire.FusionControl(run=draw(runs), epoch=draw(wire_strategies.epochs),
+        k=draw(ticks), fid=draw(ids), u=draw(reals),
                               posterior=post, x=draw(vec3), alive=tuple(wids[:cut]),
                               missing=tuple(wids[cut:]), fallback=not post,
                               rejected=draw(st.integers(0, 2**63 - 1)))
@@ -224,16 +226,19 @@ def _opt(s: st.SearchStrategy[Any]) -> st.SearchStrategy[Any]:
 
 
 VALID: dict[str, st.SearchStrategy[Any]] = {
-    "Measurement": st.builds(wire.Measurement, run=runs, k=ticks, t=reals, z=reals,
+    "Measurement": st.builds(wire.Measurement, run=runs, epoch=wire_strategies.epochs,
+        k=ticks, t=reals, z=reals,
                              u_applied=reals, psi_cmd=reals),
-    "Truth": st.builds(wire.Truth, run=runs, k=ticks, t=reals, x=vec3,
+    "Truth": st.builds(wire.Truth, run=runs, epoch=wire_strategies.epochs, k=ticks, t=reals, x=vec3,
                        J=st.floats(1e-6, 1e9)),
-    "WorkerReport": st.builds(wire.WorkerReport, run=runs, k=ticks, wid=ids,
+    "WorkerReport": st.builds(wire.WorkerReport, run=runs, epoch=wire_strategies.epochs,
+        k=ticks, wid=ids,
                               theta=st.dictionaries(param_names, reals, min_size=1,
                                                     max_size=4),
                               loglik=reals, u=reals, x=vec3, P=covariances()),
     "FusionControl": fusion_controls(),
-    "FusionState": st.builds(wire.FusionState, run=runs, k=ticks, fid=ids, x=vec3,
+    "FusionState": st.builds(wire.FusionState, run=runs, epoch=wire_strategies.epochs,
+        k=ticks, fid=ids, x=vec3,
                              P=covariances(), posterior=posteriors(),
                              bank=_opt(wire_strategies.bank_snapshots())),
     "Bank": wire_strategies.banks(),
@@ -471,7 +476,7 @@ def huge_payload(kind: str, size: int, seed: int) -> bytes:
     if kind == "deep_arrays":  # nested up to msgpack's own stack limit and beyond
         depth = 960 + seed % 160
         return b"\x91" * depth + b"\xc0"
-    m = as_map(wire.Measurement(run="r", k=1, t=0.1, z=0.5, u_applied=0.0, psi_cmd=10.0))
+    m = as_map(wire.Measurement(run="r", epoch=1, k=1, t=0.1, z=0.5, u_applied=0.0, psi_cmd=10.0))
     base = len(pack(m | {"pad": ""}))
     pad = max(0, size - base - 4)  # str16/str32 header
     payload = pack(m | {"pad": "p" * pad})
@@ -734,6 +739,7 @@ class Loop:
         loop = LoopRef(self.sc, "r", fusion_ids=("a", "b"))
         self.fusion = Fusion(FusionConfig(loop, fid="a", deadline=0.1, speed=1.0), net.bus())
         self.plant = Plant(PlantConfig(loop), net.bus())
+        self.plant.epoch = 1  # the epoch of the payloads built here
         self.worker = Worker(WorkerConfig(loop, "j1"), net.bus())
         self.bounds = wire.Bounds.for_scenario(self.sc)
         self.k = 0
@@ -781,7 +787,8 @@ def service_messages(draw: st.DrawFn, k: int) -> tuple[str, str, bytes]:
     else:
         fields = {"psi_cmd": draw(num), "run": "r", "k": tick}
         key = wire.heading_cmd_key()
-    return kind, key, msgpack.packb({"v": 1, **fields})
+    epoch = draw(st.sampled_from([1, 1, 1, 2]))  # 2: another start of the plant
+    return kind, key, msgpack.packb({"v": wire.PROTOCOL_VERSION, "epoch": epoch, **fields})
 
 
 @fuzz(N_SERVICES)
@@ -797,7 +804,7 @@ def test_services_never_die_of_range_violations_or_finite_extremes(data: st.Data
     loop = LOOP[0]
     EXAMPLES["services"] += 1
     k = loop.k
-    real = wire.Measurement(run="r", k=k, t=0.1 * k, z=0.5, u_applied=0.0, psi_cmd=0.0)
+    real = wire.Measurement(run="r", epoch=1, k=k, t=0.1 * k, z=0.5, u_applied=0.0, psi_cmd=0.0)
     batch = [("measurement", wire.measurement_key(), real.encode()),
              ("report", wire.worker_report_key("auv0", "j1"),
               plausible_report(loop.sc, "j1", k, run="r").encode())]

@@ -33,13 +33,14 @@ def token(role: str, ident: str) -> str:
 
 
 def measurement(k: int, u_applied: float) -> bytes:
-    return wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=u_applied,
+    return wire.Measurement(run=RUN, epoch=1, k=k, t=0.1 * k, z=0.0, u_applied=u_applied,
                             psi_cmd=10.0).encode()
 
 
 def control(k: int, u: float) -> bytes:
     post = {w: 0.25 for w in WIDS}
-    return wire.FusionControl(run=RUN, k=k, fid="a", u=u, posterior=post, x=(0.0, 0.0, 0.0),
+    return wire.FusionControl(run=RUN, epoch=1,
+        k=k, fid="a", u=u, posterior=post, x=(0.0, 0.0, 0.0),
                               alive=WIDS, missing=(), fallback=False).encode()
 
 
@@ -213,13 +214,15 @@ MOVED = (MOVE.added, *SLOTS[1:])
 def bank(k: int, slots: tuple[wire.BankSlot, ...], move: wire.BankMove | None = None,
          fid: str = "a", run: str = RUN) -> tuple[str, bytes]:
     return wire.fusion_bank_key(V, fid), wire.Bank(
-        run=run, k=k, fid=fid, slots=slots, leader=-1, streak=0, added=0 if move is None else 1,
+        run=run, epoch=1,
+            k=k, fid=fid, slots=slots, leader=-1, streak=0, added=0 if move is None else 1,
         move=move).encode()
 
 
 def control_of(k: int, u: float, ids: tuple[str, ...]) -> bytes:
     post = dict.fromkeys(ids, 1.0 / len(ids))
-    return wire.FusionControl(run=RUN, k=k, fid="a", u=u, posterior=post, x=(0.0, 0.0, 0.0),
+    return wire.FusionControl(run=RUN, epoch=1,
+        k=k, fid="a", u=u, posterior=post, x=(0.0, 0.0, 0.0),
                               alive=ids, missing=(), fallback=False).encode()
 
 
@@ -233,7 +236,7 @@ def moving_loop(S: int = 6) -> Iterator[tuple[str, bytes]]:
         ids = tuple(s.id for s in (SLOTS if k <= MOVE.k else MOVED))
         if k >= MOVE.k + 1:
             yield wire.worker_report_key(V, "m1"), wire.WorkerReport(
-                run=RUN, k=k, wid="m1", theta={"J": 15360.0, "C": C0}, loglik=-1.0, u=0.1,
+                run=RUN, epoch=1, k=k, wid="m1", theta={"J": 15360.0, "C": C0}, loglik=-1.0, u=0.1,
                 x=(0.0, 0.0, 0.0), P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0))).encode()
         yield CTRL, control_of(k, 0.1, ids)
         applied = 0.1

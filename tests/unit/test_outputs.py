@@ -248,15 +248,16 @@ def grid_recording(path: Path, first: int) -> None:
             t_ns = 1_000_000_000 + 10_000_000 * k
             msgs: list[tuple[str, bytes]] = [
                 (wire.measurement_key(V), wire.Measurement(
-                    run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.1 * (k - 1) if k else 0.0,
+                    run=RUN, epoch=1, k=k, t=0.1 * k, z=0.0, u_applied=0.1 * (k - 1) if k else 0.0,
                     psi_cmd=10.0).encode()),
-                (wire.truth_key(V), wire.Truth(run=RUN, k=k, t=0.1 * k, x=(0.0, 0.0, 0.0),
+                (wire.truth_key(V), wire.Truth(run=RUN, epoch=1, k=k, t=0.1 * k, x=(0.0, 0.0, 0.0),
                                                J=2560.0).encode())]
             msgs += [(wire.worker_report_key(V, h.id), wire.WorkerReport(
-                run=RUN, k=k, wid=h.id, theta={"J": h.J, "C": h.C}, loglik=-1.0, u=0.0,
+                run=RUN, epoch=1, k=k, wid=h.id, theta={"J": h.J, "C": h.C}, loglik=-1.0, u=0.0,
                 x=(0.0, 0.0, 0.0), P=EYE).encode()) for h in GRID.hypotheses]
             msgs.append((wire.fusion_control_key(V, "a"), wire.FusionControl(
-                run=RUN, k=k, fid="a", u=0.1 * k, posterior=posterior(k), x=(0.0, 0.0, 0.0),
+                run=RUN, epoch=1,
+                    k=k, fid="a", u=0.1 * k, posterior=posterior(k), x=(0.0, 0.0, 0.0),
                 alive=tuple(GRID.hypothesis_ids), missing=(), fallback=False).encode()))
             for i, (key, payload) in enumerate(msgs):
                 w.add_sample(t_ns + i, key, payload)

@@ -40,12 +40,13 @@ def sc() -> Scenario:
 
 
 def measurement(k: int, psi: float = 0.0, z: float = 0.0) -> bytes:
-    return wire.Measurement(run=RUN, k=k, t=0.1 * k, z=z, u_applied=0.0, psi_cmd=psi).encode()
+    return wire.Measurement(run=RUN, epoch=1,
+        k=k, t=0.1 * k, z=z, u_applied=0.0, psi_cmd=psi).encode()
 
 
 def raw(**fields: object) -> bytes:
     import msgpack
-    out: bytes = msgpack.packb({"v": 1, **fields})
+    out: bytes = msgpack.packb({"v": wire.PROTOCOL_VERSION, "epoch": 1, **fields})
     return out
 
 
@@ -111,20 +112,44 @@ def test_out_of_range_fields_are_refused_by_name(sc: Scenario, decoder: object, 
 
 def test_tick_clock_ignores_an_isolated_jump_and_adopts_a_confirmed_one() -> None:
     c = TickClock()
-    assert [c.observe(k) for k in range(5)] == [True] * 5
-    assert not c.observe(4) and not c.observe(2)  # duplicate, late copy: no candidate
-    assert c.unconfirmed == 0
-    assert not c.observe(4 + 999_999) and c.k == 4 and c.unconfirmed == 1  # isolated
-    assert c.observe(5) and c.k == 5  # the real clock goes on
-    assert not c.observe(7) and c.observe(8) and c.k == 8  # one lost: a confirmed jump
-    assert not c.observe(100) and c.observe(101) and c.k == 101  # a confirmed jump
-    assert not c.observe(110) and not c.observe(112) and c.unconfirmed == 5  # no continuation
-    assert not c.observe(101 - MAX_GAP - 2) and c.observe(101 - MAX_GAP - 1)  # a jump back
+
+    def seen(k: int, clock: TickClock = c) -> bool:
+        return clock.observe(k, 7, 0.0)
+
+    assert [seen(k) for k in range(5)] == [True] * 5
+    assert not seen(4) and not seen(2)  # duplicate, late copy: no candidate
+    assert c.unconfirmed == 0 and c.refusal is None
+    assert not seen(4 + 999_999) and c.k == 4 and c.unconfirmed == 1  # isolated
+    assert c.refusal is wire.RejectReason.TICK
+    assert seen(5) and c.k == 5  # the real clock goes on
+    assert not seen(7) and seen(8) and c.k == 8  # one lost: a confirmed jump
+    assert not seen(100) and seen(101) and c.k == 101  # a confirmed jump
+    assert not seen(110) and not seen(112) and c.unconfirmed == 5  # no continuation
+    assert not seen(101 - MAX_GAP - 2) and seen(101 - MAX_GAP - 1)  # a jump back
     assert c.k == 101 - MAX_GAP - 1
     fresh = TickClock()  # a process joining a running loop
-    assert not fresh.observe(1234) and fresh.observe(1235) and fresh.k == 1235
-    assert TickClock().observe(0) and not TickClock().observe(3)
-    assert TickClock(trust_first=True).observe(1234)  # an observer attaching mid-run
+    assert not seen(1234, fresh) and seen(1235, fresh) and fresh.k == 1235
+    assert seen(0, TickClock()) and not seen(3, TickClock())
+    assert seen(1234, TickClock(trust_first=True))  # an observer attaching mid-run
+
+
+def test_tick_clock_refuses_another_epoch_while_its_own_lives() -> None:
+    """Epochs (docs/protocol.md §4.3): a previous start's measurements are refused under the
+    same run id, even those that would continue the tick; a new start of the plant is taken
+    once the held epoch has been silent for ``silence`` seconds."""
+    c = TickClock(silence=3.0)
+    assert c.observe(0, 7, 0.0) and c.observe(1, 7, 0.1)
+    assert not c.observe(2, 5, 0.2) and c.refusal is wire.RejectReason.EPOCH  # a replay
+    assert not c.observe(3, 5, 0.3) and not c.observe(0, 5, 0.4)
+    assert (c.epoch, c.k, c.other_epoch) == (7, 1, 3)
+    assert c.observe(2, 7, 0.5)
+    # the plant dies and is started again: its new epoch from tick 0, once 7 is silent
+    assert not c.observe(0, 9, 3.4) and c.refusal is wire.RejectReason.EPOCH  # 2.9 s
+    assert c.observe(0, 9, 3.6) and (c.epoch, c.k) == (9, 0)
+    assert not c.observe(3, 7, 3.7) and c.refusal is wire.RejectReason.EPOCH  # 7 is over
+    # a new epoch first heard mid-run (silent for long): confirmed by its next tick
+    assert not c.observe(40, 11, 10.0) and c.refusal is wire.RejectReason.EPOCH
+    assert c.observe(41, 11, 10.1) and (c.epoch, c.k) == (11, 41)
 
 
 def test_progress_clock_believes_a_jump_only_as_far_as_the_loop_could_go() -> None:
@@ -153,7 +178,8 @@ def test_offline_covariances_run_on_past_the_horizon_until_converged() -> None:
     for k in range(400):
         out = f.step(k, 0.0, 0.0, 0.0)
         P = 0.5 * (out.P + out.P.T)
-        rep = wire.WorkerReport(run=RUN, k=k, wid="j1", theta={"J": 1.0}, loglik=out.loglik,
+        rep = wire.WorkerReport(run=RUN, epoch=1,
+            k=k, wid="j1", theta={"J": 1.0}, loglik=out.loglik,
                                 u=out.u, x=tuple(out.x), P=tuple(map(tuple, P)))
         assert check.problem(rep, 0.0) is None, k
 
@@ -178,7 +204,8 @@ def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenari
             f.hand_off(k - 1, np.array([3.0, 0.5, -0.1]))  # a fused estimate from elsewhere
         out = f.step(k, float(noise.v[0, k]) + 2.0, 0.5, float(psi[k]))
         P = 0.5 * (out.P + out.P.T)
-        rep = wire.WorkerReport(run=RUN, k=k, wid="j2", theta={"J": 1.0}, loglik=out.loglik,
+        rep = wire.WorkerReport(run=RUN, epoch=1,
+            k=k, wid="j2", theta={"J": 1.0}, loglik=out.loglik,
                                 u=out.u, x=tuple(out.x), P=tuple(map(tuple, P)))
         assert check.problem(rep, float(psi[k])) is None, k
     k = sc.steps - 1
@@ -334,7 +361,7 @@ def test_state_queries_are_rate_limited_and_adoption_only_from_replicas(sc: Scen
     for k in range(60, 62):
         fresh.on_measurement(measurement(k), 0.0)  # a fresh replica confirms tick 61
     assert fresh.adopt_pending and fresh.measured_k == 61
-    state = wire.FusionState(run=RUN, k=60, fid="b", x=(1.0, 0.0, 0.0),
+    state = wire.FusionState(run=RUN, epoch=1, k=60, fid="b", x=(1.0, 0.0, 0.0),
                              P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)),
                              posterior={"j1": 0.7, "j2": 0.1, "j3": 0.1, "j4": 0.1})
     future = wire.FusionState(**{**state.__dict__, "k": 10_060, "fid": "b"})
@@ -353,12 +380,14 @@ def test_state_queries_are_rate_limited_and_adoption_only_from_replicas(sc: Scen
 
 
 def make_plant(sc: Scenario, **cfg: object) -> Plant:
-    return Plant(PlantConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), **cfg),  # type: ignore[arg-type]
-                 MemoryNetwork().bus())
+    plant = Plant(PlantConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), **cfg),  # type: ignore[arg-type]
+                  MemoryNetwork().bus())
+    plant.epoch = 1  # the epoch of the controls built here
+    return plant
 
 
 def control_sample(k: int, fid: str, u: float, key_fid: str | None = None) -> BusSample:
-    c = wire.FusionControl(run=RUN, k=k, fid=fid, u=u, posterior={"j1": 1.0},
+    c = wire.FusionControl(run=RUN, epoch=1, k=k, fid=fid, u=u, posterior={"j1": 1.0},
                            x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False)
     return BusSample(wire.fusion_control_key(V, key_fid or fid), c.encode())
 
@@ -437,18 +466,18 @@ def test_the_start_gate_counts_answers_of_the_run_ids_only(sc: Scenario) -> None
             n = wire.decode_probe(payload).n
             for w in workers:
                 other.publish(wire.ready_key(V, "worker", w),
-                              wire.Ready(run=RUN, n=n, role="worker", id=w).encode())
+                              wire.Ready(run=RUN, epoch=1, n=n, role="worker", id=w).encode())
             for f in fids:
                 other.publish(wire.ready_key(V, "fusion", f), wire.Ready(
-                    run=RUN, n=n, role="fusion", id=f, heard=heard).encode())
+                    run=RUN, epoch=1, n=n, role="fusion", id=f, heard=heard).encode())
         other.subscribe(wire.probe_key(V), on_probe)
 
     answer(("j1", "j2", "j3", "j9"), ["j1", "j2", "j3", "j9", "j10"], ["x", "a"])
-    assert not wait_for_peers(plant_bus, cfg, threading.Event())  # j4 missing, a heard 3
+    assert not wait_for_peers(plant_bus, cfg, threading.Event(), epoch=1)  # j4 missing, a heard 3
     other.close()
     other = net.bus()
     answer(("j1", "j2", "j3", "j4"), ["j1", "j2", "j3", "j4"], ["a"])
-    assert wait_for_peers(plant_bus, cfg, threading.Event())
+    assert wait_for_peers(plant_bus, cfg, threading.Event(), epoch=1)
 
 
 # ---------------------------------------------------------------------------- the worker
@@ -461,7 +490,7 @@ def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) ->
     P = ((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0))
 
     def state(k: int, fid: str) -> bytes:
-        return wire.FusionState(run=RUN, k=k, fid=fid, x=(5.0, 0, 0), P=P,
+        return wire.FusionState(run=RUN, epoch=1, k=k, fid=fid, x=(5.0, 0, 0), P=P,
                                 posterior={}).encode()
 
     peer.declare_queryable(wire.fusion_state_key(V, "zz"), lambda s: state(99, "zz"))
@@ -488,7 +517,7 @@ def test_a_worker_whose_report_would_be_out_of_range_drops_it_and_hands_off(
     net.bus().subscribe(wire.worker_reports_expr(), lambda k, p: published.append(p))
     worker = Worker(WorkerConfig(LoopRef(sc, RUN), "j1"), net.bus())
     m0, m1 = worker.accept([measurement(0), wire.Measurement(
-        run=RUN, k=1, t=0.1, z=0.0, u_applied=1e6, psi_cmd=0.0).encode()])
+        run=RUN, epoch=1, k=1, t=0.1, z=0.0, u_applied=1e6, psi_cmd=0.0).encode()])
     assert worker.on_measurement(m0) is not None
     assert worker.on_measurement(m1) is None and worker.filter.k is None
     assert worker.rejects.count(wire.RejectReason.OUTPUT) == 1 and len(published) == 1

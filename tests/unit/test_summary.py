@@ -20,7 +20,7 @@ SC = scenario.load("sim1")
 
 def fusion_control(k: int, post: dict[str, float], *, fallback: bool = False
                    ) -> wire.FusionControl:
-    return wire.FusionControl(run="r", k=k, fid="a", u=0.1 * k, posterior=post,
+    return wire.FusionControl(run="r", epoch=1, k=k, fid="a", u=0.1 * k, posterior=post,
                               x=(float(k), 0.5, 0.0), alive=tuple(post),
                               missing=tuple(w for w in SC.hypothesis_ids if w not in post),
                               fallback=fallback)

@@ -15,6 +15,7 @@ from wire_strategies import (
     bank_snapshots,
     banks,
     covariances,
+    epochs,
     finite,
     ids,
     posteriors,
@@ -30,34 +31,35 @@ RUN = "run-1"
 
 
 def measurement() -> wire.Measurement:
-    return wire.Measurement(run=RUN, k=7, t=0.7, z=1.25, u_applied=-0.5, psi_cmd=10.0)
+    return wire.Measurement(run=RUN, epoch=1, k=7, t=0.7, z=1.25, u_applied=-0.5, psi_cmd=10.0)
 
 
 def truth() -> wire.Truth:
-    return wire.Truth(run=RUN, k=7, t=0.7, x=(1.0, 0.1, -0.01), J=2560.0)
+    return wire.Truth(run=RUN, epoch=1, k=7, t=0.7, x=(1.0, 0.1, -0.01), J=2560.0)
 
 
 def worker_report() -> wire.WorkerReport:
     P = [[0.1, 0.01, 0.0], [0.01, 0.2, 0.003], [0.0, 0.003, 0.3]]
-    return wire.WorkerReport(run=RUN, k=7, wid="j1", theta={"J": 2560.0, "C": 150.0},
+    return wire.WorkerReport(run=RUN, epoch=1, k=7, wid="j1", theta={"J": 2560.0, "C": 150.0},
                              loglik=-1.5, u=0.25, x=(1.0, 0.1, -0.01), P=P)
 
 
 def fusion_control() -> wire.FusionControl:
-    return wire.FusionControl(run=RUN, k=7, fid="a", u=0.25,
+    return wire.FusionControl(run=RUN, epoch=1, k=7, fid="a", u=0.25,
                               posterior={"j1": 0.7, "j2": 0.2, "j3": 0.1},
                               x=(1.0, 0.1, -0.01), alive=("j1", "j2", "j3"), missing=("j4",),
                               fallback=False, rejected=2)
 
 
 def fusion_state() -> wire.FusionState:
-    return wire.FusionState(run=RUN, k=7, fid="a", x=(1.0, 0.1, -0.01),
+    return wire.FusionState(run=RUN, epoch=1, k=7, fid="a", x=(1.0, 0.1, -0.01),
                             P=np.diag([0.1, 0.2, 0.3]), posterior={"j1": 0.5, "j2": 0.5})
 
 
 def bank() -> wire.Bank:
     m1 = wire.BankSlot(id="m1", J=3840.0, C=150.0)
-    return wire.Bank(run=RUN, k=7, fid="a", slots=(m1, wire.BankSlot(id="j2", J=5120.0, C=150.0)),
+    return wire.Bank(run=RUN, epoch=1,
+        k=7, fid="a", slots=(m1, wire.BankSlot(id="j2", J=5120.0, C=150.0)),
                      leader=1, streak=0, added=1, move=wire.BankMove(
                          k=6, kind="extend", index=0, added=m1,
                          retired=wire.BankSlot(id="j1", J=2560.0, C=150.0)))
@@ -78,14 +80,14 @@ MESSAGES: dict[str, tuple[Callable[[], Any], Callable[..., Any]]] = {
     "Bank": (bank, wire.decode_bank),
 }
 REQUIRED = {
-    "Measurement": ["v", "run", "k", "t", "z", "u_applied", "psi_cmd"],
-    "Truth": ["v", "run", "k", "t", "x", "J"],
-    "WorkerReport": ["v", "run", "k", "wid", "theta", "loglik", "u", "x", "P"],
-    "FusionControl": ["v", "run", "k", "fid", "u", "posterior", "x", "alive", "missing",
+    "Measurement": ["v", "run", "epoch", "k", "t", "z", "u_applied", "psi_cmd"],
+    "Truth": ["v", "run", "epoch", "k", "t", "x", "J"],
+    "WorkerReport": ["v", "run", "epoch", "k", "wid", "theta", "loglik", "u", "x", "P"],
+    "FusionControl": ["v", "run", "epoch", "k", "fid", "u", "posterior", "x", "alive", "missing",
                       "fallback", "rejected"],
-    "FusionState": ["v", "run", "k", "fid", "x", "P", "posterior"],
+    "FusionState": ["v", "run", "epoch", "k", "fid", "x", "P", "posterior"],
     "HeadingCommand": ["v", "psi_cmd"],
-    "Bank": ["v", "run", "k", "fid", "slots", "leader", "streak", "added"],
+    "Bank": ["v", "run", "epoch", "k", "fid", "slots", "leader", "streak", "added"],
 }
 FLOATS = {
     "Measurement": ["t", "z", "u_applied", "psi_cmd"],
@@ -139,16 +141,16 @@ def test_round_trip(name: str) -> None:
 def test_encoding_is_a_plain_msgpack_map_with_documented_layout() -> None:
     # docs/protocol.md: P is 3 nested rows, x a 3-array, maps keyed by str, floats as float64
     m = msgpack.unpackb(worker_report().encode())
-    assert list(m) == ["v", "run", "k", "wid", "theta", "loglik", "u", "x", "P"]
+    assert list(m) == ["v", "run", "epoch", "k", "wid", "theta", "loglik", "u", "x", "P"]
     assert m["P"] == [[0.1, 0.01, 0.0], [0.01, 0.2, 0.003], [0.0, 0.003, 0.3]]
     assert m["theta"] == {"J": 2560.0, "C": 150.0}
-    assert worker_report().encode()[0] == 0x89  # fixmap of 9 entries
+    assert worker_report().encode()[0] == 0x8a  # fixmap of 10 entries
     assert b"\xcb" in worker_report().encode()  # float64 marker
 
 
 def test_heading_command_optional_fields_are_omitted_and_default_none() -> None:
     payload = wire.HeadingCommand(psi_cmd=5.0).encode()
-    assert msgpack.unpackb(payload) == {"v": 1, "psi_cmd": 5.0}
+    assert msgpack.unpackb(payload) == {"v": 2, "psi_cmd": 5.0}
     msg = wire.decode_heading_command(payload, run="any-run")  # no run field: accepted
     assert (msg.run, msg.t, msg.k) == (None, None, None)
     assert msg.psi_cmd == 5.0
@@ -170,7 +172,7 @@ def test_unknown_fields_are_ignored() -> None:
 
 
 def test_numpy_inputs_are_normalized_on_construction() -> None:
-    r = wire.WorkerReport(run=RUN, k=np.int64(3), wid="j2", theta={"J": np.float32(2.5)},
+    r = wire.WorkerReport(run=RUN, epoch=1, k=np.int64(3), wid="j2", theta={"J": np.float32(2.5)},
                           loglik=np.float64(-2.0), u=np.float32(0.5), x=np.array([1.0, 2, 3]),
                           P=np.eye(3))
     assert r.k == 3 and type(r.k) is int
@@ -253,7 +255,7 @@ def test_tick_out_of_range(name: str, k: int) -> None:
 
 
 @pytest.mark.parametrize("name", MESSAGES)
-@pytest.mark.parametrize("v", [0, 2, 999])
+@pytest.mark.parametrize("v", [0, 1, 3, 999])
 def test_unknown_version(name: str, v: int) -> None:
     err = reject(name, as_map(name) | {"v": v})
     assert err.reason is RejectReason.VERSION
@@ -263,7 +265,7 @@ def test_unknown_version(name: str, v: int) -> None:
 @pytest.mark.parametrize("name", MESSAGES)
 def test_version_is_checked_before_other_fields(name: str) -> None:
     # a future version may change fields: the error must say "version", not "missing"
-    err = reject(name, {"v": 2, "something": "else"})
+    err = reject(name, {"v": 3, "something": "else"})
     assert err.reason is RejectReason.VERSION
 
 
@@ -338,7 +340,7 @@ def test_covariance_rules(name: str) -> None:
 def test_covariance_tolerates_rounding_asymmetry() -> None:
     # a Kalman update (I - KH)P is symmetric only to rounding; 1e-12 relative must pass
     P = [[1.0, 0.5, 0.25], [0.5 * (1 + 1e-12), 1.0, 0.1], [0.25, 0.1, 1.0]]
-    r = wire.WorkerReport(run=RUN, k=0, wid="j1", theta={"J": 1.0}, loglik=0.0, u=0.0,
+    r = wire.WorkerReport(run=RUN, epoch=1, k=0, wid="j1", theta={"J": 1.0}, loglik=0.0, u=0.0,
                           x=(0.0, 0.0, 0.0), P=P)
     assert r.P[1][0] == P[1][0]
 
@@ -358,7 +360,7 @@ def test_posterior_rules(name: str, posterior: dict[str, Any], where: str) -> No
 
 
 def test_empty_posterior_is_allowed_for_fallback() -> None:
-    msg = wire.FusionControl(run=RUN, k=3, fid="a", u=0.0, posterior={}, x=(0.0, 0.0, 0.0),
+    msg = wire.FusionControl(run=RUN, epoch=1, k=3, fid="a", u=0.0, posterior={}, x=(0.0, 0.0, 0.0),
                              alive=(), missing=("j1", "j2"), fallback=True)
     assert wire.decode_fusion_control(msg.encode()) == msg
 
@@ -395,12 +397,12 @@ def test_truth_J_must_be_positive() -> None:
 def test_construction_validates_like_decoding() -> None:
     # a sender cannot build (hence publish) a message the receivers would reject
     with pytest.raises(WireError, match=r"Measurement\.z.*nan"):
-        wire.Measurement(run=RUN, k=0, t=0.0, z=math.nan, u_applied=0.0, psi_cmd=0.0)
+        wire.Measurement(run=RUN, epoch=1, k=0, t=0.0, z=math.nan, u_applied=0.0, psi_cmd=0.0)
     with pytest.raises(WireError, match=r"WorkerReport\.P\[0\]\[1\]"):
-        wire.WorkerReport(run=RUN, k=0, wid="j1", theta={"J": 1.0}, loglik=0.0, u=0.0,
+        wire.WorkerReport(run=RUN, epoch=1, k=0, wid="j1", theta={"J": 1.0}, loglik=0.0, u=0.0,
                           x=(0.0, 0.0, 0.0), P=[[1, 2, 0], [0, 1, 0], [0, 0, 1]])
     with pytest.raises(WireError, match=r"HeadingCommand\.v"):
-        wire.HeadingCommand(psi_cmd=0.0, v=2)
+        wire.HeadingCommand(psi_cmd=0.0, v=1)
 
 
 # ------------------------------------------------------------------------ payload level
@@ -420,7 +422,7 @@ def test_largest_legal_message_fits_the_size_cap() -> None:
     # worst case: 256 hypotheses with 32-char ids (the longest, pac.core.checks.ID_PATTERN)
     # in posterior, alive and missing
     wids = [f"{i:03d}" + "w" * 29 for i in range(2 * wire.MAX_ENTRIES)]
-    msg = wire.FusionControl(run="r" * 128, k=wire.MAX_TICK, fid="f" * 32, u=1.0,
+    msg = wire.FusionControl(run="r" * 128, epoch=1, k=wire.MAX_TICK, fid="f" * 32, u=1.0,
                              posterior={w: 1.0 / 256 for w in wids[:256]}, x=(0.0, 0.0, 0.0),
                              alive=wids[:256], missing=wids[256:], fallback=False,
                              rejected=2**63 - 1)
@@ -512,7 +514,7 @@ def test_try_decode_counts_and_never_raises_for_bad_payloads() -> None:
 
 def test_decode_many_keeps_the_valid_ones_in_order() -> None:
     counter = wire.RejectCounter()
-    a, b = fusion_state(), wire.FusionState(run=RUN, k=9, fid="b", x=(0.0, 0.0, 0.0),
+    a, b = fusion_state(), wire.FusionState(run=RUN, epoch=1, k=9, fid="b", x=(0.0, 0.0, 0.0),
                                             P=np.eye(3), posterior={"j1": 1.0})
     got = wire.decode_many(wire.decode_fusion_state, [a.encode(), b"junk", b.encode()],
                            counter, run=RUN)
@@ -593,18 +595,21 @@ def test_key_builders_reject_bad_ids(bad: str) -> None:
 thetas = st.dictionaries(st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,7}", fullmatch=True), finite,
                          min_size=1, max_size=4)
 messages = st.one_of(
-    st.builds(wire.Measurement, run=runs, k=ticks, t=finite, z=finite, u_applied=finite,
+    st.builds(wire.Measurement, run=runs, epoch=epochs,
+        k=ticks, t=finite, z=finite, u_applied=finite,
               psi_cmd=finite),
-    st.builds(wire.Truth, run=runs, k=ticks, t=finite, x=vec3,
+    st.builds(wire.Truth, run=runs, epoch=epochs, k=ticks, t=finite, x=vec3,
               J=st.floats(1e-6, 1e9)),
-    st.builds(wire.WorkerReport, run=runs, k=ticks, wid=ids, theta=thetas, loglik=finite,
+    st.builds(wire.WorkerReport, run=runs, epoch=epochs,
+        k=ticks, wid=ids, theta=thetas, loglik=finite,
               u=finite, x=vec3, P=covariances()),
-    st.builds(wire.FusionControl, run=runs, k=ticks, fid=ids, u=finite, posterior=posteriors(),
+    st.builds(wire.FusionControl, run=runs, epoch=epochs,
+        k=ticks, fid=ids, u=finite, posterior=posteriors(),
               x=vec3, alive=st.lists(ids.map(lambda s: "a" + s[:15]), unique=True, max_size=6),
               missing=st.lists(ids.map(lambda s: "m" + s[:15]), unique=True, max_size=6),
               fallback=st.booleans(),
               rejected=st.integers(0, 2**40)),
-    st.builds(wire.FusionState, run=runs, k=ticks, fid=ids, x=vec3, P=covariances(),
+    st.builds(wire.FusionState, run=runs, epoch=epochs, k=ticks, fid=ids, x=vec3, P=covariances(),
               posterior=posteriors(), bank=st.none() | bank_snapshots()),
     st.builds(wire.HeadingCommand, psi_cmd=finite, run=st.none() | runs,
               t=st.none() | finite, k=st.none() | ticks),
@@ -669,7 +674,7 @@ def test_more_than_max_values_is_refused_as_size_and_the_largest_control_is_not(
     missing), implausible and quarantined — stays far below it; 60 000 empty arrays in
     60 KiB (every array within the per-array limit) are refused as ``size``."""
     ids = [f"h{i}" for i in range(wire.MAX_ENTRIES)]
-    big = wire.FusionControl(run="r", k=1, fid="a", u=0.0,
+    big = wire.FusionControl(run="r", epoch=1, k=1, fid="a", u=0.0,
                              posterior={w: 1 / len(ids) for w in ids}, x=(0.0, 0.0, 0.0),
                              alive=tuple(ids), missing=(), fallback=False, rejected=0,
                              implausible={w: 1 for w in ids}, quarantined=tuple(ids))
