@@ -69,7 +69,8 @@ def plant_growth(ticks: int, record: Path | None) -> tuple[float, int, float]:
                 stop.set()
                 return
             fusion.publish(key, wire.FusionControl(
-                run=RUN, k=m.k, fid="a", u=0.01, posterior={w: 1.0 / len(ids) for w in ids},
+                run=RUN, epoch=m.epoch, k=m.k, fid="a", u=0.01,
+                posterior={w: 1.0 / len(ids) for w in ids},
                 x=(m.z, 0.0, 0.0), alive=ids, missing=(), fallback=False).encode())
 
     responder = threading.Thread(target=answer, daemon=True)

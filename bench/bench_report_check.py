@@ -36,13 +36,14 @@ def measure(n: int) -> list[tuple[str, float]]:
     i = sc.hypothesis_ids.index(wid)
     f = HypothesisFilter(sc, sc.hypotheses[i], hypothesis_sequences(sc)[i])
     psi = float(sc.psi_cmd()[0])
-    ms = [wire.Measurement(run=run, k=k, t=0.1 * k, z=0.3 + 0.01 * k,
+    ms = [wire.Measurement(run=run, epoch=1, k=k, t=0.1 * k, z=0.3 + 0.01 * k,
                            u_applied=0.0 if k == 0 else 0.5, psi_cmd=psi) for k in range(K + 1)]
     prev = None
     for m in ms:
         prev, out = f.x.copy(), f.step(m.k, m.z, m.u_applied, m.psi_cmd)
     P = 0.5 * (out.P + out.P.T)
-    rep = wire.WorkerReport(run=run, k=K, wid=wid, theta=f.theta, loglik=out.loglik, u=out.u,
+    rep = wire.WorkerReport(run=run, epoch=1, k=K, wid=wid, theta=f.theta, loglik=out.loglik,
+                            u=out.u,
                             x=(float(out.x[0]), float(out.x[1]), float(out.x[2])),
                             P=tuple(tuple(float(v) for v in r) for r in P))
     check = ReportCheck(sc)

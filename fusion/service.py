@@ -163,6 +163,7 @@ class Fusion:
         self.held: tuple[wire.FusionControl, bytes, str, float] | None = None
         self.bank_from: tuple[int, moving.Move | None] = (0, None)  # the last Bank published
         self.heard: set[str] = set()  # workers whose readiness answers reached this replica
+        self.probe_epoch: int | None = None  # the epoch of the plant's last probe
         self.ratelog = RateLimitedLog(log)
 
     @property
@@ -193,15 +194,18 @@ class Fusion:
                             run=self.cfg.loop.run_id, bounds=self.bounds)
         if m is None:
             return
-        before = self.clock.unconfirmed
-        if not self.clock.observe(m.k):
-            if self.clock.unconfirmed > before:
-                self._reject(f"Measurement.k: {m.k} does not continue from tick "
-                             f"{self.clock.k}", wire.RejectReason.TICK)
+        held = self.clock.epoch
+        if not self.clock.observe(m.k, m.epoch, now):
+            if self.clock.refusal is not None:
+                self._reject(f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from "
+                             f"epoch {self.clock.epoch}, tick {self.clock.k}", self.clock.refusal)
                 return
             if m.k in self.meas or m.k <= self.last_k:
                 return  # a duplicate, or a tick already fused
             # else a recent tick overtaken by the next one (another route): still its tick
+        elif held is not None and m.epoch != held:
+            self.new_epoch()
+        self.core.epoch = m.epoch
         k = m.k
         self.meas[k] = m
         for old in [j for j in self.meas if j < k - MAX_GAP]:
@@ -217,6 +221,28 @@ class Fusion:
             self.seen_at.setdefault(k, now)  # the deadline starts at the measurement
             self._verify_pending(k)
 
+    def new_epoch(self) -> None:
+        """The plant started again (a new epoch, docs/protocol.md §4.3): a fresh vehicle, so
+        the previous epoch's ticks, reports, posterior and bank are dropped and this replica
+        fuses the new epoch as a fresh one (liveliness is kept)."""
+        sc = self.cfg.loop.scenario
+        log.info("fusion %s: the plant's epoch is now %s (from tick %s)", self.cfg.fid,
+                 self.clock.epoch, self.clock.k)
+        self.core = FusionCore(sc, self.cfg.fid, self.cfg.loop.run_id)
+        self.check = ReportCheck(sc)
+        self.chains = Chains(self.check, sc.hypothesis_ids)
+        self.known, self.retired = set(sc.hypothesis_ids), set()
+        for d in (self.pending, self.verified, self.refused, self.seen_at, self.meas):
+            d.clear()
+        self.reported_k.clear()
+        self.streak.clear()
+        self.quarantined.clear()
+        self.token_up_at = dict.fromkeys(self.alive, 0)
+        self.last_k, self.held, self.bank_from = -1, None, (0, None)
+        self.adopt_pending = self.adopt_tried = False
+        with self._lock:
+            self._state_payload = None
+
     def on_worker_ready(self, key: str, payload: bytes) -> None:
         """A worker's answer to the plant's probe: its reports can reach this replica."""
         try:
@@ -225,7 +251,7 @@ class Fusion:
             self.rejects.record(exc)
             return
         ready = wire.try_decode(wire.decode_ready, payload, self.rejects, run=self.cfg.loop.run_id,
-                                role=parsed.role, id=parsed.id)
+                                role=parsed.role, id=parsed.id, epoch=self.probe_epoch)
         if ready is not None and ready.role == wire.ROLE_WORKER and ready.id in self.known:
             self.heard.add(ready.id)
 
@@ -233,14 +259,20 @@ class Fusion:
         """Answer the plant's probe with the workers heard so far."""
         probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
         if probe is not None:
+            self.probe_epoch = probe.epoch
             self.bus.publish(self.ready_key, wire.Ready(
-                run=self.cfg.loop.run_id, n=probe.n, role=wire.ROLE_FUSION, id=self.cfg.fid,
+                run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_FUSION,
+                id=self.cfg.fid,
                 heard=tuple(sorted(self.heard))).encode())
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
         rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects,
                               run=self.cfg.loop.run_id, bounds=self.bounds)
         if rep is None:
+            return
+        if self.clock.epoch is not None and rep.epoch != self.clock.epoch:
+            self._reject(f"WorkerReport.epoch: {rep.epoch} is not the plant's epoch "
+                         f"{self.clock.epoch}", wire.RejectReason.EPOCH)
             return
         try:
             key_wid = wire.wid_from_report_key(key)
@@ -290,6 +322,10 @@ class Fusion:
         """The exact check of a report of a checkable tick: kept if it is the worker's
         output, else counted as implausible."""
         m = self.meas[rep.k]
+        if rep.epoch != m.epoch:  # kept before the clock knew the epoch
+            self._reject(f"WorkerReport.epoch: {rep.epoch} is not the epoch {m.epoch} of the "
+                         f"measurement of tick {rep.k}", wire.RejectReason.EPOCH)
+            return
         why = self.chains.verify(rep, m, self.check.problem(rep, m.psi_cmd))
         if why is None:
             self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
@@ -492,7 +528,8 @@ class Fusion:
         for reply in replies:
             st = wire.try_decode_replica(wire.decode_fusion_state, reply.key, reply.payload,
                                          self.rejects, run=self.cfg.loop.run_id, bounds=self.bounds,
-                                         replicas=self.cfg.loop.fusion_ids)
+                                         replicas=self.cfg.loop.fusion_ids,
+                                         epoch=self.clock.epoch)
             if st is None or st.fid == self.cfg.fid:
                 continue
             if not self.clock.k - MAX_GAP <= st.k <= self.clock.k:

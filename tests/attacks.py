@@ -85,7 +85,8 @@ def unpack(payload: bytes) -> dict[str, Any]:
 class TickTracker:
     """The loop's real tick as the attacker sees it: measurements of this run, in order, a few
     ticks at a time (forged far-future measurements, the attacker's own included, do not move
-    it). ``last`` is the payload of the newest real measurement."""
+    it). ``last`` is the payload of the newest real measurement, ``epoch`` the plant's epoch
+    (as on the mesh: every measurement carries it)."""
 
     MAX_STEP = 100
 
@@ -93,6 +94,7 @@ class TickTracker:
         self.run_id, self.steps = run_id, steps
         self.tick = -1
         self.last: bytes | None = None
+        self.epoch = 1
         self._cond = threading.Condition()
 
     def attach(self, bus: ZenohBus) -> Handle:
@@ -105,7 +107,7 @@ class TickTracker:
         if m is None or not self.tick < m.k < min(self.steps, max(self.tick, 0) + self.MAX_STEP):
             return
         with self._cond:
-            self.tick, self.last = m.k, payload
+            self.tick, self.last, self.epoch = m.k, payload, m.epoch
             self._cond.notify_all()
 
     def wait(self, k: int, timeout: float) -> bool:
@@ -204,7 +206,8 @@ def start_heading_commands(bus: ZenohBus, run_id: str, tracker: TickTracker,
         for i, psi in enumerate(psi_values):
             if not _wait_start(a, tracker, at_tick + i * every, timeout):
                 return
-            bus.publish(wire.heading_cmd_key(V), pack({"v": 1, "psi_cmd": float(psi)}))
+            bus.publish(wire.heading_cmd_key(V),
+                        pack({"v": wire.PROTOCOL_VERSION, "psi_cmd": float(psi)}))
             a.stats["sent"].append((tracker.tick, psi))
 
     return Attack("heading", body)
@@ -219,7 +222,8 @@ def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: 
         if not _wait_start(a, tracker, at_tick, timeout):
             return
         key, t0 = wire.heading_cmd_key(V), time.monotonic()
-        payloads = [pack({"v": 1, "psi_cmd": psi}), pack({"v": 1, "psi_cmd": -psi})]
+        payloads = [pack({"v": wire.PROTOCOL_VERSION, "psi_cmd": psi}),
+                    pack({"v": wire.PROTOCOL_VERSION, "psi_cmd": -psi})]
         sent = 0
         while sent < n and not a.stopping.is_set():
             bus.publish(key, payloads[sent % 2])
@@ -296,7 +300,8 @@ def start_report_extremes(bus: ZenohBus, run_id: str, tracker: TickTracker, *, w
         a.stats["forged_ticks"], a.stats["sent"] = [], 0
         while len(a.stats["forged_ticks"]) < ticks and not a.stopping.is_set():
             k = tracker.tick + 2
-            payload = pack({"v": 1, "run": run_id, "k": k, "wid": wid, "theta": dict(theta),
+            payload = pack({"v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": tracker.epoch,
+                            "k": k, "wid": wid, "theta": dict(theta),
                             "loglik": -1.0, "u": 1e308, "x": [1e308, 1e308, 1e308],
                             "P": _sym(1e308)})
             a.stats["forged_ticks"].append(k)
@@ -364,8 +369,9 @@ def _offline(sc: Scenario) -> dict[str, Any]:
     return dict(zip(sc.hypothesis_ids, bank.hypothesis_sequences(sc), strict=True))
 
 
-def _offline_plausible(sc: Scenario, run_id: str, wid: str, k: int, x: Sequence[float],
-                       psi_cmd: float, loglik: float | None = None) -> dict[str, Any]:
+def _offline_plausible(sc: Scenario, run_id: str, epoch: int, wid: str, k: int,
+                       x: Sequence[float], psi_cmd: float, loglik: float | None = None
+                       ) -> dict[str, Any]:
     """A report of ``wid`` for tick k that every measurement-free rule accepts: P = P_i(k|k),
     ℓ at most the bound −½·ln 2πS_i(k) (at it unless ``loglik``), u = −L_i(k)(x − x_ref)."""
     seq = _offline(sc)[wid]
@@ -373,7 +379,8 @@ def _offline_plausible(sc: Scenario, run_id: str, wid: str, k: int, x: Sequence[
     bound = -0.5 * math.log(2.0 * math.pi * seq.innovation_variance(k))
     L = seq.gain(k)
     u = -float(L[0] * (x[0] - psi_cmd) + L[1] * x[1] + L[2] * x[2])
-    return {"v": 1, "run": run_id, "k": k, "wid": wid, "theta": _theta(sc, wid),
+    return {"v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": epoch, "k": k, "wid": wid,
+            "theta": _theta(sc, wid),
             "loglik": bound if loglik is None else min(loglik, bound), "u": u,
             "x": [float(v) for v in x],
             "P": [[float(v) for v in row] for row in 0.5 * (P + P.T)]}
@@ -403,7 +410,7 @@ def start_report_babble(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Sc
             m = unpack(tracker.last)
             for n in range(per_tick):
                 bus.publish(key, pack(_offline_plausible(
-                    sc, run_id, wid, k + 1, (float(m["z"]) + n + 1.0, 0.0, 0.0),
+                    sc, run_id, int(m["epoch"]), wid, k + 1, (float(m["z"]) + n + 1.0, 0.0, 0.0),
                     float(m["psi_cmd"]))))
             a.count("sent", per_tick)
         a.stats["last_tick"] = k
@@ -454,7 +461,7 @@ def start_drifting_forger(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: 
                 continue
             bias = drift * (m.k - at_tick + 1)
             x = (float(out.x[0]) + bias, float(out.x[1]), float(out.x[2]))
-            body_ = pack(_offline_plausible(sc, run_id, wid, m.k, x, m.psi_cmd,
+            body_ = pack(_offline_plausible(sc, run_id, m.epoch, wid, m.k, x, m.psi_cmd,
                                             loglik=0.0))
             bus.publish(key, body_)
             bus.publish(key, body_)
@@ -503,7 +510,8 @@ def start_forged_controls(bus: ZenohBus, run_id: str, tracker: TickTracker, *, k
                 continue
             k = nxt
             bus.publish(key, pack({
-                "v": 1, "run": run_id, "k": k, "fid": payload_fid, "u": u, "posterior": post,
+                "v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": tracker.epoch, "k": k,
+                "fid": payload_fid, "u": u, "posterior": post,
                 "x": [0.0, 0.0, 0.0], "alive": list(ids), "missing": [], "fallback": False,
                 "rejected": 0}))
             a.count("sent")
@@ -526,7 +534,8 @@ def start_forged_state(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
         for fid in fids:
             def reply(selector: str, fid: str = fid) -> bytes:  # zenoh thread: no bus calls
                 a.count("replies")
-                return pack({"v": 1, "run": run_id, "k": max(tracker.tick, 0) + ahead,
+                return pack({"v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": tracker.epoch,
+                             "k": max(tracker.tick, 0) + ahead,
                              "fid": fid, "x": [float(v) for v in x], "P": _sym(P),
                              "posterior": post})
 

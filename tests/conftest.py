@@ -158,7 +158,7 @@ def plausible_report(sc: scenario.Scenario, wid: str, k: int, *, below: float = 
     u = float(lqg.control(np.asarray(x, dtype=float), seq.gain(k), np.array([psi_cmd, 0, 0])))
     h = sc.hypotheses[i]
     return wire.WorkerReport(
-        run=run, k=k, wid=wid, theta={"J": h.J, "C": h.C},
+        run=run, epoch=1, k=k, wid=wid, theta={"J": h.J, "C": h.C},
         loglik=-0.5 * math.log(2 * math.pi * seq.innovation_variance(k)) - below, u=u, x=x,
         P=tuple(tuple(float(v) for v in row) for row in 0.5 * (P + P.T)))
 
@@ -192,7 +192,7 @@ class ExactWorkers:
             u_prev = self.u(j - 1) if j > 0 else 0.0
             if j > 0:
                 self.x = self.Phi @ self.x + self.G * u_prev
-            self.ms.append(wire.Measurement(run=self.run, k=j, t=j * self.sc.dt,
+            self.ms.append(wire.Measurement(run=self.run, epoch=1, k=j, t=j * self.sc.dt,
                                             z=float(self.x[0]), u_applied=u_prev,
                                             psi_cmd=self.psi_cmd))
         return self.ms[k]
@@ -225,7 +225,7 @@ class ExactWorkers:
             out = f.step(j, m.z, m.u_applied, m.psi_cmd)
         assert out is not None and out.k == k, f"{wid} holds tick {f.k}, asked for {k}"
         self.last[wid] = wire.WorkerReport(
-            run=self.run, k=k, wid=wid, theta=f.theta, loglik=out.loglik, u=out.u,
+            run=self.run, epoch=1, k=k, wid=wid, theta=f.theta, loglik=out.loglik, u=out.u,
             x=tuple(float(v) for v in out.x),
             P=tuple(tuple(float(v) for v in row) for row in 0.5 * (out.P + out.P.T)))
         return self.last[wid]
