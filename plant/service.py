@@ -12,7 +12,8 @@ What it admits (docs/protocol.md): a control only if its key's ``<fid>`` equals 
 and that fid is one of the run's replicas (``fusion_ids``), with every field within the
 scenario's ranges (``wire.Bounds``); two different controls for one tick from one replica are
 a ``conflict``, counted. Heading commands within the scenario's command limit, at most
-``commands_per_s`` a second.
+``commands_per_s`` a second, and scheduled at most ``schedule.HORIZON_TICKS`` ahead
+(``pac.plant.schedule``).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from pac import files, wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
+from pac.plant.schedule import HeadingSchedule
 from pac.plant.vehicle import Vehicle
 from pac.runtime import LoopRef, RateLimitedLog
 
@@ -331,7 +333,7 @@ class Plant:
         self.progress_at = -math.inf  # when the progress key was last published [monotonic s]
         self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
         self.moved_at: set[int] = set()  # ticks at which a replica decided a move
-        self.scheduled: dict[int, float] = {}  # tick -> an operator's heading command
+        self.schedule = HeadingSchedule()  # the operator's heading commands by tick
         self._command_budget, self._command_t = cfg.commands_per_s, time.monotonic()
         self.ratelog = RateLimitedLog(log)
 
@@ -438,11 +440,10 @@ class Plant:
             return max(self.cfg.control_deadline, self.cfg.wait_timeout)
         return self.cfg.control_deadline
 
-    MAX_SCHEDULED = 64
-
     def apply_heading_commands(self, payloads: list[bytes]) -> None:
-        """Take the operator's commands of this run (or of none): each from its tick ``k``,
-        or from the current tick if it has none or it is past; then apply what is due."""
+        """Take the operator's commands of this run (or of none) into the schedule (each from
+        its tick ``k``, or from the current tick if it has none or it is past; none beyond
+        the schedule's horizon), then apply what is due."""
         veh = self.vehicle
         for p in payloads:
             cmd = wire.try_decode(wire.decode_heading_command, p, self.rejects,
@@ -454,19 +455,14 @@ class Plant:
                     f"HeadingCommand: more than {self.cfg.commands_per_s:g} a second",
                     reason=wire.RejectReason.RATE))
                 continue
-            k = veh.k if cmd.k is None else max(cmd.k, veh.k)
-            if k not in self.scheduled and len(self.scheduled) >= self.MAX_SCHEDULED:
-                self.rejects.record(wire.WireError(
-                    f"HeadingCommand.k: more than {self.MAX_SCHEDULED} commands scheduled",
-                    reason=wire.RejectReason.RANGE))
+            try:
+                self.schedule.add(cmd.psi_cmd, cmd.k, veh.k)
+            except wire.WireError as exc:
+                self.rejects.record(exc)
                 continue
-            self.scheduled[k] = cmd.psi_cmd
             self.stats.commands += 1
-        due = [j for j in self.scheduled if j <= veh.k]
-        if due:
-            psi = self.scheduled[max(due)]
-            for j in due:
-                del self.scheduled[j]
+        psi = self.schedule.take_due(veh.k)
+        if psi is not None:
             if psi != veh.psi_override:
                 self.ratelog.log(logging.INFO, "command", "heading command %.2f deg from tick "
                                  "%d", psi, veh.k)
