@@ -20,7 +20,9 @@ with no plausible report for ``QUARANTINE_AFTER`` ticks in a row is quarantined 
 bank, not waited for — until it reports plausibly again, and then re-enters at the floor. A
 worker whose token is up but that has sent nothing for ``SILENT_AFTER`` ticks (a duplicate
 token left behind by another session, a worker that cannot reach this replica) is no longer
-waited for until it reports again, even late.
+waited for until it reports again, even late. It watches the tokens of the bank's ids only,
+each on its own key (:meth:`Fusion.watch_tokens`): a flood of tokens of other ids reaches none
+of its queues.
 
 A moving bank (docs/protocol.md §6.9): the replica publishes its :class:`wire.Bank` on
 ``fusion/<fid>/bank`` at the start and after every move; from the tick after a move it admits
@@ -39,7 +41,16 @@ from dataclasses import dataclass, field
 from typing import Final
 
 from pac import wire
-from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
+from pac.bus import (
+    Bus,
+    BusConfig,
+    BusSample,
+    EventQueue,
+    Handle,
+    LivelinessCallback,
+    ZenohBus,
+    security,
+)
 from pac.core import moving
 from pac.fusion.core import FusionCore
 from pac.fusion.plausibility import Chains, ReportCheck
@@ -124,7 +135,6 @@ class Fusion:
     REPORT_LOOKAHEAD = 8
     QUARANTINE_AFTER = 3  # ticks in a row with only implausible reports
     SILENT_AFTER = 2  # ticks in a row without any report while the token is up
-    MAX_TOKENS = 4 * wire.MAX_ENTRIES  # worker tokens tracked (a moving bank: any id)
 
     def __init__(self, cfg: FusionConfig, bus: Bus) -> None:
         self.cfg, self.bus = cfg, bus
@@ -157,6 +167,9 @@ class Fusion:
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_FUSION, cfg.fid)
         self.known = set(sc.hypothesis_ids)  # the bank's ids (a moving bank's slots)
         self.retired: set[str] = set()  # a moving bank's retired ids: their reports dropped
+        #: the liveliness watchers, one per id of the bank (:meth:`watch_tokens`)
+        self.token_watchers: dict[str, Handle] = {}
+        self._on_token: LivelinessCallback | None = None
         self.bank_key = wire.fusion_bank_key(cfg.loop.vehicle, cfg.fid)
         #: lockstep: the control of a move's tick, held until the newcomer's token is up:
         #: (control, payload, newcomer id, give up at [monotonic s])
@@ -171,18 +184,31 @@ class Fusion:
         """The newest tick of the plant's clock."""
         return self.clock.k
 
+    def watch_tokens(self, on_token: LivelinessCallback | None = None) -> None:
+        """Watch the liveliness token of each id of the bank, and of no other key: a token
+        of another id reaches no callback and no queue of this replica (docs/protocol.md §7).
+        A moving bank's newcomer is watched from the move that adds it (before its worker is
+        started), a retired id no longer. ``on_token`` (once, first) is the callback; it must
+        only enqueue (zenoh threads)."""
+        if on_token is not None:
+            self._on_token = on_token
+        if self._on_token is None:
+            return
+        v = self.cfg.loop.vehicle
+        for wid in sorted(self.known - self.token_watchers.keys()):
+            self.token_watchers[wid] = self.bus.watch_liveliness(
+                wire.alive_key(v, wire.ROLE_WORKER, wid), self._on_token, history=True)
+        for wid in sorted(self.token_watchers.keys() - self.known):
+            self.token_watchers.pop(wid).close()
+
     # -- events (all on the service thread) ------------------------------------------------
     def on_liveliness(self, key: str, up: bool) -> None:
         try:
             role, wid = wire.parse_alive_key(key)
         except wire.WireError:
             return
-        if role != wire.ROLE_WORKER:
-            return
-        if wid not in self.known and not self.core.bank_moves:
-            return  # ids outside the bank are nobody this replica waits for
-        if up and wid not in self.alive and len(self.alive) >= self.MAX_TOKENS:
-            return  # a flood of tokens of other ids (a moving bank's newcomer is one of few)
+        if role != wire.ROLE_WORKER or wid not in self.known:
+            return  # ids outside the bank (a retired one) are nobody this replica waits for
         if up:
             self.alive.add(wid)
             self.token_up_at[wid] = max(self.last_k, 0)
@@ -480,6 +506,7 @@ class Fusion:
         self.chains.join(added.id)
         self.chains.retire(retired)
         self.known = set(self.core.ids)
+        self.watch_tokens()
         self.retired.add(retired)
         for d in (self.streak, self.reported_k, self.stats.implausible):
             d.pop(retired, None)
@@ -548,6 +575,7 @@ class Fusion:
                     self.check.admit(slot)
             self.retired |= gone
             self.known = set(self.core.ids)
+            self.watch_tokens()
             self.publish_bank(st.k + 1)
         self.last_k = st.k
         self.chains.forget_all(self.known)  # the workers' chains start again here
@@ -603,8 +631,7 @@ def main(cfg: FusionConfig, stop: threading.Event,
         # after the inputs: answers that reach this replica prove their routes too
         bus.subscribe(wire.ready_expr(v, wire.ROLE_WORKER), lambda k, p: events.put(("w", k, p)))
         bus.subscribe(wire.probe_key(v), lambda k, p: events.put(("p", k, p)))
-        bus.watch_liveliness(wire.alive_expr(v, wire.ROLE_WORKER),
-                             lambda k, up: events.put(("l", k, up)), history=True)
+        fusion.watch_tokens(lambda k, up: events.put(("l", k, up)))
         bus.declare_queryable(wire.fusion_state_key(v, cfg.fid), fusion.state_reply)
         # Announce only once every worker of the bank is seen (or after startup_wait), so that
         # a plant waiting for this token starts on a fusion that knows the whole bank.

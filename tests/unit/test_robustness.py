@@ -380,6 +380,27 @@ def test_state_queries_are_rate_limited_and_adoption_only_from_replicas(sc: Scen
     assert fresh.last_k == 60 and math.isclose(np.exp(fresh.core.logp[0]), 0.7)
 
 
+def test_fusion_watches_the_tokens_of_its_bank_ids_only(sc: Scenario) -> None:
+    """One liveliness watcher per id of the bank (docs/protocol.md §7): tokens of other ids
+    (a flood of ``alive/worker/f<i>``, an observer's) reach no callback of the replica; a
+    moving bank's newcomer is watched from its move, a retired id no longer."""
+    net = MemoryNetwork()
+    fusion = Fusion(FusionConfig(LoopRef(sc, RUN), fid="a"), net.bus())
+    seen: list[tuple[str, bool]] = []
+    fusion.watch_tokens(lambda key, up: seen.append((key, up)))
+    other = net.bus()
+    for ident in ("j1", "f0", "f1", "j10"):
+        other.declare_token(wire.alive_key(V, "worker", ident))
+    other.declare_token(wire.alive_key(V, "monitor", "j2"))
+    assert seen == [(wire.alive_key(V, "worker", "j1"), True)]
+    fusion.known = (fusion.known - {"j1"}) | {"f0"}  # as a move of j1 to f0 leaves it
+    fusion.watch_tokens()
+    assert seen[1:] == [(wire.alive_key(V, "worker", "f0"), True)]  # with history
+    assert sorted(fusion.token_watchers) == ["f0", "j2", "j3", "j4"]
+    other.close()
+    assert sorted(seen[2:]) == [(wire.alive_key(V, "worker", "f0"), False)]
+
+
 # ----------------------------------------------------------------------------- the plant
 
 
