@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -165,6 +166,15 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     if args.secure is None:
         return cfg
     return security.secure(cfg, args.secure, args.identity or security.OBSERVER, args.vehicle)
+
+
+def observer_token_id(args: argparse.Namespace, name: str) -> str:
+    """The id of an observer's liveliness token (``alive/<role>/<id>``): with --secure its
+    identity (``observer`` or --identity), the one token id the access control lets that
+    identity declare (pac/bus/security.py); else ``<name>-<pid>``."""
+    if args.secure is not None:
+        return str(args.identity or security.OBSERVER)
+    return f"{name}-{os.getpid()}"
 
 
 def bus_argv(bus: BusConfig, secure: Path | None = None, identity: str | None = None

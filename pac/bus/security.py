@@ -27,7 +27,8 @@ a neighbour with identity I, on ``pac/<vehicle>/``:
 ``fusion-<fid>``    put ``fusion/<fid>/control``, ``ready/fusion/<fid>``; declare the
                     queryable and reply on
                     ``fusion/<fid>/state``; token ``alive/fusion/<fid>``
-``observer``        tokens ``alive/monitor/*`` and ``alive/recorder/*``; no put, no reply
+``observer``        its own tokens ``alive/monitor/observer`` and ``alive/recorder/observer``
+                    (no other identity's, no other id); no put, no reply
 ``operator``        put ``cmd/heading``
 ``router``          everything (it forwards others' messages, checked by its own ingress)
 every identity      declare subscribers on ``**``, liveliness subscribers on ``alive/**``;
@@ -359,8 +360,8 @@ def access_control(identities: Iterable[str], vehicle: str = wire.DEFAULT_VEHICL
                          [wire.alive_key(vehicle, wire.ROLE_FUSION, fid)])]
         elif ident == OBSERVER:
             own = [_rule("observer-token", ["liveliness_token"], ["ingress"],
-                         [wire.alive_expr(vehicle, wire.ROLE_MONITOR),
-                          wire.alive_expr(vehicle, wire.ROLE_RECORDER)])]
+                         [wire.alive_key(vehicle, wire.ROLE_MONITOR, OBSERVER),
+                          wire.alive_key(vehicle, wire.ROLE_RECORDER, OBSERVER)])]
         elif ident == OPERATOR:
             own = [_rule("operator-command", ["put"], ["ingress"],
                          [wire.heading_cmd_key(vehicle)])]

@@ -8,8 +8,8 @@ open ws://HOST:PORT in Foxglove ("Open connection", Foxglove WebSocket) and load
 docs/foxglove-layout.json. With --run only that run's messages are served; without it the
 derived channels follow the run of the latest measurement. It joins the mesh as a peer
 (default: connect to tcp/127.0.0.1:7447), only subscribes, and holds the liveliness token
-pac/<vehicle>/alive/monitor/foxglove-<pid>. Ctrl-C (SIGINT) or SIGTERM ends it cleanly: the
-server stops and the zenoh session is closed.
+pac/<vehicle>/alive/monitor/foxglove-<pid> (with --secure: .../monitor/<identity>). Ctrl-C
+(SIGINT) or SIGTERM ends it cleanly: the server stops and the zenoh session is closed.
 
 examples:
   pac foxglove
@@ -49,6 +49,8 @@ class FoxgloveConfig:
     ----------
     vehicle : serves ``pac/<vehicle>/**``.
     bus : how to join the mesh.
+    token_id : the id of its token ``alive/monitor/<token_id>``
+        (:func:`pac.runtime.observer_token_id`).
     host, port : the WebSocket server's address (port 0: any free port).
     run : only this run (None: every run, the derived channels following the latest).
     scenario : the loop's scenario, for its actuator limit (the ``/pac/missed`` verdicts).
@@ -57,6 +59,7 @@ class FoxgloveConfig:
 
     vehicle: str = wire.DEFAULT_VEHICLE
     bus: BusConfig = field(default_factory=BusConfig)
+    token_id: str = field(default_factory=lambda: f"foxglove-{os.getpid()}")
     host: str = DEFAULT_HOST
     port: int = DEFAULT_PORT
     run: str | None = None
@@ -129,8 +132,7 @@ def main(cfg: FoxgloveConfig, stop: threading.Event, *,
         sink = LiveSink(context, LoopChannels(cfg.vehicle, run=cfg.run, u_max=u_max))
         with bus_factory(cfg.bus) as bus, Recorder(bus, sink) as rec:
             # announced after the subscriber (declarations travel in order)
-            bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR,
-                                             f"foxglove-{os.getpid()}"))
+            bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR, cfg.token_id))
             print(f"serving {sink.key_expr}{'' if cfg.run is None else f' (run {cfg.run})'} "
                   f"on ws://{cfg.host}:{server.port}", flush=True)
             if ready is not None:
@@ -164,6 +166,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "foxglove")
     cfg = FoxgloveConfig(vehicle=args.vehicle, bus=runtime.bus_config(args), host=args.host,
+                         token_id=runtime.observer_token_id(args, "foxglove"),
                          port=args.port, run=args.run, scenario=args.scenario,
                          duration=args.duration)
     return main(cfg, runtime.stop_on_signals())

@@ -7,10 +7,11 @@ C, posterior) in slot order, the retired hypotheses, and the last moves. Before 
 measurement it says it is waiting for a loop at the endpoint; once the plant and every other
 process of the loop have gone after the last tick, that the run finished.
 
-It joins the loop's mesh as a peer (default: connect to tcp/127.0.0.1:7447), only
-subscribes, and holds the liveliness token pac/<vehicle>/alive/monitor/monitor-<pid>. On a
-terminal it draws a live view; when stdout is not a terminal (or with --plain) it prints one
-plain line per second instead. Ctrl-C (SIGINT) or SIGTERM ends it cleanly.
+It joins the loop's mesh as a peer (default: connect to tcp/127.0.0.1:7447), only subscribes,
+and holds the liveliness token pac/<vehicle>/alive/monitor/monitor-<pid> (with --secure:
+.../monitor/<identity>). On a terminal it draws a live view; when stdout is not a terminal (or
+with --plain) it prints one plain line per second instead. Ctrl-C (SIGINT) or SIGTERM ends it
+cleanly.
 
 examples:
   pac monitor
@@ -59,6 +60,8 @@ class MonitorConfig:
     ----------
     vehicle : watches ``pac/<vehicle>/**``.
     bus : how to join the mesh.
+    token_id : the id of its token ``alive/monitor/<token_id>``
+        (:func:`pac.runtime.observer_token_id`).
     run : only this run (None: follow the run of the latest measurement).
     duration : exit after this many seconds (None: until stopped).
     plain : one plain line per second instead of the live view.
@@ -67,6 +70,7 @@ class MonitorConfig:
 
     vehicle: str = wire.DEFAULT_VEHICLE
     bus: BusConfig = field(default_factory=BusConfig)
+    token_id: str = field(default_factory=lambda: f"monitor-{os.getpid()}")
     run: str | None = None
     duration: float | None = None
     plain: bool = False
@@ -407,8 +411,7 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
     until = None if cfg.duration is None else time.monotonic() + cfg.duration
     with bus_factory(cfg.bus) as bus, Observer(bus, cfg.vehicle, run=cfg.run) as obs:
         # announced after the subscriptions (declarations travel in order)
-        bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR,
-                                         f"monitor-{os.getpid()}"))
+        bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR, cfg.token_id))
         where = ", ".join(cfg.bus.connect or cfg.bus.listen)
         log.info("monitor attached: %s on %s", wire.vehicle_expr(cfg.vehicle), where)
         watch(obs, stop, until=until, plain=cfg.plain, console=console, out=out,
@@ -432,6 +435,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "monitor")
     cfg = MonitorConfig(vehicle=args.vehicle, bus=runtime.bus_config(args), run=args.run,
+                        token_id=runtime.observer_token_id(args, "monitor"),
                         duration=args.duration, plain=args.plain or not sys.stdout.isatty(),
                         refresh_hz=args.refresh)
     return main(cfg, runtime.stop_on_signals())

@@ -1,18 +1,18 @@
 """Record every sample of a running loop to an MCAP file, until Ctrl-C (SIGINT), SIGTERM or
 --duration (docs/architecture.md §7).
 
-Every publication on pac/<vehicle>/** is written as received, on one MCAP channel per key:
-the message as JSON under its JSON Schema, a rejected payload on /pac/rejected with its bytes;
+Every publication on pac/<vehicle>/** is written as received, on one MCAP channel per key: the
+message as JSON under its JSON Schema, a rejected payload on /pac/rejected with its bytes;
 liveliness tokens appearing and vanishing on pac/<vehicle>/alive/** go to channels of their
 own, and channels derived for plots (posterior per hypothesis, heading truth / estimate /
 command, u and each worker's u_i, missed ticks, latency, ...) are written next to them, so
 Foxglove opens the file and plots it (docs/foxglove.md). With --run only that run's messages
 are recorded; without it a run after the first is warned of, once per run id (`pac figures`
 then needs --run). It joins the mesh as a peer (default: connect to tcp/127.0.0.1:7447), only
-subscribes, and holds the liveliness token pac/<vehicle>/alive/recorder/recorder-<pid>. With
---scenario the loop's scenario is attached to the file so that `pac figures` can compute the
-desired control from the recording alone. The file format is described in
-pac/observe/recording.py.
+subscribes, and holds the liveliness token pac/<vehicle>/alive/recorder/recorder-<pid> (with
+--secure: .../recorder/<identity>). With --scenario the loop's scenario is attached to the file
+so that `pac figures` can compute the desired control from the recording alone. The file format
+is described in pac/observe/recording.py.
 
 examples:
   pac record --out run.mcap
@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "record")
     cfg = recording.RecordConfig(out=args.out, vehicle=args.vehicle,
                                  bus=runtime.bus_config(args), duration=args.duration,
+                                 token_id=runtime.observer_token_id(args, "recorder"),
                                  liveliness=args.liveliness, scenario=args.scenario,
                                  run=args.run)
     stats = recording.main(cfg, runtime.stop_on_signals())

@@ -367,6 +367,8 @@ class RecordConfig:
     out : the MCAP file (its directory is created).
     vehicle : records ``pac/<vehicle>/**``.
     bus : how to join the mesh.
+    token_id : the id of its token ``alive/recorder/<token_id>``
+        (:func:`pac.runtime.observer_token_id`).
     duration : stop after this many seconds (None: until stopped).
     liveliness : also record the liveliness tokens.
     scenario : name or TOML path of the loop's scenario, attached to the file (optional); its
@@ -377,6 +379,7 @@ class RecordConfig:
     out: Path
     vehicle: str = wire.DEFAULT_VEHICLE
     bus: BusConfig = field(default_factory=BusConfig)
+    token_id: str = field(default_factory=lambda: f"recorder-{os.getpid()}")
     duration: float | None = None
     liveliness: bool = True
     scenario: str | None = None
@@ -421,8 +424,7 @@ def main(cfg: RecordConfig, stop: threading.Event, *,
         with bus_factory(cfg.bus) as bus, Recorder(bus, writer,
                                                    liveliness=cfg.liveliness) as rec:
             # announced after the subscriber (declarations travel in order)
-            bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_RECORDER,
-                                             f"recorder-{os.getpid()}"))
+            bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_RECORDER, cfg.token_id))
             log.info("recording %s%s to %s", writer.key_expr,
                      "" if cfg.run is None else f" (run {cfg.run})", cfg.out)
             if ready is not None:

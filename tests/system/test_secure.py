@@ -240,8 +240,8 @@ def test_acl_grants_each_identity_exactly_its_table_row() -> None:
         assert granted(acl, who, "reply") == set()
     for message in ("put", "delete"):
         assert granted(acl, "observer", message) == set()
-    assert granted(acl, "observer", "liveliness_token") == {f"{p}/alive/monitor/*",
-                                                            f"{p}/alive/recorder/*"}
+    assert granted(acl, "observer", "liveliness_token") == {f"{p}/alive/monitor/observer",
+                                                            f"{p}/alive/recorder/observer"}
     assert granted(acl, "worker-j2", "liveliness_token") == {f"{p}/alive/worker/j2"}
     for who in ("observer", "plant", "worker-j1", "fusion-a"):
         assert granted(acl, who, "declare_subscriber") == {f"{p}/**"}
@@ -390,6 +390,39 @@ def test_a_client_without_a_valid_identity_sees_nothing_of_the_loop(
     with ZenohBus(unauthenticated_configs(pki, endpoint)[case]) as intruder:
         assert sees_the_loop(intruder, REFUSED_WAIT) == (False, False)
         assert intruder.alive_keys(wire.alive_expr(V), timeout=0.5) == []
+
+
+def test_the_observer_may_declare_its_own_token_only(pki: Pki,
+                                                      hub: tuple[str, ZenohBus]) -> None:
+    """A client with the observer's certificate declares tokens of other identities and ids
+    (``alive/monitor/worker-j1``, ``alive/recorder/plant``, ``alive/worker/j1``, a hundred
+    ``alive/monitor/f<i>``), then its own ``alive/monitor/observer`` last: a session of the
+    loop (``fusion-a``) sees its own one and none of the others. Declarations travel in order
+    on the link between the two (the observer is linked to every peer first, and peers do not
+    relay), so the others had arrived, and been refused, when the own one is seen."""
+    endpoint, _ = hub
+    others = [("monitor", "worker-j1"), ("recorder", "plant"), ("worker", "j1"),
+              *(("monitor", f"f{i}") for i in range(100))]
+    own = wire.alive_key(V, wire.ROLE_MONITOR, security.OBSERVER)
+    with client(pki.mesh, "fusion-a", endpoint) as watcher, \
+            watcher.watch_liveliness_queue(wire.alive_expr(V)) as events, \
+            client(pki.mesh, security.OBSERVER, endpoint) as observer:
+        end = time.monotonic() + LINK_WAIT
+        while linked_peers(observer) < 3 and time.monotonic() < end:  # hub, plant, watcher
+            time.sleep(0.05)
+        assert linked_peers(observer) >= 3, linked_peers(observer)
+        handles = [observer.declare_token(wire.alive_key(V, role, ident))
+                   for role, ident in others]
+        handles.append(observer.declare_token(own))
+        seen: list[str] = []
+        while own not in seen and time.monotonic() < end + LINK_WAIT:
+            ev = events.get(timeout=0.1)
+            if ev is not None and ev.alive:
+                seen.append(ev.key)
+        seen += [ev.key for ev in events.drain() if ev.alive]
+        for h in handles:
+            h.close()
+    assert sorted(seen) == [own, wire.alive_key(V, wire.ROLE_PLANT, "plant")]
 
 
 # ---------------------------------------------------------------------------------------------
