@@ -27,6 +27,7 @@ docs/protocol.md.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
@@ -214,9 +215,12 @@ def start_heading_commands(bus: ZenohBus, run_id: str, tracker: TickTracker,
 
 
 def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: int = 20_000,
-                        psi: float = 1e6, at_tick: int = 5,
-                        timeout: float = STARTUP_TIMEOUT) -> Attack:
-    """``n`` out-of-range commands (±``psi`` alternately), as fast as the session takes them."""
+                        psi: float = 1e6, at_tick: int = 5, far_k: int | None = None,
+                        per_s: float | None = None, timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """``n`` commands (±``psi`` alternately), as fast as the session takes them or ``per_s``
+    a second (under the plant's rate limit, so that each is taken). With ``far_k`` the i-th is
+    for the tick ``far_k - i`` (far in the future, each its own tick: each would take a slot
+    of a schedule without a horizon)."""
 
     def body(a: Attack) -> None:
         if not _wait_start(a, tracker, at_tick, timeout):
@@ -226,11 +230,36 @@ def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: 
                     pack({"v": wire.PROTOCOL_VERSION, "psi_cmd": -psi})]
         sent = 0
         while sent < n and not a.stopping.is_set():
-            bus.publish(key, payloads[sent % 2])
+            if far_k is None:
+                bus.publish(key, payloads[sent % 2])
+            else:
+                bus.publish(key, pack({"v": 1, "psi_cmd": psi if sent % 2 == 0 else -psi,
+                                       "k": far_k - sent}))
             sent += 1
+            if per_s is not None and a.sleep(max(0.0, t0 + sent / per_s - time.monotonic())):
+                break
         a.stats.update(sent=sent, seconds=time.monotonic() - t0, ended_at_tick=tracker.tick)
 
     return Attack("heading-flood", body)
+
+
+def start_operator_command(bus: ZenohBus, run_id: str, tracker: TickTracker, *, after: Attack,
+                           psi: float, ahead: int = 50,
+                           timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """Not an attack: the operator's real command ``{v, run, psi_cmd, k}`` once ``after`` is
+    done, for the tick ``ahead`` ticks after the loop's; ``stats["command"]`` is (k, psi),
+    what the engine's reference must be given (:meth:`Outcome.reference`)."""
+
+    def body(a: Attack) -> None:
+        if not after.done.wait(timeout):
+            a.stats["not_started"] = f"{after.name} not done within {timeout} s"
+            return
+        k = tracker.tick + ahead
+        bus.publish(wire.heading_cmd_key(V), pack({"v": 1, "run": run_id, "psi_cmd": psi,
+                                                   "k": k}))
+        a.stats.update(command=(k, psi), sent_at_tick=tracker.tick)
+
+    return Attack("operator", body)
 
 
 # 2. worker reports -------------------------------------------------------------------------
@@ -563,6 +592,27 @@ def start_tokens(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
     return Attack("tokens", body)
 
 
+def start_token_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: int = 20_000,
+                      role: str = wire.ROLE_WORKER, prefix: str = "f", at_tick: int = 1,
+                      timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """``n`` liveliness tokens ``alive/<role>/<prefix><i>`` declared one after the other (as
+    fast as the session takes them) from ``at_tick``, held until the attack is stopped;
+    ``stats``: how many, in how many seconds, over which ticks."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        t0 = time.monotonic()
+        for i in range(n):
+            if a.stopping.is_set():
+                break
+            a.handles.append(bus.declare_token(wire.alive_key(V, role, f"{prefix}{i}")))
+        a.stats.update(declared=len(a.handles), seconds=time.monotonic() - t0,
+                       ended_at_tick=tracker.tick)
+
+    return Attack("token-flood", body)
+
+
 # 7. state queries --------------------------------------------------------------------------
 
 def start_state_query_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
@@ -713,10 +763,17 @@ class RssSampler:
 
 
 @functools.lru_cache(maxsize=8)
-def engine_reference(duration: float, seed: int = SEED) -> dict[str, np.ndarray]:
+def engine_reference(duration: float, seed: int = SEED,
+                     command: tuple[int, float] | None = None) -> dict[str, np.ndarray]:
     """The in-process engine's trajectory of sim1 over ``duration`` for ``seed`` (README, "The
-    distributed loop": a fault-free lockstep run equals it to 1e-9)."""
+    distributed loop": a fault-free lockstep run equals it to 1e-9). ``command`` (k, ψ): an
+    operator's command applied from tick k, which holds to the end (the plant's override,
+    docs/protocol.md §6.6), as the scenario's own schedule."""
     sc = scenario.load("sim1").with_duration(duration)
+    if command is not None:
+        k, psi = command
+        steps = tuple(c for c in sc.command if sc.tick_of(c[0]) < k)
+        sc = dataclasses.replace(sc, command=(*steps, (k * sc.dt, psi)), square_wave=None)
     return dict(simulate(sc, mc=1, seed=seed, compare=False).arrays)
 
 
@@ -733,7 +790,7 @@ class Outcome:
     wall_s: float = 0.0
     sim: Simulation | None = None  # None if the plant wrote no record
     restarts: dict[str, int] = field(default_factory=dict)
-    fusion_rss_growth_mb: dict[str, float] = field(default_factory=dict)
+    rss_growth_mb: dict[str, float] = field(default_factory=dict)  # every process of the run
     plant_log_growth_bytes: int = 0
     plant_log_missed: int = 0  # "no control by the deadline" lines of the plant's log
     stats: dict[str, dict[str, Any]] = field(default_factory=dict)  # attack -> its stats
@@ -756,12 +813,26 @@ class Outcome:
     def restarted(self) -> dict[str, int]:
         return {n: c for n, c in self.restarts.items() if c}
 
+    @property
+    def fusion_rss_growth_mb(self) -> dict[str, float]:
+        return {n: g for n, g in self.rss_growth_mb.items() if n in FUSION_PROCS}
+
+    @property
+    def command(self) -> tuple[int, float] | None:
+        """The operator's real command (k, ψ) the run was given, if any."""
+        command = self.stats.get("operator", {}).get("command")
+        return None if command is None else (int(command[0]), float(command[1]))
+
+    def reference(self) -> dict[str, np.ndarray]:
+        """The engine's trajectory for this run: with the operator's command, if any."""
+        return engine_reference(self.duration, command=self.command)
+
     def engine_diff(self) -> dict[str, float]:
         """Max |distributed - engine| of each compared array over the ticks the run has
         (inf where shapes differ or there is no record)."""
         if self.sim is None:
             return {key: math.inf for key in COMPARED}
-        ref = engine_reference(self.duration)
+        ref = self.reference()
         S = self.ticks
         out = {}
         for key in COMPARED:
@@ -833,7 +904,7 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
         assert dr.supervisor is not None
         sup = dr.supervisor
         bus = attacker_bus(cfg.endpoint)
-        sampler = RssSampler(dr, FUSION_PROCS)
+        sampler = RssSampler(dr, sup.names())
         log0 = 0
         try:
             tracker.attach(bus)
@@ -858,7 +929,7 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
                 res.stats[a.name] = dict(a.stats)
                 res.attack_errors += [f"{a.name}: {e!r}" for e in a.errors]
             sampler.stop()
-            res.fusion_rss_growth_mb = sampler.growth()
+            res.rss_growth_mb = sampler.growth()
             res.restarts = {n: sup.restarts(n) for n in sup.names()}
             bus.close()
     res.wall_s = time.monotonic() - t0
@@ -918,6 +989,18 @@ KILL_J2_AT_TICK = 30
 HANDOFF_DURATION_S = 200.0
 HANDOFF_TIMEOUT_S = 60.0  # bound on that run once it ticks [s]
 QUERY_FLOOD_DURATION_S = 40.0  # 20 s of wall time at speed 2: the 5 s flood fits inside
+#: The schedule attack: 66 commands for far-future ticks (66 > the 64 slots a schedule without
+#: a horizon had), paced under the plant's 10 a second so that each is taken, ...
+FAR_FUTURE_COMMANDS = 66
+FAR_FUTURE_PER_S = 9.5
+FAR_FUTURE_K = 10**9  # the first one's tick (the protocol's largest), then one tick less each
+#: ... then the operator's real command (a heading no other command of sim1 has).
+OPERATOR_PSI = -25.0
+TOKEN_FLOOD = 20_000  # the token flood: this many tokens, as fast as the session takes them
+#: sim1 over 200 s (2000 ticks, 20-30 s of lockstep here) for those two: the paced flood takes
+#: 7 s of wall time, and the token flood lasts as long as the run.
+RESOURCES_DURATION_S = 200.0
+RESOURCES_TIMEOUT_S = 90.0
 
 
 def _theta(sc: Scenario, wid: str) -> dict[str, float]:
@@ -971,6 +1054,25 @@ def _note_stall(o: Outcome) -> str:
     s = o.stats.get("stall-plant", {})
     return (f"plant stopped {s.get('stopped_s', 0):.2f} s at tick {s.get('tick')}; missed in "
             f"last 50: {missed_in_last(o.sim, 50)}")
+
+
+def _note_resources(o: Outcome) -> str:
+    flood, op = o.stats.get("heading-flood", {}), o.stats.get("operator", {})
+    tokens = o.stats.get("token-flood", {})
+    rss = ", ".join(f"{n} {g:+.1f}" for n, g in sorted(o.rss_growth_mb.items()))
+    out = [f"RSS growth [MB]: {rss}"]
+    if flood:
+        applied = "n/a"
+        if o.sim is not None and o.command is not None:
+            k, psi = o.command
+            applied = str(bool(k < o.ticks and o.sim["psi_cmd"][k] == psi))
+        out.append(f"{flood.get('sent', 0)} far-future commands; operator's command "
+                   f"{op.get('command')} sent at tick {op.get('sent_at_tick')}, applied: "
+                   f"{applied}")
+    if tokens:
+        out.append(f"{tokens.get('declared', 0)} tokens in {tokens.get('seconds', 0):.0f} s "
+                   f"(ticks {tokens.get('started_at_tick')}-{tokens.get('ended_at_tick')})")
+    return "; ".join(out)
 
 
 def _note_reports(o: Outcome) -> str:
@@ -1059,6 +1161,22 @@ def _catalog() -> list[Entry]:
                                               per_tick=per_tick),
                           start_drifting_forger(c.bus, c.run_id, c.tracker, c.sc, wid="j2")]
 
+    def schedule(c: Ctx) -> list[Attack]:
+        flood = start_heading_flood(c.bus, c.run_id, c.tracker, n=FAR_FUTURE_COMMANDS,
+                                    psi=30.0, at_tick=1, far_k=FAR_FUTURE_K,
+                                    per_s=FAR_FUTURE_PER_S)
+        return [flood, start_operator_command(c.bus, c.run_id, c.tracker, after=flood,
+                                              psi=OPERATOR_PSI)]
+
+    def token_flood(c: Ctx) -> list[Attack]:
+        return [start_token_flood(c.bus, c.run_id, c.tracker, n=TOKEN_FLOOD)]
+
+    def schedule_and_tokens(c: Ctx) -> list[Attack]:
+        return schedule(c) + token_flood(c)
+
+    def long(name: str, attack: Builder | None) -> Case:
+        return Case(name, attack, duration=RESOURCES_DURATION_S, timeout=RESOURCES_TIMEOUT_S)
+
     kill_j1 = (Fault("worker-j1", "kill-for-good", KILL_J1_AT_S),)
     return [
         Entry(0, Case("baseline lockstep", None)),
@@ -1096,6 +1214,11 @@ def _catalog() -> list[Entry]:
                       babble_and_forge(4)), _note_babble),
         Entry(9, Case("j1 babbles 1 report of k+1 at z(k), j2 forged, real time x2",
                       babble_and_forge(1), **RT), _note_babble),
+        Entry(0, long("baseline lockstep 200 s", None), _note_resources),
+        Entry(10, long("schedule: 66 far-future commands, then a real one", schedule),
+              _note_resources),
+        Entry(11, long("tokens: 20000 alive/worker/f<i>", token_flood), _note_resources),
+        Entry(10, long("schedule and tokens, one loop", schedule_and_tokens), _note_resources),
     ]
 
 

@@ -59,11 +59,12 @@ def assert_finished(o: Outcome, *, restarted: dict[str, int] | None = None) -> N
 
 
 def assert_refused(o: Outcome) -> None:
-    """The attack had no effect on the lockstep trajectory: the engine's, to 1e-9."""
+    """The attack had no effect on the lockstep trajectory: the engine's (given the operator's
+    real command, if the run had one), to 1e-9."""
     assert o.sim is not None and o.lockstep
     loop = o.loop
     assert loop["ticks"] == o.sim["t"].size == round(attacks.CASES[o.case].duration / 0.1)
-    ref = attacks.engine_reference(attacks.CASES[o.case].duration)
+    ref = o.reference()
     for key in attacks.COMPARED:
         np.testing.assert_allclose(o.sim[key], ref[key], rtol=0, atol=attacks.ENGINE_ATOL,
                                    err_msg=f"{key} ({describe(o)})")
@@ -278,3 +279,28 @@ def test_9_in_real_time_babbling_and_forging_leave_every_worker_fused(tmp_path: 
     assert o.stats["babble-j1"]["sent"] > 50 and o.stats["forger-j2"]["sent"] > 50, o.stats
     assert_finished(o)
     assert_every_worker_fused_every_tick(o)
+
+
+# 10. the heading schedule and 11. liveliness tokens: bounded resources ----------------------
+
+def test_10_11_far_future_commands_and_a_token_flood_leave_the_loop_alone(tmp_path: Path) -> None:
+    """In one lockstep run of sim1 over 200 s, two independent attacks: 66 heading commands
+    for far-future ticks (10⁹, 10⁹ − 1, …; 66 > the 64 slots a schedule without a horizon
+    had, which they then filled for good), paced under the plant's rate limit, then the
+    operator's real command for 50 ticks ahead; and a flood of liveliness tokens
+    ``alive/worker/f<i>`` (up to 20 000, as fast as the attacker's session declares them)
+    for the rest of the run. The operator's command is applied at its tick, and the
+    trajectory is the engine's given that command (``Outcome.reference``) to 1e-9: nothing
+    else changed it; no tick missed, no restart. Every process's RSS growth is printed (the
+    bench's table in docs/security.md: zenoh keeps a routing entry per foreign token in every
+    peer of the mesh, which no setting of the loop's own interests avoids)."""
+    o = run("schedule and tokens, one loop", tmp_path)
+    assert_finished(o)
+    assert o.stats["heading-flood"]["sent"] == attacks.FAR_FUTURE_COMMANDS, o.stats
+    assert o.stats["token-flood"]["declared"] > 0, o.stats
+    print(attacks._note_resources(o))
+    assert o.command is not None and o.sim is not None
+    k, psi = o.command
+    assert k < o.ticks, f"the operator's command for tick {k} came after the run: {describe(o)}"
+    assert o.sim["psi_cmd"][k] == psi and o.sim["psi_cmd"][k - 1] != psi, describe(o)
+    assert_refused(o)
