@@ -997,10 +997,14 @@ FAR_FUTURE_K = 10**9  # the first one's tick (the protocol's largest), then one 
 #: ... then the operator's real command (a heading no other command of sim1 has).
 OPERATOR_PSI = -25.0
 TOKEN_FLOOD = 20_000  # the token flood: this many tokens, as fast as the session takes them
-#: sim1 over 200 s (2000 ticks, 20-30 s of lockstep here) for those two: the paced flood takes
-#: 7 s of wall time, and the token flood lasts as long as the run.
+#: sim1 over 200 s (2000 ticks, 20-40 s of lockstep here) for each of those two alone: the paced
+#: flood takes 7 s of wall time (it ended at tick 630-740), and the token flood lasts as long
+#: as the run; ...
 RESOURCES_DURATION_S = 200.0
-RESOURCES_TIMEOUT_S = 90.0
+RESOURCES_TIMEOUT_S = 120.0
+#: ... over 100 s for both in one loop (the test): the token flood slows the loop to 25-40
+#: ticks a second here (2000 ticks took 43-83 s), so the paced flood ends by tick 300.
+TOGETHER_DURATION_S = 100.0
 
 
 def _theta(sc: Scenario, wid: str) -> dict[str, float]:
@@ -1218,7 +1222,9 @@ def _catalog() -> list[Entry]:
         Entry(10, long("schedule: 66 far-future commands, then a real one", schedule),
               _note_resources),
         Entry(11, long("tokens: 20000 alive/worker/f<i>", token_flood), _note_resources),
-        Entry(10, long("schedule and tokens, one loop", schedule_and_tokens), _note_resources),
+        Entry(10, Case("schedule and tokens, one loop", schedule_and_tokens,
+                       duration=TOGETHER_DURATION_S, timeout=RESOURCES_TIMEOUT_S),
+              _note_resources),
     ]
 
 
