@@ -12,6 +12,7 @@ time.
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -274,3 +275,15 @@ def test_the_duration_is_given_only_when_it_is_not_the_files() -> None:
     sc = scenario.load("sim2")
     assert runtime.scenario_argv(sc) == ["sim2"]
     assert runtime.scenario_argv(sc.with_duration(30.0)) == ["sim2", "--duration", "30.0"]
+
+
+@pytest.mark.parametrize(("argv", "token_id"), [
+    (["monitor"], f"monitor-{os.getpid()}"),
+    (["monitor", "--secure", "certs"], "observer"),
+    (["monitor", "--secure", "certs", "--identity", "operator"], "operator"),
+])
+def test_an_observer_token_id_is_its_identity_in_the_secure_profile(argv: list[str],
+                                                                     token_id: str) -> None:
+    """The access control lets an identity declare its own token only (pac/bus/security.py):
+    with --secure an observer's token id is its identity; else ``<name>-<pid>``."""
+    assert runtime.observer_token_id(PARSER.parse_args(argv), "monitor") == token_id
