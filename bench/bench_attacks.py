@@ -86,7 +86,7 @@ def details(o: attacks.Outcome) -> dict[str, Any]:
     loop = {k: v for k, v in o.loop.items() if k not in ("faults",)}
     return {"case": o.case, "finished": o.finished, "exit_code": o.exit_code,
             "error": o.error, "wall_s": o.wall_s, "ticks": o.ticks, "missed": o.missed,
-            "restarts": o.restarts, "fusion_rss_growth_mb": o.fusion_rss_growth_mb,
+            "restarts": o.restarts, "rss_growth_mb": o.rss_growth_mb,
             "plant_log_growth_bytes": o.plant_log_growth_bytes,
             "engine_diff": o.engine_diff() if o.sim is not None else None,
             "stats": o.stats, "attack_errors": o.attack_errors, "loop": loop}
