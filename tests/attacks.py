@@ -233,7 +233,8 @@ def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: 
             if far_k is None:
                 bus.publish(key, payloads[sent % 2])
             else:
-                bus.publish(key, pack({"v": 1, "psi_cmd": psi if sent % 2 == 0 else -psi,
+                bus.publish(key, pack({"v": wire.PROTOCOL_VERSION,
+                                       "psi_cmd": psi if sent % 2 == 0 else -psi,
                                        "k": far_k - sent}))
             sent += 1
             if per_s is not None and a.sleep(max(0.0, t0 + sent / per_s - time.monotonic())):
@@ -255,8 +256,8 @@ def start_operator_command(bus: ZenohBus, run_id: str, tracker: TickTracker, *, 
             a.stats["not_started"] = f"{after.name} not done within {timeout} s"
             return
         k = tracker.tick + ahead
-        bus.publish(wire.heading_cmd_key(V), pack({"v": 1, "run": run_id, "psi_cmd": psi,
-                                                   "k": k}))
+        bus.publish(wire.heading_cmd_key(V), pack({"v": wire.PROTOCOL_VERSION, "run": run_id,
+                                                   "psi_cmd": psi, "k": k}))
         a.stats.update(command=(k, psi), sent_at_tick=tracker.tick)
 
     return Attack("operator", body)

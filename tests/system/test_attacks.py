@@ -297,6 +297,8 @@ def test_10_11_far_future_commands_and_a_token_flood_leave_the_loop_alone(tmp_pa
     o = run("schedule and tokens, one loop", tmp_path)
     assert_finished(o)
     assert o.stats["heading-flood"]["sent"] == attacks.FAR_FUTURE_COMMANDS, o.stats
+    # refused for their tick, beyond the horizon (not for anything else about them)
+    assert o.loop["rejected"].get("tick", 0) >= attacks.FAR_FUTURE_COMMANDS, o.loop["rejected"]
     assert o.stats["token-flood"]["declared"] > 0, o.stats
     print(attacks._note_resources(o))
     assert o.command is not None and o.sim is not None
