@@ -9,8 +9,10 @@ subprocess so that its peak memory is its own):
 
 1. Simulation I (sim1, 600 ticks, 100 runs): cold first call (offline bank not cached yet) and
    best-of-N warm wall time, with ``compare=False`` (the PAC loop alone) and ``compare=True``
-   (three closed loops: adaptive, known-J, nominal); sim1 and sim2 against the previous engine
-   (``bench/engine_before.py``), interleaved call by call, after checking they agree.
+   (three closed loops: adaptive, known-J, nominal); sim1 and sim2 against the engine of an
+   earlier commit (``--baseline REV``, default ``baseline.DEFAULT_REV``: the engine before the
+   per-tick precomputation), checked out in a temporary worktree, each engine in fresh
+   interpreters of its own (``bench/side.py engine``) alternating, after checking they agree.
 2. A baseline written here in the style of filterpy: one ``KalmanFilter`` object per hypothesis
    (plus the known-J and nominal reference filters the engine also runs), each computing its
    covariance online every step, a plain-python log-domain posterior with the floor, stepped one
@@ -40,9 +42,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import engine_before  # bench/ is on sys.path when run as a script
 import numpy as np
 import report
+from baseline import DEFAULT_REV, checkout, describe, side  # bench/ is on sys.path
 
 import pac.engine.summary  # noqa: F401  (imported by simulate() on first call; keep it out of "cold")
 from pac.core import bank as bank_mod
@@ -168,7 +170,7 @@ def measure_sim1(sc: Scenario, mc: int, n: int) -> tuple[Sim1, Simulation]:
 
 @dataclasses.dataclass(frozen=True)
 class Previous:
-    """This engine against bench/engine_before.py on one case."""
+    """This engine against the engine of the baseline commit on one case."""
 
     case: str
     compare: bool
@@ -177,20 +179,24 @@ class Previous:
     diff: float  # largest absolute difference of the output arrays
 
 
-def against_previous(case: str, sc: Scenario, mc: int, compare: bool, n: int) -> Previous:
-    """Best-of-n wall time of the engine and of the previous one (bench/engine_before.py),
-    alternating call by call so that both see the same machine load; and the largest
-    absolute difference of their output arrays."""
-    new = sim_mod.simulate(sc, mc=mc, seed=0, compare=compare)
-    old = engine_before.simulate(sc, mc=mc, seed=0, compare=compare)
-    diff = max(float(np.max(np.abs(new[k] - old[k]))) for k in new.arrays)
+PREVIOUS_PASSES = 2
+
+
+def against_previous(tree: Path, case: str, duration: float, mc: int, compare: bool, n: int
+                     ) -> Previous:
+    """Best wall time of n calls of this tree's engine and of the baseline tree's, each in
+    fresh interpreters (``bench/side.py engine``), PREVIOUS_PASSES passes of each alternating
+    so that both see the same load; and the largest absolute difference of their output
+    arrays."""
+    args = [case, repr(duration), str(mc), str(compare), str(max(1, n // PREVIOUS_PASSES))]
     t_new, t_old = math.inf, math.inf
-    for _ in range(n):
-        t0 = time.perf_counter()
-        sim_mod.simulate(sc, mc=mc, seed=0, compare=compare)
-        t1 = time.perf_counter()
-        engine_before.simulate(sc, mc=mc, seed=0, compare=compare)
-        t_new, t_old = min(t_new, t1 - t0), min(t_old, time.perf_counter() - t1)
+    with tempfile.TemporaryDirectory(prefix="bench_engine_") as tmp:
+        new_npz, old_npz = f"{tmp}/new.npz", f"{tmp}/old.npz"
+        for _ in range(PREVIOUS_PASSES):
+            t_old = min(t_old, *side(tree, "engine", *args, old_npz))
+            t_new = min(t_new, *side(report.ROOT, "engine", *args, new_npz))
+        with np.load(new_npz) as new, np.load(old_npz) as old:
+            diff = max(float(np.max(np.abs(new[k] - old[k]))) for k in new.files)
     return Previous(case=case, compare=compare, new=t_new, old=t_old, diff=diff)
 
 
@@ -517,6 +523,7 @@ class Results:
     hyps: int
     sim1: Sim1
     previous: list[Previous]
+    previous_rev: str  # the baseline commit, short hash
     baseline: Baseline
     points: list[Point]
     profile: Profile
@@ -638,7 +645,8 @@ def render_section(r: Results) -> str:
         load_start=f"{r.load_start:.2f}", load_end=f"{r.load_end:.2f}",
         elapsed=f"{r.elapsed_s:.0f}", mc=mc, ticks=S, hyps=r.hyps,
         table_sim1=table_sim1(s, mc), repeats=r.cfg.engine_repeats,
-        table_previous=table_previous(r.previous, mc),
+        table_previous=table_previous(r.previous, mc), previous_rev=r.previous_rev,
+        previous_passes=PREVIOUS_PASSES,
         baseline_last=b.runs - 1, deviation=f"{b.deviation:.1e}", baseline_runs=b.runs,
         table_baseline=table_baseline(s, b, mc, r.cfg.engine_repeats),
         speedup=f"{sp['best']:.0f}", speedup_median=f"{sp['median']:.0f}",
@@ -721,6 +729,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out-dir", type=Path, default=None,
                     help="where benchmarks.md and figures/ go (default: the repo's docs/ for a "
                          "full run, a temporary directory with --quick)")
+    ap.add_argument("--baseline", default=DEFAULT_REV, metavar="REV",
+                    help="the commit whose engine the table 'previous engine' times "
+                         "(default: %(default)s, the engine before the per-tick precomputation)")
     ap.add_argument("--moving", action="store_true",
                     help="the moving-bank case alone (sim3 × 100 against sim2 × 100), printed")
     ap.add_argument("--one", nargs=2, type=int, metavar=("RUNS", "HYPS"), help=argparse.SUPPRESS)
@@ -752,9 +763,10 @@ def main(argv: list[str] | None = None) -> int:
     s1, eng = measure_sim1(sc, mc, cfg.engine_repeats)
     print(f"\n1. sim1, {S} ticks, {H} hypotheses, {mc} runs")
     print(table_sim1(s1, mc))
-    sc2 = with_duration(load_scenario("sim2"), cfg.duration)
-    prev = [against_previous(name, s_, mc, c, cfg.engine_repeats)
-            for name, s_ in (("sim1", sc), ("sim2", sc2)) for c in (False, True)]
+    with checkout(args.baseline) as tree:
+        prev = [against_previous(tree, name, cfg.duration, mc, c, cfg.engine_repeats)
+                for name in ("sim1", "sim2") for c in (False, True)]
+    print(f"against the engine at {describe(args.baseline)}:")
     print(table_previous(prev, mc))
 
     print("\nmoving bank: " + moving_case(mc, min(cfg.engine_repeats, 3),
@@ -793,7 +805,8 @@ def main(argv: list[str] | None = None) -> int:
 
     results = Results(cfg=cfg, quick=args.quick, info=info, load_start=load_start,
                       load_end=report.load1(), elapsed_s=time.perf_counter() - started,
-                      ticks=S, hyps=H, sim1=s1, previous=prev, baseline=base, points=points,
+                      ticks=S, hyps=H, sim1=s1, previous=prev,
+                      previous_rev=describe(args.baseline), baseline=base, points=points,
                       profile=prof)
     fig_path = out_dir / "figures" / "engine_scaling.png"
     plot(points, fit, S, fig_path)

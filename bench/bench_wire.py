@@ -1,16 +1,19 @@
-"""Cost of the wire codec per message: pac.wire (msgspec) against the Python codec it replaced.
+"""Cost of the wire codec per message: pac.wire (msgspec) against the codec of an earlier commit.
 
     .venv/bin/python bench/bench_wire.py                 # writes "## Wire codec" of
                                                          #   docs/benchmarks.md
     .venv/bin/python bench/bench_wire.py --quick         # fewer calls, prints only
     .venv/bin/python bench/bench_wire.py --out-dir DIR   # writes DIR/benchmarks.md instead
+    .venv/bin/python bench/bench_wire.py --baseline REV  # against pac.wire at REV
 
 For each message type: decode + validate (``decode_<message>(payload, run=...)``, and with the
 scenario's ``wire.Bounds`` for the messages the services check), and build + encode (the
-constructor, which validates, then ``encode()``). The baseline is ``bench/wire_baseline.py``,
-a copy of the previous codec, timed in the same process on the same messages; plain
-``msgpack.unpackb`` / ``packb`` (no validation at all) is shown for scale. Best of 5 repeats
-of N calls, in CPU time of this process. The section's text is ``bench/templates/wire.md``.
+constructor, which validates, then ``encode()``). The baseline is ``pac.wire`` at ``--baseline``
+(default ``baseline.DEFAULT_REV``, the Python codec before msgspec), checked out in a temporary
+worktree; ``bench/side.py wire N`` measures each tree in a fresh interpreter, the two
+alternating, best of 5 passes of N calls each, in CPU time of that process. Both must give the
+same bytes. Plain ``msgpack.unpackb`` / ``packb`` (no validation at all) is shown for scale.
+The section's text is ``bench/templates/wire.md``.
 """
 
 from __future__ import annotations
@@ -18,91 +21,47 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import msgpack
-import report  # bench/ is on sys.path when run as a script
-import wire_baseline as old
+import baseline  # bench/ is on sys.path when run as a script
+import report
 
-from pac import wire
-from pac.core import scenario
-
-RUN = "bench0000000"
-P = ((0.0123, 0.0045, 0.00061), (0.0045, 0.0311, 0.0072), (0.00061, 0.0072, 0.0904))
-WIDS = tuple(f"j{i}" for i in range(1, 9))
-
-# name -> keyword arguments of a typical message (sim1's sizes: 8 hypotheses)
-MESSAGES: dict[str, dict[str, Any]] = {
-    "Measurement": dict(run=RUN, k=12345, t=1234.5, z=1.25, u_applied=-0.5, psi_cmd=10.0),
-    "Truth": dict(run=RUN, k=12345, t=1234.5, x=(1.2, 0.01, -0.003), J=2560.0),
-    "WorkerReport": dict(run=RUN, k=12345, wid="j2", theta={"J": 2560.0, "C": 150.0},
-                         loglik=-1.234, u=0.567, x=(1.2, 0.01, -0.003), P=P),
-    "FusionControl": dict(run=RUN, k=12345, fid="a", u=0.567,
-                          posterior={w: 0.25 for w in WIDS[:4]}, x=(1.2, 0.01, -0.003),
-                          alive=WIDS[:4], missing=WIDS[4:], fallback=False, rejected=0),
-    "FusionState": dict(run=RUN, k=12345, fid="a", x=(1.2, 0.01, -0.003), P=P,
-                        posterior={w: 0.125 for w in WIDS}),
-    "HeadingCommand": dict(psi_cmd=-10.0, run=RUN, t=3.0, k=30),
-    "Probe": dict(run=RUN, n=3),
-    "Ready": dict(run=RUN, n=3, role="fusion", id="a", heard=WIDS),
-}
-DECODER = {"Measurement": "decode_measurement", "Truth": "decode_truth",
-           "WorkerReport": "decode_worker_report", "FusionControl": "decode_fusion_control",
-           "FusionState": "decode_fusion_state", "HeadingCommand": "decode_heading_command",
-           "Probe": "decode_probe", "Ready": "decode_ready"}
-BOUNDED = ("Measurement", "WorkerReport", "FusionControl", "FusionState", "HeadingCommand")
+PASSES = 5
 
 
 @dataclass(frozen=True)
 class Row:
     message: str
     step: str
-    before: float  # CPU seconds per call, bench/wire_baseline.py
-    now: float  # CPU seconds per call, pac.wire
+    before: float  # CPU seconds per call, pac.wire at the baseline commit
+    now: float  # CPU seconds per call, pac.wire of this tree
     msgpack: float  # CPU seconds per call of plain msgpack, nan where not measured
 
 
-def message_rows(name: str, kw: dict[str, Any], n: int, b: wire.Bounds, ob: old.Bounds
-                 ) -> list[Row]:
-    """The rows of one message type."""
-    def cpu(fn: Callable[[], Any]) -> float:
-        return report.per_call(fn, n, clock=time.process_time)
-
-    new_cls, old_cls = getattr(wire, name), getattr(old, name)
-    payload = new_cls(**kw).encode()
-    assert payload == old_cls(**kw).encode(), name  # same bytes
-    new_dec, old_dec = getattr(wire, DECODER[name]), getattr(old, DECODER[name])
-    assert new_dec(payload) == new_cls(**kw)
-    plain = msgpack.unpackb(payload)
-    rows = [Row(name, "decode + validate", cpu(lambda: old_dec(payload, run=RUN)),
-                cpu(lambda: new_dec(payload, run=RUN)), cpu(lambda: msgpack.unpackb(payload)))]
-    if name in BOUNDED:
-        rows.append(Row(name, "… with the scenario's bounds",
-                        cpu(lambda: old_dec(payload, run=RUN, bounds=ob)),
-                        cpu(lambda: new_dec(payload, run=RUN, bounds=b)), math.nan))
-    if name == "WorkerReport":  # the general path: a foreign key order, a rejection
-        other = msgpack.packb(dict(reversed(plain.items())))
-        bad = msgpack.packb(plain | {"x": [0.0, math.nan, 0.0]})
-        rows.append(Row(name, "decode, keys in another order", cpu(lambda: old_dec(other)),
-                        cpu(lambda: new_dec(other)), cpu(lambda: msgpack.unpackb(other))))
-        rows.append(Row(name, "reject (NaN in x)", cpu(lambda: old.try_decode(old_dec, bad)),
-                        cpu(lambda: wire.try_decode(new_dec, bad)), math.nan))
-    rows.append(Row(name, "build + encode", cpu(lambda: old_cls(**kw).encode()),
-                    cpu(lambda: new_cls(**kw).encode()), cpu(lambda: msgpack.packb(plain))))
-    return rows
+def best(passes: list[list[dict[str, Any]]], field: str) -> list[float]:
+    """Per row, the least of the passes' ``field`` (nan where a row has none)."""
+    return [min((math.nan if p[i][field] is None else p[i][field]) for p in passes)
+            for i in range(len(passes[0]))]
 
 
-def measure(n: int) -> list[Row]:
-    sc = scenario.load("sim1")
-    b, ob = wire.Bounds.for_scenario(sc), old.Bounds.for_scenario(sc)
-    return [row for name, kw in MESSAGES.items() for row in message_rows(name, kw, n, b, ob)]
+def measure(n: int, rev: str) -> list[Row]:
+    """The rows, each side measured in PASSES fresh interpreters, baseline and now alternating."""
+    old: list[list[dict[str, Any]]] = []
+    new: list[list[dict[str, Any]]] = []
+    with baseline.checkout(rev) as tree:
+        for _ in range(PASSES):
+            old.append(baseline.side(tree, "wire", str(n)))
+            new.append(baseline.side(report.ROOT, "wire", str(n)))
+    for o, w in zip(old[0], new[0], strict=True):
+        assert (o["message"], o["step"]) == (w["message"], w["step"]), (o, w)
+        assert o["payload"] == w["payload"], f"{w['message']}: not the same bytes at {rev}"
+    return [Row(w["message"], w["step"], before, now, plain) for w, before, now, plain in zip(
+        new[0], best(old, "seconds"), best(new, "seconds"), best(new, "msgpack"), strict=True)]
 
 
-def render(rows: list[Row], n: int, info: dict[str, str]) -> str:
+def render(rows: list[Row], n: int, rev: str, info: dict[str, str]) -> str:
     """The section "## Wire codec"."""
     def us(s: float) -> str:
         return "" if math.isnan(s) else f"{s * 1e6:.2f}"
@@ -110,7 +69,8 @@ def render(rows: list[Row], n: int, info: dict[str, str]) -> str:
     cells = [[r.message, r.step, us(r.before), us(r.now), f"{report.ratio(r.before, r.now):.1f}",
               us(r.msgpack)] for r in rows]
     return report.render_template(
-        "wire.md", calls=n, machine=report.machine_line(info, ["msgspec", "msgpack", "numpy"]),
+        "wire.md", calls=n, passes=PASSES, baseline=baseline.describe(rev),
+        machine=report.machine_line(info, ["msgspec", "msgpack", "numpy"]),
         table=report.table(["message", "step", "before µs", "now µs", "× faster", "msgpack µs"],
                            cells, align="llrrrr"))
 
@@ -121,9 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out-dir", type=Path, default=None,
                     help="write the section into DIR/benchmarks.md (default: docs/ for a full "
                          "run; nothing with --quick)")
+    ap.add_argument("--baseline", default=baseline.DEFAULT_REV, metavar="REV",
+                    help="the commit whose pac.wire is the baseline (default: %(default)s, "
+                         "the codec before msgspec)")
     args = ap.parse_args(argv)
     n = 300 if args.quick else 3000
-    text = render(measure(n), n, report.machine_info())
+    rows = measure(n, args.baseline)
+    text = render(rows, n, args.baseline, report.machine_info())
     report.publish(text, args.out_dir or (None if args.quick else report.DOCS))
     return 0
 

@@ -1,0 +1,145 @@
+"""The measuring half of bench_wire.py and bench_engine.py, run by ``baseline.side`` in a fresh
+interpreter whose ``pac`` is one tree's: the working tree's or an earlier commit's.
+
+    python bench/side.py wire N                              # per-call CPU seconds, JSON rows
+    python bench/side.py engine CASE DURATION MC COMPARE N OUT.npz   # N wall times, JSON
+
+It imports ``pac`` only by names that exist in every tree it measures (``pac.wire`` and its
+messages; ``pac.scenario`` or ``pac.core.scenario``; ``pac.simulate`` or ``pac.engine.simulate``),
+so that the same measurement runs on both sides.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from types import ModuleType
+from typing import Any
+
+RUN = "bench0000000"
+P = ((0.0123, 0.0045, 0.00061), (0.0045, 0.0311, 0.0072), (0.00061, 0.0072, 0.0904))
+WIDS = tuple(f"j{i}" for i in range(1, 9))
+
+# name -> keyword arguments of a typical message (sim1's sizes: 8 hypotheses)
+MESSAGES: dict[str, dict[str, Any]] = {
+    "Measurement": dict(run=RUN, k=12345, t=1234.5, z=1.25, u_applied=-0.5, psi_cmd=10.0),
+    "Truth": dict(run=RUN, k=12345, t=1234.5, x=(1.2, 0.01, -0.003), J=2560.0),
+    "WorkerReport": dict(run=RUN, k=12345, wid="j2", theta={"J": 2560.0, "C": 150.0},
+                         loglik=-1.234, u=0.567, x=(1.2, 0.01, -0.003), P=P),
+    "FusionControl": dict(run=RUN, k=12345, fid="a", u=0.567,
+                          posterior={w: 0.25 for w in WIDS[:4]}, x=(1.2, 0.01, -0.003),
+                          alive=WIDS[:4], missing=WIDS[4:], fallback=False, rejected=0),
+    "FusionState": dict(run=RUN, k=12345, fid="a", x=(1.2, 0.01, -0.003), P=P,
+                        posterior={w: 0.125 for w in WIDS}),
+    "HeadingCommand": dict(psi_cmd=-10.0, run=RUN, t=3.0, k=30),
+    "Probe": dict(run=RUN, n=3),
+    "Ready": dict(run=RUN, n=3, role="fusion", id="a", heard=WIDS),
+}
+DECODER = {"Measurement": "decode_measurement", "Truth": "decode_truth",
+           "WorkerReport": "decode_worker_report", "FusionControl": "decode_fusion_control",
+           "FusionState": "decode_fusion_state", "HeadingCommand": "decode_heading_command",
+           "Probe": "decode_probe", "Ready": "decode_ready"}
+BOUNDED = ("Measurement", "WorkerReport", "FusionControl", "FusionState", "HeadingCommand")
+
+
+def first_module(*names: str) -> ModuleType:
+    """The first of ``names`` this tree has (modules moved between commits)."""
+    for name in names:
+        try:
+            return importlib.import_module(name)
+        except ModuleNotFoundError:
+            continue
+    raise ModuleNotFoundError(f"none of {names} in this tree")
+
+
+def load_scenario(name: str, duration: float | None = None) -> Any:
+    sc = first_module("pac.core.scenario", "pac.scenario").load(name)
+    return sc if duration is None or math.isclose(sc.duration, duration) \
+        else sc.with_duration(duration)
+
+
+def cpu_per_call(fn: Callable[[], Any], n: int) -> float:
+    """CPU seconds per call, the mean of n calls after one to warm up."""
+    fn()
+    t0 = time.process_time()
+    for _ in range(n):
+        fn()
+    return (time.process_time() - t0) / n
+
+
+def message_rows(wire: ModuleType, bounds: Any, name: str, kw: dict[str, Any], n: int
+                 ) -> list[dict[str, Any]]:
+    """The rows of one message type: CPU seconds per call of this tree's ``pac.wire`` and of
+    plain msgpack (None where not measured), and the message's bytes (hex) to compare."""
+    import msgpack
+
+    rows: list[dict[str, Any]] = []
+
+    def row(step: str, fn: Callable[[], Any], plain: Callable[[], Any] | None = None,
+            payload: bytes = b"") -> None:
+        rows.append(dict(message=name, step=step, seconds=cpu_per_call(fn, n),
+                         msgpack=None if plain is None else cpu_per_call(plain, n),
+                         payload=payload.hex()))
+
+    cls, dec = getattr(wire, name), getattr(wire, DECODER[name])
+    payload = cls(**kw).encode()
+    assert dec(payload) == cls(**kw), name
+    plain = msgpack.unpackb(payload)
+    row("decode + validate", lambda: dec(payload, run=RUN), lambda: msgpack.unpackb(payload),
+        payload)
+    if name in BOUNDED:
+        row("… with the scenario's bounds", lambda: dec(payload, run=RUN, bounds=bounds))
+    if name == "WorkerReport":  # the general path: a foreign key order, a rejection
+        other = msgpack.packb(dict(reversed(plain.items())))
+        bad = msgpack.packb(plain | {"x": [0.0, math.nan, 0.0]})
+        row("decode, keys in another order", lambda: dec(other), lambda: msgpack.unpackb(other))
+        row("reject (NaN in x)", lambda: wire.try_decode(dec, bad))
+    row("build + encode", lambda: cls(**kw).encode(), lambda: msgpack.packb(plain))
+    return rows
+
+
+def wire_rows(n: int) -> list[dict[str, Any]]:
+    """The rows of every message type (``message_rows``) with this tree's ``pac.wire``."""
+    from pac import wire
+
+    bounds = wire.Bounds.for_scenario(load_scenario("sim1"))
+    return [row for name, kw in MESSAGES.items()
+            for row in message_rows(wire, bounds, name, kw, n)]
+
+
+def engine_times(case: str, duration: float, mc: int, compare: bool, n: int,
+                 out: str) -> list[float]:
+    """Wall seconds of n warm calls of this tree's ``simulate`` on ``case``; the arrays of the
+    first call go to ``out`` (npz) for the caller to compare."""
+    import numpy as np
+
+    simulate = first_module("pac.engine.simulate", "pac.simulate").simulate
+    sc = load_scenario(case, duration)
+    first = simulate(sc, mc=mc, seed=0, compare=compare)
+    np.savez(out, **first.arrays)
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        simulate(sc, mc=mc, seed=0, compare=compare)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def main(argv: list[str]) -> int:
+    if argv[:1] == ["wire"]:
+        result: Any = wire_rows(int(argv[1]))
+    elif argv[:1] == ["engine"]:
+        case, duration, mc, compare, n, out = argv[1:]
+        result = engine_times(case, float(duration), int(mc), compare == "True", int(n), out)
+    else:
+        raise SystemExit(f"side.py: unknown measurement {argv!r} (wire N | engine ...)")
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
