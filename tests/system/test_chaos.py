@@ -11,7 +11,7 @@ ratio 1.005-1.021, rejoin after a kill 0.9-1.4 s and 8.9 s at load 24, after a S
 <= 0.14 s, <= 4 worker-ticks excluded outside a fault; measured at 4x with a 100 ms fusion
 deadline, which ``pac run`` now refuses) with a wide margin, since the loop
 runs in real time on a shared machine. docs/benchmarks.md "Chaos soak" has a 10-minute run.
-The configuration checks (``ChaosConfig``, no loop) run fast.
+The configuration checks (``ChaosConfig``, no loop) are tests/unit/test_chaos_config.py.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import numpy as np
 import pytest
 
 from pac.bus import free_tcp_port
-from pac.core import scenario
 from pac.deploy import chaos
 
 SEED = 3
@@ -84,43 +83,3 @@ def test_one_minute_of_chaos(tmp_path: Path) -> None:
     h = r["heading_rms_deg"]
     assert h["ratio"] <= RMS_RATIO_MAX, h
     assert np.abs(result.sim["x_true"][0, :, 0]).max() < 15.0  # ±10° commands, no divergence
-
-
-# ----------------------------------------------------------------------------- configuration
-
-
-@pytest.mark.parametrize(("kw", "match"), [
-    ({"minutes": 0}, r"'ChaosConfig\.minutes' = 0: must be a finite number > 0"),
-    ({"speed": float("nan")}, r"'ChaosConfig\.speed' = nan: must be a finite number > 0"),
-    ({"warmup_s": -1.0}, r"'ChaosConfig\.warmup_s' = -1\.0: must be a finite number >= 0"),
-    ({"kinds": ()}, r"'ChaosConfig\.kinds' = \(\): must be some of"),
-    ({"kinds": ("kill", "melt")},
-     r"'ChaosConfig\.kinds\[1\]' = 'melt': must be one of 'kill', 'stop', 'partition'"),
-    ({"stop_hold": (0.5, 0.3)}, r"'ChaosConfig\.stop_hold\[1\]' = 0\.3: .* >= 0\.5"),
-    ({"stop_hold": (0.03, 1.0)},
-     r"'ChaosConfig\.stop_hold' = \(0\.03, 1\.0\): a stop must outlast the fusion deadline"),
-    ({"partition_hold": (1.0, 8.0)},
-     r"'ChaosConfig\.partition_hold' = \(1\.0, 8\.0\): a partition must outlast the link "
-     r"lease \(2\.0 s\)"),
-    ({"max_concurrent": 0}, r"'ChaosConfig\.max_concurrent' = 0: must be an integer >= 1"),
-    ({"fusion": 1.5}, r"'ChaosConfig\.fusion' = 1\.5: must be an integer >= 1"),
-    ({"plant_deadline": 0.02}, r"'ChaosConfig\.plant_deadline' = 0\.02: must be > "
-                               r"fusion_deadline \(0\.04\)"),
-], ids=["minutes", "nan speed", "warmup", "no kinds", "bad kind", "hold order", "short stop",
-        "short partition", "max_concurrent", "fusion", "plant deadline"])
-def test_a_bad_chaos_config_is_refused_naming_the_field(kw: dict[str, object],
-                                                         match: str) -> None:
-    with pytest.raises(chaos.ChaosConfigError, match=match):
-        chaos.ChaosConfig(**kw)  # type: ignore[arg-type]
-
-
-def test_the_default_chaos_config_is_valid_and_stretches_the_parsed_scenario() -> None:
-    """The run's scenario is the built-in over minutes · 60 · speed s, the way every duration
-    override is applied (Scenario.with_duration): the ±10° square wave keeps switching every
-    10 s to the end (sim2 is 90 s long; a chaos minute at 2x is 120 s)."""
-    cfg = chaos.ChaosConfig()
-    assert cfg.duration_s == 120.0
-    sc = scenario.load(cfg.scenario, cfg.duration_s)
-    assert sc.steps == 1200 and [t for t, _ in sc.command] == [10.0 * i for i in range(12)]
-    k = np.arange(sc.steps)
-    np.testing.assert_array_equal(sc.psi_cmd(), np.where((k // 100) % 2 == 0, 10.0, -10.0))

@@ -1,0 +1,339 @@
+"""pac.deploy.manifest (launch manifests) and ``pac launch --dry-run``: no process runs; a
+real ``pac launch`` is tests/system/test_manifest.py.
+
+The reference layout is docs/architecture.md §7 "Across machines": host plant 10.231.0.1 (plant,
+fusion a),
+west 10.231.0.2 (workers j1 j2, fusion b), east 10.231.0.3 (workers j3 j4), port 7447 each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import DELETE, merged
+
+from pac.cli import launch
+from pac.cli.args import CliError
+from pac.deploy import manifest
+from pac.deploy.manifest import Endpoint, Manifest, ManifestError
+from pac.fusion import command as fusion_command
+from pac.fusion import service as fusion_service
+
+REPO = Path(__file__).resolve().parents[2]
+EXAMPLES = REPO / "deploy" / "examples"
+
+#: The netns.toml layout as a mapping, for one-field mutations.
+BASE: dict[str, Any] = {
+    "scenario": {"name": "sim2", "run": "t1"},
+    "hosts": {
+        "plant": {"address": "10.231.0.1", "listen": "tcp/10.231.0.1:7447", "plant": True,
+                  "fusion": ["a"]},
+        "west": {"address": "10.231.0.2", "listen": "tcp/10.231.0.2:7447",
+                 "workers": ["j1", "j2"], "fusion": ["b"]},
+        "east": {"address": "10.231.0.3", "listen": "tcp/10.231.0.3:7447",
+                 "workers": ["j3", "j4"]},
+    },
+}
+
+
+def build(overrides: dict[str, Any] | None = None) -> Manifest:
+    return manifest.from_dict(merged(BASE, overrides or {}), base_dir=REPO)
+
+
+def flag_values(argv: tuple[str, ...], flag: str) -> list[str]:
+    return [argv[i + 1] for i, a in enumerate(argv) if a == flag]
+
+
+# --------------------------------------------------------------------------- examples
+
+
+def test_netns_example_is_the_reference_layout() -> None:
+    m = manifest.load(EXAMPLES / "netns.toml")
+    assert m.host_names == ["plant", "west", "east"]
+    assert [h.address for h in m.hosts] == ["10.231.0.1", "10.231.0.2", "10.231.0.3"]
+    assert [str(h.endpoint) for h in m.hosts] == [
+        "tcp/10.231.0.1:7447", "tcp/10.231.0.2:7447", "tcp/10.231.0.3:7447"]
+    assert m.scenario.name == "sim2" and m.scenario.mode == "realtime"
+    assert m.hypothesis_ids == ("j1", "j2", "j3", "j4")
+    names = {h: [s.name for s in m.processes_for(h)] for h in m.host_names}
+    assert names == {"plant": ["plant", "fusion-a"],
+                     # first half of the bank, and a spare worker on each host with workers
+                     "west": ["fusion-b", "worker-j1", "worker-j2", "spare-1"],
+                     "east": ["worker-j3", "worker-j4", "spare-1"]}
+    assert m.security is None
+    east = {s.name: s for s in m.processes_for("east")}
+    assert (east["worker-j3"].group, east["worker-j3"].ident) == ("worker", "j3")
+    spare = east["spare-1"]
+    assert spare.spare and spare.group == "worker" and "--spare" in spare.argv
+    assert "--id" not in spare.argv and "--listen" in spare.argv  # never the host's anchor
+
+
+def test_local_example_is_three_hosts_on_loopback() -> None:
+    m = manifest.load(EXAMPLES / "local.toml")
+    assert [str(h.endpoint) for h in m.hosts] == [
+        "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"]
+    roles = [[s.name for s in m.processes_for(h)] for h in m.host_names]
+    assert roles == [["plant", "fusion-a"], ["fusion-b", "worker-j1", "worker-j2", "spare-1"],
+                     ["worker-j3", "worker-j4", "spare-1"]]
+
+
+# --------------------------------------------------------------------------- command lines
+
+
+def test_plant_host_command_lines() -> None:
+    m = manifest.load(EXAMPLES / "netns.toml")
+    plant, fusion = m.processes_for("plant", pac=("pac",))
+    assert plant.argv == (
+        "pac", "plant", "sim2", "--run", "netns", "--vehicle", "auv0", "--fusion-ids", "a,b",
+        "--seed", "0",
+        "--speed", "1.0", "--forever", "--wait-workers", "4", "--wait-fusion", "2",
+        "--listen", "tcp/10.231.0.1:7447",
+        "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
+    assert fusion.argv == (
+        "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
+        "--fusion-ids", "a,b", "--speed", "1.0", "--listen",
+        "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
+        "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
+    assert plant.restart and fusion.restart
+    assert plant.env == {"PYTHONUNBUFFERED": "1"}
+
+
+def test_worker_command_lines_and_default_interpreter() -> None:
+    m = manifest.load(EXAMPLES / "netns.toml")
+    j3, j4, spare = m.processes_for("east")
+    assert j3.argv[:3] == (sys.executable, "-m", "pac.cli")  # no console script needed
+    assert j3.argv[3:] == (
+        "worker", "--id", "j3", "sim2", "--run", "netns", "--vehicle", "auv0",
+        "--fusion-ids", "a,b", "--listen", "tcp/10.231.0.3:7447",
+        "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447")
+    assert flag_values(j4.argv, "--listen") == ["tcp/10.231.0.3:0"]
+    assert flag_values(j4.argv, "--connect") == [
+        "tcp/10.231.0.3:7447", "tcp/10.231.0.1:7447", "tcp/10.231.0.2:7447"]
+    assert spare.argv[3:9] == ("worker", "--spare", "sim2", "--run", "netns", "--vehicle")
+    assert flag_values(spare.argv, "--connect") == flag_values(j4.argv, "--connect")
+
+
+@pytest.mark.parametrize("example", ["netns.toml", "local.toml"])
+def test_mesh_every_connect_reaches_exactly_one_fixed_listener(example: str) -> None:
+    m = manifest.load(EXAMPLES / example)
+    specs = [s for h in m.host_names for s in m.processes_for(h)]
+    listens = [ep for s in specs for ep in flag_values(s.argv, "--listen")]
+    assert all(len(flag_values(s.argv, "--listen")) == 1 for s in specs)
+    fixed = [ep for ep in listens if not ep.endswith(":0")]
+    assert sorted(fixed) == sorted(str(h.endpoint) for h in m.hosts)  # one anchor per host
+    for s in specs:
+        (own,) = flag_values(s.argv, "--listen")
+        connects = flag_values(s.argv, "--connect")
+        assert own not in connects
+        assert set(connects) | ({own} - {e for e in listens if e.endswith(":0")}) == set(fixed)
+    # every hypothesis runs exactly once, every fusion id once
+    names = [s.name for s in specs]
+    assert sorted(n for n in names if n.startswith("worker-")) == [
+        f"worker-j{i}" for i in range(1, 5)]
+    assert names.count("plant") == 1
+
+
+def test_router_is_the_anchor_of_its_host() -> None:
+    m = build({"hosts": {"east": {"router": True}}})
+    router, j3, *_ = m.processes_for("east", pac=("pac",))
+    assert router.argv == ("pac", "router", "--listen", "tcp/10.231.0.3:7447",
+                           "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447")
+    assert flag_values(j3.argv, "--listen") == ["tcp/10.231.0.3:0"]
+
+
+def test_options_reach_the_command_lines() -> None:
+    m = build({"scenario": {"seed": 7, "vehicle": "auv3", "speed": 4, "deadline": 0.01,
+                            "duration": 30}})
+    plant, fusion = m.processes_for("plant", pac=("pac",))
+    assert flag_values(plant.argv, "--seed") == ["7"]
+    assert flag_values(plant.argv, "--speed") == ["4.0"]
+    assert flag_values(plant.argv, "--duration") == ["30.0"]
+    assert flag_values(fusion.argv, "--deadline") == ["0.01"]
+    assert flag_values(fusion.argv, "--duration") == ["30.0"]
+    assert all(flag_values(s.argv, "--vehicle") == ["auv3"]
+               for h in m.host_names for s in m.processes_for(h))
+    (lock,) = [s for s in build({"scenario": {"mode": "lockstep"}}).processes_for("plant")
+               if s.name == "plant"]
+    assert "--lockstep" in lock.argv and "--forever" not in lock.argv
+    assert "--speed" not in lock.argv
+
+
+def test_fusion_deadline_defaults_to_the_services_half_a_tick_in_realtime() -> None:
+    """Real time: fusion's deadline must be below the tick period dt / speed (sim2: dt = 0.1 s);
+    without one the replica takes the fusion service's default, half of it (as under `pac
+    run`); lockstep has no period, so no check and the service's lockstep default. Read as the
+    launched replica reads its command line (pac.fusion.command)."""
+    def fusion_deadline(**scenario: Any) -> float:
+        (fusion,) = [s for s in build({"scenario": scenario}).processes_for("plant")
+                     if s.name == "fusion-a"]
+        p = argparse.ArgumentParser()
+        fusion_command.add_arguments(p)
+        return fusion_command.config(p.parse_args(fusion.argv[4:])).tick_deadline
+
+    assert fusion_deadline() == 0.05
+    assert fusion_deadline(speed=4) == 0.0125
+    assert fusion_deadline(mode="lockstep") == fusion_service.LOCKSTEP_DEADLINE
+    assert fusion_deadline(mode="lockstep", deadline=2.0) == 2.0
+    assert fusion_deadline(deadline=0.03) == 0.03
+
+
+def test_scenario_and_security_paths_are_relative_to_the_manifest(
+        tmp_path: Path, write_scenario: Any) -> None:
+    write_scenario(name="mine.toml")
+    text = (EXAMPLES / "local.toml").read_text().replace('name = "sim2"', 'name = "mine.toml"')
+    (tmp_path / "m.toml").write_text(text + '\n[security]\ndir = "certs"\n')
+    m = manifest.load(tmp_path / "m.toml")
+    assert m.scenario.name == str(tmp_path / "mine.toml")
+    assert m.security is not None and m.security.dir == tmp_path / "certs"
+    (plant, _) = m.processes_for("plant")
+    assert plant.argv[4] == str(tmp_path / "mine.toml")
+
+
+def test_default_listen_endpoint_and_ipv6() -> None:
+    m = build({"hosts": {"east": {"listen": DELETE}}})
+    assert str(m.host("east").listen) == "tcp/10.231.0.3:7447"
+    m6 = build({"hosts": {"east": {"address": "fd00::3", "listen": "tcp/[fd00::3]:7447"}}})
+    assert str(m6.host("east").endpoint) == "tcp/[fd00::3]:7447"
+    assert Endpoint.parse("udp/10.0.0.1:7000", "x") == Endpoint("udp", "10.0.0.1", 7000)
+
+
+def test_wildcard_listen_is_reached_at_the_address() -> None:
+    m = build({"hosts": {"west": {"listen": "tcp/0.0.0.0:7447"}}})
+    (plant, _) = m.processes_for("plant")
+    assert "tcp/10.231.0.2:7447" in flag_values(plant.argv, "--connect")
+    fusion_b, j1, *_ = m.processes_for("west")
+    assert flag_values(fusion_b.argv, "--listen") == ["tcp/0.0.0.0:7447"]
+    assert flag_values(j1.argv, "--listen") == ["tcp/0.0.0.0:0"]
+
+
+# --------------------------------------------------------------------------- validation
+
+BAD: list[tuple[str, dict[str, Any], str]] = [
+    ("unknown top-level key", {"extra": {}}, r"unknown key 'extra'"),
+    ("unknown scenario key", {"scenario": {"colour": 1}}, r"'scenario\.colour'"),
+    ("unknown host key", {"hosts": {"west": {"gpu": True}}}, r"'hosts\.west\.gpu'"),
+    ("unknown security key", {"security": {"dir": "c", "mode": "x"}}, r"'security\.mode'"),
+    ("no scenario", {"scenario": DELETE}, r"\[scenario\]"),
+    ("no hosts", {"hosts": DELETE}, r"\[hosts\]"),
+    ("no plant", {"hosts": {"plant": {"plant": False}}}, r"no plant"),
+    ("two plants", {"hosts": {"west": {"plant": True}}},
+     r"hosts\.plant\.plant and hosts\.west\.plant"),
+    ("fusion twice", {"hosts": {"west": {"fusion": ["a"]}}},
+     r"hosts\.west\.fusion: fusion id 'a' is placed twice \(also in hosts\.plant\.fusion\)"),
+    ("fusion twice on a host", {"hosts": {"plant": {"fusion": ["a", "a"]}}},
+     r"hosts\.plant\.fusion: 'a' is placed twice"),
+    ("no fusion", {"hosts": {"plant": {"fusion": []}, "west": {"fusion": []}}},
+     r"no fusion replica"),
+    ("hypothesis twice", {"hosts": {"east": {"workers": ["j2", "j3", "j4"]}}},
+     r"hosts\.east\.workers: hypothesis 'j2' is placed twice \(also in hosts\.west\.workers\)"),
+    ("hypothesis nowhere", {"hosts": {"east": {"workers": ["j3"]}}},
+     r"hypothesis 'j4' of scenario sim2 is placed on no host"),
+    ("unknown hypothesis", {"hosts": {"east": {"workers": ["j3", "j4", "j9"]}}},
+     r"hosts\.east\.workers: 'j9' is not a hypothesis of scenario sim2"),
+    ("bad protocol", {"hosts": {"west": {"listen": "quic/10.231.0.2:7447"}}},
+     r"'hosts\.west\.listen' = 'quic/10\.231\.0\.2:7447': protocol 'quic'"),
+    ("port too large", {"hosts": {"west": {"listen": "tcp/10.231.0.2:70000"}}},
+     r"'hosts\.west\.listen' .*port 70000 is not in 1-65535"),
+    ("port zero", {"hosts": {"west": {"listen": "tcp/10.231.0.2:0"}}},
+     r"'hosts\.west\.listen' .*port 0 is not in 1-65535"),
+    ("no protocol", {"hosts": {"west": {"listen": "10.231.0.2:7447"}}},
+     r"'hosts\.west\.listen' = '10\.231\.0\.2:7447': must be PROTOCOL/HOST:PORT"),
+    ("no port", {"hosts": {"west": {"listen": "tcp/10.231.0.2"}}}, r"hosts\.west\.listen"),
+    ("listen elsewhere", {"hosts": {"west": {"listen": "tcp/10.9.9.9:7447"}}},
+     r"'hosts\.west\.listen' = 'tcp/10\.9\.9\.9:7447': its host must be the host's address"),
+    ("same endpoint", {"hosts": {"east": {"address": "10.231.0.2",
+                                          "listen": "tcp/10.231.0.2:7447"}}},
+     r"hosts\.east\.listen: endpoint tcp/10\.231\.0\.2:7447 is already hosts\.west's"),
+    ("no address", {"hosts": {"east": {"address": DELETE}}}, r"'hosts\.east\.address'"),
+    ("bad address", {"hosts": {"east": {"address": "10.231.0.999"}}},
+     r"'hosts\.east\.address' = '10\.231\.0\.999'"),
+    ("empty host", {"hosts": {"north": {"address": "10.231.0.4"}}},
+     r"\[hosts\.north\] runs no process"),
+    ("bad host name", {"hosts": {"no/rth": {"address": "10.231.0.4", "router": True}}},
+     r"host name 'no/rth'"),
+    ("plant not bool", {"hosts": {"plant": {"plant": "yes"}}}, r"'hosts\.plant\.plant' = 'yes'"),
+    ("workers not a list", {"hosts": {"west": {"workers": "j1"}}},
+     r"'hosts\.west\.workers' = 'j1'"),
+    ("bad fusion id", {"hosts": {"plant": {"fusion": ["a/b"]}}},
+     r"'hosts\.plant\.fusion\[0\]' = 'a/b': must be an id"),
+    ("missing run", {"scenario": {"run": DELETE}}, r"'scenario\.run'"),
+    ("bad run", {"scenario": {"run": "a b"}}, r"'scenario\.run' = 'a b'"),
+    ("unknown scenario", {"scenario": {"name": "sim9"}}, r"'scenario\.name' = 'sim9'"),
+    ("missing scenario file", {"scenario": {"name": "nope.toml"}}, r"'scenario\.name' = .*nope"),
+    ("negative seed", {"scenario": {"seed": -1}}, r"'scenario\.seed' = -1"),
+    ("bool seed", {"scenario": {"seed": True}}, r"'scenario\.seed' = True"),
+    ("bad mode", {"scenario": {"mode": "fast"}}, r"'scenario\.mode' = 'fast'"),
+    ("zero speed", {"scenario": {"speed": 0}}, r"'scenario\.speed' = 0"),
+    ("speed in lockstep", {"scenario": {"mode": "lockstep", "speed": 2.0}},
+     r"'scenario\.speed' = 2\.0: only for mode"),
+    ("bad deadline", {"scenario": {"deadline": "soon"}}, r"'scenario\.deadline' = 'soon'"),
+    ("deadline at the tick", {"scenario": {"speed": 4, "deadline": 0.025}},
+     r"'scenario\.deadline' = 0\.025: in realtime mode fusion's deadline must be below the tick "
+     r"period dt / speed = 0\.1 / 4 = 0\.025 s"),
+    ("deadline above the tick", {"scenario": {"deadline": 0.5}},
+     r"'scenario\.deadline' = 0\.5: .* = 0\.1 s"),
+    ("bad vehicle", {"scenario": {"vehicle": "auv/0"}}, r"'scenario\.vehicle' = 'auv/0'"),
+    ("vehicle starting with -", {"scenario": {"vehicle": "-auv"}},
+     r"'scenario\.vehicle' = '-auv': must be an id: .*starting with a letter or digit"),
+    ("fusion id too long", {"hosts": {"plant": {"fusion": ["a" * 33]}}},
+     r"'hosts\.plant\.fusion\[0\]' = 'a{33}': must be an id: 1-32"),
+]
+
+
+@pytest.mark.parametrize(("overrides", "match"), [b[1:] for b in BAD], ids=[b[0] for b in BAD])
+def test_validation_names_the_offending_entry(overrides: dict[str, Any], match: str) -> None:
+    with pytest.raises(ManifestError, match=match):
+        build(overrides)
+
+
+def test_unknown_host_is_refused() -> None:
+    m = build()
+    with pytest.raises(ManifestError, match=r"unknown host 'north': .*plant, west, east"):
+        m.processes_for("north")
+
+
+def test_load_errors_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(ManifestError, match=r"manifest file .*missing\.toml.* does not exist"):
+        manifest.load(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scenario\n")
+    with pytest.raises(ManifestError, match=r"bad\.toml: not valid TOML"):
+        manifest.load(bad)
+    two = tmp_path / "two.toml"
+    two.write_text((EXAMPLES / "netns.toml").read_text().replace(
+        'workers = ["j3", "j4"]', 'workers = ["j3", "j4"]\nplant = true'))
+    with pytest.raises(ManifestError, match=re.escape(f"{two}: two plants")):
+        manifest.load(two)
+
+
+# --------------------------------------------------------------------------- pac launch
+
+
+def launch_args(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="pac launch")
+    launch.add_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_launch_dry_run_prints_the_command_lines(capsys: pytest.CaptureFixture[str]) -> None:
+    netns = EXAMPLES / "netns.toml"
+    assert launch.run(launch_args(str(netns), "--host", "west", "--dry-run")) == 0
+    lines = capsys.readouterr().out.splitlines()
+    expected = manifest.load(netns).processes_for("west")
+    assert lines == [shlex.join(s.argv) for s in expected]
+    argvs = [shlex.split(line) for line in lines]
+    assert [a[3:6] for a in argvs] == [["fusion", "--id", "b"], ["worker", "--id", "j1"],
+                                       ["worker", "--id", "j2"], ["worker", "--spare", "sim2"]]
+
+
+def test_launch_refuses_an_unknown_host_or_a_bad_manifest(tmp_path: Path) -> None:
+    with pytest.raises(CliError, match="unknown host 'north'"):
+        launch.run(launch_args(str(EXAMPLES / "netns.toml"), "--host", "north", "--dry-run"))
+    with pytest.raises(CliError, match="does not exist"):
+        launch.run(launch_args(str(tmp_path / "none.toml"), "--host", "plant"))
