@@ -12,6 +12,7 @@ import io
 from collections.abc import Iterator
 
 import pytest
+from messages import CTRL_A, MEAS, RUN, WIDS, V, control, measurement
 from rich.console import Console
 
 from pac import wire
@@ -19,29 +20,12 @@ from pac.bus import MemoryNetwork
 from pac.cli import monitor
 from pac.observe.telemetry import FINISHED, RUNNING, WAITING, LoopView, Observer
 
-V = wire.DEFAULT_VEHICLE
-RUN = "r1"
-WIDS = ("j1", "j2", "j3", "j4")
 EP = "tcp/127.0.0.1:7447"
-MEAS = wire.measurement_key(V)
-CTRL = wire.fusion_control_key(V, "a")
 PLANT, J4, FUSION_A = ("plant", "plant"), ("worker", "j4"), ("fusion", "a")
 
 
 def token(role: str, ident: str) -> str:
     return wire.alive_key(V, role, ident)
-
-
-def measurement(k: int, u_applied: float) -> bytes:
-    return wire.Measurement(run=RUN, epoch=1, k=k, t=0.1 * k, z=0.0, u_applied=u_applied,
-                            psi_cmd=10.0).encode()
-
-
-def control(k: int, u: float) -> bytes:
-    post = {w: 0.25 for w in WIDS}
-    return wire.FusionControl(run=RUN, epoch=1,
-        k=k, fid="a", u=u, posterior=post, x=(0.0, 0.0, 0.0),
-                              alive=WIDS, missing=(), fallback=False).encode()
 
 
 def loop(S: int, u: list[float], u_max: float | None = None,
@@ -52,7 +36,7 @@ def loop(S: int, u: list[float], u_max: float | None = None,
     for k in range(S):
         yield MEAS, measurement(k, applied)
         if k not in skip:
-            yield CTRL, control(k, u[k])
+            yield CTRL_A, control(k, u[k])
             applied = u[k] if u_max is None else max(-u_max, min(u_max, u[k]))
 
 
@@ -182,8 +166,8 @@ def test_without_a_limit_a_smaller_applied_value_is_a_miss() -> None:
     """No clipping in the loop: a control the plant did not apply (it held a smaller u of the
     same sign) stays a missed tick; nothing is learned from a hold."""
     view = LoopView(V)
-    feed(view, [(MEAS, measurement(0, 0.0)), (CTRL, control(0, 0.2)),
-                (MEAS, measurement(1, 0.2)), (CTRL, control(1, 0.5)),
+    feed(view, [(MEAS, measurement(0, 0.0)), (CTRL_A, control(0, 0.2)),
+                (MEAS, measurement(1, 0.2)), (CTRL_A, control(1, 0.5)),
                 (MEAS, measurement(2, 0.2)), (MEAS, measurement(3, 0.2))])
     assert view.missed_ticks == 1 and view.u_max is None
 
@@ -219,13 +203,6 @@ def bank(k: int, slots: tuple[wire.BankSlot, ...], move: wire.BankMove | None = 
         move=move).encode()
 
 
-def control_of(k: int, u: float, ids: tuple[str, ...]) -> bytes:
-    post = dict.fromkeys(ids, 1.0 / len(ids))
-    return wire.FusionControl(run=RUN, epoch=1,
-        k=k, fid="a", u=u, posterior=post, x=(0.0, 0.0, 0.0),
-                              alive=ids, missing=(), fallback=False).encode()
-
-
 def moving_loop(S: int = 6) -> Iterator[tuple[str, bytes]]:
     """The scenario's bank from tick 0; at tick 2 the rule moves: m1 takes j1's slot 0 from
     tick 3 on (both replicas publish the Bank)."""
@@ -238,7 +215,7 @@ def moving_loop(S: int = 6) -> Iterator[tuple[str, bytes]]:
             yield wire.worker_report_key(V, "m1"), wire.WorkerReport(
                 run=RUN, epoch=1, k=k, wid="m1", theta={"J": 15360.0, "C": C0}, loglik=-1.0, u=0.1,
                 x=(0.0, 0.0, 0.0), P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0))).encode()
-        yield CTRL, control_of(k, 0.1, ids)
+        yield CTRL_A, control(k, 0.1, posterior=dict.fromkeys(ids, 1.0 / len(ids)))
         applied = 0.1
         if k == MOVE.k:
             yield bank(k + 1, MOVED, MOVE)
