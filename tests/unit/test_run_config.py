@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from pac.bus import free_tcp_port
+from pac.cli.main import main
 from pac.core import scenario
 from pac.deploy.run import Fault, RunConfig, RunConfigError, process_names, process_specs
 
@@ -86,8 +87,21 @@ def test_deadlines_below_the_period_and_lockstep_are_accepted() -> None:
 
 
 def pac(*argv: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``pac ARGV`` as a process of its own."""
     return subprocess.run([sys.executable, "-m", "pac.cli", *argv], cwd=cwd,
                           capture_output=True, text=True, timeout=120)
+
+
+def pac_in_process(capsys: pytest.CaptureFixture[str], *argv: str
+                   ) -> tuple[int | str | None, str]:
+    """``pac ARGV`` through the CLI's ``main`` in this process: its exit code and stderr (the
+    same code path as the process, without importing pac once more per case); argparse's
+    refusals exit, as they do in the process."""
+    try:
+        code = main(list(argv))
+    except SystemExit as exit_:
+        code = exit_.code
+    return code, capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("command", "fault", "named"), [
@@ -98,16 +112,29 @@ def pac(*argv: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     ("demo", "fusion-z:stop@2", "fusion-z"),
 ])
 def test_the_cli_refuses_a_bad_fault_before_starting_anything(
-        tmp_path: Path, command: str, fault: str, named: str) -> None:
-    """Exit 2 within the time it takes to import pac (no process started: the run's
-    directory, where the supervisor writes every process's log, is never made)."""
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str, fault: str,
+        named: str) -> None:
+    """Exit 2 (no process started: the run's directory, where the supervisor writes every
+    process's log, is never made)."""
     out = tmp_path / "run"
-    p = pac(command, "sim1", "--duration", "10", "--fault", fault, "--out", str(out),
-                  "--endpoint", f"tcp/127.0.0.1:{free_tcp_port()}", cwd=tmp_path)
-    assert p.returncode == 2, p.stderr
-    assert named in p.stderr and "Traceback" not in p.stderr, p.stderr
+    code, err = pac_in_process(capsys, command, "sim1", "--duration", "10", "--fault", fault,
+                               "--out", str(out),
+                               "--endpoint", f"tcp/127.0.0.1:{free_tcp_port()}")
+    assert code == 2, err
+    assert named in err and "Traceback" not in err, err
     if "worker-j9" in fault:
-        assert "targets: plant, worker-j1, worker-j2, worker-j3, worker-j4" in p.stderr
+        assert "targets: plant, worker-j1, worker-j2, worker-j3, worker-j4" in err
+    assert not out.exists()
+
+
+def test_pac_run_as_a_process_refuses_a_bad_fault_without_a_traceback(tmp_path: Path) -> None:
+    """The same refusal by a real ``pac`` process: exit 2 within the time it takes to import
+    pac, one line naming the fault on stderr, nothing started."""
+    out = tmp_path / "run"
+    p = pac("run", "sim1", "--duration", "10", "--fault", "worker-j9:kill@5", "--out", str(out),
+            "--endpoint", f"tcp/127.0.0.1:{free_tcp_port()}", cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert "worker-j9" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert not out.exists()  # refused before anything started (3-8 s here: the imports)
 
 
@@ -119,13 +146,14 @@ def test_the_cli_refuses_a_bad_fault_before_starting_anything(
      "0.1 / 4 = 0.025 s"),
 ])
 def test_the_cli_refuses_a_real_time_deadline_at_or_above_the_period(
-        tmp_path: Path, argv: tuple[str, ...], named: str) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: tuple[str, ...],
+        named: str) -> None:
     out = tmp_path / "run"
-    p = pac(*argv, *(("--out", str(out)) if argv[0] == "run" else ()),
-               "--connect" if argv[0] == "fusion" else "--endpoint",
-               f"tcp/127.0.0.1:{free_tcp_port()}", cwd=tmp_path)
-    assert p.returncode == 2, p.stderr
-    assert named in p.stderr and "Traceback" not in p.stderr, p.stderr
+    code, err = pac_in_process(capsys, *argv, *(("--out", str(out)) if argv[0] == "run" else ()),
+                               "--connect" if argv[0] == "fusion" else "--endpoint",
+                               f"tcp/127.0.0.1:{free_tcp_port()}")
+    assert code == 2, err
+    assert named in err and "Traceback" not in err, err
     assert not out.exists()
 
 
