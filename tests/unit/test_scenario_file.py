@@ -22,6 +22,7 @@ import pytest
 import tomllib
 from conftest import DELETE
 
+from pac.cli.main import main
 from pac.cli.scenario import check_line, fields_markdown
 from pac.core import scenario
 from pac.core.scenario import FIELD, FIELDS, REQUIRED
@@ -46,7 +47,20 @@ PAPER = {
 }
 
 
-def pac(*args: str) -> subprocess.CompletedProcess[str]:
+def pac(capsys: pytest.CaptureFixture[str], *args: str) -> subprocess.CompletedProcess[str]:
+    """``pac ARGS`` through the CLI's ``main`` in this process (the code path of the process,
+    without importing pac once more per case): its exit code, stdout and stderr."""
+    capsys.readouterr()
+    try:
+        code = main(list(args))
+    except SystemExit as exit_:
+        code = exit_.code
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(["pac", *args], code, out.out, out.err)
+
+
+def pac_process(*args: str) -> subprocess.CompletedProcess[str]:
+    """``pac ARGS`` as a process of its own."""
     return subprocess.run([sys.executable, "-m", "pac.cli", *args], capture_output=True,
                           text=True, timeout=60, check=False)
 
@@ -163,8 +177,8 @@ def test_show_refuses_hypotheses_that_are_not_a_grid(sim1):
 
 
 @pytest.mark.parametrize("name", scenario.builtin_names())
-def test_pac_scenario_show_round_trips(name: str, tmp_path: Path):
-    proc = pac("scenario", "show", name)
+def test_pac_scenario_show_round_trips(name: str, tmp_path: Path, capsys):
+    proc = pac(capsys, "scenario", "show", name)
     assert proc.returncode == 0, proc.stderr
     path = tmp_path / f"{name}.toml"
     path.write_text(proc.stdout)
@@ -192,14 +206,14 @@ def test_builtin_files_give_and_comment_every_field(name: str):
 # ---------------------------------------------------------------- check
 
 
-def test_pac_scenario_check_a_good_file(tmp_path: Path):
+def test_pac_scenario_check_a_good_file(tmp_path: Path, capsys):
     path = tmp_path / "small.toml"
     path.write_text(MINIMAL)
-    proc = pac("scenario", "check", str(path))
+    proc = pac(capsys, "scenario", "check", str(path))
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == (f"{path}: ok: scenario 'small', 4 hypotheses, 1 truth segment, "
                            "60 s, 600 ticks\n")
-    proc = pac("scenario", "check", "sim2")
+    proc = pac(capsys, "scenario", "check", "sim2")
     assert proc.stdout == ("sim2: ok: scenario 'sim2', 4 hypotheses, 2 truth segments, 90 s, "
                            "900 ticks\n")
 
@@ -212,15 +226,29 @@ def test_pac_scenario_check_a_good_file(tmp_path: Path):
     ("[hypotheses]\nJ = [1.0]\n", ["missing field 'truth'"]),
     ("dt = = 1\n", ["not valid TOML"]),
 ], ids=["bad value", "unknown key", "no hypotheses", "no truth", "not TOML"])
-def test_pac_scenario_check_a_bad_file(tmp_path: Path, text: str, parts: list[str]):
+def test_pac_scenario_check_a_bad_file(tmp_path: Path, capsys, text: str, parts: list[str]):
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    proc = pac("scenario", "check", str(path))
+    proc = pac(capsys, "scenario", "check", str(path))
     assert proc.returncode == 2
     assert proc.stdout == ""
     assert proc.stderr.count("\n") == 1, proc.stderr
     assert re.match(".*".join(map(re.escape, ["pac scenario: error: ", str(path), *parts])),
                     proc.stderr), proc.stderr
+
+
+def test_pac_scenario_check_as_a_process(tmp_path: Path):
+    """A real ``pac scenario check`` process: exit 0 and its line for a good file; exit 2 and
+    one line on stderr, nothing on stdout, for a bad one."""
+    good, bad = tmp_path / "small.toml", tmp_path / "bad.toml"
+    good.write_text(MINIMAL)
+    bad.write_text("dt = = 1\n")
+    proc = pac_process("scenario", "check", str(good))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(f"{good}: ok: scenario 'small', ")
+    proc = pac_process("scenario", "check", str(bad))
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.count("\n") == 1 and "not valid TOML" in proc.stderr, proc.stderr
 
 
 def test_check_line_counts():
