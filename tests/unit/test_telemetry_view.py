@@ -191,7 +191,7 @@ GARBAGE = [
                           "psi_cmd": 0.0}), "measurement", "type"),
     (MEAS, msgpack.packb({"v": 2, "run": RUN, "epoch": 1, "k": 3, "t": 0.3, "z": math.nan,
                           "u_applied": 0.0, "psi_cmd": 0.0}), "measurement", "nonfinite"),
-    (MEAS, msgpack.packb({"v": 2, "run": RUN}), "measurement", "version"),
+    (MEAS, msgpack.packb({"v": wire.PROTOCOL_VERSION + 1, "run": RUN}), "measurement", "version"),
     (MEAS, msgpack.packb([1, 2, 3]), "measurement", "not_map"),
     (TRUTH, b"", "truth", "msgpack"),
     # a report of j2 on j1's key
