@@ -12,7 +12,8 @@ constructor, which validates, then ``encode()``). The baseline is ``pac.wire`` a
 (default ``baseline.DEFAULT_REV``, the Python codec before msgspec), checked out in a temporary
 worktree; ``bench/side.py wire N`` measures each tree in a fresh interpreter, the two
 alternating, best of 5 passes of N calls each, in CPU time of that process. Both must give the
-same bytes. Plain ``msgpack.unpackb`` / ``packb`` (no validation at all) is shown for scale.
+same message (the same bytes but for the version's fields ``v`` and ``epoch``). Plain
+``msgpack.unpackb`` / ``packb`` (no validation at all) is shown for scale.
 The section's text is ``bench/templates/wire.md``.
 """
 
@@ -26,9 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import baseline  # bench/ is on sys.path when run as a script
+import msgpack
 import report
 
 PASSES = 5
+VERSION_FIELDS = ("v", "epoch")
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,17 @@ def best(passes: list[list[dict[str, Any]]], field: str) -> list[float]:
             for i in range(len(passes[0]))]
 
 
+def same_message(old_hex: str, new_hex: str) -> bool:
+    """Whether two payloads (hex) carry the same fields and values, leaving out those that
+    name the protocol's version (``v``, and ``epoch`` since v2): the same bytes where both
+    trees speak one version."""
+    def fields(payload: str) -> dict[str, Any]:
+        return {k: v for k, v in msgpack.unpackb(bytes.fromhex(payload)).items()
+                if k not in VERSION_FIELDS} if payload else {}
+
+    return fields(old_hex) == fields(new_hex)
+
+
 def measure(n: int, rev: str) -> list[Row]:
     """The rows, each side measured in PASSES fresh interpreters, baseline and now alternating."""
     old: list[list[dict[str, Any]]] = []
@@ -56,7 +70,7 @@ def measure(n: int, rev: str) -> list[Row]:
             new.append(baseline.side(report.ROOT, "wire", str(n)))
     for o, w in zip(old[0], new[0], strict=True):
         assert (o["message"], o["step"]) == (w["message"], w["step"]), (o, w)
-        assert o["payload"] == w["payload"], f"{w['message']}: not the same bytes at {rev}"
+        assert same_message(o["payload"], w["payload"]), f"{w['message']}: not the same at {rev}"
     return [Row(w["message"], w["step"], before, now, plain) for w, before, now, plain in zip(
         new[0], best(old, "seconds"), best(new, "seconds"), best(new, "msgpack"), strict=True)]
 

@@ -11,6 +11,7 @@ so that the same measurement runs on both sides.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import math
@@ -62,6 +63,12 @@ def load_scenario(name: str, duration: float | None = None) -> Any:
         else sc.with_duration(duration)
 
 
+def fields(cls: Any) -> tuple[str, ...]:
+    """The field names of a wire message class: a msgspec Struct's or a dataclass's."""
+    struct = getattr(cls, "__struct_fields__", None)
+    return tuple(struct) if struct is not None else tuple(f.name for f in dataclasses.fields(cls))
+
+
 def cpu_per_call(fn: Callable[[], Any], n: int) -> float:
     """CPU seconds per call, the mean of n calls after one to warm up."""
     fn()
@@ -74,7 +81,8 @@ def cpu_per_call(fn: Callable[[], Any], n: int) -> float:
 def message_rows(wire: ModuleType, bounds: Any, name: str, kw: dict[str, Any], n: int
                  ) -> list[dict[str, Any]]:
     """The rows of one message type: CPU seconds per call of this tree's ``pac.wire`` and of
-    plain msgpack (None where not measured), and the message's bytes (hex) to compare."""
+    plain msgpack (None where not measured), and the message's bytes (hex) to compare. A
+    message with an ``epoch`` field (protocol v2) gets epoch 1."""
     import msgpack
 
     rows: list[dict[str, Any]] = []
@@ -86,6 +94,8 @@ def message_rows(wire: ModuleType, bounds: Any, name: str, kw: dict[str, Any], n
                          payload=payload.hex()))
 
     cls, dec = getattr(wire, name), getattr(wire, DECODER[name])
+    if "epoch" in fields(cls):  # protocol v2: the plant start's epoch (docs/protocol.md §4.3)
+        kw = kw | {"epoch": 1}
     payload = cls(**kw).encode()
     assert dec(payload) == cls(**kw), name
     plain = msgpack.unpackb(payload)
