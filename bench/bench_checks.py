@@ -50,10 +50,8 @@ def measure(n: int) -> list[Step]:
     out = f.step(0, 0.3, 0.0, psi)
     for k in range(1, 120):
         out = f.step(k, 0.3 + 0.01 * k, 0.5, psi)
-    P = 0.5 * (out.P + out.P.T)
-    rep = wire.WorkerReport(run=run, epoch=1, k=119, wid="j2", theta=f.theta, loglik=out.loglik,
-                            u=out.u, x=(float(out.x[0]), float(out.x[1]), float(out.x[2])),
-                            P=tuple(tuple(float(v) for v in r) for r in P))
+    rep = wire.WorkerReport(run=run, epoch=1, k=119, wid="j2", theta=f.theta,
+                            loglik=out.loglik, u=out.u, x=out.x, P=out.P)
     rp = rep.encode()
     check = ReportCheck(sc)
     assert check.problem(rep, psi) is None

@@ -40,12 +40,9 @@ def measure(n: int) -> list[tuple[str, float]]:
                            u_applied=0.0 if k == 0 else 0.5, psi_cmd=psi) for k in range(K + 1)]
     prev = None
     for m in ms:
-        prev, out = f.x.copy(), f.step(m.k, m.z, m.u_applied, m.psi_cmd)
-    P = 0.5 * (out.P + out.P.T)
+        prev, out = f.x, f.step(m.k, m.z, m.u_applied, m.psi_cmd)
     rep = wire.WorkerReport(run=run, epoch=1, k=K, wid=wid, theta=f.theta, loglik=out.loglik,
-                            u=out.u,
-                            x=(float(out.x[0]), float(out.x[1]), float(out.x[2])),
-                            P=tuple(tuple(float(v) for v in r) for r in P))
+                            u=out.u, x=out.x, P=out.P)
     check = ReportCheck(sc)
     m = ms[K]
     assert prev is not None and check.problem(rep, psi) is None

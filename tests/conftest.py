@@ -226,6 +226,5 @@ class ExactWorkers:
         assert out is not None and out.k == k, f"{wid} holds tick {f.k}, asked for {k}"
         self.last[wid] = wire.WorkerReport(
             run=self.run, epoch=1, k=k, wid=wid, theta=f.theta, loglik=out.loglik, u=out.u,
-            x=tuple(float(v) for v in out.x),
-            P=tuple(tuple(float(v) for v in row) for row in 0.5 * (out.P + out.P.T)))
+            x=out.x, P=out.P)
         return self.last[wid]

@@ -1,35 +1,39 @@
 """One hypothesis filter of the bank: the worker's logic, free of any transport.
 
 Per tick (docs/architecture.md §4): predict with the control the plant applied, u(k−1), update with
-z(k),
-innovation log-likelihood ℓ_i(k) (eqs. 7–9) and the separation control u_i(k) = −L_i(k)(x̂ −
-x_ref(k)). The filter carries its own covariance online (it equals the offline sequence of
-``pac.core.bank`` while it runs undisturbed). A hand-off takes the fused estimate x̂(j|j) of the
-fusion service and the hypothesis's own offline covariance P_i(j|j), which depends on no
-measurement (paper §V): the restarted filter is the one that would have been running all
-along, but for its estimate — and fusion can check every report's P exactly.
+z(k), innovation log-likelihood ℓ_i(k) (eqs. 7–9) and the separation control u_i(k) = −L_i(k)(x̂ −
+x_ref(k)). The covariance P_i(k|k), the Kalman gain and S_i(k) depend on no measurement (paper
+§V): they are the hypothesis's offline sequences (``pac.core.bank``), so a tick is the affine map
+of ``pac.core.chain.expected_report`` on plain floats — the function fusion checks every report
+with, so the maths is written once and a report is exactly what fusion expects. It equals
+``pac.core.kalman.step`` on numpy arrays to rounding (tests/unit/test_kalman.py) at a seventh of
+its cost (docs/benchmarks.md, "Cheap messages"). A hand-off takes the fused estimate x̂(j|j) of
+the fusion service and keeps the offline covariance: the restarted filter is the one that would
+have been running all along, but for its estimate.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import bank, kalman, lqg, model
+from pac.core import bank, chain, model
 from pac.core.scenario import Hypothesis, Scenario
 
-Array = NDArray[np.float64]
+Matrix3 = tuple[chain.Vec3, chain.Vec3, chain.Vec3]
 
 
 @dataclass(frozen=True)
 class FilterOutput:
+    """The filter's tick k: ℓ_i(k), u_i(k), x̂_i(k|k) and P_i(k|k) symmetrized, as reported."""
+
     k: int
     loglik: float
     u: float
-    x: Array
-    P: Array
+    x: chain.Vec3
+    P: Matrix3
 
 
 class HypothesisFilter:
@@ -40,13 +44,17 @@ class HypothesisFilter:
         self.scenario = sc
         self.hypothesis = hypothesis
         Phi, G = model.discrete_model(hypothesis.J, hypothesis.C, sc.T, sc.gain, sc.dt)
-        self.Phi, self.G = Phi, G
-        self.Qd = bank.noise_covariance(sc)
-        # Finite-horizon gains over the scenario (paper eq. 4), the DARE gain past its end.
         self.offline = offline
+        self.model = chain.offline_model(Phi, G, bank.noise_covariance(sc), sc.R,
+                                         np.asarray(sc.P0, dtype=float), offline.P, offline.S,
+                                         offline.lq_gain, offline.lq_gain_steady)
+        # P_i(k|k) as the report carries it, symmetric (docs/protocol.md, WorkerReport)
+        sym = 0.5 * (offline.P + offline.P.transpose(0, 2, 1))
+        self._P: list[Matrix3] = [(tuple(P[0]), tuple(P[1]), tuple(P[2]))
+                                  for P in sym.tolist()]
         self.k: int | None = None  # last tick filtered
-        self.x = np.asarray(sc.x0_hat, dtype=float)
-        self.P = np.array(sc.P0, dtype=float)
+        x0 = sc.x0_hat
+        self.x: chain.Vec3 = (float(x0[0]), float(x0[1]), float(x0[2]))
 
     @property
     def theta(self) -> dict[str, float]:
@@ -56,20 +64,19 @@ class HypothesisFilter:
         """True when the filter holds x̂(k−1|k−1) (or k = 0 from the prior)."""
         return (k == 0 and self.k is None) or self.k == k - 1
 
-    def hand_off(self, k: int, x: Array) -> None:
+    def hand_off(self, k: int, x: Sequence[float]) -> None:
         """Continue from the fused estimate x̂(k|k) (the fusion service's state queryable)
         with this hypothesis's offline covariance P_i(k|k)."""
-        self.k, self.x = k, np.array(x, dtype=float)
-        self.P = np.array(self.offline.covariance(k), dtype=float)
+        self.k, self.x = k, (float(x[0]), float(x[1]), float(x[2]))
+
+    def covariance(self, k: int) -> Matrix3:
+        """P_i(k|k), symmetrized (past the offline sequence its last value holds)."""
+        return self._P[min(k, len(self._P) - 1)]
 
     def step(self, k: int, z: float, u_applied: float, psi_cmd: float) -> FilterOutput:
         """Filter z(k) given u(k−1) = ``u_applied``; requires :meth:`can_step`."""
         if not self.can_step(k):
             raise ValueError(f"filter holds tick {self.k}, cannot step to tick {k}")
-        x, P, ll = kalman.step(
-            self.x, self.P, z, u_applied, self.Phi, self.G, self.Qd,
-            model.MEASUREMENT_MATRIX, self.scenario.R, first=(k == 0),
-        )
-        self.k, self.x, self.P = k, x, P
-        u = lqg.control(x, self.offline.gain(k), np.array([psi_cmd, 0.0, 0.0]))
-        return FilterOutput(k=k, loglik=float(ll), u=float(u), x=x, P=P)
+        x, loglik, u = chain.expected_report(self.model, k, self.x, z, u_applied, psi_cmd)
+        self.k, self.x = k, x
+        return FilterOutput(k=k, loglik=loglik, u=u, x=x, P=self.covariance(k))

@@ -25,8 +25,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import bank
@@ -182,9 +180,7 @@ class Worker:
         try:
             report = wire.WorkerReport(
                 run=self.cfg.loop.run_id, epoch=m.epoch, k=m.k, wid=self.wid,
-                theta=self.filter.theta,
-                loglik=out.loglik, u=out.u, x=_vec(out.x),
-                P=tuple(_vec(r) for r in 0.5 * (out.P + out.P.T)),  # type: ignore[arg-type]
+                theta=self.filter.theta, loglik=out.loglik, u=out.u, x=out.x, P=out.P,
             )
             wire.check_bounds(report, self.bounds)
         except wire.WireError as exc:  # never publish (or die of) an invalid report
@@ -251,13 +247,9 @@ class Worker:
         if not states:
             return
         st = max(states, key=lambda s: s.k)
-        self.filter.hand_off(st.k, np.array(st.x))
+        self.filter.hand_off(st.k, st.x)
         self.stats.handoffs += 1
         log.info("%s: hand-off from fusion %s at tick %d", self.wid, st.fid, st.k)
-
-def _vec(a: np.ndarray) -> tuple[float, float, float]:
-    return (float(a[0]), float(a[1]), float(a[2]))
-
 
 def main(cfg: WorkerConfig, stop: threading.Event,
          bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:

@@ -216,3 +216,37 @@ def test_step_batched_over_filters_equals_per_item():
             np.testing.assert_allclose(xb[f, i], x1, rtol=1e-13, atol=1e-15)
             np.testing.assert_allclose(Pb[f], P1, rtol=1e-13, atol=1e-15)
             np.testing.assert_allclose(llb[f, i], ll1, rtol=1e-13)
+
+
+def test_worker_filter_equals_numpy_step_over_thousands_of_steps():
+    """The worker's tick (``pac.workers.hypothesis.HypothesisFilter``: the affine map of
+    ``pac.core.chain`` on plain floats, with the offline covariance) equals this module's
+    numpy ``step`` carrying P online, plus ``lqg.control``, to 1e-12 (relative, rounding):
+    every hypothesis of sim1 over 3000 ticks (past the horizon onto the steady gains) of random
+    z, u and ψ_cmd, and after a hand-off at tick 1000 to an arbitrary estimate."""
+    from pac.core import bank, lqg, scenario
+    from pac.workers.hypothesis import HypothesisFilter
+
+    sc = scenario.load("sim1")
+    rng = np.random.default_rng(17)
+    n = 3000
+    assert n > sc.steps
+    zs, us, psis = (rng.normal(0.0, s, n) for s in (30.0, 100.0, 45.0))
+    for h, seq in zip(sc.hypotheses, bank.hypothesis_sequences(sc), strict=True):
+        f = HypothesisFilter(sc, h, seq)
+        Phi, G = model.discrete_model(h.J, h.C, sc.T, sc.gain, sc.dt)
+        Qd = bank.noise_covariance(sc)
+        x, P = np.asarray(sc.x0_hat, dtype=float), np.array(sc.P0, dtype=float)
+        for k in range(n):
+            if k == 1000:
+                x = np.array([12.0, -0.4, 0.03])
+                f.hand_off(k - 1, x)
+                P = seq.covariance(k - 1)
+            x, P, ll = kalman.step(x, P, zs[k], us[k], Phi, G, Qd, model.MEASUREMENT_MATRIX,
+                                   sc.R, first=(k == 0))
+            u = lqg.control(x, seq.gain(k), np.array([psis[k], 0.0, 0.0]))
+            out = f.step(k, float(zs[k]), float(us[k]), float(psis[k]))
+            np.testing.assert_allclose(out.x, x, rtol=1e-12, atol=1e-12, err_msg=f"x, {k}")
+            np.testing.assert_allclose(out.P, P, rtol=1e-12, atol=1e-12, err_msg=f"P, {k}")
+            np.testing.assert_allclose([out.loglik, out.u], [ll, u], rtol=1e-12, atol=1e-12,
+                                       err_msg=f"ℓ, u, {k}")

@@ -177,10 +177,8 @@ def test_offline_covariances_run_on_past_the_horizon_until_converged() -> None:
     check = ReportCheck(short)
     for k in range(400):
         out = f.step(k, 0.0, 0.0, 0.0)
-        P = 0.5 * (out.P + out.P.T)
-        rep = wire.WorkerReport(run=RUN, epoch=1,
-            k=k, wid="j1", theta={"J": 1.0}, loglik=out.loglik,
-                                u=out.u, x=tuple(out.x), P=tuple(map(tuple, P)))
+        rep = wire.WorkerReport(run=RUN, epoch=1, k=k, wid="j1", theta={"J": 1.0},
+                                loglik=out.loglik, u=out.u, x=out.x, P=out.P)
         assert check.problem(rep, 0.0) is None, k
 
 
@@ -203,10 +201,8 @@ def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenari
         if k == 120:
             f.hand_off(k - 1, np.array([3.0, 0.5, -0.1]))  # a fused estimate from elsewhere
         out = f.step(k, float(noise.v[0, k]) + 2.0, 0.5, float(psi[k]))
-        P = 0.5 * (out.P + out.P.T)
-        rep = wire.WorkerReport(run=RUN, epoch=1,
-            k=k, wid="j2", theta={"J": 1.0}, loglik=out.loglik,
-                                u=out.u, x=tuple(out.x), P=tuple(map(tuple, P)))
+        rep = wire.WorkerReport(run=RUN, epoch=1, k=k, wid="j2", theta={"J": 1.0},
+                                loglik=out.loglik, u=out.u, x=out.x, P=out.P)
         assert check.problem(rep, float(psi[k])) is None, k
     k = sc.steps - 1
     liar = {"loglik": check_bound(sc, i, k) + 1e-6, "u": rep.u + 1e-3,
