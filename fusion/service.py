@@ -164,6 +164,7 @@ class Fusion:
         self._rejected_since = 0
         self._query_budget, self._query_t = cfg.state_queries_per_s, time.monotonic()
         self.control_key = wire.fusion_control_key(cfg.loop.vehicle, cfg.fid)
+        self.control_pub = bus.declare_publisher(self.control_key)  # every tick (protocol §9)
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_FUSION, cfg.fid)
         self.known = set(sc.hypothesis_ids)  # the bank's ids (a moving bank's slots)
         self.retired: set[str] = set()  # a moving bank's retired ids: their reports dropped
@@ -494,7 +495,7 @@ class Fusion:
                              time.monotonic() + wire.NEWCOMER_WAIT_S)
                 self.release(time.monotonic())
                 return fused.control
-        self.bus.publish(self.control_key, payload)
+        self.control_pub.put(payload)
         return fused.control
 
     def moved(self, move: moving.Move) -> None:
@@ -541,7 +542,7 @@ class Fusion:
                         "going on without it", self.cfg.fid, wid, wire.NEWCOMER_WAIT_S,
                         control.k)
         self.held = None
-        self.bus.publish(self.control_key, payload)
+        self.control_pub.put(payload)
         return True
 
     def adopt_peer_state(self, replies: list[BusSample]) -> bool:

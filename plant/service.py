@@ -330,6 +330,9 @@ class Plant:
         self.bounds = wire.Bounds.for_scenario(cfg.loop.scenario)
         v = cfg.loop.vehicle
         self.keys = (wire.measurement_key(v), wire.truth_key(v), wire.progress_key(v))
+        # the keys of every tick, declared once (docs/protocol.md §9)
+        self.measurement_pub, self.truth_pub = (bus.declare_publisher(key)
+                                                for key in self.keys[:2])
         self.progress_at = -math.inf  # when the progress key was last published [monotonic s]
         self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
         self.moved_at: set[int] = set()  # ticks at which a replica decided a move
@@ -346,9 +349,9 @@ class Plant:
         measurement = wire.Measurement(
             run=self.cfg.loop.run_id, epoch=self.epoch, k=k, t=t, z=z, u_applied=veh.u_prev,
             psi_cmd=psi).encode()
-        self.bus.publish(self.keys[0], measurement)
+        self.measurement_pub.put(measurement)
         x = veh.x
-        self.bus.publish(self.keys[1], wire.Truth(
+        self.truth_pub.put(wire.Truth(
             run=self.cfg.loop.run_id, epoch=self.epoch, k=k, t=t,
             x=(float(x[0]), float(x[1]), float(x[2])),
             J=veh.J(k)).encode())

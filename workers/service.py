@@ -162,6 +162,7 @@ class Worker:
         self.rejects = wire.RejectCounter()
         self.stats = WorkerStats()
         self.report_key = wire.worker_report_key(cfg.loop.vehicle, self.wid)
+        self.report_pub = bus.declare_publisher(self.report_key)  # every tick (protocol §9)
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, self.wid)
         self.ratelog = RateLimitedLog(log)
 
@@ -189,7 +190,7 @@ class Worker:
                                  "hands off afresh", self.wid, m.k, exc)
             self.filter.k = None
             return None
-        self.bus.publish(self.report_key, report.encode())
+        self.report_pub.put(report.encode())
         self.stats.reports += 1
         return report
 

@@ -1,15 +1,17 @@
 """The transport layer: a small message-bus interface over Eclipse Zenoh, and an in-memory twin
 for unit tests (docs/architecture.md §2).
 
-:class:`Bus` is everything the services use: publish/subscribe, liveliness tokens and their
-watchers, one queryable and its ``get``. :class:`ZenohBus` implements it on a zenoh-python
-session opened from a frozen :class:`BusConfig`; :class:`MemoryBus` implements the same
-semantics in process (several buses share one :class:`MemoryNetwork`), so service logic is
-testable without the network. Import from here; the modules are:
+:class:`Bus` is everything the services use: publish/subscribe (a :class:`Publisher` for a key
+published every tick), liveliness tokens and their watchers, one queryable and its ``get``.
+:class:`ZenohBus` implements it on a zenoh-python session opened from a frozen
+:class:`BusConfig`; :class:`MemoryBus` implements the same semantics in process (several buses
+share one :class:`MemoryNetwork`), so service logic is testable without the network. Import
+from here; the modules are:
 
-- ``base``: the :class:`Bus` interface, :class:`BusSample`, :class:`LivelinessEvent`,
-  :class:`Handle`, :class:`EventQueue`, the errors and callback types, and the threading
-  contract every implementation keeps (callbacks quick, never blocking, never calling the bus);
+- ``base``: the :class:`Bus` interface, :class:`Publisher`, :class:`BusSample`,
+  :class:`LivelinessEvent`, :class:`Handle`, :class:`EventQueue`, the errors and callback
+  types, and the threading contract every implementation keeps (callbacks quick, never
+  blocking, never calling the bus);
 - ``keyexpr``: key expressions parsed and matched by zenoh itself;
 - ``config``: :class:`BusConfig` and the helpers that build one (:func:`peer_config`,
   :func:`loopback_config`, :func:`free_tcp_port`);
@@ -31,6 +33,7 @@ from pac.bus.base import (
     LivelinessCallback,
     LivelinessEvent,
     LivelinessWatch,
+    Publisher,
     QueryHandler,
     SampleCallback,
     Subscription,
@@ -56,6 +59,7 @@ __all__ = [
     "LivelinessWatch",
     "MemoryBus",
     "MemoryNetwork",
+    "Publisher",
     "QueryHandler",
     "SampleCallback",
     "Subscription",

@@ -1,9 +1,10 @@
 """The bus interface: :class:`Bus`, what it delivers, its handles and queues, its errors.
 
-:class:`Bus` is everything the services use: publish/subscribe, liveliness tokens and their
-watchers, one queryable and its ``get``. Its implementations are :class:`~pac.bus.ZenohBus`
-(pac/bus/zenoh_bus.py) and :class:`~pac.bus.MemoryBus` (pac/bus/memory.py); both match key
-expressions with zenoh's own rules (pac/bus/keyexpr.py).
+:class:`Bus` is everything the services use: publish/subscribe (a :class:`Publisher` for a key
+published every tick), liveliness tokens and their watchers, one queryable and its ``get``.
+Its implementations are :class:`~pac.bus.ZenohBus` (pac/bus/zenoh_bus.py) and
+:class:`~pac.bus.MemoryBus` (pac/bus/memory.py); both match key expressions with zenoh's own
+rules (pac/bus/keyexpr.py).
 
 Threading contract (both implementations)
 -----------------------------------------
@@ -233,6 +234,43 @@ class EventQueue(Generic[T]):
         self.close()
 
 
+class Publisher:
+    """A publisher declared once on a concrete key and held for the process's life:
+    :meth:`put` is :meth:`Bus.publish` on that key without resolving the key again
+    (docs/protocol.md §9). ``close()``
+    is idempotent; the bus's close closes it too; a put after either raises
+    :class:`BusClosedError`."""
+
+    __slots__ = ("_handle", "_put", "key")
+
+    def __init__(self, key: str, put: Callable[[bytes], None], handle: Handle) -> None:
+        self.key, self._put, self._handle = key, put, handle
+
+    def put(self, payload: bytes) -> None:
+        """Publish ``payload`` on :attr:`key`."""
+        if self._handle.closed:
+            raise BusClosedError(f"publish on {self.key!r}: publisher is closed")
+        self._put(payload)
+
+    @property
+    def closed(self) -> bool:
+        return self._handle.closed
+
+    def close(self) -> None:
+        """Undeclare the publisher; later calls do nothing."""
+        self._handle.close()
+
+    def __enter__(self) -> Publisher:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<Publisher {self.key}{' closed' if self.closed else ''}>"
+
+
 Subscription = EventQueue[BusSample]
 LivelinessWatch = EventQueue[LivelinessEvent]
 
@@ -260,6 +298,10 @@ class Bus(ABC):
     @abstractmethod
     def publish(self, key: str, payload: bytes) -> None:
         """Publish ``payload`` on the concrete ``key``."""
+
+    @abstractmethod
+    def declare_publisher(self, key: str) -> Publisher:
+        """A :class:`Publisher` on the concrete ``key``, for a key published every tick."""
 
     @abstractmethod
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:

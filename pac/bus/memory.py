@@ -24,6 +24,7 @@ from pac.bus.base import (
     Handle,
     HandleRegistry,
     LivelinessCallback,
+    Publisher,
     QueryHandler,
     SampleCallback,
     guarded_callback,
@@ -143,6 +144,12 @@ class MemoryBus(Bus):
         data = bytes(payload)
         for sub in self.network._matching(self.network._subs, expr):
             sub.callback(key, data)
+
+    def declare_publisher(self, key: str) -> Publisher:
+        self._check_open()
+        require_concrete(key, "publisher key")
+        return Publisher(key, lambda payload: self.publish(key, payload),
+                         self._declare(f"publisher {key}", lambda: None))
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:
         self._check_open()

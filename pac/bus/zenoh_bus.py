@@ -24,6 +24,7 @@ from pac.bus.base import (
     HandleRegistry,
     KeyExprError,
     LivelinessCallback,
+    Publisher,
     QueryHandler,
     SampleCallback,
     guarded_callback,
@@ -113,6 +114,22 @@ class ZenohBus(Bus):
         self._check_open()
         with _ZenohErrors(self, "publish on", key):
             self._session.put(key, payload)
+
+    def declare_publisher(self, key: str) -> Publisher:
+        self._check_open()
+        require_concrete(key, "publisher key")
+        with _ZenohErrors(self, "declare publisher", key):
+            # not express: an express message takes a batch of the link's queue (4 by default)
+            # to itself, and zenoh drops a put that finds the queue full; a burst of 100 on a
+            # loaded machine lost messages that batching keeps (docs/benchmarks.md)
+            pub = self._session.declare_publisher(key)
+        errors = _ZenohErrors(self, "publish on", key)
+
+        def put(payload: bytes) -> None:
+            with errors:
+                pub.put(payload)
+
+        return Publisher(key, put, self._declare(f"publisher {key}", pub))
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:
         self._check_open()

@@ -111,6 +111,38 @@ def test_publish_reaches_subscribers_in_order_own_bus_included(pair: tuple[Bus, 
         assert publish_then_marker(b, back, "elsewhere/x", wire.measurement_key()) is False
 
 
+def test_a_declared_publisher_delivers_what_publish_does_until_closed(
+        pair: tuple[Bus, Bus]) -> None:
+    """Reference: ``publish`` on the same key (above). A :class:`Publisher` delivers in order
+    to every matching subscriber, its own bus's included; closing it, or its bus, ends it
+    (a put raises :class:`BusClosedError`); a wildcard key is refused, naming it."""
+    a, b = pair
+    key = wire.worker_report_key("auv0", "j1")
+    with b.subscribe_queue(wire.worker_reports_expr()) as remote, \
+            a.subscribe_queue(key) as own:
+        pub = a.declare_publisher(key)
+        assert pub.key == key and not pub.closed
+        assert a.wait_for_subscribers(key, WAIT)
+        for i in range(100):
+            pub.put(i.to_bytes(2, "big"))
+        sent = [BusSample(key, i.to_bytes(2, "big")) for i in range(100)]
+        assert [remote.get(WAIT) for _ in range(100)] == sent
+        assert [own.get(WAIT) for _ in range(100)] == sent
+        pub.close()
+        pub.close()  # idempotent
+        with pytest.raises(BusClosedError, match=r"j1/report"):
+            pub.put(b"late")
+        a.publish(key, b"after")  # the key itself is still open to publish
+        assert remote.get(WAIT) == BusSample(key, b"after")
+    with pytest.raises(KeyExprError, match=r"expected a concrete key.*worker/\*/report"):
+        a.declare_publisher(wire.worker_reports_expr())
+    held = a.declare_publisher(key)
+    a.close()
+    assert held.closed
+    with pytest.raises(BusClosedError):
+        held.put(b"")
+
+
 #: (subscription, published key, delivered): zenoh's rules, as two real sessions apply them
 MATCHING = [
     ("pac/auv0/worker/*/report", "pac/auv0/worker/j1/report", True),
@@ -316,6 +348,7 @@ def test_use_after_close_raises_bus_closed_error(pair: tuple[Bus, Bus]) -> None:
     tok.close()
     calls: dict[str, Callable[[], object]] = {
         "publish": lambda: a.publish("x", b""),
+        "declare_publisher": lambda: a.declare_publisher("x"),
         "subscribe": lambda: a.subscribe("x", lambda k, p: None),
         "subscribe_queue": lambda: a.subscribe_queue("x"),
         "declare_token": lambda: a.declare_token("t/2"),
