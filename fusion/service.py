@@ -164,7 +164,7 @@ class Fusion:
         self._rejected_since = 0
         self._query_budget, self._query_t = cfg.state_queries_per_s, time.monotonic()
         self.control_key = wire.fusion_control_key(cfg.loop.vehicle, cfg.fid)
-        self.control_pub = bus.declare_publisher(self.control_key)  # every tick (protocol §9)
+        self.control_pub = bus.declare_publisher(self.control_key)  # every tick (protocol §10)
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_FUSION, cfg.fid)
         self.known = set(sc.hypothesis_ids)  # the bank's ids (a moving bank's slots)
         self.retired: set[str] = set()  # a moving bank's retired ids: their reports dropped

@@ -330,7 +330,7 @@ class Plant:
         self.bounds = wire.Bounds.for_scenario(cfg.loop.scenario)
         v = cfg.loop.vehicle
         self.keys = (wire.measurement_key(v), wire.truth_key(v), wire.progress_key(v))
-        # the keys of every tick, declared once (docs/protocol.md §9)
+        # the keys of every tick, declared once (docs/protocol.md §10)
         self.measurement_pub, self.truth_pub = (bus.declare_publisher(key)
                                                 for key in self.keys[:2])
         self.progress_at = -math.inf  # when the progress key was last published [monotonic s]

@@ -6,7 +6,7 @@ x_ref(k)). The covariance P_i(k|k), the Kalman gain and S_i(k) depend on no meas
 §V): they are the hypothesis's offline sequences (``pac.core.bank``), so a tick is the affine map
 of ``pac.core.chain.expected_report`` on plain floats — the function fusion checks every report
 with, so the maths is written once and a report is exactly what fusion expects. It equals
-``pac.core.kalman.step`` on numpy arrays to rounding (tests/unit/test_kalman.py) at a seventh of
+``pac.core.kalman.step`` on numpy arrays to rounding (tests/unit/test_kalman.py) at a fifteenth of
 its cost (docs/benchmarks.md, "Cheap messages"). A hand-off takes the fused estimate x̂(j|j) of
 the fusion service and keeps the offline covariance: the restarted filter is the one that would
 have been running all along, but for its estimate.

@@ -162,7 +162,7 @@ class Worker:
         self.rejects = wire.RejectCounter()
         self.stats = WorkerStats()
         self.report_key = wire.worker_report_key(cfg.loop.vehicle, self.wid)
-        self.report_pub = bus.declare_publisher(self.report_key)  # every tick (protocol §9)
+        self.report_pub = bus.declare_publisher(self.report_key)  # every tick (protocol §10)
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, self.wid)
         self.ratelog = RateLimitedLog(log)
 

@@ -237,7 +237,7 @@ class EventQueue(Generic[T]):
 class Publisher:
     """A publisher declared once on a concrete key and held for the process's life:
     :meth:`put` is :meth:`Bus.publish` on that key without resolving the key again
-    (docs/protocol.md §9). ``close()``
+    (docs/protocol.md §10). ``close()``
     is idempotent; the bus's close closes it too; a put after either raises
     :class:`BusClosedError`."""
 
