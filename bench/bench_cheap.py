@@ -1,0 +1,140 @@
+"""CPU per tick per process of the lockstep loop, two source trees interleaved.
+
+    .venv/bin/python bench/bench_cheap.py --before DIR [--rounds 3] [--ticks 600]
+
+``DIR`` holds the sources to compare against (``git archive <rev> | tar -x -C DIR``). Each
+round runs the default loop (sim1's bank of 4, two fusion replicas, lockstep,
+``bench_loop.run_loop``) once per variant, in turn, so that the machine's load falls on every
+variant alike:
+
+- ``before``: the loop of ``DIR``;
+- ``after, zenoh's threads``: this tree with ``ZENOH_RUNTIME=()`` (zenoh's own runtimes; the
+  launcher leaves an operator's setting alone, docs/protocol.md §10);
+- ``after``: this tree as launched (``pac.runtime.LOOP_ZENOH_RUNTIME``).
+
+Each case is a child process with the variant's tree first on ``PYTHONPATH``; it prints the
+CPU each process spent per tick (``/proc/<pid>/task/*/stat`` between 20 % and 80 % of the
+run: main thread, zenoh's runtime threads, other Python threads) as JSON. CPU time, not wall
+time: the machine is shared. The table goes to stdout (Markdown), per role the median over
+the rounds. Then the worker's filter step of each tree alone, CPU per call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+TREE = HERE.parent
+
+
+def case_main(ticks: int) -> int:
+    """One loop of ``ticks`` ticks; its CPU per tick per role as one JSON line."""
+    import bench_loop  # bench/ is sys.path[0]
+
+    import pac
+    with tempfile.TemporaryDirectory() as tmp:
+        r = bench_loop.run_loop(4, 2, ticks, Path(tmp))
+    print(json.dumps({"pac": str(Path(pac.__file__).parent.parent), "rate": r.rate,
+                      "missed": r.missed, "load1": r.load1, "cpu": r.cpu_per_tick}))
+    return 0
+
+
+def micro_main(n: int) -> int:
+    """CPU per call of the worker's ``HypothesisFilter.step`` (sim1, j2, ticks 0..n−1), best of
+    5, as one JSON line."""
+    import time
+
+    from pac.core import scenario
+    from pac.core.bank import hypothesis_sequences
+    from pac.workers.hypothesis import HypothesisFilter
+
+    sc = scenario.load("sim1")
+    seq = hypothesis_sequences(sc)[1]
+    best = float("inf")
+    for _ in range(5):
+        f = HypothesisFilter(sc, sc.hypotheses[1], seq)
+        t0 = time.process_time()
+        for k in range(n):
+            f.step(k, 0.3 + 0.01 * k, 0.5, 10.0)
+        best = min(best, (time.process_time() - t0) / n)
+    print(json.dumps({"step": best}))
+    return 0
+
+
+def run_micro(tree: Path, n: int) -> float:
+    env = {**os.environ, "PYTHONPATH": f"{tree}{os.pathsep}{HERE}"}
+    out = subprocess.run([sys.executable, str(Path(__file__)), "--_micro", str(n)], env=env,
+                         capture_output=True, text=True, timeout=600, check=True)
+    return float(json.loads(out.stdout.strip().splitlines()[-1])["step"])
+
+
+def run_case(tree: Path, ticks: int, env_extra: dict[str, str]) -> dict[str, object]:
+    env = {**os.environ, "PYTHONPATH": f"{tree}{os.pathsep}{HERE}", **env_extra}
+    out = subprocess.run([sys.executable, str(Path(__file__)), "--_case", str(ticks)],
+                         env=env, capture_output=True, text=True, timeout=900, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"case in {tree} failed ({out.returncode}):\n{out.stderr[-3000:]}")
+    result: dict[str, object] = json.loads(out.stdout.strip().splitlines()[-1])
+    if Path(str(result["pac"])).resolve() != tree.resolve():
+        raise RuntimeError(f"case imported pac from {result['pac']}, not {tree}")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--before", type=Path, help="the sources to compare against")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--ticks", type=int, default=600)
+    ap.add_argument("--_case", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--_micro", type=int, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args._case is not None:
+        return case_main(args._case)
+    if args._micro is not None:
+        return micro_main(args._micro)
+    if args.before is None:
+        ap.error("--before DIR is required")
+    variants = [("before", args.before, {}),
+                ("after, zenoh's threads", TREE, {"ZENOH_RUNTIME": "()"}),
+                ("after", TREE, {})]
+    runs: dict[str, list[dict[str, object]]] = {name: [] for name, _, _ in variants}
+    for i in range(args.rounds):
+        for name, tree, env in variants:
+            r = run_case(tree, args.ticks, env)
+            runs[name].append(r)
+            print(f"round {i + 1} {name}: {json.dumps(r)}", file=sys.stderr, flush=True)
+    print(f"CPU per tick per process, median of {args.rounds} rounds of {args.ticks} lockstep "
+          "ticks (sim1, 4 workers, 2 fusion replicas); main thread / zenoh's threads / "
+          "other Python threads\n")
+    print("| variant | ticks/s | plant | worker | fusion | load1 |")
+    print("|---|---|---|---|---|---|")
+    for name, _, _ in variants:
+        cells = []
+        for role in ("plant", "worker", "fusion"):
+            parts = {k: statistics.median(float(r["cpu"][role][k]) for r in runs[name])  # type: ignore[index]
+                     for k in ("main", "zenoh", "pythreads")}
+            total = sum(parts.values())
+            cells.append(f"{total * 1e6:.0f} µs ({parts['main'] * 1e6:.0f} / "
+                         f"{parts['zenoh'] * 1e6:.0f} / {parts['pythreads'] * 1e6:.0f})")
+        rate = statistics.median(float(r["rate"]) for r in runs[name])  # type: ignore[arg-type]
+        load = statistics.median(float(r["load1"]) for r in runs[name])  # type: ignore[arg-type]
+        print(f"| {name} | {rate:.0f} | {' | '.join(cells)} | {load:.1f} |")
+    steps: dict[str, list[float]] = {"before": [], "after": []}
+    for _ in range(args.rounds):
+        for name, tree in (("before", args.before), ("after", TREE)):
+            steps[name].append(run_micro(tree, 3000))
+    print("\nThe worker's filter step (`HypothesisFilter.step`, sim1's j2, 3000 ticks), CPU per "
+          f"call, best of {args.rounds} × 5: before {min(steps['before']) * 1e6:.1f} µs, after "
+          f"{min(steps['after']) * 1e6:.1f} µs")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
