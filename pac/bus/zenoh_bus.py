@@ -119,7 +119,7 @@ class ZenohBus(Bus):
         self._check_open()
         require_concrete(key, "publisher key")
         with _ZenohErrors(self, "declare publisher", key):
-            # not express: an express message takes a batch of the link's queue (4 by default)
+            # not express: an express message takes a batch of the link's queue
             # to itself, and zenoh drops a put that finds the queue full; a burst of 100 on a
             # loaded machine lost messages that batching keeps (docs/benchmarks.md)
             pub = self._session.declare_publisher(key)
