@@ -8,9 +8,9 @@ round runs the default loop (sim1's bank of 4, two fusion replicas, lockstep,
 variant alike:
 
 - ``before``: the loop of ``DIR``;
-- ``after, zenoh's threads``: this tree with ``ZENOH_RUNTIME=()`` (zenoh's own runtimes; the
-  launcher leaves an operator's setting alone, docs/protocol.md §10);
-- ``after``: this tree as launched (``pac.runtime.LOOP_ZENOH_RUNTIME``).
+- ``after``: this tree, zenoh's own runtimes (``ZENOH_RUNTIME=()``, as ``pac run`` launches);
+- ``after, one zenoh runtime``: this tree with :data:`ONE_RUNTIME` (every zenoh runtime handed
+  over to one worker thread; measured, not adopted: docs/protocol.md §10).
 
 Each case is a child process with the variant's tree first on ``PYTHONPATH``; it prints the
 CPU each process spent per tick (``/proc/<pid>/task/*/stat`` between 20 % and 80 % of the
@@ -31,6 +31,9 @@ import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+#: zenoh's runtimes (RON, the ``ZENOH_RUNTIME`` environment variable) all on one thread
+ONE_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
+               "rx: (handover: app), net: (handover: app))")
 TREE = HERE.parent
 
 
@@ -101,9 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         return micro_main(args._micro)
     if args.before is None:
         ap.error("--before DIR is required")
-    variants = [("before", args.before, {}),
-                ("after, zenoh's threads", TREE, {"ZENOH_RUNTIME": "()"}),
-                ("after", TREE, {})]
+    variants = [("before", args.before, {"ZENOH_RUNTIME": "()"}),
+                ("after", TREE, {"ZENOH_RUNTIME": "()"}),
+                ("after, one zenoh runtime", TREE, {"ZENOH_RUNTIME": ONE_RUNTIME})]
     runs: dict[str, list[dict[str, object]]] = {name: [] for name, _, _ in variants}
     for i in range(args.rounds):
         for name, tree, env in variants:
