@@ -253,6 +253,16 @@ class Chains:
         return (f"not the output of its filter ({len(rows)} candidate origins; from the "
                 f"first, {'its chain' if own_first else 'a fused state'}: {first})")
 
+    def follows(self, rep: wire.WorkerReport, m: wire.Measurement,
+                prev: wire.WorkerReport) -> bool:
+        """Whether ``rep`` (tick m.k) is the output of the worker's filter from ``prev``, its
+        verified report of tick m.k − 1: a check that needs no fused tick, so a report can be
+        verified while this replica still fuses the tick before it."""
+        if rep.wid in self.unchained or rep.wid not in self.check.offline:
+            return False
+        scale = max(1.0, abs(m.z), *(abs(v) for v in prev.x))
+        return exact_problem(rep, self.check.expected(rep.wid, m, prev.x), scale) is None
+
     def advance(self, k: int, m: wire.Measurement, accepted: dict[str, wire.WorkerReport],
                 bank_ids: Iterable[str]) -> None:
         """After tick k: the chain of each worker of the bank is its verified report's

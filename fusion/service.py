@@ -247,6 +247,7 @@ class Fusion:
         if k > self.last_k:
             self.seen_at.setdefault(k, now)  # the deadline starts at the measurement
             self._verify_pending(k)
+            self._promote(k)
 
     def new_epoch(self) -> None:
         """The plant started again (a new epoch, docs/protocol.md §4.3): a fresh vehicle, so
@@ -334,6 +335,8 @@ class Fusion:
         if self.checkable(rep.k):
             self._admit(rep)
             return
+        if self._follows_verified(rep):
+            return
         candidates = self.pending.setdefault(rep.k, {}).setdefault(rep.wid, [])
         if len(candidates) >= self.MAX_CANDIDATES:
             candidates.pop(0)  # the oldest: the real report comes after its measurement
@@ -344,6 +347,29 @@ class Fusion:
         """Whether a report of tick k can be checked exactly now: its measurement is in and
         every chain holds tick k − 1 (this replica fused it)."""
         return k == self.last_k + 1 and k in self.meas
+
+    def _follows_verified(self, rep: wire.WorkerReport) -> bool:
+        """Verify a report of a tick not checkable yet from its worker's verified report of
+        the tick before (docs/protocol.md §8.1), at once: a real report is then never pushed
+        out by junk that comes after it while this replica still fuses that tick."""
+        m = self.meas.get(rep.k)
+        prev = self.verified.get(rep.k - 1, {}).get(rep.wid)
+        if m is None or prev is None or rep.epoch != m.epoch:
+            return False
+        if not self.chains.follows(rep, m, prev):
+            return False
+        self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
+        return True
+
+    def _promote(self, k: int, wid: str | None = None) -> None:
+        """Verify the kept reports of tick k (of ``wid``, or every worker) that follow their
+        worker's verified report of k − 1."""
+        pending = self.pending.get(k, {})
+        for w in [wid] if wid is not None else list(pending):
+            for rep in pending.get(w, []):
+                if w not in self.verified.get(k, {}) and self._follows_verified(rep):
+                    del pending[w]
+                    break
 
     def _admit(self, rep: wire.WorkerReport) -> None:
         """The exact check of a report of a checkable tick: kept if it is the worker's
@@ -356,6 +382,7 @@ class Fusion:
         why = self.chains.verify(rep, m, self.check.problem(rep, m.psi_cmd))
         if why is None:
             self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
+            self._promote(rep.k + 1, rep.wid)
         else:
             self._implausible(rep, why)
 

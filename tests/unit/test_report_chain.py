@@ -142,6 +142,38 @@ def test_junk_ahead_neither_opens_a_tick_nor_evicts_the_real_report(
     assert c is not None and c.k == k and set(c.alive) == set(sc.hypothesis_ids)
 
 
+def test_junk_after_the_real_report_cannot_evict_it_while_the_tick_before_is_open(
+        sc: scenario.Scenario) -> None:
+    """Tick k is still open here (j4's report is missing) when j1's real report of k + 1 and
+    its measurement arrive, and then five offline-plausible junk reports of j1 for k + 1: the
+    real one is verified at once from j1's verified report of k (docs/protocol.md §8.1), so
+    the junk pushes nothing out and tick k + 1 fuses j1's real report."""
+    fusion, _controls, ex = make(sc)
+    for k in range(3):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids])
+    k = 3
+    fusion.on_measurement(ex.measurement(k).encode(), float(k))
+    for w in ("j1", "j2", "j3"):
+        send(fusion, ex.report(w, k), k + 0.01)
+    assert fusion.poll(k + 0.02) is None  # j4 still awaited
+    fusion.on_measurement(ex.measurement(k + 1).encode(), k + 0.03)
+    real = ex.report("j1", k + 1)
+    send(fusion, real, k + 0.04)
+    gain = fusion.check.offline["j1"].seq.gain(k + 1)
+    for n in range(Fusion.MAX_CANDIDATES + 1):
+        send(fusion, dataclasses.replace(real, x=(real.x[0], real.x[1] + n + 1, real.x[2]),
+                                         u=real.u - float(gain[1]) * (n + 1)), k + 0.05)
+    assert fusion.stats.evicted == 0
+    send(fusion, ex.report("j4", k), k + 0.06)
+    c = fusion.poll(k + 0.07)
+    assert c is not None and c.k == k
+    for w in ("j2", "j3", "j4"):
+        send(fusion, ex.report(w, k + 1), k + 0.08)
+    c = fusion.poll(k + 0.09)  # complete: j1's real report kept
+    assert c is not None and c.k == k + 1 and set(c.alive) == set(sc.hypothesis_ids)
+    assert fusion.stats.implausible == {}  # junk after the worker's verified output: ignored
+
+
 def test_a_restart_starts_from_a_fused_state_and_nowhere_else(sc: scenario.Scenario) -> None:
     """j3 is gone for ticks 5-8 and restarts at tick 9 from the fused x̂(8|8) this replica
     published: accepted. A report of tick 9 from any other origin is refused, and so is a
