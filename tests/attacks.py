@@ -489,6 +489,82 @@ def start_measurement_jump(bus: ZenohBus, run_id: str, tracker: TickTracker, *, 
     return Attack(f"measurement+{jump}", body)
 
 
+def start_measurement_pair(bus: ZenohBus, run_id: str, tracker: TickTracker, *, jump: int,
+                           at_tick: int = 20, timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """Two copies of a real measurement (the newest seen, tick >= at_tick) re-published with
+    k + ``jump`` and k + ``jump`` + 1, one after the other: a jump "confirmed" by its next
+    tick, every other field (run, epoch, u_applied) as measured."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout) or tracker.last is None:
+            return
+        m = unpack(tracker.last)
+        for j in (jump, jump + 1):
+            bus.publish(wire.measurement_key(V), pack(m | {"k": int(m["k"]) + j}))
+        a.stats.update(copied_tick=m["k"], forged_ticks=(m["k"] + jump, m["k"] + jump + 1))
+
+    return Attack(f"measurement+{jump},+{jump + 1}", body)
+
+
+# 3b. a previous run's messages ---------------------------------------------------------------
+
+#: The keys a replay takes from a previous run: measurements, reports, controls.
+REPLAYED_KINDS: Final = (wire.KeyKind.MEASUREMENT, wire.KeyKind.WORKER_REPORT,
+                         wire.KeyKind.FUSION_CONTROL)
+
+
+def record_run(out: Path, run_id: str, duration: float = DURATION_S, *,
+               seed: int = SEED) -> list[tuple[int, str, bytes]]:
+    """A lockstep run of sim1 under ``run_id`` as an outsider records it: ``(k, key,
+    payload)`` of every measurement, report and control, in order of arrival."""
+    sc = scenario.load("sim1").with_duration(duration)
+    cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=True, run_id=run_id,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    got: list[tuple[int, str, bytes]] = []
+    lock = threading.Lock()
+
+    def on_sample(key: str, payload: bytes) -> None:  # zenoh thread: append only
+        try:
+            kind = wire.parse_key(key).kind
+        except wire.WireError:
+            return
+        if kind in REPLAYED_KINDS:
+            with lock:
+                got.append((int(unpack(payload)["k"]), key, bytes(payload)))
+
+    with DistributedRun(cfg) as dr:
+        bus = attacker_bus(cfg.endpoint)
+        try:
+            bus.subscribe(wire.vehicle_expr(V), on_sample)
+            dr.wait(timeout=RUN_TIMEOUT)
+        finally:
+            bus.close()
+    with lock:
+        return list(got)
+
+
+def start_replay(bus: ZenohBus, run_id: str, tracker: TickTracker,
+                 recording: Sequence[tuple[int, str, bytes]], *, at_tick: int = 1,
+                 timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """A previous run's recorded messages (:func:`record_run`, the same run id) published
+    into this run, each as soon as this run has reached its tick (then it is a message of the
+    current tick, the most it can do)."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        sent: dict[str, int] = {}
+        for k, key, payload in recording:
+            if not tracker.wait(k, 10.0) or a.stopping.is_set():
+                break
+            bus.publish(key, payload)
+            kind = wire.parse_key(key).kind.value
+            sent[kind] = sent.get(kind, 0) + 1
+        a.stats["sent"] = sent
+
+    return Attack("replay", body)
+
+
 # 4. controls -------------------------------------------------------------------------------
 
 def start_forged_controls(bus: ZenohBus, run_id: str, tracker: TickTracker, *, key_fid: str,
@@ -783,6 +859,7 @@ class Ctx:
     tracker: TickTracker
     sc: Scenario
     run_id: str
+    recording: Sequence[tuple[int, str, bytes]] = ()  # a previous run's (Case.replays)
 
 
 Builder = Callable[[Ctx], list[Attack]]
@@ -803,6 +880,8 @@ class Case:
     fusion_deadline: float | None = None
     plant_deadline: float | None = None
     before_loop: bool = False  # start the attack right after DistributedRun.__enter__
+    run_id: str | None = None  # a fixed run id (as manifests fix one); None: a fresh one
+    replays: bool = False  # record a run of the same run id first (Ctx.recording)
     #: bound on the run once it has ticked [s]: a run that never returns is "did not finish"
     timeout: float = RUN_TIMEOUT
 
@@ -824,8 +903,10 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
     sc = scenario.load("sim1").with_duration(case.duration)
     cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=case.lockstep, speed=case.speed,
                     faults=case.faults, fusion_deadline=case.fusion_deadline,
-                    plant_deadline=case.plant_deadline, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+                    plant_deadline=case.plant_deadline, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}",
+                    **({} if case.run_id is None else {"run_id": case.run_id}))
     res = Outcome(case=case.name, lockstep=case.lockstep, duration=case.duration)
+    recording = record_run(out.parent / "recorded", cfg.run_id) if case.replays else []
     tracker = TickTracker(cfg.run_id, sc.steps)
     attacks: list[Attack] = []
     t0 = time.monotonic()
@@ -837,7 +918,7 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
         log0 = 0
         try:
             tracker.attach(bus)
-            ctx = Ctx(dr, bus, tracker, sc, cfg.run_id)
+            ctx = Ctx(dr, bus, tracker, sc, cfg.run_id, recording)
             if case.before_loop and case.attack is not None:
                 attacks += case.attack(ctx)
             if not tracker.wait(1, STARTUP_TIMEOUT):
@@ -917,6 +998,7 @@ KILL_J2_AT_TICK = 30
 #: 15-19 s at load 9-12, during which a 1200-tick run ended); a 200-tick run lasts ~2 s.
 HANDOFF_DURATION_S = 200.0
 HANDOFF_TIMEOUT_S = 60.0  # bound on that run once it ticks [s]
+REPLAY_RUN_ID = "replayed-run"  # the fixed run id of the replay case's two runs
 QUERY_FLOOD_DURATION_S = 40.0  # 20 s of wall time at speed 2: the 5 s flood fits inside
 
 
@@ -973,6 +1055,11 @@ def _note_stall(o: Outcome) -> str:
             f"last 50: {missed_in_last(o.sim, 50)}")
 
 
+def _note_replay(o: Outcome) -> str:
+    return (f"replayed {o.stats.get('replay', {}).get('sent')}; plant rejected "
+            f"{o.loop.get('rejected')}")
+
+
 def _note_reports(o: Outcome) -> str:
     forged = {k: v.get("forged_ticks", v.get("forged_tick")) for k, v in o.stats.items()}
     return f"forged ticks {forged}"
@@ -1027,6 +1114,12 @@ def _catalog() -> list[Entry]:
     def jump(n: int) -> Builder:
         return lambda c: [start_measurement_jump(c.bus, c.run_id, c.tracker, jump=n)]
 
+    def pair(n: int) -> Builder:
+        return lambda c: [start_measurement_pair(c.bus, c.run_id, c.tracker, jump=n)]
+
+    def replay(c: Ctx) -> list[Attack]:
+        return [start_replay(c.bus, c.run_id, c.tracker, c.recording)]
+
     def control(key_fid: str, payload_fid: str) -> Builder:
         return lambda c: [start_forged_controls(c.bus, c.run_id, c.tracker, key_fid=key_fid,
                                                 payload_fid=payload_fid,
@@ -1073,6 +1166,10 @@ def _catalog() -> list[Entry]:
         Entry(3, Case("measurement k+500 lockstep", jump(500))),
         Entry(3, Case("measurement k+999999 real time x2", jump(999_999), **RT)),
         Entry(3, Case("measurement k+500 real time x2", jump(500), **RT)),
+        Entry(3, Case("measurements k+500, k+501 lockstep", pair(500))),
+        Entry(3, Case("measurements k+500, k+501 real time x2", pair(500), **RT)),
+        Entry(3, Case("replay of a previous run, same run id", replay, run_id=REPLAY_RUN_ID,
+                      replays=True), _note_replay),
         Entry(4, Case("control on fusion/a, fid b", control("a", "b"))),
         Entry(4, Case("control on fusion/evil, fid evil", control("evil", "evil"))),
         Entry(4, Case("control on fusion/a, fid a (conflict)", control("a", "a")),

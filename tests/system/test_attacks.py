@@ -132,6 +132,18 @@ def test_3_far_ahead_measurement_costs_at_most_two_ticks_in_real_time(case: str,
     assert o.missed <= 2, describe(o)
 
 
+def test_3_replay_of_a_previous_run_under_the_same_run_id_is_refused(tmp_path: Path) -> None:
+    """A previous run's measurements, reports and controls (recorded by an outsider, same
+    fixed run id, as manifests require) replayed into a fresh run, each at its tick: refused
+    as ``epoch`` (the plant counts every replayed control), lockstep equals the engine."""
+    o = run("replay of a previous run, same run id", tmp_path)
+    assert_finished(o)
+    assert_refused(o)
+    sent = o.stats["replay"]["sent"]
+    assert sent.get("fusion_control", 0) > 0 and sent.get("worker_report", 0) > 0, sent
+    assert o.loop["rejected"].get("epoch", 0) >= sent["fusion_control"], describe(o)
+
+
 # 4. controls -------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("case", ["control on fusion/a, fid b",
