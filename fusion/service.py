@@ -40,7 +40,7 @@ from typing import Final
 
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
-from pac.core import moving
+from pac.core import model, moving
 from pac.fusion.core import FusionCore
 from pac.fusion.plausibility import Chains, ReportCheck
 from pac.runtime import LoopRef, RateLimitedLog
@@ -165,6 +165,8 @@ class Fusion:
         self.heard: set[str] = set()  # workers whose readiness answers reached this replica
         self.probe_epoch: int | None = None  # the epoch of the plant's last probe
         self.ratelog = RateLimitedLog(log)
+        #: a control as the plant applies it (docs/protocol.md §3): the clock's evidence
+        self.actuate: Callable[[float], float] = lambda u: float(model.saturate(u, sc.u_max))
 
     @property
     def measured_k(self) -> int | None:
@@ -195,7 +197,7 @@ class Fusion:
         if m is None:
             return
         held = self.clock.epoch
-        if not self.clock.observe(m.k, m.epoch, now):
+        if not self.clock.observe(m.k, m.epoch, now, m.u_applied):
             if self.clock.refusal is not None:
                 self._reject(f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from "
                              f"epoch {self.clock.epoch}, tick {self.clock.k}", self.clock.refusal)
@@ -205,6 +207,8 @@ class Fusion:
             # else a recent tick overtaken by the next one (another route): still its tick
         elif held is not None and m.epoch != held:
             self.new_epoch()
+        elif self.clock.k is not None and self.clock.k <= self.last_k:
+            self.last_k = self.clock.k - 1  # a confirmed jump back: the plant's clock is here
         self.core.epoch = m.epoch
         k = m.k
         self.meas[k] = m
@@ -350,11 +354,15 @@ class Fusion:
                              "tick %d: %s", self.cfg.fid, wid, k, why)
 
     def on_peer_control(self, key: str, payload: bytes) -> None:
-        """Another replica's control: its fused x̂(k|k) is an origin a restarted worker may
-        hand off from (``fusion/<fid>/state`` serves the same estimate)."""
+        """A replica's control (this one's too): the evidence of the plant's clock
+        (``TickClock.heard_control``: a measurement that applied it is credible); another
+        replica's fused x̂(k|k) is also an origin a restarted worker may hand off from
+        (``fusion/<fid>/state`` serves the same estimate)."""
         c = wire.try_decode_replica(wire.decode_fusion_control, key, payload, None,
                                     run=self.cfg.loop.run_id, bounds=self.bounds,
-                                    replicas=self.cfg.loop.fusion_ids)
+                                    replicas=self.cfg.loop.fusion_ids, epoch=self.clock.epoch)
+        if c is not None:
+            self.clock.heard_control(c.k, self.actuate(c.u))
         if c is not None and c.fid != self.cfg.fid and self.measured_k is not None \
                 and self.measured_k - MAX_GAP <= c.k <= self.measured_k:
             for rep in self.chains.add_origin(c.k, c.x, c.fid):  # restarts it proves
@@ -469,6 +477,7 @@ class Fusion:
                 self.release(time.monotonic())
                 return fused.control
         self.bus.publish(self.control_key, payload)
+        self.clock.heard_control(k, self.actuate(fused.control.u))
         return fused.control
 
     def moved(self, move: moving.Move) -> None:
@@ -515,6 +524,7 @@ class Fusion:
                         control.k)
         self.held = None
         self.bus.publish(self.control_key, payload)
+        self.clock.heard_control(control.k, self.actuate(control.u))
         return True
 
     def adopt_peer_state(self, replies: list[BusSample]) -> bool:

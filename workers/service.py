@@ -29,7 +29,7 @@ import numpy as np
 
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
-from pac.core import bank
+from pac.core import bank, model
 from pac.core.scenario import Hypothesis, Scenario
 from pac.runtime import LoopRef, RateLimitedLog
 from pac.wire.ticks import TickClock
@@ -216,7 +216,7 @@ class Worker:
             if m is None:
                 continue
             held = self.clock.epoch
-            if self.clock.observe(m.k, m.epoch, time.monotonic()):
+            if self.clock.observe(m.k, m.epoch, time.monotonic(), m.u_applied):
                 if held is not None and m.epoch != held:
                     self.filter.k = None
                     out.clear()
@@ -226,6 +226,18 @@ class Worker:
                     f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from epoch "
                     f"{self.clock.epoch}, tick {self.clock.k}", reason=self.clock.refusal))
         return out
+
+    def on_controls(self, samples: list[BusSample]) -> None:
+        """The replicas' controls: the evidence of the plant's clock
+        (``TickClock.heard_control``: a measurement that applied one is credible)."""
+        u_max = self.cfg.loop.scenario.u_max
+        for sample in samples:
+            c = wire.try_decode_replica(wire.decode_fusion_control, sample.key, sample.payload,
+                                        None, run=self.cfg.loop.run_id, bounds=self.bounds,
+                                        replicas=self.cfg.loop.fusion_ids,
+                                        epoch=self.clock.epoch)
+            if c is not None:
+                self.clock.heard_control(c.k, float(model.saturate(c.u, u_max)))
 
     def resync(self, k: int) -> None:
         """Hand-off: adopt the fused estimate x̂(j|j) of one of the run's fusion replicas.
@@ -312,7 +324,9 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
     """The worker's loop on its open bus, until ``stop`` is set (declares the token first)."""
     cfg, bus = worker.cfg, worker.bus
     # after the measurements: a probe that reaches this worker proves their route
-    with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes:
+    with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
+            bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
+                                maxsize=256) as controls:
         bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, worker.wid))
         log.info("worker %s (J=%g, C=%g) up, run %s", worker.wid, worker.filter.hypothesis.J,
                  worker.filter.hypothesis.C, cfg.loop.run_id)
@@ -320,6 +334,7 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
             for probe in probes.drain():
                 worker.on_probe(probe.payload)
             first = measurements.get(timeout=0.1)
+            worker.on_controls(controls.drain())
             if first is None:
                 continue
             # After a stall only the newest measurement matters; the gap is handed off.

@@ -311,7 +311,8 @@ class LoopView:
             self.run = m.run
         now = self._clock() if now is None else now
         held = self._clock_ticks.epoch
-        if self._clock_ticks.observe(m.k, m.epoch, now) and held not in (None, m.epoch):
+        if (self._clock_ticks.observe(m.k, m.epoch, now, m.u_applied)
+                and held not in (None, m.epoch)):
             self._reset_run()  # the plant started again: a new loop under the same run id
             self.run = m.run
             self._clock_ticks.observe(m.k, m.epoch, now)
@@ -359,6 +360,9 @@ class LoopView:
         """A fusion replica's control for tick k."""
         if not self._same_run(c.run):
             return
+        # the clock's evidence (pac.wire.ticks): as published; an observer does not know the
+        # scenario's actuator limit, so a saturated control is no evidence here
+        self._clock_ticks.heard_control(c.k, c.u)
         rep = self.replicas.setdefault(c.fid, ReplicaView(c.fid))
         rep.controls += 1
         rep.rejected_total += c.rejected

@@ -29,6 +29,10 @@ MAX_GAP: Final = 50
 #: longest gap between a live plant's measurements outside tick 0 and a moving bank's hold.
 EPOCH_SILENCE_S: Final = 3.0
 
+#: Controls kept per tick as evidence (:meth:`TickClock.heard_control`): two replicas' and a
+#: few forgeries beside them.
+CONTROLS_PER_TICK: Final = 8
+
 
 class TickClock:
     """The loop's current epoch and tick as the plant's measurements tell it.
@@ -42,6 +46,16 @@ class TickClock:
     clock: its tick 0 at once, any other tick once the next measurement of that epoch
     continues from it.
     :attr:`refusal` says why the last measurement was refused (None: taken, or a duplicate).
+
+    **Evidence.** While the held epoch is live, a jump is confirmed only by a *credible*
+    measurement: one whose ``u_applied`` is a control a replica published for the tick before
+    it (:meth:`heard_control`, as the actuator applies it). The plant applies a control of
+    tick k − 1 only if a replica published one, so a real jump carries that evidence (or, if
+    no replica published one, the plant's clock stands still until the held epoch goes
+    silent, and then the sequence that continues is followed without it); a forger's copies
+    of a measurement carry only the control of the tick they copied. So no pair of forged
+    measurements moves a live clock, and a clock moved wrongly while silent comes back to the
+    plant's sequence by a confirmed jump as soon as it is credible.
     """
 
     def __init__(self, max_gap: int = MAX_GAP, *, trust_first: bool = False,
@@ -56,6 +70,24 @@ class TickClock:
         self.unconfirmed = 0  # measurements ignored because nothing continued from them
         self.other_epoch = 0  # measurements of another epoch refused while the held one lives
         self.refusal: RejectReason | None = None
+        self.incredible = 0  # jumps refused for want of evidence (counted in unconfirmed too)
+        self.controls: dict[int, set[float]] = {}  # tick -> controls heard for it (applied)
+
+    def heard_control(self, k: int, u_applied: float) -> None:
+        """A control of tick ``k`` from one of the run's replicas, as the plant applies it
+        (saturated by the scenario's actuator limit): evidence for a jump to tick k + 1. Kept
+        for ticks within :attr:`max_gap` of the clock, at most :data:`CONTROLS_PER_TICK` per
+        tick (a flood of forged controls costs bounded memory)."""
+        ref = -1 if self.k is None else self.k
+        if not ref - self.max_gap <= k <= ref + self.max_gap:
+            return
+        got = self.controls.setdefault(k, set())
+        if len(got) < CONTROLS_PER_TICK:
+            got.add(u_applied)
+
+    def credible(self, k: int, u_applied: float) -> bool:
+        """Whether the measurement of tick ``k`` applied a control heard for tick k − 1."""
+        return u_applied in self.controls.get(k - 1, ())
 
     def start_before(self, k: int, epoch: int | None = None) -> None:
         """Take tick k − 1 as the clock, told by a trusted parent (the supervisor of a moving
@@ -63,13 +95,14 @@ class TickClock:
         (None: of the first epoch heard)."""
         self.k, self.candidate, self.epoch = k - 1, None, epoch
 
-    def observe(self, k: int, epoch: int, now: float) -> bool:
+    def observe(self, k: int, epoch: int, now: float, u_applied: float | None = None) -> bool:
         """True if tick ``k`` of ``epoch`` is now the loop's current tick (it continues from
         the clock, or it confirms a candidate). A stale or duplicate tick returns False and
         changes nothing; an unconfirmed one becomes the candidate (counted in
         :attr:`unconfirmed`, :attr:`refusal` ``tick``); another epoch's tick while the held
         epoch lives is refused (counted in :attr:`other_epoch`, :attr:`refusal` ``epoch``).
-        ``now`` is ``time.monotonic()``."""
+        ``now`` is ``time.monotonic()``; ``u_applied`` the measurement's, the evidence a live
+        clock needs for a jump (None: none)."""
         self.refusal = None
         if self.epoch is not None and epoch != self.epoch:
             if now - self.heard_at < self.silence:
@@ -87,14 +120,21 @@ class TickClock:
         if self.k is not None and self.k - self.max_gap <= k <= self.k:
             return False  # a duplicate or a late copy of a recent tick
         if self.candidate == (epoch, k - 1):
-            return self._take(k, epoch, now)  # confirmed: the plant's clock moved there
+            if (now - self.heard_at >= self.silence
+                    or (u_applied is not None and self.credible(k, u_applied))):
+                return self._take(k, epoch, now)  # confirmed: the plant's clock moved there
+            self.incredible += 1  # continues the candidate, without evidence: a candidate
         self.candidate = (epoch, k)
         self.unconfirmed += 1
         self.refusal = RejectReason.TICK
         return False
 
     def _take(self, k: int, epoch: int, now: float) -> bool:
+        if epoch != self.epoch:
+            self.controls.clear()
         self.k, self.epoch, self.candidate, self.heard_at = k, epoch, None, now
+        for old in [j for j in self.controls if not k - self.max_gap <= j <= k + self.max_gap]:
+            del self.controls[old]
         return True
 
 

@@ -132,6 +132,27 @@ def test_3_far_ahead_measurement_costs_at_most_two_ticks_in_real_time(case: str,
     assert o.missed <= 2, describe(o)
 
 
+def test_3_two_forged_consecutive_measurements_change_nothing_in_lockstep(
+        tmp_path: Path) -> None:
+    """Two copies of a real measurement with k + 500 and k + 501 (a jump that its next tick
+    would confirm): neither carries a control a replica published for its previous tick, so
+    no clock moves; lockstep equals the engine, nothing missed."""
+    o = run("measurements k+500, k+501 lockstep", tmp_path)
+    assert_finished(o)
+    assert_refused(o)
+
+
+def test_3_two_forged_consecutive_measurements_in_real_time(tmp_path: Path) -> None:
+    """The same in real time at speed 2: at most 2 missed ticks (a loaded machine can miss
+    one anywhere), and every worker fused on every tick from the attack on."""
+    o = run("measurements k+500, k+501 real time x2", tmp_path)
+    assert_finished(o)
+    assert o.missed <= 2, describe(o)
+    assert o.sim is not None
+    start = int(o.stats["measurement+500,+501"]["copied_tick"])
+    assert np.asarray(o.sim["alive"])[start:].all(), describe(o)
+
+
 def test_3_replay_of_a_previous_run_under_the_same_run_id_is_refused(tmp_path: Path) -> None:
     """A previous run's measurements, reports and controls (recorded by an outsider, same
     fixed run id, as manifests require) replayed into a fresh run, each at its tick: refused

@@ -17,6 +17,8 @@ import threading
 import numpy as np
 import pytest
 from conftest import plausible_report
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pac import wire
 from pac.bus import BusSample, MemoryNetwork
@@ -26,7 +28,13 @@ from pac.fusion.plausibility import ReportCheck
 from pac.fusion.service import Fusion, FusionConfig
 from pac.plant.service import Plant, PlantConfig, wait_for_peers
 from pac.runtime import LoopRef
-from pac.wire.ticks import MAX_GAP, ProgressClock, TickClock
+from pac.wire.ticks import (
+    CONTROLS_PER_TICK,
+    EPOCH_SILENCE_S,
+    MAX_GAP,
+    ProgressClock,
+    TickClock,
+)
 from pac.workers.hypothesis import HypothesisFilter
 from pac.workers.service import Worker, WorkerConfig
 
@@ -113,8 +121,8 @@ def test_out_of_range_fields_are_refused_by_name(sc: Scenario, decoder: object, 
 def test_tick_clock_ignores_an_isolated_jump_and_adopts_a_confirmed_one() -> None:
     c = TickClock()
 
-    def seen(k: int, clock: TickClock = c) -> bool:
-        return clock.observe(k, 7, 0.0)
+    def seen(k: int, clock: TickClock = c, *, u: float | None = None, now: float = 0.0) -> bool:
+        return clock.observe(k, 7, now, u)
 
     assert [seen(k) for k in range(5)] == [True] * 5
     assert not seen(4) and not seen(2)  # duplicate, late copy: no candidate
@@ -122,15 +130,62 @@ def test_tick_clock_ignores_an_isolated_jump_and_adopts_a_confirmed_one() -> Non
     assert not seen(4 + 999_999) and c.k == 4 and c.unconfirmed == 1  # isolated
     assert c.refusal is wire.RejectReason.TICK
     assert seen(5) and c.k == 5  # the real clock goes on
-    assert not seen(7) and seen(8) and c.k == 8  # one lost: a confirmed jump
-    assert not seen(100) and seen(101) and c.k == 101  # a confirmed jump
-    assert not seen(110) and not seen(112) and c.unconfirmed == 5  # no continuation
-    assert not seen(101 - MAX_GAP - 2) and seen(101 - MAX_GAP - 1)  # a jump back
-    assert c.k == 101 - MAX_GAP - 1
-    fresh = TickClock()  # a process joining a running loop
+    c.heard_control(7, 0.5)  # a replica's u(7): the plant applied it in z(8)
+    assert not seen(7, u=0.25) and seen(8, u=0.5) and c.k == 8  # one lost: a credible jump
+    c.heard_control(40, -1.0)
+    assert not seen(40) and seen(41, u=-1.0) and c.k == 41  # a credible jump
+    assert not seen(50) and not seen(52) and c.unconfirmed == 5  # no continuation
+    assert not seen(53) and c.refusal is wire.RejectReason.TICK  # no evidence: live, refused
+    # without evidence once the clock has been silent (EPOCH_SILENCE_S): a partition healed
+    assert seen(54, now=EPOCH_SILENCE_S) and c.k == 54
+    assert not seen(54 + MAX_GAP + 1) and seen(54 + MAX_GAP + 2, now=2 * EPOCH_SILENCE_S)
+    assert not seen(2) and seen(3, now=3 * EPOCH_SILENCE_S) and c.k == 3  # a jump back
+    fresh = TickClock()  # a process joining a running loop: silent, no evidence needed
     assert not seen(1234, fresh) and seen(1235, fresh) and fresh.k == 1235
     assert seen(0, TickClock()) and not seen(3, TickClock())
     assert seen(1234, TickClock(trust_first=True))  # an observer attaching mid-run
+
+
+def test_a_live_clock_takes_no_jump_without_a_control_that_the_plant_applied() -> None:
+    """The issue's attack: two copies of a real measurement with k + 500 and k + 501 carry
+    the u_applied of the tick they copied, which no replica published for k + 500: the live
+    clock refuses both and goes on; the plant's own next tick continues."""
+    c = TickClock()
+    for k in range(21):
+        c.heard_control(k, 0.1 * k)
+        assert c.observe(k, 7, 0.01 * k, 0.1 * (k - 1) if k else 0.0)
+    assert not c.observe(520, 7, 0.205, 1.9) and not c.observe(521, 7, 0.206, 1.9)
+    assert (c.k, c.incredible, c.refusal) == (20, 1, wire.RejectReason.TICK)
+    assert c.observe(21, 7, 0.21, 2.0) and c.k == 21
+    # a forged control beside the real one is kept, bounded per tick
+    for i in range(100):
+        c.heard_control(21, 1000.0 + i)
+    assert len(c.controls[21]) <= CONTROLS_PER_TICK
+    c.heard_control(10**6, 1.0)  # far from the clock: not kept
+    assert 10**6 not in c.controls
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 80), st.sampled_from([0.0, 1.0, 2.0]),
+                          st.booleans()), max_size=60))
+def test_a_live_clock_moves_only_by_one_or_by_evidence(
+        steps: list[tuple[int, float, bool]]) -> None:
+    """Whatever a forger sends (ticks, u_applied, controls), while the clock is live it moves
+    to the next tick, or to a tick whose u_applied is a control heard for the tick before it
+    (a jump back within MAX_GAP is a duplicate: it never moves the clock)."""
+    c = TickClock()
+    assert c.observe(0, 7, 0.0, 0.0)
+    for k, u, control in steps:
+        if control:
+            c.heard_control(k, u)
+            continue
+        before = c.k
+        assert before is not None
+        credible = u in c.controls.get(k - 1, set())
+        took = c.observe(k, 7, 0.0, u)
+        assert took == (c.k == k != before)
+        if took:
+            assert k == before + 1 or credible
 
 
 def test_tick_clock_refuses_another_epoch_while_its_own_lives() -> None:
