@@ -281,7 +281,7 @@ def test_the_duration_is_given_only_when_it_is_not_the_files() -> None:
     (["monitor"], f"monitor-{os.getpid()}"),
     (["monitor", "--secure", "certs"], "observer"),
     (["monitor", "--secure", "certs", "--identity", "operator"], "operator"),
-])
+], ids=["plain", "secure", "secure-identity"])  # ids without the pid: xdist workers agree
 def test_an_observer_token_id_is_its_identity_in_the_secure_profile(argv: list[str],
                                                                      token_id: str) -> None:
     """The access control lets an identity declare its own token only (pac/bus/security.py):
