@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from pac import wire
+from pac.core import moving
 from pac.core.scenario import Scenario
 from pac.deploy.supervisor import ProcessSpec, Supervisor
 
@@ -26,54 +27,126 @@ log = logging.getLogger("pac.deploy")
 #: SIGKILL a retired worker still up this long after its SIGTERM [s].
 RETIRE_TIMEOUT = 5.0
 
+#: Bank and control payloads queued between two :meth:`BankFollower.follow` calls; more are
+#: dropped (a flood; the replicas repeat their Bank every 10 ticks).
+MAX_QUEUED = 4096
+
 #: Builds the process of a newcomer: (its slot, θ's and id's, its join tick k + 1) → spec.
 NewcomerSpec = Callable[[wire.BankSlot, int], ProcessSpec]
 
 
 class BankFollower:
-    """Follows the run's Bank keys and acts on each move once (see the module docstring).
+    """Follows the run's Bank and control keys and acts on each verified move once (see the
+    module docstring).
 
-    :meth:`on_bank` is the zenoh callback (it only appends); :meth:`follow`, called from the
-    supervising thread, decodes what arrived and acts. ``moves`` holds what this follower did
-    per newcomer id (the conventions' move entry plus pids and the start time)."""
+    :meth:`on_bank` and :meth:`on_control` are the zenoh callbacks (they only append);
+    :meth:`follow`, called from the supervising thread, decodes what arrived and hands it to
+    a :class:`pac.core.moving.MoveVerifier` (the rule replayed on the posteriors each replica
+    publishes in its controls, docs/security.md "Forged bank moves"), then acts on its
+    verdicts: ``start`` starts the newcomer, ``confirm`` retires the retired worker, ``undo``
+    stops the newcomer again. A move is acted on here only if this supervisor runs the
+    retired worker. Nothing a Bank says makes it raise: every refusal is counted in
+    :attr:`refused` by reason (the wire's rejections too) and logged once per reason.
+    ``moves`` holds what this follower did per newcomer id (the conventions' move entry plus
+    pids and the start time)."""
 
     def __init__(self, scenario: Scenario, run_id: str, fusion_ids: list[str],
                  supervisor: Supervisor, newcomer: NewcomerSpec) -> None:
         self.scenario, self.run_id, self.fusion_ids = scenario, run_id, fusion_ids
         self.supervisor, self.newcomer = supervisor, newcomer
         self.bounds = wire.Bounds.for_scenario(scenario)
+        self.verifier = moving.MoveVerifier(scenario.hypotheses, scenario.bank, scenario.dt,
+                                            fusion_ids)
+        self.rejects = wire.RejectCounter()
         self.moves: dict[str, dict[str, Any]] = {}
-        self.seen: set[str] = set()  # newcomer ids of every move seen, acted on here or not
-        self._payloads: list[bytes] = []
+        self.seen: set[str] = set()  # newcomer ids of every verified move, acted on here or not
+        self._banks: list[tuple[str, bytes]] = []
+        self._controls: list[tuple[str, bytes]] = []
+        self._logged: set[str] = set()
         self._lock = threading.Lock()
 
     def on_bank(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
         with self._lock:
-            self._payloads.append(bytes(payload))
+            if len(self._banks) < MAX_QUEUED:
+                self._banks.append((key, bytes(payload)))
+
+    def on_control(self, key: str, payload: bytes) -> None:  # zenoh thread: no bus calls
+        with self._lock:
+            if len(self._controls) < MAX_QUEUED:
+                self._controls.append((key, bytes(payload)))
+
+    @property
+    def refused(self) -> dict[str, int]:
+        """Refused Banks and moves by reason: the wire's (``mismatch``, ``admission``, ...)
+        and the verifier's (``id``, ``slot``, ``rate``, ``rule``, ``unverified``)."""
+        return {**self.rejects.snapshot(), **self.verifier.refused}
 
     def follow(self) -> None:
         with self._lock:
-            payloads, self._payloads = self._payloads, []
-        for payload in payloads:
-            b = wire.try_decode(wire.decode_bank, payload, None, run=self.run_id,
-                                bounds=self.bounds)
-            if b is None or b.fid not in self.fusion_ids or b.move is None:
-                continue
-            if b.move.added.id not in self.seen:
-                self.seen.add(b.move.added.id)
-                if f"worker-{b.move.retired.id}" in self.supervisor.names():
-                    self.apply(b.move)
+            banks, self._banks = self._banks, []
+            controls, self._controls = self._controls, []
+        run, bounds, fids = self.run_id, self.bounds, self.fusion_ids
+        for key, payload in controls:
+            c = wire.try_decode_replica(wire.decode_fusion_control, key, payload, None, run=run,
+                                        bounds=bounds, replicas=fids)
+            if c is not None and not c.fallback:
+                self.verifier.posterior(c.fid, c.k, c.posterior)
+        self._act()
+        for key, payload in banks:
+            b = wire.try_decode_replica(wire.decode_bank, key, payload, self.rejects, run=run,
+                                        bounds=bounds, replicas=fids)
+            if b is not None and b.move is not None:
+                refusal = self.verifier.claim(b.fid, wire.core_move(b.move))
+                if refusal is not None:
+                    self._log_refusal(refusal, b)
+            self._act()
+        for reason in self.rejects.snapshot():
+            self._log_refusal(reason, None)
 
-    def apply(self, move: wire.BankMove) -> None:
-        added, retired = move.added, move.retired
+    def _act(self) -> None:
+        before = dict(self.verifier.refused)
+        for action, move in self.verifier.step():
+            if action == "start":
+                self.seen.add(move.added.id)
+            ours = f"worker-{move.retired.id}" in self.supervisor.names()
+            if ours or move.added.id in self.moves:  # this host runs the slot
+                getattr(self, f"_{action}")(move)
+        for reason, n in self.verifier.refused.items():
+            if n > before.get(reason, 0):
+                self._log_refusal(reason, None)
+
+    def _log_refusal(self, reason: str, bank: wire.Bank | None) -> None:
+        if reason not in self._logged:
+            self._logged.add(reason)
+            log.warning("bank: a move refused (%s)%s; further refusals are counted, not logged",
+                        reason, "" if bank is None else f": {bank.move} from {bank.fid!r}")
+
+    def _start(self, move: moving.Move) -> None:
+        added = move.added
         t0 = time.monotonic()
-        pid = self.supervisor.add(self.newcomer(added, move.k + 1))
-        old = self.supervisor.retire(f"worker-{retired.id}", RETIRE_TIMEOUT)
-        log.info("bank move of tick %d: %s (J=%g, C=%g) started as pid %s in %.3f s; %s "
-                 "(pid %s) retired", move.k, added.id, added.J, added.C, pid,
-                 time.monotonic() - t0, retired.id, old)
+        try:
+            pid = self.supervisor.add(self.newcomer(wire.bank_slot(added), move.k + 1))
+        except ValueError as exc:  # a process of that name exists: nothing started
+            log.warning("bank move of tick %d: %s not started: %s", move.k, added.id, exc)
+            return
         self.moves[added.id] = {
             "run": 0, "k": move.k, "t_s": move.k * self.scenario.dt, "kind": move.kind,
             "index": move.index, "added": {"id": added.id, "J": added.J, "C": added.C},
-            "retired": {"id": retired.id, "J": retired.J, "C": retired.C},
-            "pid": pid, "retired_pid": old, "started_s": time.monotonic() - t0}
+            "retired": {"id": move.retired.id, "J": move.retired.J, "C": move.retired.C},
+            "pid": pid, "retired_pid": None, "started_s": time.monotonic() - t0}
+        log.info("bank move of tick %d: %s (J=%g, C=%g) started as pid %s in %.3f s",
+                 move.k, added.id, added.J, added.C, pid, time.monotonic() - t0)
+
+    def _confirm(self, move: moving.Move) -> None:
+        old = self.supervisor.retire(f"worker-{move.retired.id}", RETIRE_TIMEOUT)
+        if move.added.id in self.moves:
+            self.moves[move.added.id]["retired_pid"] = old
+        log.info("bank move of tick %d confirmed: %s (pid %s) retired", move.k,
+                 move.retired.id, old)
+
+    def _undo(self, move: moving.Move) -> None:
+        pid = self.supervisor.retire(f"worker-{move.added.id}", RETIRE_TIMEOUT)
+        self.moves.pop(move.added.id, None)
+        self.seen.discard(move.added.id)
+        log.warning("bank move of tick %d refuted by the posterior of its tick: newcomer %s "
+                    "(pid %s) stopped, %s kept", move.k, move.added.id, pid, move.retired.id)

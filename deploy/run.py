@@ -295,6 +295,9 @@ class DistributedRun:
                                          self.cfg.fusion_ids, self.supervisor,
                                          self.newcomer_spec)
                 self.bus.subscribe(wire.fusion_banks_expr(self.cfg.vehicle), self.bank.on_bank)
+                # the replicas' posteriors, on which the follower replays the rule
+                self.bus.subscribe(wire.fusion_controls_expr(self.cfg.vehicle),
+                                   self.bank.on_control)
             self.supervisor.start()
         except BaseException:
             self.close()

@@ -36,6 +36,7 @@ import numpy as np
 
 from pac import files, wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
+from pac.core import moving
 from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
 from pac.plant.schedule import HeadingSchedule
@@ -132,7 +133,7 @@ class Recorder:
         self.path = path
         self.latencies = LatencyRing()
         self.moves: dict[str, dict[str, Any]] = {}  # newcomer id -> the move, as summarized
-        self._bank_ticks: dict[str, set[int]] = {}  # fid -> ticks of the banks recorded
+        self.slots = [[h.id, h.J, h.C] for h in sc.hypotheses]  # the verified bank in force
         self.error: files.OutputError | None = None
         self._file: BinaryIO | None = None
         if path is not None:
@@ -159,14 +160,12 @@ class Recorder:
             with contextlib.suppress(OSError):
                 f.close()
 
-    def add_bank(self, bank: wire.Bank, dt: float) -> None:
-        """A replica's bank from tick ``bank.k`` (recorded once per replica and tick)."""
-        seen = self._bank_ticks.setdefault(bank.fid, set())
-        if bank.k not in seen:
-            seen.add(bank.k)
-            self._frame({"bank": [bank.fid, bank.k, [[s.id, s.J, s.C] for s in bank.slots]]})
-        mv = bank.move
-        if mv is not None and mv.added.id not in self.moves:
+    def add_move(self, mv: moving.Move, dt: float) -> None:
+        """A move the plant verified (:class:`pac.core.moving.MoveVerifier`): its bank from
+        tick ``mv.k + 1``, recorded as the one bank history of the record (fid "")."""
+        self.slots[mv.index] = [mv.added.id, mv.added.J, mv.added.C]
+        self._frame({"bank": ["", mv.k + 1, [list(s) for s in self.slots]]})
+        if mv.added.id not in self.moves:
             self.moves[mv.added.id] = {
                 "run": 0, "k": mv.k, "t_s": mv.k * dt, "kind": mv.kind, "index": mv.index,
                 "added": {"id": mv.added.id, "J": mv.added.J, "C": mv.added.C},
@@ -221,8 +220,9 @@ def read_record(path: Path) -> PlantRecord:
     A tick without a control (``missed``) holds NaN in ``x_hat`` and ``posterior`` (no
     estimate existed: a gap, not a zero), ``alive`` False and in ``u`` the control the plant
     held. A moving bank's columns are its slots: ``posterior`` and ``alive`` per slot, and
-    ``bank_J``, ``bank_C`` (S, N) the θ of slot n at tick k, from the bank of the replica
-    whose control was applied. A frame cut short by a full disk ends the read; everything
+    ``bank_J``, ``bank_C`` (S, N) the θ of slot n at tick k, from the record's banks: the
+    moves the plant verified (:class:`pac.core.moving.MoveVerifier`); a control naming an id
+    outside them leaves its tick NaN. A frame cut short by a full disk ends the read; everything
     before it is kept."""
     header: dict[str, Any] | None = None
     rows: list[list[Any]] = []
@@ -268,6 +268,7 @@ def record_arrays(header: dict[str, Any], rows: list[list[Any]],
         N = len(initial)
         post, alive = np.full((S, N), np.nan), np.zeros((S, N), dtype=bool)
         x_hat, bank_J, bank_C = np.full((S, 3), np.nan), np.empty((S, N)), np.empty((S, N))
+        unplaced = 0  # ticks whose control names ids outside the recorded bank
         for k, c in enumerate(controls):
             fid = "" if c is None else c[0]
             entries = history.get(fid) or next(iter(history.values()), [(0, initial)])
@@ -276,7 +277,14 @@ def record_arrays(header: dict[str, Any], rows: list[list[Any]],
                 if start <= k:
                     slots = s
             bank_J[k], bank_C[k] = [s[1] for s in slots], [s[2] for s in slots]
-            p, a, x = control_arrays([s[0] for s in slots], [applied[k]], first_tick=k)
+            try:
+                p, a, x = control_arrays([s[0] for s in slots], [applied[k]], first_tick=k)
+            except ValueError as exc:  # a control over a bank no verified move made
+                if not unplaced:
+                    log.warning("record: a control outside the verified bank (%s): its "
+                                "tick's posterior is left NaN", exc)
+                unplaced += 1
+                continue
             post[k], alive[k], x_hat[k] = p[0], a[0], x[0]
         bank = {"bank_J": bank_J, "bank_C": bank_C}
     col = list(zip(*rows, strict=True)) if rows else [()] * 12
@@ -336,6 +344,10 @@ class Plant:
         self.progress_at = -math.inf  # when the progress key was last published [monotonic s]
         self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
         self.moved_at: set[int] = set()  # ticks at which a replica decided a move
+        sc = cfg.loop.scenario
+        self.bank_check = (  # a moving bank's moves, verified (docs/protocol.md §6.9)
+            moving.MoveVerifier(sc.hypotheses, sc.bank, sc.dt, cfg.loop.fusion_ids)
+            if sc.bank.moving else None)
         self.schedule = HeadingSchedule()  # the operator's heading commands by tick
         self._command_budget, self._command_t = cfg.commands_per_s, time.monotonic()
         self.ratelog = RateLimitedLog(log)
@@ -372,6 +384,8 @@ class Plant:
             self.rejects.record(wire.WireError(f"FusionControl.k: {c.k} ahead of tick {k}",
                                                reason=wire.RejectReason.TICK))
             return None
+        if self.bank_check is not None and not c.fallback:
+            self.bank_check.posterior(c.fid, c.k, c.posterior)
         content = (c.u, c.x, tuple(c.posterior.items()), c.alive, c.fallback)
         first = self.seen.setdefault((c.k, c.fid), content)
         if first != content:
@@ -385,16 +399,26 @@ class Plant:
         return c
 
     def on_banks(self, samples: list[BusSample]) -> None:
-        """The run's replicas' banks (a moving bank): for the record and the hold."""
+        """The run's replicas' banks (a moving bank): each move verified against the rule
+        replayed on the replicas' posteriors (docs/security.md, "Forged bank moves"); a move
+        started extends the lockstep hold of its tick, a confirmed one enters the record."""
+        if self.bank_check is None:
+            return
         for sample in samples:
             b = wire.try_decode_replica(wire.decode_bank, sample.key, sample.payload,
                                         self.rejects, run=self.cfg.loop.run_id,
                                         bounds=self.bounds, replicas=self.cfg.loop.fusion_ids,
                                         epoch=self.epoch)
-            if b is not None:
-                self.recorder.add_bank(b, self.cfg.loop.scenario.dt)
-                if b.move is not None:
-                    self.moved_at.add(b.move.k)
+            if b is not None and b.move is not None:
+                reason = self.bank_check.claim(b.fid, wire.core_move(b.move))
+                if reason is not None:
+                    self.ratelog.warning("bank", "a bank move of tick %d from %s refused "
+                                         "(%s)", b.move.k, b.fid, reason)
+        for action, move in self.bank_check.step():
+            if action == "start":
+                self.moved_at.add(move.k)
+            elif action == "confirm":
+                self.recorder.add_move(move, self.cfg.loop.scenario.dt)
 
     def wait_control(self, controls: EventQueue[BusSample], banks: EventQueue[BusSample] | None,
                      k: int, published: float) -> wire.FusionControl | None:
@@ -481,6 +505,11 @@ class Plant:
         self._command_budget -= 1.0
         return True
 
+    def bank_refused(self) -> dict[str, int]:
+        """A moving bank's refused moves by the verifier's reason, as ``bank_<reason>``."""
+        return {} if self.bank_check is None else {
+            f"bank_{r}": n for r, n in self.bank_check.refused.items()}
+
     def summary(self) -> dict[str, Any]:
         ring = self.recorder.latencies
         lat = ring.window()
@@ -489,7 +518,7 @@ class Plant:
             "ticks": self.stats.ticks, "missed_ticks": self.stats.missed,
             "duplicate_controls": self.stats.duplicates, "fallback_ticks": self.stats.fallbacks,
             "conflicts": self.stats.conflicts, "heading_commands": self.stats.commands,
-            "rejected": self.rejects.snapshot(), "latency_s": pct,
+            "rejected": {**self.rejects.snapshot(), **self.bank_refused()}, "latency_s": pct,
             "latency_max_s": ring.max,
             "waited_for_peers_s": self.stats.waited_s,
             **({"bank_moves": sorted(self.recorder.moves.values(), key=lambda m: m["k"])}
@@ -574,6 +603,8 @@ def main(cfg: PlantConfig, stop: threading.Event,
             control = plant.wait_control(controls, banks, k, published)
             latency = time.monotonic() - published if control is not None else None
             plant.finish_tick(k, z, psi, control, latency, published)
+            if banks is not None:  # a moving bank: verify the moves of the ticks so far
+                plant.on_banks(banks.drain())
             if control is None:
                 log.warning("tick %d: no control by the deadline, holding u = %.4g", k,
                             plant.vehicle.u_prev)

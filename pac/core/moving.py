@@ -29,7 +29,7 @@ moving bank equals the engine.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -214,3 +214,225 @@ def at_dwell(state: BankState, leader: int, k: int, p: Sequence[float], rule: Ba
     move = Move(k=k, index=index, added=added, retired=slots[index], kind=kind)
     slots[index] = added
     return BankState(tuple(slots), leader, 0, state.added + 1), move
+
+
+# ----------------------------------------------------------------------------- verification
+
+#: Why a verifier refuses a published move (the keys of :attr:`MoveVerifier.refused`).
+RefuseReason = Literal["replica", "id", "slot", "rate", "rule", "unverified"]
+
+#: Ticks of a replica's published posterior a verifier keeps beyond the dwell.
+KEPT_TICKS = 64
+
+#: A move claimed on a window the verifier cannot replay (an incomplete or conflicting
+#: posterior) waits this many ticks of its replica's posteriors past ``move.k`` for the other
+#: live replicas to publish the same move.
+AGREEMENT_TICKS = 3
+
+#: Replicas a verifier told no replica set follows (the first fids whose posteriors come).
+MAX_REPLICAS = 16
+
+#: Claims a verifier keeps undecided at once; one more is refused (``rate``).
+MAX_CLAIMS = 8
+
+
+def same_move(a: Move, b: Move) -> bool:
+    """Whether two moves are one decision (tick, slot, kind, the added and retired θ)."""
+    return (a.k == b.k and a.index == b.index and a.kind == b.kind
+            and a.added.id == b.added.id and a.retired.id == b.retired.id
+            and _close(a.added.J, b.added.J) and _close(a.added.C, b.added.C)
+            and _close(a.retired.J, b.retired.J) and _close(a.retired.C, b.retired.C))
+
+
+def replay(slots: Sequence[Slot], added: int, posteriors: Sequence[Sequence[float]], k: int,
+           rule: BankRule, dt: float) -> tuple[BankState, Move | None]:
+    """The rule over the posteriors of the ticks ``k − len(posteriors) + 1 .. k`` (slot order),
+    from a bank with no streak: what a replica that runs :func:`decide` on those posteriors
+    holds after tick ``k`` and the move it decides there, if any. Over the dwell's window it
+    is the decision of ``k`` (a streak that reached the dwell restarts, so a move's streak
+    spans exactly the dwell)."""
+    state = BankState(tuple(slots), added=added)
+    move = None
+    for j, p in enumerate(posteriors, start=k - len(posteriors) + 1):
+        state, move = decide(state, j, p, rule, dt)
+    return state, move
+
+
+Action = Literal["start", "confirm", "undo"]
+
+
+class MoveVerifier:
+    """Which of the moves the run's replicas publish to carry out (docs/security.md, "Forged
+    bank moves").
+
+    It follows each replica's published posteriors (its controls' p(k), ``posterior``) and
+    the moves it claims (its Bank's ``move``), and verifies a claim of tick k against its own
+    bank (the moves it accepted, from the scenario's): the added id is the next
+    ``m<added + 1>`` and not in the bank, the retired slot is the bank's slot ``index``, the
+    claim comes at least a dwell after the previous move (the rule's own rate), and the rule
+    :func:`replay`-ed on that replica's posteriors of the dwell's window decides exactly that
+    move. The posterior of k itself comes last: in lockstep the replica holds the control of
+    k until the newcomer is up (docs/protocol.md §6.9). So a claim whose window up to k − 1
+    shows the leader's streak one tick short of the dwell and the move the rule makes from it
+    is ``start``-ed (start the newcomer), then ``confirm``-ed (retire the retired worker) or
+    ``undo``-ne (stop the newcomer) on the posterior of k. A window the verifier cannot replay
+    (a hypothesis missing from a posterior: a held or late worker; two different posteriors of
+    one tick) is accepted only if every live replica (one that published a posterior in the
+    window) claims the same move. Everything refused is counted in :attr:`refused` by reason.
+    """
+
+    def __init__(self, initial: Sequence[HasTheta], rule: BankRule, dt: float,
+                 replicas: Sequence[str] | None) -> None:
+        self.rule, self.dt = rule, dt
+        self.dwell = rule.dwell_ticks(dt)
+        self.open = replicas is None  # any fid is a replica, up to MAX_REPLICAS of them
+        self.replicas = tuple(replicas or ())
+        self.bank = BankState.initial(initial)
+        self.last_k: int | None = None  # tick of the last move started
+        self.started: Move | None = None  # a move started, awaiting the posterior of its tick
+        self.accepted: list[Move] = []
+        self.refused: dict[str, int] = {}
+        self._posteriors: dict[str, dict[int, dict[str, float] | None]] = {
+            f: {} for f in self.replicas}  # fid -> k -> p (None: conflicting copies)
+        self._claims: list[tuple[str, Move]] = []  # (fid, move) claimed, not yet decided
+
+    def posterior(self, fid: str, k: int, p: Mapping[str, float]) -> None:
+        """A replica's published posterior p(k) (a control's ``posterior``)."""
+        if self.open and fid not in self.replicas and len(self.replicas) < MAX_REPLICAS:
+            self.replicas += (fid,)
+            self._posteriors[fid] = {}
+        store = self._posteriors.get(fid)
+        if store is None:
+            return
+        post = dict(p)
+        if k in store and store[k] != post:
+            store[k] = None  # two different posteriors of one tick: that tick is not replayed
+        else:
+            store.setdefault(k, post)
+        while len(store) > self.dwell + KEPT_TICKS:
+            del store[min(store)]
+
+    def claim(self, fid: str, move: Move) -> RefuseReason | None:
+        """A replica's published move: refused at once (the reason, counted) or kept for
+        :meth:`step` (None; a copy of a move already taken is dropped silently)."""
+        if fid not in self.replicas:
+            return self._refuse("replica")
+        if self._taken(move) or (fid, move) in self._claims:
+            return None  # the move in force, repeated or from another replica
+        if self.started is not None:
+            return self._refuse("rate")  # one move at a time
+        ids = self.bank.ids
+        if move.added.id != f"{ADDED_ID_PREFIX}{self.bank.added + 1}" or move.added.id in ids:
+            return self._refuse("id")
+        if not (0 <= move.index < len(ids) and ids[move.index] == move.retired.id
+                and _close(self.bank.slots[move.index].J, move.retired.J)
+                and _close(self.bank.slots[move.index].C, move.retired.C)):
+            return self._refuse("slot")
+        if len(self._claims) >= MAX_CLAIMS or (self.last_k is not None
+                                               and move.k < self.last_k + self.dwell):
+            return self._refuse("rate")
+        if move.k < self.dwell - 1:
+            return self._refuse("rule")
+        self._claims.append((fid, move))
+        return None
+
+    def step(self) -> list[tuple[Action, Move]]:
+        """What to do now about the started move and the claims, in order."""
+        out: list[tuple[Action, Move]] = []
+        if self.started is not None:
+            verdict = self._verdict(self.started, full=True)
+            if verdict == "confirm":
+                out.append(("confirm", self._accept(self.started)))
+            elif verdict == "refuse":
+                out.append(("undo", self._undo(self.started)))
+        for fid, move in list(self._claims):
+            if self._taken(move):
+                self._claims.remove((fid, move))
+                continue
+            if self.started is not None:
+                continue  # one move at a time: decided once the started one is
+            verdict = self._verdict(move, full=False, fid=fid)
+            if verdict == "wait":
+                continue
+            self._claims.remove((fid, move))
+            if verdict == "refuse":
+                continue
+            self.started, self.last_k = move, move.k
+            out.append(("start", move))
+            if verdict == "confirm":
+                out.append(("confirm", self._accept(move)))
+        return out
+
+    def _taken(self, move: Move) -> bool:
+        """Whether ``move`` is the started or the last accepted move."""
+        return any(m is not None and same_move(move, m)
+                   for m in (self.started, self.accepted[-1] if self.accepted else None))
+
+    def _verdict(self, move: Move, *, full: bool, fid: str | None = None
+                 ) -> Literal["wait", "start", "confirm", "refuse"]:
+        """Replay the rule for ``move``: a claim on its replica ``fid``'s posteriors up to
+        ``move.k`` (``start`` on those up to k − 1 alone), a started move (``full``) on any
+        replica's up to ``move.k``."""
+        ids = self.bank.ids
+        window = range(move.k - self.dwell + 1, move.k + 1)
+        for f in [fid] if fid is not None else self.replicas:
+            ps = [self._posteriors[f].get(j) for j in window]
+            if not all(self._complete(p) for p in ps[:-1]):
+                continue
+            rows = [[p[i] for i in ids] for p in ps if p is not None]
+            if self._complete(ps[-1]):  # the whole window: the decision of k itself
+                _, mv = replay(self.bank.slots, self.bank.added, rows, move.k, self.rule,
+                               self.dt)
+                return "confirm" if mv is not None and same_move(mv, move) else self._no("rule")
+            if full or ps[-1] is not None:
+                continue
+            # up to k − 1: the leader's streak one tick short of the dwell, and its move
+            st, _ = replay(self.bank.slots, self.bank.added, rows, move.k - 1, self.rule,
+                           self.dt)
+            if self.dwell > 1 and st.streak != self.dwell - 1:
+                return self._no("rule")
+            last = self._last(f, move.k)
+            leader = st.leader if self.dwell > 1 else int(np.argmax(last))
+            _, mv = at_dwell(st, leader, move.k, last, self.rule)
+            return "start" if mv is not None and same_move(mv, move) else self._no("rule")
+        newest = max(max(self._posteriors[f], default=-1) for f in self.replicas)
+        if full:  # its tick came with no replayable posterior (a held worker): phase 1 stands
+            return "confirm" if newest >= move.k + AGREEMENT_TICKS else "wait"
+        live = [f for f in self.replicas if any(j in self._posteriors[f] for j in window)]
+        if live and all(any(g == f and same_move(m, move) for g, m in self._claims)
+                        for f in live):
+            return "confirm"  # not replayable, but every live replica claims it
+        return self._no("unverified") if newest >= move.k + AGREEMENT_TICKS else "wait"
+
+    def _complete(self, p: dict[str, float] | None) -> bool:
+        """Whether a stored posterior is one the rule can be replayed on: over every slot."""
+        return p is not None and set(p) == set(self.bank.ids)
+
+    def _last(self, fid: str, k: int) -> list[float]:
+        """``fid``'s posterior of tick k − 1 in slot order (uniform without one)."""
+        p = self._posteriors[fid].get(k - 1)
+        ids = self.bank.ids
+        if p is None or not self._complete(p):
+            return [1 / len(ids)] * len(ids)
+        return [p[i] for i in ids]
+
+    def _no(self, reason: RefuseReason) -> Literal["refuse"]:
+        self._refuse(reason)
+        return "refuse"
+
+    def _refuse(self, reason: RefuseReason) -> RefuseReason:
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+        return reason
+
+    def _accept(self, move: Move) -> Move:
+        slots = list(self.bank.slots)
+        slots[move.index] = move.added
+        self.bank = BankState(tuple(slots), added=self.bank.added + 1)
+        self.accepted.append(move)
+        self.started = None
+        return move
+
+    def _undo(self, move: Move) -> Move:
+        self.started = None
+        self.last_k = self.accepted[-1].k if self.accepted else None
+        return move

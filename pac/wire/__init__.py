@@ -111,6 +111,7 @@ from pac.wire.messages import (
     bank_slot,
     bank_snapshot,
     bank_state,
+    core_move,
 )
 from pac.wire.rejects import RejectCounter, RejectReason, WireError
 
@@ -159,6 +160,7 @@ __all__ = [
     "bank_snapshot",
     "bank_state",
     "check_bounds",
+    "core_move",
     "decode_any",
     "decode_bank",
     "decode_fusion_control",

@@ -303,6 +303,13 @@ def bank_state(snapshot: BankSnapshot) -> moving.BankState:
                             snapshot.leader, snapshot.streak, snapshot.added)
 
 
+def core_move(move: BankMove) -> moving.Move:
+    """The :class:`pac.core.moving.Move` of a wire move."""
+    return moving.Move(k=move.k, index=move.index, kind=move.kind,
+                       added=moving.Slot(move.added.id, move.added.J, move.added.C),
+                       retired=moving.Slot(move.retired.id, move.retired.J, move.retired.C))
+
+
 def bank_slot(slot: moving.Slot) -> BankSlot:
     """The wire form of a :class:`pac.core.moving.Slot`."""
     return BankSlot(id=slot.id, J=float(slot.J), C=float(slot.C))
