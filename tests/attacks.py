@@ -781,6 +781,78 @@ def start_stall(dr: DistributedRun, tracker: TickTracker, name: str, *, at_tick:
     return Attack(f"stall-{name}", body)
 
 
+# 12. bank moves ----------------------------------------------------------------------------
+
+def _bank(run_id: str, k: int, fid: str, slots: list[dict[str, Any]], index: int,
+          added: dict[str, Any], n_added: int) -> bytes:
+    """A Bank of ``fid`` from tick k + 1 whose move of tick k puts ``added`` in slot
+    ``index`` (its slots the move applied to ``slots``, where that keeps their ids distinct)."""
+    after = [dict(sl) for sl in slots]
+    if added["id"] not in {sl["id"] for sl in slots}:
+        after[index] = dict(added)
+    return pack({"v": 1, "run": run_id, "k": k + 1, "fid": fid, "slots": after, "leader": 0,
+                 "streak": 0, "added": n_added,
+                 "move": {"k": k, "kind": "extend", "index": index, "added": dict(added),
+                          "retired": dict(slots[index])}})
+
+
+def start_forged_banks(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
+                       initial: Sequence[dict[str, Any]], at_ticks: Sequence[int],
+                       timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """At each of ``at_ticks``, as soon as its measurement is seen, forged moves of that tick
+    on the replicas' Bank keys, built on the bank in force (the replicas' own Banks, which the
+    attacker follows; ``initial`` before any): retire the true worker (slot 0: j1, the truth
+    of sim3's first 30 s) for the next ``m<n>``; an unknown added id (``x<k>``); an unknown
+    retired id (``j9``); an added id that exists (slot 1's); the next ``m<n>`` on
+    ``fusion/a/bank`` saying fid ``b``; ten moves in a row (``m<n>`` … ``m<n+9>``, each
+    retiring another slot) on ``fusion/b/bank``."""
+
+    def body(a: Attack) -> None:
+        latest: dict[str, Any] = {"slots": [dict(sl) for sl in initial], "added": 0}
+        own: set[bytes] = set()  # the attacker's own forgeries, which it receives too
+
+        def publish(key_fid: str, payload: bytes) -> None:
+            own.add(payload)
+            bus.publish(wire.fusion_bank_key(V, key_fid), payload)
+
+        def on_bank(key: str, payload: bytes) -> None:  # zenoh thread: bookkeeping only
+            if bytes(payload) in own:
+                return
+            m = unpack(payload)  # a replica's Bank: well-formed
+            if m.get("run") == run_id and m.get("added", -1) >= latest["added"]:
+                latest.update(slots=m["slots"], added=m["added"])
+
+        a.handles.append(bus.subscribe(wire.fusion_banks_expr(V), on_bank))
+        sent: list[int] = []
+        for at in at_ticks:
+            if not _wait_start(a, tracker, at, timeout):
+                return
+            k, slots, n = tracker.tick, list(latest["slots"]), int(latest["added"])
+            J0, C = float(slots[0]["J"]), float(slots[0]["C"])
+            nxt = {"id": f"m{n + 1}", "J": 5.0 * J0, "C": C}
+            forged = [
+                ("a", "a", 0, nxt),  # retire the true worker
+                ("a", "a", 1, {"id": f"x{k}", "J": 3.0 * J0, "C": C}),  # unknown added id
+                ("b", "b", 2, {"id": slots[1]["id"], "J": 7.0 * J0, "C": C}),  # exists
+                ("a", "b", 2, nxt),  # key fid a, payload fid b
+            ]
+            for key_fid, fid, index, added in forged:
+                publish(key_fid, _bank(run_id, k, fid, slots, index, added, n + 1))
+            unknown = [dict(sl) for sl in slots]
+            unknown[1] = {"id": "j9", "J": 4.5 * J0, "C": C}  # a retired id not in the bank
+            publish("a", _bank(run_id, k, "a", unknown, 1,
+                               {"id": f"m{n + 1}", "J": 0.3 * J0, "C": C}, n + 1))
+            for i in range(10):  # ten moves in a row
+                publish("b", _bank(
+                    run_id, k, "b", slots, i % len(slots),
+                    {"id": f"m{n + 1 + i}", "J": (1.5 + 0.5 * i) * J0, "C": C}, n + 1 + i))
+            a.count("sent", 15)
+            sent.append(k)
+        a.stats["forged_ticks"] = sent
+
+    return Attack("banks", body)
+
+
 # ----------------------------------------------------------------------------- measuring
 
 
@@ -841,17 +913,25 @@ class RssSampler:
 
 @functools.lru_cache(maxsize=8)
 def engine_reference(duration: float, seed: int = SEED,
-                     command: tuple[int, float] | None = None) -> dict[str, np.ndarray]:
-    """The in-process engine's trajectory of sim1 over ``duration`` for ``seed`` (README, "The
-    distributed loop": a fault-free lockstep run equals it to 1e-9). ``command`` (k, ψ): an
+                     command: tuple[int, float] | None = None, name: str = "sim1"
+                     ) -> dict[str, np.ndarray]:
+    """The in-process engine's trajectory of scenario ``name`` over ``duration`` for ``seed``
+    (README, "The distributed loop": a fault-free lockstep run equals it to 1e-9; a moving
+    bank's too, its posterior per slot: docs/moving-bank.md). ``command`` (k, ψ): an
     operator's command applied from tick k, which holds to the end (the plant's override,
     docs/protocol.md §6.6), as the scenario's own schedule."""
-    sc = scenario.load("sim1").with_duration(duration)
+    sc = scenario.load(name).with_duration(duration)
     if command is not None:
         k, psi = command
         steps = tuple(c for c in sc.command if sc.tick_of(c[0]) < k)
         sc = dataclasses.replace(sc, command=(*steps, (k * sc.dt, psi)), square_wave=None)
     return dict(simulate(sc, mc=1, seed=seed, compare=False).arrays)
+
+
+def engine_moves(duration: float, seed: int = SEED, name: str = "sim3") -> list[dict[str, Any]]:
+    """The moves of a moving bank's engine run (its ``summary["bank"]["moves"]``)."""
+    sc = scenario.load(name).with_duration(duration)
+    return list(simulate(sc, mc=1, seed=seed, compare=False).summary["bank"]["moves"])
 
 
 @dataclass
@@ -861,6 +941,7 @@ class Outcome:
     case: str
     lockstep: bool
     duration: float = DURATION_S
+    scenario: str = "sim1"
     finished: bool = False  # the plant exited within the bound
     exit_code: int | None = None
     error: str | None = None  # the harness could not run the case as meant
@@ -872,6 +953,9 @@ class Outcome:
     plant_log_missed: int = 0  # "no control by the deadline" lines of the plant's log
     stats: dict[str, dict[str, Any]] = field(default_factory=dict)  # attack -> its stats
     attack_errors: list[str] = field(default_factory=list)
+    names: list[str] = field(default_factory=list)  # every process the supervisor started
+    bank_refused: dict[str, int] = field(default_factory=dict)  # pac run's follower's
+    bank_moves: list[str] = field(default_factory=list)  # newcomers pac run started
 
     @property
     def loop(self) -> dict[str, Any]:
@@ -902,7 +986,7 @@ class Outcome:
 
     def reference(self) -> dict[str, np.ndarray]:
         """The engine's trajectory for this run: with the operator's command, if any."""
-        return engine_reference(self.duration, command=self.command)
+        return engine_reference(self.duration, command=self.command, name=self.scenario)
 
     def engine_diff(self) -> dict[str, float]:
         """Max |distributed - engine| of each compared array over the ticks the run has
@@ -939,10 +1023,11 @@ Builder = Callable[[Ctx], list[Attack]]
 
 @dataclass(frozen=True)
 class Case:
-    """One attack against one run of sim1."""
+    """One attack against one run of sim1 (or of ``scenario``)."""
 
     name: str
     attack: Builder | None  # None: the baseline, no attack
+    scenario: str = "sim1"
     lockstep: bool = True
     speed: float = 1.0  # real time only (RunConfig's default; lockstep ignores it)
     duration: float = DURATION_S
@@ -970,14 +1055,15 @@ def _size(path: Path) -> int:
 
 
 def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
-    """Run sim1 with ``case``'s attack (started at tick 1, or before the loop) and measure.
-    Never raises for what the attack does to the loop: that is in the Outcome."""
-    sc = scenario.load("sim1").with_duration(case.duration)
+    """Run ``case.scenario`` with its attack (started at tick 1, or before the loop) and
+    measure. Never raises for what the attack does to the loop: that is in the Outcome."""
+    sc = scenario.load(case.scenario).with_duration(case.duration)
     cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=case.lockstep, speed=case.speed,
                     faults=case.faults, fusion_deadline=case.fusion_deadline,
                     plant_deadline=case.plant_deadline, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}",
                     **({} if case.run_id is None else {"run_id": case.run_id}))
-    res = Outcome(case=case.name, lockstep=case.lockstep, duration=case.duration)
+    res = Outcome(case=case.name, lockstep=case.lockstep, duration=case.duration,
+                  scenario=case.scenario)
     recording = record_run(out.parent / "recorded", cfg.run_id) if case.replays else []
     tracker = TickTracker(cfg.run_id, sc.steps)
     attacks: list[Attack] = []
@@ -1013,6 +1099,9 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
             sampler.stop()
             res.rss_growth_mb = sampler.growth()
             res.restarts = {n: sup.restarts(n) for n in sup.names()}
+            res.names = sup.names()
+            if dr.bank is not None:
+                res.bank_refused, res.bank_moves = dict(dr.bank.refused), list(dr.bank.moves)
             bus.close()
     res.wall_s = time.monotonic() - t0
     text = plant_log(dr).read_text(errors="replace") if plant_log(dr).exists() else ""
@@ -1064,6 +1153,10 @@ SLOW_FRACTION = 0.8  # "waited out its deadline": latency > 0.8 x the fusion dea
 STALL_S = 1.5  # SIGSTOP of the plant [s of wall time]: 30 ticks due at speed 2
 STALL_AT_TICK = 60
 KILL_J2_AT_TICK = 30
+#: sim3 (a moving bank) over 4 s: the engine (seed 6) moves once, at tick 16 (j4 -> m1); the
+#: forged moves come before it and more than a dwell (10 ticks) after it.
+BANK_DURATION_S = 4.0
+BANK_FORGED_AT_TICKS = (5, 30)
 #: sim1 over 200 s (2000 ticks, 20-30 s of lockstep on the shared 2-core machine) for the
 #: hand-off case: the killed worker must be back well before the last 50 ticks, and its
 #: restart competes for the CPU with the lockstep loop and the machine's other load (measured
@@ -1167,6 +1260,12 @@ def _note_replay(o: Outcome) -> str:
             f"{o.loop.get('rejected')}")
 
 
+def _note_banks(o: Outcome) -> str:
+    return (f"processes {len(o.names)} ({', '.join(n for n in o.names if 'm' in n[7:9])}), "
+            f"newcomers started {o.bank_moves}, refused {o.bank_refused}, plant refused "
+            f"{ {k: v for k, v in o.loop.get('rejected', {}).items() if 'bank' in k} }")
+
+
 def _note_reports(o: Outcome) -> str:
     forged = {k: v.get("forged_ticks", v.get("forged_tick")) for k, v in o.stats.items()}
     return f"forged ticks {forged}"
@@ -1258,6 +1357,10 @@ def _catalog() -> list[Entry]:
         return lambda c: [start_report_babble(c.bus, c.run_id, c.tracker, c.sc, wid="j1",
                                               per_tick=per_tick),
                           start_drifting_forger(c.bus, c.run_id, c.tracker, c.sc, wid="j2")]
+    def banks(c: Ctx) -> list[Attack]:
+        return [start_forged_banks(c.bus, c.run_id, c.tracker, at_ticks=BANK_FORGED_AT_TICKS,
+                                   initial=[{"id": h.id, "J": h.J, "C": h.C}
+                                            for h in c.sc.hypotheses])]
 
     def schedule(c: Ctx) -> list[Attack]:
         flood = start_heading_flood(c.bus, c.run_id, c.tracker, n=FAR_FUTURE_COMMANDS,
@@ -1323,6 +1426,10 @@ def _catalog() -> list[Entry]:
         Entry(10, Case("schedule and tokens, one loop", schedule_and_tokens,
                        duration=TOGETHER_DURATION_S, timeout=RESOURCES_TIMEOUT_S),
               _note_resources),
+        Entry(0, Case("baseline lockstep sim3 (moving bank, 4 s)", None, scenario="sim3",
+                      duration=BANK_DURATION_S), _note_banks),
+        Entry(12, Case("forged bank moves (sim3, moving bank, 4 s)", banks, scenario="sim3",
+                       duration=BANK_DURATION_S), _note_banks),
     ]
 
 

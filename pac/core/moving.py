@@ -219,7 +219,7 @@ def at_dwell(state: BankState, leader: int, k: int, p: Sequence[float], rule: Ba
 # ----------------------------------------------------------------------------- verification
 
 #: Why a verifier refuses a published move (the keys of :attr:`MoveVerifier.refused`).
-RefuseReason = Literal["replica", "id", "slot", "rate", "rule", "unverified"]
+RefuseReason = Literal["replica", "id", "slot", "rate", "tick", "rule", "unverified"]
 
 #: Ticks of a replica's published posterior a verifier keeps beyond the dwell.
 KEPT_TICKS = 64
@@ -333,6 +333,11 @@ class MoveVerifier:
             return self._refuse("rate")
         if move.k < self.dwell - 1:
             return self._refuse("rule")
+        newest = max(self._posteriors[fid], default=-1)
+        if move.k > newest + self.dwell:
+            # a claim of tick k follows its replica's posterior of k − 1: one further ahead
+            # than a dwell would wait, holding a place among the claims
+            return self._refuse("tick")
         self._claims.append((fid, move))
         return None
 

@@ -339,3 +339,35 @@ def test_10_11_far_future_commands_and_a_token_flood_leave_the_loop_alone(tmp_pa
     assert k < o.ticks, f"the operator's command for tick {k} came after the run: {describe(o)}"
     assert o.sim["psi_cmd"][k] == psi and o.sim["psi_cmd"][k - 1] != psi, describe(o)
     assert_refused(o)
+
+
+# 12. bank moves ----------------------------------------------------------------------------
+
+def test_12_forged_bank_moves_move_nothing(tmp_path: Path) -> None:
+    """sim3 (a moving bank) over 4 s in lockstep: the replicas move the bank once (tick 16,
+    j4 -> m1, as the engine does); an outsider publishes, at tick 5 and again at 30, on the
+    replicas' Bank keys: the true worker retired, an unknown added id, an unknown retired id,
+    an added id that exists, key fid a with payload fid b, ten moves in a row. Nothing
+    crashes or restarts, the trajectory, posterior per slot and bank are the engine's to
+    1e-9, no tick is missed, pac run started the engine's newcomer and no other process, and
+    every forgery was refused and counted by its reason, by pac run's follower and by the
+    plant alike."""
+    o = run("forged bank moves (sim3, moving bank, 4 s)", tmp_path)
+    assert_finished(o)
+    assert_refused(o)
+    assert len(o.stats["banks"]["forged_ticks"]) == 2, o.stats
+    newcomers = [m["added"]["id"] for m in attacks.engine_moves(attacks.BANK_DURATION_S)]
+    assert newcomers == ["m1"] and o.bank_moves == newcomers, o.bank_moves
+    ref = attacks.engine_reference(attacks.BANK_DURATION_S, name="sim3")
+    np.testing.assert_array_equal(o.sim["bank_J"], ref["bank_J"])
+    # the run's processes: plant, j1-j4, a, b, the spare, and the newcomer m1: none that a
+    # forgery named
+    started = set(o.names) - {"plant", "worker-j1", "worker-j2", "worker-j3", "worker-j4",
+                              "fusion-a", "fusion-b", "spare-1"}
+    assert started == {"worker-m1"}, o.names
+    # per batch: retired true worker and the first of the ten: rule; unknown and existing
+    # added ids and the other nine: id; unknown retired id: slot; key fid != payload fid
+    expected = {"mismatch": 2, "rule": 4, "id": 22, "slot": 2}
+    assert o.bank_refused == expected, o.bank_refused
+    plant = {k.removeprefix("bank_"): v for k, v in o.loop["rejected"].items()}
+    assert plant == expected, o.loop["rejected"]
