@@ -24,7 +24,8 @@ a neighbour with identity I, on ``pac/<vehicle>/``:
 ``plant``           put ``plant/**`` (measurement, truth, probe); token ``alive/plant/plant``
 ``worker-<wid>``    put ``worker/<wid>/report``, ``ready/worker/<wid>``; token
                     ``alive/worker/<wid>``
-``fusion-<fid>``    put ``fusion/<fid>/control``, ``ready/fusion/<fid>``; declare the
+``fusion-<fid>``    put ``fusion/<fid>/control``, ``fusion/<fid>/bank``,
+                    ``ready/fusion/<fid>``; declare the
                     queryable and reply on
                     ``fusion/<fid>/state``; token ``alive/fusion/<fid>``
 ``observer``        its own tokens ``alive/monitor/observer`` and ``alive/recorder/observer``
@@ -353,6 +354,7 @@ def access_control(identities: Iterable[str], vehicle: str = wire.DEFAULT_VEHICL
             fid = ident[len(FUSION_PREFIX):]
             own = [_rule(f"{ident}-control", ["put"], ["ingress"],
                          [wire.fusion_control_key(vehicle, fid),
+                          wire.fusion_bank_key(vehicle, fid),
                           wire.ready_key(vehicle, wire.ROLE_FUSION, fid)]),
                    _rule(f"{ident}-state", ["declare_queryable", "reply"], ["ingress"],
                          [wire.fusion_state_key(vehicle, fid)]),

@@ -232,7 +232,8 @@ def test_acl_grants_each_identity_exactly_its_table_row() -> None:
     assert granted(acl, "plant", "put") == {f"{p}/plant/**"}
     assert granted(acl, "worker-j1", "put") == {f"{p}/worker/j1/report",
                                                 f"{p}/ready/worker/j1"}
-    assert granted(acl, "fusion-a", "put") == {f"{p}/fusion/a/control", f"{p}/ready/fusion/a"}
+    assert granted(acl, "fusion-a", "put") == {f"{p}/fusion/a/control", f"{p}/fusion/a/bank",
+                                               f"{p}/ready/fusion/a"}
     assert granted(acl, "fusion-a", "declare_queryable") == {f"{p}/fusion/a/state"}
     assert granted(acl, "fusion-a", "reply") == {f"{p}/fusion/a/state"}
     for who in ("observer", "plant", "worker-j1"):
