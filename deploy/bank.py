@@ -2,11 +2,15 @@
 
 The fusion replicas decide the moves (``pac.core.moving``) and publish them in their Bank
 messages; whoever supervises workers follows those keys and acts: ``pac run`` for its one
-host, ``pac launch`` on every host of a manifest. A move is acted on by the supervisor that
-runs the retired worker — its host has the slot the move frees — once per newcomer: it starts
-the newcomer there (a ready spare takes it at once, told its id, θ and join tick; else a fresh
-``pac worker --id m<n> --theta J=…,C=… --join-tick K``) and retires the retired worker
-(SIGTERM by its pid, SIGKILL after :data:`RETIRE_TIMEOUT`; never restarted).
+host, ``pac launch`` on every host of a manifest. A Bank is a claim that anyone on a plain
+mesh can make: a move is acted on only once :class:`pac.core.moving.MoveVerifier` has
+verified it on the replicas' published posteriors (docs/security.md, "Forged bank moves").
+It is acted on by the supervisor that runs the retired worker — its host has the slot the
+move frees — once per newcomer: it starts the newcomer there (a ready spare takes it at
+once, told its id, θ and join tick; else a fresh ``pac worker --id m<n> --theta J=…,C=…
+--join-tick K``) and retires the retired worker
+(SIGTERM by its pid, SIGKILL after :data:`RETIRE_TIMEOUT`; never restarted) once the
+posterior of the move's tick confirms it.
 """
 
 from __future__ import annotations
