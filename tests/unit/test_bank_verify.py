@@ -23,6 +23,7 @@ from pac.core import moving, scenario
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec
 from pac.engine.simulate import simulate
+from pac.plant.service import Recorder
 
 RUN = "r1"
 FIDS = ("a", "b")
@@ -260,3 +261,19 @@ def test_follower_over_the_bus_acts_on_the_replicas_move_and_on_no_forgery(
         assert set(follower.refused) == ({"mismatch", "rule", "id"} if forge_first
                                          else {"mismatch", "rate"})
         assert sum(follower.refused.values()) == len(forgeries)
+
+
+def test_the_plants_record_leaves_out_a_control_over_a_bank_it_did_not_verify() -> None:
+    """A moving bank's record holds the slots of the verified moves; a control naming an id
+    outside them (a move the plant refused) leaves its tick's posterior NaN, not the record
+    lost."""
+    sc, post, _ = engine()
+    rec = Recorder(sc)
+    for k in range(3):
+        p = post[k] if k != 1 else {"m9": 1.0}
+        c = wire.FusionControl(run=RUN, k=k, fid="a", u=0.0, posterior=p, x=(0.0, 0.0, 0.0),
+                               alive=tuple(p), missing=(), fallback=False, rejected=0)
+        rec.add(k, 0.1 * k, 0.0, 0.0, np.zeros(3), 2560.0, c, 0.0, None, 0.0)
+    arrays = rec.arrays()
+    assert rec.unplaced == 1 and np.isnan(arrays["posterior"][1]).all()
+    np.testing.assert_array_equal(arrays["posterior"][2], [post[2][i] for i in sc.hypothesis_ids])
