@@ -63,7 +63,6 @@ class BankFollower:
                                             fusion_ids)
         self.rejects = wire.RejectCounter()
         self.moves: dict[str, dict[str, Any]] = {}
-        self.seen: set[str] = set()  # newcomer ids of every verified move, acted on here or not
         self._banks: list[tuple[str, bytes]] = []
         self._controls: list[tuple[str, bytes]] = []
         self._logged: set[str] = set()
@@ -110,11 +109,9 @@ class BankFollower:
     def _act(self) -> None:
         before = dict(self.verifier.refused)
         for action, move in self.verifier.step():
-            if action == "start":
-                self.seen.add(move.added.id)
             ours = f"worker-{move.retired.id}" in self.supervisor.names()
             if ours or move.added.id in self.moves:  # this host runs the slot
-                getattr(self, f"_{action}")(move)
+                {"start": self._start, "confirm": self._confirm, "undo": self._undo}[action](move)
         for reason, n in self.verifier.refused.items():
             if n > before.get(reason, 0):
                 self._log_refusal(reason, None)
@@ -151,6 +148,5 @@ class BankFollower:
     def _undo(self, move: moving.Move) -> None:
         pid = self.supervisor.retire(f"worker-{move.added.id}", RETIRE_TIMEOUT)
         self.moves.pop(move.added.id, None)
-        self.seen.discard(move.added.id)
         log.warning("bank move of tick %d refuted by the posterior of its tick: newcomer %s "
                     "(pid %s) stopped, %s kept", move.k, move.added.id, pid, move.retired.id)
