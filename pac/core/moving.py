@@ -400,7 +400,7 @@ class MoveVerifier:
             leader = st.leader if self.dwell > 1 else int(np.argmax(last))
             _, mv = at_dwell(st, leader, move.k, last, self.rule)
             return "start" if mv is not None and same_move(mv, move) else self._no("rule")
-        newest = max(max(self._posteriors[f], default=-1) for f in self.replicas)
+        newest = max((max(self._posteriors[f], default=-1) for f in self.replicas), default=-1)
         if full:  # its tick came with no replayable posterior (a held worker): phase 1 stands
             return "confirm" if newest >= move.k + AGREEMENT_TICKS else "wait"
         live = [f for f in self.replicas if any(j in self._posteriors[f] for j in window)]

@@ -277,3 +277,15 @@ def test_the_plants_record_leaves_out_a_control_over_a_bank_it_did_not_verify() 
     arrays = rec.arrays()
     assert rec.unplaced == 1 and np.isnan(arrays["posterior"][1]).all()
     np.testing.assert_array_equal(arrays["posterior"][2], [post[2][i] for i in sc.hypothesis_ids])
+
+
+def test_claims_far_ahead_or_too_many_at_once_are_refused() -> None:
+    """A claim more than a dwell past its replica's newest posterior is refused (``tick``);
+    of claims that wait for their window at most MAX_CLAIMS are kept (``rate``)."""
+    _, _, move = engine()
+    v = verifier(move.k - 5)  # the newest posterior is of tick 9
+    assert v.claim("a", forged(move, k=9 + v.dwell + 1)) == "tick"
+    for n in range(moving.MAX_CLAIMS):
+        assert v.claim("a" if n % 2 else "b", forged(move, k=10 + n)) is None
+    assert v.claim("a", forged(move, k=18)) == "rate"
+    assert v.refused == {"tick": 1, "rate": 1}
