@@ -9,9 +9,9 @@ scenario, every process is stopped and the plant's record becomes the §6 output
 "distributed"`` (plus the ``alive`` mask and loop statistics).
 
 A moving bank (docs/protocol.md §6.9): the run's session follows the replicas' ``Bank``
-messages and :class:`pac.deploy.bank.BankFollower` acts on each move: the newcomer to a ready
-spare (else a fresh ``pac worker --theta``), a new spare started, the retired worker stopped
-for good.
+messages and controls, and :class:`pac.deploy.bank.BankFollower` acts on each move it
+verifies on the replicas' posteriors: the newcomer to a ready spare (else a fresh ``pac
+worker --theta``), a new spare started, the retired worker stopped for good.
 """
 
 from __future__ import annotations
