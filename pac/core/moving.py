@@ -384,21 +384,22 @@ class MoveVerifier:
             ps = [self._posteriors[f].get(j) for j in window]
             if not all(self._complete(p) for p in ps[:-1]):
                 continue
-            rows = [[p[i] for i in ids] for p in ps if p is not None]
-            if self._complete(ps[-1]):  # the whole window: the decision of k itself
-                _, mv = replay(self.bank.slots, self.bank.added, rows, move.k, self.rule,
-                               self.dt)
+            rows = [[p[i] for i in ids] for p in ps[:-1] if p is not None]
+            last = ps[-1]
+            if last is not None and self._complete(last):  # the decision of k itself
+                _, mv = replay(self.bank.slots, self.bank.added, [*rows, [last[i] for i in ids]],
+                               move.k, self.rule, self.dt)
                 return "confirm" if mv is not None and same_move(mv, move) else self._no("rule")
-            if full or ps[-1] is not None:
+            if full or last is not None:
                 continue
             # up to k − 1: the leader's streak one tick short of the dwell, and its move
             st, _ = replay(self.bank.slots, self.bank.added, rows, move.k - 1, self.rule,
                            self.dt)
             if self.dwell > 1 and st.streak != self.dwell - 1:
                 return self._no("rule")
-            last = self._last(f, move.k)
-            leader = st.leader if self.dwell > 1 else int(np.argmax(last))
-            _, mv = at_dwell(st, leader, move.k, last, self.rule)
+            before = self._last(f, move.k)
+            leader = st.leader if self.dwell > 1 else int(np.argmax(before))
+            _, mv = at_dwell(st, leader, move.k, before, self.rule)
             return "start" if mv is not None and same_move(mv, move) else self._no("rule")
         newest = max((max(self._posteriors[f], default=-1) for f in self.replicas), default=-1)
         if full:  # its tick came with no replayable posterior (a held worker): phase 1 stands

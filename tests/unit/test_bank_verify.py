@@ -289,3 +289,21 @@ def test_claims_far_ahead_or_too_many_at_once_are_refused() -> None:
         assert v.claim("a" if n % 2 else "b", forged(move, k=10 + n)) is None
     assert v.claim("a", forged(move, k=18)) == "rate"
     assert v.refused == {"tick": 1, "rate": 1}
+
+
+def test_a_worker_missing_from_the_posterior_of_the_moves_tick_confirms_it_later() -> None:
+    """A worker killed at the move's tick k leaves the posterior of k without it: the started
+    move is confirmed on the window up to k − 1 once its replicas are AGREEMENT_TICKS past
+    k, never replayed on the incomplete tick (nor raising on it)."""
+    _, post, move = engine()
+    v = verifier(move.k)
+    v.claim("a", move)
+    assert v.step() == [("start", move)]
+    without_j2 = {i: p for i, p in post[move.k].items() if i != "j2"}
+    for k in range(move.k, move.k + moving.AGREEMENT_TICKS):
+        for f in FIDS:
+            v.posterior(f, k, without_j2)
+        assert v.step() == []
+    for f in FIDS:
+        v.posterior(f, move.k + moving.AGREEMENT_TICKS, without_j2)
+    assert v.step() == [("confirm", move)] and v.refused == {}
