@@ -41,9 +41,9 @@ def measure(n: int) -> tuple[list[tuple[str, float]], int]:
             for p in np.asarray(sim["posterior"])[0][:move.k + 1]]
     bounds = wire.Bounds.for_scenario(sc)
     key = wire.fusion_control_key(wire.DEFAULT_VEHICLE, "a")
-    payload = wire.FusionControl(run="r1", k=move.k, fid="a", u=0.0, posterior=post[move.k],
-                                 x=(0.0, 0.0, 0.0), alive=tuple(ids), missing=(),
-                                 fallback=False, rejected=0).encode()
+    payload = wire.FusionControl(run="r1", epoch=1, k=move.k, fid="a", u=0.0,
+                                 posterior=post[move.k], x=(0.0, 0.0, 0.0), alive=tuple(ids),
+                                 missing=(), fallback=False, rejected=0).encode()
 
     def filled() -> moving.MoveVerifier:
         v = moving.MoveVerifier(sc.hypotheses, sc.bank, sc.dt, FIDS)

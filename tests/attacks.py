@@ -783,15 +783,15 @@ def start_stall(dr: DistributedRun, tracker: TickTracker, name: str, *, at_tick:
 
 # 12. bank moves ----------------------------------------------------------------------------
 
-def _bank(run_id: str, k: int, fid: str, slots: list[dict[str, Any]], index: int,
+def _bank(run_id: str, epoch: int, k: int, fid: str, slots: list[dict[str, Any]], index: int,
           added: dict[str, Any], n_added: int) -> bytes:
     """A Bank of ``fid`` from tick k + 1 whose move of tick k puts ``added`` in slot
     ``index`` (its slots the move applied to ``slots``, where that keeps their ids distinct)."""
     after = [dict(sl) for sl in slots]
     if added["id"] not in {sl["id"] for sl in slots}:
         after[index] = dict(added)
-    return pack({"v": 1, "run": run_id, "k": k + 1, "fid": fid, "slots": after, "leader": 0,
-                 "streak": 0, "added": n_added,
+    return pack({"v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": epoch, "k": k + 1,
+                 "fid": fid, "slots": after, "leader": 0, "streak": 0, "added": n_added,
                  "move": {"k": k, "kind": "extend", "index": index, "added": dict(added),
                           "retired": dict(slots[index])}})
 
@@ -827,7 +827,8 @@ def start_forged_banks(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
         for at in at_ticks:
             if not _wait_start(a, tracker, at, timeout):
                 return
-            k, slots, n = tracker.tick, list(latest["slots"]), int(latest["added"])
+            k, ep = tracker.tick, tracker.epoch
+            slots, n = list(latest["slots"]), int(latest["added"])
             J0, C = float(slots[0]["J"]), float(slots[0]["C"])
             nxt = {"id": f"m{n + 1}", "J": 5.0 * J0, "C": C}
             forged = [
@@ -837,14 +838,14 @@ def start_forged_banks(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
                 ("a", "b", 2, nxt),  # key fid a, payload fid b
             ]
             for key_fid, fid, index, added in forged:
-                publish(key_fid, _bank(run_id, k, fid, slots, index, added, n + 1))
+                publish(key_fid, _bank(run_id, ep, k, fid, slots, index, added, n + 1))
             unknown = [dict(sl) for sl in slots]
             unknown[1] = {"id": "j9", "J": 4.5 * J0, "C": C}  # a retired id not in the bank
-            publish("a", _bank(run_id, k, "a", unknown, 1,
+            publish("a", _bank(run_id, ep, k, "a", unknown, 1,
                                {"id": f"m{n + 1}", "J": 0.3 * J0, "C": C}, n + 1))
             for i in range(10):  # ten moves in a row
                 publish("b", _bank(
-                    run_id, k, "b", slots, i % len(slots),
+                    run_id, ep, k, "b", slots, i % len(slots),
                     {"id": f"m{n + 1 + i}", "J": (1.5 + 0.5 * i) * J0, "C": C}, n + 1 + i))
             a.count("sent", 15)
             sent.append(k)

@@ -12,6 +12,7 @@ the fusion service's own Bank and controls (``pac.fusion.service.Fusion``) for t
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,7 +24,7 @@ from pac.core import moving, scenario
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec
 from pac.engine.simulate import simulate
-from pac.plant.service import Recorder
+from pac.plant.service import Recorder, read_record
 
 RUN = "r1"
 FIDS = ("a", "b")
@@ -218,12 +219,12 @@ def test_follower_over_the_bus_acts_on_the_replicas_move_and_on_no_forgery(
 
         def control(fid: str, k: int) -> None:
             replica.publish(wire.fusion_control_key("auv0", fid), wire.FusionControl(
-                run=RUN, k=k, fid=fid, u=0.0, posterior=post[k], x=(0.0, 0.0, 0.0),
+                run=RUN, epoch=1, k=k, fid=fid, u=0.0, posterior=post[k], x=(0.0, 0.0, 0.0),
                 alive=tuple(post[k]), missing=(), fallback=False, rejected=0).encode())
 
         def bank(key_fid: str, fid: str, mv: moving.Move) -> bytes:
             ids = [s.id for s in sc.hypotheses]  # the slots: not what the follower reads
-            return wire.Bank(run=RUN, k=mv.k + 1, fid=fid, slots=tuple(
+            return wire.Bank(run=RUN, epoch=1, k=mv.k + 1, fid=fid, slots=tuple(
                 wire.BankSlot(id=i, J=1000.0 + n, C=150.0) for n, i in enumerate(ids)),
                 leader=0, streak=0, added=1, move=wire.bank_move(mv)).encode()
 
@@ -263,19 +264,22 @@ def test_follower_over_the_bus_acts_on_the_replicas_move_and_on_no_forgery(
         assert sum(follower.refused.values()) == len(forgeries)
 
 
-def test_the_plants_record_leaves_out_a_control_over_a_bank_it_did_not_verify() -> None:
+def test_the_plants_record_leaves_out_a_control_over_a_bank_it_did_not_verify(
+        tmp_path: Path) -> None:
     """A moving bank's record holds the slots of the verified moves; a control naming an id
     outside them (a move the plant refused) leaves its tick's posterior NaN, not the record
     lost."""
     sc, post, _ = engine()
-    rec = Recorder(sc)
+    rec = Recorder(sc, tmp_path / "record.msgpack")
     for k in range(3):
         p = post[k] if k != 1 else {"m9": 1.0}
-        c = wire.FusionControl(run=RUN, k=k, fid="a", u=0.0, posterior=p, x=(0.0, 0.0, 0.0),
-                               alive=tuple(p), missing=(), fallback=False, rejected=0)
+        c = wire.FusionControl(run=RUN, epoch=1, k=k, fid="a", u=0.0, posterior=p,
+                               x=(0.0, 0.0, 0.0), alive=tuple(p), missing=(), fallback=False,
+                               rejected=0)
         rec.add(k, 0.1 * k, 0.0, 0.0, np.zeros(3), 2560.0, c, 0.0, None, 0.0)
-    arrays = rec.arrays()
-    assert rec.unplaced == 1 and np.isnan(arrays["posterior"][1]).all()
+    rec.close(np.zeros(3))
+    arrays = read_record(tmp_path / "record.msgpack").arrays
+    assert np.isnan(arrays["posterior"][1]).all()
     np.testing.assert_array_equal(arrays["posterior"][2], [post[2][i] for i in sc.hypothesis_ids])
 
 
