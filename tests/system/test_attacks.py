@@ -371,5 +371,8 @@ def test_12_forged_bank_moves_move_nothing(tmp_path: Path) -> None:
     # added ids and the other nine: id; unknown retired id: slot; key fid != payload fid
     expected = {"mismatch": 2, "rule": 4, "id": 22, "slot": 2}
     assert o.bank_refused == expected, o.bank_refused
-    plant = {k.removeprefix("bank_"): v for k, v in o.loop["rejected"].items()}
+    # (the plant's other refusals are the baseline's: the replicas' Banks of tick 0, sent
+    # before they know the plant's epoch)
+    plant = {k.removeprefix("bank_"): v for k, v in o.loop["rejected"].items()
+             if k.startswith("bank_") or k == "mismatch"}
     assert plant == expected, o.loop["rejected"]
