@@ -174,7 +174,7 @@ def test_4_forged_control_is_refused(case: str, tmp_path: Path) -> None:
     """For every tick from 20, as soon as its measurement is seen, a FusionControl of that tick
     with u = 50: on fusion/a/control saying fid "b" (key and payload disagree), or on
     fusion/evil/control from a replica the run does not have. The plant must not apply it.
-    The second run also gets attack 10's forged Banks (at ticks 5 and 30, independent of the
+    The second run also gets attack 12's forged Banks (at ticks 5 and 30, independent of the
     controls): a fixed bank does not move either."""
     o = run(case, tmp_path)
     assert_finished(o)
