@@ -130,13 +130,14 @@ class FusionCore:
 
     def fuse(self, k: int, reports: Mapping[str, wire.WorkerReport], *, rejected: int = 0,
              present: Collection[str] = (), implausible: Mapping[str, int] | None = None,
-             quarantined: Collection[str] = ()) -> FusedTick:
+             quarantined: Collection[str] = (), readopted: int = 0) -> FusedTick:
         """Fuse the reports of tick k (wid → report; unknown wids are ignored).
 
         ``present``: the workers whose liveliness token is up. One of them without a report
         for k (late: excluded by the deadline) keeps its probability for when it is back; a
         worker without a token is gone, and re-enters at the floor. ``implausible`` (reports
-        rejected per worker so far) and ``quarantined`` go into the control as they are."""
+        rejected per worker so far), ``quarantined`` and ``readopted`` go into the control as
+        they are."""
         H = len(self.ids)
         alive = np.zeros(H, dtype=bool)
         ll, u, x, P = np.zeros(H), np.zeros(H), np.zeros((H, 3)), np.zeros((H, 3, 3))
@@ -159,6 +160,7 @@ class FusionCore:
                 run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=FALLBACK_CONTROL, posterior={},
                 x=x_held, alive=(), missing=missing, fallback=True, rejected=rejected,
                 implausible=implausible or {}, quarantined=tuple(quarantined),
+                readopted=readopted,
             )
             self.state = wire.FusionState(run=self.run, epoch=self.epoch, k=k, fid=self.fid,
                                           x=x_held, P=P_held, posterior={}, bank=self._snapshot())
@@ -183,6 +185,7 @@ class FusionCore:
             run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=u_fused, posterior=posterior,
             x=x_t, alive=live_ids, missing=missing, fallback=False, rejected=rejected,
             implausible=implausible or {}, quarantined=tuple(quarantined),
+            readopted=readopted,
         )
         move = self._decide(k, tracked) if self.bank_moves else None
         Psym = 0.5 * (Pf + Pf.T)

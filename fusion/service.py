@@ -24,6 +24,13 @@ waited for until it reports again, even late. It watches the tokens of the bank'
 each on its own key (:meth:`Fusion.watch_tokens`): a flood of tokens of other ids reaches none
 of its queues.
 
+A replica that finds itself behind — its loop did not run for ``STALL_S`` of wall time
+(stopped, or starved), ticks it never fused were skipped, or the plant's clock is more than
+``BEHIND_TICKS`` ahead of the tick it is about to fuse — re-adopts the newest state of another
+replica of the run before it fuses or publishes again (docs/protocol.md §8.1, "Replica
+re-adoption"), so that it never publishes a control from a stale posterior; the times it did
+go in every control (``readopted``).
+
 A moving bank (docs/protocol.md §6.9): the replica publishes its :class:`wire.Bank` on
 ``fusion/<fid>/bank`` at the start and after every move; from the tick after a move it admits
 the newcomer's reports (of its slot's θ only) and drops the retired one's. In lockstep it holds
@@ -69,6 +76,13 @@ BANK_REPEAT_TICKS: Final = 10
 #: trajectory); a healthy loop never waits for it, a stopped worker costs it per tick.
 LOCKSTEP_DEADLINE: Final = 1.0
 
+#: A gap this long [s of wall time] between two turns of the service's loop, beyond the wait
+#: it asked for, means the replica did not run (SIGSTOP, a starved machine): it re-adopts.
+STALL_S: Final = 1.0
+#: The plant's clock this many ticks ahead of the tick a replica is about to fuse means the
+#: loop went on without it: it re-adopts.
+BEHIND_TICKS: Final = 16
+
 
 def default_deadline(period: float | None) -> float:
     """Fusion's deadline unless told: :data:`LOCKSTEP_DEADLINE` in lockstep (``period``
@@ -109,6 +123,7 @@ class FusionStats:
     late: int = 0
     deadline_hits: int = 0
     closed_early: int = 0  # real time: closed at once because a newer measurement was in
+    readopted: int = 0  # peer states re-adopted after falling behind
     excluded: dict[str, int] = field(default_factory=dict)
     implausible: dict[str, int] = field(default_factory=dict)
 
@@ -159,6 +174,10 @@ class Fusion:
         self.last_k = -1
         self.adopt_pending = False  # a fresh replica joined a running loop: adopt a peer
         self.adopt_tried = False
+        #: fell behind (stopped, skipped ticks, far behind the clock): re-adopt a peer's
+        #: state before fusing again
+        self.readopt_pending = False
+        self.behind = False  # the behind condition was seen (re-armed once caught up)
         self._state_payload: bytes | None = None
         self._lock = threading.Lock()
         self._rejected_since = 0
@@ -412,9 +431,11 @@ class Fusion:
         """Fuse the oldest open tick if every awaited worker has reported, its deadline has
         passed, or (real time) a newer measurement is in. None if no tick was due (or its
         control had to be dropped: see :meth:`fuse`), or while a control is held."""
-        if not self.seen_at or self.held is not None:
+        if not self.seen_at or self.held is not None or self.readopt_pending:
             return None
         k = min(self.seen_at)
+        if self.fell_behind(k):
+            return None
         got = self.verified.get(k, {})
         awaited = self.known - self.quarantined if self.first_round(k) else self.awaited(k)
         complete = bool(got) and awaited <= set(got)
@@ -427,6 +448,29 @@ class Fusion:
                     self.stats.deadline_hits += 1
             return self.fuse(k)
         return None
+
+    def fell_behind(self, k: int) -> bool:
+        """Whether fusing tick k next would skip ticks this replica never fused, or lag the
+        plant's clock by more than ``BEHIND_TICKS``: then (once per episode, re-armed when it
+        has caught up) it asks to re-adopt a peer's state first."""
+        lag = 0 if self.clock.k is None else self.clock.k - k
+        behind = self.last_k >= 0 and (k > self.last_k + 1 or lag > BEHIND_TICKS)
+        if not behind:
+            self.behind = False
+            return False
+        if self.behind:
+            return False  # tried already: go on with what it has
+        self.behind = self.readopt_pending = True
+        log.warning("fusion %s: behind (tick %d next, last fused %d, plant at %s): re-adopting "
+                    "a peer's state", self.cfg.fid, k, self.last_k, self.clock.k)
+        return True
+
+    def stalled(self, gap_s: float) -> None:
+        """The service's loop did not run for ``gap_s`` beyond its wait: re-adopt first."""
+        if self.last_k >= 0 and not self.readopt_pending:
+            self.readopt_pending = True
+            log.warning("fusion %s: did not run for %.1f s: re-adopting a peer's state",
+                        self.cfg.fid, gap_s)
 
     def _plausible(self, k: int) -> dict[str, wire.WorkerReport]:
         """The verified report of each worker for tick k; quarantine kept up to date."""
@@ -465,7 +509,8 @@ class Fusion:
             fused = self.core.fuse(k, reports, rejected=rejected_now - self._rejected_since,
                                    present=self.alive - self.quarantined,
                                    implausible=self.stats.implausible,
-                                   quarantined=sorted(self.quarantined))
+                                   quarantined=sorted(self.quarantined),
+                                   readopted=self.stats.readopted)
             wire.check_bounds(fused.control, self.bounds)
         except wire.WireError as exc:  # never publish (or die of) an invalid control
             self._reject(f"control of tick {k}: {exc}", wire.RejectReason.OUTPUT)
@@ -546,11 +591,13 @@ class Fusion:
         return True
 
     def adopt_peer_state(self, replies: list[BusSample]) -> bool:
-        """A replica that (re)starts in a running loop takes the newest fused state of one of
-        the run's other replicas, for a tick the plant's clock has reached (never ahead), so
-        that hot standbys keep one posterior. Returns True if it adopted one."""
+        """A replica that (re)starts in a running loop, or fell behind (``readopt_pending``),
+        takes the newest fused state of one of the run's other replicas, for a tick the
+        plant's clock has reached (never ahead) and, when behind, not before its own last
+        fused tick, so that hot standbys keep one posterior. Returns True if it adopted one."""
+        rejoin, self.readopt_pending = self.readopt_pending, False
         self.adopt_pending = False
-        if self.last_k >= 0 or self.clock.k is None:
+        if (self.last_k >= 0 and not rejoin) or self.clock.k is None:
             return False
         states = []
         for reply in replies:
@@ -563,9 +610,12 @@ class Fusion:
             if not self.clock.k - MAX_GAP <= st.k <= self.clock.k:
                 self._reject(f"FusionState.k: {st.k} is not a tick the plant's clock "
                              f"({self.clock.k}) has reached lately", wire.RejectReason.TICK)
-            else:
+            elif st.k >= self.last_k:
                 states.append(st)
         if not states:
+            if rejoin:
+                log.warning("fusion %s: no peer state at or after tick %d to re-adopt; going "
+                            "on with its own", self.cfg.fid, self.last_k)
             return False
         st = max(states, key=lambda s: s.k)
         self.core.adopt(st)
@@ -582,6 +632,8 @@ class Fusion:
         self.chains.forget_all(self.known)  # the workers' chains start again here
         self.chains.add_origin(st.k, st.x, st.fid)  # no claims: nothing was checked yet
         self._drop_ticks(st.k)
+        if rejoin:
+            self.stats.readopted += 1
         log.info("fusion %s: adopted the posterior of replica %s at tick %d", self.cfg.fid,
                  st.fid, st.k)
         return True
@@ -646,8 +698,11 @@ def main(cfg: FusionConfig, stop: threading.Event,
             if not announced and (fusion.alive >= fusion.known or now >= announce_by):
                 bus.declare_token(wire.alive_key(v, wire.ROLE_FUSION, cfg.fid))
                 announced = True
-            ev = events.get(timeout=fusion.timeout(now) if announced else 0.05)
-            now = time.monotonic()
+            wait = fusion.timeout(now) if announced else 0.05
+            ev = events.get(timeout=wait)
+            turned, now = now, time.monotonic()
+            if now - turned > wait + STALL_S:
+                fusion.stalled(now - turned - wait)
             # Everything already queued counts before deciding a tick (after a stall, the
             # reports that did arrive are taken, not dropped for a fallback).
             for kind, key, data in ([ev, *events.drain()] if ev is not None else []):
@@ -665,14 +720,16 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
             if not fusion.release(now):
                 continue  # lockstep: u(k) waits for a newcomer's token
-            if fusion.adopt_pending:  # joined a running loop: take a peer's posterior first
+            if fusion.adopt_pending or fusion.readopt_pending:  # joined a running loop, or
+                # fell behind: take a peer's posterior before fusing again
                 fusion.adopt_peer_state(bus.get(wire.fusion_states_expr(v), timeout=0.25))
             while fusion.seen_at and fusion.poll(now) is not None:  # every tick that is due
                 pass
         log.info("fusion %s stopping: %d ticks, %d deadline hits, %d closed early, %d "
-                 "fallbacks, %d late, rejected %s, implausible %s", cfg.fid, fusion.stats.ticks,
-                 fusion.stats.deadline_hits, fusion.stats.closed_early, fusion.stats.fallbacks,
-                 fusion.stats.late, fusion.rejects.snapshot(), fusion.stats.implausible)
+                 "fallbacks, %d late, %d re-adoptions, rejected %s, implausible %s", cfg.fid,
+                 fusion.stats.ticks, fusion.stats.deadline_hits, fusion.stats.closed_early,
+                 fusion.stats.fallbacks, fusion.stats.late, fusion.stats.readopted,
+                 fusion.rejects.snapshot(), fusion.stats.implausible)
         if fusion.rejects.last is not None:
             log.info("fusion %s: last rejection: %s", cfg.fid, fusion.rejects.last)
     return 0

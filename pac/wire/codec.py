@@ -130,6 +130,7 @@ class _FusionControlWire(Struct, omit_defaults=True, gc=False):
     rejected: Count
     implausible: Counts = {}
     quarantined: Ids = ()
+    readopted: Count = 0
 
 
 class BankSlot(Struct, frozen=True, gc=False):

@@ -210,6 +210,8 @@ class FusionControl(_Message):
     rejected : number of report payloads rejected since the previous control.
     implausible : reports rejected as implausible so far, per worker (omitted when none).
     quarantined : workers out of the bank for lying (omitted when none).
+    readopted : times this replica re-adopted a peer's state after it fell behind
+        (docs/protocol.md §8.1; omitted when 0).
     """
 
     run: str
@@ -225,6 +227,7 @@ class FusionControl(_Message):
     rejected: int = 0
     implausible: Mapping[str, int] = field(default_factory=dict, hash=False)
     quarantined: tuple[str, ...] = ()
+    readopted: int = 0
     v: int = PROTOCOL_VERSION
 
 

@@ -49,7 +49,8 @@ def fusion_controls(draw: st.DrawFn) -> wire.FusionControl:
         x=draw(vec3), alive=tuple(wids[:cut]), missing=tuple(wids[cut:]),
         fallback=draw(st.booleans()), rejected=draw(counts),
         implausible=draw(st.dictionaries(ids, counts, max_size=3)),
-        quarantined=tuple(draw(st.lists(ids, unique=True, max_size=3))))
+        quarantined=tuple(draw(st.lists(ids, unique=True, max_size=3))),
+        readopted=draw(counts))
 
 
 messages = st.one_of(
@@ -86,14 +87,14 @@ ORDER = {
     wire.Truth: ["v", "run", "epoch", "k", "t", "x", "J"],
     wire.WorkerReport: ["v", "run", "epoch", "k", "wid", "theta", "loglik", "u", "x", "P"],
     wire.FusionControl: ["v", "run", "epoch", "k", "fid", "u", "posterior", "x", "alive", "missing",
-                         "fallback", "rejected", "implausible", "quarantined"],
+                         "fallback", "rejected", "implausible", "quarantined", "readopted"],
     wire.FusionState: ["v", "run", "epoch", "k", "fid", "x", "P", "posterior", "bank"],
     wire.Bank: ["v", "run", "epoch", "k", "fid", "slots", "leader", "streak", "added", "move"],
     wire.HeadingCommand: ["v", "psi_cmd", "run", "t", "k"],
     wire.Probe: ["v", "run", "epoch", "n"],
     wire.Ready: ["v", "run", "epoch", "n", "role", "id", "heard"],
 }
-OPTIONAL = {"implausible", "quarantined"} | {"run", "t", "k"} | {"bank", "move"}
+OPTIONAL = {"implausible", "quarantined", "readopted"} | {"run", "t", "k"} | {"bank", "move"}
 
 
 def plain(value: Any) -> Any:
@@ -114,7 +115,8 @@ def as_dict(msg: Any) -> dict[str, Any]:
         value = getattr(msg, name)
         optional = name in OPTIONAL and type(msg) in (wire.HeadingCommand, wire.FusionControl,
                                                       wire.FusionState, wire.Bank)
-        if optional and (value is None or value in ({}, ())):
+        if optional and (value is None or value in ({}, ()) or (name == "readopted"
+                                                                and value == 0)):
             continue
         out[name] = plain(value)
     return out
@@ -163,8 +165,8 @@ def test_heading_command_nil_optional_fields_are_absent() -> None:
 def test_fusion_control_omits_empty_optional_fields_only() -> None:
     c = wire.FusionControl(run="r", epoch=1, k=1, fid="a", u=0.0, posterior={}, x=(0.0, 0.0, 0.0),
                            alive=(), missing=(), fallback=True, rejected=0)
-    assert list(msgpack.unpackb(c.encode())) == ORDER[wire.FusionControl][:-2]
-    q = dataclasses.replace(c, implausible={"j1": 2}, quarantined=("j1",))
+    assert list(msgpack.unpackb(c.encode())) == ORDER[wire.FusionControl][:-3]
+    q = dataclasses.replace(c, implausible={"j1": 2}, quarantined=("j1",), readopted=1)
     assert msgpack.unpackb(q.encode())["implausible"] == {"j1": 2}
     assert list(msgpack.unpackb(q.encode())) == ORDER[wire.FusionControl]
 
