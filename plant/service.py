@@ -1,9 +1,12 @@
 """The plant service: the vehicle and the clock of the loop.
 
 Each tick it publishes the measurement z(k) with the control it applied over [k−1, k), and
-the truth (telemetry), then waits for u(k): the first valid control for tick k from any
-fusion replica is applied, later ones are ignored. If none arrives by its deadline it holds
-the last control and counts a missed tick. ``lockstep`` publishes z(k+1) as soon as u(k) is
+the truth (telemetry), then waits for u(k): with one or two fusion replicas the first valid
+control for tick k is applied; with three or more, the first that a majority of the run's
+replicas agree on (``pac.core.replicas``), so that one lying replica is outvoted. If none is
+decided by its deadline it holds the last control and counts a missed tick. Every control of
+every replica is compared with the one applied for its tick, however late it comes, and
+disagreements are counted. ``lockstep`` publishes z(k+1) as soon as u(k) is
 in (as fast as the loop goes, deterministic); otherwise ticks are paced in real time,
 ``speed`` times faster than dt. Operator heading commands on ``cmd/heading`` override the
 scenario's schedule from the next tick, or from their tick ``k``.
@@ -11,7 +14,8 @@ scenario's schedule from the next tick, or from their tick ``k``.
 What it admits (docs/protocol.md): a control only if its key's ``<fid>`` equals its ``fid``
 and that fid is one of the run's replicas (``fusion_ids``), with every field within the
 scenario's ranges (``wire.Bounds``); two different controls for one tick from one replica are
-a ``conflict``, counted. Heading commands within the scenario's command limit, at most
+a ``conflict``, counted; controls of different replicas for one tick that do not agree are a
+``disagreement``, counted. Heading commands within the scenario's command limit, at most
 ``commands_per_s`` a second, and scheduled at most ``schedule.HORIZON_TICKS`` ahead
 (``pac.plant.schedule``).
 """
@@ -27,7 +31,7 @@ import secrets
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Final
 
@@ -36,6 +40,7 @@ import numpy as np
 
 from pac import files, wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
+from pac.core import replicas
 from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
 from pac.plant.schedule import HeadingSchedule
@@ -311,8 +316,12 @@ class PlantStats:
     duplicates: int = 0
     fallbacks: int = 0
     conflicts: int = 0
+    no_quorum: int = 0  # ticks missed because no majority of the replicas agreed
     commands: int = 0
     waited_s: float = 0.0
+    #: fid -> ticks on which its control did not agree with the control applied
+    disagreeing: dict[str, int] = field(default_factory=dict)
+    readopted: dict[str, int] = field(default_factory=dict)  # fid -> its ``readopted``
 
 
 class Plant:
@@ -335,6 +344,14 @@ class Plant:
                                                 for key in self.keys[:2])
         self.progress_at = -math.inf  # when the progress key was last published [monotonic s]
         self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
+        fids = cfg.loop.fusion_ids
+        self.quorum = replicas.quorum(len(fids)) if fids else 1
+        self.tick_controls: dict[str, wire.FusionControl] = {}  # fid -> its control of tick k
+        #: per tick: (u, fallback, applied) of the control applied, else of the first one
+        #: received (applied False), else None — what a late control is compared with
+        self.reference: list[tuple[float, bool, bool] | None] = []
+        self.disagreed: set[int] = set()  # ticks whose replicas' controls did not all agree
+        self.dissent: set[tuple[int, str]] = set()  # (k, fid) counted in stats.disagreeing
         self.moved_at: set[int] = set()  # ticks at which a replica decided a move
         self.schedule = HeadingSchedule()  # the operator's heading commands by tick
         self._command_budget, self._command_t = cfg.commands_per_s, time.monotonic()
@@ -379,10 +396,37 @@ class Plant:
             self.ratelog.warning("conflict", "tick %d: two different controls from replica %s "
                                  "(u = %.6g and %.6g)", c.k, c.fid, first[0], c.u)
             return None
-        if c.k != k:
-            self.stats.duplicates += 1  # a standby replica's control of a past tick
-            return None
+        rc = max(self.stats.readopted.get(c.fid, 0), c.readopted)
+        if rc:
+            self.stats.readopted[c.fid] = rc
         return c
+
+    def take(self, c: wire.FusionControl, k: int) -> wire.FusionControl | None:
+        """Note an admitted control ``c`` (of tick k or before) and compare it with the other
+        replicas'; return the control to apply for tick k once one is decided: the first
+        valid, or with a vote the first that ``quorum`` replicas agree on."""
+        if c.k < k:
+            self.stats.duplicates += 1  # a standby's (or an outvoted) control of a past tick
+            ref = self.reference[c.k] if c.k < len(self.reference) else None
+            if ref is not None and not replicas.agree(c.u, c.fallback, ref[0], ref[1]):
+                self.disagreed.add(c.k)
+                if ref[2]:
+                    self._dissent(c.k, c.fid)
+            return None
+        if c.fid in self.tick_controls:
+            return None  # the same control again
+        if any(not replicas.agree(c.u, c.fallback, o.u, o.fallback)
+               for o in self.tick_controls.values()):
+            self.disagreed.add(k)
+        self.tick_controls[c.fid] = c
+        votes = list(self.tick_controls.values())
+        i = replicas.elected([(v.u, v.fallback) for v in votes], self.quorum)
+        return None if i is None else votes[i]
+
+    def _dissent(self, k: int, fid: str) -> None:
+        if (k, fid) not in self.dissent:
+            self.dissent.add((k, fid))
+            self.stats.disagreeing[fid] = self.stats.disagreeing.get(fid, 0) + 1
 
     def on_banks(self, samples: list[BusSample]) -> None:
         """The run's replicas' banks (a moving bank): for the record and the hold."""
@@ -409,6 +453,8 @@ class Plant:
             for sample in controls.until(step):
                 control = self.accept(sample, k)
                 if control is not None:
+                    control = self.take(control, k)
+                if control is not None:
                     return control
             if banks is not None:
                 self.on_banks(banks.drain())
@@ -431,10 +477,29 @@ class Plant:
             self.stats.fallbacks += int(control.fallback)
         self.recorder.add(k, k * self.cfg.loop.scenario.dt, z, psi, veh.x, veh.J(k), control, u,
                           latency, published)
+        self.close_votes(k, control)
         veh.apply(u)
         self.stats.ticks += 1
         for old in [key for key in self.seen if key[0] < k - 64]:
             del self.seen[old]
+
+    def close_votes(self, k: int, applied: wire.FusionControl | None) -> None:
+        """Tick k is done: each replica's control that does not agree with the one applied is
+        counted against it; without a control applied, a vote that found no majority is
+        counted (``no_quorum``). Later controls of tick k are compared in :meth:`take`."""
+        first = next(iter(self.tick_controls.values()), None)
+        if applied is not None:
+            self.reference.append((applied.u, applied.fallback, True))
+            for fid, c in self.tick_controls.items():
+                if not replicas.agree(c.u, c.fallback, applied.u, applied.fallback):
+                    self.disagreed.add(k)
+                    self._dissent(k, fid)
+        elif first is not None:
+            self.reference.append((first.u, first.fallback, False))
+            self.stats.no_quorum += 1
+        else:
+            self.reference.append(None)
+        self.tick_controls = {}
 
     def deadline(self, k: int) -> float:
         """How long to wait for u(k): in lockstep tick 0 is fusion's full first round of
@@ -488,7 +553,11 @@ class Plant:
         return {
             "ticks": self.stats.ticks, "missed_ticks": self.stats.missed,
             "duplicate_controls": self.stats.duplicates, "fallback_ticks": self.stats.fallbacks,
-            "conflicts": self.stats.conflicts, "heading_commands": self.stats.commands,
+            "conflicts": self.stats.conflicts, "disagreements": len(self.disagreed),
+            "disagreements_by_replica": dict(sorted(self.stats.disagreeing.items())),
+            "no_quorum_ticks": self.stats.no_quorum,
+            "readoptions": dict(sorted(self.stats.readopted.items())),
+            "heading_commands": self.stats.commands,
             "rejected": self.rejects.snapshot(), "latency_s": pct,
             "latency_max_s": ring.max,
             "waited_for_peers_s": self.stats.waited_s,

@@ -423,8 +423,9 @@ def test_the_plant_admits_controls_of_the_run_replicas_and_counts_conflicts(
     assert plant.rejects.count(wire.RejectReason.ADMISSION) == 1
     assert plant.rejects.count(wire.RejectReason.TICK) == 1
     c = plant.accept(control_sample(0, "a", 1.5), 0)
-    assert c is not None and c.u == 1.5
-    assert plant.accept(control_sample(0, "b", 1.5), 1) is None  # the standby's copy
+    assert c is not None and c.u == 1.5 and plant.take(c, 0) is c
+    b = plant.accept(control_sample(0, "b", 1.5), 1)  # the standby's copy
+    assert b is not None and plant.take(b, 1) is None
     assert plant.stats.duplicates == 1 and plant.stats.conflicts == 0
     assert plant.accept(control_sample(0, "a", 50.0), 1) is None  # a second, different one
     assert plant.stats.conflicts == 1 and plant.summary()["conflicts"] == 1

@@ -1,0 +1,230 @@
+"""Replicas agree, or say so: the agreement rule and the vote (``pac.core.replicas``), the
+plant's vote and its comparison of every replica's control with the one applied, and a
+replica's re-adoption of a peer's state after it fell behind — the services on the in-memory
+bus. The real-process cases (a lying replica outvoted, a replica stopped for 3 s) are in
+tests/system/test_attacks.py.
+
+Reference: docs/protocol.md §3 ("Which control is applied") and §8.1 ("Replica
+re-adoption"); the agreement tolerance is ``replicas.AGREE_RTOL`` as documented there.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+from conftest import plausible_report
+
+from pac import wire
+from pac.bus import BusSample, MemoryNetwork
+from pac.core import replicas, scenario
+from pac.core.scenario import Scenario
+from pac.fusion.service import BEHIND_TICKS, Fusion, FusionConfig
+from pac.plant.service import Plant, PlantConfig
+from pac.runtime import LoopRef
+
+RUN = "r1"
+V = wire.DEFAULT_VEHICLE
+
+
+@pytest.fixture(scope="module")
+def sc() -> Scenario:
+    return scenario.load("sim1", 20.0)
+
+
+# -------------------------------------------------------------------------- the pure rule
+
+def test_controls_agree_within_the_documented_tolerance_and_on_the_fallback_flag() -> None:
+    tol = replicas.AGREE_RTOL
+    assert replicas.agree(2.0, False, 2.0, False)
+    assert replicas.agree(2.0, False, 2.0 * (1 + 0.5 * tol), False)
+    assert not replicas.agree(2.0, False, 2.0 * (1 + 2 * tol), False)
+    assert replicas.agree(0.0, False, 0.5 * tol, False)  # near 0: relative to 1 V
+    assert not replicas.agree(0.0, True, 0.0, False)
+
+
+def test_quorum_is_a_majority_from_three_replicas_else_the_first_valid() -> None:
+    assert [replicas.quorum(n) for n in (1, 2, 3, 4, 5)] == [1, 1, 2, 3, 3]
+    with pytest.raises(ValueError, match="replicas: expected >= 1, got 0"):
+        replicas.quorum(0)
+
+
+def test_the_first_control_a_quorum_agrees_with_is_elected() -> None:
+    lie, real = (50.0, False), (1.25, False)
+    assert replicas.elected([lie, real], 2) is None
+    assert replicas.elected([lie, real, real], 2) == 1
+    assert replicas.elected([lie], 1) == 0
+    assert replicas.elected([(1.0, False), (2.0, False), (3.0, False)], 2) is None
+
+
+# ------------------------------------------------------------------------------ the plant
+
+class Loop:
+    """A plant on the in-memory bus, its controls' queue, and a replicas' bus."""
+
+    def __init__(self, sc: Scenario, fids: tuple[str, ...]) -> None:
+        net = MemoryNetwork()
+        cfg = PlantConfig(LoopRef(sc, RUN, fusion_ids=fids), speed=None, deadline=0.2)
+        self.plant = Plant(cfg, net.bus())
+        self.queue = self.plant.bus.subscribe_queue(wire.fusion_controls_expr(V))
+        self.replicas = net.bus()
+
+
+def make_plant(sc: Scenario, fids: tuple[str, ...]) -> tuple[Plant, Loop]:
+    loop = Loop(sc, fids)
+    return loop.plant, loop
+
+
+def control(k: int, fid: str, u: float) -> bytes:
+    return wire.FusionControl(run=RUN, k=k, fid=fid, u=u, posterior={"j1": 1.0},
+                              x=(0.0, 0.0, 0.0), alive=("j1",), missing=(),
+                              fallback=False).encode()
+
+
+def tick(plant: Plant, loop: Loop, sends: list[tuple[str, float]],
+         late: Sequence[tuple[int, str, float]] = ()) -> wire.FusionControl | None:
+    """One tick of the plant: its measurement, then ``late`` (k, fid, u) controls of earlier
+    ticks and ``sends`` (fid, u) for this tick, in that order, then the plant's wait."""
+    published = time.monotonic()
+    k, z, psi = plant.publish_tick()
+    for j, fid, u in late:
+        loop.replicas.publish(wire.fusion_control_key(V, fid), control(j, fid, u))
+    for fid, u in sends:
+        loop.replicas.publish(wire.fusion_control_key(V, fid), control(k, fid, u))
+    c = plant.wait_control(loop.queue, None, k, published)
+    plant.finish_tick(k, z, psi, c, None, published)
+    return c
+
+
+def test_with_three_replicas_a_lying_one_is_outvoted_and_counted(sc: Scenario) -> None:
+    plant, loop = make_plant(sc, ("a", "b", "c"))
+    c = tick(plant, loop, [("c", 50.0), ("a", 1.5), ("b", 1.5)])  # the liar first
+    assert c is not None and c.fid == "a" and plant.vehicle.u_prev == 1.5
+    c = tick(plant, loop, [("a", 0.5), ("c", 50.0), ("b", 0.5)])
+    assert c is not None and c.u == 0.5
+    s = plant.summary()
+    assert s["disagreements"] == 2 and s["disagreements_by_replica"] == {"c": 2}
+    assert s["missed_ticks"] == 0 and s["no_quorum_ticks"] == 0
+
+
+def test_with_three_replicas_no_majority_holds_the_last_control(sc: Scenario) -> None:
+    plant, loop = make_plant(sc, ("a", "b", "c"))
+    assert tick(plant, loop, [("a", 1.0)]) is None  # one control is no majority of three
+    assert tick(plant, loop, [("a", 1.0), ("b", 2.0), ("c", 3.0)]) is None
+    s = plant.summary()
+    assert s["missed_ticks"] == 2 and s["no_quorum_ticks"] == 2 and s["disagreements"] == 1
+    assert plant.vehicle.u_prev == 0.0  # held
+
+
+def test_with_two_replicas_the_first_valid_is_applied_and_every_late_one_compared(
+        sc: Scenario) -> None:
+    """A liar under b's id comes first every tick and is applied; the real replicas' controls
+    arrive more than 64 ticks late (beyond the conflict window) and are still compared."""
+    plant, loop = make_plant(sc, ("a", "b"))
+    n = 100
+    for _ in range(n):
+        c = tick(plant, loop, [("b", 50.0)])
+        assert c is not None and c.u == 50.0
+    tick(plant, loop, [("b", 50.0)], late=[(j, "a", 1.0) for j in range(n)])
+    s = plant.summary()
+    assert s["disagreements"] == n and s["disagreements_by_replica"] == {"a": n}
+    assert s["conflicts"] == 0
+
+
+def test_replicas_that_agree_count_no_disagreement(sc: Scenario) -> None:
+    plant, loop = make_plant(sc, ("a", "b", "c"))
+    for _ in range(5):
+        u = 0.75
+        tick(plant, loop, [("a", u), ("b", u * (1 + 0.1 * replicas.AGREE_RTOL)), ("c", u)])
+    s = plant.summary()
+    assert s["disagreements"] == 0 and s["disagreements_by_replica"] == {}
+
+
+def test_the_readoptions_of_each_replica_are_in_the_summary(sc: Scenario) -> None:
+    plant, _ = make_plant(sc, ("a", "b"))
+    c = wire.FusionControl(run=RUN, k=0, fid="a", u=0.0, posterior={"j1": 1.0},
+                           x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False,
+                           readopted=2)
+    got = plant.accept(BusSample(wire.fusion_control_key(V, "a"), c.encode()), 0)
+    assert got is not None and plant.summary()["readoptions"] == {"a": 2}
+
+
+# ------------------------------------------------------------------------------ fusion
+
+def make_fusion(sc: Scenario) -> tuple[Fusion, list[wire.FusionControl]]:
+    net = MemoryNetwork()
+    controls: list[wire.FusionControl] = []
+    net.bus().subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
+        wire.decode_fusion_control(p)))
+    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), fid="a",
+                                 deadline=0.5), net.bus())
+    for w in sc.hypothesis_ids:
+        fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
+    return fusion, controls
+
+
+def feed(sc: Scenario, fusion: Fusion, ticks: range, t: float = 0.0) -> None:
+    for k in ticks:
+        fusion.on_measurement(wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0,
+                                               psi_cmd=0.0).encode(), t)
+        for w in sc.hypothesis_ids:
+            fusion.on_report(wire.worker_report_key(V, w),
+                             plausible_report(sc, w, k, below=0.5 * k % 3).encode(), t)
+
+
+def peer_state(k: int) -> BusSample:
+    st = wire.FusionState(run=RUN, k=k, fid="b", x=(1.0, 0.0, 0.0),
+                          P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)),
+                          posterior={"j1": 0.7, "j2": 0.1, "j3": 0.1, "j4": 0.1})
+    return BusSample(wire.fusion_state_key(V, "b"), st.encode())
+
+
+def fuse_all(fusion: Fusion, now: float) -> None:
+    while fusion.seen_at and fusion.poll(now) is not None:
+        pass
+
+
+def test_a_replica_that_skipped_ticks_readopts_before_it_publishes(sc: Scenario) -> None:
+    fusion, controls = make_fusion(sc)
+    feed(sc, fusion, range(5))
+    fuse_all(fusion, 0.0)
+    assert fusion.last_k == 4 and len(controls) == 5
+    feed(sc, fusion, range(40, 43))  # it lost ticks 5-39 (stopped): 40 is confirmed by 41
+    fuse_all(fusion, 0.0)
+    assert fusion.readopt_pending and len(controls) == 5  # nothing published while behind
+    assert not fusion.adopt_peer_state([peer_state(39 + 60)])  # ahead of the plant's clock
+    fusion.readopt_pending = True
+    assert fusion.adopt_peer_state([peer_state(41)])
+    assert fusion.last_k == 41 and fusion.stats.readopted == 1
+    assert np.isclose(np.exp(fusion.core.logp[0]), 0.7)
+    fuse_all(fusion, 0.0)
+    assert [c.k for c in controls[5:]] == [42] and controls[-1].readopted == 1
+
+
+def test_a_replica_far_behind_the_clock_readopts_once_per_episode(sc: Scenario) -> None:
+    fusion, _ = make_fusion(sc)
+    feed(sc, fusion, range(3))
+    fuse_all(fusion, 0.0)
+    lag = BEHIND_TICKS + 2
+    for k in range(3, 3 + lag):  # the clock runs on; only the measurements reach it
+        fusion.on_measurement(wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0,
+                                               psi_cmd=0.0).encode(), 0.0)
+    assert fusion.poll(10.0) is None and fusion.readopt_pending
+    assert not fusion.adopt_peer_state([])  # no peer: it goes on with its own state
+    assert fusion.poll(10.0) is not None and not fusion.readopt_pending  # not asked again
+    assert fusion.stats.readopted == 0
+
+
+def test_a_replica_whose_loop_stalled_readopts_first(sc: Scenario) -> None:
+    fusion, controls = make_fusion(sc)
+    fusion.stalled(3.0)
+    assert not fusion.readopt_pending  # nothing fused yet: nothing stale
+    feed(sc, fusion, range(3))
+    fuse_all(fusion, 0.0)
+    feed(sc, fusion, range(3, 5))
+    fusion.stalled(3.0)
+    assert fusion.poll(0.0) is None and len(controls) == 3
+    assert fusion.adopt_peer_state([peer_state(4)]) and fusion.last_k == 4
+    assert fusion.stats.readopted == 1
