@@ -1,9 +1,10 @@
 """Watch a running loop live: tick and time, heading vs. command, the applied control, the
 posterior of every hypothesis (with its J), which workers and fusion replicas are alive or
 missing (and for how long one has been gone), restarts per process, missed ticks, rejected
-payloads, implausible reports and quarantined workers per replica, conflicting controls, and
-the tick rate. When the bank moves (docs/protocol.md §6.9) it shows the bank's slots (id, J,
-C, posterior) in slot order, the retired hypotheses, and the last moves. Before the first
+payloads, implausible reports, quarantined workers and re-adoptions per replica, conflicting
+controls, ticks on which replicas disagreed, and the tick rate. When the bank moves
+(docs/protocol.md §6.9) it shows the bank's slots (id, J, C, posterior) in slot order, the
+retired hypotheses, and the last moves. Before the first
 measurement it says it is waiting for a loop at the endpoint; once the plant and every other
 process of the loop have gone after the last tick, that the run finished.
 
@@ -250,7 +251,7 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
 
     fus = Table(title="fusion replicas", title_justify="left", box=None, padding=(0, 1))
     for name in ("id", "token", "restarts", "tick", "u", "fused", "missing", "fallback",
-                 "rejected", "implausible", "quarantined"):
+                 "rejected", "implausible", "quarantined", "re-adopted"):
         fus.add_column(name, no_wrap=True)
     fids = sorted(set(view.replicas) | set(view.alive_ids(wire.ROLE_FUSION)))
     for fid in fids:
@@ -258,7 +259,7 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
         token = _dot(view, wire.ROLE_FUSION, fid, now)
         restarts = _restarts(view, wire.ROLE_FUSION, fid)
         if rep is None:
-            fus.add_row(fid, token, restarts, "—", "—", "—", "—", "—", "—", "—", "—")
+            fus.add_row(fid, token, restarts, "—", "—", "—", "—", "—", "—", "—", "—", "—")
             continue
         fus.add_row(fid, token, restarts, str(rep.k),
                     _num(rep.u, "{:+.5f}"), ",".join(rep.alive) or "—",
@@ -270,7 +271,8 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
                     Text(" ".join(f"{w}:{n}" for w, n in sorted(rep.implausible.items()))
                          or "—", style="red" if rep.implausible else ""),
                     Text(",".join(rep.quarantined) or "—",
-                         style="bold red" if rep.quarantined else ""))
+                         style="bold red" if rep.quarantined else ""),
+                    Text(str(rep.readopted), style="yellow" if rep.readopted else ""))
 
     foot = Text()
     foot.append("missed ticks ")
@@ -278,6 +280,8 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     foot.append(f"/{view.judged_ticks}")
     if view.conflicts:
         foot.append(f"   conflicts {view.conflicts}", style="bold red")
+    if view.disagreements:
+        foot.append(f"   disagreements {view.disagreements}", style="bold red")
     foot.append("   rejected payloads ")
     foot.append(f"{view.rejected_total}", style="bold red" if view.rejected_total else "bold")
     by_kind = view.rejected_by_kind()
@@ -334,6 +338,11 @@ def format_line(view: LoopView, now: float | None = None, *, where: str | None =
         parts.append("quarantined=" + ",".join(quarantined))
     if view.conflicts:
         parts.append(f"conflicts={view.conflicts}")
+    if view.disagreements:
+        parts.append(f"disagreements={view.disagreements}")
+    readopted = {fid: r.readopted for fid, r in sorted(view.replicas.items()) if r.readopted}
+    if readopted:
+        parts.append("readopted=" + ",".join(f"{f}:{n}" for f, n in readopted.items()))
     if view.dropped:
         parts.append(f"dropped={view.dropped}")
     if view.bank is not None:

@@ -58,7 +58,7 @@ from typing import Any, Final
 
 from pac import wire
 from pac.bus import Bus, BusSample, EventQueue, Handle, LivelinessEvent
-from pac.core import model
+from pac.core import model, replicas
 from pac.wire.ticks import TickClock
 
 #: Ticks of history kept for the sparklines.
@@ -112,7 +112,7 @@ class ReplicaView:
 
     ``rejected_total`` adds up the replicas' own ``rejected`` counts (report payloads it
     rejected); ``controls`` counts the controls seen from it; ``implausible`` (per worker) and
-    ``quarantined`` are those of its latest control.
+    ``quarantined`` are those of its latest control, ``readopted`` the largest it reported.
     """
 
     fid: str
@@ -127,6 +127,7 @@ class ReplicaView:
     controls: int = 0
     implausible: dict[str, int] = field(default_factory=dict)
     quarantined: tuple[str, ...] = ()
+    readopted: int = 0  # times it re-adopted a peer's state after falling behind
 
 
 @dataclass(frozen=True)
@@ -210,6 +211,11 @@ class LoopView:
         self._control_u: dict[int, set[float]] = {}  # k -> the u of every control for k seen
         self._control_of: dict[tuple[int, str], float] = {}  # (k, fid) -> its first u
         self.conflicts = 0
+        #: ticks on which two replicas' controls did not agree (``pac.core.replicas``),
+        #: among the ticks this observer keeps
+        self.disagreements = 0
+        self._disagreed: set[int] = set()
+        self._controls_of_tick: dict[int, dict[str, tuple[float, bool]]] = {}  # k -> fid -> c
         self._pending: set[int] = set()  # measured ticks not judged yet
         self._missed: set[int] = set()  # ticks judged missed (a late proof retracts them)
         self._clock_ticks = TickClock(trust_first=True)
@@ -367,9 +373,17 @@ class LoopView:
             rep.k, rep.u, rep.posterior = c.k, c.u, dict(c.posterior)
             rep.alive, rep.missing, rep.fallback = c.alive, c.missing, c.fallback
             rep.implausible, rep.quarantined = dict(c.implausible), c.quarantined
+        rep.readopted = max(rep.readopted, c.readopted)
         seen = self._control_of.setdefault((c.k, c.fid), c.u)
         if seen != c.u:
             self.conflicts += 1  # two different controls for one tick from one replica
+        others = self._controls_of_tick.setdefault(c.k, {})
+        if c.k not in self._disagreed and any(
+                not replicas.agree(c.u, c.fallback, u, fb)
+                for fid, (u, fb) in others.items() if fid != c.fid):
+            self._disagreed.add(c.k)
+            self.disagreements += 1
+        others.setdefault(c.fid, (c.u, c.fallback))
         first = c.k not in self._control_u
         self._control_u.setdefault(c.k, set()).add(c.u)  # judged as clipped by _applied
         if c.k in self._missed and c.k + 1 in self._u_applied and self._applied(c.k):
@@ -477,9 +491,10 @@ class LoopView:
         if self.tick is None:
             return
         floor, ceiling = self.tick - _KEEP_TICKS, self.tick + _KEEP_TICKS
-        for table in (self._u_applied, self._control_u):
+        for table in (self._u_applied, self._control_u, self._controls_of_tick):
             for k in [k for k in table if not floor <= k <= ceiling]:
                 del table[k]
+        self._disagreed = {k for k in self._disagreed if k >= floor}
         for key in [key for key in self._control_of if not floor <= key[0] <= ceiling]:
             del self._control_of[key]
         self._pending = {k for k in self._pending if k >= floor}
