@@ -82,6 +82,14 @@ STALL_S: Final = 1.0
 #: The plant's clock this many ticks ahead of the tick a replica is about to fuse means the
 #: loop went on without it: it re-adopts.
 BEHIND_TICKS: Final = 16
+#: A replica that fell behind asks its peers for their state for this long [s] before it goes
+#: on with its own: more than the link lease (2 s) and a reconnection (≤ 1 s), since a replica
+#: stopped past the lease finds its links closed and needs them back first.
+READOPT_FOR_S: Final = 3.5
+#: After a re-adoption, ticks on which the whole bank is awaited as long as some worker's
+#: token is not (yet) back in this replica's view (links closed while it was stopped come
+#: back one by one): without it, the first report in would complete a tick.
+READOPT_FULL_TICKS: Final = 10
 
 
 def default_deadline(period: float | None) -> float:
@@ -177,7 +185,9 @@ class Fusion:
         #: fell behind (stopped, skipped ticks, far behind the clock): re-adopt a peer's
         #: state before fusing again
         self.readopt_pending = False
+        self.readopt_until = 0.0  # ... asking its peers until then [monotonic s]
         self.behind = False  # the behind condition was seen (re-armed once caught up)
+        self.full_until = -1  # after a re-adoption: the whole bank awaited up to this tick
         self._state_payload: bytes | None = None
         self._lock = threading.Lock()
         self._rejected_since = 0
@@ -437,7 +447,8 @@ class Fusion:
         if self.fell_behind(k):
             return None
         got = self.verified.get(k, {})
-        awaited = self.known - self.quarantined if self.first_round(k) else self.awaited(k)
+        whole = self.first_round(k) or (k <= self.full_until and not self.known <= self.alive)
+        awaited = self.known - self.quarantined if whole else self.awaited(k)
         complete = bool(got) and awaited <= set(got)
         newer = self.cfg.realtime and self.clock.k is not None and self.clock.k > k
         if complete or newer or now >= self.seen_at[k] + self.deadline(k):
@@ -460,7 +471,8 @@ class Fusion:
             return False
         if self.behind:
             return False  # tried already: go on with what it has
-        self.behind = self.readopt_pending = True
+        self.behind = True
+        self._ask_peers()
         log.warning("fusion %s: behind (tick %d next, last fused %d, plant at %s): re-adopting "
                     "a peer's state", self.cfg.fid, k, self.last_k, self.clock.k)
         return True
@@ -468,9 +480,13 @@ class Fusion:
     def stalled(self, gap_s: float) -> None:
         """The service's loop did not run for ``gap_s`` beyond its wait: re-adopt first."""
         if self.last_k >= 0 and not self.readopt_pending:
-            self.readopt_pending = True
+            self._ask_peers()
             log.warning("fusion %s: did not run for %.1f s: re-adopting a peer's state",
                         self.cfg.fid, gap_s)
+
+    def _ask_peers(self) -> None:
+        self.readopt_pending = True
+        self.readopt_until = time.monotonic() + READOPT_FOR_S
 
     def _plausible(self, k: int) -> dict[str, wire.WorkerReport]:
         """The verified report of each worker for tick k; quarantine kept up to date."""
@@ -590,11 +606,13 @@ class Fusion:
         self.control_pub.put(payload)
         return True
 
-    def adopt_peer_state(self, replies: list[BusSample]) -> bool:
+    def adopt_peer_state(self, replies: list[BusSample], now: float | None = None) -> bool:
         """A replica that (re)starts in a running loop, or fell behind (``readopt_pending``),
         takes the newest fused state of one of the run's other replicas, for a tick the
         plant's clock has reached (never ahead) and, when behind, not before its own last
-        fused tick, so that hot standbys keep one posterior. Returns True if it adopted one."""
+        fused tick, so that hot standbys keep one posterior. Returns True if it adopted one.
+        Behind and without such a state, it asks again on its next turn until
+        ``READOPT_FOR_S`` has passed (``now``: time.monotonic()), then goes on with its own."""
         rejoin, self.readopt_pending = self.readopt_pending, False
         self.adopt_pending = False
         if (self.last_k >= 0 and not rejoin) or self.clock.k is None:
@@ -613,9 +631,12 @@ class Fusion:
             elif st.k >= self.last_k:
                 states.append(st)
         if not states:
-            if rejoin:
-                log.warning("fusion %s: no peer state at or after tick %d to re-adopt; going "
-                            "on with its own", self.cfg.fid, self.last_k)
+            if rejoin and (time.monotonic() if now is None else now) < self.readopt_until:
+                self.readopt_pending = True  # its links may not be back yet: ask again
+            elif rejoin:
+                log.warning("fusion %s: no peer state at or after tick %d to re-adopt in %.1f "
+                            "s; going on with its own", self.cfg.fid, self.last_k,
+                            READOPT_FOR_S)
             return False
         st = max(states, key=lambda s: s.k)
         self.core.adopt(st)
@@ -634,6 +655,7 @@ class Fusion:
         self._drop_ticks(st.k)
         if rejoin:
             self.stats.readopted += 1
+            self.full_until = st.k + READOPT_FULL_TICKS
         log.info("fusion %s: adopted the posterior of replica %s at tick %d", self.cfg.fid,
                  st.fid, st.k)
         return True

@@ -212,7 +212,9 @@ def test_a_replica_far_behind_the_clock_readopts_once_per_episode(sc: Scenario) 
         fusion.on_measurement(wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0,
                                                psi_cmd=0.0).encode(), 0.0)
     assert fusion.poll(10.0) is None and fusion.readopt_pending
-    assert not fusion.adopt_peer_state([])  # no peer: it goes on with its own state
+    assert not fusion.adopt_peer_state([], now=fusion.readopt_until - 1.0)
+    assert fusion.readopt_pending and fusion.poll(10.0) is None  # asks again, fuses nothing
+    assert not fusion.adopt_peer_state([], now=fusion.readopt_until)  # no peer: its own state
     assert fusion.poll(10.0) is not None and not fusion.readopt_pending  # not asked again
     assert fusion.stats.readopted == 0
 
@@ -228,3 +230,26 @@ def test_a_replica_whose_loop_stalled_readopts_first(sc: Scenario) -> None:
     assert fusion.poll(0.0) is None and len(controls) == 3
     assert fusion.adopt_peer_state([peer_state(4)]) and fusion.last_k == 4
     assert fusion.stats.readopted == 1
+
+
+def test_after_a_readoption_the_whole_bank_is_awaited_until_its_tokens_are_back(
+        sc: Scenario) -> None:
+    """A replica stopped past the link lease finds the workers' tokens gone from its view and
+    back one by one: until they are all back, a tick waits for every worker of the bank (up
+    to its deadline), not only for those whose token it sees."""
+    fusion, _ = make_fusion(sc)
+    feed(sc, fusion, range(3))
+    fuse_all(fusion, 0.0)
+    for w in ("j2", "j3", "j4"):
+        fusion.on_liveliness(wire.alive_key(V, "worker", w), False)
+    fusion.stalled(3.0)
+    assert fusion.adopt_peer_state([peer_state(2)])
+    fusion.on_measurement(wire.Measurement(run=RUN, k=3, t=0.3, z=0.0, u_applied=0.0,
+                                           psi_cmd=0.0).encode(), 0.0)
+    fusion.on_report(wire.worker_report_key(V, "j1"),
+                     plausible_report(sc, "j1", 3).encode(), 0.0)
+    assert fusion.poll(0.1) is None  # j1 alone does not complete tick 3
+    for w in ("j2", "j3", "j4"):
+        fusion.on_report(wire.worker_report_key(V, w), plausible_report(sc, w, 3).encode(), 0.1)
+    c = fusion.poll(0.1)
+    assert c is not None and set(c.alive) == set(sc.hypothesis_ids) and c.readopted == 1
