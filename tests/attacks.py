@@ -27,8 +27,10 @@ docs/protocol.md.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
 import math
 import os
 import queue
@@ -44,7 +46,8 @@ import msgpack
 import numpy as np
 
 from pac import wire
-from pac.bus import BusError, Handle, ZenohBus, free_tcp_port, peer_config
+from pac.bus import BusError, Handle, ZenohBus, free_tcp_port, peer_config, security
+from pac.cli import certs as certs_command
 from pac.core import scenario
 from pac.core.scenario import Scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
@@ -60,14 +63,33 @@ STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 
 RUN_TIMEOUT = 30.0  # bound on the loop's run after its first tick [s] (see Case.timeout)
 ENGINE_ATOL = 1e-9
 COMPARED = ("z", "u", "x_true", "x_hat", "posterior")
-FUSION_PROCS = ("fusion-a", "fusion-b")
 
 
-def attacker_bus(endpoint: str) -> ZenohBus:
+def attacker_bus(endpoint: str, certs: Path | None = None,
+                 identity: str | None = None) -> ZenohBus:
     """The attacker's own session: a peer connecting to the run's hub that also listens (an
     ephemeral port), so that gossip meshes it with every process of the run (zenoh peers do
-    not relay between other peers)."""
-    return ZenohBus(peer_config(endpoint, listen=False))
+    not relay between other peers). With ``certs`` (the secure profile) it holds the
+    certificate of ``identity``: a process of the run's own that lies."""
+    cfg = peer_config(endpoint, listen=False)
+    if certs is not None:
+        assert identity is not None
+        cfg = security.secure(cfg, certs, identity)
+    return ZenohBus(cfg)
+
+
+def issue_certs(out: Path, fusion_ids: Sequence[str]) -> Path:
+    """``pac certs --out OUT --scenario sim1 --fusion A,B,...``: the run's certificates."""
+    import argparse
+    p = argparse.ArgumentParser(prog="pac certs")
+    certs_command.add_arguments(p)
+    args = p.parse_args(["--out", str(out), "--scenario", "sim1",
+                         "--fusion", ",".join(fusion_ids)])
+    with contextlib.redirect_stdout(io.StringIO()) as said:  # it lists what it wrote
+        code = certs_command.run(args)
+    if code != 0:
+        raise RuntimeError(f"pac certs --out {out} failed: {said.getvalue()[-500:]}")
+    return out
 
 
 def pack(m: dict[str, Any]) -> bytes:
@@ -701,6 +723,7 @@ def start_stall(dr: DistributedRun, tracker: TickTracker, name: str, *, at_tick:
         finally:
             os.kill(pid, signal.SIGCONT)
             a.stats["stopped_s"] = time.monotonic() - t0
+            a.stats["resumed_at_tick"] = tracker.tick
 
     return Attack(f"stall-{name}", body)
 
@@ -816,7 +839,7 @@ class Outcome:
 
     @property
     def fusion_rss_growth_mb(self) -> dict[str, float]:
-        return {n: g for n, g in self.rss_growth_mb.items() if n in FUSION_PROCS}
+        return {n: g for n, g in self.rss_growth_mb.items() if n.startswith("fusion-")}
 
     @property
     def command(self) -> tuple[int, float] | None:
@@ -875,6 +898,9 @@ class Case:
     fusion_deadline: float | None = None
     plant_deadline: float | None = None
     before_loop: bool = False  # start the attack right after DistributedRun.__enter__
+    fusion: int = 2  # fusion replicas a, b, ... (3: the plant votes)
+    #: the secure profile, the attacker holding this identity's certificate (None: plain)
+    secure_as: str | None = None
     #: bound on the run once it has ticked [s]: a run that never returns is "did not finish"
     timeout: float = RUN_TIMEOUT
 
@@ -894,9 +920,14 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
     """Run sim1 with ``case``'s attack (started at tick 1, or before the loop) and measure.
     Never raises for what the attack does to the loop: that is in the Outcome."""
     sc = scenario.load("sim1").with_duration(case.duration)
+    fids = [chr(ord("a") + i) for i in range(case.fusion)]
+    certs = None if case.secure_as is None else issue_certs(out.with_name(out.name + "-pki"),
+                                                            fids)
+    scheme = "tcp" if certs is None else "tls"
     cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=case.lockstep, speed=case.speed,
                     faults=case.faults, fusion_deadline=case.fusion_deadline,
-                    plant_deadline=case.plant_deadline, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+                    plant_deadline=case.plant_deadline, fusion=case.fusion, secure=certs,
+                    endpoint=f"{scheme}/127.0.0.1:{free_tcp_port()}")
     res = Outcome(case=case.name, lockstep=case.lockstep, duration=case.duration)
     tracker = TickTracker(cfg.run_id, sc.steps)
     attacks: list[Attack] = []
@@ -904,7 +935,7 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
     with DistributedRun(cfg) as dr:
         assert dr.supervisor is not None
         sup = dr.supervisor
-        bus = attacker_bus(cfg.endpoint)
+        bus = attacker_bus(cfg.endpoint, certs, case.secure_as)
         sampler = RssSampler(dr, sup.names())
         log0 = 0
         try:
@@ -1007,6 +1038,10 @@ RESOURCES_TIMEOUT_S = 120.0
 #: ticks a second here (2000 ticks took 43-83 s), so the paced flood ends by tick 300.
 TOGETHER_DURATION_S = 100.0
 
+STALE_S = 3.0  # SIGSTOP of a fusion replica [s of wall time]: 60 ticks at speed 2
+STALE_AT_TICK = 40
+STALE_DURATION_S = 20.0  # 10 s of wall time at speed 2: the replica is back for ~5 s
+
 
 def _theta(sc: Scenario, wid: str) -> dict[str, float]:
     h = {h.id: h for h in sc.hypotheses}[wid]
@@ -1046,6 +1081,19 @@ def _note_handoff(o: Outcome) -> str:
 
 def _note_conflicts(o: Outcome) -> str:
     return f"loop.conflicts = {o.loop.get('conflicts', 'absent')}"
+
+
+def _note_replicas(o: Outcome) -> str:
+    keys = ("conflicts", "disagreements", "disagreements_by_replica", "no_quorum_ticks",
+            "readoptions")
+    applied = ""
+    if o.sim is not None:
+        fids, counts = np.unique(np.asarray(o.sim["applied_fid"]), return_counts=True)
+        applied = f"; applied per replica {dict(zip(fids.tolist(), counts.tolist(), strict=True))}"
+    stall = next((v for k, v in o.stats.items() if k.startswith("stall-")), None)
+    where = "" if stall is None else (f"; stopped at tick {stall.get('tick')}, resumed at tick "
+                                      f"{stall.get('resumed_at_tick')}")
+    return ", ".join(f"{k} = {o.loop.get(k, 'absent')}" for k in keys) + applied + where
 
 
 def _note_queries(o: Outcome) -> str:
@@ -1182,6 +1230,10 @@ def _catalog() -> list[Entry]:
     def long(name: str, attack: Builder | None) -> Case:
         return Case(name, attack, duration=RESOURCES_DURATION_S, timeout=RESOURCES_TIMEOUT_S)
 
+    def stale_replica(c: Ctx) -> list[Attack]:
+        return [start_stall(c.dr, c.tracker, "fusion-a", at_tick=STALE_AT_TICK,
+                            seconds=STALE_S)]
+
     kill_j1 = (Fault("worker-j1", "kill-for-good", KILL_J1_AT_S),)
     return [
         Entry(0, Case("baseline lockstep", None)),
@@ -1226,6 +1278,13 @@ def _catalog() -> list[Entry]:
         Entry(10, Case("schedule and tokens, one loop", schedule_and_tokens,
                        duration=TOGETHER_DURATION_S, timeout=RESOURCES_TIMEOUT_S),
               _note_resources),
+        Entry(12, Case("control on fusion/c, fid c, 3 replicas (vote)", control("c", "c"),
+                      fusion=3), _note_replicas),
+        Entry(12, Case("secure: fusion-c's certificate lies, 3 replicas (vote)",
+                      control("c", "c"), fusion=3, secure_as="fusion-c"), _note_replicas),
+        Entry(0, Case("baseline: 3 replicas lockstep", None, fusion=3), _note_replicas),
+        Entry(13, Case("fusion-a SIGSTOP 3 s (real time x2)", stale_replica,
+                       duration=STALE_DURATION_S, **RT), _note_replicas),
     ]
 
 

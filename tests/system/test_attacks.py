@@ -155,6 +155,11 @@ def test_4_conflicting_control_of_one_replica_is_counted(tmp_path: Path) -> None
     assert_finished(o)
     assert o.loop.get("conflicts", 0) > 0, (
         f"no conflicts counted (loop keys {sorted(o.loop)}): {describe(o)}")
+    # with two replicas the first valid control is applied (the forgery, which comes first,
+    # drives the lockstep loop ahead of the real replicas), and the real controls that reach
+    # the plant before its last tick are compared with it, however late: disagreements
+    assert o.sim is not None and int(np.sum(o.sim["u"] == 50.0)) > 0
+    assert o.loop["disagreements"] > 0, describe(o) + str(o.loop)
 
 
 # 5. hand-off state -------------------------------------------------------------------------
@@ -306,3 +311,49 @@ def test_10_11_far_future_commands_and_a_token_flood_leave_the_loop_alone(tmp_pa
     assert k < o.ticks, f"the operator's command for tick {k} came after the run: {describe(o)}"
     assert o.sim["psi_cmd"][k] == psi and o.sim["psi_cmd"][k - 1] != psi, describe(o)
     assert_refused(o)
+
+# 12. replicas that lie -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["control on fusion/c, fid c, 3 replicas (vote)",
+                                  "secure: fusion-c's certificate lies, 3 replicas (vote)"])
+def test_12_a_lying_replica_is_outvoted(case: str, tmp_path: Path) -> None:
+    """Three replicas a, b, c (``--fusion 3``: the plant applies a control two of them agree
+    on, docs/protocol.md §3). From tick 20, for every tick as soon as its measurement is seen,
+    a FusionControl with u = 50 on fusion/c/control saying fid c: from an outsider's session
+    on the plain profile, and in the secure profile from a process holding replica c's own
+    certificate (``pac certs``; the access control lets it speak as c). The liar is outvoted:
+    the lockstep trajectory is the engine's to 1e-9, no tick is missed, and the ticks c's
+    control disagreed with the one applied are counted against c."""
+    o = run(case, tmp_path)
+    assert_finished(o)
+    assert o.stats["control-c-c"].get("sent", 0) > 100, o.stats
+    assert_refused(o)
+    loop = o.loop
+    assert loop["fusion_replicas"] == 3 and loop["no_quorum_ticks"] == 0, loop
+    assert loop["disagreements"] > 100 and set(loop["disagreements_by_replica"]) == {"c"}, loop
+
+
+# 13. a replica that wakes up stale ----------------------------------------------------------
+
+def test_13_a_stopped_replica_readopts_before_its_controls_count(tmp_path: Path) -> None:
+    """SIGSTOP fusion-a for 3 s of wall time at tick 40 (real time x2, attacks.RT: 60 ticks
+    come due), SIGCONT. While it is stopped b's controls are applied; when it resumes it has
+    fallen behind and re-adopts b's state before it publishes again, so its controls never
+    differ from b's: every tick has a control, the trajectory is the engine's to 1e-9 (a
+    fault-free real-time loop at x2 with a 1 s plant deadline equals it: docs/security.md),
+    no disagreement is counted, and the summary counts a's re-adoption."""
+    o = run("fusion-a SIGSTOP 3 s (real time x2)", tmp_path)
+    stall = o.stats["stall-fusion-a"]
+    assert stall["stopped_s"] >= attacks.STALE_S, stall
+    assert_finished(o)
+    assert o.sim is not None
+    assert stall["resumed_at_tick"] < o.ticks - 30, (
+        f"inconclusive: fusion-a resumed at tick {stall['resumed_at_tick']} of {o.ticks}")
+    loop = o.loop
+    assert o.missed == 0, describe(o)
+    assert loop["readoptions"].get("a", 0) >= 1, loop
+    assert loop["disagreements"] == 0, loop
+    ref = attacks.engine_reference(attacks.CASES[o.case].duration)
+    for key in attacks.COMPARED:
+        np.testing.assert_allclose(o.sim[key], ref[key], rtol=0, atol=attacks.ENGINE_ATOL,
+                                   err_msg=f"{key} ({describe(o)})")
