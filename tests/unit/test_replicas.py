@@ -253,3 +253,40 @@ def test_after_a_readoption_the_whole_bank_is_awaited_until_its_tokens_are_back(
         fusion.on_report(wire.worker_report_key(V, w), plausible_report(sc, w, 3).encode(), 0.1)
     c = fusion.poll(0.1)
     assert c is not None and set(c.alive) == set(sc.hypothesis_ids) and c.readopted == 1
+
+
+# ------------------------------------------------------------------------------ monitor
+
+def test_the_monitor_counts_ticks_whose_replicas_disagree_and_shows_readoptions() -> None:
+    """Controls of a and b for one tick: equal (within the agreement rule) count nothing;
+    different count one disagreement per tick, however many replicas differ."""
+    import io
+
+    from rich.console import Console
+
+    from pac.cli import monitor
+    from pac.observe.telemetry import LoopView
+
+    view = LoopView(V)
+
+    def ctrl(k: int, fid: str, u: float, readopted: int = 0) -> None:
+        c = wire.FusionControl(run=RUN, k=k, fid=fid, u=u, posterior={"j1": 1.0},
+                               x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False,
+                               readopted=readopted)
+        view.on_sample(wire.fusion_control_key(V, fid), c.encode(), now=100.0)
+
+    for k in range(3):
+        view.on_sample(wire.measurement_key(V), wire.Measurement(
+            run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0, psi_cmd=0.0).encode(), now=100.0)
+    ctrl(0, "a", 1.0)
+    ctrl(0, "b", 1.0 * (1 + 0.1 * replicas.AGREE_RTOL))
+    assert view.disagreements == 0
+    ctrl(1, "a", 1.0)
+    ctrl(1, "b", 2.0, readopted=1)
+    ctrl(1, "c", 3.0)
+    assert view.disagreements == 1 and view.replicas["b"].readopted == 1
+    line = monitor.format_line(view, now=100.0)
+    assert "disagreements=1" in line and "readopted=b:1" in line
+    console = Console(width=200, record=True, color_system=None, file=io.StringIO())
+    console.print(monitor.render(view, now=100.0))
+    assert "disagreements 1" in console.export_text()
