@@ -24,10 +24,11 @@ waited for until it reports again, even late. It watches the tokens of the bank'
 each on its own key (:meth:`Fusion.watch_tokens`): a flood of tokens of other ids reaches none
 of its queues.
 
-A replica that finds itself behind — its loop did not run for ``STALL_S`` of wall time
-(stopped, or starved), ticks it never fused were skipped, or the plant's clock is more than
-``BEHIND_TICKS`` ahead of the tick it is about to fuse — re-adopts the newest state of another
-replica of the run before it fuses or publishes again (docs/protocol.md §8.1, "Replica
+A replica of a run with other replicas (``fusion_ids``) that finds itself behind — its loop
+did not run for ``STALL_S`` of wall time (stopped, or starved), ticks it never fused were
+skipped, or the plant's clock is more than ``BEHIND_TICKS`` ahead of the tick it is about to
+fuse — re-adopts the newest state of another replica of the run before it fuses or publishes
+again (docs/protocol.md §8.1, "Replica
 re-adoption"), so that it never publishes a control from a stale posterior; the times it did
 go in every control (``readopted``).
 
@@ -41,6 +42,7 @@ the control of the move's tick until the newcomer's token is up (at most
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -188,6 +190,8 @@ class Fusion:
         self.readopt_until = 0.0  # ... asking its peers until then [monotonic s]
         self.behind = False  # the behind condition was seen (re-armed once caught up)
         self.full_until = -1  # after a re-adoption: the whole bank awaited up to this tick
+        #: the run's other replicas, whose state a replica that fell behind re-adopts
+        self.peers = set(cfg.loop.fusion_ids or ()) - {cfg.fid}
         self._state_payload: bytes | None = None
         self._lock = threading.Lock()
         self._rejected_since = 0
@@ -465,28 +469,30 @@ class Fusion:
         plant's clock by more than ``BEHIND_TICKS``: then (once per episode, re-armed when it
         has caught up) it asks to re-adopt a peer's state first."""
         lag = 0 if self.clock.k is None else self.clock.k - k
-        behind = self.last_k >= 0 and (k > self.last_k + 1 or lag > BEHIND_TICKS)
+        behind = (bool(self.peers) and self.last_k >= 0
+                  and (k > self.last_k + 1 or lag > BEHIND_TICKS))
         if not behind:
             self.behind = False
             return False
         if self.behind:
             return False  # tried already: go on with what it has
         self.behind = True
-        self._ask_peers()
+        self._ask_peers(retry_s=0.0)
         log.warning("fusion %s: behind (tick %d next, last fused %d, plant at %s): re-adopting "
                     "a peer's state", self.cfg.fid, k, self.last_k, self.clock.k)
         return True
 
     def stalled(self, gap_s: float) -> None:
         """The service's loop did not run for ``gap_s`` beyond its wait: re-adopt first."""
-        if self.last_k >= 0 and not self.readopt_pending:
-            self._ask_peers()
+        if self.peers and self.last_k >= 0 and not self.readopt_pending:
+            self._ask_peers(retry_s=READOPT_FOR_S)
             log.warning("fusion %s: did not run for %.1f s: re-adopting a peer's state",
                         self.cfg.fid, gap_s)
 
-    def _ask_peers(self) -> None:
+    def _ask_peers(self, retry_s: float) -> None:
+        """Re-adopt before fusing again; with no answer at all, ask again for ``retry_s``."""
         self.readopt_pending = True
-        self.readopt_until = time.monotonic() + READOPT_FOR_S
+        self.readopt_until = time.monotonic() + retry_s if retry_s > 0 else -math.inf
 
     def _plausible(self, k: int) -> dict[str, wire.WorkerReport]:
         """The verified report of each worker for tick k; quarantine kept up to date."""
@@ -611,13 +617,15 @@ class Fusion:
         takes the newest fused state of one of the run's other replicas, for a tick the
         plant's clock has reached (never ahead) and, when behind, not before its own last
         fused tick, so that hot standbys keep one posterior. Returns True if it adopted one.
-        Behind and without such a state, it asks again on its next turn until
-        ``READOPT_FOR_S`` has passed (``now``: time.monotonic()), then goes on with its own."""
+        Behind after a stall and without any answer, it asks again on its next turn until
+        ``READOPT_FOR_S`` has passed (``now``: time.monotonic()), then goes on with its own;
+        behind otherwise, or answered only by peers not ahead of it, it asks once."""
         rejoin, self.readopt_pending = self.readopt_pending, False
         self.adopt_pending = False
         if (self.last_k >= 0 and not rejoin) or self.clock.k is None:
             return False
         states = []
+        answered = False
         for reply in replies:
             st = wire.try_decode_replica(wire.decode_fusion_state, reply.key, reply.payload,
                                          self.rejects, run=self.cfg.loop.run_id, bounds=self.bounds,
@@ -630,8 +638,11 @@ class Fusion:
                              f"({self.clock.k}) has reached lately", wire.RejectReason.TICK)
             elif st.k >= self.last_k:
                 states.append(st)
+            else:
+                answered = True  # a peer that is not ahead of this replica
         if not states:
-            if rejoin and (time.monotonic() if now is None else now) < self.readopt_until:
+            if (rejoin and not answered
+                    and (time.monotonic() if now is None else now) < self.readopt_until):
                 self.readopt_pending = True  # its links may not be back yet: ask again
             elif rejoin:
                 log.warning("fusion %s: no peer state at or after tick %d to re-adopt in %.1f "

@@ -212,9 +212,7 @@ def test_a_replica_far_behind_the_clock_readopts_once_per_episode(sc: Scenario) 
         fusion.on_measurement(wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0,
                                                psi_cmd=0.0).encode(), 0.0)
     assert fusion.poll(10.0) is None and fusion.readopt_pending
-    assert not fusion.adopt_peer_state([], now=fusion.readopt_until - 1.0)
-    assert fusion.readopt_pending and fusion.poll(10.0) is None  # asks again, fuses nothing
-    assert not fusion.adopt_peer_state([], now=fusion.readopt_until)  # no peer: its own state
+    assert not fusion.adopt_peer_state([], now=0.0)  # no peer answers: its own state
     assert fusion.poll(10.0) is not None and not fusion.readopt_pending  # not asked again
     assert fusion.stats.readopted == 0
 
@@ -228,8 +226,40 @@ def test_a_replica_whose_loop_stalled_readopts_first(sc: Scenario) -> None:
     feed(sc, fusion, range(3, 5))
     fusion.stalled(3.0)
     assert fusion.poll(0.0) is None and len(controls) == 3
+    # its links may still be down: no answer, it asks again until READOPT_FOR_S has passed
+    assert not fusion.adopt_peer_state([], now=fusion.readopt_until - 1.0)
+    assert fusion.readopt_pending and fusion.poll(0.0) is None
     assert fusion.adopt_peer_state([peer_state(4)]) and fusion.last_k == 4
     assert fusion.stats.readopted == 1
+
+
+def test_a_stalled_replica_gives_up_asking_when_no_peer_is_ahead_or_in_time(
+        sc: Scenario) -> None:
+    fusion, controls = make_fusion(sc)
+    feed(sc, fusion, range(5))
+    fuse_all(fusion, 0.0)
+    fusion.stalled(3.0)
+    assert not fusion.adopt_peer_state([peer_state(2)], now=0.0)  # b is not ahead of it
+    assert not fusion.readopt_pending  # goes on with its own state at once
+    fusion.stalled(3.0)
+    assert not fusion.adopt_peer_state([], now=fusion.readopt_until)  # no answer in time
+    assert not fusion.readopt_pending
+    feed(sc, fusion, range(5, 6))
+    fuse_all(fusion, 0.0)
+    assert [c.k for c in controls] == list(range(6)) and fusion.stats.readopted == 0
+
+
+def test_a_replica_without_peers_never_waits_to_readopt(sc: Scenario) -> None:
+    net = MemoryNetwork()
+    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=("a",)), fid="a", deadline=0.5),
+                    net.bus())
+    for w in sc.hypothesis_ids:
+        fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
+    feed(sc, fusion, range(2))
+    fuse_all(fusion, 0.0)
+    fusion.stalled(3.0)
+    feed(sc, fusion, range(30, 32))  # skipped ticks, far behind: nobody to adopt from
+    assert not fusion.readopt_pending and fusion.poll(0.0) is not None
 
 
 def test_after_a_readoption_the_whole_bank_is_awaited_until_its_tokens_are_back(
