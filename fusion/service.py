@@ -664,6 +664,7 @@ class Fusion:
         self.chains.forget_all(self.known)  # the workers' chains start again here
         self.chains.add_origin(st.k, st.x, st.fid)  # no claims: nothing was checked yet
         self._drop_ticks(st.k)
+        self._verify_pending(st.k + 1)  # the next tick's reports, kept until it was checkable
         if rejoin:
             self.stats.readopted += 1
             self.full_until = st.k + READOPT_FULL_TICKS

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
-from conftest import plausible_report
+from conftest import ExactWorkers
 
 from pac import wire
 from pac.bus import BusSample, MemoryNetwork
@@ -153,25 +153,39 @@ def test_the_readoptions_of_each_replica_are_in_the_summary(sc: Scenario) -> Non
 
 # ------------------------------------------------------------------------------ fusion
 
-def make_fusion(sc: Scenario) -> tuple[Fusion, list[wire.FusionControl]]:
+#: each replica's workers: their own filters on a noise-free vehicle (what fusion's exact
+#: check of reports accepts; tests/conftest.py)
+WORKERS: dict[Fusion, ExactWorkers] = {}
+
+
+def make_fusion(sc: Scenario, fusion_ids: tuple[str, ...] = ("a", "b")
+                ) -> tuple[Fusion, list[wire.FusionControl]]:
     net = MemoryNetwork()
     controls: list[wire.FusionControl] = []
-    net.bus().subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
+    net.bus().subscribe(wire.fusion_control_key(V, "a"), lambda k, p: controls.append(
         wire.decode_fusion_control(p)))
-    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), fid="a",
+    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=fusion_ids), fid="a",
                                  deadline=0.5), net.bus())
     for w in sc.hypothesis_ids:
         fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
+    WORKERS[fusion] = ExactWorkers(sc, sc.J_nominal, u=lambda k: 5.0 * (-1) ** (k // 3),
+                                   run=RUN)
     return fusion, controls
+
+
+def measure(fusion: Fusion, k: int, t: float = 0.0) -> None:
+    fusion.on_measurement(WORKERS[fusion].measurement(k).encode(), t)
+
+
+def report(fusion: Fusion, wid: str, k: int, t: float = 0.0) -> None:
+    fusion.on_report(wire.worker_report_key(V, wid), WORKERS[fusion].report(wid, k).encode(), t)
 
 
 def feed(sc: Scenario, fusion: Fusion, ticks: range, t: float = 0.0) -> None:
     for k in ticks:
-        fusion.on_measurement(wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0,
-                                               psi_cmd=0.0).encode(), t)
+        measure(fusion, k, t)
         for w in sc.hypothesis_ids:
-            fusion.on_report(wire.worker_report_key(V, w),
-                             plausible_report(sc, w, k, below=0.5 * k % 3).encode(), t)
+            report(fusion, w, k, t)
 
 
 def peer_state(k: int) -> BusSample:
@@ -209,8 +223,7 @@ def test_a_replica_far_behind_the_clock_readopts_once_per_episode(sc: Scenario) 
     fuse_all(fusion, 0.0)
     lag = BEHIND_TICKS + 2
     for k in range(3, 3 + lag):  # the clock runs on; only the measurements reach it
-        fusion.on_measurement(wire.Measurement(run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0,
-                                               psi_cmd=0.0).encode(), 0.0)
+        measure(fusion, k)
     assert fusion.poll(10.0) is None and fusion.readopt_pending
     assert not fusion.adopt_peer_state([], now=0.0)  # no peer answers: its own state
     assert fusion.poll(10.0) is not None and not fusion.readopt_pending  # not asked again
@@ -250,16 +263,13 @@ def test_a_stalled_replica_gives_up_asking_when_no_peer_is_ahead_or_in_time(
 
 
 def test_a_replica_without_peers_never_waits_to_readopt(sc: Scenario) -> None:
-    net = MemoryNetwork()
-    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=("a",)), fid="a", deadline=0.5),
-                    net.bus())
-    for w in sc.hypothesis_ids:
-        fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
+    fusion, _ = make_fusion(sc, fusion_ids=("a",))
     feed(sc, fusion, range(2))
     fuse_all(fusion, 0.0)
     fusion.stalled(3.0)
     feed(sc, fusion, range(30, 32))  # skipped ticks, far behind: nobody to adopt from
-    assert not fusion.readopt_pending and fusion.poll(0.0) is not None
+    assert fusion.poll(0.0) is None and not fusion.readopt_pending  # waits for reports only
+    assert fusion.poll(1.0) is not None  # and fuses at its deadline
 
 
 def test_after_a_readoption_the_whole_bank_is_awaited_until_its_tokens_are_back(
@@ -274,13 +284,11 @@ def test_after_a_readoption_the_whole_bank_is_awaited_until_its_tokens_are_back(
         fusion.on_liveliness(wire.alive_key(V, "worker", w), False)
     fusion.stalled(3.0)
     assert fusion.adopt_peer_state([peer_state(2)])
-    fusion.on_measurement(wire.Measurement(run=RUN, k=3, t=0.3, z=0.0, u_applied=0.0,
-                                           psi_cmd=0.0).encode(), 0.0)
-    fusion.on_report(wire.worker_report_key(V, "j1"),
-                     plausible_report(sc, "j1", 3).encode(), 0.0)
+    measure(fusion, 3)
+    report(fusion, "j1", 3)
     assert fusion.poll(0.1) is None  # j1 alone does not complete tick 3
     for w in ("j2", "j3", "j4"):
-        fusion.on_report(wire.worker_report_key(V, w), plausible_report(sc, w, 3).encode(), 0.1)
+        report(fusion, w, 3, 0.1)
     c = fusion.poll(0.1)
     assert c is not None and set(c.alive) == set(sc.hypothesis_ids) and c.readopted == 1
 
