@@ -411,7 +411,7 @@ class Plant:
             if ref is not None and not replicas.agree(c.u, c.fallback, ref[0], ref[1]):
                 self.disagreed.add(c.k)
                 if ref[2]:
-                    self._dissent(c.k, c.fid)
+                    self._dissent(c.k, c.fid, c.u, ref[0])
             return None
         if c.fid in self.tick_controls:
             return None  # the same control again
@@ -423,10 +423,13 @@ class Plant:
         i = replicas.elected([(v.u, v.fallback) for v in votes], self.quorum)
         return None if i is None else votes[i]
 
-    def _dissent(self, k: int, fid: str) -> None:
+    def _dissent(self, k: int, fid: str, u: float, applied: float) -> None:
         if (k, fid) not in self.dissent:
             self.dissent.add((k, fid))
             self.stats.disagreeing[fid] = self.stats.disagreeing.get(fid, 0) + 1
+            self.ratelog.warning(f"disagree-{fid}", "tick %d: replica %s's control u = %.9g "
+                                 "does not agree with the one applied, u = %.9g", k, fid, u,
+                                 applied)
 
     def on_banks(self, samples: list[BusSample]) -> None:
         """The run's replicas' banks (a moving bank): for the record and the hold."""
@@ -493,7 +496,7 @@ class Plant:
             for fid, c in self.tick_controls.items():
                 if not replicas.agree(c.u, c.fallback, applied.u, applied.fallback):
                     self.disagreed.add(k)
-                    self._dissent(k, fid)
+                    self._dissent(k, fid, c.u, applied.u)
         elif first is not None:
             self.reference.append((first.u, first.fallback, False))
             self.stats.no_quorum += 1
