@@ -1040,7 +1040,7 @@ TOGETHER_DURATION_S = 100.0
 
 STALE_S = 3.0  # SIGSTOP of a fusion replica [s of wall time]: 60 ticks at speed 2
 STALE_AT_TICK = 40
-STALE_DURATION_S = 20.0  # 10 s of wall time at speed 2: the replica is back for ~5 s
+STALE_DURATION_S = 20.0  # real time: 10 s of wall time at speed 2, the replica back for ~5 s
 
 
 def _theta(sc: Scenario, wid: str) -> dict[str, float]:
@@ -1283,6 +1283,9 @@ def _catalog() -> list[Entry]:
         Entry(12, Case("secure: fusion-c's certificate lies, 3 replicas (vote)",
                       control("c", "c"), fusion=3, secure_as="fusion-c"), _note_replicas),
         Entry(0, Case("baseline: 3 replicas lockstep", None, fusion=3), _note_replicas),
+        Entry(13, Case("fusion-a SIGSTOP 3 s (lockstep 200 s)", stale_replica,
+                       duration=HANDOFF_DURATION_S, timeout=HANDOFF_TIMEOUT_S),
+              _note_replicas),
         Entry(13, Case("fusion-a SIGSTOP 3 s (real time x2)", stale_replica,
                        duration=STALE_DURATION_S, **RT), _note_replicas),
     ]

@@ -337,11 +337,13 @@ def test_12_a_lying_replica_is_outvoted(case: str, tmp_path: Path) -> None:
 
 def test_13_a_stopped_replica_readopts_before_its_controls_count(tmp_path: Path) -> None:
     """SIGSTOP fusion-a for 3 s of wall time at tick 40 (real time x2, attacks.RT: 60 ticks
-    come due), SIGCONT. While it is stopped b's controls are applied; when it resumes it has
-    fallen behind and re-adopts b's state before it publishes again, so its controls never
-    differ from b's: every tick has a control, the trajectory is the engine's to 1e-9 (a
-    fault-free real-time loop at x2 with a 1 s plant deadline equals it: docs/security.md),
-    no disagreement is counted, and the summary counts a's re-adoption."""
+    come due, past the 2 s link lease), SIGCONT. While it is stopped b's controls are
+    applied; when it resumes it has fallen behind and re-adopts b's state — following b
+    until its links to every worker are back — before it publishes again, so its controls
+    never differ from b's: every tick has a control, the trajectory is the engine's to 1e-9
+    (a fault-free real-time loop at x2 with a 1 s plant deadline equals it: docs/security.md),
+    no disagreement is counted, and the summary counts a's re-adoption. (In lockstep the
+    code before the fix caught up from its backlog exactly: bench_attacks.py's lockstep row.)"""
     o = run("fusion-a SIGSTOP 3 s (real time x2)", tmp_path)
     stall = o.stats["stall-fusion-a"]
     assert stall["stopped_s"] >= attacks.STALE_S, stall
