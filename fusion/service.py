@@ -88,9 +88,12 @@ BEHIND_TICKS: Final = 16
 #: on with its own: more than the link lease (2 s) and a reconnection (≤ 1 s), since a replica
 #: stopped past the lease finds its links closed and needs them back first.
 READOPT_FOR_S: Final = 3.5
-#: After a re-adoption, ticks on which the whole bank is awaited as long as some worker's
-#: token is not (yet) back in this replica's view (links closed while it was stopped come
-#: back one by one): without it, the first report in would complete a tick.
+#: A replica re-adopting asks its peers at most this often [s] (their state queryable takes
+#: 50 queries a second from everyone).
+READOPT_PERIOD_S: Final = 0.05
+#: After a re-adoption, ticks on which the whole bank is awaited (up to the deadline): a
+#: replica that was stopped heard nobody lately, so the rule "awaited if heard from in the
+#: last ticks" would let the first report in complete a tick.
 READOPT_FULL_TICKS: Final = 10
 
 
@@ -188,6 +191,7 @@ class Fusion:
         #: state before fusing again
         self.readopt_pending = False
         self.readopt_until = 0.0  # ... asking its peers until then [monotonic s]
+        self.readopted_now = False  # this episode adopted a peer's state already (following)
         self.behind = False  # the behind condition was seen (re-armed once caught up)
         self.full_until = -1  # after a re-adoption: the whole bank awaited up to this tick
         #: the run's other replicas, whose state a replica that fell behind re-adopts
@@ -451,7 +455,7 @@ class Fusion:
         if self.fell_behind(k):
             return None
         got = self.verified.get(k, {})
-        whole = self.first_round(k) or (k <= self.full_until and not self.known <= self.alive)
+        whole = self.first_round(k) or k <= self.full_until
         awaited = self.known - self.quarantined if whole else self.awaited(k)
         complete = bool(got) and awaited <= set(got)
         newer = self.cfg.realtime and self.clock.k is not None and self.clock.k > k
@@ -491,8 +495,15 @@ class Fusion:
 
     def _ask_peers(self, retry_s: float) -> None:
         """Re-adopt before fusing again; with no answer at all, ask again for ``retry_s``."""
-        self.readopt_pending = True
+        self.readopt_pending, self.readopted_now = True, False
         self.readopt_until = time.monotonic() + retry_s if retry_s > 0 else -math.inf
+
+    def _keep_following(self, now: float) -> bool:
+        """After a stall, a replica that re-adopted follows its peer — adopts its newest state
+        on every turn, fuses and publishes nothing — while some worker's token is not back in
+        its view (its link to that worker is not back: a tick fused now would miss its
+        report), until ``readopt_until``."""
+        return not self.known - self.quarantined <= self.alive and now < self.readopt_until
 
     def _plausible(self, k: int) -> dict[str, wire.WorkerReport]:
         """The verified report of each worker for tick k; quarantine kept up to date."""
@@ -622,6 +633,8 @@ class Fusion:
         behind otherwise, or answered only by peers not ahead of it, it asks once."""
         rejoin, self.readopt_pending = self.readopt_pending, False
         self.adopt_pending = False
+        now = time.monotonic() if now is None else now
+        following = rejoin and self.readopted_now
         if (self.last_k >= 0 and not rejoin) or self.clock.k is None:
             return False
         states = []
@@ -636,13 +649,14 @@ class Fusion:
             if not self.clock.k - MAX_GAP <= st.k <= self.clock.k:
                 self._reject(f"FusionState.k: {st.k} is not a tick the plant's clock "
                              f"({self.clock.k}) has reached lately", wire.RejectReason.TICK)
-            elif st.k >= self.last_k:
+            elif st.k > self.last_k or (st.k == self.last_k and not following):
                 states.append(st)
             else:
                 answered = True  # a peer that is not ahead of this replica
         if not states:
-            if (rejoin and not answered
-                    and (time.monotonic() if now is None else now) < self.readopt_until):
+            if following:
+                self.readopt_pending = self._keep_following(now)  # nothing newer yet
+            elif rejoin and not answered and now < self.readopt_until:
                 self.readopt_pending = True  # its links may not be back yet: ask again
             elif rejoin:
                 log.warning("fusion %s: no peer state at or after tick %d to re-adopt in %.1f "
@@ -666,8 +680,14 @@ class Fusion:
         self._drop_ticks(st.k)
         self._verify_pending(st.k + 1)  # the next tick's reports, kept until it was checkable
         if rejoin:
-            self.stats.readopted += 1
             self.full_until = st.k + READOPT_FULL_TICKS
+            self.readopt_pending = self._keep_following(now)
+            if following:
+                log.debug("fusion %s: following replica %s at tick %d", self.cfg.fid, st.fid,
+                          st.k)
+                return True
+            self.stats.readopted += 1
+            self.readopted_now = True
         log.info("fusion %s: adopted the posterior of replica %s at tick %d", self.cfg.fid,
                  st.fid, st.k)
         return True
@@ -695,6 +715,8 @@ class Fusion:
     def timeout(self, now: float) -> float:
         if self.held is not None:
             return 0.02
+        if self.readopt_pending:
+            return READOPT_PERIOD_S
         if not self.seen_at:
             return 0.1
         k = min(self.seen_at)

@@ -21,7 +21,7 @@ from pac import wire
 from pac.bus import BusSample, MemoryNetwork
 from pac.core import replicas, scenario
 from pac.core.scenario import Scenario
-from pac.fusion.service import BEHIND_TICKS, Fusion, FusionConfig
+from pac.fusion.service import BEHIND_TICKS, READOPT_FOR_S, Fusion, FusionConfig
 from pac.plant.service import Plant, PlantConfig
 from pac.runtime import LoopRef
 
@@ -272,25 +272,46 @@ def test_a_replica_without_peers_never_waits_to_readopt(sc: Scenario) -> None:
     assert fusion.poll(1.0) is not None  # and fuses at its deadline
 
 
-def test_after_a_readoption_the_whole_bank_is_awaited_until_its_tokens_are_back(
+def test_after_a_readoption_it_follows_its_peer_until_its_view_of_the_bank_is_whole(
         sc: Scenario) -> None:
     """A replica stopped past the link lease finds the workers' tokens gone from its view and
-    back one by one: until they are all back, a tick waits for every worker of the bank (up
-    to its deadline), not only for those whose token it sees."""
-    fusion, _ = make_fusion(sc)
+    back one by one (with their links): until they are all back it adopts its peer's newest
+    state on every turn and fuses nothing; past ``READOPT_FOR_S`` it fuses again, awaiting
+    the whole bank for a few ticks."""
+    fusion, controls = make_fusion(sc)
     feed(sc, fusion, range(3))
     fuse_all(fusion, 0.0)
     for w in ("j2", "j3", "j4"):
         fusion.on_liveliness(wire.alive_key(V, "worker", w), False)
     fusion.stalled(3.0)
-    assert fusion.adopt_peer_state([peer_state(2)])
-    measure(fusion, 3)
-    report(fusion, "j1", 3)
-    assert fusion.poll(0.1) is None  # j1 alone does not complete tick 3
+    t0 = fusion.readopt_until - READOPT_FOR_S
+    assert fusion.adopt_peer_state([peer_state(2)], now=t0)
+    assert fusion.readopt_pending and fusion.poll(0.0) is None  # following
+    feed(sc, fusion, range(3, 4))
+    assert fusion.adopt_peer_state([peer_state(3)], now=t0 + 0.1)  # b's newer state
+    assert fusion.last_k == 3 and fusion.readopt_pending and len(controls) == 3
+    fusion.on_liveliness(wire.alive_key(V, "worker", "j2"), True)
+    assert not fusion.adopt_peer_state([peer_state(3)], now=fusion.readopt_until)  # gives up
+    assert not fusion.readopt_pending and fusion.stats.readopted == 1
+    measure(fusion, 4)
+    report(fusion, "j1", 4)
+    assert fusion.poll(0.1) is None  # j1 alone does not complete tick 4: the whole bank
     for w in ("j2", "j3", "j4"):
-        report(fusion, w, 3, 0.1)
+        report(fusion, w, 4, 0.1)
     c = fusion.poll(0.1)
     assert c is not None and set(c.alive) == set(sc.hypothesis_ids) and c.readopted == 1
+
+
+def test_a_following_replica_stops_following_when_its_tokens_are_back(sc: Scenario) -> None:
+    fusion, _ = make_fusion(sc)
+    feed(sc, fusion, range(3))
+    fuse_all(fusion, 0.0)
+    fusion.on_liveliness(wire.alive_key(V, "worker", "j4"), False)
+    fusion.stalled(3.0)
+    assert fusion.adopt_peer_state([peer_state(2)], now=0.0) and fusion.readopt_pending
+    fusion.on_liveliness(wire.alive_key(V, "worker", "j4"), True)
+    assert not fusion.adopt_peer_state([peer_state(2)], now=0.0)  # nothing newer: done
+    assert not fusion.readopt_pending
 
 
 # ------------------------------------------------------------------------------ monitor
