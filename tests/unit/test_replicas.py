@@ -77,8 +77,8 @@ def make_plant(sc: Scenario, fids: tuple[str, ...]) -> tuple[Plant, Loop]:
     return loop.plant, loop
 
 
-def control(k: int, fid: str, u: float) -> bytes:
-    return wire.FusionControl(run=RUN, k=k, fid=fid, u=u, posterior={"j1": 1.0},
+def control(k: int, fid: str, u: float, epoch: int) -> bytes:
+    return wire.FusionControl(run=RUN, epoch=epoch, k=k, fid=fid, u=u, posterior={"j1": 1.0},
                               x=(0.0, 0.0, 0.0), alive=("j1",), missing=(),
                               fallback=False).encode()
 
@@ -90,9 +90,9 @@ def tick(plant: Plant, loop: Loop, sends: list[tuple[str, float]],
     published = time.monotonic()
     k, z, psi = plant.publish_tick()
     for j, fid, u in late:
-        loop.replicas.publish(wire.fusion_control_key(V, fid), control(j, fid, u))
+        loop.replicas.publish(wire.fusion_control_key(V, fid), control(j, fid, u, plant.epoch))
     for fid, u in sends:
-        loop.replicas.publish(wire.fusion_control_key(V, fid), control(k, fid, u))
+        loop.replicas.publish(wire.fusion_control_key(V, fid), control(k, fid, u, plant.epoch))
     c = plant.wait_control(loop.queue, None, k, published)
     plant.finish_tick(k, z, psi, c, None, published)
     return c
@@ -144,7 +144,7 @@ def test_replicas_that_agree_count_no_disagreement(sc: Scenario) -> None:
 
 def test_the_readoptions_of_each_replica_are_in_the_summary(sc: Scenario) -> None:
     plant, _ = make_plant(sc, ("a", "b"))
-    c = wire.FusionControl(run=RUN, k=0, fid="a", u=0.0, posterior={"j1": 1.0},
+    c = wire.FusionControl(run=RUN, epoch=plant.epoch, k=0, fid="a", u=0.0, posterior={"j1": 1.0},
                            x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False,
                            readopted=2)
     got = plant.accept(BusSample(wire.fusion_control_key(V, "a"), c.encode()), 0)
@@ -189,7 +189,7 @@ def feed(sc: Scenario, fusion: Fusion, ticks: range, t: float = 0.0) -> None:
 
 
 def peer_state(k: int) -> BusSample:
-    st = wire.FusionState(run=RUN, k=k, fid="b", x=(1.0, 0.0, 0.0),
+    st = wire.FusionState(run=RUN, epoch=1, k=k, fid="b", x=(1.0, 0.0, 0.0),
                           P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)),
                           posterior={"j1": 0.7, "j2": 0.1, "j3": 0.1, "j4": 0.1})
     return BusSample(wire.fusion_state_key(V, "b"), st.encode())
@@ -329,14 +329,15 @@ def test_the_monitor_counts_ticks_whose_replicas_disagree_and_shows_readoptions(
     view = LoopView(V)
 
     def ctrl(k: int, fid: str, u: float, readopted: int = 0) -> None:
-        c = wire.FusionControl(run=RUN, k=k, fid=fid, u=u, posterior={"j1": 1.0},
+        c = wire.FusionControl(run=RUN, epoch=1, k=k, fid=fid, u=u, posterior={"j1": 1.0},
                                x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False,
                                readopted=readopted)
         view.on_sample(wire.fusion_control_key(V, fid), c.encode(), now=100.0)
 
     for k in range(3):
         view.on_sample(wire.measurement_key(V), wire.Measurement(
-            run=RUN, k=k, t=0.1 * k, z=0.0, u_applied=0.0, psi_cmd=0.0).encode(), now=100.0)
+            run=RUN, epoch=1, k=k, t=0.1 * k, z=0.0, u_applied=0.0, psi_cmd=0.0).encode(),
+            now=100.0)
     ctrl(0, "a", 1.0)
     ctrl(0, "b", 1.0 * (1 + 0.1 * replicas.AGREE_RTOL))
     assert view.disagreements == 0
