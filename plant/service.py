@@ -22,6 +22,7 @@ a ``conflict``, counted; controls of different replicas for one tick that do not
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import logging
@@ -49,6 +50,11 @@ from pac.runtime import LoopRef, RateLimitedLog
 
 log = logging.getLogger("pac.plant")
 
+
+#: A control is compared with the one applied for its tick if it comes at most this many
+#: ticks late (the plant keeps (u, fallback) of each: 10 MB; 3.6 h at 10 Hz, minutes of a
+#: lockstep loop).
+COMPARED_TICKS: Final = 1 << 17
 
 #: The plant's wait for u(k) when none is given [s]: in lockstep (faults are absorbed by
 #: fusion's shorter deadline) ...
@@ -317,6 +323,7 @@ class PlantStats:
     fallbacks: int = 0
     conflicts: int = 0
     no_quorum: int = 0  # ticks missed because no majority of the replicas agreed
+    disagreements: int = 0  # ticks whose replicas' controls did not all agree
     commands: int = 0
     waited_s: float = 0.0
     #: fid -> ticks on which its control did not agree with the control applied
@@ -349,7 +356,9 @@ class Plant:
         self.tick_controls: dict[str, wire.FusionControl] = {}  # fid -> its control of tick k
         #: per tick: (u, fallback, applied) of the control applied, else of the first one
         #: received (applied False), else None — what a late control is compared with
-        self.reference: list[tuple[float, bool, bool] | None] = []
+        self.reference: collections.deque[tuple[float, bool, bool] | None] = (
+            collections.deque(maxlen=COMPARED_TICKS))
+        self.closed = 0  # ticks closed: ``reference`` holds ticks closed - len .. closed - 1
         self.disagreed: set[int] = set()  # ticks whose replicas' controls did not all agree
         self.dissent: set[tuple[int, str]] = set()  # (k, fid) counted in stats.disagreeing
         self.moved_at: set[int] = set()  # ticks at which a replica decided a move
@@ -407,9 +416,10 @@ class Plant:
         valid, or with a vote the first that ``quorum`` replicas agree on."""
         if c.k < k:
             self.stats.duplicates += 1  # a standby's (or an outvoted) control of a past tick
-            ref = self.reference[c.k] if c.k < len(self.reference) else None
+            at = c.k - (self.closed - len(self.reference))
+            ref = self.reference[at] if 0 <= at < len(self.reference) else None
             if ref is not None and not replicas.agree(c.u, c.fallback, ref[0], ref[1]):
-                self.disagreed.add(c.k)
+                self._disagreed(c.k)
                 if ref[2]:
                     self._dissent(c.k, c.fid, c.u, ref[0])
             return None
@@ -417,11 +427,16 @@ class Plant:
             return None  # the same control again
         if any(not replicas.agree(c.u, c.fallback, o.u, o.fallback)
                for o in self.tick_controls.values()):
-            self.disagreed.add(k)
+            self._disagreed(k)
         self.tick_controls[c.fid] = c
         votes = list(self.tick_controls.values())
-        i = replicas.elected([(v.u, v.fallback) for v in votes], self.quorum)
-        return None if i is None else votes[i]
+        winner = replicas.elected([(v.u, v.fallback) for v in votes], self.quorum)
+        return None if winner is None else votes[winner]
+
+    def _disagreed(self, k: int) -> None:
+        if k not in self.disagreed:
+            self.disagreed.add(k)
+            self.stats.disagreements += 1
 
     def _dissent(self, k: int, fid: str, u: float, applied: float) -> None:
         if (k, fid) not in self.dissent:
@@ -495,7 +510,7 @@ class Plant:
             self.reference.append((applied.u, applied.fallback, True))
             for fid, c in self.tick_controls.items():
                 if not replicas.agree(c.u, c.fallback, applied.u, applied.fallback):
-                    self.disagreed.add(k)
+                    self._disagreed(k)
                     self._dissent(k, fid, c.u, applied.u)
         elif first is not None:
             self.reference.append((first.u, first.fallback, False))
@@ -503,6 +518,11 @@ class Plant:
         else:
             self.reference.append(None)
         self.tick_controls = {}
+        self.closed += 1
+        if self.closed % COMPARED_TICKS == 0:  # forget what can no longer be compared
+            oldest = self.closed - COMPARED_TICKS
+            self.disagreed = {j for j in self.disagreed if j >= oldest}
+            self.dissent = {(j, f) for j, f in self.dissent if j >= oldest}
 
     def deadline(self, k: int) -> float:
         """How long to wait for u(k): in lockstep tick 0 is fusion's full first round of
@@ -556,7 +576,7 @@ class Plant:
         return {
             "ticks": self.stats.ticks, "missed_ticks": self.stats.missed,
             "duplicate_controls": self.stats.duplicates, "fallback_ticks": self.stats.fallbacks,
-            "conflicts": self.stats.conflicts, "disagreements": len(self.disagreed),
+            "conflicts": self.stats.conflicts, "disagreements": self.stats.disagreements,
             "disagreements_by_replica": dict(sorted(self.stats.disagreeing.items())),
             "no_quorum_ticks": self.stats.no_quorum,
             "readoptions": dict(sorted(self.stats.readopted.items())),

@@ -350,3 +350,18 @@ def test_the_monitor_counts_ticks_whose_replicas_disagree_and_shows_readoptions(
     console = Console(width=200, record=True, color_system=None, file=io.StringIO())
     console.print(monitor.render(view, now=100.0))
     assert "disagreements 1" in console.export_text()
+
+
+def test_late_controls_are_compared_within_the_plants_window(
+        sc: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The plant keeps (u, fallback) of its last COMPARED_TICKS ticks (2**17; 8 here), so its
+    memory is bounded in a loop that runs forever; a control later than that is not compared."""
+    from pac.plant import service
+    monkeypatch.setattr(service, "COMPARED_TICKS", 8)
+    plant, loop = make_plant(sc, ("a", "b"))
+    for _ in range(20):
+        tick(plant, loop, [("b", 50.0)])
+    tick(plant, loop, [("b", 50.0)], late=[(j, "a", 1.0) for j in range(20)])
+    s = plant.summary()
+    assert s["disagreements"] == 8 and s["disagreements_by_replica"] == {"a": 8}
+    assert len(plant.reference) == 8 and max(plant.disagreed) == 19
