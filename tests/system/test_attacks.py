@@ -330,7 +330,10 @@ def test_12_a_lying_replica_is_outvoted(case: str, tmp_path: Path) -> None:
     assert_refused(o)
     loop = o.loop
     assert loop["fusion_replicas"] == 3 and loop["no_quorum_ticks"] == 0, loop
-    assert loop["disagreements"] > 100 and set(loop["disagreements_by_replica"]) == {"c"}, loop
+    # a forgery that reaches the plant before c's own control is compared and counted against
+    # c; one that comes after it is a conflict of c (two controls of one replica for a tick)
+    assert loop["disagreements"] > 0 and set(loop["disagreements_by_replica"]) == {"c"}, loop
+    assert loop["conflicts"] > 0, loop
 
 
 # 13. a replica that wakes up stale ----------------------------------------------------------
