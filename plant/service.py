@@ -1,9 +1,12 @@
 """The plant service: the vehicle and the clock of the loop.
 
 Each tick it publishes the measurement z(k) with the control it applied over [k−1, k), and
-the truth (telemetry), then waits for u(k): the first valid control for tick k from any
-fusion replica is applied, later ones are ignored. If none arrives by its deadline it holds
-the last control and counts a missed tick. ``lockstep`` publishes z(k+1) as soon as u(k) is
+the truth (telemetry), then waits for u(k): with one or two fusion replicas the first valid
+control for tick k is applied; with three or more, the first that a majority of the run's
+replicas agree on (``pac.core.replicas``), so that one lying replica is outvoted. If none is
+decided by its deadline it holds the last control and counts a missed tick. Every control of
+every replica is compared with the one applied for its tick, however late it comes, and
+disagreements are counted. ``lockstep`` publishes z(k+1) as soon as u(k) is
 in (as fast as the loop goes, deterministic); otherwise ticks are paced in real time,
 ``speed`` times faster than dt. Operator heading commands on ``cmd/heading`` override the
 scenario's schedule from the next tick, or from their tick ``k``.
@@ -11,13 +14,15 @@ scenario's schedule from the next tick, or from their tick ``k``.
 What it admits (docs/protocol.md): a control only if its key's ``<fid>`` equals its ``fid``
 and that fid is one of the run's replicas (``fusion_ids``), with every field within the
 scenario's ranges (``wire.Bounds``); two different controls for one tick from one replica are
-a ``conflict``, counted. Heading commands within the scenario's command limit, at most
+a ``conflict``, counted; controls of different replicas for one tick that do not agree are a
+``disagreement``, counted. Heading commands within the scenario's command limit, at most
 ``commands_per_s`` a second, and scheduled at most ``schedule.HORIZON_TICKS`` ahead
 (``pac.plant.schedule``).
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import logging
@@ -27,7 +32,7 @@ import secrets
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Final
 
@@ -36,7 +41,7 @@ import numpy as np
 
 from pac import files, wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
-from pac.core import moving
+from pac.core import moving, replicas
 from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
 from pac.plant.schedule import HeadingSchedule
@@ -45,6 +50,11 @@ from pac.runtime import LoopRef, RateLimitedLog
 
 log = logging.getLogger("pac.plant")
 
+
+#: A control is compared with the one applied for its tick if it comes at most this many
+#: ticks late (the plant keeps (u, fallback) of each: 10 MB; 3.6 h at 10 Hz, minutes of a
+#: lockstep loop).
+COMPARED_TICKS: Final = 1 << 17
 
 #: The plant's wait for u(k) when none is given [s]: in lockstep (faults are absorbed by
 #: fusion's shorter deadline) ...
@@ -319,8 +329,13 @@ class PlantStats:
     duplicates: int = 0
     fallbacks: int = 0
     conflicts: int = 0
+    no_quorum: int = 0  # ticks missed because no majority of the replicas agreed
+    disagreements: int = 0  # ticks whose replicas' controls did not all agree
     commands: int = 0
     waited_s: float = 0.0
+    #: fid -> ticks on which its control did not agree with the control applied
+    disagreeing: dict[str, int] = field(default_factory=dict)
+    readopted: dict[str, int] = field(default_factory=dict)  # fid -> its ``readopted``
 
 
 class Plant:
@@ -343,6 +358,16 @@ class Plant:
                                                 for key in self.keys[:2])
         self.progress_at = -math.inf  # when the progress key was last published [monotonic s]
         self.seen: dict[tuple[int, str], tuple[Any, ...]] = {}  # (k, fid) -> the control
+        fids = cfg.loop.fusion_ids
+        self.quorum = replicas.quorum(len(fids)) if fids else 1
+        self.tick_controls: dict[str, wire.FusionControl] = {}  # fid -> its control of tick k
+        #: per tick: (u, fallback, applied) of the control applied, else of the first one
+        #: received (applied False), else None — what a late control is compared with
+        self.reference: collections.deque[tuple[float, bool, bool] | None] = (
+            collections.deque(maxlen=COMPARED_TICKS))
+        self.closed = 0  # ticks closed: ``reference`` holds ticks closed - len .. closed - 1
+        self.disagreed: set[int] = set()  # ticks whose replicas' controls did not all agree
+        self.dissent: set[tuple[int, str]] = set()  # (k, fid) counted in stats.disagreeing
         self.moved_at: set[int] = set()  # ticks at which a replica decided a move
         sc = cfg.loop.scenario
         self.bank_check = (  # a moving bank's moves, verified (docs/protocol.md §6.9)
@@ -393,10 +418,46 @@ class Plant:
             self.ratelog.warning("conflict", "tick %d: two different controls from replica %s "
                                  "(u = %.6g and %.6g)", c.k, c.fid, first[0], c.u)
             return None
-        if c.k != k:
-            self.stats.duplicates += 1  # a standby replica's control of a past tick
-            return None
+        rc = max(self.stats.readopted.get(c.fid, 0), c.readopted)
+        if rc:
+            self.stats.readopted[c.fid] = rc
         return c
+
+    def take(self, c: wire.FusionControl, k: int) -> wire.FusionControl | None:
+        """Note an admitted control ``c`` (of tick k or before) and compare it with the other
+        replicas'; return the control to apply for tick k once one is decided: the first
+        valid, or with a vote the first that ``quorum`` replicas agree on."""
+        if c.k < k:
+            self.stats.duplicates += 1  # a standby's (or an outvoted) control of a past tick
+            at = c.k - (self.closed - len(self.reference))
+            ref = self.reference[at] if 0 <= at < len(self.reference) else None
+            if ref is not None and not replicas.agree(c.u, c.fallback, ref[0], ref[1]):
+                self._disagreed(c.k)
+                if ref[2]:
+                    self._dissent(c.k, c.fid, c.u, ref[0])
+            return None
+        if c.fid in self.tick_controls:
+            return None  # the same control again
+        if any(not replicas.agree(c.u, c.fallback, o.u, o.fallback)
+               for o in self.tick_controls.values()):
+            self._disagreed(k)
+        self.tick_controls[c.fid] = c
+        votes = list(self.tick_controls.values())
+        winner = replicas.elected([(v.u, v.fallback) for v in votes], self.quorum)
+        return None if winner is None else votes[winner]
+
+    def _disagreed(self, k: int) -> None:
+        if k not in self.disagreed:
+            self.disagreed.add(k)
+            self.stats.disagreements += 1
+
+    def _dissent(self, k: int, fid: str, u: float, applied: float) -> None:
+        if (k, fid) not in self.dissent:
+            self.dissent.add((k, fid))
+            self.stats.disagreeing[fid] = self.stats.disagreeing.get(fid, 0) + 1
+            self.ratelog.warning(f"disagree-{fid}", "tick %d: replica %s's control u = %.9g "
+                                 "does not agree with the one applied, u = %.9g", k, fid, u,
+                                 applied)
 
     def on_banks(self, samples: list[BusSample]) -> None:
         """The run's replicas' banks (a moving bank): each move verified against the rule
@@ -433,6 +494,8 @@ class Plant:
             for sample in controls.until(step):
                 control = self.accept(sample, k)
                 if control is not None:
+                    control = self.take(control, k)
+                if control is not None:
                     return control
             if banks is not None:
                 self.on_banks(banks.drain())
@@ -455,10 +518,34 @@ class Plant:
             self.stats.fallbacks += int(control.fallback)
         self.recorder.add(k, k * self.cfg.loop.scenario.dt, z, psi, veh.x, veh.J(k), control, u,
                           latency, published)
+        self.close_votes(k, control)
         veh.apply(u)
         self.stats.ticks += 1
         for old in [key for key in self.seen if key[0] < k - 64]:
             del self.seen[old]
+
+    def close_votes(self, k: int, applied: wire.FusionControl | None) -> None:
+        """Tick k is done: each replica's control that does not agree with the one applied is
+        counted against it; without a control applied, a vote that found no majority is
+        counted (``no_quorum``). Later controls of tick k are compared in :meth:`take`."""
+        first = next(iter(self.tick_controls.values()), None)
+        if applied is not None:
+            self.reference.append((applied.u, applied.fallback, True))
+            for fid, c in self.tick_controls.items():
+                if not replicas.agree(c.u, c.fallback, applied.u, applied.fallback):
+                    self._disagreed(k)
+                    self._dissent(k, fid, c.u, applied.u)
+        elif first is not None:
+            self.reference.append((first.u, first.fallback, False))
+            self.stats.no_quorum += 1
+        else:
+            self.reference.append(None)
+        self.tick_controls = {}
+        self.closed += 1
+        if self.closed % COMPARED_TICKS == 0:  # forget what can no longer be compared
+            oldest = self.closed - COMPARED_TICKS
+            self.disagreed = {j for j in self.disagreed if j >= oldest}
+            self.dissent = {(j, f) for j, f in self.dissent if j >= oldest}
 
     def deadline(self, k: int) -> float:
         """How long to wait for u(k): in lockstep tick 0 is fusion's full first round of
@@ -517,7 +604,11 @@ class Plant:
         return {
             "ticks": self.stats.ticks, "missed_ticks": self.stats.missed,
             "duplicate_controls": self.stats.duplicates, "fallback_ticks": self.stats.fallbacks,
-            "conflicts": self.stats.conflicts, "heading_commands": self.stats.commands,
+            "conflicts": self.stats.conflicts, "disagreements": self.stats.disagreements,
+            "disagreements_by_replica": dict(sorted(self.stats.disagreeing.items())),
+            "no_quorum_ticks": self.stats.no_quorum,
+            "readoptions": dict(sorted(self.stats.readopted.items())),
+            "heading_commands": self.stats.commands,
             "rejected": {**self.rejects.snapshot(), **self.bank_refused()}, "latency_s": pct,
             "latency_max_s": ring.max,
             "waited_for_peers_s": self.stats.waited_s,
