@@ -16,9 +16,7 @@ per Bank, the claim of the real move and its replay over the dwell's window (``c
 
 from __future__ import annotations
 
-import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 import report  # bench/ is on sys.path when run as a script
@@ -108,11 +106,7 @@ def render(rows: list[tuple[str, float]], dwell: int, n: int, info: dict[str, st
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer calls; print only")
-    ap.add_argument("--out-dir", type=Path, default=None,
-                    help="write the section into DIR/benchmarks.md (default: docs/ for a full "
-                         "run; nothing with --quick)")
+    ap = report.parser(__doc__)
     args = ap.parse_args(argv)
     n = 200 if args.quick else 2000
     rows, dwell = measure(n)

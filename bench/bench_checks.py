@@ -15,10 +15,8 @@ measured in the same run. The section's text is ``bench/templates/checks.md``.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import report  # bench/ is on sys.path when run as a script
 
@@ -101,11 +99,7 @@ def render(steps: list[Step], n: int, info: dict[str, str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer calls; print only")
-    ap.add_argument("--out-dir", type=Path, default=None,
-                    help="write the section into DIR/benchmarks.md (default: docs/ for a full "
-                         "run; nothing with --quick)")
+    ap = report.parser(__doc__)
     args = ap.parse_args(argv)
     n = 500 if args.quick else 5000
     text = render(measure(n), n, report.machine_info())

@@ -14,9 +14,7 @@ section's text is ``bench/templates/report_check.md``.
 
 from __future__ import annotations
 
-import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 import report  # bench/ is on sys.path when run as a script
@@ -105,11 +103,7 @@ def render(steps: list[tuple[str, float]], n: int, info: dict[str, str], load: f
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer calls; print only")
-    ap.add_argument("--out-dir", type=Path, default=None,
-                    help="write the section into DIR/benchmarks.md (default: docs/ for a full "
-                         "run; nothing with --quick)")
+    ap = report.parser(__doc__)
     args = ap.parse_args(argv)
     n = 500 if args.quick else 5000
     load = report.load1()

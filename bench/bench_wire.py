@@ -19,11 +19,9 @@ The section's text is ``bench/templates/wire.md``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import baseline  # bench/ is on sys.path when run as a script
@@ -90,11 +88,7 @@ def render(rows: list[Row], n: int, rev: str, info: dict[str, str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer calls; print only")
-    ap.add_argument("--out-dir", type=Path, default=None,
-                    help="write the section into DIR/benchmarks.md (default: docs/ for a full "
-                         "run; nothing with --quick)")
+    ap = report.parser(__doc__)
     ap.add_argument("--baseline", default=baseline.DEFAULT_REV, metavar="REV",
                     help="the commit whose pac.wire is the baseline (default: %(default)s, "
                          "the codec before msgspec)")

@@ -4,6 +4,7 @@ one "## ..." section of ``docs/benchmarks.md`` while keeping every other section
 
 from __future__ import annotations
 
+import argparse
 import importlib.metadata
 import math
 import os
@@ -26,6 +27,17 @@ PACKAGES = ("numpy", "eclipse-zenoh", "msgpack", "msgspec")
 
 
 # --------------------------------------------------------------------------- machine
+
+
+def parser(doc: str | None) -> argparse.ArgumentParser:
+    """The command line every micro-bench shares: ``--quick`` (fewer calls; print only) and
+    ``--out-dir`` (where its section of benchmarks.md goes)."""
+    ap = argparse.ArgumentParser(description=(doc or "").splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer calls; print only")
+    ap.add_argument("--out-dir", type=Path, default=None,
+                    help="write the section into DIR/benchmarks.md (default: docs/ for a full "
+                         "run; nothing with --quick)")
+    return ap
 
 
 def cpu_model() -> str:
