@@ -123,11 +123,13 @@ def test_a_declared_publisher_delivers_what_publish_does_until_closed(
         pub = a.declare_publisher(key)
         assert pub.key == key and not pub.closed
         assert a.wait_for_subscribers(key, WAIT)
+        # one put at a time, each awaited at both ends: a put drops when zenoh's link queue
+        # is full (congestion control DROP, docs/protocol.md §10), which a burst on a loaded
+        # machine can reach; the loop sends one message per key and tick
         for i in range(100):
             pub.put(i.to_bytes(2, "big"))
-        sent = [BusSample(key, i.to_bytes(2, "big")) for i in range(100)]
-        assert [remote.get(WAIT) for _ in range(100)] == sent
-        assert [own.get(WAIT) for _ in range(100)] == sent
+            sample = BusSample(key, i.to_bytes(2, "big"))
+            assert remote.get(WAIT) == sample and own.get(WAIT) == sample, i
         pub.close()
         pub.close()  # idempotent
         with pytest.raises(BusClosedError, match=r"j1/report"):
