@@ -205,8 +205,10 @@ def test_a_replica_that_skipped_ticks_readopts_before_it_publishes(sc: Scenario)
     feed(sc, fusion, range(5))
     fuse_all(fusion, 0.0)
     assert fusion.last_k == 4 and len(controls) == 5
-    feed(sc, fusion, range(40, 43))  # it lost ticks 5-39 (stopped): 40 is confirmed by 41
-    fuse_all(fusion, 0.0)
+    # it lost ticks 5-39 (stopped for 5 s: its clock went silent, so 40 is confirmed by 41
+    # without a control of tick 39 as evidence, docs/protocol.md §8.1)
+    feed(sc, fusion, range(40, 43), 5.0)
+    fuse_all(fusion, 5.0)
     assert fusion.readopt_pending and len(controls) == 5  # nothing published while behind
     assert not fusion.adopt_peer_state([peer_state(39 + 60)])  # ahead of the plant's clock
     fusion.readopt_pending = True
@@ -267,9 +269,10 @@ def test_a_replica_without_peers_never_waits_to_readopt(sc: Scenario) -> None:
     feed(sc, fusion, range(2))
     fuse_all(fusion, 0.0)
     fusion.stalled(3.0)
-    feed(sc, fusion, range(30, 32))  # skipped ticks, far behind: nobody to adopt from
-    assert fusion.poll(0.0) is None and not fusion.readopt_pending  # waits for reports only
-    assert fusion.poll(1.0) is not None  # and fuses at its deadline
+    # skipped ticks, far behind (its clock silent for 5 s): nobody to adopt from
+    feed(sc, fusion, range(30, 32), 5.0)
+    assert fusion.poll(5.0) is None and not fusion.readopt_pending  # waits for reports only
+    assert fusion.poll(6.0) is not None  # and fuses at its deadline
 
 
 def test_after_a_readoption_it_follows_its_peer_until_its_view_of_the_bank_is_whole(
