@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from pac import files, runtime, wire
@@ -119,6 +120,9 @@ class RunConfig:
     router: bool = False  # a `pac router` process listens on the endpoint instead of the hub
     secure: Path | None = None
     spares: int = 1  # spare workers kept ready to take a dead worker's id (none with secure)
+    #: hypotheses left to outside workers (docs/worker.md): not started, not supervised;
+    #: the plant's readiness round trip waits for them as for the others
+    external: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.scenario.bank.moving and self.secure is not None:
@@ -126,6 +130,17 @@ class RunConfig:
                 f"scenario {self.scenario.name!r} has a moving bank ([bank] moving = true) and "
                 f"--secure is set: a worker's identity is its certificate, and the hypotheses "
                 f"a moving bank adds (m1, m2, ...) have none; run it on the plain profile")
+        ids = self.scenario.hypothesis_ids
+        for wid in self.external:
+            if wid not in ids:
+                raise RunConfigError(f"external = {wid!r}: not a hypothesis of scenario "
+                                     f"{self.scenario.name!r} (ids: {', '.join(ids)})")
+        if len(set(self.external)) != len(self.external):
+            raise RunConfigError(f"external = {list(self.external)!r}: an id twice")
+        if self.external and self.scenario.bank.moving:
+            raise RunConfigError(
+                f"external = {list(self.external)!r} with a moving bank: a move may retire an "
+                f"outside worker, which pac run cannot stop; run it with every worker inside")
         if isinstance(self.spares, bool) or not isinstance(self.spares, int) or self.spares < 0:
             raise RunConfigError(f"spares = {self.spares!r}: expected an int >= 0")
         if not self.lockstep and self.fusion_deadline_s >= self.period:
@@ -188,8 +203,13 @@ def process_names(cfg: RunConfig) -> list[str]:
     """The names of the run's processes, as :func:`process_specs` names them (fault targets):
     ``router`` (when used), ``plant``, ``worker-<wid>``, ``fusion-<fid>``."""
     return ((["router"] if cfg.router else []) + ["plant"]
-            + [f"worker-{wid}" for wid in cfg.scenario.hypothesis_ids]
+            + [f"worker-{wid}" for wid in internal_workers(cfg)]
             + [f"fusion-{fid}" for fid in cfg.fusion_ids])
+
+
+def internal_workers(cfg: RunConfig) -> list[str]:
+    """The hypotheses whose workers the run starts: all but the external ones."""
+    return [wid for wid in cfg.scenario.hypothesis_ids if wid not in cfg.external]
 
 
 def spare_names(cfg: RunConfig) -> list[str]:
@@ -208,7 +228,7 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
         router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,)),
                               vehicle=cfg.vehicle, secure=loop.secure)
         specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
-    for wid in cfg.scenario.hypothesis_ids:
+    for wid in internal_workers(cfg):
         specs.append(ProcessSpec(f"worker-{wid}",
                                  (*pac, *worker_command.argv(WorkerConfig(loop, wid))),
                                  group="worker", ident=wid))
@@ -252,6 +272,46 @@ def hub_config(cfg: RunConfig) -> BusConfig:
     return security.secure(bus, cfg.secure, security.OBSERVER, cfg.vehicle)
 
 
+def write_model(cfg: RunConfig, path: Path) -> Path:
+    """``model.npz``: the model block of ``runs.npz`` (:func:`pac.engine.outputs.model_arrays`:
+    Phi, G, Qd, R, Hm, x0_hat, P0, floor, gains) with the bank's ``ids``, ``J`` and ``C`` and
+    ``dt``, so that an outside worker runs the same filter as the run's (docs/worker.md)."""
+    sc = cfg.scenario
+    arrays: dict[str, Any] = {
+        **outputs.model_arrays(sc, reference_bank(sc)),
+        "ids": np.array(sc.hypothesis_ids), "dt": np.array(sc.dt),
+        "J": np.array([h.J for h in sc.hypotheses]), "C": np.array([h.C for h in sc.hypotheses]),
+    }
+    with files.replacing(path) as tmp, tmp.open("wb") as f:
+        np.savez(f, **arrays)
+    return path
+
+
+def run_info(cfg: RunConfig, model: Path) -> dict[str, Any]:
+    """What the run's ``pac/<vehicle>/run`` queryable answers (docs/protocol.md §6.10)."""
+    return {"v": wire.PROTOCOL_VERSION, "run": cfg.run_id, "vehicle": cfg.vehicle,
+            "fusion_ids": list(cfg.fusion_ids), "external": list(cfg.external),
+            "model": str(model.resolve())}
+
+
+def external_instructions(cfg: RunConfig, model: Path) -> str:
+    """What ``pac run --external`` prints: the run id, the endpoint, the model file and the
+    exact keys an outside worker uses (docs/worker.md)."""
+    v = cfg.vehicle
+    lines = [f"run id {cfg.run_id}, endpoint {cfg.endpoint}, vehicle {v}, fusion replicas "
+             f"{', '.join(cfg.fusion_ids)}",
+             f"  run info (query): {wire.run_info_key(v)}",
+             f"  model: {model.resolve()}",
+             f"  subscribe: {wire.measurement_key(v)}, {wire.probe_key(v)}"]
+    for wid in cfg.external:
+        lines += [f"  outside worker {wid}: token {wire.alive_key(v, wire.ROLE_WORKER, wid)}",
+                  f"    ready {wire.ready_key(v, wire.ROLE_WORKER, wid)}",
+                  f"    report {wire.worker_report_key(v, wid)}",
+                  f"    hand-off (query) {wire.fusion_states_expr(v)}"]
+    lines.append(f"the plant waits up to {cfg.startup_timeout:g} s for every worker's answer")
+    return "\n".join(lines)
+
+
 class DistributedRun:
     """Start, supervise, inject faults, collect. Use as a context manager::
 
@@ -276,6 +336,7 @@ class DistributedRun:
         self.plant_exit: int | None = None
         self.bank: BankFollower | None = None  # a moving bank's: what pac run did per move
         self.plant_stopped: tuple[int, float] | None = None  # (tick, monotonic) of a SIGSTOP
+        self.model = self.out / "model.npz"  # the model block an outside worker reads
 
     def __enter__(self) -> DistributedRun:
         files.check_writable(self.out)  # before any process starts
@@ -288,6 +349,11 @@ class DistributedRun:
         try:
             # the plant's progress key, not every measurement: the hub stays off the hot path
             self.bus.subscribe(wire.progress_key(self.cfg.vehicle), self._on_progress)
+            write_model(self.cfg, self.model)
+            info = msgpack.packb(run_info(self.cfg, self.model))
+            self.bus.declare_queryable(wire.run_info_key(self.cfg.vehicle), lambda _s: info)
+            if self.cfg.external:  # before any process starts: the outside worker's cue
+                print(external_instructions(self.cfg, self.model), flush=True)
             self.supervisor = Supervisor(process_specs(self.cfg, self.record),
                                          log_dir=self.log_dir)
             if self.cfg.scenario.bank.moving:

@@ -13,6 +13,7 @@ examples:
   pac run sim1 --lockstep --seed 3 --out out/run1
   pac run sim2 --speed 5 --fault worker-j4:kill@45 --out out/run2 --figures
   pac monitor --connect tcp/127.0.0.1:7447      # watch it from another terminal
+  pac run sim1 --lockstep --external j2          # j2 is yours: docs/worker.md
   pac certs --out certs && pac run sim1 --lockstep --secure certs --endpoint tls/127.0.0.1:7447
 """
 
@@ -78,6 +79,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
     p.add_argument("--out", metavar="DIR", help="output directory (default out/run-<scenario>)")
     add_run_arguments(p, default_speed=1.0)
+    p.add_argument("--external", action="append", default=[], metavar="WID",
+                   help="leave hypothesis WID to an outside worker (repeatable): the run "
+                        "starts everything else, prints the run id, endpoint and keys, and "
+                        "the plant waits for it (docs/worker.md)")
 
 
 def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
@@ -90,6 +95,7 @@ def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
         lockstep=args.lockstep, speed=args.speed, fusion=args.fusion,
         fusion_deadline=args.fusion_deadline, plant_deadline=args.plant_deadline,
         faults=tuple(args.fault), secure=args.secure, spares=args.spares,
+        external=tuple(getattr(args, "external", ())),
     )
 
 

@@ -49,6 +49,12 @@ def truth_key(vehicle: str = DEFAULT_VEHICLE) -> str:
     return f"{vehicle_prefix(vehicle)}/plant/truth"
 
 
+def run_info_key(vehicle: str = DEFAULT_VEHICLE) -> str:
+    """``pac/<vehicle>/run``: the queryable of ``pac run`` that answers with the run id (and
+    what an outside worker needs: docs/protocol.md §6.10)."""
+    return f"{vehicle_prefix(vehicle)}/run"
+
+
 def progress_key(vehicle: str = DEFAULT_VEHICLE) -> str:
     """``pac/<vehicle>/plant/progress`` (plant -> ``pac run``: a copy of the measurement, at
     most every :data:`PROGRESS_PERIOD_S` of wall time)."""

@@ -17,7 +17,14 @@ import pytest
 from pac.bus import free_tcp_port
 from pac.cli.main import main
 from pac.core import scenario
-from pac.deploy.run import Fault, RunConfig, RunConfigError, process_names, process_specs
+from pac.deploy.run import (
+    Fault,
+    RunConfig,
+    RunConfigError,
+    external_instructions,
+    process_names,
+    process_specs,
+)
 
 SC = scenario.load("sim1").with_duration(10.0)  # ticks at 0 ... 9.9 s
 
@@ -177,3 +184,31 @@ def test_a_moving_bank_with_secure_is_refused_up_front() -> None:
     RunConfig(scenario=moving, out=Path("unused"))  # the plain profile: fine
     with pytest.raises(RunConfigError, match=r"moving bank .* --secure .* certificate"):
         RunConfig(scenario=moving, out=Path("unused"), secure=Path("certs"))
+
+
+def test_an_external_hypothesis_is_not_started_but_waited_for() -> None:
+    c = cfg(external=("j2",))
+    names = [s.name for s in process_specs(c, Path("r.npz"))]
+    assert "worker-j2" not in names and "worker-j1" in names
+    assert "worker-j2" not in process_names(c)  # no fault can target it
+    assert c.plant_config(None).wait_workers == 4  # the plant's round trip counts j2 too
+    text = external_instructions(c, Path("model.npz"))
+    for key in ("pac/auv0/run", "pac/auv0/plant/measurement", "pac/auv0/plant/probe",
+                "pac/auv0/alive/worker/j2", "pac/auv0/ready/worker/j2",
+                "pac/auv0/worker/j2/report", "pac/auv0/fusion/*/state"):
+        assert key in text
+    assert c.run_id in text
+
+
+@pytest.mark.parametrize(("external", "match"), [
+    (("j9",), r"external = 'j9': not a hypothesis of scenario 'sim1' \(ids: j1, j2, j3, j4\)"),
+    (("j2", "j2"), r"external = \['j2', 'j2'\]: an id twice"),
+])
+def test_a_bad_external_id_is_refused(external: tuple[str, ...], match: str) -> None:
+    with pytest.raises(RunConfigError, match=match):
+        cfg(external=external)
+
+
+def test_a_fault_on_an_external_worker_is_refused() -> None:
+    with pytest.raises(RunConfigError, match="this run has no process 'worker-j2'"):
+        cfg(external=("j2",), faults=(Fault("worker-j2", "kill", 5.0),))
