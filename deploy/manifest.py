@@ -29,6 +29,10 @@ Format (TOML; every key not listed here is refused)::
     spares = 1                         # spare workers kept ready (default: 1 on a host with
                                        #   workers; none, and refused, with [security])
 
+    external = ["j2"]                  # optional, top level: hypotheses left to outside
+                                       #   workers (docs/worker.md), placed on no host; the
+                                       #   plant waits for them as for the others
+
     [security]                         # optional: the security profile (pac/bus/security.py):
     dir = "certs"                      #   `pac certs` output, relative to the manifest's folder;
                                        #   every process gets --secure DIR (and refuses
@@ -36,8 +40,9 @@ Format (TOML; every key not listed here is refused)::
 
 Validation, up front, names the offending entry: unknown keys; exactly one plant; at least one
 fusion replica, none placed twice; host, fusion, worker and vehicle ids by the one id rule
-(:func:`pac.core.checks.identifier`); every hypothesis of the scenario placed exactly once and
-nothing else placed; endpoints ``tcp|tls|udp/HOST:PORT`` with 1 <= PORT <= 65535 and HOST the
+(:func:`pac.core.checks.identifier`); every hypothesis of the scenario placed exactly once or
+``external`` (not both), nothing else placed or external, no external one in a moving bank;
+endpoints ``tcp|tls|udp/HOST:PORT`` with 1 <= PORT <= 65535 and HOST the
 host's address (or a wildcard); no two hosts on the same endpoint; no empty host; in realtime
 mode a ``deadline`` below the tick period dt / speed.
 
@@ -96,7 +101,7 @@ DEFAULT_PORT: Final = 7447
 #: How a launched process runs ``pac``: this interpreter, no console script needed on PATH.
 PAC_COMMAND: Final = (sys.executable, "-m", "pac.cli")
 
-_TOP_KEYS: Final = frozenset({"scenario", "hosts", "security"})
+_TOP_KEYS: Final = frozenset({"scenario", "hosts", "security", "external"})
 _SCENARIO_KEYS: Final = frozenset({"name", "run", "seed", "vehicle", "mode", "speed",
                                    "deadline", "duration"})
 _HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router",
@@ -213,6 +218,7 @@ class Manifest:
     loop_scenario: Scenario  # the scenario as every process loads it (with its duration)
     security: SecuritySection | None = None
     source: str = ""
+    external: tuple[str, ...] = ()  # hypotheses left to outside workers (docs/worker.md)
 
     def host(self, name: str) -> HostSpec:
         """The host called ``name``; ManifestError naming the known hosts otherwise."""
@@ -378,11 +384,22 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
                 raise ManifestError(f"hosts.{h.name}.workers: hypothesis {wid!r} is placed "
                                     f"twice (also in hosts.{worker_at[wid]}.workers)")
             worker_at[wid] = h.name
-    missing = [w for w in hyp_ids if w not in worker_at]
+    external = _ids(data.get("external", []), "external")
+    for wid in external:
+        if wid not in hyp_ids:
+            raise ManifestError(f"external: {wid!r} is not a hypothesis of scenario {sc.name} "
+                                f"({', '.join(hyp_ids)})")
+        if wid in worker_at:
+            raise ManifestError(f"external: hypothesis {wid!r} is also placed in "
+                                f"hosts.{worker_at[wid]}.workers")
+        if sc.bank.moving:
+            raise ManifestError(f"external: {wid!r} with scenario {sc.name}, whose bank moves: "
+                                f"a move may retire an outside worker, which no host can stop")
+    missing = [w for w in hyp_ids if w not in worker_at and w not in external]
     if missing:
         raise ManifestError(f"hypothesis {missing[0]!r} of scenario {sc.name} is placed on no "
                             f"host (unplaced: {', '.join(missing)}); add it to some "
-                            f"hosts.<name>.workers")
+                            f"hosts.<name>.workers, or to external")
 
     security = None
     if "security" in data:
@@ -403,7 +420,7 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
     hosts = tuple(replace(h, spares=(1 if h.workers and security is None else 0)
                           if h.spares is None else h.spares) for h in hosts)
     return Manifest(scenario=section, hosts=hosts, loop_scenario=sc, security=security,
-                    source=source)
+                    source=source, external=external)
 
 
 def _scenario_section(table: Any, base: Path) -> ScenarioSection:

@@ -212,6 +212,16 @@ def test_wildcard_listen_is_reached_at_the_address() -> None:
     assert flag_values(j1.argv, "--listen") == ["tcp/0.0.0.0:0"]
 
 
+def test_an_external_hypothesis_runs_on_no_host_and_is_waited_for() -> None:
+    """``external = ["j4"]`` (docs/worker.md): no host starts j4, the plant waits for 4."""
+    m = build({"external": ["j4"], "hosts": {"east": {"workers": ["j3"]}}})
+    assert m.external == ("j4",)
+    names = [p.name for host in m.host_names for p in m.processes_for(host)]
+    assert "worker-j4" not in names and "worker-j3" in names
+    (plant, _) = m.processes_for("plant")
+    assert flag_values(plant.argv, "--wait-workers") == ["4"]
+
+
 # --------------------------------------------------------------------------- validation
 
 BAD: list[tuple[str, dict[str, Any], str]] = [
@@ -236,6 +246,12 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
      r"hypothesis 'j4' of scenario sim2 is placed on no host"),
     ("unknown hypothesis", {"hosts": {"east": {"workers": ["j3", "j4", "j9"]}}},
      r"hosts\.east\.workers: 'j9' is not a hypothesis of scenario sim2"),
+    ("unknown external", {"external": ["j9"]},
+     r"external: 'j9' is not a hypothesis of scenario sim2 \(j1, j2, j3, j4\)"),
+    ("external and placed", {"external": ["j2"]},
+     r"external: hypothesis 'j2' is also placed in hosts\.west\.workers"),
+    ("external twice", {"external": ["j4", "j4"], "hosts": {"east": {"workers": ["j3"]}}},
+     r"external: 'j4' is placed twice"),
     ("bad protocol", {"hosts": {"west": {"listen": "quic/10.231.0.2:7447"}}},
      r"'hosts\.west\.listen' = 'quic/10\.231\.0\.2:7447': protocol 'quic'"),
     ("port too large", {"hosts": {"west": {"listen": "tcp/10.231.0.2:70000"}}},
