@@ -63,7 +63,7 @@ from pac.bus import (
 from pac.core import model, moving
 from pac.fusion.core import FusionCore
 from pac.fusion.plausibility import Chains, ReportCheck
-from pac.runtime import LoopRef, RateLimitedLog
+from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended
 from pac.wire.ticks import MAX_GAP, TickClock
 
 log = logging.getLogger("pac.fusion")
@@ -778,6 +778,16 @@ def main(cfg: FusionConfig, stop: threading.Event,
         bus.subscribe(wire.ready_expr(v, wire.ROLE_WORKER), lambda k, p: events.put(("w", k, p)))
         bus.subscribe(wire.probe_key(v), lambda k, p: events.put(("p", k, p)))
         fusion.watch_tokens(lambda k, up: events.put(("l", k, up)))
+        plant_up = threading.Event()  # the plant's token, for the end of a run
+
+        def on_plant_token(key: str, up: bool) -> None:  # zenoh's thread: flip, wake the loop
+            if up:
+                plant_up.set()
+            else:
+                plant_up.clear()
+            events.put(("e", key, up))
+
+        bus.watch_liveliness(plant_token_key(v), on_plant_token)
         bus.declare_queryable(wire.fusion_state_key(v, cfg.fid), fusion.state_reply)
         # Announce only once every worker of the bank is seen (or after startup_wait), so that
         # a plant waiting for this token starts on a fusion that knows the whole bank.
@@ -787,6 +797,9 @@ def main(cfg: FusionConfig, stop: threading.Event,
         log.info("fusion %s up, run %s, deadline %.3f s", cfg.fid, cfg.loop.run_id,
                  cfg.tick_deadline)
         while not stop.is_set():
+            if run_ended(plant_up.is_set(), fusion.clock.k, cfg.loop.scenario.steps):
+                log.info("fusion %s: the plant ended the run", cfg.fid)
+                break
             now = time.monotonic()
             if not announced and (fusion.alive >= fusion.known or now >= announce_by):
                 bus.declare_token(wire.alive_key(v, wire.ROLE_FUSION, cfg.fid))
@@ -809,6 +822,8 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_probe(data)  # type: ignore[arg-type]
                 elif kind == "c":
                     fusion.on_peer_control(key, data)  # type: ignore[arg-type]
+                elif kind == "e":
+                    pass  # the plant's token: it woke the loop to look at plant_up
                 else:
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
             if not fusion.release(now):

@@ -287,6 +287,19 @@ def setup_logging(level: str, name: str) -> logging.Logger:
     return logging.getLogger(name)
 
 
+def plant_token_key(vehicle: str) -> str:
+    """The plant's liveliness token, ``pac/<vehicle>/alive/plant/plant``."""
+    return wire.alive_key(vehicle, wire.ROLE_PLANT, "plant")
+
+
+def run_ended(plant_up: bool, last_tick: int | None, steps: int) -> bool:
+    """True when the run is over for a worker or a replica (docs/protocol.md §7, "The end of a
+    run"): the plant's token has gone while the newest tick its clock took is the scenario's
+    last, ``steps`` − 1. A plant that dies before it is restarted by its supervisor, and one
+    that runs on (``pac plant --forever``) ticks past it at once, so neither ends anyone."""
+    return not plant_up and last_tick == steps - 1
+
+
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM (the process then shuts down cleanly)."""
     stop = threading.Event()

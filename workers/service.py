@@ -29,7 +29,7 @@ from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import bank, model
 from pac.core.scenario import Hypothesis, Scenario
-from pac.runtime import LoopRef, RateLimitedLog
+from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended
 from pac.wire.ticks import TickClock
 from pac.workers.hypothesis import HypothesisFilter
 
@@ -316,6 +316,10 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
 def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
     """The worker's loop on its open bus, until ``stop`` is set (declares the token first)."""
     cfg, bus = worker.cfg, worker.bus
+    steps = cfg.loop.scenario.steps
+    plant_up = threading.Event()  # the callback only flips it (it never blocks)
+    bus.watch_liveliness(plant_token_key(cfg.loop.vehicle),
+                         lambda _key, up: plant_up.set() if up else plant_up.clear())
     # after the measurements: a probe that reaches this worker proves their route
     with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
             bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
@@ -324,6 +328,9 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
         log.info("worker %s (J=%g, C=%g) up, run %s", worker.wid, worker.filter.hypothesis.J,
                  worker.filter.hypothesis.C, cfg.loop.run_id)
         while not stop.is_set():
+            if run_ended(plant_up.is_set(), worker.clock.k, steps):
+                log.info("worker %s: the plant ended the run at tick %d", worker.wid, steps - 1)
+                break
             for probe in probes.drain():
                 worker.on_probe(probe.payload)
             first = measurements.get(timeout=0.1)

@@ -37,7 +37,7 @@ def test_an_outside_worker_equals_the_engine_and_rejoins_after_sigkill(tmp_path:
     """Fault-free until the kill: equal to the engine to 1e-12, every worker alive, 0 missed;
     after a SIGKILL of the outside worker and a restart it hands off, rejoins the posterior
     and stays; no replica counts an implausible report; the worker exits on its own when the
-    plant's token goes."""
+    plant's token goes, and so do the run's own workers and replicas."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     out = tmp_path / "run"
     procs = Procs(tmp_path)
@@ -88,3 +88,6 @@ def test_an_outside_worker_equals_the_engine_and_rejoins_after_sigkill(tmp_path:
     assert loop["missed_ticks"] == 0 and loop["fallback_ticks"] == 0
     for fid in ("a", "b"):
         assert "implausible {}" in (out / "logs" / f"fusion-{fid}.log").read_text()
+    # the run's own workers and replicas ended with the plant, not by pac run's SIGTERM
+    for name in ("worker-j1", "worker-j3", "worker-j4", "fusion-a", "fusion-b"):
+        assert "the plant ended the run" in (out / "logs" / f"{name}.log").read_text(), name

@@ -83,8 +83,10 @@ def test_lockstep_moving_bank_starts_and_retires_workers(tmp_path: Path) -> None
         assert dr.bank is not None
         moves = dict(dr.bank.moves)
         assert moves, "the bank did not move"
-        for m in moves.values():  # newcomers are real processes, retired ones exited
-            assert m["pid"] is not None and sup.alive(f"worker-{m['added']['id']}")
+        for m in moves.values():  # newcomers are real processes (which end with the run:
+            # docs/protocol.md §7), retired ones exited
+            assert m["pid"] is not None and \
+                sup.state(f"worker-{m['added']['id']}") in ("running", "finished")
             assert m["retired_pid"] is None or gone(m["retired_pid"]) or \
                 sup.state(f"worker-{m['retired']['id']}") != "running"
     sim = dr.result()
