@@ -350,8 +350,9 @@ class DistributedRun:
             # the plant's progress key, not every measurement: the hub stays off the hot path
             self.bus.subscribe(wire.progress_key(self.cfg.vehicle), self._on_progress)
             write_model(self.cfg, self.model)
-            info = msgpack.packb(run_info(self.cfg, self.model))
-            self.bus.declare_queryable(wire.run_info_key(self.cfg.vehicle), lambda _s: info)
+            if self.cfg.secure is None:  # the secure profile's observer may not answer queries
+                info = msgpack.packb(run_info(self.cfg, self.model))
+                self.bus.declare_queryable(wire.run_info_key(self.cfg.vehicle), lambda _s: info)
             if self.cfg.external:  # before any process starts: the outside worker's cue
                 print(external_instructions(self.cfg, self.model), flush=True)
             self.supervisor = Supervisor(process_specs(self.cfg, self.record),

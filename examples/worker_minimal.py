@@ -136,12 +136,18 @@ def main() -> int:
         subs = [session.declare_subscriber(f"{pre}/plant/measurement", on_sample),
                 session.declare_subscriber(f"{pre}/plant/probe", on_sample)]
         token = session.liveliness().declare_token(f"{pre}/alive/worker/{wid}")
-        plant = session.liveliness().declare_subscriber(f"{pre}/alive/plant/*", on_plant_token,
-                                                        history=True)
+        plant = session.liveliness().declare_subscriber(
+            f"{pre}/alive/plant/plant", on_plant_token, history=True)
         print(f"worker {wid} up, run {run}", flush=True)
         epoch: int | None = None
-        plant_seen = False
+        plant_up, last_k, steps = False, -1, len(filt.L)
         while True:
+            if not plant_up and last_k == steps - 1:  # the end of the run (protocol.md §7)
+                print(f"worker {wid}: the plant's token is gone after tick {last_k}, exiting",
+                      flush=True)
+                for entity in (plant, token, *subs):
+                    entity.undeclare()
+                return 0
             try:
                 batch = [events.get(timeout=0.5)]
             except queue.Empty:
@@ -151,12 +157,7 @@ def main() -> int:
             measurements = []
             for key, value in batch:
                 if key == "plant-token":
-                    plant_seen = plant_seen or value
-                    if plant_seen and not value:  # the plant ended (or died): so does the run
-                        print(f"worker {wid}: the plant's token is gone, exiting", flush=True)
-                        for entity in (plant, token, *subs):
-                            entity.undeclare()
-                        return 0
+                    plant_up = value
                     continue
                 msg = msgpack.unpackb(value)
                 if not isinstance(msg, dict) or msg.get("v") != PROTOCOL_VERSION or \
@@ -170,8 +171,9 @@ def main() -> int:
                     measurements.append(msg)
             for i, m in enumerate(measurements):
                 if m["epoch"] != epoch:  # a new start of the plant: a fresh vehicle
-                    epoch, filt.k = m["epoch"], None
+                    epoch, filt.k, last_k = m["epoch"], None, -1
                 k = m["k"]
+                last_k = max(last_k, k)
                 if filt.k is not None and k <= filt.k:
                     continue  # a duplicate or late copy
                 if not (k == 0 or filt.k == k - 1):

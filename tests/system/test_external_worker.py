@@ -64,7 +64,7 @@ def test_an_outside_worker_equals_the_engine_and_rejoins_after_sigkill(tmp_path:
             assert procs.procs["run"].wait(WAIT_S) == 0, procs.stderr("run")[-2000:]
         # the plant's token went with the run: the worker ends within its lease (2 s)
         assert procs.procs["worker-2"].wait(WAIT_S) == 0
-        assert "the plant's token is gone" in procs.text("worker-2", "out")
+        assert "the plant's token is gone after tick 599" in procs.text("worker-2", "out")
     finally:
         procs.stop_all()
     assert "run id " in procs.text("run", "out") and "pac/auv0/worker/j2/report" in \
