@@ -103,16 +103,19 @@ class ReportCheck:
         err = max(abs(a - b) for row, row_ref in zip(rep.P, ref, strict=True)
                   for a, b in zip(row, row_ref, strict=True))
         if not err <= P_RTOL * seq.scale[j]:
-            return f"P differs from P_i({k}|{k}) by {err:.3g}"
+            return (f"P differs from P_i({k}|{k}) by {err!r} (allowed "
+                    f"{P_RTOL * seq.scale[j]!r})")
         if not rep.loglik <= seq.bound[j] + LOGLIK_ATOL:
-            return f"loglik {rep.loglik:.6g} above the bound {seq.bound[j]:.6g} of S_i({k})"
+            return (f"loglik {rep.loglik!r} above the bound {seq.bound[j]!r} of S_i({k}) "
+                    f"(by {rep.loglik - seq.bound[j]:.3g})")
         if psi_cmd is None:
             return None
         L = seq.L[k] if k < len(seq.L) else seq.L_steady
         x = rep.x
         u = -((x[0] - psi_cmd) * L[0] + x[1] * L[1] + x[2] * L[2])  # u_i = −L_i(k)(x̂ − x_ref)
         if not abs(rep.u - u) <= U_RTOL * max(1.0, abs(u)):
-            return f"u {rep.u:.6g} is not -L_i({k})(x - x_ref) = {u:.6g}"
+            return (f"u {rep.u!r} is not -L_i({k})(x - x_ref) = {u!r} (differs by "
+                    f"{rep.u - u:.3g})")
         return None
 
     def expected(self, wid: str, m: wire.Measurement, x_prev: Sequence[float]

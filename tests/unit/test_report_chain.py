@@ -283,3 +283,21 @@ def test_a_restart_from_a_peer_state_that_arrives_after_the_report(
         c = tick(fusion, ex, k + 1, [ex.report(w, k + 1) for w in sc.hypothesis_ids])
         assert set(c.alive) == set(sc.hypothesis_ids), late_by_a_tick
         assert fusion.stats.implausible == {"j4": 1}
+
+
+def test_the_offline_rules_quote_both_values_in_full_and_their_difference(
+        sc: scenario.Scenario) -> None:
+    """A u or ℓ off by less than a millionth is named with every digit (repr) and the
+    difference, so a rejection at 1e-9 reads without guessing."""
+    fusion, _, ex = make(sc)
+    real = ex.report("j2", 0)
+    assert fusion.check.problem(real, ex.psi_cmd) is None
+    bad_u = dataclasses.replace(real, u=real.u + 1e-7)
+    why = fusion.check.problem(bad_u, ex.psi_cmd)
+    assert why is not None and repr(bad_u.u) in why, why
+    assert "differs by 1e-07" in why, why
+    bound = fusion.check.offline["j2"].bound[0]
+    high = dataclasses.replace(real, loglik=bound + 1e-3)
+    why = fusion.check.problem(high, ex.psi_cmd)
+    assert why is not None and repr(high.loglik) in why and repr(bound) in why, why
+    assert "by 0.001" in why, why
