@@ -459,39 +459,8 @@ class DistributedRun:
 
     def result(self) -> Simulation:
         """The §6 arrays and summary of the finished run; also written to ``out``."""
-        sc = self.cfg.scenario
-        if not self.record.is_file():
-            raise RuntimeError(f"the plant wrote no record ({self.record}); see {self.log_dir}")
-        record = read_record(self.record)
-        if not record.complete:
-            raise RuntimeError(f"{self.record}: the plant's record ends at tick "
-                               f"{len(record.arrays['t'])} without its end frame (the plant "
-                               f"did not finish); see {self.log_dir}")
-        r = record.arrays
-        stats = outputs.read_json(stats_path(self.record))
-        S = len(r["t"])
-        if S != sc.steps:
-            sc = sc.with_duration(S * sc.dt)
-        u_des = desired_control(sc, r["z"][None], r["u"][None])
-        arrays: dict[str, np.ndarray] = {
-            "t": r["t"], "z": r["z"][None], "u": r["u"][None], "u_desired": u_des,
-            "x_true": r["x_true"][None], "x_hat": r["x_hat"][None],
-            "posterior": r["posterior"][None], "J_true": r["J_true"], "psi_cmd": r["psi_cmd"],
-            **outputs.model_arrays(sc, reference_bank(sc)),
-            "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
-            "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
-            "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
-        }
-        if "bank_J" in r:  # a moving bank: the θ of each slot per tick
-            arrays["bank_J"], arrays["bank_C"] = r["bank_J"][None], r["bank_C"][None]
-        x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
-        cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
         assert self.supervisor is not None
-        bank = ({} if not sc.bank.moving else  # the moves as the plant recorded them
-                {"bank": {"moves": [{k: v for k, v in m.items()}
-                                    for m in stats.pop("bank_moves", [])]}})
         loop = {
-            **stats,
             "restarts": {spec: self.supervisor.restarts(spec)
                          for spec in self.supervisor.names()},
             "faults": self.faults_done,
@@ -501,11 +470,52 @@ class DistributedRun:
             "plant_deadline_s": self.cfg.plant_deadline_s,
             "run_id": self.cfg.run_id,
         }
-        summary = summarize(sc, arrays, engine="distributed", mc=1, seed=self.cfg.seed,
-                            wall_s=time.perf_counter() - self.started,
-                            costs={"adaptive": cost}, extra={"loop": loop, **bank})
-        outputs.write(self.out, arrays, summary)
-        return Simulation(arrays, summary)
+        return record_outputs(self.cfg.scenario, self.record, self.out, seed=self.cfg.seed,
+                              loop=loop, wall_s=time.perf_counter() - self.started,
+                              see=self.log_dir)
+
+
+def record_outputs(sc: Scenario, record_path: Path, out: Path, *, seed: int,
+                   loop: dict[str, Any], wall_s: float, see: Path | None = None) -> Simulation:
+    """The §6 arrays and summary (engine ``distributed``) of a finished plant's record and its
+    statistics beside it, written to ``out``: what ``pac run`` and ``pac plant --out`` write
+    (docs/outputs.md). ``loop`` adds to the plant's statistics what only the caller knows
+    (restarts, faults, mode, replicas, deadlines, run id); ``see`` is where to look when the
+    record is missing or incomplete."""
+    hint = "" if see is None else f"; see {see}"
+    if not record_path.is_file():
+        raise RuntimeError(f"the plant wrote no record ({record_path}){hint}")
+    record = read_record(record_path)
+    if not record.complete:
+        raise RuntimeError(f"{record_path}: the plant's record ends at tick "
+                           f"{len(record.arrays['t'])} without its end frame (the plant "
+                           f"did not finish){hint}")
+    r = record.arrays
+    stats = outputs.read_json(stats_path(record_path))
+    S = len(r["t"])
+    if S != sc.steps:
+        sc = sc.with_duration(S * sc.dt)
+    u_des = desired_control(sc, r["z"][None], r["u"][None])
+    arrays: dict[str, np.ndarray] = {
+        "t": r["t"], "z": r["z"][None], "u": r["u"][None], "u_desired": u_des,
+        "x_true": r["x_true"][None], "x_hat": r["x_hat"][None],
+        "posterior": r["posterior"][None], "J_true": r["J_true"], "psi_cmd": r["psi_cmd"],
+        **outputs.model_arrays(sc, reference_bank(sc)),
+        "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
+        "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
+        "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
+    }
+    if "bank_J" in r:  # a moving bank: the θ of each slot per tick
+        arrays["bank_J"], arrays["bank_C"] = r["bank_J"][None], r["bank_C"][None]
+    x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
+    cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
+    bank = ({} if not sc.bank.moving else  # the moves as the plant recorded them
+            {"bank": {"moves": [{k: v for k, v in m.items()}
+                                for m in stats.pop("bank_moves", [])]}})
+    summary = summarize(sc, arrays, engine="distributed", mc=1, seed=seed, wall_s=wall_s,
+                        costs={"adaptive": cost}, extra={"loop": {**stats, **loop}, **bank})
+    outputs.write(out, arrays, summary)
+    return Simulation(arrays, summary)
 
 
 def run(cfg: RunConfig, *, timeout: float | None = None,
