@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from pac import files, runtime, wire
@@ -119,6 +120,9 @@ class RunConfig:
     router: bool = False  # a `pac router` process listens on the endpoint instead of the hub
     secure: Path | None = None
     spares: int = 1  # spare workers kept ready to take a dead worker's id (none with secure)
+    #: hypotheses left to outside workers (docs/worker.md): not started, not supervised;
+    #: the plant's readiness round trip waits for them as for the others
+    external: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.scenario.bank.moving and self.secure is not None:
@@ -126,6 +130,17 @@ class RunConfig:
                 f"scenario {self.scenario.name!r} has a moving bank ([bank] moving = true) and "
                 f"--secure is set: a worker's identity is its certificate, and the hypotheses "
                 f"a moving bank adds (m1, m2, ...) have none; run it on the plain profile")
+        ids = self.scenario.hypothesis_ids
+        for wid in self.external:
+            if wid not in ids:
+                raise RunConfigError(f"external = {wid!r}: not a hypothesis of scenario "
+                                     f"{self.scenario.name!r} (ids: {', '.join(ids)})")
+        if len(set(self.external)) != len(self.external):
+            raise RunConfigError(f"external = {list(self.external)!r}: an id twice")
+        if self.external and self.scenario.bank.moving:
+            raise RunConfigError(
+                f"external = {list(self.external)!r} with a moving bank: a move may retire an "
+                f"outside worker, which pac run cannot stop; run it with every worker inside")
         if isinstance(self.spares, bool) or not isinstance(self.spares, int) or self.spares < 0:
             raise RunConfigError(f"spares = {self.spares!r}: expected an int >= 0")
         if not self.lockstep and self.fusion_deadline_s >= self.period:
@@ -188,8 +203,13 @@ def process_names(cfg: RunConfig) -> list[str]:
     """The names of the run's processes, as :func:`process_specs` names them (fault targets):
     ``router`` (when used), ``plant``, ``worker-<wid>``, ``fusion-<fid>``."""
     return ((["router"] if cfg.router else []) + ["plant"]
-            + [f"worker-{wid}" for wid in cfg.scenario.hypothesis_ids]
+            + [f"worker-{wid}" for wid in internal_workers(cfg)]
             + [f"fusion-{fid}" for fid in cfg.fusion_ids])
+
+
+def internal_workers(cfg: RunConfig) -> list[str]:
+    """The hypotheses whose workers the run starts: all but the external ones."""
+    return [wid for wid in cfg.scenario.hypothesis_ids if wid not in cfg.external]
 
 
 def spare_names(cfg: RunConfig) -> list[str]:
@@ -208,7 +228,7 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
         router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,)),
                               vehicle=cfg.vehicle, secure=loop.secure)
         specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
-    for wid in cfg.scenario.hypothesis_ids:
+    for wid in internal_workers(cfg):
         specs.append(ProcessSpec(f"worker-{wid}",
                                  (*pac, *worker_command.argv(WorkerConfig(loop, wid))),
                                  group="worker", ident=wid))
@@ -252,6 +272,46 @@ def hub_config(cfg: RunConfig) -> BusConfig:
     return security.secure(bus, cfg.secure, security.OBSERVER, cfg.vehicle)
 
 
+def write_model(cfg: RunConfig, path: Path) -> Path:
+    """``model.npz``: the model block of ``runs.npz`` (:func:`pac.engine.outputs.model_arrays`:
+    Phi, G, Qd, R, Hm, x0_hat, P0, floor, gains) with the bank's ``ids``, ``J`` and ``C`` and
+    ``dt``, so that an outside worker runs the same filter as the run's (docs/worker.md)."""
+    sc = cfg.scenario
+    arrays: dict[str, Any] = {
+        **outputs.model_arrays(sc, reference_bank(sc)),
+        "ids": np.array(sc.hypothesis_ids), "dt": np.array(sc.dt),
+        "J": np.array([h.J for h in sc.hypotheses]), "C": np.array([h.C for h in sc.hypotheses]),
+    }
+    with files.replacing(path) as tmp, tmp.open("wb") as f:
+        np.savez(f, **arrays)
+    return path
+
+
+def run_info(cfg: RunConfig, model: Path) -> dict[str, Any]:
+    """What the run's ``pac/<vehicle>/run`` queryable answers (docs/protocol.md §6.10)."""
+    return {"v": wire.PROTOCOL_VERSION, "run": cfg.run_id, "vehicle": cfg.vehicle,
+            "fusion_ids": list(cfg.fusion_ids), "external": list(cfg.external),
+            "model": str(model.resolve())}
+
+
+def external_instructions(cfg: RunConfig, model: Path) -> str:
+    """What ``pac run --external`` prints: the run id, the endpoint, the model file and the
+    exact keys an outside worker uses (docs/worker.md)."""
+    v = cfg.vehicle
+    lines = [f"run id {cfg.run_id}, endpoint {cfg.endpoint}, vehicle {v}, fusion replicas "
+             f"{', '.join(cfg.fusion_ids)}",
+             f"  run info (query): {wire.run_info_key(v)}",
+             f"  model: {model.resolve()}",
+             f"  subscribe: {wire.measurement_key(v)}, {wire.probe_key(v)}"]
+    for wid in cfg.external:
+        lines += [f"  outside worker {wid}: token {wire.alive_key(v, wire.ROLE_WORKER, wid)}",
+                  f"    ready {wire.ready_key(v, wire.ROLE_WORKER, wid)}",
+                  f"    report {wire.worker_report_key(v, wid)}",
+                  f"    hand-off (query) {wire.fusion_states_expr(v)}"]
+    lines.append(f"the plant waits up to {cfg.startup_timeout:g} s for every worker's answer")
+    return "\n".join(lines)
+
+
 class DistributedRun:
     """Start, supervise, inject faults, collect. Use as a context manager::
 
@@ -276,6 +336,7 @@ class DistributedRun:
         self.plant_exit: int | None = None
         self.bank: BankFollower | None = None  # a moving bank's: what pac run did per move
         self.plant_stopped: tuple[int, float] | None = None  # (tick, monotonic) of a SIGSTOP
+        self.model = self.out / "model.npz"  # the model block an outside worker reads
 
     def __enter__(self) -> DistributedRun:
         files.check_writable(self.out)  # before any process starts
@@ -288,6 +349,12 @@ class DistributedRun:
         try:
             # the plant's progress key, not every measurement: the hub stays off the hot path
             self.bus.subscribe(wire.progress_key(self.cfg.vehicle), self._on_progress)
+            write_model(self.cfg, self.model)
+            if self.cfg.secure is None:  # the secure profile's observer may not answer queries
+                info = msgpack.packb(run_info(self.cfg, self.model))
+                self.bus.declare_queryable(wire.run_info_key(self.cfg.vehicle), lambda _s: info)
+            if self.cfg.external:  # before any process starts: the outside worker's cue
+                print(external_instructions(self.cfg, self.model), flush=True)
             self.supervisor = Supervisor(process_specs(self.cfg, self.record),
                                          log_dir=self.log_dir)
             if self.cfg.scenario.bank.moving:
@@ -392,39 +459,8 @@ class DistributedRun:
 
     def result(self) -> Simulation:
         """The §6 arrays and summary of the finished run; also written to ``out``."""
-        sc = self.cfg.scenario
-        if not self.record.is_file():
-            raise RuntimeError(f"the plant wrote no record ({self.record}); see {self.log_dir}")
-        record = read_record(self.record)
-        if not record.complete:
-            raise RuntimeError(f"{self.record}: the plant's record ends at tick "
-                               f"{len(record.arrays['t'])} without its end frame (the plant "
-                               f"did not finish); see {self.log_dir}")
-        r = record.arrays
-        stats = outputs.read_json(stats_path(self.record))
-        S = len(r["t"])
-        if S != sc.steps:
-            sc = sc.with_duration(S * sc.dt)
-        u_des = desired_control(sc, r["z"][None], r["u"][None])
-        arrays: dict[str, np.ndarray] = {
-            "t": r["t"], "z": r["z"][None], "u": r["u"][None], "u_desired": u_des,
-            "x_true": r["x_true"][None], "x_hat": r["x_hat"][None],
-            "posterior": r["posterior"][None], "J_true": r["J_true"], "psi_cmd": r["psi_cmd"],
-            **outputs.model_arrays(sc, reference_bank(sc)),
-            "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
-            "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
-            "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
-        }
-        if "bank_J" in r:  # a moving bank: the θ of each slot per tick
-            arrays["bank_J"], arrays["bank_C"] = r["bank_J"][None], r["bank_C"][None]
-        x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
-        cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
         assert self.supervisor is not None
-        bank = ({} if not sc.bank.moving else  # the moves as the plant recorded them
-                {"bank": {"moves": [{k: v for k, v in m.items()}
-                                    for m in stats.pop("bank_moves", [])]}})
         loop = {
-            **stats,
             "restarts": {spec: self.supervisor.restarts(spec)
                          for spec in self.supervisor.names()},
             "faults": self.faults_done,
@@ -434,11 +470,52 @@ class DistributedRun:
             "plant_deadline_s": self.cfg.plant_deadline_s,
             "run_id": self.cfg.run_id,
         }
-        summary = summarize(sc, arrays, engine="distributed", mc=1, seed=self.cfg.seed,
-                            wall_s=time.perf_counter() - self.started,
-                            costs={"adaptive": cost}, extra={"loop": loop, **bank})
-        outputs.write(self.out, arrays, summary)
-        return Simulation(arrays, summary)
+        return record_outputs(self.cfg.scenario, self.record, self.out, seed=self.cfg.seed,
+                              loop=loop, wall_s=time.perf_counter() - self.started,
+                              see=self.log_dir)
+
+
+def record_outputs(sc: Scenario, record_path: Path, out: Path, *, seed: int,
+                   loop: dict[str, Any], wall_s: float, see: Path | None = None) -> Simulation:
+    """The §6 arrays and summary (engine ``distributed``) of a finished plant's record and its
+    statistics beside it, written to ``out``: what ``pac run`` and ``pac plant --out`` write
+    (docs/outputs.md). ``loop`` adds to the plant's statistics what only the caller knows
+    (restarts, faults, mode, replicas, deadlines, run id); ``see`` is where to look when the
+    record is missing or incomplete."""
+    hint = "" if see is None else f"; see {see}"
+    if not record_path.is_file():
+        raise RuntimeError(f"the plant wrote no record ({record_path}){hint}")
+    record = read_record(record_path)
+    if not record.complete:
+        raise RuntimeError(f"{record_path}: the plant's record ends at tick "
+                           f"{len(record.arrays['t'])} without its end frame (the plant "
+                           f"did not finish){hint}")
+    r = record.arrays
+    stats = outputs.read_json(stats_path(record_path))
+    S = len(r["t"])
+    if S != sc.steps:
+        sc = sc.with_duration(S * sc.dt)
+    u_des = desired_control(sc, r["z"][None], r["u"][None])
+    arrays: dict[str, np.ndarray] = {
+        "t": r["t"], "z": r["z"][None], "u": r["u"][None], "u_desired": u_des,
+        "x_true": r["x_true"][None], "x_hat": r["x_hat"][None],
+        "posterior": r["posterior"][None], "J_true": r["J_true"], "psi_cmd": r["psi_cmd"],
+        **outputs.model_arrays(sc, reference_bank(sc)),
+        "alive": r["alive"], "missed": r["missed"], "fallback": r["fallback"],
+        "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
+        "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
+    }
+    if "bank_J" in r:  # a moving bank: the θ of each slot per tick
+        arrays["bank_J"], arrays["bank_C"] = r["bank_J"][None], r["bank_C"][None]
+    x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
+    cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
+    bank = ({} if not sc.bank.moving else  # the moves as the plant recorded them
+            {"bank": {"moves": [{k: v for k, v in m.items()}
+                                for m in stats.pop("bank_moves", [])]}})
+    summary = summarize(sc, arrays, engine="distributed", mc=1, seed=seed, wall_s=wall_s,
+                        costs={"adaptive": cost}, extra={"loop": {**stats, **loop}, **bank})
+    outputs.write(out, arrays, summary)
+    return Simulation(arrays, summary)
 
 
 def run(cfg: RunConfig, *, timeout: float | None = None,
