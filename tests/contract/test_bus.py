@@ -118,24 +118,22 @@ def test_a_declared_publisher_delivers_what_publish_does_until_closed(
     (a put raises :class:`BusClosedError`); a wildcard key is refused, naming it."""
     a, b = pair
     key = wire.worker_report_key("auv0", "j1")
-    with b.subscribe_queue(wire.worker_reports_expr()) as remote, \
-            a.subscribe_queue(key) as own:
-        pub = a.declare_publisher(key)
-        assert pub.key == key and not pub.closed
-        assert a.wait_for_subscribers(key, WAIT)
-        # one put at a time, each awaited at both ends: a put drops when zenoh's link queue
-        # is full (congestion control DROP, docs/protocol.md §10), which a burst on a loaded
-        # machine can reach; the loop sends one message per key and tick
-        for i in range(100):
-            pub.put(i.to_bytes(2, "big"))
-            sample = BusSample(key, i.to_bytes(2, "big"))
-            assert remote.get(WAIT) == sample and own.get(WAIT) == sample, i
-        pub.close()
-        pub.close()  # idempotent
-        with pytest.raises(BusClosedError, match=r"j1/report"):
-            pub.put(b"late")
-        a.publish(key, b"after")  # the key itself is still open to publish
-        assert remote.get(WAIT) == BusSample(key, b"after")
+    with b.subscribe_queue(wire.worker_reports_expr()) as remote:
+        assert a.wait_for_subscribers(key, WAIT)  # the remote one (before any of a's own)
+        with a.subscribe_queue(key) as own:
+            pub = a.declare_publisher(key)
+            assert pub.key == key and not pub.closed
+            for i in range(100):
+                pub.put(i.to_bytes(2, "big"))
+            sent = [BusSample(key, i.to_bytes(2, "big")) for i in range(100)]
+            assert [remote.get(WAIT) for _ in range(100)] == sent
+            assert [own.get(WAIT) for _ in range(100)] == sent
+            pub.close()
+            pub.close()  # idempotent
+            with pytest.raises(BusClosedError, match=r"j1/report"):
+                pub.put(b"late")
+            a.publish(key, b"after")  # the key itself is still open to publish
+            assert remote.get(WAIT) == BusSample(key, b"after")
     with pytest.raises(KeyExprError, match=r"expected a concrete key.*worker/\*/report"):
         a.declare_publisher(wire.worker_reports_expr())
     held = a.declare_publisher(key)
