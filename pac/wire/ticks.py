@@ -72,6 +72,10 @@ class TickClock:
         self.refusal: RejectReason | None = None
         self.incredible = 0  # jumps refused for want of evidence (counted in unconfirmed too)
         self.controls: dict[int, set[float]] = {}  # tick -> controls heard for it (applied)
+        self.u_last: float | None = None  # the u_applied of the measurement of tick k
+        #: the measurement of tick k showed the plant holding a control: its u_applied was the
+        #: one of tick k − 1 and no replica's control of tick k − 1 was heard
+        self.holding = False
 
     def heard_control(self, k: int, u_applied: float) -> None:
         """A control of tick ``k`` from one of the run's replicas, as the plant applies it
@@ -86,8 +90,15 @@ class TickClock:
             got.add(u_applied)
 
     def credible(self, k: int, u_applied: float) -> bool:
-        """Whether the measurement of tick ``k`` applied a control heard for tick k − 1."""
-        return u_applied in self.controls.get(k - 1, ())
+        """Whether the measurement of tick ``k`` applied a control heard for tick k − 1, or the
+        control the plant holds: the clock's last measurement showed the plant holding (no
+        replica answered), none has answered since, and ``u_applied`` is that held control —
+        every replica stopped while the plant's clock ran on. A forger's copy of a measurement
+        of a loop that runs carries a control its replicas answered, never a held one."""
+        if u_applied in self.controls.get(k - 1, ()):
+            return True
+        return (self.holding and u_applied == self.u_last and self.k is not None
+                and not self.controls.get(self.k))
 
     def start_before(self, k: int, epoch: int | None = None) -> None:
         """Take tick k − 1 as the clock, told by a trusted parent (the supervisor of a moving
@@ -110,28 +121,33 @@ class TickClock:
                 self.refusal = RejectReason.EPOCH
                 return False
             if k == 0 or self.candidate == (epoch, k - 1):
-                return self._take(k, epoch, now)  # a new start, or one confirmed
+                return self._take(k, epoch, now, u_applied)  # a new start, or one confirmed
             self.candidate = (epoch, k)
             self.unconfirmed += 1
             self.refusal = RejectReason.EPOCH
             return False
         if k == (-1 if self.k is None else self.k) + 1 or (self.k is None and self.trust_first):
-            return self._take(k, epoch, now)
+            return self._take(k, epoch, now, u_applied)
         if self.k is not None and self.k - self.max_gap <= k <= self.k:
             return False  # a duplicate or a late copy of a recent tick
         if self.candidate == (epoch, k - 1):
             if (now - self.heard_at >= self.silence
                     or (u_applied is not None and self.credible(k, u_applied))):
-                return self._take(k, epoch, now)  # confirmed: the plant's clock moved there
+                # confirmed: the plant's clock moved there
+                return self._take(k, epoch, now, u_applied)
             self.incredible += 1  # continues the candidate, without evidence: a candidate
         self.candidate = (epoch, k)
         self.unconfirmed += 1
         self.refusal = RejectReason.TICK
         return False
 
-    def _take(self, k: int, epoch: int, now: float) -> bool:
+    def _take(self, k: int, epoch: int, now: float, u_applied: float | None) -> bool:
         if epoch != self.epoch:
             self.controls.clear()
+        self.holding = (u_applied is not None and epoch == self.epoch and self.k is not None
+                        and u_applied == self.u_last and not self.controls.get(k - 1)
+                        and not self.controls.get(self.k))
+        self.u_last = u_applied
         self.k, self.epoch, self.candidate, self.heard_at = k, epoch, None, now
         for old in [j for j in self.controls if not k - self.max_gap <= j <= k + self.max_gap]:
             del self.controls[old]

@@ -165,14 +165,37 @@ def test_a_live_clock_takes_no_jump_without_a_control_that_the_plant_applied() -
     assert 10**6 not in c.controls
 
 
+def test_a_live_clock_follows_the_plant_holding_a_control_when_no_replica_answers() -> None:
+    """Every replica stopped: the plant holds u = 0.5 over the missed ticks (no control of
+    them is heard) and its clock runs on; the clock, which saw ticks 21 and 22 carry the held
+    control with no answer, takes a jump whose u_applied is that held control (zenoh dropped
+    the measurements between), and no other one. In a loop whose replicas answer, a copy of
+    its measurement carries a control they answered: refused."""
+    c = TickClock()
+    for k in range(21):
+        c.heard_control(k, 0.1 * k if k < 20 else 0.5)
+        assert c.observe(k, 7, 0.01 * k, 0.1 * (k - 1) if k else 0.0)
+    assert not c.holding  # replicas answer
+    assert not c.observe(520, 7, 0.21, 1.9) and not c.observe(521, 7, 0.211, 1.9)
+    assert c.observe(21, 7, 0.22, 0.5) and c.observe(22, 7, 0.3, 0.5) and c.holding
+    assert not c.observe(80, 7, 0.4, 0.5)  # a candidate: the plant's next tick confirms it
+    assert not c.observe(81, 7, 0.41, 0.6)  # not the held control: no evidence
+    assert not c.observe(80, 7, 0.42, 0.5) and c.observe(81, 7, 0.43, 0.5) and c.k == 81
+    assert c.holding
+    c.heard_control(81, 0.7)  # a replica answers again: the hold is over
+    assert not c.observe(90, 7, 0.5, 0.5) and not c.observe(91, 7, 0.51, 0.5)
+    assert c.observe(82, 7, 0.6, 0.7) and not c.holding
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(st.integers(0, 80), st.sampled_from([0.0, 1.0, 2.0]),
                           st.booleans()), max_size=60))
 def test_a_live_clock_moves_only_by_one_or_by_evidence(
         steps: list[tuple[int, float, bool]]) -> None:
     """Whatever a forger sends (ticks, u_applied, controls), while the clock is live it moves
-    to the next tick, or to a tick whose u_applied is a control heard for the tick before it
-    (a jump back within MAX_GAP is a duplicate: it never moves the clock)."""
+    to the next tick, or to a tick whose u_applied is a control heard for the tick before it,
+    or the control the plant holds while no replica answers (a jump back within MAX_GAP is a
+    duplicate: it never moves the clock)."""
     c = TickClock()
     assert c.observe(0, 7, 0.0, 0.0)
     for k, u, control in steps:
@@ -181,7 +204,8 @@ def test_a_live_clock_moves_only_by_one_or_by_evidence(
             continue
         before = c.k
         assert before is not None
-        credible = u in c.controls.get(k - 1, set())
+        held = c.holding and u == c.u_last and not c.controls.get(before)
+        credible = u in c.controls.get(k - 1, set()) or held
         took = c.observe(k, 7, 0.0, u)
         assert took == (c.k == k != before)
         if took:
