@@ -701,6 +701,7 @@ class Fusion:
                             READOPT_FOR_S)
             return False
         st = max(states, key=lambda s: s.k)
+        ahead = st.k > self.last_k  # a peer that went on while this replica did not
         self.core.adopt(st)
         if self.core.bank_moves:
             gone = self.known - set(self.core.ids)
@@ -718,7 +719,9 @@ class Fusion:
         self._verify_pending(st.k + 1)  # the next tick's reports, kept until it was checkable
         if rejoin:
             self.full_until = st.k + READOPT_FULL_TICKS
-            self.readopt_pending = self._keep_following(now)
+            # follow only a peer that is ahead: one stopped as long (both replicas stopped)
+            # has nothing newer to give, and following it would fuse nothing for seconds
+            self.readopt_pending = ahead and self._keep_following(now)
             if following:
                 log.debug("fusion %s: following replica %s at tick %d", self.cfg.fid, st.fid,
                           st.k)
