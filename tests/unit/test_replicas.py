@@ -288,19 +288,20 @@ def test_after_a_readoption_it_follows_its_peer_until_its_view_of_the_bank_is_wh
         fusion.on_liveliness(wire.alive_key(V, "worker", w), False)
     fusion.stalled(3.0)
     t0 = fusion.readopt_until - READOPT_FOR_S
-    assert fusion.adopt_peer_state([peer_state(2)], now=t0)
+    measure(fusion, 3)  # the loop went on without it: b fused tick 3
+    assert fusion.adopt_peer_state([peer_state(3)], now=t0)
     assert fusion.readopt_pending and fusion.poll(0.0) is None  # following
-    feed(sc, fusion, range(3, 4))
-    assert fusion.adopt_peer_state([peer_state(3)], now=t0 + 0.1)  # b's newer state
-    assert fusion.last_k == 3 and fusion.readopt_pending and len(controls) == 3
+    feed(sc, fusion, range(4, 5))
+    assert fusion.adopt_peer_state([peer_state(4)], now=t0 + 0.1)  # b's newer state
+    assert fusion.last_k == 4 and fusion.readopt_pending and len(controls) == 3
     fusion.on_liveliness(wire.alive_key(V, "worker", "j2"), True)
-    assert not fusion.adopt_peer_state([peer_state(3)], now=fusion.readopt_until)  # gives up
+    assert not fusion.adopt_peer_state([peer_state(4)], now=fusion.readopt_until)  # gives up
     assert not fusion.readopt_pending and fusion.stats.readopted == 1
-    measure(fusion, 4)
-    report(fusion, "j1", 4)
-    assert fusion.poll(0.1) is None  # j1 alone does not complete tick 4: the whole bank
+    measure(fusion, 5)
+    report(fusion, "j1", 5)
+    assert fusion.poll(0.1) is None  # j1 alone does not complete tick 5: the whole bank
     for w in ("j2", "j3", "j4"):
-        report(fusion, w, 4, 0.1)
+        report(fusion, w, 5, 0.1)
     c = fusion.poll(0.1)
     assert c is not None and set(c.alive) == set(sc.hypothesis_ids) and c.readopted == 1
 
@@ -311,10 +312,24 @@ def test_a_following_replica_stops_following_when_its_tokens_are_back(sc: Scenar
     fuse_all(fusion, 0.0)
     fusion.on_liveliness(wire.alive_key(V, "worker", "j4"), False)
     fusion.stalled(3.0)
-    assert fusion.adopt_peer_state([peer_state(2)], now=0.0) and fusion.readopt_pending
+    measure(fusion, 3)
+    assert fusion.adopt_peer_state([peer_state(3)], now=0.0) and fusion.readopt_pending
     fusion.on_liveliness(wire.alive_key(V, "worker", "j4"), True)
-    assert not fusion.adopt_peer_state([peer_state(2)], now=0.0)  # nothing newer: done
+    assert not fusion.adopt_peer_state([peer_state(3)], now=0.0)  # nothing newer: done
     assert not fusion.readopt_pending
+
+
+def test_a_peer_stopped_as_long_is_adopted_but_not_followed(sc: Scenario) -> None:
+    """Both replicas stopped at tick 2: the peer's state is of this replica's own last tick,
+    so there is nothing newer to follow, and the replica fuses at once although a worker's
+    token is not back in its view yet."""
+    fusion, _ = make_fusion(sc)
+    feed(sc, fusion, range(3))
+    fuse_all(fusion, 0.0)
+    fusion.on_liveliness(wire.alive_key(V, "worker", "j4"), False)
+    fusion.stalled(3.0)
+    assert fusion.adopt_peer_state([peer_state(2)], now=0.0)
+    assert not fusion.readopt_pending and fusion.stats.readopted == 1
 
 
 # ------------------------------------------------------------------------------ monitor
