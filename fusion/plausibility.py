@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Final
 
 import numpy as np
@@ -164,6 +164,9 @@ class Chains:
         #: of the tick before): a peer's fused state of that tick may reach this replica after
         #: the report that started from it
         self.claims: dict[str, tuple[wire.WorkerReport, wire.Measurement]] = {}
+        #: the plant's measurements by tick, as the replica holds them: a restart from a fused
+        #: state of an earlier tick is stepped forward through them
+        self.measurements: Mapping[int, wire.Measurement] = {}
 
     def add_origin(self, k: int, x: Iterable[float], fid: str = "") -> list[wire.WorkerReport]:
         """A fused x̂(k|k) of replica ``fid`` of the run (this one's, or a peer's control).
@@ -225,8 +228,21 @@ class Chains:
         own = self.x.get(wid)
         rows = [own[1]] if own is not None and own[0] == k - 1 else []
         if k > 0 and self.verified_k.get(wid) != k - 1:
-            for got in self.origins.get(k - 1, {}).values():  # a hand-off from a fused state
-                rows += [o for o in got if o not in rows]
+            # a hand-off from a fused state x̂(j|j) of the last ORIGIN_TICKS ticks: the worker
+            # filters every measurement after j, so its estimate of k − 1 is that state
+            # stepped forward through z(j + 1) … z(k − 1) (a report of j + 1 … k − 1 this
+            # replica did not get, or got after its tick closed)
+            for j in range(k - 1, max(k - 2 - ORIGIN_TICKS, -1), -1):
+                steps = [self.measurements.get(i) for i in range(j + 1, k)]
+                if any(m is None for m in steps):
+                    break
+                for got in self.origins.get(j, {}).values():
+                    for x in got:
+                        for m in steps:
+                            assert m is not None
+                            x = self.check.expected(wid, m, x)[0]
+                        if x not in rows:
+                            rows.append(x)
         return rows
 
     def verify(self, rep: wire.WorkerReport, m: wire.Measurement,

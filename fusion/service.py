@@ -184,6 +184,7 @@ class Fusion:
         self.refused: dict[int, set[str]] = {}  # workers with an implausible report of the tick
         self.seen_at: dict[int, float] = {}  # tick -> its measurement's arrival (monotonic)
         self.meas: dict[int, wire.Measurement] = {}  # tick -> the plant's measurement
+        self.chains.measurements = self.meas
         self.last_k = -1
         self.adopt_pending = False  # a fresh replica joined a running loop: adopt a peer
         self.adopt_tried = False
@@ -300,6 +301,7 @@ class Fusion:
         self.core = FusionCore(sc, self.cfg.fid, self.cfg.loop.run_id)
         self.check = ReportCheck(sc)
         self.chains = Chains(self.check, sc.hypothesis_ids)
+        self.chains.measurements = self.meas
         self.known, self.retired = set(sc.hypothesis_ids), set()
         for d in (self.pending, self.verified, self.refused, self.seen_at, self.meas):
             d.clear()

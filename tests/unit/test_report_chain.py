@@ -202,6 +202,25 @@ def test_a_restart_starts_from_a_fused_state_and_nowhere_else(sc: scenario.Scena
     assert fusion.stats.implausible == {"j3": 1, "j1": 1}
 
 
+def test_a_restart_from_an_earlier_fused_state_is_stepped_through_the_measurements(
+        sc: scenario.Scenario) -> None:
+    """j3 is gone for ticks 5-8; it hands off from the fused x̂(7|7) and filters z(8) before
+    its first report this replica gets, of tick 9 (its report of 8 came after tick 8 closed
+    here): accepted, the origin stepped forward through z(8) as the worker's filter did."""
+    fusion, controls, ex = make(sc)
+    for k in range(9):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids
+                             if not (w == "j3" and k >= 5)])
+    ex.hand_off("j3", 7, controls[7].x)
+    k = 9
+    fusion.on_measurement(ex.measurement(k).encode(), float(k))
+    for w in sc.hypothesis_ids:
+        send(fusion, ex.report(w, k), k + 0.01)
+    c = fusion.poll(k + 0.02)
+    assert c is not None and c.k == k and "j3" in c.alive, c
+    assert fusion.stats.implausible == {}
+
+
 def test_a_peer_replicas_fused_state_is_an_origin_an_outsiders_is_not(
         sc: scenario.Scenario) -> None:
     """In real time two replicas may fuse different reports: j4 restarting from replica b's
