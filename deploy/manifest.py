@@ -18,6 +18,9 @@ Format (TOML; every key not listed here is refused)::
                            #   period dt / speed (default: the fusion service's, half of it;
                            #   in lockstep the service's too)
     duration = 90.0        # override the scenario's length (default: the scenario's)
+    out = "runs/netns"     # lockstep only: the plant writes the run's runs.npz and
+                           #   summary.json there at the end (relative to the manifest's
+                           #   folder; docs/outputs.md), as `pac plant --out` does
 
     [hosts.plant]
     address = "10.231.0.1"             # how the other hosts reach this one
@@ -103,7 +106,7 @@ PAC_COMMAND: Final = (sys.executable, "-m", "pac.cli")
 
 _TOP_KEYS: Final = frozenset({"scenario", "hosts", "security", "external"})
 _SCENARIO_KEYS: Final = frozenset({"name", "run", "seed", "vehicle", "mode", "speed",
-                                   "deadline", "duration"})
+                                   "deadline", "duration", "out"})
 _HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router",
                                "spares"})
 _SECURITY_KEYS: Final = frozenset({"dir"})
@@ -174,6 +177,7 @@ class ScenarioSection:
     speed: float = 1.0
     deadline: float | None = None   # fusion's (None: the fusion service's default)
     duration: float | None = None
+    out: Path | None = None         # the plant's run directory (lockstep only)
 
 
 @dataclass(frozen=True)
@@ -289,9 +293,10 @@ class Manifest:
         loop = LoopRef(scenario=self.loop_scenario, run_id=sc.run_id, vehicle=sc.vehicle,
                        bus=bus, fusion_ids=tuple(self.fusion_ids), secure=secure)
         if name == "plant":
+            out = [] if sc.out is None else ["--out", str(sc.out)]
             return plant_command.argv(PlantConfig(
                 loop=loop, seed=sc.seed, speed=pace, forever=pace is not None,
-                wait_workers=len(self.hypothesis_ids), wait_fusion=len(self.fusion_ids)))
+                wait_workers=len(self.hypothesis_ids), wait_fusion=len(self.fusion_ids))) + out
         if name.startswith("fusion-"):
             return fusion_command.argv(FusionConfig(
                 loop=loop, fid=name.removeprefix("fusion-"), deadline=sc.deadline, speed=pace))
@@ -433,12 +438,20 @@ def _scenario_section(table: Any, base: Path) -> ScenarioSection:
     mode = checks.choice(t.get("mode", "realtime"), "scenario.mode", MODES)
     if mode == "lockstep" and "speed" in t:
         raise checks.invalid("scenario.speed", t["speed"], 'only for mode = "realtime"')
+    out = None
+    if "out" in t:
+        if mode != "lockstep":
+            raise checks.invalid("scenario.out", t["out"], 'only for mode = "lockstep": a '
+                                 "realtime plant runs on past the scenario, so its run never "
+                                 "ends")
+        out = (base / checks.string(t["out"], "scenario.out")).resolve()
     return ScenarioSection(
         name=name, run_id=run_id, seed=checks.integer(t.get("seed", 0), "scenario.seed", ge=0),
         vehicle=checks.identifier(t.get("vehicle", wire.DEFAULT_VEHICLE), "scenario.vehicle"),
         mode=mode, speed=checks.positive(t.get("speed", 1.0), "scenario.speed"),
         deadline=checks.positive(t["deadline"], "scenario.deadline") if "deadline" in t else None,
-        duration=checks.positive(t["duration"], "scenario.duration") if "duration" in t else None)
+        duration=checks.positive(t["duration"], "scenario.duration") if "duration" in t else None,
+        out=out)
 
 
 def _host(name: str, table: Any) -> HostSpec:

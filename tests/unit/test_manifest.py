@@ -19,6 +19,7 @@ import pytest
 from conftest import DELETE, merged
 
 from pac.cli import launch
+from pac.cli import plant as plant_cli
 from pac.cli.args import CliError
 from pac.deploy import manifest
 from pac.deploy.manifest import Endpoint, Manifest, ManifestError
@@ -162,6 +163,23 @@ def test_options_reach_the_command_lines() -> None:
                if s.name == "plant"]
     assert "--lockstep" in lock.argv and "--forever" not in lock.argv
     assert "--speed" not in lock.argv
+
+
+def test_a_lockstep_manifest_gives_its_plant_a_run_directory() -> None:
+    """``[scenario] out``: the plant of a lockstep manifest writes runs.npz and summary.json
+    there at the end (``pac plant --out``, docs/outputs.md), the path relative to the
+    manifest's folder; a realtime plant runs on past the scenario, so it is refused there."""
+    m = build({"scenario": {"mode": "lockstep", "out": "runs/t1"}})
+    (plant,) = [s for s in m.processes_for("plant") if s.name == "plant"]
+    assert flag_values(plant.argv, "--out") == [str(REPO / "runs" / "t1")]
+    parsed = argparse.ArgumentParser()
+    plant_cli.add_arguments(parsed)
+    assert parsed.parse_args(plant.argv[4:]).out == REPO / "runs" / "t1"
+    (plain,) = [s for s in build({"scenario": {"mode": "lockstep"}}).processes_for("plant")
+                if s.name == "plant"]
+    assert "--out" not in plain.argv
+    with pytest.raises(ManifestError, match=r"scenario\.out.*lockstep"):
+        build({"scenario": {"out": "runs/t1"}})
 
 
 def test_fusion_deadline_defaults_to_the_services_half_a_tick_in_realtime() -> None:
