@@ -76,6 +76,7 @@ class TickClock:
         #: the measurement of tick k showed the plant holding a control: its u_applied was the
         #: one of tick k − 1 and no replica's control of tick k − 1 was heard
         self.holding = False
+        self.lapsed = False  # the process did not run for a while (:meth:`lapse`)
 
     def heard_control(self, k: int, u_applied: float) -> None:
         """A control of tick ``k`` from one of the run's replicas, as the plant applies it
@@ -88,6 +89,15 @@ class TickClock:
         got = self.controls.setdefault(k, set())
         if len(got) < CONTROLS_PER_TICK:
             got.add(u_applied)
+
+    def lapse(self) -> None:
+        """The process holding this clock did not run for a while (SIGSTOP, a starved
+        machine): its clock is as stale as a silent one, whatever it last took, so it follows
+        the sequence that continues without evidence — the measurements it missed may carry
+        only the control the plant held while no replica answered. The measurements it then
+        reads in order still move it one by one; the first jump after them (over what zenoh
+        dropped meanwhile) is taken once confirmed, without evidence."""
+        self.lapsed = True
 
     def credible(self, k: int, u_applied: float) -> bool:
         """Whether the measurement of tick ``k`` applied a control heard for tick k − 1, or the
@@ -131,8 +141,9 @@ class TickClock:
         if self.k is not None and self.k - self.max_gap <= k <= self.k:
             return False  # a duplicate or a late copy of a recent tick
         if self.candidate == (epoch, k - 1):
-            if (now - self.heard_at >= self.silence
+            if (now - self.heard_at >= self.silence or self.lapsed
                     or (u_applied is not None and self.credible(k, u_applied))):
+                self.lapsed = False
                 # confirmed: the plant's clock moved there
                 return self._take(k, epoch, now, u_applied)
             self.incredible += 1  # continues the candidate, without evidence: a candidate
