@@ -136,6 +136,7 @@ class FusionStats:
     late: int = 0
     deadline_hits: int = 0
     closed_early: int = 0  # real time: closed at once because a newer measurement was in
+    silent: int = 0  # ... of those, with no report while workers were up: no control sent
     readopted: int = 0  # peer states re-adopted after falling behind
     excluded: dict[str, int] = field(default_factory=dict)
     implausible: dict[str, int] = field(default_factory=dict)
@@ -192,6 +193,7 @@ class Fusion:
         #: state before fusing again
         self.readopt_pending = False
         self.readopt_until = 0.0  # ... asking its peers until then [monotonic s]
+        self.stalled_until = 0.0  # no fallback until then, after a stall [monotonic s]
         self.readopted_now = False  # this episode adopted a peer's state already (following)
         self.behind = False  # the behind condition was seen (re-armed once caught up)
         self.full_until = -1  # after a re-adoption: the whole bank awaited up to this tick
@@ -502,7 +504,7 @@ class Fusion:
                     self.stats.closed_early += 1
                 else:
                     self.stats.deadline_hits += 1
-            return self.fuse(k)
+            return self.fuse(k, early=newer and not complete)
         return None
 
     def fell_behind(self, k: int) -> bool:
@@ -524,7 +526,10 @@ class Fusion:
         return True
 
     def stalled(self, gap_s: float) -> None:
-        """The service's loop did not run for ``gap_s`` beyond its wait: re-adopt first."""
+        """The service's loop did not run for ``gap_s`` beyond its wait: re-adopt first (and
+        its clock lapses: it missed the plant's measurements)."""
+        self.clock.lapse()
+        self.stalled_until = time.monotonic() + READOPT_FOR_S
         if self.peers and self.last_k >= 0 and not self.readopt_pending:
             self._ask_peers(retry_s=READOPT_FOR_S)
             log.warning("fusion %s: did not run for %.1f s: re-adopting a peer's state",
@@ -567,7 +572,14 @@ class Fusion:
             for old in [j for j in d if j <= upto]:
                 del d[old]
 
-    def fuse(self, k: int) -> wire.FusionControl | None:
+    def fuse(self, k: int, early: bool = False) -> wire.FusionControl | None:
+        """Fuse tick k and publish its control. A tick closed ``early`` (real time: a newer
+        measurement is in) with none of its reports at this replica while workers are up
+        (it was catching up: those reports came before it could take them) sends no control,
+        nor does a fallback while it is re-adopting after a stall (its links, and with them
+        the workers' tokens, may not be back yet): the fallback is for a bank with no live
+        worker, and this replica knows nothing of tick k that a peer's control or the plant's
+        held one would not say better."""
         reports = self._plausible(k)
         self._drop_ticks(k)
         rejected_now = self.rejects.total
@@ -592,6 +604,10 @@ class Fusion:
             self.chains.add_origin(k, fused.state.x, self.cfg.fid)  # tick k is fused: its
             #   proofs restart chains (none: its own state was an origin for k + 1 before any)
         self._verify_pending(k + 1)
+        if fused.control.fallback and ((early and self.alive - self.quarantined)
+                                       or time.monotonic() < self.stalled_until):
+            self.stats.silent += 1
+            return None
         self.stats.ticks += 1
         if fused.control.fallback:
             self.stats.fallbacks += 1
@@ -695,8 +711,11 @@ class Fusion:
         if not states:
             if following:
                 self.readopt_pending = self._keep_following(now)  # nothing newer yet
-            elif rejoin and not answered and now < self.readopt_until:
-                self.readopt_pending = True  # its links may not be back yet: ask again
+            elif rejoin and not answered and now < self.readopt_until \
+                    and not self.clock.holding:
+                # its links may not be back yet: ask again — unless the plant's measurements
+                # show it holding its control, i.e. no replica publishes: none is ahead
+                self.readopt_pending = True
             elif rejoin:
                 log.warning("fusion %s: no peer state at or after tick %d to re-adopt in %.1f "
                             "s; going on with its own", self.cfg.fid, self.last_k,
