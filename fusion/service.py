@@ -529,7 +529,8 @@ class Fusion:
         """The service's loop did not run for ``gap_s`` beyond its wait: re-adopt first (and
         its clock lapses: it missed the plant's measurements)."""
         self.clock.lapse()
-        self.stalled_until = time.monotonic() + READOPT_FOR_S
+        if self.peers:  # a lone replica's fallback is the only control there is
+            self.stalled_until = time.monotonic() + READOPT_FOR_S
         if self.peers and self.last_k >= 0 and not self.readopt_pending:
             self._ask_peers(retry_s=READOPT_FOR_S)
             log.warning("fusion %s: did not run for %.1f s: re-adopting a peer's state",
