@@ -513,7 +513,7 @@ class Fusion:
         has caught up) it asks to re-adopt a peer's state first."""
         lag = 0 if self.clock.k is None else self.clock.k - k
         behind = (bool(self.peers) and self.last_k >= 0
-                  and (k > self.last_k + 1 or lag > BEHIND_TICKS))
+                  and (k > self.last_k + 1 or (self.cfg.realtime and lag > BEHIND_TICKS)))
         if not behind:
             self.behind = False
             return False

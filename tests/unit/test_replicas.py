@@ -158,14 +158,14 @@ def test_the_readoptions_of_each_replica_are_in_the_summary(sc: Scenario) -> Non
 WORKERS: dict[Fusion, ExactWorkers] = {}
 
 
-def make_fusion(sc: Scenario, fusion_ids: tuple[str, ...] = ("a", "b")
-                ) -> tuple[Fusion, list[wire.FusionControl]]:
+def make_fusion(sc: Scenario, fusion_ids: tuple[str, ...] = ("a", "b"),
+                speed: float | None = None) -> tuple[Fusion, list[wire.FusionControl]]:
     net = MemoryNetwork()
     controls: list[wire.FusionControl] = []
     net.bus().subscribe(wire.fusion_control_key(V, "a"), lambda k, p: controls.append(
         wire.decode_fusion_control(p)))
     fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=fusion_ids), fid="a",
-                                 deadline=0.5), net.bus())
+                                 deadline=0.5, speed=speed), net.bus())
     for w in sc.hypothesis_ids:
         fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
     WORKERS[fusion] = ExactWorkers(sc, sc.J_nominal, u=lambda k: 5.0 * (-1) ** (k // 3),
@@ -220,7 +220,16 @@ def test_a_replica_that_skipped_ticks_readopts_before_it_publishes(sc: Scenario)
 
 
 def test_a_replica_far_behind_the_clock_readopts_once_per_episode(sc: Scenario) -> None:
-    fusion, _ = make_fusion(sc)
+    """Real time (a period of 1 s here): a replica the plant's clock runs ahead of by more than
+    BEHIND_TICKS re-adopts. In lockstep it catches up from its backlog exactly instead (its
+    chains intact: a re-adopting replica knows none of them)."""
+    lock, _ = make_fusion(sc)
+    feed(sc, lock, range(3))
+    fuse_all(lock, 0.0)
+    for k in range(3, 3 + BEHIND_TICKS + 2):
+        measure(lock, k)
+    assert not lock.fell_behind(3) and not lock.readopt_pending
+    fusion, _ = make_fusion(sc, speed=0.1)
     feed(sc, fusion, range(3))
     fuse_all(fusion, 0.0)
     lag = BEHIND_TICKS + 2
@@ -228,7 +237,8 @@ def test_a_replica_far_behind_the_clock_readopts_once_per_episode(sc: Scenario) 
         measure(fusion, k)
     assert fusion.poll(10.0) is None and fusion.readopt_pending
     assert not fusion.adopt_peer_state([], now=0.0)  # no peer answers: its own state
-    assert fusion.poll(10.0) is not None and not fusion.readopt_pending  # not asked again
+    fusion.poll(10.0)  # tick 3 closes (no report of it, a newer one is in: no control)
+    assert fusion.last_k == 3 and not fusion.readopt_pending  # not asked again
     assert fusion.stats.readopted == 0
 
 
