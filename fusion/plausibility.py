@@ -13,10 +13,11 @@ The estimate is determined too (:class:`Chains`): from the worker's x̂_i(k−1|
 and the offline quantities, x̂_i(k|k), ℓ_i(k) and u_i(k) follow (``pac.core.chain``). Fusion keeps
 each worker's chain — the estimate of its last verified report, carried forward from the
 measurements over a tick whose report this replica did not get — and accepts a report only if
-it is the output of that chain, or, when the worker has no verified report of tick k−1 here
-(restarted, a spare, a moving bank's newcomer, back from a stall), of a chain that restarts
-from an origin a hand-off can take: the prior at tick 0, or a fused x̂(k−1|k−1) of one of the
-run's replicas. Anything else is ``implausible``.
+it is the output of that chain, or, when the worker may have restarted (no verified report of
+tick k−1 here, or its liveliness token vanished since: restarted, a spare, a moving bank's
+newcomer, back from a stall), of a chain that restarts from an origin a hand-off can take: the
+prior at tick 0, or a fused x̂(j|j) of one of the run's replicas stepped forward to k−1.
+Anything else is ``implausible``.
 """
 
 from __future__ import annotations
@@ -158,6 +159,7 @@ class Chains:
         self.x: dict[str, tuple[int, chain.Vec3]] = {w: (-1, check.x0) for w in ids}
         self.verified_k: dict[str, int] = {}  # wid -> newest tick of a verified report
         self.unchained: set[str] = set()
+        self.lost: set[str] = set()  # workers whose token vanished since their last report
         self.origins: dict[int, dict[str, list[chain.Vec3]]] = {}  # tick -> fid -> x̂(k|k)
         self.newest_origin = -1
         #: wid -> its newest refused report that could have been a restart (no verified report
@@ -195,6 +197,7 @@ class Chains:
             if exact_problem(rep, self.check.expected(wid, m, vec), scale) is not None:
                 continue
             del self.claims[wid]
+            self.lost.discard(wid)
             own = self.x.get(wid)
             if own is not None and own[0] >= rep.k:  # its tick is fused: restart the chain
                 self.x[wid] = (rep.k, rep.x)
@@ -221,56 +224,83 @@ class Chains:
 
     def candidates(self, wid: str, k: int) -> list[chain.Vec3] | None:
         """The previous estimates a report of ``wid`` for tick k may come from: its chain
-        first, then (no verified report of k − 1 here) the fused states of k − 1; None if
-        unchained."""
+        first, then (:meth:`may_restart`) the hand-off origins; None if unchained."""
         if wid in self.unchained:
             return None
+        rows = self.chain_rows(wid, k)
+        if self.may_restart(wid, k):
+            rows += [x for x in self.origin_rows(wid, k) if x not in rows]
+        return rows
+
+    def chain_rows(self, wid: str, k: int) -> list[chain.Vec3]:
+        """The worker's own estimate of tick k − 1 here, if the chain holds that tick."""
         own = self.x.get(wid)
-        rows = [own[1]] if own is not None and own[0] == k - 1 else []
-        if k > 0 and self.verified_k.get(wid) != k - 1:
-            # a hand-off from a fused state x̂(j|j) of the last ORIGIN_TICKS ticks: the worker
-            # filters every measurement after j, so its estimate of k − 1 is that state
-            # stepped forward through z(j + 1) … z(k − 1) (a report of j + 1 … k − 1 this
-            # replica did not get, or got after its tick closed)
-            for j in range(k - 1, max(k - 2 - ORIGIN_TICKS, -1), -1):
-                steps = [self.measurements.get(i) for i in range(j + 1, k)]
-                if any(m is None for m in steps):
-                    break
-                for got in self.origins.get(j, {}).values():
-                    for x in got:
-                        for m in steps:
-                            assert m is not None
-                            x = self.check.expected(wid, m, x)[0]
-                        if x not in rows:
-                            rows.append(x)
+        return [own[1]] if own is not None and own[0] == k - 1 else []
+
+    def origin_rows(self, wid: str, k: int) -> list[chain.Vec3]:
+        """The estimates of tick k − 1 a hand-off may give: a fused state x̂(j|j) of the last
+        ORIGIN_TICKS ticks stepped forward through z(j + 1) … z(k − 1) (the worker filters
+        every measurement after j)."""
+        rows: list[chain.Vec3] = []
+        for j in range(k - 1, max(k - 2 - ORIGIN_TICKS, -1), -1):
+            steps = [self.measurements.get(i) for i in range(j + 1, k)]
+            if any(m is None for m in steps):
+                break
+            for got in self.origins.get(j, {}).values():
+                for x in got:
+                    for m in steps:
+                        assert m is not None
+                        x = self.check.expected(wid, m, x)[0]
+                    if x not in rows:
+                        rows.append(x)
         return rows
 
     def verify(self, rep: wire.WorkerReport, m: wire.Measurement,
                psi_problem: str | None) -> str | None:
         """None if ``rep`` (tick m.k) is the output of the worker's chain or of an origin it
         may restart from, else why not (the difference from the first candidate: its chain
-        if it has one at k − 1)."""
+        if it has one at k − 1). The chain is tried first; the origins only for a worker
+        that may have restarted (:meth:`may_restart`)."""
         if psi_problem is not None:
             return psi_problem
-        rows = self.candidates(rep.wid, m.k)
-        if rows is None:
+        wid = rep.wid
+        if wid in self.unchained:
             return None  # unchained: the offline rules alone (checked by the caller)
-        if not rows:
-            return (f"no chain to check it against ({rep.wid!r} has no estimate of tick "
-                    f"{m.k - 1} here and no fused state of that tick is known)")
-        own = self.x.get(rep.wid)
-        own_first = own is not None and own[0] == m.k - 1
         first = None
-        for row in rows:
-            scale = max(1.0, abs(m.z), abs(row[0]), abs(row[1]), abs(row[2]))
-            why = exact_problem(rep, self.check.expected(rep.wid, m, row), scale)
-            if why is None:
-                return None
-            first = first or why
-        if m.k > 0 and self.verified_k.get(rep.wid) != m.k - 1:
-            self.claims[rep.wid] = (rep, m)  # a restart from a state not known here yet
-        return (f"not the output of its filter ({len(rows)} candidate origins; from the "
-                f"first, {'its chain' if own_first else 'a fused state'}: {first})")
+        n_rows = 0
+        chained = self.chain_rows(wid, m.k)
+        restart = self.may_restart(wid, m.k)
+        for rows in (chained, None):
+            if rows is None:
+                if not restart:
+                    break
+                rows = [x for x in self.origin_rows(wid, m.k) if x not in chained]
+            for row in rows:
+                n_rows += 1
+                scale = max(1.0, abs(m.z), abs(row[0]), abs(row[1]), abs(row[2]))
+                why = exact_problem(rep, self.check.expected(wid, m, row), scale)
+                if why is None:
+                    self.lost.discard(wid)
+                    return None
+                first = first or why
+        if not n_rows:
+            return (f"no chain to check it against ({wid!r} has no estimate of tick "
+                    f"{m.k - 1} here and no fused state of that tick is known)")
+        if restart:
+            self.claims[wid] = (rep, m)  # a restart from a state not known here yet
+        return (f"not the output of its filter ({n_rows} candidate origins; from the "
+                f"first, {'its chain' if chained else 'a fused state'}: {first})")
+
+    def may_restart(self, wid: str, k: int) -> bool:
+        """Whether a report of tick k may come from a hand-off: the worker has no verified
+        report of k − 1 here, or its token vanished since (a spare that takes over a worker
+        killed just after its report of k − 1 starts from the fused x̂(k − 1|k − 1)). A
+        worker whose token never went keeps its chain: nobody can restart it for it."""
+        return k > 0 and (self.verified_k.get(wid) != k - 1 or wid in self.lost)
+
+    def token_lost(self, wid: str) -> None:
+        """The worker's liveliness token vanished: its next report may be a restart."""
+        self.lost.add(wid)
 
     def follows(self, rep: wire.WorkerReport, m: wire.Measurement,
                 prev: wire.WorkerReport) -> bool:

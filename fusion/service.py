@@ -257,6 +257,7 @@ class Fusion:
             self.token_up_at[wid] = max(self.last_k, 0)
         else:
             self.alive.discard(wid)
+            self.chains.token_lost(wid)  # whoever comes back in its name may hand off
 
     def on_measurement(self, payload: bytes, now: float) -> None:
         m = wire.try_decode(wire.decode_measurement, payload, self.rejects,

@@ -202,6 +202,26 @@ def test_a_restart_starts_from_a_fused_state_and_nowhere_else(sc: scenario.Scena
     assert fusion.stats.implausible == {"j3": 1, "j1": 1}
 
 
+def test_a_worker_whose_token_vanished_may_restart_after_a_verified_report(
+        sc: scenario.Scenario) -> None:
+    """j1 reports tick 8 (verified), is killed (its token vanishes) and a spare takes over in
+    its name from the fused x̂(8|8): its report of tick 9 is accepted, and so is the next one
+    on its new chain. Without the vanished token the same restart is refused (the test above):
+    only a worker that went can come back from a fused state."""
+    fusion, controls, ex = make(sc)
+    for k in range(9):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids])
+    fused_8 = controls[-1].x
+    fusion.on_liveliness(wire.alive_key(V, "worker", "j1"), False)
+    fusion.on_liveliness(wire.alive_key(V, "worker", "j1"), True)
+    ex.hand_off("j1", 8, fused_8)
+    for k in (9, 10):
+        c = tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids])
+        assert set(c.alive) == set(sc.hypothesis_ids)
+    assert fusion.stats.implausible == {}
+    assert fusion.chains.lost == set()  # the restart is over: j1 keeps its new chain
+
+
 def test_a_restart_from_an_earlier_fused_state_is_stepped_through_the_measurements(
         sc: scenario.Scenario) -> None:
     """j3 is gone for ticks 5-8; it hands off from the fused x̂(7|7) and filters z(8) before
