@@ -32,8 +32,7 @@ def measure(n: int) -> tuple[list[tuple[str, float]], int]:
     sc = scenario.load("sim3").with_duration(3.0)
     sim = simulate(sc, mc=1, seed=6, compare=False)
     (m,) = sim.summary["bank"]["moves"]
-    move = moving.Move(k=m["k"], index=m["index"], kind=m["kind"],
-                       added=moving.Slot(**m["added"]), retired=moving.Slot(**m["retired"]))
+    move = moving.Move.from_entry(m)
     ids = list(sc.hypothesis_ids)
     post = [dict(zip(ids, map(float, p), strict=True))
             for p in np.asarray(sim["posterior"])[0][:move.k + 1]]

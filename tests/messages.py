@@ -8,6 +8,7 @@ control of an ideal loop's tick, and that loop in the order the services publish
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
+from dataclasses import replace
 
 from pac import wire
 
@@ -96,3 +97,40 @@ def loop(S: int, *, run: str = RUN, skip_control: frozenset[int] = frozenset(),
         elif k not in skip_control:
             yield CTRL_A, control(k, u, run=run)
             applied = u if u_max is None else min(max(u, -u_max), u_max)
+
+
+#: sim1's bank as Bank slots, and one move of a moving bank (docs/protocol.md §6.9): at tick 2
+#: m1 takes j1's slot 0 from tick 3 on.
+SLOTS = tuple(wire.BankSlot(id=w, J=THETA[w], C=150.0) for w in WIDS)
+MOVE = wire.BankMove(k=2, kind="extend", index=0,
+                     added=wire.BankSlot(id="m1", J=15360.0, C=150.0), retired=SLOTS[0])
+MOVED = (MOVE.added, *SLOTS[1:])
+MOVED_BANK = wire.Bank(run=RUN, epoch=EPOCH, k=MOVE.k + 1, fid="a", slots=MOVED, leader=-1,
+                       streak=0, added=1, move=MOVE)
+
+
+def moving_loop(S: int, *, newcomer_reports: bool = False) -> Iterator[Sample]:
+    """:func:`loop` with a moving bank: replica a's Bank from tick 0; at tick MOVE.k both
+    replicas publish the move's Bank; from tick MOVE.k + 1 the controls name m1 where they
+    named j1, and (``newcomer_reports``) m1 reports in j1's place."""
+    yield wire.fusion_bank_key(V, "a"), wire.Bank(run=RUN, epoch=EPOCH, k=0, fid="a",
+                                                  slots=SLOTS, leader=-1, streak=0,
+                                                  added=0).encode()
+    for key, payload in loop(S):
+        if key == CTRL_A:
+            c = wire.decode_fusion_control(payload)
+            if c.k > MOVE.k:  # the newcomer in j1's place
+                c = replace(c, posterior={("m1" if w == "j1" else w): p
+                                          for w, p in c.posterior.items()},
+                            alive=("m1", *WIDS[1:]))
+            yield key, c.encode()
+            if c.k == MOVE.k:
+                for fid in ("a", "b"):
+                    yield wire.fusion_bank_key(V, fid), replace(MOVED_BANK, fid=fid).encode()
+        elif newcomer_reports and key == wire.worker_report_key(V, "j1") \
+                and wire.decode_worker_report(payload).k > MOVE.k:
+            r = wire.decode_worker_report(payload)
+            yield wire.worker_report_key(V, "m1"), replace(
+                r, wid="m1", theta={"J": MOVE.added.J, "C": MOVE.added.C}).encode()
+        else:
+            yield key, payload

@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -93,6 +93,12 @@ class Move:
     added: Slot
     retired: Slot
     kind: MoveKind
+
+    @classmethod
+    def from_entry(cls, entry: Mapping[str, Any]) -> Move:
+        """The move of a ``summary["bank"]["moves"]`` entry (docs/outputs.md)."""
+        return cls(k=int(entry["k"]), index=int(entry["index"]), kind=entry["kind"],
+                   added=Slot(**entry["added"]), retired=Slot(**entry["retired"]))
 
 
 @dataclass(frozen=True)

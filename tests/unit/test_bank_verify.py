@@ -36,8 +36,7 @@ def engine() -> tuple[scenario.Scenario, list[dict[str, float]], moving.Move]:
     sc = scenario.load("sim3").with_duration(3.0)
     sim = simulate(sc, mc=1, seed=6, compare=False)
     (m,) = sim.summary["bank"]["moves"]
-    move = moving.Move(k=m["k"], index=m["index"], kind=m["kind"],
-                       added=moving.Slot(**m["added"]), retired=moving.Slot(**m["retired"]))
+    move = moving.Move.from_entry(m)
     ids = list(sc.hypothesis_ids)
     out = []
     for k, p in enumerate(np.asarray(sim["posterior"])[0]):

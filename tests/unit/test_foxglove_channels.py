@@ -13,7 +13,6 @@ import base64
 import json
 import math
 from collections.abc import Iterator
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,23 @@ import pytest
 from foxglove_subset import foxglove_decodes
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from messages import CTRL_A, EYE, MEAS, RUN, TRUTH, WIDS, V, loop, posterior_at, u_of
+from messages import (
+    CTRL_A,
+    EYE,
+    MEAS,
+    MOVE,
+    MOVED,
+    MOVED_BANK,
+    RUN,
+    SLOTS,
+    TRUTH,
+    WIDS,
+    V,
+    loop,
+    moving_loop,
+    posterior_at,
+    u_of,
+)
 from wire_strategies import covariances, finite, ids, posteriors, runs, ticks, vec3
 
 from pac import wire
@@ -78,13 +93,6 @@ def test_the_subset_refuses_what_it_cannot_say() -> None:
     with pytest.raises(ValueError, match="object"):
         foxglove.foxglove_schema({"type": "array", "items": {"type": "number"}})
 
-
-SLOTS = tuple(wire.BankSlot(id=w, J=2560.0 * (i + 1), C=150.0) for i, w in enumerate(WIDS))
-MOVE = wire.BankMove(k=2, kind="extend", index=0,
-                     added=wire.BankSlot(id="m1", J=15360.0, C=150.0), retired=SLOTS[0])
-MOVED = (MOVE.added, *SLOTS[1:])
-MOVED_BANK = wire.Bank(run=RUN, epoch=1, k=3, fid="a", slots=MOVED, leader=-1, streak=0, added=1,
-                       move=MOVE)
 
 
 def round_trip(msg: wire.Message, key: str) -> None:
@@ -294,28 +302,8 @@ def test_following_the_latest_run() -> None:
     assert [o.spec.topic for o in old] == [CTRL_A]  # recorded, derives nothing
 
 
-def moving_loop(S: int) -> Iterator[tuple[str, bytes]]:
-    """The loop above with a moving bank: the scenario's bank from tick 0, at tick 2 m1 takes
-    j1's slot 0 from tick 3 on (both replicas publish the move's Bank)."""
-    yield wire.fusion_bank_key(V, "a"), wire.Bank(run=RUN, epoch=1, k=0, fid="a", slots=SLOTS,
-                                                  leader=-1, streak=0, added=0).encode()
-    for key, payload in loop(S):
-        if key == CTRL_A:
-            c = wire.decode_fusion_control(payload)
-            if c.k > MOVE.k:  # the newcomer in j1's place
-                c = replace(c, posterior={("m1" if w == "j1" else w): p
-                                          for w, p in c.posterior.items()},
-                            alive=("m1", *WIDS[1:]))
-            yield key, c.encode()
-            if c.k == MOVE.k:
-                for fid in ("a", "b"):
-                    yield wire.fusion_bank_key(V, fid), replace(MOVED_BANK, fid=fid).encode()
-        else:
-            yield key, payload
-
-
 def test_the_channels_of_a_moving_bank() -> None:
-    """Reference: moving_loop above. The Bank on its key under pac.Bank; /pac/bank/slots the
+    """Reference: messages.moving_loop. The Bank on its key under pac.Bank; /pac/bank/slots the
     slots in force at each tick with their posterior; /pac/bank/move the move once; the
     newcomer's posterior on /pac/posterior from tick 3, valid under that channel's schema
     (registered at tick 0, before m1 existed)."""

@@ -25,7 +25,10 @@ from mcap.reader import make_reader
 from messages import (
     CTRL_A,
     MEAS,
+    MOVE,
+    MOVED,
     RUN,
+    SLOTS,
     THETA,
     TRUTH,
     WIDS,
@@ -33,6 +36,7 @@ from messages import (
     control,
     loop,
     measurement,
+    moving_loop,
     posterior_at,
     report,
     truth,
@@ -554,42 +558,9 @@ def test_figures_from_a_recording_draw_missed_ticks_as_gaps(
     assert len(printed) == 5 and all(Path(p).stat().st_size > 10_000 for p in printed)
 
 
-SLOTS = tuple(wire.BankSlot(id=w, J=THETA[w], C=150.0) for w in WIDS)
-MOVE = wire.BankMove(k=2, kind="extend", index=0,
-                     added=wire.BankSlot(id="m1", J=15360.0, C=150.0), retired=SLOTS[0])
-MOVED = (MOVE.added, *SLOTS[1:])
-
-
-def moving_samples(S: int) -> Iterator[tuple[str, bytes]]:
-    """messages.loop with a moving bank (docs/protocol.md §6.9): replica a's Bank from tick 0;
-    at tick 2 m1 takes j1's slot 0 from tick 3 on (replicas a and b publish the move); from
-    tick 3 the controls name m1 where they named j1, and m1 reports."""
-    yield wire.fusion_bank_key(V, "a"), wire.Bank(run=RUN, epoch=1, k=0, fid="a", slots=SLOTS,
-                                                  leader=-1, streak=0, added=0).encode()
-    for key, payload in loop(S):
-        if key == CTRL_A:
-            c = wire.decode_fusion_control(payload)
-            if c.k > MOVE.k:
-                c = replace(c, posterior={("m1" if w == "j1" else w): p
-                                          for w, p in c.posterior.items()},
-                            alive=("m1", *WIDS[1:]))
-            yield key, c.encode()
-            if c.k == MOVE.k:
-                for fid in ("a", "b"):
-                    yield wire.fusion_bank_key(V, fid), wire.Bank(
-                        run=RUN, epoch=1, k=MOVE.k + 1, fid=fid, slots=MOVED, leader=-1, streak=0,
-                        added=1, move=MOVE).encode()
-        elif key == wire.worker_report_key(V, "j1") and wire.decode_worker_report(
-                payload).k > MOVE.k:
-            r = wire.decode_worker_report(payload)
-            yield wire.worker_report_key(V, "m1"), replace(
-                r, wid="m1", theta={"J": 15360.0, "C": 150.0}).encode()
-        else:
-            yield key, payload
-
-
 def test_a_moving_banks_recording(tmp_path: Path) -> None:
-    """Reference: moving_samples above. An independent reader (the mcap package, jsonschema)
+    """Reference: messages.moving_loop with the newcomer reporting. An independent reader (the
+    mcap package, jsonschema)
     finds a JSON Schema on every channel, the Banks' included, and every message valid under
     it; recording_to_arrays gives posterior and alive per slot and the slots' θ per tick
     (bank_J, bank_C), as the plant's record does (plant/service.py Recorder), and the move."""
@@ -597,7 +568,7 @@ def test_a_moving_banks_recording(tmp_path: Path) -> None:
 
     S = 6
     path = tmp_path / "moving.mcap"
-    write_synthetic(path, list(moving_samples(S)))
+    write_synthetic(path, list(moving_loop(S, newcomer_reports=True)))
     with path.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
