@@ -228,3 +228,24 @@ class ExactWorkers:
             run=self.run, epoch=1, k=k, wid=wid, theta=f.theta, loglik=out.loglik, u=out.u,
             x=out.x, P=out.P)
         return self.last[wid]
+
+
+def memory_fusion(sc: scenario.Scenario, fusion_ids: tuple[str, ...] | None = None,
+                  speed: float | None = None, run: str = "r1") -> tuple[Any, list[Any]]:
+    """Replica ``a`` of the run on an in-memory bus, every worker of the bank's token up, and
+    the list its published controls land in."""
+    from pac import wire
+    from pac.bus import MemoryNetwork
+    from pac.fusion.service import Fusion, FusionConfig
+    from pac.runtime import LoopRef
+
+    net = MemoryNetwork()
+    v = wire.DEFAULT_VEHICLE
+    controls: list[Any] = []
+    net.bus().subscribe(wire.fusion_control_key(v, "a"), lambda k, p: controls.append(
+        wire.decode_fusion_control(p)))
+    fusion = Fusion(FusionConfig(LoopRef(sc, run, fusion_ids=fusion_ids), fid="a",
+                                 deadline=0.5, speed=speed), net.bus())
+    for w in sc.hypothesis_ids:
+        fusion.on_liveliness(wire.alive_key(v, "worker", w), True)
+    return fusion, controls

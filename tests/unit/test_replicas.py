@@ -15,13 +15,13 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
-from conftest import ExactWorkers
+from conftest import ExactWorkers, memory_fusion
 
 from pac import wire
 from pac.bus import BusSample, MemoryNetwork
 from pac.core import replicas, scenario
 from pac.core.scenario import Scenario
-from pac.fusion.service import BEHIND_TICKS, READOPT_FOR_S, Fusion, FusionConfig
+from pac.fusion.service import BEHIND_TICKS, READOPT_FOR_S, Fusion
 from pac.plant.service import Plant, PlantConfig
 from pac.runtime import LoopRef
 
@@ -160,14 +160,7 @@ WORKERS: dict[Fusion, ExactWorkers] = {}
 
 def make_fusion(sc: Scenario, fusion_ids: tuple[str, ...] = ("a", "b"),
                 speed: float | None = None) -> tuple[Fusion, list[wire.FusionControl]]:
-    net = MemoryNetwork()
-    controls: list[wire.FusionControl] = []
-    net.bus().subscribe(wire.fusion_control_key(V, "a"), lambda k, p: controls.append(
-        wire.decode_fusion_control(p)))
-    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=fusion_ids), fid="a",
-                                 deadline=0.5, speed=speed), net.bus())
-    for w in sc.hypothesis_ids:
-        fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
+    fusion, controls = memory_fusion(sc, fusion_ids, speed, run=RUN)
     WORKERS[fusion] = ExactWorkers(sc, sc.J_nominal, u=lambda k: 5.0 * (-1) ** (k // 3),
                                    run=RUN)
     return fusion, controls

@@ -15,14 +15,12 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import ExactWorkers
+from conftest import ExactWorkers, memory_fusion
 
 from pac import wire
-from pac.bus import MemoryNetwork
 from pac.core import chain, scenario
 from pac.fusion.plausibility import Chains, ReportCheck
-from pac.fusion.service import Fusion, FusionConfig
-from pac.runtime import LoopRef
+from pac.fusion.service import Fusion
 
 RUN = "r1"
 V = "auv0"
@@ -39,14 +37,7 @@ def sc() -> scenario.Scenario:
 
 def make(sc: scenario.Scenario, fusion_ids: tuple[str, ...] | None = None
          ) -> tuple[Fusion, list[wire.FusionControl], ExactWorkers]:
-    net = MemoryNetwork()
-    controls: list[wire.FusionControl] = []
-    net.bus().subscribe(wire.fusion_control_key(V, "a"), lambda k, p: controls.append(
-        wire.decode_fusion_control(p)))
-    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=fusion_ids), fid="a",
-                                 deadline=0.5), net.bus())
-    for w in sc.hypothesis_ids:
-        fusion.on_liveliness(wire.alive_key(V, "worker", w), True)
+    fusion, controls = memory_fusion(sc, fusion_ids, run=RUN)
     return fusion, controls, ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
 
 
