@@ -379,28 +379,27 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
     if not fusion_at:
         raise ManifestError("no fusion replica: give fusion = [\"a\"] on some host")
 
-    worker_at: dict[str, str] = {}
-    for h in hosts:
-        for wid in h.workers:
-            if wid not in hyp_ids:
-                raise ManifestError(f"hosts.{h.name}.workers: {wid!r} is not a hypothesis of "
-                                    f"scenario {sc.name} ({', '.join(hyp_ids)})")
-            if wid in worker_at:
-                raise ManifestError(f"hosts.{h.name}.workers: hypothesis {wid!r} is placed "
-                                    f"twice (also in hosts.{worker_at[wid]}.workers)")
-            worker_at[wid] = h.name
-    external = _ids(data.get("external", []), "external")
-    for wid in external:
+    def place(wid: str, field: str) -> None:
+        """One hypothesis placed at ``field`` (a host's workers, or external): once only."""
         if wid not in hyp_ids:
-            raise ManifestError(f"external: {wid!r} is not a hypothesis of scenario {sc.name} "
+            raise ManifestError(f"{field}: {wid!r} is not a hypothesis of scenario {sc.name} "
                                 f"({', '.join(hyp_ids)})")
         if wid in worker_at:
-            raise ManifestError(f"external: hypothesis {wid!r} is also placed in "
-                                f"hosts.{worker_at[wid]}.workers")
+            raise ManifestError(f"{field}: hypothesis {wid!r} is placed twice (also in "
+                                f"{worker_at[wid]})")
+        worker_at[wid] = field
+
+    worker_at: dict[str, str] = {}  # wid -> the field that places it
+    for h in hosts:
+        for wid in h.workers:
+            place(wid, f"hosts.{h.name}.workers")
+    external = _ids(data.get("external", []), "external")
+    for wid in external:
+        place(wid, "external")
         if sc.bank.moving:
             raise ManifestError(f"external: {wid!r} with scenario {sc.name}, whose bank moves: "
                                 f"a move may retire an outside worker, which no host can stop")
-    missing = [w for w in hyp_ids if w not in worker_at and w not in external]
+    missing = [w for w in hyp_ids if w not in worker_at]
     if missing:
         raise ManifestError(f"hypothesis {missing[0]!r} of scenario {sc.name} is placed on no "
                             f"host (unplaced: {', '.join(missing)}); add it to some "

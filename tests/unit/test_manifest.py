@@ -267,7 +267,7 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
     ("unknown external", {"external": ["j9"]},
      r"external: 'j9' is not a hypothesis of scenario sim2 \(j1, j2, j3, j4\)"),
     ("external and placed", {"external": ["j2"]},
-     r"external: hypothesis 'j2' is also placed in hosts\.west\.workers"),
+     r"external: hypothesis 'j2' is placed twice \(also in hosts\.west\.workers\)"),
     ("external twice", {"external": ["j4", "j4"], "hosts": {"east": {"workers": ["j3"]}}},
      r"external: 'j4' is placed twice"),
     ("bad protocol", {"hosts": {"west": {"listen": "quic/10.231.0.2:7447"}}},
