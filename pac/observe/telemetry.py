@@ -70,6 +70,10 @@ KEY_REJECTS: Final = "key"
 _KEEP_TICKS: Final = 64  # per-tick bookkeeping kept behind the newest tick
 #: Moves of a moving bank kept (the newest), and banks kept to tell the slots of a tick.
 MOVES_KEPT: Final = 32
+#: Hypotheses kept at most: a bank's slots and the controls' ids are each bounded by
+#: ``wire.MAX_ENTRIES``; the oldest outside the newest bank go first (forged Bank slot ids
+#: cost bounded memory).
+HYPOTHESES_KEPT: Final = 2 * wire.MAX_ENTRIES
 #: The roles of the loop's own processes (observers' tokens say nothing about the loop).
 LOOP_ROLES: Final = (wire.ROLE_PLANT, wire.ROLE_WORKER, wire.ROLE_FUSION)
 WAITING: Final = "waiting"
@@ -443,6 +447,11 @@ class LoopView:
     def _hypothesis(self, wid: str) -> HypothesisView:
         h = self.hypotheses.get(wid)
         if h is None:
+            if len(self.hypotheses) >= HYPOTHESES_KEPT:
+                keep = {s.id for s in self.bank.slots} if self.bank is not None else set()
+                old = next((w for w in self.hypotheses if w not in keep), None)
+                if old is not None:
+                    del self.hypotheses[old]
             h = self.hypotheses[wid] = HypothesisView(wid)
         return h
 

@@ -48,7 +48,7 @@ from pac import wire
 from pac.bus import MemoryNetwork
 from pac.cli import monitor
 from pac.core import scenario
-from pac.observe import foxglove, recording
+from pac.observe import foxglove, recording, telemetry
 from pac.observe.telemetry import LoopView, Observer
 
 # ---------------------------------------------------------------------------------------------
@@ -92,6 +92,21 @@ def test_view_follows_an_ideal_loop() -> None:
     assert [r.k for r in rows] == list(range(10))
     assert rows[3].heading == pytest.approx(1.51, abs=1e-12)
     assert rows[3].u == u_of(3)
+
+
+def test_forged_bank_slots_cost_the_view_bounded_memory() -> None:
+    """100 forged Banks of 256 new slot ids each (an outsider's flood on a replica's bank key)
+    leave at most telemetry.HYPOTHESES_KEPT hypotheses, the newest bank's among them."""
+    view = LoopView(V)
+    feed(view, moving_loop(4))
+    for n in range(100):
+        slots = tuple(wire.BankSlot(id=f"x{n}_{i}", J=1.0 + i, C=150.0) for i in range(256))
+        view.on_sample(wire.fusion_bank_key(V, "a"), wire.Bank(
+            run=RUN, epoch=1, k=10 + n, fid="a", slots=slots, leader=-1, streak=0,
+            added=0).encode(), now=200.0 + n)
+    assert len(view.hypotheses) <= telemetry.HYPOTHESES_KEPT
+    assert {s.id for s in slots} <= set(view.hypotheses)
+    assert view.bank_ids() == [s.id for s in slots]
 
 
 def test_view_u_is_replaced_by_the_plants_u_applied() -> None:
