@@ -819,7 +819,6 @@ def main(cfg: FusionConfig, stop: threading.Event,
         # a plant waiting for this token starts on a fusion that knows the whole bank.
         announce_by = time.monotonic() + cfg.startup_wait
         announced = False
-        fusion.publish_bank(0)  # a moving bank: the scenario's, from tick 0
         log.info("fusion %s up, run %s, deadline %.3f s", cfg.fid, cfg.loop.run_id,
                  cfg.tick_deadline)
         while not stop.is_set():

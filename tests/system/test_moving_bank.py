@@ -93,6 +93,7 @@ def test_lockstep_moving_bank_starts_and_retires_workers(tmp_path: Path) -> None
     sc = cfg.scenario
     loop = sim.summary["loop"]
     assert loop["missed_ticks"] == 0 and sim["alive"].sum(axis=-1).min() >= 3
+    assert not any(loop["rejected"].values()), loop["rejected"]  # the replicas' Banks included
     recorded = replay(sc, sim["posterior"][0])
     assert [(m.k, m.index, m.added.id, m.added.J) for m in recorded] == [
         (m["k"], m["index"], m["added"]["id"], m["added"]["J"]) for m in
