@@ -1,4 +1,5 @@
-"""pac: partitioned adaptive control of AUV heading (Lainiotis partitioning).
+"""pac: partitioned adaptive control of AUV heading, or of any linear-Gaussian model family
+(docs/models.md) (Lainiotis partitioning).
 
 In Python or Jupyter::
 
@@ -16,6 +17,7 @@ first, so ``import pac`` itself loads nothing else (no numpy, matplotlib or pand
 
 TYPE_CHECKING = False  # typing stays unimported; mypy reads the block below by this name
 if TYPE_CHECKING:
+    from pac.core.linear_model import LinearModel
     from pac.core.scenario import Scenario
     from pac.core.scenario import load as load_scenario
     from pac.engine import figures
@@ -30,12 +32,13 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "load": ("pac.engine.result", "load"),
     "Simulation": ("pac.engine.result", "Simulation"),
     "Scenario": ("pac.core.scenario", "Scenario"),
+    "LinearModel": ("pac.core.linear_model", "LinearModel"),
     "load_scenario": ("pac.core.scenario", "load"),
     "figures": ("pac.engine.figures", None),
 }
 
-__all__ = ["Scenario", "Simulation", "__version__", "figures", "load", "load_scenario",
-           "simulate"]
+__all__ = ["LinearModel", "Scenario", "Simulation", "__version__", "figures", "load",
+           "load_scenario", "simulate"]
 
 
 def __getattr__(name: str) -> object:

@@ -56,9 +56,17 @@ def summary_table(s: Mapping[str, Any]) -> Table:
         tol = bank_s.get("tolerance", 0.15) if isinstance(bank_s, Mapping) else 0.15
         near = f"slots within {float(tol):.0%}"
         who = seg["true_id"] if seg["true_id"] is not None else near
-        t.add_row(f"from {seg['t_start_s']:g} s: J = {seg['J_true']:g}{c} ({who})",
-                  identification(seg))
-    t.add_row("heading MSE (eq. 10), deg²", _number(s.get("heading_estimate_mse_deg2")))
+        theta = seg.get("theta_true")
+        truth = (", ".join(f"{k} = {v:g}" for k, v in theta.items()) if isinstance(theta, Mapping)
+                 else f"J = {seg['J_true']:g}{c}")
+        t.add_row(f"from {seg['t_start_s']:g} s: {truth} ({who})", identification(seg))
+    model = s.get("model")
+    if isinstance(model, Mapping):  # a model other than the paper's: its reference state
+        unit = dict(zip(model["states"], model["units"], strict=True))[model["reference"]]
+        t.add_row(f"{model['reference']} MSE (eq. 10), ({unit})²",
+                  _number(model.get("reference_estimate_mse")))
+    else:
+        t.add_row("heading MSE (eq. 10), deg²", _number(s.get("heading_estimate_mse_deg2")))
     t.add_row("rms(u − u_known_J), V",
               _number(s.get("control_rms_error_vs_known_J_V")))
     cost = s.get("cost")

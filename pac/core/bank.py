@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from pac.core import kalman, lqg, model
-from pac.core.scenario import Scenario
+from pac.core import family, kalman, lqg, model
+from pac.core.scenario import Scenario, Weight
 
 Array = NDArray[np.float64]
 
@@ -23,12 +23,12 @@ class FilterBank:
     """Offline quantities of F filters over S ticks. Models may vary in time (the "desired"
     filter knows J(t)); ``Phi[f, k]`` is the model over [k, k+1)."""
 
-    Phi: Array  # (F, S, 3, 3)
-    G: Array  # (F, S, 3)
-    kalman_gain: Array  # (F, S, 3)
+    Phi: Array  # (F, S, n, n)
+    G: Array  # (F, S, n)
+    kalman_gain: Array  # (F, S, n)
     S: Array  # (F, S) innovation variance (eq. 9)
-    P: Array  # (F, S, 3, 3) posterior covariance P(k|k)
-    lq_gain: Array  # (F, S, 3): u(k) = −L(k)(x̂(k|k) − x_ref(k))
+    P: Array  # (F, S, n, n) posterior covariance P(k|k)
+    lq_gain: Array  # (F, S, n): u(k) = −L(k)(x̂(k|k) − x_ref(k))
 
     @property
     def loglik_offset(self) -> Array:
@@ -38,58 +38,81 @@ class FilterBank:
 
 
 def noise_covariance(sc: Scenario) -> Array:
-    return model.process_noise(sc.Q)
+    """Q_d = G Q Gᵀ of one tick (:func:`pac.core.family.noise_covariance`)."""
+    return family.noise_covariance(sc)
+
+
+def measurement_row(sc: Scenario) -> Array:
+    """H (n,): the measured combination of the states, y = H x + v."""
+    return np.array(sc.model.measurement)
+
+
+def weight_matrix(w: Weight, n: int) -> Array:
+    """A cost weight as an n × n matrix: a scalar times the identity, or the matrix."""
+    if isinstance(w, tuple):
+        return np.array(w, dtype=float)
+    out: Array = w * np.eye(n)
+    return out
 
 
 def lq_gains(sc: Scenario, Phi: Array, G: Array) -> Array:
-    """LQ gains for models ``Phi (F, S, 3, 3)``, ``G (F, S, 3)`` with the scenario's weights."""
-    n = model.STATE_DIM
-    Wx = sc.state_weight * np.eye(n)
+    """LQ gains for models ``Phi (F, S, n, n)``, ``G (F, S, n)`` with the scenario's weights."""
+    n = Phi.shape[-1]
+    Wx = weight_matrix(sc.state_weight, n)
     if sc.horizon == "steady":
         # The gain of the model at tick 0, held: for open-ended deployments.
         L = lqg.steady_state_gain(Phi[:, 0], G[:, 0], Wx, sc.control_weight)
         return np.repeat(L[:, None, :], Phi.shape[1], axis=1)
-    return lqg.finite_horizon_gains(Phi, G, Wx, sc.control_weight, sc.terminal_weight * np.eye(n))
+    return lqg.finite_horizon_gains(Phi, G, Wx, sc.control_weight,
+                                    weight_matrix(sc.terminal_weight, n))
 
 
-def build(sc: Scenario, J: Array, C: Array) -> FilterBank:
-    """Offline bank for filters whose parameters are ``J (F, S)``, ``C (F, S)`` per tick."""
-    J = np.asarray(J, dtype=float)
-    C = np.asarray(C, dtype=float)
-    # Discretize each distinct (J, C) once; most filters are time-invariant.
-    pairs, inverse = np.unique(np.stack([J.ravel(), C.ravel()], axis=1), axis=0,
-                               return_inverse=True)
-    Phi_u, G_u = model.discrete_model(pairs[:, 0], pairs[:, 1], sc.T, sc.gain, sc.dt)
-    inverse = inverse.reshape(J.shape)
+def build(sc: Scenario, theta: Array) -> FilterBank:
+    """Offline bank for filters whose parameters are ``theta (F, S, P)`` per tick (the
+    model's parameters in order: J, C for the paper's)."""
+    theta = np.asarray(theta, dtype=float)
+    F, S, P = theta.shape
+    # Discretize each distinct θ once; most filters are time-invariant.
+    rows, inverse = np.unique(theta.reshape(-1, P), axis=0, return_inverse=True)
+    Phi_u, G_u = model.discretize_zoh(*family.models(sc, rows), sc.dt)
+    inverse = inverse.reshape(F, S)
     Phi, G = Phi_u[inverse], G_u[inverse]
-    gain, S, P = kalman.covariance_sequence(
-        Phi, noise_covariance(sc), model.MEASUREMENT_MATRIX, sc.R, np.array(sc.P0)
+    gain, S_, P_ = kalman.covariance_sequence(
+        Phi, noise_covariance(sc), measurement_row(sc), sc.R, np.array(sc.P0)
     )
-    return FilterBank(Phi=Phi, G=G, kalman_gain=gain, S=S, P=P, lq_gain=lq_gains(sc, Phi, G))
+    return FilterBank(Phi=Phi, G=G, kalman_gain=gain, S=S_, P=P_, lq_gain=lq_gains(sc, Phi, G))
 
 
-def hypothesis_parameters(sc: Scenario, only: int | None = None) -> tuple[Array, Array]:
-    """(J, C) of every hypothesis (or of hypothesis ``only``), held over all ticks: shapes
-    (H, S) (or (1, S))."""
+def hypothesis_parameters(sc: Scenario, only: int | None = None) -> Array:
+    """θ of every hypothesis (or of hypothesis ``only``), held over all ticks: shape
+    (H, S, P) (or (1, S, P))."""
     hyps = sc.hypotheses if only is None else sc.hypotheses[only:only + 1]
-    J = np.array([[h.J] for h in hyps]).repeat(sc.steps, axis=1)
-    C = np.array([[h.C] for h in hyps]).repeat(sc.steps, axis=1)
-    return J, C
+    theta = np.array([h.theta for h in hyps], dtype=float)
+    return np.repeat(theta[:, None, :], sc.steps, axis=1)
 
 
 def hypothesis_bank(sc: Scenario, only: int | None = None) -> FilterBank:
     """The bank of the scenario's hypotheses (what the workers run), or of hypothesis
     ``only`` alone (the same rows: every filter's recursion is its own)."""
-    return build(sc, *hypothesis_parameters(sc, only))
+    return build(sc, hypothesis_parameters(sc, only))
 
 
-#: Layout of the engine's per-tick affine map: inputs [x̂(k−1) (3), u(k−1), z(k), 1] and
-#: outputs [x̂(k|k) (3), ν(k), u_i(k)].
-STEP_INPUTS, STEP_OUTPUTS = 6, 5
+def step_inputs(n: int) -> int:
+    """Inputs of the engine's per-tick affine map: [x̂(k−1) (n), u(k−1), z(k), 1]."""
+    return n + 3
 
 
-def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array) -> Array:
-    """One tick of every filter as an affine map, ``M (S, F, 6, 5)`` on row vectors.
+def step_outputs(n: int) -> int:
+    """Outputs of the engine's per-tick affine map: [x̂(k|k) (n), ν(k), u_i(k)]."""
+    return n + 2
+
+
+#: The paper's model's map sizes (n = 3).
+STEP_INPUTS, STEP_OUTPUTS = step_inputs(3), step_outputs(3)
+
+
+def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array, Hm: Array) -> Array:
+    """One tick of every filter as an affine map, ``M (S, F, n + 3, n + 2)`` on row vectors.
 
     With the gains fixed offline, a tick — predict with u(k−1) (skipped at k = 0, where
     x̂⁻ = x̂0), innovation ν = z − H x̂⁻ (eq. 8), update, control u_i = −L_i(x̂ − x_ref) — is
@@ -97,24 +120,24 @@ def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array) -> Array:
     lqg functions on the unit inputs, so the engine runs the paper's equations as one small
     matrix product per tick and filter.
     """
-    F, S = fb.Phi.shape[:2]
-    basis = np.eye(STEP_INPUTS)  # rows: the unit inputs; the last is the constant 1
-    xb, ub, zb, cb = basis[:, :3], basis[:, 3], basis[:, 4], basis[:, 5]
-    Hm = model.MEASUREMENT_MATRIX
-    # Filter-major, time-major stacks of 6 input rows: (S, F, 6, ·)
+    F, S, n = fb.Phi.shape[:3]
+    ins = step_inputs(n)
+    basis = np.eye(ins)  # rows: the unit inputs; the last is the constant 1
+    xb, ub, zb, cb = basis[:, :n], basis[:, n], basis[:, n + 1], basis[:, n + 2]
+    # Filter-major, time-major stacks of the input rows: (S, F, n + 3, ·)
     Phi = np.moveaxis(fb.Phi, 1, 0)
     G = np.moveaxis(fb.G, 1, 0)[:, :, None, :]
     gain = np.moveaxis(fb.kalman_gain, 1, 0)[:, :, None, :]
     L = np.moveaxis(fb.lq_gain, 1, 0)
-    x_pred = np.empty((S, F, STEP_INPUTS, 3))
+    x_pred = np.empty((S, F, ins, n))
     # Φ[k−1] predicts into tick k; the constant input carries x̂0 at k = 0.
     x_pred[1:] = kalman.predict_mean(xb, Phi[:-1], G[:-1], ub)
     x_pred[0] = cb[:, None] * x0_hat
     nu = kalman.innovation(zb, x_pred, Hm)
     x_upd = kalman.update_mean(x_pred, gain, nu)
     u = lqg.control(x_upd, L, cb[:, None] * x_ref[:, None, None, :])
-    M = np.empty((S, F, STEP_INPUTS, STEP_OUTPUTS))
-    M[..., :3], M[..., 3], M[..., 4] = x_upd, nu, u
+    M = np.empty((S, F, ins, step_outputs(n)))
+    M[..., :n], M[..., n], M[..., n + 1] = x_upd, nu, u
     return M
 
 
@@ -127,10 +150,10 @@ class HypothesisSequences:
     recursing stays on it) and the control uses the steady-state DARE gain.
     """
 
-    P: Array  # (T, 3, 3) P_i(k|k), T >= S ticks: the scenario's and on to convergence
+    P: Array  # (T, n, n) P_i(k|k), T >= S ticks: the scenario's and on to convergence
     S: Array  # (T,) innovation variance S_i(k) (eq. 9)
-    lq_gain: Array  # (S, 3) L_i(k), finite horizon (eq. 4)
-    lq_gain_steady: Array  # (3,) the DARE gain
+    lq_gain: Array  # (S, n) L_i(k), finite horizon (eq. 4)
+    lq_gain_steady: Array  # (n,) the DARE gain
 
     def covariance(self, k: int) -> Array:
         """P_i(k|k)."""
@@ -150,22 +173,23 @@ CONVERGED_RTOL = 1e-15
 MAX_EXTRA_TICKS = 100_000
 
 
-def converged_tail(P_last: Array, Phi: Array, Qd: Array, R: float) -> tuple[Array, Array]:
+def converged_tail(P_last: Array, Phi: Array, Qd: Array, R: float,
+                   Hm: Array = model.MEASUREMENT_MATRIX) -> tuple[Array, Array]:
     """The covariance recursion of a time-invariant model continued from ``P_last`` until one
     tick changes it by at most :data:`CONVERGED_RTOL` (about 100 ticks for sim1's bank):
-    ``(P (n, 3, 3), S (n,))`` of the ticks after ``P_last``."""
+    ``(P (T, n, n), S (T,))`` of the ticks after ``P_last``."""
     Ps, Ss = [], []
     P = P_last
     for _ in range(MAX_EXTRA_TICKS):
-        _, S, P_next = kalman.covariance_update(kalman.predict_covariance(P, Phi, Qd),
-                                                model.MEASUREMENT_MATRIX, R)
+        _, S, P_next = kalman.covariance_update(kalman.predict_covariance(P, Phi, Qd), Hm, R)
         Ps.append(P_next)
         Ss.append(float(S))
         done = np.max(np.abs(P_next - P)) <= CONVERGED_RTOL * np.max(np.abs(P_next))
         P = P_next
         if done:
             break
-    return np.array(Ps).reshape(-1, 3, 3), np.array(Ss)
+    n = P_last.shape[-1]
+    return np.array(Ps).reshape(-1, n, n), np.array(Ss)
 
 
 def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[HypothesisSequences]:
@@ -173,11 +197,13 @@ def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[Hypothes
     ``[that of hypothesis only]`` (a worker needs its own: a 64-bank costs each worker
     about 3 s of CPU at start-up, its own row 1/64 of it)."""
     fb = hypothesis_bank(sc, only)
-    steady = lqg.steady_state_gain(fb.Phi[:, 0], fb.G[:, 0], sc.state_weight * np.eye(3),
+    n = fb.Phi.shape[-1]
+    steady = lqg.steady_state_gain(fb.Phi[:, 0], fb.G[:, 0], weight_matrix(sc.state_weight, n),
                                    sc.control_weight)
     out = []
     for i in range(fb.Phi.shape[0]):
-        P_tail, S_tail = converged_tail(fb.P[i, -1], fb.Phi[i, -1], noise_covariance(sc), sc.R)
+        P_tail, S_tail = converged_tail(fb.P[i, -1], fb.Phi[i, -1], noise_covariance(sc), sc.R,
+                                        measurement_row(sc))
         out.append(HypothesisSequences(P=np.concatenate([fb.P[i], P_tail]),
                                        S=np.concatenate([fb.S[i], S_tail]),
                                        lq_gain=fb.lq_gain[i], lq_gain_steady=steady[i]))

@@ -14,6 +14,7 @@ import itertools
 import json
 import math
 import textwrap
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -34,26 +35,96 @@ Array = NDArray[np.float64]
 UNITS = {"t": "s", "heading": "deg", "u": "V", "J": "lb·ft²", "C": "lb·ft²/s"}
 
 
+#: A cost weight: a scalar times the identity, or an n × n matrix.
+Weight = float | tuple[tuple[float, ...], ...]
+
+
 class ScenarioError(ValueError):
     """A scenario file is malformed; the message names the field and the offending value."""
 
 
 @dataclass(frozen=True)
 class Hypothesis:
-    """One partition θ_i of the parameter space: a value of (J, C)."""
+    """One partition θ_i of the parameter space: the values ``theta`` of the model's
+    parameters (:attr:`ModelFamily.parameters`, in that order). For the paper's model θ is
+    (J, C) and ``Hypothesis(id, J, C)`` fills it; another model's hypothesis has NaN J and C
+    (``Hypothesis(id, theta=(...))``)."""
 
     id: str
-    J: float
-    C: float
+    J: float = math.nan
+    C: float = math.nan
+    theta: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.theta:
+            object.__setattr__(self, "theta", (self.J, self.C))
 
 
 @dataclass(frozen=True)
 class Segment:
-    """A stretch of constant true parameters starting at ``t_start`` seconds."""
+    """A stretch of constant true parameters ``theta`` (J, C for the paper's model; see
+    :class:`Hypothesis`) starting at ``t_start`` seconds."""
 
     t_start: float
-    J: float
-    C: float
+    J: float = math.nan
+    C: float = math.nan
+    theta: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.theta:
+            object.__setattr__(self, "theta", (self.J, self.C))
+
+
+#: The paper's model family's factory (:func:`pac.core.vehicles.auv_heading`).
+PAPER_FACTORY: Final = "auv-heading"
+
+
+@dataclass(frozen=True)
+class ModelFamily:
+    """What ``[model]`` and ``[plant]`` say of the model (docs/models.md): the ``factory``
+    spec, the ``parameters`` of θ with their ``parameter_units``, the ``plant`` table the
+    factory receives (name -> value, in file order), the folder ``base`` a file spec is
+    relative to, an optional nonlinear ``truth`` spec integrated with ``substeps`` RK4 steps
+    per tick, the ``nominal`` θ (the nominal controller's), and the structure every
+    hypothesis shares, checked at load: the states' names and units, the reference state,
+    the plant-noise input ``noise_input`` G (n × q) and the measurement row H (n)."""
+
+    factory: str = PAPER_FACTORY
+    parameters: tuple[str, ...] = ("J", "C")
+    parameter_units: tuple[str, ...] = ("lb·ft²", "lb·ft²/s")
+    plant: tuple[tuple[str, Any], ...] = ()
+    base: str = ""
+    truth: str | None = None
+    substeps: int = 10
+    nominal: tuple[float, ...] = ()
+    states: tuple[str, ...] = ("heading", "rate", "acceleration")
+    state_units: tuple[str, ...] = ("deg", "deg/s", "deg/s²")
+    reference: str = "heading"
+    noise_input: tuple[tuple[float, ...], ...] = ((0.0,), (0.0,), (1.0,))
+    measurement: tuple[float, ...] = (1.0, 0.0, 0.0)
+
+    @property
+    def is_paper(self) -> bool:
+        """Whether this is the paper's model with its linear truth: what the distributed
+        loop runs."""
+        return self.factory == PAPER_FACTORY and self.truth is None
+
+    @property
+    def n(self) -> int:
+        """The state size."""
+        return len(self.states)
+
+    @property
+    def reference_index(self) -> int:
+        return self.states.index(self.reference)
+
+    @property
+    def plant_table(self) -> dict[str, Any]:
+        return dict(self.plant)
+
+    def theta(self, values: Sequence[float]) -> dict[str, float]:
+        """θ by name."""
+        return dict(zip(self.parameters, (float(v) for v in values), strict=True))
 
 
 @dataclass(frozen=True)
@@ -67,7 +138,10 @@ class Scenario:
     |ψ_cmd| ≤ command_limit. ``square_wave`` is (amplitude, switch_every) when the file gives
     the command as a square wave (None for explicit ``steps``): over a longer duration it
     keeps switching. ``bank`` is the ``[bank]`` table: whether and how the bank moves
-    (:mod:`pac.core.moving`; fixed by default, the paper's case).
+    (:mod:`pac.core.moving`; fixed by default, the paper's case). ``model`` is the model
+    family (:class:`ModelFamily`; the paper's by default): with another family T, C, gain and
+    J_nominal are NaN (the paper's alone), the hypotheses and truth carry θ, x0_hat and P0
+    have the model's n entries, and the cost weights may be n × n matrices.
     """
 
     name: str
@@ -79,15 +153,15 @@ class Scenario:
     J_nominal: float
     Q: float
     R: float
-    x0_hat: tuple[float, float, float]
+    x0_hat: tuple[float, ...]
     P0: tuple[tuple[float, ...], ...]
     hypotheses: tuple[Hypothesis, ...]
     truth: tuple[Segment, ...]
     command: tuple[tuple[float, float], ...]
     floor: float = 1e-3
     switch_probability: float = 0.0
-    terminal_weight: float = 50.0
-    state_weight: float = 1.0
+    terminal_weight: Weight = 50.0
+    state_weight: Weight = 1.0
     control_weight: float = 1.0
     horizon: str = "finite"
     u_max: float | None = None
@@ -96,6 +170,9 @@ class Scenario:
     bank: BankRule = field(default_factory=BankRule)
     description: str = ""
     source: str = field(default="", compare=False)
+    model: ModelFamily = field(default_factory=ModelFamily)
+    #: Q as a q × q matrix over the noise channels (None: the scalar ``Q``)
+    Q_matrix: tuple[tuple[float, ...], ...] | None = None
 
     @property
     def steps(self) -> int:
@@ -135,8 +212,22 @@ class Scenario:
             out[self.tick_of(t0):] = psi
         return out
 
+    def true_theta(self) -> Array:
+        """True θ(k) for every tick: (S, P), the model's parameters in order."""
+        out = np.empty((self.steps, len(self.model.parameters)))
+        for seg in self.truth:
+            out[self.tick_of(seg.t_start):] = seg.theta
+        return out
+
+    def plant_table(self) -> dict[str, Any]:
+        """The ``[plant]`` table the factory and the truth receive (the paper's model: T and
+        gain, and the keys of its nonlinear truth)."""
+        if self.model.factory != PAPER_FACTORY:
+            return self.model.plant_table
+        return {"T": self.T, "gain": self.gain, **self.model.plant_table}
+
     def true_parameters(self) -> tuple[Array, Array]:
-        """True (J(k), C(k)) for every tick."""
+        """True (J(k), C(k)) for every tick (NaN for a model other than the paper's)."""
         J, C = np.empty(self.steps), np.empty(self.steps)
         for seg in self.truth:
             k0 = self.tick_of(seg.t_start)
@@ -207,6 +298,11 @@ FIELDS: Final = (
     Field("dt", "s", 0.1, "> 0", "sampling interval: one tick (paper §IV)"),
     Field("duration", "s", 60.0, ">= dt; at most 1 000 000 ticks (duration / dt)",
           "length of the run: duration / dt ticks (sim1's: time to identify J and track)"),
+    Field("model.factory", "", PAPER_FACTORY,
+          "a built-in (auv-heading, remus-pitch), 'file.py:function' (relative to the "
+          "scenario file) or 'package.module:function'",
+          "the model family: a function (theta, plant) -> pac.LinearModel (docs/models.md); "
+          "the fields below are the paper's model's (auv-heading)"),
     Field("plant.T", "s", 0.3, "> 0", "propeller time constant T (paper §II)"),
     Field("plant.C", "lb·ft²/s", 150.0, "> 0",
           "linearized damping C (paper §II); the C of every hypothesis and truth segment "
@@ -219,6 +315,13 @@ FIELDS: Final = (
     Field("plant.u_max", "V", None, "> 0",
           "actuator limit: the vehicle applies clip(u, -u_max, u_max)",
           "none: no limit (the paper's case)"),
+    Field("plant.truth", "", None,
+          "a built-in (auv-heading-nonlinear), 'file.py:dxdt' or 'package.module:dxdt'",
+          "a nonlinear truth dxdt(x, u, theta, plant) the engine integrates instead of the "
+          "linear model (docs/models.md); other [plant] keys go to it",
+          "none: the linear model is the truth"),
+    Field("plant.substeps", "", None, "an integer >= 1",
+          "RK4 steps per tick of the nonlinear truth", "10"),
     Field("noise.Q", "(deg/s²)²", 0.25, ">= 0 and <= 1e4",
           "variance of the plant noise w(k), on the angular-acceleration state (paper §IV)"),
     Field("noise.R", "deg²", 0.1, ">= 1e-9 and <= 1e4",
@@ -302,6 +405,10 @@ FIELD: Final = {f.path: f for f in FIELDS}
 #: table -> its keys, for the tables below the top and [[truth]]
 _TABLES: Final = {t: {f.key for f in FIELDS if f.table == t}
                   for t in dict.fromkeys(f.table for f in FIELDS) if t}
+#: The keys of another model family's [model] table (docs/models.md).
+_MODEL_KEYS: Final = {"factory", "parameters", "nominal"}
+#: RK4 steps per tick of a nonlinear truth when the file gives none.
+DEFAULT_SUBSTEPS: Final = 10
 _TOP: Final = {f.key for f in FIELDS if not f.table} | set(_TABLES)
 _TRUTH: Final = _TABLES.pop("truth")
 
@@ -407,7 +514,22 @@ def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
 def _from_dict(data: dict[str, Any], source: str) -> Scenario:
     invalid, positive, required = checks.invalid, checks.positive, checks.required
     checks.table(data, "", _TOP)
-    sec = {s: checks.table(data.get(s, {}), s, keys) for s, keys in _TABLES.items()}
+    model_t = checks.table(data.get("model", {}), "model", _MODEL_KEYS)
+    factory = checks.string(_get(model_t, "model.factory"), "model.factory")
+    if factory != PAPER_FACTORY:
+        from pac.core import family  # imports the user's factory: only for another model
+
+        return family.from_dict(data, source, model_t)
+    for key in ("parameters", "nominal"):
+        if key in model_t:
+            raise invalid(f"model.{key}", model_t[key], "the paper's model (auv-heading) "
+                          "has the parameters J and C and the nominal plant.J_nominal, "
+                          "plant.C")
+    plant_raw = data.get("plant", {})
+    truth_keys = set(plant_raw) - _TABLES["plant"] if isinstance(plant_raw, dict) and (
+        "truth" in plant_raw) else set()
+    sec = {s: checks.table(data.get(s, {}), s, keys | (truth_keys if s == "plant" else set()))
+           for s, keys in _TABLES.items() if s != "model"}
 
     name = str(data.get("name", Path(source).stem or "scenario"))
     dt = positive(_get(data, "dt"), "dt")
@@ -479,12 +601,7 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
         raise invalid("hypotheses.ids", ids, "duplicate id")
     hypotheses = tuple(Hypothesis(i, j, c) for i, (j, c) in zip(ids, grid, strict=True))
 
-    post = sec["posterior"]
-    floor = _nonneg(_get(post, "posterior.floor"), "posterior.floor")
-    if floor * len(hypotheses) >= 1:
-        raise invalid("posterior.floor", floor, f"must be < 1/{len(hypotheses)} (hypotheses)")
-    switch = checks.number(_get(post, "posterior.switch_probability"),
-                           "posterior.switch_probability", ge=0.0, lt=1.0)
+    floor, switch = _posterior(sec["posterior"], len(hypotheses))
 
     truth_raw = _get(data, "truth")
     if not isinstance(truth_raw, list) or not truth_raw:
@@ -505,7 +622,44 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
         if truth[i].t_start <= truth[i - 1].t_start:
             raise invalid(f"truth[{i}].t_start", truth[i].t_start, "must increase")
 
-    cmd = sec["command"]
+    limit, wave, command = _command(sec["command"], duration)
+
+    bank = _bank(sec["bank"], dt, J_nominal, C, hypotheses, floor)
+    truth_spec = plant.get("truth")
+    model_family = ModelFamily(nominal=(J_nominal, C))
+    if truth_spec is not None:
+        from pac.core import family
+
+        model_family = family.with_truth(
+            model_family, truth_spec, plant.get("substeps", DEFAULT_SUBSTEPS),
+            {k: plant[k] for k in sorted(truth_keys - {"truth", "substeps"})}, source)
+
+    return Scenario(
+        name=name, dt=dt, duration=duration, T=T, C=C, gain=gain, J_nominal=J_nominal,
+        Q=Q, R=R, x0_hat=(x0[0], x0[1], x0[2]),
+        P0=tuple(tuple(float(v) for v in row) for row in P0),
+        hypotheses=hypotheses, truth=tuple(truth), command=command,
+        floor=floor, switch_probability=switch, terminal_weight=terminal,
+        state_weight=state_w, control_weight=control_w, horizon=horizon,
+        u_max=u_max, command_limit=limit, square_wave=wave, bank=bank,
+        description=str(_get(data, "description")), source=source, model=model_family,
+    )
+
+
+def _posterior(post: dict[str, Any], H: int) -> tuple[float, float]:
+    """The ``[posterior]`` table of a bank of ``H``: (floor, switch probability)."""
+    floor = _nonneg(_get(post, "posterior.floor"), "posterior.floor")
+    if floor * H >= 1:
+        raise checks.invalid("posterior.floor", floor, f"must be < 1/{H} (hypotheses)")
+    switch = checks.number(_get(post, "posterior.switch_probability"),
+                           "posterior.switch_probability", ge=0.0, lt=1.0)
+    return floor, switch
+
+
+def _command(cmd: dict[str, Any], duration: float
+             ) -> tuple[float, tuple[float, float] | None, tuple[tuple[float, float], ...]]:
+    """The ``[command]`` table: (limit, square wave or None, the (t, command) steps)."""
+    invalid, positive = checks.invalid, checks.positive
     limit = positive(_get(cmd, "command.limit"), "command.limit")
     wave: tuple[float, float] | None = None
     if "steps" in cmd:
@@ -539,18 +693,7 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
         wave = (amp, every)
         command = square_wave(*wave, duration)
 
-    bank = _bank(sec["bank"], dt, J_nominal, C, hypotheses, floor)
-
-    return Scenario(
-        name=name, dt=dt, duration=duration, T=T, C=C, gain=gain, J_nominal=J_nominal,
-        Q=Q, R=R, x0_hat=(x0[0], x0[1], x0[2]),
-        P0=tuple(tuple(float(v) for v in row) for row in P0),
-        hypotheses=hypotheses, truth=tuple(truth), command=command,
-        floor=floor, switch_probability=switch, terminal_weight=terminal,
-        state_weight=state_w, control_weight=control_w, horizon=horizon,
-        u_max=u_max, command_limit=limit, square_wave=wave, bank=bank,
-        description=str(_get(data, "description")), source=source,
-    )
+    return limit, wave, command
 
 
 def _bank(t: dict[str, Any], dt: float, J_nominal: float, C: float,
@@ -613,7 +756,13 @@ def toml_value(v: Any) -> str:
 
 def file_values(sc: Scenario) -> dict[str, Any]:
     """Every field of ``sc``'s file as the file would give it (None: not set), the
-    ``[[truth]]`` fields as lists over the segments: ``from_dict`` of these is ``sc``."""
+    ``[[truth]]`` fields as lists over the segments: ``from_dict`` of these is ``sc``.
+    The paper's model with its linear truth only: another model's file is its own record
+    (ValueError)."""
+    if not sc.model.is_paper:
+        raise ValueError(f"scenario {sc.name!r}: model.factory {sc.model.factory!r}, "
+                         f"plant.truth {sc.model.truth!r}: only the paper's model with its "
+                         "linear truth is written back as a file")
     Js = list(dict.fromkeys(h.J for h in sc.hypotheses))
     Cs = list(dict.fromkeys(h.C for h in sc.hypotheses))
     if [(h.J, h.C) for h in sc.hypotheses] != [(j, c) for c in Cs for j in Js]:
@@ -621,6 +770,9 @@ def file_values(sc: Scenario) -> dict[str, Any]:
     wave = sc.square_wave
     return {
         "name": sc.name, "description": sc.description, "dt": sc.dt, "duration": sc.duration,
+        "model.factory": sc.model.factory,
+        "plant.truth": sc.model.truth,
+        "plant.substeps": None if sc.model.truth is None else sc.model.substeps,
         "plant.T": sc.T, "plant.C": sc.C, "plant.gain": sc.gain, "plant.J_nominal": sc.J_nominal,
         "plant.u_max": sc.u_max, "noise.Q": sc.Q, "noise.R": sc.R,
         "initial.x0_hat": sc.x0_hat, "initial.P0": sc.P0,

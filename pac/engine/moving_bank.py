@@ -71,11 +71,11 @@ class ThetaLibrary:
         new = list(dict.fromkeys(t for t in thetas if t not in self.index))
         if new:
             S = self.sc.steps
-            J = np.array([[j] for j, _ in new]).repeat(S, axis=1)
-            C = np.array([[c] for _, c in new]).repeat(S, axis=1)
-            fb = bank_mod.build(self.sc, J, C)
+            theta = np.repeat(np.array(new, dtype=float)[:, None, :], S, axis=1)
+            fb = bank_mod.build(self.sc, theta)
             M = bank_mod.affine_step_maps(fb, self.x_ref,
-                                          np.asarray(self.sc.x0_hat, dtype=float))
+                                          np.asarray(self.sc.x0_hat, dtype=float),
+                                          bank_mod.measurement_row(self.sc))
             self.add(new, np.swapaxes(M, -1, -2), 0.5 / fb.S.T, fb.loglik_offset.T)
         return [self.index[t] for t in thetas]
 

@@ -21,8 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pac import files
-from pac.core import model
-from pac.core.bank import FilterBank, noise_covariance
+from pac.core.bank import FilterBank, measurement_row, noise_covariance
 from pac.core.scenario import Scenario
 
 Array = NDArray[np.float64]
@@ -95,10 +94,20 @@ def model_arrays(sc: Scenario, fb: FilterBank) -> dict[str, Array]:
     H = len(sc.hypotheses)
     return {
         "Phi": fb.Phi[:H, 0], "G": fb.G[:H, 0], "Qd": noise_covariance(sc),
-        "R": np.array(sc.R), "Hm": model.MEASUREMENT_MATRIX.copy(),
+        "R": np.array(sc.R), "Hm": measurement_row(sc),
         "x0_hat": np.asarray(sc.x0_hat, dtype=float), "P0": np.array(sc.P0),
         "floor": np.array(sc.floor), "gains": fb.lq_gain[:H],
     }
+
+
+def theta_arrays(sc: Scenario) -> dict[str, Array]:
+    """For a model other than the paper's (whose J_true and the summary's J, C say it all):
+    ``theta (H, P)`` of the hypotheses and ``theta_true (S, P)``, the parameters in the order
+    of ``summary["model"]["parameters"]``."""
+    if sc.model.factory == "auv-heading":
+        return {}
+    return {"theta": np.array([h.theta for h in sc.hypotheses], dtype=float),
+            "theta_true": sc.true_theta()}
 
 
 #: What the arrays keep of the fused control applied at a tick: its posterior (wid -> p),
@@ -227,6 +236,51 @@ def segments(J_true: Array, C_true: Array | None = None, posterior: Array | None
             k_large = first_tick(p_true > (others.max(axis=1) if others.shape[1] else -np.inf))
             k_p90 = first_tick(p_true >= 0.9)
         out.append(Segment(k0, k1, J0, C_seg, i, k_large, k_p90))
+    return out
+
+
+def nearest_theta(theta: Array, hyp_theta: Array) -> int:
+    """Index of the hypothesis nearest the truth ``theta (P,)`` among ``hyp_theta (H, P)``:
+    the least relative distance Σ_p |θ_i,p − θ_p| / |θ_p| (|θ_i,p| where θ_p = 0); the equal
+    one when there is one."""
+    scale = np.where(theta != 0.0, np.abs(theta), 1.0)
+    return int(np.argmin(np.sum(np.abs(hyp_theta - theta) / scale, axis=1)))
+
+
+@dataclass(frozen=True)
+class ThetaSegment:
+    """Ticks [k0, k1) of constant true θ of any model, its nearest hypothesis and the ticks
+    from k0 to its identification, jointly (``to_p90``) and per parameter: ``parameter_p90
+    [p]`` is the first tick at which the posterior mass of the hypotheses that share the
+    true hypothesis's value of parameter p is >= 0.9."""
+
+    k0: int
+    k1: int
+    theta: tuple[float, ...]
+    true_index: int
+    to_largest: int | None
+    to_p90: int | None
+    parameter_p90: tuple[int | None, ...]
+
+
+def theta_segments(theta_true: Array, posterior: Array, hyp_theta: Array
+                   ) -> list[ThetaSegment]:
+    """The stretches of constant ``theta_true (S, P)`` with the identification ticks of the
+    mean posterior ``posterior (S, H)`` over the bank ``hyp_theta (H, P)``."""
+    S = theta_true.shape[0]
+    change = np.any(theta_true[1:] != theta_true[:-1], axis=1)
+    starts = [0, *(np.flatnonzero(change) + 1).tolist()]
+    out = []
+    for k0, k1 in zip(starts, [*starts[1:], S], strict=True):
+        theta = theta_true[k0]
+        i = nearest_theta(theta, hyp_theta)
+        p = posterior[k0:k1]
+        others = np.delete(p, i, axis=1)
+        k_large = first_tick(p[:, i] > (others.max(axis=1) if others.shape[1] else -np.inf))
+        per = tuple(first_tick(p[:, hyp_theta[:, j] == hyp_theta[i, j]].sum(axis=1) >= 0.9)
+                    for j in range(hyp_theta.shape[1]))
+        out.append(ThetaSegment(k0, k1, tuple(float(v) for v in theta), i, k_large,
+                                first_tick(p[:, i] >= 0.9), per))
     return out
 
 

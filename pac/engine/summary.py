@@ -62,6 +62,64 @@ def segment_report(sc: Scenario, arrays: dict[str, Array]) -> list[dict[str, Any
     return out
 
 
+def theta_segment_report(sc: Scenario, arrays: dict[str, Array]) -> list[dict[str, Any]]:
+    """:func:`segment_report` of a model other than the paper's: the stretches of constant
+    true θ (:func:`pac.engine.outputs.theta_segments`), each with θ by name and, per
+    parameter, the time until the hypotheses holding its true value have posterior >= 0.9."""
+    kept = outputs.control_ticks(arrays["x_hat"])
+    mean_post = arrays["posterior"].mean(axis=0)
+    err = arrays["u"] - arrays["u_desired"]
+    hyp_theta = np.array([h.theta for h in sc.hypotheses])
+    names = sc.model.parameters
+    out = []
+    for seg in outputs.theta_segments(sc.true_theta(), mean_post, hyp_theta):
+        t0 = float(sc.t[seg.k0])
+
+        def since(k: int | None, k0: int = seg.k0, t0: float = t0) -> float | None:
+            return None if k is None else round(float(sc.t[k0 + k]) - t0, 10)
+
+        settled = (slice(seg.k0 + seg.to_p90, seg.k1) if seg.to_p90 is not None
+                   else slice(seg.k1, seg.k1))
+        seg_kept = kept[seg.k0:seg.k1]
+        end = np.flatnonzero(seg_kept)
+        i = seg.true_index
+        out.append({
+            "t_start_s": round(t0, 10), "J_true": None, "C_true": None, "true_index": i,
+            "true_id": sc.hypothesis_ids[i], "time_to_largest_s": since(seg.to_largest),
+            "time_to_p90_s": since(seg.to_p90),
+            "theta_true": dict(zip(names, seg.theta, strict=True)),
+            "parameters": {p: {"true": seg.theta[j], "nearest": float(hyp_theta[i, j]),
+                               "time_to_p90_s": since(seg.parameter_p90[j])}
+                           for j, p in enumerate(names)},
+            "mean_posterior_true_end": (float(mean_post[seg.k0 + end[-1], i]) if end.size
+                                        else None),
+            "control_rms_error_vs_known_J_after_p90_V":
+                outputs.rms(_over(err[:, settled], kept[settled])),
+            "skipped_ticks": int(seg_kept.size - seg_kept.sum()),
+        })
+    return out
+
+
+def model_report(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.bool_]
+                 ) -> dict[str, Any]:
+    """The ``model`` entry of a model other than the paper's: the family, its parameters and
+    states with their units, and the reference state's errors in its unit (eq. 10 for the
+    estimate; the true state against the command)."""
+    fam, r = sc.model, sc.model.reference_index
+    x, xh = arrays["x_true"], arrays["x_hat"]
+    mse_k = np.mean((_over(x, kept)[..., r] - _over(xh, kept)[..., r]) ** 2, axis=0)
+    return {
+        "factory": fam.factory, "truth": fam.truth,
+        "parameters": dict(zip(fam.parameters, fam.parameter_units, strict=True)),
+        "nominal": dict(zip(fam.parameters, fam.nominal, strict=True)),
+        "states": list(fam.states), "units": list(fam.state_units),
+        "reference": fam.reference,
+        "reference_estimate_mse": float(np.mean(mse_k)) if mse_k.size else None,
+        "reference_rms_error_vs_command": float(np.sqrt(np.mean(
+            (x[..., r] - arrays["psi_cmd"]) ** 2))),
+    }
+
+
 def summarize(
     sc: Scenario,
     arrays: dict[str, Array],
@@ -76,6 +134,9 @@ def summarize(
     x, xh = arrays["x_true"], arrays["x_hat"]
     kept = outputs.control_ticks(arrays["x_hat"])
     skipped = int(kept.size - kept.sum())
+    if sc.model.factory != "auv-heading":
+        return _clean(_summary_of_model(sc, arrays, kept, engine=engine, mc=mc, seed=seed,
+                                        wall_s=wall_s, costs=costs, extra=extra))
     mse_k = np.mean((_over(x, kept)[..., 0] - _over(xh, kept)[..., 0]) ** 2, axis=0)  # eq. (10)
     u_err = _over(arrays["u"], kept) - _over(arrays["u_desired"], kept)
     out: dict[str, Any] = {
@@ -110,6 +171,44 @@ def summarize(
     if extra:
         out.update(extra)
     return _clean(out)
+
+
+def _summary_of_model(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.bool_], *,
+                      engine: str, mc: int, seed: int, wall_s: float,
+                      costs: dict[str, Array] | None, extra: dict[str, Any] | None
+                      ) -> dict[str, Any]:
+    """The summary of a model other than the paper's: the same keys, θ by name where the
+    paper's has J and C, the heading's errors null and the reference state's in ``model``."""
+    skipped = int(kept.size - kept.sum())
+    u_err = _over(arrays["u"], kept) - _over(arrays["u_desired"], kept)
+    names = sc.model.parameters
+    out: dict[str, Any] = {
+        "scenario": sc.name, "engine": engine, "mc": mc, "steps": sc.steps, "dt_s": sc.dt,
+        "seed": seed, "wall_s": wall_s,
+        "hypotheses": [{"id": h.id, "J": None, "C": None,
+                        "theta": dict(zip(names, h.theta, strict=True))}
+                       for h in sc.hypotheses],
+        "segments": theta_segment_report(sc, arrays),
+        "ticks_without_control": skipped,
+        "heading_estimate_mse_deg2": None,
+        "control_rms_error_vs_known_J_V": outputs.rms(u_err),
+        "skipped_ticks": {"heading_estimate_mse_deg2": skipped,
+                          "control_rms_error_vs_known_J_V": skipped,
+                          "heading_rms_error_vs_command_deg": 0, "cost": 0},
+        "posterior_floor": sc.floor,
+        "model": model_report(sc, arrays, kept),
+    }
+    if costs:
+        out["cost"] = {
+            name: {"mean": float(np.mean(c)), "std": float(np.std(c))} for name, c in costs.items()
+        }
+        for name in ("adaptive", "nominal_J0"):
+            if name in costs and "known_J" in costs:
+                out["cost"][f"{name}_over_known_J"] = float(
+                    np.mean(costs[name]) / np.mean(costs["known_J"]))
+    if extra:
+        out.update(extra)
+    return out
 
 
 def _clean(obj: Any) -> Any:

@@ -34,11 +34,10 @@ def reference_run(sc: scenario.Scenario, x0, w, v):
 
     def theta(J: float, C: float) -> bank.FilterBank:
         if (J, C) not in offline:
-            offline[(J, C)] = bank.build(sc, np.full((1, S), J), np.full((1, S), C))
+            offline[(J, C)] = bank.build(sc, np.full((1, S, 2), (J, C)))
         return offline[(J, C)]
 
-    J_true, C_true = sc.true_parameters()
-    truth = bank.build(sc, J_true[None], C_true[None])  # the known-J filter's model and gains
+    truth = bank.build(sc, sc.true_theta()[None])  # the known-J filter's model and gains
     state = moving.BankState.initial(sc.hypotheses)
     filt = [(np.array(sc.x0_hat, dtype=float), np.array(sc.P0, dtype=float))
             for _ in state.slots]
@@ -180,7 +179,7 @@ def x_end(sc, sim, seed):
     """x(S) of every run from x(S − 1), u(S − 1) and the last plant noise (the truth's model)."""
     noise = draw_noise(sc, seed, sim["u"].shape[0])
     J, C = sc.true_parameters()
-    fb = bank.build(sc, J[None, -1:], C[None, -1:])
+    fb = bank.build(sc, np.stack([J, C], axis=-1)[None, -1:])
     x = sim["x_true"][:, -1] @ fb.Phi[0, 0].T + sim["u"][:, -1:] * fb.G[0, 0] + noise.w[:, -1]
     return x[:, None]
 

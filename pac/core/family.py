@@ -1,0 +1,357 @@
+"""A scenario of any model family (docs/models.md): the ``[model]``, ``[plant]``, ``[[truth]]``
+and ``[hypotheses]`` tables of a model other than the paper's, the models every hypothesis
+gets from its factory, and the checks made at load: shapes, a structure (states, G, H) shared
+by every hypothesis, controllability and observability of each discretized hypothesis.
+
+The paper's scenarios do not come here (:func:`pac.core.scenario.from_dict` reads them);
+:func:`models` serves both.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pac.core import checks, linear_model, model
+from pac.core.linear_model import LinearModel, ModelError
+from pac.core.moving import BankRule
+from pac.core.scenario import (
+    _TABLES,
+    DEFAULT_SUBSTEPS,
+    Q_MAX,
+    R_MAX,
+    R_MIN,
+    Hypothesis,
+    ModelFamily,
+    Scenario,
+    ScenarioError,
+    Segment,
+    _command,
+    _get,
+    _nonneg,
+    _numbers,
+    _posterior,
+    check_ticks,
+)
+
+Array = NDArray[np.float64]
+
+#: Keys of another model's [plant] table that are pac's, not the factory's.
+_PLANT_OWN = ("u_max", "truth", "substeps")
+
+
+def _base(source: str) -> Path | None:
+    """The folder a ``file.py:function`` spec is relative to: the scenario file's."""
+    if not source or source.startswith("builtin:"):
+        return None
+    return Path(source).resolve().parent
+
+
+@functools.lru_cache(maxsize=64)
+def factory_of(spec: str, base: str) -> linear_model.Factory:
+    """The factory ``spec`` names (resolved once per spec and folder)."""
+    fn: linear_model.Factory = linear_model.resolve(spec, "model.factory",
+                                                    Path(base) if base else None)
+    return fn
+
+
+@functools.lru_cache(maxsize=64)
+def truth_of(spec: str, base: str) -> linear_model.Derivative:
+    """The nonlinear truth ``spec`` names (resolved once per spec and folder)."""
+    fn: linear_model.Derivative = linear_model.resolve(
+        spec, "plant.truth", Path(base) if base else None, linear_model.BUILTIN_TRUTHS)
+    return fn
+
+
+def model_of(sc: Scenario, theta: tuple[float, ...], where: str = "theta") -> LinearModel:
+    """The continuous model of θ = ``theta`` (the values of the family's parameters)."""
+    fam = sc.model
+    return linear_model.call_factory(factory_of(fam.factory, fam.base), fam.factory,
+                                     fam.theta(theta), sc.plant_table(), where)
+
+
+def models(sc: Scenario, thetas: Array) -> tuple[Array, Array]:
+    """Continuous (A (U, n, n), B (U, n)) of every row of ``thetas (U, P)``."""
+    ms = [model_of(sc, tuple(row)) for row in thetas]
+    return np.stack([m.A for m in ms]), np.stack([m.B[:, 0] for m in ms])
+
+
+def noise_input(sc: Scenario) -> Array:
+    """G (n, q): the plant noise's channels."""
+    return np.array(sc.model.noise_input, dtype=float)
+
+
+def noise_covariance(sc: Scenario) -> Array:
+    """Q_d = G Q Gᵀ (n, n): the plant noise of one tick (docs/model-assumptions.md), Q the
+    scalar ``noise.Q`` (times the identity over G's columns) or its matrix."""
+    G = noise_input(sc)
+    if sc.Q_matrix is None:
+        out: Array = sc.Q * (G @ G.T)
+        return out
+    qd: Array = G @ np.array(sc.Q_matrix) @ G.T
+    return qd
+
+
+def with_truth(fam: ModelFamily, spec: Any, substeps: Any, extra: Mapping[str, Any],
+               source: str) -> ModelFamily:
+    """``fam`` with the nonlinear truth ``[plant] truth`` (checked to resolve), its RK4
+    ``substeps`` per tick and the other ``[plant]`` keys it reads."""
+    spec = checks.string(spec, "plant.truth")
+    steps = checks.integer(substeps, "plant.substeps", ge=1, le=10_000)
+    base = _base(source)
+    with checks.reported_as(ScenarioError):
+        try:
+            truth_of(spec, str(base or ""))
+        except ModelError as exc:
+            raise checks.FieldError(str(exc), "plant.truth") from None
+    plant = {**fam.plant_table, **{k: _plant_value(v, f"plant.{k}") for k, v in extra.items()}}
+    return replace(fam, truth=spec, substeps=steps, plant=tuple(plant.items()),
+                   base=str(base or ""))
+
+
+def _plant_value(v: Any, path: str) -> Any:
+    if isinstance(v, bool) or not isinstance(v, int | float | str):
+        raise checks.invalid(path, v, "must be a number or a string")
+    return float(v) if isinstance(v, int | float) else v
+
+
+def _weight(v: Any, path: str, n: int) -> float | tuple[tuple[float, ...], ...]:
+    """A cost weight: a number >= 0, or an n × n symmetric positive semi-definite matrix."""
+    if not isinstance(v, list):
+        return _nonneg(v, path)
+    W = _square(v, path, n)
+    if not np.allclose(W, W.T) or np.min(np.linalg.eigvalsh(0.5 * (W + W.T))) < -1e-12:
+        raise checks.invalid(path, v, "must be symmetric positive semi-definite")
+    return tuple(tuple(float(x) for x in row) for row in W)
+
+
+def _square(v: Any, path: str, n: int) -> Array:
+    if not isinstance(v, list) or len(v) != n:
+        raise checks.invalid(path, v, f"must be a {n}x{n} matrix")
+    M = np.array([_numbers(r, f"{path}[{i}]") for i, r in enumerate(v)])
+    if M.shape != (n, n):
+        raise checks.invalid(path, v, f"must be a {n}x{n} matrix")
+    return M
+
+
+def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Scenario:
+    """The :class:`Scenario` of a file whose ``[model] factory`` is not the paper's."""
+    invalid, positive, required = checks.invalid, checks.positive, checks.required
+    spec = model_t["factory"]
+    base = _base(source)
+
+    name = str(data.get("name", Path(source).stem or "scenario"))
+    dt = positive(_get(data, "dt"), "dt")
+    duration = positive(_get(data, "duration"), "duration")
+    if duration < dt:
+        raise invalid("duration", duration, f"shorter than dt = {dt!r}")
+    check_ticks(duration, dt)
+
+    params_raw = required(model_t, "parameters", "model")
+    if not isinstance(params_raw, dict) or not params_raw:
+        raise invalid("model.parameters", params_raw,
+                      "must be a table of the parameters' names and units: { J = \"kg m^2\" }")
+    names = tuple(params_raw)
+    for p, unit in params_raw.items():
+        if not p.isidentifier() or p == "ids":
+            raise invalid("model.parameters", p, "a name must be an identifier other than ids")
+        if not isinstance(unit, str):
+            raise invalid(f"model.parameters.{p}", unit, "must be its unit, as a string")
+    units = tuple(str(u) for u in params_raw.values())
+
+    plant_raw = checks.table(data.get("plant", {}), "plant",
+                             set(data.get("plant", {})) if isinstance(data.get("plant"), dict)
+                             else set())
+    u_max = positive(plant_raw["u_max"], "plant.u_max") if "u_max" in plant_raw else None
+    plant = {k: _plant_value(v, f"plant.{k}") for k, v in plant_raw.items()
+             if k not in _PLANT_OWN}
+
+    hyp = checks.table(data.get("hypotheses", {}), "hypotheses", {*names, "ids"})
+    lists = [_numbers(required(hyp, p, "hypotheses"), f"hypotheses.{p}") for p in names]
+    # the first parameter fastest, as J in the paper's J × C grid
+    grid = [tuple(reversed(g)) for g in itertools.product(*reversed(lists))]
+    if len(set(grid)) != len(grid):
+        dup = next(g for g in grid if grid.count(g) > 1)
+        raise ScenarioError("'hypotheses': duplicate hypothesis "
+                            f"{dict(zip(names, dup, strict=True))}")
+    ids = hyp.get("ids", [f"h{i + 1}" for i in range(len(grid))])
+    if not isinstance(ids, list) or len(ids) != len(grid):
+        raise invalid("hypotheses.ids", ids, f"must list {len(grid)} ids")
+    for i, wid in enumerate(ids):
+        checks.identifier(wid, f"hypotheses.ids[{i}]")
+    if len(set(ids)) != len(ids):
+        raise invalid("hypotheses.ids", ids, "duplicate id")
+    hypotheses = tuple(Hypothesis(i, theta=g) for i, g in zip(ids, grid, strict=True))
+
+    truth_raw = _get(data, "truth")
+    if not isinstance(truth_raw, list) or not truth_raw:
+        raise invalid("truth", truth_raw, "must be a list of [[truth]] tables")
+    truth = []
+    for i, seg in enumerate(truth_raw):
+        where = f"truth[{i}]"
+        checks.table(seg, where, {"t_start", *names})
+        t_raw = seg.get("t_start", 0.0) if i == 0 else required(seg, "t_start", where)
+        t0 = _nonneg(t_raw, f"{where}.t_start")
+        if t0 >= duration:
+            raise invalid(f"{where}.t_start", t0, f"outside the run (duration {duration})")
+        theta = linear_model.check_parameters({k: v for k, v in seg.items() if k != "t_start"},
+                                              names, where)
+        truth.append(Segment(t0, theta=tuple(theta.values())))
+    for i in range(1, len(truth)):
+        if truth[i].t_start <= truth[i - 1].t_start:
+            raise invalid(f"truth[{i}].t_start", truth[i].t_start, "must increase")
+
+    if "nominal" in model_t:
+        nominal_t = model_t["nominal"]
+        if not isinstance(nominal_t, dict):
+            raise invalid("model.nominal", nominal_t, "must be a table name = value")
+        nominal = tuple(linear_model.check_parameters(nominal_t, names, "model.nominal")
+                        .values())
+    else:  # the middle of each list: the design point of a bank around it
+        nominal = tuple(values[(len(values) - 1) // 2] for values in lists)
+
+    fam = ModelFamily(factory=spec, parameters=names, parameter_units=units,
+                      plant=tuple(plant.items()), base=str(base or ""), nominal=nominal)
+    with checks.reported_as(ScenarioError):
+        try:
+            factory_of(spec, fam.base)
+        except ModelError as exc:
+            raise checks.FieldError(str(exc), "model.factory") from None
+    fam = _structure(fam, spec, plant, hypotheses, truth, nominal, dt)
+    if "truth" in plant_raw:
+        fam = with_truth(fam, plant_raw["truth"],
+                         plant_raw.get("substeps", DEFAULT_SUBSTEPS), {}, source)
+    elif "substeps" in plant_raw:
+        raise invalid("plant.substeps", plant_raw["substeps"], "needs plant.truth")
+    n, q = fam.n, len(fam.noise_input[0])
+
+    noise = checks.table(data.get("noise", {}), "noise", _TABLES["noise"])
+    Q_raw = _get(noise, "noise.Q")
+    Q_matrix = None
+    if isinstance(Q_raw, list):
+        Qm = _square(Q_raw, "noise.Q", q)
+        if not np.allclose(Qm, Qm.T) or np.min(np.linalg.eigvalsh(0.5 * (Qm + Qm.T))) < -1e-12:
+            raise invalid("noise.Q", Q_raw, "must be symmetric positive semi-definite")
+        if np.max(np.abs(Qm)) > Q_MAX:
+            raise invalid("noise.Q", Q_raw, f"entries must be <= {Q_MAX:g}")
+        Q, Q_matrix = math.nan, tuple(tuple(float(x) for x in r) for r in Qm)
+    else:
+        Q = checks.number(Q_raw, "noise.Q", ge=0.0, le=Q_MAX)
+    R = checks.number(_get(noise, "noise.R"), "noise.R", ge=R_MIN, le=R_MAX)
+
+    init = checks.table(data.get("initial", {}), "initial", _TABLES["initial"])
+    x0 = _numbers(init.get("x0_hat", [0.0] * n), "initial.x0_hat")
+    if len(x0) != n:
+        raise invalid("initial.x0_hat", x0, f"must have {n} entries ({', '.join(fam.states)})")
+    P0 = (_square(init["P0"], "initial.P0", n) if "P0" in init else np.eye(n))
+    if not np.allclose(P0, P0.T) or np.min(np.linalg.eigvalsh(0.5 * (P0 + P0.T))) < -1e-12:
+        raise invalid("initial.P0", init.get("P0"),
+                      "covariance must be symmetric positive semi-definite")
+
+    cost = checks.table(data.get("cost", {}), "cost", _TABLES["cost"])
+    terminal = _weight(_get(cost, "cost.terminal"), "cost.terminal", n)
+    state_w = _weight(_get(cost, "cost.state"), "cost.state", n)
+    control_w = positive(_get(cost, "cost.control"), "cost.control")
+    horizon = checks.choice(_get(cost, "cost.horizon"), "cost.horizon", ("finite", "steady"))
+
+    post = checks.table(data.get("posterior", {}), "posterior", _TABLES["posterior"])
+    floor, switch = _posterior(post, len(hypotheses))
+    limit, wave, command = _command(
+        checks.table(data.get("command", {}), "command", _TABLES["command"]), duration)
+    bank_t = checks.table(data.get("bank", {}), "bank", _TABLES["bank"])
+    if checks.boolean(_get(bank_t, "bank.moving"), "bank.moving"):
+        raise invalid("bank.moving", True, f"the moving bank steps the paper's J and C; "
+                      f"model.factory {spec!r} has a fixed bank only (docs/models.md)")
+
+    nan = math.nan
+    return Scenario(
+        name=name, dt=dt, duration=duration, T=nan, C=nan, gain=nan, J_nominal=nan,
+        Q=Q, R=R, x0_hat=tuple(x0), P0=tuple(tuple(float(v) for v in row) for row in P0),
+        hypotheses=hypotheses, truth=tuple(truth), command=command,
+        floor=floor, switch_probability=switch, terminal_weight=terminal,
+        state_weight=state_w, control_weight=control_w, horizon=horizon,
+        u_max=u_max, command_limit=limit, square_wave=wave, bank=BankRule(),
+        description=str(_get(data, "description")), source=source, model=fam,
+        Q_matrix=Q_matrix,
+    )
+
+
+def _structure(fam: ModelFamily, spec: str, plant: Mapping[str, Any],
+               hypotheses: tuple[Hypothesis, ...], truth: list[Segment],
+               nominal: tuple[float, ...], dt: float) -> ModelFamily:
+    """``fam`` with the structure of its models, after the checks of the module docstring:
+    every hypothesis's, truth segment's and the nominal model."""
+    factory = factory_of(spec, fam.base)
+    first: LinearModel | None = None
+
+    def check(theta: tuple[float, ...], where: str, hypothesis: bool) -> None:
+        nonlocal first
+        try:
+            m = linear_model.call_factory(factory, spec, fam.theta(theta), plant, where)
+        except ModelError as exc:
+            raise checks.FieldError(str(exc), "model.factory") from None
+        if first is None:
+            first = m
+        else:
+            for attr in ("states", "units", "reference"):
+                if getattr(m, attr) != getattr(first, attr):
+                    raise checks.FieldError(
+                        f"{where} {fam.theta(theta)}: model.factory {spec!r} returned "
+                        f"{attr} {getattr(m, attr)!r}, the first model "
+                        f"{getattr(first, attr)!r}: every model must share them",
+                        "model.factory")
+            for attr in ("G", "H"):
+                if getattr(m, attr).shape != getattr(first, attr).shape or not np.array_equal(
+                        getattr(m, attr), getattr(first, attr)):
+                    raise checks.FieldError(
+                        f"{where} {fam.theta(theta)}: model.factory {spec!r} returned "
+                        f"{attr} = {getattr(m, attr).tolist()}, the first model "
+                        f"{getattr(first, attr).tolist()}: the noise input G and the "
+                        "measurement H must not depend on the parameters", "model.factory")
+        if hypothesis:
+            Phi, Gam = model.discretize_zoh(m.A, m.B[:, 0], dt)
+            if not linear_model.controllable(Phi, Gam):
+                raise checks.FieldError(
+                    f"{where} {fam.theta(theta)}: not controllable from u at dt = {dt!r} "
+                    "(rank [Γ, ΦΓ, …] < n): its LQ controller cannot steer every state",
+                    "hypotheses")
+            if not linear_model.observable(Phi, m.H):
+                raise checks.FieldError(
+                    f"{where} {fam.theta(theta)}: not observable from y = Hx at dt = {dt!r} "
+                    "(rank [H; HΦ; …] < n): its Kalman filter cannot estimate every state",
+                    "hypotheses")
+
+    for h in hypotheses:
+        check(h.theta, f"hypothesis {h.id!r}", True)
+    for i, seg in enumerate(truth):
+        check(seg.theta, f"truth[{i}]", False)
+    check(nominal, "model.nominal", True)
+    assert first is not None
+    return replace(fam, states=first.states, state_units=first.units, reference=first.reference,
+                   noise_input=tuple(tuple(float(x) for x in r) for r in first.G),
+                   measurement=tuple(float(x) for x in first.H[0]))
+
+
+def nonlinear_step(sc: Scenario) -> Callable[[Array, Array, Array], Array]:
+    """x(k+1) without noise of the nonlinear truth: ``step(x (..., n), u (...), theta (P,))``,
+    ``substeps`` RK4 steps of dt (:func:`pac.core.linear_model.rk4`)."""
+    fam = sc.model
+    assert fam.truth is not None
+    dxdt = truth_of(fam.truth, fam.base)
+    plant = sc.plant_table()
+
+    def step(x: Array, u: Array, theta: Array) -> Array:
+        th = fam.theta(tuple(theta))
+        return linear_model.rk4(lambda x_, u_: np.asarray(dxdt(x_, u_, th, plant), dtype=float),
+                                x, u, sc.dt, fam.substeps)
+
+    return step
+
