@@ -37,7 +37,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     sc = scenario.load(args.scenario)
     if args.action == "show":
-        print(scenario.to_toml(sc), end="")
+        # another model's file is its own record (its [plant] and [hypotheses] are its own)
+        text = scenario.to_toml(sc) if sc.model.is_paper else scenario.file_text(args.scenario)
+        print(text, end="")
     else:
         print(check_line(args.scenario, sc))
     return 0

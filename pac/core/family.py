@@ -48,9 +48,10 @@ Array = NDArray[np.float64]
 _PLANT_OWN = ("u_max", "truth", "substeps")
 
 
-def _base(source: str) -> Path | None:
-    """The folder a ``file.py:function`` spec is relative to: the scenario file's."""
-    if not source or source.startswith("builtin:"):
+def _base(source: str, spec: str) -> Path | None:
+    """The folder a ``file.py:function`` spec is relative to: the scenario file's (None for
+    another spec, which names the same function from anywhere)."""
+    if not source or source.startswith("builtin:") or ".py:" not in spec:
         return None
     return Path(source).resolve().parent
 
@@ -106,7 +107,7 @@ def with_truth(fam: ModelFamily, spec: Any, substeps: Any, extra: Mapping[str, A
     ``substeps`` per tick and the other ``[plant]`` keys it reads."""
     spec = checks.string(spec, "plant.truth")
     steps = checks.integer(substeps, "plant.substeps", ge=1, le=10_000)
-    base = _base(source)
+    base = _base(source, spec)
     with checks.reported_as(ScenarioError):
         try:
             truth_of(spec, str(base or ""))
@@ -114,7 +115,7 @@ def with_truth(fam: ModelFamily, spec: Any, substeps: Any, extra: Mapping[str, A
             raise checks.FieldError(str(exc), "plant.truth") from None
     plant = {**fam.plant_table, **{k: _plant_value(v, f"plant.{k}") for k, v in extra.items()}}
     return replace(fam, truth=spec, substeps=steps, plant=tuple(plant.items()),
-                   base=str(base or ""))
+                   truth_base=str(base or ""))
 
 
 def _plant_value(v: Any, path: str) -> Any:
@@ -146,7 +147,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
     """The :class:`Scenario` of a file whose ``[model] factory`` is not the paper's."""
     invalid, positive, required = checks.invalid, checks.positive, checks.required
     spec = model_t["factory"]
-    base = _base(source)
+    base = _base(source, spec)
 
     name = str(data.get("name", Path(source).stem or "scenario"))
     dt = positive(_get(data, "dt"), "dt")
@@ -345,7 +346,7 @@ def nonlinear_step(sc: Scenario) -> Callable[[Array, Array, Array], Array]:
     ``substeps`` RK4 steps of dt (:func:`pac.core.linear_model.rk4`)."""
     fam = sc.model
     assert fam.truth is not None
-    dxdt = truth_of(fam.truth, fam.base)
+    dxdt = truth_of(fam.truth, fam.truth_base)
     plant = sc.plant_table()
 
     def step(x: Array, u: Array, theta: Array) -> Array:

@@ -84,9 +84,10 @@ class ModelFamily:
     """What ``[model]`` and ``[plant]`` say of the model (docs/models.md): the ``factory``
     spec, the ``parameters`` of θ with their ``parameter_units``, the ``plant`` table the
     factory receives (name -> value, in file order), the folder ``base`` a file spec is
-    relative to, an optional nonlinear ``truth`` spec integrated with ``substeps`` RK4 steps
-    per tick, the ``nominal`` θ (the nominal controller's), and the structure every
-    hypothesis shares, checked at load: the states' names and units, the reference state,
+    relative to (``truth_base`` for the truth's; "" for a spec that is not a file), an
+    optional nonlinear ``truth`` spec integrated with ``substeps`` RK4 steps per tick, the
+    ``nominal`` θ (the nominal controller's), and the structure every hypothesis shares,
+    checked at load: the states' names and units, the reference state,
     the plant-noise input ``noise_input`` G (n × q) and the measurement row H (n)."""
 
     factory: str = PAPER_FACTORY
@@ -95,6 +96,7 @@ class ModelFamily:
     plant: tuple[tuple[str, Any], ...] = ()
     base: str = ""
     truth: str | None = None
+    truth_base: str = ""
     substeps: int = 10
     nominal: tuple[float, ...] = ()
     states: tuple[str, ...] = ("heading", "rate", "acceleration")
@@ -436,6 +438,14 @@ def load(spec: str | Path, duration: float | None = None) -> Scenario:
     another ``duration`` (see :meth:`Scenario.with_duration`)."""
     sc = _load(spec)
     return sc if duration is None else sc.with_duration(duration)
+
+
+def file_text(spec: str | Path) -> str:
+    """The text of the scenario file ``spec`` names (a built-in name or a path)."""
+    path = Path(spec)
+    if path.suffix == ".toml" or path.exists():
+        return path.read_text()
+    return resources.files("pac.core.scenarios").joinpath(f"{spec}.toml").read_text()
 
 
 def _load(spec: str | Path) -> Scenario:

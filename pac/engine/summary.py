@@ -192,6 +192,7 @@ def _summary_of_model(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.b
         "ticks_without_control": skipped,
         "heading_estimate_mse_deg2": None,
         "control_rms_error_vs_known_J_V": outputs.rms(u_err),
+        "heading_rms_error_vs_command_deg": None,
         "skipped_ticks": {"heading_estimate_mse_deg2": skipped,
                           "control_rms_error_vs_known_J_V": skipped,
                           "heading_rms_error_vs_command_deg": 0, "cost": 0},

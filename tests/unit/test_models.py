@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 import scipy.linalg
+from conftest import assert_valid_summary
 
 import pac
 from pac.cli.main import main
@@ -117,6 +118,7 @@ def test_the_dc_motor_example_runs_from_a_temporary_folder(tmp_path: Path,
                  "--out", str(out)])
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
+    assert_valid_summary(summary)
     with np.load(out / "runs.npz") as data:
         arrays = {k: data[k] for k in data.files}
     assert summary["model"]["states"] == ["angle", "rate"]

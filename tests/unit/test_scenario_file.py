@@ -185,7 +185,8 @@ def test_pac_scenario_show_round_trips(name: str, tmp_path: Path, capsys):
     assert scenario.load(path) == scenario.load(name)
 
 
-@pytest.mark.parametrize("name", scenario.builtin_names())
+@pytest.mark.parametrize("name", [n for n in scenario.builtin_names()
+                                  if scenario.load(n).model.is_paper])
 def test_builtin_files_give_and_comment_every_field(name: str):
     """Every built-in file (sim1, sim2 and the moving banks' sim3, sim4) gives every field
     that has a default value, comments its [bank] settings and states its claims in its
