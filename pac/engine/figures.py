@@ -115,6 +115,9 @@ class _Data:
     grid_columns: int  # values of J in a J × C grid of 2 or more values of C, else 0
     meta: str
     kept: NDArray[np.bool_]  # (S,) the ticks that had a control (outputs.control_ticks)
+    #: the reference state (the heading for the paper's model): index, name and unit, from
+    #: the summary's ``model`` of another model (docs/models.md)
+    reference: tuple[int, str, str] = (0, "heading", "deg")
 
     @property
     def gaps(self) -> str | None:
@@ -281,6 +284,15 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
         shown, labels = (True, False), [f"hypothesis {i}" for i in range(H)]
     if "bank_J" in arrays:  # a moving bank: a column is a slot, whose θ changes
         labels = [f"slot {i}" for i in range(H)]
+    model = summary.get("model")
+    reference = (0, "heading", "deg")
+    if isinstance(model, dict):  # another model: its parameters, states and units
+        hyps = summary.get("hypotheses") or []
+        if len(hyps) == H:
+            labels = [_theta_label(h.get("theta", {}), model["parameters"], hyps)
+                      for h in hyps]
+        i = model["states"].index(model["reference"])
+        reference = (i, model["reference"], model["units"][i])
     if H <= 10:
         colors: list[Any] = [f"C{i}" for i in range(H)]
     else:
@@ -296,7 +308,16 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
     return _Data(arrays=arrays, t=t, mc=mc, segments=_segments(arrays, summary, t),
                  hyp_labels=labels, hyp_colors=colors, shown=shown,
                  grid_columns=grid_columns, meta=" · ".join(parts),
-                 kept=outputs.control_ticks(arrays["x_hat"]))
+                 kept=outputs.control_ticks(arrays["x_hat"]), reference=reference)
+
+
+def _theta_label(theta: dict[str, float], units: dict[str, str],
+                 hyps: list[dict[str, Any]], sign: str = "=") -> str:
+    """"J = 0.01 kg m^2": the parameters that vary across the bank ``hyps`` (the first one
+    when none does), with their units."""
+    varying = [p for p in units if len({h.get("theta", {}).get(p) for h in hyps}) > 1]
+    return ", ".join(f"{p} {sign} {float(theta[p]):g} {units[p]}".rstrip()
+                     for p in (varying or list(units)[:1]) if p in theta)
 
 
 def _varying(J: NDArray[np.float64], C: NDArray[np.float64]) -> tuple[bool, bool]:
@@ -412,7 +433,10 @@ def _mark_segments(ax: Axes, d: _Data, annotate: bool = False) -> None:
     for seg in d.segments[1:]:
         ts = float(seg["t_start_s"])
         ax.axvline(ts, color=C_SEG, linestyle=":", linewidth=1.3, zorder=1)
-        label = _parameters(seg.get("J_true"), seg.get("C_true"), d.shown, sign="→")
+        theta = seg.get("theta_true")
+        label = (", ".join(f"{k} → {float(v):g}" for k, v in theta.items())
+                 if isinstance(theta, dict)
+                 else _parameters(seg.get("J_true"), seg.get("C_true"), d.shown, sign="→"))
         if annotate and label:
             ax.annotate(label, xy=(ts, 1.0), xycoords=trans, xytext=(4, -4),
                         textcoords="offset points", ha="left", va="top", fontsize=8.5,
@@ -584,45 +608,47 @@ def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
 
 
 def _orientation(ax: Axes, d: _Data, main: bool) -> Series:
-    t = d.t
-    x, xh, cmd = d.arrays["x_true"][0, :, 0], d.arrays["x_hat"][0, :, 0], d.arrays["psi_cmd"]
-    ax.plot(t, cmd, color=C_CMD, linewidth=1.2, linestyle="--", label="command ψ_cmd")
-    ax.plot(t, x, color=C_TRUE, linewidth=1.8, label="actual x1, run 0")
+    t, (r, name, unit) = d.t, d.reference
+    x, xh, cmd = d.arrays["x_true"][0, :, r], d.arrays["x_hat"][0, :, r], d.arrays["psi_cmd"]
+    cmd_label = "command ψ_cmd" if name == "heading" else f"{name} command"
+    ax.plot(t, cmd, color=C_CMD, linewidth=1.2, linestyle="--", label=cmd_label)
+    ax.plot(t, x, color=C_TRUE, linewidth=1.8, label=f"actual x{r + 1}, run 0")
     ax.plot(t, xh, color=C_ADAPT, linewidth=1.0, linestyle=(0, (4, 2)),
-            label="adaptive estimate x̂1, run 0")
+            label=f"adaptive estimate x̂{r + 1}, run 0")
     _mark_segments(ax, d)
     lo = float(min(np.min(x), np.min(cmd)))
     hi = float(max(np.max(x), np.max(cmd)))
     pad = 0.12 * (hi - lo or 1.0)
     ax.set_ylim(lo - pad, hi + 2.2 * pad)  # room for the legend above the curves
     if main:
-        ax.set_ylabel("heading (deg)")
+        ax.set_ylabel(f"{name} ({unit})")
         d.gaps_label(ax)
         ax.legend(loc="upper center", fontsize=8, framealpha=0.9, ncols=3)
     return [x, xh, cmd]
 
 
 def _orientation_mse(ax: Axes, d: _Data, main: bool) -> Series:
-    t = d.t
-    err2 = (d.arrays["x_true"][..., 0] - d.arrays["x_hat"][..., 0]) ** 2
+    t, (r, _, unit) = d.t, d.reference
+    err2 = (d.arrays["x_true"][..., r] - d.arrays["x_hat"][..., r]) ** 2
     mse = err2.mean(axis=0)  # NaN (a gap) at the ticks without control
     ax.plot(t, mse, color=C_ADAPT, linewidth=1.2,
-            label=f"mean over {d.mc} run{'s' if d.mc != 1 else ''} of (x1 − x̂1)², eq. (10)")
+            label=f"mean over {d.mc} run{'s' if d.mc != 1 else ''} of "
+                  f"(x{r + 1} − x̂{r + 1})², eq. (10)")
     kept = mse[d.kept]
     if kept.size:
         avg = float(np.mean(kept))
         ax.axhline(avg, color=C_MEAN, linestyle="--", linewidth=1.0,
-                   label=f"time average {avg:.3g} deg²")
+                   label=f"time average {avg:.3g} {unit}²")
     top = float(np.max(kept)) if kept.size else 1.0
     R = d.arrays.get("R")
     if R is not None and np.size(R) == 1:
         ax.axhline(float(R), color=C_CMD, linestyle=":", linewidth=1.2,
-                   label=f"R = {float(R):g} deg² (raw measurement)")
+                   label=f"R = {float(R):g} {unit}² (raw measurement)")
         top = max(top, float(R))
     _mark_segments(ax, d)
     ax.set_ylim(0.0, 1.15 * top if top > 0 else 1.0)
     if main:
-        ax.set_ylabel("mean square error (deg²)")
+        ax.set_ylabel(f"mean square error ({unit}²)")
         d.gaps_label(ax)
         ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     return [mse]
