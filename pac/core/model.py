@@ -10,6 +10,9 @@ The discrete model (paper eq. 3) is x(k+1) = Φ x(k) + G u(k) + w(k), with (Φ, 
 zero-order-hold discretization of (A, B) and w(k) scalar white noise of variance Q entering the
 acceleration channel, so that Q_d = Q·ΓΓᵀ (docs/model-assumptions.md). An optional actuator
 limit saturates the control the vehicle applies (:func:`saturate`).
+
+These matrices are the built-in family ``auv-heading`` (:func:`pac.core.vehicles.auv_heading`);
+:func:`discretize_zoh` discretizes any family's (:mod:`pac.core.linear_model`, docs/models.md).
 """
 
 from __future__ import annotations
