@@ -3,8 +3,8 @@ independent reference for a user model, the paper's scenarios bit-identical to t
 engine they come from, and the errors of bad factories and scenarios.
 
 References: the hand-written Kalman filter, Riccati recursion and Bayes update below, with
-scipy.linalg.expm for the zero-order hold (filterpy and python-control are not installed in
-the test environment: the from_statespace test runs only where python-control is); the
+scipy.linalg.expm for the zero-order hold, and python-control's StateSpace (the ``control``
+extra, in the test environment) for from_statespace; the
 digests of sim1–sim4 were printed by the engine before it took models as data (the command is
 in :data:`PAPER_DIGESTS`' comment).
 """
@@ -12,7 +12,6 @@ in :data:`PAPER_DIGESTS`' comment).
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import shutil
 import textwrap
@@ -231,8 +230,6 @@ def test_from_statespace_takes_the_documented_attributes():
         LinearModel.from_statespace(Sys(0.1))
 
 
-@pytest.mark.skipif(importlib.util.find_spec("control") is None,
-                    reason="python-control (the optional extra) is not installed")
 def test_from_statespace_of_a_python_control_system():
     import control
 
