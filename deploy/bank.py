@@ -35,8 +35,9 @@ RETIRE_TIMEOUT = 5.0
 #: dropped (a flood; the replicas repeat their Bank every 10 ticks).
 MAX_QUEUED = 4096
 
-#: Builds the process of a newcomer: (its slot, θ's and id's, its join tick k + 1) → spec.
-NewcomerSpec = Callable[[wire.BankSlot, int], ProcessSpec]
+#: Builds the process of a newcomer: (its id and θ, its join tick k + 1, the index of the slot
+#: it takes) → spec.
+NewcomerSpec = Callable[[wire.BankSlot, int, int], ProcessSpec]
 
 
 class BankFollower:
@@ -126,7 +127,8 @@ class BankFollower:
         added = move.added
         t0 = time.monotonic()
         try:
-            pid = self.supervisor.add(self.newcomer(wire.bank_slot(added), move.k + 1))
+            pid = self.supervisor.add(self.newcomer(wire.bank_slot(added), move.k + 1,
+                                                    move.index))
         except ValueError as exc:  # a process of that name exists: nothing started
             log.warning("bank move of tick %d: %s not started: %s", move.k, added.id, exc)
             return

@@ -125,11 +125,6 @@ class RunConfig:
     external: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        if self.scenario.bank.moving and self.secure is not None:
-            raise RunConfigError(
-                f"scenario {self.scenario.name!r} has a moving bank ([bank] moving = true) and "
-                f"--secure is set: a worker's identity is its certificate, and the hypotheses "
-                f"a moving bank adds (m1, m2, ...) have none; run it on the plain profile")
         ids = self.scenario.hypothesis_ids
         for wid in self.external:
             if wid not in ids:
@@ -228,9 +223,11 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
         router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,)),
                               vehicle=cfg.vehicle, secure=loop.secure)
         specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
+    ids = cfg.scenario.hypothesis_ids
     for wid in internal_workers(cfg):
-        specs.append(ProcessSpec(f"worker-{wid}",
-                                 (*pac, *worker_command.argv(WorkerConfig(loop, wid))),
+        slot = ids.index(wid) if loop.slot_keys else None  # its keys and certificate name it
+        worker = WorkerConfig(loop, wid, slot=slot)
+        specs.append(ProcessSpec(f"worker-{wid}", (*pac, *worker_command.argv(worker)),
                                  group="worker", ident=wid))
     for name in spare_names(cfg):
         specs.append(ProcessSpec(name, (*pac, *worker_command.argv(WorkerConfig(loop, None))),
@@ -268,7 +265,7 @@ def hub_config(cfg: RunConfig) -> BusConfig:
     if cfg.secure is None:
         return bus
     security.require(cfg.secure, security.mesh_identities(
-        cfg.scenario.hypothesis_ids, cfg.fusion_ids, router=cfg.router))  # fail up front
+        cfg.loop().worker_key_ids, cfg.fusion_ids, router=cfg.router))  # fail up front
     return security.secure(bus, cfg.secure, security.OBSERVER, cfg.vehicle)
 
 
@@ -386,13 +383,16 @@ class DistributedRun:
             self.tick = m.k
             self._tick_event.set()
 
-    def newcomer_spec(self, added: wire.BankSlot, join_tick: int) -> ProcessSpec:
-        """A moving bank's newcomer on this run's mesh (:mod:`pac.deploy.bank`)."""
+    def newcomer_spec(self, added: wire.BankSlot, join_tick: int, index: int) -> ProcessSpec:
+        """A moving bank's newcomer on this run's mesh (:mod:`pac.deploy.bank`); in the
+        security profile it holds slot ``index`` with the retired worker's certificate."""
         theta = (added.J, added.C)
+        loop = self.cfg.loop()
         return ProcessSpec(
             f"worker-{added.id}",
             (sys.executable, "-m", "pac.cli", *worker_command.argv(
-                WorkerConfig(self.cfg.loop(), added.id, theta=theta, join_tick=join_tick))),
+                WorkerConfig(loop, added.id, theta=theta, join_tick=join_tick,
+                             slot=index if loop.slot_keys else None))),
             group="worker", ident=spare_line(added.id, theta, join_tick))
 
     def wait_tick(self, k: int, timeout: float) -> bool:

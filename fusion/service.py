@@ -36,7 +36,9 @@ A moving bank (docs/protocol.md §6.9): the replica publishes its :class:`wire.B
 ``fusion/<fid>/bank`` at the start and after every move; from the tick after a move it admits
 the newcomer's reports (of its slot's θ only) and drops the retired one's. In lockstep it holds
 the control of the move's tick until the newcomer's token is up (at most
-``wire.NEWCOMER_WAIT_S``), so that the newcomer hands off from the state of that tick.
+``wire.NEWCOMER_WAIT_S``), so that the newcomer hands off from the state of that tick. In the
+security profile a worker's keys name its slot (``s<index>``, :meth:`Fusion.worker_of_key`):
+a report on a slot's key counts only for the hypothesis that slot holds now.
 """
 
 from __future__ import annotations
@@ -176,6 +178,10 @@ class Fusion:
         self.rejects = wire.RejectCounter()
         self.stats = FusionStats()
         self.alive: set[str] = set()
+        #: a worker's keys name its slot (``s<index>``, a moving bank in the security
+        #: profile): the slot tokens up, each standing for the slot's occupant
+        self.slot_keys = cfg.loop.slot_keys
+        self.slot_tokens: set[str] = set()
         self.token_up_at: dict[str, int] = {}  # wid -> tick its token (re)appeared
         self.reported_k: dict[str, int] = {}  # wid -> newest tick it reported (even late)
         self.streak: dict[str, int] = {}  # wid -> ticks in a row with only implausible reports
@@ -227,30 +233,51 @@ class Fusion:
         """The newest tick of the plant's clock."""
         return self.clock.k
 
+    def worker_of_key(self, key_id: str) -> str | None:
+        """The worker a key id of a worker's key speaks for: the id itself, or where keys
+        name slots the hypothesis the bank holds in that slot now (None: no such slot). A
+        slot's certificate thus speaks only for its slot's occupant (docs/security.md §12)."""
+        if not self.slot_keys:
+            return key_id
+        i = wire.slot_index(key_id)
+        slots = self.core.bank.slots
+        return slots[i].id if i is not None and i < len(slots) else None
+
+    def _slot_occupants_alive(self) -> None:
+        """Where keys name slots: the workers alive are the occupants of the slots whose token
+        is up (a newcomer takes its slot's token over from the worker it replaces)."""
+        if self.slot_keys:
+            self.alive = {w for w in map(self.worker_of_key, self.slot_tokens) if w is not None}
+
     def watch_tokens(self, on_token: LivelinessCallback | None = None) -> None:
         """Watch the liveliness token of each id of the bank, and of no other key: a token
         of another id reaches no callback and no queue of this replica (docs/protocol.md §7).
         A moving bank's newcomer is watched from the move that adds it (before its worker is
-        started), a retired id no longer. ``on_token`` (once, first) is the callback; it must
-        only enqueue (zenoh threads)."""
+        started), a retired id no longer; where keys name slots, each slot's token for good.
+        ``on_token`` (once, first) is the callback; it must only enqueue (zenoh threads)."""
         if on_token is not None:
             self._on_token = on_token
         if self._on_token is None:
             return
         v = self.cfg.loop.vehicle
-        for wid in sorted(self.known - self.token_watchers.keys()):
+        keys = (set(wire.worker_key_ids(self.core.ids, True)) if self.slot_keys
+                else self.known)
+        for wid in sorted(keys - self.token_watchers.keys()):
             self.token_watchers[wid] = self.bus.watch_liveliness(
                 wire.alive_key(v, wire.ROLE_WORKER, wid), self._on_token, history=True)
-        for wid in sorted(self.token_watchers.keys() - self.known):
+        for wid in sorted(self.token_watchers.keys() - keys):
             self.token_watchers.pop(wid).close()
 
     # -- events (all on the service thread) ------------------------------------------------
     def on_liveliness(self, key: str, up: bool) -> None:
         try:
-            role, wid = wire.parse_alive_key(key)
+            role, key_id = wire.parse_alive_key(key)
         except wire.WireError:
             return
-        if role != wire.ROLE_WORKER or wid not in self.known:
+        wid = self.worker_of_key(key_id) if role == wire.ROLE_WORKER else None
+        if self.slot_keys and wid is not None:
+            (self.slot_tokens.add if up else self.slot_tokens.discard)(key_id)
+        if wid is None or wid not in self.known:
             return  # ids outside the bank (a retired one) are nobody this replica waits for
         if up:
             self.alive.add(wid)
@@ -311,6 +338,7 @@ class Fusion:
         self.reported_k.clear()
         self.streak.clear()
         self.quarantined.clear()
+        self._slot_occupants_alive()
         self.token_up_at = dict.fromkeys(self.alive, 0)
         self.last_k, self.held, self.bank_from = -1, None, (0, None)
         self.adopt_pending = self.adopt_tried = False
@@ -326,8 +354,13 @@ class Fusion:
             return
         ready = wire.try_decode(wire.decode_ready, payload, self.rejects, run=self.cfg.loop.run_id,
                                 role=parsed.role, id=parsed.id, epoch=self.probe_epoch)
-        if ready is not None and ready.role == wire.ROLE_WORKER and ready.id in self.known:
-            self.heard.add(ready.id)
+        if ready is None or ready.role != wire.ROLE_WORKER:
+            return
+        wid = self.worker_of_key(ready.id)
+        if self.slot_keys and ready.wid != wid:
+            return  # not the slot's occupant (the worker a newcomer replaces, or a forgery)
+        if wid in self.known:
+            self.heard.add(wid)
 
     def on_probe(self, payload: bytes) -> None:
         """Answer the plant's probe with the workers heard so far."""
@@ -336,8 +369,14 @@ class Fusion:
             self.probe_epoch = probe.epoch
             self.bus.publish(self.ready_key, wire.Ready(
                 run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_FUSION,
-                id=self.cfg.fid,
-                heard=tuple(sorted(self.heard))).encode())
+                id=self.cfg.fid, heard=self.heard_key_ids()).encode())
+
+    def heard_key_ids(self) -> tuple[str, ...]:
+        """The key ids of the workers heard (the ids the plant's start gate counts)."""
+        if not self.slot_keys:
+            return tuple(sorted(self.heard))
+        return tuple(sorted(wire.slot_key_id(i) for i, slot in enumerate(self.core.bank.slots)
+                            if slot.id in self.heard))
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
         rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects,
@@ -349,11 +388,15 @@ class Fusion:
                          f"{self.clock.epoch}", wire.RejectReason.EPOCH)
             return
         try:
-            key_wid = wire.wid_from_report_key(key)
+            key_wid = self.worker_of_key(wire.wid_from_report_key(key))
         except wire.WireError:
             key_wid = None
-        if key_wid == rep.wid and rep.wid in self.retired:
+        if rep.wid in self.retired and (key_wid == rep.wid or self.slot_keys):
             return  # a retired worker's last reports, until it is gone
+        if self.slot_keys and key_wid != rep.wid:
+            self._reject(f"WorkerReport.wid: {rep.wid!r} on key {key!r}, whose slot holds "
+                         f"{key_wid!r}", wire.RejectReason.MISMATCH)
+            return
         if key_wid != rep.wid or rep.wid not in self.known:
             self._reject(f"WorkerReport.wid: {rep.wid!r} on key {key!r}")
             return
@@ -642,6 +685,7 @@ class Fusion:
         self.chains.retire(retired)
         self.known = set(self.core.ids)
         self.watch_tokens()
+        self._slot_occupants_alive()
         self.retired.add(retired)
         for d in (self.streak, self.reported_k, self.stats.implausible):
             d.pop(retired, None)
@@ -734,6 +778,7 @@ class Fusion:
             self.retired |= gone
             self.known = set(self.core.ids)
             self.watch_tokens()
+            self._slot_occupants_alive()
             self.publish_bank(st.k + 1)
         self.last_k = st.k
         self.chains.forget_all(self.known)  # the workers' chains start again here

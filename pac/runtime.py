@@ -54,6 +54,18 @@ class LoopRef:
     secure: Path | None = None
     identity: str | None = None
 
+    @property
+    def slot_keys(self) -> bool:
+        """Whether a worker's keys and certificate name its slot (``s<index>``) rather than its
+        hypothesis: a moving bank in the security profile, whose newcomers' ids nobody knows
+        up front (docs/security.md §12, docs/protocol.md §6.9)."""
+        return self.secure is not None and self.scenario.bank.moving
+
+    @property
+    def worker_key_ids(self) -> list[str]:
+        """The ids in the keys of the bank's workers at tick 0 (``wire.worker_key_ids``)."""
+        return wire.worker_key_ids(self.scenario.hypothesis_ids, self.slot_keys)
+
     def session(self, role_identity: str) -> BusConfig:
         """The session to open: ``bus``, in the security profile if ``secure``."""
         if self.secure is None:

@@ -629,7 +629,7 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
     (and a warning) at ``wait_timeout``."""
     if cfg.wait_workers <= 0 and cfg.wait_fusion <= 0:
         return True
-    v, bank = cfg.loop.vehicle, set(cfg.loop.scenario.hypothesis_ids)
+    v, bank = cfg.loop.vehicle, set(cfg.loop.worker_key_ids)  # slots, where keys name them
     need = min(cfg.wait_workers, len(bank))
     workers: set[str] = set()
     heard: dict[str, set[str]] = {}

@@ -78,12 +78,13 @@ def attacker_bus(endpoint: str, certs: Path | None = None,
     return ZenohBus(cfg)
 
 
-def issue_certs(out: Path, fusion_ids: Sequence[str]) -> Path:
-    """``pac certs --out OUT --scenario sim1 --fusion A,B,...``: the run's certificates."""
+def issue_certs(out: Path, fusion_ids: Sequence[str], scenario_name: str = "sim1") -> Path:
+    """``pac certs --out OUT --scenario NAME --fusion A,B,...``: the run's certificates (a
+    moving bank's: one per slot, ``worker-s<i>``)."""
     import argparse
     p = argparse.ArgumentParser(prog="pac certs")
     certs_command.add_arguments(p)
-    args = p.parse_args(["--out", str(out), "--scenario", "sim1",
+    args = p.parse_args(["--out", str(out), "--scenario", scenario_name,
                          "--fusion", ",".join(fusion_ids)])
     with contextlib.redirect_stdout(io.StringIO()) as said:  # it lists what it wrote
         code = certs_command.run(args)
@@ -806,6 +807,46 @@ def start_stall(dr: DistributedRun, tracker: TickTracker, name: str, *, at_tick:
 
 # 12. bank moves ----------------------------------------------------------------------------
 
+def start_slot_forgeries(bus: ZenohBus, run_id: str, tracker: TickTracker, *, slot: int,
+                         other: str, newcomer: dict[str, Any], ticks: tuple[int, int]
+                         ) -> Attack:
+    """A session holding slot ``slot``'s certificate (a moving bank in the security profile,
+    whose workers' keys name their slots) speaks, on its own slot's report key, for what that
+    slot does not hold: for every tick of ``ticks`` (first, last), a copy of the real report
+    of ``other`` (another slot's hypothesis) as soon as it is seen, and the same report as
+    the newcomer ``newcomer`` (``{id, J, C}``, the move's added hypothesis) would send it
+    while the move that brings the newcomer into this slot has not happened yet. Stats:
+    ``other`` and ``newcomer``, the ticks of the reports sent of each."""
+    first, last = ticks
+    key = wire.worker_report_key(V, wire.slot_key_id(slot))
+
+    def body(a: Attack) -> None:
+        q: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=10_000)
+
+        def on_report(report_key: str, payload: bytes) -> None:  # zenoh thread: enqueue only
+            m = unpack(payload)
+            if report_key != key and m.get("wid") == other and first <= m.get("k", -1) <= last \
+                    and not q.full():
+                q.put(m)
+
+        a.handles.append(bus.subscribe(wire.worker_reports_expr(V), on_report))
+        if not _wait_start(a, tracker, first, STARTUP_TIMEOUT):
+            return
+        while not a.stopping.is_set() and tracker.tick <= last + 1:
+            try:
+                m = q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            bus.publish(key, pack(m))  # another slot's hypothesis on this slot's key
+            a.stats.setdefault("other", []).append(m["k"])
+            if m["k"] < newcomer["k"]:  # the newcomer, before the move gives it this slot
+                bus.publish(key, pack({**m, "wid": newcomer["id"],
+                                       "theta": {"J": newcomer["J"], "C": newcomer["C"]}}))
+                a.stats.setdefault("newcomer", []).append(m["k"])
+
+    return Attack("slots", body)
+
+
 def _bank(run_id: str, epoch: int, k: int, fid: str, slots: list[dict[str, Any]], index: int,
           added: dict[str, Any], n_added: int) -> bytes:
     """A Bank of ``fid`` from tick k + 1 whose move of tick k puts ``added`` in slot
@@ -1087,7 +1128,7 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
     sc = scenario.load(case.scenario).with_duration(case.duration)
     fids = [chr(ord("a") + i) for i in range(case.fusion)]
     certs = None if case.secure_as is None else issue_certs(out.with_name(out.name + "-pki"),
-                                                            fids)
+                                                            fids, case.scenario)
     scheme = "tcp" if certs is None else "tls"
     cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=case.lockstep, speed=case.speed,
                     faults=case.faults, fusion_deadline=case.fusion_deadline,
@@ -1189,6 +1230,9 @@ KILL_J2_AT_TICK = 30
 #: forged moves come before it and more than a dwell (10 ticks) after it.
 BANK_DURATION_S = 4.0
 BANK_FORGED_AT_TICKS = (5, 30)
+#: the ticks whose reports a slot's certificate forges (first, last): from well before the
+#: move of tick 16 to well before the run's end, so that every forgery is counted by then
+SLOT_FORGED_TICKS = (3, 30)
 #: sim1 over 200 s (2000 ticks, 20-30 s of lockstep on the shared 2-core machine) for the
 #: hand-off case: the killed worker must be back well before the last 50 ticks, and its
 #: restart competes for the CPU with the lockstep loop and the machine's other load (measured
@@ -1406,6 +1450,12 @@ def _catalog() -> list[Entry]:
         return lambda c: [start_report_babble(c.bus, c.run_id, c.tracker, c.sc, wid="j1",
                                               per_tick=per_tick),
                           start_drifting_forger(c.bus, c.run_id, c.tracker, c.sc, wid="j2")]
+    def slot_forgeries(c: Ctx) -> list[Attack]:
+        move = engine_moves(BANK_DURATION_S)[0]  # j4 -> m1 in slot 3, from tick k + 1
+        return [start_slot_forgeries(c.bus, c.run_id, c.tracker, slot=move["index"],
+                                     other="j2", ticks=SLOT_FORGED_TICKS,
+                                     newcomer={**move["added"], "k": move["k"] + 1})]
+
     def banks(c: Ctx) -> list[Attack]:
         return [start_forged_banks(c.bus, c.run_id, c.tracker, at_ticks=BANK_FORGED_AT_TICKS,
                                    initial=[{"id": h.id, "J": h.J, "C": h.C}
@@ -1484,6 +1534,9 @@ def _catalog() -> list[Entry]:
                       duration=BANK_DURATION_S), _note_banks),
         Entry(12, Case("forged bank moves (sim3, moving bank, 4 s)", banks, scenario="sim3",
                        duration=BANK_DURATION_S), _note_banks),
+        Entry(12, Case("secure sim3: worker-s3's certificate speaks for j2 and for m1 early",
+                       slot_forgeries, scenario="sim3", duration=BANK_DURATION_S,
+                       secure_as="worker-s3", before_loop=True), _note_banks),
         Entry(13, Case("control on fusion/c, fid c, 3 replicas (vote)", control("c", "c"),
                       fusion=3), _note_replicas),
         Entry(13, Case("secure: fusion-c's certificate lies, 3 replicas (vote)",

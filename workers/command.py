@@ -25,6 +25,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --id: the tick this worker joins at (a moving bank's newcomer: "
                         "the move's tick + 1); its tick clock starts there so that z(K) is "
                         "filtered at once")
+    p.add_argument("--slot", type=int, default=None, metavar="INDEX",
+                   help="a moving bank in the security profile: the slot this worker holds "
+                        "(its keys and its certificate worker-s<INDEX>; a newcomer: the "
+                        "retired worker's)")
     runtime.add_loop_arguments(p)
 
 
@@ -43,7 +47,7 @@ def config(args: argparse.Namespace) -> WorkerConfig:
         raise ValueError(f"--id {args.wid!r}: not a hypothesis of {loop.scenario.name} "
                          f"(ids: {', '.join(ids)}); --theta J=…,C=… runs one outside its grid")
     return WorkerConfig(loop=loop, wid=None if args.spare else args.wid, theta=theta,
-                        join_tick=args.join_tick)
+                        join_tick=args.join_tick, slot=args.slot)
 
 
 def argv(cfg: WorkerConfig) -> list[str]:
@@ -58,4 +62,6 @@ def argv(cfg: WorkerConfig) -> list[str]:
         who += ["--theta", theta_text(cfg.theta)]
     if cfg.join_tick is not None:
         who += ["--join-tick", str(cfg.join_tick)]
+    if cfg.slot is not None:
+        who += ["--slot", str(cfg.slot)]
     return ["worker", *who, *runtime.loop_argv(cfg.loop)]

@@ -2,8 +2,9 @@
 
 On each measurement it filters z(k) with the control the plant applied and publishes its
 report (ℓ_i, u_i, x̂_i, P_i) on ``pac/<vehicle>/worker/<wid>/report``; a liveliness token
-``pac/<vehicle>/alive/worker/<wid>`` says it is up. After a gap in ticks — a restart, a stop
-(SIGSTOP), a partition — it takes the fused state from the fusion services' ``state``
+``pac/<vehicle>/alive/worker/<wid>`` says it is up (in a moving bank of the security profile
+its keys name its slot instead, ``s<index>`` for ``<wid>``: docs/protocol.md §6.9). After a
+XX
 queryable and resynchronizes; the fusion then lets it back in at the probability floor.
 
 It follows the plant's clock (``pac.wire.ticks``): a jump ahead counts only once the next
@@ -115,8 +116,22 @@ class WorkerConfig:
     #: a newcomer's first tick (the move's k + 1), told by its supervisor: its tick clock
     #: starts there, so z(join_tick) is filtered at once (docs/protocol.md §6.9)
     join_tick: int | None = None
+    #: the slot index this worker holds in a moving bank of the security profile (the
+    #: newcomer: the retired worker's), named by its keys and certificate ``worker-s<slot>``
+    #: (docs/security.md §12); None elsewhere
+    slot: int | None = None
 
     def __post_init__(self) -> None:
+        if self.loop.slot_keys and self.wid is not None and self.slot is None:
+            raise ValueError(f"worker {self.wid!r}: slot = None with a moving bank in the "
+                             f"security profile, where a worker's keys and certificate name its "
+                             f"slot (give --slot INDEX)")
+        if not self.loop.slot_keys and self.slot is not None:
+            raise ValueError(f"slot = {self.slot!r}: only a moving bank in the security profile "
+                             f"names a worker by its slot")
+        if self.slot is not None and not 0 <= self.slot < len(self.loop.scenario.hypotheses):
+            raise ValueError(f"slot = {self.slot!r}: the bank has slots 0 to "
+                             f"{len(self.loop.scenario.hypotheses) - 1}")
         if self.wid is None and self.loop.secure is not None:
             raise ValueError("a spare worker with --secure: a worker's identity is its "
                              "certificate, which a spare cannot take on later; run one process "
@@ -124,10 +139,16 @@ class WorkerConfig:
         if self.wid is None and self.theta is not None:
             raise ValueError("a spare worker with a theta: its θ comes with its id on stdin")
 
+    @property
+    def key_id(self) -> str | None:
+        """The id in this worker's keys and certificate: its slot's ``s<slot>`` when it has a
+        slot, else its hypothesis id."""
+        return self.wid if self.slot is None else wire.slot_key_id(self.slot)
+
     def session(self) -> BusConfig:
-        if self.wid is None:
+        if self.key_id is None:
             return self.loop.bus
-        return self.loop.session(security.worker_identity(self.wid))
+        return self.loop.session(security.worker_identity(self.key_id))
 
 
 @dataclass
@@ -161,9 +182,12 @@ class Worker:
             self.clock.start_before(cfg.join_tick)
         self.rejects = wire.RejectCounter()
         self.stats = WorkerStats()
-        self.report_key = wire.worker_report_key(cfg.loop.vehicle, self.wid)
+        key_id = cfg.key_id
+        assert key_id is not None
+        self.key_id = key_id
+        self.report_key = wire.worker_report_key(cfg.loop.vehicle, key_id)
         self.report_pub = bus.declare_publisher(self.report_key)  # every tick (protocol §10)
-        self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, self.wid)
+        self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, key_id)
         self.ratelog = RateLimitedLog(log)
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
@@ -200,7 +224,7 @@ class Worker:
         if probe is not None:
             self.bus.publish(self.ready_key, wire.Ready(
                 run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_WORKER,
-                id=self.wid).encode())
+                id=self.key_id, wid=None if self.cfg.slot is None else self.wid).encode())
 
     def accept(self, payloads: list[bytes]) -> list[wire.Measurement]:
         """The measurements of a batch the plant's clock moves to, in order of arrival. A new
@@ -324,7 +348,7 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
     with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
             bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
                                 maxsize=256) as controls:
-        bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, worker.wid))
+        bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, worker.key_id))
         log.info("worker %s (J=%g, C=%g) up, run %s", worker.wid, worker.filter.hypothesis.J,
                  worker.filter.hypothesis.C, cfg.loop.run_id)
         while not stop.is_set():

@@ -1,7 +1,8 @@
 """Make the certificates of the security profile (docs/architecture.md §7,
 deploy/secure/README.md): a CA of
-the deployment's own and one certificate per identity — plant, fusion-<FID>, worker-<WID>,
-observer (monitor, recorder, the hub of `pac run`), optionally router and operator.
+the deployment's own and one certificate per identity — plant, fusion-<FID>, worker-<WID>
+(a moving bank: worker-s<INDEX> per slot, which a newcomer takes over from the worker it
+replaces), observer (monitor, recorder, the hub of `pac run`), optionally router and operator.
 
 Writes DIR/ca.pem, DIR/ca.key and DIR/<identity>.pem, DIR/<identity>.key (EC P-256, keys
 mode 0600). The identity is the certificate's common name, which the access-control rules
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pac import wire
 from pac.bus import security
 from pac.core import scenario
 from pac.runtime import positive_int
@@ -37,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     who.add_argument("--workers", type=_ids, metavar="J1,J2,...",
                      help="worker (hypothesis) ids (default: those of --scenario)")
     who.add_argument("--scenario", default=None, metavar="SCENARIO",
-                     help="take the worker ids from this scenario's hypotheses (default sim2)")
+                     help="take the worker ids from this scenario's hypotheses, or a moving "
+                          "bank's slots s0, s1, ... (default sim2)")
     who.add_argument("--manifest", type=Path, default=None, metavar="FILE",
                      help="take workers, fusion ids and host addresses from a launch manifest")
     p.add_argument("--fusion", type=_ids, default=None, metavar="A,B,...",
@@ -68,12 +71,16 @@ def identities(args: argparse.Namespace) -> tuple[list[str], list[str]]:
         from pac.deploy import manifest
 
         m = manifest.load(args.manifest)
-        workers, fusion = list(m.hypothesis_ids), m.fusion_ids
+        workers = wire.worker_key_ids(m.hypothesis_ids, m.loop_scenario.bank.moving)
+        fusion = m.fusion_ids
         hosts += [h.address for h in m.hosts]
         router = args.router or any(h.router for h in m.hosts)
     else:
-        workers = (args.workers if args.workers is not None
-                   else scenario.load(args.scenario or "sim2").hypothesis_ids)
+        if args.workers is not None:
+            workers = args.workers
+        else:  # a moving bank: one per slot, which its newcomers take over (security.md §12)
+            sc = scenario.load(args.scenario or "sim2")
+            workers = wire.worker_key_ids(sc.hypothesis_ids, sc.bank.moving)
         fusion, router = ["a", "b"], args.router
     if args.fusion is not None:
         fusion = args.fusion

@@ -84,7 +84,7 @@ def run_following_the_bank(m: manifest.Manifest, args: argparse.Namespace,
         if not holder:
             holder.append(BankFollower(
                 m.loop_scenario, sc.run_id, m.fusion_ids, sup,
-                lambda added, k: m.newcomer_spec(args.host, added, k)))
+                lambda added, k, _index: m.newcomer_spec(args.host, added, k)))
             bus.subscribe(wire.fusion_banks_expr(sc.vehicle), holder[0].on_bank)
             bus.subscribe(wire.fusion_controls_expr(sc.vehicle), holder[0].on_control)
         holder[0].follow()

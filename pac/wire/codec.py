@@ -205,7 +205,7 @@ class _ProbeWire(Struct, gc=False):
     n: Tick
 
 
-class _ReadyWire(Struct, gc=False):
+class _ReadyWire(Struct, omit_defaults=True, gc=False):
     v: Version
     run: RunId
     epoch: Epoch
@@ -213,6 +213,7 @@ class _ReadyWire(Struct, gc=False):
     role: Literal["worker", "fusion"]
     id: Id
     heard: Ids
+    wid: Id | None = None
 
 
 # ---------------------------------------------------------------------------------------------

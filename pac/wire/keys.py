@@ -7,6 +7,7 @@ Every chunk a builder inserts is an id (docs/protocol.md §4.3, :mod:`pac.wire.i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from typing import Final
@@ -121,6 +122,33 @@ def fusion_bank_key(vehicle: str, fid: str) -> str:
 def fusion_banks_expr(vehicle: str = DEFAULT_VEHICLE) -> str:
     """``pac/<vehicle>/fusion/*/bank``: every fusion replica's bank."""
     return f"{vehicle_prefix(vehicle)}/fusion/*/bank"
+
+
+SLOT_PREFIX: Final = "s"
+
+
+def slot_key_id(index: int) -> str:
+    """``s<index>``: the id in a worker's keys when its keys carry its slot (a moving bank in
+    the security profile, docs/protocol.md §6.9): ``index`` is the slot's index in the bank,
+    the Bank's ``move.index``."""
+    if isinstance(index, bool) or not isinstance(index, int) or index < 0:
+        raise _fail("slot", "expected an int >= 0", index, RejectReason.RANGE)
+    return f"{SLOT_PREFIX}{index}"
+
+
+def slot_index(key_id: str) -> int | None:
+    """The slot index of a slot key id ``s<index>`` (:func:`slot_key_id`), None for any other
+    id (``s01``, ``s-1``, ``j1``)."""
+    digits = key_id[len(SLOT_PREFIX):] if key_id.startswith(SLOT_PREFIX) else ""
+    if not digits.isascii() or not digits.isdigit() or (len(digits) > 1 and digits[0] == "0"):
+        return None
+    return int(digits)
+
+
+def worker_key_ids(hypothesis_ids: Sequence[str], slots: bool) -> list[str]:
+    """The ids in the bank's workers' keys: their hypothesis ids, or with ``slots`` (their keys
+    carry the slot) ``s0``, ``s1``, ... in slot order."""
+    return [slot_key_id(i) for i in range(len(hypothesis_ids))] if slots else list(hypothesis_ids)
 
 
 def alive_key(vehicle: str, role: str, id: str) -> str:

@@ -379,8 +379,12 @@ class Ready(_Message):
     epoch : the epoch of the probe answered.
     n : the number of the probe answered.
     role : ``worker`` or ``fusion``; equals the ``<role>`` of the key.
-    id : the wid or fid; equals the ``<id>`` of the key.
-    heard : (fusion) the wids whose answers reached this replica; empty for a worker.
+    id : the wid or fid; equals the ``<id>`` of the key (a worker whose keys carry its slot:
+        the slot key id ``s<index>``, docs/protocol.md §6.9).
+    heard : (fusion) the worker key ids whose answers reached this replica; empty for a
+        worker.
+    wid : (a worker whose keys carry its slot) the hypothesis it runs, by which fusion tells
+        a slot's newcomer from the worker it replaces; omitted otherwise.
     """
 
     run: str
@@ -389,6 +393,7 @@ class Ready(_Message):
     role: str
     id: str
     heard: tuple[str, ...] = ()
+    wid: str | None = None
     v: int = PROTOCOL_VERSION
 
 
@@ -532,6 +537,8 @@ def _check_ready(s: Any) -> None:
         _RUNS.check("Ready.run", s.run)
         _IDS.check("Ready.id", s.id)
         _IDS.check_all("Ready.heard", s.heard)
+    if s.wid is not None and s.wid not in _ID_OK:
+        _IDS.check("Ready.wid", s.wid)
     _check_distinct("Ready.heard", s.heard)
 
 

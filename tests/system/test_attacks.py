@@ -383,6 +383,30 @@ def test_12_forged_bank_moves_move_nothing(tmp_path: Path) -> None:
     assert plant == expected, o.loop["rejected"]
 
 
+def test_12_a_slot_certificate_speaks_only_for_its_slot_s_occupant(tmp_path: Path) -> None:
+    """sim3 (a moving bank) over 4 s in lockstep in the security profile, with real
+    certificates: one per slot (``worker-s0`` ... ``worker-s3``), which the newcomer m1 takes
+    over from the worker it replaces (j4, slot 3, from tick 17). A session holding
+    worker-s3's certificate publishes on slot 3's report key, for ticks 3-30, a copy of every
+    real report of j2 (another slot's hypothesis) and, until the move, the same report as m1's
+    (the newcomer before the move). Fusion refuses them (``mismatch``: the slot holds another
+    hypothesis), so the trajectory, posterior per slot and bank equal the engine's to 1e-9
+    with no missed tick, no restart and the engine's move only."""
+    o = run("secure sim3: worker-s3's certificate speaks for j2 and for m1 early", tmp_path)
+    assert_finished(o)
+    assert_refused(o)
+    sent = o.stats["slots"]
+    move_k = attacks.engine_moves(attacks.BANK_DURATION_S)[0]["k"]
+    assert min(sent["other"]) <= move_k < max(sent["other"]), sent  # before and after
+    assert sent["newcomer"] and max(sent["newcomer"]) <= move_k, sent
+    newcomers = [m["added"]["id"] for m in attacks.engine_moves(attacks.BANK_DURATION_S)]
+    assert newcomers == ["m1"] and o.bank_moves == newcomers, o.bank_moves
+    ref = attacks.engine_reference(attacks.BANK_DURATION_S, name="sim3")
+    np.testing.assert_array_equal(o.sim["bank_J"], ref["bank_J"])
+    # the forgeries reached fusion: counted in the controls' `rejected`
+    assert int(o.sim["fusion_rejected"].sum()) > 0, o.sim["fusion_rejected"]
+
+
 # 13. replicas that lie -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("case", ["control on fusion/c, fid c, 3 replicas (vote)",

@@ -211,7 +211,8 @@ def test_follower_over_the_bus_acts_on_the_replicas_move_and_on_no_forgery(
     net = MemoryNetwork()
     sup = StubSupervisor([f"worker-{w}" for w in sc.hypothesis_ids])
     follower = BankFollower(sc, RUN, list(FIDS), sup,  # type: ignore[arg-type]
-                            lambda added, k: ProcessSpec(f"worker-{added.id}", ("true",)))
+                            lambda added, k, _index: ProcessSpec(f"worker-{added.id}",
+                                                                     ("true",)))
     with net.bus() as hub, net.bus() as replica, net.bus() as outsider:
         hub.subscribe(wire.fusion_banks_expr(), follower.on_bank)
         hub.subscribe(wire.fusion_controls_expr(), follower.on_control)

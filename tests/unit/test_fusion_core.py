@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -264,3 +265,75 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     assert not fusion.stats.implausible  # m1's report is the output of its filter
     assert math.isclose(c.posterior["m1"], sc.floor, rel_tol=0.5)  # entered at about ε
     assert "m1" in fusion.check.offline
+
+
+def test_with_slot_keys_a_slot_s_key_speaks_only_for_the_hypothesis_the_slot_holds(
+        moving_sc: scenario.Scenario) -> None:
+    """A moving bank in the security profile (docs/security.md §12): workers' keys name their
+    slots (``s<index>``). A report on slot 1's key is admitted only as slot 1's occupant (j2
+    on slot 0's key, or the newcomer before its move, is a ``mismatch``); the newcomer takes
+    its slot's token over from the worker it replaces, and the hold waits for a Ready on the
+    slot's key that names the newcomer, not the retired worker's."""
+    sc = moving_sc
+    net = MemoryNetwork()
+    bus = net.bus()
+    controls: list[wire.FusionControl] = []
+    banks: list[wire.Bank] = []
+    bus.subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
+        wire.decode_fusion_control(p)))
+    bus.subscribe(wire.fusion_banks_expr(), lambda k, p: banks.append(
+        wire.decode_bank(p, bounds=wire.Bounds.for_scenario(sc))))
+    loop = LoopRef(sc, RUN, secure=Path("certs"))  # the memory bus opens no session
+    fusion = Fusion(FusionConfig(loop, fid="a", deadline=0.5), net.bus())
+    slot_keys = loop.worker_key_ids
+    for s in slot_keys:
+        fusion.on_liveliness(wire.alive_key("auv0", "worker", s), True)
+    assert fusion.alive == set(sc.hypothesis_ids) == fusion.known
+    ex = ExactWorkers(sc, 4 * 2560.0, u=square_wave, run=RUN)
+
+    def key(wid: str) -> str:
+        return wire.worker_report_key("auv0", slot_keys[fusion.core.ids.index(wid)])
+
+    def mismatches() -> int:
+        return fusion.rejects.count(wire.RejectReason.MISMATCH)
+
+    k = 0
+    while not banks or banks[-1].move is None:
+        assert k < 60, "the bank never moved"
+        fusion.on_measurement(ex.measurement(k).encode(), float(k))
+        if k == 1:  # j2 on slot 0's key; the newcomer-to-be on the slot it will take
+            fusion.on_report(key("j1"), ex.report("j2", k).encode(), float(k))
+            fusion.on_report(key("j1"), dataclasses.replace(ex.report("j1", k), wid="m1",
+                                                            theta={"J": 15360.0, "C": 150.0}
+                                                            ).encode(), float(k))
+            assert mismatches() == 2
+        for w in fusion.core.ids:
+            fusion.on_report(key(w), ex.report(w, k).encode(), float(k))
+        fusion.poll(k + 0.01)
+        k += 1
+    k -= 1  # the move's tick
+    move = banks[-1].move
+    assert move is not None and move.added.id == "m1" and move.retired.id == "j1"
+    slot = wire.ready_key("auv0", wire.ROLE_WORKER, slot_keys[move.index])
+    assert "m1" in fusion.alive  # the slot's token stands for its occupant now
+    fusion.on_worker_ready(slot, wire.Ready(run=RUN, epoch=1, n=k, role=wire.ROLE_WORKER,
+                                            id=slot_keys[move.index], wid="j1").encode())
+    assert not fusion.release(k + 0.02)  # the retired worker answered, not the newcomer
+    fusion.on_worker_ready(slot, wire.Ready(run=RUN, epoch=1, n=k, role=wire.ROLE_WORKER,
+                                            id=slot_keys[move.index], wid="m1").encode())
+    assert fusion.release(k + 0.03) and controls[-1].k == k
+    assert slot_keys[move.index] in fusion.heard_key_ids()
+    # tick k + 1: the retired j1 on its old slot's key is dropped silently, m1 admitted there
+    m1 = (15360.0, 150.0)
+    ex.hand_off("m1", k, controls[-1].x, theta=m1)
+    fusion.on_measurement(ex.measurement(k + 1).encode(), k + 1.0)
+    before = mismatches()
+    fusion.on_report(key("m1"), ex.report("j1", k + 1).encode(), k + 1.0)
+    fusion.on_report(key("j2"), ex.report("m1", k + 1, theta=m1).encode(), k + 1.0)
+    assert mismatches() == before + 1  # m1 on j2's slot
+    for w in fusion.core.ids:
+        fusion.on_report(key(w), ex.report(w, k + 1, theta=m1 if w == "m1" else None).encode(),
+                         k + 1.0)
+    c = fusion.poll(k + 1.01)
+    assert c is not None and c.k == k + 1 and set(c.alive) == {"m1", "j2", "j3", "j4"}
+    assert not fusion.stats.implausible

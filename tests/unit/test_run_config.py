@@ -14,10 +14,12 @@ from pathlib import Path
 
 import pytest
 
+from pac import wire
 from pac.bus import free_tcp_port
 from pac.cli.main import main
 from pac.core import scenario
 from pac.deploy.run import (
+    DistributedRun,
     Fault,
     RunConfig,
     RunConfigError,
@@ -175,15 +177,23 @@ def test_no_spares_in_the_security_profile() -> None:
     assert not [s for s in process_specs(c, Path("r.npz")) if s.spare]
 
 
-def test_a_moving_bank_with_secure_is_refused_up_front() -> None:
-    """A worker's identity is its certificate; the ids a moving bank adds have none
-    (docs/protocol.md §6.9)."""
-    import dataclasses
-
-    moving = dataclasses.replace(SC, bank=dataclasses.replace(SC.bank, moving=True))
-    RunConfig(scenario=moving, out=Path("unused"))  # the plain profile: fine
-    with pytest.raises(RunConfigError, match=r"moving bank .* --secure .* certificate"):
-        RunConfig(scenario=moving, out=Path("unused"), secure=Path("certs"))
+def test_a_moving_bank_with_secure_names_each_worker_by_its_slot() -> None:
+    """In the security profile a moving bank's workers hold slots: worker i runs with
+    ``--slot i`` (its keys and certificate ``worker-s<i>``), and a newcomer with the slot it
+    takes from the retired worker (docs/security.md §12); the plain profile names none."""
+    moving = scenario.load("sim3")
+    plain = RunConfig(scenario=moving, out=Path("unused"))
+    assert not plain.loop().slot_keys
+    assert all("--slot" not in s.argv for s in process_specs(plain, Path("r")))
+    c = RunConfig(scenario=moving, out=Path("unused"), secure=Path("certs"))
+    assert c.loop().slot_keys and c.loop().worker_key_ids == ["s0", "s1", "s2", "s3"]
+    slots = {s.name: s.argv[s.argv.index("--slot") + 1]
+             for s in process_specs(c, Path("r")) if s.name.startswith("worker-")}
+    assert slots == {"worker-j1": "0", "worker-j2": "1", "worker-j3": "2", "worker-j4": "3"}
+    run = DistributedRun(c)
+    spec = run.newcomer_spec(wire.BankSlot(id="m1", J=1422.2, C=150.0), 17, 3)
+    argv = list(spec.argv)
+    assert argv[argv.index("--id") + 1] == "m1" and argv[argv.index("--slot") + 1] == "3"
 
 
 def test_an_external_hypothesis_is_not_started_but_waited_for() -> None:
