@@ -16,14 +16,15 @@ worker --theta``), a new spare started, the retired worker stopped for good.
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -223,19 +224,44 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
         router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,)),
                               vehicle=cfg.vehicle, secure=loop.secure)
         specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
-    ids = cfg.scenario.hypothesis_ids
+    ids, out = cfg.scenario.hypothesis_ids, record.parent
     for wid in internal_workers(cfg):
         slot = ids.index(wid) if loop.slot_keys else None  # its keys and certificate name it
-        worker = WorkerConfig(loop, wid, slot=slot)
-        specs.append(ProcessSpec(f"worker-{wid}", (*pac, *worker_command.argv(worker)),
-                                 group="worker", ident=wid))
+        name = f"worker-{wid}"
+        worker = WorkerConfig(loop, wid, slot=slot, stats=service_stats_path(out, name))
+        specs.append(ProcessSpec(name, (*pac, *worker_command.argv(worker)), group="worker",
+                                 ident=wid))
     for name in spare_names(cfg):
-        specs.append(ProcessSpec(name, (*pac, *worker_command.argv(WorkerConfig(loop, None))),
-                                 group="worker", spare=True))
+        spare = WorkerConfig(loop, None, stats=service_stats_path(out, name))
+        specs.append(ProcessSpec(name, (*pac, *worker_command.argv(spare)), group="worker",
+                                 spare=True))
     for fid in cfg.fusion_ids:
-        specs.append(ProcessSpec(f"fusion-{fid}",
-                                 (*pac, *fusion_command.argv(cfg.fusion_config(fid)))))
+        name = f"fusion-{fid}"
+        fusion = replace(cfg.fusion_config(fid), stats=service_stats_path(out, name))
+        specs.append(ProcessSpec(name, (*pac, *fusion_command.argv(fusion))))
     return specs
+
+
+def service_stats_path(out: Path, name: str) -> Path:
+    """Where the run's process ``name`` (a worker, spare or replica) writes its refusals at
+    exit (``--stats``, :func:`pac.runtime.write_stats`): ``OUT/logs/<name>.stats.json``."""
+    return out / "logs" / f"{name}.stats.json"
+
+
+def service_refusals(out: Path, names: Sequence[str]) -> dict[str, dict[str, dict[str, int]]]:
+    """The summary's ``services_rejected`` and ``refused_measurements`` (docs/outputs.md
+    "loop"): per process of ``names`` that wrote its statistics, its refusals by reason; a
+    process that wrote none (killed, never started) is left out."""
+    rejected: dict[str, dict[str, int]] = {}
+    measurements: dict[str, dict[str, int]] = {}
+    for name in names:
+        try:
+            stats = json.loads(service_stats_path(out, name).read_text())
+        except (OSError, ValueError):
+            continue
+        rejected[name] = dict(stats.get("rejected", {}))
+        measurements[name] = dict(stats.get("refused_measurements", {}))
+    return {"services_rejected": rejected, "refused_measurements": measurements}
 
 
 def fault_time(tick: int, dt: float, stopped: tuple[int, float] | None, now: float,
@@ -392,7 +418,8 @@ class DistributedRun:
             f"worker-{added.id}",
             (sys.executable, "-m", "pac.cli", *worker_command.argv(
                 WorkerConfig(loop, added.id, theta=theta, join_tick=join_tick,
-                             slot=index if loop.slot_keys else None))),
+                             slot=index if loop.slot_keys else None,
+                             stats=service_stats_path(self.out, f"worker-{added.id}")))),
             group="worker", ident=spare_line(added.id, theta, join_tick))
 
     def wait_tick(self, k: int, timeout: float) -> bool:
@@ -469,6 +496,7 @@ class DistributedRun:
             "fusion_deadline_s": self.cfg.fusion_deadline_s,
             "plant_deadline_s": self.cfg.plant_deadline_s,
             "run_id": self.cfg.run_id,
+            **service_refusals(self.out, [n for n in self.supervisor.names() if n != "plant"]),
         }
         return record_outputs(self.cfg.scenario, self.record, self.out, seed=self.cfg.seed,
                               loop=loop, wall_s=time.perf_counter() - self.started,

@@ -5,6 +5,7 @@ replicas' commands here, ``pac fusion`` parses them."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from pac import runtime
 from pac.fusion.service import LOCKSTEP_DEADLINE, FusionConfig
@@ -24,6 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the plant runs in real time, X times faster than dt: a tick still "
                         "open when a newer measurement is in is closed at once (fusion never "
                         "falls behind). Default: lockstep (ticks wait for their reports)")
+    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
+                   help="at exit, write the refusals by reason (every input, and the plant's "
+                        "measurements) to this JSON file (pac run's summary)")
     runtime.add_loop_arguments(p)
 
 
@@ -35,7 +39,7 @@ def config(args: argparse.Namespace) -> FusionConfig:
         raise ValueError(f"--deadline {args.deadline:g}: in real time it must be below the tick "
                          f"period dt / speed = {dt:g} / {args.speed:g} = {dt / args.speed:g} s")
     return FusionConfig(loop=loop, fid=args.fid, deadline=args.deadline,
-                        startup_wait=args.startup_wait, speed=args.speed)
+                        startup_wait=args.startup_wait, speed=args.speed, stats=args.stats)
 
 
 def argv(cfg: FusionConfig) -> list[str]:
@@ -48,4 +52,5 @@ def argv(cfg: FusionConfig) -> list[str]:
     if cfg.startup_wait != FusionConfig.startup_wait:
         opts += ["--startup-wait", repr(cfg.startup_wait)]
     opts += [] if cfg.speed is None else ["--speed", repr(cfg.speed)]
+    opts += [] if cfg.stats is None else ["--stats", str(cfg.stats)]
     return ["fusion", "--id", cfg.fid, *runtime.loop_argv(cfg.loop, opts)]

@@ -49,6 +49,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Final
 
 from pac import wire
@@ -65,7 +66,7 @@ from pac.bus import (
 from pac.core import model, moving
 from pac.fusion.core import FusionCore
 from pac.fusion.plausibility import Chains, ReportCheck
-from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended
+from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended, write_stats
 from pac.wire.ticks import MAX_GAP, TickClock
 
 log = logging.getLogger("pac.fusion")
@@ -115,6 +116,9 @@ class FusionConfig:
     startup_wait: float = 5.0  # before announcing itself, wait this long to see every worker
     speed: float | None = None  # the plant's pace: real time x speed (None: lockstep)
     state_queries_per_s: float = 50.0  # replies of the state queryable, at most
+    #: at exit, write its refusals by reason here (``pac.runtime.write_stats``; pac run's
+    #: summary, docs/outputs.md "loop")
+    stats: Path | None = None
 
     @property
     def realtime(self) -> bool:
@@ -176,6 +180,9 @@ class Fusion:
         self.bounds = wire.Bounds.for_scenario(sc)
         self.clock = TickClock()
         self.rejects = wire.RejectCounter()
+        #: the plant's measurements refused (also in ``rejects``): the summary's
+        #: ``refused_measurements`` (docs/outputs.md)
+        self.refused_measurements = wire.RejectCounter(also=self.rejects)
         self.stats = FusionStats()
         self.alive: set[str] = set()
         #: a worker's keys name its slot (``s<index>``, a moving bank in the security
@@ -287,7 +294,7 @@ class Fusion:
             self.chains.token_lost(wid)  # whoever comes back in its name may hand off
 
     def on_measurement(self, payload: bytes, now: float) -> None:
-        m = wire.try_decode(wire.decode_measurement, payload, self.rejects,
+        m = wire.try_decode(wire.decode_measurement, payload, self.refused_measurements,
                             run=self.cfg.loop.run_id, bounds=self.bounds)
         if m is None:
             return
@@ -295,7 +302,8 @@ class Fusion:
         if not self.clock.observe(m.k, m.epoch, now, m.u_applied):
             if self.clock.refusal is not None:
                 self._reject(f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from "
-                             f"epoch {self.clock.epoch}, tick {self.clock.k}", self.clock.refusal)
+                             f"epoch {self.clock.epoch}, tick {self.clock.k}", self.clock.refusal,
+                             self.refused_measurements)
                 return
             if m.k in self.meas or m.k <= self.last_k:
                 return  # a duplicate, or a tick already fused
@@ -508,8 +516,9 @@ class Fusion:
                 if rep.k > self.last_k:
                     self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
 
-    def _reject(self, what: str, reason: wire.RejectReason = wire.RejectReason.RANGE) -> None:
-        self.rejects.record(wire.WireError(what, reason=reason))
+    def _reject(self, what: str, reason: wire.RejectReason = wire.RejectReason.RANGE,
+                counter: wire.RejectCounter | None = None) -> None:
+        (counter or self.rejects).record(wire.WireError(what, reason=reason))
         log.debug("rejected (%s): %s", reason.value, what)
 
     # -- ticks -----------------------------------------------------------------------------
@@ -910,4 +919,5 @@ def main(cfg: FusionConfig, stop: threading.Event,
                  fusion.rejects.snapshot(), fusion.stats.implausible)
         if fusion.rejects.last is not None:
             log.info("fusion %s: last rejection: %s", cfg.fid, fusion.rejects.last)
+        write_stats(cfg.stats, fusion.rejects, fusion.refused_measurements)
     return 0

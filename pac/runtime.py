@@ -8,6 +8,7 @@ logging, and a stop event set by SIGINT/SIGTERM (docs/architecture.md §7: typed
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
 
-from pac import wire
+from pac import files, wire
 from pac.bus import BusConfig, security
 from pac.core import checks
 from pac.core import scenario as scenario_mod
@@ -72,6 +73,23 @@ class LoopRef:
             return self.bus
         return security.secure(self.bus, self.secure, self.identity or role_identity,
                                self.vehicle)
+
+
+def write_stats(path: Path | None, rejected: wire.RejectCounter,
+                measurements: wire.RejectCounter) -> None:
+    """A service's refusals at its exit, to ``path`` (``--stats``; None: nowhere): ``rejected``,
+    every input it refused, and ``refused_measurements``, the plant's measurements among
+    them, each by reason (docs/outputs.md "loop": ``services_rejected``,
+    ``refused_measurements``). A failure to write is logged, never raised: the loop's
+    outputs do not depend on it."""
+    if path is None:
+        return
+    stats = {"rejected": rejected.snapshot(), "refused_measurements": measurements.snapshot()}
+    try:
+        files.write_text(path, json.dumps(stats, sort_keys=True))
+    except OSError as exc:
+        logging.getLogger("pac").warning("%s: cannot write the service's statistics: %s",
+                                         path, exc)
 
 
 @dataclass(frozen=True)

@@ -1359,6 +1359,14 @@ def _note_banks(o: Outcome) -> str:
             f"{ {k: v for k, v in o.loop.get('rejected', {}).items() if 'bank' in k} }")
 
 
+def _note_slots(o: Outcome) -> str:
+    sent = o.stats.get("slots", {})
+    refused = {n: r for n, r in o.loop.get("services_rejected", {}).items()
+               if n.startswith("fusion-")}
+    return (f"{_note_banks(o)}; forged reports: {len(sent.get('other', []))} of j2, "
+            f"{len(sent.get('newcomer', []))} of m1; refused by the replicas {refused}")
+
+
 def _note_reports(o: Outcome) -> str:
     forged = {k: v.get("forged_ticks", v.get("forged_tick")) for k, v in o.stats.items()}
     return f"forged ticks {forged}"
@@ -1536,7 +1544,7 @@ def _catalog() -> list[Entry]:
                        duration=BANK_DURATION_S), _note_banks),
         Entry(12, Case("secure sim3: worker-s3's certificate speaks for j2 and for m1 early",
                        slot_forgeries, scenario="sim3", duration=BANK_DURATION_S,
-                       secure_as="worker-s3", before_loop=True), _note_banks),
+                       secure_as="worker-s3", before_loop=True), _note_slots),
         Entry(13, Case("control on fusion/c, fid c, 3 replicas (vote)", control("c", "c"),
                       fusion=3), _note_replicas),
         Entry(13, Case("secure: fusion-c's certificate lies, 3 replicas (vote)",

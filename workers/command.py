@@ -6,6 +6,7 @@ build workers' commands here, ``pac worker`` parses them."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from pac import runtime
 from pac.workers.service import WorkerConfig, parse_join_tick, parse_theta, theta_text
@@ -29,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a moving bank in the security profile: the slot this worker holds "
                         "(its keys and its certificate worker-s<INDEX>; a newcomer: the "
                         "retired worker's)")
+    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
+                   help="at exit, write the refusals by reason (every input, and the plant's "
+                        "measurements) to this JSON file (pac run's summary)")
     runtime.add_loop_arguments(p)
 
 
@@ -47,7 +51,7 @@ def config(args: argparse.Namespace) -> WorkerConfig:
         raise ValueError(f"--id {args.wid!r}: not a hypothesis of {loop.scenario.name} "
                          f"(ids: {', '.join(ids)}); --theta J=…,C=… runs one outside its grid")
     return WorkerConfig(loop=loop, wid=None if args.spare else args.wid, theta=theta,
-                        join_tick=args.join_tick, slot=args.slot)
+                        join_tick=args.join_tick, slot=args.slot, stats=args.stats)
 
 
 def argv(cfg: WorkerConfig) -> list[str]:
@@ -64,4 +68,6 @@ def argv(cfg: WorkerConfig) -> list[str]:
         who += ["--join-tick", str(cfg.join_tick)]
     if cfg.slot is not None:
         who += ["--slot", str(cfg.slot)]
+    if cfg.stats is not None:
+        who += ["--stats", str(cfg.stats)]
     return ["worker", *who, *runtime.loop_argv(cfg.loop)]

@@ -25,12 +25,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import bank, model
 from pac.core.scenario import Hypothesis, Scenario
-from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended
+from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended, write_stats
 from pac.wire.ticks import TickClock
 from pac.workers.hypothesis import HypothesisFilter
 
@@ -120,6 +121,9 @@ class WorkerConfig:
     #: newcomer: the retired worker's), named by its keys and certificate ``worker-s<slot>``
     #: (docs/security.md §12); None elsewhere
     slot: int | None = None
+    #: at exit, write its refusals by reason here (``pac.runtime.write_stats``; pac run's
+    #: summary, docs/outputs.md "loop")
+    stats: Path | None = None
 
     def __post_init__(self) -> None:
         if self.loop.slot_keys and self.wid is not None and self.slot is None:
@@ -181,6 +185,9 @@ class Worker:
         if cfg.join_tick is not None:
             self.clock.start_before(cfg.join_tick)
         self.rejects = wire.RejectCounter()
+        #: the plant's measurements refused (also in ``rejects``): the summary's
+        #: ``refused_measurements`` (docs/outputs.md)
+        self.refused_measurements = wire.RejectCounter(also=self.rejects)
         self.stats = WorkerStats()
         key_id = cfg.key_id
         assert key_id is not None
@@ -232,7 +239,7 @@ class Worker:
         belongs to the previous one."""
         out: list[wire.Measurement] = []
         for payload in payloads:
-            m = wire.try_decode(wire.decode_measurement, payload, self.rejects,
+            m = wire.try_decode(wire.decode_measurement, payload, self.refused_measurements,
                                 run=self.cfg.loop.run_id, bounds=self.bounds)
             if m is None:
                 continue
@@ -243,7 +250,7 @@ class Worker:
                     out.clear()
                 out.append(m)
             elif self.clock.refusal is not None:
-                self.rejects.record(wire.WireError(
+                self.refused_measurements.record(wire.WireError(
                     f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from epoch "
                     f"{self.clock.epoch}, tick {self.clock.k}", reason=self.clock.refusal))
         return out
@@ -368,4 +375,5 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
                 worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
     log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", worker.wid,
              worker.stats.reports, worker.stats.handoffs, worker.rejects.total)
+    write_stats(cfg.stats, worker.rejects, worker.refused_measurements)
     return 0

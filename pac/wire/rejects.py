@@ -71,19 +71,24 @@ def _fail(path: str, what: str, value: Any, reason: RejectReason) -> WireError:
 class RejectCounter:
     """Thread-safe count of rejected payloads by :class:`RejectReason`.
 
-    Services keep one per input and report it (e.g. ``FusionControl.rejected``).
+    Services keep one per input and report it (e.g. ``FusionControl.rejected``); one of a
+    kind of input (``also``: the service's counter of every input) counts its rejections
+    there too.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, also: RejectCounter | None = None) -> None:
         self._lock = threading.Lock()
         self._counts: dict[RejectReason, int] = {}
         self._last: str | None = None
+        self._also = also
 
     def record(self, error: WireError) -> None:
         """Count one rejection."""
         with self._lock:
             self._counts[error.reason] = self._counts.get(error.reason, 0) + 1
             self._last = str(error)
+        if self._also is not None:
+            self._also.record(error)
 
     def count(self, reason: RejectReason | None = None) -> int:
         """Rejections for ``reason``, or in total when None."""

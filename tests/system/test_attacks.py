@@ -116,10 +116,16 @@ def test_2_forged_worker_report_is_refused(case: str, tmp_path: Path) -> None:
 def test_3_far_ahead_measurement_is_refused_in_lockstep(case: str, tmp_path: Path) -> None:
     """A real measurement re-published once with k + 999 999 (within MAX_TICK_JUMP) or
     k + 500: not a tick of this loop (today fusion fuses the forged tick at its deadline and
-    counts every real report late afterwards: the loop stalls)."""
+    counts every real report late afterwards: the loop stalls). Every worker and replica
+    counts the forgery in the summary's ``refused_measurements`` (``tick``)."""
     o = run(case, tmp_path)
     assert_finished(o)
     assert_refused(o)
+    refused = o.loop["refused_measurements"]
+    services = [n for n in o.names if n.startswith(("worker-", "fusion-"))]
+    assert sorted(refused) == sorted(services), refused  # every one wrote its statistics
+    for name in services:
+        assert refused[name].get("tick", 0) >= 1, (name, refused)
 
 
 @pytest.mark.parametrize("case", ["measurement k+999999 real time x2",
@@ -390,8 +396,9 @@ def test_12_a_slot_certificate_speaks_only_for_its_slot_s_occupant(tmp_path: Pat
     worker-s3's certificate publishes on slot 3's report key, for ticks 3-30, a copy of every
     real report of j2 (another slot's hypothesis) and, until the move, the same report as m1's
     (the newcomer before the move). Fusion refuses them (``mismatch``: the slot holds another
-    hypothesis), so the trajectory, posterior per slot and bank equal the engine's to 1e-9
-    with no missed tick, no restart and the engine's move only."""
+    hypothesis, counted in the summary's ``services_rejected``), so the trajectory, posterior
+    per slot and bank equal the engine's to 1e-9 with no missed tick, no restart and the
+    engine's move only."""
     o = run("secure sim3: worker-s3's certificate speaks for j2 and for m1 early", tmp_path)
     assert_finished(o)
     assert_refused(o)
@@ -403,8 +410,12 @@ def test_12_a_slot_certificate_speaks_only_for_its_slot_s_occupant(tmp_path: Pat
     assert newcomers == ["m1"] and o.bank_moves == newcomers, o.bank_moves
     ref = attacks.engine_reference(attacks.BANK_DURATION_S, name="sim3")
     np.testing.assert_array_equal(o.sim["bank_J"], ref["bank_J"])
-    # the forgeries reached fusion: counted in the controls' `rejected`
-    assert int(o.sim["fusion_rejected"].sum()) > 0, o.sim["fusion_rejected"]
+    # each replica refuses every report for another slot's hypothesis as a mismatch of its
+    # slot, and the newcomer's before the move (only one of its move's own tick, sent as the
+    # move is being made, could find the slot moved already and count as late)
+    for fid in ("a", "b"):
+        refused = o.loop["services_rejected"][f"fusion-{fid}"]
+        assert refused.get("mismatch", 0) > len(sent["other"]), (fid, refused, sent)
 
 
 # 13. replicas that lie -----------------------------------------------------------------------

@@ -74,6 +74,10 @@ def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
     _, written = outputs.read(tmp_path / "run")
     assert written == json.loads(json.dumps(sim.summary))
     assert_valid_summary(written)  # docs/summary.schema.json
+    # every worker and replica wrote its refusals at exit, and a healthy loop has none
+    services = [f"worker-{w}" for w in cfg.scenario.hypothesis_ids] + ["fusion-a", "fusion-b"]
+    assert loop["services_rejected"] == loop["refused_measurements"] == {
+        n: {} for n in services}
     back = pac.load(tmp_path / "run")  # the directory `pac run --out` writes, read in Python
     assert sorted(back.arrays) == sorted(sim.arrays) and back.summary == sim.summary
     for key in sim.arrays:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,10 +25,11 @@ from pac import wire
 from pac.bus import BusSample, MemoryNetwork
 from pac.core import scenario
 from pac.core.scenario import Scenario
+from pac.deploy.run import service_refusals, service_stats_path
 from pac.fusion.plausibility import ReportCheck
 from pac.fusion.service import Fusion, FusionConfig
 from pac.plant.service import Plant, PlantConfig, wait_for_peers
-from pac.runtime import LoopRef
+from pac.runtime import LoopRef, write_stats
 from pac.wire.ticks import (
     CONTROLS_PER_TICK,
     EPOCH_SILENCE_S,
@@ -606,6 +608,36 @@ def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) ->
     assert worker.accept([measurement(101 + 999_999)]) == []  # isolated: ignored, counted
     # the first (a fresh worker: unconfirmed) and the far one
     assert worker.rejects.count(wire.RejectReason.TICK) == 2 and worker.clock.k == 101
+
+
+def test_the_services_count_refused_measurements_by_reason_for_the_summary(
+        sc: Scenario, tmp_path: Path) -> None:
+    """A worker and a replica refuse a measurement of another run, one out of range and, once
+    their clock runs, one far ahead: each counts them among every refusal and apart, by reason,
+    and writes both at exit where pac run's summary reads them (docs/outputs.md "loop":
+    ``services_rejected``, ``refused_measurements``)."""
+    net = MemoryNetwork()
+    loop = LoopRef(sc, RUN, fusion_ids=("a", "b"))
+    worker = Worker(WorkerConfig(loop, "j1"), net.bus())
+    fusion = Fusion(FusionConfig(loop, fid="a"), net.bus())
+    bad = [wire.Measurement(run="other", epoch=1, k=0, t=0.0, z=0.0, u_applied=0.0,
+                            psi_cmd=0.0).encode(),
+           raw(run=RUN, k=1, t=0.1, z=1e300, u_applied=0.0, psi_cmd=0.0)]
+    worker.accept([measurement(0), *bad, measurement(1), measurement(1 + 500)])
+    for m in (measurement(0), *bad, measurement(1), measurement(1 + 500)):
+        fusion.on_measurement(m, 0.0)
+    fusion.on_report(wire.worker_report_key(V, "j2"), b"\x00", 0.0)  # not a measurement
+    expected = {"run": 1, "range": 1, "tick": 1}
+    for service in (worker, fusion):
+        assert service.refused_measurements.snapshot() == expected
+        assert service.rejects.count(wire.RejectReason.TICK) == 1
+    assert fusion.rejects.total == 4  # and the report
+    for name, service in (("worker-j1", worker), ("fusion-a", fusion)):
+        write_stats(service_stats_path(tmp_path, name), service.rejects,
+                    service.refused_measurements)
+    got = service_refusals(tmp_path, ["worker-j1", "fusion-a", "fusion-b"])  # b wrote none
+    assert got["refused_measurements"] == {"worker-j1": expected, "fusion-a": expected}
+    assert got["services_rejected"]["fusion-a"] == {**expected, "not_map": 1}
 
 
 def test_a_worker_whose_report_would_be_out_of_range_drops_it_and_hands_off(

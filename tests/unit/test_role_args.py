@@ -26,7 +26,7 @@ from pac.bus import BusConfig
 from pac.cli.main import build_parser
 from pac.core import checks, scenario
 from pac.deploy import manifest
-from pac.deploy.run import RunConfig, process_specs
+from pac.deploy.run import RunConfig, process_specs, service_stats_path
 from pac.fusion import command as fusion_command
 from pac.fusion import service as fusion_service
 from pac.fusion.service import FusionConfig
@@ -111,7 +111,8 @@ def test_plant_config_round_trips(loop: LoopRef, seed: int, speed: float | None,
 def test_worker_config_round_trips(data: st.DataObject, spare: bool) -> None:
     loop = data.draw(loops(secure=False if spare else None))
     wid = None if spare else data.draw(st.sampled_from(loop.scenario.hypothesis_ids))
-    cfg = WorkerConfig(loop=loop, wid=wid)
+    stats = data.draw(st.none() | st.just(Path("out/logs/worker-j1.stats.json")))
+    cfg = WorkerConfig(loop=loop, wid=wid, stats=stats)
     argv = worker_command.argv(cfg)
     assert read_back(argv) == cfg, argv
     assert ("--spare" in argv) == spare and ("--id" in argv) != spare
@@ -222,12 +223,18 @@ def test_pac_run_launches_what_it_configured(
     assert (plant.deadline, specs["fusion-a"].deadline) == given_
     assert (plant.control_deadline, specs["fusion-b"].tick_deadline) == pytest.approx(applied)
     assert (cfg.plant_deadline_s, cfg.fusion_deadline_s) == pytest.approx(applied)
+    def stats(name: str) -> Path:  # where each writes its refusals at exit (the summary's)
+        return service_stats_path(Path("rec.npz").parent, name)
+
     for fid in cfg.fusion_ids:
-        assert specs[f"fusion-{fid}"] == cfg.fusion_config(fid)
+        assert specs[f"fusion-{fid}"] == replace(cfg.fusion_config(fid),
+                                                 stats=stats(f"fusion-{fid}"))
     for wid in cfg.scenario.hypothesis_ids:
-        assert specs[f"worker-{wid}"] == WorkerConfig(cfg.loop(), wid)
-    spares = [v for k, v in specs.items() if k.startswith("spare-")]
-    assert spares == ([] if "secure" in kw else [WorkerConfig(cfg.loop(), None)] * cfg.spares)
+        assert specs[f"worker-{wid}"] == WorkerConfig(cfg.loop(), wid, stats=stats(f"worker-{wid}"))
+    spares = {k: v for k, v in specs.items() if k.startswith("spare-")}
+    assert spares == ({} if "secure" in kw else {
+        f"spare-{i}": WorkerConfig(cfg.loop(), None, stats=stats(f"spare-{i}"))
+        for i in range(1, cfg.spares + 1)})
     if cfg.router:
         assert specs["router"].bus.listen == (cfg.endpoint,)
     assert plant.loop.scenario == SCENARIOS[2] and plant.loop.scenario.duration == 25.0
