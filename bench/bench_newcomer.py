@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_newcomer.py            # 5 runs with a spare, 5 without
     .venv/bin/python bench/bench_newcomer.py --runs 1   # a quick look, prints only
+    .venv/bin/python bench/bench_newcomer.py --secure   # the same in the security profile
 
 A lockstep ``pac run`` of a moving scenario (sim2's numbers, the truth at 6·J0 from 10 s, the
 bank J0·{1, 2, 3, 4}, ``[bank] moving = true``, dwell 1 s, 30 s: about three moves a run — one
@@ -14,7 +15,10 @@ in how many moves the newcomer's first report was the one of tick k + 1 (what lo
 with the engine needs). With ``--spares 1`` (``pac run``'s default) the first move goes to the
 ready spare and the second to the replacement spare if it is ready by then, else a cold ``pac
 worker --theta``; with no spare every newcomer starts cold — the baseline. A full run rewrites
-the section "## Moving bank: newcomers" of ``docs/benchmarks.md``.
+the section "## Moving bank: newcomers" of ``docs/benchmarks.md``; with ``--secure`` the runs
+are in the security profile (``pac certs`` of the scenario: a certificate per slot; the spare
+opens its slot's session only once told the slot, docs/security.md §12) and the section is
+"## Moving bank: newcomers, secure profile".
 
 Every process is started by ``pac.deploy.run.DistributedRun`` and ended by its supervisor (by
 pid); the port comes from ``pac.bus.free_tcp_port``.
@@ -31,7 +35,8 @@ from pathlib import Path
 import numpy as np
 import report  # bench/ is on sys.path when run as a script
 
-from pac.bus import free_tcp_port
+from pac import wire
+from pac.bus import free_tcp_port, security
 from pac.core import scenario
 from pac.deploy.run import RunConfig, run
 
@@ -61,14 +66,19 @@ class Move:
     first_report_next_tick: bool
 
 
-def measure(spares: int, runs: int, work: Path) -> list[Move]:
+def measure(spares: int, runs: int, work: Path, certs: Path | None = None) -> list[Move]:
     path = work / "newcomer.toml"
     path.write_text(SCENARIO)
     sc = scenario.load(path)
+    if certs is not None and not certs.exists():  # one per slot: the moving bank's identities
+        security.issue(certs, security.mesh_identities(
+            wire.worker_key_ids(sc.hypothesis_ids, True), ["a", "b"]))
+    scheme = "tcp" if certs is None else "tls"
     out = []
     for i in range(runs):
         cfg = RunConfig(scenario=sc, out=work / f"s{spares}_{i}", lockstep=True, seed=i,
-                        spares=spares, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+                        spares=spares, endpoint=f"{scheme}/127.0.0.1:{free_tcp_port()}",
+                        secure=certs)
         sim = run(cfg, timeout=180.0)
         latency = np.asarray(sim["latency_s"], dtype=float)
         moves = sim.summary["bank"]["moves"]
@@ -86,10 +96,11 @@ def measure(spares: int, runs: int, work: Path) -> list[Move]:
 
 
 def render(results: dict[int, list[Move]], load: tuple[float, float],
-           info: dict[str, str]) -> str:
+           info: dict[str, str], secure: bool = False) -> str:
     rows = []
     for spares, moves in results.items():
         hold = np.array([m.hold_s for m in moves])
+        hold = hold[np.isfinite(hold)]  # a move's tick missed (the hold gave up): no latency
         first = sum(m.first_report_next_tick for m in moves)
         s = report.spread(hold)
         rows.append([f"{spares} spare" + ("" if spares == 1 else "s") if spares else
@@ -97,11 +108,15 @@ def render(results: dict[int, list[Move]], load: tuple[float, float],
                      " / ".join(f"{s[q] * 1e3:.0f}" for q in ("p50", "p90", "max")) + " ms",
                      report.ms(float(np.median([m.median_s for m in moves]))),
                      f"{first} of {len(moves)}"])
-    spare = np.median([m.hold_s for m in results.get(1, [])] or [np.nan])
-    cold = np.median([m.hold_s for m in results.get(0, [])] or [np.nan])
+    spare = np.nanmedian([m.hold_s for m in results.get(1, [])] or [np.nan])
+    cold = np.nanmedian([m.hold_s for m in results.get(0, [])] or [np.nan])
     return "\n".join([
-        "## Moving bank: newcomers",
+        "## Moving bank: newcomers" + (", secure profile" if secure else ""),
         "",
+        *(["In the security profile (`--secure`, `pac certs` of the scenario: a certificate per "
+           "slot, docs/security.md §12): the same runs, over TLS; the spare is ready (imports, "
+           "offline sequences) without a session and opens its slot's once told the slot.", ""]
+          if secure else []),
         "From a move to the newcomer's first report (`bench/bench_newcomer.py`): a lockstep "
         "`pac run` of a moving scenario (the truth at 6·J0 from 10 s, bank J0·{1, 2, 3, 4}, "
         "dwell 1 s; about three moves per run, the first near the start). Fusion holds u(k) of "
@@ -124,14 +139,17 @@ def render(results: dict[int, list[Move]], load: tuple[float, float],
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=5, help="runs per configuration (5)")
+    ap.add_argument("--secure", action="store_true",
+                    help="in the security profile (certificates per slot, over TLS)")
     ap.add_argument("--out-dir", type=Path, default=None,
                     help="where benchmarks.md goes (default: docs/ for a full run of 5 runs, "
                          "else nothing is written)")
     args = ap.parse_args(argv)
     load0 = report.load1()
     work = Path(tempfile.mkdtemp(prefix="bench_newcomer_"))
-    results = {spares: measure(spares, args.runs, work) for spares in (1, 0)}
-    section = render(results, (load0, report.load1()), report.machine_info())
+    certs = work / "certs" if args.secure else None
+    results = {spares: measure(spares, args.runs, work, certs) for spares in (1, 0)}
+    section = render(results, (load0, report.load1()), report.machine_info(), args.secure)
     print()
     report.publish(section, args.out_dir or (report.DOCS if args.runs >= 5 else None))
     return 0

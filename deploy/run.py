@@ -210,8 +210,11 @@ def internal_workers(cfg: RunConfig) -> list[str]:
 
 def spare_names(cfg: RunConfig) -> list[str]:
     """The spare workers' process names: ``spare-1``, ...; none in the security profile (a
-    worker's identity is its certificate, which a spare cannot take on later)."""
-    return [] if cfg.secure is not None else [f"spare-{i + 1}" for i in range(cfg.spares)]
+    worker's identity is its certificate, which a spare cannot take on later) but for a moving
+    bank, whose spare opens its session once told the slot whose certificate it takes."""
+    if cfg.secure is not None and not cfg.loop().slot_keys:
+        return []
+    return [f"spare-{i + 1}" for i in range(cfg.spares)]
 
 
 def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
@@ -230,7 +233,7 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
         name = f"worker-{wid}"
         worker = WorkerConfig(loop, wid, slot=slot, stats=service_stats_path(out, name))
         specs.append(ProcessSpec(name, (*pac, *worker_command.argv(worker)), group="worker",
-                                 ident=wid))
+                                 ident=spare_line(wid, slot=slot)))
     for name in spare_names(cfg):
         spare = WorkerConfig(loop, None, stats=service_stats_path(out, name))
         specs.append(ProcessSpec(name, (*pac, *worker_command.argv(spare)), group="worker",
@@ -420,7 +423,8 @@ class DistributedRun:
                 WorkerConfig(loop, added.id, theta=theta, join_tick=join_tick,
                              slot=index if loop.slot_keys else None,
                              stats=service_stats_path(self.out, f"worker-{added.id}")))),
-            group="worker", ident=spare_line(added.id, theta, join_tick))
+            group="worker", ident=spare_line(added.id, theta, join_tick,
+                                             index if loop.slot_keys else None))
 
     def wait_tick(self, k: int, timeout: float) -> bool:
         """Wait until the loop has published tick ``k`` (bounded)."""

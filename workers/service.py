@@ -63,21 +63,29 @@ def theta_text(theta: Theta, sep: str = ",") -> str:
     return f"J={theta[0]!r}{sep}C={theta[1]!r}"
 
 
-def spare_line(wid: str, theta: Theta | None = None, join_tick: int | None = None) -> str:
+def spare_line(wid: str, theta: Theta | None = None, join_tick: int | None = None,
+               slot: int | None = None) -> str:
     """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0 k=122`` for a
-    hypothesis outside the scenario's grid (a moving bank's newcomer, joining at tick 122)."""
+    hypothesis outside the scenario's grid (a moving bank's newcomer, joining at tick 122);
+    ``s=3`` at the end names the slot it holds where keys name slots (docs/protocol.md §6.9)."""
     parts = [wid] + ([] if theta is None else [theta_text(theta, " ")])
-    return " ".join(parts + ([] if join_tick is None else [f"k={join_tick}"]))
+    parts += [] if join_tick is None else [f"k={join_tick}"]
+    return " ".join(parts + ([] if slot is None else [f"s={slot}"]))
 
 
-def parse_spare_line(line: str) -> tuple[str, Theta | None, int | None]:
-    """The id, θ and join tick (each if given) of a spare's stdin line; ValueError if
-    malformed."""
+def parse_spare_line(line: str) -> tuple[str, Theta | None, int | None, int | None]:
+    """The id, θ, join tick and slot (each but the id if given) of a spare's stdin line;
+    ValueError if malformed."""
     wid, *rest = line.split()
-    join_tick = None
+    join_tick = slot = None
+    if rest and rest[-1].startswith("s="):
+        text = rest.pop()[2:]
+        if not text.isascii() or not text.isdigit():
+            raise ValueError(f"slot {text!r}: expected an integer >= 0")
+        slot = int(text)
     if rest and rest[-1].startswith("k="):
         join_tick = parse_join_tick(rest.pop()[2:])
-    return wid, (parse_theta(" ".join(rest)) if rest else None), join_tick
+    return wid, (parse_theta(" ".join(rest)) if rest else None), join_tick, slot
 
 
 def parse_join_tick(text: str) -> int:
@@ -122,7 +130,8 @@ class WorkerConfig:
     #: (docs/security.md §12); None elsewhere
     slot: int | None = None
     #: at exit, write its refusals by reason here (``pac.runtime.write_stats``; pac run's
-    #: summary, docs/outputs.md "loop")
+    #: summary, docs/outputs.md "loop"); a spare, beside it as ``worker-<wid>.stats.json``
+    #: for the id it takes
     stats: Path | None = None
 
     def __post_init__(self) -> None:
@@ -136,10 +145,11 @@ class WorkerConfig:
         if self.slot is not None and not 0 <= self.slot < len(self.loop.scenario.hypotheses):
             raise ValueError(f"slot = {self.slot!r}: the bank has slots 0 to "
                              f"{len(self.loop.scenario.hypotheses) - 1}")
-        if self.wid is None and self.loop.secure is not None:
+        if self.wid is None and self.loop.secure is not None and not self.loop.slot_keys:
             raise ValueError("a spare worker with --secure: a worker's identity is its "
                              "certificate, which a spare cannot take on later; run one process "
-                             "per id")
+                             "per id (a moving bank's spare opens its session once told its "
+                             "slot)")
         if self.wid is None and self.theta is not None:
             raise ValueError("a spare worker with a theta: its θ comes with its id on stdin")
 
@@ -312,7 +322,9 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
     hypothesis outside the grid; None: none will come) and becomes that worker at once
     (``cfg.wid`` is None). It keeps only the
     newest few measurements while it waits (no wake-up per tick), so that its tick clock is
-    confirmed by the time it starts (docs/deploy.md, "Spares")."""
+    confirmed by the time it starts (docs/deploy.md, "Spares"). Where a worker's certificate
+    names its slot (a moving bank in the security profile) the session is the slot's, so the
+    spare opens it only once the line has named the slot."""
     sequences = bank.hypothesis_sequences(cfg.loop.scenario)
     ids = cfg.loop.scenario.hypothesis_ids
     wid: list[str | None] = []
@@ -322,8 +334,19 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
         wid.append(read_wid())
         got.set()
 
-    with bus_factory(cfg.session()) as bus, \
-            bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle), maxsize=4) as measurements:
+    def become(line: str) -> WorkerConfig | None:
+        try:
+            new_id, theta, join_tick, slot = parse_spare_line(line)
+            own_hypothesis(cfg.loop.scenario, new_id, theta)
+            stats = None if cfg.stats is None else cfg.stats.with_name(
+                f"worker-{new_id}.stats.json")  # the process it becomes: worker-<wid>
+            return dataclasses.replace(cfg, wid=new_id, theta=theta, join_tick=join_tick,
+                                       slot=slot, stats=stats)
+        except ValueError as exc:
+            log.error("spare told to become %r: %s (ids: %s)", line, exc, ", ".join(ids))
+            return None
+
+    def wait() -> str | None:
         threading.Thread(target=wait_for_wid, name="spare-stdin", daemon=True).start()
         log.info("spare worker up (ids: %s), run %s", ", ".join(ids), cfg.loop.run_id)
         on_ready()
@@ -331,17 +354,26 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
             pass
         if stop.is_set() or not wid or wid[0] is None:
             log.info("spare worker stopping unused")
-            return 0
-        try:
-            new_id, theta, join_tick = parse_spare_line(wid[0])
-            own_hypothesis(cfg.loop.scenario, new_id, theta)
-        except ValueError as exc:
-            log.error("spare told to become %r: %s (ids: %s)", wid[0], exc, ", ".join(ids))
-            return 2
-        log.info("spare worker takes over as %s", wid[0])
-        worker = Worker(dataclasses.replace(cfg, wid=new_id, theta=theta, join_tick=join_tick),
-                        bus, sequences)
-        return serve(worker, measurements, stop)
+            return None
+        return wid[0]
+
+    if cfg.loop.slot_keys:  # its certificate is the slot's: known from the line only
+        line = wait()
+        own = None if line is None else become(line)
+        if own is None:
+            return 0 if line is None else 2
+        log.info("spare worker takes over as %s", line)
+        with bus_factory(own.session()) as bus, \
+                bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
+            return serve(Worker(own, bus, sequences), measurements, stop)
+    with bus_factory(cfg.session()) as bus, \
+            bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle), maxsize=4) as measurements:
+        line = wait()
+        own = None if line is None else become(line)
+        if own is None:
+            return 0 if line is None else 2
+        log.info("spare worker takes over as %s", line)
+        return serve(Worker(own, bus, sequences), measurements, stop)
 
 
 def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.Event) -> int:

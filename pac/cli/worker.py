@@ -7,7 +7,9 @@ With --spare instead of --id it starts as a spare: imports done, the offline seq
 every hypothesis computed, its session open on the mesh, it waits for one line on stdin — a
 hypothesis id — and becomes that worker at once (handing off from the fused state as a
 restarted worker does). `pac run` and `pac launch` keep one spare per host and hand it the id
-of a worker that died. Not with --secure: there a worker is named by its certificate.
+of a worker that died. Not with --secure (a worker is named by its certificate) but for a
+moving bank, whose certificates name slots: that spare opens its session only once the line
+names its slot (`m1 J=… C=… k=K s=3`).
 
 examples:
   pac worker --id j1 sim2 --run r1 --connect tcp/127.0.0.1:7447

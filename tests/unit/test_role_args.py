@@ -129,8 +129,13 @@ def test_worker_of_any_theta_round_trips(data: st.DataObject, J: float, C: float
     cfg = WorkerConfig(loop=loop, wid=wid, theta=(J, C), join_tick=join_tick)
     argv = worker_command.argv(cfg)
     assert read_back(argv) == cfg, argv
-    assert parse_spare_line(spare_line(wid, (J, C), join_tick)) == (wid, (J, C), join_tick)
-    assert parse_spare_line(spare_line(wid)) == (wid, None, None)
+    assert parse_spare_line(spare_line(wid, (J, C), join_tick)) == (wid, (J, C), join_tick,
+                                                                     None)
+    assert parse_spare_line(spare_line(wid)) == (wid, None, None, None)
+    slot = data.draw(st.integers(0, 255))  # where keys name slots (docs/protocol.md §6.9)
+    assert parse_spare_line(spare_line(wid, (J, C), join_tick, slot)) == (wid, (J, C),
+                                                                           join_tick, slot)
+    assert parse_spare_line(spare_line(wid, slot=slot)) == (wid, None, None, slot)
 
 
 @pytest.mark.parametrize("bad", ["J=1", "J=0,C=1", "J=1,C=inf", "C=1,J=2", "J=a,C=1", ""])

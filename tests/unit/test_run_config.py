@@ -187,13 +187,19 @@ def test_a_moving_bank_with_secure_names_each_worker_by_its_slot() -> None:
     assert all("--slot" not in s.argv for s in process_specs(plain, Path("r")))
     c = RunConfig(scenario=moving, out=Path("unused"), secure=Path("certs"))
     assert c.loop().slot_keys and c.loop().worker_key_ids == ["s0", "s1", "s2", "s3"]
+    specs = process_specs(c, Path("r"))
     slots = {s.name: s.argv[s.argv.index("--slot") + 1]
-             for s in process_specs(c, Path("r")) if s.name.startswith("worker-")}
+             for s in specs if s.name.startswith("worker-")}
     assert slots == {"worker-j1": "0", "worker-j2": "1", "worker-j3": "2", "worker-j4": "3"}
+    # a dead worker's spare is told its slot, and opens that slot's session only then
+    assert {s.name: s.ident for s in specs if s.group == "worker"} == {
+        "worker-j1": "j1 s=0", "worker-j2": "j2 s=1", "worker-j3": "j3 s=2",
+        "worker-j4": "j4 s=3", "spare-1": None}
     run = DistributedRun(c)
     spec = run.newcomer_spec(wire.BankSlot(id="m1", J=1422.2, C=150.0), 17, 3)
     argv = list(spec.argv)
     assert argv[argv.index("--id") + 1] == "m1" and argv[argv.index("--slot") + 1] == "3"
+    assert spec.ident == "m1 J=1422.2 C=150.0 k=17 s=3"
 
 
 def test_an_external_hypothesis_is_not_started_but_waited_for() -> None:

@@ -7,19 +7,22 @@ issues (pac/cli/certs.py)."""
 from __future__ import annotations
 
 import argparse
+import json
+import queue
+import threading
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from pac import wire
-from pac.bus import BusConfig, security
+from pac.bus import BusConfig, MemoryBus, MemoryNetwork, security
 from pac.cli import certs as certs_command
 from pac.cli.main import build_parser
 from pac.core import scenario
 from pac.runtime import LoopRef
 from pac.workers import command as worker_command
-from pac.workers.service import WorkerConfig
+from pac.workers.service import WorkerConfig, spare_line, spare_main
 
 V = wire.DEFAULT_VEHICLE
 SIM3 = scenario.load("sim3")  # a moving bank of j1 … j4
@@ -93,3 +96,37 @@ def test_a_ready_names_the_slot_s_occupant() -> None:
     assert b"wid" not in plain.encode()  # optional: omitted, the plain profile's bytes
     with pytest.raises(wire.WireError, match=r"Ready\.wid"):
         wire.Ready(run="r1", epoch=1, n=0, role=wire.ROLE_WORKER, id="s3", wid="m/1")
+
+
+def test_a_spare_of_a_secure_moving_bank_opens_its_slot_s_session_once_told(
+        tmp_path: Path) -> None:
+    """The spare is ready (imports, offline sequences) with no session: its certificate is
+    the slot's it will take, which only the supervisor's line names (``s=3``); then it opens
+    the session as ``worker-s3`` and serves as m1."""
+    security.issue(tmp_path, security.mesh_identities(["s0", "s1", "s2", "s3"], ["a", "b"]))
+    loop = LoopRef(SIM3, "r1", secure=tmp_path, bus=BusConfig(listen=("tls/127.0.0.1:7447",)))
+    net = MemoryNetwork()
+    opened: list[BusConfig] = []
+    session = threading.Event()
+
+    def factory(cfg: BusConfig) -> MemoryBus:
+        opened.append(cfg)
+        session.set()
+        return net.bus()
+
+    stop, ready, lines = threading.Event(), threading.Event(), queue.SimpleQueue[str]()
+    codes: list[int] = []
+    thread = threading.Thread(target=lambda: codes.append(spare_main(
+        WorkerConfig(loop, None), stop, lines.get, ready.set, factory)), daemon=True)
+    thread.start()
+    try:
+        assert ready.wait(30) and not opened  # ready, and no session yet
+        lines.put(spare_line("m1", (1422.2, 150.0), 17, 3))
+        assert session.wait(30)
+        [cfg] = opened
+        cert = json.loads(dict(cfg.insertions())["transport/link/tls/listen_certificate"])
+        assert Path(cert).name == "worker-s3.pem"
+    finally:
+        stop.set()
+        thread.join(10)
+    assert codes == [0]
