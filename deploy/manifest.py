@@ -30,7 +30,8 @@ Format (TOML; every key not listed here is refused)::
     workers = []
     router = false
     spares = 1                         # spare workers kept ready (default: 1 on a host with
-                                       #   workers; none, and refused, with [security])
+                                       #   workers; none, and refused, with [security] but
+                                       #   for a moving bank, whose certificates name slots)
 
     external = ["j2"]                  # optional, top level: hypotheses left to outside
                                        #   workers (docs/worker.md), placed on no host; the
@@ -191,7 +192,8 @@ class HostSpec:
     fusion: tuple[str, ...] = ()
     workers: tuple[str, ...] = ()
     router: bool = False
-    spares: int | None = None  # None: the default (1 with workers, 0 in the security profile)
+    spares: int | None = None  # None: the default (1 with workers, 0 in the security profile
+    #   but for a moving bank)
 
     @property
     def endpoint(self) -> Endpoint:
@@ -259,28 +261,43 @@ class Manifest:
                                 connect=(str(h.endpoint), *others))
             spare = name.startswith("spare-")
             group = "worker" if spare or name.startswith("worker-") else None
+            wid = name.removeprefix("worker-")
             specs.append(ProcessSpec(name, (*pac, *self._argv(name, bus)), restart=True,
                                      env={"PYTHONUNBUFFERED": "1"}, group=group, spare=spare,
-                                     ident=name.removeprefix("worker-") if group and not spare
-                                     else None))
+                                     ident=spare_line(wid, slot=self._slot(wid))
+                                     if group and not spare else None))
         return specs
 
-    def newcomer_spec(self, host: str, added: wire.BankSlot, join_tick: int, *,
+    @property
+    def slot_keys(self) -> bool:
+        """Whether the workers' keys and certificates name slots (docs/protocol.md §6.9): a
+        moving bank with ``[security]``."""
+        return self.security is not None and self.loop_scenario.bank.moving
+
+    def _slot(self, wid: str) -> int | None:
+        """The slot a worker of the scenario's bank holds where keys name slots, else None."""
+        return self.hypothesis_ids.index(wid) if self.slot_keys else None
+
+    def newcomer_spec(self, host: str, added: wire.BankSlot, join_tick: int, index: int, *,
                       pac: Sequence[str] = PAC_COMMAND) -> ProcessSpec:
         """A moving bank's newcomer on ``host`` (:mod:`pac.deploy.bank`): a worker of θ =
-        (added.J, added.C) under ``added.id`` joining at ``join_tick``, on the session of the
-        host's other non-anchor processes; a ready spare takes it on (its stdin line)."""
+        (added.J, added.C) under ``added.id`` joining at ``join_tick`` in slot ``index`` (with
+        ``[security]``: that slot's certificate), on the session of the host's other
+        non-anchor processes; a ready spare takes it on (its stdin line)."""
         h = self.host(host)
         others = tuple(str(o.endpoint) for o in self.hosts if o.name != h.name)
         bus = BusConfig(listen=(str(h.listen.ephemeral()),), connect=(str(h.endpoint), *others))
         theta = (added.J, added.C)
+        secure = None if self.security is None else self.security.dir
         loop = LoopRef(scenario=self.loop_scenario, run_id=self.scenario.run_id,
-                       vehicle=self.scenario.vehicle, bus=bus, fusion_ids=tuple(self.fusion_ids))
+                       vehicle=self.scenario.vehicle, bus=bus, fusion_ids=tuple(self.fusion_ids),
+                       secure=secure)
+        slot = index if self.slot_keys else None
         argv = worker_command.argv(WorkerConfig(loop=loop, wid=added.id, theta=theta,
-                                                join_tick=join_tick))
+                                                join_tick=join_tick, slot=slot))
         return ProcessSpec(f"worker-{added.id}", (*pac, *argv), restart=True,
                            env={"PYTHONUNBUFFERED": "1"}, group="worker",
-                           ident=spare_line(added.id, theta, join_tick))
+                           ident=spare_line(added.id, theta, join_tick, slot))
 
     def _argv(self, name: str, bus: BusConfig) -> list[str]:
         """The command line of the process ``name`` on the session ``bus``."""
@@ -301,7 +318,8 @@ class Manifest:
             return fusion_command.argv(FusionConfig(
                 loop=loop, fid=name.removeprefix("fusion-"), deadline=sc.deadline, speed=pace))
         wid = None if name.startswith("spare-") else name.removeprefix("worker-")
-        return worker_command.argv(WorkerConfig(loop=loop, wid=wid))
+        slot = None if wid is None else self._slot(wid)
+        return worker_command.argv(WorkerConfig(loop=loop, wid=wid, slot=slot))
 
 
 # --------------------------------------------------------------------------- loading
@@ -410,18 +428,16 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
         table = checks.table(data["security"], "security", _SECURITY_KEYS)
         d = checks.string(checks.required(table, "dir", "security"), "security.dir")
         security = SecuritySection(dir=(base / d).resolve())
-        if sc.bank.moving:
-            raise ManifestError(f"[security] with scenario {sc.name}, whose bank moves: a "
-                                f"worker's identity is its certificate, and a newcomer's id "
-                                f"(m1, m2, ...) has none; run a moving bank without [security]")
+    # a moving bank's certificates name slots: its spares open their session once told theirs
+    fixed_identity = security is not None and not sc.bank.moving
     for h in hosts:
-        if security is not None and h.spares:
+        if fixed_identity and h.spares:
             raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: no spares with "
                                 f"[security] (a worker's identity is its certificate, which a "
                                 f"spare cannot take on later)")
         if h.spares and not h.workers:
             raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: the host runs no worker")
-    hosts = tuple(replace(h, spares=(1 if h.workers and security is None else 0)
+    hosts = tuple(replace(h, spares=(1 if h.workers and not fixed_identity else 0)
                           if h.spares is None else h.spares) for h in hosts)
     return Manifest(scenario=section, hosts=hosts, loop_scenario=sc, security=security,
                     source=source, external=external)

@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 from pac import wire
-from pac.bus import BusConfig, ZenohBus
+from pac.bus import BusConfig, ZenohBus, security
 from pac.deploy import manifest
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec, Supervisor, run_supervised
@@ -77,14 +77,17 @@ def run_following_the_bank(m: manifest.Manifest, args: argparse.Namespace,
     endpoint) follows the replicas' Bank keys, and the host that runs a move's retired worker
     starts the newcomer (docs/protocol.md §6.9)."""
     sc = m.scenario
-    bus = ZenohBus(BusConfig(connect=(str(m.host(args.host).endpoint),)))
+    bus_cfg = BusConfig(connect=(str(m.host(args.host).endpoint),))
+    if m.security is not None:  # it only subscribes: an observer
+        bus_cfg = security.secure(bus_cfg, m.security.dir, security.OBSERVER, sc.vehicle)
+    bus = ZenohBus(bus_cfg)
     holder: list[BankFollower] = []
 
     def poll(sup: Supervisor) -> None:
         if not holder:
             holder.append(BankFollower(
                 m.loop_scenario, sc.run_id, m.fusion_ids, sup,
-                lambda added, k, _index: m.newcomer_spec(args.host, added, k)))
+                lambda added, k, index: m.newcomer_spec(args.host, added, k, index)))
             bus.subscribe(wire.fusion_banks_expr(sc.vehicle), holder[0].on_bank)
             bus.subscribe(wire.fusion_controls_expr(sc.vehicle), holder[0].on_control)
         holder[0].follow()

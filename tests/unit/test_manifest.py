@@ -18,6 +18,7 @@ from typing import Any
 import pytest
 from conftest import DELETE, merged
 
+from pac import wire
 from pac.cli import launch
 from pac.cli import plant as plant_cli
 from pac.cli.args import CliError
@@ -211,6 +212,28 @@ def test_scenario_and_security_paths_are_relative_to_the_manifest(
     assert m.security is not None and m.security.dir == tmp_path / "certs"
     (plant, _) = m.processes_for("plant")
     assert plant.argv[4] == str(tmp_path / "mine.toml")
+
+
+def test_a_secure_moving_bank_names_each_worker_by_its_slot() -> None:
+    """A moving bank with [security] (docs/security.md §12): worker i runs with ``--slot i``
+    (certificate ``worker-s<i>``), each worker host keeps a spare, told the slot with the id,
+    and a newcomer holds the slot it takes; the same manifest without [security] names no
+    slot, and a fixed bank with [security] still has no spares."""
+    tls = {h: {"listen": BASE["hosts"][h]["listen"].replace("tcp/", "tls/")}
+           for h in BASE["hosts"]}
+    m = build({"scenario": {"name": "sim3"}, "security": {"dir": "certs"}, "hosts": tls})
+    assert m.slot_keys
+    west = {s.name: s for s in m.processes_for("west")}
+    assert flag_values(west["worker-j2"].argv, "--slot") == ["1"]
+    assert west["worker-j2"].ident == "j2 s=1" and "spare-1" in west
+    spec = m.newcomer_spec("east", wire.BankSlot(id="m1", J=1422.2, C=150.0), 17, 3)
+    assert flag_values(spec.argv, "--slot") == ["3"] and flag_values(spec.argv, "--secure")
+    assert spec.ident == "m1 J=1422.2 C=150.0 k=17 s=3"
+    plain = build({"scenario": {"name": "sim3"}})
+    assert not plain.slot_keys and not flag_values(
+        plain.processes_for("west")[1].argv, "--slot")
+    fixed = build({"security": {"dir": "certs"}, "hosts": tls})
+    assert not [s for s in fixed.processes_for("west") if s.spare]
 
 
 def test_default_listen_endpoint_and_ipv6() -> None:
