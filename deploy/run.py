@@ -16,14 +16,15 @@ worker --theta``), a new spare started, the retired worker stopped for good.
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -125,11 +126,6 @@ class RunConfig:
     external: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        if self.scenario.bank.moving and self.secure is not None:
-            raise RunConfigError(
-                f"scenario {self.scenario.name!r} has a moving bank ([bank] moving = true) and "
-                f"--secure is set: a worker's identity is its certificate, and the hypotheses "
-                f"a moving bank adds (m1, m2, ...) have none; run it on the plain profile")
         ids = self.scenario.hypothesis_ids
         for wid in self.external:
             if wid not in ids:
@@ -214,8 +210,11 @@ def internal_workers(cfg: RunConfig) -> list[str]:
 
 def spare_names(cfg: RunConfig) -> list[str]:
     """The spare workers' process names: ``spare-1``, ...; none in the security profile (a
-    worker's identity is its certificate, which a spare cannot take on later)."""
-    return [] if cfg.secure is not None else [f"spare-{i + 1}" for i in range(cfg.spares)]
+    worker's identity is its certificate, which a spare cannot take on later) but for a moving
+    bank, whose spare opens its session once told the slot whose certificate it takes."""
+    if cfg.secure is not None and not cfg.loop().slot_keys:
+        return []
+    return [f"spare-{i + 1}" for i in range(cfg.spares)]
 
 
 def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
@@ -228,17 +227,44 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
         router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,)),
                               vehicle=cfg.vehicle, secure=loop.secure)
         specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
+    ids, out = cfg.scenario.hypothesis_ids, record.parent
     for wid in internal_workers(cfg):
-        specs.append(ProcessSpec(f"worker-{wid}",
-                                 (*pac, *worker_command.argv(WorkerConfig(loop, wid))),
-                                 group="worker", ident=wid))
+        slot = ids.index(wid) if loop.slot_keys else None  # its keys and certificate name it
+        name = f"worker-{wid}"
+        worker = WorkerConfig(loop, wid, slot=slot, stats=service_stats_path(out, name))
+        specs.append(ProcessSpec(name, (*pac, *worker_command.argv(worker)), group="worker",
+                                 ident=spare_line(wid, slot=slot)))
     for name in spare_names(cfg):
-        specs.append(ProcessSpec(name, (*pac, *worker_command.argv(WorkerConfig(loop, None))),
-                                 group="worker", spare=True))
+        spare = WorkerConfig(loop, None, stats=service_stats_path(out, name))
+        specs.append(ProcessSpec(name, (*pac, *worker_command.argv(spare)), group="worker",
+                                 spare=True))
     for fid in cfg.fusion_ids:
-        specs.append(ProcessSpec(f"fusion-{fid}",
-                                 (*pac, *fusion_command.argv(cfg.fusion_config(fid)))))
+        name = f"fusion-{fid}"
+        fusion = replace(cfg.fusion_config(fid), stats=service_stats_path(out, name))
+        specs.append(ProcessSpec(name, (*pac, *fusion_command.argv(fusion))))
     return specs
+
+
+def service_stats_path(out: Path, name: str) -> Path:
+    """Where the run's process ``name`` (a worker, spare or replica) writes its refusals at
+    exit (``--stats``, :func:`pac.runtime.write_stats`): ``OUT/logs/<name>.stats.json``."""
+    return out / "logs" / f"{name}.stats.json"
+
+
+def service_refusals(out: Path, names: Sequence[str]) -> dict[str, dict[str, dict[str, int]]]:
+    """The summary's ``services_rejected`` and ``refused_measurements`` (docs/outputs.md
+    "loop"): per process of ``names`` that wrote its statistics, its refusals by reason; a
+    process that wrote none (killed, never started) is left out."""
+    rejected: dict[str, dict[str, int]] = {}
+    measurements: dict[str, dict[str, int]] = {}
+    for name in names:
+        try:
+            stats = json.loads(service_stats_path(out, name).read_text())
+        except (OSError, ValueError):
+            continue
+        rejected[name] = dict(stats.get("rejected", {}))
+        measurements[name] = dict(stats.get("refused_measurements", {}))
+    return {"services_rejected": rejected, "refused_measurements": measurements}
 
 
 def fault_time(tick: int, dt: float, stopped: tuple[int, float] | None, now: float,
@@ -268,7 +294,7 @@ def hub_config(cfg: RunConfig) -> BusConfig:
     if cfg.secure is None:
         return bus
     security.require(cfg.secure, security.mesh_identities(
-        cfg.scenario.hypothesis_ids, cfg.fusion_ids, router=cfg.router))  # fail up front
+        cfg.loop().worker_key_ids, cfg.fusion_ids, router=cfg.router))  # fail up front
     return security.secure(bus, cfg.secure, security.OBSERVER, cfg.vehicle)
 
 
@@ -386,14 +412,19 @@ class DistributedRun:
             self.tick = m.k
             self._tick_event.set()
 
-    def newcomer_spec(self, added: wire.BankSlot, join_tick: int) -> ProcessSpec:
-        """A moving bank's newcomer on this run's mesh (:mod:`pac.deploy.bank`)."""
+    def newcomer_spec(self, added: wire.BankSlot, join_tick: int, index: int) -> ProcessSpec:
+        """A moving bank's newcomer on this run's mesh (:mod:`pac.deploy.bank`); in the
+        security profile it holds slot ``index`` with the retired worker's certificate."""
         theta = (added.J, added.C)
+        loop = self.cfg.loop()
         return ProcessSpec(
             f"worker-{added.id}",
             (sys.executable, "-m", "pac.cli", *worker_command.argv(
-                WorkerConfig(self.cfg.loop(), added.id, theta=theta, join_tick=join_tick))),
-            group="worker", ident=spare_line(added.id, theta, join_tick))
+                WorkerConfig(loop, added.id, theta=theta, join_tick=join_tick,
+                             slot=index if loop.slot_keys else None,
+                             stats=service_stats_path(self.out, f"worker-{added.id}")))),
+            group="worker", ident=spare_line(added.id, theta, join_tick,
+                                             index if loop.slot_keys else None))
 
     def wait_tick(self, k: int, timeout: float) -> bool:
         """Wait until the loop has published tick ``k`` (bounded)."""
@@ -469,6 +500,7 @@ class DistributedRun:
             "fusion_deadline_s": self.cfg.fusion_deadline_s,
             "plant_deadline_s": self.cfg.plant_deadline_s,
             "run_id": self.cfg.run_id,
+            **service_refusals(self.out, [n for n in self.supervisor.names() if n != "plant"]),
         }
         return record_outputs(self.cfg.scenario, self.record, self.out, seed=self.cfg.seed,
                               loop=loop, wall_s=time.perf_counter() - self.started,

@@ -8,6 +8,7 @@ logging, and a stop event set by SIGINT/SIGTERM (docs/architecture.md §7: typed
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
 
-from pac import wire
+from pac import files, wire
 from pac.bus import BusConfig, security
 from pac.core import checks
 from pac.core import scenario as scenario_mod
@@ -54,12 +55,41 @@ class LoopRef:
     secure: Path | None = None
     identity: str | None = None
 
+    @property
+    def slot_keys(self) -> bool:
+        """Whether a worker's keys and certificate name its slot (``s<index>``) rather than its
+        hypothesis: a moving bank in the security profile, whose newcomers' ids nobody knows
+        up front (docs/security.md §12, docs/protocol.md §6.9)."""
+        return self.secure is not None and self.scenario.bank.moving
+
+    @property
+    def worker_key_ids(self) -> list[str]:
+        """The ids in the keys of the bank's workers at tick 0 (``wire.worker_key_ids``)."""
+        return wire.worker_key_ids(self.scenario.hypothesis_ids, self.slot_keys)
+
     def session(self, role_identity: str) -> BusConfig:
         """The session to open: ``bus``, in the security profile if ``secure``."""
         if self.secure is None:
             return self.bus
         return security.secure(self.bus, self.secure, self.identity or role_identity,
                                self.vehicle)
+
+
+def write_stats(path: Path | None, rejected: wire.RejectCounter,
+                measurements: wire.RejectCounter) -> None:
+    """A service's refusals at its exit, to ``path`` (``--stats``; None: nowhere): ``rejected``,
+    every input it refused, and ``refused_measurements``, the plant's measurements among
+    them, each by reason (docs/outputs.md "loop": ``services_rejected``,
+    ``refused_measurements``). A failure to write is logged, never raised: the loop's
+    outputs do not depend on it."""
+    if path is None:
+        return
+    stats = {"rejected": rejected.snapshot(), "refused_measurements": measurements.snapshot()}
+    try:
+        files.write_text(path, json.dumps(stats, sort_keys=True))
+    except OSError as exc:
+        logging.getLogger("pac").warning("%s: cannot write the service's statistics: %s",
+                                         path, exc)
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,9 @@
 
 On each measurement it filters z(k) with the control the plant applied and publishes its
 report (ℓ_i, u_i, x̂_i, P_i) on ``pac/<vehicle>/worker/<wid>/report``; a liveliness token
-``pac/<vehicle>/alive/worker/<wid>`` says it is up. After a gap in ticks — a restart, a stop
-(SIGSTOP), a partition — it takes the fused state from the fusion services' ``state``
+``pac/<vehicle>/alive/worker/<wid>`` says it is up (in a moving bank of the security profile
+its keys name its slot instead, ``s<index>`` for ``<wid>``: docs/protocol.md §6.9). After a
+XX
 queryable and resynchronizes; the fusion then lets it back in at the probability floor.
 
 It follows the plant's clock (``pac.wire.ticks``): a jump ahead counts only once the next
@@ -24,12 +25,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import bank, model
 from pac.core.scenario import Hypothesis, Scenario
-from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended
+from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended, write_stats
 from pac.wire.ticks import TickClock
 from pac.workers.hypothesis import HypothesisFilter
 
@@ -61,21 +63,29 @@ def theta_text(theta: Theta, sep: str = ",") -> str:
     return f"J={theta[0]!r}{sep}C={theta[1]!r}"
 
 
-def spare_line(wid: str, theta: Theta | None = None, join_tick: int | None = None) -> str:
+def spare_line(wid: str, theta: Theta | None = None, join_tick: int | None = None,
+               slot: int | None = None) -> str:
     """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0 k=122`` for a
-    hypothesis outside the scenario's grid (a moving bank's newcomer, joining at tick 122)."""
+    hypothesis outside the scenario's grid (a moving bank's newcomer, joining at tick 122);
+    ``s=3`` at the end names the slot it holds where keys name slots (docs/protocol.md §6.9)."""
     parts = [wid] + ([] if theta is None else [theta_text(theta, " ")])
-    return " ".join(parts + ([] if join_tick is None else [f"k={join_tick}"]))
+    parts += [] if join_tick is None else [f"k={join_tick}"]
+    return " ".join(parts + ([] if slot is None else [f"s={slot}"]))
 
 
-def parse_spare_line(line: str) -> tuple[str, Theta | None, int | None]:
-    """The id, θ and join tick (each if given) of a spare's stdin line; ValueError if
-    malformed."""
+def parse_spare_line(line: str) -> tuple[str, Theta | None, int | None, int | None]:
+    """The id, θ, join tick and slot (each but the id if given) of a spare's stdin line;
+    ValueError if malformed."""
     wid, *rest = line.split()
-    join_tick = None
+    join_tick = slot = None
+    if rest and rest[-1].startswith("s="):
+        text = rest.pop()[2:]
+        if not text.isascii() or not text.isdigit():
+            raise ValueError(f"slot {text!r}: expected an integer >= 0")
+        slot = int(text)
     if rest and rest[-1].startswith("k="):
         join_tick = parse_join_tick(rest.pop()[2:])
-    return wid, (parse_theta(" ".join(rest)) if rest else None), join_tick
+    return wid, (parse_theta(" ".join(rest)) if rest else None), join_tick, slot
 
 
 def parse_join_tick(text: str) -> int:
@@ -115,19 +125,44 @@ class WorkerConfig:
     #: a newcomer's first tick (the move's k + 1), told by its supervisor: its tick clock
     #: starts there, so z(join_tick) is filtered at once (docs/protocol.md §6.9)
     join_tick: int | None = None
+    #: the slot index this worker holds in a moving bank of the security profile (the
+    #: newcomer: the retired worker's), named by its keys and certificate ``worker-s<slot>``
+    #: (docs/security.md §12); None elsewhere
+    slot: int | None = None
+    #: at exit, write its refusals by reason here (``pac.runtime.write_stats``; pac run's
+    #: summary, docs/outputs.md "loop"); a spare, beside it as ``worker-<wid>.stats.json``
+    #: for the id it takes
+    stats: Path | None = None
 
     def __post_init__(self) -> None:
-        if self.wid is None and self.loop.secure is not None:
+        if self.loop.slot_keys and self.wid is not None and self.slot is None:
+            raise ValueError(f"worker {self.wid!r}: slot = None with a moving bank in the "
+                             f"security profile, where a worker's keys and certificate name its "
+                             f"slot (give --slot INDEX)")
+        if not self.loop.slot_keys and self.slot is not None:
+            raise ValueError(f"slot = {self.slot!r}: only a moving bank in the security profile "
+                             f"names a worker by its slot")
+        if self.slot is not None and not 0 <= self.slot < len(self.loop.scenario.hypotheses):
+            raise ValueError(f"slot = {self.slot!r}: the bank has slots 0 to "
+                             f"{len(self.loop.scenario.hypotheses) - 1}")
+        if self.wid is None and self.loop.secure is not None and not self.loop.slot_keys:
             raise ValueError("a spare worker with --secure: a worker's identity is its "
                              "certificate, which a spare cannot take on later; run one process "
-                             "per id")
+                             "per id (a moving bank's spare opens its session once told its "
+                             "slot)")
         if self.wid is None and self.theta is not None:
             raise ValueError("a spare worker with a theta: its θ comes with its id on stdin")
 
+    @property
+    def key_id(self) -> str | None:
+        """The id in this worker's keys and certificate: its slot's ``s<slot>`` when it has a
+        slot, else its hypothesis id."""
+        return self.wid if self.slot is None else wire.slot_key_id(self.slot)
+
     def session(self) -> BusConfig:
-        if self.wid is None:
+        if self.key_id is None:
             return self.loop.bus
-        return self.loop.session(security.worker_identity(self.wid))
+        return self.loop.session(security.worker_identity(self.key_id))
 
 
 @dataclass
@@ -160,10 +195,16 @@ class Worker:
         if cfg.join_tick is not None:
             self.clock.start_before(cfg.join_tick)
         self.rejects = wire.RejectCounter()
+        #: the plant's measurements refused (also in ``rejects``): the summary's
+        #: ``refused_measurements`` (docs/outputs.md)
+        self.refused_measurements = wire.RejectCounter(also=self.rejects)
         self.stats = WorkerStats()
-        self.report_key = wire.worker_report_key(cfg.loop.vehicle, self.wid)
+        key_id = cfg.key_id
+        assert key_id is not None
+        self.key_id = key_id
+        self.report_key = wire.worker_report_key(cfg.loop.vehicle, key_id)
         self.report_pub = bus.declare_publisher(self.report_key)  # every tick (protocol §10)
-        self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, self.wid)
+        self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, key_id)
         self.ratelog = RateLimitedLog(log)
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
@@ -200,7 +241,7 @@ class Worker:
         if probe is not None:
             self.bus.publish(self.ready_key, wire.Ready(
                 run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_WORKER,
-                id=self.wid).encode())
+                id=self.key_id, wid=None if self.cfg.slot is None else self.wid).encode())
 
     def accept(self, payloads: list[bytes]) -> list[wire.Measurement]:
         """The measurements of a batch the plant's clock moves to, in order of arrival. A new
@@ -208,7 +249,7 @@ class Worker:
         belongs to the previous one."""
         out: list[wire.Measurement] = []
         for payload in payloads:
-            m = wire.try_decode(wire.decode_measurement, payload, self.rejects,
+            m = wire.try_decode(wire.decode_measurement, payload, self.refused_measurements,
                                 run=self.cfg.loop.run_id, bounds=self.bounds)
             if m is None:
                 continue
@@ -219,7 +260,7 @@ class Worker:
                     out.clear()
                 out.append(m)
             elif self.clock.refusal is not None:
-                self.rejects.record(wire.WireError(
+                self.refused_measurements.record(wire.WireError(
                     f"Measurement (epoch {m.epoch}, k {m.k}): does not continue from epoch "
                     f"{self.clock.epoch}, tick {self.clock.k}", reason=self.clock.refusal))
         return out
@@ -281,7 +322,9 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
     hypothesis outside the grid; None: none will come) and becomes that worker at once
     (``cfg.wid`` is None). It keeps only the
     newest few measurements while it waits (no wake-up per tick), so that its tick clock is
-    confirmed by the time it starts (docs/deploy.md, "Spares")."""
+    confirmed by the time it starts (docs/deploy.md, "Spares"). Where a worker's certificate
+    names its slot (a moving bank in the security profile) the session is the slot's, so the
+    spare opens it only once the line has named the slot."""
     sequences = bank.hypothesis_sequences(cfg.loop.scenario)
     ids = cfg.loop.scenario.hypothesis_ids
     wid: list[str | None] = []
@@ -291,8 +334,19 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
         wid.append(read_wid())
         got.set()
 
-    with bus_factory(cfg.session()) as bus, \
-            bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle), maxsize=4) as measurements:
+    def become(line: str) -> WorkerConfig | None:
+        try:
+            new_id, theta, join_tick, slot = parse_spare_line(line)
+            own_hypothesis(cfg.loop.scenario, new_id, theta)
+            stats = None if cfg.stats is None else cfg.stats.with_name(
+                f"worker-{new_id}.stats.json")  # the process it becomes: worker-<wid>
+            return dataclasses.replace(cfg, wid=new_id, theta=theta, join_tick=join_tick,
+                                       slot=slot, stats=stats)
+        except ValueError as exc:
+            log.error("spare told to become %r: %s (ids: %s)", line, exc, ", ".join(ids))
+            return None
+
+    def wait() -> str | None:
         threading.Thread(target=wait_for_wid, name="spare-stdin", daemon=True).start()
         log.info("spare worker up (ids: %s), run %s", ", ".join(ids), cfg.loop.run_id)
         on_ready()
@@ -300,17 +354,26 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
             pass
         if stop.is_set() or not wid or wid[0] is None:
             log.info("spare worker stopping unused")
-            return 0
-        try:
-            new_id, theta, join_tick = parse_spare_line(wid[0])
-            own_hypothesis(cfg.loop.scenario, new_id, theta)
-        except ValueError as exc:
-            log.error("spare told to become %r: %s (ids: %s)", wid[0], exc, ", ".join(ids))
-            return 2
-        log.info("spare worker takes over as %s", wid[0])
-        worker = Worker(dataclasses.replace(cfg, wid=new_id, theta=theta, join_tick=join_tick),
-                        bus, sequences)
-        return serve(worker, measurements, stop)
+            return None
+        return wid[0]
+
+    if cfg.loop.slot_keys:  # its certificate is the slot's: known from the line only
+        line = wait()
+        own = None if line is None else become(line)
+        if own is None:
+            return 0 if line is None else 2
+        log.info("spare worker takes over as %s", line)
+        with bus_factory(own.session()) as bus, \
+                bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
+            return serve(Worker(own, bus, sequences), measurements, stop)
+    with bus_factory(cfg.session()) as bus, \
+            bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle), maxsize=4) as measurements:
+        line = wait()
+        own = None if line is None else become(line)
+        if own is None:
+            return 0 if line is None else 2
+        log.info("spare worker takes over as %s", line)
+        return serve(Worker(own, bus, sequences), measurements, stop)
 
 
 def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
@@ -324,7 +387,7 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
     with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
             bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
                                 maxsize=256) as controls:
-        bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, worker.wid))
+        bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, worker.key_id))
         log.info("worker %s (J=%g, C=%g) up, run %s", worker.wid, worker.filter.hypothesis.J,
                  worker.filter.hypothesis.C, cfg.loop.run_id)
         while not stop.is_set():
@@ -344,4 +407,5 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
                 worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
     log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", worker.wid,
              worker.stats.reports, worker.stats.handoffs, worker.rejects.total)
+    write_stats(cfg.stats, worker.rejects, worker.refused_measurements)
     return 0
