@@ -625,8 +625,9 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
     subscribes to its inputs before it listens for the round trip, so then every measurement,
     report and control has its route, and both replicas fuse the whole bank from tick 0.
     Answers count the run's ids, not tokens or messages: ids outside the bank (or outside
-    ``fusion_ids``) count for nothing, and so do answers to another ``epoch``'s probes. False
-    (and a warning) at ``wait_timeout``."""
+    ``fusion_ids``) count for nothing, and so do answers to another ``epoch``'s probes. Each
+    probe lists the workers that a replica which answered does not hear yet
+    (``Probe.unheard``). False (and a warning) at ``wait_timeout``."""
     if cfg.wait_workers <= 0 and cfg.wait_fusion <= 0:
         return True
     v, bank = cfg.loop.vehicle, set(cfg.loop.scenario.hypothesis_ids)
@@ -637,8 +638,11 @@ def wait_for_peers(bus: Bus, cfg: PlantConfig, stop: threading.Event,
     n = 0
     with bus.subscribe_queue(wire.ready_expr(v), maxsize=4096) as answers:
         while not stop.is_set() and time.monotonic() < end:
-            bus.publish(wire.probe_key(v), wire.Probe(run=cfg.loop.run_id, epoch=epoch,
-                                                      n=n).encode())
+            # the workers a replica that answered does not hear: they re-open their sessions
+            # (docs/protocol.md §7, "An unheard worker")
+            unheard = sorted(set().union(*(bank - h for h in heard.values())))
+            bus.publish(wire.probe_key(v), wire.Probe(run=cfg.loop.run_id, epoch=epoch, n=n,
+                                                      unheard=tuple(unheard)).encode())
             n += 1
             for sample in answers.until(min(time.monotonic() + 0.1, end)):
                 try:

@@ -12,6 +12,10 @@ replicas, for the tick before the newest measurement it has seen (or that tick i
 ahead. Inputs outside the scenario's ranges (``wire.Bounds``) are rejected; should its own
 report ever fall outside them, it is dropped (counted, logged at a bounded rate) and the filter
 hands off afresh.
+
+A worker the replicas do not hear — its reports in no replica's controls, its id in the plant's
+probes' ``unheard`` (``pac.workers.hearing``) — re-opens its zenoh session and hands off
+afresh (docs/protocol.md §7, "An unheard worker").
 """
 
 from __future__ import annotations
@@ -31,9 +35,13 @@ from pac.core import bank, model
 from pac.core.scenario import Hypothesis, Scenario
 from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended
 from pac.wire.ticks import TickClock
+from pac.workers.hearing import Hearing
 from pac.workers.hypothesis import HypothesisFilter
 
 log = logging.getLogger("pac.worker")
+
+#: What :func:`serve` returns when the worker's session must be re-opened (never an exit code).
+REOPEN = -1
 
 
 Theta = tuple[float, float]  # (J, C)
@@ -135,6 +143,7 @@ class WorkerStats:
     reports: int = 0
     handoffs: int = 0
     skipped: int = 0
+    reopens: int = 0
 
 
 class Worker:
@@ -165,6 +174,17 @@ class Worker:
         self.report_pub = bus.declare_publisher(self.report_key)  # every tick (protocol §10)
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, self.wid)
         self.ratelog = RateLimitedLog(log)
+        self.hearing = Hearing(self.wid)
+
+    def attach(self, bus: Bus) -> None:
+        """Go on over a re-opened session ``bus``: the filter hands off afresh, since a replica
+        that did not hear it has no chain of its reports to check the next one against
+        (docs/protocol.md §8.1)."""
+        self.bus = bus
+        self.report_pub = bus.declare_publisher(self.report_key)
+        self.filter.k = None
+        self.hearing.reopened()
+        self.stats.reopens += 1
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
         """Filter one measurement (resynchronizing first if needed) and publish the report."""
@@ -192,12 +212,14 @@ class Worker:
             return None
         self.report_pub.put(report.encode())
         self.stats.reports += 1
+        self.hearing.reported(time.monotonic())
         return report
 
     def on_probe(self, payload: bytes) -> None:
         """Answer the plant's readiness probe on this worker's ready key."""
         probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
         if probe is not None:
+            self.hearing.probed(probe.unheard, time.monotonic())
             self.bus.publish(self.ready_key, wire.Ready(
                 run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_WORKER,
                 id=self.wid).encode())
@@ -235,6 +257,7 @@ class Worker:
                                         epoch=self.clock.epoch)
             if c is not None:
                 self.clock.heard_control(c.k, float(model.saturate(c.u, u_max)))
+                self.hearing.control(c.fid, c.alive, time.monotonic())
 
     def resync(self, k: int) -> None:
         """Hand-off: adopt the fused estimate x̂(j|j) of one of the run's fusion replicas.
@@ -269,7 +292,24 @@ def main(cfg: WorkerConfig, stop: threading.Event,
     """Run until ``stop`` is set. Returns the exit code."""
     with bus_factory(cfg.session()) as bus, \
             bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
-        return serve(Worker(cfg, bus), measurements, stop)
+        worker = Worker(cfg, bus)
+        code = serve(worker, measurements, stop)
+    return reopening(worker, stop, bus_factory) if code == REOPEN else code
+
+
+def reopening(worker: Worker, stop: threading.Event,
+              bus_factory: Callable[[BusConfig], Bus]) -> int:
+    """Serve on a fresh session each time the replicas do not hear the worker."""
+    code = REOPEN
+    while code == REOPEN and not stop.is_set():
+        t0 = time.monotonic()
+        with bus_factory(worker.cfg.session()) as bus, \
+                bus.subscribe_queue(wire.measurement_key(worker.cfg.loop.vehicle)) as measurements:
+            worker.attach(bus)
+            log.info("worker %s: session re-opened in %.3f s (re-open %d)", worker.wid,
+                     time.monotonic() - t0, worker.stats.reopens)
+            code = serve(worker, measurements, stop)
+    return 0 if code == REOPEN else code
 
 
 def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], str | None],
@@ -310,11 +350,13 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
         log.info("spare worker takes over as %s", wid[0])
         worker = Worker(dataclasses.replace(cfg, wid=new_id, theta=theta, join_tick=join_tick),
                         bus, sequences)
-        return serve(worker, measurements, stop)
+        code = serve(worker, measurements, stop)
+    return reopening(worker, stop, bus_factory) if code == REOPEN else code
 
 
 def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
-    """The worker's loop on its open bus, until ``stop`` is set (declares the token first)."""
+    """The worker's loop on its open bus, until ``stop`` is set (declares the token first);
+    :data:`REOPEN` when the replicas do not hear it (``Worker.hearing``)."""
     cfg, bus = worker.cfg, worker.bus
     steps = cfg.loop.scenario.steps
     plant_up = threading.Event()  # the callback only flips it (it never blocks)
@@ -331,6 +373,12 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
             if run_ended(plant_up.is_set(), worker.clock.k, steps):
                 log.info("worker %s: the plant ended the run at tick %d", worker.wid, steps - 1)
                 break
+            worker.hearing.turn(time.monotonic())
+            why = worker.hearing.unheard(time.monotonic())
+            if why is not None:
+                log.warning("worker %s is unheard: %s; re-opening its zenoh session",
+                            worker.wid, why)
+                return REOPEN
             for probe in probes.drain():
                 worker.on_probe(probe.payload)
             first = measurements.get(timeout=0.1)
@@ -342,6 +390,7 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
             steppable = [m for m in valid if worker.filter.can_step(m.k)]
             if steppable or valid:
                 worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
-    log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", worker.wid,
-             worker.stats.reports, worker.stats.handoffs, worker.rejects.total)
+    log.info("worker %s stopping: %d reports, %d hand-offs, %d session re-opens, %d rejected",
+             worker.wid, worker.stats.reports, worker.stats.handoffs, worker.stats.reopens,
+             worker.rejects.total)
     return 0

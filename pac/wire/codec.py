@@ -198,11 +198,12 @@ class _HeadingCommandWire(Struct, omit_defaults=True, gc=False):
     k: Tick | None = None
 
 
-class _ProbeWire(Struct, gc=False):
+class _ProbeWire(Struct, omit_defaults=True, gc=False):
     v: Version
     run: RunId
     epoch: Epoch
     n: Tick
+    unheard: Ids = ()
 
 
 class _ReadyWire(Struct, gc=False):

@@ -355,11 +355,15 @@ class Probe(_Message):
     run : run id.
     epoch : the plant's epoch, as in :class:`Measurement`.
     n : the probe's number, counting from 0.
+    unheard : the bank's workers that a replica which answered this epoch's probes does not
+        list as heard (its latest :attr:`Ready.heard`), sorted; omitted when none. A worker
+        listed here for long re-opens its session (docs/protocol.md §7, "An unheard worker").
     """
 
     run: str
     epoch: int
     n: int
+    unheard: tuple[str, ...] = ()
     v: int = PROTOCOL_VERSION
 
 
@@ -523,8 +527,10 @@ def _check_heading(s: Any) -> None:
 
 
 def _check_probe(s: Any) -> None:
-    if s.run not in _RUN_OK:
+    if not (s.run in _RUN_OK and _ID_OK.issuperset(s.unheard)):
         _RUNS.check("Probe.run", s.run)
+        _IDS.check_all("Probe.unheard", s.unheard)
+    _check_distinct("Probe.unheard", s.unheard)
 
 
 def _check_ready(s: Any) -> None:
@@ -547,5 +553,5 @@ _FUSION_STATE: Final = _Codec(FusionState, _FusionStateWire, check=_check_state,
                               maps=("posterior",), arrays=("x", "P"))
 _BANK: Final = _Codec(Bank, _BankWire, check=_check_bank, arrays=("slots",))
 _HEADING_COMMAND: Final = _Codec(HeadingCommand, _HeadingCommandWire, check=_check_heading)
-_PROBE: Final = _Codec(Probe, _ProbeWire, check=_check_probe)
+_PROBE: Final = _Codec(Probe, _ProbeWire, check=_check_probe, arrays=("unheard",))
 _READY: Final = _Codec(Ready, _ReadyWire, check=_check_ready, arrays=("heard",))

@@ -70,7 +70,8 @@ messages = st.one_of(
     banks(),
     st.builds(wire.HeadingCommand, psi_cmd=finite, run=st.none() | runs,
               t=st.none() | finite, k=st.none() | ticks),
-    st.builds(wire.Probe, run=runs, epoch=epochs, n=ticks),
+    st.builds(wire.Probe, run=runs, epoch=epochs, n=ticks,
+              unheard=st.lists(ids, unique=True, max_size=6).map(tuple)),
     st.builds(wire.Ready, run=runs, epoch=epochs,
         n=ticks, role=st.sampled_from(["worker", "fusion"]),
               id=ids, heard=st.lists(ids, unique=True, max_size=6).map(tuple)),
@@ -91,10 +92,11 @@ ORDER = {
     wire.FusionState: ["v", "run", "epoch", "k", "fid", "x", "P", "posterior", "bank"],
     wire.Bank: ["v", "run", "epoch", "k", "fid", "slots", "leader", "streak", "added", "move"],
     wire.HeadingCommand: ["v", "psi_cmd", "run", "t", "k"],
-    wire.Probe: ["v", "run", "epoch", "n"],
+    wire.Probe: ["v", "run", "epoch", "n", "unheard"],
     wire.Ready: ["v", "run", "epoch", "n", "role", "id", "heard"],
 }
-OPTIONAL = {"implausible", "quarantined", "readopted"} | {"run", "t", "k"} | {"bank", "move"}
+OPTIONAL = ({"implausible", "quarantined", "readopted"} | {"run", "t", "k"} | {"bank", "move"}
+            | {"unheard"})
 
 
 def plain(value: Any) -> Any:
@@ -114,7 +116,7 @@ def as_dict(msg: Any) -> dict[str, Any]:
     for name in ORDER[type(msg)]:
         value = getattr(msg, name)
         optional = name in OPTIONAL and type(msg) in (wire.HeadingCommand, wire.FusionControl,
-                                                      wire.FusionState, wire.Bank)
+                                                      wire.FusionState, wire.Bank, wire.Probe)
         if optional and (value is None or value in ({}, ()) or (name == "readopted"
                                                                 and value == 0)):
             continue

@@ -1,0 +1,213 @@
+"""An unheard worker (docs/protocol.md §7, "An unheard worker"): the rules that judge it
+(``pac.workers.hearing.Hearing``, on injected times) and the worker service re-opening its
+session when the replicas do not hear it, on the in-memory bus.
+
+Reference: the rules as docs/protocol.md §7 states them; the service test's worker speaks
+into a second network that no one listens on (``tests/split_bus.py``), as a worker whose
+links to the replicas are gone does.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import pytest
+from split_bus import SplitBus  # tests/split_bus.py
+
+from pac import wire
+from pac.bus import Bus, BusConfig, MemoryNetwork
+from pac.core import scenario
+from pac.runtime import LoopRef
+from pac.workers import service as worker_service
+from pac.workers.hearing import MIN_REPORTS, STALL_S, UNHEARD_S, Hearing
+from pac.workers.service import WorkerConfig
+
+W = UNHEARD_S
+
+
+def speaking(h: Hearing, t0: float, t1: float, dt: float = 0.1) -> float:
+    """Reports every ``dt`` from ``t0`` to ``t1`` (loop turns in between); the last time."""
+    t = t0
+    while t <= t1 + 1e-12:
+        h.turn(t)
+        h.reported(t)
+        t += dt
+    return t - dt
+
+
+def test_probes_listing_the_worker_for_the_window_make_it_unheard() -> None:
+    h = Hearing("j1")
+    t = 0.0
+    while t < W - 0.05:  # a probe every 0.1 s, each listing j1
+        h.turn(t)
+        h.probed(("j1", "j2"), t)
+        assert h.unheard(t) is None
+        t += 0.1
+    h.turn(t)
+    assert "probes have listed it" in (h.unheard(t) or "")
+    h.probed(("j2",), t)  # a probe that no longer lists it: heard
+    assert h.unheard(t) is None
+
+
+def test_reports_no_replica_fuses_make_it_unheard_after_the_window_and_min_reports() -> None:
+    h = Hearing("j1")
+    t = speaking(h, 0.0, W)
+    assert "no replica has fused" in (h.unheard(t) or "")
+    # the time alone is not enough: a lockstep hold sends no report
+    h2 = Hearing("j1")
+    for t in (0.0, 0.05):
+        h2.turn(t)
+        h2.reported(t)
+    for i in range(1, 30):  # the loop turns, no measurement comes
+        h2.turn(0.05 + 0.1 * i)
+    assert MIN_REPORTS > 2 and h2.unheard(2.95) is None
+
+
+def test_a_replica_that_names_it_keeps_it_heard() -> None:
+    h = Hearing("j1")
+    t = 0.0
+    while t < 2 * W:
+        h.turn(t)
+        h.reported(t)
+        h.control("a", ("j1", "j2"), t + 0.01)
+        t += 0.1
+    assert h.unheard(t) is None
+
+
+def test_a_replica_heard_fusing_without_it_makes_it_unheard_one_not_heard_does_not() -> None:
+    h = Hearing("j1")
+    h.control("a", ("j1",), 0.0)
+    h.control("b", ("j1",), 0.0)
+    t = 0.1
+    while t < W + 0.3:
+        h.turn(t)
+        h.reported(t)
+        h.control("a", ("j1", "j2"), t + 0.01)  # a hears it
+        h.control("b", ("j2",), t + 0.01)  # b publishes without it
+        t += 0.1
+    assert "fusion b fused without" in (h.unheard(t) or "")
+
+    quiet = Hearing("j1")  # b heard once, then nothing more: dead, or unlinked from it
+    quiet.control("a", ("j1",), 0.0)
+    quiet.control("b", ("j1",), 0.0)
+    t = 0.1
+    while t < 2 * W:
+        quiet.turn(t)
+        quiet.reported(t)
+        quiet.control("a", ("j1",), t + 0.01)
+        t += 0.1
+    assert quiet.unheard(t) is None
+
+
+def test_a_stall_forgets_what_was_sent_before_it() -> None:
+    h = Hearing("j1")
+    t = speaking(h, 0.0, W - 0.2)
+    h.turn(t + STALL_S + 0.1)  # SIGSTOP: the loop did not turn
+    assert h.unheard(t + STALL_S + 0.1) is None
+    t = speaking(h, t + STALL_S + 0.2, t + STALL_S + 0.2 + W - 0.2)
+    assert h.unheard(t) is None
+
+
+def test_each_reopen_that_did_not_help_doubles_the_window_until_it_is_heard() -> None:
+    h = Hearing("j1")
+    t = speaking(h, 0.0, W)
+    assert h.unheard(t) is not None
+    h.reopened()
+    t2 = speaking(h, t, t + W + 0.1)
+    assert h.unheard(t2) is None and h.wait_s == 2 * W
+    t3 = speaking(h, t2, t + 2 * W + 0.1)
+    assert h.unheard(t3) is not None
+    h.control("a", ("j1",), t3)
+    assert h.reopens == 0 and h.wait_s == W
+
+
+# ---------------------------------------------------------------- the service, in memory
+
+SC = scenario.load("sim1")
+RUN, EPOCH = "r-unheard", 21
+TIMEOUT = 30.0  # bound on every wait [s]
+
+
+def control(k: int, with_j1: bool) -> bytes:
+    """Replica a's control of tick k: j1 fused, or the fallback without it."""
+    return wire.FusionControl(run=RUN, epoch=EPOCH, k=k, fid="a", u=0.0,
+                              posterior={"j1": 1.0} if with_j1 else {}, x=(0.0, 0.0, 0.0),
+                              alive=("j1",) if with_j1 else (),
+                              missing=() if with_j1 else ("j1",),
+                              fallback=not with_j1).encode()
+
+
+def test_an_unheard_worker_reopens_its_session_and_is_heard_again() -> None:
+    """First its probe answers go nowhere while the plant's probes list it as unheard; then,
+    on its second session, its reports from the 5th on go nowhere while the replica's controls
+    fuse without it. Each time it re-opens its session, and is heard on the next one."""
+    net, nowhere = MemoryNetwork(), MemoryNetwork()
+    sessions: list[int] = []
+    sent = {"reports": 0}
+
+    def factory(_cfg: BusConfig) -> Bus:
+        sessions.append(len(sessions))
+        n = len(sessions)
+        if n == 1:
+            return SplitBus(net.bus(), nowhere.bus(), lambda _key: False)
+        if n == 2:
+            def heard(key: str) -> bool:
+                if key.endswith("/report"):
+                    sent["reports"] += 1
+                    return sent["reports"] <= 4
+                return True
+            return SplitBus(net.bus(), nowhere.bus(), heard)
+        return net.bus()
+
+    loop = LoopRef(SC, RUN, fusion_ids=("a",))
+    stop = threading.Event()
+    codes: list[int] = []
+    worker = threading.Thread(target=lambda: codes.append(worker_service.main(
+        WorkerConfig(loop, "j1"), stop, factory)))
+
+    def until(cond: Callable[[], bool], what: str) -> None:
+        end = time.monotonic() + TIMEOUT
+        while not cond():
+            assert time.monotonic() < end, what
+            time.sleep(0.02)
+
+    with net.bus() as plant, plant.subscribe_queue(wire.ready_expr(role="worker")) as ready, \
+            plant.subscribe_queue(wire.worker_report_key(wire.DEFAULT_VEHICLE, "j1")) as reports:
+        worker.start()
+        try:
+            n = 0
+            t0 = time.monotonic()
+            while not ready.drain():  # the plant's probes list j1 until its answer comes
+                assert time.monotonic() < t0 + TIMEOUT, "j1 never answered a probe"
+                plant.publish(wire.probe_key(), wire.Probe(run=RUN, epoch=EPOCH, n=n,
+                                                           unheard=("j1",)).encode())
+                n += 1
+                time.sleep(0.05)
+            assert len(sessions) == 2 and time.monotonic() - t0 >= UNHEARD_S
+            k = 0
+            t1 = time.monotonic()
+            while len(sessions) < 3 or not reports.drain():
+                assert time.monotonic() < t1 + TIMEOUT, "j1 never heard again"
+                plant.publish(wire.measurement_key(), wire.Measurement(
+                    run=RUN, epoch=EPOCH, k=k, t=k * SC.dt, z=0.0, u_applied=0.0,
+                    psi_cmd=0.0).encode())
+                time.sleep(0.03)
+                plant.publish(wire.fusion_control_key(wire.DEFAULT_VEHICLE, "a"),
+                              control(k, sent["reports"] <= 4))
+                k += 1
+                time.sleep(0.02)
+            assert time.monotonic() - t1 >= UNHEARD_S
+        finally:
+            stop.set()
+            worker.join(TIMEOUT)
+    assert not worker.is_alive() and codes == [0]
+
+
+@pytest.mark.parametrize("field", ["unheard"])
+def test_a_probe_lists_distinct_ids(field: str) -> None:
+    with pytest.raises(wire.WireError, match=rf"Probe\.{field}"):
+        wire.Probe(run=RUN, epoch=1, n=0, unheard=("j1", "j1"))
+    with pytest.raises(wire.WireError, match=rf"Probe\.{field}"):
+        wire.Probe(run=RUN, epoch=1, n=0, unheard=("a/b",))
