@@ -10,7 +10,8 @@ A worker cannot see its links, but it sees who names it:
 
 The worker is *unheard* when, for ``window_s`` of its own speaking, the probes kept listing
 it, or no replica named it in any control while it published at least :data:`MIN_REPORTS`
-reports, or a replica whose controls it hears kept publishing them without it. Then its
+reports, or a replica whose controls it hears kept publishing them without it (a gap of
+:data:`LOOP_WAIT_S` between two reports, the loop waiting, starts the window afresh). Then its
 session gets no further: it re-opens the session (new links, a new gossip round), and after
 each re-open that did not help it waits twice as long before the next (at most
 :data:`MAX_DOUBLINGS` doublings), so a replica that really is gone, or a loop stopped by
@@ -30,9 +31,13 @@ from typing import Final
 #: How long a worker goes unnamed while it speaks before it re-opens its session [s]: with the
 #: loop's turns of at most 0.1 s it is noticed within 2 s (docs/protocol.md §7).
 UNHEARD_S: Final = 1.5
-#: Reports a worker must have published unnamed, besides the time: a control of the tick
-#: before a lockstep hold (docs/protocol.md §6.9) may come after the next measurement.
-MIN_REPORTS: Final = 3
+#: Reports a worker must have published unnamed, besides the time: one report and then
+#: silence is a loop that stopped (the plant gone), not a worker unheard.
+MIN_REPORTS: Final = 2
+#: A gap this long between two reports is the loop waiting, not the replicas deaf [s]: above
+#: the lockstep plant's deadline (2 s), below a moving bank's lockstep hold (docs/protocol.md
+#: §6.9), whose control may come after the next measurement.
+LOOP_WAIT_S: Final = 2.5
 #: A gap this long between two turns of the worker's loop is a stall [s]: what was sent
 #: before it is not held against the replicas (above a hand-off's query, 3 × 0.25 s).
 STALL_S: Final = 1.0
@@ -55,6 +60,7 @@ class Hearing:
     probed_unheard_since: float | None = None  # the first probe in a row listing it
     reopens: int = 0  # re-opens in a row that did not help
     last_turn: float | None = None
+    last_report: float | None = None
 
     @property
     def wait_s(self) -> float:
@@ -82,6 +88,9 @@ class Hearing:
     def reported(self, now: float) -> None:
         """This worker published a report (judged by each replica it hears controls from)."""
         self.probed_unheard_since = None  # the loop runs: the controls are the witnesses now
+        if self.last_report is not None and now - self.last_report > LOOP_WAIT_S:
+            self.forget()
+        self.last_report = now
         for fid in (ANY, *self.heard_at):
             self.unnamed_since.setdefault(fid, now)
             self.reports[fid] = self.reports.get(fid, 0) + 1

@@ -21,7 +21,7 @@ from pac.bus import Bus, BusConfig, MemoryNetwork
 from pac.core import scenario
 from pac.runtime import LoopRef
 from pac.workers import service as worker_service
-from pac.workers.hearing import MIN_REPORTS, STALL_S, UNHEARD_S, Hearing
+from pac.workers.hearing import ANY, MIN_REPORTS, STALL_S, UNHEARD_S, Hearing
 from pac.workers.service import WorkerConfig
 
 W = UNHEARD_S
@@ -55,14 +55,18 @@ def test_reports_no_replica_fuses_make_it_unheard_after_the_window_and_min_repor
     h = Hearing("j1")
     t = speaking(h, 0.0, W)
     assert "no replica has fused" in (h.unheard(t) or "")
-    # the time alone is not enough: a lockstep hold sends no report
+    # the time alone is not enough: one report, then the loop stops (the plant gone) ...
     h2 = Hearing("j1")
-    for t in (0.0, 0.05):
-        h2.turn(t)
-        h2.reported(t)
-    for i in range(1, 30):  # the loop turns, no measurement comes
-        h2.turn(0.05 + 0.1 * i)
-    assert MIN_REPORTS > 2 and h2.unheard(2.95) is None
+    h2.turn(0.0)
+    h2.reported(0.0)
+    for i in range(1, 100):
+        h2.turn(0.1 * i)
+        assert h2.unheard(0.1 * i) is None
+    # ... or waits longer than its deadline (a moving bank's lockstep hold) between reports
+    assert MIN_REPORTS == 2
+    h2.reported(9.9)
+    h2.turn(10.0)
+    assert h2.unheard(10.0) is None and h2.reports[ANY] == 1
 
 
 def test_a_replica_that_names_it_keeps_it_heard() -> None:
