@@ -374,6 +374,7 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
                 log.info("worker %s: the plant ended the run at tick %d", worker.wid, steps - 1)
                 break
             worker.hearing.turn(time.monotonic())
+            worker.on_controls(controls.drain())  # every witness in before judging
             why = worker.hearing.unheard(time.monotonic())
             if why is not None:
                 log.warning("worker %s is unheard: %s; re-opening its zenoh session",

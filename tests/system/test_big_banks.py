@@ -4,7 +4,10 @@ reach fusion from tick 0, and an 8 × 8 grid equals the in-process engine to 1e-
 Before the fix (``BusConfig``: gossip ``autoconnect_strategy`` greater-zid) two peers that
 learnt of each other by gossip dialled each other at once, and under the start-up load each
 side could keep a different one of the two links and drop what arrived on the other: 1 to 3
-of 3 starts of 32 workers had 2-10 workers alive but silent for the whole run.
+of 3 starts of 32 workers had 2-10 workers alive but silent for the whole run. After it, a
+gossip dial that failed under the start-up load was never tried again, and a replica never
+heard one or two workers; now such a worker is listed in the plant's probes as unheard and
+re-opens its session (docs/protocol.md §7, "An unheard worker").
 ``bench/bench_bank.py`` does 10 starts per size. 64 workers do not start yet on a 2-core
 machine (docs/benchmarks.md, "Banks of 32 and 64 workers"): the bench measures them, the suite
 keeps to what works.
@@ -27,22 +30,14 @@ from bench_bank import grid_scenario
 pytestmark = pytest.mark.slow
 
 TIMEOUT = 900.0  # bound on one whole run on a shared 2-core machine [s]
-#: The plant's readiness wait. Starts often have one replica that never hears one or two
-#: workers (docs/benchmarks.md, "Banks of 32 and 64 workers", not solved yet); the loop then
-#: starts at this bound — still with every worker in the applied controls, which is what this
-#: test holds the fix of the crossed links to.
+#: The plant's readiness wait: a bound on a start of 35 processes on a shared 2-core machine
+#: (measured 7-56 s), heals of unheard workers included.
 STARTUP_S = 90.0
 #: Lockstep deadlines, fusion's and the plant's. The default (0.1 s) excludes a live worker
 #: whose report is late because 35 processes share two cores (seen: one worker out of one of
 #: three ticks); a silent worker — what this test is about — is out however long fusion waits.
 #: The same reason and values as tests/system/test_hostile.py's.
 FUSION_DEADLINE_S = 1.0
-#: Workers of 32 that may be silent (in no applied tick) — the residual start-up defect: a
-#: worker that publishes its reports but that neither replica ever hears (seen in the last
-#: three starts here: 1 worker each, a replica missing 1-2, so up to 2 when the replicas'
-#: controls alternate; docs/benchmarks.md, "Banks of 32 and 64 workers"). Before the
-#: crossed-links fix, starts had 2 to 10. To be brought back to 0 once the cause is found.
-SILENT_MAX = 2
 
 
 def lockstep(tmp_path: Path, n: int, ticks: int, tag: str, seed: int = 0) -> RunConfig:
@@ -53,14 +48,14 @@ def lockstep(tmp_path: Path, n: int, ticks: int, tag: str, seed: int = 0) -> Run
 
 
 def test_every_worker_of_32_is_fused_from_tick_0(tmp_path: Path) -> None:
-    """A short start of a 32-worker bank: every worker but at most SILENT_MAX is in every
-    tick's alive set (before the fix 3 of 4 starts had 2-10 silent workers;
-    ``bench/bench_bank.py`` does 10 starts)."""
+    """A short start of a 32-worker bank: every worker is in every tick's alive set (before
+    the crossed-links fix 3 of 4 starts had 2-10 silent workers, before the heal of unheard
+    workers about one start in three had 1-2; ``bench/bench_bank.py`` does 10 starts)."""
     n = 32
     cfg = lockstep(tmp_path, n, 3, "0")
     sim = run(cfg, timeout=TIMEOUT)
     alive = np.asarray(sim["alive"]).reshape(-1, n)
     silent = [w for w, a in zip(cfg.scenario.hypothesis_ids, alive.T, strict=True)
               if not a.all()]
-    assert len(silent) <= SILENT_MAX, f"not fused every tick: {silent}"
+    assert not silent, f"not fused every tick: {silent}"
     assert sim.summary["loop"]["missed_ticks"] == 0

@@ -26,7 +26,6 @@ from pac.bus import free_tcp_port
 from pac.deploy import chaos
 
 SEED = 3
-MISSED_TICKS_MAX = 5  # of 1200: a tick is missed only if no control in 1 s
 RMS_RATIO_MAX = 1.15  # chaos / fault-free heading rms error (measured 1.005-1.021)
 REJOIN_S_MAX = {"kill": 20.0, "stop": 5.0, "partition": 5.0}  # measured: kill 0.9-8.9 s
 #   (a restart imports numpy and zenoh: slow on a loaded machine), SIGCONT <= 0.14 s
@@ -52,9 +51,10 @@ def test_one_minute_of_chaos(tmp_path: Path) -> None:
     assert procs["tracebacks_in_logs"] == 0
     assert not r["unexpected_restarts"], r["unexpected_restarts"]  # restarts == kills
 
-    # the loop ran every tick, with at most a few missed
+    # the loop ran every tick, each with a control: a tick is missed only if neither replica
+    # publishes within the plant's 1 s deadline, and the faults hit workers only
     assert r["ticks"] == r["ticks_expected"] == cfg.duration_s / 0.1
-    assert r["missed_ticks"] <= MISSED_TICKS_MAX
+    assert r["missed_ticks"] == 0
     assert r["fallback_ticks"] == 0  # at most 2 of 4 workers faulted at once
 
     # every fault applied as planned, each worker left and came back

@@ -67,9 +67,6 @@ HEAVY_EVERY_S = 1.0
 #: tick is fused as soon as every live worker has reported, so the deadline costs a healthy
 #: loop nothing.
 FUSION_DEADLINE_S = 1.0
-#: Ticks in which a live worker may be excluded for a report later than FUSION_DEADLINE_S
-#: (see the assertion: a timing effect, counted by fusion as late, not a payload accepted).
-LATE_TICKS_MAX = 1
 #: Measured: +20-25 MB within the first second of the spray (malloc arenas of the zenoh
 #: threads and buffers for the first 64 KiB payloads), flat afterwards (sampled each second,
 #: and over a 40 s spray of 150 s of scenario: +20 MB at 1 s, +25 MB at 40 s).
@@ -386,18 +383,13 @@ def test_hostile_spray_on_every_key_leaves_the_loop_unaffected(tmp_path: Path) -
     loop = sim.summary["loop"]
     assert not any(loop["restarts"].values()), loop["restarts"]
     assert loop["ticks"] == sc.steps and loop["missed_ticks"] == 0 and not sim["missed"].any()
-    # A live worker whose report came after the 1 s deadline is excluded for that tick (a
-    # late report, counted as such by fusion: never a rejected one). Seen in 2 of the last 3
-    # full runs, one tick of 600 each (a worker 1.3 s late on a quiet machine; cause not
-    # found: the costliest garbage now costs 25 ms to refuse, was 150 ms). The trajectory is
-    # the engine's up to the first such tick; after it, it is another (valid) loop's.
+    # every worker in every tick: a live worker excluded would be a report lost or later
+    # than the 1 s deadline, not a payload accepted
     excluded = np.flatnonzero(~sim["alive"].all(axis=1))
-    assert excluded.size <= LATE_TICKS_MAX, f"live workers excluded at ticks {excluded.tolist()}"
-    upto = int(excluded[0]) if excluded.size else sc.steps
+    assert not excluded.size, f"live workers excluded at ticks {excluded.tolist()}"
     ref = simulate(sc, mc=1, seed=SEED, compare=False).arrays
     for key in ("z", "u", "x_true", "x_hat", "posterior"):
-        np.testing.assert_allclose(sim[key][:, :upto], ref[key][:, :upto], rtol=0, atol=1e-9,
-                                   err_msg=key)
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
 
     assert stats["sent"] >= 300, stats["sent"]  # measured 980-3800 (the run sets the time)
     assert stats["seconds"] <= SPRAY_MAX_S + 1.0
