@@ -36,8 +36,9 @@ pytestmark = pytest.mark.slow
 HELPER = Path(__file__).resolve().parents[1] / "unheard_worker.py"
 SEED = 5
 HEARD_REPORTS = 100  # j2's second session is heard for ticks 0-99, then not
-#: 300 s of sim1 (3000 ticks, about 8 s in lockstep here): the loop outlasts the mid-run heal.
-DURATION_S = 300.0
+#: 200 s of sim1, 2000 ticks: about 5 s at the lockstep rate of docs/benchmarks.md (381
+#: ticks/s), 40 s at load average 30, so the loop outlasts the mid-run heal (1.7-2.3 s).
+DURATION_S = 200.0
 NOTICE_S = HEAL_S = 2.0  # docs/protocol.md §7: noticed within 2 s, healed within 2 s
 TIMEOUT = 180.0  # bound on the whole run [s]
 
