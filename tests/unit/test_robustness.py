@@ -556,15 +556,20 @@ def test_heading_commands_limited_rate_limited_and_scheduled_by_tick(sc: Scenari
 
 def test_the_start_gate_counts_answers_of_the_run_ids_only(sc: Scenario) -> None:
     """The readiness round trip: answers from ids outside the bank or the replica set, and a
-    replica that has not heard every worker, do not open the gate."""
+    replica that has not heard every worker, do not open the gate; the probes list the bank's
+    workers a replica of the run does not hear (``Probe.unheard``)."""
     net = MemoryNetwork()
     plant_bus, other = net.bus(), net.bus()
     cfg = PlantConfig(LoopRef(sc, RUN, fusion_ids=("a",)), wait_workers=4, wait_fusion=1,
                       wait_timeout=0.6)
 
+    unheard: list[tuple[str, ...]] = []
+
     def answer(heard: tuple[str, ...], workers: list[str], fids: list[str]) -> None:
         def on_probe(key: str, payload: bytes) -> None:
-            n = wire.decode_probe(payload).n
+            probe = wire.decode_probe(payload)
+            n = probe.n
+            unheard.append(probe.unheard)
             for w in workers:
                 other.publish(wire.ready_key(V, "worker", w),
                               wire.Ready(run=RUN, epoch=1, n=n, role="worker", id=w).encode())
@@ -575,6 +580,7 @@ def test_the_start_gate_counts_answers_of_the_run_ids_only(sc: Scenario) -> None
 
     answer(("j1", "j2", "j3", "j9"), ["j1", "j2", "j3", "j9", "j10"], ["x", "a"])
     assert not wait_for_peers(plant_bus, cfg, threading.Event(), epoch=1)  # j4 missing, a heard 3
+    assert unheard[0] == () and set(unheard[1:]) == {("j4",)}  # a's answer; x is no replica
     other.close()
     other = net.bus()
     answer(("j1", "j2", "j3", "j4"), ["j1", "j2", "j3", "j4"], ["a"])
