@@ -10,9 +10,10 @@ A worker cannot see its links, but it sees who names it:
 
 The worker is *unheard* when, for ``window_s`` of its own speaking, the probes kept listing
 it, or no replica named it in any control while it published at least :data:`MIN_REPORTS`
-reports, or a replica whose controls it hears kept publishing them without it (a gap of
-:data:`LOOP_WAIT_S` between two reports, the loop waiting, starts the window afresh). Then its
-session gets no further: it re-opens the session (new links, a new gossip round), and after
+reports of measurements that applied a new control (so the plant hears some replica), or a
+replica whose controls it hears kept publishing them without it (a gap of
+:data:`LOOP_WAIT_S` between two reports, the loop waiting, starts the window afresh). Then
+its session gets no further: it re-opens the session (new links, a new gossip round), and after
 each re-open that did not help it waits twice as long before the next (at most
 :data:`MAX_DOUBLINGS` doublings), so a replica that really is gone, or a loop stopped by
 someone else, costs a few re-opens, not a storm. A worker whose own loop stalled (SIGSTOP, a
@@ -85,13 +86,16 @@ class Hearing:
         elif self.probed_unheard_since is None:
             self.probed_unheard_since = now
 
-    def reported(self, now: float) -> None:
-        """This worker published a report (judged by each replica it hears controls from)."""
+    def reported(self, now: float, controlled: bool) -> None:
+        """This worker published a report (judged by each replica it hears controls from);
+        ``controlled``: its measurement applied a new control, so some replica is heard by
+        the plant. Only such reports count against "no replica": with every replica stopped
+        the plant holds its control, and no worker is heard, whatever its links."""
         self.probed_unheard_since = None  # the loop runs: the controls are the witnesses now
         if self.last_report is not None and now - self.last_report > LOOP_WAIT_S:
             self.forget()
         self.last_report = now
-        for fid in (ANY, *self.heard_at):
+        for fid in (ANY, *self.heard_at) if controlled else self.heard_at:
             self.unnamed_since.setdefault(fid, now)
             self.reports[fid] = self.reports.get(fid, 0) + 1
 
@@ -115,7 +119,7 @@ class Hearing:
 
         def late(fid: str) -> bool:
             t = self.unnamed_since.get(fid)
-            return t is not None and now - t >= wait and self.reports[fid] >= MIN_REPORTS
+            return t is not None and now - t >= wait and self.reports.get(fid, 0) >= MIN_REPORTS
 
         if late(ANY):
             return (f"no replica has fused its last {self.reports[ANY]} reports "

@@ -175,6 +175,7 @@ class Worker:
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, self.wid)
         self.ratelog = RateLimitedLog(log)
         self.hearing = Hearing(self.wid)
+        self.last_applied: tuple[int, float] | None = None  # (k, u_applied) of the last report
 
     def attach(self, bus: Bus) -> None:
         """Go on over a re-opened session ``bus``: the filter hands off afresh, since a replica
@@ -212,8 +213,14 @@ class Worker:
             return None
         self.report_pub.put(report.encode())
         self.stats.reports += 1
-        self.hearing.reported(time.monotonic())
+        self.hearing.reported(time.monotonic(), controlled=self.controlled(m))
         return report
+
+    def controlled(self, m: wire.Measurement) -> bool:
+        """Whether ``m`` applied a new control: its ``u_applied`` is not the previous tick's
+        (a plant with no control from any replica holds the last one, docs/protocol.md §3)."""
+        last, self.last_applied = self.last_applied, (m.k, m.u_applied)
+        return last is not None and last[0] == m.k - 1 and last[1] != m.u_applied
 
     def on_probe(self, payload: bytes) -> None:
         """Answer the plant's readiness probe on this worker's ready key."""

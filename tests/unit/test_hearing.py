@@ -32,7 +32,7 @@ def speaking(h: Hearing, t0: float, t1: float, dt: float = 0.1) -> float:
     t = t0
     while t <= t1 + 1e-12:
         h.turn(t)
-        h.reported(t)
+        h.reported(t, controlled=True)
         t += dt
     return t - dt
 
@@ -58,15 +58,31 @@ def test_reports_no_replica_fuses_make_it_unheard_after_the_window_and_min_repor
     # the time alone is not enough: one report, then the loop stops (the plant gone) ...
     h2 = Hearing("j1")
     h2.turn(0.0)
-    h2.reported(0.0)
+    h2.reported(0.0, controlled=True)
     for i in range(1, 100):
         h2.turn(0.1 * i)
         assert h2.unheard(0.1 * i) is None
     # ... or waits longer than its deadline (a moving bank's lockstep hold) between reports
     assert MIN_REPORTS == 2
-    h2.reported(9.9)
+    h2.reported(9.9, controlled=True)
     h2.turn(10.0)
     assert h2.unheard(10.0) is None and h2.reports[ANY] == 1
+
+
+def test_a_plant_holding_its_control_is_no_one_s_deafness() -> None:
+    """Every replica stopped: the plant holds its control (the same ``u_applied`` tick after
+    tick), no control names anyone, and no worker re-opens for it."""
+    h = Hearing("j1")
+    t = 0.0
+    while t < 3 * W:
+        h.turn(t)
+        h.reported(t, controlled=False)
+        t += 0.1
+    assert h.unheard(t) is None
+    t = speaking(h, t, t + W - 0.2)  # a replica is back: the plant applies new controls
+    assert h.unheard(t) is None  # the window starts with them
+    t = speaking(h, t + 0.1, t + 0.3)
+    assert "no replica has fused" in (h.unheard(t) or "")
 
 
 def test_a_replica_that_names_it_keeps_it_heard() -> None:
@@ -74,7 +90,7 @@ def test_a_replica_that_names_it_keeps_it_heard() -> None:
     t = 0.0
     while t < 2 * W:
         h.turn(t)
-        h.reported(t)
+        h.reported(t, controlled=True)
         h.control("a", ("j1", "j2"), t + 0.01)
         t += 0.1
     assert h.unheard(t) is None
@@ -87,7 +103,7 @@ def test_a_replica_heard_fusing_without_it_makes_it_unheard_one_not_heard_does_n
     t = 0.1
     while t < W + 0.3:
         h.turn(t)
-        h.reported(t)
+        h.reported(t, controlled=True)
         h.control("a", ("j1", "j2"), t + 0.01)  # a hears it
         h.control("b", ("j2",), t + 0.01)  # b publishes without it
         t += 0.1
@@ -99,7 +115,7 @@ def test_a_replica_heard_fusing_without_it_makes_it_unheard_one_not_heard_does_n
     t = 0.1
     while t < 2 * W:
         quiet.turn(t)
-        quiet.reported(t)
+        quiet.reported(t, controlled=True)
         quiet.control("a", ("j1",), t + 0.01)
         t += 0.1
     assert quiet.unheard(t) is None
