@@ -11,7 +11,7 @@ A worker cannot see its links, but it sees who names it:
 The worker is *unheard* when, for ``window_s`` of its own speaking, the probes kept listing
 it, or no replica named it in any control while it published at least :data:`MIN_REPORTS`
 reports of measurements that applied a new control (so the plant hears some replica), or a
-replica whose controls it hears kept publishing them without it (a gap of
+replica whose controls it hears kept publishing them without it for the window (a gap of
 :data:`LOOP_WAIT_S` between two reports, the loop waiting, starts the window afresh). Then
 its session gets no further: it re-opens the session (new links, a new gossip round), and after
 each re-open that did not help it waits twice as long before the next (at most
@@ -58,6 +58,9 @@ class Hearing:
     unnamed_since: dict[str, float] = field(default_factory=dict)
     reports: dict[str, int] = field(default_factory=dict)  # reports sent since then
     heard_at: dict[str, float] = field(default_factory=dict)  # the replica's latest control
+    #: per replica: its first control without this worker since it last named it (or since
+    #: it was silent)
+    deaf_since: dict[str, float] = field(default_factory=dict)
     probed_unheard_since: float | None = None  # the first probe in a row listing it
     reopens: int = 0  # re-opens in a row that did not help
     last_turn: float | None = None
@@ -76,6 +79,7 @@ class Hearing:
     def forget(self) -> None:
         self.unnamed_since.clear()
         self.reports.clear()
+        self.deaf_since.clear()
         self.probed_unheard_since = None
 
     def probed(self, unheard: tuple[str, ...], now: float) -> None:
@@ -100,14 +104,20 @@ class Hearing:
             self.reports[fid] = self.reports.get(fid, 0) + 1
 
     def control(self, fid: str, alive: tuple[str, ...], now: float) -> None:
-        """A control of replica ``fid``, fusing the workers ``alive``."""
+        """A control of replica ``fid``, fusing the workers ``alive``. A replica silent for
+        :data:`LOOP_WAIT_S` (stopped, or back from a stall with its links still coming back)
+        starts its window afresh: only its controls without this worker count against it."""
+        silent = now - self.heard_at.get(fid, now) > LOOP_WAIT_S
         self.heard_at[fid] = now
         if self.wid in alive:
             for key in (fid, ANY):
                 self.unnamed_since.pop(key, None)
                 self.reports.pop(key, None)
+            self.deaf_since.pop(fid, None)
             if not self.unnamed_since:
                 self.reopens = 0
+        elif silent or fid not in self.deaf_since:
+            self.deaf_since[fid] = now
 
     def unheard(self, now: float) -> str | None:
         """Why this worker is unheard (for the log), or None while it is heard."""
@@ -125,7 +135,7 @@ class Hearing:
             return (f"no replica has fused its last {self.reports[ANY]} reports "
                     f"({now - self.unnamed_since[ANY]:.1f} s)")
         deaf = sorted(f for f in self.unnamed_since if f != ANY and late(f)
-                      and self.heard_at.get(f, -1.0) > self.unnamed_since[f])
+                      and now - self.deaf_since.get(f, now) >= wait)
         if deaf:
             return (f"fusion {', '.join(deaf)} fused without its last "
                     f"{min(self.reports[f] for f in deaf)} reports "

@@ -27,12 +27,13 @@ from pac.workers.service import WorkerConfig
 W = UNHEARD_S
 
 
-def speaking(h: Hearing, t0: float, t1: float, dt: float = 0.1) -> float:
-    """Reports every ``dt`` from ``t0`` to ``t1`` (loop turns in between); the last time."""
+def speaking(h: Hearing, t0: float, t1: float, dt: float = 0.1, controlled: bool = True) -> float:
+    """Reports every ``dt`` from ``t0`` to ``t1`` (loop turns in between), of measurements
+    that applied a new control (``controlled``); the last time."""
     t = t0
     while t <= t1 + 1e-12:
         h.turn(t)
-        h.reported(t, controlled=True)
+        h.reported(t, controlled=controlled)
         t += dt
     return t - dt
 
@@ -119,6 +120,30 @@ def test_a_replica_heard_fusing_without_it_makes_it_unheard_one_not_heard_does_n
         quiet.control("a", ("j1",), t + 0.01)
         t += 0.1
     assert quiet.unheard(t) is None
+
+
+def test_a_replica_back_from_a_stall_is_judged_on_its_controls_since() -> None:
+    """Both replicas stopped for 3 s (the plant holds its control), then back: their first
+    controls may lack the worker while their links come back; only W of them count."""
+    h = Hearing("j1")
+    h.control("a", ("j1",), 0.0)
+    h.control("b", ("j1",), 0.0)
+    speaking(h, 0.1, 3.0, controlled=False)  # the plant holds its control
+    for c in ("a", "b"):
+        h.control(c, (), 3.0)  # back, without j1 yet
+    assert h.unheard(3.0) is None
+    t = 3.1
+    while t < 3.0 + W - 0.05:
+        h.turn(t)
+        h.reported(t, controlled=True)
+        h.control("a", ("j1",), t)
+        h.control("b", ("j2",), t)
+        assert h.unheard(t) is None
+        t += 0.1
+    t = 3.0 + W + 0.05
+    h.turn(t)
+    h.control("b", ("j2",), t)
+    assert "fusion b fused without" in (h.unheard(t) or "")
 
 
 def test_a_stall_forgets_what_was_sent_before_it() -> None:
