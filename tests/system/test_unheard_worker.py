@@ -40,7 +40,7 @@ HEARD_REPORTS = 100  # j2's second session is heard for ticks 0-99, then not
 #: ticks/s), 40 s at load average 30, so the loop outlasts the mid-run heal (1.7-2.3 s).
 DURATION_S = 200.0
 NOTICE_S = HEAL_S = 2.0  # docs/protocol.md §7: noticed within 2 s, healed within 2 s
-TIMEOUT = 180.0  # bound on the whole run [s]
+TIMEOUT = 600.0  # bound on the whole run [s]: at load average 150 the loop ran 8 ticks/s
 
 
 def test_an_unheard_worker_reopens_its_session_and_rejoins(tmp_path: Path) -> None:
