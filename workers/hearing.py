@@ -13,10 +13,10 @@ it, or no replica named it in any control while it published at least :data:`MIN
 reports of measurements that applied a new control (so the plant hears some replica), or a
 replica whose controls it hears kept publishing them without it for the window (a gap of
 :data:`LOOP_WAIT_S` between two reports, the loop waiting, starts the window afresh). Then
-its session gets no further: it re-opens the session (new links, a new gossip round), and after
-each re-open that did not help it waits twice as long before the next (at most
-:data:`MAX_DOUBLINGS` doublings), so a replica that really is gone, or a loop stopped by
-someone else, costs a few re-opens, not a storm. A worker whose own loop stalled (SIGSTOP, a
+it re-opens its session (new links, a new gossip round), and after each re-open that did
+not help it waits twice as long before the next (at most :data:`MAX_DOUBLINGS` doublings), so
+a replica that really is gone, or a loop stopped by someone else, costs a few re-opens, not a
+storm. A worker whose own loop stalled (SIGSTOP, a
 starved machine) judges only what it sent after the stall.
 
 What it cannot tell apart, and so leaves alone while the loop runs: a replica it hears
