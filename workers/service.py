@@ -13,6 +13,10 @@ replicas, for the tick before the newest measurement it has seen (or that tick i
 ahead. Inputs outside the scenario's ranges (``wire.Bounds``) are rejected; should its own
 report ever fall outside them, it is dropped (counted, logged at a bounded rate) and the filter
 hands off afresh.
+
+A worker the replicas do not hear — its reports in no replica's controls, its id in the plant's
+probes' ``unheard`` (``pac.workers.hearing``) — re-opens its zenoh session and hands off
+afresh (docs/protocol.md §7, "An unheard worker").
 """
 
 from __future__ import annotations
@@ -33,9 +37,13 @@ from pac.core import bank, model
 from pac.core.scenario import Hypothesis, Scenario
 from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended, write_stats
 from pac.wire.ticks import TickClock
+from pac.workers.hearing import Hearing
 from pac.workers.hypothesis import HypothesisFilter
 
 log = logging.getLogger("pac.worker")
+
+#: What :func:`serve` returns when the worker's session must be re-opened (never an exit code).
+REOPEN = -1
 
 
 Theta = tuple[float, float]  # (J, C)
@@ -170,6 +178,7 @@ class WorkerStats:
     reports: int = 0
     handoffs: int = 0
     skipped: int = 0
+    reopens: int = 0
 
 
 class Worker:
@@ -206,6 +215,18 @@ class Worker:
         self.report_pub = bus.declare_publisher(self.report_key)  # every tick (protocol §10)
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, key_id)
         self.ratelog = RateLimitedLog(log)
+        self.hearing = Hearing(self.wid)
+        self.last_applied: tuple[int, float] | None = None  # (k, u_applied) of the last report
+
+    def attach(self, bus: Bus) -> None:
+        """Go on over a re-opened session ``bus``: the filter hands off afresh, since a replica
+        that did not hear it has no chain of its reports to check the next one against
+        (docs/protocol.md §8.1)."""
+        self.bus = bus
+        self.report_pub = bus.declare_publisher(self.report_key)
+        self.filter.k = None
+        self.hearing.reopened()
+        self.stats.reopens += 1
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
         """Filter one measurement (resynchronizing first if needed) and publish the report."""
@@ -233,12 +254,22 @@ class Worker:
             return None
         self.report_pub.put(report.encode())
         self.stats.reports += 1
+        self.hearing.reported(time.monotonic(), controlled=self.controlled(m))
         return report
+
+    def controlled(self, m: wire.Measurement) -> bool:
+        """Whether ``m`` applied a new control: its ``u_applied`` is not the previous tick's
+        (a plant with no control from any replica holds the last one, docs/protocol.md §3)."""
+        last, self.last_applied = self.last_applied, (m.k, m.u_applied)
+        return last is not None and last[0] == m.k - 1 and last[1] != m.u_applied
 
     def on_probe(self, payload: bytes) -> None:
         """Answer the plant's readiness probe on this worker's ready key."""
         probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
         if probe is not None:
+            # the probe names workers by key id (a slot, where keys carry slots)
+            self.hearing.probed(tuple(self.wid for u in probe.unheard if u == self.key_id),
+                                time.monotonic())
             self.bus.publish(self.ready_key, wire.Ready(
                 run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_WORKER,
                 id=self.key_id, wid=None if self.cfg.slot is None else self.wid).encode())
@@ -276,6 +307,7 @@ class Worker:
                                         epoch=self.clock.epoch)
             if c is not None:
                 self.clock.heard_control(c.k, float(model.saturate(c.u, u_max)))
+                self.hearing.control(c.fid, c.alive, time.monotonic())
 
     def resync(self, k: int) -> None:
         """Hand-off: adopt the fused estimate x̂(j|j) of one of the run's fusion replicas.
@@ -310,7 +342,24 @@ def main(cfg: WorkerConfig, stop: threading.Event,
     """Run until ``stop`` is set. Returns the exit code."""
     with bus_factory(cfg.session()) as bus, \
             bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
-        return serve(Worker(cfg, bus), measurements, stop)
+        worker = Worker(cfg, bus)
+        code = serve(worker, measurements, stop)
+    return reopening(worker, stop, bus_factory) if code == REOPEN else code
+
+
+def reopening(worker: Worker, stop: threading.Event,
+              bus_factory: Callable[[BusConfig], Bus]) -> int:
+    """Serve on a fresh session each time the replicas do not hear the worker."""
+    code = REOPEN
+    while code == REOPEN and not stop.is_set():
+        t0 = time.monotonic()
+        with bus_factory(worker.cfg.session()) as bus, \
+                bus.subscribe_queue(wire.measurement_key(worker.cfg.loop.vehicle)) as measurements:
+            worker.attach(bus)
+            log.info("worker %s: session re-opened in %.3f s (re-open %d)", worker.wid,
+                     time.monotonic() - t0, worker.stats.reopens)
+            code = serve(worker, measurements, stop)
+    return 0 if code == REOPEN else code
 
 
 def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], str | None],
@@ -365,19 +414,25 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
         log.info("spare worker takes over as %s", line)
         with bus_factory(own.session()) as bus, \
                 bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
-            return serve(Worker(own, bus, sequences), measurements, stop)
-    with bus_factory(cfg.session()) as bus, \
-            bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle), maxsize=4) as measurements:
-        line = wait()
-        own = None if line is None else become(line)
-        if own is None:
-            return 0 if line is None else 2
-        log.info("spare worker takes over as %s", line)
-        return serve(Worker(own, bus, sequences), measurements, stop)
+            worker = Worker(own, bus, sequences)
+            code = serve(worker, measurements, stop)
+    else:
+        with bus_factory(cfg.session()) as bus, \
+                bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle),
+                                    maxsize=4) as measurements:
+            line = wait()
+            own = None if line is None else become(line)
+            if own is None:
+                return 0 if line is None else 2
+            log.info("spare worker takes over as %s", line)
+            worker = Worker(own, bus, sequences)
+            code = serve(worker, measurements, stop)
+    return reopening(worker, stop, bus_factory) if code == REOPEN else code
 
 
 def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
-    """The worker's loop on its open bus, until ``stop`` is set (declares the token first)."""
+    """The worker's loop on its open bus, until ``stop`` is set (declares the token first);
+    :data:`REOPEN` when the replicas do not hear it (``Worker.hearing``)."""
     cfg, bus = worker.cfg, worker.bus
     steps = cfg.loop.scenario.steps
     plant_up = threading.Event()  # the callback only flips it (it never blocks)
@@ -394,6 +449,13 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
             if run_ended(plant_up.is_set(), worker.clock.k, steps):
                 log.info("worker %s: the plant ended the run at tick %d", worker.wid, steps - 1)
                 break
+            worker.hearing.turn(time.monotonic())
+            worker.on_controls(controls.drain())  # every witness in before judging
+            why = worker.hearing.unheard(time.monotonic())
+            if why is not None:
+                log.warning("worker %s is unheard: %s; re-opening its zenoh session",
+                            worker.wid, why)
+                return REOPEN
             for probe in probes.drain():
                 worker.on_probe(probe.payload)
             first = measurements.get(timeout=0.1)
@@ -405,7 +467,8 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
             steppable = [m for m in valid if worker.filter.can_step(m.k)]
             if steppable or valid:
                 worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
-    log.info("worker %s stopping: %d reports, %d hand-offs, %d rejected", worker.wid,
-             worker.stats.reports, worker.stats.handoffs, worker.rejects.total)
+    log.info("worker %s stopping: %d reports, %d hand-offs, %d session re-opens, %d rejected",
+             worker.wid, worker.stats.reports, worker.stats.handoffs, worker.stats.reopens,
+             worker.rejects.total)
     write_stats(cfg.stats, worker.rejects, worker.refused_measurements)
     return 0
