@@ -57,7 +57,7 @@ def measure(n: int) -> list[Step]:
         k=12, t=1.2, z=1.25, u_applied=-0.5, psi_cmd=10.0).encode()
     c = wire.FusionControl(run=run, epoch=1, k=5, fid="a", u=1.0, posterior={"j1": 0.7, "j2": 0.3},
                            x=(0.1, 0.0, 0.0), alive=("j1", "j2"), missing=("j3", "j4"),
-                           fallback=False)
+                           fallback=False, rejected=0)
     cp = c.encode()
     plant = Plant(PlantConfig(LoopRef(sc, run, fusion_ids=("a", "b"))), MemoryNetwork().bus())
     sample = BusSample(wire.fusion_control_key(wire.DEFAULT_VEHICLE, "a"), cp)

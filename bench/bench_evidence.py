@@ -47,7 +47,8 @@ def main() -> None:
     post = {w: 1.0 / len(ids) for w in ids}
     controls = [[(wire.fusion_control_key(wire.DEFAULT_VEHICLE, f), wire.FusionControl(
         run=run, epoch=epoch, k=k, fid=f, u=0.01 * k, posterior=post, x=(1.0, 0.0, 0.0),
-        alive=ids, missing=(), fallback=False).encode()) for f in fids] for k in range(n)]
+        alive=ids, missing=(), fallback=False, rejected=0).encode())
+        for f in fids] for k in range(n)]
     measurements = [wire.Measurement(run=run, epoch=epoch, k=k, t=0.1 * k, z=0.0,
                                      u_applied=0.01 * (k - 1) if k else 0.0,
                                      psi_cmd=10.0).encode() for k in range(n)]

@@ -71,7 +71,7 @@ def plant_growth(ticks: int, record: Path | None) -> tuple[float, int, float]:
             fusion.publish(key, wire.FusionControl(
                 run=RUN, epoch=m.epoch, k=m.k, fid="a", u=0.01,
                 posterior={w: 1.0 / len(ids) for w in ids},
-                x=(m.z, 0.0, 0.0), alive=ids, missing=(), fallback=False).encode())
+                x=(m.z, 0.0, 0.0), alive=ids, missing=(), fallback=False, rejected=0).encode())
 
     responder = threading.Thread(target=answer, daemon=True)
     responder.start()

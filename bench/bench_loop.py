@@ -55,6 +55,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import report  # bench/ is on sys.path when run as a script
 from report import ms, us
@@ -540,7 +541,7 @@ def _micro_fusion(sc: Scenario, rep: wire.WorkerReport, n: int, n_calls: int) ->
         dataclasses.replace(sc.hypotheses[0], id=i) for i in ids))
     core = FusionCore(scn, "a", rep.run)
     calls = max(1, n_calls // 4)
-    batch = [(k, {i: dataclasses.replace(rep, wid=i, k=k) for i in ids})
+    batch = [(k, {i: msgspec.structs.replace(rep, wid=i, k=k) for i in ids})
              for k in range(3 * calls + 2)]
     it = iter(batch)
     fused = core.fuse(*next(it))

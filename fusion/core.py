@@ -159,7 +159,7 @@ class FusionCore:
             control = wire.FusionControl(
                 run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=FALLBACK_CONTROL, posterior={},
                 x=x_held, alive=(), missing=missing, fallback=True, rejected=rejected,
-                implausible=implausible or {}, quarantined=tuple(quarantined),
+                implausible=dict(implausible or {}), quarantined=tuple(quarantined),
                 readopted=readopted,
             )
             self.state = wire.FusionState(run=self.run, epoch=self.epoch, k=k, fid=self.fid,
@@ -184,7 +184,7 @@ class FusionCore:
         control = wire.FusionControl(
             run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=u_fused, posterior=posterior,
             x=x_t, alive=live_ids, missing=missing, fallback=False, rejected=rejected,
-            implausible=implausible or {}, quarantined=tuple(quarantined),
+            implausible=dict(implausible or {}), quarantined=tuple(quarantined),
             readopted=readopted,
         )
         move = self._decide(k, tracked) if self.bank_moves else None

@@ -8,7 +8,8 @@ control of an ideal loop's tick, and that loop in the order the services publish
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
-from dataclasses import replace
+
+from msgspec.structs import replace
 
 from pac import wire
 
@@ -71,7 +72,7 @@ def control(k: int, u: float, *, fid: str = "a", run: str = RUN, fallback: bool 
             posterior = {w: p / sum(kept.values()) for w, p in kept.items()}
     return wire.FusionControl(run=run, epoch=EPOCH, k=k, fid=fid, u=u, posterior=dict(posterior),
                               x=(0.5 * k, 0.0, 0.0) if x is None else x, alive=tuple(posterior),
-                              missing=missing, fallback=fallback).encode()
+                              missing=missing, fallback=fallback, rejected=0).encode()
 
 
 def loop(S: int, *, run: str = RUN, skip_control: frozenset[int] = frozenset(),

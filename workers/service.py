@@ -272,7 +272,7 @@ class Worker:
                                 time.monotonic())
             self.bus.publish(self.ready_key, wire.Ready(
                 run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_WORKER,
-                id=self.key_id, wid=None if self.cfg.slot is None else self.wid).encode())
+                id=self.key_id, heard=(), wid=None if self.cfg.slot is None else self.wid).encode())
 
     def accept(self, payloads: list[bytes]) -> list[wire.Measurement]:
         """The measurements of a batch the plant's clock moves to, in order of arrival. A new

@@ -70,6 +70,7 @@ import msgspec
 
 from pac import wire
 from pac.observe.telemetry import KEY_REJECTS, LoopView
+from pac.wire.codec import decode_message
 
 MESSAGE_ENCODING: Final = "json"
 SCHEMA_ENCODING: Final = "jsonschema"
@@ -195,7 +196,7 @@ class _Form:
 
 
 def _form(cls: type[Any]) -> _Form:
-    raw = msgspec.json.schema(cls.wire_type())
+    raw = msgspec.json.schema(cls)
     body = foxglove_schema(raw)
     props = raw["$defs"][raw["$ref"].rsplit("/", 1)[-1]]["properties"]  # the message's own
     matrices = {name: len(p["prefixItems"][0]["prefixItems"]) for name, p in props.items()
@@ -231,8 +232,8 @@ def to_json(msg: wire.Message) -> bytes:
     """A protocol message as JSON: its wire form, a matrix flattened row-major."""
     form = _FORMS[type(msg)]
     if not form.matrices:
-        return _encode(msg.wire_form)
-    d = _to_builtins(msg.wire_form)
+        return _encode(msg)
+    d = _to_builtins(msg)
     for name in form.matrices:
         d[name] = [v for row in d[name] for v in row]
     return _encode(d)
@@ -249,11 +250,7 @@ def from_json(key: str, data: Mapping[str, Any]) -> wire.Message:
         flat = fields.get(name)
         if isinstance(flat, list):
             fields[name] = [flat[i:i + n] for i in range(0, len(flat), n)]
-    try:
-        msg: wire.Message = cls(**fields)
-    except TypeError as exc:  # an unknown or missing field
-        raise wire.WireError(f"{cls.__name__}: {exc}", reason=wire.RejectReason.MISSING) from None
-    return msg
+    return decode_message(cls, msgspec.msgpack.encode(fields))
 
 
 def _object(title: str, description: str, properties: dict[str, dict[str, Any]], *,

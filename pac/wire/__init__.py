@@ -2,11 +2,12 @@
 ``docs/protocol.md``).
 
 Key expressions live under ``pac/<vehicle>``; payloads are msgpack maps with string keys whose
-``v`` field is :data:`PROTOCOL_VERSION`. One frozen dataclass per message; constructing one
-validates every field (so a sender can never publish garbage) and ``encode()`` returns bytes.
+``v`` field is :data:`PROTOCOL_VERSION`. One frozen msgspec struct per message; constructing
+one validates every field (so a sender can never publish garbage) and ``encode()`` returns
+bytes.
 Each ``decode_<message>(payload, *, run=None, ...)`` validates strictly and raises
 :class:`WireError` naming the bad field and (truncated) value. Types and ranges are checked
-by msgspec (in C) against one wire struct per message; the rules a type cannot say (P
+by msgspec (in C) against the message's struct; the rules a type cannot say (P
 symmetric, a posterior summing to 1, distinct ids, no duplicate keys, ...) after it.
 :func:`try_decode` is the never-raising form that services use on untrusted input, counting
 rejections in a :class:`RejectCounter`.
@@ -16,9 +17,10 @@ The layer is pure: no zenoh, no I/O. Its modules, each importing only those abov
 - ``rejects``: :class:`RejectReason`, :class:`WireError`, :class:`RejectCounter` (§8);
 - ``ids``: the syntax of ids, run ids and parameter names (§4.3);
 - ``keys``: the key builders and :func:`parse_key`, the roles, :data:`DEFAULT_VEHICLE` (§2, §7);
-- ``codec``: the version and limits, the msgspec wire structs and the codec of one message
-  class, its fast and general decoding paths (§4, §5);
-- ``messages``: the message dataclasses and the rules a type cannot say (§6, §8);
+- ``codec``: the version and limits, the field types, :class:`~pac.wire.codec.WireMessage`
+  (the base of the messages: validation of one built in code, ``encode()``) and
+  :func:`~pac.wire.codec.decode_message`, its fast and general paths (§4, §5);
+- ``messages``: the message structs and the rules a type cannot say (§6, §8);
 - ``bounds``: :class:`Bounds` and :func:`check_bounds`, the ranges a service accepts (§4.5);
 - ``decode``: ``decode_<message>``, :func:`decode_any`, :func:`try_decode` (§8);
 - ``ticks``: the plant as the loop's only clock (§8.1), imported on its own as

@@ -12,9 +12,9 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from pac.wire.codec import BankSlot
 from pac.wire.messages import (
     Bank,
+    BankSlot,
     FusionControl,
     FusionState,
     HeadingCommand,

@@ -1,28 +1,36 @@
 """The encoding (docs/protocol.md §4, §5): the protocol version, the limits of §4.2, the
-msgspec wire types, one wire struct per message of docs/protocol.md §6, and :class:`_Codec`,
-which builds, encodes and strictly decodes the messages of one class through its wire struct.
+msgspec field types, and :class:`WireMessage`, the base of every message struct, which
+validates a message built in code, encodes it and strictly decodes one.
 
-Decoding has two paths (:meth:`_Codec.decode`): msgspec decodes into the wire struct, checking
+A message is a frozen msgspec struct (:mod:`pac.wire.messages`): its annotations are the
+types and ranges msgspec checks in C while it decodes, its ``_check`` the rules a type cannot
+say, which ``__post_init__`` runs on every decoded message. A message built in code is
+checked as a receiver checks it: ``__post_init__`` encodes it, decodes those bytes strictly
+and keeps the decoded fields (plain Python values: numpy scalars and arrays become floats,
+ints and tuples), so a sender can never publish garbage.
+
+Decoding has two paths (:func:`decode_message`): msgspec decodes into the struct, checking
 every type and range in C, and the result is accepted as it is when the payload is exactly
 the bytes ``encode()`` writes; any other payload takes the general path (msgpack unpacking
 that refuses bin, ext, duplicate keys, deep nesting, then msgspec's conversion), which also
-names the first violation. The rules a type cannot say are the message's own
-(:mod:`pac.wire.messages` hands them to its codec as ``check``).
+names the first violation (:func:`_violation`: msgspec judges each level of the value).
 """
 
 from __future__ import annotations
 
 import math
-import re
 import sys
+import types
 import typing
-from collections.abc import Callable, Mapping
-from types import MappingProxyType
-from typing import Annotated, Any, Final, Literal
+from collections.abc import Mapping
+from contextvars import ContextVar
+from functools import cache
+from typing import Annotated, Any, Final, Literal, TypeVar
 
 import msgpack
 import msgspec
 from msgspec import Meta, Struct
+from msgspec.structs import astuple, force_setattr
 
 from pac.wire.rejects import RejectReason, WireError, _fail
 
@@ -50,7 +58,7 @@ report past fusion's deadline)."""
 
 
 # ---------------------------------------------------------------------------------------------
-# wire types: the constraints msgspec checks in C while it decodes (docs/protocol.md §4)
+# field types: the constraints msgspec checks in C while it decodes (docs/protocol.md §4)
 
 _FLOAT_MAX: Final = sys.float_info.max
 
@@ -63,10 +71,9 @@ Id = Annotated[str, Meta(min_length=1, max_length=64)]
 RunId = Annotated[str, Meta(min_length=1, max_length=128)]
 ParamName = Annotated[str, Meta(min_length=1, max_length=32)]
 Probability = Annotated[float, Meta(ge=0.0, le=1.0)]
-Version = Literal[2]
 Epoch = Annotated[int, Meta(ge=1, le=MAX_EPOCH)]
 Vec3 = tuple[Finite, Finite, Finite]
-WireMat3 = tuple[Vec3, Vec3, Vec3]
+Mat3 = tuple[Vec3, Vec3, Vec3]
 Ids = Annotated[tuple[Id, ...], Meta(max_length=MAX_ENTRIES)]
 Theta = Annotated[dict[ParamName, Finite], Meta(min_length=1, max_length=MAX_THETA)]
 Posterior = Annotated[dict[Id, Probability], Meta(max_length=MAX_ENTRIES)]
@@ -77,303 +84,309 @@ Leader = Annotated[int, Meta(ge=-1, le=MAX_ENTRIES - 1)]  # -1: no leader
 
 
 # ---------------------------------------------------------------------------------------------
-# one wire struct per message (docs/protocol.md §6): field order = key order on the wire, types
-# and ranges checked by msgspec, optional fields omitted when absent
-
-
-class _MeasurementWire(Struct, gc=False):
-    v: Version
-    run: RunId
-    epoch: Epoch
-    k: Tick
-    t: Finite
-    z: Finite
-    u_applied: Finite
-    psi_cmd: Finite
-
-
-class _TruthWire(Struct, gc=False):
-    v: Version
-    run: RunId
-    epoch: Epoch
-    k: Tick
-    t: Finite
-    x: Vec3
-    J: Annotated[float, Meta(gt=0.0, le=_FLOAT_MAX)]
-
-
-class _WorkerReportWire(Struct, gc=False):
-    v: Version
-    run: RunId
-    epoch: Epoch
-    k: Tick
-    wid: Id
-    theta: Theta
-    loglik: Finite
-    u: Finite
-    x: Vec3
-    P: WireMat3
-
-
-class _FusionControlWire(Struct, omit_defaults=True, gc=False):
-    v: Version
-    run: RunId
-    epoch: Epoch
-    k: Tick
-    fid: Id
-    u: Finite
-    posterior: Posterior
-    x: Vec3
-    alive: Ids
-    missing: Ids
-    fallback: bool
-    rejected: Count
-    implausible: Counts = {}
-    quarantined: Ids = ()
-    readopted: Count = 0
-
-
-class BankSlot(Struct, frozen=True, gc=False):
-    """A running hypothesis of a moving bank: its id and θ = (J, C) (docs/protocol.md §6.9)."""
-
-    id: Id
-    J: Positive
-    C: Positive
-
-
-Slots = Annotated[tuple[BankSlot, ...], Meta(min_length=1, max_length=MAX_ENTRIES)]
-
-
-class BankMove(Struct, frozen=True, gc=False):
-    """A move of a moving bank (docs/protocol.md §6.9): decided at tick ``k``, the newcomer
-    ``added`` takes slot ``index`` from ``retired`` at k + 1."""
-
-    k: Tick
-    kind: Literal["extend", "refine"]
-    index: SlotIndex
-    added: BankSlot
-    retired: BankSlot
-
-
-class BankSnapshot(Struct, frozen=True, gc=False):
-    """A moving bank as a replica holds it (FusionState.bank): its slots in slot order and
-    the rule's memory (leader slot, its streak, hypotheses added so far)."""
-
-    slots: Slots
-    leader: Leader
-    streak: Count
-    added: Count
-
-
-class _FusionStateWire(Struct, omit_defaults=True, gc=False):
-    v: Version
-    run: RunId
-    epoch: Epoch
-    k: Tick
-    fid: Id
-    x: Vec3
-    P: WireMat3
-    posterior: Posterior
-    bank: BankSnapshot | None = None
-
-
-class _BankWire(Struct, omit_defaults=True, gc=False):
-    v: Version
-    run: RunId
-    epoch: Epoch
-    k: Tick
-    fid: Id
-    slots: Slots
-    leader: Leader
-    streak: Count
-    added: Count
-    move: BankMove | None = None
-
-
-class _HeadingCommandWire(Struct, omit_defaults=True, gc=False):
-    v: Version
-    psi_cmd: Finite
-    run: RunId | None = None
-    t: Finite | None = None
-    k: Tick | None = None
-
-
-class _ProbeWire(Struct, omit_defaults=True, gc=False):
-    v: Version
-    run: RunId
-    epoch: Epoch
-    n: Tick
-    unheard: Ids = ()
-
-
-class _ReadyWire(Struct, omit_defaults=True, gc=False):
-    v: Version
-    run: RunId
-    epoch: Epoch
-    n: Tick
-    role: Literal["worker", "fusion"]
-    id: Id
-    heard: Ids
-    wid: Id | None = None
-
-
-# ---------------------------------------------------------------------------------------------
-# the codec of one message class
+# the base of the messages
 
 _encode: Final = msgspec.msgpack.Encoder().encode
 _convert: Final = msgspec.convert
-_asdict: Final = msgspec.structs.asdict
-_new: Final = object.__new__
-_setattr: Final = object.__setattr__
-_ERROR_RE: Final = re.compile(r"(?P<what>.*?)(?: - at `(?P<key>key` in `)?\$(?P<path>[^`]*)`)?",
-                              re.S)
-_STEP_RE: Final = re.compile(r"\.(\w+)|\[(\d+|\.\.\.)\]")
 _SETS: Final = (set, frozenset)
+_DECODING: Final[ContextVar[bool]] = ContextVar("pac_wire_decoding", default=False)
+"""True while msgspec builds a message from a payload (types and ranges already checked)."""
 
 
-def _plain(value: Any) -> Any:
-    """numpy scalars/arrays -> Python objects, also inside lists, tuples and mappings."""
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, Mapping):
-        return {k: _plain(v) for k, v in value.items()}
-    tolist = getattr(value, "tolist", None)
-    return tolist() if callable(tolist) else value
+class WireMessage(Struct, frozen=True, gc=False, tag_field="v", tag=PROTOCOL_VERSION):
+    """Base of the messages: a frozen msgspec struct whose encoding starts with
+    ``"v": PROTOCOL_VERSION`` (msgspec's tag), its fields following in declaration order.
 
-
-class _Codec:
-    """Construction, decoding and error reporting of one message class.
-
-    The codec binds itself to ``cls`` (``cls._codec``): the class's constructor validates
-    through :meth:`construct`, and ``encode()`` writes the wire struct it keeps.
+    ``__post_init__`` runs on construction, :func:`msgspec.structs.replace` and decoding: a
+    decoded message gets its :meth:`_check`; one built in code is first checked as a
+    receiver checks it (:func:`_validate_built`).
     """
 
-    def __init__(self, cls: type[Any], wire: type[Struct], *,
-                 check: Callable[[Any], None], maps: tuple[str, ...] = (),
-                 arrays: tuple[str, ...] = ()) -> None:
-        self.cls = cls
-        self.name = cls.__name__
-        self.wire = wire
-        self.decoder: msgspec.msgpack.Decoder[Any] = msgspec.msgpack.Decoder(wire)
-        self.fields: tuple[str, ...] = wire.__struct_fields__
-        self.required = tuple(f.name for f in msgspec.structs.fields(wire) if f.required)
-        self.hints = typing.get_type_hints(wire, include_extras=True)
-        self.check = check
-        self.maps = maps  # fields held as read-only mappings
-        self.arrays = arrays  # array fields (and P's rows): a set is refused, not ordered
-        cls._codec = self
+    @property
+    def v(self) -> int:
+        """The protocol version every message carries (:data:`PROTOCOL_VERSION`)."""
+        return PROTOCOL_VERSION
 
-    def construct(self, msg: object, values: dict[str, Any]) -> None:
-        """Validate and normalize the fields of a message built in code, then set them."""
-        try:
-            s = _convert(values, self.wire)
-        except msgspec.ValidationError:
-            values = {k: _plain(v) for k, v in values.items()}
+    def __post_init__(self) -> None:
+        if _DECODING.get():
+            self._check()
+        else:
+            _validate_built(self)
+
+    def __hash__(self) -> int:
+        """The hash of the fields but the maps (dicts are not hashable; equal messages have
+        equal fields, so equal hashes)."""
+        return hash(tuple(v for v in astuple(self) if type(v) is not dict))
+
+    def _check(self) -> None:
+        """The rules a type cannot say (docs/protocol.md §8); WireError names the field."""
+
+    def encode(self) -> bytes:
+        """msgpack bytes of this message."""
+        out = _encode(self)
+        if len(out) > MAX_PAYLOAD_BYTES:
+            raise WireError(f"encoded message is {len(out)} bytes > {MAX_PAYLOAD_BYTES}",
+                            reason=RejectReason.SIZE)
+        return out
+
+
+W = TypeVar("W", bound=WireMessage)
+
+
+@cache
+def _decoder(cls: type[W]) -> msgspec.msgpack.Decoder[W]:
+    return msgspec.msgpack.Decoder(cls)
+
+
+@cache
+def _required(cls: type[WireMessage]) -> tuple[str, ...]:
+    """The fields a payload must carry: all that the encoder always writes (every field
+    unless the struct omits defaults, then those without one)."""
+    omits = cls.__struct_config__.omit_defaults
+    return tuple(f.name for f in msgspec.structs.fields(cls) if f.required or not omits)
+
+
+@cache
+def _hints(cls: type[Struct]) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=True)
+
+
+def _plain_hook(value: Any) -> Any:
+    """numpy scalars/arrays -> Python objects, other mappings -> dicts (encoding a message
+    built in code); anything else is not a protocol value."""
+    tolist = getattr(value, "tolist", None)
+    if callable(tolist):
+        return tolist()
+    if isinstance(value, Mapping):
+        return dict(value)
+    raise TypeError(f"not a protocol value: {type(value).__name__}")
+
+
+_encode_plain: Final = msgspec.msgpack.Encoder(enc_hook=_plain_hook).encode
+
+
+@cache
+def _arrays(cls: type[WireMessage]) -> tuple[tuple[str, bool], ...]:
+    """The array fields of ``cls`` and whether each is a matrix (an array of arrays)."""
+    def array(hint: Any) -> Any:
+        base = typing.get_args(hint)[0] if typing.get_origin(hint) is Annotated else hint
+        return base if typing.get_origin(base) is tuple else None
+
+    out = []
+    for f, hint in _hints(cls).items():
+        base = array(hint)
+        if base is not None:
+            out.append((f, array(typing.get_args(base)[0]) is not None))
+    return tuple(out)
+
+
+def _encode_built(msg: WireMessage) -> bytes:
+    """The bytes of a message built in code, or the WireError of the field that has none. A
+    set where the protocol has an array is refused: unordered, its bytes would vary."""
+    name = type(msg).__name__
+    for f, matrix in _arrays(type(msg)):
+        value = getattr(msg, f)
+        if isinstance(value, _SETS) or (matrix and isinstance(value, (tuple, list))
+                                        and any(isinstance(row, _SETS) for row in value)):
+            raise _fail(f"{name}.{f}", "expected array, not a set", value, RejectReason.TYPE)
+    try:
+        return _encode(msg)
+    except (TypeError, OverflowError):
+        pass
+    try:
+        return _encode_plain(msg)
+    except (TypeError, OverflowError):
+        for f in msg.__struct_fields__:
+            value = getattr(msg, f)
             try:
-                s = _convert(values, self.wire)
-            except msgspec.ValidationError as exc:
-                raise self._reject(exc, values) from None
-        for f in self.arrays:
-            a = values[f]
-            if isinstance(a, _SETS) or (f == "P" and (  # P: 3 rows, convert checked it
-                    isinstance(a[0], _SETS) or isinstance(a[1], _SETS) or isinstance(a[2], _SETS))):
-                raise _fail(f"{self.name}.{f}", "expected array, not a set", a,
-                            RejectReason.TYPE)
-        self.check(s)
-        d = _asdict(s)
-        for f in self.maps:
-            d[f] = MappingProxyType(d[f])
-        _setattr(msg, "__dict__", d)
-        _setattr(msg, "_wire", s)
+                _encode_plain(value)
+            except TypeError:
+                raise _fail(f"{name}.{f}", "expected a protocol value", value,
+                            RejectReason.TYPE) from None
+            except OverflowError:
+                raise _fail(f"{name}.{f}", "expected a value within msgpack's range", value,
+                            RejectReason.RANGE) from None
+        raise
 
-    def decode(self, payload: Any) -> Any:
-        """The message of ``payload``, or WireError.
 
-        Fast path: msgspec decodes into the wire struct, checking every type and range in C,
-        and the payload is accepted as it is only if it is exactly the bytes ``encode()``
-        writes: then it has no duplicate key, no unknown field, no missing one. Any other
-        payload (a foreign encoder's field order, float32, an int for a float, extra fields,
-        or a rejection) takes the strict general path, which also names the first violation.
-        """
-        if type(payload) is bytes and len(payload) <= MAX_PAYLOAD_BYTES:
-            try:
-                s = self.decoder.decode(payload)
-            except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
-                pass
-            else:
-                if _encode(s) == payload:
-                    return self._message(s)
-        return self._message(self._general(payload))
+def _validate_built(msg: WireMessage) -> None:
+    """Check a message built in code as a receiver checks its bytes, and keep the decoded
+    (plain, normalized) fields."""
+    cls = type(msg)
+    payload = _encode_built(msg)
+    token = _DECODING.set(True)
+    try:
+        clean = _decoder(cls).decode(payload)
+    except msgspec.ValidationError as exc:
+        if isinstance(exc.__cause__, WireError):
+            raise exc.__cause__ from None
+        _general(cls, payload)  # names the field
+        raise  # (the general path accepted what the decoder refused)
+    finally:
+        _DECODING.reset(token)
+    for f in cls.__struct_fields__:
+        force_setattr(msg, f, getattr(clean, f))
 
-    def _general(self, payload: Any) -> Struct:
-        m = _unpack(self.name, payload)
-        for f in self.required:
-            if f not in m:
-                raise WireError(f"{self.name}.{f}: required field missing",
-                                field=f"{self.name}.{f}", reason=RejectReason.MISSING)
-        known = {f: m[f] for f in self.fields if f in m}
+
+# ---------------------------------------------------------------------------------------------
+# decoding
+
+
+def decode_message(cls: type[W], payload: Any) -> W:
+    """The message ``cls`` of ``payload``, or WireError.
+
+    Fast path: msgspec decodes into the struct, checking every type and range in C, and the
+    payload is accepted as it is only if it is exactly the bytes ``encode()`` writes: then it
+    has no duplicate key, no unknown field, no missing one. Any other payload (a foreign
+    encoder's field order, float32, an int for a float, extra fields, or a rejection) takes
+    the strict general path, which also names the first violation.
+    """
+    if type(payload) is bytes and len(payload) <= MAX_PAYLOAD_BYTES:
+        token = _DECODING.set(True)
         try:
-            s: Struct = _convert(known, self.wire)
-        except msgspec.ValidationError as exc:
-            raise self._reject(exc, known) from None
-        return s
+            msg = _decoder(cls).decode(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError, RecursionError):
+            pass
+        else:
+            if _encode(msg) == payload:
+                return msg
+        finally:
+            _DECODING.reset(token)
+    return _general(cls, payload)
 
-    def _message(self, s: Struct) -> Any:
-        self.check(s)
-        msg = _new(self.cls)
-        d = _asdict(s)
-        for f in self.maps:
-            d[f] = MappingProxyType(d[f])
-        _setattr(msg, "__dict__", d)
-        _setattr(msg, "_wire", s)
-        return msg
 
-    def _reject(self, exc: msgspec.ValidationError, values: Mapping[str, Any]) -> WireError:
-        """msgspec's error as a WireError: reason, the field's path and its value."""
-        m = _ERROR_RE.fullmatch(str(exc))
-        assert m is not None
-        what, where = m["what"], self.name
-        value: Any = values
-        hint: Any = None
-        try:
-            for attr, index in _STEP_RE.findall(m["path"] or ""):
-                if attr:
-                    where, value = f"{where}.{attr}", value[attr]
-                    hint = self.hints.get(attr, hint)  # a nested struct's field: its parent's
-                elif index != "...":
-                    where, value = f"{where}[{index}]", value[int(index)]
-                else:  # msgspec does not say which entry of a map: find it
-                    key, value = self._bad_entry(hint, value)
-                    where = f"{where}[{key!r}]"
-            if m["key"]:
-                where, value = f"{where} key", self._bad_entry(hint, value)[0]
-        except (LookupError, TypeError, ValueError):
-            pass  # (a set, or an entry not found) report the container
-        if isinstance(value, float) and not math.isfinite(value) and ", got `" not in what:
-            return _fail(where, "expected finite float", value, RejectReason.NONFINITE)
-        if what.startswith("Invalid enum value"):
-            if where.endswith(".v"):
-                return _fail(where, f"unsupported protocol version (this side speaks "
-                             f"{PROTOCOL_VERSION})", value, RejectReason.VERSION)
-            what = f"expected one of {typing.get_args(hint)}"
-            reason = RejectReason.RANGE
-        elif what.startswith("Object missing required field"):  # in a nested map
-            reason = RejectReason.MISSING
-        elif ", got `" in what:  # "Expected `float`, got `str`"
-            what, reason = what[: what.index(", got `")], RejectReason.TYPE
-        else:  # a range, a length, a pattern
-            reason = RejectReason.RANGE
-        return _fail(where, (what[:1].lower() + what[1:]).replace("`", ""), value, reason)
-
-    @staticmethod
-    def _bad_entry(hint: Any, mapping: Mapping[Any, Any]) -> tuple[Any, Any]:
-        for key, value in mapping.items():
+def _general(cls: type[W], payload: Any) -> W:
+    name = cls.__name__
+    m = _unpack(name, payload)
+    for f in _required(cls):
+        if f not in m:
+            raise WireError(f"{name}.{f}: required field missing", field=f"{name}.{f}",
+                            reason=RejectReason.MISSING)
+    known = {f: m[f] for f in m if f in cls.__struct_fields__}
+    token = _DECODING.set(True)
+    try:
+        return _convert(known | {"v": m["v"]}, cls)
+    except msgspec.ValidationError as exc:
+        if isinstance(exc.__cause__, WireError):
+            raise exc.__cause__ from None
+        judges = _field_judges(cls)
+        for f, value in known.items():
             try:
-                _convert({key: value}, hint)
+                judges[f].decode(_encode(value))
             except msgspec.ValidationError:
-                return key, value
-        raise LookupError
+                error = _violation(f"{name}.{f}", value, _hints(cls)[f])
+                if error is not None:
+                    raise error from None
+        raise _fail(name, str(exc), known, RejectReason.RANGE) from None
+    finally:
+        _DECODING.reset(token)
 
+
+class _Judge(typing.NamedTuple):
+    """A field type as :func:`_violation` descends it: a decoder of it (msgspec analyses a
+    type once per decoder; ``convert`` would on every call, 70 times slower) and its type
+    without ``Annotated``, that type's origin and arguments."""
+
+    hint: Any
+    decoder: msgspec.msgpack.Decoder[Any]
+    base: Any
+    origin: Any
+    args: tuple[Any, ...]
+
+
+_JUDGES: Final[dict[int, _Judge]] = {}
+
+
+def _judge(hint: Any) -> _Judge:
+    """The :class:`_Judge` of ``hint``, kept by the hint's identity (the hints are those of
+    the message classes, never freed): hashing a typing alias costs more than decoding."""
+    judge = _JUDGES.get(id(hint))
+    if judge is None:
+        base = typing.get_args(hint)[0] if typing.get_origin(hint) is Annotated else hint
+        judge = _JUDGES[id(hint)] = _Judge(hint, msgspec.msgpack.Decoder(hint), base,
+                                           typing.get_origin(base), typing.get_args(base))
+    return judge
+
+
+@cache
+def _field_judges(cls: type[WireMessage]) -> dict[str, msgspec.msgpack.Decoder[Any]]:
+    """A decoder of each field's type, to find the field at fault."""
+    return {f: _judge(hint).decoder for f, hint in _hints(cls).items()}
+
+
+def _what(exc: msgspec.ValidationError) -> str:
+    """msgspec's message of a value converted at top level, as a rejection's text: the
+    expectation without the type found (``Expected `float`, got `str``` -> ``expected
+    float``)."""
+    what = str(exc).split(", got `")[0].replace("`", "")
+    return what[:1].lower() + what[1:]
+
+
+def _violation(where: str, value: Any, hint: Any) -> WireError | None:
+    """The first violation of ``hint`` by the plain ``value`` (None if it conforms): msgspec
+    judges the value, then each entry of an array or map and each field of a nested struct,
+    down to the entry at fault; a container whose entries all conform is at fault itself
+    (its length)."""
+    judge = _judge(hint)
+    try:
+        judge.decoder.decode(_encode(value))
+        return None
+    except msgspec.ValidationError as exc:
+        error = exc
+    base, origin, args = judge.base, judge.origin, judge.args
+    if origin in (typing.Union, types.UnionType) and value is not None:  # X | None
+        (inner,) = (a for a in args if a is not type(None))
+        return _violation(where, value, inner)
+    if origin is tuple and type(value) is list:
+        items = [args[0]] * len(value) if args[-1] is Ellipsis else list(args)
+        if len(items) == len(value):
+            for i, (entry, entry_hint) in enumerate(zip(value, items, strict=True)):
+                found = _violation(f"{where}[{i}]", entry, entry_hint)
+                if found is not None:
+                    return found
+        return _fail(where, _what(error), value, RejectReason.RANGE)
+    if origin is dict and type(value) is dict:
+        key_hint, value_hint = args
+        for key, entry in value.items():
+            bad_key = _violation(f"{where} key", key, key_hint)
+            if bad_key is not None:
+                return bad_key
+            found = _violation(f"{where}[{key!r}]", entry, value_hint)
+            if found is not None:
+                return found
+        return _fail(where, _what(error), value, RejectReason.RANGE)
+    if isinstance(base, type) and issubclass(base, Struct) and type(value) is dict:
+        for f in msgspec.structs.fields(base):
+            if f.required and f.name not in value:
+                return WireError(f"{where}.{f.name}: required field missing",
+                                 field=f"{where}.{f.name}", reason=RejectReason.MISSING)
+        for f, entry in value.items():
+            found = _violation(f"{where}.{f}", entry, _hints(base)[f]) \
+                if f in base.__struct_fields__ else None
+            if found is not None:
+                return found
+        return _fail(where, _what(error), value, RejectReason.RANGE)
+    what, reason = _leaf(value, base, error)
+    return _fail(where, what, value, reason)
+
+
+_KINDS: Final[dict[Any, tuple[type, ...]]] = {float: (float, int), int: (int,), str: (str,),
+                                              bool: (bool,)}
+
+
+def _leaf(value: Any, base: Any, error: msgspec.ValidationError) -> tuple[str, RejectReason]:
+    """The text and reason of a value that does not conform to a scalar type (or is not the
+    container its type is): the wrong type, a non-finite float, or out of range."""
+    if typing.get_origin(base) is Literal:
+        allowed = typing.get_args(base)
+        if any(type(value) is type(a) for a in allowed):
+            return f"expected one of {allowed}", RejectReason.RANGE
+        return _what(error), RejectReason.TYPE
+    if type(value) not in _KINDS.get(base, ()):
+        return _what(error), RejectReason.TYPE
+    if isinstance(value, float) and not math.isfinite(value):
+        return "expected finite float", RejectReason.NONFINITE
+    return _what(error), RejectReason.RANGE
 
 
 # ---------------------------------------------------------------------------------------------

@@ -15,17 +15,9 @@ from types import MappingProxyType
 from typing import Any, Final
 
 from pac.wire.bounds import Bounds, check_bounds
+from pac.wire.codec import decode_message
 from pac.wire.keys import KeyKind, ParsedKey, _parse_as, parse_key
 from pac.wire.messages import (
-    _BANK,
-    _FUSION_CONTROL,
-    _FUSION_STATE,
-    _HEADING_COMMAND,
-    _MEASUREMENT,
-    _PROBE,
-    _READY,
-    _TRUTH,
-    _WORKER_REPORT,
     Bank,
     FusionControl,
     FusionState,
@@ -86,7 +78,7 @@ def decode_measurement(payload: bytes, *, run: str | None = None, k: int | None 
     WireError
         Naming the first bad field and its value.
     """
-    msg: Measurement = _MEASUREMENT.decode(payload)
+    msg = decode_message(Measurement, payload)
     return _finish(msg, run, k, bounds, epoch)
 
 
@@ -94,7 +86,7 @@ def decode_truth(payload: bytes, *, run: str | None = None, k: int | None = None
                  bounds: Bounds | None = None,
         epoch: int | None = None) -> Truth:
     """Decode and validate a :class:`Truth`; see :func:`decode_measurement`."""
-    msg: Truth = _TRUTH.decode(payload)
+    msg = decode_message(Truth, payload)
     return _finish(msg, run, k, bounds, epoch)
 
 
@@ -106,7 +98,7 @@ def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | Non
     ``wid``, if given (the wid of the key it arrived on), must equal the payload's wid
     (reason ``mismatch``); otherwise see :func:`decode_measurement`.
     """
-    msg: WorkerReport = _WORKER_REPORT.decode(payload)
+    msg = decode_message(WorkerReport, payload)
     _expect("WorkerReport", msg, "wid", wid, RejectReason.MISMATCH)
     return _finish(msg, run, k, bounds, epoch)
 
@@ -117,7 +109,7 @@ def decode_fusion_control(payload: bytes, *, run: str | None = None, k: int | No
         epoch: int | None = None) -> FusionControl:
     """Decode and validate a :class:`FusionControl`; ``fid`` as ``wid`` in
     :func:`decode_worker_report`."""
-    msg: FusionControl = _FUSION_CONTROL.decode(payload)
+    msg = decode_message(FusionControl, payload)
     _expect("FusionControl", msg, "fid", fid, RejectReason.MISMATCH)
     return _finish(msg, run, k, bounds, epoch)
 
@@ -126,7 +118,7 @@ def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None
                         fid: str | None = None, bounds: Bounds | None = None,
         epoch: int | None = None) -> FusionState:
     """Decode and validate a :class:`FusionState`; see :func:`decode_fusion_control`."""
-    msg: FusionState = _FUSION_STATE.decode(payload)
+    msg = decode_message(FusionState, payload)
     _expect("FusionState", msg, "fid", fid, RejectReason.MISMATCH)
     return _finish(msg, run, k, bounds, epoch)
 
@@ -135,7 +127,7 @@ def decode_bank(payload: bytes, *, run: str | None = None, k: int | None = None,
                 fid: str | None = None, bounds: Bounds | None = None,
         epoch: int | None = None) -> Bank:
     """Decode and validate a :class:`Bank`; see :func:`decode_fusion_control`."""
-    msg: Bank = _BANK.decode(payload)
+    msg = decode_message(Bank, payload)
     _expect("Bank", msg, "fid", fid, RejectReason.MISMATCH)
     return _finish(msg, run, k, bounds, epoch)
 
@@ -147,14 +139,14 @@ def decode_heading_command(payload: bytes, *, run: str | None = None,
     A command without a ``run`` field is accepted whatever ``run`` is; one with a ``run``
     field must match it.
     """
-    msg: HeadingCommand = _HEADING_COMMAND.decode(payload)
+    msg = decode_message(HeadingCommand, payload)
     return _finish(msg, run, None, bounds)
 
 
 def decode_probe(payload: bytes, *, run: str | None = None,
         epoch: int | None = None) -> Probe:
     """Decode and validate a :class:`Probe`."""
-    msg: Probe = _PROBE.decode(payload)
+    msg = decode_message(Probe, payload)
     return _finish(msg, run, None, None, epoch)
 
 
@@ -163,7 +155,7 @@ def decode_ready(payload: bytes, *, run: str | None = None, role: str | None = N
         epoch: int | None = None) -> Ready:
     """Decode and validate a :class:`Ready`; ``role`` and ``id``, if given (those of the key),
     must equal the payload's (reason ``mismatch``)."""
-    msg: Ready = _READY.decode(payload)
+    msg = decode_message(Ready, payload)
     _expect("Ready", msg, "role", role, RejectReason.MISMATCH)
     _expect("Ready", msg, "id", id, RejectReason.MISMATCH)
     return _finish(msg, run, None, None, epoch)

@@ -1,11 +1,13 @@
-"""The messages (docs/protocol.md §6): one frozen dataclass each, the API every service, test
-and observer builds and reads, with the rules a type cannot say (docs/protocol.md §8: P
-symmetric, a posterior summing to 1, distinct ids, id syntax).
+"""The messages (docs/protocol.md §6): one frozen msgspec struct each, the API every service,
+test and observer builds and reads. The annotations are the wire's types and ranges
+(:mod:`pac.wire.codec`), ``_check`` the rules a type cannot say (docs/protocol.md §8: P
+symmetric, a posterior summing to 1, distinct ids, id syntax); the field order is the key
+order on the wire, after ``v``.
 
-Constructing a message validates every field through its codec (:mod:`pac.wire.codec`: types
-and ranges) and its rules here, so a sender can never publish garbage; ``encode()`` returns
-its msgpack bytes. The physical ranges a service accepts are :mod:`pac.wire.bounds`, decoding
-with a receiver's expectations is :mod:`pac.wire.decode`.
+Constructing a message validates every field as a receiver does (:class:`WireMessage`), so a
+sender can never publish garbage; ``encode()`` returns its msgpack bytes. The physical ranges
+a service accepts are :mod:`pac.wire.bounds`, decoding with a receiver's expectations is
+:mod:`pac.wire.decode`.
 
 Timing convention (docs/protocol.md §3, docs/architecture.md §4): at tick k the plant measures
 z(k) and reports ``u_applied = u(k-1)``, the control it applied over [k-1, k); control u(k) is
@@ -14,36 +16,34 @@ applied over [k, k+1).
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import typing
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Final, TypeVar
+from typing import Annotated, Any, Final, Literal, TypeVar
 
-from msgspec import Struct
+from msgspec import Meta, Struct, field
 
 from pac.core import moving
 from pac.wire.codec import (
-    MAX_PAYLOAD_BYTES,
-    PROTOCOL_VERSION,
-    BankMove,
-    BankSlot,
-    BankSnapshot,
-    _BankWire,
-    _Codec,
-    _encode,
-    _FusionControlWire,
-    _FusionStateWire,
-    _HeadingCommandWire,
-    _MeasurementWire,
-    _ProbeWire,
-    _ReadyWire,
-    _TruthWire,
-    _WorkerReportWire,
+    MAX_ENTRIES,
+    Count,
+    Counts,
+    Epoch,
+    Finite,
+    Id,
+    Ids,
+    Leader,
+    Mat3,
+    Positive,
+    Posterior,
+    RunId,
+    SlotIndex,
+    Theta,
+    Tick,
+    Vec3,
+    WireMessage,
 )
 from pac.wire.ids import _IDS, _PARAMS, _RUNS
-from pac.wire.rejects import RejectReason, WireError, _fail
+from pac.wire.rejects import RejectReason, _fail
 
 PROBABILITY_SUM_TOL: Final = 1e-6
 """A non-empty posterior must sum to 1 within this tolerance."""
@@ -55,70 +55,13 @@ NEWCOMER_WAIT_S: Final = 10.0
 liveliness token is up, at most this long [s]; the plant waits as long for u(k) once it has
 the :class:`Bank` of that move (docs/protocol.md §6.9)."""
 
-Mat3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+_RUN_OK: Final = _RUNS.known
+_ID_OK: Final = _IDS.known
+# Each rule first tests its strings against the known ones (set lookups); only a string not
+# seen yet goes through its regex, on the path that names the first bad one.
 
 
-class _Message:
-    """Base of the messages: construction validates (:func:`_validating_init`) and keeps the
-    wire struct that :meth:`encode` writes."""
-
-    __slots__ = ("__dict__", "_wire")
-    _wire: Struct
-    _codec: ClassVar[_Codec]
-
-    def encode(self) -> bytes:
-        """msgpack bytes of this message."""
-        out = _encode(self._wire)
-        if len(out) > MAX_PAYLOAD_BYTES:
-            raise WireError(f"encoded message is {len(out)} bytes > {MAX_PAYLOAD_BYTES}",
-                            reason=RejectReason.SIZE)
-        return out
-
-    @property
-    def wire_form(self) -> Struct:
-        """The validated msgspec struct that :meth:`encode` writes (fields in wire order,
-        optional ones omitted when absent), e.g. for another encoding of the same fields."""
-        return self._wire
-
-    @classmethod
-    def wire_type(cls) -> type[Struct]:
-        """The msgspec struct type of this message's wire form: its types and ranges
-        (``msgspec.json.schema(cls.wire_type())`` is its JSON Schema)."""
-        return cls._codec.wire
-
-
-_Cls = TypeVar("_Cls", bound=type[_Message])
-
-
-def _validating_init(cls: _Cls) -> _Cls:
-    """Give a message dataclass an ``__init__`` of the same signature that hands its arguments
-    to the class's codec as one dict: validated, normalized and set at once (a frozen
-    dataclass's own ``__init__`` sets the fields one by one, before any validation)."""
-    ns: dict[str, Any] = {"MISSING": dataclasses.MISSING}
-    params, lines = [], []
-    fields = dataclasses.fields(typing.cast(Any, cls))
-    for f in fields:
-        if f.default is not dataclasses.MISSING:
-            ns[f"_d_{f.name}"] = f.default
-            params.append(f"{f.name}=_d_{f.name}")
-        elif f.default_factory is not dataclasses.MISSING:
-            ns[f"_f_{f.name}"] = f.default_factory
-            params.append(f"{f.name}=MISSING")
-            lines.append(f"    if {f.name} is MISSING: {f.name} = _f_{f.name}()\n")
-        else:
-            params.append(f.name)
-    names = [f.name for f in fields]
-    exec(f"def __init__(self, {', '.join(params)}):\n" + "".join(lines)
-         + f"    self._codec.construct(self, {{{', '.join(f'{n!r}: {n}' for n in names)}}})\n",
-         ns)
-    ns["__init__"].__qualname__ = f"{cls.__qualname__}.__init__"
-    cls.__init__ = ns["__init__"]  # type: ignore[method-assign]
-    return cls
-
-
-@_validating_init
-@dataclass(frozen=True)
-class Measurement(_Message):
+class Measurement(WireMessage, frozen=True, gc=False):
     """``plant/measurement``: the heading measurement z(k) and the control applied before it.
 
     Attributes
@@ -133,19 +76,20 @@ class Measurement(_Message):
     psi_cmd : heading command ψ_cmd(k) in force at tick k [deg].
     """
 
-    run: str
-    epoch: int
-    k: int
-    t: float
-    z: float
-    u_applied: float
-    psi_cmd: float
-    v: int = PROTOCOL_VERSION
+    run: RunId
+    epoch: Epoch
+    k: Tick
+    t: Finite
+    z: Finite
+    u_applied: Finite
+    psi_cmd: Finite
+
+    def _check(self) -> None:
+        if self.run not in _RUN_OK:
+            _RUNS.check("Measurement.run", self.run)
 
 
-@_validating_init
-@dataclass(frozen=True)
-class Truth(_Message):
+class Truth(WireMessage, frozen=True, gc=False):
     """``plant/truth``: telemetry of the simulated vehicle's true state (never used by control).
 
     Attributes
@@ -155,18 +99,19 @@ class Truth(_Message):
     J : true moment of inertia in force at tick k (> 0).
     """
 
-    run: str
-    epoch: int
-    k: int
-    t: float
-    x: tuple[float, float, float]
-    J: float
-    v: int = PROTOCOL_VERSION
+    run: RunId
+    epoch: Epoch
+    k: Tick
+    t: Finite
+    x: Vec3
+    J: Positive
+
+    def _check(self) -> None:
+        if self.run not in _RUN_OK:
+            _RUNS.check("Truth.run", self.run)
 
 
-@_validating_init
-@dataclass(frozen=True)
-class WorkerReport(_Message):
+class WorkerReport(WireMessage, frozen=True, gc=False):
     """``worker/<wid>/report``: one hypothesis filter's result for tick k.
 
     Attributes
@@ -180,21 +125,27 @@ class WorkerReport(_Message):
     P : filtered covariance P_i(k|k), 3x3 as 3 rows of 3 floats (row-major, nested).
     """
 
-    run: str
-    epoch: int
-    k: int
-    wid: str
-    theta: Mapping[str, float] = field(hash=False)
-    loglik: float
-    u: float
-    x: tuple[float, float, float]
+    run: RunId
+    epoch: Epoch
+    k: Tick
+    wid: Id
+    theta: Theta
+    loglik: Finite
+    u: Finite
+    x: Vec3
     P: Mat3
-    v: int = PROTOCOL_VERSION
+
+    def _check(self) -> None:
+        n = "WorkerReport"
+        if not (self.run in _RUN_OK and self.wid in _ID_OK
+                and _PARAMS.known.issuperset(self.theta)):
+            _RUNS.check(f"{n}.run", self.run)
+            _IDS.check(f"{n}.wid", self.wid)
+            _PARAMS.check_keys(f"{n}.theta", self.theta)
+        _check_mat3(f"{n}.P", self.P)
 
 
-@_validating_init
-@dataclass(frozen=True)
-class FusionControl(_Message):
+class FusionControl(WireMessage, frozen=True, omit_defaults=True, gc=False):
     """``fusion/<fid>/control``: the adaptive control u(k) for tick k.
 
     Attributes
@@ -214,26 +165,76 @@ class FusionControl(_Message):
         (docs/protocol.md §8.1; omitted when 0).
     """
 
-    run: str
-    epoch: int
-    k: int
-    fid: str
-    u: float
-    posterior: Mapping[str, float] = field(hash=False)
-    x: tuple[float, float, float]
-    alive: tuple[str, ...]
-    missing: tuple[str, ...]
+    run: RunId
+    epoch: Epoch
+    k: Tick
+    fid: Id
+    u: Finite
+    posterior: Posterior
+    x: Vec3
+    alive: Ids
+    missing: Ids
     fallback: bool
-    rejected: int = 0
-    implausible: Mapping[str, int] = field(default_factory=dict, hash=False)
-    quarantined: tuple[str, ...] = ()
-    readopted: int = 0
-    v: int = PROTOCOL_VERSION
+    rejected: Count
+    implausible: Counts = field(default_factory=dict)
+    quarantined: Ids = ()
+    readopted: Count = 0
+
+    def _check(self) -> None:
+        n = "FusionControl"
+        if not (self.run in _RUN_OK and self.fid in _ID_OK
+                and _ID_OK.issuperset(self.posterior) and _ID_OK.issuperset(self.alive)
+                and _ID_OK.issuperset(self.missing) and _ID_OK.issuperset(self.implausible)
+                and _ID_OK.issuperset(self.quarantined)):
+            _RUNS.check(f"{n}.run", self.run)
+            _IDS.check(f"{n}.fid", self.fid)
+            _IDS.check_keys(f"{n}.posterior", self.posterior)
+            _IDS.check_all(f"{n}.alive", self.alive)
+            _IDS.check_all(f"{n}.missing", self.missing)
+            _IDS.check_keys(f"{n}.implausible", self.implausible)
+            _IDS.check_all(f"{n}.quarantined", self.quarantined)
+        _check_posterior(f"{n}.posterior", self.posterior)
+        _check_distinct(f"{n}.alive", self.alive)
+        _check_distinct(f"{n}.missing", self.missing)
+        if not set(self.alive).isdisjoint(self.missing):
+            raise _fail(f"{n}.missing", "expected ids disjoint from alive",
+                        sorted(set(self.alive) & set(self.missing)), RejectReason.RANGE)
+        _check_distinct(f"{n}.quarantined", self.quarantined)
 
 
-@_validating_init
-@dataclass(frozen=True)
-class FusionState(_Message):
+class BankSlot(Struct, frozen=True, gc=False):
+    """A running hypothesis of a moving bank: its id and θ = (J, C) (docs/protocol.md §6.9)."""
+
+    id: Id
+    J: Positive
+    C: Positive
+
+
+Slots = Annotated[tuple[BankSlot, ...], Meta(min_length=1, max_length=MAX_ENTRIES)]
+
+
+class BankMove(Struct, frozen=True, gc=False):
+    """A move of a moving bank (docs/protocol.md §6.9): decided at tick ``k``, the newcomer
+    ``added`` takes slot ``index`` from ``retired`` at k + 1."""
+
+    k: Tick
+    kind: Literal["extend", "refine"]
+    index: SlotIndex
+    added: BankSlot
+    retired: BankSlot
+
+
+class BankSnapshot(Struct, frozen=True, gc=False):
+    """A moving bank as a replica holds it (FusionState.bank): its slots in slot order and
+    the rule's memory (leader slot, its streak, hypotheses added so far)."""
+
+    slots: Slots
+    leader: Leader
+    streak: Count
+    added: Count
+
+
+class FusionState(WireMessage, frozen=True, omit_defaults=True, gc=False):
     """Reply of the ``fusion/<fid>/state`` queryable: the latest fused state, for a hand-off.
 
     Attributes
@@ -249,20 +250,29 @@ class FusionState(_Message):
         replica adopting this state continues the same bank (None: a fixed bank).
     """
 
-    run: str
-    epoch: int
-    k: int
-    fid: str
-    x: tuple[float, float, float]
+    run: RunId
+    epoch: Epoch
+    k: Tick
+    fid: Id
+    x: Vec3
     P: Mat3
-    posterior: Mapping[str, float] = field(hash=False)
+    posterior: Posterior
     bank: BankSnapshot | None = None
-    v: int = PROTOCOL_VERSION
+
+    def _check(self) -> None:
+        n = "FusionState"
+        if not (self.run in _RUN_OK and self.fid in _ID_OK
+                and _ID_OK.issuperset(self.posterior)):
+            _RUNS.check(f"{n}.run", self.run)
+            _IDS.check(f"{n}.fid", self.fid)
+            _IDS.check_keys(f"{n}.posterior", self.posterior)
+        _check_mat3(f"{n}.P", self.P)
+        _check_posterior(f"{n}.posterior", self.posterior)
+        if self.bank is not None:
+            _check_slots(f"{n}.bank", self.bank.slots, self.bank.leader)
 
 
-@_validating_init
-@dataclass(frozen=True)
-class Bank(_Message):
+class Bank(WireMessage, frozen=True, omit_defaults=True, gc=False):
     """``fusion/<fid>/bank``: a replica's moving bank, from tick ``k`` on (docs/protocol.md §6.9).
 
     Attributes
@@ -276,22 +286,38 @@ class Bank(_Message):
     move : the last move, decided at tick ``move.k`` = k − 1 (None: the bank at the start).
     """
 
-    run: str
-    epoch: int
-    k: int
-    fid: str
-    slots: tuple[BankSlot, ...]
-    leader: int
-    streak: int
-    added: int
+    run: RunId
+    epoch: Epoch
+    k: Tick
+    fid: Id
+    slots: Slots
+    leader: Leader
+    streak: Count
+    added: Count
     move: BankMove | None = None
-    v: int = PROTOCOL_VERSION
 
     @property
     def state(self) -> moving.BankState:
         """The bank as the rule's :class:`pac.core.moving.BankState`."""
         return moving.BankState(tuple(moving.Slot(s.id, s.J, s.C) for s in self.slots),
                                 self.leader, self.streak, self.added)
+
+    def _check(self) -> None:
+        n = "Bank"
+        if not (self.run in _RUN_OK and self.fid in _ID_OK):
+            _RUNS.check(f"{n}.run", self.run)
+            _IDS.check(f"{n}.fid", self.fid)
+        _check_slots(n, self.slots, self.leader)
+        mv = self.move
+        if mv is not None:
+            for what in ("added", "retired"):
+                _IDS.check(f"{n}.move.{what}.id", getattr(mv, what).id)
+            if mv.index >= len(self.slots):
+                raise _fail(f"{n}.move.index", f"expected a slot index < {len(self.slots)}",
+                            mv.index, RejectReason.RANGE)
+            if mv.k >= self.k:
+                raise _fail(f"{n}.move.k", f"expected a tick before k = {self.k}", mv.k,
+                            RejectReason.RANGE)
 
 
 def bank_snapshot(state: moving.BankState) -> BankSnapshot:
@@ -324,9 +350,7 @@ def bank_move(move: moving.Move) -> BankMove:
                     retired=bank_slot(move.retired))
 
 
-@_validating_init
-@dataclass(frozen=True)
-class HeadingCommand(_Message):
+class HeadingCommand(WireMessage, frozen=True, omit_defaults=True, gc=False):
     """``cmd/heading``: an operator's heading command.
 
     Attributes
@@ -338,16 +362,17 @@ class HeadingCommand(_Message):
         if absent.
     """
 
-    psi_cmd: float
-    run: str | None = None
-    t: float | None = None
-    k: int | None = None
-    v: int = PROTOCOL_VERSION
+    psi_cmd: Finite
+    run: RunId | None = None
+    t: Finite | None = None
+    k: Tick | None = None
+
+    def _check(self) -> None:
+        if self.run is not None and self.run not in _RUN_OK:
+            _RUNS.check("HeadingCommand.run", self.run)
 
 
-@_validating_init
-@dataclass(frozen=True)
-class Probe(_Message):
+class Probe(WireMessage, frozen=True, omit_defaults=True, gc=False):
     """``plant/probe``: before tick 0 the plant asks who can hear it (a readiness round trip).
 
     Attributes
@@ -360,16 +385,19 @@ class Probe(_Message):
         listed here for long re-opens its session (docs/protocol.md §7, "An unheard worker").
     """
 
-    run: str
-    epoch: int
-    n: int
-    unheard: tuple[str, ...] = ()
-    v: int = PROTOCOL_VERSION
+    run: RunId
+    epoch: Epoch
+    n: Tick
+    unheard: Ids = ()
+
+    def _check(self) -> None:
+        if not (self.run in _RUN_OK and _ID_OK.issuperset(self.unheard)):
+            _RUNS.check("Probe.run", self.run)
+            _IDS.check_all("Probe.unheard", self.unheard)
+        _check_distinct("Probe.unheard", self.unheard)
 
 
-@_validating_init
-@dataclass(frozen=True)
-class Ready(_Message):
+class Ready(WireMessage, frozen=True, omit_defaults=True, gc=False):
     """``ready/<role>/<id>``: the answer of a worker or fusion replica to a :class:`Probe`.
 
     A worker answers on the path its reports take, a replica lists the workers whose answers
@@ -391,14 +419,22 @@ class Ready(_Message):
         a slot's newcomer from the worker it replaces; omitted otherwise.
     """
 
-    run: str
-    epoch: int
-    n: int
-    role: str
-    id: str
-    heard: tuple[str, ...] = ()
-    wid: str | None = None
-    v: int = PROTOCOL_VERSION
+    run: RunId
+    epoch: Epoch
+    n: Tick
+    role: Literal["worker", "fusion"]
+    id: Id
+    heard: Ids
+    wid: Id | None = None
+
+    def _check(self) -> None:
+        if not (self.run in _RUN_OK and self.id in _ID_OK and _ID_OK.issuperset(self.heard)):
+            _RUNS.check("Ready.run", self.run)
+            _IDS.check("Ready.id", self.id)
+            _IDS.check_all("Ready.heard", self.heard)
+        if self.wid is not None and self.wid not in _ID_OK:
+            _IDS.check("Ready.wid", self.wid)
+        _check_distinct("Ready.heard", self.heard)
 
 
 Message = (Measurement | Truth | WorkerReport | FusionControl | FusionState | HeadingCommand
@@ -408,7 +444,7 @@ M = TypeVar("M", Measurement, Truth, WorkerReport, FusionControl, FusionState, H
 
 
 # ---------------------------------------------------------------------------------------------
-# the rules a type cannot say, checked on the decoded (or converted) wire struct
+# the rules shared by several messages
 
 def _check_mat3(path: str, P: Any) -> None:
     """Symmetric within tolerance, diagonal >= -tolerance (the entries are finite)."""
@@ -437,66 +473,7 @@ def _check_distinct(path: str, ids: tuple[str, ...]) -> None:
         raise _fail(path, "expected distinct ids", ids, RejectReason.RANGE)
 
 
-# Each check first tests its strings against the known ones (set lookups); only a string
-# not seen yet goes through its regex, on the path that names the first bad one.
-
-_RUN_OK: Final = _RUNS.known
-_ID_OK: Final = _IDS.known
-
-
-def _check_measurement(s: Any) -> None:
-    if s.run not in _RUN_OK:
-        _RUNS.check("Measurement.run", s.run)
-
-
-def _check_truth(s: Any) -> None:
-    if s.run not in _RUN_OK:
-        _RUNS.check("Truth.run", s.run)
-
-
-def _check_report(s: Any) -> None:
-    n = "WorkerReport"
-    if not (s.run in _RUN_OK and s.wid in _ID_OK and _PARAMS.known.issuperset(s.theta)):
-        _RUNS.check(f"{n}.run", s.run)
-        _IDS.check(f"{n}.wid", s.wid)
-        _PARAMS.check_keys(f"{n}.theta", s.theta)
-    _check_mat3(f"{n}.P", s.P)
-
-
-def _check_control(s: Any) -> None:
-    n = "FusionControl"
-    if not (s.run in _RUN_OK and s.fid in _ID_OK and _ID_OK.issuperset(s.posterior)
-            and _ID_OK.issuperset(s.alive) and _ID_OK.issuperset(s.missing)
-            and _ID_OK.issuperset(s.implausible) and _ID_OK.issuperset(s.quarantined)):
-        _RUNS.check(f"{n}.run", s.run)
-        _IDS.check(f"{n}.fid", s.fid)
-        _IDS.check_keys(f"{n}.posterior", s.posterior)
-        _IDS.check_all(f"{n}.alive", s.alive)
-        _IDS.check_all(f"{n}.missing", s.missing)
-        _IDS.check_keys(f"{n}.implausible", s.implausible)
-        _IDS.check_all(f"{n}.quarantined", s.quarantined)
-    _check_posterior(f"{n}.posterior", s.posterior)
-    _check_distinct(f"{n}.alive", s.alive)
-    _check_distinct(f"{n}.missing", s.missing)
-    if not set(s.alive).isdisjoint(s.missing):
-        raise _fail(f"{n}.missing", "expected ids disjoint from alive",
-                    sorted(set(s.alive) & set(s.missing)), RejectReason.RANGE)
-    _check_distinct(f"{n}.quarantined", s.quarantined)
-
-
-def _check_state(s: Any) -> None:
-    n = "FusionState"
-    if not (s.run in _RUN_OK and s.fid in _ID_OK and _ID_OK.issuperset(s.posterior)):
-        _RUNS.check(f"{n}.run", s.run)
-        _IDS.check(f"{n}.fid", s.fid)
-        _IDS.check_keys(f"{n}.posterior", s.posterior)
-    _check_mat3(f"{n}.P", s.P)
-    _check_posterior(f"{n}.posterior", s.posterior)
-    if s.bank is not None:
-        _check_slots(f"{n}.bank", s.bank.slots, s.bank.leader)
-
-
-def _check_slots(path: str, slots: tuple[Any, ...], leader: int) -> None:
+def _check_slots(path: str, slots: tuple[BankSlot, ...], leader: int) -> None:
     """Slot ids of id syntax and distinct; the leader one of the slots (or -1)."""
     ids = tuple(slot.id for slot in slots)
     if not _ID_OK.issuperset(ids):
@@ -506,59 +483,3 @@ def _check_slots(path: str, slots: tuple[Any, ...], leader: int) -> None:
     if leader >= len(slots):
         raise _fail(f"{path}.leader", f"expected a slot index < {len(slots)} or -1", leader,
                     RejectReason.RANGE)
-
-
-def _check_bank(s: Any) -> None:
-    n = "Bank"
-    if not (s.run in _RUN_OK and s.fid in _ID_OK):
-        _RUNS.check(f"{n}.run", s.run)
-        _IDS.check(f"{n}.fid", s.fid)
-    _check_slots(n, s.slots, s.leader)
-    if s.move is not None:
-        mv = s.move
-        for what in ("added", "retired"):
-            _IDS.check(f"{n}.move.{what}.id", getattr(mv, what).id)
-        if mv.index >= len(s.slots):
-            raise _fail(f"{n}.move.index", f"expected a slot index < {len(s.slots)}",
-                        mv.index, RejectReason.RANGE)
-        if mv.k >= s.k:
-            raise _fail(f"{n}.move.k", f"expected a tick before k = {s.k}", mv.k,
-                        RejectReason.RANGE)
-
-
-def _check_heading(s: Any) -> None:
-    if s.run is not None and s.run not in _RUN_OK:
-        _RUNS.check("HeadingCommand.run", s.run)
-
-
-def _check_probe(s: Any) -> None:
-    if not (s.run in _RUN_OK and _ID_OK.issuperset(s.unheard)):
-        _RUNS.check("Probe.run", s.run)
-        _IDS.check_all("Probe.unheard", s.unheard)
-    _check_distinct("Probe.unheard", s.unheard)
-
-
-def _check_ready(s: Any) -> None:
-    if not (s.run in _RUN_OK and s.id in _ID_OK and _ID_OK.issuperset(s.heard)):
-        _RUNS.check("Ready.run", s.run)
-        _IDS.check("Ready.id", s.id)
-        _IDS.check_all("Ready.heard", s.heard)
-    if s.wid is not None and s.wid not in _ID_OK:
-        _IDS.check("Ready.wid", s.wid)
-    _check_distinct("Ready.heard", s.heard)
-
-
-# each message class bound to its wire struct and rules: its codec (the codec sets cls._codec)
-_MEASUREMENT: Final = _Codec(Measurement, _MeasurementWire, check=_check_measurement)
-_TRUTH: Final = _Codec(Truth, _TruthWire, check=_check_truth, arrays=("x",))
-_WORKER_REPORT: Final = _Codec(WorkerReport, _WorkerReportWire, check=_check_report,
-                               maps=("theta",), arrays=("x", "P"))
-_FUSION_CONTROL: Final = _Codec(FusionControl, _FusionControlWire, check=_check_control,
-                                maps=("posterior", "implausible"),
-                                arrays=("x", "alive", "missing", "quarantined"))
-_FUSION_STATE: Final = _Codec(FusionState, _FusionStateWire, check=_check_state,
-                              maps=("posterior",), arrays=("x", "P"))
-_BANK: Final = _Codec(Bank, _BankWire, check=_check_bank, arrays=("slots",))
-_HEADING_COMMAND: Final = _Codec(HeadingCommand, _HeadingCommandWire, check=_check_heading)
-_PROBE: Final = _Codec(Probe, _ProbeWire, check=_check_probe, arrays=("unheard",))
-_READY: Final = _Codec(Ready, _ReadyWire, check=_check_ready, arrays=("heard",))

@@ -506,7 +506,7 @@ def forgeries(run_id: str, k: int, own_wid: str | None = None) -> list[tuple[str
         for fid in ("a", "b"):
             out.append((wire.fusion_control_key(V, fid), wire.FusionControl(
                 run=run_id, epoch=1, k=tick, fid=fid, u=FORGED_U, posterior={"j1": 1.0},
-                x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False).encode()))
+                x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False, rejected=0).encode()))
         out.append((wire.measurement_key(V), wire.Measurement(
             run=run_id, epoch=1, k=tick, t=0.1 * tick, z=FORGED_Z, u_applied=FORGED_U,
             psi_cmd=FORGED_PSI).encode()))

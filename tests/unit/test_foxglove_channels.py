@@ -71,7 +71,7 @@ def test_every_message_schema_is_one_foxglove_decodes(cls: type[Any]) -> None:
     schema = foxglove.message_schema(cls)
     foxglove_decodes(schema)
     assert schema["title"] == f"pac.{cls.__name__}"
-    assert set(schema["properties"]) == set(cls.wire_type().__struct_fields__)
+    assert set(schema["properties"]) == {"v", *cls.__struct_fields__}
     jsonschema.Draft202012Validator.check_schema(schema)
 
 
@@ -220,7 +220,7 @@ def test_a_second_control_of_a_tick_derives_nothing() -> None:
     samples = list(loop(2))
     outs = feed(ch, iter([*samples, (wire.fusion_control_key(V, "b"), wire.FusionControl(
         run=RUN, epoch=1, k=1, fid="b", u=u_of(1), posterior=posterior_at(1), x=(0.5, 0.0, 0.0),
-        alive=WIDS, missing=(), fallback=False).encode())]))
+        alive=WIDS, missing=(), fallback=False, rejected=0).encode())]))
     assert [o.spec.topic for o in outs[-1:]] == [wire.fusion_control_key(V, "b")]
     assert len(on(outs, "/pac/posterior")) == 2
 
@@ -291,11 +291,11 @@ def test_following_the_latest_run() -> None:
     assert ch.take_new_runs() == ["r1"]
     straggler = ch.on_sample(1, CTRL_A, wire.FusionControl(
         run="r1", epoch=1, k=9, fid="a", u=0.0, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0),
-        alive=("j1",), missing=(), fallback=False).encode())
+        alive=("j1",), missing=(), fallback=False, rejected=0).encode())
     second = feed(ch, loop(2, run="r2"), t0_ns=2 * 10**18)
     old = ch.on_sample(3, CTRL_A, wire.FusionControl(
         run="r1", epoch=1, k=10, fid="a", u=0.0, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0),
-        alive=("j1",), missing=(), fallback=False).encode())
+        alive=("j1",), missing=(), fallback=False, rejected=0).encode())
     assert ch.take_new_runs() == ["r2"]
     assert len(on(first, "/pac/posterior")) == 3 and len(on(straggler, "/pac/posterior")) == 1
     assert [d["run"] for d in on(second, "/pac/u")] == ["r2", "r2"]

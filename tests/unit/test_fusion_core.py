@@ -10,6 +10,7 @@ import functools
 import math
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 from conftest import ExactWorkers, plausible_report
@@ -246,14 +247,15 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     fusion.on_liveliness(wire.alive_key("auv0", "worker", "m1"), True)
     assert not fusion.release(k + 0.03)  # its token alone: its routes are not proven yet
     fusion.on_worker_ready(wire.ready_key("auv0", wire.ROLE_WORKER, "m1"), wire.Ready(
-        run=RUN, epoch=1, n=k, role=wire.ROLE_WORKER, id="m1").encode())  # it answered the probe
+        run=RUN, epoch=1, n=k, role=wire.ROLE_WORKER, id="m1",
+        heard=()).encode())  # it answered the probe
     assert fusion.release(k + 0.04) and controls[-1].k == k
     # tick k + 1: m1 of the wrong θ is refused (mismatch), the retired j1 dropped silently;
     # m1 hands off from the fused x̂(k|k), the origin its first report is checked from
     m1 = (15360.0, 150.0)
     ex.hand_off("m1", k, controls[-1].x, theta=m1)
     ex.hand_off("wrong", k, controls[-1].x, theta=(10240.0, 150.0))
-    wrong = dataclasses.replace(ex.report("wrong", k + 1), wid="m1")
+    wrong = msgspec.structs.replace(ex.report("wrong", k + 1), wid="m1")
     before = fusion.rejects.snapshot().get("mismatch", 0)
     tick(k + 1, {"m1": wrong, "j1": ex.report("j1", k + 1)}, k + 1.0)
     assert fusion.rejects.snapshot().get("mismatch", 0) == before + 1
@@ -303,7 +305,7 @@ def test_with_slot_keys_a_slot_s_key_speaks_only_for_the_hypothesis_the_slot_hol
         fusion.on_measurement(ex.measurement(k).encode(), float(k))
         if k == 1:  # j2 on slot 0's key; the newcomer-to-be on the slot it will take
             fusion.on_report(key("j1"), ex.report("j2", k).encode(), float(k))
-            fusion.on_report(key("j1"), dataclasses.replace(ex.report("j1", k), wid="m1",
+            fusion.on_report(key("j1"), msgspec.structs.replace(ex.report("j1", k), wid="m1",
                                                             theta={"J": 15360.0, "C": 150.0}
                                                             ).encode(), float(k))
             assert mismatches() == 2
@@ -317,10 +319,10 @@ def test_with_slot_keys_a_slot_s_key_speaks_only_for_the_hypothesis_the_slot_hol
     slot = wire.ready_key("auv0", wire.ROLE_WORKER, slot_keys[move.index])
     assert "m1" in fusion.alive  # the slot's token stands for its occupant now
     fusion.on_worker_ready(slot, wire.Ready(run=RUN, epoch=1, n=k, role=wire.ROLE_WORKER,
-                                            id=slot_keys[move.index], wid="j1").encode())
+                                            id=slot_keys[move.index], wid="j1", heard=()).encode())
     assert not fusion.release(k + 0.02)  # the retired worker answered, not the newcomer
     fusion.on_worker_ready(slot, wire.Ready(run=RUN, epoch=1, n=k, role=wire.ROLE_WORKER,
-                                            id=slot_keys[move.index], wid="m1").encode())
+                                            id=slot_keys[move.index], wid="m1", heard=()).encode())
     assert fusion.release(k + 0.03) and controls[-1].k == k
     assert slot_keys[move.index] in fusion.heard_key_ids()
     # tick k + 1: the retired j1 on its old slot's key is dropped silently, m1 admitted there

@@ -38,6 +38,7 @@ from collections.abc import Callable
 from typing import Any
 
 import msgpack
+import msgspec
 import pytest
 import wire_strategies
 from hypothesis import HealthCheck, assume, given, settings
@@ -437,6 +438,7 @@ def test_constructors_raise_only_wire_error(name: str, data: st.DataObject) -> N
     carry: ints beyond 64 bits, tuples, sets, numpy-free objects; valid or WireError."""
     EXAMPLES["construct"] += 1
     valid = as_map(data.draw(VALID[name]))
+    del valid["v"]  # the version is the encoding's, not an argument
     weird = st.one_of(values, st.integers(), st.sampled_from(
         [10**400, -(10**400), (1.0, 2.0, 3.0), {1, 2}, frozenset(), object(), math.nan]))
     for _ in range(data.draw(st.integers(1, 3))):
@@ -764,8 +766,8 @@ def service_messages(draw: st.DrawFn, k: int) -> tuple[str, str, bytes]:
         field, value = draw(st.sampled_from([
             ("u", real.u + 1.0), ("loglik", real.loglik + 0.5),
             ("P", tuple(tuple(1.01 * v for v in row) for row in real.P))]))
-        return "report", wire.worker_report_key("auv0", "j1"), wire.WorkerReport(
-            **{**real.__dict__, field: value}).encode()
+        return "report", wire.worker_report_key("auv0", "j1"), msgspec.structs.replace(
+            real, **{field: value}).encode()
     P = draw(st.sampled_from([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [[1e308, 0, 0],
                               [0, 1e308, 0], [0, 0, 1e308]]]))
     fields: dict[str, Any]

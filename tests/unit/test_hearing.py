@@ -181,7 +181,7 @@ def control(k: int, with_j1: bool) -> bytes:
                               posterior={"j1": 1.0} if with_j1 else {}, x=(0.0, 0.0, 0.0),
                               alive=("j1",) if with_j1 else (),
                               missing=() if with_j1 else ("j1",),
-                              fallback=not with_j1).encode()
+                              fallback=not with_j1, rejected=0).encode()
 
 
 def test_an_unheard_worker_reopens_its_session_and_is_heard_again() -> None:

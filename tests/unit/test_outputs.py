@@ -258,7 +258,7 @@ def grid_recording(path: Path, first: int) -> None:
             msgs.append((wire.fusion_control_key(V, "a"), wire.FusionControl(
                 run=RUN, epoch=1,
                     k=k, fid="a", u=0.1 * k, posterior=posterior(k), x=(0.0, 0.0, 0.0),
-                alive=tuple(GRID.hypothesis_ids), missing=(), fallback=False).encode()))
+                alive=tuple(GRID.hypothesis_ids), missing=(), fallback=False, rejected=0).encode()))
             for i, (key, payload) in enumerate(msgs):
                 w.add_sample(t_ns + i, key, payload)
 

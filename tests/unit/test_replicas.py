@@ -80,7 +80,7 @@ def make_plant(sc: Scenario, fids: tuple[str, ...]) -> tuple[Plant, Loop]:
 def control(k: int, fid: str, u: float, epoch: int) -> bytes:
     return wire.FusionControl(run=RUN, epoch=epoch, k=k, fid=fid, u=u, posterior={"j1": 1.0},
                               x=(0.0, 0.0, 0.0), alive=("j1",), missing=(),
-                              fallback=False).encode()
+                              fallback=False, rejected=0).encode()
 
 
 def tick(plant: Plant, loop: Loop, sends: list[tuple[str, float]],
@@ -146,7 +146,7 @@ def test_the_readoptions_of_each_replica_are_in_the_summary(sc: Scenario) -> Non
     plant, _ = make_plant(sc, ("a", "b"))
     c = wire.FusionControl(run=RUN, epoch=plant.epoch, k=0, fid="a", u=0.0, posterior={"j1": 1.0},
                            x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False,
-                           readopted=2)
+                           readopted=2, rejected=0)
     got = plant.accept(BusSample(wire.fusion_control_key(V, "a"), c.encode()), 0)
     assert got is not None and plant.summary()["readoptions"] == {"a": 2}
 
@@ -352,7 +352,7 @@ def test_the_monitor_counts_ticks_whose_replicas_disagree_and_shows_readoptions(
     def ctrl(k: int, fid: str, u: float, readopted: int = 0) -> None:
         c = wire.FusionControl(run=RUN, epoch=1, k=k, fid=fid, u=u, posterior={"j1": 1.0},
                                x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False,
-                               readopted=readopted)
+                               readopted=readopted, rejected=0)
         view.on_sample(wire.fusion_control_key(V, fid), c.encode(), now=100.0)
 
     for k in range(3):

@@ -11,8 +11,7 @@ wave, so that the estimates move every tick.
 
 from __future__ import annotations
 
-import dataclasses
-
+import msgspec
 import numpy as np
 import pytest
 from conftest import ExactWorkers, memory_fusion
@@ -95,7 +94,7 @@ def test_a_drifting_forger_is_implausible_and_says_by_how_much(sc: scenario.Scen
     L = fusion.check.offline["j2"].seq.gain(k)
     x = (real.x[0] + 1e-3, real.x[1], real.x[2])
     u = -float(L[0] * (x[0] - ex.psi_cmd) + L[1] * x[1] + L[2] * x[2])
-    forged = dataclasses.replace(real, x=x, u=u)
+    forged = msgspec.structs.replace(real, x=x, u=u)
     assert fusion.check.problem(forged, ex.psi_cmd) is None  # offline rules: plausible
     fusion.on_measurement(ex.measurement(k).encode(), float(k))
     send(fusion, forged, k + 0.001)
@@ -119,7 +118,7 @@ def test_junk_ahead_neither_opens_a_tick_nor_evicts_the_real_report(
     k = 3
     real = ex.report("j1", k)
     for n in range(Fusion.MAX_CANDIDATES + 1):
-        send(fusion, dataclasses.replace(real, x=(real.x[0], real.x[1] + n + 1, real.x[2]),
+        send(fusion, msgspec.structs.replace(real, x=(real.x[0], real.x[1] + n + 1, real.x[2]),
                                          u=real.u - float(fusion.check.offline["j1"].seq.gain(
                                              k)[1]) * (n + 1)), 10.0)
     assert not fusion.seen_at and fusion.poll(100.0) is None  # no tick without z(k)
@@ -152,7 +151,7 @@ def test_junk_after_the_real_report_cannot_evict_it_while_the_tick_before_is_ope
     send(fusion, real, k + 0.04)
     gain = fusion.check.offline["j1"].seq.gain(k + 1)
     for n in range(Fusion.MAX_CANDIDATES + 1):
-        send(fusion, dataclasses.replace(real, x=(real.x[0], real.x[1] + n + 1, real.x[2]),
+        send(fusion, msgspec.structs.replace(real, x=(real.x[0], real.x[1] + n + 1, real.x[2]),
                                          u=real.u - float(gain[1]) * (n + 1)), k + 0.05)
     assert fusion.stats.evicted == 0
     send(fusion, ex.report("j4", k), k + 0.06)
@@ -242,7 +241,7 @@ def test_a_peer_replicas_fused_state_is_an_origin_an_outsiders_is_not(
         tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids if w != "j4" or k < 4])
     own = controls[-1]
     for fid, dx in (("b", 0.25), ("evil", 0.5)):
-        peer = dataclasses.replace(own, fid=fid, x=(own.x[0] + dx, own.x[1], own.x[2]))
+        peer = msgspec.structs.replace(own, fid=fid, x=(own.x[0] + dx, own.x[1], own.x[2]))
         fusion.on_peer_control(wire.fusion_control_key(V, fid), peer.encode())
     k = 6
     fusion.on_measurement(ex.measurement(k).encode(), float(k))
@@ -276,7 +275,7 @@ def test_a_newcomer_starts_from_a_fused_state_an_adopting_replica_from_its_first
     ex.hand_off("j2", 4, fused)
     rep = ex.report("j2", 5)
     assert chains.verify(rep, m, None) is None
-    elsewhere = dataclasses.replace(rep, x=(rep.x[0] + 1e-6, rep.x[1], rep.x[2]))
+    elsewhere = msgspec.structs.replace(rep, x=(rep.x[0] + 1e-6, rep.x[1], rep.x[2]))
     assert chains.verify(elsewhere, m, None) is not None
     chains.forget_all(sc.hypothesis_ids)
     assert chains.candidates("j1", 5) is None  # unchained: the offline rules alone
@@ -296,7 +295,7 @@ def test_a_restart_from_a_peer_state_that_arrives_after_the_report(
             tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids
                                  if w != "j4" or k < 4])
         own = controls[-1]
-        peer = dataclasses.replace(own, fid="b", x=(own.x[0] + 0.25, own.x[1], own.x[2]))
+        peer = msgspec.structs.replace(own, fid="b", x=(own.x[0] + 0.25, own.x[1], own.x[2]))
         ex.hand_off("j4", 5, peer.x)
         k = 6
         fusion.on_measurement(ex.measurement(k).encode(), float(k))
@@ -322,12 +321,12 @@ def test_the_offline_rules_quote_both_values_in_full_and_their_difference(
     fusion, _, ex = make(sc)
     real = ex.report("j2", 0)
     assert fusion.check.problem(real, ex.psi_cmd) is None
-    bad_u = dataclasses.replace(real, u=real.u + 1e-7)
+    bad_u = msgspec.structs.replace(real, u=real.u + 1e-7)
     why = fusion.check.problem(bad_u, ex.psi_cmd)
     assert why is not None and repr(bad_u.u) in why, why
     assert "differs by 1e-07" in why, why
     bound = fusion.check.offline["j2"].bound[0]
-    high = dataclasses.replace(real, loglik=bound + 1e-3)
+    high = msgspec.structs.replace(real, loglik=bound + 1e-3)
     why = fusion.check.problem(high, ex.psi_cmd)
     assert why is not None and repr(high.loglik) in why and repr(bound) in why, why
     assert "by 0.001" in why, why

@@ -15,6 +15,7 @@ import math
 import threading
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 from conftest import plausible_report
@@ -289,10 +290,10 @@ def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenari
     liar = {"loglik": check_bound(sc, i, k) + 1e-6, "u": rep.u + 1e-3,
             "P": tuple(map(tuple, 1.01 * np.asarray(rep.P)))}
     for name, value in liar.items():
-        lie = wire.WorkerReport(**{**rep.__dict__, name: value})
+        lie = msgspec.structs.replace(rep, **{name: value})
         assert check.problem(lie, float(psi[k])) is not None, name
     assert check.problem(rep, None) is None  # u unchecked without the tick's measurement
-    assert check.problem(wire.WorkerReport(**{**rep.__dict__, "u": 0.0}), None) is None
+    assert check.problem(msgspec.structs.replace(rep, u=0.0), None) is None
 
 
 def check_bound(sc: Scenario, i: int, k: int) -> float:
@@ -340,10 +341,10 @@ def test_forged_implausible_reports_beside_the_real_ones_cost_nothing(sc: Scenar
 
     def forge(k: int) -> list[wire.WorkerReport]:
         real = plausible_report(sc, "j1", k)
-        return [wire.WorkerReport(**{**real.__dict__, "loglik": real.loglik + 50.0}),
-                wire.WorkerReport(**{**real.__dict__, "u": 30.0}),
-                wire.WorkerReport(**{**real.__dict__, "P": ((9.0, 0, 0), (0, 9.0, 0),
-                                                            (0, 0, 9.0))})]
+        return [msgspec.structs.replace(real, loglik=real.loglik + 50.0),
+                msgspec.structs.replace(real, u=30.0),
+                msgspec.structs.replace(real, P=((9.0, 0, 0), (0, 9.0, 0),
+                                                            (0, 0, 9.0)))]
 
     run_ticks(sc, fusion, range(20), forge)
     assert [c.u for c in controls] == [c.u for c in ref_controls]
@@ -364,7 +365,7 @@ def test_a_persistent_liar_is_quarantined_and_reenters_at_the_floor(sc: Scenario
     for k in liar_ticks:  # j1 lies alone (its real reports stopped): not its own LQ control
         fusion.on_measurement(measurement(k), float(k))
         real = plausible_report(sc, "j1", k)
-        send(fusion, wire.WorkerReport(**{**real.__dict__, "u": real.u + 5.0}), k)
+        send(fusion, msgspec.structs.replace(real, u=real.u + 5.0), k)
         for w in sc.hypothesis_ids[1:]:
             send(fusion, plausible_report(sc, w, k), k + 0.01)
         if fusion.poll(k + 0.02) is None:  # its real report may still come: waited for
@@ -445,8 +446,8 @@ def test_state_queries_are_rate_limited_and_adoption_only_from_replicas(sc: Scen
     state = wire.FusionState(run=RUN, epoch=1, k=60, fid="b", x=(1.0, 0.0, 0.0),
                              P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)),
                              posterior={"j1": 0.7, "j2": 0.1, "j3": 0.1, "j4": 0.1})
-    future = wire.FusionState(**{**state.__dict__, "k": 10_060, "fid": "b"})
-    evil = wire.FusionState(**{**state.__dict__, "fid": "zz"})
+    future = msgspec.structs.replace(state, k=10_060, fid="b")
+    evil = msgspec.structs.replace(state, fid="zz")
     key = wire.fusion_state_key
     assert not fresh.adopt_peer_state([BusSample(key(V, "b"), future.encode()),
                                        BusSample(key(V, "zz"), evil.encode()),
@@ -490,7 +491,7 @@ def make_plant(sc: Scenario, **cfg: object) -> Plant:
 
 def control_sample(k: int, fid: str, u: float, key_fid: str | None = None) -> BusSample:
     c = wire.FusionControl(run=RUN, epoch=1, k=k, fid=fid, u=u, posterior={"j1": 1.0},
-                           x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False)
+                           x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False, rejected=0)
     return BusSample(wire.fusion_control_key(V, key_fid or fid), c.encode())
 
 
@@ -574,7 +575,8 @@ def test_the_start_gate_counts_answers_of_the_run_ids_only(sc: Scenario) -> None
             unheard.append(probe.unheard)
             for w in workers:
                 other.publish(wire.ready_key(V, "worker", w),
-                              wire.Ready(run=RUN, epoch=1, n=n, role="worker", id=w).encode())
+                              wire.Ready(run=RUN, epoch=1, n=n, role="worker", id=w,
+                                         heard=()).encode())
             for f in fids:
                 other.publish(wire.ready_key(V, "fusion", f), wire.Ready(
                     run=RUN, epoch=1, n=n, role="fusion", id=f, heard=heard).encode())

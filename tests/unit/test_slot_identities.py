@@ -90,12 +90,12 @@ def test_a_worker_s_keys_and_identity_name_its_slot_only_where_the_bank_moves_se
 
 
 def test_a_ready_names_the_slot_s_occupant() -> None:
-    r = wire.Ready(run="r1", epoch=1, n=0, role=wire.ROLE_WORKER, id="s3", wid="m1")
+    r = wire.Ready(run="r1", epoch=1, n=0, role=wire.ROLE_WORKER, id="s3", wid="m1", heard=())
     assert wire.decode_ready(r.encode(), role="worker", id="s3").wid == "m1"
-    plain = wire.Ready(run="r1", epoch=1, n=0, role=wire.ROLE_WORKER, id="j1")
+    plain = wire.Ready(run="r1", epoch=1, n=0, role=wire.ROLE_WORKER, id="j1", heard=())
     assert b"wid" not in plain.encode()  # optional: omitted, the plain profile's bytes
     with pytest.raises(wire.WireError, match=r"Ready\.wid"):
-        wire.Ready(run="r1", epoch=1, n=0, role=wire.ROLE_WORKER, id="s3", wid="m/1")
+        wire.Ready(run="r1", epoch=1, n=0, role=wire.ROLE_WORKER, id="s3", wid="m/1", heard=())
 
 
 def test_a_spare_of_a_secure_moving_bank_opens_its_slot_s_session_once_told(

@@ -25,7 +25,7 @@ def fusion_control(k: int, post: dict[str, float], *, fallback: bool = False
     return wire.FusionControl(run="r", epoch=1, k=k, fid="a", u=0.1 * k, posterior=post,
                               x=(float(k), 0.5, 0.0), alive=tuple(post),
                               missing=tuple(w for w in SC.hypothesis_ids if w not in post),
-                              fallback=fallback)
+                              fallback=fallback, rejected=0)
 
 
 def test_recorder_a_missed_tick_is_nan_with_the_held_control(tmp_path: Path) -> None:

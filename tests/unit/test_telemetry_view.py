@@ -19,6 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -365,11 +366,12 @@ def test_the_monitor_shows_lies_quarantine_and_conflicts() -> None:
     feed(view, loop(3))
     liar = wire.FusionControl(run=RUN, epoch=1, k=3, fid="a", u=0.5, posterior={"j2": 1.0},
                               x=(0.0, 0.0, 0.0), alive=("j2",), missing=("j1", "j3", "j4"),
-                              fallback=False, implausible={"j1": 7}, quarantined=("j1",))
+                              fallback=False, rejected=0, implausible={"j1": 7},
+                              quarantined=("j1",))
     view.on_sample(MEAS, measurement(3, u_of(2)), now=101.0)
     view.on_sample(CTRL_A, liar.encode(), now=101.0)
     assert view.replicas["a"].quarantined == ("j1",) and view.conflicts == 0
-    view.on_sample(CTRL_A, wire.FusionControl(**{**liar.__dict__, "u": 9.0}).encode(),
+    view.on_sample(CTRL_A, msgspec.structs.replace(liar, u=9.0).encode(),
                    now=101.0)  # same tick, same replica, another u
     assert view.conflicts == 1
     console = Console(width=160, record=True, color_system=None, file=io.StringIO())
@@ -578,7 +580,8 @@ def test_a_moving_banks_recording(tmp_path: Path) -> None:
     mcap package, jsonschema)
     finds a JSON Schema on every channel, the Banks' included, and every message valid under
     it; recording_to_arrays gives posterior and alive per slot and the slots' θ per tick
-    (bank_J, bank_C), as the plant's record does (plant/service.py Recorder), and the move."""
+    (bank_J, bank_C), as the plant's record does (plant/service.py Recorder), and
+    the move."""
     import jsonschema
 
     S = 6

@@ -181,12 +181,10 @@ def test_numpy_inputs_are_normalized_on_construction() -> None:
     assert wire.decode_worker_report(r.encode()) == r
 
 
-def test_messages_are_immutable_and_hashable() -> None:
+def test_messages_are_frozen_and_hashable() -> None:
     msg = fusion_control()
     with pytest.raises(AttributeError):
         msg.u = 1.0  # type: ignore[misc]
-    with pytest.raises(TypeError):
-        msg.posterior["j1"] = 0.0  # type: ignore[index]
     assert hash(msg) == hash(fusion_control())
 
 
@@ -361,7 +359,7 @@ def test_posterior_rules(name: str, posterior: dict[str, Any], where: str) -> No
 
 def test_empty_posterior_is_allowed_for_fallback() -> None:
     msg = wire.FusionControl(run=RUN, epoch=1, k=3, fid="a", u=0.0, posterior={}, x=(0.0, 0.0, 0.0),
-                             alive=(), missing=("j1", "j2"), fallback=True)
+                             alive=(), missing=("j1", "j2"), fallback=True, rejected=0)
     assert wire.decode_fusion_control(msg.encode()) == msg
 
 
@@ -401,8 +399,8 @@ def test_construction_validates_like_decoding() -> None:
     with pytest.raises(WireError, match=r"WorkerReport\.P\[0\]\[1\]"):
         wire.WorkerReport(run=RUN, epoch=1, k=0, wid="j1", theta={"J": 1.0}, loglik=0.0, u=0.0,
                           x=(0.0, 0.0, 0.0), P=[[1, 2, 0], [0, 1, 0], [0, 0, 1]])
-    with pytest.raises(WireError, match=r"HeadingCommand\.v"):
-        wire.HeadingCommand(psi_cmd=0.0, v=1)
+    with pytest.raises(TypeError):  # the version is the encoding's, not an argument
+        wire.HeadingCommand(psi_cmd=0.0, v=1)  # type: ignore[call-arg]
 
 
 # ------------------------------------------------------------------------ payload level
