@@ -28,13 +28,10 @@ from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from pac import wire
-from pac.core import moving, partition
+from pac.core import Array, moving, partition
 from pac.core.scenario import Scenario
-
-Array = NDArray[np.float64]
 
 #: The control published when no hypothesis reported for a tick.
 FALLBACK_CONTROL = 0.0

@@ -11,13 +11,10 @@ With the scenario's actuator limit ``u_max`` it applies clip(u, −u_max, u_max)
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import kalman, model
+from pac.core import Array, kalman, model
 from pac.core.scenario import Scenario
 from pac.engine.simulate import draw_noise
-
-Array = NDArray[np.float64]
 
 
 class Vehicle:

@@ -10,12 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import family, kalman, lqg, model
+from pac.core import Array, family, kalman, lqg, model
 from pac.core.scenario import Scenario, Weight
-
-Array = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

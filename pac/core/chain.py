@@ -21,11 +21,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import kalman, model
+from pac.core import Array, kalman, model
 
-Array = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
 _LOG_2PI = math.log(2.0 * math.pi)
 

@@ -18,9 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import checks, linear_model, model
+from pac.core import Array, checks, linear_model, model
 from pac.core.linear_model import LinearModel, ModelError
 from pac.core.moving import BankRule
 from pac.core.scenario import (
@@ -41,8 +40,6 @@ from pac.core.scenario import (
     _posterior,
     check_ticks,
 )
-
-Array = NDArray[np.float64]
 
 #: Keys of another model's [plant] table that are pac's, not the factory's.
 _PLANT_OWN = ("u_max", "truth", "substeps")

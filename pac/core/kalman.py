@@ -11,9 +11,9 @@ precomputes them once per hypothesis; the mean recursions then run vectorized ov
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
-Array = NDArray[np.float64]
+from pac.core import Array
+
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 

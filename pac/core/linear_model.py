@@ -22,11 +22,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-from pac.core import checks
-
-Array = NDArray[np.float64]
+from pac.core import Array, checks
 
 
 class ModelError(ValueError):

@@ -12,9 +12,8 @@ are computed offline once per hypothesis (paper §V).
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
-Array = NDArray[np.float64]
+from pac.core import Array
 
 
 def finite_horizon_gains(

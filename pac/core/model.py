@@ -18,7 +18,9 @@ These matrices are the built-in family ``auv-heading`` (:func:`pac.core.vehicles
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
+
+from pac.core import Array
 
 STATE_DIM = 3
 #: Measurement matrix H of eq. (2): only the heading is measured.
@@ -26,7 +28,6 @@ MEASUREMENT_MATRIX = np.array([1.0, 0.0, 0.0])
 #: Channel through which the scalar plant noise enters the state (the angular acceleration).
 NOISE_INPUT = np.array([0.0, 0.0, 1.0])
 
-Array = NDArray[np.float64]
 
 
 def continuous_matrices(

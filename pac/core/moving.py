@@ -36,7 +36,8 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-Array = NDArray[np.float64]
+from pac.core import Array
+
 IntArray = NDArray[np.int64]
 
 #: Ids of the hypotheses a moving bank adds: m1, m2, ... in the order they are added.

@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-Array = NDArray[np.float64]
+from pac.core import Array
+
 BoolArray = NDArray[np.bool_]
 
 #: Default probability floor ε of docs/architecture.md §4 (0 disables it).

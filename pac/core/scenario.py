@@ -22,13 +22,9 @@ from typing import Any, Final
 
 import numpy as np
 import tomllib
-from numpy.typing import NDArray
 
-from pac.core import checks
+from pac.core import Array, checks
 from pac.core.moving import BankRule
-
-Array = NDArray[np.float64]
-
 
 #: Units of a scenario's quantities (docs/model-assumptions.md, "units"): J0 = 2560 is the
 #: paper's, in lb·ft² (§II); C has J's unit per second, as in the factor J s + C of eq. (1).

@@ -10,12 +10,9 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import model
+from pac.core import Array, model
 from pac.core.linear_model import LinearModel
-
-Array = NDArray[np.float64]
 
 
 def auv_heading(theta: Mapping[str, float], plant: Mapping[str, Any]) -> LinearModel:

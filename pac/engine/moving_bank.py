@@ -30,15 +30,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pac.core import Array, model, moving, partition
 from pac.core import bank as bank_mod
-from pac.core import model, moving, partition
 from pac.core.scenario import Scenario
 from pac.engine import outputs
 from pac.engine import simulate as fixed
 from pac.engine.result import Simulation
 from pac.engine.summary import summarize
 
-Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 

@@ -21,10 +21,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pac import files
+from pac.core import Array
 from pac.core.bank import FilterBank, measurement_row, noise_covariance
 from pac.core.scenario import Scenario
-
-Array = NDArray[np.float64]
 
 # --------------------------------------------------------------------------- the directory
 

@@ -27,16 +27,14 @@ from pathlib import Path
 from typing import Final
 
 import numpy as np
-from numpy.typing import NDArray
 
+from pac.core import Array, family, kalman, model, partition, scenario
 from pac.core import bank as bank_mod
-from pac.core import family, kalman, model, partition, scenario
 from pac.core.scenario import Scenario
 from pac.engine import outputs
 from pac.engine.result import Simulation
 from pac.engine.summary import summarize
 
-Array = NDArray[np.float64]
 #: The closed loops whose eq. (4) costs ``summary.json`` compares (docs/outputs.md).
 CONTROLLERS = ("adaptive", "known_J", "nominal_J0")
 ProgressFn = Callable[[int, int], None]

@@ -11,10 +11,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pac.core import Array
 from pac.core.scenario import Scenario
 from pac.engine import outputs
-
-Array = NDArray[np.float64]
 
 
 def _over(a: Array, kept: NDArray[np.bool_]) -> Array:

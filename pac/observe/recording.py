@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 
 from pac import files, wire
 from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus
-from pac.core import model
+from pac.core import Array, model
 from pac.core import scenario as scenario_mod
 from pac.engine import outputs
 from pac.observe import foxglove
@@ -76,7 +76,6 @@ CHUNK_SIZE: Final = 256 * 1024  # bytes; bounds what a SIGKILL can lose
 #: it, and a recording cut short keeps everything before it.
 FLUSH_PERIOD_S: Final = 1.0
 
-Array = NDArray[Any]
 
 
 class RecordingError(ValueError):
@@ -675,7 +674,7 @@ def _segments(t: Array, J_true: Array, C_true: Array, posterior: Array,
 
 def _slot_arrays(r: _Run, initial: tuple[wire.BankSlot, ...], k0: int,
                  applied: list[wire.FusionControl | None]
-                 ) -> tuple[Array, Array, Array, dict[str, Array]]:
+                 ) -> tuple[Array, NDArray[np.bool_], Array, dict[str, Array]]:
     """A moving bank's ``posterior`` and ``alive`` (S, N) per slot, ``x_hat`` (S, 3) and
     ``bank_J``, ``bank_C`` (1, S, N): each tick's columns the slots of the bank in force."""
     S, N = len(applied), len(initial)
@@ -823,7 +822,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         known = np.flatnonzero(np.isfinite(t))
         t = np.interp(np.arange(S), known, t[known])
 
-    arrays: dict[str, Array] = {
+    arrays: dict[str, NDArray[Any]] = {
         "t": t, "z": z[None], "u": u[None], "u_desired": np.zeros((1, S)),
         "x_true": x_true[None], "x_hat": x_hat[None], "posterior": post[None],
         "J_true": J_true, "psi_cmd": psi, "alive": alive, "missed": missed,
