@@ -58,15 +58,16 @@ COMPARED_TICKS: Final = 1 << 17
 
 #: The plant's wait for u(k) when none is given [s]: in lockstep (faults are absorbed by
 #: fusion's shorter deadline) ...
-LOCKSTEP_DEADLINE: Final = 2.0
+LOCKSTEP_CONTROL_DEADLINE: Final = 2.0
 #: ... and in real time, as a fraction of the tick period.
 REALTIME_DEADLINE_TICKS: Final = 0.9
 
 
 def default_deadline(period: float | None) -> float:
-    """How long the plant waits for u(k) unless told: :data:`LOCKSTEP_DEADLINE` in lockstep
-    (``period`` None), :data:`REALTIME_DEADLINE_TICKS` of the tick period in real time."""
-    return LOCKSTEP_DEADLINE if period is None else REALTIME_DEADLINE_TICKS * period
+    """How long the plant waits for u(k) unless told: :data:`LOCKSTEP_CONTROL_DEADLINE` in
+    lockstep (``period`` None), :data:`REALTIME_DEADLINE_TICKS` of the tick period in real
+    time."""
+    return LOCKSTEP_CONTROL_DEADLINE if period is None else REALTIME_DEADLINE_TICKS * period
 
 
 @dataclass(frozen=True)
@@ -128,7 +129,7 @@ class LatencyRing:
         return self.values[:min(self.n, self.values.size)]
 
 
-class Recorder:
+class TrajectoryRecorder:
     """The applied trajectory, streamed tick by tick to ``path`` (msgpack frames, flushed
     every tick) so that the plant's memory does not grow with the ticks and a full disk keeps
     every tick written before it (docs/outputs.md, "Files never lie"). :func:`read_record`
@@ -211,7 +212,7 @@ class Recorder:
     def arrays(self) -> dict[str, np.ndarray]:
         """What :func:`read_record` reads back of the ticks streamed so far."""
         if self.path is None:
-            raise ValueError("Recorder.path: None (nothing was recorded)")
+            raise ValueError("TrajectoryRecorder.path: None (nothing was recorded)")
         if self._file is not None:
             self._file.flush()
         return read_record(self.path).arrays
@@ -349,7 +350,7 @@ class Plant:
         self.epoch = secrets.randbelow(wire.MAX_EPOCH) + 1
         self.rejects = wire.RejectCounter()
         self.stats = PlantStats()
-        self.recorder = Recorder(cfg.loop.scenario, cfg.record)
+        self.recorder = TrajectoryRecorder(cfg.loop.scenario, cfg.record)
         self.bounds = wire.Bounds.for_scenario(cfg.loop.scenario)
         v = cfg.loop.vehicle
         self.keys = (wire.measurement_key(v), wire.truth_key(v), wire.progress_key(v))

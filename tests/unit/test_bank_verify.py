@@ -24,7 +24,7 @@ from pac.core import moving, scenario
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec
 from pac.engine.simulate import simulate
-from pac.plant.service import Recorder, read_record
+from pac.plant.service import TrajectoryRecorder, read_record
 
 RUN = "r1"
 FIDS = ("a", "b")
@@ -270,7 +270,7 @@ def test_the_plants_record_leaves_out_a_control_over_a_bank_it_did_not_verify(
     outside them (a move the plant refused) leaves its tick's posterior NaN, not the record
     lost."""
     sc, post, _ = engine()
-    rec = Recorder(sc, tmp_path / "record.msgpack")
+    rec = TrajectoryRecorder(sc, tmp_path / "record.msgpack")
     for k in range(3):
         p = post[k] if k != 1 else {"m9": 1.0}
         c = wire.FusionControl(run=RUN, epoch=1, k=k, fid="a", u=0.0, posterior=p,

@@ -170,9 +170,10 @@ def test_cli_help_describes_the_command(capsys: pytest.CaptureFixture[str]) -> N
 
 @pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_ticks_without_control_are_gaps_not_zeros(sim2: Simulation, tmp_path: Path) -> None:
-    """A distributed run's missed ticks hold NaN estimates (pac.plant.service.Recorder): every
-    estimate and error curve has a gap there (NaN in the line's data, which matplotlib does not
-    draw), the means leave them out, and the legends say how many ticks were left out.
+    """A distributed run's missed ticks hold NaN estimates
+    (pac.plant.service.TrajectoryRecorder): every estimate and error curve has a gap there
+    (NaN in the line's data, which matplotlib does not draw), the means leave them out, and
+    the legends say how many ticks were left out.
     Reference: the same means computed here over the kept ticks."""
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure

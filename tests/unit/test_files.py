@@ -24,7 +24,7 @@ from pac.core import scenario
 from pac.deploy.run import endpoint_error, fault_time
 from pac.engine import outputs
 from pac.engine.simulate import check_memory, memory_estimate, simulate
-from pac.plant.service import LATENCY_WINDOW, Recorder, read_record
+from pac.plant.service import LATENCY_WINDOW, TrajectoryRecorder, read_record
 
 SC = scenario.load("sim1")
 
@@ -79,7 +79,7 @@ def fusion_control(k: int, post: dict[str, float]) -> wire.FusionControl:
                               fallback=False, rejected=k % 2)
 
 
-def feed(rec: Recorder, n: int) -> None:
+def feed(rec: TrajectoryRecorder, n: int) -> None:
     for k in range(n):
         c = None if k == 2 else fusion_control(k, {"j1": 0.1 + 1e-3 * k, "j2": 0.9 - 1e-3 * k})
         rec.add(k, 0.1 * k, 0.5 * k + 1e-12, 10.0, np.array([0.5 * k, np.pi, -1e-300]),
@@ -88,7 +88,7 @@ def feed(rec: Recorder, n: int) -> None:
 
 def test_the_streamed_record_reads_back_every_value_exactly(tmp_path: Path) -> None:
     """Reference: the values fed, by hand (msgpack keeps float64 bit for bit)."""
-    rec = Recorder(SC, tmp_path / "r.msgpack")
+    rec = TrajectoryRecorder(SC, tmp_path / "r.msgpack")
     feed(rec, 5)
     rec.close(np.array([1.0, 2.0, 3.0]))
     back = read_record(tmp_path / "r.msgpack")
@@ -108,7 +108,7 @@ def test_the_streamed_record_reads_back_every_value_exactly(tmp_path: Path) -> N
 
 def test_a_record_cut_short_keeps_the_ticks_before_the_cut(tmp_path: Path) -> None:
     path = tmp_path / "r.msgpack"
-    rec = Recorder(SC, path)
+    rec = TrajectoryRecorder(SC, path)
     feed(rec, 4)
     rec.close()  # no end frame: the plant did not finish
     data = path.read_bytes()
@@ -119,7 +119,7 @@ def test_a_record_cut_short_keeps_the_ticks_before_the_cut(tmp_path: Path) -> No
 
 
 def test_a_full_disk_stops_the_record_at_once_and_names_the_path() -> None:
-    rec = Recorder(SC, Path("/dev/full"))  # every write: ENOSPC
+    rec = TrajectoryRecorder(SC, Path("/dev/full"))  # every write: ENOSPC
     assert rec.error is not None and rec.error.errno == errno.ENOSPC
     assert str(rec.error).startswith("/dev/full: record stopped: No space left on device")
     feed(rec, 3)  # the loop goes on; the latencies are kept for the summary
@@ -127,13 +127,13 @@ def test_a_full_disk_stops_the_record_at_once_and_names_the_path() -> None:
 
 
 def test_without_a_path_the_recorder_keeps_a_bounded_window() -> None:
-    rec = Recorder(SC)
+    rec = TrajectoryRecorder(SC)
     n = LATENCY_WINDOW + 10
     for k in range(n):
         rec.add(k, 0.0, 0.0, 0.0, np.zeros(3), 1.0, fusion_control(0, {"j1": 1.0}), 0.0,
                 float(k), 0.0)
     assert rec.latencies.window().size == LATENCY_WINDOW and rec.latencies.max == n - 1
-    with pytest.raises(ValueError, match=r"Recorder\.path: None"):
+    with pytest.raises(ValueError, match=r"TrajectoryRecorder\.path: None"):
         rec.arrays()
 
 

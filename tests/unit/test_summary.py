@@ -1,5 +1,6 @@
-"""Ticks without a control are gaps, not zeros: the plant's record (``Recorder.arrays``) and the
-summary metrics over records with such ticks (docs/protocol.md §11, summary.json).
+"""Ticks without a control are gaps, not zeros: the plant's record
+(``TrajectoryRecorder.arrays``) and the summary metrics over records with such ticks
+(docs/protocol.md §11, summary.json).
 
 References: the plant's documented record of a missed tick (NaN estimate and posterior, the
 held control); each metric recomputed here by hand over the ticks that had a control."""
@@ -15,7 +16,7 @@ from pac import wire
 from pac.core import scenario
 from pac.engine.simulate import simulate
 from pac.engine.summary import summarize
-from pac.plant.service import Recorder
+from pac.plant.service import TrajectoryRecorder
 
 SC = scenario.load("sim1")
 
@@ -29,7 +30,7 @@ def fusion_control(k: int, post: dict[str, float], *, fallback: bool = False
 
 
 def test_recorder_a_missed_tick_is_nan_with_the_held_control(tmp_path: Path) -> None:
-    rec = Recorder(SC, tmp_path / "plant_record.msgpack")
+    rec = TrajectoryRecorder(SC, tmp_path / "plant_record.msgpack")
     ids = SC.hypothesis_ids
     uniform = {w: 1.0 / len(ids) for w in ids}
     controls = [fusion_control(0, uniform), fusion_control(1, {"j1": 0.7, "j2": 0.3}), None,

@@ -580,8 +580,8 @@ def test_a_moving_banks_recording(tmp_path: Path) -> None:
     mcap package, jsonschema)
     finds a JSON Schema on every channel, the Banks' included, and every message valid under
     it; recording_to_arrays gives posterior and alive per slot and the slots' θ per tick
-    (bank_J, bank_C), as the plant's record does (plant/service.py Recorder), and
-    the move."""
+    (bank_J, bank_C), as the plant's record does (plant/service.py TrajectoryRecorder),
+    and the move."""
     import jsonschema
 
     S = 6
