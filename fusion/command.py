@@ -8,15 +8,15 @@ import argparse
 from pathlib import Path
 
 from pac import runtime
-from pac.fusion.service import LOCKSTEP_DEADLINE, FusionConfig
+from pac.fusion.service import LOCKSTEP_REPORTS_DEADLINE, FusionConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, dest="fid", metavar="FID", help="replica id, e.g. a")
     p.add_argument("--deadline", type=runtime.positive_float, default=None, metavar="SECONDS",
                    help=f"wait for the live workers' reports of a tick at most this long "
-                        f"(default: {LOCKSTEP_DEADLINE:g} s lockstep, half of dt / speed with "
-                        f"--speed; with --speed it must be below dt / speed)")
+                        f"(default: {LOCKSTEP_REPORTS_DEADLINE:g} s lockstep, half of dt / speed "
+                        f"with --speed; with --speed it must be below dt / speed)")
     p.add_argument("--startup-wait", type=runtime.positive_float,
                    default=FusionConfig.startup_wait, metavar="SECONDS",
                    help="wait this long to see every worker before announcing (default "

@@ -79,7 +79,7 @@ BANK_REPEAT_TICKS: Final = 10
 #: is waited for until then, so it must exceed any stall of a loaded machine (0.1 s did not on
 #: two busy cores: a late report excluded a live worker and the run left the engine's
 #: trajectory); a healthy loop never waits for it, a stopped worker costs it per tick.
-LOCKSTEP_DEADLINE: Final = 1.0
+LOCKSTEP_REPORTS_DEADLINE: Final = 1.0
 
 #: A gap this long [s of wall time] between two turns of the service's loop, beyond the wait
 #: it asked for, means the replica did not run (SIGSTOP, a starved machine): it re-adopts.
@@ -101,10 +101,10 @@ READOPT_FULL_TICKS: Final = 10
 
 
 def default_deadline(period: float | None) -> float:
-    """Fusion's deadline unless told: :data:`LOCKSTEP_DEADLINE` in lockstep (``period``
+    """Fusion's deadline unless told: :data:`LOCKSTEP_REPORTS_DEADLINE` in lockstep (``period``
     None), half the tick period in real time (below it, as real time requires:
     docs/deploy.md §5)."""
-    return LOCKSTEP_DEADLINE if period is None else 0.5 * period
+    return LOCKSTEP_REPORTS_DEADLINE if period is None else 0.5 * period
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import argparse
 from pathlib import Path
 
 from pac import runtime
-from pac.plant.service import LOCKSTEP_DEADLINE, REALTIME_DEADLINE_TICKS, PlantConfig
+from pac.plant.service import LOCKSTEP_CONTROL_DEADLINE, REALTIME_DEADLINE_TICKS, PlantConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -20,8 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mode.add_argument("--speed", type=runtime.positive_float, default=1.0,
                       help="real time, X times faster than dt (default %(default)s)")
     p.add_argument("--deadline", type=runtime.positive_float, default=None, metavar="SECONDS",
-                   help=f"wait for u(k) at most this long (default: {LOCKSTEP_DEADLINE:g} s "
-                        f"lockstep, {REALTIME_DEADLINE_TICKS:g} dt / speed real time)")
+                   help=f"wait for u(k) at most this long (default: "
+                        f"{LOCKSTEP_CONTROL_DEADLINE:g} s lockstep, {REALTIME_DEADLINE_TICKS:g} "
+                        f"dt / speed real time)")
     p.add_argument("--forever", action="store_true",
                    help="after the scenario, keep the vehicle on its last command until stopped")
     p.add_argument("--record", type=Path, metavar="FILE",

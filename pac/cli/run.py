@@ -56,11 +56,11 @@ def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> No
                    help="fusion replicas (hot standby; default %(default)s)")
     p.add_argument("--fusion-deadline", type=positive_float, metavar="SECONDS",
                    help=f"fusion waits for reports this long (default "
-                        f"{fusion_service.LOCKSTEP_DEADLINE:g} s lockstep, the service's half "
-                        f"a tick real time; real time: below the tick)")
+                        f"{fusion_service.LOCKSTEP_REPORTS_DEADLINE:g} s lockstep, the service's "
+                        f"half a tick real time; real time: below the tick)")
     p.add_argument("--plant-deadline", type=positive_float, metavar="SECONDS",
                    help=f"plant waits for u(k) this long (default "
-                        f"{plant_service.LOCKSTEP_DEADLINE:g} s lockstep, the service's "
+                        f"{plant_service.LOCKSTEP_CONTROL_DEADLINE:g} s lockstep, the service's "
                         f"{REALTIME_DEADLINE_TICKS:g} tick real time)")
     p.add_argument("--spares", type=int, default=1, metavar="N",
                    help="spare worker processes kept ready (imports done, session open); a "

@@ -197,7 +197,7 @@ def test_fusion_deadline_defaults_to_the_services_half_a_tick_in_realtime() -> N
 
     assert fusion_deadline() == 0.05
     assert fusion_deadline(speed=4) == 0.0125
-    assert fusion_deadline(mode="lockstep") == fusion_service.LOCKSTEP_DEADLINE
+    assert fusion_deadline(mode="lockstep") == fusion_service.LOCKSTEP_REPORTS_DEADLINE
     assert fusion_deadline(mode="lockstep", deadline=2.0) == 2.0
     assert fusion_deadline(deadline=0.03) == 0.03
 
