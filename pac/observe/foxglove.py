@@ -250,6 +250,10 @@ def from_json(key: str, data: Mapping[str, Any]) -> wire.Message:
         flat = fields.get(name)
         if isinstance(flat, list):
             fields[name] = [flat[i:i + n] for i in range(0, len(flat), n)]
+    unknown = sorted(set(fields) - {"v", *cls.__struct_fields__})
+    if unknown:  # a recording holds pac's messages only: none has a field pac does not know
+        raise wire.WireError(f"{cls.__name__}: unknown fields {unknown}",
+                             reason=wire.RejectReason.MISSING)
     return decode_message(cls, msgspec.msgpack.encode(fields))
 
 
