@@ -5,6 +5,8 @@
     .venv/bin/python bench/bench_wire.py --quick         # fewer calls, prints only
     .venv/bin/python bench/bench_wire.py --out-dir DIR   # writes DIR/benchmarks.md instead
     .venv/bin/python bench/bench_wire.py --baseline REV  # against pac.wire at REV
+    .venv/bin/python bench/bench_wire.py --since REV     # writes "## Message structs":
+                                                         #   against REV, the dataclass twins
 
 For each message type: decode + validate (``decode_<message>(payload, run=...)``, and with the
 scenario's ``wire.Bounds`` for the messages the services check), and build + encode (the
@@ -14,7 +16,7 @@ worktree; ``bench/side.py wire N`` measures each tree in a fresh interpreter, th
 alternating, best of 5 passes of N calls each, in CPU time of that process. Both must give the
 same message (the same bytes but for the version's fields ``v`` and ``epoch``). Plain
 ``msgpack.unpackb`` / ``packb`` (no validation at all) is shown for scale.
-The section's text is ``bench/templates/wire.md``.
+The section's text is ``bench/templates/wire.md`` (with ``--since``, ``wire_structs.md``).
 """
 
 from __future__ import annotations
@@ -73,15 +75,16 @@ def measure(n: int, rev: str) -> list[Row]:
         new[0], best(old, "seconds"), best(new, "seconds"), best(new, "msgpack"), strict=True)]
 
 
-def render(rows: list[Row], n: int, rev: str, info: dict[str, str]) -> str:
-    """The section "## Wire codec"."""
+def render(rows: list[Row], n: int, rev: str, info: dict[str, str],
+           template: str = "wire.md") -> str:
+    """The section of ``template``: "## Wire codec", or "## Message structs"."""
     def us(s: float) -> str:
         return "" if math.isnan(s) else f"{s * 1e6:.2f}"
 
     cells = [[r.message, r.step, us(r.before), us(r.now), f"{report.ratio(r.before, r.now):.1f}",
               us(r.msgpack)] for r in rows]
     return report.render_template(
-        "wire.md", calls=n, passes=PASSES, baseline=baseline.describe(rev),
+        template, calls=n, passes=PASSES, baseline=baseline.describe(rev),
         machine=report.machine_line(info, ["msgspec", "msgpack", "numpy"]),
         table=report.table(["message", "step", "before µs", "now µs", "× faster", "msgpack µs"],
                            cells, align="llrrrr"))
@@ -92,10 +95,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", default=baseline.DEFAULT_REV, metavar="REV",
                     help="the commit whose pac.wire is the baseline (default: %(default)s, "
                          "the codec before msgspec)")
+    ap.add_argument("--since", default=None, metavar="REV",
+                    help="measure against REV, the messages as dataclasses beside their wire "
+                         "structs, into the section \"## Message structs\"")
     args = ap.parse_args(argv)
     n = 300 if args.quick else 3000
-    rows = measure(n, args.baseline)
-    text = render(rows, n, args.baseline, report.machine_info())
+    rev = args.since or args.baseline
+    rows = measure(n, rev)
+    text = render(rows, n, rev, report.machine_info(),
+                  "wire_structs.md" if args.since else "wire.md")
     report.publish(text, args.out_dir or (None if args.quick else report.DOCS))
     return 0
 
