@@ -28,13 +28,10 @@ from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from pac import wire
-from pac.core import moving, partition
+from pac.core import Array, moving, partition
 from pac.core.scenario import Scenario
-
-Array = NDArray[np.float64]
 
 #: The control published when no hypothesis reported for a tick.
 FALLBACK_CONTROL = 0.0
@@ -159,7 +156,7 @@ class FusionCore:
             control = wire.FusionControl(
                 run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=FALLBACK_CONTROL, posterior={},
                 x=x_held, alive=(), missing=missing, fallback=True, rejected=rejected,
-                implausible=implausible or {}, quarantined=tuple(quarantined),
+                implausible=dict(implausible or {}), quarantined=tuple(quarantined),
                 readopted=readopted,
             )
             self.state = wire.FusionState(run=self.run, epoch=self.epoch, k=k, fid=self.fid,
@@ -184,7 +181,7 @@ class FusionCore:
         control = wire.FusionControl(
             run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=u_fused, posterior=posterior,
             x=x_t, alive=live_ids, missing=missing, fallback=False, rejected=rejected,
-            implausible=implausible or {}, quarantined=tuple(quarantined),
+            implausible=dict(implausible or {}), quarantined=tuple(quarantined),
             readopted=readopted,
         )
         move = self._decide(k, tracked) if self.bank_moves else None
