@@ -62,11 +62,14 @@ def test_the_first_control_a_quorum_agrees_with_is_elected() -> None:
 # ------------------------------------------------------------------------------ the plant
 
 class Loop:
-    """A plant on the in-memory bus, its controls' queue, and a replicas' bus."""
+    """A plant on the in-memory bus, its controls' queue, and a replicas' bus. Every tick's
+    controls are on the bus before the plant waits, so tick 0 needs no start-up wait
+    (``wait_timeout``, 30 s by default) beyond the 0.2 s deadline of the others."""
 
     def __init__(self, sc: Scenario, fids: tuple[str, ...]) -> None:
         net = MemoryNetwork()
-        cfg = PlantConfig(LoopRef(sc, RUN, fusion_ids=fids), speed=None, deadline=0.2)
+        cfg = PlantConfig(LoopRef(sc, RUN, fusion_ids=fids), speed=None, deadline=0.2,
+                          wait_timeout=0.2)
         self.plant = Plant(cfg, net.bus())
         self.queue = self.plant.bus.subscribe_queue(wire.fusion_controls_expr(V))
         self.replicas = net.bus()
