@@ -19,6 +19,11 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
+# Tests compile and cache their modules (pytest's rewritten test modules included) even where
+# the environment asks Python not to write bytecode: each pytest worker and each process of a
+# system test would compile them again (__pycache__ is ignored by git).
+unexport PYTHONDONTWRITEBYTECODE
+
 # The unit and contract tests on both cores, a file per worker (the fuzzer counts its cases
 # per module), then the system tests (real processes on real
 # timing: one at a time).
