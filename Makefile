@@ -25,14 +25,16 @@ lint: $(STAMP)
 unexport PYTHONDONTWRITEBYTECODE
 
 # The unit and contract tests on both cores, a file per worker (the fuzzer counts its cases
-# per module), then the system tests (real processes on real
-# timing: one at a time).
+# per module). Then the system tests (real processes, each test on free loopback ports of its
+# own) on both cores, a file per worker so that a module's shared loop runs once; then the
+# tests in network namespaces, one at a time (their namespace names and addresses are fixed).
 test: lint
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit tests/contract
-	$(BIN)/python -m pytest -q tests/system
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not netns" tests/system
+	$(BIN)/python -m pytest -q -m netns tests/system
 
-# Unit and contract tests without the slow ones, on both cores (pytest-xdist): under a
-# minute, for the edit-test loop. `make test` runs them all.
+# Unit and contract tests without the slow ones, on both cores (pytest-xdist): under 40 s,
+# for the edit-test loop. `make test` runs them all.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not slow" tests/unit tests/contract
 
