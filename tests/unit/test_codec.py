@@ -132,12 +132,14 @@ def packb(obj: Any, **kw: Any) -> bytes:
 # ---------------------------------------------------------------------- same bytes, both ways
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 @CODEC
 @given(messages)
 def test_pac_bytes_are_msgpack_of_the_documented_map(msg: Any) -> None:
     assert msg.encode() == packb(as_dict(msg))
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 @CODEC
 @given(messages)
 def test_pac_decodes_msgpack_bytes_to_the_same_message(msg: Any) -> None:

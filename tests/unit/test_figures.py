@@ -328,6 +328,7 @@ def test_zoom_falls_back_to_five_seconds_when_never_identified(sim2: Simulation)
     assert zoom_limits(fig) == [(0.0, 5.0), (29.5, 35.0)]
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_a_moving_bank_gets_its_bank_figure(tmp_path: Path) -> None:
     """`pac figures` of a moving bank's run (sim4 over 15 s, 2 runs) writes the paper's
     figures and bank_over_time.png: run 0's slots' J against t coloured by posterior, the

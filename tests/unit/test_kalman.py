@@ -218,6 +218,7 @@ def test_step_batched_over_filters_equals_per_item():
             np.testing.assert_allclose(llb[f, i], ll1, rtol=1e-13)
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 def test_worker_filter_equals_numpy_step_over_thousands_of_steps():
     """The worker's tick (``pac.workers.hypothesis.HypothesisFilter``: the affine map of
     ``pac.core.chain`` on plain floats, with the offline covariance) equals this module's

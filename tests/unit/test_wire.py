@@ -616,6 +616,7 @@ messages = st.one_of(
 DECODER_OF = {cls: dec for cls, dec in ((type(f()), d) for f, d in MESSAGES.values())}
 
 
+@pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
 @given(messages)
 def test_property_round_trip(msg: Any) -> None:
     payload = msg.encode()
