@@ -26,10 +26,11 @@ unexport PYTHONDONTWRITEBYTECODE
 
 # The unit and contract tests on both cores, a file per worker (the fuzzer counts its cases
 # per module). Then the system tests (real processes, each test on free loopback ports of its
-# own) on SYSTEM_WORKERS workers, a file per worker so that a module's shared loop runs once
-# (SYSTEM_WORKERS=0: one at a time, in the pytest process); then the tests in network
-# namespaces, one at a time (their namespace names and addresses are fixed).
-SYSTEM_WORKERS ?= 2
+# own) one at a time, or with SYSTEM_WORKERS=2 on two xdist workers, a file per worker so that
+# a module's shared loop runs once (docs/benchmarks.md "Test suite": on the shared machine two
+# workers failed 10-13 of 94 timing-bound tests, so not yet the default); then the tests in
+# network namespaces, one at a time (their namespace names and addresses are fixed).
+SYSTEM_WORKERS ?= 0
 test: lint
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit tests/contract
 	$(BIN)/python -m pytest -q -n $(SYSTEM_WORKERS) --dist loadfile -m "not netns" tests/system
