@@ -1,5 +1,6 @@
-"""Shared helpers: a minimal TOML writer for user scenarios, the built-in scenarios and the
-check of a summary against its schema (docs/summary.schema.json).
+"""Shared helpers: a minimal TOML writer for user scenarios, the built-in scenarios, the
+check of a summary against its schema (docs/summary.schema.json) and the suite's Hypothesis
+profile.
 
 ``write_scenario(overrides)`` writes a small valid scenario (the paper's sim1 parameters over
 20 s) with ``overrides`` deep-merged into it; a value of ``DELETE`` removes that key. The
@@ -17,8 +18,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from pac.core import scenario
+
+#: Hypothesis without its clocks: the property tests check what a message or a codec does with
+#: each example, not how fast examples are drawn or run, and they run on a shared 2-core
+#: machine where a loaded moment made ``too_slow`` or the 200 ms deadline fail a sound test.
+settings.register_profile("shared-machine", deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("shared-machine")
 
 #: Marker value for ``write_scenario`` overrides: drop the key from the base scenario.
 DELETE = object()
