@@ -19,15 +19,25 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
+# Tests compile and cache their modules (pytest's rewritten test modules included) even where
+# the environment asks Python not to write bytecode: each pytest worker and each process of a
+# system test would compile them again (__pycache__ is ignored by git).
+unexport PYTHONDONTWRITEBYTECODE
+
 # The unit and contract tests on both cores, a file per worker (the fuzzer counts its cases
-# per module), then the system tests (real processes on real
-# timing: one at a time).
+# per module). Then the system tests (real processes, each test on free loopback ports of its
+# own) one at a time, or with SYSTEM_WORKERS=2 on two xdist workers, a file per worker so that
+# a module's shared loop runs once (docs/benchmarks.md "Test suite": on the shared machine two
+# workers failed 10-13 of 94 timing-bound tests, so not yet the default); then the tests in
+# network namespaces, one at a time (their namespace names and addresses are fixed).
+SYSTEM_WORKERS ?= 0
 test: lint
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit tests/contract
-	$(BIN)/python -m pytest -q tests/system
+	$(BIN)/python -m pytest -q -n $(SYSTEM_WORKERS) --dist loadfile -m "not netns" tests/system
+	$(BIN)/python -m pytest -q -m netns tests/system
 
-# Unit and contract tests without the slow ones, on both cores (pytest-xdist): under a
-# minute, for the edit-test loop. `make test` runs them all.
+# Unit and contract tests without the slow ones, on both cores (pytest-xdist): under 40 s,
+# for the edit-test loop. `make test` runs them all.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not slow" tests/unit tests/contract
 
