@@ -273,11 +273,12 @@ def fault_time(tick: int, dt: float, stopped: tuple[int, float] | None, now: flo
     it is stopped (``stopped``: the tick and monotonic time of its SIGSTOP) its clock is
     still, so time goes on with the wall clock from the stop, ``rate`` scenario seconds a
     wall second (the speed in real time, 1 in lockstep): a ``plant:cont`` after a
-    ``plant:stop`` is sent (docs/deploy.md §5)."""
+    ``plant:stop`` is sent (docs/deploy.md §5). Ticks heard after the stop are ones the plant
+    published before the signal reached it: they do not move the stopped clock."""
     if stopped is None:
         return tick * dt
     k0, t0 = stopped
-    return max(tick, k0) * dt + max(0.0, now - t0) * rate
+    return k0 * dt + max(0.0, now - t0) * rate
 
 
 def endpoint_error(endpoint: str, exc: BusError) -> str:

@@ -211,6 +211,9 @@ def test_fault_time_follows_the_wall_clock_while_the_plant_is_stopped() -> None:
     assert fault_time(50, 0.1, (50, 100.0), 101.5, 1.0) == 6.5
     assert fault_time(50, 0.1, (50, 100.0), 101.5, 2.0) == 8.0  # real time x2
     assert fault_time(50, 0.1, (50, 100.0), 99.0, 1.0) == 5.0
+    # a progress sample of tick 51, published before the SIGSTOP reached the plant, heard
+    # after it: the stopped clock still runs from the stop's tick
+    assert fault_time(51, 0.1, (50, 100.0), 100.9, 1.0) == pytest.approx(5.9)
 
 
 def test_summary_json_written_through_the_helper_is_complete(tmp_path: Path) -> None:
