@@ -387,6 +387,7 @@ def external_instructions(cfg: RunConfig, model: Path) -> str:
     v = cfg.vehicle
     lines = [f"run id {cfg.run_id}, endpoint {cfg.endpoint}, vehicle {v}, fusion replicas "
              f"{', '.join(cfg.fusion_ids)}",
+             f"  session: a zenoh client of {cfg.endpoint}",
              f"  run info (query): {wire.run_info_key(v)}",
              f"  model: {model.resolve()}",
              f"  subscribe: {wire.measurement_key(v)}, {wire.probe_key(v)}"]
