@@ -11,8 +11,8 @@ fresh interpreter with the measured tree first on ``sys.path`` (``bench/baseline
 the baseline runs its own ``pac``. Per run:
 
 - start-up: from entering the run to the plant's tick 0 (``published_monotonic[0]``);
-- links: the ESTABLISHED TCP connections of each process, once every worker is in the fused
-  control (tick ``--window`` 's start), by role (median over the role's processes);
+- links: the ESTABLISHED TCP connections of each process at the window's end, by role
+  (median over the role's processes);
 - CPU per tick: user + system time of each process over the ticks of the window (between two
   samples, the ticks the plant published in between), by role (median), and of all the run's
   processes together (the ``pac run`` process itself, which holds the hub, included);
@@ -52,18 +52,28 @@ def role_of(name: str) -> str | None:
     return "worker" if name.startswith("spare-") else None
 
 
-def sample(pids: dict[str, int]) -> dict[str, tuple[float, int]]:
-    """Per process name: (CPU seconds so far, established TCP links)."""
+def cpu(pids: dict[str, int]) -> dict[str, float]:
+    """Per process name: CPU seconds so far (user + system)."""
     out = {}
     for name, pid in pids.items():
         try:
-            p = psutil.Process(pid)
-            t = p.cpu_times()
-            links = sum(1 for c in p.net_connections(kind="tcp")
-                        if c.status == psutil.CONN_ESTABLISHED)
-            out[name] = (t.user + t.system, links)
+            t = psutil.Process(pid).cpu_times()
         except psutil.Error:
             continue
+        out[name] = t.user + t.system
+    return out
+
+
+def links(pids: dict[str, int]) -> dict[str, int]:
+    """Per process name: its ESTABLISHED TCP connections (slow: reads the host's socket
+    table per process, so it is sampled outside the CPU window)."""
+    out = {}
+    for name, pid in pids.items():
+        try:
+            conns = psutil.Process(pid).net_connections(kind="tcp")
+        except psutil.Error:
+            continue
+        out[name] = sum(1 for c in conns if c.status == psutil.CONN_ESTABLISHED)
     return out
 
 
@@ -84,26 +94,30 @@ def side(n: int, ticks: int, window: tuple[int, int], startup: float) -> dict[st
             if not dr.wait_tick(window[0], timeout=startup + 60.0):
                 return {"n": n, "started": False, "startup_s": startup}
             pids = {name: pid for name in sup.names() if (pid := sup.pid(name)) is not None}
-            k_a, c_a, self_a = dr.tick, sample(pids), sum(me.cpu_times()[:2])
+            c_a, self_a, k_a = cpu(pids), sum(me.cpu_times()[:2]), dr.tick
             dr.wait_tick(window[1], timeout=600.0)
-            k_b, c_b, self_b = dr.tick, sample(pids), sum(me.cpu_times()[:2])
+            k_b, c_b, self_b = dr.tick, cpu(pids), sum(me.cpu_times()[:2])
+            n_links = links(pids)
             code = dr.wait(timeout=600.0)
         sim = dr.result()
     pm = np.asarray(sim["published_monotonic"])
     alive = np.asarray(sim["alive"]).reshape(-1, n)
     per: dict[str, list[float]] = {r: [] for r in ROLES}
-    links: dict[str, list[int]] = {r: [] for r in ROLES}
+    by_role: dict[str, list[int]] = {r: [] for r in ROLES}
     for name in c_a.keys() & c_b.keys():
         role = role_of(name)
         if role is not None:
-            per[role].append((c_b[name][0] - c_a[name][0]) / max(1, k_b - k_a))
-            links[role].append(c_a[name][1])
-    total = (sum(c_b[m][0] - c_a[m][0] for m in c_a.keys() & c_b.keys())
+            per[role].append((c_b[name] - c_a[name]) / max(1, k_b - k_a))
+    for name, count in n_links.items():
+        role = role_of(name)
+        if role is not None:
+            by_role[role].append(count)
+    total = (sum(c_b[m] - c_a[m] for m in c_a.keys() & c_b.keys())
              + self_b - self_a) / max(1, k_b - k_a)
     lo, hi = window
     return {"n": n, "started": True, "exit": code, "startup_s": float(pm[0] - t0),
             "rate": float((hi - lo) / (pm[hi] - pm[lo])),
-            "links": {r: float(np.median(v)) for r, v in links.items() if v},
+            "links": {r: float(np.median(v)) for r, v in by_role.items() if v},
             "cpu_ms": {r: 1e3 * float(np.median(v)) for r, v in per.items() if v},
             "cpu_total_ms": 1e3 * total,
             "silent": int((~alive.any(axis=0)).sum()),
