@@ -221,10 +221,14 @@ class Worker:
     def attach(self, bus: Bus) -> None:
         """Go on over a re-opened session ``bus``: the filter hands off afresh, since a replica
         that did not hear it has no chain of its reports to check the next one against
-        (docs/protocol.md §8.1)."""
+        (docs/protocol.md §8.1), and the tick clock lapses (``TickClock.lapse``): the loop ran
+        on while no session was open, often by more than the ``MAX_GAP`` ticks the clock keeps
+        controls for as evidence, so it takes the first two measurements in a row without
+        that evidence (docs/protocol.md §7, "An unheard worker")."""
         self.bus = bus
         self.report_pub = bus.declare_publisher(self.report_key)
         self.filter.k = None
+        self.clock.lapse()
         self.hearing.reopened()
         self.stats.reopens += 1
 

@@ -20,6 +20,7 @@ from pac import wire
 from pac.bus import Bus, BusConfig, MemoryNetwork
 from pac.core import scenario
 from pac.runtime import LoopRef
+from pac.wire.ticks import MAX_GAP
 from pac.workers import service as worker_service
 from pac.workers.hearing import ANY, MIN_REPORTS, STALL_S, UNHEARD_S, Hearing
 from pac.workers.service import WorkerConfig
@@ -256,3 +257,28 @@ def test_a_probe_lists_distinct_ids(field: str) -> None:
         wire.Probe(run=RUN, epoch=1, n=0, unheard=("j1", "j1"))
     with pytest.raises(wire.WireError, match=rf"Probe\.{field}"):
         wire.Probe(run=RUN, epoch=1, n=0, unheard=("a/b",))
+
+
+def test_a_reopened_session_takes_the_loop_s_ticks_it_missed_without_evidence() -> None:
+    """The loop runs on while the worker re-opens (about 0.5 s, some hundreds of lockstep
+    ticks: more than the clock's ``MAX_GAP``, beyond which it keeps no control as evidence).
+    After ``Worker.attach`` the clock takes the second measurement in a row past the gap, as
+    a lapsed clock does (``TickClock.lapse``); a clock still on the old session refuses it
+    for lack of evidence and the loop waits a fusion deadline per tick for the worker."""
+    net = MemoryNetwork()
+
+    def measurement(k: int) -> bytes:
+        return wire.Measurement(run=RUN, epoch=EPOCH, k=k, t=k * SC.dt, z=0.0,
+                                u_applied=0.1 * k, psi_cmd=0.0).encode()
+
+    with net.bus() as first, net.bus() as second:
+        stale = worker_service.Worker(WorkerConfig(LoopRef(SC, RUN), "j1"), first)
+        reopened = worker_service.Worker(WorkerConfig(LoopRef(SC, RUN), "j1"), first)
+        for w in (stale, reopened):
+            assert [m.k for m in w.accept([measurement(k) for k in range(10)])] == list(range(10))
+        reopened.attach(second)
+        far = 10 + MAX_GAP + 200
+        for w in (stale, reopened):
+            assert w.accept([measurement(far)]) == []  # one jump alone is never taken
+        assert stale.accept([measurement(far + 1)]) == []
+        assert [m.k for m in reopened.accept([measurement(far + 1)])] == [far + 1]
