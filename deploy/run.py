@@ -267,18 +267,20 @@ def service_refusals(out: Path, names: Sequence[str]) -> dict[str, dict[str, dic
     return {"services_rejected": rejected, "refused_measurements": measurements}
 
 
-def fault_time(tick: int, dt: float, stopped: tuple[int, float] | None, now: float,
+def fault_time(tick: int, dt: float, stopped: tuple[float, float] | None, now: float,
                rate: float) -> float:
     """The scenario time [s] at which faults fall due: tick × dt while the plant ticks; while
-    it is stopped (``stopped``: the tick and monotonic time of its SIGSTOP) its clock is
+    it is stopped (``stopped``: the due time and monotonic time of its SIGSTOP) its clock is
     still, so time goes on with the wall clock from the stop, ``rate`` scenario seconds a
     wall second (the speed in real time, 1 in lockstep): a ``plant:cont`` after a
-    ``plant:stop`` is sent (docs/deploy.md §5). Ticks heard after the stop are ones the plant
-    published before the signal reached it: they do not move the stopped clock."""
+    ``plant:stop`` is sent (docs/deploy.md §5). The stopped clock runs from the stop's own
+    time ``stopped[0]`` (a lockstep plant may be a few ticks past it when the signal is sent,
+    and ticks heard after the stop were published before the signal reached it), so
+    ``plant:stop@2 plant:cont@3`` stops the plant for 1 s of wall time."""
     if stopped is None:
         return tick * dt
-    k0, t0 = stopped
-    return k0 * dt + max(0.0, now - t0) * rate
+    s0, t0 = stopped
+    return s0 + max(0.0, now - t0) * rate
 
 
 def endpoint_error(endpoint: str, exc: BusError) -> str:
@@ -362,7 +364,7 @@ class DistributedRun:
         self.started = time.perf_counter()
         self.plant_exit: int | None = None
         self.bank: BankFollower | None = None  # a moving bank's: what pac run did per move
-        self.plant_stopped: tuple[int, float] | None = None  # (tick, monotonic) of a SIGSTOP
+        self.plant_stopped: tuple[float, float] | None = None  # (at_s, monotonic) of a SIGSTOP
         self.model = self.out / "model.npz"  # the model block an outside worker reads
 
     def __enter__(self) -> DistributedRun:
@@ -483,7 +485,7 @@ class DistributedRun:
         sent = time.monotonic()
         self.supervisor.signal(fault.target, _ACTIONS[fault.action])
         if fault.target == "plant":
-            self.plant_stopped = (tick, sent) if fault.action == "stop" else None
+            self.plant_stopped = (fault.at_s, sent) if fault.action == "stop" else None
         log.info("fault: %s %s (pid %s) at tick %d", fault.action, fault.target, pid, tick)
         self.faults_done.append({"target": fault.target, "action": fault.action,
                                  "at_s": fault.at_s, "tick": tick, "pid": pid,

@@ -208,12 +208,12 @@ def test_a_busy_endpoint_is_one_line_naming_it() -> None:
 def test_fault_time_follows_the_wall_clock_while_the_plant_is_stopped() -> None:
     assert fault_time(50, 0.1, None, 123.0, 1.0) == 5.0
     # stopped at tick 50 (5 s) at monotonic 100: 1.5 wall seconds later
-    assert fault_time(50, 0.1, (50, 100.0), 101.5, 1.0) == 6.5
-    assert fault_time(50, 0.1, (50, 100.0), 101.5, 2.0) == 8.0  # real time x2
-    assert fault_time(50, 0.1, (50, 100.0), 99.0, 1.0) == 5.0
-    # a progress sample of tick 51, published before the SIGSTOP reached the plant, heard
-    # after it: the stopped clock still runs from the stop's tick
-    assert fault_time(51, 0.1, (50, 100.0), 100.9, 1.0) == pytest.approx(5.9)
+    assert fault_time(50, 0.1, (5.0, 100.0), 101.5, 1.0) == 6.5
+    assert fault_time(50, 0.1, (5.0, 100.0), 101.5, 2.0) == 8.0  # real time x2
+    assert fault_time(50, 0.1, (5.0, 100.0), 99.0, 1.0) == 5.0
+    # a stop due at 5.0 s sent when the plant was at tick 51 (lockstep runs ahead of the
+    # supervisor's polling), or a tick heard after it: the stopped clock runs from 5.0 s
+    assert fault_time(52, 0.1, (5.0, 100.0), 100.9, 1.0) == pytest.approx(5.9)
 
 
 def test_summary_json_written_through_the_helper_is_complete(tmp_path: Path) -> None:
