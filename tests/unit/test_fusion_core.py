@@ -210,9 +210,9 @@ def square_wave(k: int) -> float:
     return 50.0 if (k // 3) % 2 else -50.0
 
 
-def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
-        moving_sc: scenario.Scenario) -> None:
-    sc = moving_sc
+def bank_fusion(loop: LoopRef) -> tuple[Fusion, list[wire.FusionControl], list[wire.Bank]]:
+    """Replica a of ``loop`` on a memory bus, and the controls and Banks every replica
+    publishes there."""
     net = MemoryNetwork()
     bus = net.bus()
     controls: list[wire.FusionControl] = []
@@ -220,8 +220,14 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     bus.subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
         wire.decode_fusion_control(p)))
     bus.subscribe(wire.fusion_banks_expr(), lambda k, p: banks.append(
-        wire.decode_bank(p, bounds=wire.Bounds.for_scenario(sc))))
-    fusion = Fusion(FusionConfig(LoopRef(sc, RUN), fid="a", deadline=0.5), net.bus())
+        wire.decode_bank(p, bounds=wire.Bounds.for_scenario(loop.scenario))))
+    return Fusion(FusionConfig(loop, fid="a", deadline=0.5), net.bus()), controls, banks
+
+
+def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
+        moving_sc: scenario.Scenario) -> None:
+    sc = moving_sc
+    fusion, controls, banks = bank_fusion(LoopRef(sc, RUN))
     for w in sc.hypothesis_ids:
         fusion.on_liveliness(wire.alive_key("auv0", "worker", w), True)
     ex = ExactWorkers(sc, 4 * 2560.0, u=square_wave, run=RUN)
@@ -277,16 +283,8 @@ def test_with_slot_keys_a_slot_s_key_speaks_only_for_the_hypothesis_the_slot_hol
     its slot's token over from the worker it replaces, and the hold waits for a Ready on the
     slot's key that names the newcomer, not the retired worker's."""
     sc = moving_sc
-    net = MemoryNetwork()
-    bus = net.bus()
-    controls: list[wire.FusionControl] = []
-    banks: list[wire.Bank] = []
-    bus.subscribe(wire.fusion_controls_expr(), lambda k, p: controls.append(
-        wire.decode_fusion_control(p)))
-    bus.subscribe(wire.fusion_banks_expr(), lambda k, p: banks.append(
-        wire.decode_bank(p, bounds=wire.Bounds.for_scenario(sc))))
     loop = LoopRef(sc, RUN, secure=Path("certs"))  # the memory bus opens no session
-    fusion = Fusion(FusionConfig(loop, fid="a", deadline=0.5), net.bus())
+    fusion, controls, banks = bank_fusion(loop)
     slot_keys = loop.worker_key_ids
     for s in slot_keys:
         fusion.on_liveliness(wire.alive_key("auv0", "worker", s), True)
