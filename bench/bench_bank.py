@@ -35,11 +35,12 @@ from pac.deploy.run import RunConfig, run
 
 
 def grid_scenario(n: int, ticks: int, directory: Path) -> Scenario:
-    """sim1 with an n = J × C grid (8 × 8 for 64, 8 × 4 for 32: J0·linspace(1, 4, 8), C0 times
-    linspace(1, 2, n / 8)), written to TOML."""
+    """sim1 with an n = J × C grid (8 × 8 for 64, 8 × 4 for 32, 4 × 1 for 4: J0·linspace(1, 4,
+    min(n, 8)), C0 times linspace(1, 2, n / min(n, 8))), written to TOML."""
     text = resources.files("pac.core.scenarios").joinpath("sim1.toml").read_text()
-    js = ", ".join(repr(float(f)) for f in np.linspace(1.0, 4.0, 8))
-    cs = ", ".join(repr(150.0 * float(f)) for f in np.linspace(1.0, 2.0, n // 8))
+    nj = min(n, 8)
+    js = ", ".join(repr(float(f)) for f in np.linspace(1.0, 4.0, nj))
+    cs = ", ".join(repr(150.0 * float(f)) for f in np.linspace(1.0, 2.0, n // nj))
     lines = []
     for line in text.splitlines():
         if line.startswith("J_factors ="):

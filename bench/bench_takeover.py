@@ -31,7 +31,7 @@ import numpy as np
 import report  # bench/ is on sys.path when run as a script
 
 from pac import wire
-from pac.bus import BusConfig, ZenohBus, free_tcp_port
+from pac.bus import ZenohBus, client_config, free_tcp_port
 from pac.core import scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
 
@@ -86,7 +86,7 @@ def measure(spares: int, kills: int, every: float, first: float, work: Path) -> 
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", faults=faults)
     seen: list[tuple[float, int, frozenset[str]]] = []
     with DistributedRun(cfg) as dr:
-        observer = ZenohBus(BusConfig(connect=(cfg.endpoint,)))
+        observer = ZenohBus(client_config(cfg.endpoint))
         try:
             def on_control(key: str, payload: bytes) -> None:  # zenoh thread: append only
                 c = wire.try_decode(wire.decode_fusion_control, payload, None, run=cfg.run_id)

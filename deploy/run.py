@@ -1,9 +1,12 @@
 """``pac run``: the whole loop as separate OS processes on one machine, supervised.
 
-The run's own zenoh session listens on the endpoint (the mesh's hub, where outside observers
-attach too) — or, with ``router``, a ``pac router`` process does; the plant, one worker per
-hypothesis and the fusion replicas connect to it as peers and find each other by gossip, so
-the mesh survives the loss of the hub or router. A supervisor restarts any process that
+The run's own zenoh session is a zenoh router on the endpoint (the hub, where outside
+observers and outside workers attach as clients) — or, with ``router``, a ``pac router``
+process is and the run's session is a peer of the loop. The loop's links are explicit and
+linear in the bank (docs/architecture.md §9): the plant and each fusion replica listen on a
+port of their own (:attr:`RunConfig.ports`), every worker dials the plant, every replica and
+the hub, nothing else, and no process learns others by gossip; the hot path never crosses the
+hub, so the loop survives its loss. A supervisor restarts any process that
 dies; scheduled faults (``Fault``) send real signals to real pids. When the plant has run the
 scenario, every process is stopped and the plant's record becomes the §6 outputs with ``engine:
 "distributed"`` (plus the ``alive`` mask and loop statistics).
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import signal
 import sys
 import threading
@@ -32,7 +36,7 @@ import msgpack
 import numpy as np
 
 from pac import files, runtime, wire
-from pac.bus import BusConfig, BusError, ZenohBus, peer_config, security
+from pac.bus import BusConfig, BusError, ZenohBus, free_tcp_ports, security
 from pac.core.scenario import Scenario
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec, Supervisor
@@ -55,6 +59,8 @@ from pac.workers import command as worker_command
 from pac.workers.service import WorkerConfig, spare_line
 
 log = logging.getLogger("pac.deploy.run")
+
+_ENDPOINT_RE = re.compile(r"[a-z][a-z0-9-]*/\S+:\d+")
 
 _ACTIONS = {"kill": signal.SIGKILL, "kill-for-good": signal.SIGKILL, "stop": signal.SIGSTOP,
             "cont": signal.SIGCONT, "term": signal.SIGTERM}
@@ -124,8 +130,22 @@ class RunConfig:
     #: hypotheses left to outside workers (docs/worker.md): not started, not supervised;
     #: the plant's readiness round trip waits for them as for the others
     external: tuple[str, ...] = ()
+    #: the ports the plant and then each fusion replica listen on, on the endpoint's host
+    #: (docs/architecture.md §9); free ports are picked when none are given
+    ports: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        if not _ENDPOINT_RE.fullmatch(self.endpoint):
+            raise RunConfigError(f"endpoint = {self.endpoint!r}: expected proto/host:port, e.g. "
+                                 f"{runtime.DEFAULT_ENDPOINT}")
+        if not self.ports:
+            object.__setattr__(self, "ports", free_tcp_ports(
+                1 + self.fusion, self.endpoint.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")))
+        if len(self.ports) != 1 + self.fusion or len(set(self.ports)) != len(self.ports) \
+                or not all(isinstance(p, int) and 1 <= p <= 65535 for p in self.ports):
+            raise RunConfigError(f"ports = {list(self.ports)!r}: expected {1 + self.fusion} "
+                                 f"distinct ports in 1..65535 (the plant's, then each fusion "
+                                 f"replica's)")
         ids = self.scenario.hypothesis_ids
         for wid in self.external:
             if wid not in ids:
@@ -176,23 +196,55 @@ class RunConfig:
     def fusion_ids(self) -> list[str]:
         return [chr(ord("a") + i) for i in range(self.fusion)]
 
-    def loop(self) -> LoopRef:
-        """What every child shares; each connects to the endpoint (and listens on an ephemeral
-        port of its host, for gossip)."""
+    def _on_host(self, port: int) -> str:
+        return f"{self.endpoint.rsplit(':', 1)[0]}:{port}"
+
+    @property
+    def plant_endpoint(self) -> str:
+        """Where the plant listens (:attr:`ports`)."""
+        return self._on_host(self.ports[0])
+
+    @property
+    def fusion_endpoints(self) -> tuple[str, ...]:
+        """Where each fusion replica listens, in :attr:`fusion_ids` order (:attr:`ports`)."""
+        return tuple(self._on_host(p) for p in self.ports[1:])
+
+    def loop(self, bus: BusConfig | None = None) -> LoopRef:
+        """What every child shares, on ``bus`` (default: a worker's, :meth:`worker_bus`)."""
         secure = None if self.secure is None else Path(self.secure).resolve()
         return LoopRef(scenario=self.scenario, run_id=self.run_id, vehicle=self.vehicle,
-                       bus=peer_config(self.endpoint, listen=False),
+                       bus=self.worker_bus() if bus is None else bus,
                        fusion_ids=tuple(self.fusion_ids), secure=secure)
 
+    def worker_bus(self) -> BusConfig:
+        """A worker's (and a spare's) session: it dials the plant, every replica and the hub
+        and listens nowhere, so the bank adds F + 2 links per worker and none between workers
+        (docs/architecture.md §9)."""
+        return BusConfig(connect=(self.plant_endpoint, *self.fusion_endpoints, self.endpoint),
+                         gossip_scouting=False)
+
+    def plant_bus(self) -> BusConfig:
+        """The plant's session: listens on its port, dials the hub."""
+        return BusConfig(listen=(self.plant_endpoint,), connect=(self.endpoint,),
+                         gossip_scouting=False)
+
+    def fusion_bus(self, fid: str) -> BusConfig:
+        """Replica ``fid``'s session: listens on its port, dials the hub, the plant and the
+        replicas before it (so every two replicas have one link)."""
+        i = self.fusion_ids.index(fid)
+        return BusConfig(listen=(self.fusion_endpoints[i],),
+                         connect=(self.endpoint, self.plant_endpoint, *self.fusion_endpoints[:i]),
+                         gossip_scouting=False)
+
     def plant_config(self, record: Path | None) -> PlantConfig:
-        return PlantConfig(loop=self.loop(), seed=self.seed, speed=self.pace,
+        return PlantConfig(loop=self.loop(self.plant_bus()), seed=self.seed, speed=self.pace,
                            deadline=self.plant_deadline,
                            record=record, wait_workers=len(self.scenario.hypotheses),
                            wait_fusion=self.fusion, wait_timeout=self.startup_timeout)
 
     def fusion_config(self, fid: str) -> FusionConfig:
-        return FusionConfig(loop=self.loop(), fid=fid, deadline=self.fusion_deadline,
-                            speed=self.pace)
+        return FusionConfig(loop=self.loop(self.fusion_bus(fid)), fid=fid,
+                            deadline=self.fusion_deadline, speed=self.pace)
 
 
 def process_names(cfg: RunConfig) -> list[str]:
@@ -224,7 +276,8 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     specs = [ProcessSpec("plant", (*pac, *plant_command.argv(cfg.plant_config(record))),
                          restart=False)]
     if cfg.router:
-        router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,)),
+        router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,),
+                                            gossip_scouting=False),
                               vehicle=cfg.vehicle, secure=loop.secure)
         specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
     ids, out = cfg.scenario.hypothesis_ids, record.parent
@@ -291,14 +344,22 @@ def endpoint_error(endpoint: str, exc: BusError) -> str:
 
 
 def hub_config(cfg: RunConfig) -> BusConfig:
-    """The run's own session (the hub, or a peer of the router); it only subscribes, so in the
-    security profile it is an ``observer``."""
-    bus = peer_config(cfg.endpoint, listen=not cfg.router)
+    """The run's own session: a zenoh router on the endpoint (the hub), which routes every key
+    of the loop to the clients attached there; with ``router``, a peer of the loop that dials
+    the ``pac router``, the plant and the replicas. In the security profile the hub presents
+    the ``router`` identity (it forwards others' messages), the peer the ``observer`` one (it
+    only subscribes)."""
+    if cfg.router:
+        bus = BusConfig(connect=(cfg.endpoint, cfg.plant_endpoint, *cfg.fusion_endpoints),
+                        gossip_scouting=False)
+    else:
+        bus = BusConfig(mode="router", listen=(cfg.endpoint,), gossip_scouting=False)
     if cfg.secure is None:
         return bus
     security.require(cfg.secure, security.mesh_identities(
-        cfg.loop().worker_key_ids, cfg.fusion_ids, router=cfg.router))  # fail up front
-    return security.secure(bus, cfg.secure, security.OBSERVER, cfg.vehicle)
+        cfg.loop().worker_key_ids, cfg.fusion_ids, router=True))  # fail up front
+    return security.secure(bus, cfg.secure, security.OBSERVER if cfg.router else security.ROUTER,
+                           cfg.vehicle)
 
 
 def write_model(cfg: RunConfig, path: Path) -> Path:
@@ -329,6 +390,7 @@ def external_instructions(cfg: RunConfig, model: Path) -> str:
     v = cfg.vehicle
     lines = [f"run id {cfg.run_id}, endpoint {cfg.endpoint}, vehicle {v}, fusion replicas "
              f"{', '.join(cfg.fusion_ids)}",
+             f"  session: a zenoh client of {cfg.endpoint}",
              f"  run info (query): {wire.run_info_key(v)}",
              f"  model: {model.resolve()}",
              f"  subscribe: {wire.measurement_key(v)}, {wire.probe_key(v)}"]

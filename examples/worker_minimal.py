@@ -31,15 +31,13 @@ HANDOFF_ATTEMPTS = 8  # a restarted session needs about 1 s before queries reach
 
 
 def open_session(endpoint: str) -> zenoh.Session:
-    """A peer connected to the run's hub, with the settings of docs/protocol.md §10."""
+    """A client of the run's hub (a zenoh router: it routes the loop's keys to and from its
+    clients), with the settings of docs/protocol.md §10."""
     conf = zenoh.Config()
-    host = endpoint.rsplit(":", 1)[0]
     for path, value in [
-        ("mode", "peer"), ("listen/endpoints", [host + ":0"]), ("connect/endpoints", [endpoint]),
-        ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", True),
-        ("scouting/gossip/autoconnect_strategy", {"to_peer": "greater-zid", "to_router": "always"}),
-        ("transport/link/tx/lease", 2000), ("connect/timeout_ms", -1),
-        ("connect/exit_on_failure", False),
+        ("mode", "client"), ("connect/endpoints", [endpoint]),
+        ("scouting/multicast/enabled", False), ("transport/link/tx/lease", 2000),
+        ("connect/timeout_ms", 10000),
     ]:
         conf.insert_json5(path, json.dumps(value))
     return zenoh.open(conf)

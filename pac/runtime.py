@@ -154,6 +154,9 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
                    help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:0 (repeatable)")
     g.add_argument("--connect", action="append", default=[], metavar="EP",
                    help=f"zenoh endpoint to connect to, e.g. {DEFAULT_ENDPOINT} (repeatable)")
+    g.add_argument("--no-gossip", dest="gossip", action="store_false",
+                   help="peers meet only through their --connect endpoints, none learnt by "
+                        "gossip (pac run's loop: docs/architecture.md §9)")
     g.add_argument("--zenoh-config", metavar="FILE", default=None,
                    help="a zenoh json5 config applied first (TLS, access control, ...)")
     g.add_argument("--fusion-ids", type=id_list, default=None, metavar="FID,...",
@@ -170,14 +173,15 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
                         "e.g. plant, worker-j1, fusion-a, observer)")
 
 
-def _endpoints(listen: Sequence[str], connect: Sequence[str], secure: bool
+def _endpoints(listen: Sequence[str], connect: Sequence[str], secure: bool, gossip: bool = True
                ) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """With neither listen nor connect endpoints a process connects to the default endpoint
-    (tls/... with --secure); one that only connects also listens on an ephemeral port of its
-    first connect endpoint's host (reachable by gossip)."""
+    (tls/... with --secure); with gossip, one that only connects also listens on an ephemeral
+    port of its first connect endpoint's host (reachable by gossip). Without gossip nobody
+    could learn such a port, so none is added."""
     default = SECURE_DEFAULT_ENDPOINT if secure else DEFAULT_ENDPOINT
     listen, connect = tuple(listen), tuple(connect) or (() if listen else (default,))
-    if not listen and connect:
+    if gossip and not listen and connect:
         listen = (connect[0].rsplit(":", 1)[0] + ":0",)
     return listen, connect
 
@@ -185,14 +189,20 @@ def _endpoints(listen: Sequence[str], connect: Sequence[str], secure: bool
 def network_config(args: argparse.Namespace) -> BusConfig:
     """A peer on the endpoints of the command line, multicast scouting off (the security
     profile is not applied: see :meth:`LoopRef.session`, :func:`bus_config`)."""
-    listen, connect = _endpoints(args.listen, args.connect, args.secure is not None)
-    return BusConfig(listen=listen, connect=connect, base_file=args.zenoh_config)
+    listen, connect = _endpoints(args.listen, args.connect, args.secure is not None,
+                                 args.gossip)
+    return BusConfig(listen=listen, connect=connect, base_file=args.zenoh_config,
+                     gossip_scouting=args.gossip)
 
 
 def bus_config(args: argparse.Namespace) -> BusConfig:
-    """An observer's session (``pac monitor``, ``pac record``): :func:`network_config`, in the
-    security profile as ``observer`` (or --identity) with --secure."""
+    """An observer's session (``pac monitor``, ``pac record``, ``pac foxglove``): a client of
+    the --connect endpoints (the run's hub, a router: every key of the loop reaches it there;
+    docs/protocol.md §10), or with --listen a peer (:func:`network_config`); in the security
+    profile as ``observer`` (or --identity) with --secure."""
     cfg = network_config(args)
+    if not args.listen:
+        cfg = BusConfig(mode="client", connect=cfg.connect, base_file=cfg.base_file)
     if args.secure is None:
         return cfg
     return security.secure(cfg, args.secure, args.identity or security.OBSERVER, args.vehicle)
@@ -213,15 +223,17 @@ def bus_argv(bus: BusConfig, secure: Path | None = None, identity: str | None = 
     :meth:`LoopRef.session`) turn back into ``bus``. ValueError for a session the command line
     cannot give: a field other than the endpoints and the zenoh file, or endpoints that
     :func:`network_config` would fill in."""
-    if replace(bus, listen=(), connect=(), base_file=None) != BusConfig() or \
-            _endpoints(bus.listen, bus.connect, secure is not None) != (bus.listen, bus.connect):
+    bare = replace(bus, listen=(), connect=(), base_file=None, gossip_scouting=True)
+    if bare != BusConfig() or _endpoints(bus.listen, bus.connect, secure is not None,
+                                         bus.gossip_scouting) != (bus.listen, bus.connect):
         raise ValueError(f"{bus}: a process's command line gives only its endpoints (listen, "
-                         f"and connect unless it listens) and a zenoh file")
+                         f"and connect unless it listens), gossip and a zenoh file")
     return _network_argv(bus, secure, identity)
 
 
 def _network_argv(bus: BusConfig, secure: Path | None, identity: str | None) -> list[str]:
-    out = [] if secure is None else ["--secure", str(secure)]
+    out = [] if bus.gossip_scouting else ["--no-gossip"]
+    out += [] if secure is None else ["--secure", str(secure)]
     out += [] if identity is None else ["--identity", identity]
     out += [] if bus.base_file is None else ["--zenoh-config", bus.base_file]
     out += [x for ep in bus.listen for x in ("--listen", ep)]
@@ -279,7 +291,8 @@ def router_config(args: argparse.Namespace) -> RouterConfig:
     """``pac router``'s options (:func:`add_bus_arguments`): listens on the default endpoint
     unless given --listen."""
     bus = BusConfig(mode="router", listen=tuple(args.listen) or (DEFAULT_ENDPOINT,),
-                    connect=tuple(args.connect), base_file=args.zenoh_config)
+                    connect=tuple(args.connect), base_file=args.zenoh_config,
+                    gossip_scouting=args.gossip)
     return RouterConfig(bus=bus, vehicle=args.vehicle, secure=args.secure,
                         identity=args.identity)
 
@@ -287,7 +300,8 @@ def router_config(args: argparse.Namespace) -> RouterConfig:
 def router_argv(cfg: RouterConfig) -> list[str]:
     """``router [--vehicle V] ...``: what :func:`router_config` parses back into ``cfg`` (the
     vehicle matters to the security profile only, and is given with it)."""
-    if replace(cfg.bus, listen=(), connect=(), base_file=None) != BusConfig(mode="router") \
+    if replace(cfg.bus, listen=(), connect=(), base_file=None,
+               gossip_scouting=True) != BusConfig(mode="router") \
             or not cfg.bus.listen:
         raise ValueError(f"{cfg.bus}: a router's command line gives only its endpoints (listen "
                          f"at least one) and a zenoh file")

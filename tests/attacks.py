@@ -2,8 +2,8 @@
 (the robustness issue's attack suite; tests/system/test_attacks.py asserts, bench/bench_attacks.py
 measures).
 
-Every attacker is a zenoh session of its own on the run's mesh, plain profile
-(:func:`attacker_bus`: ``ZenohBus(peer_config(endpoint, listen=False))``, as in
+Every attacker is a zenoh session of its own on the run's hub, plain profile
+(:func:`attacker_bus`: ``ZenohBus(client_config(endpoint))``, as in
 tests/system/test_hostile.py), that knows what anyone on the mesh can see: the run id (in every
 message), the current tick (a :class:`TickTracker` on ``plant/measurement``), other processes'
 messages. Each ``start_*`` function starts nothing but the attacker: it takes the attacker's
@@ -46,7 +46,7 @@ import msgpack
 import numpy as np
 
 from pac import wire
-from pac.bus import BusError, Handle, ZenohBus, free_tcp_port, peer_config, security
+from pac.bus import BusError, Handle, ZenohBus, client_config, free_tcp_port, security
 from pac.cli import certs as certs_command
 from pac.core import scenario
 from pac.core.scenario import Scenario
@@ -67,11 +67,11 @@ COMPARED = ("z", "u", "x_true", "x_hat", "posterior")
 
 def attacker_bus(endpoint: str, certs: Path | None = None,
                  identity: str | None = None) -> ZenohBus:
-    """The attacker's own session: a peer connecting to the run's hub that also listens (an
-    ephemeral port), so that gossip meshes it with every process of the run (zenoh peers do
-    not relay between other peers). With ``certs`` (the secure profile) it holds the
+    """The attacker's own session: a client of the run's hub (the one endpoint a run
+    documents; the hub, a zenoh router, routes what it sends to every process of the run and
+    everything they publish to it). With ``certs`` (the secure profile) it holds the
     certificate of ``identity``: a process of the run's own that lies."""
-    cfg = peer_config(endpoint, listen=False)
+    cfg = client_config(endpoint)
     if certs is not None:
         assert identity is not None
         cfg = security.secure(cfg, certs, identity)

@@ -14,6 +14,7 @@ from here; the modules are:
   blocking, never calling the bus);
 - ``keyexpr``: key expressions parsed and matched by zenoh itself;
 - ``config``: :class:`BusConfig` and the helpers that build one (:func:`peer_config`,
+  :func:`client_config`,
   :func:`loopback_config`, :func:`free_tcp_port`);
 - ``zenoh_bus``: :class:`ZenohBus`;
 - ``memory``: :class:`MemoryNetwork` and :class:`MemoryBus`;
@@ -38,7 +39,15 @@ from pac.bus.base import (
     SampleCallback,
     Subscription,
 )
-from pac.bus.config import BusConfig, BusConfigError, free_tcp_port, loopback_config, peer_config
+from pac.bus.config import (
+    BusConfig,
+    BusConfigError,
+    client_config,
+    free_tcp_port,
+    free_tcp_ports,
+    loopback_config,
+    peer_config,
+)
 from pac.bus.keyexpr import is_concrete, validate_key_expr
 from pac.bus.memory import MemoryBus, MemoryNetwork
 from pac.bus.zenoh_bus import ZenohBus
@@ -64,7 +73,9 @@ __all__ = [
     "SampleCallback",
     "Subscription",
     "ZenohBus",
+    "client_config",
     "free_tcp_port",
+    "free_tcp_ports",
     "is_concrete",
     "loopback_config",
     "peer_config",

@@ -1,6 +1,6 @@
 """How a :class:`~pac.bus.ZenohBus` opens its session: :class:`BusConfig` (frozen, validated,
-written into a ``zenoh.Config``) and the helpers that build one for a peer mesh on one endpoint
-(docs/protocol.md lists the zenoh keys it writes)."""
+written into a ``zenoh.Config``) and the helpers that build one: a peer of a mesh on one
+endpoint, a client of a run's hub (docs/protocol.md lists the zenoh keys it writes)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,8 @@ class BusConfigError(ValueError):
 
 
 _MODES: Final = ("peer", "client", "router")
+#: how long a client's open waits for its router (the run's hub) before it fails [ms]
+CLIENT_OPEN_WAIT_MS: Final = 10000
 _ENDPOINT_RE: Final = re.compile(r"[a-z][a-z0-9-]*/\S+")
 
 
@@ -37,7 +39,10 @@ class BusConfig:
     connect : endpoints to connect to; retried in the background until they answer.
     multicast_scouting : UDP multicast discovery (``scouting/multicast/enabled``), off.
     gossip_scouting : peers learn each other's locators from their neighbours and connect
-        directly (``scouting/gossip/enabled``); needed for a peer mesh over one hub endpoint.
+        directly (``scouting/gossip/enabled``); needed for a peer mesh over one hub endpoint
+        (a launch manifest's). Off in ``pac run``'s loop, whose links are all explicit
+        (docs/architecture.md §9: workers dial the plant, the replicas and the hub, nothing
+        else).
         Of two listening peers only the one with the greater zid dials (``autoconnect_strategy``
         ``greater-zid``), so that they never open two links to each other at once; a session
         that listens nowhere (an observer) dials every peer it learns of.
@@ -126,8 +131,11 @@ class BusConfig:
         ]
         if self.mode != "client":
             # retry configured peers forever in the background; open() does not fail when a
-            # peer is not up yet (a client must reach its router at open: zenoh's default)
+            # peer is not up yet
             out += [("connect/timeout_ms", "-1"), ("connect/exit_on_failure", "false")]
+        else:
+            # a client needs its router at open: it waits for the hub that long, then fails
+            out += [("connect/timeout_ms", str(CLIENT_OPEN_WAIT_MS))]
         return out + list(self.overrides)
 
     def to_zenoh(self) -> zenoh.Config:
@@ -153,6 +161,19 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return port
 
 
+def free_tcp_ports(n: int, host: str = "127.0.0.1") -> tuple[int, ...]:
+    """``n`` distinct TCP ports that were free a moment ago (all bound at once, then let go)."""
+    socks = [socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
+                           socket.SOCK_STREAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind((host, 0))
+        return tuple(int(s.getsockname()[1]) for s in socks)
+    finally:
+        for s in socks:
+            s.close()
+
+
 def peer_config(endpoint: str, *, listen: bool, **fields: Any) -> BusConfig:
     """A peer that listens on ``endpoint`` (the mesh's hub), or connects to it.
 
@@ -166,6 +187,15 @@ def peer_config(endpoint: str, *, listen: bool, **fields: Any) -> BusConfig:
     ephemeral = endpoint.rsplit(":", 1)[0] + ":0"
     connect = (endpoint, *fields.pop("connect", ()))
     return BusConfig(listen=(ephemeral,), connect=connect, **fields)
+
+
+def client_config(endpoint: str, **fields: Any) -> BusConfig:
+    """A client of the router (or peer) on ``endpoint``: what an observer or an outside worker
+    opens to see every key of a run through its one endpoint (docs/protocol.md §10). A peer
+    attached to a router alone would not: a router does not forward between two peers."""
+    if not _ENDPOINT_RE.fullmatch(endpoint) or ":" not in endpoint:
+        raise BusConfigError(f"endpoint: expected 'proto/host:port', got {endpoint!r}")
+    return BusConfig(mode="client", connect=(endpoint, *fields.pop("connect", ())), **fields)
 
 
 def loopback_config(port: int, *, listen: bool = True, connect: Sequence[int] = (),

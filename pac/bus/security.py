@@ -6,8 +6,8 @@ Identities
 ----------
 Every process presents a certificate signed by the deployment's own CA; its common name is the
 process's identity: ``plant``, ``worker-<wid>``, ``fusion-<fid>``, ``observer`` (``pac
-monitor``, ``pac record``, the hub session of ``pac run``), optionally ``router`` (a ``pac
-router``: transit) and ``operator`` (heading commands). :func:`issue` writes them
+monitor``, ``pac record``, ``pac foxglove``), ``router`` (the hub of ``pac run`` and a ``pac
+router``: transit) and optionally ``operator`` (heading commands). :func:`issue` writes them
 (``pac certs``); every certificate's subject alternative names are ``localhost``,
 ``127.0.0.1`` and the deployment's host addresses, so that a link to any of them verifies.
 
@@ -117,9 +117,10 @@ def identity_for(role: str, ident: str | None = None) -> str:
     raise SecurityError(f"identity for role {role!r}: unknown role")
 
 
-def mesh_identities(workers: Iterable[str], fusion: Iterable[str], *, router: bool = False,
+def mesh_identities(workers: Iterable[str], fusion: Iterable[str], *, router: bool = True,
                     operator: bool = False) -> list[str]:
-    """The identities of one deployment, in a stable order."""
+    """The identities of one deployment, in a stable order; ``router`` is the hub's of ``pac
+    run`` (a zenoh router) and a ``pac router``'s."""
     out = [PLANT, *(fusion_identity(f) for f in fusion), *(worker_identity(w) for w in workers),
            OBSERVER]
     out += [ROUTER] if router else []
@@ -442,11 +443,12 @@ def secure(cfg: BusConfig, certs_dir: Path | str, identity: str,
 
 def zenoh_document(certs_dir: str, identity: str, identities: Iterable[str], *,
                    connect: Sequence[str], listen: Sequence[str] = (),
-                   vehicle: str = wire.DEFAULT_VEHICLE) -> dict[str, Any]:
+                   vehicle: str = wire.DEFAULT_VEHICLE, mode: str = "peer") -> dict[str, Any]:
     """A whole zenoh json5 configuration (as a dict) of the profile for a process that is not
-    ``pac`` (``zenohd``, a zenoh example program), with ``certs_dir`` written as given (e.g.
-    relative): what ``deploy/secure/*.json5`` hold. Checks nothing on disk."""
-    doc: dict[str, Any] = {"mode": "peer", "connect": {"endpoints": list(connect)},
+    ``pac`` (``zenohd``, a zenoh example program; an observer is a ``client`` of the hub), with
+    ``certs_dir`` written as given (e.g. relative): what ``deploy/secure/*.json5`` hold.
+    Checks nothing on disk."""
+    doc: dict[str, Any] = {"mode": mode, "connect": {"endpoints": list(connect)},
                            "listen": {"endpoints": list(listen)},
                            "scouting": {"multicast": {"enabled": False}}}
     pairs = [*_tls_pairs(Path(certs_dir), identity),

@@ -2,7 +2,8 @@
 deploy/secure/README.md): a CA of
 the deployment's own and one certificate per identity — plant, fusion-<FID>, worker-<WID>
 (a moving bank: worker-s<INDEX> per slot, which a newcomer takes over from the worker it
-replaces), observer (monitor, recorder, the hub of `pac run`), optionally router and operator.
+replaces), observer (monitor, recorder), router (the hub of `pac run`, a `pac router`),
+optionally operator.
 
 Writes DIR/ca.pem, DIR/ca.key and DIR/<identity>.pem, DIR/<identity>.key (EC P-256, keys
 mode 0600). The identity is the certificate's common name, which the access-control rules
@@ -48,13 +49,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hosts", type=_ids, default=[], metavar="ADDR,...",
                    help="more addresses or host names every certificate names (besides "
                         "localhost and 127.0.0.1)")
-    p.add_argument("--router", action="store_true", help="also a `router` identity (transit)")
     p.add_argument("--operator", action="store_true",
                    help="also an `operator` identity (may publish heading commands)")
     p.add_argument("--no-plant", dest="plant", action="store_false",
                    help="no plant certificate (with --reuse-ca, to add identities)")
     p.add_argument("--no-observer", dest="observer", action="store_false",
                    help="no observer certificate (with --reuse-ca, to add identities)")
+    p.add_argument("--no-router", dest="router", action="store_false",
+                   help="no router certificate (with --reuse-ca, to add identities)")
     p.add_argument("--days", type=positive_int, default=security.DEFAULT_DAYS, metavar="N",
                    help="validity in days (default %(default)s)")
     ca = p.add_mutually_exclusive_group()
@@ -74,19 +76,19 @@ def identities(args: argparse.Namespace) -> tuple[list[str], list[str]]:
         workers = wire.worker_key_ids(m.hypothesis_ids, m.loop_scenario.bank.moving)
         fusion = m.fusion_ids
         hosts += [h.address for h in m.hosts]
-        router = args.router or any(h.router for h in m.hosts)
     else:
         if args.workers is not None:
             workers = args.workers
         else:  # a moving bank: one per slot, which its newcomers take over (security.md §12)
             sc = scenario.load(args.scenario or "sim2")
             workers = wire.worker_key_ids(sc.hypothesis_ids, sc.bank.moving)
-        fusion, router = ["a", "b"], args.router
+        fusion = ["a", "b"]
     if args.fusion is not None:
         fusion = args.fusion
-    out = security.mesh_identities(workers, fusion, router=router, operator=args.operator)
+    out = security.mesh_identities(workers, fusion, operator=args.operator)
     drop = {security.PLANT} if not args.plant else set()
     drop |= {security.OBSERVER} if not args.observer else set()
+    drop |= {security.ROUTER} if not args.router else set()
     return [i for i in out if i not in drop], hosts
 
 

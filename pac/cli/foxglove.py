@@ -6,10 +6,11 @@ the channels derived for plots (posterior per hypothesis, heading truth / estima
 u and each worker's u_i, the fused and missing workers, missed ticks, latency, who is alive);
 open ws://HOST:PORT in Foxglove ("Open connection", Foxglove WebSocket) and load
 docs/foxglove-layout.json. With --run only that run's messages are served; without it the
-derived channels follow the run of the latest measurement. It joins the mesh as a peer
-(default: connect to tcp/127.0.0.1:7447), only subscribes, and holds the liveliness token
-pac/<vehicle>/alive/monitor/foxglove-<pid> (with --secure: .../monitor/<identity>). Ctrl-C
-(SIGINT) or SIGTERM ends it cleanly: the server stops and the zenoh session is closed.
+derived channels follow the run of the latest measurement. It joins the loop as a zenoh client
+of the run's hub (default: connect to tcp/127.0.0.1:7447), only subscribes, and holds the
+liveliness token pac/<vehicle>/alive/monitor/foxglove-<pid> (with --secure:
+.../monitor/<identity>). Ctrl-C (SIGINT) or SIGTERM ends it cleanly: the server stops and the
+zenoh session is closed.
 
 examples:
   pac foxglove

@@ -8,7 +8,8 @@ retired hypotheses, and the last moves. Before the first
 measurement it says it is waiting for a loop at the endpoint; once the plant and every other
 process of the loop have gone after the last tick, that the run finished.
 
-It joins the loop's mesh as a peer (default: connect to tcp/127.0.0.1:7447), only subscribes,
+It joins the loop as a zenoh client of the run's hub (default: connect to tcp/127.0.0.1:7447;
+with --listen, as a peer), only subscribes,
 and holds the liveliness token pac/<vehicle>/alive/monitor/monitor-<pid> (with --secure:
 .../monitor/<identity>). On a terminal it draws a live view; when stdout is not a terminal (or
 with --plain) it prints one plain line per second instead. Ctrl-C (SIGINT) or SIGTERM ends it

@@ -8,10 +8,11 @@ own, and channels derived for plots (posterior per hypothesis, heading truth / e
 command, u and each worker's u_i, missed ticks, latency, ...) are written next to them, so
 Foxglove opens the file and plots it (docs/foxglove.md). With --run only that run's messages
 are recorded; without it a run after the first is warned of, once per run id (`pac figures`
-then needs --run). It joins the mesh as a peer (default: connect to tcp/127.0.0.1:7447), only
-subscribes, and holds the liveliness token pac/<vehicle>/alive/recorder/recorder-<pid> (with
---secure: .../recorder/<identity>). With --scenario the loop's scenario is attached to the file
-so that `pac figures` can compute the desired control from the recording alone. The file format
+then needs --run). It joins the loop as a zenoh client of the run's hub (default: connect to
+tcp/127.0.0.1:7447), only subscribes, and holds the liveliness token
+pac/<vehicle>/alive/recorder/recorder-<pid> (with --secure: .../recorder/<identity>). With
+--scenario the loop's scenario is attached to the file so that `pac figures` can compute the
+desired control from the recording alone. The file format
 is described in pac/observe/recording.py.
 
 examples:

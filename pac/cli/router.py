@@ -1,6 +1,7 @@
 """Run a Zenoh router (zenoh's own router mode) for deployments that want one: peers and
 clients connect to it; it routes between them and holds the liveliness of the processes
-attached to it. The peer mesh of `pac run` and the example manifests needs none.
+attached to it. `pac run --router` holds its endpoint with one (its own hub is a router
+otherwise); the example manifests need none.
 
 example:
   pac router --listen tcp/10.231.0.1:7446 --connect tcp/10.231.0.2:7446

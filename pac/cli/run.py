@@ -1,7 +1,8 @@
 """Run the whole loop as separate OS processes on this machine: a plant, one worker per
-hypothesis and the fusion replicas, over a Zenoh peer mesh on loopback, supervised (a killed
-worker is restarted). Writes DIR/summary.json and DIR/runs.npz (docs/architecture.md §6, engine
-"distributed", with the alive mask and loop statistics) and the processes' logs in DIR/logs.
+hypothesis and the fusion replicas, over Zenoh on loopback (explicit links, linear in the bank;
+the hub on --endpoint a router), supervised (a killed worker is restarted). Writes
+DIR/summary.json and DIR/runs.npz (docs/architecture.md §6, engine "distributed", with the
+alive mask and loop statistics) and the processes' logs in DIR/logs.
 
 In --lockstep mode with no fault it reproduces `pac simulate --mc 1` with the same seed.
 Faults are real signals to real pids: --fault TARGET:ACTION@SECONDS with TARGET a process

@@ -48,6 +48,7 @@ from pac.bus import (
     peer_config,
     validate_key_expr,
 )
+from pac.bus.config import CLIENT_OPEN_WAIT_MS
 
 WAIT = 5.0  # bound on every wait for something that should happen
 ABSENT = 0.2  # how long to wait for something that must not happen (a timeout is the point)
@@ -539,7 +540,9 @@ def test_default_config_is_tuned_and_explicit() -> None:
                                                 "period_increase_factor": 2.0}
     assert ins["transport/link/tx/lease"] == "2000"
     assert ins["connect/timeout_ms"] == "-1" and ins["connect/exit_on_failure"] == "false"
-    assert "connect/timeout_ms" not in dict(BusConfig(mode="client").insertions())
+    client = dict(BusConfig(mode="client").insertions())
+    assert client["connect/timeout_ms"] == str(CLIENT_OPEN_WAIT_MS)  # waits for its router
+    assert "connect/exit_on_failure" not in client
     assert cfg.linger_guard is True
     assert BusConfig(linger_guard=False).insertions() == cfg.insertions()  # not a zenoh key
 

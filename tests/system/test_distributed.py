@@ -20,7 +20,7 @@ from conftest import assert_valid_summary
 
 import pac
 from pac import wire
-from pac.bus import BusConfig, ZenohBus, free_tcp_port
+from pac.bus import ZenohBus, client_config, free_tcp_port
 from pac.core import scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig, run
 from pac.engine import outputs
@@ -249,7 +249,7 @@ def test_garbage_on_every_key_is_rejected_and_the_loop_is_unaffected(tmp_path: P
     sent = 0
     stop = threading.Event()
     with DistributedRun(cfg) as dr:
-        bus = ZenohBus(BusConfig(connect=(cfg.endpoint,)))
+        bus = ZenohBus(client_config(cfg.endpoint))  # a client of the hub reaches every key
         try:
             def spray() -> None:
                 nonlocal sent

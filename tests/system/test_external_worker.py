@@ -21,7 +21,7 @@ from procs import Procs  # tests/procs.py
 
 import pac
 from pac import wire
-from pac.bus import ZenohBus, free_tcp_port, peer_config
+from pac.bus import ZenohBus, client_config, free_tcp_port
 from pac.core import scenario
 from pac.engine.simulate import simulate
 
@@ -52,9 +52,11 @@ def test_an_outside_worker_equals_the_engine_and_rejoins_after_sigkill(tmp_path:
             reached.set()
 
     try:
-        with ZenohBus(peer_config(endpoint, listen=False)) as bus:
+        procs.start("run", pac_run)
+        # the run prints its instructions once its hub is up, which a client needs at open
+        procs.wait_for("run", r"run id \w+, endpoint", WAIT_S, "out")
+        with ZenohBus(client_config(endpoint)) as bus:
             bus.subscribe(wire.progress_key(), on_progress)
-            procs.start("run", pac_run)
             first = procs.start("worker-1", worker)
             assert reached.wait(WAIT_S), procs.stderr("run")[-2000:]
             first.send_signal(signal.SIGKILL)

@@ -42,7 +42,7 @@ import numpy as np
 import pytest
 
 from pac import wire
-from pac.bus import BusError, ZenohBus, free_tcp_port, peer_config
+from pac.bus import BusError, ZenohBus, client_config, free_tcp_port
 from pac.core import scenario
 from pac.deploy.run import DistributedRun, RunConfig
 from pac.engine.simulate import simulate
@@ -321,10 +321,9 @@ def test_hostile_spray_on_every_key_leaves_the_loop_unaffected(tmp_path: Path) -
     with DistributedRun(cfg) as dr:
         sup = dr.supervisor
         assert sup is not None
-        # peers that also listen (an ephemeral port), so that gossip meshes them with every
-        # process of the run: zenoh peers do not relay between other peers
-        watch = ZenohBus(peer_config(cfg.endpoint, listen=False))
-        hostile = ZenohBus(peer_config(cfg.endpoint, listen=False))
+        # clients of the run's hub, which routes every key of the loop to them and theirs to it
+        watch = ZenohBus(client_config(cfg.endpoint))
+        hostile = ZenohBus(client_config(cfg.endpoint))
         observer = Observer(watch, V, run=cfg.run_id)
         try:
             watch.subscribe(wire.measurement_key(V), tracker.on_sample)

@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 from procs import LAUNCH, Procs, gone
 
 from pac import wire
-from pac.bus import ZenohBus, free_tcp_port, loopback_config
+from pac.bus import ZenohBus, client_config, free_tcp_port
 from pac.cli import monitor
 from pac.core import moving, scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
@@ -202,10 +202,9 @@ def test_a_recording_and_a_monitor_of_the_moving_bank(tmp_path: Path) -> None:
     record (posterior, alive, bank_J, bank_C, the moves); the view names the newcomers as
     the bank's and the retired workers as retired, nothing rejected."""
     cfg = config(tmp_path)
-    port = int(cfg.endpoint.rsplit(":", 1)[1])
     out = tmp_path / "loop.mcap"
     stop = threading.Event()
-    with DistributedRun(cfg) as dr, ZenohBus(loopback_config(port, listen=False)) as bus:
+    with DistributedRun(cfg) as dr, ZenohBus(client_config(cfg.endpoint)) as bus:
         rec = recording.Recorder(bus, recording.RecordingWriter(out)).start()
         obs = Observer(bus).start()
 

@@ -34,8 +34,8 @@ from pac.bus import (
     BusError,
     LivelinessEvent,
     ZenohBus,
+    client_config,
     free_tcp_port,
-    peer_config,
     security,
 )
 from pac.cli import certs as certs_command
@@ -81,18 +81,18 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
 
 
 def client(certs_dir: Path, identity: str, endpoint: str) -> ZenohBus:
-    """A peer of the mesh as ``identity``: connects to the hub, listens for gossip."""
-    return ZenohBus(security.secure(peer_config(endpoint, listen=False), certs_dir, identity))
+    """A client of the hub as ``identity``, as an observer or an outside worker attaches."""
+    return ZenohBus(security.secure(client_config(endpoint), certs_dir, identity))
 
 
 @pytest.fixture
 def hub(pki: Pki) -> Iterator[tuple[str, ZenohBus]]:
-    """A secure mesh of two: the hub (``observer``, listening) and a ``plant`` holding its
-    token and publishing a measurement every 20 ms."""
+    """A secure hub as ``pac run`` opens it (a zenoh router presenting ``router``) and a
+    ``plant`` client holding its token and publishing a measurement every 20 ms."""
     endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
     stop = threading.Event()
-    with ZenohBus(security.secure(BusConfig(listen=(endpoint,)), pki.mesh,
-                                  security.OBSERVER)) as hub_bus, \
+    with ZenohBus(security.secure(BusConfig(mode="router", listen=(endpoint,)), pki.mesh,
+                                  security.ROUTER)) as hub_bus, \
             client(pki.mesh, security.PLANT, endpoint) as plant:
         plant.declare_token(wire.alive_key(V, wire.ROLE_PLANT, "plant"))
 
@@ -159,7 +159,7 @@ def test_the_listener_refuses_plaintext_and_clients_without_a_certificate(
     with socket.create_connection(("127.0.0.1", port), timeout=5) as raw, \
             ctx.wrap_socket(raw, server_hostname="127.0.0.1") as tls:
         peer = tls.getpeercert()
-        assert peer is not None and peer["subject"] == ((("commonName", "observer"),),)
+        assert peer is not None and peer["subject"] == ((("commonName", "router"),),)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -208,9 +208,9 @@ def test_the_observer_may_declare_its_own_token_only(pki: Pki,
     """A client with the observer's certificate declares tokens of other identities and ids
     (``alive/monitor/worker-j1``, ``alive/recorder/plant``, ``alive/worker/j1``, a hundred
     ``alive/monitor/f<i>``), then its own ``alive/monitor/observer`` last: a session of the
-    loop (``fusion-a``) sees its own one and none of the others. Declarations travel in order
-    on the link between the two (the observer is linked to every peer first, and peers do not
-    relay), so the others had arrived, and been refused, when the own one is seen."""
+    loop (``fusion-a``) sees its own one and none of the others. Both are clients of the hub,
+    whose access control refuses what the observer may not declare; declarations travel in
+    order through it, so the others had arrived, and been refused, when the own one is seen."""
     endpoint, _ = hub
     others = [("monitor", "worker-j1"), ("recorder", "plant"), ("worker", "j1"),
               *(("monitor", f"f{i}") for i in range(100))]
@@ -219,9 +219,9 @@ def test_the_observer_may_declare_its_own_token_only(pki: Pki,
             watcher.watch_liveliness_queue(wire.alive_expr(V)) as events, \
             client(pki.mesh, security.OBSERVER, endpoint) as observer:
         end = time.monotonic() + LINK_WAIT
-        while linked_peers(observer) < 3 and time.monotonic() < end:  # hub, plant, watcher
+        while linked_routers(observer) < 1 and time.monotonic() < end:  # the hub
             time.sleep(0.05)
-        assert linked_peers(observer) >= 3, linked_peers(observer)
+        assert linked_routers(observer) == 1
         handles = [observer.declare_token(wire.alive_key(V, role, ident))
                    for role, ident in others]
         handles.append(observer.declare_token(own))
@@ -334,60 +334,70 @@ def linked_peers(bus: ZenohBus) -> int:
     return len(list(bus.session.info.peers_zid()))
 
 
+def linked_routers(bus: ZenohBus) -> int:
+    return len(list(bus.session.info.routers_zid()))
+
+
 @pytest.mark.slow
 def test_forged_controls_measurements_and_reports_never_reach_the_loop(
         pki: Pki, tmp_path: Path) -> None:
-    """During a secure lockstep run, three CA-signed clients — ``observer``, a second
-    ``worker-j1`` and ``mallory`` (our CA, no identity) — keep publishing, for the current and
-    the next tick, a well-formed FusionControl (u = FORGED_U) from replicas a and b, a
-    Measurement, a WorkerReport of j2 (and of j1, but not as worker-j1) and a heading command,
-    all with the run's id, from before tick 0 to the end. The plant never applies FORGED_U nor
-    the forged heading, the trajectory is the in-process engine's to 1e-9, and sessions with
-    the fusion's, the plant's and a worker's identity receive the real messages but no
-    forgery. The forgers were linked to every process of the loop, so their messages did get
-    there (refused on arrival)."""
+    """During a secure lockstep run, three CA-signed clients of the hub — ``observer``, a
+    second ``worker-j1`` and ``mallory`` (our CA, no identity) — and a peer with the
+    ``observer`` certificate that dials the plant and both replicas on their own ports keep
+    publishing, for the current and the next tick, a well-formed FusionControl (u = FORGED_U)
+    from replicas a and b, a Measurement, a WorkerReport of j2 (and of j1, but not as
+    worker-j1) and a heading command, all with the run's id, to the end. The plant never
+    applies FORGED_U nor the forged heading, the trajectory is the in-process engine's to
+    1e-9, and sessions with the fusion's, the plant's and a worker's identity receive the real
+    messages but no forgery. The clients were linked to the hub (whose access control refuses
+    them) and the peer to the plant and both replicas (whose own does), so their messages did
+    get there."""
     sc = scenario.load("sim1").with_duration(25.0)
     cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=11, lockstep=True,
                     endpoint=f"tls/127.0.0.1:{free_tcp_port()}", secure=pki.mesh)
     stop = threading.Event()
     sent = 0
-    links: dict[str, int] = {"observer": 0, "worker-j1": 0}
-    # every session retries its link until the hub is up: open them all first
-    with client(pki.mesh, "fusion-a", cfg.endpoint) as as_fusion, \
+    links: dict[str, int] = {"observer": 0, "worker-j1": 0, "direct": 0}
+    direct = security.secure(BusConfig(connect=(cfg.plant_endpoint, *cfg.fusion_endpoints),
+                                       gossip_scouting=False), pki.mesh, security.OBSERVER)
+    # the clients need the hub at open, the run's first tick waits for the plant's readiness
+    # round trip: the forgers are there before tick 0
+    with DistributedRun(cfg) as dr, \
+            client(pki.mesh, "fusion-a", cfg.endpoint) as as_fusion, \
             client(pki.mesh, "plant", cfg.endpoint) as as_plant, \
             client(pki.mesh, "worker-j3", cfg.endpoint) as as_worker, \
             client(pki.mesh, security.OBSERVER, cfg.endpoint) as observer, \
             client(pki.mesh, "worker-j1", cfg.endpoint) as worker_j1, \
-            client(pki.stranger, "mallory", cfg.endpoint) as mallory:
+            client(pki.stranger, "mallory", cfg.endpoint) as mallory, \
+            ZenohBus(direct) as peer:
         j2_reports = Counter(as_fusion, wire.worker_report_key(V, "j2"), forged_report)
         controls = Counter(as_plant, wire.fusion_controls_expr(V), forged_control)
         measurements = Counter(as_worker, wire.measurement_key(V), forged_measurement)
-        forgers = ((observer, None), (worker_j1, "j1"), (mallory, None))
+        forgers = ((observer, None), (worker_j1, "j1"), (mallory, None), (peer, None))
 
-        with DistributedRun(cfg) as dr:
-            def spray() -> None:
-                nonlocal sent
-                while not stop.is_set():
-                    k = max(dr.tick, 0)
-                    for bus, own in forgers:
-                        for key, body in forgeries(cfg.run_id, k, own):
-                            bus.publish(key, body)
-                            sent += 1
-                    links["observer"] = max(links["observer"], linked_peers(observer))
-                    links["worker-j1"] = max(links["worker-j1"], linked_peers(worker_j1))
-                    stop.wait(0.005)
+        def spray() -> None:
+            nonlocal sent
+            while not stop.is_set():
+                k = max(dr.tick, 0)
+                for bus, own in forgers:
+                    for key, body in forgeries(cfg.run_id, k, own):
+                        bus.publish(key, body)
+                        sent += 1
+                links["observer"] = max(links["observer"], linked_routers(observer))
+                links["worker-j1"] = max(links["worker-j1"], linked_routers(worker_j1))
+                links["direct"] = max(links["direct"], linked_peers(peer))
+                stop.wait(0.005)
 
-            sprayer = threading.Thread(target=spray, daemon=True)
-            sprayer.start()
-            try:
-                assert dr.wait(timeout=TIMEOUT) == 0
-            finally:
-                stop.set()
-                sprayer.join(10)
+        sprayer = threading.Thread(target=spray, daemon=True)
+        sprayer.start()
+        try:
+            assert dr.wait(timeout=TIMEOUT) == 0
+        finally:
+            stop.set()
+            sprayer.join(10)
     sim = dr.result()
     assert sent > 1000
-    # hub, plant, 4 workers, 2 fusion replicas (+ the test's own sessions)
-    assert min(links.values()) >= 8, links
+    assert links == {"observer": 1, "worker-j1": 1, "direct": 3}, links  # hub; plant, a, b
     assert not np.isin(sim["u"], [FORGED_U]).any()
     assert not np.isin(sim["psi_cmd"], [FORGED_PSI]).any()
     ref = reference(cfg)
@@ -413,15 +423,14 @@ def test_a_babbling_worker_with_its_own_certificate_changes_nothing(
     sc = scenario.load("sim1").with_duration(12.0)
     cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=13, lockstep=True,
                     endpoint=f"tls/127.0.0.1:{free_tcp_port()}", secure=pki.mesh)
-    with client(pki.mesh, "worker-j1", cfg.endpoint) as as_j1:
+    with DistributedRun(cfg) as dr, client(pki.mesh, "worker-j1", cfg.endpoint) as as_j1:
         tracker = attacks.TickTracker(cfg.run_id, sc.steps)
         tracker.attach(as_j1)
-        with DistributedRun(cfg) as dr:
-            babble = attacks.start_report_babble(as_j1, cfg.run_id, tracker, sc, wid="j1")
-            try:
-                assert dr.wait(timeout=TIMEOUT) == 0
-            finally:
-                babble.stop()
+        babble = attacks.start_report_babble(as_j1, cfg.run_id, tracker, sc, wid="j1")
+        try:
+            assert dr.wait(timeout=TIMEOUT) == 0
+        finally:
+            babble.stop()
     babble.check()
     assert babble.stats.get("sent", 0) > 100, babble.stats
     sim = dr.result()

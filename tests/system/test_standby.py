@@ -5,7 +5,7 @@ processes, real signals and real zenoh on a loopback port of their own.
 Reference: docs/architecture.md §7 fault semantics — replicas compute the same posterior from the
 same
 reports; the plant applies the first valid control per tick; losing the replica whose controls
-are applied costs at most one tick; losing a router does not stop the loop.
+are applied costs at most one tick; losing the router costs no tick.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from pac import wire
-from pac.bus import free_tcp_port
+from pac.bus import ZenohBus, client_config, free_tcp_port
 from pac.core import scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
 
@@ -93,22 +93,32 @@ def test_killing_the_applied_replica_costs_at_most_one_tick(tmp_path: Path) -> N
     np.testing.assert_allclose(sim["posterior"][0, had].sum(axis=1), 1.0, atol=1e-9)
 
 
-def test_losing_the_router_does_not_stop_the_loop(tmp_path: Path) -> None:
-    """A `pac router` holds the endpoint; every process also listens on a port of its own and
-    meets the others by gossip. SIGKILL the router for good: the loop goes on."""
-    sc = scenario.load("sim1").with_duration(20.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=2.0, plant_deadline=1.0,
-                    fusion_deadline=0.04, router=True,
-                    faults=(Fault("router", "kill-for-good", 5.0),),
+def test_killing_the_router_at_10_hz_costs_no_tick(tmp_path: Path) -> None:
+    """A `pac router` holds the endpoint; the loop's links are direct (docs/architecture.md
+    §9), so no tick crosses it. Real time at 10 Hz: SIGKILL the router at 3 s (the
+    supervisor restarts it): 0 missed ticks, every worker in every tick's posterior, and a
+    client of the endpoint sees the plant's progress again after the restart."""
+    sc = scenario.load("sim1").with_duration(8.0)
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=1.0, router=True,
+                    faults=(Fault("router", "kill", 3.0),),
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    back = threading.Event()
     with DistributedRun(cfg) as dr:
-        assert dr.wait(timeout=TIMEOUT) == 0
+        assert dr.wait_tick(0, timeout=TIMEOUT)
+        with ZenohBus(client_config(cfg.endpoint)) as observer:
+            def on_progress(_key: str, payload: bytes) -> None:  # zenoh thread: an event only
+                m = wire.try_decode(wire.decode_measurement, payload, None, run=cfg.run_id)
+                if m is not None and m.k > 3.0 / sc.dt + 10:  # a second after the kill
+                    back.set()
+
+            observer.subscribe(wire.progress_key(cfg.vehicle), on_progress)
+            assert dr.wait(timeout=TIMEOUT) == 0
     sim = dr.result()
     loop = sim.summary["loop"]
-    assert loop["faults"] and loop["faults"][0]["target"] == "router"
-    assert loop["ticks"] == sc.steps
-    assert loop["missed_ticks"] == 0
-    assert sim["alive"][-20:].all()  # every worker still in the posterior at the end
+    assert [f["target"] for f in loop["faults"]] == ["router"]
+    assert loop["ticks"] == sc.steps and loop["missed_ticks"] == 0
+    assert sim["alive"].all()
+    assert back.is_set()
 
 
 def test_both_replicas_stopped_the_missed_ticks_are_gaps(tmp_path: Path) -> None:

@@ -60,7 +60,7 @@ def test_certs_names_every_identity_and_host_and_chains_to_the_ca(tmp_path: Path
     assert certs_command.run(certs_args("--out", str(out), "--workers", "j1,j2", "--fusion",
                                         "a", "--hosts", "10.231.0.1,auv.local",
                                         "--days", "3")) == 0
-    expected = ["fusion-a", "observer", "plant", "worker-j1", "worker-j2"]
+    expected = ["fusion-a", "observer", "plant", "router", "worker-j1", "worker-j2"]
     assert security.identities_in(out) == expected
     ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
     assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
@@ -86,7 +86,7 @@ def test_certs_refuses_to_overwrite_a_ca_unless_forced(tmp_path: Path) -> None:
         certs_command.run(certs_args("--out", str(out)))
     assert (out / "ca.pem").read_bytes() == ca
     certs_command.run(certs_args("--out", str(out), "--workers", "j5", "--fusion", "",
-                                 "--no-plant", "--no-observer", "--reuse-ca"))
+                                 "--no-plant", "--no-observer", "--no-router", "--reuse-ca"))
     assert (out / "ca.pem").read_bytes() == ca and (out / "worker-j5.pem").is_file()
     certs_command.run(certs_args("--out", str(out), "--force"))
     assert (out / "ca.pem").read_bytes() != ca
@@ -97,7 +97,8 @@ def test_certs_from_a_manifest_uses_its_ids_and_addresses(tmp_path: Path) -> Non
     certs_command.run(certs_args("--out", str(out), "--manifest",
                                  str(SECURE_EXAMPLES / "netns.toml")))
     assert security.identities_in(out) == ["fusion-a", "fusion-b", "observer", "plant",
-                                           "worker-j1", "worker-j2", "worker-j3", "worker-j4"]
+                                           "router", "worker-j1", "worker-j2", "worker-j3",
+                                           "worker-j4"]
     from cryptography import x509
 
     san = x509.load_pem_x509_certificate((out / "worker-j3.pem").read_bytes()).extensions \
@@ -172,7 +173,7 @@ def test_observer_json5_example_is_what_the_generator_writes() -> None:
     assert doc == security.zenoh_document(
         "deploy/secure/certs", security.OBSERVER,
         security.mesh_identities(["j1", "j2", "j3", "j4"], ["a", "b"]),
-        connect=["tls/127.0.0.1:7447"])
+        connect=["tls/127.0.0.1:7447"], mode="client")
     zenoh.Config.from_file(str(SECURE_EXAMPLES / "observer.json5"))  # zenoh accepts it
 
 
@@ -194,7 +195,8 @@ def child_bus_configs(argvs: list[tuple[str, ...]]) -> list[BusConfig]:
 
 
 def assert_tls_only(cfg: BusConfig) -> None:
-    assert cfg.listen and all(ep.startswith("tls/") for ep in (*cfg.listen, *cfg.connect)), cfg
+    eps = (*cfg.listen, *cfg.connect)
+    assert eps and all(ep.startswith("tls/") for ep in eps), cfg
     inserted = dict(cfg.insertions())
     assert json.loads(inserted["transport/link/protocols"]) == ["tls"]
     assert inserted["transport/link/tls/enable_mtls"] == "true"
