@@ -63,7 +63,7 @@ def test_certs_of_a_moving_bank_are_one_per_slot(tmp_path: Path) -> None:
     idents, _ = certs_command.identities(p.parse_args(["--out", str(tmp_path),
                                                        "--scenario", "sim3"]))
     assert idents == ["plant", "fusion-a", "fusion-b", "worker-s0", "worker-s1", "worker-s2",
-                      "worker-s3", "observer"]
+                      "worker-s3", "observer", "router"]  # the hub is a router
     idents, _ = certs_command.identities(p.parse_args(["--out", str(tmp_path),
                                                        "--scenario", "sim1"]))
     assert "worker-j1" in idents and "worker-s0" not in idents  # a fixed bank: per id
