@@ -21,8 +21,10 @@ class BusConfigError(ValueError):
 
 
 _MODES: Final = ("peer", "client", "router")
-#: how long a client's open waits for its router (the run's hub) before it fails [ms]
-CLIENT_OPEN_WAIT_MS: Final = 10000
+#: how long one attempt of a client's open waits for its router (the run's hub) [ms]; an
+#: observer retries (:func:`pac.bus.open_when_answered`), so it attaches within this long
+#: of the hub coming up
+CLIENT_OPEN_WAIT_MS: Final = 500
 _ENDPOINT_RE: Final = re.compile(r"[a-z][a-z0-9-]*/\S+")
 
 
@@ -134,7 +136,7 @@ class BusConfig:
             # peer is not up yet
             out += [("connect/timeout_ms", "-1"), ("connect/exit_on_failure", "false")]
         else:
-            # a client needs its router at open: it waits for the hub that long, then fails
+            # a client needs its router at open: one attempt waits for the hub that long
             out += [("connect/timeout_ms", str(CLIENT_OPEN_WAIT_MS))]
         return out + list(self.overrides)
 

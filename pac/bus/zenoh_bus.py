@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from types import TracebackType
 from typing import Any
 
@@ -246,3 +247,23 @@ class ZenohBus(Bus):
     def __repr__(self) -> str:
         state = "closed" if self.closed else "open"
         return f"<ZenohBus {state} listen={self.config.listen} connect={self.config.connect}>"
+
+
+def open_when_answered(config: BusConfig, stop: threading.Event,
+                       factory: Callable[[BusConfig], Bus] = ZenohBus) -> Bus | None:
+    """Open ``config``'s session; a client whose router does not answer yet (an observer
+    started before the run's hub) tries again until it does, logging once that it waits.
+    None when ``stop`` is set first. Other errors, and a peer's, raise at once (a peer's open
+    does not wait: it dials in the background)."""
+    waiting = False
+    while True:
+        try:
+            return factory(config)
+        except BusError as exc:
+            if config.mode != "client" or "Unable to connect" not in str(exc):
+                raise
+            if not waiting:
+                log.info("waiting for the loop's hub at %s", ", ".join(config.connect))
+                waiting = True
+        if stop.is_set():
+            return None

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pac import runtime, wire
-from pac.bus import Bus, BusConfig, ZenohBus
+from pac.bus import Bus, BusConfig, ZenohBus, open_when_answered
 from pac.cli.args import CliError
 from pac.core import scenario as scenario_mod
 from pac.observe.foxglove import LoopChannels, Out
@@ -131,11 +131,15 @@ def main(cfg: FoxgloveConfig, stop: threading.Event, *,
         raise CliError(f"cannot serve on {cfg.host}:{cfg.port}: {exc}") from None
     try:
         sink = LiveSink(context, LoopChannels(cfg.vehicle, run=cfg.run, u_max=u_max))
-        with bus_factory(cfg.bus) as bus, Recorder(bus, sink) as rec:
+        # served at once: Foxglove may connect while the observer waits for the run's hub
+        print(f"serving {sink.key_expr}{'' if cfg.run is None else f' (run {cfg.run})'} "
+              f"on ws://{cfg.host}:{server.port}", flush=True)
+        opened = open_when_answered(cfg.bus, stop, bus_factory)
+        if opened is None:
+            return 0
+        with opened as bus, Recorder(bus, sink) as rec:
             # announced after the subscriber (declarations travel in order)
             bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR, cfg.token_id))
-            print(f"serving {sink.key_expr}{'' if cfg.run is None else f' (run {cfg.run})'} "
-                  f"on ws://{cfg.host}:{server.port}", flush=True)
             if ready is not None:
                 ready.set()
             while not stop.is_set() and (end is None or time.monotonic() < end):
@@ -145,7 +149,7 @@ def main(cfg: FoxgloveConfig, stop: threading.Event, *,
                 log.warning("%d samples dropped (the queue was full)", rec.dropped)
     finally:
         server.stop()
-    log.info("stopped serving")
+        log.info("stopped serving")
     return 0
 
 

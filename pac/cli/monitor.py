@@ -41,7 +41,7 @@ from rich.table import Table
 from rich.text import Text
 
 from pac import runtime, wire
-from pac.bus import Bus, BusConfig, ZenohBus
+from pac.bus import Bus, BusConfig, ZenohBus, open_when_answered
 from pac.observe.telemetry import FINISHED, WAITING, LoopView, Observer, move_text
 from pac.runtime import positive_float
 
@@ -419,7 +419,10 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
     """Attach to the loop and show it until ``stop`` or ``cfg.duration``; the session is
     always closed."""
     until = None if cfg.duration is None else time.monotonic() + cfg.duration
-    with bus_factory(cfg.bus) as bus, Observer(bus, cfg.vehicle, run=cfg.run) as obs:
+    opened = open_when_answered(cfg.bus, stop, bus_factory)
+    if opened is None:
+        return 0
+    with opened as bus, Observer(bus, cfg.vehicle, run=cfg.run) as obs:
         # announced after the subscriptions (declarations travel in order)
         bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR, cfg.token_id))
         where = ", ".join(cfg.bus.connect or cfg.bus.listen)

@@ -16,7 +16,7 @@ from types import TracebackType
 from typing import Protocol
 
 from pac import wire
-from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus
+from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus, open_when_answered
 from pac.core import scenario as scenario_mod
 from pac.observe.recording_writer import FLUSH_PERIOD_S, RecordingWriter
 
@@ -175,8 +175,10 @@ def main(cfg: RecordConfig, stop: threading.Event, *,
     try:
         if text is not None:
             writer.add_scenario(text)
-        with bus_factory(cfg.bus) as bus, Recorder(bus, writer,
-                                                   liveliness=cfg.liveliness) as rec:
+        opened = open_when_answered(cfg.bus, stop, bus_factory)
+        if opened is None:
+            return RecordStats()  # stopped before the hub answered: an empty recording
+        with opened as bus, Recorder(bus, writer, liveliness=cfg.liveliness) as rec:
             # announced after the subscriber (declarations travel in order)
             bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_RECORDER, cfg.token_id))
             log.info("recording %s%s to %s", writer.key_expr,

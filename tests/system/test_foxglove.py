@@ -84,15 +84,15 @@ def two_runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TwoRuns]:
     tmp = tmp_path_factory.mktemp("two_runs")
     procs = Procs(tmp)
     try:
-        endpoints = [f"tcp/127.0.0.1:{free_tcp_port()}" for _ in range(2)]
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         mcap = tmp / "loop.mcap"
+        # started before the loop, the recorder (a client of the run's hub) waits for the
+        # hub, attaches to the first run's and, once it has gone, to the second's
         rec = procs.start("record", [str(PAC_SCRIPT), "record", "--out", str(mcap),
-                                     "--scenario", "sim1", "--connect", endpoints[0],
-                                     "--connect", endpoints[1]])
-        procs.wait_for("record", r"recording pac/auv0/\*\*", timeout=60)
+                                     "--scenario", "sim1", "--connect", endpoint])
+        procs.wait_for("record", r"waiting for the loop's hub", timeout=60)
         outs = (tmp / "run1", tmp / "run2")
-        for i, (endpoint, out, duration) in enumerate(zip(endpoints, outs, (2.0, 3.0),
-                                                          strict=True)):
+        for i, (out, duration) in enumerate(zip(outs, (2.0, 3.0), strict=True)):
             procs.start(f"run{i + 1}", run_argv(endpoint, out, duration))
             finish(procs, f"run{i + 1}")
         rec.send_signal(signal.SIGINT)
