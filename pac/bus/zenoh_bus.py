@@ -250,11 +250,14 @@ class ZenohBus(Bus):
 
 
 def open_when_answered(config: BusConfig, stop: threading.Event,
-                       factory: Callable[[BusConfig], Bus] = ZenohBus) -> Bus | None:
+                       factory: Callable[[BusConfig], Bus] = ZenohBus,
+                       between: Callable[[], bool] = lambda: True) -> Bus | None:
     """Open ``config``'s session; a client whose router does not answer yet (an observer
-    started before the run's hub) tries again until it does, logging once that it waits.
-    None when ``stop`` is set first. Other errors, and a peer's, raise at once (a peer's open
-    does not wait: it dials in the background)."""
+    started before the run's hub) tries again until it does, logging once that it waits and
+    calling ``between()`` after each attempt (about every
+    :data:`~pac.bus.config.CLIENT_OPEN_WAIT_MS`). None when ``stop`` is set or ``between()``
+    returns False first. Other errors, and a peer's, raise at once (a peer's open does not
+    wait: it dials in the background)."""
     waiting = False
     while True:
         try:
@@ -265,5 +268,5 @@ def open_when_answered(config: BusConfig, stop: threading.Event,
             if not waiting:
                 log.info("waiting for the loop's hub at %s", ", ".join(config.connect))
                 waiting = True
-        if stop.is_set():
+        if not between() or stop.is_set():
             return None

@@ -419,13 +419,26 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
     """Attach to the loop and show it until ``stop`` or ``cfg.duration``; the session is
     always closed."""
     until = None if cfg.duration is None else time.monotonic() + cfg.duration
-    opened = open_when_answered(cfg.bus, stop, bus_factory)
+    where = ", ".join(cfg.bus.connect or cfg.bus.listen)
+    next_line = [time.monotonic()]
+
+    def waiting() -> bool:  # until the run's hub answers: the waiting line once a second
+        now = time.monotonic()
+        if now >= next_line[0]:
+            if cfg.plain:
+                print(waiting_text(where), file=out or sys.stdout, flush=True)
+            else:
+                (console or Console()).print(waiting_text(where))
+            next_line[0] = now + 1.0
+        return until is None or now < until
+
+    opened = open_when_answered(cfg.bus, stop, bus_factory, waiting)
     if opened is None:
+        log.info("monitor stopped before the loop's hub answered")
         return 0
     with opened as bus, Observer(bus, cfg.vehicle, run=cfg.run) as obs:
         # announced after the subscriptions (declarations travel in order)
         bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR, cfg.token_id))
-        where = ", ".join(cfg.bus.connect or cfg.bus.listen)
         log.info("monitor attached: %s on %s", wire.vehicle_expr(cfg.vehicle), where)
         watch(obs, stop, until=until, plain=cfg.plain, console=console, out=out,
               refresh_hz=cfg.refresh_hz, where=where)
