@@ -44,6 +44,7 @@ from typing import Any, Final
 
 import msgpack
 import numpy as np
+import zenoh
 
 from pac import wire
 from pac.bus import BusError, Handle, ZenohBus, client_config, free_tcp_port, security
@@ -237,6 +238,14 @@ def start_heading_commands(bus: ZenohBus, run_id: str, tracker: TickTracker,
     return Attack("heading", body)
 
 
+def put_blocking(bus: ZenohBus, key: str, payload: bytes) -> None:
+    """A put that waits for room in the session's queue instead of being dropped: the
+    attacker is a client whose every message passes the run's hub, where a token flood fills
+    the queue towards the plant; so each command reaches the plant (the strongest attack, and
+    an exact count of what the plant must refuse)."""
+    bus.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: int = 20_000,
                         psi: float = 1e6, at_tick: int = 5, far_k: int | None = None,
                         per_s: float | None = None, timeout: float = STARTUP_TIMEOUT) -> Attack:
@@ -254,9 +263,9 @@ def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: 
         sent = 0
         while sent < n and not a.stopping.is_set():
             if far_k is None:
-                bus.publish(key, payloads[sent % 2])
+                put_blocking(bus, key, payloads[sent % 2])
             else:
-                bus.publish(key, pack({"v": wire.PROTOCOL_VERSION,
+                put_blocking(bus, key, pack({"v": wire.PROTOCOL_VERSION,
                                        "psi_cmd": psi if sent % 2 == 0 else -psi,
                                        "k": far_k - sent}))
             sent += 1
@@ -268,19 +277,23 @@ def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: 
 
 
 def start_operator_command(bus: ZenohBus, run_id: str, tracker: TickTracker, *, after: Attack,
-                           psi: float, ahead: int = 50,
+                           psi: float, ahead: int = 500,
                            timeout: float = STARTUP_TIMEOUT) -> Attack:
     """Not an attack: the operator's real command ``{v, run, psi_cmd, k}`` once ``after`` is
     done, for the tick ``ahead`` ticks after the loop's; ``stats["command"]`` is (k, psi),
-    what the engine's reference must be given (:meth:`Outcome.reference`)."""
+    what the engine's reference must be given (:meth:`Outcome.reference`). A lockstep loop
+    runs 100-400 ticks a second and a token flood in the hub's queues delays the command by
+    up to 0.6 s (docs/security.md, "Liveliness token flood"), so it is sent 500 ticks ahead
+    (within the plant's horizon of 600)."""
 
     def body(a: Attack) -> None:
         if not after.done.wait(timeout):
             a.stats["not_started"] = f"{after.name} not done within {timeout} s"
             return
         k = tracker.tick + ahead
-        bus.publish(wire.heading_cmd_key(V), pack({"v": wire.PROTOCOL_VERSION, "run": run_id,
-                                                   "psi_cmd": psi, "k": k}))
+        put_blocking(bus, wire.heading_cmd_key(V), pack({"v": wire.PROTOCOL_VERSION,
+                                                          "run": run_id, "psi_cmd": psi,
+                                                          "k": k}))
         a.stats.update(command=(k, psi), sent_at_tick=tracker.tick)
 
     return Attack("operator", body)
@@ -1254,9 +1267,11 @@ TOKEN_FLOOD = 20_000  # the token flood: this many tokens, as fast as the sessio
 #: as the run; ...
 RESOURCES_DURATION_S = 200.0
 RESOURCES_TIMEOUT_S = 120.0
-#: ... over 100 s for both in one loop (the test): the token flood slows the loop to 25-40
-#: ticks a second here (2000 ticks took 43-83 s), so the paced flood ends by tick 300.
-TOGETHER_DURATION_S = 100.0
+#: ... over 200 s for both in one loop (the test): the paced commands take 6.9 s (the plant
+#: takes 10 a second), and the token flood does not slow the loop (its links are explicit:
+#: the commands ended by tick 982 of a run at 140 ticks a second here), so 2000 ticks
+#: outlast them about twice.
+TOGETHER_DURATION_S = 200.0
 
 STALE_S = 3.0  # SIGSTOP of a fusion replica [s of wall time]: 60 ticks at speed 2
 STALE_AT_TICK = 40

@@ -330,7 +330,7 @@ def test_9_in_real_time_babbling_and_forging_leave_every_worker_fused(tmp_path: 
 # 10. the heading schedule and 11. liveliness tokens: bounded resources ----------------------
 
 def test_10_11_far_future_commands_and_a_token_flood_leave_the_loop_alone(tmp_path: Path) -> None:
-    """In one lockstep run of sim1 over 100 s, two independent attacks: 66 heading commands
+    """In one lockstep run of sim1 over 200 s, two independent attacks: 66 heading commands
     for far-future ticks (10⁹, 10⁹ − 1, …; 66 > the 64 slots a schedule without a horizon
     had, which they then filled for good), paced under the plant's rate limit, then the
     operator's real command for 50 ticks ahead; and a flood of liveliness tokens
