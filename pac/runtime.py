@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
+from typing import Final
 
 from pac import files, wire
 from pac.bus import BusConfig, security
@@ -342,6 +343,20 @@ def run_ended(plant_up: bool, last_tick: int | None, steps: int) -> bool:
     last, ``steps`` − 1. A plant that dies before it is restarted by its supervisor, and one
     that runs on (``pac plant --forever``) ticks past it at once, so neither ends anyone."""
     return not plant_up and last_tick == steps - 1
+
+
+#: How long a worker's re-opened session may see no plant before the worker takes the run as
+#: over [s]: far above a plant's restart by its supervisor (0.1-2 s) and the new session's
+#: links (within 2 s).
+RUN_GONE_S: Final = 10.0
+
+
+def run_gone(reopened: bool, plant_seen: bool, waited_s: float) -> bool:
+    """True when a worker whose session re-opened (:mod:`pac.workers.hearing`) has seen no
+    plant in it for :data:`RUN_GONE_S` (docs/protocol.md §7, "The end of a run"): the plant
+    ended the run while the worker was re-opening, so the worker never saw the last tick, and
+    no plant will come. A first session waits for its plant as long as it takes."""
+    return reopened and not plant_seen and waited_s > RUN_GONE_S
 
 
 def stop_on_signals() -> threading.Event:

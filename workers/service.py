@@ -35,7 +35,14 @@ from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import bank, model
 from pac.core.scenario import Hypothesis, Scenario
-from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended, write_stats
+from pac.runtime import (
+    LoopRef,
+    RateLimitedLog,
+    plant_token_key,
+    run_ended,
+    run_gone,
+    write_stats,
+)
 from pac.wire.ticks import TickClock
 from pac.workers.hearing import Hearing
 from pac.workers.hypothesis import HypothesisFilter
@@ -439,9 +446,18 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
     :data:`REOPEN` when the replicas do not hear it (``Worker.hearing``)."""
     cfg, bus = worker.cfg, worker.bus
     steps = cfg.loop.scenario.steps
-    plant_up = threading.Event()  # the callback only flips it (it never blocks)
-    bus.watch_liveliness(plant_token_key(cfg.loop.vehicle),
-                         lambda _key, up: plant_up.set() if up else plant_up.clear())
+    plant_up = threading.Event()  # the callbacks only flip these (they never block)
+    plant_seen = threading.Event()  # the plant's token was up at some time in this session
+    opened_at = time.monotonic()
+
+    def on_plant(_key: str, up: bool) -> None:
+        if up:
+            plant_seen.set()
+            plant_up.set()
+        else:
+            plant_up.clear()
+
+    bus.watch_liveliness(plant_token_key(cfg.loop.vehicle), on_plant)
     # after the measurements: a probe that reaches this worker proves their route
     with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
             bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
@@ -452,6 +468,11 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
         while not stop.is_set():
             if run_ended(plant_up.is_set(), worker.clock.k, steps):
                 log.info("worker %s: the plant ended the run at tick %d", worker.wid, steps - 1)
+                break
+            if run_gone(worker.stats.reopens > 0, plant_seen.is_set(),
+                        time.monotonic() - opened_at):
+                log.info("worker %s: no plant since its session re-opened %.0f s ago: the run "
+                         "is over", worker.wid, time.monotonic() - opened_at)
                 break
             worker.hearing.turn(time.monotonic())
             worker.on_controls(controls.drain())  # every witness in before judging

@@ -16,7 +16,7 @@ from pac.bus import MemoryNetwork
 from pac.core import scenario
 from pac.fusion import service as fusion_service
 from pac.fusion.service import FusionConfig
-from pac.runtime import LoopRef, plant_token_key, run_ended
+from pac.runtime import RUN_GONE_S, LoopRef, plant_token_key, run_ended, run_gone
 from pac.workers import service as worker_service
 from pac.workers.service import WorkerConfig
 
@@ -35,6 +35,17 @@ TIMEOUT = 30.0  # bound on every wait [s]
 def test_the_run_ends_only_with_the_token_gone_after_the_last_tick(
         up: bool, last: int | None, ended: bool) -> None:
     assert run_ended(up, last, SC.steps) is ended
+
+
+@pytest.mark.parametrize(("reopened", "seen", "waited", "gone"), [
+    (True, False, RUN_GONE_S + 0.1, True),   # re-opened as the run ended: no plant will come
+    (True, False, RUN_GONE_S - 0.1, False),  # a restarting plant has that long to come back
+    (True, True, RUN_GONE_S + 0.1, False),   # the plant was seen: its token's end decides
+    (False, False, 1e6, False),              # a first session waits for its plant for good
+])
+def test_a_reopened_session_without_a_plant_takes_the_run_as_over(
+        reopened: bool, seen: bool, waited: float, gone: bool) -> None:
+    assert run_gone(reopened, seen, waited) is gone
 
 
 def measurement(k: int) -> bytes:
