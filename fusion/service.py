@@ -162,8 +162,12 @@ class Fusion:
 
     #: Unverified reports kept per worker and tick, the newest (a report that arrives before
     #: its tick can be checked exactly: junk sent ahead of the measurement is pushed out by
-    #: the real report, which exists only after it).
-    MAX_CANDIDATES = 4
+    #: the real report, which exists only after it). Junk can also come after the real
+    #: report, while the real one waits for a measurement it overtook (a replica behind by a
+    #: tick, or a babbler that hears the measurements late through the hub): it takes that
+    #: many to push the real one out (docs/security.md, "Babbling and junk"). At most
+    #: REPORT_LOOKAHEAD × N × MAX_CANDIDATES reports are kept (about 10 MB at N = 128).
+    MAX_CANDIDATES = 32
     #: Reports further ahead of the plant's clock are not kept. Not 1: in lockstep a worker's
     #: report of tick k+1 can reach a replica before the plant's measurement of tick k does
     #: (seen: 2 ticks, on another link), and both replicas must fuse the same reports.
@@ -913,10 +917,11 @@ def main(cfg: FusionConfig, stop: threading.Event,
             while fusion.seen_at and fusion.poll(now) is not None:  # every tick that is due
                 pass
         log.info("fusion %s stopping: %d ticks, %d deadline hits, %d closed early, %d "
-                 "fallbacks, %d late, %d re-adoptions, rejected %s, implausible %s", cfg.fid,
+                 "fallbacks, %d late, %d re-adoptions, %d unverified reports evicted, "
+                 "rejected %s, implausible %s", cfg.fid,
                  fusion.stats.ticks, fusion.stats.deadline_hits, fusion.stats.closed_early,
                  fusion.stats.fallbacks, fusion.stats.late, fusion.stats.readopted,
-                 fusion.rejects.snapshot(), fusion.stats.implausible)
+                 fusion.stats.evicted, fusion.rejects.snapshot(), fusion.stats.implausible)
         if fusion.rejects.last is not None:
             log.info("fusion %s: last rejection: %s", cfg.fid, fusion.rejects.last)
         write_stats(cfg.stats, fusion.rejects, fusion.refused_measurements)

@@ -305,7 +305,7 @@ def assert_every_worker_fused_every_tick(o: Outcome) -> None:
 
 def test_9_babbling_j1_and_a_drifting_j2_forger_change_nothing(tmp_path: Path) -> None:
     """From tick 20, as soon as z(k) is seen: four reports of j1 for k + 1 that every
-    measurement-free rule accepts (they filled fusion's four candidate slots and the real
+    measurement-free rule accepts (they filled fusion's candidate slots, four then, and the real
     report was dropped: j1 quarantined; one alone opened tick k + 1 before z(k + 1) existed
     and every tick fell back to u = 0), and j2's own filter with a heading bias growing
     0.05° a tick, exact P, ℓ at its bound and a consistent u (it steered the heading 9.9°
