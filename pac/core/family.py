@@ -34,11 +34,16 @@ from pac.core.scenario import (
     ScenarioError,
     Segment,
     _command,
+    _covariance,
     _get,
+    _hypothesis_ids,
+    _matrix,
+    _name_and_ticks,
     _nonneg,
     _numbers,
     _posterior,
-    check_ticks,
+    _psd,
+    _truth,
 )
 
 #: Keys of another model's [plant] table that are pac's, not the factory's.
@@ -125,19 +130,8 @@ def _weight(v: Any, path: str, n: int) -> float | tuple[tuple[float, ...], ...]:
     """A cost weight: a number >= 0, or an n × n symmetric positive semi-definite matrix."""
     if not isinstance(v, list):
         return _nonneg(v, path)
-    W = _square(v, path, n)
-    if not np.allclose(W, W.T) or np.min(np.linalg.eigvalsh(0.5 * (W + W.T))) < -1e-12:
-        raise checks.invalid(path, v, "must be symmetric positive semi-definite")
+    W = _psd(_matrix(v, path, n), path, v)
     return tuple(tuple(float(x) for x in row) for row in W)
-
-
-def _square(v: Any, path: str, n: int) -> Array:
-    if not isinstance(v, list) or len(v) != n:
-        raise checks.invalid(path, v, f"must be a {n}x{n} matrix")
-    M = np.array([_numbers(r, f"{path}[{i}]") for i, r in enumerate(v)])
-    if M.shape != (n, n):
-        raise checks.invalid(path, v, f"must be a {n}x{n} matrix")
-    return M
 
 
 def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Scenario:
@@ -146,12 +140,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
     spec = model_t["factory"]
     base = _base(source, spec)
 
-    name = str(data.get("name", Path(source).stem or "scenario"))
-    dt = positive(_get(data, "dt"), "dt")
-    duration = positive(_get(data, "duration"), "duration")
-    if duration < dt:
-        raise invalid("duration", duration, f"shorter than dt = {dt!r}")
-    check_ticks(duration, dt)
+    name, dt, duration = _name_and_ticks(data, source)
 
     params_raw = required(model_t, "parameters", "model")
     if not isinstance(params_raw, dict) or not params_raw:
@@ -180,32 +169,15 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
         dup = next(g for g in grid if grid.count(g) > 1)
         raise ScenarioError("'hypotheses': duplicate hypothesis "
                             f"{dict(zip(names, dup, strict=True))}")
-    ids = hyp.get("ids", [f"h{i + 1}" for i in range(len(grid))])
-    if not isinstance(ids, list) or len(ids) != len(grid):
-        raise invalid("hypotheses.ids", ids, f"must list {len(grid)} ids")
-    for i, wid in enumerate(ids):
-        checks.identifier(wid, f"hypotheses.ids[{i}]")
-    if len(set(ids)) != len(ids):
-        raise invalid("hypotheses.ids", ids, "duplicate id")
+    ids = _hypothesis_ids(hyp, [f"h{i + 1}" for i in range(len(grid))])
     hypotheses = tuple(Hypothesis(i, theta=g) for i, g in zip(ids, grid, strict=True))
 
-    truth_raw = _get(data, "truth")
-    if not isinstance(truth_raw, list) or not truth_raw:
-        raise invalid("truth", truth_raw, "must be a list of [[truth]] tables")
-    truth = []
-    for i, seg in enumerate(truth_raw):
-        where = f"truth[{i}]"
-        checks.table(seg, where, {"t_start", *names})
-        t_raw = seg.get("t_start", 0.0) if i == 0 else required(seg, "t_start", where)
-        t0 = _nonneg(t_raw, f"{where}.t_start")
-        if t0 >= duration:
-            raise invalid(f"{where}.t_start", t0, f"outside the run (duration {duration})")
+    def segment(seg: dict[str, Any], where: str, t0: float) -> Segment:
         theta = linear_model.check_parameters({k: v for k, v in seg.items() if k != "t_start"},
                                               names, where)
-        truth.append(Segment(t0, theta=tuple(theta.values())))
-    for i in range(1, len(truth)):
-        if truth[i].t_start <= truth[i - 1].t_start:
-            raise invalid(f"truth[{i}].t_start", truth[i].t_start, "must increase")
+        return Segment(t0, theta=tuple(theta.values()))
+
+    truth = _truth(data, duration, {"t_start", *names}, segment)
 
     if "nominal" in model_t:
         nominal_t = model_t["nominal"]
@@ -235,9 +207,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
     Q_raw = _get(noise, "noise.Q")
     Q_matrix = None
     if isinstance(Q_raw, list):
-        Qm = _square(Q_raw, "noise.Q", q)
-        if not np.allclose(Qm, Qm.T) or np.min(np.linalg.eigvalsh(0.5 * (Qm + Qm.T))) < -1e-12:
-            raise invalid("noise.Q", Q_raw, "must be symmetric positive semi-definite")
+        Qm = _psd(_matrix(Q_raw, "noise.Q", q), "noise.Q", Q_raw)
         if np.max(np.abs(Qm)) > Q_MAX:
             raise invalid("noise.Q", Q_raw, f"entries must be <= {Q_MAX:g}")
         Q, Q_matrix = math.nan, tuple(tuple(float(x) for x in r) for r in Qm)
@@ -249,10 +219,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
     x0 = _numbers(init.get("x0_hat", [0.0] * n), "initial.x0_hat")
     if len(x0) != n:
         raise invalid("initial.x0_hat", x0, f"must have {n} entries ({', '.join(fam.states)})")
-    P0 = (_square(init["P0"], "initial.P0", n) if "P0" in init else np.eye(n))
-    if not np.allclose(P0, P0.T) or np.min(np.linalg.eigvalsh(0.5 * (P0 + P0.T))) < -1e-12:
-        raise invalid("initial.P0", init.get("P0"),
-                      "covariance must be symmetric positive semi-definite")
+    P0 = _covariance(init["P0"], "initial.P0", n) if "P0" in init else np.eye(n)
 
     cost = checks.table(data.get("cost", {}), "cost", _TABLES["cost"])
     terminal = _weight(_get(cost, "cost.terminal"), "cost.terminal", n)
@@ -273,7 +240,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
     return Scenario(
         name=name, dt=dt, duration=duration, T=nan, C=nan, gain=nan, J_nominal=nan,
         Q=Q, R=R, x0_hat=tuple(x0), P0=tuple(tuple(float(v) for v in row) for row in P0),
-        hypotheses=hypotheses, truth=tuple(truth), command=command,
+        hypotheses=hypotheses, truth=truth, command=command,
         floor=floor, switch_probability=switch, terminal_weight=terminal,
         state_weight=state_w, control_weight=control_w, horizon=horizon,
         u_max=u_max, command_limit=limit, square_wave=wave, bank=BankRule(),
@@ -283,7 +250,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
 
 
 def _structure(fam: ModelFamily, spec: str, plant: Mapping[str, Any],
-               hypotheses: tuple[Hypothesis, ...], truth: list[Segment],
+               hypotheses: tuple[Hypothesis, ...], truth: tuple[Segment, ...],
                nominal: tuple[float, ...], dt: float) -> ModelFamily:
     """``fam`` with the structure of its models, after the checks of the module docstring:
     every hypothesis's, truth segment's and the nominal model."""

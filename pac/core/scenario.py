@@ -14,7 +14,7 @@ import itertools
 import json
 import math
 import textwrap
-from collections.abc import Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -518,7 +518,7 @@ def from_dict(data: dict[str, Any], source: str = "") -> Scenario:
 
 
 def _from_dict(data: dict[str, Any], source: str) -> Scenario:
-    invalid, positive, required = checks.invalid, checks.positive, checks.required
+    invalid, positive = checks.invalid, checks.positive
     checks.table(data, "", _TOP)
     model_t = checks.table(data.get("model", {}), "model", _MODEL_KEYS)
     factory = checks.string(_get(model_t, "model.factory"), "model.factory")
@@ -537,12 +537,7 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
     sec = {s: checks.table(data.get(s, {}), s, keys | (truth_keys if s == "plant" else set()))
            for s, keys in _TABLES.items() if s != "model"}
 
-    name = str(data.get("name", Path(source).stem or "scenario"))
-    dt = positive(_get(data, "dt"), "dt")
-    duration = positive(_get(data, "duration"), "duration")
-    if duration < dt:
-        raise invalid("duration", duration, f"shorter than dt = {dt!r}")
-    check_ticks(duration, dt)
+    name, dt, duration = _name_and_ticks(data, source)
 
     plant = sec["plant"]
     T = positive(_get(plant, "plant.T"), "plant.T")
@@ -559,14 +554,7 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
     x0 = _numbers(_get(init, "initial.x0_hat"), "initial.x0_hat")
     if len(x0) != 3:
         raise invalid("initial.x0_hat", x0, "must have 3 entries")
-    P0_raw = _get(init, "initial.P0")
-    if not isinstance(P0_raw, list | tuple) or len(P0_raw) != 3:
-        raise invalid("initial.P0", P0_raw, "must be a 3x3 matrix")
-    P0 = np.array([_numbers(r, f"initial.P0[{i}]") for i, r in enumerate(P0_raw)])
-    if P0.shape != (3, 3):
-        raise invalid("initial.P0", P0_raw, "must be a 3x3 matrix")
-    if not np.allclose(P0, P0.T) or np.min(np.linalg.eigvalsh(0.5 * (P0 + P0.T))) < -1e-12:
-        raise invalid("initial.P0", P0_raw, "covariance must be symmetric positive semi-definite")
+    P0 = _covariance(_get(init, "initial.P0"), "initial.P0", 3)
 
     cost = sec["cost"]
     terminal = _nonneg(_get(cost, "cost.terminal"), "cost.terminal")
@@ -598,35 +586,14 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
         if len(Cs) == 1
         else [f"j{i % len(Js) + 1}c{i // len(Js) + 1}" for i in range(len(grid))]
     )
-    ids = hyp.get("ids", default_ids)
-    if not isinstance(ids, list) or len(ids) != len(grid):
-        raise invalid("hypotheses.ids", ids, f"must list {len(grid)} ids")
-    for i, wid in enumerate(ids):
-        checks.identifier(wid, f"hypotheses.ids[{i}]")
-    if len(set(ids)) != len(ids):
-        raise invalid("hypotheses.ids", ids, "duplicate id")
+    ids = _hypothesis_ids(hyp, default_ids)
     hypotheses = tuple(Hypothesis(i, j, c) for i, (j, c) in zip(ids, grid, strict=True))
 
     floor, switch = _posterior(sec["posterior"], len(hypotheses))
 
-    truth_raw = _get(data, "truth")
-    if not isinstance(truth_raw, list) or not truth_raw:
-        raise invalid("truth", truth_raw, "must be a list of [[truth]] tables")
-    truth = []
-    for i, seg in enumerate(truth_raw):
-        where = f"truth[{i}]"
-        checks.table(seg, where, _TRUTH)
-        t_raw = seg.get("t_start", 0.0) if i == 0 else required(seg, "t_start", where)
-        t0 = _nonneg(t_raw, f"{where}.t_start")
-        if t0 >= duration:
-            raise invalid(f"{where}.t_start", t0, f"outside the run (duration {duration})")
-        truth.append(Segment(t0, positive(_get(seg, "truth[].J", where), f"{where}.J"),
-                             positive(seg.get("C", C), f"{where}.C")))
-    if truth[0].t_start != 0.0:
-        raise invalid("truth[0].t_start", truth[0].t_start, "must be 0")
-    for i in range(1, len(truth)):
-        if truth[i].t_start <= truth[i - 1].t_start:
-            raise invalid(f"truth[{i}].t_start", truth[i].t_start, "must increase")
+    truth = _truth(data, duration, _TRUTH, lambda seg, where, t0: Segment(
+        t0, positive(_get(seg, "truth[].J", where), f"{where}.J"),
+        positive(seg.get("C", C), f"{where}.C")))
 
     limit, wave, command = _command(sec["command"], duration)
 
@@ -644,12 +611,86 @@ def _from_dict(data: dict[str, Any], source: str) -> Scenario:
         name=name, dt=dt, duration=duration, T=T, C=C, gain=gain, J_nominal=J_nominal,
         Q=Q, R=R, x0_hat=(x0[0], x0[1], x0[2]),
         P0=tuple(tuple(float(v) for v in row) for row in P0),
-        hypotheses=hypotheses, truth=tuple(truth), command=command,
+        hypotheses=hypotheses, truth=truth, command=command,
         floor=floor, switch_probability=switch, terminal_weight=terminal,
         state_weight=state_w, control_weight=control_w, horizon=horizon,
         u_max=u_max, command_limit=limit, square_wave=wave, bank=bank,
         description=str(_get(data, "description")), source=source, model=model_family,
     )
+
+
+def _name_and_ticks(data: dict[str, Any], source: str) -> tuple[str, float, float]:
+    """The top-level ``name``, ``dt`` and ``duration`` (at least dt, at most
+    :data:`MAX_TICKS` ticks) of any model's file."""
+    name = str(data.get("name", Path(source).stem or "scenario"))
+    dt = checks.positive(_get(data, "dt"), "dt")
+    duration = checks.positive(_get(data, "duration"), "duration")
+    if duration < dt:
+        raise checks.invalid("duration", duration, f"shorter than dt = {dt!r}")
+    check_ticks(duration, dt)
+    return name, dt, duration
+
+
+def _matrix(v: Any, path: str, n: int) -> Array:
+    """An n × n matrix of numbers (a list of n rows of n)."""
+    if not isinstance(v, list | tuple) or len(v) != n:
+        raise checks.invalid(path, v, f"must be a {n}x{n} matrix")
+    M = np.array([_numbers(r, f"{path}[{i}]") for i, r in enumerate(v)])
+    if M.shape != (n, n):
+        raise checks.invalid(path, v, f"must be a {n}x{n} matrix")
+    return M
+
+
+def _psd(M: Array, path: str, v: Any, what: str = "") -> Array:
+    """``M`` when it is symmetric positive semi-definite (to 1e-12, the eigenvalues of its
+    symmetric part); ``what`` names the matrix in the error ("covariance")."""
+    if not np.allclose(M, M.T) or np.min(np.linalg.eigvalsh(0.5 * (M + M.T))) < -1e-12:
+        rule = "must be symmetric positive semi-definite"
+        raise checks.invalid(path, v, f"{what} {rule}" if what else rule)
+    return M
+
+
+def _covariance(v: Any, path: str, n: int) -> Array:
+    """An initial covariance: an n × n symmetric positive semi-definite matrix."""
+    return _psd(_matrix(v, path, n), path, v, "covariance")
+
+
+def _hypothesis_ids(hyp: dict[str, Any], default: list[str]) -> list[str]:
+    """``hypotheses.ids`` (else ``default``, one per hypothesis): one distinct id
+    (:func:`pac.core.checks.identifier`) per hypothesis."""
+    ids = hyp.get("ids", default)
+    if not isinstance(ids, list) or len(ids) != len(default):
+        raise checks.invalid("hypotheses.ids", ids, f"must list {len(default)} ids")
+    for i, wid in enumerate(ids):
+        checks.identifier(wid, f"hypotheses.ids[{i}]")
+    if len(set(ids)) != len(ids):
+        raise checks.invalid("hypotheses.ids", ids, "duplicate id")
+    return ids
+
+
+def _truth(data: dict[str, Any], duration: float, keys: Collection[str],
+           segment: Callable[[dict[str, Any], str, float], Segment]) -> tuple[Segment, ...]:
+    """The ``[[truth]]`` tables of any model's file: each with keys among ``keys``, the first
+    starting at 0, the starts increasing and inside the run; ``segment(table, where,
+    t_start)`` reads a table's parameters (``where``: ``truth[i]``, for its errors)."""
+    truth_raw = _get(data, "truth")
+    if not isinstance(truth_raw, list) or not truth_raw:
+        raise checks.invalid("truth", truth_raw, "must be a list of [[truth]] tables")
+    truth = []
+    for i, seg in enumerate(truth_raw):
+        where = f"truth[{i}]"
+        checks.table(seg, where, keys)
+        t_raw = seg.get("t_start", 0.0) if i == 0 else checks.required(seg, "t_start", where)
+        t0 = _nonneg(t_raw, f"{where}.t_start")
+        if t0 >= duration:
+            raise checks.invalid(f"{where}.t_start", t0, f"outside the run (duration {duration})")
+        truth.append(segment(seg, where, t0))
+    if truth[0].t_start != 0.0:
+        raise checks.invalid("truth[0].t_start", truth[0].t_start, "must be 0")
+    for i in range(1, len(truth)):
+        if truth[i].t_start <= truth[i - 1].t_start:
+            raise checks.invalid(f"truth[{i}].t_start", truth[i].t_start, "must increase")
+    return tuple(truth)
 
 
 def _posterior(post: dict[str, Any], H: int) -> tuple[float, float]:

@@ -329,6 +329,8 @@ def _scenario(tmp_path: Path, factory: str = "models.py:motor", truth: str = "J 
     ("models.py:motor", "J = 0.01", r"missing field 'truth\[0\].b'"),
     ("models.py:motor", "J = 0.01\nb = 0.1\nc = 1.0",
      r"unknown key 'truth\[0\].c' \(allowed: J, b, t_start\)"),
+    ("models.py:motor", "t_start = 0.5\nJ = 0.01\nb = 0.1",
+     r"'truth\[0\].t_start' = 0.5: must be 0"),
     ("models.py:unobservable", "J = 0.01\nb = 0.1",
      r"hypothesis 'h1' \{'J': 0.01, 'b': 0.1\}: not observable from y = Hx"),
     ("models.py:uncontrollable", "J = 0.01\nb = 0.1",
