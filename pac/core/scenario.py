@@ -39,36 +39,40 @@ class ScenarioError(ValueError):
     """A scenario file is malformed; the message names the field and the offending value."""
 
 
+class _Theta:
+    """Values ``theta`` of the model's parameters (:attr:`ModelFamily.parameters`, in that
+    order). For the paper's model θ is (J, C), filled in from ``J`` and ``C`` when ``theta``
+    is not given; another model's has NaN J and C and gives ``theta``."""
+
+    J: float
+    C: float
+    theta: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if not self.theta:
+            object.__setattr__(self, "theta", (self.J, self.C))
+
+
 @dataclass(frozen=True)
-class Hypothesis:
-    """One partition θ_i of the parameter space: the values ``theta`` of the model's
-    parameters (:attr:`ModelFamily.parameters`, in that order). For the paper's model θ is
-    (J, C) and ``Hypothesis(id, J, C)`` fills it; another model's hypothesis has NaN J and C
-    (``Hypothesis(id, theta=(...))``)."""
+class Hypothesis(_Theta):
+    """One partition θ_i of the parameter space: ``Hypothesis(id, J, C)`` for the paper's
+    model, ``Hypothesis(id, theta=(...))`` for another (:class:`_Theta`)."""
 
     id: str
     J: float = math.nan
     C: float = math.nan
     theta: tuple[float, ...] = ()
 
-    def __post_init__(self) -> None:
-        if not self.theta:
-            object.__setattr__(self, "theta", (self.J, self.C))
-
 
 @dataclass(frozen=True)
-class Segment:
-    """A stretch of constant true parameters ``theta`` (J, C for the paper's model; see
-    :class:`Hypothesis`) starting at ``t_start`` seconds."""
+class Segment(_Theta):
+    """A stretch of constant true parameters θ (:class:`_Theta`) starting at ``t_start``
+    seconds."""
 
     t_start: float
     J: float = math.nan
     C: float = math.nan
     theta: tuple[float, ...] = ()
-
-    def __post_init__(self) -> None:
-        if not self.theta:
-            object.__setattr__(self, "theta", (self.J, self.C))
 
 
 #: The paper's model family's factory (:func:`pac.core.vehicles.auv_heading`).
