@@ -27,10 +27,8 @@ docs/protocol.md.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import io
 import math
 import os
 import queue
@@ -44,10 +42,10 @@ from typing import Any, Final
 
 import msgpack
 import numpy as np
+from pki import issue_certs
 
 from pac import wire
 from pac.bus import BusError, Handle, ZenohBus, free_tcp_port, peer_config, security
-from pac.cli import certs as certs_command
 from pac.core import scenario
 from pac.core.scenario import Scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
@@ -76,21 +74,6 @@ def attacker_bus(endpoint: str, certs: Path | None = None,
         assert identity is not None
         cfg = security.secure(cfg, certs, identity)
     return ZenohBus(cfg)
-
-
-def issue_certs(out: Path, fusion_ids: Sequence[str], scenario_name: str = "sim1") -> Path:
-    """``pac certs --out OUT --scenario NAME --fusion A,B,...``: the run's certificates (a
-    moving bank's: one per slot, ``worker-s<i>``)."""
-    import argparse
-    p = argparse.ArgumentParser(prog="pac certs")
-    certs_command.add_arguments(p)
-    args = p.parse_args(["--out", str(out), "--scenario", scenario_name,
-                         "--fusion", ",".join(fusion_ids)])
-    with contextlib.redirect_stdout(io.StringIO()) as said:  # it lists what it wrote
-        code = certs_command.run(args)
-    if code != 0:
-        raise RuntimeError(f"pac certs --out {out} failed: {said.getvalue()[-500:]}")
-    return out
 
 
 def pack(m: dict[str, Any]) -> bytes:

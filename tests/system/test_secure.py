@@ -11,7 +11,6 @@ the table in pac/bus/security.py's docstring; the TLS alert codes are RFC 8446 Â
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import signal
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pki import issue_certs
 
 from pac import wire
 from pac.bus import (
@@ -38,7 +38,6 @@ from pac.bus import (
     peer_config,
     security,
 )
-from pac.cli import certs as certs_command
 from pac.core import scenario
 from pac.deploy.run import DistributedRun, RunConfig
 from pac.engine.simulate import simulate
@@ -60,16 +59,10 @@ class Pki:
     stranger: Path  # signed by the mesh's CA, common name "mallory" (not an identity)
 
 
-def certs_args(*argv: str) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="pac certs")
-    certs_command.add_arguments(p)
-    return p.parse_args(list(argv))
-
-
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
     root = tmp_path_factory.mktemp("pki")
-    assert certs_command.run(certs_args("--out", str(root / "mesh"), "--scenario", "sim1")) == 0
+    issue_certs(root / "mesh")
     security.issue(root / "foreign", [security.PLANT, security.OBSERVER])
     stranger = root / "stranger"
     stranger.mkdir()

@@ -10,7 +10,6 @@ example is deploy/secure/observer.json5.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 from dataclasses import replace
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from pki import certs_args, issue_certs
 
 from pac import runtime, wire
 from pac.bus import BusConfig, security
@@ -35,18 +35,10 @@ SECURE_EXAMPLES = REPO / "deploy" / "secure"
 V = wire.DEFAULT_VEHICLE
 
 
-def certs_args(*argv: str) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="pac certs")
-    certs_command.add_arguments(p)
-    return p.parse_args(list(argv))
-
-
 @pytest.fixture(scope="module")
 def mesh(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``pac certs`` output for sim1's workers and fusion a, b."""
-    root = tmp_path_factory.mktemp("pki") / "mesh"
-    assert certs_command.run(certs_args("--out", str(root), "--scenario", "sim1")) == 0
-    return root
+    return issue_certs(tmp_path_factory.mktemp("pki") / "mesh")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -6,7 +6,6 @@ issues (pac/cli/certs.py)."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import queue
 import threading
@@ -14,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from pki import certs_args
 
 from pac import wire
 from pac.bus import BusConfig, MemoryBus, MemoryNetwork, security
@@ -58,14 +58,10 @@ def test_a_slot_certificate_may_publish_only_its_slot_s_keys_and_token() -> None
 
 
 def test_certs_of_a_moving_bank_are_one_per_slot(tmp_path: Path) -> None:
-    p = argparse.ArgumentParser()
-    certs_command.add_arguments(p)
-    idents, _ = certs_command.identities(p.parse_args(["--out", str(tmp_path),
-                                                       "--scenario", "sim3"]))
+    idents, _ = certs_command.identities(certs_args("--out", str(tmp_path), "--scenario", "sim3"))
     assert idents == ["plant", "fusion-a", "fusion-b", "worker-s0", "worker-s1", "worker-s2",
                       "worker-s3", "observer"]
-    idents, _ = certs_command.identities(p.parse_args(["--out", str(tmp_path),
-                                                       "--scenario", "sim1"]))
+    idents, _ = certs_command.identities(certs_args("--out", str(tmp_path), "--scenario", "sim1"))
     assert "worker-j1" in idents and "worker-s0" not in idents  # a fixed bank: per id
 
 
