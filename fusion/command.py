@@ -5,7 +5,6 @@ replicas' commands here, ``pac fusion`` parses them."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from pac import runtime
 from pac.fusion.service import LOCKSTEP_REPORTS_DEADLINE, FusionConfig
@@ -25,9 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the plant runs in real time, X times faster than dt: a tick still "
                         "open when a newer measurement is in is closed at once (fusion never "
                         "falls behind). Default: lockstep (ticks wait for their reports)")
-    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
-                   help="at exit, write the refusals by reason (every input, and the plant's "
-                        "measurements) to this JSON file (pac run's summary)")
+    runtime.add_stats_argument(p)
     runtime.add_loop_arguments(p)
 
 
@@ -44,10 +41,7 @@ def config(args: argparse.Namespace) -> FusionConfig:
 
 def argv(cfg: FusionConfig) -> list[str]:
     """``fusion --id FID SCENARIO ...``: what :func:`config` reads back as ``cfg``."""
-    if cfg.state_queries_per_s != FusionConfig.state_queries_per_s:
-        raise ValueError(f"FusionConfig.state_queries_per_s = {cfg.state_queries_per_s!r}: a "
-                         f"replica's command line has no option for it (default "
-                         f"{FusionConfig.state_queries_per_s:g})")
+    runtime.check_no_option(cfg, "state_queries_per_s", "a replica's command line")
     opts = [] if cfg.deadline is None else ["--deadline", repr(cfg.deadline)]
     if cfg.startup_wait != FusionConfig.startup_wait:
         opts += ["--startup-wait", repr(cfg.startup_wait)]

@@ -92,6 +92,22 @@ def write_stats(path: Path | None, rejected: wire.RejectCounter,
                                          path, exc)
 
 
+def add_stats_argument(p: argparse.ArgumentParser) -> None:
+    """``--stats FILE``: where :func:`write_stats` writes the service's refusals."""
+    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
+                   help="at exit, write the refusals by reason (every input, and the plant's "
+                        "measurements) to this JSON file (pac run's summary)")
+
+
+def check_no_option(cfg: object, name: str, command_line: str) -> None:
+    """ValueError when the field ``name`` of a role's config, which the role's
+    ``command_line`` has no option for, is not its default: the child would not get it."""
+    value, default = getattr(cfg, name), getattr(type(cfg), name)
+    if value != default:
+        raise ValueError(f"{type(cfg).__name__}.{name} = {value!r}: {command_line} has no "
+                         f"option for it (default {default:g})")
+
+
 @dataclass(frozen=True)
 class RouterConfig:
     """A ``pac router``: zenoh's router mode on ``bus``; with ``secure`` in the security

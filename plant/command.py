@@ -51,10 +51,7 @@ def config(args: argparse.Namespace) -> PlantConfig:
 
 def argv(cfg: PlantConfig) -> list[str]:
     """``plant SCENARIO ...``: the command line :func:`config` reads back as ``cfg``."""
-    if cfg.commands_per_s != PlantConfig.commands_per_s:
-        raise ValueError(f"PlantConfig.commands_per_s = {cfg.commands_per_s!r}: the plant's "
-                         f"command line has no option for it (default "
-                         f"{PlantConfig.commands_per_s:g})")
+    runtime.check_no_option(cfg, "commands_per_s", "the plant's command line")
     opts = ["--seed", str(cfg.seed)]
     opts += ["--lockstep"] if cfg.speed is None else ["--speed", repr(cfg.speed)]
     opts += [] if cfg.deadline is None else ["--deadline", repr(cfg.deadline)]

@@ -6,7 +6,6 @@ build workers' commands here, ``pac worker`` parses them."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from pac import runtime
 from pac.workers.service import WorkerConfig, parse_join_tick, parse_theta, theta_text
@@ -30,9 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a moving bank in the security profile: the slot this worker holds "
                         "(its keys and its certificate worker-s<INDEX>; a newcomer: the "
                         "retired worker's)")
-    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
-                   help="at exit, write the refusals by reason (every input, and the plant's "
-                        "measurements) to this JSON file (pac run's summary)")
+    runtime.add_stats_argument(p)
     runtime.add_loop_arguments(p)
 
 
@@ -57,10 +54,7 @@ def config(args: argparse.Namespace) -> WorkerConfig:
 def argv(cfg: WorkerConfig) -> list[str]:
     """``worker --id WID SCENARIO ...`` (``--spare`` for a spare): what :func:`config` reads
     back as ``cfg``."""
-    if cfg.handoff_timeout != WorkerConfig.handoff_timeout:
-        raise ValueError(f"WorkerConfig.handoff_timeout = {cfg.handoff_timeout!r}: a worker's "
-                         f"command line has no option for it (default "
-                         f"{WorkerConfig.handoff_timeout:g})")
+    runtime.check_no_option(cfg, "handoff_timeout", "a worker's command line")
     who = ["--spare"] if cfg.wid is None else ["--id", cfg.wid]
     if cfg.theta is not None:
         who += ["--theta", theta_text(cfg.theta)]
