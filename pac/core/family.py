@@ -25,6 +25,7 @@ from pac.core.moving import BankRule
 from pac.core.scenario import (
     _TABLES,
     DEFAULT_SUBSTEPS,
+    MAX_SUBSTEPS,
     Q_MAX,
     R_MAX,
     R_MIN,
@@ -108,7 +109,7 @@ def with_truth(fam: ModelFamily, spec: Any, substeps: Any, extra: Mapping[str, A
     """``fam`` with the nonlinear truth ``[plant] truth`` (checked to resolve), its RK4
     ``substeps`` per tick and the other ``[plant]`` keys it reads."""
     spec = checks.string(spec, "plant.truth")
-    steps = checks.integer(substeps, "plant.substeps", ge=1, le=10_000)
+    steps = checks.integer(substeps, "plant.substeps", ge=1, le=MAX_SUBSTEPS)
     base = _base(source, spec)
     with checks.reported_as(ScenarioError):
         try:

@@ -14,10 +14,6 @@ from pac.core import Array
 
 BoolArray = NDArray[np.bool_]
 
-#: Default probability floor ε of docs/architecture.md §4 (0 disables it).
-DEFAULT_FLOOR = 1e-3
-
-
 def uniform_log_prior(n: int, batch: tuple[int, ...] = ()) -> Array:
     """log p_i(−1) = −ln n for every hypothesis."""
     return np.full((*batch, n), -np.log(n))
@@ -88,7 +84,7 @@ def posterior_update(
     logp_prev: Array,
     loglik: Array,
     *,
-    floor: float = DEFAULT_FLOOR,
+    floor: float,
     switch_probability: float = 0.0,
     alive: BoolArray | None = None,
     held: BoolArray | None = None,

@@ -77,6 +77,10 @@ class Segment(_Theta):
 
 #: The paper's model family's factory (:func:`pac.core.vehicles.auv_heading`).
 PAPER_FACTORY: Final = "auv-heading"
+#: RK4 steps per tick of a nonlinear truth when the file gives none.
+DEFAULT_SUBSTEPS: Final = 10
+#: The largest ``plant.substeps``: each step calls the truth's dxdt four times per run and tick.
+MAX_SUBSTEPS: Final = 10_000
 
 
 @dataclass(frozen=True)
@@ -92,12 +96,12 @@ class ModelFamily:
 
     factory: str = PAPER_FACTORY
     parameters: tuple[str, ...] = ("J", "C")
-    parameter_units: tuple[str, ...] = ("lb·ft²", "lb·ft²/s")
+    parameter_units: tuple[str, ...] = (UNITS["J"], UNITS["C"])
     plant: tuple[tuple[str, Any], ...] = ()
     base: str = ""
     truth: str | None = None
     truth_base: str = ""
-    substeps: int = 10
+    substeps: int = DEFAULT_SUBSTEPS
     nominal: tuple[float, ...] = ()
     states: tuple[str, ...] = ("heading", "rate", "acceleration")
     state_units: tuple[str, ...] = ("deg", "deg/s", "deg/s²")
@@ -160,17 +164,17 @@ class Scenario:
     hypotheses: tuple[Hypothesis, ...]
     truth: tuple[Segment, ...]
     command: tuple[tuple[float, float], ...]
-    floor: float = 1e-3
-    switch_probability: float = 0.0
-    terminal_weight: Weight = 50.0
-    state_weight: Weight = 1.0
-    control_weight: float = 1.0
-    horizon: str = "finite"
-    u_max: float | None = None
-    command_limit: float = 180.0
+    floor: float
+    switch_probability: float
+    terminal_weight: Weight
+    state_weight: Weight
+    control_weight: float
+    horizon: str
+    u_max: float | None
+    command_limit: float
+    description: str
     square_wave: tuple[float, float] | None = None
     bank: BankRule = field(default_factory=BankRule)
-    description: str = ""
     source: str = field(default="", compare=False)
     model: ModelFamily = field(default_factory=ModelFamily)
     #: Q as a q × q matrix over the noise channels (None: the scalar ``Q``)
@@ -289,7 +293,21 @@ class Field:
         return "required" if self.default is REQUIRED else toml_value(self.default)
 
 
+#: At most this many ticks in a run (a day at dt = 0.1 s): every tick costs memory in the
+#: engine and the LQ gains (docs/scenarios.md, "Bounds").
+MAX_TICKS: Final = 1_000_000
+#: The noise variances' ranges: Q and R far beyond these overflow the filters' covariances
+#: and the eq. (4) cost (a heading noise of 100° or more measures nothing).
+Q_MAX: Final = 1e4
+R_MIN: Final = 1e-9
+R_MAX: Final = 1e4
+
+
 _LIST = "a non-empty list of numbers "
+#: The paper's fixed bank: the ``[bank]`` defaults are :class:`pac.core.moving.BankRule`'s.
+_FIXED_BANK: Final = BankRule()
+#: A moving bank's limits default to this factor either side of the nominal J and C.
+_LIMIT_FACTOR: Final = 10
 
 #: Every field of a scenario file, in the order of a file; the defaults are the paper's
 #: (§II, §IV), or sim1's where the paper leaves a value open (docs/model-assumptions.md).
@@ -298,7 +316,8 @@ FIELDS: Final = (
           "the file's name without .toml"),
     Field("description", "", "", "text", "one line on what the scenario is"),
     Field("dt", "s", 0.1, "> 0", "sampling interval: one tick (paper §IV)"),
-    Field("duration", "s", 60.0, ">= dt; at most 1 000 000 ticks (duration / dt)",
+    Field("duration", "s", 60.0, f">= dt; at most {MAX_TICKS:_} ticks (duration / dt)"
+          .replace("_", " "),
           "length of the run: duration / dt ticks (sim1's: time to identify J and track)"),
     Field("model.factory", "", PAPER_FACTORY,
           "a built-in (auv-heading, remus-pitch), 'file.py:function' (relative to the "
@@ -322,11 +341,11 @@ FIELDS: Final = (
           "a nonlinear truth dxdt(x, u, theta, plant) the engine integrates instead of the "
           "linear model (docs/models.md); other [plant] keys go to it",
           "none: the linear model is the truth"),
-    Field("plant.substeps", "", None, "an integer >= 1",
-          "RK4 steps per tick of the nonlinear truth", "10"),
-    Field("noise.Q", "(deg/s²)²", 0.25, ">= 0 and <= 1e4",
+    Field("plant.substeps", "", None, f"an integer >= 1 and <= {MAX_SUBSTEPS}",
+          "RK4 steps per tick of the nonlinear truth", str(DEFAULT_SUBSTEPS)),
+    Field("noise.Q", "(deg/s²)²", 0.25, f">= 0 and <= {Q_MAX:g}",
           "variance of the plant noise w(k), on the angular-acceleration state (paper §IV)"),
-    Field("noise.R", "deg²", 0.1, ">= 1e-9 and <= 1e4",
+    Field("noise.R", "deg²", 0.1, f">= {R_MIN:g} and <= {R_MAX:g}",
           "variance of the heading measurement noise v(k) (paper §IV)"),
     Field("initial.x0_hat", "deg, deg/s, deg/s²", (0.0, 0.0, 0.0), "3 numbers",
           "mean of the initial state [heading, rate, acceleration]: x(0) ~ N(x0_hat, P0)"),
@@ -376,30 +395,30 @@ FIELDS: Final = (
           "the square wave of amplitude and switch_every"),
     Field("command.limit", "deg", 180.0, "> 0",
           "every heading command, scheduled or an operator's, within ±limit"),
-    Field("bank.moving", "", False, "true or false",
+    Field("bank.moving", "", _FIXED_BANK.moving, "true or false",
           "a bank that moves: hypotheses added and retired as the posterior moves "
           "(docs/moving-bank.md); false keeps the paper's fixed bank"),
-    Field("bank.threshold", "", 0.9, "> 0 and < 1",
+    Field("bank.threshold", "", _FIXED_BANK.threshold, "> 0 and < 1",
           "posterior of the leading hypothesis that starts its streak"),
-    Field("bank.dwell", "s", 2.0, ">= dt",
+    Field("bank.dwell", "s", _FIXED_BANK.dwell, ">= dt",
           "how long the leader must hold the threshold before the rule decides"),
-    Field("bank.step_J", "", 1.5, "> 1",
+    Field("bank.step_J", "", _FIXED_BANK.step_J, "> 1",
           "geometric step in J beyond an edge hypothesis: J·step_J or J/step_J"),
-    Field("bank.step_C", "", 1.5, "> 1",
+    Field("bank.step_C", "", _FIXED_BANK.step_C, "> 1",
           "geometric step in C beyond an edge hypothesis (a grid with several C values)"),
     Field("bank.J_min", "lb·ft²", None, "> 0 and <= every hypothesis J",
           "no hypothesis below it",
-          "plant.J_nominal / 10, or the smallest hypothesis J if lower"),
+          f"plant.J_nominal / {_LIMIT_FACTOR}, or the smallest hypothesis J if lower"),
     Field("bank.J_max", "lb·ft²", None, ">= every hypothesis J", "no hypothesis above it",
-          "10 · plant.J_nominal, or the largest hypothesis J if higher"),
+          f"{_LIMIT_FACTOR} · plant.J_nominal, or the largest hypothesis J if higher"),
     Field("bank.C_min", "lb·ft²/s", None, "> 0 and <= every hypothesis C",
           "no hypothesis below it",
-          "plant.C / 10, or the smallest hypothesis C if lower"),
+          f"plant.C / {_LIMIT_FACTOR}, or the smallest hypothesis C if lower"),
     Field("bank.C_max", "lb·ft²/s", None, ">= every hypothesis C", "no hypothesis above it",
-          "10 · plant.C, or the largest hypothesis C if higher"),
-    Field("bank.refine", "", False, "true or false",
+          f"{_LIMIT_FACTOR} · plant.C, or the largest hypothesis C if higher"),
+    Field("bank.refine", "", _FIXED_BANK.refine, "true or false",
           "an interior leader gets a hypothesis halfway to its more probable J neighbour"),
-    Field("bank.refine_min_step", "", 1.05, "> 1",
+    Field("bank.refine_min_step", "", _FIXED_BANK.refine_min_step, "> 1",
           "refining stops once the leader and that neighbour are closer than this ratio"),
 )
 
@@ -409,8 +428,6 @@ _TABLES: Final = {t: {f.key for f in FIELDS if f.table == t}
                   for t in dict.fromkeys(f.table for f in FIELDS) if t}
 #: The keys of another model family's [model] table (docs/models.md).
 _MODEL_KEYS: Final = {"factory", "parameters", "nominal"}
-#: RK4 steps per tick of a nonlinear truth when the file gives none.
-DEFAULT_SUBSTEPS: Final = 10
 _TOP: Final = {f.key for f in FIELDS if not f.table} | set(_TABLES)
 _TRUTH: Final = _TABLES.pop("truth")
 
@@ -484,16 +501,6 @@ def _numbers(v: Any, path: str) -> list[float]:
 
 def _nonneg(v: Any, path: str) -> float:
     return checks.number(v, path, ge=0.0)
-
-
-#: At most this many ticks in a run (a day at dt = 0.1 s): every tick costs memory in the
-#: engine and the LQ gains (docs/scenarios.md, "Bounds").
-MAX_TICKS: Final = 1_000_000
-#: The noise variances' ranges: Q and R far beyond these overflow the filters' covariances
-#: and the eq. (4) cost (a heading noise of 100° or more measures nothing).
-Q_MAX: Final = 1e4
-R_MIN: Final = 1e-9
-R_MAX: Final = 1e4
 
 
 def check_ticks(duration: float, dt: float) -> int:
@@ -759,10 +766,10 @@ def _bank(t: dict[str, Any], dt: float, J_nominal: float, C: float,
     step_C = number(_get(t, "bank.step_C"), "bank.step_C", gt=1.0)
     Js, Cs = [h.J for h in hypotheses], [h.C for h in hypotheses]
     limits = {
-        "J_min": positive(t.get("J_min", min(J_nominal / 10, *Js)), "bank.J_min"),
-        "J_max": positive(t.get("J_max", max(10 * J_nominal, *Js)), "bank.J_max"),
-        "C_min": positive(t.get("C_min", min(C / 10, *Cs)), "bank.C_min"),
-        "C_max": positive(t.get("C_max", max(10 * C, *Cs)), "bank.C_max"),
+        "J_min": positive(t.get("J_min", min(J_nominal / _LIMIT_FACTOR, *Js)), "bank.J_min"),
+        "J_max": positive(t.get("J_max", max(_LIMIT_FACTOR * J_nominal, *Js)), "bank.J_max"),
+        "C_min": positive(t.get("C_min", min(C / _LIMIT_FACTOR, *Cs)), "bank.C_min"),
+        "C_max": positive(t.get("C_max", max(_LIMIT_FACTOR * C, *Cs)), "bank.C_max"),
     }
     for axis in ("J", "C"):
         values = [getattr(h, axis) for h in hypotheses]
