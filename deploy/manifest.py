@@ -91,7 +91,7 @@ from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 from pac.deploy.supervisor import ProcessSpec
 from pac.fusion import command as fusion_command
-from pac.fusion.service import FusionConfig
+from pac.fusion.service import FusionConfig, deadline_error
 from pac.plant import command as plant_command
 from pac.plant.service import PlantConfig
 from pac.runtime import LoopRef, RouterConfig
@@ -360,12 +360,10 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
     if section.duration is not None:
         sc = sc.with_duration(section.duration)
     hyp_ids = sc.hypothesis_ids
-    period = sc.dt / section.speed
-    if section.mode == "realtime" and section.deadline is not None \
-            and section.deadline >= period:
-        raise checks.invalid("scenario.deadline", section.deadline, f"in realtime mode fusion's "
-                             f"deadline must be below the tick period dt / speed = {sc.dt:g} / "
-                             f"{section.speed:g} = {period:g} s")
+    why = deadline_error(
+        section.deadline, sc.dt, None if section.mode == "lockstep" else section.speed)
+    if why is not None:
+        raise checks.invalid("scenario.deadline", section.deadline, why)
 
     hosts_table = data.get("hosts")
     if not isinstance(hosts_table, dict) or not hosts_table:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 from pac import runtime
-from pac.fusion.service import LOCKSTEP_REPORTS_DEADLINE, FusionConfig
+from pac.fusion.service import LOCKSTEP_REPORTS_DEADLINE, FusionConfig, deadline_error
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,10 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def config(args: argparse.Namespace) -> FusionConfig:
     """ValueError for a real-time deadline at or above the tick period dt / speed."""
     loop = runtime.loop_ref(args)
-    dt = loop.scenario.dt
-    if args.speed is not None and args.deadline is not None and args.deadline >= dt / args.speed:
-        raise ValueError(f"--deadline {args.deadline:g}: in real time it must be below the tick "
-                         f"period dt / speed = {dt:g} / {args.speed:g} = {dt / args.speed:g} s")
+    why = deadline_error(args.deadline, loop.scenario.dt, args.speed)
+    if why is not None:
+        raise ValueError(f"--deadline {args.deadline:g}: {why}")
     return FusionConfig(loop=loop, fid=args.fid, deadline=args.deadline,
                         startup_wait=args.startup_wait, speed=args.speed, stats=args.stats)
 

@@ -107,6 +107,16 @@ def default_deadline(period: float | None) -> float:
     return LOCKSTEP_REPORTS_DEADLINE if period is None else 0.5 * period
 
 
+def deadline_error(deadline: float | None, dt: float, speed: float | None) -> str | None:
+    """Why fusion's ``deadline`` [s] is refused, or None: in real time (``speed`` given) it must
+    be below the tick period dt / speed, since a replica that may take a period or more per
+    tick falls behind the plant after a burst (docs/deploy.md §5). Lockstep has no period."""
+    if speed is None or deadline is None or deadline < dt / speed:
+        return None
+    return (f"in real time it must be below the tick period dt / speed = {dt:g} / {speed:g} = "
+            f"{dt / speed:g} s")
+
+
 @dataclass(frozen=True)
 class FusionConfig:
     loop: LoopRef

@@ -331,7 +331,7 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
      r"'scenario\.speed' = 2\.0: only for mode"),
     ("bad deadline", {"scenario": {"deadline": "soon"}}, r"'scenario\.deadline' = 'soon'"),
     ("deadline at the tick", {"scenario": {"speed": 4, "deadline": 0.025}},
-     r"'scenario\.deadline' = 0\.025: in realtime mode fusion's deadline must be below the tick "
+     r"'scenario\.deadline' = 0\.025: in real time it must be below the tick "
      r"period dt / speed = 0\.1 / 4 = 0\.025 s"),
     ("deadline above the tick", {"scenario": {"deadline": 0.5}},
      r"'scenario\.deadline' = 0\.5: .* = 0\.1 s"),
