@@ -175,7 +175,7 @@ class ScenarioSection:
     seed: int = 0
     vehicle: str = wire.DEFAULT_VEHICLE
     mode: str = "realtime"
-    speed: float = 1.0
+    speed: float = runtime.DEFAULT_SPEED
     deadline: float | None = None   # fusion's (None: the fusion service's default)
     duration: float | None = None
     out: Path | None = None         # the plant's run directory (lockstep only)
@@ -461,7 +461,7 @@ def _scenario_section(table: Any, base: Path) -> ScenarioSection:
     return ScenarioSection(
         name=name, run_id=run_id, seed=checks.integer(t.get("seed", 0), "scenario.seed", ge=0),
         vehicle=checks.identifier(t.get("vehicle", wire.DEFAULT_VEHICLE), "scenario.vehicle"),
-        mode=mode, speed=checks.positive(t.get("speed", 1.0), "scenario.speed"),
+        mode=mode, speed=checks.positive(t.get("speed", runtime.DEFAULT_SPEED), "scenario.speed"),
         deadline=checks.positive(t["deadline"], "scenario.deadline") if "deadline" in t else None,
         duration=checks.positive(t["duration"], "scenario.duration") if "duration" in t else None,
         out=out)

@@ -14,16 +14,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, dest="fid", metavar="FID", help="replica id, e.g. a")
     p.add_argument("--deadline", type=runtime.positive_float, default=None, metavar="SECONDS",
                    help=f"wait for the live workers' reports of a tick at most this long "
-                        f"(default: {LOCKSTEP_REPORTS_DEADLINE:g} s lockstep, half of dt / speed "
-                        f"with --speed; with --speed it must be below dt / speed)")
+                        f"(default: half of dt / speed in real time, below which it must be; "
+                        f"{LOCKSTEP_REPORTS_DEADLINE:g} s with --lockstep)")
     p.add_argument("--startup-wait", type=runtime.positive_float,
                    default=FusionConfig.startup_wait, metavar="SECONDS",
                    help="wait this long to see every worker before announcing (default "
                         "%(default)g)")
-    p.add_argument("--speed", type=runtime.positive_float, default=None, metavar="X",
-                   help="the plant runs in real time, X times faster than dt: a tick still "
-                        "open when a newer measurement is in is closed at once (fusion never "
-                        "falls behind). Default: lockstep (ticks wait for their reports)")
+    runtime.add_pace_arguments(
+        p, lockstep_help="the plant runs in lockstep: a tick waits for its reports until the "
+                         "deadline",
+        speed_help="the plant runs in real time, X times faster than dt: a tick still open "
+                   "when a newer measurement is in is closed at once (fusion never falls "
+                   "behind)")
     runtime.add_stats_argument(p)
     runtime.add_loop_arguments(p)
 
@@ -31,11 +33,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def config(args: argparse.Namespace) -> FusionConfig:
     """ValueError for a real-time deadline at or above the tick period dt / speed."""
     loop = runtime.loop_ref(args)
-    why = deadline_error(args.deadline, loop.scenario.dt, args.speed)
+    speed = runtime.pace(args)
+    why = deadline_error(args.deadline, loop.scenario.dt, speed)
     if why is not None:
         raise ValueError(f"--deadline {args.deadline:g}: {why}")
     return FusionConfig(loop=loop, fid=args.fid, deadline=args.deadline,
-                        startup_wait=args.startup_wait, speed=args.speed, stats=args.stats)
+                        startup_wait=args.startup_wait, speed=speed, stats=args.stats)
 
 
 def argv(cfg: FusionConfig) -> list[str]:
@@ -44,6 +47,6 @@ def argv(cfg: FusionConfig) -> list[str]:
     opts = [] if cfg.deadline is None else ["--deadline", repr(cfg.deadline)]
     if cfg.startup_wait != FusionConfig.startup_wait:
         opts += ["--startup-wait", repr(cfg.startup_wait)]
-    opts += [] if cfg.speed is None else ["--speed", repr(cfg.speed)]
+    opts += runtime.pace_argv(cfg.speed)
     opts += [] if cfg.stats is None else ["--stats", str(cfg.stats)]
     return ["fusion", "--id", cfg.fid, *runtime.loop_argv(cfg.loop, opts)]

@@ -92,6 +92,33 @@ def write_stats(path: Path | None, rejected: wire.RejectCounter,
                                          path, exc)
 
 
+#: The loop's pace when a command line gives none: real time at 1 × dt, for the plant and the
+#: fusion replicas alike, as ``pac run`` and launch manifests (docs/deploy.md §1).
+DEFAULT_SPEED = 1.0
+
+
+def add_pace_arguments(p: argparse.ArgumentParser, lockstep_help: str, speed_help: str,
+                       default: float = DEFAULT_SPEED) -> None:
+    """``--lockstep`` or ``--speed X`` (``default``: :data:`DEFAULT_SPEED`), which :func:`pace`
+    reads: the loop's pace, in the same options for every command that sets or follows it
+    (``pac plant``, ``pac fusion``, ``pac run``), each with its own help."""
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true", help=lockstep_help)
+    mode.add_argument("--speed", type=positive_float, default=default, metavar="X",
+                      help=f"{speed_help} (default %(default)s)")
+
+
+def pace(args: argparse.Namespace) -> float | None:
+    """The speed :func:`add_pace_arguments` parsed: None in lockstep."""
+    speed: float | None = None if args.lockstep else args.speed
+    return speed
+
+
+def pace_argv(speed: float | None) -> list[str]:
+    """What :func:`pace` reads back as ``speed``."""
+    return ["--lockstep"] if speed is None else ["--speed", repr(speed)]
+
+
 def add_stats_argument(p: argparse.ArgumentParser) -> None:
     """``--stats FILE``: where :func:`write_stats` writes the service's refusals."""
     p.add_argument("--stats", type=Path, default=None, metavar="FILE",

@@ -14,11 +14,9 @@ from pac.plant.service import LOCKSTEP_CONTROL_DEADLINE, REALTIME_DEADLINE_TICKS
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=PlantConfig.seed,
                    help="noise seed (run 0 of pac simulate)")
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", action="store_true",
-                      help="publish z(k+1) as soon as u(k) is in (deterministic)")
-    mode.add_argument("--speed", type=runtime.positive_float, default=1.0,
-                      help="real time, X times faster than dt (default %(default)s)")
+    runtime.add_pace_arguments(
+        p, lockstep_help="publish z(k+1) as soon as u(k) is in (deterministic)",
+        speed_help="real time, X times faster than dt")
     p.add_argument("--deadline", type=runtime.positive_float, default=None, metavar="SECONDS",
                    help=f"wait for u(k) at most this long (default: "
                         f"{LOCKSTEP_CONTROL_DEADLINE:g} s lockstep, {REALTIME_DEADLINE_TICKS:g} "
@@ -43,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def config(args: argparse.Namespace) -> PlantConfig:
     return PlantConfig(
-        loop=runtime.loop_ref(args), seed=args.seed, speed=None if args.lockstep else args.speed,
+        loop=runtime.loop_ref(args), seed=args.seed, speed=runtime.pace(args),
         deadline=args.deadline, forever=args.forever, record=args.record,
         wait_workers=args.wait_workers, wait_fusion=args.wait_fusion,
         wait_timeout=args.wait_timeout)
@@ -53,7 +51,7 @@ def argv(cfg: PlantConfig) -> list[str]:
     """``plant SCENARIO ...``: the command line :func:`config` reads back as ``cfg``."""
     runtime.check_no_option(cfg, "commands_per_s", "the plant's command line")
     opts = ["--seed", str(cfg.seed)]
-    opts += ["--lockstep"] if cfg.speed is None else ["--speed", repr(cfg.speed)]
+    opts += runtime.pace_argv(cfg.speed)
     opts += [] if cfg.deadline is None else ["--deadline", repr(cfg.deadline)]
     opts += ["--forever"] if cfg.forever else []
     opts += [] if cfg.record is None else ["--record", str(cfg.record)]

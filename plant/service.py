@@ -46,7 +46,7 @@ from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
 from pac.plant.schedule import HeadingSchedule
 from pac.plant.vehicle import Vehicle
-from pac.runtime import LoopRef, RateLimitedLog
+from pac.runtime import DEFAULT_SPEED, LoopRef, RateLimitedLog
 
 log = logging.getLogger("pac.plant")
 
@@ -74,7 +74,7 @@ def default_deadline(period: float | None) -> float:
 class PlantConfig:
     loop: LoopRef
     seed: int = 0
-    speed: float | None = 1.0  # real time, this many times faster than dt; None: lockstep
+    speed: float | None = DEFAULT_SPEED  # real time, this many times dt; None: lockstep
     deadline: float | None = None  # wait for u(k) at most this long [s]; see control_deadline
     forever: bool = False  # keep going past the scenario's end until stopped
     record: Path | None = None  # stream the applied trajectory here (+ .json statistics)

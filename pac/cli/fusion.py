@@ -3,13 +3,14 @@
 It publishes u(k) = sum_i p_i u_i(k) on pac/<vehicle>/fusion/<FID>/control and serves its fused
 state on pac/<vehicle>/fusion/<FID>/state. Run two or more for a hot standby.
 
-In real time --deadline must be below the plant's tick period dt / speed, or fusion falls
-behind the plant for good after a burst of late reports. This process does not know the
-plant's speed, so it cannot check that; `pac run` and launch manifests (`pac launch`), which
-know both, refuse such a deadline.
+Give it the plant's pace, in the plant's options: --lockstep, or --speed X (the default, as
+for `pac plant`: real time at speed 1). In real time --deadline must be below the tick period
+dt / speed, or fusion falls behind the plant for good after a burst of late reports: such a
+deadline is refused (docs/deploy.md §5).
 
-example:
+examples:
   pac fusion --id a sim2 --run r1 --deadline 0.05 --connect tcp/127.0.0.1:7447
+  pac fusion --id a sim2 --run r1 --lockstep --connect tcp/127.0.0.1:7447
 """
 
 from __future__ import annotations

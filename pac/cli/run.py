@@ -47,11 +47,9 @@ def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> No
                    help="override the scenario's length")
     p.add_argument("--endpoint", default=runtime.DEFAULT_ENDPOINT, metavar="EP",
                    help="endpoint the run's mesh listens on (default %(default)s)")
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", action="store_true",
-                      help="as fast as the loop goes, deterministic")
-    mode.add_argument("--speed", type=positive_float, default=default_speed,
-                      help="real time, X times faster than dt (default %(default)s)")
+    runtime.add_pace_arguments(p, lockstep_help="as fast as the loop goes, deterministic",
+                               speed_help="real time, X times faster than dt",
+                               default=default_speed)
     p.add_argument("--fusion", type=positive_int, default=2, metavar="N",
                    help="fusion replicas (hot standby; default %(default)s)")
     p.add_argument("--fusion-deadline", type=positive_float, metavar="SECONDS",
@@ -78,7 +76,7 @@ def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> No
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
     p.add_argument("--out", metavar="DIR", help="output directory (default out/run-<scenario>)")
-    add_run_arguments(p, default_speed=1.0)
+    add_run_arguments(p, default_speed=runtime.DEFAULT_SPEED)
     p.add_argument("--external", action="append", default=[], metavar="WID",
                    help="leave hypothesis WID to an outside worker (repeatable): the run "
                         "starts everything else, prints the run id, endpoint and keys, and "

@@ -78,12 +78,13 @@ def procs(tmp_path: Path) -> Iterator[Procs]:
         p.stop_all()
 
 
-def start_bank(procs: Procs, endpoint: str, duration: str) -> None:
+def start_bank(procs: Procs, endpoint: str, duration: str, *pace: str) -> None:
+    """sim1's workers and replica a; ``pace``: the plant's (``--lockstep`` or ``--speed X``)."""
     for w in WIDS:
         procs.start(f"worker-{w}", [str(PAC_SCRIPT), "worker", "--id", w, "sim1", "--run", RUN,
                                     "--duration", duration, "--connect", endpoint])
     procs.start("fusion-a", [str(PAC_SCRIPT), "fusion", "--id", "a", "sim1", "--run", RUN,
-                             "--duration", duration, "--connect", endpoint])
+                             "--duration", duration, *pace, "--connect", endpoint])
 
 
 @pytest.mark.slow
@@ -104,7 +105,7 @@ def test_lockstep_loop_recording_matches_the_plants_record(tmp_path: Path,
                 str(PAC_SCRIPT), "plant", "sim1", "--run", RUN, "--lockstep",
                 "--duration", duration, "--wait-workers", "4", "--wait-fusion", "1",
                 "--connect", endpoint, "--record", str(tmp_path / "rec.msgpack")])
-            start_bank(procs, endpoint, duration)
+            start_bank(procs, endpoint, duration, "--lockstep")
             S = 50  # 5 s at dt = 0.1
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
@@ -200,7 +201,7 @@ def test_monitor_and_record_on_a_real_time_loop(tmp_path: Path, procs: Procs) ->
     procs.start("plant", [str(PAC_SCRIPT), "plant", "sim1", "--run", RUN, "--speed", "5",
                           "--forever", "--duration", "2", "--wait-workers", "4",
                           "--wait-fusion", "1", "--listen", endpoint])
-    start_bank(procs, endpoint, "2")
+    start_bank(procs, endpoint, "2", "--speed", "5")
     out = tmp_path / "rt.mcap"
     with ZenohBus(loopback_config(port, listen=False)) as bus, Observer(bus, V) as obs:
         deadline = time.monotonic() + 90

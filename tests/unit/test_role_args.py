@@ -258,6 +258,19 @@ def test_the_services_defaults_are_defined_once() -> None:
     assert fusion_command.config(args).tick_deadline == pytest.approx(0.0125)
 
 
+def test_the_plant_and_fusion_read_the_pace_alike() -> None:
+    """`pac plant` and `pac fusion` with the same pace options (none, --lockstep, --speed 4)
+    run at the same pace, the default being `pac run`'s and a manifest's (real time, 1 × dt)."""
+    loop = ["sim1", "--run", "r"]
+    for pace, speed in (([], runtime.DEFAULT_SPEED), (["--lockstep"], None),
+                        (["--speed", "4"], 4.0)):
+        plant = read_back(["plant", *loop, *pace])
+        fusion = read_back(["fusion", "--id", "a", *loop, *pace])
+        assert plant.speed == fusion.speed == speed, pace
+    assert PARSER.parse_args(["run", "sim1"]).speed == runtime.DEFAULT_SPEED
+    assert manifest.ScenarioSection("sim1", "r").speed == runtime.DEFAULT_SPEED
+
+
 @pytest.mark.parametrize("example", ["netns.toml", "local.toml"])
 def test_a_manifest_launches_what_it_says(example: str) -> None:
     m = manifest.load(REPO / "deploy" / "examples" / example)
