@@ -76,9 +76,9 @@ log = logging.getLogger("pac.fusion")
 BANK_REPEAT_TICKS: Final = 10
 
 #: Fusion's wait for a tick's reports in lockstep when none is given [s]. A live worker's report
-#: is waited for until then, so it must exceed any stall of a loaded machine (0.1 s did not on
-#: two busy cores: a late report excluded a live worker and the run left the engine's
-#: trajectory); a healthy loop never waits for it, a stopped worker costs it per tick.
+#: is waited for until then, so it exceeds any stall of a loaded machine (on two busy cores a
+#: report can come 0.1 s late: a shorter wait excludes a live worker and the run leaves the
+#: engine's trajectory); a healthy loop never waits for it, a stopped worker costs it per tick.
 LOCKSTEP_REPORTS_DEADLINE: Final = 1.0
 
 #: A gap this long [s of wall time] between two turns of the service's loop, beyond the wait
@@ -176,7 +176,8 @@ class Fusion:
     MAX_CANDIDATES = 4
     #: Reports further ahead of the plant's clock are not kept. Not 1: in lockstep a worker's
     #: report of tick k+1 can reach a replica before the plant's measurement of tick k does
-    #: (seen: 2 ticks, on another link), and both replicas must fuse the same reports.
+    #: (by 2 ticks, when they come on different links), and both replicas must fuse the same
+    #: reports.
     REPORT_LOOKAHEAD = 8
     QUARANTINE_AFTER = 3  # ticks in a row with only implausible reports
     SILENT_AFTER = 2  # ticks in a row without any report while the token is up
@@ -725,8 +726,8 @@ class Fusion:
     def release(self, now: float) -> bool:
         """Publish a held control once its newcomer is up and heard — its token is up and its
         answer to the plant's probe reached this replica, so that z(k+1) reaches it and its
-        report reaches fusion (a token alone was seen to come before the routes: the cold
-        newcomer then missed z(k+1)) — or at the bound (logged). True when nothing is held
+        report reaches fusion (a token alone can come before the routes, and the cold
+        newcomer then misses z(k+1)) — or at the bound (logged). True when nothing is held
         any more."""
         if self.held is None:
             return True

@@ -1224,8 +1224,8 @@ HANDOFF_DURATION_S = 200.0
 HANDOFF_TIMEOUT_S = 60.0  # bound on that run once it ticks [s]
 REPLAY_RUN_ID = "replayed-run"  # the fixed run id of the replay case's two runs
 QUERY_FLOOD_DURATION_S = 40.0  # 20 s of wall time at speed 2: the 5 s flood fits inside
-#: The schedule attack: 66 commands for far-future ticks (66 > the 64 slots a schedule without
-#: a horizon had), paced under the plant's 10 a second so that each is taken, ...
+#: The schedule attack: 66 commands for far-future ticks (66 > the 64 slots of a schedule
+#: without a horizon), paced under the plant's 10 a second so that each is taken, ...
 FAR_FUTURE_COMMANDS = 66
 FAR_FUTURE_PER_S = 9.5
 FAR_FUTURE_K = 10**9  # the first one's tick (the protocol's largest), then one tick less each

@@ -24,7 +24,7 @@ from pac.core import scenario
 
 #: Hypothesis without its clocks: the property tests check what a message or a codec does with
 #: each example, not how fast examples are drawn or run, and they run on a shared 2-core
-#: machine where a loaded moment made ``too_slow`` or the 200 ms deadline fail a sound test.
+#: machine where a loaded moment makes ``too_slow`` or the 200 ms deadline fail a sound test.
 settings.register_profile("shared-machine", deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("shared-machine")

@@ -56,7 +56,7 @@ class BusConfig:
         TCP socket of the process twice a second. zenoh 1.10 gives each TCP link a 10 s linger
         that it does not let one configure; dropping the link of a silently dead peer then
         blocks zenoh's receive threads for up to 10 s, and the whole process hears nothing (a
-        partitioned host stalled the loop: docs/multihost.md). The guard is process-wide: once
+        partitioned host stalls the loop: docs/multihost.md). The guard is process-wide: once
         any bus started it, it covers every session of the process; off only means this bus
         does not start it. Not a zenoh config key: :meth:`insertions` does not carry it.
     """

@@ -6,16 +6,16 @@ zenoh 1.10.2. When the lease of a silently dead peer
 expires, zenoh drops its link on a runtime worker thread, and that ``close()`` blocks until the
 unsent data is acknowledged (never, by a dead peer) or the 10 s pass, even on a non-blocking
 socket. With every receive worker blocked so, the process hears nothing from anyone for about
-10 s: cutting one host off stalled the whole loop (docs/multihost.md, "Before the fix";
+10 s: without the guard, cutting one host off stalls the whole loop (docs/multihost.md;
 tests/system/test_netns.py). Upstream: https://github.com/eclipse-zenoh/zenoh/issues/1101 ("Drop of
 ``LinkUnicastTcp`` can stall Runtime") and https://github.com/eclipse-zenoh/zenoh/issues/2718
 (a ~10 s stall of all forwarding at the lease expiry of a silently dead peer).
 
-The fix here. With linger off, ``close()`` returns at once and the kernel finishes the close in
-the background. :func:`start_linger_guard` runs :func:`clear_tcp_linger` over every socket of
-the process twice a second, so links zenoh opens later (reconnects, gossip) are covered too (a
-link lives at least a lease, 2 s, before it can expire). Linux only (``/proc/self/fd``);
-elsewhere it does nothing. :class:`~pac.bus.ZenohBus` starts it when its
+What the guard does. With linger off, ``close()`` returns at once and the kernel finishes the
+close in the background. :func:`start_linger_guard` runs :func:`clear_tcp_linger` over every
+socket of the process twice a second, so links zenoh opens later (reconnects, gossip) are
+covered too (a link lives at least a lease, 2 s, before it can expire). Linux only
+(``/proc/self/fd``); elsewhere it does nothing. :class:`~pac.bus.ZenohBus` starts it when its
 :attr:`BusConfig.linger_guard <pac.bus.BusConfig>` is on (the default).
 
 When to delete this module. Upstream pull request

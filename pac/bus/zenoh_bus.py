@@ -121,7 +121,7 @@ class ZenohBus(Bus):
         with _ZenohErrors(self, "declare publisher", key):
             # not express: an express message takes a batch of the link's queue
             # to itself, and zenoh drops a put that finds the queue full; a burst of 100 on a
-            # loaded machine lost messages that batching keeps (docs/protocol.md §10)
+            # loaded machine loses messages that batching keeps (docs/protocol.md §10)
             pub = self._session.declare_publisher(key)
         errors = _ZenohErrors(self, "publish on", key)
 

@@ -170,7 +170,7 @@ def simulate(
 
 
 #: The engine's peak memory per Monte Carlo run, tick and (hypothesis + this) [bytes]: a
-#: tracemalloc peak of sim1 with the comparison was 400-540 B per run and tick with 2 or 4
+#: tracemalloc peak of sim1 with the comparison is 400-540 B per run and tick with 2 or 4
 #: hypotheses and 670 B with 16 (bench/bench_files.py prints it).
 ENGINE_BYTES_PER_SLOT: Final = 20
 ENGINE_SLOTS_PER_TICK: Final = 18

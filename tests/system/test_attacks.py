@@ -15,7 +15,8 @@ on the mesh can see (the run id, the tick, other processes' messages). What ever
 
 Every run uses ``pac run``'s deadlines: in lockstep fusion 1 s and plant 2 s, in real time
 half a period and 0.9 period. The bench (bench/bench_attacks.py) runs the same cases, with
-baselines without attacker, and docs/security.md has its table before and after the fix.
+baselines without attacker, and docs/security.md has its table of what each attack gets
+and what it got before its defence.
 """
 
 from __future__ import annotations
@@ -451,8 +452,9 @@ def test_14_a_stopped_replica_readopts_before_its_controls_count(tmp_path: Path)
     until its links to every worker are back — before it publishes again, so its controls
     never differ from b's: every tick has a control, the trajectory is the engine's to 1e-9
     (a fault-free real-time loop at x2 with a 1 s plant deadline equals it: docs/security.md),
-    no disagreement is counted, and the summary counts a's re-adoption. (In lockstep the
-    code before the fix caught up from its backlog exactly: bench_attacks.py's lockstep row.)"""
+    no disagreement is counted, and the summary counts a's re-adoption. (In lockstep a
+    replica catches up from its backlog exactly, without re-adopting: bench_attacks.py's
+    lockstep row.)"""
     o = run("fusion-a SIGSTOP 3 s (real time x2)", tmp_path)
     stall = o.stats["stall-fusion-a"]
     assert stall["stopped_s"] >= attacks.STALE_S, stall

@@ -1,13 +1,12 @@
 """Banks of 32 and 64 workers (J × C grids) distributed in lockstep: every worker's reports
 reach fusion from tick 0, and an 8 × 8 grid equals the in-process engine to 1e-9.
 
-Before the fix (``BusConfig``: gossip ``autoconnect_strategy`` greater-zid) two peers that
-learnt of each other by gossip dialled each other at once, and under the start-up load each
-side could keep a different one of the two links and drop what arrived on the other: 1 to 3
-of 3 starts of 32 workers had 2-10 workers alive but silent for the whole run. After it, a
-gossip dial that failed under the start-up load was never tried again, and a replica never
-heard one or two workers; now such a worker is listed in the plant's probes as unheard and
-re-opens its session (docs/protocol.md §7, "An unheard worker").
+What it guards: two peers that learn of each other by gossip must not dial each other at
+once, or under the start-up load each side may keep a different one of the two links and drop
+what arrives on the other, leaving workers alive but silent for the whole run (``BusConfig``:
+gossip ``autoconnect_strategy`` greater-zid, so that one of them dials); and a gossip dial that
+fails under the start-up load is not tried again, so a worker no replica hears is listed in the
+plant's probes as unheard and re-opens its session (docs/protocol.md §7, "An unheard worker").
 ``bench/bench_bank.py`` does 10 starts per size. 64 workers do not start yet on a 2-core
 machine (docs/benchmarks.md, "Banks of 32 and 64 workers"): the bench measures them, the suite
 keeps to what works.
@@ -34,8 +33,8 @@ TIMEOUT = 900.0  # bound on one whole run on a shared 2-core machine [s]
 #: (measured 7-56 s), heals of unheard workers included.
 STARTUP_S = 90.0
 #: Lockstep deadlines, fusion's and the plant's. The default (0.1 s) excludes a live worker
-#: whose report is late because 35 processes share two cores (seen: one worker out of one of
-#: three ticks); a silent worker — what this test is about — is out however long fusion waits.
+#: whose report is late because 35 processes share two cores (one worker out of one tick in
+#: three); a silent worker — what this test is about — is out however long fusion waits.
 #: The same reason and values as tests/system/test_hostile.py's.
 FUSION_DEADLINE_S = 1.0
 

@@ -3,7 +3,7 @@
 A foreign zenoh session joins a lockstep ``pac run``-style loop (sim1, 60 s, separate OS
 processes) once it is under way (tick 5) and sprays, bounded in count and time: random bytes;
 payloads near and over the 64 KiB cap; msgpack nested past every limit (including arrays
-1000 deep, which used to reach the services as RecursionError); wrong types, NaN/inf, huge
+1000 deep, whose repr() raises RecursionError); wrong types, NaN/inf, huge
 ints; other runs' well-formed messages; far-future ticks; on every protocol key, on wildcard
 keys (a put on ``pac/auv0/**`` reaches every subscriber) and on keys under ``pac/auv0`` that
 zenoh allows but the protocol does not parse (``worker/../report``, ``worker/j1/report/x``,
@@ -61,11 +61,10 @@ LARGE_PER_STEP = 0.5  # probability, every 10 ms: ~50 payloads of ~64 KiB per se
 HEAVY_EVERY_S = 1.0
 #: Fusion's deadline (the plant's is twice it), the lockstep default, written out because what
 #: this test asserts depends on it: on the shared 2-core machine a spray of this rate (and one
-#: HEAVY payload) can hold a worker or fusion off the CPU for more than 0.1 s (the default
-#: until this was seen): a shorter deadline would then exclude a live worker -- a timing
-#: effect, not an accepted payload, and docs/architecture.md §7's "hung worker" case. A complete
-#: tick is fused as soon as every live worker has reported, so the deadline costs a healthy
-#: loop nothing.
+#: HEAVY payload) can hold a worker or fusion off the CPU for more than 0.1 s: a shorter
+#: deadline would then exclude a live worker -- a timing effect, not an accepted payload, and
+#: docs/architecture.md §7's "hung worker" case. A complete tick is fused as soon as every live
+#: worker has reported, so the deadline costs a healthy loop nothing.
 FUSION_DEADLINE_S = 1.0
 #: Measured: +20-25 MB within the first second of the spray (malloc arenas of the zenoh
 #: threads and buffers for the first 64 KiB payloads), flat afterwards (sampled each second,

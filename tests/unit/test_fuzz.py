@@ -51,9 +51,9 @@ from pac.wire import MAX_PAYLOAD_BYTES, RejectReason, WireError
 pytestmark = pytest.mark.slow
 
 #: Bound on one decode [s of this thread's CPU time: a loaded machine's scheduling does not
-#: count, seen as 2.4 s of wall time for 3 bytes]. The worst case measured on the 2-core CI
-#: machine is ≈ 25 ms (a 64 KiB payload of 60 000 empty arrays: unpacked, then refused after
-#: MAX_VALUES of them; 150 ms when every one was visited); a spinning or super-linear path
+#: count, which can take 2.4 s of wall time for 3 bytes]. The worst case measured on the 2-core
+#: CI machine is ≈ 25 ms (a 64 KiB payload of 60 000 empty arrays: unpacked, then refused after
+#: MAX_VALUES of them; 150 ms if every one were visited); a spinning or super-linear path
 #: would blow it by orders of magnitude.
 TIME_BOUND_S = 2.0
 #: Bound on the peak memory one decode allocates. Measured worst ≈ 4.3 MB (64 KiB of tiny
@@ -549,9 +549,9 @@ def test_deep_nesting_at_the_top_level(units: list[bytes], depth: int, leaf: byt
 def test_deep_nesting_at_the_default_recursion_limit() -> None:
     """Top-level arrays 900 to 1040 deep at the interpreter's default recursion limit, on a
     fresh thread as a service's callback runs (hypothesis raises the limit while it runs a
-    test, which hid this from the test above). repr() of a ~1000-deep list raises
-    RecursionError: the decoders used to quote the top level in their error message, and
-    that RecursionError escaped every decoder and try_decode, into the services."""
+    test, which would hide this from the test above). repr() of a ~1000-deep list raises
+    RecursionError: a decoder that quotes the top level in its error message would let that
+    RecursionError escape every decoder and try_decode, into the services."""
     assert sys.getrecursionlimit() <= 1000, "run outside hypothesis, at the default limit"
     escaped: list[str] = []
 

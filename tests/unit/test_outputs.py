@@ -6,7 +6,7 @@ References, per test: the §6 list of ``runs.npz`` arrays; the paper's §II mode
 pac/core/scenarios/sim1.toml); small arrays whose results are worked out by hand in the
 comments; the truth and hypotheses written into the J × C grid scenario below.
 
-The grid test is the regression test of the true hypothesis of a recording: in a J × C grid
+The grid test checks the true hypothesis of a recording: in a J × C grid
 two hypotheses share the truth's J, so the hypothesis nearest in J alone is the wrong one for
 one of them; the truth's C comes from the scenario.
 """

@@ -310,7 +310,7 @@ def test_floored_update_equals_posterior_update(n, b, floor, seed, scale):
     p = np.exp(logp).T.copy()
     # Both domains subtract exponents of size ~scale: each carries a rounding error of a few
     # ulp of scale, i.e. a relative error of that size in e^(−q), compounding over the ticks
-    # (seen: 5e-11 at scale 1e6; 1e-12 alone is below float64's resolution of q there).
+    # (5e-11 at scale 1e6; 1e-12 alone is below float64's resolution of q there).
     rtol = 1e-12 + 5 * 8 * np.finfo(float).eps * scale
     for _ in range(5):
         S = rng.uniform(0.1, 5.0, (n, 1))

@@ -5,9 +5,8 @@ time, spares, the security profile, explicit and default deadlines, shortened an
 scenarios; and what ``pac run`` and launch manifests launch is what they configured.
 
 Reference: the config itself (a round trip must give it back field for field), and the
-deadlines each path applied before the command lines had one builder: ``pac run`` lockstep
-0.1 s (fusion) and 1 s (plant), the services' 0.5 s and 2 s, half a tick and 0.9 tick in real
-time.
+services' default deadlines of docs/architecture.md §7, which every path applies: in lockstep
+1 s (fusion) and 2 s (plant), in real time half a tick and 0.9 tick.
 """
 
 from __future__ import annotations
@@ -246,8 +245,8 @@ def test_pac_run_launches_what_it_configured(
 
 
 def test_the_services_defaults_are_defined_once() -> None:
-    """The values each path applied before: `pac plant`/`pac fusion` and manifests (the
-    services'), `pac run` (its own in lockstep)."""
+    """`pac plant`/`pac fusion`, manifests and `pac run` apply the services' default deadlines
+    (docs/architecture.md §7)."""
     assert (plant_service.default_deadline(None), fusion_service.default_deadline(None)) == \
         (2.0, 1.0)
     assert (plant_service.default_deadline(0.1), fusion_service.default_deadline(0.1)) == \

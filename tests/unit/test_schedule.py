@@ -50,8 +50,8 @@ def test_the_horizon_must_not_be_negative() -> None:
 
 
 def test_after_a_flood_of_far_future_commands_a_real_command_is_applied() -> None:
-    """66 commands for ticks beyond the horizon (the issue's flood filled a 64-slot schedule
-    for good, and later real commands were refused): each refused as ``tick``, none takes a
+    """66 commands for ticks beyond the horizon (a flood that would fill a 64-slot schedule for
+    good, so that later real commands are refused): each refused as ``tick``, none takes a
     slot; then an operator's command for tick 3 is applied at tick 3."""
     sc = scenario.load("sim1", 20.0)
     plant = Plant(PlantConfig(LoopRef(sc, "r1"), commands_per_s=1000.0), MemoryNetwork().bus())
