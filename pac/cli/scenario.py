@@ -68,5 +68,5 @@ def fields_markdown() -> str:
     for f in scenario.FIELDS:
         rows.append("| " + " | ".join(_cell(c) for c in (
             f"`{f.path}`", f.unit, f"`{f.default_doc}`" if _is_value(f) else f.default_doc,
-            f.rule, f.meaning)) + " |")
+            f.rule_text, f.meaning)) + " |")
     return "\n".join(rows) + "\n"

@@ -53,10 +53,17 @@ def reported_as(error: Callable[[str], Exception]) -> Iterator[None]:
         raise error(str(exc)) from None
 
 
+def bounds_text(gt: float | None = None, ge: float | None = None, lt: float | None = None,
+                le: float | None = None) -> str:
+    """The bounds as the errors of :func:`number` and :func:`integer` write them: ``> 0 and
+    <= 10000`` ("" for none)."""
+    return " and ".join(f"{op} {b:g}" for op, b in ((">", gt), (">=", ge), ("<", lt), ("<=", le))
+                        if b is not None)
+
+
 def _bounds(gt: float | None, ge: float | None, lt: float | None, le: float | None) -> str:
-    parts = [f"{op} {b:g}" for op, b in ((">", gt), (">=", ge), ("<", lt), ("<=", le))
-             if b is not None]
-    return (" " + " and ".join(parts)) if parts else ""
+    text = bounds_text(gt, ge, lt, le)
+    return " " + text if text else ""
 
 
 def number(value: Any, path: str, *, gt: float | None = None, ge: float | None = None,

@@ -25,26 +25,24 @@ from pac.core.moving import BankRule
 from pac.core.scenario import (
     _TABLES,
     DEFAULT_SUBSTEPS,
-    MAX_SUBSTEPS,
     Q_MAX,
-    R_MAX,
-    R_MIN,
     Hypothesis,
     ModelFamily,
     Scenario,
     ScenarioError,
     Segment,
+    _checked,
     _command,
     _covariance,
     _get,
     _hypothesis_ids,
     _matrix,
     _name_and_ticks,
-    _nonneg,
     _numbers,
     _posterior,
     _psd,
     _truth,
+    _value,
 )
 
 #: Keys of another model's [plant] table that are pac's, not the factory's.
@@ -109,7 +107,7 @@ def with_truth(fam: ModelFamily, spec: Any, substeps: Any, extra: Mapping[str, A
     """``fam`` with the nonlinear truth ``[plant] truth`` (checked to resolve), its RK4
     ``substeps`` per tick and the other ``[plant]`` keys it reads."""
     spec = checks.string(spec, "plant.truth")
-    steps = checks.integer(substeps, "plant.substeps", ge=1, le=MAX_SUBSTEPS)
+    steps = _checked("plant.substeps", substeps)
     base = _base(source, spec)
     with checks.reported_as(ScenarioError):
         try:
@@ -130,14 +128,14 @@ def _plant_value(v: Any, path: str) -> Any:
 def _weight(v: Any, path: str, n: int) -> float | tuple[tuple[float, ...], ...]:
     """A cost weight: a number >= 0, or an n × n symmetric positive semi-definite matrix."""
     if not isinstance(v, list):
-        return _nonneg(v, path)
+        return _checked(path, v)
     W = _psd(_matrix(v, path, n), path, v)
     return tuple(tuple(float(x) for x in row) for row in W)
 
 
 def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Scenario:
     """The :class:`Scenario` of a file whose ``[model] factory`` is not the paper's."""
-    invalid, positive, required = checks.invalid, checks.positive, checks.required
+    invalid, required = checks.invalid, checks.required
     spec = model_t["factory"]
     base = _base(source, spec)
 
@@ -158,7 +156,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
     plant_raw = checks.table(data.get("plant", {}), "plant",
                              set(data.get("plant", {})) if isinstance(data.get("plant"), dict)
                              else set())
-    u_max = positive(plant_raw["u_max"], "plant.u_max") if "u_max" in plant_raw else None
+    u_max = _value(plant_raw, "plant.u_max")
     plant = {k: _plant_value(v, f"plant.{k}") for k, v in plant_raw.items()
              if k not in _PLANT_OWN}
 
@@ -213,8 +211,8 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
             raise invalid("noise.Q", Q_raw, f"entries must be <= {Q_MAX:g}")
         Q, Q_matrix = math.nan, tuple(tuple(float(x) for x in r) for r in Qm)
     else:
-        Q = checks.number(Q_raw, "noise.Q", ge=0.0, le=Q_MAX)
-    R = checks.number(_get(noise, "noise.R"), "noise.R", ge=R_MIN, le=R_MAX)
+        Q = _checked("noise.Q", Q_raw)
+    R = _value(noise, "noise.R")
 
     init = checks.table(data.get("initial", {}), "initial", _TABLES["initial"])
     x0 = _numbers(init.get("x0_hat", [0.0] * n), "initial.x0_hat")
@@ -225,15 +223,14 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
     cost = checks.table(data.get("cost", {}), "cost", _TABLES["cost"])
     terminal = _weight(_get(cost, "cost.terminal"), "cost.terminal", n)
     state_w = _weight(_get(cost, "cost.state"), "cost.state", n)
-    control_w = positive(_get(cost, "cost.control"), "cost.control")
-    horizon = checks.choice(_get(cost, "cost.horizon"), "cost.horizon", ("finite", "steady"))
+    control_w, horizon = _value(cost, "cost.control"), _value(cost, "cost.horizon")
 
     post = checks.table(data.get("posterior", {}), "posterior", _TABLES["posterior"])
     floor, switch = _posterior(post, len(hypotheses))
     limit, wave, command = _command(
         checks.table(data.get("command", {}), "command", _TABLES["command"]), duration)
     bank_t = checks.table(data.get("bank", {}), "bank", _TABLES["bank"])
-    if checks.boolean(_get(bank_t, "bank.moving"), "bank.moving"):
+    if _value(bank_t, "bank.moving"):
         raise invalid("bank.moving", True, f"the moving bank steps the paper's J and C; "
                       f"model.factory {spec!r} has a fixed bank only (docs/models.md)")
 

@@ -238,6 +238,8 @@ CASES = [
      ["'plant.u_max'", "inf", "finite number"]),
     ("nan u_max", {"plant": {"u_max": float("nan")}}, ["'plant.u_max'", "nan", "finite number"]),
     ("string u_max", {"plant": {"u_max": "20 V"}}, ["'plant.u_max'", "'20 V'", "finite number"]),
+    ("substeps without a truth", {"plant": {"substeps": 4}},
+     ["'plant.substeps'", "4", "needs plant.truth"]),
     ("zero command limit", {"command": {"limit": 0.0}}, ["'command.limit'", "0.0", "> 0"]),
     ("infinite command limit", {"command": {"limit": float("inf")}},
      ["'command.limit'", "inf", "finite number"]),

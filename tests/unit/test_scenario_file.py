@@ -280,3 +280,52 @@ def test_docs_minimal_example_checks_as_documented(tmp_path: Path):
     path.write_text(example.group(1))
     sc = scenario.load(path)
     assert f"$ pac scenario check small.toml\n{check_line('small.toml', sc)}\n" in doc
+
+
+# ---------------------------------------------------------------- a field's check
+
+
+def _outside(check: scenario.Check) -> list[Any]:
+    """Values just outside ``check``: each bound itself where it is strict, one past it where
+    it is not; a wrong type for the others."""
+    if check.kind == "boolean":
+        return ["true", 1]
+    if check.kind == "choice":
+        return ["nope"]
+    out: list[Any] = ["1.0", True, float("nan")]
+    out += [b for b in (check.gt, check.lt) if b is not None]
+    out += [b - 1 for b in (check.ge,) if b is not None]
+    out += [b * 2 + 1 for b in (check.le,) if b is not None]
+    return out
+
+
+def _with(path: str, value: Any) -> tuple[dict[str, Any], str]:
+    """sim1.toml with the field ``path`` set to ``value`` (a nonlinear truth for
+    plant.substeps, which needs one), and the path its error names."""
+    data = tomllib.loads(scenario.file_text("sim1"))
+    f = FIELD[path]
+    if f.table == "truth":
+        data["truth"][0][f.key] = value
+        return data, f"truth[0].{f.key}"
+    table = data.setdefault(f.table, {}) if f.table else data
+    table[f.key] = value
+    if path == "plant.substeps":
+        table["truth"] = "auv-heading-nonlinear"
+    return data, path
+
+
+@pytest.mark.parametrize("f", [f for f in FIELDS if f.check is not None], ids=lambda f: f.path)
+def test_each_field_s_check_is_what_the_loader_refuses(f: scenario.Field):
+    """A value just outside a field's check (FIELDS, docs/scenarios.md's rule column) is
+    refused, the error naming the field, the value and that rule (a choice's options); the
+    check's own text is the start of the field's documented rule."""
+    assert f.check is not None
+    assert f.rule_text.startswith(f.check.text)
+    for value in _outside(f.check):
+        data, named = _with(f.path, value)
+        with pytest.raises(scenario.ScenarioError) as err:
+            scenario.from_dict(data)
+        assert str(err.value).startswith(f"'{named}' = {value!r}: must be "), str(err.value)
+        said = (", ".join(map(repr, f.check.options)) if f.check.kind == "choice"
+                else f.check.text.removeprefix("a number").strip())
+        assert said in str(err.value), str(err.value)
