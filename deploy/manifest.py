@@ -448,7 +448,8 @@ def _scenario_section(table: Any, base: Path) -> ScenarioSection:
         name = str((base / name).resolve())  # a path: relative to the manifest's folder
     run_id = checks.matches(checks.required(t, "run", "scenario"), "scenario.run", _RUN_RE,
                             _RUN_RULE)
-    mode = checks.choice(t.get("mode", "realtime"), "scenario.mode", MODES)
+    d = ScenarioSection  # the defaults of the keys left out
+    mode = checks.choice(t.get("mode", d.mode), "scenario.mode", MODES)
     if mode == "lockstep" and "speed" in t:
         raise checks.invalid("scenario.speed", t["speed"], 'only for mode = "realtime"')
     out = None
@@ -459,9 +460,9 @@ def _scenario_section(table: Any, base: Path) -> ScenarioSection:
                                  "ends")
         out = (base / checks.string(t["out"], "scenario.out")).resolve()
     return ScenarioSection(
-        name=name, run_id=run_id, seed=checks.integer(t.get("seed", 0), "scenario.seed", ge=0),
-        vehicle=checks.identifier(t.get("vehicle", wire.DEFAULT_VEHICLE), "scenario.vehicle"),
-        mode=mode, speed=checks.positive(t.get("speed", runtime.DEFAULT_SPEED), "scenario.speed"),
+        name=name, run_id=run_id, seed=checks.integer(t.get("seed", d.seed), "scenario.seed", ge=0),
+        vehicle=checks.identifier(t.get("vehicle", d.vehicle), "scenario.vehicle"),
+        mode=mode, speed=checks.positive(t.get("speed", d.speed), "scenario.speed"),
         deadline=checks.positive(t["deadline"], "scenario.deadline") if "deadline" in t else None,
         duration=checks.positive(t["duration"], "scenario.duration") if "duration" in t else None,
         out=out)
@@ -479,10 +480,11 @@ def _host(name: str, table: Any) -> HostSpec:
     if listen.host != address and listen.host not in _WILDCARDS:
         raise checks.invalid(f"{where}.listen", str(listen), f"its host must be the host's "
                              f"address {address!r} (or 0.0.0.0 / [::])")
-    plant = checks.boolean(t.get("plant", False), f"{where}.plant")
-    router = checks.boolean(t.get("router", False), f"{where}.router")
-    fusion = _ids(t.get("fusion", []), f"{where}.fusion")
-    workers = _ids(t.get("workers", []), f"{where}.workers")
+    d = HostSpec  # the defaults of the keys left out
+    plant = checks.boolean(t.get("plant", d.plant), f"{where}.plant")
+    router = checks.boolean(t.get("router", d.router), f"{where}.router")
+    fusion = _ids(t.get("fusion", list(d.fusion)), f"{where}.fusion")
+    workers = _ids(t.get("workers", list(d.workers)), f"{where}.workers")
     if not (plant or router or fusion or workers):
         raise ManifestError(f"[{where}] runs no process: give it plant, fusion, workers or "
                             f"router")
