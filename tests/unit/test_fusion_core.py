@@ -40,7 +40,8 @@ def test_all_reporting_equals_the_engine_posterior_update(sc: scenario.Scenario)
     core = FusionCore(sc, "a", RUN)
     ll = np.array([-1.0, -2.0, -3.5, -0.5])
     c = core.fuse(0, {w: report(w, 0, v) for w, v in zip(sc.hypothesis_ids, ll, strict=True)})
-    ref = np.exp(partition.posterior_update(partition.uniform_log_prior(4), ll))
+    ref = np.exp(partition.posterior_update(partition.uniform_log_prior(4), ll,
+                                             floor=sc.floor))
     got = np.array([c.control.posterior[w] for w in sc.hypothesis_ids])
     np.testing.assert_allclose(got, ref, rtol=1e-13)
     assert math.isclose(c.control.u, float(ref.sum()), rel_tol=1e-13)  # every u_i = 1
