@@ -91,7 +91,7 @@ from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 from pac.deploy.supervisor import ProcessSpec
 from pac.fusion import command as fusion_command
-from pac.fusion.service import FusionConfig
+from pac.fusion.service import FusionConfig, deadline_error
 from pac.plant import command as plant_command
 from pac.plant.service import PlantConfig
 from pac.runtime import LoopRef, RouterConfig
@@ -175,7 +175,7 @@ class ScenarioSection:
     seed: int = 0
     vehicle: str = wire.DEFAULT_VEHICLE
     mode: str = "realtime"
-    speed: float = 1.0
+    speed: float = runtime.DEFAULT_SPEED
     deadline: float | None = None   # fusion's (None: the fusion service's default)
     duration: float | None = None
     out: Path | None = None         # the plant's run directory (lockstep only)
@@ -360,12 +360,10 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
     if section.duration is not None:
         sc = sc.with_duration(section.duration)
     hyp_ids = sc.hypothesis_ids
-    period = sc.dt / section.speed
-    if section.mode == "realtime" and section.deadline is not None \
-            and section.deadline >= period:
-        raise checks.invalid("scenario.deadline", section.deadline, f"in realtime mode fusion's "
-                             f"deadline must be below the tick period dt / speed = {sc.dt:g} / "
-                             f"{section.speed:g} = {period:g} s")
+    why = deadline_error(
+        section.deadline, sc.dt, None if section.mode == "lockstep" else section.speed)
+    if why is not None:
+        raise checks.invalid("scenario.deadline", section.deadline, why)
 
     hosts_table = data.get("hosts")
     if not isinstance(hosts_table, dict) or not hosts_table:
@@ -450,7 +448,8 @@ def _scenario_section(table: Any, base: Path) -> ScenarioSection:
         name = str((base / name).resolve())  # a path: relative to the manifest's folder
     run_id = checks.matches(checks.required(t, "run", "scenario"), "scenario.run", _RUN_RE,
                             _RUN_RULE)
-    mode = checks.choice(t.get("mode", "realtime"), "scenario.mode", MODES)
+    d = ScenarioSection  # the defaults of the keys left out
+    mode = checks.choice(t.get("mode", d.mode), "scenario.mode", MODES)
     if mode == "lockstep" and "speed" in t:
         raise checks.invalid("scenario.speed", t["speed"], 'only for mode = "realtime"')
     out = None
@@ -461,9 +460,9 @@ def _scenario_section(table: Any, base: Path) -> ScenarioSection:
                                  "ends")
         out = (base / checks.string(t["out"], "scenario.out")).resolve()
     return ScenarioSection(
-        name=name, run_id=run_id, seed=checks.integer(t.get("seed", 0), "scenario.seed", ge=0),
-        vehicle=checks.identifier(t.get("vehicle", wire.DEFAULT_VEHICLE), "scenario.vehicle"),
-        mode=mode, speed=checks.positive(t.get("speed", 1.0), "scenario.speed"),
+        name=name, run_id=run_id, seed=checks.integer(t.get("seed", d.seed), "scenario.seed", ge=0),
+        vehicle=checks.identifier(t.get("vehicle", d.vehicle), "scenario.vehicle"),
+        mode=mode, speed=checks.positive(t.get("speed", d.speed), "scenario.speed"),
         deadline=checks.positive(t["deadline"], "scenario.deadline") if "deadline" in t else None,
         duration=checks.positive(t["duration"], "scenario.duration") if "duration" in t else None,
         out=out)
@@ -481,10 +480,11 @@ def _host(name: str, table: Any) -> HostSpec:
     if listen.host != address and listen.host not in _WILDCARDS:
         raise checks.invalid(f"{where}.listen", str(listen), f"its host must be the host's "
                              f"address {address!r} (or 0.0.0.0 / [::])")
-    plant = checks.boolean(t.get("plant", False), f"{where}.plant")
-    router = checks.boolean(t.get("router", False), f"{where}.router")
-    fusion = _ids(t.get("fusion", []), f"{where}.fusion")
-    workers = _ids(t.get("workers", []), f"{where}.workers")
+    d = HostSpec  # the defaults of the keys left out
+    plant = checks.boolean(t.get("plant", d.plant), f"{where}.plant")
+    router = checks.boolean(t.get("router", d.router), f"{where}.router")
+    fusion = _ids(t.get("fusion", list(d.fusion)), f"{where}.fusion")
+    workers = _ids(t.get("workers", list(d.workers)), f"{where}.workers")
     if not (plant or router or fusion or workers):
         raise ManifestError(f"[{where}] runs no process: give it plant, fusion, workers or "
                             f"router")

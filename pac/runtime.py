@@ -93,6 +93,49 @@ def write_stats(path: Path | None, rejected: wire.RejectCounter,
                                          path, exc)
 
 
+#: The loop's pace when a command line gives none: real time at 1 × dt, for the plant and the
+#: fusion replicas alike, as ``pac run`` and launch manifests (docs/deploy.md §1).
+DEFAULT_SPEED = 1.0
+
+
+def add_pace_arguments(p: argparse.ArgumentParser, lockstep_help: str, speed_help: str,
+                       default: float = DEFAULT_SPEED) -> None:
+    """``--lockstep`` or ``--speed X`` (``default``: :data:`DEFAULT_SPEED`), which :func:`pace`
+    reads: the loop's pace, in the same options for every command that sets or follows it
+    (``pac plant``, ``pac fusion``, ``pac run``), each with its own help."""
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true", help=lockstep_help)
+    mode.add_argument("--speed", type=positive_float, default=default, metavar="X",
+                      help=f"{speed_help} (default %(default)s)")
+
+
+def pace(args: argparse.Namespace) -> float | None:
+    """The speed :func:`add_pace_arguments` parsed: None in lockstep."""
+    speed: float | None = None if args.lockstep else args.speed
+    return speed
+
+
+def pace_argv(speed: float | None) -> list[str]:
+    """What :func:`pace` reads back as ``speed``."""
+    return ["--lockstep"] if speed is None else ["--speed", repr(speed)]
+
+
+def add_stats_argument(p: argparse.ArgumentParser) -> None:
+    """``--stats FILE``: where :func:`write_stats` writes the service's refusals."""
+    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
+                   help="at exit, write the refusals by reason (every input, and the plant's "
+                        "measurements) to this JSON file (pac run's summary)")
+
+
+def check_no_option(cfg: object, name: str, command_line: str) -> None:
+    """ValueError when the field ``name`` of a role's config, which the role's
+    ``command_line`` has no option for, is not its default: the child would not get it."""
+    value, default = getattr(cfg, name), getattr(type(cfg), name)
+    if value != default:
+        raise ValueError(f"{type(cfg).__name__}.{name} = {value!r}: {command_line} has no "
+                         f"option for it (default {default:g})")
+
+
 @dataclass(frozen=True)
 class RouterConfig:
     """A ``pac router``: zenoh's router mode on ``bus``; with ``secure`` in the security

@@ -27,10 +27,8 @@ docs/protocol.md.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import io
 import math
 import os
 import queue
@@ -45,10 +43,10 @@ from typing import Any, Final
 import msgpack
 import numpy as np
 import zenoh
+from pki import issue_certs
 
 from pac import wire
 from pac.bus import BusError, Handle, ZenohBus, client_config, free_tcp_port, security
-from pac.cli import certs as certs_command
 from pac.core import scenario
 from pac.core.scenario import Scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
@@ -77,21 +75,6 @@ def attacker_bus(endpoint: str, certs: Path | None = None,
         assert identity is not None
         cfg = security.secure(cfg, certs, identity)
     return ZenohBus(cfg)
-
-
-def issue_certs(out: Path, fusion_ids: Sequence[str], scenario_name: str = "sim1") -> Path:
-    """``pac certs --out OUT --scenario NAME --fusion A,B,...``: the run's certificates (a
-    moving bank's: one per slot, ``worker-s<i>``)."""
-    import argparse
-    p = argparse.ArgumentParser(prog="pac certs")
-    certs_command.add_arguments(p)
-    args = p.parse_args(["--out", str(out), "--scenario", scenario_name,
-                         "--fusion", ",".join(fusion_ids)])
-    with contextlib.redirect_stdout(io.StringIO()) as said:  # it lists what it wrote
-        code = certs_command.run(args)
-    if code != 0:
-        raise RuntimeError(f"pac certs --out {out} failed: {said.getvalue()[-500:]}")
-    return out
 
 
 def pack(m: dict[str, Any]) -> bytes:
@@ -1254,8 +1237,8 @@ HANDOFF_DURATION_S = 200.0
 HANDOFF_TIMEOUT_S = 60.0  # bound on that run once it ticks [s]
 REPLAY_RUN_ID = "replayed-run"  # the fixed run id of the replay case's two runs
 QUERY_FLOOD_DURATION_S = 40.0  # 20 s of wall time at speed 2: the 5 s flood fits inside
-#: The schedule attack: 66 commands for far-future ticks (66 > the 64 slots a schedule without
-#: a horizon had), paced under the plant's 10 a second so that each is taken, ...
+#: The schedule attack: 66 commands for far-future ticks (66 > the 64 slots of a schedule
+#: without a horizon), paced under the plant's 10 a second so that each is taken, ...
 FAR_FUTURE_COMMANDS = 66
 FAR_FUTURE_PER_S = 9.5
 FAR_FUTURE_K = 10**9  # the first one's tick (the protocol's largest), then one tick less each

@@ -1,16 +1,12 @@
 """Banks of 32 and 64 workers (J × C grids) distributed in lockstep: every worker's reports
 reach fusion from tick 0, and an 8 × 8 grid equals the in-process engine to 1e-9.
 
-Before the fix (``BusConfig``: gossip ``autoconnect_strategy`` greater-zid) two peers that
-learnt of each other by gossip dialled each other at once, and under the start-up load each
-side could keep a different one of the two links and drop what arrived on the other: 1 to 3
-of 3 starts of 32 workers had 2-10 workers alive but silent for the whole run. After it, a
-gossip dial that failed under the start-up load was never tried again, and a replica never
-heard one or two workers; now such a worker is listed in the plant's probes as unheard and
-re-opens its session (docs/protocol.md §7, "An unheard worker").
-``bench/bench_bank.py`` does 10 starts per size. 64 workers start since the loop's links are
-explicit and linear in the bank (docs/architecture.md §7, "Topology"; ``bench/bench_topology.py``);
-in the full peer mesh they did not start on a 2-core machine.
+What it guards: every worker of a large bank is heard by both replicas from tick 0. The loop's
+links are explicit and linear in the bank (docs/architecture.md §7, "Topology";
+``bench/bench_topology.py``): each worker dials the plant, the replicas and the hub, and a
+worker no replica hears anyway is listed in the plant's probes as unheard and re-opens its
+session (docs/protocol.md §7, "An unheard worker"). ``bench/bench_bank.py`` does 10 starts per
+size.
 
 Reference for the equality: the in-process engine (``pac.engine.simulate``) for the same seed,
 which fault-free lockstep equals to 1e-9 (docs/architecture.md §1).
@@ -38,8 +34,8 @@ TIMEOUT = 900.0  # bound on one whole run on a shared 2-core machine [s]
 #: (measured 7-56 s), heals of unheard workers included.
 STARTUP_S = 90.0
 #: Lockstep deadlines, fusion's and the plant's. The default (0.1 s) excludes a live worker
-#: whose report is late because 35 processes share two cores (seen: one worker out of one of
-#: three ticks); a silent worker — what this test is about — is out however long fusion waits.
+#: whose report is late because 35 processes share two cores (one worker out of one tick in
+#: three); a silent worker — what this test is about — is out however long fusion waits.
 #: The same reason and values as tests/system/test_hostile.py's.
 FUSION_DEADLINE_S = 1.0
 
