@@ -50,7 +50,7 @@ from pac.engine.simulate import (
 )
 from pac.engine.summary import summarize
 from pac.fusion import command as fusion_command
-from pac.fusion.service import FusionConfig
+from pac.fusion.service import FusionConfig, deadline_error
 from pac.plant import command as plant_command
 from pac.plant.service import EXIT_RECORD_FAILED, PlantConfig, read_record, stats_path
 from pac.runtime import LoopRef, RouterConfig
@@ -116,7 +116,7 @@ class RunConfig:
     seed: int = 0
     endpoint: str = runtime.DEFAULT_ENDPOINT
     lockstep: bool = False
-    speed: float = 1.0
+    speed: float = runtime.DEFAULT_SPEED
     fusion: int = 2
     fusion_deadline: float | None = None
     plant_deadline: float | None = None
@@ -159,11 +159,9 @@ class RunConfig:
                 f"outside worker, which pac run cannot stop; run it with every worker inside")
         if isinstance(self.spares, bool) or not isinstance(self.spares, int) or self.spares < 0:
             raise RunConfigError(f"spares = {self.spares!r}: expected an int >= 0")
-        if not self.lockstep and self.fusion_deadline_s >= self.period:
-            raise RunConfigError(
-                f"fusion_deadline = {self.fusion_deadline_s:g} s: in real time it must be below "
-                f"the tick period dt / speed = {self.scenario.dt:g} / {self.speed:g} = "
-                f"{self.period:g} s")
+        why = deadline_error(self.fusion_deadline_s, self.scenario.dt, self.pace)
+        if why is not None:
+            raise RunConfigError(f"fusion_deadline = {self.fusion_deadline_s:g} s: {why}")
         names = process_names(self)
         last = (self.scenario.steps - 1) * self.scenario.dt
         for f in self.faults:
