@@ -466,7 +466,8 @@ def microbench(n_calls: int, sizes: tuple[int, ...], workdir: Path) -> Micro:
         lambda: wire.Measurement(run=run, epoch=1, k=12, t=1.2, z=1.25, u_applied=-0.5,
                                  psi_cmd=10.0).encode()))
     rows["truth_build"] = Step("plant", "build + encode Truth", timed(
-        lambda: wire.Truth(run=run, epoch=1, k=12, t=1.2, x=(0.1, 0.2, 0.3), J=2560.0).encode()))
+        lambda: wire.Truth(run=run, epoch=1, k=12, t=1.2, x=(0.1, 0.2, 0.3),
+                           theta={"J": 2560.0, "C": 150.0}).encode()))
     rows["meas_decode"] = Step("worker, fusion", "decode + validate Measurement",
                                timed(lambda: wire.decode_measurement(mp, run=run)))
     flt = HypothesisFilter(sc, sc.hypotheses[0], hypothesis_sequences(sc)[0])

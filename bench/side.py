@@ -28,7 +28,8 @@ WIDS = tuple(f"j{i}" for i in range(1, 9))
 # name -> keyword arguments of a typical message (sim1's sizes: 8 hypotheses)
 MESSAGES: dict[str, dict[str, Any]] = {
     "Measurement": dict(run=RUN, k=12345, t=1234.5, z=1.25, u_applied=-0.5, psi_cmd=10.0),
-    "Truth": dict(run=RUN, k=12345, t=1234.5, x=(1.2, 0.01, -0.003), J=2560.0),
+    "Truth": dict(run=RUN, k=12345, t=1234.5, x=(1.2, 0.01, -0.003),
+                  theta={"J": 2560.0, "C": 150.0}),
     "WorkerReport": dict(run=RUN, k=12345, wid="j2", theta={"J": 2560.0, "C": 150.0},
                          loglik=-1.234, u=0.567, x=(1.2, 0.01, -0.003), P=P),
     "FusionControl": dict(run=RUN, k=12345, fid="a", u=0.567,

@@ -63,9 +63,9 @@ class FusionCore:
         self.last_k: int | None = None
         self.state: wire.FusionState | None = None
         self.fallbacks = 0
-        self.prior_x = (float(sc.x0_hat[0]), float(sc.x0_hat[1]), float(sc.x0_hat[2]))
-        self.prior_P: wire.Mat3 = tuple(  # type: ignore[assignment]
-            tuple(float(v) for v in row) for row in sc.P0)
+        self.n = sc.model.n
+        self.prior_x = tuple(float(v) for v in sc.x0_hat)
+        self.prior_P = tuple(tuple(float(v) for v in row) for row in sc.P0)
 
     @property
     def bank_moves(self) -> bool:
@@ -137,7 +137,8 @@ class FusionCore:
         they are."""
         H = len(self.ids)
         alive = np.zeros(H, dtype=bool)
-        ll, u, x, P = np.zeros(H), np.zeros(H), np.zeros((H, 3)), np.zeros((H, 3, 3))
+        n = self.n
+        ll, u, x, P = np.zeros(H), np.zeros(H), np.zeros((H, n)), np.zeros((H, n, n))
         for wid, rep in reports.items():
             i = self.index.get(wid)
             if i is None or rep.k != k:
@@ -177,7 +178,7 @@ class FusionCore:
         tracked = np.exp(self.logp)
         state_posterior = {self.ids[i]: float(tracked[i])
                            for i in np.flatnonzero(np.isfinite(self.logp))}
-        x_t = (float(xf[0]), float(xf[1]), float(xf[2]))
+        x_t = tuple(xf.tolist())
         control = wire.FusionControl(
             run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=u_fused, posterior=posterior,
             x=x_t, alive=live_ids, missing=missing, fallback=False, rejected=rejected,
@@ -188,7 +189,7 @@ class FusionCore:
         Psym = 0.5 * (Pf + Pf.T)
         self.state = wire.FusionState(
             run=self.run, epoch=self.epoch, k=k, fid=self.fid, x=x_t,
-            P=tuple(tuple(float(v) for v in row) for row in Psym),  # type: ignore[arg-type]
+            P=tuple(tuple(row) for row in Psym.tolist()),
             posterior=state_posterior, bank=self._snapshot(),
         )
         return FusedTick(control, self.state, move)

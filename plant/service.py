@@ -391,8 +391,7 @@ class Plant:
         x = veh.x
         self.truth_pub.put(wire.Truth(
             run=self.cfg.loop.run_id, epoch=self.epoch, k=k, t=t,
-            x=(float(x[0]), float(x[1]), float(x[2])),
-            J=veh.J(k)).encode())
+            x=tuple(x.tolist()), theta=veh.theta(k)).encode())
         now = time.monotonic()
         if now - self.progress_at >= wire.PROGRESS_PERIOD_S:  # `pac run` follows this key
             self.bus.publish(self.keys[2], measurement)

@@ -30,6 +30,8 @@ class Vehicle:
         self._extra = np.random.default_rng([seed, run_index, 1])
         J, C = sc.true_parameters()
         self.J_true = J
+        names = sc.model.parameters
+        self._theta = [dict(zip(names, row, strict=True)) for row in sc.true_theta().tolist()]
         pairs = sorted(set(zip(J.tolist(), C.tolist(), strict=True)))
         models = {p: model.discrete_model(p[0], p[1], sc.T, sc.gain, sc.dt) for p in pairs}
         self._model = [models[(j, c)] for j, c in zip(J.tolist(), C.tolist(), strict=True)]
@@ -40,6 +42,10 @@ class Vehicle:
 
     def J(self, k: int) -> float:
         return float(self.J_true[min(k, len(self.J_true) - 1)])
+
+    def theta(self, k: int) -> dict[str, float]:
+        """The true θ in force at tick k, by name (the last segment's past the end)."""
+        return self._theta[min(k, len(self._theta) - 1)]
 
     def psi_cmd(self, k: int) -> float:
         if self.psi_override is not None:

@@ -37,7 +37,7 @@ def measurement(k: int, u_applied: float = 0.0, *, run: str = RUN, z: float | No
 def truth(k: int, *, run: str = RUN) -> bytes:
     """The plant's truth at tick k: x1 = 0.5 k + 0.01, so x1 − x̂1 = 0.01 against control()."""
     return wire.Truth(run=run, epoch=EPOCH, k=k, t=0.1 * k, x=(0.5 * k + 0.01, 0.1, 0.0),
-                      J=2560.0).encode()
+                      theta={"J": 2560.0, "C": 150.0}).encode()
 
 
 def report(k: int, wid: str, *, run: str = RUN) -> bytes:

@@ -15,14 +15,26 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
 ticks = st.integers(0, wire.MAX_TICK)
 epochs = st.integers(1, wire.MAX_EPOCH)
 vec3 = st.tuples(finite, finite, finite)
+states = st.lists(finite, min_size=1, max_size=6).map(tuple)
+"""A state vector of any model's size (1 to 6 here; the wire takes up to MAX_STATES)."""
 
 
 @st.composite
-def covariances(draw: st.DrawFn) -> tuple[tuple[float, ...], ...]:
-    """A symmetric 3 × 3 matrix of finite floats."""
-    d = [abs(draw(finite)) for _ in range(3)]
-    a, b, c = draw(finite), draw(finite), draw(finite)
-    return ((d[0], a, b), (a, d[1], c), (b, c, d[2]))
+def covariances(draw: st.DrawFn, n: int = 3) -> tuple[tuple[float, ...], ...]:
+    """A symmetric n × n matrix of finite floats, its diagonal >= 0."""
+    P = [[0.0] * n for _ in range(n)]
+    for r in range(n):
+        P[r][r] = abs(draw(finite))
+        for c in range(r + 1, n):
+            P[r][c] = P[c][r] = draw(finite)
+    return tuple(tuple(row) for row in P)
+
+
+@st.composite
+def estimates(draw: st.DrawFn) -> tuple[tuple[float, ...], tuple[tuple[float, ...], ...]]:
+    """(x̂, P) of a model of 1 to 6 states: an n-vector and an n × n covariance."""
+    n = draw(st.integers(1, 6))
+    return tuple(draw(finite) for _ in range(n)), draw(covariances(n))
 
 
 @st.composite

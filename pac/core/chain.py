@@ -24,7 +24,7 @@ import numpy as np
 
 from pac.core import Array, kalman, model
 
-Vec3 = tuple[float, float, float]
+Vec3 = tuple[float, ...]
 _LOG_2PI = math.log(2.0 * math.pi)
 
 

@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -165,11 +166,14 @@ def _subset(node: Mapping[str, Any], defs: Mapping[str, Any]) -> dict[str, Any]:
         out["items"] = items = _subset(out["items"], defs)
         if items.get("type") == "array":  # a matrix: its rows one after the other
             rows, cols = out["maxItems"], items["maxItems"]
-            if out.get("minItems") != rows or items.get("minItems") != cols:
-                raise ValueError("only a matrix of fixed size can be flattened")
-            out = {"type": "array", "items": items["items"], "minItems": rows * cols,
-                   "maxItems": rows * cols,
-                   "description": f"{rows}x{cols}, row-major"}
+            if out.get("minItems") == rows and items.get("minItems") == cols:
+                out = {"type": "array", "items": items["items"], "minItems": rows * cols,
+                       "maxItems": rows * cols, "description": f"{rows}x{cols}, row-major"}
+            else:  # a covariance: n x n, n the state vector's length
+                out = {"type": "array", "items": items["items"],
+                       "minItems": out.get("minItems", 0) * items.get("minItems", 0),
+                       "maxItems": rows * cols,
+                       "description": "n x n, row-major (n = the length of x)"}
     elif kind is None:
         raise ValueError(f"no type in {node!r}")
     return out
@@ -192,16 +196,18 @@ class _Form:
 
     cls: type[Any]
     schema: Mapping[str, Any]
-    matrices: Mapping[str, int]  # field -> row length
+    matrices: Mapping[str, int]  # field -> row length (0: square, n x n)
 
 
 def _form(cls: type[Any]) -> _Form:
     raw = msgspec.json.schema(cls)
     body = foxglove_schema(raw)
     props = raw["$defs"][raw["$ref"].rsplit("/", 1)[-1]]["properties"]  # the message's own
-    matrices = {name: len(p["prefixItems"][0]["prefixItems"]) for name, p in props.items()
-                if p.get("type") == "array" and "prefixItems" in p
-                and p["prefixItems"][0].get("type") == "array"}
+    matrices = {name: len(p["prefixItems"][0]["prefixItems"]) if "prefixItems" in p else 0
+                for name, p in props.items()
+                if p.get("type") == "array"
+                and (p["prefixItems"][0] if "prefixItems" in p else p["items"]).get("type")
+                == "array"}
     doc = (cls.__doc__ or cls.__name__).strip().splitlines()[0].replace("``", "")
     schema = {"$schema": JSON_SCHEMA_DIALECT, "title": f"pac.{cls.__name__}",
               "description": doc, **body}
@@ -249,6 +255,7 @@ def from_json(key: str, data: Mapping[str, Any]) -> wire.Message:
     for name, n in _FORMS[cls].matrices.items():
         flat = fields.get(name)
         if isinstance(flat, list):
+            n = n or max(1, math.isqrt(len(flat)))  # n x n: a non-square length is refused
             fields[name] = [flat[i:i + n] for i in range(0, len(flat), n)]
     unknown = sorted(set(fields) - {"v", *cls.__struct_fields__})
     if unknown:  # a recording holds pac's messages only: none has a field pac does not know

@@ -243,7 +243,9 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     nan = math.nan
     t = np.full(S, nan)
     z, u, psi, J_true = np.full(S, nan), np.full(S, nan), np.full(S, nan), np.full(S, nan)
-    x_true = np.full((S, 3), nan)
+    first = next(iter(r.truth.values()), None)
+    n = sc.model.n if sc is not None else 3 if first is None else len(first.x)
+    x_true = np.full((S, n), nan)
     applied: list[wire.FusionControl | None] = []
     meas = r.measurements
     u_max = sc.u_max if sc is not None else None
@@ -254,7 +256,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
             t[i], z[i], psi[i] = m.t, m.z, m.psi_cmd
         tr = r.truth.get(k)
         if tr is not None:
-            x_true[i], J_true[i] = tr.x, tr.J
+            x_true[i], J_true[i] = tr.x, tr.theta.get("J", nan)
         nxt = meas.get(k + 1)
         cands = r.controls.get(k, [])
         if nxt is not None:

@@ -353,7 +353,8 @@ class LoopView:
         if not self._same_run(x.run):
             return
         if self.heading_tick is None or x.k >= self.heading_tick:
-            self.heading, self.heading_tick, self.J_true = x.x[0], x.k, x.J
+            self.heading, self.heading_tick = x.x[0], x.k
+            self.J_true = x.theta.get("J")
         if self.history and self.history[-1].k == x.k:
             row = self.history[-1]
             self.history[-1] = TickRow(row.k, row.t, row.z, x.x[0], row.psi_cmd, row.u)

@@ -48,6 +48,8 @@ class Bounds:
     loglik_min : ℓ ≥ loglik_min: below any innovation in range (ν ≤ 2 · state, S ≥ R).
     J_range, C_range : a moving bank's θ = (J, C) within the scenario's ``[bank]`` limits
         ``J_min``..``J_max``, ``C_min``..``C_max`` (Bank, FusionState.bank).
+    n : the model's state size: every state vector has n entries and every covariance
+        n × n (None: any size, as the message's own rules allow).
     """
 
     heading: float = 180.0
@@ -59,6 +61,7 @@ class Bounds:
     loglik_min: float = -1e15
     J_range: tuple[float, float] = (0.0, math.inf)
     C_range: tuple[float, float] = (0.0, math.inf)
+    n: int | None = None
 
     @classmethod
     def for_scenario(cls, sc: Scenario) -> Bounds:
@@ -70,7 +73,7 @@ class Bounds:
                    covariance=(2.0 * state) ** 2,
                    loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R),
                    J_range=(sc.bank.J_min, sc.bank.J_max),
-                   C_range=(sc.bank.C_min, sc.bank.C_max))
+                   C_range=(sc.bank.C_min, sc.bank.C_max), n=sc.model.n)
 
 
 def _within(path: str, value: float, bound: float, what: str) -> None:
@@ -79,22 +82,37 @@ def _within(path: str, value: float, bound: float, what: str) -> None:
 
 
 def _within_vec(path: str, values: tuple[float, ...], bound: float, what: str) -> None:
-    if not max(abs(values[0]), abs(values[1]), abs(values[2])) <= bound:  # fast path
+    if not max(abs(v) for v in values) <= bound:  # fast path
         for i, value in enumerate(values):
             _within(f"{path}[{i}]", value, bound, what)
+
+
+def _states(path: str, x: tuple[float, ...], b: Bounds) -> None:
+    """``x`` has the model's n entries (a covariance's rows follow x: the message's rule)."""
+    if b.n is not None and len(x) != b.n:
+        raise _fail(path, f"expected {b.n} entries (the model's states)", x,
+                    RejectReason.RANGE)
 
 
 def check_bounds(msg: Message, b: Bounds) -> None:
     """Raise :class:`WireError` (reason ``range``) if a field of ``msg`` is outside ``b``."""
     if isinstance(msg, WorkerReport):  # the services' hot paths: comparisons only, no calls
-        (p0, p1, p2), (p3, p4, p5), (p6, p7, p8) = msg.P
-        x0, x1, x2 = msg.x
+        x, P = msg.x, msg.P
         s, c = b.state, b.covariance
-        ok = (b.loglik_min <= msg.loglik <= b.loglik_max and -b.control <= msg.u <= b.control
-              and -s <= x0 <= s and -s <= x1 <= s and -s <= x2 <= s
-              and -c <= p0 <= c and -c <= p1 <= c and -c <= p2 <= c and -c <= p3 <= c
-              and -c <= p4 <= c and -c <= p5 <= c and -c <= p6 <= c and -c <= p7 <= c
-              and -c <= p8 <= c)
+        if len(x) == 3 and b.n in (None, 3):
+            (p0, p1, p2), (p3, p4, p5), (p6, p7, p8) = P
+            x0, x1, x2 = x
+            ok = (b.loglik_min <= msg.loglik <= b.loglik_max
+                  and -b.control <= msg.u <= b.control
+                  and -s <= x0 <= s and -s <= x1 <= s and -s <= x2 <= s
+                  and -c <= p0 <= c and -c <= p1 <= c and -c <= p2 <= c and -c <= p3 <= c
+                  and -c <= p4 <= c and -c <= p5 <= c and -c <= p6 <= c and -c <= p7 <= c
+                  and -c <= p8 <= c)
+        else:
+            ok = (b.n in (None, len(x)) and b.loglik_min <= msg.loglik <= b.loglik_max
+                  and -b.control <= msg.u <= b.control
+                  and all(-s <= v <= s for v in x)
+                  and all(-c <= v <= c for row in P for v in row))
     elif isinstance(msg, Measurement):
         ok = (msg.t >= 0.0 and -b.state <= msg.z <= b.state
               and -b.applied <= msg.u_applied <= b.applied
@@ -114,9 +132,10 @@ def _check_bounds(msg: Message, b: Bounds) -> None:
                         f"{b.loglik_max:.6g}] (the Gaussian bound -ln(2 pi R)/2)", msg.loglik,
                         RejectReason.RANGE)
         _within(f"{n}.u", msg.u, b.control, "u")
+        _states(f"{n}.x", msg.x, b)
         _within_vec(f"{n}.x", msg.x, b.state, "x")
-        for i in range(3):
-            _within_vec(f"{n}.P[{i}]", msg.P[i], b.covariance, "P")
+        for i, row in enumerate(msg.P):
+            _within_vec(f"{n}.P[{i}]", row, b.covariance, "P")
     elif isinstance(msg, Measurement):
         n = "Measurement"
         if msg.t < 0.0:
@@ -126,13 +145,16 @@ def _check_bounds(msg: Message, b: Bounds) -> None:
         _within(f"{n}.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
     elif isinstance(msg, FusionControl):
         _within("FusionControl.u", msg.u, b.control, "u")
+        _states("FusionControl.x", msg.x, b)
         _within_vec("FusionControl.x", msg.x, b.state, "x")
     elif isinstance(msg, Truth):
+        _states("Truth.x", msg.x, b)
         _within_vec("Truth.x", msg.x, b.state, "x")
     elif isinstance(msg, FusionState):
+        _states("FusionState.x", msg.x, b)
         _within_vec("FusionState.x", msg.x, b.state, "x")
-        for i in range(3):
-            _within_vec(f"FusionState.P[{i}]", msg.P[i], b.covariance, "P")
+        for i, row in enumerate(msg.P):
+            _within_vec(f"FusionState.P[{i}]", row, b.covariance, "P")
     elif isinstance(msg, HeadingCommand):
         _within("HeadingCommand.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
     if isinstance(msg, Bank):

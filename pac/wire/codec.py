@@ -34,7 +34,7 @@ from msgspec.structs import astuple, force_setattr
 
 from pac.wire.rejects import RejectReason, WireError, _fail
 
-PROTOCOL_VERSION: Final = 2
+PROTOCOL_VERSION: Final = 3
 """Version carried in every message's ``v`` field; a receiver rejects any other value."""
 
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
@@ -47,6 +47,9 @@ MAX_ENTRIES: Final = 256
 """Largest number of entries in a map or id list (hypotheses per bank)."""
 MAX_THETA: Final = 16
 """Largest number of parameters in a hypothesis θ."""
+MAX_STATES: Final = 16
+"""Largest state size n of a model: the length of a state vector, the rows (and columns) of a
+covariance."""
 MAX_DEPTH: Final = 8
 """Deepest nesting of maps/arrays accepted anywhere in a payload."""
 MAX_VALUES: Final = 16 * MAX_ENTRIES
@@ -72,8 +75,10 @@ RunId = Annotated[str, Meta(min_length=1, max_length=128)]
 ParamName = Annotated[str, Meta(min_length=1, max_length=32)]
 Probability = Annotated[float, Meta(ge=0.0, le=1.0)]
 Epoch = Annotated[int, Meta(ge=1, le=MAX_EPOCH)]
-Vec3 = tuple[Finite, Finite, Finite]
-Mat3 = tuple[Vec3, Vec3, Vec3]
+# a state vector of the run's model (n entries) and an n × n covariance as n rows; that n is
+# the model's is the receiver's check (pac.wire.bounds), that P is square the message's
+StateVector = Annotated[tuple[Finite, ...], Meta(min_length=1, max_length=MAX_STATES)]
+Covariance = Annotated[tuple[StateVector, ...], Meta(min_length=1, max_length=MAX_STATES)]
 Ids = Annotated[tuple[Id, ...], Meta(max_length=MAX_ENTRIES)]
 Theta = Annotated[dict[ParamName, Finite], Meta(min_length=1, max_length=MAX_THETA)]
 Posterior = Annotated[dict[Id, Probability], Meta(max_length=MAX_ENTRIES)]

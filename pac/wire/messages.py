@@ -27,19 +27,19 @@ from pac.wire.codec import (
     MAX_ENTRIES,
     Count,
     Counts,
+    Covariance,
     Epoch,
     Finite,
     Id,
     Ids,
     Leader,
-    Mat3,
     Positive,
     Posterior,
     RunId,
     SlotIndex,
+    StateVector,
     Theta,
     Tick,
-    Vec3,
     WireMessage,
 )
 from pac.wire.ids import _IDS, _PARAMS, _RUNS
@@ -95,20 +95,22 @@ class Truth(WireMessage, frozen=True, gc=False):
     Attributes
     ----------
     run, epoch, k, t : as in :class:`Measurement`.
-    x : true state [heading deg, rate deg/s, angular acceleration deg/s²].
-    J : true moment of inertia in force at tick k (> 0).
+    x : true state x(k), the model's n states in its order (the paper's: heading deg, rate
+        deg/s, angular acceleration deg/s²).
+    theta : the true parameters in force at tick k, name -> value (the paper's: J, C).
     """
 
     run: RunId
     epoch: Epoch
     k: Tick
     t: Finite
-    x: Vec3
-    J: Positive
+    x: StateVector
+    theta: Theta
 
     def _check(self) -> None:
-        if self.run not in _RUN_OK:
+        if not (self.run in _RUN_OK and _PARAMS.known.issuperset(self.theta)):
             _RUNS.check("Truth.run", self.run)
+            _PARAMS.check_keys("Truth.theta", self.theta)
 
 
 class WorkerReport(WireMessage, frozen=True, gc=False):
@@ -121,8 +123,8 @@ class WorkerReport(WireMessage, frozen=True, gc=False):
     theta : the hypothesis θ_i, parameter name -> value (e.g. ``{"J": 2560.0, "C": 150.0}``).
     loglik : ℓ_i(k) = -½ (ln(2π S) + ν²/S), the log-likelihood of z(k) under θ_i.
     u : the hypothesis's control u_i(k).
-    x : filtered state x̂_i(k|k).
-    P : filtered covariance P_i(k|k), 3x3 as 3 rows of 3 floats (row-major, nested).
+    x : filtered state x̂_i(k|k), n entries.
+    P : filtered covariance P_i(k|k), n × n as n rows of n floats (row-major, nested).
     """
 
     run: RunId
@@ -132,8 +134,8 @@ class WorkerReport(WireMessage, frozen=True, gc=False):
     theta: Theta
     loglik: Finite
     u: Finite
-    x: Vec3
-    P: Mat3
+    x: StateVector
+    P: Covariance
 
     def _check(self) -> None:
         n = "WorkerReport"
@@ -142,7 +144,7 @@ class WorkerReport(WireMessage, frozen=True, gc=False):
             _RUNS.check(f"{n}.run", self.run)
             _IDS.check(f"{n}.wid", self.wid)
             _PARAMS.check_keys(f"{n}.theta", self.theta)
-        _check_mat3(f"{n}.P", self.P)
+        _check_covariance(f"{n}.P", self.P, len(self.x))
 
 
 class FusionControl(WireMessage, frozen=True, omit_defaults=True, gc=False):
@@ -171,7 +173,7 @@ class FusionControl(WireMessage, frozen=True, omit_defaults=True, gc=False):
     fid: Id
     u: Finite
     posterior: Posterior
-    x: Vec3
+    x: StateVector
     alive: Ids
     missing: Ids
     fallback: bool
@@ -244,7 +246,7 @@ class FusionState(WireMessage, frozen=True, omit_defaults=True, gc=False):
     k : the tick of the latest fused state.
     fid : the replying replica.
     x : fused x̂(k|k).
-    P : fused P(k|k) = Σ p_i (P_i + (x̂_i - x̂)(x̂_i - x̂)ᵀ), nested 3x3.
+    P : fused P(k|k) = Σ p_i (P_i + (x̂_i - x̂)(x̂_i - x̂)ᵀ), nested n × n.
     posterior : p_i(k), wid -> p.
     bank : (a moving bank only) the bank for tick k + 1 and the rule's memory, so that a
         replica adopting this state continues the same bank (None: a fixed bank).
@@ -254,8 +256,8 @@ class FusionState(WireMessage, frozen=True, omit_defaults=True, gc=False):
     epoch: Epoch
     k: Tick
     fid: Id
-    x: Vec3
-    P: Mat3
+    x: StateVector
+    P: Covariance
     posterior: Posterior
     bank: BankSnapshot | None = None
 
@@ -266,7 +268,7 @@ class FusionState(WireMessage, frozen=True, omit_defaults=True, gc=False):
             _RUNS.check(f"{n}.run", self.run)
             _IDS.check(f"{n}.fid", self.fid)
             _IDS.check_keys(f"{n}.posterior", self.posterior)
-        _check_mat3(f"{n}.P", self.P)
+        _check_covariance(f"{n}.P", self.P, len(self.x))
         _check_posterior(f"{n}.posterior", self.posterior)
         if self.bank is not None:
             _check_slots(f"{n}.bank", self.bank.slots, self.bank.leader)
@@ -446,17 +448,26 @@ M = TypeVar("M", Measurement, Truth, WorkerReport, FusionControl, FusionState, H
 # ---------------------------------------------------------------------------------------------
 # the rules shared by several messages
 
-def _check_mat3(path: str, P: Any) -> None:
-    """Symmetric within tolerance, diagonal >= -tolerance (the entries are finite)."""
-    (a, b, c), (d, e, f), (g, h, i) = P
-    if b == d and c == g and f == h and a >= 0.0 and e >= 0.0 and i >= 0.0:
-        return  # exactly symmetric, as every sender that symmetrizes P sends it
+def _check_covariance(path: str, P: Any, n: int) -> None:
+    """n × n (n the length of the state vector beside it), symmetric within tolerance,
+    diagonal >= -tolerance (the entries are finite)."""
+    if n == 3 and len(P) == 3 and len(P[0]) == 3 and len(P[1]) == 3 and len(P[2]) == 3:
+        (a, b, c), (d, e, f), (g, h, i) = P
+        if b == d and c == g and f == h and a >= 0.0 and e >= 0.0 and i >= 0.0:
+            return  # exactly symmetric, as every sender that symmetrizes P sends it
+    if len(P) != n:
+        raise _fail(path, f"expected {n} rows (the state vector's length)", P,
+                    RejectReason.RANGE)
+    for r, row in enumerate(P):
+        if len(row) != n:
+            raise _fail(f"{path}[{r}]", f"expected {n} entries (the state vector's length)",
+                        row, RejectReason.RANGE)
     tol = 1e-12 + SYMMETRY_RTOL * max(abs(v) for row in P for v in row)
-    for r in range(3):
+    for r in range(n):
         if P[r][r] < -tol:
             raise _fail(f"{path}[{r}][{r}]", "expected variance >= 0", P[r][r],
                         RejectReason.RANGE)
-        for s in range(r + 1, 3):
+        for s in range(r + 1, n):
             if abs(P[r][s] - P[s][r]) > tol:
                 raise _fail(f"{path}[{r}][{s}]", f"expected symmetric (P[{s}][{r}] = "
                             f"{P[s][r]!r})", P[r][s], RejectReason.RANGE)

@@ -22,14 +22,14 @@ from hypothesis import strategies as st
 from wire_strategies import (
     bank_snapshots,
     banks,
-    covariances,
     epochs,
+    estimates,
     finite,
     ids,
     posteriors,
     runs,
+    states,
     ticks,
-    vec3,
 )
 
 from pac import wire
@@ -37,6 +37,8 @@ from pac.wire import RejectReason, WireError
 
 CODEC = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 counts = st.integers(0, 2**63 - 1)
+thetas = st.dictionaries(st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,7}", fullmatch=True), finite,
+                         min_size=1, max_size=4)
 
 
 @st.composite
@@ -46,7 +48,7 @@ def fusion_controls(draw: st.DrawFn) -> wire.FusionControl:
     return wire.FusionControl(
         run=draw(runs), epoch=draw(epochs),
             k=draw(ticks), fid=draw(ids), u=draw(finite), posterior=draw(posteriors()),
-        x=draw(vec3), alive=tuple(wids[:cut]), missing=tuple(wids[cut:]),
+        x=draw(states), alive=tuple(wids[:cut]), missing=tuple(wids[cut:]),
         fallback=draw(st.booleans()), rejected=draw(counts),
         implausible=draw(st.dictionaries(ids, counts, max_size=3)),
         quarantined=tuple(draw(st.lists(ids, unique=True, max_size=3))),
@@ -58,15 +60,14 @@ messages = st.one_of(
         k=ticks, t=finite, z=finite, u_applied=finite,
               psi_cmd=finite),
     st.builds(wire.Truth, run=runs, epoch=epochs,
-        k=ticks, t=finite, x=vec3, J=st.floats(5e-324, 1e300)),
-    st.builds(wire.WorkerReport, run=runs, epoch=epochs,
-        k=ticks, wid=ids, loglik=finite, u=finite, x=vec3,
-              theta=st.dictionaries(st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,7}", fullmatch=True),
-                                    finite, min_size=1, max_size=4),
-              P=covariances()),
+        k=ticks, t=finite, x=states, theta=thetas),
+    estimates().flatmap(lambda e: st.builds(
+        wire.WorkerReport, run=runs, epoch=epochs, k=ticks, wid=ids, loglik=finite, u=finite,
+        x=st.just(e[0]), theta=thetas, P=st.just(e[1]))),
     fusion_controls(),
-    st.builds(wire.FusionState, run=runs, epoch=epochs, k=ticks, fid=ids, x=vec3, P=covariances(),
-              posterior=posteriors(), bank=st.none() | bank_snapshots()),
+    estimates().flatmap(lambda e: st.builds(
+        wire.FusionState, run=runs, epoch=epochs, k=ticks, fid=ids, x=st.just(e[0]),
+        P=st.just(e[1]), posterior=posteriors(), bank=st.none() | bank_snapshots())),
     banks(),
     st.builds(wire.HeadingCommand, psi_cmd=finite, run=st.none() | runs,
               t=st.none() | finite, k=st.none() | ticks),
@@ -85,7 +86,7 @@ DECODE = {wire.Measurement: wire.decode_measurement, wire.Truth: wire.decode_tru
 # the documented key order of each message (docs/protocol.md §6); optional fields last
 ORDER = {
     wire.Measurement: ["v", "run", "epoch", "k", "t", "z", "u_applied", "psi_cmd"],
-    wire.Truth: ["v", "run", "epoch", "k", "t", "x", "J"],
+    wire.Truth: ["v", "run", "epoch", "k", "t", "x", "theta"],
     wire.WorkerReport: ["v", "run", "epoch", "k", "wid", "theta", "loglik", "u", "x", "P"],
     wire.FusionControl: ["v", "run", "epoch", "k", "fid", "u", "posterior", "x", "alive", "missing",
                          "fallback", "rejected", "implausible", "quarantined", "readopted"],
@@ -151,7 +152,7 @@ def test_pac_decodes_msgpack_bytes_to_the_same_message(msg: Any) -> None:
 
 
 def test_float32_and_ints_for_floats_decode_to_floats() -> None:
-    m = {"v": 2, "run": "r", "epoch": 1,
+    m = {"v": 3, "run": "r", "epoch": 1,
         "k": 1, "t": 0.5, "z": 1.25, "u_applied": 3, "psi_cmd": -10}
     got = wire.decode_measurement(packb(m, use_single_float=True))
     assert got == wire.Measurement(run="r", epoch=1,
@@ -161,9 +162,9 @@ def test_float32_and_ints_for_floats_decode_to_floats() -> None:
 
 
 def test_heading_command_nil_optional_fields_are_absent() -> None:
-    got = wire.decode_heading_command(packb({"v": 2, "psi_cmd": 5.0, "run": None, "k": None}))
+    got = wire.decode_heading_command(packb({"v": 3, "psi_cmd": 5.0, "run": None, "k": None}))
     assert got == wire.HeadingCommand(psi_cmd=5.0)
-    assert got.encode() == packb({"v": 2, "psi_cmd": 5.0})
+    assert got.encode() == packb({"v": 3, "psi_cmd": 5.0})
 
 
 def test_fusion_control_omits_empty_optional_fields_only() -> None:
@@ -178,14 +179,14 @@ def test_fusion_control_omits_empty_optional_fields_only() -> None:
 # ------------------------------------------------------------------- rejections, per reason
 
 def report_map() -> dict[str, Any]:
-    return {"v": 2, "run": "r1", "epoch": 1,
+    return {"v": 3, "run": "r1", "epoch": 1,
         "k": 7, "wid": "j1", "theta": {"J": 2560.0, "C": 150.0},
             "loglik": -1.5, "u": 0.25, "x": [1.0, 0.1, -0.01],
             "P": [[0.1, 0.01, 0.0], [0.01, 0.2, 0.003], [0.0, 0.003, 0.3]]}
 
 
 def control_map() -> dict[str, Any]:
-    return {"v": 2, "run": "r1", "epoch": 1, "k": 7, "fid": "a", "u": 0.25,
+    return {"v": 3, "run": "r1", "epoch": 1, "k": 7, "fid": "a", "u": 0.25,
             "posterior": {"j1": 0.75, "j2": 0.25}, "x": [1.0, 0.1, -0.01],
             "alive": ["j1", "j2"], "missing": ["j3"], "fallback": False, "rejected": 0}
 
@@ -225,7 +226,7 @@ REPORT_CASES: list[tuple[Any, RejectReason, str, str | None]] = [
     (report_map() | {"wid": "a/b"}, R.RANGE, "WorkerReport.wid", "'a/b'"),
     (report_map() | {"wid": "j1\n"}, R.RANGE, "WorkerReport.wid", "'j1\\n'"),
     (report_map() | {"run": "r1\n"}, R.RANGE, "WorkerReport.run", "'r1\\n'"),
-    (report_map() | {"x": [1.0, 2.0]}, R.RANGE, "WorkerReport.x", "[1.0, 2.0]"),
+    (report_map() | {"x": []}, R.RANGE, "WorkerReport.x", "[]"),
     (report_map() | {"theta": {}}, R.RANGE, "WorkerReport.theta", "{}"),
     (report_map() | {"theta": {"J": 1.0, "1C": 2.0}}, R.RANGE, "WorkerReport.theta key",
      "'1C'"),
@@ -264,7 +265,7 @@ def slot(wid: str, J: float, C: float) -> dict[str, Any]:
 
 
 def bank_map() -> dict[str, Any]:
-    return {"v": 2, "run": "r1", "epoch": 1, "k": 8, "fid": "a",
+    return {"v": 3, "run": "r1", "epoch": 1, "k": 8, "fid": "a",
             "slots": [slot("m1", 3840.0, 150.0), slot("j2", 5120.0, 150.0)], "leader": 1,
             "streak": 0, "added": 1,
             "move": {"k": 7, "kind": "extend", "index": 0, "added": slot("m1", 3840.0, 150.0),
@@ -336,7 +337,7 @@ def test_duplicate_key_is_not_map_on_any_path(key: str) -> None:
     (b"\xc1", R.MSGPACK), (packb(report_map()) + b"\x00", R.MSGPACK),
     (packb(report_map())[:-1], R.MSGPACK), (packb([1, 2]), R.NOT_MAP),
     (packb(report_map() | {"pad": "x" * wire.MAX_PAYLOAD_BYTES}), R.SIZE),
-    (bytearray(packb(report_map() | {"v": 3})), R.VERSION),
+    (bytearray(packb(report_map() | {"v": 4})), R.VERSION),
 ])
 def test_payload_level_rejections(payload: bytes, reason: RejectReason) -> None:
     with pytest.raises(WireError) as info:
@@ -419,7 +420,7 @@ def test_bounds_name_the_field_out_of_range(name: str, change: dict[str, Any],
                                             where: str) -> None:
     b = wire.Bounds(loglik_max=0.5)
     m = report_map() if name == "WorkerReport" else {
-        "v": 2, "run": "r1", "epoch": 1,
+        "v": 3, "run": "r1", "epoch": 1,
             "k": 7, "t": 0.7, "z": 1.0, "u_applied": 0.0, "psi_cmd": 10.0}
     decode = wire.decode_worker_report if name == "WorkerReport" else wire.decode_measurement
     assert decode(packb(m), bounds=b) is not None

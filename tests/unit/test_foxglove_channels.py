@@ -135,7 +135,8 @@ def test_the_other_messages_round_trip() -> None:
     round_trip(wire.HeadingCommand(psi_cmd=5.0, run=RUN, t=1.5, k=15), wire.heading_cmd_key(V))
     round_trip(wire.Measurement(run=RUN, epoch=1,
         k=3, t=0.3, z=1.0, u_applied=0.5, psi_cmd=10.0), MEAS)
-    round_trip(wire.Truth(run=RUN, epoch=1, k=3, t=0.3, x=(1.0, 0.1, 0.0), J=2560.0), TRUTH)
+    round_trip(wire.Truth(run=RUN, epoch=1, k=3, t=0.3, x=(1.0, 0.1, 0.0),
+                          theta={"J": 2560.0, "C": 150.0}), TRUTH)
     round_trip(wire.FusionState(run=RUN, epoch=1, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
                                 posterior={"j1": 1.0}), wire.fusion_state_key(V, "a"))
     slots = tuple(wire.BankSlot(id=w, J=2560.0 * (i + 1), C=150.0) for i, w in enumerate(WIDS))

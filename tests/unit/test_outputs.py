@@ -251,7 +251,7 @@ def grid_recording(path: Path, first: int) -> None:
                     run=RUN, epoch=1, k=k, t=0.1 * k, z=0.0, u_applied=0.1 * (k - 1) if k else 0.0,
                     psi_cmd=10.0).encode()),
                 (wire.truth_key(V), wire.Truth(run=RUN, epoch=1, k=k, t=0.1 * k, x=(0.0, 0.0, 0.0),
-                                               J=2560.0).encode())]
+                                               theta={"J": 2560.0, "C": 150.0}).encode())]
             msgs += [(wire.worker_report_key(V, h.id), wire.WorkerReport(
                 run=RUN, epoch=1, k=k, wid=h.id, theta={"J": h.J, "C": h.C}, loglik=-1.0, u=0.0,
                 x=(0.0, 0.0, 0.0), P=EYE).encode()) for h in GRID.hypotheses]

@@ -14,14 +14,14 @@ from hypothesis import strategies as st
 from wire_strategies import (
     bank_snapshots,
     banks,
-    covariances,
     epochs,
+    estimates,
     finite,
     ids,
     posteriors,
     runs,
+    states,
     ticks,
-    vec3,
 )
 
 from pac import wire
@@ -35,7 +35,8 @@ def measurement() -> wire.Measurement:
 
 
 def truth() -> wire.Truth:
-    return wire.Truth(run=RUN, epoch=1, k=7, t=0.7, x=(1.0, 0.1, -0.01), J=2560.0)
+    return wire.Truth(run=RUN, epoch=1, k=7, t=0.7, x=(1.0, 0.1, -0.01),
+                      theta={"J": 2560.0, "C": 150.0})
 
 
 def worker_report() -> wire.WorkerReport:
@@ -81,7 +82,7 @@ MESSAGES: dict[str, tuple[Callable[[], Any], Callable[..., Any]]] = {
 }
 REQUIRED = {
     "Measurement": ["v", "run", "epoch", "k", "t", "z", "u_applied", "psi_cmd"],
-    "Truth": ["v", "run", "epoch", "k", "t", "x", "J"],
+    "Truth": ["v", "run", "epoch", "k", "t", "x", "theta"],
     "WorkerReport": ["v", "run", "epoch", "k", "wid", "theta", "loglik", "u", "x", "P"],
     "FusionControl": ["v", "run", "epoch", "k", "fid", "u", "posterior", "x", "alive", "missing",
                       "fallback", "rejected"],
@@ -91,7 +92,7 @@ REQUIRED = {
 }
 FLOATS = {
     "Measurement": ["t", "z", "u_applied", "psi_cmd"],
-    "Truth": ["t", "J"],
+    "Truth": ["t"],
     "WorkerReport": ["loglik", "u"],
     "FusionControl": ["u"],
     "FusionState": [],
@@ -150,7 +151,7 @@ def test_encoding_is_a_plain_msgpack_map_with_documented_layout() -> None:
 
 def test_heading_command_optional_fields_are_omitted_and_default_none() -> None:
     payload = wire.HeadingCommand(psi_cmd=5.0).encode()
-    assert msgpack.unpackb(payload) == {"v": 2, "psi_cmd": 5.0}
+    assert msgpack.unpackb(payload) == {"v": 3, "psi_cmd": 5.0}
     msg = wire.decode_heading_command(payload, run="any-run")  # no run field: accepted
     assert (msg.run, msg.t, msg.k) == (None, None, None)
     assert msg.psi_cmd == 5.0
@@ -253,7 +254,7 @@ def test_tick_out_of_range(name: str, k: int) -> None:
 
 
 @pytest.mark.parametrize("name", MESSAGES)
-@pytest.mark.parametrize("v", [0, 1, 3, 999])
+@pytest.mark.parametrize("v", [0, 1, 2, 4, 999])
 def test_unknown_version(name: str, v: int) -> None:
     err = reject(name, as_map(name) | {"v": v})
     assert err.reason is RejectReason.VERSION
@@ -263,7 +264,7 @@ def test_unknown_version(name: str, v: int) -> None:
 @pytest.mark.parametrize("name", MESSAGES)
 def test_version_is_checked_before_other_fields(name: str) -> None:
     # a future version may change fields: the error must say "version", not "missing"
-    err = reject(name, {"v": 3, "something": "else"})
+    err = reject(name, {"v": 4, "something": "else"})
     assert err.reason is RejectReason.VERSION
 
 
@@ -305,10 +306,32 @@ def test_bad_worker_id(wid: str) -> None:
 
 
 @pytest.mark.parametrize(("name", "fld"), CASES_VECTOR)
-@pytest.mark.parametrize("value", [[1.0, 2.0], [1.0, 2.0, 3.0, 4.0], []])
+@pytest.mark.parametrize("value", [[], [0.5] * (wire.MAX_STATES + 1)])
 def test_vector_length(name: str, fld: str, value: list[float]) -> None:
     err = reject(name, as_map(name) | {fld: value})
     assert err.reason is RejectReason.RANGE and f"{name}.{fld}" in str(err)
+
+
+@pytest.mark.parametrize(("name", "fld"), CASES_VECTOR)
+@pytest.mark.parametrize("n", [1, 2, 4, 5])
+def test_a_receiver_takes_vectors_of_its_models_n_alone(name: str, fld: str, n: int) -> None:
+    """Any n is a message (docs/protocol.md §4.1); a service's bounds hold its model's n = 3
+    here, so an n-vector with its n × n covariance is refused by the service, naming x."""
+    m = as_map(name) | {fld: [0.5] * n}
+    if "P" in m:
+        m["P"] = np.eye(n).tolist()
+    _, decoder = MESSAGES[name]
+    assert len(decoder(msgpack.packb(m)).x) == n  # an observer (no bounds) takes it
+    err = reject(name, m, bounds=wire.Bounds(n=3))
+    assert err.reason is RejectReason.RANGE and f"{name}.{fld}" in str(err)
+    assert "expected 3 entries" in str(err)
+
+
+@pytest.mark.parametrize("name", ["WorkerReport", "FusionState"])
+def test_covariance_is_as_large_as_the_state(name: str) -> None:
+    err = reject(name, as_map(name) | {"P": np.eye(2).tolist()})
+    assert err.reason is RejectReason.RANGE and f"{name}.P" in str(err)
+    assert "expected 3 rows" in str(err)
 
 
 @pytest.mark.parametrize("name", ["WorkerReport", "FusionState"])
@@ -316,7 +339,7 @@ def test_covariance_rules(name: str) -> None:
     base = as_map(name)
     flat = [e for row in base["P"] for e in row]
     err = reject(name, base | {"P": flat})  # flat 9 is not the chosen layout
-    assert err.reason is RejectReason.RANGE and f"{name}.P" in str(err)
+    assert err.reason is RejectReason.TYPE and f"{name}.P[0]" in str(err)
     asym = [list(r) for r in base["P"]]
     asym[0][2] = 0.05
     err = reject(name, base | {"P": asym})
@@ -387,9 +410,11 @@ def test_fallback_must_be_bool() -> None:
     assert err.reason is RejectReason.TYPE and "FusionControl.fallback" in str(err)
 
 
-def test_truth_J_must_be_positive() -> None:
-    err = reject("Truth", as_map("Truth") | {"J": 0.0})
-    assert err.reason is RejectReason.RANGE and "Truth.J" in str(err)
+def test_truth_theta_is_a_map_of_parameter_names() -> None:
+    err = reject("Truth", as_map("Truth") | {"theta": {"2J": 1.0}})
+    assert err.reason is RejectReason.RANGE and "Truth.theta" in str(err)
+    err = reject("Truth", as_map("Truth") | {"theta": {}})
+    assert err.reason is RejectReason.RANGE and "Truth.theta" in str(err)
 
 
 def test_construction_validates_like_decoding() -> None:
@@ -596,19 +621,19 @@ messages = st.one_of(
     st.builds(wire.Measurement, run=runs, epoch=epochs,
         k=ticks, t=finite, z=finite, u_applied=finite,
               psi_cmd=finite),
-    st.builds(wire.Truth, run=runs, epoch=epochs, k=ticks, t=finite, x=vec3,
-              J=st.floats(1e-6, 1e9)),
-    st.builds(wire.WorkerReport, run=runs, epoch=epochs,
-        k=ticks, wid=ids, theta=thetas, loglik=finite,
-              u=finite, x=vec3, P=covariances()),
+    st.builds(wire.Truth, run=runs, epoch=epochs, k=ticks, t=finite, x=states, theta=thetas),
+    estimates().flatmap(lambda e: st.builds(
+        wire.WorkerReport, run=runs, epoch=epochs, k=ticks, wid=ids, theta=thetas,
+        loglik=finite, u=finite, x=st.just(e[0]), P=st.just(e[1]))),
     st.builds(wire.FusionControl, run=runs, epoch=epochs,
         k=ticks, fid=ids, u=finite, posterior=posteriors(),
-              x=vec3, alive=st.lists(ids.map(lambda s: "a" + s[:15]), unique=True, max_size=6),
+              x=states, alive=st.lists(ids.map(lambda s: "a" + s[:15]), unique=True, max_size=6),
               missing=st.lists(ids.map(lambda s: "m" + s[:15]), unique=True, max_size=6),
               fallback=st.booleans(),
               rejected=st.integers(0, 2**40)),
-    st.builds(wire.FusionState, run=runs, epoch=epochs, k=ticks, fid=ids, x=vec3, P=covariances(),
-              posterior=posteriors(), bank=st.none() | bank_snapshots()),
+    estimates().flatmap(lambda e: st.builds(
+        wire.FusionState, run=runs, epoch=epochs, k=ticks, fid=ids, x=st.just(e[0]),
+        P=st.just(e[1]), posterior=posteriors(), bank=st.none() | bank_snapshots())),
     st.builds(wire.HeadingCommand, psi_cmd=finite, run=st.none() | runs,
               t=st.none() | finite, k=st.none() | ticks),
     banks(),
