@@ -30,7 +30,7 @@ from typing import Final
 import numpy as np
 
 from pac import wire
-from pac.core import bank, chain, model
+from pac.core import bank, chain
 from pac.core.moving import Slot
 from pac.core.scenario import Hypothesis, Scenario
 
@@ -56,20 +56,18 @@ ORIGINS_PER_REPLICA: Final = 4
 
 class _Sequences:
     """One hypothesis's offline quantities as plain floats, per tick (a check is a handful of
-    scalar operations: cheaper than numpy's per-call overhead on 3 × 3 arrays), and its model
+    scalar operations: cheaper than numpy's per-call overhead on small arrays), and its model
     for the exact check."""
 
     def __init__(self, sc: Scenario, h: Hypothesis, seq: bank.HypothesisSequences) -> None:
         self.seq = seq
-        self.P = [tuple(float(v) for v in row) for P in seq.P for row in P]  # 3 rows a tick
+        self.n = seq.P.shape[-1]
+        self.P = [tuple(float(v) for v in row) for P in seq.P for row in P]  # n rows a tick
         self.scale = [float(np.max(np.abs(P))) for P in seq.P]
         self.bound = [-0.5 * math.log(2.0 * math.pi * float(S)) for S in seq.S]
         self.L = [tuple(float(v) for v in L) for L in seq.lq_gain]
         self.L_steady = tuple(float(v) for v in seq.lq_gain_steady)
-        Phi, G = model.discrete_model(h.J, h.C, sc.T, sc.gain, sc.dt)
-        self.model = chain.offline_model(Phi, G, bank.noise_covariance(sc), sc.R,
-                                         np.asarray(sc.P0, dtype=float), seq.P, seq.S,
-                                         seq.lq_gain, seq.lq_gain_steady)
+        self.model = chain.hypothesis_model(sc, h.theta, seq)
 
 
 class ReportCheck:
@@ -77,7 +75,7 @@ class ReportCheck:
 
     def __init__(self, sc: Scenario) -> None:
         self.scenario = sc
-        self.x0: chain.Vec3 = (float(sc.x0_hat[0]), float(sc.x0_hat[1]), float(sc.x0_hat[2]))
+        self.x0: chain.Vec = tuple(float(v) for v in sc.x0_hat)
         self.offline = {h.id: _Sequences(sc, h, seq) for h, seq in
                         zip(sc.hypotheses, bank.hypothesis_sequences(sc), strict=True)}
 
@@ -100,7 +98,8 @@ class ReportCheck:
             return f"{rep.wid!r} is not a hypothesis of the bank"
         k = rep.k
         j = min(k, len(seq.bound) - 1)  # past the horizon the recursion has converged
-        ref = seq.P[3 * j:3 * j + 3]
+        n = seq.n
+        ref = seq.P[n * j:n * j + n]
         err = max(abs(a - b) for row, row_ref in zip(rep.P, ref, strict=True)
                   for a, b in zip(row, row_ref, strict=True))
         if not err <= P_RTOL * seq.scale[j]:
@@ -112,28 +111,31 @@ class ReportCheck:
         if psi_cmd is None:
             return None
         L = seq.L[k] if k < len(seq.L) else seq.L_steady
-        x = rep.x
-        u = -((x[0] - psi_cmd) * L[0] + x[1] * L[1] + x[2] * L[2])  # u_i = −L_i(k)(x̂ − x_ref)
+        x, m = rep.x, seq.model
+        if m.heading_model:  # u_i = −L_i(k)(x̂ − x_ref)
+            u = -((x[0] - psi_cmd) * L[0] + x[1] * L[1] + x[2] * L[2])
+        else:
+            u = chain.control(m, L, x, psi_cmd)
         if not abs(rep.u - u) <= U_RTOL * max(1.0, abs(u)):
             return (f"u {rep.u!r} is not -L_i({k})(x - x_ref) = {u!r} (differs by "
                     f"{rep.u - u:.3g})")
         return None
 
     def expected(self, wid: str, m: wire.Measurement, x_prev: Sequence[float]
-                 ) -> tuple[chain.Vec3, float, float]:
+                 ) -> tuple[chain.Vec, float, float]:
         """(x̂_i(k|k), ℓ_i(k), u_i(k)) of tick m.k from ``x_prev`` = x̂_i(k−1|k−1) (the prior
         at k = 0)."""
         return chain.expected_report(self.offline[wid].model, m.k, x_prev, m.z, m.u_applied,
                                      m.psi_cmd)
 
 
-def exact_problem(rep: wire.WorkerReport, exp: tuple[chain.Vec3, float, float], scale: float
+def exact_problem(rep: wire.WorkerReport, exp: tuple[chain.Vec, float, float], scale: float
                   ) -> str | None:
     """None if ``rep`` is ``exp`` = (x̂, ℓ, u) within the tolerances of the exact check (x̂
     per entry :data:`X_RTOL` · ``scale``, ℓ :data:`EXACT_LOGLIK_RTOL`, u :data:`U_RTOL`), else
     the first field that differs, with both values and their difference."""
     x, loglik, u = exp
-    for n in range(3):
+    for n in range(len(x)):
         if not abs(rep.x[n] - x[n]) <= X_RTOL * scale:
             return (f"x[{n}] {rep.x[n]!r} is not the filter's {x[n]!r} "
                     f"(differs by {rep.x[n] - x[n]:.3g}, tolerance {X_RTOL * scale:.3g})")
@@ -156,11 +158,11 @@ class Chains:
 
     def __init__(self, check: ReportCheck, ids: Iterable[str]) -> None:
         self.check = check
-        self.x: dict[str, tuple[int, chain.Vec3]] = {w: (-1, check.x0) for w in ids}
+        self.x: dict[str, tuple[int, chain.Vec]] = {w: (-1, check.x0) for w in ids}
         self.verified_k: dict[str, int] = {}  # wid -> newest tick of a verified report
         self.unchained: set[str] = set()
         self.lost: set[str] = set()  # workers whose token vanished since their last report
-        self.origins: dict[int, dict[str, list[chain.Vec3]]] = {}  # tick -> fid -> x̂(k|k)
+        self.origins: dict[int, dict[str, list[chain.Vec]]] = {}  # tick -> fid -> x̂(k|k)
         self.newest_origin = -1
         #: wid -> its newest refused report that could have been a restart (no verified report
         #: of the tick before): a peer's fused state of that tick may reach this replica after
@@ -176,8 +178,7 @@ class Chains:
         one of a tick already fused restarts the worker's chain there."""
         if k < self.newest_origin - ORIGIN_TICKS:
             return []
-        a, b, c = x
-        vec = (float(a), float(b), float(c))
+        vec = tuple(float(v) for v in x)
         by_fid = self.origins.setdefault(k, {})
         if fid not in by_fid and len(by_fid) >= wire.MAX_ENTRIES:
             return []
@@ -193,7 +194,7 @@ class Chains:
         for wid, (rep, m) in list(self.claims.items()):
             if rep.k != k + 1 or wid not in self.check.offline:
                 continue
-            scale = max(1.0, abs(m.z), abs(vec[0]), abs(vec[1]), abs(vec[2]))
+            scale = max(1.0, abs(m.z), max(map(abs, vec)))
             if exact_problem(rep, self.check.expected(wid, m, vec), scale) is not None:
                 continue
             del self.claims[wid]
@@ -222,7 +223,7 @@ class Chains:
     def retire(self, wid: str) -> None:
         self.join(wid)
 
-    def candidates(self, wid: str, k: int) -> list[chain.Vec3] | None:
+    def candidates(self, wid: str, k: int) -> list[chain.Vec] | None:
         """The previous estimates a report of ``wid`` for tick k may come from: its chain
         first, then (:meth:`may_restart`) the hand-off origins; None if unchained."""
         if wid in self.unchained:
@@ -232,16 +233,16 @@ class Chains:
             rows += [x for x in self.origin_rows(wid, k) if x not in rows]
         return rows
 
-    def chain_rows(self, wid: str, k: int) -> list[chain.Vec3]:
+    def chain_rows(self, wid: str, k: int) -> list[chain.Vec]:
         """The worker's own estimate of tick k − 1 here, if the chain holds that tick."""
         own = self.x.get(wid)
         return [own[1]] if own is not None and own[0] == k - 1 else []
 
-    def origin_rows(self, wid: str, k: int) -> list[chain.Vec3]:
+    def origin_rows(self, wid: str, k: int) -> list[chain.Vec]:
         """The estimates of tick k − 1 a hand-off may give: a fused state x̂(j|j) of the last
         ORIGIN_TICKS ticks stepped forward through z(j + 1) … z(k − 1) (the worker filters
         every measurement after j)."""
-        rows: list[chain.Vec3] = []
+        rows: list[chain.Vec] = []
         for j in range(k - 1, max(k - 2 - ORIGIN_TICKS, -1), -1):
             steps = [self.measurements.get(i) for i in range(j + 1, k)]
             if any(m is None for m in steps):
@@ -277,7 +278,7 @@ class Chains:
                 rows = [x for x in self.origin_rows(wid, m.k) if x not in chained]
             for row in rows:
                 n_rows += 1
-                scale = max(1.0, abs(m.z), abs(row[0]), abs(row[1]), abs(row[2]))
+                scale = max(1.0, abs(m.z), max(map(abs, row)))
                 why = exact_problem(rep, self.check.expected(wid, m, row), scale)
                 if why is None:
                     self.lost.discard(wid)

@@ -1,4 +1,4 @@
-"""The simulated vehicle: the true heading dynamics of the scenario, tick by tick.
+"""The simulated vehicle: the true dynamics of the scenario's model, tick by tick.
 
 It draws exactly the noise of run ``run_index`` of ``pac simulate`` with the same seed
 (``pac.engine.simulate.draw_noise``), so a fault-free lockstep run reproduces the in-process engine.
@@ -6,19 +6,25 @@ Past the scenario's end (a launched plant keeps going) it continues with the las
 model, fresh noise from a generator derived from the same seed, and the last command.
 With the scenario's actuator limit ``u_max`` it applies clip(u, −u_max, u_max)
 (:func:`pac.core.model.saturate`, as the engine does) and reports that as ``u_prev``.
+
+The model is the scenario's (docs/models.md): the linear model of the true θ(k) discretized as
+the bank's (:func:`pac.core.bank.discrete_model`), or the nonlinear truth ``[plant] truth``
+integrated as the engine integrates it (:func:`pac.core.family.nonlinear_step`), with the
+linear model's process noise either way.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from pac.core import Array, kalman, model
+from pac.core import Array, bank, family, kalman, model
 from pac.core.scenario import Scenario
-from pac.engine.simulate import draw_noise
+from pac.engine.simulate import draw_noise, psd_sqrt
 
 
 class Vehicle:
-    """x(k+1) = Φ_true(k) x(k) + G_true(k) u(k) + w(k);  z(k) = H x(k) + v(k).
+    """x(k+1) = Φ_true(k) x(k) + G_true(k) u(k) + w(k) (or the nonlinear truth's step plus
+    w(k));  z(k) = H x(k) + v(k).
 
     u(k) is the applied control, :meth:`actuator` of the commanded one."""
 
@@ -28,13 +34,20 @@ class Vehicle:
         self.x = noise.x0[0].copy()
         self._w, self._v = noise.w[0], noise.v[0]
         self._extra = np.random.default_rng([seed, run_index, 1])
-        J, C = sc.true_parameters()
-        self.J_true = J
+        self.J_true = sc.true_parameters()[0]
         names = sc.model.parameters
         self._theta = [dict(zip(names, row, strict=True)) for row in sc.true_theta().tolist()]
-        pairs = sorted(set(zip(J.tolist(), C.tolist(), strict=True)))
-        models = {p: model.discrete_model(p[0], p[1], sc.T, sc.gain, sc.dt) for p in pairs}
-        self._model = [models[(j, c)] for j, c in zip(J.tolist(), C.tolist(), strict=True)]
+        thetas = [tuple(row) for row in sc.true_theta().tolist()]
+        models = {th: bank.discrete_model(sc, th) for th in sorted(set(thetas))}
+        self._model = [models[th] for th in thetas]
+        self._true_theta = np.array(thetas)
+        self._nonlinear = None if sc.model.truth is None else family.nonlinear_step(sc)
+        self._H = bank.measurement_row(sc)
+        self._G = family.noise_input(sc)
+        q = self._G.shape[1]
+        self._noise_root = (None if q == 1 and sc.Q_matrix is None
+                            else np.sqrt(sc.Q) * np.eye(q) if sc.Q_matrix is None
+                            else psd_sqrt(np.array(sc.Q_matrix)))
         self._psi_cmd = sc.psi_cmd()
         self.k = 0
         self.u_prev = 0.0
@@ -56,14 +69,17 @@ class Vehicle:
         if k < len(self._v):
             return self._w[k], float(self._v[k])
         sc = self.scenario
-        w = np.sqrt(sc.Q) * self._extra.standard_normal() * model.NOISE_INPUT
+        if self._noise_root is None:  # scalar noise on one channel (the paper's)
+            w = np.sqrt(sc.Q) * self._extra.standard_normal() * self._G[:, 0]
+        else:
+            w = self._G @ (self._noise_root @ self._extra.standard_normal(self._G.shape[1]))
         return w, float(np.sqrt(sc.R) * self._extra.standard_normal())
 
     def measure(self) -> float:
         """z(k) of the current tick. Call once per tick, before :meth:`apply`."""
         w, v = self._noise(self.k)
         self._pending_w = w
-        return float(self.x @ model.MEASUREMENT_MATRIX + v)
+        return float(self.x @ self._H + v)
 
     def actuator(self, u: float) -> float:
         """The control the actuator applies for a commanded ``u``: saturated by ``u_max``."""
@@ -72,8 +88,13 @@ class Vehicle:
     def apply(self, u: float) -> None:
         """Apply the commanded u(k), saturated (:meth:`actuator`), over [k, k+1) and advance
         to tick k+1; ``u_prev`` becomes the applied value."""
-        Phi, G = self._model[min(self.k, len(self._model) - 1)]
+        i = min(self.k, len(self._model) - 1)
         u = self.actuator(u)
-        self.x = kalman.predict_mean(self.x, Phi, G, u) + self._pending_w
+        if self._nonlinear is None:
+            Phi, G = self._model[i]
+            x_next = kalman.predict_mean(self.x, Phi, G, u)
+        else:
+            x_next = self._nonlinear(self.x[None], np.array([u]), self._true_theta[i])[0]
+        self.x = x_next + self._pending_w
         self.u_prev = u
         self.k += 1

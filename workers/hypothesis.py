@@ -17,12 +17,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
-
-from pac.core import bank, chain, model
+from pac.core import bank, chain
 from pac.core.scenario import Hypothesis, Scenario
 
-Matrix3 = tuple[chain.Vec3, chain.Vec3, chain.Vec3]
+Matrix = tuple[chain.Vec, ...]
 
 
 @dataclass(frozen=True)
@@ -32,33 +30,29 @@ class FilterOutput:
     k: int
     loglik: float
     u: float
-    x: chain.Vec3
-    P: Matrix3
+    x: chain.Vec
+    P: Matrix
 
 
 class HypothesisFilter:
-    """The Kalman filter and LQ controller of one hypothesis θ_i = (J_i, C_i)."""
+    """The Kalman filter and LQ controller of one hypothesis θ_i of the scenario's model."""
 
     def __init__(self, sc: Scenario, hypothesis: Hypothesis,
                  offline: bank.HypothesisSequences) -> None:
         self.scenario = sc
         self.hypothesis = hypothesis
-        Phi, G = model.discrete_model(hypothesis.J, hypothesis.C, sc.T, sc.gain, sc.dt)
         self.offline = offline
-        self.model = chain.offline_model(Phi, G, bank.noise_covariance(sc), sc.R,
-                                         np.asarray(sc.P0, dtype=float), offline.P, offline.S,
-                                         offline.lq_gain, offline.lq_gain_steady)
+        self.model = chain.hypothesis_model(sc, hypothesis.theta, offline)
         # P_i(k|k) as the report carries it, symmetric (docs/protocol.md, WorkerReport)
         sym = 0.5 * (offline.P + offline.P.transpose(0, 2, 1))
-        self._P: list[Matrix3] = [(tuple(P[0]), tuple(P[1]), tuple(P[2]))
-                                  for P in sym.tolist()]
+        self._P: list[Matrix] = [tuple(tuple(row) for row in P) for P in sym.tolist()]
         self.k: int | None = None  # last tick filtered
-        x0 = sc.x0_hat
-        self.x: chain.Vec3 = (float(x0[0]), float(x0[1]), float(x0[2]))
+        self.x: chain.Vec = tuple(float(v) for v in sc.x0_hat)
 
     @property
     def theta(self) -> dict[str, float]:
-        return {"J": self.hypothesis.J, "C": self.hypothesis.C}
+        """θ_i by name, as the report carries it."""
+        return self.scenario.model.theta(self.hypothesis.theta)
 
     def can_step(self, k: int) -> bool:
         """True when the filter holds x̂(k−1|k−1) (or k = 0 from the prior)."""
@@ -67,9 +61,9 @@ class HypothesisFilter:
     def hand_off(self, k: int, x: Sequence[float]) -> None:
         """Continue from the fused estimate x̂(k|k) (the fusion service's state queryable)
         with this hypothesis's offline covariance P_i(k|k)."""
-        self.k, self.x = k, (float(x[0]), float(x[1]), float(x[2]))
+        self.k, self.x = k, tuple(float(v) for v in x)
 
-    def covariance(self, k: int) -> Matrix3:
+    def covariance(self, k: int) -> Matrix:
         """P_i(k|k), symmetrized (past the offline sequence its last value holds)."""
         return self._P[min(k, len(self._P) - 1)]
 
@@ -80,3 +74,4 @@ class HypothesisFilter:
         x, loglik, u = chain.expected_report(self.model, k, self.x, z, u_applied, psi_cmd)
         self.k, self.x = k, x
         return FilterOutput(k=k, loglik=loglik, u=u, x=x, P=self.covariance(k))
+

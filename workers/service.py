@@ -463,8 +463,9 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
             bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
                                 maxsize=256) as controls:
         bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, worker.key_id))
-        log.info("worker %s (J=%g, C=%g) up, run %s", worker.wid, worker.filter.hypothesis.J,
-                 worker.filter.hypothesis.C, cfg.loop.run_id)
+        log.info("worker %s (%s) up, run %s", worker.wid,
+                 ", ".join(f"{p}={v:g}" for p, v in worker.filter.theta.items()),
+                 cfg.loop.run_id)
         while not stop.is_set():
             if run_ended(plant_up.is_set(), worker.clock.k, steps):
                 log.info("worker %s: the plant ended the run at tick %d", worker.wid, steps - 1)

@@ -7,6 +7,7 @@ computed once and shared by every Monte Carlo run, every worker and the fusion s
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -205,3 +206,10 @@ def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[Hypothes
                                        S=np.concatenate([fb.S[i], S_tail]),
                                        lq_gain=fb.lq_gain[i], lq_gain_steady=steady[i]))
     return out
+
+
+def discrete_model(sc: Scenario, theta: Sequence[float]) -> tuple[Array, Array]:
+    """(Φ (n, n), G (n,)) of the hypothesis θ = ``theta``: its family's model discretized at
+    dt (the rows :func:`build` discretizes)."""
+    Phi, G = model.discretize_zoh(*family.models(sc, np.array([theta], dtype=float)), sc.dt)
+    return Phi[0], G[0]

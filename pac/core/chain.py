@@ -6,12 +6,15 @@ variance S_i(k) depend on no measurement, paper §V), the report of tick k is de
 
     x̂⁻ = Φ_i x̂(k−1|k−1) + G_i u(k−1)   (k = 0: x̂⁻ = x̂₀)
     ν = z(k) − H x̂⁻,   x̂_i(k|k) = x̂⁻ + K_i(k) ν,   ℓ_i(k) = −½ (ln 2πS_i(k) + ν²/S_i(k))  (eq. 7)
-    u_i(k) = −L_i(k) (x̂_i(k|k) − [ψ_cmd(k), 0, 0])
+    u_i(k) = −L_i(k) (x̂_i(k|k) − x_ref(k)),   x_ref(k) = ψ_cmd(k) on the reference state, 0
+    elsewhere
 
 — the worker's ``kalman.step`` and ``lqg.control`` with the gain of the offline covariance,
-on plain floats: a 3-state step is a few dozen multiplications, cheaper in Python than the
-per-call overhead of numpy on 3 × 3 arrays (bench/bench_report_check.py). Fusion checks each
-report against it (``pac.fusion.plausibility``).
+on plain floats, for a model of any state size n (docs/models.md): a step of a few states is a
+few dozen multiplications, cheaper in Python than the per-call overhead of numpy on small
+arrays (bench/bench_report_check.py). The paper's model (n = 3, the heading measured and
+commanded) has a path of its own, written out. Fusion checks each report against it
+(``pac.fusion.plausibility``).
 """
 
 from __future__ import annotations
@@ -22,45 +25,85 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pac.core import Array, kalman, model
+from pac.core import Array, bank, kalman, model
+from pac.core.scenario import Scenario
 
-Vec3 = tuple[float, ...]
+Vec = tuple[float, ...]
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
 class Model:
     """One hypothesis's model and offline gains as plain floats (``kalman_gain[k]`` = K_i(k),
-    ``S[k]`` = S_i(k), ``lq_gain[k]`` = L_i(k); past the last tick the last value holds)."""
+    ``S[k]`` = S_i(k), ``lq_gain[k]`` = L_i(k); past the last tick the last value holds), its
+    measurement row ``H`` and the index ``reference`` of the state the command sets."""
 
-    Phi: tuple[Vec3, Vec3, Vec3]
-    G: Vec3
-    kalman_gain: list[Vec3]
+    Phi: tuple[Vec, ...]
+    G: Vec
+    kalman_gain: list[Vec]
     S: list[float]
-    lq_gain: list[Vec3]
-    lq_gain_steady: Vec3
+    lq_gain: list[Vec]
+    lq_gain_steady: Vec
+    H: Vec = (1.0, 0.0, 0.0)
+    reference: int = 0
+
+    @property
+    def n(self) -> int:
+        """The state size."""
+        return len(self.G)
+
+    @property
+    def heading_model(self) -> bool:
+        """Whether the model has the paper's shape: 3 states, the first measured alone and
+        commanded (the written-out path of :func:`expected_report`)."""
+        return self.n == 3 and self.H == (1.0, 0.0, 0.0) and self.reference == 0
 
 
 def offline_model(Phi: Array, G: Array, Qd: Array, R: float, P0: Array, P: Array,
-                  S: Array, lq_gain: Array, lq_gain_steady: Array) -> Model:
-    """:class:`Model` from the offline sequences P_i(k|k) (T, 3, 3) and S_i(k) (T,): the
+                  S: Array, lq_gain: Array, lq_gain_steady: Array,
+                  H: Array = model.MEASUREMENT_MATRIX, reference: int = 0) -> Model:
+    """:class:`Model` from the offline sequences P_i(k|k) (T, n, n) and S_i(k) (T,): the
     Kalman gain of tick k is the worker's, K = P⁻Hᵀ/S with P⁻ = Φ P(k−1|k−1) Φᵀ + Q_d
     (P⁻ = P₀ at k = 0), computed with ``pac.core.kalman`` for every tick at once."""
     P_pred = np.concatenate([np.asarray(P0)[None], kalman.predict_covariance(P[:-1], Phi, Qd)])
-    K = kalman.kalman_gain(P_pred, model.MEASUREMENT_MATRIX, S)
+    K = kalman.kalman_gain(P_pred, np.asarray(H, dtype=float), S)
 
-    def vec(a: Array) -> Vec3:
-        return (float(a[0]), float(a[1]), float(a[2]))
+    def vec(a: Array) -> Vec:
+        return tuple(float(v) for v in a)
 
-    return Model(Phi=(vec(Phi[0]), vec(Phi[1]), vec(Phi[2])), G=vec(G),
+    return Model(Phi=tuple(vec(row) for row in Phi), G=vec(G),
                  kalman_gain=[vec(k) for k in K], S=[float(s) for s in S],
-                 lq_gain=[vec(L) for L in lq_gain], lq_gain_steady=vec(lq_gain_steady))
+                 lq_gain=[vec(L) for L in lq_gain], lq_gain_steady=vec(lq_gain_steady),
+                 H=vec(H), reference=reference)
+
+
+def hypothesis_model(sc: Scenario, theta: Sequence[float],
+                     seq: bank.HypothesisSequences) -> Model:
+    """The :class:`Model` of the hypothesis θ = ``theta`` of scenario ``sc`` (the values of
+    its model's parameters) with its offline sequences ``seq``: what its worker runs and
+    what fusion checks its reports with."""
+    Phi, G = bank.discrete_model(sc, theta)
+    return offline_model(Phi, G, bank.noise_covariance(sc), sc.R,
+                         np.asarray(sc.P0, dtype=float), seq.P, seq.S, seq.lq_gain,
+                         seq.lq_gain_steady, bank.measurement_row(sc),
+                         sc.model.reference_index)
+
+
+def control(m: Model, L: Sequence[float], x: Sequence[float], psi_cmd: float) -> float:
+    """u_i = −L (x̂ − x_ref), x_ref = ψ_cmd on the reference state, 0 elsewhere."""
+    r = m.reference
+    acc = 0.0
+    for j, (g, v) in enumerate(zip(L, x, strict=True)):
+        acc += (v - psi_cmd) * g if j == r else v * g
+    return -acc
 
 
 def expected_report(m: Model, k: int, x_prev: Sequence[float], z: float, u_prev: float,
-                    psi_cmd: float) -> tuple[Vec3, float, float]:
+                    psi_cmd: float) -> tuple[Vec, float, float]:
     """(x̂_i(k|k), ℓ_i(k), u_i(k)) of the filter that held ``x_prev`` = x̂_i(k−1|k−1) (at
     k = 0 the prior x̂₀), given z(k), u(k−1) and ψ_cmd(k)."""
+    if not m.heading_model:
+        return _expected_report(m, k, x_prev, z, u_prev, psi_cmd)
     if k == 0:
         p0, p1, p2 = x_prev[0], x_prev[1], x_prev[2]
     else:
@@ -77,3 +120,27 @@ def expected_report(m: Model, k: int, x_prev: Sequence[float], z: float, u_prev:
     L = m.lq_gain[k] if k < len(m.lq_gain) else m.lq_gain_steady
     u = -((x[0] - psi_cmd) * L[0] + x[1] * L[1] + x[2] * L[2])
     return x, loglik, u
+
+
+def _expected_report(m: Model, k: int, x_prev: Sequence[float], z: float, u_prev: float,
+                     psi_cmd: float) -> tuple[Vec, float, float]:
+    """:func:`expected_report` of a model of any n, the same equations in loops."""
+    if k == 0:
+        p = [float(v) for v in x_prev]
+    else:
+        p = []
+        for row, g in zip(m.Phi, m.G, strict=True):
+            acc = 0.0
+            for a, v in zip(row, x_prev, strict=True):
+                acc += a * v
+            p.append(acc + g * u_prev)
+    j = min(k, len(m.S) - 1)
+    K, S = m.kalman_gain[j], m.S[j]
+    hx = 0.0
+    for h, v in zip(m.H, p, strict=True):
+        hx += h * v
+    nu = z - hx
+    x = tuple(v + g * nu for v, g in zip(p, K, strict=True))
+    loglik = -0.5 * (_LOG_2PI + math.log(S) + nu * nu / S)
+    L = m.lq_gain[k] if k < len(m.lq_gain) else m.lq_gain_steady
+    return x, loglik, control(m, L, x, psi_cmd)

@@ -61,18 +61,18 @@ def draw_noise(sc: Scenario, seed: int, runs: int | range) -> Noise:
     # in turn
     n = np.stack([np.random.default_rng([seed, m]).standard_normal(d + (q + 1) * S)
                   for m in runs])
-    x0 = np.asarray(sc.x0_hat) + n[:, :d] @ _psd_sqrt(np.array(sc.P0)).T
+    x0 = np.asarray(sc.x0_hat) + n[:, :d] @ psd_sqrt(np.array(sc.P0)).T
     if q == 1 and sc.Q_matrix is None:  # the paper's: scalar noise on one channel
         w = np.sqrt(sc.Q) * n[:, d : d + S, None] * G[:, 0]
     else:
         Qc = (np.sqrt(sc.Q) * np.eye(q) if sc.Q_matrix is None
-              else _psd_sqrt(np.array(sc.Q_matrix)))
+              else psd_sqrt(np.array(sc.Q_matrix)))
         w = n[:, d : d + q * S].reshape(len(runs), S, q) @ Qc.T @ G.T
     v = np.sqrt(sc.R) * n[:, d + q * S :]
     return Noise(x0, w, v)
 
 
-def _psd_sqrt(P: Array) -> Array:
+def psd_sqrt(P: Array) -> Array:
     vals, vecs = np.linalg.eigh(0.5 * (P + P.T))
     out: Array = vecs @ np.diag(np.sqrt(np.clip(vals, 0.0, None))) @ vecs.T
     return out
