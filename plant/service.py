@@ -107,7 +107,7 @@ class PlantConfig:
 LATENCY_WINDOW: Final = 65_536
 #: The first frame of a plant record (docs/outputs.md, "Files never lie").
 RECORD_FORMAT: Final = "pac.plant-record"
-RECORD_VERSION: Final = 1
+RECORD_VERSION: Final = 2
 #: The plant's exit code when its record could not be written (sysexits' EX_IOERR).
 EXIT_RECORD_FAILED: Final = 74
 
@@ -155,6 +155,7 @@ class TrajectoryRecorder:
                 raise files.output_error(path, exc) from None
             self._frame({"format": RECORD_FORMAT, "version": RECORD_VERSION,
                          "ids": list(sc.hypothesis_ids), "moving": self.moving,
+                         "n": sc.model.n,
                          "initial": [[h.id, h.J, h.C] for h in sc.hypotheses]})
 
     def _frame(self, obj: Any) -> None:
@@ -192,8 +193,7 @@ class TrajectoryRecorder:
         c = None if control is None else [
             control.fid, list(control.x), [[w, p] for w, p in control.posterior.items()],
             list(control.alive), control.fallback, control.rejected]
-        self._frame([k, t, z, psi, float(x[0]), float(x[1]), float(x[2]), J, u, latency,
-                     published, c])
+        self._frame([k, t, z, psi, x.tolist(), J, u, latency, published, c])
 
     def close(self, x_final: np.ndarray | None = None) -> None:
         """End the record (with x(S), for the terminal cost): a record without its end frame
@@ -267,18 +267,19 @@ def record_arrays(header: dict[str, Any], rows: list[list[Any]],
                   banks: dict[str, list[tuple[int, list[list[Any]]]]]) -> dict[str, np.ndarray]:
     """The arrays of :func:`read_record` from its frames."""
     S = len(rows)
-    controls = [r[11] for r in rows]
+    controls = [r[9] for r in rows]
+    n = header["n"]
     applied = [None if c is None else (dict(c[2]), c[3], c[1]) for c in controls]
     bank: dict[str, np.ndarray] = {}
     if not header["moving"]:
-        post, alive, x_hat = control_arrays(header["ids"], applied)
+        post, alive, x_hat = control_arrays(header["ids"], applied, n=n)
     else:  # the columns are slots: each tick's from the bank in force
         initial = header["initial"]
         history = {fid: sorted([(0, initial), *[e for e in h if e[0] != 0]],
                                key=lambda e: e[0]) for fid, h in banks.items()}
         N = len(initial)
         post, alive = np.full((S, N), np.nan), np.zeros((S, N), dtype=bool)
-        x_hat, bank_J, bank_C = np.full((S, 3), np.nan), np.empty((S, N)), np.empty((S, N))
+        x_hat, bank_J, bank_C = np.full((S, n), np.nan), np.empty((S, N)), np.empty((S, N))
         unplaced = 0  # ticks whose control names ids outside the recorded bank
         for k, c in enumerate(controls):
             fid = "" if c is None else c[0]
@@ -289,7 +290,8 @@ def record_arrays(header: dict[str, Any], rows: list[list[Any]],
                     slots = s
             bank_J[k], bank_C[k] = [s[1] for s in slots], [s[2] for s in slots]
             try:
-                p, a, x = control_arrays([s[0] for s in slots], [applied[k]], first_tick=k)
+                p, a, x = control_arrays([s[0] for s in slots], [applied[k]], first_tick=k,
+                                         n=n)
             except ValueError as exc:  # a control over a bank no verified move made
                 if not unplaced:
                     log.warning("record: a control outside the verified bank (%s): its "
@@ -298,26 +300,25 @@ def record_arrays(header: dict[str, Any], rows: list[list[Any]],
                 continue
             post[k], alive[k], x_hat[k] = p[0], a[0], x[0]
         bank = {"bank_J": bank_J, "bank_C": bank_C}
-    col = list(zip(*rows, strict=True)) if rows else [()] * 12
+    col = list(zip(*rows, strict=True)) if rows else [()] * 10
     fid = np.array(["" if c is None else c[0] for c in controls], dtype=object)
     return {
         "t": np.array(col[1], dtype=float),
         "z": np.array(col[2], dtype=float),
-        "u": np.array(col[8], dtype=float),
-        "x_true": np.array(list(zip(col[4], col[5], col[6], strict=True)),
-                           dtype=float).reshape(S, 3),
+        "u": np.array(col[6], dtype=float),
+        "x_true": np.array(col[4], dtype=float).reshape(S, n),
         "x_hat": x_hat,
         "posterior": post,
         "alive": alive,
         "psi_cmd": np.array(col[3], dtype=float),
-        "J_true": np.array(col[7], dtype=float),
+        "J_true": np.array(col[5], dtype=float),
         "missed": np.array([c is None for c in controls], dtype=bool),
         "fallback": np.array([bool(c and c[4]) for c in controls], dtype=bool),
-        "latency_s": np.array([np.nan if v is None else v for v in col[9]], dtype=float),
+        "latency_s": np.array([np.nan if v is None else v for v in col[7]], dtype=float),
         "applied_fid": fid.astype(str),
         # time.monotonic() when z(k) was published (system-wide clock: comparable with
         # the moment a test or the launcher sent a signal)
-        "published_monotonic": np.array(col[10], dtype=float),
+        "published_monotonic": np.array(col[8], dtype=float),
         "fusion_rejected": np.array([c[5] if c else 0 for c in controls], dtype=np.int64),
         **bank,
     }

@@ -86,7 +86,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
     sc = scenario.load(args.scenario, args.duration)
-    refuse_other_models(sc)
     endpoint = args.endpoint
     if args.secure is not None and endpoint == runtime.DEFAULT_ENDPOINT:
         endpoint = runtime.SECURE_DEFAULT_ENDPOINT  # --endpoint not given: its tls twin
@@ -97,19 +96,6 @@ def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
         faults=tuple(args.fault), secure=args.secure, spares=args.spares,
         external=tuple(getattr(args, "external", ())),
     )
-
-
-def refuse_other_models(sc: scenario.Scenario) -> None:
-    """The distributed loop runs the paper's model with its linear truth alone (its wire
-    carries 3-vectors and (J, C)): ScenarioError for another model or a nonlinear truth,
-    which ``pac simulate`` runs in process (docs/models.md, "What pac does not support
-    yet")."""
-    if not sc.model.is_paper:
-        raise scenario.ScenarioError(
-            f"scenario {sc.name!r}: model.factory = {sc.model.factory!r}, plant.truth = "
-            f"{sc.model.truth!r}: the distributed loop (pac run) does not support this model "
-            "yet, only the paper's (auv-heading) with its linear truth; run it in process "
-            "with `pac simulate`")
 
 
 def run(args: argparse.Namespace) -> int:

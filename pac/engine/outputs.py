@@ -115,9 +115,11 @@ AppliedControl = tuple[Mapping[str, float], Collection[str], Sequence[float]]
 
 
 def control_arrays(ids: Sequence[str], controls: Sequence[AppliedControl | None], *,
-                   first_tick: int = 0) -> tuple[Array, NDArray[np.bool_], Array]:
-    """``posterior (S, H)``, ``alive (S, H)`` and ``x_hat (S, 3)`` rebuilt from the control
-    applied at each tick, the columns in the order of ``ids``. A tick without a control
+                   first_tick: int = 0, n: int | None = None
+                   ) -> tuple[Array, NDArray[np.bool_], Array]:
+    """``posterior (S, H)``, ``alive (S, H)`` and ``x_hat (S, n)`` rebuilt from the control
+    applied at each tick, the columns in the order of ``ids``; n the model's state size
+    (None: the length of the first control's estimate, 3 without one). A tick without a control
     (None) is a gap: NaN posterior and estimate, nobody alive; a hypothesis the control does
     not name has posterior 0 (a fallback names none). Alive wids outside ``ids`` are not
     hypotheses of the bank and are left out.
@@ -128,7 +130,9 @@ def control_arrays(ids: Sequence[str], controls: Sequence[AppliedControl | None]
     col = {wid: i for i, wid in enumerate(ids)}
     post = np.full((S, H), np.nan)
     alive = np.zeros((S, H), dtype=bool)
-    x_hat = np.full((S, 3), np.nan)
+    if n is None:
+        n = next((len(c[2]) for c in controls if c is not None), 3)
+    x_hat = np.full((S, n), np.nan)
     for k, c in enumerate(controls):
         if c is None:
             continue

@@ -10,6 +10,7 @@ docs/architecture.md §7's.
 from __future__ import annotations
 
 import json
+import shutil
 import threading
 from pathlib import Path
 
@@ -84,6 +85,36 @@ def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
         np.testing.assert_array_equal(back[key], sim[key], err_msg=key)
     assert back.to_dataframe()["alive"].all()
     assert {"missed", "fallback", "latency_s"} <= set(back.ticks_dataframe().columns)
+
+
+EXAMPLES = Path(__file__).parents[2] / "examples"
+
+
+@pytest.mark.parametrize(("spec", "duration"), [("dc_motor", 1.0), ("heading-nonlinear", 4.0)],
+                         ids=["dc-motor-from-a-temporary-folder", "nonlinear-truth"])
+def test_lockstep_of_another_model_reproduces_the_engine(tmp_path: Path, spec: str,
+                                                         duration: float) -> None:
+    """Another model's loop (docs/models.md, "Distributed loop") == pac simulate --mc 1 with
+    the same seed, to 1e-9 (docs/architecture.md §1): the DC motor of examples/dc_motor, its
+    factory a file beside the scenario in a folder of its own (n = 2), and the paper's
+    heading under the nonlinear truth, which the plant process integrates as the engine
+    does. runs.npz follows the model's n, summary.json is valid."""
+    if spec == "dc_motor":
+        folder = tmp_path / "motor"
+        shutil.copytree(EXAMPLES / "dc_motor", folder)
+        spec = str(folder / "dc_motor.toml")
+    sc = scenario.load(spec, duration=duration)
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=5,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    sim = run(cfg, timeout=TIMEOUT)
+    ref = simulate(sc, mc=1, seed=cfg.seed, compare=False)
+    assert sim["x_hat"].shape == sim["x_true"].shape == (1, sc.steps, sc.model.n)
+    for key in ("z", "u", "u_desired", "x_true", "x_hat", "posterior"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+    loop = sim.summary["loop"]
+    assert loop["missed_ticks"] == 0 and loop["fallback_ticks"] == 0
+    assert not any(loop["services_rejected"].values())
+    assert_valid_summary(outputs.read(tmp_path / "run")[1])
 
 
 def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,

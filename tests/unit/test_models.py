@@ -134,17 +134,6 @@ def test_the_dc_motor_example_runs_from_a_temporary_folder(tmp_path: Path,
         np.testing.assert_array_equal(sim[key], arrays[key])
 
 
-def test_pac_run_refuses_another_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
-    folder = _example_folder(tmp_path)
-    code = main(["run", str(folder / "dc_motor.toml"), "--lockstep",
-                 "--out", str(tmp_path / "run")])
-    assert code != 0
-    err = capsys.readouterr().err
-    assert "distributed loop (pac run) does not support this model yet" in err
-    assert "'dc_motor.py:dc_motor'" in err
-    assert not (tmp_path / "run").exists()
-
-
 # ---------------------------------------------------------------- the reference
 
 
