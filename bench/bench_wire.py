@@ -52,10 +52,12 @@ def best(passes: list[list[dict[str, Any]]], field: str) -> list[float]:
 def same_message(old_hex: str, new_hex: str) -> bool:
     """Whether two payloads (hex) carry the same fields and values, leaving out those that
     name the protocol's version (``v``, and ``epoch`` since v2): the same bytes where both
-    trees speak one version."""
+    trees speak one version. Truth's J of v2 is its ``theta["J"]`` of v3."""
     def fields(payload: str) -> dict[str, Any]:
-        return {k: v for k, v in msgpack.unpackb(bytes.fromhex(payload)).items()
-                if k not in VERSION_FIELDS} if payload else {}
+        d = msgpack.unpackb(bytes.fromhex(payload)) if payload else {}
+        if isinstance(d.get("theta"), dict) and "J" in d["theta"] and "wid" not in d:
+            d = {k: v for k, v in d.items() if k != "theta"} | {"J": d["theta"]["J"]}
+        return {k: v for k, v in d.items() if k not in VERSION_FIELDS}
 
     return fields(old_hex) == fields(new_hex)
 

@@ -1,8 +1,10 @@
-"""The measuring half of bench_wire.py and bench_engine.py, run by ``baseline.side`` in a fresh
-interpreter whose ``pac`` is one tree's: the working tree's or an earlier commit's.
+"""The measuring half of bench_wire.py, bench_engine.py and bench_model_loop.py, run by
+``baseline.side`` in a fresh interpreter whose ``pac`` is one tree's: the working tree's or an
+earlier commit's.
 
     python bench/side.py wire N                              # per-call CPU seconds, JSON rows
     python bench/side.py engine CASE DURATION MC COMPARE N OUT.npz   # N wall times, JSON
+    python bench/side.py lockstep SCENARIO DURATION SEED OUT_DIR     # `pac run --lockstep`
 
 It imports ``pac`` only by names that exist in every tree it measures (``pac.wire`` and its
 messages; ``pac.scenario`` or ``pac.core.scenario``; ``pac.simulate`` or ``pac.engine.simulate``),
@@ -28,8 +30,7 @@ WIDS = tuple(f"j{i}" for i in range(1, 9))
 # name -> keyword arguments of a typical message (sim1's sizes: 8 hypotheses)
 MESSAGES: dict[str, dict[str, Any]] = {
     "Measurement": dict(run=RUN, k=12345, t=1234.5, z=1.25, u_applied=-0.5, psi_cmd=10.0),
-    "Truth": dict(run=RUN, k=12345, t=1234.5, x=(1.2, 0.01, -0.003),
-                  theta={"J": 2560.0, "C": 150.0}),
+    "Truth": dict(run=RUN, k=12345, t=1234.5, x=(1.2, 0.01, -0.003), J=2560.0),
     "WorkerReport": dict(run=RUN, k=12345, wid="j2", theta={"J": 2560.0, "C": 150.0},
                          loglik=-1.234, u=0.567, x=(1.2, 0.01, -0.003), P=P),
     "FusionControl": dict(run=RUN, k=12345, fid="a", u=0.567,
@@ -97,6 +98,8 @@ def message_rows(wire: ModuleType, bounds: Any, name: str, kw: dict[str, Any], n
     cls, dec = getattr(wire, name), getattr(wire, DECODER[name])
     if "epoch" in fields(cls):  # protocol v2: the plant start's epoch (docs/protocol.md §4.3)
         kw = kw | {"epoch": 1}
+    if "theta" in fields(cls) and "J" in kw:  # protocol v3: Truth's θ by name
+        kw = {k: v for k, v in kw.items() if k != "J"} | {"theta": {"J": kw["J"], "C": 150.0}}
     payload = cls(**kw).encode()
     assert dec(payload) == cls(**kw), name
     plain = msgpack.unpackb(payload)
@@ -140,14 +143,43 @@ def engine_times(case: str, duration: float, mc: int, compare: bool, n: int,
     return times
 
 
+def lockstep_rate(spec: str, duration: float, seed: int, out: str) -> dict[str, float]:
+    """One fault-free lockstep run of this tree's distributed loop (``pac.deploy.run``):
+    ticks/s from the plant record's ``published_monotonic`` (startup excluded, as
+    bench_loop.py measures it), missed ticks, and the largest difference from this tree's
+    engine with the same seed in z, u, x_hat and the posterior."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from pac.bus import free_tcp_port
+    from pac.deploy.run import RunConfig, run
+
+    simulate = first_module("pac.engine.simulate", "pac.simulate").simulate
+    sc = load_scenario(spec, duration)
+    cfg = RunConfig(scenario=sc, out=Path(out), lockstep=True, seed=seed,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    sim = run(cfg, timeout=600.0)
+    pub = sim["published_monotonic"]
+    ref = simulate(sc, mc=1, seed=seed, compare=False)
+    diff = max(float(np.max(np.abs(sim[k] - ref[k]))) for k in ("z", "u", "x_hat", "posterior"))
+    return {"ticks": len(pub), "ticks_per_s": (len(pub) - 1) / float(pub[-1] - pub[0]),
+            "missed": int(sim.summary["loop"]["missed_ticks"]), "engine_diff": diff,
+            "n": len(sc.x0_hat)}
+
+
 def main(argv: list[str]) -> int:
     if argv[:1] == ["wire"]:
         result: Any = wire_rows(int(argv[1]))
     elif argv[:1] == ["engine"]:
         case, duration, mc, compare, n, out = argv[1:]
         result = engine_times(case, float(duration), int(mc), compare == "True", int(n), out)
+    elif argv[:1] == ["lockstep"]:
+        spec, duration, seed, out = argv[1:]
+        result = lockstep_rate(spec, float(duration), int(seed), out)
     else:
-        raise SystemExit(f"side.py: unknown measurement {argv!r} (wire N | engine ...)")
+        raise SystemExit(f"side.py: unknown measurement {argv!r} (wire N | engine ... | "
+                         "lockstep ...)")
     print(json.dumps(result))
     return 0
 

@@ -82,7 +82,7 @@ def _within(path: str, value: float, bound: float, what: str) -> None:
 
 
 def _within_vec(path: str, values: tuple[float, ...], bound: float, what: str) -> None:
-    if not max(abs(v) for v in values) <= bound:  # fast path
+    if not max(map(abs, values)) <= bound:  # fast path
         for i, value in enumerate(values):
             _within(f"{path}[{i}]", value, bound, what)
 
