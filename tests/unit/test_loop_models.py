@@ -6,8 +6,9 @@ and exact checks included), their messages encoded and decoded as on the wire.
 Reference: the in-process engine (``pac.engine.simulate``) with the same seed, which the
 lockstep loop reproduces to 1e-9 (docs/architecture.md §1): the DC motor of
 examples/dc_motor (n = 2, its own file's factory), REMUS depth (n = 3, the depth measured
-and commanded) and the paper's heading under the nonlinear truth (the plant integrates the
-ODE as the engine does).
+and commanded), the paper's heading under the nonlinear truth (the plant integrates the ODE
+as the engine does) and two masses on a spring behind an actuator lag (n = 5, a factory
+written here).
 """
 
 from __future__ import annotations
@@ -71,6 +72,57 @@ def test_the_services_reproduce_the_engine_for_another_model(spec: str, duration
     assert got["x_hat"].shape == ref["x_hat"].shape == (1, sc.steps, sc.model.n)
     for key in ("z", "u", "x_hat", "posterior"):
         np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=ENGINE_ATOL, err_msg=key)
+
+
+#: Two masses coupled by a spring, the first pushed through an actuator lag: n = 5, the first
+#: mass's mass unknown.
+TWO_MASSES = '''
+import pac
+
+def two_masses(theta, plant):
+    m1, m2, k, c, T = theta["m1"], plant["m2"], plant["k"], plant["c"], plant["T"]
+    return pac.LinearModel(
+        A=[[0, 1, 0, 0, 0], [-k / m1, -c / m1, k / m1, 0, 1 / m1], [0, 0, 0, 1, 0],
+           [k / m2, 0, -k / m2, -c / m2, 0], [0, 0, 0, 0, -1 / T]],
+        B=[[0], [0], [0], [0], [plant["K"] / T]], G=[[0], [0], [0], [0], [1]],
+        H=[[1, 0, 0, 0, 0]], states=("x1", "v1", "x2", "v2", "force"),
+        units=("m", "m/s", "m", "m/s", "N"), reference="x1")
+'''
+TWO_MASSES_TOML = '''
+dt = 0.05
+duration = 3.0
+[model]
+factory = "two_masses.py:two_masses"
+parameters = { m1 = "kg" }
+[plant]
+m2 = 1.0
+k = 4.0
+c = 0.5
+T = 0.2
+K = 2.0
+[noise]
+Q = 0.01
+R = 0.001
+[command]
+amplitude = 1.0
+switch_every = 1.5
+[[truth]]
+m1 = 2.0
+[hypotheses]
+m1 = [1.0, 2.0, 4.0]
+'''
+
+
+def test_the_services_reproduce_the_engine_for_a_five_state_model(tmp_path: Path) -> None:
+    (tmp_path / "two_masses.py").write_text(TWO_MASSES)
+    (tmp_path / "two_masses.toml").write_text(TWO_MASSES_TOML)
+    sc = scenario.load(tmp_path / "two_masses.toml")
+    assert sc.model.n == 5
+    ref = simulate(sc, mc=1, seed=5, compare=False).arrays
+    got = lockstep(sc, seed=5)
+    for key in ("z", "u", "x_hat", "posterior"):
+        np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=ENGINE_ATOL, err_msg=key)
+    assert got["posterior"][0, -1, 1] > 0.9  # the true m1 identified: the loop is closed
 
 
 def test_a_report_of_another_models_size_is_refused() -> None:
