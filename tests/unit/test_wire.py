@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -708,3 +710,11 @@ def test_more_than_max_values_is_refused_as_size_and_the_largest_control_is_not(
     with pytest.raises(WireError, match=f"more than {wire.MAX_VALUES} values") as err:
         wire.decode_measurement(heavy)
     assert err.value.reason is RejectReason.SIZE
+
+
+def test_the_example_worker_speaks_this_protocol_version() -> None:
+    """examples/worker_minimal.py (docs/worker.md) writes its own version number, since it
+    uses zenoh and msgpack alone: it must be the one receivers accept."""
+    text = (Path(__file__).parents[2] / "examples" / "worker_minimal.py").read_text()
+    (found,) = re.findall(r"^PROTOCOL_VERSION = (\d+)$", text, flags=re.MULTILINE)
+    assert int(found) == wire.PROTOCOL_VERSION
