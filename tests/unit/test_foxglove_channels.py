@@ -38,7 +38,7 @@ from messages import (
     posterior_at,
     u_of,
 )
-from wire_strategies import covariances, finite, ids, posteriors, runs, ticks, vec3
+from wire_strategies import estimates, finite, ids, posteriors, runs, ticks, vec3
 
 from pac import wire
 from pac.observe import foxglove
@@ -105,11 +105,14 @@ def round_trip(msg: wire.Message, key: str) -> None:
 
 
 @settings(max_examples=30, deadline=None)
-@given(run=runs, k=ticks, wid=ids, u=finite, x=vec3, P=covariances(),
+@given(run=runs, k=ticks, wid=ids, u=finite, est=estimates(),
        theta=st.dictionaries(st.sampled_from(["J", "C", "T"]), finite, min_size=1))
-def test_a_report_round_trips_with_P_flattened(run: str, k: int, wid: str, u: float,
-                                               x: tuple[float, float, float],
-                                               P: wire.Mat3, theta: dict[str, float]) -> None:
+def test_a_report_round_trips_with_P_flattened(
+        run: str, k: int, wid: str, u: float,
+        est: tuple[tuple[float, ...], tuple[tuple[float, ...], ...]],
+        theta: dict[str, float]) -> None:
+    """Any state size n: P flattened to n² entries, rebuilt n × n from its length."""
+    x, P = est
     msg = wire.WorkerReport(run=run, epoch=1, k=k, wid=wid, theta=theta, loglik=u, u=u, x=x, P=P)
     data = json.loads(foxglove.to_json(msg))
     assert data["P"] == [v for row in P for v in row]
