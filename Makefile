@@ -33,7 +33,7 @@ unexport PYTHONDONTWRITEBYTECODE
 SYSTEM_WORKERS ?= 0
 test: lint
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit tests/contract
-	$(BIN)/python -m pytest -q -n $(SYSTEM_WORKERS) --dist loadfile -m "not netns" tests/system
+	$(BIN)/python -m pytest -q -n $(SYSTEM_WORKERS) --dist loadfile -m "not netns" --durations=25 tests/system
 	$(BIN)/python -m pytest -q -m netns tests/system
 
 # Unit and contract tests without the slow ones, on both cores (pytest-xdist): under 40 s,
