@@ -131,6 +131,10 @@ class BusConfig:
             ("transport/unicast/open_timeout", str(self.open_timeout_ms)),
             ("transport/unicast/accept_timeout", str(self.open_timeout_ms)),
         ]
+        if not self.gossip_scouting:
+            # a session's open waits scouting/delay (zenoh: 500 ms) for peers it would learn
+            # by scouting; with gossip off there are none, and its links are its endpoints
+            out.append(("scouting/delay", "0"))
         if self.mode != "client":
             # retry configured peers forever in the background; open() does not fail when a
             # peer is not up yet
