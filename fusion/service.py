@@ -205,7 +205,7 @@ class Fusion:
         self.slot_keys = cfg.loop.slot_keys
         self.slot_tokens: set[str] = set()
         self.token_up_at: dict[str, int] = {}  # wid -> tick its token (re)appeared
-        self.reported_k: dict[str, int] = {}  # wid -> newest tick reported, to the next fused
+        self.reported_k: dict[str, int] = {}  # wid -> newest tick it reported (even late)
         self.streak: dict[str, int] = {}  # wid -> ticks in a row with only implausible reports
         self.quarantined: set[str] = set()
         self.pending: dict[int, dict[str, list[wire.WorkerReport]]] = {}  # not yet checkable
@@ -432,10 +432,7 @@ class Fusion:
             self._reject(f"WorkerReport.k: {rep.k} more than {self.REPORT_LOOKAHEAD} ticks "
                          f"ahead of the plant's tick {ref}", wire.RejectReason.TICK)
             return
-        if ref - MAX_GAP <= rep.k <= self.last_k + 1:
-            # heard from for the ticks this replica fuses (even late); a report ahead of them
-            # is no evidence the worker will report the tick this replica waits on (reports
-            # come in order: one that skipped it never sends it), so it keeps nobody awaited
+        if rep.k >= ref - MAX_GAP:
             self.reported_k[rep.wid] = max(rep.k, self.reported_k.get(rep.wid, -1))
         if rep.k <= self.last_k:
             self.stats.late += 1
