@@ -18,9 +18,10 @@ chain of tick k − 1 are known — a forged report beside the real one costs th
 nothing, and junk sent ahead of its measurement never evicts the real report). A worker
 with no plausible report for ``QUARANTINE_AFTER`` ticks in a row is quarantined — out of the
 bank, not waited for — until it reports plausibly again, and then re-enters at the floor. A
-worker whose token is up but that has sent nothing for ``SILENT_AFTER`` ticks (a duplicate
-token left behind by another session, a worker that cannot reach this replica) is no longer
-waited for until it reports again, even late. It watches the tokens of the bank's ids only,
+worker whose token is up but that has sent no report of the ``SILENT_AFTER`` ticks before
+(a duplicate token left behind by another session, a worker that cannot reach this replica,
+one whose reports start after a hand-off ahead of this replica) is not waited for until it
+reports such a tick, even late. It watches the tokens of the bank's ids only,
 each on its own key (:meth:`Fusion.watch_tokens`): a flood of tokens of other ids reaches none
 of its queues.
 
@@ -205,7 +206,8 @@ class Fusion:
         self.slot_keys = cfg.loop.slot_keys
         self.slot_tokens: set[str] = set()
         self.token_up_at: dict[str, int] = {}  # wid -> tick its token (re)appeared
-        self.reported_k: dict[str, int] = {}  # wid -> newest tick it reported (even late)
+        #: tick -> the workers that reported it (even late, even ahead of this replica)
+        self.reported_at: dict[int, set[str]] = {}
         self.streak: dict[str, int] = {}  # wid -> ticks in a row with only implausible reports
         self.quarantined: set[str] = set()
         self.pending: dict[int, dict[str, list[wire.WorkerReport]]] = {}  # not yet checkable
@@ -332,11 +334,15 @@ class Fusion:
         self.meas[k] = m
         for old in [j for j in self.meas if j < k - MAX_GAP]:
             del self.meas[old]
+        for old in [j for j in self.reported_at if j < k - MAX_GAP]:
+            del self.reported_at[old]
         now_k = self.clock.k
         assert now_k is not None
         for d in (self.pending, self.verified, self.refused):
             for old in [j for j in d if j > now_k + self.REPORT_LOOKAHEAD]:
                 del d[old]  # a confirmed jump back
+        for old in [j for j in self.reported_at if j > now_k + self.REPORT_LOOKAHEAD]:
+            del self.reported_at[old]
         if self.last_k < 0 and now_k > 0 and not self.adopt_tried:
             self.adopt_pending = self.adopt_tried = True
         if k > self.last_k:
@@ -356,9 +362,9 @@ class Fusion:
         self.chains = Chains(self.check, sc.hypothesis_ids)
         self.chains.measurements = self.meas
         self.known, self.retired = set(sc.hypothesis_ids), set()
-        for d in (self.pending, self.verified, self.refused, self.seen_at, self.meas):
+        for d in (self.pending, self.verified, self.refused, self.seen_at, self.meas,
+                  self.reported_at):
             d.clear()
-        self.reported_k.clear()
         self.streak.clear()
         self.quarantined.clear()
         self._slot_occupants_alive()
@@ -433,7 +439,7 @@ class Fusion:
                          f"ahead of the plant's tick {ref}", wire.RejectReason.TICK)
             return
         if rep.k >= ref - MAX_GAP:
-            self.reported_k[rep.wid] = max(rep.k, self.reported_k.get(rep.wid, -1))
+            self.reported_at.setdefault(rep.k, set()).add(rep.wid)
         if rep.k <= self.last_k:
             self.stats.late += 1
             return
@@ -538,11 +544,16 @@ class Fusion:
 
     # -- ticks -----------------------------------------------------------------------------
     def awaited(self, k: int) -> set[str]:
-        """The workers tick k waits for: token up, not quarantined, and heard from lately
-        (or their token appeared lately)."""
+        """The workers tick k waits for: token up, not quarantined, and a report of one of
+        the ``SILENT_AFTER`` + 1 ticks up to k in hand (or their token appeared lately). Only
+        those ticks count: a worker whose reports are all of later ticks (it re-opened or
+        restarted with a hand-off origin ahead of this replica) never reports tick k."""
         recent = k - 1 - self.SILENT_AFTER
+        heard: set[str] = set()
+        for t in range(recent + 1, k + 1):
+            heard |= self.reported_at.get(t, set())
         return {w for w in (self.alive & self.known) - self.quarantined
-                if self.reported_k.get(w, -1) > recent or self.token_up_at.get(w, -1) > recent}
+                if w in heard or self.token_up_at.get(w, -1) > recent}
 
     def first_round(self, k: int) -> bool:
         """Lockstep's tick 0: one full round of reports, every worker of the bank (bar the
@@ -711,8 +722,10 @@ class Fusion:
         self.watch_tokens()
         self._slot_occupants_alive()
         self.retired.add(retired)
-        for d in (self.streak, self.reported_k, self.stats.implausible):
+        for d in (self.streak, self.stats.implausible):
             d.pop(retired, None)
+        for wids in self.reported_at.values():
+            wids.discard(retired)
         self.quarantined.discard(retired)
         self.token_up_at[added.id] = max(self.last_k, 0)
         log.info("fusion %s: bank moves at tick %d (%s): %s (J=%g, C=%g) takes slot %d from "

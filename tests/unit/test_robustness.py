@@ -416,6 +416,31 @@ def test_a_duplicate_token_of_a_dead_worker_costs_only_a_few_deadline_waits(
     assert "j1" in fusion.awaited(15)
 
 
+def test_a_replica_behind_awaits_no_worker_whose_reports_start_ahead_of_it(
+        sc: Scenario) -> None:
+    """Lockstep, replica a behind the plant (the loop ran on with another replica's controls):
+    j1 went unheard after tick 2 and re-opened its session with a hand-off origin at tick 10,
+    so its reports start there. a waits for j1 on its ``SILENT_AFTER`` ticks only, as for any
+    worker gone silent, not on every tick up to 10 (which j1 never reports), and awaits it
+    again from tick 10, whose report it holds."""
+    fusion, controls = make_fusion(sc)
+    run_ticks(sc, fusion, range(3))
+    for k in range(3, 13):  # a hears all of it before it fuses tick 3
+        fusion.on_measurement(measurement(k), 3.0)
+        for w in sc.hypothesis_ids:
+            if w != "j1" or k >= 10:
+                send(fusion, plausible_report(sc, w, k), 3.01)
+    assert "j1" in fusion.awaited(3)  # it reported tick 2
+    for k in range(3 + Fusion.SILENT_AFTER, 10):
+        assert fusion.awaited(k) == {"j2", "j3", "j4"}, k
+    assert "j1" in fusion.awaited(10)
+    assert fusion.poll(3.02) is None  # tick 3 waits for j1 ...
+    while fusion.poll(3.6) is not None:  # ... up to its deadline, as tick 4 does
+        pass
+    assert fusion.stats.deadline_hits == Fusion.SILENT_AFTER
+    assert [c.k for c in controls] == list(range(13))
+
+
 def test_in_real_time_an_open_tick_is_closed_when_a_newer_measurement_is_in(
         sc: Scenario) -> None:
     fusion, _ = make_fusion(sc, speed=1.0)  # real time
