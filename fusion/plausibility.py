@@ -33,6 +33,7 @@ from pac import wire
 from pac.core import bank, chain
 from pac.core.moving import Slot
 from pac.core.scenario import Hypothesis, Scenario
+from pac.wire.ticks import MAX_GAP
 
 #: Relative tolerance on P (rounding of the worker's own recursion, symmetrized on the wire).
 P_RTOL: Final = 1e-9
@@ -47,7 +48,9 @@ LOGLIK_ATOL: Final = 1e-9
 X_RTOL: Final = 1e-9
 #: ℓ_i(k) of the exact check, relative to max(1, |ℓ|) (ν²/S rounds like x̂).
 EXACT_LOGLIK_RTOL: Final = 1e-9
-#: Fused states kept as hand-off origins: the ticks before the newest fused one.
+#: Fused states kept as hand-off origins: the ticks before the newest one this replica fused
+#: (its own progress, not its peers': a replica behind its peer still checks the restarts of
+#: the ticks it has yet to fuse against the peer's states of those ticks).
 ORIGIN_TICKS: Final = 4
 #: Fused states kept per replica and tick (a replica's own, and forged ones under its id on
 #: the plain profile: each restart is checked against every one of them).
@@ -163,7 +166,7 @@ class Chains:
         self.unchained: set[str] = set()
         self.lost: set[str] = set()  # workers whose token vanished since their last report
         self.origins: dict[int, dict[str, list[chain.Vec]]] = {}  # tick -> fid -> x̂(k|k)
-        self.newest_origin = -1
+        self.fused_k = -1  # the newest tick this replica fused
         #: wid -> its newest refused report that could have been a restart (no verified report
         #: of the tick before): a peer's fused state of that tick may reach this replica after
         #: the report that started from it
@@ -176,7 +179,7 @@ class Chains:
         """A fused x̂(k|k) of replica ``fid`` of the run (this one's, or a peer's control).
         Returns the refused restarts of tick k + 1 that it proves, for a tick not fused yet;
         one of a tick already fused restarts the worker's chain there."""
-        if k < self.newest_origin - ORIGIN_TICKS:
+        if k < self.fused_k - ORIGIN_TICKS:
             return []
         vec = tuple(float(v) for v in x)
         by_fid = self.origins.setdefault(k, {})
@@ -186,10 +189,8 @@ class Chains:
         if vec in got or len(got) >= ORIGINS_PER_REPLICA:
             return []
         got.append(vec)
-        if k > self.newest_origin:
-            self.newest_origin = k
-            for old in [j for j in self.origins if j < k - ORIGIN_TICKS]:
-                del self.origins[old]
+        for old in [j for j in self.origins if j < k - MAX_GAP]:
+            del self.origins[old]  # a replica left that far behind re-adopts (MAX_GAP)
         proved = []
         for wid, (rep, m) in list(self.claims.items()):
             if rep.k != k + 1 or wid not in self.check.offline:
@@ -207,6 +208,13 @@ class Chains:
             else:
                 proved.append(rep)
         return proved
+
+    def fused(self, k: int) -> None:
+        """This replica fused tick k (or adopted a state of it): origins of ticks before
+        k − ORIGIN_TICKS can serve no restart it has yet to check."""
+        self.fused_k = k
+        for old in [j for j in self.origins if j < k - ORIGIN_TICKS]:
+            del self.origins[old]
 
     def forget_all(self, ids: Iterable[str]) -> None:
         """A replica that adopted a peer's state mid-run knows none of the chains."""

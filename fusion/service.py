@@ -683,6 +683,7 @@ class Fusion:
         if fused.state is not None:
             self.chains.add_origin(k, fused.state.x, self.cfg.fid)  # tick k is fused: its
             #   proofs restart chains (none: its own state was an origin for k + 1 before any)
+        self.chains.fused(k)
         self._verify_pending(k + 1)
         if fused.control.fallback and ((early and self.alive - self.quarantined)
                                        or time.monotonic() < self.stalled_until):
@@ -820,6 +821,7 @@ class Fusion:
         self.last_k = st.k
         self.chains.forget_all(self.known)  # the workers' chains start again here
         self.chains.add_origin(st.k, st.x, st.fid)  # no claims: nothing was checked yet
+        self.chains.fused(st.k)
         self._drop_ticks(st.k)
         self._verify_pending(st.k + 1)  # the next tick's reports, kept until it was checkable
         if rejoin:

@@ -330,3 +330,31 @@ def test_the_offline_rules_quote_both_values_in_full_and_their_difference(
     why = fusion.check.problem(high, ex.psi_cmd)
     assert why is not None and repr(high.loglik) in why and repr(bound) in why, why
     assert "by 0.001" in why, why
+
+
+def test_a_replica_behind_its_peer_checks_a_restart_against_the_peers_state(
+        sc: scenario.Scenario) -> None:
+    """Lockstep: the plant ran on with replica b's controls while a fused nothing (a busy
+    machine), and j4, restarted, handed off from b's x̂(8|8). a fuses ticks 6-15 afterwards:
+    b's state of tick 8 is still an origin there although b's controls of ticks up to 15 came
+    since (origins are kept by a's own progress), so j4's report of tick 9 is verified and j4
+    is fused from tick 9 on."""
+    fusion, controls, ex = make(sc, fusion_ids=("a", "b"))
+    for k in range(6):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids if w != "j4" or k < 4])
+    own, waits = controls[-1], fusion.stats.deadline_hits  # ticks 4 and 5 waited for j4
+    for k in range(6, 16):
+        fusion.on_measurement(ex.measurement(k).encode(), float(k))
+        peer = msgspec.structs.replace(own, fid="b", k=k, x=(own.x[0] + 0.01 * k, *own.x[1:]))
+        fusion.on_peer_control(wire.fusion_control_key(V, "b"), peer.encode())
+        if k == 8:
+            ex.hand_off("j4", 8, peer.x)
+        for w in sc.hypothesis_ids:
+            if w != "j4" or k > 8:
+                send(fusion, ex.report(w, k), k + 0.01)
+    fused = []
+    while (c := fusion.poll(20.0)) is not None:
+        fused.append(c)
+    assert [c.k for c in fused] == list(range(6, 16))
+    assert [c.k for c in fused if "j4" in c.alive] == list(range(9, 16))
+    assert fusion.stats.implausible == {} and fusion.stats.deadline_hits == waits
