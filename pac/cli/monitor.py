@@ -421,6 +421,7 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
     until = None if cfg.duration is None else time.monotonic() + cfg.duration
     where = ", ".join(cfg.bus.connect or cfg.bus.listen)
     next_line = [time.monotonic()]
+    shown = console or Console()  # one console for the waiting lines and the live view
 
     def waiting() -> bool:  # until the run's hub answers: the waiting line once a second
         now = time.monotonic()
@@ -428,7 +429,7 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
             if cfg.plain:
                 print(waiting_text(where), file=out or sys.stdout, flush=True)
             else:
-                (console or Console()).print(waiting_text(where))
+                shown.print(waiting_text(where))
             next_line[0] = now + 1.0
         return until is None or now < until
 
@@ -440,7 +441,7 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
         # announced after the subscriptions (declarations travel in order)
         bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR, cfg.token_id))
         log.info("monitor attached: %s on %s", wire.vehicle_expr(cfg.vehicle), where)
-        watch(obs, stop, until=until, plain=cfg.plain, console=console, out=out,
+        watch(obs, stop, until=until, plain=cfg.plain, console=shown, out=out,
               refresh_hz=cfg.refresh_hz, where=where)
     log.info("monitor detached")
     return 0
