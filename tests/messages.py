@@ -8,10 +8,12 @@ control of an ideal loop's tick, and that loop in the order the services publish
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
+from pathlib import Path
 
 from msgspec.structs import replace
 
 from pac import wire
+from pac.core.scenario import ModelFamily
 
 V = wire.DEFAULT_VEHICLE
 RUN = "r1"
@@ -135,3 +137,41 @@ def moving_loop(S: int, *, newcomer_reports: bool = False) -> Iterator[Sample]:
                 r, wid="m1", theta={"J": MOVE.added.J, "C": MOVE.added.C}).encode()
         else:
             yield key, payload
+
+
+def model_loop(S: int, n: int, theta_true: Mapping[str, float],
+               thetas: Mapping[str, Mapping[str, float]]) -> Iterator[Sample]:
+    """An ideal loop of S ticks of an n-state model: measurement k (z = 0.5 k), its truth
+    (x_j = 0.5 k + j, θ = ``theta_true``), a report per worker of ``thetas`` (its θ) and
+    replica a's control (x̂_j = 0.5 k + j + 0.25, posterior uniform, u = u_of(k))."""
+    eye = tuple(tuple(float(i == j) for j in range(n)) for i in range(n))
+    applied = 0.0
+    for k in range(S):
+        yield MEAS, measurement(k, applied)
+        yield TRUTH, wire.Truth(run=RUN, epoch=EPOCH, k=k, t=0.1 * k,
+                                x=tuple(0.5 * k + j for j in range(n)),
+                                theta=dict(theta_true)).encode()
+        for w, theta in thetas.items():
+            yield wire.worker_report_key(V, w), wire.WorkerReport(
+                run=RUN, epoch=EPOCH, k=k, wid=w, theta=dict(theta), loglik=-1.0, u=0.1 * k,
+                x=(0.0,) * n, P=eye).encode()
+        yield CTRL_A, wire.FusionControl(
+            run=RUN, epoch=EPOCH, k=k, fid="a", u=u_of(k),
+            posterior=dict.fromkeys(thetas, 1.0 / len(thetas)),
+            x=tuple(0.5 * k + j + 0.25 for j in range(n)), alive=tuple(thetas), missing=(),
+            fallback=False, rejected=0).encode()
+        applied = u_of(k)
+
+
+#: The DC-motor example's scenario (docs/models.md): states angle [deg], rate [deg/s]; θ = J
+#: [kg m^2], b [N m s]; y = angle.
+DC_MOTOR = str(Path(__file__).parents[1] / "examples" / "dc_motor" / "dc_motor.toml")
+#: What a scenario says of a 5-state model (pac.core.scenario.ModelFamily, as its load checks
+#: it): two masses on a spring behind an actuator lag, the second mass's position the
+#: reference (index 2, in m), y the spring's stretch x1 − x2 (no single state), θ = (m1, k).
+FIVE_STATES = ModelFamily(factory="two_masses.py:two_masses", parameters=("m1", "k"),
+                          parameter_units=("kg", "N/m"),
+                          states=("x1", "v1", "x2", "v2", "force"),
+                          state_units=("m", "m/s", "m", "m/s", "N"), reference="x2",
+                          noise_input=((0.0,), (0.0,), (0.0,), (0.0,), (1.0,)),
+                          measurement=(1.0, 0.0, -1.0, 0.0, 0.0), nominal=(2.0, 4.0))

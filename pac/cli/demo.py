@@ -78,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     stop = runtime.stop_on_signals()
     with DistributedRun(cfg) as dr:
         assert dr.bus is not None
-        with Observer(dr.bus, cfg.vehicle, run=cfg.run_id, u_max=cfg.scenario.u_max) as obs:
+        with Observer(dr.bus, cfg.vehicle, run=cfg.run_id, u_max=cfg.scenario.u_max,
+                      model=cfg.scenario.model) as obs:
             last = [0.0]
 
             def show(live: Live | None) -> None:

@@ -54,7 +54,8 @@ class FoxgloveConfig:
         (:func:`pac.runtime.observer_token_id`).
     host, port : the WebSocket server's address (port 0: any free port).
     run : only this run (None: every run, the derived channels following the latest).
-    scenario : the loop's scenario, for its actuator limit (the ``/pac/missed`` verdicts).
+    scenario : the loop's scenario, for its actuator limit (the ``/pac/missed`` verdicts)
+        and its model's names and units (the derived channels; default the paper's).
     duration : stop after this many seconds (None: until stopped).
     """
 
@@ -121,7 +122,7 @@ def main(cfg: FoxgloveConfig, stop: threading.Event, *,
     stopped and the session closed. ``ready`` is set once the subscriber is declared."""
     import foxglove
 
-    u_max = scenario_mod.load(cfg.scenario).u_max if cfg.scenario is not None else None
+    sc = scenario_mod.load(cfg.scenario) if cfg.scenario is not None else None
     end = None if cfg.duration is None else time.monotonic() + cfg.duration
     context = foxglove.Context()
     try:
@@ -130,7 +131,9 @@ def main(cfg: FoxgloveConfig, stop: threading.Event, *,
     except RuntimeError as exc:
         raise CliError(f"cannot serve on {cfg.host}:{cfg.port}: {exc}") from None
     try:
-        sink = LiveSink(context, LoopChannels(cfg.vehicle, run=cfg.run, u_max=u_max))
+        sink = LiveSink(context, LoopChannels(cfg.vehicle, run=cfg.run,
+                                              u_max=None if sc is None else sc.u_max,
+                                              model=None if sc is None else sc.model))
         # served at once: Foxglove may connect while the observer waits for the run's hub
         print(f"serving {sink.key_expr}{'' if cfg.run is None else f' (run {cfg.run})'} "
               f"on ws://{cfg.host}:{server.port}", flush=True)
@@ -162,7 +165,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="serve only this run's messages (default: every run)")
     p.add_argument("--scenario", default=None, metavar="SCENARIO",
                    help="the loop's scenario (built-in name or TOML path), for its actuator "
-                        "limit")
+                        "limit and its model's states, parameters and units")
     p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
                    help="stop after this many seconds (default: until Ctrl-C)")
     runtime.add_bus_arguments(p)

@@ -1,12 +1,14 @@
-"""Watch a running loop live: tick and time, heading vs. command, the applied control, the
-posterior of every hypothesis (with its J), which workers and fusion replicas are alive or
-missing (and for how long one has been gone), restarts per process, missed ticks, rejected
-payloads, implausible reports, quarantined workers and re-adoptions per replica, conflicting
-controls, ticks on which replicas disagreed, and the tick rate. When the bank moves
-(docs/protocol.md §6.9) it shows the bank's slots (id, J, C, posterior) in slot order, the
-retired hypotheses, and the last moves. Before the first
-measurement it says it is waiting for a loop at the endpoint; once the plant and every other
-process of the loop have gone after the last tick, that the run finished.
+"""Watch a running loop live: tick and time, the reference state (the paper's heading) vs.
+its command, the applied control, the posterior of every hypothesis (with its θ), which
+workers and fusion replicas are alive or missing (and for how long one has been gone),
+restarts per process, missed ticks, rejected payloads, implausible reports, quarantined
+workers and re-adoptions per replica, conflicting controls, ticks on which replicas
+disagreed, and the tick rate. When the bank moves (docs/protocol.md §6.9) it shows the bank's
+slots (id, J, C, posterior) in slot order, the retired hypotheses, and the last moves. Before
+the first measurement it says it is waiting for a loop at the endpoint; once the plant and
+every other process of the loop have gone after the last tick, that the run finished. With
+--scenario it names the states and parameters as the scenario's model does, with their units
+(default: the paper's heading, J and C), and knows its actuator limit.
 
 It joins the loop as a zenoh client of the run's hub (default: connect to tcp/127.0.0.1:7447;
 with --listen, as a peer), only subscribes,
@@ -19,6 +21,7 @@ examples:
   pac monitor
   pac monitor --connect tcp/10.231.0.1:7447 --vehicle auv0
   pac monitor --plain --duration 10 > loop.log
+  pac monitor --scenario examples/dc_motor/dc_motor.toml
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from rich.text import Text
 
 from pac import runtime, wire
 from pac.bus import Bus, BusConfig, ZenohBus, open_when_answered
+from pac.core import scenario as scenario_mod
 from pac.observe.telemetry import FINISHED, WAITING, LoopView, Observer, move_text
 from pac.runtime import positive_float
 
@@ -68,6 +72,8 @@ class MonitorConfig:
     duration : exit after this many seconds (None: until stopped).
     plain : one plain line per second instead of the live view.
     refresh_hz : redraws per second of the live view.
+    scenario : the loop's scenario (built-in name or TOML path), for its model's names and
+        units and its actuator limit (None: the paper's model, the limit learned).
     """
 
     vehicle: str = wire.DEFAULT_VEHICLE
@@ -77,6 +83,7 @@ class MonitorConfig:
     duration: float | None = None
     plain: bool = False
     refresh_hz: float = 4.0
+    scenario: str | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -115,8 +122,16 @@ def bar(fraction: float, width: int = BAR_WIDTH) -> str:
     return text.ljust(width)
 
 
-def _scale(heading: float | None, cmd: float | None, width: int = 41) -> Text:
-    """A symmetric scale with 0 in the middle, the command (▼) and the heading (●)."""
+def unit_suffix(unit: str) -> str:
+    """How a value's unit follows it: ``°`` for degrees (the paper's heading), else a space
+    and the unit (none for no unit)."""
+    return "°" if unit == "deg" else f" {unit}" if unit else ""
+
+
+def _scale(heading: float | None, cmd: float | None, width: int = 41, unit: str = "°"
+           ) -> Text:
+    """A symmetric scale with 0 in the middle, the command (▼) and the reference state (●)
+    (the paper's heading), in ``unit`` (:func:`unit_suffix`)."""
     vals = [abs(v) for v in (heading, cmd) if v is not None and math.isfinite(v)]
     half = max([*vals, 1.0]) * 1.25
     cells = ["─"] * width
@@ -131,11 +146,11 @@ def _scale(heading: float | None, cmd: float | None, width: int = 41) -> Text:
         marks[pos(cmd)] = ("▼", "bold yellow")
     if heading is not None and math.isfinite(heading):
         marks[pos(heading)] = ("●", "bold cyan")
-    out.append(f"{-half:+7.1f}° ", style="dim")
+    out.append(f"{-half:+7.1f}{unit} ", style="dim")
     for i, c in enumerate(cells):
         ch, style = marks.get(i, (c, "dim"))
         out.append(ch, style=style)
-    out.append(f" {half:+.1f}°", style="dim")
+    out.append(f" {half:+.1f}{unit}", style="dim")
     return out
 
 
@@ -208,12 +223,17 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     loop = Table.grid(padding=(0, 2))
     loop.add_column(style="bold", no_wrap=True)
     loop.add_column(no_wrap=True)
-    loop.add_row("heading", Text.assemble(
-        (f"{_num(view.heading, '{:+8.2f}°')}", "bold cyan"), "  command ",
-        (f"{_num(view.psi_cmd, '{:+.2f}°')}", "bold yellow"),
-        f"  error {_num(err, '{:+.2f}°')}  z {_num(view.z, '{:+.2f}°')}",
-        f"  true J {_num(view.J_true, '{:g}')}"))
-    loop.add_row("", _scale(view.heading, view.psi_cmd))
+    fam = view.model
+    unit = unit_suffix(fam.state_units[fam.reference_index])
+    measured = fam.measured_index
+    z_unit = unit_suffix(fam.state_units[measured]) if measured is not None else ""
+    true_theta = "  ".join(f"{p} {v:g}" for p, v in view.theta_true.items())
+    loop.add_row(fam.reference, Text.assemble(
+        (f"{_num(view.heading, '{:+8.2f}' + unit)}", "bold cyan"), "  command ",
+        (f"{_num(view.psi_cmd, '{:+.2f}' + unit)}", "bold yellow"),
+        f"  error {_num(err, '{:+.2f}' + unit)}  z {_num(view.z, '{:+.2f}' + z_unit)}",
+        f"  true {true_theta or '—'}"))
+    loop.add_row("", _scale(view.heading, view.psi_cmd, unit=unit))
     loop.add_row("history", Text(sparkline(headings, lo, hi), style="cyan"))
     loop.add_row("command", Text(sparkline(cmds, lo, hi), style="yellow"))
     loop.add_row("control u", Text.assemble(
@@ -225,12 +245,15 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     hyp_title = ("hypotheses" if bank is None else
                  f"moving bank (tick {bank.k} on, {view.moves_total} moves)")
     hyp = Table(title=hyp_title, title_justify="left", expand=False, box=None, padding=(0, 1))
+    params = view.parameter_names()
+    units = dict(zip(fam.parameters, fam.parameter_units, strict=True))
     columns: tuple[tuple[str, JustifyMethod], ...] = (
         *((("slot", "right"),) if bank is not None else ()),
-        ("id", "left"), ("J", "right"), ("C", "right"), ("worker", "left"),
+        ("id", "left"), *((f"{p} [{units[p]}]" if units.get(p) else p, "right")
+                          for p in params), ("worker", "left"),
         ("restarts", "right"), ("posterior", "left"), ("p", "right"), ("report", "right"))
     for name, justify in columns:
-        hyp.add_column(name, justify=justify, no_wrap=True)
+        hyp.add_column(Text(name), justify=justify, no_wrap=True)  # a unit is no markup
     order = view.hypothesis_order()
     slot = {} if bank is None else {s.id: i for i, s in enumerate(bank.slots)}
     known = [h.posterior for h in order if h.posterior is not None]
@@ -240,7 +263,7 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
         style = "bold green" if p is not None and p == best else "blue"
         index = slot.get(h.wid)
         hyp.add_row(*(() if bank is None else ("—" if index is None else str(index),)),
-                    h.wid, _num(h.J, "{:g}"), _num(h.theta.get("C"), "{:g}"),
+                    h.wid, *(_num(h.theta.get(p), "{:g}") for p in params),
                     _dot(view, wire.ROLE_WORKER, h.wid, now),
                     _restarts(view, wire.ROLE_WORKER, h.wid),
                     Text(bar(p if p is not None else 0.0), style=style),
@@ -318,7 +341,7 @@ def format_line(view: LoopView, now: float | None = None, *, where: str | None =
     parts = [
         f"k={view.tick if view.tick is not None else '-'}",
         f"t={_num(view.t, '{:.2f}', '-')}",
-        f"heading={_num(view.heading, '{:.3f}', '-')}",
+        f"{view.model.reference}={_num(view.heading, '{:.3f}', '-')}",
         f"cmd={_num(view.psi_cmd, '{:.3f}', '-')}",
         f"u={_num(view.u, '{:.6g}', '-')}",
         f"posterior=[{post}]",
@@ -433,11 +456,14 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
             next_line[0] = now + 1.0
         return until is None or now < until
 
+    sc = scenario_mod.load(cfg.scenario) if cfg.scenario is not None else None
     opened = open_when_answered(cfg.bus, stop, bus_factory, waiting)
     if opened is None:
         log.info("monitor stopped before the loop's hub answered")
         return 0
-    with opened as bus, Observer(bus, cfg.vehicle, run=cfg.run) as obs:
+    with opened as bus, Observer(bus, cfg.vehicle, run=cfg.run,
+                                 u_max=None if sc is None else sc.u_max,
+                                 model=None if sc is None else sc.model) as obs:
         # announced after the subscriptions (declarations travel in order)
         bus.declare_token(wire.alive_key(cfg.vehicle, wire.ROLE_MONITOR, cfg.token_id))
         log.info("monitor attached: %s on %s", wire.vehicle_expr(cfg.vehicle), where)
@@ -454,6 +480,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="exit after this many seconds (default: until Ctrl-C)")
     p.add_argument("--plain", action="store_true",
                    help="one plain line per second (the default when stdout is not a terminal)")
+    p.add_argument("--scenario", default=None, metavar="SCENARIO",
+                   help="the loop's scenario (built-in name or TOML path), for its model's "
+                        "states, parameters and units and its actuator limit")
     p.add_argument("--refresh", type=positive_float, default=4.0, metavar="HZ",
                    help="redraws per second of the live view (default %(default)s)")
     runtime.add_bus_arguments(p)
@@ -464,5 +493,5 @@ def run(args: argparse.Namespace) -> int:
     cfg = MonitorConfig(vehicle=args.vehicle, bus=runtime.bus_config(args), run=args.run,
                         token_id=runtime.observer_token_id(args, "monitor"),
                         duration=args.duration, plain=args.plain or not sys.stdout.isatty(),
-                        refresh_hz=args.refresh)
+                        refresh_hz=args.refresh, scenario=args.scenario)
     return main(cfg, runtime.stop_on_signals())

@@ -12,7 +12,8 @@ then needs --run). It joins the loop as a zenoh client of the run's hub (default
 tcp/127.0.0.1:7447), only subscribes, and holds the liveliness token
 pac/<vehicle>/alive/recorder/recorder-<pid> (with --secure: .../recorder/<identity>). With
 --scenario the loop's scenario is attached to the file so that `pac figures` can compute the
-desired control from the recording alone. The file format
+desired control from the recording alone, and the derived channels take its model's names and
+units (default: the paper's heading, J and C). The file format
 is described in pac/observe/recording.py.
 
 examples:
@@ -38,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
                    help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--scenario", default=None, metavar="SCENARIO",
-                   help="the loop's scenario (built-in name or TOML path), attached to the file")
+                   help="the loop's scenario (built-in name or TOML path), attached to the "
+                        "file; its model names the derived channels")
     p.add_argument("--no-liveliness", dest="liveliness", action="store_false",
                    help="do not record the liveliness tokens")
     p.add_argument("--run", default=None, metavar="RUN_ID",

@@ -125,6 +125,16 @@ class ModelFamily:
         return self.states.index(self.reference)
 
     @property
+    def measured_index(self) -> int | None:
+        """The state that y = H x is, when H picks one state with weight 1 (the paper's
+        heading); None when y is another combination of the states."""
+        ones = [i for i, h in enumerate(self.measurement) if h == 1.0]
+        if len(ones) == 1 and all(h == 0.0 for i, h in enumerate(self.measurement)
+                                  if i != ones[0]):
+            return ones[0]
+        return None
+
+    @property
     def plant_table(self) -> dict[str, Any]:
         return dict(self.plant)
 

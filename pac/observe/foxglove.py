@@ -27,6 +27,9 @@ metadata's):
   /pac/heading/estimate  run, k, fid, deg: the fused estimate x̂1(k|k)               control
   /pac/heading/command   run, k, t, deg: ψ_cmd(k)                                   measure.
   /pac/heading/measured  run, k, t, deg: z(k)                                       measure.
+  /pac/state/truth       run, k, t, x: the true state by name                       truth
+  /pac/state/estimate    run, k, fid, x: the fused estimate x̂(k|k) by name          control
+  /pac/theta/truth       run, k, t, theta: the true θ(k) by name                    truth
   /pac/u                 run, k, fid, V: the adaptive control u(k) = Σ p_i u_i(k)   control
   /pac/u/applied         run, k, V: u(k) as the plant applied it (``u_applied`` of  measure.
                          measurement k+1)
@@ -40,6 +43,9 @@ metadata's):
                          recorder: who holds a liveliness token
   ====================== ========================================================== =========
 
+  The heading's channels and the names of ``x`` and ``theta`` are the paper's model's;
+  another model's name its reference state, measurement, states and parameters, with their
+  units (:func:`model_channels`: ``/pac/angle/truth.deg`` for the DC motor).
   The controls of a tick are its fusion replicas'; the derived channels take the first one
   received (replicas agree), and so the first Bank of a move (docs/protocol.md §6.9).
   ``missed`` is :class:`~pac.observe.telemetry.LoopView`'s verdict (one tick of grace).
@@ -70,6 +76,7 @@ from typing import Any, Final
 import msgspec
 
 from pac import wire
+from pac.core.scenario import ModelFamily
 from pac.observe.telemetry import KEY_REJECTS, LoopView
 from pac.wire.codec import decode_message
 
@@ -234,6 +241,23 @@ def message_schema(cls: type[Any]) -> Mapping[str, Any]:
     return _FORMS[cls].schema
 
 
+def model_message_schema(cls: type[Any], model: ModelFamily) -> Mapping[str, Any]:
+    """:func:`message_schema` of ``cls`` with the model's names: ``x`` described by its states
+    and units (in order), ``theta`` given a property per parameter with its unit (others stay
+    allowed: the wire's bound is on the count, not the names)."""
+    schema = json.loads(json.dumps(_FORMS[cls].schema))
+    props = schema["properties"]
+    if "x" in props:
+        props["x"]["description"] = "x by state: " + ", ".join(
+            f"{name} [{unit}]" for name, unit in zip(model.states, model.state_units,
+                                                      strict=True))
+    if "theta" in props:
+        props["theta"]["properties"] = {
+            name: {**props["theta"]["additionalProperties"], "description": f"[{unit}]"}
+            for name, unit in zip(model.parameters, model.parameter_units, strict=True)}
+    return schema
+
+
 def to_json(msg: wire.Message) -> bytes:
     """A protocol message as JSON: its wire form, a matrix flattened row-major."""
     form = _FORMS[type(msg)]
@@ -287,21 +311,115 @@ def _derived(topic: str, title: str, description: str,
     return ChannelSpec(topic, title, _object(title, description, properties), KIND_DERIVED)
 
 
-def _heading(topic: str, title: str, what: str, source: str) -> ChannelSpec:
-    return _derived(topic, title, f"{what} [deg]",
-                    {"run": _RUN, "k": _TICK, source: _NUMBER if source == "t" else _ID,
-                     "deg": _NUMBER})
+#: Fields of the reference state's channels other than its value (run, tick, time or replica).
+_FIXED_FIELDS: Final = frozenset({"run", "k", "t", "fid"})
 
 
-HEADING_TRUTH: Final = _heading("/pac/heading/truth", "pac.HeadingTruth",
-                                "the true heading x1(k) (Truth)", "t")
-HEADING_ESTIMATE: Final = _heading("/pac/heading/estimate", "pac.HeadingEstimate",
-                                   "the fused estimate x̂1(k|k) of the first control of tick k",
-                                   "fid")
-HEADING_COMMAND: Final = _heading("/pac/heading/command", "pac.HeadingCommand",
-                                  "the heading command ψ_cmd(k) (Measurement)", "t")
-HEADING_MEASURED: Final = _heading("/pac/heading/measured", "pac.HeadingMeasured",
-                                   "the measured heading z(k) (Measurement)", "t")
+def unit_field(unit: str) -> str:
+    """The field that holds a quantity in ``unit`` on a derived channel: the unit itself when
+    it is an identifier other than a fixed field (``deg``, ``m``, ``rad``), else ``value``
+    (``deg/s``, ``kg m^2``, no unit)."""
+    return unit if unit.isidentifier() and unit not in _FIXED_FIELDS else "value"
+
+
+def _state_fields(names: tuple[str, ...], units: tuple[str, ...], what: str
+                  ) -> dict[str, Any]:
+    return {"type": "object", "description": what,
+            "properties": {name: {"type": "number", "description": f"[{unit}]"}
+                           for name, unit in zip(names, units, strict=True)},
+            "required": list(names)}
+
+
+@dataclass(frozen=True)
+class ModelChannels:
+    """The derived channels that name the model's quantities (docs/foxglove.md): the
+    reference state's truth, fused estimate and command on ``/pac/<reference>/...``, the
+    measurement on ``/pac/<state>/measured`` when y is one state (``/pac/y/measured``
+    otherwise), each value in the field :func:`unit_field` of its unit; every state by name on
+    ``/pac/state/truth`` and ``/pac/state/estimate``; θ(k) by name on ``/pac/theta/truth``.
+    The paper's model gives ``/pac/heading/truth.deg`` and so on."""
+
+    model: ModelFamily
+    truth: ChannelSpec
+    estimate: ChannelSpec
+    command: ChannelSpec
+    measured: ChannelSpec
+    state_truth: ChannelSpec
+    state_estimate: ChannelSpec
+    theta_truth: ChannelSpec
+
+    @property
+    def specs(self) -> tuple[ChannelSpec, ...]:
+        return (self.truth, self.estimate, self.command, self.measured, self.state_truth,
+                self.state_estimate, self.theta_truth)
+
+    @property
+    def reference_field(self) -> str:
+        return unit_field(self.model.state_units[self.model.reference_index])
+
+    @property
+    def measured_field(self) -> str:
+        i = self.model.measured_index
+        return unit_field("" if i is None else self.model.state_units[i])
+
+    def states(self, x: tuple[float, ...]) -> dict[str, float] | None:
+        """x by state name, None for a state of another size than the model's."""
+        names = self.model.states
+        return dict(zip(names, x, strict=True)) if len(x) == len(names) else None
+
+
+def _title(name: str) -> str:
+    """A state's name as part of a schema name: ``pitch rate`` -> ``PitchRate``."""
+    words = "".join(c if c.isalnum() else " " for c in name).split()
+    return "".join(w[:1].upper() + w[1:] for w in words) or "State"
+
+
+def model_channels(model: ModelFamily | None = None) -> ModelChannels:
+    """The derived channels of ``model`` (default: the paper's), :class:`ModelChannels`."""
+    fam = model if model is not None else ModelFamily()
+    r = fam.reference_index
+    ref, ref_unit = fam.states[r], fam.state_units[r]
+    ref_field = unit_field(ref_unit)
+    m = fam.measured_index
+    measured = "y" if m is None else fam.states[m]
+    measured_unit = "" if m is None else fam.state_units[m]
+
+    def channel(topic: str, name: str, what: str, source: str, field_: str, unit: str
+                ) -> ChannelSpec:
+        return _derived(topic, name, f"{what} [{unit}]",
+                        {"run": _RUN, "k": _TICK, source: _NUMBER if source == "t" else _ID,
+                         field_: _NUMBER})
+
+    def states(topic: str, name: str, what: str, source: str) -> ChannelSpec:
+        return _derived(topic, name, what,
+                        {"run": _RUN, "k": _TICK, source: _NUMBER if source == "t" else _ID,
+                         "x": _state_fields(fam.states, fam.state_units, "by state name")})
+
+    x1 = f"x{r + 1}"
+    return ModelChannels(
+        model=fam,
+        truth=channel(f"/pac/{ref}/truth", f"pac.{_title(ref)}Truth",
+                      f"the true {ref} {x1}(k) (Truth)", "t", ref_field, ref_unit),
+        estimate=channel(f"/pac/{ref}/estimate", f"pac.{_title(ref)}Estimate",
+                         f"the fused estimate x̂{r + 1}(k|k) of the {ref} of the first control "
+                         "of tick k", "fid", ref_field, ref_unit),
+        command=channel(f"/pac/{ref}/command", f"pac.{_title(ref)}Command",
+                        f"the {ref} command ψ_cmd(k) (Measurement)", "t", ref_field, ref_unit),
+        measured=channel(f"/pac/{measured}/measured", f"pac.{_title(measured)}Measured",
+                         f"the measured {measured} z(k) = H x(k) + v(k) (Measurement)", "t",
+                         unit_field(measured_unit), measured_unit),
+        state_truth=states("/pac/state/truth", "pac.StateTruth",
+                           "the true state x(k) (Truth), by state name with its unit", "t"),
+        state_estimate=states("/pac/state/estimate", "pac.StateEstimate",
+                              "the fused estimate x̂(k|k) of the first control of tick k, by "
+                              "state name with its unit", "fid"),
+        theta_truth=_derived(
+            "/pac/theta/truth", "pac.ThetaTruth",
+            "the true parameters θ(k) in force at tick k (Truth), by name with their units",
+            {"run": _RUN, "k": _TICK, "t": _NUMBER,
+             "theta": _state_fields(fam.parameters, fam.parameter_units, "by parameter name")}))
+
+
 CONTROL: Final = _derived("/pac/u", "pac.Control",
                           "the adaptive control u(k) of the first control of tick k [V]",
                           {"run": _RUN, "k": _TICK, "fid": _ID, "V": _NUMBER})
@@ -401,6 +519,10 @@ class LoopChannels:
         liveliness, rejected payloads) come out; the others are counted in :attr:`ignored`.
     u_max
         The scenario's actuator limit, for the ``missed`` verdict (:class:`LoopView`).
+    model
+        The scenario's model (default: the paper's): the names, units and parameters of the
+        derived channels (:func:`model_channels`) and of the schemas of ``x`` and ``theta``
+        (:func:`model_message_schema`).
 
     Attributes
     ----------
@@ -409,15 +531,17 @@ class LoopChannels:
     """
 
     def __init__(self, vehicle: str = wire.DEFAULT_VEHICLE, *, run: str | None = None,
-                 u_max: float | None = None) -> None:
+                 u_max: float | None = None, model: ModelFamily | None = None) -> None:
         self.vehicle = vehicle
         self.run = run
-        self.view = LoopView(vehicle, run=run, u_max=u_max)
+        self.model = model_channels(model)
+        self.view = LoopView(vehicle, run=run, u_max=u_max, model=self.model.model)
         self.runs: list[str] = []
         self.ignored: dict[str, int] = {}
         self._seen: set[str] = set()
         self._runs_taken = 0
         self._specs: dict[str, ChannelSpec] = {}
+        self._schemas: dict[type[Any], Mapping[str, Any]] = {}
         self._ticks = _RunTicks(run)
         self._prefix = wire.vehicle_prefix(vehicle) + "/"
         self._keys: dict[str, wire.ParsedKey] = {}  # the keys seen, parsed
@@ -482,9 +606,10 @@ class LoopChannels:
     def _protocol_spec(self, key: str, cls: type[Any]) -> ChannelSpec:
         spec = self._specs.get(key)
         if spec is None:
-            form = _FORMS[cls]
-            spec = self._specs[key] = ChannelSpec(key, form.schema["title"], form.schema,
-                                                  KIND_SAMPLE)
+            schema = self._schemas.get(cls)
+            if schema is None:
+                schema = self._schemas[cls] = model_message_schema(cls, self.model.model)
+            spec = self._specs[key] = ChannelSpec(key, schema["title"], schema, KIND_SAMPLE)
         return spec
 
     def _rejected(self, t_ns: int, key: str, kind: str, exc: wire.WireError,
@@ -505,16 +630,16 @@ class LoopChannels:
             self._ticks.measured_ns.setdefault(msg.k, t_ns)
             self._ticks.prune(msg.k)
             tick = {"run": msg.run, "k": msg.k, "t": msg.t}
-            out.append(Out(HEADING_COMMAND, t_ns, _encode({**tick, "deg": msg.psi_cmd})))
-            out.append(Out(HEADING_MEASURED, t_ns, _encode({**tick, "deg": msg.z})))
+            mc = self.model
+            out.append(Out(mc.command, t_ns, _encode({**tick, mc.reference_field: msg.psi_cmd})))
+            out.append(Out(mc.measured, t_ns, _encode({**tick, mc.measured_field: msg.z})))
             if msg.k >= 1:
                 out.append(Out(APPLIED, t_ns, _encode(
                     {"run": msg.run, "k": msg.k - 1, "V": msg.u_applied})))
         elif not self._followed(msg.run):
             return
         elif isinstance(msg, wire.Truth):
-            out.append(Out(HEADING_TRUTH, t_ns, _encode(
-                {"run": msg.run, "k": msg.k, "t": msg.t, "deg": msg.x[0]})))
+            self._truth(t_ns, msg, out)
             return
         elif isinstance(msg, wire.WorkerReport):
             topic = f"/pac/u_i/{msg.wid}"
@@ -544,6 +669,18 @@ class LoopChannels:
         """A message of the run the derived channels follow (any, before a measurement)."""
         return self.view.run is None or run == self.view.run
 
+    def _truth(self, t_ns: int, msg: wire.Truth, out: list[Out]) -> None:
+        mc = self.model
+        tick = {"run": msg.run, "k": msg.k, "t": msg.t}
+        x = mc.states(msg.x)
+        if x is not None:  # a state of another size names no state of the model
+            out.append(Out(mc.truth, t_ns, _encode(
+                {**tick, mc.reference_field: msg.x[mc.model.reference_index]})))
+            out.append(Out(mc.state_truth, t_ns, _encode({**tick, "x": x})))
+        if set(msg.theta) == set(mc.model.parameters):
+            out.append(Out(mc.theta_truth, t_ns, _encode(
+                {**tick, "theta": {p: msg.theta[p] for p in mc.model.parameters}})))
+
     def _first_control(self, t_ns: int, c: wire.FusionControl, out: list[Out]) -> None:
         spec = self._specs.get("/pac/posterior")
         if spec is None:
@@ -551,7 +688,12 @@ class LoopChannels:
             spec = self._specs["/pac/posterior"] = posterior_spec(ids)
         tick = {"run": c.run, "k": c.k, "fid": c.fid}
         out.append(Out(spec, t_ns, _encode(dict(c.posterior))))
-        out.append(Out(HEADING_ESTIMATE, t_ns, _encode({**tick, "deg": c.x[0]})))
+        mc = self.model
+        x = mc.states(c.x)
+        if x is not None:  # a state of another size names no state of the model
+            out.append(Out(mc.estimate, t_ns, _encode(
+                {**tick, mc.reference_field: c.x[mc.model.reference_index]})))
+            out.append(Out(mc.state_estimate, t_ns, _encode({**tick, "x": x})))
         out.append(Out(CONTROL, t_ns, _encode({**tick, "V": c.u})))
         out.append(Out(FUSION, t_ns, _encode({
             **tick, "fallback": c.fallback, "n_alive": len(c.alive),

@@ -168,9 +168,11 @@ def main(cfg: RecordConfig, stop: threading.Event, *,
     """Record until ``stop`` is set or ``cfg.duration`` has passed; the file is always
     finished and the session closed. ``ready`` is set once the subscriber is declared."""
     text = scenario_text(cfg.scenario) if cfg.scenario is not None else None
-    u_max = scenario_mod.load(cfg.scenario).u_max if cfg.scenario is not None else None
+    sc = scenario_mod.load(cfg.scenario) if cfg.scenario is not None else None
     end = None if cfg.duration is None else time.monotonic() + cfg.duration
-    writer = RecordingWriter(cfg.out, vehicle=cfg.vehicle, run=cfg.run, u_max=u_max)
+    writer = RecordingWriter(cfg.out, vehicle=cfg.vehicle, run=cfg.run,
+                             u_max=None if sc is None else sc.u_max,
+                             model=None if sc is None else sc.model)
     dropped = 0
     try:
         if text is not None:

@@ -15,6 +15,7 @@ from typing import IO, Final
 from mcap.writer import CompressionType, Writer
 
 from pac import files, wire
+from pac.core.scenario import ModelFamily
 from pac.observe import foxglove
 from pac.observe.foxglove import LoopChannels, Out
 
@@ -70,11 +71,14 @@ class RecordingWriter:
         Only this run's messages (:class:`~pac.observe.foxglove.LoopChannels`).
     u_max
         The scenario's actuator limit, for the ``/pac/missed`` verdicts.
+    model
+        The scenario's model, for the names and units of the channels (default: the
+        paper's; :func:`~pac.observe.foxglove.model_channels`).
     """
 
     def __init__(self, out: str | Path | IO[bytes], *, vehicle: str = wire.DEFAULT_VEHICLE,
                  key_expr: str | None = None, run: str | None = None,
-                 u_max: float | None = None) -> None:
+                 u_max: float | None = None, model: ModelFamily | None = None) -> None:
         self._own: IO[bytes] | None = None
         self.path: Path | None = None
         stream: IO[bytes]
@@ -97,7 +101,7 @@ class RecordingWriter:
         self.vehicle = vehicle
         self.key_expr = key_expr or wire.vehicle_expr(vehicle)
         self.run = run
-        self.channels = LoopChannels(vehicle, run=run, u_max=u_max)
+        self.channels = LoopChannels(vehicle, run=run, u_max=u_max, model=model)
         self.counts: dict[str, int] = {}  # key -> samples received
         self.messages = 0  # MCAP messages written, every channel
         self.liveliness_events = 0

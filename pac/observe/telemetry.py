@@ -59,6 +59,7 @@ from typing import Any, Final
 from pac import wire
 from pac.bus import Bus, BusSample, EventQueue, Handle, LivelinessEvent
 from pac.core import model, replicas
+from pac.core.scenario import ModelFamily
 from pac.wire.ticks import TickClock
 
 #: Ticks of history kept for the sparklines.
@@ -136,12 +137,13 @@ class ReplicaView:
 
 @dataclass(frozen=True)
 class TickRow:
-    """One tick of history: measured and true heading, command and applied control."""
+    """One tick of history: the measurement, the true reference state (the paper's heading),
+    its command and the applied control."""
 
     k: int
     t: float
     z: float
-    heading: float  # NaN until the truth of tick k arrives
+    heading: float  # the true reference state; NaN until the truth of tick k arrives
     psi_cmd: float
     u: float  # NaN until known: u(k), applied over [k, k+1)
 
@@ -163,13 +165,17 @@ class LoopView:
         arguments override it.
     u_max
         The scenario's actuator limit [V], if known (None: learned, see the module docstring).
+    model
+        The scenario's model (default: the paper's): which state is the reference
+        (:attr:`heading`), and the names and units a view of it shows.
     """
 
     def __init__(self, vehicle: str = wire.DEFAULT_VEHICLE, *, run: str | None = None,
                  clock: Callable[[], float] = time.monotonic,
-                 u_max: float | None = None) -> None:
+                 u_max: float | None = None, model: ModelFamily | None = None) -> None:
         self.vehicle = vehicle
         self.u_max = u_max
+        self.model = model if model is not None else ModelFamily()
         self._prefix = wire.vehicle_prefix(vehicle) + "/"
         self._fixed_run = run
         self._clock = clock
@@ -194,9 +200,12 @@ class LoopView:
         self.tick: int | None = None
         self.t: float | None = None
         self.z: float | None = None
+        #: the true reference state (the paper's heading) of the latest truth
         self.heading: float | None = None
         self.heading_tick: int | None = None
-        self.J_true: float | None = None
+        #: the true state and θ of the latest truth, by name (x empty if of another size)
+        self.x_true: dict[str, float] = {}
+        self.theta_true: dict[str, float] = {}
         self.psi_cmd: float | None = None
         self.operator_psi_cmd: float | None = None
         self.u: float | None = None
@@ -349,15 +358,34 @@ class LoopView:
         self._prune()
 
     def on_truth(self, x: wire.Truth) -> None:
-        """The true state: heading x1 and J of tick k."""
+        """The true state of tick k: the reference state (the paper's heading x1), every
+        state by name and θ."""
         if not self._same_run(x.run):
             return
+        states = self.model.states
+        if len(x.x) != len(states):  # not the model's state: nothing of it to show
+            return
+        ref = x.x[self.model.reference_index]
         if self.heading_tick is None or x.k >= self.heading_tick:
-            self.heading, self.heading_tick = x.x[0], x.k
-            self.J_true = x.theta.get("J")
+            self.heading, self.heading_tick = ref, x.k
+            self.x_true = dict(zip(states, x.x, strict=True))
+            self.theta_true = dict(x.theta)
         if self.history and self.history[-1].k == x.k:
             row = self.history[-1]
-            self.history[-1] = TickRow(row.k, row.t, row.z, x.x[0], row.psi_cmd, row.u)
+            self.history[-1] = TickRow(row.k, row.t, row.z, ref, row.psi_cmd, row.u)
+
+    @property
+    def J_true(self) -> float | None:
+        """The true moment of inertia, if the truth carries one (the paper's J)."""
+        return self.theta_true.get("J")
+
+    def parameter_names(self) -> list[str]:
+        """The model's parameters, then any other name the reports' θ carry (in the order
+        seen): the columns of θ in a view."""
+        names = dict.fromkeys(self.model.parameters)
+        for h in self.hypotheses.values():
+            names.update(dict.fromkeys(h.theta))
+        return list(names)
 
     def on_report(self, r: wire.WorkerReport) -> None:
         """A worker's report: its θ (J) and latest tick."""
@@ -635,7 +663,7 @@ class Observer:
     ----------
     bus
         Any :class:`~pac.bus.Bus`; the observer does not close it.
-    vehicle, run, u_max
+    vehicle, run, u_max, model
         As in :class:`LoopView`.
     view
         A view to feed (default: a new one).
@@ -646,10 +674,12 @@ class Observer:
 
     def __init__(self, bus: Bus, vehicle: str = wire.DEFAULT_VEHICLE, *,
                  run: str | None = None, view: LoopView | None = None,
-                 maxsize: int = 65536, u_max: float | None = None) -> None:
+                 maxsize: int = 65536, u_max: float | None = None,
+                 model: ModelFamily | None = None) -> None:
         self.bus = bus
         self.vehicle = vehicle
-        self.view = view if view is not None else LoopView(vehicle, run=run, u_max=u_max)
+        self.view = view if view is not None else LoopView(vehicle, run=run, u_max=u_max,
+                                                           model=model)
         self._queue: EventQueue[Event] = EventQueue(maxsize)
         self._handles: list[Handle] = []
 

@@ -56,8 +56,8 @@ def validate(out: Out) -> dict[str, Any]:
 # schemas and the JSON form of the messages
 
 
-ALL_SPECS = [foxglove.HEADING_TRUTH, foxglove.HEADING_ESTIMATE, foxglove.HEADING_COMMAND,
-             foxglove.HEADING_MEASURED, foxglove.CONTROL, foxglove.APPLIED, foxglove.FUSION,
+ALL_SPECS = [*foxglove.model_channels().specs, foxglove.CONTROL, foxglove.APPLIED,
+             foxglove.FUSION,
              foxglove.MISSED, foxglove.LATENCY, foxglove.ALIVE, foxglove.REJECTED,
              foxglove.BANK_SLOTS, foxglove.BANK_MOVE,
              foxglove.posterior_spec(list(WIDS)), foxglove.worker_control_spec("j1")]
@@ -386,3 +386,86 @@ def test_the_live_server_logs_the_moving_banks_channels_under_their_schemas(
     assert seen[wire.fusion_bank_key(V, "a")] == seen[wire.fusion_bank_key(V, "b")] == "pac.Bank"
     assert seen["/pac/bank/slots"] == "pac.BankSlots"
     assert seen["/pac/bank/move"] == "pac.BankMoveDerived"
+
+
+# ---------------------------------------------------------------------------------------------
+# channels named by the model (docs/foxglove.md, "Another model")
+
+
+def test_the_papers_model_keeps_its_channels() -> None:
+    mc = foxglove.model_channels()
+    assert [(s.topic, s.schema_name) for s in mc.specs[:4]] == [
+        ("/pac/heading/truth", "pac.HeadingTruth"),
+        ("/pac/heading/estimate", "pac.HeadingEstimate"),
+        ("/pac/heading/command", "pac.HeadingCommand"),
+        ("/pac/heading/measured", "pac.HeadingMeasured")]
+    assert all("deg" in s.schema["properties"] for s in mc.specs[:4])
+
+
+def test_the_dc_motors_channels_name_its_states_and_parameters() -> None:
+    """Reference: messages.model_loop (x_j = 0.5 k + j, x̂_j = that + 0.25, z = 0.5 k) and the
+    DC motor's scenario: states angle [deg], rate [deg/s], θ = (J [kg m^2], b [N m s])."""
+    from messages import DC_MOTOR, model_loop
+
+    from pac.core import scenario
+
+    sc = scenario.load(DC_MOTOR)
+    S, thetas = 3, {h.id: sc.model.theta(h.theta) for h in sc.hypotheses}
+    ch = LoopChannels(V, model=sc.model)
+    outs = feed(ch, model_loop(S, 2, {"J": 0.01, "b": 0.1}, thetas))
+    for o in outs:
+        validate(o)
+        foxglove_decodes(o.spec.schema)
+    assert [(d["k"], d["deg"]) for d in on(outs, "/pac/angle/truth")] == [
+        (k, 0.5 * k) for k in range(S)]
+    assert [(d["k"], d["deg"]) for d in on(outs, "/pac/angle/estimate")] == [
+        (k, 0.5 * k + 0.25) for k in range(S)]
+    assert [d["deg"] for d in on(outs, "/pac/angle/command")] == [10.0] * S
+    assert [d["deg"] for d in on(outs, "/pac/angle/measured")] == [0.5 * k for k in range(S)]
+    assert [d["x"] for d in on(outs, "/pac/state/truth")] == [
+        {"angle": 0.5 * k, "rate": 0.5 * k + 1} for k in range(S)]
+    assert [d["x"] for d in on(outs, "/pac/state/estimate")] == [
+        {"angle": 0.5 * k + 0.25, "rate": 0.5 * k + 1.25} for k in range(S)]
+    assert [d["theta"] for d in on(outs, "/pac/theta/truth")] == [{"J": 0.01, "b": 0.1}] * S
+    assert not [o for o in outs if o.spec.topic.startswith("/pac/heading/")]
+    specs = {o.spec.topic: o.spec for o in outs}
+    x = specs["/pac/state/truth"].schema["properties"]["x"]["properties"]
+    assert x == {"angle": {"type": "number", "description": "[deg]"},
+                 "rate": {"type": "number", "description": "[deg/s]"}}
+    assert specs["/pac/angle/truth"].schema["description"].endswith("[deg]")
+    truth = specs[TRUTH].schema["properties"]
+    assert truth["x"]["description"] == "x by state: angle [deg], rate [deg/s]"
+    assert {p: v["description"] for p, v in truth["theta"]["properties"].items()} == {
+        "J": "[kg m^2]", "b": "[N m s]"}
+    report = specs[wire.worker_report_key(V, "h1")].schema["properties"]
+    assert set(report["theta"]["properties"]) == {"J", "b"}
+
+
+def test_a_five_state_models_channels_follow_its_reference_and_measurement() -> None:
+    """Reference: messages.FIVE_STATES (reference x2, index 2, in m; y = x1 − x2, no single
+    state) and messages.model_loop; a truth of another size names no state."""
+    from messages import FIVE_STATES, model_loop
+
+    S = 2
+    ch = LoopChannels(V, model=FIVE_STATES)
+    outs = feed(ch, model_loop(S, 5, {"m1": 2.0, "k": 4.0}, {"h1": {"m1": 1.0, "k": 4.0},
+                                                            "h2": {"m1": 2.0, "k": 4.0}}))
+    for o in outs:
+        validate(o)
+        foxglove_decodes(o.spec.schema)
+    assert [d["m"] for d in on(outs, "/pac/x2/truth")] == [0.5 * k + 2 for k in range(S)]
+    assert [d["m"] for d in on(outs, "/pac/x2/estimate")] == [0.5 * k + 2.25 for k in range(S)]
+    assert [d["m"] for d in on(outs, "/pac/x2/command")] == [10.0] * S
+    assert [d["value"] for d in on(outs, "/pac/y/measured")] == [0.5 * k for k in range(S)]
+    assert list(on(outs, "/pac/state/truth")[0]["x"]) == ["x1", "v1", "x2", "v2", "force"]
+    assert on(outs, "/pac/state/truth")[1]["x"]["force"] == 0.5 + 4
+    assert on(outs, "/pac/theta/truth")[0]["theta"] == {"m1": 2.0, "k": 4.0}
+    three = wire.Truth(run=RUN, epoch=1, k=S, t=0.1 * S, x=(0.0, 0.0, 0.0),
+                       theta={"J": 1.0, "C": 1.0}).encode()
+    assert [o.spec.topic for o in ch.on_sample(2 * 10**18, TRUTH, three)] == [TRUTH]
+
+
+@pytest.mark.parametrize(("unit", "name"), [("deg", "deg"), ("m", "m"), ("deg/s", "value"),
+                                            ("kg m^2", "value"), ("", "value"), ("t", "value")])
+def test_a_units_field_is_the_unit_when_it_can_be_a_field(unit: str, name: str) -> None:
+    assert foxglove.unit_field(unit) == name

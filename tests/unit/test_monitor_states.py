@@ -270,3 +270,55 @@ def test_a_bank_of_another_run_is_not_this_runs() -> None:
     follow = LoopView(V)
     feed(follow, [(MEAS, measurement(0, 0.0)), bank(3, MOVED, MOVE, run="other")])
     assert follow.bank is None and follow.ignored == 1 and not follow.is_retired("j1")
+
+
+# ---------------------------------------------------------------------------------------------
+# another model's names and units
+
+
+def test_the_monitor_names_the_dc_motors_angle_and_parameters() -> None:
+    """Reference: messages.model_loop (the true angle x1 = 0.5 k, θ true J = 0.01, b = 0.1)
+    and the DC motor's scenario (angle in deg, J [kg m^2], b [N m s])."""
+    from messages import DC_MOTOR, model_loop
+
+    from pac.core import scenario
+
+    sc = scenario.load(DC_MOTOR)
+    view = LoopView(V, model=sc.model)
+    thetas = {h.id: sc.model.theta(h.theta) for h in sc.hypotheses}
+    feed(view, model_loop(3, 2, {"J": 0.01, "b": 0.1}, thetas))
+    assert view.heading == 1.0 and view.x_true == {"angle": 1.0, "rate": 2.0}
+    assert view.theta_true == {"J": 0.01, "b": 0.1} and view.J_true == 0.01
+    assert view.parameter_names() == ["J", "b"]
+    text = text_of(view, 0.1)
+    row = next(line for line in text.splitlines() if "command" in line)
+    assert row.split()[1:3] == ["angle", "+1.00°"]
+    assert "command +10.00°  error -9.00°  z +1.00°  true J 0.01  b 0.1" in row
+    assert "J [kg m^2]" in text and "b [N m s]" in text
+    assert "0.005" in text and "0.04" in text  # the bank's J column
+    assert "heading" not in text
+    line = monitor.format_line(view, 0.1)
+    assert "angle=1.000 cmd=10.000" in line and "heading" not in line
+
+
+def test_the_monitor_of_a_five_state_model_shows_its_reference_in_its_unit() -> None:
+    """Reference: messages.FIVE_STATES (reference x2, index 2, in m; θ = m1 [kg], k [N/m])
+    and messages.model_loop (x2 = 0.5 k + 2)."""
+    from messages import FIVE_STATES, model_loop
+
+    view = LoopView(V, model=FIVE_STATES)
+    feed(view, model_loop(2, 5, {"m1": 2.0, "k": 4.0}, {"h1": {"m1": 1.0, "k": 4.0}}))
+    assert view.heading == 2.5 and list(view.x_true) == ["x1", "v1", "x2", "v2", "force"]
+    assert [r.heading for r in view.history] == [2.0, 2.5]
+    text = text_of(view, 0.1)
+    row = next(line for line in text.splitlines() if "command" in line)
+    assert row.split()[1:4] == ["x2", "+2.50", "m"]
+    assert "command +10.00 m  error -7.50 m  z +0.50  true m1 2  k 4" in row
+    assert "m1 [kg]" in text and "k [N/m]" in text
+    assert "x2=2.500" in monitor.format_line(view, 0.1)
+    # a report naming a parameter the scenario does not: a column of its own, no unit
+    view.on_report(wire.WorkerReport(run=RUN, epoch=1, k=2, wid="h2", theta={"c": 0.5},
+                                     loglik=-1.0, u=0.0, x=(0.0,) * 5,
+                                     P=tuple(tuple(float(i == j) for j in range(5))
+                                             for i in range(5))))
+    assert view.parameter_names() == ["m1", "k", "c"]

@@ -25,6 +25,7 @@ import pytest
 from mcap.reader import make_reader
 from messages import (
     CTRL_A,
+    DC_MOTOR,
     MEAS,
     MOVE,
     MOVED,
@@ -382,9 +383,13 @@ def test_the_monitor_shows_lies_quarantine_and_conflicts() -> None:
     assert "implausible=j1:7" in line and "quarantined=j1" in line and "conflicts=1" in line
 
 
-def test_monitor_main_on_the_memory_bus_prints_a_final_line() -> None:
+@pytest.mark.parametrize(("spec", "reference"), [(None, "heading"), (DC_MOTOR, "angle")],
+                         ids=["paper", "dc-motor"])
+def test_monitor_main_on_the_memory_bus_prints_a_final_line(spec: str | None, reference: str
+                                                            ) -> None:
     """A publisher thread waits for the monitor's subscriber, publishes a loop and stops the
-    monitor, whose last line (after draining its queue) shows the last tick."""
+    monitor, whose last line (after draining its queue) shows the last tick, the reference
+    state named as ``--scenario``'s model names it (the paper's heading by default)."""
     net = MemoryNetwork()
     out = io.StringIO()
     stop = threading.Event()
@@ -401,7 +406,7 @@ def test_monitor_main_on_the_memory_bus_prints_a_final_line() -> None:
         publisher = threading.Thread(target=publish)
         publisher.start()
         try:
-            cfg = monitor.MonitorConfig(plain=True, duration=30.0)
+            cfg = monitor.MonitorConfig(plain=True, duration=30.0, scenario=spec)
             assert monitor.main(cfg, stop, bus_factory=lambda _: net.bus(), out=out) == 0
         finally:
             stop.set()
@@ -409,7 +414,7 @@ def test_monitor_main_on_the_memory_bus_prints_a_final_line() -> None:
         assert not publisher.is_alive()
     lines = out.getvalue().splitlines()
     assert lines and lines[-1].startswith("k=2 t=0.20 "), lines
-    assert "missed=0" in lines[-1]
+    assert "missed=0" in lines[-1] and f" {reference}=" in lines[-1]
 
 
 def test_watch_live_view_on_a_terminal_console() -> None:
