@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import threading
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
-from conftest import assert_valid_summary
+from conftest import PAC_SCRIPT, assert_valid_summary
+from procs import Procs
 
 import pac
 from pac import wire
@@ -26,6 +28,7 @@ from pac.core import scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig, run
 from pac.engine import outputs
 from pac.engine.simulate import simulate
+from pac.observe import foxglove, recording
 
 pytestmark = pytest.mark.slow
 
@@ -98,15 +101,29 @@ def test_lockstep_of_another_model_reproduces_the_engine(tmp_path: Path, spec: s
     the same seed, to 1e-9 (docs/architecture.md §1): the DC motor of examples/dc_motor, its
     factory a file beside the scenario in a folder of its own (n = 2), and the paper's
     heading under the nonlinear truth, which the plant process integrates as the engine
-    does. runs.npz follows the model's n, summary.json is valid."""
+    does. runs.npz follows the model's n, summary.json is valid. The DC motor's loop is
+    recorded by a `pac record --scenario` process: its channels name the motor's angle and
+    states (docs/foxglove.md, "Another model") and carry the run's truth and estimates."""
+    procs = Procs(tmp_path)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    mcap = tmp_path / "loop.mcap"
     if spec == "dc_motor":
         folder = tmp_path / "motor"
         shutil.copytree(EXAMPLES / "dc_motor", folder)
         spec = str(folder / "dc_motor.toml")
+        procs.start("record", [str(PAC_SCRIPT), "record", "--out", str(mcap),
+                               "--scenario", spec, "--connect", endpoint])
+        procs.wait_for("record", r"waiting for the loop's hub", timeout=60)
     sc = scenario.load(spec, duration=duration)
     cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=5,
-                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
-    sim = run(cfg, timeout=TIMEOUT)
+                    endpoint=endpoint)
+    try:
+        sim = run(cfg, timeout=TIMEOUT)
+        if "record" in procs.procs:
+            procs.procs["record"].send_signal(signal.SIGINT)
+            assert procs.procs["record"].wait(timeout=60) == 0, procs.text("record")
+    finally:
+        procs.stop_all()
     ref = simulate(sc, mc=1, seed=cfg.seed, compare=False)
     assert sim["x_hat"].shape == sim["x_true"].shape == (1, sc.steps, sc.model.n)
     for key in ("z", "u", "u_desired", "x_true", "x_hat", "posterior"):
@@ -115,6 +132,16 @@ def test_lockstep_of_another_model_reproduces_the_engine(tmp_path: Path, spec: s
     assert loop["missed_ticks"] == 0 and loop["fallback_ticks"] == 0
     assert not any(loop["services_rejected"].values())
     assert_valid_summary(outputs.read(tmp_path / "run")[1])
+    if mcap.exists():
+        derived = list(recording.read_recording(mcap, kinds=(foxglove.KIND_DERIVED,)))
+        angle = {e.data["k"]: e.data["deg"] for e in derived if e.topic == "/pac/angle/truth"}
+        states = {e.data["k"]: e.data["x"] for e in derived
+                  if e.topic == "/pac/state/estimate"}
+        assert sorted(angle) == sorted(states) == list(range(sc.steps))
+        assert [angle[k] for k in range(sc.steps)] == sim["x_true"][0, :, 0].tolist()
+        assert [[states[k]["angle"], states[k]["rate"]] for k in range(sc.steps)] == sim[
+            "x_hat"][0].tolist()
+        assert not any(e.topic.startswith("/pac/heading/") for e in derived)
 
 
 def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,
