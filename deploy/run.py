@@ -362,13 +362,22 @@ def hub_config(cfg: RunConfig) -> BusConfig:
 
 def write_model(cfg: RunConfig, path: Path) -> Path:
     """``model.npz``: the model block of ``runs.npz`` (:func:`pac.engine.outputs.model_arrays`:
-    Phi, G, Qd, R, Hm, x0_hat, P0, floor, gains) with the bank's ``ids``, ``J`` and ``C`` and
-    ``dt``, so that an outside worker runs the same filter as the run's (docs/worker.md)."""
+    Phi, G, Qd, R, Hm, x0_hat, P0, floor, gains) with the bank's ``ids``, ``J`` and ``C`` (the
+    paper's θ; NaN for another model), ``dt`` and what an outside worker needs of the model
+    to run the same filter and controller as the run's whatever the model (docs/worker.md):
+    the ``states`` and their ``state_units``, the ``reference_index`` of the state the
+    command sets, the ``parameters`` with their ``parameter_units`` and each hypothesis's
+    ``theta (H, P)`` in that order."""
     sc = cfg.scenario
+    fam = sc.model
     arrays: dict[str, Any] = {
         **outputs.model_arrays(sc, reference_bank(sc)),
         "ids": np.array(sc.hypothesis_ids), "dt": np.array(sc.dt),
         "J": np.array([h.J for h in sc.hypotheses]), "C": np.array([h.C for h in sc.hypotheses]),
+        "states": np.array(fam.states), "state_units": np.array(fam.state_units),
+        "reference_index": np.array(fam.reference_index),
+        "parameters": np.array(fam.parameters), "parameter_units": np.array(fam.parameter_units),
+        "theta": np.array([h.theta for h in sc.hypotheses], dtype=float),
     }
     with files.replacing(path) as tmp, tmp.open("wb") as f:
         np.savez(f, **arrays)

@@ -62,9 +62,11 @@ class Filter:
     def __init__(self, model: Any, wid: str) -> None:
         i = list(model["ids"]).index(wid)
         self.wid = wid
-        self.theta = {"J": float(model["J"][i]), "C": float(model["C"][i])}
+        self.theta = {str(p): float(v)  # θ by name, as the report names it
+                      for p, v in zip(model["parameters"], model["theta"][i], strict=True)}
         self.Phi, self.G = model["Phi"][i], model["G"][i]
-        self.Qd, self.R, self.H = model["Qd"], float(model["R"]), model["Hm"].reshape(3)
+        self.Qd, self.R, self.H = model["Qd"], float(model["R"]), model["Hm"].reshape(-1)
+        self.reference = int(model["reference_index"])  # the state psi_cmd sets
         self.x0, self.P0, self.L = model["x0_hat"], model["P0"], model["gains"][i]
         self.P_offline = [self._update(self.P0)[1]]  # P(k|k) for every tick: no measurement
         for _ in range(1, len(self.L)):
@@ -94,7 +96,9 @@ class Filter:
         nu = z - float(self.H @ x_pred)
         x = x_pred + K * nu
         loglik = -0.5 * (math.log(2 * math.pi * S) + nu * nu / S)
-        u = -float((x - np.array([psi_cmd, 0.0, 0.0])) @ self.L[min(k, len(self.L) - 1)])
+        x_ref = np.zeros(x.size)
+        x_ref[self.reference] = psi_cmd  # 0 on the other states
+        u = -float((x - x_ref) @ self.L[min(k, len(self.L) - 1)])
         self.k, self.x, self.P = k, x, P
         P_sym = 0.5 * (P + P.T)
         return {"loglik": loglik, "u": u, "x": [float(v) for v in x],
