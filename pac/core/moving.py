@@ -8,13 +8,16 @@ moves its slots:
 * a *leader* is the slot with the largest posterior p_i(k) (eq. 6), the first of equals;
   its *streak* counts the consecutive ticks it led with p_i(k) > ``threshold``;
 * when the streak reaches the dwell (``dwell`` seconds, in ticks) the rule decides, once:
-  a leader on an edge of the bank (the largest or smallest J of the bank, and for a 2-D grid
-  the largest or smallest C) gets a new hypothesis one geometric step beyond it
-  (J·step_J or J/step_J, likewise in C), within the limits ``J_min``..``J_max``,
-  ``C_min``..``C_max``; an interior leader, with ``refine``, gets one halfway (the geometric
-  mean) toward its more probable J neighbour while their ratio exceeds ``refine_min_step``;
+  a leader on an edge of the bank in a parameter of θ (the largest or smallest J of the bank,
+  and for a 2-D grid the largest or smallest C; any model's parameters alike) gets a new
+  hypothesis one geometric step beyond it in that parameter (J·step_J or J/step_J, likewise
+  in C: :attr:`BankRule.steps`), within the limits (``J_min``..``J_max``, ``C_min``..
+  ``C_max``: :attr:`BankRule.lower`, :attr:`BankRule.upper`); an interior leader, with
+  ``refine``, gets one halfway (the geometric mean) toward its more probable neighbour in
+  the first parameter (J) while their ratio exceeds ``refine_min_step``;
 * the new hypothesis takes the place (the slot index) of the slot farthest from the leader
-  (in steps of log J and log C), which retires. The streak restarts after every decision.
+  (in geometric steps of every parameter), which retires. The streak restarts after every
+  decision.
 
 A move decided at tick k takes effect at tick k + 1: the retired slot leaves the posterior,
 the newcomer enters it at the floor ε and the others share the rest
@@ -50,14 +53,15 @@ class HasTheta(Protocol):
     @property
     def id(self) -> str: ...
     @property
-    def J(self) -> float: ...
-    @property
-    def C(self) -> float: ...
+    def theta(self) -> tuple[float, ...]: ...
 
 
 @dataclass(frozen=True)
 class BankRule:
-    """The scenario's ``[bank]``: whether and how the bank moves (docs/scenarios.md)."""
+    """The scenario's ``[bank]``: whether and how the bank moves (docs/scenarios.md). The
+    rule works on θ's parameters in the model's order: ``steps``, ``lower`` and ``upper`` per
+    parameter, for the paper's (J, C) filled in from ``step_J``, ``J_min``, ``J_max`` and
+    their C counterparts when not given."""
 
     moving: bool = False
     threshold: float = 0.9
@@ -70,19 +74,60 @@ class BankRule:
     C_max: float = math.inf
     refine: bool = False
     refine_min_step: float = 1.05
+    steps: tuple[float, ...] = ()
+    lower: tuple[float, ...] = ()
+    upper: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        paper = {"steps": (self.step_J, self.step_C), "lower": (self.J_min, self.C_min),
+                 "upper": (self.J_max, self.C_max)}
+        for name, values in paper.items():
+            if not getattr(self, name):
+                object.__setattr__(self, name, values)
 
     def dwell_ticks(self, dt: float) -> int:
         """The dwell in ticks: ``dwell / dt`` rounded, at least 1."""
         return max(1, round(self.dwell / dt))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Slot:
-    """A running hypothesis θ = (J, C) under its id."""
+    """A running hypothesis θ under its id: ``Slot(id, J, C)`` for the paper's θ = (J, C),
+    ``Slot(id, theta=...)`` for another model's parameters in its order."""
 
     id: str
-    J: float
-    C: float
+    theta: tuple[float, ...]
+
+    def __init__(self, id: str, *values: float, theta: Sequence[float] | None = None
+                 ) -> None:
+        object.__setattr__(self, "id", id)
+        object.__setattr__(self, "theta",
+                           tuple(float(v) for v in (values if theta is None else theta)))
+
+    @property
+    def J(self) -> float:
+        """The paper's J: θ's first parameter."""
+        return self.theta[0]
+
+    @property
+    def C(self) -> float:
+        """The paper's C: θ's second parameter."""
+        return self.theta[1]
+
+    def entry(self, parameters: Sequence[str] | None = None) -> dict[str, Any]:
+        """The slot as ``summary["bank"]["moves"]`` lists it (docs/outputs.md): ``{"id", "J",
+        "C"}`` for the paper's θ (``parameters`` None), ``{"id", "theta": {name: value}}``
+        for another model's."""
+        if parameters is None:
+            return {"id": self.id, "J": self.J, "C": self.C}
+        return {"id": self.id, "theta": dict(zip(parameters, self.theta, strict=True))}
+
+    @classmethod
+    def from_entry(cls, entry: Mapping[str, Any]) -> Slot:
+        """The slot of an :meth:`entry`."""
+        if "theta" in entry:
+            return cls(str(entry["id"]), theta=list(entry["theta"].values()))
+        return cls(str(entry["id"]), float(entry["J"]), float(entry["C"]))
 
 
 @dataclass(frozen=True)
@@ -99,7 +144,8 @@ class Move:
     def from_entry(cls, entry: Mapping[str, Any]) -> Move:
         """The move of a ``summary["bank"]["moves"]`` entry (docs/outputs.md)."""
         return cls(k=int(entry["k"]), index=int(entry["index"]), kind=entry["kind"],
-                   added=Slot(**entry["added"]), retired=Slot(**entry["retired"]))
+                   added=Slot.from_entry(entry["added"]),
+                   retired=Slot.from_entry(entry["retired"]))
 
 
 @dataclass(frozen=True)
@@ -113,7 +159,7 @@ class BankState:
 
     @classmethod
     def initial(cls, hypotheses: Sequence[HasTheta]) -> BankState:
-        return cls(slots=tuple(Slot(h.id, float(h.J), float(h.C)) for h in hypotheses))
+        return cls(slots=tuple(Slot(h.id, theta=h.theta) for h in hypotheses))
 
     @property
     def ids(self) -> list[str]:
@@ -134,11 +180,15 @@ def _close(a: float, b: float) -> bool:
     return math.isclose(a, b, rel_tol=1e-9)
 
 
+def _same_theta(a: Slot, b: Slot) -> bool:
+    return len(a.theta) == len(b.theta) and all(
+        _close(x, y) for x, y in zip(a.theta, b.theta, strict=True))
+
+
 def _distance(a: Slot, b: Slot, rule: BankRule) -> float:
-    """Distance of two hypotheses in geometric steps of J and C."""
-    dj = math.log(a.J / b.J) / math.log(rule.step_J)
-    dc = math.log(a.C / b.C) / math.log(rule.step_C)
-    return math.hypot(dj, dc)
+    """Distance of two hypotheses in geometric steps of every parameter."""
+    return math.hypot(*(math.log(x / y) / math.log(step)
+                        for x, y, step in zip(a.theta, b.theta, rule.steps, strict=True)))
 
 
 def _beyond(value: float, values: list[float], step: float, lo: float, hi: float
@@ -163,30 +213,32 @@ def propose(slots: Sequence[Slot], leader: int, p: Sequence[float], rule: BankRu
     slot that retires, the newcomer, the kind of move), or None (leader interior without
     ``refine``, refined enough, or a step past the limits)."""
     lead = slots[leader]
-    Js, Cs = [s.J for s in slots], [s.C for s in slots]
-    J_new = _beyond(lead.J, Js, rule.step_J, rule.J_min, rule.J_max)
-    C_new = _beyond(lead.C, Cs, rule.step_C, rule.C_min, rule.C_max)
-    if J_new is None or C_new is None:
+    beyond = [_beyond(v, [s.theta[a] for s in slots], rule.steps[a], rule.lower[a],
+                      rule.upper[a]) for a, v in enumerate(lead.theta)]
+    if any(v is None for v in beyond):
         return None
+    theta = [float(v) for v in beyond if v is not None]
     kind: MoveKind = "extend"
-    if _close(J_new, lead.J) and _close(C_new, lead.C):  # an interior leader
+    if all(_close(v, w) for v, w in zip(theta, lead.theta, strict=True)):  # an interior leader
         if not rule.refine:
             return None
-        kind = "refine"
-        nbrs = [i for i, s in enumerate(slots) if i != leader and _close(s.C, lead.C)]
-        below = [i for i in nbrs if slots[i].J < lead.J]
-        above = [i for i in nbrs if slots[i].J > lead.J]
-        near = [max(below, key=lambda i: slots[i].J)] if below else []
-        near += [min(above, key=lambda i: slots[i].J)] if above else []
+        kind = "refine"  # along the first parameter (J), among slots equal in the others
+        J = lead.theta[0]
+        nbrs = [i for i, s in enumerate(slots) if i != leader
+                and all(_close(x, y) for x, y in zip(s.theta[1:], lead.theta[1:], strict=True))]
+        below = [i for i in nbrs if slots[i].theta[0] < J]
+        above = [i for i in nbrs if slots[i].theta[0] > J]
+        near = [max(below, key=lambda i: slots[i].theta[0])] if below else []
+        near += [min(above, key=lambda i: slots[i].theta[0])] if above else []
         if not near:
             return None
         nb = max(near, key=lambda i: (p[i], -i))
-        ratio = max(slots[nb].J, lead.J) / min(slots[nb].J, lead.J)
+        ratio = max(slots[nb].theta[0], J) / min(slots[nb].theta[0], J)
         if ratio <= rule.refine_min_step:
             return None
-        J_new = math.sqrt(slots[nb].J * lead.J)
-    added = Slot(new_id, J_new, C_new)
-    if any(_close(s.J, added.J) and _close(s.C, added.C) for s in slots):
+        theta[0] = math.sqrt(slots[nb].theta[0] * J)
+    added = Slot(new_id, theta=theta)
+    if any(_same_theta(s, added) for s in slots):
         return None
     # farthest from the leader; of equals the least probable, then the last
     retired = max((i for i in range(len(slots)) if i != leader),
@@ -247,8 +299,7 @@ def same_move(a: Move, b: Move) -> bool:
     """Whether two moves are one decision (tick, slot, kind, the added and retired θ)."""
     return (a.k == b.k and a.index == b.index and a.kind == b.kind
             and a.added.id == b.added.id and a.retired.id == b.retired.id
-            and _close(a.added.J, b.added.J) and _close(a.added.C, b.added.C)
-            and _close(a.retired.J, b.retired.J) and _close(a.retired.C, b.retired.C))
+            and _same_theta(a.added, b.added) and _same_theta(a.retired, b.retired))
 
 
 def replay(slots: Sequence[Slot], added: int, posteriors: Sequence[Sequence[float]], k: int,
@@ -332,8 +383,7 @@ class MoveVerifier:
         if move.added.id != f"{ADDED_ID_PREFIX}{self.bank.added + 1}" or move.added.id in ids:
             return self._refuse("id")
         if not (0 <= move.index < len(ids) and ids[move.index] == move.retired.id
-                and _close(self.bank.slots[move.index].J, move.retired.J)
-                and _close(self.bank.slots[move.index].C, move.retired.C)):
+                and _same_theta(self.bank.slots[move.index], move.retired)):
             return self._refuse("slot")
         if len(self._claims) >= MAX_CLAIMS or (self.last_k is not None
                                                and move.k < self.last_k + self.dwell):
