@@ -153,6 +153,9 @@ class RunConfig:
                                      f"{self.scenario.name!r} (ids: {', '.join(ids)})")
         if len(set(self.external)) != len(self.external):
             raise RunConfigError(f"external = {list(self.external)!r}: an id twice")
+        refusal = self.scenario.distributed_bank_refusal()
+        if refusal is not None:
+            raise RunConfigError(refusal)
         if self.external and self.scenario.bank.moving:
             raise RunConfigError(
                 f"external = {list(self.external)!r} with a moving bank: a move may retire an "

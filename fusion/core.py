@@ -53,6 +53,9 @@ class FusionCore:
     one tick at a time."""
 
     def __init__(self, sc: Scenario, fid: str, run: str, epoch: int = 1) -> None:
+        refusal = sc.distributed_bank_refusal()
+        if refusal is not None:
+            raise ValueError(refusal)
         self.rule, self.dt = sc.bank, sc.dt
         self.bank = moving.BankState.initial(sc.hypotheses)
         self._slots_changed()

@@ -103,6 +103,14 @@ def summary_table(s: Mapping[str, Any]) -> Table:
 MOVES_SHOWN = 6
 
 
+def _slot_theta(slot: Mapping[str, Any]) -> str:
+    """A move's slot's θ: ``J 2560`` for the paper's, every parameter for another model's."""
+    theta = slot.get("theta")
+    if isinstance(theta, Mapping):
+        return ", ".join(f"{p} {float(v):.4g}" for p, v in theta.items())
+    return f"J {slot['J']:.4g}"
+
+
 def _bank_rows(t: Table, bank: Mapping[str, Any]) -> None:
     """A moving bank (docs/moving-bank.md): its first moves and the costs from identification
     on, moving against the fixed bank."""
@@ -111,7 +119,7 @@ def _bank_rows(t: Table, bank: Mapping[str, Any]) -> None:
     for m in moves[:MOVES_SHOWN]:
         a, r = m["added"], m["retired"]
         t.add_row(f"  run {m['run']}, {m['t_s']:g} s", f"{m['kind']}: slot {m['index']} "
-                  f"{r['id']} (J {r['J']:.4g}) → {a['id']} (J {a['J']:.4g})")
+                  f"{r['id']} ({_slot_theta(r)}) → {a['id']} ({_slot_theta(a)})")
     if len(moves) > MOVES_SHOWN:
         t.add_row("", f"… {len(moves) - MOVES_SHOWN} more in summary.json")
     window = bank.get("cost_after_identification")

@@ -15,7 +15,7 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -43,7 +43,65 @@ from pac.core.scenario import (
     _psd,
     _truth,
     _value,
+    bank_rule_fields,
 )
+
+#: Keys of another model's [bank] table: the rule's shared fields, and per parameter of θ its
+#: geometric ``step`` and its limits ``min`` and ``max`` (tables name -> value).
+_BANK_KEYS: Final = {"moving", "threshold", "dwell", "refine", "refine_min_step", "step",
+                     "min", "max"}
+#: A moving bank's limits default to this factor either side of the nominal θ (the paper's).
+_LIMIT_FACTOR: Final = 10
+
+
+def bank_rule(t: dict[str, Any], dt: float, fam: ModelFamily,
+              hypotheses: tuple[Hypothesis, ...], floor: float) -> BankRule:
+    """Another model's ``[bank]`` (docs/models.md, "A bank that moves"): the shared fields
+    (:func:`pac.core.scenario.bank_rule_fields`) and, per parameter, ``step`` (> 1, default
+    1.5), ``min`` and ``max`` (default: the nominal value / 10 and · 10, or the bank's
+    extremes beyond them). A moving bank steps θ geometrically: every hypothesis's θ must be
+    positive."""
+    shared = bank_rule_fields(t, dt, len(hypotheses), floor)
+    names = fam.parameters
+    values = np.array([h.theta for h in hypotheses], dtype=float)  # (H, P)
+
+    def per_parameter(key: str, default: list[float]) -> tuple[float, ...]:
+        raw = t.get(key, {})
+        if not isinstance(raw, dict):
+            raise checks.invalid(f"bank.{key}", raw,
+                                 f"must be a table parameter = value: {{ {names[0]} = ... }}")
+        for p in raw:
+            if p not in names:
+                raise checks.invalid(f"bank.{key}.{p}", raw[p],
+                                     f"not a parameter of the model ({', '.join(names)})")
+        out = []
+        for p, d in zip(names, default, strict=True):
+            v = raw.get(p, d)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise checks.invalid(f"bank.{key}.{p}", v, "must be a finite number")
+            out.append(float(v))
+        return tuple(out)
+
+    if shared["moving"] and np.any(values <= 0.0):
+        i, j = np.argwhere(values <= 0.0)[0]
+        raise checks.invalid("bank.moving", True,
+                             f"steps θ geometrically: hypothesis {hypotheses[i].id!r} has "
+                             f"{names[j]} = {float(values[i, j])!r} (must be > 0)")
+    steps = per_parameter("step", [BankRule.step_J] * len(names))
+    lower = per_parameter("min", [min(v / _LIMIT_FACTOR, float(lo)) for v, lo in
+                                  zip(fam.nominal, values.min(axis=0), strict=True)])
+    upper = per_parameter("max", [max(v * _LIMIT_FACTOR, float(hi)) for v, hi in
+                                  zip(fam.nominal, values.max(axis=0), strict=True)])
+    for j, p in enumerate(names):
+        if steps[j] <= 1.0:
+            raise checks.invalid(f"bank.step.{p}", steps[j], "must be > 1")
+        lo, hi = float(values[:, j].min()), float(values[:, j].max())
+        if lower[j] > lo:
+            raise checks.invalid(f"bank.min.{p}", lower[j], f"above a hypothesis {p} = {lo!r}")
+        if upper[j] < hi:
+            raise checks.invalid(f"bank.max.{p}", upper[j], f"below a hypothesis {p} = {hi!r}")
+    return BankRule(steps=steps, lower=lower, upper=upper, **shared)
+
 
 #: Keys of another model's [plant] table that are pac's, not the factory's.
 _PLANT_OWN = ("u_max", "truth", "substeps")
@@ -229,10 +287,8 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
     floor, switch = _posterior(post, len(hypotheses))
     limit, wave, command = _command(
         checks.table(data.get("command", {}), "command", _TABLES["command"]), duration)
-    bank_t = checks.table(data.get("bank", {}), "bank", _TABLES["bank"])
-    if _value(bank_t, "bank.moving"):
-        raise invalid("bank.moving", True, f"the moving bank steps the paper's J and C; "
-                      f"model.factory {spec!r} has a fixed bank only (docs/models.md)")
+    bank_t = checks.table(data.get("bank", {}), "bank", _BANK_KEYS)
+    bank = bank_rule(bank_t, dt, fam, hypotheses, floor)
 
     nan = math.nan
     return Scenario(
@@ -241,7 +297,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
         hypotheses=hypotheses, truth=truth, command=command,
         floor=floor, switch_probability=switch, terminal_weight=terminal,
         state_weight=state_w, control_weight=control_w, horizon=horizon,
-        u_max=u_max, command_limit=limit, square_wave=wave, bank=BankRule(),
+        u_max=u_max, command_limit=limit, square_wave=wave, bank=bank,
         description=str(_get(data, "description")), source=source, model=fam,
         Q_matrix=Q_matrix,
     )

@@ -116,11 +116,12 @@ class Slot:
 
     def entry(self, parameters: Sequence[str] | None = None) -> dict[str, Any]:
         """The slot as ``summary["bank"]["moves"]`` lists it (docs/outputs.md): ``{"id", "J",
-        "C"}`` for the paper's θ (``parameters`` None), ``{"id", "theta": {name: value}}``
-        for another model's."""
+        "C"}`` for the paper's θ (``parameters`` None); for another model's, as its
+        hypotheses are listed, J and C None and ``theta`` by name."""
         if parameters is None:
             return {"id": self.id, "J": self.J, "C": self.C}
-        return {"id": self.id, "theta": dict(zip(parameters, self.theta, strict=True))}
+        return {"id": self.id, "J": None, "C": None,
+                "theta": dict(zip(parameters, self.theta, strict=True))}
 
     @classmethod
     def from_entry(cls, entry: Mapping[str, Any]) -> Slot:

@@ -203,6 +203,16 @@ class Scenario:
     def hypothesis_ids(self) -> list[str]:
         return [h.id for h in self.hypotheses]
 
+    def distributed_bank_refusal(self) -> str | None:
+        """Why the distributed loop cannot run this scenario's bank, or None: a moving bank's
+        wire (Bank, docs/protocol.md §6.9) carries the paper's θ = (J, C), so another model's
+        bank moves in the engine only (docs/models.md)."""
+        if not self.bank.moving or not math.isnan(self.J_nominal):
+            return None
+        return (f"bank.moving = true: the distributed loop moves the paper's θ = (J, C) only "
+                f"(its Bank carries J and C); model.factory {self.model.factory!r} moves its "
+                f"bank in pac simulate (docs/models.md)")
+
     def with_duration(self, duration: float) -> Scenario:
         """The same scenario over another length, the one way every duration override is
         applied (``load(spec, duration)``, ``--duration``, chaos runs): truth segments and
@@ -841,12 +851,32 @@ def _command(cmd: dict[str, Any], duration: float
     return limit, wave, command
 
 
-def _bank(t: dict[str, Any], dt: float, J_nominal: float, C: float,
-          hypotheses: tuple[Hypothesis, ...], floor: float) -> BankRule:
+def bank_rule_fields(t: dict[str, Any], dt: float, n_hypotheses: int, floor: float
+                     ) -> dict[str, Any]:
+    """The ``[bank]`` fields every model's rule shares (moving, threshold, dwell, refine,
+    refine_min_step), checked against dt, the bank's size and the posterior floor."""
     moving, threshold = _value(t, "bank.moving"), _value(t, "bank.threshold")
     dwell = _value(t, "bank.dwell")
     if dwell < dt:
         raise checks.invalid("bank.dwell", dwell, f"shorter than dt = {dt!r}")
+    refine, refine_min = _value(t, "bank.refine"), _value(t, "bank.refine_min_step")
+    if moving and n_hypotheses < 2:
+        raise checks.invalid("bank.moving", moving, "needs a bank of at least 2 hypotheses")
+    if moving and threshold <= floor:
+        raise checks.invalid("bank.threshold", threshold,
+                             f"must be above posterior.floor = {floor!r}")
+    ceiling = 1.0 / (1.0 + (n_hypotheses - 1) * floor)  # the floor holds the others at ε
+    if moving and threshold >= ceiling:
+        raise checks.invalid("bank.threshold", threshold,
+                             f"never reached: with posterior.floor = {floor!r} and "
+                             f"{n_hypotheses} hypotheses no posterior exceeds {ceiling:.6g}")
+    return {"moving": moving, "threshold": threshold, "dwell": dwell, "refine": refine,
+            "refine_min_step": refine_min}
+
+
+def _bank(t: dict[str, Any], dt: float, J_nominal: float, C: float,
+          hypotheses: tuple[Hypothesis, ...], floor: float) -> BankRule:
+    shared = bank_rule_fields(t, dt, len(hypotheses), floor)
     step_J, step_C = _value(t, "bank.step_J"), _value(t, "bank.step_C")
     Js, Cs = [h.J for h in hypotheses], [h.C for h in hypotheses]
     limits = {
@@ -864,19 +894,7 @@ def _bank(t: dict[str, Any], dt: float, J_nominal: float, C: float,
         if hi < max(values):
             raise checks.invalid(f"bank.{axis}_max", hi, f"below a hypothesis {axis} = "
                                  f"{max(values)!r}")
-    refine, refine_min = _value(t, "bank.refine"), _value(t, "bank.refine_min_step")
-    if moving and len(hypotheses) < 2:
-        raise checks.invalid("bank.moving", moving, "needs a bank of at least 2 hypotheses")
-    if moving and threshold <= floor:
-        raise checks.invalid("bank.threshold", threshold,
-                             f"must be above posterior.floor = {floor!r}")
-    ceiling = 1.0 / (1.0 + (len(hypotheses) - 1) * floor)  # the floor holds the others at ε
-    if moving and threshold >= ceiling:
-        raise checks.invalid("bank.threshold", threshold,
-                             f"never reached: with posterior.floor = {floor!r} and "
-                             f"{len(hypotheses)} hypotheses no posterior exceeds {ceiling:.6g}")
-    return BankRule(moving=moving, threshold=threshold, dwell=dwell, step_J=step_J,
-                    step_C=step_C, refine=refine, refine_min_step=refine_min, **limits)
+    return BankRule(step_J=step_J, step_C=step_C, **shared, **limits)
 
 
 # --------------------------------------------------------------------------- writing

@@ -118,6 +118,8 @@ class _Data:
     #: the reference state (the heading for the paper's model): index, name and unit, from
     #: the summary's ``model`` of another model (docs/models.md)
     reference: tuple[int, str, str] = (0, "heading", "deg")
+    #: θ's parameters and their units (the paper's J and C, or the summary's ``model``)
+    parameters: tuple[tuple[str, str], ...] = (("J", UNITS["J"]), ("C", UNITS["C"]))
 
     @property
     def gaps(self) -> str | None:
@@ -160,12 +162,14 @@ BANK_FIGURE = "bank_over_time.png"
 
 
 def _bank_figures(d: _Data) -> list[tuple[str, PaperFigure]]:
-    return [(BANK_FIGURE, _bank_over_time(d))] if "bank_J" in d.arrays else []
+    moving = "bank_J" in d.arrays or "bank_theta" in d.arrays
+    return [(BANK_FIGURE, _bank_over_time(d))] if moving else []
 
 
 def bank_over_time(sim: Simulation) -> PaperFigure:
     """A moving bank (docs/moving-bank.md): run 0's slots, each one's J against t coloured by
-    its posterior, with the true J drawn over them."""
+    its posterior, with the true J drawn over them (another model's: the first parameter
+    whose value differs across the slots, by its name and unit)."""
     return _bank_over_time(_prepare(sim.arrays, sim.summary))
 
 
@@ -179,19 +183,29 @@ def _bank_over_time(d: _Data) -> PaperFigure:
     ax = fig.add_subplot()
     fig.suptitle("Moving bank: hypotheses over time, run 0", fontsize=12, fontweight="bold")
     ax.set_title(d.meta, loc="right", fontsize=8, color="0.4")
-    bank_J, post = d.arrays["bank_J"][0], d.arrays["posterior"][0]  # (S, N)
+    post = d.arrays["posterior"][0]  # (S, N)
+    name, unit = d.parameters[0]
+    if "bank_J" in d.arrays:
+        bank_J, J_true = d.arrays["bank_J"][0], d.arrays.get("J_true")
+    else:  # another model's θ (S, N, P): the first parameter the bank moves
+        theta = d.arrays["bank_theta"][0]
+        j = next((j for j in range(theta.shape[-1])
+                  if np.unique(theta[..., j]).size > 1), 0)
+        name, unit = d.parameters[j]
+        bank_J = theta[..., j]
+        truth = d.arrays.get("theta_true")
+        J_true = None if truth is None else np.asarray(truth)[:, j]
     cmap, norm = colormaps["viridis"], Normalize(0.0, 1.0)
     for n in range(bank_J.shape[1]):
         ax.scatter(d.t, bank_J[:, n], c=post[:, n], cmap=cmap, norm=norm, s=6,
                    linewidths=0, zorder=3)
-    J_true = d.arrays.get("J_true")
     if J_true is not None and np.size(J_true) == d.t.size:
-        ax.plot(d.t, J_true, color=C_ADAPT, linewidth=1.4, label="true J", zorder=4)
+        ax.plot(d.t, J_true, color=C_ADAPT, linewidth=1.4, label=f"true {name}", zorder=4)
     ax.set_yscale("log")
     _style(ax, d)
     _mark_segments(ax, d)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel(f"J of each slot ({UNITS['J']})")
+    ax.set_ylabel(f"{name} of each slot ({unit})")
     fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax,
                  label="posterior probability of the slot")
     ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
@@ -282,10 +296,9 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
             grid_columns = n_J
     else:
         shown, labels = (True, False), [f"hypothesis {i}" for i in range(H)]
-    if "bank_J" in arrays:  # a moving bank: a column is a slot, whose θ changes
-        labels = [f"slot {i}" for i in range(H)]
     model = summary.get("model")
     reference = (0, "heading", "deg")
+    parameters = (("J", UNITS["J"]), ("C", UNITS["C"]))
     if isinstance(model, dict):  # another model: its parameters, states and units
         hyps = summary.get("hypotheses") or []
         if len(hyps) == H:
@@ -293,6 +306,9 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
                       for h in hyps]
         i = model["states"].index(model["reference"])
         reference = (i, model["reference"], model["units"][i])
+        parameters = tuple(model["parameters"].items())
+    if "bank_J" in arrays or "bank_theta" in arrays:  # a moving bank: a column is a slot
+        labels = [f"slot {i}" for i in range(H)]
     if H <= 10:
         colors: list[Any] = [f"C{i}" for i in range(H)]
     else:
@@ -308,7 +324,8 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
     return _Data(arrays=arrays, t=t, mc=mc, segments=_segments(arrays, summary, t),
                  hyp_labels=labels, hyp_colors=colors, shown=shown,
                  grid_columns=grid_columns, meta=" · ".join(parts),
-                 kept=outputs.control_ticks(arrays["x_hat"]), reference=reference)
+                 kept=outputs.control_ticks(arrays["x_hat"]), reference=reference,
+                 parameters=parameters)
 
 
 def _theta_label(theta: dict[str, float], units: dict[str, str],

@@ -1,13 +1,15 @@
 """The in-process engine with a bank that moves (docs/moving-bank.md), vectorized over runs.
 
 Every Monte Carlo run has its own N slots (the scenario's bank size); slot n of run m runs the
-filter of a θ = (J, C) that the rule (:mod:`pac.core.moving`) may replace while the loop
-runs. The offline quantities of every θ ever used — its affine tick map
-(:func:`pac.core.bank.affine_step_maps` of :func:`pac.core.bank.build` for that θ alone),
-1/(2S) and the eq. (7) normalization — are computed once per θ into a :class:`ThetaLibrary`
-and shared by every run that uses it. A tick of the whole experiment:
+filter of a θ (the paper's (J, C), or any model's parameters) that the rule
+(:mod:`pac.core.moving`) may replace while the loop runs. The offline quantities of every θ
+ever used — its affine tick map (:func:`pac.core.bank.affine_step_maps` of
+:func:`pac.core.bank.build` for that θ alone), 1/(2S) and the eq. (7) normalization — are
+computed once per θ into a :class:`ThetaLibrary` and shared by every run that uses it. A
+tick of the whole experiment:
 
-* plant and measurement as in :mod:`pac.engine.simulate`;
+* plant (the linear model, or the ``[plant] truth`` ODE) and measurement as in
+  :mod:`pac.engine.simulate`;
 * every slot's filter step gathered from the library: one matmul over (N, M);
 * eq. (7) likelihoods, eq. (6) with the floor (the fixed engine's partition functions),
   x̂ = Σ p_i x̂_i and the fused control u (eq. 5);
@@ -23,6 +25,7 @@ filter (u_desired) runs beside on the same measurements, as in the fixed engine.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -30,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pac.core import Array, model, moving, partition
+from pac.core import Array, family, model, moving, partition
 from pac.core import bank as bank_mod
 from pac.core.scenario import Scenario
 from pac.engine import outputs
@@ -44,8 +47,9 @@ IntArray = NDArray[np.int64]
 @dataclass
 class ThetaLibrary:
     """The offline sequences of every θ a run has used, tick-major, indexed by θ number:
-    ``step[k, θ]`` the (5, 6) affine tick on column vectors, ``half_precision[k, θ]`` =
-    1 / (2 S_θ(k)), ``norm[k, θ]`` = (2π S_θ(k))^(−½), ``log_norm`` its log (eq. 7)."""
+    ``step[k, θ]`` the (n + 2, n + 3) affine tick on column vectors, ``half_precision[k, θ]``
+    = 1 / (2 S_θ(k)), ``norm[k, θ]`` = (2π S_θ(k))^(−½), ``log_norm`` its log (eq. 7);
+    ``thetas`` the θ of each number."""
 
     sc: Scenario
     x_ref: Array
@@ -53,19 +57,18 @@ class ThetaLibrary:
     half_precision: Array = field(init=False)
     norm: Array = field(init=False)
     log_norm: Array = field(init=False)
-    J: list[float] = field(default_factory=list)
-    C: list[float] = field(default_factory=list)
-    index: dict[tuple[float, float], int] = field(default_factory=dict)
+    thetas: list[tuple[float, ...]] = field(default_factory=list)
+    index: dict[tuple[float, ...], int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        S = self.sc.steps
-        self.step = np.empty((S, 0, bank_mod.STEP_OUTPUTS, bank_mod.STEP_INPUTS))
+        S, n = self.sc.steps, self.sc.model.n
+        self.step = np.empty((S, 0, bank_mod.step_outputs(n), bank_mod.step_inputs(n)))
         self.half_precision = self.norm = self.log_norm = np.empty((S, 0))
 
     def __len__(self) -> int:
-        return len(self.J)
+        return len(self.thetas)
 
-    def ensure(self, thetas: list[tuple[float, float]]) -> list[int]:
+    def ensure(self, thetas: list[tuple[float, ...]]) -> list[int]:
         """The library's numbers of ``thetas``, computing (once, together) those it lacks."""
         new = list(dict.fromkeys(t for t in thetas if t not in self.index))
         if new:
@@ -78,24 +81,25 @@ class ThetaLibrary:
             self.add(new, np.swapaxes(M, -1, -2), 0.5 / fb.S.T, fb.loglik_offset.T)
         return [self.index[t] for t in thetas]
 
-    def add(self, thetas: list[tuple[float, float]], step: Array, half_precision: Array,
+    def add(self, thetas: list[tuple[float, ...]], step: Array, half_precision: Array,
             log_norm: Array) -> list[int]:
-        """Add sequences computed elsewhere: ``step (S, F, 5, 6)``, the others ``(S, F)``."""
+        """Add sequences computed elsewhere: ``step (S, F, n + 2, n + 3)``, the others
+        ``(S, F)``."""
         self.step = np.concatenate([self.step, step], axis=1)
         self.half_precision = np.concatenate([self.half_precision, half_precision], axis=1)
         self.log_norm = np.concatenate([self.log_norm, log_norm], axis=1)
         self.norm = np.concatenate([self.norm, np.exp(log_norm)], axis=1)
         for t in thetas:
-            self.index[t] = len(self.J)
-            self.J.append(t[0])
-            self.C.append(t[1])
+            self.index[t] = len(self.thetas)
+            self.thetas.append(t)
         return [self.index[t] for t in thetas]
 
 
 @dataclass(frozen=True)
 class MovingRun:
-    """The moving bank's loop: the arrays of §6 plus ``bank_J``, ``bank_C``, the moves and the
-    true trajectory x (M, S + 1, 3) and applied control u (M, S)."""
+    """The moving bank's loop: the arrays of §6 plus the slots' θ (``bank_J``, ``bank_C`` for
+    the paper's, ``bank_theta (M, S, N, P)`` for another model), the moves and the true
+    trajectory x (M, S + 1, n) and applied control u (M, S)."""
 
     arrays: dict[str, Array]
     moves: list[dict[str, Any]]
@@ -106,37 +110,42 @@ class MovingRun:
 def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None = None
              ) -> MovingRun:
     """Monte Carlo runs of the moving bank's closed loop (module docstring)."""
-    S, N, rule = sc.steps, len(sc.hypotheses), sc.bank
+    S, N, rule, n = sc.steps, len(sc.hypotheses), sc.bank, sc.model.n
     dwell = rule.dwell_ticks(sc.dt)
+    paper = not math.isnan(sc.J_nominal)  # θ = (J, C): the summary's and figures' bank_J
+    Hm = bank_mod.measurement_row(sc)
+    measured = fixed.measured_state(Hm)
+    nonlinear = None if sc.model.truth is None else family.nonlinear_step(sc)
+    theta_true = sc.true_theta()
     x_ref = fixed.command_reference(sc)
     ta = fixed.tick_arrays(sc)
     des = ta.step[:, N]  # (S, 5, 6): the known-J filter of the reference bank
     noise = fixed.draw_noise(sc, seed, mc)
     lib = ThetaLibrary(sc, x_ref)
     # the initial bank's sequences are the fixed engine's (its reference bank's first N rows)
-    first = lib.add([(h.J, h.C) for h in sc.hypotheses], ta.step[:, :N],
+    first = lib.add([tuple(h.theta) for h in sc.hypotheses], ta.step[:, :N],
                     ta.half_precision[:, :, 0], ta.log_norm[:, :, 0])
     theta = np.repeat(np.array(first, dtype=np.int64)[:, None], mc, axis=1)  # (N, M)
     bank = [moving.BankState.initial(sc.hypotheses)] * mc  # per run (its slots and added)
     leader = np.full(mc, -1, dtype=np.int64)
     streak = np.zeros(mc, dtype=np.int64)
 
-    x = np.empty((S + 1, 3, mc))
+    x = np.empty((S + 1, n, mc))
     x[0] = noise.x0.T
-    w, v = noise.w.transpose(1, 2, 0), noise.v.T  # (S, 3, M), (S, M)
+    w, v = noise.w.transpose(1, 2, 0), noise.v.T  # (S, n, M), (S, M)
     u = np.zeros((S, mc))
     post = np.empty((S + 1, N, mc))  # post[k + 1] = p(k), slot-major
     post[0] = 1.0 / N
-    x_hat = np.empty((S, 3, mc))
+    x_hat = np.empty((S, n, mc))
     u_des = np.empty((S, mc))
     bank_theta = np.empty((S, N, mc), dtype=np.int64)
     fast = sc.floor > 0.0 and sc.switch_probability <= 0.0  # else the log-domain eq. (6)
     logp = partition.uniform_log_prior(N, (mc,))
 
-    r = np.zeros((N, mc, bank_mod.STEP_INPUTS))  # [x̂(k−1); u(k−1); z(k); 1] per slot
-    r[:, :, 5] = 1.0
-    r_des = np.zeros((bank_mod.STEP_INPUTS, mc))
-    r_des[5] = 1.0
+    r = np.zeros((N, mc, bank_mod.step_inputs(n)))  # [x̂(k−1); u(k−1); z(k); 1] per slot
+    r[:, :, n + 2] = 1.0
+    r_des = np.zeros((bank_mod.step_inputs(n), mc))
+    r_des[n + 2] = 1.0
     q = np.empty((N, mc))
     pending: list[tuple[int, int, int]] = []  # (run, slot, θ) of the moves decided at k − 1
     moves: list[dict[str, Any]] = []
@@ -146,22 +155,22 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
         prior = post[k]
         if pending:  # the moves of k − 1 take effect: hand-off and entry at the floor
             prior = prior.copy()
-            for m, n, th in pending:
-                theta[n, m] = th
-                r[n, m, :3] = x_hat[k - 1, :, m]  # the fused x̂(k−1|k−1)
+            for m, slot, th in pending:
+                theta[slot, m] = th
+                r[slot, m, :n] = x_hat[k - 1, :, m]  # the fused x̂(k−1|k−1)
                 with np.errstate(divide="ignore"):
-                    entered = partition.enter_at_floor(np.log(prior[:, m]), n, sc.floor)
+                    entered = partition.enter_at_floor(np.log(prior[:, m]), slot, sc.floor)
                 prior[:, m] = np.exp(entered)
                 if not fast:
                     logp[m] = entered
             pending = []
         bank_theta[k] = theta
-        z = x[k, 0] + v[k]  # z(k) = H x(k) + v(k) (eq. 2)
-        r[:, :, 4] = z
-        r_des[4] = z
-        o = np.einsum("nmij,nmj->nmi", lib.step[k][theta], r)  # (N, M, 5): [x̂(k|k); ν; u_i]
+        z = (x[k, measured] if measured is not None else Hm @ x[k]) + v[k]  # z(k) (eq. 2)
+        r[:, :, n + 1] = z
+        r_des[n + 1] = z
+        o = np.einsum("nmij,nmj->nmi", lib.step[k][theta], r)  # (N, M, n + 2): [x̂; ν; u_i]
         o_des = des[k] @ r_des
-        np.square(o[..., 3], out=q)
+        np.square(o[..., n], out=q)
         q *= lib.half_precision[k][theta]  # q_i = ν_i² / (2 S_i) (eq. 7)
         p = post[k + 1]
         if fast:
@@ -171,17 +180,20 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
                                               floor=sc.floor,
                                               switch_probability=sc.switch_probability)
             np.exp(logp.T, out=p)
-        partition.fuse_control(p[:, None], np.moveaxis(o[..., :3], -1, 1), axis=0,
+        partition.fuse_control(p[:, None], np.moveaxis(o[..., :n], -1, 1), axis=0,
                                out=x_hat[k])  # x̂ = Σ p_i x̂_i
-        partition.fuse_control(p, o[..., 4], axis=0, out=u[k])  # eq. (5)
+        partition.fuse_control(p, o[..., n + 1], axis=0, out=u[k])  # eq. (5)
         if sc.u_max is not None:
             model.saturate(u[k], sc.u_max, out=u[k])
-        u_des[k] = o_des[4]
-        r[:, :, :3] = o[..., :3]
-        r[:, :, 3] = u[k]
-        r_des[:3] = o_des[:3]
-        r_des[3] = u[k]
-        x[k + 1] = ta.plant[k] @ np.vstack([x[k], u[k]]) + w[k]  # eq. (3)
+        u_des[k] = o_des[n + 1]
+        r[:, :, :n] = o[..., :n]
+        r[:, :, n] = u[k]
+        r_des[:n] = o_des[:n]
+        r_des[n] = u[k]
+        if nonlinear is None:
+            x[k + 1] = ta.plant[k] @ np.vstack([x[k], u[k]]) + w[k]  # eq. (3)
+        else:
+            x[k + 1] = nonlinear(x[k].T, u[k], theta_true[k]).T + w[k]
         if rule.moving:  # moving.decide, its streaks batched over the runs
             leader, streak = moving.update_streak(p.T, leader, streak, rule.threshold)
             for m in np.flatnonzero(streak >= dwell).tolist():
@@ -190,38 +202,40 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
                                                 rule)
                 if move is None:
                     continue
-                (th,) = lib.ensure([(move.added.J, move.added.C)])
+                (th,) = lib.ensure([move.added.theta])
                 pending.append((m, move.index, th))
-                moves.append(_move_entry(m, move, sc))
+                moves.append(_move_entry(m, move, sc, paper))
         if progress is not None and (k % report_every == 0 or k == S - 1):
             progress(k + 1, S)
 
-    thetas = bank_theta.transpose(2, 0, 1)  # (M, S, N)
+    thetas = np.asarray(lib.thetas)[bank_theta.transpose(2, 0, 1)]  # (M, S, N, P)
+    slot_theta = ({"bank_J": thetas[..., 0], "bank_C": thetas[..., 1]} if paper
+                  else {"bank_theta": thetas})
     arrays: dict[str, Array] = {
         "t": sc.t,
-        "z": np.ascontiguousarray((x[:S, 0] + v).T),
+        "z": np.ascontiguousarray((fixed.measurement(Hm, x[:S]) + v).T),
         "u": np.ascontiguousarray(u.T),
         "u_desired": model.saturate(np.ascontiguousarray(u_des.T), sc.u_max),
         "x_true": np.ascontiguousarray(x[:S].transpose(2, 0, 1)),
         "x_hat": np.ascontiguousarray(x_hat.transpose(2, 0, 1)),
         "posterior": np.ascontiguousarray(post[1:].transpose(2, 0, 1)),
-        "bank_J": np.asarray(lib.J)[thetas],
-        "bank_C": np.asarray(lib.C)[thetas],
+        **slot_theta,
         "J_true": sc.true_parameters()[0],
-        "psi_cmd": x_ref[:, 0].copy(),
+        "psi_cmd": x_ref[:, sc.model.reference_index].copy(),
         **outputs.model_arrays(sc, fixed.reference_bank(sc)),
+        **outputs.theta_arrays(sc),
     }
     return MovingRun(arrays, moves, np.ascontiguousarray(x.transpose(2, 0, 1)),
                      np.ascontiguousarray(u.T))
 
 
-def _move_entry(run: int, move: moving.Move, sc: Scenario) -> dict[str, Any]:
-    """A move as ``summary["bank"]["moves"]`` lists it (docs/moving-bank.md)."""
-    def slot(s: moving.Slot) -> dict[str, Any]:
-        return {"id": s.id, "J": s.J, "C": s.C}
-
+def _move_entry(run: int, move: moving.Move, sc: Scenario, paper: bool) -> dict[str, Any]:
+    """A move as ``summary["bank"]["moves"]`` lists it (docs/moving-bank.md; another model's
+    slots name θ by parameter: :meth:`pac.core.moving.Slot.entry`)."""
+    names = None if paper else sc.model.parameters
     return {"run": run, "k": move.k, "t_s": round(move.k * sc.dt, 10), "kind": move.kind,
-            "index": move.index, "added": slot(move.added), "retired": slot(move.retired)}
+            "index": move.index, "added": move.added.entry(names),
+            "retired": move.retired.entry(names)}
 
 
 def simulate(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
@@ -239,8 +253,8 @@ def simulate(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
         loops |= {"known_J": others["known_J"], "nominal_J0": others["nominal_J0"],
                   "fixed_bank": others["adaptive"]}
     costs = {name: fixed.lq_cost(sc, *loop, x_ref) for name, loop in loops.items()}
-    ident = outputs.moving_identification(sc.t, run.arrays["posterior"], run.arrays["bank_J"],
-                                          run.arrays["J_true"])
+    ident = outputs.moving_identification(sc.t, run.arrays["posterior"],
+                                          *outputs.slot_parameters(sc, run.arrays))
     bank: dict[str, Any] = {"moving": True, "tolerance": outputs.WITHIN,
                             "moves_total": len(run.moves), "moves": run.moves,
                             "identification": ident}

@@ -288,15 +288,31 @@ def theta_segments(theta_true: Array, posterior: Array, hyp_theta: Array
 
 
 #: A moving bank's slot counts as the truth when its J is within this fraction of the true J:
-#: |J / J_true − 1| <= WITHIN (docs/moving-bank.md, "Claims").
+#: |J / J_true − 1| <= WITHIN (docs/moving-bank.md, "Claims"); another model's when every
+#: parameter of θ is.
 WITHIN = 0.15
+
+
+def slot_parameters(sc: Scenario, arrays: Mapping[str, Array]) -> tuple[Array, Array]:
+    """What a moving bank's identification compares (:func:`within`): the slots' J and the
+    true J(k) for the paper's θ = (J, C) (``bank_J (M, S, N)``, ``J_true (S,)``), every
+    parameter for another model's (``bank_theta (M, S, N, P)``, θ_true ``(S, P)``)."""
+    if "bank_J" in arrays:
+        return arrays["bank_J"], arrays["J_true"]
+    return arrays["bank_theta"], sc.true_theta()
 
 
 def within(bank_J: Array, J_true: Array, tolerance: float = WITHIN) -> NDArray[np.bool_]:
     """``bank_J (M, S, N)`` (the θ of every slot at every tick): whether the slot's J is within
-    ``tolerance`` of the true J(k) ``J_true (S,)``."""
-    out: NDArray[np.bool_] = np.abs(bank_J / J_true[:, None] - 1.0) <= tolerance
-    return out
+    ``tolerance`` of the true J(k) ``J_true (S,)``; with θ, ``bank_J (M, S, N, P)`` and
+    ``J_true (S, P)``, whether every parameter is."""
+    truth = np.asarray(J_true)
+    if truth.ndim == 1:
+        out: NDArray[np.bool_] = np.abs(bank_J / truth[:, None] - 1.0) <= tolerance
+        return out
+    every: NDArray[np.bool_] = np.all(np.abs(bank_J / truth[:, None, :] - 1.0) <= tolerance,
+                                      axis=-1)
+    return every
 
 
 def mass_within(posterior: Array, bank_J: Array, J_true: Array,
@@ -311,21 +327,31 @@ def moving_identification(t: Array, posterior: Array, bank_J: Array, J_true: Arr
     """Per stretch of constant true J (:func:`segments`), how long a moving bank took from its
     start: ``time_to_held_s`` until every run's bank holds a slot within ``tolerance`` of the
     true J, ``time_to_p90_s`` until the mean over runs of the posterior mass on such slots
-    reaches 0.9 (None: never), and that mean mass at the stretch's last tick."""
+    reaches 0.9 (None: never), and that mean mass at the stretch's last tick. With θ
+    (:func:`slot_parameters` of another model) the stretches are of constant θ, every
+    parameter within ``tolerance``, and ``J_true`` is None."""
     held: NDArray[np.bool_] = np.all(np.any(within(bank_J, J_true, tolerance), axis=-1),
                                       axis=0)  # (S,)
     mass = mass_within(posterior, bank_J, J_true, tolerance).mean(axis=0)  # (S,)
+    truth = np.asarray(J_true)
+    if truth.ndim == 1:
+        stretches = [(seg.k0, seg.k1, seg.J) for seg in segments(truth)]
+    else:
+        change = np.r_[True, np.any(truth[1:] != truth[:-1], axis=1)]
+        starts = np.flatnonzero(change).tolist()
+        stretches = [(k0, k1, None) for k0, k1 in zip(starts, [*starts[1:], truth.shape[0]],
+                                                      strict=True)]
     out = []
-    for seg in segments(J_true):
-        t0 = float(t[seg.k0])
+    for k0_, k1_, J_seg in stretches:
+        t0 = float(t[k0_])
 
-        def since(k: int | None, k0: int = seg.k0, t0: float = t0) -> float | None:
+        def since(k: int | None, k0: int = k0_, t0: float = t0) -> float | None:
             return None if k is None else round(float(t[k0 + k]) - t0, 10)
 
-        out.append({"t_start_s": round(t0, 10), "J_true": seg.J,
-                    "time_to_held_s": since(first_tick(held[seg.k0:seg.k1])),
-                    "time_to_p90_s": since(first_tick(mass[seg.k0:seg.k1] >= 0.9)),
-                    "mean_mass_within_end": float(mass[seg.k1 - 1])})
+        out.append({"t_start_s": round(t0, 10), "J_true": J_seg,
+                    "time_to_held_s": since(first_tick(held[k0_:k1_])),
+                    "time_to_p90_s": since(first_tick(mass[k0_:k1_] >= 0.9)),
+                    "mean_mass_within_end": float(mass[k1_ - 1])})
     return out
 
 

@@ -70,6 +70,8 @@ def theta_segment_report(sc: Scenario, arrays: dict[str, Array]) -> list[dict[st
     err = arrays["u"] - arrays["u_desired"]
     hyp_theta = np.array([h.theta for h in sc.hypotheses])
     names = sc.model.parameters
+    if "bank_theta" in arrays:
+        return _moving_theta_segments(sc, arrays, kept, err)
     out = []
     for seg in outputs.theta_segments(sc.true_theta(), mean_post, hyp_theta):
         t0 = float(sc.t[seg.k0])
@@ -208,6 +210,38 @@ def _summary_of_model(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.b
                     np.mean(costs[name]) / np.mean(costs["known_J"]))
     if extra:
         out.update(extra)
+    return out
+
+
+def _moving_theta_segments(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.bool_],
+                           err: Array) -> list[dict[str, Any]]:
+    """:func:`theta_segment_report` of a moving bank, whose columns are slots, not
+    hypotheses: per stretch of constant true θ, ``time_to_p90_s`` until the mean posterior
+    mass on the slots within :data:`pac.engine.outputs.WITHIN` of θ in every parameter
+    reaches 0.9, and that mass at its last tick with a control (no true hypothesis)."""
+    theta_true = sc.true_theta()
+    mass = outputs.mass_within(arrays["posterior"], arrays["bank_theta"], theta_true
+                               ).mean(axis=0)  # (S,)
+    change = np.r_[True, np.any(theta_true[1:] != theta_true[:-1], axis=1)]
+    starts = np.flatnonzero(change).tolist()
+    out = []
+    for k0, k1 in zip(starts, [*starts[1:], sc.steps], strict=True):
+        t0 = float(sc.t[k0])
+        k90 = outputs.first_tick(mass[k0:k1] >= 0.9)
+        settled = slice(k0 + k90, k1) if k90 is not None else slice(k1, k1)
+        seg_kept = kept[k0:k1]
+        end = np.flatnonzero(seg_kept)
+        out.append({
+            "t_start_s": round(t0, 10), "J_true": None, "C_true": None, "true_index": None,
+            "true_id": None, "time_to_largest_s": None,
+            "time_to_p90_s": None if k90 is None else round(float(sc.t[k0 + k90]) - t0, 10),
+            "theta_true": dict(zip(sc.model.parameters, (float(v) for v in theta_true[k0]),
+                                   strict=True)),
+            "mean_posterior_true_end": float(mass[k0 + end[-1]]) if end.size else None,
+            "control_rms_error_vs_known_J_after_p90_V":
+                outputs.rms(_over(err[:, settled], kept[settled])),
+            "skipped_ticks": int(seg_kept.size - seg_kept.sum()),
+        })
     return out
 
 

@@ -8,12 +8,17 @@ posterior_update` in the log domain with the floor, the rule :func:`pac.core.mov
 per tick, and a move decided at k applied at k + 1 as a restarted worker's hand-off
 (workers/hypothesis.py HypothesisFilter.hand_off): x̂ = the fused x̂(k|k), P = the θ's
 offline P_θ(k|k) (:func:`pac.core.bank.build` for that θ), the posterior entering it at the
-floor (:func:`pac.core.partition.enter_at_floor`). The known-J filter runs beside it.
+floor (:func:`pac.core.partition.enter_at_floor`). The known-J filter runs beside it. The
+loop is written for any linear model (z = H x + v, x_ref the command on the reference
+state), so that it checks the DC motor's moving bank (θ = (J, b)) as it checks the paper's.
 """
 
 from __future__ import annotations
 
+import math
+import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,14 +33,15 @@ KEYS = ("z", "u", "u_desired", "x_hat", "posterior", "x_true", "bank_J", "bank_C
 
 def reference_run(sc: scenario.Scenario, x0, w, v):
     S, dt, rule = sc.steps, sc.dt, sc.bank
-    Qd, Hm, R = model.process_noise(sc.Q), model.MEASUREMENT_MATRIX, sc.R
-    psi = sc.psi_cmd()
-    offline: dict[tuple[float, float], bank.FilterBank] = {}
+    Qd, Hm, R = bank.noise_covariance(sc), bank.measurement_row(sc), sc.R
+    x_refs = command_reference(sc)
+    paper = not math.isnan(sc.J_nominal)  # θ = (J, C): bank_J and bank_C
+    offline: dict[tuple[float, ...], bank.FilterBank] = {}
 
-    def theta(J: float, C: float) -> bank.FilterBank:
-        if (J, C) not in offline:
-            offline[(J, C)] = bank.build(sc, np.full((1, S, 2), (J, C)))
-        return offline[(J, C)]
+    def theta(th: tuple[float, ...]) -> bank.FilterBank:
+        if th not in offline:
+            offline[th] = bank.build(sc, np.full((1, S, len(th)), th))
+        return offline[th]
 
     truth = bank.build(sc, sc.true_theta()[None])  # the known-J filter's model and gains
     state = moving.BankState.initial(sc.hypotheses)
@@ -44,19 +50,19 @@ def reference_run(sc: scenario.Scenario, x0, w, v):
     des = (np.array(sc.x0_hat, dtype=float), np.array(sc.P0, dtype=float))
     logp = partition.uniform_log_prior(len(state.slots))
     x, u_prev, pending, x_fused = np.array(x0, dtype=float), 0.0, None, None
-    out: dict[str, list] = {key: [] for key in KEYS}
+    out: dict[str, list] = {}
     moves = []
     for k in range(S):
-        x_ref = np.array([psi[k], 0.0, 0.0])
+        x_ref = x_refs[k]
         if pending is not None:  # the move of k − 1: hand-off and entry at the floor
             n = pending.index
-            filt[n] = (x_fused.copy(), theta(pending.added.J, pending.added.C).P[0, k - 1].copy())
+            filt[n] = (x_fused.copy(), theta(pending.added.theta).P[0, k - 1].copy())
             logp = partition.enter_at_floor(logp, n, sc.floor)
             pending = None
-        z = x[0] + v[k]
+        z = float(Hm @ x) + v[k]
         ll, u_i, x_i = [], [], []
         for n, s in enumerate(state.slots):
-            fb = theta(s.J, s.C)
+            fb = theta(s.theta)
             Phi, G = fb.Phi[0, max(k - 1, 0)], fb.G[0, max(k - 1, 0)]
             xn, Pn, lln = kalman.step(*filt[n], z, u_prev, Phi, G, Qd, Hm, R, first=(k == 0))
             filt[n] = (xn, Pn)
@@ -71,11 +77,11 @@ def reference_run(sc: scenario.Scenario, x0, w, v):
         p = np.exp(logp)
         x_fused = sum(p[n] * x_i[n] for n in range(len(p)))
         u = float(model.saturate(sum(p[n] * u_i[n] for n in range(len(p))), sc.u_max))
+        slots = ((("bank_J", [s.J for s in state.slots]), ("bank_C", [s.C for s in state.slots]))
+                 if paper else (("bank_theta", [s.theta for s in state.slots]),))
         for key, val in (("z", z), ("u", u), ("u_desired", u_des), ("x_hat", x_fused),
-                         ("posterior", p), ("x_true", x.copy()),
-                         ("bank_J", [s.J for s in state.slots]),
-                         ("bank_C", [s.C for s in state.slots])):
-            out[key].append(val)
+                         ("posterior", p), ("x_true", x.copy()), *slots):
+            out.setdefault(key, []).append(val)
         state, move = moving.decide(state, k, p.tolist(), rule, dt)
         if move is not None:
             pending = move
@@ -182,6 +188,102 @@ def x_end(sc, sim, seed):
     fb = bank.build(sc, np.stack([J, C], axis=-1)[None, -1:])
     x = sim["x_true"][:, -1] @ fb.Phi[0, 0].T + sim["u"][:, -1:] * fb.G[0, 0] + noise.w[:, -1]
     return x[:, None]
+
+
+# ------------------------------------------------------------ another model: the DC motor
+
+EXAMPLES = Path(__file__).parents[2] / "examples"
+MOTOR_BANK = """
+[bank]
+moving = true
+dwell = 0.2
+step = { J = 1.8 }
+min = { J = 0.001 }
+max = { J = 0.5 }
+"""
+
+
+def motor_scenario(tmp: Path, bank: str = MOTOR_BANK) -> Path:
+    """The DC-motor example with the truth J = 0.07 beyond its bank J = {0.005 … 0.04} and a
+    moving bank that steps J (b stays: one value in the bank)."""
+    shutil.copy(EXAMPLES / "dc_motor" / "dc_motor.py", tmp / "dc_motor.py")
+    text = (EXAMPLES / "dc_motor" / "dc_motor.toml").read_text()
+    text = text.replace("J = 0.01\nb = 0.1", "J = 0.07\nb = 0.1")
+    assert "J = 0.07" in text
+    (tmp / "motor.toml").write_text(text + bank)
+    return tmp / "motor.toml"
+
+
+@pytest.fixture(scope="module")
+def motor_and_reference(tmp_path_factory):
+    sc = scenario.load(motor_scenario(tmp_path_factory.mktemp("motor")), duration=3.0)
+    mc, seed = 2, 4
+    sim = simulate(sc, mc=mc, seed=seed, compare=False)
+    noise = draw_noise(sc, seed, mc)
+    refs = [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m]) for m in range(mc)]
+    return sc, sim, refs
+
+
+@pytest.mark.parametrize("key", ["z", "u", "u_desired", "x_hat", "posterior", "x_true",
+                                 "bank_theta"])
+def test_the_dc_motors_moving_engine_equals_the_reference_loop(motor_and_reference, key):
+    """The DC motor's moving bank (θ = (J, b), n = 2) in the vectorized engine vs the per-run,
+    per-slot loop, 2 runs, to 1e-12; the bank moves J past its edge toward the truth."""
+    _, sim, refs = motor_and_reference
+    ref = np.array([r[key] for r, _ in refs])
+    assert sim[key].shape == ref.shape
+    np.testing.assert_allclose(sim[key], ref, rtol=1e-12, atol=1e-12)
+
+
+def test_the_dc_motors_bank_moves_toward_the_truth(motor_and_reference):
+    """The same moves as the reference loop, every one an extension in J above the bank's
+    edge (b has one value: it stays), θ by name in the summary, and the bank comes to hold a
+    slot within 15 % of the true J = 0.07 (none of the first bank does)."""
+    sc, sim, refs = motor_and_reference
+    got = [(m["run"], m["k"], m["index"], m["added"]["id"], m["added"]["theta"],
+            m["retired"]["id"]) for m in sim.summary["bank"]["moves"]]
+    want = [(run, mv.k, mv.index, mv.added.id, dict(zip(("J", "b"), mv.added.theta, strict=True)),
+             mv.retired.id) for run, (_, mvs) in enumerate(refs) for mv in mvs]
+    assert sorted(got) == sorted(want) and got
+    assert all(m["kind"] == "extend" and m["added"]["J"] is None
+               and m["added"]["theta"]["b"] == 0.1 for m in sim.summary["bank"]["moves"])
+    for run in range(2):  # J · 1.8 beyond the edge, then beyond the newcomer
+        added = [m["added"]["theta"]["J"] for m in sim.summary["bank"]["moves"]
+                 if m["run"] == run]
+        assert added == pytest.approx([0.04 * 1.8 ** i for i in range(1, len(added) + 1)])
+    ident = sim.summary["bank"]["identification"]
+    assert len(ident) == 1 and ident[0]["J_true"] is None
+    assert ident[0]["time_to_held_s"] is not None
+    assert sim.summary["segments"][0]["theta_true"] == {"J": 0.07, "b": 0.1}
+    assert "bank_J" not in sim.arrays and sim["bank_theta"].shape == (2, sc.steps, 4, 2)
+    assert_valid_summary(sim.summary)
+
+
+@pytest.mark.parametrize(("bank", "match"), [
+    ("[bank]\nmoving = true\nstep = { c = 2.0 }\n",
+     r"'bank.step.c' = 2.0: not a parameter of the model \(J, b\)"),
+    ("[bank]\nmoving = true\nstep = { J = 1.0 }\n", r"'bank.step.J' = 1.0: must be > 1"),
+    ("[bank]\nmoving = true\nmin = { J = 0.01 }\n",
+     r"'bank.min.J' = 0.01: above a hypothesis J = 0.005"),
+    ("[bank]\nmoving = true\nstep = 1.8\n", r"'bank.step' = 1.8: must be a table"),
+    ("[bank]\nmoving = true\nstep_J = 1.8\n", r"step_J"),
+], ids=["unknown-parameter", "step-1", "min-above", "not-a-table", "the-papers-field"])
+def test_another_models_bad_bank_is_refused(tmp_path, bank, match):
+    with pytest.raises(scenario.ScenarioError, match=match):
+        scenario.load(motor_scenario(tmp_path, bank))
+
+
+def test_the_distributed_loop_refuses_another_models_moving_bank(tmp_path):
+    """Its Bank carries the paper's θ = (J, C) (docs/protocol.md §6.9): pac run and a fusion
+    replica refuse another model's moving bank, naming the field."""
+    from pac.deploy.run import RunConfig, RunConfigError
+    from pac.fusion.core import FusionCore
+
+    sc = scenario.load(motor_scenario(tmp_path))
+    with pytest.raises(RunConfigError, match=r"bank.moving = true: the distributed loop"):
+        RunConfig(scenario=sc, out=tmp_path / "run")
+    with pytest.raises(ValueError, match=r"moves the paper's θ = \(J, C\) only"):
+        FusionCore(sc, "a", "r1")
 
 
 # ---------------------------------------------------------------- the claims (sim3, sim4)

@@ -363,8 +363,12 @@ def _remus(tmp_path: Path, extra: str = "") -> Path:
     return path
 
 
-def test_the_moving_bank_is_refused_for_another_model(tmp_path: Path):
-    path = _scenario(tmp_path, extra="")
-    path.write_text(path.read_text() + "\n[bank]\nmoving = true\n")
-    with pytest.raises(scenario.ScenarioError, match=r"'bank.moving' = True: the moving bank"):
-        scenario.load(path)
+def test_another_models_moving_bank_steps_each_parameter(tmp_path: Path):
+    """[bank] of another model (docs/models.md, "A bank that moves"): a step and limits per
+    parameter, by default 1.5 and the nominal θ / 10 and · 10 (or the bank's extremes)."""
+    path = _remus(tmp_path, "[bank]\nmoving = true\nstep = { Iyy = 2.0 }\n"
+                            "max = { zg = 1.0 }\n")
+    rule = scenario.load(path).bank
+    assert rule.moving and rule.steps == (2.0, 1.5)
+    # the nominal θ: the middle of each list, Iyy = 3.45 (of 3.45, 6.9) and zg = 0.0196
+    assert rule.lower == (3.45 / 10, 0.0196 / 10) and rule.upper == (3.45 * 10, 1.0)
