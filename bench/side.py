@@ -5,6 +5,7 @@ earlier commit's.
     python bench/side.py wire N                              # per-call CPU seconds, JSON rows
     python bench/side.py engine CASE DURATION MC COMPARE N OUT.npz   # N wall times, JSON
     python bench/side.py lockstep SCENARIO DURATION SEED OUT_DIR     # `pac run --lockstep`
+    python bench/side.py channels SCENARIO TICKS                     # observer CPU per tick
 
 It imports ``pac`` only by names that exist in every tree it measures (``pac.wire`` and its
 messages; ``pac.scenario`` or ``pac.core.scenario``; ``pac.simulate`` or ``pac.engine.simulate``),
@@ -168,6 +169,49 @@ def lockstep_rate(spec: str, duration: float, seed: int, out: str) -> dict[str, 
             "n": len(sc.x0_hat)}
 
 
+def channel_tick(spec: str, ticks: int) -> dict[str, float]:
+    """CPU seconds per tick of this tree's ``LoopChannels`` (what ``pac record`` and ``pac
+    foxglove`` do with every sample) over a synthetic lockstep loop of scenario ``spec``'s
+    sizes, built with this tree's ``pac.wire``: per tick a measurement, the truth, a report
+    per hypothesis and two replicas' controls. The channels are told the scenario's model
+    where this tree's take one (``model=``), the best of 3 passes."""
+    import inspect
+
+    from pac import wire
+    from pac.observe.foxglove import LoopChannels
+
+    sc = load_scenario(spec)
+    n, ids, v = len(sc.x0_hat), sc.hypothesis_ids, wire.DEFAULT_VEHICLE
+    names = getattr(sc.model, "parameters", ("J", "C"))
+    eye = tuple(tuple(float(i == j) for j in range(n)) for i in range(n))
+    post = dict.fromkeys(ids, 1.0 / len(ids))
+    samples: list[tuple[str, bytes]] = []
+    for k in range(ticks):
+        samples.append((wire.measurement_key(v), wire.Measurement(
+            run=RUN, epoch=1, k=k, t=0.1 * k, z=0.5, u_applied=0.1, psi_cmd=10.0).encode()))
+        samples.append((wire.truth_key(v), wire.Truth(
+            run=RUN, epoch=1, k=k, t=0.1 * k, x=(0.5,) * n,
+            theta=dict(zip(names, sc.hypotheses[0].theta, strict=True))).encode()))
+        for h in sc.hypotheses:
+            samples.append((wire.worker_report_key(v, h.id), wire.WorkerReport(
+                run=RUN, epoch=1, k=k, wid=h.id,
+                theta=dict(zip(names, h.theta, strict=True)), loglik=-1.0, u=0.1,
+                x=(0.5,) * n, P=eye).encode()))
+        for fid in ("a", "b"):
+            samples.append((wire.fusion_control_key(v, fid), wire.FusionControl(
+                run=RUN, epoch=1, k=k, fid=fid, u=0.1, posterior=post, x=(0.5,) * n,
+                alive=tuple(ids), missing=(), fallback=False, rejected=0).encode()))
+    told = "model" in inspect.signature(LoopChannels).parameters
+    best = math.inf
+    for _ in range(3):
+        ch = LoopChannels(v, model=sc.model) if told else LoopChannels(v)
+        t0 = time.process_time()
+        for i, (key, payload) in enumerate(samples):
+            ch.on_sample(i, key, payload)
+        best = min(best, (time.process_time() - t0) / ticks)
+    return {"seconds_per_tick": best, "samples_per_tick": len(samples) / ticks}
+
+
 def main(argv: list[str]) -> int:
     if argv[:1] == ["wire"]:
         result: Any = wire_rows(int(argv[1]))
@@ -177,9 +221,12 @@ def main(argv: list[str]) -> int:
     elif argv[:1] == ["lockstep"]:
         spec, duration, seed, out = argv[1:]
         result = lockstep_rate(spec, float(duration), int(seed), out)
+    elif argv[:1] == ["channels"]:
+        spec, ticks = argv[1:]
+        result = channel_tick(spec, int(ticks))
     else:
         raise SystemExit(f"side.py: unknown measurement {argv!r} (wire N | engine ... | "
-                         "lockstep ...)")
+                         "lockstep ... | channels ...)")
     print(json.dumps(result))
     return 0
 
