@@ -368,6 +368,16 @@ class ModelChannels:
         return dict(zip(names, x, strict=True)) if len(x) == len(names) else None
 
 
+#: Topics of the model's channels under /pac/ whose names a state's would take.
+_OWN_TOPICS: Final = frozenset({"state", "theta"})
+
+
+def _topic(name: str) -> str:
+    """A state's name as a topic's part: itself, or ``x_<name>`` for ``state`` and ``theta``
+    (the names of the channels of every state and of θ)."""
+    return f"x_{name}" if name in _OWN_TOPICS else name
+
+
 def _title(name: str) -> str:
     """A state's name as part of a schema name: ``pitch rate`` -> ``PitchRate``."""
     words = "".join(c if c.isalnum() else " " for c in name).split()
@@ -381,7 +391,7 @@ def model_channels(model: ModelFamily | None = None) -> ModelChannels:
     ref, ref_unit = fam.states[r], fam.state_units[r]
     ref_field = unit_field(ref_unit)
     m = fam.measured_index
-    measured = "y" if m is None else fam.states[m]
+    measured = "y" if m is None else _topic(fam.states[m])
     measured_unit = "" if m is None else fam.state_units[m]
 
     def channel(topic: str, name: str, what: str, source: str, field_: str, unit: str
@@ -398,12 +408,12 @@ def model_channels(model: ModelFamily | None = None) -> ModelChannels:
     x1 = f"x{r + 1}"
     return ModelChannels(
         model=fam,
-        truth=channel(f"/pac/{ref}/truth", f"pac.{_title(ref)}Truth",
+        truth=channel(f"/pac/{_topic(ref)}/truth", f"pac.{_title(_topic(ref))}Truth",
                       f"the true {ref} {x1}(k) (Truth)", "t", ref_field, ref_unit),
-        estimate=channel(f"/pac/{ref}/estimate", f"pac.{_title(ref)}Estimate",
+        estimate=channel(f"/pac/{_topic(ref)}/estimate", f"pac.{_title(_topic(ref))}Estimate",
                          f"the fused estimate x̂{r + 1}(k|k) of the {ref} of the first control "
                          "of tick k", "fid", ref_field, ref_unit),
-        command=channel(f"/pac/{ref}/command", f"pac.{_title(ref)}Command",
+        command=channel(f"/pac/{_topic(ref)}/command", f"pac.{_title(_topic(ref))}Command",
                         f"the {ref} command ψ_cmd(k) (Measurement)", "t", ref_field, ref_unit),
         measured=channel(f"/pac/{measured}/measured", f"pac.{_title(measured)}Measured",
                          f"the measured {measured} z(k) = H x(k) + v(k) (Measurement)", "t",

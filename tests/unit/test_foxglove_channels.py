@@ -13,6 +13,7 @@ import base64
 import json
 import math
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -469,3 +470,18 @@ def test_a_five_state_models_channels_follow_its_reference_and_measurement() -> 
                                             ("kg m^2", "value"), ("", "value"), ("t", "value")])
 def test_a_units_field_is_the_unit_when_it_can_be_a_field(unit: str, name: str) -> None:
     assert foxglove.unit_field(unit) == name
+
+
+def test_a_state_named_like_a_models_channel_gets_a_topic_of_its_own() -> None:
+    """A reference state named ``state`` (or ``theta``) would take the topic of every state's
+    channel: it is ``/pac/x_state/...``, and no two channels share a topic or a schema name."""
+    from messages import FIVE_STATES
+
+    fam = replace(FIVE_STATES, states=("x1", "v1", "state", "v2", "force"), reference="state",
+                  measurement=(0.0, 0.0, 1.0, 0.0, 0.0))
+    specs = foxglove.model_channels(fam).specs
+    assert [s.topic for s in specs[:4]] == [
+        "/pac/x_state/truth", "/pac/x_state/estimate", "/pac/x_state/command",
+        "/pac/x_state/measured"]
+    every = [*specs, *ALL_SPECS[len(specs):]]
+    assert len({s.topic for s in every}) == len({s.schema_name for s in every}) == len(every)
