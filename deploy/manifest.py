@@ -359,6 +359,9 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
         raise checks.invalid("scenario.name", section.name, str(exc)) from None
     if section.duration is not None:
         sc = sc.with_duration(section.duration)
+    refusal = sc.distributed_bank_refusal()
+    if refusal is not None:
+        raise checks.invalid("scenario.name", section.name, refusal)
     hyp_ids = sc.hypothesis_ids
     why = deadline_error(
         section.deadline, sc.dt, None if section.mode == "lockstep" else section.speed)

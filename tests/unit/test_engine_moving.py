@@ -274,16 +274,24 @@ def test_another_models_bad_bank_is_refused(tmp_path, bank, match):
 
 
 def test_the_distributed_loop_refuses_another_models_moving_bank(tmp_path):
-    """Its Bank carries the paper's θ = (J, C) (docs/protocol.md §6.9): pac run and a fusion
-    replica refuse another model's moving bank, naming the field."""
+    """Its Bank carries the paper's θ = (J, C) (docs/protocol.md §6.9): pac run, a launch
+    manifest and a fusion replica refuse another model's moving bank, naming the field."""
+    from pac.deploy import manifest
     from pac.deploy.run import RunConfig, RunConfigError
     from pac.fusion.core import FusionCore
 
-    sc = scenario.load(motor_scenario(tmp_path))
+    path = motor_scenario(tmp_path)
+    sc = scenario.load(path)
     with pytest.raises(RunConfigError, match=r"bank.moving = true: the distributed loop"):
         RunConfig(scenario=sc, out=tmp_path / "run")
     with pytest.raises(ValueError, match=r"moves the paper's θ = \(J, C\) only"):
         FusionCore(sc, "a", "r1")
+    hosts = {"plant": {"address": "10.231.0.1", "listen": "tcp/10.231.0.1:7447",
+                       "plant": True, "fusion": ["a"], "workers": ["h1", "h2", "h3", "h4"]}}
+    with pytest.raises(manifest.ManifestError,
+                       match=r"'scenario.name' = .*motor.toml': bank.moving = true"):
+        manifest.from_dict({"scenario": {"name": path.name, "run": "t1"}, "hosts": hosts},
+                           base_dir=tmp_path)
 
 
 # ---------------------------------------------------------------- the claims (sim3, sim4)
