@@ -193,30 +193,22 @@ def x_end(sc, sim, seed):
 # ------------------------------------------------------------ another model: the DC motor
 
 EXAMPLES = Path(__file__).parents[2] / "examples"
-MOTOR_BANK = """
-[bank]
-moving = true
-dwell = 0.2
-step = { J = 1.8 }
-min = { J = 0.001 }
-max = { J = 0.5 }
-"""
+#: The DC motor whose true J = 0.07 lies beyond its bank J = {0.005 … 0.04}, its bank moving J
+#: by steps of 1.8 (b stays: one value in the bank).
+MOTOR_MOVING = EXAMPLES / "dc_motor" / "dc_motor_moving.toml"
 
 
-def motor_scenario(tmp: Path, bank: str = MOTOR_BANK) -> Path:
-    """The DC-motor example with the truth J = 0.07 beyond its bank J = {0.005 … 0.04} and a
-    moving bank that steps J (b stays: one value in the bank)."""
+def motor_scenario(tmp: Path, bank: str) -> Path:
+    """The DC-motor example (its fixed bank) with the ``[bank]`` table ``bank``."""
     shutil.copy(EXAMPLES / "dc_motor" / "dc_motor.py", tmp / "dc_motor.py")
-    text = (EXAMPLES / "dc_motor" / "dc_motor.toml").read_text()
-    text = text.replace("J = 0.01\nb = 0.1", "J = 0.07\nb = 0.1")
-    assert "J = 0.07" in text
-    (tmp / "motor.toml").write_text(text + bank)
+    (tmp / "motor.toml").write_text((EXAMPLES / "dc_motor" / "dc_motor.toml").read_text()
+                                    + bank)
     return tmp / "motor.toml"
 
 
 @pytest.fixture(scope="module")
-def motor_and_reference(tmp_path_factory):
-    sc = scenario.load(motor_scenario(tmp_path_factory.mktemp("motor")), duration=3.0)
+def motor_and_reference():
+    sc = scenario.load(MOTOR_MOVING, duration=3.0)
     mc, seed = 2, 4
     sim = simulate(sc, mc=mc, seed=seed, compare=False)
     noise = draw_noise(sc, seed, mc)
@@ -280,7 +272,7 @@ def test_the_distributed_loop_refuses_another_models_moving_bank(tmp_path):
     from pac.deploy.run import RunConfig, RunConfigError
     from pac.fusion.core import FusionCore
 
-    path = motor_scenario(tmp_path)
+    path = MOTOR_MOVING
     sc = scenario.load(path)
     with pytest.raises(RunConfigError, match=r"bank.moving = true: the distributed loop"):
         RunConfig(scenario=sc, out=tmp_path / "run")
@@ -289,9 +281,9 @@ def test_the_distributed_loop_refuses_another_models_moving_bank(tmp_path):
     hosts = {"plant": {"address": "10.231.0.1", "listen": "tcp/10.231.0.1:7447",
                        "plant": True, "fusion": ["a"], "workers": ["h1", "h2", "h3", "h4"]}}
     with pytest.raises(manifest.ManifestError,
-                       match=r"'scenario.name' = .*motor.toml': bank.moving = true"):
+                       match=r"'scenario.name' = .*moving.toml': bank.moving = true"):
         manifest.from_dict({"scenario": {"name": path.name, "run": "t1"}, "hosts": hosts},
-                           base_dir=tmp_path)
+                           base_dir=path.parent)
 
 
 # ---------------------------------------------------------------- the claims (sim3, sim4)
