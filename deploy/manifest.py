@@ -28,7 +28,10 @@ Format (TOML; every key not listed here is refused)::
     plant = true                       # roles: plant, fusion ids, worker (hypothesis) ids, router
     fusion = ["a"]
     workers = []
-    router = false
+    router = false                     # true: this host's endpoint is the hub (at most one
+                                       #   host; default: the plant's host)
+    ports = [7448, 7449]               # where the host's plant, then its fusion replicas,
+                                       #   listen (default: listen port + 1, + 2, ...)
     spares = 1                         # spare workers kept ready (default: 1 on a host with
                                        #   workers; none, and refused, with [security] but
                                        #   for a moving bank, whose certificates name slots)
@@ -50,26 +53,24 @@ endpoints ``tcp|tls|udp/HOST:PORT`` with 1 <= PORT <= 65535 and HOST the
 host's address (or a wildcard); no two hosts on the same endpoint; no empty host; in realtime
 mode a ``deadline`` below the tick period dt / speed.
 
-Mesh and endpoints
-------------------
-Several processes on one host cannot all listen on the host's port, and zenoh's peer mode
-(the bus's ``peer_to_peer`` routing) forwards nothing between peers: every pair of processes
-needs its own link, which gossip scouting establishes once a process knows any member of the
-mesh. So, for each host:
+Links and endpoints
+-------------------
+The links are explicit and linear in the bank, as under ``pac run`` (docs/architecture.md §7,
+"Topology"); no process learns another by gossip:
 
-* its *anchor* — the ``pac router`` if ``router = true``, else the first of plant, fusion
-  replicas, workers — listens on the host endpoint and connects to every other host's endpoint;
-* every other process on it listens on an ephemeral port of the same address
-  (``tcp/<address>:0``: zenoh advertises the bound port, so gossip can hand it out) and connects
-  to every host's endpoint, its own host's included.
+* the plant and each fusion replica listen on an endpoint of their own on their host: the
+  host's ``ports`` in order (plant first, then its replicas; default: the ``listen`` port + 1,
+  + 2, ...), at the protocol and address of ``listen``;
+* the *hub* — a ``pac router`` on the ``listen`` endpoint of the host with ``router = true``,
+  or of the plant's host when no host says so — is where observers (``pac monitor``, a test)
+  and outside workers attach as clients; it routes every key of the loop to them and carries
+  no tick;
+* the plant dials the hub; each replica dials the hub, the plant and the replicas before it
+  (manifest order); every worker and spare dials the plant, every replica and the hub, and
+  listens nowhere.
 
-Every process thus has explicit, forever-retried links to each host's anchor (the seed of the
-mesh, and what brings a partitioned host back once the network heals) and gossip adds the
-direct process-to-process links. Anchors are chosen to be the processes least likely to be
-killed by fault injection (router, plant, fusion before workers); when an anchor dies, the links
-already made by gossip stay up and the supervisor restarts it on the same endpoint. The router
-option gives a host an anchor with no part in the loop. An outside observer (``pac monitor``, a
-test) connects to any host endpoint.
+Every link is retried forever by its dialler, so a partitioned host comes back once the
+network heals, and every hot-path message (measurement, report, control) takes one hop.
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ _TOP_KEYS: Final = frozenset({"scenario", "hosts", "security", "external"})
 _SCENARIO_KEYS: Final = frozenset({"name", "run", "seed", "vehicle", "mode", "speed",
                                    "deadline", "duration", "out"})
 _HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router",
-                               "spares"})
+                               "spares", "ports"})
 _SECURITY_KEYS: Final = frozenset({"dir"})
 
 _RUN_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,127}")
@@ -143,10 +144,6 @@ class Endpoint:
 
     def with_host(self, host: str) -> Endpoint:
         return Endpoint(self.protocol, host, self.port)
-
-    def ephemeral(self) -> Endpoint:
-        """The same protocol and address on port 0 (the OS picks a free port)."""
-        return Endpoint(self.protocol, self.host, 0)
 
     @classmethod
     def parse(cls, text: object, where: str) -> Endpoint:
@@ -194,6 +191,7 @@ class HostSpec:
     router: bool = False
     spares: int | None = None  # None: the default (1 with workers, 0 in the security profile
     #   but for a moving bank)
+    ports: tuple[int, ...] = ()  # the plant's, then each replica's (:attr:`listening_roles`)
 
     @property
     def endpoint(self) -> Endpoint:
@@ -201,8 +199,22 @@ class HostSpec:
         return self.listen.with_host(self.address)
 
     @property
+    def listening_roles(self) -> list[str]:
+        """The processes that listen on :attr:`ports`, in order: plant, then its replicas."""
+        return (["plant"] if self.plant else []) + [f"fusion-{f}" for f in self.fusion]
+
+    def role_listen(self, role: str) -> Endpoint:
+        """Where ``role`` (of :attr:`listening_roles`) listens: its port at ``listen``."""
+        return Endpoint(self.listen.protocol, self.listen.host,
+                        self.ports[self.listening_roles.index(role)])
+
+    def role_endpoint(self, role: str) -> Endpoint:
+        """Where the others dial ``role``: its port at ``address``."""
+        return self.role_listen(role).with_host(self.address)
+
+    @property
     def process_names(self) -> list[str]:
-        """Its processes in start order; the first is the host's anchor."""
+        """Its processes in start order (the hub's router first)."""
         return ((["router"] if self.router else []) + (["plant"] if self.plant else [])
                 + [f"fusion-{f}" for f in self.fusion] + [f"worker-{w}" for w in self.workers]
                 + [f"spare-{i + 1}" for i in range(self.spares or 0)])
@@ -246,25 +258,53 @@ class Manifest:
     def fusion_ids(self) -> list[str]:
         return [f for h in self.hosts for f in h.fusion]
 
+    @property
+    def hub(self) -> HostSpec:
+        """The host whose ``listen`` endpoint is the hub (its ``router = true``)."""
+        return next(h for h in self.hosts if h.router)
+
+    @property
+    def plant_endpoint(self) -> Endpoint:
+        """Where every process dials the plant."""
+        h = next(h for h in self.hosts if h.plant)
+        return h.role_endpoint("plant")
+
+    @property
+    def fusion_endpoints(self) -> tuple[Endpoint, ...]:
+        """Where every process dials each replica, in :attr:`fusion_ids` order."""
+        return tuple(h.role_endpoint(f"fusion-{f}") for h in self.hosts for f in h.fusion)
+
+    def bus_for(self, host: str, name: str) -> BusConfig:
+        """The session of process ``name`` on ``host`` (the module docstring's links)."""
+        h = self.host(host)
+        hub = str(self.hub.endpoint)
+        fusions = tuple(str(e) for e in self.fusion_endpoints)
+        if name == "router":
+            return BusConfig(mode="router", listen=(str(h.listen),), gossip_scouting=False)
+        if name == "plant":
+            return BusConfig(listen=(str(h.role_listen(name)),), connect=(hub,),
+                             gossip_scouting=False)
+        if name.startswith("fusion-"):
+            before = fusions[:self.fusion_ids.index(name.removeprefix("fusion-"))]
+            return BusConfig(listen=(str(h.role_listen(name)),),
+                             connect=(hub, str(self.plant_endpoint), *before),
+                             gossip_scouting=False)
+        return BusConfig(connect=(str(self.plant_endpoint), *fusions, hub),
+                         gossip_scouting=False)
+
     def processes_for(self, host: str, *,
                       pac: Sequence[str] = PAC_COMMAND) -> list[ProcessSpec]:
         """The supervised processes of ``host``: ``pac router|plant|fusion|worker ...`` command
-        lines (``pac`` is how to run the CLI), anchor first (see the module docstring)."""
+        lines (``pac`` is how to run the CLI), on the links of the module docstring."""
         h = self.host(host)
-        others = tuple(str(o.endpoint) for o in self.hosts if o.name != h.name)
         specs = []
-        for i, name in enumerate(h.process_names):
-            if i == 0:
-                bus = BusConfig(listen=(str(h.listen),), connect=others)
-            else:
-                bus = BusConfig(listen=(str(h.listen.ephemeral()),),
-                                connect=(str(h.endpoint), *others))
+        for name in h.process_names:
             spare = name.startswith("spare-")
             group = "worker" if spare or name.startswith("worker-") else None
             wid = name.removeprefix("worker-")
-            specs.append(ProcessSpec(name, (*pac, *self._argv(name, bus)), restart=True,
-                                     env={"PYTHONUNBUFFERED": "1"}, group=group, spare=spare,
-                                     ident=spare_line(wid, slot=self._slot(wid))
+            specs.append(ProcessSpec(name, (*pac, *self._argv(name, self.bus_for(host, name))),
+                                     restart=True, env={"PYTHONUNBUFFERED": "1"}, group=group,
+                                     spare=spare, ident=spare_line(wid, slot=self._slot(wid))
                                      if group and not spare else None))
         return specs
 
@@ -282,11 +322,9 @@ class Manifest:
                       pac: Sequence[str] = PAC_COMMAND) -> ProcessSpec:
         """A moving bank's newcomer on ``host`` (:mod:`pac.deploy.bank`): a worker of θ =
         (added.J, added.C) under ``added.id`` joining at ``join_tick`` in slot ``index`` (with
-        ``[security]``: that slot's certificate), on the session of the host's other
-        non-anchor processes; a ready spare takes it on (its stdin line)."""
-        h = self.host(host)
-        others = tuple(str(o.endpoint) for o in self.hosts if o.name != h.name)
-        bus = BusConfig(listen=(str(h.listen.ephemeral()),), connect=(str(h.endpoint), *others))
+        ``[security]``: that slot's certificate), on a worker's links; a ready spare takes it
+        on (its stdin line)."""
+        bus = self.bus_for(host, f"worker-{added.id}")
         theta = (added.J, added.C)
         secure = None if self.security is None else self.security.dir
         loop = LoopRef(scenario=self.loop_scenario, run_id=self.scenario.run_id,
@@ -387,6 +425,21 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
     if len(plants) > 1:
         raise ManifestError(f"two plants: hosts.{plants[0]}.plant and hosts.{plants[1]}.plant "
                             f"are both true; exactly one host runs the plant")
+    routers = [h.name for h in hosts if h.router]
+    if len(routers) > 1:
+        raise ManifestError(f"two hubs: hosts.{routers[0]}.router and hosts.{routers[1]}.router "
+                            f"are both true; at most one host holds the hub")
+    if not routers:  # the hub defaults to the plant's host
+        hosts = tuple(replace(h, router=h.plant) for h in hosts)
+    owner = {key: f"hosts.{name}.listen" for key, name in seen_ep.items()}
+    for h in hosts:  # every plant and replica port: on no host's endpoint, nor on another's
+        for role in h.listening_roles:
+            ep = h.role_endpoint(role)
+            key = (ep.protocol, ep.host, ep.port)
+            if key in owner:
+                raise ManifestError(f"hosts.{h.name}.ports: {role} on {ep} collides with "
+                                    f"{owner[key]}")
+            owner[key] = f"hosts.{h.name}'s {role}"
 
     fusion_at: dict[str, str] = {}
     for h in hosts:
@@ -494,8 +547,15 @@ def _host(name: str, table: Any) -> HostSpec:
     spares = t.get("spares")
     if spares is not None:
         spares = checks.integer(spares, f"{where}.spares", ge=0, le=8)
+    roles = int(plant) + len(fusion)
+    ports: Any = t.get("ports", [listen.port + 1 + i for i in range(roles)])
+    if not isinstance(ports, list) or len(ports) != roles:
+        raise checks.invalid(f"{where}.ports", ports, f"must be a list of {roles} ports: the "
+                             f"host's plant, then each of its fusion replicas")
+    for i, port in enumerate(ports):
+        checks.integer(port, f"{where}.ports[{i}]", ge=1, le=65535)
     return HostSpec(name=name, address=address, listen=listen, plant=plant, fusion=fusion,
-                    workers=workers, router=router, spares=spares)
+                    workers=workers, router=router, spares=spares, ports=tuple(ports))
 
 
 def _ids(v: Any, path: str) -> tuple[str, ...]:

@@ -558,19 +558,23 @@ class Events:
 
 
 def observe_main(args: argparse.Namespace) -> int:
-    """A passive observer: every sample and token event of ``pac/<vehicle>/**`` to an MCAP
-    file (pac.observe.recording's format) and a JSON-lines summary, until SIGTERM/SIGINT."""
+    """A passive observer, a zenoh client of the hub: every sample and token event of
+    ``pac/<vehicle>/**`` to an MCAP file (pac.observe.recording's format) and a JSON-lines
+    summary, until SIGTERM/SIGINT."""
     from pac import wire
-    from pac.bus import BusConfig, EventQueue, ZenohBus
+    from pac.bus import EventQueue, client_config, open_when_answered
     from pac.observe.recording import RecordingWriter
 
     stop = _stop_on_signals()
     queue: EventQueue[tuple[float, int, str, bytes | bool]] = EventQueue(maxsize=1 << 20)
     writer = RecordingWriter(args.mcap, vehicle=args.vehicle)
-    cfg = BusConfig(listen=tuple(args.listen), connect=tuple(args.connect))
+    cfg = client_config(args.connect)  # of the hub: it routes every key to its clients
     clock, wall = time.monotonic, time.time_ns
     try:
-        with ZenohBus(cfg) as bus, open(args.jsonl, "w") as out:
+        bus = open_when_answered(cfg, stop)
+        if bus is None:
+            return 0
+        with bus, open(args.jsonl, "w") as out:
             bus.subscribe(wire.vehicle_expr(args.vehicle),
                           lambda k, p: queue.put((clock(), wall(), k, p)))
             bus.watch_liveliness(wire.alive_expr(args.vehicle),
@@ -747,8 +751,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tests/netns.py", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     o = sub.add_parser("observe", help="record the loop (MCAP + JSON lines)")
-    o.add_argument("--connect", action="append", default=[], required=True)
-    o.add_argument("--listen", action="append", default=[])
+    o.add_argument("--connect", required=True, help="the hub's endpoint")
     o.add_argument("--vehicle", default="auv0")
     o.add_argument("--mcap", type=Path, required=True)
     o.add_argument("--jsonl", type=Path, required=True)

@@ -2,7 +2,8 @@
 (docs/architecture.md §7 "Across machines").
 
 MANIFEST (TOML, see deploy/manifest.py) names the hosts, their zenoh endpoints and which
-roles run where; run `pac launch MANIFEST --host NAME` on each machine. Each process is a
+roles run where (the plant and replicas listen on their host's ports, workers dial them and
+the hub, gossip off); run `pac launch MANIFEST --host NAME` on each machine. Each process is a
 `pac plant|worker|fusion|router ...` command (so `ps` tells them apart), restarted with
 exponential back-off when it dies; SIGINT (Ctrl-C), SIGTERM or SIGHUP stops them all
 (SIGTERM, then SIGKILL after --stop-timeout) and exits 0. If this command is killed
@@ -73,11 +74,14 @@ def run(args: argparse.Namespace) -> int:
 
 def run_following_the_bank(m: manifest.Manifest, args: argparse.Namespace,
                            specs: list[ProcessSpec]) -> int:
-    """A moving bank: this launcher's own session (listening nowhere, on the host's
-    endpoint) follows the replicas' Bank keys, and the host that runs a move's retired worker
-    starts the newcomer (docs/protocol.md §6.9)."""
+    """A moving bank: this launcher's own session follows the replicas' Bank keys, and the
+    host that runs a move's retired worker starts the newcomer (docs/protocol.md §6.9). The
+    session is a peer that listens nowhere and dials the replicas and the plant (where the
+    Banks and controls come from: the hub does not forward between two peers) and the hub;
+    a peer's links are retried in the background, so it opens before the other hosts are up."""
     sc = m.scenario
-    bus_cfg = BusConfig(connect=(str(m.host(args.host).endpoint),))
+    bus_cfg = BusConfig(connect=(*(str(e) for e in m.fusion_endpoints), str(m.plant_endpoint),
+                                 str(m.hub.endpoint)), gossip_scouting=False)
     if m.security is not None:  # it only subscribes: an observer
         bus_cfg = security.secure(bus_cfg, m.security.dir, security.OBSERVER, sc.vehicle)
     bus = ZenohBus(bus_cfg)

@@ -19,7 +19,7 @@ from typing import IO, Any
 import pytest
 from procs import LAUNCH, gone
 
-from pac.bus import free_tcp_port
+from pac.bus import free_tcp_ports
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -46,10 +46,11 @@ def _until(cond: Any, timeout: float) -> bool:
 
 @pytest.mark.slow
 def test_launch_supervises_a_real_host_and_stops_cleanly(tmp_path: Path) -> None:
-    """One host running the whole loop (real services, real zenoh on loopback): a SIGKILLed
+    """One host running the whole loop (real services, real zenoh on loopback; its hub, plant
+    and replica each on a port of their own): a SIGKILLed
     worker is taken over by the host's spare, which becomes it (its pid) while a new spare
     starts; SIGTERM stops everything, exit 0, no process left."""
-    port = free_tcp_port()
+    port, plant_port, fusion_port = free_tcp_ports(3)
     (tmp_path / "solo.toml").write_text(f"""
 [scenario]
 name = "sim1"
@@ -61,6 +62,7 @@ listen = "tcp/127.0.0.1:{port}"
 plant = true
 fusion = ["a"]
 workers = ["j1", "j2", "j3", "j4"]
+ports = [{plant_port}, {fusion_port}]
 """)
     logs = tmp_path / "logs"
     proc = subprocess.Popen([sys.executable, "-c", LAUNCH, str(tmp_path / "solo.toml"),
@@ -95,8 +97,8 @@ workers = ["j1", "j2", "j3", "j4"]
         return path.exists() and text in path.read_text()
 
     try:
-        for name in ("plant", "fusion-a", "worker-j1", "worker-j2", "worker-j3", "worker-j4",
-                     "spare-1"):
+        for name in ("router", "plant", "fusion-a", "worker-j1", "worker-j2", "worker-j3",
+                     "worker-j4", "spare-1"):
             expect(name, "started")
         assert _until(lambda: log_has("worker-j2", "up, run solo"), 20.0)
         assert _until(lambda: log_has("spare-1", "spare worker up"), 20.0)
@@ -116,4 +118,4 @@ workers = ["j1", "j2", "j3", "j4"]
         assert proc.stderr is not None
         proc.stderr.close()
     every = [pid for ps in pids.values() for pid in ps]
-    assert len(every) == 9 and all(gone(pid) for pid in every)
+    assert len(every) == 10 and all(gone(pid) for pid in every)

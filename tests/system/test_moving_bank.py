@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 from procs import LAUNCH, Procs, gone
 
 from pac import wire
-from pac.bus import ZenohBus, client_config, free_tcp_port
+from pac.bus import ZenohBus, client_config, free_tcp_port, free_tcp_ports
 from pac.cli import monitor
 from pac.core import moving, scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
@@ -139,7 +139,7 @@ def test_launch_starts_each_newcomer_on_the_host_of_the_retired_worker(tmp_path:
     slot on) — a spare on west, a fresh `pac worker --theta` on east —, the retired worker is
     stopped, and the plant finishes its scenario without a missed tick."""
     (tmp_path / "moving.toml").write_text(MOVING)
-    west, east = free_tcp_port(), free_tcp_port()
+    west, east, plant, fusion_a, fusion_b = free_tcp_ports(5)
     (tmp_path / "two.toml").write_text(f"""
 [scenario]
 name = "moving.toml"
@@ -151,12 +151,14 @@ listen = "tcp/127.0.0.1:{west}"
 plant = true
 fusion = ["a"]
 workers = ["j1", "j2"]
+ports = [{plant}, {fusion_a}]
 [hosts.east]
 address = "127.0.0.1"
 listen = "tcp/127.0.0.1:{east}"
 fusion = ["b"]
 workers = ["j3", "j4"]
 spares = 0
+ports = [{fusion_b}]
 """)
     procs = Procs(tmp_path)
     hosts = {"west": ("j1", "j2"), "east": ("j3", "j4")}

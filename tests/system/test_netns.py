@@ -129,14 +129,14 @@ class Deployment:
         return self.plant_log().count("no control by the deadline")
 
     def observe(self, name: str) -> Watch:
-        """Start a passive observer in the plant's namespace; it is live once it answers."""
+        """Start a passive observer in the plant's namespace, a client of the hub (the plant
+        host's endpoint); it is live once it answers."""
         plant = self.bed.host("plant")
         jsonl, mcap = self.tmp / f"{name}.jsonl", self.tmp / f"{name}.mcap"
         ep = f"tcp/{plant.address}:{PORT}"
         with open(self.tmp / f"{name}.observer.log", "ab") as log:
             popen = subprocess.Popen(
-                plant.exec_argv([sys.executable, str(netns.HERE), "observe",
-                                 "--connect", ep, "--listen", f"tcp/{plant.address}:0",
+                plant.exec_argv([sys.executable, str(netns.HERE), "observe", "--connect", ep,
                                  "--jsonl", str(jsonl), "--mcap", str(mcap)]),
                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
         watch = Watch(netns.Events(jsonl), popen, mcap, self)

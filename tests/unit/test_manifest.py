@@ -3,7 +3,9 @@ real ``pac launch`` is tests/system/test_manifest.py.
 
 The reference layout is docs/architecture.md §7 "Across machines": host plant 10.231.0.1 (plant,
 fusion a),
-west 10.231.0.2 (workers j1 j2, fusion b), east 10.231.0.3 (workers j3 j4), port 7447 each.
+west 10.231.0.2 (workers j1 j2, fusion b), east 10.231.0.3 (workers j3 j4), port 7447 each;
+the hub (a ``pac router``) on the plant's host's 7447, the plant on 7448, fusion a on 7449,
+fusion b on west's 7448 (pac.deploy.manifest, "Links and endpoints").
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def test_netns_example_is_the_reference_layout() -> None:
     assert m.scenario.name == "sim2" and m.scenario.mode == "realtime"
     assert m.hypothesis_ids == ("j1", "j2", "j3", "j4")
     names = {h: [s.name for s in m.processes_for(h)] for h in m.host_names}
-    assert names == {"plant": ["plant", "fusion-a"],
+    assert names == {"plant": ["router", "plant", "fusion-a"],
                      # first half of the bank, and a spare worker on each host with workers
                      "west": ["fusion-b", "worker-j1", "worker-j2", "spare-1"],
                      "east": ["worker-j3", "worker-j4", "spare-1"]}
@@ -73,15 +75,18 @@ def test_netns_example_is_the_reference_layout() -> None:
     assert (east["worker-j3"].group, east["worker-j3"].ident) == ("worker", "j3")
     spare = east["spare-1"]
     assert spare.spare and spare.group == "worker" and "--spare" in spare.argv
-    assert "--id" not in spare.argv and "--listen" in spare.argv  # never the host's anchor
+    assert "--id" not in spare.argv and "--listen" not in spare.argv  # it only dials
 
 
 def test_local_example_is_three_hosts_on_loopback() -> None:
     m = manifest.load(EXAMPLES / "local.toml")
     assert [str(h.endpoint) for h in m.hosts] == [
-        "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"]
+        "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7450", "tcp/127.0.0.1:7452"]
+    assert [str(e) for e in (m.plant_endpoint, *m.fusion_endpoints)] == [
+        "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449", "tcp/127.0.0.1:7451"]
     roles = [[s.name for s in m.processes_for(h)] for h in m.host_names]
-    assert roles == [["plant", "fusion-a"], ["fusion-b", "worker-j1", "worker-j2", "spare-1"],
+    assert roles == [["router", "plant", "fusion-a"],
+                     ["fusion-b", "worker-j1", "worker-j2", "spare-1"],
                      ["worker-j3", "worker-j4", "spare-1"]]
 
 
@@ -90,19 +95,19 @@ def test_local_example_is_three_hosts_on_loopback() -> None:
 
 def test_plant_host_command_lines() -> None:
     m = manifest.load(EXAMPLES / "netns.toml")
-    plant, fusion = m.processes_for("plant", pac=("pac",))
+    router, plant, fusion = m.processes_for("plant", pac=("pac",))
+    assert router.argv == ("pac", "router", "--no-gossip", "--listen", "tcp/10.231.0.1:7447")
     assert plant.argv == (
         "pac", "plant", "sim2", "--run", "netns", "--vehicle", "auv0", "--fusion-ids", "a,b",
         "--seed", "0",
         "--speed", "1.0", "--forever", "--wait-workers", "4", "--wait-fusion", "2",
-        "--listen", "tcp/10.231.0.1:7447",
-        "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
+        "--no-gossip", "--listen", "tcp/10.231.0.1:7448", "--connect", "tcp/10.231.0.1:7447")
     assert fusion.argv == (
         "pac", "fusion", "--id", "a", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--fusion-ids", "a,b", "--speed", "1.0", "--listen",
-        "tcp/10.231.0.1:0", "--connect", "tcp/10.231.0.1:7447",
-        "--connect", "tcp/10.231.0.2:7447", "--connect", "tcp/10.231.0.3:7447")
-    assert plant.restart and fusion.restart
+        "--fusion-ids", "a,b", "--speed", "1.0", "--no-gossip",
+        "--listen", "tcp/10.231.0.1:7449",
+        "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.1:7448")
+    assert router.restart and plant.restart and fusion.restart
     assert plant.env == {"PYTHONUNBUFFERED": "1"}
 
 
@@ -112,28 +117,38 @@ def test_worker_command_lines_and_default_interpreter() -> None:
     assert j3.argv[:3] == (sys.executable, "-m", "pac.cli")  # no console script needed
     assert j3.argv[3:] == (
         "worker", "--id", "j3", "sim2", "--run", "netns", "--vehicle", "auv0",
-        "--fusion-ids", "a,b", "--listen", "tcp/10.231.0.3:7447",
-        "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447")
-    assert flag_values(j4.argv, "--listen") == ["tcp/10.231.0.3:0"]
-    assert flag_values(j4.argv, "--connect") == [
-        "tcp/10.231.0.3:7447", "tcp/10.231.0.1:7447", "tcp/10.231.0.2:7447"]
+        "--fusion-ids", "a,b", "--no-gossip",
+        "--connect", "tcp/10.231.0.1:7448", "--connect", "tcp/10.231.0.1:7449",
+        "--connect", "tcp/10.231.0.2:7448", "--connect", "tcp/10.231.0.1:7447")
+    assert j4.argv[6:] == j3.argv[6:]
     assert spare.argv[3:9] == ("worker", "--spare", "sim2", "--run", "netns", "--vehicle")
     assert flag_values(spare.argv, "--connect") == flag_values(j4.argv, "--connect")
 
 
 @pytest.mark.parametrize("example", ["netns.toml", "local.toml"])
-def test_mesh_every_connect_reaches_exactly_one_fixed_listener(example: str) -> None:
+def test_links_are_explicit_and_linear_in_the_bank(example: str) -> None:
+    """docs/architecture.md §7 "Topology": gossip off everywhere; the hub, the plant and each
+    replica listen on fixed endpoints of their own; a worker dials the plant, every replica
+    and the hub and listens nowhere; a replica dials the hub, the plant and the replicas
+    before it; the plant the hub; the hub nothing. Every dialled endpoint is listened on."""
     m = manifest.load(EXAMPLES / example)
     specs = [s for h in m.host_names for s in m.processes_for(h)]
-    listens = [ep for s in specs for ep in flag_values(s.argv, "--listen")]
-    assert all(len(flag_values(s.argv, "--listen")) == 1 for s in specs)
-    fixed = [ep for ep in listens if not ep.endswith(":0")]
-    assert sorted(fixed) == sorted(str(h.endpoint) for h in m.hosts)  # one anchor per host
-    for s in specs:
-        (own,) = flag_values(s.argv, "--listen")
-        connects = flag_values(s.argv, "--connect")
-        assert own not in connects
-        assert set(connects) | ({own} - {e for e in listens if e.endswith(":0")}) == set(fixed)
+    assert all("--no-gossip" in s.argv for s in specs)
+    listen = {s.name: flag_values(s.argv, "--listen") for s in specs}
+    connect = {s.name: flag_values(s.argv, "--connect") for s in specs}
+    hub, plant = str(m.hub.endpoint), str(m.plant_endpoint)
+    fusions = [str(e) for e in m.fusion_endpoints]
+    assert listen["router"] == [hub] and connect["router"] == []
+    assert listen["plant"] == [plant] and connect["plant"] == [hub]
+    for i, fid in enumerate(m.fusion_ids):
+        assert listen[f"fusion-{fid}"] == [fusions[i]]
+        assert connect[f"fusion-{fid}"] == [hub, plant, *fusions[:i]]
+    workers = [s for s in specs if s.group == "worker"]
+    assert all(listen[s.name] == [] and connect[s.name] == [plant, *fusions, hub]
+               for s in workers)
+    listened = [ep for eps in listen.values() for ep in eps]
+    assert len(set(listened)) == len(listened) == 2 + len(fusions)
+    assert {ep for eps in connect.values() for ep in eps} == set(listened) - {hub} | {hub}
     # every hypothesis runs exactly once, every fusion id once
     names = [s.name for s in specs]
     assert sorted(n for n in names if n.startswith("worker-")) == [
@@ -141,18 +156,29 @@ def test_mesh_every_connect_reaches_exactly_one_fixed_listener(example: str) -> 
     assert names.count("plant") == 1
 
 
-def test_router_is_the_anchor_of_its_host() -> None:
+def test_the_hub_is_where_router_is_set_else_on_the_plants_host() -> None:
     m = build({"hosts": {"east": {"router": True}}})
+    assert m.hub.name == "east" and [h.router for h in m.hosts] == [False, False, True]
     router, j3, *_ = m.processes_for("east", pac=("pac",))
-    assert router.argv == ("pac", "router", "--listen", "tcp/10.231.0.3:7447",
-                           "--connect", "tcp/10.231.0.1:7447", "--connect", "tcp/10.231.0.2:7447")
-    assert flag_values(j3.argv, "--listen") == ["tcp/10.231.0.3:0"]
+    assert router.argv == ("pac", "router", "--no-gossip", "--listen", "tcp/10.231.0.3:7447")
+    assert flag_values(j3.argv, "--connect")[-1] == "tcp/10.231.0.3:7447"
+    assert "router" not in [s.name for s in m.processes_for("plant")]
+    assert build().hub.name == "plant"
+
+
+def test_declared_ports_are_where_the_plant_and_replicas_listen() -> None:
+    m = build({"hosts": {"plant": {"ports": [9001, 9002]}, "west": {"ports": [9003]}}})
+    assert [str(e) for e in (m.plant_endpoint, *m.fusion_endpoints)] == [
+        "tcp/10.231.0.1:9001", "tcp/10.231.0.1:9002", "tcp/10.231.0.2:9003"]
+    (_, plant, fusion_a) = m.processes_for("plant")
+    assert flag_values(plant.argv, "--listen") == ["tcp/10.231.0.1:9001"]
+    assert flag_values(fusion_a.argv, "--listen") == ["tcp/10.231.0.1:9002"]
 
 
 def test_options_reach_the_command_lines() -> None:
     m = build({"scenario": {"seed": 7, "vehicle": "auv3", "speed": 4, "deadline": 0.01,
                             "duration": 30}})
-    plant, fusion = m.processes_for("plant", pac=("pac",))
+    _, plant, fusion = m.processes_for("plant", pac=("pac",))
     assert flag_values(plant.argv, "--seed") == ["7"]
     assert flag_values(plant.argv, "--speed") == ["4.0"]
     assert flag_values(plant.argv, "--duration") == ["30.0"]
@@ -210,7 +236,7 @@ def test_scenario_and_security_paths_are_relative_to_the_manifest(
     m = manifest.load(tmp_path / "m.toml")
     assert m.scenario.name == str(tmp_path / "mine.toml")
     assert m.security is not None and m.security.dir == tmp_path / "certs"
-    (plant, _) = m.processes_for("plant")
+    (_, plant, _) = m.processes_for("plant")
     assert plant.argv[4] == str(tmp_path / "mine.toml")
 
 
@@ -246,11 +272,9 @@ def test_default_listen_endpoint_and_ipv6() -> None:
 
 def test_wildcard_listen_is_reached_at_the_address() -> None:
     m = build({"hosts": {"west": {"listen": "tcp/0.0.0.0:7447"}}})
-    (plant, _) = m.processes_for("plant")
-    assert "tcp/10.231.0.2:7447" in flag_values(plant.argv, "--connect")
     fusion_b, j1, *_ = m.processes_for("west")
-    assert flag_values(fusion_b.argv, "--listen") == ["tcp/0.0.0.0:7447"]
-    assert flag_values(j1.argv, "--listen") == ["tcp/0.0.0.0:0"]
+    assert flag_values(fusion_b.argv, "--listen") == ["tcp/0.0.0.0:7448"]
+    assert "tcp/10.231.0.2:7448" in flag_values(j1.argv, "--connect")
 
 
 def test_an_external_hypothesis_runs_on_no_host_and_is_waited_for() -> None:
@@ -259,7 +283,7 @@ def test_an_external_hypothesis_runs_on_no_host_and_is_waited_for() -> None:
     assert m.external == ("j4",)
     names = [p.name for host in m.host_names for p in m.processes_for(host)]
     assert "worker-j4" not in names and "worker-j3" in names
-    (plant, _) = m.processes_for("plant")
+    (_, plant, _) = m.processes_for("plant")
     assert flag_values(plant.argv, "--wait-workers") == ["4"]
 
 
@@ -307,6 +331,15 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
     ("same endpoint", {"hosts": {"east": {"address": "10.231.0.2",
                                           "listen": "tcp/10.231.0.2:7447"}}},
      r"hosts\.east\.listen: endpoint tcp/10\.231\.0\.2:7447 is already hosts\.west's"),
+    ("two hubs", {"hosts": {"west": {"router": True}, "east": {"router": True}}},
+     r"two hubs: hosts\.west\.router and hosts\.east\.router"),
+    ("ports too few", {"hosts": {"plant": {"ports": [7448]}}},
+     r"'hosts\.plant\.ports' = \[7448\]: must be a list of 2 ports"),
+    ("port out of range", {"hosts": {"west": {"ports": [0]}}}, r"'hosts\.west\.ports\[0\]' = 0"),
+    ("port on the hub", {"hosts": {"plant": {"ports": [7447, 7449]}}},
+     r"hosts\.plant\.ports: plant on tcp/10\.231\.0\.1:7447 collides with hosts\.plant\.listen"),
+    ("ports collide", {"hosts": {"plant": {"ports": [7448, 7448]}}},
+     r"hosts\.plant\.ports: fusion-a on tcp/10\.231\.0\.1:7448 collides with hosts\.plant's plant"),
     ("no address", {"hosts": {"east": {"address": DELETE}}}, r"'hosts\.east\.address'"),
     ("bad address", {"hosts": {"east": {"address": "10.231.0.999"}}},
      r"'hosts\.east\.address' = '10\.231\.0\.999'"),

@@ -224,6 +224,11 @@ def test_a_secure_manifest_launches_only_tls_endpoints(tmp_path: Path) -> None:
     # a plaintext endpoint in a secure manifest: each process refuses to start on it
     text = (tmp_path / "m.toml").read_text().replace('"tls/10.231.0.2', '"tcp/10.231.0.2')
     (tmp_path / "m.toml").write_text(text)
-    for host in manifest.load(tmp_path / "m.toml").host_names:
-        with pytest.raises(security.SecurityError, match=r"tcp/10\.231\.0\.2:7447.*not tls"):
-            child_bus_configs([manifest.load(tmp_path / "m.toml").processes_for(host)[0].argv])
+    plain = manifest.load(tmp_path / "m.toml")
+    naming = [s for h in plain.host_names for s in plain.processes_for(h)
+              if "tcp/10.231.0.2:7448" in s.argv]  # fusion b's port, and all that dial it
+    assert {s.name for s in naming} == {"fusion-b", "worker-j1", "worker-j2", "worker-j3",
+                                        "worker-j4"}
+    for spec in naming:
+        with pytest.raises(security.SecurityError, match=r"tcp/10\.231\.0\.2:7448.*not tls"):
+            child_bus_configs([spec.argv])
