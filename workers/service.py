@@ -16,7 +16,14 @@ hands off afresh.
 
 A worker the replicas do not hear — its reports in no replica's controls, its id in the plant's
 probes' ``unheard`` (``pac.workers.hearing``) — re-opens its zenoh session and hands off
-afresh (docs/protocol.md §7, "An unheard worker").
+afresh (docs/protocol.md §7, "An unheard worker"). So does a worker whose link to the plant was
+lost and made again (the plant's token went and came back: a cut-off host healed, or the plant
+restarted): its links to the replicas, lost with it, would each be redialled on a back-off of
+its own, up to ``BusConfig.retry_max_ms`` apart, and the replica it reached first would fuse
+it while the other one did not. A re-opened session dials every endpoint at once and declares
+the worker's token once every replica's token is in view (at most :data:`REPLICAS_WAIT_S`),
+so the replicas let it back in on the same tick (docs/protocol.md §7, "A worker's links after
+a cut").
 """
 
 from __future__ import annotations
@@ -51,6 +58,10 @@ log = logging.getLogger("pac.worker")
 
 #: What :func:`serve` returns when the worker's session must be re-opened (never an exit code).
 REOPEN = -1
+#: On a re-opened session, how long the worker waits for every replica's token before it
+#: declares its own [s]: links to reachable replicas come up in milliseconds; a replica that
+#: is down costs this once.
+REPLICAS_WAIT_S = 1.0
 
 
 Theta = tuple[float, float]  # (J, C)
@@ -367,10 +378,35 @@ def reopening(worker: Worker, stop: threading.Event,
         with bus_factory(worker.cfg.session()) as bus, \
                 bus.subscribe_queue(wire.measurement_key(worker.cfg.loop.vehicle)) as measurements:
             worker.attach(bus)
-            log.info("worker %s: session re-opened in %.3f s (re-open %d)", worker.wid,
-                     time.monotonic() - t0, worker.stats.reopens)
+            missing = wait_for_replicas(bus, worker.cfg.loop, stop, REPLICAS_WAIT_S)
+            log.info("worker %s: session re-opened in %.3f s (re-open %d)%s", worker.wid,
+                     time.monotonic() - t0, worker.stats.reopens,
+                     f"; no token of fusion {', '.join(sorted(missing))} yet" if missing else "")
             code = serve(worker, measurements, stop)
     return 0 if code == REOPEN else code
+
+
+def wait_for_replicas(bus: Bus, loop: LoopRef, stop: threading.Event, timeout: float) -> set[str]:
+    """Wait until every fusion replica's token is in view on ``bus`` (its link is up), at
+    most ``timeout`` [s]; the replicas still not in view. A loop that names no replicas
+    (``LoopRef.fusion_ids`` None) has none to wait for."""
+    expected = set(loop.fusion_ids or ())
+    if not expected:
+        return set()
+    seen: set[str] = set()
+    done = threading.Event()
+
+    def on_token(key: str, up: bool) -> None:  # a zenoh callback: no blocking, no zenoh API
+        if up:
+            seen.add(key.rsplit("/", 1)[-1])
+            if expected <= seen:
+                done.set()
+
+    with bus.watch_liveliness(wire.alive_expr(loop.vehicle, wire.ROLE_FUSION), on_token):
+        end = time.monotonic() + timeout
+        while not done.is_set() and not stop.is_set() and time.monotonic() < end:
+            done.wait(min(0.05, max(0.0, end - time.monotonic())))
+    return expected - seen
 
 
 def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], str | None],
@@ -448,10 +484,13 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
     steps = cfg.loop.scenario.steps
     plant_up = threading.Event()  # the callbacks only flip these (they never block)
     plant_seen = threading.Event()  # the plant's token was up at some time in this session
+    plant_back = threading.Event()  # ... and came back after it went (see the module's doc)
     opened_at = time.monotonic()
 
     def on_plant(_key: str, up: bool) -> None:
         if up:
+            if plant_seen.is_set() and not plant_up.is_set():
+                plant_back.set()
             plant_seen.set()
             plant_up.set()
         else:
@@ -475,6 +514,11 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
                 log.info("worker %s: no plant since its session re-opened %.0f s ago: the run "
                          "is over", worker.wid, time.monotonic() - opened_at)
                 break
+            if plant_back.is_set():
+                log.info("worker %s: its link to the plant is back after it was lost; "
+                         "re-opening its zenoh session so that every link is back at once",
+                         worker.wid)
+                return REOPEN
             worker.hearing.turn(time.monotonic())
             worker.on_controls(controls.drain())  # every witness in before judging
             why = worker.hearing.unheard(time.monotonic())

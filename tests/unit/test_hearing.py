@@ -19,7 +19,7 @@ from split_bus import SplitBus  # tests/split_bus.py
 from pac import wire
 from pac.bus import Bus, BusConfig, MemoryNetwork
 from pac.core import scenario
-from pac.runtime import LoopRef
+from pac.runtime import LoopRef, plant_token_key
 from pac.wire.ticks import MAX_GAP
 from pac.workers import service as worker_service
 from pac.workers.hearing import ANY, MIN_REPORTS, STALL_S, UNHEARD_S, Hearing
@@ -245,6 +245,55 @@ def test_an_unheard_worker_reopens_its_session_and_is_heard_again() -> None:
                 k += 1
                 time.sleep(0.02)
             assert time.monotonic() - t1 >= UNHEARD_S
+        finally:
+            stop.set()
+            worker.join(TIMEOUT)
+    assert not worker.is_alive() and codes == [0]
+
+
+def test_a_worker_whose_plant_link_comes_back_reopens_and_waits_for_every_replica() -> None:
+    """The plant's token goes and comes back on the worker's session (its link to the plant
+    was lost and made again, docs/protocol.md §7 "A worker's links after a cut"): the worker
+    re-opens its session, and on the new one declares its token only once the token of every
+    replica of the run is in view (replica b's comes 0.3 s after the session opened)."""
+    net = MemoryNetwork()
+    sessions: list[float] = []
+
+    def factory(_cfg: BusConfig) -> Bus:
+        sessions.append(time.monotonic())
+        return net.bus()
+
+    loop = LoopRef(SC, RUN, fusion_ids=("a", "b"))
+    stop = threading.Event()
+    codes: list[int] = []
+    worker = threading.Thread(target=lambda: codes.append(worker_service.main(
+        WorkerConfig(loop, "j1"), stop, factory)))
+    events: list[tuple[float, str, bool]] = []
+    j1_token = wire.alive_key(wire.DEFAULT_VEHICLE, wire.ROLE_WORKER, "j1")
+
+    def until(cond: Callable[[], bool], what: str) -> None:
+        end = time.monotonic() + TIMEOUT
+        while not cond():
+            assert time.monotonic() < end, what
+            time.sleep(0.01)
+
+    with net.bus() as plant, net.bus() as fusion_a, net.bus() as fusion_b:
+        fusion_a.declare_token(wire.alive_key(wire.DEFAULT_VEHICLE, wire.ROLE_FUSION, "a"))
+        plant.watch_liveliness(j1_token, lambda k, up: events.append((time.monotonic(), k, up)))
+        token = plant.declare_token(plant_token_key(wire.DEFAULT_VEHICLE))
+        worker.start()
+        try:
+            until(lambda: any(up for _, _, up in events), "j1's token")
+            token.close()  # the link to the plant is lost ...
+            time.sleep(0.2)
+            plant.declare_token(plant_token_key(wire.DEFAULT_VEHICLE))  # ... and made again
+            until(lambda: len(sessions) == 2, "j1 re-opening its session")
+            time.sleep(0.3)
+            assert [up for _, _, up in events] == [True, False], "declared before b is in view"
+            b_at = time.monotonic()
+            fusion_b.declare_token(wire.alive_key(wire.DEFAULT_VEHICLE, wire.ROLE_FUSION, "b"))
+            until(lambda: len(events) == 3, "j1's token on its new session")
+            assert events[-1][2] and events[-1][0] >= b_at
         finally:
             stop.set()
             worker.join(TIMEOUT)
