@@ -18,6 +18,8 @@ Format (TOML; every key not listed here is refused)::
                            #   period dt / speed (default: the fusion service's, half of it;
                            #   in lockstep the service's too)
     duration = 90.0        # override the scenario's length (default: the scenario's)
+    startup_timeout = 60.0 # how long the plant waits for every worker and replica to answer
+                           #   before tick 0 (default: the plant's, 30 s)
     out = "runs/netns"     # lockstep only: the plant writes the run's runs.npz and
                            #   summary.json there at the end (relative to the manifest's
                            #   folder; docs/outputs.md), as `pac plant --out` does
@@ -108,7 +110,7 @@ PAC_COMMAND: Final = (sys.executable, "-m", "pac.cli")
 
 _TOP_KEYS: Final = frozenset({"scenario", "hosts", "security", "external"})
 _SCENARIO_KEYS: Final = frozenset({"name", "run", "seed", "vehicle", "mode", "speed",
-                                   "deadline", "duration", "out"})
+                                   "deadline", "duration", "out", "startup_timeout"})
 _HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router",
                                "spares", "ports"})
 _SECURITY_KEYS: Final = frozenset({"dir"})
@@ -176,6 +178,7 @@ class ScenarioSection:
     deadline: float | None = None   # fusion's (None: the fusion service's default)
     duration: float | None = None
     out: Path | None = None         # the plant's run directory (lockstep only)
+    startup_timeout: float = PlantConfig.wait_timeout  # the plant's readiness wait [s]
 
 
 @dataclass(frozen=True)
@@ -351,7 +354,8 @@ class Manifest:
             out = [] if sc.out is None else ["--out", str(sc.out)]
             return plant_command.argv(PlantConfig(
                 loop=loop, seed=sc.seed, speed=pace, forever=pace is not None,
-                wait_workers=len(self.hypothesis_ids), wait_fusion=len(self.fusion_ids))) + out
+                wait_workers=len(self.hypothesis_ids), wait_fusion=len(self.fusion_ids),
+                wait_timeout=sc.startup_timeout)) + out
         if name.startswith("fusion-"):
             return fusion_command.argv(FusionConfig(
                 loop=loop, fid=name.removeprefix("fusion-"), deadline=sc.deadline, speed=pace))
@@ -521,7 +525,8 @@ def _scenario_section(table: Any, base: Path) -> ScenarioSection:
         mode=mode, speed=checks.positive(t.get("speed", d.speed), "scenario.speed"),
         deadline=checks.positive(t["deadline"], "scenario.deadline") if "deadline" in t else None,
         duration=checks.positive(t["duration"], "scenario.duration") if "duration" in t else None,
-        out=out)
+        out=out, startup_timeout=checks.positive(t.get("startup_timeout", d.startup_timeout),
+                                                 "scenario.startup_timeout"))
 
 
 def _host(name: str, table: Any) -> HostSpec:

@@ -183,6 +183,9 @@ def test_options_reach_the_command_lines() -> None:
     assert flag_values(plant.argv, "--speed") == ["4.0"]
     assert flag_values(plant.argv, "--duration") == ["30.0"]
     assert flag_values(fusion.argv, "--deadline") == ["0.01"]
+    assert flag_values(plant.argv, "--wait-timeout") == []  # the plant's default
+    (_, slow, _) = build({"scenario": {"startup_timeout": 90}}).processes_for("plant")
+    assert flag_values(slow.argv, "--wait-timeout") == ["90.0"]
     assert flag_values(fusion.argv, "--duration") == ["30.0"]
     assert all(flag_values(s.argv, "--vehicle") == ["auv3"]
                for h in m.host_names for s in m.processes_for(h))
@@ -360,6 +363,7 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
     ("bool seed", {"scenario": {"seed": True}}, r"'scenario\.seed' = True"),
     ("bad mode", {"scenario": {"mode": "fast"}}, r"'scenario\.mode' = 'fast'"),
     ("zero speed", {"scenario": {"speed": 0}}, r"'scenario\.speed' = 0"),
+    ("zero startup", {"scenario": {"startup_timeout": 0}}, r"'scenario\.startup_timeout' = 0"),
     ("speed in lockstep", {"scenario": {"mode": "lockstep", "speed": 2.0}},
      r"'scenario\.speed' = 2\.0: only for mode"),
     ("bad deadline", {"scenario": {"deadline": "soon"}}, r"'scenario\.deadline' = 'soon'"),
