@@ -2,23 +2,27 @@
 (docs/architecture.md §7
 "Faults": network partition; "Across machines": deploy/examples/netns.toml).
 
-One deployment for the module: namespaces plant (10.231.0.1: plant, fusion a), west
+One deployment for the module: namespaces plant (10.231.0.1: the hub, plant, fusion a), west
 (10.231.0.2: workers j1 j2, fusion b) and east (10.231.0.3: workers j3 j4) on a bridge in a
 namespace of their own (tests/netns.py), each running ``pac launch <manifest> --host <name>``
-with the reference layout. The manifest is the example's hosts with a test [scenario]: real
-time at speed 1 (dt = 0.1 s: 10 ticks/s; the plant waits 0.9 dt = 90 ms for u(k)) and a fusion
-deadline of 30 ms, below the 40 ms delay of the delay test so that a delayed report is late
-by construction, not by chance. Each test runs its own passive observer in the plant's
-namespace (tests/netns.py ``observe``: an MCAP recording rebuilt with
-pac.observe.recording.recording_to_arrays at the end, and a live event stream for bounded waits) and
-also reads the plant's own log (its missed-tick warnings).
+with the reference layout, on explicit links (pac.deploy.manifest: the plant and each replica
+listen on a port of their own, every worker dials them and the hub, gossip off). The manifest
+is the example's hosts with a test [scenario]: real time at speed 1 (dt = 0.1 s: 10 ticks/s;
+the plant waits 0.9 dt = 90 ms for u(k)) and a fusion deadline of 30 ms, below the 40 ms delay
+of the delay test so that a delayed report is late by construction, not by chance. Each test
+runs its own passive observer, a client of the hub, in the plant's namespace (tests/netns.py
+``observe``: an MCAP recording rebuilt with pac.observe.recording.recording_to_arrays at the
+end, and a live event stream for bounded waits) and also reads the plant's own log (its
+missed-tick warnings).
 
 References: docs/architecture.md §7 (a cut-off host rejoins within about 2 s with lease 2 s and
-reconnect
-back-off 100 ms..1 s, pac.bus.BusConfig; a stopped or cut-off worker is excluded by fusion's
-deadline; no control tick is missed). The measured numbers are printed (``-s``), written to
-``<pytest basetemp>/netns_results.json`` (and to ``$PAC_NETNS_RESULTS`` if set) and recorded
-in docs/multihost.md.
+reconnect back-off 100 ms..1 s, pac.bus.BusConfig; a stopped or cut-off worker is excluded by
+fusion's deadline; no control tick is missed; every live worker is in every applied control,
+and a rejoined one from the tick it is back: docs/protocol.md §7, "A worker's links after a
+cut"). Before that test, a lockstep run of a 64-worker bank on the same three hosts (its own
+manifest and ports) is compared with the in-process engine. The measured numbers are printed
+(``-s``), written to ``<pytest basetemp>/netns_results.json`` (and to ``$PAC_NETNS_RESULTS`` if
+set) and recorded in docs/multihost.md.
 
 Needs root and ``ip netns`` (iproute2); skipped with the reason otherwise, except where
 ``CI`` or ``PAC_REQUIRE_NETNS=1`` is set: there a missing prerequisite fails the module. Where
@@ -35,6 +39,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -45,9 +50,14 @@ import netns  # tests/netns.py
 import numpy as np
 import pytest
 
+import pac
 from pac.core import scenario as scenario_mod
 from pac.deploy import manifest as manifest_mod
+from pac.engine.simulate import simulate
 from pac.observe.recording import recording_to_arrays
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+from bench_bank import grid_scenario
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
@@ -73,18 +83,15 @@ STARTUP_TIMEOUT = 60.0  # the first tick, on a loaded 2-core machine (10 Python 
 LEASE_TIMEOUT = 10.0  # the lease is 2 s
 REJOIN_TIMEOUT = 20.0
 HOLD_TICKS = 30  # a cut lasts the lease plus 3 s
-#: A healthy worker's report can miss fusion's 30 ms deadline when the 2 cores are busy (it is
-#: then excluded from that one tick, as designed): the fraction of ticks it must be in.
-#: Measured: 98-100 % over 100 ticks (90 % in a 20-tick window with other suites on the cores).
-HEALTHY_INCLUSION = 0.9
-#: Right after a rejoin (fresh links, a hand-off) the 20-tick tail is judged more loosely:
-#: measured 16-20 of 20 in full-suite CI runs; "rejoined for good" means most of them.
-REJOINED_INCLUSION = 0.75
-#: Ticks the plant may miss through one cut and heal of east (the healthy side keeps
-#: controlling). Measured: 0 in most runs, 1 in 2 of the last 6 full-suite runs (loss_100 and
-#: link_down, a single tick each, on the 2-core CI machine; docs/multihost.md "Seen in CI").
-PARTITION_MISSED_MAX = 1
+#: The 64-worker lockstep run: an 8 x 8 grid (bench/bench_bank.py), half the bank on west with
+#: fusion b, half on east, on ports of its own (its hub 7547) beside the real-time deployment.
+BANK = 64
+BANK_TICKS = 20
+BANK_PORT = 7547
+BANK_STARTUP_S = 120.0  # the plant's readiness wait: 70 processes start on 2 shared cores
+BANK_TIMEOUT = 300.0  # bound on the whole run [s]
 RESULTS: dict[str, Any] = {}
+_IDLE = threading.Event()  # never set: a bounded pause between polls of a file
 
 
 def _strict() -> bool:
@@ -261,7 +268,7 @@ def deployment(bed: netns.Testbed, tmp_path_factory: pytest.TempPathFactory
         _report(tmp_path_factory)
 
 
-def _stop_all(launches: dict[str, Launch]) -> None:
+def _stop_all(launches: dict[str, Launch], key: str = "teardown") -> None:
     """SIGTERM every launch supervisor by pid; each stops its processes. Then no pid of the
     deployment may be left (what is, is killed by pid and fails the module)."""
     for launch in launches.values():
@@ -277,7 +284,7 @@ def _stop_all(launches: dict[str, Launch]) -> None:
             os.kill(pid, signal.SIGKILL)
         if still:
             left[launch.host] = still
-    RESULTS["teardown"] = {"launch_exit": codes, "left_running": left}
+    RESULTS[key] = {"launch_exit": codes, "left_running": left}
     assert not left, f"processes left after the launches stopped: {left}"
     assert all(c == 0 for c in codes.values()), f"launch exit statuses: {codes}"
 
@@ -336,10 +343,9 @@ def _recorded(arrays: dict[str, np.ndarray], summary: dict[str, Any], k0: int, k
                 arrays["posterior"][0, sl][fused].sum(axis=1), 1.0, atol=1e-9))}
 
 
-def _mostly(included: dict[str, int], wids: tuple[str, ...], ticks: int,
-            fraction: float = HEALTHY_INCLUSION) -> bool:
-    """Each of ``wids`` in at least ``fraction`` of ``ticks``."""
-    return all(included[w] >= fraction * ticks for w in wids)
+def _always(included: dict[str, int], wids: tuple[str, ...], ticks: int) -> bool:
+    """Each of ``wids`` in every one of ``ticks`` applied controls."""
+    return all(included[w] == ticks for w in wids)
 
 
 def _assert_rate(win: dict[str, Any], what: str) -> None:
@@ -347,6 +353,80 @@ def _assert_rate(win: dict[str, Any], what: str) -> None:
 
 
 # --------------------------------------------------------------------------- tests
+
+
+def _bank_manifest(path: Path, scenario_file: Path, sc: scenario_mod.Scenario) -> None:
+    """The reference layout with the 64-worker bank, in lockstep, writing its run directory;
+    no spares (nothing is killed)."""
+    ids = sc.hypothesis_ids
+    half = len(ids) // 2
+    hosts = {"plant": ('plant = true\nfusion = ["a"]', ()), "west": ('fusion = ["b"]', ids[:half]),
+             "east": ("", ids[half:])}
+    lines = ["[scenario]", f'name = "{scenario_file}"', f'run = "bank-{os.getpid()}"',
+             'mode = "lockstep"', 'out = "out"', f"duration = {sc.steps * sc.dt!r}",
+             f"startup_timeout = {BANK_STARTUP_S!r}", ""]
+    for name, (roles, workers) in hosts.items():
+        address = LAYOUT[name][0]
+        lines += [f"[hosts.{name}]", f'address = "{address}"',
+                  f'listen = "tcp/{address}:{BANK_PORT}"', roles,
+                  "workers = [" + ", ".join(f'"{w}"' for w in workers) + "]", "spares = 0", ""]
+    path.write_text("\n".join(lines))
+
+
+def test_64_workers_on_three_hosts_in_lockstep_equal_the_engine(
+        bed: netns.Testbed, tmp_path: Path) -> None:
+    """An 8 x 8 bank on the three hosts (32 workers and fusion b on west, 32 on east, plant
+    and fusion a on `plant`), every link explicit: every worker in every tick's fused
+    control, no tick missed, and the trajectory and posterior equal the in-process engine's
+    (the reference: fault-free lockstep equals it to 1e-9, docs/architecture.md §1)."""
+    sc = grid_scenario(BANK, BANK_TICKS, tmp_path)
+    path = tmp_path / "bank.toml"
+    _bank_manifest(path, tmp_path / f"bank_{BANK}.toml", sc)
+    m = manifest_mod.load(path)
+    assert list(m.hypothesis_ids) == list(sc.hypothesis_ids)
+    launches: dict[str, Launch] = {}
+    t0 = time.time()
+    try:
+        for name in ("plant", "west", "east"):
+            log_dir = tmp_path / name
+            log_dir.mkdir()
+            with open(tmp_path / f"launch-{name}.log", "ab") as out:
+                popen = subprocess.Popen(
+                    bed.host(name).exec_argv([sys.executable, "-m", "pac.cli", "launch",
+                                              str(path), "--host", name, "--log-dir",
+                                              str(log_dir), "--stop-timeout", "5"]),
+                    stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+            launches[name] = Launch(name, popen, log_dir)
+        summary = tmp_path / "out" / "summary.json"
+        plant_log = tmp_path / "plant" / "plant.log"
+        end = time.monotonic() + BANK_TIMEOUT
+        while not summary.exists():
+            assert time.monotonic() < end, "the 64-worker run did not finish"
+            # a host whose processes all ended (the run is over) ends its launch, exit 0
+            assert all(ln.popen.poll() in (None, 0) for ln in launches.values()), \
+                {ln.host: ln.popen.poll() for ln in launches.values()}
+            for launch in launches.values():
+                launch.snapshot()
+            _IDLE.wait(0.2)
+        log = plant_log.read_text(errors="replace")
+    finally:
+        _stop_all(launches, "bank_teardown")
+    ready = re.search(r"^(\S+ \S+) plant INFO ready after", log, re.M)
+    assert ready is not None, log[-2000:]
+    started = time.mktime(time.strptime(ready[1].split(",")[0], "%Y-%m-%d %H:%M:%S"))
+    sim = pac.load(tmp_path / "out")
+    alive = np.asarray(sim["alive"]).reshape(-1, BANK)
+    RESULTS["bank_64"] = {"startup_to_tick_0_s": round(started - t0, 1),
+                          "ticks": sim.summary["loop"]["ticks"],
+                          "missed": sim.summary["loop"]["missed_ticks"],
+                          "silent": [w for w, a in zip(sc.hypothesis_ids, alive.T, strict=True)
+                                     if not a.all()]}
+    print("\nbank_64:", RESULTS["bank_64"])
+    assert RESULTS["bank_64"]["silent"] == [] and RESULTS["bank_64"]["missed"] == 0
+    assert sim.summary["loop"]["ticks"] == sc.steps
+    ref = simulate(sc, mc=1, seed=0, compare=False).arrays
+    for key in ("z", "u", "x_true", "x_hat", "posterior"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
 
 
 def test_loop_runs_across_three_hosts(deployment: Deployment, watch: Watch) -> None:
@@ -370,7 +450,7 @@ def test_loop_runs_across_three_hosts(deployment: Deployment, watch: Watch) -> N
     print("\nloop:", RESULTS["loop"])
     assert not win["missing_measurements"] and not win["missed"], win
     assert plant_missed == 0 and rec["missed"] == 0
-    assert _mostly(win["included"], WORKERS, win["ticks"]), win["included"]
+    assert _always(win["included"], WORKERS, win["ticks"]), win["included"]
     assert rec["alive_ticks"] == win["included"] and rec["posterior_sums_to_1"], rec
     assert fids == {"a", "b"}
     _assert_rate(win, "tick rate")
@@ -433,17 +513,18 @@ def _partition(dep: Deployment, w: Watch, key: str, cut: Callable[[], str],
     assert 0 <= k_excl - k_cut <= 2, res
     assert all(not set(EAST) & set(applied[k]["alive"]) for k in out_ks if k in applied), \
         "j3/j4 counted in while cut off"
-    # the loop kept controlling with west's workers: every tick (but at most
-    # PARTITION_MISSED_MAX) applied, at its rate
-    assert len(win["missed"]) <= PARTITION_MISSED_MAX and not win["missing_measurements"], win
-    assert plant_missed <= PARTITION_MISSED_MAX and rec["missed"] <= PARTITION_MISSED_MAX, \
-        (plant_missed, rec)
+    # the loop kept controlling with west's workers: every tick applied, at its rate, j1
+    # and j2 in every one of them
+    assert not win["missed"] and not win["missing_measurements"], win
+    assert plant_missed == 0 and rec["missed"] == 0, (plant_missed, rec)
+    assert _always(win["included"], ("j1", "j2"), win["ticks"]), win["included"]
     assert rec["posterior_sums_to_1"]
     _assert_rate(win, "tick rate through cut and heal")
-    # rejoined for good: in (nearly) every applied control of the last 20 ticks
-    tail = {wid: sum(wid in applied[k]["alive"] for k in range(k_end - 20, k_end)
-                     if k in applied) for wid in WORKERS}
-    assert _mostly(tail, WORKERS, 20, REJOINED_INCLUSION), ("did not stay in", tail)
+    # rejoined for good: every worker in every applied control from the rejoin on
+    tail = {wid: sum(wid in applied[k]["alive"] for k in range(k_back, k_end) if k in applied)
+            for wid in WORKERS}
+    res["after_rejoin"] = {"ticks": k_end - k_back, "included": tail}
+    assert _always(tail, WORKERS, k_end - k_back), ("did not stay in", tail)
     # docs/architecture.md §7: within about 2 s (lease 2 s, retry <= 1 s); bound with CI margin
     assert res["rejoin_latency_s"] < 6.0, res
     return res
@@ -529,7 +610,7 @@ def test_delay_and_loss_on_a_worker_link_late_reports_never_block(deployment: De
         # never blocks: the fusion waits its 30 ms deadline, not for the late reports
         # (waiting for them would put the median at or above the 40 ms delay)
         assert r["control_latency_s"]["p50"] < DELAY_MS / 1000.0, (phase, r)
-        assert _mostly(r["included"], ("j1", "j2"), r["ticks"]), (phase, r)
+        assert _always(r["included"], ("j1", "j2"), r["ticks"]), (phase, r)
         assert r["back_after_clear_s"] < 6.0, (phase, r)
     assert min(res["delay"]["excluded_fraction"].values()) >= 0.8, res["delay"]
     assert max(res["loss"]["excluded_fraction"].values()) > 0.0, res["loss"]
