@@ -1,0 +1,77 @@
+"""The loop at 10 Hz with a large bank: `pac run` in real time (speed 1) with a J x C grid
+of `bench_bank.grid_scenario` (8 x 8 for 64 workers, 8 x 16 for 128), two fusion replicas,
+one spare, the fusion deadline half a tick (50 ms) and the plant's 0.9 tick (90 ms).
+
+Per size it prints the start-up (from `pac run`'s start to the plant's tick 0), the ticks the
+plant missed (no control by its deadline), the fallbacks, the workers not fused in every
+tick, and the percentiles of the latency from the plant's measurement z(k) to the control
+u(k) it applies (the plant's own record, `latency_s`), with the load average (1 min) at the
+start and at the end. Targets (docs/benchmarks.md, "10 Hz with 64 and 128
+workers"): 64 workers for 10 min with 0 missed and p99 <= 20 ms, start-up <= 30 s; 128
+for 2 min with 0 missed and p99 <= 50 ms, start-up <= 60 s.
+
+    .venv/bin/python bench/bench_realtime.py --run 64:600 --run 128:120
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import report
+from bench_bank import grid_scenario
+
+from pac.bus import free_tcp_port
+from pac.deploy.run import RunConfig, run
+
+
+def one(n: int, seconds: float, work: Path) -> str:
+    """One real-time run of ``n`` workers for ``seconds`` of scenario time; its line."""
+    ticks = round(seconds * 10)
+    sc = grid_scenario(n, ticks, work)
+    cfg = RunConfig(scenario=sc, out=work / f"rt_{n}", lockstep=False, speed=1.0,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0)
+    load0, t0 = os.getloadavg()[0], time.monotonic()
+    sim = run(cfg, timeout=600.0 + 2 * seconds)
+    load_end = os.getloadavg()[0]
+    pm = np.asarray(sim["published_monotonic"])
+    lat = np.asarray(sim["latency_s"], dtype=float)
+    alive = np.asarray(sim["alive"]).reshape(-1, n)
+    loop = sim.summary["loop"]
+    ids = sc.hypothesis_ids
+    partial = [ids[i] for i in np.flatnonzero(~alive.all(axis=0))]
+    applied = lat[np.isfinite(lat)] * 1000.0
+    q = {p: float(np.percentile(applied, p)) for p in (50, 90, 99)}
+    return (f"{n} workers, {ticks} ticks at 10 Hz: start-up {pm[0] - t0:.1f} s, "
+            f"missed {loop['missed_ticks']}, fallbacks {int(np.asarray(sim['fallback']).sum())}, "
+            f"{len(partial)} workers not in every tick {partial[:8]}, "
+            f"z->u latency p50 {q[50]:.1f} / p90 {q[90]:.1f} / p99 {q[99]:.1f} / max "
+            f"{float(applied.max()):.1f} ms, rate {(len(pm) - 1) / (pm[-1] - pm[0]):.2f} ticks/s; "
+            f"load average {load0:.1f} at the start, {load_end:.1f} at the end")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--run", action="append", default=[], metavar="N:SECONDS",
+                    help="a run of N workers for SECONDS (default 64:600 and 128:120)")
+    ap.add_argument("--keep", type=Path, help="keep the runs (logs) in this directory")
+    args = ap.parse_args(argv)
+    runs = [tuple(int(x) for x in r.split(":")) for r in args.run or ["64:600", "128:120"]]
+    print(f"nproc {report.machine_info()['nproc']}, load average {report.load1():.2f}",
+          flush=True)
+    with tempfile.TemporaryDirectory(prefix="bench_realtime_") as tmp:
+        work = args.keep or Path(tmp)
+        for n, seconds in runs:
+            print(one(n, float(seconds), work), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
