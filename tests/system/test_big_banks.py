@@ -1,5 +1,6 @@
-"""Banks of 32 and 64 workers (J × C grids) distributed in lockstep: every worker's reports
-reach fusion from tick 0, and an 8 × 8 grid equals the in-process engine to 1e-9.
+"""A bank of 32 workers (a J × C grid) distributed in lockstep: every worker's reports reach
+fusion from tick 0. The 64-worker bank (an 8 × 8 grid equal to the in-process engine to 1e-9)
+runs on three hosts in tests/system/test_netns.py.
 
 What it guards: every worker of a large bank is heard by both replicas from tick 0. The loop's
 links are explicit and linear in the bank (docs/architecture.md §7, "Topology";
@@ -7,9 +8,6 @@ links are explicit and linear in the bank (docs/architecture.md §7, "Topology";
 worker no replica hears anyway is listed in the plant's probes as unheard and re-opens its
 session (docs/protocol.md §7, "An unheard worker"). ``bench/bench_bank.py`` does 10 starts per
 size.
-
-Reference for the equality: the in-process engine (``pac.engine.simulate``) for the same seed,
-which fault-free lockstep equals to 1e-9 (docs/architecture.md §1).
 """
 
 from __future__ import annotations
@@ -22,7 +20,6 @@ import pytest
 
 from pac.bus import free_tcp_port
 from pac.deploy.run import RunConfig, run
-from pac.engine.simulate import simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 from bench_bank import grid_scenario
@@ -59,18 +56,3 @@ def test_every_worker_of_32_is_fused_from_tick_0(tmp_path: Path) -> None:
               if not a.all()]
     assert not silent, f"not fused every tick: {silent}"
     assert sim.summary["loop"]["missed_ticks"] == 0
-
-
-def test_64_workers_in_lockstep_equal_the_engine(tmp_path: Path) -> None:
-    """An 8 × 8 bank, 5 ticks of lockstep: every worker in every tick's fused control, none
-    missed, and the trajectory and posterior equal the engine's to 1e-9."""
-    n = 64
-    cfg = lockstep(tmp_path, n, 5, "64")
-    sim = run(cfg, timeout=TIMEOUT)
-    alive = np.asarray(sim["alive"]).reshape(-1, n)
-    assert alive.all(), [w for w, a in zip(cfg.scenario.hypothesis_ids, alive.T, strict=True)
-                         if not a.all()]
-    assert sim.summary["loop"]["missed_ticks"] == 0
-    ref = simulate(cfg.scenario, mc=1, seed=cfg.seed, compare=False).arrays
-    for key in ("z", "u", "x_true", "x_hat", "posterior"):
-        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
