@@ -1,14 +1,16 @@
 """The loop at 10 Hz with a large bank: `pac run` in real time (speed 1) with a J x C grid
-of `bench_bank.grid_scenario` (8 x 8 for 64 workers, 8 x 16 for 128), two fusion replicas,
-one spare, the fusion deadline half a tick (50 ms) and the plant's 0.9 tick (90 ms).
+of `bench_bank.grid_scenario` (8 x 8 for 64 workers, 8 x 16 for 128), two fusion replicas, one
+spare, the fusion deadline half a tick (50 ms) and the plant's 0.9 tick (90 ms).
 
 Per size it prints the start-up (from `pac run`'s start to the plant's tick 0), the ticks the
-plant missed (no control by its deadline), the fallbacks, the workers not fused in every
-tick, and the percentiles of the latency from the plant's measurement z(k) to the control
-u(k) it applies (the plant's own record, `latency_s`), with the load average (1 min) at the
-start and at the end. Targets (docs/benchmarks.md, "10 Hz with 64 and 128
-workers"): 64 workers for 10 min with 0 missed and p99 <= 20 ms, start-up <= 30 s; 128
-for 2 min with 0 missed and p99 <= 50 ms, start-up <= 60 s.
+plant missed (no control by its deadline), the fallbacks, the workers not fused in every tick,
+and the percentiles of the latency from the plant's measurement z(k) to the control u(k) it
+applies (the plant's own record, `latency_s`), the CPU each role spent per tick over the middle
+80 % of the run (user + system, median over the role's processes; "all" is every process of the
+run and `pac run`'s own, against the nproc x 100 ms a tick the machine has), with the load
+average (1 min) at the start and at the end. Targets (docs/benchmarks.md, "10 Hz with 64 and
+128 workers"): 64 workers for 10 min with 0 missed and p99 <= 20 ms, start-up <= 30 s; 128 for
+2 min with 0 missed and p99 <= 50 ms, start-up <= 60 s.
 
     .venv/bin/python bench/bench_realtime.py --run 64:600 --run 128:120
 """
@@ -23,13 +25,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import report
 from bench_bank import grid_scenario
+from bench_topology import ROLES, cpu, role_of
 
 from pac.bus import free_tcp_port
-from pac.deploy.run import RunConfig, run
+from pac.deploy.run import DistributedRun, RunConfig
 
 
 def one(n: int, seconds: float, work: Path) -> str:
@@ -39,8 +43,26 @@ def one(n: int, seconds: float, work: Path) -> str:
     cfg = RunConfig(scenario=sc, out=work / f"rt_{n}", lockstep=False, speed=1.0,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0)
     load0, t0 = os.getloadavg()[0], time.monotonic()
-    sim = run(cfg, timeout=600.0 + 2 * seconds)
+    me = psutil.Process()
+    lo, hi = ticks // 10, ticks - ticks // 10
+    with DistributedRun(cfg) as dr:
+        sup = dr.supervisor
+        assert sup is not None
+        dr.wait_tick(lo, timeout=600.0)
+        pids = {name: pid for name in sup.names() if (pid := sup.pid(name)) is not None}
+        c_a, self_a, k_a = cpu(pids), sum(me.cpu_times()[:2]), dr.tick
+        dr.wait_tick(hi, timeout=2 * seconds)
+        k_b, c_b, self_b = dr.tick, cpu(pids), sum(me.cpu_times()[:2])
+        dr.wait(timeout=2 * seconds)
+    sim = dr.result()
     load_end = os.getloadavg()[0]
+    per: dict[str, list[float]] = {r: [] for r in ROLES}
+    both = c_a.keys() & c_b.keys()
+    for name in both:
+        if (role := role_of(name)) is not None:
+            per[role].append(1e3 * (c_b[name] - c_a[name]) / max(1, k_b - k_a))
+    total = 1e3 * (sum(c_b[m] - c_a[m] for m in both) + self_b - self_a) / max(1, k_b - k_a)
+    cpu_text = ", ".join(f"{r} {float(np.median(v)):.2f}" for r, v in per.items() if v)
     pm = np.asarray(sim["published_monotonic"])
     lat = np.asarray(sim["latency_s"], dtype=float)
     alive = np.asarray(sim["alive"]).reshape(-1, n)
@@ -48,12 +70,14 @@ def one(n: int, seconds: float, work: Path) -> str:
     ids = sc.hypothesis_ids
     partial = [ids[i] for i in np.flatnonzero(~alive.all(axis=0))]
     applied = lat[np.isfinite(lat)] * 1000.0
-    q = {p: float(np.percentile(applied, p)) for p in (50, 90, 99)}
+    latency = ("none applied" if not applied.size else " / ".join(
+        f"{float(np.percentile(applied, p)):.1f}" for p in (50, 90, 99, 100)) + " ms")
     return (f"{n} workers, {ticks} ticks at 10 Hz: start-up {pm[0] - t0:.1f} s, "
             f"missed {loop['missed_ticks']}, fallbacks {int(np.asarray(sim['fallback']).sum())}, "
-            f"{len(partial)} workers not in every tick {partial[:8]}, "
-            f"z->u latency p50 {q[50]:.1f} / p90 {q[90]:.1f} / p99 {q[99]:.1f} / max "
-            f"{float(applied.max()):.1f} ms, rate {(len(pm) - 1) / (pm[-1] - pm[0]):.2f} ticks/s; "
+            f"{len(partial)} workers not in every tick {partial[:4]}, "
+            f"z->u latency p50/p90/p99/max {latency}, "
+            f"rate {(len(pm) - 1) / (pm[-1] - pm[0]):.2f} ticks/s; CPU ms/tick [{cpu_text}; "
+            f"all {total:.1f} of {100 * (os.cpu_count() or 1)}]; "
             f"load average {load0:.1f} at the start, {load_end:.1f} at the end")
 
 
