@@ -20,9 +20,9 @@ reconnect back-off 100 ms..1 s, pac.bus.BusConfig; a stopped or cut-off worker i
 fusion's deadline; no control tick is missed; every live worker is in every applied control,
 and a rejoined one from the tick it is back: docs/protocol.md §7, "A worker's links after a
 cut"). Before that test, a lockstep run of a 64-worker bank on the same three hosts (its own
-manifest and ports) is compared with the in-process engine. The measured numbers are printed
-(``-s``), written to ``<pytest basetemp>/netns_results.json`` (and to ``$PAC_NETNS_RESULTS`` if
-set) and recorded in docs/multihost.md.
+manifest and ports, in the security profile) is compared with the in-process engine. The
+measured numbers are printed (``-s``), written to ``<pytest basetemp>/netns_results.json``
+(and to ``$PAC_NETNS_RESULTS`` if set) and recorded in docs/multihost.md.
 
 Needs root and ``ip netns`` (iproute2); skipped with the reason otherwise, except where
 ``CI`` or ``PAC_REQUIRE_NETNS=1`` is set: there a missing prerequisite fails the module. Where
@@ -356,34 +356,40 @@ def _assert_rate(win: dict[str, Any], what: str) -> None:
 
 
 def _bank_manifest(path: Path, scenario_file: Path, sc: scenario_mod.Scenario) -> None:
-    """The reference layout with the 64-worker bank, in lockstep, writing its run directory;
-    no spares (nothing is killed)."""
+    """The reference layout with the 64-worker bank, in lockstep, writing its run directory,
+    in the security profile (tls endpoints, ``[security]``: certificates of ``pac certs
+    --manifest`` in ``certs`` beside it); no spares (the profile has none)."""
     ids = sc.hypothesis_ids
     half = len(ids) // 2
     hosts = {"plant": ('plant = true\nfusion = ["a"]', ()), "west": ('fusion = ["b"]', ids[:half]),
              "east": ("", ids[half:])}
     lines = ["[scenario]", f'name = "{scenario_file}"', f'run = "bank-{os.getpid()}"',
              'mode = "lockstep"', 'out = "out"', f"duration = {sc.steps * sc.dt!r}",
-             f"startup_timeout = {BANK_STARTUP_S!r}", ""]
+             f"startup_timeout = {BANK_STARTUP_S!r}", "", "[security]", 'dir = "certs"', ""]
     for name, (roles, workers) in hosts.items():
         address = LAYOUT[name][0]
         lines += [f"[hosts.{name}]", f'address = "{address}"',
-                  f'listen = "tcp/{address}:{BANK_PORT}"', roles,
+                  f'listen = "tls/{address}:{BANK_PORT}"', roles,
                   "workers = [" + ", ".join(f'"{w}"' for w in workers) + "]", "spares = 0", ""]
     path.write_text("\n".join(lines))
 
 
 def test_64_workers_on_three_hosts_in_lockstep_equal_the_engine(
         bed: netns.Testbed, tmp_path: Path) -> None:
-    """An 8 x 8 bank on the three hosts (32 workers and fusion b on west, 32 on east, plant
-    and fusion a on `plant`), every link explicit: every worker in every tick's fused
-    control, no tick missed, and the trajectory and posterior equal the in-process engine's
-    (the reference: fault-free lockstep equals it to 1e-9, docs/architecture.md §1)."""
+    """An 8 x 8 bank on the three hosts (32 workers and fusion b on west, 32 on east, the
+    hub, plant and fusion a on `plant`), every link explicit and mutual TLS with access
+    control by identity (the security profile, docs/security.md): every worker in every
+    tick's fused control, no tick missed, and the trajectory and posterior equal the
+    in-process engine's (the reference: fault-free lockstep equals it to 1e-9,
+    docs/architecture.md §1)."""
     sc = grid_scenario(BANK, BANK_TICKS, tmp_path)
     path = tmp_path / "bank.toml"
     _bank_manifest(path, tmp_path / f"bank_{BANK}.toml", sc)
     m = manifest_mod.load(path)
     assert list(m.hypothesis_ids) == list(sc.hypothesis_ids)
+    subprocess.run([sys.executable, "-m", "pac.cli", "certs", "--manifest", str(path), "--out",
+                    str(tmp_path / "certs")], check=True, stdout=subprocess.DEVNULL, cwd=REPO,
+                   timeout=120)
     launches: dict[str, Launch] = {}
     t0 = time.time()
     try:
