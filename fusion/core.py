@@ -24,13 +24,14 @@ path of any worker that (re)joins).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from pac import wire
-from pac.core import Array, moving, partition
+from pac.core import moving, partition
 from pac.core.scenario import Scenario
 
 #: The control published when no hypothesis reported for a tick.
@@ -139,19 +140,20 @@ class FusionCore:
         rejected per worker so far), ``quarantined`` and ``readopted`` go into the control as
         they are."""
         H = len(self.ids)
-        alive = np.zeros(H, dtype=bool)
-        n = self.n
-        ll, u, x, P = np.zeros(H), np.zeros(H), np.zeros((H, n)), np.zeros((H, n, n))
+        alive = [False] * H
+        ll, u = [0.0] * H, [0.0] * H
+        x: list[tuple[float, ...]] = [()] * H
+        P: list[tuple[tuple[float, ...], ...]] = [()] * H
         for wid, rep in reports.items():
             i = self.index.get(wid)
             if i is None or rep.k != k:
                 continue
             alive[i] = True
             ll[i], u[i], x[i], P[i] = rep.loglik, rep.u, rep.x, rep.P
-        live_ids = tuple(self.ids[i] for i in np.flatnonzero(alive))
-        missing = tuple(self.ids[i] for i in np.flatnonzero(~alive))
+        live_ids = tuple(wid for wid, a in zip(self.ids, alive, strict=True) if a)
+        missing = tuple(wid for wid, a in zip(self.ids, alive, strict=True) if not a)
         self.last_k = k
-        if not alive.any():
+        if not live_ids:
             self.fallbacks += 1
             # Hold the last fused estimate (the prior before any) as the tick's state, so that
             # workers coming back after a total outage can hand off from it.
@@ -167,21 +169,21 @@ class FusionCore:
                                           x=x_held, P=P_held, posterior={}, bank=self._snapshot())
             return FusedTick(control, self.state)
         prev = self.logp
-        for joining in np.flatnonzero(alive & ~np.isfinite(prev)).tolist():
+        for joining in np.flatnonzero(np.array(alive) & ~np.isfinite(prev)).tolist():
             prev = partition.enter_at_floor(prev, joining, self.floor)  # a (re)joining worker
-        held = np.array([wid in present for wid in self.ids]) & ~alive & np.isfinite(prev)
-        self.logp = partition.posterior_update(
-            prev, ll, floor=self.floor, switch_probability=self.switch, alive=alive, held=held
-        )
+        prev_f = prev.tolist()
+        held = [wid in present and not a and math.isfinite(v)
+                for wid, a, v in zip(self.ids, alive, prev_f, strict=True)]
+        logp = partition.posterior_update_floats(
+            prev_f, ll, floor=self.floor, switch_probability=self.switch, alive=alive, held=held)
+        self.logp = np.array(logp)
         # The control and the published posterior are over the hypotheses that reported.
-        p = np.exp(partition.normalize_log(self.logp, alive))
-        u_fused = float(partition.fuse_control(p, u))
-        xf, Pf = partition.fuse_estimate(p, x, P)
-        posterior = {self.ids[i]: float(p[i]) for i in np.flatnonzero(alive)}
-        tracked = np.exp(self.logp)
-        state_posterior = {self.ids[i]: float(tracked[i])
-                           for i in np.flatnonzero(np.isfinite(self.logp))}
-        x_t = tuple(xf.tolist())
+        p, u_fused, xf, Psym = partition.fuse_floats(logp, alive, u, x, P)
+        posterior = {wid: p[i] for i, wid in enumerate(self.ids) if alive[i]}
+        tracked = [math.exp(v) for v in logp]
+        state_posterior = {wid: tracked[i] for i, wid in enumerate(self.ids)
+                           if logp[i] != -math.inf}
+        x_t = tuple(xf)
         control = wire.FusionControl(
             run=self.run, epoch=self.epoch, k=k, fid=self.fid, u=u_fused, posterior=posterior,
             x=x_t, alive=live_ids, missing=missing, fallback=False, rejected=rejected,
@@ -189,19 +191,18 @@ class FusionCore:
             readopted=readopted,
         )
         move = self._decide(k, tracked) if self.bank_moves else None
-        Psym = 0.5 * (Pf + Pf.T)
         self.state = wire.FusionState(
             run=self.run, epoch=self.epoch, k=k, fid=self.fid, x=x_t,
-            P=tuple(tuple(row) for row in Psym.tolist()),
+            P=tuple(tuple(row) for row in Psym),
             posterior=state_posterior, bank=self._snapshot(),
         )
         return FusedTick(control, self.state, move)
 
-    def _decide(self, k: int, p: Array) -> moving.Move | None:
+    def _decide(self, k: int, p: list[float]) -> moving.Move | None:
         """The rule after p(k) (eq. 6 + floor, every slot in slot order; a slot without
         probability 0): on a move the newcomer's slot leaves the posterior now and enters at
         the floor with its first report (docs/protocol.md §6.9)."""
-        self.bank, move = moving.decide(self.bank, k, p.tolist(), self.rule, self.dt)
+        self.bank, move = moving.decide(self.bank, k, p, self.rule, self.dt)
         if move is not None:
             self.logp = self.logp.copy()
             self.logp[move.index] = -np.inf

@@ -7,12 +7,17 @@ are left out of the normalization, so the fusion renormalizes over whoever is al
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import NDArray
 
 from pac.core import Array
 
 BoolArray = NDArray[np.bool_]
+_NEG_INF = -math.inf
+
 
 def uniform_log_prior(n: int, batch: tuple[int, ...] = ()) -> Array:
     """log p_i(−1) = −ln n for every hypothesis."""
@@ -172,3 +177,95 @@ def fuse_estimate(p: Array, x: Array, P: Array) -> tuple[Array, Array]:
     d = x - xf[..., None, :]
     Pf = np.einsum("...h,...hij->...ij", p, P + d[..., :, None] * d[..., None, :])
     return xf, Pf
+
+
+# ---------------------------------------------------------------------------------------------
+# one tick of one fusion replica on plain floats: numpy's per-call overhead is most of the cost
+# of these functions on a bank of a few hypotheses (docs/benchmarks.md, "Cheap messages")
+
+
+def _normalize_floats(logw: Sequence[float], alive: Sequence[bool]) -> list[float]:
+    """:func:`normalize_log` of one row: log w_i − logsumexp_{j∈A} log w_j, −inf outside A."""
+    live = [w for w, a in zip(logw, alive, strict=True) if a and w != _NEG_INF]
+    if not live:
+        return [_NEG_INF] * len(logw)
+    peak = max(live)
+    lse = peak + math.log(sum(math.exp(w - peak) for w in live))
+    return [w - lse if a and w != _NEG_INF else _NEG_INF
+            for w, a in zip(logw, alive, strict=True)]
+
+
+def _floor_floats(logp: list[float], floor: float, alive: Sequence[bool]) -> list[float]:
+    """:func:`apply_floor` of one row: max(p, ε) over A, renormalized."""
+    if floor <= 0.0:
+        return logp
+    p = [max(math.exp(v), floor) if a else 0.0 for v, a in zip(logp, alive, strict=True)]
+    total = sum(p)
+    if total <= 0.0:
+        return [_NEG_INF] * len(p)
+    return [math.log(v / total) if v > 0.0 else _NEG_INF for v in p]
+
+
+def _markov_floats(logp: Sequence[float], s: float) -> list[float]:
+    """:func:`markov_prior` of one row: p⁻_i = (1 − s) p_i + s/(n − 1) Σ_{j≠i} p_j."""
+    n = len(logp)
+    if s <= 0.0 or n < 2:
+        return list(logp)
+    stay, move = math.log1p(-s), math.log(s / (n - 1))
+    out = []
+    for i in range(n):
+        terms = [v + (stay if j == i else move) for j, v in enumerate(logp) if v != _NEG_INF]
+        if not terms:
+            out.append(_NEG_INF)
+            continue
+        peak = max(terms)
+        out.append(peak + math.log(sum(math.exp(t - peak) for t in terms)))
+    return out
+
+
+def posterior_update_floats(logp_prev: Sequence[float], loglik: Sequence[float], *,
+                            floor: float, switch_probability: float, alive: Sequence[bool],
+                            held: Sequence[bool]) -> list[float]:
+    """:func:`posterior_update` of one replica's bank on plain floats (eq. 6, the Markov prior,
+    the held hypotheses, the floor), to rounding the same: the numpy path pays its per-call
+    overhead a dozen times a tick on a few values."""
+    prior = _markov_floats(logp_prev, switch_probability)
+    a = [p + ll for p, ll in zip(prior, loglik, strict=True)]
+    held = [h and not al for h, al in zip(held, alive, strict=True)]
+    if not any(held):
+        return _floor_floats(_normalize_floats(a, alive), floor, alive)
+    live_prior = [p for p, al in zip(prior, alive, strict=True) if al and p != _NEG_INF]
+    if live_prior:
+        peak = max(live_prior)
+        mass_alive = peak + math.log(sum(math.exp(p - peak) for p in live_prior))
+    else:
+        mass_alive = _NEG_INF
+    tracked = [al or h for al, h in zip(alive, held, strict=True)]
+    norm = _normalize_floats(a, alive)
+    out = [n + mass_alive if al else (p if h else _NEG_INF)
+           for n, p, al, h in zip(norm, prior, alive, held, strict=True)]
+    return _floor_floats(_normalize_floats(out, tracked), floor, tracked)
+
+
+def fuse_floats(logp: Sequence[float], alive: Sequence[bool], u: Sequence[float],
+                x: Sequence[Sequence[float]], P: Sequence[Sequence[Sequence[float]]]
+                ) -> tuple[list[float], float, list[float], list[list[float]]]:
+    """The control and estimate of one tick over the hypotheses in ``alive`` (eq. 5;
+    :func:`fuse_control`, :func:`fuse_estimate`) on plain floats: ``(p, u, x̂, P)`` with p the
+    posterior renormalized over ``alive`` (0 elsewhere), P symmetrized (½(P + Pᵀ))."""
+    p = [math.exp(v) if v != _NEG_INF else 0.0 for v in _normalize_floats(logp, alive)]
+    live = [(p[i], u[i], x[i], P[i]) for i, a in enumerate(alive) if a]
+    n = len(live[0][2]) if live else 0
+    u_f = sum(pi * ui for pi, ui, _, _ in live)
+    xf = [sum(pi * xi[r] for pi, _, xi, _ in live) for r in range(n)]
+    Pf = [[0.0] * n for _ in range(n)]
+    for pi, _, xi, Pi in live:
+        d = [xi[r] - xf[r] for r in range(n)]
+        for r in range(n):
+            row, dr, out = Pi[r], pi * d[r], Pf[r]
+            for c in range(r, n):  # the upper triangle of ½(P_i + P_iᵀ) + d dᵀ
+                out[c] += pi * 0.5 * (row[c] + Pi[c][r]) + dr * d[c]
+    for r in range(n):
+        for c in range(r):
+            Pf[r][c] = Pf[c][r]
+    return p, u_f, xf, Pf

@@ -396,3 +396,58 @@ def test_fuse_estimate_hand_example():
     np.testing.assert_allclose(xf, [1.5, 0.0, 0.0], rtol=1e-15)
     expected = np.diag([0.25 + 1.5 + 0.75, 1.75, 1.75])  # 0.25·1 + 0.75·2 (+ 0.75 on ψ)
     np.testing.assert_allclose(Pf, expected, rtol=1e-14)
+
+
+@st.composite
+def one_replica_tick(draw):
+    """One replica's tick: its bank's log p(k−1) (some hypotheses out: −inf), the reports'
+    ℓ, who reported (alive) and whose token is up without a report (held)."""
+    n = draw(n_hyp)
+    logp = draw(log_probs(n=n))
+    out = draw(hnp.arrays(bool, n))
+    logp = np.where(out & ~np.all(out), -np.inf, logp)
+    ll = draw(hnp.arrays(float, n, elements=moderate))
+    alive = draw(hnp.arrays(bool, n))
+    held = draw(hnp.arrays(bool, n)) & ~alive & np.isfinite(logp)
+    return logp, ll, alive, held
+
+
+@FAST
+@given(one_replica_tick(), st.sampled_from([0.0, 1e-3, 0.05]),
+       st.sampled_from([0.0, 0.01, 0.2]))
+def test_posterior_update_floats_equals_the_numpy_update(tick, floor, s):
+    """Reference: :func:`posterior_update` (numpy, log domain) on the same tick, to 1e-12."""
+    logp, ll, alive, held = tick
+    ref = pt.posterior_update(logp, ll, floor=floor, switch_probability=s, alive=alive,
+                              held=held)
+    got = pt.posterior_update_floats(logp.tolist(), ll.tolist(), floor=floor,
+                                     switch_probability=s, alive=alive.tolist(),
+                                     held=held.tolist())
+    np.testing.assert_array_equal(np.isneginf(got), np.isneginf(ref))
+    np.testing.assert_allclose(np.exp(got), np.exp(ref), rtol=1e-12, atol=1e-15)
+
+
+@FAST
+@given(one_replica_tick(), st.integers(min_value=0, max_value=2**31 - 1))
+def test_fuse_floats_equals_the_numpy_fusion(tick, seed):
+    """Reference: :func:`normalize_log` over alive, :func:`fuse_control` and
+    :func:`fuse_estimate` (numpy), then ½(P + Pᵀ), to 1e-12."""
+    logp, _, alive, _ = tick
+    rng = np.random.default_rng(seed)
+    n = len(logp)
+    u, x = rng.normal(size=n) * 50, rng.normal(size=(n, 3)) * 10
+    A = rng.normal(size=(n, 3, 3))
+    P = A @ np.swapaxes(A, 1, 2)
+    p_ref = np.exp(pt.normalize_log(logp, alive))
+    p_ref = np.where(np.isnan(p_ref), 0.0, p_ref)
+    xf, Pf = pt.fuse_estimate(p_ref, x, P)
+    p, u_f, x_f, P_f = pt.fuse_floats(logp.tolist(), alive.tolist(), u.tolist(), x.tolist(),
+                                      P.tolist())
+    np.testing.assert_allclose(p, p_ref, rtol=1e-12, atol=1e-15)
+    if np.any(alive & np.isfinite(logp)):
+        scale = max(1.0, np.abs(u).max())
+        assert math.isclose(u_f, float(pt.fuse_control(p_ref, u)), rel_tol=1e-12,
+                            abs_tol=1e-12 * scale)
+        np.testing.assert_allclose(x_f, xf, rtol=1e-12, atol=1e-12 * np.abs(x).max())
+        np.testing.assert_allclose(P_f, 0.5 * (Pf + Pf.T), rtol=1e-12,
+                                   atol=1e-12 * np.abs(P).max())
