@@ -1,7 +1,7 @@
 """What a flood of foreign liveliness tokens costs a zenoh session, by its liveliness interest
 and by the topology (the loop's peer mesh, or clients of a router).
 
-    .venv/bin/python bench/bench_tokens.py                  # 20 000 tokens (~3-5 min here)
+    .venv/bin/python bench/bench_tokens.py                  # 20 000 tokens (10-20 min here)
     .venv/bin/python bench/bench_tokens.py --tokens 5000
 
 One mesh per topology, on a free loopback port: the hub (a peer listening on the endpoint, as
@@ -10,8 +10,14 @@ subscriber, ``alive/worker/*``, one subscriber per id of sim1's bank (``alive/wo
 ``j4``, fusion's since it watches its bank's ids only), ``alive/**`` — each a peer that
 connects to the hub and listens for gossip (the loop's processes), or a zenoh client of the
 router; in the security profile the hub is ``observer`` and every peer ``fusion-a``
-(certificates of a fresh CA in a temporary directory). An outside session (a peer of the mesh,
-as tests/attacks.py's attacker) then declares ``--tokens`` tokens ``alive/worker/f<i>``; every
+(certificates of a fresh CA in a temporary directory). ``pac run``'s topology as it is:
+"explicit links" — the hub a router with gossip off, one peer per interest linked to it as
+the loop's processes are, a client watching ``alive/**`` (an observer), the attacker a client
+of the hub; "dialled directly" — a listening peer (the plant's or a replica's port) that the
+attacker dials as a peer; each also with ``, ACL``: that hub or listener refusing tokens
+outside the run's keys (:func:`token_acl`). An outside session (a peer of the mesh, as
+tests/attacks.py's attacker once was; a client or a dialling peer in those topologies) then
+declares ``--tokens`` tokens ``alive/worker/f<i>``; every
 process's VmRSS (/proc) is sampled every 0.2 s until ``--settle`` s after the last one, and
 each process counts the liveliness events its callbacks got. Prints one markdown table row per
 process: its baseline and peak RSS, the growth, the events. Every process is ended by its pid
@@ -21,6 +27,7 @@ process: its baseline and peak RSS, the growth, the events. Every process is end
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -50,12 +57,50 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
+#: zenoh's access-control message kinds but tokens (pac.bus.security.ACL_MESSAGES)
+NOT_TOKENS = tuple(m for m in security.ACL_MESSAGES if m != "liveliness_token")
+
+
+def token_acl(allowed: tuple[str, ...]) -> str:
+    """An ``access_control`` section for any neighbour (a subject with no property matches
+    every one): every message kind on every key, liveliness tokens only on ``allowed``
+    (default deny; zenoh lets a deny rule win over an allow, so "all tokens but these" needs
+    the default)."""
+    rules = [{"id": "all-but-tokens", "permission": "allow", "flows": ["ingress", "egress"],
+              "messages": list(NOT_TOKENS), "key_exprs": ["**"]},
+             {"id": "tokens-out", "permission": "allow", "flows": ["egress"],
+              "messages": ["liveliness_token"], "key_exprs": ["**"]},
+             {"id": "run-tokens-in", "permission": "allow", "flows": ["ingress"],
+              "messages": ["liveliness_token"], "key_exprs": list(allowed)}]
+    return json.dumps({"enabled": True, "default_permission": "deny", "rules": rules,
+                       "subjects": [{"id": "anyone"}],
+                       "policies": [{"id": "anyone", "subjects": ["anyone"],
+                                     "rules": [r["id"] for r in rules]}]})
+
+
+#: the run's own tokens of sim1's loop: what the ACL variants admit
+RUN_TOKENS = (wire.alive_key(V, wire.ROLE_PLANT, "plant"),
+              *(wire.alive_key(V, wire.ROLE_WORKER, w) for w in BANK),
+              *(wire.alive_key(V, wire.ROLE_FUSION, f) for f in ("a", "b")))
+
+
 def session_config(kind: str, endpoint: str) -> BusConfig:
     """``hub`` (a listening peer), ``router``, ``peer`` (connects, listens for gossip) or
     ``client``; ``secure-hub`` and ``secure-peer``: the hub as ``observer`` and a peer as
     ``fusion-a`` in the security profile, with the certificates of ``$PAC_BENCH_CERTS``."""
+    acl = (("access_control", token_acl(RUN_TOKENS)),) if kind.endswith("+acl") else ()
+    kind = kind.removesuffix("+acl")
     if kind == "router":
-        return BusConfig(mode="router", listen=(endpoint,))
+        return BusConfig(mode="router", listen=(endpoint,), overrides=acl)
+    if kind == "hub-router":  # pac run's hub: a router on explicit links, gossip off
+        return BusConfig(mode="router", listen=(endpoint,), gossip_scouting=False,
+                         overrides=acl)
+    if kind == "link-peer":  # a process of pac run's loop: a peer dialling the hub
+        return BusConfig(connect=(endpoint,), gossip_scouting=False)
+    if kind == "listener":  # the plant or a replica: a peer on a port of its own
+        return BusConfig(listen=(endpoint,), gossip_scouting=False, overrides=acl)
+    if kind == "dialler":  # an outsider dialling the plant's or a replica's port
+        return BusConfig(connect=(endpoint,), gossip_scouting=False)
     if kind == "client":
         return BusConfig(mode="client", connect=(endpoint,))
     if kind.startswith("secure-"):
@@ -82,7 +127,18 @@ def child(kind: str, endpoint: str, interest: str) -> int:
     return 0
 
 
-TOPOLOGIES = ("peer mesh", "router", "secure, others' keys", "secure, own key")
+TOPOLOGIES = ("peer mesh", "router", "secure, others' keys", "secure, own key",
+              "explicit links", "explicit links, ACL", "dialled directly",
+              "dialled directly, ACL")
+#: topology: (the hub's kind, [(a member's kind, its interest)], the attacker's kind)
+EXPLICIT = {
+    "explicit links": ("hub-router", [*(("link-peer", i) for i in INTERESTS),
+                                      ("client", "alive/**")], "client"),
+    "explicit links, ACL": ("hub-router+acl", [*(("link-peer", i) for i in INTERESTS),
+                                               ("client", "alive/**")], "client"),
+    "dialled directly": ("listener", [], "dialler"),
+    "dialled directly, ACL": ("listener+acl", [], "dialler"),
+}
 
 
 def measure(topology: str, n: int, settle: float) -> list[list[str]]:
@@ -91,9 +147,14 @@ def measure(topology: str, n: int, settle: float) -> list[list[str]]:
     ``alive/monitor/observer``."""
     secure = topology.startswith("secure")
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_tcp_port()}"
-    hub, member = {"router": ("router", "client")}.get(
-        topology, ("secure-hub", "secure-peer") if secure else ("hub", "peer"))
-    specs = [(hub, "none"), *((member, i) for i in INTERESTS)]
+    if topology in EXPLICIT:
+        hub, members, attacker_kind = EXPLICIT[topology]
+        specs = [(hub, "alive/**" if hub.startswith("listener") else "none"), *members]
+    else:
+        hub, member = {"router": ("router", "client")}.get(
+            topology, ("secure-hub", "secure-peer") if secure else ("hub", "peer"))
+        specs = [(hub, "none"), *((member, i) for i in INTERESTS)]
+        attacker_kind = "outside"
     procs: list[tuple[str, str, subprocess.Popen[str]]] = []
     rows: list[list[str]] = []
     try:
@@ -104,7 +165,8 @@ def measure(topology: str, n: int, settle: float) -> list[list[str]]:
             assert p.stdout is not None
             if p.stdout.readline().strip() != "ready":
                 raise RuntimeError(f"{kind} ({interest}) did not start")
-        outside = peer_config(endpoint, listen=False)
+        outside = (session_config(attacker_kind, endpoint) if attacker_kind != "outside"
+                   else peer_config(endpoint, listen=False))
         if secure:
             outside = security.secure(outside, os.environ["PAC_BENCH_CERTS"], security.OBSERVER)
         with ZenohBus(outside) as attacker:
