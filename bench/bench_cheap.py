@@ -50,32 +50,52 @@ def case_main(ticks: int) -> int:
 
 
 def micro_main(n: int) -> int:
-    """CPU per call of the worker's ``HypothesisFilter.step`` (sim1, j2, ticks 0..n−1), best of
-    5, as one JSON line."""
+    """CPU per call, best of 5, as one JSON line: the worker's ``HypothesisFilter.step``
+    (sim1, j2, ticks 0..n−1) and a replica's ``FusionCore.fuse`` of sim1's four workers'
+    reports (their filters' own, ticks 0..n−1, every token up)."""
     import time
 
+    from pac import wire
     from pac.core import scenario
     from pac.core.bank import hypothesis_sequences
+    from pac.fusion.core import FusionCore
     from pac.workers.hypothesis import HypothesisFilter
 
     sc = scenario.load("sim1")
-    seq = hypothesis_sequences(sc)[1]
+    seqs = hypothesis_sequences(sc)
     best = float("inf")
     for _ in range(5):
-        f = HypothesisFilter(sc, sc.hypotheses[1], seq)
+        f = HypothesisFilter(sc, sc.hypotheses[1], seqs[1])
         t0 = time.process_time()
         for k in range(n):
             f.step(k, 0.3 + 0.01 * k, 0.5, 10.0)
         best = min(best, (time.process_time() - t0) / n)
-    print(json.dumps({"step": best}))
+
+    def report(f: HypothesisFilter, k: int) -> wire.WorkerReport:
+        o = f.step(k, 0.3 + 0.01 * k, 0.5, 10.0)
+        return wire.WorkerReport(run="r", epoch=1, k=k, wid=f.hypothesis.id, theta=f.theta,
+                                 loglik=o.loglik, u=o.u, x=o.x, P=o.P)
+
+    filters = [HypothesisFilter(sc, h, s) for h, s in zip(sc.hypotheses, seqs, strict=True)]
+    ticks = [{f.hypothesis.id: report(f, k) for f in filters} for k in range(n)]
+    ids = set(sc.hypothesis_ids)
+    fuse = float("inf")
+    for _ in range(5):
+        core = FusionCore(sc, "a", "r")
+        t0 = time.process_time()
+        for k, reports in enumerate(ticks):
+            core.fuse(k, reports, present=ids)
+        fuse = min(fuse, (time.process_time() - t0) / n)
+    print(json.dumps({"step": best, "fuse": fuse}))
     return 0
 
 
-def run_micro(tree: Path, n: int) -> float:
+def run_micro(tree: Path, n: int) -> dict[str, float]:
     env = {**os.environ, "PYTHONPATH": f"{tree}{os.pathsep}{HERE}"}
     out = subprocess.run([sys.executable, str(Path(__file__)), "--_micro", str(n)], env=env,
                          capture_output=True, text=True, timeout=600, check=True)
-    return float(json.loads(out.stdout.strip().splitlines()[-1])["step"])
+    got: dict[str, float] = json.loads(out.stdout.strip().splitlines()[-1])
+    return got
 
 
 def run_case(tree: Path, ticks: int, env_extra: dict[str, str]) -> dict[str, object]:
@@ -129,13 +149,15 @@ def main(argv: list[str] | None = None) -> int:
         rate = statistics.median(float(r["rate"]) for r in runs[name])  # type: ignore[arg-type]
         load = statistics.median(float(r["load1"]) for r in runs[name])  # type: ignore[arg-type]
         print(f"| {name} | {rate:.0f} | {' | '.join(cells)} | {load:.1f} |")
-    steps: dict[str, list[float]] = {"before": [], "after": []}
+    micro: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
     for _ in range(args.rounds):
         for name, tree in (("before", args.before), ("after", TREE)):
-            steps[name].append(run_micro(tree, 3000))
-    print("\nThe worker's filter step (`HypothesisFilter.step`, sim1's j2, 3000 ticks), CPU per "
-          f"call, best of {args.rounds} × 5: before {min(steps['before']) * 1e6:.1f} µs, after "
-          f"{min(steps['after']) * 1e6:.1f} µs")
+            micro[name].append(run_micro(tree, 3000))
+    for what, label in (("step", "The worker's filter step (`HypothesisFilter.step`, sim1's j2"),
+                        ("fuse", "A replica's fusion (`FusionCore.fuse`, sim1's 4 reports")):
+        before, after = (min(m[what] for m in micro[v]) for v in ("before", "after"))
+        print(f"\n{label}, 3000 ticks), CPU per call, best of {args.rounds} × 5: before "
+              f"{before * 1e6:.1f} µs, after {after * 1e6:.1f} µs")
     return 0
 
 
