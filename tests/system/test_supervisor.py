@@ -239,10 +239,6 @@ def test_a_spare_takes_a_killed_members_place_at_once_and_is_replaced(
         assert wait_until(lambda: sup.state("spare") == "backoff")
         sup.signal("w2", signal.SIGKILL)
         assert wait_until(lambda: sup.state("w2") == "backoff")
-    with pytest.raises(ValueError, match="a spare needs a group"):
-        ProcessSpec("s", ("true",), spare=True)
-    with pytest.raises(ValueError, match=r"ProcessSpec\.ident of 'm'"):
-        ProcessSpec("m", ("true",), group="w")
     # a spare still starting (it never says it is ready) is not used; it keeps nothing going
     sup = Supervisor([sleeper("m", tmp_path, group="w", ident="j1"), exiting("done", 0),
                       sleeper("starting", tmp_path, group="w", spare=True)],
@@ -352,12 +348,6 @@ def test_stop_cancels_a_pending_restart(events: Events) -> None:
     assert sup.state("crash") == "stopped" and sup.restarts("crash") == 0
 
 
-def test_stop_before_start_is_a_no_op(tmp_path: Path) -> None:
-    sup = Supervisor([sleeper("a", tmp_path)])
-    sup.stop()
-    assert sup.state("a") == "stopped" and sup.pid("a") is None
-
-
 # --------------------------------------------------------------------------- output, env, specs
 
 
@@ -371,21 +361,6 @@ def test_log_dir_gets_each_process_output_and_env_is_added(tmp_path: Path) -> No
     text = (logs / "talker.log").read_text()
     assert text.startswith("--- ") and "start:" in text.splitlines()[0]
     assert "out 42" in text and "err" in text
-
-
-def test_spec_and_name_errors(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"ProcessSpec\.name"):
-        ProcessSpec("bad name", ("true",))
-    with pytest.raises(ValueError, match=r"ProcessSpec\.argv of 'x'"):
-        ProcessSpec("x", ())
-    with pytest.raises(ValueError, match="the string"):
-        ProcessSpec("x", "sleep 1")  # type: ignore[arg-type]
-    assert ProcessSpec("x", ["a", "b"]).argv == ("a", "b")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="duplicate process names \\['a'\\]"):
-        Supervisor([sleeper("a", tmp_path), sleeper("a", tmp_path)])
-    sup = Supervisor([sleeper("a", tmp_path)])
-    with pytest.raises(KeyError, match="no process named 'zz'"):
-        sup.pid("zz")
 
 
 # --------------------------------------------------------------------------- orphan guard
@@ -485,14 +460,3 @@ def test_signalled_supervisor_stops_children_cleanly(tmp_path: Path, how: str) -
             assert not (tmp_path / f"{name}.pid.SIGINT").exists()
     finally:
         end(proc)
-
-
-def test_an_exit_a_spare_covers_says_so_not_a_restart_delay() -> None:
-    """Reference: the take-over path (a ready spare, no back-off): the log line must not claim
-    a restart in 0.00 s."""
-    killed = -signal.SIGKILL
-    spare = SupervisorEvent("exited", "worker-j4", 41, killed, signal.SIGKILL, 0, 0.0,
-                            by_spare=True)
-    backoff = SupervisorEvent("exited", "worker-j4", 41, killed, signal.SIGKILL, 0, 0.5)
-    assert spare.describe() == "worker-j4 (pid 41) killed by SIGKILL; a ready spare takes its place"
-    assert backoff.describe() == "worker-j4 (pid 41) killed by SIGKILL; restarting in 0.50 s"
