@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 from msgspec.structs import replace
 
@@ -29,11 +30,11 @@ CTRL_A = wire.fusion_control_key(V, "a")
 Sample = tuple[str, bytes]
 
 
-def measurement(k: int, u_applied: float = 0.0, *, run: str = RUN, z: float | None = None
-                ) -> bytes:
-    """Measurement k (z = 0.5 k unless given; psi_cmd 10°)."""
-    return wire.Measurement(run=run, epoch=EPOCH, k=k, t=0.1 * k, z=0.5 * k if z is None else z,
-                            u_applied=u_applied, psi_cmd=10.0).encode()
+def measurement(k: int, u_applied: float = 0.0, *, run: str = RUN, epoch: int = EPOCH,
+                z: float | None = None, psi_cmd: float = 10.0) -> bytes:
+    """Measurement k (z = 0.5 k unless given; psi_cmd 10° unless given)."""
+    return wire.Measurement(run=run, epoch=epoch, k=k, t=0.1 * k, z=0.5 * k if z is None else z,
+                            u_applied=u_applied, psi_cmd=psi_cmd).encode()
 
 
 def truth(k: int, *, run: str = RUN) -> bytes:
@@ -42,11 +43,21 @@ def truth(k: int, *, run: str = RUN) -> bytes:
                       theta={"J": 2560.0, "C": 150.0}).encode()
 
 
-def report(k: int, wid: str, *, run: str = RUN) -> bytes:
-    """Worker ``wid``'s report of tick k, its J from THETA (2560 for any other id)."""
-    return wire.WorkerReport(run=run, epoch=EPOCH, k=k, wid=wid,
-                             theta={"J": THETA.get(wid, 2560.0), "C": 150.0}, loglik=-1.0,
-                             u=0.1 * k, x=(0.0, 0.0, 0.0), P=EYE).encode()
+def worker_report(k: int, wid: str, *, run: str = RUN, epoch: int = EPOCH,
+                  theta: Mapping[str, float] | None = None, loglik: float = -1.0,
+                  u: float | None = None) -> wire.WorkerReport:
+    """Worker ``wid``'s report of tick k: θ from THETA unless given (J 2560 for any other id,
+    C 150), u = 0.1 k unless given, x̂ = 0, P = I."""
+    return wire.WorkerReport(run=run, epoch=epoch, k=k, wid=wid,
+                             theta=dict(theta) if theta is not None
+                             else {"J": THETA.get(wid, 2560.0), "C": 150.0},
+                             loglik=loglik, u=0.1 * k if u is None else u, x=(0.0, 0.0, 0.0),
+                             P=EYE)
+
+
+def report(k: int, wid: str, **fields: Any) -> bytes:
+    """:func:`worker_report`, encoded."""
+    return worker_report(k, wid, **fields).encode()
 
 
 def posterior_at(k: int) -> dict[str, float]:
@@ -61,9 +72,11 @@ def u_of(k: int) -> float:
     return 0.25 + 0.01 * k
 
 
-def control(k: int, u: float, *, fid: str = "a", run: str = RUN, fallback: bool = False,
-            missing: tuple[str, ...] = (), posterior: Mapping[str, float] | None = None,
-            x: tuple[float, float, float] | None = None) -> bytes:
+def fusion_control(k: int, u: float, *, fid: str = "a", run: str = RUN, epoch: int = EPOCH,
+                   fallback: bool = False, missing: tuple[str, ...] = (),
+                   posterior: Mapping[str, float] | None = None,
+                   x: tuple[float, float, float] | None = None,
+                   rejected: int = 0) -> wire.FusionControl:
     """Replica ``fid``'s control of tick k: by default posterior_at(k) over the workers not
     ``missing`` (renormalized where some are) and x̂ = (0.5 k, 0, 0); alive is the
     posterior's ids."""
@@ -72,9 +85,15 @@ def control(k: int, u: float, *, fid: str = "a", run: str = RUN, fallback: bool 
         if missing:
             kept = {w: p for w, p in posterior.items() if w not in missing}
             posterior = {w: p / sum(kept.values()) for w, p in kept.items()}
-    return wire.FusionControl(run=run, epoch=EPOCH, k=k, fid=fid, u=u, posterior=dict(posterior),
+    return wire.FusionControl(run=run, epoch=epoch, k=k, fid=fid, u=u,
+                              posterior=dict(posterior),
                               x=(0.5 * k, 0.0, 0.0) if x is None else x, alive=tuple(posterior),
-                              missing=missing, fallback=fallback, rejected=0).encode()
+                              missing=missing, fallback=fallback, rejected=rejected)
+
+
+def control(k: int, u: float, **fields: Any) -> bytes:
+    """:func:`fusion_control`, encoded."""
+    return fusion_control(k, u, **fields).encode()
 
 
 def loop(S: int, *, run: str = RUN, skip_control: frozenset[int] = frozenset(),
@@ -112,13 +131,20 @@ MOVED_BANK = wire.Bank(run=RUN, epoch=EPOCH, k=MOVE.k + 1, fid="a", slots=MOVED,
                        streak=0, added=1, move=MOVE)
 
 
+
+def bank(k: int, slots: tuple[wire.BankSlot, ...], move: wire.BankMove | None = None, *,
+         fid: str = "a", run: str = RUN) -> Sample:
+    """Replica ``fid``'s Bank of tick k on its key: ``slots``, and ``move`` if the bank moved."""
+    return wire.fusion_bank_key(V, fid), wire.Bank(
+        run=run, epoch=EPOCH, k=k, fid=fid, slots=slots, leader=-1, streak=0,
+        added=0 if move is None else 1, move=move).encode()
+
+
 def moving_loop(S: int, *, newcomer_reports: bool = False) -> Iterator[Sample]:
     """:func:`loop` with a moving bank: replica a's Bank from tick 0; at tick MOVE.k both
     replicas publish the move's Bank; from tick MOVE.k + 1 the controls name m1 where they
     named j1, and (``newcomer_reports``) m1 reports in j1's place."""
-    yield wire.fusion_bank_key(V, "a"), wire.Bank(run=RUN, epoch=EPOCH, k=0, fid="a",
-                                                  slots=SLOTS, leader=-1, streak=0,
-                                                  added=0).encode()
+    yield bank(0, SLOTS)
     for key, payload in loop(S):
         if key == CTRL_A:
             c = wire.decode_fusion_control(payload)

@@ -15,6 +15,7 @@ import functools
 from pathlib import Path
 from typing import Any
 
+import messages
 import numpy as np
 import pytest
 
@@ -218,9 +219,8 @@ def test_follower_over_the_bus_acts_on_the_replicas_move_and_on_no_forgery(
         hub.subscribe(wire.fusion_controls_expr(), follower.on_control)
 
         def control(fid: str, k: int) -> None:
-            replica.publish(wire.fusion_control_key("auv0", fid), wire.FusionControl(
-                run=RUN, epoch=1, k=k, fid=fid, u=0.0, posterior=post[k], x=(0.0, 0.0, 0.0),
-                alive=tuple(post[k]), missing=(), fallback=False, rejected=0).encode())
+            replica.publish(wire.fusion_control_key("auv0", fid), messages.control(
+                k, 0.0, fid=fid, run=RUN, posterior=post[k], x=(0.0, 0.0, 0.0)))
 
         def bank(key_fid: str, fid: str, mv: moving.Move) -> bytes:
             ids = [s.id for s in sc.hypotheses]  # the slots: not what the follower reads
@@ -273,9 +273,7 @@ def test_the_plants_record_leaves_out_a_control_over_a_bank_it_did_not_verify(
     rec = TrajectoryRecorder(sc, tmp_path / "record.msgpack")
     for k in range(3):
         p = post[k] if k != 1 else {"m9": 1.0}
-        c = wire.FusionControl(run=RUN, epoch=1, k=k, fid="a", u=0.0, posterior=p,
-                               x=(0.0, 0.0, 0.0), alive=tuple(p), missing=(), fallback=False,
-                               rejected=0)
+        c = messages.fusion_control(k, 0.0, run=RUN, posterior=p, x=(0.0, 0.0, 0.0))
         rec.add(k, 0.1 * k, 0.0, 0.0, np.zeros(3), 2560.0, c, 0.0, None, 0.0)
     rec.close(np.zeros(3))
     arrays = read_record(tmp_path / "record.msgpack").arrays

@@ -14,6 +14,7 @@ import os
 import re
 from pathlib import Path
 
+import messages
 import msgpack
 import numpy as np
 import pytest
@@ -73,10 +74,9 @@ def test_private_files_are_0600_from_the_first_byte(tmp_path: Path) -> None:
 
 
 def fusion_control(k: int, post: dict[str, float]) -> wire.FusionControl:
-    return wire.FusionControl(run="r", epoch=1, k=k, fid="a", u=0.1 * k, posterior=post,
-                              x=(float(k), 0.5, 1.0 / 3.0), alive=tuple(post),
-                              missing=tuple(w for w in SC.hypothesis_ids if w not in post),
-                              fallback=False, rejected=k % 2)
+    return messages.fusion_control(
+        k, 0.1 * k, run="r", posterior=post, x=(float(k), 0.5, 1.0 / 3.0), rejected=k % 2,
+        missing=tuple(w for w in SC.hypothesis_ids if w not in post))
 
 
 def feed(rec: TrajectoryRecorder, n: int) -> None:

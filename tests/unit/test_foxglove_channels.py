@@ -34,6 +34,7 @@ from messages import (
     TRUTH,
     WIDS,
     V,
+    control,
     loop,
     moving_loop,
     posterior_at,
@@ -223,9 +224,8 @@ def test_a_second_control_of_a_tick_derives_nothing() -> None:
     """Replicas agree: the derived channels take the first control of a tick."""
     ch = LoopChannels(V)
     samples = list(loop(2))
-    outs = feed(ch, iter([*samples, (wire.fusion_control_key(V, "b"), wire.FusionControl(
-        run=RUN, epoch=1, k=1, fid="b", u=u_of(1), posterior=posterior_at(1), x=(0.5, 0.0, 0.0),
-        alive=WIDS, missing=(), fallback=False, rejected=0).encode())]))
+    outs = feed(ch, iter([*samples, (wire.fusion_control_key(V, "b"),
+                                     control(1, u_of(1), fid="b"))]))
     assert [o.spec.topic for o in outs[-1:]] == [wire.fusion_control_key(V, "b")]
     assert len(on(outs, "/pac/posterior")) == 2
 
@@ -294,13 +294,11 @@ def test_following_the_latest_run() -> None:
     ch = LoopChannels(V)
     first = feed(ch, loop(3, run="r1"))
     assert ch.take_new_runs() == ["r1"]
-    straggler = ch.on_sample(1, CTRL_A, wire.FusionControl(
-        run="r1", epoch=1, k=9, fid="a", u=0.0, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0),
-        alive=("j1",), missing=(), fallback=False, rejected=0).encode())
+    straggler = ch.on_sample(1, CTRL_A, control(9, 0.0, run="r1", posterior={"j1": 1.0},
+                                                x=(0.0, 0.0, 0.0)))
     second = feed(ch, loop(2, run="r2"), t0_ns=2 * 10**18)
-    old = ch.on_sample(3, CTRL_A, wire.FusionControl(
-        run="r1", epoch=1, k=10, fid="a", u=0.0, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0),
-        alive=("j1",), missing=(), fallback=False, rejected=0).encode())
+    old = ch.on_sample(3, CTRL_A, control(10, 0.0, run="r1", posterior={"j1": 1.0},
+                                          x=(0.0, 0.0, 0.0)))
     assert ch.take_new_runs() == ["r2"]
     assert len(on(first, "/pac/posterior")) == 3 and len(on(straggler, "/pac/posterior")) == 1
     assert [d["run"] for d in on(second, "/pac/u")] == ["r2", "r2"]

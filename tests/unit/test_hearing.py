@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable
 
+import messages
 import pytest
 from split_bus import SplitBus  # tests/split_bus.py
 
@@ -178,11 +179,9 @@ TIMEOUT = 30.0  # bound on every wait [s]
 
 def control(k: int, with_j1: bool) -> bytes:
     """Replica a's control of tick k: j1 fused, or the fallback without it."""
-    return wire.FusionControl(run=RUN, epoch=EPOCH, k=k, fid="a", u=0.0,
-                              posterior={"j1": 1.0} if with_j1 else {}, x=(0.0, 0.0, 0.0),
-                              alive=("j1",) if with_j1 else (),
-                              missing=() if with_j1 else ("j1",),
-                              fallback=not with_j1, rejected=0).encode()
+    return messages.control(k, 0.0, run=RUN, epoch=EPOCH,
+                            posterior={"j1": 1.0} if with_j1 else {}, x=(0.0, 0.0, 0.0),
+                            missing=() if with_j1 else ("j1",), fallback=not with_j1)
 
 
 def test_an_unheard_worker_reopens_its_session_and_is_heard_again() -> None:
@@ -317,8 +316,7 @@ def test_a_reopened_session_takes_the_loop_s_ticks_it_missed_without_evidence() 
     net = MemoryNetwork()
 
     def measurement(k: int) -> bytes:
-        return wire.Measurement(run=RUN, epoch=EPOCH, k=k, t=k * SC.dt, z=0.0,
-                                u_applied=0.1 * k, psi_cmd=0.0).encode()
+        return messages.measurement(k, 0.1 * k, run=RUN, epoch=EPOCH, z=0.0, psi_cmd=0.0)
 
     with net.bus() as first, net.bus() as second:
         stale = worker_service.Worker(WorkerConfig(LoopRef(SC, RUN), "j1"), first)

@@ -12,7 +12,20 @@ import io
 from collections.abc import Iterator
 
 import pytest
-from messages import CTRL_A, MEAS, RUN, WIDS, V, control, measurement
+from messages import (
+    CTRL_A,
+    MEAS,
+    MOVE,
+    MOVED,
+    RUN,
+    SLOTS,
+    WIDS,
+    V,
+    bank,
+    control,
+    measurement,
+    report,
+)
 from rich.console import Console
 
 from pac import wire
@@ -188,19 +201,7 @@ def test_the_observer_times_liveliness_events_as_received() -> None:
 
 # -- a moving bank (docs/protocol.md §6.9) ---------------------------------------------------
 
-J0, C0 = 2560.0, 150.0
-SLOTS = tuple(wire.BankSlot(id=w, J=J0 * (i + 1), C=C0) for i, w in enumerate(WIDS))
-MOVE = wire.BankMove(k=2, kind="extend", index=0, added=wire.BankSlot(id="m1", J=15360.0, C=C0),
-                     retired=SLOTS[0])
-MOVED = (MOVE.added, *SLOTS[1:])
-
-
-def bank(k: int, slots: tuple[wire.BankSlot, ...], move: wire.BankMove | None = None,
-         fid: str = "a", run: str = RUN) -> tuple[str, bytes]:
-    return wire.fusion_bank_key(V, fid), wire.Bank(
-        run=run, epoch=1,
-            k=k, fid=fid, slots=slots, leader=-1, streak=0, added=0 if move is None else 1,
-        move=move).encode()
+C0 = 150.0
 
 
 def moving_loop(S: int = 6) -> Iterator[tuple[str, bytes]]:
@@ -212,9 +213,8 @@ def moving_loop(S: int = 6) -> Iterator[tuple[str, bytes]]:
         yield MEAS, measurement(k, applied)
         ids = tuple(s.id for s in (SLOTS if k <= MOVE.k else MOVED))
         if k >= MOVE.k + 1:
-            yield wire.worker_report_key(V, "m1"), wire.WorkerReport(
-                run=RUN, epoch=1, k=k, wid="m1", theta={"J": 15360.0, "C": C0}, loglik=-1.0, u=0.1,
-                x=(0.0, 0.0, 0.0), P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0))).encode()
+            yield wire.worker_report_key(V, "m1"), report(k, "m1", theta={"J": 15360.0, "C": C0},
+                                                          u=0.1)
         yield CTRL_A, control(k, 0.1, posterior=dict.fromkeys(ids, 1.0 / len(ids)))
         applied = 0.1
         if k == MOVE.k:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
+import messages
 import numpy as np
 import pytest
 from conftest import ExactWorkers, memory_fusion
@@ -81,9 +82,9 @@ def make_plant(sc: Scenario, fids: tuple[str, ...]) -> tuple[Plant, Loop]:
 
 
 def control(k: int, fid: str, u: float, epoch: int) -> bytes:
-    return wire.FusionControl(run=RUN, epoch=epoch, k=k, fid=fid, u=u, posterior={"j1": 1.0},
-                              x=(0.0, 0.0, 0.0), alive=("j1",), missing=(),
-                              fallback=False, rejected=0).encode()
+    """Replica ``fid``'s control of tick k, j1 alone, under the plant start ``epoch``."""
+    return messages.control(k, u, fid=fid, run=RUN, epoch=epoch, posterior={"j1": 1.0},
+                            x=(0.0, 0.0, 0.0))
 
 
 def tick(plant: Plant, loop: Loop, sends: list[tuple[str, float]],

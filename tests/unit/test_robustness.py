@@ -15,6 +15,7 @@ import math
 import threading
 from pathlib import Path
 
+import messages
 import msgspec
 import numpy as np
 import pytest
@@ -50,9 +51,9 @@ def sc() -> Scenario:
     return scenario.load("sim1", 20.0)
 
 
-def measurement(k: int, psi: float = 0.0, z: float = 0.0) -> bytes:
-    return wire.Measurement(run=RUN, epoch=1,
-        k=k, t=0.1 * k, z=z, u_applied=0.0, psi_cmd=psi).encode()
+def measurement(k: int) -> bytes:
+    """Measurement k of a vehicle at rest: z = 0, ψ_cmd = 0."""
+    return messages.measurement(k, run=RUN, z=0.0, psi_cmd=0.0)
 
 
 def raw(**fields: object) -> bytes:
@@ -515,9 +516,10 @@ def make_plant(sc: Scenario, **cfg: object) -> Plant:
 
 
 def control_sample(k: int, fid: str, u: float, key_fid: str | None = None) -> BusSample:
-    c = wire.FusionControl(run=RUN, epoch=1, k=k, fid=fid, u=u, posterior={"j1": 1.0},
-                           x=(0.0, 0.0, 0.0), alive=("j1",), missing=(), fallback=False, rejected=0)
-    return BusSample(wire.fusion_control_key(V, key_fid or fid), c.encode())
+    """Replica ``fid``'s control of tick k (j1 alone), on ``key_fid``'s key (its own by
+    default)."""
+    return BusSample(wire.fusion_control_key(V, key_fid or fid), messages.control(
+        k, u, fid=fid, run=RUN, posterior={"j1": 1.0}, x=(0.0, 0.0, 0.0)))
 
 
 def test_the_plant_admits_controls_of_the_run_replicas_and_counts_conflicts(

@@ -9,6 +9,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 
+import messages
 import pytest
 
 from pac import wire
@@ -49,8 +50,8 @@ def test_a_reopened_session_without_a_plant_takes_the_run_as_over(
 
 
 def measurement(k: int) -> bytes:
-    return wire.Measurement(run=RUN, epoch=EPOCH, k=k, t=k * SC.dt, z=0.1 * k,
-                            u_applied=0.0, psi_cmd=0.0).encode()
+    """Measurement k: z = 0.1 k, ψ_cmd = 0."""
+    return messages.measurement(k, run=RUN, epoch=EPOCH, z=0.1 * k, psi_cmd=0.0)
 
 
 def service_mains(net: MemoryNetwork) -> dict[str, Callable[[threading.Event], int]]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import messages
 import numpy as np
 import pytest
 
@@ -23,10 +24,9 @@ SC = scenario.load("sim1")
 
 def fusion_control(k: int, post: dict[str, float], *, fallback: bool = False
                    ) -> wire.FusionControl:
-    return wire.FusionControl(run="r", epoch=1, k=k, fid="a", u=0.1 * k, posterior=post,
-                              x=(float(k), 0.5, 0.0), alive=tuple(post),
-                              missing=tuple(w for w in SC.hypothesis_ids if w not in post),
-                              fallback=fallback, rejected=0)
+    return messages.fusion_control(
+        k, 0.1 * k, run="r", posterior=post, x=(float(k), 0.5, 0.0), fallback=fallback,
+        missing=tuple(w for w in SC.hypothesis_ids if w not in post))
 
 
 def test_recorder_a_missed_tick_is_nan_with_the_held_control(tmp_path: Path) -> None:

@@ -35,6 +35,7 @@ from messages import (
     TRUTH,
     WIDS,
     V,
+    bank,
     control,
     loop,
     measurement,
@@ -103,9 +104,7 @@ def test_forged_bank_slots_cost_the_view_bounded_memory() -> None:
     feed(view, moving_loop(4))
     for n in range(100):
         slots = tuple(wire.BankSlot(id=f"x{n}_{i}", J=1.0 + i, C=150.0) for i in range(256))
-        view.on_sample(wire.fusion_bank_key(V, "a"), wire.Bank(
-            run=RUN, epoch=1, k=10 + n, fid="a", slots=slots, leader=-1, streak=0,
-            added=0).encode(), now=200.0 + n)
+        view.on_sample(*bank(10 + n, slots), now=200.0 + n)
     assert len(view.hypotheses) <= telemetry.HYPOTHESES_KEPT
     assert {s.id for s in slots} <= set(view.hypotheses)
     assert view.bank_ids() == [s.id for s in slots]
