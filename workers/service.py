@@ -64,11 +64,13 @@ REOPEN = -1
 REPLICAS_WAIT_S = 1.0
 
 
-Theta = tuple[float, float]  # (J, C)
+#: A hypothesis outside the grid as ``--theta J=…,C=…`` names it: (J, C). The wire's θ is
+#: :data:`pac.wire.codec.Theta`, a mapping of parameter names.
+JC = tuple[float, float]
 _THETA_RE = re.compile(r"\s*J\s*=\s*([^,\s]+)\s*[,\s]\s*C\s*=\s*([^,\s]+)\s*")
 
 
-def parse_theta(text: str) -> Theta:
+def parse_theta(text: str) -> JC:
     """``J=7680,C=150`` (or ``J=7680 C=150``) as (J, C); ValueError unless both are finite
     and > 0."""
     m = _THETA_RE.fullmatch(text)
@@ -84,12 +86,12 @@ def parse_theta(text: str) -> Theta:
     return J, C
 
 
-def theta_text(theta: Theta, sep: str = ",") -> str:
+def theta_text(theta: JC, sep: str = ",") -> str:
     """``J=…,C=…`` that :func:`parse_theta` reads back exactly (``repr`` of the floats)."""
     return f"J={theta[0]!r}{sep}C={theta[1]!r}"
 
 
-def spare_line(wid: str, theta: Theta | None = None, join_tick: int | None = None,
+def spare_line(wid: str, theta: JC | None = None, join_tick: int | None = None,
                slot: int | None = None) -> str:
     """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0 k=122`` for a
     hypothesis outside the scenario's grid (a moving bank's newcomer, joining at tick 122);
@@ -99,7 +101,7 @@ def spare_line(wid: str, theta: Theta | None = None, join_tick: int | None = Non
     return " ".join(parts + ([] if slot is None else [f"s={slot}"]))
 
 
-def parse_spare_line(line: str) -> tuple[str, Theta | None, int | None, int | None]:
+def parse_spare_line(line: str) -> tuple[str, JC | None, int | None, int | None]:
     """The id, θ, join tick and slot (each but the id if given) of a spare's stdin line;
     ValueError if malformed."""
     wid, *rest = line.split()
@@ -125,7 +127,7 @@ def parse_join_tick(text: str) -> int:
     return k
 
 
-def own_hypothesis(sc: Scenario, wid: str, theta: Theta | None) -> Hypothesis:
+def own_hypothesis(sc: Scenario, wid: str, theta: JC | None) -> Hypothesis:
     """The hypothesis a worker runs: ``theta`` under ``wid``, else the scenario's ``wid``;
     ValueError for an id outside the scenario's bank without a θ."""
     if theta is not None:
@@ -147,7 +149,7 @@ class WorkerConfig:
     loop: LoopRef
     wid: str | None  # the hypothesis; None: a spare (spare_main), never in the security profile
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
-    theta: Theta | None = None  # (J, C) of a hypothesis outside the grid (a newcomer)
+    theta: JC | None = None  # (J, C) of a hypothesis outside the grid (a newcomer)
     #: a newcomer's first tick (the move's k + 1), told by its supervisor: its tick clock
     #: starts there, so z(join_tick) is filtered at once (docs/protocol.md §6.9)
     join_tick: int | None = None

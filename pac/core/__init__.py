@@ -6,3 +6,9 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 """A float64 numpy array: every vector, matrix and time series of the maths."""
+
+IntArray = NDArray[np.int64]
+"""An int64 numpy array: indices and counts (a moving bank's slots, its newcomers' numbers)."""
+
+BoolArray = NDArray[np.bool_]
+"""A boolean numpy array: masks (the hypotheses alive at a tick)."""

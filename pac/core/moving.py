@@ -37,11 +37,8 @@ from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import Array
-
-IntArray = NDArray[np.int64]
+from pac.core import Array, IntArray
 
 #: Ids of the hypotheses a moving bank adds: m1, m2, ... in the order they are added.
 ADDED_ID_PREFIX = "m"

@@ -11,11 +11,9 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import Array
+from pac.core import Array, BoolArray
 
-BoolArray = NDArray[np.bool_]
 _NEG_INF = -math.inf
 
 
