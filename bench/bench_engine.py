@@ -51,6 +51,7 @@ from pac.core import bank as bank_mod
 from pac.core import model
 from pac.core.scenario import Hypothesis, Scenario
 from pac.core.scenario import load as load_scenario
+from pac.engine import loops
 from pac.engine import simulate as sim_mod
 from pac.engine.result import Simulation
 
@@ -112,9 +113,9 @@ def hypothesis_grid(sc: Scenario, n: int) -> Scenario:
 
 
 def clear_engine_cache() -> None:
-    sim_mod.reference_bank.cache_clear()
-    sim_mod.step_maps.cache_clear()
-    sim_mod.tick_arrays.cache_clear()
+    loops.reference_bank.cache_clear()
+    loops.step_maps.cache_clear()
+    loops.tick_arrays.cache_clear()
 
 
 # --------------------------------------------------------------------------- 1. sim1
@@ -145,7 +146,7 @@ def measure_sim1(sc: Scenario, mc: int, n: int) -> tuple[Sim1, Simulation]:
     """Table 1, and the cold call's output (the baseline's reference)."""
     clear_engine_cache()
     t0 = time.perf_counter()
-    sim_mod.tick_arrays(sc)
+    loops.tick_arrays(sc)
     offline_s = time.perf_counter() - t0
     clear_engine_cache()
     t0 = time.perf_counter()
@@ -162,7 +163,7 @@ def measure_sim1(sc: Scenario, mc: int, n: int) -> tuple[Sim1, Simulation]:
                compare=call_times(three_loops, n),
                warm_cpu=min(call_times(adaptive, n, time.process_time)),
                compare_cpu=min(call_times(three_loops, n, time.process_time)),
-               noise_s=min(call_times(lambda: sim_mod.draw_noise(sc, 0, mc), n)))
+               noise_s=min(call_times(lambda: loops.draw_noise(sc, 0, mc), n)))
     eng_cmp = sim_mod.simulate(sc, mc=mc, seed=0, compare=True)
     assert np.array_equal(eng_cmp["u"], eng["u"]), "compare=True changed the adaptive loop"
     return out, eng
@@ -278,7 +279,7 @@ def baseline(sc: Scenario, mdl: BaselineModels, seed: int, runs: range) -> dict[
     R = np.array([[sc.R]])
     P0 = np.array(sc.P0)
     x0_hat = np.asarray(sc.x0_hat, dtype=float)[:, None]
-    x_ref = sim_mod.command_reference(sc)
+    x_ref = loops.command_reference(sc)
     Phi_true, G_true = mdl.Phi[i_des], mdl.G[i_des][..., 0]
     floor = sc.floor
     n_runs = len(runs)
@@ -290,7 +291,7 @@ def baseline(sc: Scenario, mdl: BaselineModels, seed: int, runs: range) -> dict[
         "x_true": np.empty((n_runs, S, 3)),
     }
     for r, m in enumerate(runs):
-        noise = sim_mod.draw_noise(sc, seed, range(m, m + 1))
+        noise = loops.draw_noise(sc, seed, range(m, m + 1))
         w, v = noise.w[0], noise.v[0]
         filters = []
         for i in range(F):
@@ -494,7 +495,7 @@ def profile_sim1(sc: Scenario, mc: int, repeats: int, top: int = 10) -> Profile:
         rows.append({"func": where, "ncalls": nc, "tottime": tt, "cumtime": ct})
     rows.sort(key=lambda r: r["tottime"], reverse=True)
 
-    M = sim_mod.tick_arrays(sc).step
+    M = loops.tick_arrays(sc).step
     F = M.shape[1]
     r = np.ones((F, M.shape[3], mc))
     o = np.empty((F, M.shape[2], mc))

@@ -41,13 +41,13 @@ from pac.core.scenario import Scenario
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec, Supervisor
 from pac.engine import outputs
-from pac.engine.result import Simulation
-from pac.engine.simulate import (
+from pac.engine.loops import (
     command_reference,
     desired_control,
     lq_cost,
     reference_bank,
 )
+from pac.engine.result import Simulation
 from pac.engine.summary import summarize
 from pac.fusion import command as fusion_command
 from pac.fusion.service import FusionConfig, deadline_error

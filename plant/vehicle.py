@@ -1,7 +1,7 @@
 """The simulated vehicle: the true dynamics of the scenario's model, tick by tick.
 
 It draws exactly the noise of run ``run_index`` of ``pac simulate`` with the same seed
-(``pac.engine.simulate.draw_noise``), so a fault-free lockstep run reproduces the in-process engine.
+(``pac.engine.loops.draw_noise``), so a fault-free lockstep run reproduces the in-process engine.
 Past the scenario's end (a launched plant keeps going) it continues with the last segment's
 model, fresh noise from a generator derived from the same seed, and the last command.
 With the scenario's actuator limit ``u_max`` it applies clip(u, −u_max, u_max)
@@ -19,7 +19,7 @@ import numpy as np
 
 from pac.core import Array, bank, family, kalman, model
 from pac.core.scenario import Scenario
-from pac.engine.simulate import draw_noise, psd_sqrt
+from pac.engine.loops import draw_noise, psd_sqrt
 
 
 class Vehicle:

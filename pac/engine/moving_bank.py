@@ -9,7 +9,7 @@ computed once per θ into a :class:`ThetaLibrary` and shared by every run that u
 tick of the whole experiment:
 
 * plant (the linear model, or the ``[plant] truth`` ODE) and measurement as in
-  :mod:`pac.engine.simulate`;
+  :mod:`pac.engine.loops`;
 * every slot's filter step gathered from the library: one matmul over (N, M);
 * eq. (7) likelihoods, eq. (6) with the floor (the fixed engine's partition functions),
   x̂ = Σ p_i x̂_i and the fused control u (eq. 5);
@@ -31,17 +31,14 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from pac.core import Array, family, model, moving, partition
 from pac.core import bank as bank_mod
 from pac.core.scenario import Scenario
+from pac.engine import loops as fixed
 from pac.engine import outputs
-from pac.engine import simulate as fixed
 from pac.engine.result import Simulation
 from pac.engine.summary import summarize
-
-IntArray = NDArray[np.int64]
 
 
 @dataclass

@@ -88,7 +88,7 @@ def model_arrays(sc: Scenario, fb: FilterBank) -> dict[str, Array]:
     """The model block of ``runs.npz``, with which anyone can re-verify the posterior from z
     and u: each hypothesis's Φ_i, G_i (eq. 3; the first tick's: a hypothesis's model does not
     change), Qd, R, Hm, x0_hat, P0, the floor and the LQ gains L_i(k) (H, S, 3). ``fb`` is
-    the scenario's reference bank (:func:`pac.engine.simulate.reference_bank`), whose first H
+    the scenario's reference bank (:func:`pac.engine.loops.reference_bank`), whose first H
     filters are the hypotheses."""
     H = len(sc.hypotheses)
     return {

@@ -199,7 +199,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
       ``summary["bank"]["moves"]`` every recorded move (docs/outputs.md);
     * ``summary["segments"]``: :func:`pac.engine.outputs.segments` of the truth's J and, where
       the scenario's J is the truth's, the scenario's C (a ``Truth`` carries J alone);
-    * ``u_desired``: :func:`pac.engine.simulate.desired_control` when the scenario is known (the
+    * ``u_desired``: :func:`pac.engine.loops.desired_control` when the scenario is known (the
       argument, else the recording's ``scenario.toml``) and the recording starts at tick 0
       with no gap; zeros otherwise (``summary["u_desired_known"]`` says which).
 
@@ -334,7 +334,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
 def _add_model(arrays: dict[str, Array], sc: scenario_mod.Scenario, k0: int,
                missing_ticks: list[int], notes: list[str]) -> bool:
     """Add u_desired and the model arrays of §6 when the recording fits the scenario."""
-    from pac.engine import simulate
+    from pac.engine import loops
 
     S = arrays["t"].shape[0]
     if k0 != 0 or missing_ticks:
@@ -353,6 +353,6 @@ def _add_model(arrays: dict[str, Array], sc: scenario_mod.Scenario, k0: int,
         notes.append("u_desired unknown: the heading command differs from the scenario's "
                      "schedule (operator commands)")
         return False
-    arrays["u_desired"] = simulate.desired_control(sc_s, arrays["z"], arrays["u"])
-    arrays.update(outputs.model_arrays(sc_s, simulate.reference_bank(sc_s)))
+    arrays["u_desired"] = loops.desired_control(sc_s, arrays["z"], arrays["u"])
+    arrays.update(outputs.model_arrays(sc_s, loops.reference_bank(sc_s)))
     return True

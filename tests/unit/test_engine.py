@@ -7,7 +7,7 @@ References:
     ZOH by
     scipy.linalg.expm of the block matrix, a textbook Kalman filter per filter with its own
     P recursion (standard form (I − KH)P⁻), a textbook backward Riccati, Bayes in log space
-    with the floor, and the known_J filter that knows J(t), all fed by simulate.draw_noise.
+    with the floor, and the known_J filter that knows J(t), all fed by loops.draw_noise.
     With the scenario's actuator limit u_max it applies min(max(u, −u_max), u_max) to the
     control of the loop (plant, filters' next prediction and cost) and to u_desired.
 (c) the paper's §IV claims as quantified in docs/architecture.md §5 (Simulation I: mean posterior
@@ -29,7 +29,8 @@ from scipy.linalg import expm
 
 from pac.core import model
 from pac.engine import outputs
-from pac.engine.simulate import command_reference, draw_noise, lq_cost, simulate
+from pac.engine.loops import command_reference, draw_noise, lq_cost
+from pac.engine.simulate import simulate
 
 # ---------------------------------------------------------------- the reference loop
 

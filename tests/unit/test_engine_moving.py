@@ -26,7 +26,8 @@ from conftest import assert_valid_summary
 
 from pac.core import bank, kalman, lqg, model, moving, partition, scenario
 from pac.engine import outputs
-from pac.engine.simulate import command_reference, draw_noise, lq_cost, simulate
+from pac.engine.loops import command_reference, draw_noise, lq_cost
+from pac.engine.simulate import simulate
 
 KEYS = ("z", "u", "u_desired", "x_hat", "posterior", "x_true", "bank_J", "bank_C")
 

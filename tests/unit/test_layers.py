@@ -112,13 +112,8 @@ def test_imports_point_down(module: str) -> None:
     assert bad == [], f"{module}:\n  " + "\n  ".join(bad)
 
 
-def test_no_import_cycles_at_module_level() -> None:
-    """Module-level imports between pac's modules form no cycle (an import inside a function,
-    done only when it runs, is allowed to point sideways within a layer)."""
-    graph: dict[str, set[str]] = {}
-    for module, path in MODULES.items():
-        graph[module] = {t for t, _, top in _imports(module, path) if top and t in MODULES
-                         and t != module and not module.startswith(t + ".")}
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """An import cycle of ``graph`` (module -> the modules it imports), or None."""
     state: dict[str, int] = {}
     stack: list[str] = []
 
@@ -135,9 +130,38 @@ def test_no_import_cycles_at_module_level() -> None:
         return None
 
     for m in sorted(graph):
-        if m not in state:
-            cycle = visit(m)
-            assert cycle is None, "import cycle: " + " -> ".join(cycle)
+        if m not in state and (cycle := visit(m)):
+            return cycle
+    return None
+
+
+#: The imports inside functions that still close a cycle, each with why it is not broken yet.
+#: A new cycle fails the test; so does an entry whose import is gone (delete the entry).
+CYCLE_EXCEPTIONS: dict[tuple[str, str], str] = {
+    ("pac.core.scenario", "pac.core.family"):
+        "scenario.from_dict hands a file of another model to family.from_dict, which reads its "
+        "tables with scenario's field readers: the reading of scenario files belongs in one "
+        "module above both",
+}
+
+
+@pytest.mark.parametrize("where", ["module level", "anywhere"])
+def test_no_import_cycles(where: str) -> None:
+    """pac's modules import one another in no cycle: neither by their module-level imports
+    (a cycle there fails at import time or depends on the order) nor counting the imports
+    inside functions (done only when they run: a cycle there is two modules that need each
+    other, one job split in two), but for CYCLE_EXCEPTIONS."""
+    graph: dict[str, set[str]] = {}
+    for module, path in MODULES.items():
+        graph[module] = {t for t, _, top in _imports(module, path)
+                         if (top or where == "anywhere") and t in MODULES
+                         and t != module and not module.startswith(t + ".")}
+    if where == "anywhere":
+        for a, b in CYCLE_EXCEPTIONS:
+            assert b in graph[a], f"{a} no longer imports {b}: delete its CYCLE_EXCEPTIONS entry"
+            graph[a].discard(b)
+    cycle = _cycle(graph)
+    assert cycle is None, f"import cycle ({where}): " + " -> ".join(cycle or [])
 
 
 def test_the_installed_package_is_pac_alone() -> None:

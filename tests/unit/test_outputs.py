@@ -26,7 +26,7 @@ from scipy.linalg import expm
 from pac import wire
 from pac.core import scenario
 from pac.engine import outputs
-from pac.engine.simulate import reference_bank
+from pac.engine.loops import reference_bank
 from pac.observe import recording
 
 nan = math.nan

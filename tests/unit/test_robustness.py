@@ -272,7 +272,7 @@ def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenari
     """The worker's own filter (pac.workers.hypothesis) on the engine's noise follows the offline
     bank: every report plausible over the whole scenario, a hand-off included; lies are not."""
     from pac.core.bank import hypothesis_sequences
-    from pac.engine.simulate import draw_noise
+    from pac.engine.loops import draw_noise
 
     check = ReportCheck(sc)
     i = 1

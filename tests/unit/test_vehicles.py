@@ -16,7 +16,8 @@ import pytest
 from conftest import assert_valid_summary
 
 from pac.core import family, linear_model, model, scenario, vehicles
-from pac.engine.simulate import draw_noise, simulate
+from pac.engine.loops import draw_noise
+from pac.engine.simulate import simulate
 
 PLANT = {"T": 0.3, "gain": 7680.0}
 THETA = {"J": 2560.0, "C": 150.0}
