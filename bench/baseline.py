@@ -1,8 +1,10 @@
 """A benchmark's baseline: the same code at an earlier commit, never a pasted copy.
 
 ``checkout(rev)`` adds a detached git worktree of ``rev`` in a temporary directory and removes
-it afterwards. ``side(tree, ...)`` runs ``bench/side.py`` (the measuring half of a bench) in a
-fresh interpreter with ``tree`` first on ``sys.path``, so that ``import pac`` is that tree's
+it afterwards; ``module(file, name)`` loads one self-contained module of such a tree (a file
+that imports nothing of ``pac``) under another name, beside this process's own ``pac``.
+``side(tree, ...)`` runs ``bench/side.py`` (the measuring half of a bench) in a fresh
+interpreter with ``tree`` first on ``sys.path``, so that ``import pac`` is that tree's
 package, and returns what it printed (JSON). A bench runs the same side for the baseline's tree
 and for the working tree (``report.ROOT``), alternating, so that both see the same load and
 neither shares a process with the other's modules.
@@ -18,7 +20,9 @@ import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
+from importlib import util
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import report
@@ -68,3 +72,15 @@ def side(tree: Path, *args: str) -> Any:
         raise RuntimeError(f"bench/side.py {' '.join(args)} in {tree} failed "
                            f"(exit {out.returncode}):\n{out.stderr}")
     return json.loads(out.stdout)
+
+
+def module(file: Path, name: str) -> ModuleType:
+    """The module in ``file`` (of a baseline's tree; it must import nothing of ``pac``, which
+    is this process's own) loaded as ``name``."""
+    spec = util.spec_from_file_location(name, file)
+    if spec is None or spec.loader is None:
+        raise RuntimeError(f"{file}: not a Python module")
+    mod = util.module_from_spec(spec)
+    sys.modules[name] = mod  # its dataclasses and generics look their module up by name
+    spec.loader.exec_module(mod)
+    return mod

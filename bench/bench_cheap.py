@@ -1,13 +1,13 @@
 """CPU per tick per process of the lockstep loop, two source trees interleaved.
 
-    .venv/bin/python bench/bench_cheap.py --before DIR [--rounds 3] [--ticks 600]
+    .venv/bin/python bench/bench_cheap.py --baseline REV [--rounds 3] [--ticks 600]
 
-``DIR`` holds the sources to compare against (``git archive <rev> | tar -x -C DIR``). Each
-round runs the default loop (sim1's bank of 4, two fusion replicas, lockstep,
-``bench_loop.run_loop``) once per variant, in turn, so that the machine's load falls on every
-variant alike:
+``REV`` is the commit to compare against (default ``main``), checked out in a temporary
+worktree (``baseline.checkout``). Each round runs the default loop (sim1's bank of 4, two
+fusion replicas, lockstep, ``bench_loop.run_loop``) once per variant, in turn, so that the
+machine's load falls on every variant alike:
 
-- ``before``: the loop of ``DIR``;
+- ``before``: the loop of ``REV``;
 - ``after``: this tree, zenoh's own runtimes (``ZENOH_RUNTIME=()``, as ``pac run`` launches);
 - ``after, one zenoh runtime``: this tree with :data:`ONE_RUNTIME` (every zenoh runtime handed
   over to one worker thread; measured, not adopted: docs/protocol.md §10).
@@ -29,6 +29,8 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+import baseline  # bench/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 #: zenoh's runtimes (RON, the ``ZENOH_RUNTIME`` environment variable) all on one thread
@@ -112,7 +114,8 @@ def run_case(tree: Path, ticks: int, env_extra: dict[str, str]) -> dict[str, obj
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--before", type=Path, help="the sources to compare against")
+    ap.add_argument("--baseline", default="main", metavar="REV",
+                    help="the commit to compare against (default: %(default)s)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--ticks", type=int, default=600)
     ap.add_argument("--_case", type=int, default=None, help=argparse.SUPPRESS)
@@ -122,18 +125,23 @@ def main(argv: list[str] | None = None) -> int:
         return case_main(args._case)
     if args._micro is not None:
         return micro_main(args._micro)
-    if args.before is None:
-        ap.error("--before DIR is required")
-    variants = [("before", args.before, {"ZENOH_RUNTIME": "()"}),
+    with baseline.checkout(args.baseline) as before:
+        return compare(before, args.rounds, args.ticks)
+
+
+def compare(before: Path, rounds: int, ticks: int) -> int:
+    """The table of the three variants over ``rounds`` rounds of ``ticks`` ticks, ``before``
+    the baseline's tree; then the filter step of both trees."""
+    variants = [("before", before, {"ZENOH_RUNTIME": "()"}),
                 ("after", TREE, {"ZENOH_RUNTIME": "()"}),
                 ("after, one zenoh runtime", TREE, {"ZENOH_RUNTIME": ONE_RUNTIME})]
     runs: dict[str, list[dict[str, object]]] = {name: [] for name, _, _ in variants}
-    for i in range(args.rounds):
+    for i in range(rounds):
         for name, tree, env in variants:
-            r = run_case(tree, args.ticks, env)
+            r = run_case(tree, ticks, env)
             runs[name].append(r)
             print(f"round {i + 1} {name}: {json.dumps(r)}", file=sys.stderr, flush=True)
-    print(f"CPU per tick per process, median of {args.rounds} rounds of {args.ticks} lockstep "
+    print(f"CPU per tick per process, median of {rounds} rounds of {ticks} lockstep "
           "ticks (sim1, 4 workers, 2 fusion replicas); main thread / zenoh's threads / "
           "other Python threads\n")
     print("| variant | ticks/s | plant | worker | fusion | load1 |")
@@ -150,14 +158,14 @@ def main(argv: list[str] | None = None) -> int:
         load = statistics.median(float(r["load1"]) for r in runs[name])  # type: ignore[arg-type]
         print(f"| {name} | {rate:.0f} | {' | '.join(cells)} | {load:.1f} |")
     micro: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
-    for _ in range(args.rounds):
-        for name, tree in (("before", args.before), ("after", TREE)):
+    for _ in range(rounds):
+        for name, tree in (("before", before), ("after", TREE)):
             micro[name].append(run_micro(tree, 3000))
     for what, label in (("step", "The worker's filter step (`HypothesisFilter.step`, sim1's j2"),
                         ("fuse", "A replica's fusion (`FusionCore.fuse`, sim1's 4 reports")):
-        before, after = (min(m[what] for m in micro[v]) for v in ("before", "after"))
-        print(f"\n{label}, 3000 ticks), CPU per call, best of {args.rounds} × 5: before "
-              f"{before * 1e6:.1f} µs, after {after * 1e6:.1f} µs")
+        best_before, best_after = (min(m[what] for m in micro[v]) for v in ("before", "after"))
+        print(f"\n{label}, 3000 ticks), CPU per call, best of {rounds} × 5: before "
+              f"{best_before * 1e6:.1f} µs, after {best_after * 1e6:.1f} µs")
     return 0
 
 

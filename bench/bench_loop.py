@@ -11,8 +11,9 @@ processes).
    main thread ("zenoh"; no timed receive, so no service can use it), ``pac.bus``
    ``subscribe_queue`` (zenoh-python's callback thread -> ``EventQueue`` on a
    ``queue.SimpleQueue`` -> main thread: what every service uses), the path before it
-   ("before": the same thread -> a ``threading.Condition`` queue), and a non-indirect callback
-   on zenoh's network thread into the same ``EventQueue`` ("direct").
+   ("before": the same thread -> the ``EventQueue`` of :data:`CONDITION_QUEUE_REV`, a deque
+   under a ``threading.Condition``, checked out by ``baseline.checkout``), and a non-indirect
+   callback on zenoh's network thread into the same ``EventQueue`` ("direct").
 2. The loop in lockstep for 4, 8, 16, 32 workers (1 fusion replica; 2 for 4 workers): tick
    rate from the plant record's ``published_monotonic`` (startup excluded), the plant's
    measurement->control latency, missed ticks, and the CPU each process spent per tick
@@ -33,7 +34,6 @@ echo process here), every zenoh session is closed, and every port comes from
 from __future__ import annotations
 
 import argparse
-import collections
 import contextlib
 import cProfile
 import dataclasses
@@ -55,9 +55,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import baseline  # bench/ is on sys.path when run as a script
 import msgspec
 import numpy as np
-import report  # bench/ is on sys.path when run as a script
+import report
 from report import ms, us
 
 import pac.bus
@@ -127,40 +128,28 @@ def probe_payload() -> bytes:
 # --------------------------------------------------------------------------- 1. round trip
 
 
-class _ConditionQueue:
-    """The baseline: how ``pac.bus.EventQueue`` handed samples over before (a deque under a
-    ``threading.Condition``), kept here only to be measured against."""
-
-    def __init__(self) -> None:
-        self._items: collections.deque[bytes] = collections.deque()
-        self._cond = threading.Condition()
-
-    def put(self, item: bytes) -> None:
-        with self._cond:
-            self._items.append(item)
-            self._cond.notify()
-
-    def get(self, timeout: float) -> bytes | None:
-        end = time.monotonic() + timeout
-        with self._cond:
-            while not self._items:
-                remaining = end - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
-            return self._items.popleft()
+#: The commit whose ``pac/bus.py`` (a module that imports nothing of ``pac``) handed samples
+#: over in a deque under a ``threading.Condition``: the parent of 83fa6d0, which put
+#: ``EventQueue`` on ``queue.SimpleQueue``. The "before" receive path uses its ``EventQueue``.
+CONDITION_QUEUE_REV = baseline.DEFAULT_REV
 
 
-def _subscribe(bus: ZenohBus, key: str, mode: str) -> tuple[Callable[[float], bytes | None],
-                                                           Callable[[], None]]:
-    """A receive function ``get(timeout) -> payload | None`` and a close function."""
+def condition_queue(bus_file: Path) -> Any:
+    """An ``EventQueue`` of the baseline's ``pac/bus.py`` at ``bus_file``."""
+    return baseline.module(bus_file, "pac_bus_before").EventQueue(4096)
+
+
+def _subscribe(bus: ZenohBus, key: str, mode: str, before: Path
+               ) -> tuple[Callable[[float], bytes | None], Callable[[], None]]:
+    """A receive function ``get(timeout) -> payload | None`` and a close function; ``before``
+    is the baseline's ``pac/bus.py`` (the "before" path's queue)."""
     import zenoh
 
     if mode == "bus":
         q = bus.subscribe_queue(key, maxsize=4096)
         return (lambda t: (s.payload if (s := q.get(t)) is not None else None)), q.close
     if mode == "before":  # the receive path before: zenoh's indirect thread, a Condition queue
-        cq = _ConditionQueue()
+        cq = condition_queue(before)
         sub = bus.session.declare_subscriber(key, zenoh.handlers.Callback(
             lambda s: cq.put(s.payload.to_bytes())))
         return cq.get, sub.undeclare
@@ -180,11 +169,11 @@ def _subscribe(bus: ZenohBus, key: str, mode: str) -> tuple[Callable[[float], by
     return get, fifo.undeclare
 
 
-def echo_main(mode: str, port: int) -> int:
+def echo_main(mode: str, port: int, before: Path) -> int:
     """The echo side (a child process): send every ping back, then report CPU per echo."""
     bus = ZenohBus(loopback_config(port, listen=False))
     try:
-        get, close = _subscribe(bus, PING_KEY, mode)
+        get, close = _subscribe(bus, PING_KEY, mode, before)
         bus.declare_token(ECHO_TOKEN)
         n, c0 = 0, cpu_self()
         while True:
@@ -216,14 +205,16 @@ class RoundTrip:
     cpu_echo: float
 
 
-def round_trip(mode: str, n: int, warmup: int = 200) -> RoundTrip:
+def round_trip(mode: str, n: int, before: Path, warmup: int = 200) -> RoundTrip:
+    """Round trips through the receive path ``mode`` on both sides (``before``: the baseline's
+    ``pac/bus.py``)."""
     port = free_tcp_port()
     bus = ZenohBus(loopback_config(port, listen=True))
     proc: subprocess.Popen[str] | None = None
     stalled = threading.Event()  # set: the watchdog stops
     try:
-        get, close = _subscribe(bus, PONG_KEY, mode)
-        proc = subprocess.Popen([sys.executable, __file__, "--_echo", mode, str(port)],
+        get, close = _subscribe(bus, PONG_KEY, mode, before)
+        proc = subprocess.Popen([sys.executable, __file__, "--_echo", mode, str(port), str(before)],
                                 stdout=subprocess.PIPE, text=True)
         end = time.monotonic() + 30
         while not bus.alive_keys(ECHO_TOKEN, timeout=0.5):
@@ -1053,7 +1044,7 @@ def render_section(r: Results) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--_echo"]:
-        return echo_main(argv[1], int(argv[2]))
+        return echo_main(argv[1], int(argv[2]), Path(argv[3]))
     if argv[:1] == ["--_profile"]:
         return profile_main(argv[1], argv[2:])
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -1073,7 +1064,9 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tempfile.mkdtemp(prefix="bench_loop_work_"))
 
     waited = wait_quiet(cfg.quiet_wait)
-    rtts = [round_trip(mode, cfg.round_trips) for mode in ("zenoh", "before", "direct", "bus")]
+    with baseline.checkout(CONDITION_QUEUE_REV) as tree:
+        rtts = [round_trip(mode, cfg.round_trips, tree / "pac" / "bus.py")
+                for mode in ("zenoh", "before", "direct", "bus")]
     rtt = next(r for r in rtts if r.mode == "zenoh").p50
     print(f"\n1. zenoh round trip on loopback, {cfg.round_trips} round trips, "
           f"{len(probe_payload())}-byte msgpack payload\n" + table_rtt(rtts))
