@@ -715,6 +715,7 @@ LINGER_PROBE = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # a fresh process and zenoh links, 2-3 s: in `make test`, not `test-fast`
 @pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="the guard reads /proc/self/fd")
 def test_linger_guard_clears_zenohs_so_linger_only_when_configured() -> None:
     """In a fresh process (the guard is process-wide, and this one has run ZenohBus with it):

@@ -13,10 +13,10 @@ import importlib.resources
 import subprocess
 import sys
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
-import pandas as pd
 import pytest
 
 import pac
@@ -25,6 +25,16 @@ from pac.core import scenario
 from pac.engine import frames, outputs
 from pac.engine import simulate as engine
 from pac.engine.result import Simulation
+
+
+@pytest.fixture(scope="module")
+def pd() -> ModuleType:
+    """pandas, imported by the tests that read tables back (every xdist worker imports every
+    test module; pandas costs about half a second)."""
+    import pandas
+
+    return pandas
+
 
 MC, DURATION, SEED = 3, 5.0, 4
 
@@ -207,7 +217,7 @@ def test_load_a_pac_simulate_directory(reference: Simulation, tmp_path: Path,
 
 
 def test_load_a_directory_shaped_like_pac_run(distributed_like: Simulation,
-                                              tmp_path: Path) -> None:
+                                              tmp_path: Path, pd: ModuleType) -> None:
     outputs.write(tmp_path, distributed_like.arrays, distributed_like.summary)
     back = pac.load(tmp_path)
     assert_same_run(back, distributed_like)
@@ -232,7 +242,7 @@ def run_dir(distributed_like: Simulation, tmp_path: Path) -> Path:
 
 
 def test_export_csv_reads_back_equal(run_dir: Path, distributed_like: Simulation,
-                                     capsys: pytest.CaptureFixture[str]) -> None:
+                                     capsys: pytest.CaptureFixture[str], pd: ModuleType) -> None:
     assert main(["export", str(run_dir)]) == 0
     printed = capsys.readouterr().out.splitlines()
     assert printed[0].startswith(f"{run_dir / 'posterior.csv'}: {50 * 4} rows x 8 columns")
@@ -244,8 +254,8 @@ def test_export_csv_reads_back_equal(run_dir: Path, distributed_like: Simulation
 
 
 def test_export_parquet_reads_back_equal(run_dir: Path, distributed_like: Simulation,
-                                         tmp_path: Path,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
+                                         tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                         pd: ModuleType) -> None:
     out = tmp_path / "tables" / "new"
     assert main(["export", str(run_dir), "--format", "parquet", "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["posterior.parquet", "ticks.parquet"]

@@ -1,8 +1,9 @@
 """`pac` itself: `--version`, bare `pac`, the help's two sections (the commands a user runs,
 the role commands a launcher starts), and help text on every option of every command.
 
-The console script runs as a real subprocess (the venv's ``pac``): its exit code and output
-are the contract. The option walk builds the real parser in-process.
+Bare `pac` and `pac --help` run as the real console script (the venv's ``pac``): its exit
+code and output are the contract. The rest calls :func:`pac.cli.main.main` in-process, the
+function the script runs, and walks the real parser.
 """
 
 from __future__ import annotations
@@ -41,31 +42,36 @@ def section(text: str, title: str) -> list[str]:
     return names
 
 
-def test_version_is_the_installed_distributions() -> None:
-    proc = run_pac("--version")
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == f"pac {metadata.version('pac')}"
+def test_version_is_the_installed_distributions(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"pac {metadata.version('pac')}"
 
 
 def test_bare_pac_prints_the_help_and_exits_0() -> None:
     """As pip does: asking for nothing is not a usage error."""
     bare, helped = run_pac(), run_pac("--help")
-    assert bare.returncode == 0, bare.stderr
+    assert bare.returncode == 0 and helped.returncode == 0, bare.stderr + helped.stderr
     assert bare.stdout == helped.stdout and bare.stdout.startswith("usage: pac ")
-    assert bare.stderr == ""
+    assert "simulate" in bare.stdout and bare.stderr == ""
 
 
-def test_an_unknown_command_is_still_a_usage_error() -> None:
-    proc = run_pac("nosuch")
-    assert proc.returncode == 2
-    assert "invalid choice: 'nosuch'" in proc.stderr
+def test_an_unknown_command_is_still_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["nosuch"])
+    assert exc.value.code == 2
+    assert "invalid choice: 'nosuch'" in capsys.readouterr().err
 
 
-def test_help_groups_user_commands_apart_from_role_commands() -> None:
-    proc = run_pac("--help")
-    assert proc.returncode == 0, proc.stderr
-    users = section(proc.stdout, cli.USER)
-    roles = section(proc.stdout, cli.ROLE)
+def test_help_groups_user_commands_apart_from_role_commands(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    users = section(out, cli.USER)
+    roles = section(out, cli.ROLE)
     assert {"simulate", "figures", "demo", "run", "monitor", "record", "chaos", "launch",
             "certs"} <= set(users)
     assert set(roles) == {"plant", "worker", "fusion", "router"}

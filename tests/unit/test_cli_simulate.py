@@ -2,7 +2,8 @@
 `pac simulate` writing the output contract of docs/architecture.md §6.
 
 The console script is run as a real subprocess (the venv's ``pac``) where the exit code and
-stderr of the process are the contract; pac.cli.main is called in-process elsewhere.
+stderr of the process are the contract (a refusal, and the outputs written); pac.cli.main is
+called in-process elsewhere.
 """
 
 from __future__ import annotations
@@ -28,25 +29,15 @@ def test_pac_script_exists():
     assert PAC_SCRIPT.is_file(), f"{PAC_SCRIPT}: install the project into the venv (pip -e .)"
 
 
-def test_pac_help_exits_0():
-    proc = run_pac("--help")
-    assert proc.returncode == 0, proc.stderr
-    assert "simulate" in proc.stdout
-    assert proc.stdout.startswith("usage: pac")
-
-
-def test_pac_simulate_help_exits_0():
-    proc = run_pac("simulate", "--help")
-    assert proc.returncode == 0, proc.stderr
-    for flag in ("--mc", "--seed", "--out", "--duration", "--figures"):
-        assert flag in proc.stdout, flag
-
-
 def test_main_help_in_process(capsys):
+    """`pac simulate --help` (`pac --help` as the real script: test_cli_main.py)."""
     with pytest.raises(SystemExit) as exc:
         cli.main(["simulate", "--help"])
     assert exc.value.code == 0
-    assert "SCENARIO" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "SCENARIO" in out
+    for flag in ("--mc", "--seed", "--out", "--duration", "--figures"):
+        assert flag in out, flag
 
 
 def test_no_command_prints_the_help(capsys):

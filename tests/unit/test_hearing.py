@@ -184,6 +184,7 @@ def control(k: int, with_j1: bool) -> bytes:
                             missing=() if with_j1 else ("j1",), fallback=not with_j1)
 
 
+@pytest.mark.slow  # 3-4 s of the worker's real-time windows: in `make test`, not `test-fast`
 def test_an_unheard_worker_reopens_its_session_and_is_heard_again() -> None:
     """First its probe answers go nowhere while the plant's probes list it as unheard; then,
     on its second session, its reports from the 5th on go nowhere while the replica's controls

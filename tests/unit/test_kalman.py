@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy import stats
 
 from pac.core import kalman, model
 
@@ -136,6 +135,8 @@ def test_covariance_sequence_batched_over_filters():
 def test_innovation_loglik_equals_gaussian_logpdf(S):
     """ℓ = log N(ν; 0, S), reference scipy.stats.norm.logpdf(ν, 0, √S) (eq. 7 with its
     normalization)."""
+    from scipy import stats  # here: every xdist worker imports every test module
+
     nu = np.linspace(-5.0, 5.0, 41) * np.sqrt(S)
     got = kalman.innovation_loglik(nu, np.full_like(nu, S))
     np.testing.assert_allclose(got, stats.norm.logpdf(nu, 0.0, np.sqrt(S)), rtol=1e-13,

@@ -9,6 +9,7 @@ are read from the source with :mod:`ast` (every ``import``, at module level or i
 from __future__ import annotations
 
 import ast
+import functools
 import os
 from pathlib import Path
 
@@ -61,8 +62,10 @@ def _modules() -> dict[str, Path]:
     return out
 
 
+@functools.cache
 def _imports(module: str, path: Path) -> list[tuple[str, int, bool]]:
-    """(imported module, line, at module level) for every import in the file."""
+    """(imported module, line, at module level) for every import in the file, parsed once
+    per session (every test here reads the same files)."""
     tree = ast.parse(path.read_text(), filename=str(path))
     top = set(map(id, tree.body))
     found: list[tuple[str, int, bool]] = []

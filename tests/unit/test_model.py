@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy import signal
 
 from pac.core import model
 
@@ -48,6 +47,8 @@ def test_coefficients_match_paper_formulas(J, C):
 def test_transfer_function_equals_eq1(J, C):
     """(A, B, H) realizes G(s) = K1K2 / ((Ts + 1)(Js + C) s) of eq. (1): scipy.signal.ss2tf
     against the polynomial product (Ts + 1)(Js + C)s, both made monic."""
+    from scipy import signal  # here: every xdist worker imports every test module
+
     A, B = model.continuous_matrices(J, C, T, GAIN)
     num, den = signal.ss2tf(A, B[:, None], model.MEASUREMENT_MATRIX[None, :], np.zeros((1, 1)))
     den_ref = np.polymul(np.polymul([T, 1.0], [J, C]), [1.0, 0.0])  # T J s³ + (TC+J) s² + C s
@@ -63,6 +64,8 @@ def test_transfer_function_equals_eq1(J, C):
 @pytest.mark.parametrize("dt", [0.1, 0.05, 1.0])
 def test_zoh_matches_scipy_cont2discrete(J, C, dt):
     """Reference: scipy.signal.cont2discrete(method='zoh')."""
+    from scipy import signal  # here: every xdist worker imports every test module
+
     A, B = model.continuous_matrices(J, C, T, GAIN)
     Phi, G = model.discretize_zoh(A, B, dt)
     Ad, Bd, *_ = signal.cont2discrete(
