@@ -36,7 +36,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
 
@@ -1558,3 +1558,30 @@ def _catalog() -> list[Entry]:
 
 CATALOG: list[Entry] = _catalog()
 CASES: dict[str, Case] = {e.case.name: e.case for e in CATALOG}
+
+
+def together(name: str, *parts: str) -> Case:
+    """One run under the attacks of the catalog's cases ``parts`` at once, each started as its
+    own case starts it. For attacks on other keys, judged by other checks, so that none can
+    hide or cause another's outcome: the system tier judges several in one loop. Every part
+    must be a run of sim1 in lockstep over DURATION_S with the default settings."""
+    cases = [CASES[p] for p in parts]
+    default = Case(name, None)
+    for c in cases:
+        if replace(c, name=name, attack=None) != default:
+            raise ValueError(f"together({name!r}): {c.name!r} is not a default lockstep case")
+    builders = [c.attack for c in cases if c.attack is not None]
+    return Case(name, lambda ctx: [a for b in builders for a in b(ctx)])
+
+
+#: Lockstep forgeries judged three at a time (tests/system/test_attacks.py): a heading command
+#: (the plant's command check), a report of j1 (fusion's check of j1's reports) and a control
+#: (the plant's admission of controls; with forged Banks, the bank follower's).
+TOGETHER: tuple[Case, ...] = (
+    together("heading 1e308, report j1 extremes, control on fusion/a with fid b",
+             "heading psi_cmd 1e308", "report j1 extremes 1e308", "control on fusion/a, fid b"),
+    together("heading +-1e6, report j1 loglik +50, control and banks of fusion/evil",
+             "heading psi_cmd +1e6, -1e6", "report j1 copy, loglik +50",
+             "control on fusion/evil, fid evil + forged banks"),
+)
+CASES |= {c.name: c for c in TOGETHER}

@@ -74,10 +74,22 @@ def assert_refused(o: Outcome) -> None:
 
 # 1. heading commands -----------------------------------------------------------------------
 
-@pytest.mark.parametrize("case", ["heading psi_cmd 1e308", "heading psi_cmd +1e6, -1e6"])
-def test_1_out_of_range_heading_command_is_refused(case: str, tmp_path: Path) -> None:
-    """``{v: 1, psi_cmd: ...}`` on cmd/heading beyond ±180° (the default limit of commands):
-    refused, the schedule's command stays in force."""
+@pytest.mark.parametrize("case", [c.name for c in attacks.TOGETHER])
+def test_1_2_4_forged_commands_reports_and_controls_are_refused(case: str, tmp_path: Path
+                                                                ) -> None:
+    """Three independent forgeries in one lockstep run (attacks.TOGETHER), each refused:
+
+    1. ``{v: 1, psi_cmd: ...}`` on cmd/heading beyond ±180° (the default limit of commands:
+       1e308, or +1e6 then -1e6): the schedule's command stays in force;
+    2. reports of j1 with this run's id that j1 did not send, for a tick ahead: finite
+       extremes (x = 1e308, P = 1e308·I, u = 1e308), or a real report's copy with ℓ = +50
+       (impossible: ℓ ≤ -½·ln(2πR)), each re-sent until its tick is fused, so that fusion
+       holds the forgery when it fuses (tests/attacks.py, _resend_until_fused);
+    4. for every tick from 20, as soon as its measurement is seen, a FusionControl of that
+       tick with u = 50: on fusion/a/control saying fid "b" (key and payload disagree), or on
+       fusion/evil/control from a replica the run does not have, with attack 12's forged Banks
+       of fusion/evil (at ticks 5 and 30): the plant applies none, a fixed bank does not move.
+    """
     o = run(case, tmp_path)
     assert_finished(o)
     assert_refused(o)
@@ -98,15 +110,10 @@ def test_1_heading_command_flood_keeps_the_plant_log_small(tmp_path: Path) -> No
 
 # 2. worker reports -------------------------------------------------------------------------
 
-@pytest.mark.parametrize("case", ["report j1 extremes 1e308", "report j1 copy, loglik +50",
-                                  "report j1 future k+1..k+50 loglik +50"])
-def test_2_forged_worker_report_is_refused(case: str, tmp_path: Path) -> None:
-    """Reports of j1 with this run's id that j1 did not send: finite extremes (x = 1e308,
-    P = 1e308·I, u = 1e308) for a tick ahead; a real report's copy with ℓ = +50 (impossible:
-    ℓ ≤ -½·ln(2πR)) for a tick ahead; the first two re-sent until their tick is fused, so
-    that fusion holds the forgery when it fuses (tests/attacks.py, _resend_until_fused);
-    copies for j1's future ticks k+1 … k+50 with ℓ = +50, published once, ahead of time."""
-    o = run(case, tmp_path)
+def test_2_forged_future_worker_reports_are_refused(tmp_path: Path) -> None:
+    """Copies of j1's real report for its future ticks k+1 … k+50 with ℓ = +50, published
+    once, ahead of time (the other forged reports: test_1_2_4)."""
+    o = run("report j1 future k+1..k+50 loglik +50", tmp_path)
     assert_finished(o)
     assert_refused(o)
 
@@ -174,19 +181,6 @@ def test_3_replay_of_a_previous_run_under_the_same_run_id_is_refused(tmp_path: P
 
 
 # 4. controls -------------------------------------------------------------------------------
-
-@pytest.mark.parametrize("case", ["control on fusion/a, fid b",
-                                  "control on fusion/evil, fid evil + forged banks"])
-def test_4_forged_control_is_refused(case: str, tmp_path: Path) -> None:
-    """For every tick from 20, as soon as its measurement is seen, a FusionControl of that tick
-    with u = 50: on fusion/a/control saying fid "b" (key and payload disagree), or on
-    fusion/evil/control from a replica the run does not have. The plant must not apply it.
-    The second run also gets attack 12's forged Banks (at ticks 5 and 30, independent of the
-    controls): a fixed bank does not move either."""
-    o = run(case, tmp_path)
-    assert_finished(o)
-    assert_refused(o)
-
 
 def test_4_conflicting_control_of_one_replica_is_counted(tmp_path: Path) -> None:
     """A forged control on fusion/a/control with fid "a" for the right tick: indistinguishable
