@@ -70,6 +70,7 @@ def test_the_engine_integrates_the_nonlinear_truth():
     assert np.abs(u).max() > 10.0  # the saturation of the truth is reached
 
 
+@pytest.mark.slow  # 100 Monte Carlo runs, as the paper's claims: in `make test`
 def test_heading_nonlinear_claims():
     """heading-nonlinear.toml's header: over 100 runs the linear bank still identifies J0 and
     its cost stays within 5 % of the known-J linear controller's on the same vehicle."""
@@ -79,6 +80,7 @@ def test_heading_nonlinear_claims():
     assert s["cost"]["adaptive_over_known_J"] < 1.05
 
 
+@pytest.mark.slow  # 100 Monte Carlo runs, as the paper's claims: in `make test`
 def test_remus_depth_claims():
     """remus-depth.toml's header: p >= 0.9 on the true I_yy within 45 s, cost within 1 % of
     the known-I_yy controller's, over 100 runs."""
