@@ -48,11 +48,10 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-from numpy.typing import NDArray
 
 from pac import files, runtime, wire
 from pac.bus import BusConfig
-from pac.core import checks
+from pac.core import Array, BoolArray, checks
 from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 from pac.deploy.run import DistributedRun, Fault, RunConfig
@@ -387,9 +386,9 @@ def distribution(values: Sequence[float]) -> dict[str, float | int | None]:
 EXCLUSION_WINDOW_TICKS: Final = 10
 
 
-def fault_outcome(fault: AppliedFault, alive: NDArray[np.bool_],
-                  published: NDArray[np.float64],
-                  received: NDArray[np.float64]) -> dict[str, Any]:
+def fault_outcome(fault: AppliedFault, alive: BoolArray,
+                  published: Array,
+                  received: Array) -> dict[str, Any]:
     """Exclusion and rejoin of one fault's worker, from its column of the ``alive`` mask.
 
     ``alive`` is (S,) for the worker, ``published`` when each z(k) went out and ``received``

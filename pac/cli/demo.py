@@ -37,6 +37,7 @@ from pac import runtime
 from pac.cli.monitor import format_line, render
 from pac.cli.run import add_run_arguments, config_from_args
 from pac.cli.summary import plural, print_summary
+from pac.core import Array, BoolArray
 from pac.deploy.run import DistributedRun, Fault
 from pac.observe.telemetry import Observer
 
@@ -131,13 +132,13 @@ class Claim:
     held: bool
 
 
-def _first(mask: NDArray[np.bool_], start: int) -> int | None:
+def _first(mask: BoolArray, start: int) -> int | None:
     """The first index ``>= start`` where ``mask`` is True, or None."""
     hits = np.flatnonzero(mask[start:])
     return None if hits.size == 0 else start + int(hits[0])
 
 
-def kill_tick(published: NDArray[np.float64], sent: float) -> int:
+def kill_tick(published: Array, sent: float) -> int:
     """The tick in flight when the signal was sent: the last one published before it."""
     return max(0, int(np.searchsorted(published, sent)) - 1)
 

@@ -45,6 +45,7 @@ from matplotlib.patches import Patch
 from numpy.typing import NDArray
 
 from pac import files
+from pac.core import Array, BoolArray
 from pac.core.scenario import UNITS
 from pac.engine import outputs
 from pac.engine.result import Simulation
@@ -106,7 +107,7 @@ class _Data:
     """What every plot needs, taken once from the arrays and the summary."""
 
     arrays: dict[str, NDArray[Any]]
-    t: NDArray[np.float64]
+    t: Array
     mc: int
     segments: list[dict[str, Any]]
     hyp_labels: list[str]
@@ -114,7 +115,7 @@ class _Data:
     shown: tuple[bool, bool]  # whether labels show J, C (those that vary across the bank)
     grid_columns: int  # values of J in a J × C grid of 2 or more values of C, else 0
     meta: str
-    kept: NDArray[np.bool_]  # (S,) the ticks that had a control (outputs.control_ticks)
+    kept: BoolArray  # (S,) the ticks that had a control (outputs.control_ticks)
     #: the reference state (the heading for the paper's model): index, name and unit, from
     #: the summary's ``model`` of another model (docs/models.md)
     reference: tuple[int, str, str] = (0, "heading", "deg")
@@ -337,10 +338,10 @@ def _theta_label(theta: dict[str, float], units: dict[str, str],
                      for p in (varying or list(units)[:1]) if p in theta)
 
 
-def _varying(J: NDArray[np.float64], C: NDArray[np.float64]) -> tuple[bool, bool]:
+def _varying(J: Array, C: Array) -> tuple[bool, bool]:
     """Whether the labels show J and C: each one that takes several values across the bank
     (J alone when neither does)."""
-    def varies(a: NDArray[np.float64]) -> bool:
+    def varies(a: Array) -> bool:
         return bool(np.unique(a[np.isfinite(a)]).size > 1)
 
     return varies(J) or not varies(C), varies(C)
@@ -356,7 +357,7 @@ def _parameters(J: float | None, C: float | None, shown: tuple[bool, bool],
 
 
 def _segments(
-    arrays: dict[str, NDArray[Any]], summary: dict[str, Any], t: NDArray[np.float64]
+    arrays: dict[str, NDArray[Any]], summary: dict[str, Any], t: Array
 ) -> list[dict[str, Any]]:
     """The stretches of constant true J: from the summary, else from ``J_true``."""
     segs = summary.get("segments")
@@ -429,7 +430,7 @@ def _zoom_windows(d: _Data, most: int = 3) -> list[tuple[float, float]]:
     return out
 
 
-def _fit_y(ax: Axes, t: NDArray[np.float64], series: list[NDArray[Any]], a: float,
+def _fit_y(ax: Axes, t: Array, series: list[NDArray[Any]], a: float,
            b: float) -> None:
     """Y limits from the plotted series inside [a, b] (none: keep the drawer's limits)."""
     m = (t >= a) & (t <= b)
@@ -591,10 +592,10 @@ def _row_major(handles: list[Any], ncols: int) -> list[Any]:
             if r * ncols + c < n]
 
 
-def _shade_not_alive(ax: Axes, d: _Data, alive: NDArray[np.bool_]) -> list[Any]:
+def _shade_not_alive(ax: Axes, d: _Data, alive: BoolArray) -> list[Any]:
     """Grey spans where some hypothesis was not alive, and below the zero line one bar per
     hypothesis, in its colour, over the ticks at which it was not alive."""
-    any_dead: NDArray[np.bool_] = np.logical_not(np.all(alive, axis=1))
+    any_dead: BoolArray = np.logical_not(np.all(alive, axis=1))
     if not any_dead.any():
         return []
     t = d.t
@@ -617,7 +618,7 @@ def _shade_not_alive(ax: Axes, d: _Data, alive: NDArray[np.bool_]) -> list[Any]:
 _BAR0, _BAR = -0.04, 0.035  # the strip of not-alive bars under the posterior
 
 
-def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
+def _runs(mask: BoolArray) -> list[tuple[int, int]]:
     """[k0, k1) index ranges where ``mask`` is True."""
     m = np.concatenate(([False], np.asarray(mask, dtype=bool), [False]))
     edges = np.flatnonzero(np.diff(m.astype(np.int8)))

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pac import files
-from pac.core import Array
+from pac.core import Array, BoolArray
 from pac.core.bank import FilterBank, measurement_row, noise_covariance
 from pac.core.scenario import Scenario
 
@@ -116,7 +116,7 @@ AppliedControl = tuple[Mapping[str, float], Collection[str], Sequence[float]]
 
 def control_arrays(ids: Sequence[str], controls: Sequence[AppliedControl | None], *,
                    first_tick: int = 0, n: int | None = None
-                   ) -> tuple[Array, NDArray[np.bool_], Array]:
+                   ) -> tuple[Array, BoolArray, Array]:
     """``posterior (S, H)``, ``alive (S, H)`` and ``x_hat (S, n)`` rebuilt from the control
     applied at each tick, the columns in the order of ``ids``; n the model's state size
     (None: the length of the first control's estimate, 3 without one). A tick without a control
@@ -154,17 +154,17 @@ def control_arrays(ids: Sequence[str], controls: Sequence[AppliedControl | None]
 # --------------------------------------------------------------------------- ticks
 
 
-def first_tick(mask: NDArray[np.bool_]) -> int | None:
+def first_tick(mask: BoolArray) -> int | None:
     """Index of the first True of ``mask``; None if there is none."""
     idx = np.flatnonzero(mask)
     return int(idx[0]) if idx.size else None
 
 
-def control_ticks(x_hat: Array) -> NDArray[np.bool_]:
+def control_ticks(x_hat: Array) -> BoolArray:
     """(S,) True at the ticks that had a control in every run of ``x_hat (M, S, 3)``: a tick a
     distributed run missed holds NaN in ``x_hat`` (and the posterior); the in-process engine
     misses none."""
-    kept: NDArray[np.bool_] = np.logical_not(np.isnan(x_hat[..., 0]).any(axis=0))
+    kept: BoolArray = np.logical_not(np.isnan(x_hat[..., 0]).any(axis=0))
     return kept
 
 
@@ -302,15 +302,15 @@ def slot_parameters(sc: Scenario, arrays: Mapping[str, Array]) -> tuple[Array, A
     return arrays["bank_theta"], sc.true_theta()
 
 
-def within(bank_J: Array, J_true: Array, tolerance: float = WITHIN) -> NDArray[np.bool_]:
+def within(bank_J: Array, J_true: Array, tolerance: float = WITHIN) -> BoolArray:
     """``bank_J (M, S, N)`` (the θ of every slot at every tick): whether the slot's J is within
     ``tolerance`` of the true J(k) ``J_true (S,)``; with θ, ``bank_J (M, S, N, P)`` and
     ``J_true (S, P)``, whether every parameter is."""
     truth = np.asarray(J_true)
     if truth.ndim == 1:
-        out: NDArray[np.bool_] = np.abs(bank_J / truth[:, None] - 1.0) <= tolerance
+        out: BoolArray = np.abs(bank_J / truth[:, None] - 1.0) <= tolerance
         return out
-    every: NDArray[np.bool_] = np.all(np.abs(bank_J / truth[:, None, :] - 1.0) <= tolerance,
+    every: BoolArray = np.all(np.abs(bank_J / truth[:, None, :] - 1.0) <= tolerance,
                                       axis=-1)
     return every
 
@@ -330,7 +330,7 @@ def moving_identification(t: Array, posterior: Array, bank_J: Array, J_true: Arr
     reaches 0.9 (None: never), and that mean mass at the stretch's last tick. With θ
     (:func:`slot_parameters` of another model) the stretches are of constant θ, every
     parameter within ``tolerance``, and ``J_true`` is None."""
-    held: NDArray[np.bool_] = np.all(np.any(within(bank_J, J_true, tolerance), axis=-1),
+    held: BoolArray = np.all(np.any(within(bank_J, J_true, tolerance), axis=-1),
                                       axis=0)  # (S,)
     mass = mass_within(posterior, bank_J, J_true, tolerance).mean(axis=0)  # (S,)
     truth = np.asarray(J_true)

@@ -9,14 +9,13 @@ from dataclasses import replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from pac.core import Array
+from pac.core import Array, BoolArray
 from pac.core.scenario import Scenario
 from pac.engine import outputs
 
 
-def _over(a: Array, kept: NDArray[np.bool_]) -> Array:
+def _over(a: Array, kept: BoolArray) -> Array:
     """``a (M, S, ...)`` at the kept ticks (``a`` itself when none is left out, so that a run
     without gaps keeps the very same arithmetic)."""
     return a if kept.all() else a[:, kept]
@@ -101,7 +100,7 @@ def theta_segment_report(sc: Scenario, arrays: dict[str, Array]) -> list[dict[st
     return out
 
 
-def model_report(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.bool_]
+def model_report(sc: Scenario, arrays: dict[str, Array], kept: BoolArray
                  ) -> dict[str, Any]:
     """The ``model`` entry of a model other than the paper's: the family, its parameters and
     states with their units, and the reference state's errors in its unit (eq. 10 for the
@@ -174,7 +173,7 @@ def summarize(
     return _clean(out)
 
 
-def _summary_of_model(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.bool_], *,
+def _summary_of_model(sc: Scenario, arrays: dict[str, Array], kept: BoolArray, *,
                       engine: str, mc: int, seed: int, wall_s: float,
                       costs: dict[str, Array] | None, extra: dict[str, Any] | None
                       ) -> dict[str, Any]:
@@ -213,7 +212,7 @@ def _summary_of_model(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.b
     return out
 
 
-def _moving_theta_segments(sc: Scenario, arrays: dict[str, Array], kept: NDArray[np.bool_],
+def _moving_theta_segments(sc: Scenario, arrays: dict[str, Array], kept: BoolArray,
                            err: Array) -> list[dict[str, Any]]:
     """:func:`theta_segment_report` of a moving bank, whose columns are slots, not
     hypotheses: per stretch of constant true θ, ``time_to_p90_s`` until the mean posterior

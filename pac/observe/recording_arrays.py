@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pac import wire
-from pac.core import Array, model
+from pac.core import Array, BoolArray, model
 from pac.core import scenario as scenario_mod
 from pac.engine import outputs
 from pac.observe import foxglove
@@ -137,7 +137,7 @@ def _segments(t: Array, J_true: Array, C_true: Array, posterior: Array,
 
 def _slot_arrays(r: _Run, initial: tuple[wire.BankSlot, ...], k0: int,
                  applied: list[wire.FusionControl | None]
-                 ) -> tuple[Array, NDArray[np.bool_], Array, dict[str, Array]]:
+                 ) -> tuple[Array, BoolArray, Array, dict[str, Array]]:
     """A moving bank's ``posterior`` and ``alive`` (S, N) per slot, ``x_hat`` (S, 3) and
     ``bank_J``, ``bank_C`` (1, S, N): each tick's columns the slots of the bank in force."""
     S, N = len(applied), len(initial)
