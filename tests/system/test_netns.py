@@ -248,16 +248,7 @@ def deployment(bed: netns.Testbed, tmp_path_factory: pytest.TempPathFactory
     launches: dict[str, Launch] = {}
     t0 = time.monotonic()
     try:
-        for name in ("plant", "west", "east"):
-            log_dir = tmp / name
-            log_dir.mkdir()
-            with open(tmp / f"launch-{name}.log", "ab") as out:
-                popen = subprocess.Popen(
-                    bed.host(name).exec_argv([sys.executable, "-m", "pac.cli", "launch",
-                                              str(path), "--host", name, "--log-dir",
-                                              str(log_dir), "--stop-timeout", "5"]),
-                    stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
-            launches[name] = Launch(name, popen, log_dir)
+        _launch_hosts(bed, path, tmp, launches)
         dep = Deployment(bed, path, run_id, launches, tmp, sc)
         RESULTS["setup"] = {"kernel_netem": bed.netem, "speed": SPEED, "dt_s": DT,
                             "fusion_deadline_s": FUSION_DEADLINE,
@@ -266,6 +257,22 @@ def deployment(bed: netns.Testbed, tmp_path_factory: pytest.TempPathFactory
     finally:
         _stop_all(launches)
         _report(tmp_path_factory)
+
+
+def _launch_hosts(bed: netns.Testbed, manifest: Path, tmp: Path,
+                  launches: dict[str, Launch]) -> None:
+    """``pac launch`` of ``manifest`` on each of the three hosts, in its namespace; each is
+    added to ``launches`` as it starts, so that a failure part-way still stops those."""
+    for name in ("plant", "west", "east"):
+        log_dir = tmp / name
+        log_dir.mkdir()
+        with open(tmp / f"launch-{name}.log", "ab") as out:
+            popen = subprocess.Popen(
+                bed.host(name).exec_argv([sys.executable, "-m", "pac.cli", "launch",
+                                          str(manifest), "--host", name, "--log-dir",
+                                          str(log_dir), "--stop-timeout", "5"]),
+                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+        launches[name] = Launch(name, popen, log_dir)
 
 
 def _stop_all(launches: dict[str, Launch], key: str = "teardown") -> None:
@@ -393,16 +400,7 @@ def test_64_workers_on_three_hosts_in_lockstep_equal_the_engine(
     launches: dict[str, Launch] = {}
     t0 = time.time()
     try:
-        for name in ("plant", "west", "east"):
-            log_dir = tmp_path / name
-            log_dir.mkdir()
-            with open(tmp_path / f"launch-{name}.log", "ab") as out:
-                popen = subprocess.Popen(
-                    bed.host(name).exec_argv([sys.executable, "-m", "pac.cli", "launch",
-                                              str(path), "--host", name, "--log-dir",
-                                              str(log_dir), "--stop-timeout", "5"]),
-                    stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
-            launches[name] = Launch(name, popen, log_dir)
+        _launch_hosts(bed, path, tmp_path, launches)
         summary = tmp_path / "out" / "summary.json"
         plant_log = tmp_path / "plant" / "plant.log"
         end = time.monotonic() + BANK_TIMEOUT
