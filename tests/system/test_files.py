@@ -27,7 +27,7 @@ from pac import files, wire
 from pac.bus import ZenohBus, free_tcp_port, peer_config
 from pac.cli import main as cli
 from pac.core import scenario
-from pac.deploy.run import Fault, RunConfig, run
+from pac.deploy.run import Fault, RunConfig, run, write_model
 from pac.engine.simulate import simulate
 from pac.observe import recording
 from pac.plant.service import read_record
@@ -125,8 +125,13 @@ def test_run_on_a_disk_that_fills_keeps_the_ticks_written(tmpfs: Mount, tmp_path
     """The plant's record is streamed: the disk fills mid-run, the ticks before it are kept
     (equal to the engine's), and the error names the record."""
     disk = tmpfs("1m")
-    fill(disk, leave=96 * 1024)  # the logs take a few pages; the record ~190 B a tick
-    out = disk / "run"
+    model = tmp_path / "model.npz"  # written before the loop starts: its pages come first
+    write_model(RunConfig(scenario=scenario.load("sim1").with_duration(60.0), out=tmp_path),
+                model)
+    page = os.statvfs(disk).f_frsize
+    model_pages = -(-model.stat().st_size // page) * page
+    fill(disk, leave=96 * 1024 + model_pages)  # the logs take a few pages; the record ~190 B
+    out = disk / "run"                         # a tick
     proc = pac("run", "sim1", "--lockstep", "--duration", "60", "--seed", "4", "--endpoint",
                f"tcp/127.0.0.1:{free_tcp_port()}", "--out", str(out), cwd=tmp_path)
     line = last_error(proc, "run")
