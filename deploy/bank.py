@@ -16,6 +16,7 @@ posterior of the move's tick confirms it.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -60,6 +61,9 @@ class BankFollower:
         self.scenario, self.run_id, self.fusion_ids = scenario, run_id, fusion_ids
         self.supervisor, self.newcomer = supervisor, newcomer
         self.bounds = wire.Bounds.for_scenario(scenario)
+        self.parameters = scenario.model.parameters
+        # a move's entry names θ's parameters but for the paper's (J, C) (Slot.entry)
+        self.entry_parameters = None if not math.isnan(scenario.J_nominal) else self.parameters
         self.verifier = moving.MoveVerifier(scenario.hypotheses, scenario.bank, scenario.dt,
                                             fusion_ids)
         self.rejects = wire.RejectCounter()
@@ -100,7 +104,7 @@ class BankFollower:
             b = wire.try_decode_replica(wire.decode_bank, key, payload, self.rejects, run=run,
                                         bounds=bounds, replicas=fids)
             if b is not None and b.move is not None:
-                refusal = self.verifier.claim(b.fid, wire.core_move(b.move))
+                refusal = self.verifier.claim(b.fid, wire.core_move(b.move, self.parameters))
                 if refusal is not None:
                     self._log_refusal(refusal, b)
             self._act()
@@ -127,18 +131,20 @@ class BankFollower:
         added = move.added
         t0 = time.monotonic()
         try:
-            pid = self.supervisor.add(self.newcomer(wire.bank_slot(added), move.k + 1,
-                                                    move.index))
+            pid = self.supervisor.add(self.newcomer(wire.bank_slot(added, self.parameters),
+                                                    move.k + 1, move.index))
         except ValueError as exc:  # a process of that name exists: nothing started
             log.warning("bank move of tick %d: %s not started: %s", move.k, added.id, exc)
             return
         self.moves[added.id] = {
             "run": 0, "k": move.k, "t_s": move.k * self.scenario.dt, "kind": move.kind,
-            "index": move.index, "added": {"id": added.id, "J": added.J, "C": added.C},
-            "retired": {"id": move.retired.id, "J": move.retired.J, "C": move.retired.C},
+            "index": move.index, "added": added.entry(self.entry_parameters),
+            "retired": move.retired.entry(self.entry_parameters),
             "pid": pid, "retired_pid": None, "started_s": time.monotonic() - t0}
-        log.info("bank move of tick %d: %s (J=%g, C=%g) started as pid %s in %.3f s",
-                 move.k, added.id, added.J, added.C, pid, time.monotonic() - t0)
+        log.info("bank move of tick %d: %s (%s) started as pid %s in %.3f s", move.k, added.id,
+                 ", ".join(f"{p}={v:g}" for p, v in zip(self.parameters, added.theta,
+                                                       strict=True)),
+                 pid, time.monotonic() - t0)
 
     def _confirm(self, move: moving.Move) -> None:
         old = self.supervisor.retire(f"worker-{move.retired.id}", RETIRE_TIMEOUT)

@@ -324,11 +324,11 @@ class Manifest:
     def newcomer_spec(self, host: str, added: wire.BankSlot, join_tick: int, index: int, *,
                       pac: Sequence[str] = PAC_COMMAND) -> ProcessSpec:
         """A moving bank's newcomer on ``host`` (:mod:`pac.deploy.bank`): a worker of θ =
-        (added.J, added.C) under ``added.id`` joining at ``join_tick`` in slot ``index`` (with
+        ``added.theta`` under ``added.id`` joining at ``join_tick`` in slot ``index`` (with
         ``[security]``: that slot's certificate), on a worker's links; a ready spare takes it
         on (its stdin line)."""
         bus = self.bus_for(host, f"worker-{added.id}")
-        theta = (added.J, added.C)
+        theta = dict(added.theta)
         secure = None if self.security is None else self.security.dir
         loop = LoopRef(scenario=self.loop_scenario, run_id=self.scenario.run_id,
                        vehicle=self.scenario.vehicle, bus=bus, fusion_ids=tuple(self.fusion_ids),
@@ -401,9 +401,6 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
         raise checks.invalid("scenario.name", section.name, str(exc)) from None
     if section.duration is not None:
         sc = sc.with_duration(section.duration)
-    refusal = sc.distributed_bank_refusal()
-    if refusal is not None:
-        raise checks.invalid("scenario.name", section.name, refusal)
     hyp_ids = sc.hypothesis_ids
     why = deadline_error(
         section.deadline, sc.dt, None if section.mode == "lockstep" else section.speed)

@@ -153,9 +153,6 @@ class RunConfig:
                                      f"{self.scenario.name!r} (ids: {', '.join(ids)})")
         if len(set(self.external)) != len(self.external):
             raise RunConfigError(f"external = {list(self.external)!r}: an id twice")
-        refusal = self.scenario.distributed_bank_refusal()
-        if refusal is not None:
-            raise RunConfigError(refusal)
         if self.external and self.scenario.bank.moving:
             raise RunConfigError(
                 f"external = {list(self.external)!r} with a moving bank: a move may retire an "
@@ -490,7 +487,7 @@ class DistributedRun:
     def newcomer_spec(self, added: wire.BankSlot, join_tick: int, index: int) -> ProcessSpec:
         """A moving bank's newcomer on this run's mesh (:mod:`pac.deploy.bank`); in the
         security profile it holds slot ``index`` with the retired worker's certificate."""
-        theta = (added.J, added.C)
+        theta = dict(added.theta)
         loop = self.cfg.loop()
         return ProcessSpec(
             f"worker-{added.id}",
@@ -612,8 +609,9 @@ def record_outputs(sc: Scenario, record_path: Path, out: Path, *, seed: int,
         "latency_s": r["latency_s"], "published_monotonic": r["published_monotonic"],
         "fusion_rejected": r["fusion_rejected"], "applied_fid": r["applied_fid"],
     }
-    if "bank_J" in r:  # a moving bank: the θ of each slot per tick
-        arrays["bank_J"], arrays["bank_C"] = r["bank_J"][None], r["bank_C"][None]
+    for name in ("bank_J", "bank_C", "bank_theta"):  # a moving bank: each slot's θ per tick
+        if name in r:
+            arrays[name] = r[name][None]
     x_all = np.concatenate([r["x_true"], r["x_final"][None]])  # with x(S) for eq. (4)
     cost = lq_cost(sc, x_all[None], r["u"][None], command_reference(sc))
     bank = ({} if not sc.bank.moving else  # the moves as the plant recorded them

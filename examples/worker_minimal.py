@@ -25,7 +25,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 HANDOFF_QUERY_S = 0.25  # one state query's timeout (docs/worker.md, "Hand-off")
 HANDOFF_ATTEMPTS = 8  # a restarted session needs about 1 s before queries reach a replica
 

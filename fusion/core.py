@@ -54,10 +54,8 @@ class FusionCore:
     one tick at a time."""
 
     def __init__(self, sc: Scenario, fid: str, run: str, epoch: int = 1) -> None:
-        refusal = sc.distributed_bank_refusal()
-        if refusal is not None:
-            raise ValueError(refusal)
         self.rule, self.dt = sc.bank, sc.dt
+        self.parameters = sc.model.parameters
         self.bank = moving.BankState.initial(sc.hypotheses)
         self._slots_changed()
         self.fid, self.run = fid, run
@@ -84,29 +82,32 @@ class FusionCore:
         return None if i is None else self.bank.slots[i]
 
     def theta_matches(self, wid: str, theta: Mapping[str, float]) -> bool:
-        """Whether a report's θ is its slot's (J, C) (any θ of a fixed bank's id: the
-        plausibility check covers it)."""
+        """Whether a report's θ is its slot's, parameter by parameter (any θ of a fixed
+        bank's id: the plausibility check covers it)."""
         slot = self.slot(wid)
         if slot is None or not self.bank_moves:
             return slot is not None
-        J, C = theta.get("J"), theta.get("C")
-        return (J is not None and C is not None and len(theta) == 2
-                and abs(J - slot.J) <= THETA_RTOL * slot.J
-                and abs(C - slot.C) <= THETA_RTOL * slot.C)
+        if len(theta) != len(self.parameters):
+            return False
+        for name, want in zip(self.parameters, slot.theta, strict=True):
+            got = theta.get(name)
+            if got is None or not abs(got - want) <= THETA_RTOL * want:
+                return False
+        return True
 
     def bank_message(self, k: int, move: moving.Move | None = None) -> wire.Bank:
         """The bank as published on ``fusion/<fid>/bank``, from tick ``k`` on."""
-        snap = wire.bank_snapshot(self.bank)
+        snap = wire.bank_snapshot(self.bank, self.parameters)
         return wire.Bank(run=self.run, epoch=self.epoch, k=k, fid=self.fid, slots=snap.slots,
                          leader=snap.leader, streak=snap.streak, added=snap.added,
-                         move=None if move is None else wire.bank_move(move))
+                         move=None if move is None else wire.bank_move(move, self.parameters))
 
     def adopt(self, state: wire.FusionState) -> None:
         """Continue from another replica's fused state (its posterior, estimate, tick, and
         a moving bank's slots and rule memory: a slot that is new in it enters at the
         floor)."""
         if self.bank_moves and state.bank is not None:
-            self.bank = wire.bank_state(state.bank)
+            self.bank = wire.bank_state(state.bank, self.parameters)
             self._slots_changed()
         logp = np.full(len(self.ids), -np.inf)
         for wid, p in state.posterior.items():
@@ -120,7 +121,7 @@ class FusionCore:
                                       bank=self._snapshot())
 
     def _snapshot(self) -> wire.BankSnapshot | None:
-        return wire.bank_snapshot(self.bank) if self.bank_moves else None
+        return wire.bank_snapshot(self.bank, self.parameters) if self.bank_moves else None
 
     def leave(self, wid: str) -> None:
         """Take a worker out of the bank (quarantined): it re-enters at the floor."""

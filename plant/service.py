@@ -144,7 +144,10 @@ class TrajectoryRecorder:
         self.path = path
         self.latencies = LatencyRing()
         self.moves: dict[str, dict[str, Any]] = {}  # newcomer id -> the move, as summarized
-        self.slots = [[h.id, h.J, h.C] for h in sc.hypotheses]  # the verified bank in force
+        # the verified bank in force, a slot as [id, *θ] in the model's parameter order
+        self.slots = [[h.id, *h.theta] for h in sc.hypotheses]
+        # a move's entry names θ's parameters but for the paper's (J, C) (Slot.entry)
+        self.entry_parameters = None if not math.isnan(sc.J_nominal) else sc.model.parameters
         self.error: files.OutputError | None = None
         self._file: BinaryIO | None = None
         if path is not None:
@@ -155,8 +158,9 @@ class TrajectoryRecorder:
                 raise files.output_error(path, exc) from None
             self._frame({"format": RECORD_FORMAT, "version": RECORD_VERSION,
                          "ids": list(sc.hypothesis_ids), "moving": self.moving,
-                         "n": sc.model.n,
-                         "initial": [[h.id, h.J, h.C] for h in sc.hypotheses]})
+                         "n": sc.model.n, "parameters": list(sc.model.parameters),
+                         "paper": self.entry_parameters is None,
+                         "initial": [list(s) for s in self.slots]})
 
     def _frame(self, obj: Any) -> None:
         f = self._file
@@ -175,13 +179,13 @@ class TrajectoryRecorder:
     def add_move(self, mv: moving.Move, dt: float) -> None:
         """A move the plant verified (:class:`pac.core.moving.MoveVerifier`): its bank from
         tick ``mv.k + 1``, recorded as the one bank history of the record (fid "")."""
-        self.slots[mv.index] = [mv.added.id, mv.added.J, mv.added.C]
+        self.slots[mv.index] = [mv.added.id, *mv.added.theta]
         self._frame({"bank": ["", mv.k + 1, [list(s) for s in self.slots]]})
         if mv.added.id not in self.moves:
             self.moves[mv.added.id] = {
                 "run": 0, "k": mv.k, "t_s": mv.k * dt, "kind": mv.kind, "index": mv.index,
-                "added": {"id": mv.added.id, "J": mv.added.J, "C": mv.added.C},
-                "retired": {"id": mv.retired.id, "J": mv.retired.J, "C": mv.retired.C}}
+                "added": mv.added.entry(self.entry_parameters),
+                "retired": mv.retired.entry(self.entry_parameters)}
 
     def add(self, k: int, t: float, z: float, psi: float, x: np.ndarray, J: float,
             control: wire.FusionControl | None, u: float, latency: float | None,
@@ -231,7 +235,8 @@ def read_record(path: Path) -> PlantRecord:
     A tick without a control (``missed``) holds NaN in ``x_hat`` and ``posterior`` (no
     estimate existed: a gap, not a zero), ``alive`` False and in ``u`` the control the plant
     held. A moving bank's columns are its slots: ``posterior`` and ``alive`` per slot, and
-    ``bank_J``, ``bank_C`` (S, N) the θ of slot n at tick k, from the record's banks: the
+    ``bank_J``, ``bank_C`` (S, N) the θ of slot n at tick k (another model's: ``bank_theta``
+    (S, N, P) over its P parameters, as the engine's), from the record's banks: the
     moves the plant verified (:class:`pac.core.moving.MoveVerifier`); a control naming an id
     outside them leaves its tick NaN. A frame cut short by a full disk ends the read; everything
     before it is kept."""
@@ -279,7 +284,8 @@ def record_arrays(header: dict[str, Any], rows: list[list[Any]],
                                key=lambda e: e[0]) for fid, h in banks.items()}
         N = len(initial)
         post, alive = np.full((S, N), np.nan), np.zeros((S, N), dtype=bool)
-        x_hat, bank_J, bank_C = np.full((S, n), np.nan), np.empty((S, N)), np.empty((S, N))
+        x_hat = np.full((S, n), np.nan)
+        theta = np.empty((S, N, len(initial[0]) - 1))
         unplaced = 0  # ticks whose control names ids outside the recorded bank
         for k, c in enumerate(controls):
             fid = "" if c is None else c[0]
@@ -288,7 +294,7 @@ def record_arrays(header: dict[str, Any], rows: list[list[Any]],
             for start, s in entries:
                 if start <= k:
                     slots = s
-            bank_J[k], bank_C[k] = [s[1] for s in slots], [s[2] for s in slots]
+            theta[k] = [s[1:] for s in slots]
             try:
                 p, a, x = control_arrays([s[0] for s in slots], [applied[k]], first_tick=k,
                                          n=n)
@@ -299,7 +305,8 @@ def record_arrays(header: dict[str, Any], rows: list[list[Any]],
                 unplaced += 1
                 continue
             post[k], alive[k], x_hat[k] = p[0], a[0], x[0]
-        bank = {"bank_J": bank_J, "bank_C": bank_C}
+        bank = ({"bank_J": theta[..., 0], "bank_C": theta[..., 1]}
+                if header.get("paper", True) else {"bank_theta": theta})
     col = list(zip(*rows, strict=True)) if rows else [()] * 10
     fid = np.array(["" if c is None else c[0] for c in controls], dtype=object)
     return {
@@ -372,6 +379,7 @@ class Plant:
         self.dissent: set[tuple[int, str]] = set()  # (k, fid) counted in stats.disagreeing
         self.moved_at: set[int] = set()  # ticks at which a replica decided a move
         sc = cfg.loop.scenario
+        self.parameters = sc.model.parameters
         self.bank_check = (  # a moving bank's moves, verified (docs/protocol.md §6.9)
             moving.MoveVerifier(sc.hypotheses, sc.bank, sc.dt, cfg.loop.fusion_ids)
             if sc.bank.moving else None)
@@ -472,7 +480,7 @@ class Plant:
                                         bounds=self.bounds, replicas=self.cfg.loop.fusion_ids,
                                         epoch=self.epoch)
             if b is not None and b.move is not None:
-                reason = self.bank_check.claim(b.fid, wire.core_move(b.move))
+                reason = self.bank_check.claim(b.fid, wire.core_move(b.move, self.parameters))
                 if reason is not None:
                     self.ratelog.warning("bank", "a bank move of tick %d from %s refused "
                                          "(%s)", b.move.k, b.fid, reason)

@@ -206,7 +206,7 @@ class ExactWorkers:
                                             psi_cmd=self.psi_cmd))
         return self.ms[k]
 
-    def _filter(self, wid: str, theta: tuple[float, float] | None) -> Any:
+    def _filter(self, wid: str, theta: dict[str, float] | None) -> Any:
         from pac.workers.hypothesis import HypothesisFilter
         from pac.workers.service import own_hypothesis, own_sequences
 
@@ -215,13 +215,13 @@ class ExactWorkers:
             self.filters[wid] = HypothesisFilter(self.sc, h, own_sequences(self.sc, h))
         return self.filters[wid]
 
-    def hand_off(self, wid: str, k: int, x: Any, theta: tuple[float, float] | None = None
+    def hand_off(self, wid: str, k: int, x: Any, theta: dict[str, float] | None = None
                  ) -> None:
         import numpy as np
 
         self._filter(wid, theta).hand_off(k, np.asarray(x, dtype=float))
 
-    def report(self, wid: str, k: int, theta: tuple[float, float] | None = None) -> Any:
+    def report(self, wid: str, k: int, theta: dict[str, float] | None = None) -> Any:
         from pac import wire
 
         f = self._filter(wid, theta)

@@ -123,9 +123,10 @@ def loop(S: int, *, run: str = RUN, skip_control: frozenset[int] = frozenset(),
 
 #: sim1's bank as Bank slots, and one move of a moving bank (docs/protocol.md §6.9): at tick 2
 #: m1 takes j1's slot 0 from tick 3 on.
-SLOTS = tuple(wire.BankSlot(id=w, J=THETA[w], C=150.0) for w in WIDS)
+SLOTS = tuple(wire.BankSlot(id=w, theta={"J": THETA[w], "C": 150.0}) for w in WIDS)
 MOVE = wire.BankMove(k=2, kind="extend", index=0,
-                     added=wire.BankSlot(id="m1", J=15360.0, C=150.0), retired=SLOTS[0])
+                     added=wire.BankSlot(id="m1", theta={"J": 15360.0, "C": 150.0}),
+                     retired=SLOTS[0])
 MOVED = (MOVE.added, *SLOTS[1:])
 MOVED_BANK = wire.Bank(run=RUN, epoch=EPOCH, k=MOVE.k + 1, fid="a", slots=MOVED, leader=-1,
                        streak=0, added=1, move=MOVE)
@@ -160,7 +161,7 @@ def moving_loop(S: int, *, newcomer_reports: bool = False) -> Iterator[Sample]:
                 and wire.decode_worker_report(payload).k > MOVE.k:
             r = wire.decode_worker_report(payload)
             yield wire.worker_report_key(V, "m1"), replace(
-                r, wid="m1", theta={"J": MOVE.added.J, "C": MOVE.added.C}).encode()
+                r, wid="m1", theta=dict(MOVE.added.theta)).encode()
         else:
             yield key, payload
 

@@ -47,14 +47,18 @@ def posteriors(draw: st.DrawFn) -> dict[str, float]:
 
 
 positive = st.floats(min_value=1e-6, max_value=1e12)
-slots_of = st.builds(wire.BankSlot, id=ids, J=positive, C=positive)
+parameter_names = st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,31}", fullmatch=True)
+#: θ by name: the paper's (J, C) or 1 to 4 other parameters
+thetas = st.one_of(st.fixed_dictionaries({"J": positive, "C": positive}),
+                   st.dictionaries(parameter_names, positive, min_size=1, max_size=4))
+slots_of = st.builds(wire.BankSlot, id=ids, theta=thetas)
 
 
 @st.composite
 def slot_lists(draw: st.DrawFn) -> tuple[wire.BankSlot, ...]:
     """1 to 8 slots with distinct ids."""
     wids = draw(st.lists(ids, unique=True, min_size=1, max_size=8))
-    return tuple(wire.BankSlot(id=w, J=draw(positive), C=draw(positive)) for w in wids)
+    return tuple(wire.BankSlot(id=w, theta=draw(thetas)) for w in wids)
 
 
 @st.composite

@@ -8,7 +8,13 @@ from __future__ import annotations
 import argparse
 
 from pac import runtime
-from pac.workers.service import WorkerConfig, parse_join_tick, parse_theta, theta_text
+from pac.workers.service import (
+    WorkerConfig,
+    own_hypothesis,
+    parse_join_tick,
+    parse_theta,
+    theta_text,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,8 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config(args: argparse.Namespace) -> WorkerConfig:
-    """ValueError for an id outside the scenario's bank without --theta, a malformed θ, a
-    spare with --theta, or a spare with --secure."""
+    """ValueError for an id outside the scenario's bank without --theta, a malformed θ or
+    one that does not name the model's parameters, a spare with --theta, or a spare with
+    --secure."""
     loop = runtime.loop_ref(args)
     ids = loop.scenario.hypothesis_ids
     if args.spare and args.theta is not None:
@@ -44,6 +51,8 @@ def config(args: argparse.Namespace) -> WorkerConfig:
         raise ValueError("--join-tick with --spare: a spare's join tick comes with its id on "
                          "stdin")
     theta = None if args.theta is None else parse_theta(args.theta)
+    if theta is not None:
+        own_hypothesis(loop.scenario, args.wid, theta)  # θ names the model's parameters
     if not args.spare and theta is None and args.wid not in ids:
         raise ValueError(f"--id {args.wid!r}: not a hypothesis of {loop.scenario.name} "
                          f"(ids: {', '.join(ids)}); --theta J=…,C=… runs one outside its grid")

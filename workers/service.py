@@ -64,36 +64,41 @@ REOPEN = -1
 REPLICAS_WAIT_S = 1.0
 
 
-#: A hypothesis outside the grid as ``--theta J=…,C=…`` names it: (J, C). The wire's θ is
-#: :data:`pac.wire.codec.Theta`, a mapping of parameter names.
-JC = tuple[float, float]
-_THETA_RE = re.compile(r"\s*J\s*=\s*([^,\s]+)\s*[,\s]\s*C\s*=\s*([^,\s]+)\s*")
+#: A hypothesis outside the grid as ``--theta J=…,C=…`` names it: θ by parameter name (any
+#: model's), in the order given.
+NamedTheta = dict[str, float]
+_THETA_ITEM_RE = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)=([^,\s=]+)")
+_THETA_SEP_RE = re.compile(r"\s*[,\s]\s*")
 
 
-def parse_theta(text: str) -> JC:
-    """``J=7680,C=150`` (or ``J=7680 C=150``) as (J, C); ValueError unless both are finite
-    and > 0."""
-    m = _THETA_RE.fullmatch(text)
-    try:
-        if m is None:
-            raise ValueError
-        J, C = float(m[1]), float(m[2])
-    except ValueError:
-        raise ValueError(f"theta {text!r}: expected J=<lb·ft²>,C=<lb·ft²/s>, e.g. "
-                         f"J=7680,C=150") from None
-    if not (math.isfinite(J) and math.isfinite(C) and J > 0 and C > 0):
-        raise ValueError(f"theta {text!r}: J and C must be finite and > 0")
-    return J, C
+def parse_theta(text: str) -> NamedTheta:
+    """``J=7680,C=150`` (or ``J=7680 C=150``; any model's parameters, ``J=0.01,b=0.1``) as
+    θ by name; ValueError unless each is ``name=value`` once, the value finite and > 0 (a
+    moving bank's θ, docs/protocol.md §6.9)."""
+    theta: NamedTheta = {}
+    for item in _THETA_SEP_RE.split(text.strip()):
+        m = _THETA_ITEM_RE.fullmatch(item)
+        try:
+            if m is None or m[1] in theta:
+                raise ValueError
+            theta[m[1]] = float(m[2])
+        except ValueError:
+            raise ValueError(f"theta {text!r}: expected name=value per parameter, each once, "
+                             f"e.g. J=7680,C=150") from None
+        if not (math.isfinite(theta[m[1]]) and theta[m[1]] > 0):
+            raise ValueError(f"theta {text!r}: {m[1]} must be finite and > 0")
+    return theta
 
 
-def theta_text(theta: JC, sep: str = ",") -> str:
+def theta_text(theta: NamedTheta, sep: str = ",") -> str:
     """``J=…,C=…`` that :func:`parse_theta` reads back exactly (``repr`` of the floats)."""
-    return f"J={theta[0]!r}{sep}C={theta[1]!r}"
+    return sep.join(f"{p}={v!r}" for p, v in theta.items())
 
 
-def spare_line(wid: str, theta: JC | None = None, join_tick: int | None = None,
+def spare_line(wid: str, theta: NamedTheta | None = None, join_tick: int | None = None,
                slot: int | None = None) -> str:
-    """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0 k=122`` for a
+    """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0 k=122`` (any model's
+    θ by name) for a
     hypothesis outside the scenario's grid (a moving bank's newcomer, joining at tick 122);
     ``s=3`` at the end names the slot it holds where keys name slots (docs/protocol.md §6.9)."""
     parts = [wid] + ([] if theta is None else [theta_text(theta, " ")])
@@ -101,7 +106,7 @@ def spare_line(wid: str, theta: JC | None = None, join_tick: int | None = None,
     return " ".join(parts + ([] if slot is None else [f"s={slot}"]))
 
 
-def parse_spare_line(line: str) -> tuple[str, JC | None, int | None, int | None]:
+def parse_spare_line(line: str) -> tuple[str, NamedTheta | None, int | None, int | None]:
     """The id, θ, join tick and slot (each but the id if given) of a spare's stdin line;
     ValueError if malformed."""
     wid, *rest = line.split()
@@ -127,11 +132,19 @@ def parse_join_tick(text: str) -> int:
     return k
 
 
-def own_hypothesis(sc: Scenario, wid: str, theta: JC | None) -> Hypothesis:
+def own_hypothesis(sc: Scenario, wid: str, theta: NamedTheta | None) -> Hypothesis:
     """The hypothesis a worker runs: ``theta`` under ``wid``, else the scenario's ``wid``;
-    ValueError for an id outside the scenario's bank without a θ."""
+    ValueError for an id outside the scenario's bank without a θ, or a θ that does not name
+    the model's parameters."""
     if theta is not None:
-        return Hypothesis(wid, theta[0], theta[1])
+        names = sc.model.parameters
+        if sorted(theta) != sorted(names):
+            raise ValueError(f"--theta {theta_text(theta)}: expected the model's parameters "
+                             f"{', '.join(names)}")
+        values = tuple(theta[p] for p in names)
+        if not math.isnan(sc.J_nominal):  # the paper's θ = (J, C)
+            return Hypothesis(wid, values[0], values[1])
+        return Hypothesis(wid, theta=values)
     if wid not in sc.hypothesis_ids:
         raise ValueError(f"--id {wid!r}: not a hypothesis of scenario {sc.name!r} (ids: "
                          f"{sc.hypothesis_ids}); give --theta for one outside its grid")
@@ -149,7 +162,7 @@ class WorkerConfig:
     loop: LoopRef
     wid: str | None  # the hypothesis; None: a spare (spare_main), never in the security profile
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
-    theta: JC | None = None  # (J, C) of a hypothesis outside the grid (a newcomer)
+    theta: NamedTheta | None = None  # θ by name of a hypothesis outside the grid (a newcomer)
     #: a newcomer's first tick (the move's k + 1), told by its supervisor: its tick clock
     #: starts there, so z(join_tick) is filtered at once (docs/protocol.md §6.9)
     join_tick: int | None = None

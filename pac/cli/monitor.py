@@ -46,7 +46,7 @@ from rich.text import Text
 from pac import runtime, wire
 from pac.bus import Bus, BusConfig, ZenohBus, open_when_answered
 from pac.core import scenario as scenario_mod
-from pac.observe.telemetry import FINISHED, WAITING, LoopView, Observer, move_text
+from pac.observe.telemetry import FINISHED, WAITING, LoopView, Observer, move_text, theta_text
 from pac.runtime import positive_float
 
 log = logging.getLogger("pac.monitor")
@@ -370,7 +370,7 @@ def format_line(view: LoopView, now: float | None = None, *, where: str | None =
     if view.dropped:
         parts.append(f"dropped={view.dropped}")
     if view.bank is not None:
-        parts.append("bank=[" + " ".join(f"{s.id}:J={s.J:g},C={s.C:g}"
+        parts.append("bank=[" + " ".join(f"{s.id}:{theta_text(s.theta, ',')}"
                                          for s in view.bank.slots) + "]")
     retired = sorted(h.wid for h in view.hypotheses.values() if h.retired_k is not None)
     if retired:

@@ -203,16 +203,6 @@ class Scenario:
     def hypothesis_ids(self) -> list[str]:
         return [h.id for h in self.hypotheses]
 
-    def distributed_bank_refusal(self) -> str | None:
-        """Why the distributed loop cannot run this scenario's bank, or None: a moving bank's
-        wire (Bank, docs/protocol.md §6.9) carries the paper's θ = (J, C), so another model's
-        bank moves in the engine only (docs/models.md)."""
-        if not self.bank.moving or not math.isnan(self.J_nominal):
-            return None
-        return (f"bank.moving = true: the distributed loop moves the paper's θ = (J, C) only "
-                f"(its Bank carries J and C); model.factory {self.model.factory!r} moves its "
-                f"bank in pac simulate (docs/models.md)")
-
     def with_duration(self, duration: float) -> Scenario:
         """The same scenario over another length, the one way every duration override is
         applied (``load(spec, duration)``, ``--duration``, chaos runs): truth segments and

@@ -20,9 +20,11 @@ metadata's):
   /pac/posterior         one per hypothesis id: p_i(k) (a moving bank's newcomer    control
                          under its own id, from its first tick in the bank)
   /pac/bank/slots        run, k, fid, id, J, C, p: a moving bank's slots at tick k  control
-                         in slot order (arrays) and their posterior p(k)            + bank
+                         in slot order (arrays, a field per parameter of θ) and     + bank
+                         their posterior p(k)
   /pac/bank/move         run, k, kind, index, added, added_J, added_C, retired,     bank
-                         retired_J, retired_C: a move of a moving bank, once
+                         retired_J, retired_C: a move of a moving bank, once (a
+                         field added_<p>, retired_<p> per parameter of θ)
   /pac/heading/truth     run, k, t, deg: the true heading x1(k)                     truth
   /pac/heading/estimate  run, k, fid, deg: the fused estimate x̂1(k|k)               control
   /pac/heading/command   run, k, t, deg: ψ_cmd(k)                                   measure.
@@ -336,8 +338,10 @@ class ModelChannels:
     reference state's truth, fused estimate and command on ``/pac/<reference>/...``, the
     measurement on ``/pac/<state>/measured`` when y is one state (``/pac/y/measured``
     otherwise), each value in the field :func:`unit_field` of its unit; every state by name on
-    ``/pac/state/truth`` and ``/pac/state/estimate``; θ(k) by name on ``/pac/theta/truth``.
-    The paper's model gives ``/pac/heading/truth.deg`` and so on."""
+    ``/pac/state/truth`` and ``/pac/state/estimate``; θ(k) by name on ``/pac/theta/truth``;
+    a moving bank's slots and moves on ``/pac/bank/slots`` and ``/pac/bank/move``, a field
+    per parameter (``J``, ``added_J``, ...). The paper's model gives
+    ``/pac/heading/truth.deg``, ``/pac/bank/slots.J`` and so on."""
 
     model: ModelFamily
     truth: ChannelSpec
@@ -347,11 +351,13 @@ class ModelChannels:
     state_truth: ChannelSpec
     state_estimate: ChannelSpec
     theta_truth: ChannelSpec
+    bank_slots: ChannelSpec
+    bank_move: ChannelSpec
 
     @property
     def specs(self) -> tuple[ChannelSpec, ...]:
         return (self.truth, self.estimate, self.command, self.measured, self.state_truth,
-                self.state_estimate, self.theta_truth)
+                self.state_estimate, self.theta_truth, self.bank_slots, self.bank_move)
 
     @property
     def reference_field(self) -> str:
@@ -406,6 +412,8 @@ def model_channels(model: ModelFamily | None = None) -> ModelChannels:
                          "x": _state_fields(fam.states, fam.state_units, "by state name")})
 
     x1 = f"x{r + 1}"
+    theta_units = ", ".join(f"{p} [{u}]" for p, u in zip(fam.parameters, fam.parameter_units,
+                                                         strict=True))
     return ModelChannels(
         model=fam,
         truth=channel(f"/pac/{_topic(ref)}/truth", f"pac.{_title(_topic(ref))}Truth",
@@ -427,7 +435,21 @@ def model_channels(model: ModelFamily | None = None) -> ModelChannels:
             "/pac/theta/truth", "pac.ThetaTruth",
             "the true parameters θ(k) in force at tick k (Truth), by name with their units",
             {"run": _RUN, "k": _TICK, "t": _NUMBER,
-             "theta": _state_fields(fam.parameters, fam.parameter_units, "by parameter name")}))
+             "theta": _state_fields(fam.parameters, fam.parameter_units, "by parameter name")}),
+        bank_slots=_derived(
+            "/pac/bank/slots", "pac.BankSlots",
+            f"a moving bank at tick k (the Bank in force): its slots in slot order, their θ "
+            f"({theta_units}) and posterior p(k) of the first control of tick k (0: not fused)",
+            {"run": _RUN, "k": _TICK, "fid": _ID, "id": {"type": "array", "items": _ID},
+             **{p: {"type": "array", "items": _POSITIVE} for p in fam.parameters},
+             "p": {"type": "array", "items": _PROBABILITY}}),
+        bank_move=_derived(
+            "/pac/bank/move", "pac.BankMoveDerived",
+            f"a move of a moving bank decided at tick k: added (id, θ: {theta_units}) takes "
+            f"slot index from retired at k + 1",
+            {"run": _RUN, "k": _TICK, "kind": {"type": "string"}, "index": _COUNT,
+             "added": _ID, **{f"added_{p}": _POSITIVE for p in fam.parameters},
+             "retired": _ID, **{f"retired_{p}": _POSITIVE for p in fam.parameters}}))
 
 
 CONTROL: Final = _derived("/pac/u", "pac.Control",
@@ -448,19 +470,6 @@ MISSED: Final = _derived("/pac/missed", "pac.Missed",
 LATENCY: Final = _derived("/pac/latency", "pac.Latency",
                           "measurement k received to the first control of tick k received "
                           "[ms]", {"run": _RUN, "k": _TICK, "fid": _ID, "ms": _NUMBER})
-BANK_SLOTS: Final = _derived(
-    "/pac/bank/slots", "pac.BankSlots",
-    "a moving bank at tick k (the Bank in force): its slots in slot order, their θ = (J, C) "
-    "[lb·ft², lb·ft²/s] and posterior p(k) of the first control of tick k (0: not fused)",
-    {"run": _RUN, "k": _TICK, "fid": _ID, "id": {"type": "array", "items": _ID},
-     "J": {"type": "array", "items": _POSITIVE}, "C": {"type": "array", "items": _POSITIVE},
-     "p": {"type": "array", "items": _PROBABILITY}})
-BANK_MOVE: Final = _derived(
-    "/pac/bank/move", "pac.BankMoveDerived",
-    "a move of a moving bank decided at tick k: added (id, J, C) takes slot index from "
-    "retired at k + 1", {"run": _RUN, "k": _TICK, "kind": {"type": "string"}, "index": _COUNT,
-                         "added": _ID, "added_J": _POSITIVE, "added_C": _POSITIVE,
-                         "retired": _ID, "retired_J": _POSITIVE, "retired_C": _POSITIVE})
 ALIVE: Final = _derived("/pac/alive", "pac.Alive",
                         "who holds a liveliness token (pac/<vehicle>/alive/<role>/<id>)",
                         {"plant": _BOOL, "n_worker": _COUNT, "n_fusion": _COUNT,
@@ -667,7 +676,8 @@ class LoopChannels:
             moves = view.moves_total
             view.on_bank(msg)
             if view.moves_total > moves and msg.move is not None:
-                out.append(Out(BANK_MOVE, t_ns, _encode(_move_fields(msg.run, msg.move))))
+                out.append(Out(self.model.bank_move, t_ns,
+                               _encode(_move_fields(msg.run, msg.move, self.model.model))))
             return
         else:
             return
@@ -711,15 +721,18 @@ class LoopChannels:
             "rejected": c.rejected})))
         slots = self.view.slots_at(c.k)
         if slots is not None:  # a moving bank
-            out.append(Out(BANK_SLOTS, t_ns, _encode({
-                **tick, "id": [s.id for s in slots], "J": [s.J for s in slots],
-                "C": [s.C for s in slots], "p": [c.posterior.get(s.id, 0.0) for s in slots]})))
+            out.append(Out(mc.bank_slots, t_ns, _encode({
+                **tick, "id": [s.id for s in slots],
+                **{p: [s.theta.get(p) for s in slots] for p in mc.model.parameters},
+                "p": [c.posterior.get(s.id, 0.0) for s in slots]})))
         measured = self._ticks.measured_ns.get(c.k)
         if measured is not None:
             out.append(Out(LATENCY, t_ns, _encode({**tick, "ms": (t_ns - measured) / 1e6})))
 
 
-def _move_fields(run: str, m: wire.BankMove) -> dict[str, Any]:
+def _move_fields(run: str, m: wire.BankMove, model: ModelFamily) -> dict[str, Any]:
+    names = model.parameters
     return {"run": run, "k": m.k, "kind": m.kind, "index": m.index, "added": m.added.id,
-            "added_J": m.added.J, "added_C": m.added.C, "retired": m.retired.id,
-            "retired_J": m.retired.J, "retired_C": m.retired.C}
+            **{f"added_{p}": m.added.theta.get(p) for p in names},
+            "retired": m.retired.id,
+            **{f"retired_{p}": m.retired.theta.get(p) for p in names}}

@@ -20,6 +20,7 @@ from pac.observe import foxglove
 from pac.observe.foxglove import KIND_REJECTED, KIND_SAMPLE
 from pac.observe.recording_reader import read_recording, recording_scenario
 from pac.observe.recording_writer import RecordingError
+from pac.observe.telemetry import slot_entry
 
 
 @dataclass
@@ -101,7 +102,8 @@ def _collect(path: str | Path) -> tuple[dict[str, _Run], list[str], dict[str, di
 def _initial_bank(r: _Run, sc: scenario_mod.Scenario | None) -> tuple[wire.BankSlot, ...]:
     """A moving bank's slots at tick 0: the scenario's, else its earliest recorded Bank's."""
     if sc is not None:
-        return tuple(wire.BankSlot(id=h.id, J=h.J, C=h.C) for h in sc.hypotheses)
+        return tuple(wire.BankSlot(id=h.id, theta=sc.model.theta(h.theta))
+                     for h in sc.hypotheses)
     first = min(((k, slots) for history in r.banks.values() for k, slots in history.items()),
                 key=lambda e: e[0])
     return first[1]
@@ -111,7 +113,8 @@ def _hypotheses(r: _Run, sc: scenario_mod.Scenario | None) -> list[dict[str, Any
     if sc is not None:
         return [{"id": h.id, "J": h.J, "C": h.C} for h in sc.hypotheses]
     if r.banks:
-        return [{"id": s.id, "J": s.J, "C": s.C} for s in _initial_bank(r, None)]
+        return [{"id": s.id, "J": s.theta.get("J"), "C": s.theta.get("C")}
+                for s in _initial_bank(r, None)]
     wids = set(r.theta)
     for cs in r.controls.values():
         for c in cs:
@@ -139,27 +142,30 @@ def _slot_arrays(r: _Run, initial: tuple[wire.BankSlot, ...], k0: int,
                  applied: list[wire.FusionControl | None]
                  ) -> tuple[Array, BoolArray, Array, dict[str, Array]]:
     """A moving bank's ``posterior`` and ``alive`` (S, N) per slot, ``x_hat`` (S, 3) and
-    ``bank_J``, ``bank_C`` (1, S, N): each tick's columns the slots of the bank in force."""
+    ``bank_J``, ``bank_C`` (1, S, N) (another model's θ: ``bank_theta`` (1, S, N, P)): each
+    tick's columns the slots of the bank in force."""
     S, N = len(applied), len(initial)
     post, alive = np.full((S, N), math.nan), np.zeros((S, N), dtype=bool)
-    x_hat, bank_J, bank_C = np.full((S, 3), math.nan), np.empty((S, N)), np.empty((S, N))
+    names = tuple(initial[0].theta)
+    x_hat, theta = np.full((S, 3), math.nan), np.full((S, N, len(names)), math.nan)
     for i, c in enumerate(applied):
         slots = r.slots_at(k0 + i, None if c is None else c.fid, initial)
         if len(slots) != N:
             raise ValueError(f"the bank of tick {k0 + i} has {len(slots)} slots, not {N}")
-        bank_J[i], bank_C[i] = [s.J for s in slots], [s.C for s in slots]
+        theta[i] = [[s.theta.get(p, math.nan) for p in names] for s in slots]
         p, a, x = outputs.control_arrays(
             [s.id for s in slots], [None if c is None else (c.posterior, c.alive, c.x)],
             first_tick=k0 + i)
         post[i], alive[i], x_hat[i] = p[0], a[0], x[0]
-    return post, alive, x_hat, {"bank_J": bank_J[None], "bank_C": bank_C[None]}
+    if names == ("J", "C"):
+        return post, alive, x_hat, {"bank_J": theta[None, ..., 0], "bank_C": theta[None, ..., 1]}
+    return post, alive, x_hat, {"bank_theta": theta[None]}
 
 
 def _moves(r: _Run, dt: float) -> list[dict[str, Any]]:
     """``summary["bank"]["moves"]`` of docs/outputs.md (run 0), in the order decided."""
     return [{"run": 0, "k": m.k, "t_s": m.k * dt, "kind": m.kind, "index": m.index,
-             "added": {"id": m.added.id, "J": m.added.J, "C": m.added.C},
-             "retired": {"id": m.retired.id, "J": m.retired.J, "C": m.retired.C}}
+             "added": slot_entry(m.added), "retired": slot_entry(m.retired)}
             for m in sorted(r.moves.values(), key=lambda m: m.k)]
 
 

@@ -51,7 +51,7 @@ from __future__ import annotations
 import collections
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Final
@@ -465,7 +465,7 @@ class LoopView:
         for s in b.slots:
             h = self._hypothesis(s.id)
             if not h.theta:
-                h.theta = {"J": s.J, "C": s.C}
+                h.theta = dict(s.theta)
 
     def slots_at(self, k: int) -> tuple[wire.BankSlot, ...] | None:
         """The slots of a moving bank at tick ``k`` (of the banks seen), None if none
@@ -627,8 +627,7 @@ class LoopView:
                          for (role, ident), n in sorted(self.restarts.items())},
             "bank": None if self.bank is None else {
                 "k": self.bank.k,
-                "slots": [{"id": s.id, "J": s.J, "C": s.C,
-                           "posterior": self._hypothesis(s.id).posterior}
+                "slots": [{**slot_entry(s), "posterior": self._hypothesis(s.id).posterior}
                           for s in self.bank.slots],
                 "retired": sorted(h.wid for h in self.hypotheses.values()
                                   if h.retired_k is not None),
@@ -637,16 +636,29 @@ class LoopView:
         }
 
 
+def slot_entry(s: wire.BankSlot) -> dict[str, Any]:
+    """A slot as the summary's ``bank.moves`` lists it (docs/outputs.md,
+    :meth:`pac.core.moving.Slot.entry`): ``{"id", "J", "C"}`` for the paper's θ = (J, C),
+    else J and C None and ``theta`` by name."""
+    if s.theta.keys() == {"J", "C"}:
+        return {"id": s.id, "J": s.theta["J"], "C": s.theta["C"]}
+    return {"id": s.id, "J": None, "C": None, "theta": dict(s.theta)}
+
+
+def theta_text(theta: Mapping[str, float], sep: str = " ") -> str:
+    """``J=15360 C=150``: θ by name as text."""
+    return sep.join(f"{p}={v:g}" for p, v in theta.items())
+
+
 def move_entry(m: wire.BankMove) -> dict[str, Any]:
     """A move as plain data: the summary's ``bank.moves`` entry without run and time."""
-    return {"k": m.k, "kind": m.kind, "index": m.index,
-            "added": {"id": m.added.id, "J": m.added.J, "C": m.added.C},
-            "retired": {"id": m.retired.id, "J": m.retired.J, "C": m.retired.C}}
+    return {"k": m.k, "kind": m.kind, "index": m.index, "added": slot_entry(m.added),
+            "retired": slot_entry(m.retired)}
 
 
 def move_text(m: wire.BankMove) -> str:
     """``tick 122: m1 J=15360 C=150 replaces j1 (slot 0, extend)``: a move as a line."""
-    return (f"tick {m.k}: {m.added.id} J={m.added.J:g} C={m.added.C:g} replaces "
+    return (f"tick {m.k}: {m.added.id} {theta_text(m.added.theta)} replaces "
             f"{m.retired.id} (slot {m.index}, {m.kind})")
 
 

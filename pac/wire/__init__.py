@@ -120,6 +120,7 @@ from pac.wire.messages import (
     bank_snapshot,
     bank_state,
     core_move,
+    core_slot,
 )
 from pac.wire.rejects import RejectCounter, RejectReason, WireError
 
@@ -171,6 +172,7 @@ __all__ = [
     "bank_state",
     "check_bounds",
     "core_move",
+    "core_slot",
     "decode_any",
     "decode_bank",
     "decode_fusion_control",

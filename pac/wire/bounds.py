@@ -46,8 +46,10 @@ class Bounds:
     covariance : |P_ij| ≤ covariance: (2 · state)², the spread of two estimates in range.
     loglik_max : ℓ ≤ −½·ln(2πR): the innovation variance S = H P⁻ Hᵀ + R is at least R.
     loglik_min : ℓ ≥ loglik_min: below any innovation in range (ν ≤ 2 · state, S ≥ R).
-    J_range, C_range : a moving bank's θ = (J, C) within the scenario's ``[bank]`` limits
-        ``J_min``..``J_max``, ``C_min``..``C_max`` (Bank, FusionState.bank).
+    parameters : the names of θ's parameters a moving bank's slots carry, exactly (Bank,
+        FusionState.bank; None: any names, as the message's own rules allow).
+    theta_lower, theta_upper : each parameter's limits, the scenario's ``[bank]`` ones
+        (:attr:`pac.core.moving.BankRule.lower`, ``upper``; empty: none).
     n : the model's state size: every state vector has n entries and every covariance
         n × n (None: any size, as the message's own rules allow).
     """
@@ -59,8 +61,9 @@ class Bounds:
     covariance: float = 4 * 18_000.0**2
     loglik_max: float = math.inf
     loglik_min: float = -1e15
-    J_range: tuple[float, float] = (0.0, math.inf)
-    C_range: tuple[float, float] = (0.0, math.inf)
+    parameters: tuple[str, ...] | None = None
+    theta_lower: tuple[float, ...] = ()
+    theta_upper: tuple[float, ...] = ()
     n: int | None = None
 
     @classmethod
@@ -72,8 +75,8 @@ class Bounds:
                    applied=1e6 if sc.u_max is None else sc.u_max,
                    covariance=(2.0 * state) ** 2,
                    loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R),
-                   J_range=(sc.bank.J_min, sc.bank.J_max),
-                   C_range=(sc.bank.C_min, sc.bank.C_max), n=sc.model.n)
+                   parameters=sc.model.parameters, theta_lower=sc.bank.lower,
+                   theta_upper=sc.bank.upper, n=sc.model.n)
 
 
 def _within(path: str, value: float, bound: float, what: str) -> None:
@@ -168,12 +171,20 @@ def _check_bounds(msg: Message, b: Bounds) -> None:
 
 def _within_theta(path: str, slots: tuple[BankSlot, ...], b: Bounds, *,
                   indexed: bool = True) -> None:
-    """Each slot's J and C within the bank's limits (relative slack 1e-9: a step that lands
-    on a limit)."""
+    """Each slot's θ names the model's parameters, each within the bank's limits (relative
+    slack 1e-9: a step that lands on a limit)."""
+    if b.parameters is None:
+        return
+    names = b.parameters
+    limits = tuple(zip(names, b.theta_lower, b.theta_upper, strict=True)) if b.theta_lower \
+        else tuple((p, 0.0, math.inf) for p in names)
     for i, s in enumerate(slots):
-        for what, value, (lo, hi) in (("J", s.J, b.J_range), ("C", s.C, b.C_range)):
+        where = f"{path}[{i}]" if indexed else path
+        if len(s.theta) != len(names) or not all(p in s.theta for p in names):
+            raise _fail(f"{where}.theta", f"expected the model's parameters {list(names)}",
+                        sorted(s.theta), RejectReason.RANGE)
+        for what, lo, hi in limits:
+            value = s.theta[what]
             if not lo * (1 - 1e-9) <= value <= hi * (1 + 1e-9):
-                where = f"{path}[{i}]" if indexed else path
-                raise _fail(f"{where}.{what}", f"expected {what} in [{lo:g}, {hi:g}] (the "
-                            f"scenario's bank limits)", value, RejectReason.RANGE)
-
+                raise _fail(f"{where}.theta.{what}", f"expected {what} in [{lo:g}, {hi:g}] "
+                            f"(the scenario's bank limits)", value, RejectReason.RANGE)

@@ -34,7 +34,7 @@ from msgspec.structs import astuple, force_setattr
 
 from pac.wire.rejects import RejectReason, WireError, _fail
 
-PROTOCOL_VERSION: Final = 3
+PROTOCOL_VERSION: Final = 4
 """Version carried in every message's ``v`` field; a receiver rejects any other value."""
 
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
@@ -84,6 +84,8 @@ Theta = Annotated[dict[ParamName, Finite], Meta(min_length=1, max_length=MAX_THE
 Posterior = Annotated[dict[Id, Probability], Meta(max_length=MAX_ENTRIES)]
 Counts = Annotated[dict[Id, Count], Meta(max_length=MAX_ENTRIES)]
 Positive = Annotated[float, Meta(gt=0.0, le=_FLOAT_MAX)]
+# a moving bank's θ: its steps are geometric, so every parameter is > 0
+PositiveTheta = Annotated[dict[ParamName, Positive], Meta(min_length=1, max_length=MAX_THETA)]
 SlotIndex = Annotated[int, Meta(ge=0, le=MAX_ENTRIES - 1)]
 Leader = Annotated[int, Meta(ge=-1, le=MAX_ENTRIES - 1)]  # -1: no leader
 

@@ -17,7 +17,7 @@ applied over [k, k+1).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, Final, Literal, TypeVar
 
 from msgspec import Meta, Struct, field
@@ -33,7 +33,7 @@ from pac.wire.codec import (
     Id,
     Ids,
     Leader,
-    Positive,
+    PositiveTheta,
     Posterior,
     RunId,
     SlotIndex,
@@ -205,11 +205,11 @@ class FusionControl(WireMessage, frozen=True, omit_defaults=True, gc=False):
 
 
 class BankSlot(Struct, frozen=True, gc=False):
-    """A running hypothesis of a moving bank: its id and θ = (J, C) (docs/protocol.md §6.9)."""
+    """A running hypothesis of a moving bank: its id and θ, parameter name -> value, every
+    value > 0 (the paper's: ``{"J": 2560.0, "C": 150.0}``; docs/protocol.md §6.9)."""
 
     id: Id
-    J: Positive
-    C: Positive
+    theta: PositiveTheta
 
 
 Slots = Annotated[tuple[BankSlot, ...], Meta(min_length=1, max_length=MAX_ENTRIES)]
@@ -283,7 +283,7 @@ class Bank(WireMessage, frozen=True, omit_defaults=True, gc=False):
     epoch : the epoch of the tick the replica fused last.
     k : the first tick this bank applies to.
     fid : the publishing replica; equals the ``<fid>`` of the key.
-    slots : the running hypotheses (:class:`BankSlot`: id, J, C) in slot order.
+    slots : the running hypotheses (:class:`BankSlot`: id, θ by name) in slot order.
     leader, streak, added : the rule's memory (:class:`pac.core.moving.BankState`).
     move : the last move, decided at tick ``move.k`` = k − 1 (None: the bank at the start).
     """
@@ -298,12 +298,6 @@ class Bank(WireMessage, frozen=True, omit_defaults=True, gc=False):
     added: Count
     move: BankMove | None = None
 
-    @property
-    def state(self) -> moving.BankState:
-        """The bank as the rule's :class:`pac.core.moving.BankState`."""
-        return moving.BankState(tuple(moving.Slot(s.id, s.J, s.C) for s in self.slots),
-                                self.leader, self.streak, self.added)
-
     def _check(self) -> None:
         n = "Bank"
         if not (self.run in _RUN_OK and self.fid in _ID_OK):
@@ -313,7 +307,9 @@ class Bank(WireMessage, frozen=True, omit_defaults=True, gc=False):
         mv = self.move
         if mv is not None:
             for what in ("added", "retired"):
-                _IDS.check(f"{n}.move.{what}.id", getattr(mv, what).id)
+                slot = getattr(mv, what)
+                _IDS.check(f"{n}.move.{what}.id", slot.id)
+                _PARAMS.check_keys(f"{n}.move.{what}.theta", slot.theta)
             if mv.index >= len(self.slots):
                 raise _fail(f"{n}.move.index", f"expected a slot index < {len(self.slots)}",
                             mv.index, RejectReason.RANGE)
@@ -322,34 +318,44 @@ class Bank(WireMessage, frozen=True, omit_defaults=True, gc=False):
                             RejectReason.RANGE)
 
 
-def bank_snapshot(state: moving.BankState) -> BankSnapshot:
-    """The wire form of a :class:`pac.core.moving.BankState`."""
-    return BankSnapshot(slots=tuple(bank_slot(s) for s in state.slots), leader=state.leader,
-                        streak=state.streak, added=state.added)
+def bank_snapshot(state: moving.BankState, parameters: Sequence[str]) -> BankSnapshot:
+    """The wire form of a :class:`pac.core.moving.BankState` whose θ are the model's
+    ``parameters`` in order."""
+    return BankSnapshot(slots=tuple(bank_slot(s, parameters) for s in state.slots),
+                        leader=state.leader, streak=state.streak, added=state.added)
 
 
-def bank_state(snapshot: BankSnapshot) -> moving.BankState:
-    """The :class:`pac.core.moving.BankState` of a wire snapshot."""
-    return moving.BankState(tuple(moving.Slot(s.id, s.J, s.C) for s in snapshot.slots),
+def bank_state(snapshot: BankSnapshot, parameters: Sequence[str]) -> moving.BankState:
+    """The :class:`pac.core.moving.BankState` of a wire snapshot, θ in the order of the
+    model's ``parameters`` (a received snapshot names them all: :mod:`pac.wire.bounds`)."""
+    return moving.BankState(tuple(core_slot(s, parameters) for s in snapshot.slots),
                             snapshot.leader, snapshot.streak, snapshot.added)
 
 
-def core_move(move: BankMove) -> moving.Move:
-    """The :class:`pac.core.moving.Move` of a wire move."""
+def core_move(move: BankMove, parameters: Sequence[str]) -> moving.Move:
+    """The :class:`pac.core.moving.Move` of a wire move (θ as in :func:`bank_state`)."""
     return moving.Move(k=move.k, index=move.index, kind=move.kind,
-                       added=moving.Slot(move.added.id, move.added.J, move.added.C),
-                       retired=moving.Slot(move.retired.id, move.retired.J, move.retired.C))
+                       added=core_slot(move.added, parameters),
+                       retired=core_slot(move.retired, parameters))
 
 
-def bank_slot(slot: moving.Slot) -> BankSlot:
-    """The wire form of a :class:`pac.core.moving.Slot`."""
-    return BankSlot(id=slot.id, J=float(slot.J), C=float(slot.C))
+def core_slot(slot: BankSlot, parameters: Sequence[str]) -> moving.Slot:
+    """The :class:`pac.core.moving.Slot` of a wire slot, θ in the order of ``parameters``."""
+    return moving.Slot(slot.id, theta=[slot.theta[p] for p in parameters])
 
 
-def bank_move(move: moving.Move) -> BankMove:
+def bank_slot(slot: moving.Slot, parameters: Sequence[str]) -> BankSlot:
+    """The wire form of a :class:`pac.core.moving.Slot`, θ named by the model's
+    ``parameters``."""
+    return BankSlot(id=slot.id,
+                    theta={p: float(v) for p, v in zip(parameters, slot.theta, strict=True)})
+
+
+def bank_move(move: moving.Move, parameters: Sequence[str]) -> BankMove:
     """The wire form of a :class:`pac.core.moving.Move`."""
-    return BankMove(k=move.k, kind=move.kind, index=move.index, added=bank_slot(move.added),
-                    retired=bank_slot(move.retired))
+    return BankMove(k=move.k, kind=move.kind, index=move.index,
+                    added=bank_slot(move.added, parameters),
+                    retired=bank_slot(move.retired, parameters))
 
 
 class HeadingCommand(WireMessage, frozen=True, omit_defaults=True, gc=False):
@@ -485,11 +491,15 @@ def _check_distinct(path: str, ids: tuple[str, ...]) -> None:
 
 
 def _check_slots(path: str, slots: tuple[BankSlot, ...], leader: int) -> None:
-    """Slot ids of id syntax and distinct; the leader one of the slots (or -1)."""
+    """Slot ids of id syntax and distinct, θ's names of parameter syntax; the leader one of
+    the slots (or -1)."""
     ids = tuple(slot.id for slot in slots)
     if not _ID_OK.issuperset(ids):
         for i, wid in enumerate(ids):
             _IDS.check(f"{path}.slots[{i}].id", wid)
+    for i, slot in enumerate(slots):
+        if not _PARAMS.known.issuperset(slot.theta):
+            _PARAMS.check_keys(f"{path}.slots[{i}].theta", slot.theta)
     _check_distinct(f"{path}.slots", ids)
     if leader >= len(slots):
         raise _fail(f"{path}.leader", f"expected a slot index < {len(slots)} or -1", leader,

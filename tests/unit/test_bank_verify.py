@@ -225,8 +225,9 @@ def test_follower_over_the_bus_acts_on_the_replicas_move_and_on_no_forgery(
         def bank(key_fid: str, fid: str, mv: moving.Move) -> bytes:
             ids = [s.id for s in sc.hypotheses]  # the slots: not what the follower reads
             return wire.Bank(run=RUN, epoch=1, k=mv.k + 1, fid=fid, slots=tuple(
-                wire.BankSlot(id=i, J=1000.0 + n, C=150.0) for n, i in enumerate(ids)),
-                leader=0, streak=0, added=1, move=wire.bank_move(mv)).encode()
+                wire.BankSlot(id=i, theta={"J": 1000.0 + n, "C": 150.0})
+                for n, i in enumerate(ids)),
+                leader=0, streak=0, added=1, move=wire.bank_move(mv, ("J", "C"))).encode()
 
         j1 = moving.Slot("j1", sc.hypotheses[0].J, sc.hypotheses[0].C)
         forgeries = [("a", "a", forged(move, index=0, retired=j1)),

@@ -266,25 +266,30 @@ def test_another_models_bad_bank_is_refused(tmp_path, bank, match):
         scenario.load(motor_scenario(tmp_path, bank))
 
 
-def test_the_distributed_loop_refuses_another_models_moving_bank(tmp_path):
-    """Its Bank carries the paper's θ = (J, C) (docs/protocol.md §6.9): pac run, a launch
-    manifest and a fusion replica refuse another model's moving bank, naming the field."""
+def test_the_distributed_loop_takes_another_models_moving_bank(tmp_path):
+    """A Bank names θ's parameters (docs/protocol.md §6.9): pac run, a launch manifest and a
+    fusion replica take another model's moving bank, and its newcomer is started with θ by
+    those names."""
+    from pac import wire
     from pac.deploy import manifest
-    from pac.deploy.run import RunConfig, RunConfigError
+    from pac.deploy.run import DistributedRun, RunConfig
     from pac.fusion.core import FusionCore
 
     path = MOTOR_MOVING
     sc = scenario.load(path)
-    with pytest.raises(RunConfigError, match=r"bank.moving = true: the distributed loop"):
-        RunConfig(scenario=sc, out=tmp_path / "run")
-    with pytest.raises(ValueError, match=r"moves the paper's θ = \(J, C\) only"):
-        FusionCore(sc, "a", "r1")
+    bank = FusionCore(sc, "a", "r1").bank_message(0)
+    assert [s.theta for s in bank.slots] == [dict(zip(("J", "b"), h.theta, strict=True))
+                                             for h in sc.hypotheses]
+    run = DistributedRun(RunConfig(scenario=sc, out=tmp_path / "run"))
+    spec = run.newcomer_spec(wire.BankSlot(id="m1", theta={"J": 0.04, "b": 0.1}), 17, 3)
+    argv = list(spec.argv)
+    assert argv[argv.index("--theta") + 1] == "J=0.04,b=0.1"
+    assert spec.ident == "m1 J=0.04 b=0.1 k=17"
     hosts = {"plant": {"address": "10.231.0.1", "listen": "tcp/10.231.0.1:7447",
-                       "plant": True, "fusion": ["a"], "workers": ["h1", "h2", "h3", "h4"]}}
-    with pytest.raises(manifest.ManifestError,
-                       match=r"'scenario.name' = .*moving.toml': bank.moving = true"):
-        manifest.from_dict({"scenario": {"name": path.name, "run": "t1"}, "hosts": hosts},
+                       "plant": True, "fusion": ["a"], "workers": list(sc.hypothesis_ids)}}
+    m = manifest.from_dict({"scenario": {"name": path.name, "run": "t1"}, "hosts": hosts},
                            base_dir=path.parent)
+    assert m.loop_scenario.bank.moving
 
 
 # ---------------------------------------------------------------- the claims (sim3, sim4)

@@ -61,7 +61,6 @@ def validate(out: Out) -> dict[str, Any]:
 ALL_SPECS = [*foxglove.model_channels().specs, foxglove.CONTROL, foxglove.APPLIED,
              foxglove.FUSION,
              foxglove.MISSED, foxglove.LATENCY, foxglove.ALIVE, foxglove.REJECTED,
-             foxglove.BANK_SLOTS, foxglove.BANK_MOVE,
              foxglove.posterior_spec(list(WIDS)), foxglove.worker_control_spec("j1")]
 
 
@@ -144,7 +143,8 @@ def test_the_other_messages_round_trip() -> None:
                           theta={"J": 2560.0, "C": 150.0}), TRUTH)
     round_trip(wire.FusionState(run=RUN, epoch=1, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
                                 posterior={"j1": 1.0}), wire.fusion_state_key(V, "a"))
-    slots = tuple(wire.BankSlot(id=w, J=2560.0 * (i + 1), C=150.0) for i, w in enumerate(WIDS))
+    slots = tuple(wire.BankSlot(id=w, theta={"J": 2560.0 * (i + 1), "C": 150.0})
+                  for i, w in enumerate(WIDS))
     round_trip(wire.FusionState(run=RUN, epoch=1, k=3, fid="a", x=(1.0, 0.0, 0.0), P=EYE,
                                 posterior={"j1": 1.0}, bank=wire.BankSnapshot(
                                     slots=slots, leader=0, streak=4, added=0)),
@@ -322,7 +322,7 @@ def test_the_channels_of_a_moving_bank() -> None:
     assert [d["k"] for d in slots] == list(range(S))
     for d in slots:
         bank = SLOTS if d["k"] <= MOVE.k else MOVED
-        assert d["id"] == [s.id for s in bank] and d["J"] == [s.J for s in bank]
+        assert d["id"] == [s.id for s in bank] and d["J"] == [s.theta["J"] for s in bank]
         assert d["C"] == [150.0] * 4
         assert d["p"] == pytest.approx(list(posterior_at(d["k"]).values()), abs=1e-15)
     assert on(outs, "/pac/bank/move") == [{

@@ -175,7 +175,7 @@ def test_a_move_at_the_dwell_enters_the_newcomer_at_the_floor(
                                                          moving.Slot("m1", 10240.0 * 1.5, 150.0))
     assert core.ids == ["m1", "j2", "j3", "j4"] and core.bank == ref_bank
     assert np.isneginf(core.logp[0])
-    assert fused.state is not None and fused.state.bank == wire.bank_snapshot(core.bank)
+    assert fused.state is not None and fused.state.bank == wire.bank_snapshot(core.bank, ("J", "C"))
     assert "j1" in fused.state.posterior  # the state is p(k), before the move
     # tick k + 1: the retired j1's report is ignored, m1 enters at ε, the others share 1 − ε
     prev = partition.enter_at_floor(core.logp, 0, sc.floor)
@@ -247,7 +247,7 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     k -= 1  # the move's tick
     assert [c.k for c in controls] == list(range(k))  # u(k) is held: m1 is not up yet
     assert banks[-1].k == k + 1 and banks[-1].move is not None
-    assert banks[-1].slots[0] == wire.BankSlot(id="m1", J=15360.0, C=150.0)
+    assert banks[-1].slots[0] == wire.BankSlot(id="m1", theta={"J": 15360.0, "C": 150.0})
     assert banks[-1].added == 1
     assert fusion.known == {"m1", "j2", "j3", "j4"}
     assert not fusion.release(k + 0.02)
@@ -259,9 +259,9 @@ def test_service_admits_the_newcomer_holds_the_control_and_publishes_the_bank(
     assert fusion.release(k + 0.04) and controls[-1].k == k
     # tick k + 1: m1 of the wrong θ is refused (mismatch), the retired j1 dropped silently;
     # m1 hands off from the fused x̂(k|k), the origin its first report is checked from
-    m1 = (15360.0, 150.0)
+    m1 = {"J": 15360.0, "C": 150.0}
     ex.hand_off("m1", k, controls[-1].x, theta=m1)
-    ex.hand_off("wrong", k, controls[-1].x, theta=(10240.0, 150.0))
+    ex.hand_off("wrong", k, controls[-1].x, theta={"J": 10240.0, "C": 150.0})
     wrong = msgspec.structs.replace(ex.report("wrong", k + 1), wid="m1")
     before = fusion.rejects.snapshot().get("mismatch", 0)
     tick(k + 1, {"m1": wrong, "j1": ex.report("j1", k + 1)}, k + 1.0)
@@ -325,7 +325,7 @@ def test_with_slot_keys_a_slot_s_key_speaks_only_for_the_hypothesis_the_slot_hol
     assert fusion.release(k + 0.03) and controls[-1].k == k
     assert slot_keys[move.index] in fusion.heard_key_ids()
     # tick k + 1: the retired j1 on its old slot's key is dropped silently, m1 admitted there
-    m1 = (15360.0, 150.0)
+    m1 = {"J": 15360.0, "C": 150.0}
     ex.hand_off("m1", k, controls[-1].x, theta=m1)
     fusion.on_measurement(ex.measurement(k + 1).encode(), k + 1.0)
     before = mismatches()

@@ -255,7 +255,7 @@ def test_a_secure_moving_bank_names_each_worker_by_its_slot() -> None:
     west = {s.name: s for s in m.processes_for("west")}
     assert flag_values(west["worker-j2"].argv, "--slot") == ["1"]
     assert west["worker-j2"].ident == "j2 s=1" and "spare-1" in west
-    spec = m.newcomer_spec("east", wire.BankSlot(id="m1", J=1422.2, C=150.0), 17, 3)
+    spec = m.newcomer_spec("east", wire.BankSlot(id="m1", theta={"J": 1422.2, "C": 150.0}), 17, 3)
     assert flag_values(spec.argv, "--slot") == ["3"] and flag_values(spec.argv, "--secure")
     assert spec.ident == "m1 J=1422.2 C=150.0 k=17 s=3"
     plain = build({"scenario": {"name": "sim3"}})

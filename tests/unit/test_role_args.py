@@ -125,19 +125,21 @@ def test_worker_of_any_theta_round_trips(data: st.DataObject, J: float, C: float
     loop = data.draw(loops())
     wid = data.draw(ids)
     join_tick = data.draw(st.none() | st.integers(1, 10**6))
-    cfg = WorkerConfig(loop=loop, wid=wid, theta=(J, C), join_tick=join_tick)
+    theta = {"J": J, "C": C}
+    cfg = WorkerConfig(loop=loop, wid=wid, theta=theta, join_tick=join_tick)
     argv = worker_command.argv(cfg)
     assert read_back(argv) == cfg, argv
-    assert parse_spare_line(spare_line(wid, (J, C), join_tick)) == (wid, (J, C), join_tick,
-                                                                     None)
+    assert parse_spare_line(spare_line(wid, theta, join_tick)) == (wid, theta, join_tick,
+                                                                    None)
     assert parse_spare_line(spare_line(wid)) == (wid, None, None, None)
     slot = data.draw(st.integers(0, 255))  # where keys name slots (docs/protocol.md §6.9)
-    assert parse_spare_line(spare_line(wid, (J, C), join_tick, slot)) == (wid, (J, C),
-                                                                           join_tick, slot)
+    assert parse_spare_line(spare_line(wid, theta, join_tick, slot)) == (wid, theta,
+                                                                          join_tick, slot)
     assert parse_spare_line(spare_line(wid, slot=slot)) == (wid, None, None, slot)
 
 
-@pytest.mark.parametrize("bad", ["J=1", "J=0,C=1", "J=1,C=inf", "C=1,J=2", "J=a,C=1", ""])
+@pytest.mark.parametrize("bad", ["J=1", "J=0,C=1", "J=1,C=inf", "J=1,J=2", "J=a,C=1", "",
+                                 "J=1,C=2,b=3", "J=1,b=2", "1J=1,C=2"])
 def test_a_malformed_theta_is_refused(bad: str) -> None:
     with pytest.raises(ValueError, match="theta"):
         read_back(["worker", "--id", "m1", "--theta", bad, "sim1", "--run", "r1"])

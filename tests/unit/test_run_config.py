@@ -196,7 +196,7 @@ def test_a_moving_bank_with_secure_names_each_worker_by_its_slot() -> None:
         "worker-j1": "j1 s=0", "worker-j2": "j2 s=1", "worker-j3": "j3 s=2",
         "worker-j4": "j4 s=3", "spare-1": None}
     run = DistributedRun(c)
-    spec = run.newcomer_spec(wire.BankSlot(id="m1", J=1422.2, C=150.0), 17, 3)
+    spec = run.newcomer_spec(wire.BankSlot(id="m1", theta={"J": 1422.2, "C": 150.0}), 17, 3)
     argv = list(spec.argv)
     assert argv[argv.index("--id") + 1] == "m1" and argv[argv.index("--slot") + 1] == "3"
     assert spec.ident == "m1 J=1422.2 C=150.0 k=17 s=3"

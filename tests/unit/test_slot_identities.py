@@ -71,7 +71,7 @@ def test_a_worker_s_keys_and_identity_name_its_slot_only_where_the_bank_moves_se
                      bus=BusConfig(listen=("tls/127.0.0.1:7447",)))
     assert secure.slot_keys and not LoopRef(SIM3, "r1").slot_keys
     assert not LoopRef(scenario.load("sim1"), "r1", secure=Path("certs")).slot_keys
-    newcomer = WorkerConfig(secure, "m1", theta=(1422.2, 150.0), join_tick=17, slot=3)
+    newcomer = WorkerConfig(secure, "m1", theta={"J": 1422.2, "C": 150.0}, join_tick=17, slot=3)
     assert newcomer.key_id == "s3"  # the retired worker's slot, key and certificate
     argv = worker_command.argv(newcomer)
     assert argv[argv.index("--slot") + 1] == "3"
@@ -117,7 +117,7 @@ def test_a_spare_of_a_secure_moving_bank_opens_its_slot_s_session_once_told(
     thread.start()
     try:
         assert ready.wait(30) and not opened  # ready, and no session yet
-        lines.put(spare_line("m1", (1422.2, 150.0), 17, 3))
+        lines.put(spare_line("m1", {"J": 1422.2, "C": 150.0}, 17, 3))
         assert session.wait(30)
         [cfg] = opened
         cert = json.loads(dict(cfg.insertions())["transport/link/tls/listen_certificate"])

@@ -103,7 +103,8 @@ def test_forged_bank_slots_cost_the_view_bounded_memory() -> None:
     view = LoopView(V)
     feed(view, moving_loop(4))
     for n in range(100):
-        slots = tuple(wire.BankSlot(id=f"x{n}_{i}", J=1.0 + i, C=150.0) for i in range(256))
+        slots = tuple(wire.BankSlot(id=f"x{n}_{i}", theta={"J": 1.0 + i, "C": 150.0})
+                      for i in range(256))
         view.on_sample(*bank(10 + n, slots), now=200.0 + n)
     assert len(view.hypotheses) <= telemetry.HYPOTHESES_KEPT
     assert {s.id for s in slots} <= set(view.hypotheses)
@@ -205,11 +206,11 @@ def test_fallback_and_missing_worker_shown() -> None:
 
 GARBAGE = [
     (wire.worker_report_key(V, "j1"), b"\xc1not msgpack", "worker_report", "msgpack"),
-    (MEAS, msgpack.packb({"v": 3, "run": RUN, "epoch": 1, "k": "seven"}), "measurement", "missing"),
-    (MEAS, msgpack.packb({"v": 3, "run": RUN, "epoch": 1,
+    (MEAS, msgpack.packb({"v": 4, "run": RUN, "epoch": 1, "k": "seven"}), "measurement", "missing"),
+    (MEAS, msgpack.packb({"v": 4, "run": RUN, "epoch": 1,
         "k": 3, "t": 0.3, "z": "x", "u_applied": 0.0,
                           "psi_cmd": 0.0}), "measurement", "type"),
-    (MEAS, msgpack.packb({"v": 3, "run": RUN, "epoch": 1, "k": 3, "t": 0.3, "z": math.nan,
+    (MEAS, msgpack.packb({"v": 4, "run": RUN, "epoch": 1, "k": 3, "t": 0.3, "z": math.nan,
                           "u_applied": 0.0, "psi_cmd": 0.0}), "measurement", "nonfinite"),
     (MEAS, msgpack.packb({"v": wire.PROTOCOL_VERSION + 1, "run": RUN}), "measurement", "version"),
     (MEAS, msgpack.packb([1, 2, 3]), "measurement", "not_map"),
@@ -218,7 +219,7 @@ GARBAGE = [
     (wire.worker_report_key(V, "j1"), report(0, "j2"), "worker_report", "mismatch"),
     (CTRL_A, control(0, 0.1, fid="b"), "fusion_control", "mismatch"),
     (CTRL_A, b"\x00" * (wire.MAX_PAYLOAD_BYTES + 1), "fusion_control", "size"),
-    (wire.heading_cmd_key(V), msgpack.packb({"v": 3, "psi_cmd": math.inf}), "heading_cmd",
+    (wire.heading_cmd_key(V), msgpack.packb({"v": 4, "psi_cmd": math.inf}), "heading_cmd",
      "nonfinite"),
     (f"pac/{V}/plant/bogus", b"anything", "key", "key"),
     (f"pac/{V}/alive/worker/j1", b"a put on a token key", "alive", "key"),
@@ -610,7 +611,7 @@ def test_a_moving_banks_recording(tmp_path: Path) -> None:
     np.testing.assert_allclose(arrays["posterior"][0], [
         [posterior_at(k)[w] for w in WIDS] for k in range(S)], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(arrays["bank_J"][0], [
-        [s.J for s in (SLOTS if k <= MOVE.k else MOVED)] for k in range(S)])
+        [s.theta["J"] for s in (SLOTS if k <= MOVE.k else MOVED)] for k in range(S)])
     np.testing.assert_array_equal(arrays["bank_C"][0], np.full((S, 4), 150.0))
     assert arrays["alive"].all() and not arrays["missed"].any()
     assert info["hypotheses"] == [{"id": w, "J": THETA[w], "C": 150.0} for w in WIDS]

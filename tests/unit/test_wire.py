@@ -60,12 +60,12 @@ def fusion_state() -> wire.FusionState:
 
 
 def bank() -> wire.Bank:
-    m1 = wire.BankSlot(id="m1", J=3840.0, C=150.0)
+    m1 = wire.BankSlot(id="m1", theta={"J": 3840.0, "C": 150.0})
     return wire.Bank(run=RUN, epoch=1,
-        k=7, fid="a", slots=(m1, wire.BankSlot(id="j2", J=5120.0, C=150.0)),
+        k=7, fid="a", slots=(m1, wire.BankSlot(id="j2", theta={"J": 5120.0, "C": 150.0})),
                      leader=1, streak=0, added=1, move=wire.BankMove(
                          k=6, kind="extend", index=0, added=m1,
-                         retired=wire.BankSlot(id="j1", J=2560.0, C=150.0)))
+                         retired=wire.BankSlot(id="j1", theta={"J": 2560.0, "C": 150.0})))
 
 
 def heading_command() -> wire.HeadingCommand:
@@ -153,7 +153,7 @@ def test_encoding_is_a_plain_msgpack_map_with_documented_layout() -> None:
 
 def test_heading_command_optional_fields_are_omitted_and_default_none() -> None:
     payload = wire.HeadingCommand(psi_cmd=5.0).encode()
-    assert msgpack.unpackb(payload) == {"v": 3, "psi_cmd": 5.0}
+    assert msgpack.unpackb(payload) == {"v": 4, "psi_cmd": 5.0}
     msg = wire.decode_heading_command(payload, run="any-run")  # no run field: accepted
     assert (msg.run, msg.t, msg.k) == (None, None, None)
     assert msg.psi_cmd == 5.0
@@ -256,7 +256,7 @@ def test_tick_out_of_range(name: str, k: int) -> None:
 
 
 @pytest.mark.parametrize("name", MESSAGES)
-@pytest.mark.parametrize("v", [0, 1, 2, 4, 999])
+@pytest.mark.parametrize("v", [0, 1, 2, 3, 5, 999])
 def test_unknown_version(name: str, v: int) -> None:
     err = reject(name, as_map(name) | {"v": v})
     assert err.reason is RejectReason.VERSION
@@ -266,7 +266,7 @@ def test_unknown_version(name: str, v: int) -> None:
 @pytest.mark.parametrize("name", MESSAGES)
 def test_version_is_checked_before_other_fields(name: str) -> None:
     # a future version may change fields: the error must say "version", not "missing"
-    err = reject(name, {"v": 4, "something": "else"})
+    err = reject(name, {"v": 5, "something": "else"})
     assert err.reason is RejectReason.VERSION
 
 
