@@ -139,15 +139,15 @@ def _segments(t: Array, J_true: Array, C_true: Array, posterior: Array,
 
 
 def _slot_arrays(r: _Run, initial: tuple[wire.BankSlot, ...], k0: int,
-                 applied: list[wire.FusionControl | None]
+                 applied: list[wire.FusionControl | None], n: int
                  ) -> tuple[Array, BoolArray, Array, dict[str, Array]]:
-    """A moving bank's ``posterior`` and ``alive`` (S, N) per slot, ``x_hat`` (S, 3) and
+    """A moving bank's ``posterior`` and ``alive`` (S, N) per slot, ``x_hat`` (S, n) and
     ``bank_J``, ``bank_C`` (1, S, N) (another model's θ: ``bank_theta`` (1, S, N, P)): each
     tick's columns the slots of the bank in force."""
     S, N = len(applied), len(initial)
     post, alive = np.full((S, N), math.nan), np.zeros((S, N), dtype=bool)
     names = tuple(initial[0].theta)
-    x_hat, theta = np.full((S, 3), math.nan), np.full((S, N, len(names)), math.nan)
+    x_hat, theta = np.full((S, n), math.nan), np.full((S, N, len(names)), math.nan)
     for i, c in enumerate(applied):
         slots = r.slots_at(k0 + i, None if c is None else c.fid, initial)
         if len(slots) != N:
@@ -155,7 +155,7 @@ def _slot_arrays(r: _Run, initial: tuple[wire.BankSlot, ...], k0: int,
         theta[i] = [[s.theta.get(p, math.nan) for p in names] for s in slots]
         p, a, x = outputs.control_arrays(
             [s.id for s in slots], [None if c is None else (c.posterior, c.alive, c.x)],
-            first_tick=k0 + i)
+            first_tick=k0 + i, n=n)
         post[i], alive[i], x_hat[i] = p[0], a[0], x[0]
     if names == ("J", "C"):
         return post, alive, x_hat, {"bank_J": theta[None, ..., 0], "bank_C": theta[None, ..., 1]}
@@ -282,7 +282,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         if not moving:
             post, alive, x_hat = outputs.control_arrays(ids, controls, first_tick=k0)
         else:
-            post, alive, x_hat, bank = _slot_arrays(r, _initial_bank(r, sc), k0, applied)
+            post, alive, x_hat, bank = _slot_arrays(r, _initial_bank(r, sc), k0, applied, n)
     except ValueError as exc:
         raise RecordingError(f"{path}: {exc}") from None
     missed = np.array([c is None for c in applied], dtype=bool)

@@ -11,6 +11,7 @@ observer records and shows, the plant's own record.
 from __future__ import annotations
 
 import ast
+import shutil
 import sys
 import threading
 import time
@@ -114,6 +115,41 @@ def test_lockstep_moving_bank_starts_and_retires_workers(tmp_path: Path) -> None
         np.testing.assert_allclose(sim[key][:, before], ref[key][:, before], rtol=0,
                                    atol=1e-9, err_msg=key)
     for key in ("z", "u", "x_true", "x_hat", "posterior", "bank_J", "bank_C"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+
+
+EXAMPLES = Path(__file__).parents[2] / "examples"
+
+
+def test_lockstep_of_the_dc_motors_moving_bank_equals_the_engine(tmp_path: Path) -> None:
+    """Another model's moving bank distributed (docs/models.md, "A bank that moves"): the DC
+    motor of examples/dc_motor (θ = (J, b), n = 2), its Bank naming J and b, 1 s (the engine
+    moves J past the bank's edge at about tick 25): ``pac run --lockstep`` == pac simulate
+    --mc 1 with the same seed to 1e-9, the bank's θ per slot over time included; the newcomer
+    is a real process started with ``--theta J=…,b=…``, the moves as the engine's."""
+    folder = tmp_path / "motor"
+    shutil.copytree(EXAMPLES / "dc_motor", folder)
+    sc = scenario.load(folder / "dc_motor_moving.toml", duration=1.0)
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=3,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    with DistributedRun(cfg) as dr:
+        assert dr.wait(timeout=TIMEOUT) == 0
+        assert dr.bank is not None and dr.supervisor is not None
+        started = dict(dr.bank.moves)
+        for m in started.values():
+            assert m["pid"] is not None
+    sim = dr.result()
+    ref = simulate(sc, mc=1, seed=cfg.seed, compare=False)
+    moves = ref.summary["bank"]["moves"]
+    assert moves and all(m["added"]["theta"]["b"] == 0.1 for m in moves)
+    assert sim.summary["bank"]["moves"] == moves
+    assert {m["added"]["id"]: m["added"] for m in moves} == {
+        wid: m["added"] for wid, m in started.items()}
+    loop = sim.summary["loop"]
+    assert loop["missed_ticks"] == 0 and loop["fallback_ticks"] == 0
+    assert not any(loop["rejected"].values()), loop["rejected"]
+    assert "bank_J" not in sim.arrays and sim["bank_theta"].shape == (1, sc.steps, 4, 2)
+    for key in ("z", "u", "x_true", "x_hat", "posterior", "bank_theta"):
         np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
 
 
@@ -238,7 +274,7 @@ def test_a_recording_and_a_monitor_of_the_moving_bank(tmp_path: Path) -> None:
     assert sorted(h.wid for h in view.hypotheses.values() if h.retired_k is not None) == retired
     assert all(monitor.token_state(view, "worker", w) == "retired" for w in retired)
     assert view.bank is not None
-    assert [s.J for s in view.bank.slots] == sim["bank_J"][0, -1].tolist()  # the last bank
+    assert [s.theta["J"] for s in view.bank.slots] == sim["bank_J"][0, -1].tolist()  # last bank
     with out.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
