@@ -843,6 +843,11 @@ def start_slot_forgeries(bus: ZenohBus, run_id: str, tracker: TickTracker, *, sl
     return Attack("slots", body)
 
 
+def _slot(wid: str, J: float, C: float) -> dict[str, Any]:
+    """A Bank's slot map: its id and the paper's θ by name (docs/protocol.md §6.9)."""
+    return {"id": wid, "theta": {"J": J, "C": C}}
+
+
 def _bank(run_id: str, epoch: int, k: int, fid: str, slots: list[dict[str, Any]], index: int,
           added: dict[str, Any], n_added: int) -> bytes:
     """A Bank of ``fid`` from tick k + 1 whose move of tick k puts ``added`` in slot
@@ -864,7 +869,8 @@ def start_forged_banks(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
     attacker follows; ``initial`` before any): retire the true worker (slot 0: j1, the truth
     of sim3's first 30 s) for the next ``m<n>``; an unknown added id (``x<k>``); an unknown
     retired id (``j9``); an added id that exists (slot 1's); the next ``m<n>`` on
-    ``fusion/a/bank`` saying fid ``b``; ten moves in a row (``m<n>`` … ``m<n+9>``, each
+    ``fusion/a/bank`` saying fid ``b``; the next ``m<n>`` in a bank whose θ names another
+    model's parameters (J, b); ten moves in a row (``m<n>`` … ``m<n+9>``, each
     retiring another slot) on ``fusion/b/bank``."""
 
     def body(a: Attack) -> None:
@@ -889,25 +895,28 @@ def start_forged_banks(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
                 return
             k, ep = tracker.tick, tracker.epoch
             slots, n = list(latest["slots"]), int(latest["added"])
-            J0, C = float(slots[0]["J"]), float(slots[0]["C"])
-            nxt = {"id": f"m{n + 1}", "J": 5.0 * J0, "C": C}
+            J0, C = float(slots[0]["theta"]["J"]), float(slots[0]["theta"]["C"])
+            nxt = _slot(f"m{n + 1}", 5.0 * J0, C)
             forged = [
                 ("a", "a", 0, nxt),  # retire the true worker
-                ("a", "a", 1, {"id": f"x{k}", "J": 3.0 * J0, "C": C}),  # unknown added id
-                ("b", "b", 2, {"id": slots[1]["id"], "J": 7.0 * J0, "C": C}),  # exists
+                ("a", "a", 1, _slot(f"x{k}", 3.0 * J0, C)),  # unknown added id
+                ("b", "b", 2, _slot(slots[1]["id"], 7.0 * J0, C)),  # exists
                 ("a", "b", 2, nxt),  # key fid a, payload fid b
             ]
             for key_fid, fid, index, added in forged:
                 publish(key_fid, _bank(run_id, ep, k, fid, slots, index, added, n + 1))
             unknown = [dict(sl) for sl in slots]
-            unknown[1] = {"id": "j9", "J": 4.5 * J0, "C": C}  # a retired id not in the bank
-            publish("a", _bank(run_id, ep, k, "a", unknown, 1,
-                               {"id": f"m{n + 1}", "J": 0.3 * J0, "C": C}, n + 1))
+            unknown[1] = _slot("j9", 4.5 * J0, C)  # a retired id not in the bank
+            publish("a", _bank(run_id, ep, k, "a", unknown, 1, _slot(f"m{n + 1}", 0.3 * J0, C),
+                               n + 1))
+            others = [{"id": sl["id"], "theta": {"J": sl["theta"]["J"], "b": C}} for sl in slots]
+            publish("a", _bank(run_id, ep, k, "a", others, 0,  # θ of another model's names
+                               {"id": f"m{n + 1}", "theta": {"J": 5.0 * J0, "b": C}}, n + 1))
             for i in range(10):  # ten moves in a row
                 publish("b", _bank(
                     run_id, ep, k, "b", slots, i % len(slots),
-                    {"id": f"m{n + 1 + i}", "J": (1.5 + 0.5 * i) * J0, "C": C}, n + 1 + i))
-            a.count("sent", 15)
+                    _slot(f"m{n + 1 + i}", (1.5 + 0.5 * i) * J0, C), n + 1 + i))
+            a.count("sent", 16)
             sent.append(k)
         a.stats["forged_ticks"] = sent
 
@@ -1464,8 +1473,7 @@ def _catalog() -> list[Entry]:
 
     def banks(c: Ctx) -> list[Attack]:
         return [start_forged_banks(c.bus, c.run_id, c.tracker, at_ticks=BANK_FORGED_AT_TICKS,
-                                   initial=[{"id": h.id, "J": h.J, "C": h.C}
-                                            for h in c.sc.hypotheses])]
+                                   initial=[_slot(h.id, h.J, h.C) for h in c.sc.hypotheses])]
 
     def schedule(c: Ctx) -> list[Attack]:
         flood = start_heading_flood(c.bus, c.run_id, c.tracker, n=FAR_FUTURE_COMMANDS,

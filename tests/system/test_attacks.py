@@ -355,7 +355,8 @@ def test_12_forged_bank_moves_move_nothing(tmp_path: Path) -> None:
     """sim3 (a moving bank) over 4 s in lockstep: the replicas move the bank once (tick 16,
     j4 -> m1, as the engine does); an outsider publishes, at tick 5 and again at 30, on the
     replicas' Bank keys: the true worker retired, an unknown added id, an unknown retired id,
-    an added id that exists, key fid a with payload fid b, ten moves in a row. Nothing
+    an added id that exists, key fid a with payload fid b, a bank whose θ names another
+    model's parameters, ten moves in a row. Nothing
     crashes or restarts, the trajectory, posterior per slot and bank are the engine's to
     1e-9, no tick is missed, pac run started the engine's newcomer and no other process, and
     every forgery was refused and counted by its reason, by pac run's follower and by the
@@ -374,13 +375,14 @@ def test_12_forged_bank_moves_move_nothing(tmp_path: Path) -> None:
                               "fusion-a", "fusion-b", "spare-1"}
     assert started == {"worker-m1"}, o.names
     # per batch: retired true worker and the first of the ten: rule; unknown and existing
-    # added ids and the other nine: id; unknown retired id: slot; key fid != payload fid
-    expected = {"mismatch": 2, "rule": 4, "id": 22, "slot": 2}
+    # added ids and the other nine: id; unknown retired id: slot; key fid != payload fid:
+    # mismatch; θ naming J and b, not the model's J and C: range (docs/protocol.md §4.5)
+    expected = {"mismatch": 2, "range": 2, "rule": 4, "id": 22, "slot": 2}
     assert o.bank_refused == expected, o.bank_refused
     # (the plant's other refusals are the baseline's: the replicas' Banks of tick 0, sent
     # before they know the plant's epoch)
     plant = {k.removeprefix("bank_"): v for k, v in o.loop["rejected"].items()
-             if k.startswith("bank_") or k == "mismatch"}
+             if k.startswith("bank_") or k in ("mismatch", "range")}
     assert plant == expected, o.loop["rejected"]
 
 
