@@ -440,6 +440,38 @@ def test_the_dc_motors_channels_name_its_states_and_parameters() -> None:
     assert set(report["theta"]["properties"]) == {"J", "b"}
 
 
+def test_the_dc_motors_bank_channels_name_its_parameters() -> None:
+    """A moving bank of the DC motor (θ = (J, b)) after its move of tick 2, m1 in slot 0:
+    /pac/bank/slots holds an array per parameter (J, b) for the bank in force at tick 3 and
+    /pac/bank/move added_J, added_b, retired_J, retired_b; each validates against its schema
+    (reference: the Bank and the control fed)."""
+    from messages import DC_MOTOR
+
+    from pac.core import scenario
+
+    sc = scenario.load(DC_MOTOR)
+    slots = tuple(wire.BankSlot(id=h.id, theta=sc.model.theta(h.theta)) for h in sc.hypotheses)
+    added = wire.BankSlot(id="m1", theta={"J": 0.072, "b": 0.1})
+    moved = (added, *slots[1:])
+    bank = wire.Bank(run=RUN, epoch=1, k=3, fid="a", slots=moved, leader=-1, streak=0, added=1,
+                     move=wire.BankMove(k=2, kind="extend", index=0, added=added,
+                                        retired=slots[0]))
+    control = wire.FusionControl(run=RUN, epoch=1, k=3, fid="a", u=0.0,
+                                 posterior={s.id: 1 / len(moved) for s in moved}, x=(0.0, 0.0),
+                                 alive=tuple(s.id for s in moved), missing=(), fallback=False,
+                                 rejected=0)
+    ch = LoopChannels(V, model=sc.model)
+    outs = feed(ch, iter([(wire.fusion_bank_key(V, "a"), bank.encode()),
+                          (wire.fusion_control_key(V, "a"), control.encode())]))
+    (d,) = on(outs, "/pac/bank/slots")
+    assert d["id"] == [s.id for s in moved] and "C" not in d
+    assert d["J"] == [s.theta["J"] for s in moved] and d["b"] == [0.1] * len(moved)
+    assert on(outs, "/pac/bank/move") == [{
+        "run": RUN, "k": 2, "kind": "extend", "index": 0, "added": "m1", "added_J": 0.072,
+        "added_b": 0.1, "retired": slots[0].id, "retired_J": slots[0].theta["J"],
+        "retired_b": 0.1}]
+
+
 def test_a_five_state_models_channels_follow_its_reference_and_measurement() -> None:
     """Reference: messages.FIVE_STATES (reference x2, index 2, in m; y = x1 − x2, no single
     state) and messages.model_loop; a truth of another size names no state."""
