@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from pac import wire
-from pac.bus import BusConfig, ZenohBus, security
+from pac.bus import BusError, ZenohBus, client_config, security
 from pac.deploy import manifest
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec, Supervisor, run_supervised
@@ -76,28 +76,34 @@ def run_following_the_bank(m: manifest.Manifest, args: argparse.Namespace,
                            specs: list[ProcessSpec]) -> int:
     """A moving bank: this launcher's own session follows the replicas' Bank keys, and the
     host that runs a move's retired worker starts the newcomer (docs/protocol.md §6.9). The
-    session is a peer that listens nowhere and dials the replicas and the plant (where the
-    Banks and controls come from: the hub does not forward between two peers) and the hub;
-    a peer's links are retried in the background, so it opens before the other hosts are up."""
+    session is a client of the run's hub, as an observer's is (the hub forwards every key to
+    its clients); it opens once the hub answers, tried on each poll, so that the launcher's
+    processes start at once."""
     sc = m.scenario
-    bus_cfg = BusConfig(connect=(*(str(e) for e in m.fusion_endpoints), str(m.plant_endpoint),
-                                 str(m.hub.endpoint)), gossip_scouting=False)
+    bus_cfg = client_config(str(m.hub.endpoint))
     if m.security is not None:  # it only subscribes: an observer
         bus_cfg = security.secure(bus_cfg, m.security.dir, security.OBSERVER, sc.vehicle)
-    bus = ZenohBus(bus_cfg)
+    buses: list[ZenohBus] = []
     holder: list[BankFollower] = []
 
     def poll(sup: Supervisor) -> None:
-        if not holder:
+        if not buses:
+            try:
+                buses.append(ZenohBus(bus_cfg))
+            except BusError as exc:
+                if "Unable to connect" not in str(exc):
+                    raise
+                return  # the hub is not up yet: next poll
             holder.append(BankFollower(
                 m.loop_scenario, sc.run_id, m.fusion_ids, sup,
                 lambda added, k, index: m.newcomer_spec(args.host, added, k, index)))
-            bus.subscribe(wire.fusion_banks_expr(sc.vehicle), holder[0].on_bank)
-            bus.subscribe(wire.fusion_controls_expr(sc.vehicle), holder[0].on_control)
+            buses[0].subscribe(wire.fusion_banks_expr(sc.vehicle), holder[0].on_bank)
+            buses[0].subscribe(wire.fusion_controls_expr(sc.vehicle), holder[0].on_control)
         holder[0].follow()
 
     try:
         return run_supervised(specs, stop_timeout=args.stop_timeout, log_dir=args.log_dir,
                               on_poll=poll)
     finally:
-        bus.close()
+        for bus in buses:
+            bus.close()
