@@ -593,20 +593,24 @@ def record_run(out: Path, run_id: str, duration: float = DURATION_S, *,
 
 
 def start_replay(bus: ZenohBus, run_id: str, tracker: TickTracker,
-                 recording: Sequence[tuple[int, str, bytes]], *, at_tick: int = 1,
-                 timeout: float = STARTUP_TIMEOUT) -> Attack:
-    """A previous run's recorded messages (:func:`record_run`, the same run id) published
-    into this run, each as soon as this run has reached its tick (then it is a message of the
-    current tick, the most it can do)."""
+                 recording: Sequence[tuple[int, str, bytes]], *, before_tick: int,
+                 at_tick: int = 1, timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """A previous run's recorded messages (:func:`record_run`, the same run id) of the ticks
+    before ``before_tick`` published into this run, each as soon as this run has reached its
+    tick (then it is a message of the current tick, the most it can do), with congestion
+    control BLOCK so that none is dropped on the way. The run's last tick is left out: the
+    plant ends with it, and a replay of it may come after the plant stopped counting."""
 
     def body(a: Attack) -> None:
         if not _wait_start(a, tracker, at_tick, timeout):
             return
         sent: dict[str, int] = {}
         for k, key, payload in recording:
+            if k >= before_tick:
+                continue
             if not tracker.wait(k, 10.0) or a.stopping.is_set():
                 break
-            bus.publish(key, payload)
+            put_blocking(bus, key, payload)
             kind = wire.parse_key(key).kind.value
             sent[kind] = sent.get(kind, 0) + 1
         a.stats["sent"] = sent
@@ -1432,7 +1436,8 @@ def _catalog() -> list[Entry]:
         return lambda c: [start_measurement_pair(c.bus, c.run_id, c.tracker, jump=n)]
 
     def replay(c: Ctx) -> list[Attack]:
-        return [start_replay(c.bus, c.run_id, c.tracker, c.recording)]
+        return [start_replay(c.bus, c.run_id, c.tracker, c.recording,
+                             before_tick=c.sc.steps - 1)]
 
     def control(key_fid: str, payload_fid: str) -> Builder:
         return lambda c: [start_forged_controls(c.bus, c.run_id, c.tracker, key_fid=key_fid,
