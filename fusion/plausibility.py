@@ -85,7 +85,7 @@ class ReportCheck:
     def admit(self, slot: Slot) -> None:
         """A moving bank's newcomer: its offline sequences, θ's own from tick 0 (the same
         functions as the scenario's hypotheses: ``pac.core.bank``)."""
-        h = Hypothesis(slot.id, slot.J, slot.C)
+        h = self.scenario.hypothesis(slot.id, slot.theta)
         one = dataclasses.replace(self.scenario, hypotheses=(h,))
         self.offline[slot.id] = _Sequences(self.scenario, h, bank.hypothesis_sequences(one)[0])
 

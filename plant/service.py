@@ -147,7 +147,7 @@ class TrajectoryRecorder:
         # the verified bank in force, a slot as [id, *θ] in the model's parameter order
         self.slots = [[h.id, *h.theta] for h in sc.hypotheses]
         # a move's entry names θ's parameters but for the paper's (J, C) (Slot.entry)
-        self.entry_parameters = None if not math.isnan(sc.J_nominal) else sc.model.parameters
+        self.entry_parameters = None if sc.theta_is_J_C else sc.model.parameters
         self.error: files.OutputError | None = None
         self._file: BinaryIO | None = None
         if path is not None:

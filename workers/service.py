@@ -141,10 +141,7 @@ def own_hypothesis(sc: Scenario, wid: str, theta: NamedTheta | None) -> Hypothes
         if sorted(theta) != sorted(names):
             raise ValueError(f"--theta {theta_text(theta)}: expected the model's parameters "
                              f"{', '.join(names)}")
-        values = tuple(theta[p] for p in names)
-        if not math.isnan(sc.J_nominal):  # the paper's θ = (J, C)
-            return Hypothesis(wid, values[0], values[1])
-        return Hypothesis(wid, theta=values)
+        return sc.hypothesis(wid, [theta[p] for p in names])
     if wid not in sc.hypothesis_ids:
         raise ValueError(f"--id {wid!r}: not a hypothesis of scenario {sc.name!r} (ids: "
                          f"{sc.hypothesis_ids}); give --theta for one outside its grid")

@@ -251,6 +251,20 @@ class Scenario:
         return J, C
 
     @property
+    def theta_is_J_C(self) -> bool:
+        """Whether θ is the paper's (J, C) (its model, or its nominal plant under a nonlinear
+        truth): then hypotheses, slots and summaries carry J and C by those names."""
+        return not math.isnan(self.J_nominal)
+
+    def hypothesis(self, wid: str, theta: Sequence[float]) -> Hypothesis:
+        """The hypothesis θ (in the model's parameter order) under ``wid``, with the paper's
+        J and C filled in where θ is (J, C) (:attr:`theta_is_J_C`)."""
+        values = tuple(float(v) for v in theta)
+        if self.theta_is_J_C:
+            return Hypothesis(wid, values[0], values[1])
+        return Hypothesis(wid, theta=values)
+
+    @property
     def nominal_index(self) -> int | None:
         for i, h in enumerate(self.hypotheses):
             if math.isclose(h.J, self.J_nominal) and math.isclose(h.C, self.C):

@@ -25,7 +25,6 @@ filter (u_desired) runs beside on the same measurements, as in the fixed engine.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -109,7 +108,7 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
     """Monte Carlo runs of the moving bank's closed loop (module docstring)."""
     S, N, rule, n = sc.steps, len(sc.hypotheses), sc.bank, sc.model.n
     dwell = rule.dwell_ticks(sc.dt)
-    paper = not math.isnan(sc.J_nominal)  # θ = (J, C): the summary's and figures' bank_J
+    paper = sc.theta_is_J_C  # the summary's and figures' bank_J
     Hm = bank_mod.measurement_row(sc)
     measured = fixed.measured_state(Hm)
     nonlinear = None if sc.model.truth is None else family.nonlinear_step(sc)
