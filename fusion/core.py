@@ -170,7 +170,8 @@ class FusionCore:
                                           x=x_held, P=P_held, posterior={}, bank=self._snapshot())
             return FusedTick(control, self.state)
         prev = self.logp
-        for joining in np.flatnonzero(np.array(alive) & ~np.isfinite(prev)).tolist():
+        for joining in [i for i, (a, v) in enumerate(zip(alive, prev.tolist(), strict=True))
+                        if a and not math.isfinite(v)]:
             prev = partition.enter_at_floor(prev, joining, self.floor)  # a (re)joining worker
         prev_f = prev.tolist()
         held = [wid in present and not a and math.isfinite(v)
