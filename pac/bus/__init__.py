@@ -16,7 +16,8 @@ from here; the modules are:
 - ``config``: :class:`BusConfig` and the helpers that build one (:func:`peer_config`,
   :func:`client_config`,
   :func:`loopback_config`, :func:`free_tcp_port`);
-- ``zenoh_bus``: :class:`ZenohBus` (and :func:`open_when_answered`, an observer's open);
+- ``zenoh_bus``: :class:`ZenohBus` (and :func:`open_when_answered`, an observer's open;
+  :func:`open_if_answered`, one try of it);
 - ``memory``: :class:`MemoryNetwork` and :class:`MemoryBus`;
 - ``linger``: the guard that clears zenoh's 10 s ``SO_LINGER`` (:attr:`BusConfig.linger_guard`);
 - ``security``: the secure profile (TLS, access control) on top of a :class:`BusConfig`.
@@ -50,7 +51,7 @@ from pac.bus.config import (
 )
 from pac.bus.keyexpr import is_concrete, validate_key_expr
 from pac.bus.memory import MemoryBus, MemoryNetwork
-from pac.bus.zenoh_bus import ZenohBus, open_when_answered
+from pac.bus.zenoh_bus import ZenohBus, open_if_answered, open_when_answered
 
 __all__ = [
     "DEFAULT_QUEUE_SIZE",
@@ -78,6 +79,7 @@ __all__ = [
     "free_tcp_ports",
     "is_concrete",
     "loopback_config",
+    "open_if_answered",
     "open_when_answered",
     "peer_config",
     "validate_key_expr",

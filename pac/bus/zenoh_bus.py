@@ -249,6 +249,19 @@ class ZenohBus(Bus):
         return f"<ZenohBus {state} listen={self.config.listen} connect={self.config.connect}>"
 
 
+def open_if_answered(config: BusConfig, factory: Callable[[BusConfig], Bus] = ZenohBus
+                     ) -> Bus | None:
+    """Open ``config``'s session, once: None if it is a client whose router does not answer
+    yet. Other errors, and a peer's, raise (a peer's open does not wait: it dials in the
+    background)."""
+    try:
+        return factory(config)
+    except BusError as exc:
+        if config.mode != "client" or "Unable to connect" not in str(exc):
+            raise
+        return None
+
+
 def open_when_answered(config: BusConfig, stop: threading.Event,
                        factory: Callable[[BusConfig], Bus] = ZenohBus,
                        between: Callable[[], bool] = lambda: True) -> Bus | None:
@@ -256,17 +269,14 @@ def open_when_answered(config: BusConfig, stop: threading.Event,
     started before the run's hub) tries again until it does, logging once that it waits and
     calling ``between()`` after each attempt (about every
     :data:`~pac.bus.config.CLIENT_OPEN_WAIT_MS`). None when ``stop`` is set or ``between()``
-    returns False first. Other errors, and a peer's, raise at once (a peer's open does not
-    wait: it dials in the background)."""
+    returns False first. Other errors raise at once (:func:`open_if_answered`)."""
     waiting = False
     while True:
-        try:
-            return factory(config)
-        except BusError as exc:
-            if config.mode != "client" or "Unable to connect" not in str(exc):
-                raise
-            if not waiting:
-                log.info("waiting for the loop's hub at %s", ", ".join(config.connect))
-                waiting = True
+        bus = open_if_answered(config, factory)
+        if bus is not None:
+            return bus
+        if not waiting:
+            log.info("waiting for the loop's hub at %s", ", ".join(config.connect))
+            waiting = True
         if not between() or stop.is_set():
             return None

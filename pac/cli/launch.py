@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from pac import wire
-from pac.bus import BusError, ZenohBus, client_config, security
+from pac.bus import Bus, client_config, open_if_answered, security
 from pac.deploy import manifest
 from pac.deploy.bank import BankFollower
 from pac.deploy.supervisor import ProcessSpec, Supervisor, run_supervised
@@ -83,17 +83,15 @@ def run_following_the_bank(m: manifest.Manifest, args: argparse.Namespace,
     bus_cfg = client_config(str(m.hub.endpoint))
     if m.security is not None:  # it only subscribes: an observer
         bus_cfg = security.secure(bus_cfg, m.security.dir, security.OBSERVER, sc.vehicle)
-    buses: list[ZenohBus] = []
+    buses: list[Bus] = []
     holder: list[BankFollower] = []
 
     def poll(sup: Supervisor) -> None:
         if not buses:
-            try:
-                buses.append(ZenohBus(bus_cfg))
-            except BusError as exc:
-                if "Unable to connect" not in str(exc):
-                    raise
+            bus = open_if_answered(bus_cfg)
+            if bus is None:
                 return  # the hub is not up yet: next poll
+            buses.append(bus)
             holder.append(BankFollower(
                 m.loop_scenario, sc.run_id, m.fusion_ids, sup,
                 lambda added, k, index: m.newcomer_spec(args.host, added, k, index)))
