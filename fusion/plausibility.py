@@ -23,14 +23,13 @@ Anything else is ``implausible``.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Final
 
 import numpy as np
 
 from pac import wire
-from pac.core import bank, chain
+from pac.core import bank, chain, kalman
 from pac.core.moving import Slot
 from pac.core.scenario import Hypothesis, Scenario
 from pac.wire.ticks import MAX_GAP
@@ -67,7 +66,7 @@ class _Sequences:
         self.n = seq.P.shape[-1]
         self.P = [tuple(float(v) for v in row) for P in seq.P for row in P]  # n rows a tick
         self.scale = [float(np.max(np.abs(P))) for P in seq.P]
-        self.bound = [-0.5 * math.log(2.0 * math.pi * float(S)) for S in seq.S]
+        self.bound: list[float] = kalman.loglik_offset(seq.S).tolist()  # −½ ln det(2π S_i)
         self.L = [tuple(float(v) for v in L) for L in seq.lq_gain]
         self.L_steady = tuple(float(v) for v in seq.lq_gain_steady)
         self.model = chain.hypothesis_model(sc, h.theta, seq)
@@ -128,7 +127,7 @@ class ReportCheck:
                  ) -> tuple[chain.Vec, float, float]:
         """(x̂_i(k|k), ℓ_i(k), u_i(k)) of tick m.k from ``x_prev`` = x̂_i(k−1|k−1) (the prior
         at k = 0)."""
-        return chain.expected_report(self.offline[wid].model, m.k, x_prev, m.z, m.u_applied,
+        return chain.expected_report(self.offline[wid].model, m.k, x_prev, m.outputs, m.u_applied,
                                      m.psi_cmd)
 
 
@@ -195,7 +194,7 @@ class Chains:
         for wid, (rep, m) in list(self.claims.items()):
             if rep.k != k + 1 or wid not in self.check.offline:
                 continue
-            scale = max(1.0, abs(m.z), max(map(abs, vec)))
+            scale = max(1.0, *map(abs, m.outputs), *map(abs, vec))
             if exact_problem(rep, self.check.expected(wid, m, vec), scale) is not None:
                 continue
             del self.claims[wid]
@@ -286,7 +285,7 @@ class Chains:
                 rows = [x for x in self.origin_rows(wid, m.k) if x not in chained]
             for row in rows:
                 n_rows += 1
-                scale = max(1.0, abs(m.z), max(map(abs, row)))
+                scale = max(1.0, *map(abs, m.outputs), *map(abs, row))
                 why = exact_problem(rep, self.check.expected(wid, m, row), scale)
                 if why is None:
                     self.lost.discard(wid)
@@ -318,7 +317,7 @@ class Chains:
         verified while this replica still fuses the tick before it."""
         if rep.wid in self.unchained or rep.wid not in self.check.offline:
             return False
-        scale = max(1.0, abs(m.z), *(abs(v) for v in prev.x))
+        scale = max(1.0, *map(abs, m.outputs), *(abs(v) for v in prev.x))
         return exact_problem(rep, self.check.expected(rep.wid, m, prev.x), scale) is None
 
     def advance(self, k: int, m: wire.Measurement, accepted: dict[str, wire.WorkerReport],

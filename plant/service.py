@@ -187,7 +187,7 @@ class TrajectoryRecorder:
                 "added": mv.added.entry(self.entry_parameters),
                 "retired": mv.retired.entry(self.entry_parameters)}
 
-    def add(self, k: int, t: float, z: float, psi: float, x: np.ndarray, J: float,
+    def add(self, k: int, t: float, z: tuple[float, ...], psi: float, x: np.ndarray, J: float,
             control: wire.FusionControl | None, u: float, latency: float | None,
             published: float) -> None:
         if latency is not None:
@@ -197,7 +197,9 @@ class TrajectoryRecorder:
         c = None if control is None else [
             control.fid, list(control.x), [[w, p] for w, p in control.posterior.items()],
             list(control.alive), control.fallback, control.rejected]
-        self._frame([k, t, z, psi, x.tolist(), J, u, latency, published, c])
+        # one output is recorded as a number, p outputs as a list (docs/outputs.md)
+        self._frame([k, t, z[0] if len(z) == 1 else list(z), psi, x.tolist(), J, u, latency,
+                     published, c])
 
     def close(self, x_final: np.ndarray | None = None) -> None:
         """End the record (with x(S), for the terminal cost): a record without its end frame
@@ -387,14 +389,15 @@ class Plant:
         self._command_budget, self._command_t = cfg.commands_per_s, time.monotonic()
         self.ratelog = RateLimitedLog(log)
 
-    def publish_tick(self) -> tuple[int, float, float]:
+    def publish_tick(self) -> tuple[int, tuple[float, ...], float]:
         sc, veh = self.cfg.loop.scenario, self.vehicle
         k = veh.k
         t = k * sc.dt
         z = veh.measure()
         psi = veh.psi_cmd(k)
         measurement = wire.Measurement(
-            run=self.cfg.loop.run_id, epoch=self.epoch, k=k, t=t, z=z, u_applied=veh.u_prev,
+            run=self.cfg.loop.run_id, epoch=self.epoch, k=k, t=t, z=z[0] if len(z) == 1 else z,
+            u_applied=veh.u_prev,
             psi_cmd=psi).encode()
         self.measurement_pub.put(measurement)
         x = veh.x
@@ -516,7 +519,8 @@ class Plant:
             if time.monotonic() >= end:
                 return None
 
-    def finish_tick(self, k: int, z: float, psi: float, control: wire.FusionControl | None,
+    def finish_tick(self, k: int, z: tuple[float, ...], psi: float,
+                    control: wire.FusionControl | None,
                     latency: float | None, published: float) -> None:
         veh = self.vehicle
         if control is None:

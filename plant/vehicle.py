@@ -42,12 +42,14 @@ class Vehicle:
         self._model = [models[th] for th in thetas]
         self._true_theta = np.array(thetas)
         self._nonlinear = None if sc.model.truth is None else family.nonlinear_step(sc)
-        self._H = bank.measurement_row(sc)
+        self._H = bank.measurement_matrix(sc)
         self._G = family.noise_input(sc)
         q = self._G.shape[1]
         self._noise_root = (None if q == 1 and sc.Q_matrix is None
                             else np.sqrt(sc.Q) * np.eye(q) if sc.Q_matrix is None
                             else psd_sqrt(np.array(sc.Q_matrix)))
+        self._measurement_root = (None if sc.R_matrix is None
+                                  else psd_sqrt(np.array(sc.R_matrix)))
         self._psi_cmd = sc.psi_cmd()
         self.k = 0
         self.u_prev = 0.0
@@ -65,21 +67,27 @@ class Vehicle:
             return self.psi_override
         return float(self._psi_cmd[min(k, len(self._psi_cmd) - 1)])
 
-    def _noise(self, k: int) -> tuple[Array, float]:
+    def _noise(self, k: int) -> tuple[Array, Array]:
         if k < len(self._v):
-            return self._w[k], float(self._v[k])
+            return self._w[k], self._v[k]
         sc = self.scenario
         if self._noise_root is None:  # scalar noise on one channel (the paper's)
             w = np.sqrt(sc.Q) * self._extra.standard_normal() * self._G[:, 0]
         else:
             w = self._G @ (self._noise_root @ self._extra.standard_normal(self._G.shape[1]))
-        return w, float(np.sqrt(sc.R) * self._extra.standard_normal())
+        p = self._H.shape[0]
+        if self._measurement_root is None:
+            return w, np.sqrt(sc.R) * self._extra.standard_normal(p)
+        return w, self._measurement_root @ self._extra.standard_normal(p)
 
-    def measure(self) -> float:
-        """z(k) of the current tick. Call once per tick, before :meth:`apply`."""
+    def measure(self) -> tuple[float, ...]:
+        """z(k) of the current tick, its p outputs. Call once per tick, before
+        :meth:`apply`."""
         w, v = self._noise(self.k)
         self._pending_w = w
-        return float(self.x @ self._H + v)
+        if len(v) == 1:  # one output: the scalar product of the engine
+            return (float(self.x @ self._H[0] + v[0]),)
+        return tuple((self._H @ self.x + v).tolist())
 
     def actuator(self, u: float) -> float:
         """The control the actuator applies for a commanded ``u``: saturated by ``u_max``."""

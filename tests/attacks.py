@@ -425,7 +425,7 @@ def _offline_plausible(sc: Scenario, run_id: str, epoch: int, wid: str, k: int,
     ℓ at most the bound −½·ln 2πS_i(k) (at it unless ``loglik``), u = −L_i(k)(x − x_ref)."""
     seq = _offline(sc)[wid]
     P = seq.covariance(k)
-    bound = -0.5 * math.log(2.0 * math.pi * seq.innovation_variance(k))
+    bound = -0.5 * math.log(2.0 * math.pi * seq.innovation_variance(k)[0, 0])
     L = seq.gain(k)
     u = -float(L[0] * (x[0] - psi_cmd) + L[1] * x[1] + L[2] * x[2])
     return {"v": wire.PROTOCOL_VERSION, "run": run_id, "epoch": epoch, "k": k, "wid": wid,

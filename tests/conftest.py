@@ -168,7 +168,7 @@ def plausible_report(sc: scenario.Scenario, wid: str, k: int, *, below: float = 
     h = sc.hypotheses[i]
     return wire.WorkerReport(
         run=run, epoch=1, k=k, wid=wid, theta={"J": h.J, "C": h.C},
-        loglik=-0.5 * math.log(2 * math.pi * seq.innovation_variance(k)) - below, u=u, x=x,
+        loglik=-0.5 * math.log(2 * math.pi * seq.innovation_variance(k)[0, 0]) - below, u=u, x=x,
         P=tuple(tuple(float(v) for v in row) for row in 0.5 * (P + P.T)))
 
 

@@ -201,4 +201,5 @@ FIVE_STATES = ModelFamily(factory="two_masses.py:two_masses", parameters=("m1", 
                           states=("x1", "v1", "x2", "v2", "force"),
                           state_units=("m", "m/s", "m", "m/s", "N"), reference="x2",
                           noise_input=((0.0,), (0.0,), (0.0,), (0.0,), (1.0,)),
-                          measurement=(1.0, 0.0, -1.0, 0.0, 0.0), nominal=(2.0, 4.0))
+                          measurement=((1.0, 0.0, -1.0, 0.0, 0.0),),
+                          nominal=(2.0, 4.0))

@@ -67,11 +67,14 @@ class HypothesisFilter:
         """P_i(k|k), symmetrized (past the offline sequence its last value holds)."""
         return self._P[min(k, len(self._P) - 1)]
 
-    def step(self, k: int, z: float, u_applied: float, psi_cmd: float) -> FilterOutput:
-        """Filter z(k) given u(k−1) = ``u_applied``; requires :meth:`can_step`."""
+    def step(self, k: int, z: float | Sequence[float], u_applied: float, psi_cmd: float
+             ) -> FilterOutput:
+        """Filter z(k) (a number for one output, or its p outputs) given u(k−1) =
+        ``u_applied``; requires :meth:`can_step`."""
         if not self.can_step(k):
             raise ValueError(f"filter holds tick {self.k}, cannot step to tick {k}")
-        x, loglik, u = chain.expected_report(self.model, k, self.x, z, u_applied, psi_cmd)
+        outputs = (z,) if isinstance(z, float | int) else z
+        x, loglik, u = chain.expected_report(self.model, k, self.x, outputs, u_applied, psi_cmd)
         self.k, self.x = k, x
         return FilterOutput(k=k, loglik=loglik, u=u, x=x, P=self.covariance(k))
 

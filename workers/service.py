@@ -273,7 +273,7 @@ class Worker:
         if not self.filter.can_step(m.k):
             self.stats.skipped += 1
             return None
-        out = self.filter.step(m.k, m.z, m.u_applied, m.psi_cmd)
+        out = self.filter.step(m.k, m.outputs, m.u_applied, m.psi_cmd)
         try:
             report = wire.WorkerReport(
                 run=self.cfg.loop.run_id, epoch=m.epoch, k=m.k, wid=self.wid,

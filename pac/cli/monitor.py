@@ -225,8 +225,7 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     loop.add_column(no_wrap=True)
     fam = view.model
     unit = unit_suffix(fam.state_units[fam.reference_index])
-    measured = fam.measured_index
-    z_unit = unit_suffix(fam.state_units[measured]) if measured is not None else ""
+    z_unit = unit_suffix(fam.output_units[0])  # z: the first output
     true_theta = "  ".join(f"{p} {v:g}" for p, v in view.theta_true.items())
     loop.add_row(fam.reference, Text.assemble(
         (f"{_num(view.heading, '{:+8.2f}' + unit)}", "bold cyan"), "  command ",

@@ -23,16 +23,15 @@ class FilterBank:
 
     Phi: Array  # (F, S, n, n)
     G: Array  # (F, S, n)
-    kalman_gain: Array  # (F, S, n)
-    S: Array  # (F, S) innovation variance (eq. 9)
+    kalman_gain: Array  # (F, S, n, p)
+    S: Array  # (F, S, p, p) innovation covariance (eq. 9)
     P: Array  # (F, S, n, n) posterior covariance P(k|k)
     lq_gain: Array  # (F, S, n): u(k) = −L(k)(x̂(k|k) − x_ref(k))
 
     @property
     def loglik_offset(self) -> Array:
-        """−½ ln(2π S): the measurement-independent part of ℓ (eq. 7)."""
-        out: Array = -0.5 * np.log(2.0 * np.pi * self.S)
-        return out
+        """−½ ln det(2π S): the measurement-independent part of ℓ (eq. 7), (F, S)."""
+        return kalman.loglik_offset(self.S)
 
 
 def noise_covariance(sc: Scenario) -> Array:
@@ -40,9 +39,14 @@ def noise_covariance(sc: Scenario) -> Array:
     return family.noise_covariance(sc)
 
 
-def measurement_row(sc: Scenario) -> Array:
-    """H (n,): the measured combination of the states, y = H x + v."""
-    return np.array(sc.model.measurement)
+def measurement_matrix(sc: Scenario) -> Array:
+    """H (p, n): the measured combinations of the states, y = H x + v."""
+    return np.array(sc.model.measurement, dtype=float)
+
+
+def measurement_covariance(sc: Scenario) -> Array:
+    """R (p, p) (:func:`pac.core.family.measurement_covariance`)."""
+    return family.measurement_covariance(sc)
 
 
 def weight_matrix(w: Weight, n: int) -> Array:
@@ -76,7 +80,8 @@ def build(sc: Scenario, theta: Array) -> FilterBank:
     inverse = inverse.reshape(F, S)
     Phi, G = Phi_u[inverse], G_u[inverse]
     gain, S_, P_ = kalman.covariance_sequence(
-        Phi, noise_covariance(sc), measurement_row(sc), sc.R, np.array(sc.P0)
+        Phi, noise_covariance(sc), measurement_matrix(sc), measurement_covariance(sc),
+        np.array(sc.P0)
     )
     return FilterBank(Phi=Phi, G=G, kalman_gain=gain, S=S_, P=P_, lq_gain=lq_gains(sc, Phi, G))
 
@@ -95,22 +100,23 @@ def hypothesis_bank(sc: Scenario, only: int | None = None) -> FilterBank:
     return build(sc, hypothesis_parameters(sc, only))
 
 
-def step_inputs(n: int) -> int:
-    """Inputs of the engine's per-tick affine map: [x̂(k−1) (n), u(k−1), z(k), 1]."""
-    return n + 3
+def step_inputs(n: int, p: int = 1) -> int:
+    """Inputs of the engine's per-tick affine map: [x̂(k−1) (n), u(k−1), z(k) (p), 1]."""
+    return n + p + 2
 
 
-def step_outputs(n: int) -> int:
-    """Outputs of the engine's per-tick affine map: [x̂(k|k) (n), ν(k), u_i(k)]."""
-    return n + 2
+def step_outputs(n: int, p: int = 1) -> int:
+    """Outputs of the engine's per-tick affine map: [x̂(k|k) (n), ν(k) (p), u_i(k)]."""
+    return n + p + 1
 
 
-#: The paper's model's map sizes (n = 3).
+#: The paper's model's map sizes (n = 3, p = 1).
 STEP_INPUTS, STEP_OUTPUTS = step_inputs(3), step_outputs(3)
 
 
-def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array, Hm: Array) -> Array:
-    """One tick of every filter as an affine map, ``M (S, F, n + 3, n + 2)`` on row vectors.
+def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array, H: Array) -> Array:
+    """One tick of every filter as an affine map, ``M (S, F, n + p + 2, n + p + 1)`` on row
+    vectors.
 
     With the gains fixed offline, a tick — predict with u(k−1) (skipped at k = 0, where
     x̂⁻ = x̂0), innovation ν = z − H x̂⁻ (eq. 8), update, control u_i = −L_i(x̂ − x_ref) — is
@@ -119,23 +125,24 @@ def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array, Hm: Array) -> 
     matrix product per tick and filter.
     """
     F, S, n = fb.Phi.shape[:3]
-    ins = step_inputs(n)
+    p = H.shape[0]
+    ins = step_inputs(n, p)
     basis = np.eye(ins)  # rows: the unit inputs; the last is the constant 1
-    xb, ub, zb, cb = basis[:, :n], basis[:, n], basis[:, n + 1], basis[:, n + 2]
-    # Filter-major, time-major stacks of the input rows: (S, F, n + 3, ·)
+    xb, ub, zb, cb = basis[:, :n], basis[:, n], basis[:, n + 1:n + 1 + p], basis[:, -1]
+    # Filter-major, time-major stacks of the input rows: (S, F, ins, ·)
     Phi = np.moveaxis(fb.Phi, 1, 0)
     G = np.moveaxis(fb.G, 1, 0)[:, :, None, :]
-    gain = np.moveaxis(fb.kalman_gain, 1, 0)[:, :, None, :]
+    gain = np.moveaxis(fb.kalman_gain, 1, 0)[:, :, None, :, :]
     L = np.moveaxis(fb.lq_gain, 1, 0)
     x_pred = np.empty((S, F, ins, n))
     # Φ[k−1] predicts into tick k; the constant input carries x̂0 at k = 0.
     x_pred[1:] = kalman.predict_mean(xb, Phi[:-1], G[:-1], ub)
     x_pred[0] = cb[:, None] * x0_hat
-    nu = kalman.innovation(zb, x_pred, Hm)
+    nu = kalman.innovation(zb, x_pred, H)
     x_upd = kalman.update_mean(x_pred, gain, nu)
     u = lqg.control(x_upd, L, cb[:, None] * x_ref[:, None, None, :])
-    M = np.empty((S, F, ins, step_outputs(n)))
-    M[..., :n], M[..., n], M[..., n + 1] = x_upd, nu, u
+    M = np.empty((S, F, ins, step_outputs(n, p)))
+    M[..., :n], M[..., n:n + p], M[..., n + p] = x_upd, nu, u
     return M
 
 
@@ -149,7 +156,7 @@ class HypothesisSequences:
     """
 
     P: Array  # (T, n, n) P_i(k|k), T >= S ticks: the scenario's and on to convergence
-    S: Array  # (T,) innovation variance S_i(k) (eq. 9)
+    S: Array  # (T, p, p) innovation covariance S_i(k) (eq. 9)
     lq_gain: Array  # (S, n) L_i(k), finite horizon (eq. 4)
     lq_gain_steady: Array  # (n,) the DARE gain
 
@@ -157,9 +164,9 @@ class HypothesisSequences:
         """P_i(k|k)."""
         return self.P[min(k, len(self.P) - 1)]
 
-    def innovation_variance(self, k: int) -> float:
-        """S_i(k) = H P_i(k|k−1) Hᵀ + R."""
-        return float(self.S[min(k, len(self.S) - 1)])
+    def innovation_variance(self, k: int) -> Array:
+        """S_i(k) = H P_i(k|k−1) Hᵀ + R (p, p)."""
+        return self.S[min(k, len(self.S) - 1)]
 
     def gain(self, k: int) -> Array:
         """L_i(k): u_i(k) = −L_i(k)(x̂_i(k|k) − x_ref(k))."""
@@ -171,23 +178,23 @@ CONVERGED_RTOL = 1e-15
 MAX_EXTRA_TICKS = 100_000
 
 
-def converged_tail(P_last: Array, Phi: Array, Qd: Array, R: float,
-                   Hm: Array = model.MEASUREMENT_MATRIX) -> tuple[Array, Array]:
+def converged_tail(P_last: Array, Phi: Array, Qd: Array, R: Array,
+                   H: Array = model.MEASUREMENT_MATRIX) -> tuple[Array, Array]:
     """The covariance recursion of a time-invariant model continued from ``P_last`` until one
     tick changes it by at most :data:`CONVERGED_RTOL` (about 100 ticks for sim1's bank):
-    ``(P (T, n, n), S (T,))`` of the ticks after ``P_last``."""
+    ``(P (T, n, n), S (T, p, p))`` of the ticks after ``P_last``."""
     Ps, Ss = [], []
     P = P_last
     for _ in range(MAX_EXTRA_TICKS):
-        _, S, P_next = kalman.covariance_update(kalman.predict_covariance(P, Phi, Qd), Hm, R)
+        _, S, P_next = kalman.covariance_update(kalman.predict_covariance(P, Phi, Qd), H, R)
         Ps.append(P_next)
-        Ss.append(float(S))
+        Ss.append(S)
         done = np.max(np.abs(P_next - P)) <= CONVERGED_RTOL * np.max(np.abs(P_next))
         P = P_next
         if done:
             break
-    n = P_last.shape[-1]
-    return np.array(Ps).reshape(-1, n, n), np.array(Ss)
+    n, p = P_last.shape[-1], H.shape[0]
+    return np.array(Ps).reshape(-1, n, n), np.array(Ss).reshape(-1, p, p)
 
 
 def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[HypothesisSequences]:
@@ -200,8 +207,8 @@ def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[Hypothes
                                    sc.control_weight)
     out = []
     for i in range(fb.Phi.shape[0]):
-        P_tail, S_tail = converged_tail(fb.P[i, -1], fb.Phi[i, -1], noise_covariance(sc), sc.R,
-                                        measurement_row(sc))
+        P_tail, S_tail = converged_tail(fb.P[i, -1], fb.Phi[i, -1], noise_covariance(sc),
+                                        measurement_covariance(sc), measurement_matrix(sc))
         out.append(HypothesisSequences(P=np.concatenate([fb.P[i], P_tail]),
                                        S=np.concatenate([fb.S[i], S_tail]),
                                        lq_gain=fb.lq_gain[i], lq_gain_steady=steady[i]))

@@ -26,6 +26,8 @@ from pac.core.scenario import (
     _TABLES,
     DEFAULT_SUBSTEPS,
     Q_MAX,
+    R_MAX,
+    R_MIN,
     Hypothesis,
     ModelFamily,
     Scenario,
@@ -82,6 +84,10 @@ def bank_rule(t: dict[str, Any], dt: float, fam: ModelFamily,
             out.append(float(v))
         return tuple(out)
 
+    if shared["moving"] and fam.p > 1:
+        raise checks.invalid("bank.moving", True,
+                             f"a moving bank measures one output: the model has p = {fam.p} "
+                             f"(H has {fam.p} rows)")
     if shared["moving"] and np.any(values <= 0.0):
         i, j = np.argwhere(values <= 0.0)[0]
         raise checks.invalid("bank.moving", True,
@@ -158,6 +164,15 @@ def noise_covariance(sc: Scenario) -> Array:
         return out
     qd: Array = G @ np.array(sc.Q_matrix) @ G.T
     return qd
+
+
+def measurement_covariance(sc: Scenario) -> Array:
+    """R (p, p): the measurement noise's covariance, the scalar ``noise.R`` times the identity
+    over the outputs or its matrix."""
+    if sc.R_matrix is None:
+        out: Array = sc.R * np.eye(sc.model.p)
+        return out
+    return np.array(sc.R_matrix, dtype=float)
 
 
 def with_truth(fam: ModelFamily, spec: Any, substeps: Any, extra: Mapping[str, Any],
@@ -270,7 +285,7 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
         Q, Q_matrix = math.nan, tuple(tuple(float(x) for x in r) for r in Qm)
     else:
         Q = _checked("noise.Q", Q_raw)
-    R = _value(noise, "noise.R")
+    R, R_matrix = _measurement_noise(_get(noise, "noise.R"), fam.p)
 
     init = checks.table(data.get("initial", {}), "initial", _TABLES["initial"])
     x0 = _numbers(init.get("x0_hat", [0.0] * n), "initial.x0_hat")
@@ -299,8 +314,23 @@ def from_dict(data: dict[str, Any], source: str, model_t: dict[str, Any]) -> Sce
         state_weight=state_w, control_weight=control_w, horizon=horizon,
         u_max=u_max, command_limit=limit, square_wave=wave, bank=bank,
         description=str(_get(data, "description")), source=source, model=fam,
-        Q_matrix=Q_matrix,
+        Q_matrix=Q_matrix, R_matrix=R_matrix,
     )
+
+
+def _measurement_noise(v: Any, p: int) -> tuple[float, tuple[tuple[float, ...], ...] | None]:
+    """``noise.R``: a variance (times the identity over the p outputs) or a p × p symmetric
+    positive definite matrix (S = H P⁻ Hᵀ + R must be invertible). Returns (R, the matrix or
+    None); a 1 × 1 matrix is its variance, R is NaN with a larger matrix."""
+    if not isinstance(v, list):
+        return _checked("noise.R", v), None
+    Rm = _psd(_matrix(v, "noise.R", p), "noise.R", v)
+    if np.min(np.linalg.eigvalsh(Rm)) < R_MIN or np.max(np.abs(Rm)) > R_MAX:
+        raise checks.invalid("noise.R", v, f"eigenvalues must be >= {R_MIN:g} and entries "
+                             f"<= {R_MAX:g} (a positive definite covariance)")
+    if p == 1:
+        return float(Rm[0, 0]), None
+    return math.nan, tuple(tuple(float(x) for x in r) for r in Rm)
 
 
 def _structure(fam: ModelFamily, spec: str, plant: Mapping[str, Any],
@@ -356,7 +386,7 @@ def _structure(fam: ModelFamily, spec: str, plant: Mapping[str, Any],
     assert first is not None
     return replace(fam, states=first.states, state_units=first.units, reference=first.reference,
                    noise_input=tuple(tuple(float(x) for x in r) for r in first.G),
-                   measurement=tuple(float(x) for x in first.H[0]))
+                   measurement=tuple(tuple(float(x) for x in r) for r in first.H))
 
 
 def nonlinear_step(sc: Scenario) -> Callable[[Array, Array, Array], Array]:

@@ -48,9 +48,9 @@ def _matrix(value: ArrayLike, name: str) -> Array:
 @dataclass(frozen=True, eq=False)
 class LinearModel:
     """A continuous-time linear-Gaussian model of one hypothesis: ``A (n, n)``, ``B (n, 1)``
-    (one control), ``G (n, q)`` (the channels of the plant noise w), ``H (p, n)`` (the
-    measurements), the states' names and units, and ``reference``: the state the command
-    sets (x_ref is the command there and 0 elsewhere)."""
+    (one control), ``G (n, q)`` (the channels of the plant noise w), ``H (p, n)`` (the p
+    measured outputs, y = H x + v), the states' names and units, and ``reference``: the
+    state the command sets (x_ref is the command there and 0 elsewhere)."""
 
     A: Array
     B: Array
@@ -77,9 +77,6 @@ class LinearModel:
             raise ModelError(f"LinearModel.G has shape {self.G.shape}: must be ({n}, q)")
         if self.H.shape[1] != n:
             raise ModelError(f"LinearModel.H has shape {self.H.shape}: must be (p, {n})")
-        if self.H.shape[0] != 1:
-            raise ModelError(f"LinearModel.H has shape {self.H.shape}: pac measures one "
-                             f"output, H must be (1, {n})")
         names = tuple(states)
         if len(names) != n or not all(isinstance(s, str) and s for s in names):
             raise ModelError(f"LinearModel.states = {states!r}: must name the {n} states")

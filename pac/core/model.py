@@ -23,8 +23,8 @@ from numpy.typing import ArrayLike
 from pac.core import Array
 
 STATE_DIM = 3
-#: Measurement matrix H of eq. (2): only the heading is measured.
-MEASUREMENT_MATRIX = np.array([1.0, 0.0, 0.0])
+#: Measurement matrix H (1, 3) of eq. (2): only the heading is measured.
+MEASUREMENT_MATRIX = np.array([[1.0, 0.0, 0.0]])
 #: Channel through which the scalar plant noise enters the state (the angular acceleration).
 NOISE_INPUT = np.array([0.0, 0.0, 1.0])
 

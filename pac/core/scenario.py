@@ -92,7 +92,7 @@ class ModelFamily:
     optional nonlinear ``truth`` spec integrated with ``substeps`` RK4 steps per tick, the
     ``nominal`` θ (the nominal controller's), and the structure every hypothesis shares,
     checked at load: the states' names and units, the reference state,
-    the plant-noise input ``noise_input`` G (n × q) and the measurement row H (n)."""
+    the plant-noise input ``noise_input`` G (n × q) and the measurement matrix H (p × n)."""
 
     factory: str = PAPER_FACTORY
     parameters: tuple[str, ...] = ("J", "C")
@@ -107,7 +107,7 @@ class ModelFamily:
     state_units: tuple[str, ...] = ("deg", "deg/s", "deg/s²")
     reference: str = "heading"
     noise_input: tuple[tuple[float, ...], ...] = ((0.0,), (0.0,), (1.0,))
-    measurement: tuple[float, ...] = (1.0, 0.0, 0.0)
+    measurement: tuple[tuple[float, ...], ...] = ((1.0, 0.0, 0.0),)
 
     @property
     def is_paper(self) -> bool:
@@ -125,14 +125,39 @@ class ModelFamily:
         return self.states.index(self.reference)
 
     @property
+    def p(self) -> int:
+        """The number of measured outputs (H's rows)."""
+        return len(self.measurement)
+
+    @property
+    def measured_indices(self) -> tuple[int | None, ...]:
+        """Per output, the state that row of H picks with weight 1 (the paper's heading), or
+        None when the row is another combination of the states."""
+        out: list[int | None] = []
+        for row in self.measurement:
+            ones = [i for i, h in enumerate(row) if h == 1.0]
+            picks = len(ones) == 1 and all(h == 0.0 for i, h in enumerate(row) if i != ones[0])
+            out.append(ones[0] if picks else None)
+        return tuple(out)
+
+    @property
     def measured_index(self) -> int | None:
-        """The state that y = H x is, when H picks one state with weight 1 (the paper's
-        heading); None when y is another combination of the states."""
-        ones = [i for i, h in enumerate(self.measurement) if h == 1.0]
-        if len(ones) == 1 and all(h == 0.0 for i, h in enumerate(self.measurement)
-                                  if i != ones[0]):
-            return ones[0]
-        return None
+        """The state that y = H x is, when there is one output and it picks one state with
+        weight 1 (the paper's heading); None otherwise."""
+        return self.measured_indices[0] if self.p == 1 else None
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """The outputs' names: the state an output picks (:attr:`measured_indices`), else
+        ``y`` (one output) or ``y0`` … ``y{p−1}``."""
+        fallback = ("y",) if self.p == 1 else tuple(f"y{i}" for i in range(self.p))
+        return tuple(fallback[j] if i is None else self.states[i]
+                     for j, i in enumerate(self.measured_indices))
+
+    @property
+    def output_units(self) -> tuple[str, ...]:
+        """The outputs' units: the picked state's, else ""."""
+        return tuple("" if i is None else self.state_units[i] for i in self.measured_indices)
 
     @property
     def plant_table(self) -> dict[str, Any]:
@@ -189,6 +214,8 @@ class Scenario:
     model: ModelFamily = field(default_factory=ModelFamily)
     #: Q as a q × q matrix over the noise channels (None: the scalar ``Q``)
     Q_matrix: tuple[tuple[float, ...], ...] | None = None
+    #: R as a p × p matrix over the outputs (None: the scalar ``R`` times the identity)
+    R_matrix: tuple[tuple[float, ...], ...] | None = None
 
     @property
     def steps(self) -> int:

@@ -22,7 +22,7 @@ def auv_heading(theta: Mapping[str, float], plant: Mapping[str, Any]) -> LinearM
     their numbers to the bit)."""
     A, b = model.continuous_matrices(theta["J"], theta["C"], plant["T"], plant["gain"])
     return LinearModel(A=A, B=b[:, None], G=model.NOISE_INPUT[:, None],
-                       H=model.MEASUREMENT_MATRIX[None, :],
+                       H=model.MEASUREMENT_MATRIX,
                        states=("heading", "rate", "acceleration"),
                        units=("deg", "deg/s", "deg/s²"), reference="heading")
 
@@ -72,11 +72,19 @@ def remus_pitch(theta: Mapping[str, float], plant: Mapping[str, Any]) -> LinearM
         (I_yy − M_q̇) q̇ = M_uq U q − z_g W θ + M_uuδs U² δs,   θ̇ = q,   ż = −U θ.
 
     θ = (I_yy, z_g): a payload changes the pitch inertia and moves the centre of gravity;
-    ``plant`` gives U, W, M_q̇, M_uq and M_uuδs (defaults :data:`REMUS_PRESTERO_2001`). The
-    plant noise enters the pitch-rate equation."""
+    ``plant`` gives U, W, M_q̇, M_uq and M_uuδs (defaults :data:`REMUS_PRESTERO_2001`) and
+    ``measure``, the measured states in order, comma-separated (default ``"depth"``: the
+    depth cell alone; ``"depth,pitch"`` adds the attitude sensor's pitch, p = 2). The plant
+    noise enters the pitch-rate equation."""
     c = {**REMUS_PRESTERO_2001, **{k: float(v) for k, v in plant.items()
                                    if k in REMUS_PRESTERO_2001}}
     Iyy, zg, U = theta["Iyy"], theta["zg"], c["U"]
+    states = ("pitch_rate", "pitch", "depth")
+    measured = [m.strip() for m in str(plant.get("measure", "depth")).split(",")]
+    if not measured or any(m not in states for m in measured) or len(set(measured)) < len(
+            measured):
+        raise ValueError(f"plant.measure = {plant.get('measure')!r}: must name distinct "
+                         f"states of {states}, comma-separated")
     inertia = Iyy - c["Mqdot"]
     return LinearModel(
         A=[[c["Muq"] * U / inertia, -zg * c["W"] / inertia, 0.0],
@@ -84,6 +92,5 @@ def remus_pitch(theta: Mapping[str, float], plant: Mapping[str, Any]) -> LinearM
            [0.0, -U, 0.0]],
         B=[[c["Muuds"] * U * U / inertia], [0.0], [0.0]],
         G=[[1.0], [0.0], [0.0]],
-        H=[[0.0, 0.0, 1.0]],
-        states=("pitch_rate", "pitch", "depth"), units=("rad/s", "rad", "m"),
-        reference="depth")
+        H=[[1.0 if s == name else 0.0 for s in states] for name in measured],
+        states=states, units=("rad/s", "rad", "m"), reference="depth")

@@ -43,7 +43,7 @@ class Noise:
 
     x0: Array  # (M, n)
     w: Array  # (M, S, n) enters x(k+1): G w(k)
-    v: Array  # (M, S) enters z(k)
+    v: Array  # (M, S, p) enters z(k)
 
 
 def draw_noise(sc: Scenario, seed: int, runs: int | range) -> Noise:
@@ -51,12 +51,12 @@ def draw_noise(sc: Scenario, seed: int, runs: int | range) -> Noise:
     seeded with ``[s, m]``), whatever the number of runs: the distributed plant with run 0
     replays run 0 of ``pac simulate`` exactly."""
     runs = range(runs) if isinstance(runs, int) else runs
-    S, d = sc.steps, sc.model.n
+    S, d, p = sc.steps, sc.model.n, sc.model.p
     G = bank_mod.family.noise_input(sc)
     q = G.shape[1]
-    # Per run, one draw of n + (q + 1) S standard normals: the same stream as drawing x0, w, v
+    # Per run, one draw of n + (q + p) S standard normals: the same stream as drawing x0, w, v
     # in turn
-    n = np.stack([np.random.default_rng([seed, m]).standard_normal(d + (q + 1) * S)
+    n = np.stack([np.random.default_rng([seed, m]).standard_normal(d + (q + p) * S)
                   for m in runs])
     x0 = np.asarray(sc.x0_hat) + n[:, :d] @ psd_sqrt(np.array(sc.P0)).T
     if q == 1 and sc.Q_matrix is None:  # the paper's: scalar noise on one channel
@@ -65,7 +65,10 @@ def draw_noise(sc: Scenario, seed: int, runs: int | range) -> Noise:
         Qc = (np.sqrt(sc.Q) * np.eye(q) if sc.Q_matrix is None
               else psd_sqrt(np.array(sc.Q_matrix)))
         w = n[:, d : d + q * S].reshape(len(runs), S, q) @ Qc.T @ G.T
-    v = np.sqrt(sc.R) * n[:, d + q * S :]
+    if sc.R_matrix is None:  # a variance per output (the paper's: one output)
+        v = np.sqrt(sc.R) * n[:, d + q * S :].reshape(len(runs), S, p)
+    else:
+        v = n[:, d + q * S :].reshape(len(runs), S, p) @ psd_sqrt(np.array(sc.R_matrix)).T
     return Noise(x0, w, v)
 
 
@@ -96,7 +99,7 @@ def step_maps(sc: Scenario) -> Array:
     (see :func:`pac.core.bank.affine_step_maps`), cached per scenario."""
     return bank_mod.affine_step_maps(
         reference_bank(sc), command_reference(sc), np.asarray(sc.x0_hat, dtype=float),
-        bank_mod.measurement_row(sc))
+        bank_mod.measurement_matrix(sc))
 
 
 def command_reference(sc: Scenario) -> Array:
@@ -113,10 +116,12 @@ class TickArrays:
     and computed once per scenario (paper §V): the loop itself only does the arithmetic that
     involves z(k)."""
 
-    step: Array  # (S, F, n + 2, n + 3) every filter's affine tick (step_maps), on columns
+    step: Array  # (S, F, n + p + 1, n + p + 2) every filter's affine tick (step_maps), on columns
     plant: Array  # (S, n, n + 1) the true model: x(k+1) = plant[k] @ [x(k); u(k)] + w(k)
-    half_precision: Array  # (S, H, 1) 1 / (2 S_i(k)): q_i = ν_i² / (2 S_i) (eq. 7)
-    norm: Array  # (S, H, 1) g_i = (2π S_i(k))^(−½): e^ℓ_i = g_i e^(−q_i) (eq. 7)
+    #: (S, H, 1) 1 / (2 S_i(k)): q_i = ν_i² / (2 S_i) (eq. 7); p > 1: (S, H, p, p) ½ S_i(k)⁻¹,
+    #: q_i = ν_iᵀ (½ S_i⁻¹) ν_i
+    half_precision: Array
+    norm: Array  # (S, H, 1) g_i = det(2π S_i(k))^(−½): e^ℓ_i = g_i e^(−q_i) (eq. 7)
     log_norm: Array  # (S, H, 1) ln g_i
 
 
@@ -128,31 +133,38 @@ def tick_arrays(sc: Scenario) -> TickArrays:
     basis = np.eye(n + 1)  # unit inputs [x (n), u]
     Phi_true, G_true = fb.Phi[H], fb.G[H]  # the desired filter's model is the true one
     plant = kalman.predict_mean(basis[:, :n], Phi_true, G_true[:, None, :], basis[:, n])
-    S_k = np.ascontiguousarray(fb.S[:H].T)[..., None]
+    half = kalman.half_precision(np.ascontiguousarray(np.swapaxes(fb.S[:H], 0, 1)))
     log_norm = np.ascontiguousarray(fb.loglik_offset[:H].T)[..., None]
     return TickArrays(step=np.ascontiguousarray(np.swapaxes(step_maps(sc), -1, -2)),
                       plant=np.ascontiguousarray(np.swapaxes(plant, -1, -2)),
-                      half_precision=0.5 / S_k, norm=np.exp(log_norm), log_norm=log_norm)
+                      half_precision=half[..., 0] if sc.model.p == 1 else half,
+                      norm=np.exp(log_norm), log_norm=log_norm)
 
 
 #: The true trajectory x (M, S + 1, n) and applied control u (M, S) of one closed loop.
 Loop = tuple[Array, Array]
 
 
-def measured_state(Hm: Array) -> int | None:
-    """The state H measures alone with weight 1 (the heading for the paper's model), whose
-    value is then z − v itself; None when H mixes states."""
-    ones = np.flatnonzero(Hm)
-    return int(ones[0]) if ones.size == 1 and Hm[ones[0]] == 1.0 else None
+def measured_state(h: Array) -> int | None:
+    """The state a row ``h (n,)`` of H measures alone with weight 1 (the heading for the
+    paper's model), whose value is then z − v itself; None when the row mixes states."""
+    ones = np.flatnonzero(h)
+    return int(ones[0]) if ones.size == 1 and h[ones[0]] == 1.0 else None
 
 
-def measurement(Hm: Array, x: Array) -> Array:
-    """H x of states ``x (..., n, B)`` (the states on the second-to-last axis): (..., B)."""
-    i = measured_state(Hm)
-    if i is not None:
-        return x[..., i, :]
-    out: Array = np.einsum("i,...ib->...b", Hm, x)
-    return out
+def measurement(H: Array, x: Array) -> Array:
+    """H x of states ``x (..., n, B)`` (the states on the second-to-last axis): (..., p, B)."""
+    rows = []
+    for h in H:
+        i = measured_state(h)
+        rows.append(x[..., i, :] if i is not None else np.einsum("i,...ib->...b", h, x))
+    return np.stack(rows, axis=-2)
+
+
+def measurements_array(z: Array) -> Array:
+    """The runs' measurements ``z (S, p, M)`` as ``runs.npz`` holds them: ``(M, S)`` for one
+    output (the paper's), ``(M, S, p)`` for several."""
+    return np.ascontiguousarray(z[:, 0].T if z.shape[1] == 1 else z.transpose(2, 0, 1))
 
 
 def closed_loops(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
@@ -160,7 +172,7 @@ def closed_loops(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
     """The fixed bank's loop (the paper's): the arrays of §6 and, by controller
     (:data:`CONTROLLERS`; the adaptive one alone without ``compare``), every closed loop's
     true trajectory and applied control on the same noise."""
-    S, H, n = sc.steps, len(sc.hypotheses), sc.model.n
+    S, H, n, p_out = sc.steps, len(sc.hypotheses), sc.model.n, sc.model.p
     n_ctrl = len(CONTROLLERS) if compare else 1
     B = n_ctrl * mc
     F, i_des, i_nom = H + 2, H, H + 1  # filters: bank, desired (true J(t)), nominal (J0)
@@ -173,12 +185,12 @@ def closed_loops(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
     # (runs: adaptive, then desired and nominal on the same noise), post[k + 1] = p(k) of the
     # adaptive runs, (H, mc).
     xu = np.empty((S + 1, n + 1, B))
-    w, v = np.empty((S, n, B)), np.empty((S, B))
+    w, v = np.empty((S, n, B)), np.empty((S, p_out, B))
     for i in range(n_ctrl):
         runs = slice(i * mc, (i + 1) * mc)
         xu[0, :n, runs] = noise.x0.T
         w[..., runs] = noise.w.transpose(1, 2, 0)
-        v[:, runs] = noise.v.T
+        v[..., runs] = noise.v.transpose(1, 2, 0)
     post = np.empty((S + 1, H, mc))
     post[0] = 1.0 / H
     x_hat = np.empty((S, n, mc))
@@ -187,16 +199,18 @@ def closed_loops(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
     logp = partition.uniform_log_prior(H, (mc,))
 
     # Filter-major work buffers and fixed views of them
-    r = np.zeros((F, bank_mod.step_inputs(n), B))  # [x̂(k−1); u(k−1); z(k); 1]
-    r[:, n + 2] = 1.0
-    r_x, r_u, r_z = r[:, :n], r[:, n], r[:, n + 1]
-    o = np.empty((F, bank_mod.step_outputs(n), B))  # [x̂(k|k); ν(k); u_i(k)]
-    xf, nu, uf = o[:H, :n, :mc], o[:H, n, :mc], o[:, n + 1]
+    r = np.zeros((F, bank_mod.step_inputs(n, p_out), B))  # [x̂(k−1); u(k−1); z(k); 1]
+    r[:, -1] = 1.0
+    r_x, r_u, r_z = r[:, :n], r[:, n], r[:, n + 1:n + 1 + p_out]
+    o = np.empty((F, bank_mod.step_outputs(n, p_out), B))  # [x̂(k|k); ν(k); u_i(k)]
+    xf, uf = o[:H, :n, :mc], o[:, n + p_out]
+    nu = o[:H, n, :mc] if p_out == 1 else o[:H, n:n + p_out, :mc]
     u_bank = uf[:H, :mc]
     q, x_next = np.empty((H, mc)), np.empty((n, B))
     report_every = max(1, S // 100)
-    Hm = bank_mod.measurement_row(sc)
-    measured = measured_state(Hm)
+    Hm = bank_mod.measurement_matrix(sc)
+    # one output that is one state (the paper's heading): z − v is that state itself
+    measured = measured_state(Hm[0]) if p_out == 1 else None
     nonlinear = None if sc.model.truth is None else family.nonlinear_step(sc)
     theta_true = sc.true_theta()
 
@@ -204,12 +218,17 @@ def closed_loops(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
         u = xu[k, n]
         # z(k) = H x(k) + v(k) (eq. 2), to every filter
         if measured is not None:
-            np.add(xu[k, measured], v[k], out=r_z)
+            np.add(xu[k, measured], v[k, 0], out=r_z[:, 0])
+        elif p_out == 1:
+            np.add(Hm[0] @ xu[k, :n], v[k, 0], out=r_z[:, 0])
         else:
             np.add(Hm @ xu[k, :n], v[k], out=r_z)
         np.matmul(ta.step[k], r, out=o)
-        np.square(nu, out=q)
-        q *= ta.half_precision[k]  # q_i = ν_i² / (2 S_i) (eq. 7)
+        if p_out == 1:
+            np.square(nu, out=q)
+            q *= ta.half_precision[k]  # q_i = ν_i² / (2 S_i) (eq. 7)
+        else:  # q_i = ν_iᵀ (½ S_i⁻¹) ν_i
+            np.einsum("hab,ham,hbm->hm", ta.half_precision[k], nu, nu, out=q)
         p = post[k + 1]
         if fast:
             partition.floored_update(post[k], q, ta.norm[k], sc.floor, out=p)
@@ -239,7 +258,7 @@ def closed_loops(sc: Scenario, mc: int, seed: int, *, compare: bool = True,
     u_all = xu[:S, n].T  # (B, S)
     arrays: dict[str, Array] = {
         "t": sc.t,
-        "z": np.ascontiguousarray((measurement(Hm, xu[:S, :n, :mc]) + v[:, :mc]).T),
+        "z": measurements_array(measurement(Hm, xu[:S, :n, :mc]) + v[..., :mc]),
         "u": np.ascontiguousarray(u_all[:mc]),
         "u_desired": model.saturate(np.ascontiguousarray(u_des.T), sc.u_max),
         "x_true": np.ascontiguousarray(x_all[:mc, :S]),
@@ -281,21 +300,22 @@ def _quadratic(w: scenario.Weight, e: Array, axis: int | tuple[int, ...]) -> Arr
 
 def desired_control(sc: Scenario, z: Array, u: Array) -> Array:
     """The desired control (the LQG of a filter that knows J(t)) on given measurements and
-    applied controls, ``z, u (M, S)`` → ``(M, S)``: what the engine computes inline, for a
+    applied controls, ``z (M, S)`` (``(M, S, p)`` for p outputs), ``u (M, S)`` → ``(M, S)``:
+    what the engine computes inline, for a
     trajectory recorded elsewhere (a distributed run). Same offline map, same arithmetic,
     and, like the engine's, saturated by the scenario's ``u_max``: what the desired
     controller would apply."""
-    H, n = len(sc.hypotheses), sc.model.n
-    M_des = step_maps(sc)[:, H]  # (S, n + 3, n + 2): the desired filter's affine tick
-    z = np.atleast_2d(z)
+    H, n, p = len(sc.hypotheses), sc.model.n, sc.model.p
+    M_des = step_maps(sc)[:, H]  # (S, n + p + 2, n + p + 1): the desired filter's affine tick
     u = np.atleast_2d(u)
-    r = np.zeros((z.shape[0], bank_mod.step_inputs(n)))
-    r[:, n + 2] = 1.0
-    out = np.empty_like(z)
+    z = np.asarray(z, dtype=float).reshape(u.shape[0], u.shape[1], p)
+    r = np.zeros((z.shape[0], bank_mod.step_inputs(n, p)))
+    r[:, -1] = 1.0
+    out = np.empty(u.shape)
     for k in range(z.shape[1]):
-        r[:, n + 1] = z[:, k]
+        r[:, n + 1:n + 1 + p] = z[:, k]
         o = r @ M_des[k]
-        out[:, k] = model.saturate(o[:, n + 1], sc.u_max)
+        out[:, k] = model.saturate(o[:, n + p], sc.u_max)
         r[:, :n] = o[:, :n]
         r[:, n] = u[:, k]
     return out

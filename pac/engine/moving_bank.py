@@ -73,8 +73,9 @@ class ThetaLibrary:
             fb = bank_mod.build(self.sc, theta)
             M = bank_mod.affine_step_maps(fb, self.x_ref,
                                           np.asarray(self.sc.x0_hat, dtype=float),
-                                          bank_mod.measurement_row(self.sc))
-            self.add(new, np.swapaxes(M, -1, -2), 0.5 / fb.S.T, fb.loglik_offset.T)
+                                          bank_mod.measurement_matrix(self.sc))
+            self.add(new, np.swapaxes(M, -1, -2), 0.5 / fb.S[..., 0, 0].T,
+                     fb.loglik_offset.T)
         return [self.index[t] for t in thetas]
 
     def add(self, thetas: list[tuple[float, ...]], step: Array, half_precision: Array,
@@ -109,8 +110,8 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
     S, N, rule, n = sc.steps, len(sc.hypotheses), sc.bank, sc.model.n
     dwell = rule.dwell_ticks(sc.dt)
     paper = sc.theta_is_J_C  # the summary's and figures' bank_J
-    Hm = bank_mod.measurement_row(sc)
-    measured = fixed.measured_state(Hm)
+    Hm = bank_mod.measurement_matrix(sc)  # (1, n): a moving bank measures one output
+    measured = fixed.measured_state(Hm[0])
     nonlinear = None if sc.model.truth is None else family.nonlinear_step(sc)
     theta_true = sc.true_theta()
     x_ref = fixed.command_reference(sc)
@@ -128,7 +129,7 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
 
     x = np.empty((S + 1, n, mc))
     x[0] = noise.x0.T
-    w, v = noise.w.transpose(1, 2, 0), noise.v.T  # (S, n, M), (S, M)
+    w, v = noise.w.transpose(1, 2, 0), noise.v[..., 0].T  # (S, n, M), (S, M)
     u = np.zeros((S, mc))
     post = np.empty((S + 1, N, mc))  # post[k + 1] = p(k), slot-major
     post[0] = 1.0 / N
@@ -161,7 +162,7 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
                     logp[m] = entered
             pending = []
         bank_theta[k] = theta
-        z = (x[k, measured] if measured is not None else Hm @ x[k]) + v[k]  # z(k) (eq. 2)
+        z = (x[k, measured] if measured is not None else Hm[0] @ x[k]) + v[k]  # z(k) (eq. 2)
         r[:, :, n + 1] = z
         r_des[n + 1] = z
         o = np.einsum("nmij,nmj->nmi", lib.step[k][theta], r)  # (N, M, n + 2): [x̂; ν; u_i]
@@ -209,7 +210,7 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
                   else {"bank_theta": thetas})
     arrays: dict[str, Array] = {
         "t": sc.t,
-        "z": np.ascontiguousarray((fixed.measurement(Hm, x[:S]) + v).T),
+        "z": fixed.measurements_array(fixed.measurement(Hm, x[:S]) + v[:, None]),
         "u": np.ascontiguousarray(u.T),
         "u_desired": model.saturate(np.ascontiguousarray(u_des.T), sc.u_max),
         "x_true": np.ascontiguousarray(x[:S].transpose(2, 0, 1)),

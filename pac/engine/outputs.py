@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from pac import files
 from pac.core import Array, BoolArray
-from pac.core.bank import FilterBank, measurement_row, noise_covariance
+from pac.core.bank import FilterBank, measurement_covariance, measurement_matrix, noise_covariance
 from pac.core.scenario import Scenario
 
 # --------------------------------------------------------------------------- the directory
@@ -87,13 +87,15 @@ def bank_parameters(summary: Mapping[str, Any], H: int) -> tuple[list[str], Arra
 def model_arrays(sc: Scenario, fb: FilterBank) -> dict[str, Array]:
     """The model block of ``runs.npz``, with which anyone can re-verify the posterior from z
     and u: each hypothesis's Φ_i, G_i (eq. 3; the first tick's: a hypothesis's model does not
-    change), Qd, R, Hm, x0_hat, P0, the floor and the LQ gains L_i(k) (H, S, 3). ``fb`` is
+    change), Qd, R, Hm, x0_hat, P0, the floor and the LQ gains L_i(k) (H, S, 3); with one
+    output R is its variance and Hm the row (n,), with p outputs R (p, p) and Hm (p, n). ``fb`` is
     the scenario's reference bank (:func:`pac.engine.loops.reference_bank`), whose first H
     filters are the hypotheses."""
     H = len(sc.hypotheses)
     return {
         "Phi": fb.Phi[:H, 0], "G": fb.G[:H, 0], "Qd": noise_covariance(sc),
-        "R": np.array(sc.R), "Hm": measurement_row(sc),
+        **({"R": np.array(sc.R), "Hm": measurement_matrix(sc)[0]} if sc.model.p == 1 else
+           {"R": measurement_covariance(sc), "Hm": measurement_matrix(sc)}),
         "x0_hat": np.asarray(sc.x0_hat, dtype=float), "P0": np.array(sc.P0),
         "floor": np.array(sc.floor), "gains": fb.lq_gain[:H],
     }

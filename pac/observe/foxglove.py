@@ -154,6 +154,10 @@ def _subset(node: Mapping[str, Any], defs: Mapping[str, Any]) -> dict[str, Any]:
     alternatives = out.pop("anyOf", None)
     if alternatives is not None:
         kept = [a for a in alternatives if a.get("type") != "null"]
+        if [a.get("type") for a in kept] == ["number", "array"]:
+            # Measurement.z: one output's number; a model of p outputs has its array in
+            # model_message_schema
+            kept = kept[:1]
         if len(kept) != 1:
             raise ValueError(f"no single type among {alternatives!r}")
         out = {**_subset(kept[0], defs), **out}
@@ -246,9 +250,15 @@ def message_schema(cls: type[Any]) -> Mapping[str, Any]:
 def model_message_schema(cls: type[Any], model: ModelFamily) -> Mapping[str, Any]:
     """:func:`message_schema` of ``cls`` with the model's names: ``x`` described by its states
     and units (in order), ``theta`` given a property per parameter with its unit (others stay
-    allowed: the wire's bound is on the count, not the names)."""
+    allowed: the wire's bound is on the count, not the names), and a Measurement's ``z`` of a
+    model of p > 1 outputs its array of p, described by the outputs."""
     schema = json.loads(json.dumps(_FORMS[cls].schema))
     props = schema["properties"]
+    if "z" in props and model.p > 1:
+        props["z"] = {"type": "array", "items": {"type": "number"}, "minItems": model.p,
+                      "maxItems": model.p, "description": "z by output: " + ", ".join(
+                          f"{y} [{unit}]" for y, unit in zip(model.outputs, model.output_units,
+                                                              strict=True))}
     if "x" in props:
         props["x"]["description"] = "x by state: " + ", ".join(
             f"{name} [{unit}]" for name, unit in zip(model.states, model.state_units,
@@ -335,9 +345,10 @@ def _state_fields(names: tuple[str, ...], units: tuple[str, ...], what: str
 @dataclass(frozen=True)
 class ModelChannels:
     """The derived channels that name the model's quantities (docs/foxglove.md): the
-    reference state's truth, fused estimate and command on ``/pac/<reference>/...``, the
-    measurement on ``/pac/<state>/measured`` when y is one state (``/pac/y/measured``
-    otherwise), each value in the field :func:`unit_field` of its unit; every state by name on
+    reference state's truth, fused estimate and command on ``/pac/<reference>/...``, each
+    measured output on ``/pac/<state>/measured`` when it is one state (``/pac/y/measured``
+    otherwise, ``/pac/y0/measured`` … of several outputs: ``ModelFamily.outputs``), each
+    value in the field :func:`unit_field` of its unit; every state by name on
     ``/pac/state/truth`` and ``/pac/state/estimate``; θ(k) by name on ``/pac/theta/truth``;
     a moving bank's slots and moves on ``/pac/bank/slots`` and ``/pac/bank/move``, a field
     per parameter (``J``, ``added_J``, ...). The paper's model gives
@@ -347,7 +358,7 @@ class ModelChannels:
     truth: ChannelSpec
     estimate: ChannelSpec
     command: ChannelSpec
-    measured: ChannelSpec
+    measured: tuple[ChannelSpec, ...]  # one per output
     state_truth: ChannelSpec
     state_estimate: ChannelSpec
     theta_truth: ChannelSpec
@@ -356,7 +367,7 @@ class ModelChannels:
 
     @property
     def specs(self) -> tuple[ChannelSpec, ...]:
-        return (self.truth, self.estimate, self.command, self.measured, self.state_truth,
+        return (self.truth, self.estimate, self.command, *self.measured, self.state_truth,
                 self.state_estimate, self.theta_truth, self.bank_slots, self.bank_move)
 
     @property
@@ -364,9 +375,9 @@ class ModelChannels:
         return unit_field(self.model.state_units[self.model.reference_index])
 
     @property
-    def measured_field(self) -> str:
-        i = self.model.measured_index
-        return unit_field("" if i is None else self.model.state_units[i])
+    def measured_fields(self) -> tuple[str, ...]:
+        """The field of each output's channel: its unit's."""
+        return tuple(unit_field(u) for u in self.model.output_units)
 
     def states(self, x: tuple[float, ...]) -> dict[str, float] | None:
         """x by state name, None for a state of another size than the model's."""
@@ -396,9 +407,6 @@ def model_channels(model: ModelFamily | None = None) -> ModelChannels:
     r = fam.reference_index
     ref, ref_unit = fam.states[r], fam.state_units[r]
     ref_field = unit_field(ref_unit)
-    m = fam.measured_index
-    measured = "y" if m is None else _topic(fam.states[m])
-    measured_unit = "" if m is None else fam.state_units[m]
 
     def channel(topic: str, name: str, what: str, source: str, field_: str, unit: str
                 ) -> ChannelSpec:
@@ -423,9 +431,12 @@ def model_channels(model: ModelFamily | None = None) -> ModelChannels:
                          "of tick k", "fid", ref_field, ref_unit),
         command=channel(f"/pac/{_topic(ref)}/command", f"pac.{_title(_topic(ref))}Command",
                         f"the {ref} command ψ_cmd(k) (Measurement)", "t", ref_field, ref_unit),
-        measured=channel(f"/pac/{measured}/measured", f"pac.{_title(measured)}Measured",
-                         f"the measured {measured} z(k) = H x(k) + v(k) (Measurement)", "t",
-                         unit_field(measured_unit), measured_unit),
+        measured=tuple(
+            channel(f"/pac/{_topic(y)}/measured", f"pac.{_title(_topic(y))}Measured",
+                    f"the measured {_topic(y)} z{'' if fam.p == 1 else j + 1}(k) = "
+                    f"{'H' if fam.p == 1 else f'H[{j}]'} x(k) + v(k) (Measurement)", "t",
+                    unit_field(unit), unit)
+            for j, (y, unit) in enumerate(zip(fam.outputs, fam.output_units, strict=True))),
         state_truth=states("/pac/state/truth", "pac.StateTruth",
                            "the true state x(k) (Truth), by state name with its unit", "t"),
         state_estimate=states("/pac/state/estimate", "pac.StateEstimate",
@@ -651,7 +662,9 @@ class LoopChannels:
             tick = {"run": msg.run, "k": msg.k, "t": msg.t}
             mc = self.model
             out.append(Out(mc.command, t_ns, _encode({**tick, mc.reference_field: msg.psi_cmd})))
-            out.append(Out(mc.measured, t_ns, _encode({**tick, mc.measured_field: msg.z})))
+            for measured, field_, z in zip(mc.measured, mc.measured_fields, msg.outputs,
+                                           strict=False):
+                out.append(Out(measured, t_ns, _encode({**tick, field_: z})))
             if msg.k >= 1:
                 out.append(Out(APPLIED, t_ns, _encode(
                     {"run": msg.run, "k": msg.k - 1, "V": msg.u_applied})))

@@ -248,8 +248,11 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     S = k1 - k0 + 1
     nan = math.nan
     t = np.full(S, nan)
-    z, u, psi, J_true = np.full(S, nan), np.full(S, nan), np.full(S, nan), np.full(S, nan)
+    u, psi, J_true = np.full(S, nan), np.full(S, nan), np.full(S, nan)
     first = next(iter(r.truth.values()), None)
+    first_m = next(iter(r.measurements.values()))
+    p = sc.model.p if sc is not None else len(first_m.outputs)
+    z = np.full((S, p), nan)
     n = sc.model.n if sc is not None else 3 if first is None else len(first.x)
     x_true = np.full((S, n), nan)
     applied: list[wire.FusionControl | None] = []
@@ -259,7 +262,9 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         k = k0 + i
         m = meas.get(k)
         if m is not None:
-            t[i], z[i], psi[i] = m.t, m.z, m.psi_cmd
+            t[i], psi[i] = m.t, m.psi_cmd
+            if len(m.outputs) == p:
+                z[i] = m.outputs
         tr = r.truth.get(k)
         if tr is not None:
             x_true[i], J_true[i] = tr.x, tr.theta.get("J", nan)
@@ -294,7 +299,8 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         t = np.interp(np.arange(S), known, t[known])
 
     arrays: dict[str, NDArray[Any]] = {
-        "t": t, "z": z[None], "u": u[None], "u_desired": np.zeros((1, S)),
+        "t": t, "z": (z[:, 0] if p == 1 else z)[None], "u": u[None],
+        "u_desired": np.zeros((1, S)),
         "x_true": x_true[None], "x_hat": x_hat[None], "posterior": post[None],
         "J_true": J_true, "psi_cmd": psi, "alive": alive, "missed": missed,
         "fallback": fallback, "applied_fid": fid.astype(str), **bank,

@@ -142,7 +142,7 @@ class TickRow:
 
     k: int
     t: float
-    z: float
+    z: float  # the measurement's first output (the paper's heading)
     heading: float  # the true reference state; NaN until the truth of tick k arrives
     psi_cmd: float
     u: float  # NaN until known: u(k), applied over [k, k+1)
@@ -347,8 +347,8 @@ class LoopView:
         while self._times and self._times[0] < now - RATE_WINDOW_S:
             self._times.popleft()
         if self.tick is None or m.k > self.tick:
-            self.tick, self.t, self.z, self.psi_cmd = m.k, m.t, m.z, m.psi_cmd
-            self.history.append(TickRow(m.k, m.t, m.z, math.nan, m.psi_cmd, math.nan))
+            self.tick, self.t, self.z, self.psi_cmd = m.k, m.t, m.outputs[0], m.psi_cmd
+            self.history.append(TickRow(m.k, m.t, m.outputs[0], math.nan, m.psi_cmd, math.nan))
         if m.k >= 1 and (self.u_tick is None or m.k - 1 >= self.u_tick):
             self.u, self.u_tick = m.u_applied, m.k - 1
             self._set_history_u(m.k - 1, m.u_applied)

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from pac.core import bank, kalman
 from pac.wire.messages import (
     Bank,
     BankSlot,
@@ -40,11 +41,12 @@ class Bounds:
     Attributes
     ----------
     heading : |ψ_cmd| ≤ heading [deg]: the scenario's command limit (default 180°).
-    state : |x_j| (heading, rate, acceleration) and |z| ≤ state: 100 × the command limit.
+    state : |x_j| (heading, rate, acceleration) and |z_j| ≤ state: 100 × the command limit.
     control : |u| ≤ control [V] of the controls asked for (u_i, the fused u: unsaturated, 1e6).
     applied : |u_applied| ≤ applied [V]: the scenario's actuator limit ``u_max``, else 1e6.
     covariance : |P_ij| ≤ covariance: (2 · state)², the spread of two estimates in range.
-    loglik_max : ℓ ≤ −½·ln(2πR): the innovation variance S = H P⁻ Hᵀ + R is at least R.
+    loglik_max : ℓ ≤ −½·ln det(2πR): the innovation covariance S = H P⁻ Hᵀ + R is at least
+        R (eq. 7, 9; −½·ln(2πR) for one output).
     loglik_min : ℓ ≥ loglik_min: below any innovation in range (ν ≤ 2 · state, S ≥ R).
     parameters : the names of θ's parameters a moving bank's slots carry, exactly (Bank,
         FusionState.bank; None: any names, as the message's own rules allow).
@@ -52,6 +54,8 @@ class Bounds:
         (:attr:`pac.core.moving.BankRule.lower`, ``upper``; empty: none).
     n : the model's state size: every state vector has n entries and every covariance
         n × n (None: any size, as the message's own rules allow).
+    p : the model's number of outputs: a Measurement's z is a number for p = 1, an array of
+        p entries for p > 1 (None: either).
     """
 
     heading: float = 180.0
@@ -65,6 +69,7 @@ class Bounds:
     theta_lower: tuple[float, ...] = ()
     theta_upper: tuple[float, ...] = ()
     n: int | None = None
+    p: int | None = None
 
     @classmethod
     def for_scenario(cls, sc: Scenario) -> Bounds:
@@ -74,9 +79,9 @@ class Bounds:
         return cls(heading=heading, state=state,
                    applied=1e6 if sc.u_max is None else sc.u_max,
                    covariance=(2.0 * state) ** 2,
-                   loglik_max=-0.5 * math.log(2.0 * math.pi * sc.R),
+                   loglik_max=float(kalman.loglik_offset(bank.measurement_covariance(sc))),
                    parameters=sc.model.parameters, theta_lower=sc.bank.lower,
-                   theta_upper=sc.bank.upper, n=sc.model.n)
+                   theta_upper=sc.bank.upper, n=sc.model.n, p=sc.model.p)
 
 
 def _within(path: str, value: float, bound: float, what: str) -> None:
@@ -117,7 +122,10 @@ def check_bounds(msg: Message, b: Bounds) -> None:
                   and all(-s <= v <= s for v in x)
                   and all(-c <= v <= c for row in P for v in row))
     elif isinstance(msg, Measurement):
-        ok = (msg.t >= 0.0 and -b.state <= msg.z <= b.state
+        z, s = msg.z, b.state
+        ok = (msg.t >= 0.0
+              and (-s <= z <= s and b.p in (None, 1) if isinstance(z, float)
+                   else b.p in (None, len(z)) and all(-s <= v <= s for v in z))
               and -b.applied <= msg.u_applied <= b.applied
               and -b.heading <= msg.psi_cmd <= b.heading)
     else:
@@ -132,7 +140,7 @@ def _check_bounds(msg: Message, b: Bounds) -> None:
         n = "WorkerReport"
         if not b.loglik_min <= msg.loglik <= b.loglik_max:
             raise _fail(f"{n}.loglik", f"expected loglik in [{b.loglik_min:g}, "
-                        f"{b.loglik_max:.6g}] (the Gaussian bound -ln(2 pi R)/2)", msg.loglik,
+                        f"{b.loglik_max:.6g}] (the Gaussian bound -ln det(2 pi R)/2)", msg.loglik,
                         RejectReason.RANGE)
         _within(f"{n}.u", msg.u, b.control, "u")
         _states(f"{n}.x", msg.x, b)
@@ -143,7 +151,17 @@ def _check_bounds(msg: Message, b: Bounds) -> None:
         n = "Measurement"
         if msg.t < 0.0:
             raise _fail(f"{n}.t", "expected t >= 0", msg.t, RejectReason.RANGE)
-        _within(f"{n}.z", msg.z, b.state, "z")
+        if isinstance(msg.z, float):
+            if b.p not in (None, 1):
+                raise _fail(f"{n}.z", f"expected an array of {b.p} entries (the model's "
+                            "outputs)", msg.z, RejectReason.RANGE)
+            _within(f"{n}.z", msg.z, b.state, "z")
+        else:
+            if b.p is not None and len(msg.z) != b.p:
+                raise _fail(f"{n}.z", "expected a number (the model's one output)" if b.p == 1
+                            else f"expected {b.p} entries (the model's outputs)", msg.z,
+                            RejectReason.RANGE)
+            _within_vec(f"{n}.z", msg.z, b.state, "z")
         _within(f"{n}.u_applied", msg.u_applied, b.applied, "u_applied")
         _within(f"{n}.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
     elif isinstance(msg, FusionControl):

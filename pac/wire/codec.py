@@ -34,7 +34,7 @@ from msgspec.structs import astuple, force_setattr
 
 from pac.wire.rejects import RejectReason, WireError, _fail
 
-PROTOCOL_VERSION: Final = 4
+PROTOCOL_VERSION: Final = 5
 """Version carried in every message's ``v`` field; a receiver rejects any other value."""
 
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
@@ -50,6 +50,8 @@ MAX_THETA: Final = 16
 MAX_STATES: Final = 16
 """Largest state size n of a model: the length of a state vector, the rows (and columns) of a
 covariance."""
+MAX_OUTPUTS: Final = 16
+"""Largest number p of a model's measured outputs: the length of a Measurement's ``z``."""
 MAX_DEPTH: Final = 8
 """Deepest nesting of maps/arrays accepted anywhere in a payload."""
 MAX_VALUES: Final = 16 * MAX_ENTRIES
@@ -79,6 +81,8 @@ Epoch = Annotated[int, Meta(ge=1, le=MAX_EPOCH)]
 # the model's is the receiver's check (pac.wire.bounds), that P is square the message's
 StateVector = Annotated[tuple[Finite, ...], Meta(min_length=1, max_length=MAX_STATES)]
 Covariance = Annotated[tuple[StateVector, ...], Meta(min_length=1, max_length=MAX_STATES)]
+# a measurement of the run's model's p outputs; that p is the model's is the receiver's check
+OutputVector = Annotated[tuple[Finite, ...], Meta(min_length=1, max_length=MAX_OUTPUTS)]
 Ids = Annotated[tuple[Id, ...], Meta(max_length=MAX_ENTRIES)]
 Theta = Annotated[dict[ParamName, Finite], Meta(min_length=1, max_length=MAX_THETA)]
 Posterior = Annotated[dict[Id, Probability], Meta(max_length=MAX_ENTRIES)]
@@ -341,8 +345,11 @@ def _violation(where: str, value: Any, hint: Any) -> WireError | None:
     except msgspec.ValidationError as exc:
         error = exc
     base, origin, args = judge.base, judge.origin, judge.args
-    if origin in (typing.Union, types.UnionType) and value is not None:  # X | None
-        (inner,) = (a for a in args if a is not type(None))
+    if origin in (typing.Union, types.UnionType) and value is not None:
+        # X | None, or a number | an array (Measurement.z): the member of the value's kind
+        members = [a for a in args if a is not type(None)]
+        inner = next((a for a in members if _judge(a).origin is tuple) if type(value) is list
+                     else iter(()), members[0])
         return _violation(where, value, inner)
     if origin is tuple and type(value) is list:
         items = [args[0]] * len(value) if args[-1] is Ellipsis else list(args)

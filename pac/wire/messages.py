@@ -33,6 +33,7 @@ from pac.wire.codec import (
     Id,
     Ids,
     Leader,
+    OutputVector,
     PositiveTheta,
     Posterior,
     RunId,
@@ -62,7 +63,7 @@ _ID_OK: Final = _IDS.known
 
 
 class Measurement(WireMessage, frozen=True, gc=False):
-    """``plant/measurement``: the heading measurement z(k) and the control applied before it.
+    """``plant/measurement``: the measurement z(k) and the control applied before it.
 
     Attributes
     ----------
@@ -71,7 +72,9 @@ class Measurement(WireMessage, frozen=True, gc=False):
         §4.3); a message of another epoch belongs to another run of the loop.
     k : tick index, >= 0.
     t : time of the tick [s], k·dt in simulation.
-    z : measured heading z(k) = x1(k) + v(k) [deg].
+    z : the measurement z(k) = H x(k) + v(k): a number for a model of one output (the
+        paper's: the heading x1(k) + v(k) [deg]), an array of its p outputs in order for
+        p > 1 (docs/protocol.md §6.1); :attr:`outputs` is z as p numbers either way.
     u_applied : the control u(k-1) the plant applied over [k-1, k) (0 at k = 0).
     psi_cmd : heading command ψ_cmd(k) in force at tick k [deg].
     """
@@ -80,9 +83,15 @@ class Measurement(WireMessage, frozen=True, gc=False):
     epoch: Epoch
     k: Tick
     t: Finite
-    z: Finite
+    z: Finite | OutputVector
     u_applied: Finite
     psi_cmd: Finite
+
+    @property
+    def outputs(self) -> tuple[float, ...]:
+        """z(k) as its p outputs: ``(z,)`` for one output."""
+        z = self.z
+        return (z,) if type(z) is float else z  # type: ignore[return-value]
 
     def _check(self) -> None:
         if self.run not in _RUN_OK:

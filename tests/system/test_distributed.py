@@ -263,12 +263,12 @@ def garbage(run_id: str, vehicle: str, rng: np.random.Generator) -> list[tuple[s
             wire.heading_cmd_key(vehicle), wire.worker_report_key(vehicle, "j1"),
             wire.worker_report_key(vehicle, "j9"), wire.fusion_control_key(vehicle, "a"),
             wire.fusion_control_key(vehicle, "zz")]
-    good_meas = {"v": 4, "run": run_id, "epoch": 1, "k": 0, "t": 0.0, "z": 0.0, "u_applied": 0.0,
+    good_meas = {"v": 5, "run": run_id, "epoch": 1, "k": 0, "t": 0.0, "z": 0.0, "u_applied": 0.0,
                  "psi_cmd": 0.0}
-    report = {"v": 4, "run": run_id, "epoch": 1, "k": 0, "wid": "j1", "theta": {"J": 2560.0},
+    report = {"v": 5, "run": run_id, "epoch": 1, "k": 0, "wid": "j1", "theta": {"J": 2560.0},
               "loglik": 0.0, "u": 0.0, "x": [0.0, 0.0, 0.0],
               "P": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]}
-    control = {"v": 4, "run": run_id, "epoch": 1,
+    control = {"v": 5, "run": run_id, "epoch": 1,
         "k": 0, "fid": "a", "u": 1e6, "posterior": {"j1": 1.0},
                "x": [0.0, 0.0, 0.0], "alive": ["j1"], "missing": [], "fallback": False,
                "rejected": 0}

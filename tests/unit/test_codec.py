@@ -152,7 +152,7 @@ def test_pac_decodes_msgpack_bytes_to_the_same_message(msg: Any) -> None:
 
 
 def test_float32_and_ints_for_floats_decode_to_floats() -> None:
-    m = {"v": 4, "run": "r", "epoch": 1,
+    m = {"v": 5, "run": "r", "epoch": 1,
         "k": 1, "t": 0.5, "z": 1.25, "u_applied": 3, "psi_cmd": -10}
     got = wire.decode_measurement(packb(m, use_single_float=True))
     assert got == wire.Measurement(run="r", epoch=1,
@@ -162,9 +162,9 @@ def test_float32_and_ints_for_floats_decode_to_floats() -> None:
 
 
 def test_heading_command_nil_optional_fields_are_absent() -> None:
-    got = wire.decode_heading_command(packb({"v": 4, "psi_cmd": 5.0, "run": None, "k": None}))
+    got = wire.decode_heading_command(packb({"v": 5, "psi_cmd": 5.0, "run": None, "k": None}))
     assert got == wire.HeadingCommand(psi_cmd=5.0)
-    assert got.encode() == packb({"v": 4, "psi_cmd": 5.0})
+    assert got.encode() == packb({"v": 5, "psi_cmd": 5.0})
 
 
 def test_fusion_control_omits_empty_optional_fields_only() -> None:
@@ -179,14 +179,14 @@ def test_fusion_control_omits_empty_optional_fields_only() -> None:
 # ------------------------------------------------------------------- rejections, per reason
 
 def report_map() -> dict[str, Any]:
-    return {"v": 4, "run": "r1", "epoch": 1,
+    return {"v": 5, "run": "r1", "epoch": 1,
         "k": 7, "wid": "j1", "theta": {"J": 2560.0, "C": 150.0},
             "loglik": -1.5, "u": 0.25, "x": [1.0, 0.1, -0.01],
             "P": [[0.1, 0.01, 0.0], [0.01, 0.2, 0.003], [0.0, 0.003, 0.3]]}
 
 
 def control_map() -> dict[str, Any]:
-    return {"v": 4, "run": "r1", "epoch": 1, "k": 7, "fid": "a", "u": 0.25,
+    return {"v": 5, "run": "r1", "epoch": 1, "k": 7, "fid": "a", "u": 0.25,
             "posterior": {"j1": 0.75, "j2": 0.25}, "x": [1.0, 0.1, -0.01],
             "alive": ["j1", "j2"], "missing": ["j3"], "fallback": False, "rejected": 0}
 
@@ -265,7 +265,7 @@ def slot(wid: str, J: Any, C: Any) -> dict[str, Any]:
 
 
 def bank_map() -> dict[str, Any]:
-    return {"v": 4, "run": "r1", "epoch": 1, "k": 8, "fid": "a",
+    return {"v": 5, "run": "r1", "epoch": 1, "k": 8, "fid": "a",
             "slots": [slot("m1", 3840.0, 150.0), slot("j2", 5120.0, 150.0)], "leader": 1,
             "streak": 0, "added": 1,
             "move": {"k": 7, "kind": "extend", "index": 0, "added": slot("m1", 3840.0, 150.0),
@@ -428,7 +428,7 @@ def test_bounds_name_the_field_out_of_range(name: str, change: dict[str, Any],
                                             where: str) -> None:
     b = wire.Bounds(loglik_max=0.5)
     m = report_map() if name == "WorkerReport" else {
-        "v": 4, "run": "r1", "epoch": 1,
+        "v": 5, "run": "r1", "epoch": 1,
             "k": 7, "t": 0.7, "z": 1.0, "u_applied": 0.0, "psi_cmd": 10.0}
     decode = wire.decode_worker_report if name == "WorkerReport" else wire.decode_measurement
     assert decode(packb(m), bounds=b) is not None

@@ -164,7 +164,8 @@ def engine_and_reference(short_sim2):
     sim = simulate(sc, mc=mc, seed=seed, compare=True)
     noise = draw_noise(sc, seed, mc)
     refs = {
-        ctrl: [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m], ctrl) for m in range(mc)]
+        ctrl: [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m, :, 0], ctrl)
+               for m in range(mc)]
         for ctrl in ("adaptive", "known_J", "nominal_J0")
     }
     return sc, sim, refs
@@ -219,7 +220,8 @@ def saturated_and_reference(sim1):
     sim = simulate(sc, mc=mc, seed=seed, compare=True)
     noise = draw_noise(sc, seed, mc)
     refs = {
-        ctrl: [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m], ctrl) for m in range(mc)]
+        ctrl: [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m, :, 0], ctrl)
+               for m in range(mc)]
         for ctrl in ("adaptive", "known_J", "nominal_J0")
     }
     return sc, sim, refs

@@ -34,7 +34,7 @@ KEYS = ("z", "u", "u_desired", "x_hat", "posterior", "x_true", "bank_J", "bank_C
 
 def reference_run(sc: scenario.Scenario, x0, w, v):
     S, dt, rule = sc.steps, sc.dt, sc.bank
-    Qd, Hm, R = bank.noise_covariance(sc), bank.measurement_row(sc), sc.R
+    Qd, Hm, R = bank.noise_covariance(sc), bank.measurement_matrix(sc), np.array([[sc.R]])
     x_refs = command_reference(sc)
     paper = not math.isnan(sc.J_nominal)  # θ = (J, C): bank_J and bank_C
     offline: dict[tuple[float, ...], bank.FilterBank] = {}
@@ -60,7 +60,7 @@ def reference_run(sc: scenario.Scenario, x0, w, v):
             filt[n] = (x_fused.copy(), theta(pending.added.theta).P[0, k - 1].copy())
             logp = partition.enter_at_floor(logp, n, sc.floor)
             pending = None
-        z = float(Hm @ x) + v[k]
+        z = Hm @ x + v[k]
         ll, u_i, x_i = [], [], []
         for n, s in enumerate(state.slots):
             fb = theta(s.theta)
@@ -80,7 +80,7 @@ def reference_run(sc: scenario.Scenario, x0, w, v):
         u = float(model.saturate(sum(p[n] * u_i[n] for n in range(len(p))), sc.u_max))
         slots = ((("bank_J", [s.J for s in state.slots]), ("bank_C", [s.C for s in state.slots]))
                  if paper else (("bank_theta", [s.theta for s in state.slots]),))
-        for key, val in (("z", z), ("u", u), ("u_desired", u_des), ("x_hat", x_fused),
+        for key, val in (("z", float(z[0])), ("u", u), ("u_desired", u_des), ("x_hat", x_fused),
                          ("posterior", p), ("x_true", x.copy()), *slots):
             out.setdefault(key, []).append(val)
         state, move = moving.decide(state, k, p.tolist(), rule, dt)

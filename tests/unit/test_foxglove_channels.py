@@ -508,7 +508,7 @@ def test_a_state_named_like_a_models_channel_gets_a_topic_of_its_own() -> None:
     from messages import FIVE_STATES
 
     fam = replace(FIVE_STATES, states=("x1", "v1", "state", "v2", "force"), reference="state",
-                  measurement=(0.0, 0.0, 1.0, 0.0, 0.0))
+                  measurement=((0.0, 0.0, 1.0, 0.0, 0.0),))
     specs = foxglove.model_channels(fam).specs
     assert [s.topic for s in specs[:4]] == [
         "/pac/x_state/truth", "/pac/x_state/estimate", "/pac/x_state/command",

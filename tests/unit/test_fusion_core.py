@@ -142,7 +142,7 @@ def slot_report(sc: scenario.Scenario, slot: moving.Slot, k: int, below: float =
     P = seq.covariance(k)
     return wire.WorkerReport(
         run=RUN, epoch=1, k=k, wid=slot.id, theta={"J": slot.J, "C": slot.C},
-        loglik=-0.5 * math.log(2 * math.pi * seq.innovation_variance(k)) - below, u=0.0,
+        loglik=-0.5 * math.log(2 * math.pi * seq.innovation_variance(k)[0, 0]) - below, u=0.0,
         x=(0.0, 0.0, 0.0), P=tuple(tuple(float(v) for v in row) for row in 0.5 * (P + P.T)))
 
 

@@ -1,8 +1,9 @@
 """Kalman steps and the innovation log-likelihood of paper eqs. (7)–(9).
 
 References: a textbook predict/update Kalman filter written below in plain numpy (standard form
-P = (I − KH)P⁻, as in Simon, *Optimal State Estimation*, eqs. 5.19), scipy.stats.norm.logpdf for
-the Gaussian likelihood of eq. (7).
+P = (I − KH)P⁻, K = P⁻Hᵀ S⁻¹ with the inverse, as in Simon, *Optimal State Estimation*,
+eqs. 5.19), scipy.stats.norm.logpdf and scipy.stats.multivariate_normal.logpdf for the Gaussian
+likelihood of eq. (7), of one output and of p = 2.
 """
 
 from __future__ import annotations
@@ -15,41 +16,42 @@ from pac.core import kalman, model
 N_STATE = 3
 
 
-def random_stable_system(rng: np.random.Generator, n: int = N_STATE):
-    """Φ with spectral radius 0.95, G, a PSD Q_d of full rank, H, R."""
+def random_stable_system(rng: np.random.Generator, n: int = N_STATE, p: int = 1):
+    """Φ with spectral radius 0.95, G, a PSD Q_d of full rank, H (p, n), R (p, p)."""
     Phi = rng.standard_normal((n, n))
     Phi *= 0.95 / np.max(np.abs(np.linalg.eigvals(Phi)))
     G = rng.standard_normal(n)
     Lq = rng.standard_normal((n, n))
     Qd = 0.1 * Lq @ Lq.T + 1e-3 * np.eye(n)
-    Hm = rng.standard_normal(n)
-    R = 0.2
+    Hm = rng.standard_normal((p, n))
+    Lr = rng.standard_normal((p, p))
+    R = np.array([[0.2]]) if p == 1 else 0.1 * Lr @ Lr.T + 0.05 * np.eye(p)
     return Phi, G, Qd, Hm, R
 
 
-def textbook_step(x, P, z, u_prev, Phi, G, Qd, Hm, R, first):
-    """Textbook predict / update (standard, non-Joseph covariance update)."""
-    H = Hm[None, :]  # (1, n)
+def textbook_step(x, P, z, u_prev, Phi, G, Qd, H, R, first):
+    """Textbook predict / update (standard, non-Joseph covariance update), z (p,)."""
     if first:
         x_pred, P_pred = x, P
     else:
         x_pred = Phi @ x + G * u_prev
         P_pred = Phi @ P @ Phi.T + Qd
-    S = (H @ P_pred @ H.T)[0, 0] + R
-    K = (P_pred @ H.T)[:, 0] / S
-    nu = z - (H @ x_pred)[0]
-    x_new = x_pred + K * nu
-    P_new = (np.eye(len(x)) - np.outer(K, Hm)) @ P_pred
-    ll = -0.5 * (np.log(2 * np.pi * S) + nu**2 / S)
+    S = H @ P_pred @ H.T + R
+    K = P_pred @ H.T @ np.linalg.inv(S)
+    nu = np.atleast_1d(z) - H @ x_pred
+    x_new = x_pred + K @ nu
+    P_new = (np.eye(len(x)) - K @ H) @ P_pred
+    ll = -0.5 * (np.log(np.linalg.det(2 * np.pi * S)) + nu @ np.linalg.inv(S) @ nu)
     return x_new, P_new, ll
 
 
 @pytest.mark.slow  # several seconds: in `make test`, not `make test-fast`
-def test_step_equals_textbook_over_thousands_of_steps():
+@pytest.mark.parametrize("p", [1, 2])
+def test_step_equals_textbook_over_thousands_of_steps(p: int):
     """kalman.step (Joseph form) vs the textbook filter on a random stable system for 3000
-    ticks, both fed the same simulated measurements and controls."""
+    ticks, both fed the same simulated measurements and controls, of one and of two outputs."""
     rng = np.random.default_rng(1)
-    Phi, G, Qd, Hm, R = random_stable_system(rng)
+    Phi, G, Qd, Hm, R = random_stable_system(rng, p=p)
     n = N_STATE
     x_true = rng.standard_normal(n)
     x0 = np.zeros(n)
@@ -60,7 +62,7 @@ def test_step_equals_textbook_over_thousands_of_steps():
     Lq = np.linalg.cholesky(Qd)
     worst = 0.0
     for k in range(3000):
-        z = Hm @ x_true + np.sqrt(R) * rng.standard_normal()
+        z = Hm @ x_true + np.linalg.cholesky(R) @ rng.standard_normal(p)
         x_a, P_a, ll_a = kalman.step(x_a, P_a, z, u_prev, Phi, G, Qd, Hm, R, first=k == 0)
         x_b, P_b, ll_b = textbook_step(x_b, P_b, z, u_prev, Phi, G, Qd, Hm, R, k == 0)
         np.testing.assert_allclose(x_a, x_b, rtol=1e-9, atol=1e-11)
@@ -79,8 +81,8 @@ def test_first_tick_skips_prediction():
     rng = np.random.default_rng(2)
     Phi, G, Qd, Hm, R = random_stable_system(rng)
     x0, P0 = np.array([1.0, -2.0, 0.5]), np.diag([2.0, 1.0, 0.5])
-    a = kalman.step(x0, P0, 3.0, 100.0, Phi, G, Qd, Hm, R, first=True)
-    b = kalman.step(x0, P0, 3.0, -5.0, 7 * Phi, 3 * G, 2 * Qd, Hm, R, first=True)
+    a = kalman.step(x0, P0, np.array([3.0]), 100.0, Phi, G, Qd, Hm, R, first=True)
+    b = kalman.step(x0, P0, np.array([3.0]), -5.0, 7 * Phi, 3 * G, 2 * Qd, Hm, R, first=True)
     ref = textbook_step(x0, P0, 3.0, 0.0, Phi, G, Qd, Hm, R, True)
     for got in (a, b):
         for g, r in zip(got, ref, strict=True):
@@ -97,18 +99,19 @@ def test_covariance_sequence_equals_stepping():
     _, _, Qd, Hm, R = random_stable_system(rng)
     P0 = np.diag([1.0, 0.3, 0.1])
     gains, S_seq, P_seq = kalman.covariance_sequence(Phi_seq, Qd, Hm, R, P0)
-    assert gains.shape == (steps, 3) and S_seq.shape == (steps,) and P_seq.shape == (steps, 3, 3)
+    assert gains.shape == (steps, 3, 1) and S_seq.shape == (steps, 1, 1)
+    assert P_seq.shape == (steps, 3, 3)
     P = P0
     zero_G = np.zeros(3)
     for k in range(steps):
         Phi_prev = Phi_seq[k - 1] if k > 0 else Phi_seq[0]
         # x̂ = 0, u = 0: x̂⁻ = 0, so z = 1 gives ν = 1 and x̂ = K; z = 0 gives ℓ = −½ ln(2πS).
-        x_gain, P_next, _ = kalman.step(np.zeros(3), P, 1.0, 0.0, Phi_prev, zero_G, Qd, Hm, R,
-                                        first=k == 0)
-        _, _, ll0 = kalman.step(np.zeros(3), P, 0.0, 0.0, Phi_prev, zero_G, Qd, Hm, R,
+        x_gain, P_next, _ = kalman.step(np.zeros(3), P, np.ones(1), 0.0, Phi_prev, zero_G, Qd,
+                                        Hm, R, first=k == 0)
+        _, _, ll0 = kalman.step(np.zeros(3), P, np.zeros(1), 0.0, Phi_prev, zero_G, Qd, Hm, R,
                                 first=k == 0)
-        np.testing.assert_allclose(gains[k], x_gain, rtol=1e-12, atol=1e-15)
-        np.testing.assert_allclose(S_seq[k], np.exp(-2 * ll0) / (2 * np.pi), rtol=1e-12)
+        np.testing.assert_allclose(gains[k, :, 0], x_gain, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(S_seq[k, 0, 0], np.exp(-2 * ll0) / (2 * np.pi), rtol=1e-12)
         np.testing.assert_allclose(P_seq[k], P_next, rtol=1e-12, atol=1e-15)
         P = P_next
 
@@ -123,7 +126,7 @@ def test_covariance_sequence_batched_over_filters():
     _, _, Qd, Hm, R = random_stable_system(rng)
     P0 = np.eye(3)
     gains, S_seq, P_seq = kalman.covariance_sequence(Phi, Qd, Hm, R, P0)
-    assert gains.shape == (F, steps, 3)
+    assert gains.shape == (F, steps, 3, 1)
     for f in range(F):
         g1, s1, p1 = kalman.covariance_sequence(Phi[f], Qd, Hm, R, P0)
         np.testing.assert_allclose(gains[f], g1, rtol=1e-14, atol=1e-16)
@@ -138,17 +141,35 @@ def test_innovation_loglik_equals_gaussian_logpdf(S):
     from scipy import stats  # here: every xdist worker imports every test module
 
     nu = np.linspace(-5.0, 5.0, 41) * np.sqrt(S)
-    got = kalman.innovation_loglik(nu, np.full_like(nu, S))
+    got = kalman.innovation_loglik(nu[:, None], np.full((nu.size, 1, 1), S))
     np.testing.assert_allclose(got, stats.norm.logpdf(nu, 0.0, np.sqrt(S)), rtol=1e-13,
                                atol=1e-13)
+
+
+def test_innovation_loglik_of_two_outputs_equals_multivariate_logpdf():
+    """ℓ = −½ (p ln 2π + ln det S + νᵀ S⁻¹ ν) = log N(ν; 0, S) for p = 2, reference
+    scipy.stats.multivariate_normal.logpdf; its offset is −½ ln det(2πS)."""
+    from scipy import stats
+
+    rng = np.random.default_rng(8)
+    L = rng.standard_normal((2, 2))
+    S = L @ L.T + 0.3 * np.eye(2)
+    nu = rng.standard_normal((25, 2)) * 3.0
+    got = kalman.innovation_loglik(nu, np.broadcast_to(S, (25, 2, 2)))
+    ref = stats.multivariate_normal(np.zeros(2), S).logpdf(nu)
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(kalman.loglik_offset(S), stats.multivariate_normal(
+        np.zeros(2), S).logpdf(np.zeros(2)), rtol=1e-13)
+    np.testing.assert_allclose(2.0 * kalman.half_precision(S), np.linalg.inv(S), rtol=1e-13)
 
 
 def test_innovation_and_variance_match_eqs_8_9():
     """ν = z − H x̂⁻ (eq. 8), S = H P⁻ Hᵀ + R (eq. 9) for the paper's H = [1, 0, 0]."""
     P = np.array([[2.0, 0.3, 0.1], [0.3, 1.0, 0.2], [0.1, 0.2, 0.5]])
-    assert kalman.innovation_variance(P, model.MEASUREMENT_MATRIX, 0.1) == pytest.approx(2.1)
-    assert kalman.innovation(5.0, np.array([4.25, 9.0, 9.0]), model.MEASUREMENT_MATRIX) == (
-        pytest.approx(0.75)
+    H, R = model.MEASUREMENT_MATRIX, np.array([[0.1]])
+    assert kalman.innovation_variance(P, H, R) == pytest.approx(np.array([[2.1]]))
+    assert kalman.innovation(np.array([5.0]), np.array([4.25, 9.0, 9.0]), H) == (
+        pytest.approx(np.array([0.75]))
     )
 
 
@@ -157,24 +178,25 @@ def test_joseph_form_is_symmetric_psd_and_equals_standard_form_at_optimal_gain()
     at the optimal gain K = P⁻Hᵀ/S; and for a suboptimal gain it exceeds the optimal P (PSD
     difference), which the standard form would not reproduce."""
     rng = np.random.default_rng(5)
-    Hm, R = model.MEASUREMENT_MATRIX, 0.1
+    Hm, R = model.MEASUREMENT_MATRIX, np.array([[0.1]])
+    h, r = Hm[0], 0.1
     for _ in range(500):
         L = rng.standard_normal((3, 3)) * rng.choice([1e-3, 1.0, 1e3])
         P_pred = L @ L.T
         S = kalman.innovation_variance(P_pred, Hm, R)
         K_opt = kalman.kalman_gain(P_pred, Hm, S)
         P_opt = kalman.update_covariance(P_pred, K_opt, Hm, R)
-        scale = np.max(np.abs(P_pred)) + R
-        np.testing.assert_allclose(P_opt, (np.eye(3) - np.outer(K_opt, Hm)) @ P_pred,
+        scale = np.max(np.abs(P_pred)) + r
+        np.testing.assert_allclose(P_opt, (np.eye(3) - K_opt @ Hm) @ P_pred,
                                    rtol=1e-8, atol=1e-10 * scale)
-        K_bad = K_opt + rng.standard_normal(3)
+        K_bad = K_opt + rng.standard_normal((3, 1))
         for K in (K_opt, K_bad):
             P = kalman.update_covariance(P_pred, K, Hm, R)
             np.testing.assert_allclose(P, P.T, rtol=0, atol=1e-13 * scale)
             assert np.min(np.linalg.eigvalsh(P)) >= -1e-12 * scale
-        IKH = np.eye(3) - np.outer(K_bad, Hm)
+        IKH = np.eye(3) - np.outer(K_bad, h)
         P_bad = kalman.update_covariance(P_pred, K_bad, Hm, R)
-        np.testing.assert_allclose(P_bad, IKH @ P_pred @ IKH.T + R * np.outer(K_bad, K_bad),
+        np.testing.assert_allclose(P_bad, IKH @ P_pred @ IKH.T + r * np.outer(K_bad, K_bad),
                                    rtol=1e-10, atol=1e-12 * scale)
         assert np.min(np.linalg.eigvalsh(P_bad - P_opt)) >= -1e-9 * scale
 
@@ -185,7 +207,7 @@ def test_step_batched_over_runs_sharing_a_model():
     Phi, G, Qd, Hm, R = random_stable_system(rng)
     m = 7
     x = rng.standard_normal((m, 3))
-    z, u = rng.standard_normal(m), rng.standard_normal(m)
+    z, u = rng.standard_normal((m, 1)), rng.standard_normal(m)
     P = np.diag([1.0, 2.0, 3.0])
     xb, Pb, llb = kalman.step(x, P, z, u, Phi, G, Qd, Hm, R)
     assert xb.shape == (m, 3) and llb.shape == (m,)
@@ -208,7 +230,7 @@ def test_step_batched_over_filters_equals_per_item():
     Hm = model.MEASUREMENT_MATRIX
     P = np.stack([np.diag([1.0, 0.5, 0.2]) * (f + 1) for f in range(F)])
     x = rng.standard_normal((F, m, 3))
-    z, u = rng.standard_normal((F, m)), rng.standard_normal((F, m))
+    z, u = rng.standard_normal((F, m, 1)), rng.standard_normal((F, m))
     xb, Pb, llb = kalman.step(x, P, z, u, Phi, G, Qd, Hm, R)
     assert xb.shape == (F, m, 3) and Pb.shape == (F, 3, 3) and llb.shape == (F, m)
     for f in range(F):
@@ -244,8 +266,9 @@ def test_worker_filter_equals_numpy_step_over_thousands_of_steps():
                 x = np.array([12.0, -0.4, 0.03])
                 f.hand_off(k - 1, x)
                 P = seq.covariance(k - 1)
-            x, P, ll = kalman.step(x, P, zs[k], us[k], Phi, G, Qd, model.MEASUREMENT_MATRIX,
-                                   sc.R, first=(k == 0))
+            x, P, ll = kalman.step(x, P, zs[k:k + 1], us[k], Phi, G, Qd,
+                                   model.MEASUREMENT_MATRIX, np.array([[sc.R]]),
+                                   first=(k == 0))
             u = lqg.control(x, seq.gain(k), np.array([psis[k], 0.0, 0.0]))
             out = f.step(k, float(zs[k]), float(us[k]), float(psis[k]))
             np.testing.assert_allclose(out.x, x, rtol=1e-12, atol=1e-12, err_msg=f"x, {k}")

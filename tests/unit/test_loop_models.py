@@ -39,7 +39,8 @@ def lockstep(sc: scenario.Scenario, seed: int) -> dict[str, np.ndarray]:
     filters = {h.id: HypothesisFilter(sc, h, own_sequences(sc, h)) for h in sc.hypotheses}
     z, u, x_hat, post = [], [], [], []
     for k in range(sc.steps):
-        zk, psi, u_prev = veh.measure(), veh.psi_cmd(k), veh.u_prev
+        outputs, psi, u_prev = veh.measure(), veh.psi_cmd(k), veh.u_prev
+        zk = outputs[0] if len(outputs) == 1 else outputs  # as the plant publishes z
         fusion.on_measurement(wire.Measurement(
             run=RUN, epoch=1, k=k, t=k * sc.dt, z=zk, u_applied=u_prev, psi_cmd=psi).encode(),
             float(k))
@@ -62,8 +63,10 @@ def lockstep(sc: scenario.Scenario, seed: int) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.parametrize(("spec", "duration"), [(DC_MOTOR, 1.0), ("remus-depth", 6.0),
-                                                ("heading-nonlinear", 6.0)],
-                         ids=["dc-motor", "remus-depth", "heading-nonlinear"])
+                                                ("heading-nonlinear", 6.0),
+                                                ("remus-depth-pitch", 6.0)],
+                         ids=["dc-motor", "remus-depth", "heading-nonlinear",
+                              "remus-depth-pitch"])
 def test_the_services_reproduce_the_engine_for_another_model(spec: str, duration: float
                                                              ) -> None:
     sc = scenario.load(spec, duration=duration)

@@ -50,7 +50,7 @@ def test_transfer_function_equals_eq1(J, C):
     from scipy import signal  # here: every xdist worker imports every test module
 
     A, B = model.continuous_matrices(J, C, T, GAIN)
-    num, den = signal.ss2tf(A, B[:, None], model.MEASUREMENT_MATRIX[None, :], np.zeros((1, 1)))
+    num, den = signal.ss2tf(A, B[:, None], model.MEASUREMENT_MATRIX, np.zeros((1, 1)))
     den_ref = np.polymul(np.polymul([T, 1.0], [J, C]), [1.0, 0.0])  # T J s³ + (TC+J) s² + C s
     lead = den_ref[0]
     np.testing.assert_allclose(den / den[0], den_ref / lead, rtol=1e-12, atol=1e-14)
@@ -69,7 +69,7 @@ def test_zoh_matches_scipy_cont2discrete(J, C, dt):
     A, B = model.continuous_matrices(J, C, T, GAIN)
     Phi, G = model.discretize_zoh(A, B, dt)
     Ad, Bd, *_ = signal.cont2discrete(
-        (A, B[:, None], model.MEASUREMENT_MATRIX[None, :], np.zeros((1, 1))), dt, method="zoh"
+        (A, B[:, None], model.MEASUREMENT_MATRIX, np.zeros((1, 1))), dt, method="zoh"
     )
     np.testing.assert_allclose(Phi, Ad, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(G, Bd[:, 0], rtol=1e-12, atol=1e-14)
@@ -122,7 +122,7 @@ def test_process_noise_enters_acceleration_channel():
     expected = np.zeros((3, 3))
     expected[2, 2] = 0.25
     np.testing.assert_array_equal(Qd, expected)
-    np.testing.assert_array_equal(model.MEASUREMENT_MATRIX, [1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(model.MEASUREMENT_MATRIX, [[1.0, 0.0, 0.0]])
 
 
 def test_expm_equals_scipys_batched_and_scaled():

@@ -64,7 +64,7 @@ def test_the_check_is_the_workers_own_filter(sc: scenario.Scenario) -> None:
     for k in range(30):
         rep = ex.report("j3", k)
         x, loglik, u = chain.expected_report(check.offline["j3"].model, k, x_prev,
-                                             ex.measurement(k).z, ex.measurement(k).u_applied,
+                                             ex.measurement(k).outputs, ex.measurement(k).u_applied,
                                              ex.psi_cmd)
         scale = max(1.0, abs(ex.measurement(k).z), *map(abs, x_prev))
         np.testing.assert_allclose(x, rep.x, rtol=0, atol=1e-13 * scale)

@@ -283,7 +283,7 @@ def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenari
     for k in range(sc.steps):
         if k == 120:
             f.hand_off(k - 1, np.array([3.0, 0.5, -0.1]))  # a fused estimate from elsewhere
-        out = f.step(k, float(noise.v[0, k]) + 2.0, 0.5, float(psi[k]))
+        out = f.step(k, float(noise.v[0, k, 0]) + 2.0, 0.5, float(psi[k]))
         rep = wire.WorkerReport(run=RUN, epoch=1, k=k, wid="j2", theta={"J": 1.0},
                                 loglik=out.loglik, u=out.u, x=out.x, P=out.P)
         assert check.problem(rep, float(psi[k])) is None, k
@@ -299,7 +299,7 @@ def test_a_real_filter_is_plausible_every_tick_also_after_a_hand_off(sc: Scenari
 
 def check_bound(sc: Scenario, i: int, k: int) -> float:
     from pac.core.bank import hypothesis_sequences
-    return -0.5 * math.log(2 * math.pi * hypothesis_sequences(sc)[i].innovation_variance(k))
+    return -0.5 * math.log(2 * math.pi * hypothesis_sequences(sc)[i].innovation_variance(k)[0, 0])
 
 
 def make_fusion(sc: Scenario, **cfg: object) -> tuple[Fusion, list[wire.FusionControl]]:

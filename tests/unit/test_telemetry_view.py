@@ -206,11 +206,11 @@ def test_fallback_and_missing_worker_shown() -> None:
 
 GARBAGE = [
     (wire.worker_report_key(V, "j1"), b"\xc1not msgpack", "worker_report", "msgpack"),
-    (MEAS, msgpack.packb({"v": 4, "run": RUN, "epoch": 1, "k": "seven"}), "measurement", "missing"),
-    (MEAS, msgpack.packb({"v": 4, "run": RUN, "epoch": 1,
+    (MEAS, msgpack.packb({"v": 5, "run": RUN, "epoch": 1, "k": "seven"}), "measurement", "missing"),
+    (MEAS, msgpack.packb({"v": 5, "run": RUN, "epoch": 1,
         "k": 3, "t": 0.3, "z": "x", "u_applied": 0.0,
                           "psi_cmd": 0.0}), "measurement", "type"),
-    (MEAS, msgpack.packb({"v": 4, "run": RUN, "epoch": 1, "k": 3, "t": 0.3, "z": math.nan,
+    (MEAS, msgpack.packb({"v": 5, "run": RUN, "epoch": 1, "k": 3, "t": 0.3, "z": math.nan,
                           "u_applied": 0.0, "psi_cmd": 0.0}), "measurement", "nonfinite"),
     (MEAS, msgpack.packb({"v": wire.PROTOCOL_VERSION + 1, "run": RUN}), "measurement", "version"),
     (MEAS, msgpack.packb([1, 2, 3]), "measurement", "not_map"),
@@ -219,7 +219,7 @@ GARBAGE = [
     (wire.worker_report_key(V, "j1"), report(0, "j2"), "worker_report", "mismatch"),
     (CTRL_A, control(0, 0.1, fid="b"), "fusion_control", "mismatch"),
     (CTRL_A, b"\x00" * (wire.MAX_PAYLOAD_BYTES + 1), "fusion_control", "size"),
-    (wire.heading_cmd_key(V), msgpack.packb({"v": 4, "psi_cmd": math.inf}), "heading_cmd",
+    (wire.heading_cmd_key(V), msgpack.packb({"v": 5, "psi_cmd": math.inf}), "heading_cmd",
      "nonfinite"),
     (f"pac/{V}/plant/bogus", b"anything", "key", "key"),
     (f"pac/{V}/alive/worker/j1", b"a put on a token key", "alive", "key"),

@@ -153,7 +153,7 @@ def test_encoding_is_a_plain_msgpack_map_with_documented_layout() -> None:
 
 def test_heading_command_optional_fields_are_omitted_and_default_none() -> None:
     payload = wire.HeadingCommand(psi_cmd=5.0).encode()
-    assert msgpack.unpackb(payload) == {"v": 4, "psi_cmd": 5.0}
+    assert msgpack.unpackb(payload) == {"v": 5, "psi_cmd": 5.0}
     msg = wire.decode_heading_command(payload, run="any-run")  # no run field: accepted
     assert (msg.run, msg.t, msg.k) == (None, None, None)
     assert msg.psi_cmd == 5.0
