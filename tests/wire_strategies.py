@@ -17,6 +17,8 @@ epochs = st.integers(1, wire.MAX_EPOCH)
 vec3 = st.tuples(finite, finite, finite)
 states = st.lists(finite, min_size=1, max_size=6).map(tuple)
 """A state vector of any model's size (1 to 6 here; the wire takes up to MAX_STATES)."""
+measured = finite | st.lists(finite, min_size=2, max_size=4).map(tuple)
+"""A Measurement's z: a number (one output) or an array of p outputs."""
 
 
 @st.composite

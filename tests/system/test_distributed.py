@@ -93,17 +93,21 @@ def test_lockstep_reproduces_the_in_process_engine(tmp_path: Path) -> None:
 EXAMPLES = Path(__file__).parents[2] / "examples"
 
 
-@pytest.mark.parametrize(("spec", "duration"), [("dc_motor", 1.0), ("heading-nonlinear", 4.0)],
-                         ids=["dc-motor-from-a-temporary-folder", "nonlinear-truth"])
+@pytest.mark.parametrize(("spec", "duration"), [("dc_motor", 1.0), ("heading-nonlinear", 4.0),
+                                                ("remus-depth-pitch", 2.0)],
+                         ids=["dc-motor-from-a-temporary-folder", "nonlinear-truth",
+                              "two-outputs"])
 def test_lockstep_of_another_model_reproduces_the_engine(tmp_path: Path, spec: str,
                                                          duration: float) -> None:
     """Another model's loop (docs/models.md, "Distributed loop") == pac simulate --mc 1 with
     the same seed, to 1e-9 (docs/architecture.md §1): the DC motor of examples/dc_motor, its
     factory a file beside the scenario in a folder of its own (n = 2), and the paper's
     heading under the nonlinear truth, which the plant process integrates as the engine
-    does. runs.npz follows the model's n, summary.json is valid. The DC motor's loop is
+    does, and REMUS depth measuring depth and pitch (p = 2: z a pair on the wire). runs.npz
+    follows the model's n and p, summary.json is valid. The DC motor's and REMUS's loops are
     recorded by a `pac record --scenario` process: its channels name the motor's angle and
-    states (docs/foxglove.md, "Another model") and carry the run's truth and estimates."""
+    states (docs/foxglove.md, "Another model") and carry the run's truth and estimates, and
+    REMUS's measured depth and pitch each on a channel of its own."""
     procs = Procs(tmp_path)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     mcap = tmp_path / "loop.mcap"
@@ -111,6 +115,7 @@ def test_lockstep_of_another_model_reproduces_the_engine(tmp_path: Path, spec: s
         folder = tmp_path / "motor"
         shutil.copytree(EXAMPLES / "dc_motor", folder)
         spec = str(folder / "dc_motor.toml")
+    if spec != "heading-nonlinear":
         procs.start("record", [str(PAC_SCRIPT), "record", "--out", str(mcap),
                                "--scenario", spec, "--connect", endpoint])
         procs.wait_for("record", r"waiting for the loop's hub", timeout=60)
@@ -132,8 +137,15 @@ def test_lockstep_of_another_model_reproduces_the_engine(tmp_path: Path, spec: s
     assert loop["missed_ticks"] == 0 and loop["fallback_ticks"] == 0
     assert not any(loop["services_rejected"].values())
     assert_valid_summary(outputs.read(tmp_path / "run")[1])
-    if mcap.exists():
-        derived = list(recording.read_recording(mcap, kinds=(foxglove.KIND_DERIVED,)))
+    derived = list(recording.read_recording(mcap, kinds=(foxglove.KIND_DERIVED,))
+                   ) if mcap.exists() else []
+    if sc.model.p == 2:
+        assert sim["z"].shape == (1, sc.steps, 2)
+        for j, (topic, field_) in enumerate((("/pac/depth/measured", "m"),
+                                             ("/pac/pitch/measured", "rad"))):
+            z = {e.data["k"]: e.data[field_] for e in derived if e.topic == topic}
+            assert [z[k] for k in range(sc.steps)] == sim["z"][0, :, j].tolist(), topic
+    elif derived:
         angle = {e.data["k"]: e.data["deg"] for e in derived if e.topic == "/pac/angle/truth"}
         states = {e.data["k"]: e.data["x"] for e in derived
                   if e.topic == "/pac/state/estimate"}

@@ -275,7 +275,7 @@ def test_the_plants_record_leaves_out_a_control_over_a_bank_it_did_not_verify(
     for k in range(3):
         p = post[k] if k != 1 else {"m9": 1.0}
         c = messages.fusion_control(k, 0.0, run=RUN, posterior=p, x=(0.0, 0.0, 0.0))
-        rec.add(k, 0.1 * k, 0.0, 0.0, np.zeros(3), 2560.0, c, 0.0, None, 0.0)
+        rec.add(k, 0.1 * k, (0.0,), 0.0, np.zeros(3), 2560.0, c, 0.0, None, 0.0)
     rec.close(np.zeros(3))
     arrays = read_record(tmp_path / "record.msgpack").arrays
     assert np.isnan(arrays["posterior"][1]).all()

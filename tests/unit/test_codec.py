@@ -26,6 +26,7 @@ from wire_strategies import (
     estimates,
     finite,
     ids,
+    measured,
     posteriors,
     runs,
     states,
@@ -57,7 +58,7 @@ def fusion_controls(draw: st.DrawFn) -> wire.FusionControl:
 
 messages = st.one_of(
     st.builds(wire.Measurement, run=runs, epoch=epochs,
-        k=ticks, t=finite, z=finite, u_applied=finite,
+        k=ticks, t=finite, z=measured, u_applied=finite,
               psi_cmd=finite),
     st.builds(wire.Truth, run=runs, epoch=epochs,
         k=ticks, t=finite, x=states, theta=thetas),

@@ -82,7 +82,7 @@ def fusion_control(k: int, post: dict[str, float]) -> wire.FusionControl:
 def feed(rec: TrajectoryRecorder, n: int) -> None:
     for k in range(n):
         c = None if k == 2 else fusion_control(k, {"j1": 0.1 + 1e-3 * k, "j2": 0.9 - 1e-3 * k})
-        rec.add(k, 0.1 * k, 0.5 * k + 1e-12, 10.0, np.array([0.5 * k, np.pi, -1e-300]),
+        rec.add(k, 0.1 * k, (0.5 * k + 1e-12,), 10.0, np.array([0.5 * k, np.pi, -1e-300]),
                 SC.J_nominal, c, 0.1 * k, None if c is None else 0.01 * k, 100.0 + k)
 
 
@@ -130,7 +130,7 @@ def test_without_a_path_the_recorder_keeps_a_bounded_window() -> None:
     rec = TrajectoryRecorder(SC)
     n = LATENCY_WINDOW + 10
     for k in range(n):
-        rec.add(k, 0.0, 0.0, 0.0, np.zeros(3), 1.0, fusion_control(0, {"j1": 1.0}), 0.0,
+        rec.add(k, 0.0, (0.0,), 0.0, np.zeros(3), 1.0, fusion_control(0, {"j1": 1.0}), 0.0,
                 float(k), 0.0)
     assert rec.latencies.window().size == LATENCY_WINDOW and rec.latencies.max == n - 1
     with pytest.raises(ValueError, match=r"TrajectoryRecorder\.path: None"):

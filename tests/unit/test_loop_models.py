@@ -146,3 +146,25 @@ def test_a_report_of_another_models_size_is_refused() -> None:
             u=out.u, x=out.x, P=out.P).encode(), 0.02)
     c = fusion.poll(fusion.cfg.startup_wait + 0.01)  # the first tick awaits the whole bank
     assert c is not None and c.alive == tuple(h.id for h in others) and c.rejected == 1
+
+
+def test_a_measurement_of_another_number_of_outputs_is_refused() -> None:
+    """The services of remus-depth-pitch (p = 2) take a z of two numbers and refuse one number
+    or three; the paper's (p = 1) refuse an array: each as ``range``, naming Measurement.z."""
+    two = wire.Bounds.for_scenario(scenario.load("remus-depth-pitch"))
+    one = wire.Bounds.for_scenario(scenario.load("sim1"))
+
+    def payload(z: float | tuple[float, ...]) -> bytes:
+        return wire.Measurement(run=RUN, epoch=1, k=0, t=0.0, z=z, u_applied=0.0,
+                                psi_cmd=0.0).encode()
+
+    assert wire.decode_measurement(payload((1.0, 0.1)), bounds=two).outputs == (1.0, 0.1)
+    assert wire.decode_measurement(payload(1.0), bounds=one).outputs == (1.0,)
+    for bounds, z, says in ((two, 1.0, "expected an array of 2 entries"),
+                            (two, (1.0, 0.1, 0.0), "expected 2 entries"),
+                            (one, (1.0, 0.1), "expected a number"),
+                            (two, (1.0, 1e9), r"Measurement.z\[1\]: expected \|z\| <= 10000")):
+        with pytest.raises(wire.WireError, match=says) as err:
+            wire.decode_measurement(payload(z), bounds=bounds)
+        assert err.value.field.startswith("Measurement.z")
+        assert err.value.reason is wire.RejectReason.RANGE

@@ -139,13 +139,17 @@ def test_the_dc_motor_example_runs_from_a_temporary_folder(tmp_path: Path,
 
 def _reference(sc: scenario.Scenario, z: np.ndarray, u: np.ndarray,
                models: list[LinearModel]) -> tuple[np.ndarray, np.ndarray]:
-    """Posterior (S, H) and fused control (S,) of one run, from its measurements z (S,) and
-    applied controls u (S,): per hypothesis a Kalman filter (covariance form) on scipy's
-    zero-order hold, the finite-horizon LQ gain by the backward Riccati recursion in matrix
-    form, the Bayes update of eq. (6) with the floor, the fused control of eq. (5)."""
+    """Posterior (S, H) and fused control (S,) of one run, from its measurements z (S,) (or
+    (S, p) for p outputs) and applied controls u (S,): per hypothesis a Kalman filter
+    (covariance form, K = P⁻Hᵀ S⁻¹ with the inverse) on scipy's zero-order hold, the
+    finite-horizon LQ gain by the backward Riccati recursion in matrix form, the Gaussian
+    likelihood N(ν; 0, S) of eq. (7) written out, the Bayes update of eq. (6) with the floor,
+    the fused control of eq. (5)."""
     S, dt, n = sc.steps, sc.dt, models[0].n
     Qd = sc.Q * models[0].G @ models[0].G.T
-    Hm, R = models[0].H, sc.R
+    Hm = models[0].H
+    p_out = Hm.shape[0]
+    R = sc.R * np.eye(p_out) if sc.R_matrix is None else np.array(sc.R_matrix)
     ref = np.zeros((S, n))
     ref[:, models[0].reference_index] = sc.psi_cmd()
     Wx = np.array(sc.state_weight) if isinstance(sc.state_weight, tuple) else (
@@ -173,13 +177,14 @@ def _reference(sc: scenario.Scenario, z: np.ndarray, u: np.ndarray,
             if k > 0:
                 x[i] = Phi @ x[i] + Gam * u[k - 1]
                 P[i] = Phi @ P[i] @ Phi.T + Qd
-            Sk = (Hm @ P[i] @ Hm.T).item() + R
-            K = P[i] @ Hm.T / Sk
-            nu = z[k] - (Hm @ x[i]).item()
-            x[i] = x[i] + K * nu
+            Sk = Hm @ P[i] @ Hm.T + R
+            K = P[i] @ Hm.T @ np.linalg.inv(Sk)
+            nu = np.reshape(z[k], (p_out, 1)) - Hm @ x[i]
+            x[i] = x[i] + K @ nu
             IKH = np.eye(n) - K @ Hm
-            P[i] = IKH @ P[i] @ IKH.T + R * K @ K.T
-            lik[i] = np.exp(-0.5 * nu * nu / Sk) / np.sqrt(2 * np.pi * Sk)
+            P[i] = IKH @ P[i] @ IKH.T + K @ R @ K.T
+            lik[i] = (np.exp(-0.5 * (nu.T @ np.linalg.inv(Sk) @ nu).item())
+                      / np.sqrt(np.linalg.det(2 * np.pi * Sk)))
             u_i[i] = -(gains[k] @ (x[i][:, 0] - ref[k])).item()
         a = p * lik
         a = np.maximum(a / a.sum(), sc.floor)
@@ -193,6 +198,23 @@ def test_an_independent_reference_reproduces_posterior_and_fused_control(tmp_pat
     bank (:func:`_reference`) to 1e-9, run by run."""
     sc = scenario.load(_example_folder(tmp_path) / "dc_motor.toml", duration=1.0)
     sim = simulate(sc, mc=2, seed=3, compare=False)
+    from pac.core import family
+
+    models = [family.model_of(sc, h.theta) for h in sc.hypotheses]
+    for run in range(2):
+        post, fused = _reference(sc, sim["z"][run], sim["u"][run], models)
+        np.testing.assert_allclose(sim["posterior"][run], post, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(sim["u"][run], fused, rtol=1e-9, atol=1e-9)
+
+
+def test_an_independent_reference_reproduces_a_model_of_two_outputs():
+    """remus-depth-pitch measures depth and pitch (p = 2, R a 2 × 2 matrix): the engine's
+    posterior and fused control equal the hand-written bank (:func:`_reference`, in matrix
+    form) to 1e-9, run by run, and its z holds both outputs."""
+    sc = scenario.load("remus-depth-pitch", duration=10.0)
+    assert sc.model.p == 2 and sc.model.outputs == ("depth", "pitch")
+    sim = simulate(sc, mc=2, seed=3, compare=False)
+    assert sim["z"].shape == (2, sc.steps, 2)
     from pac.core import family
 
     models = [family.model_of(sc, h.theta) for h in sc.hypotheses]
@@ -231,6 +253,8 @@ def test_from_statespace_of_a_python_control_system():
     ({"A": [[0.0, 1.0]]}, r"LinearModel.A has shape \(1, 2\): must be square"),
     ({"B": [[1.0, 0.0]]}, r"LinearModel.B has shape \(1, 2\): must be \(2, 1\)"),
     ({"H": [[1.0, 0.0, 0.0]]}, r"LinearModel.H has shape \(1, 3\): must be \(p, 2\)"),
+    ({"H": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]},
+     r"LinearModel.H has shape \(2, 3\): must be \(p, 2\)"),
     ({"states": ("a",)}, r"LinearModel.states = \('a',\): must name the 2 states"),
     ({"reference": "speed"}, r"LinearModel.reference = 'speed': not one of"),
     ({"A": [[0.0, float("nan")], [0.0, 0.0]]}, r"LinearModel.A = .*must be finite"),
@@ -332,6 +356,44 @@ def test_a_bad_factory_or_truth_names_the_field_and_value(tmp_path: Path, factor
     path = _scenario(tmp_path, factory, truth)
     with pytest.raises(scenario.ScenarioError, match=message):
         scenario.load(path)
+
+
+REMUS_TWO = Path(scenario.__file__).parent / "scenarios" / "remus-depth-pitch.toml"
+
+
+@pytest.mark.parametrize(("old", "new", "message"), [
+    ("R = [[0.01, 0.0], [0.0, 7.6e-5]]", "R = [[0.01, 0.0, 0.0], [0.0, 7.6e-5, 0.0]]",
+     r"'noise.R' = .*: must be a 2x2 matrix"),
+    ("R = [[0.01, 0.0], [0.0, 7.6e-5]]", "R = [[0.01, 0.0], [0.0, 0.0]]",
+     r"'noise.R' = \[\[0.01, 0.0\], \[0.0, 0.0\]\]: eigenvalues must be >= 1e-09"),
+    ("R = [[0.01, 0.0], [0.0, 7.6e-5]]", "R = [[0.01, 0.005], [0.0, 7.6e-5]]",
+     r"'noise.R' = .*: must be symmetric positive semi-definite"),
+    ('measure = "depth,pitch"', 'measure = "depth,speed"',
+     r"plant.measure = 'depth,speed': must name distinct states"),
+    ("[command]", "[bank]\nmoving = true\n\n[command]",
+     r"'bank.moving' = True: a moving bank measures one output: the model has p = 2"),
+])
+def test_bad_outputs_name_the_field(tmp_path: Path, old: str, new: str, message: str):
+    """A model of two outputs: R of another size, not positive definite or not symmetric, a
+    measured state the model lacks, a moving bank (one output only) — each error names its
+    field and value."""
+    text = REMUS_TWO.read_text()
+    assert old in text
+    path = tmp_path / "two.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(scenario.ScenarioError, match=message):
+        scenario.load(path)
+
+
+def test_a_scalar_R_of_two_outputs_is_their_common_variance(tmp_path: Path):
+    """``noise.R`` a number with p = 2 is R·I (docs/models.md)."""
+    from pac.core import bank
+
+    path = tmp_path / "two.toml"
+    path.write_text(REMUS_TWO.read_text().replace("R = [[0.01, 0.0], [0.0, 7.6e-5]]",
+                                                  "R = 0.01", 1))
+    np.testing.assert_array_equal(bank.measurement_covariance(scenario.load(path)),
+                                  0.01 * np.eye(2))
 
 
 def test_a_factory_by_package_path_and_a_bad_state_count(tmp_path: Path):

@@ -37,7 +37,7 @@ def test_recorder_a_missed_tick_is_nan_with_the_held_control(tmp_path: Path) -> 
                 fusion_control(3, {}, fallback=True)]
     u_applied = [0.0, 0.1, 0.1, 0.0]  # tick 2: the plant held u(1); tick 3: the fallback u = 0
     for k, (c, u) in enumerate(zip(controls, u_applied, strict=True)):
-        rec.add(k, 0.1 * k, 0.5 * k, 10.0, np.array([0.5 * k, 0.0, 0.0]), SC.J_nominal, c, u,
+        rec.add(k, 0.1 * k, (0.5 * k,), 10.0, np.array([0.5 * k, 0.0, 0.0]), SC.J_nominal, c, u,
                 None if c is None else 0.01, 100.0 + k)
     rec.close()
     a = rec.arrays()

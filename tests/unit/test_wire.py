@@ -20,6 +20,7 @@ from wire_strategies import (
     estimates,
     finite,
     ids,
+    measured,
     posteriors,
     runs,
     states,
@@ -621,7 +622,7 @@ thetas = st.dictionaries(st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,7}", fullmatch=
                          min_size=1, max_size=4)
 messages = st.one_of(
     st.builds(wire.Measurement, run=runs, epoch=epochs,
-        k=ticks, t=finite, z=finite, u_applied=finite,
+        k=ticks, t=finite, z=measured, u_applied=finite,
               psi_cmd=finite),
     st.builds(wire.Truth, run=runs, epoch=epochs, k=ticks, t=finite, x=states, theta=thetas),
     estimates().flatmap(lambda e: st.builds(
