@@ -4,8 +4,8 @@ and what the engine costs per model.
     .venv/bin/python bench/bench_models.py            # 100 runs each: docs/benchmarks.md
     .venv/bin/python bench/bench_models.py --quick    # 5 runs each, prints only
 
-Per scenario (sim1 as the paper's reference, heading-nonlinear, remus-depth, the dc_motor
-example): the state size, the time until the true hypothesis's mean posterior reaches 0.9,
+Per scenario (sim1 as the paper's reference, heading-nonlinear, remus-depth and
+remus-depth-pitch, the dc_motor example): the state size and number of outputs, the time until the true hypothesis's mean posterior reaches 0.9,
 the eq. (4) cost of the adaptive and nominal controllers over the known-parameter one's, and
 the wall time of ``pac.simulate`` (best of 3, with the comparison loops; the load average is
 printed with them).
@@ -22,9 +22,9 @@ import pac
 from pac.core import scenario
 
 REPO = Path(__file__).resolve().parents[1]
-SCENARIOS = ("sim1", "heading-nonlinear", "remus-depth",
+SCENARIOS = ("sim1", "heading-nonlinear", "remus-depth", "remus-depth-pitch",
              str(REPO / "examples" / "dc_motor" / "dc_motor.toml"))
-COLUMNS = ("scenario", "model", "n", "truth", "runs × ticks", "p ≥ 0.9 after [s]",
+COLUMNS = ("scenario", "model", "n", "p", "truth", "runs × ticks", "p ≥ 0.9 after [s]",
            "adaptive / known", "nominal / known", "wall [s]")
 
 
@@ -40,7 +40,8 @@ def row(spec: str, mc: int) -> list[str]:
     seg = s["segments"][-1]
     cost = s["cost"]
     p90 = seg["time_to_p90_s"]
-    return [sc.name, sc.model.factory, str(sc.model.n), sc.model.truth or "linear",
+    return [sc.name, sc.model.factory, str(sc.model.n), str(sc.model.p),
+            sc.model.truth or "linear",
             f"{mc} × {sc.steps}", "never" if p90 is None else f"{p90:g}",
             f"{cost['adaptive_over_known_J']:.4f}", f"{cost['nominal_J0_over_known_J']:.4f}",
             f"{min(walls):.2f}"]
@@ -64,7 +65,7 @@ def main() -> None:
         f"`pac.simulate` calls; load average {load_start:.1f} at the start, {load_end:.1f} at "
         "the end (a shared machine: the wall times are indicative).",
         "",
-        report.table(COLUMNS, rows, align="lllrrrrrr"),
+        report.table(COLUMNS, rows, align="lllrrrrrrr"),
         "",
         "sim1's arrays through the `auv-heading` factory are the very bits of the engine that "
         "had the model written in (tests/unit/test_models.py); the factory is called once per "

@@ -25,7 +25,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
 HANDOFF_QUERY_S = 0.25  # one state query's timeout (docs/worker.md, "Hand-off")
 HANDOFF_ATTEMPTS = 8  # a restarted session needs about 1 s before queries reach a replica
 
@@ -65,7 +65,9 @@ class Filter:
         self.theta = {str(p): float(v)  # θ by name, as the report names it
                       for p, v in zip(model["parameters"], model["theta"][i], strict=True)}
         self.Phi, self.G = model["Phi"][i], model["G"][i]
-        self.Qd, self.R, self.H = model["Qd"], float(model["R"]), model["Hm"].reshape(-1)
+        # p measured outputs: H (p, n) and R (p, p); one output's Hm is a row, its R a number
+        self.Qd, self.H = model["Qd"], np.atleast_2d(model["Hm"])
+        self.R = np.atleast_2d(model["R"])
         self.reference = int(model["reference_index"])  # the state psi_cmd sets
         self.x0, self.P0, self.L = model["x0_hat"], model["P0"], model["gains"][i]
         self.P_offline = [self._update(self.P0)[1]]  # P(k|k) for every tick: no measurement
@@ -77,25 +79,29 @@ class Filter:
     def _predict_P(self, P: np.ndarray) -> np.ndarray:
         return self.Phi @ P @ self.Phi.T + self.Qd
 
-    def _update(self, P_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        S = float(self.H @ P_pred @ self.H) + self.R
-        K = P_pred @ self.H / S
-        return K, P_pred - np.outer(K, self.H @ P_pred), S
+    def _update(self, P_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        S = self.H @ P_pred @ self.H.T + self.R  # (p, p), eq. 9
+        K = P_pred @ self.H.T @ np.linalg.inv(S)  # (n, p)
+        return K, P_pred - K @ self.H @ P_pred, S
 
     def hand_off(self, k: int, x: list[float]) -> None:
         """Continue from a replica's fused x̂(k|k) with this hypothesis's offline P(k|k)."""
         self.k, self.x, self.P = k, np.array(x, dtype=float), self.P_offline[k].copy()
 
-    def step(self, k: int, z: float, u_applied: float, psi_cmd: float) -> dict[str, Any]:
-        """Filter z(k) given u(k−1) = u_applied; the report's fields."""
+    def step(self, k: int, z: float | list[float], u_applied: float, psi_cmd: float
+             ) -> dict[str, Any]:
+        """Filter z(k) (a number, or the p outputs' list) given u(k−1) = u_applied; the
+        report's fields."""
         if k == 0:
             x_pred, P_pred = self.x0, self.P0
         else:
             x_pred, P_pred = self.Phi @ self.x + self.G * u_applied, self._predict_P(self.P)
         K, P, S = self._update(P_pred)
-        nu = z - float(self.H @ x_pred)
-        x = x_pred + K * nu
-        loglik = -0.5 * (math.log(2 * math.pi * S) + nu * nu / S)
+        nu = np.atleast_1d(np.asarray(z, dtype=float)) - self.H @ x_pred
+        x = x_pred + K @ nu
+        # eq. 7: −½ (ln det(2πS) + νᵀ S⁻¹ ν)
+        loglik = -0.5 * (math.log(np.linalg.det(2 * math.pi * S))
+                         + float(nu @ np.linalg.solve(S, nu)))
         x_ref = np.zeros(x.size)
         x_ref[self.reference] = psi_cmd  # 0 on the other states
         u = -float((x - x_ref) @ self.L[min(k, len(self.L) - 1)])
@@ -185,7 +191,7 @@ def main() -> int:
                         continue
                     if filt.k == k:
                         continue  # a state of tick k itself: report from tick k + 1
-                out = filt.step(k, float(m["z"]), float(m["u_applied"]), float(m["psi_cmd"]))
+                out = filt.step(k, m["z"], float(m["u_applied"]), float(m["psi_cmd"]))
                 session.put(f"{pre}/worker/{wid}/report", msgpack.packb({
                     "v": PROTOCOL_VERSION, "run": run, "epoch": epoch, "k": k, "wid": wid,
                     "theta": filt.theta, **out}))

@@ -73,7 +73,8 @@ def posterior_frame(arrays: Mapping[str, NDArray[Any]], summary: Mapping[str, An
 
 
 def ticks_frame(arrays: Mapping[str, NDArray[Any]]) -> pd.DataFrame:
-    """Columns run, k, t, z (the heading measurement), u (the applied control), u_desired,
+    """Columns run, k, t, z (the heading measurement; z0 … z{p−1} for a model of p > 1
+    outputs), u (the applied control), u_desired,
     heading_true, heading_estimate, heading_command, J_true; and a distributed run's
     :data:`TICK_EXTRAS`. Rows ordered by run, tick: row m·S + k is tick k of run m."""
     pd = require_pandas()
@@ -83,11 +84,13 @@ def ticks_frame(arrays: Mapping[str, NDArray[Any]]) -> pd.DataFrame:
     def per_tick(a: NDArray[Any]) -> NDArray[Any]:  # (S,) or (M, S) -> (M·S,)
         return np.broadcast_to(np.asarray(a), (M, S)).reshape(-1)
 
+    z = np.asarray(arrays["z"], dtype=float)
     columns: dict[str, Any] = {
         "run": np.repeat(np.arange(M), S),
         "k": np.tile(np.arange(S), M),
         "t": per_tick(arrays["t"]),
-        "z": per_tick(arrays["z"]),
+        **({"z": per_tick(z)} if z.ndim < 3 else
+           {f"z{j}": per_tick(z[..., j]) for j in range(z.shape[-1])}),
         "u": u.reshape(-1),
         "u_desired": per_tick(arrays["u_desired"]),
         "heading_true": per_tick(np.asarray(arrays["x_true"])[..., 0]),

@@ -38,7 +38,8 @@ def example() -> ModuleType:
 
 @pytest.mark.parametrize(("spec", "duration", "reference"),
                          [("sim1", 3.0, "heading"), (DC_MOTOR, 1.0, "angle"),
-                          ("remus-depth", 3.0, "depth")], ids=["paper", "dc-motor", "remus"])
+                          ("remus-depth", 3.0, "depth"), ("remus-depth-pitch", 3.0, "depth")],
+                         ids=["paper", "dc-motor", "remus", "remus-two-outputs"])
 def test_the_example_worker_reports_what_pacs_filter_does(tmp_path: Path, spec: str,
                                                           duration: float,
                                                           reference: str) -> None:
@@ -58,8 +59,9 @@ def test_the_example_worker_reports_what_pacs_filter_does(tmp_path: Path, spec: 
         own = HypothesisFilter(sc, h, own_sequences(sc, h))
         for k in range(sc.steps):
             u_applied = 0.0 if k == 0 else float(u[k - 1])
-            want = own.step(k, float(z[k]), u_applied, float(psi[k]))
-            got = outside.step(k, float(z[k]), u_applied, float(psi[k]))
+            zk = z[k].tolist()  # a number, or the p outputs (as the wire's z)
+            want = own.step(k, zk, u_applied, float(psi[k]))
+            got = outside.step(k, zk, u_applied, float(psi[k]))
             np.testing.assert_allclose([got["loglik"], got["u"], *got["x"]],
                                        [want.loglik, want.u, *want.x], rtol=0, atol=ATOL,
                                        err_msg=f"{h.id} k={k}")
