@@ -70,7 +70,8 @@ def main() -> None:
         f"{PASSES} fresh interpreters per tree, \"before\" the engine at "
         f"{describe(args.baseline)} (one output, a scalar filter), \"after\" this tree, "
         f"alternating. Load average {load_start:.1f} at the start, {load_end:.1f} at the end "
-        "(a shared machine: ratios within a few % are noise).",
+        "(a shared machine: at a load far above its cores a ratio varies by tens of % from "
+        "run to run; the last column, the same bits, says the arithmetic is the same).",
         "",
         report.table(COLUMNS, rows, align="lrrrrrr"),
         "",
