@@ -274,7 +274,7 @@ def baseline(sc: Scenario, mdl: BaselineModels, seed: int, runs: range) -> dict[
     S, H = sc.steps, len(sc.hypotheses)
     F = H + 2
     i_des = H
-    Hm = model.MEASUREMENT_MATRIX[None, :]
+    Hm = model.MEASUREMENT_MATRIX
     Qd = bank_mod.noise_covariance(sc)
     R = np.array([[sc.R]])
     P0 = np.array(sc.P0)

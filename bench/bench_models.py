@@ -5,10 +5,10 @@ and what the engine costs per model.
     .venv/bin/python bench/bench_models.py --quick    # 5 runs each, prints only
 
 Per scenario (sim1 as the paper's reference, heading-nonlinear, remus-depth and
-remus-depth-pitch, the dc_motor example): the state size and number of outputs, the time until the true hypothesis's mean posterior reaches 0.9,
-the eq. (4) cost of the adaptive and nominal controllers over the known-parameter one's, and
-the wall time of ``pac.simulate`` (best of 3, with the comparison loops; the load average is
-printed with them).
+remus-depth-pitch, the dc_motor example): the state size and number of outputs, the time
+until the true hypothesis's mean posterior reaches 0.9, the eq. (4) cost of the adaptive and
+nominal controllers over the known-parameter one's, and the wall time of ``pac.simulate``
+(best of 3, with the comparison loops; the load average is printed with them).
 """
 
 from __future__ import annotations

@@ -65,8 +65,9 @@ def measure(n: int) -> list[tuple[str, float]]:
     origins = np.array([x_prev])
 
     def numpy_step() -> None:
-        x, _, _ = kalman.step(origins, seq.covariance(K - 1), m.z, m.u_applied, Phi, G, Qd,
-                               model.MEASUREMENT_MATRIX, sc.R)
+        x, _, _ = kalman.step(origins, seq.covariance(K - 1), np.array([m.outputs]),
+                              m.u_applied, Phi, G, Qd, model.MEASUREMENT_MATRIX,
+                              np.array([[sc.R]]))
         lqg.control(x, seq.gain(K), np.array([m.psi_cmd, 0.0, 0.0]))
 
     before = report.per_call(lambda: check.problem(rep, psi), n)

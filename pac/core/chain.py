@@ -12,11 +12,10 @@ variance S_i(k) depend on no measurement, paper §V), the report of tick k is de
 
 — the worker's ``kalman.step`` and ``lqg.control`` with the gain of the offline covariance,
 on plain floats, for a model of any state size n and p outputs (docs/models.md): a step of a
-few states is a
-few dozen multiplications, cheaper in Python than the per-call overhead of numpy on small
-arrays (bench/bench_report_check.py). The paper's model (n = 3, the heading measured and
-commanded) has a path of its own, written out. Fusion checks each report against it
-(``pac.fusion.plausibility``).
+few states is a few dozen multiplications, cheaper in Python than the per-call overhead of
+numpy on small arrays (bench/bench_report_check.py). The paper's model (n = 3, the heading
+measured and commanded) has a path of its own, written out. Fusion checks each report against
+it (``pac.fusion.plausibility``).
 """
 
 from __future__ import annotations
