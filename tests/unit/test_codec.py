@@ -346,7 +346,7 @@ def test_duplicate_key_is_not_map_on_any_path(key: str) -> None:
     (b"\xc1", R.MSGPACK), (packb(report_map()) + b"\x00", R.MSGPACK),
     (packb(report_map())[:-1], R.MSGPACK), (packb([1, 2]), R.NOT_MAP),
     (packb(report_map() | {"pad": "x" * wire.MAX_PAYLOAD_BYTES}), R.SIZE),
-    (bytearray(packb(report_map() | {"v": 5})), R.VERSION),
+    (bytearray(packb(report_map() | {"v": 6})), R.VERSION),
 ])
 def test_payload_level_rejections(payload: bytes, reason: RejectReason) -> None:
     with pytest.raises(WireError) as info:

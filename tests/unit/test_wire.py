@@ -257,7 +257,7 @@ def test_tick_out_of_range(name: str, k: int) -> None:
 
 
 @pytest.mark.parametrize("name", MESSAGES)
-@pytest.mark.parametrize("v", [0, 1, 2, 3, 5, 999])
+@pytest.mark.parametrize("v", [0, 1, 2, 3, 4, 6, 999])
 def test_unknown_version(name: str, v: int) -> None:
     err = reject(name, as_map(name) | {"v": v})
     assert err.reason is RejectReason.VERSION
@@ -267,7 +267,7 @@ def test_unknown_version(name: str, v: int) -> None:
 @pytest.mark.parametrize("name", MESSAGES)
 def test_version_is_checked_before_other_fields(name: str) -> None:
     # a future version may change fields: the error must say "version", not "missing"
-    err = reject(name, {"v": 5, "something": "else"})
+    err = reject(name, {"v": 6, "something": "else"})
     assert err.reason is RejectReason.VERSION
 
 
