@@ -141,12 +141,6 @@ class ModelFamily:
         return tuple(out)
 
     @property
-    def measured_index(self) -> int | None:
-        """The state that y = H x is, when there is one output and it picks one state with
-        weight 1 (the paper's heading); None otherwise."""
-        return self.measured_indices[0] if self.p == 1 else None
-
-    @property
     def outputs(self) -> tuple[str, ...]:
         """The outputs' names: the state an output picks (:attr:`measured_indices`), else
         ``y`` (one output) or ``y0`` … ``y{p−1}``."""
