@@ -1249,7 +1249,9 @@ SLOT_FORGED_TICKS = (3, 30)
 HANDOFF_DURATION_S = 200.0
 HANDOFF_TIMEOUT_S = 60.0  # bound on that run once it ticks [s]
 REPLAY_RUN_ID = "replayed-run"  # the fixed run id of the replay case's two runs
-QUERY_FLOOD_DURATION_S = 40.0  # 20 s of wall time at speed 2: the 5 s flood fits inside
+#: 10 s of wall time at speed 2: the 5 s flood from tick 20 ends by tick 140 (5 s of queries
+#: and the last one's 1 s timeout), and the loop runs 3 s after it
+QUERY_FLOOD_DURATION_S = 20.0
 #: The schedule attack: 66 commands for far-future ticks (66 > the 64 slots of a schedule
 #: without a horizon), paced under the plant's 10 a second so that each is taken, ...
 FAR_FUTURE_COMMANDS = 66
@@ -1533,7 +1535,7 @@ def _catalog() -> list[Entry]:
               _note_kill_j1),
         Entry(6, Case("duplicate token worker/j1 + j1 kill-for-good", duplicate_token,
                       faults=kill_j1, **RT), _note_kill_j1),
-        Entry(0, Case("baseline real time x2 (40 s)", None, duration=QUERY_FLOOD_DURATION_S,
+        Entry(0, Case("baseline real time x2 (20 s)", None, duration=QUERY_FLOOD_DURATION_S,
                       **RT)),
         Entry(7, Case("state query flood 4 threads x 5 s", queries,
                       duration=QUERY_FLOOD_DURATION_S, **RT), _note_queries),

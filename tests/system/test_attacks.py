@@ -262,7 +262,7 @@ def test_6_duplicate_token_does_not_keep_a_dead_worker_awaited(tmp_path: Path) -
 
 def test_7_state_query_flood_leaves_the_loop_and_fusion_memory_alone(tmp_path: Path) -> None:
     """4 threads querying fusion/*/state back to back for 5 s, in real time at speed 2 (sim1
-    over 40 s: 20 s of wall time): at most 2 missed ticks, and neither fusion process grows by
+    over 20 s: 10 s of wall time): at most 2 missed ticks, and neither fusion process grows by
     10 MB or more (VmRSS from /proc, sampled every 0.2 s from tick 1)."""
     o = run("state query flood 4 threads x 5 s", tmp_path)
     flood = o.stats["state-query-flood"]
