@@ -171,6 +171,7 @@ def engine_and_reference(short_sim2):
     return sc, sim, refs
 
 
+@pytest.mark.slow  # the reference loops: 2.3 s of CPU; in `make test`
 @pytest.mark.parametrize("key", ["z", "u", "u_desired", "x_hat", "posterior", "x_true"])
 def test_engine_equals_reference_loop(engine_and_reference, key):
     """Vectorized engine vs the per-run, per-hypothesis reference loop, 3 runs of sim2 over
@@ -182,6 +183,7 @@ def test_engine_equals_reference_loop(engine_and_reference, key):
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow  # the reference loops: 2.3 s of CPU; in `make test`
 def test_engine_reference_is_not_trivial(engine_and_reference):
     """Guard on the comparison above: the runs move, identify, and re-identify after 30 s."""
     _, sim, refs = engine_and_reference
@@ -192,6 +194,7 @@ def test_engine_reference_is_not_trivial(engine_and_reference):
     assert np.max(np.abs(sim["u"] - sim["u_desired"])) > 1e-3  # they do differ at times
 
 
+@pytest.mark.slow  # the reference loops: 2.3 s of CPU; in `make test`
 def test_engine_costs_equal_reference_loop(engine_and_reference):
     """Eq. (4) cost of the three closed loops (adaptive, known_J, nominal_J0) on the same noise:
     the summary's mean cost equals the reference loops' mean."""
@@ -227,6 +230,7 @@ def saturated_and_reference(sim1):
     return sc, sim, refs
 
 
+@pytest.mark.slow  # the reference loops: 1.4 s of CPU; in `make test`
 @pytest.mark.parametrize("key", ["z", "u", "u_desired", "x_hat", "posterior", "x_true"])
 def test_saturated_engine_equals_reference_loop(saturated_and_reference, key):
     """u_max = 2 V on sim1 (30 s, 3 runs): the engine equals the reference loop that clips the
@@ -236,6 +240,7 @@ def test_saturated_engine_equals_reference_loop(saturated_and_reference, key):
     np.testing.assert_allclose(sim[key], ref, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow  # the reference loops: 1.4 s of CPU; in `make test`
 def test_saturated_control_stays_within_the_limit(saturated_and_reference):
     """|u| ≤ u_max in every applied control (adaptive and, from the reference loops, known_J
     and nominal_J0), and the limit is active: about 11 % of the adaptive ticks sit on it
@@ -248,6 +253,7 @@ def test_saturated_control_stays_within_the_limit(saturated_and_reference):
     assert np.mean(np.abs(sim["u"]) == U_MAX) > 0.05
 
 
+@pytest.mark.slow  # the reference loops: 1.4 s of CPU; in `make test`
 def test_saturated_costs_equal_reference_loop_and_use_the_clipped_u(saturated_and_reference):
     """Eq. (4) cost of the three saturated loops equals the reference loops' (rel 1e-11), and
     it is the cost of the clipped u: lq_cost on the engine's applied trajectory gives it."""

@@ -117,6 +117,7 @@ def engine_and_reference(moving_short):
     return sc, sim, refs
 
 
+@pytest.mark.slow  # the reference loop: 1.9 s of CPU; in `make test`
 @pytest.mark.parametrize("key", KEYS)
 def test_moving_engine_equals_the_reference_loop(engine_and_reference, key):
     """Vectorized moving-bank engine vs the per-run, per-slot loop, 3 runs, to 1e-12."""
@@ -126,6 +127,7 @@ def test_moving_engine_equals_the_reference_loop(engine_and_reference, key):
     np.testing.assert_allclose(sim[key], ref, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow  # the reference loop: 1.9 s of CPU; in `make test`
 def test_moving_engine_moves_as_the_reference_loop(engine_and_reference):
     """The same moves (run, tick, slot, θ in and out, kind), and several of them in every
     run, of both kinds: the comparison above is not of a bank that stood still."""
@@ -217,6 +219,7 @@ def motor_and_reference():
     return sc, sim, refs
 
 
+@pytest.mark.slow  # the reference loop: 1.0 s of CPU; in `make test`
 @pytest.mark.parametrize("key", ["z", "u", "u_desired", "x_hat", "posterior", "x_true",
                                  "bank_theta"])
 def test_the_dc_motors_moving_engine_equals_the_reference_loop(motor_and_reference, key):
@@ -228,6 +231,7 @@ def test_the_dc_motors_moving_engine_equals_the_reference_loop(motor_and_referen
     np.testing.assert_allclose(sim[key], ref, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow  # the reference loop: 1.0 s of CPU; in `make test`
 def test_the_dc_motors_bank_moves_toward_the_truth(motor_and_reference):
     """The same moves as the reference loop, every one an extension in J above the bank's
     edge (b has one value: it stays), θ by name in the summary, and the bank comes to hold a

@@ -70,6 +70,7 @@ def test_sim2_auto_writes_figures_7_to_11(sim2: Simulation, tmp_path: Path) -> N
     assert sorted(f.name for f in tmp_path.iterdir()) == sorted(SIM2_FILES)
 
 
+@pytest.mark.slow  # five PNGs: 2.1 s of CPU; in `make test`
 def test_sim1_auto_writes_figures_2_to_6(sim1: Simulation, tmp_path: Path) -> None:
     assert len(sim1.summary["segments"]) == 1
     paths = write_figures(sim1.arrays, sim1.summary, tmp_path / "new" / "dir")

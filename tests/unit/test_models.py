@@ -241,6 +241,7 @@ def test_from_statespace_takes_the_documented_attributes():
         LinearModel.from_statespace(Sys(0.1))
 
 
+@pytest.mark.slow  # `import control`: 1.8 s of CPU; in `make test`
 def test_from_statespace_of_a_python_control_system():
     import control
 

@@ -238,6 +238,7 @@ def test_pac_scenario_check_a_bad_file(tmp_path: Path, capsys, text: str, parts:
                     proc.stderr), proc.stderr
 
 
+@pytest.mark.slow  # two `pac` processes: 1.3 s of CPU; in `make test`
 def test_pac_scenario_check_as_a_process(tmp_path: Path):
     """A real ``pac scenario check`` process: exit 0 and its line for a good file; exit 2 and
     one line on stderr, nothing on stdout, for a bad one."""

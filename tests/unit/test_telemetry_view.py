@@ -567,6 +567,7 @@ def test_recording_to_arrays_with_an_actuator_limit(tmp_path: Path) -> None:
     assert unlimited["missed"].tolist() == [True, False, True, False, False, False]
 
 
+@pytest.mark.slow  # five PNGs: 1.9 s of CPU; in `make test`
 def test_figures_from_a_recording_draw_missed_ticks_as_gaps(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`pac figures loop.mcap` with ticks without control: the figures are drawn, and their
