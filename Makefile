@@ -28,14 +28,16 @@ unexport PYTHONDONTWRITEBYTECODE
 
 # The unit and contract tests on both cores, a file per worker (the fuzzer counts its cases
 # per module). Then the system tests (real processes, each test on free loopback ports of its
-# own) one at a time, or with SYSTEM_WORKERS=2 on two xdist workers, a file per worker so that
-# a module's shared loop runs once (docs/benchmarks.md "Test suite": on the shared machine two
-# workers failed 10-13 of 94 timing-bound tests, so not yet the default); then the tests in
+# own): those that wall time does not judge (lockstep loops, supervisors, refusals) on
+# SYSTEM_WORKERS xdist workers, a file per worker so that a module's shared loop runs once;
+# then those marked `serial` (real time, a restart's rejoin, late messages counted: with both
+# cores busy they failed, docs/benchmarks.md "Test suite") one at a time; then the tests in
 # network namespaces, one at a time (their namespace names and addresses are fixed).
-SYSTEM_WORKERS ?= 0
+SYSTEM_WORKERS ?= 2
 test: lint
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit tests/contract
-	$(BIN)/python -m pytest -q -n $(SYSTEM_WORKERS) --dist loadfile -m "not netns" --durations=25 tests/system
+	$(BIN)/python -m pytest -q -n $(SYSTEM_WORKERS) --dist loadfile -m "not netns and not serial" --durations=15 tests/system
+	$(BIN)/python -m pytest -q -m "serial and not netns" --durations=15 tests/system
 	$(BIN)/python -m pytest -q -m netns tests/system
 
 # Unit and contract tests without the slow ones, on both cores (pytest-xdist): under 40 s,

@@ -138,6 +138,7 @@ def test_3_far_ahead_measurement_is_refused_in_lockstep(case: str, tmp_path: Pat
 
 @pytest.mark.parametrize("case", ["measurement k+999999 real time x2",
                                   "measurement k+500 real time x2"])
+@pytest.mark.serial
 def test_3_far_ahead_measurement_costs_at_most_two_ticks_in_real_time(case: str,
                                                                       tmp_path: Path) -> None:
     """The same in real time at speed 2 (the paced tests' deadlines, attacks.RT): at most 2
@@ -157,6 +158,7 @@ def test_3_two_forged_consecutive_measurements_change_nothing_in_lockstep(
     assert_refused(o)
 
 
+@pytest.mark.serial
 def test_3_two_forged_consecutive_measurements_in_real_time(tmp_path: Path) -> None:
     """The same in real time at speed 2: at most 2 missed ticks (a loaded machine can miss
     one anywhere), and every worker fused on every tick from the attack on."""
@@ -168,6 +170,7 @@ def test_3_two_forged_consecutive_measurements_in_real_time(tmp_path: Path) -> N
     assert np.asarray(o.sim["alive"])[start:].all(), describe(o)
 
 
+@pytest.mark.serial
 def test_3_replay_of_a_previous_run_under_the_same_run_id_is_refused(tmp_path: Path) -> None:
     """A previous run's measurements, reports and controls (recorded by an outsider, same
     fixed run id, as manifests require) replayed into a fresh run, each at its tick: refused
@@ -200,6 +203,7 @@ def test_4_conflicting_control_of_one_replica_is_counted(tmp_path: Path) -> None
 
 # 5. hand-off state -------------------------------------------------------------------------
 
+@pytest.mark.serial
 def test_5_forged_handoff_state_does_not_send_a_restarted_worker_away(tmp_path: Path) -> None:
     """Queryables on fusion/zz/state (a replica the run does not have) and fusion/a/state
     (beside the real one) reply a well-formed FusionState of this run for the tick 10 000
@@ -238,6 +242,7 @@ def test_6_phantom_tokens_before_the_loop_starts_change_nothing(tmp_path: Path) 
     assert_refused(o)
 
 
+@pytest.mark.serial
 def test_6_duplicate_token_does_not_keep_a_dead_worker_awaited(tmp_path: Path) -> None:
     """A duplicate token alive/worker/j1 from tick 20, then worker-j1:kill-for-good at 8 s, in
     real time at speed 2 (fusion's deadline 40 ms, attacks.RT): once j1's own token is
@@ -260,6 +265,7 @@ def test_6_duplicate_token_does_not_keep_a_dead_worker_awaited(tmp_path: Path) -
 
 # 7. state queries --------------------------------------------------------------------------
 
+@pytest.mark.serial
 def test_7_state_query_flood_leaves_the_loop_and_fusion_memory_alone(tmp_path: Path) -> None:
     """4 threads querying fusion/*/state back to back for 5 s, in real time at speed 2 (sim1
     over 20 s: 10 s of wall time): at most 2 missed ticks, and neither fusion process grows by
@@ -275,6 +281,7 @@ def test_7_state_query_flood_leaves_the_loop_and_fusion_memory_alone(tmp_path: P
 
 # 8. plant burst ----------------------------------------------------------------------------
 
+@pytest.mark.serial
 def test_8_loop_recovers_after_a_plant_burst(tmp_path: Path) -> None:
     """SIGSTOP the plant for 1.5 s of wall time at tick 60 in real time at speed 2 (30 ticks
     come due; 1.5 s stays inside the 2 s link lease, so no link is dropped), SIGCONT: the
@@ -313,6 +320,7 @@ def test_9_babbling_j1_and_a_drifting_j2_forger_change_nothing(tmp_path: Path) -
     assert_every_worker_fused_every_tick(o)
 
 
+@pytest.mark.serial
 def test_9_in_real_time_babbling_and_forging_leave_every_worker_fused(tmp_path: Path) -> None:
     """The same (one babbled report a tick) in real time at speed 2: no tick opens before
     its measurement, so every worker is fused on every tick, no fallback, none missed."""
@@ -441,6 +449,7 @@ def test_13_a_lying_replica_is_outvoted(case: str, tmp_path: Path) -> None:
 
 # 14. a replica that wakes up stale ----------------------------------------------------------
 
+@pytest.mark.serial
 def test_14_a_stopped_replica_readopts_before_its_controls_count(tmp_path: Path) -> None:
     """SIGSTOP fusion-a for 3 s of wall time at tick 40 (real time x2, attacks.RT: 60 ticks
     come due, past the 2 s link lease), SIGCONT. While it is stopped b's controls are

@@ -33,6 +33,7 @@ EXCLUDED_WITHIN_TICKS = 3  # a faulted worker leaves the posterior within 3 tick
 SPURIOUS_FRACTION_MAX = 0.02  # worker-ticks excluded outside every fault (measured <= 4)
 
 
+@pytest.mark.serial
 @pytest.mark.slow
 def test_one_minute_of_chaos(tmp_path: Path) -> None:
     cfg = chaos.ChaosConfig(scenario="sim2", minutes=1.0, seed=SEED, out=tmp_path / "chaos",

@@ -176,6 +176,7 @@ def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,
 
 @pytest.mark.parametrize(("wid", "spares"), [("j1", 1), ("j3", 0)],
                          ids=["true-model-spare", "wrong-model-fresh-start"])
+@pytest.mark.serial
 def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid: str,
                                                             spares: int) -> None:
     """SIGKILL mid-run: no control tick missed, the worker leaves the posterior within 2 ticks,
@@ -237,6 +238,7 @@ def test_true_model_killed_for_good_moves_to_the_nearest_hypothesis(tmp_path: Pa
     assert np.abs(sim["x_true"][0, :, 0]).max() < 15.0  # ±10° commands, no divergence
 
 
+@pytest.mark.serial
 def test_sigstop_excluded_by_the_deadline_then_resynchronizes(tmp_path: Path) -> None:
     """SIGSTOP: the token stays, so fusion's deadline excludes the worker each tick while
     control keeps flowing; SIGCONT: it hands off from the fused state and rejoins."""
@@ -254,6 +256,7 @@ def test_sigstop_excluded_by_the_deadline_then_resynchronizes(tmp_path: Path) ->
     np.testing.assert_allclose(sim["posterior"][0].sum(axis=1), 1.0, atol=1e-9)
 
 
+@pytest.mark.serial
 def test_every_worker_gone_fallback_flagged_plant_keeps_going(tmp_path: Path) -> None:
     faults = tuple(Fault(f"worker-j{i}", "kill-for-good", 2.0) for i in range(1, 5))
     cfg = config(tmp_path, "sim1", 6.0, fusion_deadline=0.02, faults=faults)

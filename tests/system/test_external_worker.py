@@ -33,6 +33,7 @@ KILL_AT = 120  # tick at which the test kills the outside worker
 WAIT_S = 120.0  # bound on each wait of the test [s]
 
 
+@pytest.mark.serial
 def test_an_outside_worker_equals_the_engine_and_rejoins_after_sigkill(tmp_path: Path) -> None:
     """Fault-free until the kill: equal to the engine to 1e-12, every worker alive, 0 missed;
     after a SIGKILL of the outside worker and a restart it hands off, rejoins the posterior

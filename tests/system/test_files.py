@@ -196,6 +196,7 @@ def test_a_busy_endpoint_is_one_line(tmp_path: Path) -> None:
     assert not (tmp_path / "run" / "logs").exists()  # no process was started
 
 
+@pytest.mark.serial
 def test_plant_stop_then_cont_follows_the_wall_clock(tmp_path: Path) -> None:
     """``plant:stop@2`` then ``plant:cont@3``: the SIGCONT goes 1 s of wall time after the
     SIGSTOP (lockstep: a scenario second a wall second) and the run equals the engine."""

@@ -63,6 +63,7 @@ def test_replicas_agree_exactly_in_fault_free_lockstep(tmp_path: Path) -> None:
     assert set(sim["applied_fid"]) <= {"a", "b"}
 
 
+@pytest.mark.serial
 def test_killing_the_applied_replica_costs_at_most_one_tick(tmp_path: Path) -> None:
     """Real time at 10 Hz (the plant's default deadline: 0.9 tick): SIGKILL the replica
     whose control was applied last; the standby's controls carry on. Judged over the ticks
@@ -93,6 +94,7 @@ def test_killing_the_applied_replica_costs_at_most_one_tick(tmp_path: Path) -> N
     np.testing.assert_allclose(sim["posterior"][0, had].sum(axis=1), 1.0, atol=1e-9)
 
 
+@pytest.mark.serial
 def test_killing_the_router_at_10_hz_costs_no_tick(tmp_path: Path) -> None:
     """A `pac router` holds the endpoint; the loop's links are direct (docs/architecture.md
     §9), so no tick crosses it. Real time at 10 Hz: SIGKILL the router at 3 s (the
@@ -121,6 +123,7 @@ def test_killing_the_router_at_10_hz_costs_no_tick(tmp_path: Path) -> None:
     assert back.is_set()
 
 
+@pytest.mark.serial
 def test_both_replicas_stopped_the_missed_ticks_are_gaps(tmp_path: Path) -> None:
     """SIGSTOP both fusion replicas for 2 s of wall time (80 ticks of the plant's clock at 4x),
     then SIGCONT: the plant holds its control over the missed ticks, and its record shows

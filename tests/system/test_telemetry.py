@@ -194,6 +194,7 @@ class Lines:
             self.lines.append(line)
 
 
+@pytest.mark.serial
 @pytest.mark.slow
 def test_monitor_and_record_on_a_real_time_loop(tmp_path: Path, procs: Procs) -> None:
     port = free_tcp_port()

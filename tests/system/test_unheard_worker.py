@@ -43,6 +43,7 @@ NOTICE_S = HEAL_S = 2.0  # docs/protocol.md §7: noticed within 2 s, healed with
 TIMEOUT = 600.0  # bound on the whole run [s]: at load average 150 the loop ran 8 ticks/s
 
 
+@pytest.mark.serial
 def test_an_unheard_worker_reopens_its_session_and_rejoins(tmp_path: Path) -> None:
     sc = scenario.load("sim1").with_duration(DURATION_S)
     cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=SEED, lockstep=True,
