@@ -5,13 +5,13 @@ tests that failed and the load average before and after.
     .venv/bin/python bench/bench_suite.py test-fast          # the edit-test loop
     .venv/bin/python bench/bench_suite.py test --fresh       # every tier, as from a fresh clone
     .venv/bin/python bench/bench_suite.py test --skip "-m netns" --durations 20
-    .venv/bin/python bench/bench_suite.py test SYSTEM_WORKERS=2 --skip "-m netns"
+    .venv/bin/python bench/bench_suite.py test SYSTEM_WORKERS=0 --skip "-m netns"  # one at a time
 
 The commands are the target's own (``make -n``, the venv's stamp taken as made, ``BIN`` the
 directory of this interpreter), so the bench times what ``make`` runs, minus lint and the
 venv; like the Makefile it lets Python write bytecode. ``--fresh`` first removes the
 ``__pycache__`` folders of the repository (a fresh clone has none). ``VAR=VALUE`` arguments go
-to make (``SYSTEM_WORKERS=2``). ``--skip WORD`` leaves out the commands that contain WORD (the
+to make (``SYSTEM_WORKERS=0``). ``--skip WORD`` leaves out the commands that contain WORD (the
 netns tier needs root). ``--durations N`` passes
 ``--durations=N`` to pytest and prints its slowest tests. ``--cpu`` loads the plugin
 ``bench/cpu_probe.py`` and prints, per pytest process, its session's CPU time, its tests' and
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("target", choices=("test-fast", "test"), help="the Makefile target")
     p.add_argument("variables", nargs="*", metavar="VAR=VALUE",
-                   help="make variables (SYSTEM_WORKERS=2)")
+                   help="make variables (SYSTEM_WORKERS=0)")
     p.add_argument("--fresh", action="store_true", help="remove every __pycache__ first")
     p.add_argument("--skip", action="append", default=[], metavar="WORD",
                    help="leave out the commands containing WORD (repeatable)")
