@@ -10,9 +10,16 @@ applies (the plant's own record, `latency_s`), the CPU each role spent per tick 
 run and `pac run`'s own, against the nproc x 100 ms a tick the machine has), with the load
 average (1 min) at the start and at the end. Targets (docs/benchmarks.md, "10 Hz with 64 and
 128 workers"): 64 workers for 10 min with 0 missed and p99 <= 20 ms, start-up <= 30 s; 128 for
-2 min with 0 missed and p99 <= 50 ms, start-up <= 60 s.
+2 min with 0 missed and p99 <= 50 ms, start-up <= 60 s; a worker process killed at 64, 0 missed.
+
+``--run N:SECONDS:K`` hosts K hypotheses per worker process (``pac run
+--hypotheses-per-worker``; without K: pac run's default for the bank and this machine), and
+the line gives the worker processes' CPU per tick (median) and the bank's, per hypothesis (the
+sum over the worker processes divided by N). ``--kill SECONDS`` SIGKILLs the first worker
+process at that scenario time (its supervisor restarts it, or the spare takes over).
 
     .venv/bin/python bench/bench_realtime.py --run 64:600 --run 128:120
+    .venv/bin/python bench/bench_realtime.py --run 64:180:1 --run 64:180:8 --run 128:120:16
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,15 +41,22 @@ from bench_bank import grid_scenario
 from bench_topology import ROLES, cpu, role_of
 
 from pac.bus import free_tcp_port
-from pac.deploy.run import DistributedRun, RunConfig
+from pac.deploy.run import DistributedRun, Fault, RunConfig, worker_groups
+from pac.workers import command as worker_command
 
 
-def one(n: int, seconds: float, work: Path) -> str:
-    """One real-time run of ``n`` workers for ``seconds`` of scenario time; its line."""
+def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
+        kill_at: float | None = None) -> str:
+    """One real-time run of ``n`` workers for ``seconds`` of scenario time, ``per_worker``
+    hypotheses per worker process, the first worker process killed at ``kill_at``; its line."""
     ticks = round(seconds * 10)
     sc = grid_scenario(n, ticks, work)
-    cfg = RunConfig(scenario=sc, out=work / f"rt_{n}", lockstep=False, speed=1.0,
-                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0)
+    cfg = RunConfig(scenario=sc, out=work / f"rt_{n}_{per_worker}", lockstep=False, speed=1.0,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
+                    hypotheses_per_worker=per_worker)
+    if kill_at is not None:
+        first = worker_groups(cfg)[0]
+        cfg = replace(cfg, faults=(Fault(worker_command.process_name(first), "kill", kill_at),))
     load0, t0 = os.getloadavg()[0], time.monotonic()
     me = psutil.Process()
     lo, hi = ticks // 10, ticks - ticks // 10
@@ -62,6 +77,7 @@ def one(n: int, seconds: float, work: Path) -> str:
         if (role := role_of(name)) is not None:
             per[role].append(1e3 * (c_b[name] - c_a[name]) / max(1, k_b - k_a))
     total = 1e3 * (sum(c_b[m] - c_a[m] for m in both) + self_b - self_a) / max(1, k_b - k_a)
+    bank = 1e3 * sum(c_b[m] - c_a[m] for m in both if m.startswith("worker-")) / max(1, k_b - k_a)
     cpu_text = ", ".join(f"{r} {float(np.median(v)):.2f}" for r, v in per.items() if v)
     pm = np.asarray(sim["published_monotonic"])
     lat = np.asarray(sim["latency_s"], dtype=float)
@@ -72,12 +88,16 @@ def one(n: int, seconds: float, work: Path) -> str:
     applied = lat[np.isfinite(lat)] * 1000.0
     latency = ("none applied" if not applied.size else " / ".join(
         f"{float(np.percentile(applied, p)):.1f}" for p in (50, 90, 99, 100)) + " ms")
-    return (f"{n} workers, {ticks} ticks at 10 Hz: start-up {pm[0] - t0:.1f} s, "
+    restarts = sum(v for k, v in loop.get("restarts", {}).items() if k.startswith("worker-"))
+    return (f"{n} workers, {cfg.per_worker} per process ({len(worker_groups(cfg))} processes), "
+            f"{ticks} ticks at 10 Hz: start-up {pm[0] - t0:.1f} s, "
+            f"{'' if kill_at is None else f'killed at {kill_at:g} s, {restarts} restarts, '}"
             f"missed {loop['missed_ticks']}, fallbacks {int(np.asarray(sim['fallback']).sum())}, "
             f"{len(partial)} workers not in every tick {partial[:4]}, "
             f"z->u latency p50/p90/p99/max {latency}, "
             f"rate {(len(pm) - 1) / (pm[-1] - pm[0]):.2f} ticks/s; CPU ms/tick [{cpu_text}; "
-            f"all {total:.1f} of {100 * (os.cpu_count() or 1)}]; "
+            f"bank {bank / n:.3f} per hypothesis; all {total:.1f} of "
+            f"{100 * (os.cpu_count() or 1)}]; "
             f"load average {load0:.1f} at the start, {load_end:.1f} at the end")
 
 
@@ -86,14 +106,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", action="append", default=[], metavar="N:SECONDS",
                     help="a run of N workers for SECONDS (default 64:600 and 128:120)")
     ap.add_argument("--keep", type=Path, help="keep the runs (logs) in this directory")
+    ap.add_argument("--kill", type=float, metavar="SECONDS",
+                    help="SIGKILL the first worker process at this scenario time")
     args = ap.parse_args(argv)
     runs = [tuple(int(x) for x in r.split(":")) for r in args.run or ["64:600", "128:120"]]
     print(f"nproc {report.machine_info()['nproc']}, load average {report.load1():.2f}",
           flush=True)
     with tempfile.TemporaryDirectory(prefix="bench_realtime_") as tmp:
         work = args.keep or Path(tmp)
-        for n, seconds in runs:
-            print(one(n, float(seconds), work), flush=True)
+        for n, seconds, *k in runs:
+            print(one(n, float(seconds), work, k[0] if k else None, args.kill), flush=True)
     return 0
 
 

@@ -329,7 +329,8 @@ def run(cfg: ChaosConfig, *, stop: threading.Event | None = None,
     run_cfg = RunConfig(scenario=sc, out=cfg.out / "run", seed=cfg.seed, endpoint=cfg.endpoint,
                         lockstep=False, speed=cfg.speed, fusion=cfg.fusion,
                         fusion_deadline=cfg.fusion_deadline, plant_deadline=cfg.plant_deadline,
-                        startup_timeout=cfg.startup_timeout)
+                        startup_timeout=cfg.startup_timeout,
+                        hypotheses_per_worker=1)  # its faults target one hypothesis each
     plan = plan_faults(cfg, sc.hypothesis_ids)
     log.info("chaos: %s over %g s (x%g: %.1f min of wall time), %d faults planned", sc.name,
              sc.duration, cfg.speed, cfg.minutes, len(plan))

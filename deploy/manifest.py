@@ -37,6 +37,10 @@ Format (TOML; every key not listed here is refused)::
     spares = 1                         # spare workers kept ready (default: 1 on a host with
                                        #   workers; none, and refused, with [security] but
                                        #   for a moving bank, whose certificates name slots)
+    hypotheses_per_worker = 8          # the host's workers, this many to a process (default:
+                                       #   1 up to 16 of them, else about 4 processes per core
+                                       #   of the host that launches; 1, and more refused,
+                                       #   with [security] or a moving bank)
 
     external = ["j2"]                  # optional, top level: hypotheses left to outside
                                        #   workers (docs/worker.md), placed on no host; the
@@ -112,7 +116,7 @@ _TOP_KEYS: Final = frozenset({"scenario", "hosts", "security", "external"})
 _SCENARIO_KEYS: Final = frozenset({"name", "run", "seed", "vehicle", "mode", "speed",
                                    "deadline", "duration", "out", "startup_timeout"})
 _HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router",
-                               "spares", "ports"})
+                               "spares", "ports", "hypotheses_per_worker"})
 _SECURITY_KEYS: Final = frozenset({"dir"})
 
 _RUN_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,127}")
@@ -195,6 +199,8 @@ class HostSpec:
     spares: int | None = None  # None: the default (1 with workers, 0 in the security profile
     #   but for a moving bank)
     ports: tuple[int, ...] = ()  # the plant's, then each replica's (:attr:`listening_roles`)
+    #: hypotheses per worker process; None: the default (resolved by :func:`from_dict`)
+    hypotheses_per_worker: int | None = None
 
     @property
     def endpoint(self) -> Endpoint:
@@ -216,10 +222,16 @@ class HostSpec:
         return self.role_listen(role).with_host(self.address)
 
     @property
+    def worker_groups(self) -> dict[str, tuple[str, ...]]:
+        """Each worker process's name and the hypotheses it hosts, in order."""
+        groups = worker_command.groups(self.workers, self.hypotheses_per_worker or 1)
+        return {worker_command.process_name(g): g for g in groups}
+
+    @property
     def process_names(self) -> list[str]:
         """Its processes in start order (the hub's router first)."""
         return ((["router"] if self.router else []) + (["plant"] if self.plant else [])
-                + [f"fusion-{f}" for f in self.fusion] + [f"worker-{w}" for w in self.workers]
+                + [f"fusion-{f}" for f in self.fusion] + list(self.worker_groups)
                 + [f"spare-{i + 1}" for i in range(self.spares or 0)])
 
 
@@ -300,15 +312,19 @@ class Manifest:
         """The supervised processes of ``host``: ``pac router|plant|fusion|worker ...`` command
         lines (``pac`` is how to run the CLI), on the links of the module docstring."""
         h = self.host(host)
+        hosted = h.worker_groups
         specs = []
         for name in h.process_names:
             spare = name.startswith("spare-")
-            group = "worker" if spare or name.startswith("worker-") else None
-            wid = name.removeprefix("worker-")
-            specs.append(ProcessSpec(name, (*pac, *self._argv(name, self.bus_for(host, name))),
+            group = "worker" if spare or name in hosted else None
+            ident = None
+            if name in hosted:
+                wid, *more = hosted[name]
+                ident = spare_line(wid, slot=self._slot(wid), more=tuple(more))
+            specs.append(ProcessSpec(name, (*pac, *self._argv(name, self.bus_for(host, name),
+                                                              hosted.get(name, ()))),
                                      restart=True, env={"PYTHONUNBUFFERED": "1"}, group=group,
-                                     spare=spare, ident=spare_line(wid, slot=self._slot(wid))
-                                     if group and not spare else None))
+                                     spare=spare, ident=ident))
         return specs
 
     @property
@@ -340,8 +356,9 @@ class Manifest:
                            env={"PYTHONUNBUFFERED": "1"}, group="worker",
                            ident=spare_line(added.id, theta, join_tick, slot))
 
-    def _argv(self, name: str, bus: BusConfig) -> list[str]:
-        """The command line of the process ``name`` on the session ``bus``."""
+    def _argv(self, name: str, bus: BusConfig, wids: tuple[str, ...] = ()) -> list[str]:
+        """The command line of the process ``name`` on the session ``bus`` (a worker process:
+        hosting ``wids``)."""
         sc = self.scenario
         secure = None if self.security is None else self.security.dir
         pace = None if sc.mode == "lockstep" else sc.speed
@@ -359,9 +376,10 @@ class Manifest:
         if name.startswith("fusion-"):
             return fusion_command.argv(FusionConfig(
                 loop=loop, fid=name.removeprefix("fusion-"), deadline=sc.deadline, speed=pace))
-        wid = None if name.startswith("spare-") else name.removeprefix("worker-")
+        wid = wids[0] if wids else None  # None: a spare
         slot = None if wid is None else self._slot(wid)
-        return worker_command.argv(WorkerConfig(loop=loop, wid=wid, slot=slot))
+        return worker_command.argv(WorkerConfig(loop=loop, wid=wid, slot=slot,
+                                                more=tuple(wids[1:])))
 
 
 # --------------------------------------------------------------------------- loading
@@ -492,8 +510,22 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
                                 f"spare cannot take on later)")
         if h.spares and not h.workers:
             raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: the host runs no worker")
-    hosts = tuple(replace(h, spares=(1 if h.workers and not fixed_identity else 0)
-                          if h.spares is None else h.spares) for h in hosts)
+        if (h.hypotheses_per_worker or 1) > 1 and (security is not None or sc.bank.moving):
+            raise ManifestError(
+                f"hosts.{h.name}.hypotheses_per_worker = {h.hypotheses_per_worker}: one "
+                f"hypothesis per process " + ("with [security] (a worker's identity is its "
+                                              "certificate, which names one hypothesis)"
+                                              if security is not None else
+                                              f"with scenario {sc.name}, whose bank moves (a "
+                                              f"move retires one hypothesis's process)"))
+    one_each = security is not None or sc.bank.moving
+    hosts = tuple(replace(
+        h, spares=(1 if h.workers and not fixed_identity else 0)
+        if h.spares is None else h.spares,
+        hypotheses_per_worker=h.hypotheses_per_worker or (
+            1 if one_each else worker_command.default_per_process(len(h.workers),
+                                                                  worker_command.cores())))
+        for h in hosts)
     return Manifest(scenario=section, hosts=hosts, loop_scenario=sc, security=security,
                     source=source, external=external)
 
@@ -549,6 +581,9 @@ def _host(name: str, table: Any) -> HostSpec:
     spares = t.get("spares")
     if spares is not None:
         spares = checks.integer(spares, f"{where}.spares", ge=0, le=8)
+    per_worker = t.get("hypotheses_per_worker")
+    if per_worker is not None:
+        per_worker = checks.integer(per_worker, f"{where}.hypotheses_per_worker", ge=1)
     roles = int(plant) + len(fusion)
     ports: Any = t.get("ports", [listen.port + 1 + i for i in range(roles)])
     if not isinstance(ports, list) or len(ports) != roles:
@@ -557,7 +592,8 @@ def _host(name: str, table: Any) -> HostSpec:
     for i, port in enumerate(ports):
         checks.integer(port, f"{where}.ports[{i}]", ge=1, le=65535)
     return HostSpec(name=name, address=address, listen=listen, plant=plant, fusion=fusion,
-                    workers=workers, router=router, spares=spares, ports=tuple(ports))
+                    workers=workers, router=router, spares=spares, ports=tuple(ports),
+                    hypotheses_per_worker=per_worker)
 
 
 def _ids(v: Any, path: str) -> tuple[str, ...]:

@@ -133,6 +133,10 @@ class RunConfig:
     #: the ports the plant and then each fusion replica listen on, on the endpoint's host
     #: (docs/architecture.md §9); free ports are picked when none are given
     ports: tuple[int, ...] = ()
+    #: hypotheses each worker process hosts (docs/architecture.md §7, "Several hypotheses per
+    #: worker process"); None: :func:`pac.workers.command.default_per_process` of the bank
+    #: and this machine's cores, and 1 in the security profile or with a moving bank
+    hypotheses_per_worker: int | None = None
 
     def __post_init__(self) -> None:
         if not _ENDPOINT_RE.fullmatch(self.endpoint):
@@ -159,6 +163,7 @@ class RunConfig:
                 f"outside worker, which pac run cannot stop; run it with every worker inside")
         if isinstance(self.spares, bool) or not isinstance(self.spares, int) or self.spares < 0:
             raise RunConfigError(f"spares = {self.spares!r}: expected an int >= 0")
+        self._check_per_worker()
         why = deadline_error(self.fusion_deadline_s, self.scenario.dt, self.pace)
         if why is not None:
             raise RunConfigError(f"fusion_deadline = {self.fusion_deadline_s:g} s: {why}")
@@ -172,6 +177,29 @@ class RunConfig:
             if not 0.0 <= f.at_s <= last:
                 raise RunConfigError(f"fault {text}: {f.at_s:g} s is outside the run (its "
                                      f"ticks are at 0 to {last:g} s)")
+
+    def _check_per_worker(self) -> None:
+        k = self.hypotheses_per_worker
+        if k is None:
+            return
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise RunConfigError(f"hypotheses_per_worker = {k!r}: expected an int >= 1")
+        if k > 1 and self.secure is not None:
+            raise RunConfigError(f"hypotheses_per_worker = {k} with secure: a worker's "
+                                 f"identity is its certificate, which names one hypothesis")
+        if k > 1 and self.scenario.bank.moving:
+            raise RunConfigError(f"hypotheses_per_worker = {k} with a moving bank: a move "
+                                 f"retires one hypothesis's process")
+
+    @property
+    def per_worker(self) -> int:
+        """The hypotheses each worker process hosts (:attr:`hypotheses_per_worker`)."""
+        if self.hypotheses_per_worker is not None:
+            return self.hypotheses_per_worker
+        if self.secure is not None or self.scenario.bank.moving:
+            return 1
+        return worker_command.default_per_process(len(self.scenario.hypotheses),
+                                                  worker_command.cores())
 
     @property
     def period(self) -> float:
@@ -247,15 +275,21 @@ class RunConfig:
 
 def process_names(cfg: RunConfig) -> list[str]:
     """The names of the run's processes, as :func:`process_specs` names them (fault targets):
-    ``router`` (when used), ``plant``, ``worker-<wid>``, ``fusion-<fid>``."""
+    ``router`` (when used), ``plant``, ``worker-<wid>`` (``worker-<first>..<last>`` for a
+    process of several hypotheses), ``fusion-<fid>``."""
     return ((["router"] if cfg.router else []) + ["plant"]
-            + [f"worker-{wid}" for wid in internal_workers(cfg)]
+            + [worker_command.process_name(g) for g in worker_groups(cfg)]
             + [f"fusion-{fid}" for fid in cfg.fusion_ids])
 
 
 def internal_workers(cfg: RunConfig) -> list[str]:
     """The hypotheses whose workers the run starts: all but the external ones."""
     return [wid for wid in cfg.scenario.hypothesis_ids if wid not in cfg.external]
+
+
+def worker_groups(cfg: RunConfig) -> list[tuple[str, ...]]:
+    """The hypotheses of each worker process the run starts, in bank order."""
+    return worker_command.groups(internal_workers(cfg), cfg.per_worker)
 
 
 def spare_names(cfg: RunConfig) -> list[str]:
@@ -279,12 +313,13 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
                               vehicle=cfg.vehicle, secure=loop.secure)
         specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
     ids, out = cfg.scenario.hypothesis_ids, record.parent
-    for wid in internal_workers(cfg):
+    for wid, *more in worker_groups(cfg):
         slot = ids.index(wid) if loop.slot_keys else None  # its keys and certificate name it
-        name = f"worker-{wid}"
-        worker = WorkerConfig(loop, wid, slot=slot, stats=service_stats_path(out, name))
+        name = worker_command.process_name((wid, *more))
+        worker = WorkerConfig(loop, wid, slot=slot, stats=service_stats_path(out, name),
+                              more=tuple(more))
         specs.append(ProcessSpec(name, (*pac, *worker_command.argv(worker)), group="worker",
-                                 ident=spare_line(wid, slot=slot)))
+                                 ident=spare_line(wid, slot=slot, more=tuple(more))))
     for name in spare_names(cfg):
         spare = WorkerConfig(loop, None, stats=service_stats_path(out, name))
         specs.append(ProcessSpec(name, (*pac, *worker_command.argv(spare)), group="worker",

@@ -1,26 +1,32 @@
 """A worker's command line: :func:`argv` of a :class:`WorkerConfig` (``--id WID``, with
-``--theta J=…,C=…`` for a hypothesis outside the scenario's grid, or ``--spare``), and
+``--theta J=…,C=…`` for a hypothesis outside the scenario's grid; ``--id`` once per hypothesis
+for a process that hosts several; or ``--spare``), and
 :func:`add_arguments` and :func:`config` reading it back. ``pac run`` and launch manifests
 build workers' commands here, ``pac worker`` parses them."""
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
+from collections.abc import Sequence
 
 from pac import runtime
-from pac.workers.service import (
+from pac.workers.service import (  # noqa: F401 (process_name: deploy's name of it)
     WorkerConfig,
     own_hypothesis,
     parse_join_tick,
     parse_theta,
+    process_name,
     theta_text,
 )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--id", dest="wid", metavar="WID",
-                     help="hypothesis id from the scenario (sim1/sim2: j1 j2 j3 j4)")
+    who.add_argument("--id", dest="wid", metavar="WID", action="append",
+                     help="hypothesis id from the scenario (sim1/sim2: j1 j2 j3 j4); repeated, "
+                          "the process hosts each on its one session (--id j1 --id j2)")
     who.add_argument("--spare", action="store_true",
                      help="start without an id and become the worker whose id arrives on "
                           "stdin (one line: WID, or WID J=… C=…)")
@@ -41,9 +47,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def config(args: argparse.Namespace) -> WorkerConfig:
     """ValueError for an id outside the scenario's bank without --theta, a malformed θ or
-    one that does not name the model's parameters, a spare with --theta, or a spare with
-    --secure."""
+    one that does not name the model's parameters, a spare with --theta, a spare with
+    --secure, or several ids with --theta, --join-tick, --slot or --secure."""
     loop = runtime.loop_ref(args)
+    wids: list[str] = args.wid or []
+    wid = wids[0] if wids else None
     ids = loop.scenario.hypothesis_ids
     if args.spare and args.theta is not None:
         raise ValueError("--theta with --spare: a spare's θ comes with its id on stdin")
@@ -51,20 +59,23 @@ def config(args: argparse.Namespace) -> WorkerConfig:
         raise ValueError("--join-tick with --spare: a spare's join tick comes with its id on "
                          "stdin")
     theta = None if args.theta is None else parse_theta(args.theta)
-    if theta is not None:
-        own_hypothesis(loop.scenario, args.wid, theta)  # θ names the model's parameters
-    if not args.spare and theta is None and args.wid not in ids:
-        raise ValueError(f"--id {args.wid!r}: not a hypothesis of {loop.scenario.name} "
-                         f"(ids: {', '.join(ids)}); --theta J=…,C=… runs one outside its grid")
-    return WorkerConfig(loop=loop, wid=None if args.spare else args.wid, theta=theta,
-                        join_tick=args.join_tick, slot=args.slot, stats=args.stats)
+    if theta is not None and wid is not None:
+        own_hypothesis(loop.scenario, wid, theta)  # θ names the model's parameters
+    for w in wids if theta is None else wids[1:]:
+        if w not in ids:
+            raise ValueError(f"--id {w!r}: not a hypothesis of {loop.scenario.name} "
+                             f"(ids: {', '.join(ids)}); --theta J=…,C=… runs one outside its "
+                             f"grid")
+    return WorkerConfig(loop=loop, wid=None if args.spare else wid, theta=theta,
+                        join_tick=args.join_tick, slot=args.slot, stats=args.stats,
+                        more=tuple(wids[1:]))
 
 
 def argv(cfg: WorkerConfig) -> list[str]:
-    """``worker --id WID SCENARIO ...`` (``--spare`` for a spare): what :func:`config` reads
-    back as ``cfg``."""
+    """``worker --id WID [--id WID ...] SCENARIO ...`` (``--spare`` for a spare): what
+    :func:`config` reads back as ``cfg``."""
     runtime.check_no_option(cfg, "handoff_timeout", "a worker's command line")
-    who = ["--spare"] if cfg.wid is None else ["--id", cfg.wid]
+    who = ["--spare"] if cfg.wid is None else [a for w in cfg.wids for a in ("--id", w)]
     if cfg.theta is not None:
         who += ["--theta", theta_text(cfg.theta)]
     if cfg.join_tick is not None:
@@ -74,3 +85,35 @@ def argv(cfg: WorkerConfig) -> list[str]:
     if cfg.stats is not None:
         who += ["--stats", str(cfg.stats)]
     return ["worker", *who, *runtime.loop_argv(cfg.loop)]
+
+
+#: Up to this many hypotheses, a bank runs one process per hypothesis by default: its
+#: processes' per-tick cost fits the cores, and a fault costs one hypothesis.
+ONE_PER_PROCESS_UP_TO = 16
+#: Larger banks: about this many worker processes per core by default (docs/benchmarks.md,
+#: "10 Hz with 64 and 128 workers": a process costs about 1 ms of CPU a tick whatever it
+#: hosts, a hypothesis tens of µs more).
+PROCESSES_PER_CORE = 4
+
+
+def default_per_process(hypotheses: int, cores: int) -> int:
+    """Hypotheses per worker process when none is given: 1 for a bank of at most
+    :data:`ONE_PER_PROCESS_UP_TO`, else as many as keep the process count near
+    :data:`PROCESSES_PER_CORE` × ``cores``."""
+    if hypotheses <= ONE_PER_PROCESS_UP_TO:
+        return 1
+    return max(1, math.ceil(hypotheses / (PROCESSES_PER_CORE * max(1, cores))))
+
+
+def cores() -> int:
+    """The cores this process may run on (its CPU affinity)."""
+    return len(os.sched_getaffinity(0))
+
+
+def groups(wids: Sequence[str], per_process: int) -> list[tuple[str, ...]]:
+    """``wids`` in order, ``per_process`` to a worker process (the last may have fewer)."""
+    if isinstance(per_process, bool) or not isinstance(per_process, int) or per_process < 1:
+        raise ValueError(f"hypotheses per worker process = {per_process!r}: expected an int "
+                         f">= 1")
+    return [tuple(wids[i:i + per_process]) for i in range(0, len(wids), per_process)]
+

@@ -26,6 +26,7 @@ the applied controls.
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -103,7 +104,7 @@ class Hearing:
             self.unnamed_since.setdefault(fid, now)
             self.reports[fid] = self.reports.get(fid, 0) + 1
 
-    def control(self, fid: str, alive: tuple[str, ...], now: float) -> None:
+    def control(self, fid: str, alive: Collection[str], now: float) -> None:
         """A control of replica ``fid``, fusing the workers ``alive``. A replica silent for
         :data:`LOOP_WAIT_S` (stopped, or back from a stall with its links still coming back)
         starts its window afresh: only its controls without this worker count against it."""

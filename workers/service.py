@@ -1,11 +1,16 @@
-"""The worker service: one hypothesis filter as its own process (paper §III, Fig. 1).
+"""The worker service: hypothesis filters as OS processes (paper §III, Fig. 1), one
+hypothesis per process or several (``WorkerConfig.more``) on the process's one session.
 
-On each measurement it filters z(k) with the control the plant applied and publishes its
-report (ℓ_i, u_i, x̂_i, P_i) on ``pac/<vehicle>/worker/<wid>/report``; a liveliness token
-``pac/<vehicle>/alive/worker/<wid>`` says it is up (in a moving bank of the security profile
-its keys name its slot instead, ``s<index>`` for ``<wid>``: docs/protocol.md §6.9). After a
-XX
-queryable and resynchronizes; the fusion then lets it back in at the probability floor.
+On each measurement each hypothesis filters z(k) with the control the plant applied and
+publishes its report (ℓ_i, u_i, x̂_i, P_i) on ``pac/<vehicle>/worker/<wid>/report``; a
+liveliness token ``pac/<vehicle>/alive/worker/<wid>`` per hypothesis says it is up (in a moving
+bank of the security profile its keys name its slot instead, ``s<index>`` for ``<wid>``:
+docs/protocol.md §6.9). After a gap it queries the fusion replicas' fused state
+(``fusion/<fid>/state``) and resynchronizes; the fusion then lets it back in at the
+probability floor. A process of several hypotheses subscribes to the measurements, the
+replicas' controls and the probes once and decodes each once (:class:`WorkerGroup`); each
+hypothesis keeps its own keys, token, report bytes, hand-off and hearing, so what the loop
+sees of it is what one process per hypothesis shows (docs/architecture.md §7).
 
 It follows the plant's clock (``pac.wire.ticks``): a jump ahead counts only once the next
 measurement confirms it, and it hands off only from a state of one of the run's fusion
@@ -34,7 +39,7 @@ import math
 import re
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,20 +101,25 @@ def theta_text(theta: NamedTheta, sep: str = ",") -> str:
 
 
 def spare_line(wid: str, theta: NamedTheta | None = None, join_tick: int | None = None,
-               slot: int | None = None) -> str:
-    """What a spare is told on stdin: ``j1``, or ``m1 J=7680.0 C=150.0 k=122`` (any model's
-    θ by name) for a
-    hypothesis outside the scenario's grid (a moving bank's newcomer, joining at tick 122);
-    ``s=3`` at the end names the slot it holds where keys name slots (docs/protocol.md §6.9)."""
-    parts = [wid] + ([] if theta is None else [theta_text(theta, " ")])
+               slot: int | None = None, more: tuple[str, ...] = ()) -> str:
+    """What a spare is told on stdin: ``j1``; ``j1 j2 j3`` for a process of several
+    hypotheses (``WorkerConfig.more``); or ``m1 J=7680.0 C=150.0 k=122`` (any model's θ by
+    name) for a hypothesis outside the scenario's grid (a moving bank's newcomer, joining at
+    tick 122); ``s=3`` at the end names the slot it holds where keys name slots
+    (docs/protocol.md §6.9)."""
+    parts = [wid, *more] + ([] if theta is None else [theta_text(theta, " ")])
     parts += [] if join_tick is None else [f"k={join_tick}"]
     return " ".join(parts + ([] if slot is None else [f"s={slot}"]))
 
 
-def parse_spare_line(line: str) -> tuple[str, NamedTheta | None, int | None, int | None]:
-    """The id, θ, join tick and slot (each but the id if given) of a spare's stdin line;
-    ValueError if malformed."""
+def parse_spare_line(
+        line: str) -> tuple[str, NamedTheta | None, int | None, int | None, tuple[str, ...]]:
+    """The id, θ, join tick, slot (each but the id if given) and further ids of a spare's
+    stdin line (:func:`spare_line`); ValueError if malformed."""
     wid, *rest = line.split()
+    more: list[str] = []
+    while rest and "=" not in rest[0]:
+        more.append(rest.pop(0))
     join_tick = slot = None
     if rest and rest[-1].startswith("s="):
         text = rest.pop()[2:]
@@ -118,7 +128,13 @@ def parse_spare_line(line: str) -> tuple[str, NamedTheta | None, int | None, int
         slot = int(text)
     if rest and rest[-1].startswith("k="):
         join_tick = parse_join_tick(rest.pop()[2:])
-    return wid, (parse_theta(" ".join(rest)) if rest else None), join_tick, slot
+    return wid, (parse_theta(" ".join(rest)) if rest else None), join_tick, slot, tuple(more)
+
+
+def process_name(wids: Sequence[str]) -> str:
+    """The supervised name of the worker process hosting ``wids``: ``worker-<wid>``, or
+    ``worker-<first>..<last>`` for several (ids hold no ``.``: ``pac.core.checks``)."""
+    return f"worker-{wids[0]}" if len(wids) == 1 else f"worker-{wids[0]}..{wids[-1]}"
 
 
 def parse_join_tick(text: str) -> int:
@@ -171,6 +187,10 @@ class WorkerConfig:
     #: summary, docs/outputs.md "loop"); a spare, beside it as ``worker-<wid>.stats.json``
     #: for the id it takes
     stats: Path | None = None
+    #: the further hypotheses of the scenario's bank this process hosts after ``wid``, on its
+    #: one session (docs/architecture.md §7, "Several hypotheses per worker process"); each
+    #: keeps its own keys, token and reports
+    more: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.loop.slot_keys and self.wid is not None and self.slot is None:
@@ -190,6 +210,35 @@ class WorkerConfig:
                              "slot)")
         if self.wid is None and self.theta is not None:
             raise ValueError("a spare worker with a theta: its θ comes with its id on stdin")
+        if self.more:
+            self._check_more()
+
+    def _check_more(self) -> None:
+        wids = [self.wid, *self.more]
+        if self.wid is None:
+            raise ValueError(f"more = {list(self.more)!r} for a spare: a spare becomes one "
+                             f"hypothesis")
+        if len(set(wids)) != len(wids):
+            raise ValueError(f"ids {wids!r}: a hypothesis twice in one worker process")
+        for name, value in (("theta", self.theta), ("join_tick", self.join_tick),
+                            ("slot", self.slot)):
+            if value is not None:
+                raise ValueError(f"{name} = {value!r} with several ids {wids!r}: only a "
+                                 f"process of one hypothesis (a moving bank's newcomer) has one")
+        if self.loop.secure is not None:
+            raise ValueError(f"ids {wids!r} with --secure: a worker's identity is its "
+                             f"certificate, which names one hypothesis; run one process per id")
+
+    @property
+    def wids(self) -> tuple[str, ...]:
+        """The hypotheses this process hosts, ``wid`` first (none for a spare)."""
+        return () if self.wid is None else (self.wid, *self.more)
+
+    def hosted(self) -> tuple[WorkerConfig, ...]:
+        """One config per hypothesis this process hosts (each with ``more`` empty)."""
+        if not self.more:
+            return (self,)
+        return tuple(dataclasses.replace(self, wid=w, more=()) for w in self.wids)
 
     @property
     def key_id(self) -> str | None:
@@ -208,35 +257,27 @@ class WorkerStats:
     reports: int = 0
     handoffs: int = 0
     skipped: int = 0
-    reopens: int = 0
 
 
 class Worker:
-    """The service around a :class:`HypothesisFilter`, on any :class:`Bus`."""
+    """One hypothesis of a worker process: its :class:`HypothesisFilter`, keys, report
+    publisher and hearing, on the process's bus, tick clock and refusal counter
+    (:class:`WorkerGroup`, which feeds it)."""
 
-    def __init__(self, cfg: WorkerConfig, bus: Bus,
-                 sequences: list[bank.HypothesisSequences] | None = None) -> None:
+    def __init__(self, cfg: WorkerConfig, bus: Bus, clock: TickClock,
+                 rejects: wire.RejectCounter, bounds: wire.Bounds,
+                 offline: bank.HypothesisSequences | None = None) -> None:
         sc = cfg.loop.scenario
         if cfg.wid is None:
             raise ValueError("a worker needs an id")
         self.wid = cfg.wid
         h = own_hypothesis(sc, cfg.wid, cfg.theta)
-        self.cfg, self.bus = cfg, bus
-        if cfg.theta is None:
-            i = sc.hypothesis_ids.index(cfg.wid)
-            seq = (bank.hypothesis_sequences(sc, only=i)[0] if sequences is None  # its own
-                   else sequences[i])
-        else:
-            seq = own_sequences(sc, h)
-        self.filter = HypothesisFilter(sc, h, seq)
-        self.bounds = wire.Bounds.for_scenario(sc)
-        self.clock = TickClock()
-        if cfg.join_tick is not None:
-            self.clock.start_before(cfg.join_tick)
-        self.rejects = wire.RejectCounter()
-        #: the plant's measurements refused (also in ``rejects``): the summary's
-        #: ``refused_measurements`` (docs/outputs.md)
-        self.refused_measurements = wire.RejectCounter(also=self.rejects)
+        self.cfg, self.bus, self.clock, self.rejects, self.bounds = (
+            cfg, bus, clock, rejects, bounds)
+        if offline is None:  # its own only (a 64-bank's every row would cost 64 times more)
+            offline = (own_sequences(sc, h) if cfg.theta is not None
+                       else bank.hypothesis_sequences(sc, only=sc.hypothesis_ids.index(h.id))[0])
+        self.filter = HypothesisFilter(sc, h, offline)
         self.stats = WorkerStats()
         key_id = cfg.key_id
         assert key_id is not None
@@ -251,27 +292,22 @@ class Worker:
     def attach(self, bus: Bus) -> None:
         """Go on over a re-opened session ``bus``: the filter hands off afresh, since a replica
         that did not hear it has no chain of its reports to check the next one against
-        (docs/protocol.md §8.1), and the tick clock lapses (``TickClock.lapse``): the loop ran
-        on while no session was open, often by more than the ``MAX_GAP`` ticks the clock keeps
-        controls for as evidence, so it takes the first two measurements in a row without
-        that evidence (docs/protocol.md §7, "An unheard worker")."""
+        (docs/protocol.md §8.1)."""
         self.bus = bus
         self.report_pub = bus.declare_publisher(self.report_key)
         self.filter.k = None
-        self.clock.lapse()
         self.hearing.reopened()
-        self.stats.reopens += 1
+
+    def needs_handoff(self, m: wire.Measurement) -> bool:
+        """Whether filtering ``m`` takes a hand-off first (not a stale or duplicate tick)."""
+        return not (self.filter.k is not None and m.k <= self.filter.k) \
+            and not self.filter.can_step(m.k)
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
-        """Filter one measurement (resynchronizing first if needed) and publish the report."""
-        if self.filter.k is not None and m.k <= self.filter.k:
-            self.stats.skipped += 1  # stale or duplicate
-            return None
-
-        if not self.filter.can_step(m.k):
-            self.resync(m.k)
-        if not self.filter.can_step(m.k):
-            self.stats.skipped += 1
+        """Filter one measurement, if the filter holds the tick before (after any hand-off),
+        and publish the report."""
+        if not self.filter.can_step(m.k) or (self.filter.k is not None and m.k <= self.filter.k):
+            self.stats.skipped += 1  # stale, duplicate, or no state to go on from
             return None
         out = self.filter.step(m.k, m.outputs, m.u_applied, m.psi_cmd)
         try:
@@ -297,21 +333,65 @@ class Worker:
         last, self.last_applied = self.last_applied, (m.k, m.u_applied)
         return last is not None and last[0] == m.k - 1 and last[1] != m.u_applied
 
-    def on_probe(self, payload: bytes) -> None:
-        """Answer the plant's readiness probe on this worker's ready key."""
-        probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
-        if probe is not None:
-            # the probe names workers by key id (a slot, where keys carry slots)
-            self.hearing.probed(tuple(self.wid for u in probe.unheard if u == self.key_id),
-                                time.monotonic())
-            self.bus.publish(self.ready_key, wire.Ready(
-                run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_WORKER,
-                id=self.key_id, heard=(), wid=None if self.cfg.slot is None else self.wid).encode())
+    def answer(self, probe: wire.Probe) -> None:
+        """Answer the plant's readiness probe on this hypothesis's ready key."""
+        # the probe names workers by key id (a slot, where keys carry slots)
+        self.hearing.probed(tuple(self.wid for u in probe.unheard if u == self.key_id),
+                            time.monotonic())
+        self.bus.publish(self.ready_key, wire.Ready(
+            run=self.cfg.loop.run_id, epoch=probe.epoch, n=probe.n, role=wire.ROLE_WORKER,
+            id=self.key_id, heard=(), wid=None if self.cfg.slot is None else self.wid).encode())
+
+
+class WorkerGroup:
+    """The service of one worker process: the hypotheses it hosts (one :class:`Worker`
+    each; one but where ``cfg.more`` names more, docs/architecture.md §7) on one
+    :class:`Bus`, one tick clock and one refusal counter. Each measurement, control and
+    probe is decoded once for them all; each hypothesis then filters, reports, answers and
+    is heard on its own keys, as a process of its own would."""
+
+    def __init__(self, cfg: WorkerConfig, bus: Bus,
+                 sequences: list[bank.HypothesisSequences] | None = None) -> None:
+        sc = cfg.loop.scenario
+        self.cfg, self.bus = cfg, bus
+        self.bounds = wire.Bounds.for_scenario(sc)
+        self.clock = TickClock()
+        if cfg.join_tick is not None:
+            self.clock.start_before(cfg.join_tick)
+        self.rejects = wire.RejectCounter()
+        #: the plant's measurements refused (also in ``rejects``): the summary's
+        #: ``refused_measurements`` (docs/outputs.md)
+        self.refused_measurements = wire.RejectCounter(also=self.rejects)
+        hosted = cfg.hosted()
+        ids = sc.hypothesis_ids
+        offline: list[bank.HypothesisSequences | None] = [None] * len(hosted)
+        if sequences is not None:  # a spare's: the whole bank's
+            offline = [sequences[ids.index(c.wid)] if c.theta is None and c.wid is not None
+                       else None for c in hosted]
+        elif len(hosted) > 1:  # the hosted hypotheses' rows in one batch
+            hyps = tuple(own_hypothesis(sc, w, None) for w in cfg.wids)
+            offline = list(bank.hypothesis_sequences(dataclasses.replace(sc, hypotheses=hyps)))
+        self.workers = [Worker(c, bus, self.clock, self.rejects, self.bounds, seq)
+                        for c, seq in zip(hosted, offline, strict=True)]
+        self.name = "+".join(cfg.wids)  # in the log lines
+        self.reopens = 0
+
+    def attach(self, bus: Bus) -> None:
+        """Go on over a re-opened session ``bus``: every hypothesis hands off afresh
+        (:meth:`Worker.attach`), and the tick clock lapses (``TickClock.lapse``): the loop ran
+        on while no session was open, often by more than the ``MAX_GAP`` ticks the clock keeps
+        controls for as evidence, so it takes the first two measurements in a row without
+        that evidence (docs/protocol.md §7, "An unheard worker")."""
+        self.bus = bus
+        for w in self.workers:
+            w.attach(bus)
+        self.clock.lapse()
+        self.reopens += 1
 
     def accept(self, payloads: list[bytes]) -> list[wire.Measurement]:
         """The measurements of a batch the plant's clock moves to, in order of arrival. A new
-        epoch (the plant started again: a fresh vehicle) drops the filter's state, which
-        belongs to the previous one."""
+        epoch (the plant started again: a fresh vehicle) drops the filters' states, which
+        belong to the previous one."""
         out: list[wire.Measurement] = []
         for payload in payloads:
             m = wire.try_decode(wire.decode_measurement, payload, self.refused_measurements,
@@ -321,7 +401,8 @@ class Worker:
             held = self.clock.epoch
             if self.clock.observe(m.k, m.epoch, time.monotonic(), m.u_applied):
                 if held is not None and m.epoch != held:
-                    self.filter.k = None
+                    for w in self.workers:
+                        w.filter.k = None
                     out.clear()
                 out.append(m)
             elif self.clock.refusal is not None:
@@ -330,9 +411,29 @@ class Worker:
                     f"{self.clock.epoch}, tick {self.clock.k}", reason=self.clock.refusal))
         return out
 
+    def on_measurements(self, valid: list[wire.Measurement]) -> list[wire.WorkerReport]:
+        """Each hypothesis filters the newest of ``valid`` it can step to (the newest of all
+        when none: it hands off there), hands off first where it must (one query for the
+        hypotheses that need the same tick), and reports; the reports published."""
+        if not valid:
+            return []
+        newest = max(valid, key=lambda m: m.k)
+        chosen: list[tuple[Worker, wire.Measurement]] = []
+        for w in self.workers:
+            steppable = [m for m in valid if w.filter.can_step(m.k)]
+            chosen.append((w, max(steppable, key=lambda m: m.k) if steppable else newest))
+        for k in sorted({m.k for w, m in chosen if w.needs_handoff(m)}):
+            self.resync(k, [w for w, m in chosen if m.k == k and w.needs_handoff(m)])
+        return [r for w, m in chosen if (r := w.on_measurement(m)) is not None]
+
+    def on_measurement(self, m: wire.Measurement) -> list[wire.WorkerReport]:
+        """:meth:`on_measurements` of one measurement."""
+        return self.on_measurements([m])
+
     def on_controls(self, samples: list[BusSample]) -> None:
         """The replicas' controls: the evidence of the plant's clock
-        (``TickClock.heard_control``: a measurement that applied one is credible)."""
+        (``TickClock.heard_control``: a measurement that applied one is credible), and of who
+        hears each hypothesis (``Worker.hearing``)."""
         u_max = self.cfg.loop.scenario.u_max
         for sample in samples:
             c = wire.try_decode_replica(wire.decode_fusion_control, sample.key, sample.payload,
@@ -341,20 +442,30 @@ class Worker:
                                         epoch=self.clock.epoch)
             if c is not None:
                 self.clock.heard_control(c.k, float(model.saturate(c.u, u_max)))
-                self.hearing.control(c.fid, c.alive, time.monotonic())
+                now, alive = time.monotonic(), frozenset(c.alive)
+                for w in self.workers:
+                    w.hearing.control(c.fid, alive, now)
 
-    def resync(self, k: int) -> None:
-        """Hand-off: adopt the fused estimate x̂(j|j) of one of the run's fusion replicas.
+    def on_probe(self, payload: bytes) -> None:
+        """Answer the plant's readiness probe on each hypothesis's ready key."""
+        probe = wire.try_decode(wire.decode_probe, payload, self.rejects, run=self.cfg.loop.run_id)
+        if probe is not None:
+            for w in self.workers:
+                w.answer(probe)
 
-        With j = k − 1 the filter can filter tick k at once; with j = k it continues from
+    def resync(self, k: int, workers: list[Worker]) -> None:
+        """Hand-off: ``workers`` adopt the fused estimate x̂(j|j) of one of the run's fusion
+        replicas (one query for them all).
+
+        With j = k − 1 a filter can filter tick k at once; with j = k it continues from
         tick k + 1. Anything older is no use and anything newer is ahead of the plant's clock
         (the next tick will ask again). A fresh filter starts from the prior only at tick 0: a
         tick number alone never moves it."""
         # a newcomer at its join tick asks again (a fresh session may not know the
         # replicas' queryables yet): fusion awaits this first report
-        attempts = 3 if k == self.cfg.join_tick and self.filter.k is None else 1
+        fresh = k == self.cfg.join_tick and any(w.filter.k is None for w in workers)
         states: list[wire.FusionState] = []
-        for _ in range(attempts):
+        for _ in range(3 if fresh else 1):
             replies = self.bus.get(wire.fusion_states_expr(self.cfg.loop.vehicle),
                                    timeout=self.cfg.handoff_timeout)
             states = [s for s in (wire.try_decode_replica(
@@ -367,34 +478,50 @@ class Worker:
         if not states:
             return
         st = max(states, key=lambda s: s.k)
-        self.filter.hand_off(st.k, st.x)
-        self.stats.handoffs += 1
-        log.info("%s: hand-off from fusion %s at tick %d", self.wid, st.fid, st.k)
+        for w in workers:
+            w.filter.hand_off(st.k, st.x)
+            w.stats.handoffs += 1
+        log.info("%s: hand-off from fusion %s at tick %d", "+".join(w.wid for w in workers),
+                 st.fid, st.k)
+
+    def unheard(self, now: float) -> str | None:
+        """Why a hypothesis of this process is unheard (``Worker.hearing``), or None."""
+        for w in self.workers:
+            why = w.hearing.unheard(now)
+            if why is not None:
+                return f"{w.wid}: {why}" if self.cfg.more else why
+        return None
+
+    def totals(self) -> WorkerStats:
+        """The hypotheses' statistics, summed."""
+        return WorkerStats(*(sum(getattr(w.stats, f.name) for w in self.workers)
+                             for f in dataclasses.fields(WorkerStats)))
+
 
 def main(cfg: WorkerConfig, stop: threading.Event,
          bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
     """Run until ``stop`` is set. Returns the exit code."""
     with bus_factory(cfg.session()) as bus, \
             bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
-        worker = Worker(cfg, bus)
-        code = serve(worker, measurements, stop)
-    return reopening(worker, stop, bus_factory) if code == REOPEN else code
+        group = WorkerGroup(cfg, bus)
+        code = serve(group, measurements, stop)
+    return reopening(group, stop, bus_factory) if code == REOPEN else code
 
 
-def reopening(worker: Worker, stop: threading.Event,
+def reopening(group: WorkerGroup, stop: threading.Event,
               bus_factory: Callable[[BusConfig], Bus]) -> int:
-    """Serve on a fresh session each time the replicas do not hear the worker."""
+    """Serve on a fresh session each time the replicas do not hear a hypothesis of it."""
     code = REOPEN
     while code == REOPEN and not stop.is_set():
         t0 = time.monotonic()
-        with bus_factory(worker.cfg.session()) as bus, \
-                bus.subscribe_queue(wire.measurement_key(worker.cfg.loop.vehicle)) as measurements:
-            worker.attach(bus)
-            missing = wait_for_replicas(bus, worker.cfg.loop, stop, REPLICAS_WAIT_S)
-            log.info("worker %s: session re-opened in %.3f s (re-open %d)%s", worker.wid,
-                     time.monotonic() - t0, worker.stats.reopens,
+        with bus_factory(group.cfg.session()) as bus, \
+                bus.subscribe_queue(wire.measurement_key(group.cfg.loop.vehicle)) as measurements:
+            group.attach(bus)
+            missing = wait_for_replicas(bus, group.cfg.loop, stop, REPLICAS_WAIT_S)
+            log.info("worker %s: session re-opened in %.3f s (re-open %d)%s", group.name,
+                     time.monotonic() - t0, group.reopens,
                      f"; no token of fusion {', '.join(sorted(missing))} yet" if missing else "")
-            code = serve(worker, measurements, stop)
+            code = serve(group, measurements, stop)
     return 0 if code == REOPEN else code
 
 
@@ -444,12 +571,13 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
 
     def become(line: str) -> WorkerConfig | None:
         try:
-            new_id, theta, join_tick, slot = parse_spare_line(line)
-            own_hypothesis(cfg.loop.scenario, new_id, theta)
+            new_id, theta, join_tick, slot, more = parse_spare_line(line)
+            for w in (new_id, *more):
+                own_hypothesis(cfg.loop.scenario, w, theta if w == new_id else None)
             stats = None if cfg.stats is None else cfg.stats.with_name(
-                f"worker-{new_id}.stats.json")  # the process it becomes: worker-<wid>
+                f"{process_name((new_id, *more))}.stats.json")  # the process it becomes
             return dataclasses.replace(cfg, wid=new_id, theta=theta, join_tick=join_tick,
-                                       slot=slot, stats=stats)
+                                       slot=slot, stats=stats, more=more)
         except ValueError as exc:
             log.error("spare told to become %r: %s (ids: %s)", line, exc, ", ".join(ids))
             return None
@@ -473,8 +601,8 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
         log.info("spare worker takes over as %s", line)
         with bus_factory(own.session()) as bus, \
                 bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
-            worker = Worker(own, bus, sequences)
-            code = serve(worker, measurements, stop)
+            group = WorkerGroup(own, bus, sequences)
+            code = serve(group, measurements, stop)
     else:
         with bus_factory(cfg.session()) as bus, \
                 bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle),
@@ -484,15 +612,16 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
             if own is None:
                 return 0 if line is None else 2
             log.info("spare worker takes over as %s", line)
-            worker = Worker(own, bus, sequences)
-            code = serve(worker, measurements, stop)
-    return reopening(worker, stop, bus_factory) if code == REOPEN else code
+            group = WorkerGroup(own, bus, sequences)
+            code = serve(group, measurements, stop)
+    return reopening(group, stop, bus_factory) if code == REOPEN else code
 
 
-def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
-    """The worker's loop on its open bus, until ``stop`` is set (declares the token first);
-    :data:`REOPEN` when the replicas do not hear it (``Worker.hearing``)."""
-    cfg, bus = worker.cfg, worker.bus
+def serve(group: WorkerGroup, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
+    """The worker process's loop on its open bus, until ``stop`` is set (declares each
+    hypothesis's token first); :data:`REOPEN` when the replicas do not hear one of its
+    hypotheses (``Worker.hearing``): the session is the process's, so all re-open."""
+    cfg, bus = group.cfg, group.bus
     steps = cfg.loop.scenario.steps
     plant_up = threading.Event()  # the callbacks only flip these (they never block)
     plant_seen = threading.Event()  # the plant's token was up at some time in this session
@@ -513,44 +642,43 @@ def serve(worker: Worker, measurements: EventQueue[BusSample], stop: threading.E
     with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
             bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
                                 maxsize=256) as controls:
-        bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, worker.key_id))
-        log.info("worker %s (%s) up, run %s", worker.wid,
-                 ", ".join(f"{p}={v:g}" for p, v in worker.filter.theta.items()),
-                 cfg.loop.run_id)
+        for w in group.workers:
+            bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, w.key_id))
+            log.info("worker %s (%s) up, run %s", w.wid,
+                     ", ".join(f"{p}={v:g}" for p, v in w.filter.theta.items()),
+                     cfg.loop.run_id)
         while not stop.is_set():
-            if run_ended(plant_up.is_set(), worker.clock.k, steps):
-                log.info("worker %s: the plant ended the run at tick %d", worker.wid, steps - 1)
+            if run_ended(plant_up.is_set(), group.clock.k, steps):
+                log.info("worker %s: the plant ended the run at tick %d", group.name, steps - 1)
                 break
-            if run_gone(worker.stats.reopens > 0, plant_seen.is_set(),
-                        time.monotonic() - opened_at):
+            if run_gone(group.reopens > 0, plant_seen.is_set(), time.monotonic() - opened_at):
                 log.info("worker %s: no plant since its session re-opened %.0f s ago: the run "
-                         "is over", worker.wid, time.monotonic() - opened_at)
+                         "is over", group.name, time.monotonic() - opened_at)
                 break
             if plant_back.is_set():
                 log.info("worker %s: its link to the plant is back after it was lost; "
                          "re-opening its zenoh session so that every link is back at once",
-                         worker.wid)
+                         group.name)
                 return REOPEN
-            worker.hearing.turn(time.monotonic())
-            worker.on_controls(controls.drain())  # every witness in before judging
-            why = worker.hearing.unheard(time.monotonic())
+            now = time.monotonic()
+            for w in group.workers:
+                w.hearing.turn(now)
+            group.on_controls(controls.drain())  # every witness in before judging
+            why = group.unheard(time.monotonic())
             if why is not None:
                 log.warning("worker %s is unheard: %s; re-opening its zenoh session",
-                            worker.wid, why)
+                            group.name, why)
                 return REOPEN
             for probe in probes.drain():
-                worker.on_probe(probe.payload)
+                group.on_probe(probe.payload)
             first = measurements.get(timeout=0.1)
-            worker.on_controls(controls.drain())
+            group.on_controls(controls.drain())
             if first is None:
                 continue
             # After a stall only the newest measurement matters; the gap is handed off.
-            valid = worker.accept([s.payload for s in (first, *measurements.drain())])
-            steppable = [m for m in valid if worker.filter.can_step(m.k)]
-            if steppable or valid:
-                worker.on_measurement(max(steppable or valid, key=lambda m: m.k))
+            group.on_measurements(group.accept([s.payload for s in (first, *measurements.drain())]))
+    totals = group.totals()
     log.info("worker %s stopping: %d reports, %d hand-offs, %d session re-opens, %d rejected",
-             worker.wid, worker.stats.reports, worker.stats.handoffs, worker.stats.reopens,
-             worker.rejects.total)
-    write_stats(cfg.stats, worker.rejects, worker.refused_measurements)
+             group.name, totals.reports, totals.handoffs, group.reopens, group.rejects.total)
+    write_stats(cfg.stats, group.rejects, group.refused_measurements)
     return 0

@@ -1,12 +1,14 @@
-"""Run the whole loop as separate OS processes on this machine: a plant, one worker per
-hypothesis and the fusion replicas, over Zenoh on loopback (explicit links, linear in the bank;
+"""Run the whole loop as separate OS processes on this machine: a plant, the workers (one
+process per hypothesis, or K with --hypotheses-per-worker K: a large bank's default) and the
+fusion replicas, over Zenoh on loopback (explicit links, linear in the bank;
 the hub on --endpoint a router), supervised (a killed worker is restarted). Writes
 DIR/summary.json and DIR/runs.npz (docs/architecture.md §6, engine "distributed", with the
 alive mask and loop statistics) and the processes' logs in DIR/logs.
 
 In --lockstep mode with no fault it reproduces `pac simulate --mc 1` with the same seed.
 Faults are real signals to real pids: --fault TARGET:ACTION@SECONDS with TARGET a process
-name (plant, worker-j1, fusion-a, router with a router) and ACTION kill | kill-for-good | stop |
+name (plant, worker-j1 or worker-j1c1..j1c8 for a process of several, fusion-a, router with
+a router) and ACTION kill | kill-for-good | stop |
 cont | term. A bad fault, or a real-time deadline at or above the tick period dt / speed, is
 refused before any process starts (exit code 2).
 
@@ -15,6 +17,7 @@ examples:
   pac run sim2 --speed 5 --fault worker-j4:kill@45 --out out/run2 --figures
   pac monitor --connect tcp/127.0.0.1:7447      # watch it from another terminal
   pac run sim1 --lockstep --external j2          # j2 is yours: docs/worker.md
+  pac run big.toml --hypotheses-per-worker 8     # a 64-bank in 8 worker processes
   pac certs --out certs && pac run sim1 --lockstep --secure certs --endpoint tls/127.0.0.1:7447
 """
 
@@ -33,6 +36,7 @@ from pac.fusion import service as fusion_service
 from pac.plant import service as plant_service
 from pac.plant.service import REALTIME_DEADLINE_TICKS
 from pac.runtime import positive_float, positive_int
+from pac.workers import command as worker_command
 
 
 def fault(text: str) -> Fault:
@@ -78,6 +82,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
     p.add_argument("--out", metavar="DIR", help="output directory (default out/run-<scenario>)")
     add_run_arguments(p, default_speed=runtime.DEFAULT_SPEED)
+    p.add_argument("--hypotheses-per-worker", type=positive_int, default=None, metavar="K",
+                   help="hypotheses each worker process hosts on its one session (default: 1 "
+                        f"for a bank of at most {worker_command.ONE_PER_PROCESS_UP_TO}, else "
+                        f"about {worker_command.PROCESSES_PER_CORE} processes per core; 1 with "
+                        "--secure or a moving bank); a killed process takes its K out of the "
+                        "posterior until it is back")
     p.add_argument("--external", action="append", default=[], metavar="WID",
                    help="leave hypothesis WID to an outside worker (repeatable): the run "
                         "starts everything else, prints the run id, endpoint and keys, and "
@@ -95,6 +105,7 @@ def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
         fusion_deadline=args.fusion_deadline, plant_deadline=args.plant_deadline,
         faults=tuple(args.fault), secure=args.secure, spares=args.spares,
         external=tuple(getattr(args, "external", ())),
+        hypotheses_per_worker=getattr(args, "hypotheses_per_worker", None),
     )
 
 

@@ -1,7 +1,9 @@
-"""Run one hypothesis-filter worker: the Kalman filter and LQ controller of hypothesis WID.
+"""Run a hypothesis-filter worker: the Kalman filter and LQ controller of hypothesis WID.
 
 It reports its log-likelihood, control, estimate and covariance each tick on
 pac/<vehicle>/worker/<WID>/report and holds the liveliness token pac/<vehicle>/alive/worker/<WID>.
+With --id repeated, one process hosts each hypothesis named, on its one zenoh session, each
+with its own keys, token and reports (a large bank on few cores: docs/architecture.md §7).
 
 With --spare instead of --id it starts as a spare: imports done, the offline sequences of
 every hypothesis computed, its session open on the mesh, it waits for one line on stdin — a
@@ -13,6 +15,7 @@ names its slot (`m1 J=… C=… k=K s=3`).
 
 examples:
   pac worker --id j1 sim2 --run r1 --connect tcp/127.0.0.1:7447
+  pac worker --id j1 --id j2 sim2 --run r1 --connect tcp/127.0.0.1:7447
   echo j1 | pac worker --spare sim2 --run r1 --connect tcp/127.0.0.1:7447
 """
 
@@ -33,7 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    runtime.setup_logging(args.log_level, "worker-spare" if args.spare else f"worker-{args.wid}")
+    runtime.setup_logging(args.log_level,
+                          "worker-spare" if args.spare else f"worker-{'+'.join(args.wid)}")
     cfg = command.config(args)
     if cfg.wid is None:
         return spare_main(cfg, runtime.stop_on_signals(), read_wid, tell_ready)

@@ -733,7 +733,7 @@ class Loop:
         from pac.fusion.service import Fusion, FusionConfig
         from pac.plant.service import Plant, PlantConfig
         from pac.runtime import LoopRef
-        from pac.workers.service import Worker, WorkerConfig
+        from pac.workers.service import WorkerConfig, WorkerGroup
 
         self.sc = scenario.load("sim1", 5.0)
         net = MemoryNetwork()
@@ -743,7 +743,7 @@ class Loop:
         self.fusion = Fusion(FusionConfig(loop, fid="a", deadline=0.1, speed=1.0), net.bus())
         self.plant = Plant(PlantConfig(loop), net.bus())
         self.plant.epoch = 1  # the epoch of the payloads built here
-        self.worker = Worker(WorkerConfig(loop, "j1"), net.bus())
+        self.worker = WorkerGroup(WorkerConfig(loop, "j1"), net.bus())
         self.bounds = wire.Bounds.for_scenario(self.sc)
         self.k = 0
         self.counted: collections.Counter[str] = collections.Counter()

@@ -320,8 +320,8 @@ def test_a_reopened_session_takes_the_loop_s_ticks_it_missed_without_evidence() 
         return messages.measurement(k, 0.1 * k, run=RUN, epoch=EPOCH, z=0.0, psi_cmd=0.0)
 
     with net.bus() as first, net.bus() as second:
-        stale = worker_service.Worker(WorkerConfig(LoopRef(SC, RUN), "j1"), first)
-        reopened = worker_service.Worker(WorkerConfig(LoopRef(SC, RUN), "j1"), first)
+        stale = worker_service.WorkerGroup(WorkerConfig(LoopRef(SC, RUN), "j1"), first)
+        reopened = worker_service.WorkerGroup(WorkerConfig(LoopRef(SC, RUN), "j1"), first)
         for w in (stale, reopened):
             assert [m.k for m in w.accept([measurement(k) for k in range(10)])] == list(range(10))
         reopened.attach(second)

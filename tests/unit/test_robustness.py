@@ -40,7 +40,7 @@ from pac.wire.ticks import (
     TickClock,
 )
 from pac.workers.hypothesis import HypothesisFilter
-from pac.workers.service import Worker, WorkerConfig
+from pac.workers.service import WorkerConfig, WorkerGroup
 
 RUN = "r1"
 V = wire.DEFAULT_VEHICLE
@@ -624,7 +624,8 @@ def test_the_start_gate_counts_answers_of_the_run_ids_only(sc: Scenario) -> None
 def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) -> None:
     net = MemoryNetwork()
     peer = net.bus()
-    worker = Worker(WorkerConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), "j2"), net.bus())
+    group = WorkerGroup(WorkerConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), "j2"), net.bus())
+    [worker] = group.workers
     P = ((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0))
 
     def state(k: int, fid: str) -> bytes:
@@ -633,16 +634,16 @@ def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) ->
 
     peer.declare_queryable(wire.fusion_state_key(V, "zz"), lambda s: state(99, "zz"))
     peer.declare_queryable(wire.fusion_state_key(V, "b"), lambda s: state(10_099, "b"))
-    [m] = worker.accept([measurement(100), measurement(101)])  # a fresh worker confirms
+    [m] = group.accept([measurement(100), measurement(101)])  # a fresh worker confirms
     assert m.k == 101
-    assert worker.on_measurement(m) is None and worker.filter.k is None  # no usable state
-    assert worker.rejects.count(wire.RejectReason.ADMISSION) == 1  # zz
+    assert group.on_measurement(m) == [] and worker.filter.k is None  # no usable state
+    assert group.rejects.count(wire.RejectReason.ADMISSION) == 1  # zz
     peer.declare_queryable(wire.fusion_state_key(V, "a"), lambda s: state(100, "a"))
-    rep = worker.on_measurement(wire.decode_measurement(measurement(101)))
-    assert rep is not None and rep.k == 101 and worker.stats.handoffs == 1
-    assert worker.accept([measurement(101 + 999_999)]) == []  # isolated: ignored, counted
+    [rep] = group.on_measurement(wire.decode_measurement(measurement(101)))
+    assert rep.k == 101 and worker.stats.handoffs == 1
+    assert group.accept([measurement(101 + 999_999)]) == []  # isolated: ignored, counted
     # the first (a fresh worker: unconfirmed) and the far one
-    assert worker.rejects.count(wire.RejectReason.TICK) == 2 and worker.clock.k == 101
+    assert group.rejects.count(wire.RejectReason.TICK) == 2 and worker.clock.k == 101
 
 
 def test_the_services_count_refused_measurements_by_reason_for_the_summary(
@@ -653,7 +654,7 @@ def test_the_services_count_refused_measurements_by_reason_for_the_summary(
     ``services_rejected``, ``refused_measurements``)."""
     net = MemoryNetwork()
     loop = LoopRef(sc, RUN, fusion_ids=("a", "b"))
-    worker = Worker(WorkerConfig(loop, "j1"), net.bus())
+    worker = WorkerGroup(WorkerConfig(loop, "j1"), net.bus())
     fusion = Fusion(FusionConfig(loop, fid="a"), net.bus())
     bad = [wire.Measurement(run="other", epoch=1, k=0, t=0.0, z=0.0, u_applied=0.0,
                             psi_cmd=0.0).encode(),
@@ -683,9 +684,9 @@ def test_a_worker_whose_report_would_be_out_of_range_drops_it_and_hands_off(
     net = MemoryNetwork()
     published: list[bytes] = []
     net.bus().subscribe(wire.worker_reports_expr(), lambda k, p: published.append(p))
-    worker = Worker(WorkerConfig(LoopRef(sc, RUN), "j1"), net.bus())
-    m0, m1 = worker.accept([measurement(0), wire.Measurement(
+    group = WorkerGroup(WorkerConfig(LoopRef(sc, RUN), "j1"), net.bus())
+    m0, m1 = group.accept([measurement(0), wire.Measurement(
         run=RUN, epoch=1, k=1, t=0.1, z=0.0, u_applied=1e6, psi_cmd=0.0).encode()])
-    assert worker.on_measurement(m0) is not None
-    assert worker.on_measurement(m1) is None and worker.filter.k is None
-    assert worker.rejects.count(wire.RejectReason.OUTPUT) == 1 and len(published) == 1
+    assert len(group.on_measurement(m0)) == 1
+    assert group.on_measurement(m1) == [] and group.workers[0].filter.k is None
+    assert group.rejects.count(wire.RejectReason.OUTPUT) == 1 and len(published) == 1

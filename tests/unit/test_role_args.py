@@ -25,7 +25,7 @@ from pac.bus import BusConfig
 from pac.cli.main import build_parser
 from pac.core import checks, scenario
 from pac.deploy import manifest
-from pac.deploy.run import RunConfig, process_specs, service_stats_path
+from pac.deploy.run import Fault, RunConfig, process_specs, service_stats_path
 from pac.fusion import command as fusion_command
 from pac.fusion import service as fusion_service
 from pac.fusion.service import FusionConfig
@@ -130,12 +130,28 @@ def test_worker_of_any_theta_round_trips(data: st.DataObject, J: float, C: float
     argv = worker_command.argv(cfg)
     assert read_back(argv) == cfg, argv
     assert parse_spare_line(spare_line(wid, theta, join_tick)) == (wid, theta, join_tick,
-                                                                    None)
-    assert parse_spare_line(spare_line(wid)) == (wid, None, None, None)
+                                                                    None, ())
+    assert parse_spare_line(spare_line(wid)) == (wid, None, None, None, ())
     slot = data.draw(st.integers(0, 255))  # where keys name slots (docs/protocol.md §6.9)
     assert parse_spare_line(spare_line(wid, theta, join_tick, slot)) == (wid, theta,
-                                                                          join_tick, slot)
-    assert parse_spare_line(spare_line(wid, slot=slot)) == (wid, None, None, slot)
+                                                                          join_tick, slot, ())
+    assert parse_spare_line(spare_line(wid, slot=slot)) == (wid, None, None, slot, ())
+
+
+@rt()
+@given(data=st.data())
+def test_a_worker_of_several_hypotheses_round_trips(data: st.DataObject) -> None:
+    """``--id j1 --id j3 ...``: one process hosting several hypotheses of the bank, in the
+    order given; a spare's stdin line names them the same way."""
+    loop = data.draw(loops(secure=False))
+    wids = data.draw(st.lists(st.sampled_from(loop.scenario.hypothesis_ids), min_size=2,
+                              unique=True))
+    cfg = WorkerConfig(loop=loop, wid=wids[0], more=tuple(wids[1:]))
+    argv = worker_command.argv(cfg)
+    assert read_back(argv) == cfg and cfg.wids == tuple(wids), argv
+    assert argv.count("--id") == len(wids)
+    assert parse_spare_line(spare_line(wids[0], more=tuple(wids[1:]))) == (
+        wids[0], None, None, None, tuple(wids[1:]))
 
 
 @pytest.mark.parametrize("bad", ["J=1", "J=0,C=1", "J=1,C=inf", "J=1,J=2", "J=a,C=1", "",
@@ -203,6 +219,24 @@ def test_what_a_command_line_cannot_carry_is_refused() -> None:
 def test_the_worker_command_refuses_an_id_outside_the_bank() -> None:
     with pytest.raises(ValueError, match=r"--id 'j9': not a hypothesis of sim1 \(ids: j1, "):
         read_back(["worker", "--id", "j9", "sim1", "--run", "r1"])
+    with pytest.raises(ValueError, match=r"--id 'j9': not a hypothesis of sim1 \(ids: j1, "):
+        read_back(["worker", "--id", "j1", "--id", "j9", "sim1", "--run", "r1"])
+
+
+def test_several_hypotheses_in_one_process_refuse_what_names_one() -> None:
+    """A process of several hypotheses has no θ, join tick or slot of its own (a moving bank's
+    newcomer is one), no id twice, and no certificate: the secure profile's identity names
+    one hypothesis."""
+    base = ["worker", "--id", "j1", "--id", "j2"]
+    for extra, match in ((["--id", "j1"], r"ids \['j1', 'j2', 'j1'\]: a hypothesis twice"),
+                         (["--theta", "J=1,C=2"], r"theta = \{'J': 1\.0, 'C': 2\.0\} with "
+                                                  r"several ids"),
+                         (["--join-tick", "3"], r"join_tick = 3 with several ids")):
+        with pytest.raises(ValueError, match=match):
+            read_back([*base, *extra, "sim1", "--run", "r1"])
+    loop = LoopRef(SCENARIOS[0], "r1", bus=BusConfig(listen=("tcp/127.0.0.1:0",)))
+    with pytest.raises(ValueError, match=r"ids \['j1', 'j2'\] with --secure"):
+        WorkerConfig(replace(loop, secure=Path("certs")), "j1", more=("j2",))
 
 
 # --------------------------------------------------------------------------- pac run, manifests
@@ -244,6 +278,35 @@ def test_pac_run_launches_what_it_configured(
     if cfg.router:
         assert specs["router"].bus.listen == (cfg.endpoint,)
     assert plant.loop.scenario == SCENARIOS[2] and plant.loop.scenario.duration == 25.0
+
+
+def test_pac_run_starts_k_hypotheses_per_worker_process() -> None:
+    """``hypotheses_per_worker = 3`` over sim2's four hypotheses: processes of j1-j3 and of j4,
+    named by their first and last ids, each reading back as the config of its hypotheses; a
+    spare taking over a process is told all its ids; the default is one per process for a
+    bank of 16 or fewer, about four per core above; the refusals name the field."""
+    cfg = RunConfig(scenario=SCENARIOS[2], out=Path("unused"), endpoint="tcp/127.0.0.1:7450",
+                    lockstep=True, hypotheses_per_worker=3)
+    specs = {s.name: s for s in process_specs(cfg, Path("rec.npz"))}
+    workers = {n: read_back(s.argv[3:]) for n, s in specs.items() if n.startswith("worker-")}
+    stats = service_stats_path(Path("."), "worker-j1..j3")
+    assert workers == {
+        "worker-j1..j3": WorkerConfig(cfg.loop(), "j1", more=("j2", "j3"), stats=stats),
+        "worker-j4": WorkerConfig(cfg.loop(), "j4", stats=stats.with_name("worker-j4.stats.json"))}
+    assert specs["worker-j1..j3"].ident == "j1 j2 j3" and specs["worker-j4"].ident == "j4"
+    assert RunConfig(scenario=SCENARIOS[2], out=Path("u"), endpoint="tcp/127.0.0.1:7450",
+                     lockstep=True).per_worker == 1
+    assert [worker_command.default_per_process(n, 2) for n in (4, 16, 17, 64, 128)] == [
+        1, 1, 3, 8, 16]
+    assert worker_command.default_per_process(64, 16) == 1
+    with pytest.raises(ValueError, match=r"hypotheses_per_worker = 0: expected an int >= 1"):
+        RunConfig(scenario=SCENARIOS[2], out=Path("u"), hypotheses_per_worker=0)
+    with pytest.raises(ValueError, match=r"hypotheses_per_worker = 2 with secure"):
+        RunConfig(scenario=SCENARIOS[2], out=Path("u"), hypotheses_per_worker=2,
+                  secure=Path("certs"), endpoint="tls/127.0.0.1:7450")
+    with pytest.raises(ValueError, match=r"no process 'worker-j1'"):  # j1 is in a group
+        RunConfig(scenario=SCENARIOS[2], out=Path("u"), hypotheses_per_worker=2,
+                  faults=(Fault.parse("worker-j1:kill@1"),))
 
 
 def test_the_services_defaults_are_defined_once() -> None:
