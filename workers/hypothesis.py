@@ -48,11 +48,12 @@ class HypothesisFilter:
         self._P: list[Matrix] = [tuple(tuple(row) for row in P) for P in sym.tolist()]
         self.k: int | None = None  # last tick filtered
         self.x: chain.Vec = tuple(float(v) for v in sc.x0_hat)
+        self._theta = sc.model.theta(hypothesis.theta)  # once: every report carries it
 
     @property
     def theta(self) -> dict[str, float]:
         """θ_i by name, as the report carries it."""
-        return self.scenario.model.theta(self.hypothesis.theta)
+        return self._theta
 
     def can_step(self, k: int) -> bool:
         """True when the filter holds x̂(k−1|k−1) (or k = 0 from the prior)."""
