@@ -1,25 +1,30 @@
-"""A bank of 32 workers (a J × C grid) distributed in lockstep: every worker's reports reach
-fusion from tick 0. The 64-worker bank (an 8 × 8 grid equal to the in-process engine to 1e-9)
-runs on three hosts in tests/system/test_netns.py.
+"""Large banks distributed, their workers several hypotheses to a process
+(docs/architecture.md §7, "Several hypotheses per worker process"): a 32-bank in 4 worker
+processes equals the in-process engine in lockstep with every hypothesis fused from tick 0,
+and a process of 4 hypotheses SIGKILLed at 10 Hz costs no tick. The 64-worker bank, one
+process each (an 8 × 8 grid equal to the in-process engine to 1e-9), runs on three hosts in
+tests/system/test_netns.py.
 
-What it guards: every worker of a large bank is heard by both replicas from tick 0. The loop's
-links are explicit and linear in the bank (docs/architecture.md §7, "Topology";
-``bench/bench_topology.py``): each worker dials the plant, the replicas and the hub, and a
-worker no replica hears anyway is listed in the plant's probes as unheard and re-opens its
-session (docs/protocol.md §7, "An unheard worker"). ``bench/bench_bank.py`` does 10 starts per
-size.
+What it guards: every hypothesis of a large bank is heard by both replicas from tick 0. The
+loop's links are explicit and linear in the bank (docs/architecture.md §7, "Topology";
+``bench/bench_topology.py``): each worker process dials the plant, the replicas and the hub,
+and a hypothesis no replica hears anyway is listed in the plant's probes as unheard and its
+process re-opens its session (docs/protocol.md §7, "An unheard worker").
+``bench/bench_bank.py`` does 10 starts per size, ``bench/bench_realtime.py`` the 10 Hz runs.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from pac.bus import free_tcp_port
-from pac.deploy.run import RunConfig, run
+from pac.deploy.run import Fault, RunConfig, process_names, run
+from pac.engine.simulate import simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 from bench_bank import grid_scenario
@@ -37,22 +42,61 @@ STARTUP_S = 90.0
 FUSION_DEADLINE_S = 1.0
 
 
-def lockstep(tmp_path: Path, n: int, ticks: int, tag: str, seed: int = 0) -> RunConfig:
+def lockstep(tmp_path: Path, n: int, ticks: int, tag: str, seed: int = 0,
+             **kw: Any) -> RunConfig:
     return RunConfig(scenario=grid_scenario(n, ticks, tmp_path), out=tmp_path / f"run_{tag}",
                      lockstep=True, seed=seed, startup_timeout=STARTUP_S,
                      fusion_deadline=FUSION_DEADLINE_S, plant_deadline=2 * FUSION_DEADLINE_S,
-                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", **kw)
 
 
-def test_every_worker_of_32_is_fused_from_tick_0(tmp_path: Path) -> None:
-    """A short start of a 32-worker bank: every worker is in every tick's alive set (before
-    the crossed-links fix 3 of 4 starts had 2-10 silent workers, before the heal of unheard
-    workers about one start in three had 1-2; ``bench/bench_bank.py`` does 10 starts)."""
+def test_32_hypotheses_in_4_worker_processes_equal_the_engine(tmp_path: Path) -> None:
+    """An 8 × 4 bank, 8 hypotheses to a worker process: every hypothesis is in every tick's
+    alive set, no tick is missed, and the trajectory and posterior equal the in-process
+    engine's for the same seed (the reference: fault-free lockstep equals it to 1e-9,
+    docs/architecture.md §1); each process's reports are the bytes a process of one
+    hypothesis publishes, so fusion checks them exactly as ever."""
     n = 32
-    cfg = lockstep(tmp_path, n, 3, "0")
+    cfg = lockstep(tmp_path, n, 20, "0", hypotheses_per_worker=8)
+    assert [p for p in process_names(cfg) if p.startswith("worker-")] == [
+        "worker-j1c1..j8c1", "worker-j1c2..j8c2", "worker-j1c3..j8c3", "worker-j1c4..j8c4"]
     sim = run(cfg, timeout=TIMEOUT)
     alive = np.asarray(sim["alive"]).reshape(-1, n)
     silent = [w for w, a in zip(cfg.scenario.hypothesis_ids, alive.T, strict=True)
               if not a.all()]
     assert not silent, f"not fused every tick: {silent}"
     assert sim.summary["loop"]["missed_ticks"] == 0
+    ref = simulate(cfg.scenario, mc=1, seed=cfg.seed, compare=False).arrays
+    for key in ("z", "u", "x_true", "x_hat", "posterior"):
+        np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+
+
+def test_sigkill_of_a_process_of_4_hypotheses_at_10_hz_misses_no_tick(tmp_path: Path) -> None:
+    """An 8 × 2 bank in 4 worker processes, real time at 10 Hz with the default deadlines;
+    SIGKILL the process of j1c1..j4c1 at 2 s: no tick is missed (fusion renormalizes over
+    the other 12 from the tick its tokens go, docs/architecture.md §7), each posterior sums
+    to 1 with the 4 out of it while they are gone, the spare takes over the process's 4
+    hypotheses (its stdin line names them) and each is back in the applied controls and stays
+    there to the end."""
+    n, kill_s = 16, 2.0
+    sc = grid_scenario(n, 70, tmp_path)
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=1.0, hypotheses_per_worker=4,
+                    faults=(Fault("worker-j1c1..j4c1", "kill", kill_s),),
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
+    sim = run(cfg, timeout=TIMEOUT)
+    loop = sim.summary["loop"]
+    assert loop["ticks"] == sc.steps and loop["missed_ticks"] == 0 and not sim["missed"].any()
+    assert loop["restarts"]["worker-j1c1..j4c1"] >= 1
+    alive = np.asarray(sim["alive"]).reshape(-1, n)
+    ids = sc.hypothesis_ids
+    killed = [ids.index(w) for w in ("j1c1", "j2c1", "j3c1", "j4c1")]
+    k = int(np.searchsorted(sim["published_monotonic"], loop["faults"][0]["sent_monotonic"]))
+    gone = np.flatnonzero(~alive[:, killed].all(axis=1))
+    assert gone.size and gone[0] >= k - 1, "the killed process's hypotheses never left"
+    back = gone[-1] + 1
+    assert back < sc.steps, "the killed process's hypotheses were not back by the end"
+    assert alive[back:].all()  # every hypothesis, the 4 taken over included, to the end
+    others = [i for i in range(n) if i not in killed]
+    assert alive[:, others].all()  # the other processes' hypotheses never left
+    np.testing.assert_allclose(sim["posterior"][0].sum(axis=1), 1.0, atol=1e-9)
+    assert (sim["posterior"][0][~sim["alive"]] == 0).all()

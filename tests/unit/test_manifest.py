@@ -125,6 +125,18 @@ def test_worker_command_lines_and_default_interpreter() -> None:
     assert flag_values(spare.argv, "--connect") == flag_values(j4.argv, "--connect")
 
 
+def test_a_host_may_run_several_hypotheses_per_worker_process() -> None:
+    """``hypotheses_per_worker = 2``: west's j1 and j2 in one process, named by its first and
+    last ids, whose command line names both (``--id`` each), on a worker's links; its spare is
+    told both ids; east keeps the default, one each for a bank this small."""
+    m = build({"hosts": {"west": {"hypotheses_per_worker": 2}}})
+    group, spare = m.processes_for("west")[1:]
+    assert group.name == "worker-j1..j2" and flag_values(group.argv, "--id") == ["j1", "j2"]
+    assert group.ident == "j1 j2" and group.group == "worker" and spare.spare
+    assert flag_values(group.argv, "--connect") == flag_values(spare.argv, "--connect")
+    assert [p.name for p in m.processes_for("east")] == ["worker-j3", "worker-j4", "spare-1"]
+
+
 @pytest.mark.parametrize("example", ["netns.toml", "local.toml"])
 def test_links_are_explicit_and_linear_in_the_bank(example: str) -> None:
     """docs/architecture.md §7 "Topology": gossip off everywhere; the hub, the plant and each
@@ -377,6 +389,12 @@ BAD: list[tuple[str, dict[str, Any], str]] = [
      r"'scenario\.vehicle' = '-auv': must be an id: .*starting with a letter or digit"),
     ("fusion id too long", {"hosts": {"plant": {"fusion": ["a" * 33]}}},
      r"'hosts\.plant\.fusion\[0\]' = 'a{33}': must be an id: 1-32"),
+    ("zero per worker", {"hosts": {"west": {"hypotheses_per_worker": 0}}},
+     r"'hosts\.west\.hypotheses_per_worker' = 0"),
+    ("per worker, secure", {"security": {"dir": "certs"},
+                            "hosts": {"west": {"hypotheses_per_worker": 2, "spares": 0},
+                                      "east": {"spares": 0}}},
+     r"hosts\.west\.hypotheses_per_worker = 2: one hypothesis per process with \[security\]"),
 ]
 
 
