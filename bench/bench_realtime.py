@@ -29,7 +29,6 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -54,9 +53,8 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
     cfg = RunConfig(scenario=sc, out=work / f"rt_{n}_{per_worker}", lockstep=False, speed=1.0,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
                     hypotheses_per_worker=per_worker)
-    if kill_at is not None:
-        first = worker_groups(cfg)[0]
-        cfg = replace(cfg, faults=(Fault(worker_command.process_name(first), "kill", kill_at),))
+    kill = (None if kill_at is None else
+            Fault(worker_command.process_name(worker_groups(cfg)[0]), "kill", kill_at))
     load0, t0 = os.getloadavg()[0], time.monotonic()
     me = psutil.Process()
     lo, hi = ticks // 10, ticks - ticks // 10
@@ -66,6 +64,9 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
         dr.wait_tick(lo, timeout=600.0)
         pids = {name: pid for name in sup.names() if (pid := sup.pid(name)) is not None}
         c_a, self_a, k_a = cpu(pids), sum(me.cpu_times()[:2]), dr.tick
+        if kill is not None:  # here, not in cfg.faults: DistributedRun.wait applies those
+            dr.wait_tick(round(kill.at_s * 10), timeout=2 * seconds)
+            dr.apply_fault(kill, dr.tick)
         dr.wait_tick(hi, timeout=2 * seconds)
         k_b, c_b, self_b = dr.tick, cpu(pids), sum(me.cpu_times()[:2])
         dr.wait(timeout=2 * seconds)
@@ -89,9 +90,15 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
     latency = ("none applied" if not applied.size else " / ".join(
         f"{float(np.percentile(applied, p)):.1f}" for p in (50, 90, 99, 100)) + " ms")
     restarts = sum(v for k, v in loop.get("restarts", {}).items() if k.startswith("worker-"))
+    killed = ""
+    if kill is not None:  # the kill's tick, the ticks missed from it on, its hypotheses' return
+        k_kill = loop["faults"][0]["tick"]
+        gone = np.flatnonzero(~alive[k_kill:, :cfg.per_worker].all(axis=1))
+        killed = (f"killed at tick {k_kill}, missed from there {int(sim['missed'][k_kill:].sum())}"
+                  f", its hypotheses out {len(gone)} ticks, {restarts} restarts, ")
     return (f"{n} workers, {cfg.per_worker} per process ({len(worker_groups(cfg))} processes), "
             f"{ticks} ticks at 10 Hz: start-up {pm[0] - t0:.1f} s, "
-            f"{'' if kill_at is None else f'killed at {kill_at:g} s, {restarts} restarts, '}"
+            f"{killed}"
             f"missed {loop['missed_ticks']}, fallbacks {int(np.asarray(sim['fallback']).sum())}, "
             f"{len(partial)} workers not in every tick {partial[:4]}, "
             f"z->u latency p50/p90/p99/max {latency}, "

@@ -84,8 +84,13 @@ def side(n: int, ticks: int, window: tuple[int, int], startup: float) -> dict[st
 
     with tempfile.TemporaryDirectory(prefix="bench_topology_") as tmp:
         sc = grid_scenario(n, ticks, Path(tmp))
+        # one process per hypothesis, the layout whose links this compares (a baseline from
+        # before the setting has no other)
+        one_each = ({"hypotheses_per_worker": 1}
+                    if "hypotheses_per_worker" in RunConfig.__dataclass_fields__ else {})
         cfg = RunConfig(scenario=sc, out=Path(tmp) / "run", lockstep=True,
-                        endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=startup)
+                        endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=startup,
+                        **one_each)  # type: ignore[arg-type]
         t0 = time.monotonic()
         me = psutil.Process()
         with DistributedRun(cfg) as dr:
