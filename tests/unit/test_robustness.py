@@ -646,6 +646,52 @@ def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) ->
     assert group.rejects.count(wire.RejectReason.TICK) == 2 and worker.clock.k == 101
 
 
+def test_a_process_of_several_hypotheses_publishes_what_each_alone_would(sc: Scenario) -> None:
+    """j1, j2 and j3 in one worker process (``WorkerConfig.more``) on the in-memory bus: per
+    tick one report per hypothesis on its own key, byte for byte what a process of that
+    hypothesis alone publishes (fusion, the protocol and observers cannot tell them apart,
+    docs/architecture.md §7); after a gap one fused-state query hands all three off; a probe
+    is answered on each hypothesis's own ready key."""
+    loop = LoopRef(sc, RUN, fusion_ids=("a",))
+    wids = ("j1", "j2", "j3")
+
+    def reports_of(make: list[tuple[str, ...]]) -> dict[tuple[str, int], bytes]:
+        net = MemoryNetwork()
+        out: dict[tuple[str, int], bytes] = {}
+        net.bus().subscribe(wire.worker_reports_expr(), lambda key, p: out.setdefault(
+            (key, wire.decode_worker_report(p).k), p))
+        groups = [WorkerGroup(WorkerConfig(loop, g[0], more=g[1:]), net.bus()) for g in make]
+        for k in range(5):
+            payload = messages.measurement(k, 0.1 * k, run=RUN, z=0.3 * k)
+            for g in groups:
+                assert len(g.on_measurements(g.accept([payload]))) == len(g.workers)
+        return out
+
+    together = reports_of([wids])
+    assert together == reports_of([(w,) for w in wids])
+    assert len(together) == 3 * 5
+    net = MemoryNetwork()
+    queries: list[str] = []
+    peer = net.bus()
+
+    def state(selector: str) -> bytes:
+        queries.append(selector)
+        return wire.FusionState(run=RUN, epoch=1, k=9, fid="a", x=(1.0, 0, 0),
+                                P=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)),
+                                posterior={}).encode()
+
+    peer.declare_queryable(wire.fusion_state_key(V, "a"), state)
+    ready: list[str] = []
+    peer.subscribe(wire.ready_expr(V, wire.ROLE_WORKER), lambda key, p: ready.append(key))
+    group = WorkerGroup(WorkerConfig(loop, "j1", more=("j2", "j3")), net.bus())
+    group.accept([measurement(9)])  # a fresh clock: confirmed by the next
+    reports = group.on_measurements(group.accept([measurement(10)]))
+    assert [r.wid for r in reports] == list(wids) and len(queries) == 1
+    assert all(w.stats.handoffs == 1 and w.filter.k == 10 for w in group.workers)
+    group.on_probe(wire.Probe(run=RUN, epoch=1, n=3, unheard=()).encode())
+    assert sorted(ready) == [wire.ready_key(V, wire.ROLE_WORKER, w) for w in wids]
+
+
 def test_the_services_count_refused_measurements_by_reason_for_the_summary(
         sc: Scenario, tmp_path: Path) -> None:
     """A worker and a replica refuse a measurement of another run, one out of range and, once
