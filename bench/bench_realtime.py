@@ -41,7 +41,7 @@ from bench_topology import ROLES, cpu, role_of
 
 from pac.bus import free_tcp_port
 from pac.deploy.run import DistributedRun, Fault, RunConfig, worker_groups
-from pac.workers import command as worker_command
+from pac.workers.service import process_name
 
 
 def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
@@ -54,7 +54,7 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
                     hypotheses_per_worker=per_worker)
     kill = (None if kill_at is None else
-            Fault(worker_command.process_name(worker_groups(cfg)[0]), "kill", kill_at))
+            Fault(process_name(worker_groups(cfg)[0]), "kill", kill_at))
     load0, t0 = os.getloadavg()[0], time.monotonic()
     me = psutil.Process()
     lo, hi = ticks // 10, ticks - ticks // 10

@@ -103,7 +103,7 @@ from pac.plant import command as plant_command
 from pac.plant.service import PlantConfig
 from pac.runtime import LoopRef, RouterConfig
 from pac.workers import command as worker_command
-from pac.workers.service import WorkerConfig, spare_line
+from pac.workers.service import WorkerConfig, process_name, spare_line
 
 PROTOCOLS: Final = ("tcp", "tls", "udp")
 MODES: Final = ("realtime", "lockstep")
@@ -225,7 +225,7 @@ class HostSpec:
     def worker_groups(self) -> dict[str, tuple[str, ...]]:
         """Each worker process's name and the hypotheses it hosts, in order."""
         groups = worker_command.groups(self.workers, self.hypotheses_per_worker or 1)
-        return {worker_command.process_name(g): g for g in groups}
+        return {process_name(g): g for g in groups}
 
     @property
     def process_names(self) -> list[str]:

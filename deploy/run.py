@@ -56,7 +56,7 @@ from pac.plant.service import EXIT_RECORD_FAILED, PlantConfig, read_record, stat
 from pac.runtime import LoopRef, RouterConfig
 from pac.wire.ticks import ProgressClock
 from pac.workers import command as worker_command
-from pac.workers.service import WorkerConfig, spare_line
+from pac.workers.service import WorkerConfig, process_name, spare_line
 
 log = logging.getLogger("pac.deploy.run")
 
@@ -278,7 +278,7 @@ def process_names(cfg: RunConfig) -> list[str]:
     ``router`` (when used), ``plant``, ``worker-<wid>`` (``worker-<first>..<last>`` for a
     process of several hypotheses), ``fusion-<fid>``."""
     return ((["router"] if cfg.router else []) + ["plant"]
-            + [worker_command.process_name(g) for g in worker_groups(cfg)]
+            + [process_name(g) for g in worker_groups(cfg)]
             + [f"fusion-{fid}" for fid in cfg.fusion_ids])
 
 
@@ -315,7 +315,7 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     ids, out = cfg.scenario.hypothesis_ids, record.parent
     for wid, *more in worker_groups(cfg):
         slot = ids.index(wid) if loop.slot_keys else None  # its keys and certificate name it
-        name = worker_command.process_name((wid, *more))
+        name = process_name((wid, *more))
         worker = WorkerConfig(loop, wid, slot=slot, stats=service_stats_path(out, name),
                               more=tuple(more))
         specs.append(ProcessSpec(name, (*pac, *worker_command.argv(worker)), group="worker",

@@ -2,7 +2,9 @@
 ``--theta J=…,C=…`` for a hypothesis outside the scenario's grid; ``--id`` once per hypothesis
 for a process that hosts several; or ``--spare``), and
 :func:`add_arguments` and :func:`config` reading it back. ``pac run`` and launch manifests
-build workers' commands here, ``pac worker`` parses them."""
+build workers' commands here, ``pac worker`` parses them; :func:`groups` and
+:func:`default_per_process` say how they split a bank into worker processes
+(docs/architecture.md §7, "Several hypotheses per worker process")."""
 
 from __future__ import annotations
 
@@ -12,12 +14,11 @@ import os
 from collections.abc import Sequence
 
 from pac import runtime
-from pac.workers.service import (  # noqa: F401 (process_name: deploy's name of it)
+from pac.workers.service import (
     WorkerConfig,
     own_hypothesis,
     parse_join_tick,
     parse_theta,
-    process_name,
     theta_text,
 )
 
@@ -91,8 +92,9 @@ def argv(cfg: WorkerConfig) -> list[str]:
 #: processes' per-tick cost fits the cores, and a fault costs one hypothesis.
 ONE_PER_PROCESS_UP_TO = 16
 #: Larger banks: about this many worker processes per core by default (docs/benchmarks.md,
-#: "10 Hz with 64 and 128 workers": a process costs about 1 ms of CPU a tick whatever it
-#: hosts, a hypothesis tens of µs more).
+#: "10 Hz with 64 and 128 workers": a process costs 1-2 ms of CPU a tick whatever it hosts,
+#: a hypothesis about 0.1 ms more; at 64 on two cores 8 processes of 8 cost 40 ms a tick in
+#: all, 16 of 4 cost 60 ms).
 PROCESSES_PER_CORE = 4
 
 
