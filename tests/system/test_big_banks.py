@@ -71,6 +71,7 @@ def test_32_hypotheses_in_4_worker_processes_equal_the_engine(tmp_path: Path) ->
         np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
 
 
+@pytest.mark.serial
 def test_sigkill_of_a_process_of_4_hypotheses_at_10_hz_misses_no_tick(tmp_path: Path) -> None:
     """An 8 × 2 bank in 4 worker processes, real time at 10 Hz with the default deadlines;
     SIGKILL the process of j1c1..j4c1 at 2 s: no tick is missed (fusion renormalizes over the
