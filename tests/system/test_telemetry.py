@@ -248,8 +248,12 @@ def test_monitor_and_record_on_a_real_time_loop(tmp_path: Path, procs: Procs) ->
     assert sc is not None and sc.name == "sim1"
     arrays, summ = recording.recording_to_arrays(out)
     assert summ["first_tick"] == measured[0] and summ["steps"] == len(measured)
-    ok = ~arrays["missed"]
-    np.testing.assert_allclose(arrays["posterior"][0, ok].sum(axis=1), 1.0, atol=1e-9)
+    # a fused tick's posterior sums to 1; a fallback tick (no report by the real-time
+    # deadline, docs/protocol.md §6.4) names no hypothesis, and the arrays say so
+    fused = ~arrays["missed"] & ~arrays["fallback"]
+    np.testing.assert_allclose(arrays["posterior"][0, fused].sum(axis=1), 1.0, atol=1e-9)
+    np.testing.assert_array_equal(arrays["posterior"][0, arrays["fallback"]], 0.0)
+    assert not arrays["alive"][arrays["fallback"]].any()
     assert not summ["u_desired_known"]  # it did not start at tick 0
 
 
