@@ -84,10 +84,6 @@ def bank_rule(t: dict[str, Any], dt: float, fam: ModelFamily,
             out.append(float(v))
         return tuple(out)
 
-    if shared["moving"] and fam.p > 1:
-        raise checks.invalid("bank.moving", True,
-                             f"a moving bank measures one output: the model has p = {fam.p} "
-                             f"(H has {fam.p} rows)")
     if shared["moving"] and np.any(values <= 0.0):
         i, j = np.argwhere(values <= 0.0)[0]
         raise checks.invalid("bank.moving", True,

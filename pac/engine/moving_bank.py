@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from pac.core import Array, family, model, moving, partition
+from pac.core import Array, family, kalman, model, moving, partition
 from pac.core import bank as bank_mod
 from pac.core.scenario import Scenario
 from pac.engine import loops as fixed
@@ -43,9 +43,10 @@ from pac.engine.summary import summarize
 @dataclass
 class ThetaLibrary:
     """The offline sequences of every θ a run has used, tick-major, indexed by θ number:
-    ``step[k, θ]`` the (n + 2, n + 3) affine tick on column vectors, ``half_precision[k, θ]``
-    = 1 / (2 S_θ(k)), ``norm[k, θ]`` = (2π S_θ(k))^(−½), ``log_norm`` its log (eq. 7);
-    ``thetas`` the θ of each number."""
+    ``step[k, θ]`` the (n + p + 1, n + p + 2) affine tick on column vectors,
+    ``half_precision[k, θ]`` = 1 / (2 S_θ(k)) for one output, the (p, p) ½ S_θ(k)⁻¹ for p,
+    ``norm[k, θ]`` = det(2π S_θ(k))^(−½), ``log_norm`` its log (eq. 7); ``thetas`` the θ of
+    each number."""
 
     sc: Scenario
     x_ref: Array
@@ -57,9 +58,10 @@ class ThetaLibrary:
     index: dict[tuple[float, ...], int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        S, n = self.sc.steps, self.sc.model.n
-        self.step = np.empty((S, 0, bank_mod.step_outputs(n), bank_mod.step_inputs(n)))
-        self.half_precision = self.norm = self.log_norm = np.empty((S, 0))
+        S, n, p = self.sc.steps, self.sc.model.n, self.sc.model.p
+        self.step = np.empty((S, 0, bank_mod.step_outputs(n, p), bank_mod.step_inputs(n, p)))
+        self.norm = self.log_norm = np.empty((S, 0))
+        self.half_precision = np.empty((S, 0) if p == 1 else (S, 0, p, p))
 
     def __len__(self) -> int:
         return len(self.thetas)
@@ -74,14 +76,15 @@ class ThetaLibrary:
             M = bank_mod.affine_step_maps(fb, self.x_ref,
                                           np.asarray(self.sc.x0_hat, dtype=float),
                                           bank_mod.measurement_matrix(self.sc))
-            self.add(new, np.swapaxes(M, -1, -2), 0.5 / fb.S[..., 0, 0].T,
-                     fb.loglik_offset.T)
+            half = (0.5 / fb.S[..., 0, 0].T if self.sc.model.p == 1 else
+                    kalman.half_precision(np.ascontiguousarray(np.swapaxes(fb.S, 0, 1))))
+            self.add(new, np.swapaxes(M, -1, -2), half, fb.loglik_offset.T)
         return [self.index[t] for t in thetas]
 
     def add(self, thetas: list[tuple[float, ...]], step: Array, half_precision: Array,
             log_norm: Array) -> list[int]:
-        """Add sequences computed elsewhere: ``step (S, F, n + 2, n + 3)``, the others
-        ``(S, F)``."""
+        """Add sequences computed elsewhere: ``step (S, F, n + p + 1, n + p + 2)``,
+        ``half_precision`` as the library holds it, ``log_norm (S, F)``."""
         self.step = np.concatenate([self.step, step], axis=1)
         self.half_precision = np.concatenate([self.half_precision, half_precision], axis=1)
         self.log_norm = np.concatenate([self.log_norm, log_norm], axis=1)
@@ -107,21 +110,23 @@ class MovingRun:
 def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None = None
              ) -> MovingRun:
     """Monte Carlo runs of the moving bank's closed loop (module docstring)."""
-    S, N, rule, n = sc.steps, len(sc.hypotheses), sc.bank, sc.model.n
+    S, N, rule, n, p_out = sc.steps, len(sc.hypotheses), sc.bank, sc.model.n, sc.model.p
     dwell = rule.dwell_ticks(sc.dt)
     paper = sc.theta_is_J_C  # the summary's and figures' bank_J
-    Hm = bank_mod.measurement_matrix(sc)  # (1, n): a moving bank measures one output
-    measured = fixed.measured_state(Hm[0])
+    Hm = bank_mod.measurement_matrix(sc)  # (p, n)
+    # one output that is one state (the paper's heading): z − v is that state itself
+    measured = fixed.measured_state(Hm[0]) if p_out == 1 else None
     nonlinear = None if sc.model.truth is None else family.nonlinear_step(sc)
     theta_true = sc.true_theta()
     x_ref = fixed.command_reference(sc)
     ta = fixed.tick_arrays(sc)
-    des = ta.step[:, N]  # (S, 5, 6): the known-J filter of the reference bank
+    des = ta.step[:, N]  # (S, n + p + 1, n + p + 2): the reference bank's known-J filter
     noise = fixed.draw_noise(sc, seed, mc)
     lib = ThetaLibrary(sc, x_ref)
     # the initial bank's sequences are the fixed engine's (its reference bank's first N rows)
-    first = lib.add([tuple(h.theta) for h in sc.hypotheses], ta.step[:, :N],
-                    ta.half_precision[:, :, 0], ta.log_norm[:, :, 0])
+    half = ta.half_precision[:, :, 0] if p_out == 1 else ta.half_precision
+    first = lib.add([tuple(h.theta) for h in sc.hypotheses], ta.step[:, :N], half,
+                    ta.log_norm[:, :, 0])
     theta = np.repeat(np.array(first, dtype=np.int64)[:, None], mc, axis=1)  # (N, M)
     bank = [moving.BankState.initial(sc.hypotheses)] * mc  # per run (its slots and added)
     leader = np.full(mc, -1, dtype=np.int64)
@@ -129,7 +134,7 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
 
     x = np.empty((S + 1, n, mc))
     x[0] = noise.x0.T
-    w, v = noise.w.transpose(1, 2, 0), noise.v[..., 0].T  # (S, n, M), (S, M)
+    w, v = noise.w.transpose(1, 2, 0), noise.v.transpose(1, 2, 0)  # (S, n, M), (S, p, M)
     u = np.zeros((S, mc))
     post = np.empty((S + 1, N, mc))  # post[k + 1] = p(k), slot-major
     post[0] = 1.0 / N
@@ -139,10 +144,11 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
     fast = sc.floor > 0.0 and sc.switch_probability <= 0.0  # else the log-domain eq. (6)
     logp = partition.uniform_log_prior(N, (mc,))
 
-    r = np.zeros((N, mc, bank_mod.step_inputs(n)))  # [x̂(k−1); u(k−1); z(k); 1] per slot
-    r[:, :, n + 2] = 1.0
-    r_des = np.zeros((bank_mod.step_inputs(n), mc))
-    r_des[n + 2] = 1.0
+    r = np.zeros((N, mc, bank_mod.step_inputs(n, p_out)))  # [x̂(k−1); u(k−1); z(k); 1]
+    r[:, :, -1] = 1.0
+    r_des = np.zeros((bank_mod.step_inputs(n, p_out), mc))
+    r_des[-1] = 1.0
+    zs, i_u = slice(n + 1, n + 1 + p_out), n + p_out  # z(k) in r; u_i(k) in o
     q = np.empty((N, mc))
     pending: list[tuple[int, int, int]] = []  # (run, slot, θ) of the moves decided at k − 1
     moves: list[dict[str, Any]] = []
@@ -162,13 +168,22 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
                     logp[m] = entered
             pending = []
         bank_theta[k] = theta
-        z = (x[k, measured] if measured is not None else Hm[0] @ x[k]) + v[k]  # z(k) (eq. 2)
-        r[:, :, n + 1] = z
-        r_des[n + 1] = z
-        o = np.einsum("nmij,nmj->nmi", lib.step[k][theta], r)  # (N, M, n + 2): [x̂; ν; u_i]
+        if measured is not None:  # z(k) (eq. 2), (p, M)
+            z = x[k, measured][None] + v[k]
+        elif p_out == 1:
+            z = (Hm[0] @ x[k])[None] + v[k]
+        else:
+            z = Hm @ x[k] + v[k]
+        r[:, :, zs] = z.T
+        r_des[zs] = z
+        o = np.einsum("nmij,nmj->nmi", lib.step[k][theta], r)  # (N, M, n + p + 1): [x̂; ν; u_i]
         o_des = des[k] @ r_des
-        np.square(o[..., n], out=q)
-        q *= lib.half_precision[k][theta]  # q_i = ν_i² / (2 S_i) (eq. 7)
+        if p_out == 1:
+            np.square(o[..., n], out=q)
+            q *= lib.half_precision[k][theta]  # q_i = ν_i² / (2 S_i) (eq. 7)
+        else:  # q_i = ν_iᵀ (½ S_i⁻¹) ν_i
+            nu = o[..., n:n + p_out]
+            np.einsum("nmab,nma,nmb->nm", lib.half_precision[k][theta], nu, nu, out=q)
         p = post[k + 1]
         if fast:
             partition.floored_update(prior, q, lib.norm[k][theta], sc.floor, out=p)
@@ -179,10 +194,10 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
             np.exp(logp.T, out=p)
         partition.fuse_control(p[:, None], np.moveaxis(o[..., :n], -1, 1), axis=0,
                                out=x_hat[k])  # x̂ = Σ p_i x̂_i
-        partition.fuse_control(p, o[..., n + 1], axis=0, out=u[k])  # eq. (5)
+        partition.fuse_control(p, o[..., i_u], axis=0, out=u[k])  # eq. (5)
         if sc.u_max is not None:
             model.saturate(u[k], sc.u_max, out=u[k])
-        u_des[k] = o_des[n + 1]
+        u_des[k] = o_des[i_u]
         r[:, :, :n] = o[..., :n]
         r[:, :, n] = u[k]
         r_des[:n] = o_des[:n]
@@ -210,7 +225,7 @@ def run_loop(sc: Scenario, mc: int, seed: int, progress: fixed.ProgressFn | None
                   else {"bank_theta": thetas})
     arrays: dict[str, Array] = {
         "t": sc.t,
-        "z": fixed.measurements_array(fixed.measurement(Hm, x[:S]) + v[:, None]),
+        "z": fixed.measurements_array(fixed.measurement(Hm, x[:S]) + v),
         "u": np.ascontiguousarray(u.T),
         "u_desired": model.saturate(np.ascontiguousarray(u_des.T), sc.u_max),
         "x_true": np.ascontiguousarray(x[:S].transpose(2, 0, 1)),

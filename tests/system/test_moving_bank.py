@@ -130,7 +130,30 @@ def test_lockstep_of_the_dc_motors_moving_bank_equals_the_engine(tmp_path: Path)
     folder = tmp_path / "motor"
     shutil.copytree(EXAMPLES / "dc_motor", folder)
     sc = scenario.load(folder / "dc_motor_moving.toml", duration=1.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=3,
+    moves = assert_lockstep_equals_the_engine(tmp_path, sc, seed=3)
+    assert all(m["added"]["theta"]["b"] == 0.1 for m in moves)
+
+
+def test_lockstep_of_a_moving_bank_of_two_outputs_equals_the_engine(tmp_path: Path) -> None:
+    """A moving bank measuring p = 2 outputs distributed: remus-depth-pitch (depth and pitch,
+    its Measurements' z 2-vectors) with a true I_yy = 20.7 beyond its bank I_yy = {3.45 …
+    13.8} and a dwell of 1 s, 3 s (the engine extends I_yy to 13.8 · 1.5 at tick 18, seed 6):
+    ``pac run --lockstep`` == pac simulate --mc 1 with the same seed to 1e-9, the moves as the
+    engine's."""
+    text = (Path(scenario.__file__).parent / "scenarios" / "remus-depth-pitch.toml").read_text()
+    path = tmp_path / "two.toml"
+    path.write_text(text.replace("Iyy = 6.9\nzg", "Iyy = 20.7\nzg").replace(
+        "[command]", "[bank]\nmoving = true\ndwell = 1.0\n\n[command]"))
+    sc = scenario.load(path, duration=3.0)
+    moves = assert_lockstep_equals_the_engine(tmp_path, sc, seed=6)
+    assert [m["added"]["theta"]["Iyy"] for m in moves] == [13.8 * 1.5]  # one step beyond
+
+
+def assert_lockstep_equals_the_engine(tmp_path: Path, sc: scenario.Scenario, seed: int
+                                      ) -> list[dict[str, object]]:
+    """A lockstep run of another model's moving bank equals the engine (its moves, every
+    newcomer a real process by pid, the arrays to 1e-9); returns the engine's moves."""
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=seed,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     with DistributedRun(cfg) as dr:
         assert dr.wait(timeout=TIMEOUT) == 0
@@ -140,17 +163,19 @@ def test_lockstep_of_the_dc_motors_moving_bank_equals_the_engine(tmp_path: Path)
             assert m["pid"] is not None
     sim = dr.result()
     ref = simulate(sc, mc=1, seed=cfg.seed, compare=False)
-    moves = ref.summary["bank"]["moves"]
-    assert moves and all(m["added"]["theta"]["b"] == 0.1 for m in moves)
+    moves: list[dict[str, object]] = ref.summary["bank"]["moves"]
+    assert moves
     assert sim.summary["bank"]["moves"] == moves
     assert {m["added"]["id"]: m["added"] for m in moves} == {
         wid: m["added"] for wid, m in started.items()}
     loop = sim.summary["loop"]
     assert loop["missed_ticks"] == 0 and loop["fallback_ticks"] == 0
     assert not any(loop["rejected"].values()), loop["rejected"]
-    assert "bank_J" not in sim.arrays and sim["bank_theta"].shape == (1, sc.steps, 4, 2)
+    assert "bank_J" not in sim.arrays
+    assert sim["bank_theta"].shape == (1, sc.steps, len(sc.hypotheses), len(sc.model.parameters))
     for key in ("z", "u", "x_true", "x_hat", "posterior", "bank_theta"):
         np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+    return moves
 
 
 def test_a_worker_killed_while_the_bank_moves(tmp_path: Path) -> None:

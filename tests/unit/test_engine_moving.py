@@ -9,8 +9,9 @@ per tick, and a move decided at k applied at k + 1 as a restarted worker's hand-
 (workers/hypothesis.py HypothesisFilter.hand_off): x̂ = the fused x̂(k|k), P = the θ's
 offline P_θ(k|k) (:func:`pac.core.bank.build` for that θ), the posterior entering it at the
 floor (:func:`pac.core.partition.enter_at_floor`). The known-J filter runs beside it. The
-loop is written for any linear model (z = H x + v, x_ref the command on the reference
-state), so that it checks the DC motor's moving bank (θ = (J, b)) as it checks the paper's.
+loop is written for any linear model (z = H x + v of p outputs, x_ref the command on the
+reference state), so that it checks the DC motor's moving bank (θ = (J, b)) and REMUS's of two
+outputs (depth and pitch) as it checks the paper's.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ KEYS = ("z", "u", "u_desired", "x_hat", "posterior", "x_true", "bank_J", "bank_C
 
 def reference_run(sc: scenario.Scenario, x0, w, v):
     S, dt, rule = sc.steps, sc.dt, sc.bank
-    Qd, Hm, R = bank.noise_covariance(sc), bank.measurement_matrix(sc), np.array([[sc.R]])
+    Qd, Hm, R = (bank.noise_covariance(sc), bank.measurement_matrix(sc),
+                 bank.measurement_covariance(sc))
     x_refs = command_reference(sc)
     paper = not math.isnan(sc.J_nominal)  # θ = (J, C): bank_J and bank_C
     offline: dict[tuple[float, ...], bank.FilterBank] = {}
@@ -80,7 +82,8 @@ def reference_run(sc: scenario.Scenario, x0, w, v):
         u = float(model.saturate(sum(p[n] * u_i[n] for n in range(len(p))), sc.u_max))
         slots = ((("bank_J", [s.J for s in state.slots]), ("bank_C", [s.C for s in state.slots]))
                  if paper else (("bank_theta", [s.theta for s in state.slots]),))
-        for key, val in (("z", float(z[0])), ("u", u), ("u_desired", u_des), ("x_hat", x_fused),
+        z_out = float(z[0]) if len(z) == 1 else z
+        for key, val in (("z", z_out), ("u", u), ("u_desired", u_des), ("x_hat", x_fused),
                          ("posterior", p), ("x_true", x.copy()), *slots):
             out.setdefault(key, []).append(val)
         state, move = moving.decide(state, k, p.tolist(), rule, dt)
@@ -254,6 +257,47 @@ def test_the_dc_motors_bank_moves_toward_the_truth(motor_and_reference):
     assert sim.summary["segments"][0]["theta_true"] == {"J": 0.07, "b": 0.1}
     assert "bank_J" not in sim.arrays and sim["bank_theta"].shape == (2, sc.steps, 4, 2)
     assert_valid_summary(sim.summary)
+
+
+#: REMUS measuring depth and pitch (p = 2) whose true I_yy = 20.7 lies beyond its bank
+#: I_yy = {3.45 … 13.8}; its bank moves I_yy by steps of 1.5 after a dwell of 1 s.
+REMUS_TWO_MOVING = ("[bank]\nmoving = true\ndwell = 1.0\n",
+                    ("Iyy = 6.9\nzg", "Iyy = 20.7\nzg"))
+
+
+@pytest.fixture(scope="module")
+def remus_two_and_reference(tmp_path_factory):
+    text = (Path(scenario.__file__).parent / "scenarios" / "remus-depth-pitch.toml").read_text()
+    bank_table, (truth, moved) = REMUS_TWO_MOVING
+    assert truth in text
+    path = tmp_path_factory.mktemp("remus") / "two.toml"
+    path.write_text(text.replace(truth, moved).replace("[command]", bank_table + "\n[command]"))
+    sc = scenario.load(path, duration=6.0)
+    mc, seed = 2, 1
+    sim = simulate(sc, mc=mc, seed=seed, compare=False)
+    noise = draw_noise(sc, seed, mc)
+    refs = [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m]) for m in range(mc)]
+    return sc, sim, refs
+
+
+@pytest.mark.parametrize("key", ["z", "u", "u_desired", "x_hat", "posterior", "x_true",
+                                 "bank_theta"])
+def test_a_moving_bank_of_two_outputs_equals_the_reference_loop(remus_two_and_reference,
+                                                                  key):
+    """REMUS's moving bank measuring depth and pitch (p = 2: ν and S (2, 2) per slot, eq. 7
+    with ln det S and νᵀS⁻¹ν) in the vectorized engine vs the per-run, per-slot loop, 2 runs,
+    to 1e-12, and the bank extends I_yy above its edge toward the truth."""
+    _, sim, refs = remus_two_and_reference
+    ref = np.array([r[key] for r, _ in refs])
+    assert sim[key].shape == ref.shape
+    np.testing.assert_allclose(sim[key], ref, rtol=1e-12, atol=1e-12)
+    got = [(m["run"], m["k"], m["index"], m["added"]["theta"]["Iyy"])
+           for m in sim.summary["bank"]["moves"]]
+    want = [(run, mv.k, mv.index, mv.added.theta[0]) for run, (_, mvs) in enumerate(refs)
+            for mv in mvs]
+    assert sorted(got) == sorted(want)
+    assert {run for run, *_ in got} == {0, 1}
+    assert all(iyy > 13.8 for *_, iyy in got)
 
 
 @pytest.mark.parametrize(("bank", "match"), [

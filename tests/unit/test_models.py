@@ -371,13 +371,10 @@ REMUS_TWO = Path(scenario.__file__).parent / "scenarios" / "remus-depth-pitch.to
      r"'noise.R' = .*: must be symmetric positive semi-definite"),
     ('measure = "depth,pitch"', 'measure = "depth,speed"',
      r"plant.measure = 'depth,speed': must name distinct states"),
-    ("[command]", "[bank]\nmoving = true\n\n[command]",
-     r"'bank.moving' = True: a moving bank measures one output: the model has p = 2"),
 ])
 def test_bad_outputs_name_the_field(tmp_path: Path, old: str, new: str, message: str):
     """A model of two outputs: R of another size, not positive definite or not symmetric, a
-    measured state the model lacks, a moving bank (one output only) — each error names its
-    field and value."""
+    measured state the model lacks — each error names its field and value."""
     text = REMUS_TWO.read_text()
     assert old in text
     path = tmp_path / "two.toml"
