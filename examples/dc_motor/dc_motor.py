@@ -12,4 +12,5 @@ def dc_motor(theta, plant):
         G=[[0.0], [1.0]],
         H=[[1.0, 0.0]],                  # y = H x + v
         states=("angle", "rate"), units=("deg", "deg/s"),
-        reference="angle")               # the state the command sets; x_ref is 0 elsewhere
+        reference="angle",               # the state the command sets; x_ref is 0 elsewhere
+        control_unit="V")                # the unit of u: the motor voltage

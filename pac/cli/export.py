@@ -8,7 +8,8 @@ or `pac run`:
                             heading_estimate, heading_command, J_true (and missed, fallback,
                             latency_s, for a distributed run)
 
-Units: t in s, z and headings in deg, u in V, J in lb·ft², C in lb·ft²/s. Needs pandas, and
+Units: t in s, z and headings in deg, u in V, J in lb·ft², C in lb·ft²/s (another model's
+in its units, u in its control_unit). Needs pandas, and
 pyarrow for parquet: pip install 'pac[dataframes]'.
 
 examples:

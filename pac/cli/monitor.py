@@ -236,7 +236,7 @@ def render(view: LoopView, now: float | None = None, *, title: str | None = None
     loop.add_row("history", Text(sparkline(headings, lo, hi), style="cyan"))
     loop.add_row("command", Text(sparkline(cmds, lo, hi), style="yellow"))
     loop.add_row("control u", Text.assemble(
-        (_num(view.u, "{:+.5f}"), "bold"),
+        (_num(view.u, "{:+.5f}" + unit_suffix(fam.control_unit)), "bold"),
         f"  (tick {view.u_tick if view.u_tick is not None else '—'})"))
     loop.add_row("", Text(sparkline([r.u for r in rows]), style="magenta"))
 

@@ -61,13 +61,15 @@ def summary_table(s: Mapping[str, Any]) -> Table:
                  else f"J = {seg['J_true']:g}{c}")
         t.add_row(f"from {seg['t_start_s']:g} s: {truth} ({who})", identification(seg))
     model = s.get("model")
+    u_unit = "V"  # the paper's
     if isinstance(model, Mapping):  # a model other than the paper's: its reference state
         unit = dict(zip(model["states"], model["units"], strict=True))[model["reference"]]
         t.add_row(f"{model['reference']} MSE (eq. 10), ({unit})²",
                   _number(model.get("reference_estimate_mse")))
+        u_unit = str(model.get("control_unit", ""))
     else:
         t.add_row("heading MSE (eq. 10), deg²", _number(s.get("heading_estimate_mse_deg2")))
-    t.add_row("rms(u − u_known_J), V",
+    t.add_row(f"rms(u − u_known_J){f', {u_unit}' if u_unit else ''}",
               _number(s.get("control_rms_error_vs_known_J_V")))
     cost = s.get("cost")
     if isinstance(cost, Mapping) and cost:

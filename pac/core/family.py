@@ -346,7 +346,7 @@ def _structure(fam: ModelFamily, spec: str, plant: Mapping[str, Any],
         if first is None:
             first = m
         else:
-            for attr in ("states", "units", "reference"):
+            for attr in ("states", "units", "reference", "control_unit"):
                 if getattr(m, attr) != getattr(first, attr):
                     raise checks.FieldError(
                         f"{where} {fam.theta(theta)}: model.factory {spec!r} returned "
@@ -381,6 +381,7 @@ def _structure(fam: ModelFamily, spec: str, plant: Mapping[str, Any],
     check(nominal, "model.nominal", True)
     assert first is not None
     return replace(fam, states=first.states, state_units=first.units, reference=first.reference,
+                   control_unit=first.control_unit,
                    noise_input=tuple(tuple(float(x) for x in r) for r in first.G),
                    measurement=tuple(tuple(float(x) for x in r) for r in first.H))
 

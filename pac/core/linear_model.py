@@ -49,8 +49,10 @@ def _matrix(value: ArrayLike, name: str) -> Array:
 class LinearModel:
     """A continuous-time linear-Gaussian model of one hypothesis: ``A (n, n)``, ``B (n, 1)``
     (one control), ``G (n, q)`` (the channels of the plant noise w), ``H (p, n)`` (the p
-    measured outputs, y = H x + v), the states' names and units, and ``reference``: the
-    state the command sets (x_ref is the command there and 0 elsewhere)."""
+    measured outputs, y = H x + v), the states' names and units, ``reference``: the
+    state the command sets (x_ref is the command there and 0 elsewhere), and
+    ``control_unit``: the unit of the control u (the paper's V; "" when not given), which
+    names u's field on the live channels (docs/foxglove.md)."""
 
     A: Array
     B: Array
@@ -59,9 +61,11 @@ class LinearModel:
     states: tuple[str, ...]
     units: tuple[str, ...] = field(default=())
     reference: str = ""
+    control_unit: str = ""
 
     def __init__(self, A: ArrayLike, B: ArrayLike, G: ArrayLike, H: ArrayLike,
-                 states: Sequence[str], units: Sequence[str] = (), reference: str = "") -> None:
+                 states: Sequence[str], units: Sequence[str] = (), reference: str = "",
+                 control_unit: str = "") -> None:
         set_ = object.__setattr__
         set_(self, "A", _matrix(A, "A"))
         set_(self, "B", _matrix(B, "B"))
@@ -88,9 +92,12 @@ class LinearModel:
         ref = reference or names[0]
         if ref not in names:
             raise ModelError(f"LinearModel.reference = {reference!r}: not one of {names}")
+        if not isinstance(control_unit, str):
+            raise ModelError(f"LinearModel.control_unit = {control_unit!r}: must be a string")
         set_(self, "states", names)
         set_(self, "units", unit_names)
         set_(self, "reference", ref)
+        set_(self, "control_unit", control_unit)
 
     @property
     def n(self) -> int:
@@ -104,7 +111,7 @@ class LinearModel:
     @classmethod
     def from_statespace(cls, sys: Any, G: ArrayLike | None = None, *,
                         states: Sequence[str] | None = None, units: Sequence[str] = (),
-                        reference: str = "") -> LinearModel:
+                        reference: str = "", control_unit: str = "") -> LinearModel:
         """The model of a continuous python-control ``StateSpace`` (its attributes ``A``,
         ``B``, ``C``, ``D`` and ``dt``): H = C, the plant noise entering through ``G``
         (default B: noise on the control channel). ``D`` must be zero (the measurement does
@@ -120,7 +127,7 @@ class LinearModel:
         names = tuple(states) if states is not None else tuple(
             f"x{i}" for i in range(A.shape[0]))
         return cls(A=A, B=sys.B, G=sys.B if G is None else G, H=sys.C, states=names,
-                   units=units, reference=reference)
+                   units=units, reference=reference, control_unit=control_unit)
 
 
 #: A factory: (theta by name, the scenario's [plant] table) -> the hypothesis's model.

@@ -91,8 +91,9 @@ class ModelFamily:
     relative to (``truth_base`` for the truth's; "" for a spec that is not a file), an
     optional nonlinear ``truth`` spec integrated with ``substeps`` RK4 steps per tick, the
     ``nominal`` θ (the nominal controller's), and the structure every hypothesis shares,
-    checked at load: the states' names and units, the reference state,
-    the plant-noise input ``noise_input`` G (n × q) and the measurement matrix H (p × n)."""
+    checked at load: the states' names and units, the reference state, the control's unit
+    ``control_unit``, the plant-noise input ``noise_input`` G (n × q) and the measurement
+    matrix H (p × n)."""
 
     factory: str = PAPER_FACTORY
     parameters: tuple[str, ...] = ("J", "C")
@@ -106,6 +107,7 @@ class ModelFamily:
     states: tuple[str, ...] = ("heading", "rate", "acceleration")
     state_units: tuple[str, ...] = ("deg", "deg/s", "deg/s²")
     reference: str = "heading"
+    control_unit: str = UNITS["u"]
     noise_input: tuple[tuple[float, ...], ...] = ((0.0,), (0.0,), (1.0,))
     measurement: tuple[tuple[float, ...], ...] = ((1.0, 0.0, 0.0),)
 

@@ -24,7 +24,8 @@ def auv_heading(theta: Mapping[str, float], plant: Mapping[str, Any]) -> LinearM
     return LinearModel(A=A, B=b[:, None], G=model.NOISE_INPUT[:, None],
                        H=model.MEASUREMENT_MATRIX,
                        states=("heading", "rate", "acceleration"),
-                       units=("deg", "deg/s", "deg/s²"), reference="heading")
+                       units=("deg", "deg/s", "deg/s²"), reference="heading",
+                       control_unit="V")
 
 
 def auv_heading_nonlinear(x: Array, u: Array, theta: Mapping[str, float],
@@ -93,4 +94,5 @@ def remus_pitch(theta: Mapping[str, float], plant: Mapping[str, Any]) -> LinearM
         B=[[c["Muuds"] * U * U / inertia], [0.0], [0.0]],
         G=[[1.0], [0.0], [0.0]],
         H=[[1.0 if s == name else 0.0 for s in states] for name in measured],
-        states=states, units=("rad/s", "rad", "m"), reference="depth")
+        states=states, units=("rad/s", "rad", "m"), reference="depth",
+        control_unit="rad")  # the stern-plane angle δs

@@ -121,6 +121,12 @@ class _Data:
     reference: tuple[int, str, str] = (0, "heading", "deg")
     #: θ's parameters and their units (the paper's J and C, or the summary's ``model``)
     parameters: tuple[tuple[str, str], ...] = (("J", UNITS["J"]), ("C", UNITS["C"]))
+    control_unit: str = UNITS["u"]  # the paper's V, or the summary's ``model``
+
+    @property
+    def u_unit(self) -> str:
+        """`` (unit)`` after a control's label, nothing without a unit."""
+        return f" ({self.control_unit})" if self.control_unit else ""
 
     @property
     def gaps(self) -> str | None:
@@ -300,6 +306,7 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
     model = summary.get("model")
     reference = (0, "heading", "deg")
     parameters = (("J", UNITS["J"]), ("C", UNITS["C"]))
+    control_unit = UNITS["u"]
     if isinstance(model, dict):  # another model: its parameters, states and units
         hyps = summary.get("hypotheses") or []
         if len(hyps) == H:
@@ -308,6 +315,7 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
         i = model["states"].index(model["reference"])
         reference = (i, model["reference"], model["units"][i])
         parameters = tuple(model["parameters"].items())
+        control_unit = str(model.get("control_unit", ""))
     if "bank_J" in arrays or "bank_theta" in arrays:  # a moving bank: a column is a slot
         labels = [f"slot {i}" for i in range(H)]
     if H <= 10:
@@ -326,7 +334,7 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
                  hyp_labels=labels, hyp_colors=colors, shown=shown,
                  grid_columns=grid_columns, meta=" · ".join(parts),
                  kept=outputs.control_ticks(arrays["x_hat"]), reference=reference,
-                 parameters=parameters)
+                 parameters=parameters, control_unit=control_unit)
 
 
 def _theta_label(theta: dict[str, float], units: dict[str, str],
@@ -492,7 +500,7 @@ def _control(ax: Axes, d: _Data, main: bool) -> Series:
             label="adaptive, run 0")
     _mark_segments(ax, d)
     if main:
-        ax.set_ylabel("control u (V)")
+        ax.set_ylabel(f"control u{d.u_unit}")
         _bottom_legend(ax, ncols=4)
     return series
 
@@ -519,9 +527,10 @@ def _control_error(ax: Axes, d: _Data, main: bool) -> Series:
     ax.axhline(0.0, color=C_TRUE, linewidth=0.8)
     _mark_segments(ax, d)
     if main:
-        ax.set_ylabel("u − u_desired (V)")
+        ax.set_ylabel(f"u − u_desired{d.u_unit}")
         overall = math.nan if total is None else total
-        ax.plot([], [], " ", label=f"(overall root mean square {overall:.3g} V)")
+        unit = f" {d.control_unit}" if d.control_unit else ""
+        ax.plot([], [], " ", label=f"(overall root mean square {overall:.3g}{unit})")
         d.gaps_label(ax)
         _bottom_legend(ax, ncols=4)
     return series

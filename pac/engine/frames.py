@@ -8,8 +8,9 @@ imported only here and only when a frame is built.
   estimated and commanded heading and the true J.
 
 Units as in the scenario: t in s, u in V, heading in deg, J in lb·ft², C in lb·ft²/s
-(:data:`pac.core.scenario.UNITS`). A tick without a control (a distributed run's gap) keeps its
-row, with NaN estimate and posterior.
+(:data:`pac.core.scenario.UNITS`); another model's in its units (u in its ``control_unit``).
+A tick without a control (a distributed run's gap) keeps its row, with NaN estimate and
+posterior.
 """
 
 from __future__ import annotations

@@ -103,8 +103,8 @@ def theta_segment_report(sc: Scenario, arrays: dict[str, Array]) -> list[dict[st
 def model_report(sc: Scenario, arrays: dict[str, Array], kept: BoolArray
                  ) -> dict[str, Any]:
     """The ``model`` entry of a model other than the paper's: the family, its parameters and
-    states with their units, and the reference state's errors in its unit (eq. 10 for the
-    estimate; the true state against the command)."""
+    states with their units, the control's unit, and the reference state's errors in its
+    unit (eq. 10 for the estimate; the true state against the command)."""
     fam, r = sc.model, sc.model.reference_index
     x, xh = arrays["x_true"], arrays["x_hat"]
     mse_k = np.mean((_over(x, kept)[..., r] - _over(xh, kept)[..., r]) ** 2, axis=0)
@@ -113,7 +113,7 @@ def model_report(sc: Scenario, arrays: dict[str, Array], kept: BoolArray
         "parameters": dict(zip(fam.parameters, fam.parameter_units, strict=True)),
         "nominal": dict(zip(fam.parameters, fam.nominal, strict=True)),
         "states": list(fam.states), "units": list(fam.state_units),
-        "reference": fam.reference,
+        "reference": fam.reference, "control_unit": fam.control_unit,
         "reference_estimate_mse": float(np.mean(mse_k)) if mse_k.size else None,
         "reference_rms_error_vs_command": float(np.sqrt(np.mean(
             (x[..., r] - arrays["psi_cmd"]) ** 2))),

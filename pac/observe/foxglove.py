@@ -36,6 +36,7 @@ metadata's):
   /pac/u/applied         run, k, V: u(k) as the plant applied it (``u_applied`` of  measure.
                          measurement k+1)
   /pac/u_i/<wid>         run, k, V: the worker's u_i(k)                             report
+                         (V: the paper's control unit; another model's names the field)
   /pac/fusion            run, k, fid, fallback, n_alive, n_missing, alive, missing, control
                          rejected
   /pac/missed            run, k, missed: no control for k was applied               measure.
@@ -351,8 +352,10 @@ class ModelChannels:
     value in the field :func:`unit_field` of its unit; every state by name on
     ``/pac/state/truth`` and ``/pac/state/estimate``; θ(k) by name on ``/pac/theta/truth``;
     a moving bank's slots and moves on ``/pac/bank/slots`` and ``/pac/bank/move``, a field
-    per parameter (``J``, ``added_J``, ...). The paper's model gives
-    ``/pac/heading/truth.deg``, ``/pac/bank/slots.J`` and so on."""
+    per parameter (``J``, ``added_J``, ...); the control u on ``/pac/u``, ``/pac/u/applied``
+    and ``/pac/u_i/<wid>`` (:meth:`worker_control`) in the field of the model's
+    ``control_unit``. The paper's model gives ``/pac/heading/truth.deg``,
+    ``/pac/bank/slots.J``, ``/pac/u.V`` and so on."""
 
     model: ModelFamily
     truth: ChannelSpec
@@ -364,11 +367,25 @@ class ModelChannels:
     theta_truth: ChannelSpec
     bank_slots: ChannelSpec
     bank_move: ChannelSpec
+    control: ChannelSpec
+    applied: ChannelSpec
+    worker_control_schema: dict[str, Any]
 
     @property
     def specs(self) -> tuple[ChannelSpec, ...]:
         return (self.truth, self.estimate, self.command, *self.measured, self.state_truth,
-                self.state_estimate, self.theta_truth, self.bank_slots, self.bank_move)
+                self.state_estimate, self.theta_truth, self.bank_slots, self.bank_move,
+                self.control, self.applied)
+
+    @property
+    def control_field(self) -> str:
+        """The field of u on the control channels: its unit's (``V`` for the paper's)."""
+        return unit_field(self.model.control_unit)
+
+    def worker_control(self, wid: str) -> ChannelSpec:
+        """``/pac/u_i/<wid>``: one worker's u_i(k)."""
+        return ChannelSpec(f"/pac/u_i/{wid}", "pac.WorkerControl", self.worker_control_schema,
+                           KIND_DERIVED)
 
     @property
     def reference_field(self) -> str:
@@ -420,6 +437,7 @@ def model_channels(model: ModelFamily | None = None) -> ModelChannels:
                          "x": _state_fields(fam.states, fam.state_units, "by state name")})
 
     x1 = f"x{r + 1}"
+    u_unit, u_field = fam.control_unit, unit_field(fam.control_unit)
     theta_units = ", ".join(f"{p} [{u}]" for p, u in zip(fam.parameters, fam.parameter_units,
                                                          strict=True))
     return ModelChannels(
@@ -460,15 +478,18 @@ def model_channels(model: ModelFamily | None = None) -> ModelChannels:
             f"slot index from retired at k + 1",
             {"run": _RUN, "k": _TICK, "kind": {"type": "string"}, "index": _COUNT,
              "added": _ID, **{f"added_{p}": _POSITIVE for p in fam.parameters},
-             "retired": _ID, **{f"retired_{p}": _POSITIVE for p in fam.parameters}}))
+             "retired": _ID, **{f"retired_{p}": _POSITIVE for p in fam.parameters}}),
+        control=_derived("/pac/u", "pac.Control",
+                         f"the adaptive control u(k) of the first control of tick k [{u_unit}]",
+                         {"run": _RUN, "k": _TICK, "fid": _ID, u_field: _NUMBER}),
+        applied=_derived("/pac/u/applied", "pac.AppliedControl",
+                         "u(k) as the plant applied it over [k, k+1): u_applied of "
+                         f"measurement k+1 [{u_unit}]",
+                         {"run": _RUN, "k": _TICK, u_field: _NUMBER}),
+        worker_control_schema=_object(
+            "pac.WorkerControl", f"the worker's control u_i(k) (WorkerReport) [{u_unit}]",
+            {"run": _RUN, "k": _TICK, u_field: _NUMBER}))
 
-
-CONTROL: Final = _derived("/pac/u", "pac.Control",
-                          "the adaptive control u(k) of the first control of tick k [V]",
-                          {"run": _RUN, "k": _TICK, "fid": _ID, "V": _NUMBER})
-APPLIED: Final = _derived("/pac/u/applied", "pac.AppliedControl",
-                          "u(k) as the plant applied it over [k, k+1): u_applied of "
-                          "measurement k+1 [V]", {"run": _RUN, "k": _TICK, "V": _NUMBER})
 FUSION: Final = _derived("/pac/fusion", "pac.Fusion",
                          "the first control of tick k: fallback, who was fused (A(k)) and who "
                          "was missing", {"run": _RUN, "k": _TICK, "fid": _ID,
@@ -495,9 +516,6 @@ REJECTED: Final = ChannelSpec(REJECTED_TOPIC, "pac.Rejected", _object(
 _LIVELINESS_SCHEMA: Final = _object("pac.Liveliness",
                                     "a liveliness token appeared (true) or vanished (false)",
                                     {"alive": _BOOL})
-_WORKER_CONTROL_SCHEMA: Final = _object("pac.WorkerControl",
-                                        "the worker's control u_i(k) (WorkerReport) [V]",
-                                        {"run": _RUN, "k": _TICK, "V": _NUMBER})
 
 
 def posterior_spec(ids: list[str]) -> ChannelSpec:
@@ -509,12 +527,6 @@ def posterior_spec(ids: list[str]) -> ChannelSpec:
                      dict.fromkeys(ids, _PROBABILITY), required=[],
                      additionalProperties=_PROBABILITY)
     return ChannelSpec("/pac/posterior", "pac.Posterior", schema, KIND_DERIVED)
-
-
-def worker_control_spec(wid: str) -> ChannelSpec:
-    """``/pac/u_i/<wid>``: one worker's u_i(k)."""
-    return ChannelSpec(f"/pac/u_i/{wid}", "pac.WorkerControl", _WORKER_CONTROL_SCHEMA,
-                       KIND_DERIVED)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -666,8 +678,8 @@ class LoopChannels:
                                            strict=False):
                 out.append(Out(measured, t_ns, _encode({**tick, field_: z})))
             if msg.k >= 1:
-                out.append(Out(APPLIED, t_ns, _encode(
-                    {"run": msg.run, "k": msg.k - 1, "V": msg.u_applied})))
+                out.append(Out(mc.applied, t_ns, _encode(
+                    {"run": msg.run, "k": msg.k - 1, mc.control_field: msg.u_applied})))
         elif not self._followed(msg.run):
             return
         elif isinstance(msg, wire.Truth):
@@ -677,8 +689,9 @@ class LoopChannels:
             topic = f"/pac/u_i/{msg.wid}"
             spec = self._specs.get(topic)
             if spec is None:
-                spec = self._specs[topic] = worker_control_spec(msg.wid)
-            out.append(Out(spec, t_ns, _encode({"run": msg.run, "k": msg.k, "V": msg.u})))
+                spec = self._specs[topic] = self.model.worker_control(msg.wid)
+            out.append(Out(spec, t_ns, _encode(
+                {"run": msg.run, "k": msg.k, self.model.control_field: msg.u})))
             return
         elif isinstance(msg, wire.FusionControl):
             view.on_control(msg)
@@ -727,7 +740,7 @@ class LoopChannels:
             out.append(Out(mc.estimate, t_ns, _encode(
                 {**tick, mc.reference_field: c.x[mc.model.reference_index]})))
             out.append(Out(mc.state_estimate, t_ns, _encode({**tick, "x": x})))
-        out.append(Out(CONTROL, t_ns, _encode({**tick, "V": c.u})))
+        out.append(Out(mc.control, t_ns, _encode({**tick, mc.control_field: c.u})))
         out.append(Out(FUSION, t_ns, _encode({
             **tick, "fallback": c.fallback, "n_alive": len(c.alive),
             "n_missing": len(c.missing), "alive": list(c.alive), "missing": list(c.missing),

@@ -58,10 +58,9 @@ def validate(out: Out) -> dict[str, Any]:
 # schemas and the JSON form of the messages
 
 
-ALL_SPECS = [*foxglove.model_channels().specs, foxglove.CONTROL, foxglove.APPLIED,
-             foxglove.FUSION,
+ALL_SPECS = [*foxglove.model_channels().specs, foxglove.FUSION,
              foxglove.MISSED, foxglove.LATENCY, foxglove.ALIVE, foxglove.REJECTED,
-             foxglove.posterior_spec(list(WIDS)), foxglove.worker_control_spec("j1")]
+             foxglove.posterior_spec(list(WIDS)), foxglove.model_channels().worker_control("j1")]
 
 
 @pytest.mark.parametrize("cls", [wire.Measurement, wire.Truth, wire.WorkerReport,
@@ -515,3 +514,48 @@ def test_a_state_named_like_a_models_channel_gets_a_topic_of_its_own() -> None:
         "/pac/x_state/measured"]
     every = [*specs, *ALL_SPECS[len(specs):]]
     assert len({s.topic for s in every}) == len({s.schema_name for s in every}) == len(every)
+
+
+def test_another_models_control_channels_carry_its_unit(tmp_path: Path) -> None:
+    """REMUS's control is the stern-plane angle δs in rad (pac.core.vehicles.remus_pitch):
+    /pac/u, /pac/u/applied and /pac/u_i/<wid> hold u in a field ``rad`` and their schemas
+    say [rad], live and in a recording read back (reference: messages.model_loop, u = u_of(k)
+    of replica a, u_i = 0.1 k, u_applied of measurement k the u of k − 1); the paper's stay
+    ``V``."""
+    from mcap.reader import make_reader
+    from messages import model_loop, u_of
+
+    from pac.core import scenario
+    from pac.observe import recording
+
+    sc = scenario.load("remus-depth")
+    assert sc.model.control_unit == "rad"
+    assert foxglove.model_channels().control_field == "V"
+    S, thetas = 3, {h.id: sc.model.theta(h.theta) for h in sc.hypotheses}
+    truth = sc.model.theta(sc.truth[0].theta)
+    outs = feed(LoopChannels(V, model=sc.model), model_loop(S, 3, truth, thetas))
+    wid = sc.hypothesis_ids[0]
+    want = {"/pac/u": [(k, u_of(k)) for k in range(S)],
+            "/pac/u/applied": [(k, u_of(k)) for k in range(S - 1)],
+            f"/pac/u_i/{wid}": [(k, 0.1 * k) for k in range(S)]}
+    for topic, series in want.items():
+        assert [(d["k"], d["rad"]) for d in on(outs, topic)] == series, topic
+    specs = {o.spec.topic: o.spec for o in outs}
+    for topic in want:
+        assert set(specs[topic].schema["properties"]) & {"V", "rad"} == {"rad"}
+        assert specs[topic].schema["description"].endswith("[rad]")
+
+    path = tmp_path / "remus.mcap"
+    with recording.RecordingWriter(path, vehicle=V, model=sc.model) as w:
+        for i, (key, payload) in enumerate(model_loop(S, 3, truth, thetas)):
+            w.add_sample(10**18 + i, key, payload)
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        got: dict[str, list[tuple[int, float]]] = {}
+        schemas: dict[str, str] = {}
+        for schema, channel, message in reader.iter_messages(topics=list(want)):
+            data = json.loads(message.data)
+            got.setdefault(channel.topic, []).append((data["k"], data["rad"]))
+            schemas[channel.topic] = json.loads(schema.data)["description"]
+    assert got == want
+    assert all(d.endswith("[rad]") for d in schemas.values()) and set(schemas) == set(want)

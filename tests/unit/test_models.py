@@ -432,3 +432,20 @@ def test_another_models_moving_bank_steps_each_parameter(tmp_path: Path):
     assert rule.moving and rule.steps == (2.0, 1.5)
     # the nominal θ: the middle of each list, Iyy = 3.45 (of 3.45, 6.9) and zg = 0.0196
     assert rule.lower == (3.45 / 10, 0.0196 / 10) and rule.upper == (3.45 * 10, 1.0)
+
+
+def test_each_model_names_its_controls_unit(tmp_path: Path):
+    """``control_unit`` (docs/models.md): the paper's and the DC motor's V, REMUS's rad (the
+    stern-plane angle δs, pac.core.vehicles.remus_pitch), in the summary's ``model`` entry;
+    a unit that is not a string is refused naming the field and value."""
+    motor = Path(__file__).parents[2] / "examples" / "dc_motor" / "dc_motor.toml"
+    units = {name: scenario.load(name).model.control_unit
+             for name in ("sim1", "remus-depth", "remus-depth-pitch", str(motor))}
+    assert units == {"sim1": "V", "remus-depth": "rad", "remus-depth-pitch": "rad",
+                     str(motor): "V"}
+    sim = simulate(scenario.load("remus-depth", duration=0.5), mc=1, seed=0, compare=False)
+    assert sim.summary["model"]["control_unit"] == "rad"
+    assert_valid_summary(sim.summary)
+    with pytest.raises(ModelError, match=r"LinearModel.control_unit = 3: must be a string"):
+        LinearModel(A=[[0.0]], B=[[1.0]], G=[[1.0]], H=[[1.0]], states=("x",),
+                    control_unit=3)  # type: ignore[arg-type]
