@@ -105,9 +105,11 @@ class PlantConfig:
 #: ``latency_s`` percentiles of the loop summary are over the last this many ticks (a
 #: ``--forever`` plant's memory stays bounded); a run of the scenario is shorter.
 LATENCY_WINDOW: Final = 65_536
-#: The first frame of a plant record (docs/outputs.md, "Files never lie").
+#: The first frame of a plant record (docs/outputs.md, "Files never lie"): its format and
+#: version, 3 since the header carries ``n``, ``parameters``, ``paper`` and ``initial`` and
+#: a tick's z may be the list of p outputs; :func:`read_record` reads this version alone.
 RECORD_FORMAT: Final = "pac.plant-record"
-RECORD_VERSION: Final = 2
+RECORD_VERSION: Final = 3
 #: The plant's exit code when its record could not be written (sysexits' EX_IOERR).
 EXIT_RECORD_FAILED: Final = 74
 
@@ -241,7 +243,8 @@ def read_record(path: Path) -> PlantRecord:
     (S, N, P) over its P parameters, as the engine's), from the record's banks: the
     moves the plant verified (:class:`pac.core.moving.MoveVerifier`); a control naming an id
     outside them leaves its tick NaN. A frame cut short by a full disk ends the read; everything
-    before it is kept."""
+    before it is kept. A record of another version than :data:`RECORD_VERSION` is refused,
+    naming its version."""
     header: dict[str, Any] | None = None
     rows: list[list[Any]] = []
     banks: dict[str, list[tuple[int, list[list[Any]]]]] = {}
@@ -264,6 +267,9 @@ def read_record(path: Path) -> PlantRecord:
         raise ValueError(f"{path}: not a plant record ({exc})") from None
     if header is None:
         raise ValueError(f"{path}: not a plant record (no {RECORD_FORMAT!r} header)")
+    if header.get("version") != RECORD_VERSION:
+        raise ValueError(f"{path}: plant record 'version' = {header.get('version')!r}: this "
+                         f"pac reads version {RECORD_VERSION}")
     arrays = record_arrays(header, rows, banks)
     if x_final is not None:
         arrays["x_final"] = np.array(x_final)

@@ -9,6 +9,7 @@ refused up front by the command line in one line naming the field and its value.
 from __future__ import annotations
 
 import errno
+import io
 import json
 import os
 import re
@@ -25,7 +26,12 @@ from pac.core import scenario
 from pac.deploy.run import endpoint_error, fault_time
 from pac.engine import outputs
 from pac.engine.simulate import check_memory, memory_estimate, simulate
-from pac.plant.service import LATENCY_WINDOW, TrajectoryRecorder, read_record
+from pac.plant.service import (
+    LATENCY_WINDOW,
+    RECORD_VERSION,
+    TrajectoryRecorder,
+    read_record,
+)
 
 SC = scenario.load("sim1")
 
@@ -141,6 +147,28 @@ def test_a_file_that_is_not_a_record_is_named(tmp_path: Path) -> None:
     path = tmp_path / "x.msgpack"
     path.write_bytes(msgpack.packb({"format": "other"}))
     with pytest.raises(ValueError, match=re.escape(f"{path}: not a plant record")):
+        read_record(path)
+
+
+@pytest.mark.parametrize("version", [2, 4, None, "3"])
+def test_a_record_of_another_version_is_refused_naming_it(tmp_path: Path,
+                                                          version: object) -> None:
+    """The reader reads RECORD_VERSION (3) alone: a record of version 2 (no n, parameters,
+    paper, initial in its header), a later one, none or a string is refused, the error
+    naming the field and its value."""
+    path = tmp_path / "r.msgpack"
+    rec = TrajectoryRecorder(SC, path)
+    feed(rec, 2)
+    rec.close()
+    frames = list(msgpack.Unpacker(io.BytesIO(path.read_bytes()), raw=False))
+    assert frames[0]["version"] == RECORD_VERSION == 3
+    assert read_record(path).arrays["t"].size == 2
+    header = {**frames[0], "version": version}
+    if version is None:
+        del header["version"]
+    path.write_bytes(b"".join(msgpack.packb(f) for f in [header, *frames[1:]]))
+    with pytest.raises(ValueError, match=re.escape(
+            f"{path}: plant record 'version' = {version!r}: this pac reads version 3")):
         read_record(path)
 
 
