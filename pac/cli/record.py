@@ -11,8 +11,9 @@ are recorded; without it a run after the first is warned of, once per run id (`p
 then needs --run). It joins the loop as a zenoh client of the run's hub (default: connect to
 tcp/127.0.0.1:7447), only subscribes, and holds the liveliness token
 pac/<vehicle>/alive/recorder/recorder-<pid> (with --secure: .../recorder/<identity>). With
---scenario the loop's scenario is attached to the file so that `pac figures` can compute the
-desired control from the recording alone, and the derived channels take its model's names and
+--scenario the loop's scenario (and its model's factory file, if it names one) is attached to
+the file so that `pac figures` can rebuild the model and the desired control from the
+recording alone, and the derived channels take its model's names and
 units (default: the paper's heading, J and C). The file format
 is described in pac/observe/recording.py.
 

@@ -14,7 +14,7 @@ import itertools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import replace
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, Final
 
 import numpy as np
@@ -384,6 +384,24 @@ def _structure(fam: ModelFamily, spec: str, plant: Mapping[str, Any],
                    control_unit=first.control_unit,
                    noise_input=tuple(tuple(float(x) for x in r) for r in first.G),
                    measurement=tuple(tuple(float(x) for x in r) for r in first.H))
+
+
+def model_files(fam: ModelFamily) -> dict[str, bytes]:
+    """The files ``fam``'s ``file.py:function`` factory and truth name, by the path the
+    scenario gives (relative to its folder), with their bytes: with the scenario's text they
+    rebuild the model in another folder (a recording's attachments, docs/outputs.md). A file
+    named by an absolute path or one outside the scenario's folder (``..``) is left out: the
+    scenario would not find it next to itself."""
+    out: dict[str, bytes] = {}
+    for spec, base in ((fam.factory, fam.base), (fam.truth, fam.truth_base)):
+        name = (spec or "").partition(":")[0]
+        if not base or not name.endswith(".py"):
+            continue  # a built-in or an importable package.module: nothing to carry
+        rel = PurePosixPath(name)
+        if rel.is_absolute() or ".." in rel.parts:
+            continue
+        out[str(rel)] = (Path(base) / rel).read_bytes()
+    return out
 
 
 def nonlinear_step(sc: Scenario) -> Callable[[Array, Array, Array], Array]:

@@ -17,6 +17,7 @@ from typing import Protocol
 
 from pac import wire
 from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus, open_when_answered
+from pac.core import family
 from pac.core import scenario as scenario_mod
 from pac.observe.recording_writer import FLUSH_PERIOD_S, RecordingWriter
 
@@ -176,7 +177,7 @@ def main(cfg: RecordConfig, stop: threading.Event, *,
     dropped = 0
     try:
         if text is not None:
-            writer.add_scenario(text)
+            writer.add_scenario(text, None if sc is None else family.model_files(sc.model))
         opened = open_when_answered(cfg.bus, stop, bus_factory)
         if opened is None:
             return RecordStats()  # stopped before the hub answered: an empty recording

@@ -16,8 +16,9 @@ JSON Schema (schema encoding ``jsonschema``), its kind in the channel metadata `
 
 ``log_time`` and ``publish_time`` are the receive time in ns since the Unix epoch (of the
 sample a derived message comes from), ``sequence`` the message's index on its channel; an
-optional attachment ``scenario.toml`` (``pac record --scenario``), so that the desired
-control can be recomputed from the recording alone; a metadata record ``pac.recording``
+optional attachment ``scenario.toml`` (``pac record --scenario``) with ``model/<path>``, the
+files its model names (a ``file.py:function`` factory or truth), so that the model and the
+desired control can be rebuilt from the recording alone; a metadata record ``pac.recording``
 (format, vehicle, key expression, start time, counts, the runs seen).
 
 With a run id (``pac record --run``) only that run's messages are written; without one every

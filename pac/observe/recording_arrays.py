@@ -255,6 +255,8 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     z = np.full((S, p), nan)
     n = sc.model.n if sc is not None else 3 if first is None else len(first.x)
     x_true = np.full((S, n), nan)
+    params = sc.model.parameters if sc is not None else ()
+    theta_true = np.full((S, len(params)), nan)  # the truth's θ by the scenario's parameters
     applied: list[wire.FusionControl | None] = []
     meas = r.measurements
     u_max = sc.u_max if sc is not None else None
@@ -268,6 +270,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
         tr = r.truth.get(k)
         if tr is not None:
             x_true[i], J_true[i] = tr.x, tr.theta.get("J", nan)
+            theta_true[i] = [tr.theta.get(name, nan) for name in params]
         nxt = meas.get(k + 1)
         cands = r.controls.get(k, [])
         if nxt is not None:
@@ -312,7 +315,7 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     notes: list[str] = []
     u_desired_known = False
     if sc is not None:
-        u_desired_known = _add_model(arrays, sc, k0, missing_ticks, notes)
+        u_desired_known = _add_model(arrays, theta_true, sc, k0, missing_ticks, notes)
     summary: dict[str, Any] = {
         "scenario": sc.name if sc is not None else "unknown",
         "engine": "distributed", "source": "recording", "recording": str(path),
@@ -343,9 +346,11 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     return arrays, summary
 
 
-def _add_model(arrays: dict[str, Array], sc: scenario_mod.Scenario, k0: int,
-               missing_ticks: list[int], notes: list[str]) -> bool:
-    """Add u_desired and the model arrays of §6 when the recording fits the scenario."""
+def _add_model(arrays: dict[str, Array], theta_true: Array, sc: scenario_mod.Scenario,
+               k0: int, missing_ticks: list[int], notes: list[str]) -> bool:
+    """Add u_desired and the model arrays of §6 when the recording fits the scenario: its
+    truth's J (the paper's model; ``theta_true (S, P)`` by parameter for another) and
+    command are the scenario's."""
     from pac.engine import loops
 
     S = arrays["t"].shape[0]
@@ -358,7 +363,10 @@ def _add_model(arrays: dict[str, Array], sc: scenario_mod.Scenario, k0: int,
                              f"{sc.name!r} (dt = {sc.dt})")
     sc_s = sc if S == sc.steps else sc.with_duration(S * sc.dt)
     J_sc = sc_s.true_parameters()[0]
-    if not np.allclose(arrays["J_true"], J_sc, rtol=1e-12, equal_nan=False):
+    truth_differs = (not np.allclose(arrays["J_true"], J_sc, rtol=1e-12, equal_nan=False)
+                     if sc.theta_is_J_C else
+                     not np.allclose(theta_true, sc_s.true_theta(), rtol=1e-12, equal_nan=False))
+    if truth_differs:
         notes.append(f"u_desired unknown: the truth's J differs from scenario {sc.name!r}")
         return False
     if not np.array_equal(arrays["psi_cmd"], sc_s.psi_cmd()):

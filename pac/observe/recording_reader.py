@@ -5,8 +5,9 @@ scenario attached to it."""
 from __future__ import annotations
 
 import contextlib
+import tempfile
 from collections.abc import Collection, Iterator
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import IO, Any, Final, NamedTuple
 
 import msgspec
@@ -22,6 +23,7 @@ from pac.observe import foxglove
 from pac.observe.foxglove import KIND_SAMPLE
 from pac.observe.recording_writer import (
     METADATA_NAME,
+    MODEL_ATTACHMENT_PREFIX,
     SCENARIO_ATTACHMENT,
     RecordingError,
     is_recording,
@@ -120,19 +122,50 @@ def recording_metadata(path: str | Path) -> dict[str, str]:
     return {}
 
 
+#: The folders the attached model files of the recordings read are written to: kept while
+#: the process runs (a moving bank's newcomer calls the factory later), removed at its exit.
+_MODEL_FOLDERS: list[tempfile.TemporaryDirectory[str]] = []
+
+
 def recording_scenario(path: str | Path) -> scenario_mod.Scenario | None:
-    """The scenario attached by ``pac record --scenario``, or None."""
+    """The scenario attached by ``pac record --scenario``, or None. When the recording also
+    carries the files its model names (``model/<path>``) the scenario is loaded beside them,
+    in a folder of this process's own, so that it needs no other file; else its files are
+    looked for next to the recording. An attachment whose path leaves that folder is
+    refused."""
     f, reader = _open_reader(path)
     with f:
         try:
             attachments = list(reader.iter_attachments())
         except _READ_ERRORS:
             return None
-    for a in attachments:
-        if a.name == SCENARIO_ATTACHMENT:
-            source = f"{path}:{SCENARIO_ATTACHMENT}"
-            try:
-                return scenario_mod.from_dict(tomllib.loads(bytes(a.data).decode()), source)
-            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-                raise RecordingError(f"{source}: not valid TOML ({exc})") from None
-    return None
+    text = next((bytes(a.data) for a in attachments if a.name == SCENARIO_ATTACHMENT), None)
+    if text is None:
+        return None
+    source = f"{path}:{SCENARIO_ATTACHMENT}"
+    try:
+        data = tomllib.loads(text.decode())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise RecordingError(f"{source}: not valid TOML ({exc})") from None
+    models = {a.name[len(MODEL_ATTACHMENT_PREFIX):]: bytes(a.data) for a in attachments
+              if a.name.startswith(MODEL_ATTACHMENT_PREFIX)}
+    if models:
+        folder = Path(_model_folder(path, models))
+        source = str(folder / SCENARIO_ATTACHMENT)
+    return scenario_mod.from_dict(data, source)
+
+
+def _model_folder(path: str | Path, models: dict[str, bytes]) -> str:
+    """A folder of this process's own holding the attached model files at their paths."""
+    for name in models:
+        rel = PurePosixPath(name)
+        if not name or rel.is_absolute() or ".." in rel.parts or "\\" in name:
+            raise RecordingError(f"{path}: attachment {MODEL_ATTACHMENT_PREFIX + name!r}: "
+                                 "must be a path inside the scenario's folder")
+    folder = tempfile.TemporaryDirectory(prefix="pac-recording-model-")
+    _MODEL_FOLDERS.append(folder)
+    for name, data in models.items():
+        target = Path(folder.name, *PurePosixPath(name).parts)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(data)
+    return folder.name

@@ -8,6 +8,7 @@ import contextlib
 import logging
 import os
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Final
@@ -24,6 +25,9 @@ log = logging.getLogger("pac.record")
 MCAP_MAGIC: Final = b"\x89MCAP0\r\n"
 METADATA_NAME: Final = "pac.recording"
 SCENARIO_ATTACHMENT: Final = "scenario.toml"
+#: Attachments ``model/<path>``: the files the scenario's model names (its factory's, its
+#: truth's), by their path relative to the scenario (:func:`pac.core.family.model_files`).
+MODEL_ATTACHMENT_PREFIX: Final = "model/"
 FORMAT_VERSION: Final = "2"  # 1: msgpack payloads on schema-less channels
 CHUNK_SIZE: Final = 256 * 1024  # bytes; bounds what a SIGKILL can lose
 #: ``pac record`` flushes the chunk in progress this often [s]: a full disk is reported within
@@ -173,11 +177,18 @@ class RecordingWriter:
         self._write(self.channels.on_liveliness(t_ns, key, alive))
         self.liveliness_events += 1
 
-    def add_scenario(self, text: str) -> None:
-        """Attach the loop's scenario TOML (``scenario.toml``)."""
+    def add_scenario(self, text: str, model_files: Mapping[str, bytes] | None = None
+                     ) -> None:
+        """Attach the loop's scenario TOML (``scenario.toml``) and the files its model names
+        (``model/<path>``, :func:`pac.core.family.model_files`), so that the recording
+        rebuilds its model with no other file."""
         now = time.time_ns()
         self._writer.add_attachment(create_time=now, log_time=now, name=SCENARIO_ATTACHMENT,
                                     media_type="application/toml", data=text.encode())
+        for name, data in (model_files or {}).items():
+            self._writer.add_attachment(create_time=now, log_time=now,
+                                        name=MODEL_ATTACHMENT_PREFIX + name,
+                                        media_type="text/x-python", data=data)
 
     @property
     def samples(self) -> int:

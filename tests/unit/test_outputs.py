@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -307,3 +308,68 @@ def test_a_grid_recording_from_tick_0_has_the_scenario_summary(tmp_path: Path) -
         (0.0, 150.0, "j1c2"), (1.5, 100.0, "j1c1")]
     assert [(s["time_to_largest_s"], s["time_to_p90_s"]) for s in summary["segments"]] == [
         (0.3, 0.3), (0.3, 0.3)]
+
+
+def test_a_recording_of_a_file_factory_rebuilds_its_model_alone(tmp_path: Path) -> None:
+    """A recording of the DC motor (factory ``dc_motor.py:dc_motor``, a file next to the
+    scenario) carries the scenario and that file (docs/outputs.md): with the scenario's
+    folder deleted before reading, the recording's scenario is the original's — the same
+    bank (Φ, Γ, the gains and S of every hypothesis, computed by the factory's own code)
+    and u_desired recomputed from it. Reference: the scenario loaded from its folder; the
+    recording's truth θ and command are the scenario's, so u_desired is known."""
+    import shutil
+
+    import msgspec
+    from messages import MEAS, model_loop, u_of
+
+    from pac.core import bank, family, scenario
+    from pac.engine import loops
+
+    folder = tmp_path / "motor"
+    shutil.copytree(Path(__file__).parents[2] / "examples" / "dc_motor", folder)
+    toml = folder / "dc_motor.toml"  # at messages.model_loop's dt, 0.1 s
+    toml.write_text(toml.read_text().replace("dt = 0.01\n", "dt = 0.1\n", 1))
+    sc = scenario.load(toml)
+    assert sc.dt == 0.1
+    S, path = 3, tmp_path / "motor.mcap"
+    assert family.model_files(sc.model) == {"dc_motor.py": (folder / "dc_motor.py").read_bytes()}
+    thetas = {h.id: sc.model.theta(h.theta) for h in sc.hypotheses}
+    with recording.RecordingWriter(path, vehicle=V, model=sc.model) as w:
+        w.add_scenario(toml.read_text(), family.model_files(sc.model))
+        psi = sc.with_duration(S * sc.dt).psi_cmd()  # the scenario's command, as a plant's
+        truth = sc.model.theta(sc.truth[0].theta)
+        for i, (key, payload) in enumerate(model_loop(S, 2, truth, thetas)):
+            if key == MEAS:
+                m = wire.decode_measurement(payload)
+                payload = msgspec.structs.replace(m, psi_cmd=float(psi[m.k])).encode()
+            w.add_sample(10**18 + i, key, payload)
+    want = loops.reference_bank(sc)
+    # z = 0.5 k and u(k) = u_of(k) applied (messages.model_loop), by the original scenario
+    want_u = loops.desired_control(sc.with_duration(S * sc.dt), 0.5 * np.arange(S)[None],
+                                   np.array([[u_of(k) for k in range(S)]]))
+    shutil.rmtree(folder)
+
+    back = recording.recording_scenario(path)
+    assert back is not None and back.model.factory == "dc_motor.py:dc_motor"
+    got = bank.build(back, loops.reference_parameters(back))
+    for name in ("Phi", "G", "lq_gain", "S"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    arrays, summary = recording.recording_to_arrays(path)
+    assert summary["u_desired_known"], summary["notes"]
+    assert summary["model"]["factory"] == "dc_motor.py:dc_motor"
+    np.testing.assert_array_equal(arrays["u_desired"], want_u)
+    assert arrays["u_desired"].shape == (1, S)
+
+
+@pytest.mark.parametrize("name", ["../dc_motor.py", "/tmp/dc_motor.py", "a\\b.py", ""])
+def test_a_model_attachment_outside_the_scenarios_folder_is_refused(tmp_path: Path,
+                                                                     name: str) -> None:
+    """An attached model file (``model/<path>``) is written beside the scenario only at a
+    path inside its folder; another is refused naming the attachment."""
+    path = tmp_path / "r.mcap"
+    with recording.RecordingWriter(path, vehicle=V) as w:
+        w.add_scenario('factory = "dc_motor.py:dc_motor"\n', {name: b"x = 1\n"})
+    with pytest.raises(recording.RecordingError, match=re.escape(
+            f"{path}: attachment {'model/' + name!r}: must be a path inside the scenario's "
+            "folder")):
+        recording.recording_scenario(path)
