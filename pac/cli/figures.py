@@ -49,16 +49,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "auto = by the number of truth segments (default)")
     p.add_argument("--run", default=None, metavar="RUN_ID",
                    help="the run to draw from an MCAP recording (needed when it holds several)")
+    p.add_argument("--run-model-code", action="store_true",
+                   help="an MCAP recording of a model from a file carries that file: load it, "
+                        "running its code (only for a recording whose source you trust)")
 
 
-def load_source(source: str | Path, run: str | None = None
+def load_source(source: str | Path, run: str | None = None, run_model_code: bool = False
                 ) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """The arrays and summary behind the figures: a run directory, or run ``run`` of an MCAP
     recording made by ``pac record`` (:func:`pac.observe.recording.recording_to_arrays`)."""
     from pac.observe import recording
 
     if Path(source).is_file() and recording.is_recording(source):
-        return recording.recording_to_arrays(source, run=run)
+        return recording.recording_to_arrays(source, run=run, run_model_code=run_model_code)
     if run is not None:
         raise CliError(f"--run {run}: {source} is a run directory, not an MCAP recording")
     return outputs.read(source)
@@ -67,7 +70,7 @@ def load_source(source: str | Path, run: str | None = None
 def run(args: argparse.Namespace) -> int:
     from pac.engine.figures import write_figures  # matplotlib only when drawing
 
-    arrays, summary = load_source(args.source, args.run)
+    arrays, summary = load_source(args.source, args.run, args.run_model_code)
     out_dir = args.out if args.out is not None else (
         Path(args.source).with_suffix("") if Path(args.source).is_file() else args.source)
     for path in write_figures(arrays, summary, out_dir, which=args.which):

@@ -180,7 +180,7 @@ def _true_C(sc: scenario_mod.Scenario | None, k0: int, J_true: Array) -> Array:
 
 
 def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str | Path | None
-                        = None, *, run: str | None = None
+                        = None, *, run: str | None = None, run_model_code: bool = False
                         ) -> tuple[dict[str, Array], dict[str, Any]]:
     """The ``runs.npz`` arrays of docs/architecture.md §6 (M = 1) and a summary, rebuilt from a
     recording.
@@ -220,17 +220,23 @@ def recording_to_arrays(path: str | Path, scenario: scenario_mod.Scenario | str 
     run
         The run to rebuild; needed when the recording holds several (runs with a
         measurement), else its one run.
+    run_model_code
+        Load the model files the recording carries, running their code
+        (:func:`~pac.observe.recording_reader.recording_scenario`); without it such a
+        recording is refused unless ``scenario`` is given.
 
     Raises
     ------
     RecordingError
-        No measurement (of ``run``), several runs and no ``run`` (naming them), or a
-        recording that does not fit the scenario.
+        No measurement (of ``run``), several runs and no ``run`` (naming them), a recording
+        that carries model code without ``run_model_code``, or a recording that does not fit
+        the scenario.
     """
     if isinstance(scenario, (str, Path)):
         sc: scenario_mod.Scenario | None = scenario_mod.load(scenario)
     else:
-        sc = scenario if scenario is not None else recording_scenario(path)
+        sc = scenario if scenario is not None else recording_scenario(
+            path, run_model_code=run_model_code)
     runs, order, rejected, n_samples, (t_first, t_last) = _collect(path)
     if not order:
         raise RecordingError(f"{path}: no valid measurement recorded")

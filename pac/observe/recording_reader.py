@@ -127,11 +127,14 @@ def recording_metadata(path: str | Path) -> dict[str, str]:
 _MODEL_FOLDERS: list[tempfile.TemporaryDirectory[str]] = []
 
 
-def recording_scenario(path: str | Path) -> scenario_mod.Scenario | None:
+def recording_scenario(path: str | Path, *, run_model_code: bool = False
+                       ) -> scenario_mod.Scenario | None:
     """The scenario attached by ``pac record --scenario``, or None. When the recording also
     carries the files its model names (``model/<path>``) the scenario is loaded beside them,
     in a folder of this process's own, so that it needs no other file; else its files are
-    looked for next to the recording. An attachment whose path leaves that folder is
+    looked for next to the recording. Loading those files runs their code, so a recording
+    that carries them is refused unless ``run_model_code`` says its source is trusted
+    (``pac figures --run-model-code``). An attachment whose path leaves that folder is
     refused."""
     f, reader = _open_reader(path)
     with f:
@@ -149,6 +152,11 @@ def recording_scenario(path: str | Path) -> scenario_mod.Scenario | None:
         raise RecordingError(f"{source}: not valid TOML ({exc})") from None
     models = {a.name[len(MODEL_ATTACHMENT_PREFIX):]: bytes(a.data) for a in attachments
               if a.name.startswith(MODEL_ATTACHMENT_PREFIX)}
+    if models and not run_model_code:
+        raise RecordingError(
+            f"{path}: carries the code of its model ({', '.join(sorted(models))}), which "
+            "reading it would run: pass --run-model-code (pac figures; run_model_code=True in "
+            "Python) if you trust where the recording comes from, or give its scenario")
     if models:
         folder = Path(_model_folder(path, models))
         source = str(folder / SCENARIO_ATTACHMENT)

@@ -349,12 +349,17 @@ def test_a_recording_of_a_file_factory_rebuilds_its_model_alone(tmp_path: Path) 
                                    np.array([[u_of(k) for k in range(S)]]))
     shutil.rmtree(folder)
 
-    back = recording.recording_scenario(path)
+    # its code runs only when asked: refused by default, naming the file and the option
+    with pytest.raises(recording.RecordingError, match=re.escape(
+            f"{path}: carries the code of its model (dc_motor.py), which reading it would "
+            "run: pass --run-model-code")):
+        recording.recording_to_arrays(path)
+    back = recording.recording_scenario(path, run_model_code=True)
     assert back is not None and back.model.factory == "dc_motor.py:dc_motor"
     got = bank.build(back, loops.reference_parameters(back))
     for name in ("Phi", "G", "lq_gain", "S"):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
-    arrays, summary = recording.recording_to_arrays(path)
+    arrays, summary = recording.recording_to_arrays(path, run_model_code=True)
     assert summary["u_desired_known"], summary["notes"]
     assert summary["model"]["factory"] == "dc_motor.py:dc_motor"
     np.testing.assert_array_equal(arrays["u_desired"], want_u)
@@ -372,4 +377,4 @@ def test_a_model_attachment_outside_the_scenarios_folder_is_refused(tmp_path: Pa
     with pytest.raises(recording.RecordingError, match=re.escape(
             f"{path}: attachment {'model/' + name!r}: must be a path inside the scenario's "
             "folder")):
-        recording.recording_scenario(path)
+        recording.recording_scenario(path, run_model_code=True)
