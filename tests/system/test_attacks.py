@@ -305,6 +305,7 @@ def assert_every_worker_fused_every_tick(o: Outcome) -> None:
     assert o.missed == 0, describe(o)
 
 
+@pytest.mark.serial  # the in-process babbler must keep pace with the lockstep loop: alone
 def test_9_babbling_j1_and_a_drifting_j2_forger_change_nothing(tmp_path: Path) -> None:
     """From tick 20, as soon as z(k) is seen: four reports of j1 for k + 1 that every
     measurement-free rule accepts (they filled fusion's candidate slots, four then, and the real

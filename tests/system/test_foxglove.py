@@ -184,20 +184,32 @@ def test_live_posterior_over_the_foxglove_websocket(tmp_path: Path) -> None:
             procs.start("run", run_argv(endpoint, out, 10.0))
             channels: dict[str, dict[str, Any]] = {}
             received: list[tuple[int, dict[str, float]]] = []
-            subscribed = False
+            # subscription id -> channel id. The server may answer a subscription sent right
+            # after the channel's advertise with "Unknown channel ID" (the SDK sends the advertise
+            # before it registers the channel for the client): the client subscribes again.
+            subscribed: dict[int, int] = {}
+
+            def subscribe(channel_id: int) -> None:
+                sub_id = 7 + len(subscribed)
+                subscribed[sub_id] = channel_id
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                    {"id": sub_id, "channelId": channel_id}]}))
+
             for frame in frames(ws, deadline=time.monotonic() + 240):
                 if isinstance(frame, str):
                     msg = json.loads(frame)
                     if msg["op"] == "advertise":
                         channels.update({c["topic"]: c for c in msg["channels"]})
-                        if "/pac/posterior" in channels and not subscribed:
-                            subscribed = True
-                            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                                {"id": 7, "channelId": channels["/pac/posterior"]["id"]}]}))
+                        posterior = channels.get("/pac/posterior")
+                        if posterior is not None and posterior["id"] not in subscribed.values():
+                            subscribe(posterior["id"])
+                    elif (msg["op"] == "status" and len(subscribed) < 5
+                          and "unknown channel" in msg.get("message", "").lower()):
+                        subscribe(channels["/pac/posterior"]["id"])
                     continue
                 # messageData: opcode 0x01, uint32 subscription id, uint64 time [ns], payload
                 opcode, sub, t_ns = struct.unpack_from("<BIQ", frame)
-                assert (opcode, sub) == (1, 7)
+                assert opcode == 1 and sub in subscribed, (opcode, sub, subscribed)
                 received.append((t_ns, json.loads(frame[13:])))
                 if len(received) >= 20:
                     break
