@@ -6,6 +6,7 @@ earlier commit's.
     python bench/side.py engine CASE DURATION MC COMPARE N OUT.npz   # N wall times, JSON
     python bench/side.py lockstep SCENARIO DURATION SEED OUT_DIR     # `pac run --lockstep`
     python bench/side.py channels SCENARIO TICKS                     # observer CPU per tick
+    python bench/side.py startup N TICKS REPEATS                     # offline sequences' CPU
 
 It imports ``pac`` only by names that exist in every tree it measures (``pac.wire`` and its
 messages; ``pac.scenario`` or ``pac.core.scenario``; ``pac.simulate`` or ``pac.engine.simulate``),
@@ -212,6 +213,49 @@ def channel_tick(spec: str, ticks: int) -> dict[str, float]:
     return {"seconds_per_tick": best, "samples_per_tick": len(samples) / ticks}
 
 
+def startup(n: int, ticks: int, repeats: int) -> dict[str, float]:
+    """CPU seconds (best of ``repeats``) of what a bank of ``n`` hypotheses (a J × C grid of
+    sim1, ``bench_bank.grid_scenario``) over ``ticks`` costs at start-up in this tree: a fusion
+    replica's ``ReportCheck``, one worker's offline sequences and filter, and a replica's
+    first tick: the n reports of tick 0 checked (the offline rules and the chain)."""
+    import tempfile
+    from pathlib import Path
+
+    from bench_bank import grid_scenario
+
+    from pac import wire
+    from pac.core import bank
+    from pac.fusion.plausibility import Chains, ReportCheck
+    from pac.workers.hypothesis import HypothesisFilter
+
+    sc = grid_scenario(n, ticks, Path(tempfile.mkdtemp(prefix="pac_bench_")))
+    names = sc.model.parameters
+    best = {"check_s": math.inf, "worker_s": math.inf, "first_tick_s": math.inf}
+    m = wire.Measurement(run=RUN, epoch=1, k=0, t=0.0, z=0.3, u_applied=0.0,
+                         psi_cmd=float(sc.psi_cmd()[0]))
+    reports = []
+    for i, h in enumerate(sc.hypotheses):
+        f = HypothesisFilter(sc, h, bank.hypothesis_sequences(sc, only=i)[0])
+        out = f.step(0, m.z, m.u_applied, m.psi_cmd)
+        reports.append(wire.WorkerReport(run=RUN, epoch=1, k=0, wid=h.id,
+                                         theta=dict(zip(names, h.theta, strict=True)),
+                                         loglik=out.loglik, u=out.u, x=out.x, P=out.P))
+    for _ in range(repeats):
+        t0 = time.process_time()
+        check = ReportCheck(sc)
+        best["check_s"] = min(best["check_s"], time.process_time() - t0)
+        t0 = time.process_time()
+        HypothesisFilter(sc, sc.hypotheses[-1], bank.hypothesis_sequences(sc, only=n - 1)[0])
+        best["worker_s"] = min(best["worker_s"], time.process_time() - t0)
+        chains = Chains(check, sc.hypothesis_ids)
+        t0 = time.process_time()
+        for rep in reports:
+            why = check.problem(rep, m.psi_cmd) or chains.verify(rep, m, None)
+            assert why is None, why
+        best["first_tick_s"] = min(best["first_tick_s"], time.process_time() - t0)
+    return best
+
+
 def main(argv: list[str]) -> int:
     if argv[:1] == ["wire"]:
         result: Any = wire_rows(int(argv[1]))
@@ -224,9 +268,12 @@ def main(argv: list[str]) -> int:
     elif argv[:1] == ["channels"]:
         spec, ticks = argv[1:]
         result = channel_tick(spec, int(ticks))
+    elif argv[:1] == ["startup"]:
+        n, ticks, repeats = argv[1:]
+        result = startup(int(n), int(ticks), int(repeats))
     else:
         raise SystemExit(f"side.py: unknown measurement {argv!r} (wire N | engine ... | "
-                         "lockstep ... | channels ...)")
+                         "lockstep ... | channels ... | startup ...)")
     print(json.dumps(result))
     return 0
 

@@ -64,11 +64,9 @@ class _Sequences:
     def __init__(self, sc: Scenario, h: Hypothesis, seq: bank.HypothesisSequences) -> None:
         self.seq = seq
         self.n = seq.P.shape[-1]
-        self.P = [tuple(float(v) for v in row) for P in seq.P for row in P]  # n rows a tick
-        self.scale = [float(np.max(np.abs(P))) for P in seq.P]
+        self.P = [tuple(row) for P in seq.P.tolist() for row in P]  # n rows a tick
+        self.scale = np.max(np.abs(seq.P), axis=(1, 2)).tolist()
         self.bound: list[float] = kalman.loglik_offset(seq.S).tolist()  # −½ ln det(2π S_i)
-        self.L = [tuple(float(v) for v in L) for L in seq.lq_gain]
-        self.L_steady = tuple(float(v) for v in seq.lq_gain_steady)
         self.model = chain.hypothesis_model(sc, h.theta, seq)
 
 
@@ -112,8 +110,8 @@ class ReportCheck:
                     f"(by {rep.loglik - seq.bound[j]:.3g})")
         if psi_cmd is None:
             return None
-        L = seq.L[k] if k < len(seq.L) else seq.L_steady
         x, m = rep.x, seq.model
+        L = m.gain(k)
         if m.heading_model:  # u_i = −L_i(k)(x̂ − x_ref)
             u = -((x[0] - psi_cmd) * L[0] + x[1] * L[1] + x[2] * L[2])
         else:

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pac.core import Array, family, kalman, lqg, model
 from pac.core.scenario import Scenario, Weight
@@ -150,15 +151,25 @@ def affine_step_maps(fb: FilterBank, x_ref: Array, x0_hat: Array, H: Array) -> A
 class HypothesisSequences:
     """The offline quantities of one hypothesis at any tick, past the scenario's end too.
 
-    Beyond the horizon an open-ended deployment keeps going: the covariance recursion runs on
-    until it has converged to rounding (its last value then holds; a filter that keeps
-    recursing stays on it) and the control uses the steady-state DARE gain.
+    A hypothesis's model is time-invariant, so its recursions converge: the covariance
+    recursion forward from P₀ (about 140 ticks for sim1's bank) and the Riccati recursion
+    backward from the terminal weight (about 270 ticks). Each runs until one tick changes its
+    matrix by at most :data:`CONVERGED_RTOL` (relative: rounding) and its value then holds
+    — P_i(k|k) and S_i(k) after the last tick kept, L_i(k) before the first — so a bank
+    costs the same for a run of a minute or of a day. Past the horizon the control uses the
+    steady-state DARE gain.
     """
 
-    P: Array  # (T, n, n) P_i(k|k), T >= S ticks: the scenario's and on to convergence
-    S: Array  # (T, p, p) innovation covariance S_i(k) (eq. 9)
-    lq_gain: Array  # (S, n) L_i(k), finite horizon (eq. 4)
-    lq_gain_steady: Array  # (n,) the DARE gain
+    P: Array  # (T, n, n) P_i(k|k) for k < T; the last holds after
+    S: Array  # (T, p, p) innovation covariance S_i(k) (eq. 9); the last holds after
+    lq_gain: Array  # (m, n) L_i(k) of ticks steps − m … steps − 1 (eq. 4); the first holds before
+    lq_gain_steady: Array  # (n,) the DARE gain, past the horizon
+    steps: int  # the horizon: the scenario's ticks
+
+    @property
+    def lq_from(self) -> int:
+        """The tick of ``lq_gain[0]``, the gain of every tick before it too."""
+        return self.steps - len(self.lq_gain)
 
     def covariance(self, k: int) -> Array:
         """P_i(k|k)."""
@@ -170,49 +181,98 @@ class HypothesisSequences:
 
     def gain(self, k: int) -> Array:
         """L_i(k): u_i(k) = −L_i(k)(x̂_i(k|k) − x_ref(k))."""
-        return self.lq_gain[k] if k < len(self.lq_gain) else self.lq_gain_steady
+        if k >= self.steps:
+            return self.lq_gain_steady
+        return self.lq_gain[max(0, k - self.lq_from)]
 
 
-#: The covariance recursion has converged when one tick changes P by at most this, relative.
+#: A recursion has converged when one tick changes its matrix by at most this, relative.
 CONVERGED_RTOL = 1e-15
+#: Ticks past the horizon a covariance recursion that does not converge is carried on.
 MAX_EXTRA_TICKS = 100_000
 
 
-def converged_tail(P_last: Array, Phi: Array, Qd: Array, R: Array,
-                   H: Array = model.MEASUREMENT_MATRIX) -> tuple[Array, Array]:
-    """The covariance recursion of a time-invariant model continued from ``P_last`` until one
-    tick changes it by at most :data:`CONVERGED_RTOL` (about 100 ticks for sim1's bank):
-    ``(P (T, n, n), S (T, p, p))`` of the ticks after ``P_last``."""
-    Ps, Ss = [], []
-    P = P_last
-    for _ in range(MAX_EXTRA_TICKS):
-        _, S, P_next = kalman.covariance_update(kalman.predict_covariance(P, Phi, Qd), H, R)
-        Ps.append(P_next)
+def _stationary(new: Array, old: Array) -> NDArray[np.bool_]:
+    """Per filter of a stack (F, n, n): whether one tick changed it by at most
+    :data:`CONVERGED_RTOL` of its largest entry."""
+    out: NDArray[np.bool_] = (np.max(np.abs(new - old), axis=(-2, -1))
+                              <= CONVERGED_RTOL * np.max(np.abs(new), axis=(-2, -1)))
+    return out
+
+
+def converged_covariances(Phi: Array, Qd: Array, H: Array, R: Array, P0: Array,
+                          steps: int) -> list[tuple[Array, Array]]:
+    """``(P (T_i, n, n), S (T_i, p, p))`` of each time-invariant model ``Phi (F, n, n)``: the
+    recursion of :func:`pac.core.kalman.covariance_sequence` (the same operations, so the
+    same values) from P₀ at tick 0 up to the first tick T_i − 1 that changed P by at most
+    :data:`CONVERGED_RTOL` (at most ``steps`` + :data:`MAX_EXTRA_TICKS` ticks), vectorized
+    over the stack."""
+    F, n = Phi.shape[0], Phi.shape[-1]
+    Ps: list[Array] = []
+    Ss: list[Array] = []
+    end = np.full(F, -1)  # the last tick kept, per filter (−1: still changing)
+    P = np.broadcast_to(P0, (F, n, n)).copy()
+    for k in range(steps + MAX_EXTRA_TICKS):
+        P_pred = kalman.predict_covariance(P, Phi, Qd) if k > 0 else P
+        _, S, P_new = kalman.covariance_update(P_pred, H, R)
+        if k > 0:
+            end[(end < 0) & _stationary(P_new, P)] = k
+        Ps.append(P_new)
         Ss.append(S)
-        done = np.max(np.abs(P_next - P)) <= CONVERGED_RTOL * np.max(np.abs(P_next))
-        P = P_next
-        if done:
+        P = P_new
+        if np.all(end >= 0):
             break
-    n, p = P_last.shape[-1], H.shape[0]
-    return np.array(Ps).reshape(-1, n, n), np.array(Ss).reshape(-1, p, p)
+    P_all, S_all = np.stack(Ps, axis=1), np.stack(Ss, axis=1)
+    last = np.where(end < 0, len(Ps) - 1, end)
+    return [(P_all[i, :last[i] + 1], S_all[i, :last[i] + 1]) for i in range(F)]
+
+
+def converged_lq_gains(Phi: Array, G: Array, state_weight: Array, control_weight: float,
+                       terminal_weight: Array, steps: int) -> list[Array]:
+    """L_i(k) (m_i, n) of ticks steps − m_i … steps − 1 for each time-invariant model ``Phi
+    (F, n, n)``, ``G (F, n)``: the backward recursion of
+    :func:`pac.core.lqg.finite_horizon_gains` (the same step, so the same values) from the
+    terminal weight down to the first tick whose Riccati matrix changed by at most
+    :data:`CONVERGED_RTOL` (its gain then holds for every tick before), vectorized over the
+    stack."""
+    F, n = Phi.shape[0], Phi.shape[-1]
+    Ls: list[Array] = []
+    first = np.full(F, -1)  # the first tick kept, per filter (−1: still changing)
+    Sk = np.broadcast_to(terminal_weight, (F, n, n)).copy()
+    for k in range(steps - 1, -1, -1):
+        L_k, S_prev = lqg.riccati_step(Sk, Phi, G, state_weight, control_weight)
+        first[(first < 0) & _stationary(S_prev, Sk)] = k
+        Ls.append(L_k)
+        Sk = S_prev
+        if np.all(first >= 0):
+            break
+    L_all = np.stack(Ls[::-1], axis=1)  # ticks steps − len(Ls) … steps − 1
+    start = steps - len(Ls)
+    return [L_all[i, max(int(f), start) - start:] for i, f in enumerate(first)]
 
 
 def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[HypothesisSequences]:
     """:class:`HypothesisSequences` of every hypothesis of the scenario, in bank order, or
-    ``[that of hypothesis only]`` (a worker needs its own: a 64-bank costs each worker
-    about 3 s of CPU at start-up, its own row 1/64 of it)."""
-    fb = hypothesis_bank(sc, only)
-    n = fb.Phi.shape[-1]
-    steady = lqg.steady_state_gain(fb.Phi[:, 0], fb.G[:, 0], weight_matrix(sc.state_weight, n),
-                                   sc.control_weight)
-    out = []
-    for i in range(fb.Phi.shape[0]):
-        P_tail, S_tail = converged_tail(fb.P[i, -1], fb.Phi[i, -1], noise_covariance(sc),
-                                        measurement_covariance(sc), measurement_matrix(sc))
-        out.append(HypothesisSequences(P=np.concatenate([fb.P[i], P_tail]),
-                                       S=np.concatenate([fb.S[i], S_tail]),
-                                       lq_gain=fb.lq_gain[i], lq_gain_steady=steady[i]))
-    return out
+    ``[that of hypothesis only]``: what a worker runs and fusion checks it with (the same
+    values, whichever of the two computes them and for how many hypotheses at once). Their
+    cost does not grow with the scenario's ticks: both recursions stop where they converge
+    (docs/benchmarks.md, "Start-up: offline sequences that converge")."""
+    hyps = sc.hypotheses if only is None else sc.hypotheses[only:only + 1]
+    theta = np.array([h.theta for h in hyps], dtype=float)
+    Phi, G = model.discretize_zoh(*family.models(sc, theta), sc.dt)
+    n = Phi.shape[-1]
+    Wx = weight_matrix(sc.state_weight, n)
+    steady = lqg.steady_state_gain(Phi, G, Wx, sc.control_weight)
+    covariances = converged_covariances(Phi, noise_covariance(sc), measurement_matrix(sc),
+                                        measurement_covariance(sc),
+                                        np.array(sc.P0, dtype=float), sc.steps)
+    if sc.horizon == "steady":  # the gain of the model, held (as lq_gains)
+        gains = [L[None] for L in steady]
+    else:
+        gains = converged_lq_gains(Phi, G, Wx, sc.control_weight,
+                                   weight_matrix(sc.terminal_weight, n), sc.steps)
+    return [HypothesisSequences(P=P, S=S, lq_gain=L, lq_gain_steady=Ls, steps=sc.steps)
+            for (P, S), L, Ls in zip(covariances, gains, steady, strict=True)]
 
 
 def discrete_model(sc: Scenario, theta: Sequence[float]) -> tuple[Array, Array]:

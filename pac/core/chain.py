@@ -36,10 +36,12 @@ _LOG_2PI = math.log(2.0 * math.pi)
 @dataclass(frozen=True)
 class Model:
     """One hypothesis's model and offline gains as plain floats (``kalman_gain[k]`` = K_i(k)
-    (n × p, row-major: K[i p + j]), ``S[k]`` = S_i(k) (p × p, row-major), ``lq_gain[k]`` =
-    L_i(k); past the last tick the last value holds), its measurement matrix ``H`` (p rows)
-    and the index ``reference`` of the state the command sets. With p > 1, ``precision[k]``
-    is S_i(k)⁻¹ (row-major) and ``log_det[k]`` ln det S_i(k) (for ℓ, eq. 7)."""
+    (n × p, row-major: K[i p + j]), ``S[k]`` = S_i(k) (p × p, row-major), past the last tick
+    the last value holds; ``lq_gain[k − lq_from]`` = L_i(k) up to the horizon, the first row
+    before ``lq_from``, the steady gain after it: :class:`pac.core.bank.HypothesisSequences`),
+    its measurement matrix ``H`` (p rows) and the index ``reference`` of the state the
+    command sets. With p > 1, ``precision[k]`` is S_i(k)⁻¹ (row-major) and ``log_det[k]`` ln
+    det S_i(k) (for ℓ, eq. 7)."""
 
     Phi: tuple[Vec, ...]
     G: Vec
@@ -51,6 +53,14 @@ class Model:
     reference: int = 0
     precision: list[Vec] = field(default_factory=list)
     log_det: list[float] = field(default_factory=list)
+    lq_from: int = 0
+
+    def gain(self, k: int) -> Vec:
+        """L_i(k)."""
+        j = k - self.lq_from
+        if j >= len(self.lq_gain):
+            return self.lq_gain_steady
+        return self.lq_gain[max(j, 0)]
 
     @property
     def n(self) -> int:
@@ -71,10 +81,12 @@ class Model:
 
 def offline_model(Phi: Array, G: Array, Qd: Array, P0: Array, P: Array, S: Array,
                   lq_gain: Array, lq_gain_steady: Array,
-                  H: Array = model.MEASUREMENT_MATRIX, reference: int = 0) -> Model:
+                  H: Array = model.MEASUREMENT_MATRIX, reference: int = 0,
+                  lq_from: int = 0) -> Model:
     """:class:`Model` from the offline sequences P_i(k|k) (T, n, n) and S_i(k) (T, p, p): the
     Kalman gain of tick k is the worker's, K = P⁻Hᵀ S⁻¹ with P⁻ = Φ P(k−1|k−1) Φᵀ + Q_d
-    (P⁻ = P₀ at k = 0), computed with ``pac.core.kalman`` for every tick at once."""
+    (P⁻ = P₀ at k = 0), computed with ``pac.core.kalman`` for every tick at once; the LQ
+    gains ``lq_gain`` of ticks ``lq_from`` … (:attr:`Model.lq_from`)."""
     P_pred = np.concatenate([np.asarray(P0)[None], kalman.predict_covariance(P[:-1], Phi, Qd)])
     H = np.asarray(H, dtype=float)
     K = kalman.kalman_gain(P_pred, H, S)
@@ -92,7 +104,7 @@ def offline_model(Phi: Array, G: Array, Qd: Array, P0: Array, P: Array, S: Array
                  kalman_gain=[vec(k) for k in K], S=[vec(s) for s in S.reshape(T, p, p)],
                  lq_gain=[vec(L) for L in lq_gain], lq_gain_steady=vec(lq_gain_steady),
                  H=tuple(vec(row) for row in H), reference=reference, precision=precision,
-                 log_det=log_det)
+                 log_det=log_det, lq_from=lq_from)
 
 
 def hypothesis_model(sc: Scenario, theta: Sequence[float],
@@ -103,7 +115,7 @@ def hypothesis_model(sc: Scenario, theta: Sequence[float],
     Phi, G = bank.discrete_model(sc, theta)
     return offline_model(Phi, G, bank.noise_covariance(sc), np.asarray(sc.P0, dtype=float),
                          seq.P, seq.S, seq.lq_gain, seq.lq_gain_steady,
-                         bank.measurement_matrix(sc), sc.model.reference_index)
+                         bank.measurement_matrix(sc), sc.model.reference_index, seq.lq_from)
 
 
 def control(m: Model, L: Sequence[float], x: Sequence[float], psi_cmd: float) -> float:
@@ -134,7 +146,7 @@ def expected_report(m: Model, k: int, x_prev: Sequence[float], z: Sequence[float
     nu = z[0] - p0  # H = [1, 0, 0]
     x = (p0 + K[0] * nu, p1 + K[1] * nu, p2 + K[2] * nu)
     loglik = -0.5 * (_LOG_2PI + math.log(S) + nu * nu / S)
-    L = m.lq_gain[k] if k < len(m.lq_gain) else m.lq_gain_steady
+    L = m.gain(k)
     u = -((x[0] - psi_cmd) * L[0] + x[1] * L[1] + x[2] * L[2])
     return x, loglik, u
 
@@ -171,5 +183,5 @@ def _expected_report(m: Model, k: int, x_prev: Sequence[float], z: Sequence[floa
         W = m.precision[j]
         quad = sum(nus[a] * W[a * q + b] * nus[b] for a in range(q) for b in range(q))
         loglik = -0.5 * (q * _LOG_2PI + m.log_det[j] + quad)
-    L = m.lq_gain[k] if k < len(m.lq_gain) else m.lq_gain_steady
+    L = m.gain(k)
     return x, loglik, control(m, L, x, psi_cmd)

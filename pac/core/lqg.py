@@ -29,15 +29,21 @@ def finite_horizon_gains(
     L = np.empty((*lead, steps, n))
     Sk = np.broadcast_to(terminal_weight, (*lead, n, n)).copy()
     for k in range(steps - 1, -1, -1):
-        Phi_k, G_k = Phi[..., k, :, :], G[..., k, :]
-        SG = Sk @ G_k[..., :, None]  # (..., n, 1)
-        denom = control_weight + (G_k[..., None, :] @ SG)[..., 0, 0]
-        L_k = (np.swapaxes(SG, -1, -2) @ Phi_k)[..., 0, :] / denom[..., None]
-        closed = Phi_k - G_k[..., :, None] * L_k[..., None, :]
-        Sk = state_weight + np.swapaxes(Phi_k, -1, -2) @ Sk @ closed
-        Sk = 0.5 * (Sk + np.swapaxes(Sk, -1, -2))
-        L[..., k, :] = L_k
+        L[..., k, :], Sk = riccati_step(Sk, Phi[..., k, :, :], G[..., k, :], state_weight,
+                                        control_weight)
     return L
+
+
+def riccati_step(S_next: Array, Phi: Array, G: Array, state_weight: Array,
+                 control_weight: float) -> tuple[Array, Array]:
+    """One step of the backward recursion above: ``(L(k), S_k)`` from S_{k+1} = ``S_next``
+    and the model ``Phi (..., n, n)``, ``G (..., n)`` over [k, k+1) (S_k symmetrized)."""
+    SG = S_next @ G[..., :, None]  # (..., n, 1)
+    denom = control_weight + (G[..., None, :] @ SG)[..., 0, 0]
+    L_k = (np.swapaxes(SG, -1, -2) @ Phi)[..., 0, :] / denom[..., None]
+    closed = Phi - G[..., :, None] * L_k[..., None, :]
+    Sk = state_weight + np.swapaxes(Phi, -1, -2) @ S_next @ closed
+    return L_k, 0.5 * (Sk + np.swapaxes(Sk, -1, -2))
 
 
 def control(x_hat: Array, L: Array, x_ref: Array) -> Array:
@@ -60,18 +66,22 @@ def steady_state_gain(
     n)``: the backward Riccati recursion above iterated from X = W_x until it is stationary,
     i.e. the stabilizing solution X of the discrete algebraic Riccati equation (the tests
     check it against scipy.linalg.solve_discrete_are), then L = (w_u + GᵀXG)⁻¹ GᵀXΦ. For
-    open-ended deployments."""
+    open-ended deployments. Each model's iteration stops on its own, so its gain is the same
+    whichever others share the batch (a worker computes its own, fusion the whole bank's)."""
     Phi = np.asarray(Phi, dtype=float)
     G = np.asarray(G, dtype=float)[..., :, None]  # (..., n, 1)
     Gt, Phit = np.swapaxes(G, -1, -2), np.swapaxes(Phi, -1, -2)
     X = np.broadcast_to(state_weight, Phi.shape).copy()
+    done = np.zeros(Phi.shape[:-2], dtype=bool)
     for _ in range(DARE_MAX_STEPS):
         L = (Gt @ X @ Phi) / (control_weight + Gt @ X @ G)
         X_next = state_weight + Phit @ X @ (Phi - G @ L)
         X_next = 0.5 * (X_next + np.swapaxes(X_next, -1, -2))
-        done = np.max(np.abs(X_next - X)) <= DARE_RTOL * np.max(np.abs(X_next))
-        X = X_next
-        if done:
+        stationary = (np.max(np.abs(X_next - X), axis=(-2, -1))
+                      <= DARE_RTOL * np.max(np.abs(X_next), axis=(-2, -1)))
+        X = np.where(done[..., None, None], X, X_next)
+        done = done | stationary
+        if np.all(done):
             break
     out: Array = ((Gt @ X @ Phi) / (control_weight + Gt @ X @ G))[..., 0, :]
     return out

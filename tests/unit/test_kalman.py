@@ -245,9 +245,12 @@ def test_step_batched_over_filters_equals_per_item():
 def test_worker_filter_equals_numpy_step_over_thousands_of_steps():
     """The worker's tick (``pac.workers.hypothesis.HypothesisFilter``: the affine map of
     ``pac.core.chain`` on plain floats, with the offline covariance) equals this module's
-    numpy ``step`` carrying P online, plus ``lqg.control``, to 1e-12 (relative, rounding):
-    every hypothesis of sim1 over 3000 ticks (past the horizon onto the steady gains) of random
-    z, u and ψ_cmd, and after a hand-off at tick 1000 to an arbitrary estimate."""
+    numpy ``step`` carrying P online, plus ``lqg.control``, to 1e-12 (relative, rounding; u
+    relative to the sum of its terms' magnitudes, the scale its rounding has: the offline P
+    holds once converged to 1e-15, and u = −L(x̂ − x_ref) can cancel by 1e3 on these random
+    inputs): every hypothesis of sim1 over 3000 ticks (past the horizon onto the steady
+    gains) of random z, u and ψ_cmd, and after a hand-off at tick 1000 to an arbitrary
+    estimate."""
     from pac.core import bank, lqg, scenario
     from pac.workers.hypothesis import HypothesisFilter
 
@@ -269,9 +272,13 @@ def test_worker_filter_equals_numpy_step_over_thousands_of_steps():
             x, P, ll = kalman.step(x, P, zs[k:k + 1], us[k], Phi, G, Qd,
                                    model.MEASUREMENT_MATRIX, np.array([[sc.R]]),
                                    first=(k == 0))
-            u = lqg.control(x, seq.gain(k), np.array([psis[k], 0.0, 0.0]))
+            x_ref = np.array([psis[k], 0.0, 0.0])
+            u = lqg.control(x, seq.gain(k), x_ref)
             out = f.step(k, float(zs[k]), float(us[k]), float(psis[k]))
             np.testing.assert_allclose(out.x, x, rtol=1e-12, atol=1e-12, err_msg=f"x, {k}")
             np.testing.assert_allclose(out.P, P, rtol=1e-12, atol=1e-12, err_msg=f"P, {k}")
-            np.testing.assert_allclose([out.loglik, out.u], [ll, u], rtol=1e-12, atol=1e-12,
-                                       err_msg=f"ℓ, u, {k}")
+            np.testing.assert_allclose(out.loglik, ll, rtol=1e-12, atol=1e-12,
+                                       err_msg=f"ℓ, {k}")
+            terms = float(np.sum(np.abs(seq.gain(k) * (x - x_ref))))
+            np.testing.assert_allclose(out.u, u, rtol=0.0, atol=1e-12 * max(1.0, terms),
+                                       err_msg=f"u, {k}")
