@@ -118,7 +118,7 @@ class FusionCore:
         self.last_k = state.k
         self.state = wire.FusionState(run=self.run, epoch=self.epoch, k=state.k, fid=self.fid,
                                       x=state.x, P=state.P, posterior=state.posterior,
-                                      bank=self._snapshot())
+                                      bank=self._snapshot(), chains=state.chains)
 
     def _snapshot(self) -> wire.BankSnapshot | None:
         return wire.bank_snapshot(self.bank, self.parameters) if self.bank_moves else None
@@ -193,11 +193,16 @@ class FusionCore:
             readopted=readopted,
         )
         move = self._decide(k, tracked) if self.bank_moves else None
-        self.state = wire.FusionState(
-            run=self.run, epoch=self.epoch, k=k, fid=self.fid, x=x_t,
-            P=tuple(tuple(row) for row in Psym),
-            posterior=state_posterior, bank=self._snapshot(),
-        )
+        P_t = tuple(tuple(row) for row in Psym)
+        chains = {wid: x[i] for i, wid in enumerate(self.ids) if alive[i]}
+        try:
+            self.state = wire.FusionState(
+                run=self.run, epoch=self.epoch, k=k, fid=self.fid, x=x_t, P=P_t,
+                posterior=state_posterior, bank=self._snapshot(), chains=chains)
+        except wire.WireError:  # over a message's size with the chains (n × N large)
+            self.state = wire.FusionState(
+                run=self.run, epoch=self.epoch, k=k, fid=self.fid, x=x_t, P=P_t,
+                posterior=state_posterior, bank=self._snapshot())
         return FusedTick(control, self.state, move)
 
     def _decide(self, k: int, p: list[float]) -> moving.Move | None:

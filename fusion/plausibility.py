@@ -218,6 +218,21 @@ class Chains:
         self.x.clear()
         self.unchained = set(ids)
 
+    def verified_at(self, k: int) -> dict[str, chain.Vec]:
+        """The estimates of the workers whose report of tick k this replica verified."""
+        return {w: x for w, (j, x) in self.x.items() if j == k and self.verified_k.get(w) == k}
+
+    def adopt(self, k: int, estimates: Mapping[str, Sequence[float]]) -> None:
+        """Chains of tick k from an adopted state (``FusionState.chains``: the estimates of
+        the reports of k its replica verified), for the workers of the bank: their next
+        reports are checked exactly again, as if this replica had verified them."""
+        for wid, x in estimates.items():
+            if wid in self.check.offline and len(x) == len(self.check.x0):
+                self.x[wid] = (k, tuple(float(v) for v in x))
+                self.verified_k[wid] = k
+                self.unchained.discard(wid)
+                self.lost.discard(wid)
+
     def join(self, wid: str) -> None:
         """A moving bank's newcomer: no chain, it starts from a fused state."""
         self.x.pop(wid, None)

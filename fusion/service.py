@@ -48,7 +48,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
@@ -153,6 +153,7 @@ class FusionStats:
     late: int = 0
     deadline_hits: int = 0
     closed_early: int = 0  # real time: closed at once because a newer measurement was in
+    missed: int = 0  # closed when a peer's control fused a worker whose report this one lacked
     silent: int = 0  # ... of those, with no report while workers were up: no control sent
     readopted: int = 0  # peer states re-adopted after falling behind
     excluded: dict[str, int] = field(default_factory=dict)
@@ -227,6 +228,13 @@ class Fusion:
         self.readopted_now = False  # this episode adopted a peer's state already (following)
         self.behind = False  # the behind condition was seen (re-armed once caught up)
         self.full_until = -1  # after a re-adoption: the whole bank awaited up to this tick
+        #: a peer fused a worker whose report of the tick this replica lacked: re-adopt a
+        #: peer's state (its posterior and the workers' chains) before publishing again
+        self.resync = False
+        #: tick -> the workers the run's other replicas fused (their controls' ``alive``)
+        self.peer_alive: dict[int, set[str]] = {}
+        #: tick -> the workers this replica fused (published or not)
+        self.own_alive: dict[int, set[str]] = {}
         #: the run's other replicas, whose state a replica that fell behind re-adopts
         self.peers = set(cfg.loop.fusion_ids or ()) - {cfg.fid}
         self._state_payload: bytes | None = None
@@ -363,8 +371,9 @@ class Fusion:
         self.chains.measurements = self.meas
         self.known, self.retired = set(sc.hypothesis_ids), set()
         for d in (self.pending, self.verified, self.refused, self.seen_at, self.meas,
-                  self.reported_at):
+                  self.reported_at, self.peer_alive, self.own_alive):
             d.clear()
+        self.resync = False
         self.streak.clear()
         self.quarantined.clear()
         self._slot_occupants_alive()
@@ -536,6 +545,8 @@ class Fusion:
             for rep in self.chains.add_origin(c.k, c.x, c.fid):  # restarts it proves
                 if rep.k > self.last_k:
                     self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
+            if c.k >= self.last_k - 1 and not c.fallback:
+                self.peer_alive.setdefault(c.k, set()).update(c.alive)
 
     def _reject(self, what: str, reason: wire.RejectReason = wire.RejectReason.RANGE,
                 counter: wire.RejectCounter | None = None) -> None:
@@ -553,7 +564,22 @@ class Fusion:
         for t in range(recent + 1, k + 1):
             heard |= self.reported_at.get(t, set())
         return {w for w in (self.alive & self.known) - self.quarantined
-                if w in heard or self.token_up_at.get(w, -1) > recent}
+                if w in heard or self.token_up_at.get(w, -1) > recent} | self.peer_only(k - 1)
+
+    def peer_only(self, k: int) -> set[str]:
+        """The workers of the bank a peer fused in tick k and this replica did not (not
+        quarantined): their reports of k + 1 reach the peer, so this replica waits for them
+        too, until the peer's control of k + 1 (:meth:`missed`). Those both fused are
+        awaited as usual (by token and recent reports), so two replicas never wait on each
+        other for a worker that died."""
+        return (self.peer_alive.get(k, set()) & self.known) - self.own_alive.get(k, set()) \
+            - self.quarantined
+
+    def missed(self, k: int, got: Mapping[str, wire.WorkerReport]) -> bool:
+        """Whether a peer's control of tick k is in and fused a worker of the bank whose
+        verified report of k this replica lacks (a report that did not reach it): its own
+        control would disagree, and its posterior no longer follows the peer's."""
+        return bool((self.peer_alive.get(k, set()) & self.known) - set(got))
 
     def first_round(self, k: int) -> bool:
         """Lockstep's tick 0: one full round of reports, every worker of the bank (bar the
@@ -577,9 +603,12 @@ class Fusion:
         awaited = self.known - self.quarantined if whole else self.awaited(k)
         complete = bool(got) and awaited <= set(got)
         newer = self.cfg.realtime and self.clock.k is not None and self.clock.k > k
-        if complete or newer or now >= self.seen_at[k] + self.deadline(k):
+        missed = not complete and self.missed(k, got)
+        if complete or newer or missed or now >= self.seen_at[k] + self.deadline(k):
             if not complete:
-                if newer:
+                if missed:
+                    self.stats.missed += 1
+                elif newer:
                     self.stats.closed_early += 1
                 else:
                     self.stats.deadline_hits += 1
@@ -651,6 +680,9 @@ class Fusion:
         for d in (self.pending, self.verified, self.refused, self.seen_at):
             for old in [j for j in d if j <= upto]:
                 del d[old]
+        for a in (self.peer_alive, self.own_alive):  # tick upto's awaits tick upto + 1
+            for old in [j for j in a if j < upto]:
+                del a[old]
 
     def fuse(self, k: int, early: bool = False) -> wire.FusionControl | None:
         """Fuse tick k and publish its control. A tick closed ``early`` (real time: a newer
@@ -685,6 +717,18 @@ class Fusion:
             #   proofs restart chains (none: its own state was an origin for k + 1 before any)
         self.chains.fused(k)
         self._verify_pending(k + 1)
+        self.own_alive[k] = set(fused.control.alive)
+        if self.missed(k, reports):
+            # a peer fused a worker whose report did not reach this replica: its control
+            # stands; this one re-adopts the peer's state (and the workers' chains) first
+            self.stats.silent += 1
+            if not self.resync:
+                log.info("fusion %s: a peer fused %s in tick %d without this replica; "
+                         "re-adopting its state", self.cfg.fid,
+                         sorted((self.peer_alive.get(k, set()) & self.known) - set(reports)), k)
+            self.resync = self.readopt_pending = True
+            self.readopt_until = -math.inf
+            return None
         if fused.control.fallback and ((early and self.alive - self.quarantined)
                                        or time.monotonic() < self.stalled_until):
             self.stats.silent += 1
@@ -771,10 +815,12 @@ class Fusion:
         ``READOPT_FOR_S`` has passed (``now``: time.monotonic()), then goes on with its own;
         behind otherwise, or answered only by peers not ahead of it, it asks once."""
         rejoin, self.readopt_pending = self.readopt_pending, False
+        resync, self.resync = self.resync, False
+        rejoin = rejoin and not resync  # a resync (:meth:`missed`) is no stall: asked once
         self.adopt_pending = False
         now = time.monotonic() if now is None else now
         following = rejoin and self.readopted_now
-        if (self.last_k >= 0 and not rejoin) or self.clock.k is None:
+        if (self.last_k >= 0 and not (rejoin or resync)) or self.clock.k is None:
             return False
         states = []
         answered = False
@@ -804,6 +850,10 @@ class Fusion:
                 log.warning("fusion %s: no peer state at or after tick %d to re-adopt in %.1f "
                             "s; going on with its own", self.cfg.fid, self.last_k,
                             READOPT_FOR_S)
+            elif resync:
+                self.ratelog.warning("resync", "fusion %s: no peer state at or after tick %d "
+                                     "to re-adopt; asking again when it next misses a report",
+                                     self.cfg.fid, self.last_k)
             return False
         st = max(states, key=lambda s: s.k)
         ahead = st.k > self.last_k  # a peer that went on while this replica did not
@@ -819,7 +869,11 @@ class Fusion:
             self._slot_occupants_alive()
             self.publish_bank(st.k + 1)
         self.last_k = st.k
-        self.chains.forget_all(self.known)  # the workers' chains start again here
+        # the workers' chains start again here: the peer's verified estimates of tick st.k,
+        # but this replica's own where it verified that tick's report itself
+        own = self.chains.verified_at(st.k)
+        self.chains.forget_all(self.known)
+        self.chains.adopt(st.k, {**(st.chains or {}), **own})
         self.chains.add_origin(st.k, st.x, st.fid)  # no claims: nothing was checked yet
         self.chains.fused(st.k)
         self._drop_ticks(st.k)

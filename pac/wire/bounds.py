@@ -176,6 +176,8 @@ def _check_bounds(msg: Message, b: Bounds) -> None:
         _within_vec("FusionState.x", msg.x, b.state, "x")
         for i, row in enumerate(msg.P):
             _within_vec(f"FusionState.P[{i}]", row, b.covariance, "P")
+        for wid, x in (msg.chains or {}).items():
+            _within_vec(f"FusionState.chains[{wid!r}]", x, b.state, "x")
     elif isinstance(msg, HeadingCommand):
         _within("HeadingCommand.psi_cmd", msg.psi_cmd, b.heading, "psi_cmd")
     if isinstance(msg, Bank):

@@ -222,6 +222,8 @@ class BankSlot(Struct, frozen=True, gc=False):
 
 
 Slots = Annotated[tuple[BankSlot, ...], Meta(min_length=1, max_length=MAX_ENTRIES)]
+#: FusionState.chains: wid -> a worker's x̂_i(k|k)
+ChainEstimates = Annotated[dict[Id, StateVector], Meta(max_length=MAX_ENTRIES)]
 
 
 class BankMove(Struct, frozen=True, gc=False):
@@ -259,6 +261,9 @@ class FusionState(WireMessage, frozen=True, omit_defaults=True, gc=False):
     posterior : p_i(k), wid -> p.
     bank : (a moving bank only) the bank for tick k + 1 and the rule's memory, so that a
         replica adopting this state continues the same bank (None: a fixed bank).
+    chains : wid -> x̂_i(k|k) of the reports of tick k this replica verified (the workers'
+        chains, docs/protocol.md §8.1), so that a replica adopting this state checks their
+        next reports exactly (None: omitted, e.g. a state too large with them).
     """
 
     run: RunId
@@ -269,6 +274,7 @@ class FusionState(WireMessage, frozen=True, omit_defaults=True, gc=False):
     P: Covariance
     posterior: Posterior
     bank: BankSnapshot | None = None
+    chains: ChainEstimates | None = None
 
     def _check(self) -> None:
         n = "FusionState"
@@ -281,6 +287,13 @@ class FusionState(WireMessage, frozen=True, omit_defaults=True, gc=False):
         _check_posterior(f"{n}.posterior", self.posterior)
         if self.bank is not None:
             _check_slots(f"{n}.bank", self.bank.slots, self.bank.leader)
+        if self.chains is not None:
+            if not _ID_OK.issuperset(self.chains):
+                _IDS.check_keys(f"{n}.chains", self.chains)
+            for wid, x in self.chains.items():
+                if len(x) != len(self.x):
+                    raise _fail(f"{n}.chains[{wid!r}]", f"expected {len(self.x)} entries "
+                                "(as x)", x, RejectReason.RANGE)
 
 
 class Bank(WireMessage, frozen=True, omit_defaults=True, gc=False):
