@@ -575,11 +575,13 @@ class Fusion:
         return (self.peer_alive.get(k, set()) & self.known) - self.own_alive.get(k, set()) \
             - self.quarantined
 
-    def missed(self, k: int, got: Mapping[str, wire.WorkerReport]) -> bool:
-        """Whether a peer's control of tick k is in and fused a worker of the bank whose
-        verified report of k this replica lacks (a report that did not reach it): its own
-        control would disagree, and its posterior no longer follows the peer's."""
-        return bool((self.peer_alive.get(k, set()) & self.known) - set(got))
+    def missed(self, k: int, got: Mapping[str, wire.WorkerReport]) -> set[str]:
+        """The workers a peer's control of tick k fused that this replica missed twice in a
+        row — no verified report of k here, and not fused by it in k − 1 while the peer
+        fused them (:meth:`peer_only`): their reports do not reach it. A report that is only
+        slower to come here than to the peer is awaited as usual."""
+        return ((self.peer_alive.get(k, set()) & self.known) - set(got)) \
+            & self.peer_only(k - 1)
 
     def first_round(self, k: int) -> bool:
         """Lockstep's tick 0: one full round of reports, every worker of the bank (bar the
@@ -603,7 +605,9 @@ class Fusion:
         awaited = self.known - self.quarantined if whole else self.awaited(k)
         complete = bool(got) and awaited <= set(got)
         newer = self.cfg.realtime and self.clock.k is not None and self.clock.k > k
-        missed = not complete and self.missed(k, got)
+        # still awaited: only workers this replica missed, which the peer fused in tick k
+        missed = (not complete and awaited - set(got) <= self.peer_only(k - 1)
+                  and bool(self.missed(k, got)))
         if complete or newer or missed or now >= self.seen_at[k] + self.deadline(k):
             if not complete:
                 if missed:
@@ -680,8 +684,8 @@ class Fusion:
         for d in (self.pending, self.verified, self.refused, self.seen_at):
             for old in [j for j in d if j <= upto]:
                 del d[old]
-        for a in (self.peer_alive, self.own_alive):  # tick upto's awaits tick upto + 1
-            for old in [j for j in a if j < upto]:
+        for a in (self.peer_alive, self.own_alive):  # ticks upto − 1 and upto: what tick
+            for old in [j for j in a if j < upto - 1]:  # upto and upto + 1 await (missed)
                 del a[old]
 
     def fuse(self, k: int, early: bool = False) -> wire.FusionControl | None:
@@ -718,14 +722,14 @@ class Fusion:
         self.chains.fused(k)
         self._verify_pending(k + 1)
         self.own_alive[k] = set(fused.control.alive)
-        if self.missed(k, reports):
-            # a peer fused a worker whose report did not reach this replica: its control
+        missed = self.missed(k, reports)
+        if missed:
+            # a peer fused workers whose reports do not reach this replica: its control
             # stands; this one re-adopts the peer's state (and the workers' chains) first
             self.stats.silent += 1
-            if not self.resync:
-                log.info("fusion %s: a peer fused %s in tick %d without this replica; "
-                         "re-adopting its state", self.cfg.fid,
-                         sorted((self.peer_alive.get(k, set()) & self.known) - set(reports)), k)
+            self.ratelog.log(logging.INFO, "resync", "fusion %s: a peer fused %s in tick %d "
+                             "and %d without this replica; re-adopting its state",
+                             self.cfg.fid, sorted(missed), k - 1, k)
             self.resync = self.readopt_pending = True
             self.readopt_until = -math.inf
             return None

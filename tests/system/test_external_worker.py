@@ -37,7 +37,9 @@ WAIT_S = 120.0  # bound on each wait of the test [s]
 def test_an_outside_worker_equals_the_engine_and_rejoins_after_sigkill(tmp_path: Path) -> None:
     """Fault-free until the kill: equal to the engine to 1e-12, every worker alive, 0 missed;
     after a SIGKILL of the outside worker and a restart it hands off, rejoins the posterior
-    and stays; no replica counts an implausible report; the worker exits on its own when the
+    and is in every applied control from then on (a replica its reports reach late waits
+    for them or holds its control back: docs/protocol.md §8.1); no replica counts an
+    implausible report; the worker exits on its own when the
     plant's token goes, and so do the run's own workers and replicas."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     out = tmp_path / "run"
@@ -85,8 +87,7 @@ def test_an_outside_worker_equals_the_engine_and_rejoins_after_sigkill(tmp_path:
         np.testing.assert_allclose(sim[key][:, :left], ref[key][:, :left], rtol=0, atol=1e-12,
                                    err_msg=key)
     back = left + int(np.flatnonzero(alive[left:])[0])  # it rejoined...
-    others = min(int(sim["alive"][back:, j].sum()) for j in range(len(sc.hypotheses)) if j != j2)
-    assert int(alive[back:].sum()) >= others - 2  # ...for good
+    assert alive[back:].all(), np.flatnonzero(~alive[back:]) + back  # ...for good
     loop = sim.summary["loop"]
     assert loop["missed_ticks"] == 0 and loop["fallback_ticks"] == 0
     for fid in ("a", "b"):

@@ -26,13 +26,15 @@ KILL = 10  # j2's token goes before the measurement of this tick
 RESTART = KILL + 2  # its first report after the hand-off (from a's state of RESTART - 1)
 DROPPED = ORIGIN_TICKS + Fusion.QUARANTINE_AFTER + 10  # ticks of its reports b does not get
 END = RESTART + DROPPED + 15
+DEADLINE = 0.5  # fusion's [s]
 
 
 @pytest.mark.parametrize("b_sees_token", [True, False])
 def test_a_replica_that_missed_a_workers_reports_re_adopts_its_chain_and_agrees(
         b_sees_token: bool) -> None:
-    """Reference: replica a, which got every report; b sees j2's new token, or (its route
-    late too) not. From the tick after the restart on, b publishes no
+    """Reference: replica a, which got every report; b sees j2's new token (then it waits
+    its deadline once, for the worker whose token came back), or, its route late too, not.
+    From the tick after the restart on, b publishes no
     control without j2 (a peer fused it: b's own would disagree); once j2's reports reach b
     again, b checks them exactly against the chain it adopted from a's state (never
     implausible, never quarantined) and its controls agree with a's (docs/protocol.md §3.1,
@@ -50,7 +52,8 @@ def test_a_replica_that_missed_a_workers_reports_re_adopts_its_chain_and_agrees(
 
     net.bus().subscribe(wire.fusion_controls_expr(V), on_control)
     rep = {fid: Fusion(FusionConfig(LoopRef(sc, RUN, fusion_ids=("a", "b")), fid=fid,
-                                    deadline=0.5, state_queries_per_s=1e6), net.bus())
+                                    deadline=DEADLINE, state_queries_per_s=1e6),
+                         net.bus())
            for fid in ("a", "b")}
     a, b = rep["a"], rep["b"]
     for f in (a, b):
@@ -74,7 +77,7 @@ def test_a_replica_that_missed_a_workers_reports_re_adopts_its_chain_and_agrees(
             pass
 
     for k in range(END):
-        now = 0.01 * k
+        now = 2.0 * DEADLINE * k
         if k == KILL:
             for f in (a, b):
                 f.on_liveliness(token, False)
@@ -99,6 +102,8 @@ def test_a_replica_that_missed_a_workers_reports_re_adopts_its_chain_and_agrees(
         step(a, now)
         controls_delivered()
         step(b, now)
+        controls_delivered()
+        step(b, now + DEADLINE)  # its deadline passes before the next measurement
         controls_delivered()
         assert k in controls["a"], k
     assert all("j2" in controls["a"][k].alive for k in range(RESTART, END))
