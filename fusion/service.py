@@ -649,8 +649,9 @@ class Fusion:
                         self.cfg.fid, gap_s)
 
     def _ask_peers(self, retry_s: float) -> None:
-        """Re-adopt before fusing again; with no answer at all, ask again for ``retry_s``."""
-        self.readopt_pending, self.readopted_now = True, False
+        """Re-adopt before fusing again; with no answer at all, ask again for ``retry_s``
+        (a stall's or a lag's re-adoption: it takes over a resync's, :meth:`missed`)."""
+        self.readopt_pending, self.readopted_now, self.resync = True, False, False
         self.readopt_until = time.monotonic() + retry_s if retry_s > 0 else -math.inf
 
     def _keep_following(self, now: float) -> bool:
