@@ -4,6 +4,7 @@
                                                               #   sequences that converge"
     .venv/bin/python bench/bench_startup.py --quick           # 4 and 64 hypotheses, prints only
     .venv/bin/python bench/bench_startup.py --baseline REV    # "before" at REV (default main)
+    .venv/bin/python bench/bench_startup.py --repeats 1       # best of 1 instead of 3
 
 For banks of 4, 64 and 128 hypotheses (``bench_bank.grid_scenario``) over 600 and 6000 ticks:
 the CPU of a fusion replica's ``ReportCheck`` (every hypothesis's offline sequences), of one
@@ -59,8 +60,9 @@ def render(rows: list[tuple[int, int, dict[str, float], dict[str, float]]], rev:
 def main(argv: list[str] | None = None) -> int:
     ap = report.parser(__doc__)
     ap.add_argument("--baseline", default="main", help="the commit of 'before' (default main)")
+    ap.add_argument("--repeats", type=int, default=3, help="best of this many (default 3)")
     args = ap.parse_args(argv)
-    cases, repeats = (QUICK, 1) if args.quick else (CASES, 3)
+    cases, repeats = (QUICK, 1) if args.quick else (CASES, args.repeats)
     start = report.load1()
     rows = measure(args.baseline, cases, repeats)
     text = render(rows, args.baseline, repeats, report.machine_info(), (start, report.load1()))
