@@ -153,8 +153,8 @@ class FusionStats:
     late: int = 0
     deadline_hits: int = 0
     closed_early: int = 0  # real time: closed at once because a newer measurement was in
-    missed: int = 0  # closed when a peer's control fused a worker whose report this one lacked
     silent: int = 0  # ... of those, with no report while workers were up: no control sent
+    missed: int = 0  # closed when a peer's control fused a worker whose report this one lacked
     readopted: int = 0  # peer states re-adopted after falling behind
     excluded: dict[str, int] = field(default_factory=dict)
     implausible: dict[str, int] = field(default_factory=dict)
