@@ -13,7 +13,7 @@ import pytest
 
 from pac.core import bank, lqg, scenario
 
-SCENARIOS = ("sim1", "remus-depth", "heading-nonlinear")
+SCENARIOS = ("sim1", "remus-depth", "remus-depth-pitch", "heading-nonlinear")  # p = 2: pitch
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
@@ -39,15 +39,15 @@ def test_sequences_are_the_full_recursions_until_they_converge(name: str) -> Non
     sc = scenario.load(name)
     fb = bank.hypothesis_bank(sc)
     for i, seq in enumerate(bank.hypothesis_sequences(sc)):
-        T = len(seq.P)
-        assert T < sc.steps and len(seq.lq_gain) < sc.steps, (name, i)
-        assert np.array_equal(seq.P, fb.P[i, :T]) and np.array_equal(seq.S, fb.S[i, :T])
+        T = min(len(seq.P), sc.steps)  # a slow filter converges past the horizon
+        assert np.array_equal(seq.P[:T], fb.P[i, :T]) and np.array_equal(seq.S[:T], fb.S[i, :T])
         assert np.array_equal(seq.lq_gain, fb.lq_gain[i, seq.lq_from:])
         for k in range(sc.steps):
             P, L = fb.P[i, k], fb.lq_gain[i, k]
             assert np.max(np.abs(seq.covariance(k) - P)) <= 1e-13 * np.max(np.abs(P)), k
             assert np.max(np.abs(seq.gain(k) - L)) <= 1e-13 * np.max(np.abs(L)), k
-            assert abs(seq.innovation_variance(k) - fb.S[i, k]) <= 1e-13 * fb.S[i, k], k
+            S = fb.S[i, k]
+            assert np.max(np.abs(seq.innovation_variance(k) - S)) <= 1e-13 * np.max(np.abs(S))
 
 
 def test_the_sequences_do_not_grow_with_the_run() -> None:
