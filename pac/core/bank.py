@@ -152,7 +152,7 @@ class HypothesisSequences:
     """The offline quantities of one hypothesis at any tick, past the scenario's end too.
 
     A hypothesis's model is time-invariant, so its recursions converge: the covariance
-    recursion forward from P₀ (about 140 ticks for sim1's bank) and the Riccati recursion
+    recursion forward from P₀ (about 120 ticks for sim1's bank) and the Riccati recursion
     backward from the terminal weight (about 270 ticks). Each runs until one tick changes its
     matrix by at most :data:`CONVERGED_RTOL` (relative: rounding) and its value then holds
     — P_i(k|k) and S_i(k) after the last tick kept, L_i(k) before the first — so a bank
