@@ -140,11 +140,13 @@ def test_the_dc_motor_example_runs_from_a_temporary_folder(tmp_path: Path,
 def _reference(sc: scenario.Scenario, z: np.ndarray, u: np.ndarray,
                models: list[LinearModel]) -> tuple[np.ndarray, np.ndarray]:
     """Posterior (S, H) and fused control (S,) of one run, from its measurements z (S,) (or
-    (S, p) for p outputs) and applied controls u (S,): per hypothesis a Kalman filter
-    (covariance form, K = P⁻Hᵀ S⁻¹ with the inverse) on scipy's zero-order hold, the
+    (S, p) for p outputs) and applied controls u (S,): per hypothesis filterpy's
+    ``KalmanFilter`` (its predict and Joseph-form update) on scipy's zero-order hold, the
     finite-horizon LQ gain by the backward Riccati recursion in matrix form, the Gaussian
-    likelihood N(ν; 0, S) of eq. (7) written out, the Bayes update of eq. (6) with the floor,
-    the fused control of eq. (5)."""
+    likelihood N(ν; 0, S) of eq. (7) written out from the filter's innovation and its
+    covariance, the Bayes update of eq. (6) with the floor, the fused control of eq. (5)."""
+    from filterpy.kalman import KalmanFilter
+
     S, dt, n = sc.steps, sc.dt, models[0].n
     Qd = sc.Q * models[0].G @ models[0].G.T
     Hm = models[0].H
@@ -165,27 +167,24 @@ def _reference(sc: scenario.Scenario, z: np.ndarray, u: np.ndarray,
             Lk = np.linalg.solve(sc.control_weight + Gam.T @ X @ Gam, Gam.T @ X @ Phi)
             gains[k] = Lk
             X = Wx + Phi.T @ X @ (Phi - Gam @ Lk)
-        filters.append((Phi, Gam, gains))
+        kf = KalmanFilter(dim_x=n, dim_z=p_out, dim_u=1)
+        kf.F, kf.B, kf.H, kf.Q, kf.R = Phi, Gam, Hm, Qd, R
+        kf.x = np.array(sc.x0_hat, dtype=float)[:, None]
+        kf.P = np.array(sc.P0, dtype=float)
+        filters.append((kf, gains))
     H = len(models)
-    x = [np.array(sc.x0_hat, dtype=float)[:, None] for _ in range(H)]
-    P = [np.array(sc.P0, dtype=float) for _ in range(H)]
     p = np.full(H, 1.0 / H)
     post, fused = np.empty((S, H)), np.empty(S)
     for k in range(S):
         lik, u_i = np.empty(H), np.empty(H)
-        for i, (Phi, Gam, gains) in enumerate(filters):
+        for i, (kf, gains) in enumerate(filters):
             if k > 0:
-                x[i] = Phi @ x[i] + Gam * u[k - 1]
-                P[i] = Phi @ P[i] @ Phi.T + Qd
-            Sk = Hm @ P[i] @ Hm.T + R
-            K = P[i] @ Hm.T @ np.linalg.inv(Sk)
-            nu = np.reshape(z[k], (p_out, 1)) - Hm @ x[i]
-            x[i] = x[i] + K @ nu
-            IKH = np.eye(n) - K @ Hm
-            P[i] = IKH @ P[i] @ IKH.T + K @ R @ K.T
+                kf.predict(u=np.array([[u[k - 1]]]))
+            kf.update(np.reshape(z[k], (p_out, 1)))
+            nu, Sk = kf.y, kf.S
             lik[i] = (np.exp(-0.5 * (nu.T @ np.linalg.inv(Sk) @ nu).item())
                       / np.sqrt(np.linalg.det(2 * np.pi * Sk)))
-            u_i[i] = -(gains[k] @ (x[i][:, 0] - ref[k])).item()
+            u_i[i] = -(gains[k] @ (kf.x[:, 0] - ref[k])).item()
         a = p * lik
         a = np.maximum(a / a.sum(), sc.floor)
         p = a / a.sum()
