@@ -55,13 +55,15 @@ Which = Literal["auto", "sim1", "sim2", "all"]
 FIGSIZE = (8.0, 4.5)  # inches
 DPI = 120
 
-#: The paper's captions, by plot; ``{mc}`` is the number of Monte Carlo runs.
+#: The paper's captions, by plot; ``{mc}`` is the number of Monte Carlo runs, ``{system}``
+#: "AUV" and ``{state}`` "Orientation" for the paper's model (another model: its scenario's
+#: name and its reference state).
 CAPTIONS = {
-    "control": "AUV: Desired vs. Adaptive Control Signals",
-    "control_error": "AUV: Error between Desired and Adaptive Control Signals",
+    "control": "{system}: Desired vs. Adaptive Control Signals",
+    "control_error": "{system}: Error between Desired and Adaptive Control Signals",
     "model_selection": "Adaptive Filter: Model Selection",
-    "orientation": "AUV Orientation: Actual vs. Adaptive Estimate",
-    "orientation_mse": "AUV Orientation: Mean Square Error over {mc} Monte Carlo Runs",
+    "orientation": "{system} {state}: Actual vs. Adaptive Estimate",
+    "orientation_mse": "{system} {state}: Mean Square Error over {mc} Monte Carlo Runs",
 }
 
 #: (figure number, plot) in the paper's order for each simulation.
@@ -122,6 +124,10 @@ class _Data:
     #: θ's parameters and their units (the paper's J and C, or the summary's ``model``)
     parameters: tuple[tuple[str, str], ...] = (("J", UNITS["J"]), ("C", UNITS["C"]))
     control_unit: str = UNITS["u"]  # the paper's V, or the summary's ``model``
+    #: the captions' system and state, and what the desired control knows
+    system: str = "AUV"
+    state: str = "Orientation"
+    known: str = "true J known"
 
     @property
     def u_unit(self) -> str:
@@ -307,6 +313,7 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
     reference = (0, "heading", "deg")
     parameters = (("J", UNITS["J"]), ("C", UNITS["C"]))
     control_unit = UNITS["u"]
+    system, state, known = "AUV", "Orientation", "true J known"
     if isinstance(model, dict):  # another model: its parameters, states and units
         hyps = summary.get("hypotheses") or []
         if len(hyps) == H:
@@ -316,6 +323,9 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
         reference = (i, model["reference"], model["units"][i])
         parameters = tuple(model["parameters"].items())
         control_unit = str(model.get("control_unit", ""))
+        system = str(summary.get("scenario") or "model")
+        state = model["reference"].capitalize()
+        known = f"true {', '.join(model['parameters'])} known"
     if "bank_J" in arrays or "bank_theta" in arrays:  # a moving bank: a column is a slot
         labels = [f"slot {i}" for i in range(H)]
     if H <= 10:
@@ -334,7 +344,8 @@ def _prepare(arrays: dict[str, NDArray[Any]], summary: dict[str, Any]) -> _Data:
                  hyp_labels=labels, hyp_colors=colors, shown=shown,
                  grid_columns=grid_columns, meta=" · ".join(parts),
                  kept=outputs.control_ticks(arrays["x_hat"]), reference=reference,
-                 parameters=parameters, control_unit=control_unit)
+                 parameters=parameters, control_unit=control_unit, system=system,
+                 state=state, known=known)
 
 
 def _theta_label(theta: dict[str, float], units: dict[str, str],
@@ -391,7 +402,7 @@ def _figure(number: int, kind: str, d: _Data) -> PaperFigure:
     else:
         ax = fig.add_subplot()
         zooms = []
-    caption = CAPTIONS[kind].format(mc=d.mc)
+    caption = CAPTIONS[kind].format(mc=d.mc, system=d.system, state=d.state)
     fig.suptitle(f"Fig. {number}.  {caption}", fontsize=12, fontweight="bold")
     ax.set_title(d.meta, loc="right", fontsize=8, color="0.4")
     series = DRAWERS[kind](ax, d, True)
@@ -495,7 +506,7 @@ def _control(ax: Axes, d: _Data, main: bool) -> Series:
         ax.plot(t, u.mean(axis=0), color=C_MEAN, linewidth=1.0, alpha=0.8,
                 label="adaptive, mean over runs")
         series += [lo, hi]
-    ax.plot(t, ud[0], color=C_TRUE, linewidth=1.6, label="desired (true J known), run 0")
+    ax.plot(t, ud[0], color=C_TRUE, linewidth=1.6, label=f"desired ({d.known}), run 0")
     ax.plot(t, u[0], color=C_ADAPT, linewidth=1.1, linestyle=(0, (4, 2)),
             label="adaptive, run 0")
     _mark_segments(ax, d)

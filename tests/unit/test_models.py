@@ -445,6 +445,16 @@ def test_each_model_names_its_controls_unit(tmp_path: Path):
     sim = simulate(scenario.load("remus-depth", duration=0.5), mc=1, seed=0, compare=False)
     assert sim.summary["model"]["control_unit"] == "rad"
     assert_valid_summary(sim.summary)
+    # its figures speak of it, not of the paper's AUV heading and J
+    from pac.engine import figures
+
+    fig = figures.control(sim)
+    assert fig.get_suptitle() == "Fig. 2.  remus-depth: Desired vs. Adaptive Control Signals"
+    assert fig.axes[0].get_ylabel() == "control u (rad)"
+    labels = fig.axes[0].get_legend_handles_labels()[1]
+    assert "desired (true Iyy, zg known), run 0" in labels, labels
+    assert figures.orientation(sim).get_suptitle() == (
+        "Fig. 5.  remus-depth Depth: Actual vs. Adaptive Estimate")
     with pytest.raises(ModelError, match=r"LinearModel.control_unit = 3: must be a string"):
         LinearModel(A=[[0.0]], B=[[1.0]], G=[[1.0]], H=[[1.0]], states=("x",),
                     control_unit=3)  # type: ignore[arg-type]
