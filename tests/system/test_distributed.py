@@ -137,6 +137,15 @@ def test_lockstep_of_another_model_reproduces_the_engine(tmp_path: Path, spec: s
     assert loop["missed_ticks"] == 0 and loop["fallback_ticks"] == 0
     assert not any(loop["services_rejected"].values())
     assert_valid_summary(outputs.read(tmp_path / "run")[1])
+    # the identification per segment and per parameter is the engine's (docs/outputs.md):
+    # the same hypotheses and times, the posterior and control errors to 1e-9 as above
+    for got, want in zip(sim.summary["segments"], ref.summary["segments"], strict=True):
+        assert got.keys() == want.keys()
+        for key, value in want.items():
+            if isinstance(value, float) and key not in ("t_start_s",):
+                assert got[key] == pytest.approx(value, rel=0, abs=1e-9), key
+            else:
+                assert got[key] == value, key
     derived = list(recording.read_recording(mcap, kinds=(foxglove.KIND_DERIVED,))
                    ) if mcap.exists() else []
     if sc.model.p == 2:
