@@ -111,30 +111,34 @@ def moving_short(tmp_path_factory):
     return scenario.load(path)
 
 
-@pytest.fixture(scope="module")
-def engine_and_reference(moving_short):
-    sc, mc, seed = moving_short, 3, 2
+def engine_and_reference(sc: scenario.Scenario, mc: int, seed: int):
+    """``(sc, the engine's simulation, the reference loop of each run)``, the same draws."""
     sim = simulate(sc, mc=mc, seed=seed, compare=False)
     noise = draw_noise(sc, seed, mc)
     refs = [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m]) for m in range(mc)]
     return sc, sim, refs
 
 
+@pytest.fixture(scope="module")
+def moving_and_reference(moving_short):
+    return engine_and_reference(moving_short, mc=3, seed=2)
+
+
 @pytest.mark.slow  # the reference loop: 1.9 s of CPU; in `make test`
 @pytest.mark.parametrize("key", KEYS)
-def test_moving_engine_equals_the_reference_loop(engine_and_reference, key):
+def test_moving_engine_equals_the_reference_loop(moving_and_reference, key):
     """Vectorized moving-bank engine vs the per-run, per-slot loop, 3 runs, to 1e-12."""
-    _, sim, refs = engine_and_reference
+    _, sim, refs = moving_and_reference
     ref = np.array([r[key] for r, _ in refs])
     assert sim[key].shape == ref.shape
     np.testing.assert_allclose(sim[key], ref, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.slow  # the reference loop: 1.9 s of CPU; in `make test`
-def test_moving_engine_moves_as_the_reference_loop(engine_and_reference):
+def test_moving_engine_moves_as_the_reference_loop(moving_and_reference):
     """The same moves (run, tick, slot, θ in and out, kind), and several of them in every
     run, of both kinds: the comparison above is not of a bank that stood still."""
-    sc, sim, refs = engine_and_reference
+    sc, sim, refs = moving_and_reference
     got = sorted((m["run"], m["k"], m["index"], m["kind"], m["added"]["id"], m["added"]["J"],
                   m["retired"]["id"]) for m in sim.summary["bank"]["moves"])
     want = sorted((run, mv.k, mv.index, mv.kind, mv.added.id, mv.added.J, mv.retired.id)
@@ -214,12 +218,7 @@ def motor_scenario(tmp: Path, bank: str) -> Path:
 
 @pytest.fixture(scope="module")
 def motor_and_reference():
-    sc = scenario.load(MOTOR_MOVING, duration=3.0)
-    mc, seed = 2, 4
-    sim = simulate(sc, mc=mc, seed=seed, compare=False)
-    noise = draw_noise(sc, seed, mc)
-    refs = [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m]) for m in range(mc)]
-    return sc, sim, refs
+    return engine_and_reference(scenario.load(MOTOR_MOVING, duration=3.0), mc=2, seed=4)
 
 
 @pytest.mark.slow  # the reference loop: 1.0 s of CPU; in `make test`
@@ -272,12 +271,7 @@ def remus_two_and_reference(tmp_path_factory):
     assert truth in text
     path = tmp_path_factory.mktemp("remus") / "two.toml"
     path.write_text(text.replace(truth, moved).replace("[command]", bank_table + "\n[command]"))
-    sc = scenario.load(path, duration=6.0)
-    mc, seed = 2, 1
-    sim = simulate(sc, mc=mc, seed=seed, compare=False)
-    noise = draw_noise(sc, seed, mc)
-    refs = [reference_run(sc, noise.x0[m], noise.w[m], noise.v[m]) for m in range(mc)]
-    return sc, sim, refs
+    return engine_and_reference(scenario.load(path, duration=6.0), mc=2, seed=1)
 
 
 @pytest.mark.parametrize("key", ["z", "u", "u_desired", "x_hat", "posterior", "x_true",
