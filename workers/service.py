@@ -164,10 +164,17 @@ def own_hypothesis(sc: Scenario, wid: str, theta: NamedTheta | None) -> Hypothes
     return sc.hypotheses[sc.hypothesis_ids.index(wid)]
 
 
+def hosted_sequences(sc: Scenario, hyps: Sequence[Hypothesis]
+                     ) -> list[bank.HypothesisSequences]:
+    """The offline sequences from tick 0 of the hypotheses a process hosts, in one batch
+    (``pac.core.bank``: the same functions as the scenario's bank, every filter's recursion
+    its own, so each equals its row of the bank's)."""
+    return bank.hypothesis_sequences(dataclasses.replace(sc, hypotheses=tuple(hyps)))
+
+
 def own_sequences(sc: Scenario, h: Hypothesis) -> bank.HypothesisSequences:
-    """A hypothesis's offline sequences from tick 0 (``pac.core.bank``: the same functions as
-    the scenario's bank, every filter's recursion its own)."""
-    return bank.hypothesis_sequences(dataclasses.replace(sc, hypotheses=(h,)))[0]
+    """A hypothesis's offline sequences from tick 0 (:func:`hosted_sequences` of one)."""
+    return hosted_sequences(sc, (h,))[0]
 
 
 @dataclass(frozen=True)
@@ -275,8 +282,7 @@ class Worker:
         self.cfg, self.bus, self.clock, self.rejects, self.bounds = (
             cfg, bus, clock, rejects, bounds)
         if offline is None:  # its own only (a 64-bank's every row would cost 64 times more)
-            offline = (own_sequences(sc, h) if cfg.theta is not None
-                       else bank.hypothesis_sequences(sc, only=sc.hypothesis_ids.index(h.id))[0])
+            offline = own_sequences(sc, h)
         self.filter = HypothesisFilter(sc, h, offline)
         self.stats = WorkerStats()
         key_id = cfg.key_id
@@ -298,15 +304,18 @@ class Worker:
         self.filter.k = None
         self.hearing.reopened()
 
+    def stale(self, k: int) -> bool:
+        """Whether tick ``k`` is one the filter has gone past or filtered (a duplicate)."""
+        return self.filter.k is not None and k <= self.filter.k
+
     def needs_handoff(self, m: wire.Measurement) -> bool:
         """Whether filtering ``m`` takes a hand-off first (not a stale or duplicate tick)."""
-        return not (self.filter.k is not None and m.k <= self.filter.k) \
-            and not self.filter.can_step(m.k)
+        return not self.stale(m.k) and not self.filter.can_step(m.k)
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
         """Filter one measurement, if the filter holds the tick before (after any hand-off),
         and publish the report."""
-        if not self.filter.can_step(m.k) or (self.filter.k is not None and m.k <= self.filter.k):
+        if not self.filter.can_step(m.k) or self.stale(m.k):
             self.stats.skipped += 1  # stale, duplicate, or no state to go on from
             return None
         out = self.filter.step(m.k, m.outputs, m.u_applied, m.psi_cmd)
@@ -369,8 +378,7 @@ class WorkerGroup:
             offline = [sequences[ids.index(c.wid)] if c.theta is None and c.wid is not None
                        else None for c in hosted]
         elif len(hosted) > 1:  # the hosted hypotheses' rows in one batch
-            hyps = tuple(own_hypothesis(sc, w, None) for w in cfg.wids)
-            offline = list(bank.hypothesis_sequences(dataclasses.replace(sc, hypotheses=hyps)))
+            offline = list(hosted_sequences(sc, [own_hypothesis(sc, w, None) for w in cfg.wids]))
         self.workers = [Worker(c, bus, self.clock, self.rejects, self.bounds, seq)
                         for c, seq in zip(hosted, offline, strict=True)]
         self.name = "+".join(cfg.wids)  # in the log lines
@@ -483,6 +491,11 @@ class WorkerGroup:
             w.stats.handoffs += 1
         log.info("%s: hand-off from fusion %s at tick %d", "+".join(w.wid for w in workers),
                  st.fid, st.k)
+
+    def turn(self, now: float) -> None:
+        """A new turn of every hypothesis's hearing (``Worker.hearing``)."""
+        for w in self.workers:
+            w.hearing.turn(now)
 
     def unheard(self, now: float) -> str | None:
         """Why a hypothesis of this process is unheard (``Worker.hearing``), or None."""
@@ -660,9 +673,7 @@ def serve(group: WorkerGroup, measurements: EventQueue[BusSample], stop: threadi
                          "re-opening its zenoh session so that every link is back at once",
                          group.name)
                 return REOPEN
-            now = time.monotonic()
-            for w in group.workers:
-                w.hearing.turn(now)
+            group.turn(time.monotonic())
             group.on_controls(controls.drain())  # every witness in before judging
             why = group.unheard(time.monotonic())
             if why is not None:
