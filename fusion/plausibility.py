@@ -22,7 +22,6 @@ Anything else is ``implausible``.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Final
 
@@ -83,8 +82,8 @@ class ReportCheck:
         """A moving bank's newcomer: its offline sequences, θ's own from tick 0 (the same
         functions as the scenario's hypotheses: ``pac.core.bank``)."""
         h = self.scenario.hypothesis(slot.id, slot.theta)
-        one = dataclasses.replace(self.scenario, hypotheses=(h,))
-        self.offline[slot.id] = _Sequences(self.scenario, h, bank.hypothesis_sequences(one)[0])
+        self.offline[slot.id] = _Sequences(self.scenario, h,
+                                           bank.sequences_of(self.scenario, (h,))[0])
 
     def retire(self, wid: str) -> None:
         self.offline.pop(wid, None)

@@ -164,17 +164,9 @@ def own_hypothesis(sc: Scenario, wid: str, theta: NamedTheta | None) -> Hypothes
     return sc.hypotheses[sc.hypothesis_ids.index(wid)]
 
 
-def hosted_sequences(sc: Scenario, hyps: Sequence[Hypothesis]
-                     ) -> list[bank.HypothesisSequences]:
-    """The offline sequences from tick 0 of the hypotheses a process hosts, in one batch
-    (``pac.core.bank``: the same functions as the scenario's bank, every filter's recursion
-    its own, so each equals its row of the bank's)."""
-    return bank.hypothesis_sequences(dataclasses.replace(sc, hypotheses=tuple(hyps)))
-
-
 def own_sequences(sc: Scenario, h: Hypothesis) -> bank.HypothesisSequences:
-    """A hypothesis's offline sequences from tick 0 (:func:`hosted_sequences` of one)."""
-    return hosted_sequences(sc, (h,))[0]
+    """A hypothesis's offline sequences from tick 0 (:func:`pac.core.bank.sequences_of`)."""
+    return bank.sequences_of(sc, (h,))[0]
 
 
 @dataclass(frozen=True)
@@ -378,7 +370,7 @@ class WorkerGroup:
             offline = [sequences[ids.index(c.wid)] if c.theta is None and c.wid is not None
                        else None for c in hosted]
         elif len(hosted) > 1:  # the hosted hypotheses' rows in one batch
-            offline = list(hosted_sequences(sc, [own_hypothesis(sc, w, None) for w in cfg.wids]))
+            offline = list(bank.sequences_of(sc, [own_hypothesis(sc, w, None) for w in cfg.wids]))
         self.workers = [Worker(c, bus, self.clock, self.rejects, self.bounds, seq)
                         for c, seq in zip(hosted, offline, strict=True)]
         self.name = "+".join(cfg.wids)  # in the log lines

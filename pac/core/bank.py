@@ -7,6 +7,7 @@ computed once and shared by every Monte Carlo run, every worker and the fusion s
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -14,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pac.core import Array, family, kalman, lqg, model
-from pac.core.scenario import Scenario, Weight
+from pac.core.scenario import Hypothesis, Scenario, Weight
 
 
 @dataclass(frozen=True)
@@ -273,6 +274,13 @@ def hypothesis_sequences(sc: Scenario, only: int | None = None) -> list[Hypothes
                                    weight_matrix(sc.terminal_weight, n), sc.steps)
     return [HypothesisSequences(P=P, S=S, lq_gain=L, lq_gain_steady=Ls, steps=sc.steps)
             for (P, S), L, Ls in zip(covariances, gains, steady, strict=True)]
+
+
+def sequences_of(sc: Scenario, hyps: Sequence[Hypothesis]) -> list[HypothesisSequences]:
+    """:func:`hypothesis_sequences` of ``hyps`` under the scenario (hypotheses of its bank,
+    a moving bank's newcomers, those a worker process hosts): each equals its row of the
+    bank's, every recursion stopping on its own."""
+    return hypothesis_sequences(dataclasses.replace(sc, hypotheses=tuple(hyps)))
 
 
 def discrete_model(sc: Scenario, theta: Sequence[float]) -> tuple[Array, Array]:
