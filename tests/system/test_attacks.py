@@ -333,6 +333,7 @@ def test_9_in_real_time_babbling_and_forging_leave_every_worker_fused(tmp_path: 
 
 # 10. the heading schedule and 11. liveliness tokens: bounded resources ----------------------
 
+@pytest.mark.serial  # the in-process attacker must keep pace with the lockstep loop: alone
 def test_10_11_far_future_commands_and_a_token_flood_leave_the_loop_alone(tmp_path: Path) -> None:
     """In one lockstep run of sim1 over 200 s, two independent attacks: 66 heading commands
     for far-future ticks (10⁹, 10⁹ − 1, …; 66 > the 64 slots a schedule without a horizon

@@ -302,6 +302,7 @@ def spray(bus: ZenohBus, pools: dict[str, list[tuple[str, bytes]]], rng: random.
     stats["seconds"] = time.monotonic() - t0
 
 
+@pytest.mark.serial  # the in-process attacker must keep pace with the lockstep loop: alone
 def test_hostile_spray_on_every_key_leaves_the_loop_unaffected(tmp_path: Path) -> None:
     sc = scenario.load("sim1").with_duration(DURATION_S)
     cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=SEED, lockstep=True,
