@@ -17,10 +17,12 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Final
+
+import msgspec.structs
 
 from pac import files, wire
 from pac.bus import BusConfig, security
@@ -267,7 +269,8 @@ def bus_argv(bus: BusConfig, secure: Path | None = None, identity: str | None = 
     :meth:`LoopRef.session`) turn back into ``bus``. ValueError for a session the command line
     cannot give: a field other than the endpoints and the zenoh file, or endpoints that
     :func:`network_config` would fill in."""
-    bare = replace(bus, listen=(), connect=(), base_file=None, gossip_scouting=True)
+    bare = msgspec.structs.replace(bus, listen=(), connect=(), base_file=None,
+                                   gossip_scouting=True)
     if bare != BusConfig() or _endpoints(bus.listen, bus.connect, secure is not None,
                                          bus.gossip_scouting) != (bus.listen, bus.connect):
         raise ValueError(f"{bus}: a process's command line gives only its endpoints (listen, "
@@ -344,8 +347,8 @@ def router_config(args: argparse.Namespace) -> RouterConfig:
 def router_argv(cfg: RouterConfig) -> list[str]:
     """``router [--vehicle V] ...``: what :func:`router_config` parses back into ``cfg`` (the
     vehicle matters to the security profile only, and is given with it)."""
-    if replace(cfg.bus, listen=(), connect=(), base_file=None,
-               gossip_scouting=True) != BusConfig(mode="router") \
+    if msgspec.structs.replace(cfg.bus, listen=(), connect=(), base_file=None,
+                               gossip_scouting=True) != BusConfig(mode="router") \
             or not cfg.bus.listen:
         raise ValueError(f"{cfg.bus}: a router's command line gives only its endpoints (listen "
                          f"at least one) and a zenoh file")

@@ -7,20 +7,19 @@ from __future__ import annotations
 import json
 import re
 import socket
-from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, Final
+from collections.abc import Callable, Sequence
+from typing import Annotated, Any, ClassVar, Final, Literal
 
 import zenoh
+from msgspec import Meta
 
-from pac.core import checks
+from pac.core import checks, structs
 
 
 class BusConfigError(ValueError):
     """A :class:`BusConfig` field is invalid; the message names the field and the value."""
 
 
-_MODES: Final = ("peer", "client", "router")
 #: how long one attempt of a client's open waits for its router (the run's hub) [ms]; an
 #: observer retries (:func:`pac.bus.open_when_answered`), so it attaches within this long
 #: of the hub coming up
@@ -28,10 +27,20 @@ CLIENT_OPEN_WAIT_MS: Final = 500
 _ENDPOINT_RE: Final = re.compile(r"[a-z][a-z0-9-]*/\S+")
 
 
-@dataclass(frozen=True)
-class BusConfig:
+#: A zenoh endpoint, ``proto/address``.
+Endpoint = Annotated[str, Meta(pattern=r"^[a-z][a-z0-9-]*/\S+$",
+                               extra={"rule": "must be a 'proto/address' endpoint"})]
+Millis = Annotated[int, Meta(ge=1)]
+#: A zenoh config key and its json5 value.
+Override = Annotated[tuple[structs.Text, structs.Text], Meta(
+    extra={"rule": "must be a (path, json5) pair of non-empty strings"})]
+
+
+class BusConfig(structs.Config, frozen=True):
     """How to open a zenoh session. Defaults: a peer on explicit endpoints, multicast
-    scouting off, tuned to notice a dead link and to reconnect within about 2 s.
+    scouting off, tuned to notice a dead link and to reconnect within about 2 s. Every field's
+    type and range is checked on construction (:class:`pac.core.structs.Config`), naming it:
+    ``'BusConfig.lease_ms' = 0: must be an integer >= 1`` (a :class:`BusConfigError`).
 
     Attributes
     ----------
@@ -68,45 +77,27 @@ class BusConfig:
         does not start it. Not a zenoh config key: :meth:`insertions` does not carry it.
     """
 
-    mode: str = "peer"
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: tuple[Endpoint, ...] = ()
+    connect: tuple[Endpoint, ...] = ()
     multicast_scouting: bool = False
     gossip_scouting: bool = True
-    lease_ms: int = 2000
-    keep_alive: int = 4
-    retry_init_ms: int = 100
-    retry_max_ms: int = 1000
-    retry_factor: float = 2.0
-    open_timeout_ms: int = 2000
+    lease_ms: Millis = 2000
+    keep_alive: Millis = 4
+    retry_init_ms: Millis = 100
+    retry_max_ms: Millis = 1000
+    retry_factor: Annotated[float, Meta(ge=1.0, le=structs.FLOAT_MAX)] = 2.0
+    open_timeout_ms: Millis = 2000
     base_file: str | None = None
-    overrides: tuple[tuple[str, str], ...] = field(default=())
+    overrides: tuple[Override, ...] = ()
     linger_guard: bool = True
 
-    def __post_init__(self) -> None:
-        with checks.reported_as(BusConfigError):
-            checks.choice(self.mode, "BusConfig.mode", _MODES)
-            for name in ("listen", "connect"):
-                value = getattr(self, name)
-                if isinstance(value, str) or not isinstance(value, (tuple, list)):
-                    raise checks.invalid(f"BusConfig.{name}", value,
-                                         "must be a tuple of endpoints")
-                for i, ep in enumerate(value):
-                    checks.matches(ep, f"BusConfig.{name}[{i}]", _ENDPOINT_RE,
-                                   "must be a 'proto/address' endpoint")
-                object.__setattr__(self, name, tuple(value))
-            for name in ("lease_ms", "keep_alive", "retry_init_ms", "retry_max_ms",
-                         "open_timeout_ms"):
-                checks.integer(getattr(self, name), f"BusConfig.{name}", ge=1)
-            checks.integer(self.retry_max_ms, "BusConfig.retry_max_ms", ge=self.retry_init_ms)
-            checks.number(self.retry_factor, "BusConfig.retry_factor", ge=1.0)
-            for i, pair in enumerate(self.overrides):
-                if not (isinstance(pair, tuple) and len(pair) == 2
-                        and all(isinstance(s, str) and s for s in pair)):
-                    raise checks.invalid(f"BusConfig.overrides[{i}]", pair,
-                                         "must be a (path, json5) pair of non-empty strings")
-            object.__setattr__(self, "overrides", tuple(self.overrides))
-            checks.boolean(self.linger_guard, "BusConfig.linger_guard")
+    error: ClassVar[Callable[[str], Exception]] = BusConfigError
+
+    def _check(self) -> None:
+        if self.retry_max_ms < self.retry_init_ms:
+            raise checks.invalid("retry_max_ms", self.retry_max_ms,
+                                 f"must be >= retry_init_ms = {self.retry_init_ms}")
 
     def insertions(self) -> list[tuple[str, str]]:
         """The ``(path, json5)`` pairs :meth:`to_zenoh` inserts, in order."""

@@ -51,9 +51,11 @@ import ipaddress
 import json
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
+
+import msgspec.structs
 
 from pac import files, wire
 from pac.bus.config import BusConfig
@@ -438,7 +440,8 @@ def secure(cfg: BusConfig, certs_dir: Path | str, identity: str,
     if bad:
         raise SecurityError(f"secure profile: endpoint {bad[0]!r} is not tls/HOST:PORT "
                             f"(every listen and connect endpoint must be tls)")
-    return replace(cfg, overrides=(*cfg.overrides, *overrides(certs_dir, identity, vehicle)))
+    return msgspec.structs.replace(
+        cfg, overrides=(*cfg.overrides, *overrides(certs_dir, identity, vehicle)))
 
 
 def zenoh_document(certs_dir: str, identity: str, identities: Iterable[str], *,

@@ -21,9 +21,10 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec.structs
 import numpy as np
 import pytest
 from pki import issue_certs
@@ -125,7 +126,7 @@ def sees_the_loop(bus: ZenohBus, timeout: float) -> tuple[bool, bool]:
 def test_zenoh_cannot_open_a_plaintext_listener_in_the_profile(pki: Pki) -> None:
     cfg = security.secure(BusConfig(listen=("tls/127.0.0.1:0",)), pki.mesh, "plant")
     with pytest.raises(BusError, match="Unsupported protocol: tcp"):
-        ZenohBus(replace(cfg, listen=(f"tcp/127.0.0.1:{free_tcp_port()}",)))
+        ZenohBus(msgspec.structs.replace(cfg, listen=(f"tcp/127.0.0.1:{free_tcp_port()}",)))
     with pytest.raises(security.SecurityError, match="not tls"):
         security.secure(BusConfig(connect=("tcp/127.0.0.1:7447",)), pki.mesh, "plant")
 

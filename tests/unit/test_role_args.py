@@ -16,6 +16,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -204,8 +205,8 @@ def test_what_a_command_line_cannot_carry_is_refused() -> None:
     with pytest.raises(ValueError, match=r"state_queries_per_s"):
         fusion_command.argv(FusionConfig(loop, "a", state_queries_per_s=1.0))
     with pytest.raises(ValueError, match=r"only its endpoints"):  # a lease has no option
-        worker_command.argv(WorkerConfig(replace(loop, bus=replace(loop.bus, lease_ms=500)),
-                                         "j1"))
+        lease = msgspec.structs.replace(loop.bus, lease_ms=500)
+        worker_command.argv(WorkerConfig(replace(loop, bus=lease), "j1"))
     with pytest.raises(ValueError, match=r"only its endpoints"):  # it would listen ephemeral
         worker_command.argv(WorkerConfig(replace(loop, bus=BusConfig(
             connect=("tcp/127.0.0.1:7447",))), "j1"))
