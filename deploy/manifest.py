@@ -2,62 +2,36 @@
 (docs/architecture.md §7 "Across machines"). ``pac launch MANIFEST --host NAME`` runs one host's
 share.
 
-Format (TOML; every key not listed here is refused)::
+A manifest is a TOML file of the tables :class:`ManifestFile` types: ``[scenario]``
+(:class:`ScenarioSection`), one ``[hosts.<name>]`` per machine (:class:`HostTable`), an
+optional top-level ``external`` list and ``[security]`` (:class:`SecuritySection`). Each
+field's type, range, default and meaning is written once, in its annotation; msgspec checks
+them (:func:`pac.core.structs.convert`) and the field table of docs/deploy.md is made of them
+(:func:`fields_markdown`). For example::
 
     [scenario]
-    name = "sim2"          # built-in name, or a TOML path (relative to the manifest's folder)
-    run = "netns"          # run id shared by every process (required: the same on every host)
-    seed = 0               # plant noise seed (default 0)
-    vehicle = "auv0"       # key prefix pac/<vehicle> (default auv0)
-    mode = "realtime"      # "realtime" (default): the plant runs the scenario at `speed` x real
-                           #   time, then keeps the vehicle on its last heading command until
-                           #   stopped (plant --forever); "lockstep": as fast as the loop goes,
-                           #   and the plant exits 0 (not restarted) at the end of the scenario
-    speed = 1.0            # realtime only (default 1)
-    deadline = 0.05        # fusion's per-tick deadline in seconds; realtime: below the tick
-                           #   period dt / speed (default: the fusion service's, half of it;
-                           #   in lockstep the service's too)
-    duration = 90.0        # override the scenario's length (default: the scenario's)
-    startup_timeout = 60.0 # how long the plant waits for every worker and replica to answer
-                           #   before tick 0 (default: the plant's, 30 s)
-    out = "runs/netns"     # lockstep only: the plant writes the run's runs.npz and
-                           #   summary.json there at the end (relative to the manifest's
-                           #   folder; docs/outputs.md), as `pac plant --out` does
+    name = "sim2"
+    run = "netns"
 
     [hosts.plant]
-    address = "10.231.0.1"             # how the other hosts reach this one
-    listen = "tcp/10.231.0.1:7447"     # the host's endpoint (default tcp/<address>:7447)
-    plant = true                       # roles: plant, fusion ids, worker (hypothesis) ids, router
+    address = "10.231.0.1"
+    plant = true
     fusion = ["a"]
-    workers = []
-    router = false                     # true: this host's endpoint is the hub (at most one
-                                       #   host; default: the plant's host)
-    ports = [7448, 7449]               # where the host's plant, then its fusion replicas,
-                                       #   listen (default: listen port + 1, + 2, ...)
-    spares = 1                         # spare workers kept ready (default: 1 on a host with
-                                       #   workers; none, and refused, with [security] but
-                                       #   for a moving bank, whose certificates name slots)
-    hypotheses_per_worker = 8          # the host's workers, this many to a process (default:
-                                       #   1 up to 16 of them, else about 4 processes per core
-                                       #   of the host that launches; 1, and more refused,
-                                       #   with [security] or a moving bank)
 
-    external = ["j2"]                  # optional, top level: hypotheses left to outside
-                                       #   workers (docs/worker.md), placed on no host; the
-                                       #   plant waits for them as for the others
+    [hosts.west]
+    address = "10.231.0.2"
+    workers = ["j1", "j2", "j3", "j4"]
+    fusion = ["b"]
 
-    [security]                         # optional: the security profile (pac/bus/security.py):
-    dir = "certs"                      #   `pac certs` output, relative to the manifest's folder;
-                                       #   every process gets --secure DIR (and refuses
-                                       #   to start unless every endpoint is tls/HOST:PORT)
-
-Validation, up front, names the offending entry: unknown keys; exactly one plant; at least one
-fusion replica, none placed twice; host, fusion, worker and vehicle ids by the one id rule
-(:func:`pac.core.checks.identifier`); every hypothesis of the scenario placed exactly once or
+Validation, up front, names the offending entry: a field's own rule (its type, range, the one
+id rule of :func:`pac.core.checks.identifier`, unknown keys), then the rules between fields,
+one function each (:func:`from_dict`): exactly one plant; at most one hub; at least one fusion
+replica, none placed twice; every hypothesis of the scenario placed exactly once or
 ``external`` (not both), nothing else placed or external, no external one in a moving bank;
-endpoints ``tcp|tls|udp/HOST:PORT`` with 1 <= PORT <= 65535 and HOST the
-host's address (or a wildcard); no two hosts on the same endpoint; no empty host; in realtime
-mode a ``deadline`` below the tick period dt / speed.
+endpoints ``tcp|tls|udp/HOST:PORT`` with HOST the host's address (or a wildcard); no two
+hosts on the same endpoint, no plant or replica port on another's; no empty host; in realtime
+mode a ``deadline`` below the tick period dt / speed; spares and several hypotheses per worker
+process only where a worker's identity allows them.
 
 Links and endpoints
 -------------------
@@ -81,19 +55,22 @@ network heals, and every hot-path message (measurement, report, control) takes o
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import re
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Annotated, Any, Final, Literal
 
+import msgspec
 import tomllib
+from msgspec import Meta
 
 from pac import runtime, wire
 from pac.bus import BusConfig
-from pac.core import checks
+from pac.core import checks, structs
 from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 from pac.deploy.supervisor import ProcessSpec
@@ -106,20 +83,14 @@ from pac.workers import command as worker_command
 from pac.workers.service import WorkerConfig, process_name, spare_line
 
 PROTOCOLS: Final = ("tcp", "tls", "udp")
-MODES: Final = ("realtime", "lockstep")
 DEFAULT_PORT: Final = 7447
+#: Spare workers a host may keep ready.
+MAX_SPARES: Final = 8
 
 #: How a launched process runs ``pac``: this interpreter, no console script needed on PATH.
 PAC_COMMAND: Final = (sys.executable, "-m", "pac.cli")
 
-_TOP_KEYS: Final = frozenset({"scenario", "hosts", "security", "external"})
-_SCENARIO_KEYS: Final = frozenset({"name", "run", "seed", "vehicle", "mode", "speed",
-                                   "deadline", "duration", "out", "startup_timeout"})
-_HOST_KEYS: Final = frozenset({"address", "listen", "plant", "fusion", "workers", "router",
-                               "spares", "ports", "hypotheses_per_worker"})
-_SECURITY_KEYS: Final = frozenset({"dir"})
-
-_RUN_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,127}")
+_RUN_RE: Final = r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,127}"
 _RUN_RULE: Final = "must be 1-128 letters, digits, _ . : or -, starting with a letter or digit"
 _HOSTNAME_RE: Final = re.compile(
     r"(?=.{1,253}\Z)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
@@ -155,52 +126,158 @@ class Endpoint:
     def parse(cls, text: object, where: str) -> Endpoint:
         """Parse ``tcp/HOST:PORT`` (also ``tls``, ``udp``); ManifestError naming ``where``."""
         with checks.reported_as(ManifestError):
-            if not isinstance(text, str) or (m := _ENDPOINT_RE.fullmatch(text)) is None:
-                raise checks.invalid(where, text,
-                                     "must be PROTOCOL/HOST:PORT, e.g. 'tcp/10.231.0.1:7447'")
-            proto, host, port = m["proto"], m["host"], int(m["port"])
-            if proto not in PROTOCOLS:
-                raise checks.invalid(where, text, f"protocol {proto!r} is not one of "
-                                     f"{', '.join(PROTOCOLS)}")
-            if not 1 <= port <= 65535:
-                raise checks.invalid(where, text, f"port {port} is not in 1-65535")
-            host = host[1:-1] if host.startswith("[") else host
-            _check_address(host, where, text)
-        return cls(proto, host, port)
+            return _endpoint(text, where)
 
 
-@dataclass(frozen=True)
-class ScenarioSection:
+def _endpoint(text: object, where: str) -> Endpoint:
+    """:meth:`Endpoint.parse`; FieldError naming ``where``."""
+    if not isinstance(text, str) or (m := _ENDPOINT_RE.fullmatch(text)) is None:
+        raise checks.invalid(where, text, "must be PROTOCOL/HOST:PORT, e.g. 'tcp/10.231.0.1:7447'")
+    proto, host, port = m["proto"], m["host"], int(m["port"])
+    if proto not in PROTOCOLS:
+        raise checks.invalid(where, text, f"protocol {proto!r} is not one of "
+                             f"{', '.join(PROTOCOLS)}")
+    if not 1 <= port <= 65535:
+        raise checks.invalid(where, text, f"port {port} is not in 1-65535")
+    host = host[1:-1] if host.startswith("[") else host
+    _check_address(host, where, text)
+    return Endpoint(proto, host, port)
+
+
+def _doc(meaning: str, default: str = "") -> Meta:
+    """A field's meaning (and, where it follows from other fields, its default in words)."""
+    return Meta(description=meaning, extra={"default": default} if default else None)
+
+
+def _rule(text: str) -> Meta:
+    """The rule of a field where its type cannot say it (a check of the field's own)."""
+    return Meta(extra={"rule": text})
+
+
+Seconds = structs.Positive
+Port = Annotated[int, Meta(ge=1, le=65535)]
+Ids = Annotated[tuple[structs.Id, ...], _rule('must be a list of ids like ["a"]')]
+
+
+class ScenarioSection(structs.Config, frozen=True):
     """The ``[scenario]`` table: what the loop runs, shared by every host."""
 
-    name: str                       # built-in scenario name, or an absolute TOML path
-    run_id: str                     # the TOML key `run`
-    seed: int = 0
-    vehicle: str = wire.DEFAULT_VEHICLE
-    mode: str = "realtime"
-    speed: float = runtime.DEFAULT_SPEED
-    deadline: float | None = None   # fusion's (None: the fusion service's default)
-    duration: float | None = None
-    out: Path | None = None         # the plant's run directory (lockstep only)
-    startup_timeout: float = PlantConfig.wait_timeout  # the plant's readiness wait [s]
+    name: Annotated[structs.Text, _doc(
+        "built-in scenario name, or a TOML path (relative to the manifest's folder)")]
+    run_id: Annotated[str, Meta(pattern=f"^{_RUN_RE}$"), _rule(_RUN_RULE), _doc(
+        "run id shared by every process (the same on every host)")] = msgspec.field(name="run")
+    seed: Annotated[int, Meta(ge=0), _doc("the plant's noise seed")] = 0
+    vehicle: Annotated[structs.Id, _doc("key prefix pac/<vehicle>")] = wire.DEFAULT_VEHICLE
+    mode: Annotated[Literal["realtime", "lockstep"], _doc(
+        "realtime: the plant runs the scenario at speed × real time, then keeps the vehicle on "
+        "its last heading command until stopped (plant --forever); lockstep: as fast as the "
+        "loop goes, and the plant exits 0 (not restarted) at the end of the scenario")
+    ] = "realtime"
+    speed: Annotated[Seconds, _doc("realtime only: the pace, this many times dt")] = (
+        runtime.DEFAULT_SPEED)
+    deadline: Annotated[Seconds, _doc(
+        "fusion's per-tick deadline [s]; realtime: below the tick period dt / speed",
+        "the fusion service's: half a tick in realtime, 1 s in lockstep")] | None = None
+    duration: Annotated[Seconds, _doc(
+        "override the scenario's length [s]", "the scenario's")] | None = None
+    out: Annotated[Path, _doc(
+        "lockstep only: where the plant writes the run's runs.npz and summary.json at the end "
+        "(relative to the manifest's folder), as pac plant --out does", "none")] | None = None
+    startup_timeout: Annotated[Seconds, _doc(
+        "how long the plant waits for every worker and replica to answer before tick 0 [s]")
+    ] = PlantConfig.wait_timeout
+
+
+class HostTable(structs.Config, frozen=True):
+    """One ``[hosts.<name>]`` table as the file gives it: a machine, its endpoint, its roles."""
+
+    address: Annotated[structs.Text, _rule("must be an IP address or a host name"), _doc(
+        "how the other hosts reach this one")]
+    listen: Annotated[str, _rule("must be PROTOCOL/HOST:PORT: tcp, tls or udp, HOST the "
+                                 "address (or 0.0.0.0 / [::]), PORT in 1-65535"), _doc(
+        "the host's endpoint: the hub's if the host holds it, and the protocol and address "
+        "its plant and replicas listen at", f"tcp/<address>:{DEFAULT_PORT}")] | None = None
+    plant: Annotated[bool, _doc("the host runs the plant (exactly one host)")] = False
+    fusion: Annotated[Ids, _doc("the fusion replicas the host runs")] = ()
+    workers: Annotated[Ids, _doc("the hypotheses whose workers the host runs")] = ()
+    router: Annotated[bool, _doc(
+        "this host's endpoint is the hub, a pac router (at most one host)",
+        "false: the plant's host holds the hub")] = False
+    spares: Annotated[int, Meta(ge=0, le=MAX_SPARES), _doc(
+        "spare workers kept ready; none, and refused, with [security] but for a moving bank, "
+        "whose certificates name slots", "1 on a host with workers")] | None = None
+    ports: Annotated[tuple[Port, ...], _doc(
+        "where the host's plant, then its fusion replicas, listen",
+        "the listen port + 1, + 2, ...")] | None = None
+    hypotheses_per_worker: Annotated[int, Meta(ge=1), _doc(
+        "the host's workers, this many to a process; 1, and more refused, with [security] or "
+        "a moving bank", "1 up to 16 workers, else about 4 processes per core of the host "
+        "that launches")] | None = None
+
+    def _check(self) -> None:
+        _check_address(self.address, "address", self.address)
+        listen = _endpoint(self.listen, "listen") if self.listen is not None else None
+        if listen is not None and listen.host != self.address and listen.host not in _WILDCARDS:
+            raise checks.invalid("listen", self.listen, f"its host must be the host's address "
+                                 f"{self.address!r} (or 0.0.0.0 / [::])")
+        _distinct(self.fusion, "fusion")
+        _distinct(self.workers, "workers")
+        roles = int(self.plant) + len(self.fusion)
+        if self.ports is not None and len(self.ports) != roles:
+            raise checks.invalid("ports", list(self.ports), f"must be a list of {roles} ports: "
+                                 f"the host's plant, then each of its fusion replicas")
+
+
+class SecuritySection(structs.Config, frozen=True):
+    """The optional ``[security]`` table (TLS material for the secure profile)."""
+
+    dir: Annotated[Path, _doc(
+        "pac certs output, relative to the manifest's folder: every process gets --secure DIR "
+        "(and refuses to start unless every endpoint is tls/HOST:PORT)")]
+
+
+HostName = Annotated[str, Meta(pattern=f"^{checks.ID_PATTERN}$", title="host name",
+                               extra={"rule": checks.ID_RULE})]
+
+
+class ManifestFile(structs.Config, frozen=True):
+    """A manifest file's tables, each field checked alone (:func:`from_dict` then checks the
+    rules between them)."""
+
+    scenario: ScenarioSection
+    hosts: Annotated[dict[HostName, HostTable], Meta(min_length=1),
+                     _rule("must be a table of at least one [hosts.<name>]")]
+    external: Annotated[Ids, _doc(
+        "hypotheses left to outside workers (docs/worker.md), placed on no host; the plant "
+        "waits for them as for the others")] = ()
+    security: SecuritySection | None = None
+
+    def _check(self) -> None:
+        _distinct(self.external, "external")
+
+
+def _distinct(ids: Sequence[str], path: str) -> None:
+    """No id twice in one list."""
+    dupes = [x for i, x in enumerate(ids) if x in ids[:i]]
+    if dupes:
+        raise checks.FieldError(f"{path}: {dupes[0]!r} is placed twice", path)
 
 
 @dataclass(frozen=True)
 class HostSpec:
-    """One ``[hosts.<name>]`` table: a machine, its endpoint and its roles."""
+    """One host as it runs: its ``[hosts.<name>]`` table with every default resolved
+    (:func:`from_dict`)."""
 
     name: str
     address: str
     listen: Endpoint
-    plant: bool = False
-    fusion: tuple[str, ...] = ()
-    workers: tuple[str, ...] = ()
-    router: bool = False
-    spares: int | None = None  # None: the default (1 with workers, 0 in the security profile
-    #   but for a moving bank)
-    ports: tuple[int, ...] = ()  # the plant's, then each replica's (:attr:`listening_roles`)
-    #: hypotheses per worker process; None: the default (resolved by :func:`from_dict`)
-    hypotheses_per_worker: int | None = None
+    plant: bool
+    fusion: tuple[str, ...]
+    workers: tuple[str, ...]
+    router: bool
+    spares: int
+    ports: tuple[int, ...]  # the plant's, then each replica's (:attr:`listening_roles`)
+    hypotheses_per_worker: int
 
     @property
     def endpoint(self) -> Endpoint:
@@ -224,7 +301,7 @@ class HostSpec:
     @property
     def worker_groups(self) -> dict[str, tuple[str, ...]]:
         """Each worker process's name and the hypotheses it hosts, in order."""
-        groups = worker_command.groups(self.workers, self.hypotheses_per_worker or 1)
+        groups = worker_command.groups(self.workers, self.hypotheses_per_worker)
         return {process_name(g): g for g in groups}
 
     @property
@@ -232,14 +309,7 @@ class HostSpec:
         """Its processes in start order (the hub's router first)."""
         return ((["router"] if self.router else []) + (["plant"] if self.plant else [])
                 + [f"fusion-{f}" for f in self.fusion] + list(self.worker_groups)
-                + [f"spare-{i + 1}" for i in range(self.spares or 0)])
-
-
-@dataclass(frozen=True)
-class SecuritySection:
-    """The optional ``[security]`` table (TLS material for the secure profile)."""
-
-    dir: Path
+                + [f"spare-{i + 1}" for i in range(self.spares)])
 
 
 @dataclass(frozen=True)
@@ -363,7 +433,7 @@ class Manifest:
         secure = None if self.security is None else self.security.dir
         pace = None if sc.mode == "lockstep" else sc.speed
         if name == "router":
-            return runtime.router_argv(RouterConfig(bus=replace(bus, mode="router"),
+            return runtime.router_argv(RouterConfig(bus=msgspec.structs.replace(bus, mode="router"),
                                                     vehicle=sc.vehicle, secure=secure))
         loop = LoopRef(scenario=self.loop_scenario, run_id=sc.run_id, vehicle=sc.vehicle,
                        bus=bus, fusion_ids=tuple(self.fusion_ids), secure=secure)
@@ -403,63 +473,117 @@ def load(path: str | Path) -> Manifest:
 
 def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
               source: str = "") -> Manifest:
-    """Validate a parsed manifest (see the module docstring for the format)."""
+    """Validate a parsed manifest: each field alone (:class:`ManifestFile`), then the rules
+    between fields, one function each; the defaults that follow from other fields resolved."""
     with checks.reported_as(ManifestError):
-        return _from_dict(data, Path(base_dir), source)
+        file = structs.convert(data, ManifestFile)
+        base = Path(base_dir)
+        section = _scenario_section(file.scenario, data["scenario"], base)
+        sc = _loop_scenario(section)
+        security = None if file.security is None else SecuritySection(
+            dir=(base / file.security.dir).resolve())
+        hosts = tuple(_host(name, table) for name, table in file.hosts.items())
+        _check_endpoints_distinct(hosts)
+        _check_one_plant(hosts)
+        hosts = _with_hub(hosts)
+        _check_ports_free(hosts)
+        _check_fusion_placed_once(hosts)
+        _check_hypotheses_placed_once(hosts, file.external, sc)
+        _check_worker_processes(hosts, security is not None, sc)
+        hosts = tuple(_with_worker_defaults(h, security is not None, sc) for h in hosts)
+    return Manifest(scenario=section, hosts=hosts, loop_scenario=sc, security=security,
+                    source=source, external=file.external)
 
 
-def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
-    checks.table(data, "", _TOP_KEYS)
-    if "scenario" not in data:
-        raise ManifestError("missing table [scenario]")
-    section = _scenario_section(data["scenario"], base)
+def _scenario_section(section: ScenarioSection, table: Mapping[str, Any], base: Path
+                      ) -> ScenarioSection:
+    """``[scenario]`` with its paths relative to the manifest's folder; ``speed`` only in
+    realtime, ``out`` only in lockstep (``table``: the file's, which says what was given)."""
+    if section.mode == "lockstep" and "speed" in table:
+        raise checks.invalid("scenario.speed", table["speed"], 'only for mode = "realtime"')
+    if section.out is not None and section.mode != "lockstep":
+        raise checks.invalid("scenario.out", table["out"], 'only for mode = "lockstep": a '
+                             "realtime plant runs on past the scenario, so its run never ends")
+    name = section.name
+    if name.endswith(".toml") or "/" in name or "\\" in name:
+        name = str((base / name).resolve())  # a path: relative to the manifest's folder
+    out = None if section.out is None else (base / section.out).resolve()
+    return msgspec.structs.replace(section, name=name, out=out)
+
+
+def _loop_scenario(section: ScenarioSection) -> Scenario:
+    """The scenario every process loads (with the section's duration); a realtime deadline
+    below its tick period."""
     try:
         sc = scenario_mod.load(section.name)
     except scenario_mod.ScenarioError as exc:
         raise checks.invalid("scenario.name", section.name, str(exc)) from None
     if section.duration is not None:
         sc = sc.with_duration(section.duration)
-    hyp_ids = sc.hypothesis_ids
-    why = deadline_error(
-        section.deadline, sc.dt, None if section.mode == "lockstep" else section.speed)
+    why = deadline_error(section.deadline, sc.dt,
+                         None if section.mode == "lockstep" else section.speed)
     if why is not None:
         raise checks.invalid("scenario.deadline", section.deadline, why)
+    return sc
 
-    hosts_table = data.get("hosts")
-    if not isinstance(hosts_table, dict) or not hosts_table:
-        raise ManifestError("missing or empty table [hosts]: give at least one [hosts.<name>]")
-    hosts = tuple(_host(name, table) for name, table in hosts_table.items())
 
-    seen_ep: dict[tuple[str, str, int], str] = {}
+def _host(name: str, t: HostTable) -> HostSpec:
+    """One host with its listen endpoint and ports resolved; a host runs some process."""
+    if not (t.plant or t.router or t.fusion or t.workers):
+        raise ManifestError(f"[hosts.{name}] runs no process: give it plant, fusion, workers "
+                            f"or router")
+    listen = _endpoint(t.listen or f"tcp/{_bracket(t.address)}:{DEFAULT_PORT}",
+                       f"hosts.{name}.listen")
+    roles = int(t.plant) + len(t.fusion)
+    ports = t.ports if t.ports is not None else tuple(listen.port + 1 + i for i in range(roles))
+    return HostSpec(name=name, address=t.address, listen=listen, plant=t.plant,
+                    fusion=t.fusion, workers=t.workers, router=t.router,
+                    spares=-1 if t.spares is None else t.spares, ports=ports,
+                    hypotheses_per_worker=t.hypotheses_per_worker or 0)
+
+
+def _check_endpoints_distinct(hosts: Sequence[HostSpec]) -> None:
+    """No two hosts on one endpoint."""
+    seen: dict[Endpoint, str] = {}
     for h in hosts:
-        key = (h.endpoint.protocol, h.endpoint.host, h.endpoint.port)
-        if key in seen_ep:
+        if h.endpoint in seen:
             raise ManifestError(f"hosts.{h.name}.listen: endpoint {h.endpoint} is already "
-                                f"hosts.{seen_ep[key]}'s")
-        seen_ep[key] = h.name
+                                f"hosts.{seen[h.endpoint]}'s")
+        seen[h.endpoint] = h.name
 
+
+def _check_one_plant(hosts: Sequence[HostSpec]) -> None:
     plants = [h.name for h in hosts if h.plant]
     if not plants:
         raise ManifestError("no plant: set plant = true on exactly one [hosts.<name>]")
     if len(plants) > 1:
         raise ManifestError(f"two plants: hosts.{plants[0]}.plant and hosts.{plants[1]}.plant "
                             f"are both true; exactly one host runs the plant")
+
+
+def _with_hub(hosts: tuple[HostSpec, ...]) -> tuple[HostSpec, ...]:
+    """At most one host says ``router = true``; none: the plant's host holds the hub."""
     routers = [h.name for h in hosts if h.router]
     if len(routers) > 1:
         raise ManifestError(f"two hubs: hosts.{routers[0]}.router and hosts.{routers[1]}.router "
                             f"are both true; at most one host holds the hub")
-    if not routers:  # the hub defaults to the plant's host
-        hosts = tuple(replace(h, router=h.plant) for h in hosts)
-    owner = {key: f"hosts.{name}.listen" for key, name in seen_ep.items()}
-    for h in hosts:  # every plant and replica port: on no host's endpoint, nor on another's
+    return hosts if routers else tuple(dataclasses.replace(h, router=h.plant) for h in hosts)
+
+
+def _check_ports_free(hosts: Sequence[HostSpec]) -> None:
+    """Every plant and replica port on no host's endpoint, nor on another's."""
+    owner = {h.endpoint: f"hosts.{h.name}.listen" for h in hosts}
+    for h in hosts:
         for role in h.listening_roles:
             ep = h.role_endpoint(role)
-            key = (ep.protocol, ep.host, ep.port)
-            if key in owner:
+            if ep in owner:
                 raise ManifestError(f"hosts.{h.name}.ports: {role} on {ep} collides with "
-                                    f"{owner[key]}")
-            owner[key] = f"hosts.{h.name}'s {role}"
+                                    f"{owner[ep]}")
+            owner[ep] = f"hosts.{h.name}'s {role}"
 
+
+def _check_fusion_placed_once(hosts: Sequence[HostSpec]) -> None:
+    """Each fusion id on one host; at least one replica."""
     fusion_at: dict[str, str] = {}
     for h in hosts:
         for fid in h.fusion:
@@ -470,142 +594,66 @@ def _from_dict(data: Mapping[str, Any], base: Path, source: str) -> Manifest:
     if not fusion_at:
         raise ManifestError("no fusion replica: give fusion = [\"a\"] on some host")
 
-    def place(wid: str, field: str) -> None:
-        """One hypothesis placed at ``field`` (a host's workers, or external): once only."""
-        if wid not in hyp_ids:
-            raise ManifestError(f"{field}: {wid!r} is not a hypothesis of scenario {sc.name} "
-                                f"({', '.join(hyp_ids)})")
-        if wid in worker_at:
-            raise ManifestError(f"{field}: hypothesis {wid!r} is placed twice (also in "
-                                f"{worker_at[wid]})")
-        worker_at[wid] = field
 
-    worker_at: dict[str, str] = {}  # wid -> the field that places it
-    for h in hosts:
-        for wid in h.workers:
-            place(wid, f"hosts.{h.name}.workers")
-    external = _ids(data.get("external", []), "external")
-    for wid in external:
-        place(wid, "external")
-        if sc.bank.moving:
+def _check_hypotheses_placed_once(hosts: Sequence[HostSpec], external: Sequence[str],
+                                  sc: Scenario) -> None:
+    """Every hypothesis of the scenario on one host's workers or external, nothing else; no
+    external one in a moving bank."""
+    ids = sc.hypothesis_ids
+    placed: dict[str, str] = {}  # wid -> the field that places it
+    where = [(wid, f"hosts.{h.name}.workers") for h in hosts for wid in h.workers]
+    for wid, field in [*where, *((wid, "external") for wid in external)]:
+        if wid not in ids:
+            raise ManifestError(f"{field}: {wid!r} is not a hypothesis of scenario {sc.name} "
+                                f"({', '.join(ids)})")
+        if wid in placed:
+            raise ManifestError(f"{field}: hypothesis {wid!r} is placed twice (also in "
+                                f"{placed[wid]})")
+        placed[wid] = field
+        if field == "external" and sc.bank.moving:
             raise ManifestError(f"external: {wid!r} with scenario {sc.name}, whose bank moves: "
                                 f"a move may retire an outside worker, which no host can stop")
-    missing = [w for w in hyp_ids if w not in worker_at]
+    missing = [w for w in ids if w not in placed]
     if missing:
         raise ManifestError(f"hypothesis {missing[0]!r} of scenario {sc.name} is placed on no "
                             f"host (unplaced: {', '.join(missing)}); add it to some "
                             f"hosts.<name>.workers, or to external")
 
-    security = None
-    if "security" in data:
-        table = checks.table(data["security"], "security", _SECURITY_KEYS)
-        d = checks.string(checks.required(table, "dir", "security"), "security.dir")
-        security = SecuritySection(dir=(base / d).resolve())
-    # a moving bank's certificates name slots: its spares open their session once told theirs
-    fixed_identity = security is not None and not sc.bank.moving
+
+def _fixed_identity(secure: bool, sc: Scenario) -> bool:
+    """A worker's certificate names its hypothesis (not its slot, as a moving bank's do), so
+    a spare cannot take one on after its session is open."""
+    return secure and not sc.bank.moving
+
+
+def _check_worker_processes(hosts: Sequence[HostSpec], secure: bool, sc: Scenario) -> None:
+    """Spares only on a host with workers and where a worker's identity allows one; one
+    hypothesis per process with [security] or a moving bank."""
     for h in hosts:
-        if fixed_identity and h.spares:
+        if _fixed_identity(secure, sc) and h.spares > 0:
             raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: no spares with "
                                 f"[security] (a worker's identity is its certificate, which a "
                                 f"spare cannot take on later)")
-        if h.spares and not h.workers:
+        if h.spares > 0 and not h.workers:
             raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: the host runs no worker")
-        if (h.hypotheses_per_worker or 1) > 1 and (security is not None or sc.bank.moving):
+        if h.hypotheses_per_worker > 1 and (secure or sc.bank.moving):
             raise ManifestError(
                 f"hosts.{h.name}.hypotheses_per_worker = {h.hypotheses_per_worker}: one "
                 f"hypothesis per process " + ("with [security] (a worker's identity is its "
                                               "certificate, which names one hypothesis)"
-                                              if security is not None else
+                                              if secure else
                                               f"with scenario {sc.name}, whose bank moves (a "
                                               f"move retires one hypothesis's process)"))
-    one_each = security is not None or sc.bank.moving
-    hosts = tuple(replace(
-        h, spares=(1 if h.workers and not fixed_identity else 0)
-        if h.spares is None else h.spares,
-        hypotheses_per_worker=h.hypotheses_per_worker or (
-            1 if one_each else worker_command.default_per_process(len(h.workers),
-                                                                  worker_command.cores())))
-        for h in hosts)
-    return Manifest(scenario=section, hosts=hosts, loop_scenario=sc, security=security,
-                    source=source, external=external)
 
 
-def _scenario_section(table: Any, base: Path) -> ScenarioSection:
-    t = checks.table(table, "scenario", _SCENARIO_KEYS)
-    name = checks.string(checks.required(t, "name", "scenario"), "scenario.name")
-    if name.endswith(".toml") or "/" in name or "\\" in name:
-        name = str((base / name).resolve())  # a path: relative to the manifest's folder
-    run_id = checks.matches(checks.required(t, "run", "scenario"), "scenario.run", _RUN_RE,
-                            _RUN_RULE)
-    d = ScenarioSection  # the defaults of the keys left out
-    mode = checks.choice(t.get("mode", d.mode), "scenario.mode", MODES)
-    if mode == "lockstep" and "speed" in t:
-        raise checks.invalid("scenario.speed", t["speed"], 'only for mode = "realtime"')
-    out = None
-    if "out" in t:
-        if mode != "lockstep":
-            raise checks.invalid("scenario.out", t["out"], 'only for mode = "lockstep": a '
-                                 "realtime plant runs on past the scenario, so its run never "
-                                 "ends")
-        out = (base / checks.string(t["out"], "scenario.out")).resolve()
-    return ScenarioSection(
-        name=name, run_id=run_id, seed=checks.integer(t.get("seed", d.seed), "scenario.seed", ge=0),
-        vehicle=checks.identifier(t.get("vehicle", d.vehicle), "scenario.vehicle"),
-        mode=mode, speed=checks.positive(t.get("speed", d.speed), "scenario.speed"),
-        deadline=checks.positive(t["deadline"], "scenario.deadline") if "deadline" in t else None,
-        duration=checks.positive(t["duration"], "scenario.duration") if "duration" in t else None,
-        out=out, startup_timeout=checks.positive(t.get("startup_timeout", d.startup_timeout),
-                                                 "scenario.startup_timeout"))
-
-
-def _host(name: str, table: Any) -> HostSpec:
-    where = f"hosts.{name}"
-    if not checks.is_identifier(name):
-        raise ManifestError(f"[{where}]: host name {name!r}: {checks.ID_RULE}")
-    t = checks.table(table, where, _HOST_KEYS)
-    address = checks.string(checks.required(t, "address", where), f"{where}.address")
-    _check_address(address, f"{where}.address", address)
-    listen = Endpoint.parse(t.get("listen", f"tcp/{_bracket(address)}:{DEFAULT_PORT}"),
-                            f"{where}.listen")
-    if listen.host != address and listen.host not in _WILDCARDS:
-        raise checks.invalid(f"{where}.listen", str(listen), f"its host must be the host's "
-                             f"address {address!r} (or 0.0.0.0 / [::])")
-    d = HostSpec  # the defaults of the keys left out
-    plant = checks.boolean(t.get("plant", d.plant), f"{where}.plant")
-    router = checks.boolean(t.get("router", d.router), f"{where}.router")
-    fusion = _ids(t.get("fusion", list(d.fusion)), f"{where}.fusion")
-    workers = _ids(t.get("workers", list(d.workers)), f"{where}.workers")
-    if not (plant or router or fusion or workers):
-        raise ManifestError(f"[{where}] runs no process: give it plant, fusion, workers or "
-                            f"router")
-    spares = t.get("spares")
-    if spares is not None:
-        spares = checks.integer(spares, f"{where}.spares", ge=0, le=8)
-    per_worker = t.get("hypotheses_per_worker")
-    if per_worker is not None:
-        per_worker = checks.integer(per_worker, f"{where}.hypotheses_per_worker", ge=1)
-    roles = int(plant) + len(fusion)
-    ports: Any = t.get("ports", [listen.port + 1 + i for i in range(roles)])
-    if not isinstance(ports, list) or len(ports) != roles:
-        raise checks.invalid(f"{where}.ports", ports, f"must be a list of {roles} ports: the "
-                             f"host's plant, then each of its fusion replicas")
-    for i, port in enumerate(ports):
-        checks.integer(port, f"{where}.ports[{i}]", ge=1, le=65535)
-    return HostSpec(name=name, address=address, listen=listen, plant=plant, fusion=fusion,
-                    workers=workers, router=router, spares=spares, ports=tuple(ports),
-                    hypotheses_per_worker=per_worker)
-
-
-def _ids(v: Any, path: str) -> tuple[str, ...]:
-    """A list of distinct ids (the one id rule, :func:`pac.core.checks.identifier`)."""
-    if not isinstance(v, list):
-        raise checks.invalid(path, v, 'must be a list of ids like ["a"]')
-    for i, x in enumerate(v):
-        checks.identifier(x, f"{path}[{i}]")
-    dupes = [x for i, x in enumerate(v) if x in v[:i]]
-    if dupes:
-        raise ManifestError(f"{path}: {dupes[0]!r} is placed twice")
-    return tuple(v)
+def _with_worker_defaults(h: HostSpec, secure: bool, sc: Scenario) -> HostSpec:
+    """The spares and hypotheses per worker process a host left out (marked -1 and 0)."""
+    spares = h.spares if h.spares >= 0 else int(bool(h.workers)
+                                                 and not _fixed_identity(secure, sc))
+    per_worker = h.hypotheses_per_worker or (
+        1 if secure or sc.bank.moving else
+        worker_command.default_per_process(len(h.workers), worker_command.cores()))
+    return dataclasses.replace(h, spares=spares, hypotheses_per_worker=per_worker)
 
 
 def _check_address(host: str, where: str, text: str) -> None:
@@ -620,3 +668,22 @@ def _check_address(host: str, where: str, text: str) -> None:
 
 def _bracket(address: str) -> str:
     return f"[{address}]" if ":" in address else address
+
+
+# --------------------------------------------------------------------------- the docs' table
+
+
+def fields_markdown() -> str:
+    """The field table of docs/deploy.md, §1: every field of a manifest, from the structs'
+    annotations (:func:`pac.core.structs.fields`)."""
+    rows = ["| field | default | rule | meaning |", "|---|---|---|---|"]
+    for prefix, cls in (("scenario.", ScenarioSection), ("hosts.<name>.", HostTable),
+                        ("", ManifestFile), ("security.", SecuritySection)):
+        for f in structs.fields(cls):
+            if isinstance(f.default, Mapping) or f.key in ("scenario", "hosts", "security"):
+                continue
+            default = (f.default_text or ("required" if f.required else
+                                          f"`{scenario_mod.toml_value(f.default)}`"))
+            rows.append("| " + " | ".join(c.replace("|", "\\|") for c in (
+                f"`{prefix}{f.key}`", default, f.rule, f.meaning)) + " |")
+    return "\n".join(rows) + "\n"

@@ -449,3 +449,33 @@ def test_launch_refuses_an_unknown_host_or_a_bad_manifest(tmp_path: Path) -> Non
         launch.run(launch_args(str(EXAMPLES / "netns.toml"), "--host", "north", "--dry-run"))
     with pytest.raises(CliError, match="does not exist"):
         launch.run(launch_args(str(tmp_path / "none.toml"), "--host", "plant"))
+
+
+# --------------------------------------------------------------------------- docs/deploy.md
+
+
+def test_docs_field_table_is_the_code_s() -> None:
+    """docs/deploy.md §1 holds ``fields_markdown()`` verbatim: every field a manifest accepts
+    (the typed tables msgspec converts the file into), with its default, rule and meaning."""
+    doc = (REPO / "docs" / "deploy.md").read_text()
+    assert manifest.fields_markdown() in doc, (
+        "docs/deploy.md's manifest table is out of date: paste "
+        "`python -c 'from pac.deploy import manifest; print(manifest.fields_markdown())'`")
+
+
+@pytest.mark.parametrize(("key", "value", "named"), [
+    ("seed", 1.5, "'scenario.seed' = 1.5: must be an integer >= 0"),
+    ("speed", float("inf"), "'scenario.speed' = inf: must be a finite number > 0"),
+    ("startup_timeout", "30", "'scenario.startup_timeout' = '30': must be a finite number > 0"),
+    ("out", 3, "'scenario.out' = 3: must be a path"),
+])
+def test_a_field_s_rule_is_the_one_its_table_documents(key: str, value: Any, named: str) -> None:
+    """A value outside a field's annotation is refused with the rule the docs' table prints
+    for that field (one rule, written once)."""
+    with pytest.raises(ManifestError) as err:
+        build({"scenario": {"mode": "lockstep", key: value}} if key != "speed" else
+              {"scenario": {key: value}})
+    assert str(err.value) == named
+    (row,) = [r for r in manifest.fields_markdown().splitlines()
+              if r.startswith(f"| `scenario.{key}` |")]
+    assert f"| {named.split(': ', 1)[1]} |" in row
