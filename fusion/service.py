@@ -67,7 +67,16 @@ from pac.bus import (
 from pac.core import model, moving
 from pac.fusion.core import FusionCore
 from pac.fusion.plausibility import Chains, ReportCheck
-from pac.runtime import LoopRef, RateLimitedLog, plant_token_key, run_ended, write_stats
+from pac.runtime import (
+    LoopRef,
+    RateLimitedLog,
+    option,
+    plant_token_key,
+    positive_float,
+    run_ended,
+    stats_option,
+    write_stats,
+)
 from pac.wire.ticks import MAX_GAP, TickClock
 
 log = logging.getLogger("pac.fusion")
@@ -120,16 +129,31 @@ def deadline_error(deadline: float | None, dt: float, speed: float | None) -> st
 
 @dataclass(frozen=True)
 class FusionConfig:
+    """A replica's config; each field with its ``pac fusion`` option
+    (:func:`pac.runtime.option`: the flag, its help and default written once, here)."""
+
     loop: LoopRef
-    fid: str
-    deadline: float | None = None  # wait for the live workers' reports of a tick at most this
-    #   long [s]; None: default_deadline
-    startup_wait: float = 5.0  # before announcing itself, wait this long to see every worker
-    speed: float | None = None  # the plant's pace: real time x speed (None: lockstep)
+    fid: str = option(help="replica id, e.g. a", flag="--id", metavar="FID", first=True)
+    #: wait for the live workers' reports of a tick at most this long [s]; None:
+    #: default_deadline
+    deadline: float | None = option(
+        None, f"wait for the live workers' reports of a tick at most this long (default: "
+              f"half of dt / speed in real time, below which it must be; "
+              f"{LOCKSTEP_REPORTS_DEADLINE:g} s with --lockstep)",
+        metavar="SECONDS", parse=positive_float)
+    startup_wait: float = option(
+        5.0, "wait this long to see every worker before announcing (default %(default)g)",
+        metavar="SECONDS", parse=positive_float)
+    #: the plant's pace: real time x speed (None: lockstep)
+    speed: float | None = option(
+        None, "the plant runs in real time, X times faster than dt: a tick still open when a "
+              "newer measurement is in is closed at once (fusion never falls behind)",
+        kind="pace", lockstep_help="the plant runs in lockstep: a tick waits for its reports "
+                                   "until the deadline")
     state_queries_per_s: float = 50.0  # replies of the state queryable, at most
     #: at exit, write its refusals by reason here (``pac.runtime.write_stats``; pac run's
     #: summary, docs/outputs.md "loop")
-    stats: Path | None = None
+    stats: Path | None = stats_option()
 
     @property
     def realtime(self) -> bool:

@@ -1,9 +1,10 @@
 """What every long-running ``pac`` process shares: the loop it serves (:class:`LoopRef`; a
-router's :class:`RouterConfig`), the command-line options common to them, built and read here
-(each role's own in ``pac.plant.command``, ``pac.workers.command``, ``pac.fusion.command``) so
-that ``pac run``, launch manifests and the ``pac`` commands give a process the same config,
-logging, and a stop event set by SIGINT/SIGTERM (docs/architecture.md §7: typed
-``main(config)``, clean shutdown, sessions always closed)."""
+router's :class:`RouterConfig`), the command-line options common to them, built and read here,
+and each role's own options derived from its config's fields (:func:`option`: a field's flag,
+help and default written once, read by :func:`add_options`, :func:`read_options` and
+:func:`options_argv`), so that ``pac run``, launch manifests and the ``pac`` commands give a
+process the same config; logging, and a stop event set by SIGINT/SIGTERM
+(docs/architecture.md §7: typed ``main(config)``, clean shutdown, sessions always closed)."""
 
 from __future__ import annotations
 
@@ -16,11 +17,14 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+import types
+import typing
+from collections.abc import Callable, Sequence
+from dataclasses import MISSING, Field, dataclass, field, fields
+from functools import cache
 from pathlib import Path
 from types import FrameType
-from typing import Final
+from typing import Any, Final, Literal
 
 import msgspec.structs
 
@@ -122,20 +126,152 @@ def pace_argv(speed: float | None) -> list[str]:
     return ["--lockstep"] if speed is None else ["--speed", repr(speed)]
 
 
-def add_stats_argument(p: argparse.ArgumentParser) -> None:
+# ---------------------------------------------------------------------------------------------
+# a role config's options, derived from its fields
+
+
+@dataclass(frozen=True)
+class Option:
+    """How a field of a role's config (``PlantConfig``, ``WorkerConfig``, ``FusionConfig``) is
+    given on its command line: ``--flag VALUE`` (``--field-name`` unless ``flag`` says), a
+    switch for a bool, or the loop's pace (``kind="pace"``: :func:`add_pace_arguments`);
+    ``kind="command"``: the role's command reads and writes it itself. The field's default
+    is the option's; :func:`add_options`, :func:`read_options` and :func:`options_argv` are
+    the three ways through it, so that a field is written once (docs/architecture.md §2).
+
+    ``parse`` turns the text into the value while argparse reads it (its errors are usage
+    errors), ``read`` after it (its ValueError names the field: a θ); ``text`` is the value
+    as the command line writes it. ``always``: written even at its default; ``first``: before
+    the scenario, with the role's identity."""
+
+    help: str
+    flag: str = ""
+    metavar: str | None = None
+    parse: Callable[[str], Any] | None = None
+    read: Callable[[str], Any] | None = None
+    text: Callable[[Any], str] = str
+    always: bool = False
+    first: bool = False
+    kind: Literal["value", "pace", "command"] = "value"
+    lockstep_help: str = ""
+
+
+_OPTION: Final = "pac.option"
+
+
+def option(default: Any = MISSING, help: str = "", **kw: Any) -> Any:
+    """A role config's field with its command-line :class:`Option` (``default``: none, the
+    field is required)."""
+    return field(default=default, metadata={_OPTION: Option(help, **kw)})
+
+
+def options(cls: type) -> list[tuple[Field[Any], Option]]:
+    """``cls``'s fields that have an :class:`Option`, in order."""
+    return [(f, f.metadata[_OPTION]) for f in fields(cls) if _OPTION in f.metadata]
+
+
+def _flag(f: Field[Any], opt: Option) -> str:
+    return opt.flag or "--" + f.name.replace("_", "-")
+
+
+@cache
+def _types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _value_type(tp: Any) -> Any:
+    """``X`` of ``X | None``."""
+    arms = [a for a in typing.get_args(tp) if a is not type(None)]
+    return arms[0] if typing.get_origin(tp) in (typing.Union, types.UnionType) and len(
+        arms) == 1 else tp
+
+
+def add_options(p: argparse.ArgumentParser, cls: type, *, first: bool) -> None:
+    """An argparse option per field of ``cls`` with an :class:`Option` (those given ``first``
+    or the others), its default the field's and its help the option's."""
+    for f, opt in options(cls):
+        if opt.first != first or opt.kind == "command":
+            continue
+        if opt.kind == "pace":
+            add_pace_arguments(p, lockstep_help=opt.lockstep_help, speed_help=opt.help)
+            continue
+        tp = _value_type(_types(cls)[f.name])
+        kw: dict[str, Any] = {"dest": f.name, "help": opt.help}
+        if f.default is MISSING:
+            kw["required"] = True
+        else:
+            kw["default"] = f.default
+        if tp is bool:
+            p.add_argument(_flag(f, opt), action="store_true", **kw)
+            continue
+        parse = opt.parse or (str if opt.read is not None else tp)
+        p.add_argument(_flag(f, opt), type=parse, metavar=opt.metavar, **kw)
+
+
+def read_options(args: argparse.Namespace, cls: type) -> dict[str, Any]:
+    """The fields of ``cls`` with an :class:`Option` as :func:`add_options` parsed them
+    (``kind="command"``: left to the role's command)."""
+    out: dict[str, Any] = {}
+    for f, opt in options(cls):
+        if opt.kind == "pace":
+            out[f.name] = pace(args)
+        elif opt.kind != "command":
+            value = getattr(args, f.name)
+            out[f.name] = opt.read(value) if opt.read is not None and value is not None \
+                else value
+    return out
+
+
+def options_argv(cfg: Any, *, first: bool) -> list[str]:
+    """What :func:`add_options` reads back as ``cfg``'s fields (those given ``first`` or the
+    others): a field at its default is left out unless its option is ``always`` written.
+    ValueError for a field of no option that is not its default: the child would not get
+    it."""
+    out: list[str] = []
+    for f, opt in options(type(cfg)):
+        if opt.first != first or opt.kind == "command":
+            continue
+        value = getattr(cfg, f.name)
+        if opt.kind == "pace":
+            out += pace_argv(value)
+        elif isinstance(value, bool):
+            out += [_flag(f, opt)] if value else []
+        elif value != f.default or opt.always:
+            out += [_flag(f, opt), opt.text(value)]
+    if not first:
+        _check_carried(cfg)
+    return out
+
+
+def _check_carried(cfg: Any) -> None:
+    """ValueError when a field that has no option (but the loop) is not its default."""
+    for f in fields(cfg):
+        if f.name != "loop" and _OPTION not in f.metadata and getattr(cfg, f.name) != f.default:
+            raise ValueError(f"{type(cfg).__name__}.{f.name} = {getattr(cfg, f.name)!r}: its "
+                             f"command line has no option for it (default {f.default!r})")
+
+
+def add_role_arguments(p: argparse.ArgumentParser, cls: type) -> None:
+    """A role's options (:func:`add_options`: its identity first), then the loop's
+    (:func:`add_loop_arguments`)."""
+    add_options(p, cls, first=True)
+    add_options(p, cls, first=False)
+    add_loop_arguments(p)
+
+
+def role_argv(role: str, cfg: Any, who: Sequence[str] = ()) -> list[str]:
+    """``ROLE [WHO] [first options] SCENARIO ... [options] [network]``: what
+    :func:`add_role_arguments` parses back into ``cfg`` (``who``: what the role's command
+    writes itself, as a worker's ``--id``)."""
+    return [role, *who, *options_argv(cfg, first=True),
+            *loop_argv(cfg.loop, options_argv(cfg, first=False))]
+
+
+def stats_option(*, first: bool = False) -> Any:
     """``--stats FILE``: where :func:`write_stats` writes the service's refusals."""
-    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
-                   help="at exit, write the refusals by reason (every input, and the plant's "
-                        "measurements) to this JSON file (pac run's summary)")
-
-
-def check_no_option(cfg: object, name: str, command_line: str) -> None:
-    """ValueError when the field ``name`` of a role's config, which the role's
-    ``command_line`` has no option for, is not its default: the child would not get it."""
-    value, default = getattr(cfg, name), getattr(type(cfg), name)
-    if value != default:
-        raise ValueError(f"{type(cfg).__name__}.{name} = {value!r}: {command_line} has no "
-                         f"option for it (default {default:g})")
+    return option(None, "at exit, write the refusals by reason (every input, and the plant's "
+                        "measurements) to this JSON file (pac run's summary)", metavar="FILE",
+                  first=first)
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
 from pac.plant.schedule import HeadingSchedule
 from pac.plant.vehicle import Vehicle
-from pac.runtime import DEFAULT_SPEED, LoopRef, RateLimitedLog
+from pac.runtime import DEFAULT_SPEED, LoopRef, RateLimitedLog, option, positive_float
 
 log = logging.getLogger("pac.plant")
 
@@ -72,15 +72,34 @@ def default_deadline(period: float | None) -> float:
 
 @dataclass(frozen=True)
 class PlantConfig:
+    """The plant's config; each field with its ``pac plant`` option (:func:`pac.runtime.option`:
+    the flag, its help and default written once, here)."""
+
     loop: LoopRef
-    seed: int = 0
-    speed: float | None = DEFAULT_SPEED  # real time, this many times dt; None: lockstep
-    deadline: float | None = None  # wait for u(k) at most this long [s]; see control_deadline
-    forever: bool = False  # keep going past the scenario's end until stopped
-    record: Path | None = None  # stream the applied trajectory here (+ .json statistics)
-    wait_workers: int = 0  # before tick 0, wait for this many of the bank's worker ids ...
-    wait_fusion: int = 0  # ... and this many of the run's replica ids
-    wait_timeout: float = 30.0
+    seed: int = option(0, "noise seed (run 0 of pac simulate)", always=True)
+    #: real time, this many times dt; None: lockstep
+    speed: float | None = option(
+        DEFAULT_SPEED, "real time, X times faster than dt", kind="pace",
+        lockstep_help="publish z(k+1) as soon as u(k) is in (deterministic)")
+    #: wait for u(k) at most this long [s]; None: :attr:`control_deadline`'s default
+    deadline: float | None = option(
+        None, f"wait for u(k) at most this long (default: {LOCKSTEP_CONTROL_DEADLINE:g} s "
+              f"lockstep, {REALTIME_DEADLINE_TICKS:g} dt / speed real time)",
+        metavar="SECONDS", parse=positive_float)
+    forever: bool = option(
+        False, "after the scenario, keep the vehicle on its last command until stopped")
+    record: Path | None = option(
+        None, "stream the applied trajectory to FILE, tick by tick (msgpack frames: "
+              "docs/outputs.md), and the loop statistics to FILE's .json", metavar="FILE")
+    wait_workers: int = option(
+        0, "before tick 0 wait until N of the bank's workers answer a readiness probe",
+        metavar="N")
+    wait_fusion: int = option(
+        0, "... and N fusion replicas (of --fusion-ids if given) have heard every one of "
+           "them", metavar="N")
+    wait_timeout: float = option(
+        30.0, "... for at most this long, then start without the missing ones (default "
+              "%(default)s)", metavar="SECONDS", parse=positive_float)
     commands_per_s: float = 10.0  # heading commands accepted a second, at most
 
     @property

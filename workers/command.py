@@ -1,7 +1,8 @@
 """A worker's command line: :func:`argv` of a :class:`WorkerConfig` (``--id WID``, with
 ``--theta J=…,C=…`` for a hypothesis outside the scenario's grid; ``--id`` once per hypothesis
-for a process that hosts several; or ``--spare``), and
-:func:`add_arguments` and :func:`config` reading it back. ``pac run`` and launch manifests
+for a process that hosts several; or ``--spare``), and :func:`add_arguments` and
+:func:`config` reading it back: the ids here, every other option derived from the config's
+fields (:func:`pac.runtime.option`). ``pac run`` and launch manifests
 build workers' commands here, ``pac worker`` parses them; :func:`groups` and
 :func:`default_per_process` say how they split a bank into worker processes
 (docs/architecture.md §7, "Several hypotheses per worker process")."""
@@ -14,13 +15,7 @@ import os
 from collections.abc import Sequence
 
 from pac import runtime
-from pac.workers.service import (
-    WorkerConfig,
-    own_hypothesis,
-    parse_join_tick,
-    parse_theta,
-    theta_text,
-)
+from pac.workers.service import WorkerConfig, own_hypothesis
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,19 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     who.add_argument("--spare", action="store_true",
                      help="start without an id and become the worker whose id arrives on "
                           "stdin (one line: WID, or WID J=… C=…)")
-    p.add_argument("--theta", metavar="J=…,C=…", default=None,
-                   help="with --id: run this hypothesis θ = (J, C) under the id, one outside "
-                        "the scenario's grid (a moving bank's newcomer), e.g. J=7680,C=150")
-    p.add_argument("--join-tick", type=parse_join_tick, default=None, metavar="K",
-                   help="with --id: the tick this worker joins at (a moving bank's newcomer: "
-                        "the move's tick + 1); its tick clock starts there so that z(K) is "
-                        "filtered at once")
-    p.add_argument("--slot", type=int, default=None, metavar="INDEX",
-                   help="a moving bank in the security profile: the slot this worker holds "
-                        "(its keys and its certificate worker-s<INDEX>; a newcomer: the "
-                        "retired worker's)")
-    runtime.add_stats_argument(p)
-    runtime.add_loop_arguments(p)
+    runtime.add_role_arguments(p, WorkerConfig)
 
 
 def config(args: argparse.Namespace) -> WorkerConfig:
@@ -59,7 +42,8 @@ def config(args: argparse.Namespace) -> WorkerConfig:
     if args.spare and args.join_tick is not None:
         raise ValueError("--join-tick with --spare: a spare's join tick comes with its id on "
                          "stdin")
-    theta = None if args.theta is None else parse_theta(args.theta)
+    fields = runtime.read_options(args, WorkerConfig)
+    theta = fields["theta"]
     if theta is not None and wid is not None:
         own_hypothesis(loop.scenario, wid, theta)  # θ names the model's parameters
     for w in wids if theta is None else wids[1:]:
@@ -67,25 +51,15 @@ def config(args: argparse.Namespace) -> WorkerConfig:
             raise ValueError(f"--id {w!r}: not a hypothesis of {loop.scenario.name} "
                              f"(ids: {', '.join(ids)}); --theta J=…,C=… runs one outside its "
                              f"grid")
-    return WorkerConfig(loop=loop, wid=None if args.spare else wid, theta=theta,
-                        join_tick=args.join_tick, slot=args.slot, stats=args.stats,
-                        more=tuple(wids[1:]))
+    return WorkerConfig(loop=loop, wid=None if args.spare else wid, more=tuple(wids[1:]),
+                        **fields)
 
 
 def argv(cfg: WorkerConfig) -> list[str]:
     """``worker --id WID [--id WID ...] SCENARIO ...`` (``--spare`` for a spare): what
     :func:`config` reads back as ``cfg``."""
-    runtime.check_no_option(cfg, "handoff_timeout", "a worker's command line")
     who = ["--spare"] if cfg.wid is None else [a for w in cfg.wids for a in ("--id", w)]
-    if cfg.theta is not None:
-        who += ["--theta", theta_text(cfg.theta)]
-    if cfg.join_tick is not None:
-        who += ["--join-tick", str(cfg.join_tick)]
-    if cfg.slot is not None:
-        who += ["--slot", str(cfg.slot)]
-    if cfg.stats is not None:
-        who += ["--stats", str(cfg.stats)]
-    return ["worker", *who, *runtime.loop_argv(cfg.loop)]
+    return runtime.role_argv("worker", cfg, who)
 
 
 #: Up to this many hypotheses, a bank runs one process per hypothesis by default: its

@@ -50,9 +50,11 @@ from pac.core.scenario import Hypothesis, Scenario
 from pac.runtime import (
     LoopRef,
     RateLimitedLog,
+    option,
     plant_token_key,
     run_ended,
     run_gone,
+    stats_option,
     write_stats,
 )
 from pac.wire.ticks import TickClock
@@ -171,25 +173,40 @@ def own_sequences(sc: Scenario, h: Hypothesis) -> bank.HypothesisSequences:
 
 @dataclass(frozen=True)
 class WorkerConfig:
+    """A worker process's config; each field with its ``pac worker`` option
+    (:func:`pac.runtime.option`: the flag, its help and default written once, here; ``wid``
+    and ``more`` are ``--id`` once each, or ``--spare``: :mod:`pac.workers.command`)."""
+
     loop: LoopRef
-    wid: str | None  # the hypothesis; None: a spare (spare_main), never in the security profile
+    #: the hypothesis; None: a spare (spare_main), never in the security profile
+    wid: str | None = option(help="hypothesis id from the scenario", kind="command")
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
-    theta: NamedTheta | None = None  # θ by name of a hypothesis outside the grid (a newcomer)
+    #: θ by name of a hypothesis outside the grid (a newcomer)
+    theta: NamedTheta | None = option(
+        None, "with --id: run this hypothesis θ = (J, C) under the id, one outside the "
+              "scenario's grid (a moving bank's newcomer), e.g. J=7680,C=150",
+        metavar="J=…,C=…", read=parse_theta, text=theta_text, first=True)
     #: a newcomer's first tick (the move's k + 1), told by its supervisor: its tick clock
     #: starts there, so z(join_tick) is filtered at once (docs/protocol.md §6.9)
-    join_tick: int | None = None
+    join_tick: int | None = option(
+        None, "with --id: the tick this worker joins at (a moving bank's newcomer: the move's "
+              "tick + 1); its tick clock starts there so that z(K) is filtered at once",
+        metavar="K", parse=parse_join_tick, first=True)
     #: the slot index this worker holds in a moving bank of the security profile (the
     #: newcomer: the retired worker's), named by its keys and certificate ``worker-s<slot>``
     #: (docs/security.md §12); None elsewhere
-    slot: int | None = None
+    slot: int | None = option(
+        None, "a moving bank in the security profile: the slot this worker holds (its keys "
+              "and its certificate worker-s<INDEX>; a newcomer: the retired worker's)",
+        metavar="INDEX", first=True)
     #: at exit, write its refusals by reason here (``pac.runtime.write_stats``; pac run's
     #: summary, docs/outputs.md "loop"); a spare, beside it as ``worker-<wid>.stats.json``
     #: for the id it takes
-    stats: Path | None = None
+    stats: Path | None = stats_option(first=True)
     #: the further hypotheses of the scenario's bank this process hosts after ``wid``, on its
     #: one session (docs/architecture.md §7, "Several hypotheses per worker process"); each
     #: keeps its own keys, token and reports
-    more: tuple[str, ...] = ()
+    more: tuple[str, ...] = option((), help="further hypothesis ids", kind="command")
 
     def __post_init__(self) -> None:
         if self.loop.slot_keys and self.wid is not None and self.slot is None:

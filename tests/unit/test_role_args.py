@@ -11,8 +11,9 @@ services' default deadlines of docs/architecture.md §7, which every path applie
 
 from __future__ import annotations
 
+import argparse
 import os
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -191,6 +192,54 @@ def test_router_config_round_trips(listen: list[int], connect: list[int], vehicl
         vehicle=vehicle, secure=Path("certs") if secure else None,
         identity=identity if secure else None)
     assert read_back(runtime.router_argv(cfg)) == cfg
+
+
+# --------------------------------------------------------------------------- options derived once
+
+
+@dataclass(frozen=True)
+class TidalPlantConfig(PlantConfig):
+    """A plant config with one field more, written once: its option (flag, help, default,
+    parsing) is its field's (pac.runtime.option)."""
+
+    tide_m: float = runtime.option(1.5, "the tide a test adds (default %(default)s)",
+                                   metavar="METRES", parse=runtime.positive_float)
+
+
+def test_a_field_added_to_a_config_is_on_its_command_line_and_round_trips() -> None:
+    """The new field is in the role's help with its default, left out of a command line at
+    its default, written when set, and read back: argv -> config == config."""
+    p = argparse.ArgumentParser()
+    runtime.add_role_arguments(p, TidalPlantConfig)
+    assert "--tide-m METRES" in p.format_help()
+    assert "the tide a test adds (default 1.5)" in " ".join(p.format_help().split())
+    loop = LoopRef(SCENARIOS[1], "r1", bus=BusConfig(listen=("tcp/127.0.0.1:7000",)))
+    for cfg in (TidalPlantConfig(loop), TidalPlantConfig(loop, seed=3, tide_m=0.25)):
+        argv = runtime.role_argv("plant", cfg)
+        assert ("--tide-m" in argv) == (cfg.tide_m != 1.5), argv
+        args = p.parse_args(argv[1:])
+        assert TidalPlantConfig(loop=runtime.loop_ref(args),
+                                **runtime.read_options(args, TidalPlantConfig)) == cfg
+    with pytest.raises(SystemExit):  # the option's parse: a usage error, as for any option
+        p.parse_args(["sim1", "--run", "r1", "--tide-m", "0"])
+
+
+@pytest.mark.parametrize(("cls", "add"), [
+    (PlantConfig, plant_command.add_arguments), (FusionConfig, fusion_command.add_arguments),
+    (WorkerConfig, worker_command.add_arguments)], ids=["plant", "fusion", "worker"])
+def test_every_option_of_a_role_config_is_in_its_command_s_help(cls: type, add: Any) -> None:
+    """`pac plant|fusion|worker --help` lists each field's option with the field's help: the
+    options are the config's fields, not a list kept beside them."""
+    p = argparse.ArgumentParser()
+    add(p)
+    text = " ".join(p.format_help().split())
+    for f, opt in runtime.options(cls):
+        if opt.kind == "command":
+            continue
+        flags = ["--lockstep", "--speed"] if opt.kind == "pace" else [
+            opt.flag or "--" + f.name.replace("_", "-")]
+        assert all(flag in text for flag in flags), (f.name, flags)
+        assert " ".join(opt.help.split("(default")[0].split()) in text, f.name
 
 
 # --------------------------------------------------------------------------- what cannot be said
