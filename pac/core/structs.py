@@ -17,7 +17,7 @@ import re
 import sys
 import types
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from contextvars import ContextVar
 from dataclasses import dataclass
 from functools import cache
@@ -293,8 +293,3 @@ def fields(cls: type[Struct]) -> list[FieldDoc]:
         out.append(FieldDoc(f.encode_name, default, f.required, rule(hint),
                             str(meta.get("description", "")), str(meta.get("default", ""))))
     return out
-
-
-def defaults(cls: type[Struct]) -> Mapping[str, Any]:
-    """Each field with a default: its default (what a table that leaves it out gets)."""
-    return {d.key: d.default for d in fields(cls) if not d.required}
