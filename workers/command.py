@@ -20,9 +20,8 @@ from pac.workers.service import WorkerConfig, own_hypothesis
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--id", dest="wid", metavar="WID", action="append",
-                     help="hypothesis id from the scenario (sim1/sim2: j1 j2 j3 j4); repeated, "
-                          "the process hosts each on its one session (--id j1 --id j2)")
+    (wid,) = [opt for f, opt in runtime.options(WorkerConfig) if f.name == "wid"]
+    who.add_argument("--id", dest="wid", metavar="WID", action="append", help=wid.help)
     who.add_argument("--spare", action="store_true",
                      help="start without an id and become the worker whose id arrives on "
                           "stdin (one line: WID, or WID J=… C=…)")

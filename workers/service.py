@@ -179,7 +179,9 @@ class WorkerConfig:
 
     loop: LoopRef
     #: the hypothesis; None: a spare (spare_main), never in the security profile
-    wid: str | None = option(help="hypothesis id from the scenario", kind="command")
+    wid: str | None = option(
+        help="hypothesis id from the scenario (sim1/sim2: j1 j2 j3 j4); repeated, the process "
+             "hosts each on its one session (--id j1 --id j2)", kind="command")
     handoff_timeout: float = 0.25  # bound on the fused-state query [s]
     #: θ by name of a hypothesis outside the grid (a newcomer)
     theta: NamedTheta | None = option(
@@ -206,7 +208,8 @@ class WorkerConfig:
     #: the further hypotheses of the scenario's bank this process hosts after ``wid``, on its
     #: one session (docs/architecture.md §7, "Several hypotheses per worker process"); each
     #: keeps its own keys, token and reports
-    more: tuple[str, ...] = option((), help="further hypothesis ids", kind="command")
+    more: tuple[str, ...] = option((), help="the further hypotheses: --id repeated",
+                                   kind="command")
 
     def __post_init__(self) -> None:
         if self.loop.slot_keys and self.wid is not None and self.slot is None:
