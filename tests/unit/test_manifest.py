@@ -24,6 +24,7 @@ from pac import wire
 from pac.cli import launch
 from pac.cli import plant as plant_cli
 from pac.cli.args import CliError
+from pac.core import structs
 from pac.deploy import manifest
 from pac.deploy.manifest import Endpoint, Manifest, ManifestError
 from pac.fusion import command as fusion_command
@@ -463,19 +464,45 @@ def test_docs_field_table_is_the_code_s() -> None:
         "`python -c 'from pac.deploy import manifest; print(manifest.fields_markdown())'`")
 
 
-@pytest.mark.parametrize(("key", "value", "named"), [
-    ("seed", 1.5, "'scenario.seed' = 1.5: must be an integer >= 0"),
-    ("speed", float("inf"), "'scenario.speed' = inf: must be a finite number > 0"),
-    ("startup_timeout", "30", "'scenario.startup_timeout' = '30': must be a finite number > 0"),
-    ("out", 3, "'scenario.out' = 3: must be a path"),
-])
-def test_a_field_s_rule_is_the_one_its_table_documents(key: str, value: Any, named: str) -> None:
-    """A value outside a field's annotation is refused with the rule the docs' table prints
-    for that field (one rule, written once)."""
+#: Each table of a manifest, where a test sets its fields (west: a host of the base layout).
+TABLES = [("scenario", manifest.ScenarioSection), ("hosts.west", manifest.HostTable),
+          ("", manifest.ManifestFile), ("security", manifest.SecuritySection)]
+
+
+def _wrong_type(rule: str) -> Any:
+    """A value of the wrong type for a field of this rule."""
+    for start, value in (("must be true or false", "yes"), ("must be an integer", 1.5),
+                         ("must be a finite number", "soon"), ("must be one of", "nope"),
+                         ("must be a list", "j1")):
+        if rule.startswith(start):
+            return value
+    return 3  # a string, a path
+
+
+@pytest.mark.parametrize(("table", "f"), [
+    (t, f) for t, cls in TABLES for f in structs.fields(cls)
+    if f.key not in ("scenario", "hosts", "security")], ids=lambda x: getattr(x, "key", x))
+def test_a_field_s_rule_is_the_one_its_table_documents(table: str, f: Any) -> None:
+    """A value of the wrong type for any field is refused naming the field, the value and the
+    rule the docs' table prints for it (one rule, written once in the field's annotation)."""
+    value = _wrong_type(f.rule)
+    path = f"{table}.{f.key}" if table else f.key
+    tree: dict[str, Any] = {f.key: value}
+    for name in reversed(table.split(".") if table else []):
+        tree = {name: tree}
     with pytest.raises(ManifestError) as err:
-        build({"scenario": {"mode": "lockstep", key: value}} if key != "speed" else
-              {"scenario": {key: value}})
-    assert str(err.value) == named
+        build(tree)
+    assert str(err.value) == f"'{path}' = {value!r}: {f.rule}"
+    prefix = {"hosts.west": "hosts.<name>"}.get(table, table)
     (row,) = [r for r in manifest.fields_markdown().splitlines()
-              if r.startswith(f"| `scenario.{key}` |")]
-    assert f"| {named.split(': ', 1)[1]} |" in row
+              if r.startswith(f"| `{prefix + '.' if prefix else ''}{f.key}` |")]
+    assert f"| {f.rule.replace('|', chr(92) + '|')} |" in row
+
+
+def test_a_number_outside_its_bounds_names_them() -> None:
+    """Bounds as the table prints them: no infinity for a number, no float for an integer."""
+    for key, value, rule in (("speed", float("inf"), "must be a finite number > 0"),
+                             ("seed", -1, "must be an integer >= 0")):
+        with pytest.raises(ManifestError, match=re.escape(f"'scenario.{key}' = {value!r}: "
+                                                          f"{rule}")):
+            build({"scenario": {key: value}})
