@@ -482,7 +482,8 @@ def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
         sc = _loop_scenario(section)
         security = None if file.security is None else SecuritySection(
             dir=(base / file.security.dir).resolve())
-        hosts = tuple(_host(name, table) for name, table in file.hosts.items())
+        hosts = tuple(_host(name, table, security is not None, sc)
+                      for name, table in file.hosts.items())
         _check_endpoints_distinct(hosts)
         _check_one_plant(hosts)
         hosts = _with_hub(hosts)
@@ -490,7 +491,6 @@ def from_dict(data: Mapping[str, Any], *, base_dir: str | Path = ".",
         _check_fusion_placed_once(hosts)
         _check_hypotheses_placed_once(hosts, file.external, sc)
         _check_worker_processes(hosts, security is not None, sc)
-        hosts = tuple(_with_worker_defaults(h, security is not None, sc) for h in hosts)
     return Manifest(scenario=section, hosts=hosts, loop_scenario=sc, security=security,
                     source=source, external=file.external)
 
@@ -527,8 +527,10 @@ def _loop_scenario(section: ScenarioSection) -> Scenario:
     return sc
 
 
-def _host(name: str, t: HostTable) -> HostSpec:
-    """One host with its listen endpoint and ports resolved; a host runs some process."""
+def _host(name: str, t: HostTable, secure: bool, sc: Scenario) -> HostSpec:
+    """One host with its defaults resolved (listen endpoint, ports, spares, hypotheses per
+    worker process: with ``[security]`` if ``secure``, for ``sc``'s bank); a host runs some
+    process."""
     if not (t.plant or t.router or t.fusion or t.workers):
         raise ManifestError(f"[hosts.{name}] runs no process: give it plant, fusion, workers "
                             f"or router")
@@ -536,10 +538,14 @@ def _host(name: str, t: HostTable) -> HostSpec:
                        f"hosts.{name}.listen")
     roles = int(t.plant) + len(t.fusion)
     ports = t.ports if t.ports is not None else tuple(listen.port + 1 + i for i in range(roles))
+    spares = t.spares if t.spares is not None else int(
+        bool(t.workers) and not _fixed_identity(secure, sc))
+    per_worker = t.hypotheses_per_worker or (
+        1 if secure or sc.bank.moving else
+        worker_command.default_per_process(len(t.workers), worker_command.cores()))
     return HostSpec(name=name, address=t.address, listen=listen, plant=t.plant,
-                    fusion=t.fusion, workers=t.workers, router=t.router,
-                    spares=-1 if t.spares is None else t.spares, ports=ports,
-                    hypotheses_per_worker=t.hypotheses_per_worker or 0)
+                    fusion=t.fusion, workers=t.workers, router=t.router, spares=spares,
+                    ports=ports, hypotheses_per_worker=per_worker)
 
 
 def _check_endpoints_distinct(hosts: Sequence[HostSpec]) -> None:
@@ -644,16 +650,6 @@ def _check_worker_processes(hosts: Sequence[HostSpec], secure: bool, sc: Scenari
                                               if secure else
                                               f"with scenario {sc.name}, whose bank moves (a "
                                               f"move retires one hypothesis's process)"))
-
-
-def _with_worker_defaults(h: HostSpec, secure: bool, sc: Scenario) -> HostSpec:
-    """The spares and hypotheses per worker process a host left out (marked -1 and 0)."""
-    spares = h.spares if h.spares >= 0 else int(bool(h.workers)
-                                                 and not _fixed_identity(secure, sc))
-    per_worker = h.hypotheses_per_worker or (
-        1 if secure or sc.bank.moving else
-        worker_command.default_per_process(len(h.workers), worker_command.cores()))
-    return dataclasses.replace(h, spares=spares, hypotheses_per_worker=per_worker)
 
 
 def _check_address(host: str, where: str, text: str) -> None:
