@@ -172,6 +172,7 @@ class FusionConfig:
 @dataclass
 class FusionStats:
     ticks: int = 0
+    batches: int = 0  # batches of reports decoded (docs/protocol.md §6.3.1)
     evicted: int = 0  # unverified reports pushed out by newer ones of the same worker and tick
     fallbacks: int = 0
     late: int = 0
@@ -441,18 +442,59 @@ class Fusion:
                             if slot.id in self.heard))
 
     def on_report(self, key: str, payload: bytes, now: float) -> None:
+        """A worker's report on its own key ``worker/<wid>/report``."""
         rep = wire.try_decode(wire.decode_worker_report, payload, self.rejects,
                               run=self.cfg.loop.run_id, bounds=self.bounds)
         if rep is None:
-            return
-        if self.clock.epoch is not None and rep.epoch != self.clock.epoch:
-            self._reject(f"WorkerReport.epoch: {rep.epoch} is not the plant's epoch "
-                         f"{self.clock.epoch}", wire.RejectReason.EPOCH)
             return
         try:
             key_wid = self.worker_of_key(wire.wid_from_report_key(key))
         except wire.WireError:
             key_wid = None
+        self._take(rep, key_wid, key)
+
+    def on_batch(self, key: str, payload: bytes, now: float) -> None:
+        """A worker process's batch of reports (``worker/<id>/reports``, docs/protocol.md
+        §6.3.1): decoded and its key parsed once, then each entry taken as a report of its
+        own that arrived on its wid's key — run, range, bank, θ, tick, plausibility and
+        the exact check each on its own, each refusal counted —, so an entry at fault costs
+        the others nothing. Refused whole in the security profile, whose identities name
+        one hypothesis each and whose access control grants no one the key."""
+        if self.cfg.loop.secure is not None:
+            self._reject(f"WorkerReports on key {key!r}: batches are not used in the security "
+                         f"profile", wire.RejectReason.ADMISSION)
+            return
+        try:
+            key_id = wire.id_from_batch_key(key)
+        except wire.WireError as exc:
+            self.rejects.record(exc)
+            return
+        batch = wire.try_decode(wire.decode_worker_reports, payload, self.rejects, id=key_id)
+        if batch is None:
+            return
+        self.stats.batches += 1
+        run, bounds = self.cfg.loop.run_id, self.bounds
+        for rep in batch.reports:
+            if rep.run != run:
+                self._reject(f"WorkerReport.run: expected {run!r}, got {rep.run!r}",
+                             wire.RejectReason.RUN)
+                continue
+            try:
+                wire.check_bounds(rep, bounds)
+            except wire.WireError as exc:
+                self.rejects.record(exc)
+                continue
+            self._take(rep, rep.wid, key)
+
+    def _take(self, rep: wire.WorkerReport, key_wid: str | None, key: str) -> None:
+        """Admit a decoded, in-range report that arrived on ``key`` (whose worker is
+        ``key_wid``): the bank's, its θ, a tick in reach, the offline rules; then the exact
+        check at once if its tick is checkable, else kept as a candidate (docs/protocol.md
+        §8.1)."""
+        if self.clock.epoch is not None and rep.epoch != self.clock.epoch:
+            self._reject(f"WorkerReport.epoch: {rep.epoch} is not the plant's epoch "
+                         f"{self.clock.epoch}", wire.RejectReason.EPOCH)
+            return
         if rep.wid in self.retired and (key_wid == rep.wid or self.slot_keys):
             return  # a retired worker's last reports, until it is gone
         if self.slot_keys and key_wid != rep.wid:
@@ -966,6 +1008,8 @@ def main(cfg: FusionConfig, stop: threading.Event,
         # Callbacks only enqueue (they run on zenoh threads and must not block).
         bus.subscribe(wire.measurement_key(v), lambda k, p: events.put(("m", k, p)))
         bus.subscribe(wire.worker_reports_expr(v), lambda k, p: events.put(("r", k, p)))
+        if cfg.loop.secure is None:  # no identity may send a batch there (docs/security.md)
+            bus.subscribe(wire.worker_batches_expr(v), lambda k, p: events.put(("b", k, p)))
         bus.subscribe(wire.fusion_controls_expr(v), lambda k, p: events.put(("c", k, p)))
         # after the inputs: answers that reach this replica prove their routes too
         bus.subscribe(wire.ready_expr(v, wire.ROLE_WORKER), lambda k, p: events.put(("w", k, p)))
@@ -1016,6 +1060,8 @@ def main(cfg: FusionConfig, stop: threading.Event,
                     fusion.on_peer_control(key, data)  # type: ignore[arg-type]
                 elif kind == "e":
                     pass  # the plant's token: it woke the loop to look at plant_up
+                elif kind == "b":
+                    fusion.on_batch(key, data, now)  # type: ignore[arg-type]
                 else:
                     fusion.on_report(key, data, now)  # type: ignore[arg-type]
             if not fusion.release(now):
@@ -1026,11 +1072,12 @@ def main(cfg: FusionConfig, stop: threading.Event,
             while fusion.seen_at and fusion.poll(now) is not None:  # every tick that is due
                 pass
         log.info("fusion %s stopping: %d ticks, %d deadline hits, %d closed early, %d "
-                 "fallbacks, %d late, %d re-adoptions, %d unverified reports evicted, "
+                 "fallbacks, %d late, %d re-adoptions, %d unverified reports evicted, %d batches, "
                  "rejected %s, implausible %s", cfg.fid,
                  fusion.stats.ticks, fusion.stats.deadline_hits, fusion.stats.closed_early,
                  fusion.stats.fallbacks, fusion.stats.late, fusion.stats.readopted,
-                 fusion.stats.evicted, fusion.rejects.snapshot(), fusion.stats.implausible)
+                 fusion.stats.evicted, fusion.stats.batches, fusion.rejects.snapshot(),
+                 fusion.stats.implausible)
         if fusion.rejects.last is not None:
             log.info("fusion %s: last rejection: %s", cfg.fid, fusion.rejects.last)
         write_stats(cfg.stats, fusion.rejects, fusion.refused_measurements)

@@ -285,7 +285,8 @@ class Worker:
 
     def __init__(self, cfg: WorkerConfig, bus: Bus, clock: TickClock,
                  rejects: wire.RejectCounter, bounds: wire.Bounds,
-                 offline: bank.HypothesisSequences | None = None) -> None:
+                 offline: bank.HypothesisSequences | None = None, *,
+                 batched: bool = False) -> None:
         sc = cfg.loop.scenario
         if cfg.wid is None:
             raise ValueError("a worker needs an id")
@@ -301,7 +302,9 @@ class Worker:
         assert key_id is not None
         self.key_id = key_id
         self.report_key = wire.worker_report_key(cfg.loop.vehicle, key_id)
-        self.report_pub = bus.declare_publisher(self.report_key)  # every tick (protocol §10)
+        #: its reports go in its process's batch (:class:`WorkerGroup`), not on its own key
+        self.batched = batched
+        self.report_pub = None if batched else bus.declare_publisher(self.report_key)
         self.ready_key = wire.ready_key(cfg.loop.vehicle, wire.ROLE_WORKER, key_id)
         self.ratelog = RateLimitedLog(log)
         self.hearing = Hearing(self.wid)
@@ -312,7 +315,7 @@ class Worker:
         that did not hear it has no chain of its reports to check the next one against
         (docs/protocol.md §8.1)."""
         self.bus = bus
-        self.report_pub = bus.declare_publisher(self.report_key)
+        self.report_pub = None if self.batched else bus.declare_publisher(self.report_key)
         self.filter.k = None
         self.hearing.reopened()
 
@@ -326,7 +329,7 @@ class Worker:
 
     def on_measurement(self, m: wire.Measurement) -> wire.WorkerReport | None:
         """Filter one measurement, if the filter holds the tick before (after any hand-off),
-        and publish the report."""
+        and publish the report (a batched one: :meth:`sent` once its batch is out)."""
         if not self.filter.can_step(m.k) or self.stale(m.k):
             self.stats.skipped += 1  # stale, duplicate, or no state to go on from
             return None
@@ -343,10 +346,15 @@ class Worker:
                                  "hands off afresh", self.wid, m.k, exc)
             self.filter.k = None
             return None
-        self.report_pub.put(report.encode())
+        if self.report_pub is not None:
+            self.report_pub.put(report.encode())
+            self.sent(m)
+        return report
+
+    def sent(self, m: wire.Measurement) -> None:
+        """Its report of ``m`` is published: counted, and heard of (``Hearing``)."""
         self.stats.reports += 1
         self.hearing.reported(time.monotonic(), controlled=self.controlled(m))
-        return report
 
     def controlled(self, m: wire.Measurement) -> bool:
         """Whether ``m`` applied a new control: its ``u_applied`` is not the previous tick's
@@ -391,8 +399,15 @@ class WorkerGroup:
                        else None for c in hosted]
         elif len(hosted) > 1:  # the hosted hypotheses' rows in one batch
             offline = list(bank.sequences_of(sc, [own_hypothesis(sc, w, None) for w in cfg.wids]))
-        self.workers = [Worker(c, bus, self.clock, self.rejects, self.bounds, seq)
+        #: a process of several hypotheses sends one message a tick with their reports
+        #: (docs/protocol.md §6.3.1) on a key of its own, named by its first hypothesis
+        self.batched = len(hosted) > 1
+        self.workers = [Worker(c, bus, self.clock, self.rejects, self.bounds, seq,
+                               batched=self.batched)
                         for c, seq in zip(hosted, offline, strict=True)]
+        self.batch_key = wire.worker_batch_key(cfg.loop.vehicle, self.workers[0].key_id)
+        self.batch_pub = bus.declare_publisher(self.batch_key) if self.batched else None
+        self.capacity = wire.batch_capacity(sc.model.n, len(self.workers[0].filter.theta))
         self.name = "+".join(cfg.wids)  # in the log lines
         self.reopens = 0
 
@@ -405,6 +420,8 @@ class WorkerGroup:
         self.bus = bus
         for w in self.workers:
             w.attach(bus)
+        if self.batched:
+            self.batch_pub = bus.declare_publisher(self.batch_key)
         self.clock.lapse()
         self.reopens += 1
 
@@ -444,7 +461,24 @@ class WorkerGroup:
             chosen.append((w, max(steppable, key=lambda m: m.k) if steppable else newest))
         for k in sorted({m.k for w, m in chosen if w.needs_handoff(m)}):
             self.resync(k, [w for w, m in chosen if m.k == k and w.needs_handoff(m)])
-        return [r for w, m in chosen if (r := w.on_measurement(m)) is not None]
+        reports = [(w, m, r) for w, m in chosen if (r := w.on_measurement(m)) is not None]
+        if self.batched:
+            self.publish_batches(reports)
+        return [r for _, _, r in reports]
+
+    def publish_batches(self, reports: list[tuple[Worker, wire.Measurement,
+                                                  wire.WorkerReport]]) -> None:
+        """One :class:`wire.WorkerReports` per tick reported (more where the hypotheses
+        exceed a batch's :attr:`capacity`), then each report counted as sent."""
+        assert self.batch_pub is not None
+        for k in sorted({m.k for _, m, _ in reports}):
+            of_k = [(w, m, r) for w, m, r in reports if m.k == k]
+            for i in range(0, len(of_k), self.capacity):
+                part = of_k[i:i + self.capacity]
+                self.batch_pub.put(wire.WorkerReports(
+                    id=self.workers[0].key_id, reports=tuple(r for _, _, r in part)).encode())
+                for w, m, _ in part:
+                    w.sent(m)
 
     def on_measurement(self, m: wire.Measurement) -> list[wire.WorkerReport]:
         """:meth:`on_measurements` of one measurement."""

@@ -614,6 +614,14 @@ class LoopChannels:
             msg = wire.decode_any(key, payload, parsed=parsed)
         except wire.WireError as exc:
             return [self._rejected(t_ns, key, kind.value, exc, payload)]
+        if isinstance(msg, wire.WorkerReports):  # each entry on its wid's report channel, as
+            # if it had come alone: a recording holds the same channels either way
+            return [out for rep in msg.reports for out in self._on_message(
+                t_ns, wire.worker_report_key(parsed.vehicle, rep.wid), kind, rep)]
+        return self._on_message(t_ns, key, kind, msg)
+
+    def _on_message(self, t_ns: int, key: str, kind: wire.KeyKind,
+                    msg: wire.Message) -> list[Out]:
         run = getattr(msg, "run", None)
         if run is not None:
             if run not in self._seen:

@@ -262,6 +262,13 @@ class LoopView:
             self._reject(kind, exc)
             return
         now = self._clock() if now is None else now
+        if isinstance(msg, wire.WorkerReports):  # each entry as if it had come alone
+            for rep in msg.reports:
+                self._on_message(kind, rep, now)
+            return
+        self._on_message(kind, msg, now)
+
+    def _on_message(self, kind: str, msg: wire.Message, now: float) -> None:
         epoch = getattr(msg, "epoch", None)
         if (not isinstance(msg, wire.Measurement) and epoch is not None
                 and self._clock_ticks.epoch not in (None, epoch)):

@@ -29,6 +29,7 @@ from pac.wire.messages import (
     Ready,
     Truth,
     WorkerReport,
+    WorkerReports,
 )
 from pac.wire.rejects import RejectCounter, RejectReason, WireError, _fail
 
@@ -42,7 +43,7 @@ def _expect(name: str, msg: Any, attr: str, expected: Any, reason: RejectReason)
 
 def _finish(msg: M, run: str | None, k: int | None, bounds: Bounds | None,
             epoch: int | None = None) -> M:
-    if run is not None and msg.run is not None and msg.run != run:
+    if run is not None and getattr(msg, "run", None) not in (None, run):
         _expect(type(msg).__name__, msg, "run", run, RejectReason.RUN)
     if epoch is not None:
         _expect(type(msg).__name__, msg, "epoch", epoch, RejectReason.EPOCH)
@@ -101,6 +102,23 @@ def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | Non
     msg = decode_message(WorkerReport, payload)
     _expect("WorkerReport", msg, "wid", wid, RejectReason.MISMATCH)
     return _finish(msg, run, k, bounds, epoch)
+
+
+def decode_worker_reports(payload: bytes, *, run: str | None = None, id: str | None = None,
+                          bounds: Bounds | None = None,
+                          epoch: int | None = None) -> WorkerReports:
+    """Decode and validate a :class:`WorkerReports`.
+
+    ``id``, if given (the id of the key it arrived on), must equal the payload's ``id``
+    (reason ``mismatch``); ``run``, ``bounds`` and ``epoch``, if given, apply to every entry
+    as :func:`decode_worker_report` applies them, the first entry at fault rejecting the
+    batch (fusion checks the entries one by one instead: docs/protocol.md §6.3.1).
+    """
+    msg = decode_message(WorkerReports, payload)
+    _expect("WorkerReports", msg, "id", id, RejectReason.MISMATCH)
+    for rep in msg.reports:
+        _finish(rep, run, None, bounds, epoch)
+    return msg
 
 
 def decode_fusion_control(payload: bytes, *, run: str | None = None, k: int | None = None,
@@ -167,6 +185,7 @@ DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
     KeyKind.TRUTH: decode_truth,
     KeyKind.HEADING_CMD: decode_heading_command,
     KeyKind.WORKER_REPORT: decode_worker_report,
+    KeyKind.WORKER_REPORTS: decode_worker_reports,
     KeyKind.FUSION_CONTROL: decode_fusion_control,
     KeyKind.FUSION_STATE: decode_fusion_state,
     KeyKind.FUSION_BANK: decode_bank,
@@ -190,6 +209,8 @@ def decode_any(key: str, payload: bytes, *, run: str | None = None,
         raise _fail("key", "key carries no message payload", key, RejectReason.KEY)
     if parsed.kind is KeyKind.WORKER_REPORT:
         return decoder(payload, run=run, wid=parsed.id)
+    if parsed.kind is KeyKind.WORKER_REPORTS:
+        return decoder(payload, run=run, id=parsed.id)
     if parsed.kind in (KeyKind.FUSION_CONTROL, KeyKind.FUSION_STATE, KeyKind.FUSION_BANK):
         return decoder(payload, run=run, fid=parsed.id)
     if parsed.kind is KeyKind.READY:

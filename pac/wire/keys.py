@@ -94,6 +94,17 @@ def worker_reports_expr(vehicle: str = DEFAULT_VEHICLE) -> str:
     return f"{vehicle_prefix(vehicle)}/worker/*/report"
 
 
+def worker_batch_key(vehicle: str, id: str) -> str:
+    """``pac/<vehicle>/worker/<id>/reports`` (a worker process of several hypotheses ->
+    fusion, :class:`WorkerReports`; ``<id>`` the process's first hypothesis)."""
+    return f"{vehicle_prefix(vehicle)}/worker/{_check_id('id', id)}/reports"
+
+
+def worker_batches_expr(vehicle: str = DEFAULT_VEHICLE) -> str:
+    """``pac/<vehicle>/worker/*/reports``: every worker process's batch of reports."""
+    return f"{vehicle_prefix(vehicle)}/worker/*/reports"
+
+
 def fusion_control_key(vehicle: str, fid: str) -> str:
     """``pac/<vehicle>/fusion/<fid>/control`` (fusion -> plant, :class:`FusionControl`)."""
     return f"{vehicle_prefix(vehicle)}/fusion/{_check_id('fid', fid)}/control"
@@ -171,6 +182,7 @@ class KeyKind(str, Enum):
     TRUTH = "truth"
     HEADING_CMD = "heading_cmd"
     WORKER_REPORT = "worker_report"
+    WORKER_REPORTS = "worker_reports"
     FUSION_CONTROL = "fusion_control"
     FUSION_STATE = "fusion_state"
     FUSION_BANK = "fusion_bank"
@@ -183,8 +195,8 @@ class KeyKind(str, Enum):
 class ParsedKey:
     """A concrete protocol key taken apart.
 
-    ``id`` is the wid (worker report), fid (fusion control/state) or process id (alive);
-    ``role`` is set for alive keys only.
+    ``id`` is the wid (worker report), the process id (a batch of reports, alive) or the fid
+    (fusion control/state); ``role`` is set for alive keys only.
     """
 
     vehicle: str
@@ -225,6 +237,8 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(vehicle, KeyKind.HEADING_CMD)
         if len(rest) == 3 and rest[0] == "worker" and rest[2] == "report":
             return ParsedKey(vehicle, KeyKind.WORKER_REPORT, id=_check_id("wid", rest[1]))
+        if len(rest) == 3 and rest[0] == "worker" and rest[2] == "reports":
+            return ParsedKey(vehicle, KeyKind.WORKER_REPORTS, id=_check_id("id", rest[1]))
         if len(rest) == 3 and rest[0] == "fusion" and rest[2] in _FUSION_KINDS:
             return ParsedKey(vehicle, _FUSION_KINDS[rest[2]], id=_check_id("fid", rest[1]))
         if len(rest) == 3 and rest[0] in ("alive", "ready"):
@@ -248,6 +262,13 @@ def wid_from_report_key(key: str) -> str:
     wid = _parse_as(key, KeyKind.WORKER_REPORT).id
     assert wid is not None
     return wid
+
+
+def id_from_batch_key(key: str) -> str:
+    """The process id in ``pac/<vehicle>/worker/<id>/reports``; WireError otherwise."""
+    ident = _parse_as(key, KeyKind.WORKER_REPORTS).id
+    assert ident is not None
+    return ident
 
 
 def fid_from_control_key(key: str) -> str:

@@ -25,6 +25,7 @@ from msgspec import Meta, Struct, field
 from pac.core import moving
 from pac.wire.codec import (
     MAX_ENTRIES,
+    MAX_VALUES,
     Count,
     Counts,
     Covariance,
@@ -154,6 +155,41 @@ class WorkerReport(WireMessage, frozen=True, gc=False):
             _IDS.check(f"{n}.wid", self.wid)
             _PARAMS.check_keys(f"{n}.theta", self.theta)
         _check_covariance(f"{n}.P", self.P, len(self.x))
+
+
+MAX_BATCH: Final = 64
+"""Most reports in one :class:`WorkerReports` (a worker process of more hypotheses sends
+several)."""
+
+
+class WorkerReports(WireMessage, frozen=True, gc=False):
+    """``worker/<id>/reports``: the reports of the hypotheses one worker process hosts, one
+    message a tick instead of one each (docs/protocol.md §6.3.1). Each entry is the
+    :class:`WorkerReport` its hypothesis would publish alone, the same map and rules, so a
+    receiver checks each on its own.
+
+    Attributes
+    ----------
+    id : the publishing process's id, its first hypothesis's wid; equals the ``<id>`` of the
+        key.
+    reports : the reports, 1 to :data:`MAX_BATCH`, of distinct wids.
+    """
+
+    id: Id
+    reports: Annotated[tuple[WorkerReport, ...], Meta(min_length=1, max_length=MAX_BATCH)]
+
+    def _check(self) -> None:
+        if self.id not in _ID_OK:
+            _IDS.check("WorkerReports.id", self.id)
+        _check_distinct("WorkerReports.reports", tuple(r.wid for r in self.reports))
+
+
+def batch_capacity(n: int, parameters: int) -> int:
+    """The most reports of a model of n states and a θ of ``parameters`` names that one
+    :class:`WorkerReports` carries within the limit of values of docs/protocol.md §4.2 (an
+    entry: its slot in the array, its map of 10, θ, and x and P's n + n + n² values)."""
+    per_entry = 11 + parameters + 2 * n + n * n
+    return max(1, min(MAX_BATCH, (MAX_VALUES - 3) // per_entry))
 
 
 class FusionControl(WireMessage, frozen=True, omit_defaults=True, gc=False):
@@ -467,10 +503,10 @@ class Ready(WireMessage, frozen=True, omit_defaults=True, gc=False):
         _check_distinct("Ready.heard", self.heard)
 
 
-Message = (Measurement | Truth | WorkerReport | FusionControl | FusionState | HeadingCommand
-           | Probe | Ready | Bank)
-M = TypeVar("M", Measurement, Truth, WorkerReport, FusionControl, FusionState, HeadingCommand,
-            Probe, Ready, Bank)
+Message = (Measurement | Truth | WorkerReport | WorkerReports | FusionControl | FusionState
+           | HeadingCommand | Probe | Ready | Bank)
+M = TypeVar("M", Measurement, Truth, WorkerReport, WorkerReports, FusionControl, FusionState,
+            HeadingCommand, Probe, Ready, Bank)
 
 
 # ---------------------------------------------------------------------------------------------

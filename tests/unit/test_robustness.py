@@ -648,27 +648,38 @@ def test_a_worker_hands_off_only_from_a_replica_and_never_ahead(sc: Scenario) ->
 
 def test_a_process_of_several_hypotheses_publishes_what_each_alone_would(sc: Scenario) -> None:
     """j1, j2 and j3 in one worker process (``WorkerConfig.more``) on the in-memory bus: per
-    tick one report per hypothesis on its own key, byte for byte what a process of that
-    hypothesis alone publishes (fusion, the protocol and observers cannot tell them apart,
-    docs/architecture.md §7); after a gap one fused-state query hands all three off; a probe
-    is answered on each hypothesis's own ready key."""
+    tick one batch on ``worker/j1/reports`` (docs/protocol.md §6.3.1) and no report on the
+    hypotheses' own keys, each entry byte for byte the report a process of that hypothesis
+    alone publishes (docs/architecture.md §7); after a gap one fused-state query hands all
+    three off; a probe is answered on each hypothesis's own ready key."""
     loop = LoopRef(sc, RUN, fusion_ids=("a",))
     wids = ("j1", "j2", "j3")
 
-    def reports_of(make: list[tuple[str, ...]]) -> dict[tuple[str, int], bytes]:
+    def reports_of(make: list[tuple[str, ...]]) -> tuple[dict[tuple[str, int], bytes], int]:
+        """Each hypothesis's report bytes by (its own report key, tick); the batches."""
         net = MemoryNetwork()
         out: dict[tuple[str, int], bytes] = {}
+        batches: list[str] = []
+
+        def batch(key: str, p: bytes) -> None:
+            batches.append(key)
+            for rep in wire.decode_worker_reports(p).reports:
+                out.setdefault((wire.worker_report_key(V, rep.wid), rep.k), rep.encode())
+
         net.bus().subscribe(wire.worker_reports_expr(), lambda key, p: out.setdefault(
             (key, wire.decode_worker_report(p).k), p))
+        net.bus().subscribe(wire.worker_batches_expr(), batch)
         groups = [WorkerGroup(WorkerConfig(loop, g[0], more=g[1:]), net.bus()) for g in make]
         for k in range(5):
             payload = messages.measurement(k, 0.1 * k, run=RUN, z=0.3 * k)
             for g in groups:
                 assert len(g.on_measurements(g.accept([payload]))) == len(g.workers)
-        return out
+        assert set(batches) <= {wire.worker_batch_key(V, "j1")}
+        return out, len(batches)
 
-    together = reports_of([wids])
-    assert together == reports_of([(w,) for w in wids])
+    together, batches = reports_of([wids])
+    alone, none = reports_of([(w,) for w in wids])
+    assert together == alone and (batches, none) == (5, 0)
     assert len(together) == 3 * 5
     net = MemoryNetwork()
     queries: list[str] = []
