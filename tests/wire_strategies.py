@@ -85,3 +85,19 @@ def banks(draw: st.DrawFn) -> wire.Bank:
     return wire.Bank(run=draw(runs), epoch=draw(epochs),
         k=k, fid=draw(ids), slots=snap.slots, leader=snap.leader,
                      streak=snap.streak, added=snap.added, move=move)
+
+
+@st.composite
+def report_batches(draw: st.DrawFn, entries: st.SearchStrategy[float] = finite
+                   ) -> wire.WorkerReports:
+    """A worker process's batch of 1 to 4 reports of one tick, distinct wids, one model's n
+    (``entries``: the values of loglik, u and x)."""
+    run, epoch, k = draw(runs), draw(epochs), draw(ticks)
+    n = draw(st.integers(1, 4))
+    wids = draw(st.lists(ids, unique=True, min_size=1, max_size=4))
+    theta = {"J": draw(entries), "C": draw(entries)}
+    return wire.WorkerReports(id=wids[0], reports=tuple(
+        wire.WorkerReport(run=run, epoch=epoch, k=k, wid=w, theta=theta, loglik=draw(entries),
+                          u=draw(entries), x=tuple(draw(entries) for _ in range(n)),
+                          P=draw(covariances(n)))
+        for w in wids))

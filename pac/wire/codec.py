@@ -162,6 +162,20 @@ def _hints(cls: type[Struct]) -> dict[str, Any]:
     return typing.get_type_hints(cls, include_extras=True)
 
 
+@cache
+def _nested(cls: type[WireMessage]) -> tuple[tuple[str, type[WireMessage]], ...]:
+    """The fields of ``cls`` that are arrays of messages (WorkerReports.reports), with the
+    entries' message class."""
+    out = []
+    for f, hint in _hints(cls).items():
+        base = typing.get_args(hint)[0] if typing.get_origin(hint) is Annotated else hint
+        if typing.get_origin(base) is tuple:
+            entry = typing.get_args(base)[0]
+            if isinstance(entry, type) and issubclass(entry, WireMessage):
+                out.append((f, entry))
+    return tuple(out)
+
+
 def _plain_hook(value: Any) -> Any:
     """numpy scalars/arrays -> Python objects, other mappings -> dicts (encoding a message
     built in code); anything else is not a protocol value."""
@@ -274,6 +288,16 @@ def _general(cls: type[W], payload: Any) -> W:
             raise WireError(f"{name}.{f}: required field missing", field=f"{name}.{f}",
                             reason=RejectReason.MISSING)
     known = {f: m[f] for f in m if f in cls.__struct_fields__}
+    for f, entry_cls in _nested(cls):
+        # msgspec takes a nested message without its tag: each entry must carry its ``v``
+        entries = known.get(f)
+        for i, entry in enumerate(entries if type(entries) is list else ()):
+            if type(entry) is dict:
+                where = f"{name}.{f}[{i}]"
+                if "v" not in entry:
+                    raise WireError(f"{where}.v: required field missing", field=f"{where}.v",
+                                    reason=RejectReason.MISSING)
+                _check_version(where, entry["v"])
     token = _DECODING.set(True)
     try:
         return _convert(known | {"v": m["v"]}, cls)

@@ -28,6 +28,7 @@ from wire_strategies import (
     ids,
     measured,
     posteriors,
+    report_batches,
     runs,
     states,
     ticks,
@@ -65,6 +66,7 @@ messages = st.one_of(
     estimates().flatmap(lambda e: st.builds(
         wire.WorkerReport, run=runs, epoch=epochs, k=ticks, wid=ids, loglik=finite, u=finite,
         x=st.just(e[0]), theta=thetas, P=st.just(e[1]))),
+    report_batches(),
     fusion_controls(),
     estimates().flatmap(lambda e: st.builds(
         wire.FusionState, run=runs, epoch=epochs, k=ticks, fid=ids, x=st.just(e[0]),
@@ -80,6 +82,7 @@ messages = st.one_of(
 )
 DECODE = {wire.Measurement: wire.decode_measurement, wire.Truth: wire.decode_truth,
           wire.WorkerReport: wire.decode_worker_report,
+          wire.WorkerReports: wire.decode_worker_reports,
           wire.FusionControl: wire.decode_fusion_control,
           wire.FusionState: wire.decode_fusion_state,
           wire.HeadingCommand: wire.decode_heading_command, wire.Probe: wire.decode_probe,
@@ -89,6 +92,7 @@ ORDER = {
     wire.Measurement: ["v", "run", "epoch", "k", "t", "z", "u_applied", "psi_cmd"],
     wire.Truth: ["v", "run", "epoch", "k", "t", "x", "theta"],
     wire.WorkerReport: ["v", "run", "epoch", "k", "wid", "theta", "loglik", "u", "x", "P"],
+    wire.WorkerReports: ["v", "id", "reports"],
     wire.FusionControl: ["v", "run", "epoch", "k", "fid", "u", "posterior", "x", "alive", "missing",
                          "fallback", "rejected", "implausible", "quarantined", "readopted"],
     wire.FusionState: ["v", "run", "epoch", "k", "fid", "x", "P", "posterior", "bank"],
@@ -103,6 +107,8 @@ OPTIONAL = ({"implausible", "quarantined", "readopted"} | {"run", "t", "k"} | {"
 
 def plain(value: Any) -> Any:
     """A message's attribute as msgpack's Python value: arrays as lists, maps as dicts."""
+    if isinstance(value, wire.WorkerReport):  # an entry of a WorkerReports: the message's map
+        return as_dict(value)
     if isinstance(value, msgspec.Struct):  # BankMove, BankSnapshot: a map in field order
         return {f: plain(getattr(value, f)) for f in value.__struct_fields__}
     if isinstance(value, (tuple, list)):
@@ -309,11 +315,62 @@ BANK_CASES: list[tuple[Any, RejectReason, str, str | None]] = [
     (bank_map() | {"move": [1, 2]}, R.TYPE, "Bank.move", None),
     (bank_map() | {"v": 1}, R.VERSION, "Bank.v", "1"),
 ]
+
+
+def batch_map(*entries: dict[str, Any]) -> dict[str, Any]:
+    """A WorkerReports of ``entries`` (j1 and j2 by default)."""
+    return {"v": 5, "id": "j1",
+            "reports": list(entries) or [report_map(), report_map() | {"wid": "j2"}]}
+
+
+BATCH_CASES = [
+    (drop(batch_map(), "reports"), R.MISSING, "WorkerReports.reports", None),
+    (batch_map() | {"reports": []}, R.RANGE, "WorkerReports.reports", "[]"),
+    (batch_map() | {"reports": [report_map() | {"wid": f"j{i}"} for i in range(65)]},
+     R.RANGE, "WorkerReports.reports", None),  # more than MAX_BATCH
+    (batch_map() | {"id": "a/b"}, R.RANGE, "WorkerReports.id", "'a/b'"),
+    (batch_map(report_map(), report_map()), R.RANGE, "WorkerReports.reports", None),  # twice j1
+    (batch_map(report_map(), drop(report_map() | {"wid": "j2"}, "v")), R.MISSING,
+     "WorkerReports.reports[1].v", None),
+    (batch_map(report_map() | {"v": 4}), R.VERSION, "WorkerReports.reports[0].v", "4"),
+    (batch_map(report_map() | {"u": "0.25"}), R.TYPE, "WorkerReports.reports[0].u", "'0.25'"),
+    (batch_map(report_map() | {"x": [1.0, math.inf, 0.0]}), R.NONFINITE,
+     "WorkerReports.reports[0].x[1]", "inf"),
+    (batch_map(report_map() | {"P": [[0.1, 0.05, 0.0], [0.01, 0.2, 0.003],
+                                     [0.0, 0.003, 0.3]]}), R.RANGE, "WorkerReport.P[0][1]",
+     "0.05"),
+    (batch_map() | {"reports": [["j1"]]}, R.TYPE, "WorkerReports.reports[0]", None),
+    (batch_map() | {"v": 1}, R.VERSION, "WorkerReports.v", "1"),
+]
 CASES = ([("WorkerReport", *c) for c in REPORT_CASES]
          + [("FusionControl", *c) for c in CONTROL_CASES]
-         + [("Bank", *c) for c in BANK_CASES])
+         + [("Bank", *c) for c in BANK_CASES]
+         + [("WorkerReports", *c) for c in BATCH_CASES])
 DECODERS = {"WorkerReport": wire.decode_worker_report,
-            "FusionControl": wire.decode_fusion_control, "Bank": wire.decode_bank}
+            "FusionControl": wire.decode_fusion_control, "Bank": wire.decode_bank,
+            "WorkerReports": wire.decode_worker_reports}
+
+
+def test_a_batch_carries_each_report_as_it_is_sent_alone() -> None:
+    """Each entry of a WorkerReports is the very map (bytes) of the WorkerReport its
+    hypothesis publishes alone (docs/protocol.md §6.3.1); a receiver's expectations apply to
+    every entry, the key's id to the batch's."""
+    one, two = (wire.decode_worker_report(packb(report_map() | {"wid": w})) for w in ("j1", "j2"))
+    payload = wire.WorkerReports(id="j1", reports=(one, two)).encode()
+    assert payload == packb({"v": 5, "id": "j1", "reports": [report_map(),
+                                                              report_map() | {"wid": "j2"}]})
+    assert payload.endswith(one.encode() + two.encode())
+    assert wire.decode_worker_reports(payload, id="j1", run="r1", epoch=1).reports == (one, two)
+    for kw, reason, where in (({"id": "j2"}, R.MISMATCH, "WorkerReports.id"),
+                              ({"run": "r2"}, R.RUN, "WorkerReport.run"),
+                              ({"epoch": 2}, R.EPOCH, "WorkerReport.epoch")):
+        with pytest.raises(WireError, match=where) as info:
+            wire.decode_worker_reports(payload, **kw)
+        assert info.value.reason is reason
+    key = wire.worker_batch_key("auv0", "j1")
+    assert key == "pac/auv0/worker/j1/reports" and wire.id_from_batch_key(key) == "j1"
+    assert wire.decode_any(key, payload) == wire.decode_worker_reports(payload)
+    assert wire.batch_capacity(3, 2) == wire.MAX_BATCH and wire.batch_capacity(16, 2) == 13
 
 
 @pytest.mark.parametrize("order", ["pac", "reversed"])

@@ -65,6 +65,7 @@ DECODERS: dict[str, Callable[..., wire.Message]] = {
     "Measurement": wire.decode_measurement,
     "Truth": wire.decode_truth,
     "WorkerReport": wire.decode_worker_report,
+    "WorkerReports": wire.decode_worker_reports,
     "FusionControl": wire.decode_fusion_control,
     "FusionState": wire.decode_fusion_state,
     "HeadingCommand": wire.decode_heading_command,
@@ -72,18 +73,21 @@ DECODERS: dict[str, Callable[..., wire.Message]] = {
 }
 CLASSES: dict[str, Any] = {
     "Measurement": wire.Measurement, "Truth": wire.Truth, "WorkerReport": wire.WorkerReport,
+    "WorkerReports": wire.WorkerReports,
     "FusionControl": wire.FusionControl, "FusionState": wire.FusionState,
     "HeadingCommand": wire.HeadingCommand, "Bank": wire.Bank,
 }
 KIND_NAME = {wire.KeyKind.MEASUREMENT: "Measurement", wire.KeyKind.TRUTH: "Truth",
              wire.KeyKind.WORKER_REPORT: "WorkerReport",
+             wire.KeyKind.WORKER_REPORTS: "WorkerReports",
              wire.KeyKind.FUSION_CONTROL: "FusionControl",
              wire.KeyKind.FUSION_STATE: "FusionState",
              wire.KeyKind.HEADING_CMD: "HeadingCommand", wire.KeyKind.FUSION_BANK: "Bank"}
 FIELDS = sorted({"v", "run", "epoch", "k", "t", "z", "u_applied", "psi_cmd", "x", "J", "wid",
                  "theta",
                  "loglik", "u", "P", "fid", "posterior", "alive", "missing", "fallback",
-                 "rejected", "slots", "leader", "streak", "added", "move", "bank"})
+                 "rejected", "slots", "leader", "streak", "added", "move", "bank", "id",
+                 "reports"})
 
 # examples per test: the sum is the per-run budget asserted at the end
 N_BYTES = 4200
@@ -145,9 +149,10 @@ def check(name: str, payload: Any, *, timed: bool = True, **kw: Any) -> wire.Mes
 def check_valid(name: str, msg: Any, **kw: Any) -> None:
     """An accepted message: right type, the caller's expectations, a faithful re-encode."""
     assert type(msg) is CLASSES[name]
-    if kw.get("run") is not None and msg.run is not None:
-        assert msg.run == kw["run"]
-    for attr in ("k", "wid", "fid"):
+    for one in getattr(msg, "reports", (msg,)):  # a batch: the expectations of each entry
+        if kw.get("run") is not None and one.run is not None:
+            assert one.run == kw["run"]
+    for attr in ("k", "wid", "fid", "id"):
         if kw.get(attr) is not None:
             assert getattr(msg, attr) == kw[attr]
     again = msg.encode()
@@ -238,6 +243,7 @@ VALID: dict[str, st.SearchStrategy[Any]] = {
                               theta=st.dictionaries(param_names, reals, min_size=1,
                                                     max_size=4),
                               loglik=reals, u=reals, x=vec3, P=covariances()),
+    "WorkerReports": wire_strategies.report_batches(reals),
     "FusionControl": fusion_controls(),
     "FusionState": st.builds(wire.FusionState, run=runs, epoch=wire_strategies.epochs,
         k=ticks, fid=ids, x=vec3,
@@ -391,11 +397,13 @@ def test_valid_messages_round_trip(msg: Any, single: bool) -> None:
     equal message, with the receiver's own expectations set to the message's."""
     EXAMPLES["round_trip"] += 1
     name = type(msg).__name__
-    kw: dict[str, Any] = {"run": msg.run}
-    if name != "HeadingCommand":
+    kw: dict[str, Any] = {"run": msg.reports[0].run if name == "WorkerReports" else msg.run}
+    if name not in ("HeadingCommand", "WorkerReports"):
         kw["k"] = msg.k
     if name == "WorkerReport":
         kw["wid"] = msg.wid
+    if name == "WorkerReports":
+        kw["id"] = msg.id
     if name in ("FusionControl", "FusionState", "Bank"):
         kw["fid"] = msg.fid
     assert check(name, msg.encode(), **kw) == msg
@@ -417,16 +425,19 @@ def test_mutated_valid_messages(msg: Any, data: st.DataObject) -> None:
         assume(False)
         raise
     EXAMPLES["mutation"] += 1
-    kw: dict[str, Any] = {"run": data.draw(st.sampled_from([None, msg.run, "other-run"]))}
-    if name != "HeadingCommand" and data.draw(st.booleans()):
+    run = msg.reports[0].run if name == "WorkerReports" else msg.run
+    kw: dict[str, Any] = {"run": data.draw(st.sampled_from([None, run, "other-run"]))}
+    if name not in ("HeadingCommand", "WorkerReports") and data.draw(st.booleans()):
         kw["k"] = data.draw(st.sampled_from([msg.k, msg.k + 1]))
     if name == "WorkerReport" and data.draw(st.booleans()):
         kw["wid"] = data.draw(st.sampled_from([msg.wid, "j9"]))
+    if name == "WorkerReports" and data.draw(st.booleans()):
+        kw["id"] = data.draw(st.sampled_from([msg.id, "j9"]))
     if name in ("FusionControl", "FusionState", "Bank") and data.draw(st.booleans()):
         kw["fid"] = data.draw(st.sampled_from([msg.fid, "zz"]))
     out = check(name, payload, **kw)
-    if out is not None and set(ops) <= {"extra"} and kw["run"] in (None, msg.run) \
-            and not single and not {"k", "wid", "fid"} & set(kw):
+    if out is not None and set(ops) <= {"extra"} and kw["run"] in (None, run) \
+            and not single and not {"k", "wid", "fid", "id"} & set(kw):
         assert out == msg  # only ignored fields were added
     other = data.draw(st.sampled_from([n for n in DECODERS if n != name]))
     check(other, payload, run=kw["run"])
@@ -577,7 +588,7 @@ def test_deep_nesting_at_the_default_recursion_limit() -> None:
 # ------------------------------------------------------------------------------------ keys
 
 KEY_CHUNKS = ["pac", "auv0", "plant", "measurement", "truth", "cmd", "heading", "worker",
-              "fusion", "report", "control", "state", "bank", "alive", "j1", "a", "..", ".", "",
+              "fusion", "report", "reports", "control", "state", "bank", "alive", "j1", "a", "..", ".", "",
               "*", "**", "$*", "PAC", "auv0 ", "é", "\x00", "-j1", "x" * 65]
 
 
@@ -586,6 +597,7 @@ def valid_key(kind: str, vehicle: str, ident: str, role: str) -> str:
             "truth": lambda: wire.truth_key(vehicle),
             "heading": lambda: wire.heading_cmd_key(vehicle),
             "report": lambda: wire.worker_report_key(vehicle, ident),
+            "batch": lambda: wire.worker_batch_key(vehicle, ident),
             "control": lambda: wire.fusion_control_key(vehicle, ident),
             "state": lambda: wire.fusion_state_key(vehicle, ident),
             "bank": lambda: wire.fusion_bank_key(vehicle, ident),
@@ -593,7 +605,8 @@ def valid_key(kind: str, vehicle: str, ident: str, role: str) -> str:
 
 
 valid_keys = st.builds(valid_key, st.sampled_from(["measurement", "truth", "heading", "report",
-                                                   "control", "state", "bank", "alive"]),
+                                                   "batch", "control", "state", "bank",
+                                                   "alive"]),
                        ids, ids, ids)
 
 
@@ -631,6 +644,7 @@ def rebuild(p: wire.ParsedKey) -> str:
              wire.KeyKind.TRUTH: lambda: wire.truth_key(v),
              wire.KeyKind.HEADING_CMD: lambda: wire.heading_cmd_key(v),
              wire.KeyKind.WORKER_REPORT: lambda: wire.worker_report_key(v, str(p.id)),
+             wire.KeyKind.WORKER_REPORTS: lambda: wire.worker_batch_key(v, str(p.id)),
              wire.KeyKind.FUSION_CONTROL: lambda: wire.fusion_control_key(v, str(p.id)),
              wire.KeyKind.FUSION_STATE: lambda: wire.fusion_state_key(v, str(p.id)),
              wire.KeyKind.FUSION_BANK: lambda: wire.fusion_bank_key(v, str(p.id))}
@@ -639,6 +653,7 @@ def rebuild(p: wire.ParsedKey) -> str:
 
 KEY_PARSERS: dict[wire.KeyKind, Callable[[str], Any]] = {
     wire.KeyKind.WORKER_REPORT: wire.wid_from_report_key,
+    wire.KeyKind.WORKER_REPORTS: wire.id_from_batch_key,
     wire.KeyKind.FUSION_CONTROL: wire.fid_from_control_key,
     wire.KeyKind.FUSION_STATE: wire.fid_from_state_key,
     wire.KeyKind.ALIVE: wire.parse_alive_key,
@@ -660,7 +675,7 @@ def parse_or_none(fn: Callable[[Any], Any], key: Any) -> Any:
 @fuzz(N_KEYS)
 @given(keys | st.sampled_from([None, b"pac/auv0/plant/truth", 7, ["pac"]]))
 def test_key_parsers(key: Any) -> None:
-    """parse_key and the four kind-specific parsers: the parts rebuild the same key, the
+    """parse_key and the five kind-specific parsers: the parts rebuild the same key, the
     kind-specific parsers agree with parse_key, or WireError (reason ``key``)."""
     EXAMPLES["keys"] += 1
     parsed = parse_or_none(wire.parse_key, key)
@@ -695,7 +710,8 @@ def test_decode_any(key: str, data: st.DataObject) -> None:
             payload = b"\xc1"
     else:
         payload = data.draw(st.binary(max_size=200))
-    run = data.draw(st.none() | st.just(getattr(msg, "run", None)))
+    run = data.draw(st.none() | st.just(getattr(msg, "run", None) if not isinstance(
+        msg, wire.WorkerReports) else msg.reports[0].run))
     t0 = time.thread_time()
     try:
         out = wire.decode_any(key, payload, run=run)
@@ -709,8 +725,8 @@ def test_decode_any(key: str, data: st.DataObject) -> None:
     OUTCOMES["accepted"] += 1
     assert parsed is not None and parsed.kind in KIND_NAME
     name = KIND_NAME[parsed.kind]
-    ident = {"WorkerReport": "wid", "FusionControl": "fid", "FusionState": "fid",
-             "Bank": "fid"}.get(name)
+    ident = {"WorkerReport": "wid", "WorkerReports": "id", "FusionControl": "fid",
+             "FusionState": "fid", "Bank": "fid"}.get(name)
     check_valid(name, out, run=run, **({ident: parsed.id} if ident else {}))
 
 
