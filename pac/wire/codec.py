@@ -163,16 +163,15 @@ def _hints(cls: type[Struct]) -> dict[str, Any]:
 
 
 @cache
-def _nested(cls: type[WireMessage]) -> tuple[tuple[str, type[WireMessage]], ...]:
-    """The fields of ``cls`` that are arrays of messages (WorkerReports.reports), with the
-    entries' message class."""
+def _nested(cls: type[WireMessage]) -> tuple[str, ...]:
+    """The fields of ``cls`` that are arrays of messages (WorkerReports.reports)."""
     out = []
     for f, hint in _hints(cls).items():
         base = typing.get_args(hint)[0] if typing.get_origin(hint) is Annotated else hint
         if typing.get_origin(base) is tuple:
             entry = typing.get_args(base)[0]
             if isinstance(entry, type) and issubclass(entry, WireMessage):
-                out.append((f, entry))
+                out.append(f)
     return tuple(out)
 
 
@@ -288,7 +287,7 @@ def _general(cls: type[W], payload: Any) -> W:
             raise WireError(f"{name}.{f}: required field missing", field=f"{name}.{f}",
                             reason=RejectReason.MISSING)
     known = {f: m[f] for f in m if f in cls.__struct_fields__}
-    for f, entry_cls in _nested(cls):
+    for f in _nested(cls):
         # msgspec takes a nested message without its tag: each entry must carry its ``v``
         entries = known.get(f)
         for i, entry in enumerate(entries if type(entries) is list else ()):

@@ -588,8 +588,8 @@ def test_deep_nesting_at_the_default_recursion_limit() -> None:
 # ------------------------------------------------------------------------------------ keys
 
 KEY_CHUNKS = ["pac", "auv0", "plant", "measurement", "truth", "cmd", "heading", "worker",
-              "fusion", "report", "reports", "control", "state", "bank", "alive", "j1", "a", "..", ".", "",
-              "*", "**", "$*", "PAC", "auv0 ", "é", "\x00", "-j1", "x" * 65]
+              "fusion", "report", "reports", "control", "state", "bank", "alive", "j1", "a",
+              "..", ".", "", "*", "**", "$*", "PAC", "auv0 ", "é", "\x00", "-j1", "x" * 65]
 
 
 def valid_key(kind: str, vehicle: str, ident: str, role: str) -> str:
@@ -775,7 +775,8 @@ def service_messages(draw: st.DrawFn, k: int) -> tuple[str, str, bytes]:
     extremes in its physical fields."""
     num = EXTREMES | reals
     tick = draw(st.sampled_from([k, k + 1, k + 2, k + 9, k + 999_999, max(0, k - 60), 10**9]))
-    kind = draw(st.sampled_from(["measurement", "report", "lie", "control", "command"]))
+    kind = draw(st.sampled_from(["measurement", "report", "batch", "lie", "control",
+                                 "command"]))
     if kind == "lie":  # in range, but not what hypothesis j1's filter can report (§8.1)
         from conftest import plausible_report
 
@@ -792,11 +793,17 @@ def service_messages(draw: st.DrawFn, k: int) -> tuple[str, str, bytes]:
         fields = {"run": "r", "k": tick, "t": 0.1 * tick, "z": draw(num),
                   "u_applied": draw(num), "psi_cmd": draw(num)}
         key = wire.measurement_key()
-    elif kind == "report":
+    elif kind in ("report", "batch"):
         fields = {"run": "r", "k": tick, "wid": "j1", "theta": {"J": 2560.0},
                   "loglik": draw(num), "u": draw(num), "x": [draw(num), 0.0, draw(num)],
                   "P": P}
         key = wire.worker_report_key("auv0", draw(st.sampled_from(["j1", "j2"])))
+        if kind == "batch":  # that report, and one of j2 or of an id not in the bank
+            epoch = draw(st.sampled_from([1, 1, 2]))
+            entries = [{"v": wire.PROTOCOL_VERSION, "epoch": epoch, **fields}]
+            entries.append(entries[0] | {"wid": draw(st.sampled_from(["j2", "zz"]))})
+            return kind, wire.worker_batch_key("auv0", "j1"), msgpack.packb(
+                {"v": wire.PROTOCOL_VERSION, "id": "j1", "reports": entries})
     elif kind == "control":
         fid = draw(st.sampled_from(["a", "b", "evil"]))
         fields = {"run": "r", "k": tick, "fid": fid, "u": draw(num), "posterior": {"j1": 1.0},
@@ -837,6 +844,8 @@ def test_services_never_die_of_range_violations_or_finite_extremes(data: st.Data
                 loop.worker.on_measurement(m)
         elif kind == "report":
             loop.fusion.on_report(key, payload, now)
+        elif kind == "batch":
+            loop.fusion.on_batch(key, payload, now)
         elif kind == "control":
             from pac.bus import BusSample
             loop.plant.accept(BusSample(key, payload), k)

@@ -358,3 +358,98 @@ def test_a_replica_behind_its_peer_checks_a_restart_against_the_peers_state(
     assert [c.k for c in fused] == list(range(6, 16))
     assert [c.k for c in fused if "j4" in c.alive] == list(range(9, 16))
     assert fusion.stats.implausible == {} and fusion.stats.deadline_hits == waits
+
+
+def send_batch(fusion: Fusion, reps: list[wire.WorkerReport], now: float,
+               key_id: str | None = None) -> None:
+    """``reps`` as one worker process's batch (docs/protocol.md §6.3.1), packed with msgpack
+    directly as an outsider would, on ``worker/<key_id>/reports``."""
+    import msgpack
+
+    ident = reps[0].wid if key_id is None else key_id
+    payload = msgpack.packb({"v": wire.PROTOCOL_VERSION, "id": reps[0].wid,
+                             "reports": [msgpack.unpackb(r.encode()) for r in reps]})
+    fusion.on_batch(wire.worker_batch_key(V, ident), payload, now)
+
+
+def test_a_batch_is_taken_entry_by_entry_as_reports_alone_are(sc: scenario.Scenario) -> None:
+    """One replica gets the bank's reports as batches (j1+j2 and j3+j4), another the same
+    reports alone: their controls are the same bytes. Beside them an outsider's batches —
+    ahead of a tick's measurement, and after it — carry a drifting forgery of j2 (exact
+    check), a j3 of another epoch, an id not in the bank, a j4 out of range, an entry of another
+    run; a batch whose key names another id than its own is refused whole. Each bad entry is
+    refused and counted by its own reason as the report alone would be, and no real report
+    is pushed out or missed: the controls differ only in those counts."""
+    alone, alone_controls, ex = make(sc)
+    batched, batched_controls, _ = make(sc)
+    for k in range(12):
+        m = ex.measurement(k).encode()
+        reps = [ex.report(w, k) for w in sc.hypothesis_ids]
+        for fusion in (alone, batched):
+            fusion.on_measurement(m, float(k))
+        if k == 6:  # the outsider, before the real batches and after them
+            real = reps[1]
+            L = batched.check.offline["j2"].seq.gain(k)
+            x = (real.x[0] + 1e-3, real.x[1], real.x[2])
+            forged = msgspec.structs.replace(
+                real, x=x, u=-float(L[0] * (x[0] - ex.psi_cmd) + L[1] * x[1] + L[2] * x[2]))
+            junk = [forged, msgspec.structs.replace(reps[2], epoch=2),
+                    msgspec.structs.replace(reps[0], wid="zz"),
+                    msgspec.structs.replace(reps[3], u=1e7)]
+            send_batch(batched, junk, k + 0.001)
+            send_batch(batched, [msgspec.structs.replace(reps[0], run="other")], k + 0.002)
+            send_batch(batched, reps[:2], k + 0.003, key_id="j3")  # the key names another id
+        for rep in reps:
+            send(alone, rep, k + 0.01)
+        send_batch(batched, reps[:2], k + 0.01)
+        send_batch(batched, reps[2:], k + 0.01)
+        if k == 6:
+            send_batch(batched, [forged], k + 0.011)
+        for fusion in (alone, batched):
+            c = fusion.poll(k + 0.02)
+            assert c is not None and c.k == k and set(c.alive) == set(sc.hypothesis_ids), k
+    def fused(c: wire.FusionControl) -> bytes:  # but the counts of the outsider's batches
+        return msgspec.structs.replace(c, rejected=0, implausible={}).encode()
+
+    assert [c.encode() for c in alone_controls] == [fused(c) for c in batched_controls]
+    assert batched.stats.batches == 2 * 12 + 3 and alone.stats.batches == 0
+    assert batched.stats.implausible == {"j2": 1} and not batched.quarantined
+    assert batched.rejects.snapshot() == {"implausible": 1, "epoch": 1, "mismatch": 1,
+                                         "range": 2, "run": 1}
+    assert batched_controls[6].rejected == 6
+
+
+def test_junk_batches_ahead_of_a_measurement_never_evict_the_real_report(
+        sc: scenario.Scenario) -> None:
+    """More batches than a worker's candidate slots, each with a junk j1 entry for tick k sent
+    before z(k): the real batch after z(k) is fused whole (docs/protocol.md §8.1)."""
+    fusion, _, ex = make(sc)
+    for k in range(3):
+        tick(fusion, ex, k, [ex.report(w, k) for w in sc.hypothesis_ids])
+    k = 3
+    real = [ex.report(w, k) for w in sc.hypothesis_ids]
+    for i in range(Fusion.MAX_CANDIDATES + 8):
+        send_batch(fusion, [msgspec.structs.replace(real[0], loglik=real[0].loglik - 1 - i)],
+                   k - 0.5)
+    fusion.on_measurement(ex.measurement(k).encode(), float(k))
+    send_batch(fusion, real, k + 0.01)
+    c = fusion.poll(k + 0.02)
+    assert c is not None and c.k == k and set(c.alive) == set(sc.hypothesis_ids)
+    assert fusion.stats.evicted == 8 and fusion.stats.implausible == {"j1": Fusion.MAX_CANDIDATES}
+
+
+def test_the_security_profile_takes_no_batch(sc: scenario.Scenario, tmp_path) -> None:
+    """With ``--secure`` every identity names one hypothesis and no one is granted the batch
+    key (docs/security.md, "Batches of reports"): a replica refuses a batch whole
+    (``admission``) and fuses nothing of it."""
+    from pac.bus import MemoryNetwork
+    from pac.fusion.service import FusionConfig
+    from pac.runtime import LoopRef
+
+    ex = ExactWorkers(sc, sc.J_nominal, u=square_wave, run=RUN)
+    fusion = Fusion(FusionConfig(LoopRef(sc, RUN, secure=tmp_path), fid="a", deadline=0.5),
+                    MemoryNetwork().bus())
+    fusion.on_measurement(ex.measurement(0).encode(), 0.0)
+    send_batch(fusion, [ex.report(w, 0) for w in sc.hypothesis_ids], 0.01)
+    assert fusion.rejects.snapshot() == {"admission": 1} and fusion.stats.batches == 0
+    assert not fusion.verified
