@@ -15,6 +15,7 @@ process re-opens its session (docs/protocol.md §7, "An unheard worker").
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -54,8 +55,10 @@ def test_32_hypotheses_in_4_worker_processes_equal_the_engine(tmp_path: Path) ->
     """An 8 × 4 bank, 8 hypotheses to a worker process: every hypothesis is in every tick's
     alive set, no tick is missed, and the trajectory and posterior equal the in-process
     engine's for the same seed (the reference: fault-free lockstep equals it to 1e-9,
-    docs/architecture.md §1); each process's reports are the bytes a process of one
-    hypothesis publishes, so fusion checks them exactly as ever."""
+    docs/architecture.md §1). Each process sends its 8 reports of a tick as one batch
+    (docs/protocol.md §6.3.1), each entry the bytes a process of one hypothesis publishes, so
+    fusion checks them exactly as ever: each replica's log counts a batch per process and
+    tick at least."""
     n = 32
     cfg = lockstep(tmp_path, n, 20, "0", hypotheses_per_worker=8)
     assert [p for p in process_names(cfg) if p.startswith("worker-")] == [
@@ -69,6 +72,10 @@ def test_32_hypotheses_in_4_worker_processes_equal_the_engine(tmp_path: Path) ->
     ref = simulate(cfg.scenario, mc=1, seed=cfg.seed, compare=False).arrays
     for key in ("z", "u", "x_true", "x_hat", "posterior"):
         np.testing.assert_allclose(sim[key], ref[key], rtol=0, atol=1e-9, err_msg=key)
+    for fid in cfg.fusion_ids:
+        log = (cfg.out / "logs" / f"fusion-{fid}.log").read_text()
+        batches = re.search(r"(\d+) batches", log)
+        assert batches is not None and int(batches[1]) >= 4 * 20, log[-2000:]
 
 
 @pytest.mark.serial
