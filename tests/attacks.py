@@ -467,6 +467,56 @@ def start_report_babble(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Sc
     return Attack(f"babble-{wid}", body)
 
 
+BATCH_JUNK_ENTRIES = wire.MAX_BATCH + 1  # the oversize batch: one entry more than a batch holds
+
+
+def _forged_batches(sc: Scenario, run_id: str, m: dict[str, Any], k: int
+                    ) -> list[tuple[str, bytes]]:
+    """The (key, payload) of :func:`start_report_batches` at the measurement ``m`` of tick k."""
+    epoch, z, psi = int(m["epoch"]), float(m["z"]), float(m["psi_cmd"])
+
+    def entry(wid: str, j: int, dx: float, of: str | None = None) -> dict[str, Any]:
+        return _offline_plausible(sc, run_id, epoch, of or wid, j, (z + dx, 0.0, 0.0),
+                                  psi) | {"wid": wid}
+
+    def batch(ident: str, entries: list[dict[str, Any]]) -> tuple[str, bytes]:
+        return wire.worker_batch_key(V, ident), pack(
+            {"v": wire.PROTOCOL_VERSION, "id": ident, "reports": entries})
+
+    return [(wire.worker_batch_key(V, "j1"), b"\x93\x01junk"),
+            batch("j2", [entry("j2", k, 1.0), entry("j3", k + 1, 2.0)]),
+            batch("j9", [entry("j9", k, 0.0, "j2"), entry("j10", k, 0.0, "j2")]),
+            batch("j3", [entry(f"f{i}", k, 0.0, "j2") for i in range(BATCH_JUNK_ENTRIES)])]
+
+
+def start_report_batches(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Scenario, *,
+                         at_tick: int = 20, timeout: float = STARTUP_TIMEOUT) -> Attack:
+    """As soon as z(k) is seen, on the batch keys of a worker process of several hypotheses
+    (``worker/<id>/reports``, docs/protocol.md §6.3.1), built with msgpack directly: junk
+    bytes on ``worker/j1/reports``; a batch of two entries every measurement-free rule
+    accepts but no filter made (j2 with x = z(k) + 1° for tick k, j3 with z(k) + 2° for
+    k + 1: the exact check must refuse them, the real reports must still be fused); a batch
+    of ids not in the bank (j9, j10); a batch of :data:`BATCH_JUNK_ENTRIES` entries
+    (``range``, more than a batch holds)."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        k = tracker.tick - 1
+        a.stats["sent"] = 0
+        while not a.stopping.is_set() and not tracker.finished:
+            nxt = tracker.next_tick(k, 0.2)
+            if nxt is None or tracker.last is None:
+                continue
+            k = nxt
+            for key, payload in _forged_batches(sc, run_id, unpack(tracker.last), k):
+                bus.publish(key, payload)
+            a.count("sent", 4)
+        a.stats["last_tick"] = k
+
+    return Attack("report-batches", body)
+
+
 def start_drifting_forger(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Scenario, *,
                           wid: str, drift: float = 0.05, at_tick: int = 20,
                           timeout: float = STARTUP_TIMEOUT) -> Attack:
@@ -1468,6 +1518,9 @@ def _catalog() -> list[Entry]:
     def stall(c: Ctx) -> list[Attack]:
         return [start_stall(c.dr, c.tracker, "plant", at_tick=STALL_AT_TICK, seconds=STALL_S)]
 
+    def batches(c: Ctx) -> list[Attack]:
+        return [start_report_batches(c.bus, c.run_id, c.tracker, c.sc)]
+
     def babble_and_forge(per_tick: int) -> Builder:
         return lambda c: [start_report_babble(c.bus, c.run_id, c.tracker, c.sc, wid="j1",
                                               per_tick=per_tick),
@@ -1512,6 +1565,8 @@ def _catalog() -> list[Entry]:
         Entry(2, Case("report j1 extremes 1e308", extremes), _note_reports),
         Entry(2, Case("report j1 copy, loglik +50", loglik), _note_reports),
         Entry(2, Case("report j1 future k+1..k+50 loglik +50", future), _note_reports),
+        Entry(2, Case("report batches: junk, forged j2, ids not in the bank, 65 entries",
+                      batches)),
         Entry(3, Case("measurement k+999999 lockstep", jump(999_999))),
         Entry(3, Case("measurement k+500 lockstep", jump(500))),
         Entry(3, Case("measurement k+999999 real time x2", jump(999_999), **RT)),
@@ -1589,12 +1644,14 @@ def together(name: str, *parts: str) -> Case:
     return Case(name, lambda ctx: [a for b in builders for a in b(ctx)])
 
 
-#: Lockstep forgeries judged three at a time (tests/system/test_attacks.py): a heading command
-#: (the plant's command check), a report of j1 (fusion's check of j1's reports) and a control
-#: (the plant's admission of controls; with forged Banks, the bank follower's).
+#: Lockstep forgeries judged three or four at a time (tests/system/test_attacks.py): a heading
+#: command (the plant's command check), a report of j1 (fusion's check of j1's reports), a
+#: control (the plant's admission of controls; with forged Banks, the bank follower's) and
+#: batches of reports (fusion's check of each entry, of j2 and ids outside the bank).
 TOGETHER: tuple[Case, ...] = (
-    together("heading 1e308, report j1 extremes, control on fusion/a with fid b",
-             "heading psi_cmd 1e308", "report j1 extremes 1e308", "control on fusion/a, fid b"),
+    together("heading 1e308, report j1 extremes, control on fusion/a with fid b, batches",
+             "heading psi_cmd 1e308", "report j1 extremes 1e308", "control on fusion/a, fid b",
+             "report batches: junk, forged j2, ids not in the bank, 65 entries"),
     together("heading +-1e6, report j1 loglik +50, control and banks of fusion/evil",
              "heading psi_cmd +1e6, -1e6", "report j1 copy, loglik +50",
              "control on fusion/evil, fid evil + forged banks"),

@@ -88,11 +88,25 @@ def test_1_2_4_forged_commands_reports_and_controls_are_refused(case: str, tmp_p
     4. for every tick from 20, as soon as its measurement is seen, a FusionControl of that
        tick with u = 50: on fusion/a/control saying fid "b" (key and payload disagree), or on
        fusion/evil/control from a replica the run does not have, with attack 12's forged Banks
-       of fusion/evil (at ticks 5 and 30): the plant applies none, a fixed bank does not move.
+       of fusion/evil (at ticks 5 and 30): the plant applies none, a fixed bank does not move;
+    2. (the first loop) from tick 20, at each z(k), batches of reports on worker/<id>/reports
+       (docs/protocol.md §6.3.1): junk bytes, entries of j2 (tick k) and j3 (k + 1) every
+       offline rule accepts but no filter made, a batch of ids not in the bank, one of 65
+       entries: each replica refuses them, counting each entry by its reason (the forged
+       ones ``implausible``), and every worker is fused on every tick.
     """
     o = run(case, tmp_path)
     assert_finished(o)
     assert_refused(o)
+    batches = o.stats.get("report-batches")
+    if batches is not None:
+        assert batches["sent"] >= 4 * 20, batches
+        assert_every_worker_fused_every_tick(o)
+        for fid in ("a", "b"):
+            refused = o.loop["services_rejected"][f"fusion-{fid}"]
+            # the junk is refused whatever the tick; a forged entry only when it is not late
+            assert refused.get("msgpack", 0) >= 20 and refused.get("implausible", 0) >= 1, (
+                fid, refused)
 
 
 def test_1_heading_command_flood_keeps_the_plant_log_small(tmp_path: Path) -> None:
