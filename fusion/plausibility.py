@@ -62,8 +62,8 @@ class _Sequences:
 
     def __init__(self, sc: Scenario, h: Hypothesis, seq: bank.HypothesisSequences) -> None:
         self.seq = seq
-        self.n = seq.P.shape[-1]
-        self.P = [tuple(row) for P in seq.P.tolist() for row in P]  # n rows a tick
+        #: P_i(k|k) of each tick as the worker reports it (symmetrized)
+        self.P = seq.reported_covariances()
         self.scale = np.max(np.abs(seq.P), axis=(1, 2)).tolist()
         self.bound: list[float] = kalman.loglik_offset(seq.S).tolist()  # −½ ln det(2π S_i)
         self.model = chain.hypothesis_model(sc, h.theta, seq)
@@ -97,10 +97,12 @@ class ReportCheck:
             return f"{rep.wid!r} is not a hypothesis of the bank"
         k = rep.k
         j = min(k, len(seq.bound) - 1)  # past the horizon the recursion has converged
-        n = seq.n
-        ref = seq.P[n * j:n * j + n]
-        err = max(abs(a - b) for row, row_ref in zip(rep.P, ref, strict=True)
-                  for a, b in zip(row, row_ref, strict=True))
+        ref = seq.P[j]
+        # a worker's offline P equals this replica's bit for bit (pac.core.bank): compared
+        # whole first, entry by entry only when it differs
+        err = 0.0 if rep.P == ref else max(
+            abs(a - b) for row, row_ref in zip(rep.P, ref, strict=True)
+            for a, b in zip(row, row_ref, strict=True))
         if not err <= P_RTOL * seq.scale[j]:
             return (f"P differs from P_i({k}|{k}) by {err!r} (allowed "
                     f"{P_RTOL * seq.scale[j]!r})")

@@ -526,7 +526,7 @@ class Fusion:
             self._implausible(rep, why)
             return
         if self.checkable(rep.k):
-            self._admit(rep)
+            self._admit(rep, offline_checked=True)  # with ψ_cmd(k): m is in
             return
         if self._follows_verified(rep):
             return
@@ -564,15 +564,17 @@ class Fusion:
                     del pending[w]
                     break
 
-    def _admit(self, rep: wire.WorkerReport) -> None:
+    def _admit(self, rep: wire.WorkerReport, offline_checked: bool = False) -> None:
         """The exact check of a report of a checkable tick: kept if it is the worker's
-        output, else counted as implausible."""
+        output, else counted as implausible. The offline rules come first, unless
+        ``offline_checked`` says the report passed them with the tick's ψ_cmd already."""
         m = self.meas[rep.k]
         if rep.epoch != m.epoch:  # kept before the clock knew the epoch
             self._reject(f"WorkerReport.epoch: {rep.epoch} is not the epoch {m.epoch} of the "
                          f"measurement of tick {rep.k}", wire.RejectReason.EPOCH)
             return
-        why = self.chains.verify(rep, m, self.check.problem(rep, m.psi_cmd))
+        why = self.chains.verify(rep, m, None if offline_checked
+                                 else self.check.problem(rep, m.psi_cmd))
         if why is None:
             self.verified.setdefault(rep.k, {}).setdefault(rep.wid, rep)
             self._promote(rep.k + 1, rep.wid)

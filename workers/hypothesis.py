@@ -43,9 +43,7 @@ class HypothesisFilter:
         self.hypothesis = hypothesis
         self.offline = offline
         self.model = chain.hypothesis_model(sc, hypothesis.theta, offline)
-        # P_i(k|k) as the report carries it, symmetric (docs/protocol.md, WorkerReport)
-        sym = 0.5 * (offline.P + offline.P.transpose(0, 2, 1))
-        self._P: list[Matrix] = [tuple(tuple(row) for row in P) for P in sym.tolist()]
+        self._P: list[Matrix] = offline.reported_covariances()
         self.k: int | None = None  # last tick filtered
         self.x: chain.Vec = tuple(float(v) for v in sc.x0_hat)
         self._theta = sc.model.theta(hypothesis.theta)  # once: every report carries it

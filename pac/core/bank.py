@@ -176,6 +176,13 @@ class HypothesisSequences:
         """P_i(k|k)."""
         return self.P[min(k, len(self.P) - 1)]
 
+    def reported_covariances(self) -> list[tuple[tuple[float, ...], ...]]:
+        """P_i(k|k) of each tick of :attr:`P` as a report carries it: symmetrized, n rows of
+        n floats (docs/protocol.md §6.3), the same bytes for the worker that sends it and the
+        replica that checks it."""
+        sym = 0.5 * (self.P + self.P.transpose(0, 2, 1))
+        return [tuple(tuple(row) for row in P) for P in sym.tolist()]
+
     def innovation_variance(self, k: int) -> Array:
         """S_i(k) = H P_i(k|k−1) Hᵀ + R (p, p)."""
         return self.S[min(k, len(self.S) - 1)]
