@@ -159,6 +159,18 @@ def test_acl_grants_each_identity_exactly_its_table_row() -> None:
         assert granted(acl, who, "query") == {f"{p}/fusion/*/state"}
 
 
+def test_no_identity_may_put_a_batch_of_reports() -> None:
+    """The security profile sends no WorkerReports (docs/security.md, "Batches of reports"):
+    no identity's put rule matches a batch key, but the router's transit of what others may
+    send (it routes; it publishes nothing of its own)."""
+    ids = security.mesh_identities(["j1", "j2"], ["a"])
+    acl = security.access_control(ids, V)
+    batch = zenoh.KeyExpr(wire.worker_batch_key(V, "j1"))
+    for who in ids:
+        allowed = [e for e in granted(acl, who, "put") if zenoh.KeyExpr(e).intersects(batch)]
+        assert allowed == ([f"pac/{V}/**"] if who == security.ROUTER else []), who
+
+
 def test_observer_json5_example_is_what_the_generator_writes() -> None:
     text = (SECURE_EXAMPLES / "observer.json5").read_text()
     doc = json.loads("\n".join(ln for ln in text.splitlines() if not ln.startswith("//")))
