@@ -7,7 +7,7 @@ control of an ideal loop's tick, and that loop in the order the services publish
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +119,26 @@ def loop(S: int, *, run: str = RUN, skip_control: frozenset[int] = frozenset(),
         elif k not in skip_control:
             yield CTRL_A, control(k, u, run=run)
             applied = u if u_max is None else min(max(u, -u_max), u_max)
+
+
+def batched(samples: Iterable[Sample]) -> Iterator[Sample]:
+    """``samples`` with each run of consecutive reports (one tick's, in :func:`loop`) sent as
+    one worker process's batch, ``worker/<first wid>/reports`` (docs/protocol.md §6.3.1)."""
+    run: list[wire.WorkerReport] = []
+
+    def flush() -> Iterator[Sample]:
+        if run:
+            yield (wire.worker_batch_key(V, run[0].wid),
+                   wire.WorkerReports(id=run[0].wid, reports=tuple(run)).encode())
+            run.clear()
+
+    for key, payload in samples:
+        if wire.parse_key(key).kind is wire.KeyKind.WORKER_REPORT:
+            run.append(wire.decode_worker_report(payload))
+            continue
+        yield from flush()
+        yield key, payload
+    yield from flush()
 
 
 #: sim1's bank as Bank slots, and one move of a moving bank (docs/protocol.md §6.9): at tick 2

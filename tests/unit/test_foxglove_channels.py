@@ -34,6 +34,7 @@ from messages import (
     TRUTH,
     WIDS,
     V,
+    batched,
     control,
     loop,
     moving_loop,
@@ -217,6 +218,20 @@ def test_the_derived_channels_of_a_loop() -> None:
     topics = {o.spec.topic for o in outs}
     assert {MEAS, TRUTH, CTRL_A, *(wire.worker_report_key(V, w) for w in WIDS)} <= topics
     assert {o.spec.kind for o in outs} == {foxglove.KIND_SAMPLE, foxglove.KIND_DERIVED}
+
+
+def test_a_batch_of_reports_gives_the_channels_of_its_reports_alone() -> None:
+    """A loop whose reports come as one batch a tick (docs/protocol.md §6.3.1): each entry on
+    its hypothesis's report channel and its derived u_i, the same messages as the loop whose
+    reports come alone (but the latency's milliseconds: 3 samples fewer a tick); no channel
+    of the batch key."""
+    def channels(samples: Iterator[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+        return [(o.spec.topic, o.data) for o in feed(LoopChannels(V), samples)
+                if o.spec.topic != "/pac/latency"]
+
+    alone, together = channels(loop(6)), channels(batched(loop(6)))
+    assert together == alone
+    assert not any(topic.endswith("/reports") for topic, _ in together)
 
 
 def test_a_second_control_of_a_tick_derives_nothing() -> None:

@@ -36,6 +36,7 @@ from messages import (
     WIDS,
     V,
     bank,
+    batched,
     control,
     loop,
     measurement,
@@ -541,6 +542,24 @@ def test_recording_to_arrays_rebuilds_the_applied_trajectory(tmp_path: Path) -> 
     assert summary["rejected"] == {"fusion_control": {"msgpack": 1}, "key": {"key": 1}}
     assert len(summary["segments"]) == 1 and summary["segments"][0]["J_true"] == 2560.0
     assert summary["segments"][0]["true_id"] == "j1"
+
+
+def test_a_loop_of_batched_reports_looks_the_same_to_the_monitor_and_a_recording(
+        tmp_path: Path) -> None:
+    """Reports that come as one batch a tick (docs/protocol.md §6.3.1): the monitor's view of
+    every hypothesis and a recording's arrays are those of the same reports alone."""
+    views = [LoopView(V), LoopView(V)]
+    feed(views[0], loop(8))
+    feed(views[1], batched(loop(8)))
+    alone, together = ([(h.wid, h.posterior, h.report_k, h.J) for h in v.hypothesis_order()]
+                       for v in views)
+    assert together == alone and views[1].rejected_total == 0
+    arrays = []
+    for name, samples in (("alone", loop(8)), ("batched", batched(loop(8)))):
+        write_synthetic(tmp_path / f"{name}.mcap", list(samples))
+        arrays.append(recording.recording_to_arrays(tmp_path / f"{name}.mcap")[0])
+    for key in ("u", "z", "posterior", "x_hat", "alive"):
+        np.testing.assert_array_equal(arrays[1][key], arrays[0][key], err_msg=key)
 
 
 def test_recording_to_arrays_with_an_actuator_limit(tmp_path: Path) -> None:
