@@ -225,11 +225,12 @@ def payload_pool(run_id: str, rng: random.Random, families: tuple[str, ...],
 
 PROTOCOL_KEYS = [wire.measurement_key(V), wire.truth_key(V), wire.heading_cmd_key(V),
                  *(wire.worker_report_key(V, f"j{i}") for i in range(1, 6)),
+                 wire.worker_batch_key(V, "j1"), wire.worker_batch_key(V, "j2"),
                  wire.fusion_control_key(V, "a"), wire.fusion_control_key(V, "b"),
                  wire.fusion_control_key(V, "zz"), wire.fusion_state_key(V, "a"),
                  wire.alive_key(V, "worker", "j1")]
-WILDCARD_KEYS = [f"pac/{V}/**", f"pac/{V}/worker/*/report", f"pac/{V}/fusion/*/control",
-                 f"pac/{V}/plant/*"]
+WILDCARD_KEYS = [f"pac/{V}/**", f"pac/{V}/worker/*/report", f"pac/{V}/worker/*/reports",
+                 f"pac/{V}/fusion/*/control", f"pac/{V}/plant/*"]
 UNPARSED_KEYS = [f"pac/{V}/worker/{w}/report" for w in
                  ("..", ".", "-j1", "jé", "a b", "j1\x00", "\t", "x" * 300, "%2e%2e")] + [
     f"pac/{V}/worker/j1/report/x", f"pac/{V}/plant/measurement/..",
@@ -239,7 +240,7 @@ UNPARSED_KEYS = [f"pac/{V}/worker/{w}/report" for w in
 
 def random_key(rng: random.Random) -> str:
     chunks = ["plant", "worker", "fusion", "cmd", "alive", "j1", "a", "..", ".", "report",
-              "control", "measurement", "é", "x" * 70, "-", "_"]
+              "reports", "control", "measurement", "é", "x" * 70, "-", "_"]
     return "/".join(["pac", V, *(rng.choice(chunks) for _ in range(rng.randint(1, 5)))])
 
 
