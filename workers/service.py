@@ -8,9 +8,11 @@ bank of the security profile its keys name its slot instead, ``s<index>`` for ``
 docs/protocol.md §6.9). After a gap it queries the fusion replicas' fused state
 (``fusion/<fid>/state``) and resynchronizes; the fusion then lets it back in at the
 probability floor. A process of several hypotheses subscribes to the measurements, the
-replicas' controls and the probes once and decodes each once (:class:`WorkerGroup`); each
-hypothesis keeps its own keys, token, report bytes, hand-off and hearing, so what the loop
-sees of it is what one process per hypothesis shows (docs/architecture.md §7).
+replicas' controls and the probes once and decodes each once (:class:`WorkerGroup`), and puts
+its hypotheses' reports of a tick as one :class:`wire.WorkerReports` on
+``pac/<vehicle>/worker/<first wid>/reports`` (docs/protocol.md §6.3.1); each hypothesis keeps
+its own token, ready key, report bytes (an entry of the batch), hand-off and hearing
+(docs/architecture.md §7).
 
 It follows the plant's clock (``pac.wire.ticks``): a jump ahead counts only once the next
 measurement confirms it, and it hands off only from a state of one of the run's fusion
@@ -376,8 +378,9 @@ class WorkerGroup:
     """The service of one worker process: the hypotheses it hosts (one :class:`Worker`
     each; one but where ``cfg.more`` names more, docs/architecture.md §7) on one
     :class:`Bus`, one tick clock and one refusal counter. Each measurement, control and
-    probe is decoded once for them all; each hypothesis then filters, reports, answers and
-    is heard on its own keys, as a process of its own would."""
+    probe is decoded once for them all; each hypothesis then filters, answers and is heard
+    under its own wid, as a process of its own would, and their reports of a tick go out as
+    one batch (:meth:`publish_batches`)."""
 
     def __init__(self, cfg: WorkerConfig, bus: Bus,
                  sequences: list[bank.HypothesisSequences] | None = None) -> None:
