@@ -86,6 +86,7 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
     loop = sim.summary["loop"]
     ids = sc.hypothesis_ids
     partial = [ids[i] for i in np.flatnonzero(~alive.all(axis=0))]
+    short = np.flatnonzero(~alive.all(axis=1))  # ticks that fused without some hypothesis
     applied = lat[np.isfinite(lat)] * 1000.0
     latency = ("none applied" if not applied.size else " / ".join(
         f"{float(np.percentile(applied, p)):.1f}" for p in (50, 90, 99, 100)) + " ms")
@@ -100,7 +101,9 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
             f"{ticks} ticks at 10 Hz: start-up {pm[0] - t0:.1f} s, "
             f"{killed}"
             f"missed {loop['missed_ticks']}, fallbacks {int(np.asarray(sim['fallback']).sum())}, "
-            f"{len(partial)} workers not in every tick {partial[:4]}, "
+            f"{len(partial)} workers not in every tick {partial[:4]} ({len(short)} ticks with "
+            f"some left out, {int((~alive).sum())} left out in all: ticks "
+            f"{short[:6].tolist()}), "
             f"z->u latency p50/p90/p99/max {latency}, "
             f"rate {(len(pm) - 1) / (pm[-1] - pm[0]):.2f} ticks/s; CPU ms/tick [{cpu_text}; "
             f"bank {bank / n:.3f} per hypothesis; all {total:.1f} of "
