@@ -56,7 +56,8 @@ MAX_DEPTH: Final = 8
 """Deepest nesting of maps/arrays accepted anywhere in a payload."""
 MAX_VALUES: Final = 16 * MAX_ENTRIES
 """Most values (map and array entries, at every depth) in a payload: more than three times
-the largest message (a FusionControl of 256 hypotheses, about 1300). Checked first on the
+a FusionControl of 256 hypotheses (about 1300), twice a WorkerReports of 64 reports of the
+paper's model (1795; a larger model's batch holds fewer: ``batch_capacity``). Checked first on the
 general path, so a payload of 60 000 empty arrays is refused after 4096 of them, not after
 visiting them all: a visit of all of them costs 150 ms per payload, and a spray of such
 payloads would delay a worker's report past fusion's deadline (docs/protocol.md §4.2)."""
