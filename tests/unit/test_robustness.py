@@ -703,6 +703,31 @@ def test_a_process_of_several_hypotheses_publishes_what_each_alone_would(sc: Sce
     assert sorted(ready) == [wire.ready_key(V, wire.ROLE_WORKER, w) for w in wids]
 
 
+def test_a_group_splits_its_batch_by_capacity_and_by_tick(sc: Scenario) -> None:
+    """A batch holds at most ``capacity`` reports (``wire.batch_capacity``: the value limit
+    of docs/protocol.md §4.2): 3 hypotheses at a capacity of 2 put 2 batches a tick; a
+    hypothesis a tick behind the others (it needs the tick before) reports in a batch of its
+    own tick."""
+    net = MemoryNetwork()
+    got: list[tuple[int, tuple[str, ...]]] = []
+    net.bus().subscribe(wire.worker_batches_expr(), lambda key, p: got.append(
+        (wire.decode_worker_reports(p, id="j1").reports[0].k,
+         tuple(r.wid for r in wire.decode_worker_reports(p).reports))))
+    group = WorkerGroup(WorkerConfig(LoopRef(sc, RUN), "j1", more=("j2", "j3")), net.bus())
+    group.capacity = 2
+    m0, m1, m2 = (wire.decode_measurement(measurement(k)) for k in range(3))
+    assert len(group.on_measurements([m0])) == 3
+    assert got == [(0, ("j1", "j2")), (0, ("j3",))]
+    got.clear()
+    group.workers[2].filter.k = None  # j3 lost its state (no replica to hand off from)
+    assert len(group.on_measurements([m1])) == 2
+    assert got == [(1, ("j1", "j2"))]
+    got.clear()
+    group.workers[1].filter.k = 0  # j2 a tick behind: it filters z(1), the others z(2)
+    assert len(group.on_measurements([m1, m2])) == 2
+    assert got == [(1, ("j2",)), (2, ("j1",))]
+
+
 def test_the_services_count_refused_measurements_by_reason_for_the_summary(
         sc: Scenario, tmp_path: Path) -> None:
     """A worker and a replica refuse a measurement of another run, one out of range and, once
