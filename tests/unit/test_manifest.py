@@ -1,5 +1,5 @@
 """pac.deploy.manifest (launch manifests) and ``pac launch --dry-run``: no process runs; a
-real ``pac launch`` is tests/system/test_manifest.py.
+real ``pac launch`` is tests/system/test_launch.py.
 
 The reference layout is docs/architecture.md §7 "Across machines": host plant 10.231.0.1 (plant,
 fusion a),
