@@ -26,18 +26,18 @@ lint: $(STAMP)
 # system test would compile them again (__pycache__ is ignored by git).
 unexport PYTHONDONTWRITEBYTECODE
 
-# The unit and contract tests on both cores, a file per worker (the fuzzer counts its cases
-# per module). Then the system tests (real processes, each test on free loopback ports of its
-# own): those that wall time does not judge (lockstep loops, supervisors, refusals) on
-# SYSTEM_WORKERS xdist workers, a file per worker so that a module's shared loop runs once;
-# then those marked `serial` (real time, a restart's rejoin, late messages counted: with both
-# cores busy they failed, docs/benchmarks.md "Test suite") one at a time; then the tests in
-# network namespaces, one at a time (their namespace names and addresses are fixed).
+# First the unit and contract tests and the system tests marked `serial` (real time, a
+# restart's rejoin, late messages counted: beside another loop they failed, docs/benchmarks.md
+# "Test suite") in one run on both cores: the `serial` ones form one xdist group (tests/
+# conftest.py) that one worker runs one at a time while the other worker runs the unit and
+# contract tests, a file at a time (the fuzzer counts its cases per module). Then the other
+# system tests (real processes, each test on free loopback ports of its own: lockstep loops,
+# supervisors, refusals, judged by no wall time) on SYSTEM_WORKERS xdist workers, a file per
+# worker so that a module's shared loop runs once; then the tests in network namespaces.
 SYSTEM_WORKERS ?= 2
 test: lint
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit tests/contract
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder -m "not netns and (serial or not system)" --durations=15 tests/unit tests/contract tests/system
 	$(BIN)/python -m pytest -q -n $(SYSTEM_WORKERS) --dist loadfile -m "not netns and not serial" --durations=15 tests/system
-	$(BIN)/python -m pytest -q -m "serial and not netns" --durations=15 tests/system
 	$(BIN)/python -m pytest -q -m netns tests/system
 
 # Unit and contract tests without the slow ones, on both cores (pytest-xdist): under 40 s,

@@ -29,6 +29,29 @@ settings.register_profile("shared-machine", deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("shared-machine")
 
+#: The system tests: those of tests/system, marked ``system`` here so that one ``-m``
+#: expression can take the unit tiers and the ``serial`` system tests into one pytest run.
+SYSTEM_DIR = Path(__file__).resolve().parent / "system"
+
+
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects by marker
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark the tests of tests/system ``system``. Under ``--dist loadgroup`` (``make test``'s
+    first run, docs/benchmarks.md "Test suite"): the ``serial`` tests go first and form one
+    xdist group, so one worker runs them one after the other while the other worker runs the
+    unit and contract tests; every other test is grouped by its module, as ``--dist
+    loadfile`` groups them (module fixtures computed once, the fuzzer's per-module count)."""
+    for item in items:
+        if SYSTEM_DIR in item.path.parents:
+            item.add_marker(pytest.mark.system)
+    if not config.getoption("loadgroup", False):  # what xdist tells its workers
+        return
+    items.sort(key=lambda item: item.get_closest_marker("serial") is None)  # stable
+    for item in items:
+        serial = item.get_closest_marker("serial") is not None
+        item.add_marker(pytest.mark.xdist_group("serial" if serial else item.nodeid.split("::")[0]))
+
+
 #: Marker value for ``write_scenario`` overrides: drop the key from the base scenario.
 DELETE = object()
 
