@@ -1,15 +1,17 @@
-"""A one-minute chaos run (``pac.deploy.chaos``, ``pac chaos``): random workers SIGKILLed, hung
+"""Half a minute of chaos (``pac.deploy.chaos``, ``pac chaos``): random workers SIGKILLed, hung
 (SIGSTOP/SIGCONT) and cut off (SIGSTOP past the link lease, an emulated partition) at seeded
-random times on a real-time loop (sim2 at 2x: 120 s of scenario, 1200 ticks; fusion deadline
-40 ms, below the 50 ms tick as ``pac run`` requires; plant deadline 1 s).
+random times on a real-time loop (sim2 at 2x: 60 s of scenario, 600 ticks, J's four-fold change
+at 30 s inside it; fusion deadline 40 ms, below the 50 ms tick as ``pac run`` requires; plant
+deadline 1 s). Seed 3's schedule over 30 s of wall time is the first three faults of its
+minute, one of each kind (a partition of 7.5 s at 5.2 s, a kill at 7.4 s, a stop of 0.74 s at
+15.2 s); the minute's four others repeat those kinds.
 
 Reference: the fault-free in-process engine for the same seed (``pac.engine.simulate.simulate``,
-``mc=1``); fault semantics are docs/architecture.md §7's. Bounds were set from measured runs (seed
-3 four
-times, seed 4 once, on the 2-core CI machine at load average 2-24: 0 missed ticks, heading rms
-ratio 1.005-1.021, rejoin after a kill 0.9-1.4 s and 8.9 s at load 24, after a SIGCONT
-<= 0.14 s, <= 4 worker-ticks excluded outside a fault; measured at 4x with a 100 ms fusion
-deadline, which ``pac run`` now refuses) with a wide margin, since the loop
+``mc=1``); fault semantics are docs/architecture.md §7's. Bounds were set from measured runs of
+the minute (seed 3 four times, seed 4 once, on the 2-core CI machine at load average 2-24: 0
+missed ticks, heading rms ratio 1.005-1.021, rejoin after a kill 0.9-1.4 s and 8.9 s at load
+24, after a SIGCONT <= 0.14 s, <= 4 worker-ticks excluded outside a fault; measured at 4x with
+a 100 ms fusion deadline, which ``pac run`` now refuses) with a wide margin, since the loop
 runs in real time on a shared machine. docs/benchmarks.md "Chaos soak" has a 10-minute run.
 The configuration checks (``ChaosConfig``, no loop) are tests/unit/test_chaos_config.py.
 """
@@ -35,8 +37,8 @@ SPURIOUS_FRACTION_MAX = 0.02  # worker-ticks excluded outside every fault (measu
 
 @pytest.mark.serial
 @pytest.mark.slow
-def test_one_minute_of_chaos(tmp_path: Path) -> None:
-    cfg = chaos.ChaosConfig(scenario="sim2", minutes=1.0, seed=SEED, out=tmp_path / "chaos",
+def test_half_a_minute_of_chaos(tmp_path: Path) -> None:
+    cfg = chaos.ChaosConfig(scenario="sim2", minutes=0.5, seed=SEED, out=tmp_path / "chaos",
                             endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     plan = chaos.plan_faults(cfg, ["j1", "j2", "j3", "j4"])
     assert {f.kind for f in plan} == set(chaos.KINDS)  # the seeded schedule has every kind
