@@ -68,7 +68,7 @@ class Start:
 
 def start(n: int, ticks: int, workdir: Path, tag: str) -> Start:
     sc = grid_scenario(n, ticks, workdir)
-    cfg = RunConfig(scenario=sc, out=workdir / f"run_{n}_{tag}", lockstep=True,
+    cfg = RunConfig(scenario=sc, out=workdir / f"run_{n}_{tag}", speed=None,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
                     hypotheses_per_worker=1)  # the starts of one process per hypothesis
     t0 = time.monotonic()

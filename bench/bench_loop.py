@@ -353,8 +353,8 @@ def run_loop(n: int, fusion: int, ticks: int, workdir: Path, *, lockstep: bool =
              speed: float = 1.0, profile: bool = False) -> LoopResult:
     sc = grid_scenario(n, ticks, workdir)
     cfg = RunConfig(scenario=sc, out=workdir / f"run_{n}_{fusion}_{'ls' if lockstep else 'rt'}",
-                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", lockstep=lockstep,
-                    speed=speed, fusion=fusion, startup_timeout=120.0)
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}",
+                    speed=None if lockstep else speed, fusion=fusion, startup_timeout=120.0)
     timeout = 180.0 + (ticks * 0.1 / speed if not lockstep else ticks / 20.0)
     t0 = time.monotonic()
     with DistributedRun(cfg) as dr:

@@ -76,7 +76,7 @@ def measure(spares: int, runs: int, work: Path, certs: Path | None = None) -> li
     scheme = "tcp" if certs is None else "tls"
     out = []
     for i in range(runs):
-        cfg = RunConfig(scenario=sc, out=work / f"s{spares}_{i}", lockstep=True, seed=i,
+        cfg = RunConfig(scenario=sc, out=work / f"s{spares}_{i}", speed=None, seed=i,
                         spares=spares, endpoint=f"{scheme}/127.0.0.1:{free_tcp_port()}",
                         secure=certs)
         sim = run(cfg, timeout=180.0)

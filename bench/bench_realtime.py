@@ -50,7 +50,7 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
     hypotheses per worker process, the first worker process killed at ``kill_at``; its line."""
     ticks = round(seconds * 10)
     sc = grid_scenario(n, ticks, work)
-    cfg = RunConfig(scenario=sc, out=work / f"rt_{n}_{per_worker}", lockstep=False, speed=1.0,
+    cfg = RunConfig(scenario=sc, out=work / f"rt_{n}_{per_worker}", speed=1.0,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
                     hypotheses_per_worker=per_worker)
     kill = (None if kill_at is None else

@@ -88,7 +88,7 @@ def side(n: int, ticks: int, window: tuple[int, int], startup: float) -> dict[st
         # before the setting has no other)
         one_each = ({"hypotheses_per_worker": 1}
                     if "hypotheses_per_worker" in RunConfig.__dataclass_fields__ else {})
-        cfg = RunConfig(scenario=sc, out=Path(tmp) / "run", lockstep=True,
+        cfg = RunConfig(scenario=sc, out=Path(tmp) / "run", speed=None,
                         endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=startup,
                         **one_each)  # type: ignore[arg-type]
         t0 = time.monotonic()

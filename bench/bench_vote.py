@@ -34,7 +34,7 @@ COLUMNS = ("replicas", "mode", "run", "latency p50 [ms]", "p90 [ms]", "p99 [ms]"
 
 def one(replicas: int, lockstep: bool, duration: float, out: Path) -> list[str]:
     sc = scenario.load("sim1").with_duration(duration)
-    cfg = RunConfig(scenario=sc, out=out, seed=6, lockstep=lockstep, speed=2.0,
+    cfg = RunConfig(scenario=sc, out=out, seed=6, speed=None if lockstep else 2.0,
                     fusion=replicas, fusion_deadline=None if lockstep else 0.04,
                     plant_deadline=None if lockstep else 1.0,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")

@@ -159,7 +159,7 @@ def lockstep_rate(spec: str, duration: float, seed: int, out: str) -> dict[str, 
 
     simulate = first_module("pac.engine.simulate", "pac.simulate").simulate
     sc = load_scenario(spec, duration)
-    cfg = RunConfig(scenario=sc, out=Path(out), lockstep=True, seed=seed,
+    cfg = RunConfig(scenario=sc, out=Path(out), speed=None, seed=seed,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     sim = run(cfg, timeout=600.0)
     pub = sim["published_monotonic"]

@@ -327,7 +327,7 @@ def run(cfg: ChaosConfig, *, stop: threading.Event | None = None,
     t_start = time.monotonic()
     sc = scenario_mod.load(cfg.scenario, cfg.duration_s)
     run_cfg = RunConfig(scenario=sc, out=cfg.out / "run", seed=cfg.seed, endpoint=cfg.endpoint,
-                        lockstep=False, speed=cfg.speed, fusion=cfg.fusion,
+                        speed=cfg.speed, fusion=cfg.fusion,
                         fusion_deadline=cfg.fusion_deadline, plant_deadline=cfg.plant_deadline,
                         startup_timeout=cfg.startup_timeout,
                         hypotheses_per_worker=1)  # its faults target one hypothesis each

@@ -433,8 +433,8 @@ class Manifest:
         secure = None if self.security is None else self.security.dir
         pace = None if sc.mode == "lockstep" else sc.speed
         if name == "router":
-            return runtime.router_argv(RouterConfig(bus=msgspec.structs.replace(bus, mode="router"),
-                                                    vehicle=sc.vehicle, secure=secure))
+            return runtime.router_argv(RouterConfig(runtime.Network.of(
+                bus, vehicle=sc.vehicle, secure=secure)))
         loop = LoopRef(scenario=self.loop_scenario, run_id=sc.run_id, vehicle=sc.vehicle,
                        bus=bus, fusion_ids=tuple(self.fusion_ids), secure=secure)
         if name == "plant":

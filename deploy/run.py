@@ -19,6 +19,7 @@ worker --theta``), a new spare started, the retired worker stopped for good.
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import re
@@ -28,7 +29,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,10 +51,12 @@ from pac.engine.loops import (
 from pac.engine.result import Simulation
 from pac.engine.summary import summarize
 from pac.fusion import command as fusion_command
+from pac.fusion import service as fusion_service
 from pac.fusion.service import FusionConfig, deadline_error
 from pac.plant import command as plant_command
+from pac.plant import service as plant_service
 from pac.plant.service import EXIT_RECORD_FAILED, PlantConfig, read_record, stats_path
-from pac.runtime import LoopRef, RouterConfig
+from pac.runtime import LoopRef, RouterConfig, option, positive_float, positive_int
 from pac.wire.ticks import ProgressClock
 from pac.workers import command as worker_command
 from pac.workers.service import WorkerConfig, process_name, spare_line
@@ -88,6 +91,11 @@ class Fault:
         if self.action not in _ACTIONS:
             raise ValueError(f"fault action {self.action!r}: one of {sorted(_ACTIONS)}")
 
+    @property
+    def text(self) -> str:
+        """``TARGET:ACTION@SECONDS``, which :meth:`parse` reads back as this fault."""
+        return f"{self.target}:{self.action}@{self.at_s!r}"
+
     @classmethod
     def parse(cls, text: str) -> Fault:
         try:
@@ -99,9 +107,20 @@ class Fault:
                              f"worker-j1:kill@40 ({exc})") from None
 
 
-@dataclass(frozen=True)
+def fault_argument(text: str) -> Fault:
+    """``--fault TARGET:ACTION@SECONDS`` as argparse reads it: a bad one is a usage error."""
+    try:
+        return Fault.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+@dataclass(frozen=True, kw_only=True)
 class RunConfig:
-    """A ``pac run``. Checked up front (:class:`RunConfigError`): every fault's target is a
+    """A ``pac run``; each field that ``pac run`` sets carries its option
+    (:func:`pac.runtime.option`: flag, help, default, parsing written once, in ``pac run``'s
+    help order), from which ``pac run`` and ``pac demo`` build their parsers and read the
+    config back. Checked up front (:class:`RunConfigError`): every fault's target is a
     process of the run and its time a tick of the run; in real time fusion's deadline is below
     the tick period dt / speed (a fusion that may take a period or more per tick falls behind
     the plant after a burst). Lockstep has no period and no such check.
@@ -111,32 +130,62 @@ class RunConfig:
     tick and 0.9 tick.
     """
 
-    scenario: Scenario
     out: Path
-    seed: int = 0
-    endpoint: str = runtime.DEFAULT_ENDPOINT
-    lockstep: bool = False
-    speed: float = runtime.DEFAULT_SPEED
-    fusion: int = 2
-    fusion_deadline: float | None = None
-    plant_deadline: float | None = None
-    run_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
-    vehicle: str = wire.DEFAULT_VEHICLE
-    faults: tuple[Fault, ...] = ()
-    startup_timeout: float = 60.0
-    router: bool = False  # a `pac router` process listens on the endpoint instead of the hub
-    secure: Path | None = None
-    spares: int = 1  # spare workers kept ready to take a dead worker's id (none with secure)
-    #: hypotheses left to outside workers (docs/worker.md): not started, not supervised;
-    #: the plant's readiness round trip waits for them as for the others
-    external: tuple[str, ...] = ()
-    #: the ports the plant and then each fusion replica listen on, on the endpoint's host
-    #: (docs/architecture.md §9); free ports are picked when none are given
-    ports: tuple[int, ...] = ()
+    seed: int = option(0, "noise seed (default %(default)s)")
+    scenario: Scenario = option(help="override the scenario's length", kind="scenario")
+    endpoint: str = option(
+        runtime.DEFAULT_ENDPOINT, "endpoint the run's mesh listens on (default %(default)s)",
+        metavar="EP")
+    #: real time, this many times dt; None: lockstep
+    speed: float | None = option(
+        runtime.DEFAULT_SPEED, "real time, X times faster than dt", kind="pace",
+        lockstep_help="as fast as the loop goes, deterministic")
+    fusion: int = option(2, "fusion replicas (hot standby; default %(default)s)", metavar="N",
+                         parse=positive_int)
+    fusion_deadline: float | None = option(
+        None, f"fusion waits for reports this long (default "
+              f"{fusion_service.LOCKSTEP_REPORTS_DEADLINE:g} s lockstep, the service's half a "
+              f"tick real time; real time: below the tick)",
+        metavar="SECONDS", parse=positive_float)
+    plant_deadline: float | None = option(
+        None, f"plant waits for u(k) this long (default "
+              f"{plant_service.LOCKSTEP_CONTROL_DEADLINE:g} s lockstep, the service's "
+              f"{plant_service.REALTIME_DEADLINE_TICKS:g} tick real time)",
+        metavar="SECONDS", parse=positive_float)
+    #: spare workers kept ready to take a dead worker's id (none with secure)
+    spares: int = option(
+        1, "spare worker processes kept ready (imports done, session open); a killed "
+           "worker's id goes to one at once and a new spare starts (default %(default)s; 0: "
+           "restart the worker afresh; none with --secure)", metavar="N")
+    faults: tuple[Fault, ...] = option(
+        (), "inject a real fault (repeatable)", flag="--fault", metavar="TARGET:ACTION@S",
+        parse=fault_argument, text=lambda f: f.text, repeat=True)
+    secure: Path | None = option(
+        None, f"security profile: mutual TLS and access control with the certificates of DIR "
+              f"(`pac certs --out DIR`); the endpoint must be tls/HOST:PORT (default with "
+              f"--secure {runtime.SECURE_DEFAULT_ENDPOINT})", metavar="DIR")
     #: hypotheses each worker process hosts (docs/architecture.md §7, "Several hypotheses per
     #: worker process"); None: :func:`pac.workers.command.default_per_process` of the bank
     #: and this machine's cores, and 1 in the security profile or with a moving bank
-    hypotheses_per_worker: int | None = None
+    hypotheses_per_worker: int | None = option(
+        None, f"hypotheses each worker process hosts on its one session (default: 1 for a "
+              f"bank of at most {worker_command.ONE_PER_PROCESS_UP_TO}, else about "
+              f"{worker_command.PROCESSES_PER_CORE} processes per core; 1 with --secure or a "
+              f"moving bank); a killed process takes its K out of the posterior until it is "
+              f"back", metavar="K", parse=positive_int)
+    #: hypotheses left to outside workers (docs/worker.md): not started, not supervised;
+    #: the plant's readiness round trip waits for them as for the others
+    external: tuple[str, ...] = option(
+        (), "leave hypothesis WID to an outside worker (repeatable): the run starts "
+            "everything else, prints the run id, endpoint and keys, and the plant waits for "
+            "it (docs/worker.md)", metavar="WID", repeat=True)
+    run_id: str = runtime.drawn(default_factory=lambda: uuid.uuid4().hex[:12])
+    vehicle: str = wire.DEFAULT_VEHICLE
+    startup_timeout: float = 60.0
+    router: bool = False  # a `pac router` process listens on the endpoint instead of the hub
+    #: the ports the plant and then each fusion replica listen on, on the endpoint's host
+    #: (docs/architecture.md §9); free ports are picked when none are given
+    ports: tuple[int, ...] = runtime.drawn(default=())
 
     def __post_init__(self) -> None:
         if not _ENDPOINT_RE.fullmatch(self.endpoint):
@@ -164,7 +213,7 @@ class RunConfig:
         if isinstance(self.spares, bool) or not isinstance(self.spares, int) or self.spares < 0:
             raise RunConfigError(f"spares = {self.spares!r}: expected an int >= 0")
         self._check_per_worker()
-        why = deadline_error(self.fusion_deadline_s, self.scenario.dt, self.pace)
+        why = deadline_error(self.fusion_deadline_s, self.scenario.dt, self.speed)
         if why is not None:
             raise RunConfigError(f"fusion_deadline = {self.fusion_deadline_s:g} s: {why}")
         names = process_names(self)
@@ -202,13 +251,14 @@ class RunConfig:
                                                   worker_command.cores())
 
     @property
-    def period(self) -> float:
-        return self.scenario.dt / self.speed
+    def lockstep(self) -> bool:
+        """Publish z(k+1) as soon as u(k) is in, instead of pacing ticks in real time."""
+        return self.speed is None
 
     @property
-    def pace(self) -> float | None:
-        """The services' speed: None in lockstep."""
-        return None if self.lockstep else self.speed
+    def period(self) -> float | None:
+        """The tick period dt / speed [s]; None in lockstep."""
+        return None if self.speed is None else self.scenario.dt / self.speed
 
     @property
     def fusion_deadline_s(self) -> float:
@@ -263,14 +313,14 @@ class RunConfig:
                          gossip_scouting=False)
 
     def plant_config(self, record: Path | None) -> PlantConfig:
-        return PlantConfig(loop=self.loop(self.plant_bus()), seed=self.seed, speed=self.pace,
+        return PlantConfig(loop=self.loop(self.plant_bus()), seed=self.seed, speed=self.speed,
                            deadline=self.plant_deadline,
                            record=record, wait_workers=len(self.scenario.hypotheses),
                            wait_fusion=self.fusion, wait_timeout=self.startup_timeout)
 
     def fusion_config(self, fid: str) -> FusionConfig:
         return FusionConfig(loop=self.loop(self.fusion_bus(fid)), fid=fid,
-                            deadline=self.fusion_deadline, speed=self.pace)
+                            deadline=self.fusion_deadline, speed=self.speed)
 
 
 def process_names(cfg: RunConfig) -> list[str]:
@@ -308,9 +358,8 @@ def process_specs(cfg: RunConfig, record: Path) -> list[ProcessSpec]:
     specs = [ProcessSpec("plant", (*pac, *plant_command.argv(cfg.plant_config(record))),
                          restart=False)]
     if cfg.router:
-        router = RouterConfig(bus=BusConfig(mode="router", listen=(cfg.endpoint,),
-                                            gossip_scouting=False),
-                              vehicle=cfg.vehicle, secure=loop.secure)
+        router = RouterConfig(runtime.Network(vehicle=cfg.vehicle, listen=(cfg.endpoint,),
+                                              gossip=False, secure=loop.secure))
         specs.insert(0, ProcessSpec("router", (*pac, *runtime.router_argv(router))))
     ids, out = cfg.scenario.hypothesis_ids, record.parent
     for wid, *more in worker_groups(cfg):
@@ -577,7 +626,7 @@ class DistributedRun:
     def fault_clock(self) -> float:
         """The scenario time faults are scheduled on (:func:`fault_time`): the plant's tick,
         and the wall clock while the plant is stopped."""
-        rate = 1.0 if self.cfg.lockstep else self.cfg.speed
+        rate = 1.0 if self.cfg.speed is None else self.cfg.speed
         return fault_time(max(self.tick, 0), self.cfg.scenario.dt, self.plant_stopped,
                           time.monotonic(), rate)
 
@@ -602,7 +651,7 @@ class DistributedRun:
             "restarts": {spec: self.supervisor.restarts(spec)
                          for spec in self.supervisor.names()},
             "faults": self.faults_done,
-            "mode": "lockstep" if self.cfg.lockstep else f"realtime x{self.cfg.speed:g}",
+            "mode": runtime.pace_name(self.cfg.speed),
             "fusion_replicas": self.cfg.fusion,
             "fusion_deadline_s": self.cfg.fusion_deadline_s,
             "plant_deadline_s": self.cfg.plant_deadline_s,

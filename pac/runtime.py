@@ -1,5 +1,6 @@
 """What every long-running ``pac`` process shares: the loop it serves (:class:`LoopRef`; a
-router's :class:`RouterConfig`), the command-line options common to them, built and read here,
+router's :class:`RouterConfig`), the command-line options common to them (:class:`Network`),
+built and read here,
 and each role's own options derived from its config's fields (:func:`option`: a field's flag,
 help and default written once, read by :func:`add_options`, :func:`read_options` and
 :func:`options_argv`), so that ``pac run``, launch manifests and the ``pac`` commands give a
@@ -19,7 +20,7 @@ import threading
 import time
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import MISSING, Field, dataclass, field, fields
 from functools import cache
 from pathlib import Path
@@ -104,11 +105,12 @@ def write_stats(path: Path | None, rejected: wire.RejectCounter,
 DEFAULT_SPEED = 1.0
 
 
-def add_pace_arguments(p: argparse.ArgumentParser, lockstep_help: str, speed_help: str,
+def add_pace_arguments(p: argparse.ArgumentParser | argparse._ArgumentGroup,
+                       lockstep_help: str, speed_help: str,
                        default: float = DEFAULT_SPEED) -> None:
     """``--lockstep`` or ``--speed X`` (``default``: :data:`DEFAULT_SPEED`), which :func:`pace`
     reads: the loop's pace, in the same options for every command that sets or follows it
-    (``pac plant``, ``pac fusion``, ``pac run``), each with its own help."""
+    (``pac plant``, ``pac fusion``, ``pac run``, ``pac demo``), each with its own help."""
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true", help=lockstep_help)
     mode.add_argument("--speed", type=positive_float, default=default, metavar="X",
@@ -126,6 +128,11 @@ def pace_argv(speed: float | None) -> list[str]:
     return ["--lockstep"] if speed is None else ["--speed", repr(speed)]
 
 
+def pace_name(speed: float | None) -> str:
+    """The pace as a run's summary names it (``loop.mode``: docs/outputs.md)."""
+    return "lockstep" if speed is None else f"realtime x{speed:g}"
+
+
 # ---------------------------------------------------------------------------------------------
 # a role config's options, derived from its fields
 
@@ -134,15 +141,19 @@ def pace_argv(speed: float | None) -> list[str]:
 class Option:
     """How a field of a role's config (``PlantConfig``, ``WorkerConfig``, ``FusionConfig``) is
     given on its command line: ``--flag VALUE`` (``--field-name`` unless ``flag`` says), a
-    switch for a bool, or the loop's pace (``kind="pace"``: :func:`add_pace_arguments`);
-    ``kind="command"``: the role's command reads and writes it itself. The field's default
-    is the option's; :func:`add_options`, :func:`read_options` and :func:`options_argv` are
-    the three ways through it, so that a field is written once (docs/architecture.md §2).
+    switch for a bool (``--no-<flag>`` when its default is true: ``flag`` names it), the
+    loop's pace (``kind="pace"``: :func:`add_pace_arguments`) or the scenario
+    (``kind="scenario"``: :func:`add_scenario_arguments`); ``kind="command"``: the command
+    reads and writes it itself. The field's default is the option's (a command may give its
+    own: :func:`add_options`' ``defaults``); :func:`add_options`, :func:`read_options` and
+    :func:`options_argv` are the three ways through it, so that a field is written once
+    (docs/architecture.md §2).
 
     ``parse`` turns the text into the value while argparse reads it (its errors are usage
     errors), ``read`` after it (its ValueError names the field: a θ); ``text`` is the value
-    as the command line writes it. ``always``: written even at its default; ``first``: before
-    the scenario, with the role's identity."""
+    as the command line writes it. ``repeat``: the flag once per entry of a tuple field;
+    ``always``: written even at its default; ``first``: before the scenario, with the role's
+    identity."""
 
     help: str
     flag: str = ""
@@ -150,9 +161,10 @@ class Option:
     parse: Callable[[str], Any] | None = None
     read: Callable[[str], Any] | None = None
     text: Callable[[Any], str] = str
+    repeat: bool = False
     always: bool = False
     first: bool = False
-    kind: Literal["value", "pace", "command"] = "value"
+    kind: Literal["value", "pace", "scenario", "command"] = "value"
     lockstep_help: str = ""
 
 
@@ -165,6 +177,15 @@ def option(default: Any = MISSING, help: str = "", **kw: Any) -> Any:
     return field(default=default, metadata={_OPTION: Option(help, **kw)})
 
 
+_DRAWN: Final = "pac.drawn"
+
+
+def drawn(**kw: Any) -> Any:
+    """A config's field that no command line carries: each start draws it afresh (a run id,
+    free ports), so :func:`options_argv` does not refuse it for differing from its default."""
+    return field(metadata={_DRAWN: True}, **kw)
+
+
 def options(cls: type) -> list[tuple[Field[Any], Option]]:
     """``cls``'s fields that have an :class:`Option`, in order."""
     return [(f, f.metadata[_OPTION]) for f in fields(cls) if _OPTION in f.metadata]
@@ -172,6 +193,12 @@ def options(cls: type) -> list[tuple[Field[Any], Option]]:
 
 def _flag(f: Field[Any], opt: Option) -> str:
     return opt.flag or "--" + f.name.replace("_", "-")
+
+
+def _flag_of(cls: type, name: str) -> str:
+    """The flag of ``cls``'s field ``name``."""
+    ((f, opt),) = [(f, opt) for f, opt in options(cls) if f.name == name]
+    return _flag(f, opt)
 
 
 @cache
@@ -186,26 +213,39 @@ def _value_type(tp: Any) -> Any:
         arms) == 1 else tp
 
 
-def add_options(p: argparse.ArgumentParser, cls: type, *, first: bool) -> None:
+def add_options(p: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type, *,
+                first: bool, defaults: Mapping[str, Any] | None = None,
+                skip: Collection[str] = ()) -> None:
     """An argparse option per field of ``cls`` with an :class:`Option` (those given ``first``
-    or the others), its default the field's and its help the option's."""
+    or the others, but the fields named in ``skip``), its default the field's (or the
+    command's own, in ``defaults``) and its help the option's."""
     for f, opt in options(cls):
-        if opt.first != first or opt.kind == "command":
+        if opt.first != first or opt.kind == "command" or f.name in skip:
             continue
+        default = (defaults or {}).get(f.name, f.default)
         if opt.kind == "pace":
-            add_pace_arguments(p, lockstep_help=opt.lockstep_help, speed_help=opt.help)
+            add_pace_arguments(p, lockstep_help=opt.lockstep_help, speed_help=opt.help,
+                               default=DEFAULT_SPEED if default is None else default)
+            continue
+        if opt.kind == "scenario":
+            add_scenario_arguments(p, duration_help=opt.help,
+                                   default=None if default is MISSING else default)
             continue
         tp = _value_type(_types(cls)[f.name])
         kw: dict[str, Any] = {"dest": f.name, "help": opt.help}
-        if f.default is MISSING:
+        if default is MISSING:
             kw["required"] = True
         else:
-            kw["default"] = f.default
+            kw["default"] = list(default) if opt.repeat else default
         if tp is bool:
-            p.add_argument(_flag(f, opt), action="store_true", **kw)
+            p.add_argument(_flag(f, opt), action="store_false" if default else "store_true",
+                           **kw)
             continue
+        if opt.repeat:
+            tp = typing.get_args(tp)[0]
         parse = opt.parse or (str if opt.read is not None else tp)
-        p.add_argument(_flag(f, opt), type=parse, metavar=opt.metavar, **kw)
+        p.add_argument(_flag(f, opt), type=parse, metavar=opt.metavar,
+                       action="append" if opt.repeat else "store", **kw)
 
 
 def read_options(args: argparse.Namespace, cls: type) -> dict[str, Any]:
@@ -215,8 +255,12 @@ def read_options(args: argparse.Namespace, cls: type) -> dict[str, Any]:
     for f, opt in options(cls):
         if opt.kind == "pace":
             out[f.name] = pace(args)
-        elif opt.kind != "command":
+        elif opt.kind == "scenario":
+            out[f.name] = scenario_mod.load(args.scenario, args.duration)
+        elif opt.kind != "command" and hasattr(args, f.name):
             value = getattr(args, f.name)
+            if opt.repeat:
+                value = tuple(value)
             out[f.name] = opt.read(value) if opt.read is not None and value is not None \
                 else value
     return out
@@ -229,24 +273,34 @@ def options_argv(cfg: Any, *, first: bool) -> list[str]:
     it."""
     out: list[str] = []
     for f, opt in options(type(cfg)):
-        if opt.first != first or opt.kind == "command":
-            continue
-        value = getattr(cfg, f.name)
-        if opt.kind == "pace":
-            out += pace_argv(value)
-        elif isinstance(value, bool):
-            out += [_flag(f, opt)] if value else []
-        elif value != f.default or opt.always:
-            out += [_flag(f, opt), opt.text(value)]
+        if opt.first == first and opt.kind != "command":
+            out += _field_argv(cfg, f, opt)
     if not first:
         _check_carried(cfg)
     return out
 
 
+def _field_argv(cfg: Any, f: Field[Any], opt: Option) -> list[str]:
+    value = getattr(cfg, f.name)
+    if opt.kind == "pace":
+        return pace_argv(value)
+    if opt.kind == "scenario":
+        return scenario_argv(value)
+    if isinstance(value, bool):
+        return [_flag(f, opt)] if value != f.default else []
+    if opt.repeat:
+        return [a for v in value for a in (_flag(f, opt), opt.text(v))]
+    if value != f.default or opt.always:
+        return [_flag(f, opt), opt.text(value)]
+    return []
+
+
 def _check_carried(cfg: Any) -> None:
-    """ValueError when a field that has no option (but the loop) is not its default."""
+    """ValueError when a field that has no option (but the loop, and what each start draws
+    afresh: :func:`drawn`) is not its default."""
     for f in fields(cfg):
-        if f.name != "loop" and _OPTION not in f.metadata and getattr(cfg, f.name) != f.default:
+        if f.name != "loop" and _OPTION not in f.metadata and _DRAWN not in f.metadata \
+                and getattr(cfg, f.name) != f.default:
             raise ValueError(f"{type(cfg).__name__}.{f.name} = {getattr(cfg, f.name)!r}: its "
                              f"command line has no option for it (default {f.default!r})")
 
@@ -272,24 +326,6 @@ def stats_option(*, first: bool = False) -> Any:
     return option(None, "at exit, write the refusals by reason (every input, and the plant's "
                         "measurements) to this JSON file (pac run's summary)", metavar="FILE",
                   first=first)
-
-
-@dataclass(frozen=True)
-class RouterConfig:
-    """A ``pac router``: zenoh's router mode on ``bus``; with ``secure`` in the security
-    profile, whose access control names the ``vehicle``'s keys."""
-
-    bus: BusConfig = field(
-        default_factory=lambda: BusConfig(mode="router", listen=(DEFAULT_ENDPOINT,)))
-    vehicle: str = wire.DEFAULT_VEHICLE
-    secure: Path | None = None
-    identity: str | None = None
-
-    def session(self) -> BusConfig:
-        if self.secure is None:
-            return self.bus
-        return security.secure(self.bus, self.secure, self.identity or security.ROUTER,
-                               self.vehicle)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -325,77 +361,124 @@ def id_list(text: str) -> tuple[str, ...]:
 
 
 # ---------------------------------------------------------------------------------------------
-# the network options: every process's and observer's
+# the network options: every process's and observer's, and the router's
+
+
+@dataclass(frozen=True)
+class Network:
+    """The network options of every ``pac`` command that joins a loop: its roles (plant,
+    worker, fusion), ``pac router`` and the observers (``pac monitor``, ``pac record``,
+    ``pac foxglove``), each field with its option (:func:`option`), in their help's order;
+    :func:`add_bus_arguments` adds them, :func:`network` reads them back. A role's session is
+    :func:`network_config`, an observer's :func:`bus_config`, a router's
+    :attr:`RouterConfig.bus`."""
+
+    vehicle: str = option(wire.DEFAULT_VEHICLE, "key prefix pac/<vehicle> (default %(default)s)")
+    listen: tuple[str, ...] = option(
+        (), "zenoh endpoint to listen on, e.g. tcp/127.0.0.1:0 (repeatable)", metavar="EP",
+        repeat=True)
+    connect: tuple[str, ...] = option(
+        (), f"zenoh endpoint to connect to, e.g. {DEFAULT_ENDPOINT} (repeatable)", metavar="EP",
+        repeat=True)
+    gossip: bool = option(
+        True, "peers meet only through their --connect endpoints, none learnt by gossip (pac "
+              "run's loop: docs/architecture.md §9)", flag="--no-gossip")
+    zenoh_config: str | None = option(
+        None, "a zenoh json5 config applied first (TLS, access control, ...)", metavar="FILE")
+    fusion_ids: tuple[str, ...] | None = option(
+        None, "the run's fusion replicas, e.g. a,b: the plant applies controls only from "
+              "these, workers and replicas hand off only from these (default: any replica)",
+        metavar="FID,...", parse=id_list, text=",".join)
+    log_level: str = option("INFO", "logging level (default %(default)s)")
+    # the security profile (pac/bus/security.py)
+    secure: Path | None = option(
+        None, "mutual TLS + access control with the certificates of DIR (`pac certs`); every "
+              "endpoint must then be tls/HOST:PORT", metavar="DIR")
+    identity: str | None = option(
+        None, "with --secure: the certificate to present (default: from the role, e.g. "
+              "plant, worker-j1, fusion-a, observer)", metavar="NAME")
+
+    @classmethod
+    def of(cls, bus: BusConfig, **kw: Any) -> Network:
+        """The options that give ``bus``'s endpoints, gossip and zenoh file (``kw``: the
+        others). ValueError for a session they cannot give (another lease, ...; its mode is
+        the command's)."""
+        bare = msgspec.structs.replace(bus, mode="peer", listen=(), connect=(), base_file=None,
+                                       gossip_scouting=True)
+        if bare != BusConfig():
+            raise ValueError(f"{bus}: a command line gives only its endpoints (listen, and "
+                             f"connect unless it listens), gossip and a zenoh file")
+        return cls(listen=bus.listen, connect=bus.connect, gossip=bus.gossip_scouting,
+                   zenoh_config=bus.base_file, **kw)
+
+
+#: The session's options in the order a command line writes them, after the role's own.
+_SESSION_ARGV: Final = ("gossip", "secure", "identity", "zenoh_config", "listen", "connect")
 
 
 def add_bus_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("network")
-    g.add_argument("--vehicle", default=wire.DEFAULT_VEHICLE,
-                   help="key prefix pac/<vehicle> (default %(default)s)")
-    g.add_argument("--listen", action="append", default=[], metavar="EP",
-                   help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:0 (repeatable)")
-    g.add_argument("--connect", action="append", default=[], metavar="EP",
-                   help=f"zenoh endpoint to connect to, e.g. {DEFAULT_ENDPOINT} (repeatable)")
-    g.add_argument("--no-gossip", dest="gossip", action="store_false",
-                   help="peers meet only through their --connect endpoints, none learnt by "
-                        "gossip (pac run's loop: docs/architecture.md §9)")
-    g.add_argument("--zenoh-config", metavar="FILE", default=None,
-                   help="a zenoh json5 config applied first (TLS, access control, ...)")
-    g.add_argument("--fusion-ids", type=id_list, default=None, metavar="FID,...",
-                   help="the run's fusion replicas, e.g. a,b: the plant applies controls only "
-                        "from these, workers and replicas hand off only from these (default: "
-                        "any replica)")
-    g.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
-    # security profile (pac/bus/security.py)
-    g.add_argument("--secure", metavar="DIR", type=Path, default=None,
-                   help="mutual TLS + access control with the certificates of DIR (`pac "
-                        "certs`); every endpoint must then be tls/HOST:PORT")
-    g.add_argument("--identity", metavar="NAME", default=None,
-                   help="with --secure: the certificate to present (default: from the role, "
-                        "e.g. plant, worker-j1, fusion-a, observer)")
+    """The :class:`Network` options, as the group ``network``."""
+    add_options(p.add_argument_group("network"), Network, first=False)
+
+
+def network(args: argparse.Namespace) -> Network:
+    """The :class:`Network` options :func:`add_bus_arguments` parsed."""
+    return Network(**read_options(args, Network))
+
+
+def fields_argv(cfg: Any, names: Sequence[str]) -> list[str]:
+    """The options of ``cfg``'s fields ``names``, in that order (:func:`options_argv`'s
+    rules: a field at its default is left out unless its option is ``always`` written)."""
+    opts = dict((f.name, (f, opt)) for f, opt in options(type(cfg)))
+    return [a for name in names for a in _field_argv(cfg, *opts[name])]
 
 
 def _endpoints(listen: Sequence[str], connect: Sequence[str], secure: bool, gossip: bool = True
                ) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """With neither listen nor connect endpoints a process connects to the default endpoint
-    (tls/... with --secure); with gossip, one that only connects also listens on an ephemeral
-    port of its first connect endpoint's host (reachable by gossip). Without gossip nobody
-    could learn such a port, so none is added."""
-    default = SECURE_DEFAULT_ENDPOINT if secure else DEFAULT_ENDPOINT
-    listen, connect = tuple(listen), tuple(connect) or (() if listen else (default,))
+    (:func:`default_endpoint`); with gossip, one that only connects also listens on an
+    ephemeral port of its first connect endpoint's host (reachable by gossip). Without gossip
+    nobody could learn such a port, so none is added."""
+    listen, connect = tuple(listen), tuple(connect) or (() if listen else
+                                                        (default_endpoint(secure),))
     if gossip and not listen and connect:
         listen = (connect[0].rsplit(":", 1)[0] + ":0",)
     return listen, connect
 
 
-def network_config(args: argparse.Namespace) -> BusConfig:
+def default_endpoint(secure: bool) -> str:
+    """The run's hub when no endpoint is given: :data:`DEFAULT_ENDPOINT`, its tls twin
+    :data:`SECURE_DEFAULT_ENDPOINT` in the security profile."""
+    return SECURE_DEFAULT_ENDPOINT if secure else DEFAULT_ENDPOINT
+
+
+def network_config(net: Network) -> BusConfig:
     """A peer on the endpoints of the command line, multicast scouting off (the security
     profile is not applied: see :meth:`LoopRef.session`, :func:`bus_config`)."""
-    listen, connect = _endpoints(args.listen, args.connect, args.secure is not None,
-                                 args.gossip)
-    return BusConfig(listen=listen, connect=connect, base_file=args.zenoh_config,
-                     gossip_scouting=args.gossip)
+    listen, connect = _endpoints(net.listen, net.connect, net.secure is not None, net.gossip)
+    return BusConfig(listen=listen, connect=connect, base_file=net.zenoh_config,
+                     gossip_scouting=net.gossip)
 
 
-def bus_config(args: argparse.Namespace) -> BusConfig:
+def bus_config(net: Network) -> BusConfig:
     """An observer's session (``pac monitor``, ``pac record``, ``pac foxglove``): a client of
     the --connect endpoints (the run's hub, a router: every key of the loop reaches it there;
     docs/protocol.md §10), or with --listen a peer (:func:`network_config`); in the security
     profile as ``observer`` (or --identity) with --secure."""
-    cfg = network_config(args)
-    if not args.listen:
+    cfg = network_config(net)
+    if not net.listen:
         cfg = BusConfig(mode="client", connect=cfg.connect, base_file=cfg.base_file)
-    if args.secure is None:
+    if net.secure is None:
         return cfg
-    return security.secure(cfg, args.secure, args.identity or security.OBSERVER, args.vehicle)
+    return security.secure(cfg, net.secure, net.identity or security.OBSERVER, net.vehicle)
 
 
-def observer_token_id(args: argparse.Namespace, name: str) -> str:
+def observer_token_id(net: Network, name: str) -> str:
     """The id of an observer's liveliness token (``alive/<role>/<id>``): with --secure its
     identity (``observer`` or --identity), the one token id the access control lets that
     identity declare (pac/bus/security.py); else ``<name>-<pid>``."""
-    if args.secure is not None:
-        return str(args.identity or security.OBSERVER)
+    if net.secure is not None:
+        return str(net.identity or security.OBSERVER)
     return f"{name}-{os.getpid()}"
 
 
@@ -405,26 +488,29 @@ def bus_argv(bus: BusConfig, secure: Path | None = None, identity: str | None = 
     :meth:`LoopRef.session`) turn back into ``bus``. ValueError for a session the command line
     cannot give: a field other than the endpoints and the zenoh file, or endpoints that
     :func:`network_config` would fill in."""
-    bare = msgspec.structs.replace(bus, listen=(), connect=(), base_file=None,
-                                   gossip_scouting=True)
-    if bare != BusConfig() or _endpoints(bus.listen, bus.connect, secure is not None,
-                                         bus.gossip_scouting) != (bus.listen, bus.connect):
+    net = Network.of(bus, secure=secure, identity=identity)
+    if bus.mode != "peer" or _endpoints(bus.listen, bus.connect, secure is not None,
+                                        bus.gossip_scouting) != (bus.listen, bus.connect):
         raise ValueError(f"{bus}: a process's command line gives only its endpoints (listen, "
                          f"and connect unless it listens), gossip and a zenoh file")
-    return _network_argv(bus, secure, identity)
-
-
-def _network_argv(bus: BusConfig, secure: Path | None, identity: str | None) -> list[str]:
-    out = [] if bus.gossip_scouting else ["--no-gossip"]
-    out += [] if secure is None else ["--secure", str(secure)]
-    out += [] if identity is None else ["--identity", identity]
-    out += [] if bus.base_file is None else ["--zenoh-config", bus.base_file]
-    out += [x for ep in bus.listen for x in ("--listen", ep)]
-    return out + [x for ep in bus.connect for x in ("--connect", ep)]
+    return fields_argv(net, _SESSION_ARGV)
 
 
 # ---------------------------------------------------------------------------------------------
 # the loop's options: plant, workers, fusion replicas
+
+
+def add_scenario_arguments(p: argparse.ArgumentParser | argparse._ArgumentGroup,
+                           duration_help: str, default: str | None = None) -> None:
+    """SCENARIO (``default``: optional, this one) and ``--duration SECONDS``: the scenario
+    every process of a loop loads (:func:`scenario_argv` writes it)."""
+    where = "built-in name (sim1, sim2) or TOML path"
+    if default is None:
+        p.add_argument("scenario", metavar="SCENARIO", help=where)
+    else:
+        p.add_argument("scenario", metavar="SCENARIO", nargs="?", default=default,
+                       help=where + " (default %(default)s)")
+    p.add_argument("--duration", type=positive_float, metavar="SECONDS", help=duration_help)
 
 
 def add_loop_arguments(p: argparse.ArgumentParser) -> None:
@@ -438,18 +524,19 @@ def add_loop_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def loop_ref(args: argparse.Namespace) -> LoopRef:
+    net = network(args)
     return LoopRef(scenario=scenario_mod.load(args.scenario, args.duration),
-                   run_id=args.run_id, vehicle=args.vehicle, bus=network_config(args),
-                   fusion_ids=args.fusion_ids, secure=args.secure, identity=args.identity)
+                   run_id=args.run_id, vehicle=net.vehicle, bus=network_config(net),
+                   fusion_ids=net.fusion_ids, secure=net.secure, identity=net.identity)
 
 
 def loop_argv(loop: LoopRef, options: Sequence[str] = ()) -> list[str]:
     """``SCENARIO [--duration S] --run ID --vehicle V [--fusion-ids F] OPTIONS`` and the
     network options: what :func:`add_loop_arguments` parses back into ``loop``."""
-    out = [*scenario_argv(loop.scenario), "--run", loop.run_id, "--vehicle", loop.vehicle]
-    if loop.fusion_ids is not None:
-        out += ["--fusion-ids", ",".join(loop.fusion_ids)]
-    return [*out, *options, *bus_argv(loop.bus, loop.secure, loop.identity)]
+    net = Network(vehicle=loop.vehicle, fusion_ids=loop.fusion_ids)
+    return [*scenario_argv(loop.scenario), "--run", loop.run_id,
+            _flag_of(Network, "vehicle"), loop.vehicle, *fields_argv(net, ("fusion_ids",)),
+            *options, *bus_argv(loop.bus, loop.secure, loop.identity)]
 
 
 def scenario_argv(sc: Scenario) -> list[str]:
@@ -470,27 +557,44 @@ def scenario_argv(sc: Scenario) -> list[str]:
 # the router
 
 
+@dataclass(frozen=True)
+class RouterConfig:
+    """A ``pac router``: zenoh's router mode on its ``network``'s endpoints (:attr:`bus`); with
+    ``network.secure`` in the security profile, whose access control names the vehicle's
+    keys."""
+
+    network: Network = field(default_factory=Network)
+
+    @property
+    def bus(self) -> BusConfig:
+        """The router's session: it listens on the default endpoint unless given --listen."""
+        n = self.network
+        return BusConfig(mode="router", listen=n.listen or (DEFAULT_ENDPOINT,),
+                         connect=n.connect, base_file=n.zenoh_config, gossip_scouting=n.gossip)
+
+    def session(self) -> BusConfig:
+        n = self.network
+        if n.secure is None:
+            return self.bus
+        return security.secure(self.bus, n.secure, n.identity or security.ROUTER, n.vehicle)
+
+
 def router_config(args: argparse.Namespace) -> RouterConfig:
-    """``pac router``'s options (:func:`add_bus_arguments`): listens on the default endpoint
-    unless given --listen."""
-    bus = BusConfig(mode="router", listen=tuple(args.listen) or (DEFAULT_ENDPOINT,),
-                    connect=tuple(args.connect), base_file=args.zenoh_config,
-                    gossip_scouting=args.gossip)
-    return RouterConfig(bus=bus, vehicle=args.vehicle, secure=args.secure,
-                        identity=args.identity)
+    """``pac router``'s options (:func:`add_bus_arguments`)."""
+    return RouterConfig(network(args))
 
 
 def router_argv(cfg: RouterConfig) -> list[str]:
     """``router [--vehicle V] ...``: what :func:`router_config` parses back into ``cfg`` (the
-    vehicle matters to the security profile only, and is given with it)."""
-    if msgspec.structs.replace(cfg.bus, listen=(), connect=(), base_file=None,
-                               gossip_scouting=True) != BusConfig(mode="router") \
-            or not cfg.bus.listen:
-        raise ValueError(f"{cfg.bus}: a router's command line gives only its endpoints (listen "
-                         f"at least one) and a zenoh file")
-    given = cfg.secure is not None or cfg.vehicle != wire.DEFAULT_VEHICLE
-    return ["router", *(["--vehicle", cfg.vehicle] if given else []),
-            *_network_argv(cfg.bus, cfg.secure, cfg.identity)]
+    vehicle matters to the security profile only, and is given with it). ValueError for
+    options a router does not take (``fusion_ids``) or a level it would not log at."""
+    n = cfg.network
+    if (n.fusion_ids, n.log_level) != (None, Network.log_level):
+        raise ValueError(f"fusion_ids = {n.fusion_ids!r}, log_level = {n.log_level!r}: a "
+                         f"router's command line gives neither")
+    given = n.secure is not None or n.vehicle != wire.DEFAULT_VEHICLE
+    vehicle = [_flag_of(Network, "vehicle"), n.vehicle] if given else []
+    return ["router", *vehicle, *fields_argv(n, _SESSION_ARGV)]
 
 
 # ---------------------------------------------------------------------------------------------

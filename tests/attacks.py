@@ -617,7 +617,7 @@ def record_run(out: Path, run_id: str, duration: float = DURATION_S, *,
     """A lockstep run of sim1 under ``run_id`` as an outsider records it: ``(k, key,
     payload)`` of every measurement, report and control, in order of arrival."""
     sc = scenario.load("sim1").with_duration(duration)
-    cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=True, run_id=run_id,
+    cfg = RunConfig(scenario=sc, out=out, seed=seed, speed=None, run_id=run_id,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     got: list[tuple[int, str, bytes]] = []
     lock = threading.Lock()
@@ -1189,7 +1189,7 @@ def run_case(case: Case, out: Path, *, seed: int = SEED) -> Outcome:
     certs = None if case.secure_as is None else issue_certs(out.with_name(out.name + "-pki"),
                                                             fids, case.scenario)
     scheme = "tcp" if certs is None else "tls"
-    cfg = RunConfig(scenario=sc, out=out, seed=seed, lockstep=case.lockstep, speed=case.speed,
+    cfg = RunConfig(scenario=sc, out=out, seed=seed, speed=None if case.lockstep else case.speed,
                     faults=case.faults, fusion_deadline=case.fusion_deadline,
                     plant_deadline=case.plant_deadline, fusion=case.fusion, secure=certs,
                     endpoint=f"{scheme}/127.0.0.1:{free_tcp_port()}",

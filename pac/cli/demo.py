@@ -51,21 +51,20 @@ WON_BACK = 0.9
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", metavar="SCENARIO", nargs="?", default="sim2",
-                   help="built-in name or TOML path (default %(default)s)")
     p.add_argument("--out", metavar="DIR", default="out/demo",
                    help="output directory (default %(default)s)")
     p.add_argument("--plain", action="store_true",
                    help="log lines instead of the live view (the default when stdout is not a "
                         "terminal)")
     p.add_argument("--no-fault", action="store_true", help=f"skip the default {DEFAULT_FAULT}")
-    add_run_arguments(p, default_speed=4.0)
+    add_run_arguments(p, defaults={"scenario": "sim2", "speed": 4.0},
+                      skip=("hypotheses_per_worker", "external"))
 
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging("WARNING", "demo")
-    if not args.fault and not args.no_fault:
-        args.fault = [Fault.parse(DEFAULT_FAULT)]
+    if not args.faults and not args.no_fault:
+        args.faults = [Fault.parse(DEFAULT_FAULT)]
     cfg = config_from_args(args, args.out)
     console = Console()
     plain = args.plain or not sys.stdout.isatty()

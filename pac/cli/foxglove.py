@@ -173,8 +173,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "foxglove")
-    cfg = FoxgloveConfig(vehicle=args.vehicle, bus=runtime.bus_config(args), host=args.host,
-                         token_id=runtime.observer_token_id(args, "foxglove"),
+    net = runtime.network(args)
+    cfg = FoxgloveConfig(vehicle=net.vehicle, bus=runtime.bus_config(net), host=args.host,
+                         token_id=runtime.observer_token_id(net, "foxglove"),
                          port=args.port, run=args.run, scenario=args.scenario,
                          duration=args.duration)
     return main(cfg, runtime.stop_on_signals())

@@ -489,8 +489,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "monitor")
-    cfg = MonitorConfig(vehicle=args.vehicle, bus=runtime.bus_config(args), run=args.run,
-                        token_id=runtime.observer_token_id(args, "monitor"),
+    net = runtime.network(args)
+    cfg = MonitorConfig(vehicle=net.vehicle, bus=runtime.bus_config(net), run=args.run,
+                        token_id=runtime.observer_token_id(net, "monitor"),
                         duration=args.duration, plain=args.plain or not sys.stdout.isatty(),
                         refresh_hz=args.refresh, scenario=args.scenario)
     return main(cfg, runtime.stop_on_signals())

@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     assert cfg.record is not None
     fusion_ids = cfg.loop.fusion_ids
     loop = {"restarts": {}, "faults": [],
-            "mode": "lockstep" if cfg.lockstep else f"realtime x{cfg.speed:g}",
+            "mode": runtime.pace_name(cfg.speed),
             "fusion_replicas": len(fusion_ids) if fusion_ids else cfg.wait_fusion,
             "fusion_deadline_s": None,  # the replicas' own: the plant does not know it
             "plant_deadline_s": cfg.control_deadline, "run_id": cfg.loop.run_id}

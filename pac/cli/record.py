@@ -51,9 +51,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "record")
-    cfg = recording.RecordConfig(out=args.out, vehicle=args.vehicle,
-                                 bus=runtime.bus_config(args), duration=args.duration,
-                                 token_id=runtime.observer_token_id(args, "recorder"),
+    net = runtime.network(args)
+    cfg = recording.RecordConfig(out=args.out, vehicle=net.vehicle,
+                                 bus=runtime.bus_config(net), duration=args.duration,
+                                 token_id=runtime.observer_token_id(net, "recorder"),
                                  liveliness=args.liveliness, scenario=args.scenario,
                                  run=args.run)
     stats = recording.main(cfg, runtime.stop_on_signals())

@@ -24,95 +24,54 @@ examples:
 from __future__ import annotations
 
 import argparse
+from collections.abc import Collection, Mapping
 from pathlib import Path
+from typing import Any
 
 from pac import runtime
 from pac.cli.summary import print_summary
-from pac.core import scenario
-from pac.deploy.run import Fault, RunConfig
+from pac.deploy.run import RunConfig
 from pac.deploy.run import run as run_loop
 from pac.engine.progress import progress_bar
-from pac.fusion import service as fusion_service
-from pac.plant import service as plant_service
-from pac.plant.service import REALTIME_DEADLINE_TICKS
-from pac.runtime import positive_float, positive_int
-from pac.workers import command as worker_command
+
+#: Where a run writes when --out is not given: ``out/run-<scenario>``.
+DEFAULT_OUT = "out/run-{}"
 
 
-def fault(text: str) -> Fault:
-    try:
-        return Fault.parse(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def add_run_arguments(p: argparse.ArgumentParser, *, default_speed: float) -> None:
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default %(default)s)")
-    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
-                   help="override the scenario's length")
-    p.add_argument("--endpoint", default=runtime.DEFAULT_ENDPOINT, metavar="EP",
-                   help="endpoint the run's mesh listens on (default %(default)s)")
-    runtime.add_pace_arguments(p, lockstep_help="as fast as the loop goes, deterministic",
-                               speed_help="real time, X times faster than dt",
-                               default=default_speed)
-    p.add_argument("--fusion", type=positive_int, default=2, metavar="N",
-                   help="fusion replicas (hot standby; default %(default)s)")
-    p.add_argument("--fusion-deadline", type=positive_float, metavar="SECONDS",
-                   help=f"fusion waits for reports this long (default "
-                        f"{fusion_service.LOCKSTEP_REPORTS_DEADLINE:g} s lockstep, the service's "
-                        f"half a tick real time; real time: below the tick)")
-    p.add_argument("--plant-deadline", type=positive_float, metavar="SECONDS",
-                   help=f"plant waits for u(k) this long (default "
-                        f"{plant_service.LOCKSTEP_CONTROL_DEADLINE:g} s lockstep, the service's "
-                        f"{REALTIME_DEADLINE_TICKS:g} tick real time)")
-    p.add_argument("--spares", type=int, default=1, metavar="N",
-                   help="spare worker processes kept ready (imports done, session open); a "
-                        "killed worker's id goes to one at once and a new spare starts "
-                        "(default %(default)s; 0: restart the worker afresh; none with --secure)")
-    p.add_argument("--fault", type=fault, action="append", default=[],
-                   metavar="TARGET:ACTION@S", help="inject a real fault (repeatable)")
-    p.add_argument("--figures", action="store_true", help="also write figures 2-11 as PNG")
-    p.add_argument("--secure", type=Path, metavar="DIR", default=None,
-                   help="security profile: mutual TLS and access control with the "
-                        "certificates of DIR (`pac certs --out DIR`); the endpoint must be "
-                        f"tls/HOST:PORT (default with --secure {runtime.SECURE_DEFAULT_ENDPOINT})")
+def add_run_arguments(p: argparse.ArgumentParser, defaults: Mapping[str, Any] | None = None,
+                      skip: Collection[str] = ()) -> None:
+    """The options of :class:`RunConfig`'s fields (but ``skip``; ``defaults``: the command's
+    own), as ``pac run`` and ``pac demo`` take them."""
+    runtime.add_options(p, RunConfig, first=False, defaults=defaults, skip=skip)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
-    p.add_argument("--out", metavar="DIR", help="output directory (default out/run-<scenario>)")
-    add_run_arguments(p, default_speed=runtime.DEFAULT_SPEED)
-    p.add_argument("--hypotheses-per-worker", type=positive_int, default=None, metavar="K",
-                   help="hypotheses each worker process hosts on its one session (default: 1 "
-                        f"for a bank of at most {worker_command.ONE_PER_PROCESS_UP_TO}, else "
-                        f"about {worker_command.PROCESSES_PER_CORE} processes per core; 1 with "
-                        "--secure or a moving bank); a killed process takes its K out of the "
-                        "posterior until it is back")
-    p.add_argument("--external", action="append", default=[], metavar="WID",
-                   help="leave hypothesis WID to an outside worker (repeatable): the run "
-                        "starts everything else, prints the run id, endpoint and keys, and "
-                        "the plant waits for it (docs/worker.md)")
+    p.add_argument("--out", metavar="DIR",
+                   help=f"output directory (default {DEFAULT_OUT.format('<scenario>')})")
+    add_run_arguments(p)
+    p.add_argument("--figures", action="store_true", help="also write figures 2-11 as PNG")
 
 
-def config_from_args(args: argparse.Namespace, out: str) -> RunConfig:
-    sc = scenario.load(args.scenario, args.duration)
-    endpoint = args.endpoint
-    if args.secure is not None and endpoint == runtime.DEFAULT_ENDPOINT:
-        endpoint = runtime.SECURE_DEFAULT_ENDPOINT  # --endpoint not given: its tls twin
-    return RunConfig(
-        scenario=sc, out=Path(out), seed=args.seed, endpoint=endpoint,
-        lockstep=args.lockstep, speed=args.speed, fusion=args.fusion,
-        fusion_deadline=args.fusion_deadline, plant_deadline=args.plant_deadline,
-        faults=tuple(args.fault), secure=args.secure, spares=args.spares,
-        external=tuple(getattr(args, "external", ())),
-        hypotheses_per_worker=getattr(args, "hypotheses_per_worker", None),
-    )
+def config_from_args(args: argparse.Namespace, out: str | None) -> RunConfig:
+    """The run :func:`add_run_arguments` parsed, writing to ``out`` (None: the scenario's
+    :data:`DEFAULT_OUT`); with --secure and no --endpoint, on the profile's default endpoint
+    (:func:`pac.runtime.default_endpoint`)."""
+    fields = runtime.read_options(args, RunConfig)
+    if fields["endpoint"] == runtime.DEFAULT_ENDPOINT:
+        fields["endpoint"] = runtime.default_endpoint(fields["secure"] is not None)
+    return RunConfig(out=Path(out or DEFAULT_OUT.format(fields["scenario"].name)), **fields)
+
+
+def argv(cfg: RunConfig) -> list[str]:
+    """``run SCENARIO --out DIR ...``: what :func:`config_from_args` reads back as ``cfg``, but
+    for what each run draws afresh (its run id, its ports)."""
+    return ["run", "--out", str(cfg.out), *runtime.options_argv(cfg, first=False)]
 
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging("INFO", "run")
-    out = args.out or f"out/run-{scenario.load(args.scenario).name}"
-    cfg = config_from_args(args, out)
+    cfg = config_from_args(args, args.out)
+    out = str(cfg.out)
     stop = runtime.stop_on_signals()
     steps = cfg.scenario.steps
     with progress_bar(f"{cfg.scenario.name}: distributed run", total=steps) as bar:

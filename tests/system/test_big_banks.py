@@ -46,7 +46,7 @@ FUSION_DEADLINE_S = 1.0
 def lockstep(tmp_path: Path, n: int, ticks: int, tag: str, seed: int = 0,
              **kw: Any) -> RunConfig:
     return RunConfig(scenario=grid_scenario(n, ticks, tmp_path), out=tmp_path / f"run_{tag}",
-                     lockstep=True, seed=seed, startup_timeout=STARTUP_S,
+                     speed=None, seed=seed, startup_timeout=STARTUP_S,
                      fusion_deadline=FUSION_DEADLINE_S, plant_deadline=2 * FUSION_DEADLINE_S,
                      endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", **kw)
 

@@ -201,7 +201,7 @@ def test_plant_stop_then_cont_follows_the_wall_clock(tmp_path: Path) -> None:
     """``plant:stop@2`` then ``plant:cont@3``: the SIGCONT goes 1 s of wall time after the
     SIGSTOP (lockstep: a scenario second a wall second) and the run equals the engine."""
     sc = scenario.load("sim1").with_duration(10.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=2,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=None, seed=2,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}",
                     faults=(Fault("plant", "stop", 2.0), Fault("plant", "cont", 3.0)))
     sim = run(cfg, timeout=TIMEOUT)  # the supervisor ends every process it started

@@ -43,8 +43,8 @@ def config(tmp_path: Path, name: str, duration: float, *, paced: bool = False,
     timing (the plant then catches up; fusion closes a tick once a newer one is in)."""
     sc = scenario.load(name).with_duration(duration)
     mode: dict[str, object] = (
-        {"lockstep": False, "speed": 2.0, "plant_deadline": 1.0, "fusion_deadline": 0.04}
-        if paced else {"lockstep": True})
+        {"speed": 2.0, "plant_deadline": 1.0, "fusion_deadline": 0.04}
+        if paced else {"speed": None})
     return RunConfig(scenario=sc, out=tmp_path / "run",  # type: ignore[arg-type]
                      endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", **{**mode, **kw})
 
@@ -120,7 +120,7 @@ def test_lockstep_of_another_model_reproduces_the_engine(tmp_path: Path, spec: s
                                "--scenario", spec, "--connect", endpoint])
         procs.wait_for("record", r"waiting for the loop's hub", timeout=60)
     sc = scenario.load(spec, duration=duration)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=5,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=None, seed=5,
                     endpoint=endpoint)
     try:
         sim = run(cfg, timeout=TIMEOUT)
@@ -171,7 +171,7 @@ def test_lockstep_with_actuator_limit_reproduces_the_engine(tmp_path: Path,
     the wire stays unsaturated), the workers filter with that u_applied, and lockstep equals
     pac simulate --mc 1 with the same limit to 1e-9, cost included."""
     sc = scenario.load(write_scenario({"plant": {"u_max": 2.0}, "duration": 8.0}))
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=5,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=None, seed=5,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     sim = run(cfg, timeout=TIMEOUT)
     ref = simulate(sc, mc=1, seed=cfg.seed, compare=False)

@@ -306,7 +306,7 @@ def spray(bus: ZenohBus, pools: dict[str, list[tuple[str, bytes]]], rng: random.
 @pytest.mark.serial  # the in-process attacker must keep pace with the lockstep loop: alone
 def test_hostile_spray_on_every_key_leaves_the_loop_unaffected(tmp_path: Path) -> None:
     sc = scenario.load("sim1").with_duration(DURATION_S)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=SEED, lockstep=True,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=SEED, speed=None,
                     fusion_deadline=FUSION_DEADLINE_S, plant_deadline=2 * FUSION_DEADLINE_S,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     rng = random.Random(SEED)

@@ -62,7 +62,7 @@ def config(tmp_path: Path, **kw: object) -> RunConfig:
     path.write_text(MOVING)
     sc = scenario.load(path)
     return RunConfig(scenario=sc, out=tmp_path / "run",  # type: ignore[arg-type]
-                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", lockstep=True, seed=3, **kw)
+                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", speed=None, seed=3, **kw)
 
 
 def replay(sc: scenario.Scenario, posterior: np.ndarray) -> list[moving.Move]:
@@ -153,7 +153,7 @@ def assert_lockstep_equals_the_engine(tmp_path: Path, sc: scenario.Scenario, see
                                       ) -> list[dict[str, object]]:
     """A lockstep run of another model's moving bank equals the engine (its moves, every
     newcomer a real process by pid, the arrays to 1e-9); returns the engine's moves."""
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, seed=seed,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=None, seed=seed,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     with DistributedRun(cfg) as dr:
         assert dr.wait(timeout=TIMEOUT) == 0

@@ -31,7 +31,7 @@ def test_a_hand_started_loop_writes_the_run_directory(tmp_path: Path) -> None:
     sc = scenario.load("sim1").with_duration(5.0)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     out = tmp_path / "by-hand"
-    cfg = RunConfig(scenario=sc, out=out, seed=2, endpoint=endpoint, lockstep=True, spares=0)
+    cfg = RunConfig(scenario=sc, out=out, seed=2, endpoint=endpoint, speed=None, spares=0)
     procs = Procs(tmp_path)
     try:
         with ZenohBus(peer_config(endpoint, listen=True)):  # the mesh's hub

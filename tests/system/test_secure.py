@@ -347,7 +347,7 @@ def test_forged_controls_measurements_and_reports_never_reach_the_loop(
     them) and the peer to the plant and both replicas (whose own does), so their messages did
     get there."""
     sc = scenario.load("sim1").with_duration(25.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=11, lockstep=True,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=11, speed=None,
                     endpoint=f"tls/127.0.0.1:{free_tcp_port()}", secure=pki.mesh)
     stop = threading.Event()
     sent = 0
@@ -415,7 +415,7 @@ def test_a_babbling_worker_with_its_own_certificate_changes_nothing(
     import attacks  # tests/attacks.py
 
     sc = scenario.load("sim1").with_duration(12.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=13, lockstep=True,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=13, speed=None,
                     endpoint=f"tls/127.0.0.1:{free_tcp_port()}", secure=pki.mesh)
     with DistributedRun(cfg) as dr, client(pki.mesh, "worker-j1", cfg.endpoint) as as_j1:
         tracker = attacks.TickTracker(cfg.run_id, sc.steps)

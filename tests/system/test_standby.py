@@ -48,7 +48,7 @@ def collect_controls(dr: DistributedRun, first: dict[int, str] | None = None
 
 def test_replicas_agree_exactly_in_fault_free_lockstep(tmp_path: Path) -> None:
     sc = scenario.load("sim2").with_duration(40.0)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", lockstep=True, fusion=2,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=None, fusion=2,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     with DistributedRun(cfg) as dr:
         seen = collect_controls(dr)

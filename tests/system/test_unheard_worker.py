@@ -46,7 +46,7 @@ TIMEOUT = 600.0  # bound on the whole run [s]: at load average 150 the loop ran 
 @pytest.mark.serial
 def test_an_unheard_worker_reopens_its_session_and_rejoins(tmp_path: Path) -> None:
     sc = scenario.load("sim1").with_duration(DURATION_S)
-    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=SEED, lockstep=True,
+    cfg = RunConfig(scenario=sc, out=tmp_path / "run", seed=SEED, speed=None,
                     external=("j2",), endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     argv = worker_command.argv(WorkerConfig(cfg.loop(), "j2"))[1:]  # without "worker"
     procs = Procs(tmp_path)

@@ -186,11 +186,11 @@ def test_fusion_config_round_trips(loop: LoopRef, fid: str, speed: float | None,
 def test_router_config_round_trips(listen: list[int], connect: list[int], vehicle: str,
                                    secure: bool, identity: str | None) -> None:
     proto = "tls" if secure else "tcp"
-    cfg = RouterConfig(
-        bus=BusConfig(mode="router", listen=tuple(f"{proto}/10.0.0.1:{p}" for p in listen),
-                      connect=tuple(f"{proto}/10.0.0.2:{p}" for p in connect)),
+    cfg = RouterConfig(runtime.Network(
+        listen=tuple(f"{proto}/10.0.0.1:{p}" for p in listen),
+        connect=tuple(f"{proto}/10.0.0.2:{p}" for p in connect),
         vehicle=vehicle, secure=Path("certs") if secure else None,
-        identity=identity if secure else None)
+        identity=identity if secure else None))
     assert read_back(runtime.router_argv(cfg)) == cfg
 
 
@@ -293,11 +293,11 @@ def test_several_hypotheses_in_one_process_refuse_what_names_one() -> None:
 
 
 @pytest.mark.parametrize(("kw", "deadlines"), [
-    ({"lockstep": True}, ((None, None), (2.0, 1.0))),
+    ({"speed": None}, ((None, None), (2.0, 1.0))),
     ({"speed": 4.0}, ((None, None), (0.9 * 0.025, 0.5 * 0.025))),
     ({"speed": 2.0, "plant_deadline": 1.0, "fusion_deadline": 0.04}, ((1.0, 0.04), (1.0, 0.04))),
-    ({"lockstep": True, "router": True, "spares": 2}, ((None, None), (2.0, 1.0))),
-    ({"lockstep": True, "secure": Path("certs")}, ((None, None), (2.0, 1.0))),
+    ({"speed": None, "router": True, "spares": 2}, ((None, None), (2.0, 1.0))),
+    ({"speed": None, "secure": Path("certs")}, ((None, None), (2.0, 1.0))),
 ], ids=["lockstep", "real-time", "paced", "router-spares", "secure"])
 def test_pac_run_launches_what_it_configured(
         kw: dict[str, Any], deadlines: tuple[tuple[float | None, float | None], ...]) -> None:
@@ -336,7 +336,7 @@ def test_pac_run_starts_k_hypotheses_per_worker_process() -> None:
     spare taking over a process is told all its ids; the default is one per process for a
     bank of 16 or fewer, about four per core above; the refusals name the field."""
     cfg = RunConfig(scenario=SCENARIOS[2], out=Path("unused"), endpoint="tcp/127.0.0.1:7450",
-                    lockstep=True, hypotheses_per_worker=3)
+                    speed=None, hypotheses_per_worker=3)
     specs = {s.name: s for s in process_specs(cfg, Path("rec.npz"))}
     workers = {n: read_back(s.argv[3:]) for n, s in specs.items() if n.startswith("worker-")}
     stats = service_stats_path(Path("."), "worker-j1..j3")
@@ -345,7 +345,7 @@ def test_pac_run_starts_k_hypotheses_per_worker_process() -> None:
         "worker-j4": WorkerConfig(cfg.loop(), "j4", stats=stats.with_name("worker-j4.stats.json"))}
     assert specs["worker-j1..j3"].ident == "j1 j2 j3" and specs["worker-j4"].ident == "j4"
     assert RunConfig(scenario=SCENARIOS[2], out=Path("u"), endpoint="tcp/127.0.0.1:7450",
-                     lockstep=True).per_worker == 1
+                     speed=None).per_worker == 1
     assert [worker_command.default_per_process(n, 2) for n in (4, 16, 17, 64, 128)] == [
         1, 1, 3, 8, 16]
     assert worker_command.default_per_process(64, 16) == 1
@@ -366,7 +366,7 @@ def test_the_services_defaults_are_defined_once() -> None:
         (2.0, 1.0)
     assert (plant_service.default_deadline(0.1), fusion_service.default_deadline(0.1)) == \
         pytest.approx((0.09, 0.05))
-    lockstep = RunConfig(scenario=SCENARIOS[0], out=Path("run"), lockstep=True)
+    lockstep = RunConfig(scenario=SCENARIOS[0], out=Path("run"), speed=None)
     assert (lockstep.plant_deadline_s, lockstep.fusion_deadline_s) == (2.0, 1.0)
     args = PARSER.parse_args(["fusion", "--id", "a", "sim1", "--run", "r", "--speed", "4"])
     assert fusion_command.config(args).tick_deadline == pytest.approx(0.0125)
@@ -406,8 +406,9 @@ def test_a_manifest_launches_what_it_says(example: str) -> None:
 
 
 def test_a_router_with_no_listen_endpoint_listens_on_the_default() -> None:
-    assert read_back(["router"]) == RouterConfig(
-        bus=BusConfig(mode="router", listen=(runtime.DEFAULT_ENDPOINT,)))
+    cfg = read_back(["router"])
+    assert cfg == RouterConfig() and cfg.bus == BusConfig(mode="router",
+                                                          listen=(runtime.DEFAULT_ENDPOINT,))
 
 
 def test_the_duration_is_given_only_when_it_is_not_the_files() -> None:
@@ -425,4 +426,5 @@ def test_an_observer_token_id_is_its_identity_in_the_secure_profile(argv: list[s
                                                                      token_id: str) -> None:
     """The access control lets an identity declare its own token only (pac/bus/security.py):
     with --secure an observer's token id is its identity; else ``<name>-<pid>``."""
-    assert runtime.observer_token_id(PARSER.parse_args(argv), "monitor") == token_id
+    net = runtime.network(PARSER.parse_args(argv))
+    assert runtime.observer_token_id(net, "monitor") == token_id

@@ -91,7 +91,7 @@ def test_deadlines_below_the_period_and_lockstep_are_accepted() -> None:
     assert cfg(speed=1.0, fusion_deadline=0.099).period == 0.1
     # the plant may wait past the next tick (it then catches up: fusion closes stale ticks)
     assert cfg(speed=4.0, plant_deadline=1.0).plant_deadline_s == 1.0
-    lock = cfg(lockstep=True, fusion_deadline=2.0, plant_deadline=5.0)  # no period
+    lock = cfg(speed=None, fusion_deadline=2.0, plant_deadline=5.0)  # no period
     assert lock.plant_deadline_s == 5.0
 
 

@@ -25,7 +25,7 @@ def sessions(cfg: RunConfig, tmp_path: Path) -> dict[str, BusConfig]:
     out = {"hub": hub_config(cfg)}
     for spec in process_specs(cfg, tmp_path / "rec"):
         args = parser.parse_args(list(spec.argv[spec.argv.index("pac.cli") + 1:]))
-        out[spec.name] = runtime.network_config(args)
+        out[spec.name] = runtime.network_config(runtime.network(args))
     return out
 
 
@@ -61,10 +61,10 @@ def test_no_pair_has_two_links_and_links_grow_linearly(tmp_path: Path) -> None:
 
 def test_observers_are_clients_of_the_endpoint_unless_they_listen() -> None:
     parser = build_parser()
-    args = parser.parse_args(["monitor", "--connect", ENDPOINT])
-    assert runtime.bus_config(args) == BusConfig(mode="client", connect=(ENDPOINT,))
-    args = parser.parse_args(["monitor", "--listen", "tcp/127.0.0.1:0"])
-    assert runtime.bus_config(args).mode == "peer"
+    net = runtime.network(parser.parse_args(["monitor", "--connect", ENDPOINT]))
+    assert runtime.bus_config(net) == BusConfig(mode="client", connect=(ENDPOINT,))
+    net = runtime.network(parser.parse_args(["monitor", "--listen", "tcp/127.0.0.1:0"]))
+    assert runtime.bus_config(net).mode == "peer"
 
 
 @pytest.mark.parametrize(("ports", "why"), [((7001,), "expected 3"), ((7001, 7001, 7002),
