@@ -130,7 +130,8 @@ class RunConfig:
     tick and 0.9 tick.
     """
 
-    out: Path
+    #: where the outputs go (docs/architecture.md §6) and the processes' logs (``logs/``)
+    out: Path = option(help="output directory", metavar="DIR", kind="command")
     seed: int = option(0, "noise seed (default %(default)s)")
     scenario: Scenario = option(help="override the scenario's length", kind="scenario")
     endpoint: str = option(

@@ -195,6 +195,12 @@ def _flag(f: Field[Any], opt: Option) -> str:
     return opt.flag or "--" + f.name.replace("_", "-")
 
 
+def option_of(cls: type, name: str) -> Option:
+    """The :class:`Option` of ``cls``'s field ``name``."""
+    (opt,) = [opt for f, opt in options(cls) if f.name == name]
+    return opt
+
+
 def _flag_of(cls: type, name: str) -> str:
     """The flag of ``cls``'s field ``name``."""
     ((f, opt),) = [(f, opt) for f, opt in options(cls) if f.name == name]

@@ -20,8 +20,8 @@ from pac.workers.service import WorkerConfig, own_hypothesis
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     who = p.add_mutually_exclusive_group(required=True)
-    (wid,) = [opt for f, opt in runtime.options(WorkerConfig) if f.name == "wid"]
-    who.add_argument("--id", dest="wid", metavar="WID", action="append", help=wid.help)
+    who.add_argument("--id", dest="wid", metavar="WID", action="append",
+                     help=runtime.option_of(WorkerConfig, "wid").help)
     who.add_argument("--spare", action="store_true",
                      help="start without an id and become the worker whose id arrives on "
                           "stdin (one line: WID, or WID J=… C=…)")

@@ -38,12 +38,14 @@ from pac.cli.monitor import format_line, render
 from pac.cli.run import add_run_arguments, config_from_args
 from pac.cli.summary import plural, print_summary
 from pac.core import Array, BoolArray
-from pac.deploy.run import DistributedRun, Fault
+from pac.deploy.run import DistributedRun, Fault, RunConfig
 from pac.observe.telemetry import Observer
 
 #: Early enough that the true model, back at the floor, wins the posterior back before the end
 #: of Simulation II (90 s): it is the true model from 30 s and ≥ 0.9 a few seconds later.
 DEFAULT_FAULT = "worker-j4:kill@40"
+#: The run's options the demo does not take: its bank is the scenario's, all inside.
+SKIPPED = ("hypotheses_per_worker", "external")
 #: The claims' bounds (README, "What you get"; tests/system/test_distributed.py measures them).
 LEAVE_WITHIN_TICKS = 2
 SPARE_BACK_WITHIN_S = 1.0
@@ -51,14 +53,14 @@ WON_BACK = 0.9
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", metavar="DIR", default="out/demo",
-                   help="output directory (default %(default)s)")
+    out = runtime.option_of(RunConfig, "out")
+    p.add_argument("--out", metavar=out.metavar, default="out/demo",
+                   help=f"{out.help} (default %(default)s)")
     p.add_argument("--plain", action="store_true",
                    help="log lines instead of the live view (the default when stdout is not a "
                         "terminal)")
     p.add_argument("--no-fault", action="store_true", help=f"skip the default {DEFAULT_FAULT}")
-    add_run_arguments(p, defaults={"scenario": "sim2", "speed": 4.0},
-                      skip=("hypotheses_per_worker", "external"))
+    add_run_arguments(p, defaults={"scenario": "sim2", "speed": 4.0}, skip=SKIPPED)
 
 
 def run(args: argparse.Namespace) -> int:

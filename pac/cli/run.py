@@ -46,8 +46,9 @@ def add_run_arguments(p: argparse.ArgumentParser, defaults: Mapping[str, Any] | 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", metavar="DIR",
-                   help=f"output directory (default {DEFAULT_OUT.format('<scenario>')})")
+    out = runtime.option_of(RunConfig, "out")
+    p.add_argument("--out", metavar=out.metavar,
+                   help=f"{out.help} (default {DEFAULT_OUT.format('<scenario>')})")
     add_run_arguments(p)
     p.add_argument("--figures", action="store_true", help="also write figures 2-11 as PNG")
 

@@ -1,8 +1,10 @@
 """Each role's command line, built from its config and read back by the ``pac`` command: config
 -> argv (``pac.plant.command``, ``pac.workers.command``, ``pac.fusion.command``,
-``pac.runtime.router_argv``) -> ``pac``'s own parser -> the same config, over lockstep and real
-time, spares, the security profile, explicit and default deadlines, shortened and lengthened
-scenarios; and what ``pac run`` and launch manifests launch is what they configured.
+``pac.runtime.router_argv``, ``pac.cli.run.argv``) -> ``pac``'s own parser -> the same config,
+over lockstep and real time, spares, the security profile, explicit and default deadlines,
+shortened and lengthened scenarios; every option of every command that starts or joins a loop
+is its config's field, in its help; and what ``pac run`` and launch manifests launch is what
+they configured.
 
 Reference: the config itself (a round trip must give it back field for field), and the
 services' default deadlines of docs/architecture.md §7, which every path applies: in lockstep
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -24,6 +27,8 @@ from hypothesis import strategies as st
 
 from pac import runtime
 from pac.bus import BusConfig
+from pac.cli import demo as demo_command
+from pac.cli import run as run_command
 from pac.cli.main import build_parser
 from pac.core import checks, scenario
 from pac.deploy import manifest
@@ -41,7 +46,8 @@ from pac.workers.service import WorkerConfig, parse_spare_line, spare_line
 REPO = Path(__file__).resolve().parents[2]
 PARSER = build_parser()
 READ = {"plant": plant_command.config, "worker": worker_command.config,
-        "fusion": fusion_command.config, "router": runtime.router_config}
+        "fusion": fusion_command.config, "router": runtime.router_config,
+        "run": lambda args: run_command.config_from_args(args, args.out)}
 
 #: The file's own length, shorter (truth and commands cut), longer (the square wave goes on).
 SCENARIOS = [scenario.load("sim1"), scenario.load("sim2"), scenario.load("sim2", 25.0),
@@ -194,6 +200,65 @@ def test_router_config_round_trips(listen: list[int], connect: list[int], vehicl
     assert read_back(runtime.router_argv(cfg)) == cfg
 
 
+@st.composite
+def runs(draw: st.DrawFn) -> RunConfig:
+    """A ``pac run`` as its command line can give it: any pace, deadlines (below the tick in
+    real time), replicas, spares, faults on its processes, the security profile (on a tls
+    endpoint, one hypothesis a worker process), outside workers, hypotheses per worker."""
+    sc = draw(st.sampled_from(SCENARIOS))
+    speed = draw(st.none() | st.floats(0.01, 100.0))
+    period = sc.dt / (speed or 1.0)
+    secure = draw(st.booleans())
+    endpoint = f"{'tls' if secure else draw(st.sampled_from(['tcp', 'udp']))}/127.0.0.1:" \
+               f"{draw(st.integers(1024, 65535))}"
+    ids = sc.hypothesis_ids
+    external = tuple(draw(st.lists(st.sampled_from(ids), max_size=2, unique=True)))
+    per_worker = None if secure else draw(st.none() | st.integers(1, 4))
+    fusion = draw(st.integers(1, 3))
+    inside = [w for w in ids if w not in external]
+    targets = ["plant", *[f"fusion-{chr(ord('a') + i)}" for i in range(fusion)],
+               *([f"worker-{w}" for w in inside] if per_worker in (None, 1) else [])]
+    last = (sc.steps - 1) * sc.dt
+    faults = tuple(draw(st.lists(st.builds(
+        Fault, st.sampled_from(targets), st.sampled_from(["kill", "stop", "cont", "term"]),
+        st.floats(0.0, last)), max_size=3)))
+    return RunConfig(
+        scenario=sc, out=Path(draw(st.sampled_from(["out/run-sim1", "out/r 1", "/tmp/r"]))),
+        seed=draw(st.integers(0, 2**31)), endpoint=endpoint, speed=speed, fusion=fusion,
+        fusion_deadline=draw(st.none() | st.floats(0.01, 0.99).map(lambda b: b * period)),
+        plant_deadline=draw(st.none() | seconds), spares=draw(st.integers(0, 3)),
+        faults=faults, secure=Path("certs") if secure else None,
+        hypotheses_per_worker=per_worker, external=external)
+
+
+@rt()
+@given(cfg=runs())
+def test_run_config_round_trips(cfg: RunConfig) -> None:
+    """``pac run``'s command line reads back as the run it was built from, but for what each
+    run draws afresh: its run id and its ports."""
+    argv = run_command.argv(cfg)
+    back = read_back(argv)
+    assert replace(back, run_id=cfg.run_id, ports=cfg.ports) == cfg, argv
+    assert ("--lockstep" in argv) == cfg.lockstep
+
+
+def test_a_run_reads_its_defaults_as_pac_run_documents_them() -> None:
+    """No option: sim1 at the default pace on the default endpoint, out/run-<scenario>;
+    --secure alone: the endpoint's tls twin; pac demo: sim2 at speed 4, out/demo."""
+    plain = read_back(["run", "sim1"])
+    assert (plain.speed, plain.endpoint, plain.out, plain.fusion, plain.spares) == (
+        runtime.DEFAULT_SPEED, runtime.DEFAULT_ENDPOINT, Path("out/run-sim1"), 2, 1)
+    assert read_back(["run", "sim1", "--secure", "c"]).endpoint == runtime.SECURE_DEFAULT_ENDPOINT
+    args = PARSER.parse_args(["demo"])
+    demo = run_command.config_from_args(args, args.out)
+    assert (demo.scenario.name, demo.speed, demo.out) == ("sim2", 4.0, Path("out/demo"))
+
+
+def test_a_router_takes_no_option_of_the_loop() -> None:
+    with pytest.raises(ValueError, match=r"fusion_ids = \('a',\), log_level = 'INFO'"):
+        runtime.router_argv(RouterConfig(runtime.Network(fusion_ids=("a",))))
+
+
 # --------------------------------------------------------------------------- options derived once
 
 
@@ -224,22 +289,32 @@ def test_a_field_added_to_a_config_is_on_its_command_line_and_round_trips() -> N
         p.parse_args(["sim1", "--run", "r1", "--tide-m", "0"])
 
 
-@pytest.mark.parametrize(("cls", "add"), [
-    (PlantConfig, plant_command.add_arguments), (FusionConfig, fusion_command.add_arguments),
-    (WorkerConfig, worker_command.add_arguments)], ids=["plant", "fusion", "worker"])
-def test_every_option_of_a_role_config_is_in_its_command_s_help(cls: type, add: Any) -> None:
-    """`pac plant|fusion|worker --help` lists each field's option with the field's help: the
-    options are the config's fields, not a list kept beside them."""
-    p = argparse.ArgumentParser()
-    add(p)
+NETWORK = (runtime.Network, ())
+
+
+@pytest.mark.parametrize(("command", "configs"), [
+    ("plant", [(PlantConfig, ()), NETWORK]), ("fusion", [(FusionConfig, ()), NETWORK]),
+    ("worker", [(WorkerConfig, ()), NETWORK]), ("run", [(RunConfig, ())]),
+    ("demo", [(RunConfig, demo_command.SKIPPED)]), ("router", [NETWORK]),
+    ("monitor", [NETWORK]), ("record", [NETWORK]), ("foxglove", [NETWORK])])
+def test_every_option_of_a_config_is_in_its_command_s_help(
+        command: str, configs: list[tuple[type, tuple[str, ...]]]) -> None:
+    """`pac COMMAND --help` lists each field's option with the field's help, for every command
+    that starts or joins a loop: the options are the configs' fields (the role's, the run's,
+    the network's), not a list kept beside them; pac demo leaves out the run's fields it
+    names."""
+    p = PARSER._subparsers._group_actions[0].choices[command]  # type: ignore[union-attr]
     text = " ".join(p.format_help().split())
-    for f, opt in runtime.options(cls):
-        if opt.kind == "command":
-            continue
-        flags = ["--lockstep", "--speed"] if opt.kind == "pace" else [
-            opt.flag or "--" + f.name.replace("_", "-")]
-        assert all(flag in text for flag in flags), (f.name, flags)
-        assert " ".join(opt.help.split("(default")[0].split()) in text, f.name
+    for cls, skipped in configs:
+        for f, opt in runtime.options(cls):
+            if opt.kind == "command":
+                continue
+            flags = {"pace": ["--lockstep", "--speed"], "scenario": ["SCENARIO", "--duration"]
+                     }.get(opt.kind, [opt.flag or "--" + f.name.replace("_", "-")])
+            shown = all(flag in text for flag in flags)
+            assert shown != (f.name in skipped), (command, f.name, flags)
+            first_clause = " ".join(re.split(r"[(;]", opt.help)[0].split())
+            assert (first_clause in text) == shown, (command, f.name)
 
 
 # --------------------------------------------------------------------------- what cannot be said
