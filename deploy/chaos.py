@@ -49,7 +49,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from pac import files, runtime, wire
+from pac import files, wire
 from pac.bus import BusConfig
 from pac.core import Array, BoolArray, checks
 from pac.core import scenario as scenario_mod
@@ -105,17 +105,17 @@ class ChaosConfig:
     rate_per_min: float = 10.0
     kinds: tuple[str, ...] = KINDS
     speed: float = 2.0
-    fusion: int = 2
+    fusion: int = RunConfig.fusion
     fusion_deadline: float = 0.04
     plant_deadline: float = 1.0
-    endpoint: str = runtime.DEFAULT_ENDPOINT
+    endpoint: str = RunConfig.endpoint
     stop_hold: tuple[float, float] = (0.2, 1.5)
     partition_hold: tuple[float, float] = (3.0, 8.0)
     max_concurrent: int = 2
     warmup_s: float = 5.0
     cooldown_s: float = 12.0
     settle_s: float = 6.0
-    startup_timeout: float = 60.0
+    startup_timeout: float = RunConfig.startup_timeout
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))

@@ -83,7 +83,6 @@ from pac.workers import command as worker_command
 from pac.workers.service import WorkerConfig, process_name, spare_line
 
 PROTOCOLS: Final = ("tcp", "tls", "udp")
-DEFAULT_PORT: Final = 7447
 #: Spare workers a host may keep ready.
 MAX_SPARES: Final = 8
 
@@ -196,7 +195,7 @@ class HostTable(structs.Config, frozen=True):
     listen: Annotated[str, _rule("must be PROTOCOL/HOST:PORT: tcp, tls or udp, HOST the "
                                  "address (or 0.0.0.0 / [::]), PORT in 1-65535"), _doc(
         "the host's endpoint: the hub's if the host holds it, and the protocol and address "
-        "its plant and replicas listen at", f"tcp/<address>:{DEFAULT_PORT}")] | None = None
+        "its plant and replicas listen at", f"tcp/<address>:{runtime.DEFAULT_PORT}")] | None = None
     plant: Annotated[bool, _doc("the host runs the plant (exactly one host)")] = False
     fusion: Annotated[Ids, _doc("the fusion replicas the host runs")] = ()
     workers: Annotated[Ids, _doc("the hypotheses whose workers the host runs")] = ()
@@ -534,15 +533,15 @@ def _host(name: str, t: HostTable, secure: bool, sc: Scenario) -> HostSpec:
     if not (t.plant or t.router or t.fusion or t.workers):
         raise ManifestError(f"[hosts.{name}] runs no process: give it plant, fusion, workers "
                             f"or router")
-    listen = _endpoint(t.listen or f"tcp/{_bracket(t.address)}:{DEFAULT_PORT}",
+    listen = _endpoint(t.listen or f"tcp/{_bracket(t.address)}:{runtime.DEFAULT_PORT}",
                        f"hosts.{name}.listen")
     roles = int(t.plant) + len(t.fusion)
     ports = t.ports if t.ports is not None else tuple(listen.port + 1 + i for i in range(roles))
-    spares = t.spares if t.spares is not None else int(
-        bool(t.workers) and not _fixed_identity(secure, sc))
-    per_worker = t.hypotheses_per_worker or (
-        1 if secure or sc.bank.moving else
-        worker_command.default_per_process(len(t.workers), worker_command.cores()))
+    spares = t.spares if t.spares is not None else (
+        worker_command.DEFAULT_SPARES
+        if t.workers and worker_command.spares_allowed(secure, sc.bank.moving) else 0)
+    per_worker = worker_command.per_process(t.hypotheses_per_worker, len(t.workers),
+                                            secure=secure, moving=sc.bank.moving)
     return HostSpec(name=name, address=t.address, listen=listen, plant=t.plant,
                     fusion=t.fusion, workers=t.workers, router=t.router, spares=spares,
                     ports=ports, hypotheses_per_worker=per_worker)
@@ -626,17 +625,13 @@ def _check_hypotheses_placed_once(hosts: Sequence[HostSpec], external: Sequence[
                             f"hosts.<name>.workers, or to external")
 
 
-def _fixed_identity(secure: bool, sc: Scenario) -> bool:
-    """A worker's certificate names its hypothesis (not its slot, as a moving bank's do), so
-    a spare cannot take one on after its session is open."""
-    return secure and not sc.bank.moving
 
 
 def _check_worker_processes(hosts: Sequence[HostSpec], secure: bool, sc: Scenario) -> None:
     """Spares only on a host with workers and where a worker's identity allows one; one
     hypothesis per process with [security] or a moving bank."""
     for h in hosts:
-        if _fixed_identity(secure, sc) and h.spares > 0:
+        if not worker_command.spares_allowed(secure, sc.bank.moving) and h.spares > 0:
             raise ManifestError(f"hosts.{h.name}.spares = {h.spares}: no spares with "
                                 f"[security] (a worker's identity is its certificate, which a "
                                 f"spare cannot take on later)")

@@ -155,9 +155,10 @@ class RunConfig:
         metavar="SECONDS", parse=positive_float)
     #: spare workers kept ready to take a dead worker's id (none with secure)
     spares: int = option(
-        1, "spare worker processes kept ready (imports done, session open); a killed "
-           "worker's id goes to one at once and a new spare starts (default %(default)s; 0: "
-           "restart the worker afresh; none with --secure)", metavar="N")
+        worker_command.DEFAULT_SPARES,
+        "spare worker processes kept ready (imports done, session open); a killed worker's id "
+        "goes to one at once and a new spare starts (default %(default)s; 0: restart the "
+        "worker afresh; none with --secure)", metavar="N")
     faults: tuple[Fault, ...] = option(
         (), "inject a real fault (repeatable)", flag="--fault", metavar="TARGET:ACTION@S",
         parse=fault_argument, text=lambda f: f.text, repeat=True)
@@ -244,12 +245,10 @@ class RunConfig:
     @property
     def per_worker(self) -> int:
         """The hypotheses each worker process hosts (:attr:`hypotheses_per_worker`)."""
-        if self.hypotheses_per_worker is not None:
-            return self.hypotheses_per_worker
-        if self.secure is not None or self.scenario.bank.moving:
-            return 1
-        return worker_command.default_per_process(len(self.scenario.hypotheses),
-                                                  worker_command.cores())
+        return worker_command.per_process(self.hypotheses_per_worker,
+                                          len(self.scenario.hypotheses),
+                                          secure=self.secure is not None,
+                                          moving=self.scenario.bank.moving)
 
     @property
     def lockstep(self) -> bool:
@@ -347,7 +346,7 @@ def spare_names(cfg: RunConfig) -> list[str]:
     """The spare workers' process names: ``spare-1``, ...; none in the security profile (a
     worker's identity is its certificate, which a spare cannot take on later) but for a moving
     bank, whose spare opens its session once told the slot whose certificate it takes."""
-    if cfg.secure is not None and not cfg.loop().slot_keys:
+    if not worker_command.spares_allowed(cfg.secure is not None, cfg.scenario.bank.moving):
         return []
     return [f"spare-{i + 1}" for i in range(cfg.spares)]
 

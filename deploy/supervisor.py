@@ -63,6 +63,9 @@ _IDENT_RE: Final = re.compile(r"[!-~]+( [!-~]+)*")  # a spare's stdin line
 NEW, RUNNING, BACKOFF, FINISHED, GAVE_UP, STOPPED = (
     "new", "running", "backoff", "finished", "gave_up", "stopped")
 _FINAL: Final = frozenset({FINISHED, GAVE_UP, STOPPED})
+#: How long a stop waits after SIGTERM before it sends SIGKILL [s] (``pac launch
+#: --stop-timeout``, ``pac run``'s stop).
+STOP_TIMEOUT_S: Final = 5.0
 
 
 @dataclass(frozen=True)
@@ -256,7 +259,7 @@ class Supervisor:
         self._changed = threading.Condition(self._lock)
         self._stop_requested = threading.Event()
         self._spawned = threading.Event()
-        self._stop_timeout = 5.0
+        self._stop_timeout = STOP_TIMEOUT_S
         self._thread: threading.Thread | None = None
         self._stopped = False
         self._added: list[ProcessSpec] = []  # started by the monitor thread at its next poll
@@ -279,7 +282,7 @@ class Supervisor:
             c = self._children.get(spec.name)
             return c.pid if c is not None and self._alive(c) else None
 
-    def retire(self, name: str, timeout: float = 5.0) -> int | None:
+    def retire(self, name: str, timeout: float = STOP_TIMEOUT_S) -> int | None:
         """Stop ``name`` for good (a moving bank's retired hypothesis): never restarted,
         SIGTERM by its pid now and SIGKILL by its pid if it is still up after ``timeout``
         seconds. Returns the pid signalled (None: it was not running)."""
@@ -314,7 +317,7 @@ class Supervisor:
         self._thread.start()
         self._spawned.wait()
 
-    def stop(self, timeout: float = 5.0) -> None:
+    def stop(self, timeout: float = STOP_TIMEOUT_S) -> None:
         """SIGTERM every child by pid, SIGKILL the ones still up after ``timeout`` seconds,
         reap them all; pending restarts are cancelled. Idempotent."""
         self._stopped = True
@@ -643,7 +646,7 @@ class Supervisor:
 
 
 def run_supervised(specs: Iterable[ProcessSpec], stop_event: threading.Event | None = None, *,
-                   stop_timeout: float = 5.0, on_event: EventCallback | None = None,
+                   stop_timeout: float = STOP_TIMEOUT_S, on_event: EventCallback | None = None,
                    on_poll: Callable[[Supervisor], None] | None = None,
                    **supervisor_options: Any) -> int:
     """Supervise ``specs`` until ``stop_event`` is set (SIGINT, SIGTERM and SIGHUP set it when

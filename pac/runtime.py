@@ -35,8 +35,10 @@ from pac.core import checks
 from pac.core import scenario as scenario_mod
 from pac.core.scenario import Scenario
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-SECURE_DEFAULT_ENDPOINT = "tls/127.0.0.1:7447"  # the default endpoint with --secure
+#: zenoh's own port, where a run's hub listens unless told (``pac run``, a manifest's host)
+DEFAULT_PORT: Final = 7447
+DEFAULT_ENDPOINT: Final = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+SECURE_DEFAULT_ENDPOINT: Final = f"tls/127.0.0.1:{DEFAULT_PORT}"  # the default with --secure
 
 
 @dataclass(frozen=True)
@@ -252,6 +254,13 @@ def add_options(p: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type,
         parse = opt.parse or (str if opt.read is not None else tp)
         p.add_argument(_flag(f, opt), type=parse, metavar=opt.metavar,
                        action="append" if opt.repeat else "store", **kw)
+
+
+def add_option(p: argparse.ArgumentParser, cls: type, name: str) -> None:
+    """The option of ``cls``'s field ``name`` alone (:func:`add_options`), for a command that
+    takes it and none of the others."""
+    add_options(p, cls, first=option_of(cls, name).first,
+                skip=[f.name for f, _ in options(cls) if f.name != name])
 
 
 def read_options(args: argparse.Namespace, cls: type) -> dict[str, Any]:

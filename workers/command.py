@@ -13,6 +13,7 @@ import argparse
 import math
 import os
 from collections.abc import Sequence
+from typing import Final
 
 from pac import runtime
 from pac.workers.service import WorkerConfig, own_hypothesis
@@ -78,6 +79,29 @@ def default_per_process(hypotheses: int, cores: int) -> int:
     if hypotheses <= ONE_PER_PROCESS_UP_TO:
         return 1
     return max(1, math.ceil(hypotheses / (PROCESSES_PER_CORE * max(1, cores))))
+
+
+def per_process(given: int | None, hypotheses: int, *, secure: bool, moving: bool) -> int:
+    """Hypotheses per worker process of a bank of ``hypotheses`` (``pac run``, a manifest's
+    host): ``given``, else 1 in the security profile (a worker's identity is its certificate,
+    which names one hypothesis) or with a moving bank (a move retires one hypothesis's
+    process), else :func:`default_per_process` on this machine's cores."""
+    if given is not None:
+        return given
+    return 1 if secure or moving else default_per_process(hypotheses, cores())
+
+
+#: Spare workers a host keeps ready when none is given (``pac run --spares``, a manifest
+#: host's ``spares``), where spares can be (:func:`spares_allowed`).
+DEFAULT_SPARES: Final = 1
+
+
+def spares_allowed(secure: bool, moving: bool) -> bool:
+    """Whether a spare can take a dead worker's id: not in the security profile, where a
+    worker's certificate names its hypothesis and a spare's session is open before it knows
+    which, but for a moving bank, whose certificates name slots and whose spare opens its
+    session once told its slot (docs/security.md §12)."""
+    return not secure or moving
 
 
 def cores() -> int:

@@ -24,6 +24,7 @@ from pac import runtime
 from pac.core import scenario
 from pac.deploy.chaos import KINDS, ChaosConfig, describe
 from pac.deploy.chaos import run as run_chaos
+from pac.deploy.run import RunConfig
 from pac.runtime import positive_float, positive_int
 
 
@@ -59,7 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kinds", type=kinds, default=d.kinds, metavar="K[,K...]",
                    help=f"fault kinds among {','.join(KINDS)} (default all)")
     p.add_argument("--speed", type=positive_float, default=d.speed,
-                   help="real time, X times faster than dt (default %(default)s)")
+                   help=f"{runtime.option_of(RunConfig, 'speed').help} (default %(default)s)")
     p.add_argument("--fusion", type=positive_int, default=d.fusion, metavar="N",
                    help="fusion replicas (default %(default)s)")
     p.add_argument("--fusion-deadline", type=positive_float, default=d.fusion_deadline,
@@ -76,8 +77,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"{d.partition_hold[0]:g}:{d.partition_hold[1]:g})")
     p.add_argument("--max-concurrent", type=positive_int, default=d.max_concurrent,
                    metavar="N", help="workers faulted at once, at most (default %(default)s)")
-    p.add_argument("--endpoint", default=runtime.DEFAULT_ENDPOINT, metavar="EP",
-                   help="endpoint the run's mesh listens on (default %(default)s)")
+    endpoint = runtime.option_of(RunConfig, "endpoint")
+    p.add_argument("--endpoint", default=d.endpoint, metavar=endpoint.metavar,
+                   help=endpoint.help)
 
 
 def config_from_args(args: argparse.Namespace) -> ChaosConfig:

@@ -23,11 +23,11 @@ import shlex
 import sys
 from pathlib import Path
 
-from pac import wire
+from pac import runtime, wire
 from pac.bus import Bus, client_config, open_if_answered, security
 from pac.deploy import manifest
 from pac.deploy.bank import BankFollower
-from pac.deploy.supervisor import ProcessSpec, Supervisor, run_supervised
+from pac.deploy.supervisor import STOP_TIMEOUT_S, ProcessSpec, Supervisor, run_supervised
 from pac.runtime import positive_float
 
 
@@ -40,10 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: this terminal)")
     p.add_argument("--dry-run", action="store_true",
                    help="print the command lines, one per process, and exit")
-    p.add_argument("--stop-timeout", type=positive_float, default=5.0, metavar="SECONDS",
-                   help="on stop, SIGKILL what is still up after SIGTERM and this long "
-                        "(default %(default)s)")
-    p.add_argument("--log-level", default="INFO", help="logging level (default %(default)s)")
+    p.add_argument("--stop-timeout", type=positive_float, default=STOP_TIMEOUT_S,
+                   metavar="SECONDS", help="on stop, SIGKILL what is still up after SIGTERM "
+                                           "and this long (default %(default)s)")
+    runtime.add_option(p, runtime.Network, "log_level")
 
 
 def run(args: argparse.Namespace) -> int:
