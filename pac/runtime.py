@@ -141,13 +141,14 @@ def pace_name(speed: float | None) -> str:
 
 @dataclass(frozen=True)
 class Option:
-    """How a field of a role's config (``PlantConfig``, ``WorkerConfig``, ``FusionConfig``) is
-    given on its command line: ``--flag VALUE`` (``--field-name`` unless ``flag`` says), a
-    switch for a bool (``--no-<flag>`` when its default is true: ``flag`` names it), the
-    loop's pace (``kind="pace"``: :func:`add_pace_arguments`) or the scenario
-    (``kind="scenario"``: :func:`add_scenario_arguments`); ``kind="command"``: the command
-    reads and writes it itself. The field's default is the option's (a command may give its
-    own: :func:`add_options`' ``defaults``); :func:`add_options`, :func:`read_options` and
+    """How a field of a config (a role's ``PlantConfig``, ``WorkerConfig``, ``FusionConfig``;
+    ``pac run``'s ``RunConfig``; the network's :class:`Network`) is given on its command
+    line: ``--flag VALUE`` (``--field-name`` unless ``flag`` says), a switch for a bool
+    (``--no-<flag>`` when its default is true: ``flag`` names it), the loop's pace
+    (``kind="pace"``: :func:`add_pace_arguments`) or the scenario (``kind="scenario"``:
+    :func:`add_scenario_arguments`); ``kind="command"``: the command reads and writes it
+    itself. The field's default is the option's (a command may give its own:
+    :func:`add_options`' ``defaults``); :func:`add_options`, :func:`read_options` and
     :func:`options_argv` are the three ways through it, so that a field is written once
     (docs/architecture.md §2).
 
@@ -231,7 +232,7 @@ def add_options(p: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type,
         if opt.first != first or opt.kind == "command" or f.name in skip:
             continue
         default = (defaults or {}).get(f.name, f.default)
-        if opt.kind == "pace":
+        if opt.kind == "pace":  # no option given: real time (a replica's field says lockstep)
             add_pace_arguments(p, lockstep_help=opt.lockstep_help, speed_help=opt.help,
                                default=DEFAULT_SPEED if default is None else default)
             continue
@@ -265,7 +266,8 @@ def add_option(p: argparse.ArgumentParser, cls: type, name: str) -> None:
 
 def read_options(args: argparse.Namespace, cls: type) -> dict[str, Any]:
     """The fields of ``cls`` with an :class:`Option` as :func:`add_options` parsed them
-    (``kind="command"``: left to the role's command)."""
+    (``kind="command"``: left to the role's command; a field the command's parser left out,
+    its ``skip``, keeps its default)."""
     out: dict[str, Any] = {}
     for f, opt in options(cls):
         if opt.kind == "pace":
