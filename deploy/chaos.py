@@ -36,6 +36,7 @@ fault-free in-process engine on the same seed (``pac.engine.simulate.simulate``,
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import math
@@ -49,7 +50,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from pac import files, wire
+from pac import files, runtime, wire
 from pac.bus import BusConfig
 from pac.core import Array, BoolArray, checks
 from pac.core import scenario as scenario_mod
@@ -58,6 +59,7 @@ from pac.deploy.run import DistributedRun, Fault, RunConfig
 from pac.engine.outputs import heading_rms
 from pac.engine.result import Simulation
 from pac.engine.simulate import simulate
+from pac.runtime import option, positive_float, positive_int
 
 log = logging.getLogger("pac.deploy.chaos")
 
@@ -72,9 +74,40 @@ class ChaosConfigError(ValueError):
     """A :class:`ChaosConfig` field is invalid; the message names the field and the value."""
 
 
+def kinds_argument(text: str) -> tuple[str, ...]:
+    """``--kinds K[,K...]`` as argparse reads it: some of :data:`KINDS`."""
+    out = tuple(k.strip() for k in text.split(",") if k.strip())
+    bad = [k for k in out if k not in KINDS]
+    if not out or bad:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of "
+                                         f"{','.join(KINDS)}, got {text!r}")
+    return out
+
+
+def hold_argument(text: str) -> tuple[float, float]:
+    """``MIN:MAX`` seconds as argparse reads it."""
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN:MAX seconds, got {text!r}") from None
+    if not 0 < lo <= hi:
+        raise argparse.ArgumentTypeError(f"expected 0 < MIN <= MAX, got {text!r}")
+    return lo, hi
+
+
+def _hold_text(hold: tuple[float, float]) -> str:
+    return f"{hold[0]!r}:{hold[1]!r}"
+
+
+STOP_HOLD: Final = (0.2, 1.5)
+PARTITION_HOLD: Final = (3.0, 8.0)
+
+
 @dataclass(frozen=True)
 class ChaosConfig:
-    """Everything a chaos run depends on.
+    """Everything a chaos run depends on; each field that ``pac chaos`` sets carries its
+    option (:func:`pac.runtime.option`), from which ``pac chaos`` builds its parser and
+    :meth:`command_line` the command that reproduces the run.
 
     Attributes
     ----------
@@ -90,28 +123,49 @@ class ChaosConfig:
     speed : real time, this many times faster than dt.
     fusion : fusion replicas.
     fusion_deadline, plant_deadline : the loop's deadlines [s].
-    endpoint : where the run's mesh listens.
     stop_hold, partition_hold : (min, max) wall seconds a stop / a partition lasts.
     max_concurrent : workers faulted at the same time, at most.
+    endpoint : where the run's mesh listens.
     warmup_s, cooldown_s : wall seconds without a new fault at the start and at the end.
     settle_s : a worker is left alone this long after its fault ends (restart, rejoin).
     startup_timeout : bound on starting the processes [s].
     """
 
-    scenario: str = "sim2"
-    minutes: float = 1.0
-    seed: int = 0
-    out: Path = Path("out/chaos")
-    rate_per_min: float = 10.0
-    kinds: tuple[str, ...] = KINDS
-    speed: float = 2.0
-    fusion: int = RunConfig.fusion
-    fusion_deadline: float = 0.04
-    plant_deadline: float = 1.0
-    endpoint: str = RunConfig.endpoint
-    stop_hold: tuple[float, float] = (0.2, 1.5)
-    partition_hold: tuple[float, float] = (3.0, 8.0)
-    max_concurrent: int = 2
+    scenario: str = option("sim2", "built-in name (sim1, sim2) or TOML path",
+                           metavar="SCENARIO", positional=True)
+    minutes: float = option(1.0, "wall-clock length of the loop (default %(default)s)",
+                            parse=positive_float)
+    seed: int = option(0, "noise and fault-schedule seed (default %(default)s)")
+    out: Path = option(Path("out/chaos"), "output directory", metavar="DIR", kind="command")
+    rate_per_min: float = option(
+        10.0, "mean faults per minute of wall time (default %(default)s)", flag="--rate",
+        metavar="PER_MIN", parse=positive_float)
+    kinds: tuple[str, ...] = option(
+        KINDS, f"fault kinds among {','.join(KINDS)} (default all)", metavar="K[,K...]",
+        parse=kinds_argument, text=",".join)
+    speed: float = option(
+        2.0, f"{runtime.option_of(RunConfig, 'speed').help} (default %(default)s)",
+        parse=positive_float)
+    fusion: int = option(RunConfig.fusion, "fusion replicas (default %(default)s)",
+                         metavar="N", parse=positive_int)
+    fusion_deadline: float = option(
+        0.04, "fusion waits for reports this long (default %(default)s)", metavar="SECONDS",
+        parse=positive_float)
+    plant_deadline: float = option(
+        1.0, "plant waits for u(k) this long (default %(default)s)", metavar="SECONDS",
+        parse=positive_float)
+    stop_hold: tuple[float, float] = option(
+        STOP_HOLD, f"seconds a hung worker stays stopped (default "
+                   f"{STOP_HOLD[0]:g}:{STOP_HOLD[1]:g})", metavar="MIN:MAX",
+        parse=hold_argument, text=_hold_text)
+    partition_hold: tuple[float, float] = option(
+        PARTITION_HOLD, f"seconds an emulated partition lasts (default "
+                        f"{PARTITION_HOLD[0]:g}:{PARTITION_HOLD[1]:g})", metavar="MIN:MAX",
+        parse=hold_argument, text=_hold_text)
+    max_concurrent: int = option(2, "workers faulted at once, at most (default %(default)s)",
+                                 metavar="N", parse=positive_int)
+    endpoint: str = option(RunConfig.endpoint, runtime.option_of(RunConfig, "endpoint").help,
+                           metavar=runtime.option_of(RunConfig, "endpoint").metavar)
     warmup_s: float = 5.0
     cooldown_s: float = 12.0
     settle_s: float = 6.0
@@ -159,14 +213,15 @@ class ChaosConfig:
         return self.wall_s * self.speed
 
     def command_line(self) -> str:
-        """The ``pac chaos`` command that reproduces this run."""
-        argv = ["pac", "chaos", self.scenario, "--minutes", f"{self.minutes:g}", "--seed",
-                str(self.seed), "--out", str(self.out), "--rate", f"{self.rate_per_min:g}"]
-        if self.kinds != KINDS:
-            argv += ["--kinds", ",".join(self.kinds)]
-        if self.speed != ChaosConfig.speed:
-            argv += ["--speed", f"{self.speed:g}"]
-        return shlex.join(argv)
+        """The ``pac chaos`` command that reproduces this run: every option that is not its
+        default (``pac chaos`` reads it back as this config)."""
+        return shlex.join(["pac", *self.argv()])
+
+    def argv(self) -> list[str]:
+        """``chaos SCENARIO ... --out DIR``: what ``pac chaos`` reads back as this config (the
+        fields of no option, ``warmup_s`` ..., are not on it)."""
+        given = [f.name for f, _ in runtime.options(ChaosConfig) if f.name != "out"]
+        return ["chaos", *runtime.fields_argv(self, given), "--out", str(self.out)]
 
 
 @dataclass(frozen=True)

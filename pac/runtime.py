@@ -155,7 +155,8 @@ class Option:
     ``parse`` turns the text into the value while argparse reads it (its errors are usage
     errors), ``read`` after it (its ValueError names the field: a θ); ``text`` is the value
     as the command line writes it. ``repeat``: the flag once per entry of a tuple field;
-    ``always``: written even at its default; ``first``: before the scenario, with the role's
+    ``positional``: an argument without a flag, always given; ``always``: written even at
+    its default; ``first``: before the scenario, with the role's
     identity."""
 
     help: str
@@ -165,6 +166,7 @@ class Option:
     read: Callable[[str], Any] | None = None
     text: Callable[[Any], str] = str
     repeat: bool = False
+    positional: bool = False
     always: bool = False
     first: bool = False
     kind: Literal["value", "pace", "scenario", "command"] = "value"
@@ -241,6 +243,9 @@ def add_options(p: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type,
                                    default=None if default is MISSING else default)
             continue
         tp = _value_type(_types(cls)[f.name])
+        if opt.positional:
+            p.add_argument(f.name, metavar=opt.metavar, type=opt.parse or tp, help=opt.help)
+            continue
         kw: dict[str, Any] = {"dest": f.name, "help": opt.help}
         if default is MISSING:
             kw["required"] = True
@@ -303,6 +308,8 @@ def _field_argv(cfg: Any, f: Field[Any], opt: Option) -> list[str]:
         return pace_argv(value)
     if opt.kind == "scenario":
         return scenario_argv(value)
+    if opt.positional:
+        return [opt.text(value)]
     if isinstance(value, bool):
         return [_flag(f, opt)] if value != f.default else []
     if opt.repeat:

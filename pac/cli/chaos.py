@@ -22,75 +22,28 @@ from pathlib import Path
 
 from pac import runtime
 from pac.core import scenario
-from pac.deploy.chaos import KINDS, ChaosConfig, describe
+from pac.deploy.chaos import ChaosConfig, describe
 from pac.deploy.chaos import run as run_chaos
-from pac.deploy.run import RunConfig
-from pac.runtime import positive_float, positive_int
 
-
-def kinds(text: str) -> tuple[str, ...]:
-    out = tuple(k.strip() for k in text.split(",") if k.strip())
-    bad = [k for k in out if k not in KINDS]
-    if not out or bad:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of "
-                                         f"{','.join(KINDS)}, got {text!r}")
-    return out
-
-
-def hold(text: str) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected MIN:MAX seconds, got {text!r}") from None
-    if not 0 < lo <= hi:
-        raise argparse.ArgumentTypeError(f"expected 0 < MIN <= MAX, got {text!r}")
-    return lo, hi
+#: Where a chaos run writes when --out is not given: ``out/chaos-<scenario>``.
+DEFAULT_OUT = "out/chaos-{}"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    d = ChaosConfig()
-    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
-    p.add_argument("--minutes", type=positive_float, default=d.minutes,
-                   help="wall-clock length of the loop (default %(default)s)")
-    p.add_argument("--seed", type=int, default=d.seed,
-                   help="noise and fault-schedule seed (default %(default)s)")
-    p.add_argument("--out", metavar="DIR", help="output directory (default out/chaos-<scenario>)")
-    p.add_argument("--rate", type=positive_float, default=d.rate_per_min, metavar="PER_MIN",
-                   help="mean faults per minute of wall time (default %(default)s)")
-    p.add_argument("--kinds", type=kinds, default=d.kinds, metavar="K[,K...]",
-                   help=f"fault kinds among {','.join(KINDS)} (default all)")
-    p.add_argument("--speed", type=positive_float, default=d.speed,
-                   help=f"{runtime.option_of(RunConfig, 'speed').help} (default %(default)s)")
-    p.add_argument("--fusion", type=positive_int, default=d.fusion, metavar="N",
-                   help="fusion replicas (default %(default)s)")
-    p.add_argument("--fusion-deadline", type=positive_float, default=d.fusion_deadline,
-                   metavar="SECONDS", help="fusion waits for reports this long (default "
-                                           "%(default)s)")
-    p.add_argument("--plant-deadline", type=positive_float, default=d.plant_deadline,
-                   metavar="SECONDS", help="plant waits for u(k) this long (default "
-                                           "%(default)s)")
-    p.add_argument("--stop-hold", type=hold, default=d.stop_hold, metavar="MIN:MAX",
-                   help="seconds a hung worker stays stopped (default "
-                        f"{d.stop_hold[0]:g}:{d.stop_hold[1]:g})")
-    p.add_argument("--partition-hold", type=hold, default=d.partition_hold, metavar="MIN:MAX",
-                   help="seconds an emulated partition lasts (default "
-                        f"{d.partition_hold[0]:g}:{d.partition_hold[1]:g})")
-    p.add_argument("--max-concurrent", type=positive_int, default=d.max_concurrent,
-                   metavar="N", help="workers faulted at once, at most (default %(default)s)")
-    endpoint = runtime.option_of(RunConfig, "endpoint")
-    p.add_argument("--endpoint", default=d.endpoint, metavar=endpoint.metavar,
-                   help=endpoint.help)
+    """:class:`ChaosConfig`'s options, in its fields' order (``--out``: its default from the
+    scenario)."""
+    for f, opt in runtime.options(ChaosConfig):
+        if f.name == "out":
+            p.add_argument("--out", metavar=opt.metavar,
+                           help=f"{opt.help} (default {DEFAULT_OUT.format('<scenario>')})")
+        else:
+            runtime.add_option(p, ChaosConfig, f.name)
 
 
 def config_from_args(args: argparse.Namespace) -> ChaosConfig:
-    out = args.out or f"out/chaos-{scenario.load(args.scenario).name}"
-    return ChaosConfig(
-        scenario=args.scenario, minutes=args.minutes, seed=args.seed, out=Path(out),
-        rate_per_min=args.rate, kinds=args.kinds, speed=args.speed, fusion=args.fusion,
-        fusion_deadline=args.fusion_deadline, plant_deadline=args.plant_deadline,
-        stop_hold=args.stop_hold, partition_hold=args.partition_hold,
-        max_concurrent=args.max_concurrent, endpoint=args.endpoint,
-    )
+    fields = runtime.read_options(args, ChaosConfig)
+    out = args.out or DEFAULT_OUT.format(scenario.load(fields["scenario"]).name)
+    return ChaosConfig(out=Path(out), **fields)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import shlex
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -27,11 +28,13 @@ from hypothesis import strategies as st
 
 from pac import runtime
 from pac.bus import BusConfig
+from pac.cli import chaos as chaos_command
 from pac.cli import demo as demo_command
 from pac.cli import run as run_command
 from pac.cli.main import build_parser
 from pac.core import checks, scenario
 from pac.deploy import manifest
+from pac.deploy.chaos import KINDS, ChaosConfig
 from pac.deploy.run import Fault, RunConfig, process_specs, service_stats_path
 from pac.fusion import command as fusion_command
 from pac.fusion import service as fusion_service
@@ -254,6 +257,28 @@ def test_a_run_reads_its_defaults_as_pac_run_documents_them() -> None:
     assert (demo.scenario.name, demo.speed, demo.out) == ("sim2", 4.0, Path("out/demo"))
 
 
+@rt()
+@given(scenario_name=st.sampled_from(["sim1", "sim2"]), minutes=seconds, seed=st.integers(0, 99),
+       kinds=st.lists(st.sampled_from(KINDS), min_size=1, unique=True).map(tuple),
+       speed=st.floats(0.5, 10.0), fusion=st.integers(1, 3),
+       deadlines=st.tuples(st.floats(0.01, 0.1), st.floats(0.2, 2.0)),
+       stop_hold=st.tuples(st.floats(0.2, 1.0), st.floats(1.0, 2.0)),
+       max_concurrent=st.integers(1, 4), port=ports)
+def test_chaos_config_round_trips(scenario_name: str, minutes: float, seed: int,
+                                  kinds: tuple[str, ...], speed: float, fusion: int,
+                                  deadlines: tuple[float, float],
+                                  stop_hold: tuple[float, float], max_concurrent: int,
+                                  port: int) -> None:
+    """The command a chaos report names (``ChaosConfig.command_line``) reads back as the
+    chaos run it reports."""
+    cfg = ChaosConfig(scenario=scenario_name, minutes=minutes, seed=seed, out=Path("out/c 1"),
+                      kinds=kinds, speed=speed, fusion=fusion, fusion_deadline=deadlines[0],
+                      plant_deadline=deadlines[1], stop_hold=stop_hold,
+                      max_concurrent=max_concurrent, endpoint=f"tcp/127.0.0.1:{port}")
+    argv = shlex.split(cfg.command_line())
+    assert chaos_command.config_from_args(PARSER.parse_args(argv[1:])) == cfg, argv
+
+
 def test_a_router_takes_no_option_of_the_loop() -> None:
     with pytest.raises(ValueError, match=r"fusion_ids = \('a',\), log_level = 'INFO'"):
         runtime.router_argv(RouterConfig(runtime.Network(fusion_ids=("a",))))
@@ -295,7 +320,8 @@ NETWORK = (runtime.Network, ())
 @pytest.mark.parametrize(("command", "configs"), [
     ("plant", [(PlantConfig, ()), NETWORK]), ("fusion", [(FusionConfig, ()), NETWORK]),
     ("worker", [(WorkerConfig, ()), NETWORK]), ("run", [(RunConfig, ())]),
-    ("demo", [(RunConfig, demo_command.SKIPPED)]), ("router", [NETWORK]),
+    ("demo", [(RunConfig, demo_command.SKIPPED)]), ("chaos", [(ChaosConfig, ())]),
+    ("router", [NETWORK]),
     ("monitor", [NETWORK]), ("record", [NETWORK]), ("foxglove", [NETWORK])])
 def test_every_option_of_a_config_is_in_its_command_s_help(
         command: str, configs: list[tuple[type, tuple[str, ...]]]) -> None:
@@ -310,7 +336,8 @@ def test_every_option_of_a_config_is_in_its_command_s_help(
             if opt.kind == "command":
                 continue
             flags = {"pace": ["--lockstep", "--speed"], "scenario": ["SCENARIO", "--duration"]
-                     }.get(opt.kind, [opt.flag or "--" + f.name.replace("_", "-")])
+                     }.get(opt.kind, [opt.metavar if opt.positional else
+                                      opt.flag or "--" + f.name.replace("_", "-")])
             shown = all(flag in text for flag in flags)
             assert shown != (f.name in skipped), (command, f.name, flags)
             first_clause = " ".join(re.split(r"[(;]", opt.help)[0].split())
