@@ -54,6 +54,8 @@ log = logging.getLogger("pac.monitor")
 SPARK_CHARS = "▁▂▃▄▅▆▇█"
 BAR_WIDTH = 30
 SPARK_WIDTH = 60
+#: Redraws per second of the live view when --refresh is not given.
+REFRESH_HZ = 4.0
 MOVES_SHOWN = 5  # the last moves of a moving bank in the live view
 _EIGHTHS = " ▏▎▍▌▋▊▉"
 
@@ -82,7 +84,7 @@ class MonitorConfig:
     run: str | None = None
     duration: float | None = None
     plain: bool = False
-    refresh_hz: float = 4.0
+    refresh_hz: float = REFRESH_HZ
     scenario: str | None = None
 
 
@@ -395,7 +397,8 @@ def format_line(view: LoopView, now: float | None = None, *, where: str | None =
 
 def watch(observer: Observer, stop: threading.Event, *, until: float | None = None,
           plain: bool = False, console: Console | None = None, out: IO[str] | None = None,
-          refresh_hz: float = 4.0, line_every_s: float = 1.0, where: str | None = None) -> None:
+          refresh_hz: float = REFRESH_HZ, line_every_s: float = 1.0,
+          where: str | None = None) -> None:
     """Show ``observer``'s view until ``stop`` is set or ``time.monotonic()`` reaches
     ``until``: a rich live view on ``console``, or with ``plain`` one :func:`format_line`
     per ``line_every_s`` on ``out``; either way a last frame or line at the end shows
@@ -482,7 +485,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default=None, metavar="SCENARIO",
                    help="the loop's scenario (built-in name or TOML path), for its model's "
                         "states, parameters and units and its actuator limit")
-    p.add_argument("--refresh", type=positive_float, default=4.0, metavar="HZ",
+    p.add_argument("--refresh", type=positive_float, default=REFRESH_HZ, metavar="HZ",
                    help="redraws per second of the live view (default %(default)s)")
     runtime.add_bus_arguments(p)
 
