@@ -3,11 +3,15 @@
     .venv/bin/python bench/bench_bank.py                 # 10 starts at 32 and 64, then a rate run
     .venv/bin/python bench/bench_bank.py --starts 3 --sizes 64 --rate-ticks 0
     .venv/bin/python bench/bench_bank.py --starts 1 --sizes 32 --rate-ticks 0  # the shortest
+    .venv/bin/python bench/bench_bank.py --starts 20 --sizes 32 --ticks 40 --rate-ticks 0
 
 1. Starts: ``--starts`` short lockstep runs (``--ticks`` ticks, two fusion replicas) per bank
-   size, each a fresh ``pac.deploy.run.DistributedRun`` on a fresh port. A worker is *silent*
-   in a run when it is in no fused tick's ``alive`` set; *late* when it is missing from tick
-   0's.
+   size, each a fresh ``pac.deploy.run.DistributedRun`` on a fresh port, ``--per-worker``
+   hypotheses per worker process (default: ``pac run``'s for the bank and this machine). A
+   worker is *silent* in a run when it is in no fused tick's ``alive`` set; *late* when it is
+   missing from tick 0's; a tick after the first is *partial* when not every hypothesis is in
+   its applied control. A start passes with no silent worker, no partial tick and no tick
+   missed.
 2. Rate: one lockstep run of ``--rate-ticks`` ticks with 64 workers; ticks/s from the plant
    record's ``published_monotonic`` (startup excluded).
 
@@ -61,38 +65,52 @@ class Start:
     workers: int
     silent: list[str]  # in no fused tick
     late: list[str]  # not in tick 0
+    partial: list[int]  # ticks after the first without every hypothesis in the control
     startup_s: float
     rate: float
     missed: int
+    load: float  # the 1-minute load average at its start
+
+    @property
+    def passed(self) -> bool:
+        return not self.silent and not self.partial and not self.missed
 
 
-def start(n: int, ticks: int, workdir: Path, tag: str) -> Start:
+def start(n: int, ticks: int, workdir: Path, tag: str, per_worker: int | None = 1) -> Start:
     sc = grid_scenario(n, ticks, workdir)
     cfg = RunConfig(scenario=sc, out=workdir / f"run_{n}_{tag}", speed=None,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
-                    hypotheses_per_worker=1)  # the starts of one process per hypothesis
-    t0 = time.monotonic()
+                    hypotheses_per_worker=per_worker)
+    load, t0 = report.load1(), time.monotonic()
     sim = run(cfg, timeout=600.0 + ticks / 10.0)
     alive = np.asarray(sim["alive"]).reshape(-1, n)
     pm = sim["published_monotonic"]
     ids = sc.hypothesis_ids
     return Start(workers=n, silent=[ids[i] for i in np.flatnonzero(~alive.any(axis=0))],
-                 late=[ids[i] for i in np.flatnonzero(~alive[0])], startup_s=float(pm[0] - t0),
+                 late=[ids[i] for i in np.flatnonzero(~alive[0])],
+                 partial=[int(k) + 1 for k in np.flatnonzero(~alive[1:].all(axis=1))],
+                 startup_s=float(pm[0] - t0),
                  rate=float((len(pm) - 1) / (pm[-1] - pm[0])) if len(pm) > 1 else float("nan"),
-                 missed=int(sim.summary["loop"]["missed_ticks"]))
+                 missed=int(sim.summary["loop"]["missed_ticks"]), load=load)
 
 
 def start_line(s: Start, i: int) -> str:
     return (f"  {s.workers} workers, start {i + 1}: {len(s.silent)} silent {s.silent}, "
-            f"{len(s.late)} missing at tick 0, startup {s.startup_s:.1f} s, missed {s.missed}")
+            f"{len(s.late)} missing at tick 0, {len(s.partial)} partial ticks "
+            f"{s.partial[:8]}, startup {s.startup_s:.1f} s, missed {s.missed}, "
+            f"load average {s.load:.1f}")
 
 
 def size_summary(n: int, starts: list[Start]) -> str:
     bad = sum(1 for s in starts if s.silent)
-    return (f"{n} workers: {bad} of {len(starts)} starts with silent workers, "
+    return (f"{n} workers: {sum(1 for s in starts if s.passed)} of {len(starts)} starts "
+            f"passed; {bad} with silent workers, "
             f"{sum(len(s.silent) for s in starts)} silent in all; "
+            f"{sum(1 for s in starts if s.partial)} with partial ticks after the first, "
+            f"{sum(len(s.partial) for s in starts)} in all; "
             f"{sum(1 for s in starts if s.late)} starts with workers missing at tick 0; "
-            f"startup median {np.median([s.startup_s for s in starts]):.1f} s")
+            f"startup median {np.median([s.startup_s for s in starts]):.1f} s "
+            f"(max {max(s.startup_s for s in starts):.1f} s)")
 
 
 def rate_line(s: Start, ticks: int, load: float) -> str:
@@ -106,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=[32, 64])
     ap.add_argument("--ticks", type=int, default=5, help="ticks of each start")
     ap.add_argument("--rate-ticks", type=int, default=600, help="0: no rate run")
+    ap.add_argument("--per-worker", type=int, default=None,
+                    help="hypotheses per worker process of the starts (default: pac run's)")
     ap.add_argument("--keep", type=Path, help="keep the runs (logs) in this directory")
     args = ap.parse_args(argv)
     print(f"nproc {report.machine_info()['nproc']}, load average {report.load1():.2f}",
@@ -115,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         for n in args.sizes:
             starts = []
             for i in range(args.starts):
-                starts.append(start(n, args.ticks, work, str(i)))
+                starts.append(start(n, args.ticks, work, str(i), args.per_worker))
                 print(start_line(starts[-1], i), flush=True)
             print(size_summary(n, starts), flush=True)
         if args.rate_ticks:

@@ -15,20 +15,32 @@ average (1 min) at the start and at the end. Targets (docs/benchmarks.md, "10 Hz
 ``--run N:SECONDS:K`` hosts K hypotheses per worker process (``pac run
 --hypotheses-per-worker``; without K: pac run's default for the bank and this machine), and
 the line gives the worker processes' CPU per tick (median) and the bank's, per hypothesis (the
-sum over the worker processes divided by N). ``--kill SECONDS`` SIGKILLs the first worker
-process at that scenario time (its supervisor restarts it, or the spare takes over).
+sum over the worker processes divided by N). ``--kill ROLE:SECONDS`` SIGKILLs one process at
+that scenario time: ``worker`` the first worker process (the spare takes over, the supervisor
+restarts the dead one as the new spare), ``fusion`` the replica whose control came first at the
+last tick (the one the plant applies; the standby's controls carry on, the supervisor restarts
+it), ``router`` the ``pac router`` that holds the endpoint (the run gets ``--router``: the hub of
+a plain ``pac run`` is the ``pac run`` process itself). The line adds the ticks missed around
+the kill, which replica was applied before and after it, and when the killed process was back:
+its new pid; for a replica its first control again, for the router the first tick a client of
+the endpoint saw again, for a worker process its hypotheses' ticks out of the applied control.
 
     .venv/bin/python bench/bench_realtime.py --run 64:600 --run 128:120
     .venv/bin/python bench/bench_realtime.py --run 64:180:1 --run 64:180:8 --run 128:120:16
+    .venv/bin/python bench/bench_realtime.py --run 64:120:8 --kill fusion:60
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import tempfile
+import threading
 import time
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,37 +51,99 @@ import report
 from bench_bank import grid_scenario
 from bench_topology import ROLES, cpu, role_of
 
-from pac.bus import free_tcp_port
+from pac import wire
+from pac.bus import ZenohBus, client_config, free_tcp_port
 from pac.deploy.run import DistributedRun, Fault, RunConfig, worker_groups
+from pac.engine.result import Simulation
 from pac.workers.service import process_name
+
+KILL_ROLES = ("worker", "fusion", "router")
+AROUND_S = 5.0  # the kill's window: missed ticks this long before and after it
+
+
+@dataclass(frozen=True)
+class Kill:
+    """``--kill ROLE:SECONDS``: which role's process to SIGKILL, at what scenario time."""
+
+    role: str
+    at_s: float
+
+    @classmethod
+    def parse(cls, text: str) -> Kill:
+        role, _, at = text.rpartition(":")
+        if role not in KILL_ROLES:
+            raise argparse.ArgumentTypeError(
+                f"--kill {text!r}: ROLE:SECONDS with ROLE one of {', '.join(KILL_ROLES)}")
+        return cls(role, float(at))
+
+
+@dataclass
+class Seen:
+    """What the bench's sessions saw, on zenoh's threads (bookkeeping only): per tick the
+    replica whose control came first, per replica the wall time of each tick's control, and
+    the wall time of every progress sample a client of the endpoint received."""
+
+    run_id: str
+    first: dict[int, str] = field(default_factory=dict)
+    controls: dict[str, dict[int, float]] = field(default_factory=dict)
+    progress: list[tuple[int, float]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_control(self, _key: str, payload: bytes) -> None:
+        c = wire.try_decode(wire.decode_fusion_control, payload, None, run=self.run_id)
+        if c is not None:
+            with self.lock:
+                self.first.setdefault(c.k, c.fid)
+                self.controls.setdefault(c.fid, {}).setdefault(c.k, time.monotonic())
+
+    def on_progress(self, _key: str, payload: bytes) -> None:
+        m = wire.try_decode(wire.decode_measurement, payload, None, run=self.run_id)
+        if m is not None:
+            with self.lock:
+                self.progress.append((m.k, time.monotonic()))
+
+    def applied_last(self) -> str:
+        with self.lock:
+            return self.first[max(self.first)]
 
 
 def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
-        kill_at: float | None = None) -> str:
+        kill: Kill | None = None) -> str:
     """One real-time run of ``n`` workers for ``seconds`` of scenario time, ``per_worker``
-    hypotheses per worker process, the first worker process killed at ``kill_at``; its line."""
+    hypotheses per worker process, one process SIGKILLed as ``kill`` says; its line."""
     ticks = round(seconds * 10)
     sc = grid_scenario(n, ticks, work)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     cfg = RunConfig(scenario=sc, out=work / f"rt_{n}_{per_worker}", speed=1.0,
-                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
-                    hypotheses_per_worker=per_worker)
-    kill = (None if kill_at is None else
-            Fault(process_name(worker_groups(cfg)[0]), "kill", kill_at))
+                    endpoint=endpoint, startup_timeout=300.0, hypotheses_per_worker=per_worker,
+                    router=kill is not None and kill.role == "router")
+    seen = Seen(cfg.run_id)
     load0, t0 = os.getloadavg()[0], time.monotonic()
     me = psutil.Process()
     lo, hi = ticks // 10, ticks - ticks // 10
+    fault, back = None, None
     with DistributedRun(cfg) as dr:
         sup = dr.supervisor
-        assert sup is not None
+        assert sup is not None and dr.bus is not None
+        dr.bus.subscribe(wire.fusion_controls_expr(cfg.vehicle), seen.on_control)
         dr.wait_tick(lo, timeout=600.0)
         pids = {name: pid for name in sup.names() if (pid := sup.pid(name)) is not None}
         c_a, self_a, k_a = cpu(pids), sum(me.cpu_times()[:2]), dr.tick
-        if kill is not None:  # here, not in cfg.faults: DistributedRun.wait applies those
-            dr.wait_tick(round(kill.at_s * 10), timeout=2 * seconds)
-            dr.apply_fault(kill, dr.tick)
-        dr.wait_tick(hi, timeout=2 * seconds)
-        k_b, c_b, self_b = dr.tick, cpu(pids), sum(me.cpu_times()[:2])
-        dr.wait(timeout=2 * seconds)
+        with contextlib.ExitStack() as stack:
+            if cfg.router:  # the endpoint's view, as outsiders have it
+                client = stack.enter_context(ZenohBus(client_config(endpoint)))
+                client.subscribe(wire.progress_key(cfg.vehicle), seen.on_progress)
+            if kill is not None:  # here, not in cfg.faults: DistributedRun.wait applies those
+                dr.wait_tick(round(kill.at_s * 10), timeout=2 * seconds)
+                target = {"worker": process_name(worker_groups(cfg)[0]), "router": "router",
+                          "fusion": f"fusion-{seen.applied_last()}"}[kill.role]
+                fault = Fault(target, "kill", kill.at_s)
+                old = sup.pid(target)
+                dr.apply_fault(fault, dr.tick)
+                back = new_pid(dr, target, old, timeout=30.0)
+            dr.wait_tick(hi, timeout=2 * seconds)
+            k_b, c_b, self_b = dr.tick, cpu(pids), sum(me.cpu_times()[:2])
+            dr.wait(timeout=2 * seconds)
     sim = dr.result()
     load_end = os.getloadavg()[0]
     per: dict[str, list[float]] = {r: [] for r in ROLES}
@@ -90,13 +164,7 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
     applied = lat[np.isfinite(lat)] * 1000.0
     latency = ("none applied" if not applied.size else " / ".join(
         f"{float(np.percentile(applied, p)):.1f}" for p in (50, 90, 99, 100)) + " ms")
-    restarts = sum(v for k, v in loop.get("restarts", {}).items() if k.startswith("worker-"))
-    killed = ""
-    if kill is not None:  # the kill's tick, the ticks missed from it on, its hypotheses' return
-        k_kill = loop["faults"][0]["tick"]
-        gone = np.flatnonzero(~alive[k_kill:, :cfg.per_worker].all(axis=1))
-        killed = (f"killed at tick {k_kill}, missed from there {int(sim['missed'][k_kill:].sum())}"
-                  f", its hypotheses out {len(gone)} ticks, {restarts} restarts, ")
+    killed = "" if fault is None else killed_text(sim, fault, back, seen, cfg.per_worker) + ", "
     return (f"{n} workers, {cfg.per_worker} per process ({len(worker_groups(cfg))} processes), "
             f"{ticks} ticks at 10 Hz: start-up {pm[0] - t0:.1f} s, "
             f"{killed}"
@@ -111,13 +179,68 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
             f"load average {load0:.1f} at the start, {load_end:.1f} at the end")
 
 
+def new_pid(dr: DistributedRun, name: str, old: int | None, timeout: float
+            ) -> tuple[int, float] | None:
+    """The killed process's new pid (a restart, or the spare that took its name) and the wall
+    time it was first seen, polled at each tick (bounded)."""
+    assert dr.supervisor is not None
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        pid = dr.supervisor.pid(name)
+        if pid is not None and pid != old:
+            return pid, time.monotonic()
+        dr.wait_tick(dr.tick + 1, timeout=0.1)
+    return None
+
+
+def killed_text(sim: Simulation, fault: Fault, back: tuple[int, float] | None, seen: Seen,
+                per_worker: int) -> str:
+    """The kill's part of the line: its tick, the ticks missed around it, the replica applied
+    before and after, and when the killed process was back."""
+    done = sim.summary["loop"]["faults"][0]
+    k, sent = int(done["tick"]), float(done["sent_monotonic"])
+    pm = np.asarray(sim["published_monotonic"])
+    missed = np.asarray(sim["missed"], dtype=bool)
+    w = round(AROUND_S * 10)
+    fid = np.asarray(sim["applied_fid"]).astype(str)
+
+    def applied(ticks: slice) -> str:
+        got = Counter(fid[ticks][~missed[ticks]].tolist())
+        return " ".join(f"{f} {got[f]}" for f in sorted(got))
+
+    text = (f"{fault.target} killed at tick {k}: missed {int(missed[max(0, k - w):k].sum())} "
+            f"in the {AROUND_S:g} s before, {int(missed[k:k + w].sum())} in the {AROUND_S:g} s "
+            f"after, {int(missed[k:].sum())} from the kill on; ticks applied per replica "
+            f"{applied(slice(max(0, k - w), k))} before, {applied(slice(k, k + w))} after")
+    if back is not None:
+        text += f"; new pid {back[0]} {back[1] - sent:.2f} s after the kill"
+    if fault.target.startswith("fusion-"):
+        with seen.lock:
+            again = sorted(t for t in seen.controls.get(fault.target.removeprefix("fusion-"),
+                                                        {}).values() if t > sent + 0.1)
+        text += (f", its first control again {again[0] - sent:.2f} s after the kill"
+                 if again else ", no control from it again")
+    elif fault.target == "router":
+        with seen.lock:
+            seen_again = [(kk, t) for kk, t in seen.progress if t > sent + 0.1]
+        text += (f", a client saw tick {seen_again[0][0]} {seen_again[0][1] - sent:.2f} s "
+                 f"after the kill" if seen_again else ", a client saw no tick again")
+    else:
+        alive = np.asarray(sim["alive"]).reshape(len(pm), -1)[:, :per_worker]
+        gone = np.flatnonzero(~alive[k:].all(axis=1))
+        text += (f", its hypotheses out {len(gone)} ticks"
+                 + (f" (ticks {k + gone[0]}..{k + gone[-1]})" if len(gone) else ""))
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", action="append", default=[], metavar="N:SECONDS",
                     help="a run of N workers for SECONDS (default 64:600 and 128:120)")
     ap.add_argument("--keep", type=Path, help="keep the runs (logs) in this directory")
-    ap.add_argument("--kill", type=float, metavar="SECONDS",
-                    help="SIGKILL the first worker process at this scenario time")
+    ap.add_argument("--kill", type=Kill.parse, metavar="ROLE:SECONDS",
+                    help="SIGKILL a process of ROLE (worker, fusion: the applied replica, "
+                         "router) at this scenario time")
     args = ap.parse_args(argv)
     runs = [tuple(int(x) for x in r.split(":")) for r in args.run or ["64:600", "128:120"]]
     print(f"nproc {report.machine_info()['nproc']}, load average {report.load1():.2f}",

@@ -1,0 +1,179 @@
+"""Why a report misses fusion's real-time deadline: one traced real-time ``pac run`` (10 Hz, a
+J x C grid of ``bench_bank.grid_scenario``, K hypotheses per worker process, two replicas, one
+spare, fusion's deadline half a tick) and, for every hypothesis left out of a replica's fused
+control, where the time went.
+
+    .venv/bin/python bench/bench_late.py --run 64:180:8
+
+Every process of the run loads ``bench/trace/sitecustomize.py`` (its folder first on their
+``PYTHONPATH``, ``PAC_TRACE_DIR`` set): garbage collections, the arrival of each measurement
+and report on zenoh's callback thread, each worker process's filtering of a tick, each tick a
+replica fuses and the workers it left out, and CPU per thread, all on the machine's monotonic
+clock. Per left-out (replica, tick, hypothesis) the script prints, from the plant's
+publication of z(k): when the measurement reached the worker process, when its main thread
+began and ended the tick, when the report reached the replica, the replica's deadline, and the
+garbage collections that overlapped (in the worker process, the replica, the plant); then a
+tally of the causes, the longest collections per role and the CPU per thread name. The
+section "10 Hz with 64 and 128 workers" of docs/benchmarks.md is written from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import report
+from bench_bank import grid_scenario
+
+from pac.bus import free_tcp_port
+from pac.deploy.run import DistributedRun, RunConfig
+
+TRACE = Path(__file__).resolve().parent / "trace"
+
+
+def traced_run(n: int, seconds: float, per: int, work: Path) -> tuple[Any, RunConfig, Path]:
+    """One real-time run with every process traced; its outputs, config and trace folder."""
+    trace = work / f"trace_{n}_{per}"
+    trace.mkdir(parents=True, exist_ok=True)
+    os.environ["PAC_TRACE_DIR"] = str(trace)
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        [str(TRACE), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
+    sc = grid_scenario(n, round(seconds * 10), work)
+    cfg = RunConfig(scenario=sc, out=work / f"late_{n}_{per}", lockstep=False, speed=1.0,
+                    endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
+                    hypotheses_per_worker=per)
+    with DistributedRun(cfg) as dr:
+        dr.wait(timeout=2 * seconds + 300.0)
+    sim = dr.result()
+    end = time.monotonic() + 10.0  # the processes write their traces as they exit
+    while time.monotonic() < end and len(list(trace.glob("*.json"))) < 4:
+        time.sleep(0.1)
+    return sim, cfg, trace
+
+
+def ids_of(argv: list[str]) -> list[str]:
+    return [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--id"]
+
+
+def overlapping(gcs: list[list[float]], t0: float, t1: float) -> list[str]:
+    return [f"gen{int(g)} {1e3 * d:.1f} ms" for s, d, g, _ in gcs if s < t1 and s + d > t0]
+
+
+def analyse(sim: Any, cfg: RunConfig, trace: Path) -> list[str]:
+    procs = [json.loads(p.read_text()) for p in sorted(trace.glob("*.json"))]
+    pub = np.asarray(sim["published_monotonic"])
+    worker_of: dict[str, dict[str, Any]] = {}
+    fusion: dict[str, dict[str, Any]] = {}
+    plant: dict[str, Any] | None = None
+    for p in procs:
+        if p["role"] == "worker":
+            for wid in ids_of(p["argv"]):
+                worker_of.setdefault(wid, p)  # the first process that hosted it
+        elif p["role"] == "fusion":
+            fusion[ids_of(p["argv"])[0]] = p
+        elif p["role"] == "plant":
+            plant = p
+    lines = [f"{len(procs)} processes traced"]
+    causes: Counter[str] = Counter()
+    left_ticks: dict[str, set[int]] = defaultdict(set)
+    rows = []
+    for fid, fp in sorted(fusion.items()):
+        arrived = {(k, key.rsplit("/", 2)[-2]): t for t, kind, k, key in fp["arrivals"]
+                   if kind == "r"}
+        meas_at = {k: t for t, kind, k, _ in fp["arrivals"] if kind == "m"}
+        for t_fused, k, seen, missing in fp["fused"]:
+            if not missing or seen is None or k >= len(pub):
+                continue
+            left_ticks[fid].add(k)
+            for wid in missing:
+                wp = worker_of.get(wid)
+                if wp is None:
+                    continue
+                w_meas = next((t for t, kind, kk, _ in wp["arrivals"] if kk == k), None)
+                step = next(((t0, t1) for kk, t0, t1 in wp["steps"] if kk == k), None)
+                rep = arrived.get((k, wid))
+                ms = {"z->worker": w_meas, "step start": step and step[0],
+                      "step end": step and step[1], "report at replica": rep,
+                      "z at replica": meas_at.get(k), "fused": t_fused}
+                rel = {name: None if t is None else 1e3 * (t - pub[k]) for name, t in ms.items()}
+                gc_w = overlapping(wp["gc"], pub[k], rep if rep is not None else t_fused)
+                gc_f = overlapping(fp["gc"], pub[k], t_fused)
+                gc_p = overlapping(plant["gc"] if plant else [], pub[k] - 0.05, pub[k])
+                if w_meas is None or step is None:
+                    cause = "the worker never filtered tick k"
+                elif rel["z->worker"] is not None and rel["z->worker"] > 20:
+                    cause = "measurement late at the worker"
+                elif gc_w:
+                    cause = "a collection in the worker process"
+                elif rel["step start"] - rel["z->worker"] > 20:  # type: ignore[operator]
+                    cause = "worker's main thread late to the measurement"
+                elif rel["step end"] - rel["step start"] > 20:  # type: ignore[operator]
+                    cause = "worker's step long"
+                elif rep is None:
+                    cause = "report never reached the replica"
+                elif gc_f:
+                    cause = "a collection in the replica"
+                else:
+                    cause = "report late to the replica's callback"
+                causes[cause] += 1
+                rows.append((k, fid, wid, rel, gc_w, gc_f, gc_p, cause))
+    applied_partial = np.flatnonzero(~np.asarray(sim["alive"]).all(axis=1))
+    more = " ..." if len(applied_partial) > 20 else ""
+    lines.append(f"ticks with a hypothesis left out: replica a {len(left_ticks['a'])}, "
+                 f"b {len(left_ticks['b'])}; in the applied control {len(applied_partial)} "
+                 f"(ticks {applied_partial[:20].tolist()}{more})")
+    lines.append("causes (replica, tick, hypothesis): " + ", ".join(
+        f"{c} {v}" for c, v in causes.most_common()))
+    for k, fid, wid, rel, gc_w, gc_f, gc_p, cause in rows[:60]:
+        times = ", ".join(f"{name} {'-' if v is None else f'{v:.1f}'}" for name, v in rel.items())
+        lines.append(f"  tick {k} ({k / 10:.1f} s) replica {fid} {wid}: {times} ms; gc worker "
+                     f"{gc_w or '-'}, replica {gc_f or '-'}, plant {gc_p or '-'}; {cause}")
+    for role in ("plant", "worker", "fusion"):
+        gcs = [g for p in procs if p["role"] == role for g in p["gc"]]
+        by_gen = {g: [d for _, d, gg, _ in gcs if gg == g] for g in (0, 1, 2)}
+        lines.append(f"{role}: collections " + ", ".join(
+            f"gen{g} {len(v)} (max {1e3 * max(v, default=0):.1f} ms)" for g, v in by_gen.items()))
+        threads: Counter[str] = Counter()
+        for p in procs:
+            if p["role"] == role:
+                threads.update(p["threads"])
+        nproc = sum(1 for p in procs if p["role"] == role)
+        lines.append(f"{role}: CPU s per thread name, summed over {nproc} processes: " + ", ".join(
+            f"{name} {v:.1f}" for name, v in threads.most_common(8)))
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--run", default="64:180:8", metavar="N:SECONDS:K")
+    ap.add_argument("--keep", type=Path, help="keep the run and its traces in this directory")
+    args = ap.parse_args(argv)
+    n, seconds, per = (int(x) for x in args.run.split(":"))
+    load0 = report.load1()
+    print(f"nproc {report.machine_info()['nproc']}, load average {load0:.2f}", flush=True)
+    with tempfile.TemporaryDirectory(prefix="bench_late_") as tmp:
+        sim, cfg, trace = traced_run(n, float(seconds), per, args.keep or Path(tmp))
+        loop = sim.summary["loop"]
+        lat = np.asarray(sim["latency_s"], dtype=float)
+        lat = lat[np.isfinite(lat)] * 1e3
+        print(f"{n} workers, {per} per process, {seconds} s: missed {loop['missed_ticks']}, "
+              f"z->u p50/p99/max {np.percentile(lat, 50):.1f} / {np.percentile(lat, 99):.1f}"
+              f" / {lat.max():.1f} ms; load average {load0:.1f} at the start, "
+              f"{report.load1():.1f} at the end", flush=True)
+        for line in analyse(sim, cfg, trace):
+            print(line, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
