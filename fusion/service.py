@@ -70,6 +70,7 @@ from pac.fusion.plausibility import Chains, ReportCheck
 from pac.runtime import (
     LoopRef,
     RateLimitedLog,
+    freeze_heap,
     option,
     plant_token_key,
     positive_float,
@@ -1034,6 +1035,7 @@ def main(cfg: FusionConfig, stop: threading.Event,
         announced = False
         log.info("fusion %s up, run %s, deadline %.3f s", cfg.fid, cfg.loop.run_id,
                  cfg.tick_deadline)
+        freeze_heap()  # the start-up heap out of the loop's collections
         while not stop.is_set():
             if run_ended(plant_up.is_set(), fusion.clock.k, cfg.loop.scenario.steps):
                 log.info("fusion %s: the plant ended the run", cfg.fid)

@@ -10,6 +10,7 @@ process the same config; logging, and a stop event set by SIGINT/SIGTERM
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -667,6 +668,19 @@ def run_gone(reopened: bool, plant_seen: bool, waited_s: float) -> bool:
     ended the run while the worker was re-opening, so the worker never saw the last tick, and
     no plant will come. A first session waits for its plant as long as it takes."""
     return reopened and not plant_seen and waited_s > RUN_GONE_S
+
+
+def freeze_heap() -> None:
+    """Collect, then move every object the process holds out of the garbage collector's
+    reach (``gc.freeze``). A service calls it once its start-up is done (imports, scenario,
+    offline sequences, session, subscriptions) and before it serves ticks, so that a full
+    collection in the loop scans what the loop made since, not the whole start-up heap: in a
+    fusion replica of a 64-hypothesis bank such a collection stops every thread of the
+    process, zenoh's callbacks included, for 10 ms on an idle core and over 100 ms on a
+    loaded one, while fusion's real-time deadline is 50 ms (docs/benchmarks.md, "10 Hz with
+    64 and 128 workers"). The start-up objects live as long as the process anyway."""
+    gc.collect()
+    gc.freeze()
 
 
 def stop_on_signals() -> threading.Event:

@@ -46,7 +46,14 @@ from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
 from pac.plant.schedule import HeadingSchedule
 from pac.plant.vehicle import Vehicle
-from pac.runtime import DEFAULT_SPEED, LoopRef, RateLimitedLog, option, positive_float
+from pac.runtime import (
+    DEFAULT_SPEED,
+    LoopRef,
+    RateLimitedLog,
+    freeze_heap,
+    option,
+    positive_float,
+)
 
 log = logging.getLogger("pac.plant")
 
@@ -722,6 +729,7 @@ def main(cfg: PlantConfig, stop: threading.Event,
         t_wait = time.monotonic()
         wait_for_peers(bus, cfg, stop, plant.rejects, epoch=plant.epoch)
         plant.stats.waited_s = time.monotonic() - t_wait
+        freeze_heap()  # the start-up heap out of the loop's collections
         log.info("plant up: run %s, %s, %d ticks%s", cfg.loop.run_id,
                  "lockstep" if cfg.lockstep else f"real time x{cfg.speed:g}", sc.steps,
                  " then forever" if cfg.forever else "")

@@ -52,6 +52,7 @@ from pac.core.scenario import Hypothesis, Scenario
 from pac.runtime import (
     LoopRef,
     RateLimitedLog,
+    freeze_heap,
     option,
     plant_token_key,
     run_ended,
@@ -704,6 +705,7 @@ def serve(group: WorkerGroup, measurements: EventQueue[BusSample], stop: threadi
     with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
             bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
                                 maxsize=256) as controls:
+        freeze_heap()  # the start-up heap (and a re-opened session) out of the loop's collections
         for w in group.workers:
             bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_WORKER, w.key_id))
             log.info("worker %s (%s) up, run %s", w.wid,
