@@ -138,10 +138,20 @@ def analyse(sim: Any, cfg: RunConfig, trace: Path) -> list[str]:
         times = ", ".join(f"{name} {'-' if v is None else f'{v:.1f}'}" for name, v in rel.items())
         lines.append(f"  tick {k} ({k / 10:.1f} s) replica {fid} {wid}: {times} ms; gc worker "
                      f"{gc_w or '-'}, replica {gc_f or '-'}, plant {gc_p or '-'}; {cause}")
+    lines += transit(procs, pub)
     for role in ("plant", "worker", "fusion"):
-        gcs = [g for p in procs if p["role"] == role for g in p["gc"]]
+        gcs = [g for p in procs if p["role"] == role for g in p["gc"] if g[0] >= pub[0]]
+        full = [f"tick {(s - pub[0]) * 10:.0f}: {1e3 * d:.1f} ms"
+                for p in procs if p["role"] == role for s, d, g, _ in p["gc"]
+                if g == 2 and s >= pub[0]]
+        lines.append(f"{role}: full collections from tick 0 on: {full or 'none'}")
+        passes = [d for p in procs if p["role"] == role for s, d in p.get("linger", [])
+                  if s >= pub[0]]
+        if passes:
+            lines.append(f"{role}: linger guard passes {len(passes)}, median "
+                         f"{1e3 * float(np.median(passes)):.2f} ms, max {1e3 * max(passes):.1f} ms")
         by_gen = {g: [d for _, d, gg, _ in gcs if gg == g] for g in (0, 1, 2)}
-        lines.append(f"{role}: collections " + ", ".join(
+        lines.append(f"{role}: collections from tick 0 on " + ", ".join(
             f"gen{g} {len(v)} (max {1e3 * max(v, default=0):.1f} ms)" for g, v in by_gen.items()))
         threads: Counter[str] = Counter()
         for p in procs:
@@ -150,6 +160,35 @@ def analyse(sim: Any, cfg: RunConfig, trace: Path) -> list[str]:
         nproc = sum(1 for p in procs if p["role"] == role)
         lines.append(f"{role}: CPU s per thread name, summed over {nproc} processes: " + ", ".join(
             f"{name} {v:.1f}" for name, v in threads.most_common(8)))
+    return lines
+
+
+def transit(procs: list[dict[str, Any]], pub: np.ndarray) -> list[str]:
+    """Per replica, the percentiles of each report's way from its worker's step to the
+    replica's callback, and from there to the replica's main thread."""
+    ended: dict[tuple[str, int], float] = {}
+    for p in procs:
+        if p["role"] == "worker":
+            for k, _, t1 in p["steps"]:
+                for wid in ids_of(p["argv"]):
+                    ended[(wid, k)] = t1
+    lines = []
+    for p in procs:
+        if p["role"] != "fusion":
+            continue
+        way: list[float] = []
+        queued: dict[tuple[str, int], float] = {}
+        for t, kind, k, key in p["arrivals"]:
+            if kind == "r" and (key.rsplit("/", 2)[-2], k) in ended:
+                way.append(t - ended[(key.rsplit("/", 2)[-2], k)])
+                queued.setdefault((key, k), t)
+        taken = [t - queued[(key, k)] for t, k, key in p["handled"] if (key, k) in queued]
+        for name, v in (("worker's step end -> replica's callback", way),
+                        ("replica's callback -> its main thread", taken)):
+            a = 1e3 * np.asarray(v)
+            lines.append(f"replica {ids_of(p['argv'])[0]}: {name}: p50 / p90 / p99 / max "
+                         + " / ".join(f"{np.percentile(a, q):.1f}" for q in (50, 90, 99, 100))
+                         + f" ms; over 20 ms {int((a > 20).sum())} of {a.size}")
     return lines
 
 

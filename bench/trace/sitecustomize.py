@@ -12,6 +12,7 @@ processes of one machine), written at exit to ``$PAC_TRACE_DIR/<pid>.json``:
   newest tick, start, end: its reports are put before the end);
 - ``handled``: for a fusion replica, each report its main thread takes (time, tick, worker)
   and each tick it fuses (time, tick, the workers missing);
+- ``linger``: each pass of the linger guard (``pac.bus.linger``): start, duration;
 - ``threads``: CPU seconds (user + system) per thread name at exit.
 """
 
@@ -36,7 +37,7 @@ def _install(out: Path) -> None:
     if role is None:
         return
     data: dict[str, Any] = {"argv": sys.argv, "pid": os.getpid(), "role": role, "gc": [],
-                            "arrivals": [], "steps": [], "handled": [], "fused": []}
+                            "arrivals": [], "steps": [], "handled": [], "fused": [], "linger": []}
     gc_start = [0.0]
     mono = time.monotonic
 
@@ -70,6 +71,18 @@ def _install(out: Path) -> None:
         put(self, item)
 
     base.EventQueue.put = traced_put  # type: ignore[method-assign]
+
+    from pac.bus import linger
+
+    clear = linger.clear_tcp_linger
+
+    def traced_clear() -> int:
+        t0 = mono()
+        changed = clear()
+        data["linger"].append((t0, mono() - t0))
+        return changed
+
+    linger.clear_tcp_linger = traced_clear
 
     if role == "worker":
         from pac.workers import service as ws
