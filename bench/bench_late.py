@@ -4,6 +4,7 @@ spare, fusion's deadline half a tick) and, for every hypothesis left out of a re
 control, where the time went.
 
     .venv/bin/python bench/bench_late.py --run 64:180:8
+    .venv/bin/python bench/bench_late.py --run 64:120:8 --freeze both   # before and after
 
 Every process of the run loads ``bench/trace/sitecustomize.py`` (its folder first on their
 ``PYTHONPATH``, ``PAC_TRACE_DIR`` set): garbage collections, the arrival of each measurement
@@ -41,15 +42,22 @@ from pac.deploy.run import DistributedRun, RunConfig
 TRACE = Path(__file__).resolve().parent / "trace"
 
 
-def traced_run(n: int, seconds: float, per: int, work: Path) -> tuple[Any, RunConfig, Path]:
-    """One real-time run with every process traced; its outputs, config and trace folder."""
-    trace = work / f"trace_{n}_{per}"
+def traced_run(n: int, seconds: float, per: int, work: Path, freeze: bool
+               ) -> tuple[Any, RunConfig, Path]:
+    """One real-time run with every process traced (``freeze``: the services freeze their
+    start-up heap, as they do; else not, as before); its outputs, config and trace folder."""
+    tag = f"{n}_{per}_{'freeze' if freeze else 'nofreeze'}"
+    trace = work / f"trace_{tag}"
     trace.mkdir(parents=True, exist_ok=True)
     os.environ["PAC_TRACE_DIR"] = str(trace)
+    if freeze:
+        os.environ.pop("PAC_TRACE_NO_FREEZE", None)
+    else:
+        os.environ["PAC_TRACE_NO_FREEZE"] = "1"
     os.environ["PYTHONPATH"] = os.pathsep.join(
         [str(TRACE), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
     sc = grid_scenario(n, round(seconds * 10), work)
-    cfg = RunConfig(scenario=sc, out=work / f"late_{n}_{per}", lockstep=False, speed=1.0,
+    cfg = RunConfig(scenario=sc, out=work / f"late_{tag}", lockstep=False, speed=1.0,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
                     hypotheses_per_worker=per)
     with DistributedRun(cfg) as dr:
@@ -195,22 +203,28 @@ def transit(procs: list[dict[str, Any]], pub: np.ndarray) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", default="64:180:8", metavar="N:SECONDS:K")
+    ap.add_argument("--freeze", default="on", choices=("on", "off", "both"),
+                    help="the services freeze their start-up heap (on: as they do; off: as "
+                         "before; both: off then on, one after the other)")
     ap.add_argument("--keep", type=Path, help="keep the run and its traces in this directory")
     args = ap.parse_args(argv)
     n, seconds, per = (int(x) for x in args.run.split(":"))
-    load0 = report.load1()
-    print(f"nproc {report.machine_info()['nproc']}, load average {load0:.2f}", flush=True)
+    print(f"nproc {report.machine_info()['nproc']}, load average {report.load1():.2f}",
+          flush=True)
     with tempfile.TemporaryDirectory(prefix="bench_late_") as tmp:
-        sim, cfg, trace = traced_run(n, float(seconds), per, args.keep or Path(tmp))
-        loop = sim.summary["loop"]
-        lat = np.asarray(sim["latency_s"], dtype=float)
-        lat = lat[np.isfinite(lat)] * 1e3
-        print(f"{n} workers, {per} per process, {seconds} s: missed {loop['missed_ticks']}, "
-              f"z->u p50/p99/max {np.percentile(lat, 50):.1f} / {np.percentile(lat, 99):.1f}"
-              f" / {lat.max():.1f} ms; load average {load0:.1f} at the start, "
-              f"{report.load1():.1f} at the end", flush=True)
-        for line in analyse(sim, cfg, trace):
-            print(line, flush=True)
+        for freeze in {"on": [True], "off": [False], "both": [False, True]}[args.freeze]:
+            load0 = report.load1()
+            sim, cfg, trace = traced_run(n, float(seconds), per, args.keep or Path(tmp), freeze)
+            loop = sim.summary["loop"]
+            lat = np.asarray(sim["latency_s"], dtype=float)
+            lat = lat[np.isfinite(lat)] * 1e3
+            print(f"{n} workers, {per} per process, {seconds} s, heap frozen "
+                  f"{'yes' if freeze else 'no'}: missed {loop['missed_ticks']}, z->u "
+                  f"p50/p99/max {np.percentile(lat, 50):.1f} / {np.percentile(lat, 99):.1f}"
+                  f" / {lat.max():.1f} ms; load average {load0:.1f} at the start, "
+                  f"{report.load1():.1f} at the end", flush=True)
+            for line in analyse(sim, cfg, trace):
+                print(line, flush=True)
     return 0
 
 

@@ -2,6 +2,9 @@
 bench_late.py puts this folder first on the children's ``PYTHONPATH``); nothing of ``pac``
 imports it.
 
+With ``PAC_TRACE_NO_FREEZE`` set, the services' ``pac.runtime.freeze_heap`` does nothing (the
+loop as it was before it, to compare in the same session).
+
 Per process, on the system-wide monotonic clock (``time.monotonic``, comparable across the
 processes of one machine), written at exit to ``$PAC_TRACE_DIR/<pid>.json``:
 
@@ -55,6 +58,10 @@ def _install(out: Path) -> None:
 
     decode_k = msgspec.msgpack.Decoder(Tick).decode
 
+    if os.environ.get("PAC_TRACE_NO_FREEZE"):  # the loop as before pac.runtime.freeze_heap
+        from pac import runtime
+
+        runtime.freeze_heap = lambda: None
     from pac.bus import base
 
     put = base.EventQueue.put
