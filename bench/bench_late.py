@@ -21,6 +21,7 @@ section "10 Hz with 64 and 128 workers" of docs/benchmarks.md is written from it
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -42,11 +43,11 @@ from pac.deploy.run import DistributedRun, RunConfig
 TRACE = Path(__file__).resolve().parent / "trace"
 
 
-def traced_run(n: int, seconds: float, per: int, work: Path, freeze: bool
-               ) -> tuple[Any, RunConfig, Path]:
+def traced_run(n: int, seconds: float, per: int, work: Path, freeze: bool,
+               switch: float | None = None) -> tuple[Any, RunConfig, Path]:
     """One real-time run with every process traced (``freeze``: the services freeze their
     start-up heap, as they do; else not, as before); its outputs, config and trace folder."""
-    tag = f"{n}_{per}_{'freeze' if freeze else 'nofreeze'}"
+    tag = f"{n}_{per}_{'freeze' if freeze else 'nofreeze'}_{switch or 'default'}"
     trace = work / f"trace_{tag}"
     trace.mkdir(parents=True, exist_ok=True)
     os.environ["PAC_TRACE_DIR"] = str(trace)
@@ -203,6 +204,8 @@ def transit(procs: list[dict[str, Any]], pub: np.ndarray) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", default="64:180:8", metavar="N:SECONDS:K")
+    ap.add_argument("--switch", type=float, action="append", default=[], metavar="SECONDS",
+                    help="the processes' GIL switch interval; several: one run each, in turn")
     ap.add_argument("--freeze", default="on", choices=("on", "off", "both"),
                     help="the services freeze their start-up heap (on: as they do; off: as "
                          "before; both: off then on, one after the other)")
@@ -212,17 +215,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"nproc {report.machine_info()['nproc']}, load average {report.load1():.2f}",
           flush=True)
     with tempfile.TemporaryDirectory(prefix="bench_late_") as tmp:
-        for freeze in {"on": [True], "off": [False], "both": [False, True]}[args.freeze]:
+        freezes = {"on": [True], "off": [False], "both": [False, True]}[args.freeze]
+        for freeze, switch in itertools.product(freezes, args.switch or [None]):
+            if switch is None:
+                os.environ.pop("PAC_TRACE_SWITCH_S", None)
+            else:
+                os.environ["PAC_TRACE_SWITCH_S"] = repr(switch)
             load0 = report.load1()
-            sim, cfg, trace = traced_run(n, float(seconds), per, args.keep or Path(tmp), freeze)
+            sim, cfg, trace = traced_run(n, float(seconds), per, args.keep or Path(tmp), freeze,
+                                         switch)
             loop = sim.summary["loop"]
             lat = np.asarray(sim["latency_s"], dtype=float)
             lat = lat[np.isfinite(lat)] * 1e3
+            interval = "default" if switch is None else f"{1e3 * switch:g} ms"
             print(f"{n} workers, {per} per process, {seconds} s, heap frozen "
-                  f"{'yes' if freeze else 'no'}: missed {loop['missed_ticks']}, z->u "
-                  f"p50/p99/max {np.percentile(lat, 50):.1f} / {np.percentile(lat, 99):.1f}"
-                  f" / {lat.max():.1f} ms; load average {load0:.1f} at the start, "
-                  f"{report.load1():.1f} at the end", flush=True)
+                  f"{'yes' if freeze else 'no'}, switch interval {interval}: missed "
+                  f"{loop['missed_ticks']}, z->u p50/p99/max {np.percentile(lat, 50):.1f} / "
+                  f"{np.percentile(lat, 99):.1f} / {lat.max():.1f} ms; load average "
+                  f"{load0:.1f} at the start, {report.load1():.1f} at the end", flush=True)
             for line in analyse(sim, cfg, trace):
                 print(line, flush=True)
     return 0

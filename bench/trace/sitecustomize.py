@@ -3,7 +3,8 @@ bench_late.py puts this folder first on the children's ``PYTHONPATH``); nothing 
 imports it.
 
 With ``PAC_TRACE_NO_FREEZE`` set, the services' ``pac.runtime.freeze_heap`` does nothing (the
-loop as it was before it, to compare in the same session).
+loop as it was before it, to compare in the same session); with ``PAC_TRACE_SWITCH_S`` the
+processes' GIL switch interval is that (``sys.setswitchinterval``; Python's default 5 ms).
 
 Per process, on the system-wide monotonic clock (``time.monotonic``, comparable across the
 processes of one machine), written at exit to ``$PAC_TRACE_DIR/<pid>.json``:
@@ -58,6 +59,8 @@ def _install(out: Path) -> None:
 
     decode_k = msgspec.msgpack.Decoder(Tick).decode
 
+    if os.environ.get("PAC_TRACE_SWITCH_S"):  # the GIL's switch interval, to compare
+        sys.setswitchinterval(float(os.environ["PAC_TRACE_SWITCH_S"]))
     if os.environ.get("PAC_TRACE_NO_FREEZE"):  # the loop as before pac.runtime.freeze_heap
         from pac import runtime
 
