@@ -136,7 +136,8 @@ def analyse(sim: Any, cfg: RunConfig, trace: Path) -> list[str]:
                     cause = "report late to the replica's callback"
                 causes[cause] += 1
                 rows.append((k, fid, wid, rel, gc_w, gc_f, gc_p, cause))
-    applied_partial = np.flatnonzero(~np.asarray(sim["alive"]).all(axis=1))
+    applied_partial = np.flatnonzero(~np.asarray(sim["alive"]).all(axis=1)
+                                     & ~np.asarray(sim["missed"], dtype=bool))
     more = " ..." if len(applied_partial) > 20 else ""
     lines.append(f"ticks with a hypothesis left out: replica a {len(left_ticks['a'])}, "
                  f"b {len(left_ticks['b'])}; in the applied control {len(applied_partial)} "
