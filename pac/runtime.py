@@ -675,10 +675,10 @@ def freeze_heap() -> None:
     reach (``gc.freeze``). A service calls it once its start-up is done (imports, scenario,
     offline sequences, session, subscriptions) and before it serves ticks, so that a full
     collection in the loop scans what the loop made since, not the whole start-up heap: in a
-    fusion replica of a 64-hypothesis bank such a collection stops every thread of the
-    process, zenoh's callbacks included, for 10 ms on an idle core and over 100 ms on a
-    loaded one, while fusion's real-time deadline is 50 ms (docs/benchmarks.md, "10 Hz with
-    64 and 128 workers"). The start-up objects live as long as the process anyway."""
+    fusion replica of a 64-hypothesis bank such a collection (about 10 ms of CPU) holds the
+    GIL, so zenoh's callbacks queue nothing, for 35-130 ms of a 10 Hz run on a shared 2-core
+    machine, while fusion's real-time deadline is 50 ms (docs/benchmarks.md, "10 Hz with 64
+    and 128 workers"). The start-up objects live as long as the process anyway."""
     gc.collect()
     gc.freeze()
 
