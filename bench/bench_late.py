@@ -151,9 +151,9 @@ def analyse(sim: Any, cfg: RunConfig, trace: Path) -> list[str]:
     lines += transit(procs, pub)
     for role in ("plant", "worker", "fusion"):
         gcs = [g for p in procs if p["role"] == role for g in p["gc"] if g[0] >= pub[0]]
-        full = [f"tick {(s - pub[0]) * 10:.0f}: {1e3 * d:.1f} ms"
+        full = [f"tick {k}: {1e3 * d:.1f} ms{last_report(p, k, pub)}"
                 for p in procs if p["role"] == role for s, d, g, _ in p["gc"]
-                if g == 2 and s >= pub[0]]
+                if g == 2 and s >= pub[0] and (k := int(np.searchsorted(pub, s)) - 1) >= 0]
         lines.append(f"{role}: full collections from tick 0 on: {full or 'none'}")
         passes = [d for p in procs if p["role"] == role for s, d in p.get("linger", [])
                   if s >= pub[0]]
@@ -171,6 +171,22 @@ def analyse(sim: Any, cfg: RunConfig, trace: Path) -> list[str]:
         lines.append(f"{role}: CPU s per thread name, summed over {nproc} processes: " + ", ".join(
             f"{name} {v:.1f}" for name, v in threads.most_common(8)))
     return lines
+
+
+def last_report(p: dict[str, Any], k: int, pub: np.ndarray) -> str:
+    """For a replica: when it fused tick k (the tick a collection fell in) and k + 1, and when
+    its last report of each came, after z of that tick."""
+    if p["role"] != "fusion":
+        return ""
+    out = []
+    for j in (k, k + 1):
+        last = max((t for t, kind, kk, _ in p["arrivals"] if kind == "r" and kk == j),
+                   default=None)
+        fused = next((t for t, kk, _, _ in p["fused"] if kk == j), None)
+        if last is not None and fused is not None and j < len(pub):
+            out.append(f"tick {j} fused {1e3 * (fused - pub[j]):.1f} ms, its last report "
+                       f"{1e3 * (last - pub[j]):.1f} ms after z")
+    return f" ({'; '.join(out)})" if out else ""
 
 
 def transit(procs: list[dict[str, Any]], pub: np.ndarray) -> list[str]:
