@@ -10,10 +10,11 @@ scenario tests use it to produce one malformed file per validation rule.
 from __future__ import annotations
 
 import copy
+import gc
 import json
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -148,6 +149,15 @@ def merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
 
 
 ScenarioWriter = Callable[..., Path]
+
+
+@pytest.fixture(autouse=True)
+def _heap_unfrozen() -> Iterator[None]:
+    """A service's ``main`` run in the test process freezes its heap (``pac.runtime
+    .freeze_heap``): the next test gets it back as the collector sees it."""
+    yield
+    if gc.get_freeze_count():
+        gc.unfreeze()
 
 
 @pytest.fixture
