@@ -3,7 +3,7 @@ bench_late.py puts this folder first on the children's ``PYTHONPATH``); nothing 
 imports it.
 
 With ``PAC_TRACE_NO_FREEZE`` set, the services' ``pac.runtime.freeze_heap`` does nothing (the
-loop as it was before it, to compare in the same session); with ``PAC_TRACE_SWITCH_S`` the
+loop as it was before it, to compare one run after the other); with ``PAC_TRACE_SWITCH_S`` the
 processes' GIL switch interval is that (``sys.setswitchinterval``; Python's default 5 ms).
 
 Per process, on the system-wide monotonic clock (``time.monotonic``, comparable across the
