@@ -676,9 +676,10 @@ def freeze_heap() -> None:
     offline sequences, session, subscriptions) and before it serves ticks, so that a full
     collection in the loop scans what the loop made since, not the whole start-up heap: in a
     fusion replica of a 64-hypothesis bank such a collection (about 10 ms of CPU) holds the
-    GIL, so zenoh's callbacks queue nothing, for 35-130 ms of a 10 Hz run on a shared 2-core
+    GIL, so zenoh's callbacks queue nothing, for 35-290 ms of a 10 Hz run on a shared 2-core
     machine, while fusion's real-time deadline is 50 ms (docs/benchmarks.md, "10 Hz with 64
-    and 128 workers"). The start-up objects live as long as the process anyway."""
+    and 128 workers"); the replicas, running the same code on the same reports, collect at
+    nearly the same tick. The start-up objects live as long as the process anyway."""
     gc.collect()
     gc.freeze()
 
