@@ -11,7 +11,8 @@ processes of one machine), written at exit to ``$PAC_TRACE_DIR/<pid>.json``:
 
 - ``gc``: every garbage collection: start, duration, generation;
 - ``arrivals``: for a fusion replica, each measurement and report as zenoh's callback thread
-  queues it (time, kind, tick, worker); for a worker process, each measurement;
+  queues it (time, kind, tick, worker; a worker process's batch: each of its entries); for a
+  worker process, each measurement;
 - ``steps``: for a worker process, each batch of measurements its main thread filters (the
   newest tick, start, end: its reports are put before the end);
 - ``handled``: for a fusion replica, each report its main thread takes (time, tick, worker)
@@ -31,12 +32,31 @@ import time
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
 _DIR = os.environ.get("PAC_TRACE_DIR")
 
 
-def _install(out: Path) -> None:
-    import msgspec
+class Tick(msgspec.Struct):
+    """A message's tick, the rest of its fields skipped."""
 
+    k: int
+
+
+class Entry(msgspec.Struct):
+    """A batch's entry: its tick and worker."""
+
+    k: int
+    wid: str
+
+
+class Batch(msgspec.Struct):
+    """A worker process's batch of reports: its entries."""
+
+    reports: list[Entry]
+
+
+def _install(out: Path) -> None:
     role = next((a for a in sys.argv if a in ("fusion", "worker", "plant", "router")), None)
     if role is None:
         return
@@ -54,10 +74,8 @@ def _install(out: Path) -> None:
 
     gc.callbacks.append(on_gc)
 
-    class Tick(msgspec.Struct):
-        k: int
-
     decode_k = msgspec.msgpack.Decoder(Tick).decode
+    decode_batch = msgspec.msgpack.Decoder(Batch).decode
 
     if os.environ.get("PAC_TRACE_SWITCH_S"):  # the GIL's switch interval, to compare
         sys.setswitchinterval(float(os.environ["PAC_TRACE_SWITCH_S"]))
@@ -74,6 +92,9 @@ def _install(out: Path) -> None:
         try:
             if isinstance(item, tuple) and item[0] in ("m", "r"):
                 data["arrivals"].append((t, item[0], decode_k(item[2]).k, item[1]))
+            elif isinstance(item, tuple) and item[0] == "b":  # a process's batch: each entry
+                data["arrivals"].extend((t, "r", e.k, f"worker/{e.wid}/report")
+                                        for e in decode_batch(item[2]).reports)
             elif isinstance(item, base.BusSample) and item.key.endswith("plant/measurement"):
                 data["arrivals"].append((t, "m", decode_k(item.payload).k, ""))
         except (msgspec.DecodeError, IndexError, TypeError):
@@ -110,15 +131,12 @@ def _install(out: Path) -> None:
     if role == "fusion":
         from pac.fusion import service as fs
 
-        on_report = fs.Fusion.on_report
+        take = fs.Fusion._take
         fuse = fs.Fusion.fuse
 
-        def traced_report(self: Any, key: str, payload: bytes, now: float) -> None:
-            try:
-                data["handled"].append((mono(), decode_k(payload).k, key))
-            except msgspec.DecodeError:
-                pass
-            on_report(self, key, payload, now)
+        def traced_take(self: Any, rep: Any, key_wid: str | None, key: str) -> None:
+            data["handled"].append((mono(), rep.k, f"worker/{rep.wid}/report"))
+            take(self, rep, key_wid, key)
 
         def traced_fuse(self: Any, k: int, early: bool = False) -> Any:
             seen = self.seen_at.get(k)
@@ -126,7 +144,7 @@ def _install(out: Path) -> None:
             data["fused"].append((mono(), k, seen, [] if c is None else list(c.missing)))
             return c
 
-        fs.Fusion.on_report = traced_report  # type: ignore[method-assign]
+        fs.Fusion._take = traced_take  # type: ignore[method-assign]
         fs.Fusion.fuse = traced_fuse  # type: ignore[method-assign]
 
     def dump() -> None:
