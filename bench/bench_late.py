@@ -58,7 +58,7 @@ def traced_run(n: int, seconds: float, per: int, work: Path, freeze: bool,
     os.environ["PYTHONPATH"] = os.pathsep.join(
         [str(TRACE), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
     sc = grid_scenario(n, round(seconds * 10), work)
-    cfg = RunConfig(scenario=sc, out=work / f"late_{tag}", lockstep=False, speed=1.0,
+    cfg = RunConfig(scenario=sc, out=work / f"late_{tag}", speed=1.0,
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", startup_timeout=300.0,
                     hypotheses_per_worker=per)
     with DistributedRun(cfg) as dr:
