@@ -7,7 +7,7 @@
     .venv/bin/python bench/bench_bank_verify.py --out-dir DIR   # DIR/benchmarks.md instead
 
 In one process, nothing on the wire, on the in-process engine's sim3 over 3 s (seed 6: one
-move at tick 15): per tick, what ``pac run``'s follower (``pac.deploy.bank.BankFollower``) now
+move at tick 15): per tick, what ``pac run``'s follower (``pac.deploy.bank.BankFollower``)
 does for each of the two replicas' controls (decode, ``MoveVerifier.posterior``) and the
 verifier's ``step`` with nothing claimed (the plant does the same, its decode being its own);
 per Bank, the claim of the real move and its replay over the dwell's window (``claim`` +

@@ -113,7 +113,7 @@ def main() -> None:
         f"{table}\n\n"
         "Per message, the codec of each side (`bench/side.py wire`, the best of the passes of "
         f"{CODEC_CALLS} calls in CPU time; the messages a service decodes every tick, with "
-        "its scenario's bounds, which now check the length of x and P against the model's "
+        "its scenario's bounds, which check the length of x and P against the model's "
         "n):\n\n"
         f"{codec}\n\n"
         f"sim1 after / before: {med_after / med_before:.2f} in the median ticks/s, "

@@ -15,8 +15,8 @@ router; in the security profile the hub is ``observer`` and every peer ``fusion-
 the loop's processes are, a client watching ``alive/**`` (an observer), the attacker a client
 of the hub; "dialled directly" — a listening peer (the plant's or a replica's port) that the
 attacker dials as a peer; each also with ``, ACL``: that hub or listener refusing tokens
-outside the run's keys (:func:`token_acl`). An outside session (a peer of the mesh, as
-tests/attacks.py's attacker once was; a client or a dialling peer in those topologies) then
+outside the run's keys (:func:`token_acl`). An outside session (a peer of the mesh, which
+anyone holding its endpoints can be; a client or a dialling peer in those topologies) then
 declares ``--tokens`` tokens ``alive/worker/f<i>``; every
 process's VmRSS (/proc) is sampled every 0.2 s until ``--settle`` s after the last one, and
 each process counts the liveliness events its callbacks got. Prints one markdown table row per

@@ -323,7 +323,7 @@ def _resend_until_fused(a: Attack, bus: ZenohBus, tracker: TickTracker, key: str
     loop has moved past tick k (the plant's measurement k + 1 is seen: k was fused and
     applied), at most RESEND_MAX_S. Fusion keeps the last report of a worker for a tick, so a
     forgery sent once before the real report is replaced by it and one sent once after it
-    mostly comes too late (measured: no effect on today's code either way); re-sent, it is
+    mostly comes too late (sent once, neither changes the loop); re-sent, it is
     the report fusion holds when the tick completes. Returns how many were sent."""
     end, sent = time.monotonic() + RESEND_MAX_S, 0
     while tracker.tick <= k and time.monotonic() < end and not a.stopping.is_set():

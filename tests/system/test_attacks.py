@@ -111,9 +111,8 @@ def test_1_2_4_forged_commands_reports_and_controls_are_refused(case: str, tmp_p
 
 def test_1_heading_command_flood_keeps_the_plant_log_small(tmp_path: Path) -> None:
     """20 000 out-of-range commands, as fast as the attacker's session takes them: refused,
-    and the plant's log (logs/plant.log of the run) grows by less than 50 kB (today every
-    command the plant drains writes an INFO line of 78 bytes: +270-410 kB measured, the rest
-    of the 20 000 dropped on the way)."""
+    and the plant's log (logs/plant.log of the run) grows by less than 50 kB (a plant that logs
+    every command it drains at INFO, 78 bytes a line, grows it by 267-408 kB: docs/security.md)."""
     o = run("heading flood 20000 x ±1e6", tmp_path)
     flood = o.stats["heading-flood"]
     assert flood["sent"] == 20_000, flood
@@ -137,8 +136,8 @@ def test_2_forged_future_worker_reports_are_refused(tmp_path: Path) -> None:
 @pytest.mark.parametrize("case", ["measurement k+999999 lockstep", "measurement k+500 lockstep"])
 def test_3_far_ahead_measurement_is_refused_in_lockstep(case: str, tmp_path: Path) -> None:
     """A real measurement re-published once with k + 999 999 (within MAX_TICK_JUMP) or
-    k + 500: not a tick of this loop (today fusion fuses the forged tick at its deadline and
-    counts every real report late afterwards: the loop stalls). Every worker and replica
+    k + 500: not a tick of this loop (a fusion that took it would fuse the forged tick at its
+    deadline and count every real report late afterwards: the loop stalls). Every worker and replica
     counts the forgery in the summary's ``refused_measurements`` (``tick``)."""
     o = run(case, tmp_path)
     assert_finished(o)
@@ -223,9 +222,9 @@ def test_5_forged_handoff_state_does_not_send_a_restarted_worker_away(tmp_path: 
     (beside the real one) reply a well-formed FusionState of this run for the tick 10 000
     ahead; the test SIGKILLs worker j2 at tick 30 (lockstep, sim1 over 200 s: its restart
     takes seconds, see attacks.HANDOFF_DURATION_S); the supervisor restarts it, it hands off
-    and must be back in the bank: in ``alive`` for the last 50 ticks (today it adopts the
-    forged tick and never reports again; fusion then waits out its deadline for it on every
-    tick: the run does not finish)."""
+    and must be back in the bank: in ``alive`` for the last 50 ticks (a worker that adopted the
+    forged tick would never report again, and fusion would wait out its deadline for it on
+    every tick: the run would not finish)."""
     o = run("state k+10000 on fusion/zz, fusion/a + kill j2", tmp_path)
     kill = o.stats["kill-worker-j2"]
     assert kill.get("pid"), kill
@@ -261,7 +260,8 @@ def test_6_duplicate_token_does_not_keep_a_dead_worker_awaited(tmp_path: Path) -
     """A duplicate token alive/worker/j1 from tick 20, then worker-j1:kill-for-good at 8 s, in
     real time at speed 2 (fusion's deadline 40 ms, attacks.RT): once j1's own token is
     gone fusion must stop waiting for it, so at most 3 ticks after the kill have a latency
-    above 0.8 x the fusion deadline (today fusion waits out its deadline on every tick), and
+    above 0.8 x the fusion deadline (a fusion that heeds the duplicate waits out its deadline
+    on every tick), and
     no tick is missed."""
     o = run("duplicate token worker/j1 + j1 kill-for-good", tmp_path)
     assert_finished(o)

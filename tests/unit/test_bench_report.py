@@ -1,7 +1,7 @@
 """bench/report.py, the helpers every benchmark script shares: markdown tables, the section of
 docs/benchmarks.md a bench rewrites (the others kept byte for byte), machine info, percentiles,
 ratios, per-call timing, and the section templates (bench/templates/*.md) against the sections
-docs/benchmarks.md has today.
+docs/benchmarks.md has.
 
 References: the tables' expected text is written out here by hand (GitHub markdown: a header
 row, a rule with ``---:`` for right-aligned columns, one row per line); percentiles are numpy's
@@ -219,7 +219,7 @@ def _outline(text: str) -> list[str]:
 @pytest.mark.parametrize("name", sorted(p.name for p in report.TEMPLATES.glob("*.md")
                                         if (p.read_text().startswith("## "))))
 def test_template_has_the_headings_of_its_section_in_the_docs(name: str) -> None:
-    """Each bench writes its section from its template: today's docs/benchmarks.md (written by
+    """Each bench writes its section from its template: docs/benchmarks.md as committed (written by
     the benches) has the same section with the same headings."""
     template = (report.TEMPLATES / name).read_text()
     heading = template.splitlines()[0]
