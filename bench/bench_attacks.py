@@ -1,4 +1,4 @@
-"""Each attack of the robustness issue once, against the run its test uses, and what it did.
+"""Each attack of docs/security.md once, against the run its test uses, and what it did.
 
     .venv/bin/python bench/bench_attacks.py                    # every case (~6-10 min)
     .venv/bin/python bench/bench_attacks.py --only flood       # cases whose name contains it

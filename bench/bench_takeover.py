@@ -8,8 +8,8 @@ A ``pac run`` of sim1 in real time (speed 1: 10 Hz ticks, fusion deadline 50 ms)
 SIGKILLed every ``--every`` seconds (j1, j2, j3, j4 in turn). An observer — its own zenoh session
 on the run's mesh, like ``pac monitor`` — records every fusion control with its arrival time.
 For each kill: *out* is the first control whose alive set lacks the victim, *back* the first
-control after it that has it again; the take-over time is back − out (wall clock, as the issue
-measures it), and kill → back is printed beside it. The same faults run twice in this process:
+control after it that has it again; the take-over time is back − out (wall clock, as an
+operator sees it), and kill → back is printed beside it. The same faults run twice in this process:
 with one spare (``--spares 1``, the default of ``pac run``) and with none (a fresh restart after
 the supervisor's back-off) — the baseline. A full run rewrites the section "## Spare take-over"
 of ``docs/benchmarks.md`` (its text: ``bench/templates/takeover.md``).

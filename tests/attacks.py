@@ -1,6 +1,6 @@
 """Attacks on a running ``pac`` loop from outside, as a second team's client would make them
-(the robustness issue's attack suite; tests/system/test_attacks.py asserts, bench/bench_attacks.py
-measures).
+(docs/security.md, "Attacks: before and after"; tests/system/test_attacks.py asserts,
+bench/bench_attacks.py measures).
 
 Every attacker is a zenoh session of its own on the run's hub, plain profile
 (:func:`attacker_bus`: ``ZenohBus(client_config(endpoint))``, as in
@@ -1447,7 +1447,7 @@ def _note_babble(o: Outcome) -> str:
 
 @dataclass(frozen=True)
 class Entry:
-    """A case of the catalog: which attack of the issue (1-8), the case, a note for the
+    """A case of the catalog: which attack of docs/security.md (1-8), the case, a note for the
     bench (what else was measured)."""
 
     attack: int

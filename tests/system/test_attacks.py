@@ -1,4 +1,4 @@
-"""The robustness issue's attacks on a real ``pac run`` loop, from outside (tests/attacks.py).
+"""The attacks of docs/security.md on a real ``pac run`` loop, from outside (tests/attacks.py).
 
 Each test runs sim1 (20 s, 200 ticks, unless the attack needs longer) as separate OS
 processes (``pac.deploy.run.DistributedRun``: plant, workers j1-j4, fusion replicas a and b) and one

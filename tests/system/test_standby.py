@@ -130,8 +130,8 @@ def test_both_replicas_stopped_the_missed_ticks_are_gaps(tmp_path: Path) -> None
     gaps there, not zeros — NaN x_hat and posterior, alive False, u held, missed True (in
     runs.npz as written). The estimate-based metrics leave those ticks out and say so, so the
     eq. (10) MSE stays comparable with the in-process engine on the same seed (reference:
-    ``simulate(sc, mc=1, seed)``; with zeros instead of gaps the robustness issue measured
-    35.7 against 0.027)."""
+    ``simulate(sc, mc=1, seed)``; with zeros instead of gaps the MSE would be 35.7
+    against 0.027)."""
     import os
     import signal
 

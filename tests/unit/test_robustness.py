@@ -151,9 +151,10 @@ def test_tick_clock_ignores_an_isolated_jump_and_adopts_a_confirmed_one() -> Non
 
 
 def test_a_live_clock_takes_no_jump_without_a_control_that_the_plant_applied() -> None:
-    """The issue's attack: two copies of a real measurement with k + 500 and k + 501 carry
-    the u_applied of the tick they copied, which no replica published for k + 500: the live
-    clock refuses both and goes on; the plant's own next tick continues."""
+    """The attack of docs/security.md ("Two forged measurements"): two copies of a real
+    measurement with k + 500 and k + 501 carry the u_applied of the tick they copied, which no
+    replica published for k + 500: the live clock refuses both and goes on; the plant's own
+    next tick continues."""
     c = TickClock()
     for k in range(21):
         c.heard_control(k, 0.1 * k)

@@ -1,6 +1,6 @@
 """The plant's heading schedule (``pac.plant.schedule``, docs/protocol.md §6.6): a horizon, one
 slot per tick, slots freed when due; and the plant taking a real command after a flood of
-far-future ones (the robustness issue's schedule attack, on the in-memory bus)."""
+far-future ones (docs/security.md's schedule attack, 10, on the in-memory bus)."""
 
 from __future__ import annotations
 
