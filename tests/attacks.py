@@ -339,9 +339,9 @@ def start_report_extremes(bus: ZenohBus, run_id: str, tracker: TickTracker, *, w
     """A report of ``wid`` (its theta, this run) for a tick ahead (the current tick + 2: the
     attacker may start a tick late under load) with finite extremes: x = (1e308,)*3, P =
     1e308·I, u = 1e308, loglik -1; re-sent until that tick is fused
-    (:func:`_resend_until_fused`); then the same for the next ticks, ``ticks`` in all (sent
-    for one tick only, it missed in 1 run of 3 here: the real report was the last fusion
-    waited for)."""
+    (:func:`_resend_until_fused`); then the same for the next ticks, ``ticks`` in all (for
+    one tick alone the forgery can miss: when the real report is the last one fusion waits
+    for, it completes the tick before a re-sent forgery replaces it)."""
 
     def body(a: Attack) -> None:
         if not _wait_start(a, tracker, at_tick, timeout):
