@@ -34,7 +34,7 @@ from pac.cli.args import CliError
 from pac.core import scenario as scenario_mod
 from pac.observe.foxglove import LoopChannels, Out
 from pac.observe.recording import Recorder
-from pac.runtime import positive_float
+from pac.runtime import option, positive_float
 
 log = logging.getLogger("pac.foxglove")
 
@@ -44,7 +44,9 @@ DEFAULT_PORT = 8765
 
 @dataclass(frozen=True)
 class FoxgloveConfig:
-    """``pac foxglove``: which loop, where to serve it, for how long.
+    """``pac foxglove``: which loop, where to serve it, for how long; each field a command
+    line gives with its ``pac foxglove`` option (:func:`pac.runtime.option`), the others from
+    the network's options.
 
     Attributes
     ----------
@@ -52,21 +54,26 @@ class FoxgloveConfig:
     bus : how to join the mesh.
     token_id : the id of its token ``alive/monitor/<token_id>``
         (:func:`pac.runtime.observer_token_id`).
-    host, port : the WebSocket server's address (port 0: any free port).
-    run : only this run (None: every run, the derived channels following the latest).
-    scenario : the loop's scenario, for its actuator limit (the ``/pac/missed`` verdicts)
-        and its model's names and units (the derived channels; default the paper's).
-    duration : stop after this many seconds (None: until stopped).
     """
 
     vehicle: str = wire.DEFAULT_VEHICLE
     bus: BusConfig = field(default_factory=BusConfig)
     token_id: str = field(default_factory=lambda: f"foxglove-{os.getpid()}")
-    host: str = DEFAULT_HOST
-    port: int = DEFAULT_PORT
-    run: str | None = None
-    scenario: str | None = None
-    duration: float | None = None
+    host: str = option(DEFAULT_HOST, f"address of the WebSocket server (default {DEFAULT_HOST})")
+    port: int = option(
+        DEFAULT_PORT, f"port of the WebSocket server (default {DEFAULT_PORT}; 0: any free port)")
+    #: None: every run, the derived channels following the latest
+    run: str | None = option(
+        None, "serve only this run's messages (default: every run)", metavar="RUN_ID")
+    #: for its actuator limit (the ``/pac/missed`` verdicts) and its model's names and units
+    #: (the derived channels; default the paper's)
+    scenario: str | None = option(
+        None, "the loop's scenario (built-in name or TOML path), for its actuator limit and "
+              "its model's states, parameters and units", metavar="SCENARIO")
+    #: None: until stopped
+    duration: float | None = option(
+        None, "stop after this many seconds (default: until Ctrl-C)", metavar="SECONDS",
+        parse=positive_float)
 
 
 class LiveSink:
@@ -157,25 +164,14 @@ def main(cfg: FoxgloveConfig, stop: threading.Event, *,
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default=DEFAULT_HOST,
-                   help="address of the WebSocket server (default %(default)s)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT,
-                   help="port of the WebSocket server (default %(default)s; 0: any free port)")
-    p.add_argument("--run", default=None, metavar="RUN_ID",
-                   help="serve only this run's messages (default: every run)")
-    p.add_argument("--scenario", default=None, metavar="SCENARIO",
-                   help="the loop's scenario (built-in name or TOML path), for its actuator "
-                        "limit and its model's states, parameters and units")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
-                   help="stop after this many seconds (default: until Ctrl-C)")
+    runtime.add_options(p, FoxgloveConfig, first=False)
     runtime.add_bus_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "foxglove")
     net = runtime.network(args)
-    cfg = FoxgloveConfig(vehicle=net.vehicle, bus=runtime.bus_config(net), host=args.host,
+    cfg = FoxgloveConfig(vehicle=net.vehicle, bus=runtime.bus_config(net),
                          token_id=runtime.observer_token_id(net, "foxglove"),
-                         port=args.port, run=args.run, scenario=args.scenario,
-                         duration=args.duration)
+                         **runtime.read_options(args, FoxgloveConfig))
     return main(cfg, runtime.stop_on_signals())

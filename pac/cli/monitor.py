@@ -47,7 +47,7 @@ from pac import runtime, wire
 from pac.bus import Bus, BusConfig, ZenohBus, open_when_answered
 from pac.core import scenario as scenario_mod
 from pac.observe.telemetry import FINISHED, WAITING, LoopView, Observer, move_text, theta_text
-from pac.runtime import positive_float
+from pac.runtime import option, positive_float
 
 log = logging.getLogger("pac.monitor")
 
@@ -62,7 +62,9 @@ _EIGHTHS = " ▏▎▍▌▋▊▉"
 
 @dataclass(frozen=True)
 class MonitorConfig:
-    """``pac monitor``: which loop, how to show it, for how long.
+    """``pac monitor``: which loop, how to show it, for how long; each field a command line
+    gives with its ``pac monitor`` option (:func:`pac.runtime.option`), the others from the
+    network's options.
 
     Attributes
     ----------
@@ -70,22 +72,30 @@ class MonitorConfig:
     bus : how to join the mesh.
     token_id : the id of its token ``alive/monitor/<token_id>``
         (:func:`pac.runtime.observer_token_id`).
-    run : only this run (None: follow the run of the latest measurement).
-    duration : exit after this many seconds (None: until stopped).
-    plain : one plain line per second instead of the live view.
-    refresh_hz : redraws per second of the live view.
-    scenario : the loop's scenario (built-in name or TOML path), for its model's names and
-        units and its actuator limit (None: the paper's model, the limit learned).
     """
 
     vehicle: str = wire.DEFAULT_VEHICLE
     bus: BusConfig = field(default_factory=BusConfig)
     token_id: str = field(default_factory=lambda: f"monitor-{os.getpid()}")
-    run: str | None = None
-    duration: float | None = None
-    plain: bool = False
-    refresh_hz: float = REFRESH_HZ
-    scenario: str | None = None
+    #: None: follow the run of the latest measurement
+    run: str | None = option(
+        None, "only this run id (default: follow the latest measurement's run)")
+    #: None: until stopped
+    duration: float | None = option(
+        None, "exit after this many seconds (default: until Ctrl-C)", metavar="SECONDS",
+        parse=positive_float)
+    #: one plain line per second instead of the live view (:func:`run` also sets it when
+    #: stdout is not a terminal)
+    plain: bool = option(
+        False, "one plain line per second (the default when stdout is not a terminal)")
+    #: for its model's names and units and its actuator limit (None: the paper's model, the
+    #: limit learned)
+    scenario: str | None = option(
+        None, "the loop's scenario (built-in name or TOML path), for its model's states, "
+              "parameters and units and its actuator limit", metavar="SCENARIO")
+    refresh_hz: float = option(
+        REFRESH_HZ, f"redraws per second of the live view (default {REFRESH_HZ})",
+        flag="--refresh", metavar="HZ", parse=positive_float)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -476,25 +486,15 @@ def main(cfg: MonitorConfig, stop: threading.Event, *,
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run", default=None,
-                   help="only this run id (default: follow the latest measurement's run)")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
-                   help="exit after this many seconds (default: until Ctrl-C)")
-    p.add_argument("--plain", action="store_true",
-                   help="one plain line per second (the default when stdout is not a terminal)")
-    p.add_argument("--scenario", default=None, metavar="SCENARIO",
-                   help="the loop's scenario (built-in name or TOML path), for its model's "
-                        "states, parameters and units and its actuator limit")
-    p.add_argument("--refresh", type=positive_float, default=REFRESH_HZ, metavar="HZ",
-                   help="redraws per second of the live view (default %(default)s)")
+    runtime.add_options(p, MonitorConfig, first=False)
     runtime.add_bus_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "monitor")
     net = runtime.network(args)
-    cfg = MonitorConfig(vehicle=net.vehicle, bus=runtime.bus_config(net), run=args.run,
-                        token_id=runtime.observer_token_id(net, "monitor"),
-                        duration=args.duration, plain=args.plain or not sys.stdout.isatty(),
-                        refresh_hz=args.refresh, scenario=args.scenario)
+    given = runtime.read_options(args, MonitorConfig)
+    given["plain"] = given["plain"] or not sys.stdout.isatty()
+    cfg = MonitorConfig(vehicle=net.vehicle, bus=runtime.bus_config(net),
+                        token_id=runtime.observer_token_id(net, "monitor"), **given)
     return main(cfg, runtime.stop_on_signals())

@@ -27,36 +27,22 @@ examples:
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from pac import runtime
 from pac.observe import recording
-from pac.runtime import positive_float
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, type=Path, metavar="FILE",
-                   help="the MCAP file to write (its directory is created)")
-    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
-                   help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("--scenario", default=None, metavar="SCENARIO",
-                   help="the loop's scenario (built-in name or TOML path), attached to the "
-                        "file; its model names the derived channels")
-    p.add_argument("--no-liveliness", dest="liveliness", action="store_false",
-                   help="do not record the liveliness tokens")
-    p.add_argument("--run", default=None, metavar="RUN_ID",
-                   help="record only this run's messages (default: every run, warned of)")
+    runtime.add_options(p, recording.RecordConfig, first=False)
     runtime.add_bus_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "record")
     net = runtime.network(args)
-    cfg = recording.RecordConfig(out=args.out, vehicle=net.vehicle,
-                                 bus=runtime.bus_config(net), duration=args.duration,
+    cfg = recording.RecordConfig(vehicle=net.vehicle, bus=runtime.bus_config(net),
                                  token_id=runtime.observer_token_id(net, "recorder"),
-                                 liveliness=args.liveliness, scenario=args.scenario,
-                                 run=args.run)
+                                 **runtime.read_options(args, recording.RecordConfig))
     stats = recording.main(cfg, runtime.stop_on_signals())
     print(f"{cfg.out}: {stats.samples} samples on {stats.keys} keys as {stats.messages} "
           f"messages, {stats.liveliness_events} liveliness events, {stats.dropped} dropped; "

@@ -20,6 +20,7 @@ from pac.bus import Bus, BusConfig, EventQueue, Handle, ZenohBus, open_when_answ
 from pac.core import family
 from pac.core import scenario as scenario_mod
 from pac.observe.recording_writer import FLUSH_PERIOD_S, RecordingWriter
+from pac.runtime import option, positive_float
 
 log = logging.getLogger("pac.record")
 
@@ -115,30 +116,37 @@ class Recorder:
 
 @dataclass(frozen=True)
 class RecordConfig:
-    """``pac record``: where to write, what to record, for how long.
+    """``pac record``: where to write, what to record, for how long; each field a command
+    line gives with its ``pac record`` option (:func:`pac.runtime.option`), the others from
+    the network's options.
 
     Attributes
     ----------
-    out : the MCAP file (its directory is created).
     vehicle : records ``pac/<vehicle>/**``.
     bus : how to join the mesh.
     token_id : the id of its token ``alive/recorder/<token_id>``
         (:func:`pac.runtime.observer_token_id`).
-    duration : stop after this many seconds (None: until stopped).
-    liveliness : also record the liveliness tokens.
-    scenario : name or TOML path of the loop's scenario, attached to the file (optional); its
-        actuator limit judges the ``/pac/missed`` channel.
-    run : only this run's messages (None: every run, a run after the first warned of).
     """
 
-    out: Path
+    out: Path = option(help="the MCAP file to write (its directory is created)",
+                       metavar="FILE")
     vehicle: str = wire.DEFAULT_VEHICLE
     bus: BusConfig = field(default_factory=BusConfig)
     token_id: str = field(default_factory=lambda: f"recorder-{os.getpid()}")
-    duration: float | None = None
-    liveliness: bool = True
-    scenario: str | None = None
-    run: str | None = None
+    #: None: until stopped
+    duration: float | None = option(
+        None, "stop after this many seconds (default: until Ctrl-C)", metavar="SECONDS",
+        parse=positive_float)
+    #: its actuator limit judges the ``/pac/missed`` channel
+    scenario: str | None = option(
+        None, "the loop's scenario (built-in name or TOML path), attached to the file; its "
+              "model names the derived channels", metavar="SCENARIO")
+    liveliness: bool = option(True, "do not record the liveliness tokens",
+                              flag="--no-liveliness")
+    #: None: every run, a run after the first warned of
+    run: str | None = option(
+        None, "record only this run's messages (default: every run, warned of)",
+        metavar="RUN_ID")
 
 
 @dataclass

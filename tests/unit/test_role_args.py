@@ -31,7 +31,9 @@ from pac.bus import BusConfig
 from pac.cli import chaos as chaos_command
 from pac.cli import demo as demo_command
 from pac.cli import run as run_command
+from pac.cli.foxglove import FoxgloveConfig
 from pac.cli.main import build_parser
+from pac.cli.monitor import MonitorConfig
 from pac.core import checks, scenario
 from pac.deploy import manifest
 from pac.deploy.chaos import KINDS, ChaosConfig
@@ -39,6 +41,7 @@ from pac.deploy.run import Fault, RunConfig, process_specs, service_stats_path
 from pac.fusion import command as fusion_command
 from pac.fusion import service as fusion_service
 from pac.fusion.service import FusionConfig
+from pac.observe.recording import RecordConfig
 from pac.plant import command as plant_command
 from pac.plant import service as plant_service
 from pac.plant.service import PlantConfig
@@ -322,7 +325,8 @@ NETWORK = (runtime.Network, ())
     ("worker", [(WorkerConfig, ()), NETWORK]), ("run", [(RunConfig, ())]),
     ("demo", [(RunConfig, demo_command.SKIPPED)]), ("chaos", [(ChaosConfig, ())]),
     ("router", [NETWORK]),
-    ("monitor", [NETWORK]), ("record", [NETWORK]), ("foxglove", [NETWORK])])
+    ("monitor", [(MonitorConfig, ()), NETWORK]), ("record", [(RecordConfig, ()), NETWORK]),
+    ("foxglove", [(FoxgloveConfig, ()), NETWORK])])
 def test_every_option_of_a_config_is_in_its_command_s_help(
         command: str, configs: list[tuple[type, tuple[str, ...]]]) -> None:
     """`pac COMMAND --help` lists each field's option with the field's help, for every command
@@ -342,6 +346,33 @@ def test_every_option_of_a_config_is_in_its_command_s_help(
             assert shown != (f.name in skipped), (command, f.name, flags)
             first_clause = " ".join(re.split(r"[(;]", opt.help)[0].split())
             assert (first_clause in text) == shown, (command, f.name)
+
+
+@pytest.mark.parametrize(("command", "cls", "argv", "given"), [
+    ("monitor", MonitorConfig,
+     ["--run", "r1", "--duration", "5", "--plain", "--scenario", "sim2", "--refresh", "2"],
+     {"run": "r1", "duration": 5.0, "plain": True, "scenario": "sim2", "refresh_hz": 2.0}),
+    ("record", RecordConfig,
+     ["--out", "x.mcap", "--duration", "5", "--scenario", "sim2", "--no-liveliness", "--run",
+      "r1"],
+     {"out": Path("x.mcap"), "duration": 5.0, "scenario": "sim2", "liveliness": False,
+      "run": "r1"}),
+    ("foxglove", FoxgloveConfig,
+     ["--host", "0.0.0.0", "--port", "0", "--run", "r1", "--scenario", "sim2", "--duration",
+      "5"],
+     {"host": "0.0.0.0", "port": 0, "run": "r1", "scenario": "sim2", "duration": 5.0})])
+def test_an_observer_reads_its_options_as_its_config_s_fields(
+        command: str, cls: type, argv: list[str], given: dict[str, Any]) -> None:
+    """`pac monitor`, `pac record` and `pac foxglove` read each option into its config's
+    field, and an option left out as the field's default; a bad value is a usage error."""
+    p = PARSER._subparsers._group_actions[0].choices[command]  # type: ignore[union-attr]
+    assert runtime.read_options(p.parse_args(argv), cls) == given
+    required = argv[:2] if command == "record" else []
+    defaults = {f.name: f.default for f, _ in runtime.options(cls) if f.name != "out"}
+    assert runtime.read_options(p.parse_args(required), cls) == (
+        defaults | ({"out": Path("x.mcap")} if required else {}))
+    with pytest.raises(SystemExit):
+        p.parse_args([*required, "--duration", "0"])
 
 
 # --------------------------------------------------------------------------- what cannot be said
