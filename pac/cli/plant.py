@@ -15,24 +15,36 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from pac import files, runtime
 from pac.plant import command
 from pac.plant.service import main
+from pac.runtime import option
+
+
+@dataclass(frozen=True)
+class PlantOutputs:
+    """What ``pac plant`` writes when the service is done (the service's own config is
+    :class:`~pac.plant.service.PlantConfig`), its field with its option
+    (:func:`pac.runtime.option`)."""
+
+    #: None: no outputs, the record only if ``--record`` names one
+    out: Path | None = option(
+        None, "when the scenario is done, write DIR/runs.npz and DIR/summary.json as pac run "
+              "does (the record goes to DIR/plant_record.msgpack unless --record is given); "
+              "not with --forever", metavar="DIR")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     command.add_arguments(p)
-    p.add_argument("--out", type=Path, metavar="DIR",
-                   help="when the scenario is done, write DIR/runs.npz and DIR/summary.json "
-                        "as pac run does (the record goes to DIR/plant_record.msgpack unless "
-                        "--record is given); not with --forever")
+    runtime.add_options(p, PlantOutputs, first=False)
 
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, "plant")
-    out: Path | None = args.out
+    out = PlantOutputs(**runtime.read_options(args, PlantOutputs)).out
     if out is not None:
         if args.forever:
             raise SystemExit("pac plant: error: --out with --forever: the run never ends, so "

@@ -34,6 +34,7 @@ from pac.cli import run as run_command
 from pac.cli.foxglove import FoxgloveConfig
 from pac.cli.main import build_parser
 from pac.cli.monitor import MonitorConfig
+from pac.cli.plant import PlantOutputs
 from pac.core import checks, scenario
 from pac.deploy import manifest
 from pac.deploy.chaos import KINDS, ChaosConfig
@@ -321,7 +322,8 @@ NETWORK = (runtime.Network, ())
 
 
 @pytest.mark.parametrize(("command", "configs"), [
-    ("plant", [(PlantConfig, ()), NETWORK]), ("fusion", [(FusionConfig, ()), NETWORK]),
+    ("plant", [(PlantConfig, ()), (PlantOutputs, ()), NETWORK]),
+    ("fusion", [(FusionConfig, ()), NETWORK]),
     ("worker", [(WorkerConfig, ()), NETWORK]), ("run", [(RunConfig, ())]),
     ("demo", [(RunConfig, demo_command.SKIPPED)]), ("chaos", [(ChaosConfig, ())]),
     ("router", [NETWORK]),
