@@ -9,19 +9,15 @@ from __future__ import annotations
 
 import gc
 import threading
-from collections.abc import Callable
 
 import messages
 import pytest
+from memory_services import service_mains
 
 from pac import wire
 from pac.bus import MemoryNetwork
 from pac.core import scenario
-from pac.fusion import service as fusion_service
-from pac.fusion.service import FusionConfig
-from pac.runtime import LoopRef, freeze_heap, plant_token_key
-from pac.workers import service as worker_service
-from pac.workers.service import WorkerConfig
+from pac.runtime import freeze_heap, plant_token_key
 
 SC = scenario.load("sim1").with_duration(0.3)
 RUN, EPOCH = "r-heap", 3
@@ -37,16 +33,6 @@ def test_freeze_heap_takes_every_object_out_of_the_collections() -> None:
         assert not any(x is held for x in gc.get_objects())  # a collection no longer sees it
     finally:
         gc.unfreeze()
-
-
-def service_mains(net: MemoryNetwork) -> dict[str, Callable[[threading.Event], int]]:
-    loop = LoopRef(SC, RUN, fusion_ids=("a",))
-    return {
-        "worker": lambda stop: worker_service.main(WorkerConfig(loop, "j1"), stop,
-                                                   lambda _cfg: net.bus()),
-        "fusion": lambda stop: fusion_service.main(FusionConfig(loop, fid="a"), stop,
-                                                   lambda _cfg: net.bus()),
-    }
 
 
 @pytest.mark.parametrize(("role", "output"), [
@@ -73,7 +59,7 @@ def test_a_service_freezes_its_heap_before_its_first_tick(
             answered.set()
 
         plant.subscribe(output, on_output)
-        service = threading.Thread(target=service_mains(net)[role], args=(stop,))
+        service = threading.Thread(target=service_mains(net, SC, RUN)[role], args=(stop,))
         service.start()
         try:
             assert frozen.wait(TIMEOUT), f"the {role} did not freeze its heap"

@@ -7,19 +7,15 @@ in-memory bus, whose liveliness is zenoh's (tests/contract)."""
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
 
 import messages
 import pytest
+from memory_services import service_mains
 
 from pac import wire
 from pac.bus import MemoryNetwork
 from pac.core import scenario
-from pac.fusion import service as fusion_service
-from pac.fusion.service import FusionConfig
-from pac.runtime import RUN_GONE_S, LoopRef, plant_token_key, run_ended, run_gone
-from pac.workers import service as worker_service
-from pac.workers.service import WorkerConfig
+from pac.runtime import RUN_GONE_S, plant_token_key, run_ended, run_gone
 
 SC = scenario.load("sim1").with_duration(0.3)  # ticks 0, 1, 2
 RUN, EPOCH = "r-end", 11
@@ -54,16 +50,6 @@ def measurement(k: int) -> bytes:
     return messages.measurement(k, run=RUN, epoch=EPOCH, z=0.1 * k, psi_cmd=0.0)
 
 
-def service_mains(net: MemoryNetwork) -> dict[str, Callable[[threading.Event], int]]:
-    loop = LoopRef(SC, RUN, fusion_ids=("a",))
-    return {
-        "worker": lambda stop: worker_service.main(WorkerConfig(loop, "j1"), stop,
-                                                   lambda _cfg: net.bus()),
-        "fusion": lambda stop: fusion_service.main(FusionConfig(loop, fid="a"), stop,
-                                                   lambda _cfg: net.bus()),
-    }
-
-
 @pytest.mark.parametrize("role", ["worker", "fusion"])
 def test_a_service_exits_by_itself_when_the_plant_ends_the_run(role: str) -> None:
     net = MemoryNetwork()
@@ -71,7 +57,8 @@ def test_a_service_exits_by_itself_when_the_plant_ends_the_run(role: str) -> Non
     codes: list[int] = []
     with net.bus() as plant:
         token = plant.declare_token(plant_token_key(wire.DEFAULT_VEHICLE))
-        service = threading.Thread(target=lambda: codes.append(service_mains(net)[role](stop)))
+        main = service_mains(net, SC, RUN)[role]
+        service = threading.Thread(target=lambda: codes.append(main(stop)))
         service.start()
         try:
             assert plant.wait_for_subscribers(wire.measurement_key(), TIMEOUT)
