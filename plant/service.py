@@ -40,7 +40,7 @@ import msgpack
 import numpy as np
 
 from pac import files, wire
-from pac.bus import Bus, BusConfig, BusSample, SampleChannel, ZenohBus, security
+from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import moving, replicas
 from pac.core.scenario import Scenario
 from pac.engine.outputs import control_arrays
@@ -525,7 +525,7 @@ class Plant:
             elif action == "confirm":
                 self.recorder.add_move(move, self.cfg.loop.scenario.dt)
 
-    def wait_control(self, controls: SampleChannel, banks: SampleChannel | None,
+    def wait_control(self, controls: EventQueue[BusSample], banks: EventQueue[BusSample] | None,
                      k: int, published: float) -> wire.FusionControl | None:
         """The first admitted control of tick k by the deadline — in lockstep extended by
         ``wire.NEWCOMER_WAIT_S`` once a replica's Bank says it decided a move at k: it holds
@@ -721,12 +721,10 @@ def main(cfg: PlantConfig, stop: threading.Event,
     sc = cfg.loop.scenario
     with bus_factory(cfg.session()) as bus:
         plant = Plant(cfg, bus)
-        # read by this thread from zenoh's own channels (no callback thread: protocol.md §10)
-        controls = bus.subscribe_channel(wire.fusion_controls_expr(cfg.loop.vehicle),
-                                         maxsize=4096)
-        banks = (bus.subscribe_channel(wire.fusion_banks_expr(cfg.loop.vehicle), maxsize=4096)
+        controls = bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle), maxsize=4096)
+        banks = (bus.subscribe_queue(wire.fusion_banks_expr(cfg.loop.vehicle), maxsize=4096)
                  if sc.bank.moving else None)
-        commands = bus.subscribe_channel(wire.heading_cmd_key(cfg.loop.vehicle))
+        commands = bus.subscribe_queue(wire.heading_cmd_key(cfg.loop.vehicle))
         bus.declare_token(wire.alive_key(cfg.loop.vehicle, wire.ROLE_PLANT, "plant"))
         t_wait = time.monotonic()
         wait_for_peers(bus, cfg, stop, plant.rejects, epoch=plant.epoch)

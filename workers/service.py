@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pac import wire
-from pac.bus import Bus, BusConfig, BusSample, SampleChannel, ZenohBus, security
+from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
 from pac.core import bank, model
 from pac.core.scenario import Hypothesis, Scenario
 from pac.runtime import (
@@ -565,7 +565,7 @@ def main(cfg: WorkerConfig, stop: threading.Event,
          bus_factory: Callable[[BusConfig], Bus] = ZenohBus) -> int:
     """Run until ``stop`` is set. Returns the exit code."""
     with bus_factory(cfg.session()) as bus, \
-            bus.subscribe_channel(wire.measurement_key(cfg.loop.vehicle)) as measurements:
+            bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
         group = WorkerGroup(cfg, bus)
         code = serve(group, measurements, stop)
     return reopening(group, stop, bus_factory) if code == REOPEN else code
@@ -578,7 +578,7 @@ def reopening(group: WorkerGroup, stop: threading.Event,
     while code == REOPEN and not stop.is_set():
         t0 = time.monotonic()
         with bus_factory(group.cfg.session()) as bus, \
-                bus.subscribe_channel(wire.measurement_key(group.cfg.loop.vehicle)) as measurements:
+                bus.subscribe_queue(wire.measurement_key(group.cfg.loop.vehicle)) as measurements:
             group.attach(bus)
             missing = wait_for_replicas(bus, group.cfg.loop, stop, REPLICAS_WAIT_S)
             log.info("worker %s: session re-opened in %.3f s (re-open %d)%s", group.name,
@@ -663,12 +663,12 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
             return 0 if line is None else 2
         log.info("spare worker takes over as %s", line)
         with bus_factory(own.session()) as bus, \
-                bus.subscribe_channel(wire.measurement_key(cfg.loop.vehicle)) as measurements:
+                bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle)) as measurements:
             group = WorkerGroup(own, bus, sequences)
             code = serve(group, measurements, stop)
     else:
         with bus_factory(cfg.session()) as bus, \
-                bus.subscribe_channel(wire.measurement_key(cfg.loop.vehicle),
+                bus.subscribe_queue(wire.measurement_key(cfg.loop.vehicle),
                                     maxsize=4) as measurements:
             line = wait()
             own = None if line is None else become(line)
@@ -680,7 +680,7 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
     return reopening(group, stop, bus_factory) if code == REOPEN else code
 
 
-def serve(group: WorkerGroup, measurements: SampleChannel, stop: threading.Event) -> int:
+def serve(group: WorkerGroup, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
     """The worker process's loop on its open bus, until ``stop`` is set (declares each
     hypothesis's token first); :data:`REOPEN` when the replicas do not hear one of its
     hypotheses (``Worker.hearing``): the session is the process's, so all re-open."""
@@ -702,8 +702,8 @@ def serve(group: WorkerGroup, measurements: SampleChannel, stop: threading.Event
 
     bus.watch_liveliness(plant_token_key(cfg.loop.vehicle), on_plant)
     # after the measurements: a probe that reaches this worker proves their route
-    with bus.subscribe_channel(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
-            bus.subscribe_channel(wire.fusion_controls_expr(cfg.loop.vehicle),
+    with bus.subscribe_queue(wire.probe_key(cfg.loop.vehicle), maxsize=64) as probes, \
+            bus.subscribe_queue(wire.fusion_controls_expr(cfg.loop.vehicle),
                                 maxsize=256) as controls:
         freeze_heap()  # the start-up heap (and a re-opened session) out of the loop's collections
         for w in group.workers:

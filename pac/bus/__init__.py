@@ -9,8 +9,7 @@ share one :class:`MemoryNetwork`), so service logic is testable without the netw
 from here; the modules are:
 
 - ``base``: the :class:`Bus` interface, :class:`Publisher`, :class:`BusSample`,
-  :class:`LivelinessEvent`, :class:`Handle`, :class:`EventQueue`, :class:`SampleChannel`
-  (what a main thread reads a subscription through), the errors and callback
+  :class:`LivelinessEvent`, :class:`Handle`, :class:`EventQueue`, the errors and callback
   types, and the threading contract every implementation keeps (callbacks quick, never
   blocking, never calling the bus);
 - ``keyexpr``: key expressions parsed and matched by zenoh itself;
@@ -39,7 +38,6 @@ from pac.bus.base import (
     Publisher,
     QueryHandler,
     SampleCallback,
-    SampleChannel,
     Subscription,
 )
 from pac.bus.config import (
@@ -74,7 +72,6 @@ __all__ = [
     "Publisher",
     "QueryHandler",
     "SampleCallback",
-    "SampleChannel",
     "Subscription",
     "ZenohBus",
     "client_config",

@@ -34,7 +34,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Final, Generic, Protocol, TypeVar
+from typing import Any, Final, Generic, TypeVar
 
 log = logging.getLogger(__name__)
 
@@ -275,30 +275,6 @@ Subscription = EventQueue[BusSample]
 LivelinessWatch = EventQueue[LivelinessEvent]
 
 
-class SampleChannel(Protocol):
-    """What a service's main thread reads a subscription through (:meth:`Bus.subscribe_channel`):
-    an :class:`EventQueue` of :class:`BusSample`, or zenoh's own ring channel read without a
-    callback thread (``pac.bus.zenoh_bus.RingSubscription``)."""
-
-    def get(self, timeout: float | None = None) -> BusSample | None: ...
-
-    def get_nowait(self) -> BusSample | None: ...
-
-    def drain(self) -> list[BusSample]: ...
-
-    def until(self, deadline: float) -> Iterator[BusSample]: ...
-
-    def close(self) -> None: ...
-
-    @property
-    def closed(self) -> bool: ...
-
-    def __enter__(self) -> SampleChannel: ...
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None: ...
-
-
 def guarded_callback(what: str, fn: Callable[..., None]) -> Callable[..., None]:
     """Wrap a user callback so an exception is logged instead of reaching the bus thread."""
 
@@ -380,16 +356,6 @@ class Bus(ABC):
         queue: Subscription = EventQueue(maxsize)
         queue._attach(self.subscribe(key_expr, lambda k, p: queue.put(BusSample(k, p))))
         return queue
-
-    def subscribe_channel(self, key_expr: str, maxsize: int = DEFAULT_QUEUE_SIZE
-                          ) -> SampleChannel:
-        """Like :meth:`subscribe_queue`, for a subscription only the calling thread reads
-        (a service's main thread): the newest ``maxsize`` samples, read with
-        :meth:`SampleChannel.get` and its kin. Here the queue of :meth:`subscribe_queue`;
-        :class:`~pac.bus.ZenohBus` reads zenoh's own ring channel instead, without a callback
-        thread or a hand-off (docs/benchmarks.md, "Cheap messages"). Close it when done (the
-        bus's close does too)."""
-        return self.subscribe_queue(key_expr, maxsize)
 
     def watch_liveliness_queue(self, key_expr: str, *, history: bool = True,
                                maxsize: int = DEFAULT_QUEUE_SIZE) -> LivelinessWatch:

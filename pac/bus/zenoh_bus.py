@@ -9,17 +9,14 @@ bus's errors: :class:`BusClosedError` once the bus or its session is closed,
 from __future__ import annotations
 
 import logging
-import math
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from types import TracebackType
 from typing import Any
 
 import zenoh
 
 from pac.bus.base import (
-    DEFAULT_QUEUE_SIZE,
     Bus,
     BusClosedError,
     BusError,
@@ -70,157 +67,6 @@ class _ZenohErrors:
         raise BusError(f"{what}: {exc}") from None
 
 
-def wake_key(key_expr: str) -> str:
-    """A concrete key that ``key_expr`` matches: each wildcard chunk (``*``, ``**``, a
-    chunk's ``$*``) as ``_``. A :class:`RingSubscription` is woken by a session-local DELETE
-    on it, which only this session's own subscribers receive and ignore (docs/protocol.md §1:
-    a DELETE on a message key carries nothing)."""
-    chunks = ["_" if c in ("*", "**") else (c.replace("$*", "") or "_")
-              for c in key_expr.split("/")]
-    return "/".join(chunks)
-
-
-class _Waker:
-    """Wakes a thread blocked in a ring channel's ``recv()`` (zenoh-python's has no timeout)
-    at the deadline it armed: a thread of the bus's own, started on first use, sleeps until the
-    earliest deadline and then puts a session-local DELETE on the channel's wake key.
-
-    A deadline armed later than the one the thread sleeps for needs no notice: the thread
-    looks again when it wakes. So a loop that re-arms a little later on every turn (a
-    service's main loop, every tick) costs the thread one wake-up per timeout, not one per
-    turn. A wake-up that comes after its reader got a sample is a DELETE the reader skips."""
-
-    def __init__(self, session: zenoh.Session) -> None:
-        self._session = session
-        self._cond = threading.Condition(threading.Lock())
-        self._due: dict[str, float] = {}  # wake key -> deadline [monotonic s]
-        self._target = math.inf  # what the thread sleeps until
-        self._thread: threading.Thread | None = None
-        self._closed = False
-
-    def arm(self, key: str, deadline: float) -> None:
-        """Make sure a wake-up reaches ``key``'s subscription by ``deadline``."""
-        with self._cond:
-            self._due[key] = deadline
-            if deadline < self._target and not self._closed:
-                self._target = deadline
-                if self._thread is None:
-                    self._thread = threading.Thread(target=self._run, name="pac-bus-waker",
-                                                    daemon=True)
-                    self._thread.start()
-                self._cond.notify()
-
-    def _run(self) -> None:
-        with self._cond:
-            while not self._closed:
-                now = time.monotonic()
-                fire = [k for k, d in self._due.items() if d <= now]
-                for k in fire:
-                    del self._due[k]
-                self._target = min(self._due.values(), default=math.inf)
-                if fire:
-                    self._cond.release()
-                    try:
-                        for k in fire:
-                            self._wake(k)
-                    finally:
-                        self._cond.acquire()
-                    continue
-                self._cond.wait(None if self._target == math.inf else self._target - now)
-
-    def _wake(self, key: str) -> None:
-        try:
-            self._session.delete(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
-        except zenoh.ZError as exc:  # the session closed meanwhile: nobody waits any more
-            log.debug("wake %s: %s", key, exc)
-
-    def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-
-
-class RingSubscription:
-    """A subscription read by one thread from zenoh's own ring channel (the newest ``maxsize``
-    samples, the oldest dropped when full: zenoh's thread never waits for the reader), with
-    the :class:`~pac.bus.SampleChannel` reads: no Python callback thread and no hand-off
-    between two Python threads per sample, which cost a receiver about half of a round
-    trip's CPU (docs/benchmarks.md, "Distributed loop", table 1; "Cheap messages"). A timed
-    :meth:`get` blocks in zenoh's ``recv()``, which releases the GIL, and is woken at its
-    deadline by the bus's :class:`_Waker`. Only PUT samples are returned."""
-
-    def __init__(self, sub: Any, key_expr: str, waker: _Waker, handle: Handle) -> None:
-        self._handler, self._waker, self._handle = sub.handler, waker, handle
-        self._wake_key = wake_key(key_expr)
-        self.key_expr = key_expr
-
-    @property
-    def closed(self) -> bool:
-        return self._handle.closed
-
-    def close(self) -> None:
-        """Undeclare the subscriber. Idempotent."""
-        self._handle.close()
-
-    undeclare = close
-
-    @staticmethod
-    def _sample(s: zenoh.Sample) -> BusSample | None:
-        if s.kind != zenoh.SampleKind.PUT:
-            return None  # a wake-up, or a DELETE, which carries no message
-        return BusSample(str(s.key_expr), s.payload.to_bytes())
-
-    def get_nowait(self) -> BusSample | None:
-        """The next sample queued, else None (also once closed)."""
-        try:
-            while (s := self._handler.try_recv()) is not None:
-                if (got := self._sample(s)) is not None:
-                    return got
-        except zenoh.ZError:  # undeclared
-            pass
-        return None
-
-    def get(self, timeout: float | None = None) -> BusSample | None:
-        """The next sample, waiting at most ``timeout`` s (forever if None); None on timeout
-        or once closed."""
-        got = self.get_nowait()
-        if got is not None or (timeout is not None and timeout <= 0) or self.closed:
-            return got
-        deadline = math.inf if timeout is None else time.monotonic() + timeout
-        while True:
-            if deadline != math.inf:
-                self._waker.arm(self._wake_key, deadline)
-            try:
-                s = self._handler.recv()
-            except zenoh.ZError:  # undeclared (the bus closed)
-                return None
-            if (got := self._sample(s)) is not None:
-                return got
-            if time.monotonic() >= deadline:
-                return None
-
-    def drain(self) -> list[BusSample]:
-        """Everything queued now, without waiting."""
-        items: list[BusSample] = []
-        while (item := self.get_nowait()) is not None:
-            items.append(item)
-        return items
-
-    def until(self, deadline: float) -> Iterator[BusSample]:
-        """Samples until ``time.monotonic()`` reaches ``deadline`` (or the channel closes)."""
-        while (item := self.get(timeout=deadline - time.monotonic())) is not None:
-            yield item
-
-    def __enter__(self) -> RingSubscription:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
-
-
 class ZenohBus(Bus):
     """:class:`Bus` over one zenoh session, opened in the constructor, closed by
     :meth:`close` (always close it: an unclosed session can hang the process at exit).
@@ -241,7 +87,6 @@ class ZenohBus(Bus):
             raise BusError(f"cannot open zenoh session ({exc}) with {self.config!r}") from None
         self._registry = HandleRegistry()
         self._close_lock = threading.Lock()
-        self._waker = _Waker(self._session)
         if self.config.linger_guard:
             start_linger_guard()
 
@@ -301,18 +146,6 @@ class ZenohBus(Bus):
             # take the GIL from a foreign thread per sample (docs/benchmarks.md, table 1)
             sub = self._session.declare_subscriber(key_expr, zenoh.handlers.Callback(on_sample))
         return self._declare(f"subscriber {key_expr}", sub)
-
-    def subscribe_channel(self, key_expr: str, maxsize: int = DEFAULT_QUEUE_SIZE
-                          ) -> RingSubscription:
-        """A :class:`RingSubscription` of ``key_expr``: zenoh's ring channel of ``maxsize``
-        samples, read by the calling thread (see :meth:`Bus.subscribe_channel`)."""
-        self._check_open()
-        if maxsize < 1:
-            raise ValueError(f"maxsize: expected >= 1, got {maxsize!r}")
-        with _ZenohErrors(self, "subscribe to", key_expr):
-            sub = self._session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(maxsize))
-        return RingSubscription(sub, key_expr, self._waker,
-                                self._declare(f"subscriber {key_expr}", sub))
 
     def declare_token(self, key: str) -> Handle:
         self._check_open()
@@ -403,7 +236,6 @@ class ZenohBus(Bus):
     def close(self) -> None:
         with self._close_lock:
             if self._registry.close_all():
-                self._waker.close()
                 try:
                     self._session.close()
                 except zenoh.ZError as exc:

@@ -334,46 +334,6 @@ def test_queues_time_out_and_stop_at_deadlines(pair: tuple[Bus, Bus]) -> None:
         assert time.monotonic() - t0 < WAIT  # closed: at once, not after the timeout
 
 
-def test_a_channel_reads_in_order_times_out_keeps_the_newest_and_closes(
-        pair: tuple[Bus, Bus]) -> None:
-    """``subscribe_channel``: what ``subscribe_queue`` delivers, read by the calling thread
-    (zenoh's ring channel on a ZenohBus): timed reads wake at their deadline, a full channel
-    keeps the newest samples, a DELETE (a ZenohBus's wake-up is one) is never a sample."""
-    a, b = pair
-    with b.subscribe_channel("c/*", maxsize=4) as ch:
-        t0 = time.monotonic()
-        assert ch.get(timeout=ABSENT) is None and ch.get_nowait() is None
-        assert time.monotonic() - t0 >= ABSENT
-        assert a.wait_for_subscribers("c/1", WAIT)
-        for i in range(3):
-            a.publish("c/1", b"%d" % i)
-        assert [ch.get(timeout=WAIT) for _ in range(3)] == [
-            BusSample("c/1", b"%d" % i) for i in range(3)]
-        t0 = time.monotonic()
-        assert list(ch.until(t0 + ABSENT)) == []
-        assert time.monotonic() - t0 >= ABSENT
-        if isinstance(a, ZenohBus):
-            a.session.delete("c/1")
-        for i in range(6):
-            a.publish("c/1", b"%d" % i)
-        a.publish("c/m", b"marker")
-        got = []
-        while (sample := ch.get(timeout=WAIT)) is not None and sample.payload != b"marker":
-            got.append(sample.payload)
-        assert sample is not None, "the marker never arrived"
-        assert got == [b"3", b"4", b"5"]  # the 4 newest, the marker the last of them
-        waiter = threading.Thread(target=lambda: ch.get(timeout=WAIT))
-        waiter.start()
-        assert ch.drain() == []
-        t0 = time.monotonic()
-        ch.close()  # wakes a reader blocked in it
-        waiter.join(WAIT)
-        assert not waiter.is_alive() and time.monotonic() - t0 < WAIT
-        t0 = time.monotonic()
-        assert ch.closed and ch.get(timeout=WAIT) is None and ch.drain() == []
-        assert time.monotonic() - t0 < WAIT
-
-
 def test_use_after_close_raises_bus_closed_error(pair: tuple[Bus, Bus]) -> None:
     a, _ = pair
     sub = a.subscribe_queue("x")
