@@ -170,11 +170,10 @@ class RunConfig:
     #: worker process"); None: :func:`pac.workers.command.default_per_process` of the bank
     #: and this machine's cores, and 1 in the security profile or with a moving bank
     hypotheses_per_worker: int | None = option(
-        None, f"hypotheses each worker process hosts on its one session (default: 1 for a "
-              f"bank of at most {worker_command.ONE_PER_PROCESS_UP_TO}, else about "
-              f"{worker_command.PROCESSES_PER_CORE} processes per core; 1 with --secure or a "
-              f"moving bank); a killed process takes its K out of the posterior until it is "
-              f"back", metavar="K", parse=positive_int)
+        None, f"hypotheses each worker process hosts on its one session (default: as many as "
+              f"keep about {worker_command.PROCESSES_PER_CORE} worker processes per core, 1 for "
+              f"a bank that fits; 1 with --secure or a moving bank); a killed process takes its "
+              f"K out of the posterior until it is back", metavar="K", parse=positive_int)
     #: hypotheses left to outside workers (docs/worker.md): not started, not supervised;
     #: the plant's readiness round trip waits for them as for the others
     external: tuple[str, ...] = option(

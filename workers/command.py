@@ -62,22 +62,18 @@ def argv(cfg: WorkerConfig) -> list[str]:
     return runtime.role_argv("worker", cfg, who)
 
 
-#: Up to this many hypotheses, a bank runs one process per hypothesis by default: its
-#: processes' per-tick cost fits the cores, and a fault costs one hypothesis.
-ONE_PER_PROCESS_UP_TO = 16
-#: Larger banks: about this many worker processes per core by default (docs/benchmarks.md,
-#: "10 Hz with 64 and 128 workers": a process costs 1-2 ms of CPU a tick whatever it hosts,
-#: a hypothesis about 0.1 ms more; at 64 on two cores 8 processes of 8 cost 40 ms a tick in
-#: all, 16 of 4 cost 60 ms).
+#: Worker processes per core a bank gets by default (docs/architecture.md §7, "Several
+#: hypotheses per worker process"; docs/benchmarks.md, "Cheap messages"): a process costs
+#: 1-2 ms of CPU a tick whatever it hosts, a hypothesis about 0.1 ms more. A bank of at most
+#: this many per core runs one process per hypothesis; a larger one is grouped to about that
+#: many processes (on two cores: 16 hypotheses in 8 processes of 2 cost 20 ms a tick in all
+#: at 10 Hz, in 16 of 1 35 ms; 64 in 8 of 8 40 ms, in 16 of 4 60 ms).
 PROCESSES_PER_CORE = 4
 
 
 def default_per_process(hypotheses: int, cores: int) -> int:
-    """Hypotheses per worker process when none is given: 1 for a bank of at most
-    :data:`ONE_PER_PROCESS_UP_TO`, else as many as keep the process count near
-    :data:`PROCESSES_PER_CORE` × ``cores``."""
-    if hypotheses <= ONE_PER_PROCESS_UP_TO:
-        return 1
+    """Hypotheses per worker process when none is given: as many as keep the process count
+    at most about :data:`PROCESSES_PER_CORE` × ``cores`` (1 for a bank that fits)."""
     return max(1, math.ceil(hypotheses / (PROCESSES_PER_CORE * max(1, cores))))
 
 

@@ -481,8 +481,8 @@ def test_pac_run_starts_k_hypotheses_per_worker_process() -> None:
     assert specs["worker-j1..j3"].ident == "j1 j2 j3" and specs["worker-j4"].ident == "j4"
     assert RunConfig(scenario=SCENARIOS[2], out=Path("u"), endpoint="tcp/127.0.0.1:7450",
                      speed=None).per_worker == 1
-    assert [worker_command.default_per_process(n, 2) for n in (4, 16, 17, 64, 128)] == [
-        1, 1, 3, 8, 16]
+    assert [worker_command.default_per_process(n, 2) for n in (4, 8, 9, 16, 17, 64, 128)] == [
+        1, 1, 2, 2, 3, 8, 16]
     assert worker_command.default_per_process(64, 16) == 1
     with pytest.raises(ValueError, match=r"hypotheses_per_worker = 0: expected an int >= 1"):
         RunConfig(scenario=SCENARIOS[2], out=Path("u"), hypotheses_per_worker=0)
