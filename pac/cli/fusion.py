@@ -28,4 +28,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, f"fusion-{args.fid}")
-    return main(command.config(args), runtime.stop_on_signals())
+    cfg = command.config(args)
+    runtime.one_zenoh_runtime()
+    return main(cfg, runtime.stop_on_signals())
