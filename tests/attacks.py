@@ -58,6 +58,9 @@ SEED = 6
 #: sim1 shortened to 20 s: 200 ticks (lockstep: ~2-3 s of loop on the shared 2-core machine;
 #: real time at speed 2: 10 s).
 DURATION_S = 20.0
+#: the real-time cases whose attack starts at tick 20 (or whose fault comes at KILL_J1_AT_S)
+#: and that are judged by the ticks after it: 100 ticks, 5 s of wall time at speed 2
+RT_DURATION_S = 10.0
 STARTUP_TIMEOUT = 60.0  # bound on the loop's first tick [s] (start-up measured 6-15 s here)
 RUN_TIMEOUT = 30.0  # bound on the loop's run after its first tick [s] (see Case.timeout)
 ENGINE_ATOL = 1e-9
@@ -1280,10 +1283,12 @@ def alive_in_last(sim: Simulation, wid_index: int, n: int) -> bool:
 # ----------------------------------------------------------------------------- the cases
 
 FLOOD_LOG_BOUND_BYTES = 50_000  # plant log growth allowed under the command flood
-KILL_J1_AT_S = 8.0  # scenario time of worker-j1:kill-for-good in the duplicate-token case
+KILL_J1_AT_S = 4.0  # scenario time of worker-j1:kill-for-good in the duplicate-token case
 SLOW_FRACTION = 0.8  # "waited out its deadline": latency > 0.8 x the fusion deadline
 STALL_S = 1.5  # SIGSTOP of the plant [s of wall time]: 30 ticks due at speed 2
-STALL_AT_TICK = 60
+STALL_AT_TICK = 30
+#: 150 ticks: the stall's 30 ticks come due by tick 60, the burst, then the judged last 50
+STALL_DURATION_S = 15.0
 KILL_J2_AT_TICK = 30
 #: sim3 (a moving bank) over 4 s: the engine (seed 6) moves once, at tick 16 (j4 -> m1); the
 #: forged moves come before it and more than a dwell (10 ticks) after it.
@@ -1558,7 +1563,7 @@ def _catalog() -> list[Entry]:
     kill_j1 = (Fault("worker-j1", "kill-for-good", KILL_J1_AT_S),)
     return [
         Entry(0, Case("baseline lockstep", None)),
-        Entry(0, Case("baseline real time x2", None, **RT)),
+        Entry(0, Case("baseline real time x2", None, duration=RT_DURATION_S, **RT)),
         Entry(1, Case("heading psi_cmd 1e308", heading([1e308]))),
         Entry(1, Case("heading psi_cmd +1e6, -1e6", heading([1e6, -1e6]))),
         Entry(1, Case("heading flood 20000 x ±1e6", flood), _note_flood),
@@ -1569,10 +1574,13 @@ def _catalog() -> list[Entry]:
                       batches)),
         Entry(3, Case("measurement k+999999 lockstep", jump(999_999))),
         Entry(3, Case("measurement k+500 lockstep", jump(500))),
-        Entry(3, Case("measurement k+999999 real time x2", jump(999_999), **RT)),
-        Entry(3, Case("measurement k+500 real time x2", jump(500), **RT)),
+        Entry(3, Case("measurement k+999999 real time x2", jump(999_999),
+                      duration=RT_DURATION_S, **RT)),
+        Entry(3, Case("measurement k+500 real time x2", jump(500),
+                      duration=RT_DURATION_S, **RT)),
         Entry(3, Case("measurements k+500, k+501 lockstep", pair(500))),
-        Entry(3, Case("measurements k+500, k+501 real time x2", pair(500), **RT)),
+        Entry(3, Case("measurements k+500, k+501 real time x2", pair(500),
+                      duration=RT_DURATION_S, **RT)),
         Entry(3, Case("replay of a previous run, same run id", replay, run_id=REPLAY_RUN_ID,
                       replays=True), _note_replay),
         Entry(4, Case("control on fusion/a, fid b", control("a", "b"))),
@@ -1586,19 +1594,21 @@ def _catalog() -> list[Entry]:
                       duration=HANDOFF_DURATION_S, timeout=HANDOFF_TIMEOUT_S), _note_handoff),
         Entry(6, Case("tokens worker/j9, worker/j10, fusion/x before tick 0", phantom_tokens,
                       before_loop=True)),
-        Entry(0, Case("baseline: j1 kill-for-good (rt x2)", None, faults=kill_j1, **RT),
+        Entry(0, Case("baseline: j1 kill-for-good (rt x2)", None, faults=kill_j1,
+                      duration=RT_DURATION_S, **RT),
               _note_kill_j1),
         Entry(6, Case("duplicate token worker/j1 + j1 kill-for-good", duplicate_token,
-                      faults=kill_j1, **RT), _note_kill_j1),
+                      faults=kill_j1, duration=RT_DURATION_S, **RT), _note_kill_j1),
         Entry(0, Case("baseline real time x2 (20 s)", None, duration=QUERY_FLOOD_DURATION_S,
                       **RT)),
         Entry(7, Case("state query flood 4 threads x 5 s", queries,
                       duration=QUERY_FLOOD_DURATION_S, **RT), _note_queries),
-        Entry(8, Case("plant SIGSTOP 1 s, burst", stall, **RT), _note_stall),
+        Entry(8, Case("plant SIGSTOP 1 s, burst", stall, duration=STALL_DURATION_S, **RT),
+              _note_stall),
         Entry(9, Case("j1 babbles 4 reports of k+1 at z(k), j2 forged with a drift",
                       babble_and_forge(4)), _note_babble),
         Entry(9, Case("j1 babbles 1 report of k+1 at z(k), j2 forged, real time x2",
-                      babble_and_forge(1), **RT), _note_babble),
+                      babble_and_forge(1), duration=RT_DURATION_S, **RT), _note_babble),
         Entry(0, long("baseline lockstep 200 s", None), _note_resources),
         Entry(10, long("schedule: 66 far-future commands, then a real one", schedule),
               _note_resources),

@@ -154,8 +154,9 @@ def test_3_far_ahead_measurement_is_refused_in_lockstep(case: str, tmp_path: Pat
 @pytest.mark.serial
 def test_3_far_ahead_measurement_costs_at_most_two_ticks_in_real_time(case: str,
                                                                       tmp_path: Path) -> None:
-    """The same in real time at speed 2 (the paced tests' deadlines, attacks.RT): at most 2
-    missed ticks (a loaded machine can miss one anywhere)."""
+    """The same in real time at speed 2 (the paced tests' deadlines, attacks.RT) over 10 s:
+    at most 2 missed ticks of the 80 after the forgery (a loaded machine can miss one
+    anywhere; a loop that took the forged tick would miss every one)."""
     o = run(case, tmp_path)
     assert_finished(o)
     assert o.missed <= 2, describe(o)
@@ -257,7 +258,7 @@ def test_6_phantom_tokens_before_the_loop_starts_change_nothing(tmp_path: Path) 
 
 @pytest.mark.serial
 def test_6_duplicate_token_does_not_keep_a_dead_worker_awaited(tmp_path: Path) -> None:
-    """A duplicate token alive/worker/j1 from tick 20, then worker-j1:kill-for-good at 8 s, in
+    """A duplicate token alive/worker/j1 from tick 20, then worker-j1:kill-for-good at 4 s, in
     real time at speed 2 (fusion's deadline 40 ms, attacks.RT): once j1's own token is
     gone fusion must stop waiting for it, so at most 3 ticks after the kill have a latency
     above 0.8 x the fusion deadline (a fusion that heeds the duplicate waits out its deadline
@@ -297,7 +298,7 @@ def test_7_state_query_flood_leaves_the_loop_and_fusion_memory_alone(tmp_path: P
 
 @pytest.mark.serial
 def test_8_loop_recovers_after_a_plant_burst(tmp_path: Path) -> None:
-    """SIGSTOP the plant for 1.5 s of wall time at tick 60 in real time at speed 2 (30 ticks
+    """SIGSTOP the plant for 1.5 s of wall time at tick 30 in real time at speed 2 (30 ticks
     come due; 1.5 s stays inside the 2 s link lease, so no link is dropped), SIGCONT: the
     plant catches up in a burst. The loop must recover: no missed tick among the last 50."""
     o = run("plant SIGSTOP 1 s, burst", tmp_path)
