@@ -68,12 +68,12 @@ def test_killing_the_applied_replica_costs_at_most_one_tick(tmp_path: Path) -> N
     """Real time at 10 Hz (the plant's default deadline: 0.9 tick): SIGKILL the replica
     whose control was applied last; the standby's controls carry on. Judged over the ticks
     around the kill (a loaded CI machine can miss a real-time tick anywhere else too)."""
-    sc = scenario.load("sim1").with_duration(12.0)
+    sc = scenario.load("sim1").with_duration(6.0)  # the kill at ~tick 23, 35 ticks after it
     cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=1.0, fusion=2,
                     fusion_deadline=0.05, endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
     with DistributedRun(cfg) as dr:
         assert dr.supervisor is not None
-        assert dr.wait_tick(40, timeout=TIMEOUT)
+        assert dr.wait_tick(20, timeout=TIMEOUT)
         # Kill the replica whose control for the latest complete tick arrived first (the one
         # the plant, next to the hub on loopback, applied).
         first: dict[int, str] = {}
