@@ -192,7 +192,8 @@ def test_sigkill_a_worker_it_leaves_is_restarted_and_rejoins(tmp_path: Path, wid
     every posterior sums to 1, and it rejoins: taken over by the spare (back within 20 ticks,
     1 s of wall time; its reports plausible from the first, so no fusion counts one
     implausible), or restarted afresh by the supervisor."""
-    cfg = config(tmp_path, "sim1", 30.0, paced=True, spares=spares,
+    # 200 ticks, 10 s of wall time: the kill at tick 30, then 8.5 s for a restart (~2 s)
+    cfg = config(tmp_path, "sim1", 20.0, paced=True, spares=spares,
                  faults=(Fault(f"worker-{wid}", "kill", 3.0),))
     sim = run(cfg, timeout=TIMEOUT)
     i = cfg.scenario.hypothesis_ids.index(wid)
