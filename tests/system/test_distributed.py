@@ -253,7 +253,8 @@ def test_sigstop_excluded_by_the_deadline_then_resynchronizes(tmp_path: Path) ->
     """SIGSTOP: the token stays, so fusion's deadline excludes the worker each tick while
     control keeps flowing; SIGCONT: it hands off from the fused state and rejoins."""
     faults = (Fault("worker-j3", "stop", 2.0), Fault("worker-j3", "cont", 4.0))
-    cfg = config(tmp_path, "sim1", 15.0, paced=True, fusion_deadline=0.03, faults=faults)
+    # 100 ticks, 5 s of wall time: 40 ticks stopped, then 3 s for the hand-off (no restart)
+    cfg = config(tmp_path, "sim1", 10.0, paced=True, fusion_deadline=0.03, faults=faults)
     sim = run(cfg, timeout=TIMEOUT)
     loop = sim.summary["loop"]
     alive = sim["alive"][:, cfg.scenario.hypothesis_ids.index("j3")]
