@@ -89,7 +89,7 @@ def test_sigkill_of_a_process_of_4_hypotheses_at_10_hz_misses_no_tick(tmp_path: 
     at the kill: before it, as in any run at 10 Hz on a loaded machine, a report may miss
     fusion's deadline of 50 ms (seen at tick 0, the processes' first reports)."""
     n, kill_s = 16, 2.0
-    sc = grid_scenario(n, 70, tmp_path)
+    sc = grid_scenario(n, 50, tmp_path)  # 5 s at 10 Hz: 3 s for the spare's hand-off
     cfg = RunConfig(scenario=sc, out=tmp_path / "run", speed=1.0, hypotheses_per_worker=4,
                     faults=(Fault("worker-j1c1..j4c1", "kill", kill_s),),
                     endpoint=f"tcp/127.0.0.1:{free_tcp_port()}")
