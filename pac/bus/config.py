@@ -5,6 +5,7 @@ endpoint, a client of a run's hub (docs/protocol.md lists the zenoh keys it writ
 from __future__ import annotations
 
 import json
+import random
 import re
 import socket
 from collections.abc import Callable, Sequence
@@ -150,22 +151,57 @@ class BusConfig(structs.Config, frozen=True):
         return cfg
 
 
+#: where :func:`free_tcp_ports` draws from: below the kernel's ephemeral range, which outgoing
+#: connections and ``:0`` listeners take ports from (a port drawn from that range can be taken
+#: by any connection of the machine between the draw and the listener's bind)
+LISTEN_PORTS: Final = range(20000, 32768)
+_EPHEMERAL_RANGE: Final = "/proc/sys/net/ipv4/ip_local_port_range"
+_handed_out: set[int] = set()
+
+
+def _ephemeral_low() -> int:
+    try:
+        with open(_EPHEMERAL_RANGE) as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free a moment ago (for tests; another process may take it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        port: int = s.getsockname()[1]
-        return port
+    """A TCP port that was free a moment ago, outside the ephemeral range (see
+    :func:`free_tcp_ports`)."""
+    return free_tcp_ports(1, host)[0]
 
 
 def free_tcp_ports(n: int, host: str = "127.0.0.1") -> tuple[int, ...]:
-    """``n`` distinct TCP ports that were free a moment ago (all bound at once, then let go)."""
-    socks = [socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
-                           socket.SOCK_STREAM) for _ in range(n)]
+    """``n`` distinct TCP ports that were free a moment ago (all bound at once, then let go),
+    drawn at random from :data:`LISTEN_PORTS` below the kernel's ephemeral range and never
+    the same twice in one process: a listener started a few seconds later finds its port
+    still free unless another process chose the same one (one chance in thousands), where a
+    port of the ephemeral range may meanwhile be any connection's local port."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    ports = range(LISTEN_PORTS.start, min(LISTEN_PORTS.stop, _ephemeral_low()))
+    socks: list[socket.socket] = []
     try:
-        for s in socks:
+        for port in random.sample(ports, len(ports)):
+            if len(socks) == n:
+                break
+            if port in _handed_out:
+                continue
+            s = socket.socket(family, socket.SOCK_STREAM)
+            try:
+                s.bind((host, port))
+            except OSError:
+                s.close()
+                continue
+            socks.append(s)
+        while len(socks) < n:  # the range is exhausted: the kernel's choice
+            s = socket.socket(family, socket.SOCK_STREAM)
             s.bind((host, 0))
-        return tuple(int(s.getsockname()[1]) for s in socks)
+            socks.append(s)
+        chosen = tuple(int(s.getsockname()[1]) for s in socks)
+        _handed_out.update(chosen)
+        return chosen
     finally:
         for s in socks:
             s.close()

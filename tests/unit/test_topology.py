@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from pac import runtime
-from pac.bus import BusConfig
+from pac.bus import BusConfig, free_tcp_ports
+from pac.bus.config import LISTEN_PORTS
 from pac.cli.main import build_parser
 from pac.core import scenario
 from pac.deploy.run import RunConfig, RunConfigError, hub_config, process_specs
@@ -80,3 +81,14 @@ def test_free_ports_are_picked_once_per_run(tmp_path: Path) -> None:
     assert len(cfg.ports) == 3 and len(set(cfg.ports)) == 3
     assert cfg.plant_config(None).loop.bus.listen == (cfg.plant_endpoint,)
     assert all(a != b for a, b in pairwise(cfg.fusion_endpoints))
+
+
+def test_drawn_ports_lie_below_the_ephemeral_range_and_never_repeat() -> None:
+    """A listener's port is drawn below the kernel's ephemeral range (``ip_local_port_range``,
+    which outgoing connections and ``:0`` listeners take their ports from), so no connection
+    of the machine can take it between the draw and the bind; one process never draws the same
+    port twice."""
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    drawn = [p for _ in range(50) for p in free_tcp_ports(4)]
+    assert len(set(drawn)) == len(drawn)
+    assert all(LISTEN_PORTS.start <= p < min(LISTEN_PORTS.stop, low) for p in drawn), drawn
