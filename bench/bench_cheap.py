@@ -7,12 +7,10 @@ worktree (``baseline.checkout``). Each round runs the default loop (sim1's bank 
 fusion replicas, lockstep, ``bench_loop.run_loop``) once per variant, in turn, so that the
 machine's load falls on every variant alike:
 
-- ``before``: the loop of ``REV``, as it launches (``ZENOH_RUNTIME`` left out of the
-  environment);
-- ``after``: this tree, as ``pac run`` launches it (its roles on one zenoh runtime,
-  ``pac.runtime.one_zenoh_runtime``: docs/protocol.md §10);
-- ``after, zenoh's runtimes``: this tree with ``ZENOH_RUNTIME=()`` (zenoh's own runtimes,
-  which a ``ZENOH_RUNTIME`` in the environment keeps).
+- ``before``: the loop of ``REV``;
+- ``after``: this tree, zenoh's own runtimes (``ZENOH_RUNTIME=()``, as ``pac run`` launches);
+- ``after, one zenoh runtime``: this tree with :data:`ONE_RUNTIME` (every zenoh runtime handed
+  over to one worker thread; measured, not adopted: docs/protocol.md §10).
 
 Each case is a child process with the variant's tree first on ``PYTHONPATH``; it prints the
 CPU each process spent per tick (``/proc/<pid>/task/*/stat`` between 20 % and 80 % of the
@@ -35,6 +33,9 @@ from pathlib import Path
 import baseline  # bench/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
+#: zenoh's runtimes (RON, the ``ZENOH_RUNTIME`` environment variable) all on one thread
+ONE_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
+               "rx: (handover: app), net: (handover: app))")
 TREE = HERE.parent
 
 
@@ -100,8 +101,7 @@ def run_micro(tree: Path, n: int) -> dict[str, float]:
 
 
 def run_case(tree: Path, ticks: int, env_extra: dict[str, str]) -> dict[str, object]:
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    env |= {"PYTHONPATH": f"{tree}{os.pathsep}{HERE}", **env_extra}
+    env = {**os.environ, "PYTHONPATH": f"{tree}{os.pathsep}{HERE}", **env_extra}
     out = subprocess.run([sys.executable, str(Path(__file__)), "--_case", str(ticks)],
                          env=env, capture_output=True, text=True, timeout=900, check=False)
     if out.returncode != 0:
@@ -132,9 +132,9 @@ def main(argv: list[str] | None = None) -> int:
 def compare(before: Path, rounds: int, ticks: int) -> int:
     """The table of the three variants over ``rounds`` rounds of ``ticks`` ticks, ``before``
     the baseline's tree; then the filter step of both trees."""
-    variants: list[tuple[str, Path, dict[str, str]]] = [
-        ("before", before, {}), ("after", TREE, {}),
-        ("after, zenoh's runtimes", TREE, {"ZENOH_RUNTIME": "()"})]
+    variants = [("before", before, {"ZENOH_RUNTIME": "()"}),
+                ("after", TREE, {"ZENOH_RUNTIME": "()"}),
+                ("after, one zenoh runtime", TREE, {"ZENOH_RUNTIME": ONE_RUNTIME})]
     runs: dict[str, list[dict[str, object]]] = {name: [] for name, _, _ in variants}
     for i in range(rounds):
         for name, tree, env in variants:

@@ -684,20 +684,6 @@ def freeze_heap() -> None:
     gc.freeze()
 
 
-#: zenoh's runtimes (acceptor, tx, rx, net, app) handed over to one worker thread: the RON of
-#: the ``ZENOH_RUNTIME`` environment variable (docs/protocol.md §10, "Threads")
-ONE_ZENOH_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
-                     "rx: (handover: app), net: (handover: app))")
-
-
-def one_zenoh_runtime() -> None:
-    """Run this process's zenoh on one thread (:data:`ONE_ZENOH_RUNTIME`): a loop role's
-    zenoh threads then spend 15-30 % less CPU a tick (docs/benchmarks.md, "Cheap messages").
-    A ``ZENOH_RUNTIME`` already in the environment is kept. Call it before the process's first
-    session opens: zenoh reads the variable when it starts its runtimes."""
-    os.environ.setdefault("ZENOH_RUNTIME", ONE_ZENOH_RUNTIME)
-
-
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM (the process then shuts down cleanly)."""
     stop = threading.Event()

@@ -28,6 +28,4 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level, f"fusion-{args.fid}")
-    cfg = command.config(args)
-    runtime.one_zenoh_runtime()
-    return main(cfg, runtime.stop_on_signals())
+    return main(command.config(args), runtime.stop_on_signals())

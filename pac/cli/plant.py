@@ -53,7 +53,6 @@ def run(args: argparse.Namespace) -> int:
         if args.record is None:
             args.record = out / "plant_record.msgpack"
     cfg = command.config(args)
-    runtime.one_zenoh_runtime()
     started = time.perf_counter()
     code = main(cfg, runtime.stop_on_signals())
     if code != 0 or out is None:

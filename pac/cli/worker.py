@@ -39,7 +39,6 @@ def run(args: argparse.Namespace) -> int:
     runtime.setup_logging(args.log_level,
                           "worker-spare" if args.spare else f"worker-{'+'.join(args.wid)}")
     cfg = command.config(args)
-    runtime.one_zenoh_runtime()
     if cfg.wid is None:
         return spare_main(cfg, runtime.stop_on_signals(), read_wid, tell_ready)
     return main(cfg, runtime.stop_on_signals())

@@ -563,18 +563,3 @@ def test_an_observer_token_id_is_its_identity_in_the_secure_profile(argv: list[s
     with --secure an observer's token id is its identity; else ``<name>-<pid>``."""
     net = runtime.network(PARSER.parse_args(argv))
     assert runtime.observer_token_id(net, "monitor") == token_id
-
-
-def test_a_loop_role_runs_zenoh_on_one_runtime_unless_told_otherwise(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    """``runtime.one_zenoh_runtime``, which ``pac plant``, ``pac worker`` and ``pac fusion``
-    call before their session opens (docs/protocol.md §10, "Threads"), sets
-    ``ZENOH_RUNTIME`` to hand zenoh's runtimes to one thread, and keeps a value the
-    environment already has."""
-    monkeypatch.setenv("ZENOH_RUNTIME", "()")  # undone after the test, as all below
-    monkeypatch.delenv("ZENOH_RUNTIME")
-    runtime.one_zenoh_runtime()
-    assert os.environ["ZENOH_RUNTIME"] == runtime.ONE_ZENOH_RUNTIME
-    monkeypatch.setenv("ZENOH_RUNTIME", "()")
-    runtime.one_zenoh_runtime()
-    assert os.environ["ZENOH_RUNTIME"] == "()"
