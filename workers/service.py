@@ -44,6 +44,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Final
 
 from pac import wire
 from pac.bus import Bus, BusConfig, BusSample, EventQueue, ZenohBus, security
@@ -680,6 +681,11 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
     return reopening(group, stop, bus_factory) if code == REOPEN else code
 
 
+#: put in the measurements' queue when the plant's token goes, so that the loop sees at once
+#: whether the run ended (its roles end with the plant, before ``pac run`` stops them)
+PLANT_GONE: Final = BusSample("", b"")
+
+
 def serve(group: WorkerGroup, measurements: EventQueue[BusSample], stop: threading.Event) -> int:
     """The worker process's loop on its open bus, until ``stop`` is set (declares each
     hypothesis's token first); :data:`REOPEN` when the replicas do not hear one of its
@@ -699,6 +705,7 @@ def serve(group: WorkerGroup, measurements: EventQueue[BusSample], stop: threadi
             plant_up.set()
         else:
             plant_up.clear()
+            measurements.put(PLANT_GONE)  # wake the loop: the run may have ended
 
     bus.watch_liveliness(plant_token_key(cfg.loop.vehicle), on_plant)
     # after the measurements: a probe that reaches this worker proves their route
@@ -735,10 +742,11 @@ def serve(group: WorkerGroup, measurements: EventQueue[BusSample], stop: threadi
                 group.on_probe(probe.payload)
             first = measurements.get(timeout=0.1)
             group.on_controls(controls.drain())
-            if first is None:
+            if first is None or first is PLANT_GONE:
                 continue
             # After a stall only the newest measurement matters; the gap is handed off.
-            group.on_measurements(group.accept([s.payload for s in (first, *measurements.drain())]))
+            group.on_measurements(group.accept([s.payload for s in (first, *measurements.drain())
+                                                if s is not PLANT_GONE]))
     totals = group.totals()
     log.info("worker %s stopping: %d reports, %d hand-offs, %d session re-opens, %d rejected",
              group.name, totals.reports, totals.handoffs, group.reopens, group.rejects.total)
