@@ -157,6 +157,7 @@ class BusConfig(structs.Config, frozen=True):
 LISTEN_PORTS: Final = range(20000, 32768)
 _EPHEMERAL_RANGE: Final = "/proc/sys/net/ipv4/ip_local_port_range"
 _handed_out: set[int] = set()
+_draw = random.Random()  # its own state: drawing a port never touches the random module's
 
 
 def _ephemeral_low() -> int:
@@ -183,7 +184,7 @@ def free_tcp_ports(n: int, host: str = "127.0.0.1") -> tuple[int, ...]:
     ports = range(LISTEN_PORTS.start, min(LISTEN_PORTS.stop, _ephemeral_low()))
     socks: list[socket.socket] = []
     try:
-        for port in random.sample(ports, len(ports)):
+        for port in _draw.sample(ports, len(ports)):
             if len(socks) == n:
                 break
             if port in _handed_out:
