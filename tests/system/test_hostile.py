@@ -52,8 +52,10 @@ pytestmark = pytest.mark.slow
 
 TIMEOUT = 120.0  # bound on the whole run [s]
 SEED = 6
-DURATION_S = 60.0  # sim1 over 60 s: 600 ticks, about 6 s in lockstep
-SPRAY_UNTIL_TICK = 540  # the loop must still run when the RSS is read after the spray
+DURATION_S = 100.0  # sim1 over 100 s: 1000 ticks, about 9 s in lockstep
+#: the spray ends here; the loop must still run when its processes' pids and RSS are read
+#: after it (460 ticks, seconds of lockstep: the roles end as soon as the plant does)
+SPRAY_UNTIL_TICK = 540
 SPRAY_MAX = 12_000  # payloads, at most
 SPRAY_MAX_S = 10.0  # seconds, at most
 SMALL_PER_STEP = 6  # every 10 ms
