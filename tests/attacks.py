@@ -438,6 +438,28 @@ def _offline_plausible(sc: Scenario, run_id: str, epoch: int, wid: str, k: int,
             "P": [[float(v) for v in row] for row in 0.5 * (P + P.T)]}
 
 
+def _each_measurement(tracker: TickTracker, send: Callable[[int, dict[str, Any]], int],
+                      at_tick: int, timeout: float) -> Callable[[Attack], None]:
+    """An attack's body that, from ``at_tick``, calls ``send(k, m)`` as soon as the mesh's
+    measurement ``m`` of each new tick k is seen, until the run ends; ``sent`` counts what
+    ``send`` says it put, ``last_tick`` is the last k."""
+
+    def body(a: Attack) -> None:
+        if not _wait_start(a, tracker, at_tick, timeout):
+            return
+        k = tracker.tick - 1
+        a.stats["sent"] = 0
+        while not a.stopping.is_set() and not tracker.finished:
+            nxt = tracker.next_tick(k, 0.2)
+            if nxt is None or tracker.last is None:
+                continue
+            k = nxt
+            a.count("sent", send(k, unpack(tracker.last)))
+        a.stats["last_tick"] = k
+
+    return body
+
+
 def start_report_babble(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Scenario, *,
                         wid: str, per_tick: int = 4, at_tick: int = 20,
                         timeout: float = STARTUP_TIMEOUT) -> Attack:
@@ -448,26 +470,16 @@ def start_report_babble(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Sc
     slots; one alone, ahead of z(k + 1), opened tick k + 1 at fusion. ``bus`` may be the
     worker's own identity (the secure profile's babbling worker)."""
 
-    def body(a: Attack) -> None:
-        if not _wait_start(a, tracker, at_tick, timeout):
-            return
-        key = wire.worker_report_key(V, wid)
-        k = tracker.tick - 1
-        a.stats["sent"] = 0
-        while not a.stopping.is_set() and not tracker.finished:
-            nxt = tracker.next_tick(k, 0.2)
-            if nxt is None or tracker.last is None:
-                continue
-            k = nxt
-            m = unpack(tracker.last)
-            for n in range(per_tick):
-                bus.publish(key, pack(_offline_plausible(
-                    sc, run_id, int(m["epoch"]), wid, k + 1, (float(m["z"]) + n + 1.0, 0.0, 0.0),
-                    float(m["psi_cmd"]))))
-            a.count("sent", per_tick)
-        a.stats["last_tick"] = k
+    key = wire.worker_report_key(V, wid)
 
-    return Attack(f"babble-{wid}", body)
+    def send(k: int, m: dict[str, Any]) -> int:
+        for n in range(per_tick):
+            bus.publish(key, pack(_offline_plausible(
+                sc, run_id, int(m["epoch"]), wid, k + 1, (float(m["z"]) + n + 1.0, 0.0, 0.0),
+                float(m["psi_cmd"]))))
+        return per_tick
+
+    return Attack(f"babble-{wid}", _each_measurement(tracker, send, at_tick, timeout))
 
 
 BATCH_JUNK_ENTRIES = wire.MAX_BATCH + 1  # the oversize batch: one entry more than a batch holds
@@ -502,22 +514,13 @@ def start_report_batches(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: S
     of ids not in the bank (j9, j10); a batch of :data:`BATCH_JUNK_ENTRIES` entries
     (``range``, more than a batch holds)."""
 
-    def body(a: Attack) -> None:
-        if not _wait_start(a, tracker, at_tick, timeout):
-            return
-        k = tracker.tick - 1
-        a.stats["sent"] = 0
-        while not a.stopping.is_set() and not tracker.finished:
-            nxt = tracker.next_tick(k, 0.2)
-            if nxt is None or tracker.last is None:
-                continue
-            k = nxt
-            for key, payload in _forged_batches(sc, run_id, unpack(tracker.last), k):
-                bus.publish(key, payload)
-            a.count("sent", 4)
-        a.stats["last_tick"] = k
+    def send(k: int, m: dict[str, Any]) -> int:
+        forged = _forged_batches(sc, run_id, m, k)
+        for key, payload in forged:
+            bus.publish(key, payload)
+        return len(forged)
 
-    return Attack("report-batches", body)
+    return Attack("report-batches", _each_measurement(tracker, send, at_tick, timeout))
 
 
 def start_drifting_forger(bus: ZenohBus, run_id: str, tracker: TickTracker, sc: Scenario, *,
