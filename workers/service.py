@@ -681,8 +681,9 @@ def spare_main(cfg: WorkerConfig, stop: threading.Event, read_wid: Callable[[], 
     return reopening(group, stop, bus_factory) if code == REOPEN else code
 
 
-#: put in the measurements' queue when the plant's token goes, so that the loop sees at once
-#: whether the run ended (its roles end with the plant, before ``pac run`` stops them)
+#: put in the measurements' queue when the plant's token goes after the last tick, so that the
+#: loop ends with the plant at once (before ``pac run`` stops it); a token that goes earlier
+#: (a forged one, a plant's restart) wakes nothing and can evict no measurement
 PLANT_GONE: Final = BusSample("", b"")
 
 
@@ -705,7 +706,8 @@ def serve(group: WorkerGroup, measurements: EventQueue[BusSample], stop: threadi
             plant_up.set()
         else:
             plant_up.clear()
-            measurements.put(PLANT_GONE)  # wake the loop: the run may have ended
+            if run_ended(False, group.clock.k, steps):  # wake the loop: the run has ended
+                measurements.put(PLANT_GONE)
 
     bus.watch_liveliness(plant_token_key(cfg.loop.vehicle), on_plant)
     # after the measurements: a probe that reaches this worker proves their route
