@@ -210,8 +210,8 @@ class HostTable(structs.Config, frozen=True):
         "the listen port + 1, + 2, ...")] | None = None
     hypotheses_per_worker: Annotated[int, Meta(ge=1), _doc(
         "the host's workers, this many to a process; 1, and more refused, with [security] or "
-        "a moving bank", "about 4 worker processes per core of the host that launches (1 up "
-        "to 4 workers a core)")] | None = None
+        "a moving bank", "about 2 worker processes per core of the host that launches (1 up "
+        "to 2 workers a core)")] | None = None
 
     def _check(self) -> None:
         _check_address(self.address, "address", self.address)

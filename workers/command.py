@@ -63,12 +63,14 @@ def argv(cfg: WorkerConfig) -> list[str]:
 
 
 #: Worker processes per core a bank gets by default (docs/architecture.md §7, "Several
-#: hypotheses per worker process"; docs/benchmarks.md, "Cheap messages"): a process costs
-#: 1-2 ms of CPU a tick whatever it hosts, a hypothesis about 0.1 ms more. A bank of at most
-#: this many per core runs one process per hypothesis; a larger one is grouped to about that
-#: many processes (on two cores: 16 hypotheses in 8 processes of 2 cost 20 ms a tick in all
-#: at 10 Hz, in 16 of 1 35 ms; 64 in 8 of 8 40 ms, in 16 of 4 60 ms).
-PROCESSES_PER_CORE = 4
+#: hypotheses per worker process"; docs/benchmarks.md, "Two worker processes a core"): a
+#: process costs 1-2 ms of CPU a tick whatever it hosts, a hypothesis about 0.1 ms more, so
+#: fewer processes cost less and shorten the tick; two a core keep a fault's share of the bank
+#: at a quarter on two cores. A bank of at most this many per core runs one process per
+#: hypothesis; a larger one is grouped to about that many processes (on two cores at 10 Hz:
+#: 64 hypotheses in 4 processes of 16 cost 29 ms of CPU a tick in all, p99 17 ms, in 8 of 8
+#: 38 ms, p99 21 ms).
+PROCESSES_PER_CORE = 2
 
 
 def default_per_process(hypotheses: int, cores: int) -> int:

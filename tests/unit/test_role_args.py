@@ -469,7 +469,7 @@ def test_pac_run_starts_k_hypotheses_per_worker_process() -> None:
     """``hypotheses_per_worker = 3`` over sim2's four hypotheses: processes of j1-j3 and of j4,
     named by their first and last ids, each reading back as the config of its hypotheses; a
     spare taking over a process is told all its ids; the default is one per process for a
-    bank of 16 or fewer, about four per core above; the refusals name the field."""
+    bank of 2 a core or fewer, about two processes per core above; the refusals name the field."""
     cfg = RunConfig(scenario=SCENARIOS[2], out=Path("unused"), endpoint="tcp/127.0.0.1:7450",
                     speed=None, hypotheses_per_worker=3)
     specs = {s.name: s for s in process_specs(cfg, Path("rec.npz"))}
@@ -481,9 +481,9 @@ def test_pac_run_starts_k_hypotheses_per_worker_process() -> None:
     assert specs["worker-j1..j3"].ident == "j1 j2 j3" and specs["worker-j4"].ident == "j4"
     assert RunConfig(scenario=SCENARIOS[2], out=Path("u"), endpoint="tcp/127.0.0.1:7450",
                      speed=None).per_worker == 1
-    assert [worker_command.default_per_process(n, 2) for n in (4, 8, 9, 16, 17, 64, 128)] == [
-        1, 1, 2, 2, 3, 8, 16]
-    assert worker_command.default_per_process(64, 16) == 1
+    assert [worker_command.default_per_process(n, 2) for n in (4, 5, 8, 16, 17, 64, 128)] == [
+        1, 2, 2, 4, 5, 16, 32]
+    assert worker_command.default_per_process(64, 32) == 1
     with pytest.raises(ValueError, match=r"hypotheses_per_worker = 0: expected an int >= 1"):
         RunConfig(scenario=SCENARIOS[2], out=Path("u"), hypotheses_per_worker=0)
     with pytest.raises(ValueError, match=r"hypotheses_per_worker = 2 with secure"):
