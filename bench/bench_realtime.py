@@ -28,6 +28,9 @@ the endpoint saw again, for a worker process its hypotheses' ticks out of the ap
     .venv/bin/python bench/bench_realtime.py --run 64:600 --run 128:120
     .venv/bin/python bench/bench_realtime.py --run 64:180:1 --run 64:180:8 --run 128:120:16
     .venv/bin/python bench/bench_realtime.py --run 64:120:8 --kill fusion:60
+
+``--figure PNG`` plots the runs' p50 and p99 latency and the whole loop's CPU a tick against N,
+one line per grouping (docs/figures/realtime_grouping.png).
 """
 
 from __future__ import annotations
@@ -58,6 +61,8 @@ from pac.engine.result import Simulation
 from pac.workers.service import process_name
 
 KILL_ROLES = ("worker", "fusion", "router")
+#: The p99 targets at 10 Hz (docs/benchmarks.md, "10 Hz with 64 and 128 workers") [ms]
+TARGET_P99_MS = {16: 5.0, 64: 20.0, 128: 50.0}
 AROUND_S = 5.0  # the kill's window: missed ticks this long before and after it
 
 
@@ -107,10 +112,23 @@ class Seen:
             return self.first[max(self.first)]
 
 
+@dataclass(frozen=True)
+class Row:
+    """What the figure shows of one run: the bank, its worker processes, the latency
+    percentiles [ms] and the whole run's CPU a tick [ms]."""
+
+    n: int
+    processes: int
+    p50_ms: float
+    p99_ms: float
+    cpu_all_ms: float
+
+
 def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
-        kill: Kill | None = None) -> str:
+        kill: Kill | None = None) -> tuple[str, Row]:
     """One real-time run of ``n`` workers for ``seconds`` of scenario time, ``per_worker``
-    hypotheses per worker process, one process SIGKILLed as ``kill`` says; its line."""
+    hypotheses per worker process, one process SIGKILLed as ``kill`` says; its line and its
+    row of the figure."""
     ticks = round(seconds * 10)
     sc = grid_scenario(n, ticks, work)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -165,6 +183,10 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
     latency = ("none applied" if not applied.size else " / ".join(
         f"{float(np.percentile(applied, p)):.1f}" for p in (50, 90, 99, 100)) + " ms")
     killed = "" if fault is None else killed_text(sim, fault, back, seen, cfg.per_worker) + ", "
+    nan = float("nan")
+    row = Row(n, len(worker_groups(cfg)),
+              float(np.percentile(applied, 50)) if applied.size else nan,
+              float(np.percentile(applied, 99)) if applied.size else nan, total)
     return (f"{n} workers, {cfg.per_worker} per process ({len(worker_groups(cfg))} processes), "
             f"{ticks} ticks at 10 Hz: start-up {pm[0] - t0:.1f} s, "
             f"{killed}"
@@ -176,7 +198,52 @@ def one(n: int, seconds: float, work: Path, per_worker: int | None = None,
             f"rate {(len(pm) - 1) / (pm[-1] - pm[0]):.2f} ticks/s; CPU ms/tick [{cpu_text}; "
             f"bank {bank / n:.3f} per hypothesis; all {total:.1f} of "
             f"{100 * (os.cpu_count() or 1)}]; "
-            f"load average {load0:.1f} at the start, {load_end:.1f} at the end")
+            f"load average {load0:.1f} at the start, {load_end:.1f} at the end"), row
+
+
+def figure(path: Path, rows: list[Row], cores: int) -> None:
+    """Latency (p50, p99) and the whole loop's CPU a tick against the bank's size, one line per
+    grouping (worker processes per core), with the targets of docs/benchmarks.md."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 3.8), layout="constrained")
+    lat, cpu_ax = fig.subplots(1, 2)
+    by: dict[str, list[Row]] = {}
+    for r in rows:
+        per_core = r.processes / cores
+        label = ("one process per hypothesis" if r.processes == r.n
+                 else f"{per_core:g} worker processes a core")
+        by.setdefault(label, []).append(r)
+    for i, (label, rs) in enumerate(sorted(by.items())):
+        rs.sort(key=lambda r: r.n)
+        n = [r.n for r in rs]
+        color = f"C{i}"
+        lat.plot(n, [r.p99_ms for r in rs], "o-", color=color, label=f"p99, {label}")
+        lat.plot(n, [r.p50_ms for r in rs], "x:", color=color, label=f"p50, {label}")
+        cpu_ax.plot(n, [r.cpu_all_ms for r in rs], "o-", color=color, label=label)
+    for n_target, ms_target in TARGET_P99_MS.items():
+        lat.plot([n_target], [ms_target], "r_", ms=18, mew=2)
+    lat.plot([], [], "r_", ms=12, mew=2, label="target p99")
+    for ax in (lat, cpu_ax):
+        ax.set_xscale("log", base=2)
+        sizes = sorted({r.n for r in rows})
+        ax.set_xticks(sizes, [str(s) for s in sizes])
+        ax.set_xlabel("hypotheses N")
+        ax.grid(True, which="both", alpha=0.3)
+    lat.set_ylabel("z(k) published → u(k) applied [ms]")
+    lat.set_title("latency at 10 Hz")
+    lat.legend(fontsize=7)
+    cpu_ax.axhline(100.0 * cores, color="tab:gray", ls=":", lw=1,
+                   label=f"{cores} cores × 100 ms")
+    cpu_ax.set_ylabel("CPU per tick, every process [ms]")
+    cpu_ax.set_title("CPU of the whole loop")
+    cpu_ax.set_ylim(bottom=0)
+    cpu_ax.legend(fontsize=7)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
 
 
 def new_pid(dr: DistributedRun, name: str, old: int | None, timeout: float
@@ -238,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", action="append", default=[], metavar="N:SECONDS",
                     help="a run of N workers for SECONDS (default 64:600 and 128:120)")
     ap.add_argument("--keep", type=Path, help="keep the runs (logs) in this directory")
+    ap.add_argument("--figure", type=Path, metavar="PNG",
+                    help="plot latency and CPU a tick against N, one line per grouping")
     ap.add_argument("--kill", type=Kill.parse, metavar="ROLE:SECONDS",
                     help="SIGKILL a process of ROLE (worker, fusion: the applied replica, "
                          "router) at this scenario time")
@@ -247,8 +316,14 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     with tempfile.TemporaryDirectory(prefix="bench_realtime_") as tmp:
         work = args.keep or Path(tmp)
+        rows = []
         for n, seconds, *k in runs:
-            print(one(n, float(seconds), work, k[0] if k else None, args.kill), flush=True)
+            line, row = one(n, float(seconds), work, k[0] if k else None, args.kill)
+            print(line, flush=True)
+            rows.append(row)
+    if args.figure is not None:
+        figure(args.figure, rows, os.cpu_count() or 1)
+        print(f"figure: {args.figure}")
     return 0
 
 
