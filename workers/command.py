@@ -65,11 +65,11 @@ def argv(cfg: WorkerConfig) -> list[str]:
 #: Worker processes per core a bank gets by default (docs/architecture.md §7, "Several
 #: hypotheses per worker process"; docs/benchmarks.md, "Two worker processes a core"): a
 #: process costs about 1.5 ms of CPU a tick however few it hosts, a hypothesis about 0.1 ms
-#: more, so fewer processes cost less and shorten the tick; two a core keep what a fault takes
-#: of a large bank at a quarter on two cores. A bank of at most this many per core runs one process per
-#: hypothesis; a larger one is grouped to about that many processes (on two cores at 10 Hz:
-#: 64 hypotheses in 4 processes of 16 cost 29 ms of CPU a tick in all, p99 17 ms, in 8 of 8
-#: 38 ms, p99 21 ms).
+#: more, so fewer processes cost less and shorten the tick; two a core keep what a fault
+#: takes of a large bank at a quarter on two cores. A bank of at most this many per core runs
+#: one process per hypothesis; a larger one is grouped to about that many processes (on two
+#: cores at 10 Hz: 64 hypotheses in 4 processes of 16 cost 29 ms of CPU a tick in all, p99
+#: 17 ms, in 8 of 8 38 ms, p99 21 ms).
 PROCESSES_PER_CORE = 2
 
 
