@@ -235,8 +235,9 @@ def put_blocking(bus: ZenohBus, key: str, payload: bytes) -> None:
 def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: int = 20_000,
                         psi: float = 1e6, at_tick: int = 5, far_k: int | None = None,
                         per_s: float | None = None, timeout: float = STARTUP_TIMEOUT) -> Attack:
-    """``n`` commands (±``psi`` alternately), as fast as the session takes them or ``per_s``
-    a second (under the plant's rate limit, so that each is taken). With ``far_k`` the i-th is
+    """``n`` commands (±``psi`` alternately), as fast as the session takes them or at most
+    ``per_s`` a second, each at least 1/``per_s`` after the one before (under the plant's rate
+    limit, a token bucket of as many a second, so that each is taken). With ``far_k`` the i-th is
     for the tick ``far_k - i`` (far in the future, each its own tick: each would take a slot
     of a schedule without a horizon)."""
 
@@ -255,7 +256,9 @@ def start_heading_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: 
                                        "psi_cmd": psi if sent % 2 == 0 else -psi,
                                        "k": far_k - sent}))
             sent += 1
-            if per_s is not None and a.sleep(max(0.0, t0 + sent / per_s - time.monotonic())):
+            # paced from the put before, not from a schedule: a stall of this thread (the
+            # token flood shares its process) is never made up by a burst over the limit
+            if per_s is not None and a.sleep(1.0 / per_s):
                 break
         a.stats.update(sent=sent, seconds=time.monotonic() - t0, ended_at_tick=tracker.tick)
 
@@ -750,12 +753,15 @@ def start_tokens(bus: ZenohBus, run_id: str, tracker: TickTracker, *,
 
 def start_token_flood(bus: ZenohBus, run_id: str, tracker: TickTracker, *, n: int = 20_000,
                       role: str = wire.ROLE_WORKER, prefix: str = "f", at_tick: int = 1,
-                      timeout: float = STARTUP_TIMEOUT) -> Attack:
+                      after: Attack | None = None, timeout: float = STARTUP_TIMEOUT) -> Attack:
     """``n`` liveliness tokens ``alive/<role>/<prefix><i>`` declared one after the other (as
-    fast as the session takes them) from ``at_tick``, held until the attack is stopped;
-    ``stats``: how many, in how many seconds, over which ticks."""
+    fast as the session takes them) from ``at_tick`` (and once ``after`` is done), held until
+    the attack is stopped; ``stats``: how many, in how many seconds, over which ticks."""
 
     def body(a: Attack) -> None:
+        if after is not None and not after.done.wait(timeout):
+            a.stats["not_started"] = f"{after.name} not done within {timeout} s"
+            return
         if not _wait_start(a, tracker, at_tick, timeout):
             return
         t0 = time.monotonic()
@@ -1323,11 +1329,12 @@ TOKEN_FLOOD = 20_000  # the token flood: this many tokens, as fast as the sessio
 #: as the run; ...
 RESOURCES_DURATION_S = 200.0
 RESOURCES_TIMEOUT_S = 120.0
-#: ... over 200 s for both in one loop (the test): the paced commands take 6.9 s (the plant
-#: takes 10 a second), and the token flood does not slow the loop (its links are explicit:
-#: the commands ended by tick 982 of a run at 140 ticks a second here), so 2000 ticks
-#: outlast them about twice.
-TOGETHER_DURATION_S = 200.0
+#: ... over 400 s for both in one loop (the test): the paced commands take 7 s (the plant
+#: takes 10 a second), then the operator's command for 500 ticks ahead, then the token flood
+#: for the rest of the run; without the flood beside them the loop runs up to 330 ticks a
+#: second here (they ended by tick 2 263), so 4 000 ticks hold a loop of up to about 480 a
+#: second.
+TOGETHER_DURATION_S = 400.0
 
 STALE_S = 3.0  # SIGSTOP of a fusion replica [s of wall time]: 60 ticks at speed 2
 STALE_AT_TICK = 40
@@ -1554,7 +1561,12 @@ def _catalog() -> list[Entry]:
         return [start_token_flood(c.bus, c.run_id, c.tracker, n=TOKEN_FLOOD)]
 
     def schedule_and_tokens(c: Ctx) -> list[Attack]:
-        return schedule(c) + token_flood(c)
+        # the tokens once the commands are out: declared on the same session they would queue
+        # in the hub ahead of the commands still to come, which then reach the plant in bursts
+        # (refused by its rate limit, not for their tick) or after the run's end
+        commands = schedule(c)
+        return [*commands, start_token_flood(c.bus, c.run_id, c.tracker, n=TOKEN_FLOOD,
+                                             after=commands[-1])]
 
     def long(name: str, attack: Builder | None) -> Case:
         return Case(name, attack, duration=RESOURCES_DURATION_S, timeout=RESOURCES_TIMEOUT_S)

@@ -350,10 +350,10 @@ def test_9_in_real_time_babbling_and_forging_leave_every_worker_fused(tmp_path: 
 
 @pytest.mark.serial  # the in-process attacker must keep pace with the lockstep loop: alone
 def test_10_11_far_future_commands_and_a_token_flood_leave_the_loop_alone(tmp_path: Path) -> None:
-    """In one lockstep run of sim1 over 200 s, two independent attacks: 66 heading commands
+    """In one lockstep run of sim1 over 400 s, two independent attacks: 66 heading commands
     for far-future ticks (10⁹, 10⁹ − 1, …; 66 > the 64 slots a schedule without a horizon
     had, which they then filled for good), paced under the plant's rate limit, then the
-    operator's real command for 50 ticks ahead; and a flood of liveliness tokens
+    operator's real command for 500 ticks ahead; then a flood of liveliness tokens
     ``alive/worker/f<i>`` (up to 20 000, as fast as the attacker's session declares them)
     for the rest of the run. The operator's command is applied at its tick, and the
     trajectory is the engine's given that command (``Outcome.reference``) to 1e-9: nothing
