@@ -540,11 +540,10 @@ def add_scenario_arguments(p: argparse.ArgumentParser | argparse._ArgumentGroup,
 
 def add_loop_arguments(p: argparse.ArgumentParser) -> None:
     """SCENARIO, --run, --duration and the network options (:func:`loop_ref` reads them)."""
-    p.add_argument("scenario", metavar="SCENARIO", help="built-in name (sim1, sim2) or TOML path")
     p.add_argument("--run", required=True, dest="run_id",
                    help="run id shared by every process of the loop")
-    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
-                   help="override the scenario's length (every process of the loop the same)")
+    add_scenario_arguments(
+        p, duration_help="override the scenario's length (every process of the loop the same)")
     add_bus_arguments(p)
 
 
