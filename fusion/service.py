@@ -476,12 +476,8 @@ class Fusion:
         self.stats.batches += 1
         run, bounds = self.cfg.loop.run_id, self.bounds
         for rep in batch.reports:
-            if rep.run != run:
-                self._reject(f"WorkerReport.run: expected {run!r}, got {rep.run!r}",
-                             wire.RejectReason.RUN)
-                continue
-            try:
-                wire.check_bounds(rep, bounds)
+            try:  # what decode_worker_report checks of a report alone
+                wire.check_decoded(rep, run, None, bounds)
             except wire.WireError as exc:
                 self.rejects.record(exc)
                 continue

@@ -45,6 +45,7 @@ from pac.wire.codec import (
 )
 from pac.wire.decode import (
     DECODERS,
+    check_decoded,
     decode_any,
     decode_bank,
     decode_fusion_control,
@@ -181,6 +182,7 @@ __all__ = [
     "bank_state",
     "batch_capacity",
     "check_bounds",
+    "check_decoded",
     "core_move",
     "core_slot",
     "decode_any",

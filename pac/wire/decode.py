@@ -41,8 +41,12 @@ def _expect(name: str, msg: Any, attr: str, expected: Any, reason: RejectReason)
         raise _fail(f"{name}.{attr}", f"expected {expected!r}", getattr(msg, attr), reason)
 
 
-def _finish(msg: M, run: str | None, k: int | None, bounds: Bounds | None,
-            epoch: int | None = None) -> M:
+def check_decoded(msg: M, run: str | None, k: int | None, bounds: Bounds | None,
+                  epoch: int | None = None) -> M:
+    """The checks every ``decode_<message>`` applies to the message it decoded, each argument
+    given: its ``run`` (reason ``run``), ``epoch``, tick ``k`` (``mismatch``) and ``bounds``;
+    ``msg`` itself, or WireError. Fusion applies them to each entry of a batch on its own
+    (docs/protocol.md §6.3.1)."""
     if run is not None and getattr(msg, "run", None) not in (None, run):
         _expect(type(msg).__name__, msg, "run", run, RejectReason.RUN)
     if epoch is not None:
@@ -80,7 +84,7 @@ def decode_measurement(payload: bytes, *, run: str | None = None, k: int | None 
         Naming the first bad field and its value.
     """
     msg = decode_message(Measurement, payload)
-    return _finish(msg, run, k, bounds, epoch)
+    return check_decoded(msg, run, k, bounds, epoch)
 
 
 def decode_truth(payload: bytes, *, run: str | None = None, k: int | None = None,
@@ -88,7 +92,7 @@ def decode_truth(payload: bytes, *, run: str | None = None, k: int | None = None
         epoch: int | None = None) -> Truth:
     """Decode and validate a :class:`Truth`; see :func:`decode_measurement`."""
     msg = decode_message(Truth, payload)
-    return _finish(msg, run, k, bounds, epoch)
+    return check_decoded(msg, run, k, bounds, epoch)
 
 
 def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | None = None,
@@ -101,7 +105,7 @@ def decode_worker_report(payload: bytes, *, run: str | None = None, k: int | Non
     """
     msg = decode_message(WorkerReport, payload)
     _expect("WorkerReport", msg, "wid", wid, RejectReason.MISMATCH)
-    return _finish(msg, run, k, bounds, epoch)
+    return check_decoded(msg, run, k, bounds, epoch)
 
 
 def decode_worker_reports(payload: bytes, *, run: str | None = None, id: str | None = None,
@@ -117,7 +121,7 @@ def decode_worker_reports(payload: bytes, *, run: str | None = None, id: str | N
     msg = decode_message(WorkerReports, payload)
     _expect("WorkerReports", msg, "id", id, RejectReason.MISMATCH)
     for rep in msg.reports:
-        _finish(rep, run, None, bounds, epoch)
+        check_decoded(rep, run, None, bounds, epoch)
     return msg
 
 
@@ -129,7 +133,7 @@ def decode_fusion_control(payload: bytes, *, run: str | None = None, k: int | No
     :func:`decode_worker_report`."""
     msg = decode_message(FusionControl, payload)
     _expect("FusionControl", msg, "fid", fid, RejectReason.MISMATCH)
-    return _finish(msg, run, k, bounds, epoch)
+    return check_decoded(msg, run, k, bounds, epoch)
 
 
 def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None = None,
@@ -138,7 +142,7 @@ def decode_fusion_state(payload: bytes, *, run: str | None = None, k: int | None
     """Decode and validate a :class:`FusionState`; see :func:`decode_fusion_control`."""
     msg = decode_message(FusionState, payload)
     _expect("FusionState", msg, "fid", fid, RejectReason.MISMATCH)
-    return _finish(msg, run, k, bounds, epoch)
+    return check_decoded(msg, run, k, bounds, epoch)
 
 
 def decode_bank(payload: bytes, *, run: str | None = None, k: int | None = None,
@@ -147,7 +151,7 @@ def decode_bank(payload: bytes, *, run: str | None = None, k: int | None = None,
     """Decode and validate a :class:`Bank`; see :func:`decode_fusion_control`."""
     msg = decode_message(Bank, payload)
     _expect("Bank", msg, "fid", fid, RejectReason.MISMATCH)
-    return _finish(msg, run, k, bounds, epoch)
+    return check_decoded(msg, run, k, bounds, epoch)
 
 
 def decode_heading_command(payload: bytes, *, run: str | None = None,
@@ -158,14 +162,14 @@ def decode_heading_command(payload: bytes, *, run: str | None = None,
     field must match it.
     """
     msg = decode_message(HeadingCommand, payload)
-    return _finish(msg, run, None, bounds)
+    return check_decoded(msg, run, None, bounds)
 
 
 def decode_probe(payload: bytes, *, run: str | None = None,
         epoch: int | None = None) -> Probe:
     """Decode and validate a :class:`Probe`."""
     msg = decode_message(Probe, payload)
-    return _finish(msg, run, None, None, epoch)
+    return check_decoded(msg, run, None, None, epoch)
 
 
 def decode_ready(payload: bytes, *, run: str | None = None, role: str | None = None,
@@ -176,7 +180,7 @@ def decode_ready(payload: bytes, *, run: str | None = None, role: str | None = N
     msg = decode_message(Ready, payload)
     _expect("Ready", msg, "role", role, RejectReason.MISMATCH)
     _expect("Ready", msg, "id", id, RejectReason.MISMATCH)
-    return _finish(msg, run, None, None, epoch)
+    return check_decoded(msg, run, None, None, epoch)
 
 
 DECODERS: Final[Mapping[KeyKind, Callable[..., Message]]] = MappingProxyType({
