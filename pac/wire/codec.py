@@ -394,14 +394,6 @@ def _violation(where: str, value: Any, hint: Any) -> WireError | None:
                 return found
         return _fail(where, _what(error), value, RejectReason.RANGE)
     if isinstance(base, type) and issubclass(base, Struct) and type(value) is dict:
-        if issubclass(base, WireMessage):  # a message nested in another (WorkerReports)
-            if "v" not in value:
-                return WireError(f"{where}.v: required field missing", field=f"{where}.v",
-                                 reason=RejectReason.MISSING)
-            try:
-                _check_version(where, value["v"])
-            except WireError as exc:
-                return exc
         for f in msgspec.structs.fields(base):
             if f.required and f.name not in value:
                 return WireError(f"{where}.{f.name}: required field missing",
